@@ -1,0 +1,26 @@
+"""What every controller backend provides: torque from a :class:`~rcmqp.problem.Problem`."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+from rcmqp.problem import Problem
+
+
+class Backend(ABC):
+    """Maps a step problem to joint torques [N m] (gravity included).
+
+    ``status`` names the outcome of the last solve ("ok" for closed forms).
+    """
+
+    name: str = "backend"
+    status: str = "ok"
+
+    def bind(self, robot, stack) -> None:  # noqa: B027 - optional hook
+        """Called once with the robot model and stack before the first solve."""
+
+    @abstractmethod
+    def solve(self, problem: Problem) -> np.ndarray:
+        """Joint torque for ``problem``."""

@@ -1,0 +1,46 @@
+"""Null-space joint impedance around the initial configuration."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.tasks.base import Task, gains
+from rcmqp.terms import ModelTerms
+
+
+class NullSpaceImpedance(Task):
+    """τ_0 = −K_n,D q̇ − K_n,P (q − q_ref), acting in what the higher levels leave free.
+
+    kp [N m/rad], kd [N m s/rad] (default 2·sqrt(kp)); q_ref [rad] defaults to the configuration
+    given to :meth:`reset` (the initial one).
+    """
+
+    def __init__(
+        self,
+        kp: float | np.ndarray = 5.0,
+        kd: float | np.ndarray | None = None,
+        q_ref: np.ndarray | None = None,
+        name: str = "nullspace",
+    ) -> None:
+        self.name = name
+        self._kp_in, self._kd_in = kp, kd
+        self._q_ref_in = q_ref
+        self.kp = self.kd = self.q_ref = np.zeros(0)
+
+    def bind(self, terms: ModelTerms) -> None:
+        n = terms.robot.n
+        self.kp, self.kd = gains(self.name, self._kp_in, self._kd_in, n)
+        if self._q_ref_in is not None:
+            self.q_ref = terms.robot.check_configuration(self._q_ref_in, f"{self.name}: q_ref")
+        else:
+            self.q_ref = np.zeros(n)
+
+    def reset(self, q: np.ndarray) -> None:
+        if self._q_ref_in is None:
+            self.q_ref = np.array(q, dtype=float)
+
+    def torque(self, terms: ModelTerms) -> np.ndarray:
+        if self.q_ref.shape != terms.q.shape:
+            raise InvalidInputError(f"{self.name}: not bound to this robot")
+        return -(self.kd * terms.dq + self.kp * (terms.q - self.q_ref))

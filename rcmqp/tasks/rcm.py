@@ -1,0 +1,96 @@
+"""The remote-center-of-motion constraint: the trocar must stay on the tool shaft."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.tasks.base import RowTask, TaskRows, gains
+from rcmqp.terms import ModelTerms
+
+PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def skew(d: np.ndarray) -> np.ndarray:
+    """[d]× with [d]× w = d × w."""
+    return np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+
+
+class RCM(RowTask):
+    """Keeps the trocar point p_c(t) on the shaft line of the tool (rheonomic constraint).
+
+    residual="2d": x_c = B_rᵀ (p_r − p_c) ∈ R², B_r the first two columns of R_r (lateral offset
+    of the trocar from the shaft, in the r-frame). residual="3d": the vector from the trocar to
+    its closest point on the shaft line, in the r-frame, x = [B_rᵀ (p_r − p_c); 0]; its Jacobian has
+    rank 2 (the along-shaft row is zero), so only rank-revealing inverses may be used with it.
+
+    trocar: callable t -> (p_c, ṗ_c, p̈_c) [m, m/s, m/s^2]; kp [N/m], kd [N s/m] (default 2·sqrt(kp)).
+    feed_forward=False drops ṗ_c and p̈_c from the rows (as if the trocar were believed static).
+    """
+
+    def __init__(
+        self,
+        trocar: PointTrajectory,
+        kp: float | np.ndarray = 1500.0,
+        kd: float | np.ndarray | None = None,
+        residual: str = "2d",
+        frame: str = "tool_ref",
+        feed_forward: bool = True,
+        name: str = "rcm",
+    ) -> None:
+        if residual not in ("2d", "3d"):
+            raise InvalidInputError(f"{name}: residual must be '2d' or '3d', got {residual!r}")
+        if not callable(trocar):
+            raise InvalidInputError(f"{name}: trocar must be callable t -> (p, v, a)")
+        self.name = name
+        self.trocar = trocar
+        self.residual = residual
+        self.size = 2 if residual == "2d" else 3
+        self.kp, self.kd = gains(name, kp, kd, self.size)
+        self.frame = frame
+        self.feed_forward = feed_forward
+        self._fid = -1
+
+    def bind(self, terms: ModelTerms) -> None:
+        self._fid = terms.require(self.frame)
+
+    def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """p_c, ṗ_c, p̈_c as the task uses them (zero rates without feed-forward)."""
+        p, v, a = self.trocar(t)
+        if not self.feed_forward:
+            return p, np.zeros(3), np.zeros(3)
+        return p, v, a
+
+    def rows(self, terms: ModelTerms) -> TaskRows:
+        f = terms.frame(self._fid)
+        p_c, v_c, a_c = self.trocar_state(terms.t)
+        B = f.rotation[:, :2]
+        d = f.position - p_c
+        v_r, w = f.velocity[:3], f.velocity[3:]
+        a0, alpha0 = f.drift[:3], f.drift[3:]
+        jac = B.T @ (f.jacobian[:3] + skew(d) @ f.jacobian[3:])
+        v_rel = v_r - v_c
+        bias = B.T @ (a0 - a_c - np.cross(alpha0, d) - 2.0 * np.cross(w, v_rel) + np.cross(w, np.cross(w, d)))
+        error = B.T @ d
+        error_rate = jac @ terms.dq - B.T @ v_c
+        if self.size == 3:
+            jac = np.vstack([jac, np.zeros((1, jac.shape[1]))])
+            bias, error, error_rate = (np.append(x, 0.0) for x in (bias, error, error_rate))
+        pd = -(self.kd * error_rate + self.kp * error)
+        return TaskRows(jac, bias, np.zeros(self.size), pd, error, error_rate)
+
+    def check_on_shaft(self, terms: ModelTerms, length: float, tolerance: float = 0.005) -> None:
+        """Raise if, at the current state, the trocar is farther than ``tolerance`` [m] from the shaft
+        segment of ``length`` [m]."""
+        f = terms.frame(self._fid)
+        p_c = self.trocar(terms.t)[0]
+        d = p_c - f.position
+        along = float(f.rotation[:, 2] @ d)
+        lateral = float(np.linalg.norm(f.rotation[:, :2].T @ d))
+        if lateral > tolerance or not -tolerance <= along <= length + tolerance:
+            raise InvalidInputError(
+                f"{self.name}: trocar at {np.round(p_c, 4).tolist()} is {lateral * 1e3:.1f} mm off the shaft "
+                f"(at {along:.3f} m along a {length:.3f} m tool) at t={terms.t}; start with it on the shaft"
+            )

@@ -1,0 +1,127 @@
+"""Reference trajectories: the paper's spiral for the tool tip, and trocar motions.
+
+Each trajectory is evaluated as ``traj(t) -> (p, v, a)``: position [m], velocity [m/s] and
+acceleration [m/s^2], each of shape (3,).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+
+
+def _vector3(value: np.ndarray, name: str) -> np.ndarray:
+    value = np.asarray(value, dtype=float)
+    if value.shape != (3,) or not np.all(np.isfinite(value)):
+        raise InvalidInputError(f"{name} must be a finite 3-vector, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class TrapezoidalProfile:
+    """Path parameter s(t) in [0, 1] with a trapezoidal velocity profile.
+
+    duration [s]; accel_fraction: share of the duration spent accelerating (and as much
+    decelerating), in (0, 0.5].
+    """
+
+    duration: float
+    accel_fraction: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not self.duration > 0:
+            raise InvalidInputError(f"profile duration must be positive [s], got {self.duration}")
+        if not 0 < self.accel_fraction <= 0.5:
+            raise InvalidInputError(f"accel_fraction must be in (0, 0.5], got {self.accel_fraction}")
+
+    def __call__(self, t: float) -> tuple[float, float, float]:
+        """s, ds/dt [1/s], d2s/dt2 [1/s^2] at time t [s] (held at the ends outside [0, T])."""
+        T = self.duration
+        ta = self.accel_fraction * T
+        v = 1.0 / (T - ta)  # cruise rate so that s(T) = 1
+        a = v / ta
+        if t <= 0:
+            return 0.0, 0.0, 0.0
+        if t < ta:
+            return 0.5 * a * t * t, a * t, a
+        if t <= T - ta:
+            return 0.5 * a * ta * ta + v * (t - ta), v, 0.0
+        if t < T:
+            r = T - t
+            return 1.0 - 0.5 * a * r * r, a * r, -a
+        return 1.0, 0.0, 0.0
+
+
+@dataclass(frozen=True)
+class Spiral:
+    """Helix along the world z-axis starting at ``start`` (the tip's initial position).
+
+    radius [m]; pitch [m per turn]; turns; direction +1 (up) or -1 (down, deeper into the body);
+    profile gives the timing. The helix axis sits one radius away from ``start`` along -x.
+    """
+
+    start: np.ndarray
+    radius: float = 0.02
+    pitch: float = 0.015
+    turns: float = 4.0
+    direction: float = -1.0
+    profile: TrapezoidalProfile = TrapezoidalProfile(20.0)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "start", _vector3(self.start, "Spiral.start"))
+        if not self.radius > 0 or not self.turns > 0:
+            raise InvalidInputError("Spiral radius and turns must be positive")
+        if self.direction not in (-1.0, 1.0):
+            raise InvalidInputError("Spiral direction must be +1 or -1")
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s, ds, dds = self.profile(t)
+        theta_total = 2 * np.pi * self.turns
+        th, dth, ddth = theta_total * s, theta_total * ds, theta_total * dds
+        r, kz = self.radius, self.direction * self.pitch / (2 * np.pi)
+        c, sn = np.cos(th), np.sin(th)
+        p = self.start + np.array([r * (c - 1.0), r * sn, kz * th])
+        v = np.array([-r * sn * dth, r * c * dth, kz * dth])
+        a = np.array([-r * (c * dth * dth + sn * ddth), r * (-sn * dth * dth + c * ddth), kz * ddth])
+        return p, v, a
+
+
+@dataclass(frozen=True)
+class FixedPoint:
+    """A point at rest [m]."""
+
+    position: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", _vector3(self.position, "FixedPoint.position"))
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.position, np.zeros(3), np.zeros(3)
+
+
+@dataclass(frozen=True)
+class SinusoidalPoint:
+    """``center + amplitude * sin(2 pi f t) * axis``: amplitude [m], frequency [Hz], unit axis."""
+
+    center: np.ndarray
+    amplitude: float = 0.04
+    frequency: float = 0.2
+    axis: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _vector3(self.center, "SinusoidalPoint.center"))
+        axis = _vector3(self.axis, "SinusoidalPoint.axis")
+        if np.linalg.norm(axis) == 0:
+            raise InvalidInputError("SinusoidalPoint.axis must be non-zero")
+        object.__setattr__(self, "axis", axis / np.linalg.norm(axis))
+        if self.frequency < 0:
+            raise InvalidInputError("SinusoidalPoint.frequency must be non-negative [Hz]")
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        w = 2 * np.pi * self.frequency
+        s, c = np.sin(w * t), np.cos(w * t)
+        amp = self.amplitude * self.axis
+        return self.center + amp * s, amp * w * c, -amp * w * w * s
