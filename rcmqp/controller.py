@@ -44,6 +44,10 @@ class Controller:
         self.problem = self.stack.evaluate(self.terms)
         return self.backend.solve(self.problem)
 
+    def problem_size_rcm(self) -> int:
+        """Number of rows of the first task of the constraint level (the RCM residual size)."""
+        return self.stack.levels[0][0].size
+
     def torque_without_gravity(self, tau: np.ndarray) -> np.ndarray:
         """tau minus the gravity torque at the last evaluated state [N m]."""
         return tau - self.terms.g

@@ -1,0 +1,5 @@
+import sys
+
+from rcmqp.cli import main
+
+sys.exit(main())

@@ -1,0 +1,69 @@
+"""Command line: ``rcmqp run spiral --alpha 0.5 --out DIR`` and friends."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from rcmqp.exceptions import RcmqpError
+from rcmqp.run import run_and_write
+from rcmqp.scenario import SpiralScenario
+
+
+def add_scenario_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by every spiral-based command."""
+    p.add_argument("--alpha", type=float, default=0.5, help="insertion factor: trocar α·L from the tip (default 0.5)")
+    p.add_argument("--duration", type=float, default=20.0, help="spiral duration T [s] (default 20)")
+    p.add_argument("--turns", type=float, default=4.0, help="helix turns (default 4)")
+    p.add_argument("--kp-rcm", type=float, default=1500.0, help="RCM stiffness [N/m] (default 1500)")
+    p.add_argument("--kp-tip", type=float, default=1000.0, help="tip stiffness [N/m] (default 1000)")
+    p.add_argument("--kp-null", type=float, default=5.0, help="null-space stiffness [N m/rad] (default 5)")
+    p.add_argument("--tissue-stiffness", type=float, default=300.0, help="trocar tissue [N/m], 0 = off (default 300)")
+    p.add_argument("--tissue-damping", type=float, default=5.0, help="trocar tissue [N s/m] (default 5)")
+    p.add_argument("--trocar-amplitude", type=float, default=0.0, help="trocar motion along z [m] (default 0)")
+    p.add_argument("--trocar-frequency", type=float, default=0.2, help="trocar motion frequency [Hz] (default 0.2)")
+    p.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def scenario_from(args: argparse.Namespace) -> SpiralScenario:
+    return SpiralScenario(
+        alpha=args.alpha, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
+        kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
+        trocar_amplitude=args.trocar_amplitude, trocar_frequency=args.trocar_frequency, tool_mass=args.tool_mass,
+    )
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    metrics = run_and_write(scenario_from(args), args.out, None, not args.no_progress, name=args.scenario)
+    keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "control_step_median_us")
+    print(json.dumps({k: metrics[k] for k in keys}, indent=1))
+    print(f"wrote {Path(args.out) / 'metrics.json'}, log.npz, table.md and plots")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rcmqp", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
+    run.add_argument("scenario", choices=["spiral"], help="scenario name")
+    run.add_argument("--out", required=True, help="output directory")
+    add_scenario_options(run)
+    run.set_defaults(func=_cmd_run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except RcmqpError as err:
+        print(f"rcmqp: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

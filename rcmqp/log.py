@@ -1,0 +1,91 @@
+"""Preallocated time series of a run, saved as ``log.npz``."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from rcmqp.controller import Controller
+
+
+class RunLog:
+    """Per-step record: time [s], q [rad], dq [rad/s], command torque without gravity [N m],
+    tip error x − x_d [m], RCM residual [m], trocar / tool-reference / tip positions [m], compute
+    time [s], backend status, and the acceleration mismatch of each level (designed vs simulated,
+    when the robot reports its joint acceleration).
+    """
+
+    def __init__(self, steps: int, n: int, rcm_size: int) -> None:
+        self.steps = steps
+        self.t = np.zeros(steps)
+        self.q = np.zeros((steps, n))
+        self.dq = np.zeros((steps, n))
+        self.tau = np.zeros((steps, n))
+        self.tip_error = np.zeros((steps, 3))
+        self.rcm_residual = np.zeros((steps, rcm_size))
+        self.trocar = np.zeros((steps, 3))
+        self.p_ref = np.zeros((steps, 3))
+        self.p_tip = np.zeros((steps, 3))
+        self.compute_time = np.zeros(steps)
+        self.status: list[str] = [""] * steps
+        self.constraint_acc_error = np.full((steps, rcm_size), np.nan)
+        self.task_acc_error = np.full((steps, 3), np.nan)
+        self.count = 0
+
+    def record(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
+        problem = controller.problem
+        constraint = problem.levels[0]
+        rcm = constraint.slices[0]
+        self.t[k] = problem.t
+        self.q[k] = problem.q
+        self.dq[k] = problem.dq
+        self.tau[k] = command
+        self.rcm_residual[k] = constraint.rows.error[rcm]
+        if len(problem.levels) > 1:
+            self.tip_error[k] = problem.levels[1].rows.error[:3]
+        terms = controller.terms
+        stack = controller.stack
+        rcm_task = stack.levels[0][0]
+        self.trocar[k] = rcm_task.trocar(problem.t)[0]
+        self.p_ref[k] = terms.frame(terms.robot.model.getFrameId(terms.robot.ref_frame)).position
+        self.p_tip[k] = terms.frame(terms.robot.model.getFrameId(terms.robot.tip_frame)).position
+        self.compute_time[k] = compute_time
+        self.status[k] = controller.backend.status
+        simulation = getattr(io, "simulation", None)
+        if simulation is not None:
+            qacc = simulation.data.qacc
+            self.constraint_acc_error[k] = (constraint.jacobian @ qacc + constraint.bias - constraint.acc_des)[rcm]
+            if len(problem.levels) > 1:
+                task = problem.levels[1]
+                self.task_acc_error[k] = (task.jacobian @ qacc + task.bias - task.acc_des)[:3]
+        self.count = k + 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        c = self.count
+        names = ("t", "q", "dq", "tau", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip", "compute_time",
+                 "constraint_acc_error", "task_acc_error")
+        out = {name: getattr(self, name)[:c] for name in names}
+        out["status"] = np.array(self.status[:c])
+        return out
+
+    def save(self, path: str | Path) -> Path:
+        """Write the recorded part atomically (temporary file, then rename)."""
+        return self.save_arrays(self.arrays(), path)
+
+    @staticmethod
+    def save_arrays(arrays: dict[str, np.ndarray], path: str | Path) -> Path:
+        """Write ``arrays`` to ``path`` as .npz atomically (temporary file, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path

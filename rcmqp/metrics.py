@@ -1,0 +1,58 @@
+"""Summary numbers of a run (SI units), as written to ``metrics.json``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _list(x: np.ndarray) -> list[float]:
+    return [float(v) for v in np.atleast_1d(x)]
+
+
+def high_frequency_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> float:
+    """Share of the torque signal's energy above ``cutoff_hz`` (mean removed), in [0, 1]."""
+    if len(tau) < 4:
+        return 0.0
+    centered = tau - tau.mean(axis=0)
+    spectrum = np.abs(np.fft.rfft(centered, axis=0)) ** 2
+    freqs = np.fft.rfftfreq(len(tau), dt)
+    total = spectrum.sum()
+    return float(spectrum[freqs > cutoff_hz].sum() / total) if total > 0 else 0.0
+
+
+def summarize(log: dict[str, np.ndarray], dt: float, wall_time: float, controller: str, alpha: float) -> dict:
+    """Metrics of a logged run. Torques are the commands, i.e. without gravity."""
+    tau = log["tau"]
+    rate = np.diff(tau, axis=0) / dt if len(tau) > 1 else np.zeros_like(tau)
+    status, counts = np.unique(log["status"], return_counts=True)
+    step_us = log["compute_time"] * 1e6
+    return {
+        "controller": controller,
+        "alpha": alpha,
+        "steps": len(tau),
+        "wall_time_s": float(wall_time),
+        "control_step_median_us": float(np.median(step_us)),
+        "control_step_p99_us": float(np.percentile(step_us, 99)),
+        "control_step_max_us": float(step_us.max()),
+        "tip_error_mean_abs_m": _list(np.abs(log["tip_error"]).mean(axis=0)),
+        "tip_error_max_abs_m": float(np.abs(log["tip_error"]).max()),
+        "rcm_residual_mean_abs_m": _list(np.abs(log["rcm_residual"]).mean(axis=0)),
+        "rcm_residual_max_abs_m": float(np.abs(log["rcm_residual"]).max()),
+        "torque_mean_abs_nm": float(np.abs(tau).mean()),
+        "torque_mean_abs_per_joint_nm": _list(np.abs(tau).mean(axis=0)),
+        "torque_peak_nm": float(np.abs(tau).max()),
+        "torque_peak_per_joint_nm": _list(np.abs(tau).max(axis=0)),
+        "torque_sum_abs_nm": float(np.abs(tau).sum()),
+        "torque_rate_mean_abs_nm_s": float(np.abs(rate).mean()),
+        "torque_rate_max_abs_nm_s": float(np.abs(rate).max()) if len(rate) else 0.0,
+        "torque_high_frequency_energy": high_frequency_energy(tau, dt),
+        "status_counts": {str(s): int(c) for s, c in zip(status, counts, strict=True)},
+        "constraint_acc_error_max": _nanmax(log["constraint_acc_error"]),
+        "task_acc_error_max": _nanmax(log["task_acc_error"]),
+    }
+
+
+def _nanmax(x: np.ndarray) -> float | None:
+    if x.size == 0 or np.all(np.isnan(x)):
+        return None
+    return float(np.nanmax(np.abs(x)))

@@ -1,0 +1,67 @@
+"""Run a scenario in simulation and write its metrics, time series, plots and table."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from rcmqp.log import RunLog
+from rcmqp.loop import SimulatedRobot, run_loop
+from rcmqp.metrics import summarize
+from rcmqp.plots import plot_run
+from rcmqp.scenario import SpiralScenario
+from rcmqp.solvers.base import Backend
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Write JSON atomically (temporary file, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
+
+
+def simulate(
+    scenario: SpiralScenario, backend: Backend | None = None, progress: bool = True, controller_robot=None
+) -> tuple[dict, dict]:
+    """Run the scenario; return (log arrays, metrics)."""
+    controller, simulation = scenario.build(backend, controller_robot)
+    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
+    start = time.perf_counter()
+    run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress)
+    wall = time.perf_counter() - start
+    arrays = log.arrays()
+    return arrays, summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
+
+
+def metrics_table(rows: dict[str, dict]) -> str:
+    """Markdown table of the headline metrics, one row per run (errors in mm)."""
+    head = ("| run | tip error mean abs x/y/z [mm] | RCM residual mean abs [mm] | RCM max [mm] | "
+            "torque mean abs [N m] | torque peak [N m] | torque rate mean [N m/s] | step median [µs] |")
+    lines = [head, "|" + "---|" * 8]
+    for name, m in rows.items():
+        tip = "/".join(f"{v * 1e3:.4f}" for v in m["tip_error_mean_abs_m"])
+        rcm = "/".join(f"{v * 1e3:.4f}" for v in m["rcm_residual_mean_abs_m"])
+        lines.append(
+            f"| {name} | {tip} | {rcm} | {m['rcm_residual_max_abs_m'] * 1e3:.4f} | {m['torque_mean_abs_nm']:.3f} | "
+            f"{m['torque_peak_nm']:.3f} | {m['torque_rate_mean_abs_nm_s']:.2f} | {m['control_step_median_us']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run_and_write(
+    scenario: SpiralScenario, out: str | Path, backend: Backend | None = None, progress: bool = True,
+    name: str = "spiral", controller_robot=None,
+) -> dict:
+    """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out``."""
+    out = Path(out)
+    arrays, metrics = simulate(scenario, backend, progress, controller_robot)
+    RunLog.save_arrays(arrays, out / "log.npz")
+    write_json(out / "metrics.json", metrics)
+    (out / "table.md").write_text(metrics_table({name: metrics}))
+    plot_run(arrays, out, title=f"{name} α={scenario.alpha} ({metrics['controller']})")
+    return metrics
