@@ -59,7 +59,7 @@ class SpiralScenario:
 
     @property
     def steps(self) -> int:
-        return int(round(self.duration / self.dt))
+        return round(self.duration / self.dt)
 
     def robot(self) -> RobotModel:
         return RobotModel.panda(ToolSpec(mass=self.tool_mass))

@@ -73,5 +73,7 @@ def build_scene(robot: RobotModel, dt: float = 1e-3, realism: JointRealism | Non
         contype=0, conaffinity=0, rgba=[0.7, 0.7, 0.75, 1],
     )
     trocar = spec.worldbody.add_body(name=TROCAR_BODY, mocap=True)
-    trocar.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.006, 0, 0], contype=0, conaffinity=0, rgba=[0, 0.3, 1, 0.5])
+    trocar.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.006, 0, 0], contype=0, conaffinity=0, rgba=[0, 0.3, 1, 0.5]
+    )
     return spec.compile()
