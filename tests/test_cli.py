@@ -1,0 +1,36 @@
+"""The command line writes the promised files and keys; errors exit with a message."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from rcmqp.cli import main
+
+METRIC_KEYS = (
+    "tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "rcm_residual_max_abs_m", "torque_mean_abs_nm",
+    "torque_peak_nm", "torque_sum_abs_nm", "torque_rate_mean_abs_nm_s", "steps", "wall_time_s",
+    "control_step_median_us", "controller", "alpha",
+)
+
+
+def test_run_spiral_writes_metrics_log_plots(tmp_path):
+    out = tmp_path / "run"
+    code = main(["run", "spiral", "--alpha", "0.25", "--duration", "1.0", "--out", str(out), "--no-progress"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in METRIC_KEYS:
+        assert key in metrics, key
+    assert metrics["steps"] == 1000 and metrics["alpha"] == 0.25
+    assert len(metrics["tip_error_mean_abs_m"]) == 3 and len(metrics["rcm_residual_mean_abs_m"]) == 2
+    log = np.load(out / "log.npz")
+    assert log["tau"].shape == (1000, 7)
+    for name in ("tip_error.png", "rcm_residual.png", "torques.png", "overview.png", "table.md"):
+        assert (out / name).stat().st_size > 0, name
+
+
+def test_run_reports_bad_parameter(tmp_path, capsys):
+    code = main(["run", "spiral", "--alpha", "1.5", "--out", str(tmp_path), "--no-progress"])
+    assert code == 2
+    assert "alpha" in capsys.readouterr().err

@@ -1,0 +1,96 @@
+"""The P-law: designed accelerations are realized exactly with a perfect model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rcmqp import Controller, TaskStack
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.run import simulate
+from rcmqp.scenario import SpiralScenario
+from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
+from rcmqp.trajectory import FixedPoint, Spiral
+from tests.conftest import random_state, tool_points
+
+# Accelerations are O(1..100) and come out of a few products with M⁻¹ (cond ≲ 1e4): round-off
+# ~1e-11; a wrong sign or missing term in the law is O(1).
+TOL_ACC = 1e-8
+
+
+def _controller(robot, rng, q):
+    p_r, p_t, _ = tool_points(robot, q)
+    stack = TaskStack([
+        RCM(FixedPoint(p_t + 0.5 * (p_r - p_t) + 0.003 * rng.standard_normal(3))),
+        TipTracking(Spiral(p_t + 0.005 * rng.standard_normal(3))),
+        NullSpaceImpedance(),
+    ])
+    ctrl = Controller(robot, stack)
+    ctrl.reset(q + 0.1 * rng.standard_normal(robot.n))
+    return ctrl
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), t=st.floats(0.0, 20.0))
+def test_designed_accelerations_are_realized(robot, seed, t):
+    rng = np.random.default_rng(seed)
+    q, dq = random_state(robot, rng)
+    ctrl = _controller(robot, rng, q)
+    tau = ctrl(q, dq, t)
+    ddq = pin.aba(robot.model, robot.model.createData(), q, dq, tau)
+    constraint, task = ctrl.problem.levels
+    np.testing.assert_allclose(constraint.jacobian @ ddq + constraint.bias, constraint.acc_des, atol=TOL_ACC)
+    np.testing.assert_allclose(task.jacobian @ ddq + task.bias, task.acc_des, atol=TOL_ACC)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_free_torque_does_not_disturb_constraint_and_posture_stays_in_null_space(robot, seed):
+    """Changing τ_0 changes τ only in directions that leave both levels' accelerations alone."""
+    rng = np.random.default_rng(seed)
+    q, dq = random_state(robot, rng)
+    ctrl = _controller(robot, rng, q)
+    tau_a = ctrl(q, dq, 1.0)
+    problem = ctrl.problem
+    ctrl.stack.posture.q_ref = ctrl.stack.posture.q_ref + rng.standard_normal(robot.n)
+    tau_b = ctrl(q, dq, 1.0)
+    delta = np.linalg.solve(problem.M, tau_b - tau_a)
+    assert np.linalg.norm(tau_b - tau_a) > 1e-3
+    A, _ = problem.stacked()
+    np.testing.assert_allclose(A @ delta, 0.0, atol=1e-10)
+
+
+def test_gains_enter_as_force_level_pd(robot):
+    """With zero velocity and feed-forward, a_c = Λ_c⁻¹ (−K_P x_c)."""
+    q = np.array([0.1, -0.6, 0.1, -2.2, 0.0, 1.7, 0.5])
+    p_r, p_t, _ = tool_points(robot, q)
+    rcm = RCM(FixedPoint(p_t + 0.5 * (p_r - p_t) + np.array([0.002, -0.001, 0.0])), kp=1500.0)
+    ctrl = Controller(robot, TaskStack([rcm, TipTracking(FixedPoint(p_t))]))
+    ctrl(q, np.zeros(7), 0.0)
+    level = ctrl.problem.levels[0]
+    Jc, Minv = level.jacobian, ctrl.problem.Minv
+    expected = (Jc @ Minv @ Jc.T) @ (-1500.0 * level.rows.error)
+    np.testing.assert_allclose(level.acc_des, expected, rtol=1e-12)
+    assert np.allclose(rcm.kd, 2 * np.sqrt(1500.0))
+
+
+def test_closed_form_rejects_rank_deficient_constraint(robot):
+    q = np.array([0.1, -0.6, 0.1, -2.2, 0.0, 1.7, 0.5])
+    p_r, p_t, _ = tool_points(robot, q)
+    with pytest.raises(InvalidInputError, match="full row rank"):
+        Controller(robot, TaskStack([RCM(FixedPoint(0.5 * (p_r + p_t)), residual="3d"), TipTracking(FixedPoint(p_t))]))
+
+
+def test_closed_loop_spiral_is_exact_with_perfect_model():
+    """20 s spiral at α = 0.5 in MuJoCo, same model, no tissue (issue 2's exactness criteria)."""
+    arrays, metrics = simulate(SpiralScenario(alpha=0.5, duration=20.0), progress=False)
+    assert metrics["steps"] == 20000
+    assert max(metrics["rcm_residual_mean_abs_m"]) < 1e-5
+    assert max(metrics["tip_error_mean_abs_m"]) < 1e-4
+    # designed accelerations realized by the simulator at every control step
+    assert metrics["constraint_acc_error_max"] < 1e-9
+    assert metrics["task_acc_error_max"] < 1e-9
+    assert np.all(np.isfinite(arrays["tau"]))

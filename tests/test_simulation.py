@@ -1,0 +1,61 @@
+"""The MuJoCo scene equals the pinocchio model; tissue and trocar motion act as specified."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rcmqp.sim.simulation import Simulation
+from rcmqp.sim.tissue import Tissue
+from rcmqp.trajectory import FixedPoint, SinusoidalPoint
+from tests.conftest import random_state, tool_points
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_mujoco_dynamics_equal_pinocchio(robot, seed):
+    """Same inertia matrix and same forward dynamics (commands exclude gravity in the simulator)."""
+    rng = np.random.default_rng(seed)
+    q, dq = random_state(robot, rng)
+    sim = Simulation(robot, FixedPoint(np.zeros(3)))
+    sim.reset(q, dq)
+    M = np.zeros((7, 7))
+    mujoco.mj_fullM(sim.model, sim.data, M)
+    data = robot.model.createData()
+    np.testing.assert_allclose(M, pin.crba(robot.model, data, q), atol=1e-12)
+    command = rng.standard_normal(7)
+    sim.step(command)
+    g = pin.computeGeneralizedGravity(robot.model, data, q)
+    np.testing.assert_allclose(sim.qacc, pin.aba(robot.model, data, q, dq, command + g), rtol=1e-9, atol=1e-9)
+
+
+def test_tissue_pushes_shaft_towards_trocar(robot):
+    q = np.array([0.1, -0.6, 0.1, -2.2, 0.0, 1.7, 0.5])
+    p_r, p_t, z = tool_points(robot, q)
+    lateral = np.cross(z, [0.0, 1.0, 0.0])
+    lateral /= np.linalg.norm(lateral)
+    trocar = p_t + 0.5 * (p_r - p_t) + 0.01 * lateral
+    sim = Simulation(robot, FixedPoint(trocar), Tissue(stiffness=400.0, damping=0.0))
+    sim.reset(q)
+    sim.step(np.zeros(7))
+    np.testing.assert_allclose(sim.tissue.force, 400.0 * 0.01 * lateral, atol=1e-9)
+    free = Simulation(robot, FixedPoint(trocar))
+    free.reset(q)
+    free.step(np.zeros(7))
+    assert np.linalg.norm(free.tissue.force) == 0.0
+    assert not np.allclose(sim.qacc, free.qacc)
+
+
+def test_trocar_body_follows_its_trajectory(robot):
+    motion = SinusoidalPoint(np.array([0.3, 0.0, 0.3]), amplitude=0.04, frequency=0.2)
+    sim = Simulation(robot, motion)
+    sim.reset(np.array([0.1, -0.6, 0.1, -2.2, 0.0, 1.7, 0.5]))
+    for _ in range(1250):
+        sim.step(np.zeros(7))
+    body = sim.model.body("trocar").id
+    mujoco.mj_forward(sim.model, sim.data)
+    # the trocar is placed at the start of each step: after 1250 steps it sits at t = 1.249 s
+    np.testing.assert_allclose(sim.data.xpos[body], motion(1.249)[0], atol=1e-12)

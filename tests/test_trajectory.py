@@ -1,0 +1,51 @@
+"""Trajectories: profile boundary values, and derivatives against finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.trajectory import SinusoidalPoint, Spiral, TrapezoidalProfile
+
+
+def test_trapezoid_boundaries_and_continuity():
+    profile = TrapezoidalProfile(20.0, 0.2)
+    assert profile(0.0) == (0.0, 0.0, 0.0)
+    assert profile(20.0)[0] == pytest.approx(1.0)
+    assert profile(25.0) == (1.0, 0.0, 0.0)
+    ts = np.linspace(0, 20, 20001)
+    s = np.array([profile(t)[0] for t in ts])
+    assert np.all(np.diff(s) >= 0)
+    assert np.max(np.abs(np.diff(s))) < 1e-4  # continuous position
+
+
+@pytest.mark.parametrize("traj", [
+    Spiral(np.array([0.3, 0.0, 0.2]), turns=4.0),
+    SinusoidalPoint(np.array([0.3, 0.0, 0.2]), 0.04, 0.2),
+])
+@pytest.mark.parametrize("t", [1.3, 7.7, 12.1, 18.9])
+def test_derivatives_match_finite_differences(traj, t):
+    h = 1e-5
+    _, v, a = traj(t)
+    np.testing.assert_allclose(v, (traj(t + h)[0] - traj(t - h)[0]) / (2 * h), atol=1e-8)
+    np.testing.assert_allclose(a, (traj(t + h)[1] - traj(t - h)[1]) / (2 * h), atol=1e-7)
+
+
+def test_spiral_geometry():
+    start = np.array([0.3, 0.0, 0.2])
+    spiral = Spiral(start, radius=0.02, pitch=0.015, turns=4.0, direction=-1.0)
+    np.testing.assert_allclose(spiral(0.0)[0], start, atol=1e-15)
+    end = spiral(20.0)[0]
+    np.testing.assert_allclose(end, start + [0.0, 0.0, -0.06], atol=1e-12)
+    centre = start - [0.02, 0.0, 0.0]
+    for t in (3.0, 9.0, 15.0):
+        lateral = spiral(t)[0][:2] - centre[:2]
+        assert np.linalg.norm(lateral) == pytest.approx(0.02, abs=1e-12)
+
+
+def test_bad_profile():
+    with pytest.raises(InvalidInputError, match="duration"):
+        TrapezoidalProfile(0.0)
+    with pytest.raises(InvalidInputError, match="accel_fraction"):
+        TrapezoidalProfile(1.0, 0.7)
