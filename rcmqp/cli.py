@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
+from rcmqp.controllers import CONTROLLERS, make_controller_backend
 from rcmqp.exceptions import RcmqpError
+from rcmqp.experiments import EXPERIMENTS, add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.run import run_and_write
 from rcmqp.scenario import SpiralScenario
 
@@ -36,22 +39,62 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     )
 
 
+def add_controller_options(p: argparse.ArgumentParser) -> None:
+    """Which controller and backend compute the torque."""
+    p.add_argument("--controller", choices=CONTROLLERS, default="P", help="P (proposed), Z, UK or UK-original")
+    p.add_argument("--backend", choices=["closed-form", "qp"], default="closed-form", help="closed form or QP (P only)")
+    p.add_argument("--solver", default=None, help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>")
+    p.add_argument("--torque-limit-scale", type=float, default=None,
+                   help="scale the FR3 torque limits (QP: constraints; closed forms: clipping)")
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
-    metrics = run_and_write(scenario_from(args), args.out, None, not args.no_progress, name=args.scenario)
-    keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "control_step_median_us")
+    if args.scenario in EXPERIMENTS:
+        return cmd_experiment(args)
+    scenario = scenario_from(args)
+    robot = scenario.robot()
+    backend, residual = make_controller_backend(
+        args.controller, args.backend, args.solver, robot, args.torque_limit_scale
+    )
+    limits = robot.limits.scaled_torque(args.torque_limit_scale) if args.torque_limit_scale else None
+    metrics = run_and_write(replace(scenario, residual=residual), args.out, backend, not args.no_progress,
+                            name=args.scenario, limits=limits)
+    keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "control_step_median_us",
+            "max_torque_limit_violation_nm")
     print(json.dumps({k: metrics[k] for k in keys}, indent=1))
     print(f"wrote {Path(args.out) / 'metrics.json'}, log.npz, table.md and plots")
     return 0
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from rcmqp.compare import compare
+
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CONTROLLERS]
+    if unknown or not names:
+        raise RcmqpError(f"unknown controllers {unknown}; available: {', '.join(CONTROLLERS)}")
+    results = compare(scenario_from(args), names, args.out, not args.no_progress)
+    print((Path(args.out) / "comparison.md").read_text())
+    return 0 if results else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rcmqp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
-    run.add_argument("scenario", choices=["spiral"], help="scenario name")
+    run.add_argument("scenario", choices=["spiral", *EXPERIMENTS], help="scenario name")
     run.add_argument("--out", required=True, help="output directory")
     add_scenario_options(run)
+    add_controller_options(run)
+    add_experiment_options(run)
     run.set_defaults(func=_cmd_run)
+    add_table_command(sub, add_scenario_options)
+    cmp = sub.add_parser("compare", help="run several controllers on one scenario and compare them")
+    cmp.add_argument("scenario", choices=["spiral"], help="scenario name")
+    cmp.add_argument("--controllers", default="P,Z,UK", help="comma-separated, from " + ", ".join(CONTROLLERS))
+    cmp.add_argument("--out", required=True, help="output directory")
+    add_scenario_options(cmp)
+    cmp.set_defaults(func=_cmd_compare)
     return parser
 
 

@@ -12,7 +12,8 @@ from rcmqp.controller import Controller
 
 
 class RunLog:
-    """Per-step record: time [s], q [rad], dq [rad/s], command torque without gravity [N m],
+    """Per-step record: time [s], q [rad], dq [rad/s], command torque without gravity and the
+    controller model's gravity torque [N m],
     tip error x − x_d [m], RCM residual [m], trocar / tool-reference / tip positions [m], compute
     time [s], backend status, and the acceleration mismatch of each level (designed vs simulated,
     when the robot reports its joint acceleration).
@@ -24,6 +25,7 @@ class RunLog:
         self.q = np.zeros((steps, n))
         self.dq = np.zeros((steps, n))
         self.tau = np.zeros((steps, n))
+        self.gravity = np.zeros((steps, n))
         self.tip_error = np.zeros((steps, 3))
         self.rcm_residual = np.zeros((steps, rcm_size))
         self.trocar = np.zeros((steps, 3))
@@ -43,6 +45,7 @@ class RunLog:
         self.q[k] = problem.q
         self.dq[k] = problem.dq
         self.tau[k] = command
+        self.gravity[k] = controller.terms.g
         self.rcm_residual[k] = constraint.rows.error[rcm]
         if len(problem.levels) > 1:
             self.tip_error[k] = problem.levels[1].rows.error[:3]
@@ -65,8 +68,8 @@ class RunLog:
 
     def arrays(self) -> dict[str, np.ndarray]:
         c = self.count
-        names = ("t", "q", "dq", "tau", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip", "compute_time",
-                 "constraint_acc_error", "task_acc_error")
+        names = ("t", "q", "dq", "tau", "gravity", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip",
+                 "compute_time", "constraint_acc_error", "task_acc_error")
         out = {name: getattr(self, name)[:c] for name in names}
         out["status"] = np.array(self.status[:c])
         return out
