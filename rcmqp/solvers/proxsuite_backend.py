@@ -1,0 +1,72 @@
+"""proxsuite dense QP kept across control steps (init once, update + warm-started solve)."""
+
+from __future__ import annotations
+
+import numpy as np
+import proxsuite
+
+from rcmqp.limits import JointLimits
+from rcmqp.solvers.qp_backend import QPBackend
+from rcmqp.solvers.qp_problem import QPFormulation, QPSettings
+
+_PROXQP = proxsuite.proxqp
+
+
+class ProxsuiteBackend(QPBackend):
+    """One ``proxsuite.proxqp.dense.QP`` object for the whole run.
+
+    eps_abs: absolute tolerance on the residuals (proxsuite's unscaled ∞-norm); max_iter caps the
+    iterations of every solve (an infeasible step must not run for milliseconds: SOLVERS.md);
+    mu_eq is passed to ``init`` (setting ``default_mu_eq`` has no effect); ``check_duality_gap``
+    stays on because warm starts otherwise report "solved" on wrong active sets.
+    """
+
+    name = "qp-proxsuite"
+
+    def __init__(
+        self,
+        limits: JointLimits | None = None,
+        settings: QPSettings | None = None,
+        eps_abs: float = 1e-9,
+        max_iter: int = 200,
+        mu_eq: float = 1e-7,
+        feas_tol: float | None = None,
+        **options,
+    ) -> None:
+        super().__init__(limits, settings, feas_tol if feas_tol is not None else max(1e-6, 100 * eps_abs), **options)
+        self.eps_abs = eps_abs
+        self.max_iter = max_iter
+        self.mu_eq = mu_eq
+        self.qp = None
+        self.iterations = 0
+        self._initialized = False
+
+    def _setup(self, form: QPFormulation) -> None:
+        qp = _PROXQP.dense.QP(form.nx, form.m, form.n, True)
+        st = qp.settings
+        st.eps_abs = self.eps_abs
+        st.eps_rel = 0.0
+        st.max_iter = self.max_iter
+        st.check_duality_gap = True
+        st.eps_duality_gap_abs = self.eps_abs
+        st.eps_duality_gap_rel = 0.0
+        st.initial_guess = _PROXQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        st.verbose = False
+        self.qp = qp
+        self._initialized = False
+
+    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+        qp = self.qp
+        if not self._initialized:
+            qp.init(form.H, form.g, form.A, form.b, form.C, form.l, form.u, form.lb, form.ub, mu_eq=self.mu_eq)
+            self._initialized = True
+        else:
+            qp.update(
+                H=form.H, g=form.g, A=form.A, b=form.b, C=form.C, l=form.l, u=form.u, l_box=form.lb, u_box=form.ub
+            )
+        qp.solve()
+        info = qp.results.info
+        self.iterations = int(info.iter)
+        if info.status != _PROXQP.QPSolverOutput.PROXQP_SOLVED:
+            return None
+        return np.array(qp.results.x)

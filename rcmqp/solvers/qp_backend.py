@@ -1,0 +1,163 @@
+"""Common logic of the QP backends: stages, priority modes, fallbacks and the per-step status.
+
+An adapter (one small file per solver) only implements :meth:`QPBackend._setup` and
+:meth:`QPBackend._solve_qp` on the standard form of :class:`~rcmqp.solvers.qp_problem.QPFormulation`.
+
+Per step (``status`` after :meth:`QPBackend.solve`):
+
+- "solved": the primary problem solved with every task row met (RCM and tip exact).
+- "tip_relaxed": RCM held exactly, the tip relaxed because limits made it infeasible.
+- "relaxed": the primary problem failed (infeasible, iteration cap, or an answer that fails the
+  feasibility check); the relaxed stage (joint-limit rows dropped, RCM and tip soft) solved.
+- "fallback": every QP failed; the closed-form torque clipped into the torque box.
+
+Every returned torque is finite and inside the step's torque box (torque ∩ rate bounds): the
+output is clipped into it, which moves a solver answer by at most the solver tolerance.
+"""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits import JointLimits
+from rcmqp.problem import Problem
+from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.qp_problem import QPFormulation, QPSettings
+
+STATUSES = ("solved", "tip_relaxed", "relaxed", "fallback")
+
+
+class QPBackend(Backend):
+    """A backend solving the step QP of :mod:`rcmqp.solvers.qp_problem`.
+
+    limits: the joint limits (default: the robot's, taken in :meth:`bind`); settings or keyword
+    overrides of :class:`QPSettings` (mode, dt, brake_acc, ...); feas_tol: scaled tolerance with
+    which a solver's answer must satisfy the stage's constraints to be accepted.
+    """
+
+    name = "qp"
+
+    def __init__(
+        self, limits: JointLimits | None = None, settings: QPSettings | None = None, feas_tol: float = 1e-6, **options
+    ) -> None:
+        if settings is not None and options:
+            raise InvalidInputError("give either settings or keyword options, not both")
+        self.settings = settings or QPSettings(**options)
+        self.limits = limits
+        self.feas_tol = feas_tol
+        self.form: QPFormulation | None = None
+        self.tau_prev: np.ndarray | None = None
+        self.status = "none"
+        self.stage_log: list[tuple[str, bool]] = []
+        self._closed_form = ClosedForm()
+        self._closed_form_ok = True
+        self._x_prev: np.ndarray | None = None
+        if limits is not None:
+            self.form = QPFormulation(limits, self.settings)
+
+    # ---- Backend API ------------------------------------------------------------------------
+    def bind(self, robot, stack) -> None:
+        if self.limits is None:
+            self.limits = robot.limits
+        if self.form is None or self.form.limits is not self.limits:
+            self.form = QPFormulation(self.limits, self.settings)
+        try:
+            self._closed_form.bind(robot, stack)
+        except InvalidInputError:
+            self._closed_form_ok = False
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous torque (no rate bound on the next step) and the warm start."""
+        self.tau_prev = None
+        self._x_prev = None
+        self.status = "none"
+
+    def solve(self, problem: Problem) -> np.ndarray:
+        if self.form is None:
+            raise InvalidInputError(f"{self.name}: no joint limits; pass limits= or use it in a Controller")
+        form = self.form
+        nx_before = form.nx
+        form.build(problem, self.tau_prev)
+        if form.nx != nx_before:
+            self._setup(form)
+            self._x_prev = None
+        self.stage_log = []
+        x, status = self._primary(form)
+        if x is None:
+            x = self._try(form, "relaxed")
+            status = "relaxed"
+        if x is None:
+            tau = self._fallback(problem)
+            status = "fallback"
+        else:
+            self._x_prev = x
+            tau = form.clip_torque(x[form.tau])
+        self.status = status
+        self.tau_prev = tau
+        return tau
+
+    # ---- stages -----------------------------------------------------------------------------
+    def _try(self, form: QPFormulation, stage: str, tip_violation: np.ndarray | None = None) -> np.ndarray | None:
+        form.configure(stage, tip_violation)
+        try:
+            x = self._solve_qp(form)
+        except (ValueError, ArithmeticError, RuntimeError):
+            x = None
+        ok = form.accept(x, self.feas_tol)
+        self.stage_log.append((stage, ok))
+        return x if ok else None
+
+    def _primary(self, form: QPFormulation) -> tuple[np.ndarray | None, str]:
+        tol = self.feas_tol
+        if self.settings.mode == "weighted":
+            if self.settings.hard_first:
+                x = self._try(form, "hard")
+                if x is not None:
+                    return x, "solved"
+            x = self._try(form, "weighted")
+            if x is None:
+                return None, ""
+            scale = 1.0 + np.abs(form.b[form.m_c :])
+            exact = bool(np.all(np.abs(form.slack(x)[form.m_c :]) <= tol * scale))
+            return x, "solved" if exact else "tip_relaxed"
+        x = self._try(form, "hard")
+        if x is not None:
+            return x, "solved"
+        x = self._try(form, "tip_min")
+        if x is None:
+            return None, ""
+        violation = form.slack(x)[form.m_c :].copy()
+        x_fixed = self._try(form, "tip_fixed", violation)
+        return (x if x_fixed is None else x_fixed), "tip_relaxed"
+
+    def _fallback(self, problem: Problem) -> np.ndarray:
+        form = self.form
+        tau = None
+        if self._closed_form_ok:
+            try:
+                tau = self._closed_form.solve(problem)
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+                tau = None
+        if tau is None or not np.all(np.isfinite(tau)):
+            tau = np.array(problem.g if self.tau_prev is None else self.tau_prev, dtype=float)
+            if not np.all(np.isfinite(tau)):
+                tau = np.zeros(form.n)
+        return form.clip_torque(tau)
+
+    @property
+    def warm_start(self) -> np.ndarray | None:
+        """The last accepted solution x (for adapters that warm start), or None."""
+        return self._x_prev
+
+    # ---- adapter hooks ----------------------------------------------------------------------
+    def _setup(self, form: QPFormulation) -> None:
+        """Called when the QP dimensions are first known (or change); build persistent objects."""
+
+    @abstractmethod
+    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+        """Solve the configured standard-form QP in ``form``; None (or raise) on failure."""

@@ -1,0 +1,83 @@
+"""Backends by name: ``make_backend("qp", solver="daqp")`` and friends."""
+
+from __future__ import annotations
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits import JointLimits
+from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
+
+BACKENDS = ("closed-form", "proxsuite", "qpsolvers", "casadi", "qp")
+
+
+def available_solvers() -> dict[str, list[str]]:
+    """Solvers usable on this machine, per backend family."""
+    from rcmqp.solvers.casadi_backend import installed_plugins
+    from rcmqp.solvers.qpsolvers_backend import installed_solvers
+
+    return {"proxsuite": ["proxsuite"], "qpsolvers": installed_solvers(), "casadi": installed_plugins()}
+
+
+def _solver_list() -> str:
+    s = available_solvers()
+    return ", ".join(["proxsuite"] + s["qpsolvers"] + [f"casadi:{p}" for p in s["casadi"]])
+
+
+def make_backend(
+    name: str = "qp",
+    solver: str | None = None,
+    robot=None,
+    limits: JointLimits | None = None,
+    torque_limit_scale: float | None = None,
+    **options,
+) -> Backend:
+    """A backend by name.
+
+    name: "closed-form", "proxsuite" (persistent dense proxsuite), "qpsolvers" (solver= a
+    qpsolvers name, default daqp), "casadi" (solver= a conic plugin, default qpoases) or "qp"
+    with solver= "proxsuite", a qpsolvers name, or "casadi:<plugin>". limits default to
+    ``robot.limits`` (or, without a robot, to the robot the controller binds);
+    torque_limit_scale multiplies tau_max. Other keywords go to the backend (mode, dt, eps_abs,
+    max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp_problem.QPSettings`).
+    """
+    key = name.lower().replace("_", "-")
+    if key == "closed-form":
+        if solver is not None or options:
+            raise InvalidInputError("the closed-form backend takes no solver or options")
+        return ClosedForm()
+    if limits is None and robot is not None:
+        limits = robot.limits
+    if torque_limit_scale is not None:
+        if limits is None:
+            raise InvalidInputError("torque_limit_scale needs limits= or robot=")
+        limits = limits.scaled_torque(torque_limit_scale)
+    if key == "qp":
+        if solver is None:
+            raise InvalidInputError(f"backend 'qp' needs solver=; available: {_solver_list()}")
+        if solver.lower() in ("proxsuite", "proxsuite-dense"):
+            key, solver = "proxsuite", None
+        elif solver.lower().startswith(("casadi:", "casadi-")):
+            key, solver = "casadi", solver[len("casadi:") :]
+        else:
+            key = "qpsolvers"
+    if key == "proxsuite":
+        from rcmqp.solvers.proxsuite_backend import ProxsuiteBackend
+
+        if solver not in (None, "proxsuite"):
+            raise InvalidInputError(f"backend 'proxsuite' has no solver choice (got {solver!r})")
+        return ProxsuiteBackend(limits=limits, **options)
+    if key == "qpsolvers":
+        from rcmqp.solvers.qpsolvers_backend import QpsolversBackend, installed_solvers
+
+        solver = solver or "daqp"
+        if solver not in installed_solvers():
+            raise InvalidInputError(f"unknown QP solver {solver!r}; available: {_solver_list()}")
+        return QpsolversBackend(solver, limits=limits, **options)
+    if key == "casadi":
+        from rcmqp.solvers.casadi_backend import CasadiBackend, installed_plugins
+
+        solver = solver or "qpoases"
+        if solver not in installed_plugins():
+            raise InvalidInputError(f"unknown casadi conic plugin {solver!r}; available: {installed_plugins()}")
+        return CasadiBackend(solver, limits=limits, **options)
+    raise InvalidInputError(f"unknown backend {name!r}; backends: {', '.join(BACKENDS)}; QP solvers: {_solver_list()}")

@@ -1,0 +1,203 @@
+"""QP backends: equal to the closed form with inactive limits, within bounds with active ones,
+finite and bounded on infeasible steps."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.solvers import ClosedForm
+from rcmqp.solvers.qp_backend import STATUSES, QPBackend
+from rcmqp.solvers.qp_problem import QPFormulation, QPSettings
+from rcmqp.solvers.registry import available_solvers, make_backend
+from rcmqp.terms import ModelTerms
+from rcmqp.trajectory import FixedPoint
+
+# (backend name, solver, relative tolerance vs the closed form with inactive limits).
+# Exact active-set solvers (daqp, quadprog, qpoases) solve the KKT system directly: measured
+# ≤ 1e-11, asserted 1e-9. proxsuite runs at eps_abs 1e-9 (persistent) / 1e-10 (qpsolvers
+# proxqp); piqp and clarabel (interior point) at 1e-10 gaps; osqp at eps 1e-9 with polishing.
+# All are asserted at the issue's 1e-6 or tighter.
+BACKENDS = [
+    ("proxsuite", None, 1e-6),
+    ("qp", "daqp", 1e-9),
+    ("qp", "quadprog", 1e-9),
+    ("qp", "osqp", 1e-6),
+    ("qp", "piqp", 1e-6),
+    ("qp", "clarabel", 1e-6),
+    ("qp", "proxqp", 1e-6),
+    ("casadi", "qpoases", 1e-9),
+    ("casadi", "daqp", 1e-9),
+]
+BACKEND_IDS = [f"{n}-{s}" if s else n for n, s, _ in BACKENDS]
+MODES = ("weighted", "cascade")
+SETTINGS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+
+
+@pytest.fixture(scope="module")
+def robot() -> RobotModel:
+    return RobotModel.panda()
+
+
+@pytest.fixture(scope="module")
+def terms(robot) -> ModelTerms:
+    t = ModelTerms(robot)
+    t.require("tool_ref")
+    t.require("tool_tip")
+    return t
+
+
+def random_state(robot: RobotModel, terms: ModelTerms, seed: int):
+    """q inside the limits (0.2 rad margin), dq ~ N(0, 0.3) rad/s, trocar within 2 mm of the shaft
+    at 20-80 % of its length, tip reference within 1 cm of the tip."""
+    rng = np.random.default_rng(seed)
+    lim = robot.limits
+    q = rng.uniform(lim.q_min + 0.2, lim.q_max - 0.2)
+    dq = rng.normal(0.0, 0.3, robot.n)
+    terms.update(q, dq, 0.0)
+    ref = terms.frame(robot.frame_id("tool_ref"))
+    p_t = terms.frame(robot.frame_id("tool_tip")).position
+    trocar = p_t + rng.uniform(0.2, 0.8) * (ref.position - p_t) + ref.rotation[:, :2] @ rng.uniform(-2e-3, 2e-3, 2)
+    target = p_t + rng.uniform(-0.01, 0.01, 3)
+    return q, dq, trocar, target
+
+
+def controller(robot, q, trocar, target, backend=None) -> Controller:
+    stack = TaskStack([RCM(FixedPoint(trocar)), TipTracking(FixedPoint(target)), NullSpaceImpedance()])
+    ctrl = Controller(robot, stack, backend=backend)
+    ctrl.reset(q)
+    return ctrl
+
+
+def backend(name, solver, robot, **kwargs) -> QPBackend:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return make_backend(name, solver=solver, robot=robot, **kwargs)
+
+
+def rcm_residual(problem, tau) -> float:
+    """|A_c M⁻¹ (τ − h) − r_c|_∞ [m/s²]."""
+    lv = problem.levels[0]
+    return float(np.abs(lv.jacobian @ (problem.Minv @ (tau - problem.h)) - lv.target).max())
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(("name", "solver", "rtol"), BACKENDS, ids=BACKEND_IDS)
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_inactive_limits_give_closed_form_torque(robot, terms, name, solver, rtol, mode, seed):
+    scale = 10.0  # FR3 torque limits x10: inactive on ~70 % of the random states
+    q, dq, trocar, target = random_state(robot, terms, seed)
+    reference = controller(robot, q, trocar, target)
+    tau_cf = reference(q, dq, 0.0)
+    problem = reference.problem
+    # keep only states where the closed form is strictly inside every limit (1 % margin)
+    form = QPFormulation(robot.limits.scaled_torque(scale))
+    form.build(problem, None)
+    qdd = problem.Minv @ (tau_cf - problem.h)
+    assume(np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max))
+    assume(np.all(qdd > 0.99 * form._acc_lo) and np.all(qdd < 0.99 * form._acc_hi))
+    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode)
+    ctrl = controller(robot, q, trocar, target, be)
+    tau = ctrl(q, dq, 0.0)
+    assert be.status == "solved"
+    assert np.linalg.norm(tau - tau_cf) <= rtol * np.linalg.norm(tau_cf)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(("name", "solver", "rtol"), BACKENDS, ids=BACKEND_IDS)
+def test_active_limits_respected(robot, terms, name, solver, rtol, mode):
+    """FR3 torque limits x0.3 and a rate bound around a perturbed previous torque: torques within
+    the box (the output is clipped into it, so exactly), RCM held whenever the QP reports it."""
+    be = backend(name, solver, robot, torque_limit_scale=0.3, mode=mode)
+    rng = np.random.default_rng(7)
+    statuses = []
+    for seed in range(12):
+        q, dq, trocar, target = random_state(robot, terms, 1000 + seed)
+        ctrl = controller(robot, q, trocar, target, be)
+        tau_cf = controller(robot, q, trocar, target)(q, dq, 0.0)
+        tau_prev = np.clip(
+            tau_cf + rng.uniform(-3, 3, robot.n), -0.3 * robot.limits.tau_max, 0.3 * robot.limits.tau_max
+        )
+        be.tau_prev = tau_prev
+        tau = ctrl(q, dq, 0.0)
+        statuses.append(be.status)
+        assert be.status in STATUSES
+        assert np.all(np.isfinite(tau))
+        tau_max = 0.3 * robot.limits.tau_max
+        assert np.all(np.abs(tau) <= tau_max + 1e-12)
+        assert np.all(np.abs(tau - tau_prev) <= robot.limits.tau_rate_max * 1e-3 + 1e-12)
+        if be.status in ("solved", "tip_relaxed"):
+            scale = 1.0 + np.abs(ctrl.problem.levels[0].target).max()
+            assert rcm_residual(ctrl.problem, tau) <= 1e-5 * scale
+    assert any(s != "solved" for s in statuses)  # the limits really were active
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(("name", "solver", "rtol"), BACKENDS, ids=BACKEND_IDS)
+def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol, mode):
+    """Joint 1 at 1 mm from its upper limit moving towards it at 2.5 rad/s needs ~2500 rad/s² of
+    braking, which ±87 N m cannot give: the primary QP is infeasible."""
+    q, dq, trocar, target = random_state(robot, terms, 3)
+    q[0] = robot.limits.q_max[0] - 1e-3
+    dq[0] = 2.5
+    be = backend(name, solver, robot, mode=mode)
+    ctrl = controller(robot, q, trocar, target, be)
+    tau = ctrl(q, dq, 0.0)
+    assert be.status in ("relaxed", "fallback")
+    assert np.all(np.isfinite(tau))
+    assert np.all(np.abs(tau) <= robot.limits.tau_max + 1e-12)
+    # and an impossible rate bound on top: previous torque far from gravity
+    be.tau_prev = np.zeros(robot.n)
+    tau = ctrl(q, dq, 0.0)
+    assert be.status in ("relaxed", "fallback")
+    assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 1.0 + 1e-12)
+
+
+def test_failing_solver_falls_back_to_clipped_closed_form(robot, terms):
+    q, dq, trocar, target = random_state(robot, terms, 5)
+
+    class Broken(QPBackend):
+        def _solve_qp(self, form):
+            raise RuntimeError("solver crashed")
+
+    be = Broken(torque_limits=True)
+    ctrl = controller(robot, q, trocar, target, be)
+    tau = ctrl(q, dq, 0.0)
+    tau_cf = ClosedForm().solve(ctrl.problem)
+    assert be.status == "fallback"
+    assert np.allclose(tau, np.clip(tau_cf, -robot.limits.tau_max, robot.limits.tau_max), rtol=0, atol=1e-12)
+
+
+def test_tip_is_relaxed_before_the_rcm(robot, terms):
+    """A tip target 1 m away under FR3 torque bounds: the tip is relaxed, the RCM stays exact
+    (both modes; on steps where even the RCM alone is infeasible the status says "relaxed")."""
+    for mode in MODES:
+        be = backend("qp", "daqp", robot, mode=mode, joint_limits=False)
+        statuses = []
+        for seed in range(6):
+            q, dq, trocar, target = random_state(robot, terms, 20 + seed)
+            ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
+            tau = ctrl(q, dq, 0.0)
+            statuses.append(be.status)
+            assert be.status in ("tip_relaxed", "relaxed")
+            if be.status == "tip_relaxed":
+                assert rcm_residual(ctrl.problem, tau) <= 1e-8 * (1 + np.abs(ctrl.problem.levels[0].target).max())
+        assert "tip_relaxed" in statuses
+
+
+def test_make_backend_errors_list_solvers(robot):
+    with pytest.raises(InvalidInputError, match="daqp"):
+        make_backend("qp", solver="no-such-solver", robot=robot)
+    with pytest.raises(InvalidInputError, match="proxsuite"):
+        make_backend("nonsense")
+    assert "daqp" in available_solvers()["qpsolvers"]
+    assert isinstance(make_backend("closed-form"), ClosedForm)
+    with pytest.raises(InvalidInputError, match="mode"):
+        QPSettings(mode="lexicographic")
