@@ -2,16 +2,5 @@
 
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.qp_backend import QPBackend
-from rcmqp.solvers.qp_problem import QPFormulation, QPSettings
-from rcmqp.solvers.registry import available_solvers, make_backend
 
-__all__ = [
-    "Backend",
-    "ClosedForm",
-    "QPBackend",
-    "QPFormulation",
-    "QPSettings",
-    "available_solvers",
-    "make_backend",
-]
+__all__ = ["Backend", "ClosedForm"]
