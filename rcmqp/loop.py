@@ -1,12 +1,14 @@
-"""The control loop at the robot boundary: read state, compute torque, write command.
+"""The control loop at the robot boundary: read state, compute torque, make it safe, write it.
 
-The same loop drives the MuJoCo simulation and (through an adapter) the real arm. Commands
-exclude gravity, as the FR3 takes them.
+The same loop drives the MuJoCo simulation, the wall-clock-paced dry run (:class:`PacedRobot`) and
+the real FR3 (:class:`rcmqp.franka.FrankaRobot`). Commands exclude gravity, as the FR3 takes them,
+and every command passes the :class:`~rcmqp.safety.SafetyLayer` before it is written.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -14,11 +16,25 @@ from tqdm import tqdm
 
 from rcmqp.controller import Controller
 from rcmqp.log import RunLog
+from rcmqp.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
+
+SIMULATION_RAMP_TIME = 0.0
+"""Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
+
+Off, so that the perfect-model simulation reproduces the controller exactly from the first step (a
+0.5 s ramp raises the spiral's peak tip error from ~2e-6 m to ~2e-4 m); the robot and the dry run
+use :data:`rcmqp.safety.DEFAULT_RAMP_TIME`. Rate limit, bounds, finite guard and watchdog are on in
+every case.
+"""
 
 
 class RobotIO(Protocol):
-    """State in, torque out. ``dt`` is the control period [s]."""
+    """State in, torque out. ``dt`` is the control period [s].
+
+    Optional: ``finish()`` ends the motion after the last (zero) command — a robot adapter has it;
+    when present, :func:`run_loop` also ramps the command down to zero at the end of a normal run.
+    """
 
     dt: float
 
@@ -43,17 +59,143 @@ class SimulatedRobot:
         self.simulation.step(command)
 
 
-def run_loop(controller: Controller, io: RobotIO, steps: int, log: RunLog, progress: bool = True) -> RunLog:
-    """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time)."""
+class PacedRobot:
+    """Any :class:`RobotIO` paced to the wall clock: :meth:`read` waits for the next period.
+
+    This is what ``readOnce`` does on the FR3 (it blocks until the next 1 kHz state arrives), so a
+    dry run against the simulation measures the loop's step-time jitter as on the robot, while the
+    simulated physics (one step per write) stays exactly that of the unpaced simulation.
+
+    spin [s]: the last part of each wait is busy-waited instead of slept (Linux adds ~50 µs of
+    timer slack to every sleep). A period that is missed entirely is counted in ``missed`` and the
+    schedule restarts from now, as the robot would drop that cycle.
+    """
+
+    def __init__(self, io: RobotIO, spin: float = 1e-4) -> None:
+        self.io = io
+        self.dt = io.dt
+        self.spin = spin
+        self.simulation = getattr(io, "simulation", None)
+        self.missed = 0
+        self._deadline: float | None = None
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
+        now = time.perf_counter()
+        if self._deadline is None:
+            self._deadline = now
+        else:
+            self._deadline += self.dt
+            if now > self._deadline + self.dt:
+                self.missed += int((now - self._deadline) // self.dt)
+                self._deadline = now
+            remaining = self._deadline - now - self.spin
+            if remaining > 0:
+                time.sleep(remaining)
+            while time.perf_counter() < self._deadline:
+                pass
+        return self.io.read()
+
+    def write(self, command: np.ndarray) -> None:
+        self.io.write(command)
+
+    def finish(self) -> None:
+        """Nothing to end in a simulation; present so the dry run rehearses the robot's end."""
+        finish = getattr(self.io, "finish", None)
+        if finish is not None:
+            finish()
+
+
+def _stop_safely(io: RobotIO, safety: SafetyLayer) -> str | None:
+    """Bring the command to zero at the rate limit (reading before each write, as the robot needs),
+    then ``finish`` the io if it can. Returns a note if that failed (the robot may have stopped)."""
+    note = None
+    try:
+        for command in safety.stop_sequence(io.dt):
+            io.read()
+            io.write(command)
+    except BaseException as err:  # a second Ctrl-C or a dead connection: nothing more we can send
+        note = f"ramp-down to zero failed ({type(err).__name__}: {err})"
+    finish = getattr(io, "finish", None)
+    if finish is not None:
+        try:
+            finish()
+        except Exception as err:
+            note = f"{note}; " if note else ""
+            note += f"finish failed ({type(err).__name__}: {err})"
+    return note
+
+
+def run_loop(
+    controller: Controller,
+    io: RobotIO,
+    steps: int,
+    log: RunLog,
+    progress: bool = True,
+    safety: SafetyLayer | None = None,
+    log_path: str | Path | None = None,
+) -> RunLog:
+    """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
+
+    Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the FR3 limits and
+    ramp-in time :data:`SIMULATION_RAMP_TIME`); its counters and timing report stay on the layer
+    (``safety.report()``). If ``log_path`` is given the log is saved there (atomically) however
+    the loop ends.
+
+    Ends early by
+
+    - a non-finite state or command: the command is ramped to zero at the rate limit (the FR3
+      then holds the arm under its own gravity compensation) and :class:`SafetyStop` is raised;
+    - Ctrl-C (``KeyboardInterrupt``) or any other exception in the controller or the io: the
+      same safe stop, the log so far is saved, then the exception propagates.
+    """
+    safety = safety if safety is not None else SafetyLayer(ramp_time=SIMULATION_RAMP_TIME)
+    safety.reset()
+    dt = io.dt
+    robot_end = getattr(io, "finish", None) is not None
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
-    for k in range(steps):
-        q, dq, t = io.read()
-        start = time.perf_counter()
-        tau = controller(q, dq, t)
-        command = controller.torque_without_gravity(tau)
-        elapsed = time.perf_counter() - start
-        io.write(command)
-        log.record(k, controller, command, elapsed, io)
-        bar.update(1)
-    bar.close()
+    k = 0
+    previous_read: float | None = None
+    try:
+        for k in range(steps):
+            q, dq, t = io.read()
+            read_done = time.perf_counter()
+            reason = safety.check_state(q, dq, t)
+            if reason is not None:
+                raise SafetyStop(reason, k)
+            start = time.perf_counter()
+            tau = controller(q, dq, t)
+            command = controller.torque_without_gravity(tau)
+            elapsed = time.perf_counter() - start
+            command = safety.filter(command, k, dt)
+            write_call = time.perf_counter()
+            io.write(command)
+            write_done = time.perf_counter()
+            log.record(k, controller, command, elapsed, io)
+            bar.update(1)
+            end = time.perf_counter()
+            safety.watch(write_call - read_done, (write_call - read_done) + (end - write_done),
+                         None if previous_read is None else read_done - previous_read)
+            previous_read = read_done
+        k = steps
+        if robot_end:
+            note = _stop_safely(io, safety)
+            if note is not None:
+                safety.note_stop(f"end of run; {note}", k)
+    except SafetyStop as stop:
+        note = _stop_safely(io, safety)
+        reason = stop.reason if note is None else f"{stop.reason}; {note}"
+        safety.note_stop(reason, k)
+        path = log.save(log_path) if log_path is not None else None
+        raise SafetyStop(reason, k, path) from None
+    except BaseException as err:
+        note = _stop_safely(io, safety)
+        what = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
+        safety.note_stop(what if note is None else f"{what}; {note}", k)
+        if log_path is not None:
+            log.save(log_path)
+        raise
+    finally:
+        bar.close()
+    if log_path is not None:
+        log.save(log_path)
     return log
