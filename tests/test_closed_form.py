@@ -60,7 +60,8 @@ def test_free_torque_does_not_disturb_constraint_and_posture_stays_in_null_space
     delta = np.linalg.solve(problem.M, tau_b - tau_a)
     assert np.linalg.norm(tau_b - tau_a) > 1e-3
     A, _ = problem.stacked()
-    np.testing.assert_allclose(A @ delta, 0.0, atol=1e-10)
+    # round-off relative to the size of the change: eps·cond(M) ≈ 1e-12 of ‖A‖‖δ‖
+    np.testing.assert_allclose(A @ delta, 0.0, atol=1e-12 * np.linalg.norm(A) * np.linalg.norm(delta))
 
 
 def test_gains_enter_as_force_level_pd(robot):
