@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.linalg import lapack
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.problem import Level, Problem
@@ -20,10 +20,40 @@ def _stack_rows(rows: list[TaskRows]) -> TaskRows:
     return TaskRows(*(np.vstack(x) if x[0].ndim == 2 else np.concatenate(x) for x in zip(*rows, strict=True)))
 
 
+_IDENTITY: dict[int, np.ndarray] = {}
+
+
+def spd_inverse(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of a small symmetric positive-definite matrix (e.g. a task-space inertia inverse).
+
+    Solves by Cholesky (LAPACK dposv): ~1 µs for a 3×3 where np.linalg.inv costs ~5 µs of call
+    overhead. Falls back to np.linalg.inv (raising LinAlgError if singular) when the Cholesky
+    factorisation fails.
+    """
+    n = matrix.shape[0]
+    identity = _IDENTITY.get(n)
+    if identity is None:
+        identity = _IDENTITY[n] = np.eye(n)
+    _, inverse, info = lapack.dposv(matrix, identity)
+    if info != 0:
+        return np.linalg.inv(matrix)
+    return inverse
+
+
 def _inverse(matrix: np.ndarray, rank_deficient: bool) -> np.ndarray:
     if rank_deficient:
         return np.linalg.pinv(matrix, rcond=1e-9, hermitian=True)
-    return np.linalg.inv(matrix)
+    return spd_inverse(matrix)
+
+
+def _slices(rows_each: list[TaskRows]) -> tuple[slice, ...]:
+    """Row range of each task in its level's stacked rows."""
+    slices, start = [], 0
+    for r in rows_each:
+        stop = start + len(r.error)
+        slices.append(slice(start, stop))
+        start = stop
+    return tuple(slices)
 
 
 class TaskStack:
@@ -85,15 +115,15 @@ class TaskStack:
             rows_each = [t.rows(terms) for t in tasks]
             rows = _stack_rows(rows_each)
             J = rows.jacobian
-            x = free_minv @ J.T
-            inertia_inv = J @ x
-            acc_des = rows.acc_ff + inertia_inv @ rows.pd_force
-            offsets = np.cumsum([0] + [len(r.error) for r in rows_each])
-            slices = tuple(slice(a, b) for a, b in itertools.pairwise(offsets))
-            levels.append(Level(rows, tuple(t.name for t in tasks), slices, inertia_inv, acc_des))
+            # ndarray.dot rather than @ on the per-step path: on arrays this small the matmul
+            # ufunc's dispatch costs about twice as much as the product itself.
+            x = free_minv.dot(J.T)
+            inertia_inv = J.dot(x)
+            acc_des = rows.acc_ff + inertia_inv.dot(rows.pd_force)
+            levels.append(Level(rows, tuple(t.name for t in tasks), _slices(rows_each), inertia_inv, acc_des))
             if i == 0:
                 lam_c = _inverse(inertia_inv, self._rank_deficient[0])
-                free_minv = terms.Minv - x @ lam_c @ x.T
+                free_minv = terms.Minv - x.dot(lam_c).dot(x.T)
         tau0 = self.posture.torque(terms) if self.posture else np.zeros(n)
         return Problem(
             q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=terms.Minv, h=terms.h, g=terms.g,

@@ -57,18 +57,21 @@ class ModelTerms:
         return self._frames[fid]
 
     def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
-        """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s]."""
+        """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].
+
+        One computeAllTerms pass gives M, h = C q̇ + g and g (pinocchio fills data.g in the same
+        pass); M⁻¹ comes from the Cholesky factor of that M. Only registered frames are placed.
+        """
         model, data = self.model, self.data
         self.q, self.dq, self.t = q, dq, t
-        self.g = pin.computeGeneralizedGravity(model, data, q).copy()
         # computeAllTerms runs forward kinematics with zero acceleration, so the frames'
         # classical accelerations below are the drift terms J̇q̇ (checked in tests).
         pin.computeAllTerms(model, data, q, dq)
-        pin.updateFramePlacements(model, data)
         self.M = data.M.copy()
         self.h = data.nle.copy()
+        self.g = data.g.copy()
         for fid in self._frames:
-            placement = data.oMf[fid]
+            placement = pin.updateFramePlacement(model, data, fid)
             self._frames[fid] = FrameState(
                 rotation=placement.rotation.copy(),
                 position=placement.translation.copy(),
@@ -76,4 +79,5 @@ class ModelTerms:
                 velocity=pin.getFrameVelocity(model, data, fid, LWA).vector,
                 drift=pin.getFrameClassicalAcceleration(model, data, fid, LWA).vector,
             )
-        self.Minv = pin.computeMinverse(model, data, q).copy()
+        pin.cholesky.decompose(model, data)
+        self.Minv = pin.cholesky.computeMinv(model, data).copy()

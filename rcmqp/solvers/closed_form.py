@@ -7,6 +7,7 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.problem import Problem
 from rcmqp.solvers.base import Backend
+from rcmqp.stack import spd_inverse
 
 
 class ClosedForm(Backend):
@@ -23,20 +24,23 @@ class ClosedForm(Backend):
             raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
 
     def solve(self, problem: Problem) -> np.ndarray:
+        # ndarray.dot rather than @: on arrays this small it has half the call overhead. The
+        # τ_0 terms are kept separate so that a change of τ_0 moves τ only in the null space, to
+        # round-off of the τ_0 terms alone.
         constraint = problem.levels[0]
         Jc, Minv, h = constraint.jacobian, problem.Minv, problem.h
         lam_c = problem.constraint_inertia
-        X = Minv @ Jc.T  # M⁻¹ J_cᵀ
-        tau_c = Jc.T @ (lam_c @ (constraint.target + X.T @ h))
+        X = Minv.dot(Jc.T)  # M⁻¹ J_cᵀ
+        tau_c = Jc.T.dot(lam_c.dot(constraint.target + X.T.dot(h)))
         if len(problem.levels) == 1:
             tau_f = problem.tau0
         else:
             task = problem.levels[1]
             J = task.jacobian
-            J_free_minv = J @ problem.free_inverse_inertia  # J N_c M⁻¹
-            lam_f = np.linalg.inv(task.inertia_inv)  # Λ_f = (J N_c M⁻¹ Jᵀ)⁻¹
-            f_f = lam_f @ (task.target - J @ (Minv @ (tau_c - h)))
+            J_free_minv = J.dot(problem.free_inverse_inertia)  # J N_c M⁻¹
+            lam_f = spd_inverse(task.inertia_inv)  # Λ_f = (J N_c M⁻¹ Jᵀ)⁻¹
+            f_f = lam_f.dot(task.target - J.dot(Minv.dot(tau_c - h)))
             tau0 = problem.tau0
-            tau_f = J.T @ f_f + tau0 - J.T @ (lam_f @ (J_free_minv @ tau0))
+            tau_f = J.T.dot(f_f) + tau0 - J.T.dot(lam_f.dot(J_free_minv.dot(tau0)))
         # N_cᵀ τ_f = τ_f − J_cᵀ Λ_c J_c M⁻¹ τ_f
-        return tau_f - Jc.T @ (lam_c @ (X.T @ tau_f)) + tau_c
+        return tau_f - Jc.T.dot(lam_c.dot(X.T.dot(tau_f))) + tau_c

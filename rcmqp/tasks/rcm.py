@@ -15,7 +15,8 @@ PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 def skew(d: np.ndarray) -> np.ndarray:
     """[d]× with [d]× w = d × w."""
-    return np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+    x, y, z = d.tolist()  # Python floats: indexing a small array element-wise is slower
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 class RCM(RowTask):
@@ -66,15 +67,20 @@ class RCM(RowTask):
     def rows(self, terms: ModelTerms) -> TaskRows:
         f = terms.frame(self._fid)
         p_c, v_c, a_c = self.trocar_state(terms.t)
-        B = f.rotation[:, :2]
+        Bt = f.rotation[:, :2].T  # B_rᵀ
         d = f.position - p_c
         v_r, w = f.velocity[:3], f.velocity[3:]
         a0, alpha0 = f.drift[:3], f.drift[3:]
-        jac = B.T @ (f.jacobian[:3] + skew(d) @ f.jacobian[3:])
+        D = skew(d)
+        W = skew(w)
+        # ndarray.dot rather than @: on arrays this small it has half the call overhead.
+        jac = Bt.dot(f.jacobian[:3] + D.dot(f.jacobian[3:]))
         v_rel = v_r - v_c
-        bias = B.T @ (a0 - a_c - np.cross(alpha0, d) - 2.0 * np.cross(w, v_rel) + np.cross(w, np.cross(w, d)))
-        error = B.T @ d
-        error_rate = jac @ terms.dq - B.T @ v_c
+        # a₀ − a_c − α₀ × d + ω × (ω × d − 2 v_rel), with the cross products as [·]× products
+        # (np.cross costs ~15 µs per call on 3-vectors).
+        bias = Bt.dot(a0 - a_c + D.dot(alpha0) + W.dot(W.dot(d) - 2.0 * v_rel))
+        error = Bt.dot(d)
+        error_rate = jac.dot(terms.dq) - Bt.dot(v_c)
         if self.size == 3:
             jac = np.vstack([jac, np.zeros((1, jac.shape[1]))])
             bias, error, error_rate = (np.append(x, 0.0) for x in (bias, error, error_rate))
