@@ -146,8 +146,9 @@ def test_wrong_residual_and_options_raise() -> None:
         Controller(ROBOT, make_stack(residual="3d"), backend=ZApproach())
     with pytest.raises(InvalidInputError):
         ZApproach(basis="qr")
-    with pytest.raises(InvalidInputError):
-        ZApproach(basis="continuation", derivative="central")
+    for basis in ("continuation", "svd"):
+        with pytest.raises(InvalidInputError):
+            ZApproach(basis=basis, derivative="central")
 
 
 def test_closed_loop_spiral_bounded_with_aba() -> None:

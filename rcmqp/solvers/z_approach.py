@@ -34,6 +34,9 @@ P = I − J_c⁺J_c. This is a smooth function of q alone (no sign flips or reor
 basis may show) while P Z_ref keeps full rank, i.e. while the null space has not turned by 90°
 from the reference. ``"continuation"`` uses the previous step's Z as the reference instead
 (path-dependent, always well conditioned); its Ż^# must come from the backward difference.
+``"svd"`` is an ablation: the raw SVD null basis of each step, which is only defined up to a
+rotation inside the null space and may jump between steps; with the backward difference those
+jumps enter Ż^# (shows what a careless basis does to the torques).
 
 Ż^# q̇ (``derivative``): ``"central"`` (default) differentiates Z^#(q, t) along the current
 motion by a central difference through the model, (Z^#(q + εq̇, t + ε) − Z^#(q − εq̇, t − ε))/2ε,
@@ -85,7 +88,7 @@ def z_sharp(Z: np.ndarray, M: np.ndarray) -> np.ndarray:
 class ZApproach(Backend):
     """Projection-Jacobian controller τ = J_Eᵀ([f_c; Zᵀ(Jᵀ f_f + N̄ τ_0)] + H_E), J_E = [J_c; Z^#].
 
-    basis: "reference" | "continuation" (see module doc); derivative: "central" | "backward";
+    basis: "reference" | "continuation" | "svd" (see module doc); derivative: "central" | "backward";
     eps [s]: step of the central difference. Needs a full-row-rank constraint (residual="2d"),
     one RCM task as the constraint level and at most one task level.
     Keeps state between calls: the reference basis and the previous Z^# and time.
@@ -94,12 +97,12 @@ class ZApproach(Backend):
     name = "z-approach"
 
     def __init__(self, basis: str = "reference", derivative: str = "central", eps: float = 1e-6) -> None:
-        if basis not in ("reference", "continuation"):
-            raise InvalidInputError(f"Z-approach: basis must be 'reference' or 'continuation', got {basis!r}")
+        if basis not in ("reference", "continuation", "svd"):
+            raise InvalidInputError(f"Z-approach: basis must be 'reference', 'continuation' or 'svd', got {basis!r}")
         if derivative not in ("central", "backward"):
             raise InvalidInputError(f"Z-approach: derivative must be 'central' or 'backward', got {derivative!r}")
-        if basis == "continuation" and derivative == "central":
-            raise InvalidInputError("Z-approach: the 'continuation' basis is path-dependent; use derivative='backward'")
+        if basis != "reference" and derivative == "central":
+            raise InvalidInputError(f"Z-approach: basis {basis!r} is not a function of q; use derivative='backward'")
         if not eps > 0:
             raise InvalidInputError(f"Z-approach: eps must be positive [s], got {eps}")
         self.basis = basis
@@ -140,6 +143,8 @@ class ZApproach(Backend):
 
     def basis_at(self, Jc: np.ndarray) -> np.ndarray:
         """Z for the constraint Jacobian J_c with the current reference (which the first call sets)."""
+        if self.basis == "svd":
+            return null_basis(Jc)
         if self._ref is None:
             self._ref = null_basis(Jc)
         return project_basis(Jc, self._ref)
