@@ -105,13 +105,16 @@ class PacedRobot:
             finish()
 
 
-def _stop_safely(io: RobotIO, safety: SafetyLayer) -> str | None:
-    """Bring the command to zero at the rate limit (reading before each write, as the robot needs),
-    then ``finish`` the io if it can. Returns a note if that failed (the robot may have stopped)."""
+def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) -> str | None:
+    """Bring the command to zero at the rate limit (one read before each write, as the robot
+    needs; ``state_pending``: a state was read but not yet answered, so the first write needs no
+    read), then ``finish`` the io if it can. Returns a note if that failed (the robot may have
+    stopped already)."""
     note = None
     try:
-        for command in safety.stop_sequence(io.dt):
-            io.read()
+        for i, command in enumerate(safety.stop_sequence(io.dt)):
+            if i > 0 or not state_pending:
+                io.read()
             io.write(command)
     except BaseException as err:  # a second Ctrl-C or a dead connection: nothing more we can send
         note = f"ramp-down to zero failed ({type(err).__name__}: {err})"
@@ -138,8 +141,10 @@ def run_loop(
 
     Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the FR3 limits and
     ramp-in time :data:`SIMULATION_RAMP_TIME`); its counters and timing report stay on the layer
-    (``safety.report()``). If ``log_path`` is given the log is saved there (atomically) however
-    the loop ends.
+    (``safety.report()``). During the ramp-in the controller's clock is held at 0 (it sees time
+    max(t − ramp_time, 0)), so the command ramps in while the references stay at their start; give
+    ``steps`` that include the ramp (as :func:`run_session` does). If ``log_path`` is given the log
+    is saved there (atomically) however the loop ends.
 
     Ends early by
 
@@ -151,24 +156,29 @@ def run_loop(
     safety = safety if safety is not None else SafetyLayer(ramp_time=SIMULATION_RAMP_TIME)
     safety.reset()
     dt = io.dt
+    hold = safety.ramp_time
     robot_end = getattr(io, "finish", None) is not None
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
     k = 0
+    pending = False  # a state was read and awaits its command
     previous_read: float | None = None
     try:
         for k in range(steps):
             q, dq, t = io.read()
+            pending = True
             read_done = time.perf_counter()
             reason = safety.check_state(q, dq, t)
             if reason is not None:
                 raise SafetyStop(reason, k)
             start = time.perf_counter()
-            tau = controller(q, dq, t)
+            tau = controller(q, dq, max(t - hold, 0.0))
             command = controller.torque_without_gravity(tau)
             elapsed = time.perf_counter() - start
-            command = safety.filter(command, k, dt)
+            gravity = getattr(io, "gravity", None)
+            command = safety.filter(command, k, dt, controller.terms.g if gravity is None else gravity)
             write_call = time.perf_counter()
             io.write(command)
+            pending = False
             write_done = time.perf_counter()
             log.record(k, controller, command, elapsed, io)
             bar.update(1)
@@ -182,13 +192,13 @@ def run_loop(
             if note is not None:
                 safety.note_stop(f"end of run; {note}", k)
     except SafetyStop as stop:
-        note = _stop_safely(io, safety)
+        note = _stop_safely(io, safety, pending)
         reason = stop.reason if note is None else f"{stop.reason}; {note}"
         safety.note_stop(reason, k)
         path = log.save(log_path) if log_path is not None else None
         raise SafetyStop(reason, k, path) from None
     except BaseException as err:
-        note = _stop_safely(io, safety)
+        note = _stop_safely(io, safety, pending)
         what = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
         safety.note_stop(what if note is None else f"{what}; {note}", k)
         if log_path is not None:
@@ -199,3 +209,61 @@ def run_loop(
     if log_path is not None:
         log.save(log_path)
     return log
+
+
+def run_session(
+    controller: Controller,
+    io: RobotIO,
+    steps: int,
+    safety: SafetyLayer,
+    out: str | Path | None = None,
+    progress: bool = True,
+    name: str = "robot",
+    alpha: float = float("nan"),
+) -> tuple[dict[str, np.ndarray], dict]:
+    """One robot or dry run: :func:`run_loop` with ``safety``, then metrics and the safety report.
+
+    ``steps`` is the scenario's length; the ramp-in (``safety.ramp_time``, references held at
+    their start) is added before it.
+
+    Returns (log arrays, metrics); metrics are :func:`rcmqp.metrics.summarize`'s plus ``"safety"``
+    (:meth:`SafetyLayer.report`) and, for a paced or real robot, ``"missed_cycles"``. With ``out``,
+    writes ``log.npz`` (also, atomically, when the run stops early or is interrupted: the log so far)
+    and ``metrics.json``; an early stop still raises after writing.
+    """
+    import json
+    import os
+    import tempfile
+
+    from rcmqp.metrics import limit_violations, summarize
+
+    steps += round(safety.ramp_time / io.dt)
+    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    out = Path(out) if out is not None else None
+    log_path = out / "log.npz" if out is not None else None
+
+    def metrics() -> dict:
+        arrays = log.arrays()
+        wall = float(np.sum(safety.timing.period)) if safety.timing.period else 0.0
+        result = summarize(arrays, io.dt, wall, controller.backend.name, alpha) if log.count else {"steps": 0}
+        if log.count:
+            limits = controller.robot.limits
+            result.update(limit_violations(arrays, io.dt, limits.tau_max, limits.tau_rate_max))
+        result["safety"] = safety.report()
+        missed = getattr(io, "missed", getattr(io, "lost_cycles", None))
+        if missed is not None:
+            result["missed_cycles"] = int(missed)
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=out, suffix=".json.tmp")
+            with os.fdopen(fd, "w") as f:
+                json.dump(result, f, indent=2)
+            os.replace(tmp, out / "metrics.json")
+        return result
+
+    try:
+        run_loop(controller, io, steps, log, progress, safety, log_path)
+    except BaseException:
+        metrics()
+        raise
+    return log.arrays(), metrics()

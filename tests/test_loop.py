@@ -1,0 +1,112 @@
+"""The control loop with its safety layer: unchanged closed-loop results when no limit is hit, the
+Ctrl-C path in simulation, and the dry run (paced to the wall clock) reproducing the simulation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rcmqp.cli import main
+from rcmqp.log import RunLog
+from rcmqp.loop import PacedRobot, SimulatedRobot, run_loop, run_session
+from rcmqp.safety import SafetyLayer
+from rcmqp.scenario import SpiralScenario
+
+TIMING = {"wall_time_s", "control_step_median_us", "control_step_p99_us", "control_step_max_us"}
+
+
+def _log(controller, steps: int) -> RunLog:
+    return RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+
+
+def test_default_loop_reproduces_the_loop_without_safety_layer():
+    """Where no limit is hit the safety layer changes nothing, bit for bit."""
+    scenario = SpiralScenario(duration=3.0, tissue_stiffness=300.0, tissue_damping=5.0)
+    steps = 400
+    controller, simulation = scenario.build()
+    plain = []
+    for _ in range(steps):  # the loop as it was before the safety layer
+        q, dq, t = simulation.state()
+        command = controller.torque_without_gravity(controller(q, dq, t))
+        simulation.step(command)
+        plain.append(command)
+    controller, simulation = scenario.build()
+    safety = SafetyLayer(ramp_time=0.0)
+    log = run_loop(controller, SimulatedRobot(simulation), steps, _log(controller, steps), False, safety)
+    np.testing.assert_array_equal(log.arrays()["tau"], np.array(plain))
+    assert safety.rate_limited_steps == 0 and safety.clipped_steps == 0
+    assert safety.report()["steps"] == steps
+
+
+class Interrupting:
+    """A simulated robot whose k-th read raises KeyboardInterrupt (Ctrl-C), once."""
+
+    def __init__(self, io, k: int) -> None:
+        self.io, self.k, self.dt, self.reads = io, k, io.dt, 0
+        self.simulation = io.simulation
+        self.written: list[np.ndarray] = []
+
+    def read(self):
+        self.reads += 1
+        if self.reads == self.k + 1:
+            raise KeyboardInterrupt
+        return self.io.read()
+
+    def write(self, command):
+        self.written.append(command)
+        self.io.write(command)
+
+
+def test_ctrl_c_in_simulation_saves_the_log_so_far(tmp_path):
+    scenario = SpiralScenario(duration=3.0)
+    controller, simulation = scenario.build()
+    io = Interrupting(SimulatedRobot(simulation), 37)
+    safety = SafetyLayer(ramp_time=0.0)
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(controller, io, scenario.steps, _log(controller, scenario.steps), False, safety, tmp_path / "log.npz")
+    with np.load(tmp_path / "log.npz") as log:
+        assert len(log["t"]) == 37
+    assert np.all(io.written[-1] == 0.0)
+    assert safety.stop_reason == "interrupted (Ctrl-C)"
+
+
+def _metrics(path) -> dict:
+    return json.loads((path / "metrics.json").read_text())
+
+
+def test_dry_run_gives_the_simulation_metrics(tmp_path, capsys):
+    """`rcmqp robot --dry-run --ramp-time 0` (paced to 1 kHz) = `rcmqp run spiral`, timing aside."""
+    common = ["--duration", "1", "--no-progress"]
+    assert main(["run", "spiral", "--out", str(tmp_path / "sim"), *common]) == 0
+    assert main(["robot", "--dry-run", "--ramp-time", "0", "--out", str(tmp_path / "dry"), *common]) == 0
+    sim, dry = _metrics(tmp_path / "sim"), _metrics(tmp_path / "dry")
+    shared = (set(sim) & set(dry)) - TIMING
+    assert {"tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm"} <= shared
+    assert {k: sim[k] for k in shared} == {k: dry[k] for k in shared}
+    np.testing.assert_array_equal(np.load(tmp_path / "sim" / "log.npz")["tau"],
+                                  np.load(tmp_path / "dry" / "log.npz")["tau"])
+    report = dry["safety"]
+    assert report["steps"] == 1000 and report["period"]["median_us"] is not None
+    out = capsys.readouterr().out
+    assert "step period [µs]" in out and "watchdog overruns" in out
+
+
+def test_pacing_changes_timing_only():
+    """With the ramp-in on (as on the robot) the paced and the free-running loop agree exactly."""
+    scenario = SpiralScenario(duration=0.5)
+    results = []
+    for paced in (False, True):
+        controller, simulation = scenario.build()
+        io = SimulatedRobot(simulation)
+        io = PacedRobot(io) if paced else io
+        arrays, metrics = run_session(controller, io, scenario.steps, SafetyLayer(ramp_time=0.2), progress=False)
+        results.append((arrays, metrics))
+    (a, m_free), (b, m_paced) = results
+    for name in ("tau", "q", "tip_error", "rcm_residual"):
+        np.testing.assert_array_equal(a[name], b[name])
+    assert len(a["t"]) == scenario.steps + 200
+    assert np.all(a["t"][:200] == 0.0)  # references held during the ramp-in
+    assert m_paced["safety"]["ramp_time_s"] == 0.2
+    assert "missed_cycles" in m_paced and "missed_cycles" not in m_free

@@ -1,0 +1,110 @@
+"""The safety layer on its own: ramp-in, torque bounds (with gravity), torque-rate limit, finite
+guard, the stop sequence and the watchdog."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits import FR3_LIMITS
+from rcmqp.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
+
+DT = 1e-3
+STEP = 1000.0 * DT  # FR3 rate limit per step [N m]
+
+
+def test_defaults_are_the_fr3_limits():
+    layer = SafetyLayer()
+    np.testing.assert_array_equal(layer.tau_max, FR3_LIMITS.tau_max)
+    np.testing.assert_array_equal(layer.tau_rate_max, FR3_LIMITS.tau_rate_max)
+    assert layer.ramp_time == DEFAULT_RAMP_TIME
+    assert layer.step_budget == 1e-3
+
+
+def test_ramp_is_smooth_from_zero_to_one():
+    layer = SafetyLayer(ramp_time=0.5)
+    scale = np.array([layer.ramp(k, DT) for k in range(700)])
+    assert scale[0] == 0.0
+    assert np.all(np.diff(scale) >= 0)
+    assert np.all(scale[500:] == 1.0)
+    assert scale[250] == pytest.approx(0.5)
+    assert np.max(np.abs(np.diff(scale, 2))) < 1e-4  # no kink
+    assert SafetyLayer(ramp_time=0.0).ramp(0, DT) == 1.0
+
+
+def test_first_command_is_zero_with_ramp_and_at_most_one_step_without():
+    command = np.full(7, 50.0)
+    assert np.all(SafetyLayer(ramp_time=0.5).filter(command, 0, DT) == 0.0)
+    np.testing.assert_allclose(SafetyLayer(ramp_time=0.0).filter(command, 0, DT), STEP)
+
+
+def test_rate_and_bounds_hold_for_wild_commands():
+    rng = np.random.default_rng(0)
+    layer = SafetyLayer(ramp_time=0.0)
+    gravity = np.array([0.0, -30.0, 0.0, 20.0, 0.0, 1.0, 0.0])
+    previous = np.zeros(7)
+    for k in range(3000):
+        wild = rng.normal(0, 300, 7) if k % 7 else np.full(7, 1e4 * (-1) ** k)
+        out = layer.filter(wild, k, DT, gravity)
+        assert np.all(np.abs(out - previous) <= STEP + 1e-12)
+        assert np.all(np.abs(out + gravity) <= FR3_LIMITS.tau_max + 1e-12)
+        previous = out
+    assert layer.rate_limited_steps > 0 and layer.clipped_steps > 0
+
+
+def test_commands_inside_the_limits_pass_unchanged():
+    layer = SafetyLayer(ramp_time=0.0)
+    commands = 0.3 * np.sin(np.linspace(0, 3, 500))[:, None] * np.ones(7)
+    for k, c in enumerate(commands):
+        np.testing.assert_array_equal(layer.filter(c, k, DT), c)
+    assert layer.rate_limited_steps == 0 and layer.clipped_steps == 0
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_command_raises_with_a_reason(bad):
+    layer = SafetyLayer(ramp_time=0.0)
+    command = np.zeros(7)
+    command[3] = bad
+    with pytest.raises(SafetyStop, match="non-finite command") as err:
+        layer.filter(command, 12, DT)
+    assert err.value.step == 12
+    assert layer.check_state(np.full(7, np.nan), np.zeros(7), 0.0) is not None
+    assert layer.check_state(np.zeros(7), np.zeros(7), 0.0) is None
+
+
+def test_wrong_shape_is_a_stop():
+    with pytest.raises(SafetyStop, match="shape"):
+        SafetyLayer().filter(np.zeros(6), 0, DT)
+
+
+def test_stop_sequence_reaches_zero_at_the_rate_limit():
+    layer = SafetyLayer(ramp_time=0.0)
+    command = np.zeros(7)
+    for k in range(40):
+        command = layer.filter(np.array([30.0, -30.0, 5, 0, 2, -2, 0.5]), k, DT)
+    sequence = layer.stop_sequence(DT)
+    assert np.all(sequence[-1] == 0.0)
+    diffs = np.abs(np.diff(np.vstack([command, *sequence]), axis=0))
+    assert np.all(diffs <= STEP + 1e-12)
+    assert len(sequence) == 30
+    assert [np.all(c == 0) for c in layer.stop_sequence(DT)] == [True]
+
+
+def test_watchdog_counts_overruns_and_reports_timing():
+    layer = SafetyLayer(step_budget=1e-3)
+    for busy in (2e-4, 3e-4, 1.5e-3, 2e-4, 4e-3):
+        layer.watch(busy / 2, busy, 1e-3)
+    report = layer.report()
+    assert report["watchdog_overruns"] == 2
+    assert report["busy"]["max_us"] == pytest.approx(4000.0)
+    assert report["period"]["median_us"] == pytest.approx(1000.0)
+    layer.reset()
+    assert layer.report()["watchdog_overruns"] == 0 and layer.report()["period"]["median_us"] is None
+
+
+@pytest.mark.parametrize("kwargs", [{"ramp_time": -1.0}, {"step_budget": 0.0}, {"tau_max": -np.ones(7)},
+                                    {"tau_max": np.ones(6)}])
+def test_invalid_settings_are_rejected(kwargs):
+    with pytest.raises(InvalidInputError):
+        SafetyLayer(**kwargs)
