@@ -135,6 +135,12 @@ def add_robot_command(sub) -> None:
         except SafetyStop as stop:
             print(f"rcmqp: safety stop: {stop.reason} at step {stop.step}", file=sys.stderr)
             return 3
+        except RuntimeError as err:  # libfranka's Control/Network/Realtime exceptions
+            if dry:
+                raise
+            print(f"rcmqp: robot error: {type(err).__name__}: {err}; {safety.report()['steps']} steps"
+                  + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
+            return 4
         report = metrics["safety"]
         keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s")
         print(json.dumps({k: metrics[k] for k in keys}, indent=1))

@@ -65,7 +65,10 @@ class FrankaRobot:
         self.library = library if library is not None else load_pylibfranka()
         if robot is None:
             config = self.library.RealtimeConfig
-            robot = self.library.Robot(ip, config.kEnforce if realtime else config.kIgnore)
+            try:
+                robot = self.library.Robot(ip, config.kEnforce if realtime else config.kIgnore)
+            except Exception as err:  # pylibfranka's NetworkException, IncompatibleVersion, ...
+                raise RcmqpError(f"cannot connect to the FR3 at {ip}: {type(err).__name__}: {err}") from err
         self.robot = robot
         self.dt = dt
         self.n = 7

@@ -4,6 +4,7 @@ simulation. The fake checks every command it receives."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from types import SimpleNamespace
@@ -275,3 +276,26 @@ def _log(controller, steps):
     from rcmqp.log import RunLog
 
     return RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+
+
+def test_cli_robot_command_runs_the_fake_robot(tmp_path, monkeypatch, capsys):
+    """`rcmqp robot --ip ...` end to end, with pylibfranka's Robot replaced by the fake."""
+    from rcmqp.cli import main
+
+    _, _, fake, _ = setup()
+    made = []
+
+    def fake_franka_robot(ip, realtime=True, dt=1e-3):
+        assert ip == "172.16.0.2" and realtime
+        made.append(FrankaRobot(robot=fake, library=LIBRARY, dt=dt))
+        return made[-1]
+
+    monkeypatch.setattr(franka, "FrankaRobot", fake_franka_robot)
+    argv = ["robot", "--ip", "172.16.0.2", "--yes", "--duration", "2", "--ramp-time", "0.1", "--out",
+            str(tmp_path), "--no-progress", "--tissue-stiffness", "0", "--tissue-damping", "0"]
+    assert main(argv) == 0
+    assert_commands_safe(fake, made[0])
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["steps"] == 2100 and metrics["safety"]["stop_reason"] is None
+    assert metrics["missed_cycles"] == 0
+    assert "FR3 at 172.16.0.2" in capsys.readouterr().out
