@@ -1,0 +1,119 @@
+"""Measurement and actuation effects at the robot boundary, as a wrapper of a :class:`RobotIO`.
+
+:class:`SensedRobot` wraps e.g. :class:`rcmqp.loop.SimulatedRobot` and adds, each switchable:
+
+- encoder noise: q_meas = q + n, n ~ N(0, noise_std²) per joint and read [rad], seeded;
+- a velocity estimate from the measured positions instead of the simulator's true q̇:
+  backward finite difference (q_k − q_{k−1}) / dt, then a first-order low-pass with cutoff
+  ``velocity_cutoff_hz`` (discrete: v_k = v_{k−1} + a (fd_k − v_{k−1}), a = dt / (dt + 1/(2π f_c)));
+- command delay of ``delay_steps`` control periods: the torque written at step k reaches the
+  robot at step k + delay_steps (zero torque before the first command arrives);
+- a torque-rate limit [N m/s] on what reaches the robot: each joint's applied command moves at most
+  ``torque_rate_limit · dt`` per period from the previously applied one (as the FR3 bounds τ̇_d).
+
+Defaults (:data:`FR3_SENSING`) are documented there; :data:`IDEAL_SENSING` switches all off.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """Settings of :class:`SensedRobot` (SI units); ``None`` / 0 switches an effect off.
+
+    noise_std [rad]: encoder noise standard deviation; velocity_cutoff_hz [Hz]: estimate q̇ from
+    the measured q by finite difference + first-order low-pass (None: the simulator's true q̇);
+    delay_steps: command delay in control periods; torque_rate_limit [N m/s]; seed of the noise
+    generator.
+    """
+
+    noise_std: float = 0.0
+    velocity_cutoff_hz: float | None = None
+    delay_steps: int = 0
+    torque_rate_limit: float | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.noise_std) and self.noise_std >= 0):
+            raise InvalidInputError(f"Sensing.noise_std must be non-negative [rad], got {self.noise_std}")
+        if self.velocity_cutoff_hz is not None and not self.velocity_cutoff_hz > 0:
+            raise InvalidInputError(f"Sensing.velocity_cutoff_hz must be positive [Hz], got {self.velocity_cutoff_hz}")
+        if int(self.delay_steps) != self.delay_steps or self.delay_steps < 0:
+            raise InvalidInputError(f"Sensing.delay_steps must be a non-negative integer, got {self.delay_steps}")
+        if self.torque_rate_limit is not None and not self.torque_rate_limit > 0:
+            raise InvalidInputError(f"Sensing.torque_rate_limit must be positive [N m/s], got {self.torque_rate_limit}")
+
+    @property
+    def active(self) -> bool:
+        return bool(self.noise_std > 0 or self.velocity_cutoff_hz or self.delay_steps or self.torque_rate_limit)
+
+
+IDEAL_SENSING = Sensing()
+"""Perfect state, no delay, no rate limit."""
+
+FR3_SENSING = Sensing(noise_std=5e-7, velocity_cutoff_hz=50.0, delay_steps=1, torque_rate_limit=1000.0, seed=0)
+"""Realism defaults: 5e-7 rad encoder noise (std; about the quantization of a 22-bit encoder,
+2π/2²²/√12 ≈ 4e-7 rad — an assumption, not an FR3 datasheet value), q̇ from finite difference
+low-passed at 50 Hz, one 1 ms control period of command delay, and the FR3's 1000 N m/s
+torque-rate limit. Sensitivity: at the shallow insertion of case d (α = 0.25, moving trocar) the
+P-law's effective joint-space gains (~4e3 N m s/rad, ~8e4 N m/rad) turn 1e-6 rad of noise into a
+rate-limited torque that destabilizes the loop; 5e-7 rad is stable."""
+
+
+class SensedRobot:
+    """A :class:`~rcmqp.loop.RobotIO` adding :class:`Sensing` effects to another RobotIO.
+
+    ``simulation`` (if the wrapped IO has one) is exposed so the run log can read the true
+    joint acceleration. ``applied`` is the torque that reached the robot at the last write [N m].
+    """
+
+    def __init__(self, io, sensing: Sensing) -> None:
+        self.io = io
+        self.sensing = sensing
+        self.dt = float(io.dt)
+        self.simulation = getattr(io, "simulation", None)
+        self._rng = np.random.default_rng(sensing.seed)
+        cutoff = sensing.velocity_cutoff_hz
+        self._alpha = 1.0 if cutoff is None else self.dt / (self.dt + 1.0 / (2.0 * np.pi * cutoff))
+        self._q_prev: np.ndarray | None = None
+        self._v: np.ndarray | None = None
+        self._queue: deque[np.ndarray] = deque()
+        self.applied: np.ndarray | None = None
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Measured q [rad], estimated q̇ [rad/s], time [s]."""
+        q, dq, t = self.io.read()
+        s = self.sensing
+        if s.noise_std > 0:
+            q = q + self._rng.normal(0.0, s.noise_std, q.shape)
+        if s.velocity_cutoff_hz is None:
+            return q, dq, t
+        if self._q_prev is None:  # first sample: start the filter at the true velocity (robot at rest)
+            self._v = np.array(dq, dtype=float)
+        else:
+            fd = (q - self._q_prev) / self.dt
+            self._v = self._v + self._alpha * (fd - self._v)
+        self._q_prev = q
+        return q, self._v.copy(), t
+
+    def write(self, command: np.ndarray) -> None:
+        """Queue ``command`` [N m]; apply the (delayed, rate-limited) one for one period."""
+        s = self.sensing
+        self._queue.append(np.array(command, dtype=float))
+        if len(self._queue) > s.delay_steps:
+            arriving = self._queue.popleft()
+        else:
+            arriving = np.zeros_like(command, dtype=float)
+        if s.torque_rate_limit is not None:
+            previous = np.zeros_like(arriving) if self.applied is None else self.applied
+            step = s.torque_rate_limit * self.dt
+            arriving = previous + np.clip(arriving - previous, -step, step)
+        self.applied = arriving
+        self.io.write(arriving)

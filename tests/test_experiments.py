@@ -1,0 +1,91 @@
+"""The paper's experiments as scenarios: RCM reconstruction, flange push with/without observer,
+moving trocar with/without feed-forward, Table I output and the CLI hooks."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+
+from rcmqp.cli import build_parser, main
+from rcmqp.experiments import (
+    PAPER_TABLE_I,
+    BodyPush,
+    Pulses,
+    PushPull,
+    Realism,
+    base_scenario,
+    case_scenario,
+    realism_from,
+    simulate_case,
+)
+from rcmqp.plots3d import reconstruct_rcm
+
+
+def test_reconstructed_rcm_is_the_trocar_projected_on_the_shaft():
+    rng = np.random.default_rng(1)
+    L = 0.59
+    p_r = rng.normal(size=(5, 3))
+    axis = rng.normal(size=(5, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    p_t = p_r + L * axis
+    on_shaft = p_r + 0.3 * axis
+    np.testing.assert_allclose(reconstruct_rcm(p_r, p_t, on_shaft, L), on_shaft, atol=1e-12)
+    lateral = np.cross(axis, rng.normal(size=(5, 3)))
+    np.testing.assert_allclose(reconstruct_rcm(p_r, p_t, on_shaft + lateral, L), on_shaft, atol=1e-12)
+
+
+def test_force_profiles():
+    bump = Pulses(((1.0, 2.0, (4.0, 0.0, 0.0)),))
+    np.testing.assert_allclose(bump(2.0), [4.0, 0.0, 0.0])
+    np.testing.assert_allclose(bump(0.5), 0.0)
+    pp = PushPull((1.0, 2.0, 0.0), 0.25, 1.0, 9.0, ramp=0.5)
+    np.testing.assert_allclose(pp(2.0), [1.0, 2.0, 0.0], atol=1e-12)  # sin(π/2), faded in
+    np.testing.assert_allclose(pp(10.0), 0.0)
+
+
+def test_flange_push_errors_smaller_with_observer_compensation():
+    scenario = replace(base_scenario(2.0, turns=0.5), alpha=0.5)
+    push = [BodyPush("panda_link8", Pulses(((0.4, 1.2, (8.0, 0.0, 0.0)),)))]
+    off = simulate_case("off", scenario, Realism(), None, push, progress=False).metrics
+    push = [BodyPush("panda_link8", Pulses(((0.4, 1.2, (8.0, 0.0, 0.0)),)))]
+    on = simulate_case("on", scenario, Realism(), 50.0, push, progress=False).metrics
+    assert np.mean(on["tip_error_mean_abs_m"]) < 0.5 * np.mean(off["tip_error_mean_abs_m"])
+    assert np.mean(on["rcm_residual_mean_abs_m"]) < 0.5 * np.mean(off["rcm_residual_mean_abs_m"])
+    assert on["tip_error_max_abs_m"] < off["tip_error_max_abs_m"]
+
+
+def test_moving_trocar_feed_forward_reduces_the_rcm_residual():
+    base = base_scenario(3.0, turns=0.5)
+    res = {}
+    for ff in (True, False):
+        m = simulate_case("d", case_scenario("d", base, feed_forward=ff), Realism(), progress=False).metrics
+        assert m["trocar_amplitude_m"] == 0.04 and m["alpha"] == 0.25
+        res[ff] = np.mean(m["rcm_residual_mean_abs_m"])
+    assert res[True] < 0.5 * res[False]
+
+
+def test_realism_switches():
+    parser = build_parser()
+    args = parser.parse_args(["run", "insertion", "--out", "x", "--no-delay", "--no-mismatch", "--seed", "7"])
+    r = realism_from(args)
+    assert r.sensing.delay_steps == 0 and r.sensing.seed == 7 and r.link_mass_scale == 1.0
+    assert r.joints is not None and r.sensing.torque_rate_limit == 1000.0
+    assert not realism_from(parser.parse_args(["run", "insertion", "--out", "x", "--ideal"])).active
+    assert Realism().active
+
+
+def test_table_command_writes_table_one(tmp_path):
+    assert main(["table", "--out", str(tmp_path), "--duration", "0.25", "--turns", "0.1", "--no-progress"]) == 0
+    data = json.loads((tmp_path / "table.json").read_text())
+    assert set(data["cases"]) == {"a", "b", "c", "d", "d_no_feedforward"}
+    for case, paper in PAPER_TABLE_I.items():
+        entry = data["cases"][case]
+        assert entry["paper_fr3"]["rcm_residual_mean_abs"] == list(paper[3:])
+        assert len(entry["simulation"]["tip_error_mean_abs"]) == 3
+    assert data["cases"]["d"]["trocar_feed_forward"] and not data["cases"]["d_no_feedforward"]["trocar_feed_forward"]
+    md = (tmp_path / "table.md").read_text()
+    assert "paper (FR3)" in md and "0.4152" in md
+    for sub in ("a_alpha0.75", "b_alpha0.50", "c_alpha0.25", "d_alpha0.25", "d_alpha0.25_no_feedforward"):
+        assert (tmp_path / sub / "rcm_3d.png").is_file() and (tmp_path / sub / "tip_error.png").is_file()
