@@ -55,12 +55,12 @@ def test_compensation_rejects_the_disturbance_and_splits_with_the_projector():
 
 
 def test_observer_reads_zero_without_disturbance():
-    sc = SpiralScenario(alpha=0.5, duration=0.5, turns=0.5)
+    sc = SpiralScenario(alpha=0.5, duration=1.0, turns=0.25)  # exact model: only the Euler error remains
     backend = ObservedBackend(ClosedForm(), GAIN, free_weight=0.0, constrained_weight=0.0)
     controller, sim = sc.build(backend)
     log = RunLog(sc.steps, 7, controller.problem_size_rcm())
     run_loop(controller, SimulatedRobot(sim), sc.steps, log, progress=False)
-    assert np.abs(backend.arrays()["r"]).max() < 2e-2
+    assert np.abs(backend.arrays()["r"]).max() < 5e-3
     assert backend.name == "closed-form+observer" and backend.status == "ok"
 
 
