@@ -9,10 +9,15 @@ Every command passes, in this order:
 2. **ramp-in** — the command is scaled by a smooth factor s(t) = ½(1 − cos(π t / T)) that goes from
    0 at the first step to 1 after ``ramp_time`` T [s] (C¹: no jump in torque rate at either end), so a
    run starts from zero torque whatever the controller asks for first. ``ramp_time = 0`` disables it.
-3. **torque-rate limit** — |τ_k − τ_{k−1}| ≤ ``tau_rate_max`` · dt per joint [N m/s · s]; the
-   previous command of the first step is zero.
-4. **torque bounds** — |τ| ≤ ``tau_max`` per joint [N m]. Clipping onto an interval that contains
-   the (already bounded) previous command never increases |Δτ|, so 3 and 4 hold together.
+3. **torque bounds** — the full joint torque, command + gravity g [N m] (the robot adds g itself),
+   stays within ±``tau_max``: the command is clipped to [−tau_max − g, tau_max − g]. g is the robot's
+   own model value when the io reports it (``io.gravity``, pylibfranka's ``Model.gravity``), else the
+   controller model's.
+4. **torque-rate limit** — |τ_k − τ_{k−1}| ≤ ``tau_rate_max`` · dt per joint [N m/s · s] on the
+   command; the previous command of the first step is zero. Applied last, so it always holds; the
+   bounds then hold too as long as g drifts by less than tau_rate_max · dt per step (always on the
+   FR3: ~0.05 N m per ms against 1 N m per ms), since the result lies between the previous
+   (bounded) command and the bounded target.
 
 The layer also holds the **watchdog**: it counts control steps whose Python-side work (everything
 between the return of ``read`` and the call of the next ``read``, except the time spent in
@@ -138,28 +143,32 @@ class SafetyLayer:
             return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
         return None
 
-    def filter(self, command: np.ndarray, k: int, dt: float) -> np.ndarray:
+    def filter(self, command: np.ndarray, k: int, dt: float, gravity: np.ndarray | None = None) -> np.ndarray:
         """The safe version of ``command`` [N m, without gravity] at step ``k`` with period ``dt`` [s].
 
-        Raises :class:`SafetyStop` (without sending anything) if the command is not finite or has
-        the wrong shape; the loop then runs :meth:`stop_sequence`.
+        gravity [N m]: the gravity torque the robot adds (None: zero). Raises :class:`SafetyStop`
+        (without sending anything) if the command is not finite or has the wrong shape; the loop
+        then runs :meth:`stop_sequence`.
         """
         command = np.asarray(command, dtype=float)
         if command.shape != (self.n,):
             raise SafetyStop(f"command has shape {command.shape}, expected ({self.n},)", k)
         if not np.all(np.isfinite(command)):
             raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
+        g = np.zeros(self.n) if gravity is None else np.asarray(gravity, dtype=float)
+        if g.shape != (self.n,) or not np.all(np.isfinite(g)):
+            raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
         scaled = self.ramp(k, dt) * command
+        bounded = np.clip(scaled, -self.tau_max - g, self.tau_max - g)
         step = self.tau_rate_max * dt
-        limited = np.clip(scaled, self.previous - step, self.previous + step)
-        bounded = np.clip(limited, -self.tau_max, self.tau_max)
-        if np.any(limited != scaled):
-            self.rate_limited_steps += 1
-        if np.any(bounded != limited):
+        limited = np.clip(bounded, self.previous - step, self.previous + step)
+        if np.any(bounded != scaled):
             self.clipped_steps += 1
-        self.previous = bounded
+        if np.any(limited != bounded):
+            self.rate_limited_steps += 1
+        self.previous = limited
         self.steps += 1
-        return bounded.copy()
+        return limited.copy()
 
     def stop_sequence(self, dt: float) -> list[np.ndarray]:
         """Commands that bring the last sent command to zero at the torque-rate limit.
