@@ -28,7 +28,7 @@ class ProxsuiteBackend(QPBackend):
         limits: JointLimits | None = None,
         settings: QPSettings | None = None,
         eps_abs: float = 1e-9,
-        max_iter: int = 200,
+        max_iter: int = 100,
         mu_eq: float = 1e-7,
         feas_tol: float | None = None,
         **options,
@@ -47,6 +47,7 @@ class ProxsuiteBackend(QPBackend):
         st.eps_abs = self.eps_abs
         st.eps_rel = 0.0
         st.max_iter = self.max_iter
+        st.max_iter_in = min(self.max_iter, 50)
         st.check_duality_gap = True
         st.eps_duality_gap_abs = self.eps_abs
         st.eps_duality_gap_rel = 0.0
