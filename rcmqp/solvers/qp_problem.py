@@ -24,7 +24,8 @@ step has the same dimensions and one persistent solver object serves them all:
 - ``tip_min``: RCM hard, the tip violation ½‖s_t‖² minimised first; the posture term is scaled by
   ``cascade_reg`` only as a tie-breaker (cascade level 2).
 - ``tip_fixed``: RCM hard, the tip violation fixed to a given value, posture cost (cascade level 3).
-- ``relaxed``: joint-limit rows dropped, RCM and tip both soft (RCM weighted far above the tip):
+- ``relaxed``: joint-limit rows dropped, RCM soft (``rcm_l1`` ‖s_c‖₁ + ½ ``rcm_l2`` ‖s_c‖²), tip
+  soft (½ ``tip_l2`` ‖s_t‖², so the RCM weighs far more than the tip) and posture cost:
   only the torque box is left, which is never empty, so this stage is always feasible.
 
 Joint position and velocity limits become acceleration bounds by a one-step look-ahead on a
@@ -115,8 +116,8 @@ class QPSettings:
     position_margin: float = 0.0
     tip_l1: float = 1e5
     tip_l2: float = 1.0
-    rcm_l1: float = 1e7
-    rcm_l2: float = 1e3
+    rcm_l1: float = 1e4
+    rcm_l2: float = 1e2
     cascade_reg: float = 1e-6
     torque_excludes_gravity: bool = False
     hard_first: bool = False
@@ -290,7 +291,7 @@ class QPFormulation:
             self.ub[n + self.m + tip.start : n + self.m + tip.stop] = np.maximum(-tip_violation, 0.0)
         elif stage == "relaxed":
             self._rows(rcm, BIG, s.rcm_l1, s.rcm_l2)
-            self._rows(tip, BIG, s.tip_l1, s.tip_l2)
+            self._rows(tip, BIG, 0.0, s.tip_l2)  # quadratic only: moderate magnitudes for ALM/ADMM solvers
             rows_on = False
         else:
             raise InvalidInputError(f"unknown QP stage {stage!r}; stages: {STAGES}")
