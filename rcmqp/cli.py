@@ -160,6 +160,16 @@ def add_robot_command(sub) -> None:
     p.set_defaults(func=run)
 
 
+def add_bench_command(sub) -> None:
+    """``rcmqp bench --out DIR [--quick]``: per-step timing of every backend, scaling and simulation
+    throughput (issue 6; see :mod:`rcmqp.bench`)."""
+    from rcmqp.bench import add_arguments, run_from_args
+
+    p = sub.add_parser("bench", help="time the control step of every backend, scaling and simulation throughput")
+    add_arguments(p)
+    p.set_defaults(func=run_from_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rcmqp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -178,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_options(cmp)
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)
+    add_bench_command(sub)
     return parser
 
 
