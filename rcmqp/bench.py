@@ -4,8 +4,8 @@ Method: the spiral is simulated once with the closed form; its states (q, q̇, t
 through each controller, so every backend is timed on exactly the same states. Each step is split
 into model terms (:meth:`ModelTerms.update`), problem assembly (:meth:`TaskStack.evaluate`) and
 solve (:meth:`Backend.solve`), timed with ``time.perf_counter``. T0 is the median time of
-pinocchio's ``computeAllTerms`` alone on the same states, measured in the same run, so ratios
-to T0 cancel most of the machine's noise. Times are in µs.
+pinocchio's ``computeAllTerms`` alone on the same states, timed right before each step of the
+same replay, so ratios to T0 cancel most of the machine's noise. Times are in µs.
 
 Run ``python benchmarks/bench.py --out DIR`` or ``rcmqp bench --out DIR`` (``--quick`` for a
 short run). Writes DIR/bench.json and DIR/bench.md.
@@ -115,6 +115,7 @@ class StepTimes:
     tau: np.ndarray
     status: list[str]
     failed_stage: np.ndarray
+    compute_all_terms: np.ndarray
 
     @property
     def step(self) -> np.ndarray:
@@ -126,11 +127,14 @@ def time_steps(
 ) -> StepTimes:
     """Replay ``states`` through ``controller`` and time each part of every step [µs].
 
-    With ``budget_s`` the replay stops after that much wall time (at least 100 steps): slow
-    backends are timed on the first states only.
+    Right before each step, ``pin.computeAllTerms`` alone is timed on the same state (own Data), so
+    that T0 sees the same machine conditions as the step it is compared with: on these noisy
+    machines the speed drifts by up to 1.5× within seconds. With ``budget_s`` the replay stops
+    after that much wall time (at least 100 steps): slow backends are timed on the first states.
     """
     n, count = controller.robot.n, len(states)
-    parts = np.zeros((count, 3))
+    parts = np.zeros((count, 4))
+    model, t0_data = controller.robot.model, controller.robot.model.createData()
     tau = np.zeros((count, n))
     status: list[str] = []
     failed = np.zeros(count, dtype=bool)
@@ -143,6 +147,8 @@ def time_steps(
             done = k
             break
         q, dq, t = states.q[k], states.dq[k], float(states.t[k])
+        z = clock()
+        pin.computeAllTerms(model, t0_data, q, dq)
         a = clock()
         terms.update(q, dq, t)
         b = clock()
@@ -150,11 +156,11 @@ def time_steps(
         c = clock()
         tau[k] = backend.solve(problem)
         d = clock()
-        parts[k] = (b - a, c - b, d - c)
+        parts[k] = (b - a, c - b, d - c, a - z)
         status.append(backend.status)
         failed[k] = any(not ok for _, ok in getattr(backend, "stage_log", ()))
     parts = parts[:done] * 1e6
-    return StepTimes(parts[:, 0], parts[:, 1], parts[:, 2], tau[:done], status, failed[:done])
+    return StepTimes(parts[:, 0], parts[:, 1], parts[:, 2], tau[:done], status, failed[:done], parts[:, 3])
 
 
 def time_compute_all_terms(model: pin.Model, states: States) -> np.ndarray:
@@ -170,9 +176,10 @@ def time_compute_all_terms(model: pin.Model, states: States) -> np.ndarray:
     return out * 1e6
 
 
-def summary(times: StepTimes, reference_tau: np.ndarray | None, t0: float) -> dict:
-    """The bench.json entry of one timed run."""
+def summary(times: StepTimes, reference_tau: np.ndarray | None) -> dict:
+    """The bench.json entry of one timed run; ratios are to this run's own T0."""
     step = times.step
+    t0 = float(np.median(times.compute_all_terms))
     median, p99 = float(np.median(step)), float(np.percentile(step, 99))
     entry = {
         "steps_timed": len(step),
@@ -183,6 +190,7 @@ def summary(times: StepTimes, reference_tau: np.ndarray | None, t0: float) -> di
         "assembly_median_us": float(np.median(times.assembly)),
         "solve_median_us": float(np.median(times.solve)),
         "solve_p99_us": float(np.percentile(times.solve, 99)),
+        "T0_us": t0,
         "step_over_T0": median / t0,
         "p99_over_median": p99 / median,
         "status_counts": dict(Counter(times.status)),
@@ -369,9 +377,8 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     robot = scenario.robot()
     gc.collect()
     t0_times = time_compute_all_terms(robot.model, states)
-    t0 = float(np.median(t0_times))
-    result["T0_us"] = t0
-    result["T0_p99_us"] = float(np.percentile(t0_times, 99))
+    result["T0_standalone_us"] = float(np.median(t0_times))
+    result["T0_standalone_p99_us"] = float(np.percentile(t0_times, 99))
     result["states"] = {"count": len(states), "t_from_s": float(states.t[0]), "t_to_s": float(states.t[-1])}
 
     def controller(backend: Backend) -> Controller:
@@ -382,7 +389,8 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     backends: dict[str, dict] = {}
     cf_times = time_steps(controller(ClosedForm()), states, "closed-form", progress)
     reference = cf_times.tau
-    backends["closed-form"] = summary(cf_times, None, t0) | {"max_rel_diff_vs_closed_form": 0.0,
+    result["T0_us"] = float(np.median(cf_times.compute_all_terms))
+    backends["closed-form"] = summary(cf_times, None) | {"max_rel_diff_vs_closed_form": 0.0,
                                                              "sim_realtime_factor": cf_rtf}
     # T0 again after the backends run, to see drift of the machine during the run
     t0_after: list[float] = []
@@ -411,7 +419,7 @@ def run_benchmarks(settings: BenchSettings) -> dict:
                 backends[key] = {"error": f"{type(err).__name__}: {err}"}
                 bar.update(1)
                 continue
-            entry = summary(times, reference, t0)
+            entry = summary(times, reference)
             if entry["infeasible_step_max_us"] is not None:
                 infeasible_max = max(infeasible_max or 0.0, entry["infeasible_step_max_us"])
             backends[key] = entry
@@ -445,9 +453,8 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     bar.close()
     backends["closed-form"]["sim_duration_s"] = sim_scenario.duration
     # the closed form once more at the end: how much the machine drifted during the run
-    again = summary(time_steps(controller(ClosedForm()), states, "closed-form again", progress), reference, t0)
-    backends["closed-form (again, at the end)"] = again | {"T0_us_at_end": float(
-        np.median(time_compute_all_terms(robot.model, states)))}
+    again = summary(time_steps(controller(ClosedForm()), states, "closed-form again", progress), reference)
+    backends["closed-form (again, at the end)"] = again
     result["backends"] = backends
 
     # 4. Scaling: 1, 2, 3 arms in one model; 2 tasks per arm (RCM, tip) and 3 (+ elbow line).
@@ -467,8 +474,7 @@ def scaling(settings: BenchSettings, scenario: SpiralScenario, arrays: dict, fac
     for arms, elbow in tqdm(cases, desc="scaling", disable=not settings.progress):
         robot = multi_arm_robot(arms, ToolSpec(mass=scenario.tool_mass))
         states = base.tiled(arms)
-        t0 = float(np.median(time_compute_all_terms(robot.model, states)))
-        row = {"arms": arms, "joints": robot.n, "tasks_per_arm": 3 if elbow else 2, "T0_us": t0}
+        row = {"arms": arms, "joints": robot.n, "tasks_per_arm": 3 if elbow else 2}
         names = ["closed-form"] + (["proxsuite-warm"] if "proxsuite-warm" in factories else [])
         reference = None
         for name in names:
@@ -482,8 +488,9 @@ def scaling(settings: BenchSettings, scenario: SpiralScenario, arrays: dict, fac
                 continue
             if reference is None:
                 reference = times.tau
-            entry = summary(times, reference, t0)
-            row[name] = {k: entry[k] for k in ("step_median_us", "step_p99_us", "terms_median_us",
+            entry = summary(times, reference)
+            row.setdefault("T0_us", entry["T0_us"])
+            row[name] = {k: entry[k] for k in ("T0_us", "step_median_us", "step_p99_us", "terms_median_us",
                                                "assembly_median_us", "solve_median_us", "step_over_T0",
                                                "max_rel_diff_vs_closed_form", "status_counts")}
         rows.append(row)
@@ -492,16 +499,17 @@ def scaling(settings: BenchSettings, scenario: SpiralScenario, arrays: dict, fac
 
 def ratios(result: dict) -> dict:
     """Each target's measured value and whether it is met."""
-    t0 = result["T0_us"]
     b = result["backends"]
     cf = b["closed-form"]
     qp_inactive = {k: v for k, v in b.items() if k.endswith("[limits inactive]") and "error" not in v}
-    best_qp = min(qp_inactive.items(), key=lambda kv: kv[1]["step_median_us"], default=None)
+    best_qp = min(qp_inactive.items(), key=lambda kv: kv[1]["step_over_T0"], default=None)
     ok_entries = {k: v for k, v in b.items() if "error" not in v}
     worst_p99 = max(v["p99_over_median"] for v in ok_entries.values())
     max_step = max(v["step_max_us"] for v in ok_entries.values())
     out = {
-        "closed_form_step_over_T0": {"value": cf["step_median_us"] / t0, "target": TARGETS["closed_form_step_over_T0"]},
+        # conservative: to the smaller of the interleaved T0 and T0 timed alone in its own loop
+        "closed_form_step_over_T0": {"value": cf["step_median_us"] / min(cf["T0_us"], result["T0_standalone_us"]),
+                                     "interleaved": cf["step_over_T0"], "target": TARGETS["closed_form_step_over_T0"]},
         "closed_form_p99_over_median": {"value": cf["p99_over_median"], "target": TARGETS["p99_over_median"]},
         "closed_form_sim_realtime_factor": {"value": cf["sim_realtime_factor"],
                                             "target": TARGETS["closed_form_sim_realtime_factor"], "larger": True},
@@ -509,7 +517,7 @@ def ratios(result: dict) -> dict:
         "max_step_us_any_backend": {"value": max_step, "target": TARGETS["max_step_us"]},
     }
     if best_qp is not None:
-        out["best_qp_with_limits_step_over_T0"] = {"value": best_qp[1]["step_median_us"] / t0, "backend": best_qp[0],
+        out["best_qp_with_limits_step_over_T0"] = {"value": best_qp[1]["step_over_T0"], "backend": best_qp[0],
                                                    "target": TARGETS["qp_limits_step_over_T0"]}
     for v in out.values():
         v["met"] = bool(v["value"] >= v["target"]) if v.get("larger") else bool(v["value"] <= v["target"])
@@ -535,7 +543,9 @@ def markdown(result: dict) -> str:
         f"pinocchio {m['versions'].get('pin', '?')}, numpy {m['versions'].get('numpy', '?')}. "
         f"Load average at start {', '.join(f'{x:.1f}' for x in m['load_average_at_start'])}.",
         "",
-        f"T0 (median `pin.computeAllTerms`, Panda + tool, same states) = **{result['T0_us']:.2f} µs**; "
+        f"T0 (median `pin.computeAllTerms`, Panda + tool, same states, timed before each closed-form step) = "
+        f"**{result['T0_us']:.2f} µs** (alone: {result['T0_standalone_us']:.2f} µs); ×T0 below is to each run's own "
+        "interleaved T0; "
         f"{result['states']['count']} consecutive spiral states from t = {result['states']['t_from_s']:.1f} s.",
         "",
         "| backend [limits] | step median [µs] | p99 [µs] | max [µs] | ×T0 | p99/median | terms | assembly | solve "
