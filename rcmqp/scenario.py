@@ -29,7 +29,9 @@ class SpiralScenario:
     point instead). duration [s]; turns of the helix (not given in the paper; 4 by default);
     gains kp_* [N/m, N m/rad] with kd = 2·sqrt(kp); tissue stiffness [N/m] / damping [N s/m];
     trocar_amplitude [m] and trocar_frequency [Hz] of a sinusoidal trocar motion along z
-    (amplitude 0: static); trocar_feed_forward feeds ṗ_c, p̈_c to the RCM task.
+    (amplitude 0: static); trocar_feed_forward feeds ṗ_c, p̈_c to the RCM task; trocar_offset [m]
+    moves the trocar off the shaft at the start (along the r-frame x-axis), so the RCM task first
+    has to pull the shaft onto it.
     """
 
     alpha: float = 0.5
@@ -45,6 +47,7 @@ class SpiralScenario:
     trocar_amplitude: float = 0.0
     trocar_frequency: float = 0.2
     trocar_feed_forward: bool = True
+    trocar_offset: float = 0.0
     tool_mass: float = 0.2
     residual: str = "2d"
     dt: float = 1e-3
@@ -66,14 +69,18 @@ class SpiralScenario:
 
     def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
         """Tool reference and tip positions [m] at q0."""
+        p_r, p_t, _ = self._initial_frames(robot)
+        return p_r, p_t
+
+    def _initial_frames(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         terms = ModelTerms(robot)
         ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
         terms.update(self.q0, np.zeros(robot.n), 0.0)
-        return terms.frame(ref).position, terms.frame(tip).position
+        return terms.frame(ref).position, terms.frame(tip).position, terms.frame(ref).rotation
 
     def trocar_center(self, robot: RobotModel) -> np.ndarray:
-        p_r, p_t = self.initial_points(robot)
-        return p_t + self.alpha * (p_r - p_t)
+        p_r, p_t, rotation = self._initial_frames(robot)
+        return p_t + self.alpha * (p_r - p_t) + self.trocar_offset * rotation[:, 0]
 
     def trocar(self, robot: RobotModel):
         center = self.trocar_center(robot)

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rcmqp import Controller, TaskStack
+from rcmqp import ClosedForm, Controller, TaskStack
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.run import simulate
 from rcmqp.scenario import SpiralScenario
@@ -95,3 +95,22 @@ def test_closed_loop_spiral_is_exact_with_perfect_model():
     assert metrics["constraint_acc_error_max"] < 1e-9
     assert metrics["task_acc_error_max"] < 1e-9
     assert np.all(np.isfinite(arrays["tau"]))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), compensate=st.booleans())
+def test_null_space_motion_is_gauss_optimal(robot, seed, compensate):
+    """The law is Gauss's principle: M q̈ − τ_free ∈ range(Aᵀ), with τ_free = τ_0 (compensated,
+    null-space motion follows M q̈ = τ_0) or τ_0 − h (MATH.md as printed: gravity acts there)."""
+    rng = np.random.default_rng(seed)
+    q, dq = random_state(robot, rng)
+    ctrl = _controller(robot, rng, q)
+    ctrl.backend = ClosedForm(null_space_compensation=compensate)
+    tau = ctrl(q, dq, 3.0)
+    problem = ctrl.problem
+    ddq = pin.aba(robot.model, robot.model.createData(), q, dq, tau)
+    free = problem.tau0 if compensate else problem.tau0 - problem.h
+    A, _ = problem.stacked()
+    rhs = problem.M @ ddq - free
+    lam, *_ = np.linalg.lstsq(A.T, rhs, rcond=None)
+    np.testing.assert_allclose(A.T @ lam, rhs, atol=1e-9 * (1 + np.linalg.norm(rhs)))

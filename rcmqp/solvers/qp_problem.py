@@ -102,7 +102,9 @@ class QPSettings:
     with the RCM hard, then the posture with that violation fixed: up to three solves).
     dt [s] for the rate and joint-limit look-ahead; brake_acc [rad/s²] scalar or (n,);
     position_margin [rad]; tip_l1 [N] / tip_l2, rcm_l1 / rcm_l2 slack penalties (see module doc);
-    torque_excludes_gravity: bound τ − g (the torque libfranka takes) instead of the full τ.
+    torque_excludes_gravity: bound τ − g (the torque libfranka takes) instead of the full τ;
+    null_space_compensation: the cost is centred on τ_0 + h instead of τ_0 (as the closed form's
+    option of the same name), so what the tasks leave free is gravity-compensated.
     hard_first: in weighted mode, try the all-hard QP first and solve the weighted one only if
     that fails (for solvers, like osqp, that converge badly with the large L1 slack weights).
     """
@@ -120,6 +122,7 @@ class QPSettings:
     rcm_l2: float = 1e2
     cascade_reg: float = 1e-6
     torque_excludes_gravity: bool = False
+    null_space_compensation: bool = True
     hard_first: bool = False
 
     def __post_init__(self) -> None:
@@ -212,7 +215,7 @@ class QPFormulation:
             row += k
         self.H[tau, tau] = Minv
         self.C[:, tau] = Minv
-        np.matmul(Minv, problem.tau0, out=self._minv_tau0)
+        np.matmul(Minv, problem.free_reference(s.null_space_compensation), out=self._minv_tau0)
         # joint-limit rows
         if s.joint_limits:
             joint_acceleration_bounds(
