@@ -33,8 +33,9 @@ class Controller:
         self.problem: Problem | None = None
 
     def reset(self, q0: np.ndarray) -> None:
-        """Set the initial configuration (null-space reference)."""
+        """Set the initial configuration (null-space reference) and reset the backend's state."""
         self.stack.reset(self.robot.check_configuration(q0, "q0"))
+        self.backend.reset()
 
     def __call__(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         n = self.robot.n

@@ -21,6 +21,10 @@ class Backend(ABC):
     def bind(self, robot, stack) -> None:  # noqa: B027 - optional hook
         """Called once with the robot model and stack before the first solve."""
 
+    def reset(self) -> None:  # noqa: B027 - optional hook
+        """Forget any state carried between steps (warm starts, previous torque, bases); called by
+        :meth:`rcmqp.controller.Controller.reset` before a new run."""
+
     @abstractmethod
     def solve(self, problem: Problem) -> np.ndarray:
         """Joint torque for ``problem``."""

@@ -23,7 +23,8 @@ class ProxsuiteBackend(QPBackend):
     stays on because warm starts otherwise report "solved" on wrong active sets (gap tolerance
     eps_abs absolute + 1e-10 relative). The first solve of an object starts from the
     equality-constrained guess, later ones warm start from the previous result; after a failed
-    solve the object is rebuilt, since its internal state then stalls even feasible problems.
+    solve, and always for the relaxed (fallback) stage, the object is rebuilt, since its internal
+    state then stalls even feasible problems; :meth:`reset` rebuilds it too.
     """
 
     name = "qp-proxsuite"
@@ -65,8 +66,15 @@ class ProxsuiteBackend(QPBackend):
         self._initialized = False
         self._failed = False
 
+    def reset(self) -> None:
+        """Also forget proxsuite's own warm start: the next solve uses a fresh object."""
+        super().reset()
+        if self.qp is not None and self.form is not None:
+            self._setup(self.form)
+
     def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
-        if self._failed:
+        if self._failed or form.stage == "relaxed":
+            # the relaxed stage always starts cold: it follows a failed or rejected solve.
             # after a failed solve the object's state (penalties, warm start, preconditioner) is
             # poisoned: an always-feasible relaxed problem then hits the iteration cap. A fresh
             # object solves it in tens of iterations.

@@ -9,7 +9,12 @@ Per step (``status`` after :meth:`QPBackend.solve`):
 - "tip_relaxed": RCM held exactly, the tip relaxed because limits made it infeasible.
 - "relaxed": the primary problem failed (infeasible, iteration cap, or an answer that fails the
   feasibility check); the relaxed stage (joint-limit rows dropped, RCM and tip soft) solved.
-- "fallback": every QP failed; the closed-form torque clipped into the torque box.
+- "fallback": every QP failed, or the step's time budget (``QPSettings.time_budget``) was spent
+  before the next stage could start; the closed-form torque clipped into the torque box.
+
+Bounded time: each stage's solver runs with capped iterations (and, where the solver has one, a
+native time limit set to what is left of the budget); between stages the elapsed time is checked,
+so a step takes at most about the budget plus one capped solve plus the clipped closed form.
 
 Every returned torque is finite and inside the step's torque box (torque ∩ rate bounds): the
 output is clipped into it, which moves a solver answer by at most the solver tolerance.
@@ -17,6 +22,7 @@ output is clipped into it, which moves a solver answer by at most the solver tol
 
 from __future__ import annotations
 
+import time
 from abc import abstractmethod
 
 import numpy as np
@@ -56,6 +62,8 @@ class QPBackend(Backend):
         self._closed_form = ClosedForm()
         self._closed_form_ok = True
         self._x_prev: np.ndarray | None = None
+        self._deadline = float("inf")
+        self.timed_out = False
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
 
@@ -81,6 +89,9 @@ class QPBackend(Backend):
         if self.form is None:
             raise InvalidInputError(f"{self.name}: no joint limits; pass limits= or use it in a Controller")
         form = self.form
+        budget = self.settings.time_budget
+        self._deadline = time.perf_counter() + budget if budget > 0 else float("inf")
+        self.timed_out = False
         nx_before = form.nx
         form.build(problem, self.tau_prev)
         if form.nx != nx_before:
@@ -102,7 +113,16 @@ class QPBackend(Backend):
         return tau
 
     # ---- stages -----------------------------------------------------------------------------
+    def remaining_time(self) -> float:
+        """Wall time left of this step's budget [s] (inf without a budget, ≥ 0)."""
+        return max(0.0, self._deadline - time.perf_counter())
+
     def _try(self, form: QPFormulation, stage: str, tip_violation: np.ndarray | None = None) -> np.ndarray | None:
+        if self.stage_log and time.perf_counter() > self._deadline:
+            # budget spent by the earlier stages: no new solve, go to the cheap fallback
+            self.timed_out = True
+            self.stage_log.append((stage, False))
+            return None
         form.configure(stage, tip_violation)
         try:
             x = self._solve_qp(form)

@@ -71,7 +71,11 @@ def joint_acceleration_bounds(
 
     i.e. at most the speed limit, at most the speed from which braking at ``brake_acc`` a_b
     [rad/s²] stops the joint at the limit, and no crossing of the limit within one step. So
-    ``q̈ ∈ [(−v_dn − q̇)/dt, (v_up − q̇)/dt]``.
+    ``q̈ ∈ [(−v_dn − q̇)/dt, (v_up − q̇)/dt]``. A joint that is already faster than q̇_max (the
+    simulated or real arm does not follow the model exactly) must slow down at a_b only: its speed
+    cap is max(q̇_max, |q̇| − a_b dt) instead of q̇_max, which asks for −a_b where the plain cap
+    would ask for the whole over-speed to vanish in one step (thousands of rad/s², an infeasible
+    QP). The position terms stay as they are: a joint at its position limit must stop.
 
     Feasibility: v_up ≥ 0 ≥ −v_dn always (the distances are clipped at zero, also outside the
     limits), so the interval is never empty and always contains q̈ = −q̇/dt, the stop-now
@@ -83,8 +87,13 @@ def joint_acceleration_bounds(
     """
     d_hi = np.maximum(limits.q_max - margin - q, 0.0)
     d_lo = np.maximum(q - limits.q_min - margin, 0.0)
-    v_up = np.minimum(np.minimum(limits.dq_max, np.sqrt(2.0 * brake_acc * d_hi)), d_hi / dt)
-    v_dn = np.minimum(np.minimum(limits.dq_max, np.sqrt(2.0 * brake_acc * d_lo)), d_lo / dt)
+    # speed cap: q̇_max, or, for a joint already faster than that (model mismatch, an earlier
+    # relaxed step), its speed reduced by a_b dt: an over-speed is removed at a_b, not in one step
+    recover = brake_acc * dt
+    cap_up = np.maximum(limits.dq_max, dq - recover)
+    cap_dn = np.maximum(limits.dq_max, -dq - recover)
+    v_up = np.minimum(np.minimum(cap_up, np.sqrt(2.0 * brake_acc * d_hi)), d_hi / dt)
+    v_dn = np.minimum(np.minimum(cap_dn, np.sqrt(2.0 * brake_acc * d_lo)), d_lo / dt)
     lo = np.subtract(-v_dn, dq, out=out_lo)
     hi = np.subtract(v_up, dq, out=out_hi)
     lo /= dt
@@ -107,6 +116,9 @@ class QPSettings:
     option of the same name), so what the tasks leave free is gravity-compensated.
     hard_first: in weighted mode, try the all-hard QP first and solve the weighted one only if
     that fails (for solvers, like osqp, that converge badly with the large L1 slack weights).
+    time_budget [s]: wall time per step after which no further QP stage is started (checked
+    between stages; the step then ends with the clipped closed form, status "fallback"); 0 = off.
+    Adapters with a native time limit also pass the remaining budget to the solver.
     """
 
     mode: str = "weighted"
@@ -124,6 +136,7 @@ class QPSettings:
     torque_excludes_gravity: bool = False
     null_space_compensation: bool = True
     hard_first: bool = False
+    time_budget: float = 2e-3
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -132,7 +145,7 @@ class QPSettings:
             raise InvalidInputError(f"dt must be positive [s], got {self.dt}")
         if np.any(np.asarray(self.brake_acc) <= 0):
             raise InvalidInputError(f"brake_acc must be positive [rad/s^2], got {self.brake_acc}")
-        for name in ("tip_l1", "rcm_l1", "position_margin"):
+        for name in ("tip_l1", "rcm_l1", "position_margin", "time_budget"):
             if getattr(self, name) < 0:
                 raise InvalidInputError(f"{name} must be non-negative, got {getattr(self, name)}")
         for name in ("tip_l2", "rcm_l2", "cascade_reg"):

@@ -119,6 +119,10 @@ class ZApproach(Backend):
         self.Z: np.ndarray | None = None
         self.Zsharp: np.ndarray | None = None
 
+    def reset(self) -> None:
+        """Backend hook (a new run): forget the basis and the previous step (:meth:`reset_basis`)."""
+        self.reset_basis()
+
     def bind(self, robot, stack) -> None:
         constraint = stack.levels[0]
         if len(constraint) != 1 or not isinstance(constraint[0], RCM):
