@@ -37,6 +37,7 @@ from rcmqp.run import simulate, write_json
 from rcmqp.scenario import SpiralScenario
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.compiled import CompiledClosedForm
 from rcmqp.stack import TaskStack
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from rcmqp.terms import ModelTerms
@@ -139,6 +140,7 @@ def time_steps(
     status: list[str] = []
     failed = np.zeros(count, dtype=bool)
     terms, stack, backend = controller.terms, controller.stack, controller.backend
+    fused = getattr(backend, "fused_step", None)  # CompiledClosedForm: the whole step in one call
     clock = time.perf_counter
     deadline = clock() + budget_s if budget_s else float("inf")
     done = count
@@ -150,11 +152,15 @@ def time_steps(
         z = clock()
         pin.computeAllTerms(model, t0_data, q, dq)
         a = clock()
-        terms.update(q, dq, t)
-        b = clock()
-        problem = stack.evaluate(terms)
-        c = clock()
-        tau[k] = backend.solve(problem)
+        if fused is not None:  # not split: terms, rows and law are one step (reported as "solve")
+            b = c = a
+            tau[k] = fused(terms, q, dq, t)
+        else:
+            terms.update(q, dq, t)
+            b = clock()
+            problem = stack.evaluate(terms)
+            c = clock()
+            tau[k] = backend.solve(problem)
         d = clock()
         parts[k] = (b - a, c - b, d - c, a - z)
         status.append(backend.status)
@@ -392,6 +398,13 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     result["T0_us"] = float(np.median(cf_times.compute_all_terms))
     backends["closed-form"] = summary(cf_times, None) | {"max_rel_diff_vs_closed_form": 0.0,
                                                              "sim_realtime_factor": cf_rtf}
+    # the compiled closed form (one casadi Function per step; JIT-compiled when a C compiler exists)
+    compiled = CompiledClosedForm()
+    cc_times = time_steps(controller(compiled), states, "closed-form-compiled", progress)
+    _, m = simulate(sim_scenario, CompiledClosedForm(), progress=False)
+    backends["closed-form-compiled"] = summary(cc_times, reference) | {
+        "sim_realtime_factor": sim_scenario.duration / m["wall_time_s"], "sim_duration_s": sim_scenario.duration,
+        "jit": compiled.jit_active}
     # T0 again after the backends run, to see drift of the machine during the run
     t0_after: list[float] = []
 
@@ -516,6 +529,15 @@ def ratios(result: dict) -> dict:
         "worst_p99_over_median": {"value": worst_p99, "target": TARGETS["p99_over_median"]},
         "max_step_us_any_backend": {"value": max_step, "target": TARGETS["max_step_us"]},
     }
+    cc = b.get("closed-form-compiled")
+    if cc is not None and "error" not in cc:
+        out["compiled_closed_form_step_over_T0"] = {
+            "value": cc["step_median_us"] / min(cc["T0_us"], result["T0_standalone_us"]),
+            "interleaved": cc["step_over_T0"], "target": TARGETS["closed_form_step_over_T0"]}
+        out["compiled_closed_form_p99_over_median"] = {"value": cc["p99_over_median"],
+                                                       "target": TARGETS["p99_over_median"]}
+        out["compiled_closed_form_sim_realtime_factor"] = {
+            "value": cc["sim_realtime_factor"], "target": TARGETS["closed_form_sim_realtime_factor"], "larger": True}
     if best_qp is not None:
         out["best_qp_with_limits_step_over_T0"] = {"value": best_qp[1]["step_over_T0"], "backend": best_qp[0],
                                                    "target": TARGETS["qp_limits_step_over_T0"]}

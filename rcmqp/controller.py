@@ -41,6 +41,10 @@ class Controller:
         n = self.robot.n
         if q.shape != (n,) or dq.shape != (n,):
             raise InvalidInputError(f"controller: q and dq must have shape ({n},), got {q.shape} and {dq.shape}")
+        fused = getattr(self.backend, "fused_step", None)
+        if fused is not None:  # the backend evaluates the whole step itself (CompiledClosedForm)
+            self.problem = None
+            return fused(self.terms, q, dq, t)
         self.terms.update(q, dq, t)
         self.problem = self.stack.evaluate(self.terms)
         return self.backend.solve(self.problem)

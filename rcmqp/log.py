@@ -36,25 +36,33 @@ class RunLog:
         self.constraint_acc_error = np.full((steps, rcm_size), np.nan)
         self.task_acc_error = np.full((steps, 3), np.nan)
         self.count = 0
+        self._frames: tuple[Controller, int, int] | None = None  # (controller, ref id, tip id), cached
 
     def record(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
+        """Store step ``k``: the controller's last evaluation, the sent ``command`` [N m] and the
+        step's ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
         problem = controller.problem
+        if problem is None:  # a backend that evaluated the whole step itself (CompiledClosedForm)
+            self._record_compiled(k, controller, command, compute_time, io)
+            return
+        if self._frames is None or self._frames[0] is not controller:
+            model, robot = controller.robot.model, controller.robot
+            self._frames = (controller, model.getFrameId(robot.ref_frame), model.getFrameId(robot.tip_frame))
+        _, ref_id, tip_id = self._frames
+        terms = controller.terms
         constraint = problem.levels[0]
         rcm = constraint.slices[0]
         self.t[k] = problem.t
         self.q[k] = problem.q
         self.dq[k] = problem.dq
         self.tau[k] = command
-        self.gravity[k] = controller.terms.g
+        self.gravity[k] = terms.g
         self.rcm_residual[k] = constraint.rows.error[rcm]
         if len(problem.levels) > 1:
             self.tip_error[k] = problem.levels[1].rows.error[:3]
-        terms = controller.terms
-        stack = controller.stack
-        rcm_task = stack.levels[0][0]
-        self.trocar[k] = rcm_task.trocar(problem.t)[0]
-        self.p_ref[k] = terms.frame(terms.robot.model.getFrameId(terms.robot.ref_frame)).position
-        self.p_tip[k] = terms.frame(terms.robot.model.getFrameId(terms.robot.tip_frame)).position
+        self.trocar[k] = controller.stack.levels[0][0].trocar_position(problem.t)
+        self.p_ref[k] = terms.frame(ref_id).position
+        self.p_tip[k] = terms.frame(tip_id).position
         self.compute_time[k] = compute_time
         self.status[k] = controller.backend.status
         simulation = getattr(io, "simulation", None)
@@ -64,6 +72,31 @@ class RunLog:
             if len(problem.levels) > 1:
                 task = problem.levels[1]
                 self.task_acc_error[k] = (task.jacobian @ qacc + task.bias - task.acc_des)[:3]
+        self.count = k + 1
+
+    def _record_compiled(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
+        """:meth:`record` from a backend's ``last_step`` (a :class:`~rcmqp.solvers.compiled.CompiledStep`)."""
+        step = getattr(controller.backend, "last_step", None)
+        if step is None:
+            raise TypeError(f"RunLog: controller has no problem and backend {controller.backend.name!r} "
+                            "no last_step to record")
+        self.t[k] = step.t
+        self.q[k] = step.q
+        self.dq[k] = step.dq
+        self.tau[k] = command
+        self.gravity[k] = controller.terms.g
+        self.rcm_residual[k] = step.rcm_error
+        self.tip_error[k] = step.tip_error
+        self.trocar[k] = step.trocar
+        self.p_ref[k] = step.p_ref
+        self.p_tip[k] = step.p_tip
+        self.compute_time[k] = compute_time
+        self.status[k] = controller.backend.status
+        simulation = getattr(io, "simulation", None)
+        if simulation is not None:
+            qacc = simulation.data.qacc
+            self.constraint_acc_error[k] = step.constraint_jacobian.dot(qacc) + step.constraint_offset
+            self.task_acc_error[k] = step.task_jacobian.dot(qacc) + step.task_offset
         self.count = k + 1
 
     def arrays(self) -> dict[str, np.ndarray]:

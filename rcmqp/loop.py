@@ -29,6 +29,10 @@ every case.
 """
 
 
+PROGRESS_CHUNK = 100
+"""The progress bar is advanced every this many steps (a tqdm update costs about a microsecond)."""
+
+
 class RobotIO(Protocol):
     """State in, torque out. ``dt`` is the control period [s].
 
@@ -159,6 +163,7 @@ def run_loop(
     hold = safety.ramp_time
     robot_end = getattr(io, "finish", None) is not None
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
+    has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
@@ -174,19 +179,21 @@ def run_loop(
             tau = controller(q, dq, max(t - hold, 0.0))
             command = controller.torque_without_gravity(tau)
             elapsed = time.perf_counter() - start
-            gravity = getattr(io, "gravity", None)
+            gravity = io.gravity if has_gravity else None
             command = safety.filter(command, k, dt, controller.terms.g if gravity is None else gravity)
             write_call = time.perf_counter()
             io.write(command)
             pending = False
             write_done = time.perf_counter()
             log.record(k, controller, command, elapsed, io)
-            bar.update(1)
+            if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
+                bar.update(PROGRESS_CHUNK)
             end = time.perf_counter()
             safety.watch(write_call - read_done, (write_call - read_done) + (end - write_done),
                          None if previous_read is None else read_done - previous_read)
             previous_read = read_done
         k = steps
+        bar.update(steps - bar.n)
         if robot_end:
             note = _stop_safely(io, safety)
             if note is not None:

@@ -28,6 +28,7 @@ robot when too many commands miss their cycle.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,6 +70,16 @@ class StepTiming:
     compute: list[float] = field(default_factory=list)
     busy: list[float] = field(default_factory=list)
     period: list[float] = field(default_factory=list)
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """Whether every element of x is finite: x·x is finite iff all are (no NaN, no inf, and no
+    |x_i| above ~1e154); only in the rare last case the exact element-wise test decides."""
+    if not isinstance(x, np.ndarray):
+        x = np.asarray(x, dtype=float)
+    if math.isfinite(x.dot(x)):
+        return True
+    return bool(np.isfinite(x).all())
 
 
 def _stats_us(samples: list[float]) -> dict[str, float | None]:
@@ -122,6 +133,11 @@ class SafetyLayer:
     def reset(self) -> None:
         """Forget the previous command (it is zero again) and all counters."""
         self.previous = np.zeros(self.n)
+        # per-step scratch (bounds of the two clips, rate step), allocated once
+        self._zeros = np.zeros(self.n)
+        self._low = np.empty(self.n)
+        self._high = np.empty(self.n)
+        self._step = np.empty(self.n)
         self.steps = 0
         self.rate_limited_steps = 0
         self.clipped_steps = 0
@@ -139,7 +155,7 @@ class SafetyLayer:
 
     def check_state(self, q: np.ndarray, dq: np.ndarray, t: float) -> str | None:
         """Reason to stop if the state read from the robot is not finite, else None."""
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq)) and np.isfinite(t)):
+        if not (_all_finite(q) and _all_finite(dq) and math.isfinite(t)):
             return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
         return None
 
@@ -153,18 +169,25 @@ class SafetyLayer:
         command = np.asarray(command, dtype=float)
         if command.shape != (self.n,):
             raise SafetyStop(f"command has shape {command.shape}, expected ({self.n},)", k)
-        if not np.all(np.isfinite(command)):
+        if not _all_finite(command):
             raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
-        g = np.zeros(self.n) if gravity is None else np.asarray(gravity, dtype=float)
-        if g.shape != (self.n,) or not np.all(np.isfinite(g)):
+        g = self._zeros if gravity is None else np.asarray(gravity, dtype=float)
+        if g.shape != (self.n,) or not _all_finite(g):
             raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
-        scaled = self.ramp(k, dt) * command
-        bounded = np.clip(scaled, -self.tau_max - g, self.tau_max - g)
-        step = self.tau_rate_max * dt
-        limited = np.clip(bounded, self.previous - step, self.previous + step)
-        if np.any(bounded != scaled):
+        scale = self.ramp(k, dt)
+        scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
+        # np.minimum(np.maximum(x, lo), hi) is np.clip for finite x, without clip's wrapper cost
+        low, high, step = self._low, self._high, self._step
+        np.negative(np.add(self.tau_max, g, out=low), out=low)  # −tau_max − g, bit for bit
+        np.subtract(self.tau_max, g, out=high)
+        bounded = np.minimum(np.maximum(scaled, low), high)
+        np.multiply(self.tau_rate_max, dt, out=step)
+        np.subtract(self.previous, step, out=low)
+        np.add(self.previous, step, out=high)
+        limited = np.minimum(np.maximum(bounded, low), high)
+        if (bounded != scaled).any():
             self.clipped_steps += 1
-        if np.any(limited != bounded):
+        if (limited != bounded).any():
             self.rate_limited_steps += 1
         self.previous = limited
         self.steps += 1

@@ -6,6 +6,7 @@ acceleration [m/s^2], each of shape (3,).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,10 +80,10 @@ class Spiral:
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s, ds, dds = self.profile(t)
-        theta_total = 2 * np.pi * self.turns
+        theta_total = 2 * math.pi * self.turns
         th, dth, ddth = theta_total * s, theta_total * ds, theta_total * dds
-        r, kz = self.radius, self.direction * self.pitch / (2 * np.pi)
-        c, sn = np.cos(th), np.sin(th)
+        r, kz = self.radius, self.direction * self.pitch / (2 * math.pi)
+        c, sn = math.cos(th), math.sin(th)  # on Python floats: a third of np.cos's call cost
         p = self.start + np.array([r * (c - 1.0), r * sn, kz * th])
         v = np.array([-r * sn * dth, r * c * dth, kz * dth])
         a = np.array([-r * (c * dth * dth + sn * ddth), r * (-sn * dth * dth + c * ddth), kz * ddth])

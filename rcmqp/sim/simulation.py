@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import mujoco
@@ -16,6 +17,11 @@ from rcmqp.tasks.rcm import PointTrajectory
 
 ExternalForce = Callable[[mujoco.MjModel, mujoco.MjData, float], None]
 """Adds a disturbance to ``data.qfrc_applied`` at time t [s] (e.g. a push on a link)."""
+
+
+def _finite(x: np.ndarray) -> bool:
+    """Whether every element of x is finite (x·x first: one call instead of two in the usual case)."""
+    return math.isfinite(x.dot(x)) or bool(np.isfinite(x).all())
 
 
 class Simulation:
@@ -71,17 +77,20 @@ class Simulation:
 
     def step(self, command: np.ndarray) -> None:
         """Apply joint torque ``command`` [N m] (gravity excluded) for one timestep."""
-        if command.shape != (self.robot.n,) or not np.all(np.isfinite(command)):
+        if command.shape != (self.robot.n,) or not _finite(command):
             raise InvalidInputError(f"simulation command must be a finite ({self.robot.n},) array, got {command!r}")
         data = self.data
         p_c, v_c = self._place_trocar(self.time)
         data.ctrl[:] = command
         data.qfrc_applied[:] = 0.0
-        mujoco.mj_kinematics(self.model, data)
-        mujoco.mj_comPos(self.model, data)
-        self.tissue.apply(data, p_c, v_c)
-        for disturbance in self.external:
-            disturbance(self.model, data, self.time)
+        if self.tissue.tissue.active or self.external:
+            # the tissue and disturbances read the current kinematics (mj_step recomputes them
+            # itself, so without those this pass would change nothing)
+            mujoco.mj_kinematics(self.model, data)
+            mujoco.mj_comPos(self.model, data)
+            self.tissue.apply(data, p_c, v_c)
+            for disturbance in self.external:
+                disturbance(self.model, data, self.time)
         mujoco.mj_step(self.model, data)
 
     @property

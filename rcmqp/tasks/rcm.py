@@ -53,9 +53,18 @@ class RCM(RowTask):
         self.frame = frame
         self.feed_forward = feed_forward
         self._fid = -1
+        self.last_trocar: tuple[float, np.ndarray] | None = None
+        """(t [s], p_c [m]) of the last :meth:`rows` evaluation, for logging without re-evaluating."""
 
     def bind(self, terms: ModelTerms) -> None:
         self._fid = terms.require(self.frame)
+
+    def trocar_position(self, t: float) -> np.ndarray:
+        """p_c(t) [m]: the one of the last :meth:`rows` evaluation if it was at t, else evaluated."""
+        last = self.last_trocar
+        if last is not None and last[0] == t:
+            return last[1]
+        return self.trocar(t)[0]
 
     def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """p_c, ṗ_c, p̈_c as the task uses them (zero rates without feed-forward)."""
@@ -67,6 +76,7 @@ class RCM(RowTask):
     def rows(self, terms: ModelTerms) -> TaskRows:
         f = terms.frame(self._fid)
         p_c, v_c, a_c = self.trocar_state(terms.t)
+        self.last_trocar = (terms.t, p_c)
         Bt = f.rotation[:, :2].T  # B_rᵀ
         d = f.position - p_c
         v_r, w = f.velocity[:3], f.velocity[3:]
