@@ -47,7 +47,8 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
 def add_controller_options(p: argparse.ArgumentParser) -> None:
     """Which controller and backend compute the torque."""
     p.add_argument("--controller", choices=CONTROLLERS, default="P", help="P (proposed), Z, UK or UK-original")
-    p.add_argument("--backend", choices=["closed-form", "qp"], default="closed-form", help="closed form or QP (P only)")
+    p.add_argument("--backend", choices=["closed-form", "compiled", "qp"], default="closed-form",
+                   help="closed form, the same compiled with casadi (P only), or a QP (P only)")
     p.add_argument("--solver", default=None, help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>")
     p.add_argument("--torque-limit-scale", type=float, default=None,
                    help="scale the FR3 torque limits (QP: constraints; closed forms: clipping)")

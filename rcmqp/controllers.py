@@ -22,14 +22,15 @@ def make_controller_backend(
 ) -> tuple[Backend, str]:
     """The backend for ``controller`` and the RCM residual it needs ("2d" or "3d").
 
-    backend "closed-form" (P, Z, UK) or "qp" (P only, with ``solver``). With a
+    backend "closed-form" (P, Z, UK), "compiled" (P only: the same law in one compiled casadi
+    Function) or "qp" (P only, with ``solver``). With a
     ``torque_limit_scale`` the closed forms are clipped to the scaled torque bounds, while QPs
     respect them as constraints.
     """
     if controller not in CONTROLLERS:
         raise InvalidInputError(f"unknown controller {controller!r}; available: {', '.join(CONTROLLERS)}")
-    if backend not in ("closed-form", "qp"):
-        raise InvalidInputError(f"unknown backend {backend!r}; available: closed-form, qp")
+    if backend not in ("closed-form", "compiled", "qp"):
+        raise InvalidInputError(f"unknown backend {backend!r}; available: closed-form, compiled, qp")
     if backend == "qp":
         if controller != "P":
             raise InvalidInputError(f"controller {controller} has no QP form; use --backend closed-form")
@@ -39,8 +40,15 @@ def make_controller_backend(
         return qp, "2d"
     if solver is not None:
         raise InvalidInputError("--solver applies to --backend qp only")
+    if backend == "compiled" and controller != "P":
+        raise InvalidInputError(f"controller {controller} has no compiled form; use --backend closed-form")
     if controller == "P":
-        chosen: Backend = ClosedForm()
+        if backend == "compiled":
+            from rcmqp.solvers.compiled import CompiledClosedForm
+
+            chosen: Backend = CompiledClosedForm()
+        else:
+            chosen = ClosedForm()
         residual = "2d"
     elif controller == "Z":
         from rcmqp.solvers.z_approach import ZApproach

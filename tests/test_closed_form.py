@@ -60,8 +60,11 @@ def test_free_torque_does_not_disturb_constraint_and_posture_stays_in_null_space
     delta = np.linalg.solve(problem.M, tau_b - tau_a)
     assert np.linalg.norm(tau_b - tau_a) > 1e-3
     A, _ = problem.stacked()
-    # round-off relative to the size of the change: eps·cond(M) ≈ 1e-12 of ‖A‖‖δ‖
-    np.testing.assert_allclose(A @ delta, 0.0, atol=1e-12 * np.linalg.norm(A) * np.linalg.norm(delta))
+    # Each torque carries round-off ~ eps·cond(M) ≈ 1e-12 of its own size (gravity included, as
+    # τ_0 + h is the free reference), and A M⁻¹ maps it to accelerations: the bound scales with
+    # ‖A M⁻¹‖·‖τ‖, not with the size of the change.
+    scale = np.linalg.norm(A @ np.linalg.inv(problem.M)) * max(np.linalg.norm(tau_a), np.linalg.norm(tau_b))
+    np.testing.assert_allclose(A @ delta, 0.0, atol=1e-12 * scale)
 
 
 def test_gains_enter_as_force_level_pd(robot):

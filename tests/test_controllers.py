@@ -40,6 +40,9 @@ def test_controller_names_and_residuals(robot):
     assert make_controller_backend("P", torque_limit_scale=0.5, robot=robot)[0].name == "closed-form+clip"
     with pytest.raises(InvalidInputError, match="available: P, Z, UK"):
         make_controller_backend("X")
+    assert make_controller_backend("P", backend="compiled")[0].name == "closed-form-compiled"
+    with pytest.raises(InvalidInputError, match="no compiled form"):
+        make_controller_backend("UK", backend="compiled")
     with pytest.raises(InvalidInputError, match="no QP form"):
         make_controller_backend("Z", backend="qp")
     with pytest.raises(InvalidInputError, match="qp only"):
