@@ -1,0 +1,59 @@
+"""Summary metrics on synthetic logs with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmqp.metrics import high_frequency_energy, limit_violations, summarize
+
+DT = 1e-3
+
+
+def _log(steps: int = 1000, n: int = 2) -> dict[str, np.ndarray]:
+    t = np.arange(steps) * DT
+    return {
+        "t": t,
+        "tau": np.zeros((steps, n)),
+        "gravity": np.zeros((steps, n)),
+        "tip_error": np.tile([0.001, -0.002, 0.0], (steps, 1)),
+        "rcm_residual": np.tile([0.0001, 0.0], (steps, 1)),
+        "compute_time": np.full(steps, 50e-6),
+        "status": np.array(["ok"] * steps),
+        "constraint_acc_error": np.full((steps, 2), np.nan),
+        "task_acc_error": np.full((steps, 3), np.nan),
+    }
+
+
+def test_high_frequency_energy_separates_slow_and_fast_signals():
+    t = np.arange(4000) * DT
+    slow = np.sin(2 * np.pi * 1.0 * t)[:, None]
+    fast = np.sin(2 * np.pi * 100.0 * t)[:, None]
+    assert high_frequency_energy(slow, DT) < 1e-3
+    assert high_frequency_energy(fast, DT) > 0.999
+    assert high_frequency_energy(slow + fast, DT) == pytest.approx(0.5, abs=1e-3)
+
+
+def test_summary_of_known_signals():
+    log = _log()
+    log["tau"][:, 0] = np.linspace(0.0, 1.0, 1000)  # a ramp of 1 N m over 0.999 s
+    m = summarize(log, DT, wall_time=2.0, controller="x", alpha=0.5)
+    assert m["tip_error_mean_abs_m"] == pytest.approx([0.001, 0.002, 0.0])
+    assert m["rcm_residual_max_abs_m"] == pytest.approx(1e-4)
+    assert m["torque_peak_nm"] == pytest.approx(1.0)
+    assert m["torque_rate_max_abs_nm_s"] == pytest.approx(1.0 / 0.999, rel=1e-9)
+    assert m["torque_sum_abs_nm"] == pytest.approx(500.0)
+    assert m["control_step_median_us"] == pytest.approx(50.0)
+    assert m["status_counts"] == {"ok": 1000}
+    assert m["constraint_acc_error_max"] is None
+
+
+def test_limit_violations_use_the_full_torque():
+    log = _log(steps=3)
+    log["tau"][:, 0] = [0.0, 2.0, 0.5]
+    log["gravity"][:, 0] = 9.0
+    v = limit_violations(log, DT, tau_max=np.array([10.0, 10.0]), rate_max=np.array([1000.0, 1000.0]))
+    assert v["max_torque_limit_violation_nm"] == pytest.approx(1.0)  # 2 + 9 over 10
+    assert v["max_torque_rate_violation_nm_s"] == pytest.approx(1000.0)  # 2 N m in 1 ms
+    held = limit_violations(_log(), DT, np.ones(2), np.ones(2))
+    assert held == {"max_torque_limit_violation_nm": 0.0, "max_torque_rate_violation_nm_s": 0.0}
