@@ -100,17 +100,22 @@ def add_robot_command(sub) -> None:
                    help="robot: accept a non-real-time kernel (pylibfranka RealtimeConfig.kIgnore)")
     p.add_argument("--yes", action="store_true", help="robot: do not ask for confirmation before moving")
     add_scenario_options(p)
+    add_controller_options(p)
 
     def run(args: argparse.Namespace) -> int:
         from rcmqp.loop import PacedRobot, SimulatedRobot, run_session
         from rcmqp.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
         scenario = scenario_from(args)
+        backend, residual = make_controller_backend(
+            args.controller, args.backend, args.solver, scenario.robot(), args.torque_limit_scale
+        )
+        scenario = replace(scenario, residual=residual)
         safety = SafetyLayer(ramp_time=DEFAULT_RAMP_TIME if args.ramp_time is None else args.ramp_time,
                              step_budget=args.budget_us * 1e-6)
         dry = args.dry_run or args.ip is None
         if dry:
-            controller, simulation = scenario.build()
+            controller, simulation = scenario.build(backend)
             io = SimulatedRobot(simulation) if args.no_pace else PacedRobot(SimulatedRobot(simulation))
             what = "dry run (simulation" + (")" if args.no_pace else ", paced to 1 kHz wall clock)")
         else:
@@ -121,7 +126,7 @@ def add_robot_command(sub) -> None:
             if np.max(np.abs(dq0)) > 0.05:
                 raise RcmqpError(f"the robot is moving (|dq| up to {np.max(np.abs(dq0)):.3f} rad/s); start at rest")
             scenario = replace(scenario, q0=q0)  # trocar and references from where the arm is
-            controller, _ = scenario.build()
+            controller, _ = scenario.build(backend)
             what = f"FR3 at {args.ip}"
             if not args.yes and input(f"torque control of the {what} for {scenario.duration} s; "
                                       "workspace clear, E-stop in hand? [y/N] ").strip().lower() != "y":

@@ -34,3 +34,12 @@ def test_run_reports_bad_parameter(tmp_path, capsys):
     code = main(["run", "spiral", "--alpha", "1.5", "--out", str(tmp_path), "--no-progress"])
     assert code == 2
     assert "alpha" in capsys.readouterr().err
+
+
+def test_robot_dry_run_takes_controller_options(tmp_path):
+    out = tmp_path / "dry"
+    code = main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--ramp-time", "0", "--backend", "compiled",
+                 "--out", str(out), "--no-progress"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["controller"] == "closed-form-compiled" and metrics["steps"] == 300
