@@ -201,3 +201,70 @@ def test_make_backend_errors_list_solvers(robot):
     assert isinstance(make_backend("closed-form"), ClosedForm)
     with pytest.raises(InvalidInputError, match="mode"):
         QPSettings(mode="lexicographic")
+
+
+STICKY_BACKENDS = [("proxsuite", None, 1e-6), ("qp", "daqp", 1e-9), ("qp", "quadprog", 1e-9), ("casadi", "daqp", 1e-9)]
+
+
+def _inactive_state(robot, terms, scale: float):
+    """A random state whose closed-form torque is strictly inside the limits (scaled torque box)."""
+    for seed in range(100, 200):
+        q, dq, trocar, target = random_state(robot, terms, seed)
+        ref = controller(robot, q, trocar, target)
+        tau_cf = ref(q, dq, 0.0)
+        form = QPFormulation(robot.limits.scaled_torque(scale))
+        form.build(ref.problem, None)
+        qdd = ref.problem.Minv @ (tau_cf - ref.problem.h)
+        if (np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max)
+                and np.all(qdd > 0.99 * form._acc_lo) and np.all(qdd < 0.99 * form._acc_hi)):
+            return ref.problem, tau_cf
+    raise AssertionError("no state with inactive limits found")
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize(("name", "solver", "rtol"), STICKY_BACKENDS, ids=[f"{n}-{s}" for n, s, _ in STICKY_BACKENDS])
+@pytest.mark.parametrize("sticky", [True, False])
+def test_sticky_stage_choice(robot, terms, name, solver, rtol, mode, sticky):
+    """After the all-hard stage failed (tip 20 m away, beyond 10x the FR3 torques), the next steps
+    skip it; when the hard problem is feasible again the next stage returns the closed-form torque
+    with status "solved", and the step after that tries the hard stage again. With sticky=False the
+    hard stage runs every step."""
+    scale = 10.0
+    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, hard_first=True, sticky=sticky)
+    q, dq, trocar, target = random_state(robot, terms, 21)
+    far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
+    far(q, dq, 0.0)
+    assert be.stage_log[0] == ("hard", False) and be.status == "tip_relaxed"
+    be.tau_prev = None
+    be.solve(far.problem)
+    assert be.status == "tip_relaxed"
+    assert (be.stage_log[0][0] == "hard") is (not sticky)
+    problem, tau_cf = _inactive_state(robot, terms, scale)
+    be.tau_prev = None
+    tau = be.solve(problem)
+    assert be.status == "solved"
+    assert (be.stage_log[0][0] == "hard") is (not sticky)
+    assert np.linalg.norm(tau - tau_cf) <= rtol * np.linalg.norm(tau_cf)
+    be.tau_prev = None
+    tau = be.solve(problem)
+    assert be.stage_log == [("hard", True)] and be.status == "solved"
+    assert np.linalg.norm(tau - tau_cf) <= rtol * np.linalg.norm(tau_cf)
+
+
+def test_proxsuite_stage_objects_are_independent(robot, terms):
+    """proxsuite keeps one object per stage: a failing hard stage rebuilds only its own object, the
+    weighted stage keeps its warm start (it solves consecutive infeasible steps in few iterations)
+    and the hard stage runs with its own low iteration cap."""
+    be = backend("proxsuite", None, robot, hard_first=True, sticky=False)
+    q, dq, trocar, target = random_state(robot, terms, 21)
+    far = controller(robot, q, trocar, target + np.array([100.0, 0.0, 0.0]), be)
+    far(q, dq, 0.0)
+    weighted = be._qps["weighted"]
+    for _ in range(3):
+        be.tau_prev = None
+        be.solve(far.problem)
+        assert be.stage_log == [("hard", False), ("weighted", True)]
+        assert be._qps["weighted"] is weighted
+        assert be.iterations <= 5  # warm start from the identical previous step
+    assert be._qps["hard"].settings.max_iter == 30
+    assert be._qps["weighted"].settings.max_iter == be.max_iter

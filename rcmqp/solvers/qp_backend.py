@@ -16,6 +16,14 @@ Bounded time: each stage's solver runs with capped iterations (and, where the so
 native time limit set to what is left of the budget); between stages the elapsed time is checked,
 so a step takes at most about the budget plus one capped solve plus the clipped closed form.
 
+Sticky stage choice (``QPSettings.sticky``, on by default): a stage that is tried first only to
+find out whether it is feasible (the all-hard QP of the cascade or of ``hard_first``) is skipped
+on the steps after it failed, so consecutive infeasible steps pay one solve, not a failing solve
+plus the one that succeeds. Skipping loses nothing: the next stage finds out by itself when the
+hard problem is feasible again: the weighted stage returns zero tip slack by the exact penalty
+(the step reports "solved" and the next step tries the hard stage again); in the cascade, a tip
+violation of tip_min below sqrt(feas_tol) (scaled) makes the same step try the hard stage.
+
 Every returned torque is finite and inside the step's torque box (torque ∩ rate bounds): the
 output is clipped into it, which moves a solver answer by at most the solver tolerance.
 """
@@ -64,6 +72,7 @@ class QPBackend(Backend):
         self._x_prev: np.ndarray | None = None
         self._deadline = float("inf")
         self.timed_out = False
+        self._hard_infeasible = False
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
 
@@ -84,6 +93,7 @@ class QPBackend(Backend):
         self.tau_prev = None
         self._x_prev = None
         self.status = "none"
+        self._hard_infeasible = False
 
     def solve(self, problem: Problem) -> np.ndarray:
         if self.form is None:
@@ -132,26 +142,49 @@ class QPBackend(Backend):
         self.stage_log.append((stage, ok))
         return x if ok else None
 
+    def _tip_exact(self, form: QPFormulation, x: np.ndarray) -> bool:
+        """True if the tip rows of solution x have no slack (to the scaled feasibility tolerance)."""
+        scale = 1.0 + np.abs(form.b[form.m_c :])
+        return bool(np.all(np.abs(form.slack(x)[form.m_c :]) <= self.feas_tol * scale))
+
+    def _try_hard(self, form: QPFormulation) -> np.ndarray | None:
+        """The all-hard stage, unless it failed on the previous step (sticky stage choice)."""
+        if self.settings.sticky and self._hard_infeasible:
+            return None
+        x = self._try(form, "hard")
+        self._hard_infeasible = x is None
+        return x
+
     def _primary(self, form: QPFormulation) -> tuple[np.ndarray | None, str]:
-        tol = self.feas_tol
         if self.settings.mode == "weighted":
             if self.settings.hard_first:
-                x = self._try(form, "hard")
+                x = self._try_hard(form)
                 if x is not None:
                     return x, "solved"
             x = self._try(form, "weighted")
             if x is None:
+                self._hard_infeasible = True  # the weighted QP relaxes the hard one: that is infeasible too
                 return None, ""
-            scale = 1.0 + np.abs(form.b[form.m_c :])
-            exact = bool(np.all(np.abs(form.slack(x)[form.m_c :]) <= tol * scale))
+            exact = self._tip_exact(form, x)
+            if exact:
+                self._hard_infeasible = False
             return x, "solved" if exact else "tip_relaxed"
-        x = self._try(form, "hard")
+        x = self._try_hard(form)
         if x is not None:
             return x, "solved"
         x = self._try(form, "tip_min")
         if x is None:
+            self._hard_infeasible = True
             return None, ""
         violation = form.slack(x)[form.m_c :].copy()
+        near = np.abs(violation) <= np.sqrt(self.feas_tol) * (1.0 + np.abs(form.b[form.m_c :]))
+        if self._hard_infeasible and np.all(near):
+            # skipped hard stage, tip nearly met: tip_min's quadratic penalty never gives exactly
+            # zero slack, so the hard QP is tried now (one extra solve on the way back)
+            x_hard = self._try(form, "hard")
+            self._hard_infeasible = x_hard is None
+            if x_hard is not None:
+                return x_hard, "solved"
         x_fixed = self._try(form, "tip_fixed", violation)
         return (x if x_fixed is None else x_fixed), "tip_relaxed"
 

@@ -119,6 +119,9 @@ class QPSettings:
     time_budget [s]: wall time per step after which no further QP stage is started (checked
     between stages; the step then ends with the clipped closed form, status "fallback"); 0 = off.
     Adapters with a native time limit also pass the remaining budget to the solver.
+    sticky: skip the all-hard stage (cascade, or weighted with ``hard_first``) on the steps after
+    it failed, until a later stage finds the hard problem feasible again (see
+    :mod:`rcmqp.solvers.qp_backend`); False tries it on every step.
     """
 
     mode: str = "weighted"
@@ -137,6 +140,7 @@ class QPSettings:
     null_space_compensation: bool = True
     hard_first: bool = False
     time_budget: float = 2e-3
+    sticky: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
