@@ -249,6 +249,10 @@ def qp_backends() -> dict[str, Callable[..., Backend]]:
         out[f"qpsolvers-{s}"] = lambda s=s, **o: make_backend("qpsolvers", solver=s, **o)
     for p in solvers.get("casadi", []):
         out[f"casadi-{p}"] = lambda p=p, **o: make_backend("casadi", solver=p, **o)
+    # QP data from one compiled casadi Function + conic, fused step (rcmqp.solvers.compiled_qp)
+    for p in ("daqp", "qpoases"):
+        if p in solvers.get("casadi", []):
+            out[f"compiled-qp-{p}"] = lambda p=p, **o: make_backend("compiled-qp", solver=p, **o)
     return out
 
 

@@ -122,7 +122,12 @@ class CompiledClosedForm(ClosedForm):
         self._build(model, frames)
         self._data = None
 
-    def _build(self, model: pin.Model, frames: list) -> None:
+    def _expressions(self, model: pin.Model, frames: list) -> dict:
+        """The step's SX graph: the Function's inputs (``inputs``, ``input_names``), the closed-form
+        torque ``tau`` [N m], the log vector ``aux``, and intermediates a subclass may reuse:
+        ``q``, ``dq``, ``minv``, ``h``, the RCM and tip Jacobians ``jc``, ``jt`` and their
+        acceleration targets ``r_c``, ``r_t`` (acc_des − bias [m/s²]) and the free reference ``free``
+        (τ_0, or τ_0 + h with null-space compensation) [N m]."""
         n = model.nv
         sym = ca.SX.sym
         minv_t, h, jac_world = sym("MinvT", n, n), sym("h", n), sym("J", 6, n)
@@ -180,19 +185,37 @@ class CompiledClosedForm(ClosedForm):
 
         aux = ca.vertcat(e_c, e_t, position, p_t, bias_c - acc_c, bias_t - acc_t,
                          ca.vec(jc.T), ca.vec(jt.T))
-        args = ("closed_form_step", [minv_t, h, jac_world, rot_j, pos_j, v_j, a_j, state, refs, params], [tau, aux],
-                ["MinvT", "h", "J", "R", "p", "v", "a", "state", "refs", "params"], ["tau", "aux"])
+        return dict(
+            inputs=[minv_t, h, jac_world, rot_j, pos_j, v_j, a_j, state, refs, params],
+            input_names=["MinvT", "h", "J", "R", "p", "v", "a", "state", "refs", "params"],
+            tau=tau, aux=aux, q=q, dq=dq, minv=minv, h=h, jc=jc, jt=jt,
+            r_c=acc_c - bias_c, r_t=acc_t - bias_t, free=free,
+        )
+
+    def _compile(self, name: str, inputs: list, outputs: list, input_names: list, output_names: list) -> ca.Function:
+        """``ca.Function`` of the graph, JIT-compiled when ``self.jit`` and a C compiler allow
+        (sets :attr:`jit_active`), else interpreted in casadi's SX virtual machine."""
+        args = (name, inputs, outputs, input_names, output_names)
         self.jit_active = False
         if self.jit:
             try:
-                self._function = ca.Function(*args, {"jit": True, "compiler": "shell",
-                                                     "jit_options": {"flags": ["-O2"]}})
+                function = ca.Function(*args, {"jit": True, "compiler": "shell",
+                                               "jit_options": {"flags": ["-O2"]}})
                 self.jit_active = True
+                return function
             except Exception as err:  # no C compiler: the same Function, interpreted
-                warnings.warn(f"closed-form-compiled: JIT compilation failed ({err}); using casadi's SX VM",
-                              stacklevel=3)
-        if not self.jit_active:
-            self._function = ca.Function(*args)
+                warnings.warn(f"{self.name}: JIT compilation failed ({err}); using casadi's SX VM", stacklevel=4)
+        return ca.Function(*args)
+
+    def _build(self, model: pin.Model, frames: list) -> None:
+        n = model.nv
+        ex = self._expressions(model, frames)
+        self._function = self._compile("closed_form_step", ex["inputs"], [ex["tau"], ex["aux"]],
+                                       ex["input_names"], ["tau", "aux"])
+        self._allocate(n)
+
+    def _allocate(self, n: int) -> None:
+        """The arrays bound to the Function's inputs and outputs, and the log record's views."""
         self._state = np.zeros(2 * n)
         self._refs = np.zeros(18)
         self._params = np.zeros(10 + 3 * n)
@@ -210,13 +233,11 @@ class CompiledClosedForm(ClosedForm):
 
     def _attach(self, data: pin.Data) -> None:
         """Bind the Function's inputs to ``data``'s memory (pinocchio hands out views of it)."""
-        j = self.joint
-        placement = data.oMi[j]
-        inputs = [data.Minv, data.nle, data.J, placement.rotation, placement.translation, data.v[j].vector,
-                  data.a[j].vector, self._state, self._refs, self._params]
-        for arr in inputs[:7]:
+        views, own = self._input_arrays(data)
+        for arr in views:
             if arr.flags.owndata:  # a copy would be read once and never again
-                raise RuntimeError("closed-form-compiled: pinocchio returned a copy, not a view of Data")
+                raise RuntimeError(f"{self.name}: pinocchio returned a copy, not a view of Data")
+        inputs = views + own
         # the buffer must only be called while the Function and these arrays are alive: keep all
         self._buffer, self._evaluate = self._function.buffer()
         for i, arr in enumerate(inputs):
@@ -224,12 +245,24 @@ class CompiledClosedForm(ClosedForm):
             # C-ordered transpose, the same bytes; M⁻¹ is C-ordered and transposed in the Function
             raw = arr.T if arr.ndim == 2 and not arr.flags.c_contiguous else arr
             if not raw.flags.c_contiguous:
-                raise RuntimeError("closed-form-compiled: pinocchio returned a non-contiguous view")
+                raise RuntimeError(f"{self.name}: pinocchio returned a non-contiguous view")
             self._buffer.set_arg(i, memoryview(raw))
-        self._buffer.set_res(0, memoryview(self._tau))
-        self._buffer.set_res(1, memoryview(self._aux))
+        self._bind_results()
         self._inputs = inputs
         self._data = data
+
+    def _input_arrays(self, data: pin.Data) -> tuple[list, list]:
+        """The Function's input arrays in order: views of ``data`` first, then this object's own."""
+        j = self.joint
+        placement = data.oMi[j]
+        views = [data.Minv, data.nle, data.J, placement.rotation, placement.translation, data.v[j].vector,
+                 data.a[j].vector]
+        return views, [self._state, self._refs, self._params]
+
+    def _bind_results(self) -> None:
+        """Bind the Function's outputs to preallocated arrays (a subclass adds its own)."""
+        self._buffer.set_res(0, memoryview(self._tau))
+        self._buffer.set_res(1, memoryview(self._aux))
 
     def _refresh_params(self) -> None:
         n = self.robot.n
@@ -246,6 +279,12 @@ class CompiledClosedForm(ClosedForm):
     def fused_step(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """Joint torque [N m] (gravity included) at q [rad], q̇ [rad/s], t [s]; updates terms.q,
         terms.dq, terms.t, terms.g and :attr:`last_step`."""
+        self._evaluate_step(terms, q, dq, t)
+        return self._tau.copy()
+
+    def _evaluate_step(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> None:
+        """Model terms, references and one call of the Function (its outputs land in the bound
+        arrays); updates ``terms`` and :attr:`last_step` as :meth:`fused_step` documents."""
         model, data = terms.model, terms.data
         if data is not self._data:
             self._attach(data)
@@ -264,4 +303,3 @@ class CompiledClosedForm(ClosedForm):
         record = self._record
         record.t = t
         self.last_step = record
-        return self._tau.copy()

@@ -7,7 +7,7 @@ from rcmqp.limits import JointLimits
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 
-BACKENDS = ("closed-form", "proxsuite", "qpsolvers", "casadi", "qp")
+BACKENDS = ("closed-form", "proxsuite", "qpsolvers", "casadi", "compiled-qp", "qp")
 
 
 def available_solvers() -> dict[str, list[str]]:
@@ -34,8 +34,10 @@ def make_backend(
     """A backend by name.
 
     name: "closed-form", "proxsuite" (persistent dense proxsuite), "qpsolvers" (solver= a
-    qpsolvers name, default daqp), "casadi" (solver= a conic plugin, default qpoases) or "qp"
-    with solver= "proxsuite", a qpsolvers name, or "casadi:<plugin>". limits default to
+    qpsolvers name, default daqp), "casadi" (solver= a conic plugin, default qpoases),
+    "compiled-qp" (solver= daqp or qpoases: :class:`~rcmqp.solvers.compiled_qp.CompiledQP`, the
+    QP data from one compiled casadi Function, fused step; the paper's stack only) or "qp"
+    with solver= "proxsuite", a qpsolvers name, "casadi:<plugin>" or "compiled:<plugin>". limits default to
     ``robot.limits`` (or, without a robot, to the robot the controller binds);
     torque_limit_scale multiplies tau_max. Other keywords go to the backend (mode, dt, eps_abs,
     max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp_problem.QPSettings`).
@@ -56,6 +58,8 @@ def make_backend(
             raise InvalidInputError(f"backend 'qp' needs solver=; available: {_solver_list()}")
         if solver.lower() in ("proxsuite", "proxsuite-dense"):
             key, solver = "proxsuite", None
+        elif solver.lower().startswith(("compiled:", "compiled-")):
+            key, solver = "compiled-qp", solver[len("compiled:") :]
         elif solver.lower().startswith(("casadi:", "casadi-")):
             key, solver = "casadi", solver[len("casadi:") :]
         else:
@@ -73,6 +77,11 @@ def make_backend(
         if solver not in installed_solvers():
             raise InvalidInputError(f"unknown QP solver {solver!r}; available: {_solver_list()}")
         return QpsolversBackend(solver, limits=limits, **options)
+    if key == "compiled-qp":
+        # compiled QP data + casadi conic, fused step (rcmqp.solvers.compiled_qp); solver= daqp | qpoases
+        from rcmqp.solvers.compiled_qp import CompiledQP
+
+        return CompiledQP(solver or "daqp", limits=limits, **options)
     if key == "casadi":
         from rcmqp.solvers.casadi_backend import CasadiBackend, installed_plugins
 
