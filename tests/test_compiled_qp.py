@@ -144,6 +144,16 @@ def test_hard_first_reports_the_failed_hard_stage(robot):
     assert backend.stage_log == [("hard", False), ("weighted", True)]
     assert backend.status == "tip_relaxed"
     assert _rcm_residual(reference.problem, tau) <= 1e-8 * (1 + np.abs(reference.problem.levels[0].target).max())
+    # sticky: the next step skips the hard QP; with the tip reachable again it is met exactly,
+    # and the step after tries the hard QP again
+    ctrl(q, dq, 0.0)
+    assert backend.stage_log == [("weighted", True)]
+    ctrl.stack.levels[1][0].reference = FixedPoint(target)
+    backend.tau_prev = None
+    ctrl(q, dq, 0.0)
+    assert backend.stage_log == [("weighted", True)] and backend.status == "solved"
+    ctrl(q, dq, 0.0)
+    assert backend.stage_log == [("hard", True)] and backend.status == "solved"
 
 
 def test_jit_matches_the_interpreted_function(robot):

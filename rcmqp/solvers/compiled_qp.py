@@ -34,7 +34,8 @@ Status per step: "solved" (every row met), "tip_relaxed" (RCM held, tip relaxed)
 solver failed or its answer fails the check: the closed-form torque clipped into the torque box,
 already computed in step 1, so the step's time stays bounded by one capped solve). With
 ``hard_first`` the all-hard QP is tried first (same buffers, slack bounds closed), the weighted one
-only if that fails and the time budget is not spent. Mode "cascade" is not offered here.
+only if that fails and the time budget is not spent; with ``sticky`` (default) a failed hard QP is
+skipped on the next steps until the weighted one meets the tip exactly again. Mode "cascade" is not offered here.
 :meth:`CompiledQP.solve` (a given :class:`~rcmqp.problem.Problem`, outside the fused path) uses the
 uncompiled :class:`~rcmqp.solvers.casadi_backend.CasadiBackend` with the same plugin and settings.
 """
@@ -126,8 +127,9 @@ class CompiledQP(CompiledClosedForm):
         self.reset()
 
     def reset(self) -> None:
-        """Forget the previous torque: no rate bound on the next step."""
+        """Forget the previous torque (no rate bound on the next step) and the sticky stage choice."""
         self._qp_in[-1] = 0.0
+        self._hard_infeasible = False
         self.status = "none"
         if self._reference is not None:
             self._reference.reset()
@@ -274,20 +276,28 @@ class CompiledQP(CompiledClosedForm):
         return self._qp_in[:n].copy()
 
     def _hard_first(self, start: float) -> bool:
-        """The all-hard QP, then (if it failed and the budget allows) the weighted one."""
-        n, budget = self.robot.n, self.settings.time_budget
-        self._ubx[n:] = 0.0  # slack closed: every row hard
-        ok = self._stage("hard")
-        self._ubx[n:] = BIG
-        self.stage_log = [("hard", ok)]
-        if ok:
-            self._verdict[1] = 1.0
-            return True
-        if budget > 0 and time.perf_counter() - start > budget:
-            self.timed_out = True
-            return False
+        """The all-hard QP, then (if it failed or was skipped, and the budget allows) the weighted
+        one. Sticky stage choice (``QPSettings.sticky``, as :mod:`rcmqp.solvers.qp_backend`): after
+        the hard QP failed it is skipped until a weighted solve meets the tip exactly again."""
+        n, s = self.robot.n, self.settings
+        self.stage_log = []
+        if not (s.sticky and self._hard_infeasible):
+            self._ubx[n:] = 0.0  # slack closed: every row hard
+            ok = self._stage("hard")
+            self._ubx[n:] = BIG
+            self.stage_log.append(("hard", ok))
+            self._hard_infeasible = not ok
+            if ok:
+                self._verdict[1] = 1.0
+                return True
+            if s.time_budget > 0 and time.perf_counter() - start > s.time_budget:
+                self.timed_out = True
+                return False
         ok = self._stage("weighted")
         self.stage_log.append(("weighted", ok))
+        # the weighted QP relaxes the hard one: if it fails, so does the hard one; an exact tip
+        # (the exact penalty gives zero slack whenever the hard QP is feasible) makes it feasible
+        self._hard_infeasible = not (ok and self._verdict[1] > 0.5)
         return ok
 
     def solve(self, problem: Problem) -> np.ndarray:
