@@ -6,7 +6,9 @@ simulated once with the closed form, ``--steps`` consecutive states from t = 2 s
 through each controller; T0 is the median ``pin.computeAllTerms`` timed right before each step of
 the same replay (own Data), so each row's ×T0 is to its own interleaved T0. Limits variants as in
 bench.py: off, inactive (FR3), active (torque box 0.8·max|τ_cf|/τ_max), infeasible (box ×0.1 of
-that and ``hard_first=True``: every step first meets an infeasible all-hard QP).
+that and ``hard_first=True``: every step first meets an infeasible all-hard QP, skipped after it
+failed by the sticky stage choice), and two more, see :data:`VARIANTS`. (The "fallback" rows'
+accuracy column compares with the closed form on the unmodified states: ignore it.)
 "Infeasible step max" is the longest step on which some QP stage failed.
 
 Usage: ``python benchmarks/compiled_qp.py [--steps 4000] [--out benchmarks/results]`` writes
@@ -38,7 +40,27 @@ from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled import CompiledClosedForm
 
 ROWS = ("compiled-qp-daqp", "compiled-qp-qpoases", "casadi-daqp")
-VARIANTS = ("off", "inactive", "active", "infeasible")
+VARIANTS = ("off", "inactive", "active", "infeasible", "infeasible, not sticky", "fallback")
+"""bench.py's variants, plus "infeasible, not sticky" (the all-hard QP tried, and failing, on every
+step: the cost of detecting infeasibility each step) and "fallback" (the spiral states with joint 1
+moved to 1 mm below its upper limit at +2.5 rad/s: the weighted QP itself is infeasible on every
+step, so every step ends with the clipped closed form after a failed solve)."""
+
+
+def _options(variant: str, limits, active_scale: float) -> dict:
+    if variant == "infeasible, not sticky":
+        return limit_options("infeasible", limits, active_scale) | {"sticky": False}
+    if variant == "fallback":
+        return limit_options("inactive", limits, active_scale)
+    return limit_options(variant, limits, active_scale)
+
+
+def _fallback_states(states: States, limits) -> States:
+    """``states`` with joint 1 at 1 mm below its upper limit moving towards it at 2.5 rad/s."""
+    q, dq = states.q.copy(), states.dq.copy()
+    q[:, 0] = limits.q_max[0] - 1e-3
+    dq[:, 0] = 2.5
+    return States(q, dq, states.t)
 
 
 def run(steps: int, rows: tuple[str, ...] = ROWS) -> dict:
@@ -74,8 +96,11 @@ def run(steps: int, rows: tuple[str, ...] = ROWS) -> dict:
             backends[name] = {"error": "not installed"}
             continue
         for variant in VARIANTS:
-            backend = factories[name](**limit_options(variant, robot.limits, active_scale))
-            times = time_steps(controller(backend), states, progress=False, budget_s=20.0)
+            if variant == "fallback" and not name.startswith("compiled"):
+                continue
+            backend = factories[name](**_options(variant, robot.limits, active_scale))
+            replay = _fallback_states(states, robot.limits) if variant == "fallback" else states
+            times = time_steps(controller(backend), replay, progress=False, budget_s=20.0)
             backends[f"{name} [limits {variant}]"] = summary(times, reference)
     result["backends"] = backends
     result["wall_time_s"] = time.perf_counter() - started
