@@ -19,9 +19,10 @@ from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from rcmqp.trajectory import FixedPoint, SinusoidalPoint, Spiral
 from tests.conftest import random_state, tool_points
 
-REL = 1e-11
-"""Relative torque tolerance: both evaluate the same formulas in a different operation order (casadi
-vs numpy); on random states the worst seen was 2.5e-12 (ill-conditioned task inertia), 3e-14 on the spiral."""
+ROUND_OFF = 100 * np.finfo(float).eps
+"""Relative torque tolerance per unit of cond(M): both evaluate the same formulas in a different
+operation order (casadi vs numpy), so they differ by round-off amplified by the conditioning. Over
+300 random states the worst difference was 50·eps·cond(M) (7.6e-12 relative); on the spiral 3e-14."""
 
 
 def _stack(robot, rng, q, feed_forward: bool, posture: bool) -> TaskStack:
@@ -53,7 +54,7 @@ def test_compiled_torque_and_log_quantities_equal_the_closed_form(robot, seed, f
     for t in (0.0, rng.uniform(0.5, 19.0)):
         tau_ref = reference(q, dq, t)
         tau = compiled(q, dq, t)
-        assert _rel(tau, tau_ref) < REL
+        assert _rel(tau, tau_ref) < ROUND_OFF * np.linalg.cond(reference.problem.M)
         assert compiled.problem is None
         np.testing.assert_array_equal(compiled.terms.g, reference.terms.g)
         np.testing.assert_array_equal(compiled.torque_without_gravity(tau), tau - reference.terms.g)
@@ -86,7 +87,7 @@ def test_jit_compiled_function_matches(robot):
     reference.reset(q)
     for _ in range(5):
         q, dq = random_state(robot, rng)
-        assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < REL
+        assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)
 
 
 def test_replaced_posture_reference_is_used(robot):
@@ -98,7 +99,7 @@ def test_replaced_posture_reference_is_used(robot):
     reference.reset(q)
     compiled(q, dq, 1.0)
     stack.posture.q_ref = stack.posture.q_ref + rng.standard_normal(robot.n)
-    assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < REL
+    assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)
 
 
 def test_unsupported_stacks_are_refused(robot):
