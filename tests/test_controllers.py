@@ -34,6 +34,17 @@ def test_clipped_holds_bounds_and_reports_it():
     assert inside.status == "ok"
 
 
+def test_clipped_passes_reset_on():
+    calls = []
+
+    class _Counting(_Constant):
+        def reset(self) -> None:
+            calls.append(1)
+
+    Clipped(_Counting(np.zeros(1)), np.ones(1)).reset()
+    assert calls == [1]
+
+
 def test_controller_names_and_residuals(robot):
     assert make_controller_backend("P")[1] == "2d"
     assert make_controller_backend("UK")[1] == "3d"

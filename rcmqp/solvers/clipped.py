@@ -23,6 +23,9 @@ class Clipped(Backend):
     def bind(self, robot, stack) -> None:
         self.inner.bind(robot, stack)
 
+    def reset(self) -> None:
+        self.inner.reset()
+
     def solve(self, problem: Problem) -> np.ndarray:
         tau = self.inner.solve(problem)
         clipped = np.clip(tau, -self.tau_max, self.tau_max)
