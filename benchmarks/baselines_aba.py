@@ -18,13 +18,13 @@ import numpy as np
 import pinocchio as pin
 
 from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
-from rcmqp.robot import PANDA_READY_Q
+from rcmqp.app.trajectory import FixedPoint, Spiral, TrapezoidalProfile
+from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend
+from rcmqp.solvers.baselines.udwadia_kalaba import UdwadiaKalaba
+from rcmqp.solvers.baselines.z_approach import ZApproach
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.udwadia_kalaba import UdwadiaKalaba
-from rcmqp.solvers.z_approach import ZApproach
-from rcmqp.terms import ModelTerms
-from rcmqp.trajectory import FixedPoint, Spiral, TrapezoidalProfile
 
 
 def make_stack(

@@ -1,6 +1,6 @@
 """Per-step controller benchmarks (issue 6): ``python benchmarks/bench.py --out DIR [--quick]``.
 
-The implementation lives in :mod:`rcmqp.bench` (also ``rcmqp bench --out DIR``); see its docstring
+The implementation lives in :mod:`rcmqp.bench.suite` (also ``rcmqp bench --out DIR``); see its docstring
 for the method. Writes DIR/bench.json and DIR/bench.md.
 """
 
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-from rcmqp.bench import main
+from rcmqp.bench.suite import main
 
 if __name__ == "__main__":
     sys.exit(main())

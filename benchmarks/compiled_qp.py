@@ -24,7 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rcmqp.bench import (
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate, write_json
+from rcmqp.bench.suite import (
     States,
     limit_options,
     machine_info,
@@ -33,11 +35,9 @@ from rcmqp.bench import (
     time_compute_all_terms,
     time_steps,
 )
-from rcmqp.controller import Controller
-from rcmqp.run import simulate, write_json
-from rcmqp.scenario import SpiralScenario
+from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.compiled import CompiledClosedForm
+from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 
 ROWS = ("compiled-qp-daqp", "compiled-qp-qpoases", "casadi-daqp")
 VARIANTS = ("off", "inactive", "active", "infeasible", "infeasible, not sticky", "fallback")

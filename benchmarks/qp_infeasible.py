@@ -28,8 +28,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from rcmqp.run import simulate
-from rcmqp.scenario import SpiralScenario
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate
 from rcmqp.solvers import ClosedForm
 from rcmqp.solvers.registry import available_solvers, make_backend
 

@@ -1,12 +1,12 @@
 """rcmqp: torque-level, constraint-consistent control of surgical robots with an RCM constraint."""
 
-from rcmqp.controller import Controller
-from rcmqp.description import ToolSpec
 from rcmqp.exceptions import FrameNotFoundError, InvalidInputError, RcmqpError
-from rcmqp.limits import FR3_LIMITS, JointLimits
-from rcmqp.robot import RobotModel
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.limits.joint_limits import FR3_LIMITS, JointLimits
+from rcmqp.model.description import ToolSpec
+from rcmqp.model.robot import RobotModel
+from rcmqp.runtime.controller import Controller
 from rcmqp.solvers import ClosedForm
-from rcmqp.stack import TaskStack
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 __all__ = [

@@ -1,5 +1,5 @@
 import sys
 
-from rcmqp.cli import main
+from rcmqp.cli.main import main
 
 sys.exit(main())

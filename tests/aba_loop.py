@@ -7,9 +7,9 @@ import numpy as np
 import pinocchio as pin
 
 from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
-from rcmqp.robot import PANDA_READY_Q
-from rcmqp.terms import ModelTerms
-from rcmqp.trajectory import FixedPoint, Spiral, TrapezoidalProfile
+from rcmqp.app.trajectory import FixedPoint, Spiral, TrapezoidalProfile
+from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.model.terms import ModelTerms
 
 ROBOT = RobotModel.panda()
 N = ROBOT.n

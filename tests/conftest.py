@@ -9,7 +9,7 @@ import pytest
 from hypothesis import settings
 
 from rcmqp import RobotModel
-from rcmqp.terms import ModelTerms
+from rcmqp.model.terms import ModelTerms
 
 # CI explores the same examples every run (reproducible failures); locally hypothesis explores anew.
 settings.register_profile("ci", derandomize=True)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+from rcmqp.app.trajectory import FixedPoint
+from rcmqp.solvers.baselines.z_approach import ZApproach
 from rcmqp.solvers.registry import make_backend
-from rcmqp.solvers.z_approach import ZApproach
-from rcmqp.trajectory import FixedPoint
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def test_reused_controller_matches_new_one(robot, kind):
 
 def _controller_at(robot: RobotModel, backend, q: np.ndarray) -> Controller:
     """A controller whose trocar is half-way along the shaft and tip target 5 mm off, at q."""
-    from rcmqp.terms import ModelTerms
+    from rcmqp.model.terms import ModelTerms
 
     terms = ModelTerms(robot)
     terms.require("tool_ref")

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 
-from rcmqp.cli import main
+from rcmqp.cli.main import main
 
 METRIC_KEYS = (
     "tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "rcm_residual_max_abs_m", "torque_mean_abs_nm",

@@ -9,11 +9,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rcmqp import ClosedForm, Controller, TaskStack
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate
+from rcmqp.app.trajectory import FixedPoint, Spiral
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.run import simulate
-from rcmqp.scenario import SpiralScenario
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
-from rcmqp.trajectory import FixedPoint, Spiral
 from tests.conftest import random_state, tool_points
 
 # Accelerations are O(1..100) and come out of a few products with M⁻¹ (cond ≲ 1e4): round-off

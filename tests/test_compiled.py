@@ -7,16 +7,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rcmqp.controller import Controller
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.log import RunLog
-from rcmqp.loop import SimulatedRobot, run_loop
-from rcmqp.scenario import SpiralScenario
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.compiled import CompiledClosedForm
-from rcmqp.stack import TaskStack
+from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
-from rcmqp.trajectory import FixedPoint, SinusoidalPoint, Spiral
 from tests.conftest import random_state, tool_points
 
 ROUND_OFF = 100 * np.finfo(float).eps

@@ -10,19 +10,19 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from rcmqp.controller import Controller
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.log import RunLog
-from rcmqp.loop import SimulatedRobot, run_loop
-from rcmqp.scenario import SpiralScenario
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.model.terms import ModelTerms
+from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.compiled_qp import CompiledQP
-from rcmqp.solvers.qp_problem import joint_acceleration_bounds
+from rcmqp.solvers.compiled.qp import CompiledQP
+from rcmqp.solvers.qp.formulation import joint_acceleration_bounds
 from rcmqp.solvers.registry import make_backend
-from rcmqp.stack import TaskStack
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
-from rcmqp.terms import ModelTerms
-from rcmqp.trajectory import FixedPoint
 
 PLUGINS = ("daqp", "qpoases")
 REL = 1e-9

@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from rcmqp.cli import main
-from rcmqp.controllers import make_controller_backend
+from rcmqp.app.controllers import make_controller_backend
+from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.problem import Problem
+from rcmqp.formulation.problem import Problem
 from rcmqp.solvers.base import Backend
-from rcmqp.solvers.clipped import Clipped
+from rcmqp.solvers.wrappers import Clipped
 
 
 class _Constant(Backend):

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from rcmqp import Controller, RobotModel, TaskStack
-from rcmqp.description import panda_urdf_path
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.trajectory import FixedPoint, Spiral
 from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
-from rcmqp.scenario import SpiralScenario
+from rcmqp.model.description import panda_urdf_path
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
-from rcmqp.trajectory import FixedPoint, Spiral
 from tests.conftest import tool_points
 
 Q = np.array([0.1, -0.6, 0.1, -2.2, 0.0, 1.7, 0.5])

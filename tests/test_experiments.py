@@ -8,8 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from rcmqp.cli import build_parser, main
-from rcmqp.experiments import (
+from rcmqp.app.experiments import (
     PAPER_TABLE_I,
     BodyPush,
     Pulses,
@@ -17,10 +16,11 @@ from rcmqp.experiments import (
     Realism,
     base_scenario,
     case_scenario,
-    realism_from,
     simulate_case,
 )
-from rcmqp.plots3d import reconstruct_rcm
+from rcmqp.app.plots3d import reconstruct_rcm
+from rcmqp.cli.experiments import realism_from
+from rcmqp.cli.main import build_parser, main
 
 
 def test_reconstructed_rcm_is_the_trocar_projected_on_the_shaft():

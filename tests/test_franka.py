@@ -13,12 +13,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from rcmqp import franka
-from rcmqp.franka import FrankaRobot, FrankaUnavailableError
-from rcmqp.limits import FR3_LIMITS
-from rcmqp.loop import run_loop, run_session
-from rcmqp.safety import SafetyLayer, SafetyStop
-from rcmqp.scenario import SpiralScenario
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.limits.joint_limits import FR3_LIMITS
+from rcmqp.runtime import franka
+from rcmqp.runtime.franka import FrankaRobot, FrankaUnavailableError
+from rcmqp.runtime.loop import run_loop, run_session
+from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 
 try:
     import pylibfranka as LIBRARY
@@ -268,19 +268,19 @@ def test_missing_pylibfranka_gives_an_install_hint(monkeypatch):
 
 
 def test_rcmqp_does_not_import_pylibfranka():
-    code = "import sys, rcmqp, rcmqp.franka, rcmqp.cli, rcmqp.loop; assert 'pylibfranka' not in sys.modules"
+    code = "import sys, rcmqp, rcmqp.runtime.franka, rcmqp.cli.main; assert 'pylibfranka' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def _log(controller, steps):
-    from rcmqp.log import RunLog
+    from rcmqp.runtime.log import RunLog
 
     return RunLog(steps, controller.robot.n, controller.problem_size_rcm())
 
 
 def test_cli_robot_command_runs_the_fake_robot(tmp_path, monkeypatch, capsys):
     """`rcmqp robot --ip ...` end to end, with pylibfranka's Robot replaced by the fake."""
-    from rcmqp.cli import main
+    from rcmqp.cli.main import main
 
     _, _, fake, _ = setup()
     made = []

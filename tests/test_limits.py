@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits import FR3_LIMITS, JointLimits
+from rcmqp.limits.joint_limits import FR3_LIMITS, JointLimits
 
 
 def test_fr3_preset_values():

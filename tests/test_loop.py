@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from rcmqp.cli import main
-from rcmqp.log import RunLog
-from rcmqp.loop import PacedRobot, SimulatedRobot, run_loop, run_session
-from rcmqp.safety import SafetyLayer
-from rcmqp.scenario import SpiralScenario
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.cli.main import main
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import PacedRobot, SimulatedRobot, run_loop, run_session
+from rcmqp.runtime.safety import SafetyLayer
 
 TIMING = {"wall_time_s", "control_step_median_us", "control_step_p99_us", "control_step_max_us"}
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcmqp.metrics import high_frequency_energy, limit_violations, summarize
+from rcmqp.app.metrics import high_frequency_energy, limit_violations, summarize
 
 DT = 1e-3
 

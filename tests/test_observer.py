@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.log import RunLog
-from rcmqp.loop import SimulatedRobot, run_loop
-from rcmqp.observer import MomentumObserver, ObservedBackend
-from rcmqp.scenario import SpiralScenario
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.observer import MomentumObserver, ObservedBackend
 
 TAU_EXT = np.array([1.0, -2.0, 0.5, 1.0, 0.2, -0.1, 0.1])
 GAIN = 50.0  # K_O [1/s]: time constant 20 ms

@@ -6,10 +6,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rcmqp.stack import TaskStack
+from rcmqp.app.trajectory import FixedPoint
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
-from rcmqp.terms import ModelTerms
-from rcmqp.trajectory import FixedPoint
 from tests.conftest import random_state, tool_points
 
 # M has entries of order 1e-3..1; its condition number on the Panda stays below ~1e4, so

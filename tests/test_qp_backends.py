@@ -11,13 +11,13 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
-from rcmqp.solvers.qp_backend import STATUSES, QPBackend
-from rcmqp.solvers.qp_problem import QPFormulation, QPSettings
+from rcmqp.solvers.qp.backend import STATUSES, QPBackend
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 from rcmqp.solvers.registry import available_solvers, make_backend
-from rcmqp.terms import ModelTerms
-from rcmqp.trajectory import FixedPoint
 
 # (backend name, solver, relative tolerance vs the closed form with inactive limits).
 # Exact active-set solvers (daqp, quadprog, qpoases) solve the KKT system directly: measured

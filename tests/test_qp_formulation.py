@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from rcmqp.limits import FR3_LIMITS
-from rcmqp.solvers.qp_problem import joint_acceleration_bounds
+from rcmqp.limits.joint_limits import FR3_LIMITS
+from rcmqp.solvers.qp.formulation import joint_acceleration_bounds
 
 DT = 1e-3
 

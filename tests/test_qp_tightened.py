@@ -12,9 +12,9 @@ from dataclasses import replace
 
 import pytest
 
-from rcmqp.controllers import make_controller_backend
-from rcmqp.run import simulate
-from rcmqp.scenario import SpiralScenario
+from rcmqp.app.controllers import make_controller_backend
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate
 
 SCALE = 0.28
 

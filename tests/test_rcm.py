@@ -7,10 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks import RCM, TipTracking
-from rcmqp.terms import ModelTerms
-from rcmqp.trajectory import FixedPoint
 from tests.conftest import random_state, tool_points
 
 H = 1e-3  # time step of the central differences [s]

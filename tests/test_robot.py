@@ -7,8 +7,8 @@ import pinocchio as pin
 import pytest
 
 from rcmqp import FR3_LIMITS, RobotModel, ToolSpec
-from rcmqp.description import PANDA_FLANGE, panda_urdf_path
-from rcmqp.robot import PANDA_READY_Q
+from rcmqp.model.description import PANDA_FLANGE, panda_urdf_path
+from rcmqp.model.robot import PANDA_READY_Q
 from tests.conftest import tool_points
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits import FR3_LIMITS
-from rcmqp.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
+from rcmqp.limits.joint_limits import FR3_LIMITS
+from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
 DT = 1e-3
 STEP = 1000.0 * DT  # FR3 rate limit per step [N m]

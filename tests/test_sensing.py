@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.loop import SimulatedRobot
-from rcmqp.scenario import SpiralScenario
+from rcmqp.runtime.loop import SimulatedRobot
 from rcmqp.sim.sensing import FR3_SENSING, IDEAL_SENSING, SensedRobot, Sensing
 
 

@@ -8,9 +8,9 @@ import pinocchio as pin
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
 from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
-from rcmqp.trajectory import FixedPoint, SinusoidalPoint
 from tests.conftest import random_state, tool_points
 
 

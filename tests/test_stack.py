@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from rcmqp.stack import TaskStack
+from rcmqp.app.trajectory import FixedPoint
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
-from rcmqp.terms import ModelTerms
-from rcmqp.trajectory import FixedPoint
 from tests.conftest import tool_points
 
 Q = np.array([0.1, -0.6, 0.1, -2.2, 0.0, 1.7, 0.5])

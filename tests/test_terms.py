@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rcmqp.exceptions import FrameNotFoundError
-from rcmqp.terms import ModelTerms
+from rcmqp.model.terms import ModelTerms
 from tests.conftest import random_state
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rcmqp.app.trajectory import SinusoidalPoint, Spiral, TrapezoidalProfile
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.trajectory import SinusoidalPoint, Spiral, TrapezoidalProfile
 
 
 def test_trapezoid_boundaries_and_continuity():

@@ -10,9 +10,9 @@ import pinocchio as pin
 import pytest
 
 from rcmqp import Controller, InvalidInputError
-from rcmqp.robot import PANDA_READY_Q
+from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.solvers.baselines.udwadia_kalaba import UdwadiaKalaba, spd_sqrt, truncated_pinv
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.udwadia_kalaba import UdwadiaKalaba, spd_sqrt, truncated_pinv
 from tests import aba_loop
 
 ROBOT, N = aba_loop.ROBOT, aba_loop.N

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from rcmqp import Controller, InvalidInputError
-from rcmqp.robot import PANDA_READY_Q
+from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.model.terms import ModelTerms
+from rcmqp.solvers.baselines.z_approach import ZApproach, null_basis, project_basis, z_sharp
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.z_approach import ZApproach, null_basis, project_basis, z_sharp
-from rcmqp.terms import ModelTerms
 from tests import aba_loop
 
 ROBOT, N = aba_loop.ROBOT, aba_loop.N

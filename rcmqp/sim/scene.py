@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from rcmqp.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.robot import RobotModel
+from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
+from rcmqp.model.robot import RobotModel
 
 TROCAR_BODY = "trocar"
 MUJOCO_COMPILER = '<mujoco><compiler fusestatic="false" discardvisual="true" inertiafromgeom="false"/></mujoco>'

@@ -1,6 +1,6 @@
 """Measurement and actuation effects at the robot boundary, as a wrapper of a :class:`RobotIO`.
 
-:class:`SensedRobot` wraps e.g. :class:`rcmqp.loop.SimulatedRobot` and adds, each switchable:
+:class:`SensedRobot` wraps e.g. :class:`rcmqp.runtime.loop.SimulatedRobot` and adds, each switchable:
 
 - encoder noise: q_meas = q + n, n ~ N(0, noise_std²) per joint and read [rad], seeded;
 - a velocity estimate from the measured positions instead of the simulator's true q̇:
@@ -68,7 +68,7 @@ rate-limited torque that destabilizes the loop; 5e-7 rad is stable."""
 
 
 class SensedRobot:
-    """A :class:`~rcmqp.loop.RobotIO` adding :class:`Sensing` effects to another RobotIO.
+    """A :class:`~rcmqp.runtime.loop.RobotIO` adding :class:`Sensing` effects to another RobotIO.
 
     ``simulation`` (if the wrapped IO has one) is exposed so the run log can read the true
     joint acceleration. ``applied`` is the torque that reached the robot at the last write [N m].

@@ -8,9 +8,9 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
-from rcmqp.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.robot import RobotModel
+from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
+from rcmqp.model.robot import RobotModel
 from rcmqp.sim.scene import TROCAR_BODY, JointRealism, build_scene
 from rcmqp.sim.tissue import Tissue, TissueForce
 from rcmqp.tasks.rcm import PointTrajectory

@@ -1,4 +1,4 @@
-"""What every controller backend provides: torque from a :class:`~rcmqp.problem.Problem`."""
+"""What every controller backend provides: torque from a :class:`~rcmqp.formulation.problem.Problem`."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from rcmqp.problem import Problem
+from rcmqp.formulation.problem import Problem
 
 
 class Backend(ABC):
@@ -23,7 +23,7 @@ class Backend(ABC):
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget any state carried between steps (warm starts, previous torque, bases); called by
-        :meth:`rcmqp.controller.Controller.reset` before a new run."""
+        :meth:`rcmqp.runtime.controller.Controller.reset` before a new run."""
 
     @abstractmethod
     def solve(self, problem: Problem) -> np.ndarray:

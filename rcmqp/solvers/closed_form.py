@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.problem import Problem
+from rcmqp.formulation.problem import Problem
+from rcmqp.formulation.stack import spd_inverse
 from rcmqp.solvers.base import Backend
-from rcmqp.stack import spd_inverse
 
 
 class ClosedForm(Backend):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits import JointLimits
+from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 
@@ -12,8 +12,8 @@ BACKENDS = ("closed-form", "proxsuite", "qpsolvers", "casadi", "compiled-qp", "q
 
 def available_solvers() -> dict[str, list[str]]:
     """Solvers usable on this machine, per backend family."""
-    from rcmqp.solvers.casadi_backend import installed_plugins
-    from rcmqp.solvers.qpsolvers_backend import installed_solvers
+    from rcmqp.solvers.qp.casadi_backend import installed_plugins
+    from rcmqp.solvers.qp.qpsolvers_backend import installed_solvers
 
     return {"proxsuite": ["proxsuite"], "qpsolvers": installed_solvers(), "casadi": installed_plugins()}
 
@@ -35,12 +35,12 @@ def make_backend(
 
     name: "closed-form", "proxsuite" (persistent dense proxsuite), "qpsolvers" (solver= a
     qpsolvers name, default daqp), "casadi" (solver= a conic plugin, default qpoases),
-    "compiled-qp" (solver= daqp or qpoases: :class:`~rcmqp.solvers.compiled_qp.CompiledQP`, the
+    "compiled-qp" (solver= daqp or qpoases: :class:`~rcmqp.solvers.compiled.qp.CompiledQP`, the
     QP data from one compiled casadi Function, fused step; the paper's stack only) or "qp"
     with solver= "proxsuite", a qpsolvers name, "casadi:<plugin>" or "compiled:<plugin>". limits default to
     ``robot.limits`` (or, without a robot, to the robot the controller binds);
     torque_limit_scale multiplies tau_max. Other keywords go to the backend (mode, dt, eps_abs,
-    max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp_problem.QPSettings`).
+    max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp.formulation.QPSettings`).
     """
     key = name.lower().replace("_", "-")
     if key == "closed-form":
@@ -65,25 +65,25 @@ def make_backend(
         else:
             key = "qpsolvers"
     if key == "proxsuite":
-        from rcmqp.solvers.proxsuite_backend import ProxsuiteBackend
+        from rcmqp.solvers.qp.proxsuite_backend import ProxsuiteBackend
 
         if solver not in (None, "proxsuite"):
             raise InvalidInputError(f"backend 'proxsuite' has no solver choice (got {solver!r})")
         return ProxsuiteBackend(limits=limits, **options)
     if key == "qpsolvers":
-        from rcmqp.solvers.qpsolvers_backend import QpsolversBackend, installed_solvers
+        from rcmqp.solvers.qp.qpsolvers_backend import QpsolversBackend, installed_solvers
 
         solver = solver or "daqp"
         if solver not in installed_solvers():
             raise InvalidInputError(f"unknown QP solver {solver!r}; available: {_solver_list()}")
         return QpsolversBackend(solver, limits=limits, **options)
     if key == "compiled-qp":
-        # compiled QP data + casadi conic, fused step (rcmqp.solvers.compiled_qp); solver= daqp | qpoases
-        from rcmqp.solvers.compiled_qp import CompiledQP
+        # compiled QP data + casadi conic, fused step (rcmqp.solvers.compiled.qp); solver= daqp | qpoases
+        from rcmqp.solvers.compiled.qp import CompiledQP
 
         return CompiledQP(solver or "daqp", limits=limits, **options)
     if key == "casadi":
-        from rcmqp.solvers.casadi_backend import CasadiBackend, installed_plugins
+        from rcmqp.solvers.qp.casadi_backend import CasadiBackend, installed_plugins
 
         solver = solver or "qpoases"
         if solver not in installed_plugins():

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.terms import ModelTerms
+from rcmqp.model.terms import ModelTerms
 
 
 class TaskRows(NamedTuple):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks.base import Task, gains
-from rcmqp.terms import ModelTerms
 
 
 class NullSpaceImpedance(Task):

@@ -7,8 +7,8 @@ from collections.abc import Callable
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks.base import RowTask, TaskRows, gains
-from rcmqp.terms import ModelTerms
 
 PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks.base import RowTask, TaskRows, gains
 from rcmqp.tasks.rcm import PointTrajectory
-from rcmqp.terms import ModelTerms
 
 
 class TipTracking(RowTask):

@@ -1,0 +1,58 @@
+"""Side-by-side runs of several controllers on one scenario: JSON, markdown and overlay plots."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from rcmqp.app.controllers import make_controller_backend
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import metrics_table, run_and_write, write_json
+
+
+def compare(scenario: SpiralScenario, controllers: list[str], out: str | Path, progress: bool = True) -> dict:
+    """Run each controller on ``scenario`` (same gains for all) and write ``comparison.json``,
+    ``comparison.md`` and ``comparison.png`` into ``out`` (plus each run's own folder)."""
+    out = Path(out)
+    results: dict[str, dict] = {}
+    logs: dict[str, dict] = {}
+    robot = scenario.robot()
+    for name in controllers:
+        backend, residual = make_controller_backend(name, robot=robot)
+        run = replace(scenario, residual=residual)
+        results[name] = run_and_write(run, out / name, backend, progress, name=name)
+        logs[name] = dict(np.load(out / name / "log.npz"))
+    write_json(out / "comparison.json", results)
+    (out / "comparison.md").write_text(metrics_table(results))
+    plot_overlay(logs, out / "comparison.png", title=f"spiral α={scenario.alpha}")
+    return results
+
+
+def plot_overlay(logs: dict[str, dict], path: Path, title: str = "") -> Path:
+    """Tip error norm, RCM residual norm, torque norm and torque-rate norm of each run, overlaid."""
+    fig, axs = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    for name, log in logs.items():
+        t = log["t"]
+        rate = np.vstack([np.zeros((1, log["tau"].shape[1])), np.diff(log["tau"], axis=0) / np.diff(t).mean()])
+        axs[0].plot(t, 1e3 * np.linalg.norm(log["tip_error"], axis=1), lw=0.9, label=name)
+        axs[1].plot(t, 1e3 * np.linalg.norm(log["rcm_residual"], axis=1), lw=0.9, label=name)
+        axs[2].plot(t, np.linalg.norm(log["tau"], axis=1), lw=0.9, label=name)
+        axs[3].plot(t, np.linalg.norm(rate, axis=1), lw=0.6, label=name)
+    labels = ["|tip error| [mm]", "|RCM residual| [mm]", "|τ| w/o gravity [N m]", "|τ̇| [N m/s]"]
+    for ax, label in zip(axs, labels, strict=True):
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7)
+    axs[0].set_title(title)
+    axs[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,396 @@
+"""The paper's Sec. IV experiments as MuJoCo scenarios, with the realism that makes them meaningful.
+
+Cases (Table I): a/b/c — static trocar at insertion factor α = 0.75/0.50/0.25; d — α = 0.25 with
+the trocar moving along z (0.2 Hz, ±0.04 m), ṗ_c and p̈_c fed to the RCM task (and, for
+comparison, without that feed-forward). Interaction (Fig. 6): a push at the flange with and
+without the momentum observer's compensation, and a push–pull on link 2 taken up by the
+null-space compliance (K_n,P = 5 N m/rad).
+
+Realism (:class:`Realism`, each part switchable; defaults below): joint friction and rotor
+armature in the simulated arm only, a controller model with scaled masses, and the sensing
+effects of :mod:`rcmqp.sim.sensing` (encoder noise, estimated velocity, one period of command
+delay, torque-rate limit). Errors are those the controller sees (from the measured state), as
+the paper reconstructs them from the robot state.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from rcmqp.app.metrics import summarize
+from rcmqp.app.plots import plot_run
+from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import metrics_table, write_json
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.sim.scene import JointRealism
+from rcmqp.sim.sensing import FR3_SENSING, IDEAL_SENSING, SensedRobot, Sensing
+from rcmqp.sim.simulation import ExternalForce
+from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.observer import ObservedBackend
+
+EXPERIMENTS = ("insertion", "moving-trocar", "flange-push", "nullspace-push")
+"""Scenario names of ``rcmqp run``."""
+
+FR3_JOINTS = JointRealism(
+    viscous=0.03,
+    coulomb=np.array([0.05, 0.05, 0.05, 0.05, 0.03, 0.03, 0.03]),
+    armature=np.array([0.03, 0.03, 0.03, 0.03, 0.01, 0.01, 0.01]),
+)
+"""Default joint effects of the simulated arm: viscous 0.03 N m s/rad, Coulomb 0.05 N m (joints
+1–4) / 0.03 N m (5–7), armature 0.03 / 0.01 kg m². Meant as what is left after the FR3's own
+link-side joint-torque loop (which compensates most motor friction and rotor inertia), not raw
+gear friction; an assumption, not identified on hardware."""
+
+PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
+    "a": (0.5066, 0.2504, 0.8444, 0.4152, 0.6824),
+    "b": (0.9992, 0.9972, 0.9155, 0.7336, 0.7079),
+    "c": (3.0231, 3.0567, 0.9449, 2.7085, 1.6267),
+    "d": (0.9440, 0.9854, 0.9369, 0.7995, 0.7276),
+}
+"""The paper's FR3 hardware values [1e-3 m]: tip error e_x, e_y, e_z | RCM residual x_c,x, x_c,y."""
+
+CASE_ALPHA = {"a": 0.75, "b": 0.50, "c": 0.25, "d": 0.25}
+TROCAR_AMPLITUDE = 0.04
+"""Moving-trocar amplitude [m] along z (at 0.2 Hz)."""
+
+
+@dataclass(frozen=True)
+class Realism:
+    """What the simulated robot does that the controller's model does not (see module doc).
+
+    joints: friction/armature of the simulated arm (None: off); link_mass_scale / tool_mass_scale:
+    the controller model's masses relative to the simulated ones (1: exact model); sensing:
+    measurement and actuation effects.
+    """
+
+    joints: JointRealism | None = field(default_factory=lambda: FR3_JOINTS)
+    link_mass_scale: float = 1.10
+    tool_mass_scale: float = 1.10
+    sensing: Sensing = FR3_SENSING
+
+    @classmethod
+    def ideal(cls) -> Realism:
+        """Everything off: the controller's model is the simulated arm, perfect sensing."""
+        return cls(None, 1.0, 1.0, IDEAL_SENSING)
+
+    @property
+    def active(self) -> bool:
+        return (self.joints is not None or self.link_mass_scale != 1.0 or self.tool_mass_scale != 1.0
+                or self.sensing.active)
+
+    def describe(self) -> dict:
+        """JSON-ready description."""
+        joints = None
+        if self.joints is not None:
+            joints = {k: np.atleast_1d(getattr(self.joints, k)).tolist() for k in ("viscous", "coulomb", "armature")}
+        s = self.sensing
+        return {
+            "joints": joints, "link_mass_scale": self.link_mass_scale, "tool_mass_scale": self.tool_mass_scale,
+            "sensing": {"noise_std_rad": s.noise_std, "velocity_cutoff_hz": s.velocity_cutoff_hz,
+                        "delay_steps": s.delay_steps, "torque_rate_limit_nm_s": s.torque_rate_limit, "seed": s.seed},
+        }
+
+
+# --- disturbances --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Pulses:
+    """Force profile [N]: a sum of sin² bumps, each (start [s], duration [s], peak force (3,) [N])."""
+
+    pulses: tuple[tuple[float, float, tuple[float, float, float]], ...]
+
+    def __call__(self, t: float) -> np.ndarray:
+        f = np.zeros(3)
+        for start, duration, peak in self.pulses:
+            if start <= t <= start + duration:
+                f += np.asarray(peak, dtype=float) * np.sin(np.pi * (t - start) / duration) ** 2
+        return f
+
+
+@dataclass(frozen=True)
+class PushPull:
+    """Force profile [N]: amplitude (3,) [N] · sin(2π f (t − start)) between start and stop [s],
+    faded in and out over ``ramp`` [s] (a human pushing and pulling)."""
+
+    amplitude: tuple[float, float, float]
+    frequency: float
+    start: float
+    stop: float
+    ramp: float = 0.5
+
+    def __call__(self, t: float) -> np.ndarray:
+        if not self.start <= t <= self.stop:
+            return np.zeros(3)
+        fade = min(1.0, (t - self.start) / self.ramp, (self.stop - t) / self.ramp)
+        return np.asarray(self.amplitude) * fade * np.sin(2 * np.pi * self.frequency * (t - self.start))
+
+
+@dataclass
+class BodyPush:
+    """An :data:`~rcmqp.sim.simulation.ExternalForce`: force(t) [N] on ``body`` applied at the
+    origin of ``at_body`` (default ``body`` itself), world axes."""
+
+    body: str
+    force: Callable[[float], np.ndarray]
+    at_body: str | None = None
+    _ids: tuple[int, int] | None = None
+
+    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> None:
+        if self._ids is None:
+            self._ids = (model.body(self.body).id, model.body(self.at_body or self.body).id)
+        body, at = self._ids
+        f = np.asarray(self.force(t), dtype=float)
+        if not np.any(f):
+            return
+        mujoco.mj_applyFT(model, data, f, np.zeros(3), data.xpos[at].copy(), body, data.qfrc_applied)
+
+
+def flange_push(force: float = 8.0) -> BodyPush:
+    """The flange push: a sin² bump of ``force`` [N] along +x at 5–8 s, then along −y at 11–14 s."""
+    return BodyPush("panda_link8", Pulses(((5.0, 3.0, (force, 0.0, 0.0)), (11.0, 3.0, (0.0, -force, 0.0)))))
+
+
+def link2_push_pull(force: float = 6.0) -> BodyPush:
+    """Push–pull on link 2 at the elbow (the origin of link 3), ``force`` [N] along x and y at
+    0.25 Hz from 3 to 17 s."""
+    return BodyPush("panda_link2", PushPull((force, force, 0.0), 0.25, 3.0, 17.0), at_body="panda_link3")
+
+
+# --- running -------------------------------------------------------------------------------------
+
+
+@dataclass
+class CaseResult:
+    """One simulated run: its log arrays, metrics and (if used) the observer's history."""
+
+    name: str
+    scenario: SpiralScenario
+    arrays: dict[str, np.ndarray]
+    metrics: dict
+    observer: dict[str, np.ndarray] | None = None
+    disturbances: list[ExternalForce] = field(default_factory=list)
+
+
+def simulate_case(
+    name: str, scenario: SpiralScenario, realism: Realism, observer_gain: float | None = None,
+    disturbances: Sequence[ExternalForce] = (), backend: Backend | None = None, progress: bool = True,
+) -> CaseResult:
+    """Run ``scenario`` with ``realism`` (its joint part replaces ``scenario.realism``), an optional
+    observer of gain K_O [1/s] whose compensation is added to the backend's torque, and extra
+    disturbances on the simulated arm."""
+    scenario = replace(scenario, realism=realism.joints)
+    robot = scenario.robot()
+    model = None
+    if realism.link_mass_scale != 1.0 or realism.tool_mass_scale != 1.0:
+        model = robot.with_scaled_masses(realism.link_mass_scale, realism.tool_mass_scale)
+    backend = backend or ClosedForm()
+    if observer_gain:
+        backend = ObservedBackend(backend, observer_gain)
+    controller, simulation = scenario.build(backend, model)
+    simulation.external.extend(disturbances)
+    io = SimulatedRobot(simulation)
+    if realism.sensing.active:
+        io = SensedRobot(io, realism.sensing)
+    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
+    if progress:
+        print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
+    start = time.perf_counter()
+    run_loop(controller, io, scenario.steps, log, progress)
+    wall = time.perf_counter() - start
+    arrays = log.arrays()
+    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
+    metrics.update(
+        case=name, realism=realism.describe(), observer_gain=observer_gain,
+        trocar_amplitude_m=scenario.trocar_amplitude, trocar_feed_forward=scenario.trocar_feed_forward,
+        tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
+    )
+    observer = backend.arrays() if isinstance(backend, ObservedBackend) else None
+    return CaseResult(name, scenario, arrays, metrics, observer, list(disturbances))
+
+
+def _force_of(result: CaseResult) -> Callable[[float], np.ndarray] | None:
+    forces = [d.force for d in result.disturbances if isinstance(d, BodyPush)]
+    if not forces:
+        return None
+    return lambda t: sum((f(t) for f in forces), np.zeros(3))
+
+
+def write_case(result: CaseResult, out: str | Path) -> Path:
+    """Write log.npz, metrics.json, table.md, the time-series plots, rcm_3d.png and (with a push
+    or observer) interaction.png into ``out``."""
+    out = Path(out)
+    RunLog.save_arrays(result.arrays, out / "log.npz")
+    if result.observer is not None:
+        RunLog.save_arrays(result.observer, out / "observer.npz")
+    write_json(out / "metrics.json", result.metrics)
+    (out / "table.md").write_text(metrics_table({result.name: result.metrics}))
+    title = f"{result.name} α={result.scenario.alpha}"
+    plot_run(result.arrays, out, title=title)
+    plot_rcm_3d(result.arrays, result.scenario.robot().tool.length, out / "rcm_3d.png", title)
+    force = _force_of(result)
+    if force is not None or result.observer is not None:
+        plot_interaction(result.arrays, out / "interaction.png", force, result.observer, title)
+    return out
+
+
+def base_scenario(duration: float = 20.0, **overrides) -> SpiralScenario:
+    """The paper's spiral (r 0.02 m, pitch 0.015 m, T [s]) with the trocar tissue on (300 N/m, 5 N s/m)."""
+    settings = {"tissue_stiffness": 300.0, "tissue_damping": 5.0, **overrides}
+    return SpiralScenario(duration=duration, **settings)
+
+
+def case_scenario(case: str, base: SpiralScenario, feed_forward: bool = True) -> SpiralScenario:
+    """Scenario of Table I case a–d derived from ``base`` (α and trocar motion set by the case)."""
+    amplitude = TROCAR_AMPLITUDE if case == "d" else 0.0
+    return replace(base, alpha=CASE_ALPHA[case], trocar_amplitude=amplitude, trocar_frequency=0.2,
+                   trocar_feed_forward=feed_forward)
+
+
+def case_dir(case: str, alpha: float, suffix: str = "") -> str:
+    return f"{case}_alpha{alpha:.2f}{suffix}"
+
+
+def mm_list(values: Sequence[float]) -> list[float]:
+    return [round(float(v) * 1e3, 4) for v in values]
+
+
+def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
+    """Table I (markdown, JSON-ready dict) of the simulated cases next to the paper's hardware values."""
+    lines = [
+        "| case | α | source | tip e_x | tip e_y | tip e_z | RCM x_c,x | RCM x_c,y | RCM ≤ paper |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    data: dict = {"units": "1e-3 m (mean absolute value over the run)", "cases": {}}
+    for key, result in results.items():
+        m = result.metrics
+        tip, rcm = mm_list(m["tip_error_mean_abs_m"]), mm_list(m["rcm_residual_mean_abs_m"])
+        paper = PAPER_TABLE_I.get(key)
+        entry = {"alpha": result.scenario.alpha, "trocar_feed_forward": result.scenario.trocar_feed_forward,
+                 "trocar_amplitude_m": result.scenario.trocar_amplitude,
+                 "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm}}
+        below = ""
+        if paper is not None:
+            entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
+            entry["rcm_at_or_below_paper"] = [bool(s <= p) for s, p in zip(rcm, paper[3:], strict=True)]
+            below = "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
+        data["cases"][key] = entry
+        label = key if paper is not None else f"{key} (extra)"
+        lines.append(f"| {label} | {result.scenario.alpha:.2f} | simulation | "
+                     + " | ".join(f"{v:.4f}" for v in tip + rcm) + f" | {below} |")
+        if paper is not None:
+            lines.append(f"| {key} | {result.scenario.alpha:.2f} | paper (FR3) | "
+                         + " | ".join(f"{v:.4f}" for v in paper) + " | |")
+    return "\n".join(lines) + "\n", data
+
+
+def _comparison_md(results: dict[str, CaseResult], title: str) -> str:
+    return f"## {title}\n\n" + metrics_table({k: r.metrics for k, r in results.items()})
+
+
+def _write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "") -> None:
+    md = _comparison_md(results, title) + extra
+    (out / "summary.md").write_text(md)
+    write_json(out / "summary.json", {k: r.metrics for k, r in results.items()})
+    plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
+
+
+def run_insertion(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
+                  observer_gain: float | None = None) -> dict[str, CaseResult]:
+    """Cases a–c (α = 0.75, 0.50, 0.25), one subdirectory each, plus summary.md/json."""
+    out = Path(out)
+    results = {}
+    for case in ("a", "b", "c"):
+        scenario = case_scenario(case, base)
+        result = simulate_case(case, scenario, realism, observer_gain, progress=progress)
+        write_case(result, out / case_dir(case, scenario.alpha))
+        results[case] = result
+    table, _ = table_one(results)
+    _write_summary(out, results, "insertion depth (cases a–c)", "\n" + table)
+    return results
+
+
+def run_moving_trocar(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
+                      observer_gain: float | None = None) -> dict[str, CaseResult]:
+    """Case d with the ṗ_c, p̈_c feed-forward and, for comparison, without it."""
+    out = Path(out)
+    results = {}
+    for key, ff in (("d", True), ("d_no_feedforward", False)):
+        scenario = case_scenario("d", base, feed_forward=ff)
+        result = simulate_case(key, scenario, realism, observer_gain, progress=progress)
+        write_case(result, out / case_dir("d", scenario.alpha, "" if ff else "_no_feedforward"))
+        results[key] = result
+    table, _ = table_one(results)
+    _write_summary(out, results, "moving trocar (case d), with and without ṗ_c, p̈_c feed-forward", "\n" + table)
+    return results
+
+
+def run_flange_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
+                    observer_gain: float = 50.0, force: float = 8.0) -> dict[str, CaseResult]:
+    """Spiral at α = 0.5 with a push at the flange, without and with observer compensation."""
+    out = Path(out)
+    scenario = replace(base, alpha=0.5, trocar_amplitude=0.0)
+    results = {}
+    for key, gain in (("without_observer", None), ("with_observer", observer_gain)):
+        result = simulate_case(key, scenario, realism, gain, [flange_push(force)], progress=progress)
+        write_case(result, out / key)
+        results[key] = result
+    _write_summary(out, results, f"flange push ({force} N peak), without / with observer K_O={observer_gain} 1/s")
+    return results
+
+
+def run_nullspace_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
+                       force: float = 6.0) -> dict[str, CaseResult]:
+    """Spiral at α = 0.5 with K_n,P = 5 N m/rad, without and with a push–pull on link 2."""
+    out = Path(out)
+    scenario = replace(base, alpha=0.5, trocar_amplitude=0.0, kp_null=5.0)
+    results = {}
+    for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force)])):
+        result = simulate_case(key, scenario, realism, None, pushes, progress=progress)
+        q = result.arrays["q"]
+        result.metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist()
+        write_case(result, out / key)
+        results[key] = result
+    extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
+        f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()
+    )
+    _write_summary(out, results, f"null-space push–pull on link 2 ({force} N), K_n,P = 5 N m/rad", extra)
+    return results
+
+
+def run_table(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
+              observer_gain: float | None = None) -> tuple[str, dict]:
+    """Cases a–d (and d without feed-forward, as an extra row); writes table.md and table.json."""
+    out = Path(out)
+    results: dict[str, CaseResult] = {}
+    for case in ("a", "b", "c", "d"):
+        scenario = case_scenario(case, base)
+        results[case] = simulate_case(case, scenario, realism, observer_gain, progress=progress)
+        write_case(results[case], out / case_dir(case, scenario.alpha))
+    scenario = case_scenario("d", base, feed_forward=False)
+    results["d_no_feedforward"] = simulate_case("d_no_feedforward", scenario, realism, observer_gain,
+                                                progress=progress)
+    write_case(results["d_no_feedforward"], out / case_dir("d", scenario.alpha, "_no_feedforward"))
+    table, data = table_one(results)
+    data.update(realism=realism.describe(), duration_s=base.duration, observer_gain=observer_gain,
+                tissue={"stiffness_n_m": base.tissue_stiffness, "damping_n_s_m": base.tissue_damping})
+    header = (f"# Table I — simulation (MuJoCo, realism {'on' if realism.active else 'off'}, "
+              f"T = {base.duration} s) vs the paper's FR3 hardware\n\nUnits 1e-3 m, mean absolute value.\n\n")
+    (out / "table.md").write_text(header + table + "\n" + _comparison_md(results, "all metrics"))
+    write_json(out / "table.json", data)
+    plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", "Table I cases")
+    return table, data
+
+
+# --- command line (hooked into rcmqp.cli.main) --------------------------------------------------------
+
+

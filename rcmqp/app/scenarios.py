@@ -1,0 +1,117 @@
+"""The paper's spiral scenario: trocar placed from the insertion factor α, spiral tip reference."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral, TrapezoidalProfile
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.model.description import ToolSpec
+from rcmqp.model.robot import PANDA_READY_Q, RobotModel
+from rcmqp.model.terms import ModelTerms
+from rcmqp.runtime.controller import Controller
+from rcmqp.sim.scene import JointRealism
+from rcmqp.sim.simulation import Simulation
+from rcmqp.sim.tissue import Tissue
+from rcmqp.solvers.base import Backend
+from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
+
+
+@dataclass
+class SpiralScenario:
+    """Settings of a spiral run (SI units).
+
+    alpha: insertion factor — the trocar starts on the shaft α·L from the tip, so the insertion
+    depth is α·L (MATH.md convention; the paper's printed formula measures from the reference
+    point instead). duration [s]; turns of the helix (not given in the paper; 4 by default);
+    gains kp_* [N/m, N m/rad] with kd = 2·sqrt(kp); tissue stiffness [N/m] / damping [N s/m];
+    trocar_amplitude [m] and trocar_frequency [Hz] of a sinusoidal trocar motion along z
+    (amplitude 0: static); trocar_feed_forward feeds ṗ_c, p̈_c to the RCM task; trocar_offset [m]
+    moves the trocar off the shaft at the start (along the r-frame x-axis), so the RCM task first
+    has to pull the shaft onto it.
+    """
+
+    alpha: float = 0.5
+    duration: float = 20.0
+    turns: float = 4.0
+    radius: float = 0.02
+    pitch: float = 0.015
+    kp_rcm: float = 1500.0
+    kp_tip: float = 1000.0
+    kp_null: float = 5.0
+    tissue_stiffness: float = 0.0
+    tissue_damping: float = 0.0
+    trocar_amplitude: float = 0.0
+    trocar_frequency: float = 0.2
+    trocar_feed_forward: bool = True
+    trocar_offset: float = 0.0
+    tool_mass: float = 0.2
+    residual: str = "2d"
+    dt: float = 1e-3
+    q0: np.ndarray = field(default_factory=lambda: PANDA_READY_Q.copy())
+    realism: JointRealism | None = None
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise InvalidInputError(f"alpha must be in (0, 1) (insertion depth α·L), got {self.alpha}")
+        if not self.duration > 0:
+            raise InvalidInputError(f"duration must be positive [s], got {self.duration}")
+
+    @property
+    def steps(self) -> int:
+        return round(self.duration / self.dt)
+
+    def robot(self) -> RobotModel:
+        return RobotModel.panda(ToolSpec(mass=self.tool_mass))
+
+    def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+        """Tool reference and tip positions [m] at q0."""
+        p_r, p_t, _ = self._initial_frames(robot)
+        return p_r, p_t
+
+    def _initial_frames(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        terms = ModelTerms(robot)
+        ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
+        terms.update(self.q0, np.zeros(robot.n), 0.0)
+        return terms.frame(ref).position, terms.frame(tip).position, terms.frame(ref).rotation
+
+    def trocar_center(self, robot: RobotModel) -> np.ndarray:
+        p_r, p_t, rotation = self._initial_frames(robot)
+        return p_t + self.alpha * (p_r - p_t) + self.trocar_offset * rotation[:, 0]
+
+    def trocar(self, robot: RobotModel):
+        center = self.trocar_center(robot)
+        if self.trocar_amplitude == 0:
+            return FixedPoint(center)
+        return SinusoidalPoint(center, self.trocar_amplitude, self.trocar_frequency)
+
+    def reference(self, robot: RobotModel) -> Spiral:
+        _, p_t = self.initial_points(robot)
+        return Spiral(p_t, self.radius, self.pitch, self.turns, profile=TrapezoidalProfile(self.duration))
+
+    def stack(self, robot: RobotModel) -> TaskStack:
+        trocar = self.trocar(robot)
+        return TaskStack([
+            RCM(trocar, kp=self.kp_rcm, residual=self.residual, feed_forward=self.trocar_feed_forward),
+            TipTracking(self.reference(robot), kp=self.kp_tip),
+            NullSpaceImpedance(kp=self.kp_null),
+        ])
+
+    def build(
+        self, backend: Backend | None = None, controller_robot: RobotModel | None = None
+    ) -> tuple[Controller, Simulation]:
+        """Controller (on ``controller_robot``, default the true model) and its simulation."""
+        robot = self.robot()
+        model = controller_robot or robot
+        controller = Controller(model, self.stack(model), backend)
+        controller.reset(self.q0)
+        tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
+        simulation = Simulation(robot, self.trocar(robot), tissue, self.dt, self.realism)
+        simulation.reset(self.q0)
+        rcm = controller.stack.levels[0][0]
+        controller.terms.update(self.q0, np.zeros(robot.n), 0.0)
+        rcm.check_on_shaft(controller.terms, robot.tool.length)
+        return controller, simulation

@@ -1,0 +1,80 @@
+"""Run a scenario in simulation and write its metrics, time series, plots and table."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from rcmqp.app.metrics import limit_violations, summarize
+from rcmqp.app.plots import plot_run
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.solvers.base import Backend
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Write JSON atomically (temporary file, then rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(tmp, path)
+
+
+def simulate(
+    scenario: SpiralScenario,
+    backend: Backend | None = None,
+    progress: bool = True,
+    controller_robot=None,
+    limits: JointLimits | None = None,
+) -> tuple[dict, dict]:
+    """Run the scenario; return (log arrays, metrics).
+
+    ``limits`` (default the robot's) are what the limit-violation metrics are measured against.
+    """
+    controller, simulation = scenario.build(backend, controller_robot)
+    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
+    start = time.perf_counter()
+    run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress)
+    wall = time.perf_counter() - start
+    arrays = log.arrays()
+    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
+    limits = limits or controller.robot.limits
+    metrics.update(limit_violations(arrays, scenario.dt, limits.tau_max, limits.tau_rate_max))
+    if controller.backend.name not in ("closed-form",) and "status" in arrays:
+        metrics["qp_status_counts"] = metrics["status_counts"]
+    return arrays, metrics
+
+
+def metrics_table(rows: dict[str, dict]) -> str:
+    """Markdown table of the headline metrics, one row per run (errors in mm)."""
+    head = ("| run | tip error mean abs x/y/z [mm] | RCM residual mean abs [mm] | RCM max [mm] | "
+            "torque mean abs [N m] | torque peak [N m] | torque rate mean [N m/s] | step median [µs] |")
+    lines = [head, "|" + "---|" * 8]
+    for name, m in rows.items():
+        tip = "/".join(f"{v * 1e3:.3g}" for v in m["tip_error_mean_abs_m"])
+        rcm = "/".join(f"{v * 1e3:.3g}" for v in m["rcm_residual_mean_abs_m"])
+        lines.append(
+            f"| {name} | {tip} | {rcm} | {m['rcm_residual_max_abs_m'] * 1e3:.3g} | {m['torque_mean_abs_nm']:.3g} | "
+            f"{m['torque_peak_nm']:.3g} | {m['torque_rate_mean_abs_nm_s']:.3g} | {m['control_step_median_us']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run_and_write(
+    scenario: SpiralScenario, out: str | Path, backend: Backend | None = None, progress: bool = True,
+    name: str = "spiral", controller_robot=None, limits: JointLimits | None = None,
+) -> dict:
+    """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out``."""
+    out = Path(out)
+    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits)
+    RunLog.save_arrays(arrays, out / "log.npz")
+    write_json(out / "metrics.json", metrics)
+    (out / "table.md").write_text(metrics_table({name: metrics}))
+    plot_run(arrays, out, title=f"{name} α={scenario.alpha} ({metrics['controller']})")
+    return metrics

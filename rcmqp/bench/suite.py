@@ -1,0 +1,642 @@
+"""Per-step controller benchmarks (issue 6): step time split, QP backends, scaling, throughput.
+
+Method: the spiral is simulated once with the closed form; its states (q, q̇, t) are then replayed
+through each controller, so every backend is timed on exactly the same states. Each step is split
+into model terms (:meth:`ModelTerms.update`), problem assembly (:meth:`TaskStack.evaluate`) and
+solve (:meth:`Backend.solve`), timed with ``time.perf_counter``. T0 is the median time of
+pinocchio's ``computeAllTerms`` alone on the same states, timed right before each step of the
+same replay, so ratios to T0 cancel most of the machine's noise. Times are in µs.
+
+Run ``python benchmarks/bench.py --out DIR`` or ``rcmqp bench --out DIR`` (``--quick`` for a
+short run). Writes DIR/bench.json and DIR/bench.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+import platform
+import subprocess
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+from tqdm import tqdm
+
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate, write_json
+from rcmqp.app.trajectory import FixedPoint, Spiral, TrapezoidalProfile
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.model.description import ToolSpec
+from rcmqp.model.robot import RobotModel
+from rcmqp.model.terms import ModelTerms
+from rcmqp.runtime.controller import Controller
+from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
+
+TARGETS = {
+    "closed_form_step_over_T0": 5.0,
+    "qp_limits_step_over_T0": 7.0,
+    "p99_over_median": 3.0,
+    "max_step_us": 1000.0,
+    "closed_form_sim_realtime_factor": 20.0,
+}
+"""The issue's targets (ratios measured in the same run)."""
+
+SKIPPED = {
+    "casadi-highs": "single solves of this 17-variable QP took from 0.3 s to over 40 s (HiGHS QP active set, "
+                    "iteration counts in the millions) in a trial run: unusable at 1 kHz; --include-slow times it",
+}
+"""Backends left out of the default run, with the reason (seen, not guessed)."""
+
+LIMIT_VARIANTS = ("off", "inactive", "active")
+"""QP limits: none; torque + rate + joint limits of the FR3 (not binding on the spiral); the torque
+box scaled down until it binds on part of the spiral."""
+
+
+@dataclass
+class BenchSettings:
+    """What to run. steps: replayed states per backend (consecutive, from ``start_time`` [s]);
+    sim_duration [s] of the throughput runs (backends slower than ``slow_step_us`` per step are
+    simulated for ``slow_sim_duration`` instead); budget_s: wall-time cap of one replay; arms:
+    scaling sizes."""
+
+    steps: int = 4000
+    start_time: float = 2.0
+    sim_duration: float = 20.0
+    slow_sim_duration: float = 1.0
+    slow_step_us: float = 250.0
+    budget_s: float = 8.0
+    arms: tuple[int, ...] = (1, 2, 3)
+    scaling_steps: int = 3000
+    qp: bool = True
+    include_slow: bool = False
+    progress: bool = True
+
+    @classmethod
+    def quick(cls) -> BenchSettings:
+        return cls(steps=800, sim_duration=2.0, slow_sim_duration=0.5, scaling_steps=600, budget_s=2.0)
+
+
+# ---- timing on replayed states ---------------------------------------------------------------
+
+
+@dataclass
+class States:
+    """Replayed states: q [rad], dq [rad/s] of shape (N, n), t [s] of shape (N,)."""
+
+    q: np.ndarray
+    dq: np.ndarray
+    t: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def tiled(self, arms: int) -> States:
+        """The same states for ``arms`` identical arms side by side."""
+        return States(np.tile(self.q, arms), np.tile(self.dq, arms), self.t)
+
+
+@dataclass
+class StepTimes:
+    """Per-step times [µs] of one controller on the replayed states, its torques and statuses."""
+
+    terms: np.ndarray
+    assembly: np.ndarray
+    solve: np.ndarray
+    tau: np.ndarray
+    status: list[str]
+    failed_stage: np.ndarray
+    compute_all_terms: np.ndarray
+
+    @property
+    def step(self) -> np.ndarray:
+        return self.terms + self.assembly + self.solve
+
+
+def time_steps(
+    controller: Controller, states: States, desc: str = "", progress: bool = True, budget_s: float | None = None
+) -> StepTimes:
+    """Replay ``states`` through ``controller`` and time each part of every step [µs].
+
+    Right before each step, ``pin.computeAllTerms`` alone is timed on the same state (own Data), so
+    that T0 sees the same machine conditions as the step it is compared with: on these noisy
+    machines the speed drifts by up to 1.5× within seconds. With ``budget_s`` the replay stops
+    after that much wall time (at least 100 steps): slow backends are timed on the first states.
+    """
+    n, count = controller.robot.n, len(states)
+    parts = np.zeros((count, 4))
+    model, t0_data = controller.robot.model, controller.robot.model.createData()
+    tau = np.zeros((count, n))
+    status: list[str] = []
+    failed = np.zeros(count, dtype=bool)
+    terms, stack, backend = controller.terms, controller.stack, controller.backend
+    fused = getattr(backend, "fused_step", None)  # CompiledClosedForm: the whole step in one call
+    clock = time.perf_counter
+    deadline = clock() + budget_s if budget_s else float("inf")
+    done = count
+    for k in tqdm(range(count), desc=desc, disable=not progress, leave=False, mininterval=0.5):
+        if k >= 100 and clock() > deadline:
+            done = k
+            break
+        q, dq, t = states.q[k], states.dq[k], float(states.t[k])
+        z = clock()
+        pin.computeAllTerms(model, t0_data, q, dq)
+        a = clock()
+        if fused is not None:  # not split: terms, rows and law are one step (reported as "solve")
+            b = c = a
+            tau[k] = fused(terms, q, dq, t)
+        else:
+            terms.update(q, dq, t)
+            b = clock()
+            problem = stack.evaluate(terms)
+            c = clock()
+            tau[k] = backend.solve(problem)
+        d = clock()
+        parts[k] = (b - a, c - b, d - c, a - z)
+        status.append(backend.status)
+        failed[k] = any(not ok for _, ok in getattr(backend, "stage_log", ()))
+    parts = parts[:done] * 1e6
+    return StepTimes(parts[:, 0], parts[:, 1], parts[:, 2], tau[:done], status, failed[:done], parts[:, 3])
+
+
+def time_compute_all_terms(model: pin.Model, states: States) -> np.ndarray:
+    """Per-call time [µs] of ``pin.computeAllTerms`` alone on ``states``."""
+    data = model.createData()
+    out = np.zeros(len(states))
+    clock = time.perf_counter
+    for k in range(len(states)):
+        q, dq = states.q[k], states.dq[k]
+        a = clock()
+        pin.computeAllTerms(model, data, q, dq)
+        out[k] = clock() - a
+    return out * 1e6
+
+
+def summary(times: StepTimes, reference_tau: np.ndarray | None) -> dict:
+    """The bench.json entry of one timed run; ratios are to this run's own T0."""
+    step = times.step
+    t0 = float(np.median(times.compute_all_terms))
+    median, p99 = float(np.median(step)), float(np.percentile(step, 99))
+    entry = {
+        "steps_timed": len(step),
+        "step_median_us": median,
+        "step_p99_us": p99,
+        "step_max_us": float(step.max()),
+        "terms_median_us": float(np.median(times.terms)),
+        "assembly_median_us": float(np.median(times.assembly)),
+        "solve_median_us": float(np.median(times.solve)),
+        "solve_p99_us": float(np.percentile(times.solve, 99)),
+        "T0_us": t0,
+        "step_over_T0": median / t0,
+        "p99_over_median": p99 / median,
+        "status_counts": dict(Counter(times.status)),
+        "steps_with_failed_stage": int(times.failed_stage.sum()),
+        "max_rel_diff_vs_closed_form": None,
+        # steps on which some QP stage failed (infeasible, iteration cap or rejected answer)
+        "infeasible_step_max_us": float(step[times.failed_stage].max()) if times.failed_stage.any() else None,
+        "sim_realtime_factor": None,
+    }
+    if reference_tau is not None:
+        scale = np.maximum(np.abs(reference_tau).max(axis=1), 1.0)
+        reference_tau = reference_tau[: len(step)]
+        scale = scale[: len(step)]
+        entry["max_rel_diff_vs_closed_form"] = float((np.abs(times.tau - reference_tau).max(axis=1) / scale).max())
+    return entry
+
+
+# ---- backends --------------------------------------------------------------------------------
+
+
+def _proxsuite_cold(**options) -> Backend:
+    """The persistent proxsuite backend without warm start (no initial guess each solve)."""
+    import proxsuite
+
+    from rcmqp.solvers.qp.proxsuite_backend import ProxsuiteBackend
+
+    class ColdProxsuite(ProxsuiteBackend):
+        def _setup(self, form) -> None:
+            super()._setup(form)
+            self.qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
+
+    backend = ColdProxsuite(**options)
+    backend.name = "qp-proxsuite-cold"
+    return backend
+
+
+def qp_backends() -> dict[str, Callable[..., Backend]]:
+    """Factories ``options -> Backend`` of every QP backend installed, by a short name; empty if
+    the QP backends are not available."""
+    try:
+        from rcmqp.solvers.registry import available_solvers, make_backend
+    except ImportError:
+        return {}
+    out: dict[str, Callable[..., Backend]] = {
+        "proxsuite-warm": lambda **o: make_backend("proxsuite", **o),
+        "proxsuite-cold": _proxsuite_cold,
+    }
+    solvers = available_solvers()
+    for s in solvers.get("qpsolvers", []):
+        out[f"qpsolvers-{s}"] = lambda s=s, **o: make_backend("qpsolvers", solver=s, **o)
+    for p in solvers.get("casadi", []):
+        out[f"casadi-{p}"] = lambda p=p, **o: make_backend("casadi", solver=p, **o)
+    # QP data from one compiled casadi Function + conic, fused step (rcmqp.solvers.compiled.qp)
+    for p in ("daqp", "qpoases"):
+        if p in solvers.get("casadi", []):
+            out[f"compiled-qp-{p}"] = lambda p=p, **o: make_backend("compiled-qp", solver=p, **o)
+    return out
+
+
+def limit_options(variant: str, limits: JointLimits, active_scale: float) -> dict:
+    """Backend keywords of a limits variant ("off", "inactive", "active", "infeasible").
+
+    "infeasible": a torque box far too small for the spiral, and each step first tries the QP with
+    every row hard, so that every step meets an infeasible QP before the weighted one."""
+    if variant == "off":
+        return {"limits": limits, "torque_limits": False, "rate_limits": False, "joint_limits": False}
+    if variant == "inactive":
+        return {"limits": limits}
+    if variant == "active":
+        return {"limits": limits.scaled_torque(active_scale)}
+    if variant == "infeasible":
+        # hard_first: every step first tries all rows hard, which this box makes infeasible
+        return {"limits": limits.scaled_torque(0.1 * active_scale), "hard_first": True}
+    raise ValueError(variant)
+
+
+# ---- multi-arm scaling -----------------------------------------------------------------------
+
+
+def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
+    """A copy of ``model`` with every joint and frame name (but the universe) prefixed."""
+    m = model.copy()
+    for i in range(1, m.njoints):
+        m.names[i] = prefix + m.names[i]
+    for i in range(len(m.frames)):
+        frame = m.frames[i]
+        if frame.name != "universe":
+            frame.name = prefix + frame.name
+            m.frames[i] = frame
+    return m
+
+
+ARM_SPACING = 0.8
+"""Distance between neighbouring arm bases along y [m]."""
+
+
+def multi_arm_robot(arms: int, tool: ToolSpec | None = None) -> RobotModel:
+    """``arms`` tool-equipped Pandas in one pinocchio model (joints and frames prefixed armI_),
+    bases ARM_SPACING apart along y; limits are the FR3's per arm."""
+    single = RobotModel.panda(tool or ToolSpec())
+    model = _prefixed(single.model, "arm0_")
+    for i in range(1, arms):
+        offset = pin.SE3(np.eye(3), np.array([0.0, ARM_SPACING * i, 0.0]))
+        model = pin.appendModel(model, _prefixed(single.model, f"arm{i}_"), 0, offset)
+    lim = single.limits
+    limits = JointLimits(*(np.tile(x, arms) for x in (lim.q_min, lim.q_max, lim.dq_max, lim.tau_max, lim.tau_rate_max)))
+    return RobotModel(
+        model=model, urdf="", tool=single.tool, limits=limits, joint_names=tuple(model.names[1:]),
+        ref_frame="arm0_" + single.ref_frame, tip_frame="arm0_" + single.tip_frame,
+    )
+
+
+def multi_arm_stack(robot: RobotModel, arms: int, scenario: SpiralScenario, elbow: bool = False) -> TaskStack:
+    """One RCM per arm in the constraint level, one tip spiral per arm (and, with ``elbow``, a
+    2-row line task holding each arm's elbow frame on its initial z-axis) in the task level."""
+    q0 = np.tile(scenario.q0, arms)
+    terms = ModelTerms(robot)
+    ref_frame, tip_frame = RobotModel.panda().ref_frame, RobotModel.panda().tip_frame
+    ids = [(terms.require(f"arm{i}_{ref_frame}"), terms.require(f"arm{i}_{tip_frame}")) for i in range(arms)]
+    elbows = [terms.require(f"arm{i}_panda_link4") for i in range(arms)] if elbow else []
+    terms.update(q0, np.zeros(robot.n), 0.0)
+    constraint, task = [], []
+    for i, (fr, ft) in enumerate(ids):
+        p_r, p_t = terms.frame(fr).position, terms.frame(ft).position
+        trocar = FixedPoint(p_t + scenario.alpha * (p_r - p_t))
+        constraint.append(RCM(trocar, kp=scenario.kp_rcm, frame=f"arm{i}_{ref_frame}", name=f"rcm_arm{i}"))
+        spiral = Spiral(p_t, scenario.radius, scenario.pitch, scenario.turns,
+                        profile=TrapezoidalProfile(scenario.duration))
+        task.append(TipTracking(spiral, kp=scenario.kp_tip, frame=f"arm{i}_{tip_frame}", name=f"tip_arm{i}"))
+    for i, fid in enumerate(elbows):
+        anchor = FixedPoint(terms.frame(fid).position)
+        task.append(RCM(anchor, kp=200.0, frame=f"arm{i}_panda_link4", name=f"elbow_line_arm{i}"))
+    return TaskStack([constraint, task, NullSpaceImpedance(kp=scenario.kp_null)])
+
+
+# ---- machine ---------------------------------------------------------------------------------
+
+
+def machine_info() -> dict:
+    """CPU model, core count, OS and package versions."""
+    cpu = platform.processor() or ""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        cpu = next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name")), cpu)
+    except (OSError, subprocess.SubprocessError):
+        pass
+    versions = {}
+    for pkg in ("numpy", "pin", "proxsuite", "qpsolvers", "casadi", "mujoco", "daqp", "quadprog", "osqp", "piqp",
+                "clarabel", "scipy"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+        "load_average_at_start": list(os.getloadavg()), "versions": versions,
+    }
+
+
+# ---- the run ---------------------------------------------------------------------------------
+
+
+def _bar(total: int, desc: str, progress: bool):
+    return tqdm(total=total, desc=desc, disable=not progress, unit="run")
+
+
+def run_benchmarks(settings: BenchSettings) -> dict:
+    """Everything in bench.json."""
+    progress = settings.progress
+    started = time.perf_counter()
+    result: dict = {"machine": machine_info(), "settings": settings.__dict__ | {"arms": list(settings.arms)},
+                    "targets": TARGETS}
+
+    # 1. The spiral once with the closed form: the replayed states and the closed form's throughput.
+    scenario = SpiralScenario(duration=20.0)
+    sim_scenario = replace(scenario, duration=settings.sim_duration) if settings.sim_duration < 20.0 else scenario
+    if progress:
+        print("simulating the spiral with the closed form (states to replay, throughput)")
+    arrays, metrics = simulate(scenario, ClosedForm(), progress=progress)
+    first = round(settings.start_time / scenario.dt)
+    sl = slice(first, first + settings.steps)
+    states = States(arrays["q"][sl], arrays["dq"][sl], arrays["t"][sl])
+    cf_rtf = scenario.duration / metrics["wall_time_s"]
+    if sim_scenario is not scenario:
+        _, m = simulate(sim_scenario, ClosedForm(), progress=False)
+        cf_rtf = sim_scenario.duration / m["wall_time_s"]
+
+    robot = scenario.robot()
+    gc.collect()
+    t0_times = time_compute_all_terms(robot.model, states)
+    result["T0_standalone_us"] = float(np.median(t0_times))
+    result["T0_standalone_p99_us"] = float(np.percentile(t0_times, 99))
+    result["states"] = {"count": len(states), "t_from_s": float(states.t[0]), "t_to_s": float(states.t[-1])}
+
+    def controller(backend: Backend) -> Controller:
+        ctrl = Controller(robot, scenario.stack(robot), backend)
+        ctrl.reset(scenario.q0)
+        return ctrl
+
+    backends: dict[str, dict] = {}
+    cf_times = time_steps(controller(ClosedForm()), states, "closed-form", progress)
+    reference = cf_times.tau
+    result["T0_us"] = float(np.median(cf_times.compute_all_terms))
+    backends["closed-form"] = summary(cf_times, None) | {"max_rel_diff_vs_closed_form": 0.0,
+                                                             "sim_realtime_factor": cf_rtf}
+    # the compiled closed form (one casadi Function per step; JIT-compiled when a C compiler exists)
+    compiled = CompiledClosedForm()
+    cc_times = time_steps(controller(compiled), states, "closed-form-compiled", progress)
+    _, m = simulate(sim_scenario, CompiledClosedForm(), progress=False)
+    backends["closed-form-compiled"] = summary(cc_times, reference) | {
+        "sim_realtime_factor": sim_scenario.duration / m["wall_time_s"], "sim_duration_s": sim_scenario.duration,
+        "jit": compiled.jit_active}
+    # T0 again after the backends run, to see drift of the machine during the run
+    t0_after: list[float] = []
+
+    # 2. QP backends with their limits variants, accuracy and infeasible steps.
+    factories = qp_backends() if settings.qp else {}
+    result["qp_backends_available"] = sorted(factories)
+    if not settings.include_slow:
+        result["skipped"] = {k: v for k, v in SKIPPED.items() if k in factories}
+        factories = {k: v for k, v in factories.items() if k not in SKIPPED}
+    ratio = np.abs(reference).max(axis=0) / robot.limits.tau_max
+    active_scale = 0.8 * float(ratio.max())
+    result["active_torque_limit_scale"] = active_scale
+    result["infeasible_torque_limit_scale"] = 0.1 * active_scale
+    variants = (*LIMIT_VARIANTS, "infeasible")
+    bar = _bar(len(factories) * len(variants), "QP backends", progress)
+    for name, factory in factories.items():
+        infeasible_max = None
+        for variant in variants:
+            key = f"{name} [limits {variant}]"
+            bar.set_postfix_str(key)
+            try:
+                backend = factory(**limit_options(variant, robot.limits, active_scale))
+                times = time_steps(controller(backend), states, key, progress=False, budget_s=settings.budget_s)
+            except Exception as err:  # a failing backend is recorded, not fatal
+                backends[key] = {"error": f"{type(err).__name__}: {err}"}
+                bar.update(1)
+                continue
+            entry = summary(times, reference)
+            if entry["infeasible_step_max_us"] is not None:
+                infeasible_max = max(infeasible_max or 0.0, entry["infeasible_step_max_us"])
+            backends[key] = entry
+            bar.update(1)
+        for variant in variants:
+            entry = backends.get(f"{name} [limits {variant}]", {})
+            if "error" not in entry and entry:
+                entry["infeasible_step_max_us"] = infeasible_max
+        t0_after.append(float(np.median(time_compute_all_terms(robot.model, states))))
+    bar.close()
+    if t0_after:
+        result["T0_during_qp_us"] = {"min": min(t0_after), "max": max(t0_after)}
+
+    # 3. Throughput: the spiral in simulation with each QP backend (default limits).
+    bar = _bar(len(factories), "simulation throughput", progress)
+    for name, factory in factories.items():
+        key = f"{name} [limits inactive]"
+        entry = backends.get(key, {})
+        if "error" in entry or not entry:
+            bar.update(1)
+            continue
+        slow = entry["step_median_us"] > settings.slow_step_us
+        duration = settings.slow_sim_duration if slow else settings.sim_duration
+        try:
+            _, m = simulate(replace(scenario, duration=duration), factory(limits=robot.limits), progress=False)
+            entry["sim_realtime_factor"] = duration / m["wall_time_s"]
+            entry["sim_duration_s"] = duration
+        except Exception as err:
+            entry["sim_error"] = f"{type(err).__name__}: {err}"
+        bar.update(1)
+    bar.close()
+    backends["closed-form"]["sim_duration_s"] = sim_scenario.duration
+    # the closed form once more at the end: how much the machine drifted during the run
+    again = summary(time_steps(controller(ClosedForm()), states, "closed-form again", progress), reference)
+    backends["closed-form (again, at the end)"] = again
+    result["backends"] = backends
+
+    # 4. Scaling: 1, 2, 3 arms in one model; 2 tasks per arm (RCM, tip) and 3 (+ elbow line).
+    result["scaling"] = scaling(settings, scenario, arrays, factories)
+    result["wall_time_s"] = time.perf_counter() - started
+    result["ratios"] = ratios(result)
+    return result
+
+
+def scaling(settings: BenchSettings, scenario: SpiralScenario, arrays: dict, factories: dict) -> list[dict]:
+    """Closed form (and warm proxsuite with limits, if present) on 1..3 arms."""
+    first = round(settings.start_time / scenario.dt)
+    sl = slice(first, first + settings.scaling_steps)
+    base = States(arrays["q"][sl], arrays["dq"][sl], arrays["t"][sl])
+    rows = []
+    cases = [(a, e) for a in settings.arms for e in (False, True)]
+    for arms, elbow in tqdm(cases, desc="scaling", disable=not settings.progress):
+        robot = multi_arm_robot(arms, ToolSpec(mass=scenario.tool_mass))
+        states = base.tiled(arms)
+        row = {"arms": arms, "joints": robot.n, "tasks_per_arm": 3 if elbow else 2}
+        names = ["closed-form"] + (["proxsuite-warm"] if "proxsuite-warm" in factories else [])
+        reference = None
+        for name in names:
+            try:
+                backend = ClosedForm() if name == "closed-form" else factories[name](limits=robot.limits)
+                ctrl = Controller(robot, multi_arm_stack(robot, arms, scenario, elbow), backend)
+                ctrl.reset(np.tile(scenario.q0, arms))
+                times = time_steps(ctrl, states, progress=False, budget_s=settings.budget_s)
+            except Exception as err:
+                row[name] = {"error": f"{type(err).__name__}: {err}"}
+                continue
+            if reference is None:
+                reference = times.tau
+            entry = summary(times, reference)
+            row.setdefault("T0_us", entry["T0_us"])
+            row[name] = {k: entry[k] for k in ("T0_us", "step_median_us", "step_p99_us", "terms_median_us",
+                                               "assembly_median_us", "solve_median_us", "step_over_T0",
+                                               "max_rel_diff_vs_closed_form", "status_counts")}
+        rows.append(row)
+    return rows
+
+
+def ratios(result: dict) -> dict:
+    """Each target's measured value and whether it is met."""
+    b = result["backends"]
+    cf = b["closed-form"]
+    qp_inactive = {k: v for k, v in b.items() if k.endswith("[limits inactive]") and "error" not in v}
+    best_qp = min(qp_inactive.items(), key=lambda kv: kv[1]["step_over_T0"], default=None)
+    ok_entries = {k: v for k, v in b.items() if "error" not in v}
+    worst_p99 = max(v["p99_over_median"] for v in ok_entries.values())
+    max_step = max(v["step_max_us"] for v in ok_entries.values())
+    out = {
+        # conservative: to the smaller of the interleaved T0 and T0 timed alone in its own loop
+        "closed_form_step_over_T0": {"value": cf["step_median_us"] / min(cf["T0_us"], result["T0_standalone_us"]),
+                                     "interleaved": cf["step_over_T0"], "target": TARGETS["closed_form_step_over_T0"]},
+        "closed_form_p99_over_median": {"value": cf["p99_over_median"], "target": TARGETS["p99_over_median"]},
+        "closed_form_sim_realtime_factor": {"value": cf["sim_realtime_factor"],
+                                            "target": TARGETS["closed_form_sim_realtime_factor"], "larger": True},
+        "worst_p99_over_median": {"value": worst_p99, "target": TARGETS["p99_over_median"]},
+        "max_step_us_any_backend": {"value": max_step, "target": TARGETS["max_step_us"]},
+    }
+    cc = b.get("closed-form-compiled")
+    if cc is not None and "error" not in cc:
+        out["compiled_closed_form_step_over_T0"] = {
+            "value": cc["step_median_us"] / min(cc["T0_us"], result["T0_standalone_us"]),
+            "interleaved": cc["step_over_T0"], "target": TARGETS["closed_form_step_over_T0"]}
+        out["compiled_closed_form_p99_over_median"] = {"value": cc["p99_over_median"],
+                                                       "target": TARGETS["p99_over_median"]}
+        out["compiled_closed_form_sim_realtime_factor"] = {
+            "value": cc["sim_realtime_factor"], "target": TARGETS["closed_form_sim_realtime_factor"], "larger": True}
+    if best_qp is not None:
+        out["best_qp_with_limits_step_over_T0"] = {"value": best_qp[1]["step_over_T0"], "backend": best_qp[0],
+                                                   "target": TARGETS["qp_limits_step_over_T0"]}
+    for v in out.values():
+        v["met"] = bool(v["value"] >= v["target"]) if v.get("larger") else bool(v["value"] <= v["target"])
+    return out
+
+
+# ---- output ----------------------------------------------------------------------------------
+
+
+def _f(x, digits: int = 1) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, float) and abs(x) < 1e-2 and x != 0:
+        return f"{x:.1e}"
+    return f"{x:.{digits}f}"
+
+
+def markdown(result: dict) -> str:
+    """bench.md: machine, T0, the per-backend table, scaling and the targets."""
+    m = result["machine"]
+    lines = [
+        f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}; Python {m['python']}, "
+        f"pinocchio {m['versions'].get('pin', '?')}, numpy {m['versions'].get('numpy', '?')}. "
+        f"Load average at start {', '.join(f'{x:.1f}' for x in m['load_average_at_start'])}.",
+        "",
+        f"T0 (median `pin.computeAllTerms`, Panda + tool, same states, timed before each closed-form step) = "
+        f"**{result['T0_us']:.2f} µs** (alone: {result['T0_standalone_us']:.2f} µs); ×T0 below is to each run's own "
+        "interleaved T0; "
+        f"{result['states']['count']} consecutive spiral states from t = {result['states']['t_from_s']:.1f} s.",
+        "",
+        "| backend [limits] | step median [µs] | p99 [µs] | max [µs] | ×T0 | p99/median | terms | assembly | solve "
+        "| max rel. diff vs closed form | infeasible step max [µs] | sim RTF |",
+        "|" + "---|" * 12,
+    ]
+    for name, e in result["backends"].items():
+        if "error" in e:
+            lines.append(f"| {name} | error: {e['error'][:80]} |" + " |" * 10)
+            continue
+        lines.append(
+            f"| {name} | {_f(e['step_median_us'])} | {_f(e['step_p99_us'])} | {_f(e['step_max_us'], 0)} | "
+            f"{_f(e['step_over_T0'])} | {_f(e['p99_over_median'], 2)} | {_f(e['terms_median_us'])} | "
+            f"{_f(e['assembly_median_us'])} | {_f(e['solve_median_us'])} | {_f(e['max_rel_diff_vs_closed_form'])} | "
+            f"{_f(e['infeasible_step_max_us'], 0)} | {_f(e['sim_realtime_factor'])} |"
+        )
+    lines += ["", "Scaling (arms in one model; tasks per arm: RCM + tip, or + an elbow line task):", "",
+              "| arms | joints | tasks/arm | T0 [µs] | closed form median [µs] | ×T0 "
+              "| proxsuite warm median [µs] | ×T0 |",
+              "|---|---|---|---|---|---|---|---|"]
+    for row in result["scaling"]:
+        cf, px = row.get("closed-form", {}), row.get("proxsuite-warm", {})
+        lines.append(
+            f"| {row['arms']} | {row['joints']} | {row['tasks_per_arm']} | {row['T0_us']:.2f} | "
+            f"{_f(cf.get('step_median_us')) if 'error' not in cf else 'error'} | {_f(cf.get('step_over_T0'))} | "
+            f"{_f(px.get('step_median_us')) if 'error' not in px else 'error'} | {_f(px.get('step_over_T0'))} |"
+        )
+    lines += ["", "Targets:", "", "| target | measured | limit | met |", "|---|---|---|---|"]
+    for name, r in result["ratios"].items():
+        extra = f" ({r['backend']})" if "backend" in r else ""
+        lines.append(f"| {name}{extra} | {_f(r['value'], 2)} | {'≥' if r.get('larger') else '≤'} {r['target']} | "
+                     f"{'yes' if r['met'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``rcmqp bench`` and benchmarks/bench.py."""
+    p.add_argument("--out", required=True, help="output directory for bench.json and bench.md")
+    p.add_argument("--quick", action="store_true", help="short run (~1-2 min): fewer states, 2 s simulations")
+    p.add_argument("--steps", type=int, default=None, help="replayed states per backend (default 4000)")
+    p.add_argument("--no-qp", action="store_true", help="closed form only")
+    p.add_argument("--include-slow", action="store_true", help="also time backends skipped by default (casadi highs)")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    settings = BenchSettings.quick() if args.quick else BenchSettings()
+    if args.steps:
+        settings.steps = args.steps
+    settings.qp = not args.no_qp
+    settings.include_slow = args.include_slow
+    settings.progress = not args.no_progress
+    result = run_benchmarks(settings)
+    out = Path(args.out)
+    write_json(out / "bench.json", result)
+    (out / "bench.md").write_text(markdown(result))
+    print(markdown(result))
+    print(f"wrote {out / 'bench.json'} and {out / 'bench.md'} in {result['wall_time_s']:.0f} s")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return run_from_args(parser.parse_args(argv))
+
+
+__all__ = ["BenchSettings", "main", "multi_arm_robot", "multi_arm_stack", "run_benchmarks"]

@@ -1,0 +1,46 @@
+"""Options shared by the commands: the spiral scenario and the controller / backend choice."""
+
+from __future__ import annotations
+
+import argparse
+
+from rcmqp.app.controllers import CONTROLLERS
+from rcmqp.app.scenarios import SpiralScenario
+
+
+def add_scenario_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by every spiral-based command."""
+    p.add_argument("--alpha", type=float, default=0.5, help="insertion factor: trocar α·L from the tip (default 0.5)")
+    p.add_argument("--duration", type=float, default=20.0, help="spiral duration T [s] (default 20)")
+    p.add_argument("--turns", type=float, default=4.0, help="helix turns (default 4)")
+    p.add_argument("--kp-rcm", type=float, default=1500.0, help="RCM stiffness [N/m] (default 1500)")
+    p.add_argument("--kp-tip", type=float, default=1000.0, help="tip stiffness [N/m] (default 1000)")
+    p.add_argument("--kp-null", type=float, default=5.0, help="null-space stiffness [N m/rad] (default 5)")
+    p.add_argument("--tissue-stiffness", type=float, default=300.0, help="trocar tissue [N/m], 0 = off (default 300)")
+    p.add_argument("--tissue-damping", type=float, default=5.0, help="trocar tissue [N s/m] (default 5)")
+    p.add_argument("--trocar-amplitude", type=float, default=0.0, help="trocar motion along z [m] (default 0)")
+    p.add_argument("--trocar-frequency", type=float, default=0.2, help="trocar motion frequency [Hz] (default 0.2)")
+    p.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
+    p.add_argument("--trocar-offset", type=float, default=0.0,
+                   help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def scenario_from(args: argparse.Namespace) -> SpiralScenario:
+    return SpiralScenario(
+        alpha=args.alpha, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
+        kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
+        trocar_amplitude=args.trocar_amplitude, trocar_frequency=args.trocar_frequency, tool_mass=args.tool_mass,
+        trocar_offset=args.trocar_offset,
+    )
+
+
+def add_controller_options(p: argparse.ArgumentParser) -> None:
+    """Which controller and backend compute the torque."""
+    p.add_argument("--controller", choices=CONTROLLERS, default="P", help="P (proposed), Z, UK or UK-original")
+    p.add_argument("--backend", choices=["closed-form", "compiled", "qp"], default="closed-form",
+                   help="closed form, the same compiled with casadi (P only), or a QP (P only)")
+    p.add_argument("--solver", default=None, help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>")
+    p.add_argument("--torque-limit-scale", type=float, default=None,
+                   help="scale the FR3 torque limits (QP: constraints; closed forms: clipping)")
+

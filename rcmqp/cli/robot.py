@@ -1,0 +1,101 @@
+"""``rcmqp robot``: the control loop on the FR3 (pylibfranka) or as a paced dry run in MuJoCo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from rcmqp.app.controllers import make_controller_backend
+from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
+from rcmqp.exceptions import RcmqpError
+
+
+def add_robot_command(sub) -> None:
+    """``rcmqp robot --ip IP --scenario spiral [--dry-run]``: the same loop on the FR3 or, paced to
+    the wall clock, against the simulation (issue 7)."""
+    p = sub.add_parser("robot", help="run a scenario on the FR3 (pylibfranka) or as a timed dry run in MuJoCo")
+    p.add_argument("--ip", default=None, help="robot (FCI) address; without it the run is a dry run")
+    p.add_argument("--scenario", choices=["spiral"], default="spiral", help="scenario name (default spiral)")
+    p.add_argument("--out", default=None, help="output directory for log.npz and metrics.json (default: none)")
+    p.add_argument("--dry-run", action="store_true", help="run against the simulation at wall-clock 1 kHz")
+    p.add_argument("--ramp-time", type=float, default=None,
+                   help="ramp-in of the command from zero torque [s] (default 0.5; 0 = off)")
+    p.add_argument("--budget-us", type=float, default=1000.0, help="watchdog budget per step [µs] (default 1000)")
+    p.add_argument("--no-pace", action="store_true", help="dry run: do not pace to the wall clock")
+    p.add_argument("--realtime-ignore", action="store_true",
+                   help="robot: accept a non-real-time kernel (pylibfranka RealtimeConfig.kIgnore)")
+    p.add_argument("--yes", action="store_true", help="robot: do not ask for confirmation before moving")
+    add_scenario_options(p)
+    add_controller_options(p)
+
+    def run(args: argparse.Namespace) -> int:
+        from rcmqp.runtime.loop import PacedRobot, SimulatedRobot, run_session
+        from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
+
+        scenario = scenario_from(args)
+        backend, residual = make_controller_backend(
+            args.controller, args.backend, args.solver, scenario.robot(), args.torque_limit_scale
+        )
+        scenario = replace(scenario, residual=residual)
+        safety = SafetyLayer(ramp_time=DEFAULT_RAMP_TIME if args.ramp_time is None else args.ramp_time,
+                             step_budget=args.budget_us * 1e-6)
+        dry = args.dry_run or args.ip is None
+        if dry:
+            controller, simulation = scenario.build(backend)
+            io = SimulatedRobot(simulation) if args.no_pace else PacedRobot(SimulatedRobot(simulation))
+            what = "dry run (simulation" + (")" if args.no_pace else ", paced to 1 kHz wall clock)")
+        else:
+            from rcmqp.runtime.franka import FrankaRobot
+
+            io = FrankaRobot(args.ip, realtime=not args.realtime_ignore, dt=scenario.dt)
+            q0, dq0 = io.initial_state()
+            if np.max(np.abs(dq0)) > 0.05:
+                raise RcmqpError(f"the robot is moving (|dq| up to {np.max(np.abs(dq0)):.3f} rad/s); start at rest")
+            scenario = replace(scenario, q0=q0)  # trocar and references from where the arm is
+            controller, _ = scenario.build(backend)
+            what = f"FR3 at {args.ip}"
+            if not args.yes and input(f"torque control of the {what} for {scenario.duration} s; "
+                                      "workspace clear, E-stop in hand? [y/N] ").strip().lower() != "y":
+                print("aborted")
+                return 1
+        print(f"rcmqp robot: {what}, {scenario.steps} steps, ramp-in {safety.ramp_time} s, "
+              f"budget {args.budget_us:.0f} µs")
+        try:
+            _, metrics = run_session(controller, io, scenario.steps, safety, args.out, not args.no_progress,
+                                     args.scenario, scenario.alpha)
+        except KeyboardInterrupt:
+            print(f"interrupted; command ramped to zero. {safety.report()['steps']} steps"
+                  + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
+            return 130
+        except SafetyStop as stop:
+            print(f"rcmqp: safety stop: {stop.reason} at step {stop.step}", file=sys.stderr)
+            return 3
+        except RuntimeError as err:  # libfranka's Control/Network/Realtime exceptions
+            if dry:
+                raise
+            print(f"rcmqp: robot error: {type(err).__name__}: {err}; {safety.report()['steps']} steps"
+                  + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
+            return 4
+        report = metrics["safety"]
+        keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s")
+        print(json.dumps({k: metrics[k] for k in keys}, indent=1))
+        period, compute, busy = report["period"], report["compute"], report["busy"]
+        print(f"step period [µs]: median {period['median_us']:.1f}, p99 {period['p99_us']:.1f}, "
+              f"max {period['max_us']:.1f}; jitter |period − median| p99 {report['period_jitter']['p99_us']:.1f}, "
+              f"max {report['period_jitter']['max_us']:.1f}")
+        print(f"compute (read → write) [µs]: median {compute['median_us']:.1f}, p99 {compute['p99_us']:.1f}, "
+              f"max {compute['max_us']:.1f}; whole step busy p99 {busy['p99_us']:.1f}, max {busy['max_us']:.1f}")
+        print(f"watchdog overruns (> {args.budget_us:.0f} µs): {report['watchdog_overruns']}, missed cycles: "
+              f"{metrics.get('missed_cycles', 0)}, rate-limited steps: {report['rate_limited_steps']}, "
+              f"clipped steps: {report['clipped_steps']}")
+        if args.out:
+            print(f"wrote {Path(args.out) / 'metrics.json'} and log.npz")
+        return 0
+
+    p.set_defaults(func=run)
+

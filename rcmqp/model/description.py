@@ -1,0 +1,147 @@
+"""Robot descriptions: the Panda URDF from example-robot-data, edited to carry a straight tool.
+
+The same edited URDF text feeds pinocchio (controller model) and MuJoCo (simulator), so both see
+identical kinematics and inertias. Editing removes everything past the flange (hand, fingers),
+drops visual and collision geometry (only dynamics matter here), drops joint damping tags, applies
+the chosen joint limits, and adds the tool as a rigid link on the flange.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
+from rcmqp.limits.joint_limits import JointLimits
+
+PANDA_URDF_IN_PACKAGE = "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"
+PANDA_FLANGE = "panda_link8"
+TOOL_LINK = "tool"
+TOOL_REF_FRAME = "tool_ref"
+TOOL_TIP_FRAME = "tool_tip"
+
+
+@dataclass(frozen=True)
+class ToolSpec:
+    """A straight rigid tool on the flange, shaft along the flange z-axis.
+
+    length [m] from the tool reference (r-frame, on the flange) to the tip (t-frame);
+    mass [kg], spread uniformly along the shaft; radius [m] of the shaft (inertia and drawing).
+    """
+
+    length: float = 0.59
+    mass: float = 0.2
+    radius: float = 0.004
+
+    def __post_init__(self) -> None:
+        if not self.length > 0:
+            raise InvalidInputError(f"ToolSpec.length must be positive [m], got {self.length}")
+        if not self.mass >= 0:
+            raise InvalidInputError(f"ToolSpec.mass must be non-negative [kg], got {self.mass}")
+        if not self.radius > 0:
+            raise InvalidInputError(f"ToolSpec.radius must be positive [m], got {self.radius}")
+
+    def inertia_about_com(self) -> np.ndarray:
+        """Rotational inertia [kg m^2] of a solid cylinder about its centre, shaft along z."""
+        m, r, length = self.mass, self.radius, self.length
+        lateral = m * (3 * r**2 + length**2) / 12.0
+        return np.diag([lateral, lateral, 0.5 * m * r**2])
+
+
+def panda_urdf_path() -> Path:
+    """Location of the Panda URDF shipped by the ``example-robot-data`` package."""
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError as err:
+        raise InvalidInputError("the example-robot-data package is not installed") from err
+    path = Path(str(dist.locate_file(PANDA_URDF_IN_PACKAGE)))
+    if not path.is_file():
+        raise InvalidInputError(f"example-robot-data has no Panda URDF at {path}")
+    return path
+
+
+def _descendant_links(root: ET.Element, link: str) -> set[str]:
+    children: dict[str, list[str]] = {}
+    for joint in root.findall("joint"):
+        parent = joint.find("parent").get("link")
+        children.setdefault(parent, []).append(joint.find("child").get("link"))
+    found: set[str] = set()
+    stack = list(children.get(link, []))
+    while stack:
+        name = stack.pop()
+        found.add(name)
+        stack.extend(children.get(name, []))
+    return found
+
+
+def _fmt(values: np.ndarray) -> str:
+    return " ".join(repr(float(v)) for v in values)
+
+
+def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits | None) -> str:
+    """Return URDF text of the arm cut at ``flange`` with ``tool`` rigidly attached there.
+
+    ``limits`` (if given) replaces the position, velocity and effort limits of the revolute and
+    prismatic joints in kinematic order.
+    """
+    root = ET.fromstring(urdf_text)
+    links = [link.get("name") for link in root.findall("link")]
+    if flange not in links:
+        raise FrameNotFoundError(flange, links, what="flange link")
+    removed = _descendant_links(root, flange)
+    for link in root.findall("link"):
+        if link.get("name") in removed:
+            root.remove(link)
+        else:
+            for tag in ("visual", "collision"):
+                for element in link.findall(tag):
+                    link.remove(element)
+    for joint in root.findall("joint"):
+        if joint.find("child").get("link") in removed:
+            root.remove(joint)
+            continue
+        for element in joint.findall("dynamics"):
+            joint.remove(element)
+    for element in root.findall("transmission") + root.findall("gazebo"):
+        root.remove(element)
+
+    moving = [j for j in root.findall("joint") if j.get("type") in ("revolute", "continuous", "prismatic")]
+    if limits is not None:
+        if len(moving) != limits.n:
+            raise InvalidInputError(f"limits are for {limits.n} joints, the URDF has {len(moving)} moving joints")
+        for i, joint in enumerate(moving):
+            limit = joint.find("limit")
+            if limit is None:
+                limit = ET.SubElement(joint, "limit")
+            limit.set("lower", repr(float(limits.q_min[i])))
+            limit.set("upper", repr(float(limits.q_max[i])))
+            limit.set("velocity", repr(float(limits.dq_max[i])))
+            limit.set("effort", repr(float(limits.tau_max[i])))
+            if joint.get("type") == "continuous":
+                joint.set("type", "revolute")
+
+    tool_link = ET.SubElement(root, "link", name=TOOL_LINK)
+    inertial = ET.SubElement(tool_link, "inertial")
+    ET.SubElement(inertial, "origin", xyz=_fmt([0, 0, tool.length / 2]), rpy="0 0 0")
+    ET.SubElement(inertial, "mass", value=repr(float(max(tool.mass, 1e-9))))
+    inertia = tool.inertia_about_com()
+    ET.SubElement(
+        inertial, "inertia", ixx=repr(float(inertia[0, 0])), iyy=repr(float(inertia[1, 1])),
+        izz=repr(float(inertia[2, 2])),
+        ixy="0", ixz="0", iyz="0",
+    )
+    joint = ET.SubElement(root, "joint", name=f"{TOOL_LINK}_joint", type="fixed")
+    ET.SubElement(joint, "parent", link=flange)
+    ET.SubElement(joint, "child", link=TOOL_LINK)
+    ET.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
+    return ET.tostring(root, encoding="unicode")
+
+
+def moving_joint_names(urdf_text: str) -> list[str]:
+    """Names of the revolute, continuous and prismatic joints, in file order."""
+    root = ET.fromstring(urdf_text)
+    return [j.get("name") for j in root.findall("joint") if j.get("type") in ("revolute", "continuous", "prismatic")]

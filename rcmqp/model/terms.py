@@ -1,0 +1,83 @@
+"""One per-step evaluation of the model, shared by every task of a stack."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from rcmqp.model.robot import RobotModel
+
+LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass
+class FrameState:
+    """A frame at the current state, all in world-aligned axes.
+
+    rotation (3,3); position [m] (3,); jacobian (6,n) linear rows first; velocity (6,) [m/s, rad/s];
+    drift (6,): classical acceleration at zero joint acceleration [m/s^2, rad/s^2].
+    """
+
+    rotation: np.ndarray
+    position: np.ndarray
+    jacobian: np.ndarray
+    velocity: np.ndarray
+    drift: np.ndarray
+
+
+class ModelTerms:
+    """Computes M, M^-1, h, g and the registered frames' kinematics once per control step.
+
+    Frames are registered once with :meth:`require` (by tasks, when a stack is bound).
+    """
+
+    def __init__(self, robot: RobotModel) -> None:
+        self.robot = robot
+        self.model = robot.model
+        self.data = robot.model.createData()
+        self._frames: dict[int, FrameState] = {}
+        n = robot.n
+        self.q = np.zeros(n)
+        self.dq = np.zeros(n)
+        self.t = 0.0
+        self.M = np.eye(n)
+        self.Minv = np.eye(n)
+        self.h = np.zeros(n)
+        self.g = np.zeros(n)
+
+    def require(self, frame: str) -> int:
+        """Register a frame to evaluate each step; returns its id."""
+        fid = self.robot.frame_id(frame)
+        self._frames.setdefault(fid, None)
+        return fid
+
+    def frame(self, fid: int) -> FrameState:
+        return self._frames[fid]
+
+    def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
+        """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].
+
+        One computeAllTerms pass gives M, h = C q̇ + g and g (pinocchio fills data.g in the same
+        pass); M⁻¹ comes from the Cholesky factor of that M. Only registered frames are placed.
+        """
+        model, data = self.model, self.data
+        self.q, self.dq, self.t = q, dq, t
+        # computeAllTerms runs forward kinematics with zero acceleration, so the frames'
+        # classical accelerations below are the drift terms J̇q̇ (checked in tests).
+        pin.computeAllTerms(model, data, q, dq)
+        self.M = data.M.copy()
+        self.h = data.nle.copy()
+        self.g = data.g.copy()
+        for fid in self._frames:
+            placement = pin.updateFramePlacement(model, data, fid)
+            self._frames[fid] = FrameState(
+                rotation=placement.rotation.copy(),
+                position=placement.translation.copy(),
+                jacobian=pin.getFrameJacobian(model, data, fid, LWA),
+                velocity=pin.getFrameVelocity(model, data, fid, LWA).vector,
+                drift=pin.getFrameClassicalAcceleration(model, data, fid, LWA).vector,
+            )
+        pin.cholesky.decompose(model, data)
+        self.Minv = pin.cholesky.computeMinv(model, data).copy()

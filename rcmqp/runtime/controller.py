@@ -1,0 +1,58 @@
+"""A controller: task stack + backend, mapping (q, q̇, t) to joint torques."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.problem import Problem
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.model.robot import RobotModel
+from rcmqp.model.terms import ModelTerms
+from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
+
+
+class Controller:
+    """Evaluates the model once per step, builds the stack's problem and solves it.
+
+    ``controller(q, dq, t)`` returns the full joint torque [N m] including gravity;
+    :meth:`torque_without_gravity` gives what a Franka arm takes (it compensates gravity itself).
+    The last problem and backend status are kept for logging.
+    """
+
+    def __init__(self, robot: RobotModel, stack: TaskStack, backend: Backend | None = None) -> None:
+        if not isinstance(stack, TaskStack):
+            stack = TaskStack(stack)
+        self.robot = robot
+        self.stack = stack
+        self.backend = backend or ClosedForm()
+        self.terms = ModelTerms(robot)
+        stack.bind(self.terms)
+        self.backend.bind(robot, stack)
+        self.problem: Problem | None = None
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Set the initial configuration (null-space reference) and reset the backend's state."""
+        self.stack.reset(self.robot.check_configuration(q0, "q0"))
+        self.backend.reset()
+
+    def __call__(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        n = self.robot.n
+        if q.shape != (n,) or dq.shape != (n,):
+            raise InvalidInputError(f"controller: q and dq must have shape ({n},), got {q.shape} and {dq.shape}")
+        fused = getattr(self.backend, "fused_step", None)
+        if fused is not None:  # the backend evaluates the whole step itself (CompiledClosedForm)
+            self.problem = None
+            return fused(self.terms, q, dq, t)
+        self.terms.update(q, dq, t)
+        self.problem = self.stack.evaluate(self.terms)
+        return self.backend.solve(self.problem)
+
+    def problem_size_rcm(self) -> int:
+        """Number of rows of the first task of the constraint level (the RCM residual size)."""
+        return self.stack.levels[0][0].size
+
+    def torque_without_gravity(self, tau: np.ndarray) -> np.ndarray:
+        """tau minus the gravity torque at the last evaluated state [N m]."""
+        return tau - self.terms.g

@@ -1,0 +1,132 @@
+"""The real Franka FR3 as a :class:`~rcmqp.runtime.loop.RobotIO`, through Franka's Python binding pylibfranka.
+
+pylibfranka is an optional extra (``pip install rcmqp[franka]``) and is imported only when a
+:class:`FrankaRobot` is created, so the rest of rcmqp works without it. API used (pylibfranka 0.21):
+``Robot(ip, RealtimeConfig)``, ``Robot.read_once() -> RobotState``, ``Robot.load_model() -> Model``,
+``Robot.start_torque_control() -> ActiveControlBase``, ``ActiveControlBase.readOnce() ->
+(RobotState, Duration)``, ``ActiveControlBase.writeOnce(Torques)``, ``Torques(list of 7)`` with
+``motion_finished``, ``RobotState.q / dq / time`` (``time`` a ``Duration``, ``to_sec()``),
+``Model.gravity(state)`` and ``Model.coriolis(state)`` [N m], ``Robot.stop()``.
+
+The torque written is the joint torque *without gravity*: the FR3 adds its own gravity
+compensation (for the end effector and load configured in Desk or with ``Robot.set_load``).
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+from rcmqp.exceptions import RcmqpError
+
+
+class FrankaUnavailableError(RcmqpError):
+    """pylibfranka is not installed (``pip install rcmqp[franka]``)."""
+
+
+def load_pylibfranka() -> ModuleType:
+    """Import pylibfranka, or raise :class:`FrankaUnavailableError` with the install hint."""
+    try:
+        return importlib.import_module("pylibfranka")
+    except ImportError as err:
+        raise FrankaUnavailableError(
+            f"the robot needs pylibfranka ({err}); install it with `pip install rcmqp[franka]`") from err
+
+
+class FrankaRobot:
+    """:class:`~rcmqp.runtime.loop.RobotIO` of an FR3 in pylibfranka's active torque control.
+
+    ip: robot (FCI) address; realtime: require a real-time kernel (``RealtimeConfig.kEnforce``,
+    libfranka's default) or not (``kIgnore``, for a non-RT machine: more missed cycles);
+    dt: the control period [s] (1 kHz); model_values: evaluate the robot's own gravity and
+    Coriolis torques [N m] every read (``gravity``, ``coriolis``; ~tens of µs per step).
+    robot / library: inject a connected robot object and the module providing ``Torques``
+    (tests use a fake with pylibfranka's interface).
+
+    :meth:`read` starts torque control on its first call; the time it returns [s] is the robot's
+    ``RobotState.time`` relative to that first state. ``lost_cycles`` counts periods in which the
+    robot reported more than one dt since the previous read (commands that missed their cycle).
+    """
+
+    def __init__(
+        self,
+        ip: str | None = None,
+        realtime: bool = True,
+        dt: float = 1e-3,
+        model_values: bool = True,
+        robot: Any = None,
+        library: ModuleType | None = None,
+    ) -> None:
+        if robot is None and ip is None:
+            raise RcmqpError("FrankaRobot needs the robot's ip (or a robot object)")
+        self.library = library if library is not None else load_pylibfranka()
+        if robot is None:
+            config = self.library.RealtimeConfig
+            try:
+                robot = self.library.Robot(ip, config.kEnforce if realtime else config.kIgnore)
+            except Exception as err:  # pylibfranka's NetworkException, IncompatibleVersion, ...
+                raise RcmqpError(f"cannot connect to the FR3 at {ip}: {type(err).__name__}: {err}") from err
+        self.robot = robot
+        self.dt = dt
+        self.n = 7
+        self.model = robot.load_model() if model_values else None
+        self.control: Any = None
+        self.state: Any = None
+        self.gravity: np.ndarray | None = None
+        self.coriolis: np.ndarray | None = None
+        self.lost_cycles = 0
+        self.cycles = 0
+        self._t0: float | None = None
+
+    def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Joint positions [rad] and velocities [rad/s] before control starts (``Robot.read_once``)."""
+        state = self.robot.read_once()
+        return np.array(state.q, dtype=float), np.array(state.dq, dtype=float)
+
+    def start(self) -> None:
+        """Enter torque control (``Robot.start_torque_control``); the first command must follow."""
+        if self.control is None:
+            self.control = self.robot.start_torque_control()
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """Wait for the next robot state (``readOnce`` blocks until it arrives, every 1 ms)."""
+        self.start()
+        state, period = self.control.readOnce()
+        self.state = state
+        self.cycles += 1
+        elapsed = period.to_sec()
+        if self.cycles > 1 and elapsed > 1.5 * self.dt:
+            self.lost_cycles += round(elapsed / self.dt) - 1
+        t = state.time.to_sec()
+        if self._t0 is None:
+            self._t0 = t
+        if self.model is not None:
+            self.gravity = np.array(self.model.gravity(state), dtype=float)
+            self.coriolis = np.array(self.model.coriolis(state), dtype=float)
+        return np.array(state.q, dtype=float), np.array(state.dq, dtype=float), t - self._t0
+
+    def write(self, command: np.ndarray) -> None:
+        """Send joint torques [N m] without gravity (``writeOnce(Torques)``)."""
+        self.control.writeOnce(self.library.Torques([float(v) for v in command]))
+
+    def finish(self) -> None:
+        """End the motion: one more cycle with zero torque and ``motion_finished = True``."""
+        if self.control is None:
+            return
+        control, self.control = self.control, None
+        final = self.library.Torques([0.0] * self.n)
+        final.motion_finished = True
+        try:
+            control.readOnce()
+            control.writeOnce(final)
+        except Exception:
+            self.robot.stop()
+            raise
+
+    def stop(self) -> None:
+        """Stop any motion (``Robot.stop``); use after a failure when :meth:`finish` is impossible."""
+        self.control = None
+        self.robot.stop()

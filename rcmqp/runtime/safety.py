@@ -1,0 +1,241 @@
+"""The safety layer between a controller and a robot, applied to every command (also in simulation).
+
+Every command passes, in this order:
+
+1. **finite guard** — a NaN/inf command (or state) stops the loop: :class:`SafetyStop` is raised
+   after the loop has brought the command back to zero (see :meth:`SafetyLayer.stop_sequence`).
+   Zero torque *without gravity* is the safe command of a Franka arm: the robot keeps compensating
+   gravity itself, so the arm holds (it is not dropped).
+2. **ramp-in** — the command is scaled by a smooth factor s(t) = ½(1 − cos(π t / T)) that goes from
+   0 at the first step to 1 after ``ramp_time`` T [s] (C¹: no jump in torque rate at either end), so a
+   run starts from zero torque whatever the controller asks for first. ``ramp_time = 0`` disables it.
+3. **torque bounds** — the full joint torque, command + gravity g [N m] (the robot adds g itself),
+   stays within ±``tau_max``: the command is clipped to [−tau_max − g, tau_max − g]. g is the robot's
+   own model value when the io reports it (``io.gravity``, pylibfranka's ``Model.gravity``), else the
+   controller model's.
+4. **torque-rate limit** — |τ_k − τ_{k−1}| ≤ ``tau_rate_max`` · dt per joint [N m/s · s] on the
+   command; the previous command of the first step is zero. Applied last, so it always holds; the
+   bounds then hold too as long as g drifts by less than tau_rate_max · dt per step (always on the
+   FR3: ~0.05 N m per ms against 1 N m per ms), since the result lies between the previous
+   (bounded) command and the bounded target.
+
+The layer also holds the **watchdog**: it counts control steps whose Python-side work (everything
+between the return of ``read`` and the call of the next ``read``, except the time spent in
+``write``) exceeds ``step_budget`` [s] (1 ms, the FR3 control period), and records per-step timing
+for a jitter report. A step exceeding its budget is counted, not stopped: libfranka itself stops the
+robot when too many commands miss their cycle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError, RcmqpError
+from rcmqp.limits.joint_limits import FR3_LIMITS
+
+DEFAULT_RAMP_TIME = 0.5
+"""Default ramp-in time [s] on the robot and in the dry run: 500 control steps at 1 kHz."""
+
+DEFAULT_STEP_BUDGET = 1e-3
+"""Default compute budget of one control step [s] (the FR3 control period)."""
+
+
+class SafetyStop(RcmqpError):
+    """The safety layer stopped the loop; ``reason`` says why and ``step`` when (0-based).
+
+    The robot was left with a zero command (torque without gravity), i.e. holding under its own
+    gravity compensation. ``log_path`` is where the log collected so far was written (or None).
+    """
+
+    def __init__(self, reason: str, step: int, log_path=None) -> None:
+        self.reason = reason
+        self.step = step
+        self.log_path = log_path
+        where = f"; log so far in {log_path}" if log_path is not None else ""
+        super().__init__(f"safety stop at step {step}: {reason}{where}")
+
+
+@dataclass
+class StepTiming:
+    """Per-step timing samples [s], appended by the loop (wall clock, ``time.perf_counter``).
+
+    compute: read returned → write called (controller + safety layer);
+    busy: all Python-side work of the step (compute, logging, progress bar), without read/write;
+    period: time between consecutive returns of ``read`` (the step-time jitter on a paced robot).
+    """
+
+    compute: list[float] = field(default_factory=list)
+    busy: list[float] = field(default_factory=list)
+    period: list[float] = field(default_factory=list)
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """Whether every element of x is finite: x·x is finite iff all are (no NaN, no inf, and no
+    |x_i| above ~1e154); only in the rare last case the exact element-wise test decides."""
+    if not isinstance(x, np.ndarray):
+        x = np.asarray(x, dtype=float)
+    if math.isfinite(x.dot(x)):
+        return True
+    return bool(np.isfinite(x).all())
+
+
+def _stats_us(samples: list[float]) -> dict[str, float | None]:
+    if not samples:
+        return {"median_us": None, "p99_us": None, "max_us": None}
+    x = np.asarray(samples) * 1e6
+    return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99)), "max_us": float(x.max())}
+
+
+class SafetyLayer:
+    """Ramp-in, torque-rate limit, torque bounds, finite guard and watchdog (see module doc).
+
+    tau_max [N m] and tau_rate_max [N m/s]: per-joint arrays (default: the FR3's);
+    ramp_time [s]: smooth 0 → 1 scale of the command at the start (0: off);
+    step_budget [s]: watchdog budget of one step's Python-side work.
+    Call :meth:`reset` before a run (``run_loop`` does).
+    """
+
+    def __init__(
+        self,
+        tau_max: np.ndarray | None = None,
+        tau_rate_max: np.ndarray | None = None,
+        ramp_time: float = DEFAULT_RAMP_TIME,
+        step_budget: float = DEFAULT_STEP_BUDGET,
+    ) -> None:
+        self.tau_max = np.asarray(FR3_LIMITS.tau_max if tau_max is None else tau_max, dtype=float)
+        self.tau_rate_max = np.asarray(FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, dtype=float)
+        if self.tau_max.shape != self.tau_rate_max.shape or self.tau_max.ndim != 1:
+            raise InvalidInputError(
+                f"SafetyLayer: tau_max and tau_rate_max must be 1-D of equal size, got {self.tau_max.shape} "
+                f"and {self.tau_rate_max.shape}")
+        if np.any(~(self.tau_max > 0)) or np.any(~(self.tau_rate_max > 0)):
+            raise InvalidInputError("SafetyLayer: tau_max and tau_rate_max must be positive on every joint")
+        if not ramp_time >= 0:
+            raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
+        if not step_budget > 0:
+            raise InvalidInputError(f"SafetyLayer: step_budget must be positive [s], got {step_budget}")
+        self.ramp_time = float(ramp_time)
+        self.step_budget = float(step_budget)
+        self.reset()
+
+    @classmethod
+    def from_limits(cls, limits=FR3_LIMITS, **kwargs) -> SafetyLayer:
+        """A layer with the torque and torque-rate limits of a :class:`~rcmqp.limits.joint_limits.JointLimits`."""
+        return cls(limits.tau_max, limits.tau_rate_max, **kwargs)
+
+    @property
+    def n(self) -> int:
+        return len(self.tau_max)
+
+    def reset(self) -> None:
+        """Forget the previous command (it is zero again) and all counters."""
+        self.previous = np.zeros(self.n)
+        # per-step scratch (bounds of the two clips, rate step), allocated once
+        self._zeros = np.zeros(self.n)
+        self._low = np.empty(self.n)
+        self._high = np.empty(self.n)
+        self._step = np.empty(self.n)
+        self.steps = 0
+        self.rate_limited_steps = 0
+        self.clipped_steps = 0
+        self.overruns = 0
+        self.stop_reason: str | None = None
+        self.stop_step: int | None = None
+        self.timing = StepTiming()
+
+    def ramp(self, k: int, dt: float) -> float:
+        """Ramp-in scale in [0, 1] of step ``k`` (time k·dt [s] since the start)."""
+        if self.ramp_time == 0:
+            return 1.0
+        x = k * dt / self.ramp_time
+        return 1.0 if x >= 1.0 else 0.5 * (1.0 - np.cos(np.pi * x))
+
+    def check_state(self, q: np.ndarray, dq: np.ndarray, t: float) -> str | None:
+        """Reason to stop if the state read from the robot is not finite, else None."""
+        if not (_all_finite(q) and _all_finite(dq) and math.isfinite(t)):
+            return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
+        return None
+
+    def filter(self, command: np.ndarray, k: int, dt: float, gravity: np.ndarray | None = None) -> np.ndarray:
+        """The safe version of ``command`` [N m, without gravity] at step ``k`` with period ``dt`` [s].
+
+        gravity [N m]: the gravity torque the robot adds (None: zero). Raises :class:`SafetyStop`
+        (without sending anything) if the command is not finite or has the wrong shape; the loop
+        then runs :meth:`stop_sequence`.
+        """
+        command = np.asarray(command, dtype=float)
+        if command.shape != (self.n,):
+            raise SafetyStop(f"command has shape {command.shape}, expected ({self.n},)", k)
+        if not _all_finite(command):
+            raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
+        g = self._zeros if gravity is None else np.asarray(gravity, dtype=float)
+        if g.shape != (self.n,) or not _all_finite(g):
+            raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
+        scale = self.ramp(k, dt)
+        scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
+        # np.minimum(np.maximum(x, lo), hi) is np.clip for finite x, without clip's wrapper cost
+        low, high, step = self._low, self._high, self._step
+        np.negative(np.add(self.tau_max, g, out=low), out=low)  # −tau_max − g, bit for bit
+        np.subtract(self.tau_max, g, out=high)
+        bounded = np.minimum(np.maximum(scaled, low), high)
+        np.multiply(self.tau_rate_max, dt, out=step)
+        np.subtract(self.previous, step, out=low)
+        np.add(self.previous, step, out=high)
+        limited = np.minimum(np.maximum(bounded, low), high)
+        if (bounded != scaled).any():
+            self.clipped_steps += 1
+        if (limited != bounded).any():
+            self.rate_limited_steps += 1
+        self.previous = limited
+        self.steps += 1
+        return limited.copy()
+
+    def stop_sequence(self, dt: float) -> list[np.ndarray]:
+        """Commands that bring the last sent command to zero at the torque-rate limit.
+
+        The last element is exactly zero (hold under the robot's gravity compensation); the list
+        is just ``[zeros]`` if the last command already was (nearly) zero. The previous command
+        is updated as if they were all sent.
+        """
+        step = self.tau_rate_max * dt
+        count = max(1, int(np.ceil(np.max(np.abs(self.previous) / step))))
+        commands = [self.previous * (1.0 - (i + 1) / count) for i in range(count)]
+        commands[-1] = np.zeros(self.n)
+        self.previous = np.zeros(self.n)
+        return commands
+
+    def note_stop(self, reason: str, step: int) -> None:
+        """Record why and when (0-based step) the loop stopped."""
+        self.stop_reason = reason
+        self.stop_step = step
+
+    def watch(self, compute: float, busy: float, period: float | None) -> None:
+        """Watchdog: record one step's timing [s]; count it as an overrun if ``busy`` > budget."""
+        self.timing.compute.append(compute)
+        self.timing.busy.append(busy)
+        if period is not None:
+            self.timing.period.append(period)
+        if busy > self.step_budget:
+            self.overruns += 1
+
+    def report(self) -> dict:
+        """Summary of the run so far (JSON-ready): counters, stop reason, timing stats [µs]."""
+        period = self.timing.period
+        jitter = [abs(p - np.median(period)) for p in period] if period else []
+        return {
+            "steps": self.steps,
+            "stop_reason": self.stop_reason,
+            "stop_step": self.stop_step,
+            "ramp_time_s": self.ramp_time,
+            "rate_limited_steps": self.rate_limited_steps,
+            "clipped_steps": self.clipped_steps,
+            "step_budget_us": self.step_budget * 1e6,
+            "watchdog_overruns": self.overruns,
+            "compute": _stats_us(self.timing.compute),
+            "busy": _stats_us(self.timing.busy),
+            "period": _stats_us(period),
+            "period_jitter": _stats_us(jitter),
+        }

@@ -1,0 +1,206 @@
+"""The projection-Jacobian baseline ("Z-approach") of the seed paper, Sec. III-C.
+
+After Kastritsi & Doulgeri (2021), with the null-space coordinates of Ott (2008): the constraint
+coordinates ẋ_c = J_c q̇ are completed by null-space velocities ẋ_n = Z^# q̇ to a square extended
+Jacobian J_E = [J_c; Z^#], where Z (n × (n−k)) is a basis of the null space of J_c and
+Z^# = (ZᵀMZ)⁻¹ZᵀM its inertia-weighted left inverse.
+
+Derivation used here (M q̈ + h = τ, perfect model):
+
+- J_E⁻¹ = [M⁻¹J_cᵀΛ_c, Z], so Λ_E = J_E⁻ᵀ M J_E⁻¹ = blockdiag(Λ_c, Λ_n), Λ_n = ZᵀMZ, and
+  ``Λ_E ẍ_E + H_E = J_E⁻ᵀ τ`` with H_E = Λ_E (J_E M⁻¹ h − J̇_E q̇), i.e.
+  H_c = Λ_c (J_c M⁻¹ h − b_c) and H_n = Zᵀ h − Λ_n Ż^# q̇.
+  The constraint drift J̇_c q̇ is taken as the RCM rows' bias b_c (equal for a static trocar).
+- τ = J_Eᵀ([f_c; f_n] + H_E) = J_cᵀ (f_c + H_c) + Z^#ᵀ (f_n + H_n)  (the paper's law).
+- f_c = Λ_c ẍ_c,d − K_c,D ẋ̃_c − K_c,P x̃_c (``pd_force`` used directly as a force), giving
+  ẍ_c = Λ_c⁻¹ f_c.
+- f_n = Zᵀ (Jᵀ f_f + N̄ τ_0): the tip force and the posture torque mapped to null-space forces.
+- The tip: with q̈ = M⁻¹J_cᵀΛ_c(ẍ_c − b_c) + Z(Λ_n⁻¹ f_n − Ż^# q̇) and Z Λ_n⁻¹ Zᵀ = N_c M⁻¹,
+  ẍ = J q̈ + J̇q̇ gives Λ_f = (J Z Λ_n⁻¹ Zᵀ Jᵀ)⁻¹ (the same Λ_f as the P-law) and the consistent
+  "analogue of eq. constrained-OSF-F"
+  ``f_f = Λ_f ẍ_d + K_f,D ė + K_f,P e + h_f``,
+  ``h_f = Λ_f (J Z Ż^# q̇ − J̇q̇ − J M⁻¹J_cᵀΛ_c (ẍ_c − b_c))``.
+  The paper reuses the P-law's h_f (with J M_f⁻¹ P h); here h is already compensated by H_n,
+  so that h_f would count it twice: it is *not* used. N̄ = I − Jᵀ Λ_f J Z Λ_n⁻¹ Zᵀ keeps τ_0 out
+  of the tip (J Z Λ_n⁻¹ Zᵀ N̄ = 0).
+
+With a perfect model this gives ẍ_c = a_c and ẍ = a_t exactly, as the P-law; what differs is
+the self-motion (null space of [J_c; J]), where H_n also compensates h and Ż^# q̇.
+
+Choice of Z (``basis``): ``"reference"`` (default) projects a fixed reference basis Z_ref (an
+orthonormal null basis of J_c at the first solve, or set by :meth:`reset_basis`) onto the current
+null space and orthonormalizes it symmetrically (Löwdin): Z = P Z_ref (Z_refᵀ P Z_ref)^{-1/2},
+P = I − J_c⁺J_c. This is a smooth function of q alone (no sign flips or reordering, as an SVD or QR
+basis may show) while P Z_ref keeps full rank, i.e. while the null space has not turned by 90°
+from the reference. ``"continuation"`` uses the previous step's Z as the reference instead
+(path-dependent, always well conditioned); its Ż^# must come from the backward difference.
+``"svd"`` is an ablation: the raw SVD null basis of each step, which is only defined up to a
+rotation inside the null space and may jump between steps; with the backward difference those
+jumps enter Ż^# (shows what a careless basis does to the torques).
+
+Ż^# q̇ (``derivative``): ``"central"`` (default) differentiates Z^#(q, t) along the current
+motion by a central difference through the model, (Z^#(q + εq̇, t + ε) − Z^#(q − εq̇, t − ε))/2ε,
+which is the exact time derivative up to O(ε²) (no lag); ``"backward"`` uses
+(Z^#_k − Z^#_{k−1})/Δt over the control period (what a 1 kHz implementation does; one step of lag,
+zero at the first step).
+
+Units: torques [N m], forces [N], gains as in the tasks [N/m, N s/m].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.problem import Problem
+from rcmqp.model.terms import ModelTerms
+from rcmqp.solvers.base import Backend
+from rcmqp.tasks.rcm import RCM
+
+
+def null_basis(Jc: np.ndarray) -> np.ndarray:
+    """Orthonormal basis (n × (n−k)) of the null space of a full-row-rank J_c (k × n), from the SVD."""
+    _, _, vt = np.linalg.svd(Jc)
+    return vt[Jc.shape[0]:].T.copy()
+
+
+def project_basis(Jc: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Z = P Z_ref (Z_refᵀ P Z_ref)^{-1/2}: the reference projected on null(J_c), symmetrically
+    orthonormalized. Raises if the projection loses rank (reference ⟂ the current null space)."""
+    P = np.eye(Jc.shape[1]) - np.linalg.pinv(Jc) @ Jc
+    Zt = P @ reference
+    gram = Zt.T @ Zt
+    w, v = np.linalg.eigh(gram)
+    if w[0] < 1e-8:
+        raise InvalidInputError(
+            f"Z-approach: the reference null-space basis is (nearly) orthogonal to the current null space "
+            f"(smallest Gram eigenvalue {w[0]:.2e}); reset the basis"
+        )
+    return Zt @ (v * (1.0 / np.sqrt(w))) @ v.T
+
+
+def z_sharp(Z: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """Z^# = (ZᵀMZ)⁻¹ ZᵀM ((n−k) × n), the inertia-weighted left inverse of Z."""
+    ZtM = Z.T @ M
+    return np.linalg.solve(ZtM @ Z, ZtM)
+
+
+class ZApproach(Backend):
+    """Projection-Jacobian controller τ = J_Eᵀ([f_c; Zᵀ(Jᵀ f_f + N̄ τ_0)] + H_E), J_E = [J_c; Z^#].
+
+    basis: "reference" | "continuation" | "svd" (see module doc); derivative: "central" | "backward";
+    eps [s]: step of the central difference. Needs a full-row-rank constraint (residual="2d"),
+    one RCM task as the constraint level and at most one task level.
+    Keeps state between calls: the reference basis and the previous Z^# and time.
+    """
+
+    name = "z-approach"
+
+    def __init__(self, basis: str = "reference", derivative: str = "central", eps: float = 1e-6) -> None:
+        if basis not in ("reference", "continuation", "svd"):
+            raise InvalidInputError(f"Z-approach: basis must be 'reference', 'continuation' or 'svd', got {basis!r}")
+        if derivative not in ("central", "backward"):
+            raise InvalidInputError(f"Z-approach: derivative must be 'central' or 'backward', got {derivative!r}")
+        if basis != "reference" and derivative == "central":
+            raise InvalidInputError(f"Z-approach: basis {basis!r} is not a function of q; use derivative='backward'")
+        if not eps > 0:
+            raise InvalidInputError(f"Z-approach: eps must be positive [s], got {eps}")
+        self.basis = basis
+        self.derivative = derivative
+        self.eps = eps
+        self._terms: ModelTerms | None = None
+        self._rcm: RCM | None = None
+        self.reset_basis()
+
+    def reset_basis(self, reference: np.ndarray | None = None) -> None:
+        """Forget the state; the next solve takes ``reference`` (or the SVD null basis there) as Z_ref."""
+        self._ref = None if reference is None else np.array(reference, dtype=float)
+        self._prev: tuple[float, np.ndarray] | None = None
+        self.Z: np.ndarray | None = None
+        self.Zsharp: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Backend hook (a new run): forget the basis and the previous step (:meth:`reset_basis`)."""
+        self.reset_basis()
+
+    def bind(self, robot, stack) -> None:
+        constraint = stack.levels[0]
+        if len(constraint) != 1 or not isinstance(constraint[0], RCM):
+            raise InvalidInputError("Z-approach: the constraint level must be a single RCM task")
+        if constraint[0].residual != "2d":
+            raise InvalidInputError(
+                "Z-approach: needs a full-row-rank constraint Jacobian; use RCM(residual='2d') "
+                "(the 3D residual has rank 2 and J_E would not be square)"
+            )
+        self._rcm = constraint[0]
+        self._terms = ModelTerms(robot)
+        self._terms.require(self._rcm.frame)
+        self.reset_basis(self._ref)
+
+    # -- the basis ---------------------------------------------------------------------------------
+
+    def _jc_and_m(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """J_c and M at (q, t), evaluated through this backend's own model terms."""
+        assert self._terms is not None and self._rcm is not None
+        self._terms.update(q, np.zeros_like(q), t)
+        return self._rcm.rows(self._terms).jacobian, self._terms.M
+
+    def basis_at(self, Jc: np.ndarray) -> np.ndarray:
+        """Z for the constraint Jacobian J_c with the current reference (which the first call sets)."""
+        if self.basis == "svd":
+            return null_basis(Jc)
+        if self._ref is None:
+            self._ref = null_basis(Jc)
+        return project_basis(Jc, self._ref)
+
+    def _zsharp_rate(self, problem: Problem, Zs: np.ndarray) -> np.ndarray:
+        """d/dt Z^# [1/s] at the problem's state."""
+        if self.derivative == "central":
+            e, q, dq, t = self.eps, problem.q, problem.dq, problem.t
+            Jp, Mp = self._jc_and_m(q + e * dq, t + e)
+            Jm, Mm = self._jc_and_m(q - e * dq, t - e)
+            return (z_sharp(self.basis_at(Jp), Mp) - z_sharp(self.basis_at(Jm), Mm)) / (2.0 * e)
+        if self._prev is None or problem.t <= self._prev[0]:
+            return np.zeros_like(Zs)
+        t_prev, zs_prev = self._prev
+        return (Zs - zs_prev) / (problem.t - t_prev)
+
+    # -- the law -----------------------------------------------------------------------------------
+
+    def solve(self, problem: Problem) -> np.ndarray:
+        if self._terms is None:
+            raise InvalidInputError("Z-approach: not bound; use it through Controller(robot, stack, backend=...)")
+        if len(problem.levels) > 2:
+            raise InvalidInputError("Z-approach: supports one constraint level and at most one task level")
+        con = problem.levels[0]
+        Jc, b_c = con.jacobian, con.bias
+        M, Minv, h, dq = problem.M, problem.Minv, problem.h, problem.dq
+        Z = self.basis_at(Jc)
+        Zs = z_sharp(Z, M)
+        lam_n = Z.T @ M @ Z
+        zs_dq = self._zsharp_rate(problem, Zs) @ dq  # Ż^# q̇
+        if self.basis == "continuation":
+            self._ref = Z
+        self._prev = (problem.t, Zs)
+        self.Z, self.Zsharp = Z, Zs
+
+        lam_c = problem.constraint_inertia
+        X = Minv @ Jc.T  # M⁻¹ J_cᵀ
+        f_c = lam_c @ con.rows.acc_ff + con.rows.pd_force
+        H_c = lam_c @ (X.T @ h - b_c)
+        H_n = Z.T @ h - lam_n @ zs_dq
+        tau0 = problem.tau0
+        if len(problem.levels) == 1:
+            f_n = Z.T @ tau0
+        else:
+            task = problem.levels[1]
+            J, rows = task.jacobian, task.rows
+            JZ = J @ Z
+            JNM = np.linalg.solve(lam_n, JZ.T).T @ Z.T  # J Z Λ_n⁻¹ Zᵀ = J N_c M⁻¹
+            lam_f = np.linalg.inv(JNM @ J.T)
+            acc_c = np.linalg.solve(lam_c, f_c)  # ẍ_c = Λ_c⁻¹ f_c
+            h_f = lam_f @ (JZ @ zs_dq - rows.bias - J @ (X @ (lam_c @ (acc_c - b_c))))
+            f_f = lam_f @ rows.acc_ff + rows.pd_force + h_f
+            tau0_free = tau0 - J.T @ (lam_f @ (JNM @ tau0))  # N̄ τ_0
+            f_n = Z.T @ (J.T @ f_f + tau0_free)
+        return Jc.T @ (f_c + H_c) + Zs.T @ (f_n + H_n)

@@ -1,0 +1,124 @@
+"""proxsuite dense QP kept across control steps (init once per stage, update + warm-started solve)."""
+
+from __future__ import annotations
+
+import numpy as np
+import proxsuite
+
+from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.formulation import STAGES, QPFormulation, QPSettings
+
+_PROXQP = proxsuite.proxqp
+
+STAGE_MAX_ITER = {"hard": 30, "tip_fixed": 30}
+"""Default per-stage iteration caps overriding ``max_iter``. proxsuite has no native time limit
+and declares an infeasible QP only after many iterations (it usually runs into the cap), so the
+stage that is expected to fail (the all-hard QP, tried first with ``hard_first`` or in cascade
+mode) gets a low cap: a feasible hard QP warm-started from the previous step took at most 16
+iterations on the spiral (measured), and a hard QP cut by the cap is not lost, the next stage
+returns the same torque by the exact penalty."""
+
+
+class ProxsuiteBackend(QPBackend):
+    """One ``proxsuite.proxqp.dense.QP`` object per stage, kept for the whole run.
+
+    eps_abs, eps_rel: tolerances on the residuals (proxsuite's unscaled ∞-norms; the relative part
+    matters because the slack weights put 1e5-1e7 into g, so a purely absolute 1e-9 dual residual
+    is at machine precision and is reached only by luck); max_iter caps the iterations of every
+    solve and ``stage_max_iter`` (default :data:`STAGE_MAX_ITER`) per stage (an infeasible step
+    must not run for milliseconds: SOLVERS.md); mu_eq is passed to ``init`` (setting
+    ``default_mu_eq`` has no effect); ``check_duality_gap`` stays on because warm starts otherwise
+    report "solved" on wrong active sets (gap tolerance eps_abs absolute + 1e-10 relative).
+
+    Each stage (hard, weighted, relaxed, ...) has its own object, so each warm starts from its own
+    previous result (consecutive infeasible steps warm start the weighted or relaxed stage from the
+    previous step's answer) and a failing stage does not disturb the others. The first solve of an
+    object starts from the equality-constrained guess; after a failed solve that object is rebuilt,
+    since its internal state (penalties, warm start) then stalls even feasible problems.
+    ``warm=False`` starts every solve from the equality-constrained guess. :meth:`reset` drops all
+    objects.
+    """
+
+    name = "qp-proxsuite"
+
+    def __init__(
+        self,
+        limits: JointLimits | None = None,
+        settings: QPSettings | None = None,
+        eps_abs: float = 1e-9,
+        eps_rel: float = 1e-12,
+        max_iter: int = 100,
+        mu_eq: float = 1e-7,
+        feas_tol: float | None = None,
+        stage_max_iter: dict[str, int] | None = None,
+        warm: bool = True,
+        **options,
+    ) -> None:
+        super().__init__(limits, settings, feas_tol if feas_tol is not None else max(1e-6, 100 * eps_abs), **options)
+        self.eps_abs = eps_abs
+        self.eps_rel = eps_rel
+        self.max_iter = max_iter
+        self.stage_max_iter = {**STAGE_MAX_ITER, **(stage_max_iter or {})}
+        self.mu_eq = mu_eq
+        self.warm = warm
+        self.qp = None
+        self.iterations = 0
+        self.last_status = None
+        self._qps: dict[str, object] = {}
+        self._initialized: set[str] = set()
+
+    def _new_qp(self, form: QPFormulation, stage: str):
+        """A fresh proxsuite object for ``stage`` with this backend's settings."""
+        qp = _PROXQP.dense.QP(form.nx, form.m, form.n, True)
+        st = qp.settings
+        max_iter = min(self.max_iter, self.stage_max_iter.get(stage, self.max_iter))
+        st.eps_abs = self.eps_abs
+        st.eps_rel = self.eps_rel
+        st.max_iter = max_iter
+        st.max_iter_in = min(max_iter, 50)
+        st.check_duality_gap = True
+        st.eps_duality_gap_abs = self.eps_abs
+        st.eps_duality_gap_rel = 1e-10  # a purely absolute gap is unreachable with the 1e7 slack weights
+        st.initial_guess = _PROXQP.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS  # first solve
+        st.verbose = False
+        self._qps[stage] = qp
+        self._initialized.discard(stage)
+        return qp
+
+    def _setup(self, form: QPFormulation) -> None:
+        self._qps = {}
+        self._initialized = set()
+        for stage in STAGES:
+            self._new_qp(form, stage)
+        self.qp = self._qps["weighted"]
+
+    def reset(self) -> None:
+        """Also forget proxsuite's own warm starts: the next solves use fresh objects."""
+        super().reset()
+        if self.form is not None and self._qps:
+            self._setup(self.form)
+
+    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+        stage = form.stage
+        qp = self._qps.get(stage)
+        if qp is None:
+            qp = self._new_qp(form, stage)
+        self.qp = qp
+        if stage not in self._initialized:
+            qp.init(form.H, form.g, form.A, form.b, form.C, form.l, form.u, form.lb, form.ub, mu_eq=self.mu_eq)
+            self._initialized.add(stage)
+        else:
+            qp.update(
+                H=form.H, g=form.g, A=form.A, b=form.b, C=form.C, l=form.l, u=form.u, l_box=form.lb, u_box=form.ub
+            )
+        qp.solve()
+        info = qp.results.info
+        self.iterations = int(info.iter)
+        self.last_status = info.status
+        if info.status != _PROXQP.QPSolverOutput.PROXQP_SOLVED:
+            self._new_qp(form, stage)  # poisoned state: rebuild this stage's object, keep the others
+            return None
+        if self.warm:
+            qp.settings.initial_guess = _PROXQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        return np.array(qp.results.x)

@@ -1,0 +1,194 @@
+"""Any QP solver installed for qpsolvers, selected by name (a new problem per call)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import qpsolvers
+import scipy.sparse as sp
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.formulation import BIG, QPFormulation, QPSettings
+
+TIGHT_SETTINGS: dict[str, dict] = {
+    "daqp": {},
+    "quadprog": {},
+    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 1000, "check_duality_gap": True},
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True, "verbose": False},
+    "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200},
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200, "verbose": False},
+}
+"""Per-solver settings used by default: tight tolerances (the exact active-set solvers need none)
+and capped iterations. Keyword ``solver_options`` override them."""
+
+HARD_FIRST = ("osqp",)
+"""Solvers run with ``hard_first=True`` by default (ADMM converges badly with the L1 slack weights)."""
+
+BOX_AS_ROWS = ("quadprog", "clarabel", "cvxopt", "ecos", "scs")
+"""Solvers without native bounds: their finite bounds are passed as inequality rows."""
+
+NATIVE_TIME_LIMIT = ("osqp",)
+"""Solvers given the rest of the step's time budget as ``time_limit`` [s] (osqp's setting, 0 = none;
+checked by introspection of osqp 1.1 ``OSQP.settings``)."""
+
+SPARSE_TIME_BUDGET = 1e-2
+"""Default per-step time budget [s] of the sparse solvers, which cost ~2 ms per qpsolvers call
+(dense to CSC conversion and setup): the default 2 ms would cut them after one stage."""
+
+SPARSE_SOLVERS = ("osqp", "clarabel", "scs", "highs", "gurobi", "mosek", "ecos", "cvxopt")
+
+
+def installed_solvers() -> list[str]:
+    """Names of the QP solvers qpsolvers finds installed."""
+    return sorted(qpsolvers.available_solvers)
+
+
+@dataclass
+class _Layout:
+    """Preallocated qpsolvers arrays of one constraint pattern (which variables are fixed, which
+    bounds are finite, whether the joint rows are on); the values are refilled in place per call."""
+
+    problem: qpsolvers.Problem
+    A: np.ndarray
+    b: np.ndarray
+    fixed: np.ndarray
+    lb: np.ndarray | None
+    ub: np.ndarray | None
+    lb_off: np.ndarray
+    ub_off: np.ndarray
+    G: np.ndarray | None
+    h: np.ndarray | None
+    row_hi: np.ndarray
+    row_lo: np.ndarray
+    box_hi: np.ndarray
+    box_lo: np.ndarray
+
+
+class QpsolversBackend(QPBackend):
+    """``qpsolvers.solve_problem`` with ``solver`` (daqp, quadprog, osqp, piqp, clarabel, proxqp, ...).
+
+    qpsolvers builds a new solver problem per call (no warm start): a reference backend and for
+    breadth, not the fastest 1 kHz path. Its input arrays, though, are allocated once per
+    constraint pattern (a few per run: one per stage) and refilled in place each call; only the
+    sparse solvers convert to CSC per call. Joint-limit rows whose bounds are disabled are left out.
+    """
+
+    def __init__(
+        self,
+        solver: str = "daqp",
+        limits: JointLimits | None = None,
+        settings: QPSettings | None = None,
+        solver_options: dict | None = None,
+        feas_tol: float = 1e-6,
+        **options,
+    ) -> None:
+        if solver not in qpsolvers.available_solvers:
+            raise InvalidInputError(
+                f"qpsolvers solver {solver!r} is not installed; available: {', '.join(installed_solvers())}"
+            )
+        if solver in HARD_FIRST and settings is None:
+            options.setdefault("hard_first", True)
+        if solver in SPARSE_SOLVERS and settings is None:
+            options.setdefault("time_budget", SPARSE_TIME_BUDGET)  # ~2 ms per call through qpsolvers
+        super().__init__(limits, settings, feas_tol, **options)
+        self.solver = solver
+        self.name = f"qp-{solver}"
+        self.solver_options = {**TIGHT_SETTINGS.get(solver, {}), **(solver_options or {})}
+        self._layouts: dict[bytes, _Layout] = {}
+        self._masks = np.zeros(0, dtype=bool)
+
+    def _setup(self, form: QPFormulation) -> None:
+        self._layouts = {}
+        self._masks = np.zeros(3 * form.nx + 2 * form.n, dtype=bool)
+
+    def _layout(self, form: QPFormulation) -> _Layout:
+        """The layout of the configured stage (built on first use of its pattern)."""
+        nx, n = form.nx, form.n
+        masks = self._masks
+        if masks.shape[0] != 3 * nx + 2 * n:
+            self._setup(form)
+            masks = self._masks
+        fixed, lo_inf, hi_inf = masks[:nx], masks[nx : 2 * nx], masks[2 * nx : 3 * nx]
+        row_lo_ok, row_hi_ok = masks[3 * nx : 3 * nx + n], masks[3 * nx + n :]
+        np.equal(form.lb, form.ub, out=fixed)
+        np.less_equal(form.lb, -BIG, out=lo_inf)
+        np.greater_equal(form.ub, BIG, out=hi_inf)
+        if form.joint_rows_active:
+            np.greater(form.l, -BIG, out=row_lo_ok)
+            np.less(form.u, BIG, out=row_hi_ok)
+        else:
+            row_lo_ok.fill(False)
+            row_hi_ok.fill(False)
+        key = masks.tobytes()
+        layout = self._layouts.get(key)
+        if layout is None:
+            layout = self._new_layout(form, masks.copy())
+            self._layouts[key] = layout
+        return layout
+
+    def _new_layout(self, form: QPFormulation, masks: np.ndarray) -> _Layout:
+        nx, n, m = form.nx, form.n, form.m
+        fixed = np.flatnonzero(masks[:nx])
+        lb_off = np.flatnonzero(masks[:nx] | masks[nx : 2 * nx])  # fixed (an equality) or unbounded
+        ub_off = np.flatnonzero(masks[:nx] | masks[2 * nx : 3 * nx])
+        row_lo = np.flatnonzero(masks[3 * nx : 3 * nx + n])
+        row_hi = np.flatnonzero(masks[3 * nx + n :])
+        eye = np.eye(nx)
+        A = np.zeros((m + fixed.size, nx))
+        A[m:] = eye[fixed]
+        b = np.zeros(m + fixed.size)
+        box_rows = self.solver in BOX_AS_ROWS
+        box_hi = np.setdiff1d(np.arange(nx), ub_off) if box_rows else np.zeros(0, dtype=int)
+        box_lo = np.setdiff1d(np.arange(nx), lb_off) if box_rows else np.zeros(0, dtype=int)
+        k = row_hi.size + row_lo.size
+        n_ineq = k + box_hi.size + box_lo.size
+        G = h = None
+        if n_ineq:
+            G = np.zeros((n_ineq, nx))
+            G[k : k + box_hi.size] = eye[box_hi]
+            G[k + box_hi.size :] = -eye[box_lo]
+            h = np.zeros(n_ineq)
+        lb = ub = None
+        if not box_rows:
+            lb, ub = np.zeros(nx), np.zeros(nx)
+        problem = qpsolvers.Problem(form.H, form.g, G, h, A, b, lb, ub)
+        return _Layout(problem, A, b, fixed, lb, ub, lb_off, ub_off, G, h, row_hi, row_lo, box_hi, box_lo)
+
+    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+        # Fixed variables (lb == ub: hard task rows) become equalities and "unbounded" (±BIG)
+        # bounds are left out: quadprog reports degenerate pairs x ≤ 0, −x ≤ 0 as inconsistent.
+        lay = self._layout(form)
+        m = form.m
+        lay.A[:m] = form.A
+        lay.b[:m] = form.b
+        lay.b[m:] = form.lb[lay.fixed]
+        if lay.lb is not None:
+            lay.lb[:] = form.lb
+            lay.ub[:] = form.ub
+            lay.lb[lay.lb_off] = -np.inf
+            lay.ub[lay.ub_off] = np.inf
+        if lay.G is not None:
+            i = lay.row_hi.size
+            j = i + lay.row_lo.size
+            k = j + lay.box_hi.size
+            lay.G[:i] = form.C[lay.row_hi]
+            np.negative(form.C[lay.row_lo], out=lay.G[i:j])
+            lay.h[:i] = form.u[lay.row_hi]
+            lay.h[i:j] = -form.l[lay.row_lo]
+            lay.h[j:k] = form.ub[lay.box_hi]
+            lay.h[k:] = -form.lb[lay.box_lo]
+        problem = lay.problem
+        if self.solver in SPARSE_SOLVERS:
+            G = None if lay.G is None else sp.csc_matrix(lay.G)
+            problem = qpsolvers.Problem(sp.csc_matrix(form.H), form.g, G, lay.h, sp.csc_matrix(lay.A), lay.b,
+                                        lay.lb, lay.ub)
+        if self.solver in NATIVE_TIME_LIMIT:
+            left = self.remaining_time()
+            self.solver_options["time_limit"] = left if np.isfinite(left) else 0.0
+        solution = qpsolvers.solve_problem(problem, solver=self.solver, **self.solver_options)
+        if not solution.found or solution.x is None:
+            return None
+        return np.asarray(solution.x, dtype=float)
