@@ -60,6 +60,13 @@ class RowTask(Task):
     """A task expressed as acceleration rows (constraint or tracking)."""
 
     size: int
+    kp: np.ndarray
+    kd: np.ndarray
+
+    def set_gains(self, kp: float | np.ndarray, kd: float | np.ndarray | None = None) -> None:
+        """Replace the stiffness kp and damping kd (default 2·sqrt(kp)); every backend uses them
+        from the next control step on (units as the task's constructor)."""
+        self.kp, self.kd = gains(self.name, kp, kd, self.size)
 
     @abstractmethod
     def rows(self, terms: ModelTerms) -> TaskRows:

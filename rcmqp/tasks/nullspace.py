@@ -36,6 +36,12 @@ class NullSpaceImpedance(Task):
         else:
             self.q_ref = np.zeros(n)
 
+    def set_gains(self, kp: float | np.ndarray, kd: float | np.ndarray | None = None) -> None:
+        """Replace kp [N m/rad] and kd [N m s/rad] (default 2·sqrt(kp)); used from the next step on."""
+        self._kp_in, self._kd_in = kp, kd
+        if self.q_ref.size:
+            self.kp, self.kd = gains(self.name, kp, kd, self.q_ref.size)
+
     def reset(self, q: np.ndarray) -> None:
         if self._q_ref_in is None:
             self.q_ref = np.array(q, dtype=float)

@@ -221,7 +221,6 @@ class CompiledClosedForm(ClosedForm):
         self._params = np.zeros(10 + 3 * n)
         self._tau = np.zeros(n)
         self._aux = np.zeros(16 + 5 * n)
-        self._q_ref_source: np.ndarray | None = None
         a = self._aux
         self._views = dict(
             q=self._state[:n], dq=self._state[n:], trocar=self._refs[:3],
@@ -272,7 +271,6 @@ class CompiledClosedForm(ClosedForm):
             if self.posture.q_ref.shape != (n,):
                 raise InvalidInputError(f"{self.posture.name}: not bound to this robot")
             p[10:10 + n], p[10 + n:10 + 2 * n], p[10 + 2 * n:] = self.posture.kp, self.posture.kd, self.posture.q_ref
-            self._q_ref_source = self.posture.q_ref
 
     # ---- the step -------------------------------------------------------------------------------
 
@@ -288,9 +286,7 @@ class CompiledClosedForm(ClosedForm):
         model, data = terms.model, terms.data
         if data is not self._data:
             self._attach(data)
-            self._refresh_params()
-        elif self.posture is not None and self.posture.q_ref is not self._q_ref_source:
-            self._refresh_params()
+        self._refresh_params()  # gains and posture reference may change between steps (set_gains, reset)
         pin.computeAllTerms(model, data, q, dq)
         pin.cholesky.decompose(model, data)
         pin.cholesky.computeMinv(model, data)  # into data.Minv, which the Function reads
