@@ -53,5 +53,6 @@ def test_projector_identities(robot, seed):
     np.testing.assert_allclose(P @ Nc.T @ P, P, atol=TOL)
     np.testing.assert_allclose(Jc @ Minv @ Nc.T, 0, atol=TOL)
     # the stack's own decomposition is the same one
-    np.testing.assert_allclose(problem.constraint_inertia, lam_c, rtol=1e-9)
-    np.testing.assert_allclose(problem.free_inverse_inertia, Nc @ Minv, atol=TOL)
+    np.testing.assert_allclose(problem.levels[0].inertia, lam_c, rtol=1e-9)
+    J = problem.levels[1].jacobian
+    np.testing.assert_allclose(problem.levels[1].projected, Nc @ Minv @ J.T, atol=TOL)

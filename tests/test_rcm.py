@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks import RCM, TipTracking
 from tests.conftest import random_state, tool_points
@@ -37,7 +38,7 @@ def _rows_along(robot, task, q0, dq0, ddq, t):
     terms = ModelTerms(robot)
     task.bind(terms)
     terms.update(q0 + dq0 * t + 0.5 * ddq * t * t, dq0 + ddq * t, t)
-    return task.rows(terms)
+    return task.evaluate(terms, NUMPY)[0]
 
 
 def _check_rows(robot, task, q0, dq0, ddq):
@@ -95,7 +96,7 @@ def test_rcm_residual_is_lateral_offset(robot):
     task = RCM(FixedPoint(on_shaft + 0.004 * lateral))
     task.bind(terms)
     terms.update(q, np.zeros(7), 0.0)
-    assert np.linalg.norm(task.rows(terms).error) == pytest.approx(0.004, abs=1e-12)
+    assert np.linalg.norm(task.evaluate(terms, NUMPY)[0].error) == pytest.approx(0.004, abs=1e-12)
 
 
 def test_rcm_rejects_bad_residual_and_trocar():

@@ -71,7 +71,7 @@ def test_reformulated_law_identities() -> None:
         # the projected non-ideal part vanishes: M^{-1/2} τ_nic lies in range(Πᵀ)
         assert np.abs(parts["Q_nic"]).max() < 1e-10 * max(1.0, np.abs(parts["tau_nic"]).max())
         # τ = N_cᵀ τ^# + J_cᵀ Λ_c (a_c − b_c + J_c M⁻¹ h), the P-law's structure with an unconstrained τ^#
-        Jc, lam = con.jacobian, p.constraint_inertia
+        Jc, lam = con.jacobian, p.levels[0].inertia
         X = p.Minv @ Jc.T
         tau_f = parts["tau_free"]
         expected = tau_f - Jc.T @ (lam @ (X.T @ tau_f)) + Jc.T @ (lam @ (con.target + X.T @ p.h))

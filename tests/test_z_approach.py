@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from rcmqp import Controller, InvalidInputError
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.model.robot import PANDA_READY_Q
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.baselines.z_approach import ZApproach, null_basis, project_basis, z_sharp
@@ -43,7 +44,7 @@ def test_basis_spans_null_space_and_zsharp_is_left_inverse(controller: Controlle
         np.testing.assert_allclose(Zs, z_sharp(Z, M), atol=1e-12)
         # J_E = [J_c; Z^#] is square and its inverse is [M⁻¹J_cᵀΛ_c, Z]
         JE = np.vstack([Jc, Zs])
-        inv = np.hstack([controller.problem.Minv @ Jc.T @ controller.problem.constraint_inertia, Z])
+        inv = np.hstack([controller.problem.Minv @ Jc.T @ controller.problem.levels[0].inertia, Z])
         np.testing.assert_allclose(JE @ inv, np.eye(N), atol=1e-9)
 
 
@@ -57,7 +58,7 @@ def test_basis_is_smooth_along_a_continuous_trajectory() -> None:
     bases, svd_bases = [], []
     for q in path:
         terms.update(q, np.zeros(N), 0.0)
-        Jc = rcm.rows(terms).jacobian
+        Jc = rcm.evaluate(terms, NUMPY)[0].jacobian
         if ref is None:
             ref = null_basis(Jc)
         bases.append(project_basis(Jc, ref))

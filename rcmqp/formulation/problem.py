@@ -6,23 +6,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rcmqp.tasks.base import TaskRows
+from rcmqp.tasks.base import BoundRows, TaskRows
 
 
 @dataclass
 class Level:
-    """One priority level: the stacked rows of its tasks and their desired acceleration.
+    """One priority level: the stacked equality rows of its tasks, their desired acceleration, and
+    the inequality rows of its tasks (``bounds``, or None).
 
-    task_names / slices tell which rows belong to which task. inertia_inv is the level's
-    (projected) task-space inertia inverse Λ⁻¹ used to turn pd_force into acceleration:
-    acc_des = acc_ff + Λ⁻¹ pd_force.
+    task_names / slices tell which equality rows belong to which task, bound_names / bound_slices
+    which inequality rows. inertia_inv is the level's projected task inertia inverse Λ⁻¹ (what the
+    levels above leave free), inertia its (possibly damped) inverse Λ, projected = N_{i−1} M⁻¹ Aᵀ;
+    acc_des = acc_ff + Λ⁻¹ pd_force. ill_conditioned: Λ⁻¹ was ill-conditioned and damped.
     """
 
     rows: TaskRows
     task_names: tuple[str, ...]
     slices: tuple[slice, ...]
     inertia_inv: np.ndarray
+    inertia: np.ndarray
+    projected: np.ndarray
     acc_des: np.ndarray
+    ill_conditioned: bool = False
+    bounds: BoundRows | None = None
+    bound_names: tuple[str, ...] = ()
+    bound_slices: tuple[slice, ...] = ()
 
     @property
     def jacobian(self) -> np.ndarray:
@@ -33,9 +41,19 @@ class Level:
         return self.rows.bias
 
     @property
+    def size(self) -> int:
+        """Number of equality rows."""
+        return self.rows.jacobian.shape[0]
+
+    @property
     def target(self) -> np.ndarray:
         """Right-hand side r of jacobian @ q̈ = r."""
         return self.acc_des - self.rows.bias
+
+    @property
+    def name(self) -> str:
+        """The level's tasks, '+'-joined (for status strings)."""
+        return "+".join(self.task_names + tuple(n for n in self.bound_names if n not in self.task_names))
 
 
 @dataclass
@@ -44,8 +62,6 @@ class Problem:
 
     M, Minv (n,n); h = C q̇ + g and g (n,) [N m]; levels in priority order (levels[0] is the
     constraint); tau0 (n,) the posture torque [N m] for what the levels leave free.
-    constraint_inertia (Λ_c) and free_inverse_inertia (N_c M⁻¹) are the decomposition by the first
-    level, computed once here and reused by the closed form.
     """
 
     q: np.ndarray
@@ -57,21 +73,24 @@ class Problem:
     g: np.ndarray
     levels: list[Level]
     tau0: np.ndarray
-    constraint_inertia: np.ndarray
-    free_inverse_inertia: np.ndarray
 
     @property
     def n(self) -> int:
         return len(self.h)
 
+    @property
+    def ill_conditioned(self) -> tuple[str, ...]:
+        """Names of the levels whose Λ⁻¹ was damped at this state."""
+        return tuple(lv.name for lv in self.levels if lv.ill_conditioned)
+
     def free_reference(self, compensate: bool = True) -> np.ndarray:
         """The torque the free (null-space) motion is steered by [N m]: τ_0 + h with dynamics
-        compensation (null-space motion then follows M q̈ = τ_0 alone), or τ_0 as printed in MATH.md
+        compensation (null-space motion then follows M q̈ = τ_0 alone), or τ_0 as in the paper
         (gravity and Coriolis then act on the null-space motion, held only by the posture spring)."""
         return self.tau0 + self.h if compensate else self.tau0
 
     def stacked(self) -> tuple[np.ndarray, np.ndarray]:
-        """A = [J_1; J_2; …] and r = [r_1; r_2; …] of all levels."""
+        """A = [J_1; J_2; …] and r = [r_1; r_2; …] of all levels' equality rows."""
         return (
             np.vstack([lv.jacobian for lv in self.levels]),
             np.concatenate([lv.target for lv in self.levels]),

@@ -1,70 +1,58 @@
-"""A task stack in priority order: constraint level, task level, null-space posture."""
+"""A task stack in strict priority order: level 1 (the constraint), level 2, …, level k, posture."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.linalg import lapack
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.levels import ILL_CONDITIONED, project_level
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Level, Problem
 from rcmqp.model.terms import ModelTerms
-from rcmqp.tasks.base import RowTask, TaskRows
+from rcmqp.tasks.base import BoundRows, RowTask, TaskRows
 from rcmqp.tasks.nullspace import NullSpaceImpedance
 
 
-def _stack_rows(rows: list[TaskRows]) -> TaskRows:
-    if len(rows) == 1:
-        return rows[0]
-    return TaskRows(*(np.vstack(x) if x[0].ndim == 2 else np.concatenate(x) for x in zip(*rows, strict=True)))
+def _stack(parts: list, empty_cols: int) -> np.ndarray:
+    if len(parts) == 1:
+        return parts[0]
+    if not parts:
+        return np.zeros((0, empty_cols)) if empty_cols else np.zeros(0)
+    return np.vstack(parts) if parts[0].ndim == 2 else np.concatenate(parts)
 
 
-_IDENTITY: dict[int, np.ndarray] = {}
+def _slices(sizes: list[int]) -> tuple[slice, ...]:
+    out, start = [], 0
+    for s in sizes:
+        out.append(slice(start, start + s))
+        start += s
+    return tuple(out)
 
 
-def spd_inverse(matrix: np.ndarray) -> np.ndarray:
-    """Inverse of a small symmetric positive-definite matrix (e.g. a task-space inertia inverse).
-
-    Solves by Cholesky (LAPACK dposv): ~1 µs for a 3×3 where np.linalg.inv costs ~5 µs of call
-    overhead. Falls back to np.linalg.inv (raising LinAlgError if singular) when the Cholesky
-    factorisation fails.
-    """
-    n = matrix.shape[0]
-    identity = _IDENTITY.get(n)
-    if identity is None:
-        identity = _IDENTITY[n] = np.eye(n)
-    _, inverse, info = lapack.dposv(matrix, identity)
-    if info != 0:
-        return np.linalg.inv(matrix)
-    return inverse
-
-
-def _inverse(matrix: np.ndarray, rank_deficient: bool) -> np.ndarray:
-    if rank_deficient:
-        return np.linalg.pinv(matrix, rcond=1e-9, hermitian=True)
-    return spd_inverse(matrix)
-
-
-def _slices(rows_each: list[TaskRows]) -> tuple[slice, ...]:
-    """Row range of each task in its level's stacked rows."""
-    slices, start = [], 0
-    for r in rows_each:
-        stop = start + len(r.error)
-        slices.append(slice(start, stop))
-        start = stop
-    return tuple(slices)
+def _pinv(matrix: np.ndarray) -> np.ndarray:
+    return np.linalg.pinv(matrix, rcond=1e-9, hermitian=True)
 
 
 class TaskStack:
-    """Ordered tasks: ``[constraint, task, posture]``.
+    """Ordered levels of row tasks, then an optional :class:`NullSpaceImpedance`:
+    ``TaskStack([rcm, tip, [elbow, wrist], posture])``.
 
-    Each of the first entries is a row task (or a list of row tasks sharing one level); the
-    first level is the constraint (e.g. RCM), the second the tracked tasks (e.g. the tip). An
-    optional :class:`NullSpaceImpedance` comes last.
+    Each entry before the posture is a row task or a list of row tasks sharing one level (each
+    task's rows weighted by its own ``weight``, default 1). Level 1 is the constraint (e.g. the
+    RCM); every later level is strictly below all levels above it. A task may emit equality rows,
+    inequality rows (bounds) or both. ``limits``: joint and actuator limit objects
+    (:mod:`rcmqp.limits`) for the backends that take limits. ``ill_conditioned``: the relative
+    pivot threshold under which a level's Λ⁻¹ is damped (see :mod:`rcmqp.formulation.levels`).
     """
 
-    def __init__(self, tasks: Sequence[RowTask | Sequence[RowTask] | NullSpaceImpedance]) -> None:
+    def __init__(
+        self,
+        tasks: Sequence[RowTask | Sequence[RowTask] | NullSpaceImpedance],
+        limits: Sequence = (),
+        ill_conditioned: float = ILL_CONDITIONED,
+    ) -> None:
         self.levels: list[list[RowTask]] = []
         self.posture: NullSpaceImpedance | None = None
         for i, item in enumerate(tasks):
@@ -78,18 +66,35 @@ class TaskStack:
                 self.levels.append(list(item))
             else:
                 raise InvalidInputError(f"stack entry {i} is not a task or a list of row tasks: {item!r}")
-        if not 1 <= len(self.levels) <= 2:
-            raise InvalidInputError(f"a stack has one or two row levels (constraint, task); got {len(self.levels)}")
+        if not self.levels:
+            raise InvalidInputError("a stack needs at least one level of row tasks")
         names = [t.name for t in self.tasks]
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise InvalidInputError(f"task names must be unique in a stack; repeated: {duplicates}")
-        self._rank_deficient = [any(getattr(t, "residual", "") == "3d" for t in lv) for lv in self.levels]
+        if not 0 < ill_conditioned < 1:
+            raise InvalidInputError(f"ill_conditioned threshold must be in (0, 1), got {ill_conditioned}")
+        for t in self.row_tasks:
+            if not (np.isfinite(t.weight) and t.weight > 0):
+                raise InvalidInputError(f"{t.name}: weight must be positive and finite, got {t.weight}")
+        self.limits = list(limits)
+        self.ill_conditioned = ill_conditioned
+        self._exact_inverse = [_pinv if any(getattr(t, "residual", "") == "3d" for t in lv) else None
+                               for lv in self.levels]
 
     @property
     def tasks(self) -> list:
         tasks: list = [t for level in self.levels for t in level]
         return tasks + ([self.posture] if self.posture else [])
+
+    @property
+    def row_tasks(self) -> list[RowTask]:
+        return [t for level in self.levels for t in level]
+
+    @property
+    def has_bounds(self) -> bool:
+        """True if any task emits inequality rows."""
+        return any(t.bound_size for t in self.row_tasks)
 
     def task(self, name: str):
         for t in self.tasks:
@@ -106,26 +111,47 @@ class TaskStack:
             t.reset(q)
 
     def evaluate(self, terms: ModelTerms) -> Problem:
-        """Rows of every level and their desired accelerations at ``terms``' state."""
+        """Rows and bounds of every level and their desired accelerations at ``terms``' state."""
         n = terms.robot.n
         levels: list[Level] = []
         free_minv = terms.Minv
-        lam_c = np.zeros((0, 0))
-        for i, tasks in enumerate(self.levels):
-            rows_each = [t.rows(terms) for t in tasks]
-            rows = _stack_rows(rows_each)
-            J = rows.jacobian
-            # ndarray.dot rather than @ on the per-step path: on arrays this small the matmul
-            # ufunc's dispatch costs about twice as much as the product itself.
-            x = free_minv.dot(J.T)
-            inertia_inv = J.dot(x)
-            acc_des = rows.acc_ff + inertia_inv.dot(rows.pd_force)
-            levels.append(Level(rows, tuple(t.name for t in tasks), _slices(rows_each), inertia_inv, acc_des))
-            if i == 0:
-                lam_c = _inverse(inertia_inv, self._rank_deficient[0])
-                free_minv = terms.Minv - x.dot(lam_c).dot(x.T)
+        for tasks, exact in zip(self.levels, self._exact_inverse, strict=True):
+            rows_each, bounds_each = [], []
+            for t in tasks:
+                rows, bounds = t.evaluate(terms, NUMPY)
+                weight = getattr(t, "weight", 1.0)
+                if rows is not None:
+                    rows_each.append((t.name, rows if weight == 1.0 else _weighted(rows, weight)))
+                if bounds is not None:
+                    bounds_each.append((t.name, bounds))
+            rows = TaskRows(*(_stack(list(x), n) for x in zip(*(r for _, r in rows_each), strict=True))) \
+                if rows_each else TaskRows(np.zeros((0, n)), *(np.zeros(0),) * 5)
+            if rows_each:
+                projected, free_minv = project_level(NUMPY, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
+                                                     self.ill_conditioned, exact)
+            else:
+                projected = None
+            bounds = BoundRows(*(_stack(list(x), n) for x in zip(*(b for _, b in bounds_each), strict=True))) \
+                if bounds_each else None
+            levels.append(Level(
+                rows=rows,
+                task_names=tuple(name for name, _ in rows_each),
+                slices=_slices([len(r.error) for _, r in rows_each]),
+                inertia_inv=projected.inertia_inv if projected else np.zeros((0, 0)),
+                inertia=projected.inertia if projected else np.zeros((0, 0)),
+                projected=projected.projected if projected else np.zeros((n, 0)),
+                acc_des=projected.acc_des if projected else np.zeros(0),
+                ill_conditioned=bool(projected.ill_conditioned) if projected else False,
+                bounds=bounds,
+                bound_names=tuple(name for name, _ in bounds_each),
+                bound_slices=_slices([len(b.value) for _, b in bounds_each]),
+            ))
         tau0 = self.posture.torque(terms) if self.posture else np.zeros(n)
-        return Problem(
-            q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=terms.Minv, h=terms.h, g=terms.g,
-            levels=levels, tau0=tau0, constraint_inertia=lam_c, free_inverse_inertia=free_minv,
-        )
+        return Problem(q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=terms.Minv, h=terms.h, g=terms.g,
+                       levels=levels, tau0=tau0)
+
+
+def _weighted(rows: TaskRows, weight: float) -> TaskRows:
+    """Rows scaled by a task weight: a shared level then minimises Σ w_i² ‖violation_i‖²."""
+    return TaskRows(rows.jacobian * weight, rows.bias * weight, rows.acc_ff * weight, rows.pd_force / weight,
+                    rows.error, rows.error_rate)

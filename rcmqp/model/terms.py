@@ -33,8 +33,10 @@ class ModelTerms:
     Frames are registered once with :meth:`require` (by tasks, when a stack is bound).
     """
 
-    def __init__(self, robot: RobotModel) -> None:
+    def __init__(self, robot: RobotModel, dt: float = 1e-3) -> None:
         self.robot = robot
+        self.dt = dt
+        """Control period [s] (the look-ahead of position bounds)."""
         self.model = robot.model
         self.data = robot.model.createData()
         self._frames: dict[int, FrameState] = {}

@@ -14,23 +14,29 @@ from rcmqp.solvers.closed_form import ClosedForm
 
 
 class Controller:
-    """Evaluates the model once per step, builds the stack's problem and solves it.
-
-    ``controller(q, dq, t)`` returns the full joint torque [N m] including gravity;
-    :meth:`torque_without_gravity` gives what a Franka arm takes (it compensates gravity itself).
-    The last problem and backend status are kept for logging.
+    """Binds a stack and a backend to a robot; ``controller(q, dq, t)`` returns the full joint torque
+    [N m] including gravity, :meth:`torque_without_gravity` what a Franka arm takes (it compensates
+    gravity itself). dt [s]: the control period (look-ahead of position bounds). The last step's
+    problem and the backend status are kept for logging.
     """
 
-    def __init__(self, robot: RobotModel, stack: TaskStack, backend: Backend | None = None) -> None:
+    def __init__(self, robot: RobotModel, stack: TaskStack, backend: Backend | None = None,
+                 dt: float = 1e-3) -> None:
         if not isinstance(stack, TaskStack):
             stack = TaskStack(stack)
+        if not (np.isfinite(dt) and dt > 0):
+            raise InvalidInputError(f"controller: dt must be a positive period [s], got {dt}")
         self.robot = robot
         self.stack = stack
         self.backend = backend or ClosedForm()
-        self.terms = ModelTerms(robot)
+        self.terms = ModelTerms(robot, dt)
         stack.bind(self.terms)
         self.backend.bind(robot, stack)
-        self.problem: Problem | None = None
+
+    @property
+    def problem(self) -> Problem | None:
+        """The problem of the last step (rows, targets, model terms at that state)."""
+        return self.backend.problem
 
     def reset(self, q0: np.ndarray) -> None:
         """Set the initial configuration (null-space reference) and reset the backend's state."""
@@ -41,13 +47,7 @@ class Controller:
         n = self.robot.n
         if q.shape != (n,) or dq.shape != (n,):
             raise InvalidInputError(f"controller: q and dq must have shape ({n},), got {q.shape} and {dq.shape}")
-        fused = getattr(self.backend, "fused_step", None)
-        if fused is not None:  # the backend evaluates the whole step itself (CompiledClosedForm)
-            self.problem = None
-            return fused(self.terms, q, dq, t)
-        self.terms.update(q, dq, t)
-        self.problem = self.stack.evaluate(self.terms)
-        return self.backend.solve(self.problem)
+        return self.backend.step(self.terms, self.stack, q, dq, t)
 
     def problem_size_rcm(self) -> int:
         """Number of rows of the first task of the constraint level (the RCM residual size)."""

@@ -1,30 +1,111 @@
-"""What every controller backend provides: torque from a :class:`~rcmqp.formulation.problem.Problem`."""
+"""The backend protocol: one base for every backend, one base for every wrapper.
+
+A backend is bound once to a robot and a stack (:meth:`Backend.bind`, which refuses a stack it
+cannot solve, naming the task), then called once per control step through :meth:`Backend.step`:
+by default the numpy path (model terms, the stack's :class:`~rcmqp.formulation.problem.Problem`,
+:meth:`Backend.solve`); a compiled backend overrides :meth:`Backend.step` to evaluate the whole step
+itself. After a step, ``problem`` holds that step's problem (rows, targets: what the log reads) and
+``status`` names its outcome. A wrapper (:class:`BackendWrapper`) forwards all of it to its inner
+backend, so wrapping never drops the compiled step, the reset or the status.
+"""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
 import numpy as np
 
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
+from rcmqp.model.terms import ModelTerms
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a backend can solve: levels (the most row levels, None = any), inequality_rows (tasks'
+    bounds), limits (joint / torque limit objects), compiled (the step runs as one compiled Function)."""
+
+    levels: int | None = None
+    inequality_rows: bool = False
+    limits: bool = False
+    compiled: bool = False
 
 
 class Backend(ABC):
-    """Maps a step problem to joint torques [N m] (gravity included).
+    """Maps a control step to joint torques [N m] (gravity included).
 
-    ``status`` names the outcome of the last solve ("ok" for closed forms).
+    ``status`` names the outcome of the last step: "ok" for closed forms, "damped:<level>" where a
+    level was ill-conditioned, the QP stage or fallback for QPs (each backend documents its own).
     """
 
     name: str = "backend"
     status: str = "ok"
+    capabilities: Capabilities = Capabilities()
+    problem: Problem | None = None
 
-    def bind(self, robot, stack) -> None:  # noqa: B027 - optional hook
-        """Called once with the robot model and stack before the first solve."""
+    def bind(self, robot, stack) -> None:
+        """Called once with the robot model and stack before the first step; raises
+        :class:`~rcmqp.exceptions.InvalidInputError` for a stack this backend cannot solve."""
+        caps = self.capabilities
+        if caps.levels is not None and len(stack.levels) > caps.levels:
+            raise InvalidInputError(f"{self.name}: solves at most {caps.levels} row levels, the stack has "
+                                    f"{len(stack.levels)}: {[[t.name for t in lv] for lv in stack.levels]}")
+        if not caps.inequality_rows:
+            bounded = [t.name for t in stack.row_tasks if t.bound_size]
+            if bounded:
+                raise InvalidInputError(f"{self.name}: takes no inequality rows; task(s) {bounded} have bounds "
+                                        "(use a QP backend)")
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget any state carried between steps (warm starts, previous torque, bases); called by
         :meth:`rcmqp.runtime.controller.Controller.reset` before a new run."""
 
+    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """Joint torque [N m] at q [rad], q̇ [rad/s], t [s]: evaluates ``terms`` and the stack's
+        problem (kept in :attr:`problem`), then :meth:`solve`."""
+        terms.update(q, dq, t)
+        self.problem = stack.evaluate(terms)
+        return self.solve(self.problem)
+
     @abstractmethod
     def solve(self, problem: Problem) -> np.ndarray:
         """Joint torque for ``problem``."""
+
+
+class BackendWrapper(Backend):
+    """A backend that changes what ``inner`` returns (:meth:`adjust`); everything else is forwarded."""
+
+    def __init__(self, inner: Backend, suffix: str) -> None:
+        self.inner = inner
+        self.name = f"{inner.name}+{suffix}"
+
+    @property
+    def capabilities(self) -> Capabilities:  # type: ignore[override]
+        return self.inner.capabilities
+
+    @property
+    def problem(self) -> Problem | None:  # type: ignore[override]
+        return self.inner.problem
+
+    @property
+    def status(self) -> str:  # type: ignore[override]
+        return self._status if self._status is not None else self.inner.status
+
+    _status: str | None = None
+
+    def bind(self, robot, stack) -> None:
+        self.inner.bind(robot, stack)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        return self.adjust(self.inner.step(terms, stack, q, dq, t), terms)
+
+    def solve(self, problem: Problem) -> np.ndarray:
+        return self.adjust(self.inner.solve(problem), None)
+
+    def adjust(self, tau: np.ndarray, terms: ModelTerms | None) -> np.ndarray:
+        """The wrapper's change of the inner torque [N m]; sets ``_status`` (None: the inner's)."""
+        return tau

@@ -1,53 +1,45 @@
-"""The paper's constraint-consistent projected law (the P-approach), as written in MATH.md."""
+"""The constraint-consistent projected law (the paper's P-approach) for any number of levels."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.levels import prioritized_acceleration
 from rcmqp.formulation.problem import Problem
-from rcmqp.formulation.stack import spd_inverse
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, Capabilities
 
 
 class ClosedForm(Backend):
-    """τ = N_cᵀ τ_f + τ_c with τ_c = J_cᵀ Λ_c (a_c − b_c + J_c M⁻¹ h),
-    f_f = Λ_f (a_t − J̇q̇ − J M⁻¹ (τ_c − h)), τ_f = Jᵀ f_f + N̄ τ_0.
+    """τ = M q̈ + h with q̈ the prioritized acceleration of :mod:`rcmqp.formulation.levels`: each
+    level exact in what the levels above leave free, dynamically consistent (for two levels the
+    paper's τ = N_cᵀ τ_f + τ_c).
 
-    Uses the identity M_f⁻¹ P = N_c M⁻¹, so M_f is never formed or inverted.
-
-    null_space_compensation=True (default) uses τ_0 + h in place of τ_0: N̄ and N_cᵀ remove it
-    from both levels, so the designed accelerations are unchanged, but the null-space motion no
-    longer falls under gravity (with τ_0 alone, as MATH.md prints it, q̈ = N M⁻¹(τ_0 − h) there).
+    null_space_compensation=True (default) starts from q̈_0 = M⁻¹ τ_0 (the free reference τ_0 + h):
+    the projections remove it from every level, so the designed accelerations are unchanged, but
+    the null-space motion no longer falls under gravity (with τ_0 alone, as the paper prints it,
+    q̈ = N M⁻¹(τ_0 − h) there). Equality rows only: a stack with inequality rows is refused.
     """
 
     name = "closed-form"
+    capabilities = Capabilities(levels=None, inequality_rows=False, limits=False, compiled=False)
 
     def __init__(self, null_space_compensation: bool = True) -> None:
         self.null_space_compensation = null_space_compensation
 
     def bind(self, robot, stack) -> None:
+        super().bind(robot, stack)
         if any(getattr(t, "residual", "2d") == "3d" for t in stack.levels[0]):
             raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
 
     def solve(self, problem: Problem) -> np.ndarray:
-        # ndarray.dot rather than @: on arrays this small it has half the call overhead. The
-        # τ_0 terms are kept separate so that a change of τ_0 moves τ only in the null space, to
-        # round-off of the τ_0 terms alone.
-        constraint = problem.levels[0]
-        Jc, Minv, h = constraint.jacobian, problem.Minv, problem.h
-        lam_c = problem.constraint_inertia
-        X = Minv.dot(Jc.T)  # M⁻¹ J_cᵀ
-        tau_c = Jc.T.dot(lam_c.dot(constraint.target + X.T.dot(h)))
-        tau0 = problem.free_reference(self.null_space_compensation)
-        if len(problem.levels) == 1:
-            tau_f = tau0
-        else:
-            task = problem.levels[1]
-            J = task.jacobian
-            J_free_minv = J.dot(problem.free_inverse_inertia)  # J N_c M⁻¹
-            lam_f = spd_inverse(task.inertia_inv)  # Λ_f = (J N_c M⁻¹ Jᵀ)⁻¹
-            f_f = lam_f.dot(task.target - J.dot(Minv.dot(tau_c - h)))
-            tau_f = J.T.dot(f_f) + tau0 - J.T.dot(lam_f.dot(J_free_minv.dot(tau0)))
-        # N_cᵀ τ_f = τ_f − J_cᵀ Λ_c J_c M⁻¹ τ_f
-        return tau_f - Jc.T.dot(lam_c.dot(X.T.dot(tau_f))) + tau_c
+        qdd0 = problem.Minv @ (problem.free_reference(self.null_space_compensation) - problem.h)
+        levels = [(lv, lv.jacobian, lv.bias) for lv in problem.levels if lv.size]
+        qdd = prioritized_acceleration(levels, qdd0)
+        self.status = _status(problem)
+        return problem.M @ qdd + problem.h
+
+
+def _status(problem: Problem) -> str:
+    ill = problem.ill_conditioned
+    return "ok" if not ill else "damped:" + ",".join(ill)

@@ -26,7 +26,7 @@ import pinocchio as pin
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
 from rcmqp.model.robot import RobotModel
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, BackendWrapper
 
 
 class MomentumObserver:
@@ -85,7 +85,7 @@ class MomentumObserver:
         self._tau = np.array(tau, dtype=float)
 
 
-class ObservedBackend(Backend):
+class ObservedBackend(BackendWrapper):
     """A backend plus the observer's sign-inverted estimate, split by the RCM projector.
 
     τ = τ_inner + w_f N_cᵀ (−r) + w_c (I − N_cᵀ)(−r), with N_cᵀ = I − J_cᵀ Λ_c J_c M⁻¹ from the
@@ -102,30 +102,37 @@ class ObservedBackend(Backend):
         for name, w in (("free_weight", free_weight), ("constrained_weight", constrained_weight)):
             if not 0.0 <= w <= 1.0:
                 raise InvalidInputError(f"ObservedBackend.{name} must be in [0, 1], got {w}")
-        self.inner = inner
+        super().__init__(inner, "observer")
         self.gain = gain
         self.free_weight = free_weight
         self.constrained_weight = constrained_weight
         self.observer: MomentumObserver | None = None
-        self.name = f"{inner.name}+observer"
         self.history: dict[str, list] = {"t": [], "r": [], "free": [], "constrained": []}
 
-    @property
-    def status(self) -> str:  # type: ignore[override]
-        return self.inner.status
-
     def bind(self, robot, stack) -> None:
-        self.inner.bind(robot, stack)
+        super().bind(robot, stack)
         self.observer = MomentumObserver(robot, self.gain)
 
+    def reset(self) -> None:
+        super().reset()
+        if self.observer is not None:
+            self.observer.reset()
+        self.history = {k: [] for k in self.history}
+
+    def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        return self.adjust(self.inner.step(terms, stack, q, dq, t), self.inner.problem)
+
     def solve(self, problem: Problem) -> np.ndarray:
-        if self.observer is None:
+        return self.adjust(self.inner.solve(problem), problem)
+
+    def adjust(self, tau: np.ndarray, problem) -> np.ndarray:
+        if self.observer is None or problem is None:
             raise InvalidInputError("ObservedBackend: bind() was not called")
         r = self.observer.update(problem.q, problem.dq, problem.t)
-        tau = self.inner.solve(problem)
-        Jc = problem.levels[0].jacobian
+        constraint = problem.levels[0]
+        Jc = constraint.jacobian
         estimate = -r
-        constrained = Jc.T @ (problem.constraint_inertia @ (Jc @ (problem.Minv @ estimate)))  # (I − N_cᵀ) τ̂
+        constrained = Jc.T @ (constraint.inertia @ (Jc @ (problem.Minv @ estimate)))  # (I − N_cᵀ) τ̂
         free = estimate - constrained  # N_cᵀ τ̂
         tau = tau + self.free_weight * free + self.constrained_weight * constrained
         self.observer.commanded(tau)

@@ -4,30 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from rcmqp.formulation.problem import Problem
-from rcmqp.solvers.base import Backend
+from rcmqp.model.terms import ModelTerms
+from rcmqp.solvers.base import Backend, BackendWrapper
 
 
-class Clipped(Backend):
+class Clipped(BackendWrapper):
     """Runs ``inner`` and clips each joint torque to ±tau_max [N m] (full torque, gravity included).
 
     This is what a closed-form controller does on a robot with torque limits; the QP backends
-    instead respect the bounds inside the optimization.
+    instead respect the bounds inside the optimization. Status "clipped" on the steps it changed.
     """
 
     def __init__(self, inner: Backend, tau_max: np.ndarray) -> None:
-        self.inner = inner
+        super().__init__(inner, "clip")
         self.tau_max = np.asarray(tau_max, dtype=float)
-        self.name = f"{inner.name}+clip"
 
-    def bind(self, robot, stack) -> None:
-        self.inner.bind(robot, stack)
-
-    def reset(self) -> None:
-        self.inner.reset()
-
-    def solve(self, problem: Problem) -> np.ndarray:
-        tau = self.inner.solve(problem)
+    def adjust(self, tau: np.ndarray, terms: ModelTerms | None) -> np.ndarray:
         clipped = np.clip(tau, -self.tau_max, self.tau_max)
-        self.status = "clipped" if np.any(clipped != tau) else self.inner.status
+        self._status = "clipped" if np.any(clipped != tau) else None
         return clipped

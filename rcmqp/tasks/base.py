@@ -1,30 +1,57 @@
-"""What every task emits: its rows at the current state, read by every solver."""
+"""What every task emits: its rows at the current state, read by every solver.
+
+A task's rows are a pure function of the kinematics of the frames it reads, the joint state, a
+*signal* (the time-dependent inputs, evaluated in Python each step: a reference, a trocar
+trajectory) and its *parameters* (gains, bounds). The function is written once in the array
+namespace ``ops`` (:mod:`rcmqp.formulation.ops`), so the numpy backends evaluate it and the compiled
+backends trace it into one casadi Function. Writing a task:
+
+1. list the frames it reads in ``frames``;
+2. return the numeric inputs of time ``t`` from :meth:`RowTask.signal` (``signal_size`` values);
+3. return gains and other parameters from :meth:`RowTask.parameters`;
+4. write :meth:`RowTask.rows` (an equality task) and/or :meth:`RowTask.bounds` (an inequality task)
+   with ``ops`` only: ``+ - * / @``, ``.T``, slicing and the functions of ``ops``.
+"""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import NamedTuple
+from collections.abc import Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.model.terms import ModelTerms
+from rcmqp.model.terms import FrameState, ModelTerms
 
 
 class TaskRows(NamedTuple):
-    """A task's rows at one state: ẍ = jacobian @ q̈ + bias.
+    """A task's equality rows at one state: ẍ = jacobian @ q̈ + bias, to be driven to the desired
+    acceleration ``acc_ff + Λ⁻¹ pd_force`` (Λ the level's projected task inertia).
 
-    acc_ff: feed-forward acceleration of the reference; pd_force: -(K_D ė + K_P e) [N] (or [N m]);
-    error: x - x_d; error_rate: ẋ - ẋ_d. The desired acceleration of a level is
-    ``acc_ff + Λ⁻¹ pd_force`` with Λ the level's (projected) task inertia.
+    acc_ff: feed-forward acceleration of the reference; pd_force: −(K_D ė + K_P e) [N] (or [N m]);
+    error: x − x_d; error_rate: ẋ − ẋ_d.
     """
 
-    jacobian: np.ndarray
-    bias: np.ndarray
-    acc_ff: np.ndarray
-    pd_force: np.ndarray
-    error: np.ndarray
-    error_rate: np.ndarray
+    jacobian: Any
+    bias: Any
+    acc_ff: Any
+    pd_force: Any
+    error: Any
+    error_rate: Any
+
+
+class BoundRows(NamedTuple):
+    """A task's inequality rows at one state: lower ≤ jacobian @ q̈ + bias ≤ upper [m/s² or rad/s²].
+
+    value: the bounded quantity x itself (for logging and checks), e.g. a depth [m] or a distance [m].
+    """
+
+    jacobian: Any
+    bias: Any
+    lower: Any
+    upper: Any
+    value: Any
 
 
 def _gain(task: str, which: str, value: float | np.ndarray, size: int) -> np.ndarray:
@@ -43,6 +70,25 @@ def gains(task: str, kp: float | np.ndarray, kd: float | np.ndarray | None, size
     return kp_arr, kd_arr
 
 
+def pd_force(kp: Any, kd: Any, error: Any, error_rate: Any) -> Any:
+    """−(K_D ė + K_P e) with diagonal gains [N] (or [N m])."""
+    return -(kd * error_rate + kp * error)
+
+
+def point_signal(task: str, what: str, trajectory, t: float) -> np.ndarray:
+    """(p, ṗ, p̈) of a point trajectory at t, as one (9,) vector [m, m/s, m/s²]; raises an error
+    naming the task if the callable does not return three finite 3-vectors."""
+    try:
+        p, v, a = trajectory(t)
+        out = np.concatenate([np.asarray(p, dtype=float).reshape(3), np.asarray(v, dtype=float).reshape(3),
+                              np.asarray(a, dtype=float).reshape(3)])
+    except (TypeError, ValueError) as err:
+        raise InvalidInputError(f"{task}: {what}(t) must return three 3-vectors (p, v, a); at t={t}: {err}") from None
+    if not np.all(np.isfinite(out)):
+        raise InvalidInputError(f"{task}: {what}(t) returned non-finite values at t={t}: {out.tolist()}")
+    return out
+
+
 class Task(ABC):
     """A task of the stack: bound once to a model, then evaluated every control step."""
 
@@ -57,17 +103,52 @@ class Task(ABC):
 
 
 class RowTask(Task):
-    """A task expressed as acceleration rows (constraint or tracking)."""
+    """A task expressed as acceleration rows: equalities (:meth:`rows`), bounds (:meth:`bounds`) or both.
 
-    size: int
+    Subclasses set ``size`` (equality rows, 0 for a bounds-only task), ``bound_size`` (inequality
+    rows), ``frames`` (names of the frames :meth:`rows` reads, in order) and ``signal_size``.
+    """
+
+    size: int = 0
+    bound_size: int = 0
+    frames: tuple[str, ...] = ()
+    signal_size: int = 0
+    weight: float = 1.0
+    """Weight of the task's rows within its level (matters only where the level cannot be met exactly)."""
     kp: np.ndarray
     kd: np.ndarray
+
+    def bind(self, terms: ModelTerms) -> None:
+        self.frame_ids = tuple(terms.require(f) for f in self.frames)
 
     def set_gains(self, kp: float | np.ndarray, kd: float | np.ndarray | None = None) -> None:
         """Replace the stiffness kp and damping kd (default 2·sqrt(kp)); every backend uses them
         from the next control step on (units as the task's constructor)."""
         self.kp, self.kd = gains(self.name, kp, kd, self.size)
 
-    @abstractmethod
-    def rows(self, terms: ModelTerms) -> TaskRows:
-        """The task's rows at ``terms``' state and time."""
+    def signal(self, t: float) -> np.ndarray:
+        """The task's time-dependent inputs at t [s] (``signal_size`` values)."""
+        return np.zeros(0)
+
+    def parameters(self) -> np.ndarray:
+        """The task's parameters (gains first) as one vector, re-read every step."""
+        return np.concatenate([self.kp, self.kd])
+
+    def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
+        """The equality rows (see :class:`TaskRows`), written in ``ops``."""
+        raise NotImplementedError(f"{self.name}: {type(self).__name__} has no equality rows")
+
+    def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
+               dt: float) -> BoundRows:
+        """The inequality rows (see :class:`BoundRows`), written in ``ops``; ``dt`` [s] is the
+        control period the position-to-acceleration (viability) rule looks ahead by."""
+        raise NotImplementedError(f"{self.name}: {type(self).__name__} has no inequality rows")
+
+    def evaluate(self, terms: ModelTerms, ops) -> tuple[TaskRows | None, BoundRows | None]:
+        """Rows and bounds at ``terms``' state, with numpy (the per-step numpy path)."""
+        frames = [terms.frame(i) for i in self.frame_ids]
+        signal, params = self.signal(terms.t), self.parameters()
+        rows = self.rows(ops, frames, terms.q, terms.dq, signal, params) if self.size else None
+        bounds = (self.bounds(ops, frames, terms.q, terms.dq, signal, params, terms.dt)
+                  if self.bound_size else None)
+        return rows, bounds

@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks.base import Task, gains
+
+
+def posture_torque(q: Any, dq: Any, kp: Any, kd: Any, q_ref: Any) -> Any:
+    """τ_0 = −K_n,D q̇ − K_n,P (q − q_ref) [N m]."""
+    return -(kd * dq + kp * (q - q_ref))
 
 
 class NullSpaceImpedance(Task):
@@ -46,7 +53,14 @@ class NullSpaceImpedance(Task):
         if self._q_ref_in is None:
             self.q_ref = np.array(q, dtype=float)
 
+    def parameters(self) -> np.ndarray:
+        """kp, kd, q_ref as one (3n,) vector."""
+        if not self.q_ref.size:
+            raise InvalidInputError(f"{self.name}: not bound to a robot")
+        return np.concatenate([self.kp, self.kd, self.q_ref])
+
     def torque(self, terms: ModelTerms) -> np.ndarray:
+        """τ_0 at ``terms``' state [N m]."""
         if self.q_ref.shape != terms.q.shape:
             raise InvalidInputError(f"{self.name}: not bound to this robot")
-        return -(self.kd * terms.dq + self.kp * (terms.q - self.q_ref))
+        return posture_torque(terms.q, terms.dq, self.kp, self.kd, self.q_ref)

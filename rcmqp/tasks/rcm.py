@@ -2,21 +2,36 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.model.terms import ModelTerms
-from rcmqp.tasks.base import RowTask, TaskRows, gains
+from rcmqp.model.terms import FrameState, ModelTerms
+from rcmqp.tasks.base import RowTask, TaskRows, gains, pd_force, point_signal
 
 PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
-def skew(d: np.ndarray) -> np.ndarray:
-    """[d]× with [d]× w = d × w."""
-    x, y, z = d.tolist()  # Python floats: indexing a small array element-wise is slower
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+def rcm_rows(ops, frame: FrameState, dq: Any, p_c: Any, v_c: Any, a_c: Any) -> tuple[Any, Any, Any, Any]:
+    """Jacobian (2,n), bias (2,), residual x_c (2,) [m] and its rate (2,) [m/s] of the 2D RCM residual
+    x_c = B_rᵀ (p_r − p_c) of a trocar at p_c, ṗ_c, p̈_c (B_r: the first two axes of the r-frame).
+
+    J_c = B_rᵀ (J_p + [d]× J_ω), b_c = B_rᵀ (a⁰ − p̈_c − α⁰ × d − 2 ω × (v_r − ṗ_c) + ω × (ω × d)),
+    d = p_r − p_c, with the frame's drift (a⁰, α⁰) at q̈ = 0. Cross products are written as [·]×
+    products (the same expression is cheap in numpy and in casadi).
+    """
+    bt = frame.rotation[:, :2].T
+    d = frame.position - p_c
+    skew_d = ops.skew(d)
+    skew_w = ops.skew(frame.velocity[3:])
+    jac = bt @ (frame.jacobian[:3, :] + skew_d @ frame.jacobian[3:, :])
+    v_rel = frame.velocity[:3] - v_c
+    bias = bt @ (frame.drift[:3] - a_c + skew_d @ frame.drift[3:] + skew_w @ (skew_w @ d - 2.0 * v_rel))
+    error = bt @ d
+    error_rate = jac @ dq - bt @ v_c
+    return jac, bias, error, error_rate
 
 
 class RCM(RowTask):
@@ -30,6 +45,8 @@ class RCM(RowTask):
     trocar: callable t -> (p_c, ṗ_c, p̈_c) [m, m/s, m/s^2]; kp [N/m], kd [N s/m] (default 2·sqrt(kp)).
     feed_forward=False drops ṗ_c and p̈_c from the rows (as if the trocar were believed static).
     """
+
+    signal_size = 9
 
     def __init__(
         self,
@@ -51,57 +68,44 @@ class RCM(RowTask):
         self.size = 2 if residual == "2d" else 3
         self.kp, self.kd = gains(name, kp, kd, self.size)
         self.frame = frame
+        self.frames = (frame,)
         self.feed_forward = feed_forward
-        self._fid = -1
         self.last_trocar: tuple[float, np.ndarray] | None = None
-        """(t [s], p_c [m]) of the last :meth:`rows` evaluation, for logging without re-evaluating."""
-
-    def bind(self, terms: ModelTerms) -> None:
-        self._fid = terms.require(self.frame)
+        """(t [s], p_c [m]) of the last :meth:`signal` evaluation, for logging without re-evaluating."""
 
     def trocar_position(self, t: float) -> np.ndarray:
-        """p_c(t) [m]: the one of the last :meth:`rows` evaluation if it was at t, else evaluated."""
+        """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else evaluated."""
         last = self.last_trocar
         if last is not None and last[0] == t:
             return last[1]
-        return self.trocar(t)[0]
+        return self.trocar_state(t)[0]
 
     def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """p_c, ṗ_c, p̈_c as the task uses them (zero rates without feed-forward)."""
-        p, v, a = self.trocar(t)
-        if not self.feed_forward:
-            return p, np.zeros(3), np.zeros(3)
-        return p, v, a
+        s = self.signal(t)
+        return s[:3], s[3:6], s[6:]
 
-    def rows(self, terms: ModelTerms) -> TaskRows:
-        f = terms.frame(self._fid)
-        p_c, v_c, a_c = self.trocar_state(terms.t)
-        self.last_trocar = (terms.t, p_c)
-        Bt = f.rotation[:, :2].T  # B_rᵀ
-        d = f.position - p_c
-        v_r, w = f.velocity[:3], f.velocity[3:]
-        a0, alpha0 = f.drift[:3], f.drift[3:]
-        D = skew(d)
-        W = skew(w)
-        # ndarray.dot rather than @: on arrays this small it has half the call overhead.
-        jac = Bt.dot(f.jacobian[:3] + D.dot(f.jacobian[3:]))
-        v_rel = v_r - v_c
-        # a₀ − a_c − α₀ × d + ω × (ω × d − 2 v_rel), with the cross products as [·]× products
-        # (np.cross costs ~15 µs per call on 3-vectors).
-        bias = Bt.dot(a0 - a_c + D.dot(alpha0) + W.dot(W.dot(d) - 2.0 * v_rel))
-        error = Bt.dot(d)
-        error_rate = jac.dot(terms.dq) - Bt.dot(v_c)
-        if self.size == 3:
-            jac = np.vstack([jac, np.zeros((1, jac.shape[1]))])
-            bias, error, error_rate = (np.append(x, 0.0) for x in (bias, error, error_rate))
-        pd = -(self.kd * error_rate + self.kp * error)
-        return TaskRows(jac, bias, np.zeros(self.size), pd, error, error_rate)
+    def signal(self, t: float) -> np.ndarray:
+        s = point_signal(self.name, "trocar", self.trocar, t)
+        if not self.feed_forward:
+            s[3:] = 0.0
+        self.last_trocar = (t, s[:3])
+        return s
+
+    def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
+        m = self.size
+        kp, kd = params[:m], params[m:2 * m]
+        jac, bias, error, error_rate = rcm_rows(ops, frames[0], dq, signal[:3], signal[3:6], signal[6:9])
+        if m == 3:
+            jac = ops.vstack([jac, ops.zeros(1, jac.shape[1])])
+            bias, error, error_rate = (ops.concat([x, ops.zeros(1)]) for x in (bias, error, error_rate))
+        return TaskRows(jac, bias, ops.zeros(m), pd_force(kp, kd, error, error_rate), error, error_rate)
 
     def check_on_shaft(self, terms: ModelTerms, length: float, tolerance: float = 0.005) -> None:
         """Raise if, at the current state, the trocar is farther than ``tolerance`` [m] from the shaft
         segment of ``length`` [m]."""
-        f = terms.frame(self._fid)
-        p_c = self.trocar(terms.t)[0]
+        f = terms.frame(self.frame_ids[0])
+        p_c = self.trocar_state(terms.t)[0]
         d = p_c - f.position
         along = float(f.rotation[:, 2] @ d)
         lateral = float(np.linalg.norm(f.rotation[:, :2].T @ d))
@@ -110,3 +114,5 @@ class RCM(RowTask):
                 f"{self.name}: trocar at {np.round(p_c, 4).tolist()} is {lateral * 1e3:.1f} mm off the shaft "
                 f"(at {along:.3f} m along a {length:.3f} m tool) at t={terms.t}; start with it on the shaft"
             )
+
+

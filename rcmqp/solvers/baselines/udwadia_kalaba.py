@@ -42,7 +42,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, Capabilities
 
 
 def spd_sqrt(M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -70,6 +70,7 @@ class UdwadiaKalaba(Backend):
     """
 
     name = "udwadia-kalaba"
+    capabilities = Capabilities(levels=2)
 
     def __init__(self, original: bool = False, rtol: float = 1e-9) -> None:
         if not 0 < rtol < 1:
@@ -80,6 +81,7 @@ class UdwadiaKalaba(Backend):
         self.parts: dict[str, np.ndarray] = {}
 
     def bind(self, robot, stack) -> None:
+        super().bind(robot, stack)
         constraint = stack.levels[0]
         if len(constraint) != 1 or getattr(constraint[0], "residual", None) != "3d":
             raise InvalidInputError(
@@ -100,8 +102,6 @@ class UdwadiaKalaba(Backend):
         return J.T @ f + h + tau0 - J.T @ (lam @ (JM @ tau0))
 
     def solve(self, problem: Problem) -> np.ndarray:
-        if len(problem.levels) > 2:
-            raise InvalidInputError("U–K: supports one constraint level and at most one task level")
         con = problem.levels[0]
         Jc, Minv, h = con.jacobian, problem.Minv, problem.h
         M_half, M_ihalf = spd_sqrt(problem.M)

@@ -52,9 +52,10 @@ from __future__ import annotations
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.model.terms import ModelTerms
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.tasks.rcm import RCM
 
 
@@ -95,6 +96,7 @@ class ZApproach(Backend):
     """
 
     name = "z-approach"
+    capabilities = Capabilities(levels=2)
 
     def __init__(self, basis: str = "reference", derivative: str = "central", eps: float = 1e-6) -> None:
         if basis not in ("reference", "continuation", "svd"):
@@ -124,6 +126,7 @@ class ZApproach(Backend):
         self.reset_basis()
 
     def bind(self, robot, stack) -> None:
+        super().bind(robot, stack)
         constraint = stack.levels[0]
         if len(constraint) != 1 or not isinstance(constraint[0], RCM):
             raise InvalidInputError("Z-approach: the constraint level must be a single RCM task")
@@ -143,7 +146,7 @@ class ZApproach(Backend):
         """J_c and M at (q, t), evaluated through this backend's own model terms."""
         assert self._terms is not None and self._rcm is not None
         self._terms.update(q, np.zeros_like(q), t)
-        return self._rcm.rows(self._terms).jacobian, self._terms.M
+        return self._rcm.evaluate(self._terms, NUMPY)[0].jacobian, self._terms.M
 
     def basis_at(self, Jc: np.ndarray) -> np.ndarray:
         """Z for the constraint Jacobian J_c with the current reference (which the first call sets)."""
@@ -170,8 +173,6 @@ class ZApproach(Backend):
     def solve(self, problem: Problem) -> np.ndarray:
         if self._terms is None:
             raise InvalidInputError("Z-approach: not bound; use it through Controller(robot, stack, backend=...)")
-        if len(problem.levels) > 2:
-            raise InvalidInputError("Z-approach: supports one constraint level and at most one task level")
         con = problem.levels[0]
         Jc, b_c = con.jacobian, con.bias
         M, Minv, h, dq = problem.M, problem.Minv, problem.h, problem.dq
@@ -184,7 +185,7 @@ class ZApproach(Backend):
         self._prev = (problem.t, Zs)
         self.Z, self.Zsharp = Z, Zs
 
-        lam_c = problem.constraint_inertia
+        lam_c = problem.levels[0].inertia
         X = Minv @ Jc.T  # M⁻¹ J_cᵀ
         f_c = lam_c @ con.rows.acc_ff + con.rows.pd_force
         H_c = lam_c @ (X.T @ h - b_c)

@@ -1,0 +1,56 @@
+"""The level algebra of a k-level stack and the prioritized (P-law) acceleration, written once in ``ops``.
+
+Levels i = 1..k with rows A_i q̈ + b_i, desired accelerations a_i and P_0 = M⁻¹::
+
+    Λ_i⁻¹ = A_i P_{i−1} A_iᵀ                (projected task inertia inverse)
+    a_i   = a_ff,i + Λ_i⁻¹ f_pd,i            (force-level PD of each level)
+    X_i   = P_{i−1} A_iᵀ,  P_i = P_{i−1} − X_i Λ_i X_iᵀ     (P_i = N_i M⁻¹)
+    q̈    ← q̈ + X_i Λ_i (a_i − b_i − A_i q̈),  from q̈_0 = M⁻¹ (τ_ref − h)
+    τ     = M q̈ + h
+
+X_i Λ_i is the dynamically consistent inverse of A_i N_{i−1}, so a lower level never moves a higher
+one; for k = 2 this is the paper's projected law. A level whose Λ_i⁻¹ is ill-conditioned (a
+Cholesky pivot below ``threshold`` times its largest diagonal entry) gets the damped inverse
+(Λ_i⁻¹ + threshold·s·I)⁻¹: the least-squares violation of that level, bounded torques.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+ILL_CONDITIONED = 1e-6
+"""Default threshold: relative Cholesky pivot of a level's Λ⁻¹ under which it is damped (condition ≈ 1e6)."""
+
+
+class ProjectedLevel(NamedTuple):
+    """One level after projection: Λ⁻¹, Λ (possibly damped), X = P_{i−1} Aᵀ, its desired acceleration
+    and whether its Λ⁻¹ was ill-conditioned."""
+
+    inertia_inv: Any
+    inertia: Any
+    projected: Any
+    acc_des: Any
+    ill_conditioned: Any
+
+
+def project_level(ops, free_minv: Any, jacobian: Any, acc_ff: Any, pd_force: Any,
+                  threshold: float = ILL_CONDITIONED, exact_inverse=None) -> tuple[ProjectedLevel, Any]:
+    """The level projected into what the levels above leave free (``free_minv`` = P_{i−1}), and
+    P_i for the next level. ``exact_inverse`` (numpy only) replaces the checked inverse, e.g. a
+    rank-revealing pseudo-inverse for a structurally rank-deficient level."""
+    x = free_minv @ jacobian.T
+    inertia_inv = jacobian @ x
+    if exact_inverse is not None:
+        inertia, ill = exact_inverse(inertia_inv), False
+    else:
+        inertia, ill = ops.spd_inverse(inertia_inv, threshold)
+    acc_des = acc_ff + inertia_inv @ pd_force
+    next_free = free_minv - x @ (inertia @ x.T)
+    return ProjectedLevel(inertia_inv, inertia, x, acc_des, ill), next_free
+
+
+def prioritized_acceleration(levels: list[tuple[ProjectedLevel, Any, Any]], qdd: Any) -> Any:
+    """q̈ after every level, from q̈_0: ``levels`` holds (projected level, A_i, b_i) in priority order."""
+    for level, jacobian, bias in levels:
+        qdd = qdd + level.projected @ (level.inertia @ (level.acc_des - bias - jacobian @ qdd))
+    return qdd

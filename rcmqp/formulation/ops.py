@@ -1,0 +1,199 @@
+"""The array namespace every formula is written in: numpy for the readable path, casadi SX for tracing.
+
+A formula takes ``ops`` as its first argument and uses only ``+ - * / @``, ``.T``, slicing and the
+functions below, so the same code runs on numpy arrays (the per-step numpy backends) and on
+casadi SX expressions (the compiled backends trace the whole step into one Function)::
+
+    def lateral_offset(ops, rotation, d):
+        return rotation[:, :2].T @ d
+
+Vectors are 1-D numpy arrays or SX columns; matrices are 2-D in both. ``ops.is_symbolic`` tells
+which one a formula is running on, for the rare branch that must differ (e.g. in-place work arrays).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from scipy.linalg import lapack
+
+_IDENTITY: dict[int, np.ndarray] = {}
+
+
+def _identity(n: int) -> np.ndarray:
+    eye = _IDENTITY.get(n)
+    if eye is None:
+        eye = _IDENTITY[n] = np.eye(n)
+    return eye
+
+
+class NumpyOps:
+    """The numpy namespace (numerical evaluation)."""
+
+    is_symbolic = False
+
+    @staticmethod
+    def concat(parts: list) -> np.ndarray:
+        """Vectors one after another."""
+        return np.concatenate(parts)
+
+    @staticmethod
+    def vstack(parts: list) -> np.ndarray:
+        """Matrices (or row blocks) stacked vertically."""
+        return np.vstack(parts)
+
+    @staticmethod
+    def hstack(parts: list) -> np.ndarray:
+        return np.hstack(parts)
+
+    @staticmethod
+    def zeros(rows: int, cols: int | None = None) -> np.ndarray:
+        return np.zeros(rows) if cols is None else np.zeros((rows, cols))
+
+    @staticmethod
+    def eye(n: int) -> np.ndarray:
+        return np.eye(n)
+
+    @staticmethod
+    def diag(v: Any) -> np.ndarray:
+        return np.diag(v)
+
+    @staticmethod
+    def skew(d: Any) -> np.ndarray:
+        """[d]× with [d]× w = d × w."""
+        x, y, z = float(d[0]), float(d[1]), float(d[2])
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+    @staticmethod
+    def cross(a: Any, b: Any) -> np.ndarray:
+        ax, ay, az = float(a[0]), float(a[1]), float(a[2])
+        bx, by, bz = float(b[0]), float(b[1]), float(b[2])
+        return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+
+    minimum = staticmethod(np.minimum)
+    maximum = staticmethod(np.maximum)
+    sqrt = staticmethod(np.sqrt)
+    abs = staticmethod(np.abs)
+
+    @staticmethod
+    def dot(a: Any, b: Any) -> Any:
+        """Inner product of two vectors (a scalar)."""
+        return float(a @ b)
+
+    @staticmethod
+    def norm(v: Any) -> Any:
+        return float(np.sqrt(v @ v))
+
+    @staticmethod
+    def if_else(condition: Any, then: Any, otherwise: Any) -> Any:
+        """Element-wise choice (both branches are evaluated)."""
+        return np.where(condition, then, otherwise)
+
+    @staticmethod
+    def spd_inverse(matrix: np.ndarray, threshold: float) -> tuple[np.ndarray, bool]:
+        """Inverse of a small symmetric positive semi-definite matrix, damped where ill-conditioned.
+
+        Ill-conditioned: a Cholesky pivot below ``threshold`` times the largest diagonal entry s (or
+        no Cholesky factor at all). There the damped inverse (A + threshold·s·I)⁻¹ is returned.
+        Returns (inverse, ill_conditioned). LAPACK dposv: ~1 µs for a 3×3.
+        """
+        n = matrix.shape[0]
+        eye = _identity(n)
+        factor, inverse, info = lapack.dposv(matrix, eye)
+        scale = float(np.max(np.diag(matrix))) if n else 0.0
+        damping = threshold * scale
+        if info == 0 and float(np.min(np.diag(factor))) ** 2 >= damping:
+            return inverse, False
+        if not scale > 0 or not np.isfinite(scale):
+            return np.zeros((n, n)), True
+        _, inverse, info = lapack.dposv(matrix + damping * eye, eye)
+        if info != 0:
+            return np.linalg.pinv(matrix, rcond=threshold, hermitian=True), True
+        return inverse, True
+
+
+class CasadiOps:
+    """The casadi SX namespace (tracing a formula into a Function)."""
+
+    is_symbolic = True
+
+    @staticmethod
+    def concat(parts: list) -> ca.SX:
+        return ca.vertcat(*parts)
+
+    @staticmethod
+    def vstack(parts: list) -> ca.SX:
+        return ca.vertcat(*parts)
+
+    @staticmethod
+    def hstack(parts: list) -> ca.SX:
+        return ca.horzcat(*parts)
+
+    @staticmethod
+    def zeros(rows: int, cols: int | None = None) -> ca.SX:
+        return ca.SX.zeros(rows, 1 if cols is None else cols)
+
+    @staticmethod
+    def eye(n: int) -> ca.SX:
+        return ca.SX.eye(n)
+
+    @staticmethod
+    def diag(v: Any) -> ca.SX:
+        return ca.diag(v)
+
+    @staticmethod
+    def skew(d: Any) -> ca.SX:
+        return ca.vertcat(ca.horzcat(0, -d[2], d[1]), ca.horzcat(d[2], 0, -d[0]), ca.horzcat(-d[1], d[0], 0))
+
+    @staticmethod
+    def cross(a: Any, b: Any) -> ca.SX:
+        return ca.cross(a, b)
+
+    minimum = staticmethod(ca.fmin)
+    maximum = staticmethod(ca.fmax)
+    sqrt = staticmethod(ca.sqrt)
+    abs = staticmethod(ca.fabs)
+
+    @staticmethod
+    def dot(a: Any, b: Any) -> ca.SX:
+        return ca.dot(a, b)
+
+    @staticmethod
+    def norm(v: Any) -> ca.SX:
+        return ca.norm_2(v)
+
+    @staticmethod
+    def if_else(condition: Any, then: Any, otherwise: Any) -> ca.SX:
+        return ca.if_else(condition, then, otherwise)
+
+    @staticmethod
+    def spd_inverse(matrix: ca.SX, threshold: float) -> tuple[ca.SX, ca.SX]:
+        """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ decide, and both
+        inverses are in the graph (the untaken one is discarded even if it is not finite)."""
+        n = matrix.shape[0]
+        scale = ca.mmax(ca.diag(matrix))
+        pivots = _ldl_pivots(matrix)
+        ill = ca.mmin(ca.vertcat(*pivots)) < threshold * scale
+        plain = ca.solve(matrix, ca.SX.eye(n))
+        damped = ca.solve(matrix + threshold * scale * ca.SX.eye(n), ca.SX.eye(n))
+        return ca.if_else(ill, damped, plain), ill
+
+
+def _ldl_pivots(matrix: ca.SX) -> list:
+    """Pivots d_j of A = L D Lᵀ (unit lower L), unrolled symbolically."""
+    n = matrix.shape[0]
+    low: dict[tuple[int, int], Any] = {}
+    pivots: list = []
+    for j in range(n):
+        d = matrix[j, j] - sum((low[j, k] ** 2 * pivots[k] for k in range(j)), ca.SX(0))
+        pivots.append(d)
+        for i in range(j + 1, n):
+            low[i, j] = (matrix[i, j] - sum((low[i, k] * low[j, k] * pivots[k] for k in range(j)), ca.SX(0))) / d
+    return pivots
+
+
+NUMPY = NumpyOps()
+CASADI = CasadiOps()
+Ops = NumpyOps | CasadiOps
