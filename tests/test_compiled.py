@@ -17,6 +17,7 @@ from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
+from rcmqp.tasks.tip import FramePosition
 from tests.conftest import random_state, tool_points
 
 ROUND_OFF = 100 * np.finfo(float).eps
@@ -55,25 +56,31 @@ def test_compiled_torque_and_log_quantities_equal_the_closed_form(robot, seed, f
         tau_ref = reference(q, dq, t)
         tau = compiled(q, dq, t)
         assert _rel(tau, tau_ref) < ROUND_OFF * np.linalg.cond(reference.problem.M)
-        assert compiled.problem is None
         np.testing.assert_array_equal(compiled.terms.g, reference.terms.g)
         np.testing.assert_array_equal(compiled.torque_without_gravity(tau), tau - reference.terms.g)
-        step, problem = compiled.backend.last_step, reference.problem
-        constraint, task = problem.levels
-        assert step.t == t
-        np.testing.assert_allclose(step.rcm_error, constraint.rows.error, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(step.tip_error, task.rows.error, rtol=0, atol=1e-15)
-        np.testing.assert_allclose(step.constraint_jacobian, constraint.jacobian, rtol=0, atol=1e-13)
-        np.testing.assert_allclose(step.task_jacobian, task.jacobian, rtol=0, atol=1e-13)
-        scale = max(1.0, np.abs(constraint.acc_des).max(), np.abs(task.acc_des).max())
-        np.testing.assert_allclose(step.constraint_offset, constraint.bias - constraint.acc_des, atol=1e-12 * scale)
-        np.testing.assert_allclose(step.task_offset, task.bias - task.acc_des, atol=1e-12 * scale)
-        terms = reference.terms
-        np.testing.assert_allclose(step.p_ref, terms.frame(terms.robot.model.getFrameId(robot.ref_frame)).position,
-                                   atol=1e-15)
-        np.testing.assert_allclose(step.p_tip, terms.frame(terms.robot.model.getFrameId(robot.tip_frame)).position,
-                                   atol=1e-15)
-        np.testing.assert_array_equal(step.trocar, stack.levels[0][0].trocar(t)[0])
+        _assert_same_problem(compiled.problem, reference.problem, t)
+        terms, ref_terms = compiled.terms, reference.terms
+        for frame in (robot.ref_frame, robot.tip_frame):
+            fid = robot.frame_id(frame)
+            np.testing.assert_allclose(terms.frame(fid).position, ref_terms.frame(fid).position, atol=1e-15)
+            np.testing.assert_allclose(terms.frame(fid).rotation, ref_terms.frame(fid).rotation, atol=1e-15)
+
+
+def _assert_same_problem(problem, expected, t):
+    """Every level's rows, projection and targets equal the numpy problem's (to round-off, which the
+    projections amplify by up to cond(M))."""
+    assert problem.t == t and len(problem.levels) == len(expected.levels)
+    round_off = ROUND_OFF * np.linalg.cond(expected.M) * max(np.linalg.cond(lv.inertia_inv) for lv in expected.levels)
+    for level, ref in zip(problem.levels, expected.levels, strict=True):
+        assert level.task_names == ref.task_names and level.slices == ref.slices
+        assert bool(level.ill_conditioned) == bool(ref.ill_conditioned)
+        np.testing.assert_allclose(level.rows.error, ref.rows.error, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(level.jacobian, ref.jacobian, rtol=0, atol=1e-13)
+        scale = max(1.0, np.abs(ref.acc_des).max(), np.abs(ref.bias).max())
+        np.testing.assert_allclose(level.bias, ref.bias, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(level.acc_des, ref.acc_des, rtol=0, atol=round_off * scale)
+        np.testing.assert_allclose(level.inertia, ref.inertia, rtol=round_off)
+    np.testing.assert_allclose(problem.tau0, expected.tau0, rtol=0, atol=1e-12)
 
 
 def test_jit_compiled_function_matches(robot):
@@ -108,11 +115,52 @@ def test_unsupported_stacks_are_refused(robot):
     trocar = FixedPoint(0.5 * (p_r + p_t))
     with pytest.raises(InvalidInputError, match="full row rank"):
         Controller(robot, TaskStack([RCM(trocar, residual="3d"), TipTracking(FixedPoint(p_t))]), CompiledClosedForm())
-    with pytest.raises(InvalidInputError, match="supports exactly"):
-        Controller(robot, TaskStack([RCM(trocar)]), CompiledClosedForm())
-    with pytest.raises(InvalidInputError, match="supports exactly"):
-        Controller(robot, TaskStack([RCM(trocar), [TipTracking(FixedPoint(p_t)), RCM(trocar, name="b")]]),
-                   CompiledClosedForm())
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), compensate=st.booleans())
+def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
+    """One to four levels, shared levels with weights, partial-axis tasks: the traced Function and
+    the numpy path give the same torque and problem."""
+    rng = np.random.default_rng(seed)
+    q, dq = random_state(robot, rng)
+    p_r, p_t, _ = tool_points(robot, q)
+    trocar = FixedPoint(p_t + 0.5 * (p_r - p_t) + 0.003 * rng.standard_normal(3))
+    elbow = FramePosition("panda_link4", FixedPoint(rng.standard_normal(3)), kp=50.0, axes="z", name="elbow")
+    wrist = FramePosition("panda_link6", FixedPoint(rng.standard_normal(3)), kp=20.0, axes="x", name="wrist")
+    elbow.weight = 0.5
+    stacks = [
+        [RCM(trocar)],
+        [RCM(trocar), TipTracking(Spiral(p_t))],
+        [RCM(trocar), TipTracking(Spiral(p_t)), elbow, NullSpaceImpedance()],
+        [RCM(trocar), [TipTracking(Spiral(p_t)), elbow], wrist, NullSpaceImpedance(kp=3.0)],
+    ]
+    for tasks in stacks:
+        stack = TaskStack(tasks)
+        reference = Controller(robot, stack, ClosedForm(null_space_compensation=compensate))
+        compiled = Controller(robot, stack, CompiledClosedForm(null_space_compensation=compensate, jit=False))
+        reference.reset(q)
+        tau_ref, tau = reference(q, dq, 2.0), compiled(q, dq, 2.0)
+        # round-off is amplified by cond(M) and by the conditioning of each level's inverse
+        amplification = max(np.linalg.cond(lv.inertia_inv) for lv in reference.problem.levels)
+        assert _rel(tau, tau_ref) < ROUND_OFF * np.linalg.cond(reference.problem.M) * amplification
+        assert compiled.backend.status == reference.backend.status
+        _assert_same_problem(compiled.problem, reference.problem, 2.0)
+
+
+def test_changed_gains_are_used_at_the_next_step(robot):
+    rng = np.random.default_rng(5)
+    q, dq = random_state(robot, rng)
+    stack = _stack(robot, rng, q, True, True)
+    compiled = Controller(robot, stack, CompiledClosedForm(jit=False))
+    reference = Controller(robot, stack, ClosedForm())
+    reference.reset(q)
+    before = compiled(q, dq, 1.0)
+    stack.task("tip").set_gains(4000.0)
+    stack.task("rcm").set_gains(500.0, 30.0)
+    after = compiled(q, dq, 1.0)
+    assert _rel(after, before) > 1e-3
+    assert _rel(after, reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)
 
 
 def test_simulation_log_matches_the_closed_form():
@@ -125,6 +173,7 @@ def test_simulation_log_matches_the_closed_form():
         logs.append(log.arrays())
     ref, comp = logs
     assert comp["status"].tolist() == ["ok"] * steps
+    assert not np.any(np.abs(comp["rcm_residual"]) == 0.0)  # recorded from the compiled step itself
     for name in ("q", "dq", "tau", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip", "gravity"):
         # closed loop: round-off differences of 1e-14 grow to ~1e-11 over the 300 steps
         np.testing.assert_allclose(comp[name], ref[name], rtol=1e-9, atol=1e-12, err_msg=name)

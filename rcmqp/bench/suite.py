@@ -140,7 +140,7 @@ def time_steps(
     status: list[str] = []
     failed = np.zeros(count, dtype=bool)
     terms, stack, backend = controller.terms, controller.stack, controller.backend
-    fused = getattr(backend, "fused_step", None)  # CompiledClosedForm: the whole step in one call
+    compiled = backend.capabilities.compiled  # the whole step is one Function call
     clock = time.perf_counter
     deadline = clock() + budget_s if budget_s else float("inf")
     done = count
@@ -152,9 +152,9 @@ def time_steps(
         z = clock()
         pin.computeAllTerms(model, t0_data, q, dq)
         a = clock()
-        if fused is not None:  # not split: terms, rows and law are one step (reported as "solve")
+        if compiled:  # not split: terms, rows and law are one step (reported as "solve")
             b = c = a
-            tau[k] = fused(terms, q, dq, t)
+            tau[k] = backend.step(terms, stack, q, dq, t)
         else:
             terms.update(q, dq, t)
             b = clock()

@@ -78,6 +78,8 @@ class TaskStack:
             if not (np.isfinite(t.weight) and t.weight > 0):
                 raise InvalidInputError(f"{t.name}: weight must be positive and finite, got {t.weight}")
         self.limits = list(limits)
+        self.dt = 1e-3
+        """Control period [s], taken from the model terms at :meth:`bind`."""
         self.ill_conditioned = ill_conditioned
         self._exact_inverse = [_pinv if any(getattr(t, "residual", "") == "3d" for t in lv) else None
                                for lv in self.levels]
@@ -103,6 +105,8 @@ class TaskStack:
         raise InvalidInputError(f"no task named {name!r}; the stack has {[t.name for t in self.tasks]}")
 
     def bind(self, terms: ModelTerms) -> None:
+        """Bind every task to the model of ``terms`` (frames checked) and take its control period."""
+        self.dt = terms.dt
         for t in self.tasks:
             t.bind(terms)
 
@@ -121,7 +125,7 @@ class TaskStack:
                 rows, bounds = t.evaluate(terms, NUMPY)
                 weight = getattr(t, "weight", 1.0)
                 if rows is not None:
-                    rows_each.append((t.name, rows if weight == 1.0 else _weighted(rows, weight)))
+                    rows_each.append((t.name, rows if weight == 1.0 else weighted_rows(rows, weight)))
                 if bounds is not None:
                     bounds_each.append((t.name, bounds))
             rows = TaskRows(*(_stack(list(x), n) for x in zip(*(r for _, r in rows_each), strict=True))) \
@@ -151,7 +155,7 @@ class TaskStack:
                        levels=levels, tau0=tau0)
 
 
-def _weighted(rows: TaskRows, weight: float) -> TaskRows:
+def weighted_rows(rows: TaskRows, weight: float) -> TaskRows:
     """Rows scaled by a task weight: a shared level then minimises Σ w_i² ‖violation_i‖²."""
     return TaskRows(rows.jacobian * weight, rows.bias * weight, rows.acc_ff * weight, rows.pd_force / weight,
                     rows.error, rows.error_rate)

@@ -58,6 +58,13 @@ class ModelTerms:
     def frame(self, fid: int) -> FrameState:
         return self._frames[fid]
 
+    def adopt(self, q: np.ndarray, dq: np.ndarray, t: float, data_views: dict, frames: dict[int, FrameState]) -> None:
+        """Take a step evaluated elsewhere (a compiled backend): the state, M, M⁻¹, h, g as views of
+        this object's Data and the frames it computed (rotation, position, velocity)."""
+        self.q, self.dq, self.t = q, dq, t
+        self.M, self.Minv, self.h, self.g = (data_views[k] for k in ("M", "Minv", "h", "g"))
+        self._frames.update(frames)
+
     def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
         """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].
 

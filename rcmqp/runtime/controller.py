@@ -32,6 +32,7 @@ class Controller:
         self.terms = ModelTerms(robot, dt)
         stack.bind(self.terms)
         self.backend.bind(robot, stack)
+        self.backend.attach(self.terms)
 
     @property
     def problem(self) -> Problem | None:

@@ -42,9 +42,6 @@ class RunLog:
         """Store step ``k``: the controller's last evaluation, the sent ``command`` [N m] and the
         step's ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
         problem = controller.problem
-        if problem is None:  # a backend that evaluated the whole step itself (CompiledClosedForm)
-            self._record_compiled(k, controller, command, compute_time, io)
-            return
         if self._frames is None or self._frames[0] is not controller:
             model, robot = controller.robot.model, controller.robot
             self._frames = (controller, model.getFrameId(robot.ref_frame), model.getFrameId(robot.tip_frame))
@@ -72,32 +69,6 @@ class RunLog:
             if len(problem.levels) > 1:
                 task = problem.levels[1]
                 self.task_acc_error[k] = (task.jacobian @ qacc + task.bias - task.acc_des)[:3]
-        self.count = k + 1
-
-    def _record_compiled(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
-        """:meth:`record` from a backend's ``last_step``
-        (a :class:`~rcmqp.solvers.compiled.closed_form.CompiledStep`)."""
-        step = getattr(controller.backend, "last_step", None)
-        if step is None:
-            raise TypeError(f"RunLog: controller has no problem and backend {controller.backend.name!r} "
-                            "no last_step to record")
-        self.t[k] = step.t
-        self.q[k] = step.q
-        self.dq[k] = step.dq
-        self.tau[k] = command
-        self.gravity[k] = controller.terms.g
-        self.rcm_residual[k] = step.rcm_error
-        self.tip_error[k] = step.tip_error
-        self.trocar[k] = step.trocar
-        self.p_ref[k] = step.p_ref
-        self.p_tip[k] = step.p_tip
-        self.compute_time[k] = compute_time
-        self.status[k] = controller.backend.status
-        simulation = getattr(io, "simulation", None)
-        if simulation is not None:
-            qacc = simulation.data.qacc
-            self.constraint_acc_error[k] = step.constraint_jacobian.dot(qacc) + step.constraint_offset
-            self.task_acc_error[k] = step.task_jacobian.dot(qacc) + step.task_offset
         self.count = k + 1
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -57,6 +57,10 @@ class Backend(ABC):
                 raise InvalidInputError(f"{self.name}: takes no inequality rows; task(s) {bounded} have bounds "
                                         "(use a QP backend)")
 
+    def attach(self, terms: ModelTerms) -> None:  # noqa: B027 - optional hook
+        """Called after :meth:`bind` with the model terms the steps will use (a compiled backend
+        builds its Function on their Data here, not in the first control step)."""
+
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget any state carried between steps (warm starts, previous torque, bases); called by
         :meth:`rcmqp.runtime.controller.Controller.reset` before a new run."""
@@ -96,6 +100,9 @@ class BackendWrapper(Backend):
 
     def bind(self, robot, stack) -> None:
         self.inner.bind(robot, stack)
+
+    def attach(self, terms: ModelTerms) -> None:
+        self.inner.attach(terms)
 
     def reset(self) -> None:
         self.inner.reset()
