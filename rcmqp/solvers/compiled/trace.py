@@ -11,7 +11,9 @@ parameters); its outputs land in preallocated arrays that :class:`TracedProblem`
 
 from __future__ import annotations
 
+import itertools
 import warnings
+
 import casadi as ca
 import numpy as np
 import pinocchio as pin
@@ -233,11 +235,11 @@ class TracedProblem:
         n = trace.n
         level_index, tau0, frames = index
         levels = []
-        for (projected, rows, _), tasks, idx in zip(trace.levels, trace.stack.levels, level_index, strict=True):
+        for tasks, idx in zip(trace.stack.levels, level_index, strict=True):
             names = tuple(t.name for t in tasks if t.size)
             sizes = [t.size for t in tasks if t.size]
             starts = np.cumsum([0, *sizes])
-            slices = tuple(slice(int(a), int(b)) for a, b in zip(starts[:-1], starts[1:], strict=True))
+            slices = tuple(slice(int(a), int(b)) for a, b in itertools.pairwise(starts))
             if idx is None:
                 empty = np.zeros(0)
                 levels.append(Level(TaskRows(np.zeros((0, n)), *(empty,) * 5), (), (), np.zeros((0, 0)),
