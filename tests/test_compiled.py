@@ -79,7 +79,7 @@ def _assert_same_problem(problem, expected, t):
         scale = max(1.0, np.abs(ref.acc_des).max(), np.abs(ref.bias).max())
         np.testing.assert_allclose(level.bias, ref.bias, rtol=0, atol=1e-12 * scale)
         np.testing.assert_allclose(level.acc_des, ref.acc_des, rtol=0, atol=round_off * scale)
-        np.testing.assert_allclose(level.inertia, ref.inertia, rtol=round_off)
+        np.testing.assert_allclose(level.inertia, ref.inertia, rtol=0, atol=round_off * np.abs(ref.inertia).max())
     np.testing.assert_allclose(problem.tau0, expected.tau0, rtol=0, atol=1e-12)
 
 

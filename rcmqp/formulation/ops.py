@@ -40,6 +40,16 @@ class NumpyOps:
         return np.concatenate(parts)
 
     @staticmethod
+    def vector(scalars: list) -> np.ndarray:
+        """A vector of scalars."""
+        return np.array([float(s) for s in scalars])
+
+    @staticmethod
+    def row(v: Any) -> np.ndarray:
+        """A vector as a one-row matrix (e.g. vᵀ J of a 1-D v)."""
+        return np.reshape(v, (1, -1))
+
+    @staticmethod
     def vstack(parts: list) -> np.ndarray:
         """Matrices (or row blocks) stacked vertically."""
         return np.vstack(parts)
@@ -102,9 +112,9 @@ class NumpyOps:
         n = matrix.shape[0]
         eye = _identity(n)
         factor, inverse, info = lapack.dposv(matrix, eye)
-        scale = float(np.max(np.diag(matrix))) if n else 0.0
+        scale = float(matrix.diagonal().max()) if n else 0.0
         damping = threshold * scale
-        if info == 0 and float(np.min(np.diag(factor))) ** 2 >= damping:
+        if info == 0 and float(factor.diagonal().min()) ** 2 >= damping:
             return inverse, False
         if not scale > 0 or not np.isfinite(scale):
             return np.zeros((n, n)), True
@@ -122,6 +132,14 @@ class CasadiOps:
     @staticmethod
     def concat(parts: list) -> ca.SX:
         return ca.vertcat(*parts)
+
+    @staticmethod
+    def vector(scalars: list) -> ca.SX:
+        return ca.vertcat(*scalars)
+
+    @staticmethod
+    def row(v: Any) -> ca.SX:
+        return ca.reshape(v, 1, v.numel())
 
     @staticmethod
     def vstack(parts: list) -> ca.SX:

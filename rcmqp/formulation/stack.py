@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -15,12 +16,8 @@ from rcmqp.tasks.base import BoundRows, RowTask, TaskRows
 from rcmqp.tasks.nullspace import NullSpaceImpedance
 
 
-def _stack(parts: list, empty_cols: int) -> np.ndarray:
-    if len(parts) == 1:
-        return parts[0]
-    if not parts:
-        return np.zeros((0, empty_cols)) if empty_cols else np.zeros(0)
-    return np.vstack(parts) if parts[0].ndim == 2 else np.concatenate(parts)
+def _stack(parts: list) -> np.ndarray:
+    return np.vstack(parts) if np.ndim(parts[0]) == 2 else np.concatenate(parts)
 
 
 def _slices(sizes: list[int]) -> tuple[slice, ...]:
@@ -81,6 +78,7 @@ class TaskStack:
         self.dt = 1e-3
         """Control period [s], taken from the model terms at :meth:`bind`."""
         self.ill_conditioned = ill_conditioned
+        self._layouts = [LevelLayout.of(lv) for lv in self.levels]
         self._exact_inverse = [_pinv if any(getattr(t, "residual", "") == "3d" for t in lv) else None
                                for lv in self.levels]
 
@@ -119,40 +117,53 @@ class TaskStack:
         n = terms.robot.n
         levels: list[Level] = []
         free_minv = terms.Minv
-        for tasks, exact in zip(self.levels, self._exact_inverse, strict=True):
+        for tasks, layout, exact in zip(self.levels, self._layouts, self._exact_inverse, strict=True):
             rows_each, bounds_each = [], []
             for t in tasks:
                 rows, bounds = t.evaluate(terms, NUMPY)
-                weight = getattr(t, "weight", 1.0)
                 if rows is not None:
-                    rows_each.append((t.name, rows if weight == 1.0 else weighted_rows(rows, weight)))
+                    rows_each.append(rows if t.weight == 1.0 else weighted_rows(rows, t.weight))
                 if bounds is not None:
-                    bounds_each.append((t.name, bounds))
-            rows = TaskRows(*(_stack(list(x), n) for x in zip(*(r for _, r in rows_each), strict=True))) \
-                if rows_each else TaskRows(np.zeros((0, n)), *(np.zeros(0),) * 5)
-            if rows_each:
-                projected, free_minv = project_level(NUMPY, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
-                                                     self.ill_conditioned, exact)
+                    bounds_each.append(bounds)
+            if len(rows_each) == 1:
+                rows = rows_each[0]
+            elif rows_each:
+                rows = TaskRows(*(_stack(list(x)) for x in zip(*rows_each, strict=True)))
             else:
-                projected = None
-            bounds = BoundRows(*(_stack(list(x), n) for x in zip(*(b for _, b in bounds_each), strict=True))) \
-                if bounds_each else None
-            levels.append(Level(
-                rows=rows,
-                task_names=tuple(name for name, _ in rows_each),
-                slices=_slices([len(r.error) for _, r in rows_each]),
-                inertia_inv=projected.inertia_inv if projected else np.zeros((0, 0)),
-                inertia=projected.inertia if projected else np.zeros((0, 0)),
-                projected=projected.projected if projected else np.zeros((n, 0)),
-                acc_des=projected.acc_des if projected else np.zeros(0),
-                ill_conditioned=bool(projected.ill_conditioned) if projected else False,
-                bounds=bounds,
-                bound_names=tuple(name for name, _ in bounds_each),
-                bound_slices=_slices([len(b.value) for _, b in bounds_each]),
-            ))
+                rows = TaskRows(np.zeros((0, n)), *(np.zeros(0),) * 5)
+            if bounds_each:
+                bounds = bounds_each[0] if len(bounds_each) == 1 else \
+                    BoundRows(*(_stack(list(x)) for x in zip(*bounds_each, strict=True)))
+            else:
+                bounds = None
+            if rows_each:
+                p, free_minv = project_level(NUMPY, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
+                                             self.ill_conditioned, exact)
+                level = Level(rows, layout.names, layout.slices, p.inertia_inv, p.inertia, p.projected, p.acc_des,
+                              p.ill_conditioned, bounds, layout.bound_names, layout.bound_slices)
+            else:
+                level = Level(rows, (), (), np.zeros((0, 0)), np.zeros((0, 0)), np.zeros((n, 0)), np.zeros(0),
+                              False, bounds, layout.bound_names, layout.bound_slices)
+            levels.append(level)
         tau0 = self.posture.torque(terms) if self.posture else np.zeros(n)
         return Problem(q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=terms.Minv, h=terms.h, g=terms.g,
                        levels=levels, tau0=tau0)
+
+
+class LevelLayout(NamedTuple):
+    """Which rows of a level belong to which task (fixed by the tasks' sizes)."""
+
+    names: tuple[str, ...]
+    slices: tuple[slice, ...]
+    bound_names: tuple[str, ...]
+    bound_slices: tuple[slice, ...]
+
+    @classmethod
+    def of(cls, tasks: Sequence[RowTask]) -> LevelLayout:
+        rows = [t for t in tasks if t.size]
+        bounded = [t for t in tasks if t.bound_size]
+        return cls(tuple(t.name for t in rows), _slices([t.size for t in rows]),
+                   tuple(t.name for t in bounded), _slices([t.bound_size for t in bounded]))
 
 
 def weighted_rows(rows: TaskRows, weight: float) -> TaskRows:

@@ -44,7 +44,8 @@ class TaskRows(NamedTuple):
 class BoundRows(NamedTuple):
     """A task's inequality rows at one state: lower ≤ jacobian @ q̈ + bias ≤ upper [m/s² or rad/s²].
 
-    value: the bounded quantity x itself (for logging and checks), e.g. a depth [m] or a distance [m].
+    value, rate: the bounded quantity x and ẋ = jacobian @ q̇ + (rheonomic part), e.g. a depth [m]
+    or a distance [m], for logging and checks.
     """
 
     jacobian: Any
@@ -52,6 +53,7 @@ class BoundRows(NamedTuple):
     lower: Any
     upper: Any
     value: Any
+    rate: Any
 
 
 def _gain(task: str, which: str, value: float | np.ndarray, size: int) -> np.ndarray:
@@ -75,18 +77,54 @@ def pd_force(kp: Any, kd: Any, error: Any, error_rate: Any) -> Any:
     return -(kd * error_rate + kp * error)
 
 
-def point_signal(task: str, what: str, trajectory, t: float) -> np.ndarray:
-    """(p, ṗ, p̈) of a point trajectory at t, as one (9,) vector [m, m/s, m/s²]; raises an error
-    naming the task if the callable does not return three finite 3-vectors."""
-    try:
-        p, v, a = trajectory(t)
-        out = np.concatenate([np.asarray(p, dtype=float).reshape(3), np.asarray(v, dtype=float).reshape(3),
-                              np.asarray(a, dtype=float).reshape(3)])
-    except (TypeError, ValueError) as err:
-        raise InvalidInputError(f"{task}: {what}(t) must return three 3-vectors (p, v, a); at t={t}: {err}") from None
-    if not np.all(np.isfinite(out)):
-        raise InvalidInputError(f"{task}: {what}(t) returned non-finite values at t={t}: {out.tolist()}")
-    return out
+def cached_concat(owner: object, arrays: tuple[np.ndarray, ...]) -> np.ndarray:
+    """np.concatenate(arrays), cached on ``owner`` until one of the arrays is replaced."""
+    key = tuple(map(id, arrays))
+    cache = getattr(owner, "_parameter_cache", None)
+    if cache is None or cache[0] != key:
+        cache = (key, np.concatenate(arrays), arrays)  # keep the arrays alive: their ids stay unique
+        owner._parameter_cache = cache  # type: ignore[attr-defined]
+    return cache[1]
+
+
+class PointSignal:
+    """(p, ṗ, p̈) of a point trajectory t -> (p, v, a), written into one preallocated (9,) vector
+    [m, m/s, m/s²]. The first call checks the callable's output (three finite 3-vectors) and
+    raises an error naming the task; later calls only copy (the control step's budget)."""
+
+    def __init__(self, task: str, what: str, trajectory) -> None:
+        if not callable(trajectory):
+            raise InvalidInputError(f"{task}: {what} must be callable t -> (p, v, a)")
+        self.task, self.what, self.trajectory = task, what, trajectory
+        self.out = np.zeros(9)
+        self._checked = False
+
+    def __call__(self, t: float) -> np.ndarray:
+        if not self._checked:
+            return self._first(t)
+        p, v, a = self.trajectory(t)
+        out = self.out
+        out[0:3] = p
+        out[3:6] = v
+        out[6:9] = a
+        return out
+
+    def _first(self, t: float) -> np.ndarray:
+        try:
+            parts = self.trajectory(t)
+            if len(parts) != 3:
+                raise ValueError(f"got {len(parts)} values")
+            arrays = [np.asarray(x, dtype=float) for x in parts]
+            if any(x.shape != (3,) for x in arrays):
+                raise ValueError(f"got shapes {[x.shape for x in arrays]}")
+        except (TypeError, ValueError) as err:
+            raise InvalidInputError(f"{self.task}: {self.what}(t) must return three 3-vectors (p, v, a); "
+                                    f"at t={t}: {err}") from None
+        self.out[:] = np.concatenate(arrays)
+        if not np.all(np.isfinite(self.out)):
+            raise InvalidInputError(f"{self.task}: {self.what}(t) returned non-finite values at t={t}")
+        self._checked = True
+        return self.out
 
 
 class Task(ABC):
@@ -131,8 +169,10 @@ class RowTask(Task):
         return np.zeros(0)
 
     def parameters(self) -> np.ndarray:
-        """The task's parameters (gains first) as one vector, re-read every step."""
-        return np.concatenate([self.kp, self.kd])
+        """The task's parameters (gains first) as one vector, read every step. Rebuilt when a
+        parameter array is replaced (as :meth:`set_gains` does); arrays are not watched for
+        in-place edits."""
+        return cached_concat(self, (self.kp, self.kd))
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         """The equality rows (see :class:`TaskRows`), written in ``ops``."""

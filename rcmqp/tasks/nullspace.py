@@ -8,7 +8,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import ModelTerms
-from rcmqp.tasks.base import Task, gains
+from rcmqp.tasks.base import Task, cached_concat, gains
 
 
 def posture_torque(q: Any, dq: Any, kp: Any, kd: Any, q_ref: Any) -> Any:
@@ -57,7 +57,7 @@ class NullSpaceImpedance(Task):
         """kp, kd, q_ref as one (3n,) vector."""
         if not self.q_ref.size:
             raise InvalidInputError(f"{self.name}: not bound to a robot")
-        return np.concatenate([self.kp, self.kd, self.q_ref])
+        return cached_concat(self, (self.kp, self.kd, self.q_ref))
 
     def torque(self, terms: ModelTerms) -> np.ndarray:
         """τ_0 at ``terms``' state [N m]."""

@@ -9,7 +9,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import FrameState, ModelTerms
-from rcmqp.tasks.base import RowTask, TaskRows, gains, pd_force, point_signal
+from rcmqp.tasks.base import PointSignal, RowTask, TaskRows, gains, pd_force
 
 PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -60,10 +60,9 @@ class RCM(RowTask):
     ) -> None:
         if residual not in ("2d", "3d"):
             raise InvalidInputError(f"{name}: residual must be '2d' or '3d', got {residual!r}")
-        if not callable(trocar):
-            raise InvalidInputError(f"{name}: trocar must be callable t -> (p, v, a)")
         self.name = name
         self.trocar = trocar
+        self._signal = PointSignal(name, "trocar", trocar)
         self.residual = residual
         self.size = 2 if residual == "2d" else 3
         self.kp, self.kd = gains(name, kp, kd, self.size)
@@ -83,10 +82,10 @@ class RCM(RowTask):
     def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """p_c, ṗ_c, p̈_c as the task uses them (zero rates without feed-forward)."""
         s = self.signal(t)
-        return s[:3], s[3:6], s[6:]
+        return s[:3].copy(), s[3:6].copy(), s[6:].copy()
 
     def signal(self, t: float) -> np.ndarray:
-        s = point_signal(self.name, "trocar", self.trocar, t)
+        s = self._signal(t)
         if not self.feed_forward:
             s[3:] = 0.0
         self.last_trocar = (t, s[:3])

@@ -9,7 +9,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import FrameState
-from rcmqp.tasks.base import RowTask, TaskRows, gains, pd_force, point_signal
+from rcmqp.tasks.base import PointSignal, RowTask, TaskRows, gains, pd_force
 from rcmqp.tasks.rcm import PointTrajectory
 
 AXES = {"x": 0, "y": 1, "z": 2}
@@ -35,12 +35,11 @@ class FramePosition(RowTask):
         name: str | None = None,
     ) -> None:
         name = name or f"{frame}_position"
-        if not callable(reference):
-            raise InvalidInputError(f"{name}: reference must be callable t -> (p, v, a)")
         if not axes or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
             raise InvalidInputError(f"{name}: axes must be distinct letters of 'xyz', got {axes!r}")
         self.name = name
         self.reference = reference
+        self._signal = PointSignal(name, "reference", reference)
         self.frame = frame
         self.frames = (frame,)
         self.axes = [AXES[a] for a in axes]
@@ -48,7 +47,7 @@ class FramePosition(RowTask):
         self.kp, self.kd = gains(name, kp, kd, self.size)
 
     def signal(self, t: float) -> np.ndarray:
-        return point_signal(self.name, "reference", self.reference, t)
+        return self._signal(t)
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         f, m, axes = frames[0], self.size, self.axes
