@@ -19,6 +19,9 @@ from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers.base import Backend
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
+REFERENCE_SAMPLES = 160
+"""Points of the drawn tip reference path (4 turns: 40 segments per turn)."""
+
 
 @dataclass
 class SpiralScenario:
@@ -92,6 +95,11 @@ class SpiralScenario:
         _, p_t = self.initial_points(robot)
         return Spiral(p_t, self.radius, self.pitch, self.turns, profile=TrapezoidalProfile(self.duration))
 
+    def reference_points(self, robot: RobotModel, samples: int = REFERENCE_SAMPLES) -> np.ndarray:
+        """The tip reference path sampled evenly in time [m], shape (samples, 3), for drawing."""
+        reference = self.reference(robot)
+        return np.array([reference(t)[0] for t in np.linspace(0.0, self.duration, samples)])
+
     def stack(self, robot: RobotModel) -> TaskStack:
         trocar = self.trocar(robot)
         return TaskStack([
@@ -109,7 +117,8 @@ class SpiralScenario:
         controller = Controller(model, self.stack(model), backend)
         controller.reset(self.q0)
         tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
-        simulation = Simulation(robot, self.trocar(robot), tissue, self.dt, self.realism)
+        simulation = Simulation(robot, self.trocar(robot), tissue, self.dt, self.realism,
+                                reference_path=self.reference_points(robot))
         simulation.reset(self.q0)
         rcm = controller.stack.levels[0][0]
         controller.terms.update(self.q0, np.zeros(robot.n), 0.0)

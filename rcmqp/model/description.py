@@ -3,7 +3,8 @@
 The same edited URDF text feeds pinocchio (controller model) and MuJoCo (simulator), so both see
 identical kinematics and inertias. Editing removes everything past the flange (hand, fingers),
 drops visual and collision geometry (only dynamics matter here), drops joint damping tags, applies
-the chosen joint limits, and adds the tool as a rigid link on the flange.
+the chosen joint limits, and adds the tool as a rigid link on the flange. The visual meshes of the
+kept links are read separately (:func:`link_visuals`) for drawing the arm.
 """
 
 from __future__ import annotations
@@ -23,6 +24,19 @@ PANDA_FLANGE = "panda_link8"
 TOOL_LINK = "tool"
 TOOL_REF_FRAME = "tool_ref"
 TOOL_TIP_FRAME = "tool_tip"
+
+
+@dataclass(frozen=True)
+class LinkVisual:
+    """A mesh drawn on a link: file, placement in the link frame (xyz [m], rpy [rad]), scale, and
+    the URDF material colour (rgba in [0, 1]) or None where the URDF gives none."""
+
+    link: str
+    mesh: Path
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    rgba: tuple[float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -139,6 +153,61 @@ def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits |
     ET.SubElement(joint, "child", link=TOOL_LINK)
     ET.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
     return ET.tostring(root, encoding="unicode")
+
+
+def _resolve_mesh(filename: str, urdf_dir: Path | None) -> Path | None:
+    """File of a URDF mesh reference: ``package://NAME/rest`` is looked up as NAME/rest in the URDF
+    folder's ancestors, ``file://`` and plain paths relative to the URDF folder."""
+    if filename.startswith("package://"):
+        package, _, rest = filename[len("package://"):].partition("/")
+        for folder in [urdf_dir, *urdf_dir.parents] if urdf_dir else []:
+            for candidate in (folder / package / rest, folder / rest if folder.name == package else None):
+                if candidate is not None and candidate.is_file():
+                    return candidate
+        return None
+    path = Path(filename.removeprefix("file://"))
+    if not path.is_absolute() and urdf_dir is not None:
+        path = urdf_dir / path
+    return path if path.is_file() else None
+
+
+def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
+    return default if text is None else tuple(float(v) for v in text.split())
+
+
+def link_visuals(urdf_text: str, links: set[str], urdf_dir: Path | None) -> tuple[LinkVisual, ...]:
+    """The mesh visuals of ``links`` in a URDF, in file order.
+
+    Mesh files that cannot be found (e.g. a ``package://`` reference outside ``urdf_dir``'s
+    ancestors) are left out: drawing is optional, dynamics never depend on it.
+    """
+    root = ET.fromstring(urdf_text)
+    colours = {
+        m.get("name"): _floats(m.find("color").get("rgba"), (1.0, 1.0, 1.0, 1.0))
+        for m in root.findall("material") if m.find("color") is not None
+    }
+    found: list[LinkVisual] = []
+    for link in root.findall("link"):
+        if link.get("name") not in links:
+            continue
+        for visual in link.findall("visual"):
+            mesh = visual.find("geometry/mesh")
+            path = None if mesh is None else _resolve_mesh(mesh.get("filename", ""), urdf_dir)
+            if path is None:
+                continue
+            origin = visual.find("origin")
+            material = visual.find("material")
+            rgba = None
+            if material is not None:
+                colour = material.find("color")
+                rgba = _floats(colour.get("rgba"), ()) if colour is not None else colours.get(material.get("name"))
+            found.append(LinkVisual(
+                link=link.get("name"), mesh=path,
+                xyz=_floats(None if origin is None else origin.get("xyz"), (0.0, 0.0, 0.0)),
+                rpy=_floats(None if origin is None else origin.get("rpy"), (0.0, 0.0, 0.0)),
+                scale=_floats(mesh.get("scale"), (1.0, 1.0, 1.0)), rgba=rgba,
+            ))
+    return tuple(found)
 
 
 def moving_joint_names(urdf_text: str) -> list[str]:

@@ -15,7 +15,9 @@ from rcmqp.model.description import (
     TOOL_LINK,
     TOOL_REF_FRAME,
     TOOL_TIP_FRAME,
+    LinkVisual,
     ToolSpec,
+    link_visuals,
     moving_joint_names,
     panda_urdf_path,
     tool_urdf,
@@ -33,7 +35,7 @@ class RobotModel:
 
     Attributes: ``model`` (pinocchio), ``urdf`` (edited URDF text, the same one the simulator
     loads), ``tool``, ``limits``, ``ref_frame``/``tip_frame`` (frame names of r and t),
-    ``joint_names``.
+    ``joint_names``, ``visuals`` (meshes of the arm's links, for drawing only).
     """
 
     model: pin.Model
@@ -43,6 +45,7 @@ class RobotModel:
     joint_names: tuple[str, ...]
     ref_frame: str = TOOL_REF_FRAME
     tip_frame: str = TOOL_TIP_FRAME
+    visuals: tuple[LinkVisual, ...] = ()
 
     @property
     def n(self) -> int:
@@ -64,12 +67,15 @@ class RobotModel:
         path = Path(urdf_path)
         if not path.is_file():
             raise InvalidInputError(f"URDF file not found: {path}")
-        return cls.from_urdf_text(path.read_text(), flange, tool, limits)
+        return cls.from_urdf_text(path.read_text(), flange, tool, limits, urdf_dir=path.parent)
 
     @classmethod
     def from_urdf_text(
-        cls, text: str, flange: str, tool: ToolSpec | None = None, limits: JointLimits | str | None = None
+        cls, text: str, flange: str, tool: ToolSpec | None = None, limits: JointLimits | str | None = None,
+        urdf_dir: str | Path | None = None,
     ) -> RobotModel:
+        """As :meth:`from_urdf`; ``urdf_dir`` is where relative and ``package://`` mesh paths are
+        looked up (without it the arm is simulated and drawn without its meshes)."""
         tool = tool or ToolSpec()
         if isinstance(limits, str):
             if limits not in PRESETS:
@@ -96,7 +102,9 @@ class RobotModel:
         model.addFrame(
             pin.Frame(TOOL_TIP_FRAME, tool_body.parentJoint, tool_body.placement * at_tip, pin.FrameType.OP_FRAME)
         )
-        return cls(model=model, urdf=urdf, tool=tool, limits=limits, joint_names=names)
+        kept = {frame.name for frame in model.frames if frame.type == pin.FrameType.BODY}
+        visuals = link_visuals(text, kept, Path(urdf_dir) if urdf_dir is not None else None)
+        return cls(model=model, urdf=urdf, tool=tool, limits=limits, joint_names=names, visuals=visuals)
 
     @classmethod
     def panda(cls, tool: ToolSpec | None = None, preset: str | None = "fr3") -> RobotModel:

@@ -1,18 +1,44 @@
-"""MuJoCo scene generated from the robot's edited URDF: arm + tool, torque motors, trocar body."""
+"""MuJoCo scene generated from the robot's edited URDF: arm + tool, torque motors, trocar body, and
+what a person looks at — link meshes, tool shaft, trocar, tissue, tip reference path, cameras.
+
+Everything drawn is visual only (contype = conaffinity = 0, and body inertias come from the URDF,
+never from geometry), so the dynamics are the same with or without it.
+"""
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
+from rcmqp.sim.meshes import mesh_parts
 
 TROCAR_BODY = "trocar"
-MUJOCO_COMPILER = '<mujoco><compiler fusestatic="false" discardvisual="true" inertiafromgeom="false"/></mujoco>'
+REFERENCE_PATH = "reference_path"
+MUJOCO_COMPILER = '<mujoco><compiler fusestatic="false" discardvisual="false" inertiafromgeom="false"/></mujoco>'
+VISUAL_GROUP = 2
+"""Geom group of everything drawn (MuJoCo's viewer shows groups 0–2 by default)."""
+FLOOR_HEIGHT = -0.4
+"""The arm stands on a pedestal; the floor [m] lies below the tool's working space."""
+CAMERAS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "overview": ((1.45, -1.15, 0.95), (0.2, 0.0, 0.25)),
+    "side": ((0.3, -1.5, 0.35), (0.3, 0.0, 0.25)),
+    "closeup": ((0.62, -0.5, 0.36), (0.3, 0.0, 0.13)),
+}
+"""Named cameras: position and look-at point [m] in the world frame."""
+
+SHAFT_RGBA = (0.72, 0.72, 0.76, 1.0)
+TIP_RGBA = (0.9, 0.1, 0.1, 1.0)
+TROCAR_RGBA = (0.1, 0.35, 0.95, 0.6)
+TISSUE_RGBA = (0.93, 0.55, 0.55, 0.35)
+PATH_RGBA = (0.1, 0.75, 0.2, 1.0)
 
 
 @dataclass(frozen=True)
@@ -35,19 +61,26 @@ def _per_joint(value: float | np.ndarray, n: int, name: str) -> np.ndarray:
     return arr
 
 
-def build_scene(robot: RobotModel, dt: float = 1e-3, realism: JointRealism | None = None) -> mujoco.MjModel:
-    """Compile a MuJoCo model with the same kinematics and inertias as ``robot.model``.
+def _visual(geom: mujoco.MjsGeom, rgba: Sequence[float]) -> None:
+    geom.contype = 0
+    geom.conaffinity = 0
+    geom.mass = 0.0
+    geom.density = 0.0
+    geom.group = VISUAL_GROUP
+    geom.rgba = list(rgba)
 
-    Torque motors (gear 1, no control clipping: the controller enforces its limits), gravity
-    compensation by the simulated arm itself (as the FR3 does: commands exclude gravity), sites
-    ``tool_ref``/``tool_tip`` on the tool body, and a mocap body ``trocar`` that can move.
+
+def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bool = True) -> mujoco.MjSpec:
+    """One arm as its own MuJoCo spec: links, joints (with ``realism``), torque motors named like
+    the joints (gear 1, no clipping: the controller enforces its limits), gravity compensation by
+    the arm itself (as the FR3 does: commands exclude gravity), sites ``tool_ref``/``tool_tip``.
+
+    With ``visuals`` the link meshes, tool shaft and tip marker are added. Used as the root of a
+    one-arm scene, or attached several times with a name prefix (``MjSpec.attach``) for several arms.
     """
-    if not dt > 0:
-        raise InvalidInputError(f"simulation timestep must be positive [s], got {dt}")
     realism = realism or JointRealism()
     start = robot.urdf.index(">", robot.urdf.index("<robot")) + 1
     spec = mujoco.MjSpec.from_string(robot.urdf[:start] + MUJOCO_COMPILER + robot.urdf[start:])
-    spec.option.timestep = dt
     n = robot.n
     viscous = _per_joint(realism.viscous, n, "viscous")
     coulomb = _per_joint(realism.coulomb, n, "coulomb")
@@ -66,14 +99,116 @@ def build_scene(robot: RobotModel, dt: float = 1e-3, realism: JointRealism | Non
             body.gravcomp = 1.0
     tool = spec.body(TOOL_LINK)
     length = robot.tool.length
-    tool.add_site(name=TOOL_REF_FRAME, pos=[0, 0, 0])
-    tool.add_site(name=TOOL_TIP_FRAME, pos=[0, 0, length])
-    tool.add_geom(
-        type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, length], size=[robot.tool.radius, 0, 0],
-        contype=0, conaffinity=0, rgba=[0.7, 0.7, 0.75, 1],
-    )
-    trocar = spec.worldbody.add_body(name=TROCAR_BODY, mocap=True)
-    trocar.add_geom(
-        type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.006, 0, 0], contype=0, conaffinity=0, rgba=[0, 0.3, 1, 0.5]
-    )
+    tool.add_site(name=TOOL_REF_FRAME, pos=[0, 0, 0], size=[0.002, 0, 0], group=VISUAL_GROUP)
+    tool.add_site(name=TOOL_TIP_FRAME, pos=[0, 0, length], size=[0.003, 0, 0], rgba=list(TIP_RGBA),
+                  group=VISUAL_GROUP)
+    if visuals:
+        shaft = tool.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, length],
+                              size=[robot.tool.radius, 0, 0])
+        _visual(shaft, SHAFT_RGBA)
+        _add_link_meshes(spec, robot)
+    return spec
+
+
+def _add_link_meshes(spec: mujoco.MjSpec, robot: RobotModel) -> None:
+    """The robot's visual meshes on their links (converted to OBJ/STL where needed)."""
+    for k, visual in enumerate(robot.visuals):
+        body = spec.body(visual.link)
+        quat = pin.Quaternion(pin.rpy.rpyToMatrix(np.array(visual.rpy)))
+        for j, part in enumerate(mesh_parts(visual.mesh)):
+            mesh = spec.add_mesh(name=f"visual{k}_{j}", file=str(part.path), scale=list(visual.scale))
+            mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+            geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh.name, pos=list(visual.xyz),
+                                 quat=[quat.w, quat.x, quat.y, quat.z])
+            _visual(geom, visual.rgba or part.rgba or (0.85, 0.85, 0.85, 1.0))
+
+
+def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = ((0.0, 0.0),)) -> None:
+    """Floor, pedestals under the arm bases at ``pedestals`` (x, y [m]), lights and the named
+    :data:`CAMERAS`."""
+    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
+    spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
+    spec.visual.global_.offwidth = 1920
+    spec.visual.global_.offheight = 1080
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                     rgb1=[0.55, 0.65, 0.78], rgb2=[0.08, 0.1, 0.14], width=256, height=256)
+    spec.add_texture(name="floor_checker", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                     builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, rgb1=[0.82, 0.84, 0.86], rgb2=[0.7, 0.72, 0.75],
+                     width=512, height=512)
+    spec.add_material(name="floor", textures=["", "floor_checker"], texrepeat=[8, 8], reflectance=0.05)
+    world = spec.worldbody
+    floor = world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05],
+                           pos=[0, 0, FLOOR_HEIGHT], material="floor")
+    _visual(floor, (1, 1, 1, 1))
+    for i, (x, y) in enumerate(pedestals):
+        pedestal = world.add_geom(name=f"pedestal{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                  size=[0.12, 0.12, -FLOOR_HEIGHT / 2], pos=[x - 0.03, y, FLOOR_HEIGHT / 2])
+        _visual(pedestal, (0.3, 0.32, 0.35, 1))
+    world.add_light(name="key", pos=[0.8, -0.8, 2.0], dir=[-0.3, 0.3, -1.0], diffuse=[0.6, 0.6, 0.6],
+                    castshadow=True)
+    for name, (eye, target) in CAMERAS.items():
+        world.add_camera(name=name, pos=list(eye), quat=_look_at(np.array(eye), np.array(target)), fovy=45)
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> list[float]:
+    """Quaternion (w, x, y, z) of a MuJoCo camera at ``eye`` looking at ``target``, world z up."""
+    back = (eye - target) / np.linalg.norm(eye - target)  # a camera looks along its -z axis
+    right = np.cross([0.0, 0.0, 1.0], back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    q = pin.Quaternion(np.column_stack([right, up, back]))
+    return [q.w, q.x, q.y, q.z]
+
+
+def add_trocar(spec: mujoco.MjSpec, name: str = TROCAR_BODY, visuals: bool = True) -> mujoco.MjsBody:
+    """A mocap body ``name`` the simulation moves along the trocar trajectory; with ``visuals`` a
+    cannula along world z and a patch of tissue (abdominal wall) around it, both moving with it."""
+    trocar = spec.worldbody.add_body(name=name, mocap=True)
+    if visuals:
+        cannula = trocar.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.008, 0.025, 0])
+        _visual(cannula, TROCAR_RGBA)
+        tissue = trocar.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.09, 0.09, 0.006])
+        _visual(tissue, TISSUE_RGBA)
+    return trocar
+
+
+def add_reference_path(spec: mujoco.MjSpec, points: np.ndarray, name: str = REFERENCE_PATH) -> None:
+    """The tip reference path as a polyline of thin capsules through ``points`` [m] (shape (N, 3))."""
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 2 or not np.all(np.isfinite(points)):
+        raise InvalidInputError(f"reference path points must be finite with shape (N >= 2, 3), got {points.shape}")
+    for k, (a, b) in enumerate(itertools.pairwise(points)):
+        if np.linalg.norm(b - a) < 1e-9:
+            continue
+        segment = spec.worldbody.add_geom(name=f"{name}{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                                          fromto=[*a, *b], size=[0.0008, 0, 0])
+        _visual(segment, PATH_RGBA)
+
+
+def set_options(spec: mujoco.MjSpec, dt: float) -> None:
+    """Timestep ``dt`` [s], and contacts off: nothing in the scene collides (every geom is visual
+    only), and skipping the collision pass keeps drawn geometry from costing step time."""
+    if not dt > 0:
+        raise InvalidInputError(f"simulation timestep must be positive [s], got {dt}")
+    spec.option.timestep = dt
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+
+
+def build_scene(
+    robot: RobotModel, dt: float = 1e-3, realism: JointRealism | None = None, *, visuals: bool = True,
+    reference: np.ndarray | None = None,
+) -> mujoco.MjModel:
+    """Compile a MuJoCo model with the same kinematics and inertias as ``robot.model``.
+
+    One arm (:func:`arm_spec`), a mocap body ``trocar`` that can move (:func:`add_trocar`) and,
+    with ``visuals``, the environment and the tip ``reference`` path (points [m], shape (N, 3)).
+    ``visuals=False`` gives the bare dynamics model; the dynamics are the same either way.
+    """
+    spec = arm_spec(robot, realism, visuals)
+    set_options(spec, dt)
+    if visuals:
+        add_environment(spec)
+        if reference is not None:
+            add_reference_path(spec, reference)
+    add_trocar(spec, TROCAR_BODY, visuals)
     return spec.compile()

@@ -29,7 +29,9 @@ class Simulation:
     FR3 does); :meth:`step` applies a command for one timestep dt [s].
 
     trocar: callable t -> (p, v, a) moving the trocar body; tissue: lateral trocar tissue;
-    realism: joint friction and armature; external: extra disturbance callbacks.
+    realism: joint friction and armature; external: extra disturbance callbacks; reference_path:
+    tip reference points [m], shape (N, 3), drawn in the scene; visuals: draw the arm and the
+    scene at all (the dynamics are the same either way).
     """
 
     def __init__(
@@ -40,9 +42,11 @@ class Simulation:
         dt: float = 1e-3,
         realism: JointRealism | None = None,
         external: list[ExternalForce] | None = None,
+        reference_path: np.ndarray | None = None,
+        visuals: bool = True,
     ) -> None:
         self.robot = robot
-        self.model = build_scene(robot, dt, realism)
+        self.model = build_scene(robot, dt, realism, visuals=visuals, reference=reference_path)
         self.data = mujoco.MjData(self.model)
         self.dt = dt
         self.trocar = trocar

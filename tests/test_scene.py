@@ -1,0 +1,97 @@
+"""The drawn scene: meshes on every link, visual-only geometry, dynamics unchanged by drawing."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from rcmqp.app.experiments import FR3_JOINTS
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.model.description import link_visuals
+from rcmqp.sim import meshes
+from rcmqp.sim.meshes import mesh_parts
+from rcmqp.sim.scene import REFERENCE_PATH, VISUAL_GROUP, build_scene
+from rcmqp.sim.simulation import Simulation
+from rcmqp.sim.tissue import Tissue
+
+
+def test_scene_draws_every_link_shaft_trocar_and_path(robot):
+    scenario = SpiralScenario(duration=1.0)
+    model = build_scene(robot, reference=scenario.reference_points(robot))
+    mesh_bodies = {model.body(int(model.geom_bodyid[g])).name for g in range(model.ngeom)
+                   if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH}
+    assert mesh_bodies == {f"panda_link{i}" for i in range(8)}
+    names = [model.geom(g).name for g in range(model.ngeom)]
+    assert sum(name.startswith(REFERENCE_PATH) for name in names) > 100
+    tool = model.body("tool").id
+    assert any(model.geom_bodyid[g] == tool and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
+               for g in range(model.ngeom))
+    assert np.count_nonzero(model.geom_bodyid == model.body("trocar").id) == 2
+    assert np.all(model.geom_contype == 0) and np.all(model.geom_conaffinity == 0)
+    assert np.all(model.geom_group == VISUAL_GROUP)
+    assert build_scene(robot, visuals=False).ngeom == 0
+
+
+def test_visuals_leave_inertia_and_trajectory_unchanged(robot):
+    """Closed loop with friction, armature, tissue and a moving trocar: the drawn scene and the bare
+    one give the same mass matrix and the same trajectory, to round-off."""
+    scenario = SpiralScenario(duration=0.3, realism=FR3_JOINTS, tissue_stiffness=300.0, tissue_damping=5.0,
+                              trocar_amplitude=0.01, trocar_offset=0.002)
+    runs = []
+    for visuals in (True, False):
+        controller, _ = scenario.build()
+        sim = Simulation(robot, scenario.trocar(robot), Tissue(300.0, 5.0), scenario.dt, scenario.realism,
+                         reference_path=scenario.reference_points(robot), visuals=visuals)
+        sim.reset(scenario.q0)
+        qs, masses = [], []
+        for _ in range(scenario.steps):
+            q, dq, t = sim.state()
+            sim.step(controller.torque_without_gravity(controller(q, dq, t)))
+            qs.append(sim.data.qpos.copy())
+            M = np.zeros((robot.n, robot.n))
+            mujoco.mj_fullM(sim.model, sim.data, M)
+            masses.append(M)
+        runs.append((np.array(qs), np.array(masses), sim.model.ngeom))
+    (q_drawn, m_drawn, ngeom), (q_bare, m_bare, ngeom_bare) = runs
+    assert ngeom > 100 and ngeom_bare == 0
+    assert np.ptp(q_drawn[:, 0]) > 1e-4  # the arm moved
+    np.testing.assert_allclose(m_drawn, m_bare, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(q_drawn, q_bare, rtol=0, atol=1e-14)
+
+
+def test_link_visuals_resolve_package_relative_and_missing_meshes(tmp_path):
+    (tmp_path / "pkg" / "meshes").mkdir(parents=True)
+    (tmp_path / "pkg" / "urdf").mkdir()
+    (tmp_path / "pkg" / "meshes" / "a.stl").write_bytes(b"solid")
+    (tmp_path / "pkg" / "urdf" / "b.obj").write_text("v 0 0 0")
+    urdf = """<robot name="r"><material name="red"><color rgba="1 0 0 1"/></material>
+      <link name="l0"><visual><origin xyz="0 0 0.1" rpy="0 0 1.5"/>
+        <geometry><mesh filename="package://pkg/meshes/a.stl" scale="2 2 2"/></geometry>
+        <material name="red"/></visual></link>
+      <link name="l1"><visual><geometry><mesh filename="b.obj"/></geometry></visual>
+        <visual><geometry><mesh filename="package://other/missing.stl"/></geometry></visual></link>
+      <link name="l2"><visual><geometry><mesh filename="b.obj"/></geometry></visual></link></robot>"""
+    visuals = link_visuals(urdf, {"l0", "l1"}, tmp_path / "pkg" / "urdf")
+    assert [(v.link, v.mesh.name) for v in visuals] == [("l0", "a.stl"), ("l1", "b.obj")]
+    assert visuals[0].xyz == (0.0, 0.0, 0.1) and visuals[0].rpy == (0.0, 0.0, 1.5)
+    assert visuals[0].scale == (2.0, 2.0, 2.0) and visuals[0].rgba == (1.0, 0.0, 0.0, 1.0)
+    assert visuals[1].rgba is None
+    assert link_visuals(urdf, {"l0"}, None) == ()
+
+
+def test_collada_mesh_converted_once_into_coloured_stl_parts(robot, tmp_path, monkeypatch):
+    monkeypatch.setenv("RCMQP_CACHE_DIR", str(tmp_path))
+    dae = next(v.mesh for v in robot.visuals if v.link == "panda_link3")
+    parts = mesh_parts(dae)
+    assert len(parts) == 2 and {p.rgba[0] for p in parts} == {1.0, 64 / 255}
+    spec = mujoco.MjSpec()
+    for k, part in enumerate(parts):
+        spec.add_mesh(name=f"m{k}", file=str(part.path)).inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+    model = spec.compile()
+    assert model.nmesh == 2 and model.mesh_vertnum.sum() > 1000
+
+    def fail(*_):
+        raise AssertionError("converted again")
+
+    monkeypatch.setattr(meshes, "_convert", fail)
+    assert mesh_parts(dae) == parts
