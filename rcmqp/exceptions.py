@@ -20,3 +20,8 @@ class FrameNotFoundError(InvalidInputError):
 
 class TrocarNotOnShaftError(InvalidInputError):
     """The trocar is too far from the tool shaft at the start of a run."""
+
+
+class DisplayError(RcmqpError):
+    """No display for the live viewer, or no OpenGL context for offscreen video; the message says
+    what to install or set."""

@@ -28,6 +28,7 @@ from rcmqp.app.plots import plot_run
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, write_json
+from rcmqp.app.watch import Watch, record, watched
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.sim.scene import JointRealism
@@ -184,10 +185,11 @@ class CaseResult:
 def simulate_case(
     name: str, scenario: SpiralScenario, realism: Realism, observer_gain: float | None = None,
     disturbances: Sequence[ExternalForce] = (), backend: Backend | None = None, progress: bool = True,
+    watch: Watch | None = None,
 ) -> CaseResult:
     """Run ``scenario`` with ``realism`` (its joint part replaces ``scenario.realism``), an optional
     observer of gain K_O [1/s] whose compensation is added to the backend's torque, and extra
-    disturbances on the simulated arm."""
+    disturbances on the simulated arm; ``watch.viewer`` shows it live."""
     scenario = replace(scenario, realism=realism.joints)
     robot = scenario.robot()
     model = None
@@ -205,7 +207,8 @@ def simulate_case(
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
     start = time.perf_counter()
-    run_loop(controller, io, scenario.steps, log, progress)
+    with watched(io, simulation, scenario, watch) as watched_io:
+        run_loop(controller, watched_io, scenario.steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
@@ -225,9 +228,9 @@ def _force_of(result: CaseResult) -> Callable[[float], np.ndarray] | None:
     return lambda t: sum((f(t) for f in forces), np.zeros(3))
 
 
-def write_case(result: CaseResult, out: str | Path) -> Path:
+def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, progress: bool = True) -> Path:
     """Write log.npz, metrics.json, table.md, the time-series plots, rcm_3d.png and (with a push
-    or observer) interaction.png into ``out``."""
+    or observer) interaction.png into ``out``, and the video ``watch`` asks for."""
     out = Path(out)
     RunLog.save_arrays(result.arrays, out / "log.npz")
     if result.observer is not None:
@@ -240,6 +243,7 @@ def write_case(result: CaseResult, out: str | Path) -> Path:
     force = _force_of(result)
     if force is not None or result.observer is not None:
         plot_interaction(result.arrays, out / "interaction.png", force, result.observer, title)
+    record(result.scenario, result.arrays, watch, title, progress)
     return out
 
 
@@ -304,15 +308,20 @@ def _write_summary(out: Path, results: dict[str, CaseResult], title: str, extra:
     plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
 
 
+def _case_watch(watch: Watch | None, name: str) -> Watch | None:
+    return watch.for_case(name) if watch else None
+
+
 def run_insertion(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                  observer_gain: float | None = None) -> dict[str, CaseResult]:
+                  observer_gain: float | None = None, watch: Watch | None = None) -> dict[str, CaseResult]:
     """Cases a–c (α = 0.75, 0.50, 0.25), one subdirectory each, plus summary.md/json."""
     out = Path(out)
     results = {}
     for case in ("a", "b", "c"):
         scenario = case_scenario(case, base)
-        result = simulate_case(case, scenario, realism, observer_gain, progress=progress)
-        write_case(result, out / case_dir(case, scenario.alpha))
+        case_watch = _case_watch(watch, case)
+        result = simulate_case(case, scenario, realism, observer_gain, progress=progress, watch=case_watch)
+        write_case(result, out / case_dir(case, scenario.alpha), case_watch, progress)
         results[case] = result
     table, _ = table_one(results)
     _write_summary(out, results, "insertion depth (cases a–c)", "\n" + table)
@@ -320,14 +329,15 @@ def run_insertion(base: SpiralScenario, realism: Realism, out: str | Path, progr
 
 
 def run_moving_trocar(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                      observer_gain: float | None = None) -> dict[str, CaseResult]:
+                      observer_gain: float | None = None, watch: Watch | None = None) -> dict[str, CaseResult]:
     """Case d with the ṗ_c, p̈_c feed-forward and, for comparison, without it."""
     out = Path(out)
     results = {}
     for key, ff in (("d", True), ("d_no_feedforward", False)):
         scenario = case_scenario("d", base, feed_forward=ff)
-        result = simulate_case(key, scenario, realism, observer_gain, progress=progress)
-        write_case(result, out / case_dir("d", scenario.alpha, "" if ff else "_no_feedforward"))
+        case_watch = _case_watch(watch, key)
+        result = simulate_case(key, scenario, realism, observer_gain, progress=progress, watch=case_watch)
+        write_case(result, out / case_dir("d", scenario.alpha, "" if ff else "_no_feedforward"), case_watch, progress)
         results[key] = result
     table, _ = table_one(results)
     _write_summary(out, results, "moving trocar (case d), with and without ṗ_c, p̈_c feed-forward", "\n" + table)
@@ -335,30 +345,33 @@ def run_moving_trocar(base: SpiralScenario, realism: Realism, out: str | Path, p
 
 
 def run_flange_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                    observer_gain: float = 50.0, force: float = 8.0) -> dict[str, CaseResult]:
+                    observer_gain: float = 50.0, force: float = 8.0, watch: Watch | None = None,
+                    ) -> dict[str, CaseResult]:
     """Spiral at α = 0.5 with a push at the flange, without and with observer compensation."""
     out = Path(out)
     scenario = replace(base, alpha=0.5, trocar_amplitude=0.0)
     results = {}
     for key, gain in (("without_observer", None), ("with_observer", observer_gain)):
-        result = simulate_case(key, scenario, realism, gain, [flange_push(force)], progress=progress)
-        write_case(result, out / key)
+        case_watch = _case_watch(watch, key)
+        result = simulate_case(key, scenario, realism, gain, [flange_push(force)], progress=progress, watch=case_watch)
+        write_case(result, out / key, case_watch, progress)
         results[key] = result
     _write_summary(out, results, f"flange push ({force} N peak), without / with observer K_O={observer_gain} 1/s")
     return results
 
 
 def run_nullspace_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                       force: float = 6.0) -> dict[str, CaseResult]:
+                       force: float = 6.0, watch: Watch | None = None) -> dict[str, CaseResult]:
     """Spiral at α = 0.5 with K_n,P = 5 N m/rad, without and with a push–pull on link 2."""
     out = Path(out)
     scenario = replace(base, alpha=0.5, trocar_amplitude=0.0, kp_null=5.0)
     results = {}
     for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force)])):
-        result = simulate_case(key, scenario, realism, None, pushes, progress=progress)
+        case_watch = _case_watch(watch, key)
+        result = simulate_case(key, scenario, realism, None, pushes, progress=progress, watch=case_watch)
         q = result.arrays["q"]
         result.metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist()
-        write_case(result, out / key)
+        write_case(result, out / key, case_watch, progress)
         results[key] = result
     extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
         f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()

@@ -11,6 +11,7 @@ from pathlib import Path
 from rcmqp.app.metrics import limit_violations, summarize
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.watch import Watch, record, watched
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
@@ -32,15 +33,18 @@ def simulate(
     progress: bool = True,
     controller_robot=None,
     limits: JointLimits | None = None,
+    watch: Watch | None = None,
 ) -> tuple[dict, dict]:
     """Run the scenario; return (log arrays, metrics).
 
-    ``limits`` (default the robot's) are what the limit-violation metrics are measured against.
+    ``limits`` (default the robot's) are what the limit-violation metrics are measured against;
+    ``watch.viewer`` shows the run live.
     """
     controller, simulation = scenario.build(backend, controller_robot)
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     start = time.perf_counter()
-    run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress)
+    with watched(SimulatedRobot(simulation), simulation, scenario, watch) as io:
+        run_loop(controller, io, scenario.steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
@@ -68,13 +72,16 @@ def metrics_table(rows: dict[str, dict]) -> str:
 
 def run_and_write(
     scenario: SpiralScenario, out: str | Path, backend: Backend | None = None, progress: bool = True,
-    name: str = "spiral", controller_robot=None, limits: JointLimits | None = None,
+    name: str = "spiral", controller_robot=None, limits: JointLimits | None = None, watch: Watch | None = None,
 ) -> dict:
-    """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out``."""
+    """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
+    ``watch`` asks for)."""
     out = Path(out)
-    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits)
+    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
     RunLog.save_arrays(arrays, out / "log.npz")
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))
-    plot_run(arrays, out, title=f"{name} α={scenario.alpha} ({metrics['controller']})")
+    title = f"{name} α={scenario.alpha} ({metrics['controller']})"
+    plot_run(arrays, out, title=title)
+    record(scenario, arrays, watch, title, progress)
     return metrics

@@ -18,7 +18,7 @@ from rcmqp.app.experiments import (
     run_table,
 )
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.cli.options import scenario_from
+from rcmqp.cli.options import scenario_from, watch_from
 from rcmqp.sim.sensing import Sensing
 
 
@@ -68,14 +68,15 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     base, realism, out = _base_from(args), realism_from(args), Path(args.out)
     progress = not args.no_progress
     gain = args.observer_gain if args.with_observer else None
+    watch = watch_from(args)
     if args.scenario == "insertion":
-        results = run_insertion(base, realism, out, progress, gain)
+        results = run_insertion(base, realism, out, progress, gain, watch=watch)
     elif args.scenario == "moving-trocar":
-        results = run_moving_trocar(base, realism, out, progress, gain)
+        results = run_moving_trocar(base, realism, out, progress, gain, watch=watch)
     elif args.scenario == "flange-push":
-        results = run_flange_push(base, realism, out, progress, args.observer_gain, args.push_force or 8.0)
+        results = run_flange_push(base, realism, out, progress, args.observer_gain, args.push_force or 8.0, watch=watch)
     else:
-        results = run_nullspace_push(base, realism, out, progress, args.push_force or 6.0)
+        results = run_nullspace_push(base, realism, out, progress, args.push_force or 6.0, watch=watch)
     summary = {k: {"tip_error_mean_abs_mm": mm_list(r.metrics["tip_error_mean_abs_m"]),
                    "rcm_residual_mean_abs_mm": mm_list(r.metrics["rcm_residual_mean_abs_m"]),
                    "rcm_residual_max_abs_mm": round(r.metrics["rcm_residual_max_abs_m"] * 1e3, 4)}

@@ -12,7 +12,7 @@ from rcmqp.app.controllers import CONTROLLERS, make_controller_backend
 from rcmqp.app.experiments import EXPERIMENTS
 from rcmqp.app.session import run_and_write
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
-from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
+from rcmqp.cli.options import add_controller_options, add_scenario_options, add_watch_options, scenario_from, watch_from
 from rcmqp.cli.robot import add_robot_command
 from rcmqp.exceptions import RcmqpError
 
@@ -27,11 +27,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     )
     limits = robot.limits.scaled_torque(args.torque_limit_scale) if args.torque_limit_scale else None
     metrics = run_and_write(replace(scenario, residual=residual), args.out, backend, not args.no_progress,
-                            name=args.scenario, limits=limits)
+                            name=args.scenario, limits=limits, watch=watch_from(args))
     keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "control_step_median_us",
             "max_torque_limit_violation_nm")
     print(json.dumps({k: metrics[k] for k in keys}, indent=1))
-    print(f"wrote {Path(args.out) / 'metrics.json'}, log.npz, table.md and plots")
+    video = f" and {args.video}" if args.video else ""
+    print(f"wrote {Path(args.out) / 'metrics.json'}, log.npz, table.md and plots{video}")
     return 0
 
 
@@ -66,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_options(run)
     add_controller_options(run)
     add_experiment_options(run)
+    add_watch_options(run)
     run.set_defaults(func=_cmd_run)
     add_table_command(sub, add_scenario_options)
     cmp = sub.add_parser("compare", help="run several controllers on one scenario and compare them")

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from rcmqp.app.controllers import CONTROLLERS
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.watch import Watch
+from rcmqp.sim.render import VideoSettings
+from rcmqp.sim.scene import CAMERAS
 
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
@@ -44,3 +48,20 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--torque-limit-scale", type=float, default=None,
                    help="scale the FR3 torque limits (QP: constraints; closed forms: clipping)")
 
+
+
+def add_watch_options(p: argparse.ArgumentParser) -> None:
+    """Live viewer and video of the run."""
+    g = p.add_argument_group("watching the run")
+    g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
+    g.add_argument("--video", metavar="FILE.mp4", default=None,
+                   help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
+                        "experiments write FILE_<case>.mp4 per case")
+    g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
+
+
+def watch_from(args: argparse.Namespace) -> Watch | None:
+    if not args.viewer and args.video is None:
+        return None
+    video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
+    return Watch(viewer=args.viewer, video=video)

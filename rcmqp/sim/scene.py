@@ -124,8 +124,10 @@ def _add_link_meshes(spec: mujoco.MjSpec, robot: RobotModel) -> None:
 
 
 def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = ((0.0, 0.0),)) -> None:
-    """Floor, pedestals under the arm bases at ``pedestals`` (x, y [m]), lights and the named
-    :data:`CAMERAS`."""
+    """Floor, pedestals under the arm bases at ``pedestals`` (x, y [m]), lights, the named
+    :data:`CAMERAS` and the free camera's default view."""
+    spec.stat.center = [0.3, 0.0, 0.15]  # the free camera (viewer) looks at the trocar area
+    spec.stat.extent = 0.8
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
     spec.visual.global_.offwidth = 1920

@@ -1,0 +1,88 @@
+"""The run, live in MuJoCo's passive viewer: a :class:`~rcmqp.runtime.loop.RobotIO` wrapper that
+shows the simulated arm, paced to the wall clock, with the trocar, the tip reference path and a
+marker on the current reference point."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+from rcmqp.exceptions import DisplayError
+from rcmqp.sim.render import REFERENCE_MARKER_RGBA, add_marker
+from rcmqp.sim.simulation import Simulation
+from rcmqp.tasks.rcm import PointTrajectory
+
+VIEWER_FPS = 60
+"""Viewer refreshes per second of simulated time."""
+
+
+def check_display() -> None:
+    """Raise :class:`DisplayError` where no window can be opened (no X11 or Wayland display on
+    Linux)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise DisplayError(
+            "--viewer needs a display (DISPLAY and WAYLAND_DISPLAY are unset); run it in a desktop session, "
+            "or record the run headless with --video FILE.mp4"
+        )
+
+
+class ViewedRobot:
+    """Wraps ``io`` (whose steps advance ``simulation``): every 1/:data:`VIEWER_FPS` s of simulated
+    time the viewer is refreshed and the run waits for the wall clock (``realtime``). Closing the
+    window lets the run finish at full speed. Use as a context manager (opens and closes the window).
+    """
+
+    def __init__(self, io, simulation: Simulation, reference: PointTrajectory | None = None,
+                 realtime: bool = True) -> None:
+        self.io = io
+        self.dt = io.dt
+        self.simulation = simulation
+        self.reference = reference
+        self.realtime = realtime
+        self._every = max(1, round(1.0 / (VIEWER_FPS * io.dt)))
+        self._writes = 0
+        self._viewer = None
+        self._start = 0.0
+
+    def __getattr__(self, name: str):  # optional RobotIO parts (finish, gravity) of the wrapped io
+        if name == "io":
+            raise AttributeError(name)
+        return getattr(self.io, name)
+
+    def __enter__(self) -> ViewedRobot:
+        check_display()
+        import mujoco.viewer
+
+        try:
+            self._viewer = mujoco.viewer.launch_passive(self.simulation.model, self.simulation.data, show_left_ui=False)
+        except Exception as err:  # GLFW reports a missing or refused display in several ways
+            raise DisplayError(f"cannot open MuJoCo's viewer: {err}") from err
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
+        return self.io.read()
+
+    def write(self, command: np.ndarray) -> None:
+        self.io.write(command)
+        self._writes += 1
+        viewer = self._viewer
+        if viewer is None or self._writes % self._every or not viewer.is_running():
+            return
+        with viewer.lock():
+            viewer.user_scn.ngeom = 0
+            if self.reference is not None:
+                add_marker(viewer.user_scn, self.reference(self.simulation.time)[0], REFERENCE_MARKER_RGBA)
+        viewer.sync()
+        if self.realtime:
+            lag = self.simulation.time - (time.perf_counter() - self._start)
+            if lag > 0:
+                time.sleep(lag)
