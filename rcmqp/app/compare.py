@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from rcmqp.app.controllers import make_controller_backend
+from rcmqp.app.plots import norms, overlay, times
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, run_and_write, write_json
 
@@ -35,21 +36,19 @@ def compare(scenario: SpiralScenario, controllers: list[str], out: str | Path, p
 
 
 def plot_overlay(logs: dict[str, dict], path: Path, title: str = "") -> Path:
-    """Tip error norm, RCM residual norm, torque norm and torque-rate norm of each run, overlaid."""
+    """Tip error norm, lateral RCM residual norm, torque norm and torque-rate norm of each run,
+    overlaid on log axes (coinciding runs are named in the legend)."""
     fig, axs = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    rates = {}
     for name, log in logs.items():
         t = log["t"]
-        rate = np.vstack([np.zeros((1, log["tau"].shape[1])), np.diff(log["tau"], axis=0) / np.diff(t).mean()])
-        axs[0].plot(t, 1e3 * np.linalg.norm(log["tip_error"], axis=1), lw=0.9, label=name)
-        axs[1].plot(t, 1e3 * np.linalg.norm(log["rcm_residual"], axis=1), lw=0.9, label=name)
-        axs[2].plot(t, np.linalg.norm(log["tau"], axis=1), lw=0.9, label=name)
-        axs[3].plot(t, np.linalg.norm(rate, axis=1), lw=0.6, label=name)
+        rates[name] = np.linalg.norm(
+            np.vstack([np.zeros((1, log["tau"].shape[1])), np.diff(log["tau"], axis=0) / np.diff(t).mean()]), axis=1)
+    panels = [norms(logs, "tip_error", 1e3), norms(logs, "rcm_residual", 1e3), norms(logs, "tau"), rates]
     labels = ["|tip error| [mm]", "|RCM residual| [mm]", "|τ| w/o gravity [N m]", "|τ̇| [N m/s]"]
-    for ax, label in zip(axs, labels, strict=True):
+    for ax, series, label in zip(axs, panels, labels, strict=True):
+        overlay(ax, times(logs), series, log_scale=True)
         ax.set_ylabel(label)
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=7)
     axs[0].set_title(title)
     axs[-1].set_xlabel("time [s]")
     fig.tight_layout()

@@ -9,6 +9,13 @@ def _list(x: np.ndarray) -> list[float]:
     return [float(v) for v in np.atleast_1d(x)]
 
 
+def lateral_rcm(log: dict[str, np.ndarray]) -> np.ndarray:
+    """The RCM residual's two lateral components [m] (trocar offset across the shaft, r-frame x, y),
+    the same shape for every controller: the 3D residual's along-shaft component is zero by
+    construction, so dropping it loses nothing."""
+    return log["rcm_residual"][:, :2]
+
+
 def high_frequency_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> float:
     """Share of the torque signal's energy above ``cutoff_hz`` (mean removed), in [0, 1]."""
     if len(tau) < 4:
@@ -32,11 +39,13 @@ def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray,
 
 
 def summarize(log: dict[str, np.ndarray], dt: float, wall_time: float, controller: str, alpha: float) -> dict:
-    """Metrics of a logged run. Torques are the commands, i.e. without gravity."""
+    """Metrics of a logged run. Torques are the commands, i.e. without gravity; the RCM residual is
+    its two lateral components (:func:`lateral_rcm`) for every controller."""
     tau = log["tau"]
     rate = np.diff(tau, axis=0) / dt if len(tau) > 1 else np.zeros_like(tau)
     status, counts = np.unique(log["status"], return_counts=True)
     step_us = log["compute_time"] * 1e6
+    rcm = lateral_rcm(log)
     return {
         "controller": controller,
         "alpha": alpha,
@@ -47,8 +56,8 @@ def summarize(log: dict[str, np.ndarray], dt: float, wall_time: float, controlle
         "control_step_max_us": float(step_us.max()),
         "tip_error_mean_abs_m": _list(np.abs(log["tip_error"]).mean(axis=0)),
         "tip_error_max_abs_m": float(np.abs(log["tip_error"]).max()),
-        "rcm_residual_mean_abs_m": _list(np.abs(log["rcm_residual"]).mean(axis=0)),
-        "rcm_residual_max_abs_m": float(np.abs(log["rcm_residual"]).max()),
+        "rcm_residual_mean_abs_m": _list(np.abs(rcm).mean(axis=0)),
+        "rcm_residual_max_abs_m": float(np.abs(rcm).max()),
         "torque_mean_abs_nm": float(np.abs(tau).mean()),
         "torque_mean_abs_per_joint_nm": _list(np.abs(tau).mean(axis=0)),
         "torque_peak_nm": float(np.abs(tau).max()),

@@ -1,4 +1,6 @@
-"""PNG figures of a run, laid out like the paper's: tip error, RCM residual, joint torques."""
+"""PNG figures of a run, laid out like the paper's: tip error, RCM residual, joint torques; and the
+helpers every overlay of several runs uses (distinct line styles, coinciding curves named in the
+legend, log axes without the t = 0 sample)."""
 
 from __future__ import annotations
 
@@ -9,6 +11,73 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+
+from rcmqp.app.metrics import lateral_rcm
+
+LINE_STYLES = ("-", "--", ":", "-.")
+MARKERS = ("", "o", "s", "^", "v", "D")
+COINCIDE_RTOL = 5e-3
+"""Two curves coincide when they differ by at most this share of the panel's value range:
+indistinguishable at the size the figures are drawn."""
+
+LOG_DECADES = 6
+"""Depth of a log axis below the panel's peak: start-up transients near zero do not squash the rest."""
+
+
+def run_style(i: int, samples: int) -> dict:
+    """Line style of the i-th run of an overlay: colour, dash pattern and (from the fifth run on)
+    sparse markers, so curves lying on top of each other stay visible."""
+    marker = MARKERS[(i // len(LINE_STYLES)) % len(MARKERS)]
+    style = {"color": f"C{i % 10}", "linestyle": LINE_STYLES[i % len(LINE_STYLES)], "lw": 1.1 if i == 0 else 0.9}
+    if marker:
+        style.update(marker=marker, markevery=max(1, samples // 12), ms=4, mfc="none")
+    return style
+
+
+def coincidence_labels(series: dict[str, np.ndarray], rtol: float = COINCIDE_RTOL) -> dict[str, str]:
+    """Legend label of each curve, saying which earlier curve it coincides with, e.g. ``"P (= Z)"``."""
+    names = list(series)
+    finite = [v[np.isfinite(v)] for v in series.values() if np.isfinite(v).any()]
+    span = max((float(v.max() - v.min()) for v in finite), default=0.0)
+    labels = {}
+    for k, name in enumerate(names):
+        same = [
+            other for other in names[:k]
+            if series[other].shape == series[name].shape
+            and np.nanmax(np.abs(series[other] - series[name]), initial=0.0) <= rtol * span
+        ]
+        labels[name] = f"{name} (= {', '.join(same)})" if same else name
+    return labels
+
+
+def overlay(ax, t: dict[str, np.ndarray], series: dict[str, np.ndarray], log_scale: bool = False) -> None:
+    """Plot one panel of several runs: distinct styles, coinciding curves named in the legend; on a
+    log axis the first sample (t = 0, where errors and torques start at zero) and non-positive
+    values are left out, and the axis spans at most :data:`LOG_DECADES` decades below the peak."""
+    start = 1 if log_scale else 0
+    shown = {name: np.asarray(y[start:], dtype=float) for name, y in series.items()}
+    if log_scale:
+        shown = {name: np.where(y > 0, y, np.nan) for name, y in shown.items()}
+    labels = coincidence_labels(shown)
+    for i, (name, y) in enumerate(shown.items()):
+        ax.plot(t[name][start:], y, label=labels[name], **run_style(i, len(y)))
+    values = np.concatenate([y[np.isfinite(y)] for y in shown.values()] + [np.zeros(0)])
+    if log_scale and values.size:
+        ax.set_yscale("log")
+        low, high = float(values.min()), float(values.max())
+        ax.set_ylim(max(low, high * 10.0 ** -LOG_DECADES) / 1.5, high * 1.5)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=7)
+
+
+def norms(logs: dict[str, dict], key: str, scale: float = 1.0) -> dict[str, np.ndarray]:
+    """Row norm of one logged quantity (the lateral RCM residual for ``rcm_residual``) per run."""
+    pick = lateral_rcm if key == "rcm_residual" else (lambda log: log[key])
+    return {name: scale * np.linalg.norm(pick(log), axis=1) for name, log in logs.items()}
+
+
+def times(logs: dict[str, dict]) -> dict[str, np.ndarray]:
+    return {name: log["t"] for name, log in logs.items()}
 
 
 def _panel(ax, t: np.ndarray, y: np.ndarray, labels: list[str], ylabel: str, scale: float = 1.0) -> None:
@@ -27,7 +96,7 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
     axes_xyz = ["x", "y", "z"]
     panels = [
         ("tip_error", log["tip_error"], axes_xyz, "tip error [mm]", 1e3),
-        ("rcm_residual", log["rcm_residual"], axes_xyz[: log["rcm_residual"].shape[1]], "RCM residual [mm]", 1e3),
+        ("rcm_residual", lateral_rcm(log), ["x_c,x", "x_c,y"], "RCM residual (lateral) [mm]", 1e3),
         ("torques", log["tau"], [f"τ{i + 1}" for i in range(log["tau"].shape[1])], "torque w/o gravity [N m]", 1.0),
     ]
     written = []

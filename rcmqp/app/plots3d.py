@@ -12,6 +12,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from rcmqp.app.metrics import lateral_rcm
+from rcmqp.app.plots import norms, overlay, times
+
 
 def reconstruct_rcm(p_ref: np.ndarray, p_tip: np.ndarray, trocar: np.ndarray, length: float) -> np.ndarray:
     """Instantaneous RCM point [m] (paper Sec. IV, after Sandoval 2017), per row:
@@ -56,19 +59,16 @@ def plot_rcm_3d(log: dict[str, np.ndarray], length: float, path: str | Path, tit
 
 
 def plot_comparison(runs: dict[str, dict[str, np.ndarray]], path: str | Path, title: str = "") -> Path:
-    """Tip error norm and RCM residual norm [mm] of several runs over time, overlaid."""
+    """Tip error norm and lateral RCM residual norm [mm] of several runs over time, overlaid
+    (coinciding runs are named in the legend)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, axs = plt.subplots(2, 1, figsize=(8.5, 5), sharex=True)
-    for name, log in runs.items():
-        axs[0].plot(log["t"], np.linalg.norm(log["tip_error"], axis=1) * 1e3, lw=0.9, label=name)
-        axs[1].plot(log["t"], np.linalg.norm(log["rcm_residual"], axis=1) * 1e3, lw=0.9, label=name)
+    overlay(axs[0], times(runs), norms(runs, "tip_error", 1e3))
+    overlay(axs[1], times(runs), norms(runs, "rcm_residual", 1e3))
     axs[0].set_ylabel("|tip error| [mm]")
     axs[1].set_ylabel("|RCM residual| [mm]")
     axs[1].set_xlabel("time [s]")
-    for ax in axs:
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper right")
     axs[0].set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -88,7 +88,7 @@ def plot_interaction(log: dict[str, np.ndarray], path: str | Path, force: Callab
     if observer is not None and len(observer.get("r", [])):
         rows.append(("observed τ_ext [N m]", observer["r"], "r"))
     rows.append(("tip error [mm]", log["tip_error"] * 1e3, "e"))
-    rows.append(("RCM residual [mm]", log["rcm_residual"] * 1e3, "x_c"))
+    rows.append(("RCM residual [mm]", lateral_rcm(log) * 1e3, "x_c"))
     n_rows = len(rows) + (force is not None)
     fig, axs = plt.subplots(n_rows, 1, figsize=(9, 1.9 * n_rows), sharex=True)
     axs = np.atleast_1d(axs)
