@@ -10,6 +10,8 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.safety import SafetyLayer
+from rcmqp.sim.sensing import SensedRobot, Sensing
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.observer import MomentumObserver, ObservedBackend
 
@@ -64,6 +66,31 @@ def test_observer_reads_zero_without_disturbance():
     assert backend.name == "closed-form+observer" and backend.status == "ok"
 
 
+def _observe_offset_start(observer_delay: int, robot_delay: int, report_sent: bool = True) -> float:
+    """Largest |r| [N m] of an observe-only run (exact model, no disturbance) that starts 4 mm off
+    the trocar: the first commands jump by several N m and are rate-limited (1000 N m/s) on ~35 steps."""
+    sc = SpiralScenario(alpha=0.5, duration=0.3, turns=0.25, trocar_offset=0.004)
+    backend = ObservedBackend(ClosedForm(), GAIN, 0.0, 0.0, delay_steps=observer_delay)
+    if not report_sent:
+        backend.command_sent = lambda command: None  # the observer then sees only its own output
+    controller, sim = sc.build(backend)
+    safety = SafetyLayer(ramp_time=0.0)
+    io = SensedRobot(SimulatedRobot(sim), Sensing(delay_steps=robot_delay))
+    run_loop(controller, io, sc.steps, RunLog(sc.steps, 7, 2), False, safety)
+    assert safety.rate_limited_steps > 20
+    return float(np.abs(backend.arrays()["r"]).max())
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+def test_observer_integrates_the_command_that_reached_the_arm(delay):
+    """Fed with the sent (rate-limited) command, delayed as the robot delays it, the observer reads
+    only the Euler error (~3e-3 N m, as without limits); its own unlimited output would read the
+    clipped part (~12 N m), a wrong delay the command's step changes (~0.5 N m)."""
+    assert _observe_offset_start(delay, delay) < 5e-3
+    assert _observe_offset_start(delay, delay, report_sent=False) > 5.0
+    assert _observe_offset_start(1 - delay, delay) > 0.2
+
+
 def test_invalid_gains_raise():
     robot = SpiralScenario().robot()
     with pytest.raises(InvalidInputError):
@@ -72,3 +99,5 @@ def test_invalid_gains_raise():
         MomentumObserver(robot, gain=np.ones(3))
     with pytest.raises(InvalidInputError):
         ObservedBackend(ClosedForm(), free_weight=1.5)
+    with pytest.raises(InvalidInputError, match="delay_steps"):
+        MomentumObserver(robot, delay_steps=-1)

@@ -195,7 +195,7 @@ def simulate_case(
         model = robot.with_scaled_masses(realism.link_mass_scale, realism.tool_mass_scale)
     backend = backend or ClosedForm()
     if observer_gain:
-        backend = ObservedBackend(backend, observer_gain)
+        backend = ObservedBackend(backend, observer_gain, delay_steps=realism.sensing.delay_steps)
     controller, simulation = scenario.build(backend, model)
     simulation.external.extend(disturbances)
     io = SimulatedRobot(simulation)

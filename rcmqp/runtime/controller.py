@@ -53,6 +53,10 @@ class Controller:
         """Number of rows of the first task of the constraint level (the RCM residual size)."""
         return self.stack.levels[0][0].size
 
+    def command_sent(self, command: np.ndarray) -> None:
+        """Tell the backend which command [N m, without gravity] was sent for the last step."""
+        self.backend.command_sent(command)
+
     def torque_without_gravity(self, tau: np.ndarray) -> np.ndarray:
         """tau minus the gravity torque at the last evaluated state [N m]."""
         return tau - self.terms.g

@@ -184,6 +184,7 @@ def run_loop(
             write_call = time.perf_counter()
             io.write(command)
             pending = False
+            controller.command_sent(command)
             write_done = time.perf_counter()
             log.record(k, controller, command, elapsed, io)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:

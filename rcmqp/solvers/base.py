@@ -25,6 +25,10 @@ class Backend(ABC):
         """Forget any state carried between steps (warm starts, previous torque, bases); called by
         :meth:`rcmqp.runtime.controller.Controller.reset` before a new run."""
 
+    def command_sent(self, command: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Told, after each solve, the command [N m, without gravity] the loop actually sent
+        (after the safety layer); backends that estimate from the applied torque use it."""
+
     @abstractmethod
     def solve(self, problem: Problem) -> np.ndarray:
         """Joint torque for ``problem``."""
