@@ -17,7 +17,8 @@ METRIC_KEYS = (
 
 def test_run_spiral_writes_metrics_log_plots(tmp_path):
     out = tmp_path / "run"
-    code = main(["run", "spiral", "--alpha", "0.25", "--duration", "1.0", "--out", str(out), "--no-progress"])
+    code = main(["run", "spiral", "--alpha", "0.25", "--duration", "1.0", "--turns", "1", "--out", str(out),
+                 "--no-progress"])
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     for key in METRIC_KEYS:
@@ -38,7 +39,8 @@ def test_run_reports_bad_parameter(tmp_path, capsys):
 
 def test_robot_dry_run_takes_controller_options(tmp_path):
     out = tmp_path / "dry"
-    code = main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--ramp-time", "0", "--backend", "compiled",
+    code = main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--turns", "0.3", "--ramp-time", "0",
+                 "--backend", "compiled",
                  "--out", str(out), "--no-progress"])
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())

@@ -177,7 +177,7 @@ def test_normal_run_starts_from_zero_and_ends_at_zero(tmp_path):
 def test_rate_limit_held_against_torque_jumps():
     jump = np.array([400.0, -400.0, 300.0, 0.0, 50.0, -50.0, 0.0])
     _, controller, fake, io = setup(extra=lambda k: jump * (k % 2))
-    safety = SafetyLayer(ramp_time=0.0)
+    safety = SafetyLayer(ramp_time=0.0, monitor=None)  # wild torques drag the tool off the trocar on purpose
     run_loop(controller, io, 60, _log(controller, 60), progress=False, safety=safety)
     assert_commands_safe(fake, io)
     assert safety.rate_limited_steps > 0
@@ -186,7 +186,7 @@ def test_rate_limit_held_against_torque_jumps():
 def test_bounds_held_with_the_robots_gravity():
     push = np.array([500.0, 500.0, -500.0, 500.0, 100.0, -100.0, 100.0])
     _, controller, fake, io = setup(extra=lambda k: push)
-    safety = SafetyLayer(ramp_time=0.0)
+    safety = SafetyLayer(ramp_time=0.0, monitor=None)  # wild torques drag the tool off the trocar on purpose
     run_loop(controller, io, 120, _log(controller, 120), progress=False, safety=safety)
     assert_commands_safe(fake, io)
     assert safety.clipped_steps > 0

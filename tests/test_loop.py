@@ -78,7 +78,7 @@ def _metrics(path) -> dict:
 
 def test_dry_run_gives_the_simulation_metrics(tmp_path, capsys):
     """`rcmqp robot --dry-run --ramp-time 0` (paced to 1 kHz) = `rcmqp run spiral`, timing aside."""
-    common = ["--duration", "1", "--no-progress"]
+    common = ["--duration", "1", "--turns", "1", "--no-progress"]  # 4 turns in 1 s leave the trocar (monitor stop)
     assert main(["run", "spiral", "--out", str(tmp_path / "sim"), *common]) == 0
     assert main(["robot", "--dry-run", "--ramp-time", "0", "--out", str(tmp_path / "dry"), *common]) == 0
     sim, dry = _metrics(tmp_path / "sim"), _metrics(tmp_path / "dry")
@@ -95,7 +95,7 @@ def test_dry_run_gives_the_simulation_metrics(tmp_path, capsys):
 
 def test_pacing_changes_timing_only():
     """With the ramp-in on (as on the robot) the paced and the free-running loop agree exactly."""
-    scenario = SpiralScenario(duration=0.5)
+    scenario = SpiralScenario(duration=0.5, turns=0.5)
     results = []
     for paced in (False, True):
         controller, simulation = scenario.build()

@@ -29,7 +29,7 @@ from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, write_json
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
 from rcmqp.sim.scene import JointRealism
 from rcmqp.sim.sensing import FR3_SENSING, IDEAL_SENSING, SensedRobot, Sensing
 from rcmqp.sim.simulation import ExternalForce
@@ -187,7 +187,8 @@ def simulate_case(
 ) -> CaseResult:
     """Run ``scenario`` with ``realism`` (its joint part replaces ``scenario.realism``), an optional
     observer of gain K_O [1/s] whose compensation is added to the backend's torque, and extra
-    disturbances on the simulated arm."""
+    disturbances on the simulated arm. A run stopped by the safety layer keeps what was logged
+    up to the stop (``metrics["stop_reason"]``, ``metrics["stop_step"]``)."""
     scenario = replace(scenario, realism=realism.joints)
     robot = scenario.robot()
     model = None
@@ -205,7 +206,7 @@ def simulate_case(
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
     start = time.perf_counter()
-    run_loop(controller, io, scenario.steps, log, progress)
+    run_loop_until_stopped(controller, io, scenario.steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
@@ -277,7 +278,8 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
         paper = PAPER_TABLE_I.get(key)
         entry = {"alpha": result.scenario.alpha, "trocar_feed_forward": result.scenario.trocar_feed_forward,
                  "trocar_amplitude_m": result.scenario.trocar_amplitude,
-                 "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm}}
+                 "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm},
+                 "stop_reason": m.get("stop_reason"), "stop_step": m.get("stop_step")}
         below = ""
         if paper is not None:
             entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
@@ -285,6 +287,8 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
             below = "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
         data["cases"][key] = entry
         label = key if paper is not None else f"{key} (extra)"
+        if m.get("stop_reason"):
+            label += f" — safety stop at step {m['stop_step']}"
         lines.append(f"| {label} | {result.scenario.alpha:.2f} | simulation | "
                      + " | ".join(f"{v:.4f}" for v in tip + rcm) + f" | {below} |")
         if paper is not None:

@@ -32,7 +32,8 @@ def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray,
 
 
 def summarize(log: dict[str, np.ndarray], dt: float, wall_time: float, controller: str, alpha: float) -> dict:
-    """Metrics of a logged run. Torques are the commands, i.e. without gravity."""
+    """Metrics of a logged run. Torques are the commands, i.e. without gravity. ``stop_reason`` and
+    ``stop_step`` say why and when the safety layer stopped the run early (None: it ran to the end)."""
     tau = log["tau"]
     rate = np.diff(tau, axis=0) / dt if len(tau) > 1 else np.zeros_like(tau)
     status, counts = np.unique(log["status"], return_counts=True)
@@ -60,6 +61,8 @@ def summarize(log: dict[str, np.ndarray], dt: float, wall_time: float, controlle
         "status_counts": {str(s): int(c) for s, c in zip(status, counts, strict=True)},
         "constraint_acc_error_max": _nanmax(log["constraint_acc_error"]),
         "task_acc_error_max": _nanmax(log["task_acc_error"]),
+        "stop_reason": str(log["stop_reason"]) if "stop_reason" in log else None,
+        "stop_step": int(log["stop_step"]) if "stop_step" in log else None,
     }
 
 

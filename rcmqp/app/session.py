@@ -13,7 +13,7 @@ from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
 from rcmqp.solvers.base import Backend
 
 
@@ -36,11 +36,13 @@ def simulate(
     """Run the scenario; return (log arrays, metrics).
 
     ``limits`` (default the robot's) are what the limit-violation metrics are measured against.
+    A run the safety layer stops early (e.g. the task-space monitor) returns what was logged up to
+    the stop, with ``metrics["stop_reason"]`` and ``metrics["stop_step"]`` set.
     """
     controller, simulation = scenario.build(backend, controller_robot)
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     start = time.perf_counter()
-    run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress)
+    run_loop_until_stopped(controller, SimulatedRobot(simulation), scenario.steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)

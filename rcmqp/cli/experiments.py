@@ -19,6 +19,7 @@ from rcmqp.app.experiments import (
 )
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.cli.options import scenario_from
+from rcmqp.cli.status import stop_exit_code
 from rcmqp.sim.sensing import Sensing
 
 
@@ -82,17 +83,18 @@ def cmd_experiment(args: argparse.Namespace) -> int:
                for k, r in results.items()}
     print(json.dumps(summary, indent=1))
     print(f"wrote {out}/summary.md, summary.json, comparison.png and one directory per run")
-    return 0
+    return stop_exit_code({k: r.metrics for k, r in results.items()})
 
 
 def cmd_table(args: argparse.Namespace) -> int:
     """``rcmqp table --out DIR``."""
     base, realism = _base_from(args), realism_from(args)
     gain = args.observer_gain if args.with_observer else None
-    table, _ = run_table(base, realism, args.out, not args.no_progress, gain)
+    table, data = run_table(base, realism, args.out, not args.no_progress, gain)
     print(table)
     print(f"wrote {Path(args.out) / 'table.md'} and table.json")
-    return 0
+    return stop_exit_code({k: {"stop_reason": c.get("stop_reason"), "stop_step": c.get("stop_step")}
+                           for k, c in data["cases"].items()})
 
 
 def add_table_command(sub, add_scenario_options: Callable[[argparse.ArgumentParser], None]) -> None:

@@ -14,6 +14,7 @@ from rcmqp.app.session import run_and_write
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
 from rcmqp.cli.robot import add_robot_command
+from rcmqp.cli.status import stop_exit_code
 from rcmqp.exceptions import RcmqpError
 
 
@@ -32,7 +33,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             "max_torque_limit_violation_nm")
     print(json.dumps({k: metrics[k] for k in keys}, indent=1))
     print(f"wrote {Path(args.out) / 'metrics.json'}, log.npz, table.md and plots")
-    return 0
+    return stop_exit_code({args.scenario: metrics})
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:

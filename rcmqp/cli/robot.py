@@ -12,6 +12,7 @@ import numpy as np
 
 from rcmqp.app.controllers import make_controller_backend
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
+from rcmqp.cli.status import SAFETY_STOP_EXIT
 from rcmqp.exceptions import RcmqpError
 
 
@@ -74,7 +75,7 @@ def add_robot_command(sub) -> None:
             return 130
         except SafetyStop as stop:
             print(f"rcmqp: safety stop: {stop.reason} at step {stop.step}", file=sys.stderr)
-            return 3
+            return SAFETY_STOP_EXIT
         except RuntimeError as err:  # libfranka's Control/Network/Realtime exceptions
             if dry:
                 raise

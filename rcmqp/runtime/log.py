@@ -36,6 +36,8 @@ class RunLog:
         self.constraint_acc_error = np.full((steps, rcm_size), np.nan)
         self.task_acc_error = np.full((steps, 3), np.nan)
         self.count = 0
+        self.stop_reason: str | None = None
+        self.stop_step: int | None = None
         self._frames: tuple[Controller, int, int] | None = None  # (controller, ref id, tip id), cached
 
     def record(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
@@ -100,12 +102,21 @@ class RunLog:
             self.task_acc_error[k] = step.task_jacobian.dot(qacc) + step.task_offset
         self.count = k + 1
 
+    def note_stop(self, reason: str, step: int) -> None:
+        """Record why and at which (0-based) step the run stopped early."""
+        self.stop_reason = reason
+        self.stop_step = step
+
     def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded steps; with an early stop also ``stop_reason`` (str) and ``stop_step``."""
         c = self.count
         names = ("t", "q", "dq", "tau", "gravity", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip",
                  "compute_time", "constraint_acc_error", "task_acc_error")
         out = {name: getattr(self, name)[:c] for name in names}
         out["status"] = np.array(self.status[:c])
+        if self.stop_reason is not None:
+            out["stop_reason"] = np.array(self.stop_reason)
+            out["stop_step"] = np.array(self.stop_step)
         return out
 
     def save(self, path: str | Path) -> Path:

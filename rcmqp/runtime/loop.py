@@ -152,8 +152,10 @@ def run_loop(
 
     Ends early by
 
-    - a non-finite state or command: the command is ramped to zero at the rate limit (the FR3
-      then holds the arm under its own gravity compensation) and :class:`SafetyStop` is raised;
+    - a non-finite state or command, or a task-space monitor condition (RCM residual above its
+      threshold, tip outside its box; checked on the logged step): the command is ramped to zero
+      at the rate limit (the FR3 then holds the arm under its own gravity compensation), the
+      reason and step go to the safety layer and the log, and :class:`SafetyStop` is raised;
     - Ctrl-C (``KeyboardInterrupt``) or any other exception in the controller or the io: the
       same safe stop, the log so far is saved, then the exception propagates.
     """
@@ -187,6 +189,9 @@ def run_loop(
             controller.command_sent(command)
             write_done = time.perf_counter()
             log.record(k, controller, command, elapsed, io)
+            reason = safety.check_task(log.rcm_residual[k], log.p_tip[k])
+            if reason is not None:
+                raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
                 bar.update(PROGRESS_CHUNK)
             end = time.perf_counter()
@@ -203,12 +208,14 @@ def run_loop(
         note = _stop_safely(io, safety, pending)
         reason = stop.reason if note is None else f"{stop.reason}; {note}"
         safety.note_stop(reason, k)
+        log.note_stop(reason, k)
         path = log.save(log_path) if log_path is not None else None
         raise SafetyStop(reason, k, path) from None
     except BaseException as err:
         note = _stop_safely(io, safety, pending)
         what = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
         safety.note_stop(what if note is None else f"{what}; {note}", k)
+        log.note_stop(safety.stop_reason, k)
         if log_path is not None:
             log.save(log_path)
         raise
@@ -217,6 +224,18 @@ def run_loop(
     if log_path is not None:
         log.save(log_path)
     return log
+
+
+def run_loop_until_stopped(controller: Controller, io: RobotIO, steps: int, log: RunLog, progress: bool = True,
+                           safety: SafetyLayer | None = None) -> SafetyStop | None:
+    """:func:`run_loop` that returns a :class:`SafetyStop` instead of raising it (None: the run
+    completed); the stop's reason and step are in ``log`` too. For simulations that write their
+    results whether or not they stopped."""
+    try:
+        run_loop(controller, io, steps, log, progress, safety)
+    except SafetyStop as stop:
+        return stop
+    return None
 
 
 def run_session(

@@ -19,6 +19,13 @@ Every command passes, in this order:
    FR3: ~0.05 N m per ms against 1 N m per ms), since the result lies between the previous
    (bounded) command and the bounded target.
 
+5. **task-space monitor** — after each step the RCM residual (the trocar's distance from the
+   shaft line) and, optionally, the tool-tip position are checked by a :class:`TaskSpaceMonitor`:
+   a residual above ``rcm_threshold`` (default :data:`DEFAULT_RCM_THRESHOLD`, 5 mm) or a tip
+   outside the box [``tip_lower``, ``tip_upper``] stops the loop the way a non-finite command
+   does (ramp to zero, reason and step recorded). The joint-torque checks above cannot see a
+   controller that leaves the trocar with moderate torques; this one does.
+
 The layer also holds the **watchdog**: it counts control steps whose Python-side work (everything
 between the return of ``read`` and the call of the next ``read``, except the time spent in
 ``write``) exceeds ``step_budget`` [s] (1 ms, the FR3 control period), and records per-step timing
@@ -41,6 +48,12 @@ DEFAULT_RAMP_TIME = 0.5
 
 DEFAULT_STEP_BUDGET = 1e-3
 """Default compute budget of one control step [s] (the FR3 control period)."""
+
+DEFAULT_RCM_THRESHOLD = 5e-3
+"""Default stop threshold of the RCM residual [m]: 5 mm of lateral offset between the trocar and
+the shaft line. The controllers hold it below 0.1 mm in every Table I case; the tissue of a port
+tolerates a few millimetres; beyond that the tool tears it or leaves it. A start with the trocar up
+to 5 mm off the shaft (``--trocar-offset``) stays just inside."""
 
 
 class SafetyStop(RcmqpError):
@@ -89,12 +102,57 @@ def _stats_us(samples: list[float]) -> dict[str, float | None]:
     return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99)), "max_us": float(x.max())}
 
 
+@dataclass(frozen=True)
+class TaskSpaceMonitor:
+    """Stop conditions in task space: RCM residual norm above ``rcm_threshold`` [m] (None: not
+    checked), tool-tip position outside the world-frame box [``tip_lower``, ``tip_upper``] [m]
+    (None: not checked)."""
+
+    rcm_threshold: float | None = DEFAULT_RCM_THRESHOLD
+    tip_lower: tuple[float, float, float] | None = None
+    tip_upper: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.rcm_threshold is not None and not (math.isfinite(self.rcm_threshold) and self.rcm_threshold > 0):
+            raise InvalidInputError(f"TaskSpaceMonitor.rcm_threshold must be positive [m], got {self.rcm_threshold}")
+        if (self.tip_lower is None) != (self.tip_upper is None):
+            raise InvalidInputError("TaskSpaceMonitor: give both tip_lower and tip_upper, or neither")
+        if self.tip_lower is not None:
+            lower, upper = np.asarray(self.tip_lower, dtype=float), np.asarray(self.tip_upper, dtype=float)
+            if lower.shape != (3,) or upper.shape != (3,) or not np.all(np.isfinite(lower) & np.isfinite(upper)):
+                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower / tip_upper must be finite (3,) [m], got "
+                                        f"{self.tip_lower} and {self.tip_upper}")
+            if np.any(lower >= upper):
+                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower {self.tip_lower} must be below tip_upper "
+                                        f"{self.tip_upper} on every axis")
+
+    def check(self, rcm_residual: np.ndarray, tip: np.ndarray) -> str | None:
+        """Reason to stop for this RCM residual [m] and tip position [m], else None."""
+        if self.rcm_threshold is not None:
+            squared = float(rcm_residual.dot(rcm_residual))
+            if not squared <= self.rcm_threshold**2:  # also stops on NaN
+                return (f"RCM residual {math.sqrt(squared) * 1e3:.2f} mm above the monitor threshold "
+                        f"{self.rcm_threshold * 1e3:.2f} mm")
+        if self.tip_lower is not None:
+            if not (np.all(tip >= self.tip_lower) and np.all(tip <= self.tip_upper)):
+                return (f"tool tip at {np.round(tip, 4).tolist()} m outside the monitor box "
+                        f"[{list(self.tip_lower)}, {list(self.tip_upper)}] m")
+        return None
+
+    def describe(self) -> dict:
+        """JSON-ready settings."""
+        return {"rcm_threshold_m": self.rcm_threshold,
+                "tip_lower_m": None if self.tip_lower is None else list(self.tip_lower),
+                "tip_upper_m": None if self.tip_upper is None else list(self.tip_upper)}
+
+
 class SafetyLayer:
     """Ramp-in, torque-rate limit, torque bounds, finite guard and watchdog (see module doc).
 
     tau_max [N m] and tau_rate_max [N m/s]: per-joint arrays (default: the FR3's);
     ramp_time [s]: smooth 0 → 1 scale of the command at the start (0: off);
-    step_budget [s]: watchdog budget of one step's Python-side work.
+    step_budget [s]: watchdog budget of one step's Python-side work; monitor: the task-space stop
+    conditions (default :class:`TaskSpaceMonitor` with the 5 mm RCM threshold; None: off).
     Call :meth:`reset` before a run (``run_loop`` does).
     """
 
@@ -104,6 +162,7 @@ class SafetyLayer:
         tau_rate_max: np.ndarray | None = None,
         ramp_time: float = DEFAULT_RAMP_TIME,
         step_budget: float = DEFAULT_STEP_BUDGET,
+        monitor: TaskSpaceMonitor | None = TaskSpaceMonitor(),  # frozen: one default instance is safe to share
     ) -> None:
         self.tau_max = np.asarray(FR3_LIMITS.tau_max if tau_max is None else tau_max, dtype=float)
         self.tau_rate_max = np.asarray(FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, dtype=float)
@@ -117,8 +176,11 @@ class SafetyLayer:
             raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
         if not step_budget > 0:
             raise InvalidInputError(f"SafetyLayer: step_budget must be positive [s], got {step_budget}")
+        if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
+            raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
+        self.monitor = monitor
         self.reset()
 
     @classmethod
@@ -158,6 +220,10 @@ class SafetyLayer:
         if not (_all_finite(q) and _all_finite(dq) and math.isfinite(t)):
             return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
         return None
+
+    def check_task(self, rcm_residual: np.ndarray, tip: np.ndarray) -> str | None:
+        """Reason to stop from the task-space monitor (RCM residual [m], tip position [m]), else None."""
+        return None if self.monitor is None else self.monitor.check(rcm_residual, tip)
 
     def filter(self, command: np.ndarray, k: int, dt: float, gravity: np.ndarray | None = None) -> np.ndarray:
         """The safe version of ``command`` [N m, without gravity] at step ``k`` with period ``dt`` [s].
@@ -230,6 +296,7 @@ class SafetyLayer:
             "stop_reason": self.stop_reason,
             "stop_step": self.stop_step,
             "ramp_time_s": self.ramp_time,
+            "monitor": None if self.monitor is None else self.monitor.describe(),
             "rate_limited_steps": self.rate_limited_steps,
             "clipped_steps": self.clipped_steps,
             "step_budget_us": self.step_budget * 1e6,
