@@ -80,8 +80,9 @@ def test_run_writes_a_30_fps_video_headless(gl_backend, tmp_path):
     import imageio_ffmpeg
 
     video = tmp_path / "run.mp4"
-    command = [sys.executable, "-m", "rcmqp", "run", "spiral", "--duration", "0.4", "--trocar-offset", "0.004",
-               "--out", str(tmp_path / "run"), "--video", str(video), "--camera", "closeup", "--no-progress"]
+    command = [sys.executable, "-m", "rcmqp", "run", "spiral", "--duration", "1", "--turns", "1",
+               "--trocar-offset", "0.004", "--out", str(tmp_path / "run"), "--video", str(video),
+               "--camera", "closeup", "--no-progress"]
     done = subprocess.run(command, env=_headless_env(gl_backend), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     reader = imageio_ffmpeg.read_frames(str(video))
@@ -89,11 +90,13 @@ def test_run_writes_a_30_fps_video_headless(gl_backend, tmp_path):
     width, height = meta["size"]
     frames = [np.frombuffer(f, np.uint8).reshape(height, width, 3) for f in reader]
     assert (width, height, meta["fps"]) == (960, 540, 30.0)
-    assert len(frames) == 12  # 0.4 s at 30 fps: t = 0, 1/30, ..., 11/30
+    assert len(frames) == 30  # 1 s at 30 fps: t = 0, 1/30, ..., 29/30
     assert all(_not_blank(f) for f in frames)
     below_overlay = slice(140, None)
-    changed = np.any(np.abs(frames[0][below_overlay].astype(int) - frames[-1][below_overlay]) > 30, axis=2).sum()
-    assert changed > 5000, changed  # the shaft swings onto the trocar and the tip draws the spiral
+    half_turn = frames[len(frames) // 2]
+    changed = np.any(np.abs(frames[0][below_overlay].astype(int) - half_turn[below_overlay]) > 30, axis=2).sum()
+    # half a turn of the spiral moves the tip 4 cm: the ~10 px wide shaft sweeps about 2,300 pixels
+    assert changed > 1000, changed
 
 
 def test_video_settings_and_camera_are_checked(robot: RobotModel, tmp_path):

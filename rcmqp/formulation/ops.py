@@ -102,22 +102,26 @@ class NumpyOps:
         return np.where(condition, then, otherwise)
 
     @staticmethod
-    def spd_inverse(matrix: np.ndarray, threshold: float) -> tuple[np.ndarray, bool]:
-        """Inverse of a small symmetric positive semi-definite matrix, damped where ill-conditioned.
+    def spd_inverse(matrix: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, bool]:
+        """Inverse of a small symmetric positive semi-definite matrix A, damped where ill-conditioned.
 
-        Ill-conditioned: a Cholesky pivot below ``threshold`` times the largest diagonal entry s (or
-        no Cholesky factor at all). There the damped inverse (A + threshold·s·I)⁻¹ is returned.
-        Returns (inverse, ill_conditioned). LAPACK dposv: ~1 µs for a 3×3.
+        With s the largest diagonal entry and p the smallest Cholesky pivot (LDLᵀ) of A, A is
+        ill-conditioned when p < threshold·s; there (A + μ I)⁻¹ is returned with the damping
+        μ = max_damping·s·(1 − p / (threshold·s))², which grows continuously from 0 at the
+        threshold to max_damping·s at a singular A (so the torque does not jump when a level
+        becomes ill-conditioned). Returns (inverse, ill_conditioned). LAPACK dposv: ~1 µs for 3×3.
         """
         n = matrix.shape[0]
         eye = _identity(n)
         factor, inverse, info = lapack.dposv(matrix, eye)
         scale = float(matrix.diagonal().max()) if n else 0.0
-        damping = threshold * scale
-        if info == 0 and float(factor.diagonal().min()) ** 2 >= damping:
+        limit = threshold * scale
+        pivot = float(factor.diagonal().min()) ** 2 if info == 0 else 0.0
+        if pivot >= limit:
             return inverse, False
         if not scale > 0 or not np.isfinite(scale):
             return np.zeros((n, n)), True
+        damping = max_damping * scale * (1.0 - pivot / limit) ** 2
         _, inverse, info = lapack.dposv(matrix + damping * eye, eye)
         if info != 0:
             return np.linalg.pinv(matrix, rcond=threshold, hermitian=True), True
@@ -187,16 +191,16 @@ class CasadiOps:
         return ca.if_else(condition, then, otherwise)
 
     @staticmethod
-    def spd_inverse(matrix: ca.SX, threshold: float) -> tuple[ca.SX, ca.SX]:
-        """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ decide, and both
-        inverses are in the graph (the untaken one is discarded even if it is not finite)."""
+    def spd_inverse(matrix: ca.SX, threshold: float, max_damping: float) -> tuple[ca.SX, ca.SX]:
+        """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ give the damping
+        (0 where well-conditioned), then one symbolic solve."""
         n = matrix.shape[0]
         scale = ca.mmax(ca.diag(matrix))
-        pivots = _ldl_pivots(matrix)
-        ill = ca.mmin(ca.vertcat(*pivots)) < threshold * scale
-        plain = ca.solve(matrix, ca.SX.eye(n))
-        damped = ca.solve(matrix + threshold * scale * ca.SX.eye(n), ca.SX.eye(n))
-        return ca.if_else(ill, damped, plain), ill
+        pivot = ca.fmax(ca.mmin(ca.vertcat(*_ldl_pivots(matrix))), 0.0)
+        limit = threshold * scale
+        ill = pivot < limit
+        damping = ca.if_else(ill, max_damping * scale * (1.0 - pivot / limit) ** 2, 0.0)
+        return ca.solve(matrix + damping * ca.SX.eye(n), ca.SX.eye(n)), ill
 
 
 def _ldl_pivots(matrix: ca.SX) -> list:
