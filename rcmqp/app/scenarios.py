@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rcmqp.app.gains import DepthScheduledGains, GainSchedule, GainSet
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral, TrapezoidalProfile
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
@@ -17,6 +18,7 @@ from rcmqp.sim.scene import JointRealism
 from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 
@@ -27,7 +29,9 @@ class SpiralScenario:
     alpha: insertion factor — the trocar starts on the shaft α·L from the tip, so the insertion
     depth is α·L (MATH.md convention; the paper's printed formula measures from the reference
     point instead). duration [s]; turns of the helix (not given in the paper; 4 by default);
-    gains kp_* [N/m, N m/rad] with kd = 2·sqrt(kp); tissue stiffness [N/m] / damping [N s/m];
+    gains kp_* [N/m, N m/rad] with kd = 2·ζ·sqrt(kp), ζ the damping ratios zeta_* (1: critical);
+    gain_schedule: gains set per step from the measured insertion depth instead (the kp_*/zeta_*
+    fields are then unused; see :mod:`rcmqp.app.gains`); tissue stiffness [N/m] / damping [N s/m];
     trocar_amplitude [m] and trocar_frequency [Hz] of a sinusoidal trocar motion along z
     (amplitude 0: static); trocar_feed_forward feeds ṗ_c, p̈_c to the RCM task; trocar_offset [m]
     moves the trocar off the shaft at the start (along the r-frame x-axis), so the RCM task first
@@ -42,6 +46,10 @@ class SpiralScenario:
     kp_rcm: float = 1500.0
     kp_tip: float = 1000.0
     kp_null: float = 5.0
+    zeta_rcm: float = 1.0
+    zeta_tip: float = 1.0
+    zeta_null: float = 1.0
+    gain_schedule: GainSchedule | None = None
     tissue_stiffness: float = 0.0
     tissue_damping: float = 0.0
     trocar_amplitude: float = 0.0
@@ -92,20 +100,31 @@ class SpiralScenario:
         _, p_t = self.initial_points(robot)
         return Spiral(p_t, self.radius, self.pitch, self.turns, profile=TrapezoidalProfile(self.duration))
 
+    def gains(self) -> GainSet:
+        """The gains at the start: the schedule's at α, else the kp_*/zeta_* fields."""
+        if self.gain_schedule is not None:
+            return self.gain_schedule.at(self.alpha)
+        return GainSet(self.kp_rcm, self.zeta_rcm, self.kp_tip, self.zeta_tip, self.kp_null, self.zeta_null)
+
     def stack(self, robot: RobotModel) -> TaskStack:
         trocar = self.trocar(robot)
+        g = self.gains()
         return TaskStack([
-            RCM(trocar, kp=self.kp_rcm, residual=self.residual, feed_forward=self.trocar_feed_forward),
-            TipTracking(self.reference(robot), kp=self.kp_tip),
-            NullSpaceImpedance(kp=self.kp_null),
+            RCM(trocar, kp=g.kp_rcm, kd=2.0 * g.zeta_rcm * np.sqrt(g.kp_rcm), residual=self.residual,
+                feed_forward=self.trocar_feed_forward),
+            TipTracking(self.reference(robot), kp=g.kp_tip, kd=2.0 * g.zeta_tip * np.sqrt(g.kp_tip)),
+            NullSpaceImpedance(kp=g.kp_null, kd=2.0 * g.zeta_null * np.sqrt(g.kp_null)),
         ])
 
     def build(
         self, backend: Backend | None = None, controller_robot: RobotModel | None = None
     ) -> tuple[Controller, Simulation]:
-        """Controller (on ``controller_robot``, default the true model) and its simulation."""
+        """Controller (on ``controller_robot``, default the true model) and its simulation; with a
+        gain schedule, ``backend`` is wrapped in :class:`~rcmqp.app.gains.DepthScheduledGains`."""
         robot = self.robot()
         model = controller_robot or robot
+        if self.gain_schedule is not None:
+            backend = DepthScheduledGains(backend or ClosedForm(), self.gain_schedule)
         controller = Controller(model, self.stack(model), backend)
         controller.reset(self.q0)
         tissue = Tissue(self.tissue_stiffness, self.tissue_damping)

@@ -18,7 +18,7 @@ from rcmqp.app.experiments import (
     run_table,
 )
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.cli.options import scenario_from
+from rcmqp.cli.options import scenario_from, tuned_observer_gain
 from rcmqp.sim.sensing import Sensing
 
 
@@ -63,11 +63,19 @@ def _base_from(args: argparse.Namespace) -> SpiralScenario:
     return scenario_from(args)
 
 
+def _observer_gain(args: argparse.Namespace) -> float | None:
+    """A gain file's observer gain, else --observer-gain with --with-observer, else None."""
+    tuned = tuned_observer_gain(args)
+    if tuned is not None:
+        return tuned
+    return args.observer_gain if args.with_observer else None
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     """``rcmqp run NAME`` for the experiment names."""
     base, realism, out = _base_from(args), realism_from(args), Path(args.out)
     progress = not args.no_progress
-    gain = args.observer_gain if args.with_observer else None
+    gain = _observer_gain(args)
     if args.scenario == "insertion":
         results = run_insertion(base, realism, out, progress, gain)
     elif args.scenario == "moving-trocar":
@@ -88,7 +96,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_table(args: argparse.Namespace) -> int:
     """``rcmqp table --out DIR``."""
     base, realism = _base_from(args), realism_from(args)
-    gain = args.observer_gain if args.with_observer else None
+    gain = _observer_gain(args)
     table, _ = run_table(base, realism, args.out, not args.no_progress, gain)
     print(table)
     print(f"wrote {Path(args.out) / 'table.md'} and table.json")

@@ -14,6 +14,7 @@ from rcmqp.app.session import run_and_write
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
 from rcmqp.cli.robot import add_robot_command
+from rcmqp.cli.tune import add_tune_command
 from rcmqp.exceptions import RcmqpError
 
 
@@ -76,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)
     add_bench_command(sub)
+    add_tune_command(sub)
     return parser
 
 

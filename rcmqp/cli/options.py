@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 from rcmqp.app.controllers import CONTROLLERS
+from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.exceptions import InvalidInputError
 
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
@@ -23,16 +26,36 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
     p.add_argument("--trocar-offset", type=float, default=0.0,
                    help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
+    p.add_argument("--gains", default=None, metavar="FILE",
+                   help="gain file (best_gains.json of rcmqp tune): replaces --kp-* and sets the observer gain")
+    p.add_argument("--gain-schedule", default=None, metavar="FILE",
+                   help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def scenario_from(args: argparse.Namespace) -> SpiralScenario:
-    return SpiralScenario(
+    scenario = SpiralScenario(
         alpha=args.alpha, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
         trocar_amplitude=args.trocar_amplitude, trocar_frequency=args.trocar_frequency, tool_mass=args.tool_mass,
         trocar_offset=args.trocar_offset,
     )
+    if args.gains is not None and args.gain_schedule is not None:
+        raise InvalidInputError("give either --gains or --gain-schedule, not both")
+    if args.gains is not None:
+        scenario = replace(scenario, **load_gains(args.gains).scenario_fields())
+    if args.gain_schedule is not None:
+        scenario = replace(scenario, gain_schedule=load_schedule(args.gain_schedule))
+    return scenario
+
+
+def tuned_observer_gain(args: argparse.Namespace) -> float | None:
+    """The observer gain [1/s] of ``--gains`` / ``--gain-schedule`` (None: no file or no observer)."""
+    if args.gains is not None:
+        return load_gains(args.gains).observer_gain
+    if args.gain_schedule is not None:
+        return load_schedule(args.gain_schedule).observer_gain
+    return None
 
 
 def add_controller_options(p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,266 @@
+"""Gain sets, their JSON files, and the insertion-depth gain schedule applied at every step.
+
+A :class:`GainSet` holds the stiffness kp and damping ratio ζ of the RCM [N/m], tip [N/m] and
+null-space [N m/rad] tasks (kd = 2·ζ·√kp, so ζ = 1 is the critically damped default) and the
+momentum observer's gain K_O [1/s] (None: no observer).
+
+A :class:`GainSchedule` gives a gain set per insertion factor α (insertion depth / tool length) at
+a few knots and interpolates between them, either in α or in the lever-arm ratio (1 − α)/α (the
+length of the shaft outside the trocar over the length inside): kp and K_O geometrically
+(linearly in log), ζ linearly; outside the knots the nearest knot's set is held.
+:class:`DepthScheduledGains` measures the depth at every control step and sets the tasks' gains
+from the schedule through a first-order filter, so that the gains, and with them the torque,
+change smoothly even when the depth jumps (a noisy estimate or a knot of a steep schedule).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.problem import Problem
+from rcmqp.solvers.base import Backend
+
+GAINS_FORMAT = "rcmqp-gains"
+SCHEDULE_FORMAT = "rcmqp-gain-schedule"
+SCHEDULE_VARIABLES = ("alpha", "lever_ratio")
+DEFAULT_SMOOTHING = 0.05
+"""Time constant [s] of the filter between the scheduled and the applied gains."""
+
+
+@dataclass(frozen=True)
+class GainSet:
+    """Task gains: kp_* stiffness (RCM, tip [N/m]; null space [N m/rad]), zeta_* damping ratios
+    (kd = 2·ζ·√kp), observer_gain K_O [1/s] or None (no observer). Defaults: today's gains."""
+
+    kp_rcm: float = 1500.0
+    zeta_rcm: float = 1.0
+    kp_tip: float = 1000.0
+    zeta_tip: float = 1.0
+    kp_null: float = 5.0
+    zeta_null: float = 1.0
+    observer_gain: float | None = None
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None and f.name == "observer_gain":
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise InvalidInputError(f"gain {f.name} must be a positive finite number, got {value!r}")
+
+    def scenario_fields(self) -> dict[str, float]:
+        """The gains as :class:`~rcmqp.app.scenarios.SpiralScenario` fields (without the observer)."""
+        return {k: v for k, v in asdict(self).items() if k != "observer_gain"}
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "gains") -> GainSet:
+        """A gain set from a JSON object; every key must be known, missing ones take the defaults."""
+        if not isinstance(data, dict):
+            raise InvalidInputError(f"{where}: expected an object of gains, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InvalidInputError(f"{where}: unknown gain(s) {unknown}; known: {sorted(known)}")
+        try:
+            return cls(**data)
+        except InvalidInputError as err:
+            raise InvalidInputError(f"{where}: {err}") from None
+
+
+PARAMETERS = ("kp_rcm", "zeta_rcm", "kp_tip", "zeta_tip", "kp_null", "zeta_null")
+"""The gains a schedule interpolates per step, in :meth:`GainSchedule.vector` order."""
+_LOG = np.array([name.startswith("kp") for name in PARAMETERS])
+
+
+def lever_ratio(alpha: float | np.ndarray) -> float | np.ndarray:
+    """Lever-arm ratio (1 − α)/α: shaft length outside the trocar over the length inside."""
+    return (1.0 - alpha) / alpha
+
+
+@dataclass(frozen=True)
+class GainSchedule:
+    """Gain sets at insertion factors ``alphas`` (strictly increasing, in (0, 1)), interpolated in
+    ``variable`` ("alpha" or "lever_ratio") as the module doc says. ``observer_gain`` [1/s] (or
+    None) is one value for the whole run: the observer's estimate would jump if K_O changed."""
+
+    alphas: tuple[float, ...]
+    gains: tuple[GainSet, ...]
+    variable: str = "alpha"
+    observer_gain: float | None = None
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.alphas, dtype=float)
+        if a.ndim != 1 or a.size == 0 or len(self.gains) != a.size:
+            raise InvalidInputError(f"gain schedule: need one gain set per α knot, got {a.size} knots and "
+                                    f"{len(self.gains)} sets")
+        if not np.all((a > 0) & (a < 1)) or np.any(np.diff(a) <= 0):
+            raise InvalidInputError(f"gain schedule: α knots must be strictly increasing in (0, 1), got {a.tolist()}")
+        if self.variable not in SCHEDULE_VARIABLES:
+            raise InvalidInputError(f"gain schedule: variable must be one of {SCHEDULE_VARIABLES}, "
+                                    f"got {self.variable!r}")
+        if self.observer_gain is not None and not (math.isfinite(self.observer_gain) and self.observer_gain > 0):
+            raise InvalidInputError(f"gain schedule: observer_gain must be positive, got {self.observer_gain}")
+        x = a if self.variable == "alpha" else -lever_ratio(a)  # increasing in α either way
+        values = np.array([[getattr(g, p) for p in PARAMETERS] for g in self.gains])
+        values[:, _LOG] = np.log(values[:, _LOG])
+        object.__setattr__(self, "_x", x)
+        object.__setattr__(self, "_values", values)
+
+    def _coordinate(self, alpha: float) -> float:
+        return alpha if self.variable == "alpha" else -lever_ratio(alpha)
+
+    def vector(self, alpha: float) -> np.ndarray:
+        """Interpolated [log kp_rcm, ζ_rcm, log kp_tip, ζ_tip, log kp_null, ζ_null] at α."""
+        x, values = self._x, self._values
+        c = self._coordinate(min(max(alpha, float(self.alphas[0])), float(self.alphas[-1])))
+        i = int(np.clip(np.searchsorted(x, c) - 1, 0, max(len(x) - 2, 0)))
+        if len(x) == 1:
+            return values[0].copy()
+        w = (c - x[i]) / (x[i + 1] - x[i])
+        return (1.0 - w) * values[i] + w * values[i + 1]
+
+    def at(self, alpha: float) -> GainSet:
+        """The gain set at insertion factor α (with the schedule's observer gain)."""
+        return gain_set(self.vector(alpha), self.observer_gain)
+
+
+def gain_set(vector: np.ndarray, observer_gain: float | None = None) -> GainSet:
+    """The :class:`GainSet` of a :meth:`GainSchedule.vector`."""
+    v = np.where(_LOG, np.exp(vector), vector)
+    return GainSet(**{p: float(x) for p, x in zip(PARAMETERS, v, strict=True)}, observer_gain=observer_gain)
+
+
+# --- files ---------------------------------------------------------------------------------------
+
+
+def _write(path: str | Path, data: dict) -> Path:
+    from rcmqp.app.session import write_json
+
+    path = Path(path)
+    write_json(path, data)
+    return path
+
+
+def _read(path: str | Path, expected: str) -> dict:
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InvalidInputError(f"{path}: no such gain file") from None
+    except json.JSONDecodeError as err:
+        raise InvalidInputError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict) or data.get("format") != expected:
+        found = data.get("format") if isinstance(data, dict) else None
+        raise InvalidInputError(f"{path}: expected a {expected!r} file, found format {found!r}")
+    return data
+
+
+def save_gains(path: str | Path, gains: GainSet, **info) -> Path:
+    """Write ``gains`` (and JSON-ready ``info``, e.g. how they were chosen) as a gain file."""
+    return _write(path, {"format": GAINS_FORMAT, "version": 1, "gains": gains.to_dict(), **info})
+
+
+def load_gains(path: str | Path) -> GainSet:
+    """The gain set of a gain file (as written by :func:`save_gains` / ``rcmqp tune``)."""
+    data = _read(path, GAINS_FORMAT)
+    return GainSet.from_dict(data.get("gains"), f"{path}: gains")
+
+
+def save_schedule(path: str | Path, schedule: GainSchedule, **info) -> Path:
+    """Write ``schedule`` (and JSON-ready ``info``) as a gain-schedule file."""
+    points = [{"alpha": float(a), "gains": g.to_dict()} for a, g in zip(schedule.alphas, schedule.gains, strict=True)]
+    return _write(path, {"format": SCHEDULE_FORMAT, "version": 1, "variable": schedule.variable,
+                         "observer_gain": schedule.observer_gain, "points": points, **info})
+
+
+def load_schedule(path: str | Path) -> GainSchedule:
+    """The schedule of a gain-schedule file (as written by :func:`save_schedule`)."""
+    data = _read(path, SCHEDULE_FORMAT)
+    points = data.get("points")
+    if not isinstance(points, list) or not points:
+        raise InvalidInputError(f"{path}: 'points' must be a non-empty list of {{alpha, gains}}")
+    alphas, sets = [], []
+    for i, point in enumerate(points):
+        if not isinstance(point, dict) or "alpha" not in point or "gains" not in point:
+            raise InvalidInputError(f"{path}: points[{i}] needs 'alpha' and 'gains'")
+        alphas.append(float(point["alpha"]))
+        sets.append(GainSet.from_dict(point["gains"], f"{path}: points[{i}].gains"))
+    try:
+        return GainSchedule(tuple(alphas), tuple(sets), data.get("variable", "alpha"), data.get("observer_gain"))
+    except InvalidInputError as err:
+        raise InvalidInputError(f"{path}: {err}") from None
+
+
+# --- the schedule in the loop --------------------------------------------------------------------
+
+
+class DepthScheduledGains(Backend):
+    """Runs ``inner`` and, at every step, sets the RCM, tip and null-space gains from ``schedule``
+    at the measured insertion factor.
+
+    α = d / L with d = L − z_rᵀ (p_c − p_r) the distance along the shaft from the trocar p_c to
+    the tip (p_r, z_r: the tool reference frame's origin and shaft axis at the measured q, by
+    pinocchio; L the tool length). The applied gains follow the scheduled ones through a first-order
+    filter of time constant ``smoothing`` [s] (on log kp and ζ); the first step takes the scheduled
+    gains as they are. New gains act from the next step on, as :meth:`RowTask.set_gains` says.
+    ``alpha`` and ``applied`` hold the last measured α and applied gain vector.
+    """
+
+    def __init__(self, inner: Backend, schedule: GainSchedule, smoothing: float = DEFAULT_SMOOTHING) -> None:
+        if not smoothing >= 0:
+            raise InvalidInputError(f"gain schedule: smoothing must be >= 0 [s], got {smoothing}")
+        self.inner = inner
+        self.schedule = schedule
+        self.smoothing = float(smoothing)
+        self.name = f"{inner.name}+schedule"
+        self.alpha = float("nan")
+        self.applied: np.ndarray | None = None
+        self._t = 0.0
+
+    def bind(self, robot, stack) -> None:
+        self.inner.bind(robot, stack)
+        self._model = robot.model
+        self._data = robot.model.createData()
+        self._frame = robot.model.getFrameId(robot.ref_frame)
+        self._length = robot.tool.length
+        self._rcm, self._tip, self._null = (stack.task(n) for n in ("rcm", "tip", "nullspace"))
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.alpha = float("nan")
+        self.applied = None
+
+    def insertion_factor(self, q: np.ndarray, t: float) -> float:
+        """Measured α at (q [rad], t [s])."""
+        pin.forwardKinematics(self._model, self._data, q)
+        placement = pin.updateFramePlacement(self._model, self._data, self._frame)
+        p_c = self._rcm.trocar_position(t)
+        along = float(placement.rotation[:, 2].dot(p_c - placement.translation))
+        return (self._length - along) / self._length
+
+    def solve(self, problem: Problem) -> np.ndarray:
+        tau = self.inner.solve(problem)
+        self.status = self.inner.status
+        self.alpha = self.insertion_factor(problem.q, problem.t)
+        target = self.schedule.vector(self.alpha)
+        if self.applied is None or self.smoothing == 0:
+            self.applied = target
+        else:
+            dt = max(problem.t - self._t, 0.0)
+            self.applied = self.applied + dt / (self.smoothing + dt) * (target - self.applied)
+        self._t = problem.t
+        kp_rcm, z_rcm, kp_tip, z_tip, kp_null, z_null = np.where(_LOG, np.exp(self.applied), self.applied).tolist()
+        self._rcm.set_gains(kp_rcm, 2.0 * z_rcm * math.sqrt(kp_rcm))
+        self._tip.set_gains(kp_tip, 2.0 * z_tip * math.sqrt(kp_tip))
+        self._null.set_gains(kp_null, 2.0 * z_null * math.sqrt(kp_null))
+        return tau

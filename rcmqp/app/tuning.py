@@ -1,0 +1,387 @@
+"""Gain tuning with Optuna: a multi-objective study over a simulated experiment with the realism on.
+
+One trial samples a :class:`~rcmqp.app.gains.GainSet` from :data:`SEARCH_SPACE`, runs the scenario
+(:func:`scenario_for`) for a short ``duration`` and returns three objectives, all minimized:
+
+1. tip error [mm]: mean over the x, y, z axes of the mean absolute tip error (Table I's numbers);
+2. RCM residual [mm]: mean over the two lateral axes of the mean absolute residual;
+3. torque rate [N m/s]: mean absolute rate of the commanded joint torque (effort and chatter).
+
+A trial whose run ends in a safety stop (non-finite state or command), has non-finite metrics or
+diverges (:data:`DIVERGENCE`) is recorded as FAIL with the reason in its ``failure`` user attribute;
+it counts towards ``trials``. Workers share one study in an Optuna RDB storage (default: an SQLite
+file in the output directory; a PostgreSQL URL for several machines) with a heartbeat: the trial of
+a killed worker is failed once its heartbeat is stale and re-queued with the same parameters
+(``RetryHeartbeatStaleTrialCallback``); it does not count. Running the same command again resumes the study
+until ``trials`` trials have finished.
+
+Selection (:func:`select`): the reference is the default gains without observer, evaluated once per
+study; best_gains.json is the Pareto-optimal trial whose largest objective ratio to the reference
+is smallest (so it improves every objective when any trial does).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import multiprocessing
+import os
+import socket
+import time
+import warnings
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import optuna
+from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+from optuna.trial import FrozenTrial, TrialState
+from tqdm import tqdm
+
+from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scenario, simulate_case
+from rcmqp.app.gains import GainSchedule, GainSet, save_gains, save_schedule
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.exceptions import InvalidInputError, RcmqpError
+
+SCENARIOS = ("spiral", "insertion", "moving-trocar")
+"""spiral: static trocar at one α (default 0.5); insertion: the static depths of Table I cases a–c
+(α = 0.75, 0.5, 0.25), one study each and a schedule; moving-trocar: case d, the trocar moving
+±0.04 m along z at 0.2 Hz around α (default 0.25)."""
+
+SEARCH_SPACE: dict[str, tuple[float, float, bool]] = {
+    "kp_rcm": (200.0, 20000.0, True),
+    "zeta_rcm": (0.4, 2.0, False),
+    "kp_tip": (100.0, 10000.0, True),
+    "zeta_tip": (0.4, 2.0, False),
+    "kp_null": (0.5, 50.0, True),
+    "zeta_null": (0.3, 2.0, False),
+    "observer_gain": (5.0, 500.0, True),
+}
+"""name -> (low, high, log-scaled): stiffnesses [N/m, N m/rad] and the observer gain [1/s] on a log
+scale, damping ratios ζ (kd = 2·ζ·√kp) linear."""
+
+warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning, module=r"rcmqp\.|optuna\.")
+# heartbeat, retry and the multivariate sampler are marked experimental in Optuna; they are what we use.
+
+OBJECTIVES = ("tip_error_mm", "rcm_residual_mm", "torque_rate_nm_s")
+
+DIVERGENCE = {"tip_error_max_abs_m": 0.05, "rcm_residual_max_abs_m": 0.01}
+"""A trial whose largest tip error or RCM residual [m] exceeds these has diverged."""
+
+SPEED_DURATION = 30.0
+"""The spiral of a trial of ``duration`` T has 4·T/30 turns: the tip moves as fast as in the 30 s
+Table I run, only for a shorter time."""
+
+
+class UnstableTrial(RcmqpError):
+    """The gains of a trial made the run stop, blow up or diverge; the message says how."""
+
+
+@dataclass(frozen=True)
+class TuneSettings:
+    """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration``
+    [s], ``observer`` in the search space or not, sampler ``seed``, ``trials`` to finish with
+    ``jobs`` local worker processes, the Optuna ``storage`` URL and ``study`` name, and the
+    heartbeat interval / grace period [s] after which a silent worker's trial is retried."""
+
+    scenario: str
+    alpha: float
+    study: str
+    storage: str
+    duration: float = 2.0
+    observer: bool = True
+    seed: int = 0
+    trials: int = 40
+    jobs: int = 1
+    heartbeat_interval: int = 5
+    grace_period: int = 20
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise InvalidInputError(f"tune: unknown scenario {self.scenario!r}; available: {', '.join(SCENARIOS)}")
+        if not 0.0 < self.alpha < 1.0:
+            raise InvalidInputError(f"tune: alpha must be in (0, 1), got {self.alpha}")
+        if not self.duration > 0:
+            raise InvalidInputError(f"tune: duration must be positive [s], got {self.duration}")
+        if self.trials < 1 or self.jobs < 1:
+            raise InvalidInputError(f"tune: trials and jobs must be >= 1, got {self.trials} and {self.jobs}")
+        if not 0 < self.heartbeat_interval < self.grace_period:
+            raise InvalidInputError(f"tune: need 0 < heartbeat interval ({self.heartbeat_interval} s) "
+                                    f"< grace period ({self.grace_period} s)")
+
+    def identity(self) -> dict:
+        """What must match when a study is resumed (stored in its user attributes)."""
+        return {"scenario": self.scenario, "alpha": self.alpha, "duration_s": self.duration,
+                "observer": self.observer}
+
+
+def scenario_for(settings: TuneSettings, gains: GainSet) -> SpiralScenario:
+    """The trial's scenario with ``gains``: the experiments' spiral (tissue on), static or moving trocar."""
+    base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **gains.scenario_fields())
+    case = "d" if settings.scenario == "moving-trocar" else "b"
+    return replace(case_scenario(case, base), alpha=settings.alpha)
+
+
+def evaluate(settings: TuneSettings, gains: GainSet, realism: Realism | None = None) -> tuple[tuple[float, ...], dict]:
+    """Run the scenario with ``gains``; (objectives, metrics). Raises :class:`UnstableTrial`."""
+    try:
+        result = simulate_case("trial", scenario_for(settings, gains), realism or Realism(), gains.observer_gain,
+                               progress=False)
+    except RcmqpError as err:  # a safety stop (non-finite state/command) or gains the tasks reject
+        raise UnstableTrial(str(err)) from None
+    m = result.metrics
+    values = (1e3 * float(np.mean(m["tip_error_mean_abs_m"])), 1e3 * float(np.mean(m["rcm_residual_mean_abs_m"])),
+              float(m["torque_rate_mean_abs_nm_s"]))
+    if not all(math.isfinite(v) for v in values):
+        raise UnstableTrial(f"non-finite objectives {values}")
+    for key, bound in DIVERGENCE.items():
+        if not m[key] <= bound:
+            raise UnstableTrial(f"diverged: {key} = {m[key]:.4g} m > {bound} m")
+    return values, m
+
+
+def sample(trial: optuna.Trial, observer: bool) -> GainSet:
+    """A gain set from :data:`SEARCH_SPACE` (observer gain only with ``observer``)."""
+    values = {name: trial.suggest_float(name, low, high, log=log)
+              for name, (low, high, log) in SEARCH_SPACE.items() if observer or name != "observer_gain"}
+    return GainSet(**values)
+
+
+def gains_of(trial: FrozenTrial) -> GainSet:
+    return GainSet(**trial.params)
+
+
+def _objective(settings: TuneSettings):
+    def objective(trial: optuna.Trial) -> tuple[float, ...]:
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        gains = sample(trial, settings.observer)
+        try:
+            values, m = evaluate(settings, gains)
+        except UnstableTrial as err:
+            trial.set_user_attr("failure", str(err))
+            raise
+        trial.set_user_attr("tip_error_mean_abs_mm", [1e3 * v for v in m["tip_error_mean_abs_m"]])
+        trial.set_user_attr("rcm_residual_mean_abs_mm", [1e3 * v for v in m["rcm_residual_mean_abs_m"]])
+        trial.set_user_attr("torque_peak_nm", m["torque_peak_nm"])
+        return values
+
+    return objective
+
+
+# --- storage, study, workers ---------------------------------------------------------------------
+
+
+def storage_for(settings: TuneSettings) -> RDBStorage:
+    """The RDB storage with heartbeat and retry of the trials of dead workers."""
+    kwargs = {"connect_args": {"timeout": 60}} if settings.storage.startswith("sqlite") else {"pool_pre_ping": True}
+    return RDBStorage(settings.storage, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
+                      grace_period=settings.grace_period,
+                      heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+
+
+def finished(study: optuna.Study) -> int:
+    """Trials that count towards the target: complete ones and those failed as unstable."""
+    trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
+    return sum(t.state == TrialState.COMPLETE or "failure" in t.user_attrs for t in trials)
+
+
+def _advance(bar: tqdm, study: optuna.Study, count: int, target: int) -> None:
+    unstable = sum("failure" in t.user_attrs for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,)))
+    bar.set_postfix(unstable=unstable, refresh=False)
+    bar.update(min(count, target) - bar.n)
+
+
+def _sampler(seed: int) -> optuna.samplers.BaseSampler:
+    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10, multivariate=True)
+
+
+def open_study(settings: TuneSettings, seed: int | None = None) -> optuna.Study:
+    """Create the study, or load it and check it was made with the same settings."""
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # failures go to trials.csv
+    study = optuna.create_study(storage=storage_for(settings), study_name=settings.study, load_if_exists=True,
+                                directions=["minimize"] * len(OBJECTIVES),
+                                sampler=_sampler(settings.seed if seed is None else seed))
+    stored = study.user_attrs.get("settings")
+    if stored is None:
+        study.set_metric_names(list(OBJECTIVES))
+        study.set_user_attr("settings", settings.identity())
+    elif stored != settings.identity():
+        raise InvalidInputError(f"study {settings.study!r} in {settings.storage} was made with {stored}, not "
+                                f"{settings.identity()}; choose another --study or --out")
+    return study
+
+
+def reference(settings: TuneSettings, study: optuna.Study) -> list[float]:
+    """Objectives of the default gains without observer, evaluated once and kept in the study."""
+    if "reference" not in study.user_attrs:
+        values, _ = evaluate(settings, GainSet())
+        study.set_user_attr("reference", list(values))
+        if settings.observer:  # the default stiffness with the experiments' observer starts the search
+            study.enqueue_trial({**GainSet().scenario_fields(), "observer_gain": 50.0}, skip_if_exists=True)
+    return list(study.user_attrs["reference"])
+
+
+def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) -> None:
+    """Run trials until the study has ``settings.trials`` finished ones (sampler seed + ``index``)."""
+    study = open_study(settings, settings.seed + index)
+
+    def stop_when_done(study: optuna.Study, trial: FrozenTrial) -> None:
+        count = finished(study)
+        if bar is not None:
+            _advance(bar, study, count, settings.trials)
+        if count >= settings.trials:
+            study.stop()
+
+    if finished(study) < settings.trials:
+        study.optimize(_objective(settings), callbacks=[stop_when_done], catch=(UnstableTrial,),
+                       gc_after_trial=False)
+
+
+def _spawned_worker(settings: TuneSettings, index: int) -> None:
+    run_worker(settings, index)
+
+
+def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
+    """Run (or resume) the study with ``settings.jobs`` workers and a progress bar over trials.
+
+    One job runs in this process (reproducible with the seed); more jobs are spawned processes that
+    share the storage. Raises if the target was not reached (e.g. the workers were killed).
+    """
+    study = open_study(settings)
+    reference(settings, study)
+    bar = tqdm(total=settings.trials, initial=min(finished(study), settings.trials), unit="trial",
+               desc=f"tune {settings.study}", disable=not progress)
+    try:
+        if settings.jobs == 1:
+            run_worker(settings, 0, bar)
+        else:
+            context = multiprocessing.get_context("spawn")
+            workers = [context.Process(target=_spawned_worker, args=(settings, i), daemon=True)
+                       for i in range(settings.jobs)]
+            for w in workers:
+                w.start()
+            while any(w.is_alive() for w in workers):
+                time.sleep(0.5)
+                _advance(bar, study, finished(study), settings.trials)
+            failed = [w.exitcode for w in workers if w.exitcode != 0]
+            if failed:
+                print(f"tune: {len(failed)} of {settings.jobs} workers ended with exit codes {failed}", flush=True)
+    finally:
+        bar.close()
+    count = finished(study)
+    if count < settings.trials:
+        raise RcmqpError(f"study {settings.study!r} has {count} of {settings.trials} trials; run the command "
+                         "again to resume it")
+    return study
+
+
+# --- selection and outputs -----------------------------------------------------------------------
+
+
+def select(study: optuna.Study) -> FrozenTrial:
+    """The Pareto-optimal trial whose largest objective ratio to the reference is smallest."""
+    ref = np.asarray(study.user_attrs["reference"])
+    front = study.best_trials
+    if not front:
+        raise RcmqpError(f"study {study.study_name!r} has no complete trial to choose from")
+    return min(front, key=lambda t: (float(np.max(np.asarray(t.values) / ref)), t.number))
+
+
+def write_trials(study: optuna.Study, path: Path) -> Path:
+    """trials.csv: one row per trial (state, worker, objectives, gains, failure reason, retry of)."""
+    names = list(SEARCH_SPACE)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["number", "state", "worker", "duration_s", *OBJECTIVES, *names, "failure", "retry_of"])
+        for t in study.get_trials(deepcopy=False):
+            duration = t.duration.total_seconds() if t.duration is not None else ""
+            values = t.values if t.values is not None else [""] * len(OBJECTIVES)
+            retry = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
+            w.writerow([t.number, t.state.name, t.user_attrs.get("worker", ""), duration, *values,
+                        *(t.params.get(n, "") for n in names), t.user_attrs.get("failure", ""),
+                        "" if retry is None else retry])
+    return path
+
+
+def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
+    """pareto.png: tip error vs RCM residual and vs torque rate of every complete trial, the
+    Pareto front, the reference (default gains) and the chosen trial."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    front = {t.number for t in study.best_trials}
+    values = np.array([t.values for t in complete])
+    on_front = np.array([t.number in front for t in complete])
+    ref = np.asarray(study.user_attrs["reference"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, j, label in ((axes[0], 1, "RCM residual [mm]"), (axes[1], 2, "torque rate mean abs [N m/s]")):
+        ax.scatter(values[~on_front, 0], values[~on_front, j], c="0.7", s=14, label="trials")
+        ax.scatter(values[on_front, 0], values[on_front, j], c="tab:blue", s=22, label="Pareto front")
+        ax.scatter([ref[0]], [ref[j]], c="k", marker="x", s=60, label="default gains")
+        ax.scatter([chosen.values[0]], [chosen.values[j]], c="tab:red", marker="*", s=160, label="best_gains.json")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("tip error mean abs [mm]")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{study.study_name}: {len(complete)} complete trials, {len(front)} on the Pareto front")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_outputs(study: optuna.Study, settings: TuneSettings, out: Path) -> tuple[GainSet, dict]:
+    """trials.csv, pareto.png and best_gains.json in ``out``; returns the chosen gains and summary."""
+    out.mkdir(parents=True, exist_ok=True)
+    chosen = select(study)
+    gains = gains_of(chosen)
+    ref = study.user_attrs["reference"]
+    summary = {"study": study.study_name, "storage": settings.storage, **settings.identity(),
+               "objectives": list(OBJECTIVES), "reference_default_gains": ref, "trial": chosen.number,
+               "values": list(chosen.values), "ratio_to_reference": [v / r for v, r in zip(chosen.values, ref,
+                                                                                          strict=True)],
+               "selection": "Pareto trial minimizing the largest objective ratio to the default gains",
+               "trials_finished": finished(study)}
+    save_gains(out / "best_gains.json", gains, tuning=summary)
+    write_trials(study, out / "trials.csv")
+    plot_pareto(study, chosen, out / "pareto.png")
+    return gains, summary
+
+
+def schedule_from(alphas: list[float], gain_sets: list[GainSet]) -> GainSchedule:
+    """The schedule of per-depth tuned gains: knots sorted by α, interpolated in α; one observer
+    gain for the run, the geometric mean of the per-depth ones (None without observer)."""
+    order = np.argsort(alphas)
+    observer = [g.observer_gain for g in gain_sets if g.observer_gain is not None]
+    k_o = float(np.exp(np.mean(np.log(observer)))) if observer else None
+    return GainSchedule(tuple(float(alphas[i]) for i in order),
+                        tuple(replace(gain_sets[i], observer_gain=None) for i in order), "alpha", k_o)
+
+
+def default_alphas(scenario: str) -> list[float]:
+    """Insertion factors tuned when none are given."""
+    if scenario == "insertion":
+        return [CASE_ALPHA[c] for c in ("c", "b", "a")]
+    return [CASE_ALPHA["d"] if scenario == "moving-trocar" else CASE_ALPHA["b"]]
+
+
+def tune(settings: TuneSettings, alphas: list[float], out: Path, progress: bool = True) -> dict:
+    """Tune at each α (one study each, named ``<study>-alpha<α>`` when there are several); write the
+    per-study outputs (in ``out/alpha<α>/`` when several) and, with several α, gain_schedule.json."""
+    results, gain_sets = {}, []
+    for alpha in alphas:
+        several = len(alphas) > 1
+        s = replace(settings, alpha=alpha, study=f"{settings.study}-alpha{alpha:.2f}" if several else settings.study)
+        study = optimize(s, progress)
+        gains, summary = write_outputs(study, s, out / f"alpha{alpha:.2f}" if several else out)
+        results[f"{alpha:.2f}"] = summary
+        gain_sets.append(gains)
+    if len(alphas) > 1:
+        schedule = schedule_from(alphas, gain_sets)
+        save_schedule(out / "gain_schedule.json", schedule, tuning={"study": settings.study, "per_alpha": results})
+    return results
