@@ -22,6 +22,7 @@ is smallest (so it improves every objective when any trial does).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import multiprocessing
@@ -59,9 +60,6 @@ SEARCH_SPACE: dict[str, tuple[float, float, bool]] = {
 }
 """name -> (low, high, log-scaled): stiffnesses [N/m, N m/rad] and the observer gain [1/s] on a log
 scale, damping ratios ζ (kd = 2·ζ·√kp) linear."""
-
-warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning, module=r"rcmqp\.|optuna\.")
-# heartbeat, retry and the multivariate sampler are marked experimental in Optuna; they are what we use.
 
 OBJECTIVES = ("tip_error_mm", "rcm_residual_mm", "torque_rate_nm_s")
 
@@ -171,12 +169,21 @@ def _objective(settings: TuneSettings):
 # --- storage, study, workers ---------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def _experimental():
+    """Optuna marks heartbeat, retry, metric names and the multivariate sampler experimental; we use them."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        yield
+
+
 def storage_for(settings: TuneSettings) -> RDBStorage:
     """The RDB storage with heartbeat and retry of the trials of dead workers."""
     kwargs = {"connect_args": {"timeout": 60}} if settings.storage.startswith("sqlite") else {"pool_pre_ping": True}
-    return RDBStorage(settings.storage, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
-                      grace_period=settings.grace_period,
-                      heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+    with _experimental():
+        return RDBStorage(settings.storage, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
+                          grace_period=settings.grace_period,
+                          heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
 
 
 def finished(study: optuna.Study) -> int:
@@ -192,7 +199,8 @@ def _advance(bar: tqdm, study: optuna.Study, count: int, target: int) -> None:
 
 
 def _sampler(seed: int) -> optuna.samplers.BaseSampler:
-    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10, multivariate=True)
+    with _experimental():
+        return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10, multivariate=True)
 
 
 def open_study(settings: TuneSettings, seed: int | None = None) -> optuna.Study:
@@ -203,7 +211,8 @@ def open_study(settings: TuneSettings, seed: int | None = None) -> optuna.Study:
                                 sampler=_sampler(settings.seed if seed is None else seed))
     stored = study.user_attrs.get("settings")
     if stored is None:
-        study.set_metric_names(list(OBJECTIVES))
+        with _experimental():
+            study.set_metric_names(list(OBJECTIVES))
         study.set_user_attr("settings", settings.identity())
     elif stored != settings.identity():
         raise InvalidInputError(f"study {settings.study!r} in {settings.storage} was made with {stored}, not "
@@ -237,37 +246,30 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
                        gc_after_trial=False)
 
 
-def _spawned_worker(settings: TuneSettings, index: int) -> None:
-    run_worker(settings, index)
-
-
 def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
     """Run (or resume) the study with ``settings.jobs`` workers and a progress bar over trials.
 
-    One job runs in this process (reproducible with the seed); more jobs are spawned processes that
-    share the storage. Raises if the target was not reached (e.g. the workers were killed).
+    This process is worker 0 (alone: reproducible with the seed); ``jobs − 1`` spawned processes
+    share the storage with it. Raises if the target was not reached (e.g. the workers were killed).
     """
     study = open_study(settings)
     reference(settings, study)
+    context = multiprocessing.get_context("spawn")
+    workers = [context.Process(target=run_worker, args=(settings, i), daemon=True) for i in range(1, settings.jobs)]
+    for w in workers:
+        w.start()
     bar = tqdm(total=settings.trials, initial=min(finished(study), settings.trials), unit="trial",
                desc=f"tune {settings.study}", disable=not progress)
     try:
-        if settings.jobs == 1:
-            run_worker(settings, 0, bar)
-        else:
-            context = multiprocessing.get_context("spawn")
-            workers = [context.Process(target=_spawned_worker, args=(settings, i), daemon=True)
-                       for i in range(settings.jobs)]
-            for w in workers:
-                w.start()
-            while any(w.is_alive() for w in workers):
-                time.sleep(0.5)
-                _advance(bar, study, finished(study), settings.trials)
-            failed = [w.exitcode for w in workers if w.exitcode != 0]
-            if failed:
-                print(f"tune: {len(failed)} of {settings.jobs} workers ended with exit codes {failed}", flush=True)
+        run_worker(settings, 0, bar)
+        while any(w.is_alive() for w in workers):  # they stop after their current trial
+            time.sleep(0.2)
+            _advance(bar, study, finished(study), settings.trials)
     finally:
         bar.close()
+    failed = [w.exitcode for w in workers if w.exitcode != 0]
+    if failed:
+        print(f"tune: {len(failed)} of {len(workers)} spawned workers ended with exit codes {failed}", flush=True)
     count = finished(study)
     if count < settings.trials:
         raise RcmqpError(f"study {settings.study!r} has {count} of {settings.trials} trials; run the command "
@@ -296,7 +298,8 @@ def write_trials(study: optuna.Study, path: Path) -> Path:
         for t in study.get_trials(deepcopy=False):
             duration = t.duration.total_seconds() if t.duration is not None else ""
             values = t.values if t.values is not None else [""] * len(OBJECTIVES)
-            retry = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
+            with _experimental():
+                retry = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
             w.writerow([t.number, t.state.name, t.user_attrs.get("worker", ""), duration, *values,
                         *(t.params.get(n, "") for n in names), t.user_attrs.get("failure", ""),
                         "" if retry is None else retry])

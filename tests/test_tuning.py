@@ -1,0 +1,220 @@
+"""``rcmqp tune``: workers sharing a study on SQLite and on a real PostgreSQL server, a killed worker
+and a crashed run, unstable trials, the seed, and the selection of best_gains.json."""
+
+from __future__ import annotations
+
+import csv
+import glob
+import os
+import pwd
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+from optuna.storages import RetryHeartbeatStaleTrialCallback
+from optuna.trial import TrialState
+
+from rcmqp.app.gains import load_gains
+from rcmqp.app.tuning import OBJECTIVES, TuneSettings, finished, open_study, optimize, select
+from rcmqp.cli.main import main
+from rcmqp.exceptions import InvalidInputError
+
+pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")  # retried_trial_number
+ROOT = Path(__file__).resolve().parents[1]
+FAST = ["--duration", "0.4", "--heartbeat-interval", "1", "--grace-period", "2", "--no-progress"]
+STUDY = "rcmqp-spiral"
+
+
+def _tune_command(out: Path, trials: int, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "rcmqp", "tune", "spiral", "--trials", str(trials), "--jobs", "2",
+            "--out", str(out), *FAST, *extra]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+
+
+def _load(storage: str, name: str = STUDY) -> optuna.Study | None:
+    """The study, or None while it does not exist yet (an SQLite file not yet made by the run)."""
+    if storage.startswith("sqlite:///") and not Path(storage.removeprefix("sqlite:///")).exists():
+        return None
+    try:
+        return optuna.load_study(study_name=name, storage=storage)
+    except KeyError:
+        return None
+
+
+def _wait(condition, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _running_trial_of_a_frozen_worker(storage: str):
+    """Freeze (SIGSTOP) the worker of a running trial, so that trial stays mid-run; None if it just finished."""
+    study = _load(storage)
+    if study is None or not study.get_trials(states=(TrialState.COMPLETE,)):
+        return None
+    for trial in study.get_trials(states=(TrialState.RUNNING,)):
+        if "worker" in trial.user_attrs:
+            pid = int(trial.user_attrs["worker"].rsplit(":", 1)[1])
+            os.kill(pid, signal.SIGSTOP)
+            if study._storage.get_trial(trial._trial_id).state == TrialState.RUNNING:
+                return trial, pid
+            os.kill(pid, signal.SIGCONT)
+    return None
+
+
+def _check_outputs(study: optuna.Study, out: Path) -> None:
+    """trials.csv lists every trial; best_gains.json is the Pareto trial of the documented rule."""
+    with (out / "trials.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["number"]) for r in rows] == [t.number for t in study.trials]
+    complete = [r for r in rows if r["state"] == "COMPLETE"]
+    values = np.array([[float(r[k]) for k in OBJECTIVES] for r in complete])
+    dominated = [bool(np.any(np.all(values <= v, axis=1) & np.any(values < v, axis=1))) for v in values]
+    front = values[~np.array(dominated)]
+    reference = np.asarray(study.user_attrs["reference"])
+    chosen = select(study)
+    assert np.max(chosen.values / reference) == pytest.approx(np.max(front / reference, axis=1).min(), rel=1e-12)
+    assert load_gains(out / "best_gains.json").kp_rcm == chosen.params["kp_rcm"]
+    assert (out / "pareto.png").stat().st_size > 10_000
+
+
+def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path):
+    out, trials = tmp_path / "tune", 8
+    storage = f"sqlite:///{(out / 'study.db').resolve()}"
+    run = subprocess.Popen(_tune_command(out, trials), env=_env(), start_new_session=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        victim, pid = _wait(lambda: _running_trial_of_a_frozen_worker(storage), 60, "a trial in progress")
+        os.kill(pid, signal.SIGKILL)  # one worker dies mid-trial; the other goes on
+        _wait(lambda: len(_load(storage).get_trials(states=(TrialState.COMPLETE,))) >= 3, 60, "3 complete trials")
+    finally:
+        os.killpg(run.pid, signal.SIGKILL)  # then the whole run crashes: main process and the other worker
+        run.wait()
+    study = _load(storage)
+    kept = {t.number: t.values for t in study.get_trials(states=(TrialState.COMPLETE,))}
+    assert finished(study) < trials
+    assert study.trials[victim.number].state in (TrialState.RUNNING, TrialState.FAIL)  # stale, or failed by the other
+
+    rerun = subprocess.run(_tune_command(out, trials), env=_env(), capture_output=True, text=True, timeout=120)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    study = _load(storage)
+    assert {n: study.trials[n].values for n in kept} == kept  # every completed trial kept as it was
+    assert trials <= finished(study) <= trials + 1  # two workers may each finish one trial past the target
+    assert not study.get_trials(states=(TrialState.RUNNING,))
+    killed = [t for t in study.trials if t.state == TrialState.FAIL and "failure" not in t.user_attrs]
+    assert victim.number in [t.number for t in killed]
+    retried = {RetryHeartbeatStaleTrialCallback.retried_trial_number(t) for t in study.trials}
+    assert {t.number for t in killed} <= retried  # each killed trial was queued again with its parameters
+    victim = study.trials[victim.number]
+    for t in study.trials:
+        if RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == victim.number:
+            assert t.params == victim.params
+    workers = {t.user_attrs["worker"] for t in study.trials if "worker" in t.user_attrs}
+    assert len(workers) >= 3  # two workers in the first run, two more in the rerun
+    _check_outputs(study, out)
+
+
+def _postgres_binaries() -> tuple[str, str] | None:
+    for initdb in [shutil.which("initdb"), *sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))]:
+        if initdb and os.access(initdb, os.X_OK):
+            pg_ctl = str(Path(initdb).with_name("pg_ctl"))
+            if os.access(pg_ctl, os.X_OK):
+                return initdb, pg_ctl
+    return None
+
+
+@pytest.fixture
+def postgres_url():
+    """A throwaway PostgreSQL server on a loopback port (as user postgres when run as root)."""
+    pytest.importorskip("psycopg2", reason="psycopg2 (the PostgreSQL driver) is not installed")
+    binaries = _postgres_binaries()
+    if binaries is None:
+        pytest.skip("PostgreSQL server binaries (initdb, pg_ctl) not found; .ci/run installs them "
+                    "(apt-get install postgresql)")
+    initdb, pg_ctl = binaries
+    base = Path(tempfile.mkdtemp(prefix="rcmqp-pg-"))
+    as_user: list[str] = []
+    if os.geteuid() == 0:  # the server refuses to run as root
+        try:
+            user = pwd.getpwnam("postgres")
+        except KeyError:
+            shutil.rmtree(base)
+            pytest.skip("running as root and there is no 'postgres' user to run the server as")
+        os.chown(base, user.pw_uid, user.pw_gid)
+        as_user = ["runuser", "-u", "postgres", "--"]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    data = base / "data"
+    subprocess.run([*as_user, initdb, "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8"],
+                   check=True, capture_output=True)
+    subprocess.run([*as_user, pg_ctl, "-D", str(data), "-l", str(base / "server.log"), "-w", "-t", "30", "-o",
+                    f"-p {port} -k {base} -c listen_addresses=127.0.0.1", "start"], check=True, capture_output=True)
+    try:
+        yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
+    finally:
+        subprocess.run([*as_user, pg_ctl, "-D", str(data), "-m", "immediate", "stop"], capture_output=True)
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_two_machines_share_a_study_on_postgresql(tmp_path, postgres_url):
+    """The cluster use: the same command started twice (as on two machines) against one server."""
+    command = [sys.executable, "-m", "rcmqp", "tune", "spiral", "--trials", "6", "--storage", postgres_url,
+               "--study", "cluster", *FAST]
+    runs = [subprocess.Popen([*command, "--out", str(tmp_path / name)], env=_env(), stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True) for name in ("one", "two")]
+    for run in runs:
+        assert run.wait(timeout=120) == 0, run.stderr.read()[-2000:]
+    study = _load(postgres_url, "cluster")
+    assert 6 <= finished(study) <= 7
+    assert len({t.user_attrs["worker"] for t in study.trials if "worker" in t.user_attrs}) == 2
+    assert not (tmp_path / "one" / "study.db").exists()
+    assert main(["tune", "spiral", "--trials", "6", "--storage", postgres_url, "--study", "cluster",
+                 "--out", str(tmp_path / "three"), *FAST]) == 0  # the target is met: nothing more runs
+    assert len(_load(postgres_url, "cluster").trials) == len(study.trials)
+    _check_outputs(study, tmp_path / "three")
+
+
+def _settings(out: Path, seed: int = 7) -> TuneSettings:
+    return TuneSettings("spiral", 0.5, STUDY, f"sqlite:///{out / 'study.db'}", duration=0.4, trials=3, seed=seed)
+
+
+def test_seed_reproduces_a_single_worker_study_and_unstable_trials_are_recorded(tmp_path):
+    studies = []
+    for name in ("one", "two"):
+        (tmp_path / name).mkdir()
+        settings = _settings(tmp_path / name)
+        open_study(settings).enqueue_trial({"kp_rcm": 20000.0, "kp_tip": 10000.0})  # far too stiff
+        studies.append(optimize(settings, progress=False))
+    one, two = ([(t.state, t.params, t.values) for t in s.trials] for s in studies)
+    assert one == two
+    assert len(one) == 3 and one[0][0] == TrialState.FAIL
+    failure = studies[0].trials[0].user_attrs["failure"]
+    assert "diverged" in failure or "safety stop" in failure
+    assert one[1][0] == TrialState.COMPLETE  # the default stiffness with the observer, queued by the tuner
+    assert finished(studies[0]) == 3  # the unstable trial counts
+    other = _settings(tmp_path / "three", seed=8)
+    (tmp_path / "three").mkdir()
+    three = optimize(other, progress=False)
+    assert [t.params for t in three.trials[2:]] != [t.params for t in studies[0].trials[2:]]
+
+
+def test_resuming_with_other_settings_is_refused(tmp_path):
+    open_study(_settings(tmp_path))
+    with pytest.raises(InvalidInputError, match="was made with"):
+        open_study(TuneSettings("spiral", 0.5, STUDY, f"sqlite:///{tmp_path / 'study.db'}", duration=1.0))
