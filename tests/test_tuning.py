@@ -87,8 +87,12 @@ def _check_outputs(study: optuna.Study, out: Path) -> None:
     dominated = [bool(np.any(np.all(values <= v, axis=1) & np.any(values < v, axis=1))) for v in values]
     front = values[~np.array(dominated)]
     reference = np.asarray(study.user_attrs["reference"])
+    better = front[np.all(front <= reference, axis=1)]
+    candidates = better if len(better) else front
+    lo, hi = np.log(candidates).min(axis=0), np.log(candidates).max(axis=0)
+    distance = np.sqrt((((np.log(candidates) - lo) / np.where(hi > lo, hi - lo, 1.0)) ** 2).sum(axis=1))
     chosen = select(study)
-    assert np.max(chosen.values / reference) == pytest.approx(np.max(front / reference, axis=1).min(), rel=1e-12)
+    np.testing.assert_array_equal(chosen.values, candidates[np.argmin(distance)])
     assert load_gains(out / "best_gains.json").kp_rcm == chosen.params["kp_rcm"]
     assert (out / "pareto.png").stat().st_size > 10_000
 

@@ -226,6 +226,8 @@ class DepthScheduledGains(Backend):
         self.alpha = float("nan")
         self.applied: np.ndarray | None = None
         self._t = 0.0
+        if getattr(inner, "fused_step", None) is not None:  # a backend that evaluates the whole step itself
+            self.fused_step = self._fused_step
 
     def bind(self, robot, stack) -> None:
         self.inner.bind(robot, stack)
@@ -251,16 +253,26 @@ class DepthScheduledGains(Backend):
     def solve(self, problem: Problem) -> np.ndarray:
         tau = self.inner.solve(problem)
         self.status = self.inner.status
-        self.alpha = self.insertion_factor(problem.q, problem.t)
+        self._schedule(problem.q, problem.t)
+        return tau
+
+    def _fused_step(self, terms, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        tau = self.inner.fused_step(terms, q, dq, t)
+        self.status = self.inner.status
+        self._schedule(q, t)
+        return tau
+
+    def _schedule(self, q: np.ndarray, t: float) -> None:
+        """Measure α at (q, t) and set the filtered scheduled gains on the tasks."""
+        self.alpha = self.insertion_factor(q, t)
         target = self.schedule.vector(self.alpha)
         if self.applied is None or self.smoothing == 0:
             self.applied = target
         else:
-            dt = max(problem.t - self._t, 0.0)
+            dt = max(t - self._t, 0.0)
             self.applied = self.applied + dt / (self.smoothing + dt) * (target - self.applied)
-        self._t = problem.t
+        self._t = t
         kp_rcm, z_rcm, kp_tip, z_tip, kp_null, z_null = np.where(_LOG, np.exp(self.applied), self.applied).tolist()
         self._rcm.set_gains(kp_rcm, 2.0 * z_rcm * math.sqrt(kp_rcm))
         self._tip.set_gains(kp_tip, 2.0 * z_tip * math.sqrt(kp_tip))
         self._null.set_gains(kp_null, 2.0 * z_null * math.sqrt(kp_null))
-        return tau

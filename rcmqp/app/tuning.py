@@ -15,9 +15,11 @@ a killed worker is failed once its heartbeat is stale and re-queued with the sam
 (``RetryHeartbeatStaleTrialCallback``); it does not count. Running the same command again resumes the study
 until ``trials`` trials have finished.
 
-Selection (:func:`select`): the reference is the default gains without observer, evaluated once per
-study; best_gains.json is the Pareto-optimal trial whose largest objective ratio to the reference
-is smallest (so it improves every objective when any trial does).
+Selection (:func:`select`), the balanced compromise of the Pareto front: the candidates are the
+Pareto-optimal trials no worse than the reference (the default gains without observer, evaluated
+once per study) in any objective, or the whole front if there are none. Each objective's logarithm
+is scaled to [0, 1] over the candidates; best_gains.json is the candidate nearest (Euclidean) to
+the ideal point 0, where every objective would be at its best.
 """
 
 from __future__ import annotations
@@ -255,7 +257,8 @@ def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
     study = open_study(settings)
     reference(settings, study)
     context = multiprocessing.get_context("spawn")
-    workers = [context.Process(target=run_worker, args=(settings, i), daemon=True) for i in range(1, settings.jobs)]
+    jobs = settings.jobs if finished(study) < settings.trials else 1  # nothing to do: no processes to spawn
+    workers = [context.Process(target=run_worker, args=(settings, i), daemon=True) for i in range(1, jobs)]
     for w in workers:
         w.start()
     bar = tqdm(total=settings.trials, initial=min(finished(study), settings.trials), unit="trial",
@@ -281,12 +284,17 @@ def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
 
 
 def select(study: optuna.Study) -> FrozenTrial:
-    """The Pareto-optimal trial whose largest objective ratio to the reference is smallest."""
+    """The chosen Pareto-optimal trial (see module doc)."""
     ref = np.asarray(study.user_attrs["reference"])
     front = study.best_trials
     if not front:
         raise RcmqpError(f"study {study.study_name!r} has no complete trial to choose from")
-    return min(front, key=lambda t: (float(np.max(np.asarray(t.values) / ref)), t.number))
+    better = [t for t in front if np.all(np.asarray(t.values) <= ref)]
+    candidates = better or front
+    logs = np.log([t.values for t in candidates])
+    span = np.ptp(logs, axis=0)
+    scaled = (logs - logs.min(axis=0)) / np.where(span > 0, span, 1.0)
+    return candidates[int(np.argmin(np.linalg.norm(scaled, axis=1)))]
 
 
 def write_trials(study: optuna.Study, path: Path) -> Path:
@@ -348,7 +356,8 @@ def write_outputs(study: optuna.Study, settings: TuneSettings, out: Path) -> tup
                "objectives": list(OBJECTIVES), "reference_default_gains": ref, "trial": chosen.number,
                "values": list(chosen.values), "ratio_to_reference": [v / r for v, r in zip(chosen.values, ref,
                                                                                           strict=True)],
-               "selection": "Pareto trial minimizing the largest objective ratio to the default gains",
+               "selection": "Pareto trials no worse than the default gains (else all of the front), log objectives "
+                            "scaled to [0, 1]: the one nearest to the ideal point",
                "trials_finished": finished(study)}
     save_gains(out / "best_gains.json", gains, tuning=summary)
     write_trials(study, out / "trials.csv")
