@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from rcmqp.app.experiments import Realism, base_scenario, case_scenario
 from rcmqp.app.gains import (
     DEFAULT_SMOOTHING,
+    DepthScheduledGains,
     GainSchedule,
     GainSet,
     lever_ratio,
@@ -32,6 +33,7 @@ from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.sim.sensing import SensedRobot
+from rcmqp.solvers.closed_form import ClosedForm
 
 SMOOTHING = DEFAULT_SMOOTHING
 LOW = GainSet(800.0, 0.8, 500.0, 1.2, 2.0, 0.9, 40.0)
@@ -214,3 +216,20 @@ def test_cli_run_and_table_take_a_gain_schedule(tmp_path, capsys):
     assert _observer_gain(args) == 50.0
     assert main(["table", "--out", str(tmp_path / "x"), "--gains", str(tmp_path / "s.json")]) == 2
     assert "rcmqp-gains" in capsys.readouterr().err
+
+
+def test_schedule_on_the_compiled_backend_matches_the_closed_form():
+    """The compiled backend evaluates the whole step itself; the schedule drives it the same way."""
+    from rcmqp.app.session import simulate
+    from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+
+    schedule = GainSchedule((0.2, 0.3), (GainSet(800.0, 1.0, 500.0, 1.0, 2.0, 1.0), GainSet(1600.0, 1.0, 1000.0)))
+    scenario = replace(case_scenario("d", base_scenario(0.3)), gain_schedule=schedule)
+    closed, _ = simulate(scenario, None, False)
+    compiled, metrics = simulate(scenario, CompiledClosedForm(jit=False), False)
+    assert metrics["controller"] == "closed-form-compiled+schedule"
+    assert hasattr(DepthScheduledGains(CompiledClosedForm(jit=False), schedule), "fused_step")  # stays fused
+    assert not hasattr(DepthScheduledGains(ClosedForm(), schedule), "fused_step")
+    np.testing.assert_allclose(compiled["tau"], closed["tau"], rtol=0, atol=1e-7)
+    unscheduled, _ = simulate(replace(scenario, gain_schedule=None), None, False)
+    assert np.abs(unscheduled["tau"] - closed["tau"]).max() > 1.0

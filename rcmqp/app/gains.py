@@ -229,6 +229,11 @@ class DepthScheduledGains(Backend):
         if getattr(inner, "fused_step", None) is not None:  # a backend that evaluates the whole step itself
             self.fused_step = self._fused_step
 
+    @property
+    def last_step(self):
+        """The inner backend's record of a fused step (what the log reads), if it has one."""
+        return getattr(self.inner, "last_step", None)
+
     def bind(self, robot, stack) -> None:
         self.inner.bind(robot, stack)
         self._model = robot.model
