@@ -44,8 +44,10 @@ def _env() -> dict[str, str]:
 
 def _load(storage: str, name: str = STUDY) -> optuna.Study | None:
     """The study, or None while it does not exist yet (an SQLite file not yet made by the run)."""
-    if storage.startswith("sqlite:///") and not Path(storage.removeprefix("sqlite:///")).exists():
-        return None
+    if storage.startswith("sqlite:///"):
+        if not Path(storage.removeprefix("sqlite:///")).exists():
+            return None
+        storage = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": 60}})
     try:
         return optuna.load_study(study_name=name, storage=storage)
     except KeyError:
@@ -119,7 +121,9 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
     study = _load(storage)
     assert {n: study.trials[n].values for n in kept} == kept  # every completed trial kept as it was
     assert trials <= finished(study) <= trials + 1  # two workers may each finish one trial past the target
-    assert not study.get_trials(states=(TrialState.RUNNING,))
+    # a process killed between creating a trial and its first heartbeat leaves it RUNNING for good
+    # (Optuna only fails trials whose heartbeat went stale); such a trial never sampled a gain
+    assert all(not t.params for t in study.get_trials(states=(TrialState.RUNNING,)))
     killed = [t for t in study.trials if t.state == TrialState.FAIL and "failure" not in t.user_attrs]
     assert victim.number in [t.number for t in killed]
     retried = {RetryHeartbeatStaleTrialCallback.retried_trial_number(t) for t in study.trials}

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import optuna
+import sqlalchemy
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 from tqdm import tqdm
@@ -179,13 +180,26 @@ def _experimental():
         yield
 
 
-def storage_for(settings: TuneSettings) -> RDBStorage:
-    """The RDB storage with heartbeat and retry of the trials of dead workers."""
+def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
+    """The RDB storage with heartbeat and retry of the trials of dead workers.
+
+    Machines that start together on an empty database race to create its tables; the loser's
+    attempt fails with an integrity error and is repeated (the tables exist by then).
+    """
     kwargs = {"connect_args": {"timeout": 60}} if settings.storage.startswith("sqlite") else {"pool_pre_ping": True}
-    with _experimental():
-        return RDBStorage(settings.storage, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
-                          grace_period=settings.grace_period,
-                          heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+
+    def connect() -> RDBStorage:
+        with _experimental():
+            return RDBStorage(settings.storage, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
+                              grace_period=settings.grace_period,
+                              heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
+
+    for attempt in range(attempts - 1):
+        try:
+            return connect()
+        except sqlalchemy.exc.IntegrityError:
+            time.sleep(0.5 * (attempt + 1))
+    return connect()
 
 
 def finished(study: optuna.Study) -> int:
