@@ -15,6 +15,7 @@ from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd
 from rcmqp.cli.options import add_controller_options, add_scenario_options, add_watch_options, scenario_from, watch_from
 from rcmqp.cli.robot import add_robot_command
 from rcmqp.cli.status import stop_exit_code
+from rcmqp.cli.tune import add_tune_command
 from rcmqp.exceptions import RcmqpError
 
 
@@ -79,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)
     add_bench_command(sub)
+    add_tune_command(sub)
     return parser
 
 
