@@ -29,7 +29,7 @@ def _controller(robot, rng, q):
         NullSpaceImpedance(),
     ])
     ctrl = Controller(robot, stack)
-    ctrl.reset(q + 0.1 * rng.standard_normal(robot.n))
+    ctrl.reset(q + 0.1 * rng.standard_normal(robot.n), check_trocar=False)  # trocar placed at q, not at q0
     return ctrl
 
 

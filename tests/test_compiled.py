@@ -50,7 +50,7 @@ def test_compiled_torque_and_log_quantities_equal_the_closed_form(robot, seed, f
     stack = _stack(robot, rng, q, feed_forward, posture)
     reference = Controller(robot, stack, ClosedForm(null_space_compensation=compensate))
     compiled = Controller(robot, stack, CompiledClosedForm(null_space_compensation=compensate, jit=False))
-    reference.reset(q + 0.1 * rng.standard_normal(robot.n))
+    reference.reset(q + 0.1 * rng.standard_normal(robot.n), check_trocar=False)  # trocar placed at q, not at q0
     for t in (0.0, rng.uniform(0.5, 19.0)):
         tau_ref = reference(q, dq, t)
         tau = compiled(q, dq, t)

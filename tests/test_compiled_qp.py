@@ -45,10 +45,10 @@ def _state(robot, seed: int):
     return q, dq, trocar, p_t + rng.uniform(-0.01, 0.01, 3)
 
 
-def _controller(robot, q, trocar, target, backend=None) -> Controller:
+def _controller(robot, q, trocar, target, backend=None, check_trocar: bool = True) -> Controller:
     stack = TaskStack([RCM(FixedPoint(trocar)), TipTracking(FixedPoint(target)), NullSpaceImpedance()])
     ctrl = Controller(robot, stack, backend)
-    ctrl.reset(q)
+    ctrl.reset(q, check_trocar)
     return ctrl
 
 
@@ -119,8 +119,8 @@ def test_infeasible_step_falls_back_to_the_clipped_closed_form(robot, plugin):
     q[0] = robot.limits.q_max[0] - 1e-3
     dq[0] = 2.5
     backend = CompiledQP(plugin, jit=False)
-    ctrl = _controller(robot, q, trocar, target, backend)
-    tau_cf = _controller(robot, q, trocar, target)(q, dq, 0.0)
+    ctrl = _controller(robot, q, trocar, target, backend, check_trocar=False)  # q[0] moved: trocar off too
+    tau_cf = _controller(robot, q, trocar, target, check_trocar=False)(q, dq, 0.0)
     tau = ctrl(q, dq, 0.0)
     assert backend.status == "fallback"
     assert backend.stage_log == (("weighted", False),)

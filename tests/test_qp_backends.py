@@ -68,10 +68,10 @@ def random_state(robot: RobotModel, terms: ModelTerms, seed: int):
     return q, dq, trocar, target
 
 
-def controller(robot, q, trocar, target, backend=None) -> Controller:
+def controller(robot, q, trocar, target, backend=None, check_trocar: bool = True) -> Controller:
     stack = TaskStack([RCM(FixedPoint(trocar)), TipTracking(FixedPoint(target)), NullSpaceImpedance()])
     ctrl = Controller(robot, stack, backend=backend)
-    ctrl.reset(q)
+    ctrl.reset(q, check_trocar)
     return ctrl
 
 
@@ -148,7 +148,7 @@ def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol,
     q[0] = robot.limits.q_max[0] - 1e-3
     dq[0] = 2.5
     be = backend(name, solver, robot, mode=mode)
-    ctrl = controller(robot, q, trocar, target, be)
+    ctrl = controller(robot, q, trocar, target, be, check_trocar=False)  # q[0] moved: the trocar is off too
     tau = ctrl(q, dq, 0.0)
     assert be.status in ("relaxed", "fallback")
     assert np.all(np.isfinite(tau))

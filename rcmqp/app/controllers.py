@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
+import pinocchio as pin
+
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend
@@ -63,3 +66,14 @@ def make_controller_backend(
             raise InvalidInputError("torque_limit_scale needs the robot model")
         chosen = Clipped(chosen, robot.limits.scaled_torque(torque_limit_scale).tau_max)
     return chosen, residual
+
+
+def check_holds_gravity(robot: RobotModel, tau_max: np.ndarray, q0: np.ndarray, what: str = "torque limits") -> None:
+    """Raise unless ±``tau_max`` [N m] can hold the arm against gravity at ``q0`` [rad] on every
+    joint (with torque limits below g(q0) the arm sinks from the first step); the message names
+    the joints and the numbers."""
+    g = pin.computeGeneralizedGravity(robot.model, robot.model.createData(), robot.check_configuration(q0, "q0"))
+    short = np.flatnonzero(np.abs(g) > tau_max)
+    if short.size:
+        joints = "; ".join(f"joint {i + 1} needs {abs(g[i]):.2f} N m, limit {tau_max[i]:.2f} N m" for i in short)
+        raise InvalidInputError(f"{what} cannot hold the arm against gravity at q0: {joints}")

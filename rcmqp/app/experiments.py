@@ -60,7 +60,9 @@ PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
 
 CASE_ALPHA = {"a": 0.75, "b": 0.50, "c": 0.25, "d": 0.25}
 TROCAR_AMPLITUDE = 0.04
-"""Moving-trocar amplitude [m] along z (at 0.2 Hz)."""
+"""Moving-trocar amplitude [m] along z of case d."""
+TROCAR_FREQUENCY = 0.2
+"""Moving-trocar frequency [Hz] of case d."""
 
 
 @dataclass(frozen=True)
@@ -212,7 +214,8 @@ def simulate_case(
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
     metrics.update(
         case=name, realism=realism.describe(), observer_gain=observer_gain,
-        trocar_amplitude_m=scenario.trocar_amplitude, trocar_feed_forward=scenario.trocar_feed_forward,
+        trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,
+        trocar_feed_forward=scenario.trocar_feed_forward,
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
     )
     observer = backend.arrays() if isinstance(backend, ObservedBackend) else None
@@ -253,8 +256,17 @@ def base_scenario(duration: float = 20.0, **overrides) -> SpiralScenario:
 def case_scenario(case: str, base: SpiralScenario, feed_forward: bool = True) -> SpiralScenario:
     """Scenario of Table I case a–d derived from ``base`` (α and trocar motion set by the case)."""
     amplitude = TROCAR_AMPLITUDE if case == "d" else 0.0
-    return replace(base, alpha=CASE_ALPHA[case], trocar_amplitude=amplitude, trocar_frequency=0.2,
+    return replace(base, alpha=CASE_ALPHA[case], trocar_amplitude=amplitude, trocar_frequency=TROCAR_FREQUENCY,
                    trocar_feed_forward=feed_forward)
+
+
+def insertion_cases(alpha: float | None = None) -> dict[str, float]:
+    """Run name → α of the insertion experiment: cases a–c, or the one α the user gave (named by
+    its Table I case if it is one)."""
+    if alpha is None:
+        return {case: CASE_ALPHA[case] for case in ("a", "b", "c")}
+    named = [case for case in ("a", "b", "c") if CASE_ALPHA[case] == alpha]
+    return {named[0] if named else f"alpha{alpha:.2f}": alpha}
 
 
 def case_dir(case: str, alpha: float, suffix: str = "") -> str:
@@ -309,12 +321,12 @@ def _write_summary(out: Path, results: dict[str, CaseResult], title: str, extra:
 
 
 def run_insertion(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                  observer_gain: float | None = None) -> dict[str, CaseResult]:
-    """Cases a–c (α = 0.75, 0.50, 0.25), one subdirectory each, plus summary.md/json."""
+                  observer_gain: float | None = None, alpha: float | None = None) -> dict[str, CaseResult]:
+    """Cases a–c (α = 0.75, 0.50, 0.25), or only ``alpha``; one subdirectory each, plus summary.md/json."""
     out = Path(out)
     results = {}
-    for case in ("a", "b", "c"):
-        scenario = case_scenario(case, base)
+    for case, case_alpha in insertion_cases(alpha).items():
+        scenario = replace(base, alpha=case_alpha, trocar_amplitude=0.0)
         result = simulate_case(case, scenario, realism, observer_gain, progress=progress)
         write_case(result, out / case_dir(case, scenario.alpha))
         results[case] = result
@@ -324,14 +336,20 @@ def run_insertion(base: SpiralScenario, realism: Realism, out: str | Path, progr
 
 
 def run_moving_trocar(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                      observer_gain: float | None = None) -> dict[str, CaseResult]:
-    """Case d with the ṗ_c, p̈_c feed-forward and, for comparison, without it."""
+                      observer_gain: float | None = None, amplitude: float | None = None,
+                      frequency: float | None = None) -> dict[str, CaseResult]:
+    """Case d with the ṗ_c, p̈_c feed-forward and, for comparison, without it. ``amplitude`` [m] /
+    ``frequency`` [Hz] replace case d's trocar motion (the runs are then named "moving", not "d")."""
     out = Path(out)
     results = {}
-    for key, ff in (("d", True), ("d_no_feedforward", False)):
-        scenario = case_scenario("d", base, feed_forward=ff)
+    amplitude = TROCAR_AMPLITUDE if amplitude is None else amplitude
+    frequency = TROCAR_FREQUENCY if frequency is None else frequency
+    name = "d" if (amplitude, frequency) == (TROCAR_AMPLITUDE, TROCAR_FREQUENCY) else "moving"
+    for key, ff in ((name, True), (f"{name}_no_feedforward", False)):
+        scenario = replace(case_scenario("d", base, feed_forward=ff), trocar_amplitude=amplitude,
+                           trocar_frequency=frequency)
         result = simulate_case(key, scenario, realism, observer_gain, progress=progress)
-        write_case(result, out / case_dir("d", scenario.alpha, "" if ff else "_no_feedforward"))
+        write_case(result, out / case_dir(name, scenario.alpha, "" if ff else "_no_feedforward"))
         results[key] = result
     table, _ = table_one(results)
     _write_summary(out, results, "moving trocar (case d), with and without ṗ_c, p̈_c feed-forward", "\n" + table)
@@ -340,9 +358,10 @@ def run_moving_trocar(base: SpiralScenario, realism: Realism, out: str | Path, p
 
 def run_flange_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
                     observer_gain: float = 50.0, force: float = 8.0) -> dict[str, CaseResult]:
-    """Spiral at α = 0.5 with a push at the flange, without and with observer compensation."""
+    """``base`` (the spiral at α = 0.5, static trocar, unless the caller set others) with a push
+    at the flange, without and with observer compensation."""
     out = Path(out)
-    scenario = replace(base, alpha=0.5, trocar_amplitude=0.0)
+    scenario = base
     results = {}
     for key, gain in (("without_observer", None), ("with_observer", observer_gain)):
         result = simulate_case(key, scenario, realism, gain, [flange_push(force)], progress=progress)
@@ -354,9 +373,10 @@ def run_flange_push(base: SpiralScenario, realism: Realism, out: str | Path, pro
 
 def run_nullspace_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
                        force: float = 6.0) -> dict[str, CaseResult]:
-    """Spiral at α = 0.5 with K_n,P = 5 N m/rad, without and with a push–pull on link 2."""
+    """``base`` (the spiral at α = 0.5, static trocar, unless the caller set others) with
+    K_n,P = 5 N m/rad, without and with a push–pull on link 2."""
     out = Path(out)
-    scenario = replace(base, alpha=0.5, trocar_amplitude=0.0, kp_null=5.0)
+    scenario = replace(base, kp_null=5.0)
     results = {}
     for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force)])):
         result = simulate_case(key, scenario, realism, None, pushes, progress=progress)

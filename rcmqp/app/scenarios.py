@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,8 +58,12 @@ class SpiralScenario:
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:
             raise InvalidInputError(f"alpha must be in (0, 1) (insertion depth α·L), got {self.alpha}")
-        if not self.duration > 0:
-            raise InvalidInputError(f"duration must be positive [s], got {self.duration}")
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise InvalidInputError(f"dt must be a positive, finite control period [s], got {self.dt}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise InvalidInputError(f"duration must be positive and finite [s], got {self.duration}")
+        if round(self.duration / self.dt) < 1:
+            raise InvalidInputError(f"duration {self.duration} s is shorter than one control period dt = {self.dt} s")
 
     @property
     def steps(self) -> int:
@@ -107,11 +112,8 @@ class SpiralScenario:
         robot = self.robot()
         model = controller_robot or robot
         controller = Controller(model, self.stack(model), backend)
-        controller.reset(self.q0)
+        controller.reset(self.q0)  # refuses a trocar off the shaft at q0
         tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
         simulation = Simulation(robot, self.trocar(robot), tissue, self.dt, self.realism)
         simulation.reset(self.q0)
-        rcm = controller.stack.levels[0][0]
-        controller.terms.update(self.q0, np.zeros(robot.n), 0.0)
-        rcm.check_on_shaft(controller.terms, robot.tool.length)
         return controller, simulation

@@ -11,6 +11,7 @@ from pathlib import Path
 from rcmqp.app.metrics import limit_violations, summarize
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
@@ -18,12 +19,30 @@ from rcmqp.solvers.base import Backend
 
 
 def write_json(path: Path, data: dict) -> None:
-    """Write JSON atomically (temporary file, then rename)."""
+    """Write JSON atomically (temporary file, then rename; no temporary file is left on failure)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def prepare_out(out: str | Path, option: str = "--out") -> Path:
+    """Create the output directory ``out`` and check that files can be written there, before any
+    simulation runs; raises :class:`~rcmqp.exceptions.InvalidInputError` naming ``option``."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out, suffix=".probe.tmp")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise InvalidInputError(f"{option} {str(out)!r} is not a writable directory: {err.strerror or err}") from None
+    return out
 
 
 def simulate(

@@ -18,8 +18,10 @@ from rcmqp.app.experiments import (
     run_table,
 )
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.cli.options import scenario_from
+from rcmqp.app.session import prepare_out
+from rcmqp.cli.options import GIVEN_ONLY, scenario_from
 from rcmqp.cli.status import stop_exit_code
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.sim.sensing import Sensing
 
 
@@ -64,15 +66,27 @@ def _base_from(args: argparse.Namespace) -> SpiralScenario:
     return scenario_from(args)
 
 
+def _refuse(args: argparse.Namespace, names: list[str], what: str) -> None:
+    given = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) is not None]
+    if given:
+        raise InvalidInputError(f"{what} does not take {', '.join(given)}")
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
-    """``rcmqp run NAME`` for the experiment names."""
-    base, realism, out = _base_from(args), realism_from(args), Path(args.out)
+    """``rcmqp run NAME`` for the experiment names. Scenario options the user gave are used:
+    ``--alpha`` runs only that insertion (insertion, flange-push, nullspace-push);
+    ``--trocar-amplitude`` / ``--trocar-frequency`` replace the trocar motion (moving-trocar, and
+    a moving trocar in the push experiments); options an experiment cannot use are refused."""
+    base, realism = _base_from(args), realism_from(args)
+    out = prepare_out(args.out)
     progress = not args.no_progress
     gain = args.observer_gain if args.with_observer else None
     if args.scenario == "insertion":
-        results = run_insertion(base, realism, out, progress, gain)
+        _refuse(args, ["trocar_amplitude", "trocar_frequency"], "rcmqp run insertion (static trocar, cases a–c)")
+        results = run_insertion(base, realism, out, progress, gain, args.alpha)
     elif args.scenario == "moving-trocar":
-        results = run_moving_trocar(base, realism, out, progress, gain)
+        _refuse(args, ["alpha"], "rcmqp run moving-trocar (case d, α = 0.25)")
+        results = run_moving_trocar(base, realism, out, progress, gain, args.trocar_amplitude, args.trocar_frequency)
     elif args.scenario == "flange-push":
         results = run_flange_push(base, realism, out, progress, args.observer_gain, args.push_force or 8.0)
     else:
@@ -87,8 +101,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_table(args: argparse.Namespace) -> int:
-    """``rcmqp table --out DIR``."""
+    """``rcmqp table --out DIR``: the paper's cases, so α and the trocar motion are not options."""
+    _refuse(args, list(GIVEN_ONLY), "rcmqp table (the paper's cases a–d)")
     base, realism = _base_from(args), realism_from(args)
+    prepare_out(args.out)
     gain = args.observer_gain if args.with_observer else None
     table, data = run_table(base, realism, args.out, not args.no_progress, gain)
     print(table)

@@ -8,9 +8,9 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from rcmqp.app.controllers import CONTROLLERS, make_controller_backend
+from rcmqp.app.controllers import CONTROLLERS, check_holds_gravity, make_controller_backend
 from rcmqp.app.experiments import EXPERIMENTS
-from rcmqp.app.session import run_and_write
+from rcmqp.app.session import prepare_out, run_and_write
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
 from rcmqp.cli.robot import add_robot_command
@@ -22,11 +22,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.scenario in EXPERIMENTS:
         return cmd_experiment(args)
     scenario = scenario_from(args)
+    prepare_out(args.out)
     robot = scenario.robot()
     backend, residual = make_controller_backend(
         args.controller, args.backend, args.solver, robot, args.torque_limit_scale
     )
     limits = robot.limits.scaled_torque(args.torque_limit_scale) if args.torque_limit_scale else None
+    if limits is not None:
+        check_holds_gravity(robot, limits.tau_max, scenario.q0, f"--torque-limit-scale {args.torque_limit_scale}")
     metrics = run_and_write(replace(scenario, residual=residual), args.out, backend, not args.no_progress,
                             name=args.scenario, limits=limits)
     keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "control_step_median_us",
@@ -43,7 +46,9 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     unknown = [c for c in names if c not in CONTROLLERS]
     if unknown or not names:
         raise RcmqpError(f"unknown controllers {unknown}; available: {', '.join(CONTROLLERS)}")
-    results = compare(scenario_from(args), names, args.out, not args.no_progress)
+    scenario = scenario_from(args)
+    prepare_out(args.out)
+    results = compare(scenario, names, args.out, not args.no_progress)
     print((Path(args.out) / "comparison.md").read_text())
     return 0 if results else 1
 

@@ -10,7 +10,7 @@ from rcmqp.app.scenarios import SpiralScenario
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """Options shared by every spiral-based command."""
-    p.add_argument("--alpha", type=float, default=0.5, help="insertion factor: trocar α·L from the tip (default 0.5)")
+    p.add_argument("--alpha", type=float, default=None, help="insertion factor: trocar α·L from the tip (default 0.5)")
     p.add_argument("--duration", type=float, default=20.0, help="spiral duration T [s] (default 20)")
     p.add_argument("--turns", type=float, default=4.0, help="helix turns (default 4)")
     p.add_argument("--kp-rcm", type=float, default=1500.0, help="RCM stiffness [N/m] (default 1500)")
@@ -18,19 +18,25 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kp-null", type=float, default=5.0, help="null-space stiffness [N m/rad] (default 5)")
     p.add_argument("--tissue-stiffness", type=float, default=300.0, help="trocar tissue [N/m], 0 = off (default 300)")
     p.add_argument("--tissue-damping", type=float, default=5.0, help="trocar tissue [N s/m] (default 5)")
-    p.add_argument("--trocar-amplitude", type=float, default=0.0, help="trocar motion along z [m] (default 0)")
-    p.add_argument("--trocar-frequency", type=float, default=0.2, help="trocar motion frequency [Hz] (default 0.2)")
+    p.add_argument("--trocar-amplitude", type=float, default=None, help="trocar motion along z [m] (default 0)")
+    p.add_argument("--trocar-frequency", type=float, default=None, help="trocar motion frequency [Hz] (default 0.2)")
     p.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
     p.add_argument("--trocar-offset", type=float, default=0.0,
                    help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+GIVEN_ONLY = ("alpha", "trocar_amplitude", "trocar_frequency")
+"""Scenario options whose default is None on the command line, so that an experiment can tell
+whether the user gave them (``None``: the SpiralScenario default, or the experiment's own)."""
+
+
 def scenario_from(args: argparse.Namespace) -> SpiralScenario:
+    given = {name: getattr(args, name) for name in GIVEN_ONLY if getattr(args, name) is not None}
     return SpiralScenario(
-        alpha=args.alpha, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
+        **given, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
-        trocar_amplitude=args.trocar_amplitude, trocar_frequency=args.trocar_frequency, tool_mass=args.tool_mass,
+        tool_mass=args.tool_mass,
         trocar_offset=args.trocar_offset,
     )
 

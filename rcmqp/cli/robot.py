@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rcmqp.app.controllers import make_controller_backend
+from rcmqp.app.controllers import check_holds_gravity, make_controller_backend
+from rcmqp.app.session import prepare_out
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
 from rcmqp.cli.status import SAFETY_STOP_EXIT
 from rcmqp.exceptions import RcmqpError
@@ -43,6 +44,8 @@ def add_robot_command(sub) -> None:
             args.controller, args.backend, args.solver, scenario.robot(), args.torque_limit_scale
         )
         scenario = replace(scenario, residual=residual)
+        if args.out is not None:
+            prepare_out(args.out)
         safety = SafetyLayer(ramp_time=DEFAULT_RAMP_TIME if args.ramp_time is None else args.ramp_time,
                              step_budget=args.budget_us * 1e-6)
         dry = args.dry_run or args.ip is None
@@ -60,6 +63,11 @@ def add_robot_command(sub) -> None:
             scenario = replace(scenario, q0=q0)  # trocar and references from where the arm is
             controller, _ = scenario.build(backend)
             what = f"FR3 at {args.ip}"
+        if args.torque_limit_scale is not None:
+            limits = scenario.robot().limits.scaled_torque(args.torque_limit_scale)
+            check_holds_gravity(controller.robot, limits.tau_max, scenario.q0,
+                                f"--torque-limit-scale {args.torque_limit_scale}")
+        if not dry:
             if not args.yes and input(f"torque control of the {what} for {scenario.duration} s; "
                                       "workspace clear, E-stop in hand? [y/N] ").strip().lower() != "y":
                 print("aborted")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
@@ -11,6 +13,32 @@ from rcmqp.model.robot import RobotModel
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.tasks import RCM, TipTracking
+
+
+def _check_point_trajectory(name: str, trajectory) -> None:
+    """Raise unless ``trajectory(0.0)`` gives three finite (3,) arrays (p, v, a) [m, m/s, m/s²]."""
+    try:
+        values = trajectory(0.0)
+        p, v, a = values
+    except (TypeError, ValueError) as err:
+        raise InvalidInputError(f"{name}(t) must return (p, v, a), three (3,) arrays; got an error: {err}") from None
+    for what, x in (("p", p), ("v", v), ("a", a)):
+        x = np.asarray(x)
+        if x.shape != (3,) or not np.issubdtype(x.dtype, np.number) or not np.all(np.isfinite(x)):
+            raise InvalidInputError(f"{name}(t) must return finite (3,) arrays (p, v, a); {what} at t=0 is {x!r}")
+
+
+def _check_state(n: int, q, dq, t) -> None:
+    for name, x in (("q", q), ("dq", dq)):
+        if not isinstance(x, np.ndarray):
+            raise InvalidInputError(f"controller: {name} must be a numpy array of shape ({n},), got {type(x).__name__}")
+        if x.shape != (n,):
+            raise InvalidInputError(f"controller: q and dq must have shape ({n},), got {q.shape} and {dq.shape}")
+        if not math.isfinite(x.dot(x)) and not np.all(np.isfinite(x)):
+            raise InvalidInputError(f"controller: {name} contains NaN or inf: {x!r}")
+    if not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
+        raise InvalidInputError(f"controller: t must be a finite time [s], got {t!r}")
 
 
 class Controller:
@@ -28,19 +56,35 @@ class Controller:
         self.stack = stack
         self.backend = backend or ClosedForm()
         self.terms = ModelTerms(robot)
+        for task in stack.tasks:
+            if isinstance(task, RCM):
+                _check_point_trajectory(f"{task.name}: trocar", task.trocar)
+            elif isinstance(task, TipTracking):
+                _check_point_trajectory(f"{task.name}: reference", task.reference)
         stack.bind(self.terms)
         self.backend.bind(robot, stack)
         self.problem: Problem | None = None
 
-    def reset(self, q0: np.ndarray) -> None:
-        """Set the initial configuration (null-space reference) and reset the backend's state."""
-        self.stack.reset(self.robot.check_configuration(q0, "q0"))
+    def reset(self, q0: np.ndarray, check_trocar: bool = True) -> None:
+        """Set the initial configuration (null-space reference) and reset the backend's state.
+
+        With ``check_trocar`` the RCM trocar must lie on the tool shaft at q0 at t = 0 (within
+        5 mm; :meth:`rcmqp.tasks.RCM.check_on_shaft`), else the run would start by yanking the
+        tool towards it. Off only for evaluations at arbitrary states (tests of the algebra).
+        """
+        q0 = self.robot.check_configuration(q0, "q0")
+        if check_trocar:
+            self.terms.update(q0, np.zeros(self.robot.n), 0.0)
+            for task in self.stack.tasks:
+                if isinstance(task, RCM):
+                    task.check_on_shaft(self.terms, self.robot.tool.length)
+        self.stack.reset(q0)
         self.backend.reset()
 
     def __call__(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        n = self.robot.n
-        if q.shape != (n,) or dq.shape != (n,):
-            raise InvalidInputError(f"controller: q and dq must have shape ({n},), got {q.shape} and {dq.shape}")
+        """Full joint torque [N m] at joint positions q [rad], velocities dq [rad/s] (numpy arrays of
+        shape (n,), finite) and time t [s]."""
+        _check_state(self.robot.n, q, dq, t)
         fused = getattr(self.backend, "fused_step", None)
         if fused is not None:  # the backend evaluates the whole step itself (CompiledClosedForm)
             self.problem = None

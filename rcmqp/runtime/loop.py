@@ -283,9 +283,13 @@ def run_session(
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=out, suffix=".json.tmp")
-            with os.fdopen(fd, "w") as f:
-                json.dump(result, f, indent=2)
-            os.replace(tmp, out / "metrics.json")
+            try:
+                with os.fdopen(fd, "w") as f:
+                    json.dump(result, f, indent=2)
+                os.replace(tmp, out / "metrics.json")
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
         return result
 
     try:

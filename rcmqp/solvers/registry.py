@@ -42,6 +42,14 @@ def make_backend(
     torque_limit_scale multiplies tau_max. Other keywords go to the backend (mode, dt, eps_abs,
     max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp.formulation.QPSettings`).
     """
+    try:
+        return _make(name, solver, robot, limits, torque_limit_scale, options)
+    except TypeError as err:  # a keyword the backend's constructor does not take
+        raise InvalidInputError(f"backend {name!r}: unsupported option(s) {sorted(options)} ({err})") from None
+
+
+def _make(name: str, solver: str | None, robot, limits: JointLimits | None, torque_limit_scale: float | None,
+          options: dict) -> Backend:
     key = name.lower().replace("_", "-")
     if key == "closed-form":
         if solver is not None or options:
