@@ -14,6 +14,7 @@ from rcmqp.app.session import prepare_out, run_and_write
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
 from rcmqp.cli.robot import add_robot_command
+from rcmqp.cli.robustness import add_robustness_command
 from rcmqp.cli.status import stop_exit_code
 from rcmqp.exceptions import RcmqpError
 
@@ -82,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)
     add_bench_command(sub)
+    add_robustness_command(sub)
     return parser
 
 

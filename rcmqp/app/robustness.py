@@ -1,0 +1,178 @@
+"""The robustness grid: the paper's spiral off the ideal, one simulated cell per combination of
+command delay, observer, encoder noise, controller mass error and insertion case.
+
+Every cell runs :func:`rcmqp.app.experiments.simulate_case` with the FR3 realism of
+:mod:`rcmqp.app.experiments` (joint friction and armature, estimated velocity, torque-rate limit)
+and the cell's delay, noise and mass error in place of the defaults. Cells run in parallel
+processes.
+
+Stability criterion (documented, as stored in ``robustness.json``): a cell is **stable** when the
+run reaches its end without a safety stop, i.e. every state and command stayed finite and the RCM
+residual stayed within the task-space monitor's threshold (5 mm,
+:data:`rcmqp.runtime.safety.DEFAULT_RCM_THRESHOLD`) at every step. Accuracy is reported beside it
+(tip and RCM mean errors, peak torque, share of rate-limited steps), not folded into it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from rcmqp.app.experiments import Realism, base_scenario, case_scenario, simulate_case
+from rcmqp.app.session import write_json
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.runtime.safety import DEFAULT_RCM_THRESHOLD
+
+DELAYS = (0, 1, 2)
+"""Command delay [control periods]."""
+OBSERVERS = (False, True)
+"""Momentum-observer compensation off / on (K_O = :data:`OBSERVER_GAIN`)."""
+NOISES = (0.0, 5e-7, 1e-5)
+"""Encoder noise standard deviation [rad]."""
+MASS_ERRORS = (-0.2, 0.0, 0.2)
+"""Controller model mass error (links and tool) relative to the simulated arm."""
+CASES = ("a", "d")
+"""Table I cases: a (α = 0.75, static trocar) and d (α = 0.25, moving trocar)."""
+PAPER_DURATION, PAPER_TURNS = 20.0, 4.0
+"""The spiral of the Table I runs: 4 turns in 20 s. A cell of ``duration`` T runs T/20 of it at the
+same path speed (T/5 turns), so a shorter grid is the start of the same motion, not a faster one."""
+OBSERVER_GAIN = 50.0
+"""K_O [1/s] of the observer cells."""
+
+CRITERION = (f"stable = the run reached its end without a safety stop: states and commands finite and the RCM "
+             f"residual within the monitor threshold ({DEFAULT_RCM_THRESHOLD * 1e3:.0f} mm) at every step")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid point (see the module constants for units)."""
+
+    case: str
+    delay_steps: int
+    observer: bool
+    noise_std: float
+    mass_error: float
+
+    @property
+    def name(self) -> str:
+        return (f"{self.case}_delay{self.delay_steps}_{'obs' if self.observer else 'noobs'}_noise{self.noise_std:g}"
+                f"_mass{self.mass_error:+.0%}")
+
+
+def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers: Sequence[bool] = OBSERVERS,
+         noises: Sequence[float] = NOISES, mass_errors: Sequence[float] = MASS_ERRORS) -> list[Cell]:
+    """All combinations, in a fixed order."""
+    unknown = [c for c in cases if c not in ("a", "b", "c", "d")]
+    if unknown:
+        raise InvalidInputError(f"robustness cases must be Table I cases a–d, got {unknown}")
+    for name, values in (("delays", delays), ("noises", noises), ("mass_errors", mass_errors)):
+        if not len(values):
+            raise InvalidInputError(f"robustness: {name} must not be empty")
+    if any(int(d) != d or d < 0 for d in delays):
+        raise InvalidInputError(f"robustness delays must be non-negative integers [periods], got {list(delays)}")
+    if any(not (np.isfinite(n) and n >= 0) for n in noises):
+        raise InvalidInputError(f"robustness noises must be non-negative [rad], got {list(noises)}")
+    if any(not (np.isfinite(m) and m > -1) for m in mass_errors):
+        raise InvalidInputError(f"robustness mass errors must be > -1 (relative), got {list(mass_errors)}")
+    return [Cell(c, int(d), bool(o), float(n), float(m))
+            for c, d, o, n, m in itertools.product(cases, delays, observers, noises, mass_errors)]
+
+
+def run_cell(cell: Cell, duration: float) -> dict:
+    """Simulate one cell for ``duration`` [s] (at the paper's path speed); its JSON-ready result."""
+    realism = Realism()
+    realism = replace(realism, link_mass_scale=1.0 + cell.mass_error, tool_mass_scale=1.0 + cell.mass_error,
+                      sensing=replace(realism.sensing, delay_steps=cell.delay_steps, noise_std=cell.noise_std))
+    scenario = case_scenario(cell.case, base_scenario(duration, turns=PAPER_TURNS * duration / PAPER_DURATION))
+    start = time.perf_counter()
+    result = simulate_case(cell.name, scenario, realism, OBSERVER_GAIN if cell.observer else None, progress=False)
+    m = result.metrics
+    tau = result.arrays["tau"]
+    rate = np.abs(np.diff(tau, axis=0)).max(axis=1) if len(tau) > 1 else np.zeros(0)
+    limit = realism.sensing.torque_rate_limit * scenario.dt
+    return {
+        **asdict(cell), "name": cell.name, "stable": m["stop_reason"] is None,
+        "stop_reason": m["stop_reason"],
+        "stop_time_s": None if m["stop_step"] is None else m["stop_step"] * scenario.dt,
+        "tip_error_mean_abs_m": m["tip_error_mean_abs_m"], "tip_error_max_abs_m": m["tip_error_max_abs_m"],
+        "rcm_residual_mean_abs_m": m["rcm_residual_mean_abs_m"], "rcm_residual_max_abs_m": m["rcm_residual_max_abs_m"],
+        "torque_peak_nm": m["torque_peak_nm"],
+        "rate_limited_share": float(np.mean(rate >= limit * (1 - 1e-9))) if len(rate) else 0.0,
+        "steps": m["steps"], "wall_time_s": time.perf_counter() - start,
+    }
+
+
+def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int | None = None,
+             progress: bool = True) -> dict:
+    """Run ``cells`` in ``jobs`` processes (default: all cores); write robustness.json and
+    robustness.png into ``out``; return the JSON-ready summary."""
+    if not (np.isfinite(duration) and duration > 0):
+        raise InvalidInputError(f"robustness --duration must be positive and finite [s], got {duration}")
+    jobs = jobs or os.cpu_count() or 1
+    if jobs < 1:
+        raise InvalidInputError(f"robustness --jobs must be at least 1, got {jobs}")
+    base_scenario(duration)  # refuse a bad duration here, not in every worker
+    out = Path(out)
+    results: list[dict] = []
+    with ProcessPoolExecutor(max_workers=min(jobs, len(cells))) as pool:
+        futures = [pool.submit(run_cell, cell, duration) for cell in cells]
+        for future in tqdm(as_completed(futures), total=len(futures), desc="robustness cells", unit="cell",
+                           disable=not progress):
+            results.append(future.result())
+    order = {cell.name: i for i, cell in enumerate(cells)}
+    results.sort(key=lambda r: order[r["name"]])
+    summary = {
+        "criterion": CRITERION, "duration_s": duration, "observer_gain": OBSERVER_GAIN,
+        "realism": Realism().describe(), "stable_cells": sum(r["stable"] for r in results),
+        "unstable_cells": [r["name"] for r in results if not r["stable"]], "cells": results,
+    }
+    write_json(out / "robustness.json", summary)
+    plot_heatmap(results, out / "robustness.png", duration)
+    return summary
+
+
+def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> Path:
+    """Mean RCM residual norm [mm] (log colour scale) per cell; rows case × observer × delay,
+    columns noise × mass error; unstable cells crossed and labelled with their stop time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
+
+    row_keys = sorted({(r["case"], r["observer"], r["delay_steps"]) for r in results})
+    col_keys = sorted({(r["noise_std"], r["mass_error"]) for r in results})
+    values = np.full((len(row_keys), len(col_keys)), np.nan)
+    cells = {}
+    for r in results:
+        i = row_keys.index((r["case"], r["observer"], r["delay_steps"]))
+        j = col_keys.index((r["noise_std"], r["mass_error"]))
+        values[i, j] = max(float(np.linalg.norm(r["rcm_residual_mean_abs_m"])) * 1e3, 1e-6)
+        cells[i, j] = r
+    fig, ax = plt.subplots(figsize=(1.1 * len(col_keys) + 3, 0.45 * len(row_keys) + 2))
+    norm = LogNorm(vmin=max(np.nanmin(values), 1e-6), vmax=max(np.nanmax(values), 1e-5))
+    image = ax.imshow(values, cmap="viridis", norm=norm, aspect="auto")
+    for (i, j), r in cells.items():
+        if r["stable"]:
+            ax.text(j, i, f"{values[i, j]:.2g}", ha="center", va="center", fontsize=7, color="w")
+        else:
+            ax.text(j, i, f"✕ {r['stop_time_s']:.1f}s", ha="center", va="center", fontsize=7, color="r", weight="bold")
+    ax.set_xticks(range(len(col_keys)), [f"noise {n:g}\nmass {m:+.0%}" for n, m in col_keys], fontsize=7)
+    ax.set_yticks(range(len(row_keys)), [f"{c} {'obs' if o else 'no obs'} delay {d}" for c, o, d in row_keys],
+                  fontsize=7)
+    ax.set_title(f"mean RCM residual [mm] over {duration:g} s; ✕ = safety stop (unstable) at the time shown",
+                 fontsize=9)
+    fig.colorbar(image, ax=ax, label="mean RCM residual [mm]")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,48 @@
+"""The robustness grid on a tiny grid: cells in parallel processes, robustness.json per cell with
+the documented stability criterion, and the heatmap."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from rcmqp.app.robustness import CRITERION, grid
+from rcmqp.cli.main import main
+from rcmqp.exceptions import InvalidInputError
+
+
+def test_tiny_grid_writes_json_and_heatmap(tmp_path, capsys):
+    out = tmp_path / "rob"
+    argv = ["robustness", "--out", str(out), "--duration", "0.5", "--jobs", "2", "--delays", "0",
+            "--observer", "off,on", "--noises", "0", "--mass-errors", "0", "--cases", "a", "--no-progress"]
+    assert main(argv) == 0
+    data = json.loads((out / "robustness.json").read_text())
+    assert data["criterion"] == CRITERION and data["duration_s"] == 0.5
+    assert [c["name"] for c in data["cells"]] == ["a_delay0_noobs_noise0_mass+0%", "a_delay0_obs_noise0_mass+0%"]
+    for cell in data["cells"]:
+        assert cell["stable"] and cell["stop_reason"] is None and cell["steps"] == 500
+        assert cell["rcm_residual_max_abs_m"] < 1e-4 and 0 < cell["torque_peak_nm"] < 87
+        assert len(cell["tip_error_mean_abs_m"]) == 3
+    assert data["stable_cells"] == 2 and data["unstable_cells"] == []
+    assert (out / "robustness.png").stat().st_size > 0
+    assert "2 of 2 cells stable" in capsys.readouterr().out
+
+
+def test_unstable_cell_is_reported(tmp_path):
+    """A cell the monitor stops counts as unstable: here 20 % too little model mass, two periods
+    of delay and 1e-5 rad noise at α = 0.25 with the moving trocar."""
+    out = tmp_path / "rob"
+    argv = ["robustness", "--out", str(out), "--duration", "1", "--jobs", "1", "--delays", "2", "--observer", "off",
+            "--noises", "1e-5", "--mass-errors", "-0.2", "--cases", "d", "--no-progress"]
+    assert main(argv) == 0
+    (cell,) = json.loads((out / "robustness.json").read_text())["cells"]
+    assert not cell["stable"] and "RCM residual" in cell["stop_reason"] and cell["stop_time_s"] < 1.0
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [({"cases": ["e"]}, "cases"), ({"delays": [-1]}, "delays"),
+                                               ({"noises": [float("nan")]}, "noises"),
+                                               ({"mass_errors": [-1.0]}, "mass errors")])
+def test_bad_grid(kwargs, match):
+    with pytest.raises(InvalidInputError, match=match):
+        grid(**kwargs)
