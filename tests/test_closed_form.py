@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -9,10 +10,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rcmqp import ClosedForm, Controller, TaskStack
+from rcmqp.app.metrics import summarize
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import simulate
 from rcmqp.app.trajectory import FixedPoint, Spiral
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from tests.conftest import random_state, tool_points
 
@@ -88,16 +91,64 @@ def test_closed_form_rejects_rank_deficient_constraint(robot):
         Controller(robot, TaskStack([RCM(FixedPoint(0.5 * (p_r + p_t)), residual="3d"), TipTracking(FixedPoint(p_t))]))
 
 
-def test_closed_loop_spiral_is_exact_with_perfect_model():
-    """20 s spiral at α = 0.5 in MuJoCo, same model, no tissue (issue 2's exactness criteria)."""
-    arrays, metrics = simulate(SpiralScenario(alpha=0.5, duration=20.0), progress=False)
-    assert metrics["steps"] == 20000
+class Recorded(SimulatedRobot):
+    """The simulated robot, recording per step the state the controller read, MuJoCo's joint
+    acceleration of that step and the controller's designed RCM and tip accelerations."""
+
+    def __init__(self, simulation, controller) -> None:
+        super().__init__(simulation)
+        self.controller = controller
+        self.rows: list[tuple] = []
+
+    def write(self, command) -> None:
+        super().write(command)
+        p = self.controller.problem
+        self.rows.append((p.q.copy(), p.dq.copy(), p.t, self.simulation.data.qacc.copy(),
+                          p.levels[0].acc_des.copy(), p.levels[1].acc_des[:3].copy()))
+
+
+def _mujoco_points(simulation, data, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """RCM residual B_rᵀ (p_r − p_c(t)) and tip position [m] at q from MuJoCo's own kinematics
+    (evaluated in the scratch ``data``)."""
+    data.qpos[:] = q
+    mujoco.mj_kinematics(simulation.model, data)
+    rotation = data.site_xmat[simulation.ref_site].reshape(3, 3)
+    residual = rotation[:, :2].T @ (data.site_xpos[simulation.ref_site] - simulation.trocar(t)[0])
+    return residual, data.site_xpos[simulation.tip_site].copy()
+
+
+# The check below differentiates MuJoCo's forward kinematics twice along the path
+# q(s) = q + s q̇ + s²/2 q̈ (q̈ from MuJoCo), t + s, with a central difference of step S: truncation
+# ~S²·|d⁴x/ds⁴| plus round-off ~1e-16/S² ≈ 1e-8 m/s² (2e-8 measured on these runs). A missing term
+# of the RCM bias (ω×(ω×d), the Coriolis 2ω×v_rel, α×d, p̈_c) changes the RCM acceleration by
+# 1e-3..4e-3 m/s² on the same runs, while the library's own rows still agree with themselves.
+S = 1e-4
+TOL_ACC_INDEPENDENT = 1e-6
+
+
+@pytest.mark.parametrize(("duration", "amplitude"), [(20.0, 0.0), (5.0, 0.04)])
+def test_closed_loop_spiral_is_exact_with_perfect_model(duration, amplitude):
+    """Spiral at α = 0.5 in MuJoCo, same model, no tissue (static and moving trocar). Besides the
+    run's own rows, the RCM residual and tip accelerations that MuJoCo realizes, from MuJoCo's
+    kinematics (not pinocchio's) and MuJoCo's q̈, must equal the designed ones."""
+    scenario = SpiralScenario(alpha=0.5, duration=duration, trocar_amplitude=amplitude)
+    controller, simulation = scenario.build()
+    io = Recorded(simulation, controller)
+    log = run_loop(controller, io, scenario.steps, RunLog(scenario.steps, 7, 2), False)
+    metrics = summarize(log.arrays(), scenario.dt, 0.0, "closed-form", 0.5)
+    assert metrics["steps"] == scenario.steps
     assert max(metrics["rcm_residual_mean_abs_m"]) < 1e-5
     assert max(metrics["tip_error_mean_abs_m"]) < 1e-4
-    # designed accelerations realized by the simulator at every control step
+    # the library's rows with MuJoCo's joint acceleration, at every control step
     assert metrics["constraint_acc_error_max"] < 1e-9
     assert metrics["task_acc_error_max"] < 1e-9
-    assert np.all(np.isfinite(arrays["tau"]))
+    # independent: d²/ds² of MuJoCo's kinematics along the realized motion, every 10th step
+    scratch = mujoco.MjData(simulation.model)
+    for q, dq, t, qacc, rcm_des, tip_des in io.rows[::10]:
+        (r_m, tip_m), (r_0, tip_0), (r_p, tip_p) = (
+            _mujoco_points(simulation, scratch, q + s * dq + 0.5 * s * s * qacc, t + s) for s in (-S, 0.0, S))
+        np.testing.assert_allclose((r_p - 2 * r_0 + r_m) / S**2, rcm_des, rtol=0, atol=TOL_ACC_INDEPENDENT)
+        np.testing.assert_allclose((tip_p - 2 * tip_0 + tip_m) / S**2, tip_des, rtol=0, atol=TOL_ACC_INDEPENDENT)
 
 
 @settings(max_examples=30, deadline=None)

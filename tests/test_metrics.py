@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcmqp.app.metrics import high_frequency_energy, limit_violations, summarize
+from rcmqp.app.metrics import high_frequency_energy, joint_limit_figures, limit_violations, summarize
 
 DT = 1e-3
 
@@ -57,3 +57,29 @@ def test_limit_violations_use_the_full_torque():
     assert v["max_torque_rate_violation_nm_s"] == pytest.approx(1000.0)  # 2 N m in 1 ms
     held = limit_violations(_log(), DT, np.ones(2), np.ones(2))
     assert held == {"max_torque_limit_violation_nm": 0.0, "max_torque_rate_violation_nm_s": 0.0}
+
+
+def test_joint_limit_figures_on_a_known_excursion():
+    q_min, q_max, dq_max = np.array([-1.0, -2.0]), np.array([1.0, 2.0]), np.array([2.0, 4.0])
+    steps = 100
+    log = {"q": np.zeros((steps, 2)), "dq": np.full((steps, 2), 0.5)}
+    held = joint_limit_figures(log, q_min, q_max, dq_max)
+    assert held == {"max_joint_velocity_ratio": 0.25, "max_joint_position_violation_rad": 0.0}
+    log["q"][40] = [0.3, -2.03]  # 3e-2 rad below joint 2's lower limit
+    log["q"][41] = [1.01, 0.0]  # 1e-2 rad above joint 1's upper limit
+    log["dq"][70] = [-3.0, 1.0]  # joint 1 at 1.5 × its velocity limit
+    figures = joint_limit_figures(log, q_min, q_max, dq_max)
+    assert figures["max_joint_velocity_ratio"] == pytest.approx(1.5, abs=1e-15)
+    assert figures["max_joint_position_violation_rad"] == pytest.approx(0.03, abs=1e-12)
+
+
+def test_metrics_json_has_the_joint_limit_figures(tmp_path):
+    import json
+
+    from rcmqp.app.scenarios import SpiralScenario
+    from rcmqp.app.session import run_and_write
+
+    run_and_write(SpiralScenario(duration=0.3, turns=0.3), tmp_path, progress=False)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert 0.0 < metrics["max_joint_velocity_ratio"] < 1.0
+    assert metrics["max_joint_position_violation_rad"] == 0.0

@@ -23,7 +23,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from rcmqp.app.metrics import summarize
+from rcmqp.app.metrics import joint_limit_figures, summarize
 from rcmqp.app.plots import plot_run
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
@@ -212,6 +212,8 @@ def simulate_case(
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
+    limits = controller.robot.limits
+    metrics.update(joint_limit_figures(arrays, limits.q_min, limits.q_max, limits.dq_max))
     metrics.update(
         case=name, realism=realism.describe(), observer_gain=observer_gain,
         trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,

@@ -31,6 +31,21 @@ def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray,
     }
 
 
+def joint_limit_figures(log: dict[str, np.ndarray], q_min: np.ndarray, q_max: np.ndarray, dq_max: np.ndarray) -> dict:
+    """``max_joint_velocity_ratio``: the largest |q̇_i| / q̇_max,i over joints and steps (≤ 1 when
+    the velocity limits were held); ``max_joint_position_violation_rad``: the largest excursion of
+    q beyond [q_min, q_max] [rad] (0 when the position limits were held). From the logged
+    (measured) state."""
+    q, dq = log["q"], log["dq"]
+    if len(q) == 0:
+        return {"max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
+    beyond = np.maximum(q - q_max, q_min - q)
+    return {
+        "max_joint_velocity_ratio": float((np.abs(dq) / dq_max).max()),
+        "max_joint_position_violation_rad": float(max(0.0, beyond.max())),
+    }
+
+
 def summarize(log: dict[str, np.ndarray], dt: float, wall_time: float, controller: str, alpha: float) -> dict:
     """Metrics of a logged run. Torques are the commands, i.e. without gravity. ``stop_reason`` and
     ``stop_step`` say why and when the safety layer stopped the run early (None: it ran to the end)."""

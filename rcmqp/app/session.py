@@ -8,7 +8,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rcmqp.app.metrics import limit_violations, summarize
+from rcmqp.app.metrics import joint_limit_figures, limit_violations, summarize
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError
@@ -67,6 +67,7 @@ def simulate(
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
     limits = limits or controller.robot.limits
     metrics.update(limit_violations(arrays, scenario.dt, limits.tau_max, limits.tau_rate_max))
+    metrics.update(joint_limit_figures(arrays, limits.q_min, limits.q_max, limits.dq_max))
     if controller.backend.name not in ("closed-form",) and "status" in arrays:
         metrics["qp_status_counts"] = metrics["status_counts"]
     return arrays, metrics

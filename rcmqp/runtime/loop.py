@@ -262,7 +262,7 @@ def run_session(
     import os
     import tempfile
 
-    from rcmqp.app.metrics import limit_violations, summarize
+    from rcmqp.app.metrics import joint_limit_figures, limit_violations, summarize
 
     steps += round(safety.ramp_time / io.dt)
     log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
@@ -276,6 +276,7 @@ def run_session(
         if log.count:
             limits = controller.robot.limits
             result.update(limit_violations(arrays, io.dt, limits.tau_max, limits.tau_rate_max))
+            result.update(joint_limit_figures(arrays, limits.q_min, limits.q_max, limits.dq_max))
         result["safety"] = safety.report()
         missed = getattr(io, "missed", getattr(io, "lost_cycles", None))
         if missed is not None:
