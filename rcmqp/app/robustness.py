@@ -141,7 +141,7 @@ def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int 
 
 def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> Path:
     """Mean RCM residual norm [mm] (log colour scale) per cell; rows case × observer × delay,
-    columns noise × mass error; unstable cells crossed and labelled with their stop time."""
+    columns noise × mass error; unstable cells grey, crossed and labelled with their stop time."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -155,11 +155,16 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
     for r in results:
         i = row_keys.index((r["case"], r["observer"], r["delay_steps"]))
         j = col_keys.index((r["noise_std"], r["mass_error"]))
-        values[i, j] = max(float(np.linalg.norm(r["rcm_residual_mean_abs_m"])) * 1e3, 1e-6)
+        if r["stable"]:  # an unstable cell's mean up to its stop is not comparable: grey
+            values[i, j] = max(float(np.linalg.norm(r["rcm_residual_mean_abs_m"])) * 1e3, 1e-6)
         cells[i, j] = r
     fig, ax = plt.subplots(figsize=(1.1 * len(col_keys) + 3, 0.45 * len(row_keys) + 2))
-    norm = LogNorm(vmin=max(np.nanmin(values), 1e-6), vmax=max(np.nanmax(values), 1e-5))
-    image = ax.imshow(values, cmap="viridis", norm=norm, aspect="auto")
+    finite = values[np.isfinite(values)]
+    low = max(finite.min(), 1e-6) if finite.size else 1e-6
+    norm = LogNorm(vmin=low, vmax=max(finite.max() if finite.size else 1e-5, 1.01 * low))
+    cmap = matplotlib.colormaps["viridis"].copy()
+    cmap.set_bad("lightgrey")
+    image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, norm=norm, aspect="auto")
     for (i, j), r in cells.items():
         if r["stable"]:
             ax.text(j, i, f"{values[i, j]:.2g}", ha="center", va="center", fontsize=7, color="w")
@@ -168,7 +173,7 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
     ax.set_xticks(range(len(col_keys)), [f"noise {n:g}\nmass {m:+.0%}" for n, m in col_keys], fontsize=7)
     ax.set_yticks(range(len(row_keys)), [f"{c} {'obs' if o else 'no obs'} delay {d}" for c, o, d in row_keys],
                   fontsize=7)
-    ax.set_title(f"mean RCM residual [mm] over {duration:g} s; ✕ = safety stop (unstable) at the time shown",
+    ax.set_title(f"mean RCM residual [mm] over {duration:g} s; grey ✕ = safety stop (unstable) at the time shown",
                  fontsize=9)
     fig.colorbar(image, ax=ax, label="mean RCM residual [mm]")
     fig.tight_layout()
