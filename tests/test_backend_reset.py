@@ -29,7 +29,7 @@ def _backend(kind: str, robot: RobotModel):
 def _run(ctrl: Controller, q0: np.ndarray, steps: int = 40) -> np.ndarray:
     """Torques [N m] along a made-up motion from q0 (no simulation needed: the backend state is
     what is tested)."""
-    ctrl.reset(q0)
+    ctrl.reset(q0, check_trocar=False)  # the first run starts away from the trocar on purpose
     out = []
     for k in range(steps):
         dq = 0.3 * np.sin(0.1 * k + np.arange(q0.size))

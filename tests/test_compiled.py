@@ -96,7 +96,7 @@ def test_replaced_posture_reference_is_used(robot):
     stack = _stack(robot, rng, q, True, True)
     compiled = Controller(robot, stack, CompiledClosedForm(jit=False))
     reference = Controller(robot, stack, ClosedForm())
-    reference.reset(q)
+    reference.reset(q, check_trocar=False)  # the stack's trocar has a random offset
     compiled(q, dq, 1.0)
     stack.posture.q_ref = stack.posture.q_ref + rng.standard_normal(robot.n)
     assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)

@@ -62,7 +62,8 @@ def test_controller_names_and_residuals(robot):
 
 def test_compare_writes_one_block_per_controller(tmp_path):
     out = tmp_path / "cmp"
-    code = main(["compare", "spiral", "--controllers", "P,Z", "--duration", "0.5", "--out", str(out), "--no-progress"])
+    code = main(["compare", "spiral", "--controllers", "P,Z", "--duration", "0.5", "--turns", "0.5", "--out", str(out),
+                 "--no-progress"])
     assert code == 0
     results = json.loads((out / "comparison.json").read_text())
     assert set(results) == {"P", "Z"}

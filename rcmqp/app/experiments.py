@@ -297,8 +297,9 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
         below = ""
         if paper is not None:
             entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
-            entry["rcm_at_or_below_paper"] = [bool(s <= p) for s, p in zip(rcm, paper[3:], strict=True)]
-            below = "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
+            stopped = bool(m.get("stop_reason"))  # a stopped run's means are not comparable
+            entry["rcm_at_or_below_paper"] = [bool(s <= p and not stopped) for s, p in zip(rcm, paper[3:], strict=True)]
+            below = "no (stopped)" if stopped else "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
         data["cases"][key] = entry
         label = key if paper is not None else f"{key} (extra)"
         if m.get("stop_reason"):

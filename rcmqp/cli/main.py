@@ -51,7 +51,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     prepare_out(args.out)
     results = compare(scenario, names, args.out, not args.no_progress)
     print((Path(args.out) / "comparison.md").read_text())
-    return 0 if results else 1
+    return stop_exit_code(results) if results else 1
 
 
 def add_bench_command(sub) -> None:
