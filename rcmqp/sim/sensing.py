@@ -64,7 +64,9 @@ FR3_SENSING = Sensing(noise_std=5e-7, velocity_cutoff_hz=50.0, delay_steps=1, to
 low-passed at 50 Hz, one 1 ms control period of command delay, and the FR3's 1000 N m/s
 torque-rate limit. Sensitivity: at the shallow insertion of case d (α = 0.25, moving trocar) the
 P-law's effective joint-space gains (~4e3 N m s/rad, ~8e4 N m/rad) turn 1e-6 rad of noise into a
-rate-limited torque that destabilizes the loop; 5e-7 rad is stable."""
+rate-limited torque that destabilizes the loop; 5e-7 rad is stable (but about a quarter of case
+d's commands are rate-limited). At 1e-5 rad, case c (α = 0.25, static trocar) needs a 10 Hz cutoff
+to stay stable and case d is unstable at every cutoff tried (50, 20, 10 Hz), also without delay."""
 
 
 class SensedRobot:

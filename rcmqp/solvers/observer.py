@@ -22,7 +22,8 @@ is not the estimate (it reads ~0.1 N m before the onset) but the loop it closes:
 effective joint damping there (eigenvalues of M⁻¹ ∂τ/∂q̇ up to ~900 rad/s) leaves almost no phase
 margin to a 1 ms delay, torque ripple reaches the 1000 N m/s rate limit, and the simulated joint
 friction is what dissipates it. The observer estimates that friction and cancels it; without the
-observer and without joint friction the same case diverges the same way.
+observer and without joint friction the same case diverges the same way. A softer RCM task
+(kp 500 N/m instead of 1500) keeps it stable with the observer.
 
 Compensation (paper, Remark 1): τ̂_ext = −r, decomposed with the constraint's dynamically
 consistent projector into a free part N_cᵀ τ̂_ext (does not accelerate the RCM residual) and a
