@@ -11,6 +11,7 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
+from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
@@ -38,6 +39,13 @@ def _stack(robot, rng, q, feed_forward: bool, posture: bool) -> TaskStack:
     return TaskStack(tasks)
 
 
+def _frame_positions(robot, q, frames):
+    terms = ModelTerms(robot)
+    ids = [terms.require(f) for f in frames]
+    terms.update(q, np.zeros(robot.n), 0.0)
+    return [terms.frame(i).position for i in ids]
+
+
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1.0))
 
@@ -51,7 +59,7 @@ def test_compiled_torque_and_log_quantities_equal_the_closed_form(robot, seed, f
     stack = _stack(robot, rng, q, feed_forward, posture)
     reference = Controller(robot, stack, ClosedForm(null_space_compensation=compensate))
     compiled = Controller(robot, stack, CompiledClosedForm(null_space_compensation=compensate, jit=False))
-    reference.reset(q + 0.1 * rng.standard_normal(robot.n))
+    reference.reset(q + 0.1 * rng.standard_normal(robot.n), check_trocar=False)  # trocar placed at q, not at q0
     for t in (0.0, rng.uniform(0.5, 19.0)):
         tau_ref = reference(q, dq, t)
         tau = compiled(q, dq, t)
@@ -104,7 +112,7 @@ def test_replaced_posture_reference_is_used(robot):
     stack = _stack(robot, rng, q, True, True)
     compiled = Controller(robot, stack, CompiledClosedForm(jit=False))
     reference = Controller(robot, stack, ClosedForm())
-    reference.reset(q)
+    reference.reset(q, check_trocar=False)  # the stack's trocar has a random offset
     compiled(q, dq, 1.0)
     stack.posture.q_ref = stack.posture.q_ref + rng.standard_normal(robot.n)
     assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)
@@ -127,8 +135,11 @@ def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
     q, dq = random_state(robot, rng)
     p_r, p_t, _ = tool_points(robot, q)
     trocar = FixedPoint(p_t + 0.5 * (p_r - p_t) + 0.003 * rng.standard_normal(3))
-    elbow = FramePosition("panda_link4", FixedPoint(rng.standard_normal(3)), kp=50.0, axes="z", name="elbow")
-    wrist = FramePosition("panda_link6", FixedPoint(rng.standard_normal(3)), kp=20.0, axes="x", name="wrist")
+    near = _frame_positions(robot, q, ("panda_link4", "panda_link6"))  # targets a few cm from where the frames are
+    elbow = FramePosition("panda_link4", FixedPoint(near[0] + 0.03 * rng.standard_normal(3)), kp=50.0, axes="z",
+                          name="elbow")
+    wrist = FramePosition("panda_link6", FixedPoint(near[1] + 0.03 * rng.standard_normal(3)), kp=20.0, axes="x",
+                          name="wrist")
     elbow.weight = 0.5
     stacks = [
         [RCM(trocar)],
@@ -140,7 +151,7 @@ def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
         stack = TaskStack(tasks)
         reference = Controller(robot, stack, ClosedForm(null_space_compensation=compensate))
         compiled = Controller(robot, stack, CompiledClosedForm(null_space_compensation=compensate, jit=False))
-        reference.reset(q)
+        reference.reset(q, check_trocar=False)  # the trocar is placed off the shaft on purpose
         tau_ref, tau = reference(q, dq, 2.0), compiled(q, dq, 2.0)
         assert compiled.backend.status == reference.backend.status
         if reference.problem.ill_conditioned:
