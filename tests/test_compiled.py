@@ -132,7 +132,7 @@ def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
     """One to four levels, shared levels with weights, partial-axis tasks: the traced Function and
     the numpy path give the same torque and problem."""
     rng = np.random.default_rng(seed)
-    q, dq = random_state(robot, rng)
+    q, dq = random_state(robot, rng, speed=0.2)  # surgical speeds: torques of tens of N m, not 1e4
     p_r, p_t, _ = tool_points(robot, q)
     trocar = FixedPoint(p_t + 0.5 * (p_r - p_t) + 0.003 * rng.standard_normal(3))
     near = _frame_positions(robot, q, ("panda_link4", "panda_link6"))  # targets a few cm from where the frames are

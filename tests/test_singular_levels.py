@@ -75,15 +75,27 @@ def test_a_task_with_more_rows_than_freedom_left_is_damped_least_squares(robot, 
     assert miss_after < miss_before
 
 
-def test_well_conditioned_levels_are_not_damped(robot):
-    """On the paper's stack at random states no level is flagged, so the torque is the exact law."""
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        q, dq = random_state(robot, rng)
-        p_r, p_t, _ = tool_points(robot, q)
-        stack = TaskStack([RCM(FixedPoint(p_t + 0.5 * (p_r - p_t))), TipTracking(FixedPoint(p_t)),
-                           NullSpaceImpedance()])
-        ctrl = Controller(robot, stack)
+def test_the_paper_scenarios_are_never_damped():
+    """Case d (α = 0.25, moving trocar: the tip level's smallest relative pivot) runs exactly: no
+    level is flagged at any step, so the torque is the undamped law."""
+    from rcmqp.app.experiments import base_scenario, case_scenario
+    from rcmqp.app.session import simulate
+
+    arrays, _ = simulate(case_scenario("d", base_scenario(3.0, turns=0.4)), None, False)
+    assert set(arrays["status"].tolist()) == {"ok"}
+
+
+def test_a_one_row_level_left_without_mobility_is_damped(robot):
+    """An elbow height below RCM + tip at the ready pose: a 1×1 Λ⁻¹ of 1e-16 against 0.03
+    unprojected (a pivot compared with itself would never fire). Damped, named, bounded."""
+    q, dq = PANDA_READY_Q.copy(), np.zeros(robot.n)
+    p_r, p_t, _ = tool_points(robot, q)
+    elbow = FramePosition("panda_link4", FixedPoint(np.array([0.0, 0.0, 0.7])), kp=200.0, axes="z", name="elbow")
+    stack = TaskStack([RCM(FixedPoint(p_t + 0.5 * (p_r - p_t))), TipTracking(FixedPoint(p_t)), elbow,
+                       NullSpaceImpedance()])
+    for make in BACKENDS:
+        ctrl = Controller(robot, stack, make())
         ctrl.reset(q)
-        ctrl(q, dq, 0.0)
-        assert ctrl.backend.status == "ok"
+        tau = ctrl(q, dq, 0.0)
+        assert ctrl.backend.status == "damped:elbow"
+        assert np.abs(tau - ctrl.problem.g).max() < 50.0  # undamped: 1.2e4 N m

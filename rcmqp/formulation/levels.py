@@ -10,7 +10,9 @@ Levels i = 1..k with rows A_i q̈ + b_i, desired accelerations a_i and P_0 = M�
 
 X_i Λ_i is the dynamically consistent inverse of A_i N_{i−1}, so a lower level never moves a higher
 one; for k = 2 this is the paper's projected law. A level whose Λ_i⁻¹ is ill-conditioned (its
-smallest Cholesky pivot below ``ILL_CONDITIONED`` times its largest diagonal entry s) gets the
+smallest Cholesky pivot below ``ILL_CONDITIONED`` times s, the largest diagonal entry of the
+unprojected A_i M⁻¹ A_iᵀ: the levels above, or the arm, left it almost no mobility in some
+direction) gets the
 damped inverse (Λ_i⁻¹ + μ I)⁻¹, μ rising continuously to ``MAX_DAMPING``·s at a singular level
 (:meth:`rcmqp.formulation.ops.NumpyOps.spd_inverse`): the damped least-squares violation of that
 level, with bounded torques and the levels above untouched.
@@ -20,16 +22,17 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-ILL_CONDITIONED = 1e-3
-"""Default threshold: relative Cholesky pivot of a level's Λ⁻¹ under which it is damped (condition
-about 1e3). Along the paper's scenarios the smallest relative pivot of the tip level is 0.03
-(α = 0.25); over random states inside the FR3 limits about 1 % fall below 1e-3, all next to arm
-singularities, where the exact inverse would give torques hundreds of times larger."""
+ILL_CONDITIONED = 1e-4
+"""Default threshold: a level's smallest Cholesky pivot, relative to its unprojected scale, under
+which it is damped. Along the paper's scenarios the tip level's ratio stays above 9e-4 (its minimum,
+at α = 0.25, where the RCM takes much of the tip's lateral mobility); over random states inside
+the FR3 limits about 3 % fall below 1e-4 (next to arm singularities); a 1-row elbow-height level
+at the ready pose, which the RCM and tip leave immobile, has 2e-14."""
 
 
 MAX_DAMPING = 1e-2
-"""Damping μ/s of a singular level's Λ⁻¹ (relative to its largest diagonal entry s), reached where
-its smallest pivot is zero (e.g. the tip level of a trocar at the tip: rank 1 of 3). The undamped
+"""Damping μ/s of a singular level's Λ⁻¹ (relative to the scale s above), reached where its
+smallest pivot is zero (e.g. the tip level of a trocar at the tip: rank 1 of 3). The undamped
 inverse gave 7e10 N m there."""
 
 
@@ -44,18 +47,19 @@ class ProjectedLevel(NamedTuple):
     ill_conditioned: Any
 
 
-def project_level(ops, free_minv: Any, jacobian: Any, acc_ff: Any, pd_force: Any,
+def project_level(ops, minv: Any, free_minv: Any, jacobian: Any, acc_ff: Any, pd_force: Any,
                   threshold: float = ILL_CONDITIONED, exact_inverse=None) -> tuple[ProjectedLevel, Any]:
-    """The level projected into what the levels above leave free (``free_minv`` = P_{i−1}), and
-    P_i for the next level. ``exact_inverse`` (numpy only)
-    replaces the checked inverse, e.g. a rank-revealing pseudo-inverse for a structurally
-    rank-deficient level."""
+    """The level projected into what the levels above leave free (``free_minv`` = P_{i−1}; ``minv``
+    = M⁻¹ gives the unprojected scale of the conditioning test), and P_i for the next level.
+    ``exact_inverse`` (numpy only) replaces the checked inverse, e.g. a rank-revealing
+    pseudo-inverse for a structurally rank-deficient level."""
     x = free_minv @ jacobian.T
     inertia_inv = jacobian @ x
     if exact_inverse is not None:
         inertia, ill = exact_inverse(inertia_inv), False
     else:
-        inertia, ill = ops.spd_inverse(inertia_inv, threshold, MAX_DAMPING)
+        scale = ops.max_quadratic_form(jacobian, minv)
+        inertia, ill = ops.spd_inverse(inertia_inv, scale, threshold, MAX_DAMPING)
     acc_des = acc_ff + inertia_inv @ pd_force
     next_free = free_minv - x @ (inertia @ x.T)
     return ProjectedLevel(inertia_inv, inertia, x, acc_des, ill), next_free

@@ -97,16 +97,23 @@ class NumpyOps:
         return float(np.sqrt(v @ v))
 
     @staticmethod
+    def max_quadratic_form(rows: np.ndarray, matrix: np.ndarray) -> float:
+        """max_i r_iᵀ A r_i over the rows r_i of ``rows`` (the largest diagonal entry of R A Rᵀ)."""
+        return float(((rows @ matrix) * rows).sum(axis=1).max())
+
+    @staticmethod
     def if_else(condition: Any, then: Any, otherwise: Any) -> Any:
         """Element-wise choice (both branches are evaluated)."""
         return np.where(condition, then, otherwise)
 
     @staticmethod
-    def spd_inverse(matrix: np.ndarray, threshold: float, max_damping: float) -> tuple[np.ndarray, bool]:
+    def spd_inverse(matrix: np.ndarray, scale: float, threshold: float, max_damping: float
+                    ) -> tuple[np.ndarray, bool]:
         """Inverse of a small symmetric positive semi-definite matrix A, damped where ill-conditioned.
 
-        With s the largest diagonal entry and p the smallest Cholesky pivot (LDLᵀ) of A, A is
-        ill-conditioned when p < threshold·s; there (A + μ I)⁻¹ is returned with the damping
+        With s a reference scale (for a projected level, the largest diagonal entry of the
+        unprojected matrix) and p the smallest Cholesky pivot (LDLᵀ) of A, A is ill-conditioned
+        when p < threshold·s; there (A + μ I)⁻¹ is returned with the damping
         μ = max_damping·s·(1 − p / (threshold·s))², which grows continuously from 0 at the
         threshold to max_damping·s at a singular A (so the torque does not jump when a level
         becomes ill-conditioned). Returns (inverse, ill_conditioned). LAPACK dposv: ~1 µs for 3×3.
@@ -114,7 +121,7 @@ class NumpyOps:
         n = matrix.shape[0]
         eye = _identity(n)
         factor, inverse, info = lapack.dposv(matrix, eye)
-        scale = float(matrix.diagonal().max()) if n else 0.0
+        scale = float(scale)
         limit = threshold * scale
         pivot = float(factor.diagonal().min()) ** 2 if info == 0 else 0.0
         if pivot >= limit:
@@ -187,15 +194,18 @@ class CasadiOps:
         return ca.norm_2(v)
 
     @staticmethod
+    def max_quadratic_form(rows: Any, matrix: Any) -> ca.SX:
+        return ca.mmax(ca.sum2((rows @ matrix) * rows))
+
+    @staticmethod
     def if_else(condition: Any, then: Any, otherwise: Any) -> ca.SX:
         return ca.if_else(condition, then, otherwise)
 
     @staticmethod
-    def spd_inverse(matrix: ca.SX, threshold: float, max_damping: float) -> tuple[ca.SX, ca.SX]:
+    def spd_inverse(matrix: ca.SX, scale: Any, threshold: float, max_damping: float) -> tuple[ca.SX, ca.SX]:
         """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ give the damping
         (0 where well-conditioned), then one symbolic solve."""
         n = matrix.shape[0]
-        scale = ca.mmax(ca.diag(matrix))
         pivot = ca.fmax(ca.mmin(ca.vertcat(*_ldl_pivots(matrix))), 0.0)
         limit = threshold * scale
         ill = pivot < limit

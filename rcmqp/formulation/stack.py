@@ -137,7 +137,7 @@ class TaskStack:
             else:
                 bounds = None
             if rows_each:
-                p, free_minv = project_level(NUMPY, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
+                p, free_minv = project_level(NUMPY, terms.Minv, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
                                              self.ill_conditioned, exact)
                 level = Level(rows, layout.names, layout.slices, p.inertia_inv, p.inertia, p.projected, p.acc_des,
                               p.ill_conditioned, bounds, layout.bound_names, layout.bound_slices)

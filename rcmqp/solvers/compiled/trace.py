@@ -140,7 +140,7 @@ class StepTrace:
             rows = TaskRows(*(ca.vertcat(*x) for x in zip(*rows_each, strict=True))) if rows_each else None
             projected = None
             if rows is not None:
-                projected, free = project_level(CASADI, free, rows.jacobian, rows.acc_ff, rows.pd_force,
+                projected, free = project_level(CASADI, minv, free, rows.jacobian, rows.acc_ff, rows.pd_force,
                                                 stack.ill_conditioned)
             self.levels.append((projected, rows, bounds_each))
         posture = stack.posture
