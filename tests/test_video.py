@@ -13,7 +13,7 @@ import pytest
 from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.robot import RobotModel
-from rcmqp.sim.render import FrameRenderer, VideoSettings, frame_steps
+from rcmqp.sim.render import FrameRenderer, VideoSettings, frame_steps, overlay_lines
 from rcmqp.sim.scene import build_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,3 +128,8 @@ def test_video_without_gl_fails_clearly(tmp_path):
     assert done.returncode == 2
     assert "cannot create an OpenGL context (MUJOCO_GL=glfw)" in done.stderr and "libosmesa6" in done.stderr
     assert (tmp_path / "metrics.json").is_file()  # the run's results are written before the video
+
+
+def test_overlay_text_uses_readable_units():
+    arrays = {"t": np.array([1.5]), "tip_error": np.array([[3e-3, 4e-3, 0.0]]), "rcm_residual": np.array([[3e-8, 0.0]])}
+    assert overlay_lines(arrays, 0) == ["t =   1.50 s", "tip error    5 mm", "RCM residual 0.03 µm"]

@@ -76,11 +76,18 @@ def frame_steps(t: np.ndarray, fps: float) -> np.ndarray:
     return np.where(np.abs(t[before] - frames) <= np.abs(t[after] - frames), before, after)
 
 
+def length_text(meters: float) -> str:
+    """A length for a person: 3 significant digits, in µm below 1 mm, else in mm."""
+    if abs(meters) < 1e-3:
+        return f"{meters * 1e6:.3g} µm"
+    return f"{meters * 1e3:.3g} mm"
+
+
 def overlay_lines(arrays: dict[str, np.ndarray], k: int) -> list[str]:
     """The overlay text at sample k: time, tip error and RCM residual (Euclidean norms)."""
-    tip = float(np.linalg.norm(arrays["tip_error"][k])) * 1e3
-    rcm = float(np.linalg.norm(arrays["rcm_residual"][k])) * 1e3
-    return [f"t = {arrays['t'][k]:6.2f} s", f"tip error  {tip:8.3f} mm", f"RCM residual {rcm:8.4f} mm"]
+    tip = float(np.linalg.norm(arrays["tip_error"][k]))
+    rcm = float(np.linalg.norm(arrays["rcm_residual"][k]))
+    return [f"t = {arrays['t'][k]:6.2f} s", f"tip error    {length_text(tip)}", f"RCM residual {length_text(rcm)}"]
 
 
 class FrameRenderer:
