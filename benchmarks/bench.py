@@ -1,4 +1,4 @@
-"""Per-step controller benchmarks (issue 6): ``python benchmarks/bench.py --out DIR [--quick]``.
+"""Per-step controller benchmarks: ``python benchmarks/bench.py --out DIR [--quick]``.
 
 The implementation lives in :mod:`rcmqp.bench.suite` (also ``rcmqp bench --out DIR``); see its docstring
 for the method. Writes DIR/bench.json and DIR/bench.md.

@@ -1,4 +1,4 @@
-"""Per-step time of the compiled QP backend (issue 6 target: a QP with torque and joint limits
+"""Per-step time of the compiled QP backend (target: a QP with torque and joint limits
 ≤ 7·T0), next to the closed forms and the uncompiled casadi daqp backend, in one run.
 
 Method: that of ``rcmqp bench`` (rcmqp/bench.py), restricted to these rows: the 20 s spiral is

@@ -1,4 +1,4 @@
-"""Worst-case step time of every QP backend on infeasible steps (issue 3).
+"""Worst-case step time of every QP backend on infeasible steps.
 
 Method: a 3 s spiral is simulated with the closed form; its states (q, q̇, t) are replayed through
 each QP backend with the torque box scaled to 0.018 of the FR3's and ``hard_first=True``, so that

@@ -89,7 +89,7 @@ def test_closed_form_rejects_rank_deficient_constraint(robot):
 
 
 def test_closed_loop_spiral_is_exact_with_perfect_model():
-    """20 s spiral at α = 0.5 in MuJoCo, same model, no tissue (issue 2's exactness criteria)."""
+    """20 s spiral at α = 0.5 in MuJoCo, same model, no tissue: exact up to round-off."""
     arrays, metrics = simulate(SpiralScenario(alpha=0.5, duration=20.0), progress=False)
     assert metrics["steps"] == 20000
     assert max(metrics["rcm_residual_mean_abs_m"]) < 1e-5
@@ -104,7 +104,7 @@ def test_closed_loop_spiral_is_exact_with_perfect_model():
 @given(seed=st.integers(0, 2**31 - 1), compensate=st.booleans())
 def test_null_space_motion_is_gauss_optimal(robot, seed, compensate):
     """The law is Gauss's principle: M q̈ − τ_free ∈ range(Aᵀ), with τ_free = τ_0 (compensated,
-    null-space motion follows M q̈ = τ_0) or τ_0 − h (MATH.md as printed: gravity acts there)."""
+    null-space motion follows M q̈ = τ_0) or τ_0 − h (the law as printed: gravity acts there)."""
     rng = np.random.default_rng(seed)
     q, dq = random_state(robot, rng)
     ctrl = _controller(robot, rng, q)

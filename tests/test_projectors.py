@@ -1,4 +1,4 @@
-"""The MATH.md projector identities on many random states, with the stack's own J_c and M."""
+"""The projector identities of the projected law on many random states, with the stack's own J_c and M."""
 
 from __future__ import annotations
 

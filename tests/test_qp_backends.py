@@ -23,7 +23,7 @@ from rcmqp.solvers.registry import available_solvers, make_backend
 # Exact active-set solvers (daqp, quadprog, qpoases) solve the KKT system directly: measured
 # ≤ 1e-11, asserted 1e-9. proxsuite runs at eps_abs 1e-9 (persistent) / 1e-10 (qpsolvers
 # proxqp); piqp and clarabel (interior point) at 1e-10 gaps; osqp at eps 1e-9 with polishing.
-# All are asserted at the 1e-6 or tighter.
+# All are asserted at 1e-6 or tighter.
 BACKENDS = [
     ("proxsuite", None, 1e-6),
     ("qp", "daqp", 1e-9),

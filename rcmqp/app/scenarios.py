@@ -28,7 +28,7 @@ class SpiralScenario:
     """Settings of a spiral run (SI units).
 
     alpha: insertion factor — the trocar starts on the shaft α·L from the tip, so the insertion
-    depth is α·L (MATH.md convention; the paper's printed formula measures from the reference
+    depth is α·L (as the paper's text and Table I say; its printed formula measures from the reference
     point instead). duration [s]; turns of the helix (not given in the paper; 4 by default);
     gains kp_* [N/m, N m/rad] with kd = 2·sqrt(kp); tissue stiffness [N/m] / damping [N s/m];
     trocar_amplitude [m] and trocar_frequency [Hz] of a sinusoidal trocar motion along z

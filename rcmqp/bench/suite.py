@@ -1,4 +1,4 @@
-"""Per-step controller benchmarks (issue 6): step time split, QP backends, scaling, throughput.
+"""Per-step controller benchmarks: step time split, QP backends, scaling, throughput.
 
 Method: the spiral is simulated once with the closed form; its states (q, q̇, t) are then replayed
 through each controller, so every backend is timed on exactly the same states. Each step is split
@@ -50,7 +50,7 @@ TARGETS = {
     "max_step_us": 1000.0,
     "closed_form_sim_realtime_factor": 20.0,
 }
-"""The issue's targets (ratios measured in the same run)."""
+"""The per-step speed targets (ratios measured in the same run)."""
 
 SKIPPED = {
     "casadi-highs": "single solves of this 17-variable QP took from 0.3 s to over 40 s (HiGHS QP active set, "

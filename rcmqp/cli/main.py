@@ -50,7 +50,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 def add_bench_command(sub) -> None:
     """``rcmqp bench --out DIR [--quick]``: per-step timing of every backend, scaling and simulation
-    throughput (issue 6; see :mod:`rcmqp.bench.suite`)."""
+    throughput (see :mod:`rcmqp.bench.suite`)."""
     from rcmqp.bench.suite import add_arguments, run_from_args
 
     p = sub.add_parser("bench", help="time the control step of every backend, scaling and simulation throughput")

@@ -17,7 +17,7 @@ from rcmqp.exceptions import RcmqpError
 
 def add_robot_command(sub) -> None:
     """``rcmqp robot --ip IP --scenario spiral [--dry-run]``: the same loop on the FR3 or, paced to
-    the wall clock, against the simulation (issue 7)."""
+    the wall clock, against the simulation."""
     p = sub.add_parser("robot", help="run a scenario on the FR3 (pylibfranka) or as a timed dry run in MuJoCo")
     p.add_argument("--ip", default=None, help="robot (FCI) address; without it the run is a dry run")
     p.add_argument("--scenario", choices=["spiral"], default="spiral", help="scenario name (default spiral)")

@@ -1,6 +1,6 @@
 """Solver-agnostic QP of one control step, in the joint torque τ, with slack variables.
 
-The Gauss-principle QP of MATH.md ("The equivalent QP") plus limits::
+Gauss's principle for the stack's rows (the QP the closed form solves) plus limits::
 
     minimize    ½ c (τ − τ0)ᵀ M⁻¹ (τ − τ0) + Σ_i w1_i (p_i + m_i) + ½ w2_i (p_i² + m_i²)
     over        x = [τ (n); p (m); m (m)]                       (nx = n + 2m variables)
@@ -13,7 +13,7 @@ hard equality; opening them makes it soft with the exact-penalty cost w1‖s‖�
 part is what keeps the closed form exact: if the hard problem is feasible and w1 exceeds the
 magnitude of the row's Lagrange multiplier (a task force [N]), s = 0 is optimal, so the slacked
 QP returns exactly the hard-QP torque, and with no limit active that is the P-law torque
-(MATH.md). The split p, m ≥ 0 keeps the cost quadratic; w2 > 0 keeps the Hessian positive
+(docs/math.md). The split p, m ≥ 0 keeps the cost quadratic; w2 > 0 keeps the Hessian positive
 definite (quadprog and daqp need it).
 
 Stages (:meth:`QPFormulation.configure`) only change bounds and weights, so every stage of every

@@ -27,7 +27,7 @@ class ProxsuiteBackend(QPBackend):
     matters because the slack weights put 1e5-1e7 into g, so a purely absolute 1e-9 dual residual
     is at machine precision and is reached only by luck); max_iter caps the iterations of every
     solve and ``stage_max_iter`` (default :data:`STAGE_MAX_ITER`) per stage (an infeasible step
-    must not run for milliseconds: SOLVERS.md); mu_eq is passed to ``init`` (setting
+    must not run for milliseconds); mu_eq is passed to ``init`` (setting
     ``default_mu_eq`` has no effect); ``check_duality_gap`` stays on because warm starts otherwise
     report "solved" on wrong active sets (gap tolerance eps_abs absolute + 1e-10 relative).
 
