@@ -10,7 +10,7 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.model.description import link_visuals
 from rcmqp.sim import meshes
 from rcmqp.sim.meshes import mesh_parts
-from rcmqp.sim.scene import REFERENCE_PATH, VISUAL_GROUP, build_scene
+from rcmqp.sim.scene import REFERENCE_PATH, VISUAL_GROUP, add_environment, add_trocar, arm_spec, build_scene, world_spec
 from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
 
@@ -95,3 +95,27 @@ def test_collada_mesh_converted_once_into_coloured_stl_parts(robot, tmp_path, mo
 
     monkeypatch.setattr(meshes, "_convert", fail)
     assert mesh_parts(dae) == parts
+
+
+def test_two_attached_arms_each_have_the_single_arm_inertia(robot):
+    """The building blocks for several arms: each arm's block of the mass matrix is the one-arm
+    scene's, and the arms are not coupled."""
+    spec = world_spec()
+    add_environment(spec, pedestals=[(0.0, 0.0), (0.0, 0.8)])
+    for i, y in enumerate((0.0, 0.8)):
+        spec.attach(arm_spec(robot), prefix=f"arm{i}_", frame=spec.worldbody.add_frame(pos=[0.0, y, 0.0]))
+        add_trocar(spec, f"arm{i}_trocar")
+    model = spec.compile()
+    assert model.nu == 14 and model.actuator(7).name == "arm1_panda_joint1" and model.site("arm1_tool_tip").id >= 0
+    single = build_scene(robot)
+    q = np.array([0.1, -0.5, 0.2, -2.0, 0.1, 1.5, 0.3])
+    data, data1 = mujoco.MjData(model), mujoco.MjData(single)
+    data.qpos[:] = np.concatenate([q, q + 0.1])
+    data1.qpos[:] = q + 0.1
+    mujoco.mj_forward(model, data)
+    mujoco.mj_forward(single, data1)
+    M, M1 = np.zeros((14, 14)), np.zeros((7, 7))
+    mujoco.mj_fullM(model, data, M)
+    mujoco.mj_fullM(single, data1, M1)
+    np.testing.assert_allclose(M[7:, 7:], M1, rtol=0, atol=1e-14)
+    assert np.all(M[:7, 7:] == 0)

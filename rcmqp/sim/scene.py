@@ -196,6 +196,16 @@ def set_options(spec: mujoco.MjSpec, dt: float) -> None:
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
 
 
+def world_spec(dt: float = 1e-3) -> mujoco.MjSpec:
+    """An empty scene with the compiler settings and options of :func:`build_scene`, to which
+    several arms are attached: ``spec.attach(arm_spec(robot), prefix="arm0_", frame=...)`` (all
+    names of that arm get the prefix), then :func:`add_trocar` per arm and :func:`add_environment`."""
+    spec = mujoco.MjSpec()
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    set_options(spec, dt)
+    return spec
+
+
 def build_scene(
     robot: RobotModel, dt: float = 1e-3, realism: JointRealism | None = None, *, visuals: bool = True,
     reference: np.ndarray | None = None,
