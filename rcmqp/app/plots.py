@@ -96,7 +96,7 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
     axes_xyz = ["x", "y", "z"]
     panels = [
         ("tip_error", log["tip_error"], axes_xyz, "tip error [mm]", 1e3),
-        ("rcm_residual", lateral_rcm(log), ["x_c,x", "x_c,y"], "RCM residual (lateral) [mm]", 1e3),
+        ("rcm_residual", lateral_rcm(log), ["$x_{c,x}$", "$x_{c,y}$"], "RCM residual (lateral) [mm]", 1e3),
         ("torques", log["tau"], [f"τ{i + 1}" for i in range(log["tau"].shape[1])], "torque w/o gravity [N m]", 1.0),
     ]
     written = []
