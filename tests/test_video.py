@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -133,3 +134,30 @@ def test_video_without_gl_fails_clearly(tmp_path):
 def test_overlay_text_uses_readable_units():
     arrays = {"t": np.array([1.5]), "tip_error": np.array([[3e-3, 4e-3, 0.0]]), "rcm_residual": np.array([[3e-8, 0.0]])}
     assert overlay_lines(arrays, 0) == ["t =   1.50 s", "tip error    5 mm", "RCM residual 0.03 µm"]
+
+
+def test_viewer_runs_live_on_a_virtual_display(tmp_path):
+    """Under Xvfb (if installed) the passive viewer opens, follows the run and closes."""
+    import shutil
+
+    if shutil.which("Xvfb") is None:
+        pytest.skip("Xvfb is not installed (apt-get install xvfb): no display to open the viewer on")
+    display = f":{os.getpid() % 400 + 100}"
+    server = subprocess.Popen(["Xvfb", display, "-screen", "0", "640x480x24"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        socket = Path(f"/tmp/.X11-unix/X{display[1:]}")
+        for _ in range(100):  # wait for the server to listen (at most 10 s)
+            if socket.exists():
+                break
+            time.sleep(0.1)
+        env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+        env.update(DISPLAY=display, PYTHONPATH=str(ROOT))
+        command = [sys.executable, "-m", "rcmqp", "run", "spiral", "--duration", "0.3", "--viewer",
+                   "--out", str(tmp_path), "--no-progress"]
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "metrics.json").is_file()
