@@ -104,6 +104,8 @@ def test_video_settings_and_camera_are_checked(robot: RobotModel, tmp_path):
         VideoSettings(tmp_path / "v.mp4", width=961)
     with pytest.raises(InvalidInputError, match="overview"):
         FrameRenderer(build_scene(robot), 64, 64, "nowhere")
+    with pytest.raises(InvalidInputError, match="offscreen buffer"):
+        FrameRenderer(build_scene(robot), 1920, 1200, "overview")
     assert VideoSettings(tmp_path / "v.mp4").with_suffix("a").path == tmp_path / "v_a.mp4"
 
 

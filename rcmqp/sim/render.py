@@ -9,7 +9,7 @@ imported (:func:`rcmqp.sim.gl.default_gl_backend`; the ``rcmqp`` command calls i
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import mujoco
@@ -53,8 +53,7 @@ class VideoSettings:
     def with_suffix(self, name: str) -> VideoSettings:
         """The same settings writing ``<stem>_<name>.mp4`` (one video per case of an experiment)."""
         path = Path(self.path)
-        return VideoSettings(path.with_name(f"{path.stem}_{name}{path.suffix}"), self.camera, self.width,
-                             self.height, self.fps, self.shadows)
+        return replace(self, path=path.with_name(f"{path.stem}_{name}{path.suffix}"))
 
 
 def add_marker(scene: mujoco.MjvScene, position: np.ndarray, rgba: np.ndarray, radius: float = 0.004) -> None:
@@ -98,6 +97,10 @@ class FrameRenderer:
         names = [model.camera(i).name for i in range(model.ncam)]
         if camera not in names:
             raise InvalidInputError(f"unknown camera {camera!r}; the scene has: {', '.join(names) or 'none'}")
+        limit = (model.vis.global_.offwidth, model.vis.global_.offheight)
+        if width > limit[0] or height > limit[1]:
+            raise InvalidInputError(f"frame {width}×{height} is larger than the scene's offscreen buffer "
+                                    f"{limit[0]}×{limit[1]}")
         try:
             self._renderer = mujoco.Renderer(model, height, width)
         except Exception as err:  # the GL backends fail with ImportError, RuntimeError or mujoco.FatalError
