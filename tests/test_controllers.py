@@ -62,10 +62,10 @@ def test_controller_names_and_residuals(robot):
 
 def test_compare_writes_one_block_per_controller(tmp_path):
     out = tmp_path / "cmp"
-    code = main(["compare", "spiral", "--controllers", "P,Z", "--duration", "0.5", "--out", str(out), "--no-progress"])
+    code = main(["compare", "spiral", "--controllers", "P,Z", "--duration", "2", "--out", str(out), "--no-progress"])
     assert code == 0
     results = json.loads((out / "comparison.json").read_text())
     assert set(results) == {"P", "Z"}
-    assert results["P"]["steps"] == 500 and "torque_high_frequency_energy" in results["Z"]
+    assert results["P"]["steps"] == 2000 and "torque_high_frequency_energy" in results["Z"]
     assert (out / "comparison.md").read_text().count("\n") == 4
     assert (out / "comparison.png").stat().st_size > 0

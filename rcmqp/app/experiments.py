@@ -30,7 +30,7 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, write_json
 from rcmqp.app.watch import Watch, record, watched
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
 from rcmqp.sim.scene import JointRealism
 from rcmqp.sim.sensing import FR3_SENSING, IDEAL_SENSING, SensedRobot, Sensing
 from rcmqp.sim.simulation import ExternalForce
@@ -189,7 +189,8 @@ def simulate_case(
 ) -> CaseResult:
     """Run ``scenario`` with ``realism`` (its joint part replaces ``scenario.realism``), an optional
     observer of gain K_O [1/s] whose compensation is added to the backend's torque, and extra
-    disturbances on the simulated arm; ``watch.viewer`` shows it live."""
+    disturbances on the simulated arm; ``watch.viewer`` shows it live. A run stopped by the safety
+    layer keeps what was logged up to the stop (``metrics["stop_reason"]``, ``metrics["stop_step"]``)."""
     scenario = replace(scenario, realism=realism.joints)
     robot = scenario.robot()
     model = None
@@ -197,7 +198,7 @@ def simulate_case(
         model = robot.with_scaled_masses(realism.link_mass_scale, realism.tool_mass_scale)
     backend = backend or ClosedForm()
     if observer_gain:
-        backend = ObservedBackend(backend, observer_gain)
+        backend = ObservedBackend(backend, observer_gain, delay_steps=realism.sensing.delay_steps)
     controller, simulation = scenario.build(backend, model)
     simulation.external.extend(disturbances)
     io = SimulatedRobot(simulation)
@@ -208,7 +209,7 @@ def simulate_case(
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
     start = time.perf_counter()
     with watched(io, simulation, scenario, watch) as watched_io:
-        run_loop(controller, watched_io, scenario.steps, log, progress)
+        run_loop_until_stopped(controller, watched_io, scenario.steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
@@ -281,7 +282,8 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
         paper = PAPER_TABLE_I.get(key)
         entry = {"alpha": result.scenario.alpha, "trocar_feed_forward": result.scenario.trocar_feed_forward,
                  "trocar_amplitude_m": result.scenario.trocar_amplitude,
-                 "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm}}
+                 "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm},
+                 "stop_reason": m.get("stop_reason"), "stop_step": m.get("stop_step")}
         below = ""
         if paper is not None:
             entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
@@ -289,6 +291,8 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
             below = "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
         data["cases"][key] = entry
         label = key if paper is not None else f"{key} (extra)"
+        if m.get("stop_reason"):
+            label += f" — safety stop at step {m['stop_step']}"
         lines.append(f"| {label} | {result.scenario.alpha:.2f} | simulation | "
                      + " | ".join(f"{v:.4f}" for v in tip + rcm) + f" | {below} |")
         if paper is not None:

@@ -14,7 +14,7 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch, record, watched
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
 from rcmqp.solvers.base import Backend
 
 
@@ -38,13 +38,15 @@ def simulate(
     """Run the scenario; return (log arrays, metrics).
 
     ``limits`` (default the robot's) are what the limit-violation metrics are measured against;
-    ``watch.viewer`` shows the run live.
+    ``watch.viewer`` shows the run live. A run the safety layer stops early (e.g. the task-space
+    monitor) returns what was logged up to the stop, with ``metrics["stop_reason"]`` and
+    ``metrics["stop_step"]`` set.
     """
     controller, simulation = scenario.build(backend, controller_robot)
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     start = time.perf_counter()
     with watched(SimulatedRobot(simulation), simulation, scenario, watch) as io:
-        run_loop(controller, io, scenario.steps, log, progress)
+        run_loop_until_stopped(controller, io, scenario.steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
