@@ -41,3 +41,19 @@ def test_custom_task_example_compiles_to_the_same_torques():
         q, dq = scenario.q0 + 0.1 * rng.standard_normal(7), 0.2 * rng.standard_normal(7)
         expected = numeric(q, dq, 0.5)
         np.testing.assert_allclose(compiled(q, dq, 0.5), expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+
+
+def test_docstrings_have_no_accidental_markdown_reference_links():
+    """The API pages render docstrings as Markdown: ``[a, b] [m]`` reads as a link to an anchor
+    "m" and fails the strict guide build. Write ``a ≤ x ≤ b [m]`` (or put the unit first) instead."""
+    import ast
+    import re
+
+    pattern = re.compile(r"\] ?\[[^\]\[]*\]")
+    found = []
+    for path in sorted((EXAMPLES.parents[1] / "rcmqp").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            text = node.value.value if isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant) else None
+            if isinstance(text, str):
+                found += [f"{path.name}: {m.group()}" for m in pattern.finditer(text)]
+    assert not found, found

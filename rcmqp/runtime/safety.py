@@ -105,7 +105,7 @@ def _stats_us(samples: list[float]) -> dict[str, float | None]:
 @dataclass(frozen=True)
 class TaskSpaceMonitor:
     """Stop conditions in task space: RCM residual norm above ``rcm_threshold`` [m] (None: not
-    checked), tool-tip position outside the world-frame box [``tip_lower``, ``tip_upper``] [m]
+    checked), tool-tip position [m] outside the world-frame box from ``tip_lower`` to ``tip_upper``
     (None: not checked)."""
 
     rcm_threshold: float | None = DEFAULT_RCM_THRESHOLD

@@ -38,7 +38,7 @@ def depth_rows(ops, frame: FrameState, dq: Any, length: Any, p_c: Any, v_c: Any,
 
 
 class InsertionDepth(RowTask):
-    """Keeps the insertion depth δ (trocar to tip along the shaft) in [d_min, d_max] [m].
+    """Keeps the insertion depth δ (trocar to tip along the shaft) in d_min ≤ δ ≤ d_max [m].
 
     trocar: callable t -> (p_c, ṗ_c, p̈_c), as the RCM task's; length: the tool length L [m] from
     the r-frame to the tip; speed_max [m/s] caps |δ̇|; brake [m/s²] is the deceleration the

@@ -14,7 +14,7 @@ from rcmqp.tasks.base import BoundRows, RowTask
 
 
 class WorkspaceBox(RowTask):
-    """Keeps a frame's origin inside the axis-aligned box [lower, upper] [m] (world axes).
+    """Keeps a frame's origin inside the axis-aligned box lower ≤ p ≤ upper [m] (world axes).
 
     speed_max [m/s] caps the speed on each axis; brake [m/s²] is the deceleration the viability
     rule plans with near a face (see :mod:`rcmqp.limits.viability`). Three inequality rows.
