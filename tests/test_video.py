@@ -158,7 +158,7 @@ def test_viewer_runs_live_on_a_virtual_display(tmp_path):
             time.sleep(0.1)
         env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
         env.update(DISPLAY=display, PYTHONPATH=str(ROOT))
-        command = [sys.executable, "-m", "rcmqp", "run", "spiral", "--duration", "0.3", "--viewer",
+        command = [sys.executable, "-m", "rcmqp", "run", "spiral", "--duration", "1", "--turns", "1", "--viewer",
                    "--out", str(tmp_path), "--no-progress"]
         done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
     finally:
