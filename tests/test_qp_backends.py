@@ -13,9 +13,10 @@ from hypothesis import strategies as st
 from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
 from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits import TorqueLimit, TorqueRateLimit
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
-from rcmqp.solvers.qp.backend import STATUSES, QPBackend
+from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 from rcmqp.solvers.registry import available_solvers, make_backend
 
@@ -102,8 +103,9 @@ def test_inactive_limits_give_closed_form_torque(robot, terms, name, solver, rto
     form.build(problem, None)
     qdd = problem.Minv @ (tau_cf - problem.h)
     assume(np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max))
-    assume(np.all(qdd > 0.99 * form._acc_lo) and np.all(qdd < 0.99 * form._acc_hi))
-    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode)
+    assume(np.all(qdd > 0.99 * form.acc_lo) and np.all(qdd < 0.99 * form.acc_hi))
+    assume(not form.joint_rows_widened)  # widened rows: the true joint rows are active
+    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl(q, dq, 0.0)
     assert be.status == "solved"
@@ -113,27 +115,38 @@ def test_inactive_limits_give_closed_form_torque(robot, terms, name, solver, rto
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize(("name", "solver", "rtol"), BACKENDS, ids=BACKEND_IDS)
 def test_active_limits_respected(robot, terms, name, solver, rtol, mode):
-    """FR3 torque limits x0.3 and a rate bound around a perturbed previous torque: torques within
-    the box (the output is clipped into it, so exactly), RCM held whenever the QP reports it."""
-    be = backend(name, solver, robot, torque_limit_scale=0.3, mode=mode)
+    """FR3 torque limits x0.3 and a rate bound around a perturbed previous command: the solver's own
+    torque (before the clip into the box) within the torque and rate bounds to the solver tolerance,
+    the RCM held whenever the status does not name it."""
+    # no wall-time cut-off: the test is about the bounds; a loaded machine must not turn it into fallbacks
+    be = backend(name, solver, robot, torque_limit_scale=0.3, mode=mode, time_budget=0.0)
     rng = np.random.default_rng(7)
     statuses = []
     for seed in range(12):
         q, dq, trocar, target = random_state(robot, terms, 1000 + seed)
         ctrl = controller(robot, q, trocar, target, be)
-        tau_cf = controller(robot, q, trocar, target)(q, dq, 0.0)
+        reference = controller(robot, q, trocar, target)
+        tau_cf = reference(q, dq, 0.0)
         tau_prev = np.clip(
             tau_cf + rng.uniform(-3, 3, robot.n), -0.3 * robot.limits.tau_max, 0.3 * robot.limits.tau_max
         )
-        be.tau_prev = tau_prev
+        g = reference.terms.g  # gravity at this state
+        be.command_prev = tau_prev - g
+        be_command = be.command_prev
         tau = ctrl(q, dq, 0.0)
         statuses.append(be.status)
-        assert be.status in STATUSES
-        assert np.all(np.isfinite(tau))
+        assert be.status == "solved" or be.status.startswith(("relaxed:", "fallback:solver"))
+        assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 0.3 * robot.limits.tau_max + 1e-12)
+        if be.status.startswith("fallback"):
+            continue
+        raw = be.raw_torque
+        assert np.all(np.isfinite(tau)) and np.all(np.isfinite(raw))
         tau_max = 0.3 * robot.limits.tau_max
+        tol = be.feas_tol * (1 + tau_max)  # the acceptance tolerance of a stage, scaled as in its check
+        assert np.all(np.abs(raw) <= tau_max + tol)
+        assert np.all(np.abs((raw - g) - be_command) <= robot.limits.tau_rate_max * 1e-3 + tol)
         assert np.all(np.abs(tau) <= tau_max + 1e-12)
-        assert np.all(np.abs(tau - tau_prev) <= robot.limits.tau_rate_max * 1e-3 + 1e-12)
-        if be.status in ("solved", "tip_relaxed"):
+        if "rcm" not in be.status:
             scale = 1.0 + np.abs(ctrl.problem.levels[0].target).max()
             assert rcm_residual(ctrl.problem, tau) <= 1e-5 * scale
     assert any(s != "solved" for s in statuses)  # the limits really were active
@@ -147,16 +160,17 @@ def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol,
     q, dq, trocar, target = random_state(robot, terms, 3)
     q[0] = robot.limits.q_max[0] - 1e-3
     dq[0] = 2.5
-    be = backend(name, solver, robot, mode=mode)
+    be = backend(name, solver, robot, mode=mode, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl(q, dq, 0.0)
-    assert be.status in ("relaxed", "fallback")
+    assert be.status.startswith(("relaxed:", "fallback"))
     assert np.all(np.isfinite(tau))
     assert np.all(np.abs(tau) <= robot.limits.tau_max + 1e-12)
-    # and an impossible rate bound on top: previous torque far from gravity
-    be.tau_prev = np.zeros(robot.n)
+    # and an impossible rate bound on top: previous command far from zero (full torque 0)
+    g = ctrl.terms.g
+    be.command_prev = -g
     tau = ctrl(q, dq, 0.0)
-    assert be.status in ("relaxed", "fallback")
+    assert be.status.startswith(("relaxed:", "fallback"))
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 1.0 + 1e-12)
 
 
@@ -167,29 +181,31 @@ def test_failing_solver_falls_back_to_clipped_closed_form(robot, terms):
         def _solve_qp(self, form):
             raise RuntimeError("solver crashed")
 
-    be = Broken(torque_limits=True)
+    be = Broken(robot.limits, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl(q, dq, 0.0)
     tau_cf = ClosedForm().solve(ctrl.problem)
-    assert be.status == "fallback"
+    assert be.status == "fallback:solver" and be.raw_torque is None
     assert np.allclose(tau, np.clip(tau_cf, -robot.limits.tau_max, robot.limits.tau_max), rtol=0, atol=1e-12)
 
 
 def test_tip_is_relaxed_before_the_rcm(robot, terms):
     """A tip target 1 m away under FR3 torque bounds: the tip is relaxed, the RCM stays exact
-    (both modes; on steps where even the RCM alone is infeasible the status says "relaxed")."""
+    (both modes; on steps where even the RCM alone is infeasible the status names it too)."""
+    lim = robot.limits
     for mode in MODES:
-        be = backend("qp", "daqp", robot, mode=mode, joint_limits=False)
+        limits = [TorqueLimit(lim.tau_max), TorqueRateLimit(lim.tau_rate_max)]
+        be = backend("qp", "daqp", robot, mode=mode, limits=limits, rate_from_zero=False)
         statuses = []
         for seed in range(6):
             q, dq, trocar, target = random_state(robot, terms, 20 + seed)
             ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
             tau = ctrl(q, dq, 0.0)
             statuses.append(be.status)
-            assert be.status in ("tip_relaxed", "relaxed")
-            if be.status == "tip_relaxed":
+            assert be.status in ("relaxed:tip", "relaxed:rcm+tip")
+            if be.status == "relaxed:tip":
                 assert rcm_residual(ctrl.problem, tau) <= 1e-8 * (1 + np.abs(ctrl.problem.levels[0].target).max())
-        assert "tip_relaxed" in statuses
+        assert "relaxed:tip" in statuses
 
 
 def test_make_backend_errors_list_solvers(robot):
@@ -215,8 +231,8 @@ def _inactive_state(robot, terms, scale: float):
         form = QPFormulation(robot.limits.scaled_torque(scale))
         form.build(ref.problem, None)
         qdd = ref.problem.Minv @ (tau_cf - ref.problem.h)
-        if (np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max)
-                and np.all(qdd > 0.99 * form._acc_lo) and np.all(qdd < 0.99 * form._acc_hi)):
+        if (not form.joint_rows_widened and np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max)
+                and np.all(qdd > 0.99 * form.acc_lo) and np.all(qdd < 0.99 * form.acc_hi)):
             return ref.problem, tau_cf
     raise AssertionError("no state with inactive limits found")
 
@@ -230,22 +246,23 @@ def test_sticky_stage_choice(robot, terms, name, solver, rtol, mode, sticky):
     with status "solved", and the step after that tries the hard stage again. With sticky=False the
     hard stage runs every step."""
     scale = 10.0
-    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, hard_first=True, sticky=sticky)
+    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, hard_first=True, sticky=sticky,
+                 rate_from_zero=False, time_budget=0.0)  # the stage choice, not the wall clock, is tested
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
     far(q, dq, 0.0)
-    assert be.stage_log[0] == ("hard", False) and be.status == "tip_relaxed"
-    be.tau_prev = None
+    assert be.stage_log[0] == ("hard", False) and be.status == "relaxed:tip"
+    be.command_prev = None
     be.solve(far.problem)
-    assert be.status == "tip_relaxed"
+    assert be.status == "relaxed:tip"
     assert (be.stage_log[0][0] == "hard") is (not sticky)
     problem, tau_cf = _inactive_state(robot, terms, scale)
-    be.tau_prev = None
+    be.command_prev = None
     tau = be.solve(problem)
     assert be.status == "solved"
     assert (be.stage_log[0][0] == "hard") is (not sticky)
     assert np.linalg.norm(tau - tau_cf) <= rtol * np.linalg.norm(tau_cf)
-    be.tau_prev = None
+    be.command_prev = None
     tau = be.solve(problem)
     assert be.stage_log == [("hard", True)] and be.status == "solved"
     assert np.linalg.norm(tau - tau_cf) <= rtol * np.linalg.norm(tau_cf)
@@ -255,13 +272,13 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
     """proxsuite keeps one object per stage: a failing hard stage rebuilds only its own object, the
     weighted stage keeps its warm start (it solves consecutive infeasible steps in few iterations)
     and the hard stage runs with its own low iteration cap."""
-    be = backend("proxsuite", None, robot, hard_first=True, sticky=False)
+    be = backend("proxsuite", None, robot, hard_first=True, sticky=False, rate_from_zero=False)
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([100.0, 0.0, 0.0]), be)
     far(q, dq, 0.0)
     weighted = be._qps["weighted"]
     for _ in range(3):
-        be.tau_prev = None
+        be.command_prev = None
         be.solve(far.problem)
         assert be.stage_log == [("hard", False), ("weighted", True)]
         assert be._qps["weighted"] is weighted

@@ -1,51 +1,114 @@
-"""Tightened torque limits (FR3 x0.28) on a fast spiral (T = 2 s), MuJoCo closed loop: the QP keeps
-the RCM residual clearly below what the closed form with clipped torques gives.
+"""QP backends in closed loop with MuJoCo: limits held in the simulated joint state, never by the
+safety layer.
 
-Measured (daqp, weighted mode, defaults): RCM residual max 0.0102 mm for the QP vs 0.0291 mm
-clipped (2.9x), no torque-limit or torque-rate violation by the QP. Asserted: QP max below half
-the clipped one, and the limits held.
+1. Tightened torque limits (FR3 x0.28) on a fast spiral (T = 2 s): before the joint rows accounted
+   for the braking the torque and rate bounds leave (and before the relaxed stage stopped dropping
+   them), joint 1 reached 3.83 rad/s against 2.62. Measured now (daqp, weighted): peak joint speed
+   0.79 of its limit, RCM residual max 0.005 mm vs 0.029 mm for the clipped closed form.
+2. A posture reference beyond joint 4's upper limit, pulled with a stiff spring (FR3 limits): the
+   joint is driven onto its limit and must stop there.
+Asserted on MuJoCo's q, q̇ (the log records the simulated state), on the safety layer's counters
+(it never had to change a QP command: no clipped and no rate-limited step) and on the solver's own
+torque before the clip into the box (``raw_torque``, ``clipped_steps``).
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
+from rcmqp import RCM, Controller, NullSpaceImpedance, TaskStack
 from rcmqp.app.controllers import make_controller_backend
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
+from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.safety import SafetyLayer
+from rcmqp.solvers.registry import make_backend
 
 SCALE = 0.28
 
 
+def _closed_loop(controller: Controller, simulation, steps: int) -> tuple[dict, SafetyLayer]:
+    safety = SafetyLayer(ramp_time=0.0)
+    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    run_loop(controller, SimulatedRobot(simulation), steps, log, progress=False, safety=safety)
+    return log.arrays(), safety
+
+
 @pytest.fixture(scope="module")
-def runs() -> dict[str, dict]:
+def spiral() -> dict:
     scenario = SpiralScenario(duration=2.0)
     robot = scenario.robot()
-    limits = robot.limits.scaled_torque(SCALE)
     out = {}
-    for backend in ("closed-form", "qp"):
-        be, residual = make_controller_backend("P", backend, "daqp" if backend == "qp" else None, robot, SCALE)
-        if backend == "qp":
-            be.settings.time_budget = 0.0  # as the CLI, but no wall-time cut-off: a loaded machine must not change it
-        _, metrics = simulate(replace(scenario, residual=residual), be, progress=False, limits=limits)
-        out[backend] = metrics
+    for name in ("closed-form", "qp"):
+        be, residual = make_controller_backend("P", name, "daqp" if name == "qp" else None, robot, SCALE)
+        if name == "qp":
+            be.settings.time_budget = 0.0  # no wall-time cut-off: a loaded machine must not change the run
+        sc = replace(scenario, residual=residual)
+        if name == "closed-form":
+            out[name] = simulate(sc, be, progress=False, limits=robot.limits.scaled_torque(SCALE))[1]
+            continue
+        controller, simulation = sc.build(be)
+        arrays, safety = _closed_loop(controller, simulation, sc.steps)
+        out[name] = {"arrays": arrays, "safety": safety, "backend": be, "robot": robot}
     return out
 
 
-def test_limits_bind_and_clipping_costs_rcm_accuracy(runs):
-    assert runs["closed-form"]["status_counts"].get("clipped", 0) > 50  # the limits really bind
-    assert runs["qp"]["qp_status_counts"].get("tip_relaxed", 0) > 0
+def _assert_joint_limits_held(arrays: dict, limits, speed_tol: float = 1e-9) -> None:
+    q, dq = arrays["q"], arrays["dq"]
+    assert np.all(q <= limits.q_max) and np.all(q >= limits.q_min)
+    assert np.all(np.abs(dq) <= limits.dq_max + speed_tol)
 
 
-def test_qp_rcm_residual_clearly_below_clipped_closed_form(runs):
-    qp, cf = runs["qp"], runs["closed-form"]
-    assert qp["rcm_residual_max_abs_m"] < 0.5 * cf["rcm_residual_max_abs_m"]
-    assert max(qp["rcm_residual_mean_abs_m"]) < max(cf["rcm_residual_mean_abs_m"])
+def test_tightened_spiral_keeps_joints_inside(spiral):
+    run = spiral["qp"]
+    _assert_joint_limits_held(run["arrays"], run["robot"].limits)
 
 
-def test_qp_holds_torque_and_rate_limits(runs):
-    qp = runs["qp"]
-    assert qp["max_torque_limit_violation_nm"] <= 1e-9
-    assert qp["max_torque_rate_violation_nm_s"] <= 1e-6
+def test_tightened_spiral_limits_bind_and_qp_beats_clipping(spiral):
+    run, cf = spiral["qp"], spiral["closed-form"]
+    status = run["arrays"]["status"]
+    assert cf["status_counts"].get("clipped", 0) > 50  # the limits really bind
+    assert np.sum(status == "relaxed:tip") > 0
+    assert not any(str(s).startswith(("fallback", "relaxed:rcm")) for s in status)
+    rcm_max = float(np.abs(run["arrays"]["rcm_residual"]).max())
+    assert rcm_max < 0.5 * cf["rcm_residual_max_abs_m"]
+
+
+def test_safety_layer_never_changes_the_qp_command(spiral):
+    run = spiral["qp"]
+    safety, be = run["safety"], run["backend"]
+    assert safety.steps == len(run["arrays"]["t"])
+    assert safety.rate_limited_steps == 0 and safety.clipped_steps == 0
+    assert be.clipped_steps == 0  # the solver's own torque needed no clipping into its box
+    command = run["arrays"]["tau"]
+    rate = np.abs(np.diff(np.vstack([np.zeros(command.shape[1]), command]), axis=0)) / 1e-3
+    assert rate.max() <= run["robot"].limits.tau_rate_max.max() * (1 + 1e-9)
+    full = command + run["arrays"]["gravity"]
+    assert np.all(np.abs(full) <= SCALE * run["robot"].limits.tau_max + 1e-9)
+
+
+def test_posture_pushing_a_joint_onto_its_limit_stops_there():
+    """Joint 4 starts 0.45 rad below its upper limit; a stiff posture spring pulls it 1 rad beyond
+    (FR3 limits; RCM and posture only, so the null space can move it). The simulated joint reaches
+    its limit (to 0.02 rad) and stays inside it, below its speed limit."""
+    q0 = PANDA_READY_Q.copy()
+    q0[3] = -0.6
+    scenario = SpiralScenario(duration=1.5, q0=q0)
+    robot = scenario.robot()
+    be = make_backend("qp", solver="daqp", robot=robot, time_budget=0.0)
+    q_ref = q0.copy()
+    q_ref[3] = robot.limits.q_max[3] + 1.0
+    _, simulation = scenario.build(be)
+    stack = TaskStack([RCM(scenario.trocar(robot)), NullSpaceImpedance(kp=200.0, q_ref=q_ref)])
+    controller = Controller(robot, stack, be)
+    controller.terms.require(robot.tip_frame)  # the log records the tip
+    controller.reset(q0)
+    arrays, safety = _closed_loop(controller, simulation, scenario.steps)
+    _assert_joint_limits_held(arrays, robot.limits)
+    assert arrays["q"][:, 3].max() > robot.limits.q_max[3] - 0.02  # it was really driven onto the limit
+    assert safety.rate_limited_steps == 0 and safety.clipped_steps == 0

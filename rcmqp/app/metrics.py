@@ -21,10 +21,12 @@ def high_frequency_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -
 
 
 def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray, rate_max: np.ndarray) -> dict:
-    """Largest excess of the full torque (command + model gravity) over ±tau_max [N m] and of its
-    rate over rate_max [N m/s]; zero when the limits were held."""
+    """Largest excess of the full torque (command + model gravity) over ±tau_max [N m] and of the
+    command's rate (without gravity: what the robot rate-limits) over rate_max [N m/s]; zero when
+    the limits were held."""
     full = log["tau"] + log["gravity"]
-    rate = np.abs(np.diff(full, axis=0)) / dt if len(full) > 1 else np.zeros((0, full.shape[1]))
+    command = log["tau"]
+    rate = np.abs(np.diff(command, axis=0)) / dt if len(command) > 1 else np.zeros((0, command.shape[1]))
     return {
         "max_torque_limit_violation_nm": float(max(0.0, (np.abs(full) - tau_max).max())),
         "max_torque_rate_violation_nm_s": float(max(0.0, (rate - rate_max).max())) if len(rate) else 0.0,

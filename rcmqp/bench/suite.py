@@ -262,7 +262,7 @@ def limit_options(variant: str, limits: JointLimits, active_scale: float) -> dic
     "infeasible": a torque box far too small for the spiral, and each step first tries the QP with
     every row hard, so that every step meets an infeasible QP before the weighted one."""
     if variant == "off":
-        return {"limits": limits, "torque_limits": False, "rate_limits": False, "joint_limits": False}
+        return {"limits": []}
     if variant == "inactive":
         return {"limits": limits}
     if variant == "active":

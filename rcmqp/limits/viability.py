@@ -1,29 +1,97 @@
-"""Position bounds as acceleration bounds: the viability rule shared by joint and task-space limits."""
+"""Position and speed bounds as acceleration bounds: the viability rule shared by joint and task-space limits.
+
+Two steps, each written once in ``ops``:
+
+1. Every limit on a coordinate x says which next-step velocities ẋ⁺ = ẋ + ẍ dt are viable:
+   an interval [v_lo, v_hi] that always contains 0 (:func:`position_speed_bounds`: the speed from
+   which braking still stops at the bound, and no crossing within one step;
+   :func:`speed_cap_bounds`: the speed limit). The intersection of such intervals contains 0 too.
+2. :func:`acceleration_bounds` turns the interval into bounds on ẍ: ẍ ∈ [(v_lo − ẋ)/dt, (v_hi − ẋ)/dt],
+   never empty (it contains the stop-now acceleration −ẋ/dt). With a jerk j (the rate at which the
+   actuators can change the acceleration, from the torque-rate limit), the acceleration towards
+   a bound is also limited to about sqrt(2 j (v_hi − ẋ)) (exactly: what a ramp-down at j per step
+   can still end by v_hi): fast enough approaches are then ended
+   at the jerk the actuators have, instead of needing an acceleration jump at the bound. The jerk
+   terms never make the bounds empty (they give way to the one-step terms).
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
+BIG_SPEED = 1e6
+"""Stands for "no speed cap" [unit/s]."""
 
-def viable_acceleration_bounds(ops, x: Any, dx: Any, x_min: Any, x_max: Any, v_max: Any, a_brake: Any,
-                               dt: float) -> tuple[Any, Any]:
-    """Bounds on ẍ [unit/s²] that keep x in [x_min, x_max] with |ẋ| ≤ v_max.
 
-    One-step look-ahead on a braking curve: with d_hi = max(x_max − x, 0), d_lo = max(x − x_min, 0)
-    the distances to the bounds, the next velocity ẋ⁺ = ẋ + ẍ dt must satisfy −v_dn ≤ ẋ⁺ ≤ v_up with
+def braking_speed(ops, distance: Any, a_brake: Any, dt: float, jerk: Any = None) -> Any:
+    """The largest speed [unit/s] from which braking stops within ``distance`` [unit] (≥ 0).
 
-        v_up = min(cap_up, sqrt(2 a_b d_hi), d_hi / dt),  v_dn = min(cap_dn, sqrt(2 a_b d_lo), d_lo / dt):
+    Braking at a_b in steps of dt from speed v covers up to v² / (2 a_b) + v dt. With a jerk j the
+    deceleration first ramps up from zero in a_b / j, which costs about v a_b / (2 j) more. The
+    speed solves v² / (2 a_b) + c v / a_b = d: v = sqrt(c² + 2 a_b d) − c, c = a_b dt (+ a_b² / (2 j)).
+    """
+    c = _lag(a_brake, dt, jerk)
+    return ops.sqrt(c * c + 2.0 * a_brake * distance) - c
 
-    the speed cap, the speed from which braking at a_b stops at the bound, and no crossing within
-    one step. The cap is v_max, or for a coordinate already faster than that (model mismatch), its
-    speed reduced by a_b dt, so an over-speed is removed at a_b rather than in one step. The
-    interval always contains the stop-now acceleration −ẋ/dt, so it is never empty.
+
+def _lag(a_brake: Any, dt: float, jerk: Any) -> Any:
+    """c of :func:`braking_speed` [unit/s]: a_b dt (+ a_b² / (2 j))."""
+    c = a_brake * dt
+    return c if jerk is None else c + a_brake * a_brake / (2.0 * jerk)
+
+
+def position_speed_bounds(ops, x: Any, dx: Any, x_min: Any, x_max: Any, a_brake: Any, dt: float,
+                          jerk: Any = None) -> tuple[Any, Any, Any, Any]:
+    """Viable next-step velocities [v_lo, v_hi] for x_min ≤ x ≤ x_max and how fast they change.
+
+    v_hi = min(braking speed, d_hi / dt) with d_hi = max(x_max − x, 0), v_lo likewise (so
+    v_lo ≤ 0 ≤ v_hi, also outside the bounds: a coordinate past a bound is asked to stop, not to
+    jump back). Returns (v_lo, v_hi, rate_lo, rate_hi): rate_hi = d v_hi / dt ≤ 0 [unit/s²] while
+    the coordinate approaches x_max on the braking curve (the curve's slope times its speed:
+    following the curve needs that acceleration), 0 when moving away; rate_lo ≥ 0 likewise.
     """
     d_hi = ops.maximum(x_max - x, 0.0)
     d_lo = ops.maximum(x - x_min, 0.0)
+    b_hi = braking_speed(ops, d_hi, a_brake, dt, jerk)
+    b_lo = braking_speed(ops, d_lo, a_brake, dt, jerk)
+    c = _lag(a_brake, dt, jerk)
+    rate_hi = -ops.maximum(dx, 0.0) * a_brake / (b_hi + c)
+    rate_lo = ops.maximum(-dx, 0.0) * a_brake / (b_lo + c)
+    return -ops.minimum(b_lo, d_lo / dt), ops.minimum(b_hi, d_hi / dt), rate_lo, rate_hi
+
+
+def speed_cap_bounds(ops, dx: Any, v_min: Any, v_max: Any, a_brake: Any, dt: float) -> tuple[Any, Any]:
+    """Viable next-step velocities for v_min ≤ ẋ ≤ v_max (v_min < 0 < v_max). A coordinate already
+    faster (model mismatch) gets its own speed reduced by a_b dt as the cap, so the over-speed is
+    removed at the deceleration a_b rather than in one step (which would ask for thousands of
+    unit/s² and make the QP infeasible)."""
     recover = a_brake * dt
-    cap_up = ops.maximum(v_max, dx - recover)
-    cap_dn = ops.maximum(v_max, -dx - recover)
-    v_up = ops.minimum(ops.minimum(cap_up, ops.sqrt(2.0 * a_brake * d_hi)), d_hi / dt)
-    v_dn = ops.minimum(ops.minimum(cap_dn, ops.sqrt(2.0 * a_brake * d_lo)), d_lo / dt)
-    return (-v_dn - dx) / dt, (v_up - dx) / dt
+    return ops.minimum(v_min, dx + recover), ops.maximum(v_max, dx - recover)
+
+
+def acceleration_bounds(ops, dx: Any, v_lo: Any, v_hi: Any, dt: float, jerk: Any = None, rate_lo: Any = 0.0,
+                        rate_hi: Any = 0.0) -> tuple[Any, Any]:
+    """Bounds on ẍ [unit/s²] that bring ẋ⁺ = ẋ + ẍ dt into [v_lo, v_hi] (see the module doc);
+    rate_lo / rate_hi [unit/s²]: how fast v_lo / v_hi change (a bound that moves towards ẋ must be
+    followed, so the jerk term is taken relative to it)."""
+    lo = (v_lo - dx) / dt
+    hi = (v_hi - dx) / dt
+    if jerk is None:
+        return lo, hi
+    # discrete: accelerations a, a − j dt, a − 2 j dt, … reach zero after a² / (2j) + a dt / 2 of speed
+    half = 0.5 * jerk * dt
+    s_hi = ops.sqrt(half * half + 2.0 * jerk * ops.maximum(v_hi - dx, 0.0)) - half
+    s_lo = ops.sqrt(half * half + 2.0 * jerk * ops.maximum(dx - v_lo, 0.0)) - half
+    upper = ops.minimum(hi, ops.maximum(rate_hi + s_hi, lo))
+    return ops.minimum(ops.maximum(lo, ops.minimum(rate_lo - s_lo, hi)), upper), upper
+
+
+def viable_acceleration_bounds(ops, x: Any, dx: Any, x_min: Any, x_max: Any, v_max: Any, a_brake: Any,
+                               dt: float, jerk: Any = None) -> tuple[Any, Any]:
+    """Bounds on ẍ [unit/s²] that keep x in [x_min, x_max] with |ẋ| ≤ v_max, braking at a_brake
+    [unit/s²] (and jerk [unit/s³], optional): :func:`position_speed_bounds` ∩ :func:`speed_cap_bounds`,
+    then :func:`acceleration_bounds`. Never empty; contains −ẋ/dt without a jerk."""
+    p_lo, p_hi, r_lo, r_hi = position_speed_bounds(ops, x, dx, x_min, x_max, a_brake, dt, jerk)
+    c_lo, c_hi = speed_cap_bounds(ops, dx, -v_max, v_max, a_brake, dt)
+    return acceleration_bounds(ops, dx, ops.maximum(p_lo, c_lo), ops.minimum(p_hi, c_hi), dt, jerk,
+                               ops.if_else(p_lo >= c_lo, r_lo, 0.0 * r_lo), ops.if_else(p_hi <= c_hi, r_hi, 0.0 * r_hi))

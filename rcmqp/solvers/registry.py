@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
@@ -27,7 +30,7 @@ def make_backend(
     name: str = "qp",
     solver: str | None = None,
     robot=None,
-    limits: JointLimits | None = None,
+    limits: JointLimits | Sequence[Limit] | None = None,
     torque_limit_scale: float | None = None,
     **options,
 ) -> Backend:
@@ -37,10 +40,11 @@ def make_backend(
     qpsolvers name, default daqp), "casadi" (solver= a conic plugin, default qpoases),
     "compiled-qp" (solver= daqp or qpoases: :class:`~rcmqp.solvers.compiled.qp.CompiledQP`, the
     QP data from one compiled casadi Function, fused step; the paper's stack only) or "qp"
-    with solver= "proxsuite", a qpsolvers name, "casadi:<plugin>" or "compiled:<plugin>". limits default to
-    ``robot.limits`` (or, without a robot, to the robot the controller binds);
-    torque_limit_scale multiplies tau_max. Other keywords go to the backend (mode, dt, eps_abs,
-    max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp.formulation.QPSettings`).
+    with solver= "proxsuite", a qpsolvers name, "casadi:<plugin>" or "compiled:<plugin>". limits: a
+    :class:`JointLimits` (all four limit kinds) or a list of :mod:`rcmqp.limits` objects; default
+    ``robot.limits`` (or, without a robot, the stack's limits or the robot the controller binds);
+    torque_limit_scale multiplies tau_max of a :class:`JointLimits`. Other keywords go to the
+    backend (mode, dt, eps_abs, max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp.formulation.QPSettings`).
     """
     key = name.lower().replace("_", "-")
     if key == "closed-form":
@@ -50,8 +54,8 @@ def make_backend(
     if limits is None and robot is not None:
         limits = robot.limits
     if torque_limit_scale is not None:
-        if limits is None:
-            raise InvalidInputError("torque_limit_scale needs limits= or robot=")
+        if not isinstance(limits, JointLimits):
+            raise InvalidInputError("torque_limit_scale needs limits= (a JointLimits) or robot=")
         limits = limits.scaled_torque(torque_limit_scale)
     if key == "qp":
         if solver is None:

@@ -5,66 +5,79 @@ An adapter (one small file per solver) only implements :meth:`QPBackend._setup` 
 
 Per step (``status`` after :meth:`QPBackend.solve`):
 
-- "solved": the primary problem solved with every task row met (RCM and tip exact).
-- "tip_relaxed": RCM held exactly, the tip relaxed because limits made it infeasible.
-- "relaxed": the primary problem failed (infeasible, iteration cap, or an answer that fails the
-  feasibility check); the relaxed stage (joint-limit rows dropped, RCM and tip soft) solved.
-- "fallback": every QP failed, or the step's time budget (``QPSettings.time_budget``) was spent
-  before the next stage could start; the closed-form torque clipped into the torque box.
+- "solved": every task row of every level met.
+- "relaxed:<tasks>": the tasks named ('+'-joined, by priority) were relaxed because the limits made
+  the stack infeasible; the tasks not named are met. In weighted mode level 1 is relaxed only in
+  the last stage ("relaxed": every level soft); in cascade mode each level minimised its own
+  violation with the levels above held.
+- "+joint_braking" is appended where the joint rows had to open towards the braking torque (the
+  torque box could not deliver the braking they asked for, see
+  :func:`~rcmqp.solvers.qp.data.compatible_acceleration_bounds`).
+- "fallback:<reason>": no stage gave an accepted answer (reason "time" when the step's time budget
+  was spent, else "solver"): the closed-form torque clipped into the torque box.
 
 Bounded time: each stage's solver runs with capped iterations (and, where the solver has one, a
-native time limit set to what is left of the budget); between stages the elapsed time is checked,
-so a step takes at most about the budget plus one capped solve plus the clipped closed form.
+native time limit set to what is left of the budget); between stages the elapsed time is checked.
+Every solver exception becomes a failed stage (and, if none is left, the fallback).
 
-Sticky stage choice (``QPSettings.sticky``, on by default): a stage that is tried first only to
-find out whether it is feasible (the all-hard QP of the cascade or of ``hard_first``) is skipped
-on the steps after it failed, so consecutive infeasible steps pay one solve, not a failing solve
-plus the one that succeeds. Skipping loses nothing: the next stage finds out by itself when the
-hard problem is feasible again: the weighted stage returns zero tip slack by the exact penalty
-(the step reports "solved" and the next step tries the hard stage again); in the cascade, a tip
-violation of tip_min below sqrt(feas_tol) (scaled) makes the same step try the hard stage.
+Sticky stage choice (``QPSettings.sticky``, on by default): the all-hard QP of the cascade or of
+``hard_first`` is skipped on the steps after it failed, until a later stage finds the hard problem
+feasible again (the weighted stage meets every row, or the cascade's violations are all near zero:
+then the hard stage is tried in the same step).
 
-Every returned torque is finite and inside the step's torque box (torque ∩ rate bounds): the
-output is clipped into it, which moves a solver answer by at most the solver tolerance.
+The solver's own torque is kept in :attr:`QPBackend.raw_torque` (before any clipping); the returned
+torque is that one clipped into the step's torque box (it moves by at most the solver tolerance:
+``clipped_steps`` counts the steps where clipping changed it by more than 1e-9 N m).
 """
 
 from __future__ import annotations
 
 import time
 from abc import abstractmethod
+from collections.abc import Sequence
 
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
+from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
-STATUSES = ("solved", "tip_relaxed", "relaxed", "fallback")
+CLIP_TOLERANCE = 1e-9
+"""Clipping into the torque box by more than this [N m] counts as a clipped step."""
 
 
 class QPBackend(Backend):
     """A backend solving the step QP of :mod:`rcmqp.solvers.qp.formulation`.
 
-    limits: the joint limits (default: the robot's, taken in :meth:`bind`); settings or keyword
-    overrides of :class:`QPSettings` (mode, dt, brake_acc, ...); feas_tol: scaled tolerance with
-    which a solver's answer must satisfy the stage's constraints to be accepted.
+    limits: limit objects (:mod:`rcmqp.limits`) or a :class:`JointLimits` (all four kinds); default:
+    the stack's ``limits`` if it has any, else all four of the robot's (at :meth:`bind`). settings or
+    keyword overrides of :class:`QPSettings` (mode, dt, ...); feas_tol: scaled tolerance with which
+    a solver's answer must satisfy the stage's constraints to be accepted.
     """
 
     name = "qp"
+    capabilities = Capabilities(levels=None, inequality_rows=True, limits=True)
 
     def __init__(
-        self, limits: JointLimits | None = None, settings: QPSettings | None = None, feas_tol: float = 1e-6, **options
+        self, limits: Sequence[Limit] | JointLimits | None = None, settings: QPSettings | None = None,
+        feas_tol: float = 1e-6, **options,
     ) -> None:
         if settings is not None and options:
             raise InvalidInputError("give either settings or keyword options, not both")
-        self.settings = settings or QPSettings(**options)
+        try:
+            self.settings = settings or QPSettings(**options)
+        except TypeError as err:
+            raise InvalidInputError(f"{self.name}: unknown QP option ({err}); see QPSettings") from None
         self.limits = limits
         self.feas_tol = feas_tol
         self.form: QPFormulation | None = None
-        self.tau_prev: np.ndarray | None = None
+        self.command_prev: np.ndarray | None = None
+        self.raw_torque: np.ndarray | None = None
+        self.clipped_steps = 0
         self.status = "none"
         self.stage_log: list[tuple[str, bool]] = []
         self._closed_form = ClosedForm()
@@ -78,48 +91,65 @@ class QPBackend(Backend):
 
     # ---- Backend API ------------------------------------------------------------------------
     def bind(self, robot, stack) -> None:
-        if self.limits is None:
-            self.limits = robot.limits
-        if self.form is None or self.form.limits is not self.limits:
-            self.form = QPFormulation(self.limits, self.settings)
+        super().bind(robot, stack)
+        if self.form is None:
+            limits = self.limits
+            if limits is None:
+                limits = stack.limits if getattr(stack, "limits", None) else robot.limits
+            self.form = QPFormulation(limits, self.settings)
+        self.form.bind(robot.n)
+        self._n = robot.n
         try:
             self._closed_form.bind(robot, stack)
         except InvalidInputError:
             self._closed_form_ok = False
+        self._closed_form_ok = self._closed_form_ok and not stack.has_bounds
         self.reset()
 
     def reset(self) -> None:
-        """Forget the previous torque (no rate bound on the next step) and the warm start."""
-        self.tau_prev = None
+        """Forget the previous command (the next rate bound starts from zero, or is off with
+        ``rate_from_zero=False``), the warm start, the sticky choice and the counters."""
+        n = getattr(self, "_n", None)
+        self.command_prev = np.zeros(n) if self.settings.rate_from_zero and n else None
         self._x_prev = None
         self.status = "none"
         self._hard_infeasible = False
+        self.clipped_steps = 0
+        self.raw_torque = None
 
     def solve(self, problem: Problem) -> np.ndarray:
         if self.form is None:
-            raise InvalidInputError(f"{self.name}: no joint limits; pass limits= or use it in a Controller")
+            raise InvalidInputError(f"{self.name}: no limits; pass limits= or use it in a Controller")
         form = self.form
         budget = self.settings.time_budget
         self._deadline = time.perf_counter() + budget if budget > 0 else float("inf")
         self.timed_out = False
         nx_before = form.nx
-        form.build(problem, self.tau_prev)
+        form.build(problem, self.command_prev)
         if form.nx != nx_before:
             self._setup(form)
             self._x_prev = None
         self.stage_log = []
-        x, status = self._primary(form)
+        x, relaxed = self._primary(form)
         if x is None:
             x = self._try(form, "relaxed")
-            status = "relaxed"
+            relaxed = None
         if x is None:
             tau = self._fallback(problem)
-            status = "fallback"
+            self.raw_torque = None
+            status = "fallback:time" if self.timed_out else "fallback:solver"
         else:
             self._x_prev = x
-            tau = form.clip_torque(x[form.tau])
+            self.raw_torque = x[form.tau].copy()
+            tau = form.clip_torque(self.raw_torque)
+            if np.max(np.abs(tau - self.raw_torque)) > CLIP_TOLERANCE:
+                self.clipped_steps += 1
+            names = form.relaxed_tasks(x, self.feas_tol) if relaxed is None else relaxed
+            status = "relaxed:" + "+".join(names) if names else "solved"
+            if form.joint_rows_widened:
+                status += "+joint_braking"
         self.status = status
-        self.tau_prev = tau
+        self.command_prev = tau - problem.g
         return tau
 
     # ---- stages -----------------------------------------------------------------------------
@@ -127,25 +157,20 @@ class QPBackend(Backend):
         """Wall time left of this step's budget [s] (inf without a budget, ≥ 0)."""
         return max(0.0, self._deadline - time.perf_counter())
 
-    def _try(self, form: QPFormulation, stage: str, tip_violation: np.ndarray | None = None) -> np.ndarray | None:
+    def _try(self, form: QPFormulation, stage: str, fixed: dict | None = None) -> np.ndarray | None:
         if self.stage_log and time.perf_counter() > self._deadline:
             # budget spent by the earlier stages: no new solve, go to the cheap fallback
             self.timed_out = True
             self.stage_log.append((stage, False))
             return None
-        form.configure(stage, tip_violation)
+        form.configure(stage, fixed)
         try:
             x = self._solve_qp(form)
-        except (ValueError, ArithmeticError, RuntimeError):
+        except Exception:
             x = None
         ok = form.accept(x, self.feas_tol)
         self.stage_log.append((stage, ok))
         return x if ok else None
-
-    def _tip_exact(self, form: QPFormulation, x: np.ndarray) -> bool:
-        """True if the tip rows of solution x have no slack (to the scaled feasibility tolerance)."""
-        scale = 1.0 + np.abs(form.b[form.m_c :])
-        return bool(np.all(np.abs(form.slack(x)[form.m_c :]) <= self.feas_tol * scale))
 
     def _try_hard(self, form: QPFormulation) -> np.ndarray | None:
         """The all-hard stage, unless it failed on the previous step (sticky stage choice)."""
@@ -155,38 +180,61 @@ class QPBackend(Backend):
         self._hard_infeasible = x is None
         return x
 
-    def _primary(self, form: QPFormulation) -> tuple[np.ndarray | None, str]:
+    def _primary(self, form: QPFormulation) -> tuple[np.ndarray | None, list[str] | None]:
+        """The mode's stages before the relaxed one: (x or None, relaxed task names or None = read from x)."""
         if self.settings.mode == "weighted":
             if self.settings.hard_first:
                 x = self._try_hard(form)
                 if x is not None:
-                    return x, "solved"
+                    return x, []
             x = self._try(form, "weighted")
             if x is None:
                 self._hard_infeasible = True  # the weighted QP relaxes the hard one: that is infeasible too
-                return None, ""
-            exact = self._tip_exact(form, x)
-            if exact:
+                return None, None
+            names = form.relaxed_tasks(x, self.feas_tol)
+            if not names:
                 self._hard_infeasible = False
-            return x, "solved" if exact else "tip_relaxed"
+            return x, names
+        return self._cascade(form)
+
+    def _cascade(self, form: QPFormulation) -> tuple[np.ndarray | None, list[str] | None]:
+        """Lexicographic: hard; else level by level, each minimising its violation with the levels
+        above held at theirs (level 1 assumed exact first, minimised only if that fails); then all
+        levels held with the full posture cost."""
         x = self._try_hard(form)
         if x is not None:
-            return x, "solved"
-        x = self._try(form, "tip_min")
-        if x is None:
+            return x, []
+        k = len(form.pattern)
+        assumed = k > 1
+        fixed = {0: np.zeros(form.level_slack[0].size)} if assumed else {}
+        best, i = None, (1 if assumed else 0)
+        while i < k:
+            x = self._try(form, f"level:{i}", fixed)
+            if x is None:
+                if assumed:  # level 1 cannot be held exactly: minimise its violation first
+                    assumed, fixed, i = False, {}, 0
+                    continue
+                break
+            assumed = False
+            fixed[i] = form.level_violation(x, i).copy()
+            best, i = x, i + 1
+        if best is None:
             self._hard_infeasible = True
-            return None, ""
-        violation = form.slack(x)[form.m_c :].copy()
-        near = np.abs(violation) <= np.sqrt(self.feas_tol) * (1.0 + np.abs(form.b[form.m_c :]))
-        if self._hard_infeasible and np.all(near):
-            # skipped hard stage, tip nearly met: tip_min's quadratic penalty never gives exactly
-            # zero slack, so the hard QP is tried now (one extra solve on the way back)
+            return None, None
+        scale = form._scale
+        near = all(np.all(np.abs(v) <= np.sqrt(self.feas_tol) * scale[form.level_slack[j]]) for j, v in fixed.items())
+        if len(fixed) == k and near and self._hard_infeasible:
+            # the hard stage was skipped and every level is nearly met: try it now (the quadratic
+            # level costs never give exactly zero violation)
             x_hard = self._try(form, "hard")
             self._hard_infeasible = x_hard is None
             if x_hard is not None:
-                return x_hard, "solved"
-        x_fixed = self._try(form, "tip_fixed", violation)
-        return (x if x_fixed is None else x_fixed), "tip_relaxed"
+                return x_hard, []
+        if len(fixed) == k:
+            x_fixed = self._try(form, "fixed", fixed)
+            if x_fixed is not None:
+                best = x_fixed
+        return best, None
 
     def _fallback(self, problem: Problem) -> np.ndarray:
         form = self.form
@@ -194,10 +242,10 @@ class QPBackend(Backend):
         if self._closed_form_ok:
             try:
                 tau = self._closed_form.solve(problem)
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            except Exception:
                 tau = None
         if tau is None or not np.all(np.isfinite(tau)):
-            tau = np.array(problem.g if self.tau_prev is None else self.tau_prev, dtype=float)
+            tau = np.array(problem.g if self.command_prev is None else self.command_prev + problem.g, dtype=float)
             if not np.all(np.isfinite(tau)):
                 tau = np.zeros(form.n)
         return form.clip_torque(tau)

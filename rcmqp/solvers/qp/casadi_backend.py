@@ -6,7 +6,6 @@ import casadi as ca
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
@@ -45,7 +44,7 @@ class CasadiBackend(QPBackend):
     def __init__(
         self,
         plugin: str = "qpoases",
-        limits: JointLimits | None = None,
+        limits=None,
         settings: QPSettings | None = None,
         max_iter: int = 200,
         plugin_options: dict | None = None,
@@ -62,7 +61,7 @@ class CasadiBackend(QPBackend):
         self._fn = None
 
     def _setup(self, form: QPFormulation) -> None:
-        nx, nc = form.nx, form.m + form.n
+        nx, nc = form.nx, form.m_eq + form.C.shape[0]
         opts = {"error_on_fail": False, **_default_options(self.plugin, self.max_iter), **self.plugin_options}
         structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
         self._fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
@@ -83,7 +82,7 @@ class CasadiBackend(QPBackend):
         self._buf.set_res(1, memoryview(self._cost))
 
     def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
-        m = form.m
+        m = form.m_eq
         self._H[:] = form.H
         self._g[:] = form.g
         self._At[:, :m] = form.A.T

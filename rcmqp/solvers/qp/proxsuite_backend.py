@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import proxsuite
 
-from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.qp.backend import QPBackend
-from rcmqp.solvers.qp.formulation import STAGES, QPFormulation, QPSettings
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 _PROXQP = proxsuite.proxqp
 
@@ -44,7 +43,7 @@ class ProxsuiteBackend(QPBackend):
 
     def __init__(
         self,
-        limits: JointLimits | None = None,
+        limits=None,
         settings: QPSettings | None = None,
         eps_abs: float = 1e-9,
         eps_rel: float = 1e-12,
@@ -70,7 +69,7 @@ class ProxsuiteBackend(QPBackend):
 
     def _new_qp(self, form: QPFormulation, stage: str):
         """A fresh proxsuite object for ``stage`` with this backend's settings."""
-        qp = _PROXQP.dense.QP(form.nx, form.m, form.n, True)
+        qp = _PROXQP.dense.QP(form.nx, form.m_eq, form.C.shape[0], True)
         st = qp.settings
         max_iter = min(self.max_iter, self.stage_max_iter.get(stage, self.max_iter))
         st.eps_abs = self.eps_abs
@@ -89,9 +88,7 @@ class ProxsuiteBackend(QPBackend):
     def _setup(self, form: QPFormulation) -> None:
         self._qps = {}
         self._initialized = set()
-        for stage in STAGES:
-            self._new_qp(form, stage)
-        self.qp = self._qps["weighted"]
+        self.qp = None
 
     def reset(self) -> None:
         """Also forget proxsuite's own warm starts: the next solves use fresh objects."""

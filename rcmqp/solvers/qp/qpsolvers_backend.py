@@ -9,9 +9,9 @@ import qpsolvers
 import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.qp.backend import QPBackend
-from rcmqp.solvers.qp.formulation import BIG, QPFormulation, QPSettings
+from rcmqp.solvers.qp.data import BIG
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 TIGHT_SETTINGS: dict[str, dict] = {
     "daqp": {},
@@ -31,8 +31,9 @@ BOX_AS_ROWS = ("quadprog", "clarabel", "cvxopt", "ecos", "scs")
 """Solvers without native bounds: their finite bounds are passed as inequality rows."""
 
 NATIVE_TIME_LIMIT = ("osqp",)
-"""Solvers given the rest of the step's time budget as ``time_limit`` [s] (osqp's setting, 0 = none;
-checked by introspection of osqp 1.1 ``OSQP.settings``)."""
+"""Solvers given the rest of the step's time budget as ``time_limit`` [s] (osqp's setting). osqp 1.1
+rejects ``time_limit=0`` (an ``OSQPException``, it does not mean "off"): without a budget the
+setting is left out, and with the budget spent the solve is not started."""
 
 SPARSE_TIME_BUDGET = 1e-2
 """Default per-step time budget [s] of the sparse solvers, which cost ~2 ms per qpsolvers call
@@ -49,7 +50,7 @@ def installed_solvers() -> list[str]:
 @dataclass
 class _Layout:
     """Preallocated qpsolvers arrays of one constraint pattern (which variables are fixed, which
-    bounds are finite, whether the joint rows are on); the values are refilled in place per call."""
+    bounds and rows are finite); the values are refilled in place per call."""
 
     problem: qpsolvers.Problem
     A: np.ndarray
@@ -73,13 +74,13 @@ class QpsolversBackend(QPBackend):
     qpsolvers builds a new solver problem per call (no warm start): a reference backend and for
     breadth, not the fastest 1 kHz path. Its input arrays, though, are allocated once per
     constraint pattern (a few per run: one per stage) and refilled in place each call; only the
-    sparse solvers convert to CSC per call. Joint-limit rows whose bounds are disabled are left out.
+    sparse solvers convert to CSC per call. Rows and bounds at ±BIG (unbounded) are left out.
     """
 
     def __init__(
         self,
         solver: str = "daqp",
-        limits: JointLimits | None = None,
+        limits=None,
         settings: QPSettings | None = None,
         solver_options: dict | None = None,
         feas_tol: float = 1e-6,
@@ -102,11 +103,11 @@ class QpsolversBackend(QPBackend):
 
     def _setup(self, form: QPFormulation) -> None:
         self._layouts = {}
-        self._masks = np.zeros(3 * form.nx + 2 * form.n, dtype=bool)
+        self._masks = np.zeros(3 * form.nx + 2 * form.C.shape[0], dtype=bool)
 
     def _layout(self, form: QPFormulation) -> _Layout:
         """The layout of the configured stage (built on first use of its pattern)."""
-        nx, n = form.nx, form.n
+        nx, n = form.nx, form.C.shape[0]
         masks = self._masks
         if masks.shape[0] != 3 * nx + 2 * n:
             self._setup(form)
@@ -116,12 +117,8 @@ class QpsolversBackend(QPBackend):
         np.equal(form.lb, form.ub, out=fixed)
         np.less_equal(form.lb, -BIG, out=lo_inf)
         np.greater_equal(form.ub, BIG, out=hi_inf)
-        if form.joint_rows_active:
-            np.greater(form.l, -BIG, out=row_lo_ok)
-            np.less(form.u, BIG, out=row_hi_ok)
-        else:
-            row_lo_ok.fill(False)
-            row_hi_ok.fill(False)
+        np.greater(form.l, -BIG, out=row_lo_ok)
+        np.less(form.u, BIG, out=row_hi_ok)
         key = masks.tobytes()
         layout = self._layouts.get(key)
         if layout is None:
@@ -130,7 +127,7 @@ class QpsolversBackend(QPBackend):
         return layout
 
     def _new_layout(self, form: QPFormulation, masks: np.ndarray) -> _Layout:
-        nx, n, m = form.nx, form.n, form.m
+        nx, n, m = form.nx, form.C.shape[0], form.m_eq
         fixed = np.flatnonzero(masks[:nx])
         lb_off = np.flatnonzero(masks[:nx] | masks[nx : 2 * nx])  # fixed (an equality) or unbounded
         ub_off = np.flatnonzero(masks[:nx] | masks[2 * nx : 3 * nx])
@@ -161,7 +158,7 @@ class QpsolversBackend(QPBackend):
         # Fixed variables (lb == ub: hard task rows) become equalities and "unbounded" (±BIG)
         # bounds are left out: quadprog reports degenerate pairs x ≤ 0, −x ≤ 0 as inconsistent.
         lay = self._layout(form)
-        m = form.m
+        m = form.m_eq
         lay.A[:m] = form.A
         lay.b[:m] = form.b
         lay.b[m:] = form.lb[lay.fixed]
@@ -187,7 +184,13 @@ class QpsolversBackend(QPBackend):
                                         lay.lb, lay.ub)
         if self.solver in NATIVE_TIME_LIMIT:
             left = self.remaining_time()
-            self.solver_options["time_limit"] = left if np.isfinite(left) else 0.0
+            if left <= 0.0:
+                self.timed_out = True
+                return None
+            if np.isfinite(left):
+                self.solver_options["time_limit"] = left
+            else:
+                self.solver_options.pop("time_limit", None)
         solution = qpsolvers.solve_problem(problem, solver=self.solver, **self.solver_options)
         if not solution.found or solution.x is None:
             return None

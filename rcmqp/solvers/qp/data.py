@@ -1,0 +1,166 @@
+"""The data of the step QP, written once in ``ops`` (numpy for :class:`~rcmqp.solvers.qp.formulation.QPFormulation`,
+casadi SX for a compiled QP that traces the same functions).
+
+In the torque τ [N m] with q̈ = M⁻¹ (τ − h):
+
+- task equality rows J q̈ + b = a: A τ = b_A with A = J M⁻¹, b_A = r + J M⁻¹ h (r = a − b);
+- task inequality rows lower ≤ J q̈ + b ≤ upper: the same A between lower − b + J M⁻¹ h and
+  upper − b + J M⁻¹ h;
+- joint rows q̈_lo ≤ q̈ ≤ q̈_hi: M⁻¹ τ between q̈_lo + M⁻¹ h and q̈_hi + M⁻¹ h, with the acceleration
+  bounds of the joint position and velocity limits (:func:`joint_acceleration_bounds`), braking
+  at what the torque and torque-rate limits leave (:func:`braking`);
+- the torque box: torque limits ∩ torque-rate box, the torque limits taking precedence
+  (:func:`torque_box`);
+- :func:`compatible_acceleration_bounds` makes the joint rows and the box feasible together by
+  construction, so a stage whose task rows are all slacked always has a solution.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits.base import JointMotionLimit, Limit, LimitState
+from rcmqp.limits.torque import TorqueLimit
+from rcmqp.limits.torque_rate import TorqueRateLimit
+from rcmqp.limits.viability import acceleration_bounds
+
+BIG = 1e9
+"""Stands for "unbounded" in bounds handed to solvers (finite: some solvers reject inf)."""
+
+
+class SortedLimits(NamedTuple):
+    """A stack's limit objects by role: joint motion limits, at most one torque and one rate limit."""
+
+    motion: tuple[JointMotionLimit, ...]
+    torque: TorqueLimit | None
+    rate: TorqueRateLimit | None
+
+
+def sort_limits(limits: Sequence[Limit], n: int) -> SortedLimits:
+    """Check every limit against ``n`` joints and sort them by role (one torque and one rate limit
+    at most; their intersection would be a single limit with the smaller values)."""
+    motion, torque, rate = [], [], []
+    for lim in limits:
+        if not isinstance(lim, Limit):
+            raise InvalidInputError(f"not a limit object (rcmqp.limits): {lim!r}")
+        lim.check(n)
+        if isinstance(lim, JointMotionLimit):
+            motion.append(lim)
+        elif isinstance(lim, TorqueLimit):
+            torque.append(lim)
+        elif isinstance(lim, TorqueRateLimit):
+            rate.append(lim)
+        else:
+            raise InvalidInputError(f"{lim.name}: unknown kind of limit {type(lim).__name__}")
+    for found, what in ((torque, "TorqueLimit"), (rate, "TorqueRateLimit")):
+        if len(found) > 1:
+            raise InvalidInputError(f"give at most one {what}, got {len(found)}")
+    return SortedLimits(tuple(motion), torque[0] if torque else None, rate[0] if rate else None)
+
+
+def task_rows(ops, jacobian: Any, target: Any, minv: Any, minv_h: Any) -> tuple[Any, Any]:
+    """(A, b_A) of equality rows J q̈ = r in τ: A = J M⁻¹, b_A = r + J M⁻¹ h."""
+    a = jacobian @ minv
+    return a, target + jacobian @ minv_h
+
+
+def bound_rows(ops, jacobian: Any, bias: Any, lower: Any, upper: Any, minv: Any, minv_h: Any) -> tuple[Any, Any, Any]:
+    """(A, l, u) of inequality rows lower ≤ J q̈ + b ≤ upper in τ (infinite bounds become ±BIG)."""
+    a = jacobian @ minv
+    shift = jacobian @ minv_h - bias
+    return a, ops.maximum(lower + shift, -BIG), ops.minimum(upper + shift, BIG)
+
+
+def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
+    """Per joint j, the largest |q̈_j| [rad/s²] (or its rate) one joint alone can be given, the other
+    joints' accelerations held, without any joint's torque changing by more than ``margin``:
+    a_j = min_k margin_k / |M_kj| (the column of M is the torque that takes)."""
+    n = M.shape[0]
+    ratio = margin[:, None] / ops.maximum(ops.abs(M), 1e-12) if not ops.is_symbolic else None
+    if ratio is not None:
+        return ratio.min(axis=0)
+    out = []
+    for j in range(n):
+        a = margin[0:1] / ops.maximum(ops.abs(M[0, j : j + 1]), 1e-12)
+        for k in range(1, n):
+            a = ops.minimum(a, margin[k : k + 1] / ops.maximum(ops.abs(M[k, j : j + 1]), 1e-12))
+        out.append(a)
+    return ops.concat(out)
+
+
+def braking(ops, sorted_limits: SortedLimits, state: LimitState, fraction: float, brake_acc: Any,
+            brake_acc_min: float) -> tuple[Any, Any]:
+    """Deceleration [rad/s²] and jerk [rad/s³] per joint the braking curves may count on.
+
+    With a torque limit: ``fraction`` of :func:`single_joint_capacity` of the torque margin
+    τ_max − |h| (what is left over holding the arm; the fraction leaves room for several joints
+    braking at once), at least ``brake_acc_min``; without one, ``brake_acc``. With a rate limit the
+    jerk is ``fraction`` of :func:`single_joint_capacity` of the torque rate (how fast that
+    deceleration can be built up); without one, None (unlimited).
+    """
+    torque, rate = sorted_limits.torque, sorted_limits.rate
+    if torque is None:
+        acc = brake_acc + 0.0 * state.dq
+    else:
+        margin = ops.maximum(torque.tau_max - ops.abs(state.h), 0.0)
+        acc = ops.maximum(fraction * single_joint_capacity(ops, state.M, margin), brake_acc_min)
+    jerk = None if rate is None else fraction * single_joint_capacity(ops, state.M, rate.tau_rate_max + 0.0 * state.dq)
+    return acc, jerk
+
+
+def joint_acceleration_bounds(ops, sorted_limits: SortedLimits, state: LimitState, brake_acc: Any,
+                              brake_jerk: Any) -> tuple[Any, Any]:
+    """Bounds on q̈ [rad/s²] from every joint motion limit: the intersection of their viable
+    next-step velocities (which contains 0), then :func:`~rcmqp.limits.viability.acceleration_bounds`
+    (never empty). ±BIG without motion limits."""
+    if not sorted_limits.motion:
+        return -BIG + 0.0 * state.dq, BIG + 0.0 * state.dq
+    v_lo = v_hi = r_lo = r_hi = None
+    for lim in sorted_limits.motion:
+        lo, hi, rate_lo, rate_hi = lim.speed_bounds(ops, state, brake_acc, brake_jerk)
+        if v_lo is None:
+            v_lo, v_hi, r_lo, r_hi = lo, hi, rate_lo, rate_hi
+            continue
+        # the tighter bound and its rate
+        r_lo, r_hi = ops.if_else(lo > v_lo, rate_lo, r_lo), ops.if_else(hi < v_hi, rate_hi, r_hi)
+        v_lo, v_hi = ops.maximum(v_lo, lo), ops.minimum(v_hi, hi)
+    return acceleration_bounds(ops, state.dq, v_lo, v_hi, state.dt, brake_jerk, r_lo, r_hi)
+
+
+def torque_box(ops, sorted_limits: SortedLimits, state: LimitState) -> tuple[Any, Any]:
+    """(τ_lo, τ_hi) [N m]: the torque limit ∩ the rate box, the rate box clipped into the torque
+    limit where they do not meet (so the box is never empty and never leaves the torque limit)."""
+    zero = 0.0 * state.h
+    if sorted_limits.torque is not None:
+        lo, hi = sorted_limits.torque.torque_bounds(ops, state)
+    else:
+        lo, hi = zero - BIG, zero + BIG
+    if sorted_limits.rate is not None:
+        r_lo, r_hi = sorted_limits.rate.torque_bounds(ops, state)
+        lo, hi = ops.minimum(ops.maximum(r_lo, lo), hi), ops.maximum(ops.minimum(r_hi, hi), lo)
+    return lo, hi
+
+
+def braking_torque(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any, tau_hi: Any) -> tuple[Any, Any]:
+    """A torque in the box near what the joint rows ask for, and its q̈: τ_b = clip(h + M q̈_t, τ_lo, τ_hi),
+    q̈_b = M⁻¹ (τ_b − h), with q̈_t the acceleration of the previous torque (zero without one)
+    clipped into [q̈_lo, q̈_hi]: the smallest change of each joint's acceleration the rows allow,
+    reachable within the rate box where the rows are viable."""
+    previous = state.rate_on * (state.Minv @ (state.g + state.command_prev - state.h))
+    target = ops.minimum(ops.maximum(previous, acc_lo), acc_hi)
+    tau_b = ops.minimum(ops.maximum(state.h + state.M @ target, tau_lo), tau_hi)
+    return tau_b, state.Minv @ (tau_b - state.h)
+
+
+def compatible_acceleration_bounds(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any,
+                                   tau_hi: Any) -> tuple[Any, Any]:
+    """The joint acceleration bounds widened, where needed, to contain q̈_b of :func:`braking_torque`:
+    then τ_b satisfies the joint rows and the torque box, so they are never infeasible together.
+
+    Nothing changes while the arm is on its braking curves (τ_b then lies in the box and q̈_b in
+    the bounds); the bounds open only as far as the torque box forces, towards the braking torque.
+    """
+    _, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
+    return ops.minimum(acc_lo, qdd_b), ops.maximum(acc_hi, qdd_b)
