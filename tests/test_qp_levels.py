@@ -56,9 +56,10 @@ def random_state(robot, terms, seed: int):
     return q, dq, trocar, near
 
 
-def stack(k: int, trocar, near, tip_offset=np.zeros(3)) -> TaskStack:
+def stack(k: int, trocar, near, tip_offset: np.ndarray | None = None) -> TaskStack:
     """k = 2: RCM; tip. k = 3: + link 4 height. k = 4: + link 6 x."""
-    levels: list = [RCM(FixedPoint(trocar)), TipTracking(FixedPoint(near["tool_tip"] + tip_offset))]
+    tip = near["tool_tip"] if tip_offset is None else near["tool_tip"] + tip_offset
+    levels: list = [RCM(FixedPoint(trocar)), TipTracking(FixedPoint(tip))]
     if k >= 3:
         levels.append(FramePosition("panda_link4", FixedPoint(near["panda_link4"]), axes="z"))
     if k >= 4:
