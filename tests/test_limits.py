@@ -34,3 +34,38 @@ def test_invalid_limits(change, match):
               "tau_rate_max": np.ones(2)} | change
     with pytest.raises(InvalidInputError, match=match):
         JointLimits(**kwargs)
+
+
+def test_limit_objects_validate_and_sort():
+    from rcmqp.limits import JointPositionLimit, TorqueLimit, default_limits
+    from rcmqp.solvers.qp.data import sort_limits
+
+    with pytest.raises(InvalidInputError, match="tau_max"):
+        TorqueLimit([1.0, -1.0])
+    with pytest.raises(InvalidInputError, match="margin"):
+        JointPositionLimit([-1.0, -1.0], [1.0, 1.0], margin=1.0)
+    with pytest.raises(InvalidInputError, match="at most one TorqueLimit"):
+        sort_limits([TorqueLimit(np.ones(7)), TorqueLimit(np.ones(7))], 7)
+    with pytest.raises(InvalidInputError, match="torque: limit for 2 joints, the robot has 7"):
+        sort_limits([TorqueLimit(np.ones(2))], 7)
+    sorted_limits = sort_limits(default_limits(FR3_LIMITS), 7)
+    assert len(sorted_limits.motion) == 2 and sorted_limits.torque is not None and sorted_limits.rate is not None
+
+
+def test_backend_takes_the_stack_limits():
+    """A QP backend without limits of its own uses the stack's (here only a torque limit), else all
+    four of the robot's."""
+    from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+    from rcmqp.app.trajectory import FixedPoint
+    from rcmqp.limits import TorqueLimit
+    from rcmqp.solvers.registry import make_backend
+
+    robot = RobotModel.panda()
+    stack = TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), TipTracking(FixedPoint([0.5, 0.0, 0.2])),
+                       NullSpaceImpedance()], limits=[TorqueLimit(np.full(7, 5.0))])
+    be = make_backend("qp", solver="daqp")
+    Controller(robot, stack, be)
+    assert [type(lim).__name__ for lim in be.form.limits] == ["TorqueLimit"]
+    be2 = make_backend("qp", solver="daqp")
+    Controller(robot, TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), NullSpaceImpedance()]), be2)
+    assert len(be2.form.limits) == 4

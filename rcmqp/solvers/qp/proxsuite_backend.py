@@ -10,13 +10,18 @@ from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 _PROXQP = proxsuite.proxqp
 
-STAGE_MAX_ITER = {"hard": 30, "tip_fixed": 30}
-"""Default per-stage iteration caps overriding ``max_iter``. proxsuite has no native time limit
-and declares an infeasible QP only after many iterations (it usually runs into the cap), so the
-stage that is expected to fail (the all-hard QP, tried first with ``hard_first`` or in cascade
+STAGE_MAX_ITER = {"hard": 30, "fixed": 30}
+"""Default per-stage caps on the outer iterations overriding ``max_iter``. proxsuite has no native
+time limit and declares an infeasible QP only after many iterations (it usually runs into the cap), so
+the stage that is expected to fail (the all-hard QP, tried first with ``hard_first`` or in cascade
 mode) gets a low cap: a feasible hard QP warm-started from the previous step took at most 16
 iterations on the spiral (measured), and a hard QP cut by the cap is not lost, the next stage
 returns the same torque by the exact penalty."""
+
+ITERATION_BUDGET = 300
+"""Total iterations one proxsuite solve may run. Its caps multiply (``max_iter`` outer iterations,
+each with up to ``max_iter_in`` inner ones: 100 × 50 ran 1,364 iterations, 13 ms, in one solve), so
+``max_iter_in`` is set to ``ITERATION_BUDGET // max_iter`` (at least 1)."""
 
 
 class ProxsuiteBackend(QPBackend):
@@ -25,8 +30,9 @@ class ProxsuiteBackend(QPBackend):
     eps_abs, eps_rel: tolerances on the residuals (proxsuite's unscaled ∞-norms; the relative part
     matters because the slack weights put 1e5-1e7 into g, so a purely absolute 1e-9 dual residual
     is at machine precision and is reached only by luck); max_iter caps the iterations of every
-    solve and ``stage_max_iter`` (default :data:`STAGE_MAX_ITER`) per stage (an infeasible step
-    must not run for milliseconds: SOLVERS.md); mu_eq is passed to ``init`` (setting
+    solve and ``stage_max_iter`` (default :data:`STAGE_MAX_ITER`) per stage, and the product of
+    outer and inner caps stays within ``iteration_budget`` (:data:`ITERATION_BUDGET`): an infeasible
+    step must not run for milliseconds; mu_eq is passed to ``init`` (setting
     ``default_mu_eq`` has no effect); ``check_duality_gap`` stays on because warm starts otherwise
     report "solved" on wrong active sets (gap tolerance eps_abs absolute + 1e-10 relative).
 
@@ -47,7 +53,8 @@ class ProxsuiteBackend(QPBackend):
         settings: QPSettings | None = None,
         eps_abs: float = 1e-9,
         eps_rel: float = 1e-12,
-        max_iter: int = 100,
+        max_iter: int = 30,
+        iteration_budget: int = ITERATION_BUDGET,
         mu_eq: float = 1e-7,
         feas_tol: float | None = None,
         stage_max_iter: dict[str, int] | None = None,
@@ -58,6 +65,8 @@ class ProxsuiteBackend(QPBackend):
         self.eps_abs = eps_abs
         self.eps_rel = eps_rel
         self.max_iter = max_iter
+        self.iteration_budget = iteration_budget
+        self.max_step_iterations = 0
         self.stage_max_iter = {**STAGE_MAX_ITER, **(stage_max_iter or {})}
         self.mu_eq = mu_eq
         self.warm = warm
@@ -75,7 +84,7 @@ class ProxsuiteBackend(QPBackend):
         st.eps_abs = self.eps_abs
         st.eps_rel = self.eps_rel
         st.max_iter = max_iter
-        st.max_iter_in = min(max_iter, 50)
+        st.max_iter_in = max(1, self.iteration_budget // max_iter)  # the caps multiply: bound the product
         st.check_duality_gap = True
         st.eps_duality_gap_abs = self.eps_abs
         st.eps_duality_gap_rel = 1e-10  # a purely absolute gap is unreachable with the 1e7 slack weights
@@ -112,6 +121,7 @@ class ProxsuiteBackend(QPBackend):
         qp.solve()
         info = qp.results.info
         self.iterations = int(info.iter)
+        self.max_step_iterations = self.iterations if not self.stage_log else self.max_step_iterations + self.iterations
         self.last_status = info.status
         if info.status != _PROXQP.QPSolverOutput.PROXQP_SOLVED:
             self._new_qp(form, stage)  # poisoned state: rebuild this stage's object, keep the others
