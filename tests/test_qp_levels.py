@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+from rcmqp import RCM, Controller, NullSpaceImpedance, TaskStack, TipTracking
 from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits import TorqueLimit
@@ -23,13 +23,9 @@ from rcmqp.solvers.qp.formulation import QPFormulation
 from rcmqp.solvers.registry import make_backend
 from rcmqp.tasks.base import BoundRows, RowTask
 from rcmqp.tasks.tip import FramePosition
+from tests.test_qp_backends import random_state as backend_state
 
 SCALE = 10.0  # FR3 torque limits x10: inactive on most random states
-
-
-@pytest.fixture(scope="module")
-def robot() -> RobotModel:
-    return RobotModel.panda()
 
 
 @pytest.fixture(scope="module")
@@ -41,19 +37,14 @@ def terms(robot) -> ModelTerms:
 
 
 def random_state(robot, terms, seed: int):
-    """q inside the limits (0.2 rad margin), q̇ ~ N(0, 0.3) rad/s, trocar within 2 mm of the shaft,
-    references within 1 cm of the frames."""
-    rng = np.random.default_rng(seed)
-    lim = robot.limits
-    q = rng.uniform(lim.q_min + 0.2, lim.q_max - 0.2)
-    dq = rng.normal(0.0, 0.3, robot.n)
+    """The state of :func:`tests.test_qp_backends.random_state`, and references within 1 cm of the
+    tip, link 4 and link 6."""
+    q, dq, trocar, target = backend_state(robot, terms, seed)
+    rng = np.random.default_rng(seed + 1)
     terms.update(q, dq, 0.0)
-    ref = terms.frame(robot.frame_id("tool_ref"))
-    p_t = terms.frame(robot.frame_id("tool_tip")).position
-    trocar = p_t + rng.uniform(0.2, 0.8) * (ref.position - p_t) + ref.rotation[:, :2] @ rng.uniform(-2e-3, 2e-3, 2)
     near = {f: terms.frame(robot.frame_id(f)).position + rng.uniform(-0.01, 0.01, 3)
-            for f in ("tool_tip", "panda_link4", "panda_link6")}
-    return q, dq, trocar, near
+            for f in ("panda_link4", "panda_link6")}
+    return q, dq, trocar, {"tool_tip": target, **near}
 
 
 def stack(k: int, trocar, near, tip_offset: np.ndarray | None = None) -> TaskStack:
