@@ -272,7 +272,7 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
     """proxsuite keeps one object per stage: a failing hard stage rebuilds only its own object, the
     weighted stage keeps its warm start (it solves consecutive infeasible steps in few iterations)
     and the hard stage runs with its own low iteration cap."""
-    be = backend("proxsuite", None, robot, hard_first=True, sticky=False, rate_from_zero=False)
+    be = backend("proxsuite", None, robot, hard_first=True, sticky=False, rate_from_zero=False, time_budget=0.0)
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([100.0, 0.0, 0.0]), be)
     far(q, dq, 0.0)
@@ -285,3 +285,30 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
         assert be.iterations <= 5  # warm start from the identical previous step
     assert be._qps["hard"].settings.max_iter == 30
     assert be._qps["weighted"].settings.max_iter == be.max_iter
+
+
+def test_spent_budget_ends_in_the_fallback_without_error(robot, terms):
+    """osqp with its budget already spent when it is called (osqp 1.1 rejects time_limit=0) and a
+    backend whose solver raises: both return the clipped closed form with a status saying why."""
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    be = backend("qp", "osqp", robot, time_budget=1e-9, rate_from_zero=False)
+    ctrl = controller(robot, q, trocar, target, be)
+    tau = ctrl(q, dq, 0.0)
+    assert be.status == "fallback:time" and np.all(np.isfinite(tau))
+    assert be.solver_options.get("time_limit", 1.0) > 0  # never the invalid 0
+
+
+def test_a_stage_that_would_overrun_is_not_started(robot, terms):
+    """After a stage took longer than what is left of the budget, the next stage is skipped."""
+    q, dq, trocar, target = random_state(robot, terms, 21)
+    be = backend("qp", "daqp", robot, torque_limit_scale=10.0, hard_first=True, sticky=False,
+                 rate_from_zero=False, time_budget=0.0)
+    far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
+    far(q, dq, 0.0)
+    assert be.stage_log == [("hard", False), ("weighted", True)]
+    be.settings.time_budget = 2e-3
+    be._stage_time = 1.0  # as if a recent stage had taken 1 s
+    be.command_prev = None
+    be.solve(far.problem)
+    assert be.stage_log == [("hard", False), ("weighted", False), ("relaxed", False)]
+    assert be.status == "fallback:time"

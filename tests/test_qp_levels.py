@@ -48,12 +48,14 @@ def random_state(robot, terms, seed: int):
 
 
 def stack(k: int, trocar, near, tip_offset: np.ndarray | None = None) -> TaskStack:
-    """k = 2: RCM; tip. k = 3: + link 4 height. k = 4: + link 6 x."""
+    """k = 2: RCM; tip. k = 3: + link 4 height. k = 4: RCM; tip x, y; link 4 height; link 6 x
+    (6 rows: one direction of the 7 joints is left to the posture)."""
     tip = near["tool_tip"] if tip_offset is None else near["tool_tip"] + tip_offset
     levels: list = [RCM(FixedPoint(trocar)), TipTracking(FixedPoint(tip))]
     if k >= 3:
         levels.append(FramePosition("panda_link4", FixedPoint(near["panda_link4"]), axes="z"))
     if k >= 4:
+        levels[1] = FramePosition("tool_tip", FixedPoint(tip), axes="xy", name="tip")
         levels.append(FramePosition("panda_link6", FixedPoint(near["panda_link6"]), axes="x"))
     return TaskStack([*levels, NullSpaceImpedance()])
 

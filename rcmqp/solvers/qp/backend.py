@@ -17,7 +17,9 @@ Per step (``status`` after :meth:`QPBackend.solve`):
   was spent, else "solver"): the closed-form torque clipped into the torque box.
 
 Bounded time: each stage's solver runs with capped iterations (and, where the solver has one, a
-native time limit set to what is left of the budget); between stages the elapsed time is checked.
+native time limit set to what is left of the budget); a further stage starts only if what is left
+of the budget exceeds the longest recent stage (a decaying maximum), so only a step's first stage
+can overrun the budget.
 Every solver exception becomes a failed stage (and, if none is left, the fallback).
 
 Sticky stage choice (``QPSettings.sticky``, on by default): the all-hard QP of the cascade or of
@@ -45,6 +47,9 @@ from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+
+STAGE_TIME_DECAY = 0.99
+"""Decay per stage of the longest recent stage time, below which a further stage is not started."""
 
 CLIP_TOLERANCE = 1e-9
 """Clipping into the torque box by more than this [N m] counts as a clipped step."""
@@ -86,6 +91,7 @@ class QPBackend(Backend):
         self._deadline = float("inf")
         self.timed_out = False
         self._hard_infeasible = False
+        self._stage_time = 0.0
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
 
@@ -158,16 +164,20 @@ class QPBackend(Backend):
         return max(0.0, self._deadline - time.perf_counter())
 
     def _try(self, form: QPFormulation, stage: str, fixed: dict | None = None) -> np.ndarray | None:
-        if self.stage_log and time.perf_counter() > self._deadline:
-            # budget spent by the earlier stages: no new solve, go to the cheap fallback
+        start = time.perf_counter()
+        if self.stage_log and start + self._stage_time > self._deadline:
+            # not enough of the budget left for another solve (the longest recent one): no new
+            # solve, go to the cheap fallback
             self.timed_out = True
             self.stage_log.append((stage, False))
             return None
         form.configure(stage, fixed)
-        try:
+        try:  # any solver failure is a failed stage, never a crash
             x = self._solve_qp(form)
         except Exception:
             x = None
+        # the longest recent stage [s], decaying by 1 % per stage so one outlier is forgotten
+        self._stage_time = max(STAGE_TIME_DECAY * self._stage_time, time.perf_counter() - start)
         ok = form.accept(x, self.feas_tol)
         self.stage_log.append((stage, ok))
         return x if ok else None

@@ -16,7 +16,9 @@ from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 TIGHT_SETTINGS: dict[str, dict] = {
     "daqp": {},
     "quadprog": {},
-    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 1000, "check_duality_gap": True},
+    # proxqp through qpsolvers (one-shot dense.solve) takes no inner-iteration cap: max_iter bounds
+    # the outer iterations only; the persistent "proxsuite" backend bounds both
+    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 30, "check_duality_gap": True},
     "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True, "verbose": False},
     "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200},
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200, "verbose": False},
