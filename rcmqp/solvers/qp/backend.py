@@ -18,8 +18,8 @@ Per step (``status`` after :meth:`QPBackend.solve`):
 
 Bounded time: each stage's solver runs with capped iterations (and, where the solver has one, a
 native time limit set to what is left of the budget); a further stage starts only if what is left
-of the budget exceeds the longest recent stage (a decaying maximum), so only a step's first stage
-can overrun the budget.
+of the budget exceeds the longest recent stage (a decaying maximum of its CPU time), so only a
+step's first stage can overrun the budget on a machine that is not waiting for the CPU.
 Every solver exception becomes a failed stage (and, if none is left, the fallback).
 
 Sticky stage choice (``QPSettings.sticky``, on by default): the all-hard QP of the cascade or of
@@ -48,8 +48,8 @@ from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
-STAGE_TIME_DECAY = 0.99
-"""Decay per stage of the longest recent stage time, below which a further stage is not started."""
+STAGE_TIME_DECAY = 0.95
+"""Decay per stage of the longest recent stage time (CPU), below which a further stage is not started."""
 
 CLIP_TOLERANCE = 1e-9
 """Clipping into the torque box by more than this [N m] counts as a clipped step."""
@@ -164,7 +164,7 @@ class QPBackend(Backend):
         return max(0.0, self._deadline - time.perf_counter())
 
     def _try(self, form: QPFormulation, stage: str, fixed: dict | None = None) -> np.ndarray | None:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         if self.stage_log and start + self._stage_time > self._deadline:
             # not enough of the budget left for another solve (the longest recent one): no new
             # solve, go to the cheap fallback
@@ -176,8 +176,9 @@ class QPBackend(Backend):
             x = self._solve_qp(form)
         except Exception:
             x = None
-        # the longest recent stage [s], decaying by 1 % per stage so one outlier is forgotten
-        self._stage_time = max(STAGE_TIME_DECAY * self._stage_time, time.perf_counter() - start)
+        # the longest recent stage [s] in CPU time of this thread (a wait for the CPU on a loaded
+        # machine says nothing about the next solve), decaying so that one outlier is forgotten
+        self._stage_time = max(STAGE_TIME_DECAY * self._stage_time, time.thread_time() - cpu_start)
         ok = form.accept(x, self.feas_tol)
         self.stage_log.append((stage, ok))
         return x if ok else None
