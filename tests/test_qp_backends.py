@@ -105,7 +105,8 @@ def test_inactive_limits_give_closed_form_torque(robot, terms, name, solver, rto
     assume(np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max))
     assume(np.all(qdd > 0.99 * form.acc_lo) and np.all(qdd < 0.99 * form.acc_hi))
     assume(not form.joint_rows_widened)  # widened rows: the true joint rows are active
-    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, rate_from_zero=False)
+    # no wall-time cut-off (this tests the answer, not the time): a loaded machine must not change it
+    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, rate_from_zero=False, time_budget=0.0)
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl(q, dq, 0.0)
     assert be.status == "solved"
@@ -181,7 +182,7 @@ def test_failing_solver_falls_back_to_clipped_closed_form(robot, terms):
         def _solve_qp(self, form):
             raise RuntimeError("solver crashed")
 
-    be = Broken(robot.limits, rate_from_zero=False)
+    be = Broken(robot.limits, rate_from_zero=False, time_budget=0.0)
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl(q, dq, 0.0)
     tau_cf = ClosedForm().solve(ctrl.problem)
@@ -195,7 +196,7 @@ def test_tip_is_relaxed_before_the_rcm(robot, terms):
     lim = robot.limits
     for mode in MODES:
         limits = [TorqueLimit(lim.tau_max), TorqueRateLimit(lim.tau_rate_max)]
-        be = backend("qp", "daqp", robot, mode=mode, limits=limits, rate_from_zero=False)
+        be = backend("qp", "daqp", robot, mode=mode, limits=limits, rate_from_zero=False, time_budget=0.0)
         statuses = []
         for seed in range(6):
             q, dq, trocar, target = random_state(robot, terms, 20 + seed)

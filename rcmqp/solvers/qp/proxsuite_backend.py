@@ -18,10 +18,12 @@ mode) gets a low cap: a feasible hard QP warm-started from the previous step too
 iterations on the spiral (measured), and a hard QP cut by the cap is not lost, the next stage
 returns the same torque by the exact penalty."""
 
-ITERATION_BUDGET = 300
+ITERATION_BUDGET = 600
 """Total iterations one proxsuite solve may run. Its caps multiply (``max_iter`` outer iterations,
 each with up to ``max_iter_in`` inner ones: 100 × 50 ran 1,364 iterations, 13 ms, in one solve), so
-``max_iter_in`` is set to ``ITERATION_BUDGET // max_iter`` (at least 1)."""
+``max_iter_in`` is set to ``ITERATION_BUDGET // max_iter`` (at least 1). 30 × 20 (the default): with
+30 × 10 the relaxed stage of a step with the torque box at 0.3 of the FR3's sometimes stopped
+unconverged at 187 iterations (and the step fell back), 30 × 20 converged on every run tried."""
 
 
 class ProxsuiteBackend(QPBackend):
