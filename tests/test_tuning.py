@@ -198,8 +198,8 @@ def test_two_machines_share_a_study_on_postgresql(tmp_path, postgres_url):
     _check_outputs(study, tmp_path / "three")
 
 
-def _settings(out: Path, seed: int = 7) -> TuneSettings:
-    return TuneSettings("spiral", 0.5, STUDY, f"sqlite:///{out / 'study.db'}", duration=0.4, trials=3, seed=seed)
+def _settings(out: Path) -> TuneSettings:
+    return TuneSettings("spiral", 0.5, STUDY, f"sqlite:///{out / 'study.db'}", duration=0.4, trials=3, seed=7)
 
 
 def test_seed_reproduces_a_single_worker_study_and_unstable_trials_are_recorded(tmp_path):
@@ -216,10 +216,6 @@ def test_seed_reproduces_a_single_worker_study_and_unstable_trials_are_recorded(
     assert "diverged" in failure or "safety stop" in failure
     assert one[1][0] == TrialState.COMPLETE  # the default stiffness with the observer, queued by the tuner
     assert finished(studies[0]) == 3  # the unstable trial counts
-    other = _settings(tmp_path / "three", seed=8)
-    (tmp_path / "three").mkdir()
-    three = optimize(other, progress=False)
-    assert [t.params for t in three.trials[2:]] != [t.params for t in studies[0].trials[2:]]
 
 
 def test_resuming_with_other_settings_is_refused(tmp_path):

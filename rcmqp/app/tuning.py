@@ -399,15 +399,16 @@ def default_alphas(scenario: str) -> list[float]:
 def tune(settings: TuneSettings, alphas: list[float], out: Path, progress: bool = True) -> dict:
     """Tune at each α (one study each, named ``<study>-alpha<α>`` when there are several); write the
     per-study outputs (in ``out/alpha<α>/`` when several) and, with several α, gain_schedule.json."""
+    several = len(alphas) > 1
+    studies = [replace(settings, alpha=a, study=f"{settings.study}-alpha{a:.2f}" if several else settings.study)
+               for a in alphas]  # every α checked before the first study runs
     results, gain_sets = {}, []
-    for alpha in alphas:
-        several = len(alphas) > 1
-        s = replace(settings, alpha=alpha, study=f"{settings.study}-alpha{alpha:.2f}" if several else settings.study)
+    for s in studies:
         study = optimize(s, progress)
-        gains, summary = write_outputs(study, s, out / f"alpha{alpha:.2f}" if several else out)
-        results[f"{alpha:.2f}"] = summary
+        gains, summary = write_outputs(study, s, out / f"alpha{s.alpha:.2f}" if several else out)
+        results[f"{s.alpha:.2f}"] = summary
         gain_sets.append(gains)
-    if len(alphas) > 1:
+    if several:
         schedule = schedule_from(alphas, gain_sets)
         save_schedule(out / "gain_schedule.json", schedule, tuning={"study": settings.study, "per_alpha": results})
     return results

@@ -22,7 +22,8 @@ def _alphas(text: str) -> list[float]:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if args.alphas is not None and args.alpha is not None:
+        raise InvalidInputError("give either --alpha or --alphas, not both")
     if args.alphas is not None:
         alphas = _alphas(args.alphas)
     elif args.alpha is not None:
@@ -35,6 +36,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         duration=args.duration, observer=not args.no_observer, seed=args.seed, trials=args.trials, jobs=args.jobs,
         heartbeat_interval=args.heartbeat_interval, grace_period=args.grace_period,
     )
+    out.mkdir(parents=True, exist_ok=True)
     results = tune(settings, alphas, out, not args.no_progress)
     print(json.dumps({a: {k: r[k] for k in ("trial", "values", "ratio_to_reference", "reference_default_gains")}
                       for a, r in results.items()}, indent=1))
