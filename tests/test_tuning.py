@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import pytest
 from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
-from rcmqp.app.gains import load_gains
+from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.tuning import OBJECTIVES, TuneSettings, finished, open_study, optimize, select
 from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
@@ -79,6 +80,10 @@ def _running_trial_of_a_frozen_worker(storage: str):
     return None
 
 
+def _workers(study: optuna.Study) -> set[str]:
+    return {t.user_attrs["worker"] for t in study.trials if "worker" in t.user_attrs}
+
+
 def _check_outputs(study: optuna.Study, out: Path) -> None:
     """trials.csv lists every trial; best_gains.json is the Pareto trial of the documented rule."""
     with (out / "trials.csv").open() as f:
@@ -100,19 +105,20 @@ def _check_outputs(study: optuna.Study, out: Path) -> None:
 
 
 def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path):
-    out, trials = tmp_path / "tune", 8
+    out, trials = tmp_path / "tune", 6
     storage = f"sqlite:///{(out / 'study.db').resolve()}"
     run = subprocess.Popen(_tune_command(out, trials), env=_env(), start_new_session=True,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         victim, pid = _wait(lambda: _running_trial_of_a_frozen_worker(storage), 60, "a trial in progress")
         os.kill(pid, signal.SIGKILL)  # one worker dies mid-trial; the other goes on
-        _wait(lambda: len(_load(storage).get_trials(states=(TrialState.COMPLETE,))) >= 3, 60, "3 complete trials")
+        _wait(lambda: len(_load(storage).get_trials(states=(TrialState.COMPLETE,))) >= 2, 60, "2 complete trials")
     finally:
         os.killpg(run.pid, signal.SIGKILL)  # then the whole run crashes: main process and the other worker
         run.wait()
     study = _load(storage)
     kept = {t.number: t.values for t in study.get_trials(states=(TrialState.COMPLETE,))}
+    first_run = _workers(study)
     assert finished(study) < trials
     assert study.trials[victim.number].state in (TrialState.RUNNING, TrialState.FAIL)  # stale, or failed by the other
 
@@ -132,8 +138,7 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
     for t in study.trials:
         if RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == victim.number:
             assert t.params == victim.params
-    workers = {t.user_attrs["worker"] for t in study.trials if "worker" in t.user_attrs}
-    assert len(workers) >= 3  # two workers in the first run, two more in the rerun
+    assert _workers(study) - first_run  # the rerun's processes ran the rest
     _check_outputs(study, out)
 
 
@@ -182,17 +187,17 @@ def postgres_url():
 
 def test_two_machines_share_a_study_on_postgresql(tmp_path, postgres_url):
     """The cluster use: the same command started twice (as on two machines) against one server."""
-    command = [sys.executable, "-m", "rcmqp", "tune", "spiral", "--trials", "6", "--storage", postgres_url,
+    command = [sys.executable, "-m", "rcmqp", "tune", "spiral", "--trials", "8", "--storage", postgres_url,
                "--study", "cluster", *FAST]
     runs = [subprocess.Popen([*command, "--out", str(tmp_path / name)], env=_env(), stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True) for name in ("one", "two")]
     for run in runs:
         assert run.wait(timeout=120) == 0, run.stderr.read()[-2000:]
     study = _load(postgres_url, "cluster")
-    assert 6 <= finished(study) <= 7
-    assert len({t.user_attrs["worker"] for t in study.trials if "worker" in t.user_attrs}) == 2
+    assert 8 <= finished(study) <= 9
+    assert len(_workers(study)) == 2
     assert not (tmp_path / "one" / "study.db").exists()
-    assert main(["tune", "spiral", "--trials", "6", "--storage", postgres_url, "--study", "cluster",
+    assert main(["tune", "spiral", "--trials", "8", "--storage", postgres_url, "--study", "cluster",
                  "--out", str(tmp_path / "three"), *FAST]) == 0  # the target is met: nothing more runs
     assert len(_load(postgres_url, "cluster").trials) == len(study.trials)
     _check_outputs(study, tmp_path / "three")
@@ -222,3 +227,34 @@ def test_resuming_with_other_settings_is_refused(tmp_path):
     open_study(_settings(tmp_path))
     with pytest.raises(InvalidInputError, match="was made with"):
         open_study(TuneSettings("spiral", 0.5, STUDY, f"sqlite:///{tmp_path / 'study.db'}", duration=1.0))
+
+
+def test_alphas_give_one_study_each_and_a_schedule_of_their_best_gains(tmp_path):
+    out = tmp_path / "depth"
+    assert main(["tune", "insertion", "--alphas", "0.6,0.3", "--trials", "2", "--out", str(out), *FAST]) == 0
+    schedule = load_schedule(out / "gain_schedule.json")
+    assert schedule.alphas == (0.3, 0.6)
+    best = [load_gains(out / f"alpha{a:.2f}" / "best_gains.json") for a in schedule.alphas]
+    assert schedule.gains == tuple(replace(g, observer_gain=None) for g in best)
+    assert schedule.observer_gain == pytest.approx(np.sqrt(best[0].observer_gain * best[1].observer_gain))
+    names = {s.study_name for s in optuna.get_all_study_summaries(f"sqlite:///{out / 'study.db'}")}
+    assert names == {"rcmqp-insertion-alpha0.30", "rcmqp-insertion-alpha0.60"}
+    _check_outputs(_load(f"sqlite:///{out / 'study.db'}", "rcmqp-insertion-alpha0.30"), out / "alpha0.30")
+
+
+def test_selection_takes_the_balanced_pareto_trial_no_worse_than_the_defaults():
+    study = optuna.create_study(directions=["minimize"] * 3)
+    study.set_user_attr("reference", [1.0, 1.0, 1.0])
+    distribution = {"kp_rcm": optuna.distributions.FloatDistribution(1.0, 10.0)}
+    trials = {"extreme": (0.01, 0.9, 0.99), "balanced": (0.1, 0.3, 0.5), "more torque": (0.03, 0.1, 1.1),
+              "dominated": (0.2, 0.4, 0.6)}
+    for i, values in enumerate(trials.values()):
+        study.add_trial(optuna.trial.create_trial(values=list(values), params={"kp_rcm": 1.0 + i},
+                                                  distributions=distribution))
+    assert select(study).values == [0.1, 0.3, 0.5]  # "more torque" is off the candidates: worse than default
+    worse = optuna.create_study(directions=["minimize"] * 3)
+    worse.set_user_attr("reference", [0.001, 0.001, 0.001])  # nothing beats it: the whole front competes
+    for i, values in enumerate(trials.values()):
+        worse.add_trial(optuna.trial.create_trial(values=list(values), params={"kp_rcm": 1.0 + i},
+                                                  distributions=distribution))
+    assert select(worse).values == [0.03, 0.1, 1.1]  # log-scaled distances 1.32, 1.12, 1.11 to the ideal
