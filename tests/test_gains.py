@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from rcmqp.app.experiments import Realism, base_scenario, case_scenario
 from rcmqp.app.gains import (
     DEFAULT_SMOOTHING,
+    GAIN_RESOLUTION,
     DepthScheduledGains,
     GainSchedule,
     GainSet,
@@ -162,12 +163,13 @@ def test_measured_depth_follows_the_moving_trocar_and_sets_the_gains():
     np.testing.assert_allclose(alphas, depth, atol=1e-6)
     assert alphas[0] == pytest.approx(0.25, abs=1e-9)
     assert np.ptp(alphas) > 0.04  # the trocar moved the depth
-    at = schedule.at(alphas[-1])  # unfiltered: the gains of the last step's depth
+    at = schedule.at(alphas[-1])  # unfiltered: the gains of the last step's depth, to the gain resolution
     rcm, tip, null = (controller.stack.task(n) for n in ("rcm", "tip", "nullspace"))
-    np.testing.assert_allclose(rcm.kp, at.kp_rcm, rtol=1e-12)
-    np.testing.assert_allclose(rcm.kd, 2 * at.zeta_rcm * np.sqrt(at.kp_rcm), rtol=1e-12)
-    np.testing.assert_allclose(tip.kd, 2 * at.zeta_tip * np.sqrt(at.kp_tip), rtol=1e-12)
-    np.testing.assert_allclose(null.kp, at.kp_null, rtol=1e-12)
+    tol = GAIN_RESOLUTION * 1.01  # in log kp and in ζ; kd = 2 ζ √kp then within ~(1/ζ + 1/2) tol, ζ ≥ 0.6 here
+    np.testing.assert_allclose(np.log(rcm.kp), np.log(at.kp_rcm), rtol=0, atol=tol)
+    np.testing.assert_allclose(rcm.kd, 2 * at.zeta_rcm * np.sqrt(at.kp_rcm), rtol=3 * tol)
+    np.testing.assert_allclose(tip.kd, 2 * at.zeta_tip * np.sqrt(at.kp_tip), rtol=3 * tol)
+    np.testing.assert_allclose(np.log(null.kp), np.log(at.kp_null), rtol=0, atol=tol)
     # filtered (0.05 s): lags a first-order filter's worth behind the changing target
     _, alphas, controller, _ = _scheduled_run("d", schedule, 0.6, Realism.ideal())
     target = np.array([schedule.vector(a)[0] for a in alphas])

@@ -15,6 +15,7 @@ change smoothly even when the depth jumps (a noisy estimate or a knot of a steep
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 from dataclasses import asdict, dataclass, fields
@@ -32,6 +33,10 @@ SCHEDULE_FORMAT = "rcmqp-gain-schedule"
 SCHEDULE_VARIABLES = ("alpha", "lever_ratio")
 DEFAULT_SMOOTHING = 0.05
 """Time constant [s] of the filter between the scheduled and the applied gains."""
+GAIN_RESOLUTION = 1e-4
+"""The tasks' gains are replaced once the filtered ones moved by this much (in log kp, i.e. 0.01 %,
+and in ζ) since the last replacement: a torque change of ~1e-4 of the task force, while replacing
+gains (validated, ~15 µs per task) every step would triple the schedule's cost."""
 
 
 @dataclass(frozen=True)
@@ -113,7 +118,7 @@ class GainSchedule:
         x = a if self.variable == "alpha" else -lever_ratio(a)  # increasing in α either way
         values = np.array([[getattr(g, p) for p in PARAMETERS] for g in self.gains])
         values[:, _LOG] = np.log(values[:, _LOG])
-        object.__setattr__(self, "_x", x)
+        object.__setattr__(self, "_x", x.tolist())
         object.__setattr__(self, "_values", values)
 
     def _coordinate(self, alpha: float) -> float:
@@ -122,12 +127,12 @@ class GainSchedule:
     def vector(self, alpha: float) -> np.ndarray:
         """Interpolated [log kp_rcm, ζ_rcm, log kp_tip, ζ_tip, log kp_null, ζ_null] at α."""
         x, values = self._x, self._values
-        c = self._coordinate(min(max(alpha, float(self.alphas[0])), float(self.alphas[-1])))
-        i = int(np.clip(np.searchsorted(x, c) - 1, 0, max(len(x) - 2, 0)))
         if len(x) == 1:
             return values[0].copy()
+        c = self._coordinate(min(max(alpha, self.alphas[0]), self.alphas[-1]))
+        i = min(max(bisect.bisect_right(x, c) - 1, 0), len(x) - 2)
         w = (c - x[i]) / (x[i + 1] - x[i])
-        return (1.0 - w) * values[i] + w * values[i + 1]
+        return values[i] + w * (values[i + 1] - values[i])
 
     def at(self, alpha: float) -> GainSet:
         """The gain set at insertion factor α (with the schedule's observer gain)."""
@@ -225,6 +230,7 @@ class DepthScheduledGains(Backend):
         self.name = f"{inner.name}+schedule"
         self.alpha = float("nan")
         self.applied: np.ndarray | None = None
+        self._given: np.ndarray | None = None  # the vector last given to the tasks
         self._t = 0.0
         if getattr(inner, "fused_step", None) is not None:  # a backend that evaluates the whole step itself
             self.fused_step = self._fused_step
@@ -245,7 +251,7 @@ class DepthScheduledGains(Backend):
     def reset(self) -> None:
         self.inner.reset()
         self.alpha = float("nan")
-        self.applied = None
+        self.applied = self._given = None
 
     def insertion_factor(self, q: np.ndarray, t: float) -> float:
         """Measured α at (q [rad], t [s])."""
@@ -277,6 +283,9 @@ class DepthScheduledGains(Backend):
             dt = max(t - self._t, 0.0)
             self.applied = self.applied + dt / (self.smoothing + dt) * (target - self.applied)
         self._t = t
+        if self._given is not None and float(np.max(np.abs(self.applied - self._given))) < GAIN_RESOLUTION:
+            return
+        self._given = self.applied
         kp_rcm, z_rcm, kp_tip, z_tip, kp_null, z_null = np.where(_LOG, np.exp(self.applied), self.applied).tolist()
         self._rcm.set_gains(kp_rcm, 2.0 * z_rcm * math.sqrt(kp_rcm))
         self._tip.set_gains(kp_tip, 2.0 * z_tip * math.sqrt(kp_tip))
