@@ -30,7 +30,7 @@ from rcmqp.exceptions import InvalidInputError
 
 pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")  # retried_trial_number
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["--duration", "0.4", "--heartbeat-interval", "1", "--grace-period", "2", "--no-progress"]
+FAST = ["--duration", "0.25", "--heartbeat-interval", "1", "--grace-period", "2", "--no-progress"]
 STUDY = "rcmqp-spiral"
 
 
