@@ -138,16 +138,16 @@ def _scheduled_run(case: str, schedule: GainSchedule, duration: float, realism: 
     if realism.sensing.active:
         io = SensedRobot(io, realism.sensing)
     alphas = []
-    solve = backend.solve
+    step = backend.step
 
-    def recording_solve(problem):
-        if switch_to is not None and abs(problem.t - switch_at) < 1e-9:
+    def recording_step(terms, stack, q, dq, t):
+        if switch_to is not None and abs(t - switch_at) < 1e-9:
             backend.schedule = switch_to
-        tau = solve(problem)
+        tau = step(terms, stack, q, dq, t)
         alphas.append(backend.alpha)
         return tau
 
-    backend.solve = recording_solve
+    backend.step = recording_step
     log = RunLog(s.steps, 7, 2)
     run_loop(controller, io, s.steps, log, False, SafetyLayer(FR3_LIMITS.tau_max, np.full(7, 1e9), ramp_time=0))
     return log.arrays(), np.array(alphas), controller, s
@@ -195,7 +195,7 @@ def test_a_gain_switch_adds_a_small_fraction_of_the_torque_rate_limit():
 
 def test_cli_gain_file_equals_the_same_gains_as_options(tmp_path):
     save_gains(tmp_path / "g.json", GainSet(2000.0, 1.0, 800.0, 1.0, 3.0, 1.0))
-    args = ["run", "spiral", "--duration", "0.1", "--no-progress"]
+    args = ["run", "spiral", "--duration", "0.1", "--turns", "0.05", "--no-progress"]
     assert main([*args, "--out", str(tmp_path / "file"), "--gains", str(tmp_path / "g.json")]) == 0
     assert main([*args, "--out", str(tmp_path / "opt"), "--kp-rcm", "2000", "--kp-tip", "800", "--kp-null", "3"]) == 0
     file, opt = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("file", "opt"))
@@ -209,8 +209,8 @@ def test_cli_gain_file_equals_the_same_gains_as_options(tmp_path):
 def test_cli_run_and_table_take_a_gain_schedule(tmp_path, capsys):
     save_schedule(tmp_path / "s.json", GainSchedule((0.25, 0.75), (LOW, HIGH), observer_gain=50.0))
     out = tmp_path / "run"
-    assert main(["run", "spiral", "--alpha", "0.5", "--duration", "0.1", "--no-progress", "--out", str(out),
-                 "--gain-schedule", str(tmp_path / "s.json")]) == 0
+    assert main(["run", "spiral", "--alpha", "0.5", "--duration", "0.1", "--turns", "0.05", "--no-progress",
+                 "--out", str(out), "--gain-schedule", str(tmp_path / "s.json")]) == 0
     assert json.loads((out / "metrics.json").read_text())["controller"] == "closed-form+schedule"
     schedule = str(tmp_path / "s.json")
     args = build_parser().parse_args(["table", "--out", str(tmp_path / "t"), "--gain-schedule", schedule])
@@ -230,8 +230,9 @@ def test_schedule_on_the_compiled_backend_matches_the_closed_form():
     closed, _ = simulate(scenario, None, False)
     compiled, metrics = simulate(scenario, CompiledClosedForm(jit=False), False)
     assert metrics["controller"] == "closed-form-compiled+schedule"
-    assert hasattr(DepthScheduledGains(CompiledClosedForm(jit=False), schedule), "fused_step")  # stays fused
-    assert not hasattr(DepthScheduledGains(ClosedForm(), schedule), "fused_step")
+    assert DepthScheduledGains(CompiledClosedForm(jit=False), schedule).capabilities.compiled  # stays compiled
+    assert not DepthScheduledGains(ClosedForm(), schedule).capabilities.compiled
     np.testing.assert_allclose(compiled["tau"], closed["tau"], rtol=0, atol=1e-7)
     unscheduled, _ = simulate(replace(scenario, gain_schedule=None), None, False)
-    assert np.abs(unscheduled["tau"] - closed["tau"]).max() > 1.0
+    steps = len(unscheduled["tau"])  # the unscheduled gains let the fast spiral trip the RCM monitor
+    assert np.abs(unscheduled["tau"] - closed["tau"][:steps]).max() > 1.0

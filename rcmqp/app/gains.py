@@ -26,7 +26,7 @@ import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, BackendWrapper
 
 GAINS_FORMAT = "rcmqp-gains"
 SCHEDULE_FORMAT = "rcmqp-gain-schedule"
@@ -209,7 +209,7 @@ def load_schedule(path: str | Path) -> GainSchedule:
 # --- the schedule in the loop --------------------------------------------------------------------
 
 
-class DepthScheduledGains(Backend):
+class DepthScheduledGains(BackendWrapper):
     """Runs ``inner`` and, at every step, sets the RCM, tip and null-space gains from ``schedule``
     at the measured insertion factor.
 
@@ -224,24 +224,16 @@ class DepthScheduledGains(Backend):
     def __init__(self, inner: Backend, schedule: GainSchedule, smoothing: float = DEFAULT_SMOOTHING) -> None:
         if not smoothing >= 0:
             raise InvalidInputError(f"gain schedule: smoothing must be >= 0 [s], got {smoothing}")
-        self.inner = inner
+        super().__init__(inner, "schedule")
         self.schedule = schedule
         self.smoothing = float(smoothing)
-        self.name = f"{inner.name}+schedule"
         self.alpha = float("nan")
         self.applied: np.ndarray | None = None
         self._given: np.ndarray | None = None  # the vector last given to the tasks
         self._t = 0.0
-        if getattr(inner, "fused_step", None) is not None:  # a backend that evaluates the whole step itself
-            self.fused_step = self._fused_step
-
-    @property
-    def last_step(self):
-        """The inner backend's record of a fused step (what the log reads), if it has one."""
-        return getattr(self.inner, "last_step", None)
 
     def bind(self, robot, stack) -> None:
-        self.inner.bind(robot, stack)
+        super().bind(robot, stack)
         self._model = robot.model
         self._data = robot.model.createData()
         self._frame = robot.model.getFrameId(robot.ref_frame)
@@ -249,7 +241,7 @@ class DepthScheduledGains(Backend):
         self._rcm, self._tip, self._null = (stack.task(n) for n in ("rcm", "tip", "nullspace"))
 
     def reset(self) -> None:
-        self.inner.reset()
+        super().reset()
         self.alpha = float("nan")
         self.applied = self._given = None
 
@@ -261,16 +253,14 @@ class DepthScheduledGains(Backend):
         along = float(placement.rotation[:, 2].dot(p_c - placement.translation))
         return (self._length - along) / self._length
 
-    def solve(self, problem: Problem) -> np.ndarray:
-        tau = self.inner.solve(problem)
-        self.status = self.inner.status
-        self._schedule(problem.q, problem.t)
+    def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        tau = self.inner.step(terms, stack, q, dq, t)
+        self._schedule(q, t)
         return tau
 
-    def _fused_step(self, terms, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        tau = self.inner.fused_step(terms, q, dq, t)
-        self.status = self.inner.status
-        self._schedule(q, t)
+    def solve(self, problem: Problem) -> np.ndarray:
+        tau = self.inner.solve(problem)
+        self._schedule(problem.q, problem.t)
         return tau
 
     def _schedule(self, q: np.ndarray, t: float) -> None:

@@ -8,22 +8,42 @@ import tempfile
 import time
 from pathlib import Path
 
-from rcmqp.app.metrics import limit_violations, summarize
+from rcmqp.app.metrics import joint_limit_figures, limit_violations, summarize
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.watch import Watch, record, watched
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
 from rcmqp.solvers.base import Backend
 
 
 def write_json(path: Path, data: dict) -> None:
-    """Write JSON atomically (temporary file, then rename)."""
+    """Write JSON atomically (temporary file, then rename; no temporary file is left on failure)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def prepare_out(out: str | Path, option: str = "--out") -> Path:
+    """Create the output directory ``out`` and check that files can be written there, before any
+    simulation runs; raises :class:`~rcmqp.exceptions.InvalidInputError` naming ``option``."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out, suffix=".probe.tmp")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise InvalidInputError(f"{option} {str(out)!r} is not a writable directory: {err.strerror or err}") from None
+    return out
 
 
 def simulate(
@@ -32,20 +52,26 @@ def simulate(
     progress: bool = True,
     controller_robot=None,
     limits: JointLimits | None = None,
+    watch: Watch | None = None,
 ) -> tuple[dict, dict]:
     """Run the scenario; return (log arrays, metrics).
 
-    ``limits`` (default the robot's) are what the limit-violation metrics are measured against.
+    ``limits`` (default the robot's) are what the limit-violation metrics are measured against;
+    ``watch.viewer`` shows the run live. A run the safety layer stops early (e.g. the task-space
+    monitor) returns what was logged up to the stop, with ``metrics["stop_reason"]`` and
+    ``metrics["stop_step"]`` set.
     """
     controller, simulation = scenario.build(backend, controller_robot)
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     start = time.perf_counter()
-    run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress)
+    with watched(SimulatedRobot(simulation), simulation, scenario, watch) as io:
+        run_loop_until_stopped(controller, io, scenario.steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
     limits = limits or controller.robot.limits
     metrics.update(limit_violations(arrays, scenario.dt, limits.tau_max, limits.tau_rate_max))
+    metrics.update(joint_limit_figures(arrays, limits.q_min, limits.q_max, limits.dq_max))
     if controller.backend.name not in ("closed-form",) and "status" in arrays:
         metrics["qp_status_counts"] = metrics["status_counts"]
     return arrays, metrics
@@ -68,13 +94,16 @@ def metrics_table(rows: dict[str, dict]) -> str:
 
 def run_and_write(
     scenario: SpiralScenario, out: str | Path, backend: Backend | None = None, progress: bool = True,
-    name: str = "spiral", controller_robot=None, limits: JointLimits | None = None,
+    name: str = "spiral", controller_robot=None, limits: JointLimits | None = None, watch: Watch | None = None,
 ) -> dict:
-    """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out``."""
+    """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
+    ``watch`` asks for)."""
     out = Path(out)
-    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits)
+    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
     RunLog.save_arrays(arrays, out / "log.npz")
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))
-    plot_run(arrays, out, title=f"{name} α={scenario.alpha} ({metrics['controller']})")
+    title = f"{name} α={scenario.alpha} ({metrics['controller']})"
+    plot_run(arrays, out, title=title)
+    record(scenario, arrays, watch, title, progress)
     return metrics

@@ -131,6 +131,8 @@ def evaluate(settings: TuneSettings, gains: GainSet, realism: Realism | None = N
     except RcmqpError as err:  # a safety stop (non-finite state/command) or gains the tasks reject
         raise UnstableTrial(str(err)) from None
     m = result.metrics
+    if m.get("stop_reason"):  # the safety layer (e.g. the RCM monitor) stopped the run early
+        raise UnstableTrial(f"safety stop: {m['stop_reason']} at step {m['stop_step']}")
     values = (1e3 * float(np.mean(m["tip_error_mean_abs_m"])), 1e3 * float(np.mean(m["rcm_residual_mean_abs_m"])),
               float(m["torque_rate_mean_abs_nm_s"]))
     if not all(math.isfinite(v) for v in values):

@@ -18,7 +18,10 @@ from rcmqp.app.experiments import (
     run_table,
 )
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.cli.options import scenario_from, tuned_observer_gain
+from rcmqp.app.session import prepare_out
+from rcmqp.cli.options import GIVEN_ONLY, scenario_from, tuned_observer_gain, watch_from
+from rcmqp.cli.status import stop_exit_code
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.sim.sensing import Sensing
 
 
@@ -71,36 +74,53 @@ def _observer_gain(args: argparse.Namespace) -> float | None:
     return args.observer_gain if args.with_observer else None
 
 
+def _refuse(args: argparse.Namespace, names: list[str], what: str) -> None:
+    given = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) is not None]
+    if given:
+        raise InvalidInputError(f"{what} does not take {', '.join(given)}")
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
-    """``rcmqp run NAME`` for the experiment names."""
-    base, realism, out = _base_from(args), realism_from(args), Path(args.out)
+    """``rcmqp run NAME`` for the experiment names. Scenario options the user gave are used:
+    ``--alpha`` runs only that insertion (insertion, flange-push, nullspace-push);
+    ``--trocar-amplitude`` / ``--trocar-frequency`` replace the trocar motion (moving-trocar, and
+    a moving trocar in the push experiments); options an experiment cannot use are refused."""
+    base, realism = _base_from(args), realism_from(args)
+    out = prepare_out(args.out)
     progress = not args.no_progress
     gain = _observer_gain(args)
+    watch = watch_from(args)
     if args.scenario == "insertion":
-        results = run_insertion(base, realism, out, progress, gain)
+        _refuse(args, ["trocar_amplitude", "trocar_frequency"], "rcmqp run insertion (static trocar, cases a–c)")
+        results = run_insertion(base, realism, out, progress, gain, args.alpha, watch=watch)
     elif args.scenario == "moving-trocar":
-        results = run_moving_trocar(base, realism, out, progress, gain)
+        _refuse(args, ["alpha"], "rcmqp run moving-trocar (case d, α = 0.25)")
+        results = run_moving_trocar(base, realism, out, progress, gain, args.trocar_amplitude, args.trocar_frequency,
+                                    watch=watch)
     elif args.scenario == "flange-push":
-        results = run_flange_push(base, realism, out, progress, args.observer_gain, args.push_force or 8.0)
+        results = run_flange_push(base, realism, out, progress, args.observer_gain, args.push_force or 8.0, watch=watch)
     else:
-        results = run_nullspace_push(base, realism, out, progress, args.push_force or 6.0)
+        results = run_nullspace_push(base, realism, out, progress, args.push_force or 6.0, watch=watch)
     summary = {k: {"tip_error_mean_abs_mm": mm_list(r.metrics["tip_error_mean_abs_m"]),
                    "rcm_residual_mean_abs_mm": mm_list(r.metrics["rcm_residual_mean_abs_m"]),
                    "rcm_residual_max_abs_mm": round(r.metrics["rcm_residual_max_abs_m"] * 1e3, 4)}
                for k, r in results.items()}
     print(json.dumps(summary, indent=1))
     print(f"wrote {out}/summary.md, summary.json, comparison.png and one directory per run")
-    return 0
+    return stop_exit_code({k: r.metrics for k, r in results.items()})
 
 
 def cmd_table(args: argparse.Namespace) -> int:
-    """``rcmqp table --out DIR``."""
+    """``rcmqp table --out DIR``: the paper's cases, so α and the trocar motion are not options."""
+    _refuse(args, list(GIVEN_ONLY), "rcmqp table (the paper's cases a–d)")
     base, realism = _base_from(args), realism_from(args)
+    prepare_out(args.out)
     gain = _observer_gain(args)
-    table, _ = run_table(base, realism, args.out, not args.no_progress, gain)
+    table, data = run_table(base, realism, args.out, not args.no_progress, gain)
     print(table)
     print(f"wrote {Path(args.out) / 'table.md'} and table.json")
-    return 0
+    return stop_exit_code({k: {"stop_reason": c.get("stop_reason"), "stop_step": c.get("stop_step")}
+                           for k, c in data["cases"].items()})
 
 
 def add_table_command(sub, add_scenario_options: Callable[[argparse.ArgumentParser], None]) -> None:

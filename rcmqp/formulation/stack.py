@@ -1,70 +1,55 @@
-"""A task stack in priority order: constraint level, task level, null-space posture."""
+"""A task stack in strict priority order: level 1 (the constraint), level 2, …, level k, posture."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import lapack
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.levels import ILL_CONDITIONED, project_level
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Level, Problem
 from rcmqp.model.terms import ModelTerms
-from rcmqp.tasks.base import RowTask, TaskRows
+from rcmqp.tasks.base import BoundRows, RowTask, TaskRows
 from rcmqp.tasks.nullspace import NullSpaceImpedance
 
 
-def _stack_rows(rows: list[TaskRows]) -> TaskRows:
-    if len(rows) == 1:
-        return rows[0]
-    return TaskRows(*(np.vstack(x) if x[0].ndim == 2 else np.concatenate(x) for x in zip(*rows, strict=True)))
+def _stack(parts: list) -> np.ndarray:
+    return np.vstack(parts) if np.ndim(parts[0]) == 2 else np.concatenate(parts)
 
 
-_IDENTITY: dict[int, np.ndarray] = {}
+def _slices(sizes: list[int]) -> tuple[slice, ...]:
+    out, start = [], 0
+    for s in sizes:
+        out.append(slice(start, start + s))
+        start += s
+    return tuple(out)
 
 
-def spd_inverse(matrix: np.ndarray) -> np.ndarray:
-    """Inverse of a small symmetric positive-definite matrix (e.g. a task-space inertia inverse).
-
-    Solves by Cholesky (LAPACK dposv): ~1 µs for a 3×3 where np.linalg.inv costs ~5 µs of call
-    overhead. Falls back to np.linalg.inv (raising LinAlgError if singular) when the Cholesky
-    factorisation fails.
-    """
-    n = matrix.shape[0]
-    identity = _IDENTITY.get(n)
-    if identity is None:
-        identity = _IDENTITY[n] = np.eye(n)
-    _, inverse, info = lapack.dposv(matrix, identity)
-    if info != 0:
-        return np.linalg.inv(matrix)
-    return inverse
-
-
-def _inverse(matrix: np.ndarray, rank_deficient: bool) -> np.ndarray:
-    if rank_deficient:
-        return np.linalg.pinv(matrix, rcond=1e-9, hermitian=True)
-    return spd_inverse(matrix)
-
-
-def _slices(rows_each: list[TaskRows]) -> tuple[slice, ...]:
-    """Row range of each task in its level's stacked rows."""
-    slices, start = [], 0
-    for r in rows_each:
-        stop = start + len(r.error)
-        slices.append(slice(start, stop))
-        start = stop
-    return tuple(slices)
+def _pinv(matrix: np.ndarray) -> np.ndarray:
+    return np.linalg.pinv(matrix, rcond=1e-9, hermitian=True)
 
 
 class TaskStack:
-    """Ordered tasks: ``[constraint, task, posture]``.
+    """Ordered levels of row tasks, then an optional :class:`NullSpaceImpedance`:
+    ``TaskStack([rcm, tip, [elbow, wrist], posture])``.
 
-    Each of the first entries is a row task (or a list of row tasks sharing one level); the
-    first level is the constraint (e.g. RCM), the second the tracked tasks (e.g. the tip). An
-    optional :class:`NullSpaceImpedance` comes last.
+    Each entry before the posture is a row task or a list of row tasks sharing one level (each
+    task's rows weighted by its own ``weight``, default 1). Level 1 is the constraint (e.g. the
+    RCM); every later level is strictly below all levels above it. A task may emit equality rows,
+    inequality rows (bounds) or both. ``limits``: joint and actuator limit objects
+    (:mod:`rcmqp.limits`) for the backends that take limits. ``ill_conditioned``: the relative
+    pivot threshold under which a level's Λ⁻¹ is damped (see :mod:`rcmqp.formulation.levels`).
     """
 
-    def __init__(self, tasks: Sequence[RowTask | Sequence[RowTask] | NullSpaceImpedance]) -> None:
+    def __init__(
+        self,
+        tasks: Sequence[RowTask | Sequence[RowTask] | NullSpaceImpedance],
+        limits: Sequence = (),
+        ill_conditioned: float = ILL_CONDITIONED,
+    ) -> None:
         self.levels: list[list[RowTask]] = []
         self.posture: NullSpaceImpedance | None = None
         for i, item in enumerate(tasks):
@@ -78,18 +63,38 @@ class TaskStack:
                 self.levels.append(list(item))
             else:
                 raise InvalidInputError(f"stack entry {i} is not a task or a list of row tasks: {item!r}")
-        if not 1 <= len(self.levels) <= 2:
-            raise InvalidInputError(f"a stack has one or two row levels (constraint, task); got {len(self.levels)}")
+        if not self.levels:
+            raise InvalidInputError("a stack needs at least one level of row tasks")
         names = [t.name for t in self.tasks]
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise InvalidInputError(f"task names must be unique in a stack; repeated: {duplicates}")
-        self._rank_deficient = [any(getattr(t, "residual", "") == "3d" for t in lv) for lv in self.levels]
+        if not 0 < ill_conditioned < 1:
+            raise InvalidInputError(f"ill_conditioned threshold must be in (0, 1), got {ill_conditioned}")
+        for t in self.row_tasks:
+            if not (np.isfinite(t.weight) and t.weight > 0):
+                raise InvalidInputError(f"{t.name}: weight must be positive and finite, got {t.weight}")
+        self.limits = list(limits)
+        self.dt = 1e-3
+        """Control period [s], taken from the model terms at :meth:`bind`."""
+        self.ill_conditioned = ill_conditioned
+        self._layouts = [LevelLayout.of(lv) for lv in self.levels]
+        self._exact_inverse = [_pinv if any(getattr(t, "residual", "") == "3d" for t in lv) else None
+                               for lv in self.levels]
 
     @property
     def tasks(self) -> list:
         tasks: list = [t for level in self.levels for t in level]
         return tasks + ([self.posture] if self.posture else [])
+
+    @property
+    def row_tasks(self) -> list[RowTask]:
+        return [t for level in self.levels for t in level]
+
+    @property
+    def has_bounds(self) -> bool:
+        """True if any task emits inequality rows."""
+        return any(t.bound_size for t in self.row_tasks)
 
     def task(self, name: str):
         for t in self.tasks:
@@ -98,6 +103,8 @@ class TaskStack:
         raise InvalidInputError(f"no task named {name!r}; the stack has {[t.name for t in self.tasks]}")
 
     def bind(self, terms: ModelTerms) -> None:
+        """Bind every task to the model of ``terms`` (frames checked) and take its control period."""
+        self.dt = terms.dt
         for t in self.tasks:
             t.bind(terms)
 
@@ -106,26 +113,60 @@ class TaskStack:
             t.reset(q)
 
     def evaluate(self, terms: ModelTerms) -> Problem:
-        """Rows of every level and their desired accelerations at ``terms``' state."""
+        """Rows and bounds of every level and their desired accelerations at ``terms``' state."""
         n = terms.robot.n
         levels: list[Level] = []
         free_minv = terms.Minv
-        lam_c = np.zeros((0, 0))
-        for i, tasks in enumerate(self.levels):
-            rows_each = [t.rows(terms) for t in tasks]
-            rows = _stack_rows(rows_each)
-            J = rows.jacobian
-            # ndarray.dot rather than @ on the per-step path: on arrays this small the matmul
-            # ufunc's dispatch costs about twice as much as the product itself.
-            x = free_minv.dot(J.T)
-            inertia_inv = J.dot(x)
-            acc_des = rows.acc_ff + inertia_inv.dot(rows.pd_force)
-            levels.append(Level(rows, tuple(t.name for t in tasks), _slices(rows_each), inertia_inv, acc_des))
-            if i == 0:
-                lam_c = _inverse(inertia_inv, self._rank_deficient[0])
-                free_minv = terms.Minv - x.dot(lam_c).dot(x.T)
+        for tasks, layout, exact in zip(self.levels, self._layouts, self._exact_inverse, strict=True):
+            rows_each, bounds_each = [], []
+            for t in tasks:
+                rows, bounds = t.evaluate(terms, NUMPY)
+                if rows is not None:
+                    rows_each.append(rows if t.weight == 1.0 else weighted_rows(rows, t.weight))
+                if bounds is not None:
+                    bounds_each.append(bounds)
+            if len(rows_each) == 1:
+                rows = rows_each[0]
+            elif rows_each:
+                rows = TaskRows(*(_stack(list(x)) for x in zip(*rows_each, strict=True)))
+            else:
+                rows = TaskRows(np.zeros((0, n)), *(np.zeros(0),) * 5)
+            if bounds_each:
+                bounds = bounds_each[0] if len(bounds_each) == 1 else \
+                    BoundRows(*(_stack(list(x)) for x in zip(*bounds_each, strict=True)))
+            else:
+                bounds = None
+            if rows_each:
+                p, free_minv = project_level(NUMPY, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
+                                             self.ill_conditioned, exact)
+                level = Level(rows, layout.names, layout.slices, p.inertia_inv, p.inertia, p.projected, p.acc_des,
+                              p.ill_conditioned, bounds, layout.bound_names, layout.bound_slices)
+            else:
+                level = Level(rows, (), (), np.zeros((0, 0)), np.zeros((0, 0)), np.zeros((n, 0)), np.zeros(0),
+                              False, bounds, layout.bound_names, layout.bound_slices)
+            levels.append(level)
         tau0 = self.posture.torque(terms) if self.posture else np.zeros(n)
-        return Problem(
-            q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=terms.Minv, h=terms.h, g=terms.g,
-            levels=levels, tau0=tau0, constraint_inertia=lam_c, free_inverse_inertia=free_minv,
-        )
+        return Problem(q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=terms.Minv, h=terms.h, g=terms.g,
+                       levels=levels, tau0=tau0)
+
+
+class LevelLayout(NamedTuple):
+    """Which rows of a level belong to which task (fixed by the tasks' sizes)."""
+
+    names: tuple[str, ...]
+    slices: tuple[slice, ...]
+    bound_names: tuple[str, ...]
+    bound_slices: tuple[slice, ...]
+
+    @classmethod
+    def of(cls, tasks: Sequence[RowTask]) -> LevelLayout:
+        rows = [t for t in tasks if t.size]
+        bounded = [t for t in tasks if t.bound_size]
+        return cls(tuple(t.name for t in rows), _slices([t.size for t in rows]),
+                   tuple(t.name for t in bounded), _slices([t.bound_size for t in bounded]))
+
+
+def weighted_rows(rows: TaskRows, weight: float) -> TaskRows:
+    """Rows scaled by a task weight: a shared level then minimises Σ w_i² ‖violation_i‖²."""
+    return TaskRows(rows.jacobian * weight, rows.bias * weight, rows.acc_ff * weight, rows.pd_force / weight,
+                    rows.error, rows.error_rate)

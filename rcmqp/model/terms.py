@@ -33,8 +33,10 @@ class ModelTerms:
     Frames are registered once with :meth:`require` (by tasks, when a stack is bound).
     """
 
-    def __init__(self, robot: RobotModel) -> None:
+    def __init__(self, robot: RobotModel, dt: float = 1e-3) -> None:
         self.robot = robot
+        self.dt = dt
+        """Control period [s] (the look-ahead of position bounds)."""
         self.model = robot.model
         self.data = robot.model.createData()
         self._frames: dict[int, FrameState] = {}
@@ -55,6 +57,13 @@ class ModelTerms:
 
     def frame(self, fid: int) -> FrameState:
         return self._frames[fid]
+
+    def adopt(self, q: np.ndarray, dq: np.ndarray, t: float, data_views: dict, frames: dict[int, FrameState]) -> None:
+        """Take a step evaluated elsewhere (a compiled backend): the state, M, M⁻¹, h, g as views of
+        this object's Data and the frames it computed (rotation, position, velocity)."""
+        self.q, self.dq, self.t = q, dq, t
+        self.M, self.Minv, self.h, self.g = (data_views[k] for k in ("M", "Minv", "h", "g"))
+        self._frames.update(frames)
 
     def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
         """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].

@@ -36,15 +36,14 @@ class RunLog:
         self.constraint_acc_error = np.full((steps, rcm_size), np.nan)
         self.task_acc_error = np.full((steps, 3), np.nan)
         self.count = 0
+        self.stop_reason: str | None = None
+        self.stop_step: int | None = None
         self._frames: tuple[Controller, int, int] | None = None  # (controller, ref id, tip id), cached
 
     def record(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
         """Store step ``k``: the controller's last evaluation, the sent ``command`` [N m] and the
         step's ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
         problem = controller.problem
-        if problem is None:  # a backend that evaluated the whole step itself (CompiledClosedForm)
-            self._record_compiled(k, controller, command, compute_time, io)
-            return
         if self._frames is None or self._frames[0] is not controller:
             model, robot = controller.robot.model, controller.robot
             self._frames = (controller, model.getFrameId(robot.ref_frame), model.getFrameId(robot.tip_frame))
@@ -74,38 +73,21 @@ class RunLog:
                 self.task_acc_error[k] = (task.jacobian @ qacc + task.bias - task.acc_des)[:3]
         self.count = k + 1
 
-    def _record_compiled(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
-        """:meth:`record` from a backend's ``last_step``
-        (a :class:`~rcmqp.solvers.compiled.closed_form.CompiledStep`)."""
-        step = getattr(controller.backend, "last_step", None)
-        if step is None:
-            raise TypeError(f"RunLog: controller has no problem and backend {controller.backend.name!r} "
-                            "no last_step to record")
-        self.t[k] = step.t
-        self.q[k] = step.q
-        self.dq[k] = step.dq
-        self.tau[k] = command
-        self.gravity[k] = controller.terms.g
-        self.rcm_residual[k] = step.rcm_error
-        self.tip_error[k] = step.tip_error
-        self.trocar[k] = step.trocar
-        self.p_ref[k] = step.p_ref
-        self.p_tip[k] = step.p_tip
-        self.compute_time[k] = compute_time
-        self.status[k] = controller.backend.status
-        simulation = getattr(io, "simulation", None)
-        if simulation is not None:
-            qacc = simulation.data.qacc
-            self.constraint_acc_error[k] = step.constraint_jacobian.dot(qacc) + step.constraint_offset
-            self.task_acc_error[k] = step.task_jacobian.dot(qacc) + step.task_offset
-        self.count = k + 1
+    def note_stop(self, reason: str, step: int) -> None:
+        """Record why and at which (0-based) step the run stopped early."""
+        self.stop_reason = reason
+        self.stop_step = step
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded steps; with an early stop also ``stop_reason`` (str) and ``stop_step``."""
         c = self.count
         names = ("t", "q", "dq", "tau", "gravity", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip",
                  "compute_time", "constraint_acc_error", "task_acc_error")
         out = {name: getattr(self, name)[:c] for name in names}
         out["status"] = np.array(self.status[:c])
+        if self.stop_reason is not None:
+            out["stop_reason"] = np.array(self.stop_reason)
+            out["stop_step"] = np.array(self.stop_step)
         return out
 
     def save(self, path: str | Path) -> Path:
