@@ -217,8 +217,9 @@ class DepthScheduledGains(BackendWrapper):
     the tip (p_r, z_r: the tool reference frame's origin and shaft axis at the measured q, by
     pinocchio; L the tool length). The applied gains follow the scheduled ones through a first-order
     filter of time constant ``smoothing`` [s] (on log kp and ζ); the first step takes the scheduled
-    gains as they are. New gains act from the next step on, as :meth:`RowTask.set_gains` says.
-    ``alpha`` and ``applied`` hold the last measured α and applied gain vector.
+    gains as they are. They are given to the tasks once they have moved by :data:`GAIN_RESOLUTION`
+    since the last time; new gains act from the next step on, as :meth:`RowTask.set_gains` says.
+    ``alpha`` and ``applied`` hold the last measured α and filtered gain vector.
     """
 
     def __init__(self, inner: Backend, schedule: GainSchedule, smoothing: float = DEFAULT_SMOOTHING) -> None:
