@@ -31,16 +31,18 @@ from rcmqp.solvers.compiled.trace import BoundFunction, StepTrace, TracedProblem
 class CompiledStep:
     """The per-step inputs and outputs of a traced stack Function, bound to one pinocchio Data.
 
-    ``outputs`` adds Function outputs after τ and the problem (a subclass's QP data); ``call()``
-    evaluates the step whose model terms are already in ``data``.
+    ``extra_inputs`` (symbols and the arrays bound to them) and ``extra_outputs`` (expressions,
+    written into the flat arrays ``extra``, column-major) add a subclass's QP data.
     """
 
-    def __init__(self, trace: StepTrace, data: pin.Data, extra_outputs: list, jit: bool, name: str) -> None:
+    def __init__(self, trace: StepTrace, data: pin.Data, extra_inputs: list[tuple], extra_outputs: list, jit: bool,
+                 name: str) -> None:
         n = trace.n
         self.trace = trace
         layout, index = trace.problem_layout()
         outputs = [trace.tau, layout.expression(), *extra_outputs]
-        function, self.jit_active = compile_function(name, trace.inputs(), outputs, jit)
+        inputs = trace.inputs() + [s for s, _ in extra_inputs]
+        function, self.jit_active = compile_function(name, inputs, outputs, jit)
         self.tau = np.zeros(n)
         self.problem_buffer = np.zeros(layout.size)
         self.state = np.zeros(2 * n)
@@ -49,8 +51,8 @@ class CompiledStep:
         self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(2, len(outputs))]
         views = trace.data_views(data)
         check_views(views, name)
-        self.bound = BoundFunction(function, [*views, self.state, self.signals, self.params],
-                                   [self.tau, self.problem_buffer, *self.extra])
+        own = [self.state, self.signals, self.params, *(a for _, a in extra_inputs)]
+        self.bound = BoundFunction(function, [*views, *own], [self.tau, self.problem_buffer, *self.extra])
         self.traced = TracedProblem(trace, layout, index, self.problem_buffer, data, self.state)
         self.data = data
         stack = trace.stack
@@ -96,9 +98,10 @@ class CompiledClosedForm(ClosedForm):
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = None
 
-    def _extra_outputs(self) -> list:
-        """Further Function outputs after τ and the problem (a subclass's QP data)."""
-        return []
+    def _extras(self, terms: ModelTerms) -> tuple[list[tuple], list]:
+        """Further Function inputs (symbol, bound array) and outputs after τ and the problem (a
+        subclass's QP data)."""
+        return [], []
 
     def attach(self, terms: ModelTerms) -> None:
         self.prepare(terms)
@@ -109,7 +112,7 @@ class CompiledClosedForm(ClosedForm):
         if compiled is None or compiled.data is not terms.data:
             if self._trace is None:
                 raise RuntimeError(f"{self.name}: bind() was not called")
-            compiled = CompiledStep(self._trace, terms.data, self._extra_outputs(), self.jit, "closed_form_step")
+            compiled = CompiledStep(self._trace, terms.data, *self._extras(terms), self.jit, "closed_form_step")
             self.jit_active = compiled.jit_active
             self._compiled = compiled
         return compiled

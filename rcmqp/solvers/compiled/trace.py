@@ -11,7 +11,6 @@ parameters); its outputs land in preallocated arrays that :class:`TracedProblem`
 
 from __future__ import annotations
 
-import itertools
 import warnings
 
 import casadi as ca
@@ -21,9 +20,9 @@ import pinocchio as pin
 from rcmqp.formulation.levels import prioritized_acceleration, project_level
 from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.problem import Level, Problem
-from rcmqp.formulation.stack import TaskStack, weighted_rows
+from rcmqp.formulation.stack import LevelLayout, TaskStack, weighted_rows
 from rcmqp.model.terms import FrameState
-from rcmqp.tasks.base import TaskRows
+from rcmqp.tasks.base import BoundRows, TaskRows
 from rcmqp.tasks.nullspace import posture_torque
 
 
@@ -161,15 +160,20 @@ class StepTrace:
         """A flat layout of everything a :class:`Problem` holds, and the per-level block indices."""
         layout = _Layout()
         index = []
-        for projected, rows, _ in self.levels:
+        for projected, rows, bounds_each in self.levels:
+            bounds = None
+            if bounds_each:  # the level's inequality rows, stacked (jacobian, bias, lower, upper, value, rate)
+                stacked = zip(*bounds_each, strict=True)
+                bounds = [layout.add(ca.vertcat(*x), matrix=i == 0) for i, x in enumerate(stacked)]
             if rows is None:
-                index.append(None)
+                index.append((None, None, bounds))
                 continue
             index.append((
                 [layout.add(x, matrix=i == 0) for i, x in enumerate(rows)],
                 [layout.add(x, matrix=i < 3) for i, x in enumerate(
                     (projected.inertia_inv, projected.inertia, projected.projected, projected.acc_des,
                      projected.ill_conditioned))],
+                bounds,
             ))
         tau0 = layout.add(self.tau0)
         frames = {fid: [layout.add(f.rotation, matrix=True), layout.add(f.position), layout.add(f.velocity)]
@@ -235,20 +239,18 @@ class TracedProblem:
         n = trace.n
         level_index, tau0, frames = index
         levels = []
-        for tasks, idx in zip(trace.stack.levels, level_index, strict=True):
-            names = tuple(t.name for t in tasks if t.size)
-            sizes = [t.size for t in tasks if t.size]
-            starts = np.cumsum([0, *sizes])
-            slices = tuple(slice(int(a), int(b)) for a, b in itertools.pairwise(starts))
-            if idx is None:
+        for tasks, (row_idx, proj_idx, bound_idx) in zip(trace.stack.levels, level_index, strict=True):
+            lay = LevelLayout.of(tasks)
+            bounds = None if bound_idx is None else BoundRows(*(layout.view(buffer, i) for i in bound_idx))
+            if row_idx is None:
                 empty = np.zeros(0)
                 levels.append(Level(TaskRows(np.zeros((0, n)), *(empty,) * 5), (), (), np.zeros((0, 0)),
-                                    np.zeros((0, 0)), np.zeros((n, 0)), empty))
+                                    np.zeros((0, 0)), np.zeros((n, 0)), empty, False, bounds, lay.bound_names,
+                                    lay.bound_slices))
                 continue
-            row_idx, proj_idx = idx
             views = [layout.view(buffer, i) for i in proj_idx]
-            levels.append(Level(TaskRows(*(layout.view(buffer, i) for i in row_idx)), names, slices,
-                                *views[:4], ill_conditioned=views[4]))
+            levels.append(Level(TaskRows(*(layout.view(buffer, i) for i in row_idx)), lay.names, lay.slices,
+                                *views[:4], views[4], bounds, lay.bound_names, lay.bound_slices))
         self.problem = Problem(q=state[:n], dq=state[n:], t=0.0, M=data.M, Minv=data.Minv, h=data.nle, g=data.g,
                                levels=levels, tau0=layout.view(buffer, tau0))
         # the frames' rotation, position and velocity (no Jacobian or drift: what the log reads)

@@ -164,3 +164,10 @@ def compatible_acceleration_bounds(ops, state: LimitState, acc_lo: Any, acc_hi: 
     """
     _, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
     return ops.minimum(acc_lo, qdd_b), ops.maximum(acc_hi, qdd_b)
+
+
+def widened(ops, acc_lo: Any, acc_hi: Any, wide_lo: Any, wide_hi: Any) -> Any:
+    """Largest amount [rad/s²] by which :func:`compatible_acceleration_bounds` opened the joint rows,
+    less a round-off allowance (M⁻¹ M = I to ~cond(M) ε): > 0 where the rows were widened."""
+    tol = 1e-6 * (1.0 + ops.abs(acc_lo) + ops.abs(acc_hi))
+    return ops.maximum(acc_lo - wide_lo - tol, wide_hi - acc_hi - tol)

@@ -227,8 +227,7 @@ class QPFormulation:
         self.joint_rows_widened = False
         if lims.motion:
             wide_lo, wide_hi = data.compatible_acceleration_bounds(NUMPY, state, acc_lo, acc_hi, tau_lo, tau_hi)
-            tol = 1e-6 * (1.0 + np.abs(acc_lo) + np.abs(acc_hi))  # M⁻¹ M = I to ~cond(M) ε
-            self.joint_rows_widened = bool(np.any(wide_lo < acc_lo - tol) or np.any(wide_hi > acc_hi + tol))
+            self.joint_rows_widened = bool(np.max(data.widened(NUMPY, acc_lo, acc_hi, wide_lo, wide_hi)) > 0)
             acc_lo, acc_hi = wide_lo, wide_hi
         self.acc_lo, self.acc_hi = acc_lo, acc_hi
         np.add(acc_lo, minv_h, out=self.l[:n])
