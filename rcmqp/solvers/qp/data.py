@@ -159,8 +159,8 @@ def compatible_acceleration_bounds(ops, state: LimitState, acc_lo: Any, acc_hi: 
     """The joint acceleration bounds widened, where needed, to contain q̈_b of :func:`braking_torque`:
     then τ_b satisfies the joint rows and the torque box, so they are never infeasible together.
 
-    Nothing changes while the arm is on its braking curves (τ_b then lies in the box and q̈_b in
-    the bounds); the bounds open only as far as the torque box forces, towards the braking torque.
+    Nothing changes where q̈_b already lies in the bounds (the usual case while the arm is on its
+    braking curves); elsewhere the bounds open only up to q̈_b, on the joints that need it.
     """
     _, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
     return ops.minimum(acc_lo, qdd_b), ops.maximum(acc_hi, qdd_b)

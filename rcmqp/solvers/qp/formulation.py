@@ -30,9 +30,10 @@ step has the same dimensions and one persistent solver object serves them:
   compatible with the torque box by construction
   (:func:`~rcmqp.solvers.qp.data.compatible_acceleration_bounds`), every task row is slacked.
 
-Joint limits are never dropped. Where the torque box cannot deliver the braking the joint rows ask
-for (the arm is off its braking curves, e.g. from model error), those rows open just enough towards
-the braking torque; ``joint_rows_widened`` tells, and the status names it.
+Joint limits are never dropped. Where the torque box cannot deliver what the joint rows ask for
+(the arm is off its braking curves, e.g. from model error or a state it was put in), those rows
+open until they contain the acceleration of the braking torque (a torque in the box), in every
+stage of that step; ``joint_rows_widened`` tells, and the status names it ("+joint_braking").
 
 All arrays are allocated once per row pattern (:meth:`QPFormulation.allocate`) and filled in place.
 """
