@@ -58,10 +58,13 @@ def spiral() -> dict:
     return out
 
 
-def _assert_joint_limits_held(arrays: dict, limits, speed_tol: float = 1e-9) -> None:
+def _assert_joint_limits_held(arrays: dict, limits, tol: float = 1e-9) -> None:
+    """q within [q_min, q_max] and |q̇| ≤ q̇_max, to ``tol`` [rad, rad/s]: the joint rows' one-step
+    look-ahead and MuJoCo's integration of the same model agree to rounding, not exactly (a joint
+    held at its limit ends 1e-13 rad past it)."""
     q, dq = arrays["q"], arrays["dq"]
-    assert np.all(q <= limits.q_max) and np.all(q >= limits.q_min)
-    assert np.all(np.abs(dq) <= limits.dq_max + speed_tol)
+    assert np.all(q <= limits.q_max + tol) and np.all(q >= limits.q_min - tol)
+    assert np.all(np.abs(dq) <= limits.dq_max + tol)
 
 
 def test_tightened_spiral_keeps_joints_inside(spiral):

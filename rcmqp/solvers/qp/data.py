@@ -154,13 +154,20 @@ def braking_torque(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any
     return tau_b, state.Minv @ (tau_b - state.h)
 
 
+ROUNDING = 1e-9
+"""Relative room [1] left around the braking acceleration in :func:`compatible_acceleration_bounds`, so
+that τ_b satisfies the joint rows also after rounding (e.g. when the box fixes τ: zero width)."""
+
+
 def compatible_acceleration_bounds(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any,
                                    tau_hi: Any) -> tuple[Any, Any]:
-    """The joint acceleration bounds widened, where needed, to contain q̈_b of :func:`braking_torque`:
-    then τ_b satisfies the joint rows and the torque box, so they are never infeasible together.
+    """The joint acceleration bounds widened, where needed, to contain q̈_b of :func:`braking_torque`
+    (with :data:`ROUNDING` of room): then τ_b satisfies the joint rows and the torque box, so they
+    are never infeasible together.
 
     Nothing changes where q̈_b already lies in the bounds (the usual case while the arm is on its
     braking curves); elsewhere the bounds open only up to q̈_b, on the joints that need it.
     """
     _, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
-    return ops.minimum(acc_lo, qdd_b), ops.maximum(acc_hi, qdd_b)
+    room = ROUNDING * (1.0 + ops.abs(qdd_b))
+    return ops.minimum(acc_lo, qdd_b - room), ops.maximum(acc_hi, qdd_b + room)
