@@ -70,3 +70,18 @@ def test_compare_writes_one_block_per_controller(tmp_path):
     assert results["P"]["steps"] == 500 and "torque_high_frequency_energy" in results["Z"]
     assert (out / "comparison.md").read_text().count("\n") == 4
     assert (out / "comparison.png").stat().st_size > 0
+
+
+def test_one_registry_keyed_by_backend_name():
+    """Every registered backend builds, under the name it reports; unknown names and options are
+    refused naming them; the CLI's controllers resolve through it."""
+    from rcmqp.solvers.registry import create_backend, registered_backends
+
+    names = list(registered_backends())
+    assert {"closed-form", "closed-form-compiled", "qp-proxsuite", "qp-daqp", "qp-compiled-daqp"} <= set(names)
+    for name in names:
+        assert create_backend(name).name == name
+    with pytest.raises(InvalidInputError, match="registered: closed-form"):
+        create_backend("no-such-backend")
+    with pytest.raises(InvalidInputError, match="no_such_option"):
+        create_backend("qp-daqp", no_such_option=1)

@@ -8,7 +8,7 @@ import pinocchio as pin
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend
-from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.registry import create_backend, make_backend
 from rcmqp.solvers.wrappers import Clipped
 
 CONTROLLERS = ("P", "Z", "UK", "UK-original")
@@ -37,30 +37,16 @@ def make_controller_backend(
     if backend == "qp":
         if controller != "P":
             raise InvalidInputError(f"controller {controller} has no QP form; use --backend closed-form")
-        from rcmqp.solvers.registry import make_backend
-
         qp = make_backend("qp", solver=solver or "proxsuite", robot=robot, torque_limit_scale=torque_limit_scale)
         return qp, "2d"
     if solver is not None:
         raise InvalidInputError("--solver applies to --backend qp only")
     if backend == "compiled" and controller != "P":
         raise InvalidInputError(f"controller {controller} has no compiled form; use --backend closed-form")
-    if controller == "P":
-        if backend == "compiled":
-            from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
-
-            chosen: Backend = CompiledClosedForm()
-        else:
-            chosen = ClosedForm()
-        residual = "2d"
-    elif controller == "Z":
-        from rcmqp.solvers.baselines.z_approach import ZApproach
-
-        chosen, residual = ZApproach(), "2d"
-    else:
-        from rcmqp.solvers.baselines.udwadia_kalaba import UdwadiaKalaba
-
-        chosen, residual = UdwadiaKalaba(original=controller == "UK-original"), "3d"
+    name = {"P": "closed-form-compiled" if backend == "compiled" else "closed-form", "Z": "z-approach",
+            "UK": "udwadia-kalaba", "UK-original": "udwadia-kalaba-original"}[controller]
+    chosen = create_backend(name)
+    residual = "3d" if controller.startswith("UK") else "2d"
     if torque_limit_scale is not None:
         if robot is None:
             raise InvalidInputError("torque_limit_scale needs the robot model")
