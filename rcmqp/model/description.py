@@ -96,11 +96,19 @@ def _fmt(values: np.ndarray) -> str:
     return " ".join(repr(float(v)) for v in values)
 
 
-def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits | None) -> str:
+ToolMount = tuple[tuple[float, float, float], tuple[float, float, float]]
+"""The tool's placement on the flange: (xyz [m], rpy [rad]) in the flange frame."""
+
+
+def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits | None,
+              mount: ToolMount | None = None) -> str:
     """Return URDF text of the arm cut at ``flange`` with ``tool`` rigidly attached there.
 
     ``limits`` (if given) replaces the position, velocity and effort limits of the revolute and
-    prismatic joints in kinematic order.
+    prismatic joints in kinematic order; without it, a continuous joint becomes revolute within
+    ±2π (one turn each way), so that every joint has one angle coordinate. ``mount``: the tool's
+    placement on the flange as (xyz [m], rpy [rad]) (default: at the flange origin, shaft along the
+    flange z-axis).
     """
     root = ET.fromstring(urdf_text)
     links = [link.get("name") for link in root.findall("link")]
@@ -137,6 +145,15 @@ def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits |
             limit.set("effort", repr(float(limits.tau_max[i])))
             if joint.get("type") == "continuous":
                 joint.set("type", "revolute")
+    else:
+        for joint in moving:
+            if joint.get("type") == "continuous":
+                joint.set("type", "revolute")
+                limit = joint.find("limit")
+                if limit is None:
+                    limit = ET.SubElement(joint, "limit", effort="0", velocity="0")
+                limit.set("lower", repr(-2 * np.pi))
+                limit.set("upper", repr(2 * np.pi))
 
     tool_link = ET.SubElement(root, "link", name=TOOL_LINK)
     inertial = ET.SubElement(tool_link, "inertial")
@@ -151,7 +168,8 @@ def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits |
     joint = ET.SubElement(root, "joint", name=f"{TOOL_LINK}_joint", type="fixed")
     ET.SubElement(joint, "parent", link=flange)
     ET.SubElement(joint, "child", link=TOOL_LINK)
-    ET.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
+    xyz, rpy = mount or ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    ET.SubElement(joint, "origin", xyz=_fmt(xyz), rpy=_fmt(rpy))
     return ET.tostring(root, encoding="unicode")
 
 

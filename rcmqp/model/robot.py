@@ -16,6 +16,7 @@ from rcmqp.model.description import (
     TOOL_REF_FRAME,
     TOOL_TIP_FRAME,
     LinkVisual,
+    ToolMount,
     ToolSpec,
     link_visuals,
     moving_joint_names,
@@ -59,20 +60,23 @@ class RobotModel:
         flange: str,
         tool: ToolSpec | None = None,
         limits: JointLimits | str | None = None,
+        mount: ToolMount | None = None,
     ) -> RobotModel:
         """Build from a user URDF: everything past ``flange`` is replaced by ``tool``.
 
-        ``limits`` is a JointLimits, a preset name (``"fr3"``) or None (the URDF's own limits).
+        ``limits`` is a JointLimits, a preset name (``"fr3"``) or None (the URDF's own limits);
+        ``mount`` the tool's placement on the flange, (xyz [m], rpy [rad]) (default: the flange
+        origin, shaft along the flange z-axis).
         """
         path = Path(urdf_path)
         if not path.is_file():
             raise InvalidInputError(f"URDF file not found: {path}")
-        return cls.from_urdf_text(path.read_text(), flange, tool, limits, urdf_dir=path.parent)
+        return cls.from_urdf_text(path.read_text(), flange, tool, limits, urdf_dir=path.parent, mount=mount)
 
     @classmethod
     def from_urdf_text(
         cls, text: str, flange: str, tool: ToolSpec | None = None, limits: JointLimits | str | None = None,
-        urdf_dir: str | Path | None = None,
+        urdf_dir: str | Path | None = None, mount: ToolMount | None = None,
     ) -> RobotModel:
         """As :meth:`from_urdf`; ``urdf_dir`` is where relative and ``package://`` mesh paths are
         looked up (without it the arm is simulated and drawn without its meshes)."""
@@ -81,7 +85,7 @@ class RobotModel:
             if limits not in PRESETS:
                 raise InvalidInputError(f"unknown limits preset {limits!r}; available: {', '.join(PRESETS)}")
             limits = PRESETS[limits]
-        urdf = tool_urdf(text, flange, tool, limits)
+        urdf = tool_urdf(text, flange, tool, limits, mount)
         model = pin.buildModelFromXML(urdf)
         if model.nq != model.nv:
             raise InvalidInputError("only arms with revolute/prismatic joints (nq == nv) are supported")

@@ -1,0 +1,93 @@
+"""The arms of example-robot-data that rcmqp can drive: URDF, flange, tool mount, limits, start pose.
+
+Every entry has at least six joints once cut at its flange, a tool mount (the tool's placement
+on the flange, shaft along the mount's z-axis) and a start pose ``ready_q`` in which that shaft
+points straight down (world −z) with the arm away from singularities and joint limits (found
+once by a damped least-squares fit of the flange axis and position, with the joints kept near the
+middle of their ranges). Limits are the URDF's own, except the Panda's (the FR3 preset).
+
+Redundancy: a tool through a trocar uses 2 RCM rows + 3 tip rows = 5 of the arm's degrees of
+freedom. A 6-joint arm keeps one: the roll of the tool about its own shaft, which moves neither
+the RCM nor the tip; the null-space posture acts on that roll alone (it holds the wrist's start
+roll). A 7-joint arm keeps two (roll and an elbow motion).
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.description import ToolMount, ToolSpec
+from rcmqp.model.robot import PANDA_READY_Q, RobotModel
+
+ROBOTS_IN_PACKAGE = "cmeel.prefix/share/example-robot-data/robots"
+
+
+@dataclass(frozen=True)
+class ArmType:
+    """An arm of example-robot-data: ``urdf`` (path under its robots/ folder), ``flange`` (the link
+    the tool is mounted on), ``mount`` (tool placement on the flange, xyz [m] and rpy [rad]),
+    ``limits`` (preset name or None for the URDF's), ``ready_q`` [rad] (start pose, tool down),
+    ``tool_length`` [m] (default tool for the arm's size)."""
+
+    urdf: str
+    flange: str
+    ready_q: tuple[float, ...]
+    mount: ToolMount = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    limits: str | None = None
+    tool_length: float = 0.59
+
+
+ARMS: dict[str, ArmType] = {
+    "panda": ArmType("panda_description/urdf/panda.urdf", "panda_link8", tuple(PANDA_READY_Q), limits="fr3"),
+    "ur3": ArmType("ur_description/urdf/ur3_robot.urdf", "tool0", (-0.041, -0.753, 0.451, 1.873, 1.571, 0.0),
+                   tool_length=0.35),
+    "ur5": ArmType("ur_description/urdf/ur5_robot.urdf", "tool0", (0.09, -1.165, 1.03, 1.706, 1.571, 0.0)),
+    "ur10": ArmType("ur_description/urdf/ur10_robot.urdf", "tool0", (0.06, -1.293, 1.51, 1.353, 1.571, 0.0)),
+    "xarm7": ArmType("xarm_description/urdf/xarm7.urdf", "link7", (0.0, -0.42, 0.0, 0.76, 0.0, 1.18, 0.0),
+                     tool_length=0.45),
+    "kinova": ArmType("kinova_description/robots/kinova.urdf", "j2s6s200_end_effector",
+                      (0.809, 2.565, 5.182, -2.009, 4.953, 0.471), tool_length=0.4),
+    # the flange z-axis of the Talos wrist points back into the arm: the tool is turned by π about x
+    "talos_arm": ArmType("talos_data/robots/talos_left_arm.urdf", "arm_left_7_link",
+                         (0.92, -0.581, -1.678, -0.165, -1.117, 0.559), mount=((0.0, 0.0, 0.0), (np.pi, 0.0, 0.0)),
+                         tool_length=0.35),
+}
+"""Arms by name (``rcmqp run spiral --robot NAME``)."""
+
+
+def robots_dir() -> Path:
+    """The robots/ folder of the installed example-robot-data package."""
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError as err:
+        raise InvalidInputError("the example-robot-data package is not installed") from err
+    return Path(str(dist.locate_file(ROBOTS_IN_PACKAGE)))
+
+
+def arm_type(name: str) -> ArmType:
+    """The catalog entry ``name``; an unknown name raises an error listing the arms."""
+    if name not in ARMS:
+        raise InvalidInputError(f"unknown robot {name!r}; available: {', '.join(ARMS)}")
+    return ARMS[name]
+
+
+def default_tool(name: str, mass: float = 0.2) -> ToolSpec:
+    """The tool of the arm's size (length from the catalog) with ``mass`` [kg]."""
+    return ToolSpec(length=arm_type(name).tool_length, mass=mass)
+
+
+def load_arm(name: str, tool: ToolSpec | None = None) -> RobotModel:
+    """The catalog arm ``name`` with ``tool`` (default :func:`default_tool`) on its mount."""
+    entry = arm_type(name)
+    path = robots_dir() / entry.urdf
+    return RobotModel.from_urdf(path, entry.flange, tool or default_tool(name), entry.limits, mount=entry.mount)
+
+
+def ready_q(name: str) -> np.ndarray:
+    """The start pose of catalog arm ``name`` [rad]."""
+    return np.array(arm_type(name).ready_q)
