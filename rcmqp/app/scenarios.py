@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral, TrapezoidalProfile
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
-from rcmqp.model.description import ToolSpec
-from rcmqp.model.robot import PANDA_READY_Q, RobotModel
+from rcmqp.model.catalog import ARMS, default_tool, load_arm, ready_q
+from rcmqp.model.robot import RobotModel
 from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.controller import Controller
 from rcmqp.sim.scene import JointRealism
@@ -21,6 +21,18 @@ from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 REFERENCE_SAMPLES = 160
 """Points of the drawn tip reference path (4 turns: 40 segments per turn)."""
+
+
+def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float) -> NullSpaceImpedance:
+    """Null-space impedance with stiffness ``kp`` [N m/rad] and damping 2·sqrt(kp), the damping of
+    each joint capped at M_ii(q0)/dt (and its stiffness at (kd/2)²): the controller applies the
+    damping from the last measured velocity, which on a light joint overshoots once kd·dt > 2 M_ii
+    (e.g. the xarm7 wrist roll with a thin tool, M_77 ≈ 1.4e-4 kg m²). The Panda's gains (kp = 5)
+    are below the cap on every joint."""
+    terms = ModelTerms(robot, dt)
+    terms.update(np.asarray(q0, dtype=float), np.zeros(robot.n), 0.0)
+    kd = np.minimum(2.0 * np.sqrt(kp), np.diag(terms.M) / dt)
+    return NullSpaceImpedance(kp=np.minimum(kp, (kd / 2.0) ** 2), kd=kd)
 
 
 @dataclass
@@ -34,7 +46,8 @@ class SpiralScenario:
     trocar_amplitude [m] and trocar_frequency [Hz] of a sinusoidal trocar motion along z
     (amplitude 0: static); trocar_feed_forward feeds ṗ_c, p̈_c to the RCM task; trocar_offset [m]
     moves the trocar off the shaft at the start (along the r-frame x-axis), so the RCM task first
-    has to pull the shaft onto it.
+    has to pull the shaft onto it. robot: an arm of :data:`rcmqp.model.catalog.ARMS` (its tool length,
+    limits and, unless ``q0`` is given, its start pose ``ready_q``).
     """
 
     alpha: float = 0.5
@@ -54,10 +67,15 @@ class SpiralScenario:
     tool_mass: float = 0.2
     residual: str = "2d"
     dt: float = 1e-3
-    q0: np.ndarray = field(default_factory=lambda: PANDA_READY_Q.copy())
+    q0: np.ndarray | None = None
     realism: JointRealism | None = None
+    robot_name: str = "panda"
 
     def __post_init__(self) -> None:
+        if self.robot_name not in ARMS:
+            raise InvalidInputError(f"unknown robot {self.robot_name!r}; available: {', '.join(ARMS)}")
+        if self.q0 is None:
+            self.q0 = ready_q(self.robot_name)
         if not 0.0 < self.alpha < 1.0:
             raise InvalidInputError(f"alpha must be in (0, 1) (insertion depth α·L), got {self.alpha}")
         if not self.duration > 0:
@@ -68,7 +86,7 @@ class SpiralScenario:
         return round(self.duration / self.dt)
 
     def robot(self) -> RobotModel:
-        return RobotModel.panda(ToolSpec(mass=self.tool_mass))
+        return load_arm(self.robot_name, default_tool(self.robot_name, self.tool_mass))
 
     def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
         """Tool reference and tip positions [m] at q0."""
@@ -105,7 +123,7 @@ class SpiralScenario:
         return TaskStack([
             RCM(trocar, kp=self.kp_rcm, residual=self.residual, feed_forward=self.trocar_feed_forward),
             TipTracking(self.reference(robot), kp=self.kp_tip),
-            NullSpaceImpedance(kp=self.kp_null),
+            posture(robot, self.q0, self.kp_null, self.dt),
         ])
 
     def build(

@@ -6,6 +6,7 @@ import argparse
 
 from rcmqp.app.controllers import CONTROLLERS
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.model.catalog import ARMS
 
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
@@ -23,6 +24,9 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
     p.add_argument("--trocar-offset", type=float, default=0.0,
                    help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
+    p.add_argument("--robot", choices=list(ARMS), default="panda", metavar="NAME",
+                   help="arm of example-robot-data (>= 6 joints) with its tool mount, limits and start pose: "
+                        + ", ".join(ARMS) + " (default panda)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -31,7 +35,7 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
         alpha=args.alpha, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
         trocar_amplitude=args.trocar_amplitude, trocar_frequency=args.trocar_frequency, tool_mass=args.tool_mass,
-        trocar_offset=args.trocar_offset,
+        trocar_offset=args.trocar_offset, robot_name=args.robot,
     )
 
 

@@ -44,7 +44,7 @@ class ArmType:
 
 ARMS: dict[str, ArmType] = {
     "panda": ArmType("panda_description/urdf/panda.urdf", "panda_link8", tuple(PANDA_READY_Q), limits="fr3"),
-    "ur3": ArmType("ur_description/urdf/ur3_robot.urdf", "tool0", (-0.041, -0.753, 0.451, 1.873, 1.571, 0.0),
+    "ur3": ArmType("ur_description/urdf/ur3_robot.urdf", "tool0", (0.036, -1.162, 1.131, 1.602, 1.571, 0.0),
                    tool_length=0.35),
     "ur5": ArmType("ur_description/urdf/ur5_robot.urdf", "tool0", (0.09, -1.165, 1.03, 1.706, 1.571, 0.0)),
     "ur10": ArmType("ur_description/urdf/ur10_robot.urdf", "tool0", (0.06, -1.293, 1.51, 1.353, 1.571, 0.0)),
@@ -54,7 +54,7 @@ ARMS: dict[str, ArmType] = {
                       (0.809, 2.565, 5.182, -2.009, 4.953, 0.471), tool_length=0.4),
     # the flange z-axis of the Talos wrist points back into the arm: the tool is turned by π about x
     "talos_arm": ArmType("talos_data/robots/talos_left_arm.urdf", "arm_left_7_link",
-                         (0.92, -0.581, -1.678, -0.165, -1.117, 0.559), mount=((0.0, 0.0, 0.0), (np.pi, 0.0, 0.0)),
+                         (1.083, -0.755, -1.426, -0.452, -0.836, 0.057), mount=((0.0, 0.0, 0.0), (np.pi, 0.0, 0.0)),
                          tool_length=0.35),
 }
 """Arms by name (``rcmqp run spiral --robot NAME``)."""

@@ -143,11 +143,12 @@ def run_loop(
 ) -> RunLog:
     """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
 
-    Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the FR3 limits and
-    ramp-in time :data:`SIMULATION_RAMP_TIME`); its counters and timing report stay on the layer
-    (``safety.report()``). During the ramp-in the controller's clock is held at 0 (it sees time
-    max(t − ramp_time, 0)), so the command ramps in while the references stay at their start; give
-    ``steps`` that include the ramp (as :func:`run_session` does). If ``log_path`` is given the log
+    Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the controller
+    robot's torque and torque-rate limits and ramp-in time :data:`SIMULATION_RAMP_TIME`); its
+    counters and timing report stay on the layer (``safety.report()``). During the ramp-in the
+    controller's clock is held at 0 (it sees time max(t − ramp_time, 0)), so the command ramps in
+    while the references stay at their start; give ``steps`` that include the ramp (as
+    :func:`run_session` does). If ``log_path`` is given the log
     is saved there (atomically) however the loop ends.
 
     Ends early by
@@ -157,7 +158,8 @@ def run_loop(
     - Ctrl-C (``KeyboardInterrupt``) or any other exception in the controller or the io: the
       same safe stop, the log so far is saved, then the exception propagates.
     """
-    safety = safety if safety is not None else SafetyLayer(ramp_time=SIMULATION_RAMP_TIME)
+    if safety is None:
+        safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
     safety.reset()
     dt = io.dt
     hold = safety.ramp_time
