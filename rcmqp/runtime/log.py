@@ -17,6 +17,12 @@ class RunLog:
     tip error x − x_d [m], RCM residual [m], trocar / tool-reference / tip positions [m], compute
     time [s], backend status, and the acceleration mismatch of each level (designed vs simulated,
     when the robot reports its joint acceleration).
+
+    Every task of every level is recorded too: ``task_errors[name]`` (steps, size) holds the error
+    x − x_d of each equality task, ``bound_values[name]`` (steps, bound_size) the bounded quantity of
+    each inequality task (e.g. a distance [m]); in :meth:`arrays` they appear as ``error:<name>``
+    and ``bound:<name>``. A backend that evaluates the whole step itself (no problem) is logged
+    by evaluating the stack's rows at the recorded state with numpy, outside the timed step.
     """
 
     def __init__(self, steps: int, n: int, rcm_size: int) -> None:
@@ -35,6 +41,8 @@ class RunLog:
         self.status: list[str] = [""] * steps
         self.constraint_acc_error = np.full((steps, rcm_size), np.nan)
         self.task_acc_error = np.full((steps, 3), np.nan)
+        self.task_errors: dict[str, np.ndarray] = {}
+        self.bound_values: dict[str, np.ndarray] = {}
         self.count = 0
         self._frames: tuple[Controller, int, int] | None = None  # (controller, ref id, tip id), cached
 
@@ -49,6 +57,7 @@ class RunLog:
             model, robot = controller.robot.model, controller.robot
             self._frames = (controller, model.getFrameId(robot.ref_frame), model.getFrameId(robot.tip_frame))
         _, ref_id, tip_id = self._frames
+        self._record_tasks(k, problem)
         terms = controller.terms
         constraint = problem.levels[0]
         rcm = constraint.slices[0]
@@ -74,6 +83,22 @@ class RunLog:
                 self.task_acc_error[k] = (task.jacobian @ qacc + task.bias - task.acc_des)[:3]
         self.count = k + 1
 
+    def _record_tasks(self, k: int, problem) -> None:
+        """Each task's error and each bounded task's value at step ``k``."""
+        for level in problem.levels:
+            for name, sl in zip(level.task_names, level.slices, strict=True):
+                row = self.task_errors.get(name)
+                if row is None:
+                    row = self.task_errors[name] = np.full((self.steps, sl.stop - sl.start), np.nan)
+                row[k] = level.rows.error[sl]
+            if level.bounds is None:
+                continue
+            for name, sl in zip(level.bound_names, level.bound_slices, strict=True):
+                row = self.bound_values.get(name)
+                if row is None:
+                    row = self.bound_values[name] = np.full((self.steps, sl.stop - sl.start), np.nan)
+                row[k] = level.bounds.value[sl]
+
     def _record_compiled(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
         """:meth:`record` from a backend's ``last_step``
         (a :class:`~rcmqp.solvers.compiled.closed_form.CompiledStep`)."""
@@ -81,6 +106,9 @@ class RunLog:
         if step is None:
             raise TypeError(f"RunLog: controller has no problem and backend {controller.backend.name!r} "
                             "no last_step to record")
+        terms = controller.terms
+        terms.update(step.q, step.dq, step.t)  # the stack's rows at the same state, for the per-task record
+        self._record_tasks(k, controller.stack.evaluate(terms))
         self.t[k] = step.t
         self.q[k] = step.q
         self.dq[k] = step.dq
@@ -106,6 +134,8 @@ class RunLog:
                  "compute_time", "constraint_acc_error", "task_acc_error")
         out = {name: getattr(self, name)[:c] for name in names}
         out["status"] = np.array(self.status[:c])
+        out.update({f"error:{name}": x[:c] for name, x in self.task_errors.items()})
+        out.update({f"bound:{name}": x[:c] for name, x in self.bound_values.items()})
         return out
 
     def save(self, path: str | Path) -> Path:

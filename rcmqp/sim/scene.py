@@ -194,21 +194,78 @@ def set_options(spec: mujoco.MjSpec, dt: float) -> None:
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
 
 
+ABDOMEN_RGBA = (0.95, 0.75, 0.65, 0.25)
+
+
+@dataclass(frozen=True)
+class Abdomen:
+    """A shared abdomen drawn under the trocars: an ellipsoid with ``center`` [m] and semi-axes
+    ``radii`` [m] (visual only)."""
+
+    center: tuple[float, float, float]
+    radii: tuple[float, float, float]
+
+
+def scene_arms(robot: RobotModel) -> list[tuple[str, RobotModel, pin.SE3]]:
+    """(name prefix, the arm alone, base placement) of each arm: one unprefixed arm at the world
+    origin for a plain RobotModel, ``<arm>/`` prefixes and the arms' bases for a platform."""
+    from rcmqp.model.platform import SEPARATOR, Platform
+
+    if isinstance(robot, Platform):
+        return [(arm.name + SEPARATOR, arm.robot, arm.base) for arm in robot.arms]
+    return [("", robot, pin.SE3.Identity())]
+
+
+def _arm_realism(realism: JointRealism | None, joints: slice, n: int) -> JointRealism | None:
+    if realism is None:
+        return None
+    return JointRealism(*(_per_joint(getattr(realism, f), n, f)[joints]
+                          for f in ("viscous", "coulomb", "armature")))
+
+
+def add_abdomen(spec: mujoco.MjSpec, abdomen: Abdomen) -> None:
+    """The :class:`Abdomen` ellipsoid (visual only)."""
+    geom = spec.worldbody.add_geom(name="abdomen", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(abdomen.radii),
+                                   pos=list(abdomen.center))
+    _visual(geom, ABDOMEN_RGBA)
+
+
 def build_scene(
     robot: RobotModel, dt: float = 1e-3, realism: JointRealism | None = None, *, visuals: bool = True,
-    reference: np.ndarray | None = None,
+    reference: np.ndarray | Sequence[np.ndarray] | None = None, abdomen: Abdomen | None = None,
 ) -> mujoco.MjModel:
     """Compile a MuJoCo model with the same kinematics and inertias as ``robot.model``.
 
-    One arm (:func:`arm_spec`), a mocap body ``trocar`` that can move (:func:`add_trocar`) and,
-    with ``visuals``, the environment and the tip ``reference`` path (points [m], shape (N, 3)).
-    ``visuals=False`` gives the bare dynamics model; the dynamics are the same either way.
+    Every arm (:func:`arm_spec`; one for a RobotModel, each arm of a
+    :class:`~rcmqp.model.platform.Platform` under its name prefix ``<arm>/`` at its base) and, per
+    tool, a mocap body ``<prefix>trocar`` that can move (:func:`add_trocar`). With ``visuals``:
+    the environment (a pedestal under each base), the tip ``reference`` paths (points [m], shape
+    (N, 3), one array per arm or one for the first) and the ``abdomen``. ``visuals=False`` gives
+    the bare dynamics model; the dynamics are the same either way. Joints and motors come in the
+    order of ``robot.model``'s joints (the arms in order).
     """
-    spec = arm_spec(robot, realism, visuals)
+    arms = scene_arms(robot)
+    if len(arms) == 1 and not arms[0][0]:  # one arm at the origin: its own spec is the scene
+        spec = arm_spec(robot, realism, visuals)
+    else:
+        spec = mujoco.MjSpec()
+        spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+        spec.compiler.fusestatic = False
+        start = 0
+        for prefix, arm, base in arms:
+            child = arm_spec(arm, _arm_realism(realism, slice(start, start + arm.n), robot.n), visuals)
+            start += arm.n
+            quat = pin.Quaternion(base.rotation)
+            frame = spec.worldbody.add_frame(pos=base.translation.tolist(), quat=[quat.w, quat.x, quat.y, quat.z])
+            spec.attach(child, prefix=prefix, frame=frame)
     set_options(spec, dt)
     if visuals:
-        add_environment(spec)
-        if reference is not None:
-            add_reference_path(spec, reference)
-    add_trocar(spec, TROCAR_BODY, visuals)
+        add_environment(spec, [tuple(base.translation[:2]) for _, _, base in arms])
+        paths = [] if reference is None else [reference] if np.ndim(reference) == 2 else list(reference)
+        for i, points in enumerate(paths):
+            add_reference_path(spec, points, REFERENCE_PATH if i == 0 else f"{REFERENCE_PATH}{i}_")
+        if abdomen is not None:
+            add_abdomen(spec, abdomen)
+    for prefix, _, _ in arms:
+        add_trocar(spec, prefix + TROCAR_BODY, visuals)
     return spec.compile()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import mujoco
 import numpy as np
@@ -11,12 +11,24 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
-from rcmqp.sim.scene import TROCAR_BODY, JointRealism, build_scene
+from rcmqp.sim.scene import TROCAR_BODY, Abdomen, JointRealism, build_scene, scene_arms
 from rcmqp.sim.tissue import Tissue, TissueForce
 from rcmqp.tasks.rcm import PointTrajectory
 
 ExternalForce = Callable[[mujoco.MjModel, mujoco.MjData, float], None]
 """Adds a disturbance to ``data.qfrc_applied`` at time t [s] (e.g. a push on a link)."""
+
+
+def _per_arm(value, arms: int, what: str) -> list:
+    """``value`` for each of ``arms`` arms: a list of that length, or one value shared by all
+    (a trocar trajectory is given per arm; a single one is allowed only for a single arm)."""
+    if isinstance(value, Sequence) and not isinstance(value, str):
+        if len(value) != arms:
+            raise InvalidInputError(f"simulation: {arms} arm(s) need {arms} {what}(s), got {len(value)}")
+        return list(value)
+    if what == "trocar" and arms > 1:
+        raise InvalidInputError(f"simulation: {arms} arms need one trocar trajectory each, got one")
+    return [value] * arms
 
 
 def _finite(x: np.ndarray) -> bool:
@@ -25,37 +37,50 @@ def _finite(x: np.ndarray) -> bool:
 
 
 class Simulation:
-    """The simulated arm. Commands exclude gravity (the simulated arm compensates its own, as the
-    FR3 does); :meth:`step` applies a command for one timestep dt [s].
+    """The simulated arm(s). Commands exclude gravity (the simulated arms compensate their own, as
+    the FR3 does); :meth:`step` applies a command for one timestep dt [s].
 
-    trocar: callable t -> (p, v, a) moving the trocar body; tissue: lateral trocar tissue;
-    realism: joint friction and armature; external: extra disturbance callbacks; reference_path:
-    tip reference points [m], shape (N, 3), drawn in the scene; visuals: draw the arm and the
+    robot: one arm or a :class:`~rcmqp.model.platform.Platform` (one scene from the same
+    generator, :func:`~rcmqp.sim.scene.build_scene`). trocar: callable t -> (p, v, a) moving the
+    trocar body of the (first) tool, or one per arm in arm order; tissue: lateral trocar tissue,
+    one for all tools or one per arm; realism: joint friction and armature; external: extra
+    disturbance callbacks; reference_path: tip reference points [m], shape (N, 3) (or one array
+    per arm), drawn in the scene; abdomen: drawn under the trocars; visuals: draw the arms and the
     scene at all (the dynamics are the same either way).
+
+    Per arm (arm order): ``trocars``, ``ref_sites``, ``tip_sites``, ``tissues``; ``ref_site``,
+    ``tip_site`` and ``tissue`` are the first arm's.
     """
 
     def __init__(
         self,
         robot: RobotModel,
-        trocar: PointTrajectory,
-        tissue: Tissue | None = None,
+        trocar: PointTrajectory | Sequence[PointTrajectory],
+        tissue: Tissue | Sequence[Tissue] | None = None,
         dt: float = 1e-3,
         realism: JointRealism | None = None,
         external: list[ExternalForce] | None = None,
-        reference_path: np.ndarray | None = None,
+        reference_path: np.ndarray | Sequence[np.ndarray] | None = None,
         visuals: bool = True,
+        abdomen: Abdomen | None = None,
     ) -> None:
         self.robot = robot
-        self.model = build_scene(robot, dt, realism, visuals=visuals, reference=reference_path)
+        self.model = build_scene(robot, dt, realism, visuals=visuals, reference=reference_path, abdomen=abdomen)
         self.data = mujoco.MjData(self.model)
         self.dt = dt
-        self.trocar = trocar
+        arms = scene_arms(robot)
+        self.trocars = _per_arm(trocar, len(arms), "trocar")
+        tissues = _per_arm(tissue or Tissue(), len(arms), "tissue")
         self.external = list(external or [])
-        self._mocap = self.model.body(TROCAR_BODY).mocapid[0]
-        self.ref_site = self.model.site(TOOL_REF_FRAME).id
-        self.tip_site = self.model.site(TOOL_TIP_FRAME).id
-        self.tissue = TissueForce(self.model, tissue or Tissue(), self.model.body(TOOL_LINK).id, self.ref_site,
-                                  robot.tool.length)
+        model = self.model
+        self._mocap = [model.body(prefix + TROCAR_BODY).mocapid[0] for prefix, _, _ in arms]
+        self.ref_sites = [model.site(prefix + TOOL_REF_FRAME).id for prefix, _, _ in arms]
+        self.tip_sites = [model.site(prefix + TOOL_TIP_FRAME).id for prefix, _, _ in arms]
+        self.tissues = [TissueForce(model, tissues[i], model.body(prefix + TOOL_LINK).id, self.ref_sites[i],
+                                    arm.tool.length) for i, (prefix, arm, _) in enumerate(arms)]
+        self.trocar = self.trocars[0]
+        self.ref_site, self.tip_site, self.tissue = self.ref_sites[0], self.tip_sites[0], self.tissues[0]
+        self._tissue_active = any(t.tissue.active for t in self.tissues)
 
     @property
     def time(self) -> float:
@@ -67,32 +92,36 @@ class Simulation:
         self.data.qpos[:] = self.robot.check_configuration(q0, "q0")
         if dq0 is not None:
             self.data.qvel[:] = self.robot.check_configuration(dq0, "dq0")
-        self._place_trocar(0.0)
+        self._place_trocars(0.0)
         mujoco.mj_forward(self.model, self.data)
 
     def state(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Joint positions [rad], velocities [rad/s] (copies) and time [s]."""
         return self.data.qpos.copy(), self.data.qvel.copy(), self.time
 
-    def _place_trocar(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        p, v, _ = self.trocar(t)
-        self.data.mocap_pos[self._mocap] = p
-        return p, v
+    def _place_trocars(self, t: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        out = []
+        for trocar, mocap in zip(self.trocars, self._mocap, strict=True):
+            p, v, _ = trocar(t)
+            self.data.mocap_pos[mocap] = p
+            out.append((p, v))
+        return out
 
     def step(self, command: np.ndarray) -> None:
         """Apply joint torque ``command`` [N m] (gravity excluded) for one timestep."""
         if command.shape != (self.robot.n,) or not _finite(command):
             raise InvalidInputError(f"simulation command must be a finite ({self.robot.n},) array, got {command!r}")
         data = self.data
-        p_c, v_c = self._place_trocar(self.time)
+        trocars = self._place_trocars(self.time)
         data.ctrl[:] = command
         data.qfrc_applied[:] = 0.0
-        if self.tissue.tissue.active or self.external:
+        if self._tissue_active or self.external:
             # the tissue and disturbances read the current kinematics (mj_step recomputes them
             # itself, so without those this pass would change nothing)
             mujoco.mj_kinematics(self.model, data)
             mujoco.mj_comPos(self.model, data)
-            self.tissue.apply(data, p_c, v_c)
+            for tissue, (p_c, v_c) in zip(self.tissues, trocars, strict=True):
+                tissue.apply(data, p_c, v_c)
             for disturbance in self.external:
                 disturbance(self.model, data, self.time)
         mujoco.mj_step(self.model, data)
