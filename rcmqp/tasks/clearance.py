@@ -115,20 +115,19 @@ class InstrumentClearance(RowTask):
             raise InvalidInputError(f"{name}: each shaft is a (reference frame, tip frame) pair")
         self.name = name
         self.frames = (*shaft_a, *shaft_b)
-        self.d_min, self.v_max, self.brake_acc = float(d_min), float(v_max), float(brake_acc)
-        self.kp = self.kd = np.zeros(0)
+        self.d_min = float(d_min)
+        self._params = np.array([d_min, v_max, brake_acc], dtype=float)
 
     def parameters(self) -> np.ndarray:
-        return np.array([self.d_min, self.v_max, self.brake_acc])
+        """d_min [m], v_max [m/s], brake_acc [m/s²]."""
+        return self._params
 
     def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
                dt: float) -> BoundRows:
         dist, rate, jac, bias = segment_distance_rows(ops, *frames, dq)
         lower, upper = viable_acceleration_bounds(ops, dist, rate, params[0], FAR, params[1], params[2], dt)
-        if ops.is_symbolic:
-            return BoundRows(jac, bias, lower, upper, dist)
-        return BoundRows(jac.reshape(1, -1), np.array([bias]), np.array([lower]), np.array([upper]),
-                         np.array([dist]))
+        v = ops.vector
+        return BoundRows(ops.row(jac), v([bias]), v([lower]), v([upper]), v([dist]), v([rate]))
 
     def distance(self, terms: ModelTerms) -> float:
         """The shaft-to-shaft distance [m] at ``terms``' state."""

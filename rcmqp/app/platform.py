@@ -1,0 +1,370 @@
+"""The three-arm platform: an endoscope and two instruments, each through its own trocar.
+
+Placements (world frame, z up, metres). A shared abdomen, an ellipsoid centred at the origin
+with semi-axes (0.22, 0.18, 0.12), carries the three trocars on its upper surface: the
+endoscope's at (−0.10, 0, 0.107), the left instrument's at (0, 0.11, 0.095) and the right one's
+at (0, −0.11, 0.095). The tools start with their tips inside: the endoscope at (−0.02, 0, 0.04)
+looking at the site, the instruments at (0.06, ±0.05, 0). Each shaft starts on the line from its
+trocar through its tip; the arm base stands ``base_distance`` (0.45 m) further out along the
+shaft's horizontal direction, ``base_height`` (0.6 m) below the flange, facing the tool, and the start
+pose is the one that puts the tool there (a bounded least-squares fit of pinocchio's kinematics).
+
+References: the endoscope holds its view (``pan`` [m] > 0: it pans slowly along x, amplitude
+``pan`` at 0.05 Hz); each instrument goes from its start to a meeting point (0.06, 0, 0) and back,
+twice, on a smooth sin² profile — at the meeting point the two tips would coincide, so the
+references bring the shafts closer than any clearance. With ``clearance`` an
+:class:`~rcmqp.tasks.clearance.InstrumentClearance` bound (d ≥ d_min) joins the constraint level.
+
+One controller: level 1 the three RCMs (and the clearance bound: a constraint like the RCMs, never
+traded against the tips), level 2 the three tip tasks, then the posture.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+from scipy.optimize import least_squares
+
+from rcmqp.app.metrics import limit_violations, summarize
+from rcmqp.app.plots import plot_platform
+from rcmqp.app.scenarios import posture
+from rcmqp.app.session import write_json
+from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.model.catalog import default_tool
+from rcmqp.model.platform import ArmSpec, Platform, PlatformArm
+from rcmqp.model.robot import RobotModel
+from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.sim.scene import Abdomen
+from rcmqp.sim.simulation import Simulation
+from rcmqp.sim.tissue import Tissue
+from rcmqp.solvers.base import Backend
+from rcmqp.tasks import RCM, TipTracking
+from rcmqp.tasks.clearance import InstrumentClearance
+
+ABDOMEN = Abdomen(center=(0.0, 0.0, 0.0), radii=(0.22, 0.18, 0.12))
+ENDOSCOPE, LEFT, RIGHT = "endoscope", "left", "right"
+TROCARS = {ENDOSCOPE: (-0.10, 0.0, 0.107), LEFT: (0.0, 0.11, 0.095), RIGHT: (0.0, -0.11, 0.095)}
+"""Trocar positions on the abdomen [m]."""
+TIPS = {ENDOSCOPE: (-0.02, 0.0, 0.04), LEFT: (0.06, 0.05, 0.0), RIGHT: (0.06, -0.05, 0.0)}
+"""Tool-tip start positions [m]."""
+MEETING_POINT = (0.06, 0.0, 0.0)
+"""Where both instrument references go [m]."""
+
+
+@dataclass(frozen=True)
+class Approach:
+    """From ``start`` to ``target`` and back, ``cycles`` times in ``duration`` [s]:
+    p = start + (target − start)·sin²(π cycles t / duration), at rest at both ends."""
+
+    start: np.ndarray
+    target: np.ndarray
+    duration: float
+    cycles: float = 2.0
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        w = math.pi * self.cycles / self.duration
+        if t >= self.duration:
+            t = self.duration
+        x = w * t
+        s, ds, dds = math.sin(x) ** 2, w * math.sin(2 * x), 2 * w * w * math.cos(2 * x)
+        d = self.target - self.start
+        return self.start + s * d, ds * d, dds * d
+
+
+def tool_pose(robot: RobotModel, base: pin.SE3, tip: np.ndarray, axis: np.ndarray, guess: np.ndarray,
+              name: str) -> np.ndarray:
+    """Joint angles [rad] that put the tool tip at ``tip`` with the shaft along ``axis`` (unit,
+    reference → tip), for the arm ``robot`` standing at ``base``: a bounded least-squares fit
+    (scipy) on pinocchio's forward kinematics, from ``guess``, joints kept 5 % inside their
+    limits. Raises if the fit misses by more than 0.1 mm / 1e-4 rad."""
+    model, data = robot.model, robot.model.createData()
+    fid = robot.frame_id(robot.tip_frame)
+    local_tip, local_axis = base.actInv(pin.SE3(np.eye(3), tip)).translation, base.rotation.T @ axis
+    lo, hi = robot.limits.q_min, robot.limits.q_max
+    margin = 0.05 * (hi - lo)
+
+    def residual(q: np.ndarray) -> np.ndarray:
+        pin.forwardKinematics(model, data, q)
+        frame = pin.updateFramePlacement(model, data, fid)
+        return np.concatenate([frame.translation - local_tip, 0.3 * (frame.rotation[:, 2] - local_axis),
+                               1e-3 * (q - guess)])
+
+    fit = least_squares(residual, np.clip(guess, lo + margin, hi - margin), bounds=(lo + margin, hi - margin),
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    miss = residual(fit.x)[:6]
+    if np.max(np.abs(miss[:3])) > 1e-4 or np.max(np.abs(miss[3:])) > 3e-5:
+        raise InvalidInputError(f"arm {name}: no start pose puts its tool tip at {np.round(tip, 3).tolist()} along "
+                                f"{np.round(axis, 3).tolist()} (miss {np.round(miss, 5).tolist()}); move its base")
+    return fit.x
+
+
+@dataclass
+class PlatformScenario:
+    """Settings of the three-arm run (SI units; placements in the module docstring).
+
+    robots: catalog arm of the endoscope, the left and the right instrument; duration [s];
+    clearance: add the shaft-clearance bound with d_min [m]; pan [m]: endoscope pan amplitude
+    (0: it holds its view); gains kp_* [N/m, N m/rad]; tissue stiffness [N/m] / damping [N s/m]
+    at each trocar; base_distance, base_height [m]: base placement (see the module docstring).
+    """
+
+    robots: tuple[str, str, str] = ("panda", "panda", "panda")
+    duration: float = 8.0
+    clearance: bool = True
+    d_min: float = 0.015
+    pan: float = 0.0
+    kp_rcm: float = 1500.0
+    kp_tip: float = 1000.0
+    kp_null: float = 5.0
+    tissue_stiffness: float = 0.0
+    tissue_damping: float = 0.0
+    tool_mass: float = 0.2
+    base_distance: float = 0.45
+    base_height: float = 0.6
+    dt: float = 1e-3
+    names: tuple[str, str, str] = field(default=(ENDOSCOPE, LEFT, RIGHT), init=False)
+
+    def __post_init__(self) -> None:
+        if not self.duration > 0:
+            raise InvalidInputError(f"duration must be positive [s], got {self.duration}")
+        if not self.d_min > 0:
+            raise InvalidInputError(f"d_min must be positive [m], got {self.d_min}")
+        if len(self.robots) != 3:
+            raise InvalidInputError(f"robots: one arm each for {self.names}, got {self.robots}")
+
+    @property
+    def steps(self) -> int:
+        return round(self.duration / self.dt)
+
+    def platform(self) -> Platform:
+        """The three arms, based and posed as in the module docstring."""
+        arms = []
+        for name, robot_name in zip(self.names, self.robots, strict=True):
+            spec = ArmSpec(name, robot_name, tool=default_tool(robot_name, self.tool_mass))
+            robot, guess = spec.build()
+            trocar, tip = np.array(TROCARS[name]), np.array(TIPS[name])
+            axis = (tip - trocar) / np.linalg.norm(tip - trocar)
+            flange = tip - robot.tool.length * axis
+            out = -np.array([axis[0], axis[1], 0.0]) / math.hypot(axis[0], axis[1])
+            position = flange + self.base_distance * out - np.array([0.0, 0.0, self.base_height])
+            yaw = math.atan2(-out[1], -out[0])
+            base = pin.SE3(pin.rpy.rpyToMatrix(0.0, 0.0, yaw), position)
+            arms.append((name, robot, base, tool_pose(robot, base, tip, axis, guess, name)))
+        return Platform.join(arms)
+
+    def start_points(self, platform: Platform) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per arm, (trocar, tip) [m] at the start pose: the tip where the pose puts it, the trocar
+        the point of that shaft nearest to its nominal place (so each RCM starts exactly held)."""
+        data = platform.model.createData()
+        pin.framesForwardKinematics(platform.model, data, platform.q0)
+        out = {}
+        for arm in platform.arms:
+            tip = data.oMf[platform.frame_id(arm.tip_frame)].translation.copy()
+            axis = data.oMf[platform.frame_id(arm.ref_frame)].rotation[:, 2]
+            out[arm.name] = (tip + axis * float(axis @ (np.array(TROCARS[arm.name]) - tip)), tip)
+        return out
+
+    def trocar(self, points: dict, name: str) -> FixedPoint:
+        return FixedPoint(points[name][0])
+
+    def reference(self, points: dict, name: str):
+        start = points[name][1]
+        if name == ENDOSCOPE:
+            return SinusoidalPoint(start, self.pan, 0.05, (1.0, 0.0, 0.0)) if self.pan > 0 else FixedPoint(start)
+        return Approach(start, np.array(MEETING_POINT), self.duration)
+
+    def stack(self, platform: Platform) -> TaskStack:
+        """Level 1: one RCM per tool (and the clearance); level 2: the tips; then the posture."""
+        points = self.start_points(platform)
+        return platform_stack(platform, {a.name: self.trocar(points, a.name) for a in platform.arms},
+                              {a.name: self.reference(points, a.name) for a in platform.arms}, self.kp_rcm, self.kp_tip,
+                              posture(platform, platform.q0, self.kp_null, self.dt),
+                              [self.clearance_task()] if self.clearance else [])
+
+    def clearance_task(self) -> InstrumentClearance:
+        shaft = {n: (f"{n}/tool_ref", f"{n}/tool_tip") for n in (LEFT, RIGHT)}
+        return InstrumentClearance(shaft[LEFT], shaft[RIGHT], self.d_min, name="clearance")
+
+    def build(self, backend: Backend | None = None) -> tuple[Controller, Simulation]:
+        """Controller and simulation of the platform (the same model on both sides)."""
+        platform = self.platform()
+        controller = Controller(platform, self.stack(platform), backend, self.dt)
+        controller.reset(platform.q0)
+        tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
+        points = self.start_points(platform)
+        paths = [np.array([self.reference(points, a.name)(t)[0] for t in np.linspace(0, self.duration, 120)])
+                 for a in platform.arms]
+        simulation = Simulation(platform, [self.trocar(points, a.name) for a in platform.arms], tissue, self.dt,
+                                reference_path=paths, abdomen=ABDOMEN)
+        simulation.reset(platform.q0)
+        return controller, simulation
+
+
+def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: float = 1500.0,
+                   kp_tip: float = 1000.0, posture_task=None, constraints: list | None = None) -> TaskStack:
+    """One RCM per tool (``trocars``: arm name → trajectory) plus ``constraints`` (e.g. a clearance
+    bound) in level 1, one tip task per arm (``references``: arm name → trajectory) in level 2,
+    then the posture. Task names are ``rcm_<arm>`` and ``tip_<arm>``."""
+    arms: list[PlatformArm] = list(platform.arms)
+    rcms = [RCM(trocars[a.name], kp=kp_rcm, frame=a.ref_frame, name=f"rcm_{a.name}") for a in arms]
+    tips = [TipTracking(references[a.name], kp=kp_tip, frame=a.tip_frame, name=f"tip_{a.name}") for a in arms]
+    entries: list = [rcms + list(constraints or []), tips]
+    return TaskStack(entries + ([posture_task] if posture_task is not None else []))
+
+
+def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
+                      ) -> tuple[dict, dict, Simulation]:
+    """Run the scenario; return (log arrays, metrics, simulation). The log also holds MuJoCo's own
+    shaft and trocar geometry per arm (``sim_lateral:<arm>``: the trocar's distance from the
+    simulated shaft line [m]) and the simulated shaft-to-shaft distance (``sim_distance``)."""
+    controller, simulation = scenario.build(backend)
+    platform: Platform = controller.robot
+    log = RunLog(scenario.steps, platform.n, 2)
+    witness = ShaftWitness(simulation, platform, scenario)
+    start = time.perf_counter()
+    run_loop(controller, _Witnessed(SimulatedRobot(simulation), witness), scenario.steps, log, progress)
+    wall = time.perf_counter() - start
+    arrays = log.arrays() | witness.arrays(log.count)
+    return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
+
+
+class ShaftWitness:
+    """Records, from MuJoCo's state after each step, each shaft's lateral distance from its
+    trocar and the left–right shaft distance: an independent check of the controller's rows."""
+
+    def __init__(self, simulation: Simulation, platform: Platform, scenario: PlatformScenario) -> None:
+        self.sim, self.scenario = simulation, scenario
+        self.names = [a.name for a in platform.arms]
+        self.lateral = np.zeros((scenario.steps, len(self.names)))
+        self.distance = np.zeros(scenario.steps)
+        self.k = 0
+
+    def record(self) -> None:
+        if self.k >= len(self.distance):
+            return
+        data, sim = self.sim.data, self.sim
+        shafts = []
+        for i in range(len(self.names)):
+            p_r, p_t = data.site_xpos[sim.ref_sites[i]], data.site_xpos[sim.tip_sites[i]]
+            axis = (p_t - p_r) / np.linalg.norm(p_t - p_r)
+            d = self.sim.trocars[i].position - p_r
+            self.lateral[self.k, i] = np.linalg.norm(d - (axis @ d) * axis)
+            shafts.append((p_r.copy(), p_t.copy()))
+        if LEFT in self.names and RIGHT in self.names:
+            (a0, a1), (b0, b1) = shafts[self.names.index(LEFT)], shafts[self.names.index(RIGHT)]
+            self.distance[self.k] = _segment_distance_sampled(a0, a1, b0, b1)
+        self.k += 1
+
+    def arrays(self, count: int) -> dict:
+        out = {f"sim_lateral:{name}": self.lateral[:count, i] for i, name in enumerate(self.names)}
+        out["sim_distance"] = self.distance[:count]
+        return out
+
+
+def _segment_distance_sampled(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray,
+                              samples: int = 201) -> float:
+    """Minimum distance of two segments by dense sampling of A and the exact point–segment distance
+    to B (an independent check, not the controller's closed form); error ≤ |A| / (2·(samples−1))."""
+    s = np.linspace(0.0, 1.0, samples)[:, None]
+    points = a0 + s * (a1 - a0)
+    e = b1 - b0
+    u = np.clip((points - b0) @ e / (e @ e), 0.0, 1.0)[:, None]
+    return float(np.min(np.linalg.norm(points - (b0 + u * e), axis=1)))
+
+
+class _Witnessed:
+    """A RobotIO that lets a :class:`ShaftWitness` look at the simulation after every write."""
+
+    def __init__(self, io: SimulatedRobot, witness: ShaftWitness) -> None:
+        self.io, self.witness = io, witness
+        self.dt, self.simulation = io.dt, io.simulation
+
+    def read(self):
+        return self.io.read()
+
+    def write(self, command: np.ndarray) -> None:
+        self.io.write(command)
+        self.witness.record()
+
+
+def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platform, controller: Controller,
+                     wall: float) -> dict:
+    """Whole-run metrics plus, per arm (keys prefixed ``<arm>/``), its RCM residual and tip error
+    [m], the simulated trocar-to-shaft distance [m] and its torques [N m]; and the clearance."""
+    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, float("nan"))
+    limits = platform.limits
+    metrics.update(limit_violations(arrays, scenario.dt, limits.tau_max, limits.tau_rate_max))
+    for arm in platform.arms:
+        n = arm.name
+        rcm, tip = arrays[f"error:rcm_{n}"], arrays[f"error:tip_{n}"]
+        tau = arrays["tau"][:, arm.joints]
+        metrics |= {
+            f"{n}/robot": _arm_robot_name(scenario, n),
+            f"{n}/rcm_residual_mean_abs_m": np.abs(rcm).mean(axis=0).tolist(),
+            f"{n}/rcm_residual_max_abs_m": float(np.abs(rcm).max()),
+            f"{n}/tip_error_mean_abs_m": np.abs(tip).mean(axis=0).tolist(),
+            f"{n}/tip_error_max_abs_m": float(np.linalg.norm(tip, axis=1).max()),
+            f"{n}/sim_trocar_to_shaft_max_m": float(arrays[f"sim_lateral:{n}"].max()),
+            f"{n}/torque_peak_nm": float(np.abs(tau).max()),
+            f"{n}/torque_mean_abs_nm": float(np.abs(tau).mean()),
+        }
+    metrics["clearance_task"] = scenario.clearance
+    metrics["d_min_m"] = scenario.d_min
+    metrics["shaft_distance_min_m"] = float(arrays["sim_distance"].min())
+    if "bound:clearance" in arrays:
+        metrics["clearance_row_distance_min_m"] = float(np.nanmin(arrays["bound:clearance"]))
+    return metrics
+
+
+def _arm_robot_name(scenario: PlatformScenario, arm: str) -> str:
+    return scenario.robots[scenario.names.index(arm)]
+
+
+def summary_table(runs: dict[str, dict], names: tuple[str, ...]) -> str:
+    """Markdown: per run and arm, RCM residual max, simulated trocar-to-shaft max, tip error max
+    [mm], torque peak [N m]; and the run's minimum shaft distance [mm]."""
+    lines = ["| run | arm | RCM residual max [mm] | MuJoCo trocar-to-shaft max [mm] | tip error max [mm] | "
+             "torque peak [N m] | min shaft distance [mm] |", "|" + "---|" * 7]
+    for run, m in runs.items():
+        for i, n in enumerate(names):
+            dist = f"{m['shaft_distance_min_m'] * 1e3:.2f}" if i == 0 else ""
+            rcm, sim = m[f"{n}/rcm_residual_max_abs_m"] * 1e3, m[f"{n}/sim_trocar_to_shaft_max_m"] * 1e3
+            lines.append(f"| {run if i == 0 else ''} | {n} | {rcm:.4f} | {sim:.4f} | "
+                         f"{m[f'{n}/tip_error_max_abs_m'] * 1e3:.3f} | {m[f'{n}/torque_peak_nm']:.2f} | {dist} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_platform(scenario: PlatformScenario, backend_factory, out: str | Path, progress: bool = True,
+                 compare_without: bool = True) -> dict[str, dict]:
+    """The scenario with ``backend_factory()`` (and, with ``compare_without`` and the clearance on,
+    once more without the clearance bound); per run a folder with log.npz, metrics.json and one
+    plot per arm; summary.md / summary.json over the runs."""
+    out = Path(out)
+    cases = {"with_clearance" if scenario.clearance else "without_clearance": scenario}
+    if scenario.clearance and compare_without:
+        cases["without_clearance"] = PlatformScenario(**{**_fields(scenario), "clearance": False})
+    results: dict[str, dict] = {}
+    for case, sc in cases.items():
+        arrays, metrics, sim = simulate_platform(sc, backend_factory(), progress)
+        folder = out / case
+        RunLog.save_arrays(arrays, folder / "log.npz")
+        write_json(folder / "metrics.json", metrics)
+        plot_platform(arrays, folder, {a.name: a.joints for a in sim.robot.arms}, sc.d_min,
+                      title=f"{case} ({metrics['controller']})")
+        results[case] = metrics
+    (out / "summary.md").write_text(summary_table(results, scenario.names))
+    write_json(out / "summary.json", results)
+    return results
+
+
+def _fields(scenario: PlatformScenario) -> dict:
+    return {k: getattr(scenario, k) for k in scenario.__dataclass_fields__ if k != "names"}
