@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -351,10 +351,14 @@ def run_platform(scenario: PlatformScenario, backend_factory, out: str | Path, p
     out = Path(out)
     cases = {"with_clearance" if scenario.clearance else "without_clearance": scenario}
     if scenario.clearance and compare_without:
-        cases["without_clearance"] = PlatformScenario(**{**_fields(scenario), "clearance": False})
+        cases["without_clearance"] = replace(scenario, clearance=False)
     results: dict[str, dict] = {}
     for case, sc in cases.items():
-        arrays, metrics, sim = simulate_platform(sc, backend_factory(), progress)
+        backend = backend_factory()
+        if sc.clearance and not backend.capabilities.inequality_rows:
+            raise InvalidInputError(f"backend {backend.name} takes no inequality rows (the clearance bound); "
+                                    "use one that does, or run without the clearance")
+        arrays, metrics, sim = simulate_platform(sc, backend, progress)
         folder = out / case
         RunLog.save_arrays(arrays, folder / "log.npz")
         write_json(folder / "metrics.json", metrics)
@@ -364,7 +368,3 @@ def run_platform(scenario: PlatformScenario, backend_factory, out: str | Path, p
     (out / "summary.md").write_text(summary_table(results, scenario.names))
     write_json(out / "summary.json", results)
     return results
-
-
-def _fields(scenario: PlatformScenario) -> dict:
-    return {k: getattr(scenario, k) for k in scenario.__dataclass_fields__ if k != "names"}

@@ -13,6 +13,7 @@ from rcmqp.app.experiments import EXPERIMENTS
 from rcmqp.app.session import run_and_write
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
+from rcmqp.cli.platform import add_platform_options, cmd_platform
 from rcmqp.cli.robot import add_robot_command
 from rcmqp.exceptions import RcmqpError
 
@@ -20,6 +21,8 @@ from rcmqp.exceptions import RcmqpError
 def _cmd_run(args: argparse.Namespace) -> int:
     if args.scenario in EXPERIMENTS:
         return cmd_experiment(args)
+    if args.scenario == "platform":
+        return cmd_platform(args)
     scenario = scenario_from(args)
     robot = scenario.robot()
     backend, residual = make_controller_backend(
@@ -61,11 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rcmqp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
-    run.add_argument("scenario", choices=["spiral", *EXPERIMENTS], help="scenario name")
+    run.add_argument("scenario", choices=["spiral", "platform", *EXPERIMENTS], help="scenario name")
     run.add_argument("--out", required=True, help="output directory")
     add_scenario_options(run)
     add_controller_options(run)
     add_experiment_options(run)
+    add_platform_options(run)
     run.set_defaults(func=_cmd_run)
     add_table_command(sub, add_scenario_options)
     cmp = sub.add_parser("compare", help="run several controllers on one scenario and compare them")
