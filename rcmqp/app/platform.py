@@ -222,16 +222,18 @@ def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: 
 
 
 def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
-                      ) -> tuple[dict, dict, Simulation]:
-    """Run the scenario; return (log arrays, metrics, simulation). The log also holds MuJoCo's own
+                      steps: int | None = None) -> tuple[dict, dict, Simulation]:
+    """Run the scenario (its first ``steps`` steps, default all); return (log arrays, metrics,
+    simulation). The log also holds MuJoCo's own
     shaft and trocar geometry per arm (``sim_lateral:<arm>``: the trocar's distance from the
     simulated shaft line [m]) and the simulated shaft-to-shaft distance (``sim_distance``)."""
     controller, simulation = scenario.build(backend)
     platform: Platform = controller.robot
-    log = RunLog(scenario.steps, platform.n, 2)
-    witness = ShaftWitness(simulation, platform, scenario)
+    steps = scenario.steps if steps is None else min(steps, scenario.steps)
+    log = RunLog(steps, platform.n, 2)
+    witness = ShaftWitness(simulation, platform, steps)
     start = time.perf_counter()
-    run_loop(controller, _Witnessed(SimulatedRobot(simulation), witness), scenario.steps, log, progress)
+    run_loop(controller, _Witnessed(SimulatedRobot(simulation), witness), steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays() | witness.arrays(log.count)
     return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
@@ -241,11 +243,11 @@ class ShaftWitness:
     """Records, from MuJoCo's state after each step, each shaft's lateral distance from its
     trocar and the left–right shaft distance: an independent check of the controller's rows."""
 
-    def __init__(self, simulation: Simulation, platform: Platform, scenario: PlatformScenario) -> None:
-        self.sim, self.scenario = simulation, scenario
+    def __init__(self, simulation: Simulation, platform: Platform, steps: int) -> None:
+        self.sim = simulation
         self.names = [a.name for a in platform.arms]
-        self.lateral = np.zeros((scenario.steps, len(self.names)))
-        self.distance = np.zeros(scenario.steps)
+        self.lateral = np.zeros((steps, len(self.names)))
+        self.distance = np.zeros(steps)
         self.k = 0
 
     def record(self) -> None:

@@ -1,0 +1,160 @@
+"""Several arms in one model, any catalog arm: model and frames, closed-loop RCM exactness checked on
+MuJoCo's own geometry, 6- and 7-joint robots, the null space left to the posture."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from rcmqp.app.platform import LEFT, RIGHT, PlatformScenario, simulate_platform
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
+from rcmqp.model.catalog import ARMS, load_arm, ready_q
+from rcmqp.model.platform import ArmSpec, Platform, placement
+from rcmqp.model.terms import ModelTerms
+from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.sim.scene import build_scene
+from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+
+
+@pytest.fixture(scope="module")
+def mixed() -> Platform:
+    return Platform.build([ArmSpec("a", "panda", base=placement((0.0, -0.5, 0.1), (0.0, 0.0, 0.5))),
+                           ArmSpec("b", "ur5", base=placement((0.6, 0.3, 0.0), (0.1, 0.0, 3.0)))])
+
+
+def test_platform_model_frames_and_limits(mixed):
+    a, b = mixed.arms
+    assert mixed.n == 13 and (a.joints, b.joints) == (slice(0, 7), slice(7, 13))
+    assert mixed.joint_names[0] == "a/panda_joint1" and mixed.joint_names[7] == "b/shoulder_pan_joint"
+    np.testing.assert_array_equal(mixed.limits.tau_max, np.concatenate([a.robot.limits.tau_max,
+                                                                        b.robot.limits.tau_max]))
+    rng = np.random.default_rng(3)
+    q, dq = mixed.q0 + 0.2 * rng.standard_normal(13), rng.standard_normal(13)
+    data = mixed.model.createData()
+    pin.computeAllTerms(mixed.model, data, q, dq)
+    pin.updateFramePlacements(mixed.model, data)
+    for arm in mixed.arms:  # each arm alone, moved by its base, is where the platform puts it
+        alone = arm.robot.model.createData()
+        pin.computeAllTerms(arm.robot.model, alone, q[arm.joints], dq[arm.joints])
+        pin.updateFramePlacements(arm.robot.model, alone)
+        for frame in ("tool_ref", "tool_tip"):
+            expected = arm.base * alone.oMf[arm.robot.frame_id(frame)]
+            got = data.oMf[mixed.frame_id(arm.frame(frame))]
+            np.testing.assert_allclose(got.homogeneous, expected.homogeneous, atol=1e-12)
+        np.testing.assert_allclose(data.M[arm.joints, arm.joints], alone.M, atol=1e-12)
+    assert np.all(data.M[a.joints, b.joints] == 0.0)
+    with pytest.raises(FrameNotFoundError, match="a/tool_tip"):
+        mixed.frame_id("c/tool_tip")
+    with pytest.raises(InvalidInputError, match="no arm named"):
+        mixed.arm("c")
+    with pytest.raises(InvalidInputError, match="unique"):
+        Platform.build([ArmSpec("a"), ArmSpec("a")])
+    with pytest.raises(InvalidInputError, match="catalog"):
+        ArmSpec("x", "no_such_robot").build()
+
+
+def test_platform_scene_matches_model(mixed):
+    model = build_scene(mixed, visuals=False)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(4)
+    data.qpos[:], data.qvel[:] = mixed.q0 + 0.2 * rng.standard_normal(13), rng.standard_normal(13)
+    mujoco.mj_forward(model, data)
+    mass = np.zeros((13, 13))
+    mujoco.mj_fullM(model, data, mass)
+    pdata = mixed.model.createData()
+    pin.computeAllTerms(mixed.model, pdata, data.qpos.copy(), data.qvel.copy())
+    pin.updateFramePlacements(mixed.model, pdata)
+    np.testing.assert_allclose(mass, pdata.M, atol=1e-12)
+    np.testing.assert_allclose(data.qfrc_bias, pdata.nle, atol=1e-12)
+    assert [model.actuator(i).name for i in range(model.nu)] == list(mixed.joint_names)
+    for arm in mixed.arms:
+        np.testing.assert_allclose(data.site(arm.tip_frame).xpos, pdata.oMf[mixed.frame_id(arm.tip_frame)].translation,
+                                   atol=1e-12)
+        assert model.body(f"{arm.name}/trocar").mocapid[0] >= 0
+
+
+def test_three_arm_rcm_exact_in_mujoco():
+    """Perfect model, closed form, 2 s of the three-arm run: each simulated shaft passes its trocar.
+
+    Measured from MuJoCo's sites (not the controller's rows): lateral trocar-to-shaft distance. What
+    is left is the 1 kHz zero-order hold (the static endoscope is exact to round-off)."""
+    scenario = PlatformScenario(clearance=False, duration=8.0)
+    arrays, metrics, _ = simulate_platform(scenario, ClosedForm(), progress=False, steps=2000)
+    assert metrics["endoscope/sim_trocar_to_shaft_max_m"] < 1e-12
+    for arm in (LEFT, RIGHT):
+        assert metrics[f"{arm}/sim_trocar_to_shaft_max_m"] < 5e-6
+        assert metrics[f"{arm}/tip_error_max_abs_m"] < 5e-5
+    # without the clearance the references make the shafts meet
+    assert metrics["shaft_distance_min_m"] < 0.015 or arrays["t"][-1] < 2.5
+
+
+def test_compiled_closed_form_on_the_platform_equals_numpy():
+    """The compiled closed form traces the three-arm stack: same torques as the numpy closed form."""
+    scenario = PlatformScenario(clearance=False, duration=8.0)
+    runs = [simulate_platform(scenario, backend, progress=False, steps=200)[0] for backend in
+            (ClosedForm(), CompiledClosedForm(jit=False))]
+    np.testing.assert_allclose(runs[1]["tau"], runs[0]["tau"], atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["ur5", "xarm7"])
+def test_six_and_seven_joint_arms_hold_the_rcm_in_mujoco(name):
+    """The spiral on a 6-joint (UR5) and a 7-joint (xarm7) arm, perfect model: the safety layer takes
+    the arm's own limits (no shape stop) and the simulated shaft stays on the trocar. What is left
+    is the 1 kHz zero-order hold on this fast (4 s) spiral: measured 1.9 µm (UR5), 2.4 µm (xarm7), tip 64 µm;
+    it halves with dt."""
+    scenario = SpiralScenario(robot_name=name, duration=4.0)
+    controller, simulation = scenario.build(ClosedForm())
+    steps = 1500
+    log = RunLog(steps, controller.robot.n, 2)
+    lateral = []
+
+    class Watched(SimulatedRobot):
+        def write(self, command):
+            super().write(command)
+            p_r, p_t = simulation.data.site_xpos[simulation.ref_site], simulation.data.site_xpos[simulation.tip_site]
+            axis = (p_t - p_r) / np.linalg.norm(p_t - p_r)
+            d = simulation.trocar(0.0)[0] - p_r
+            lateral.append(np.linalg.norm(d - (axis @ d) * axis))
+
+    run_loop(controller, Watched(simulation), steps, log, progress=False)
+    assert controller.robot.n == len(ready_q(name))
+    assert max(lateral) < 5e-6
+    assert np.abs(log.tip_error).max() < 1e-4
+
+
+def test_every_catalog_arm_starts_tool_down_inside_its_limits():
+    for name in ARMS:
+        robot = load_arm(name)
+        q = ready_q(name)
+        assert robot.n >= 6 and np.all(q > robot.limits.q_min) and np.all(q < robot.limits.q_max), name
+        terms = ModelTerms(robot)
+        ref = terms.require(robot.ref_frame)
+        terms.update(q, np.zeros(robot.n), 0.0)
+        np.testing.assert_allclose(terms.frame(ref).rotation[:, 2], [0.0, 0.0, -1.0], atol=5e-3, err_msg=name)
+
+
+def test_six_joint_null_space_is_the_shaft_roll():
+    """UR5: RCM (2 rows) + tip (3 rows) leave one joint direction free, and it turns the tool about
+    its own shaft (its reference and tip points do not move): all the posture can act on."""
+    scenario = SpiralScenario(robot_name="ur5")
+    robot = scenario.robot()
+    stack = scenario.stack(robot)
+    terms = ModelTerms(robot)
+    stack.bind(terms)
+    terms.update(scenario.q0, np.zeros(robot.n), 0.0)
+    problem = stack.evaluate(terms)
+    jac, _ = problem.stacked()
+    _, sv, vt = np.linalg.svd(jac)
+    assert jac.shape == (5, 6) and sv[-1] > 1e-3
+    free = vt[-1]
+    ref, tip = terms.frame(terms.require(robot.ref_frame)), terms.frame(terms.require(robot.tip_frame))
+    np.testing.assert_allclose(ref.jacobian[:3] @ free, 0.0, atol=1e-9)
+    np.testing.assert_allclose(tip.jacobian[:3] @ free, 0.0, atol=1e-9)
+    omega = ref.jacobian[3:] @ free
+    np.testing.assert_allclose(np.cross(omega, ref.rotation[:, 2]), 0.0, atol=1e-9)
+    assert np.linalg.norm(omega) > 0.5
