@@ -29,19 +29,20 @@ import numpy as np
 import pinocchio as pin
 from tqdm import tqdm
 
+from rcmqp.app.platform import platform_stack
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate, write_json
 from rcmqp.app.trajectory import FixedPoint, Spiral, TrapezoidalProfile
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.model.description import ToolSpec
-from rcmqp.model.robot import RobotModel
+from rcmqp.model.catalog import default_tool
+from rcmqp.model.platform import ArmSpec, Platform, placement
 from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
-from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
+from rcmqp.tasks import RCM, NullSpaceImpedance
 
 TARGETS = {
     "closed_form_step_over_T0": 5.0,
@@ -276,60 +277,38 @@ def limit_options(variant: str, limits: JointLimits, active_scale: float) -> dic
 # ---- multi-arm scaling -----------------------------------------------------------------------
 
 
-def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
-    """A copy of ``model`` with every joint and frame name (but the universe) prefixed."""
-    m = model.copy()
-    for i in range(1, m.njoints):
-        m.names[i] = prefix + m.names[i]
-    for i in range(len(m.frames)):
-        frame = m.frames[i]
-        if frame.name != "universe":
-            frame.name = prefix + frame.name
-            m.frames[i] = frame
-    return m
-
-
 ARM_SPACING = 0.8
-"""Distance between neighbouring arm bases along y [m]."""
+"""Distance between neighbouring arm bases along y [m] in the scaling platforms."""
 
 
-def multi_arm_robot(arms: int, tool: ToolSpec | None = None) -> RobotModel:
-    """``arms`` tool-equipped Pandas in one pinocchio model (joints and frames prefixed armI_),
-    bases ARM_SPACING apart along y; limits are the FR3's per arm."""
-    single = RobotModel.panda(tool or ToolSpec())
-    model = _prefixed(single.model, "arm0_")
-    for i in range(1, arms):
-        offset = pin.SE3(np.eye(3), np.array([0.0, ARM_SPACING * i, 0.0]))
-        model = pin.appendModel(model, _prefixed(single.model, f"arm{i}_"), 0, offset)
-    lim = single.limits
-    limits = JointLimits(*(np.tile(x, arms) for x in (lim.q_min, lim.q_max, lim.dq_max, lim.tau_max, lim.tau_rate_max)))
-    return RobotModel(
-        model=model, urdf="", tool=single.tool, limits=limits, joint_names=tuple(model.names[1:]),
-        ref_frame="arm0_" + single.ref_frame, tip_frame="arm0_" + single.tip_frame,
-    )
+def bench_platform(arms: int, tool_mass: float = 0.2) -> Platform:
+    """``arms`` Pandas (catalog ``panda``: FR3 limits, the default tool of ``tool_mass`` [kg]) named
+    arm0, arm1, …, bases ARM_SPACING apart along y (:mod:`rcmqp.model.platform`)."""
+    return Platform.build([ArmSpec(f"arm{i}", "panda", tool=default_tool("panda", tool_mass),
+                                   base=placement((0.0, ARM_SPACING * i, 0.0))) for i in range(arms)])
 
 
-def multi_arm_stack(robot: RobotModel, arms: int, scenario: SpiralScenario, elbow: bool = False) -> TaskStack:
-    """One RCM per arm in the constraint level, one tip spiral per arm (and, with ``elbow``, a
-    2-row line task holding each arm's elbow frame on its initial z-axis) in the task level."""
-    q0 = np.tile(scenario.q0, arms)
-    terms = ModelTerms(robot)
-    ref_frame, tip_frame = RobotModel.panda().ref_frame, RobotModel.panda().tip_frame
-    ids = [(terms.require(f"arm{i}_{ref_frame}"), terms.require(f"arm{i}_{tip_frame}")) for i in range(arms)]
-    elbows = [terms.require(f"arm{i}_panda_link4") for i in range(arms)] if elbow else []
-    terms.update(q0, np.zeros(robot.n), 0.0)
-    constraint, task = [], []
-    for i, (fr, ft) in enumerate(ids):
-        p_r, p_t = terms.frame(fr).position, terms.frame(ft).position
-        trocar = FixedPoint(p_t + scenario.alpha * (p_r - p_t))
-        constraint.append(RCM(trocar, kp=scenario.kp_rcm, frame=f"arm{i}_{ref_frame}", name=f"rcm_arm{i}"))
-        spiral = Spiral(p_t, scenario.radius, scenario.pitch, scenario.turns,
-                        profile=TrapezoidalProfile(scenario.duration))
-        task.append(TipTracking(spiral, kp=scenario.kp_tip, frame=f"arm{i}_{tip_frame}", name=f"tip_arm{i}"))
-    for i, fid in enumerate(elbows):
-        anchor = FixedPoint(terms.frame(fid).position)
-        task.append(RCM(anchor, kp=200.0, frame=f"arm{i}_panda_link4", name=f"elbow_line_arm{i}"))
-    return TaskStack([constraint, task, NullSpaceImpedance(kp=scenario.kp_null)])
+def bench_stack(platform: Platform, scenario: SpiralScenario, elbow: bool = False) -> TaskStack:
+    """:func:`rcmqp.app.platform.platform_stack` with each arm's trocar from the scenario's α and
+    its own tip spiral; with ``elbow``, a 2-row line task per arm (its ``panda_link4`` frame held on
+    its initial z-axis) in the tip level."""
+    terms = ModelTerms(platform)
+    frames = {a.name: (terms.require(a.ref_frame), terms.require(a.tip_frame), terms.require(a.frame("panda_link4")))
+              for a in platform.arms}
+    terms.update(platform.q0, np.zeros(platform.n), 0.0)
+    trocars, references, elbows = {}, {}, []
+    for a in platform.arms:
+        ref, tip, link4 = (terms.frame(i).position for i in frames[a.name])
+        trocars[a.name] = FixedPoint(tip + scenario.alpha * (ref - tip))
+        references[a.name] = Spiral(tip, scenario.radius, scenario.pitch, scenario.turns,
+                                    profile=TrapezoidalProfile(scenario.duration))
+        if elbow:
+            elbows.append(RCM(FixedPoint(link4), kp=200.0, frame=a.frame("panda_link4"), name=f"elbow_line_{a.name}"))
+    stack = platform_stack(platform, trocars, references, scenario.kp_rcm, scenario.kp_tip,
+                           NullSpaceImpedance(kp=scenario.kp_null))
+    if elbows:
+        stack = TaskStack([stack.levels[0], stack.levels[1] + elbows, stack.posture])
+    return stack
 
 
 # ---- machine ---------------------------------------------------------------------------------
@@ -481,24 +460,35 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     return result
 
 
+SCALING_BACKENDS = ("closed-form", "closed-form-compiled", "proxsuite-warm", "compiled-qp-daqp")
+"""Backends timed on 1..3 arms: the closed form (numpy and compiled) and QPs with the FR3 limits."""
+
+
 def scaling(settings: BenchSettings, scenario: SpiralScenario, arrays: dict, factories: dict) -> list[dict]:
-    """Closed form (and warm proxsuite with limits, if present) on 1..3 arms."""
+    """The closed form (numpy and compiled) and, if present, warm proxsuite and the compiled QP
+    with limits on 1..3 arms in one platform model; ratios to that platform's own T0."""
     first = round(settings.start_time / scenario.dt)
     sl = slice(first, first + settings.scaling_steps)
     base = States(arrays["q"][sl], arrays["dq"][sl], arrays["t"][sl])
     rows = []
     cases = [(a, e) for a in settings.arms for e in (False, True)]
     for arms, elbow in tqdm(cases, desc="scaling", disable=not settings.progress):
-        robot = multi_arm_robot(arms, ToolSpec(mass=scenario.tool_mass))
+        robot = bench_platform(arms, scenario.tool_mass)
         states = base.tiled(arms)
         row = {"arms": arms, "joints": robot.n, "tasks_per_arm": 3 if elbow else 2}
-        names = ["closed-form"] + (["proxsuite-warm"] if "proxsuite-warm" in factories else [])
         reference = None
-        for name in names:
+        for name in SCALING_BACKENDS:
+            if name not in ("closed-form", "closed-form-compiled") and name not in factories:
+                continue
             try:
-                backend = ClosedForm() if name == "closed-form" else factories[name](limits=robot.limits)
-                ctrl = Controller(robot, multi_arm_stack(robot, arms, scenario, elbow), backend)
-                ctrl.reset(np.tile(scenario.q0, arms))
+                if name == "closed-form":
+                    backend: Backend = ClosedForm()
+                elif name == "closed-form-compiled":
+                    backend = CompiledClosedForm()
+                else:
+                    backend = factories[name](limits=robot.limits)
+                ctrl = Controller(robot, bench_stack(robot, scenario, elbow), backend)
+                ctrl.reset(robot.q0)
                 times = time_steps(ctrl, states, progress=False, budget_s=settings.budget_s)
             except Exception as err:
                 row[name] = {"error": f"{type(err).__name__}: {err}"}
@@ -588,17 +578,19 @@ def markdown(result: dict) -> str:
             f"{_f(e['assembly_median_us'])} | {_f(e['solve_median_us'])} | {_f(e['max_rel_diff_vs_closed_form'])} | "
             f"{_f(e['infeasible_step_max_us'], 0)} | {_f(e['sim_realtime_factor'])} |"
         )
-    lines += ["", "Scaling (arms in one model; tasks per arm: RCM + tip, or + an elbow line task):", "",
-              "| arms | joints | tasks/arm | T0 [µs] | closed form median [µs] | ×T0 "
-              "| proxsuite warm median [µs] | ×T0 |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += ["", "Scaling (arms in one platform model; tasks per arm: RCM + tip, or + an elbow line task; "
+              "×T0 to that model's own T0):", "",
+              "| arms | joints | tasks/arm | T0 [µs] | "
+              + " | ".join(f"{b} median [µs] | ×T0" for b in SCALING_BACKENDS) + " |",
+              "|" + "---|" * (4 + 2 * len(SCALING_BACKENDS))]
     for row in result["scaling"]:
-        cf, px = row.get("closed-form", {}), row.get("proxsuite-warm", {})
-        lines.append(
-            f"| {row['arms']} | {row['joints']} | {row['tasks_per_arm']} | {row['T0_us']:.2f} | "
-            f"{_f(cf.get('step_median_us')) if 'error' not in cf else 'error'} | {_f(cf.get('step_over_T0'))} | "
-            f"{_f(px.get('step_median_us')) if 'error' not in px else 'error'} | {_f(px.get('step_over_T0'))} |"
-        )
+        cells = []
+        for b in SCALING_BACKENDS:
+            e = row.get(b, {})
+            cells += ["error" if "error" in e else _f(e.get("step_median_us")), _f(e.get("step_over_T0"))]
+        t0 = row.get("T0_us", float("nan"))
+        head = f"| {row['arms']} | {row['joints']} | {row['tasks_per_arm']} | {t0:.2f} | "
+        lines.append(head + " | ".join(cells) + " |")
     lines += ["", "Targets:", "", "| target | measured | limit | met |", "|---|---|---|---|"]
     for name, r in result["ratios"].items():
         extra = f" ({r['backend']})" if "backend" in r else ""
@@ -639,4 +631,4 @@ def main(argv: list[str] | None = None) -> int:
     return run_from_args(parser.parse_args(argv))
 
 
-__all__ = ["BenchSettings", "main", "multi_arm_robot", "multi_arm_stack", "run_benchmarks"]
+__all__ = ["BenchSettings", "bench_platform", "bench_stack", "main", "run_benchmarks"]
