@@ -87,10 +87,11 @@ def test_three_arm_rcm_exact_in_mujoco():
     arrays, metrics, _ = simulate_platform(scenario, ClosedForm(), progress=False, steps=2000)
     assert metrics["endoscope/sim_trocar_to_shaft_max_m"] < 1e-12
     for arm in (LEFT, RIGHT):
-        assert metrics[f"{arm}/sim_trocar_to_shaft_max_m"] < 5e-6
-        assert metrics[f"{arm}/tip_error_max_abs_m"] < 5e-5
-    # without the clearance the references make the shafts meet
-    assert metrics["shaft_distance_min_m"] < 0.015 or arrays["t"][-1] < 2.5
+        assert metrics[f"{arm}/sim_trocar_to_shaft_max_m"] < 2e-6
+        assert metrics[f"{arm}/tip_error_max_abs_m"] < 2e-5
+    # without the clearance the references make the shafts meet (at t = 2 s)
+    assert metrics["shaft_distance_min_m"] < 1e-4
+    assert {"error:rcm_left", "error:tip_right", "sim_lateral:endoscope"} <= set(arrays)
 
 
 def test_compiled_closed_form_on_the_platform_equals_numpy():

@@ -3,14 +3,15 @@
 Placements (world frame, z up, metres). A shared abdomen, an ellipsoid centred at the origin
 with semi-axes (0.22, 0.18, 0.12), carries the three trocars on its upper surface: the
 endoscope's at (−0.10, 0, 0.107), the left instrument's at (0, 0.11, 0.095) and the right one's
-at (0, −0.11, 0.095). The tools start with their tips inside: the endoscope at (−0.02, 0, 0.04)
-looking at the site, the instruments at (0.06, ±0.05, 0). Each shaft starts on the line from its
-trocar through its tip; the arm base stands ``base_distance`` (0.45 m) further out along the
-shaft's horizontal direction, ``base_height`` (0.6 m) below the flange, facing the tool, and the start
-pose is the one that puts the tool there (a bounded least-squares fit of pinocchio's kinematics).
+at (0, −0.11, 0.095). The tools start with their tips inside: the endoscope at (−0.03, 0, −0.04)
+looking at the site, the instruments at (0.06, ±0.05, −0.08) (insertion depths 0.16–0.20 m).
+Each shaft starts on the line from its trocar through its tip; the arm base stands
+``base_distance`` (0.45 m) further out along the shaft's horizontal direction, ``base_height``
+(0.6 m) below the flange, facing the tool, and the start pose is the one that puts the tool
+there (a bounded least-squares fit of pinocchio's kinematics).
 
 References: the endoscope holds its view (``pan`` [m] > 0: it pans slowly along x, amplitude
-``pan`` at 0.05 Hz); each instrument goes from its start to a meeting point (0.06, 0, 0) and back,
+``pan`` at 0.05 Hz); each instrument goes from its start to a meeting point (0.06, 0, −0.08) and back,
 twice, on a smooth sin² profile — at the meeting point the two tips would coincide, so the
 references bring the shafts closer than any clearance. With ``clearance`` an
 :class:`~rcmqp.tasks.clearance.InstrumentClearance` bound (d ≥ d_min) joins the constraint level.
@@ -44,6 +45,7 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.sim.scene import Abdomen
+from rcmqp.sim.sensing import SensedRobot, Sensing
 from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers.base import Backend
@@ -54,9 +56,9 @@ ABDOMEN = Abdomen(center=(0.0, 0.0, 0.0), radii=(0.22, 0.18, 0.12))
 ENDOSCOPE, LEFT, RIGHT = "endoscope", "left", "right"
 TROCARS = {ENDOSCOPE: (-0.10, 0.0, 0.107), LEFT: (0.0, 0.11, 0.095), RIGHT: (0.0, -0.11, 0.095)}
 """Trocar positions on the abdomen [m]."""
-TIPS = {ENDOSCOPE: (-0.02, 0.0, 0.04), LEFT: (0.06, 0.05, 0.0), RIGHT: (0.06, -0.05, 0.0)}
+TIPS = {ENDOSCOPE: (-0.03, 0.0, -0.04), LEFT: (0.06, 0.05, -0.08), RIGHT: (0.06, -0.05, -0.08)}
 """Tool-tip start positions [m]."""
-MEETING_POINT = (0.06, 0.0, 0.0)
+MEETING_POINT = (0.06, 0.0, -0.08)
 """Where both instrument references go [m]."""
 
 
@@ -114,7 +116,10 @@ class PlatformScenario:
     robots: catalog arm of the endoscope, the left and the right instrument; duration [s];
     clearance: add the shaft-clearance bound with d_min [m]; pan [m]: endoscope pan amplitude
     (0: it holds its view); gains kp_* [N/m, N m/rad]; tissue stiffness [N/m] / damping [N s/m]
-    at each trocar; base_distance, base_height [m]: base placement (see the module docstring).
+    at each trocar; base_distance, base_height [m]: base placement (see the module docstring);
+    mass_scale: the controller's model has every link and tool mass scaled by it (the simulated arms
+    keep the true ones); sensing: encoder noise, estimated velocity, command delay and rate limit
+    between the controller and the simulation (:mod:`rcmqp.sim.sensing`; None: ideal).
     """
 
     robots: tuple[str, str, str] = ("panda", "panda", "panda")
@@ -130,6 +135,8 @@ class PlatformScenario:
     tool_mass: float = 0.2
     base_distance: float = 0.45
     base_height: float = 0.6
+    mass_scale: float = 1.0
+    sensing: Sensing | None = None
     dt: float = 1e-3
     names: tuple[str, str, str] = field(default=(ENDOSCOPE, LEFT, RIGHT), init=False)
 
@@ -197,7 +204,8 @@ class PlatformScenario:
     def build(self, backend: Backend | None = None) -> tuple[Controller, Simulation]:
         """Controller and simulation of the platform (the same model on both sides)."""
         platform = self.platform()
-        controller = Controller(platform, self.stack(platform), backend, self.dt)
+        model = platform if self.mass_scale == 1.0 else platform.with_scaled_masses(self.mass_scale, self.mass_scale)
+        controller = Controller(model, self.stack(model), backend, self.dt)
         controller.reset(platform.q0)
         tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
         points = self.start_points(platform)
@@ -233,7 +241,9 @@ def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None
     log = RunLog(steps, platform.n, 2)
     witness = ShaftWitness(simulation, platform, steps)
     start = time.perf_counter()
-    run_loop(controller, _Witnessed(SimulatedRobot(simulation), witness), steps, log, progress)
+    io = SimulatedRobot(simulation)
+    run_loop(controller, _Witnessed(io if scenario.sensing is None else SensedRobot(io, scenario.sensing), witness),
+             steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays() | witness.arrays(log.count)
     return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
@@ -286,7 +296,7 @@ def _segment_distance_sampled(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1
 class _Witnessed:
     """A RobotIO that lets a :class:`ShaftWitness` look at the simulation after every write."""
 
-    def __init__(self, io: SimulatedRobot, witness: ShaftWitness) -> None:
+    def __init__(self, io, witness: ShaftWitness) -> None:
         self.io, self.witness = io, witness
         self.dt, self.simulation = io.dt, io.simulation
 

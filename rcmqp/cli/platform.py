@@ -10,6 +10,7 @@ from rcmqp.app.controllers import make_controller_backend
 from rcmqp.app.platform import PlatformScenario, run_platform
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
+from rcmqp.sim.sensing import FR3_SENSING
 
 
 def add_platform_options(p: argparse.ArgumentParser) -> None:
@@ -19,6 +20,9 @@ def add_platform_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-clearance", action="store_true", help="run without the clearance bound only")
     g.add_argument("--no-compare", action="store_true", help="do not also run without the clearance bound")
     g.add_argument("--pan", type=float, default=0.0, help="endoscope pan amplitude along x [m] (default 0: hold)")
+    g.add_argument("--realism", action="store_true",
+                   help="controller model masses +10 %%, encoder noise, filtered velocity, one period of delay, "
+                        "rate limit (rcmqp.sim.sensing.FR3_SENSING)")
     g.add_argument("--robots", default="panda,panda,panda", metavar="E,L,R",
                    help="catalog arms of endoscope, left, right (default panda,panda,panda; from "
                         + ", ".join(ARMS) + ")")
@@ -33,6 +37,7 @@ def cmd_platform(args: argparse.Namespace) -> int:
         robots=robots, duration=args.duration, clearance=not args.no_clearance, d_min=args.d_min, pan=args.pan,
         kp_rcm=args.kp_rcm, kp_tip=args.kp_tip, kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness,
         tissue_damping=args.tissue_damping, tool_mass=args.tool_mass,
+        mass_scale=1.1 if args.realism else 1.0, sensing=FR3_SENSING if args.realism else None,
     )
     platform = scenario.platform()
 
