@@ -43,6 +43,8 @@ class RunLog:
         self.task_errors: dict[str, np.ndarray] = {}
         self.bound_values: dict[str, np.ndarray] = {}
         self.count = 0
+        self.stop_reason: str | None = None
+        self.stop_step: int | None = None
         self._frames: tuple[Controller, int, int] | None = None  # (controller, ref id, tip id), cached
 
     def record(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
@@ -95,7 +97,13 @@ class RunLog:
                     row = self.bound_values[name] = np.full((self.steps, sl.stop - sl.start), np.nan)
                 row[k] = level.bounds.value[sl]
 
+    def note_stop(self, reason: str, step: int) -> None:
+        """Record why and at which (0-based) step the run stopped early."""
+        self.stop_reason = reason
+        self.stop_step = step
+
     def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded steps; with an early stop also ``stop_reason`` (str) and ``stop_step``."""
         c = self.count
         names = ("t", "q", "dq", "tau", "gravity", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip",
                  "compute_time", "constraint_acc_error", "task_acc_error")
@@ -103,6 +111,9 @@ class RunLog:
         out["status"] = np.array(self.status[:c])
         out.update({f"error:{name}": x[:c] for name, x in self.task_errors.items()})
         out.update({f"bound:{name}": x[:c] for name, x in self.bound_values.items()})
+        if self.stop_reason is not None:
+            out["stop_reason"] = np.array(self.stop_reason)
+            out["stop_step"] = np.array(self.stop_step)
         return out
 
     def save(self, path: str | Path) -> Path:

@@ -72,6 +72,10 @@ class Backend(ABC):
         self.problem = stack.evaluate(terms)
         return self.solve(self.problem)
 
+    def command_sent(self, command: np.ndarray) -> None:  # noqa: B027 - optional hook
+        """Told, after each solve, the command [N m, without gravity] the loop actually sent
+        (after the safety layer); backends that estimate from the applied torque use it."""
+
     @abstractmethod
     def solve(self, problem: Problem) -> np.ndarray:
         """Joint torque for ``problem``."""
@@ -106,6 +110,9 @@ class BackendWrapper(Backend):
 
     def reset(self) -> None:
         self.inner.reset()
+
+    def command_sent(self, command: np.ndarray) -> None:
+        self.inner.command_sent(command)
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         return self.adjust(self.inner.step(terms, stack, q, dq, t), terms)
