@@ -159,3 +159,26 @@ def test_six_joint_null_space_is_the_shaft_roll():
     omega = ref.jacobian[3:] @ free
     np.testing.assert_allclose(np.cross(omega, ref.rotation[:, 2]), 0.0, atol=1e-9)
     assert np.linalg.norm(omega) > 0.5
+
+
+def test_arm_from_a_urdf_path_and_the_per_task_log():
+    """An arm given by URDF path and flange equals the catalog arm; the run log keeps every task's
+    error and every bound's value under its name."""
+    from rcmqp.model.catalog import robots_dir
+
+    by_path, _ = ArmSpec("p", robots_dir() / ARMS["panda"].urdf, flange="panda_link8", limits="fr3").build()
+    np.testing.assert_array_equal(by_path.limits.tau_max, load_arm("panda").limits.tau_max)
+    scenario = PlatformScenario(clearance=True)
+    platform = scenario.platform()
+    stack = scenario.stack(platform)
+    terms = ModelTerms(platform)
+    stack.bind(terms)
+    stack.reset(platform.q0)
+    terms.update(platform.q0, np.zeros(platform.n), 0.0)
+    problem = stack.evaluate(terms)
+    log = RunLog(3, platform.n, 2)
+    log._record_tasks(1, problem)
+    assert set(log.task_errors) == {f"{kind}_{arm}" for kind in ("rcm", "tip") for arm in ("endoscope", LEFT, RIGHT)}
+    distance = stack.task("clearance").distance(terms)
+    assert log.bound_values["clearance"][1, 0] == distance and distance > scenario.d_min
+    assert np.isnan(log.bound_values["clearance"][0, 0])
