@@ -106,7 +106,9 @@ def test_closed_form_refuses_the_clearance_bound():
 def _qp_with_bounds():
     from rcmqp.solvers.registry import make_backend
 
-    backend = make_backend("qp", solver="proxsuite")
+    # no per-step wall-time budget: the simulation is not paced, and the fallback after a spent
+    # budget (the clipped closed form) ignores inequality rows
+    backend = make_backend("qp", solver="proxsuite", time_budget=0.0)
     if not backend.capabilities.inequality_rows:
         pytest.skip("no QP backend enforces inequality rows yet (Capabilities.inequality_rows is False)")
     return backend
@@ -114,7 +116,8 @@ def _qp_with_bounds():
 
 def test_qp_holds_the_clearance_and_the_rcms():
     """With the bound the simulated shafts stay ≥ d_min − 0.5 mm apart (MuJoCo geometry, sampled
-    distance) while every RCM holds; without it the same references bring them within 1 mm."""
+    distance; measured: d_min to 1e-11 m) while every RCM holds (measured ≤ 9.3 µm); without it the
+    same references bring them within 1 mm."""
     scenario = PlatformScenario(clearance=True, duration=4.0)
     steps = 1200  # the instruments' references meet at t = 1 s
     _, held, _ = simulate_platform(scenario, _qp_with_bounds(), progress=False, steps=steps)

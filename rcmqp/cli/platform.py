@@ -11,6 +11,7 @@ from rcmqp.app.platform import PlatformScenario, run_platform
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.sensing import FR3_SENSING
+from rcmqp.solvers.registry import make_backend
 
 
 def add_platform_options(p: argparse.ArgumentParser) -> None:
@@ -42,6 +43,11 @@ def cmd_platform(args: argparse.Namespace) -> int:
     platform = scenario.platform()
 
     def backend():
+        if args.backend == "qp" and args.controller == "P":
+            # not paced: no per-step wall-time budget (its fallback, the clipped closed form, would
+            # drop the clearance whenever the machine is slow, so results would depend on the load)
+            return make_backend("qp", solver=args.solver or "proxsuite", robot=platform,
+                                torque_limit_scale=args.torque_limit_scale, time_budget=0.0)
         return make_controller_backend(args.controller, args.backend, args.solver, platform,
                                        args.torque_limit_scale)[0]
 
