@@ -116,14 +116,14 @@ def _qp_with_bounds():
 
 def test_qp_holds_the_clearance_and_the_rcms():
     """With the bound the simulated shafts stay ≥ d_min − 0.5 mm apart (MuJoCo geometry, sampled
-    distance; measured: d_min to 1e-11 m) while every RCM holds (measured ≤ 9.3 µm); without it the
+    distance; measured: d_min to 1e-11 m) while every RCM holds (measured ≤ 0.6 µm); without it the
     same references bring them within 1 mm."""
     scenario = PlatformScenario(clearance=True, duration=4.0)
     steps = 1200  # the instruments' references meet at t = 1 s
     _, held, _ = simulate_platform(scenario, _qp_with_bounds(), progress=False, steps=steps)
     assert held["shaft_distance_min_m"] > scenario.d_min - 5e-4
     for arm in ("endoscope", LEFT, RIGHT):
-        assert held[f"{arm}/sim_trocar_to_shaft_max_m"] < 5e-5
+        assert held[f"{arm}/sim_trocar_to_shaft_max_m"] < 5e-6
     _, free, _ = simulate_platform(PlatformScenario(clearance=False, duration=4.0), ClosedForm(), progress=False,
                                    steps=steps)
     assert free["shaft_distance_min_m"] < 1e-3

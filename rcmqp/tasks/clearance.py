@@ -100,14 +100,17 @@ class InstrumentClearance(RowTask):
 
     shaft_a, shaft_b: (reference frame, tip frame) of each tool, e.g.
     ``("left/tool_ref", "left/tool_tip")``; v_max [m/s]: largest approach speed allowed;
-    brake_acc [m/s²]: deceleration the bound plans with (see the module docstring).
+    brake_acc [m/s²]: deceleration the bound plans with (see the module docstring). The default
+    1 m/s² starts braking a few millimetres before d_min at the approach speeds of the platform run:
+    with 5 m/s² the stop came within one step (a 10 N m torque spike, the QP relaxing an RCM on 3
+    steps); with 1 m/s² the peak torque was 1.4 N m and no RCM was relaxed.
     """
 
     size = 0
     bound_size = 1
 
     def __init__(self, shaft_a: tuple[str, str], shaft_b: tuple[str, str], d_min: float = 0.015,
-                 v_max: float = 0.5, brake_acc: float = 5.0, name: str = "clearance") -> None:
+                 v_max: float = 0.5, brake_acc: float = 1.0, name: str = "clearance") -> None:
         for what, value in (("d_min", d_min), ("v_max", v_max), ("brake_acc", brake_acc)):
             if not (np.isfinite(value) and value > 0):
                 raise InvalidInputError(f"{name}: {what} must be positive and finite, got {value}")
