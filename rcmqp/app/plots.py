@@ -123,6 +123,13 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
     return written
 
 
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, slice], d_min: float | None = None,
                   title: str = "") -> list[Path]:
     """One figure per arm (``<arm>.png``: its RCM residual, tip error and joint torques, from the
@@ -141,11 +148,7 @@ def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, s
         _panel(axs[2], t, tau, [f"τ{i + 1}" for i in range(tau.shape[1])], "torque w/o gravity [N m]", 1.0)
         axs[-1].set_xlabel("time [s]")
         axs[0].set_title(f"{title} {arm}".strip())
-        fig.tight_layout()
-        path = out / f"{arm}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(fig, out / f"{arm}.png"))
     if "sim_distance" in log:
         fig, ax = plt.subplots(figsize=(8, 2.8))
         ax.plot(t, log["sim_distance"] * 1e3, lw=0.9, label="shaft distance (MuJoCo)")
@@ -156,9 +159,5 @@ def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, s
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
         ax.set_title(f"{title} shaft-to-shaft distance".strip())
-        fig.tight_layout()
-        path = out / "shaft_distance.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(_save(fig, out / "shaft_distance.png"))
     return written
