@@ -45,3 +45,20 @@ def test_robot_dry_run_takes_controller_options(tmp_path):
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["controller"] == "closed-form-compiled" and metrics["steps"] == 300
+
+
+def test_robot_refuses_another_arm_on_the_fr3(capsys):
+    assert main(["robot", "--ip", "192.0.2.1", "--robot", "ur5", "--duration", "1"]) == 2
+    assert "drives a Franka FR3" in capsys.readouterr().err
+
+
+def test_run_platform_writes_per_arm_results(tmp_path):
+    """The three-arm run with the closed form (no clearance: it takes no inequality rows)."""
+    assert main(["run", "platform", "--duration", "0.3", "--out", str(tmp_path), "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    metrics = summary["without_clearance"]
+    assert metrics["clearance_task"] is False
+    for arm in ("endoscope", "left", "right"):
+        assert (tmp_path / "without_clearance" / f"{arm}.png").is_file()
+        assert metrics[f"{arm}/sim_trocar_to_shaft_max_m"] < 1e-5
+    assert "| left |" in (tmp_path / "summary.md").read_text()

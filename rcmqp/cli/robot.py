@@ -39,13 +39,18 @@ def add_robot_command(sub) -> None:
         from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
         scenario = scenario_from(args)
+        dry = args.dry_run or args.ip is None
+        if not dry and scenario.robot_name != "panda":
+            raise RcmqpError(f"the robot adapter drives a Franka FR3 (--robot panda), not {scenario.robot_name!r}; "
+                             "use --dry-run for other arms")
+        robot = scenario.robot()
         backend, residual = make_controller_backend(
-            args.controller, args.backend, args.solver, scenario.robot(), args.torque_limit_scale
+            args.controller, args.backend, args.solver, robot, args.torque_limit_scale
         )
         scenario = replace(scenario, residual=residual)
-        safety = SafetyLayer(ramp_time=DEFAULT_RAMP_TIME if args.ramp_time is None else args.ramp_time,
-                             step_budget=args.budget_us * 1e-6)
-        dry = args.dry_run or args.ip is None
+        safety = SafetyLayer.from_limits(robot.limits,
+                                         ramp_time=DEFAULT_RAMP_TIME if args.ramp_time is None else args.ramp_time,
+                                         step_budget=args.budget_us * 1e-6)
         if dry:
             controller, simulation = scenario.build(backend)
             io = SimulatedRobot(simulation) if args.no_pace else PacedRobot(SimulatedRobot(simulation))
