@@ -54,7 +54,7 @@ def test_robot_refuses_another_arm_on_the_fr3(capsys):
 
 def test_run_platform_writes_per_arm_results(tmp_path):
     """The three-arm run with the closed form (no clearance: it takes no inequality rows)."""
-    assert main(["run", "platform", "--duration", "0.3", "--out", str(tmp_path), "--no-progress"]) == 0
+    assert main(["run", "platform", "--duration", "4", "--out", str(tmp_path), "--no-progress"]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     metrics = summary["without_clearance"]
     assert metrics["clearance_task"] is False
