@@ -51,7 +51,7 @@ def test_three_component_residual_reported_as_its_two_lateral_components():
 
 def test_compare_gives_every_controller_the_same_metric_shape(tmp_path):
     out = tmp_path / "cmp"
-    assert main(["compare", "spiral", "--controllers", "P,UK", "--duration", "0.3", "--out", str(out),
+    assert main(["compare", "spiral", "--controllers", "P,UK", "--duration", "0.3", "--turns", "0.3", "--out", str(out),
                  "--no-progress"]) == 0
     results = json.loads((out / "comparison.json").read_text())
     assert [len(results[c]["rcm_residual_mean_abs_m"]) for c in ("P", "UK")] == [2, 2]

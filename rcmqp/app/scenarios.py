@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from rcmqp.app.gains import DepthScheduledGains, GainSchedule, GainSet
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral, TrapezoidalProfile
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
@@ -17,22 +19,23 @@ from rcmqp.sim.scene import JointRealism
 from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 REFERENCE_SAMPLES = 160
 """Points of the drawn tip reference path (4 turns: 40 segments per turn)."""
 
 
-def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float) -> NullSpaceImpedance:
-    """Null-space impedance with stiffness ``kp`` [N m/rad] and damping 2·sqrt(kp), the damping of
-    each joint capped at M_ii(q0)/dt (and its stiffness at (kd/2)²): the controller applies the
+def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float, zeta: float = 1.0) -> NullSpaceImpedance:
+    """Null-space impedance with stiffness ``kp`` [N m/rad] and damping 2ζ·sqrt(kp), the damping of
+    each joint capped at M_ii(q0)/dt (and its stiffness at (kd/2ζ)²): the controller applies the
     damping from the last measured velocity, which on a light joint overshoots once kd·dt > 2 M_ii
-    (e.g. the xarm7 wrist roll with a thin tool, M_77 ≈ 1.4e-4 kg m²). The Panda's gains (kp = 5)
-    are below the cap on every joint."""
+    (e.g. the xarm7 wrist roll with a thin tool, M_77 ≈ 1.4e-4 kg m²). The Panda's gains (kp = 5,
+    ζ = 1) are below the cap on every joint."""
     terms = ModelTerms(robot, dt)
     terms.update(np.asarray(q0, dtype=float), np.zeros(robot.n), 0.0)
-    kd = np.minimum(2.0 * np.sqrt(kp), np.diag(terms.M) / dt)
-    return NullSpaceImpedance(kp=np.minimum(kp, (kd / 2.0) ** 2), kd=kd)
+    kd = np.minimum(2.0 * zeta * np.sqrt(kp), np.diag(terms.M) / dt)
+    return NullSpaceImpedance(kp=np.minimum(kp, (kd / (2.0 * zeta)) ** 2), kd=kd)
 
 
 @dataclass
@@ -42,7 +45,9 @@ class SpiralScenario:
     alpha: insertion factor — the trocar starts on the shaft α·L from the tip, so the insertion
     depth is α·L (MATH.md convention; the paper's printed formula measures from the reference
     point instead). duration [s]; turns of the helix (not given in the paper; 4 by default);
-    gains kp_* [N/m, N m/rad] with kd = 2·sqrt(kp); tissue stiffness [N/m] / damping [N s/m];
+    gains kp_* [N/m, N m/rad] with kd = 2·ζ·sqrt(kp), ζ the damping ratios zeta_* (1: critical);
+    gain_schedule: gains set per step from the measured insertion depth instead (the kp_*/zeta_*
+    fields are then unused; see :mod:`rcmqp.app.gains`); tissue stiffness [N/m] / damping [N s/m];
     trocar_amplitude [m] and trocar_frequency [Hz] of a sinusoidal trocar motion along z
     (amplitude 0: static); trocar_feed_forward feeds ṗ_c, p̈_c to the RCM task; trocar_offset [m]
     moves the trocar off the shaft at the start (along the r-frame x-axis), so the RCM task first
@@ -58,6 +63,10 @@ class SpiralScenario:
     kp_rcm: float = 1500.0
     kp_tip: float = 1000.0
     kp_null: float = 5.0
+    zeta_rcm: float = 1.0
+    zeta_tip: float = 1.0
+    zeta_null: float = 1.0
+    gain_schedule: GainSchedule | None = None
     tissue_stiffness: float = 0.0
     tissue_damping: float = 0.0
     trocar_amplitude: float = 0.0
@@ -78,8 +87,12 @@ class SpiralScenario:
             self.q0 = ready_q(self.robot_name)
         if not 0.0 < self.alpha < 1.0:
             raise InvalidInputError(f"alpha must be in (0, 1) (insertion depth α·L), got {self.alpha}")
-        if not self.duration > 0:
-            raise InvalidInputError(f"duration must be positive [s], got {self.duration}")
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise InvalidInputError(f"dt must be a positive, finite control period [s], got {self.dt}")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise InvalidInputError(f"duration must be positive and finite [s], got {self.duration}")
+        if round(self.duration / self.dt) < 1:
+            raise InvalidInputError(f"duration {self.duration} s is shorter than one control period dt = {self.dt} s")
 
     @property
     def steps(self) -> int:
@@ -118,27 +131,35 @@ class SpiralScenario:
         reference = self.reference(robot)
         return np.array([reference(t)[0] for t in np.linspace(0.0, self.duration, samples)])
 
+    def gains(self) -> GainSet:
+        """The gains at the start: the schedule's at α, else the kp_*/zeta_* fields."""
+        if self.gain_schedule is not None:
+            return self.gain_schedule.at(self.alpha)
+        return GainSet(self.kp_rcm, self.zeta_rcm, self.kp_tip, self.zeta_tip, self.kp_null, self.zeta_null)
+
     def stack(self, robot: RobotModel) -> TaskStack:
         trocar = self.trocar(robot)
+        g = self.gains()
         return TaskStack([
-            RCM(trocar, kp=self.kp_rcm, residual=self.residual, feed_forward=self.trocar_feed_forward),
-            TipTracking(self.reference(robot), kp=self.kp_tip),
-            posture(robot, self.q0, self.kp_null, self.dt),
+            RCM(trocar, kp=g.kp_rcm, kd=2.0 * g.zeta_rcm * np.sqrt(g.kp_rcm), residual=self.residual,
+                feed_forward=self.trocar_feed_forward),
+            TipTracking(self.reference(robot), kp=g.kp_tip, kd=2.0 * g.zeta_tip * np.sqrt(g.kp_tip)),
+            posture(robot, self.q0, g.kp_null, self.dt, g.zeta_null),
         ])
 
     def build(
         self, backend: Backend | None = None, controller_robot: RobotModel | None = None
     ) -> tuple[Controller, Simulation]:
-        """Controller (on ``controller_robot``, default the true model) and its simulation."""
+        """Controller (on ``controller_robot``, default the true model) and its simulation; with a
+        gain schedule, ``backend`` is wrapped in :class:`~rcmqp.app.gains.DepthScheduledGains`."""
         robot = self.robot()
         model = controller_robot or robot
+        if self.gain_schedule is not None:
+            backend = DepthScheduledGains(backend or ClosedForm(), self.gain_schedule)
         controller = Controller(model, self.stack(model), backend)
-        controller.reset(self.q0)
+        controller.reset(self.q0)  # refuses a trocar off the shaft at q0
         tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
         simulation = Simulation(robot, self.trocar(robot), tissue, self.dt, self.realism,
                                 reference_path=self.reference_points(robot))
         simulation.reset(self.q0)
-        rcm = controller.stack.levels[0][0]
-        controller.terms.update(self.q0, np.zeros(robot.n), 0.0)
-        rcm.check_on_shaft(controller.terms, robot.tool.length)
         return controller, simulation

@@ -122,7 +122,8 @@ class PointSignal:
                                     f"at t={t}: {err}") from None
         self.out[:] = np.concatenate(arrays)
         if not np.all(np.isfinite(self.out)):
-            raise InvalidInputError(f"{self.task}: {self.what}(t) returned non-finite values at t={t}")
+            raise InvalidInputError(f"{self.task}: {self.what}(t) must return finite values; at t={t} it returned "
+                                    f"{self.out.tolist()}")
         self._checked = True
         return self.out
 
