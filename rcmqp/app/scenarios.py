@@ -27,15 +27,18 @@ REFERENCE_SAMPLES = 160
 
 
 def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float, zeta: float = 1.0) -> NullSpaceImpedance:
-    """Null-space impedance with stiffness ``kp`` [N m/rad] and damping 2ζ·sqrt(kp), the damping of
-    each joint capped at M_ii(q0)/dt (and its stiffness at (kd/2ζ)²): the controller applies the
-    damping from the last measured velocity, which on a light joint overshoots once kd·dt > 2 M_ii
-    (e.g. the xarm7 wrist roll with a thin tool, M_77 ≈ 1.4e-4 kg m²). The Panda's gains (kp = 5,
-    ζ = 1) are below the cap on every joint."""
+    """Null-space impedance with stiffness ``kp`` [N m/rad] and damping 2ζ·sqrt(kp), except on a
+    joint where that damping would make the sampled loop unstable: the controller applies it from
+    the last measured velocity, which overshoots once kd·dt > 2 M_ii (e.g. the xarm7 wrist roll with
+    a thin tool, M_77 ≈ 1.4e-4 kg m²). There kd becomes M_ii(q0)/dt and kp at most (kd/2ζ)². The
+    Panda's gains (kp = 5, ζ = 1, or tuned ones up to kd ≈ 9.8 N m s/rad) are not changed."""
     terms = ModelTerms(robot, dt)
     terms.update(np.asarray(q0, dtype=float), np.zeros(robot.n), 0.0)
-    kd = np.minimum(2.0 * zeta * np.sqrt(kp), np.diag(terms.M) / dt)
-    return NullSpaceImpedance(kp=np.minimum(kp, (kd / (2.0 * zeta)) ** 2), kd=kd)
+    kd = np.full(robot.n, 2.0 * zeta * np.sqrt(kp))
+    light = kd * dt >= 2.0 * np.diag(terms.M)
+    kd[light] = np.diag(terms.M)[light] / dt
+    kp_joint = np.where(light, np.minimum(kp, (kd / (2.0 * zeta)) ** 2), kp)
+    return NullSpaceImpedance(kp=kp_joint, kd=kd)
 
 
 @dataclass
