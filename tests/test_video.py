@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.robot import RobotModel
-from rcmqp.sim.render import FrameRenderer, VideoSettings, frame_steps
+from rcmqp.sim.render import FrameRenderer, VideoSettings, frame_steps, overlay_lines
 from rcmqp.sim.scene import build_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,6 +107,8 @@ def test_video_settings_and_camera_are_checked(robot: RobotModel, tmp_path):
         VideoSettings(tmp_path / "v.mp4", width=961)
     with pytest.raises(InvalidInputError, match="overview"):
         FrameRenderer(build_scene(robot), 64, 64, "nowhere")
+    with pytest.raises(InvalidInputError, match="offscreen buffer"):
+        FrameRenderer(build_scene(robot), 1920, 1200, "overview")
     assert VideoSettings(tmp_path / "v.mp4").with_suffix("a").path == tmp_path / "v_a.mp4"
 
 
@@ -131,3 +134,35 @@ def test_video_without_gl_fails_clearly(tmp_path):
     assert done.returncode == 2
     assert "cannot create an OpenGL context (MUJOCO_GL=glfw)" in done.stderr and "libosmesa6" in done.stderr
     assert (tmp_path / "metrics.json").is_file()  # the run's results are written before the video
+
+
+def test_overlay_text_uses_readable_units():
+    arrays = {"t": np.array([1.5]), "tip_error": np.array([[3e-3, 4e-3, 0.0]]), "rcm_residual": np.array([[3e-8, 0.0]])}
+    assert overlay_lines(arrays, 0) == ["t =   1.50 s", "tip error    5 mm", "RCM residual 0.03 µm"]
+
+
+def test_viewer_runs_live_on_a_virtual_display(tmp_path):
+    """Under Xvfb (if installed) the passive viewer opens, follows the run and closes."""
+    import shutil
+
+    if shutil.which("Xvfb") is None:
+        pytest.skip("Xvfb is not installed (apt-get install xvfb): no display to open the viewer on")
+    display = f":{os.getpid() % 400 + 100}"
+    server = subprocess.Popen(["Xvfb", display, "-screen", "0", "640x480x24"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        socket = Path(f"/tmp/.X11-unix/X{display[1:]}")
+        for _ in range(100):  # wait for the server to listen (at most 10 s)
+            if socket.exists():
+                break
+            time.sleep(0.1)
+        env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+        env.update(DISPLAY=display, PYTHONPATH=str(ROOT))
+        command = [sys.executable, "-m", "rcmqp", "run", "spiral", "--duration", "1", "--turns", "1", "--viewer",
+                   "--out", str(tmp_path), "--no-progress"]
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "metrics.json").is_file()

@@ -1,4 +1,4 @@
-"""Per-step controller benchmarks (issue 6): step time split, QP backends, scaling, throughput.
+"""Per-step controller benchmarks: step time split, QP backends, scaling, throughput.
 
 Method: the spiral is simulated once with the closed form; its states (q, q̇, t) are then replayed
 through each controller, so every backend is timed on exactly the same states. Each step is split
@@ -51,7 +51,7 @@ TARGETS = {
     "max_step_us": 1000.0,
     "closed_form_sim_realtime_factor": 20.0,
 }
-"""The issue's targets (ratios measured in the same run)."""
+"""The per-step speed targets (ratios measured in the same run)."""
 
 SKIPPED = {
     "casadi-highs": "single solves of this 17-variable QP took from 0.3 s to over 40 s (HiGHS QP active set, "
@@ -263,7 +263,7 @@ def limit_options(variant: str, limits: JointLimits, active_scale: float) -> dic
     "infeasible": a torque box far too small for the spiral, and each step first tries the QP with
     every row hard, so that every step meets an infeasible QP before the weighted one."""
     if variant == "off":
-        return {"limits": limits, "torque_limits": False, "rate_limits": False, "joint_limits": False}
+        return {"limits": []}
     if variant == "inactive":
         return {"limits": limits}
     if variant == "active":

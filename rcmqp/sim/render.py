@@ -9,7 +9,7 @@ imported (:func:`rcmqp.sim.gl.default_gl_backend`; the ``rcmqp`` command calls i
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import mujoco
@@ -53,8 +53,7 @@ class VideoSettings:
     def with_suffix(self, name: str) -> VideoSettings:
         """The same settings writing ``<stem>_<name>.mp4`` (one video per case of an experiment)."""
         path = Path(self.path)
-        return VideoSettings(path.with_name(f"{path.stem}_{name}{path.suffix}"), self.camera, self.width,
-                             self.height, self.fps, self.shadows)
+        return replace(self, path=path.with_name(f"{path.stem}_{name}{path.suffix}"))
 
 
 def add_marker(scene: mujoco.MjvScene, position: np.ndarray, rgba: np.ndarray, radius: float = 0.004) -> None:
@@ -76,11 +75,18 @@ def frame_steps(t: np.ndarray, fps: float) -> np.ndarray:
     return np.where(np.abs(t[before] - frames) <= np.abs(t[after] - frames), before, after)
 
 
+def length_text(meters: float) -> str:
+    """A length for a person: 3 significant digits, in µm below 1 mm, else in mm."""
+    if abs(meters) < 1e-3:
+        return f"{meters * 1e6:.3g} µm"
+    return f"{meters * 1e3:.3g} mm"
+
+
 def overlay_lines(arrays: dict[str, np.ndarray], k: int) -> list[str]:
     """The overlay text at sample k: time, tip error and RCM residual (Euclidean norms)."""
-    tip = float(np.linalg.norm(arrays["tip_error"][k])) * 1e3
-    rcm = float(np.linalg.norm(arrays["rcm_residual"][k])) * 1e3
-    return [f"t = {arrays['t'][k]:6.2f} s", f"tip error  {tip:8.3f} mm", f"RCM residual {rcm:8.4f} mm"]
+    tip = float(np.linalg.norm(arrays["tip_error"][k]))
+    rcm = float(np.linalg.norm(arrays["rcm_residual"][k]))
+    return [f"t = {arrays['t'][k]:6.2f} s", f"tip error    {length_text(tip)}", f"RCM residual {length_text(rcm)}"]
 
 
 class FrameRenderer:
@@ -91,6 +97,10 @@ class FrameRenderer:
         names = [model.camera(i).name for i in range(model.ncam)]
         if camera not in names:
             raise InvalidInputError(f"unknown camera {camera!r}; the scene has: {', '.join(names) or 'none'}")
+        limit = (model.vis.global_.offwidth, model.vis.global_.offheight)
+        if width > limit[0] or height > limit[1]:
+            raise InvalidInputError(f"frame {width}×{height} is larger than the scene's offscreen buffer "
+                                    f"{limit[0]}×{limit[1]}")
         try:
             self._renderer = mujoco.Renderer(model, height, width)
         except Exception as err:  # the GL backends fail with ImportError, RuntimeError or mujoco.FatalError

@@ -196,6 +196,16 @@ def set_options(spec: mujoco.MjSpec, dt: float) -> None:
     spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
 
 
+def world_spec(dt: float = 1e-3) -> mujoco.MjSpec:
+    """An empty scene with the compiler settings and options of :func:`build_scene`, to which
+    several arms are attached: ``spec.attach(arm_spec(robot), prefix="arm0_", frame=...)`` (all
+    names of that arm get the prefix), then :func:`add_trocar` per arm and :func:`add_environment`."""
+    spec = mujoco.MjSpec()
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    set_options(spec, dt)
+    return spec
+
+
 ABDOMEN_RGBA = (0.95, 0.75, 0.65, 0.25)
 
 
@@ -250,8 +260,7 @@ def build_scene(
     if len(arms) == 1 and not arms[0][0]:  # one arm at the origin: its own spec is the scene
         spec = arm_spec(robot, realism, visuals)
     else:
-        spec = mujoco.MjSpec()
-        spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+        spec = world_spec(dt)
         spec.compiler.fusestatic = False
         start = 0
         for prefix, arm, base in arms:
