@@ -39,6 +39,7 @@ nav:
   - Backends and their status: backends.md
   - Scenarios and experiments: experiments.md
   - Viewer and video: watching.md
+  - Several arms and other robots: platform.md
   - From simulation to the FR3: robot.md
   - The math: math.md
   - Benchmarks: benchmarks.md

@@ -11,6 +11,7 @@ from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
 
@@ -30,6 +31,9 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
     p.add_argument("--trocar-offset", type=float, default=0.0,
                    help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
+    p.add_argument("--robot", choices=list(ARMS), default="panda", metavar="NAME",
+                   help="arm of example-robot-data (>= 6 joints) with its tool mount, limits and start pose: "
+                        + ", ".join(ARMS) + " (default panda)")
     p.add_argument("--gains", default=None, metavar="FILE",
                    help="gain file (best_gains.json of rcmqp tune): replaces --kp-* and sets the observer gain")
     p.add_argument("--gain-schedule", default=None, metavar="FILE",
@@ -47,7 +51,7 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     scenario = SpiralScenario(
         **given, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
-        tool_mass=args.tool_mass, trocar_offset=args.trocar_offset,
+        tool_mass=args.tool_mass, trocar_offset=args.trocar_offset, robot_name=args.robot,
     )
     if args.gains is not None and args.gain_schedule is not None:
         raise InvalidInputError("give either --gains or --gain-schedule, not both")
