@@ -46,6 +46,12 @@ def _frame_positions(robot, q, frames):
     return [terms.frame(i).position for i in ids]
 
 
+def _tolerance(problem) -> float:
+    """Relative torque tolerance: round-off amplified by cond(M) and, through the recursion, by each
+    level's Λ⁻¹ (the two paths evaluate the same formulas in a different operation order)."""
+    return ROUND_OFF * np.linalg.cond(problem.M) * np.prod([np.linalg.cond(lv.inertia_inv) for lv in problem.levels])
+
+
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1.0))
 
@@ -63,7 +69,7 @@ def test_compiled_torque_and_log_quantities_equal_the_closed_form(robot, seed, f
     for t in (0.0, rng.uniform(0.5, 19.0)):
         tau_ref = reference(q, dq, t)
         tau = compiled(q, dq, t)
-        assert _rel(tau, tau_ref) < ROUND_OFF * np.linalg.cond(reference.problem.M)
+        assert _rel(tau, tau_ref) < _tolerance(reference.problem)
         np.testing.assert_array_equal(compiled.terms.g, reference.terms.g)
         np.testing.assert_array_equal(compiled.torque_without_gravity(tau), tau - reference.terms.g)
         _assert_same_problem(compiled.problem, reference.problem, t)
@@ -103,7 +109,7 @@ def test_jit_compiled_function_matches(robot):
     reference.reset(q)
     for _ in range(5):
         q, dq = random_state(robot, rng)
-        assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)
+        assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < _tolerance(reference.problem)
 
 
 def test_replaced_posture_reference_is_used(robot):
@@ -115,7 +121,7 @@ def test_replaced_posture_reference_is_used(robot):
     reference.reset(q, check_trocar=False)  # the stack's trocar has a random offset
     compiled(q, dq, 1.0)
     stack.posture.q_ref = stack.posture.q_ref + rng.standard_normal(robot.n)
-    assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)
+    assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < _tolerance(reference.problem)
 
 
 def test_unsupported_stacks_are_refused(robot):
@@ -159,9 +165,7 @@ def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
             # two paths compute by different factorizations (LAPACK Cholesky, unrolled LDLᵀ)
             assert _rel(tau, tau_ref) < 1e-6
             continue
-        # round-off is amplified by cond(M) and, through the recursion, by each level's inverse
-        amplification = np.prod([np.linalg.cond(lv.inertia_inv) for lv in reference.problem.levels])
-        assert _rel(tau, tau_ref) < ROUND_OFF * np.linalg.cond(reference.problem.M) * amplification
+        assert _rel(tau, tau_ref) < _tolerance(reference.problem)
         _assert_same_problem(compiled.problem, reference.problem, 2.0)
 
 
@@ -177,7 +181,7 @@ def test_changed_gains_are_used_at_the_next_step(robot):
     stack.task("rcm").set_gains(500.0, 30.0)
     after = compiled(q, dq, 1.0)
     assert _rel(after, before) > 1e-3
-    assert _rel(after, reference(q, dq, 1.0)) < ROUND_OFF * np.linalg.cond(reference.problem.M)
+    assert _rel(after, reference(q, dq, 1.0)) < _tolerance(reference.problem)
 
 
 def test_simulation_log_matches_the_closed_form():

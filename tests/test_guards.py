@@ -59,7 +59,7 @@ def test_trocar_callable_with_wrong_shapes(robot, trocar):
 
 
 def test_unknown_qp_option_names_it():
-    with pytest.raises(InvalidInputError, match=r"backend 'qp': unsupported option\(s\) \['max_iters'\]"):
+    with pytest.raises(InvalidInputError, match=r"unknown QP option .*'max_iters'"):
         make_backend("qp", solver="daqp", max_iters=10)
 
 

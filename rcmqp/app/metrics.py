@@ -43,7 +43,7 @@ def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray,
 def joint_limit_figures(log: dict[str, np.ndarray], q_min: np.ndarray, q_max: np.ndarray, dq_max: np.ndarray) -> dict:
     """``max_joint_velocity_ratio``: the largest |q̇_i| / q̇_max,i over joints and steps (≤ 1 when
     the velocity limits were held); ``max_joint_position_violation_rad``: the largest excursion of
-    q beyond [q_min, q_max] [rad] (0 when the position limits were held). From the logged
+    q beyond q_min..q_max [rad] (0 when the position limits were held). From the logged
     (measured) state."""
     q, dq = log["q"], log["dq"]
     if len(q) == 0:

@@ -125,9 +125,17 @@ def _make(name: str, solver: str | None, robot, limits: JointLimits | None, torq
 def registry_name(family: str, solver: str | None = None) -> str:
     """The registered name of a QP family and solver: ("qp", "daqp") -> "qp-daqp", ("qp",
     "casadi:qpoases") -> "qp-casadi-qpoases", ("qp", "compiled:daqp") -> "qp-compiled-daqp",
-    ("qp", "proxsuite") -> "qp-proxsuite"; a registered name passes through."""
+    ("qp", "proxsuite") -> "qp-proxsuite"; the families "proxsuite", "qpsolvers", "casadi" and
+    "compiled-qp" with solver= likewise; a registered name passes through."""
     if family.startswith("qp-") or family in _closed_forms():
         return family
+    families = {"proxsuite": "qp-proxsuite", "qpsolvers": "qp-{}", "casadi": "qp-casadi-{}",
+                "compiled-qp": "qp-compiled-{}"}
+    defaults = {"qpsolvers": "daqp", "casadi": "qpoases", "compiled-qp": "daqp"}
+    if family in families:
+        if family == "proxsuite" and solver not in (None, "proxsuite"):
+            raise InvalidInputError(f"backend 'proxsuite' has no solver choice (got {solver!r})")
+        return families[family].format(solver or defaults.get(family, ""))
     if family != "qp":
         raise InvalidInputError(f"unknown backend {family!r}; registered: {', '.join(registered_backends())}")
     if solver is None:
