@@ -42,16 +42,24 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
-from rcmqp.tasks import RCM, NullSpaceImpedance
+from rcmqp.solvers.registry import create_backend
+from rcmqp.tasks import RCM, FramePosition, NullSpaceImpedance
 
 TARGETS = {
-    "closed_form_step_over_T0": 5.0,
+    "closed_form_step_over_T0": 15.0,
+    "compiled_closed_form_step_over_T0": 2.5,
+    "compiled_qp_step_over_T0": 4.0,
     "qp_limits_step_over_T0": 7.0,
-    "p99_over_median": 3.0,
+    "p99_over_median": 2.0,
     "max_step_us": 1000.0,
-    "closed_form_sim_realtime_factor": 20.0,
+    "closed_form_sim_realtime_factor": 40.0,
 }
-"""The per-step speed targets (ratios measured in the same run)."""
+"""The per-step speed targets (ratios measured in the same run): numpy closed form ≤ 15·T0, compiled
+closed form ≤ 2.5·T0, compiled QP with torque, rate and joint limits ≤ 4·T0, p99 ≤ 2× median, the
+compiled closed-loop spiral (controller, safety layer, log, MuJoCo) ≥ 40× real time."""
+
+STACK_BACKENDS = ("closed-form", "closed-form-compiled", "qp-compiled-daqp")
+"""Backends timed on the paper's stack and on a 4-level one (the QP with the robot's four limits)."""
 
 SKIPPED = {
     "casadi-highs": "single solves of this 17-variable QP took from 0.3 s to over 40 s (HiGHS QP active set, "
@@ -454,6 +462,7 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     result["backends"] = backends
 
     # 4. Scaling: 1, 2, 3 arms in one model; 2 tasks per arm (RCM, tip) and 3 (+ elbow line).
+    result["stacks"] = stack_rows(settings, scenario, states)
     result["scaling"] = scaling(settings, scenario, arrays, factories)
     result["wall_time_s"] = time.perf_counter() - started
     result["ratios"] = ratios(result)
@@ -504,6 +513,43 @@ def scaling(settings: BenchSettings, scenario: SpiralScenario, arrays: dict, fac
     return rows
 
 
+def four_level_stack(robot, scenario: SpiralScenario) -> TaskStack:
+    """RCM; tip; the elbow (panda_link4) height held where it starts; posture."""
+    paper = scenario.stack(robot)
+    terms = ModelTerms(robot)
+    fid = terms.require("panda_link4")
+    terms.update(scenario.q0, np.zeros(robot.n), 0.0)
+    elbow = FramePosition("panda_link4", FixedPoint(terms.frame(fid).position.copy()), kp=50.0, axes="z",
+                          name="elbow")
+    return TaskStack([paper.levels[0], paper.levels[1], elbow, paper.posture])
+
+
+def stack_rows(settings: BenchSettings, scenario: SpiralScenario, states: States) -> list[dict]:
+    """The numpy and compiled closed forms and the compiled QP with limits on the paper's stack
+    (RCM; tip; posture) and on a 4-level stack (RCM; tip; elbow height; posture), over the
+    replayed spiral states; ratios to T0 timed right before each step."""
+    robot = scenario.robot()
+    rows = []
+    stacks = (("paper (2 levels)", scenario.stack), ("4 levels", lambda r: four_level_stack(r, scenario)))
+    for label, make_stack in stacks:
+        row = {"stack": label}
+        reference = None
+        for name in STACK_BACKENDS:
+            try:
+                ctrl = Controller(robot, make_stack(robot), create_backend(name))
+                ctrl.reset(scenario.q0)
+                times = time_steps(ctrl, states, f"{label}: {name}", settings.progress)
+            except Exception as err:  # recorded, not fatal
+                row[name] = {"error": f"{type(err).__name__}: {err}"}
+                continue
+            reference = times.tau if reference is None else reference
+            entry = summary(times, reference)
+            row[name] = {k: entry[k] for k in ("T0_us", "step_median_us", "step_p99_us", "step_over_T0",
+                                               "p99_over_median", "max_rel_diff_vs_closed_form", "status_counts")}
+        rows.append(row)
+    return rows
+
+
 def ratios(result: dict) -> dict:
     """Each target's measured value and whether it is met."""
     b = result["backends"]
@@ -527,11 +573,20 @@ def ratios(result: dict) -> dict:
     if cc is not None and "error" not in cc:
         out["compiled_closed_form_step_over_T0"] = {
             "value": cc["step_median_us"] / min(cc["T0_us"], result["T0_standalone_us"]),
-            "interleaved": cc["step_over_T0"], "target": TARGETS["closed_form_step_over_T0"]}
+            "interleaved": cc["step_over_T0"], "target": TARGETS["compiled_closed_form_step_over_T0"]}
         out["compiled_closed_form_p99_over_median"] = {"value": cc["p99_over_median"],
                                                        "target": TARGETS["p99_over_median"]}
         out["compiled_closed_form_sim_realtime_factor"] = {
             "value": cc["sim_realtime_factor"], "target": TARGETS["closed_form_sim_realtime_factor"], "larger": True}
+    for row in result.get("stacks", []):
+        for name, target in (("closed-form", "closed_form_step_over_T0"),
+                             ("closed-form-compiled", "compiled_closed_form_step_over_T0"),
+                             ("qp-compiled-daqp", "compiled_qp_step_over_T0")):
+            e = row.get(name, {})
+            if "error" not in e and e:
+                out[f"{row['stack']}: {name} step/T0"] = {"value": e["step_over_T0"], "target": TARGETS[target]}
+                out[f"{row['stack']}: {name} p99/median"] = {"value": e["p99_over_median"],
+                                                             "target": TARGETS["p99_over_median"]}
     if best_qp is not None:
         out["best_qp_with_limits_step_over_T0"] = {"value": best_qp[1]["step_over_T0"], "backend": best_qp[0],
                                                    "target": TARGETS["qp_limits_step_over_T0"]}
@@ -591,6 +646,16 @@ def markdown(result: dict) -> str:
         t0 = row.get("T0_us", float("nan"))
         head = f"| {row['arms']} | {row['joints']} | {row['tasks_per_arm']} | {t0:.2f} | "
         lines.append(head + " | ".join(cells) + " |")
+    lines += ["", "Stacks (replayed spiral states; ×T0 to T0 timed right before each step):", "",
+              "| stack | " + " | ".join(f"{b} median [µs] | p99 [µs] | ×T0" for b in STACK_BACKENDS) + " |",
+              "|" + "---|" * (1 + 3 * len(STACK_BACKENDS))]
+    for row in result.get("stacks", []):
+        cells = []
+        for b in STACK_BACKENDS:
+            e = row.get(b, {})
+            cells += (["error", "", ""] if "error" in e or not e else
+                      [_f(e["step_median_us"]), _f(e["step_p99_us"]), _f(e["step_over_T0"])])
+        lines.append(f"| {row['stack']} | " + " | ".join(cells) + " |")
     lines += ["", "Targets:", "", "| target | measured | limit | met |", "|---|---|---|---|"]
     for name, r in result["ratios"].items():
         extra = f" ({r['backend']})" if "backend" in r else ""
