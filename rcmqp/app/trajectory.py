@@ -73,21 +73,28 @@ class Spiral:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "start", _vector3(self.start, "Spiral.start"))
+        object.__setattr__(self, "_start", tuple(self.start.tolist()))
         if not self.radius > 0 or not self.turns > 0:
             raise InvalidInputError("Spiral radius and turns must be positive")
         if self.direction not in (-1.0, 1.0):
             raise InvalidInputError("Spiral direction must be +1 or -1")
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = np.empty(9)
+        self.write(t, out)
+        return out[:3], out[3:6], out[6:]
+
+    def write(self, t: float, out: np.ndarray) -> None:
+        """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²], without allocating (the control step's path)."""
         s, ds, dds = self.profile(t)
         theta_total = 2 * math.pi * self.turns
         th, dth, ddth = theta_total * s, theta_total * ds, theta_total * dds
         r, kz = self.radius, self.direction * self.pitch / (2 * math.pi)
         c, sn = math.cos(th), math.sin(th)  # on Python floats: a third of np.cos's call cost
-        p = self.start + np.array([r * (c - 1.0), r * sn, kz * th])
-        v = np.array([-r * sn * dth, r * c * dth, kz * dth])
-        a = np.array([-r * (c * dth * dth + sn * ddth), r * (-sn * dth * dth + c * ddth), kz * ddth])
-        return p, v, a
+        x0, y0, z0 = self._start
+        out[:] = (x0 + r * (c - 1.0), y0 + r * sn, z0 + kz * th,
+                  -r * sn * dth, r * c * dth, kz * dth,
+                  -r * (c * dth * dth + sn * ddth), r * (-sn * dth * dth + c * ddth), kz * ddth)
 
 
 @dataclass(frozen=True)
@@ -101,6 +108,11 @@ class FixedPoint:
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.position, np.zeros(3), np.zeros(3)
+
+    def write(self, t: float, out: np.ndarray) -> None:
+        """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²]."""
+        out[:3] = self.position
+        out[3:] = 0.0
 
 
 @dataclass(frozen=True)

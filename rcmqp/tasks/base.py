@@ -90,7 +90,8 @@ def cached_concat(owner: object, arrays: tuple[np.ndarray, ...]) -> np.ndarray:
 class PointSignal:
     """(p, ṗ, p̈) of a point trajectory t -> (p, v, a), written into one preallocated (9,) vector
     [m, m/s, m/s²]. The first call checks the callable's output (three finite 3-vectors) and
-    raises an error naming the task; later calls only copy (the control step's budget)."""
+    raises an error naming the task; later calls only copy (the control step's budget), or call
+    the trajectory's ``write(t, out)`` where it has one."""
 
     def __init__(self, task: str, what: str, trajectory) -> None:
         if not callable(trajectory):
@@ -98,10 +99,14 @@ class PointSignal:
         self.task, self.what, self.trajectory = task, what, trajectory
         self.out = np.zeros(9)
         self._checked = False
+        self._write = getattr(trajectory, "write", None)  # the trajectory's allocation-free form, if any
 
     def __call__(self, t: float) -> np.ndarray:
         if not self._checked:
             return self._first(t)
+        if self._write is not None:
+            self._write(t, self.out)
+            return self.out
         p, v, a = self.trajectory(t)
         out = self.out
         out[0:3] = p

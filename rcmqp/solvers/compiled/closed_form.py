@@ -58,6 +58,8 @@ class CompiledStep:
         stack = trace.stack
         self.signal_tasks = [(t, trace.signal_slices[t.name]) for t in stack.row_tasks if t.signal_size]
         self.param_tasks = [(t, trace.param_slices[t.name]) for t in stack.tasks]
+        self._last_params: list = [None] * len(self.param_tasks)  # copied again only when a task replaced them
+        self._adopted: ModelTerms | None = None
         self.data_views = {"M": data.M, "Minv": data.Minv, "h": data.nle, "g": data.g}
 
     def evaluate(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float):
@@ -71,12 +73,19 @@ class CompiledStep:
         self.state[n:] = dq
         for task, sl in self.signal_tasks:
             self.signals[sl] = task.signal(t)
-        for task, sl in self.param_tasks:
-            self.params[sl] = task.parameters()
+        last = self._last_params
+        for i, (task, sl) in enumerate(self.param_tasks):
+            params = task.parameters()
+            if params is not last[i]:
+                self.params[sl] = params
+                last[i] = params
         self.bound.call()
         problem = self.traced.problem
         problem.t = t
-        terms.adopt(q, dq, t, self.data_views, self.traced.frames)
+        if self._adopted is not terms:  # views: handed over once
+            terms.adopt(q, dq, t, self.data_views, self.traced.frames)
+            self._adopted = terms
+        terms.q, terms.dq, terms.t = q, dq, t
         return problem
 
 
