@@ -42,7 +42,7 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
-from rcmqp.solvers.registry import create_backend
+from rcmqp.solvers.registry import create_backend, registered_backends
 from rcmqp.tasks import RCM, FramePosition, NullSpaceImpedance
 
 TARGETS = {
@@ -62,7 +62,7 @@ STACK_BACKENDS = ("closed-form", "closed-form-compiled", "qp-compiled-daqp")
 """Backends timed on the paper's stack and on a 4-level one (the QP with the robot's four limits)."""
 
 SKIPPED = {
-    "casadi-highs": "single solves of this 17-variable QP took from 0.3 s to over 40 s (HiGHS QP active set, "
+    "qp-casadi-highs": "single solves of this 17-variable QP took from 0.3 s to over 40 s (HiGHS QP active set, "
                     "iteration counts in the millions) in a trial run: unusable at 1 kHz; --include-slow times it",
 }
 """Backends left out of the default run, with the reason (seen, not guessed)."""
@@ -226,43 +226,9 @@ def summary(times: StepTimes, reference_tau: np.ndarray | None) -> dict:
 # ---- backends --------------------------------------------------------------------------------
 
 
-def _proxsuite_cold(**options) -> Backend:
-    """The persistent proxsuite backend without warm start (no initial guess each solve)."""
-    import proxsuite
-
-    from rcmqp.solvers.qp.proxsuite_backend import ProxsuiteBackend
-
-    class ColdProxsuite(ProxsuiteBackend):
-        def _setup(self, form) -> None:
-            super()._setup(form)
-            self.qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.NO_INITIAL_GUESS
-
-    backend = ColdProxsuite(**options)
-    backend.name = "qp-proxsuite-cold"
-    return backend
-
-
 def qp_backends() -> dict[str, Callable[..., Backend]]:
-    """Factories ``options -> Backend`` of every QP backend installed, by a short name; empty if
-    the QP backends are not available."""
-    try:
-        from rcmqp.solvers.registry import available_solvers, make_backend
-    except ImportError:
-        return {}
-    out: dict[str, Callable[..., Backend]] = {
-        "proxsuite-warm": lambda **o: make_backend("proxsuite", **o),
-        "proxsuite-cold": _proxsuite_cold,
-    }
-    solvers = available_solvers()
-    for s in solvers.get("qpsolvers", []):
-        out[f"qpsolvers-{s}"] = lambda s=s, **o: make_backend("qpsolvers", solver=s, **o)
-    for p in solvers.get("casadi", []):
-        out[f"casadi-{p}"] = lambda p=p, **o: make_backend("casadi", solver=p, **o)
-    # QP data from one compiled casadi Function + conic, fused step (rcmqp.solvers.compiled.qp)
-    for p in ("daqp", "qpoases"):
-        if p in solvers.get("casadi", []):
-            out[f"compiled-qp-{p}"] = lambda p=p, **o: make_backend("compiled-qp", solver=p, **o)
-    return out
+    """Factories ``options -> Backend`` of every QP backend of the registry, by its registered name."""
+    return {name: factory for name, factory in registered_backends().items() if name.startswith("qp-")}
 
 
 def limit_options(variant: str, limits: JointLimits, active_scale: float) -> dict:
@@ -469,7 +435,7 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     return result
 
 
-SCALING_BACKENDS = ("closed-form", "closed-form-compiled", "proxsuite-warm", "compiled-qp-daqp")
+SCALING_BACKENDS = ("closed-form", "closed-form-compiled", "qp-proxsuite", "qp-compiled-daqp")
 """Backends timed on 1..3 arms: the closed form (numpy and compiled) and QPs with the FR3 limits."""
 
 
