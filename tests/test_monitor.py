@@ -92,3 +92,17 @@ def test_stopped_simulation_writes_metrics_with_the_reason_and_exits_non_zero(tm
 def test_bad_monitor_settings(kwargs, match):
     with pytest.raises(InvalidInputError, match=match):
         TaskSpaceMonitor(**kwargs)
+
+
+def test_the_monitor_watches_every_tool_s_rcm():
+    """On a platform the monitor takes the largest residual over every RCM task, not the first."""
+    from types import SimpleNamespace
+
+    from rcmqp.runtime.loop import _worst_rcm
+    from rcmqp.runtime.safety import TaskSpaceMonitor
+
+    log = SimpleNamespace(rcm_residual=np.array([[1e-4, 0.0]]),
+                          task_errors={"left/rcm": np.array([[1e-4, 0.0]]), "right/rcm": np.array([[0.0, 8e-3]])})
+    worst = _worst_rcm(log, ["left/rcm", "right/rcm"], 0)
+    np.testing.assert_array_equal(worst, [0.0, 8e-3])
+    assert "RCM residual 8.00 mm" in TaskSpaceMonitor().check(worst, np.zeros(3))

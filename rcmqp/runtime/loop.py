@@ -18,6 +18,7 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
+from rcmqp.tasks.rcm import RCM
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
@@ -132,6 +133,16 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
     return note
 
 
+def _worst_rcm(log: RunLog, rcm_names: list[str], k: int) -> np.ndarray:
+    """The largest RCM residual [m] of step k over every RCM task of the stack (one per tool)."""
+    worst = log.rcm_residual[k]
+    for name in rcm_names[1:]:
+        residual = log.task_errors[name][k]
+        if residual.dot(residual) > worst.dot(worst):
+            worst = residual
+    return worst
+
+
 def run_loop(
     controller: Controller,
     io: RobotIO,
@@ -168,6 +179,7 @@ def run_loop(
     robot_end = getattr(io, "finish", None) is not None
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
+    rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)]  # every tool's
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
@@ -191,7 +203,7 @@ def run_loop(
             controller.command_sent(command)
             write_done = time.perf_counter()
             log.record(k, controller, command, elapsed, io)
-            reason = safety.check_task(log.rcm_residual[k], log.p_tip[k])
+            reason = safety.check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
             if reason is not None:
                 raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
