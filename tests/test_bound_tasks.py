@@ -19,26 +19,12 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM, InsertionDepth, TipTracking, WorkspaceBox
 from tests.conftest import random_state, tool_points
-from tests.test_rcm import TOL_ACC, TOL_RATE, H, QuadraticPoint
-
-
-def _bounds_along(robot, task, q0, dq0, ddq, t):
-    terms = ModelTerms(robot)
-    task.bind(terms)
-    terms.update(q0 + dq0 * t + 0.5 * ddq * t * t, dq0 + ddq * t, t)
-    return task.evaluate(terms, NUMPY)[1]
+from tests.test_rcm import QuadraticPoint, check_along
 
 
 def _check_bounds(robot, task, q0, dq0, ddq):
     """Richardson central differences of the bounded value (as for the RCM rows)."""
-    rows = _bounds_along(robot, task, q0, dq0, ddq, 0.0)
-    x = {k: _bounds_along(robot, task, q0, dq0, ddq, k * H).value for k in (-2, -1, 1, 2)}
-    x[0] = rows.value
-    rate = [(x[k] - x[-k]) / (2 * k * H) for k in (1, 2)]
-    acc = [(x[k] - 2 * x[0] + x[-k]) / (k * H) ** 2 for k in (1, 2)]
-    np.testing.assert_allclose(rows.rate, (4 * rate[0] - rate[1]) / 3, atol=TOL_RATE)
-    np.testing.assert_allclose(rows.jacobian @ ddq + rows.bias, (4 * acc[0] - acc[1]) / 3, atol=TOL_ACC)
-    return rows
+    return check_along(robot, task, q0, dq0, ddq, 1, "value", "rate")
 
 
 @settings(max_examples=25, deadline=None)

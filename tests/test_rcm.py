@@ -33,30 +33,29 @@ class QuadraticPoint:
         return self.p0 + self.v * t + 0.5 * self.a * t * t, self.v + self.a * t, self.a
 
 
-def _rows_along(robot, task, q0, dq0, ddq, t):
-    """Task rows at the state reached at time t along q(t) = q0 + dq0 t + ddq t²/2."""
+def evaluated_along(robot, task, q0, dq0, ddq, t):
+    """(rows, bounds) of ``task`` at the state reached at time t along q(t) = q0 + dq0 t + ddq t²/2."""
     terms = ModelTerms(robot)
     task.bind(terms)
     terms.update(q0 + dq0 * t + 0.5 * ddq * t * t, dq0 + ddq * t, t)
-    return task.evaluate(terms, NUMPY)[0]
+    return task.evaluate(terms, NUMPY)
+
+
+def check_along(robot, task, q0, dq0, ddq, which: int, value: str, rate: str):
+    """Check ``rate`` and ``jacobian @ ddq + bias`` of the task's rows (which=0) or bounds (which=1)
+    against Richardson central differences of ``value`` along the path; returns the rows at t = 0."""
+    rows = evaluated_along(robot, task, q0, dq0, ddq, 0.0)[which]
+    x = {k: getattr(evaluated_along(robot, task, q0, dq0, ddq, k * H)[which], value) for k in (-2, -1, 1, 2)}
+    x[0] = getattr(rows, value)
+    rates = [(x[k] - x[-k]) / (2 * k * H) for k in (1, 2)]
+    accs = [(x[k] - 2 * x[0] + x[-k]) / (k * H) ** 2 for k in (1, 2)]
+    np.testing.assert_allclose(getattr(rows, rate), (4 * rates[0] - rates[1]) / 3, atol=TOL_RATE)
+    np.testing.assert_allclose(rows.jacobian @ ddq + rows.bias, (4 * accs[0] - accs[1]) / 3, atol=TOL_ACC)
+    return rows
 
 
 def _check_rows(robot, task, q0, dq0, ddq):
-    rows = _rows_along(robot, task, q0, dq0, ddq, 0.0)
-    x = {k: _rows_along(robot, task, q0, dq0, ddq, k * H).error for k in (-2, -1, 1, 2)}
-    x[0] = rows.error
-
-    def rate(k: int) -> np.ndarray:
-        return (x[k] - x[-k]) / (2 * k * H)
-
-    def acc(k: int) -> np.ndarray:
-        return (x[k] - 2 * x[0] + x[-k]) / (k * H) ** 2
-
-    rate_fd = (4 * rate(1) - rate(2)) / 3
-    acc_fd = (4 * acc(1) - acc(2)) / 3
-    np.testing.assert_allclose(rows.error_rate, rate_fd, atol=TOL_RATE)
-    np.testing.assert_allclose(rows.jacobian @ ddq + rows.bias, acc_fd, atol=TOL_ACC)
-    return rows
+    return check_along(robot, task, q0, dq0, ddq, 0, "error", "error_rate")
 
 
 @settings(max_examples=25, deadline=None)
