@@ -15,7 +15,6 @@ the paper reconstructs them from the robot state.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -23,14 +22,13 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from rcmqp.app.metrics import joint_limit_figures, summarize
 from rcmqp.app.plots import plot_run
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import metrics_table, write_json
-from rcmqp.app.watch import Watch, record, watched
+from rcmqp.app.session import metrics_table, run_simulation, write_json
+from rcmqp.app.watch import Watch, record
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
+from rcmqp.runtime.loop import SimulatedRobot
 from rcmqp.sim.scene import JointRealism
 from rcmqp.sim.sensing import FR3_SENSING, IDEAL_SENSING, SensedRobot, Sensing
 from rcmqp.sim.simulation import ExternalForce
@@ -206,17 +204,9 @@ def simulate_case(
     io = SimulatedRobot(simulation)
     if realism.sensing.active:
         io = SensedRobot(io, realism.sensing)
-    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
-    start = time.perf_counter()
-    with watched(io, simulation, scenario, watch) as watched_io:
-        run_loop_until_stopped(controller, watched_io, scenario.steps, log, progress)
-    wall = time.perf_counter() - start
-    arrays = log.arrays()
-    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
-    limits = controller.robot.limits
-    metrics.update(joint_limit_figures(arrays, limits.q_min, limits.q_max, limits.dq_max))
+    arrays, metrics = run_simulation(controller, io, simulation, scenario, progress, watch)
     metrics.update(
         case=name, realism=realism.describe(), observer_gain=observer_gain,
         trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,

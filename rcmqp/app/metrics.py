@@ -96,3 +96,13 @@ def _nanmax(x: np.ndarray) -> float | None:
     if x.size == 0 or np.all(np.isnan(x)):
         return None
     return float(np.nanmax(np.abs(x)))
+
+
+def run_metrics(log: dict[str, np.ndarray], dt: float, wall_time: float, controller: str, alpha: float,
+                limits) -> dict:
+    """:func:`summarize` plus the limit figures against ``limits`` (a JointLimits): what every run
+    writes to metrics.json, in simulation, in the experiments and on the robot."""
+    metrics = summarize(log, dt, wall_time, controller, alpha)
+    metrics.update(limit_violations(log, dt, limits.tau_max, limits.tau_rate_max))
+    metrics.update(joint_limit_figures(log, limits.q_min, limits.q_max, limits.dq_max))
+    return metrics

@@ -31,7 +31,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.optimize import least_squares
 
-from rcmqp.app.metrics import limit_violations, summarize
+from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_platform
 from rcmqp.app.scenarios import posture
 from rcmqp.app.session import write_json
@@ -312,9 +312,7 @@ def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platfor
                      wall: float) -> dict:
     """Whole-run metrics plus, per arm (keys prefixed ``<arm>/``), its RCM residual and tip error
     [m], the simulated trocar-to-shaft distance [m] and its torques [N m]; and the clearance."""
-    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, float("nan"))
-    limits = platform.limits
-    metrics.update(limit_violations(arrays, scenario.dt, limits.tau_max, limits.tau_rate_max))
+    metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, float("nan"), platform.limits)
     for arm in platform.arms:
         n = arm.name
         rcm, tip = arrays[f"error:rcm_{n}"], arrays[f"error:tip_{n}"]

@@ -2,34 +2,20 @@
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import time
 from pathlib import Path
 
-from rcmqp.app.metrics import joint_limit_figures, limit_violations, summarize
+from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch, record, watched
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.log import RunLog, write_json
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
 from rcmqp.solvers.base import Backend
-
-
-def write_json(path: Path, data: dict) -> None:
-    """Write JSON atomically (temporary file, then rename; no temporary file is left on failure)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def prepare_out(out: str | Path, option: str = "--out") -> Path:
@@ -44,6 +30,23 @@ def prepare_out(out: str | Path, option: str = "--out") -> Path:
     except OSError as err:
         raise InvalidInputError(f"{option} {str(out)!r} is not a writable directory: {err.strerror or err}") from None
     return out
+
+
+def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
+                   watch: Watch | None = None, limits: JointLimits | None = None) -> tuple[dict, dict]:
+    """The one loop → log → metrics path of every simulated run: ``controller`` against ``io`` (the
+    simulated robot, possibly behind sensing effects) for the scenario's steps, watched live or
+    recorded as ``watch`` asks; (log arrays, metrics), metrics against ``limits`` (default the
+    controller robot's)."""
+    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
+    start = time.perf_counter()
+    with watched(io, simulation, scenario, watch) as watched_io:
+        run_loop_until_stopped(controller, watched_io, scenario.steps, log, progress)
+    wall = time.perf_counter() - start
+    arrays = log.arrays()
+    metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
+                          limits or controller.robot.limits)
+    return arrays, metrics
 
 
 def simulate(
@@ -62,16 +65,8 @@ def simulate(
     ``metrics["stop_step"]`` set.
     """
     controller, simulation = scenario.build(backend, controller_robot)
-    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
-    start = time.perf_counter()
-    with watched(SimulatedRobot(simulation), simulation, scenario, watch) as io:
-        run_loop_until_stopped(controller, io, scenario.steps, log, progress)
-    wall = time.perf_counter() - start
-    arrays = log.arrays()
-    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha)
-    limits = limits or controller.robot.limits
-    metrics.update(limit_violations(arrays, scenario.dt, limits.tau_max, limits.tau_rate_max))
-    metrics.update(joint_limit_figures(arrays, limits.q_min, limits.q_max, limits.dq_max))
+    arrays, metrics = run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch,
+                                     limits)
     if controller.backend.name not in ("closed-form",) and "status" in arrays:
         metrics["qp_status_counts"] = metrics["status_counts"]
     return arrays, metrics

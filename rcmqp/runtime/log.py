@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -134,3 +135,17 @@ class RunLog:
             if os.path.exists(tmp):
                 os.unlink(tmp)
         return path
+
+
+def write_json(path: str | Path, data: dict) -> None:
+    """Write JSON atomically (temporary file, then rename; no temporary file is left on failure)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)

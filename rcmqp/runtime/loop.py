@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rcmqp.runtime.controller import Controller
-from rcmqp.runtime.log import RunLog
+from rcmqp.runtime.log import RunLog, write_json
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
 from rcmqp.tasks.rcm import RCM
@@ -272,11 +272,8 @@ def run_session(
     writes ``log.npz`` (also, atomically, when the run stops early or is interrupted: the log so far)
     and ``metrics.json``; an early stop still raises after writing.
     """
-    import json
-    import os
-    import tempfile
 
-    from rcmqp.app.metrics import joint_limit_figures, limit_violations, summarize
+    from rcmqp.app.metrics import run_metrics
 
     steps += round(safety.ramp_time / io.dt)
     log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
@@ -286,25 +283,14 @@ def run_session(
     def metrics() -> dict:
         arrays = log.arrays()
         wall = float(np.sum(safety.timing.period)) if safety.timing.period else 0.0
-        result = summarize(arrays, io.dt, wall, controller.backend.name, alpha) if log.count else {"steps": 0}
-        if log.count:
-            limits = controller.robot.limits
-            result.update(limit_violations(arrays, io.dt, limits.tau_max, limits.tau_rate_max))
-            result.update(joint_limit_figures(arrays, limits.q_min, limits.q_max, limits.dq_max))
+        result = (run_metrics(arrays, io.dt, wall, controller.backend.name, alpha, controller.robot.limits)
+                  if log.count else {"steps": 0})
         result["safety"] = safety.report()
         missed = getattr(io, "missed", getattr(io, "lost_cycles", None))
         if missed is not None:
             result["missed_cycles"] = int(missed)
         if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=out, suffix=".json.tmp")
-            try:
-                with os.fdopen(fd, "w") as f:
-                    json.dump(result, f, indent=2)
-                os.replace(tmp, out / "metrics.json")
-            finally:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
+            write_json(out / "metrics.json", result)
         return result
 
     try:
