@@ -55,20 +55,8 @@ class NumpyOps:
         return np.vstack(parts)
 
     @staticmethod
-    def hstack(parts: list) -> np.ndarray:
-        return np.hstack(parts)
-
-    @staticmethod
     def zeros(rows: int, cols: int | None = None) -> np.ndarray:
         return np.zeros(rows) if cols is None else np.zeros((rows, cols))
-
-    @staticmethod
-    def eye(n: int) -> np.ndarray:
-        return np.eye(n)
-
-    @staticmethod
-    def diag(v: Any) -> np.ndarray:
-        return np.diag(v)
 
     @staticmethod
     def skew(d: Any) -> np.ndarray:
@@ -157,20 +145,8 @@ class CasadiOps:
         return ca.vertcat(*parts)
 
     @staticmethod
-    def hstack(parts: list) -> ca.SX:
-        return ca.horzcat(*parts)
-
-    @staticmethod
     def zeros(rows: int, cols: int | None = None) -> ca.SX:
         return ca.SX.zeros(rows, 1 if cols is None else cols)
-
-    @staticmethod
-    def eye(n: int) -> ca.SX:
-        return ca.SX.eye(n)
-
-    @staticmethod
-    def diag(v: Any) -> ca.SX:
-        return ca.diag(v)
 
     @staticmethod
     def skew(d: Any) -> ca.SX:
