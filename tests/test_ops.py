@@ -27,8 +27,10 @@ def test_primitives_agree(seed):
     np.testing.assert_allclose(_casadi(CASADI.cross, a, b)[0].ravel(), NUMPY.cross(a, b), atol=1e-15)
     np.testing.assert_allclose(NUMPY.skew(a) @ b, NUMPY.cross(a, b), atol=1e-15)
     rows, matrix = rng.standard_normal((2, 7)), rng.standard_normal((7, 7))
+    # a sum of ~50 signed O(1) products: absolute round-off ~1e-14 each, whatever the (possibly
+    # cancelling) result
     np.testing.assert_allclose(_casadi(CASADI.max_quadratic_form, rows, matrix)[0].item(),
-                               NUMPY.max_quadratic_form(rows, matrix), rtol=1e-13)
+                               NUMPY.max_quadratic_form(rows, matrix), rtol=0, atol=1e-12)
 
 
 @settings(max_examples=100, deadline=None)
