@@ -96,6 +96,10 @@ def _assert_same_problem(problem, expected, t):
         np.testing.assert_allclose(level.acc_des, ref.acc_des, rtol=0, atol=round_off * scale)
         np.testing.assert_allclose(level.inertia, ref.inertia, rtol=0, atol=round_off * np.abs(ref.inertia).max())
     np.testing.assert_allclose(problem.tau0, expected.tau0, rtol=0, atol=1e-12)
+    # M⁻¹ by the traced LDLᵀ against pinocchio's Cholesky: round-off times cond(M)
+    minv_scale = np.abs(expected.Minv).max()
+    np.testing.assert_allclose(problem.Minv, expected.Minv, rtol=0,
+                               atol=ROUND_OFF * np.linalg.cond(expected.M) * minv_scale)
 
 
 def test_jit_compiled_function_matches(robot):
@@ -201,3 +205,26 @@ def test_simulation_log_matches_the_closed_form():
     for name in ("constraint_acc_error", "task_acc_error"):
         assert np.all(np.abs(comp[name]) < 1e-9), name
         np.testing.assert_allclose(comp[name], ref[name], rtol=0, atol=1e-11, err_msg=name)
+
+
+def test_python_signals_and_assigned_parameters_are_used(robot):
+    """A trajectory without a traced formula (a plain callable) is evaluated in Python each step,
+    and a gain assigned directly (not through set_gains) is read at the next step."""
+    rng = np.random.default_rng(6)
+    q, dq = random_state(robot, rng)
+    p_r, p_t, _ = tool_points(robot, q)
+    spiral = Spiral(p_t)
+    tip = TipTracking(lambda t: spiral(t), kp=800.0)  # on purpose a plain callable: no .expression
+    stack = TaskStack([RCM(FixedPoint(p_t + 0.5 * (p_r - p_t))), tip, NullSpaceImpedance()])
+    compiled = Controller(robot, stack, CompiledClosedForm(jit=False))
+    assert "tip" not in compiled.backend._trace.traced_signals
+    assert "rcm" in compiled.backend._trace.traced_signals
+    reference = Controller(robot, stack, ClosedForm())
+    reference.reset(q)
+    for t in (3.0, 7.5):  # the spiral moves between them
+        assert _rel(compiled(q, dq, t), reference(q, dq, t)) < _tolerance(reference.problem)
+    before = compiled(q, dq, 7.5)
+    tip.kp = np.full(3, 3000.0)
+    after = compiled(q, dq, 7.5)
+    assert _rel(after, before) > 1e-3
+    assert _rel(after, reference(q, dq, 7.5)) < _tolerance(reference.problem)

@@ -87,12 +87,14 @@ def test_compiled_qp_equals_the_numpy_qp(robot, kind, plugin, seed, scale):
         q = q + 1e-3 * dq
 
 
+@pytest.mark.parametrize("closed_form_first", [True, False])
 @pytest.mark.parametrize("plugin", PLUGINS)
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(seed=st.integers(0, 2**32 - 1))
-def test_inactive_limits_give_the_closed_form_torque(robot, plugin, seed):
+def test_inactive_limits_give_the_closed_form_torque(robot, plugin, closed_form_first, seed):
     """Three levels, limits x10 and the closed form's acceleration strictly inside the joint rows:
-    the compiled QP returns the closed-form torque."""
+    the compiled QP returns the closed-form torque, certified without a solve (closed_form_first)
+    or solved."""
     q, dq, trocar, target, elbow = _state(robot, seed)
     stack = _stack("three", trocar, target, elbow)
     reference = Controller(robot, stack)
@@ -106,10 +108,12 @@ def test_inactive_limits_give_the_closed_form_torque(robot, plugin, seed):
     qdd = problem.Minv @ (tau_cf - problem.h)
     assume(reference.backend.status == "ok" and np.all(np.abs(tau_cf) < 0.99 * 10.0 * robot.limits.tau_max))
     assume(np.all(qdd > 0.99 * form.acc_lo) and np.all(qdd < 0.99 * form.acc_hi) and not form.joint_rows_widened)
-    compiled = Controller(robot, stack, CompiledQP(plugin, limits=limits, rate_from_zero=False, jit=False))
+    compiled = Controller(robot, stack, CompiledQP(plugin, limits=limits, rate_from_zero=False, jit=False,
+                                                   closed_form_first=closed_form_first))
     compiled.reset(q)
     tau = compiled(q, dq, 0.0)
     assert compiled.backend.status == "solved"
+    assert compiled.backend._qp.stage == ("closed-form" if closed_form_first else "weighted")
     assert np.linalg.norm(tau - tau_cf) <= 1e-9 * np.linalg.norm(tau_cf)
 
 

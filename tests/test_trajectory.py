@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 
-from rcmqp.app.trajectory import SinusoidalPoint, Spiral, TrapezoidalProfile
+from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral, TrapezoidalProfile
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import CASADI
 
 
 def test_trapezoid_boundaries_and_continuity():
@@ -49,3 +51,18 @@ def test_bad_profile():
         TrapezoidalProfile(0.0)
     with pytest.raises(InvalidInputError, match="accel_fraction"):
         TrapezoidalProfile(1.0, 0.7)
+
+
+@pytest.mark.parametrize("traj", [
+    Spiral(np.array([0.3, 0.0, 0.2]), turns=4.0),
+    SinusoidalPoint(np.array([0.3, 0.0, 0.2]), 0.04, 0.2, axis=(1.0, 2.0, -1.0)),
+    FixedPoint(np.array([0.3, -0.1, 0.2])),
+])
+def test_traced_formula_equals_the_numerical_one(traj):
+    """The formula the compiled step traces gives what traj(t) gives, also on the profile's phase
+    boundaries (0, 4, 16, 20 s) and outside [0, T]."""
+    t = ca.SX.sym("t")
+    traced = ca.Function("traj", [t], [ca.vertcat(*traj.expression(CASADI, t))])
+    for time in (-1.0, 0.0, 1e-9, 2.5, 4.0, 4.0 + 1e-12, 9.3, 16.0, 19.9, 20.0, 23.0):
+        expected = np.concatenate(traj(time))
+        np.testing.assert_allclose(np.array(traced(time)).ravel(), expected, rtol=1e-15, atol=1e-15)

@@ -1,7 +1,10 @@
 """Reference trajectories: the paper's spiral for the tool tip, and trocar motions.
 
 Each trajectory is evaluated as ``traj(t) -> (p, v, a)``: position [m], velocity [m/s] and
-acceleration [m/s^2], each of shape (3,).
+acceleration [m/s^2], each of shape (3,). Its formula is written once, in :meth:`expression`,
+with the scalar functions of an ops namespace (``sin``, ``cos``, ``if_else``): evaluated on floats
+(:data:`~rcmqp.formulation.ops.FLOATS`) by ``traj(t)`` and ``traj.write(t, out)``, and traced on a
+casadi time symbol into the compiled control step, which then evaluates it in machine code.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import FLOATS
 
 
 def _vector3(value: np.ndarray, name: str) -> np.ndarray:
@@ -40,20 +44,25 @@ class TrapezoidalProfile:
 
     def __call__(self, t: float) -> tuple[float, float, float]:
         """s, ds/dt [1/s], d2s/dt2 [1/s^2] at time t [s] (held at the ends outside [0, T])."""
+        return self.expression(FLOATS, t)
+
+    def expression(self, ops, t):
+        """(s, ṡ, s̈) at t, in ``ops``' scalar functions (floats or a casadi symbol)."""
         T = self.duration
         ta = self.accel_fraction * T
         v = 1.0 / (T - ta)  # cruise rate so that s(T) = 1
         a = v / ta
-        if t <= 0:
-            return 0.0, 0.0, 0.0
-        if t < ta:
-            return 0.5 * a * t * t, a * t, a
-        if t <= T - ta:
-            return 0.5 * a * ta * ta + v * (t - ta), v, 0.0
-        if t < T:
-            r = T - t
-            return 1.0 - 0.5 * a * r * r, a * r, -a
-        return 1.0, 0.0, 0.0
+        r = T - t
+        phases = (  # (inside the phase, s, ṡ, s̈): rest, accelerate, cruise, decelerate
+            (t <= 0.0, 0.0, 0.0, 0.0),
+            (t < ta, 0.5 * a * t * t, a * t, a),
+            (t <= T - ta, 0.5 * a * ta * ta + v * (t - ta), v, 0.0),
+            (t < T, 1.0 - 0.5 * a * r * r, a * r, -a),
+        )
+        s, ds, dds = 1.0, 0.0, 0.0  # from T on
+        for inside, s_k, ds_k, dds_k in reversed(phases):  # the first phase that holds wins
+            s, ds, dds = ops.if_else(inside, s_k, s), ops.if_else(inside, ds_k, ds), ops.if_else(inside, dds_k, dds)
+        return s, ds, dds
 
 
 @dataclass(frozen=True)
@@ -80,21 +89,24 @@ class Spiral:
             raise InvalidInputError("Spiral direction must be +1 or -1")
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.empty(9)
-        self.write(t, out)
+        out = np.array(self.expression(FLOATS, t))
         return out[:3], out[3:6], out[6:]
 
     def write(self, t: float, out: np.ndarray) -> None:
         """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²], without allocating (the control step's path)."""
-        s, ds, dds = self.profile(t)
+        out[:] = self.expression(FLOATS, t)
+
+    def expression(self, ops, t) -> tuple:
+        """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""
+        s, ds, dds = self.profile.expression(ops, t)
         theta_total = 2 * math.pi * self.turns
         th, dth, ddth = theta_total * s, theta_total * ds, theta_total * dds
         r, kz = self.radius, self.direction * self.pitch / (2 * math.pi)
-        c, sn = math.cos(th), math.sin(th)  # on Python floats: a third of np.cos's call cost
+        c, sn = ops.cos(th), ops.sin(th)
         x0, y0, z0 = self._start
-        out[:] = (x0 + r * (c - 1.0), y0 + r * sn, z0 + kz * th,
-                  -r * sn * dth, r * c * dth, kz * dth,
-                  -r * (c * dth * dth + sn * ddth), r * (-sn * dth * dth + c * ddth), kz * ddth)
+        return (x0 + r * (c - 1.0), y0 + r * sn, z0 + kz * th,
+                -r * sn * dth, r * c * dth, kz * dth,
+                -r * (c * dth * dth + sn * ddth), r * (-sn * dth * dth + c * ddth), kz * ddth)
 
 
 @dataclass(frozen=True)
@@ -113,6 +125,10 @@ class FixedPoint:
         """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²]."""
         out[:3] = self.position
         out[3:] = 0.0
+
+    def expression(self, ops, t) -> tuple:
+        """The 9 scalars p, ṗ, p̈ (constants)."""
+        return (*self.position.tolist(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -134,7 +150,18 @@ class SinusoidalPoint:
             raise InvalidInputError("SinusoidalPoint.frequency must be non-negative [Hz]")
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        w = 2 * np.pi * self.frequency
-        s, c = np.sin(w * t), np.cos(w * t)
-        amp = self.amplitude * self.axis
-        return self.center + amp * s, amp * w * c, -amp * w * w * s
+        out = np.array(self.expression(FLOATS, t))
+        return out[:3], out[3:6], out[6:]
+
+    def write(self, t: float, out: np.ndarray) -> None:
+        """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²]."""
+        out[:] = self.expression(FLOATS, t)
+
+    def expression(self, ops, t) -> tuple:
+        """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""
+        w = 2 * math.pi * self.frequency
+        s, c = ops.sin(w * t), ops.cos(w * t)
+        amp = [self.amplitude * float(x) for x in self.axis]
+        center = self.center.tolist()
+        return (*(p + a * s for p, a in zip(center, amp, strict=True)), *(a * w * c for a in amp),
+                *(-a * w * w * s for a in amp))

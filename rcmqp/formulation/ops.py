@@ -9,10 +9,14 @@ casadi SX expressions (the compiled backends trace the whole step into one Funct
 
 Vectors are 1-D numpy arrays or SX columns; matrices are 2-D in both. ``ops.is_symbolic`` tells
 which one a formula is running on, for the rare branch that must differ (e.g. in-place work arrays).
+Scalar formulas of time (the trajectories behind the tasks' signals) use ``sin``, ``cos`` and
+``if_else`` only, so they also run on plain Python floats with :data:`FLOATS` (their per-step
+numerical form) and are traced into the compiled step with :data:`CASADI`.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import casadi as ca
@@ -74,6 +78,7 @@ class NumpyOps:
     maximum = staticmethod(np.maximum)
     sqrt = staticmethod(np.sqrt)
     abs = staticmethod(np.abs)
+    max_entry = staticmethod(np.max)
 
     @staticmethod
     def dot(a: Any, b: Any) -> Any:
@@ -93,6 +98,9 @@ class NumpyOps:
     def if_else(condition: Any, then: Any, otherwise: Any) -> Any:
         """Element-wise choice (both branches are evaluated)."""
         return np.where(condition, then, otherwise)
+
+    sin = staticmethod(np.sin)
+    cos = staticmethod(np.cos)
 
     @staticmethod
     def spd_inverse(matrix: np.ndarray, scale: float, threshold: float, max_damping: float
@@ -160,6 +168,7 @@ class CasadiOps:
     maximum = staticmethod(ca.fmax)
     sqrt = staticmethod(ca.sqrt)
     abs = staticmethod(ca.fabs)
+    max_entry = staticmethod(ca.mmax)
 
     @staticmethod
     def dot(a: Any, b: Any) -> ca.SX:
@@ -177,20 +186,24 @@ class CasadiOps:
     def if_else(condition: Any, then: Any, otherwise: Any) -> ca.SX:
         return ca.if_else(condition, then, otherwise)
 
+    sin = staticmethod(ca.sin)
+    cos = staticmethod(ca.cos)
+
     @staticmethod
     def spd_inverse(matrix: ca.SX, scale: Any, threshold: float, max_damping: float) -> tuple[ca.SX, ca.SX]:
         """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ give the damping
         (0 where well-conditioned), then one symbolic solve."""
         n = matrix.shape[0]
-        pivot = ca.fmax(ca.mmin(ca.vertcat(*_ldl_pivots(matrix))), 0.0)
+        pivot = ca.fmax(ca.mmin(ca.vertcat(*ldl_factor(matrix)[1])), 0.0)
         limit = threshold * scale
         ill = pivot < limit
         damping = ca.if_else(ill, max_damping * scale * (1.0 - pivot / limit) ** 2, 0.0)
         return ca.solve(matrix + damping * ca.SX.eye(n), ca.SX.eye(n)), ill
 
 
-def _ldl_pivots(matrix: ca.SX) -> list:
-    """Pivots d_j of A = L D Lᵀ (unit lower L), unrolled symbolically."""
+def ldl_factor(matrix: ca.SX) -> tuple[dict, list]:
+    """A = L D Lᵀ unrolled symbolically: the strictly lower entries of the unit lower L, keyed
+    (i, j), and the pivots d_j."""
     n = matrix.shape[0]
     low: dict[tuple[int, int], Any] = {}
     pivots: list = []
@@ -199,9 +212,24 @@ def _ldl_pivots(matrix: ca.SX) -> list:
         pivots.append(d)
         for i in range(j + 1, n):
             low[i, j] = (matrix[i, j] - sum((low[i, k] * low[j, k] * pivots[k] for k in range(j)), ca.SX(0))) / d
-    return pivots
+    return low, pivots
+
+
+class FloatOps:
+    """Python floats: the scalar formulas of time (trajectories), a few times faster than numpy's
+    scalar functions."""
+
+    is_symbolic = False
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
+
+    @staticmethod
+    def if_else(condition: bool, then: float, otherwise: float) -> float:
+        """Choice (both branches were evaluated by the caller, as in the array namespaces)."""
+        return then if condition else otherwise
 
 
 NUMPY = NumpyOps()
+FLOATS = FloatOps()
 CASADI = CasadiOps()
 Ops = NumpyOps | CasadiOps

@@ -114,6 +114,19 @@ class PointSignal:
         out[6:9] = a
         return out
 
+    def expression(self, ops, t) -> Any:
+        """The signal as a formula of the time ``t`` in ``ops`` (a (9,) vector), if the trajectory
+        writes its formula as ``expression(ops, t)`` (as rcmqp's trajectories do), else None (the
+        signal is then evaluated in Python each step)."""
+        formula = getattr(self.trajectory, "expression", None)
+        if formula is None:
+            return None
+        values = ops.vector(list(formula(ops, t)))
+        if values.shape[0] != 9:
+            raise InvalidInputError(f"{self.task}: {self.what}.expression must give 9 values (p, v, a), "
+                                    f"got {values.shape[0]}")
+        return values
+
     def _first(self, t: float) -> np.ndarray:
         try:
             parts = self.trajectory(t)
@@ -133,10 +146,20 @@ class PointSignal:
         return self.out
 
 
+PARAMETER_REVISION = [0]
+"""Counts assignments to public attributes of any task: a compiled step reads the tasks'
+:meth:`~RowTask.parameters` again when it changed."""
+
+
 class Task(ABC):
     """A task of the stack: bound once to a model, then evaluated every control step."""
 
     name: str = "task"
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        object.__setattr__(self, name, value)
+        if not name.startswith("_"):
+            PARAMETER_REVISION[0] += 1
 
     @abstractmethod
     def bind(self, terms: ModelTerms) -> None:
@@ -174,10 +197,15 @@ class RowTask(Task):
         """The task's time-dependent inputs at t [s] (``signal_size`` values)."""
         return np.zeros(0)
 
+    def signal_expression(self, ops, t: Any) -> Any:
+        """:meth:`signal` as a formula of the time ``t`` in ``ops``, or None (the default: the
+        compiled step then takes the signal from :meth:`signal` each step)."""
+        return None
+
     def parameters(self) -> np.ndarray:
-        """The task's parameters (gains first) as one vector, read every step. Rebuilt when a
-        parameter array is replaced (as :meth:`set_gains` does); arrays are not watched for
-        in-place edits."""
+        """The task's parameters (gains first) as one vector. The numpy path reads it every step,
+        a compiled step after any public attribute of a task was assigned (as :meth:`set_gains`
+        does); arrays are not watched for in-place edits."""
         return cached_concat(self, (self.kp, self.kd))
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:

@@ -65,6 +65,9 @@ class InsertionDepth(RowTask):
     def signal(self, t: float) -> np.ndarray:
         return self._signal(t)
 
+    def signal_expression(self, ops, t: Any) -> Any:
+        return self._signal.expression(ops, t)
+
     def parameters(self) -> np.ndarray:
         """length, d_min, d_max [m], speed_max [m/s], brake [m/s²]."""
         return self._params

@@ -69,12 +69,12 @@ class RCM(RowTask):
         self.frame = frame
         self.frames = (frame,)
         self.feed_forward = feed_forward
-        self.last_trocar: tuple[float, np.ndarray] | None = None
+        self._last_trocar: tuple[float, np.ndarray] | None = None
         """(t [s], p_c [m]) of the last :meth:`signal` evaluation, for logging without re-evaluating."""
 
     def trocar_position(self, t: float) -> np.ndarray:
         """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else evaluated."""
-        last = self.last_trocar
+        last = self._last_trocar
         if last is not None and last[0] == t:
             return last[1]
         return self.trocar_state(t)[0]
@@ -88,8 +88,14 @@ class RCM(RowTask):
         s = self._signal(t)
         if not self.feed_forward:
             s[3:] = 0.0
-        self.last_trocar = (t, s[:3])
+        self._last_trocar = (t, s[:3])  # private: a per-step cache, not a parameter
         return s
+
+    def signal_expression(self, ops, t: Any) -> Any:
+        s = self._signal.expression(ops, t)
+        if s is None or self.feed_forward:
+            return s
+        return ops.concat([s[:3], ops.zeros(6)])
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         m = self.size

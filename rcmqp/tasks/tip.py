@@ -49,6 +49,9 @@ class FramePosition(RowTask):
     def signal(self, t: float) -> np.ndarray:
         return self._signal(t)
 
+    def signal_expression(self, ops, t: Any) -> Any:
+        return self._signal.expression(ops, t)
+
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         f, m, axes = frames[0], self.size, self.axes
         kp, kd = params[:m], params[m:2 * m]

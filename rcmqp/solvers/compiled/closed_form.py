@@ -5,10 +5,11 @@ for every stack of equality tasks written to the task pattern (:mod:`rcmqp.tasks
 Function is traced from the same task rows and level algebra as :class:`ClosedForm`
 (:mod:`rcmqp.solvers.compiled.trace`), so both give the same torque to round-off.
 
-Per step: pinocchio's ``computeAllTerms`` and the Cholesky M⁻¹ into ``Data``, the tasks' signals
-and parameters (read every step, so :meth:`~rcmqp.tasks.base.RowTask.set_gains` and a new posture
-reference act at once) into two own arrays, then one call of the Function through a preallocated
-buffer, which reads ``Data`` in place and writes τ and the step's problem. With ``jit=True``
+Per step: pinocchio's ``computeAllTerms`` into ``Data``, the state and time, the
+signals that are not traced as formulas of time and the tasks' parameters (read again whenever a
+public attribute of a task was assigned, so :meth:`~rcmqp.tasks.base.RowTask.set_gains` and a new
+posture reference act at once) into own arrays, then one call of the Function through a preallocated
+buffer, which reads ``Data`` in place and writes M⁻¹, τ and the step's problem. With ``jit=True``
 (default) the Function is compiled to machine code by the system C compiler at bind (about a
 second); without a compiler it is interpreted in casadi's SX virtual machine (a few µs slower).
 
@@ -26,6 +27,7 @@ from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities
 from rcmqp.solvers.closed_form import ClosedForm, _status
 from rcmqp.solvers.compiled.trace import BoundFunction, StepTrace, TracedProblem, check_views, compile_function
+from rcmqp.tasks.base import PARAMETER_REVISION
 
 
 class CompiledStep:
@@ -45,7 +47,7 @@ class CompiledStep:
         function, self.jit_active = compile_function(name, inputs, outputs, jit)
         self.tau = np.zeros(n)
         self.problem_buffer = np.zeros(layout.size)
-        self.state = np.zeros(2 * n)
+        self.state = np.zeros(2 * n + 1)  # q, q̇, t
         self.signals = np.zeros(trace.signals.numel())
         self.params = np.zeros(trace.params.numel())
         self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(2, len(outputs))]
@@ -54,33 +56,37 @@ class CompiledStep:
         own = [self.state, self.signals, self.params, *(a for _, a in extra_inputs)]
         self.bound = BoundFunction(function, [*views, *own], [self.tau, self.problem_buffer, *self.extra])
         self.traced = TracedProblem(trace, layout, index, self.problem_buffer, data, self.state)
-        self.data = data
+        self.data, self.model, self.n = data, trace.robot.model, n
+        self.call = self.bound.call
+        self.problem = self.traced.problem
+        self.damped = self.traced.damped
         stack = trace.stack
-        self.signal_tasks = [(t, trace.signal_slices[t.name]) for t in stack.row_tasks if t.signal_size]
+        self.signal_tasks = [(t, trace.signal_slices[t.name]) for t in stack.row_tasks
+                             if t.signal_size and t.name not in trace.traced_signals]
         self.param_tasks = [(t, trace.param_slices[t.name]) for t in stack.tasks]
-        self._last_params: list = [None] * len(self.param_tasks)  # copied again only when a task replaced them
+        self._revision = -1  # of the parameters last read
+        self._q, self._dq, self.n2 = self.state[:n], self.state[n:2 * n], 2 * n
         self._adopted: ModelTerms | None = None
-        self.data_views = {"M": data.M, "Minv": data.Minv, "h": data.nle, "g": data.g}
+        self.data_views = {"M": data.M, "Minv": self.problem.Minv, "h": data.nle, "g": data.g}
+
+    def _read_parameters(self) -> None:
+        self._revision = PARAMETER_REVISION[0]
+        for task, sl in self.param_tasks:
+            self.params[sl] = task.parameters()
 
     def evaluate(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float):
         """Model terms, signals, parameters and one Function call; returns the step's problem."""
-        model, data = terms.model, self.data
-        pin.computeAllTerms(model, data, q, dq)
-        pin.cholesky.decompose(model, data)
-        pin.cholesky.computeMinv(model, data)  # into data.Minv, which the Function reads
-        n = len(q)
-        self.state[:n] = q
-        self.state[n:] = dq
+        pin.computeAllTerms(self.model, self.data, q, dq)
+        self._q[:] = q
+        self._dq[:] = dq
+        self.state[self.n2] = t
+        signals = self.signals
         for task, sl in self.signal_tasks:
-            self.signals[sl] = task.signal(t)
-        last = self._last_params
-        for i, (task, sl) in enumerate(self.param_tasks):
-            params = task.parameters()
-            if params is not last[i]:
-                self.params[sl] = params
-                last[i] = params
-        self.bound.call()
-        problem = self.traced.problem
+            signals[sl] = task.signal(t)
+        if PARAMETER_REVISION[0] != self._revision:  # a task attribute was assigned (set_gains, …)
+            self._read_parameters()
+        self.call()
+        problem = self.problem
         problem.t = t
         if self._adopted is not terms:  # views: handed over once
             terms.adopt(q, dq, t, self.data_views, self.traced.frames)
@@ -127,7 +133,9 @@ class CompiledClosedForm(ClosedForm):
         return compiled
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        compiled = self.prepare(terms)
+        compiled = self._compiled
+        if compiled is None or compiled.data is not terms.data:
+            compiled = self.prepare(terms)
         self.problem = compiled.evaluate(terms, q, dq, t)
-        self.status = _status(self.problem)
+        self.status = "ok" if compiled.damped[0] == 0.0 else _status(self.problem)
         return compiled.tau.copy()

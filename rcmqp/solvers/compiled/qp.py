@@ -45,6 +45,10 @@ from rcmqp.solvers.qp.formulation import QPSettings, as_limit_objects
 PLUGINS = ("daqp", "qpoases")
 """conic plugins offered (exact active-set solvers)."""
 
+CLOSED_FORM_ROWS = 1e-9
+"""Scaled residual of a level's rows [1] under which the closed form counts as meeting them (its
+round-off is about 1e-14·cond(Λ⁻¹); a level the limits or a conflict leave unmet is far above)."""
+
 CLIP_TOLERANCE = 1e-9
 """A solver answer moved by more than this [N m] into the box counts as a clipped step."""
 
@@ -56,13 +60,15 @@ class CompiledQP(CompiledClosedForm):
     stack's limits, else the robot's, at bind); settings or keyword overrides of
     :class:`~rcmqp.solvers.qp.formulation.QPSettings` (mode "weighted" only); max_iter caps the
     solver's active-set iterations; feas_tol: scaled tolerance of the KKT certificate; jit: compile
-    the Functions to machine code (as :class:`CompiledClosedForm`).
+    the Functions to machine code (as :class:`CompiledClosedForm`); closed_form_first: return the
+    closed-form torque without solving when it meets every level and no limit binds it (it is then
+    the QP's minimizer, and the step costs about the closed form's), else solve.
     """
 
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
 
     def __init__(self, plugin: str = "daqp", limits=None, settings: QPSettings | None = None, max_iter: int = 200,
-                 feas_tol: float = 1e-6, jit: bool = True, **options) -> None:
+                 feas_tol: float = 1e-6, jit: bool = True, closed_form_first: bool = True, **options) -> None:
         if plugin not in PLUGINS:
             raise InvalidInputError(f"compiled QP: plugin must be one of {PLUGINS}, got {plugin!r}")
         if not ca.has_conic(plugin):
@@ -82,6 +88,7 @@ class CompiledQP(CompiledClosedForm):
         self.limits = limits
         self.max_iter = max_iter
         self.feas_tol = feas_tol
+        self.closed_form_first = closed_form_first
         self.status = "none"
         self.raw_torque: np.ndarray | None = None
         self.clipped_steps = 0
@@ -168,11 +175,26 @@ class CompiledQP(CompiledClosedForm):
         lbx = ca.vertcat(tau_lo, ca.DM.zeros(2 * r))
         ubx = ca.vertcat(tau_hi, slack_hi, slack_hi)
         fallback = ca.fmin(ca.fmax(trace.tau, tau_lo), tau_hi)
+        # the closed form τ_cf meets every level exactly (none damped) and no limit binds it: then it
+        # is the QP's minimizer (the same objective; constraints it satisfies cannot move a convex
+        # problem's optimum), certified without calling the solver
+        tau_cf = trace.tau
+        damped = sum((p.ill_conditioned for p, _, _ in trace.levels if p is not None), ca.SX(0))
+        limit_checks = [data.scaled_violation(CASADI, minv @ tau_cf, row_lo, row_hi),
+                        data.scaled_violation(CASADI, tau_cf, tau_lo, tau_hi)]
+        if m_in:
+            limit_checks.append(data.scaled_violation(CASADI, ca.vertcat(*in_a) @ tau_cf, ca.vertcat(*in_lo),
+                                                      ca.vertcat(*in_hi)))
+        rows_met = 1
+        if m_eq:
+            b_all = ca.vertcat(*eq_b)
+            rows_met = data.scaled_violation(CASADI, ca.vertcat(*eq_a) @ tau_cf, b_all, b_all) <= CLOSED_FORM_ROWS
+        closed_form_ok = ca.logic_and(ca.logic_and(damped == 0, rows_met), ca.mmax(ca.vertcat(*limit_checks)) <= 0.0)
         scale = ca.vertcat(1.0 + ca.fabs(b_eq), *([1.0 + ca.fmin(ca.fabs(ca.vertcat(*in_lo)),
                                                                     ca.fabs(ca.vertcat(*in_hi)))] if m_in else []))
         self._nx, self._nc = n + 2 * r, a_rows.shape[0]
         return [(gravity, terms.data.g), (previous, self._previous)], \
-            [hess, grad, a_rows, lba, uba, lbx, ubx, fallback, scale, widened]
+            [hess, grad, a_rows, lba, uba, lbx, ubx, fallback, scale, widened, closed_form_ok]
 
     def prepare(self, terms: ModelTerms):
         compiled = self._compiled
@@ -198,7 +220,12 @@ class CompiledQP(CompiledClosedForm):
         self.problem = compiled.evaluate(terms, q, dq, t)
         qp = self._qp
         n = len(q)
-        if qp.solve():
+        if self.closed_form_first and qp.closed_form_ok[0] > 0.5:
+            tau = compiled.tau  # the certified minimizer (see _extras)
+            self.raw_torque = tau.copy()
+            self.status = "solved+joint_braking" if qp.widened[0] > 0.5 else "solved"
+            qp.stage = "closed-form"
+        elif qp.solve():
             self.raw_torque = qp.x[:n].copy()
             tau = qp.tau
             if np.max(np.abs(tau - self.raw_torque)) > CLIP_TOLERANCE:
@@ -224,7 +251,8 @@ class _CompiledConic:
 
     def __init__(self, backend: CompiledQP, compiled, terms: ModelTerms) -> None:
         n, nx, nc = backend._trace.n, backend._nx, backend._nc
-        hess, grad, a_t, lba, uba, lbx, ubx, self.fallback, self.scale, self.widened = compiled.extra
+        (hess, grad, a_t, lba, uba, lbx, ubx, self.fallback, self.scale, self.widened,
+         self.closed_form_ok) = compiled.extra
         self.hess, self.grad, self.lba, self.uba, self.lbx, self.ubx = hess, grad, lba, uba, lbx, ubx
         self.a = a_t  # column-major (nc, nx) output: the memory casadi reads as A
         self.previous = backend._previous  # bound to the data Function: previous command, rate flag

@@ -3,10 +3,12 @@
 :class:`StepTrace` calls the same functions as the numpy path — each task's ``rows``, the level
 algebra of :mod:`rcmqp.formulation.levels`, the posture torque — with ``ops = CASADI`` on symbolic
 inputs, so nothing of the law is written twice. The Function's inputs are views of pinocchio's
-``Data`` (M, M⁻¹, h, the world joint Jacobians, the placement, velocity and drift acceleration of
-each joint that carries a used frame) plus three own arrays (state, the tasks' signals, their
-parameters); its outputs land in preallocated arrays that :class:`TracedProblem` exposes as a
-:class:`~rcmqp.formulation.problem.Problem` of numpy views (what the log and wrappers read).
+``Data`` (M, h, the world joint Jacobians, the placement, velocity and drift acceleration of each
+joint that carries a used frame) plus three own arrays (state and time, the tasks' signals that
+are not traced as formulas of time, their parameters); M⁻¹ is computed inside it
+(:func:`spd_inverse_traced`). Its outputs land in preallocated arrays that :class:`TracedProblem`
+exposes as a :class:`~rcmqp.formulation.problem.Problem` of numpy views (what the log and
+wrappers read).
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.levels import prioritized_acceleration, project_level
-from rcmqp.formulation.ops import CASADI
+from rcmqp.formulation.ops import CASADI, ldl_factor
 from rcmqp.formulation.problem import Level, Problem
 from rcmqp.formulation.stack import LevelLayout, TaskStack, weighted_rows
 from rcmqp.model.terms import FrameState
@@ -42,6 +45,26 @@ def frame_from_joint(rotation_j, position_j, v_j, a_j, jac_world, placement: pin
     jac = jac_world @ ca.diag(ca.DM(support.astype(float)))  # only the joints that move this frame
     jac = ca.vertcat(jac[:3, :] - CASADI.skew(position) @ jac[3:, :], jac[3:, :])
     return FrameState(rotation, position, jac, velocity, drift)
+
+
+def spd_inverse_traced(matrix: ca.SX) -> ca.SX:
+    """A⁻¹ of a symmetric positive definite A (the inertia M) by an unrolled LDLᵀ: A⁻¹ = L⁻ᵀ D⁻¹ L⁻¹,
+    symmetric by construction (as pinocchio's Cholesky M⁻¹ of the numpy path)."""
+    n = matrix.shape[0]
+    low, pivots = ldl_factor(matrix)
+    low_inv: dict[tuple[int, int], ca.SX] = {}  # L⁻¹ (unit lower) by forward substitution
+    for i in range(n):
+        for j in range(i):
+            low_inv[i, j] = -sum((low[i, k] * low_inv.get((k, j), 1.0 if k == j else 0.0) for k in range(j, i)),
+                                 ca.SX(0))
+    inverse = ca.SX(n, n)
+    for i in range(n):
+        for j in range(i, n):
+            entry = sum((low_inv.get((k, i), 1.0 if k == i else 0.0) * low_inv.get((k, j), 1.0 if k == j else 0.0)
+                         / pivots[k] for k in range(j, n)), ca.SX(0))
+            inverse[i, j] = entry
+            inverse[j, i] = entry
+    return inverse
 
 
 class _Layout:
@@ -86,12 +109,12 @@ class StepTrace:
         n = model.nv
         self.robot, self.stack, self.n = robot, stack, n
         sym = ca.SX.sym
-        self.minv_t, self.mass, self.h = sym("MinvT", n, n), sym("M", n, n), sym("h", n)
+        self.mass, self.h = sym("M", n, n), sym("h", n)
         self.jac_world = sym("J", 6, n)
-        self.state = sym("state", 2 * n)
-        q, dq = self.state[:n], self.state[n:]
+        self.state = sym("state", 2 * n + 1)  # q, q̇, t
+        q, dq, time = self.state[:n], self.state[n:2 * n], self.state[2 * n]
         self.q, self.dq = q, dq
-        minv = self.minv_t.T  # pinocchio's row-major M⁻¹ read as column-major is its transpose
+        minv = spd_inverse_traced(self.mass)
         self.minv = minv
         # frames: the tasks' and the log's (the tool reference and tip), on their parent joints
         self.frame_ids = sorted({f for t in stack.row_tasks for f in t.frame_ids}
@@ -122,6 +145,15 @@ class StepTrace:
             self.param_slices[stack.posture.name] = slice(p_size, p_size + 3 * n)
             p_size += 3 * n
         self.signals, self.params = sym("signals", s_size), sym("params", p_size)
+        # a signal written as a formula of t is traced; the others are inputs, set each step
+        self.traced_signals = {}
+        for t in tasks:
+            expr = t.signal_expression(CASADI, time) if t.signal_size else None
+            if expr is not None:
+                if expr.shape != (t.signal_size, 1):
+                    raise InvalidInputError(f"{t.name}: signal_expression must give {t.signal_size} values, "
+                                            f"got shape {expr.shape}")
+                self.traced_signals[t.name] = expr
         # the levels, with the same functions as TaskStack.evaluate
         free = minv
         self.levels: list = []
@@ -129,8 +161,10 @@ class StepTrace:
             rows_each, bounds_each = [], []
             for t in tasks_i:
                 frames = [self.frames[f] for f in t.frame_ids]
-                args = (CASADI, frames, q, dq, self.signals[self.signal_slices[t.name]],
-                        self.params[self.param_slices[t.name]])
+                signal = self.traced_signals.get(t.name)
+                if signal is None:
+                    signal = self.signals[self.signal_slices[t.name]]
+                args = (CASADI, frames, q, dq, signal, self.params[self.param_slices[t.name]])
                 if t.size:
                     rows = t.rows(*args)
                     rows_each.append(rows if t.weight == 1.0 else weighted_rows(rows, t.weight))
@@ -178,15 +212,18 @@ class StepTrace:
         tau0 = layout.add(self.tau0)
         frames = {fid: [layout.add(f.rotation, matrix=True), layout.add(f.position), layout.add(f.velocity)]
                   for fid, f in self.frames.items()}
-        return layout, [index, tau0, frames]
+        minv = layout.add(self.minv, matrix=True)
+        flags = [p.ill_conditioned for p, _, _ in self.levels if p is not None]
+        damped = layout.add(ca.vertcat(sum(flags, ca.SX(0))))  # > 0: some level was damped
+        return layout, [index, tau0, frames, minv, damped]
 
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
-        return [self.minv_t, self.mass, self.h, self.jac_world, *joint_inputs, self.state, self.signals, self.params]
+        return [self.mass, self.h, self.jac_world, *joint_inputs, self.state, self.signals, self.params]
 
     def data_views(self, data: pin.Data) -> list[np.ndarray]:
         """The arrays of ``data`` in the order of :meth:`inputs` (before the own arrays)."""
-        views = [data.Minv, data.M, data.nle, data.J]
+        views = [data.M, data.nle, data.J]
         for j in self.joints:
             views += [data.oMi[j].rotation, data.oMi[j].translation, data.v[j].vector, data.a[j].vector]
         return views
@@ -237,7 +274,7 @@ class TracedProblem:
     def __init__(self, trace: StepTrace, layout: _Layout, index: list, buffer: np.ndarray, data: pin.Data,
                  state: np.ndarray) -> None:
         n = trace.n
-        level_index, tau0, frames = index
+        level_index, tau0, frames, minv, damped = index
         levels = []
         for tasks, (row_idx, proj_idx, bound_idx) in zip(trace.stack.levels, level_index, strict=True):
             lay = LevelLayout.of(tasks)
@@ -251,8 +288,10 @@ class TracedProblem:
             views = [layout.view(buffer, i) for i in proj_idx]
             levels.append(Level(TaskRows(*(layout.view(buffer, i) for i in row_idx)), lay.names, lay.slices,
                                 *views[:4], views[4], bounds, lay.bound_names, lay.bound_slices))
-        self.problem = Problem(q=state[:n], dq=state[n:], t=0.0, M=data.M, Minv=data.Minv, h=data.nle, g=data.g,
-                               levels=levels, tau0=layout.view(buffer, tau0))
+        self.problem = Problem(q=state[:n], dq=state[n:2 * n], t=0.0, M=data.M, Minv=layout.view(buffer, minv),
+                               h=data.nle, g=data.g, levels=levels, tau0=layout.view(buffer, tau0))
+        self.damped = layout.view(buffer, damped)
+        """(1,) > 0 when some level's Λ⁻¹ was damped at the last step."""
         # the frames' rotation, position and velocity (no Jacobian or drift: what the log reads)
         self.frames = {fid: FrameState(layout.view(buffer, i[0]), layout.view(buffer, i[1]), None,
                                        layout.view(buffer, i[2]), None) for fid, i in frames.items()}

@@ -22,7 +22,9 @@ def _default_options(plugin: str, max_iter: int) -> dict:
     if plugin == "qpoases":
         return {"printLevel": "none", "nWSR": max_iter, "sparse": False}
     if plugin == "daqp":
-        return {"daqp": {"iter_limit": max_iter}}
+        # daqp treats values below zero_tol as 0; its default (1e-11) left answers 2e-7 off the
+        # closed form on some states of this problem's scale (penalty weights up to 1e5)
+        return {"daqp": {"iter_limit": max_iter, "zero_tol": 1e-13}}
     if plugin == "osqp":
         return {"osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "verbose": False, "polishing": True}}
     if plugin == "proxqp":

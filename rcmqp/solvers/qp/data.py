@@ -178,3 +178,10 @@ def widened(ops, acc_lo: Any, acc_hi: Any, wide_lo: Any, wide_hi: Any) -> Any:
     less a round-off allowance (M⁻¹ M = I to ~cond(M) ε): > 0 where the rows were widened."""
     tol = 1e-6 * (1.0 + ops.abs(acc_lo) + ops.abs(acc_hi))
     return ops.maximum(acc_lo - wide_lo - tol, wide_hi - acc_hi - tol)
+
+
+def scaled_violation(ops, value: Any, lower: Any, upper: Any) -> Any:
+    """Largest violation of lower ≤ value ≤ upper, each row scaled by 1 + its smaller bound's
+    magnitude (dimensionless; ≤ 0 when every row holds)."""
+    scale = 1.0 + ops.minimum(ops.abs(lower), ops.abs(upper))
+    return ops.max_entry(ops.maximum(lower - value, value - upper) / scale)
