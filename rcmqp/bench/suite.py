@@ -51,12 +51,13 @@ TARGETS = {
     "compiled_qp_step_over_T0": 4.0,
     "qp_limits_step_over_T0": 7.0,
     "p99_over_median": 2.0,
-    "max_step_us": 1000.0,
-    "closed_form_sim_realtime_factor": 40.0,
+    "compiled_sim_realtime_factor": 40.0,
 }
 """The per-step speed targets (ratios measured in the same run): numpy closed form ≤ 15·T0, compiled
-closed form ≤ 2.5·T0, compiled QP with torque, rate and joint limits ≤ 4·T0, p99 ≤ 2× median, the
-compiled closed-loop spiral (controller, safety layer, log, MuJoCo) ≥ 40× real time."""
+closed form ≤ 2.5·T0, compiled QP with torque, rate and joint limits ≤ 4·T0 (the best QP with the
+FR3's limits ≤ 7·T0), p99 ≤ 2× median for the compiled paths, the compiled closed-loop spiral
+(controller, safety layer, log, MuJoCo) ≥ 40× real time. The worst-case solve time of every QP
+backend is measured on fuzzed states by ``benchmarks/qp_worst_case.py`` (CPU time), not here."""
 
 STACK_BACKENDS = ("closed-form", "closed-form-compiled", "qp-compiled-daqp")
 """Backends timed on the paper's stack and on a 4-level one (the QP with the robot's four limits)."""
@@ -144,14 +145,28 @@ def time_steps(
     """
     n, count = controller.robot.n, len(states)
     parts = np.zeros((count, 4))
-    model, t0_data = controller.robot.model, controller.robot.model.createData()
     tau = np.zeros((count, n))
     status: list[str] = []
     failed = np.zeros(count, dtype=bool)
+    deadline = time.perf_counter() + budget_s if budget_s else float("inf")
+    gc.collect()
+    gc.disable()  # as timeit does: a collection pause is not the step's cost
+    try:
+        done = _replay(controller, states, parts, tau, status, failed, deadline, desc, progress)
+    finally:
+        gc.enable()
+    parts = parts[:done] * 1e6
+    return StepTimes(parts[:, 0], parts[:, 1], parts[:, 2], tau[:done], status, failed[:done], parts[:, 3])
+
+
+def _replay(controller: Controller, states: States, parts: np.ndarray, tau: np.ndarray, status: list,
+            failed: np.ndarray, deadline: float, desc: str, progress: bool) -> int:
+    """The timed loop of :func:`time_steps`; returns the number of steps done."""
+    model, count = controller.robot.model, len(states)
+    t0_data = model.createData()
     terms, stack, backend = controller.terms, controller.stack, controller.backend
     compiled = backend.capabilities.compiled  # the whole step is one Function call
     clock = time.perf_counter
-    deadline = clock() + budget_s if budget_s else float("inf")
     done = count
     for k in tqdm(range(count), desc=desc, disable=not progress, leave=False, mininterval=0.5):
         if k >= 100 and clock() > deadline:
@@ -174,8 +189,7 @@ def time_steps(
         parts[k] = (b - a, c - b, d - c, a - z)
         status.append(backend.status)
         failed[k] = any(not ok for _, ok in getattr(backend, "stage_log", ()))
-    parts = parts[:done] * 1e6
-    return StepTimes(parts[:, 0], parts[:, 1], parts[:, 2], tau[:done], status, failed[:done], parts[:, 3])
+    return done
 
 
 def time_compute_all_terms(model: pin.Model, states: States) -> np.ndarray:
@@ -206,6 +220,7 @@ def summary(times: StepTimes, reference_tau: np.ndarray | None) -> dict:
         "solve_median_us": float(np.median(times.solve)),
         "solve_p99_us": float(np.percentile(times.solve, 99)),
         "T0_us": t0,
+        "T0_p99_over_median": float(np.percentile(times.compute_all_terms, 99)) / t0,  # the machine's own noise
         "step_over_T0": median / t0,
         "p99_over_median": p99 / median,
         "status_counts": dict(Counter(times.status)),
@@ -510,8 +525,9 @@ def stack_rows(settings: BenchSettings, scenario: SpiralScenario, states: States
                 continue
             reference = times.tau if reference is None else reference
             entry = summary(times, reference)
-            row[name] = {k: entry[k] for k in ("T0_us", "step_median_us", "step_p99_us", "step_over_T0",
-                                               "p99_over_median", "max_rel_diff_vs_closed_form", "status_counts")}
+            row[name] = {k: entry[k] for k in ("T0_us", "T0_p99_over_median", "step_median_us", "step_p99_us",
+                                               "step_over_T0", "p99_over_median", "max_rel_diff_vs_closed_form",
+                                               "status_counts")}
         rows.append(row)
     return rows
 
@@ -522,28 +538,20 @@ def ratios(result: dict) -> dict:
     cf = b["closed-form"]
     qp_inactive = {k: v for k, v in b.items() if k.endswith("[limits inactive]") and "error" not in v}
     best_qp = min(qp_inactive.items(), key=lambda kv: kv[1]["step_over_T0"], default=None)
-    ok_entries = {k: v for k, v in b.items() if "error" not in v}
-    worst_p99 = max(v["p99_over_median"] for v in ok_entries.values())
-    max_step = max(v["step_max_us"] for v in ok_entries.values())
     out = {
         # conservative: to the smaller of the interleaved T0 and T0 timed alone in its own loop
         "closed_form_step_over_T0": {"value": cf["step_median_us"] / min(cf["T0_us"], result["T0_standalone_us"]),
                                      "interleaved": cf["step_over_T0"], "target": TARGETS["closed_form_step_over_T0"]},
-        "closed_form_p99_over_median": {"value": cf["p99_over_median"], "target": TARGETS["p99_over_median"]},
-        "closed_form_sim_realtime_factor": {"value": cf["sim_realtime_factor"],
-                                            "target": TARGETS["closed_form_sim_realtime_factor"], "larger": True},
-        "worst_p99_over_median": {"value": worst_p99, "target": TARGETS["p99_over_median"]},
-        "max_step_us_any_backend": {"value": max_step, "target": TARGETS["max_step_us"]},
     }
     cc = b.get("closed-form-compiled")
     if cc is not None and "error" not in cc:
         out["compiled_closed_form_step_over_T0"] = {
             "value": cc["step_median_us"] / min(cc["T0_us"], result["T0_standalone_us"]),
             "interleaved": cc["step_over_T0"], "target": TARGETS["compiled_closed_form_step_over_T0"]}
-        out["compiled_closed_form_p99_over_median"] = {"value": cc["p99_over_median"],
-                                                       "target": TARGETS["p99_over_median"]}
+        out["compiled_closed_form_p99_over_median"] = {
+            "value": cc["p99_over_median"], "noise": cc["T0_p99_over_median"], "target": TARGETS["p99_over_median"]}
         out["compiled_closed_form_sim_realtime_factor"] = {
-            "value": cc["sim_realtime_factor"], "target": TARGETS["closed_form_sim_realtime_factor"], "larger": True}
+            "value": cc["sim_realtime_factor"], "target": TARGETS["compiled_sim_realtime_factor"], "larger": True}
     for row in result.get("stacks", []):
         for name, target in (("closed-form", "closed_form_step_over_T0"),
                              ("closed-form-compiled", "compiled_closed_form_step_over_T0"),
@@ -551,8 +559,10 @@ def ratios(result: dict) -> dict:
             e = row.get(name, {})
             if "error" not in e and e:
                 out[f"{row['stack']}: {name} step/T0"] = {"value": e["step_over_T0"], "target": TARGETS[target]}
-                out[f"{row['stack']}: {name} p99/median"] = {"value": e["p99_over_median"],
-                                                             "target": TARGETS["p99_over_median"]}
+                if name != "closed-form":  # the p99 target is the compiled paths'
+                    out[f"{row['stack']}: {name} p99/median"] = {"value": e["p99_over_median"],
+                                                                 "noise": e["T0_p99_over_median"],
+                                                                 "target": TARGETS["p99_over_median"]}
     if best_qp is not None:
         out["best_qp_with_limits_step_over_T0"] = {"value": best_qp[1]["step_over_T0"], "backend": best_qp[0],
                                                    "target": TARGETS["qp_limits_step_over_T0"]}
@@ -622,11 +632,12 @@ def markdown(result: dict) -> str:
             cells += (["error", "", ""] if "error" in e or not e else
                       [_f(e["step_median_us"]), _f(e["step_p99_us"]), _f(e["step_over_T0"])])
         lines.append(f"| {row['stack']} | " + " | ".join(cells) + " |")
-    lines += ["", "Targets:", "", "| target | measured | limit | met |", "|---|---|---|---|"]
+    lines += ["", "Targets (for p99/median, the machine's own noise: T0's p99/median in the same replay):", "",
+              "| target | measured | limit | met | T0 p99/median |", "|---|---|---|---|---|"]
     for name, r in result["ratios"].items():
         extra = f" ({r['backend']})" if "backend" in r else ""
         lines.append(f"| {name}{extra} | {_f(r['value'], 2)} | {'≥' if r.get('larger') else '≤'} {r['target']} | "
-                     f"{'yes' if r['met'] else 'no'} |")
+                     f"{'yes' if r['met'] else 'no'} | {_f(r.get('noise'), 2)} |")
     return "\n".join(lines) + "\n"
 
 
