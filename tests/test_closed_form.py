@@ -53,7 +53,9 @@ def test_designed_accelerations_are_realized(robot, seed, t):
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_free_torque_does_not_disturb_constraint_and_posture_stays_in_null_space(robot, seed):
-    """Changing τ_0 changes τ only in directions that leave both levels' accelerations alone."""
+    """Changing τ_0 changes τ only in directions that leave both levels' accelerations alone (down
+    to the first damped level: a damped level is met in the least-squares sense only, so the free
+    torque may move its rows; the levels above it stay exact)."""
     rng = np.random.default_rng(seed)
     q, dq = random_state(robot, rng)
     ctrl = _controller(robot, rng, q)
@@ -63,7 +65,12 @@ def test_free_torque_does_not_disturb_constraint_and_posture_stays_in_null_space
     tau_b = ctrl(q, dq, 1.0)
     delta = np.linalg.solve(problem.M, tau_b - tau_a)
     assert np.linalg.norm(tau_b - tau_a) > 1e-3
-    A, _ = problem.stacked()
+    exact = []
+    for level in problem.levels:
+        if level.ill_conditioned:
+            break
+        exact.append(level.jacobian)
+    A = np.vstack(exact)
     # Each torque carries round-off ~ eps·cond(M) ≈ 1e-12 of its own size (gravity included, as
     # τ_0 + h is the free reference), and A M⁻¹ maps it to accelerations: the bound scales with
     # ‖A M⁻¹‖·‖τ‖, not with the size of the change.
