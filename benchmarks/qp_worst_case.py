@@ -88,7 +88,7 @@ def run(solver: str, robot: RobotModel, states: list[tuple], warmup: int) -> dic
             warnings.simplefilter("ignore")
             backend = make_backend("qp", solver=solver, robot=robot, torque_limit_scale=scale)
             controller = Controller(robot, stack, backend)
-        controller.reset(states[0][1])
+        controller.reset(states[0][1], check_trocar=False)  # the trocar moves per state
         terms = controller.terms
         picked = [s for s in states if (s[0] == "infeasible") == (scale < 1.0)]
         times, cpus, fallbacks, fam, iters = [], [], Counter(), [], Counter()

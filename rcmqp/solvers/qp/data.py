@@ -12,7 +12,10 @@ In the torque τ [N m] with q̈ = M⁻¹ (τ − h):
 - the torque box: torque limits ∩ torque-rate box, the torque limits taking precedence
   (:func:`torque_box`);
 - :func:`compatible_acceleration_bounds` makes the joint rows and the box feasible together by
-  construction, so a stage whose task rows are all slacked always has a solution.
+  construction, so a stage whose task rows are all slacked always has a solution;
+- :func:`step_limits` gathers all of these for one step, :func:`fallback_torque` turns any torque
+  (the closed form's, when no QP stage gave an answer) into one that keeps the joint rows and the
+  box, and :class:`CompiledStepLimits` evaluates :func:`step_limits` through a traced Function.
 """
 
 from __future__ import annotations
@@ -20,7 +23,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
+import casadi as ca
+import numpy as np
+
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import CASADI
 from rcmqp.limits.base import JointMotionLimit, Limit, LimitState
 from rcmqp.limits.torque import TorqueLimit
 from rcmqp.limits.torque_rate import TorqueRateLimit
@@ -169,6 +176,10 @@ def compatible_acceleration_bounds(ops, state: LimitState, acc_lo: Any, acc_hi: 
     braking curves); elsewhere the bounds open only up to q̈_b, on the joints that need it.
     """
     _, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
+    return _widen(ops, acc_lo, acc_hi, qdd_b)
+
+
+def _widen(ops, acc_lo: Any, acc_hi: Any, qdd_b: Any) -> tuple[Any, Any]:
     room = ROUNDING * (1.0 + ops.abs(qdd_b))
     return ops.minimum(acc_lo, qdd_b - room), ops.maximum(acc_hi, qdd_b + room)
 
@@ -178,3 +189,92 @@ def widened(ops, acc_lo: Any, acc_hi: Any, wide_lo: Any, wide_hi: Any) -> Any:
     less a round-off allowance (M⁻¹ M = I to ~cond(M) ε): > 0 where the rows were widened."""
     tol = 1e-6 * (1.0 + ops.abs(acc_lo) + ops.abs(acc_hi))
     return ops.maximum(acc_lo - wide_lo - tol, wide_hi - acc_hi - tol)
+
+
+class StepLimits(NamedTuple):
+    """The limit data of one step (numpy arrays or SX).
+
+    acc_lo, acc_hi [rad/s²]: the joint rows' bounds on q̈, widened where needed
+    (:func:`compatible_acceleration_bounds`); tau_lo, tau_hi [N m]: the torque ∩ rate box;
+    tau_brake [N m]: the braking torque τ_b of :func:`braking_torque` (in the box, its q̈ within the
+    rows); widened: > 0 if the rows were widened anywhere (the summed amount of :func:`widened`).
+    """
+
+    acc_lo: Any
+    acc_hi: Any
+    tau_lo: Any
+    tau_hi: Any
+    tau_brake: Any
+    widened: Any
+
+
+def step_limits(ops, sorted_limits: SortedLimits, state: LimitState, fraction: Any, brake_acc: Any,
+                brake_acc_min: Any) -> StepLimits:
+    """Every limit's data of one step: :func:`braking`, :func:`joint_acceleration_bounds`,
+    :func:`torque_box` and the rows made compatible with the box (without motion limits the rows
+    stay at ±BIG)."""
+    acc_lo, acc_hi = joint_acceleration_bounds(
+        ops, sorted_limits, state, *braking(ops, sorted_limits, state, fraction, brake_acc, brake_acc_min))
+    tau_lo, tau_hi = torque_box(ops, sorted_limits, state)
+    tau_b, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
+    if not sorted_limits.motion:
+        return StepLimits(acc_lo, acc_hi, tau_lo, tau_hi, tau_b, 0.0 * ops.dot(qdd_b, qdd_b))
+    wide_lo, wide_hi = _widen(ops, acc_lo, acc_hi, qdd_b)
+    amount = ops.maximum(widened(ops, acc_lo, acc_hi, wide_lo, wide_hi), 0.0)
+    return StepLimits(wide_lo, wide_hi, tau_lo, tau_hi, tau_b, ops.dot(amount, 1.0 + 0.0 * amount))
+
+
+def fallback_torque(ops, state: LimitState, tau: Any, limits: StepLimits) -> Any:
+    """A torque near ``tau`` [N m] (e.g. the closed form's) that keeps the joint rows and the box:
+    τ's acceleration clipped per joint into [q̈_lo, q̈_hi], its torque h + M q̈ clipped into the box;
+    if that clip pushed some joint's acceleration out of the rows again (the joints are coupled
+    through M), the braking torque τ_b, which keeps both by construction. What a step returns when
+    no QP stage gave an answer: the joint limits hold also then."""
+    qdd = ops.minimum(ops.maximum(state.Minv @ (tau - state.h), limits.acc_lo), limits.acc_hi)
+    tau_1 = ops.minimum(ops.maximum(state.h + state.M @ qdd, limits.tau_lo), limits.tau_hi)
+    qdd_1 = state.Minv @ (tau_1 - state.h)
+    room = ROUNDING * (1.0 + ops.abs(qdd_1))
+    excess = ops.maximum(ops.maximum(limits.acc_lo - room - qdd_1, qdd_1 - limits.acc_hi - room), 0.0)
+    return ops.if_else(ops.dot(excess, 1.0 + 0.0 * excess) > 0.0, limits.tau_brake, tau_1)
+
+
+class CompiledStepLimits:
+    """:func:`step_limits` of one set of limits traced into a casadi Function and evaluated in
+    place (~5 µs; the same formulas with numpy take ~65 µs of small array operations).
+
+    :meth:`evaluate` copies a step's state into the Function's bound inputs; ``limits`` holds views of
+    its outputs (a :class:`StepLimits` of numpy arrays, ``widened`` a 1-element array).
+    """
+
+    def __init__(self, sorted_limits: SortedLimits, n: int) -> None:
+        sym = ca.SX.sym
+        q, dq, h, g, previous = (sym(name, n) for name in ("q", "dq", "h", "g", "previous"))
+        mass, minv = sym("M", n, n), sym("Minv", n, n)
+        params = sym("params", 5)  # rate_on, dt, brake fraction, brake acc, least brake acc
+        state = LimitState(q, dq, mass, minv, h, g, previous, params[0], params[1])
+        out = step_limits(CASADI, sorted_limits, state, params[2], params[3], params[4])
+        self._fn = ca.Function("rcmqp_step_limits", [q, dq, mass, minv, h, g, previous, params],
+                               [ca.vertcat(*out)])
+        self._inputs = [np.zeros(n), np.zeros(n), np.zeros((n, n)), np.zeros((n, n)), np.zeros(n), np.zeros(n),
+                        np.zeros(n), np.zeros(5)]
+        self._out = np.zeros(5 * n + 1)
+        self._buffer, self._call = self._fn.buffer()  # keep the Function referenced: the buffer uses it
+        for i, arr in enumerate(self._inputs):
+            self._buffer.set_arg(i, memoryview(arr))
+        self._buffer.set_res(0, memoryview(self._out))
+        o = self._out
+        self.limits = StepLimits(o[:n], o[n:2 * n], o[2 * n:3 * n], o[3 * n:4 * n], o[4 * n:5 * n], o[5 * n:])
+
+    def evaluate(self, state: LimitState, fraction: float, brake_acc: float, brake_acc_min: float) -> StepLimits:
+        """The step's :class:`StepLimits` (views, overwritten by the next call) from a numpy state."""
+        q, dq, mass, minv, h, g, previous, params = self._inputs
+        q[:] = state.q
+        dq[:] = state.dq
+        mass[:] = state.M.T  # casadi reads column-major memory
+        minv[:] = state.Minv.T
+        h[:] = state.h
+        g[:] = state.g
+        previous[:] = state.command_prev
+        params[:] = (state.rate_on, state.dt, fraction, brake_acc, brake_acc_min)
+        self._call()
+        return self.limits

@@ -56,6 +56,9 @@ from rcmqp.solvers.qp.data import BIG
 
 MODES = ("weighted", "cascade")
 
+CACHED_STAGES = ("hard", "weighted", "relaxed")
+"""Stages whose slack bounds and weights do not depend on the step (see :meth:`QPFormulation.configure`)."""
+
 
 @dataclass
 class QPSettings:
@@ -141,12 +144,15 @@ class QPFormulation:
         self.stage = ""
         self.joint_rows_widened = False
         self.levels: list = []
+        self.state: LimitState | None = None
+        self.step_limits: data.StepLimits | None = None
 
     def bind(self, n: int) -> None:
         """Check the limits against a robot with ``n`` joints."""
         self.sorted = data.sort_limits(self.limits, n)
         self.n = n
         self.pattern = ()
+        self._limits_fn = data.CompiledStepLimits(self.sorted, n)
 
     # ---- allocation -------------------------------------------------------------------------
     def allocate(self, pattern: tuple[tuple[int, int], ...]) -> None:
@@ -176,6 +182,8 @@ class QPFormulation:
         self.C[n:, n + r + m_eq :] = eye_in
         self._diag_p = np.arange(n, n + r)
         self._diag_m = np.arange(n + r, nx)
+        self._slack_diagonal = np.arange(n, nx) * (nx + 1)  # H's slack diagonal in its flat (C-order) memory
+        self._stage_slack: dict[tuple, tuple] = {}
         # slack indices of each level (its equality rows, then its inequality rows)
         self.level_slack, e0, i0 = [], 0, m_eq
         for e, i in pattern:
@@ -214,29 +222,21 @@ class QPFormulation:
                 self.l[i0 : i0 + i] = lo
                 self.u[i0 : i0 + i] = hi
                 i0 += i
-        self.H[tau, tau] = Minv
         self.C[:n, tau] = Minv
         np.matmul(Minv, problem.free_reference(s.null_space_compensation), out=self._minv_free)
-        # joint rows and the torque box
-        state = LimitState(problem.q, problem.dq, problem.M, Minv, h, problem.g,
-                           self._zeros if command_prev is None else command_prev,
-                           0.0 if command_prev is None else 1.0, s.dt)
-        lims = self.sorted
-        acc_lo, acc_hi = data.joint_acceleration_bounds(
-            NUMPY, lims, state, *data.braking(NUMPY, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min))
-        tau_lo, tau_hi = data.torque_box(NUMPY, lims, state)
-        self.joint_rows_widened = False
-        if lims.motion:
-            wide_lo, wide_hi = data.compatible_acceleration_bounds(NUMPY, state, acc_lo, acc_hi, tau_lo, tau_hi)
-            self.joint_rows_widened = bool(np.max(data.widened(NUMPY, acc_lo, acc_hi, wide_lo, wide_hi)) > 0)
-            acc_lo, acc_hi = wide_lo, wide_hi
-        self.acc_lo, self.acc_hi = acc_lo, acc_hi
-        np.add(acc_lo, minv_h, out=self.l[:n])
-        np.add(acc_hi, minv_h, out=self.u[:n])
+        # joint rows and the torque box (data.step_limits, evaluated by a traced Function)
+        self.state = state = LimitState(problem.q, problem.dq, problem.M, Minv, h, problem.g,
+                                        self._zeros if command_prev is None else command_prev,
+                                        0.0 if command_prev is None else 1.0, s.dt)
+        self.step_limits = lim = self._limits_fn.evaluate(state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
+        self.joint_rows_widened = bool(lim.widened[0] > 0)
+        self.acc_lo, self.acc_hi = lim.acc_lo, lim.acc_hi
+        np.add(lim.acc_lo, minv_h, out=self.l[:n])
+        np.add(lim.acc_hi, minv_h, out=self.u[:n])
         np.clip(self.l[:n], -BIG, BIG, out=self.l[:n])
         np.clip(self.u[:n], -BIG, BIG, out=self.u[:n])
-        self.lb[tau] = tau_lo
-        self.ub[tau] = tau_hi
+        self.lb[tau] = lim.tau_lo
+        self.ub[tau] = lim.tau_hi
         # violation scale of each row: 1 + |its target| (equalities), 1 + |its nearer bound| (inequalities)
         self._scale[: self.m_eq] = 1.0 + np.abs(self.b)
         self._scale[self.m_eq :] = 1.0 + np.minimum(np.abs(self.l[n:]), np.abs(self.u[n:]))
@@ -258,9 +258,34 @@ class QPFormulation:
     def configure(self, stage: str, fixed: dict[int, np.ndarray] | None = None) -> None:
         """Set bounds and weights for ``stage`` (module doc); ``fixed`` maps a level index to the
         violation its rows are held at (stages "level:i" and "fixed")."""
+        s = self.settings
+        cost = s.cascade_reg if stage.startswith("level:") else 1.0
+        if stage in CACHED_STAGES:
+            self._cached_levels(stage)
+        else:
+            self._set_levels(stage, fixed or {})
+        tau = self.tau
+        np.multiply(self.C[: self.n, tau], cost, out=self.H[tau, tau])
+        np.multiply(self._minv_free, -cost, out=self.g[tau])
+        self.stage = stage
+
+    def _cached_levels(self, stage: str) -> None:
+        """The slack bounds and weights of a stage that does not depend on the step (set once per
+        row pattern and settings, then copied in)."""
+        s = self.settings
+        key = (stage, s.level_l1, s.level_l2, s.level_ratio, s.relaxed_l1, s.relaxed_l2)
+        cached = self._stage_slack.get(key)
+        n, flat = self.n, self._slack_diagonal
+        if cached is None:
+            self._set_levels(stage, {})
+            self._stage_slack[key] = (self.lb[n:].copy(), self.ub[n:].copy(), self.g[n:].copy(),
+                                      self.H.reshape(-1)[flat].copy())
+            return
+        self.lb[n:], self.ub[n:], self.g[n:] = cached[:3]
+        self.H.reshape(-1)[flat] = cached[3]
+
+    def _set_levels(self, stage: str, fixed: dict[int, np.ndarray]) -> None:
         s, k = self.settings, len(self.pattern)
-        fixed = fixed or {}
-        cost = 1.0
         if stage == "hard":
             for i in range(k):
                 self._level(i, 0.0, 0.0, 1.0)
@@ -278,7 +303,6 @@ class QPFormulation:
                     self._level(i, BIG, 0.0, 1.0)
                 else:
                     self._level(i, BIG, 0.0, s.cascade_reg)
-            cost = s.cascade_reg
         elif stage == "fixed":
             for i in range(k):
                 self._check_fixed(fixed, i)
@@ -289,10 +313,6 @@ class QPFormulation:
                 self._level(i, BIG, 0.0, s.level_weights(i)[1])  # quadratic only: moderate magnitudes for ALM/ADMM
         else:
             raise InvalidInputError(f"unknown QP stage {stage!r}; stages: hard, weighted, level:<i>, fixed, relaxed")
-        tau = self.tau
-        np.multiply(self.C[: self.n, tau], cost, out=self.H[tau, tau])
-        np.multiply(self._minv_free, -cost, out=self.g[tau])
-        self.stage = stage
 
     def _check_fixed(self, fixed: dict, i: int) -> None:
         if i not in fixed or np.shape(fixed[i]) != self.level_slack[i].shape:
