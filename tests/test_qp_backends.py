@@ -176,19 +176,54 @@ def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol,
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 1.0 + 1e-12)
 
 
-def test_failing_solver_falls_back_to_clipped_closed_form(robot, terms):
+class Broken(QPBackend):
+    """A QP backend whose solver always raises: every step ends in the fallback."""
+
+    def _solve_qp(self, form):
+        raise RuntimeError("solver crashed")
+
+
+def test_failing_solver_falls_back_to_the_closed_form(robot, terms):
+    """Where the closed form keeps the limits, the fallback is the closed-form torque."""
     q, dq, trocar, target = random_state(robot, terms, 5)
-
-    class Broken(QPBackend):
-        def _solve_qp(self, form):
-            raise RuntimeError("solver crashed")
-
     be = Broken(robot.limits, rate_from_zero=False, time_budget=0.0)
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl(q, dq, 0.0)
     tau_cf = ClosedForm().solve(ctrl.problem)
     assert be.status == "fallback:solver" and be.raw_torque is None
-    assert np.allclose(tau, np.clip(tau_cf, -robot.limits.tau_max, robot.limits.tau_max), rtol=0, atol=1e-12)
+    assert np.all(np.abs(tau_cf) < robot.limits.tau_max)
+    assert np.allclose(tau, tau_cf, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.3])
+def test_fallback_keeps_the_joint_rows(robot, terms, scale):
+    """Joint 1 near its upper limit and moving towards it, joint 4 near its lower limit and moving
+    away (FR3 torques x scale, a rate bound around the gravity torque): the fallback's
+    acceleration lies within the step's joint rows (those every QP stage keeps) and its torque in
+    the box, on every state, while the clipped closed form leaves the rows on many of them."""
+    be = Broken(robot.limits.scaled_torque(scale), time_budget=0.0)
+    lim = robot.limits
+    rng = np.random.default_rng(11)
+    outside = 0
+    for seed in range(20):
+        q, dq, trocar, target = random_state(robot, terms, 300 + seed)
+        q[0] = lim.q_max[0] - rng.uniform(1e-3, 0.1)
+        dq[0] = rng.uniform(0.5, 2.5)
+        q[3] = lim.q_min[3] + rng.uniform(1e-3, 0.1)
+        dq[3] = rng.uniform(0.0, 1.0)
+        ctrl = controller(robot, q, trocar, target, be, check_trocar=False)  # q moved: the trocar is off
+        be.command_prev = rng.uniform(-1.0, 1.0, robot.n)
+        tau = ctrl(q, dq, 0.0)
+        assert be.status == "fallback:solver"
+        form, problem = be.form, ctrl.problem
+        assert np.all(tau >= form.torque_lower) and np.all(tau <= form.torque_upper)
+        qdd = problem.Minv @ (tau - problem.h)
+        room = 1e-9 * (1 + np.abs(qdd))
+        assert np.all(qdd >= form.acc_lo - room) and np.all(qdd <= form.acc_hi + room)
+        clipped = form.clip_torque(ClosedForm().solve(problem))
+        qdd_clipped = problem.Minv @ (clipped - problem.h)
+        outside += bool(np.any(qdd_clipped < form.acc_lo - room) or np.any(qdd_clipped > form.acc_hi + room))
+    assert outside >= 5
 
 
 def test_tip_is_relaxed_before_the_rcm(robot, terms):

@@ -77,7 +77,8 @@ def test_speed_approach_respects_the_jerk(brake, jerk, push):
 
 
 def test_same_data_from_numpy_and_casadi():
-    """Joint bounds and torque box traced with CASADI equal the numpy ones (one formula, two namespaces)."""
+    """Joint bounds, torque box, the step's limit data and the fallback torque traced with CASADI
+    equal the numpy ones (one formula, two namespaces), also through :class:`CompiledStepLimits`."""
     import casadi as ca
 
     rng = np.random.default_rng(0)
@@ -93,10 +94,12 @@ def test_same_data_from_numpy_and_casadi():
         lo, hi = data.joint_acceleration_bounds(ops, sorted_limits, state, acc, jerk)
         t_lo, t_hi = data.torque_box(ops, sorted_limits, state)
         w_lo, w_hi = data.compatible_acceleration_bounds(ops, state, lo, hi, t_lo, t_hi)
-        return [lo, hi, t_lo, t_hi, w_lo, w_hi]
+        step = data.step_limits(ops, sorted_limits, state, 0.5, 5.0, 0.5)
+        return [lo, hi, t_lo, t_hi, w_lo, w_hi, *step, data.fallback_torque(ops, state, 20.0 * h, step)]
 
     fn = ca.Function("limits", [syms[0], syms[1], m_sym, minv_sym, *syms[2:]],
                      evaluate(CASADI, syms[0], syms[1], m_sym, minv_sym, *syms[2:]))
+    step_fn = data.CompiledStepLimits(sorted_limits, 7)
     for _ in range(20):
         q = rng.uniform(FR3_LIMITS.q_min, FR3_LIMITS.q_max)
         dq = rng.normal(0, 2.0, 7)
@@ -107,6 +110,9 @@ def test_same_data_from_numpy_and_casadi():
         got = fn(q, dq, M, Minv, h, g, c)
         for w, x in zip(want, got, strict=True):
             np.testing.assert_allclose(np.asarray(x).ravel(), w, rtol=1e-12, atol=1e-9)
+        compiled = step_fn.evaluate(LimitState(q, dq, M, Minv, h, g, c, 1.0, DT), 0.5, 5.0, 0.5)
+        for w, x in zip(want[6:12], compiled, strict=True):
+            np.testing.assert_allclose(x, w, rtol=1e-12, atol=1e-9)
 
 
 def _mass(robot, q):
@@ -119,7 +125,8 @@ def _mass(robot, q):
 def test_compatible_joint_rows_meet_the_torque_box(scale):
     """At fast states near the limits under a small torque box, the braking torque lies in the box
     and its acceleration in the widened joint bounds (so a stage with slacked task rows is feasible),
-    and where nothing needs widening the bounds are unchanged."""
+    and where nothing needs widening the bounds are unchanged. The fallback torque keeps both for
+    any torque, and is the torque itself where that keeps them (the midpoint of τ_b and a kept torque)."""
     rng = np.random.default_rng(1)
     robot = RobotModel.panda()
     sorted_limits = data.sort_limits(default_limits(FR3_LIMITS.scaled_torque(scale)), 7)
@@ -140,6 +147,16 @@ def test_compatible_joint_rows_meet_the_torque_box(scale):
         assert np.all(tau_b >= t_lo) and np.all(tau_b <= t_hi)
         assert np.all(w_lo <= qdd_b) and np.all(qdd_b <= w_hi)
         assert np.all(w_lo <= lo) and np.all(w_hi >= hi)
+        # the fallback keeps the rows and the box for any torque, and leaves a torque that keeps them as it is
+        step = data.step_limits(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5)
+        far = data.fallback_torque(NUMPY, state, h + M @ rng.normal(0, 200, 7), step)
+        for tau in (h + M @ rng.normal(0, 200, 7), 0.5 * (far + step.tau_brake)):  # the 2nd keeps them (convex)
+            kept = data.fallback_torque(NUMPY, state, tau, step)
+            qdd = Minv @ (kept - h)
+            room = 1e-9 * (1 + np.abs(qdd))
+            assert np.all(kept >= t_lo - 1e-12) and np.all(kept <= t_hi + 1e-12)
+            assert np.all(qdd >= step.acc_lo - room) and np.all(qdd <= step.acc_hi + room)
+        np.testing.assert_allclose(kept, tau, rtol=1e-9, atol=1e-9)
         inside = np.all(qdd_b >= lo - 1e-9) and np.all(qdd_b <= hi + 1e-9)
         if inside:
             np.testing.assert_allclose(w_lo, lo, atol=1e-9)

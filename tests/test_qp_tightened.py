@@ -6,7 +6,7 @@ safety layer.
    them), joint 1 reached 3.83 rad/s against 2.62. Measured now (daqp, weighted): peak joint speed
    0.79 of its limit, RCM residual max 0.005 mm vs 0.029 mm for the clipped closed form.
 2. A posture reference beyond joint 4's upper limit, pulled with a stiff spring (FR3 limits): the
-   joint is driven onto its limit and must stop there.
+   joint is driven onto its limit and must stop there, also when every step is the fallback.
 Asserted on MuJoCo's q, q̇ (the log records the simulated state), on the safety layer's counters
 (it never had to change a QP command: no clipped and no rate-limited step) and on the solver's own
 torque before the clip into the box (``raw_torque``, ``clipped_steps``).
@@ -28,12 +28,13 @@ from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.solvers.registry import make_backend
+from tests.test_qp_backends import Broken
 
 SCALE = 0.28
 
 
-def _closed_loop(controller: Controller, simulation, steps: int) -> tuple[dict, SafetyLayer]:
-    safety = SafetyLayer(ramp_time=0.0)
+def _closed_loop(controller: Controller, simulation, steps: int, monitor: bool = True) -> tuple[dict, SafetyLayer]:
+    safety = SafetyLayer(ramp_time=0.0) if monitor else SafetyLayer(ramp_time=0.0, monitor=None)
     log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
     run_loop(controller, SimulatedRobot(simulation), steps, log, progress=False, safety=safety)
     return log.arrays(), safety
@@ -95,23 +96,41 @@ def test_safety_layer_never_changes_the_qp_command(spiral):
     assert np.all(np.abs(full) <= SCALE * run["robot"].limits.tau_max + 1e-9)
 
 
-def test_posture_pushing_a_joint_onto_its_limit_stops_there():
+def _pushed_joint(backend, monitor: bool = True) -> tuple[dict, SafetyLayer, object]:
     """Joint 4 starts 0.45 rad below its upper limit; a stiff posture spring pulls it 1 rad beyond
-    (FR3 limits; RCM and posture only, so the null space can move it). The simulated joint reaches
-    its limit (to 0.02 rad) and stays inside it, below its speed limit."""
+    (FR3 limits; RCM and posture only, so the null space can move it); 1.5 s in closed loop."""
     q0 = PANDA_READY_Q.copy()
     q0[3] = -0.6
     scenario = SpiralScenario(duration=1.5, q0=q0)
     robot = scenario.robot()
-    be = make_backend("qp", solver="daqp", robot=robot, time_budget=0.0)
     q_ref = q0.copy()
     q_ref[3] = robot.limits.q_max[3] + 1.0
-    _, simulation = scenario.build(be)
+    _, simulation = scenario.build(backend)
     stack = TaskStack([RCM(scenario.trocar(robot)), NullSpaceImpedance(kp=200.0, q_ref=q_ref)])
-    controller = Controller(robot, stack, be)
+    controller = Controller(robot, stack, backend)
     controller.terms.require(robot.tip_frame)  # the log records the tip
     controller.reset(q0)
-    arrays, safety = _closed_loop(controller, simulation, scenario.steps)
+    arrays, safety = _closed_loop(controller, simulation, scenario.steps, monitor)
+    return arrays, safety, robot
+
+
+def test_posture_pushing_a_joint_onto_its_limit_stops_there():
+    """The simulated joint reaches its limit (to 0.02 rad) and stays inside it, below its speed limit."""
+    robot = SpiralScenario().robot()
+    arrays, safety, robot = _pushed_joint(make_backend("qp", solver="daqp", robot=robot, time_budget=0.0))
     _assert_joint_limits_held(arrays, robot.limits)
     assert arrays["q"][:, 3].max() > robot.limits.q_max[3] - 0.02  # it was really driven onto the limit
+    assert safety.rate_limited_steps == 0 and safety.clipped_steps == 0
+
+
+def test_the_fallback_alone_stops_a_pushed_joint_at_its_limit():
+    """The same push with a QP whose solver always fails: every step is the fallback (the closed
+    form kept in the joint rows and the box), and the joint still stops at its limit. The fallback
+    clips joint by joint, so it cannot keep the RCM against this push (the RCM monitor is off: this
+    is about the joint limit)."""
+    robot = SpiralScenario().robot()
+    arrays, safety, robot = _pushed_joint(Broken(robot.limits, time_budget=0.0), monitor=False)
+    assert all(str(s) == "fallback:solver" for s in arrays["status"])
+    _assert_joint_limits_held(arrays, robot.limits)
+    assert arrays["q"][:, 3].max() > robot.limits.q_max[3] - 0.05
     assert safety.rate_limited_steps == 0 and safety.clipped_steps == 0

@@ -14,7 +14,9 @@ Per step (``status`` after :meth:`QPBackend.solve`):
   torque box could not deliver the braking they asked for, see
   :func:`~rcmqp.solvers.qp.data.compatible_acceleration_bounds`).
 - "fallback:<reason>": no stage gave an accepted answer (reason "time" when the step's time budget
-  was spent, else "solver"): the closed-form torque clipped into the torque box.
+  was spent, else "solver"): the closed-form torque moved towards the braking torque until it
+  keeps the joint rows and the torque box (:func:`~rcmqp.solvers.qp.data.fallback_torque`), so the
+  joint limits hold on these steps too.
 
 Bounded time: each stage's solver runs with capped iterations (and, where the solver has one, a
 native time limit set to what is left of the budget); a further stage starts only if what is left
@@ -41,11 +43,13 @@ from collections.abc import Sequence
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.qp import data
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 STAGE_TIME_DECAY = 0.95
@@ -248,6 +252,8 @@ class QPBackend(Backend):
         return best, None
 
     def _fallback(self, problem: Problem) -> np.ndarray:
+        """The closed-form torque (else the previous command's) made to keep the joint rows and the
+        torque box (:func:`~rcmqp.solvers.qp.data.fallback_torque`)."""
         form = self.form
         tau = None
         if self._closed_form_ok:
@@ -259,7 +265,8 @@ class QPBackend(Backend):
             tau = np.array(problem.g if self.command_prev is None else self.command_prev + problem.g, dtype=float)
             if not np.all(np.isfinite(tau)):
                 tau = np.zeros(form.n)
-        return form.clip_torque(tau)
+        kept = data.fallback_torque(NUMPY, form.state, tau, form.step_limits)
+        return form.clip_torque(kept if np.all(np.isfinite(kept)) else tau)
 
     @property
     def warm_start(self) -> np.ndarray | None:

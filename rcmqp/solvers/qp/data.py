@@ -13,9 +13,9 @@ In the torque τ [N m] with q̈ = M⁻¹ (τ − h):
   (:func:`torque_box`);
 - :func:`compatible_acceleration_bounds` makes the joint rows and the box feasible together by
   construction, so a stage whose task rows are all slacked always has a solution;
-- :func:`step_limits` gathers all of these for one step, :func:`fallback_torque` turns any torque
-  (the closed form's, when no QP stage gave an answer) into one that keeps the joint rows and the
-  box, and :class:`CompiledStepLimits` evaluates :func:`step_limits` through a traced Function.
+- :func:`step_limits` gathers all of these for one step, :func:`fallback_torque` moves any torque
+  (the closed form's, when no QP stage gave an answer) towards τ_b until it keeps the joint rows
+  and the box, and :class:`CompiledStepLimits` evaluates :func:`step_limits` through a traced Function.
 """
 
 from __future__ import annotations
@@ -225,17 +225,35 @@ def step_limits(ops, sorted_limits: SortedLimits, state: LimitState, fraction: A
 
 
 def fallback_torque(ops, state: LimitState, tau: Any, limits: StepLimits) -> Any:
-    """A torque near ``tau`` [N m] (e.g. the closed form's) that keeps the joint rows and the box:
-    τ's acceleration clipped per joint into [q̈_lo, q̈_hi], its torque h + M q̈ clipped into the box;
-    if that clip pushed some joint's acceleration out of the rows again (the joints are coupled
-    through M), the braking torque τ_b, which keeps both by construction. What a step returns when
-    no QP stage gave an answer: the joint limits hold also then."""
-    qdd = ops.minimum(ops.maximum(state.Minv @ (tau - state.h), limits.acc_lo), limits.acc_hi)
-    tau_1 = ops.minimum(ops.maximum(state.h + state.M @ qdd, limits.tau_lo), limits.tau_hi)
-    qdd_1 = state.Minv @ (tau_1 - state.h)
-    room = ROUNDING * (1.0 + ops.abs(qdd_1))
-    excess = ops.maximum(ops.maximum(limits.acc_lo - room - qdd_1, qdd_1 - limits.acc_hi - room), 0.0)
-    return ops.if_else(ops.dot(excess, 1.0 + 0.0 * excess) > 0.0, limits.tau_brake, tau_1)
+    """The torque on the way from the braking torque τ_b to ``tau`` [N m] (e.g. the closed form's)
+    that goes as far as the joint rows and the box allow: τ_b + α (τ − τ_b) with the largest
+    α ∈ [0, 1] keeping both (τ itself where it keeps them). τ_b keeps them by construction and the
+    set they bound is convex, so the whole way up to α does too. What a step returns when no QP
+    stage gave an answer: the joint limits hold also then, and after good steps τ_b is close to
+    the previous command, so one failed step does not jump."""
+    change = tau - limits.tau_brake
+    alpha = ops.minimum(_smallest(ops, _room_along(ops, limits.tau_brake, change, limits.tau_lo, limits.tau_hi)),
+                        _smallest(ops, _room_along(ops, state.Minv @ (limits.tau_brake - state.h), state.Minv @ change,
+                                                   limits.acc_lo, limits.acc_hi)))
+    return limits.tau_brake + ops.maximum(ops.minimum(alpha, 1.0), 0.0) * change
+
+
+def _room_along(ops, value: Any, change: Any, lo: Any, hi: Any) -> Any:
+    """Per element the largest α with lo ≤ value + α change ≤ hi (≥ 1 where the change is ~0)."""
+    tiny = 1e-12 * (1.0 + ops.abs(value))
+    safe = ops.if_else(ops.abs(change) > tiny, change, 1.0 + 0.0 * change)
+    return ops.if_else(change > tiny, (hi - value) / safe, ops.if_else(change < -tiny, (lo - value) / safe,
+                                                                     1.0 + 0.0 * change))
+
+
+def _smallest(ops, v: Any) -> Any:
+    """The smallest element of a vector."""
+    if not ops.is_symbolic:
+        return v.min()
+    out = v[0]
+    for i in range(1, v.shape[0]):
+        out = ops.minimum(out, v[i])
+    return out
 
 
 class CompiledStepLimits:
