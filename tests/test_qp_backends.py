@@ -184,14 +184,14 @@ class Broken(QPBackend):
 
 
 def test_failing_solver_falls_back_to_the_closed_form(robot, terms):
-    """Where the closed form keeps the limits, the fallback is the closed-form torque."""
-    q, dq, trocar, target = random_state(robot, terms, 5)
-    be = Broken(robot.limits, rate_from_zero=False, time_budget=0.0)
-    ctrl = controller(robot, q, trocar, target, be)
-    tau = ctrl(q, dq, 0.0)
-    tau_cf = ClosedForm().solve(ctrl.problem)
+    """Where the closed form keeps the limits (FR3 torques x10), the fallback is the closed-form torque."""
+    problem, tau_cf = _inactive_state(robot, terms, 10.0)
+    be = Broken(robot.limits.scaled_torque(10.0), rate_from_zero=False, time_budget=0.0)
+    point = FixedPoint(np.zeros(3))
+    be.bind(robot, TaskStack([RCM(point), TipTracking(point), NullSpaceImpedance()]))  # the stack of _inactive_state
+    be.command_prev = None
+    tau = be.solve(problem)
     assert be.status == "fallback:solver" and be.raw_torque is None
-    assert np.all(np.abs(tau_cf) < robot.limits.tau_max)
     assert np.allclose(tau, tau_cf, rtol=0, atol=1e-12)
 
 
@@ -336,9 +336,10 @@ def test_spent_budget_ends_in_the_fallback_without_error(robot, terms):
 
 
 def test_a_stage_that_would_overrun_is_not_started(robot, terms):
-    """After a stage took longer than what is left of the budget, the next stage is skipped."""
+    """With a solver that has no limit of its own (quadprog): after a stage took longer than what
+    is left of the budget, no further stage starts."""
     q, dq, trocar, target = random_state(robot, terms, 21)
-    be = backend("qp", "daqp", robot, torque_limit_scale=10.0, hard_first=True, sticky=False,
+    be = backend("qp", "quadprog", robot, torque_limit_scale=10.0, hard_first=True, sticky=False,
                  rate_from_zero=False, time_budget=0.0)
     far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
     far(q, dq, 0.0)

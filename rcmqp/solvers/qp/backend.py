@@ -18,16 +18,24 @@ Per step (``status`` after :meth:`QPBackend.solve`):
   keeps the joint rows and the torque box (:func:`~rcmqp.solvers.qp.data.fallback_torque`), so the
   joint limits hold on these steps too.
 
-Bounded time: each stage's solver runs with capped iterations (and, where the solver has one, a
-native time limit set to what is left of the budget); a further stage starts only if what is left
-of the budget exceeds the longest recent stage (a decaying maximum of its CPU time), so only a
-step's first stage can overrun the budget on a machine that is not waiting for the CPU.
-Every solver exception becomes a failed stage (and, if none is left, the fallback).
+Bounded time (``QPSettings.time_budget``, wall time per step; each adapter has a default): the
+last :data:`FINISH_SHARE` of the budget is kept for the fallback and the end of the step. A stage
+before the relaxed one may use :data:`STAGE_SHARE` of what is left, the relaxed stage all of it;
+the adapter hands that to its solver as a native time limit or as an iteration cap from the
+measured time per iteration (adapters with ``bounded_solve``). A stage starts only if that time
+covers what it needs: for a bounded solver :data:`MIN_STAGE_SHARE` of the budget, else the longest
+recent stage (a decaying maximum of its CPU time: a wait for the CPU on a loaded machine says
+nothing about the next solve). Otherwise the step ends in the fallback ("fallback:time"). So a
+step overruns its budget only where a solver without a limit of its own runs longer than it
+recently did. Every solver exception becomes a failed stage (and, if none is left, the fallback).
 
 Sticky stage choice (``QPSettings.sticky``, on by default): the all-hard QP of the cascade or of
 ``hard_first`` is skipped on the steps after it failed, until a later stage finds the hard problem
 feasible again (the weighted stage meets every row, or the cascade's violations are all near zero:
-then the hard stage is tried in the same step).
+then the hard stage is tried in the same step). Likewise the weighted stage (level 1 hard) is
+skipped on the steps after it failed: the relaxed stage runs first, and where its level-1 rows
+come out nearly met (within √feas_tol, scaled) the weighted stage is tried in the same step and,
+if it succeeds, used. A run of bad steps then costs one stage per step, not two.
 
 The solver's own torque is kept in :attr:`QPBackend.raw_torque` (before any clipping); the returned
 torque is that one clipped into the step's torque box (it moves by at most the solver tolerance:
@@ -55,6 +63,20 @@ from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 STAGE_TIME_DECAY = 0.95
 """Decay per stage of the longest recent stage time (CPU), below which a further stage is not started."""
 
+FINISH_SHARE = 0.1
+"""Share of the step's time budget kept for what follows the last stage (the fallback: ~40 µs)."""
+
+STAGE_SHARE = 0.5
+"""Share of what is left of the budget that a stage before the relaxed one may use (the relaxed
+stage, which always has a solution, gets the rest)."""
+
+DAQP_TIME_BUDGET = 1e-3
+"""Default per-step time budget [s] of the daqp backends (an exact active-set solver, 10-100 µs per
+stage); the others get :attr:`QPBackend.default_time_budget`."""
+
+MIN_STAGE_SHARE = 0.05
+"""A bounded solver's stage starts only with at least this share of the budget to use."""
+
 CLIP_TOLERANCE = 1e-9
 """Clipping into the torque box by more than this [N m] counts as a clipped step."""
 
@@ -70,6 +92,10 @@ class QPBackend(Backend):
 
     name = "qp"
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True)
+    bounded_solve = False
+    """True if :meth:`_solve_qp` keeps its solver within :attr:`solve_time_limit`."""
+    default_time_budget = 2e-3
+    """The step's time budget [s] unless ``time_budget`` is given."""
 
     def __init__(
         self, limits: Sequence[Limit] | JointLimits | None = None, settings: QPSettings | None = None,
@@ -77,6 +103,8 @@ class QPBackend(Backend):
     ) -> None:
         if settings is not None and options:
             raise InvalidInputError("give either settings or keyword options, not both")
+        if settings is None:
+            options.setdefault("time_budget", self.default_time_budget)
         try:
             self.settings = settings or QPSettings(**options)
         except TypeError as err:
@@ -93,8 +121,10 @@ class QPBackend(Backend):
         self._closed_form_ok = True
         self._x_prev: np.ndarray | None = None
         self._deadline = float("inf")
+        self.solve_time_limit = float("inf")
         self.timed_out = False
         self._hard_infeasible = False
+        self._weighted_infeasible = False
         self._stage_time = 0.0
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
@@ -124,6 +154,7 @@ class QPBackend(Backend):
         self._x_prev = None
         self.status = "none"
         self._hard_infeasible = False
+        self._weighted_infeasible = False
         self.clipped_steps = 0
         self.raw_torque = None
 
@@ -132,7 +163,7 @@ class QPBackend(Backend):
             raise InvalidInputError(f"{self.name}: no limits; pass limits= or use it in a Controller")
         form = self.form
         budget = self.settings.time_budget
-        self._deadline = time.perf_counter() + budget if budget > 0 else float("inf")
+        self._deadline = time.perf_counter() + (1.0 - FINISH_SHARE) * budget if budget > 0 else float("inf")
         self.timed_out = False
         nx_before = form.nx
         form.build(problem, self.command_prev)
@@ -142,7 +173,7 @@ class QPBackend(Backend):
         self.stage_log = []
         x, relaxed = self._primary(form)
         if x is None:
-            x = self._try(form, "relaxed")
+            x = self._relaxed(form)
             relaxed = None
         if x is None:
             tau = self._fallback(problem)
@@ -164,14 +195,16 @@ class QPBackend(Backend):
 
     # ---- stages -----------------------------------------------------------------------------
     def remaining_time(self) -> float:
-        """Wall time left of this step's budget [s] (inf without a budget, ≥ 0)."""
+        """Wall time left for the stages of this step [s] (inf without a budget, ≥ 0)."""
         return max(0.0, self._deadline - time.perf_counter())
 
     def _try(self, form: QPFormulation, stage: str, fixed: dict | None = None) -> np.ndarray | None:
         start, cpu_start = time.perf_counter(), time.thread_time()
-        if self.stage_log and start + self._stage_time > self._deadline:
-            # not enough of the budget left for another solve (the longest recent one): no new
-            # solve, go to the cheap fallback
+        left = self._deadline - start
+        self.solve_time_limit = allowed = left if stage == "relaxed" else STAGE_SHARE * left
+        need = MIN_STAGE_SHARE * self.settings.time_budget if self.bounded_solve else self._stage_time
+        if allowed < need:
+            # not enough of the budget left for this solve: go to the cheap fallback
             self.timed_out = True
             self.stage_log.append((stage, False))
             return None
@@ -202,7 +235,10 @@ class QPBackend(Backend):
                 x = self._try_hard(form)
                 if x is not None:
                     return x, []
+            if self.settings.sticky and self._weighted_infeasible:
+                return None, None  # the relaxed stage first (see _relaxed)
             x = self._try(form, "weighted")
+            self._weighted_infeasible = x is None
             if x is None:
                 self._hard_infeasible = True  # the weighted QP relaxes the hard one: that is infeasible too
                 return None, None
@@ -211,6 +247,21 @@ class QPBackend(Backend):
                 self._hard_infeasible = False
             return x, names
         return self._cascade(form)
+
+    def _relaxed(self, form: QPFormulation) -> np.ndarray | None:
+        """The relaxed stage; where the weighted stage was skipped (sticky) and the relaxed answer
+        nearly meets level 1, then the weighted stage, whose answer is used if it has one."""
+        skipped = self.settings.mode == "weighted" and self.settings.sticky and self._weighted_infeasible
+        x = self._try(form, "relaxed")
+        if x is None or not skipped or not self._nearly_met(form, 0, form.level_violation(x, 0)):
+            return x
+        x_weighted = self._try(form, "weighted")
+        self._weighted_infeasible = x_weighted is None
+        return x if x_weighted is None else x_weighted
+
+    def _nearly_met(self, form: QPFormulation, level: int, violation: np.ndarray) -> bool:
+        """Whether a level's row violations are all within √feas_tol (scaled like the rows)."""
+        return bool(np.all(np.abs(violation) <= np.sqrt(self.feas_tol) * form._scale[form.level_slack[level]]))
 
     def _cascade(self, form: QPFormulation) -> tuple[np.ndarray | None, list[str] | None]:
         """Lexicographic: hard; else level by level, each minimising its violation with the levels
@@ -236,8 +287,7 @@ class QPBackend(Backend):
         if best is None:
             self._hard_infeasible = True
             return None, None
-        scale = form._scale
-        near = all(np.all(np.abs(v) <= np.sqrt(self.feas_tol) * scale[form.level_slack[j]]) for j, v in fixed.items())
+        near = all(self._nearly_met(form, j, v) for j, v in fixed.items())
         if len(fixed) == k and near and self._hard_infeasible:
             # the hard stage was skipped and every level is nearly met: try it now (the quadratic
             # level costs never give exactly zero violation)

@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, FINISH_SHARE, STAGE_SHARE, QPBackend
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
@@ -38,7 +38,10 @@ class CasadiBackend(QPBackend):
     Inputs and outputs are numpy arrays bound once to the Function's buffer (casadi matrices are
     column-major, so the constraint matrix is kept transposed); each step copies the formulation's
     arrays into them and triggers the call. ``max_iter`` caps active-set iterations (nWSR for
-    qpoases); ``plugin_options`` are merged into the conic options.
+    qpoases; qpoases also gets a CPU-time limit of the share of the budget a first stage may use,
+    fixed when the Function is built); ``plugin_options`` are merged into the conic options. The
+    conic options take no per-call limit, so the stages are gated on their recent CPU time
+    (:class:`~rcmqp.solvers.qp.backend.QPBackend`); with daqp the budget is 1 ms.
     """
 
     def __init__(
@@ -53,6 +56,8 @@ class CasadiBackend(QPBackend):
     ) -> None:
         if not ca.has_conic(plugin):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available; available: {installed_plugins()}")
+        if plugin == "daqp":
+            self.default_time_budget = DAQP_TIME_BUDGET
         super().__init__(limits, settings, feas_tol, **options)
         self.plugin = plugin
         self.name = f"qp-casadi-{plugin}"
@@ -62,7 +67,12 @@ class CasadiBackend(QPBackend):
 
     def _setup(self, form: QPFormulation) -> None:
         nx, nc = form.nx, form.m_eq + form.C.shape[0]
-        opts = {"error_on_fail": False, **_default_options(self.plugin, self.max_iter), **self.plugin_options}
+        opts = {"error_on_fail": False, **_default_options(self.plugin, self.max_iter)}
+        budget = self.settings.time_budget
+        if self.plugin == "qpoases" and budget > 0:
+            # a fixed limit (set when the Function is built): the share of a step a first stage may use
+            opts["CPUtime"] = STAGE_SHARE * (1.0 - FINISH_SHARE) * budget
+        opts |= self.plugin_options
         structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
         self._fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
         self._H = np.zeros((nx, nx))

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import proxsuite
 
-from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.backend import STAGE_TIME_DECAY, QPBackend
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 _PROXQP = proxsuite.proxqp
@@ -17,6 +19,20 @@ the stage that is expected to fail (the all-hard QP, tried first with ``hard_fir
 mode) gets a low cap: a feasible hard QP warm-started from the previous step took at most 16
 iterations on the spiral (measured), and a hard QP cut by the cap is not lost, the next stage
 returns the same torque by the exact penalty."""
+
+BUDGET_INNER_ITER = 4
+"""Inner iterations per outer one when the step's time budget, not ``iteration_budget``, sets the
+total: within ~50 iterations several outer ones (penalty updates) converge where few long inner
+loops do not (cold starts on fuzzed states: 12 x 4 solved 163 of 180 relaxed stages with the
+right answer, 25 x 2 reported "solved" with torques 0.2 N m off the optimum)."""
+
+RELAXED_EPS = 1e-7
+"""Absolute tolerance [1] of the relaxed stage (residuals and duality gap; relative 1e-9): at 1e-9
+proxsuite stalled on half of the fuzzed relaxed stages it solves at 1e-7, whose torques are within
+1e-5 N m of an exact solver's."""
+
+ITERATION_TIME_PRIOR = 5e-5
+"""Time per iteration [s] assumed before any was measured (then a decaying maximum of the measured)."""
 
 ITERATION_BUDGET = 600
 """Total iterations one proxsuite solve may run. Its caps multiply (``max_iter`` outer iterations,
@@ -34,9 +50,12 @@ class ProxsuiteBackend(QPBackend):
     is at machine precision and is reached only by luck); max_iter caps the iterations of every
     solve and ``stage_max_iter`` (default :data:`STAGE_MAX_ITER`) per stage, and the product of
     outer and inner caps stays within ``iteration_budget`` (:data:`ITERATION_BUDGET`): an infeasible
-    step must not run for milliseconds; mu_eq is passed to ``init`` (setting
-    ``default_mu_eq`` has no effect); ``check_duality_gap`` stays on because warm starts otherwise
-    report "solved" on wrong active sets (gap tolerance eps_abs absolute + 1e-10 relative).
+    step must not run for milliseconds; where the step's time budget leaves fewer iterations (at
+    the measured time per iteration) the caps come from it (:meth:`_cap_iterations`), since
+    proxsuite has no time limit of its own. The relaxed stage runs at :data:`RELAXED_EPS`. mu_eq is
+    passed to ``init`` (setting ``default_mu_eq`` has no effect); ``check_duality_gap`` stays on
+    because warm starts otherwise report "solved" on wrong active sets (gap tolerance eps_abs
+    absolute + 1e-10 relative).
 
     Each stage (hard, weighted, relaxed, ...) has its own object, so each warm starts from its own
     previous result (consecutive infeasible steps warm start the weighted or relaxed stage from the
@@ -48,6 +67,7 @@ class ProxsuiteBackend(QPBackend):
     """
 
     name = "qp-proxsuite"
+    bounded_solve = True
 
     def __init__(
         self,
@@ -77,19 +97,25 @@ class ProxsuiteBackend(QPBackend):
         self.last_status = None
         self._qps: dict[str, object] = {}
         self._initialized: set[str] = set()
+        self._caps: dict[str, tuple[int, int]] = {}
+        self._iteration_time = ITERATION_TIME_PRIOR
+        self._update_time = 0.0
 
     def _new_qp(self, form: QPFormulation, stage: str):
         """A fresh proxsuite object for ``stage`` with this backend's settings."""
         qp = _PROXQP.dense.QP(form.nx, form.m_eq, form.C.shape[0], True)
         st = qp.settings
         max_iter = min(self.max_iter, self.stage_max_iter.get(stage, self.max_iter))
-        st.eps_abs = self.eps_abs
-        st.eps_rel = self.eps_rel
+        relaxed = stage == "relaxed"
+        st.eps_abs = max(self.eps_abs, RELAXED_EPS) if relaxed else self.eps_abs
+        st.eps_rel = max(self.eps_rel, 1e-9) if relaxed else self.eps_rel
         st.max_iter = max_iter
         st.max_iter_in = max(1, self.iteration_budget // max_iter)  # the caps multiply: bound the product
         st.check_duality_gap = True
-        st.eps_duality_gap_abs = self.eps_abs
-        st.eps_duality_gap_rel = 1e-10  # a purely absolute gap is unreachable with the 1e7 slack weights
+        st.eps_duality_gap_abs = st.eps_abs
+        # a purely absolute gap is unreachable with the 1e7 slack weights
+        st.eps_duality_gap_rel = 1e-9 if relaxed else 1e-10
+        self._caps[stage] = (st.max_iter, st.max_iter_in)
         st.initial_guess = _PROXQP.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS  # first solve
         st.verbose = False
         self._qps[stage] = qp
@@ -113,6 +139,7 @@ class ProxsuiteBackend(QPBackend):
         if qp is None:
             qp = self._new_qp(form, stage)
         self.qp = qp
+        start = time.thread_time()
         if stage not in self._initialized:
             qp.init(form.H, form.g, form.A, form.b, form.C, form.l, form.u, form.lb, form.ub, mu_eq=self.mu_eq)
             self._initialized.add(stage)
@@ -120,14 +147,34 @@ class ProxsuiteBackend(QPBackend):
             qp.update(
                 H=form.H, g=form.g, A=form.A, b=form.b, C=form.C, l=form.l, u=form.u, l_box=form.lb, u_box=form.ub
             )
+        solve_start = time.thread_time()
+        self._update_time = max(STAGE_TIME_DECAY * self._update_time, solve_start - start)
+        capped = self._cap_iterations(qp, stage)
         qp.solve()
         info = qp.results.info
         self.iterations = int(info.iter)
+        self._iteration_time = max(STAGE_TIME_DECAY * self._iteration_time,
+                                   (time.thread_time() - solve_start) / max(self.iterations, 1))
         self.max_step_iterations = self.iterations if not self.stage_log else self.max_step_iterations + self.iterations
         self.last_status = info.status
         if info.status != _PROXQP.QPSolverOutput.PROXQP_SOLVED:
+            self.timed_out = self.timed_out or capped
             self._new_qp(form, stage)  # poisoned state: rebuild this stage's object, keep the others
             return None
         if self.warm:
             qp.settings.initial_guess = _PROXQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         return np.array(qp.results.x)
+
+    def _cap_iterations(self, qp, stage: str) -> bool:
+        """Outer and inner iteration caps of this solve: the stage's own, or, where the time the
+        stage may use (:attr:`solve_time_limit`, less the measured update time) holds fewer
+        iterations at the measured time per iteration, that total as :data:`BUDGET_INNER_ITER`
+        inner ones per outer one. True if the budget set the caps."""
+        outer, inner = self._caps[stage]
+        total = (self.solve_time_limit - self._update_time) / self._iteration_time
+        capped = total < outer * inner
+        if capped:
+            inner = min(inner, BUDGET_INNER_ITER)
+            outer = max(1, min(outer, int(total) // inner))
+        qp.settings.max_iter, qp.settings.max_iter_in = outer, inner
+        return capped

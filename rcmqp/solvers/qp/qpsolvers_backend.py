@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,7 +10,7 @@ import qpsolvers
 import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, STAGE_TIME_DECAY, QPBackend
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
@@ -32,14 +33,19 @@ HARD_FIRST = ("osqp",)
 BOX_AS_ROWS = ("quadprog", "clarabel", "cvxopt", "ecos", "scs")
 """Solvers without native bounds: their finite bounds are passed as inequality rows."""
 
-NATIVE_TIME_LIMIT = ("osqp",)
-"""Solvers given the rest of the step's time budget as ``time_limit`` [s] (osqp's setting). osqp 1.1
-rejects ``time_limit=0`` (an ``OSQPException``, it does not mean "off"): without a budget the
-setting is left out, and with the budget spent the solve is not started."""
+TIME_LIMIT = ("osqp", "clarabel", "daqp")
+"""Solvers given the stage's share of the step's time budget as their ``time_limit`` [s]. osqp 1.1
+rejects ``time_limit=0`` (an ``OSQPException``, it does not mean "off") and daqp reads 0 as "off":
+without a budget the setting is left out."""
 
-SPARSE_TIME_BUDGET = 1e-2
-"""Default per-step time budget [s] of the sparse solvers, which cost ~2 ms per qpsolvers call
-(dense to CSC conversion and setup): the default 2 ms would cut them after one stage."""
+ITERATION_CAP = {"piqp": "iter", "proxqp": "iter_ext"}
+"""Solvers without a time limit whose ``max_iter`` is set per stage from the stage's share of the
+budget and the measured time per iteration (the value: the ``info`` field counting what
+``max_iter`` caps; proxqp's one-shot solve caps outer iterations only)."""
+
+ITERATION_TIME_PRIOR = 5e-5
+"""Time per iteration [s] assumed before any was measured (then a decaying maximum of the measured)."""
+
 
 SPARSE_SOLVERS = ("osqp", "clarabel", "scs", "highs", "gurobi", "mosek", "ecos", "cvxopt")
 
@@ -94,12 +100,15 @@ class QpsolversBackend(QPBackend):
             )
         if solver in HARD_FIRST and settings is None:
             options.setdefault("hard_first", True)
-        if solver in SPARSE_SOLVERS and settings is None:
-            options.setdefault("time_budget", SPARSE_TIME_BUDGET)  # ~2 ms per call through qpsolvers
+        if solver == "daqp":
+            self.default_time_budget = DAQP_TIME_BUDGET
         super().__init__(limits, settings, feas_tol, **options)
         self.solver = solver
         self.name = f"qp-{solver}"
         self.solver_options = {**TIGHT_SETTINGS.get(solver, {}), **(solver_options or {})}
+        self.bounded_solve = solver in TIME_LIMIT or solver in ITERATION_CAP
+        self._max_iter = self.solver_options.get("max_iter")
+        self._iteration_time = ITERATION_TIME_PRIOR
         self._layouts: dict[bytes, _Layout] = {}
         self._masks = np.zeros(0, dtype=bool)
 
@@ -184,16 +193,31 @@ class QpsolversBackend(QPBackend):
             G = None if lay.G is None else sp.csc_matrix(lay.G)
             problem = qpsolvers.Problem(sp.csc_matrix(form.H), form.g, G, lay.h, sp.csc_matrix(lay.A), lay.b,
                                         lay.lb, lay.ub)
-        if self.solver in NATIVE_TIME_LIMIT:
-            left = self.remaining_time()
-            if left <= 0.0:
-                self.timed_out = True
-                return None
-            if np.isfinite(left):
-                self.solver_options["time_limit"] = left
-            else:
-                self.solver_options.pop("time_limit", None)
+        capped = self._limit_solve()
+        start, cpu_start = time.perf_counter(), time.thread_time()
         solution = qpsolvers.solve_problem(problem, solver=self.solver, **self.solver_options)
+        if self.solver in ITERATION_CAP:
+            done = getattr(solution.extras.get("info"), ITERATION_CAP[self.solver], 0)
+            self._iteration_time = max(STAGE_TIME_DECAY * self._iteration_time,
+                                       (time.thread_time() - cpu_start) / max(int(done), 1))
         if not solution.found or solution.x is None:
+            # cut by the budget: by the iteration cap it set, or at the time limit it gave
+            out_of_time = self.solver in TIME_LIMIT and time.perf_counter() - start >= 0.9 * self.solve_time_limit
+            self.timed_out = self.timed_out or capped or out_of_time
             return None
         return np.asarray(solution.x, dtype=float)
+
+    def _limit_solve(self) -> bool:
+        """Set the solver's time limit or iteration cap from :attr:`solve_time_limit`; True if the
+        budget (not the configured ``max_iter``) sets the iteration cap."""
+        limit = self.solve_time_limit
+        if self.solver in TIME_LIMIT:
+            if np.isfinite(limit):
+                self.solver_options["time_limit"] = max(limit, 1e-6)
+            else:
+                self.solver_options.pop("time_limit", None)
+        elif self.solver in ITERATION_CAP and self._max_iter is not None:
+            cap = int(limit / self._iteration_time) if np.isfinite(limit) else self._max_iter
+            self.solver_options["max_iter"] = max(1, min(self._max_iter, cap))
+            return cap < self._max_iter
+        return False
