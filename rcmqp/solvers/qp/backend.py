@@ -81,6 +81,44 @@ CLIP_TOLERANCE = 1e-9
 """Clipping into the torque box by more than this [N m] counts as a clipped step."""
 
 
+class SolveTimeModel:
+    """A solver's time per solve [s] as fixed + per_iteration × iterations, fitted to its recent
+    solves (exponentially forgetting least squares), to turn a time limit into an iteration cap.
+
+    Until ``min_samples`` solves were seen, ``prior`` [s] per iteration (and no fixed part) is
+    assumed; the fit is used with the safety factor ``margin``.
+    """
+
+    def __init__(self, prior: float = 5e-5, forget: float = 0.98, margin: float = 1.5, min_samples: int = 5) -> None:
+        self.prior, self.forget, self.margin, self.min_samples = prior, forget, margin, min_samples
+        self._sums = np.zeros(5)  # Σw, Σw k, Σw k², Σw t, Σw k t
+        self._samples = 0
+        self.fixed, self.per_iteration = 0.0, prior
+
+    def add(self, iterations: int, seconds: float) -> None:
+        """Record one solve and refit."""
+        k = float(iterations)
+        self._sums *= self.forget
+        self._sums += (1.0, k, k * k, seconds, k * seconds)
+        self._samples += 1
+        w, sk, skk, st, skt = self._sums
+        det = w * skk - sk * sk
+        if self._samples < self.min_samples or det <= 1e-9 * w * skk:
+            self.fixed, self.per_iteration = 0.0, max(self.prior, st / max(sk, 1e-12)) if sk > 0 else self.prior
+            return
+        slope = (w * skt - sk * st) / det
+        if slope <= 0.0:
+            self.fixed, self.per_iteration = 0.0, st / max(sk, 1e-12)
+            return
+        self.per_iteration, self.fixed = slope, max((st - slope * sk) / w, 0.0)
+
+    def iterations(self, seconds: float) -> float:
+        """How many iterations fit into ``seconds`` (≥ 0; inf for an infinite time)."""
+        if not np.isfinite(seconds):
+            return float("inf")
+        return max(0.0, (seconds - self.margin * self.fixed) / (self.margin * self.per_iteration))
+
+
 class QPBackend(Backend):
     """A backend solving the step QP of :mod:`rcmqp.solvers.qp.formulation`.
 

@@ -13,6 +13,11 @@ PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 """conic plugins this backend knows options for (others get only ``error_on_fail``)."""
 
 
+MAX_ITER = {"qpoases": 100}
+"""Default iteration caps per plugin (else 200): qpoases's working-set recalculations cost ~8 µs
+each here, and its relaxed stages on fuzzed states took at most 77."""
+
+
 def installed_plugins() -> list[str]:
     """casadi conic plugins that load on this machine (from :data:`PLUGINS`)."""
     return [p for p in PLUGINS if ca.has_conic(p)]
@@ -38,9 +43,10 @@ class CasadiBackend(QPBackend):
     Inputs and outputs are numpy arrays bound once to the Function's buffer (casadi matrices are
     column-major, so the constraint matrix is kept transposed); each step copies the formulation's
     arrays into them and triggers the call. ``max_iter`` caps active-set iterations (nWSR for
-    qpoases; qpoases also gets a CPU-time limit of the share of the budget a first stage may use,
-    fixed when the Function is built); ``plugin_options`` are merged into the conic options. The
-    conic options take no per-call limit, so the stages are gated on their recent CPU time
+    qpoases; default :data:`MAX_ITER`, else 200); qpoases also gets a CPU-time limit, the share of
+    the budget a first stage may use, fixed when the Function is built. ``plugin_options`` are
+    merged into the conic options. The conic options take no per-call limit, so the stages are
+    gated on their recent CPU time
     (:class:`~rcmqp.solvers.qp.backend.QPBackend`); with daqp the budget is 1 ms.
     """
 
@@ -49,7 +55,7 @@ class CasadiBackend(QPBackend):
         plugin: str = "qpoases",
         limits=None,
         settings: QPSettings | None = None,
-        max_iter: int = 200,
+        max_iter: int | None = None,
         plugin_options: dict | None = None,
         feas_tol: float = 1e-6,
         **options,
@@ -61,7 +67,7 @@ class CasadiBackend(QPBackend):
         super().__init__(limits, settings, feas_tol, **options)
         self.plugin = plugin
         self.name = f"qp-casadi-{plugin}"
-        self.max_iter = max_iter
+        self.max_iter = MAX_ITER.get(plugin, 200) if max_iter is None else max_iter
         self.plugin_options = plugin_options or {}
         self._fn = None
 

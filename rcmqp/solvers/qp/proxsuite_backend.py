@@ -7,7 +7,7 @@ import time
 import numpy as np
 import proxsuite
 
-from rcmqp.solvers.qp.backend import STAGE_TIME_DECAY, QPBackend
+from rcmqp.solvers.qp.backend import STAGE_TIME_DECAY, QPBackend, SolveTimeModel
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 _PROXQP = proxsuite.proxqp
@@ -20,19 +20,19 @@ mode) gets a low cap: a feasible hard QP warm-started from the previous step too
 iterations on the spiral (measured), and a hard QP cut by the cap is not lost, the next stage
 returns the same torque by the exact penalty."""
 
-BUDGET_INNER_ITER = 4
+BUDGET_INNER_ITER = 8
 """Inner iterations per outer one when the step's time budget, not ``iteration_budget``, sets the
-total: within ~50 iterations several outer ones (penalty updates) converge where few long inner
-loops do not (cold starts on fuzzed states: 12 x 4 solved 163 of 180 relaxed stages with the
-right answer, 25 x 2 reported "solved" with torques 0.2 N m off the optimum)."""
+total. Cold starts on fuzzed relaxed stages: 60 x 8 solved 179 of 180 (at most 134 iterations),
+30 x 4 and 100 x 4 176, 12 x 4 163; 25 x 2 reported "solved" with torques 0.2 N m off the optimum."""
 
 RELAXED_EPS = 1e-7
 """Absolute tolerance [1] of the relaxed stage (residuals and duality gap; relative 1e-9): at 1e-9
 proxsuite stalled on half of the fuzzed relaxed stages it solves at 1e-7, whose torques are within
 1e-5 N m of an exact solver's."""
 
-ITERATION_TIME_PRIOR = 5e-5
-"""Time per iteration [s] assumed before any was measured (then a decaying maximum of the measured)."""
+RELAXED_PRIMAL_INF = 1e-9
+"""proxsuite's primal infeasibility tolerance in the relaxed stage (default 1e-4): that stage always
+has a solution, and at 1e-4 warm-started solves declared it infeasible after 1-5 iterations."""
 
 ITERATION_BUDGET = 600
 """Total iterations one proxsuite solve may run. Its caps multiply (``max_iter`` outer iterations,
@@ -98,7 +98,7 @@ class ProxsuiteBackend(QPBackend):
         self._qps: dict[str, object] = {}
         self._initialized: set[str] = set()
         self._caps: dict[str, tuple[int, int]] = {}
-        self._iteration_time = ITERATION_TIME_PRIOR
+        self._solve_time = SolveTimeModel()
         self._update_time = 0.0
 
     def _new_qp(self, form: QPFormulation, stage: str):
@@ -115,6 +115,8 @@ class ProxsuiteBackend(QPBackend):
         st.eps_duality_gap_abs = st.eps_abs
         # a purely absolute gap is unreachable with the 1e7 slack weights
         st.eps_duality_gap_rel = 1e-9 if relaxed else 1e-10
+        if relaxed:  # feasible by construction: an infeasibility claim is numerical (seen after warm starts)
+            st.eps_primal_inf = RELAXED_PRIMAL_INF
         self._caps[stage] = (st.max_iter, st.max_iter_in)
         st.initial_guess = _PROXQP.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS  # first solve
         st.verbose = False
@@ -153,12 +155,12 @@ class ProxsuiteBackend(QPBackend):
         qp.solve()
         info = qp.results.info
         self.iterations = int(info.iter)
-        self._iteration_time = max(STAGE_TIME_DECAY * self._iteration_time,
-                                   (time.thread_time() - solve_start) / max(self.iterations, 1))
+        self._solve_time.add(self.iterations, time.thread_time() - solve_start)
         self.max_step_iterations = self.iterations if not self.stage_log else self.max_step_iterations + self.iterations
         self.last_status = info.status
         if info.status != _PROXQP.QPSolverOutput.PROXQP_SOLVED:
-            self.timed_out = self.timed_out or capped
+            cut = capped and info.status == _PROXQP.QPSolverOutput.PROXQP_MAX_ITER_REACHED
+            self.timed_out = self.timed_out or cut
             self._new_qp(form, stage)  # poisoned state: rebuild this stage's object, keep the others
             return None
         if self.warm:
@@ -168,13 +170,14 @@ class ProxsuiteBackend(QPBackend):
     def _cap_iterations(self, qp, stage: str) -> bool:
         """Outer and inner iteration caps of this solve: the stage's own, or, where the time the
         stage may use (:attr:`solve_time_limit`, less the measured update time) holds fewer
-        iterations at the measured time per iteration, that total as :data:`BUDGET_INNER_ITER`
-        inner ones per outer one. True if the budget set the caps."""
+        iterations (:class:`~rcmqp.solvers.qp.backend.SolveTimeModel` of the recent solves), that
+        total as :data:`BUDGET_INNER_ITER` inner ones per outer one (their product stays within
+        it). True if the budget set the caps."""
         outer, inner = self._caps[stage]
-        total = (self.solve_time_limit - self._update_time) / self._iteration_time
+        total = self._solve_time.iterations(self.solve_time_limit - self._update_time)
         capped = total < outer * inner
         if capped:
             inner = min(inner, BUDGET_INNER_ITER)
-            outer = max(1, min(outer, int(total) // inner))
+            outer = max(1, int(total) // inner)
         qp.settings.max_iter, qp.settings.max_iter_in = outer, inner
         return capped

@@ -10,7 +10,7 @@ import qpsolvers
 import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, STAGE_TIME_DECAY, QPBackend
+from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, QPBackend, SolveTimeModel
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
@@ -27,6 +27,12 @@ TIGHT_SETTINGS: dict[str, dict] = {
 """Per-solver settings used by default: tight tolerances (the exact active-set solvers need none)
 and capped iterations. Keyword ``solver_options`` override them."""
 
+STAGE_SETTINGS: dict[str, dict[str, dict]] = {
+    "proxqp": {"relaxed": {"eps_abs": 1e-7, "eps_rel": 1e-9, "eps_duality_gap_abs": 1e-7, "eps_duality_gap_rel": 1e-9}},
+}
+"""Per-solver and stage overrides of the settings: proxqp's relaxed stage at 1e-7 (as the persistent
+proxsuite backend's, see :data:`~rcmqp.solvers.qp.proxsuite_backend.RELAXED_EPS`)."""
+
 HARD_FIRST = ("osqp",)
 """Solvers run with ``hard_first=True`` by default (ADMM converges badly with the L1 slack weights)."""
 
@@ -42,9 +48,6 @@ ITERATION_CAP = {"piqp": "iter", "proxqp": "iter_ext"}
 """Solvers without a time limit whose ``max_iter`` is set per stage from the stage's share of the
 budget and the measured time per iteration (the value: the ``info`` field counting what
 ``max_iter`` caps; proxqp's one-shot solve caps outer iterations only)."""
-
-ITERATION_TIME_PRIOR = 5e-5
-"""Time per iteration [s] assumed before any was measured (then a decaying maximum of the measured)."""
 
 
 SPARSE_SOLVERS = ("osqp", "clarabel", "scs", "highs", "gurobi", "mosek", "ecos", "cvxopt")
@@ -106,9 +109,11 @@ class QpsolversBackend(QPBackend):
         self.solver = solver
         self.name = f"qp-{solver}"
         self.solver_options = {**TIGHT_SETTINGS.get(solver, {}), **(solver_options or {})}
+        self._stage_options = {stage: {**self.solver_options, **override, **(solver_options or {})}
+                               for stage, override in STAGE_SETTINGS.get(solver, {}).items()}
         self.bounded_solve = solver in TIME_LIMIT or solver in ITERATION_CAP
         self._max_iter = self.solver_options.get("max_iter")
-        self._iteration_time = ITERATION_TIME_PRIOR
+        self._solve_time = SolveTimeModel()
         self._layouts: dict[bytes, _Layout] = {}
         self._masks = np.zeros(0, dtype=bool)
 
@@ -193,13 +198,13 @@ class QpsolversBackend(QPBackend):
             G = None if lay.G is None else sp.csc_matrix(lay.G)
             problem = qpsolvers.Problem(sp.csc_matrix(form.H), form.g, G, lay.h, sp.csc_matrix(lay.A), lay.b,
                                         lay.lb, lay.ub)
-        capped = self._limit_solve()
+        options = self._stage_options.get(form.stage, self.solver_options)
+        capped = self._limit_solve(options)
         start, cpu_start = time.perf_counter(), time.thread_time()
-        solution = qpsolvers.solve_problem(problem, solver=self.solver, **self.solver_options)
+        solution = qpsolvers.solve_problem(problem, solver=self.solver, **options)
         if self.solver in ITERATION_CAP:
             done = getattr(solution.extras.get("info"), ITERATION_CAP[self.solver], 0)
-            self._iteration_time = max(STAGE_TIME_DECAY * self._iteration_time,
-                                       (time.thread_time() - cpu_start) / max(int(done), 1))
+            self._solve_time.add(int(done), time.thread_time() - cpu_start)
         if not solution.found or solution.x is None:
             # cut by the budget: by the iteration cap it set, or at the time limit it gave
             out_of_time = self.solver in TIME_LIMIT and time.perf_counter() - start >= 0.9 * self.solve_time_limit
@@ -207,17 +212,17 @@ class QpsolversBackend(QPBackend):
             return None
         return np.asarray(solution.x, dtype=float)
 
-    def _limit_solve(self) -> bool:
-        """Set the solver's time limit or iteration cap from :attr:`solve_time_limit`; True if the
-        budget (not the configured ``max_iter``) sets the iteration cap."""
+    def _limit_solve(self, options: dict) -> bool:
+        """Set the solver's time limit or iteration cap in ``options`` from :attr:`solve_time_limit`;
+        True if the budget (not the configured ``max_iter``) sets the iteration cap."""
         limit = self.solve_time_limit
         if self.solver in TIME_LIMIT:
             if np.isfinite(limit):
-                self.solver_options["time_limit"] = max(limit, 1e-6)
+                options["time_limit"] = max(limit, 1e-6)
             else:
-                self.solver_options.pop("time_limit", None)
+                options.pop("time_limit", None)
         elif self.solver in ITERATION_CAP and self._max_iter is not None:
-            cap = int(limit / self._iteration_time) if np.isfinite(limit) else self._max_iter
-            self.solver_options["max_iter"] = max(1, min(self._max_iter, cap))
+            cap = int(min(self._solve_time.iterations(limit), self._max_iter))
+            options["max_iter"] = max(1, cap)
             return cap < self._max_iter
         return False

@@ -1,0 +1,129 @@
+"""osqp kept across control steps: one solver object per stage, set up once on the QP's fixed
+sparsity pattern and updated in place (through qpsolvers every call converts to CSC and sets up
+anew: ~1-2 ms, the whole step budget)."""
+
+from __future__ import annotations
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.data import BIG
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+
+SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True, "verbose": False}
+"""Default osqp settings: tight tolerances with polishing (at its default 1e-3 osqp was off by up
+to 0.07 N m with a bound active); ``max_iter`` is a backstop, the time limit bounds a solve."""
+
+RELAXED_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-8}
+"""The relaxed stage's tolerances: on fuzzed states osqp reached 1e-9 within 20,000 iterations on
+half of the relaxed stages, 1e-8 on 4 of 5 (where the answer is then accepted, it is checked
+like every other solver's)."""
+
+TIME_SHARE = 0.75
+"""Share of the stage's time that osqp gets as ``time_limit``: it checks the time only every
+``check_termination`` iterations and polishes after, and overran its limit by up to 0.3 ms."""
+
+_SOLVED = osqp.constant("OSQP_SOLVED")
+_TIME_LIMIT_REACHED = osqp.constant("OSQP_TIME_LIMIT_REACHED")
+
+
+class _Pattern:
+    """The CSC patterns of P (the upper triangle of H) and of the stacked constraints [A; C; I],
+    and where their changing entries are in the formulation's dense arrays."""
+
+    def __init__(self, form: QPFormulation) -> None:
+        n, nx, m_eq = form.n, form.nx, form.m_eq
+        hess = np.zeros((nx, nx), dtype=bool)
+        hess[:n, :n] = True  # M⁻¹ (times the stage's cost factor)
+        hess[np.arange(nx), np.arange(nx)] = True  # the slack weights
+        hess = np.triu(hess)
+        rows = np.vstack([form.A, form.C]) != 0.0  # the constant slack entries of the task rows
+        rows[:, :n] = True  # J M⁻¹ and M⁻¹ change every step
+        m = rows.shape[0]
+        self.P = self._csc(hess)
+        self.A = self._csc(np.vstack([rows, np.eye(nx, dtype=bool)]))
+        cols, r = np.nonzero(hess.T)  # column-major order: CSC's
+        self.p_index = r * nx + cols  # into H's flat (row-major) memory
+        cols, r = np.nonzero(self.A.toarray().T != 0.0)
+        in_a, in_c = r < m_eq, (r >= m_eq) & (r < m)
+        self.a_slots, self.a_index = np.flatnonzero(in_a), r[in_a] * nx + cols[in_a]  # entries from A
+        self.c_slots, self.c_index = np.flatnonzero(in_c), (r[in_c] - m_eq) * nx + cols[in_c]  # from C
+        # the identity rows' entries stay 1
+
+    @staticmethod
+    def _csc(mask: np.ndarray) -> sp.csc_matrix:
+        cols, rows = np.nonzero(mask.T)  # column-major order: CSC's
+        return sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape)
+
+
+class OsqpBackend(QPBackend):
+    """One ``osqp.OSQP`` object per stage (hard, weighted, relaxed, ...), set up on the first
+    solve of that stage, then updated (q, l, u and the values of P and A) and warm started from its
+    own previous solution. Each solve gets the stage's share of the step's time budget as osqp's
+    ``time_limit``. Runs ``hard_first`` by default (ADMM converges badly with the large L1 slack
+    weights, and an all-hard QP that is feasible gives the same torque). ``solver_options``
+    override :data:`SETTINGS`.
+    """
+
+    name = "qp-osqp"
+    bounded_solve = True
+
+    def __init__(self, limits=None, settings: QPSettings | None = None, solver_options: dict | None = None,
+                 feas_tol: float = 1e-6, **options) -> None:
+        if settings is None:
+            options.setdefault("hard_first", True)
+        super().__init__(limits, settings, feas_tol, **options)
+        self.solver_options = {**SETTINGS, **(solver_options or {})}
+        self._solvers: dict[str, osqp.OSQP] = {}
+        self._pattern: _Pattern | None = None
+
+    def _setup(self, form: QPFormulation) -> None:
+        self._solvers = {}
+        self._pattern = _Pattern(form)
+        m = form.m_eq + form.C.shape[0]
+        self._l = np.zeros(m + form.nx)
+        self._u = np.zeros(m + form.nx)
+        self._a_values = np.ones(self._pattern.A.nnz)
+
+    def reset(self) -> None:
+        """Also drop the solver objects (and with them osqp's warm starts)."""
+        super().reset()
+        self._solvers = {}
+
+    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+        pattern = self._pattern
+        m_eq, m = form.m_eq, form.m_eq + form.C.shape[0]
+        l, u = self._l, self._u
+        l[:m_eq], u[:m_eq] = form.b, form.b
+        l[m_eq:m], u[m_eq:m] = form.l, form.u
+        l[m:], u[m:] = form.lb, form.ub
+        l[l <= -BIG], u[u >= BIG] = -np.inf, np.inf
+        p_values = form.H.reshape(-1)[pattern.p_index]
+        a_values = self._a_values
+        a_values[pattern.a_slots] = form.A.reshape(-1)[pattern.a_index]
+        a_values[pattern.c_slots] = form.C.reshape(-1)[pattern.c_index]
+        solver = self._solvers.get(form.stage)
+        if solver is None:
+            solver = self._solvers[form.stage] = osqp.OSQP()
+            options = {**self.solver_options, **(RELAXED_SETTINGS if form.stage == "relaxed" else {})}
+            solver.setup(P=self._with(pattern.P, p_values), q=form.g, A=self._with(pattern.A, a_values), l=l, u=u,
+                         **options)
+        else:
+            solver.update(q=form.g, l=l, u=u, Px=p_values, Ax=a_values)
+        if np.isfinite(self.solve_time_limit):
+            solver.update_settings(time_limit=max(TIME_SHARE * self.solve_time_limit, 1e-6))  # osqp rejects 0
+        result = solver.solve(raise_error=False)
+        status = result.info.status_val
+        self.last_status = result.info.status
+        if status != _SOLVED:
+            self.timed_out = self.timed_out or status == _TIME_LIMIT_REACHED
+            return None
+        return np.array(result.x)
+
+    @staticmethod
+    def _with(pattern: sp.csc_matrix, values: np.ndarray) -> sp.csc_matrix:
+        out = pattern.copy()
+        out.data = values.copy()
+        return out
