@@ -16,7 +16,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits import TorqueLimit, TorqueRateLimit
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
-from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.backend import FINISH_SHARE, STAGE_SHARE, QPBackend, SolveTimeModel
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 from rcmqp.solvers.registry import available_solvers, make_backend
 
@@ -350,3 +350,107 @@ def test_a_stage_that_would_overrun_is_not_started(robot, terms):
     be.solve(far.problem)
     assert be.stage_log == [("hard", False), ("weighted", False), ("relaxed", False)]
     assert be.status == "fallback:time"
+
+
+BOUNDED = [("qp", "daqp"), ("qp", "clarabel"), ("qp", "piqp"), ("qp", "proxqp"), ("proxsuite", None), ("qp", "osqp")]
+
+
+@pytest.mark.parametrize(("name", "solver"), BOUNDED, ids=[s or n for n, s in BOUNDED])
+def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver):
+    """A stage before the relaxed one may use half of what is left of 90 % of the budget, the
+    relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap)."""
+    budget = 2e-3
+    be = backend(name, solver, robot, torque_limit_scale=0.3, time_budget=budget)
+    assert be.bounded_solve
+    seen = []
+    solve_qp = be._solve_qp
+
+    def recording(form):
+        seen.append((form.stage, be.solve_time_limit))
+        x = solve_qp(form)
+        if "time_limit" in getattr(be, "solver_options", {}) and solver != "osqp":
+            assert be.solver_options["time_limit"] == max(be.solve_time_limit, 1e-6)
+        return x
+
+    be._solve_qp = recording
+    for seed in range(4):
+        q, dq, trocar, target = random_state(robot, terms, 40 + seed)
+        controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)(q, dq, 0.0)
+    assert seen
+    for stage, limit in seen:
+        share = 1.0 if stage == "relaxed" else STAGE_SHARE
+        assert 0.0 < limit <= share * (1.0 - FINISH_SHARE) * budget
+
+
+@pytest.mark.parametrize(("name", "solver"), [("proxsuite", None), ("qp", "piqp"), ("qp", "proxqp")],
+                         ids=["proxsuite", "piqp", "proxqp"])
+def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
+    """Solvers without a time limit get iteration caps that fit the stage's time at the measured
+    time per iteration: here 0.1 ms per iteration (x1.5 margin) and at most 1.8 ms, so at most
+    12 iterations (for proxsuite: outer x inner); without a budget the configured caps."""
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    for budget in (2e-3, 0.0):
+        be = backend(name, solver, robot, time_budget=budget, rate_from_zero=False)
+        most = 12 if budget else (600 if name == "proxsuite" else be._max_iter)
+        be._solve_time = SolveTimeModel(prior=1e-4)
+        caps = []
+        if name == "proxsuite":
+            cap = be._cap_iterations
+
+            def recording(qp, stage, cap=cap, caps=caps):
+                out = cap(qp, stage)
+                caps.append(qp.settings.max_iter * qp.settings.max_iter_in)
+                return out
+
+            be._cap_iterations = recording
+        else:
+            limit = be._limit_solve
+
+            def recording(options, limit=limit, caps=caps):
+                out = limit(options)
+                caps.append(options["max_iter"])
+                return out
+
+            be._limit_solve = recording
+        controller(robot, q, trocar, target, be)(q, dq, 0.0)
+        assert caps and max(caps) <= most
+        assert (max(caps) == most) is (budget == 0.0)
+
+
+def test_solve_time_model_fits_fixed_and_per_iteration_time():
+    rng = np.random.default_rng(0)
+    model = SolveTimeModel(prior=1e-3)
+    assert model.iterations(1e-2) == pytest.approx(1e-2 / 1.5e-3)  # the prior until 5 solves are seen
+    for _ in range(200):
+        k = int(rng.integers(1, 100))
+        model.add(k, 1e-4 + 1e-5 * k + rng.uniform(0, 1e-7))
+    assert model.fixed == pytest.approx(1e-4, rel=1e-2) and model.per_iteration == pytest.approx(1e-5, rel=1e-3)
+    assert model.iterations(1e-3) == pytest.approx((1e-3 - 1.5 * model.fixed) / (1.5 * model.per_iteration))
+    assert model.iterations(1e-4) == 0.0 and model.iterations(float("inf")) == float("inf")
+
+
+@pytest.mark.parametrize("sticky", [True, False])
+def test_after_a_failed_weighted_stage_the_relaxed_one_runs_first(robot, terms, sticky):
+    """A trocar 30 cm off the shaft under the FR3 torques: the RCM cannot be held, the weighted
+    stage (RCM hard) fails. On the next steps the relaxed stage runs first (sticky); once
+    the RCM can be held again the weighted stage is tried in the same step and its answer (the
+    closed form) used, and from then on it runs first again."""
+    scale = 1.0
+    be = backend("qp", "daqp", robot, torque_limit_scale=scale, sticky=sticky, rate_from_zero=False,
+                 time_budget=0.0)
+    q, dq, trocar, target = random_state(robot, terms, 21)
+    ref = terms.frame(robot.frame_id("tool_ref")).rotation
+    off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
+    off(q, dq, 0.0)
+    assert be.stage_log == [("weighted", False), ("relaxed", True)] and "rcm" in be.status
+    be.command_prev = None
+    be.solve(off.problem)
+    assert be.stage_log == ([("relaxed", True)] if sticky else [("weighted", False), ("relaxed", True)])
+    problem, tau_cf = _inactive_state(robot, terms, scale)
+    be.command_prev = None
+    tau = be.solve(problem)
+    assert be.status == "solved" and np.linalg.norm(tau - tau_cf) <= 1e-9 * np.linalg.norm(tau_cf)
+    assert be.stage_log == ([("relaxed", True), ("weighted", True)] if sticky else [("weighted", True)])
+    be.command_prev = None
+    be.solve(problem)
+    assert be.stage_log == [("weighted", True)]
