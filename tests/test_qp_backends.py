@@ -183,6 +183,21 @@ class Broken(QPBackend):
         raise RuntimeError("solver crashed")
 
 
+def test_a_solver_that_cannot_be_built_falls_back(robot, terms):
+    """A solver whose setup raises: every step is the fallback with status "fallback:solver"."""
+
+    class Unbuildable(Broken):
+        def _setup(self, form):
+            raise RuntimeError("no such plugin")
+
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    be = Unbuildable(robot.limits, rate_from_zero=False)
+    ctrl = controller(robot, q, trocar, target, be)
+    for _ in range(2):
+        tau = ctrl(q, dq, 0.0)
+        assert be.status == "fallback:solver" and np.all(np.isfinite(tau))
+
+
 def test_failing_solver_falls_back_to_the_closed_form(robot, terms):
     """Where the closed form keeps the limits (FR3 torques x10), the fallback is the closed-form torque."""
     problem, tau_cf = _inactive_state(robot, terms, 10.0)

@@ -163,6 +163,7 @@ class QPBackend(Backend):
         self.timed_out = False
         self._hard_infeasible = False
         self._weighted_infeasible = False
+        self._setup_ok = True
         self._stage_time = 0.0
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
@@ -206,8 +207,12 @@ class QPBackend(Backend):
         nx_before = form.nx
         form.build(problem, self.command_prev)
         if form.nx != nx_before:
-            self._setup(form)
             self._x_prev = None
+            try:  # a solver that cannot even be built fails every stage (the fallback), never the step
+                self._setup(form)
+                self._setup_ok = True
+            except Exception:
+                self._setup_ok = False
         self.stage_log = []
         x, relaxed = self._primary(form)
         if x is None:
@@ -241,9 +246,9 @@ class QPBackend(Backend):
         left = self._deadline - start
         self.solve_time_limit = allowed = left if stage == "relaxed" else STAGE_SHARE * left
         need = MIN_STAGE_SHARE * self.settings.time_budget if self.bounded_solve else self._stage_time
-        if allowed < need:
-            # not enough of the budget left for this solve: go to the cheap fallback
-            self.timed_out = True
+        if allowed < need or not self._setup_ok:
+            # not enough of the budget left for this solve (or no solver): go to the cheap fallback
+            self.timed_out = self._setup_ok
             self.stage_log.append((stage, False))
             return None
         form.configure(stage, fixed)

@@ -75,10 +75,11 @@ class QPSettings:
     brake_acc [rad/s²]: their deceleration without a torque limit; brake_acc_min [rad/s²]: the least
     they assume with one. null_space_compensation: the cost is centred on τ_0 + h (as the closed
     form's option). hard_first: in weighted mode, try the all-hard QP first (for solvers, like osqp,
-    that converge badly with the large L1 weights). time_budget [s]: wall time per step after which
-    no further stage starts (the step ends with the clipped closed form, status "fallback"); adapters
-    with a native time limit get the rest of it; 0 = off. sticky: skip the all-hard stage after it
-    failed until a later stage finds the hard problem feasible again. rate_from_zero: after a reset
+    that converge badly with the large L1 weights). time_budget [s]: wall time per step; the stages
+    and their solvers share it and the step ends in the fallback (status "fallback:time") when it
+    is spent (see :mod:`rcmqp.solvers.qp.backend`); the backends set it (2 ms, daqp 1 ms) unless
+    given; 0 = off. sticky: skip the all-hard stage, and the weighted one, after it failed until a
+    later stage finds it feasible again. rate_from_zero: after a reset
     the rate bound starts from a zero command (as the robot and the safety layer do); False: no
     rate bound on the first step.
     """
