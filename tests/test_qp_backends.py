@@ -373,8 +373,9 @@ BOUNDED = [("qp", "daqp"), ("qp", "clarabel"), ("qp", "piqp"), ("qp", "proxqp"),
 @pytest.mark.parametrize(("name", "solver"), BOUNDED, ids=[s or n for n, s in BOUNDED])
 def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver):
     """A stage before the relaxed one may use half of what is left of 90 % of the budget, the
-    relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap)."""
-    budget = 2e-3
+    relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap).
+    A long budget (0.2 s), so that a loaded machine cannot leave a stage no time at all."""
+    budget = 0.2
     be = backend(name, solver, robot, torque_limit_scale=0.3, time_budget=budget)
     assert be.bounded_solve
     seen = []
@@ -401,13 +402,14 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver):
                          ids=["proxsuite", "piqp", "proxqp"])
 def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
     """Solvers without a time limit get iteration caps that fit the stage's time at the measured
-    time per iteration: here 0.1 ms per iteration (x1.5 margin) and at most 1.8 ms, so at most
-    12 iterations (for proxsuite: outer x inner); without a budget the configured caps."""
+    time per iteration: here (as if on a very slow machine, so that a loaded one cannot change the
+    outcome) 50 ms per iteration (x1.5 margin) and at most 0.9 s of a 1 s budget, so at most 12
+    iterations (for proxsuite: outer x inner); without a budget the configured caps."""
     q, dq, trocar, target = random_state(robot, terms, 5)
-    for budget in (2e-3, 0.0):
+    for budget in (1.0, 0.0):
         be = backend(name, solver, robot, time_budget=budget, rate_from_zero=False)
         most = 12 if budget else (600 if name == "proxsuite" else be._max_iter)
-        be._solve_time = SolveTimeModel(prior=1e-4)
+        be._solve_time = SolveTimeModel(prior=0.05)
         caps = []
         if name == "proxsuite":
             cap = be._cap_iterations
@@ -429,7 +431,7 @@ def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
             be._limit_solve = recording
         controller(robot, q, trocar, target, be)(q, dq, 0.0)
         assert caps and max(caps) <= most
-        assert (max(caps) == most) is (budget == 0.0)
+        assert (max(caps) == most) is (budget == 0.0)  # 0.9 s less the build: < 12 with the budget
 
 
 def test_solve_time_model_fits_fixed_and_per_iteration_time():
