@@ -16,7 +16,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits import TorqueLimit, TorqueRateLimit
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
-from rcmqp.solvers.qp.backend import FINISH_SHARE, STAGE_SHARE, QPBackend, SolveTimeModel
+from rcmqp.solvers.qp.backend import FINISH_SHARE, STAGE_SHARE, STICKY_RETRY, QPBackend, SolveTimeModel
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 from rcmqp.solvers.registry import available_solvers, make_backend
 
@@ -404,11 +404,12 @@ def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
     """Solvers without a time limit get iteration caps that fit the stage's time at the measured
     time per iteration: here (as if on a very slow machine, so that a loaded one cannot change the
     outcome) 50 ms per iteration (x1.5 margin) and at most 0.9 s of a 1 s budget, so at most 12
-    iterations (for proxsuite: outer x inner); without a budget the configured caps."""
+    iterations (for proxsuite: outer x (inner + 1), what it may count); without a budget the
+    configured caps."""
     q, dq, trocar, target = random_state(robot, terms, 5)
     for budget in (1.0, 0.0):
         be = backend(name, solver, robot, time_budget=budget, rate_from_zero=False)
-        most = 12 if budget else (600 if name == "proxsuite" else be._max_iter)
+        most = 12 if budget else (30 * 21 if name == "proxsuite" else be._max_iter)
         be._solve_time = SolveTimeModel(prior=0.05)
         caps = []
         if name == "proxsuite":
@@ -416,7 +417,7 @@ def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
 
             def recording(qp, stage, cap=cap, caps=caps):
                 out = cap(qp, stage)
-                caps.append(qp.settings.max_iter * qp.settings.max_iter_in)
+                caps.append(qp.settings.max_iter * (qp.settings.max_iter_in + 1))
                 return out
 
             be._cap_iterations = recording
@@ -471,3 +472,20 @@ def test_after_a_failed_weighted_stage_the_relaxed_one_runs_first(robot, terms, 
     be.command_prev = None
     be.solve(problem)
     assert be.stage_log == [("weighted", True)]
+
+
+def test_a_skipped_stage_is_retried_every_few_steps(robot, terms):
+    """A weighted stage that keeps failing is skipped (sticky) but tried again every STICKY_RETRY
+    steps, so that a solver never showing it feasible again is not kept from it for good."""
+    be = backend("qp", "daqp", robot, rate_from_zero=False, time_budget=0.0)
+    q, dq, trocar, target = random_state(robot, terms, 21)
+    ref = terms.frame(robot.frame_id("tool_ref")).rotation
+    off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
+    off(q, dq, 0.0)
+    tried = []
+    for _ in range(2 * STICKY_RETRY):
+        be.command_prev = None
+        be.solve(off.problem)
+        tried.append(be.stage_log[0][0] == "weighted")
+    assert be.status.startswith("relaxed:rcm")
+    assert sum(tried) == 2 and tried[STICKY_RETRY - 1] and tried[-1]

@@ -31,11 +31,13 @@ recently did. Every solver exception becomes a failed stage (and, if none is lef
 
 Sticky stage choice (``QPSettings.sticky``, on by default): the all-hard QP of the cascade or of
 ``hard_first`` is skipped on the steps after it failed, until a later stage finds the hard problem
-feasible again (the weighted stage meets every row, or the cascade's violations are all near zero:
-then the hard stage is tried in the same step). Likewise the weighted stage (level 1 hard) is
-skipped on the steps after it failed: the relaxed stage runs first, and where its level-1 rows
-come out nearly met (within √feas_tol, scaled) the weighted stage is tried in the same step and,
-if it succeeds, used. A run of bad steps then costs one stage per step, not two.
+feasible again (the weighted stage's or the cascade's violations are all near zero, within
+√feas_tol scaled: in the cascade the hard stage is then tried in the same step, with
+``hard_first`` on the next). Likewise the weighted stage (level 1 hard) is skipped on the steps
+after it failed (not for time: a stage the budget cut stays first): the relaxed stage runs first,
+and where its level-1 rows come out nearly met the weighted stage runs first again, from that same
+step on (its answer is used where it has one). A skipped stage is tried again at the latest every
+:data:`STICKY_RETRY` steps. A run of bad steps then costs one stage per step, not two.
 
 The solver's own torque is kept in :attr:`QPBackend.raw_torque` (before any clipping); the returned
 torque is that one clipped into the step's torque box (it moves by at most the solver tolerance:
@@ -74,6 +76,11 @@ DAQP_TIME_BUDGET = 1e-3
 """Default per-step time budget [s] of the daqp backends (an exact active-set solver, 10-100 µs per
 stage); the others get :attr:`QPBackend.default_time_budget`."""
 
+STICKY_RETRY = 20
+"""A stage skipped after it failed (sticky stage choice) is tried again every this many steps, so
+that a solver whose other stages never show it feasible again (osqp's weighted answers meet the
+rows only to ~1e-5) is not kept from it for the rest of a run."""
+
 MIN_STAGE_SHARE = 0.05
 """A bounded solver's stage starts only with at least this share of the budget to use."""
 
@@ -89,7 +96,7 @@ class SolveTimeModel:
     assumed; the fit is used with the safety factor ``margin``.
     """
 
-    def __init__(self, prior: float = 5e-5, forget: float = 0.98, margin: float = 1.5, min_samples: int = 5) -> None:
+    def __init__(self, prior: float = 2e-5, forget: float = 0.98, margin: float = 1.5, min_samples: int = 5) -> None:
         self.prior, self.forget, self.margin, self.min_samples = prior, forget, margin, min_samples
         self._sums = np.zeros(5)  # Σw, Σw k, Σw k², Σw t, Σw k t
         self._samples = 0
@@ -103,8 +110,10 @@ class SolveTimeModel:
         self._samples += 1
         w, sk, skk, st, skt = self._sums
         det = w * skk - sk * sk
-        if self._samples < self.min_samples or det <= 1e-9 * w * skk:
-            self.fixed, self.per_iteration = 0.0, max(self.prior, st / max(sk, 1e-12)) if sk > 0 else self.prior
+        if self._samples < self.min_samples:
+            return
+        if det <= 1e-9 * w * skk:  # all solves took the same number of iterations
+            self.fixed, self.per_iteration = 0.0, st / max(sk, 1e-12) if sk > 0 else self.prior
             return
         slope = (w * skt - sk * st) / det
         if slope <= 0.0:
@@ -162,7 +171,8 @@ class QPBackend(Backend):
         self.solve_time_limit = float("inf")
         self.timed_out = False
         self._hard_infeasible = False
-        self._weighted_infeasible = False
+        self._weighted_infeasible = self._weighted_skipped = False
+        self._skipped: dict[str, int] = {}
         self._setup_ok = True
         self._stage_time = 0.0
         if limits is not None:
@@ -193,7 +203,8 @@ class QPBackend(Backend):
         self._x_prev = None
         self.status = "none"
         self._hard_infeasible = False
-        self._weighted_infeasible = False
+        self._weighted_infeasible = self._weighted_skipped = False
+        self._skipped = {}
         self.clipped_steps = 0
         self.raw_torque = None
 
@@ -263,9 +274,18 @@ class QPBackend(Backend):
         self.stage_log.append((stage, ok))
         return x if ok else None
 
+    def _skips(self, stage: str, failed: bool) -> bool:
+        """Whether a stage that failed on an earlier step is skipped on this one (sticky stage
+        choice); every :data:`STICKY_RETRY`-th step it is tried again all the same."""
+        if not (self.settings.sticky and failed):
+            self._skipped[stage] = 0
+            return False
+        self._skipped[stage] = (self._skipped.get(stage, 0) + 1) % STICKY_RETRY
+        return self._skipped[stage] != 0
+
     def _try_hard(self, form: QPFormulation) -> np.ndarray | None:
-        """The all-hard stage, unless it failed on the previous step (sticky stage choice)."""
-        if self.settings.sticky and self._hard_infeasible:
+        """The all-hard stage, unless it failed on an earlier step (sticky stage choice)."""
+        if self._skips("hard", self._hard_infeasible):
             return None
         x = self._try(form, "hard")
         self._hard_infeasible = x is None
@@ -278,29 +298,40 @@ class QPBackend(Backend):
                 x = self._try_hard(form)
                 if x is not None:
                     return x, []
-            if self.settings.sticky and self._weighted_infeasible:
+            self._weighted_skipped = self._skips("weighted", self._weighted_infeasible)
+            if self._weighted_skipped:
                 return None, None  # the relaxed stage first (see _relaxed)
-            x = self._try(form, "weighted")
-            self._weighted_infeasible = x is None
+            x = self._try_weighted(form)
             if x is None:
                 self._hard_infeasible = True  # the weighted QP relaxes the hard one: that is infeasible too
                 return None, None
             names = form.relaxed_tasks(x, self.feas_tol)
-            if not names:
-                self._hard_infeasible = False
+            if all(self._nearly_met(form, i, form.level_violation(x, i)) for i in range(len(form.pattern))):
+                self._hard_infeasible = False  # every row (nearly) met: the hard QP is feasible again
             return x, names
         return self._cascade(form)
 
     def _relaxed(self, form: QPFormulation) -> np.ndarray | None:
         """The relaxed stage; where the weighted stage was skipped (sticky) and the relaxed answer
         nearly meets level 1, then the weighted stage, whose answer is used if it has one."""
-        skipped = self.settings.mode == "weighted" and self.settings.sticky and self._weighted_infeasible
+        skipped = self.settings.mode == "weighted" and self._weighted_skipped
         x = self._try(form, "relaxed")
         if x is None or not skipped or not self._nearly_met(form, 0, form.level_violation(x, 0)):
             return x
-        x_weighted = self._try(form, "weighted")
-        self._weighted_infeasible = x_weighted is None
+        self._weighted_infeasible = False  # level 1 looks feasible again: weighted first from now on
+        x_weighted = self._try_weighted(form)
         return x if x_weighted is None else x_weighted
+
+    def _try_weighted(self, form: QPFormulation) -> np.ndarray | None:
+        """The weighted stage; a failure makes it sticky unless the budget cut it (a stage not
+        started, or a solver stopped by its time or iteration limit: that says nothing about level 1)."""
+        timed_out = self.timed_out
+        x = self._try(form, "weighted")
+        if x is None and not (self.timed_out and not timed_out):
+            self._weighted_infeasible = True
+        elif x is not None:
+            self._weighted_infeasible = False
+        return x
 
     def _nearly_met(self, form: QPFormulation, level: int, violation: np.ndarray) -> bool:
         """Whether a level's row violations are all within √feas_tol (scaled like the rows)."""

@@ -86,6 +86,7 @@ class OsqpBackend(QPBackend):
         self._l = np.zeros(m + form.nx)
         self._u = np.zeros(m + form.nx)
         self._a_values = np.ones(self._pattern.A.nnz)
+        self._zeros_x, self._zeros_y = np.zeros(form.nx), np.zeros(m + form.nx)
 
     def reset(self) -> None:
         """Also drop the solver objects (and with them osqp's warm starts)."""
@@ -119,6 +120,7 @@ class OsqpBackend(QPBackend):
         self.last_status = result.info.status
         if status != _SOLVED:
             self.timed_out = self.timed_out or status == _TIME_LIMIT_REACHED
+            solver.warm_start(x=self._zeros_x, y=self._zeros_y)  # a failed iterate is no start for the next step
             return None
         return np.array(result.x)
 

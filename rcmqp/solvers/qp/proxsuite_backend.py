@@ -20,10 +20,14 @@ mode) gets a low cap: a feasible hard QP warm-started from the previous step too
 iterations on the spiral (measured), and a hard QP cut by the cap is not lost, the next stage
 returns the same torque by the exact penalty."""
 
-BUDGET_INNER_ITER = 8
+BUDGET_INNER_ITER = 1
 """Inner iterations per outer one when the step's time budget, not ``iteration_budget``, sets the
-total. Cold starts on fuzzed relaxed stages: 60 x 8 solved 179 of 180 (at most 134 iterations),
-30 x 4 and 100 x 4 176, 12 x 4 163; 25 x 2 reported "solved" with torques 0.2 N m off the optimum."""
+total K; then ``max_iter`` = K // (inner + 1), since proxsuite counts up to outer x (inner + 1)
+iterations. Warm-started solves in a running loop need up to ~8 outer iterations of 1-2 inner ones
+(tightened spiral): with 8 inner per outer the outer cap (K // 9, ~6) cut them and the weighted
+stage failed on most steps (tip error 13 mm instead of 0.5 mm); 1 keeps them. Cold starts on fuzzed
+relaxed stages: 110 x 1 solved 175 of 180 and 36 x 3 177 with the right answer; 2 inner per outer
+reported "solved" with torques 0.2 N m off the optimum."""
 
 RELAXED_EPS = 1e-7
 """Absolute tolerance [1] of the relaxed stage (residuals and duality gap; relative 1e-9): at 1e-9
@@ -171,13 +175,13 @@ class ProxsuiteBackend(QPBackend):
         """Outer and inner iteration caps of this solve: the stage's own, or, where the time the
         stage may use (:attr:`solve_time_limit`, less the measured update time) holds fewer
         iterations (:class:`~rcmqp.solvers.qp.backend.SolveTimeModel` of the recent solves), that
-        total as :data:`BUDGET_INNER_ITER` inner ones per outer one (their product stays within
-        it). True if the budget set the caps."""
+        total as :data:`BUDGET_INNER_ITER` inner ones per outer one (outer x (inner + 1), what
+        proxsuite may count, stays within it). True if the budget set the caps."""
         outer, inner = self._caps[stage]
         total = self._solve_time.iterations(self.solve_time_limit - self._update_time)
         capped = total < outer * inner
         if capped:
             inner = min(inner, BUDGET_INNER_ITER)
-            outer = max(1, int(total) // inner)
+            outer = max(1, int(total) // (inner + 1))
         qp.settings.max_iter, qp.settings.max_iter_in = outer, inner
         return capped
