@@ -14,7 +14,8 @@ Method: for each backend one controller runs on a stack whose references are re-
 The previous command (the rate bound's centre) is the state's closed-form command ± 0.5 N m. Per
 step only ``backend.solve(problem)`` is timed (the model terms and task rows are evaluated
 before, as the controller does), with the backend's default settings (time budget 1 ms for daqp,
-2 ms for the others; a wall-time budget, so on a loaded machine more steps end in the fallback). The first ``--warmup`` steps of a backend (its solver objects
+2 ms for the others; a wall-time budget, so on a loaded machine more steps end in the fallback).
+The first ``--warmup`` steps of a backend (its solver objects
 are built then) are left out. Reported per backend and family: median, p99 and max wall time [µs],
 p99 and max CPU time of the calling thread [µs] (``time.thread_time``: what the step costs without
 the waits of a loaded machine, where the wall-clock maximum is set by the scheduler), and the

@@ -65,6 +65,11 @@ from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 STAGE_TIME_DECAY = 0.95
 """Decay per stage of the longest recent stage time (CPU), below which a further stage is not started."""
 
+STAGE_TIME_GROWTH = 2.0
+"""Most the longest-recent-stage estimate grows by in one stage: a single slow stage (a CPU hiccup
+on a shared machine: 1.8 ms once in ~1,200 qpoases stages that otherwise took < 0.4 ms) no longer
+keeps the next stages of a solver without a limit of its own from starting for tens of steps."""
+
 FINISH_SHARE = 0.1
 """Share of the step's time budget kept for what follows the last stage (the fallback: ~40 µs)."""
 
@@ -268,8 +273,11 @@ class QPBackend(Backend):
         except Exception:
             x = None
         # the longest recent stage [s] in CPU time of this thread (a wait for the CPU on a loaded
-        # machine says nothing about the next solve), decaying so that one outlier is forgotten
-        self._stage_time = max(STAGE_TIME_DECAY * self._stage_time, time.thread_time() - cpu_start)
+        # machine says nothing about the next solve), decaying so that one outlier is forgotten and
+        # growing at most STAGE_TIME_GROWTH-fold per stage (one hiccup does not block the next stages)
+        spent, recent = time.thread_time() - cpu_start, self._stage_time
+        grown = min(spent, STAGE_TIME_GROWTH * recent) if recent > 0 else spent
+        self._stage_time = max(STAGE_TIME_DECAY * recent, grown)
         ok = form.accept(x, self.feas_tol)
         self.stage_log.append((stage, ok))
         return x if ok else None

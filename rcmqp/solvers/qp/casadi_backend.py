@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, FINISH_SHARE, STAGE_SHARE, QPBackend
+from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, QPBackend
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
@@ -43,10 +43,9 @@ class CasadiBackend(QPBackend):
     Inputs and outputs are numpy arrays bound once to the Function's buffer (casadi matrices are
     column-major, so the constraint matrix is kept transposed); each step copies the formulation's
     arrays into them and triggers the call. ``max_iter`` caps active-set iterations (nWSR for
-    qpoases; default :data:`MAX_ITER`, else 200); qpoases also gets a CPU-time limit, the share of
-    the budget a first stage may use, fixed when the Function is built. ``plugin_options`` are
-    merged into the conic options. The conic options take no per-call limit, so the stages are
-    gated on their recent CPU time
+    qpoases; default :data:`MAX_ITER`, else 200); ``plugin_options`` are merged into the conic
+    options. The conic options take no per-call limit (qpoases's ``CPUtime`` had no effect through
+    casadi: 1e-5 s let 330 µs solves through), so the stages are gated on their recent CPU time
     (:class:`~rcmqp.solvers.qp.backend.QPBackend`); with daqp the budget is 1 ms.
     """
 
@@ -73,12 +72,7 @@ class CasadiBackend(QPBackend):
 
     def _setup(self, form: QPFormulation) -> None:
         nx, nc = form.nx, form.m_eq + form.C.shape[0]
-        opts = {"error_on_fail": False, **_default_options(self.plugin, self.max_iter)}
-        budget = self.settings.time_budget
-        if self.plugin == "qpoases" and budget > 0:
-            # a fixed limit (set when the Function is built): the share of a step a first stage may use
-            opts["CPUtime"] = STAGE_SHARE * (1.0 - FINISH_SHARE) * budget
-        opts |= self.plugin_options
+        opts = {"error_on_fail": False, **_default_options(self.plugin, self.max_iter), **self.plugin_options}
         structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
         self._fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
         self._H = np.zeros((nx, nx))
