@@ -16,7 +16,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits import TorqueLimit, TorqueRateLimit
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
-from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.backend import FINISH_SHARE, STAGE_SHARE, STICKY_RETRY, QPBackend, SolveTimeModel
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 from rcmqp.solvers.registry import available_solvers, make_backend
 
@@ -176,19 +176,69 @@ def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol,
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 1.0 + 1e-12)
 
 
-def test_failing_solver_falls_back_to_clipped_closed_form(robot, terms):
+class Broken(QPBackend):
+    """A QP backend whose solver always raises: every step ends in the fallback."""
+
+    def _solve_qp(self, form):
+        raise RuntimeError("solver crashed")
+
+
+def test_a_solver_that_cannot_be_built_falls_back(robot, terms):
+    """A solver whose setup raises: every step is the fallback with status "fallback:solver"."""
+
+    class Unbuildable(Broken):
+        def _setup(self, form):
+            raise RuntimeError("no such plugin")
+
     q, dq, trocar, target = random_state(robot, terms, 5)
-
-    class Broken(QPBackend):
-        def _solve_qp(self, form):
-            raise RuntimeError("solver crashed")
-
-    be = Broken(robot.limits, rate_from_zero=False, time_budget=0.0)
+    be = Unbuildable(robot.limits, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be)
-    tau = ctrl(q, dq, 0.0)
-    tau_cf = ClosedForm().solve(ctrl.problem)
+    for _ in range(2):
+        tau = ctrl(q, dq, 0.0)
+        assert be.status == "fallback:solver" and np.all(np.isfinite(tau))
+
+
+def test_failing_solver_falls_back_to_the_closed_form(robot, terms):
+    """Where the closed form keeps the limits (FR3 torques x10), the fallback is the closed-form torque."""
+    problem, tau_cf = _inactive_state(robot, terms, 10.0)
+    be = Broken(robot.limits.scaled_torque(10.0), rate_from_zero=False, time_budget=0.0)
+    point = FixedPoint(np.zeros(3))
+    be.bind(robot, TaskStack([RCM(point), TipTracking(point), NullSpaceImpedance()]))  # the stack of _inactive_state
+    be.command_prev = None
+    tau = be.solve(problem)
     assert be.status == "fallback:solver" and be.raw_torque is None
-    assert np.allclose(tau, np.clip(tau_cf, -robot.limits.tau_max, robot.limits.tau_max), rtol=0, atol=1e-12)
+    assert np.allclose(tau, tau_cf, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.3])
+def test_fallback_keeps_the_joint_rows(robot, terms, scale):
+    """Joint 1 near its upper limit and moving towards it, joint 4 near its lower limit and moving
+    away (FR3 torques x scale, a rate bound around the gravity torque): the fallback's
+    acceleration lies within the step's joint rows (those every QP stage keeps) and its torque in
+    the box, on every state, while the clipped closed form leaves the rows on many of them."""
+    be = Broken(robot.limits.scaled_torque(scale), time_budget=0.0)
+    lim = robot.limits
+    rng = np.random.default_rng(11)
+    outside = 0
+    for seed in range(20):
+        q, dq, trocar, target = random_state(robot, terms, 300 + seed)
+        q[0] = lim.q_max[0] - rng.uniform(1e-3, 0.1)
+        dq[0] = rng.uniform(0.5, 2.5)
+        q[3] = lim.q_min[3] + rng.uniform(1e-3, 0.1)
+        dq[3] = rng.uniform(0.0, 1.0)
+        ctrl = controller(robot, q, trocar, target, be, check_trocar=False)  # q moved: the trocar is off
+        be.command_prev = rng.uniform(-1.0, 1.0, robot.n)
+        tau = ctrl(q, dq, 0.0)
+        assert be.status == "fallback:solver"
+        form, problem = be.form, ctrl.problem
+        assert np.all(tau >= form.torque_lower) and np.all(tau <= form.torque_upper)
+        qdd = problem.Minv @ (tau - problem.h)
+        room = 1e-9 * (1 + np.abs(qdd))
+        assert np.all(qdd >= form.acc_lo - room) and np.all(qdd <= form.acc_hi + room)
+        clipped = form.clip_torque(ClosedForm().solve(problem))
+        qdd_clipped = problem.Minv @ (clipped - problem.h)
+        outside += bool(np.any(qdd_clipped < form.acc_lo - room) or np.any(qdd_clipped > form.acc_hi + room))
+    assert outside >= 5
 
 
 def test_tip_is_relaxed_before_the_rcm(robot, terms):
@@ -301,9 +351,10 @@ def test_spent_budget_ends_in_the_fallback_without_error(robot, terms):
 
 
 def test_a_stage_that_would_overrun_is_not_started(robot, terms):
-    """After a stage took longer than what is left of the budget, the next stage is skipped."""
+    """With a solver that has no limit of its own (quadprog): after a stage took longer than what
+    is left of the budget, no further stage starts."""
     q, dq, trocar, target = random_state(robot, terms, 21)
-    be = backend("qp", "daqp", robot, torque_limit_scale=10.0, hard_first=True, sticky=False,
+    be = backend("qp", "quadprog", robot, torque_limit_scale=10.0, hard_first=True, sticky=False,
                  rate_from_zero=False, time_budget=0.0)
     far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
     far(q, dq, 0.0)
@@ -314,3 +365,127 @@ def test_a_stage_that_would_overrun_is_not_started(robot, terms):
     be.solve(far.problem)
     assert be.stage_log == [("hard", False), ("weighted", False), ("relaxed", False)]
     assert be.status == "fallback:time"
+
+
+BOUNDED = [("qp", "daqp"), ("qp", "clarabel"), ("qp", "piqp"), ("qp", "proxqp"), ("proxsuite", None), ("qp", "osqp")]
+
+
+@pytest.mark.parametrize(("name", "solver"), BOUNDED, ids=[s or n for n, s in BOUNDED])
+def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver):
+    """A stage before the relaxed one may use half of what is left of 90 % of the budget, the
+    relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap).
+    A long budget (0.2 s), so that a loaded machine cannot leave a stage no time at all."""
+    budget = 0.2
+    be = backend(name, solver, robot, torque_limit_scale=0.3, time_budget=budget)
+    assert be.bounded_solve
+    seen = []
+    solve_qp = be._solve_qp
+
+    def recording(form):
+        seen.append((form.stage, be.solve_time_limit))
+        x = solve_qp(form)
+        if "time_limit" in getattr(be, "solver_options", {}) and solver != "osqp":
+            assert be.solver_options["time_limit"] == max(be.solve_time_limit, 1e-6)
+        return x
+
+    be._solve_qp = recording
+    for seed in range(4):
+        q, dq, trocar, target = random_state(robot, terms, 40 + seed)
+        controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)(q, dq, 0.0)
+    assert seen
+    for stage, limit in seen:
+        share = 1.0 if stage == "relaxed" else STAGE_SHARE
+        assert 0.0 < limit <= share * (1.0 - FINISH_SHARE) * budget
+
+
+@pytest.mark.parametrize(("name", "solver"), [("proxsuite", None), ("qp", "piqp"), ("qp", "proxqp")],
+                         ids=["proxsuite", "piqp", "proxqp"])
+def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
+    """Solvers without a time limit get iteration caps that fit the stage's time at the measured
+    time per iteration: here (as if on a very slow machine, so that a loaded one cannot change the
+    outcome) 50 ms per iteration (x1.5 margin) and at most 0.9 s of a 1 s budget, so at most 12
+    iterations (for proxsuite: outer x (inner + 1), what it may count); without a budget the
+    configured caps."""
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    for budget in (1.0, 0.0):
+        be = backend(name, solver, robot, time_budget=budget, rate_from_zero=False)
+        most = 12 if budget else (30 * 21 if name == "proxsuite" else be._max_iter)
+        be._solve_time = SolveTimeModel(prior=0.05)
+        caps = []
+        if name == "proxsuite":
+            cap = be._cap_iterations
+
+            def recording(qp, stage, cap=cap, caps=caps):
+                out = cap(qp, stage)
+                caps.append(qp.settings.max_iter * (qp.settings.max_iter_in + 1))
+                return out
+
+            be._cap_iterations = recording
+        else:
+            limit = be._limit_solve
+
+            def recording(options, limit=limit, caps=caps):
+                out = limit(options)
+                caps.append(options["max_iter"])
+                return out
+
+            be._limit_solve = recording
+        controller(robot, q, trocar, target, be)(q, dq, 0.0)
+        assert caps and max(caps) <= most
+        assert (max(caps) == most) is (budget == 0.0)  # 0.9 s less the build: < 12 with the budget
+
+
+def test_solve_time_model_fits_fixed_and_per_iteration_time():
+    rng = np.random.default_rng(0)
+    model = SolveTimeModel(prior=1e-3)
+    assert model.iterations(1e-2) == pytest.approx(1e-2 / 1.5e-3)  # the prior until 5 solves are seen
+    for _ in range(200):
+        k = int(rng.integers(1, 100))
+        model.add(k, 1e-4 + 1e-5 * k + rng.uniform(0, 1e-7))
+    assert model.fixed == pytest.approx(1e-4, rel=1e-2) and model.per_iteration == pytest.approx(1e-5, rel=1e-3)
+    assert model.iterations(1e-3) == pytest.approx((1e-3 - 1.5 * model.fixed) / (1.5 * model.per_iteration))
+    assert model.iterations(1e-4) == 0.0 and model.iterations(float("inf")) == float("inf")
+
+
+@pytest.mark.parametrize("sticky", [True, False])
+def test_after_a_failed_weighted_stage_the_relaxed_one_runs_first(robot, terms, sticky):
+    """A trocar 30 cm off the shaft under the FR3 torques: the RCM cannot be held, the weighted
+    stage (RCM hard) fails. On the next steps the relaxed stage runs first (sticky); once
+    the RCM can be held again the weighted stage is tried in the same step and its answer (the
+    closed form) used, and from then on it runs first again."""
+    scale = 1.0
+    be = backend("qp", "daqp", robot, torque_limit_scale=scale, sticky=sticky, rate_from_zero=False,
+                 time_budget=0.0)
+    q, dq, trocar, target = random_state(robot, terms, 21)
+    ref = terms.frame(robot.frame_id("tool_ref")).rotation
+    off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
+    off(q, dq, 0.0)
+    assert be.stage_log == [("weighted", False), ("relaxed", True)] and "rcm" in be.status
+    be.command_prev = None
+    be.solve(off.problem)
+    assert be.stage_log == ([("relaxed", True)] if sticky else [("weighted", False), ("relaxed", True)])
+    problem, tau_cf = _inactive_state(robot, terms, scale)
+    be.command_prev = None
+    tau = be.solve(problem)
+    assert be.status == "solved" and np.linalg.norm(tau - tau_cf) <= 1e-9 * np.linalg.norm(tau_cf)
+    assert be.stage_log == ([("relaxed", True), ("weighted", True)] if sticky else [("weighted", True)])
+    be.command_prev = None
+    be.solve(problem)
+    assert be.stage_log == [("weighted", True)]
+
+
+def test_a_skipped_stage_is_retried_every_few_steps(robot, terms):
+    """A weighted stage that keeps failing is skipped (sticky) but tried again every STICKY_RETRY
+    steps, so that a solver never showing it feasible again is not kept from it for good."""
+    be = backend("qp", "daqp", robot, rate_from_zero=False, time_budget=0.0)
+    q, dq, trocar, target = random_state(robot, terms, 21)
+    ref = terms.frame(robot.frame_id("tool_ref")).rotation
+    off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
+    off(q, dq, 0.0)
+    tried = []
+    for _ in range(2 * STICKY_RETRY):
+        be.command_prev = None
+        be.solve(off.problem)
+        tried.append(be.stage_log[0][0] == "weighted")
+    assert be.status.startswith("relaxed:rcm")
+    assert sum(tried) == 2 and tried[STICKY_RETRY - 1] and tried[-1]

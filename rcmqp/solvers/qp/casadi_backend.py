@@ -6,11 +6,16 @@ import casadi as ca
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, QPBackend
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 """conic plugins this backend knows options for (others get only ``error_on_fail``)."""
+
+
+MAX_ITER = {"qpoases": 100}
+"""Default iteration caps per plugin (else 200): qpoases's working-set recalculations cost ~8 µs
+each here, and its relaxed stages on fuzzed states took at most 77."""
 
 
 def installed_plugins() -> list[str]:
@@ -40,7 +45,10 @@ class CasadiBackend(QPBackend):
     Inputs and outputs are numpy arrays bound once to the Function's buffer (casadi matrices are
     column-major, so the constraint matrix is kept transposed); each step copies the formulation's
     arrays into them and triggers the call. ``max_iter`` caps active-set iterations (nWSR for
-    qpoases); ``plugin_options`` are merged into the conic options.
+    qpoases; default :data:`MAX_ITER`, else 200); ``plugin_options`` are merged into the conic
+    options. The conic options take no per-call limit (qpoases's ``CPUtime`` had no effect through
+    casadi: 1e-5 s let 330 µs solves through), so the stages are gated on their recent CPU time
+    (:class:`~rcmqp.solvers.qp.backend.QPBackend`); with daqp the budget is 1 ms.
     """
 
     def __init__(
@@ -48,17 +56,19 @@ class CasadiBackend(QPBackend):
         plugin: str = "qpoases",
         limits=None,
         settings: QPSettings | None = None,
-        max_iter: int = 200,
+        max_iter: int | None = None,
         plugin_options: dict | None = None,
         feas_tol: float = 1e-6,
         **options,
     ) -> None:
         if not ca.has_conic(plugin):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available; available: {installed_plugins()}")
+        if plugin == "daqp":
+            self.default_time_budget = DAQP_TIME_BUDGET
         super().__init__(limits, settings, feas_tol, **options)
         self.plugin = plugin
         self.name = f"qp-casadi-{plugin}"
-        self.max_iter = max_iter
+        self.max_iter = MAX_ITER.get(plugin, 200) if max_iter is None else max_iter
         self.plugin_options = plugin_options or {}
         self._fn = None
 
