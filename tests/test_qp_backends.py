@@ -241,6 +241,31 @@ def test_fallback_keeps_the_joint_rows(robot, terms, scale):
     assert outside >= 5
 
 
+def test_compiled_fallback_equals_the_numpy_one(robot, terms, monkeypatch):
+    """With no certified answer (the solver forced to fail), the compiled QP returns the numpy QP's
+    fallback torque on states near a joint limit: the same formula, traced."""
+    from rcmqp.solvers.compiled.qp import CompiledQP, _CompiledConic
+
+    monkeypatch.setattr(_CompiledConic, "solve", lambda self: False)
+    lim = robot.limits
+    rng = np.random.default_rng(12)
+    for seed in range(6):
+        q, dq, trocar, target = random_state(robot, terms, 400 + seed)
+        q[0] = lim.q_max[0] - rng.uniform(1e-3, 0.1)
+        dq[0] = rng.uniform(0.5, 2.5)
+        previous = rng.uniform(-1.0, 1.0, robot.n)
+        numpy_be = Broken(lim, time_budget=0.0)
+        ctrl = controller(robot, q, trocar, target, numpy_be, check_trocar=False)
+        numpy_be.command_prev = previous
+        tau_n = ctrl(q, dq, 0.0)
+        compiled = CompiledQP("daqp", limits=lim, jit=False, closed_form_first=False)
+        ctrl_c = controller(robot, q, trocar, target, compiled, check_trocar=False)
+        compiled._qp.previous[:-1] = previous
+        tau_c = ctrl_c(q, dq, 0.0)
+        assert compiled.status == numpy_be.status == "fallback:solver"
+        assert np.abs(tau_c - tau_n).max() <= 1e-9 * max(1.0, np.abs(tau_n).max())
+
+
 def test_tip_is_relaxed_before_the_rcm(robot, terms):
     """A tip target 1 m away under FR3 torque bounds: the tip is relaxed, the RCM stays exact
     (both modes; on steps where even the RCM alone is infeasible the status names it too)."""

@@ -44,7 +44,7 @@ def cmd_platform(args: argparse.Namespace) -> int:
 
     def backend():
         if args.backend == "qp" and args.controller == "P":
-            # not paced: no per-step wall-time budget (its fallback, the clipped closed form, would
+            # not paced: no per-step wall-time budget (its fallback, which gives up the tasks, would
             # drop the clearance whenever the machine is slow, so results would depend on the load)
             return make_backend("qp", solver=args.solver or "proxsuite", robot=platform,
                                 torque_limit_scale=args.torque_limit_scale, time_budget=0.0)

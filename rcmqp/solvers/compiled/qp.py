@@ -11,8 +11,8 @@ torque, torque rate of the command). Per step:
    Function traced (:class:`~rcmqp.solvers.compiled.trace.StepTrace`) from the same task rows and
    level algebra as the numpy path and the same QP data functions as the numpy QP
    (:mod:`rcmqp.solvers.qp.data`). It writes the QP in x = [τ; p; m] (s = p − m the row
-   violations), the clipped closed-form torque (the fallback) and the step's problem straight into
-   the arrays bound to the conic's input buffer.
+   violations), the fallback torque (keeping the joint rows and the box) and the step's problem
+   straight into the arrays bound to the conic's input buffer.
 2. ``casadi.conic`` (daqp by default, qpoases as option) through a preallocated buffer, iterations
    capped.
 3. A second compiled Function certifies the answer by its KKT conditions (scaled primal
@@ -20,8 +20,10 @@ torque, torque rate of the command). Per step:
 
 Status: "solved" (every row met), "relaxed:<tasks>" (the tasks whose rows the limits made it
 relax; after a failed weighted solve, the relaxed stage of the numpy QP: every row soft, the joint
-rows kept), "fallback:solver" (no certified answer: the clipped closed form). Every returned torque
-is inside the step's torque ∩ rate box; ``raw_torque`` is the solver's own answer before that clip.
+rows kept), "fallback:solver" (no certified answer: the closed-form torque moved towards the braking
+torque until it keeps the joint rows and the box, :func:`~rcmqp.solvers.qp.data.fallback_torque`).
+Every returned torque is inside the step's torque ∩ rate box; ``raw_torque`` is the solver's own
+answer before that clip.
 """
 
 from __future__ import annotations
@@ -107,7 +109,7 @@ class CompiledQP(CompiledClosedForm):
     # ---- the traced QP --------------------------------------------------------------------------
 
     def _extras(self, terms: ModelTerms) -> tuple[list[tuple], list]:
-        """QP data (H, g, A, lba, uba, lbx, ubx), the clipped closed-form torque and the row scales,
+        """QP data (H, g, A, lba, uba, lbx, ubx), the fallback torque and the row scales,
         from the trace's symbols plus two inputs: gravity (a view of Data) and the previous command
         τ − g [N m] with the rate flag (this backend's array)."""
         trace, s, lims = self._trace, self.settings, self._sorted
@@ -146,14 +148,9 @@ class CompiledQP(CompiledClosedForm):
         slack_hi = ca.DM([0.0 if lvl == 0 else BIG for _, lvl, _ in ordered])
         # joint rows and the torque ∩ rate box (QPFormulation.build, traced)
         state = LimitState(trace.q, trace.dq, mass, minv, h, gravity, command_prev, rate_on, s.dt)
-        acc_lo, acc_hi = data.joint_acceleration_bounds(
-            CASADI, lims, state, *data.braking(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min))
-        tau_lo, tau_hi = data.torque_box(CASADI, lims, state)
-        widened = ca.DM.zeros(1)
-        if lims.motion:
-            wide_lo, wide_hi = data.compatible_acceleration_bounds(CASADI, state, acc_lo, acc_hi, tau_lo, tau_hi)
-            widened = ca.mmax(data.widened(CASADI, acc_lo, acc_hi, wide_lo, wide_hi)) > 0
-            acc_lo, acc_hi = wide_lo, wide_hi
+        limits = data.step_limits(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
+        acc_lo, acc_hi, tau_lo, tau_hi = limits.acc_lo, limits.acc_hi, limits.tau_lo, limits.tau_hi
+        widened = ca.SX(limits.widened) > 0
         row_lo = ca.fmax(ca.fmin(acc_lo + minv_h, BIG), -BIG)
         row_hi = ca.fmax(ca.fmin(acc_hi + minv_h, BIG), -BIG)
         free = trace.tau0 + h if self.null_space_compensation else trace.tau0
@@ -174,7 +171,7 @@ class CompiledQP(CompiledClosedForm):
         grad = ca.vertcat(-(minv @ free), w1, w1)
         lbx = ca.vertcat(tau_lo, ca.DM.zeros(2 * r))
         ubx = ca.vertcat(tau_hi, slack_hi, slack_hi)
-        fallback = ca.fmin(ca.fmax(trace.tau, tau_lo), tau_hi)
+        fallback = data.fallback_torque(CASADI, state, trace.tau, limits)
         # the closed form τ_cf meets every level exactly (none damped) and no limit binds it: then it
         # is the QP's minimizer (the same objective; constraints it satisfies cannot move a convex
         # problem's optimum), certified without calling the solver
