@@ -11,8 +11,6 @@ from rcmqp.model.description import link_visuals
 from rcmqp.sim import meshes
 from rcmqp.sim.meshes import mesh_parts
 from rcmqp.sim.scene import REFERENCE_PATH, VISUAL_GROUP, add_environment, add_trocar, arm_spec, build_scene, world_spec
-from rcmqp.sim.simulation import Simulation
-from rcmqp.sim.tissue import Tissue
 
 
 def test_scene_draws_every_link_shaft_trocar_and_path(robot):
@@ -33,30 +31,34 @@ def test_scene_draws_every_link_shaft_trocar_and_path(robot):
 
 
 def test_visuals_leave_inertia_and_trajectory_unchanged(robot):
-    """Closed loop with friction, armature, tissue and a moving trocar: the drawn scene and the bare
-    one give the same mass matrix and the same trajectory, to round-off."""
+    """Closed loop with friction, armature, tissue and a moving trocar on the bare simulated model;
+    the drawn scene (what the viewer mirrors), stepped with the same commands and applied forces,
+    gives the same mass matrix and the same trajectory, to round-off."""
     scenario = SpiralScenario(duration=0.3, realism=FR3_JOINTS, tissue_stiffness=300.0, tissue_damping=5.0,
                               trocar_amplitude=0.01, trocar_offset=0.002)
-    runs = []
-    for visuals in (True, False):
-        controller, _ = scenario.build()
-        sim = Simulation(robot, scenario.trocar(robot), Tissue(300.0, 5.0), scenario.dt, scenario.realism,
-                         reference_path=scenario.reference_points(robot), visuals=visuals)
-        sim.reset(scenario.q0)
-        qs, masses = [], []
-        for _ in range(scenario.steps):
-            q, dq, t = sim.state()
-            sim.step(controller.torque_without_gravity(controller(q, dq, t)))
-            qs.append(sim.data.qpos.copy())
+    controller, sim = scenario.build()
+    drawn = sim.drawn_model()
+    assert sim.model.ngeom == 0 and drawn.ngeom > 100
+    data = mujoco.MjData(drawn)
+    data.qpos[:] = sim.data.qpos
+    mujoco.mj_forward(drawn, data)
+    q_bare, q_drawn, m_bare, m_drawn = [], [], [], []
+    for _ in range(scenario.steps):
+        q, dq, t = sim.state()
+        sim.step(controller.torque_without_gravity(controller(q, dq, t)))
+        data.ctrl[:] = sim.data.ctrl
+        data.qfrc_applied[:] = sim.data.qfrc_applied  # the tissue force of this step
+        mujoco.mj_step(drawn, data)
+        for model, d, qs, masses in ((sim.model, sim.data, q_bare, m_bare), (drawn, data, q_drawn, m_drawn)):
+            qs.append(d.qpos.copy())
             M = np.zeros((robot.n, robot.n))
-            mujoco.mj_fullM(sim.model, sim.data, M)
+            mujoco.mj_fullM(model, d, M)
             masses.append(M)
-        runs.append((np.array(qs), np.array(masses), sim.model.ngeom))
-    (q_drawn, m_drawn, ngeom), (q_bare, m_bare, ngeom_bare) = runs
-    assert ngeom > 100 and ngeom_bare == 0
-    assert np.ptp(q_drawn[:, 0]) > 1e-4  # the arm moved
-    np.testing.assert_allclose(m_drawn, m_bare, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(q_drawn, q_bare, rtol=0, atol=1e-14)
+    q_bare = np.array(q_bare)
+    assert np.ptp(q_bare[:, 0]) > 1e-4  # the arm moved
+    assert np.linalg.norm(sim.tissue.force) > 0  # the tissue acted
+    np.testing.assert_allclose(np.array(m_drawn), np.array(m_bare), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.array(q_drawn), q_bare, rtol=0, atol=1e-14)
 
 
 def test_link_visuals_resolve_package_relative_and_missing_meshes(tmp_path):

@@ -13,6 +13,7 @@ from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
 from rcmqp.sim.scene import TROCAR_BODY, Abdomen, JointRealism, build_scene, scene_arms
 from rcmqp.sim.tissue import Tissue, TissueForce
+from rcmqp.tasks.base import PointSignal
 from rcmqp.tasks.rcm import PointTrajectory
 
 ExternalForce = Callable[[mujoco.MjModel, mujoco.MjData, float], None]
@@ -32,8 +33,9 @@ def _per_arm(value, arms: int, what: str) -> list:
 
 
 def _finite(x: np.ndarray) -> bool:
-    """Whether every element of x is finite (x·x first: one call instead of two in the usual case)."""
-    return math.isfinite(x.dot(x)) or bool(np.isfinite(x).all())
+    """Whether every element of x is finite: their sum is iff all are (NaN and ±inf propagate),
+    except when finite values overflow it, where the element-wise test decides."""
+    return math.isfinite(sum(x.tolist())) or bool(np.isfinite(x).all())
 
 
 class Simulation:
@@ -45,8 +47,11 @@ class Simulation:
     trocar body of the (first) tool, or one per arm in arm order; tissue: lateral trocar tissue,
     one for all tools or one per arm; realism: joint friction and armature; external: extra
     disturbance callbacks; reference_path: tip reference points [m], shape (N, 3) (or one array
-    per arm), drawn in the scene; abdomen: drawn under the trocars; visuals: draw the arms and the
-    scene at all (the dynamics are the same either way).
+    per arm), and abdomen: drawn in :meth:`drawn_model`.
+
+    ``model`` is the bare dynamics model (``build_scene(..., visuals=False)``): drawing costs
+    MuJoCo step time (every drawn geom is placed each step) and changes nothing in the dynamics,
+    so the drawn scene is a separate model (:meth:`drawn_model`) that the viewer mirrors.
 
     Per arm (arm order): ``trocars``, ``ref_sites``, ``tip_sites``, ``tissues``; ``ref_site``,
     ``tip_site`` and ``tissue`` are the first arm's.
@@ -61,70 +66,85 @@ class Simulation:
         realism: JointRealism | None = None,
         external: list[ExternalForce] | None = None,
         reference_path: np.ndarray | Sequence[np.ndarray] | None = None,
-        visuals: bool = True,
         abdomen: Abdomen | None = None,
     ) -> None:
         self.robot = robot
-        self.model = build_scene(robot, dt, realism, visuals=visuals, reference=reference_path, abdomen=abdomen)
+        self.realism = realism
+        self.reference_path = reference_path
+        self.abdomen = abdomen
+        self.model = build_scene(robot, dt, realism, visuals=False)
         self.data = mujoco.MjData(self.model)
         self.dt = dt
         arms = scene_arms(robot)
         self.trocars = _per_arm(trocar, len(arms), "trocar")
         tissues = _per_arm(tissue or Tissue(), len(arms), "tissue")
         self.external = list(external or [])
-        model = self.model
-        self._mocap = [model.body(prefix + TROCAR_BODY).mocapid[0] for prefix, _, _ in arms]
+        model, data = self.model, self.data
+        mocap = [model.body(prefix + TROCAR_BODY).mocapid[0] for prefix, _, _ in arms]
         self.ref_sites = [model.site(prefix + TOOL_REF_FRAME).id for prefix, _, _ in arms]
         self.tip_sites = [model.site(prefix + TOOL_TIP_FRAME).id for prefix, _, _ in arms]
-        self.tissues = [TissueForce(model, tissues[i], model.body(prefix + TOOL_LINK).id, self.ref_sites[i],
+        self.tissues = [TissueForce(model, data, tissues[i], model.body(prefix + TOOL_LINK).id, self.ref_sites[i],
                                     arm.tool.length) for i, (prefix, arm, _) in enumerate(arms)]
         self.trocar = self.trocars[0]
         self.ref_site, self.tip_site, self.tissue = self.ref_sites[0], self.tip_sites[0], self.tissues[0]
         self._tissue_active = any(t.tissue.active for t in self.tissues)
+        # per-step views, made once (MjData's arrays keep their memory for the data's lifetime)
+        self._signals = [PointSignal("simulation", f"trocar of arm {prefix[:-1]}" if prefix else "trocar", trajectory)
+                         for (prefix, _, _), trajectory in zip(arms, self.trocars, strict=True)]
+        self._mocap_rows = [data.mocap_pos[i] for i in mocap]
+        self._trocar_states = [(signal.out[0:3], signal.out[3:6]) for signal in self._signals]
+        self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
+        self._shape = (robot.n,)
 
     @property
     def time(self) -> float:
         return float(self.data.time)
 
+    def drawn_model(self) -> mujoco.MjModel:
+        """The drawn scene of this simulation (arms with meshes, environment, reference paths,
+        abdomen): the same joints, mocap bodies and dynamics as ``model``, for the viewer."""
+        model = build_scene(self.robot, self.dt, self.realism, reference=self.reference_path, abdomen=self.abdomen)
+        if (model.nq, model.nv, model.nmocap) != (self.model.nq, self.model.nv, self.model.nmocap):
+            raise RuntimeError("the drawn scene does not match the simulated model")  # a bug in build_scene
+        return model
+
     def reset(self, q0: np.ndarray, dq0: np.ndarray | None = None) -> None:
         """Start at q0 [rad] (and dq0 [rad/s], default zero) at time 0."""
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = self.robot.check_configuration(q0, "q0")
+        self._qpos[:] = self.robot.check_configuration(q0, "q0")
         if dq0 is not None:
-            self.data.qvel[:] = self.robot.check_configuration(dq0, "dq0")
+            self._qvel[:] = self.robot.check_configuration(dq0, "dq0")
         self._place_trocars(0.0)
         mujoco.mj_forward(self.model, self.data)
 
     def state(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Joint positions [rad], velocities [rad/s] (copies) and time [s]."""
-        return self.data.qpos.copy(), self.data.qvel.copy(), self.time
+        return self._qpos.copy(), self._qvel.copy(), float(self.data.time)
 
-    def _place_trocars(self, t: float) -> list[tuple[np.ndarray, np.ndarray]]:
-        out = []
-        for trocar, mocap in zip(self.trocars, self._mocap, strict=True):
-            p, v, _ = trocar(t)
-            self.data.mocap_pos[mocap] = p
-            out.append((p, v))
-        return out
+    def _place_trocars(self, t: float) -> None:
+        """Evaluate the trocar trajectories at t [s] (into ``_trocar_states``) and move the bodies."""
+        for signal, row in zip(self._signals, self._mocap_rows, strict=True):
+            row[:] = signal(t)[0:3]
 
     def step(self, command: np.ndarray) -> None:
         """Apply joint torque ``command`` [N m] (gravity excluded) for one timestep."""
-        if command.shape != (self.robot.n,) or not _finite(command):
+        if command.shape != self._shape or not _finite(command):
             raise InvalidInputError(f"simulation command must be a finite ({self.robot.n},) array, got {command!r}")
-        data = self.data
-        trocars = self._place_trocars(self.time)
-        data.ctrl[:] = command
-        data.qfrc_applied[:] = 0.0
-        if self._tissue_active or self.external:
-            # the tissue and disturbances read the current kinematics (mj_step recomputes them
-            # itself, so without those this pass would change nothing)
-            mujoco.mj_kinematics(self.model, data)
-            mujoco.mj_comPos(self.model, data)
-            for tissue, (p_c, v_c) in zip(self.tissues, trocars, strict=True):
-                tissue.apply(data, p_c, v_c)
-            for disturbance in self.external:
-                disturbance(self.model, data, self.time)
-        mujoco.mj_step(self.model, data)
+        model, data = self.model, self.data
+        self._place_trocars(data.time)
+        self._ctrl[:] = command
+        self._qfrc[:] = 0.0
+        if not (self._tissue_active or self.external):
+            mujoco.mj_step(model, data)
+            return
+        # the tissue and disturbances read the current kinematics: mj_step1 computes them (and
+        # the velocity terms), mj_step2 the forces and the Euler step — together exactly mj_step
+        mujoco.mj_step1(model, data)
+        for tissue, (p_c, v_c) in zip(self.tissues, self._trocar_states, strict=True):
+            tissue.apply(p_c, v_c)
+        for disturbance in self.external:
+            disturbance(model, data, float(data.time))
+        mujoco.mj_step2(model, data)
 
     @property
     def qacc(self) -> np.ndarray:

@@ -31,28 +31,36 @@ class Tissue:
 
 
 class TissueForce:
-    """Evaluates a :class:`Tissue` on a MuJoCo model each step and adds it to ``qfrc_applied``."""
+    """Evaluates a :class:`Tissue` on a MuJoCo model and data each step and adds it to ``qfrc_applied``."""
 
-    def __init__(self, model: mujoco.MjModel, tissue: Tissue, tool_body: int, ref_site: int, length: float) -> None:
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, tissue: Tissue, tool_body: int, ref_site: int,
+                 length: float) -> None:
         self.model = model
+        self.data = data
         self.tissue = tissue
         self.body = tool_body
         self.ref_site = ref_site
         self.length = length
-        self._jacp = np.zeros((3, model.nv))
         self.force = np.zeros(3)
+        # views of data and scratch arrays, made once
+        self._p_r = data.site_xpos[ref_site]
+        self._rotation = data.site_xmat[ref_site].reshape(3, 3)
+        self._qvel, self._qfrc = data.qvel, data.qfrc_applied
+        self._jacp = np.zeros((3, model.nv))
+        self._point = np.zeros(3)
 
-    def apply(self, data: mujoco.MjData, p_c: np.ndarray, v_c: np.ndarray) -> None:
-        """Add the tissue's generalized force for trocar position p_c [m] and velocity v_c [m/s]."""
-        if not self.tissue.active:
-            self.force = np.zeros(3)
+    def apply(self, p_c: np.ndarray, v_c: np.ndarray) -> None:
+        """Add the tissue's generalized force for trocar position p_c [m] and velocity v_c [m/s]
+        (the data's kinematics must be current: after ``mj_step1`` or ``mj_kinematics`` + ``mj_comPos``)."""
+        tissue = self.tissue
+        if not tissue.active:
             return
-        p_r = data.site_xpos[self.ref_site]
-        z = data.site_xmat[self.ref_site].reshape(3, 3)[:, 2]
-        along = float(np.clip(z @ (p_c - p_r), 0.0, self.length))
-        point = p_r + along * z
-        mujoco.mj_jac(self.model, data, self._jacp, None, point, self.body)
+        p_r, point, jacp = self._p_r, self._point, self._jacp
+        z = self._rotation[:, 2]
+        along = min(max(float(z @ (p_c - p_r)), 0.0), self.length)
+        np.add(p_r, along * z, out=point)
+        mujoco.mj_jac(self.model, self.data, jacp, None, point, self.body)
         lateral = np.eye(3) - np.outer(z, z)
-        velocity = self._jacp @ data.qvel
-        self.force = -lateral @ (self.tissue.stiffness * (point - p_c) + self.tissue.damping * (velocity - v_c))
-        data.qfrc_applied += self._jacp.T @ self.force
+        velocity = jacp @ self._qvel
+        self.force = -lateral @ (tissue.stiffness * (point - p_c) + tissue.damping * (velocity - v_c))
+        self._qfrc += jacp.T @ self.force

@@ -1,6 +1,10 @@
 """The run, live in MuJoCo's passive viewer: a :class:`~rcmqp.runtime.loop.RobotIO` wrapper that
 shows the simulated arm, paced to the wall clock, with the trocar, the tip reference path and a
-marker on the current reference point."""
+marker on the current reference point.
+
+The viewer shows the simulation's drawn scene (:meth:`~rcmqp.sim.simulation.Simulation.drawn_model`),
+a separate model whose state is copied from the simulation at each refresh: the simulated model
+itself is bare (drawing would cost step time), and the mouse cannot push the simulated arm."""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ import os
 import sys
 import time
 
+import mujoco
 import numpy as np
 
 from rcmqp.exceptions import DisplayError
@@ -46,6 +51,8 @@ class ViewedRobot:
         self._writes = 0
         self._viewer = None
         self._start = 0.0
+        self._model: mujoco.MjModel | None = None
+        self._data: mujoco.MjData | None = None
 
     def __getattr__(self, name: str):  # optional RobotIO parts (finish, gravity) of the wrapped io
         if name == "io":
@@ -56,8 +63,11 @@ class ViewedRobot:
         check_display()
         import mujoco.viewer
 
+        self._model = self.simulation.drawn_model()
+        self._data = mujoco.MjData(self._model)
+        self._mirror()
         try:
-            self._viewer = mujoco.viewer.launch_passive(self.simulation.model, self.simulation.data, show_left_ui=False)
+            self._viewer = mujoco.viewer.launch_passive(self._model, self._data, show_left_ui=False)
         except Exception as err:  # GLFW reports a missing or refused display in several ways
             raise DisplayError(f"cannot open MuJoCo's viewer: {err}") from err
         self._start = time.perf_counter()
@@ -67,6 +77,16 @@ class ViewedRobot:
         if self._viewer is not None:
             self._viewer.close()
             self._viewer = None
+
+    def _mirror(self) -> None:
+        """Copy the simulated state (joints, trocar bodies, time) into the drawn scene's data."""
+        source, data = self.simulation.data, self._data
+        data.qpos[:] = source.qpos
+        data.qvel[:] = source.qvel
+        data.mocap_pos[:] = source.mocap_pos
+        data.mocap_quat[:] = source.mocap_quat
+        data.time = source.time
+        mujoco.mj_forward(self._model, data)
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         return self.io.read()
@@ -78,6 +98,7 @@ class ViewedRobot:
         if viewer is None or self._writes % self._every or not viewer.is_running():
             return
         with viewer.lock():
+            self._mirror()
             viewer.user_scn.ngeom = 0
             if self.reference is not None:
                 add_marker(viewer.user_scn, self.reference(self.simulation.time)[0], REFERENCE_MARKER_RGBA)
