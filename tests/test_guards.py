@@ -16,6 +16,7 @@ from rcmqp.app.trajectory import FixedPoint
 from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.runtime.controller import _check_state
 from rcmqp.solvers.registry import make_backend
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from tests.conftest import tool_points
@@ -44,6 +45,20 @@ def test_controller_state_is_checked(robot, q, dq, t, match):
     ctrl.reset(PANDA_READY_Q)
     with pytest.raises(InvalidInputError, match=match):
         ctrl(q, dq, t)
+
+
+@pytest.mark.parametrize(
+    ("q", "dq", "t"),
+    [(np.full(7, 1e308), np.full(7, -1e308), 0.0),  # finite, but their sums overflow
+     (PANDA_READY_Q.astype(np.float32), np.zeros(7, dtype=np.float32), np.float64(0.5)),
+     (np.zeros(7, dtype=int), np.zeros(7), 2)],
+)
+def test_controller_state_guard_accepts_every_finite_state(q, dq, t):
+    """The guard's fast path (float64 arrays, float t, finite sum) hands every other valid input to
+    the full checks, which accept it."""
+    _check_state(7, q, dq, t)
+    with pytest.raises(InvalidInputError, match="q contains NaN or inf"):
+        _check_state(7, np.where(np.arange(7) == 3, np.nan, q), dq, t)
 
 
 @pytest.mark.parametrize(

@@ -16,13 +16,24 @@ from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM
 
 
+_FLOAT = np.dtype(float)
+
+
 def _check_state(n: int, q, dq, t) -> None:
+    """Raise :class:`InvalidInputError` unless q and dq are finite numpy arrays of shape (n,) and t
+    is a finite number."""
+    # the usual case in one expression: float arrays of the right shape, float t, and a finite sum
+    # (NaN and ±inf propagate into it; finite values overflowing it go to the full checks)
+    if (type(q) is np.ndarray and type(dq) is np.ndarray and q.dtype is _FLOAT and dq.dtype is _FLOAT
+            and q.shape == dq.shape == (n,) and type(t) is float
+            and math.isfinite(sum(q.tolist()) + sum(dq.tolist()) + t)):
+        return
     for name, x in (("q", q), ("dq", dq)):
         if not isinstance(x, np.ndarray):
             raise InvalidInputError(f"controller: {name} must be a numpy array of shape ({n},), got {type(x).__name__}")
         if x.shape != (n,):
             raise InvalidInputError(f"controller: q and dq must have shape ({n},), got {q.shape} and {dq.shape}")
-        if not math.isfinite(x.dot(x)) and not np.all(np.isfinite(x)):
+        if not np.all(np.isfinite(x)):
             raise InvalidInputError(f"controller: {name} contains NaN or inf: {x!r}")
     if not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
         raise InvalidInputError(f"controller: t must be a finite time [s], got {t!r}")
