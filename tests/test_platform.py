@@ -8,6 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from rcmqp import Controller
 from rcmqp.app.platform import LEFT, RIGHT, PlatformScenario, simulate_platform
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
@@ -19,6 +20,7 @@ from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.sim.scene import build_scene
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+from rcmqp.solvers.registry import make_backend
 
 
 @pytest.fixture(scope="module")
@@ -171,14 +173,12 @@ def test_arm_from_a_urdf_path_and_the_per_task_log():
     scenario = PlatformScenario(clearance=True)
     platform = scenario.platform()
     stack = scenario.stack(platform)
-    terms = ModelTerms(platform)
-    stack.bind(terms)
-    stack.reset(platform.q0)
-    terms.update(platform.q0, np.zeros(platform.n), 0.0)
-    problem = stack.evaluate(terms)
+    controller = Controller(platform, stack, make_backend("qp", solver="proxsuite", robot=platform))  # a bound task
+    controller.reset(platform.q0)
+    controller(platform.q0, np.zeros(platform.n), 0.0)
     log = RunLog(3, platform.n, 2)
-    log._record_tasks(1, problem)
+    log.record(1, controller, np.zeros(platform.n), 0.0, None)
     assert set(log.task_errors) == {f"{kind}_{arm}" for kind in ("rcm", "tip") for arm in ("endoscope", LEFT, RIGHT)}
-    distance = stack.task("clearance").distance(terms)
+    distance = stack.task("clearance").distance(controller.terms)
     assert log.bound_values["clearance"][1, 0] == distance and distance > scenario.d_min
     assert np.isnan(log.bound_values["clearance"][0, 0])

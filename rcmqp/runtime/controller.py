@@ -15,7 +15,6 @@ from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM
 
-
 _FLOAT = np.dtype(float)
 
 

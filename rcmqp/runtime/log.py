@@ -5,11 +5,28 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from rcmqp.runtime.controller import Controller
+from rcmqp.tasks.rcm import RCM
+
+
+@dataclass
+class _Plan:
+    """Where :meth:`RunLog.record` puts each step's values (made at the first step of a controller)."""
+
+    controller: Controller
+    rcm: RCM  # the first task of the constraint level: its trocar is logged
+    errors: list[np.ndarray]  # per level (steps, rows)
+    bounds: list[tuple[int, np.ndarray]]  # (level index, (steps, bound rows)) of levels with bounds
+    ref: int  # frame ids of the tool reference point and the tip
+    tip: int
+    qacc: np.ndarray | None  # the simulation's joint acceleration (a view), if there is one
+    acc_errors: list[np.ndarray]  # of the first two levels, (steps, rows)
+    scratch: list[np.ndarray]
 
 
 class RunLog:
@@ -46,57 +63,71 @@ class RunLog:
         self.count = 0
         self.stop_reason: str | None = None
         self.stop_step: int | None = None
-        self._frames: tuple[Controller, int, int] | None = None  # (controller, ref id, tip id), cached
+        self._plan: _Plan | None = None
 
     def record(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
         """Store step ``k``: the controller's last evaluation, the sent ``command`` [N m] and the
         step's ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
         problem = controller.problem
-        if self._frames is None or self._frames[0] is not controller:
-            model, robot = controller.robot.model, controller.robot
-            self._frames = (controller, model.getFrameId(robot.ref_frame), model.getFrameId(robot.tip_frame))
-        _, ref_id, tip_id = self._frames
-        self._record_tasks(k, problem)
-        terms = controller.terms
-        constraint = problem.levels[0]
-        rcm = constraint.slices[0]
-        self.t[k] = problem.t
+        plan = self._plan
+        if plan is None or plan.controller is not controller:
+            plan = self._plan = self._bind(controller, problem, getattr(io, "simulation", None))
+        levels = problem.levels
+        for level, errors in zip(levels, plan.errors, strict=True):
+            errors[k] = level.rows.error
+        for i, values in plan.bounds:
+            values[k] = levels[i].bounds.value
+        t = problem.t
+        self.t[k] = t
         self.q[k] = problem.q
         self.dq[k] = problem.dq
         self.tau[k] = command
+        self.trocar[k] = plan.rcm.trocar_position(t)
+        terms = controller.terms
         self.gravity[k] = terms.g
-        self.rcm_residual[k] = constraint.rows.error[rcm]
-        if len(problem.levels) > 1:
-            self.tip_error[k] = problem.levels[1].rows.error[:3]
-        self.trocar[k] = controller.stack.levels[0][0].trocar_position(problem.t)
-        self.p_ref[k] = terms.frame(ref_id).position
-        self.p_tip[k] = terms.frame(tip_id).position
+        self.p_ref[k] = terms.frame(plan.ref).position
+        self.p_tip[k] = terms.frame(plan.tip).position
         self.compute_time[k] = compute_time
         self.status[k] = controller.backend.status
-        simulation = getattr(io, "simulation", None)
-        if simulation is not None:
-            qacc = simulation.data.qacc
-            self.constraint_acc_error[k] = (constraint.jacobian @ qacc + constraint.bias - constraint.acc_des)[rcm]
-            if len(problem.levels) > 1:
-                task = problem.levels[1]
-                self.task_acc_error[k] = (task.jacobian @ qacc + task.bias - task.acc_des)[:3]
+        if plan.qacc is not None:
+            qacc, scratch = plan.qacc, plan.scratch
+            for level, acc_errors, row in zip(levels, plan.acc_errors, scratch, strict=False):
+                np.matmul(level.jacobian, qacc, out=row)
+                row += level.bias
+                np.subtract(row, level.acc_des, out=acc_errors[k])
         self.count = k + 1
 
-    def _record_tasks(self, k: int, problem) -> None:
-        """Each task's error and each bounded task's value at step ``k``."""
-        for level in problem.levels:
+    def _bind(self, controller: Controller, problem, simulation) -> _Plan:
+        """Where each step's values go, for this controller's problem layout: each level's error
+        rows (and bounded values) in one array per level, the per-task arrays and the RCM
+        residual / tip error as column views of them."""
+        levels = problem.levels
+        steps, robot = self.steps, controller.robot
+        errors = [np.full((steps, level.size), np.nan) for level in levels]
+        bounds = [(i, np.full((steps, len(level.bounds.value)), np.nan)) for i, level in enumerate(levels)
+                  if level.bounds is not None]
+        for level, array in zip(levels, errors, strict=True):
             for name, sl in zip(level.task_names, level.slices, strict=True):
-                row = self.task_errors.get(name)
-                if row is None:
-                    row = self.task_errors[name] = np.full((self.steps, sl.stop - sl.start), np.nan)
-                row[k] = level.rows.error[sl]
-            if level.bounds is None:
-                continue
-            for name, sl in zip(level.bound_names, level.bound_slices, strict=True):
-                row = self.bound_values.get(name)
-                if row is None:
-                    row = self.bound_values[name] = np.full((self.steps, sl.stop - sl.start), np.nan)
-                row[k] = level.bounds.value[sl]
+                self.task_errors[name] = array[:, sl]
+        for i, array in bounds:
+            for name, sl in zip(levels[i].bound_names, levels[i].bound_slices, strict=True):
+                self.bound_values[name] = array[:, sl]
+        self.rcm_residual = errors[0][:, levels[0].slices[0]]
+        tip_rows = levels[1].size if len(levels) > 1 else 0
+        if tip_rows >= 3:
+            self.tip_error = errors[1][:, :3]
+        elif tip_rows:
+            self.tip_error = np.full((steps, 3), np.nan)  # a level 2 of fewer than three rows is no tip
+        qacc = None if simulation is None else simulation.data.qacc
+        acc_errors = [np.full((steps, level.size), np.nan) for level in levels[:2]] if qacc is not None else []
+        if acc_errors:
+            self.constraint_acc_error = acc_errors[0][:, levels[0].slices[0]]
+            if tip_rows >= 3:
+                self.task_acc_error = acc_errors[1][:, :3]
+        model = robot.model
+        return _Plan(controller=controller, rcm=controller.stack.levels[0][0], errors=errors,
+                     bounds=bounds, ref=model.getFrameId(robot.ref_frame), tip=model.getFrameId(robot.tip_frame),
+                     qacc=qacc, acc_errors=acc_errors, scratch=[np.zeros(level.size) for level in levels[:2]])
 
     def note_stop(self, reason: str, step: int) -> None:
         """Record why and at which (0-based) step the run stopped early."""

@@ -86,13 +86,11 @@ class StepTiming:
 
 
 def _all_finite(x: np.ndarray) -> bool:
-    """Whether every element of x is finite: x·x is finite iff all are (no NaN, no inf, and no
-    |x_i| above ~1e154); only in the rare last case the exact element-wise test decides."""
-    if not isinstance(x, np.ndarray):
-        x = np.asarray(x, dtype=float)
-    if math.isfinite(x.dot(x)):
+    """Whether every element of x is finite: the sum of a vector is finite iff all are (NaN and ±inf
+    propagate), except when finite values overflow it, where the element-wise test decides."""
+    if type(x) is np.ndarray and x.ndim == 1 and math.isfinite(sum(x.tolist())):
         return True
-    return bool(np.isfinite(x).all())
+    return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
 def _stats_us(samples: list[float]) -> dict[str, float | None]:
@@ -129,9 +127,9 @@ class TaskSpaceMonitor:
     def check(self, rcm_residual: np.ndarray, tip: np.ndarray) -> str | None:
         """Reason to stop for this RCM residual [m] and tip position [m], else None."""
         if self.rcm_threshold is not None:
-            squared = float(rcm_residual.dot(rcm_residual))
-            if not squared <= self.rcm_threshold**2:  # also stops on NaN
-                return (f"RCM residual {math.sqrt(squared) * 1e3:.2f} mm above the monitor threshold "
+            norm = math.hypot(*rcm_residual.tolist())
+            if not norm <= self.rcm_threshold:  # also stops on NaN
+                return (f"RCM residual {norm * 1e3:.2f} mm above the monitor threshold "
                         f"{self.rcm_threshold * 1e3:.2f} mm")
         if self.tip_lower is not None:
             if not (np.all(tip >= self.tip_lower) and np.all(tip <= self.tip_upper)):
@@ -178,6 +176,7 @@ class SafetyLayer:
             raise InvalidInputError(f"SafetyLayer: step_budget must be positive [s], got {step_budget}")
         if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
+        self._neg_tau_max = -self.tau_max
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
         self.monitor = monitor
@@ -195,10 +194,11 @@ class SafetyLayer:
     def reset(self) -> None:
         """Forget the previous command (it is zero again) and all counters."""
         self.previous = np.zeros(self.n)
-        # per-step scratch (bounds of the two clips, rate step), allocated once
+        # per-step scratch (bounds of the two clips), allocated once; the rate step of the last dt
         self._zeros = np.zeros(self.n)
         self._low = np.empty(self.n)
         self._high = np.empty(self.n)
+        self._step_dt: float | None = None
         self._step = np.empty(self.n)
         self.steps = 0
         self.rate_limited_steps = 0
@@ -217,7 +217,7 @@ class SafetyLayer:
 
     def check_state(self, q: np.ndarray, dq: np.ndarray, t: float) -> str | None:
         """Reason to stop if the state read from the robot is not finite, else None."""
-        if not (_all_finite(q) and _all_finite(dq) and math.isfinite(t)):
+        if not (math.isfinite(t) and _all_finite(q) and _all_finite(dq)):
             return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
         return None
 
@@ -233,27 +233,31 @@ class SafetyLayer:
         then runs :meth:`stop_sequence`.
         """
         command = np.asarray(command, dtype=float)
-        if command.shape != (self.n,):
-            raise SafetyStop(f"command has shape {command.shape}, expected ({self.n},)", k)
+        n = self.n
+        if command.shape != (n,):
+            raise SafetyStop(f"command has shape {command.shape}, expected ({n},)", k)
         if not _all_finite(command):
             raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
         g = self._zeros if gravity is None else np.asarray(gravity, dtype=float)
-        if g.shape != (self.n,) or not _all_finite(g):
+        if g.shape != (n,) or not _all_finite(g):
             raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
-        scale = self.ramp(k, dt)
+        scale = 1.0 if self.ramp_time == 0 else self.ramp(k, dt)
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
         # np.minimum(np.maximum(x, lo), hi) is np.clip for finite x, without clip's wrapper cost
         low, high, step = self._low, self._high, self._step
-        np.negative(np.add(self.tau_max, g, out=low), out=low)  # −tau_max − g, bit for bit
+        np.subtract(self._neg_tau_max, g, out=low)  # −tau_max − g
         np.subtract(self.tau_max, g, out=high)
         bounded = np.minimum(np.maximum(scaled, low), high)
-        np.multiply(self.tau_rate_max, dt, out=step)
+        if dt != self._step_dt:
+            np.multiply(self.tau_rate_max, dt, out=step)
+            self._step_dt = dt
         np.subtract(self.previous, step, out=low)
         np.add(self.previous, step, out=high)
         limited = np.minimum(np.maximum(bounded, low), high)
-        if (bounded != scaled).any():
+        # the same bytes are the same numbers (only where they differ does the comparison decide)
+        if bounded.tobytes() != scaled.tobytes() and (bounded != scaled).any():
             self.clipped_steps += 1
-        if (limited != bounded).any():
+        if limited.tobytes() != bounded.tobytes() and (limited != bounded).any():
             self.rate_limited_steps += 1
         self.previous = limited
         self.steps += 1
