@@ -48,7 +48,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         c1 = clock()
         safety.check_state(q, dq, t)
         c2 = clock()
-        tau = controller(q, dq, t)
+        tau = controller(q, dq, t)  # (the loop holds t during a ramp-in: none here)
         c3 = clock()
         command = controller.torque_without_gravity(tau)
         c4 = clock()
@@ -84,18 +84,16 @@ def time_mj_step(model: mujoco.MjModel, q0: np.ndarray, steps: int) -> np.ndarra
 
 
 def mj_variants(scenario: SpiralScenario, steps: int) -> dict[str, np.ndarray]:
-    """mj_step on the run's scene and on variants that show what each scene setting costs."""
+    """mj_step on the simulated (bare) model and on the drawn scenes, what drawing would cost."""
     from rcmqp.sim.scene import build_scene
 
     robot = scenario.robot()
-    scene = build_scene(robot, scenario.dt, reference=scenario.reference_points(robot))
-    bare = build_scene(robot, scenario.dt, visuals=False)
-    out = {"scene (as simulated)": time_mj_step(scene, scenario.q0, steps),
-           "scene, visuals=False": time_mj_step(bare, scenario.q0, steps)}
-    # what the integrator choice would cost (not used: it would change the physics)
-    euler = build_scene(robot, scenario.dt, visuals=False)
-    assert euler.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
-    return out
+    return {
+        "bare model (as simulated)": time_mj_step(build_scene(robot, scenario.dt, visuals=False), scenario.q0, steps),
+        "drawn, without the reference path": time_mj_step(build_scene(robot, scenario.dt), scenario.q0, steps),
+        "drawn scene (the viewer's)": time_mj_step(
+            build_scene(robot, scenario.dt, reference=scenario.reference_points(robot)), scenario.q0, steps),
+    }
 
 
 def whole_loop(scenario: SpiralScenario, backend: str) -> float:

@@ -92,7 +92,7 @@ class RunLog:
         if plan.qacc is not None:
             qacc, scratch = plan.qacc, plan.scratch
             for level, acc_errors, row in zip(levels, plan.acc_errors, scratch, strict=False):
-                np.matmul(level.jacobian, qacc, out=row)
+                np.dot(level.jacobian, qacc, out=row)
                 row += level.bias
                 np.subtract(row, level.acc_des, out=acc_errors[k])
         self.count = k + 1

@@ -56,12 +56,8 @@ class SimulatedRobot:
     def __init__(self, simulation: Simulation) -> None:
         self.simulation = simulation
         self.dt = simulation.dt
-
-    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
-        return self.simulation.state()
-
-    def write(self, command: np.ndarray) -> None:
-        self.simulation.step(command)
+        self.read = simulation.state  # the simulation's own methods: no extra call per step
+        self.write = simulation.step
 
 
 class PacedRobot:
@@ -180,37 +176,39 @@ def run_loop(
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)]  # every tool's
+    read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
+    check_state, safe, check_task, watch = safety.check_state, safety.filter, safety.check_task, safety.watch
+    record, terms, without_gravity = log.record, controller.terms, controller.torque_without_gravity
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
     try:
         for k in range(steps):
-            q, dq, t = io.read()
+            q, dq, t = read()
             pending = True
-            read_done = time.perf_counter()
-            reason = safety.check_state(q, dq, t)
+            read_done = clock()
+            reason = check_state(q, dq, t)
             if reason is not None:
                 raise SafetyStop(reason, k)
-            start = time.perf_counter()
-            tau = controller(q, dq, max(t - hold, 0.0))
-            command = controller.torque_without_gravity(tau)
-            elapsed = time.perf_counter() - start
-            gravity = io.gravity if has_gravity else None
-            command = safety.filter(command, k, dt, controller.terms.g if gravity is None else gravity)
-            write_call = time.perf_counter()
-            io.write(command)
+            start = clock()
+            tau = controller(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
+            command = without_gravity(tau)
+            elapsed = clock() - start
+            command = safe(command, k, dt, io.gravity if has_gravity else terms.g)
+            write_call = clock()
+            write(command)
             pending = False
             controller.command_sent(command)
-            write_done = time.perf_counter()
-            log.record(k, controller, command, elapsed, io)
-            reason = safety.check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
+            write_done = clock()
+            record(k, controller, command, elapsed, io)
+            reason = check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
             if reason is not None:
                 raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
                 bar.update(PROGRESS_CHUNK)
-            end = time.perf_counter()
-            safety.watch(write_call - read_done, (write_call - read_done) + (end - write_done),
-                         None if previous_read is None else read_done - previous_read)
+            end = clock()
+            watch(write_call - read_done, (write_call - read_done) + (end - write_done),
+                  None if previous_read is None else read_done - previous_read)
             previous_read = read_done
         k = steps
         bar.update(steps - bar.n)

@@ -176,7 +176,9 @@ class SafetyLayer:
             raise InvalidInputError(f"SafetyLayer: step_budget must be positive [s], got {step_budget}")
         if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
-        self._neg_tau_max = -self.tau_max
+        self._torque_ends = np.stack([-self.tau_max, self.tau_max])
+        self._rate_ends = np.stack([-self.tau_rate_max, self.tau_rate_max])
+        self._shape = self.tau_max.shape
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
         self.monitor = monitor
@@ -194,12 +196,13 @@ class SafetyLayer:
     def reset(self) -> None:
         """Forget the previous command (it is zero again) and all counters."""
         self.previous = np.zeros(self.n)
-        # per-step scratch (bounds of the two clips), allocated once; the rate step of the last dt
+        # per-step scratch, allocated once: the interval of each clip (rows low, high) and the
+        # rate step ±tau_rate_max·dt of the last dt
         self._zeros = np.zeros(self.n)
-        self._low = np.empty(self.n)
-        self._high = np.empty(self.n)
+        self._bounds = np.empty((2, self.n))
+        self._low, self._high = self._bounds
         self._step_dt: float | None = None
-        self._step = np.empty(self.n)
+        self._step = np.empty((2, self.n))
         self.steps = 0
         self.rate_limited_steps = 0
         self.clipped_steps = 0
@@ -233,26 +236,27 @@ class SafetyLayer:
         then runs :meth:`stop_sequence`.
         """
         command = np.asarray(command, dtype=float)
-        n = self.n
-        if command.shape != (n,):
-            raise SafetyStop(f"command has shape {command.shape}, expected ({n},)", k)
-        if not _all_finite(command):
-            raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
+        shape = self._shape
+        if command.shape != shape:
+            raise SafetyStop(f"command has shape {command.shape}, expected {shape}", k)
         g = self._zeros if gravity is None else np.asarray(gravity, dtype=float)
-        if g.shape != (n,) or not _all_finite(g):
-            raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
+        # one finite test for both in the usual case (as _all_finite), the separate ones to say which
+        if g.shape != shape or not math.isfinite(sum(command.tolist()) + sum(g.tolist())):
+            if not _all_finite(command):
+                raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
+            if g.shape != shape or not _all_finite(g):
+                raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
         scale = 1.0 if self.ramp_time == 0 else self.ramp(k, dt)
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
-        # np.minimum(np.maximum(x, lo), hi) is np.clip for finite x, without clip's wrapper cost
-        low, high, step = self._low, self._high, self._step
-        np.subtract(self._neg_tau_max, g, out=low)  # −tau_max − g
-        np.subtract(self.tau_max, g, out=high)
+        # both ends of an interval in one operation: rows (low, high) of a (2, n) array, and
+        # np.minimum(np.maximum(x, low), high) is np.clip for finite x, without clip's wrapper cost
+        bounds, low, high = self._bounds, self._low, self._high
+        np.subtract(self._torque_ends, g, out=bounds)  # −tau_max − g, tau_max − g
         bounded = np.minimum(np.maximum(scaled, low), high)
         if dt != self._step_dt:
-            np.multiply(self.tau_rate_max, dt, out=step)
+            np.multiply(self._rate_ends, dt, out=self._step)  # −tau_rate_max·dt, tau_rate_max·dt
             self._step_dt = dt
-        np.subtract(self.previous, step, out=low)
-        np.add(self.previous, step, out=high)
+        np.add(self._step, self.previous, out=bounds)  # previous ∓ tau_rate_max·dt
         limited = np.minimum(np.maximum(bounded, low), high)
         # the same bytes are the same numbers (only where they differ does the comparison decide)
         if bounded.tobytes() != scaled.tobytes() and (bounded != scaled).any():

@@ -88,11 +88,11 @@ class Simulation:
         self.trocar = self.trocars[0]
         self.ref_site, self.tip_site, self.tissue = self.ref_sites[0], self.tip_sites[0], self.tissues[0]
         self._tissue_active = any(t.tissue.active for t in self.tissues)
+        for (prefix, _, _), trajectory in zip(arms, self.trocars, strict=True):  # three finite 3-vectors, or raise
+            PointSignal("simulation", f"trocar of arm {prefix[:-1]}" if prefix else "trocar", trajectory)(0.0)
         # per-step views, made once (MjData's arrays keep their memory for the data's lifetime)
-        self._signals = [PointSignal("simulation", f"trocar of arm {prefix[:-1]}" if prefix else "trocar", trajectory)
-                         for (prefix, _, _), trajectory in zip(arms, self.trocars, strict=True)]
-        self._mocap_rows = [data.mocap_pos[i] for i in mocap]
-        self._trocar_states = [(signal.out[0:3], signal.out[3:6]) for signal in self._signals]
+        self._placements = list(zip(self.trocars, [data.mocap_pos[i] for i in mocap], strict=True))
+        self._trocar_states: list[tuple[np.ndarray, np.ndarray]] = []
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
 
@@ -122,9 +122,14 @@ class Simulation:
         return self._qpos.copy(), self._qvel.copy(), float(self.data.time)
 
     def _place_trocars(self, t: float) -> None:
-        """Evaluate the trocar trajectories at t [s] (into ``_trocar_states``) and move the bodies."""
-        for signal, row in zip(self._signals, self._mocap_rows, strict=True):
-            row[:] = signal(t)[0:3]
+        """Move the trocar bodies to their trajectories at t [s]; keeps (p, v) of each in
+        ``_trocar_states`` for the tissue."""
+        states = self._trocar_states
+        states.clear()
+        for trajectory, row in self._placements:
+            p, v, _ = trajectory(t)
+            row[:] = p
+            states.append((p, v))
 
     def step(self, command: np.ndarray) -> None:
         """Apply joint torque ``command`` [N m] (gravity excluded) for one timestep."""
@@ -133,7 +138,7 @@ class Simulation:
         model, data = self.model, self.data
         self._place_trocars(data.time)
         self._ctrl[:] = command
-        self._qfrc[:] = 0.0
+        self._qfrc.fill(0.0)
         if not (self._tissue_active or self.external):
             mujoco.mj_step(model, data)
             return
