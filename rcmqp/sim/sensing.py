@@ -86,7 +86,9 @@ class SensedRobot:
         self._alpha = 1.0 if cutoff is None else self.dt / (self.dt + 1.0 / (2.0 * np.pi * cutoff))
         self._q_prev: np.ndarray | None = None
         self._v: np.ndarray | None = None
+        self._step: np.ndarray | None = None  # scratch of the velocity filter, made at the first read
         self._queue: deque[np.ndarray] = deque()
+        self._rate_step = None if sensing.torque_rate_limit is None else sensing.torque_rate_limit * self.dt
         self.applied: np.ndarray | None = None
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -99,9 +101,14 @@ class SensedRobot:
             return q, dq, t
         if self._q_prev is None:  # first sample: start the filter at the true velocity (robot at rest)
             self._v = np.array(dq, dtype=float)
-        else:
-            fd = (q - self._q_prev) / self.dt
-            self._v = self._v + self._alpha * (fd - self._v)
+            self._step = np.zeros_like(self._v)
+        else:  # in place: v += a ((q − q_prev) / dt − v)
+            v, step = self._v, self._step
+            np.subtract(q, self._q_prev, out=step)
+            step /= self.dt
+            step -= v
+            step *= self._alpha
+            v += step
         self._q_prev = q
         return q, self._v.copy(), t
 
@@ -115,7 +122,8 @@ class SensedRobot:
             arriving = np.zeros_like(command, dtype=float)
         if s.torque_rate_limit is not None:
             previous = np.zeros_like(arriving) if self.applied is None else self.applied
-            step = s.torque_rate_limit * self.dt
-            arriving = previous + np.clip(arriving - previous, -step, step)
+            step = self._rate_step
+            # np.minimum(np.maximum(x, lo), hi) is np.clip for finite x, without clip's wrapper cost
+            arriving = previous + np.minimum(np.maximum(arriving - previous, -step), step)
         self.applied = arriving
         self.io.write(arriving)

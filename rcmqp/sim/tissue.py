@@ -42,12 +42,13 @@ class TissueForce:
         self.ref_site = ref_site
         self.length = length
         self.force = np.zeros(3)
-        # views of data and scratch arrays, made once
+        # views of data (the shaft axis z is the site's third column) and scratch arrays, made once
         self._p_r = data.site_xpos[ref_site]
-        self._rotation = data.site_xmat[ref_site].reshape(3, 3)
+        self._z = data.site_xmat[ref_site].reshape(3, 3)[:, 2]
         self._qvel, self._qfrc = data.qvel, data.qfrc_applied
         self._jacp = np.zeros((3, model.nv))
         self._point = np.zeros(3)
+        self._eye = np.eye(3)
 
     def apply(self, p_c: np.ndarray, v_c: np.ndarray) -> None:
         """Add the tissue's generalized force for trocar position p_c [m] and velocity v_c [m/s]
@@ -55,12 +56,11 @@ class TissueForce:
         tissue = self.tissue
         if not tissue.active:
             return
-        p_r, point, jacp = self._p_r, self._point, self._jacp
-        z = self._rotation[:, 2]
+        p_r, z, point, jacp = self._p_r, self._z, self._point, self._jacp
         along = min(max(float(z @ (p_c - p_r)), 0.0), self.length)
         np.add(p_r, along * z, out=point)
         mujoco.mj_jac(self.model, self.data, jacp, None, point, self.body)
-        lateral = np.eye(3) - np.outer(z, z)
+        lateral = self._eye - z[:, None] * z  # I − z zᵀ
         velocity = jacp @ self._qvel
         self.force = -lateral @ (tissue.stiffness * (point - p_c) + tissue.damping * (velocity - v_c))
         self._qfrc += jacp.T @ self.force
