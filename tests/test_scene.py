@@ -11,6 +11,7 @@ from rcmqp.model.description import link_visuals
 from rcmqp.sim import meshes
 from rcmqp.sim.meshes import mesh_parts
 from rcmqp.sim.scene import REFERENCE_PATH, VISUAL_GROUP, add_environment, add_trocar, arm_spec, build_scene, world_spec
+from rcmqp.sim.viewer import DrawnMirror
 
 
 def test_scene_draws_every_link_shaft_trocar_and_path(robot):
@@ -59,6 +60,25 @@ def test_visuals_leave_inertia_and_trajectory_unchanged(robot):
     assert np.linalg.norm(sim.tissue.force) > 0  # the tissue acted
     np.testing.assert_allclose(np.array(m_drawn), np.array(m_bare), rtol=0, atol=1e-14)
     np.testing.assert_allclose(np.array(q_drawn), q_bare, rtol=0, atol=1e-14)
+
+
+def test_viewer_mirror_shows_the_simulated_state(robot):
+    """The viewer draws a mirror of the bare simulated model: after a copy, the tool sites and the
+    moving trocar body sit where the simulation has them."""
+    scenario = SpiralScenario(duration=0.2, trocar_amplitude=0.01)
+    controller, sim = scenario.build()
+    mirror = DrawnMirror(sim)
+    for _ in range(scenario.steps):
+        q, dq, t = sim.state()
+        sim.step(controller.torque_without_gravity(controller(q, dq, t)))
+    mujoco.mj_forward(sim.model, sim.data)
+    before = mirror.data.site_xpos.copy()
+    mirror.update()
+    assert not np.allclose(before, sim.data.site_xpos)  # the arm moved since the mirror was made
+    tip, trocar = mirror.model.site("tool_tip").id, mirror.model.body("trocar").id
+    np.testing.assert_array_equal(mirror.data.site_xpos[tip], sim.data.site_xpos[sim.tip_site])
+    np.testing.assert_array_equal(mirror.data.xpos[trocar], sim.data.xpos[sim.model.body("trocar").id])
+    assert mirror.data.time == sim.data.time
 
 
 def test_link_visuals_resolve_package_relative_and_missing_meshes(tmp_path):

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
 from rcmqp.sim.simulation import Simulation
-from rcmqp.sim.tissue import Tissue
+from rcmqp.sim.tissue import Tissue, TissueForce
 from tests.conftest import random_state, tool_points
 
 
@@ -47,6 +47,32 @@ def test_tissue_pushes_shaft_towards_trocar(robot):
     free.step(np.zeros(7))
     assert np.linalg.norm(free.tissue.force) == 0.0
     assert not np.allclose(sim.qacc, free.qacc)
+
+
+def test_tissue_between_mj_step1_and_mj_step2_equals_a_force_applied_before_mj_step(robot):
+    """The tissue force is computed from the kinematics mj_step1 leaves and applied in the same
+    step: the same trajectory as computing the kinematics first and then calling mj_step."""
+    q = np.array([0.1, -0.6, 0.1, -2.2, 0.0, 1.7, 0.5])
+    p_r, p_t, z = tool_points(robot, q)
+    trocar = p_t + 0.5 * (p_r - p_t) + 0.01 * np.cross(z, [0.0, 1.0, 0.0])
+    sim = Simulation(robot, FixedPoint(trocar), Tissue(stiffness=400.0, damping=5.0))
+    sim.reset(q)
+    model, data = sim.model, mujoco.MjData(sim.model)
+    data.qpos[:] = q
+    force = TissueForce(model, data, Tissue(stiffness=400.0, damping=5.0), sim.tissue.body, sim.ref_site,
+                        robot.tool.length)
+    command = np.array([0.5, -0.3, 0.2, 0.1, 0.0, 0.05, 0.0])
+    for _ in range(50):
+        sim.step(command)
+        data.ctrl[:] = command
+        data.qfrc_applied[:] = 0.0
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        force.apply(trocar, np.zeros(3))
+        mujoco.mj_step(model, data)
+    assert np.linalg.norm(sim.tissue.force) > 0.1  # the tissue acts
+    np.testing.assert_array_equal(sim.data.qpos, data.qpos)
+    np.testing.assert_array_equal(sim.data.qvel, data.qvel)
 
 
 def test_trocar_body_follows_its_trajectory(robot):

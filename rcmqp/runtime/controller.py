@@ -52,6 +52,7 @@ class Controller:
         if not (np.isfinite(dt) and dt > 0):
             raise InvalidInputError(f"controller: dt must be a positive period [s], got {dt}")
         self.robot = robot
+        self._n = robot.n  # (a pinocchio attribute: read once, not per step)
         self.stack = stack
         self.backend = backend or ClosedForm()
         self.terms = ModelTerms(robot, dt)
@@ -85,7 +86,7 @@ class Controller:
     def __call__(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """Full joint torque [N m] at joint positions q [rad], velocities dq [rad/s] (numpy arrays of
         shape (n,), finite) and time t [s]."""
-        _check_state(self.robot.n, q, dq, t)
+        _check_state(self._n, q, dq, t)
         return self.backend.step(self.terms, self.stack, q, dq, t)
 
     def problem_size_rcm(self) -> int:

@@ -34,6 +34,27 @@ def check_display() -> None:
         )
 
 
+class DrawnMirror:
+    """The drawn scene of ``simulation`` (``model``, ``data``), showing its state as of the last
+    :meth:`update`."""
+
+    def __init__(self, simulation: Simulation) -> None:
+        self.simulation = simulation
+        self.model = simulation.drawn_model()
+        self.data = mujoco.MjData(self.model)
+        self.update()
+
+    def update(self) -> None:
+        """Copy the simulated state (joints, trocar bodies, time) and place everything drawn."""
+        source, data = self.simulation.data, self.data
+        data.qpos[:] = source.qpos
+        data.qvel[:] = source.qvel
+        data.mocap_pos[:] = source.mocap_pos
+        data.mocap_quat[:] = source.mocap_quat
+        data.time = source.time
+        mujoco.mj_forward(self.model, data)
+
+
 class ViewedRobot:
     """Wraps ``io`` (whose steps advance ``simulation``): every 1/:data:`VIEWER_FPS` s of simulated
     time the viewer is refreshed and the run waits for the wall clock (``realtime``). Closing the
@@ -51,8 +72,7 @@ class ViewedRobot:
         self._writes = 0
         self._viewer = None
         self._start = 0.0
-        self._model: mujoco.MjModel | None = None
-        self._data: mujoco.MjData | None = None
+        self._mirror: DrawnMirror | None = None
 
     def __getattr__(self, name: str):  # optional RobotIO parts (finish, gravity) of the wrapped io
         if name == "io":
@@ -63,11 +83,9 @@ class ViewedRobot:
         check_display()
         import mujoco.viewer
 
-        self._model = self.simulation.drawn_model()
-        self._data = mujoco.MjData(self._model)
-        self._mirror()
+        mirror = self._mirror = DrawnMirror(self.simulation)
         try:
-            self._viewer = mujoco.viewer.launch_passive(self._model, self._data, show_left_ui=False)
+            self._viewer = mujoco.viewer.launch_passive(mirror.model, mirror.data, show_left_ui=False)
         except Exception as err:  # GLFW reports a missing or refused display in several ways
             raise DisplayError(f"cannot open MuJoCo's viewer: {err}") from err
         self._start = time.perf_counter()
@@ -77,16 +95,6 @@ class ViewedRobot:
         if self._viewer is not None:
             self._viewer.close()
             self._viewer = None
-
-    def _mirror(self) -> None:
-        """Copy the simulated state (joints, trocar bodies, time) into the drawn scene's data."""
-        source, data = self.simulation.data, self._data
-        data.qpos[:] = source.qpos
-        data.qvel[:] = source.qvel
-        data.mocap_pos[:] = source.mocap_pos
-        data.mocap_quat[:] = source.mocap_quat
-        data.time = source.time
-        mujoco.mj_forward(self._model, data)
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         return self.io.read()
@@ -98,7 +106,7 @@ class ViewedRobot:
         if viewer is None or self._writes % self._every or not viewer.is_running():
             return
         with viewer.lock():
-            self._mirror()
+            self._mirror.update()
             viewer.user_scn.ngeom = 0
             if self.reference is not None:
                 add_marker(viewer.user_scn, self.reference(self.simulation.time)[0], REFERENCE_MARKER_RGBA)
