@@ -1,10 +1,11 @@
 """Where the time of one closed-loop simulation step goes: ``python benchmarks/loop_profile.py``.
 
-Builds the spiral scenario (default: compiled closed form, no tissue), runs the same sequence of
-calls as :func:`rcmqp.runtime.loop.run_loop` for ``--steps`` steps with a clock read between the
-parts, and prints the median and p99 of each part [µs]; then times MuJoCo's ``mj_step`` alone on
-the same scene (and on variants of it) and the whole ``run_loop`` unprofiled, whose real-time
-factor is what ``rcmqp bench`` reports. Timings are noisy on a shared machine: repeat them.
+Builds the spiral scenario (default: compiled closed form, no tissue; ``--tissue`` turns on the
+CLI's default 300 N/m, 5 N s/m), runs the calls of :func:`rcmqp.runtime.loop.run_loop`'s body for
+``--steps`` steps with a clock read between the parts, and prints the median and p99 of each part
+[µs]; then times MuJoCo's ``mj_step`` alone on the simulated (bare) model and on the drawn scenes,
+and the whole ``run_loop`` unprofiled, whose real-time factor is what ``rcmqp bench`` reports.
+Timings are noisy on a shared machine: repeat them, and compare parts measured in the same run.
 """
 
 from __future__ import annotations
@@ -16,30 +17,34 @@ import mujoco
 import numpy as np
 
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.runtime.controller import _check_state
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, _worst_rcm, run_loop
 from rcmqp.runtime.safety import SafetyLayer
+from rcmqp.sim.scene import build_scene
 from rcmqp.solvers.registry import make_backend
 from rcmqp.tasks.rcm import RCM
 
-PARTS = ("read", "check_state", "controller", "without_gravity", "safety_filter", "write", "command_sent",
-         "log_record", "check_task", "watch")
+PARTS = ("read", "safety check_state", "controller input guard", "controller backend step", "without gravity",
+         "safety filter", "write (Simulation.step)", "command_sent", "log record", "task-space monitor",
+         "watchdog")
 
 
-def build(scenario: SpiralScenario, backend: str):
-    controller, simulation = scenario.build(make_backend(backend, robot=scenario.robot()))
-    return controller, simulation
+def scenario_of(args: argparse.Namespace, duration: float = 20.0) -> SpiralScenario:
+    tissue = (300.0, 5.0) if args.tissue else (0.0, 0.0)
+    return SpiralScenario(duration=duration, tissue_stiffness=tissue[0], tissue_damping=tissue[1])
 
 
 def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[str, np.ndarray]:
-    """Each part of the loop body, timed per step [s] (the loop of run_loop, clocked in between)."""
-    controller, simulation = build(scenario, backend)
+    """Each part of the loop body, timed per step [s] (run_loop's calls, clocked in between)."""
+    controller, simulation = scenario.build(make_backend(backend, robot=scenario.robot()))
     io = SimulatedRobot(simulation)
     safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=0.0)
     safety.reset()
     log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
     rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)]
-    times = np.zeros((steps, len(PARTS) + 1))
+    n, backend_step, terms, stack = controller.robot.n, controller.backend.step, controller.terms, controller.stack
+    times = np.zeros((steps, len(PARTS)))
     clock = time.perf_counter
     dt = io.dt
     for k in range(steps):
@@ -48,25 +53,26 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         c1 = clock()
         safety.check_state(q, dq, t)
         c2 = clock()
-        tau = controller(q, dq, t)  # (the loop holds t during a ramp-in: none here)
+        _check_state(n, q, dq, t)  # controller(q, dq, t) is the guard, then the backend's step
         c3 = clock()
-        command = controller.torque_without_gravity(tau)
+        tau = backend_step(terms, stack, q, dq, t)
         c4 = clock()
-        command = safety.filter(command, k, dt, controller.terms.g)
+        command = controller.torque_without_gravity(tau)
         c5 = clock()
-        io.write(command)
+        command = safety.filter(command, k, dt, terms.g)
         c6 = clock()
-        controller.command_sent(command)
+        io.write(command)
         c7 = clock()
-        log.record(k, controller, command, c4 - c2, io)
+        controller.command_sent(command)
         c8 = clock()
-        safety.check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
+        log.record(k, controller, command, c5 - c2, io)
         c9 = clock()
-        safety.watch(c5 - c1, c9 - c1, None)
+        safety.check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
         c10 = clock()
-        times[k, :-1] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10])
-        times[k, -1] = c10 - c0
-    return {name: times[:, i] for i, name in enumerate((*PARTS, "total"))}
+        safety.watch(c6 - c1, c10 - c1, None)
+        c11 = clock()
+        times[k] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11])
+    return {name: times[:, i] for i, name in enumerate(PARTS)} | {"sum of the parts": times.sum(axis=1)}
 
 
 def time_mj_step(model: mujoco.MjModel, q0: np.ndarray, steps: int) -> np.ndarray:
@@ -84,9 +90,7 @@ def time_mj_step(model: mujoco.MjModel, q0: np.ndarray, steps: int) -> np.ndarra
 
 
 def mj_variants(scenario: SpiralScenario, steps: int) -> dict[str, np.ndarray]:
-    """mj_step on the simulated (bare) model and on the drawn scenes, what drawing would cost."""
-    from rcmqp.sim.scene import build_scene
-
+    """mj_step on the simulated (bare) model and on the drawn scenes: what drawing would cost."""
     robot = scenario.robot()
     return {
         "bare model (as simulated)": time_mj_step(build_scene(robot, scenario.dt, visuals=False), scenario.q0, steps),
@@ -98,7 +102,7 @@ def mj_variants(scenario: SpiralScenario, steps: int) -> dict[str, np.ndarray]:
 
 def whole_loop(scenario: SpiralScenario, backend: str) -> float:
     """Wall time [s] of run_loop over the scenario (as run_simulation measures it)."""
-    controller, simulation = build(scenario, backend)
+    controller, simulation = scenario.build(make_backend(backend, robot=scenario.robot()))
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     start = time.perf_counter()
     run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress=False)
@@ -108,22 +112,21 @@ def whole_loop(scenario: SpiralScenario, backend: str) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backend", default="closed-form-compiled")
-    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--steps", type=int, default=5000, help="profiled steps (from the spiral's start)")
     parser.add_argument("--duration", type=float, default=20.0, help="of the unprofiled whole loop [s]")
+    parser.add_argument("--tissue", action="store_true", help="trocar tissue on (300 N/m, 5 N s/m)")
     args = parser.parse_args()
-    scenario = SpiralScenario()
-    parts = profile_parts(scenario, args.backend, args.steps)
-    print(f"loop parts over {args.steps} spiral steps, {args.backend} [µs]:   median     p99")
+    parts = profile_parts(scenario_of(args), args.backend, args.steps)
+    print(f"loop parts over {args.steps} spiral steps, {args.backend} [µs]:   median      p99")
     for name, x in parts.items():
-        print(f"  {name:28s} {np.median(x) * 1e6:8.2f} {np.percentile(x, 99) * 1e6:8.2f}")
-    print(f"  {'sum of part medians':28s} {sum(np.median(x) for n, x in parts.items() if n != 'total') * 1e6:8.2f}")
-    print("mj_step alone [µs]:                                median     p99")
-    for name, x in mj_variants(scenario, args.steps).items():
         print(f"  {name:44s} {np.median(x) * 1e6:8.2f} {np.percentile(x, 99) * 1e6:8.2f}")
-    wall = whole_loop(SpiralScenario(duration=args.duration), args.backend)
-    steps = round(args.duration / scenario.dt)
-    print(f"run_loop, {args.duration:g} s unprofiled: {wall:.3f} s wall, {wall / steps * 1e6:.1f} µs/step, "
-          f"real-time factor {args.duration / wall:.1f}")
+    print("mj_step alone [µs]:")
+    for name, x in mj_variants(scenario_of(args), args.steps).items():
+        print(f"  {name:44s} {np.median(x) * 1e6:8.2f} {np.percentile(x, 99) * 1e6:8.2f}")
+    whole = scenario_of(args, args.duration)
+    wall = whole_loop(whole, args.backend)
+    print(f"run_loop over {args.duration:g} s, unprofiled: {wall:.3f} s wall, "
+          f"{wall / whole.steps * 1e6:.1f} µs per step, real-time factor {args.duration / wall:.1f}")
 
 
 if __name__ == "__main__":
