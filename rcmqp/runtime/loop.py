@@ -56,8 +56,12 @@ class SimulatedRobot:
     def __init__(self, simulation: Simulation) -> None:
         self.simulation = simulation
         self.dt = simulation.dt
-        self.read = simulation.state  # the simulation's own methods: no extra call per step
-        self.write = simulation.step
+
+    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
+        return self.simulation.state()
+
+    def write(self, command: np.ndarray) -> None:
+        self.simulation.step(command)
 
 
 class PacedRobot:
