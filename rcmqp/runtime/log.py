@@ -25,16 +25,18 @@ class _Plan:
     ref: int  # frame ids of the tool reference point and the tip
     tip: int
     qacc: np.ndarray | None  # the simulation's joint acceleration (a view), if there is one
-    acc_errors: list[np.ndarray]  # of the first two levels, (steps, rows)
-    scratch: list[np.ndarray]
+    qacc_log: np.ndarray | None  # (steps, n)
+    acc_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # of the first two levels: J, bias, acc_des
+    acc_errors: list[np.ndarray]  # of the first two levels, (steps, rows): J q̈ + bias − acc_des
 
 
 class RunLog:
     """Per-step record: time [s], q [rad], dq [rad/s], command torque without gravity and the
     controller model's gravity torque [N m],
     tip error x − x_d [m], RCM residual [m], trocar / tool-reference / tip positions [m], compute
-    time [s], backend status, and the acceleration mismatch of each level (designed vs simulated,
-    when the robot reports its joint acceleration).
+    time [s], backend status, and the acceleration mismatch of the first two levels (designed vs
+    simulated, when the robot reports its joint acceleration: their jacobian, bias and desired
+    acceleration and q̈ are stored each step, the mismatch is computed for all steps by :meth:`arrays`).
 
     Every task of every level is recorded too: ``task_errors[name]`` (steps, size) holds the error
     x − x_d of each equality task, ``bound_values[name]`` (steps, bound_size) the bounded quantity of
@@ -89,12 +91,12 @@ class RunLog:
         self.p_tip[k] = terms.frame(plan.tip).position
         self.compute_time[k] = compute_time
         self.status[k] = controller.backend.status
-        if plan.qacc is not None:
-            qacc, scratch = plan.qacc, plan.scratch
-            for level, acc_errors, row in zip(levels, plan.acc_errors, scratch, strict=False):
-                np.dot(level.jacobian, qacc, out=row)
-                row += level.bias
-                np.subtract(row, level.acc_des, out=acc_errors[k])
+        if plan.qacc_log is not None:  # the mismatch's inputs; the products for all steps in arrays()
+            plan.qacc_log[k] = plan.qacc
+            for level, (jacobian, bias, acc_des) in zip(levels, plan.acc_inputs, strict=False):
+                jacobian[k] = level.jacobian
+                bias[k] = level.bias
+                acc_des[k] = level.acc_des
         self.count = k + 1
 
     def _bind(self, controller: Controller, problem, simulation) -> _Plan:
@@ -120,6 +122,8 @@ class RunLog:
             self.tip_error = np.full((steps, 3), np.nan)  # a level 2 of fewer than three rows is no tip
         qacc = None if simulation is None else simulation.data.qacc
         acc_errors = [np.full((steps, level.size), np.nan) for level in levels[:2]] if qacc is not None else []
+        acc_inputs = [(np.full((steps, level.size, robot.n), np.nan), np.full((steps, level.size), np.nan),
+                       np.full((steps, level.size), np.nan)) for level in levels[:2]] if qacc is not None else []
         if acc_errors:
             self.constraint_acc_error = acc_errors[0][:, levels[0].slices[0]]
             if tip_rows >= 3:
@@ -127,7 +131,17 @@ class RunLog:
         model = robot.model
         return _Plan(controller=controller, rcm=controller.stack.levels[0][0], errors=errors,
                      bounds=bounds, ref=model.getFrameId(robot.ref_frame), tip=model.getFrameId(robot.tip_frame),
-                     qacc=qacc, acc_errors=acc_errors, scratch=[np.zeros(level.size) for level in levels[:2]])
+                     qacc=qacc, qacc_log=None if qacc is None else np.full((steps, robot.n), np.nan),
+                     acc_inputs=acc_inputs, acc_errors=acc_errors)
+
+    def _fill_acc_errors(self) -> None:
+        """The acceleration mismatch J q̈ + bias − acc_des of every recorded step, at once."""
+        plan, c = self._plan, self.count
+        if plan is None or plan.qacc_log is None:
+            return
+        qacc = plan.qacc_log[:c, :, None]
+        for (jacobian, bias, acc_des), out in zip(plan.acc_inputs, plan.acc_errors, strict=True):
+            out[:c] = np.matmul(jacobian[:c], qacc)[:, :, 0] + bias[:c] - acc_des[:c]
 
     def note_stop(self, reason: str, step: int) -> None:
         """Record why and at which (0-based) step the run stopped early."""
@@ -137,6 +151,7 @@ class RunLog:
     def arrays(self) -> dict[str, np.ndarray]:
         """The recorded steps; with an early stop also ``stop_reason`` (str) and ``stop_step``."""
         c = self.count
+        self._fill_acc_errors()
         names = ("t", "q", "dq", "tau", "gravity", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip",
                  "compute_time", "constraint_acc_error", "task_acc_error")
         out = {name: getattr(self, name)[:c] for name in names}
