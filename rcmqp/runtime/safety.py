@@ -220,7 +220,7 @@ class SafetyLayer:
 
     def check_state(self, q: np.ndarray, dq: np.ndarray, t: float) -> str | None:
         """Reason to stop if the state read from the robot is not finite, else None."""
-        if not (math.isfinite(t) and _all_finite(q) and _all_finite(dq)):
+        if not (_all_finite(q) and _all_finite(dq) and math.isfinite(t)):
             return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
         return None
 
