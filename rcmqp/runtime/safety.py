@@ -43,6 +43,8 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError, RcmqpError
 from rcmqp.limits.joint_limits import FR3_LIMITS
 
+_FLOAT = np.dtype(float)
+
 DEFAULT_RAMP_TIME = 0.5
 """Default ramp-in time [s] on the robot and in the dry run: 500 control steps at 1 kHz."""
 
@@ -91,6 +93,11 @@ def _all_finite(x: np.ndarray) -> bool:
     if type(x) is np.ndarray and x.ndim == 1 and math.isfinite(sum(x.tolist())):
         return True
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
+
+
+def _float_array(x) -> np.ndarray:
+    """x as a float64 array (x itself if it is one)."""
+    return x if type(x) is np.ndarray and x.dtype is _FLOAT else np.asarray(x, dtype=float)
 
 
 def _stats_us(samples: list[float]) -> dict[str, float | None]:
@@ -176,8 +183,7 @@ class SafetyLayer:
             raise InvalidInputError(f"SafetyLayer: step_budget must be positive [s], got {step_budget}")
         if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
-        self._torque_ends = np.stack([-self.tau_max, self.tau_max])
-        self._rate_ends = np.stack([-self.tau_rate_max, self.tau_rate_max])
+        self._neg_tau_max = -self.tau_max
         self._shape = self.tau_max.shape
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
@@ -196,13 +202,9 @@ class SafetyLayer:
     def reset(self) -> None:
         """Forget the previous command (it is zero again) and all counters."""
         self.previous = np.zeros(self.n)
-        # per-step scratch, allocated once: the interval of each clip (rows low, high) and the
-        # rate step ±tau_rate_max·dt of the last dt
         self._zeros = np.zeros(self.n)
-        self._bounds = np.empty((2, self.n))
-        self._low, self._high = self._bounds
-        self._step_dt: float | None = None
-        self._step = np.empty((2, self.n))
+        self._step_dt: float | None = None  # the rate step tau_rate_max·dt [N m] of the last dt
+        self._step = np.zeros(self.n)
         self.steps = 0
         self.rate_limited_steps = 0
         self.clipped_steps = 0
@@ -235,11 +237,11 @@ class SafetyLayer:
         (without sending anything) if the command is not finite or has the wrong shape; the loop
         then runs :meth:`stop_sequence`.
         """
-        command = np.asarray(command, dtype=float)
+        command = _float_array(command)
         shape = self._shape
         if command.shape != shape:
             raise SafetyStop(f"command has shape {command.shape}, expected {shape}", k)
-        g = self._zeros if gravity is None else np.asarray(gravity, dtype=float)
+        g = self._zeros if gravity is None else _float_array(gravity)
         # one finite test for both in the usual case (as _all_finite), the separate ones to say which
         if g.shape != shape or not math.isfinite(sum(command.tolist()) + sum(g.tolist())):
             if not _all_finite(command):
@@ -248,16 +250,12 @@ class SafetyLayer:
                 raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
         scale = 1.0 if self.ramp_time == 0 else self.ramp(k, dt)
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
-        # both ends of an interval in one operation: rows (low, high) of a (2, n) array, and
         # np.minimum(np.maximum(x, low), high) is np.clip for finite x, without clip's wrapper cost
-        bounds, low, high = self._bounds, self._low, self._high
-        np.subtract(self._torque_ends, g, out=bounds)  # −tau_max − g, tau_max − g
-        bounded = np.minimum(np.maximum(scaled, low), high)
+        bounded = np.minimum(np.maximum(scaled, self._neg_tau_max - g), self.tau_max - g)
         if dt != self._step_dt:
-            np.multiply(self._rate_ends, dt, out=self._step)  # −tau_rate_max·dt, tau_rate_max·dt
-            self._step_dt = dt
-        np.add(self._step, self.previous, out=bounds)  # previous ∓ tau_rate_max·dt
-        limited = np.minimum(np.maximum(bounded, low), high)
+            self._step, self._step_dt = self.tau_rate_max * dt, dt
+        previous, step = self.previous, self._step
+        limited = np.minimum(np.maximum(bounded, previous - step), previous + step)
         # the same bytes are the same numbers (only where they differ does the comparison decide)
         if bounded.tobytes() != scaled.tobytes() and (bounded != scaled).any():
             self.clipped_steps += 1
