@@ -1,11 +1,15 @@
-"""Momentum observer (De Luca et al. 2006): convergence to a known applied torque, and the
-projector split of its compensation (paper, Remark 1)."""
+"""Momentum observer (De Luca et al. 2006): convergence to a known applied torque, the projector
+split of its compensation (paper, Remark 1), the state estimate and prediction over the command
+delay, and the compensated loop at shallow insertion with delay and encoder noise."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from rcmqp.app.experiments import Realism, base_scenario, case_scenario, simulate_case
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.log import RunLog
@@ -13,7 +17,7 @@ from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.sim.sensing import SensedRobot, Sensing
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.observer import MomentumObserver, ObservedBackend
+from rcmqp.solvers.observer import DEFAULT_GAIN, MomentumObserver, ObservedBackend, StateEstimator
 
 TAU_EXT = np.array([1.0, -2.0, 0.5, 1.0, 0.2, -0.1, 0.1])
 GAIN = 50.0  # K_O [1/s]: time constant 20 ms
@@ -44,13 +48,13 @@ def test_observer_converges_to_an_applied_constant_torque():
 
 def test_compensation_rejects_the_disturbance_and_splits_with_the_projector():
     _, log_off, _ = _run(weight=0.0, duration=1.0)
-    backend, log_on, controller = _run(weight=1.0, duration=1.0)
+    backend, log_on, _ = _run(weight=1.0, duration=1.0)
     tip_off, tip_on = np.abs(log_off.tip_error).mean(), np.abs(log_on.tip_error).mean()
     rcm_off, rcm_on = np.abs(log_off.rcm_residual).mean(), np.abs(log_on.rcm_residual).mean()
     assert tip_on < 0.2 * tip_off and rcm_on < 0.2 * rcm_off
     h = backend.arrays()
     np.testing.assert_allclose(h["free"][-1] + h["constrained"][-1], -h["r"][-1], atol=1e-12)
-    problem = controller.problem
+    problem = backend.inner.problem  # the problem the compensation was split with (at the estimated state)
     Jc = problem.levels[0].jacobian
     # the free part N_cᵀ τ̂ does not accelerate the RCM residual: J_c M⁻¹ N_cᵀ τ̂ = 0
     np.testing.assert_allclose(Jc @ problem.Minv @ h["free"][-1], 0.0, atol=1e-9)
@@ -100,4 +104,125 @@ def test_invalid_gains_raise():
     with pytest.raises(InvalidInputError):
         ObservedBackend(ClosedForm(), free_weight=1.5)
     with pytest.raises(InvalidInputError, match="delay_steps"):
-        MomentumObserver(robot, delay_steps=-1)
+        ObservedBackend(ClosedForm(), delay_steps=-1)
+
+
+# --- the state estimate and the compensated loop off the ideal ------------------------------------
+
+
+def _excite(t: float) -> np.ndarray:
+    """A smooth joint-torque command [N m, without gravity] that moves every joint."""
+    return 0.3 * np.sin(2 * np.pi * 1.5 * t + np.arange(7)) * np.array([3, 3, 3, 2, 1, 1, 0.3])
+
+
+def _free_arm(duration: float = 0.6):
+    """The simulated Panda (exact model, no friction) under :func:`_excite`: its true states, the
+    commands and the estimator's dt."""
+    sc = SpiralScenario(alpha=0.5, duration=duration)
+    _, sim = sc.build()
+    io = SimulatedRobot(sim)
+    states, commands = [], []
+    for _ in range(sc.steps):
+        q, dq, t = io.read()
+        command = _excite(t)
+        states.append((q, dq, t))
+        commands.append(command)
+        io.write(command)
+    return sc.robot(), states, commands, sc.dt
+
+
+def test_state_estimate_follows_the_arm_and_rejects_encoder_noise():
+    """Exact model, no noise: the estimate is the simulated state (it integrates as MuJoCo does,
+    semi-implicit Euler; pinocchio's and MuJoCo's accelerations differ by round-off, measured
+    4e-16). With 1e-5 rad encoder noise, while the joints move at up to 4.6 rad/s, its velocity
+    error is 3 % of a 50 Hz low-passed finite difference's (the sensing's estimate), whose lag
+    dominates here; bound 10 %."""
+    robot, states, commands, dt = _free_arm()
+    exact = StateEstimator(robot, DEFAULT_GAIN, dt)
+    noisy = StateEstimator(robot, DEFAULT_GAIN, dt)
+    rng = np.random.default_rng(0)
+    a = dt / (dt + 1.0 / (2 * np.pi * 50.0))
+    applied, q_prev, v_filter = np.zeros(7), None, np.zeros(7)
+    err_exact, err_noisy, err_filter = [], [], []
+    for (q, dq, t), command in zip(states, commands, strict=True):
+        q_hat, dq_hat = exact.update(q, dq, t, applied, np.zeros(7))
+        err_exact.append(max(np.abs(q_hat - q).max(), np.abs(dq_hat - dq).max() * dt))
+        q_meas = q + rng.normal(0.0, 1e-5, 7)
+        _, dq_noisy = noisy.update(q_meas, dq, t, applied, np.zeros(7))
+        if q_prev is not None:
+            v_filter = v_filter + a * ((q_meas - q_prev) / dt - v_filter)
+        q_prev = q_meas
+        if t > 0.1:  # after the start transients of both
+            err_noisy.append(dq_noisy - dq)
+            err_filter.append(v_filter - dq)
+        applied = command
+    assert max(err_exact) < 1e-12
+    rms_noisy, rms_filter = np.sqrt(np.mean(np.square(err_noisy))), np.sqrt(np.mean(np.square(err_filter)))
+    assert rms_noisy < 0.1 * rms_filter, (rms_noisy, rms_filter)
+
+
+def test_prediction_is_the_state_the_arm_reaches_when_the_command_arrives():
+    robot, states, commands, dt = _free_arm(0.2)
+    estimator = StateEstimator(robot, DEFAULT_GAIN, dt)
+    k, delay = 100, 2
+    q, dq, _ = states[k]
+    q_pred, dq_pred = estimator.predict(q, dq, commands[k:k + delay], np.zeros(7), dt)
+    q_true, dq_true, _ = states[k + delay]
+    np.testing.assert_allclose(q_pred, q_true, atol=1e-12)
+    np.testing.assert_allclose(dq_pred, dq_true, atol=1e-12)
+
+
+def test_estimator_and_observer_stay_inside_the_stability_bound():
+    """The documented error polynomial of (q̂, q̇̂, r/M): stable with the chosen α for every K_O
+    up to the observer's own limit K_O dt < 2, unstable with a fixed α past K_O dt = α/(1 − α)."""
+    def largest_pole(alpha: float, ko_dt: float) -> float:
+        beta = alpha**2 / (2 - alpha)
+        gamma = ko_dt * beta
+        w = np.roots([1.0, alpha + beta + gamma, beta + 2 * gamma, gamma])
+        return float(np.abs(w + 1.0).max())
+
+    robot = SpiralScenario().robot()
+    for ko in (5.0, 50.0, 200.0, 500.0, 1900.0):
+        alpha = StateEstimator(robot, ko, 1e-3).alpha[0]
+        assert largest_pole(alpha, ko * 1e-3) < 1.0
+    alpha = 0.3
+    bound = alpha / (1 - alpha)
+    assert largest_pole(alpha, 0.95 * bound) < 1.0 < largest_pole(alpha, 1.05 * bound)
+
+
+def test_logged_problem_is_the_measured_state_and_the_command_the_predicted_one():
+    """With delay and the state estimate, the log reads the measured state (not the estimate
+    one period ahead), and the command sent is the inner torque at the predicted state minus the
+    gravity there (the arm adds its own where it is when the command arrives)."""
+    sc = SpiralScenario(alpha=0.5, duration=0.05, turns=0.25)
+    backend = ObservedBackend(ClosedForm(), delay_steps=1)
+    controller, sim = sc.build(backend)
+    io = SensedRobot(SimulatedRobot(sim), Sensing(delay_steps=1))
+    for _ in range(20):
+        q, dq, t = io.read()
+        tau = controller(q, dq, t)
+        command = controller.torque_without_gravity(tau)
+        problem, predicted = controller.problem, backend.inner.problem
+        assert problem.t == t and np.array_equal(problem.q, q) and np.array_equal(problem.dq, dq)
+        assert predicted.t == pytest.approx(t + sc.dt)
+        h = backend.history
+        np.testing.assert_allclose(command, backend.inner.solve(predicted) - predicted.g + h["free"][-1]
+                                   + h["constrained"][-1], atol=1e-9)
+        io.write(command)
+        controller.command_sent(command)
+
+
+@pytest.mark.parametrize(("delay", "noise"), [(1, 5e-7), (2, 5e-7), (1, 1e-5)])
+def test_compensated_moving_trocar_stays_bounded_with_delay_and_noise(delay, noise):
+    """Case d (α = 0.25, moving trocar) with the observer and the FR3 realism (friction, +10 %
+    masses, rate limit, finite-difference velocity), one or two periods of delay, 5e-7 or 1e-5 rad
+    encoder noise. Evaluated at the measured state, the compensated P-law leaves the trocar within
+    0.1–0.3 s here (the monitor stops it at 5 mm). With the state estimate the RCM residual stays
+    below 0.1 mm (its mean is a few µm) and the torque far from the limits."""
+    realism = Realism()
+    realism = replace(realism, sensing=replace(realism.sensing, delay_steps=delay, noise_std=noise))
+    scenario = case_scenario("d", base_scenario(1.0, turns=0.2))
+    result = simulate_case("d", scenario, realism, DEFAULT_GAIN, progress=False)
+    m = result.metrics
+    assert m["stop_reason"] is None and m["steps"] == scenario.steps
+    assert m["rcm_residual_max_abs_m"] < 1e-4 and m["torque_peak_nm"] < 12.0

@@ -1,4 +1,5 @@
-"""Momentum-based external-torque observer (De Luca et al. 2006) and its compensation (Remark 1).
+"""Momentum-based external-torque observer (De Luca et al. 2006), a model-based estimate of the
+joint state over the command delay, and the observer's compensation (Remark 1).
 
 Observer, with generalized momentum p = M(q) q̇ and ṗ = τ + Cᵀ(q, q̇) q̇ − g(q) + τ_ext:
 
@@ -9,21 +10,27 @@ first-order lag with time constant 1/K_O [s]. τ is the total torque *that reach
 command actually sent (after the safety layer's bounds and rate limit), ``delay_steps`` control
 periods old, plus the arm's gravity. Discretized with the control period: the integral is advanced
 with the previous period's values (zero-order hold of the command, as the robot applies it), which
-is stable for K_O·dt < 2.
+is stable for K_O·dt < 2. Any difference between that τ and what the arm got enters r as if it were
+an external torque, and the compensation −r feeds it back: the controller's own output instead of
+the rate-limited one winds up, a wrong delay makes r follow the command's step changes.
 
-Why the applied torque and not the controller's own output: any difference between the two
-enters r as if it were an external torque, and the compensation −r feeds it back into the next
-command. Where the safety layer's rate limit clips the command, r would hold the clipped part and
-−r ask for more: a wind-up. A wrong delay makes r follow the command's step changes.
-
-Known limit: at the shallow insertion of case d (α = 0.25, moving trocar) with one period of
-command delay and the sensing realism, the compensated loop still diverges within ~3 s. The cause
-is not the estimate (it reads ~0.1 N m before the onset) but the loop it closes: the P-law's
-effective joint damping there (eigenvalues of M⁻¹ ∂τ/∂q̇ up to ~900 rad/s) leaves almost no phase
-margin to a 1 ms delay, torque ripple reaches the 1000 N m/s rate limit, and the simulated joint
-friction is what dissipates it. The observer estimates that friction and cancels it; without the
-observer and without joint friction the same case diverges the same way. A softer RCM task
-(kp 500 N/m instead of 1500) keeps it stable with the observer.
+State estimate (:class:`StateEstimator`). With the sensing of a real arm (a velocity differentiated
+from encoder positions and low-passed, one or two periods of command delay) the compensated P-law is
+unstable at shallow insertion. The P-law's force-level gains act on the small effective mass
+of the shaft at a trocar near the tip, so its joint-space damping M⁻¹ ∂τ/∂q̇ has eigenvalues of
+300–600 rad/s at α = 0.25 (60 Hz closed-loop modes at the moving trocar's shallowest point); a
+sampled loop with d periods of delay keeps a damping rate λ only for λ·dt < 2 sin(π / (2(2d + 1))),
+i.e. < 1000 rad/s for d = 1 and < 620 rad/s for d = 2, and a 50 Hz velocity low-pass adds 3 ms of
+lag on top. Without the observer, Coulomb friction holds the wrist joints still and damps what is
+left. The observer cancels that friction, so the wrist slides. When a wrist joint then sticks at a
+velocity reversal the arm loses a degree of freedom and a mode rises above 1000 rad/s. The
+compensated loop then diverges within a period of the moving trocar, for any K_O tried (10–200
+1/s). So the fault is in the state the controller is given, not in the estimate −r.
+The backend therefore runs the controller on its own estimate. (q̂, q̇̂) is advanced each period
+with the model, the torque that acted and r, and corrected by the position innovation. That estimate
+is then predicted over the commands still in flight to the instant the new command reaches the arm.
+The model supplies the fast dynamics, so the estimate has neither the filter's lag nor the
+differentiated encoder noise. The prediction removes the delay from the loop for the model.
 
 Compensation (paper, Remark 1): τ̂_ext = −r, decomposed with the constraint's dynamically
 consistent projector into a free part N_cᵀ τ̂_ext (does not accelerate the RCM residual) and a
@@ -46,26 +53,29 @@ from rcmqp.formulation.problem import Problem
 from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend, BackendWrapper
 
+DEFAULT_GAIN = 200.0
+"""Default observer gain K_O [1/s] (time constant 5 ms). At the moving trocar's shallow insertion the
+tip error left by the wrist's Coulomb friction falls about as 1/K_O: 2.2 / 0.75 / 0.41 mm at 50 1/s
+and 0.59 / 0.20 / 0.10 mm at 200 1/s in case d. A 5 ms lag is what the state estimate allows
+with 1e-5 rad encoder noise and two periods of delay."""
+
+STATE_GAIN = 0.3
+"""Smallest position-correction gain α of :class:`StateEstimator`."""
 
 class MomentumObserver:
     """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm.
 
-    gain K_O [1/s]: scalar or per joint, positive; delay_steps: control periods between sending a
-    command and the arm applying it (the robot's command latency). Call :meth:`update` once per
-    control step with the measured state, then :meth:`sent` with the command (without gravity)
-    sent for that step.
+    gain K_O [1/s]: scalar or per joint, positive. Call :meth:`update` once per control step with
+    the state and the command [N m, without gravity] that acted over the period since the last call.
     """
 
-    def __init__(self, robot: RobotModel, gain: float | np.ndarray = 50.0, delay_steps: int = 0) -> None:
+    def __init__(self, robot: RobotModel, gain: float | np.ndarray = DEFAULT_GAIN) -> None:
         n = robot.n
         k = np.full(n, float(gain)) if np.ndim(gain) == 0 else np.asarray(gain, dtype=float)
         if k.shape != (n,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
             raise InvalidInputError(f"observer gain K_O must be positive, scalar or shape ({n},), got {gain}")
-        if int(delay_steps) != delay_steps or delay_steps < 0:
-            raise InvalidInputError(f"observer delay_steps must be a non-negative integer, got {delay_steps}")
         self.robot = robot
         self.gain = k
-        self.delay_steps = int(delay_steps)
         self._data = robot.model.createData()
         self.reset()
 
@@ -77,11 +87,11 @@ class MomentumObserver:
         self._integral = np.zeros(n)
         self._beta = np.zeros(n)  # Cᵀ q̇ − g at the previous update
         self._g = np.zeros(n)  # g at the previous update
-        self._sent: deque[np.ndarray] = deque()  # commands without gravity on their way to the arm
         self._t = 0.0
 
-    def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """Advance to state (q [rad], q̇ [rad/s]) at time t [s]; return the estimate r [N m]."""
+    def update(self, q: np.ndarray, dq: np.ndarray, t: float, applied: np.ndarray) -> np.ndarray:
+        """Advance to state (q [rad], q̇ [rad/s]) at time t [s], the arm having applied ``applied``
+        [N m, without gravity; the arm adds its own] since the last update; return r [N m]."""
         model, data = self.robot.model, self._data
         M = pin.crba(model, data, q)
         M = np.triu(M) + np.triu(M, 1).T
@@ -94,81 +104,199 @@ class MomentumObserver:
             dt = t - self._t
             if not dt > 0:
                 raise InvalidInputError(f"observer: time must increase, got {t} after {self._t}")
-            tau = self._g.copy()  # the arm adds gravity to the command that reached it (none yet: zero)
-            if len(self._sent) > self.delay_steps:
-                tau += self._sent.popleft()
-            self._integral += dt * (tau + self._beta + self.r)
+            self._integral += dt * (applied + self._g + self._beta + self.r)
         self.r = self.gain * (p - self._integral - self._p0)
         self._beta = C.T @ dq - g
         self._g = g.copy()
         self._t = t
         return self.r.copy()
 
-    def sent(self, command: np.ndarray) -> None:
-        """Record the command [N m, without gravity] sent after the last update; the arm applies
-        it ``delay_steps`` periods later."""
-        self._sent.append(np.array(command, dtype=float))
+
+class StateEstimator:
+    """Joint state (q̂ [rad], q̇̂ [rad/s]) from measured positions, the torque that acted and the
+    momentum observer's external-torque estimate, with the robot model (pinocchio's ABA).
+
+    Each period the previous estimate is advanced over the elapsed time dt with q̈ = M⁻¹(u + g + r
+    − h) (u the command that acted, the arm adding its own gravity g; semi-implicit Euler, as the
+    simulator and the robot's zero-order hold), then corrected by the position innovation
+    e = q_meas ⊖ q̂⁻: q̂ = q̂⁻ ⊕ α e, q̇̂ = q̇̂⁻ + (β/dt) e, β = α²/(2 − α) (the Benedict–Bordner
+    pair, the least velocity noise for a given α). The measured velocity is used only to start.
+
+    The observer, fed with q̇̂, turns the innovation into r: per joint, r/M changes by K_O β e/dt
+    per period, so (q̂, q̇̂, r/M) is a third-order filter with gains (α, β, γ = K_O β dt), error
+    polynomial w³ + (α + β + γ) w² + (β + 2γ) w + γ in w = z − 1, stable for K_O dt < α/(1 − α).
+    A larger α is stabler but passes more encoder noise, and the noise decides at shallow insertion.
+    Per joint α = max(:data:`STATE_GAIN`, 2 K_O dt / (1 + 2 K_O dt)), at least half-way inside the
+    stability bound. For K_O = 200 1/s and dt = 1 ms that is α = 0.3, and differentiated encoder
+    noise reaches q̇̂ about 4× weaker than through a 50 Hz low-passed finite difference.
+    """
+
+    def __init__(self, robot: RobotModel, observer_gain: float | np.ndarray, dt: float) -> None:
+        n = robot.n
+        k = np.full(n, float(observer_gain)) if np.ndim(observer_gain) == 0 else np.asarray(observer_gain, float)
+        if k.shape != (n,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
+            raise InvalidInputError(f"state estimate: observer gain K_O must be positive, scalar or shape ({n},), "
+                                    f"got {observer_gain}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise InvalidInputError(f"state estimate: control period dt must be positive [s], got {dt}")
+        self.robot = robot
+        self.alpha = np.maximum(STATE_GAIN, 2.0 * k * dt / (1.0 + 2.0 * k * dt))
+        self.beta = self.alpha**2 / (2.0 - self.alpha)
+        self._data = robot.model.createData()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the estimate; the next update starts from the measurement."""
+        self.q: np.ndarray | None = None
+        self.dq: np.ndarray | None = None
+        self._t = 0.0
+
+    def advance(self, q: np.ndarray, dq: np.ndarray, command: np.ndarray, external: np.ndarray,
+                dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The model's state dt [s] after (q, q̇) under ``command`` [N m, without gravity] and
+        ``external`` [N m]."""
+        model, data = self.robot.model, self._data
+        g = pin.computeGeneralizedGravity(model, data, q)
+        ddq = pin.aba(model, data, q, dq, command + g + external)
+        dq = dq + dt * ddq
+        return pin.integrate(model, q, dt * dq), dq
+
+    def update(self, q: np.ndarray, dq: np.ndarray, t: float, applied: np.ndarray,
+               external: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Estimate at time t [s] from the measured q [rad] (q̇ [rad/s] only at the first call), the
+        command ``applied`` since the last call and the external torque ``external`` [N m]."""
+        if self.q is None:
+            self.q, self.dq = np.array(q, dtype=float), np.array(dq, dtype=float)
+        else:
+            dt = t - self._t
+            if not dt > 0:
+                raise InvalidInputError(f"state estimate: time must increase, got {t} after {self._t}")
+            q_prior, dq_prior = self.advance(self.q, self.dq, applied, external, dt)
+            innovation = pin.difference(self.robot.model, q_prior, q)
+            self.q = pin.integrate(self.robot.model, q_prior, self.alpha * innovation)
+            self.dq = dq_prior + (self.beta / dt) * innovation
+        self._t = t
+        return self.q.copy(), self.dq.copy()
+
+    def predict(self, q: np.ndarray, dq: np.ndarray, commands, external: np.ndarray,
+                dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(q, q̇) advanced by one period dt [s] per command of ``commands`` (oldest first)."""
+        for command in commands:
+            q, dq = self.advance(q, dq, command, external, dt)
+        return q, dq
 
 
 class ObservedBackend(BackendWrapper):
-    """A backend plus the observer's sign-inverted estimate, split by the RCM projector.
+    """A backend plus the observer's sign-inverted estimate, split by the RCM projector, run on the
+    observer's own state estimate.
 
     τ = τ_inner + w_f N_cᵀ (−r) + w_c (I − N_cᵀ)(−r), with N_cᵀ = I − J_cᵀ Λ_c J_c M⁻¹ from the
     step's problem. free_weight w_f and constrained_weight w_c in [0, 1] (both 1: full
     compensation τ̂_ext = −r); delay_steps: the robot's command latency [control periods].
-    ``history`` keeps t, r and both compensation parts per step.
+    estimate_state: the inner backend is evaluated at the :class:`StateEstimator`'s state predicted
+    ``delay_steps`` periods ahead, at the time the command reaches the arm. Its gravity is the arm's
+    there, so :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command
+    for that state. False: at the measured state, as given. ``history`` keeps t, r
+    and both compensation parts per step.
 
     The observer integrates the command that was sent: the loop reports it through
     :meth:`command_sent` (after the safety layer). A step whose command was not reported (the
-    backend used without the loop) counts as having sent this backend's own output.
+    backend used without the loop) counts as having sent this backend's own output. :attr:`problem`
+    is the problem at the measured state (what the log records). Estimate and prediction need
+    :meth:`step`; :meth:`solve` of a given problem uses that problem's state.
     """
 
     def __init__(
-        self, inner: Backend, gain: float | np.ndarray = 50.0, free_weight: float = 1.0,
-        constrained_weight: float = 1.0, delay_steps: int = 0,
+        self, inner: Backend, gain: float | np.ndarray = DEFAULT_GAIN, free_weight: float = 1.0,
+        constrained_weight: float = 1.0, delay_steps: int = 0, estimate_state: bool = True,
     ) -> None:
         for name, w in (("free_weight", free_weight), ("constrained_weight", constrained_weight)):
             if not 0.0 <= w <= 1.0:
                 raise InvalidInputError(f"ObservedBackend.{name} must be in [0, 1], got {w}")
+        if int(delay_steps) != delay_steps or delay_steps < 0:
+            raise InvalidInputError(f"ObservedBackend.delay_steps must be a non-negative integer, got {delay_steps}")
         super().__init__(inner, "observer")
         self.gain = gain
         self.free_weight = free_weight
         self.constrained_weight = constrained_weight
-        self.delay_steps = delay_steps
+        self.delay_steps = int(delay_steps)
+        self.estimate_state = bool(estimate_state)
         self.observer: MomentumObserver | None = None
+        self.estimator: StateEstimator | None = None
         self.history: dict[str, list] = {"t": [], "r": [], "free": [], "constrained": []}
+        self._sent: deque[np.ndarray] = deque()  # commands without gravity on their way to the arm
         self._unreported: np.ndarray | None = None  # own output (without gravity) not yet reported as sent
+        self._measured: Problem | None = None  # the problem at the measured state, when the inner one is not
+
+    @property
+    def problem(self) -> Problem | None:  # type: ignore[override]
+        return self._measured if self._measured is not None else self.inner.problem
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
-        self.observer = MomentumObserver(robot, self.gain, self.delay_steps)
+        self.observer = MomentumObserver(robot, self.gain)
+        self.estimator = None
+
+    def attach(self, terms) -> None:
+        super().attach(terms)
+        if self.estimate_state:
+            self.estimator = StateEstimator(terms.robot, self.gain, terms.dt)
 
     def reset(self) -> None:
         super().reset()
-        if self.observer is not None:
-            self.observer.reset()
+        for part in (self.observer, self.estimator):
+            if part is not None:
+                part.reset()
         self.history = {k: [] for k in self.history}
+        self._sent.clear()
         self._unreported = None
+        self._measured = None
 
     def command_sent(self, command: np.ndarray) -> None:
         """The command [N m, without gravity] actually sent for the last solve."""
         super().command_sent(command)
-        if self.observer is not None:
-            self.observer.sent(command)
+        self._sent.append(np.array(command, dtype=float))
         self._unreported = None
 
+    def _advance(self, n: int) -> np.ndarray:
+        """The command that acted over the period that just ended (zero before the first arrived)."""
+        if self._unreported is not None:
+            self._sent.append(self._unreported)
+            self._unreported = None
+        return self._sent.popleft() if len(self._sent) > self.delay_steps else np.zeros(n)
+
+    def _in_flight(self, n: int) -> list[np.ndarray]:
+        """The commands that will act over the next ``delay_steps`` periods, oldest first."""
+        return [np.zeros(n)] * (self.delay_steps - len(self._sent)) + list(self._sent)
+
     def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        return self.adjust(self.inner.step(terms, stack, q, dq, t), self.inner.problem)
+        if self.observer is None:
+            raise InvalidInputError("ObservedBackend: bind() was not called")
+        applied = self._advance(len(q))
+        if self.estimator is None:
+            self._measured = None
+            r = self.observer.update(q, dq, t, applied)
+            return self._compensate(self.inner.step(terms, stack, q, dq, t), self.inner.problem, r, t)
+        q_est, dq_est = self.estimator.update(q, dq, t, applied, self.observer.r)
+        r = self.observer.update(q_est, dq_est, t, applied)
+        q_next, dq_next = self.estimator.predict(q_est, dq_est, self._in_flight(len(q)), r, terms.dt)
+        tau = self.inner.step(terms, stack, q_next, dq_next, t + self.delay_steps * terms.dt)
+        predicted = self.inner.problem
+        tau = self._compensate(tau, predicted, r, t)
+        terms.update(q, dq, t)  # the log and the loop's gravity read the measured state
+        self._measured = stack.evaluate(terms)
+        return tau - predicted.g + terms.g
 
     def solve(self, problem: Problem) -> np.ndarray:
-        return self.adjust(self.inner.solve(problem), problem)
-
-    def adjust(self, tau: np.ndarray, problem) -> np.ndarray:
-        if self.observer is None or problem is None:
+        if self.observer is None:
             raise InvalidInputError("ObservedBackend: bind() was not called")
-        if self._unreported is not None:
-            self.observer.sent(self._unreported)
-        r = self.observer.update(problem.q, problem.dq, problem.t)
+        self._measured = None
+        r = self.observer.update(problem.q, problem.dq, problem.t, self._advance(len(problem.q)))
+        return self._compensate(self.inner.solve(problem), problem, r, problem.t)
+
+    def _compensate(self, tau: np.ndarray, problem: Problem, r: np.ndarray, t: float) -> np.ndarray:
+        """``tau`` plus the weighted compensation of r, split with ``problem``'s projector; the
+        history records it at the measurement time t [s]."""
         constraint = problem.levels[0]
         Jc = constraint.jacobian
         estimate = -r
@@ -177,7 +305,7 @@ class ObservedBackend(BackendWrapper):
         tau = tau + self.free_weight * free + self.constrained_weight * constrained
         self._unreported = tau - problem.g
         h = self.history
-        h["t"].append(problem.t)
+        h["t"].append(t)
         h["r"].append(r)
         h["free"].append(free)
         h["constrained"].append(constrained)
