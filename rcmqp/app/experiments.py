@@ -34,7 +34,7 @@ from rcmqp.sim.sensing import FR3_SENSING, IDEAL_SENSING, SensedRobot, Sensing
 from rcmqp.sim.simulation import ExternalForce
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.observer import ObservedBackend
+from rcmqp.solvers.observer import DEFAULT_GAIN, ObservedBackend
 
 EXPERIMENTS = ("insertion", "moving-trocar", "flange-push", "nullspace-push")
 """Scenario names of ``rcmqp run``."""
@@ -362,7 +362,7 @@ def run_moving_trocar(base: SpiralScenario, realism: Realism, out: str | Path, p
 
 
 def run_flange_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                    observer_gain: float = 50.0, force: float = 8.0, watch: Watch | None = None,
+                    observer_gain: float = DEFAULT_GAIN, force: float = 8.0, watch: Watch | None = None,
                     ) -> dict[str, CaseResult]:
     """``base`` (the spiral at α = 0.5, static trocar, unless the caller set others) with a push
     at the flange, without and with observer compensation."""

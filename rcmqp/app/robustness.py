@@ -30,6 +30,7 @@ from rcmqp.app.experiments import Realism, base_scenario, case_scenario, simulat
 from rcmqp.app.session import write_json
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.safety import DEFAULT_RCM_THRESHOLD
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 DELAYS = (0, 1, 2)
 """Command delay [control periods]."""
@@ -44,8 +45,8 @@ CASES = ("a", "d")
 PAPER_DURATION, PAPER_TURNS = 20.0, 4.0
 """The spiral of the Table I runs: 4 turns in 20 s. A cell of ``duration`` T runs T/20 of it at the
 same path speed (T/5 turns), so a shorter grid is the start of the same motion, not a faster one."""
-OBSERVER_GAIN = 50.0
-"""K_O [1/s] of the observer cells."""
+OBSERVER_GAIN = DEFAULT_GAIN
+"""K_O [1/s] of the observer cells (the observer's default)."""
 
 CRITERION = (f"stable = the run reached its end without a safety stop: states and commands finite and the RCM "
              f"residual within the monitor threshold ({DEFAULT_RCM_THRESHOLD * 1e3:.0f} mm) at every step")

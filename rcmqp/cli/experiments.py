@@ -23,6 +23,7 @@ from rcmqp.cli.options import GIVEN_ONLY, scenario_from, tuned_observer_gain, wa
 from rcmqp.cli.status import stop_exit_code
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.sim.sensing import Sensing
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 
 def add_experiment_options(p: argparse.ArgumentParser) -> None:
@@ -35,8 +36,8 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-delay", action="store_true", help="no command delay (default one period)")
     g.add_argument("--no-rate-limit", action="store_true", help="no torque-rate limit (default 1000 N m/s)")
     g.add_argument("--seed", type=int, default=0, help="encoder-noise seed (default 0)")
-    g.add_argument("--observer-gain", type=float, default=50.0,
-                   help="momentum observer K_O [1/s] (flange-push; default 50)")
+    g.add_argument("--observer-gain", type=float, default=DEFAULT_GAIN,
+                   help=f"momentum observer K_O [1/s] (flange-push, and --with-observer; default {DEFAULT_GAIN:g})")
     g.add_argument("--with-observer", action="store_true",
                    help="also compensate with the observer in insertion / moving-trocar / table")
     g.add_argument("--push-force", type=float, default=None,

@@ -66,7 +66,11 @@ torque-rate limit. Sensitivity: at the shallow insertion of case d (α = 0.25, m
 P-law's effective joint-space gains (~4e3 N m s/rad, ~8e4 N m/rad) turn 1e-6 rad of noise into a
 rate-limited torque that destabilizes the loop; 5e-7 rad is stable (but about a quarter of case
 d's commands are rate-limited). At 1e-5 rad, case c (α = 0.25, static trocar) needs a 10 Hz cutoff
-to stay stable and case d is unstable at every cutoff tried (50, 20, 10 Hz), also without delay."""
+to stay stable and case d is unstable at every cutoff tried (50, 20, 10 Hz), also without delay.
+All of this is for a controller that uses this velocity. With the observer,
+:class:`~rcmqp.solvers.observer.ObservedBackend` runs the controller on a model-based estimate from
+the measured positions instead, and cases c and d stay stable at 1e-5 rad with up to two periods
+of delay."""
 
 
 class SensedRobot:

@@ -14,8 +14,8 @@ is stable for K_O·dt < 2. Any difference between that τ and what the arm got e
 an external torque, and the compensation −r feeds it back: the controller's own output instead of
 the rate-limited one winds up, a wrong delay makes r follow the command's step changes.
 
-State estimate (:class:`StateEstimator`). With the sensing of a real arm (a velocity differentiated
-from encoder positions and low-passed, one or two periods of command delay) the compensated P-law is
+State estimate (:class:`StateEstimator`). With realistic sensing (a velocity differentiated from
+encoder positions and low-passed, one or two periods of command delay) the compensated P-law is
 unstable at shallow insertion. The P-law's force-level gains act on the small effective mass
 of the shaft at a trocar near the tip, so its joint-space damping M⁻¹ ∂τ/∂q̇ has eigenvalues of
 300–600 rad/s at α = 0.25 (60 Hz closed-loop modes at the moving trocar's shallowest point); a
@@ -29,7 +29,7 @@ compensated loop then diverges within a period of the moving trocar, for any K_O
 The backend therefore runs the controller on its own estimate. (q̂, q̇̂) is advanced each period
 with the model, the torque that acted and r, and corrected by the position innovation. That estimate
 is then predicted over the commands still in flight to the instant the new command reaches the arm.
-The model supplies the fast dynamics, so the estimate has neither the filter's lag nor the
+The model supplies the fast dynamics, so the estimate has no filter lag and a fraction of the
 differentiated encoder noise. The prediction removes the delay from the loop for the model.
 
 Compensation (paper, Remark 1): τ̂_ext = −r, decomposed with the constraint's dynamically
@@ -56,8 +56,8 @@ from rcmqp.solvers.base import Backend, BackendWrapper
 DEFAULT_GAIN = 200.0
 """Default observer gain K_O [1/s] (time constant 5 ms). At the moving trocar's shallow insertion the
 tip error left by the wrist's Coulomb friction falls about as 1/K_O: 2.2 / 0.75 / 0.41 mm at 50 1/s
-and 0.59 / 0.20 / 0.10 mm at 200 1/s in case d. A 5 ms lag is what the state estimate allows
-with 1e-5 rad encoder noise and two periods of delay."""
+and 0.59 / 0.20 / 0.10 mm at 200 1/s in case d. With the state estimate, 200 1/s stays stable with
+1e-5 rad encoder noise and two periods of delay; a higher gain passes more of that noise."""
 
 STATE_GAIN = 0.3
 """Smallest position-correction gain α of :class:`StateEstimator`."""
