@@ -17,7 +17,13 @@ from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.sim.sensing import SensedRobot, Sensing
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.observer import DEFAULT_GAIN, MomentumObserver, ObservedBackend, StateEstimator
+from rcmqp.solvers.observer import (
+    CONTROL_STATE_GAIN,
+    DEFAULT_GAIN,
+    MomentumObserver,
+    ObservedBackend,
+    StateEstimator,
+)
 
 TAU_EXT = np.array([1.0, -2.0, 0.5, 1.0, 0.2, -0.1, 0.1])
 GAIN = 50.0  # K_O [1/s]: time constant 20 ms
@@ -134,12 +140,12 @@ def _free_arm(duration: float = 0.6):
 def test_state_estimate_follows_the_arm_and_rejects_encoder_noise():
     """Exact model, no noise: the estimate is the simulated state (it integrates as MuJoCo does,
     semi-implicit Euler; pinocchio's and MuJoCo's accelerations differ by round-off, measured
-    4e-16). With 1e-5 rad encoder noise, while the joints move at up to 4.6 rad/s, its velocity
-    error is 3 % of a 50 Hz low-passed finite difference's (the sensing's estimate), whose lag
-    dominates here; bound 10 %."""
+    4e-16). With 1e-5 rad encoder noise, while the joints move at up to 4.6 rad/s, the velocity
+    error of the controller's estimate is 0.3 % of a 50 Hz low-passed finite difference's (the
+    sensing's estimate, whose lag dominates here); bound 1 %."""
     robot, states, commands, dt = _free_arm()
-    exact = StateEstimator(robot, DEFAULT_GAIN, dt)
-    noisy = StateEstimator(robot, DEFAULT_GAIN, dt)
+    exact = StateEstimator(robot, CONTROL_STATE_GAIN)
+    noisy = StateEstimator(robot, CONTROL_STATE_GAIN)
     rng = np.random.default_rng(0)
     a = dt / (dt + 1.0 / (2 * np.pi * 50.0))
     applied, q_prev, v_filter = np.zeros(7), None, np.zeros(7)
@@ -158,12 +164,12 @@ def test_state_estimate_follows_the_arm_and_rejects_encoder_noise():
         applied = command
     assert max(err_exact) < 1e-12
     rms_noisy, rms_filter = np.sqrt(np.mean(np.square(err_noisy))), np.sqrt(np.mean(np.square(err_filter)))
-    assert rms_noisy < 0.1 * rms_filter, (rms_noisy, rms_filter)
+    assert rms_noisy < 0.01 * rms_filter, (rms_noisy, rms_filter)
 
 
 def test_prediction_is_the_state_the_arm_reaches_when_the_command_arrives():
     robot, states, commands, dt = _free_arm(0.2)
-    estimator = StateEstimator(robot, DEFAULT_GAIN, dt)
+    estimator = StateEstimator(robot, CONTROL_STATE_GAIN)
     k, delay = 100, 2
     q, dq, _ = states[k]
     q_pred, dq_pred = estimator.predict(q, dq, commands[k:k + delay], np.zeros(7), dt)
@@ -183,7 +189,7 @@ def test_estimator_and_observer_stay_inside_the_stability_bound():
 
     robot = SpiralScenario().robot()
     for ko in (5.0, 50.0, 200.0, 500.0, 1900.0):
-        alpha = StateEstimator(robot, ko, 1e-3).alpha[0]
+        alpha = StateEstimator.for_observer(robot, ko, 1e-3).alpha[0]
         assert largest_pole(alpha, ko * 1e-3) < 1.0
     alpha = 0.3
     bound = alpha / (1 - alpha)
@@ -218,7 +224,9 @@ def test_compensated_moving_trocar_stays_bounded_with_delay_and_noise(delay, noi
     masses, rate limit, finite-difference velocity), one or two periods of delay, 5e-7 or 1e-5 rad
     encoder noise. Evaluated at the measured state, the compensated P-law leaves the trocar within
     0.1–0.3 s here (the monitor stops it at 5 mm). With the state estimate the RCM residual stays
-    below 0.1 mm (its mean is a few µm) and the torque far from the limits."""
+    below 0.1 mm (its mean is a few µm) and the torque far from the limits. The command's rate
+    limit (1 N m per period) binds on 0.2–8 % of the steps. The controller runs on the slowly
+    corrected estimate; on the observer's faster one it would bind on 86 % at 1e-5 rad."""
     realism = Realism()
     realism = replace(realism, sensing=replace(realism.sensing, delay_steps=delay, noise_std=noise))
     scenario = case_scenario("d", base_scenario(1.0, turns=0.2))
@@ -226,3 +234,5 @@ def test_compensated_moving_trocar_stays_bounded_with_delay_and_noise(delay, noi
     m = result.metrics
     assert m["stop_reason"] is None and m["steps"] == scenario.steps
     assert m["rcm_residual_max_abs_m"] < 1e-4 and m["torque_peak_nm"] < 12.0
+    step = np.abs(np.diff(result.arrays["tau"], axis=0)).max(axis=1)
+    assert np.mean(step >= 0.999 * realism.sensing.torque_rate_limit * scenario.dt) < 0.2

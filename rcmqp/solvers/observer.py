@@ -31,6 +31,10 @@ with the model, the torque that acted and r, and corrected by the position innov
 is then predicted over the commands still in flight to the instant the new command reaches the arm.
 The model supplies the fast dynamics, so the estimate has no filter lag and a fraction of the
 differentiated encoder noise. The prediction removes the delay from the loop for the model.
+There are two such estimates. The observer needs one whose correction is faster than K_O (it
+turns the innovation into r); the controller gets one with a slow correction
+(:data:`CONTROL_STATE_GAIN`), because encoder noise in its velocity reaches the torque through the
+P-law's large joint-space gains and, at 1000 N m/s, the rate limit.
 
 Compensation (paper, Remark 1): τ̂_ext = −r, decomposed with the constraint's dynamically
 consistent projector into a free part N_cᵀ τ̂_ext (does not accelerate the RCM residual) and a
@@ -59,8 +63,16 @@ tip error left by the wrist's Coulomb friction falls about as 1/K_O: 2.2 / 0.75 
 and 0.59 / 0.20 / 0.10 mm at 200 1/s in case d. With the state estimate, 200 1/s stays stable with
 1e-5 rad encoder noise and two periods of delay; a higher gain passes more of that noise."""
 
-STATE_GAIN = 0.3
-"""Smallest position-correction gain α of :class:`StateEstimator`."""
+OBSERVER_STATE_GAIN = 0.3
+"""Smallest position-correction gain α of the observer's :class:`StateEstimator`."""
+
+CONTROL_STATE_GAIN = 0.07
+"""Position-correction gain α of the estimate the controller runs on (β = 0.0025). Its velocity
+passes about 1/75 of the white encoder noise that a 50 Hz low-passed finite difference passes
+(7σ/s against 520σ/s). Across
+the observer cells of the robustness grid (case d, 10 s), α = 0.07 kept all 27 stable. 0.1 lost
+the one with 1e-5 rad noise, one period of delay and −20 % mass, and a single estimate shared
+with the observer (α = 0.3) lost three."""
 
 class MomentumObserver:
     """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm.
@@ -113,37 +125,44 @@ class MomentumObserver:
 
 
 class StateEstimator:
-    """Joint state (q̂ [rad], q̇̂ [rad/s]) from measured positions, the torque that acted and the
-    momentum observer's external-torque estimate, with the robot model (pinocchio's ABA).
+    """Joint state (q̂ [rad], q̇̂ [rad/s]) from measured positions, the torque that acted and an
+    external-torque estimate, with the robot model (pinocchio's ABA).
 
     Each period the previous estimate is advanced over the elapsed time dt with q̈ = M⁻¹(u + g + r
     − h) (u the command that acted, the arm adding its own gravity g; semi-implicit Euler, as the
     simulator and the robot's zero-order hold), then corrected by the position innovation
     e = q_meas ⊖ q̂⁻: q̂ = q̂⁻ ⊕ α e, q̇̂ = q̇̂⁻ + (β/dt) e, β = α²/(2 − α) (the Benedict–Bordner
-    pair, the least velocity noise for a given α). The measured velocity is used only to start.
+    pair, the least velocity noise for a given α). gain α in (0, 1), scalar or per joint: smaller
+    passes less encoder noise and corrects the model's errors more slowly. With r from elsewhere
+    this is stable for every α. The measured velocity is used only to start.
 
-    The observer, fed with q̇̂, turns the innovation into r: per joint, r/M changes by K_O β e/dt
-    per period, so (q̂, q̇̂, r/M) is a third-order filter with gains (α, β, γ = K_O β dt), error
-    polynomial w³ + (α + β + γ) w² + (β + 2γ) w + γ in w = z − 1, stable for K_O dt < α/(1 − α).
-    A larger α is stabler but passes more encoder noise, and the noise decides at shallow insertion.
-    Per joint α = max(:data:`STATE_GAIN`, 2 K_O dt / (1 + 2 K_O dt)), at least half-way inside the
-    stability bound. For K_O = 200 1/s and dt = 1 ms that is α = 0.3, and differentiated encoder
-    noise reaches q̇̂ about 4× weaker than through a 50 Hz low-passed finite difference.
+    Fed back into the momentum observer (:meth:`for_observer`), the innovation becomes r: per joint,
+    r/M changes by K_O β e/dt per period, so (q̂, q̇̂, r/M) is a third-order filter with gains
+    (α, β, γ = K_O β dt). Its error polynomial is w³ + (α + β + γ) w² + (β + 2γ) w + γ in w = z − 1,
+    stable only for K_O dt < α/(1 − α).
     """
 
-    def __init__(self, robot: RobotModel, observer_gain: float | np.ndarray, dt: float) -> None:
+    def __init__(self, robot: RobotModel, gain: float | np.ndarray) -> None:
         n = robot.n
-        k = np.full(n, float(observer_gain)) if np.ndim(observer_gain) == 0 else np.asarray(observer_gain, float)
-        if k.shape != (n,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
-            raise InvalidInputError(f"state estimate: observer gain K_O must be positive, scalar or shape ({n},), "
-                                    f"got {observer_gain}")
-        if not (np.isfinite(dt) and dt > 0):
-            raise InvalidInputError(f"state estimate: control period dt must be positive [s], got {dt}")
+        alpha = np.full(n, float(gain)) if np.ndim(gain) == 0 else np.asarray(gain, dtype=float)
+        if alpha.shape != (n,) or not np.all((alpha > 0) & (alpha < 1)):
+            raise InvalidInputError(f"state estimate gain α must be in (0, 1), scalar or shape ({n},), got {gain}")
         self.robot = robot
-        self.alpha = np.maximum(STATE_GAIN, 2.0 * k * dt / (1.0 + 2.0 * k * dt))
-        self.beta = self.alpha**2 / (2.0 - self.alpha)
+        self.alpha = alpha
+        self.beta = alpha**2 / (2.0 - alpha)
         self._data = robot.model.createData()
         self.reset()
+
+    @classmethod
+    def for_observer(cls, robot: RobotModel, observer_gain: float | np.ndarray, dt: float) -> StateEstimator:
+        """The estimate the momentum observer of gain K_O [1/s] runs on, at control period dt [s]:
+        per joint α = max(:data:`OBSERVER_STATE_GAIN`, 2 K_O dt / (1 + 2 K_O dt)), at least
+        half-way inside the stability bound. For K_O = 200 1/s and dt = 1 ms that is α = 0.3."""
+        k = np.asarray(observer_gain, dtype=float)
+        if not (np.all(np.isfinite(k)) and np.all(k > 0) and np.isfinite(dt) and dt > 0):
+            raise InvalidInputError(f"state estimate: observer gain K_O [1/s] and dt [s] must be positive, "
+                                    f"got {observer_gain} and {dt}")
+        return cls(robot, np.maximum(OBSERVER_STATE_GAIN, 2.0 * k * dt / (1.0 + 2.0 * k * dt)))
 
     def reset(self) -> None:
         """Forget the estimate; the next update starts from the measurement."""
@@ -187,17 +206,19 @@ class StateEstimator:
 
 
 class ObservedBackend(BackendWrapper):
-    """A backend plus the observer's sign-inverted estimate, split by the RCM projector, run on the
-    observer's own state estimate.
+    """A backend plus the observer's sign-inverted estimate, split by the RCM projector, run on a
+    model-based state estimate.
 
     τ = τ_inner + w_f N_cᵀ (−r) + w_c (I − N_cᵀ)(−r), with N_cᵀ = I − J_cᵀ Λ_c J_c M⁻¹ from the
     step's problem. free_weight w_f and constrained_weight w_c in [0, 1] (both 1: full
     compensation τ̂_ext = −r); delay_steps: the robot's command latency [control periods].
-    estimate_state: the inner backend is evaluated at the :class:`StateEstimator`'s state predicted
-    ``delay_steps`` periods ahead, at the time the command reaches the arm. Its gravity is the arm's
-    there, so :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command
-    for that state. False: at the measured state, as given. ``history`` keeps t, r
-    and both compensation parts per step.
+    estimate_state: the observer runs on :attr:`estimator` (:meth:`StateEstimator.for_observer`).
+    The inner backend is evaluated at :attr:`control_estimator`'s state (α =
+    :data:`CONTROL_STATE_GAIN`), predicted ``delay_steps`` periods ahead to when the command
+    reaches the arm. The gravity in its torque is the arm's there, so
+    :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command for that
+    state. False: both at the measured state, as given. ``history`` keeps t, r and both
+    compensation parts per step.
 
     The observer integrates the command that was sent: the loop reports it through
     :meth:`command_sent` (after the safety layer). A step whose command was not reported (the
@@ -222,7 +243,8 @@ class ObservedBackend(BackendWrapper):
         self.delay_steps = int(delay_steps)
         self.estimate_state = bool(estimate_state)
         self.observer: MomentumObserver | None = None
-        self.estimator: StateEstimator | None = None
+        self.estimator: StateEstimator | None = None  # the observer's
+        self.control_estimator: StateEstimator | None = None  # the one the inner backend runs on
         self.history: dict[str, list] = {"t": [], "r": [], "free": [], "constrained": []}
         self._sent: deque[np.ndarray] = deque()  # commands without gravity on their way to the arm
         self._unreported: np.ndarray | None = None  # own output (without gravity) not yet reported as sent
@@ -235,16 +257,18 @@ class ObservedBackend(BackendWrapper):
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
         self.observer = MomentumObserver(robot, self.gain)
-        self.estimator = None
+        self.estimator = self.control_estimator = None
+        if self.estimate_state:
+            self.control_estimator = StateEstimator(robot, CONTROL_STATE_GAIN)
 
     def attach(self, terms) -> None:
         super().attach(terms)
         if self.estimate_state:
-            self.estimator = StateEstimator(terms.robot, self.gain, terms.dt)
+            self.estimator = StateEstimator.for_observer(terms.robot, self.gain, terms.dt)
 
     def reset(self) -> None:
         super().reset()
-        for part in (self.observer, self.estimator):
+        for part in (self.observer, self.estimator, self.control_estimator):
             if part is not None:
                 part.reset()
         self.history = {k: [] for k in self.history}
@@ -273,13 +297,14 @@ class ObservedBackend(BackendWrapper):
         if self.observer is None:
             raise InvalidInputError("ObservedBackend: bind() was not called")
         applied = self._advance(len(q))
-        if self.estimator is None:
+        if self.estimator is None or self.control_estimator is None:
             self._measured = None
             r = self.observer.update(q, dq, t, applied)
             return self._compensate(self.inner.step(terms, stack, q, dq, t), self.inner.problem, r, t)
-        q_est, dq_est = self.estimator.update(q, dq, t, applied, self.observer.r)
-        r = self.observer.update(q_est, dq_est, t, applied)
-        q_next, dq_next = self.estimator.predict(q_est, dq_est, self._in_flight(len(q)), r, terms.dt)
+        r_last = self.observer.r
+        r = self.observer.update(*self.estimator.update(q, dq, t, applied, r_last), t, applied)
+        q_est, dq_est = self.control_estimator.update(q, dq, t, applied, r_last)
+        q_next, dq_next = self.control_estimator.predict(q_est, dq_est, self._in_flight(len(q)), r, terms.dt)
         tau = self.inner.step(terms, stack, q_next, dq_next, t + self.delay_steps * terms.dt)
         predicted = self.inner.problem
         tau = self._compensate(tau, predicted, r, t)
