@@ -21,6 +21,7 @@ from rcmqp.app.experiments import (
 from rcmqp.app.plots3d import reconstruct_rcm
 from rcmqp.cli.experiments import realism_from
 from rcmqp.cli.main import build_parser, main
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 
 def test_reconstructed_rcm_is_the_trocar_projected_on_the_shaft():
@@ -50,7 +51,7 @@ def test_flange_push_errors_smaller_with_observer_compensation():
     push = [BodyPush("panda_link8", Pulses(((0.4, 1.2, (8.0, 0.0, 0.0)),)))]
     off = simulate_case("off", scenario, Realism(), None, push, progress=False).metrics
     push = [BodyPush("panda_link8", Pulses(((0.4, 1.2, (8.0, 0.0, 0.0)),)))]
-    on = simulate_case("on", scenario, Realism(), 50.0, push, progress=False).metrics
+    on = simulate_case("on", scenario, Realism(), DEFAULT_GAIN, push, progress=False).metrics
     assert np.mean(on["tip_error_mean_abs_m"]) < 0.5 * np.mean(off["tip_error_mean_abs_m"])
     assert np.mean(on["rcm_residual_mean_abs_m"]) < 0.5 * np.mean(off["rcm_residual_mean_abs_m"])
     assert on["tip_error_max_abs_m"] < off["tip_error_max_abs_m"]

@@ -27,6 +27,7 @@ from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.tuning import OBJECTIVES, TuneSettings, finished, open_study, optimize, select
 from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")  # retried_trial_number
 ROOT = Path(__file__).resolve().parents[1]
@@ -208,19 +209,26 @@ def _settings(out: Path) -> TuneSettings:
 
 
 def test_seed_reproduces_a_single_worker_study_and_unstable_trials_are_recorded(tmp_path):
+    """Without the observer (with it, its state estimate keeps even these gains stable)."""
     studies = []
     for name in ("one", "two"):
         (tmp_path / name).mkdir()
-        settings = _settings(tmp_path / name)
-        open_study(settings).enqueue_trial({"kp_rcm": 20000.0, "kp_tip": 10000.0})  # far too stiff
+        settings = replace(_settings(tmp_path / name), observer=False)
+        far_too_stiff = {"kp_rcm": 20000.0, "zeta_rcm": 1.0, "kp_tip": 10000.0, "zeta_tip": 1.0}
+        open_study(settings).enqueue_trial(far_too_stiff)
         studies.append(optimize(settings, progress=False))
     one, two = ([(t.state, t.params, t.values) for t in s.trials] for s in studies)
     assert one == two
     assert len(one) == 3 and one[0][0] == TrialState.FAIL
     failure = studies[0].trials[0].user_attrs["failure"]
     assert "diverged" in failure or "safety stop" in failure
-    assert one[1][0] == TrialState.COMPLETE  # the default stiffness with the observer, queued by the tuner
     assert finished(studies[0]) == 3  # the unstable trial counts
+
+
+def test_the_default_stiffness_with_the_observer_starts_the_search(tmp_path):
+    study = optimize(replace(_settings(tmp_path), trials=1), progress=False)
+    (trial,) = study.trials
+    assert trial.state == TrialState.COMPLETE and trial.params["observer_gain"] == DEFAULT_GAIN
 
 
 def test_resuming_with_other_settings_is_refused(tmp_path):

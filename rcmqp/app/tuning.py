@@ -46,6 +46,7 @@ from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scena
 from rcmqp.app.gains import GainSchedule, GainSet, save_gains, save_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError, RcmqpError
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 SCENARIOS = ("spiral", "insertion", "moving-trocar")
 """spiral: static trocar at one α (default 0.5); insertion: the static depths of Table I cases a–c
@@ -244,7 +245,7 @@ def reference(settings: TuneSettings, study: optuna.Study) -> list[float]:
         values, _ = evaluate(settings, GainSet())
         study.set_user_attr("reference", list(values))
         if settings.observer:  # the default stiffness with the experiments' observer starts the search
-            study.enqueue_trial({**GainSet().scenario_fields(), "observer_gain": 50.0}, skip_if_exists=True)
+            study.enqueue_trial({**GainSet().scenario_fields(), "observer_gain": DEFAULT_GAIN}, skip_if_exists=True)
     return list(study.user_attrs["reference"])
 
 

@@ -67,12 +67,14 @@ OBSERVER_STATE_GAIN = 0.3
 """Smallest position-correction gain α of the observer's :class:`StateEstimator`."""
 
 CONTROL_STATE_GAIN = 0.07
-"""Position-correction gain α of the estimate the controller runs on (β = 0.0025). Its velocity
-passes about 1/75 of the white encoder noise that a 50 Hz low-passed finite difference passes
-(7σ/s against 520σ/s). Across
-the observer cells of the robustness grid (case d, 10 s), α = 0.07 kept all 27 stable. 0.1 lost
-the one with 1e-5 rad noise, one period of delay and −20 % mass, and a single estimate shared
-with the observer (α = 0.3) lost three."""
+"""Default position-correction gain α of the estimate the controller runs on (β = 0.0025). Its
+velocity passes about 1/75 of the white encoder noise that a 50 Hz low-passed finite difference
+passes (7σ/s against 520σ/s). Across the observer cells of the robustness grid (case d, 10 s),
+α = 0.07 kept all 27 stable. 0.1 lost the one with 1e-5 rad noise, one period of delay and −20 %
+mass, and a single estimate shared with the observer (α = 0.3) lost three. The price is a slower
+answer to what r has not caught up with yet. During an 8 N flange push at K_O = 200 1/s the mean
+RCM residual is 0.04 mm, against 0.013 mm at α = 0.3 and 0.18 mm without the observer; at
+K_O = 50 1/s it is 0.15–0.18 mm. With cleaner encoders a larger α can be given."""
 
 class MomentumObserver:
     """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm.
@@ -89,6 +91,7 @@ class MomentumObserver:
         self.robot = robot
         self.gain = k
         self._data = robot.model.createData()
+        self._lower = np.tril_indices(n, -1)
         self.reset()
 
     def reset(self) -> None:
@@ -105,8 +108,8 @@ class MomentumObserver:
         """Advance to state (q [rad], q̇ [rad/s]) at time t [s], the arm having applied ``applied``
         [N m, without gravity; the arm adds its own] since the last update; return r [N m]."""
         model, data = self.robot.model, self._data
-        M = pin.crba(model, data, q)
-        M = np.triu(M) + np.triu(M, 1).T
+        M = pin.crba(model, data, q)  # upper triangle only
+        M[self._lower] = M.T[self._lower]
         C = pin.computeCoriolisMatrix(model, data, q, dq)
         g = pin.computeGeneralizedGravity(model, data, q)
         p = M @ dq
@@ -213,9 +216,9 @@ class ObservedBackend(BackendWrapper):
     step's problem. free_weight w_f and constrained_weight w_c in [0, 1] (both 1: full
     compensation τ̂_ext = −r); delay_steps: the robot's command latency [control periods].
     estimate_state: the observer runs on :attr:`estimator` (:meth:`StateEstimator.for_observer`).
-    The inner backend is evaluated at :attr:`control_estimator`'s state (α =
-    :data:`CONTROL_STATE_GAIN`), predicted ``delay_steps`` periods ahead to when the command
-    reaches the arm. The gravity in its torque is the arm's there, so
+    The inner backend is evaluated at :attr:`control_estimator`'s state (α = ``state_gain``),
+    predicted ``delay_steps`` periods ahead to when the command reaches the arm. The gravity in
+    its torque is the arm's there, so
     :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command for that
     state. False: both at the measured state, as given. ``history`` keeps t, r and both
     compensation parts per step.
@@ -230,6 +233,7 @@ class ObservedBackend(BackendWrapper):
     def __init__(
         self, inner: Backend, gain: float | np.ndarray = DEFAULT_GAIN, free_weight: float = 1.0,
         constrained_weight: float = 1.0, delay_steps: int = 0, estimate_state: bool = True,
+        state_gain: float = CONTROL_STATE_GAIN,
     ) -> None:
         for name, w in (("free_weight", free_weight), ("constrained_weight", constrained_weight)):
             if not 0.0 <= w <= 1.0:
@@ -242,6 +246,7 @@ class ObservedBackend(BackendWrapper):
         self.constrained_weight = constrained_weight
         self.delay_steps = int(delay_steps)
         self.estimate_state = bool(estimate_state)
+        self.state_gain = state_gain
         self.observer: MomentumObserver | None = None
         self.estimator: StateEstimator | None = None  # the observer's
         self.control_estimator: StateEstimator | None = None  # the one the inner backend runs on
@@ -259,7 +264,7 @@ class ObservedBackend(BackendWrapper):
         self.observer = MomentumObserver(robot, self.gain)
         self.estimator = self.control_estimator = None
         if self.estimate_state:
-            self.control_estimator = StateEstimator(robot, CONTROL_STATE_GAIN)
+            self.control_estimator = StateEstimator(robot, self.state_gain)
 
     def attach(self, terms) -> None:
         super().attach(terms)
