@@ -96,10 +96,6 @@ def _assert_same_problem(problem, expected, t):
         np.testing.assert_allclose(level.acc_des, ref.acc_des, rtol=0, atol=round_off * scale)
         np.testing.assert_allclose(level.inertia, ref.inertia, rtol=0, atol=round_off * np.abs(ref.inertia).max())
     np.testing.assert_allclose(problem.tau0, expected.tau0, rtol=0, atol=1e-12)
-    # M⁻¹ by the traced LDLᵀ against pinocchio's Cholesky: round-off times cond(M)
-    minv_scale = np.abs(expected.Minv).max()
-    np.testing.assert_allclose(problem.Minv, expected.Minv, rtol=0,
-                               atol=ROUND_OFF * np.linalg.cond(expected.M) * minv_scale)
 
 
 def test_jit_compiled_function_matches(robot):

@@ -194,14 +194,14 @@ class CasadiOps:
         """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ give the damping
         (0 where well-conditioned), then one symbolic solve."""
         n = matrix.shape[0]
-        pivot = ca.fmax(ca.mmin(ca.vertcat(*ldl_factor(matrix)[1])), 0.0)
+        pivot = ca.fmax(ca.mmin(ca.vertcat(*_ldl_factor(matrix)[1])), 0.0)
         limit = threshold * scale
         ill = pivot < limit
         damping = ca.if_else(ill, max_damping * scale * (1.0 - pivot / limit) ** 2, 0.0)
         return ca.solve(matrix + damping * ca.SX.eye(n), ca.SX.eye(n)), ill
 
 
-def ldl_factor(matrix: ca.SX) -> tuple[dict, list]:
+def _ldl_factor(matrix: ca.SX) -> tuple[dict, list]:
     """A = L D Lᵀ unrolled symbolically: the strictly lower entries of the unit lower L, keyed
     (i, j), and the pivots d_j."""
     n = matrix.shape[0]

@@ -5,11 +5,12 @@ for every stack of equality tasks written to the task pattern (:mod:`rcmqp.tasks
 Function is traced from the same task rows and level algebra as :class:`ClosedForm`
 (:mod:`rcmqp.solvers.compiled.trace`), so both give the same torque to round-off.
 
-Per step: pinocchio's ``computeAllTerms`` into ``Data``, the state and time, the
+Per step: pinocchio's ``computeAllTerms`` and the Cholesky M⁻¹ into ``Data`` (the numpy path's
+M⁻¹, so both differ by round-off in the law only), the state and time, the
 signals that are not traced as formulas of time and the tasks' parameters (read again whenever a
 public attribute of a task was assigned, so :meth:`~rcmqp.tasks.base.RowTask.set_gains` and a new
 posture reference act at once) into own arrays, then one call of the Function through a preallocated
-buffer, which reads ``Data`` in place and writes M⁻¹, τ and the step's problem. With ``jit=True``
+buffer, which reads ``Data`` in place and writes τ and the step's problem. With ``jit=True``
 (default) the Function is compiled to machine code by the system C compiler at bind (about a
 second); without a compiler it is interpreted in casadi's SX virtual machine (a few µs slower).
 
@@ -67,7 +68,7 @@ class CompiledStep:
         self._revision = -1  # of the parameters last read
         self._q, self._dq, self.n2 = self.state[:n], self.state[n:2 * n], 2 * n
         self._adopted: ModelTerms | None = None
-        self.data_views = {"M": data.M, "Minv": self.problem.Minv, "h": data.nle, "g": data.g}
+        self.data_views = {"M": data.M, "Minv": data.Minv, "h": data.nle, "g": data.g}
 
     def _read_parameters(self) -> None:
         self._revision = PARAMETER_REVISION[0]
@@ -76,7 +77,10 @@ class CompiledStep:
 
     def evaluate(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float):
         """Model terms, signals, parameters and one Function call; returns the step's problem."""
-        pin.computeAllTerms(self.model, self.data, q, dq)
+        model, data = self.model, self.data
+        pin.computeAllTerms(model, data, q, dq)
+        pin.cholesky.decompose(model, data)
+        pin.cholesky.computeMinv(model, data)  # into data.Minv, which the Function reads
         self._q[:] = q
         self._dq[:] = dq
         self.state[self.n2] = t

@@ -3,12 +3,11 @@
 :class:`StepTrace` calls the same functions as the numpy path — each task's ``rows``, the level
 algebra of :mod:`rcmqp.formulation.levels`, the posture torque — with ``ops = CASADI`` on symbolic
 inputs, so nothing of the law is written twice. The Function's inputs are views of pinocchio's
-``Data`` (M, h, the world joint Jacobians, the placement, velocity and drift acceleration of each
-joint that carries a used frame) plus three own arrays (state and time, the tasks' signals that
-are not traced as formulas of time, their parameters); M⁻¹ is computed inside it
-(:func:`spd_inverse_traced`). Its outputs land in preallocated arrays that :class:`TracedProblem`
-exposes as a :class:`~rcmqp.formulation.problem.Problem` of numpy views (what the log and
-wrappers read).
+``Data`` (M, M⁻¹, h, the world joint Jacobians, the placement, velocity and drift acceleration of
+each joint that carries a used frame) plus three own arrays (state and time, the tasks' signals
+that are not traced as formulas of time, their parameters). Its outputs land in preallocated
+arrays that :class:`TracedProblem` exposes as a :class:`~rcmqp.formulation.problem.Problem` of
+numpy views (what the log and wrappers read).
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.levels import prioritized_acceleration, project_level
-from rcmqp.formulation.ops import CASADI, ldl_factor
+from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.problem import Level, Problem
 from rcmqp.formulation.stack import LevelLayout, TaskStack, weighted_rows
 from rcmqp.model.terms import FrameState
@@ -45,26 +44,6 @@ def frame_from_joint(rotation_j, position_j, v_j, a_j, jac_world, placement: pin
     jac = jac_world @ ca.diag(ca.DM(support.astype(float)))  # only the joints that move this frame
     jac = ca.vertcat(jac[:3, :] - CASADI.skew(position) @ jac[3:, :], jac[3:, :])
     return FrameState(rotation, position, jac, velocity, drift)
-
-
-def spd_inverse_traced(matrix: ca.SX) -> ca.SX:
-    """A⁻¹ of a symmetric positive definite A (the inertia M) by an unrolled LDLᵀ: A⁻¹ = L⁻ᵀ D⁻¹ L⁻¹,
-    symmetric by construction (as pinocchio's Cholesky M⁻¹ of the numpy path)."""
-    n = matrix.shape[0]
-    low, pivots = ldl_factor(matrix)
-    low_inv: dict[tuple[int, int], ca.SX] = {}  # L⁻¹ (unit lower) by forward substitution
-    for i in range(n):
-        for j in range(i):
-            low_inv[i, j] = -sum((low[i, k] * low_inv.get((k, j), 1.0 if k == j else 0.0) for k in range(j, i)),
-                                 ca.SX(0))
-    inverse = ca.SX(n, n)
-    for i in range(n):
-        for j in range(i, n):
-            entry = sum((low_inv.get((k, i), 1.0 if k == i else 0.0) * low_inv.get((k, j), 1.0 if k == j else 0.0)
-                         / pivots[k] for k in range(j, n)), ca.SX(0))
-            inverse[i, j] = entry
-            inverse[j, i] = entry
-    return inverse
 
 
 class _Layout:
@@ -109,12 +88,12 @@ class StepTrace:
         n = model.nv
         self.robot, self.stack, self.n = robot, stack, n
         sym = ca.SX.sym
-        self.mass, self.h = sym("M", n, n), sym("h", n)
+        self.minv_t, self.mass, self.h = sym("MinvT", n, n), sym("M", n, n), sym("h", n)
         self.jac_world = sym("J", 6, n)
         self.state = sym("state", 2 * n + 1)  # q, q̇, t
         q, dq, time = self.state[:n], self.state[n:2 * n], self.state[2 * n]
         self.q, self.dq = q, dq
-        minv = spd_inverse_traced(self.mass)
+        minv = self.minv_t.T  # pinocchio's row-major M⁻¹ read as column-major is its transpose
         self.minv = minv
         # frames: the tasks' and the log's (the tool reference and tip), on their parent joints
         self.frame_ids = sorted({f for t in stack.row_tasks for f in t.frame_ids}
@@ -212,18 +191,17 @@ class StepTrace:
         tau0 = layout.add(self.tau0)
         frames = {fid: [layout.add(f.rotation, matrix=True), layout.add(f.position), layout.add(f.velocity)]
                   for fid, f in self.frames.items()}
-        minv = layout.add(self.minv, matrix=True)
         flags = [p.ill_conditioned for p, _, _ in self.levels if p is not None]
         damped = layout.add(ca.vertcat(sum(flags, ca.SX(0))))  # > 0: some level was damped
-        return layout, [index, tau0, frames, minv, damped]
+        return layout, [index, tau0, frames, damped]
 
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
-        return [self.mass, self.h, self.jac_world, *joint_inputs, self.state, self.signals, self.params]
+        return [self.minv_t, self.mass, self.h, self.jac_world, *joint_inputs, self.state, self.signals, self.params]
 
     def data_views(self, data: pin.Data) -> list[np.ndarray]:
         """The arrays of ``data`` in the order of :meth:`inputs` (before the own arrays)."""
-        views = [data.M, data.nle, data.J]
+        views = [data.Minv, data.M, data.nle, data.J]
         for j in self.joints:
             views += [data.oMi[j].rotation, data.oMi[j].translation, data.v[j].vector, data.a[j].vector]
         return views
@@ -274,7 +252,7 @@ class TracedProblem:
     def __init__(self, trace: StepTrace, layout: _Layout, index: list, buffer: np.ndarray, data: pin.Data,
                  state: np.ndarray) -> None:
         n = trace.n
-        level_index, tau0, frames, minv, damped = index
+        level_index, tau0, frames, damped = index
         levels = []
         for tasks, (row_idx, proj_idx, bound_idx) in zip(trace.stack.levels, level_index, strict=True):
             lay = LevelLayout.of(tasks)
@@ -288,7 +266,7 @@ class TracedProblem:
             views = [layout.view(buffer, i) for i in proj_idx]
             levels.append(Level(TaskRows(*(layout.view(buffer, i) for i in row_idx)), lay.names, lay.slices,
                                 *views[:4], views[4], bounds, lay.bound_names, lay.bound_slices))
-        self.problem = Problem(q=state[:n], dq=state[n:2 * n], t=0.0, M=data.M, Minv=layout.view(buffer, minv),
+        self.problem = Problem(q=state[:n], dq=state[n:2 * n], t=0.0, M=data.M, Minv=data.Minv,
                                h=data.nle, g=data.g, levels=levels, tau0=layout.view(buffer, tau0))
         self.damped = layout.view(buffer, damped)
         """(1,) > 0 when some level's Λ⁻¹ was damped at the last step."""
