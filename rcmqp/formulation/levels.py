@@ -48,25 +48,28 @@ class ProjectedLevel(NamedTuple):
 
 
 def project_level(ops, minv: Any, free_minv: Any, jacobian: Any, acc_ff: Any, pd_force: Any,
-                  threshold: float = ILL_CONDITIONED, exact_inverse=None) -> tuple[ProjectedLevel, Any]:
+                  threshold: float = ILL_CONDITIONED, exact_inverse=None, last: bool = False
+                  ) -> tuple[ProjectedLevel, Any]:
     """The level projected into what the levels above leave free (``free_minv`` = P_{i−1}; ``minv``
-    = M⁻¹ gives the unprojected scale of the conditioning test), and P_i for the next level.
-    ``exact_inverse`` (numpy only) replaces the checked inverse, e.g. a rank-revealing
-    pseudo-inverse for a structurally rank-deficient level."""
-    x = free_minv @ jacobian.T
-    inertia_inv = jacobian @ x
+    = M⁻¹ gives the unprojected scale of the conditioning test), and P_i for the next level (None
+    with ``last``: no level follows). ``exact_inverse`` (numpy only) replaces the checked inverse,
+    e.g. a rank-revealing pseudo-inverse for a structurally rank-deficient level."""
+    x = ops.matmul(free_minv, jacobian.T)
+    inertia_inv = ops.matmul(jacobian, x)
     if exact_inverse is not None:
         inertia, ill = exact_inverse(inertia_inv), False
     else:
-        scale = ops.max_quadratic_form(jacobian, minv)
+        # the first level's Λ⁻¹ is unprojected: its diagonal is the scale
+        scale = ops.max_diagonal(inertia_inv) if free_minv is minv else ops.max_quadratic_form(jacobian, minv)
         inertia, ill = ops.spd_inverse(inertia_inv, scale, threshold, MAX_DAMPING)
-    acc_des = acc_ff + inertia_inv @ pd_force
-    next_free = free_minv - x @ (inertia @ x.T)
+    acc_des = acc_ff + ops.matmul(inertia_inv, pd_force)
+    next_free = None if last else free_minv - ops.matmul(x, ops.matmul(inertia, x.T))
     return ProjectedLevel(inertia_inv, inertia, x, acc_des, ill), next_free
 
 
-def prioritized_acceleration(levels: list[tuple[ProjectedLevel, Any, Any]], qdd: Any) -> Any:
+def prioritized_acceleration(ops, levels: list[tuple[ProjectedLevel, Any, Any]], qdd: Any) -> Any:
     """q̈ after every level, from q̈_0: ``levels`` holds (projected level, A_i, b_i) in priority order."""
+    matmul = ops.matmul
     for level, jacobian, bias in levels:
-        qdd = qdd + level.projected @ (level.inertia @ (level.acc_des - bias - jacobian @ qdd))
+        qdd = qdd + matmul(level.projected, matmul(level.inertia, level.acc_des - bias - matmul(jacobian, qdd)))
     return qdd

@@ -1,7 +1,8 @@
 """The array namespace every formula is written in: numpy for the readable path, casadi SX for tracing.
 
 A formula takes ``ops`` as its first argument and uses only ``+ - * / @``, ``.T``, slicing and the
-functions below, so the same code runs on numpy arrays (the per-step numpy backends) and on
+functions below (``ops.matmul(a, b)`` is ``a @ b``, about half as costly as ``@`` on numpy's small
+arrays, for the per-step paths), so the same code runs on numpy arrays (the per-step numpy backends) and on
 casadi SX expressions (the compiled backends trace the whole step into one Function)::
 
     def lateral_offset(ops, rotation, d):
@@ -13,6 +14,7 @@ which one a formula is running on, for the rare branch that must differ (e.g. in
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import casadi as ca
@@ -33,6 +35,9 @@ class NumpyOps:
     """The numpy namespace (numerical evaluation)."""
 
     is_symbolic = False
+
+    matmul = staticmethod(np.ndarray.dot)
+    """Matrix product a @ b of 2-D arrays (or matrix-vector); ``ndarray.dot``, ~0.3 µs on 7×7."""
 
     @staticmethod
     def concat(parts: list) -> np.ndarray:
@@ -61,13 +66,13 @@ class NumpyOps:
     @staticmethod
     def skew(d: Any) -> np.ndarray:
         """[d]× with [d]× w = d × w."""
-        x, y, z = float(d[0]), float(d[1]), float(d[2])
-        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        x, y, z = d.tolist()
+        return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
 
     @staticmethod
     def cross(a: Any, b: Any) -> np.ndarray:
-        ax, ay, az = float(a[0]), float(a[1]), float(a[2])
-        bx, by, bz = float(b[0]), float(b[1]), float(b[2])
+        ax, ay, az = a.tolist()
+        bx, by, bz = b.tolist()
         return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
     minimum = staticmethod(np.minimum)
@@ -78,16 +83,21 @@ class NumpyOps:
     @staticmethod
     def dot(a: Any, b: Any) -> Any:
         """Inner product of two vectors (a scalar)."""
-        return float(a @ b)
+        return float(a.dot(b))
 
     @staticmethod
     def norm(v: Any) -> Any:
-        return float(np.sqrt(v @ v))
+        return math.sqrt(v.dot(v))
 
     @staticmethod
     def max_quadratic_form(rows: np.ndarray, matrix: np.ndarray) -> float:
         """max_i r_iᵀ A r_i over the rows r_i of ``rows`` (the largest diagonal entry of R A Rᵀ)."""
-        return float(((rows @ matrix) * rows).sum(axis=1).max())
+        return max(np.add.reduce(rows.dot(matrix) * rows, 1).tolist())
+
+    @staticmethod
+    def max_diagonal(matrix: np.ndarray) -> float:
+        """The largest diagonal entry of a square matrix."""
+        return max(matrix.diagonal().tolist())
 
     @staticmethod
     def if_else(condition: Any, then: Any, otherwise: Any) -> Any:
@@ -111,7 +121,8 @@ class NumpyOps:
         factor, inverse, info = lapack.dposv(matrix, eye)
         scale = float(scale)
         limit = threshold * scale
-        pivot = float(factor.diagonal().min()) ** 2 if info == 0 else 0.0
+        # info == 0: a complete factor with positive pivots (LAPACK refuses NaN pivots)
+        pivot = min(factor.diagonal().tolist()) ** 2 if info == 0 else 0.0
         if pivot >= limit:
             return inverse, False
         if not scale > 0 or not np.isfinite(scale):
@@ -127,6 +138,8 @@ class CasadiOps:
     """The casadi SX namespace (tracing a formula into a Function)."""
 
     is_symbolic = True
+
+    matmul = staticmethod(ca.mtimes)
 
     @staticmethod
     def concat(parts: list) -> ca.SX:
@@ -172,6 +185,10 @@ class CasadiOps:
     @staticmethod
     def max_quadratic_form(rows: Any, matrix: Any) -> ca.SX:
         return ca.mmax(ca.sum2((rows @ matrix) * rows))
+
+    @staticmethod
+    def max_diagonal(matrix: Any) -> ca.SX:
+        return ca.mmax(ca.diag(matrix))
 
     @staticmethod
     def if_else(condition: Any, then: Any, otherwise: Any) -> ca.SX:

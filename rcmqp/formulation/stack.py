@@ -81,6 +81,8 @@ class TaskStack:
         self._layouts = [LevelLayout.of(lv) for lv in self.levels]
         self._exact_inverse = [_pinv if any(getattr(t, "residual", "") == "3d" for t in lv) else None
                                for lv in self.levels]
+        self._last_projected = max((i for i, lv in enumerate(self.levels) if any(t.size for t in lv)), default=-1)
+        """The last level with equality rows (its projector P_k is not needed)."""
 
     @property
     def tasks(self) -> list:
@@ -114,40 +116,47 @@ class TaskStack:
 
     def evaluate(self, terms: ModelTerms) -> Problem:
         """Rows and bounds of every level and their desired accelerations at ``terms``' state."""
-        n = terms.robot.n
+        n, minv = terms.robot.n, terms.Minv
         levels: list[Level] = []
-        free_minv = terms.Minv
-        for tasks, layout, exact in zip(self.levels, self._layouts, self._exact_inverse, strict=True):
-            rows_each, bounds_each = [], []
-            for t in tasks:
-                rows, bounds = t.evaluate(terms, NUMPY)
-                if rows is not None:
-                    rows_each.append(rows if t.weight == 1.0 else weighted_rows(rows, t.weight))
-                if bounds is not None:
-                    bounds_each.append(bounds)
-            if len(rows_each) == 1:
-                rows = rows_each[0]
-            elif rows_each:
-                rows = TaskRows(*(_stack(list(x)) for x in zip(*rows_each, strict=True)))
-            else:
-                rows = TaskRows(np.zeros((0, n)), *(np.zeros(0),) * 5)
-            if bounds_each:
-                bounds = bounds_each[0] if len(bounds_each) == 1 else \
-                    BoundRows(*(_stack(list(x)) for x in zip(*bounds_each, strict=True)))
-            else:
-                bounds = None
-            if rows_each:
-                p, free_minv = project_level(NUMPY, terms.Minv, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
-                                             self.ill_conditioned, exact)
+        free_minv = minv
+        for i, (tasks, layout, exact) in enumerate(zip(self.levels, self._layouts, self._exact_inverse, strict=True)):
+            rows, bounds = _level_rows(tasks, terms, n)
+            if rows is not None:
+                p, free_minv = project_level(NUMPY, minv, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
+                                             self.ill_conditioned, exact, last=i == self._last_projected)
                 level = Level(rows, layout.names, layout.slices, p.inertia_inv, p.inertia, p.projected, p.acc_des,
                               p.ill_conditioned, bounds, layout.bound_names, layout.bound_slices)
             else:
-                level = Level(rows, (), (), np.zeros((0, 0)), np.zeros((0, 0)), np.zeros((n, 0)), np.zeros(0),
-                              False, bounds, layout.bound_names, layout.bound_slices)
+                level = Level(TaskRows(np.zeros((0, n)), *(np.zeros(0),) * 5), (), (), np.zeros((0, 0)),
+                              np.zeros((0, 0)), np.zeros((n, 0)), np.zeros(0), False, bounds, layout.bound_names,
+                              layout.bound_slices)
             levels.append(level)
         tau0 = self.posture.torque(terms) if self.posture else np.zeros(n)
-        return Problem(q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=terms.Minv, h=terms.h, g=terms.g,
+        return Problem(q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=minv, h=terms.h, g=terms.g,
                        levels=levels, tau0=tau0)
+
+
+def _level_rows(tasks: list[RowTask], terms: ModelTerms, n: int) -> tuple[TaskRows | None, BoundRows | None]:
+    """The level's equality rows (its tasks' rows stacked, each weighted; None if it has none) and
+    inequality rows (stacked; None if it has none)."""
+    if len(tasks) == 1:  # the common case, without stacking
+        task = tasks[0]
+        rows, bounds = task.evaluate(terms, NUMPY)
+        return (rows if rows is None or task.weight == 1.0 else weighted_rows(rows, task.weight)), bounds
+    rows_each, bounds_each = [], []
+    for t in tasks:
+        rows, bounds = t.evaluate(terms, NUMPY)
+        if rows is not None:
+            rows_each.append(rows if t.weight == 1.0 else weighted_rows(rows, t.weight))
+        if bounds is not None:
+            bounds_each.append(bounds)
+    rows = _stacked(TaskRows, rows_each) if rows_each else None
+    return rows, _stacked(BoundRows, bounds_each) if bounds_each else None
+
+
+def _stacked(kind, parts: list):
+    """Row blocks of one kind (TaskRows or BoundRows) stacked field by field."""
+    return parts[0] if len(parts) == 1 else kind(*(_stack(list(x)) for x in zip(*parts, strict=True)))
 
 
 class LevelLayout(NamedTuple):

@@ -79,14 +79,11 @@ class ModelTerms:
         self.M = data.M.copy()
         self.h = data.nle.copy()
         self.g = data.g.copy()
-        for fid in self._frames:
-            placement = pin.updateFramePlacement(model, data, fid)
-            self._frames[fid] = FrameState(
-                rotation=placement.rotation.copy(),
-                position=placement.translation.copy(),
-                jacobian=pin.getFrameJacobian(model, data, fid, LWA),
-                velocity=pin.getFrameVelocity(model, data, fid, LWA).vector,
-                drift=pin.getFrameClassicalAcceleration(model, data, fid, LWA).vector,
-            )
+        frames = self._frames
+        for fid in frames:
+            placement = pin.updateFramePlacement(model, data, fid).homogeneous  # a new (4,4) array
+            frames[fid] = FrameState(placement[:3, :3], placement[:3, 3], pin.getFrameJacobian(model, data, fid, LWA),
+                                     pin.getFrameVelocity(model, data, fid, LWA).vector,
+                                     pin.getFrameClassicalAcceleration(model, data, fid, LWA).vector)
         pin.cholesky.decompose(model, data)
         self.Minv = pin.cholesky.computeMinv(model, data).copy()

@@ -6,6 +6,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.levels import prioritized_acceleration
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.solvers.base import Backend, Capabilities
 
@@ -33,13 +34,15 @@ class ClosedForm(Backend):
             raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
 
     def solve(self, problem: Problem) -> np.ndarray:
-        qdd0 = problem.Minv @ (problem.free_reference(self.null_space_compensation) - problem.h)
-        levels = [(lv, lv.jacobian, lv.bias) for lv in problem.levels if lv.size]
-        qdd = prioritized_acceleration(levels, qdd0)
+        # q̈_0 = M⁻¹ (τ_ref − h), τ_ref = τ_0 + h with compensation (q̈_0 = M⁻¹ τ_0), else τ_0
+        torque = problem.tau0 if self.null_space_compensation else problem.tau0 - problem.h
+        levels = [(lv, lv.rows.jacobian, lv.rows.bias) for lv in problem.levels if lv.size]
+        qdd = prioritized_acceleration(NUMPY, levels, problem.Minv.dot(torque))
         self.status = _status(problem)
-        return problem.M @ qdd + problem.h
+        return problem.M.dot(qdd) + problem.h
 
 
 def _status(problem: Problem) -> str:
-    ill = problem.ill_conditioned
-    return "ok" if not ill else "damped:" + ",".join(ill)
+    if not any(lv.ill_conditioned for lv in problem.levels):
+        return "ok"
+    return "damped:" + ",".join(problem.ill_conditioned)

@@ -19,18 +19,18 @@ def rcm_rows(ops, frame: FrameState, dq: Any, p_c: Any, v_c: Any, a_c: Any) -> t
     x_c = B_rᵀ (p_r − p_c) of a trocar at p_c, ṗ_c, p̈_c (B_r: the first two axes of the r-frame).
 
     J_c = B_rᵀ (J_p + [d]× J_ω), b_c = B_rᵀ (a⁰ − p̈_c − α⁰ × d − 2 ω × (v_r − ṗ_c) + ω × (ω × d)),
-    d = p_r − p_c, with the frame's drift (a⁰, α⁰) at q̈ = 0. Cross products are written as [·]×
-    products (the same expression is cheap in numpy and in casadi).
+    d = p_r − p_c, with the frame's drift (a⁰, α⁰) at q̈ = 0.
     """
     bt = frame.rotation[:, :2].T
     d = frame.position - p_c
     skew_d = ops.skew(d)
-    skew_w = ops.skew(frame.velocity[3:])
-    jac = bt @ (frame.jacobian[:3, :] + skew_d @ frame.jacobian[3:, :])
-    v_rel = frame.velocity[:3] - v_c
-    bias = bt @ (frame.drift[:3] - a_c + skew_d @ frame.drift[3:] + skew_w @ (skew_w @ d - 2.0 * v_rel))
-    error = bt @ d
-    error_rate = jac @ dq - bt @ v_c
+    matmul, jacobian, velocity, drift = ops.matmul, frame.jacobian, frame.velocity, frame.drift
+    jac = matmul(bt, jacobian[:3, :] + matmul(skew_d, jacobian[3:, :]))
+    w = velocity[3:]
+    v_rel = velocity[:3] - v_c
+    bias = matmul(bt, drift[:3] - a_c + matmul(skew_d, drift[3:]) + ops.cross(w, ops.cross(w, d) - 2.0 * v_rel))
+    error = matmul(bt, d)
+    error_rate = matmul(jac, dq) - matmul(bt, v_c)
     return jac, bias, error, error_rate
 
 

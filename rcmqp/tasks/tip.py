@@ -44,23 +44,28 @@ class FramePosition(RowTask):
         self.frames = (frame,)
         self.axes = [AXES[a] for a in axes]
         self.size = len(axes)
+        self._index = _index(self.axes)
+        self._signal_index = tuple(_index([3 * k + i for i in self.axes]) for k in range(3))
         self.kp, self.kd = gains(name, kp, kd, self.size)
 
     def signal(self, t: float) -> np.ndarray:
         return self._signal(t)
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
-        f, m, axes = frames[0], self.size, self.axes
+        f, m, axes = frames[0], self.size, self._index
         kp, kd = params[:m], params[m:2 * m]
-        if m == 3:
-            jac, bias, pos, vel = f.jacobian[:3, :], f.drift[:3], f.position, f.velocity[:3]
-            p_d, v_d, a_d = signal[:3], signal[3:6], signal[6:9]
-        else:
-            jac = ops.vstack([f.jacobian[i : i + 1, :] for i in axes])
-            bias, pos, vel = (ops.concat([x[i : i + 1] for i in axes]) for x in (f.drift, f.position, f.velocity))
-            p_d, v_d, a_d = (ops.concat([signal[3 * k + i : 3 * k + i + 1] for i in axes]) for k in range(3))
-        error, error_rate = pos - p_d, vel - v_d
-        return TaskRows(jac, bias, a_d, pd_force(kp, kd, error, error_rate), error, error_rate)
+        p_d, v_d, a_d = (signal[index] for index in self._signal_index)
+        error, error_rate = f.position[axes] - p_d, f.velocity[axes] - v_d
+        return TaskRows(f.jacobian[axes, :], f.drift[axes], a_d, pd_force(kp, kd, error, error_rate), error, error_rate)
+
+
+def _index(positions: list[int]) -> slice | list[int]:
+    """The positions as a slice where they are evenly spaced and ascending (a view, cheap in numpy),
+    else as an index list; numpy and casadi read both."""
+    step = positions[1] - positions[0] if len(positions) > 1 else 1
+    if step > 0 and positions == list(range(positions[0], positions[-1] + 1, step)):
+        return slice(positions[0], positions[-1] + 1, step)
+    return positions
 
 
 class TipTracking(FramePosition):

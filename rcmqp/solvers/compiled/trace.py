@@ -150,7 +150,7 @@ class StepTrace:
             self.tau0 = ca.SX.zeros(n)
         free_reference = self.tau0 + self.h if null_space_compensation else self.tau0
         self.qdd0 = minv @ (free_reference - self.h)
-        qdd = prioritized_acceleration([(p, r.jacobian, r.bias) for p, r, _ in self.levels if p is not None],
+        qdd = prioritized_acceleration(CASADI, [(p, r.jacobian, r.bias) for p, r, _ in self.levels if p is not None],
                                        self.qdd0)
         self.tau = self.mass @ qdd + self.h
 
