@@ -70,6 +70,13 @@ class NumpyOps:
         return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
 
     @staticmethod
+    def shift(d: Any) -> np.ndarray:
+        """(3,6) [I₃ [d]×]: takes a world-aligned twist (v, ω) of a body at p to the velocity
+        v + d × ω of its point at p − d."""
+        x, y, z = d.tolist()
+        return np.array([1.0, 0.0, 0.0, 0.0, -z, y, 0.0, 1.0, 0.0, z, 0.0, -x, 0.0, 0.0, 1.0, -y, x, 0.0]).reshape(3, 6)
+
+    @staticmethod
     def cross(a: Any, b: Any) -> np.ndarray:
         ax, ay, az = a.tolist()
         bx, by, bz = b.tolist()
@@ -92,7 +99,7 @@ class NumpyOps:
     @staticmethod
     def max_quadratic_form(rows: np.ndarray, matrix: np.ndarray) -> float:
         """max_i r_iᵀ A r_i over the rows r_i of ``rows`` (the largest diagonal entry of R A Rᵀ)."""
-        return max(np.add.reduce(rows.dot(matrix) * rows, 1).tolist())
+        return max(rows.dot(matrix).dot(rows.T).diagonal().tolist())
 
     @staticmethod
     def max_diagonal(matrix: np.ndarray) -> float:
@@ -117,21 +124,32 @@ class NumpyOps:
         becomes ill-conditioned). Returns (inverse, ill_conditioned). LAPACK dposv: ~1 µs for 3×3.
         """
         n = matrix.shape[0]
-        eye = _identity(n)
-        factor, inverse, info = lapack.dposv(matrix, eye)
         scale = float(scale)
         limit = threshold * scale
+        if n == 1 and matrix.item() > 0.0:  # a positive scalar is its own pivot: no LAPACK call
+            a = matrix.item()
+            if a >= limit:
+                return np.array([[1.0 / a]]), False
+            if not math.isfinite(scale):
+                return np.zeros((1, 1)), True
+            return np.array([[1.0 / (a + _damping(a, scale, limit, max_damping))]]), True
+        eye = _identity(n)
+        factor, inverse, info = lapack.dposv(matrix, eye)
         # info == 0: a complete factor with positive pivots (LAPACK refuses NaN pivots)
         pivot = min(factor.diagonal().tolist()) ** 2 if info == 0 else 0.0
         if pivot >= limit:
             return inverse, False
-        if not scale > 0 or not np.isfinite(scale):
+        if not scale > 0 or not math.isfinite(scale):
             return np.zeros((n, n)), True
-        damping = max_damping * scale * (1.0 - pivot / limit) ** 2
-        _, inverse, info = lapack.dposv(matrix + damping * eye, eye)
+        _, inverse, info = lapack.dposv(matrix + _damping(pivot, scale, limit, max_damping) * eye, eye)
         if info != 0:
             return np.linalg.pinv(matrix, rcond=threshold, hermitian=True), True
         return inverse, True
+
+
+def _damping(pivot: float, scale: float, limit: float, max_damping: float) -> float:
+    """μ = max_damping·s·(1 − p / limit)² of :meth:`NumpyOps.spd_inverse`."""
+    return max_damping * scale * (1.0 - pivot / limit) ** 2
 
 
 class CasadiOps:
@@ -164,6 +182,10 @@ class CasadiOps:
     @staticmethod
     def skew(d: Any) -> ca.SX:
         return ca.vertcat(ca.horzcat(0, -d[2], d[1]), ca.horzcat(d[2], 0, -d[0]), ca.horzcat(-d[1], d[0], 0))
+
+    @staticmethod
+    def shift(d: Any) -> ca.SX:
+        return ca.horzcat(ca.SX.eye(3), CasadiOps.skew(d))
 
     @staticmethod
     def cross(a: Any, b: Any) -> ca.SX:

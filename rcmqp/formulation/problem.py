@@ -9,7 +9,7 @@ import numpy as np
 from rcmqp.tasks.base import BoundRows, TaskRows
 
 
-@dataclass
+@dataclass(slots=True)
 class Level:
     """One priority level: the stacked equality rows of its tasks, their desired acceleration, and
     the inequality rows of its tasks (``bounds``, or None).
@@ -56,7 +56,7 @@ class Level:
         return "+".join(self.task_names + tuple(n for n in self.bound_names if n not in self.task_names))
 
 
-@dataclass
+@dataclass(slots=True)
 class Problem:
     """Everything a solver needs at one state.
 

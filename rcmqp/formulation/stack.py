@@ -132,8 +132,7 @@ class TaskStack:
                               layout.bound_slices)
             levels.append(level)
         tau0 = self.posture.torque(terms) if self.posture else np.zeros(n)
-        return Problem(q=terms.q, dq=terms.dq, t=terms.t, M=terms.M, Minv=minv, h=terms.h, g=terms.g,
-                       levels=levels, tau0=tau0)
+        return Problem(terms.q, terms.dq, terms.t, terms.M, minv, terms.h, terms.g, levels, tau0)
 
 
 def _level_rows(tasks: list[RowTask], terms: ModelTerms, n: int) -> tuple[TaskRows | None, BoundRows | None]:

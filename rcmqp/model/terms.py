@@ -12,7 +12,7 @@ from rcmqp.model.robot import RobotModel
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
-@dataclass
+@dataclass(slots=True)
 class FrameState:
     """A frame at the current state, all in world-aligned axes.
 
@@ -30,7 +30,9 @@ class FrameState:
 class ModelTerms:
     """Computes M, M^-1, h, g and the registered frames' kinematics once per control step.
 
-    Frames are registered once with :meth:`require` (by tasks, when a stack is bound).
+    Frames are registered once with :meth:`require` (by tasks, when a stack is bound). After
+    :meth:`update`, M, Minv, h and g are views of this object's pinocchio Data (overwritten by the
+    next update, as the compiled backends' views are); the frames are new arrays each step.
     """
 
     def __init__(self, robot: RobotModel, dt: float = 1e-3) -> None:
@@ -48,6 +50,7 @@ class ModelTerms:
         self.Minv = np.eye(n)
         self.h = np.zeros(n)
         self.g = np.zeros(n)
+        self._data_views = (self.data.M, self.data.Minv, self.data.nle, self.data.g)
 
     def require(self, frame: str) -> int:
         """Register a frame to evaluate each step; returns its id."""
@@ -69,21 +72,21 @@ class ModelTerms:
         """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].
 
         One computeAllTerms pass gives M, h = C q̇ + g and g (pinocchio fills data.g in the same
-        pass); M⁻¹ comes from the Cholesky factor of that M. Only registered frames are placed.
+        pass); M⁻¹ comes from the Cholesky factor of that M (both triangles). Only registered
+        frames are placed.
         """
         model, data = self.model, self.data
         self.q, self.dq, self.t = q, dq, t
         # computeAllTerms runs forward kinematics with zero acceleration, so the frames'
         # classical accelerations below are the drift terms J̇q̇ (checked in tests).
         pin.computeAllTerms(model, data, q, dq)
-        self.M = data.M.copy()
-        self.h = data.nle.copy()
-        self.g = data.g.copy()
+        self.M, self.Minv, self.h, self.g = self._data_views
         frames = self._frames
         for fid in frames:
-            placement = pin.updateFramePlacement(model, data, fid).homogeneous  # a new (4,4) array
+            # [R p] as a new column-major (3,4) array: columns of R (and p) are contiguous
+            placement = np.asfortranarray(pin.updateFramePlacement(model, data, fid).homogeneous[:3])
             frames[fid] = FrameState(placement[:3, :3], placement[:3, 3], pin.getFrameJacobian(model, data, fid, LWA),
                                      pin.getFrameVelocity(model, data, fid, LWA).vector,
                                      pin.getFrameClassicalAcceleration(model, data, fid, LWA).vector)
         pin.cholesky.decompose(model, data)
-        self.Minv = pin.cholesky.computeMinv(model, data).copy()
+        pin.cholesky.computeMinv(model, data)  # into data.Minv

@@ -43,6 +43,7 @@ class ClosedForm(Backend):
 
 
 def _status(problem: Problem) -> str:
-    if not any(lv.ill_conditioned for lv in problem.levels):
-        return "ok"
-    return "damped:" + ",".join(problem.ill_conditioned)
+    for level in problem.levels:
+        if level.ill_conditioned:
+            return "damped:" + ",".join(problem.ill_conditioned)
+    return "ok"

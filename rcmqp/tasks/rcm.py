@@ -23,14 +23,14 @@ def rcm_rows(ops, frame: FrameState, dq: Any, p_c: Any, v_c: Any, a_c: Any) -> t
     """
     bt = frame.rotation[:, :2].T
     d = frame.position - p_c
-    skew_d = ops.skew(d)
-    matmul, jacobian, velocity, drift = ops.matmul, frame.jacobian, frame.velocity, frame.drift
-    jac = matmul(bt, jacobian[:3, :] + matmul(skew_d, jacobian[3:, :]))
+    matmul, velocity = ops.matmul, frame.velocity
+    shifted = matmul(bt, ops.shift(d))  # B_rᵀ [I₃ [d]×]: (v, ω) of the frame -> B_rᵀ (v + d × ω)
+    jac = matmul(shifted, frame.jacobian)
     w = velocity[3:]
-    v_rel = velocity[:3] - v_c
-    bias = matmul(bt, drift[:3] - a_c + matmul(skew_d, drift[3:]) + ops.cross(w, ops.cross(w, d) - 2.0 * v_rel))
+    rotating = ops.cross(w, ops.cross(w, d) - 2.0 * (velocity[:3] - v_c))
+    bias = matmul(shifted, frame.drift) + matmul(bt, rotating - a_c)
     error = matmul(bt, d)
-    error_rate = matmul(jac, dq) - matmul(bt, v_c)
+    error_rate = matmul(shifted, velocity) - matmul(bt, v_c)
     return jac, bias, error, error_rate
 
 
