@@ -23,14 +23,14 @@ def rcm_rows(ops, frame: FrameState, dq: Any, p_c: Any, v_c: Any, a_c: Any) -> t
     """
     bt = frame.rotation[:, :2].T
     d = frame.position - p_c
-    matmul, velocity = ops.matmul, frame.velocity
-    shifted = matmul(bt, ops.shift(d))  # B_rᵀ [I₃ [d]×]: (v, ω) of the frame -> B_rᵀ (v + d × ω)
-    jac = matmul(shifted, frame.jacobian)
+    skew_d = ops.skew(d)
+    matmul, jacobian, velocity, drift = ops.matmul, frame.jacobian, frame.velocity, frame.drift
+    jac = matmul(bt, jacobian[:3, :] + matmul(skew_d, jacobian[3:, :]))
     w = velocity[3:]
-    rotating = ops.cross(w, ops.cross(w, d) - 2.0 * (velocity[:3] - v_c))
-    bias = matmul(shifted, frame.drift) + matmul(bt, rotating - a_c)
+    rotating = ops.cross(w, ops.cross(w, d) - 2.0 * (velocity[:3] - v_c))  # ω × (ω × d) − 2 ω × (v_r − ṗ_c)
+    bias = matmul(bt, drift[:3] - a_c + matmul(skew_d, drift[3:]) + rotating)
     error = matmul(bt, d)
-    error_rate = matmul(shifted, velocity) - matmul(bt, v_c)
+    error_rate = matmul(jac, dq) - matmul(bt, v_c)
     return jac, bias, error, error_rate
 
 

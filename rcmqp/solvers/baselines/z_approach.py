@@ -143,10 +143,11 @@ class ZApproach(Backend):
     # -- the basis ---------------------------------------------------------------------------------
 
     def _jc_and_m(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """J_c and M at (q, t), evaluated through this backend's own model terms."""
+        """J_c and M at (q, t), evaluated through this backend's own model terms (M copied: the
+        terms' M is a view that the next evaluation overwrites)."""
         assert self._terms is not None and self._rcm is not None
         self._terms.update(q, np.zeros_like(q), t)
-        return self._rcm.evaluate(self._terms, NUMPY)[0].jacobian, self._terms.M
+        return self._rcm.evaluate(self._terms, NUMPY)[0].jacobian, self._terms.M.copy()
 
     def basis_at(self, Jc: np.ndarray) -> np.ndarray:
         """Z for the constraint Jacobian J_c with the current reference (which the first call sets)."""
