@@ -63,3 +63,27 @@ def test_damping_is_continuous_at_the_threshold():
     (above, flag_above), (below, flag_below) = inverses
     assert not flag_above and flag_below
     np.testing.assert_allclose(below, above, rtol=1e-4)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_matmul_and_max_diagonal_agree(seed):
+    rng = np.random.default_rng(seed)
+    a, b, v = rng.standard_normal((2, 7)), rng.standard_normal((7, 3)), rng.standard_normal(7)
+    np.testing.assert_allclose(NUMPY.matmul(a, b), a @ b, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(NUMPY.matmul(a, v), a @ v, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(_casadi(CASADI.matmul, a, b)[0], a @ b, rtol=0, atol=1e-14)
+    square = rng.standard_normal((3, 3))
+    assert NUMPY.max_diagonal(square) == np.diag(square).max() == _casadi(CASADI.max_diagonal, square)[0].item()
+
+
+@settings(max_examples=100, deadline=None)
+@given(log_value=st.floats(-9.0, 1.0), log_scale=st.floats(-1.0, 1.0))
+def test_scalar_inverse_agrees_with_the_traced_one(log_value, log_scale):
+    """A 1×1 level (inverted without LAPACK): the same inverse and flag as the traced LDLᵀ version,
+    on both sides of the threshold."""
+    matrix, scale = np.array([[10.0**log_value]]), 10.0**log_scale
+    inverse, ill = NUMPY.spd_inverse(matrix, scale, ILL_CONDITIONED, MAX_DAMPING)
+    traced, traced_ill = _casadi(lambda m: CASADI.spd_inverse(m, scale, ILL_CONDITIONED, MAX_DAMPING), matrix)
+    assert ill == bool(traced_ill) == (matrix.item() < ILL_CONDITIONED * scale)
+    np.testing.assert_allclose(inverse, traced, rtol=1e-14)
