@@ -1,8 +1,7 @@
 """The array namespace every formula is written in: numpy for the readable path, casadi SX for tracing.
 
 A formula takes ``ops`` as its first argument and uses only ``+ - * / @``, ``.T``, slicing and the
-functions below (``ops.matmul(a, b)`` is ``a @ b``, about half as costly as ``@`` on numpy's small
-arrays, for the per-step paths), so the same code runs on numpy arrays (the per-step numpy backends) and on
+functions below, so the same code runs on numpy arrays (the per-step numpy backends) and on
 casadi SX expressions (the compiled backends trace the whole step into one Function)::
 
     def lateral_offset(ops, rotation, d):
@@ -10,6 +9,8 @@ casadi SX expressions (the compiled backends trace the whole step into one Funct
 
 Vectors are 1-D numpy arrays or SX columns; matrices are 2-D in both. ``ops.is_symbolic`` tells
 which one a formula is running on, for the rare branch that must differ (e.g. in-place work arrays).
+``ops.matmul(a, b)`` is ``a @ b`` at about half its cost on numpy's small arrays (``ndarray.dot``),
+for the formulas of the per-step path.
 """
 
 from __future__ import annotations
