@@ -12,6 +12,8 @@ which one a formula is running on, for the rare branch that must differ (e.g. in
 Scalar formulas of time (the trajectories behind the tasks' signals) use ``sin``, ``cos`` and
 ``if_else`` only, so they also run on plain Python floats with :data:`FLOATS` (their per-step
 numerical form) and are traced into the compiled step with :data:`CASADI`.
+``ops.matmul(a, b)`` is ``a @ b`` at about half its cost on numpy's small arrays (``ndarray.dot``),
+for the formulas of the per-step path.
 """
 
 from __future__ import annotations
@@ -37,6 +39,9 @@ class NumpyOps:
     """The numpy namespace (numerical evaluation)."""
 
     is_symbolic = False
+
+    matmul = staticmethod(np.ndarray.dot)
+    """Matrix product a @ b of 2-D arrays (or matrix-vector); ``ndarray.dot``, ~0.3 µs on 7×7."""
 
     @staticmethod
     def concat(parts: list) -> np.ndarray:
@@ -65,13 +70,13 @@ class NumpyOps:
     @staticmethod
     def skew(d: Any) -> np.ndarray:
         """[d]× with [d]× w = d × w."""
-        x, y, z = float(d[0]), float(d[1]), float(d[2])
-        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        x, y, z = d.tolist()
+        return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
 
     @staticmethod
     def cross(a: Any, b: Any) -> np.ndarray:
-        ax, ay, az = float(a[0]), float(a[1]), float(a[2])
-        bx, by, bz = float(b[0]), float(b[1]), float(b[2])
+        ax, ay, az = a.tolist()
+        bx, by, bz = b.tolist()
         return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
     minimum = staticmethod(np.minimum)
@@ -83,16 +88,21 @@ class NumpyOps:
     @staticmethod
     def dot(a: Any, b: Any) -> Any:
         """Inner product of two vectors (a scalar)."""
-        return float(a @ b)
+        return float(a.dot(b))
 
     @staticmethod
     def norm(v: Any) -> Any:
-        return float(np.sqrt(v @ v))
+        return math.sqrt(v.dot(v))
 
     @staticmethod
     def max_quadratic_form(rows: np.ndarray, matrix: np.ndarray) -> float:
         """max_i r_iᵀ A r_i over the rows r_i of ``rows`` (the largest diagonal entry of R A Rᵀ)."""
-        return float(((rows @ matrix) * rows).sum(axis=1).max())
+        return max(rows.dot(matrix).dot(rows.T).diagonal().tolist())
+
+    @staticmethod
+    def max_diagonal(matrix: np.ndarray) -> float:
+        """The largest diagonal entry of a square matrix."""
+        return max(matrix.diagonal().tolist())
 
     @staticmethod
     def if_else(condition: Any, then: Any, otherwise: Any) -> Any:
@@ -115,26 +125,40 @@ class NumpyOps:
         becomes ill-conditioned). Returns (inverse, ill_conditioned). LAPACK dposv: ~1 µs for 3×3.
         """
         n = matrix.shape[0]
-        eye = _identity(n)
-        factor, inverse, info = lapack.dposv(matrix, eye)
         scale = float(scale)
         limit = threshold * scale
-        pivot = float(factor.diagonal().min()) ** 2 if info == 0 else 0.0
+        if n == 1 and matrix.item() > 0.0:  # a positive scalar is its own pivot: no LAPACK call
+            a = matrix.item()
+            if a >= limit:
+                return np.array([[1.0 / a]]), False
+            if not math.isfinite(scale):
+                return np.zeros((1, 1)), True
+            return np.array([[1.0 / (a + _damping(a, scale, limit, max_damping))]]), True
+        eye = _identity(n)
+        factor, inverse, info = lapack.dposv(matrix, eye)
+        # info == 0: a complete factor with positive pivots (LAPACK refuses NaN pivots)
+        pivot = min(factor.diagonal().tolist()) ** 2 if info == 0 else 0.0
         if pivot >= limit:
             return inverse, False
-        if not scale > 0 or not np.isfinite(scale):
+        if not scale > 0 or not math.isfinite(scale):
             return np.zeros((n, n)), True
-        damping = max_damping * scale * (1.0 - pivot / limit) ** 2
-        _, inverse, info = lapack.dposv(matrix + damping * eye, eye)
+        _, inverse, info = lapack.dposv(matrix + _damping(pivot, scale, limit, max_damping) * eye, eye)
         if info != 0:
             return np.linalg.pinv(matrix, rcond=threshold, hermitian=True), True
         return inverse, True
+
+
+def _damping(pivot: float, scale: float, limit: float, max_damping: float) -> float:
+    """μ = max_damping·s·(1 − p / limit)² of :meth:`NumpyOps.spd_inverse`."""
+    return max_damping * scale * (1.0 - pivot / limit) ** 2
 
 
 class CasadiOps:
     """The casadi SX namespace (tracing a formula into a Function)."""
 
     is_symbolic = True
+
+    matmul = staticmethod(ca.mtimes)
 
     @staticmethod
     def concat(parts: list) -> ca.SX:
@@ -181,6 +205,10 @@ class CasadiOps:
     @staticmethod
     def max_quadratic_form(rows: Any, matrix: Any) -> ca.SX:
         return ca.mmax(ca.sum2((rows @ matrix) * rows))
+
+    @staticmethod
+    def max_diagonal(matrix: Any) -> ca.SX:
+        return ca.mmax(ca.diag(matrix))
 
     @staticmethod
     def if_else(condition: Any, then: Any, otherwise: Any) -> ca.SX:
