@@ -13,7 +13,8 @@ Method: for each backend one controller runs on a stack whose references are re-
 
 The previous command (the rate bound's centre) is the state's closed-form command ± 0.5 N m. Per
 step only ``backend.solve(problem)`` is timed (the model terms and task rows are evaluated
-before, as the controller does), with the backend's default settings (time budget 1 ms for daqp,
+before, as the controller does; a compiled backend, ``compiled:daqp``, evaluates whole steps and
+is timed with its model terms and rows), with the backend's default settings (time budget 1 ms for daqp,
 2 ms for the others; a wall-time budget, so on a loaded machine more steps end in the fallback).
 The first ``--warmup`` steps of a backend (its solver objects
 are built then) are left out. Reported per backend and family: median, p99 and max wall time [µs],
@@ -40,7 +41,8 @@ from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, Ti
 from rcmqp.solvers import ClosedForm
 from rcmqp.solvers.registry import available_solvers, make_backend
 
-DEFAULT = ("daqp", "proxsuite", "quadprog", "casadi:qpoases", "casadi:daqp", "piqp", "proxqp", "osqp", "clarabel")
+DEFAULT = ("daqp", "proxsuite", "quadprog", "casadi:qpoases", "casadi:daqp", "compiled:daqp", "piqp", "proxqp", "osqp",
+           "clarabel")
 FAMILIES = ("nominal", "near-singular", "infeasible", "fast")
 
 
@@ -90,7 +92,7 @@ def run(solver: str, robot: RobotModel, states: list[tuple], warmup: int) -> dic
             backend = make_backend("qp", solver=solver, robot=robot, torque_limit_scale=scale)
             controller = Controller(robot, stack, backend)
         controller.reset(states[0][1], check_trocar=False)  # the trocar moves per state
-        terms = controller.terms
+        terms, compiled = controller.terms, backend.capabilities.compiled
         picked = [s for s in states if (s[0] == "infeasible") == (scale < 1.0)]
         times, cpus, fallbacks, fam, iters = [], [], Counter(), [], Counter()
         reference = ClosedForm()
@@ -105,7 +107,10 @@ def run(solver: str, robot: RobotModel, states: list[tuple], warmup: int) -> dic
                 # whose rate bound is near, but not at, what the step needs)
                 backend.command_prev = reference.solve(problem) - problem.g + rng.uniform(-0.5, 0.5, robot.n)
                 start, start_cpu = time.perf_counter(), time.thread_time()
-                tau = backend.solve(problem)
+                if compiled:  # evaluates whole steps: timed with its model terms and rows (stricter)
+                    tau = backend.step(terms, stack, q, dq, 0.0)
+                else:
+                    tau = backend.solve(problem)
                 elapsed, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
                 assert np.all(np.isfinite(tau))
                 if k >= warmup:
@@ -135,7 +140,8 @@ def main() -> None:
     args = parser.parse_args()
     robot = RobotModel.panda()
     solvers = available_solvers()
-    installed = set(solvers["qpsolvers"]) | {"proxsuite"} | {f"casadi:{p}" for p in solvers["casadi"]}
+    installed = (set(solvers["qpsolvers"]) | {"proxsuite"} | {f"casadi:{p}" for p in solvers["casadi"]}
+                 | {f"compiled:{p}" for p in ("daqp", "qpoases") if p in solvers["casadi"]})
     states = fuzzed_states(robot, args.states)
     out = {}
     print(f"{'backend':16s} {'family':14s} {'median µs':>10s} {'p99 µs':>9s} {'max µs':>9s} {'cpu p99':>8s} "

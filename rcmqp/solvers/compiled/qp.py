@@ -212,6 +212,21 @@ class CompiledQP(CompiledClosedForm):
         self.clipped_steps = 0
         self.raw_torque = None
 
+    @property
+    def command_prev(self) -> np.ndarray | None:
+        """The previous command τ − g [N m] the rate bound is centred on (None: rate bound off)."""
+        qp = self._qp
+        return None if qp is None or qp.previous[-1] == 0.0 else qp.previous[:-1]
+
+    @command_prev.setter
+    def command_prev(self, command: np.ndarray | None) -> None:
+        qp = self._qp
+        if qp is None:
+            raise RuntimeError(f"{self.name}: attach() was not called")
+        qp.previous[-1] = 0.0 if command is None else 1.0
+        if command is not None:
+            qp.previous[:-1] = command
+
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         compiled = self.prepare(terms)
         self.problem = compiled.evaluate(terms, q, dq, t)
