@@ -58,6 +58,14 @@ class ModelTerms:
         self._frames.setdefault(fid, None)
         return fid
 
+    def sibling(self) -> ModelTerms:
+        """New terms of the same robot and period with the same frames registered and an own
+        ``Data``: a second state evaluated without overwriting this one's views."""
+        other = ModelTerms(self.robot, self.dt)
+        for fid in self._frames:
+            other.require(self.model.frames[fid].name)
+        return other
+
     def frame(self, fid: int) -> FrameState:
         return self._frames[fid]
 

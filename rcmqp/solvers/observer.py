@@ -254,6 +254,7 @@ class ObservedBackend(BackendWrapper):
         self._sent: deque[np.ndarray] = deque()  # commands without gravity on their way to the arm
         self._unreported: np.ndarray | None = None  # own output (without gravity) not yet reported as sent
         self._measured: Problem | None = None  # the problem at the measured state, when the inner one is not
+        self._predicted_terms = None  # the inner backend's terms when it runs on the predicted state
 
     @property
     def problem(self) -> Problem | None:  # type: ignore[override]
@@ -267,9 +268,15 @@ class ObservedBackend(BackendWrapper):
             self.control_estimator = StateEstimator(robot, self.state_gain)
 
     def attach(self, terms) -> None:
-        super().attach(terms)
         if self.estimate_state:
+            # the inner backend evaluates the predicted state in its own terms: the measured
+            # state's evaluation after it (for the log) must not overwrite its problem's views
+            self._predicted_terms = terms.sibling()
+            self.inner.attach(self._predicted_terms)
             self.estimator = StateEstimator.for_observer(terms.robot, self.gain, terms.dt)
+        else:
+            self._predicted_terms = None
+            super().attach(terms)
 
     def reset(self) -> None:
         super().reset()
@@ -310,7 +317,8 @@ class ObservedBackend(BackendWrapper):
         r = self.observer.update(*self.estimator.update(q, dq, t, applied, r_last), t, applied)
         q_est, dq_est = self.control_estimator.update(q, dq, t, applied, r_last)
         q_next, dq_next = self.control_estimator.predict(q_est, dq_est, self._in_flight(len(q)), r, terms.dt)
-        tau = self.inner.step(terms, stack, q_next, dq_next, t + self.delay_steps * terms.dt)
+        predicted_terms = self._predicted_terms if self._predicted_terms is not None else terms
+        tau = self.inner.step(predicted_terms, stack, q_next, dq_next, t + self.delay_steps * terms.dt)
         predicted = self.inner.problem
         tau = self._compensate(tau, predicted, r, t)
         terms.update(q, dq, t)  # the log and the loop's gravity read the measured state
