@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
+import sqlalchemy
 from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
@@ -72,11 +73,14 @@ def _running_trial_of_a_frozen_worker(storage: str):
     if study is None or not study.get_trials(states=(TrialState.COMPLETE,)):
         return None
     for trial in study.get_trials(states=(TrialState.RUNNING,)):
-        if "worker" in trial.user_attrs:
+        if "worker" in trial.user_attrs and trial.params:  # mid-trial: its gains are sampled
             pid = int(trial.user_attrs["worker"].rsplit(":", 1)[1])
             os.kill(pid, signal.SIGSTOP)
-            if study._storage.get_trial(trial._trial_id).state == TrialState.RUNNING:
-                return trial, pid
+            try:
+                if study._storage.get_trial(trial._trial_id).state == TrialState.RUNNING:
+                    return trial, pid
+            except sqlalchemy.exc.OperationalError:  # frozen while writing: it holds SQLite's lock
+                pass
             os.kill(pid, signal.SIGCONT)
     return None
 
@@ -123,6 +127,9 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
     assert finished(study) < trials
     assert study.trials[victim.number].state in (TrialState.RUNNING, TrialState.FAIL)  # stale, or failed by the other
 
+    # a rerun comes after the crash: wait until every killed trial's heartbeat is past the grace
+    # period (2 s, beats every 1 s), else a fast rerun can finish before Optuna sees them as stale
+    time.sleep(3.5)
     rerun = subprocess.run(_tune_command(out, trials), env=_env(), capture_output=True, text=True, timeout=120)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     study = _load(storage)
