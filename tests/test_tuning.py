@@ -50,10 +50,11 @@ def _load(storage: str, name: str = STUDY) -> optuna.Study | None:
     if storage.startswith("sqlite:///"):
         if not Path(storage.removeprefix("sqlite:///")).exists():
             return None
-        storage = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": 60}})
     try:
+        if storage.startswith("sqlite:///"):
+            storage = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": 60}})
         return optuna.load_study(study_name=name, storage=storage)
-    except KeyError:
+    except (KeyError, sqlalchemy.exc.IntegrityError):  # not there yet, or the run is creating its tables
         return None
 
 
