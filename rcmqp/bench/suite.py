@@ -78,7 +78,7 @@ class BenchSettings:
     """What to run. steps: replayed states per backend (consecutive, from ``start_time`` [s]);
     sim_duration [s] of the throughput runs (backends slower than ``slow_step_us`` per step are
     simulated for ``slow_sim_duration`` instead); budget_s: wall-time cap of one replay; arms:
-    scaling sizes."""
+    scaling sizes; passes: replays per backend in the stack table (for the per-state best)."""
 
     steps: int = 4000
     start_time: float = 2.0
@@ -88,13 +88,14 @@ class BenchSettings:
     budget_s: float = 8.0
     arms: tuple[int, ...] = (1, 2, 3)
     scaling_steps: int = 3000
+    passes: int = 3
     qp: bool = True
     include_slow: bool = False
     progress: bool = True
 
     @classmethod
     def quick(cls) -> BenchSettings:
-        return cls(steps=800, sim_duration=2.0, slow_sim_duration=0.5, scaling_steps=600, budget_s=2.0)
+        return cls(steps=800, sim_duration=2.0, slow_sim_duration=0.5, scaling_steps=600, budget_s=2.0, passes=2)
 
 
 # ---- timing on replayed states ---------------------------------------------------------------
@@ -505,10 +506,28 @@ def four_level_stack(robot, scenario: SpiralScenario) -> TaskStack:
     return TaskStack([paper.levels[0], paper.levels[1], elbow, paper.posture])
 
 
+def best_of_passes(passes: list[StepTimes]) -> dict:
+    """p99/median of the per-state minimum over identical replays, for the step and for T0.
+
+    A preemption or cache miss caused by the rest of the machine hits one pass at a given state,
+    rarely all of them; a state that is slow in every pass is slow because of its own work (a
+    damped level, a solver run). ``torque_spread`` is the largest torque difference between the
+    passes [N m]: 0 when the replays computed the same steps."""
+    step = np.min([p.step for p in passes], axis=0)
+    t0 = np.min([p.compute_all_terms for p in passes], axis=0)
+    spread = max(float(np.abs(p.tau - passes[0].tau).max()) for p in passes)
+    return {"passes": len(passes),
+            "best_p99_over_median": float(np.percentile(step, 99) / np.median(step)),
+            "T0_best_p99_over_median": float(np.percentile(t0, 99) / np.median(t0)),
+            "torque_spread": spread}
+
+
 def stack_rows(settings: BenchSettings, scenario: SpiralScenario, states: States) -> list[dict]:
     """The numpy and compiled closed forms and the compiled QP with limits on the paper's stack
     (RCM; tip; posture) and on a 4-level stack (RCM; tip; elbow height; posture), over the
-    replayed spiral states; ratios to T0 timed right before each step."""
+    replayed spiral states; ratios to T0 timed right before each step. Each backend replays the
+    states ``settings.passes`` times from a fresh controller; the median and p99 are the first
+    pass's, :func:`best_of_passes` adds the per-state best."""
     robot = scenario.robot()
     rows = []
     stacks = (("paper (2 levels)", scenario.stack), ("4 levels", lambda r: four_level_stack(r, scenario)))
@@ -517,17 +536,21 @@ def stack_rows(settings: BenchSettings, scenario: SpiralScenario, states: States
         reference = None
         for name in STACK_BACKENDS:
             try:
-                ctrl = Controller(robot, make_stack(robot), create_backend(name))
-                ctrl.reset(scenario.q0)
-                times = time_steps(ctrl, states, f"{label}: {name}", settings.progress)
+                passes = []
+                for k in range(settings.passes):
+                    ctrl = Controller(robot, make_stack(robot), create_backend(name))
+                    ctrl.reset(scenario.q0)
+                    passes.append(time_steps(ctrl, states, f"{label}: {name} ({k + 1}/{settings.passes})",
+                                             settings.progress))
             except Exception as err:  # recorded, not fatal
                 row[name] = {"error": f"{type(err).__name__}: {err}"}
                 continue
+            times = passes[0]
             reference = times.tau if reference is None else reference
             entry = summary(times, reference)
             row[name] = {k: entry[k] for k in ("T0_us", "T0_p99_over_median", "step_median_us", "step_p99_us",
                                                "step_over_T0", "p99_over_median", "max_rel_diff_vs_closed_form",
-                                               "status_counts")}
+                                               "status_counts")} | best_of_passes(passes)
         rows.append(row)
     return rows
 
@@ -560,14 +583,17 @@ def ratios(result: dict) -> dict:
             if "error" not in e and e:
                 out[f"{row['stack']}: {name} step/T0"] = {"value": e["step_over_T0"], "target": TARGETS[target]}
                 if name != "closed-form":  # the p99 target is the compiled paths'
-                    out[f"{row['stack']}: {name} p99/median"] = {"value": e["p99_over_median"],
-                                                                 "noise": e["T0_p99_over_median"],
-                                                                 "target": TARGETS["p99_over_median"]}
+                    out[f"{row['stack']}: {name} p99/median"] = {
+                        "value": e["p99_over_median"], "noise": e["T0_p99_over_median"],
+                        "best": e.get("best_p99_over_median"), "best_noise": e.get("T0_best_p99_over_median"),
+                        "target": TARGETS["p99_over_median"]}
     if best_qp is not None:
         out["best_qp_with_limits_step_over_T0"] = {"value": best_qp[1]["step_over_T0"], "backend": best_qp[0],
                                                    "target": TARGETS["qp_limits_step_over_T0"]}
     for v in out.values():
         v["met"] = bool(v["value"] >= v["target"]) if v.get("larger") else bool(v["value"] <= v["target"])
+        if v.get("best") is not None:
+            v["best_met"] = bool(v["best"] <= v["target"])
     return out
 
 
@@ -632,12 +658,16 @@ def markdown(result: dict) -> str:
             cells += (["error", "", ""] if "error" in e or not e else
                       [_f(e["step_median_us"]), _f(e["step_p99_us"]), _f(e["step_over_T0"])])
         lines.append(f"| {row['stack']} | " + " | ".join(cells) + " |")
-    lines += ["", "Targets (for p99/median, the machine's own noise: T0's p99/median in the same replay):", "",
-              "| target | measured | limit | met | T0 p99/median |", "|---|---|---|---|---|"]
+    lines += ["", "Targets (for p99/median, the machine's own noise: T0's p99/median in the same replay; "
+              "\"best of passes\": over the per-state fastest of the replays, and T0's the same way):", "",
+              "| target | measured | limit | met | T0 p99/median | best of passes | met | T0 best of passes |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, r in result["ratios"].items():
         extra = f" ({r['backend']})" if "backend" in r else ""
+        best = ([_f(r["best"], 2), "yes" if r["best_met"] else "no", _f(r["best_noise"], 2)]
+                if r.get("best") is not None else ["–", "–", "–"])
         lines.append(f"| {name}{extra} | {_f(r['value'], 2)} | {'≥' if r.get('larger') else '≤'} {r['target']} | "
-                     f"{'yes' if r['met'] else 'no'} | {_f(r.get('noise'), 2)} |")
+                     f"{'yes' if r['met'] else 'no'} | {_f(r.get('noise'), 2)} | " + " | ".join(best) + " |")
     return "\n".join(lines) + "\n"
 
 
