@@ -17,13 +17,18 @@ before, as the controller does; a compiled backend, ``compiled:daqp``, evaluates
 is timed with its model terms and rows), with the backend's default settings (time budget 1 ms for daqp,
 2 ms for the others; a wall-time budget, so on a loaded machine more steps end in the fallback).
 The first ``--warmup`` steps of a backend (its solver objects
-are built then) are left out. Reported per backend and family: median, p99 and max wall time [µs],
+are built then) are left out. With ``--repeats R`` every backend runs the same states R times
+(fresh solver objects each time, so the same work per step): a step's time is then its least over
+the runs that took the step's most common path (status and stages), i.e. the work the step needs
+without the interruptions of a shared machine, which only ever add (a preempted thread, a page
+fault, a busy sibling core). Reported per backend and family: median, p99 and max wall time [µs],
 p99 and max CPU time of the calling thread [µs] (``time.thread_time``: what the step costs without
 the waits of a loaded machine, where the wall-clock maximum is set by the scheduler), and the
 steps that ended in the fallback, and for proxsuite the most iterations of one step. Targets:
 max ≤ 1 ms for daqp, ≤ 2 ms for the others.
 
-Usage: ``python benchmarks/qp_worst_case.py [--states 300] [--backends daqp,proxsuite,...] [--json out.json]``.
+Usage: ``python benchmarks/qp_worst_case.py [--states 300] [--repeats 3] [--backends daqp,proxsuite,...]
+[--json out.json]``.
 Not a test: the numbers depend on the machine and its load.
 """
 
@@ -81,60 +86,81 @@ def fuzzed_states(robot: RobotModel, count: int, seed: int = 0) -> list[tuple]:
     return [out[i] for i in order]
 
 
-def run(solver: str, robot: RobotModel, states: list[tuple], warmup: int) -> dict:
-    """Time ``backend.solve`` on every state [µs], per family."""
+def run(solver: str, robot: RobotModel, states: list[tuple], warmup: int, repeats: int = 1) -> dict:
+    """Time ``backend.solve`` on every state [µs], per family; with ``repeats`` > 1 each step's
+    time is its least over that many runs of the same states (see the module docstring)."""
     trocar, target = Moving(), Moving()
     stack = TaskStack([RCM(trocar), TipTracking(target), NullSpaceImpedance()])
-    results = {}
+    walls, cpus, paths, fam, iters = [], [], [], [], Counter()
     for scale in (1.0, 0.05):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            backend = make_backend("qp", solver=solver, robot=robot, torque_limit_scale=scale)
-            controller = Controller(robot, stack, backend)
-        controller.reset(states[0][1], check_trocar=False)  # the trocar moves per state
-        terms, compiled = controller.terms, backend.capabilities.compiled
         picked = [s for s in states if (s[0] == "infeasible") == (scale < 1.0)]
-        times, cpus, fallbacks, fam, iters = [], [], Counter(), [], Counter()
-        reference = ClosedForm()
-        rng = np.random.default_rng(1)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            for k, (family, q, dq, p_c, p_t) in enumerate(picked):
-                trocar.p, target.p = p_c, p_t
-                terms.update(q, dq, 0.0)
-                problem = stack.evaluate(terms)
-                # the previous command: this state's closed-form command ± 0.5 N m (a running loop
-                # whose rate bound is near, but not at, what the step needs)
-                backend.command_prev = reference.solve(problem) - problem.g + rng.uniform(-0.5, 0.5, robot.n)
-                start, start_cpu = time.perf_counter(), time.thread_time()
-                if compiled:  # evaluates whole steps: timed with its model terms and rows (stricter)
-                    tau = backend.step(terms, stack, q, dq, 0.0)
-                else:
-                    tau = backend.solve(problem)
-                elapsed, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
-                assert np.all(np.isfinite(tau))
-                if k >= warmup:
-                    times.append(elapsed * 1e6)
-                    cpus.append(cpu * 1e6)
-                    fam.append(family)
-                    if backend.status.startswith("fallback"):
-                        fallbacks[family] += 1
-                    iters[family] = max(iters[family], getattr(backend, "max_step_iterations", 0))
-        times_arr, cpu_arr, fam_arr = np.array(times), np.array(cpus), np.array(fam)
-        for family in set(fam):
-            t, c = times_arr[fam_arr == family], cpu_arr[fam_arr == family]
-            results[family] = {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
-                               "max_us": float(t.max()), "cpu_median_us": float(np.median(c)),
-                               "cpu_p99_us": float(np.percentile(c, 99)), "cpu_max_us": float(c.max()),
-                               "steps": int(t.size), "fallback_steps": fallbacks[family],
-                               "max_solver_iterations": iters[family]}
+        fam += [s[0] for s in picked[warmup:]]
+        runs = [_timed_run(solver, robot, stack, trocar, target, picked, scale, warmup, iters) for _ in range(repeats)]
+        walls.append(np.array([r[0] for r in runs]))
+        cpus.append(np.array([r[1] for r in runs]))
+        paths += [list(p) for p in zip(*(r[2] for r in runs), strict=True)]
+    wall, cpu = np.hstack(walls), np.hstack(cpus)  # (repeats, steps)
+    # per step: the path (status and stages) most runs took, and the least time among those runs
+    least_wall, least_cpu, fell_back = np.empty(len(paths)), np.empty(len(paths)), np.zeros(len(paths), bool)
+    for k, step_paths in enumerate(paths):
+        common = Counter(step_paths).most_common(1)[0][0]
+        same = [i for i, p in enumerate(step_paths) if p == common]
+        least_wall[k], least_cpu[k] = wall[same, k].min(), cpu[same, k].min()
+        fell_back[k] = common[0].startswith("fallback")
+    fam_arr, results = np.array(fam), {}
+    for family in set(fam):
+        pick = fam_arr == family
+        t, c = least_wall[pick], least_cpu[pick]
+        results[family] = {"median_us": float(np.median(t)), "p99_us": float(np.percentile(t, 99)),
+                           "max_us": float(t.max()), "cpu_median_us": float(np.median(c)),
+                           "cpu_p99_us": float(np.percentile(c, 99)), "cpu_max_us": float(c.max()),
+                           "steps": int(t.size), "fallback_steps": int(fell_back[pick].sum()),
+                           "max_solver_iterations": iters[family]}
     return results
+
+
+def _timed_run(solver, robot, stack, trocar, target, picked, scale, warmup, iters) -> tuple[list, list, list]:
+    """One run of a fresh backend over ``picked``: wall and CPU times [µs] and paths of the steps
+    after the warm-up."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        backend = make_backend("qp", solver=solver, robot=robot, torque_limit_scale=scale)
+        controller = Controller(robot, stack, backend)
+    controller.reset(picked[0][1], check_trocar=False)  # the trocar moves per state
+    terms, compiled = controller.terms, backend.capabilities.compiled
+    times, cpus, paths = [], [], []
+    reference = ClosedForm()
+    rng = np.random.default_rng(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for k, (family, q, dq, p_c, p_t) in enumerate(picked):
+            trocar.p, target.p = p_c, p_t
+            terms.update(q, dq, 0.0)
+            problem = stack.evaluate(terms)
+            # the previous command: this state's closed-form command ± 0.5 N m (a running loop
+            # whose rate bound is near, but not at, what the step needs)
+            backend.command_prev = reference.solve(problem) - problem.g + rng.uniform(-0.5, 0.5, robot.n)
+            start, start_cpu = time.perf_counter(), time.thread_time()
+            if compiled:  # evaluates whole steps: timed with its model terms and rows (stricter)
+                tau = backend.step(terms, stack, q, dq, 0.0)
+            else:
+                tau = backend.solve(problem)
+            elapsed, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
+            assert np.all(np.isfinite(tau))
+            if k >= warmup:
+                times.append(elapsed * 1e6)
+                cpus.append(cpu * 1e6)
+                paths.append((backend.status, tuple(getattr(backend, "stage_log", ()))))
+                iters[family] = max(iters[family], getattr(backend, "max_step_iterations", 0))
+    return times, cpus, paths
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--states", type=int, default=300, help="states per family")
     parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="runs of the same states per backend; a step's time is its least over them")
     parser.add_argument("--backends", default=",".join(DEFAULT))
     parser.add_argument("--json", default=None, help="also write the results to this file")
     args = parser.parse_args()
@@ -150,7 +176,7 @@ def main() -> None:
         if name not in installed:
             print(f"{name}: not installed, skipped")
             continue
-        out[name] = run(name, robot, states, args.warmup)
+        out[name] = run(name, robot, states, args.warmup, args.repeats)
         for family in FAMILIES:
             r = out[name][family]
             print(f"{name:16s} {family:14s} {r['median_us']:10.0f} {r['p99_us']:9.0f} {r['max_us']:9.0f} "

@@ -1,4 +1,15 @@
-"""casadi ``conic`` (qpoases, daqp, ...) built once and called through a preallocated buffer."""
+"""casadi ``conic`` (qpoases, daqp, ...) built once and called through a preallocated buffer.
+
+Bounded time: the conic plugins take no per-call limit, only a cap fixed when the conic is built
+(qpoases ``nWSR``, daqp ``iter_limit``). qpoases's ``CPUtime`` is refused: casadi's build of qpOASES
+compiles its clock (``getCPUtime``) to a constant -1, so the limit never triggers (seen in the
+disassembly of casadi 3.7's ``libcasadi_conic_qpoases.so``, and measured: 50 µs let 360 µs solves
+through). casadi's daqp interface takes no ``time_limit``. So each stage's cap is set from the
+measured iterations (:data:`MAX_ITER`, :data:`RELAXED_MAX_ITER`): at ~6 µs per qpoases working-set
+change in a control loop a stage before the relaxed one takes at most ~0.4 ms, the relaxed one
+~0.65 ms; a stage cut by its cap fails (the next stage, or the fallback). On top, a stage starts only
+if the time left covers its recent CPU time (:class:`~rcmqp.solvers.qp.backend.QPBackend`).
+"""
 
 from __future__ import annotations
 
@@ -13,9 +24,14 @@ PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 """conic plugins this backend knows options for (others get only ``error_on_fail``)."""
 
 
-MAX_ITER = {"qpoases": 100}
-"""Default iteration caps per plugin (else 200): qpoases's working-set recalculations cost ~8 µs
-each here, and its relaxed stages on fuzzed states took at most 77."""
+MAX_ITER = {"qpoases": 60}
+"""Default iteration caps per plugin (else 200) of the stages before the relaxed one. On fuzzed
+states (benchmarks/qp_worst_case.py) qpoases needed at most 40 working-set recalculations there
+(~5 µs each), daqp at most 40 iterations in any stage (every solve ≤ 25 µs)."""
+
+RELAXED_MAX_ITER = {"qpoases": 100}
+"""Default iteration caps per plugin of the relaxed stage (else :data:`MAX_ITER`'s): qpoases needed at
+most 50 there; the relaxed stage may use all of the step's time that is left."""
 
 
 def installed_plugins() -> list[str]:
@@ -25,7 +41,9 @@ def installed_plugins() -> list[str]:
 
 def _default_options(plugin: str, max_iter: int) -> dict:
     if plugin == "qpoases":
-        return {"printLevel": "none", "nWSR": max_iter, "sparse": False}
+        # equality rows kept active from the start: the homotopy then adds only the inequalities
+        # (on fuzzed states median 11 working-set changes instead of 27, at most 48 instead of 73)
+        return {"printLevel": "none", "nWSR": max_iter, "sparse": False, "enableEqualities": True}
     if plugin == "daqp":
         # daqp treats values below zero_tol as 0; its default (1e-11) left answers 2e-7 off the
         # closed form on some states of this problem's scale (penalty weights up to 1e5)
@@ -40,15 +58,15 @@ def _default_options(plugin: str, max_iter: int) -> dict:
 
 
 class CasadiBackend(QPBackend):
-    """``casadi.conic(plugin)`` on dense sparsity patterns, created once per QP size.
+    """``casadi.conic(plugin)`` on dense sparsity patterns, created once per QP size (one per
+    iteration cap: the relaxed stage's may differ).
 
-    Inputs and outputs are numpy arrays bound once to the Function's buffer (casadi matrices are
+    Inputs and outputs are numpy arrays bound once to the Functions' buffers (casadi matrices are
     column-major, so the constraint matrix is kept transposed); each step copies the formulation's
     arrays into them and triggers the call. ``max_iter`` caps active-set iterations (nWSR for
-    qpoases; default :data:`MAX_ITER`, else 200); ``plugin_options`` are merged into the conic
-    options. The conic options take no per-call limit (qpoases's ``CPUtime`` had no effect through
-    casadi: 1e-5 s let 330 µs solves through), so the stages are gated on their recent CPU time
-    (:class:`~rcmqp.solvers.qp.backend.QPBackend`); with daqp the budget is 1 ms.
+    qpoases) in every stage; default :data:`MAX_ITER` and :data:`RELAXED_MAX_ITER`, else 200.
+    ``plugin_options`` are merged into the conic options (qpoases ``CPUtime`` is refused: it has no
+    effect through casadi, see the module docstring). With daqp the budget is 1 ms.
     """
 
     def __init__(
@@ -63,20 +81,24 @@ class CasadiBackend(QPBackend):
     ) -> None:
         if not ca.has_conic(plugin):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available; available: {installed_plugins()}")
+        if plugin == "qpoases" and "CPUtime" in (plugin_options or {}):
+            raise InvalidInputError("casadi:qpoases: plugin option 'CPUtime' has no effect (casadi's qpOASES has no "
+                                    "clock); bound a solve with max_iter (nWSR) and the step with time_budget")
         if plugin == "daqp":
             self.default_time_budget = DAQP_TIME_BUDGET
         super().__init__(limits, settings, feas_tol, **options)
         self.plugin = plugin
         self.name = f"qp-casadi-{plugin}"
         self.max_iter = MAX_ITER.get(plugin, 200) if max_iter is None else max_iter
+        self.relaxed_max_iter = RELAXED_MAX_ITER.get(plugin, self.max_iter) if max_iter is None else max_iter
         self.plugin_options = plugin_options or {}
-        self._fn = None
+        self._conics: dict[int, tuple] = {}
+
+    def _cap(self, stage: str) -> int:
+        return self.relaxed_max_iter if stage == "relaxed" else self.max_iter
 
     def _setup(self, form: QPFormulation) -> None:
         nx, nc = form.nx, form.m_eq + form.C.shape[0]
-        opts = {"error_on_fail": False, **_default_options(self.plugin, self.max_iter), **self.plugin_options}
-        structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
-        self._fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
         self._H = np.zeros((nx, nx))
         self._g = np.zeros(nx)
         self._At = np.zeros((nx, nc))  # row-major transpose = column-major A
@@ -87,11 +109,17 @@ class CasadiBackend(QPBackend):
         self._x0 = np.zeros(nx)
         self._x = np.zeros(nx)
         self._cost = np.zeros(1)
-        self._buf, self._call = self._fn.buffer()
-        for i, arr in enumerate((self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0)):
-            self._buf.set_arg(i, memoryview(arr))
-        self._buf.set_res(0, memoryview(self._x))
-        self._buf.set_res(1, memoryview(self._cost))
+        structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
+        self._conics = {}
+        for cap in {self.max_iter, self.relaxed_max_iter}:
+            opts = {"error_on_fail": False, **_default_options(self.plugin, cap), **self.plugin_options}
+            fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
+            buf, call = fn.buffer()
+            for i, arr in enumerate((self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0)):
+                buf.set_arg(i, memoryview(arr))
+            buf.set_res(0, memoryview(self._x))
+            buf.set_res(1, memoryview(self._cost))
+            self._conics[cap] = (fn, buf, call)
 
     def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
         m = form.m_eq
@@ -108,7 +136,8 @@ class CasadiBackend(QPBackend):
         warm = self.warm_start
         if warm is not None:
             self._x0[:] = warm
-        self._call()
-        if not self._buf.stats().get("success", False):
+        _, buf, call = self._conics[self._cap(form.stage)]
+        call()
+        if not buf.stats().get("success", False):
             return None
         return self._x.copy()
