@@ -139,6 +139,33 @@ def test_infeasible_hard_rows_relax_and_keep_the_joint_rows(robot):
     assert form.acc_lo[0] - 1e-6 <= qdd[0] <= form.acc_hi[0] + 1e-6
 
 
+@pytest.mark.parametrize("cause", ["iteration cap", "solver error"])
+def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause):
+    """The conic cut by its iteration cap (daqp allowed one iteration) or raising (as casadi does on
+    ill-posed data): the step is "fallback:solver", with a finite torque inside the step's torque
+    box, and no solver answer."""
+    q, dq, trocar, target, elbow = _state(robot, 5)
+    stack = _stack("paper", trocar, target + np.array([1.0, 0.0, 0.0]), elbow)
+    cap = 1 if cause == "iteration cap" else 200
+    backend = CompiledQP("daqp", limits=robot.limits.scaled_torque(0.3), max_iter=cap, closed_form_first=False,
+                         jit=False)
+    ctrl = Controller(robot, stack, backend)
+    ctrl.reset(q)
+    if cause == "solver error":
+        ctrl(q, dq, 0.0)  # builds the conic
+        assert backend.status.startswith(("solved", "relaxed"))
+
+        def crash():
+            raise RuntimeError("Ill-posed problem detected")
+
+        monkeypatch.setattr(backend._qp.solver, "call", crash)
+    tau = ctrl(q, dq, 1e-3)
+    assert backend.status == "fallback:solver" and backend.raw_torque is None
+    n = robot.n
+    assert np.all(np.isfinite(tau))
+    assert np.all(tau >= backend._qp.lbx[:n]) and np.all(tau <= backend._qp.ubx[:n])
+
+
 def test_jit_matches_the_interpreted_function(robot):
     q, dq, trocar, target, elbow = _state(robot, 11)
     stack = _stack("bounded", trocar, target, elbow)

@@ -364,6 +364,41 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
     assert be._qps["weighted"].settings.max_iter == be.max_iter
 
 
+@pytest.mark.parametrize("plugin", ["qpoases", "daqp"])
+def test_a_solver_cut_by_its_iteration_cap_ends_in_the_fallback(robot, terms, plugin):
+    """A casadi plugin allowed one iteration (nWSR / iter_limit) on a step whose QP needs more
+    (limits x0.3, a target 1 m away): every stage is cut, the step is "fallback:solver" with a
+    finite torque inside the step's torque box and no solver answer."""
+    q, dq, trocar, target = random_state(robot, terms, 7)
+    be = backend("qp", f"casadi:{plugin}", robot, max_iter=1, torque_limit_scale=0.3, rate_from_zero=False,
+                 time_budget=0.0)
+    ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
+    tau = ctrl(q, dq, 0.0)
+    assert [stage for stage, _ in be.stage_log] == ["weighted", "relaxed"]
+    assert be.status == "fallback:solver" and be.raw_torque is None
+    form = be.form
+    assert np.all(np.isfinite(tau))
+    assert np.all(tau >= form.torque_lower) and np.all(tau <= form.torque_upper)
+
+
+def test_qpoases_refuses_a_cpu_time_limit_it_would_ignore(robot):
+    """casadi's qpOASES has no clock: its CPUtime option would be accepted and never act."""
+    with pytest.raises(InvalidInputError, match="CPUtime"):
+        backend("qp", "casadi:qpoases", robot, plugin_options={"CPUtime": 1e-4})
+
+
+def test_qpoases_relaxed_stage_has_its_own_cap(robot, terms):
+    """The relaxed stage runs on its own conic with the larger cap (it may use the rest of the
+    step's time), the stages before it on the tighter one."""
+    q, dq, trocar, target = random_state(robot, terms, 7)
+    be = backend("qp", "casadi:qpoases", robot, torque_limit_scale=0.3, rate_from_zero=False, time_budget=0.0)
+    ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
+    ctrl(q, dq, 0.0)
+    assert be.stage_log == [("weighted", False), ("relaxed", True)]
+    calls = {cap: buf.stats()["n_call_solver"] for cap, (_, buf, _) in be._conics.items()}
+    assert calls == {be.max_iter: 1, be.relaxed_max_iter: 1} and be.max_iter < be.relaxed_max_iter
+
+
 def test_spent_budget_ends_in_the_fallback_without_error(robot, terms):
     """osqp with its budget already spent when it is called (osqp 1.1 rejects time_limit=0) and a
     backend whose solver raises: both return the clipped closed form with a status saying why."""

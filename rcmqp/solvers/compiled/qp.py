@@ -20,7 +20,7 @@ torque, torque rate of the command). Per step:
 
 Status: "solved" (every row met), "relaxed:<tasks>" (the tasks whose rows the limits made it
 relax; after a failed weighted solve, the relaxed stage of the numpy QP: every row soft, the joint
-rows kept), "fallback:solver" (no certified answer: the closed-form torque moved towards the braking
+rows kept), "fallback:solver" (no certified answer, or a solver error: the closed-form torque moved towards the braking
 torque until it keeps the joint rows and the box, :func:`~rcmqp.solvers.qp.data.fallback_torque`).
 Every returned torque is inside the step's torque ∩ rate box; ``raw_torque`` is the solver's own
 answer before that clip.
@@ -237,7 +237,7 @@ class CompiledQP(CompiledClosedForm):
             self.raw_torque = tau.copy()
             self.status = "solved+joint_braking" if qp.widened[0] > 0.5 else "solved"
             qp.stage = "closed-form"
-        elif qp.solve():
+        elif self._solved(qp):
             self.raw_torque = qp.x[:n].copy()
             tau = qp.tau
             if np.max(np.abs(tau - self.raw_torque)) > CLIP_TOLERANCE:
@@ -253,6 +253,15 @@ class CompiledQP(CompiledClosedForm):
         qp.previous[:n] = tau - terms.g
         qp.previous[n] = 1.0
         return tau.copy()
+
+    @staticmethod
+    def _solved(qp: _CompiledConic) -> bool:
+        """Whether the conic gave a certified answer; a solver error (casadi refuses ill-posed data
+        with an exception) is a failed solve, so the step ends in the fallback, never in a crash."""
+        try:
+            return qp.solve()
+        except Exception:
+            return False
 
     def solve(self, problem):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")
@@ -304,10 +313,11 @@ class _CompiledConic:
         ub, g1, h2 = self._relaxed
         self.ubx[slack], self.grad[slack] = ub, g1
         self.hess[diagonal] = np.where(first, h2, saved[2])
-        ok = self._solve()
-        self.ubx[slack], self.grad[slack], self.hess[diagonal] = saved
         self.stage = "relaxed"
-        return ok
+        try:
+            return self._solve()
+        finally:
+            self.ubx[slack], self.grad[slack], self.hess[diagonal] = saved
 
     def _solve(self) -> bool:
         self.solver.call()
