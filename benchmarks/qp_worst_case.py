@@ -94,6 +94,8 @@ def run(solver: str, robot: RobotModel, states: list[tuple], warmup: int, repeat
     walls, cpus, paths, fam, iters = [], [], [], [], Counter()
     for scale in (1.0, 0.05):
         picked = [s for s in states if (s[0] == "infeasible") == (scale < 1.0)]
+        if len(picked) <= warmup:
+            continue
         fam += [s[0] for s in picked[warmup:]]
         runs = [_timed_run(solver, robot, stack, trocar, target, picked, scale, warmup, iters) for _ in range(repeats)]
         walls.append(np.array([r[0] for r in runs]))
