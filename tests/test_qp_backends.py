@@ -399,6 +399,18 @@ def test_qpoases_relaxed_stage_has_its_own_cap(robot, terms):
     assert calls == {be.max_iter: 1, be.relaxed_max_iter: 1} and be.max_iter < be.relaxed_max_iter
 
 
+@pytest.mark.parametrize("solver", ["casadi:qpoases", "compiled:qpoases"])
+def test_qpoases_prints_nothing(robot, terms, solver, capfd):
+    """qpOASES's licence banner (printed from C whenever casadi creates its memory) does not reach
+    the user's standard output, while Python's own output still does."""
+    q, dq, trocar, target = random_state(robot, terms, 7)
+    ctrl = controller(robot, q, trocar, target, backend("qp", solver, robot))
+    ctrl(q, dq, 0.0)
+    print("still here")
+    out = capfd.readouterr().out
+    assert "qpOASES" not in out and out.strip() == "still here"
+
+
 def test_spent_budget_ends_in_the_fallback_without_error(robot, terms):
     """osqp with its budget already spent when it is called (osqp 1.1 rejects time_limit=0) and a
     backend whose solver raises: both return the clipped closed form with a status saying why."""

@@ -40,7 +40,7 @@ from rcmqp.solvers.base import Capabilities
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.solvers.compiled.trace import BoundFunction, compile_function
 from rcmqp.solvers.qp import data
-from rcmqp.solvers.qp.casadi_backend import _default_options
+from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPSettings, as_limit_objects
 
@@ -278,12 +278,13 @@ class _CompiledConic:
         self.a = a_t  # column-major (nc, nx) output: the memory casadi reads as A
         self.previous = backend._previous  # bound to the data Function: previous command, rate flag
         opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
-        self.conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
-                                                              "a": ca.Sparsity.dense(nc, nx)}, opts)
         self.x, self.cost, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(1), np.zeros(nc), np.zeros(nx)
         self.x0 = np.zeros(nx)
-        self.solver = BoundFunction(self.conic, [hess, grad, a_t, lba, uba, lbx, ubx, self.x0],
-                                    [self.x, self.cost, self.lam_a, self.lam_x])
+        with quiet_stdout():
+            self.conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
+                                                                  "a": ca.Sparsity.dense(nc, nx)}, opts)
+            self.solver = BoundFunction(self.conic, [hess, grad, a_t, lba, uba, lbx, ubx, self.x0],
+                                        [self.x, self.cost, self.lam_a, self.lam_x])
         check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol),
                                     backend.jit_active)
         self.tau, self.verdict = np.zeros(n), np.zeros(1)

@@ -13,6 +13,10 @@ if the time left covers its recent CPU time (:class:`~rcmqp.solvers.qp.backend.Q
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager, redirect_stdout
+
 import casadi as ca
 import numpy as np
 
@@ -37,6 +41,14 @@ most 50 there; the relaxed stage may use all of the step's time that is left."""
 def installed_plugins() -> list[str]:
     """casadi conic plugins that load on this machine (from :data:`PLUGINS`)."""
     return [p for p in PLUGINS if ca.has_conic(p)]
+
+
+@contextmanager
+def quiet_stdout() -> Iterator[None]:
+    """Python's standard output sent to /dev/null: casadi prints qpOASES's licence banner through
+    it whenever it creates qpOASES's memory (a conic, a buffer), whatever ``printLevel``."""
+    with open(os.devnull, "w") as devnull, redirect_stdout(devnull):
+        yield
 
 
 def _default_options(plugin: str, max_iter: int) -> dict:
@@ -113,8 +125,9 @@ class CasadiBackend(QPBackend):
         self._conics = {}
         for cap in {self.max_iter, self.relaxed_max_iter}:
             opts = {"error_on_fail": False, **_default_options(self.plugin, cap), **self.plugin_options}
-            fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
-            buf, call = fn.buffer()
+            with quiet_stdout():
+                fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
+                buf, call = fn.buffer()
             for i, arr in enumerate((self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0)):
                 buf.set_arg(i, memoryview(arr))
             buf.set_res(0, memoryview(self._x))
