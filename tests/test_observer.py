@@ -20,9 +20,11 @@ from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.observer import (
     CONTROL_STATE_GAIN,
     DEFAULT_GAIN,
+    SENSING_ACCELERATION_NOISE,
     MomentumObserver,
     ObservedBackend,
     StateEstimator,
+    state_gain_for_noise,
 )
 
 TAU_EXT = np.array([1.0, -2.0, 0.5, 1.0, 0.2, -0.1, 0.1])
@@ -194,6 +196,25 @@ def test_estimator_and_observer_stay_inside_the_stability_bound():
     alpha = 0.3
     bound = alpha / (1 - alpha)
     assert largest_pole(alpha, 0.95 * bound) < 1.0 < largest_pole(alpha, 1.05 * bound)
+
+
+@pytest.mark.parametrize("noise", [2e-7, 5e-7, 1e-6, 1e-5])
+def test_state_gain_for_noise_is_the_steady_state_kalman_gain(noise):
+    """α of :func:`state_gain_for_noise` against the position gain of the steady-state Kalman
+    filter solved directly (scipy's discrete Riccati solver) for a position–velocity model with
+    white acceleration noise σ_w per period and encoder noise σ_n; capped at 0.5 without noise."""
+    from scipy.linalg import solve_discrete_are
+
+    dt = 1e-3
+    transition, measure = np.array([[1.0, dt], [0.0, 1.0]]), np.array([[1.0, 0.0]])
+    gamma = np.array([[dt**2 / 2], [dt]])
+    prior = solve_discrete_are(transition.T, measure.T, SENSING_ACCELERATION_NOISE**2 * gamma @ gamma.T,
+                               np.array([[noise**2]]))
+    kalman = (prior @ measure.T / (measure @ prior @ measure.T + noise**2))[0, 0]
+    assert state_gain_for_noise(noise, dt) == pytest.approx(kalman, rel=1e-8)
+    assert state_gain_for_noise(0.0, dt) == 0.5
+    with pytest.raises(InvalidInputError, match="noise"):
+        state_gain_for_noise(-1e-7, dt)
 
 
 def test_logged_problem_is_the_measured_state_and_the_command_the_predicted_one():

@@ -34,7 +34,7 @@ from rcmqp.sim.sensing import FR3_SENSING, IDEAL_SENSING, SensedRobot, Sensing
 from rcmqp.sim.simulation import ExternalForce
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.observer import DEFAULT_GAIN, ObservedBackend
+from rcmqp.solvers.observer import DEFAULT_GAIN, ObservedBackend, state_gain_for_noise
 
 EXPERIMENTS = ("insertion", "moving-trocar", "flange-push", "nullspace-push")
 """Scenario names of ``rcmqp run``."""
@@ -185,20 +185,30 @@ class CaseResult:
 def simulate_case(
     name: str, scenario: SpiralScenario, realism: Realism, observer_gain: float | None = None,
     disturbances: Sequence[ExternalForce] = (), backend: Backend | None = None, progress: bool = True,
-    watch: Watch | None = None,
+    watch: Watch | None = None, state_estimate: bool = False,
 ) -> CaseResult:
     """Run ``scenario`` with ``realism`` (its joint part replaces ``scenario.realism``), an optional
     observer of gain K_O [1/s] whose compensation is added to the backend's torque, and extra
     disturbances on the simulated arm; ``watch.viewer`` shows it live. A run stopped by the safety
-    layer keeps what was logged up to the stop (``metrics["stop_reason"]``, ``metrics["stop_step"]``)."""
+    layer keeps what was logged up to the stop (``metrics["stop_reason"]``, ``metrics["stop_step"]``).
+
+    state_estimate (without an observer gain): the backend runs on the model-based state estimate
+    of :class:`~rcmqp.solvers.observer.ObservedBackend`, predicted over the command delay, with no
+    compensation (both weights 0; the momentum observer at :data:`DEFAULT_GAIN` only feeds the
+    estimate) and the correction gain α of :func:`state_gain_for_noise` for the encoder noise.
+    False: the backend gets the sensing's state (the paper's P-law on the filtered velocity)."""
     scenario = replace(scenario, realism=realism.joints)
     robot = scenario.robot()
     model = None
     if realism.link_mass_scale != 1.0 or realism.tool_mass_scale != 1.0:
         model = robot.with_scaled_masses(realism.link_mass_scale, realism.tool_mass_scale)
     backend = backend or ClosedForm()
+    delay = realism.sensing.delay_steps
     if observer_gain:
-        backend = ObservedBackend(backend, observer_gain, delay_steps=realism.sensing.delay_steps)
+        backend = ObservedBackend(backend, observer_gain, delay_steps=delay)
+    elif state_estimate:
+        gain = state_gain_for_noise(realism.sensing.noise_std, scenario.dt)
+        backend = ObservedBackend(backend, DEFAULT_GAIN, 0.0, 0.0, delay_steps=delay, state_gain=gain)
     controller, simulation = scenario.build(backend, model)
     simulation.external.extend(disturbances)
     io = SimulatedRobot(simulation)
@@ -207,8 +217,9 @@ def simulate_case(
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
     arrays, metrics = run_simulation(controller, io, simulation, scenario, progress, watch)
+    estimate = backend.state_gain if isinstance(backend, ObservedBackend) and backend.estimate_state else None
     metrics.update(
-        case=name, realism=realism.describe(), observer_gain=observer_gain,
+        case=name, realism=realism.describe(), observer_gain=observer_gain, state_estimate_gain=estimate,
         trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,
         trocar_feed_forward=scenario.trocar_feed_forward,
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},

@@ -6,6 +6,15 @@ Every cell runs :func:`rcmqp.app.experiments.simulate_case` with the FR3 realism
 and the cell's delay, noise and mass error in place of the defaults. Cells run in parallel
 processes.
 
+Observer modes (:data:`OBSERVER_MODES`): **on** adds the momentum observer's compensation
+(K_O = :data:`OBSERVER_GAIN`; the P-law runs on the observer's slowly corrected, delay-predicted
+state estimate). **off** adds no compensation: the paper's P-law runs on a state estimate (the
+sensing of :class:`~rcmqp.solvers.observer.ObservedBackend` with both compensation weights 0),
+predicted over the command delay, its correction gain α set from the cell's encoder noise by
+:func:`~rcmqp.solvers.observer.state_gain_for_noise`. **raw** is the P-law on the sensing's own
+state (encoder position, low-passed finite-difference velocity), as ``rcmqp table`` runs it
+without the observer; it is not in the default grid.
+
 Stability criterion (documented, as stored in ``robustness.json``): a cell is **stable** when the
 run reaches its end without a safety stop, i.e. every state and command stayed finite and the RCM
 residual stayed within the task-space monitor's threshold (5 mm,
@@ -34,8 +43,10 @@ from rcmqp.solvers.observer import DEFAULT_GAIN
 
 DELAYS = (0, 1, 2)
 """Command delay [control periods]."""
-OBSERVERS = (False, True)
-"""Momentum-observer compensation off / on (K_O = :data:`OBSERVER_GAIN`)."""
+OBSERVER_MODES = ("off", "on", "raw")
+"""Observer modes of a cell (see the module doc)."""
+OBSERVERS = ("off", "on")
+"""The grid's default observer modes: no compensation on the state estimate, and compensation."""
 NOISES = (0.0, 5e-7, 1e-5)
 """Encoder noise standard deviation [rad]."""
 MASS_ERRORS = (-0.2, 0.0, 0.2)
@@ -51,6 +62,14 @@ OBSERVER_GAIN = DEFAULT_GAIN
 CRITERION = (f"stable = the run reached its end without a safety stop: states and commands finite and the RCM "
              f"residual within the monitor threshold ({DEFAULT_RCM_THRESHOLD * 1e3:.0f} mm) at every step")
 
+OBSERVER_DOC = {
+    "on": f"momentum-observer compensation, K_O = {OBSERVER_GAIN:g} 1/s, P-law on the observer's state estimate",
+    "off": "no compensation; P-law on the model-based state estimate predicted over the delay, "
+           "correction gain from the encoder noise",
+    "raw": "no compensation; P-law on the sensing's position and low-passed finite-difference velocity",
+}
+"""What each observer mode runs, as stored in ``robustness.json``."""
+
 
 @dataclass(frozen=True)
 class Cell:
@@ -58,22 +77,26 @@ class Cell:
 
     case: str
     delay_steps: int
-    observer: bool
+    observer: str
     noise_std: float
     mass_error: float
 
     @property
     def name(self) -> str:
-        return (f"{self.case}_delay{self.delay_steps}_{'obs' if self.observer else 'noobs'}_noise{self.noise_std:g}"
-                f"_mass{self.mass_error:+.0%}")
+        mode = {"off": "noobs", "on": "obs", "raw": "raw"}[self.observer]
+        return f"{self.case}_delay{self.delay_steps}_{mode}_noise{self.noise_std:g}_mass{self.mass_error:+.0%}"
 
 
-def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers: Sequence[bool] = OBSERVERS,
+def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers: Sequence[str] = OBSERVERS,
          noises: Sequence[float] = NOISES, mass_errors: Sequence[float] = MASS_ERRORS) -> list[Cell]:
     """All combinations, in a fixed order."""
     unknown = [c for c in cases if c not in ("a", "b", "c", "d")]
     if unknown:
         raise InvalidInputError(f"robustness cases must be Table I cases a–d, got {unknown}")
+    bad = [o for o in observers if o not in OBSERVER_MODES]
+    if bad or not len(observers):
+        raise InvalidInputError(f"robustness observers must be a non-empty list of {', '.join(OBSERVER_MODES)}, "
+                                f"got {list(observers)}")
     for name, values in (("delays", delays), ("noises", noises), ("mass_errors", mass_errors)):
         if not len(values):
             raise InvalidInputError(f"robustness: {name} must not be empty")
@@ -83,7 +106,7 @@ def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers
         raise InvalidInputError(f"robustness noises must be non-negative [rad], got {list(noises)}")
     if any(not (np.isfinite(m) and m > -1) for m in mass_errors):
         raise InvalidInputError(f"robustness mass errors must be > -1 (relative), got {list(mass_errors)}")
-    return [Cell(c, int(d), bool(o), float(n), float(m))
+    return [Cell(c, int(d), o, float(n), float(m))
             for c, d, o, n, m in itertools.product(cases, delays, observers, noises, mass_errors)]
 
 
@@ -94,7 +117,8 @@ def run_cell(cell: Cell, duration: float) -> dict:
                       sensing=replace(realism.sensing, delay_steps=cell.delay_steps, noise_std=cell.noise_std))
     scenario = case_scenario(cell.case, base_scenario(duration, turns=PAPER_TURNS * duration / PAPER_DURATION))
     start = time.perf_counter()
-    result = simulate_case(cell.name, scenario, realism, OBSERVER_GAIN if cell.observer else None, progress=False)
+    result = simulate_case(cell.name, scenario, realism, OBSERVER_GAIN if cell.observer == "on" else None,
+                           progress=False, state_estimate=cell.observer == "off")
     m = result.metrics
     tau = result.arrays["tau"]
     rate = np.abs(np.diff(tau, axis=0)).max(axis=1) if len(tau) > 1 else np.zeros(0)
@@ -105,7 +129,7 @@ def run_cell(cell: Cell, duration: float) -> dict:
         "stop_time_s": None if m["stop_step"] is None else m["stop_step"] * scenario.dt,
         "tip_error_mean_abs_m": m["tip_error_mean_abs_m"], "tip_error_max_abs_m": m["tip_error_max_abs_m"],
         "rcm_residual_mean_abs_m": m["rcm_residual_mean_abs_m"], "rcm_residual_max_abs_m": m["rcm_residual_max_abs_m"],
-        "torque_peak_nm": m["torque_peak_nm"],
+        "torque_peak_nm": m["torque_peak_nm"], "state_estimate_gain": m["state_estimate_gain"],
         "rate_limited_share": float(np.mean(rate >= limit * (1 - 1e-9))) if len(rate) else 0.0,
         "steps": m["steps"], "wall_time_s": time.perf_counter() - start,
     }
@@ -131,7 +155,7 @@ def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int 
     order = {cell.name: i for i, cell in enumerate(cells)}
     results.sort(key=lambda r: order[r["name"]])
     summary = {
-        "criterion": CRITERION, "duration_s": duration, "observer_gain": OBSERVER_GAIN,
+        "criterion": CRITERION, "duration_s": duration, "observer_gain": OBSERVER_GAIN, "observer_modes": OBSERVER_DOC,
         "realism": Realism().describe(), "stable_cells": sum(r["stable"] for r in results),
         "unstable_cells": [r["name"] for r in results if not r["stable"]], "cells": results,
     }
@@ -172,7 +196,7 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
         else:
             ax.text(j, i, f"✕ {r['stop_time_s']:.1f}s", ha="center", va="center", fontsize=7, color="r", weight="bold")
     ax.set_xticks(range(len(col_keys)), [f"noise {n:g}\nmass {m:+.0%}" for n, m in col_keys], fontsize=7)
-    ax.set_yticks(range(len(row_keys)), [f"{c} {'obs' if o else 'no obs'} delay {d}" for c, o, d in row_keys],
+    ax.set_yticks(range(len(row_keys)), [f"{c} obs {o} delay {d}" for c, o, d in row_keys],
                   fontsize=7)
     ax.set_title(f"mean RCM residual [mm] over {duration:g} s; grey ✕ = safety stop (unstable) at the time shown",
                  fontsize=9)

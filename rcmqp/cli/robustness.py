@@ -17,12 +17,12 @@ def _floats(text: str, option: str) -> list[float]:
         raise InvalidInputError(f"{option} must be comma-separated numbers, got {text!r}") from None
 
 
-def _observers(text: str) -> list[bool]:
-    names = {"off": False, "on": True}
+def _observers(text: str) -> list[str]:
     values = [v.strip() for v in text.split(",") if v.strip()]
-    if not values or any(v not in names for v in values):
-        raise InvalidInputError(f"--observer must be a comma-separated list of off, on; got {text!r}")
-    return [names[v] for v in values]
+    if not values or any(v not in robustness.OBSERVER_MODES for v in values):
+        raise InvalidInputError(f"--observer must be a comma-separated list of "
+                                f"{', '.join(robustness.OBSERVER_MODES)}; got {text!r}")
+    return values
 
 
 def add_robustness_command(sub) -> None:
@@ -34,7 +34,9 @@ def add_robustness_command(sub) -> None:
     p.add_argument("--jobs", type=int, default=None, help="parallel processes (default: all cores)")
     p.add_argument("--delays", default=",".join(map(str, robustness.DELAYS)),
                    help="command delays [periods] (default 0,1,2)")
-    p.add_argument("--observer", default="off,on", help="observer compensation: off, on or both (default off,on)")
+    p.add_argument("--observer", default=",".join(robustness.OBSERVERS),
+                   help="observer modes: on = compensation; off = none, P-law on the delay-predicted state estimate; "
+                        "raw = none, P-law on the sensing's filtered velocity (default off,on)")
     p.add_argument("--noises", default=",".join(f"{n:g}" for n in robustness.NOISES),
                    help="encoder noise std [rad] (default 0,5e-07,1e-05)")
     p.add_argument("--mass-errors", default=",".join(f"{m:g}" for m in robustness.MASS_ERRORS),

@@ -76,6 +76,35 @@ answer to what r has not caught up with yet. During an 8 N flange push at K_O = 
 RCM residual is 0.04 mm, against 0.013 mm at α = 0.3 and 0.18 mm without the observer; at
 K_O = 50 1/s it is 0.15–0.18 mm. With cleaner encoders a larger α can be given."""
 
+SENSING_ACCELERATION_NOISE = 0.032
+"""σ_w [rad/s²]: the joint acceleration per period that the model (with r) does not explain, the
+process noise of :func:`state_gain_for_noise`. Chosen so that the FR3 default encoder noise
+(5e-7 rad) gives α = 0.3, :data:`OBSERVER_STATE_GAIN`; an assumption, not identified."""
+
+MAX_SENSING_STATE_GAIN = 0.5
+"""Largest α of :func:`state_gain_for_noise` (noise-free encoders): half of each innovation
+is still the model's, which keeps the prediction's smoothing when the arm sticks."""
+
+
+def state_gain_for_noise(noise_std: float, dt: float,
+                         acceleration_noise: float = SENSING_ACCELERATION_NOISE) -> float:
+    """Position-correction gain α of a :class:`StateEstimator` for encoder noise σ_n [rad] at
+    period dt [s]: the steady-state Kalman gain of a position–velocity filter whose model errs by
+    white acceleration σ_w [rad/s²] per period. With the tracking index Λ = σ_w dt² / σ_n,
+    r = (4 + Λ − √(8Λ + Λ²)) / 4 and α = 1 − r² (Kalata 1984; its β is the Benedict–Bordner
+    β = α²/(2 − α) of :class:`StateEstimator` to within 3 %), at most
+    :data:`MAX_SENSING_STATE_GAIN`. At 1 ms: 0.5 for σ_n ≤ 1.3e-7 rad, 0.3 at 5e-7, 0.077 at 1e-5."""
+    if not (np.isfinite(noise_std) and noise_std >= 0 and np.isfinite(dt) and dt > 0
+            and np.isfinite(acceleration_noise) and acceleration_noise > 0):
+        raise InvalidInputError(f"state_gain_for_noise: noise std [rad] must be non-negative, dt [s] and "
+                                f"acceleration noise [rad/s²] positive, got {noise_std}, {dt}, {acceleration_noise}")
+    if noise_std == 0:
+        return MAX_SENSING_STATE_GAIN
+    index = acceleration_noise * dt**2 / noise_std
+    r = (4.0 + index - np.sqrt(8.0 * index + index**2)) / 4.0
+    return float(min(1.0 - r**2, MAX_SENSING_STATE_GAIN))
+
+
 class MomentumObserver:
     """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm.
 
