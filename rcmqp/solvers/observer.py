@@ -61,7 +61,8 @@ DEFAULT_GAIN = 200.0
 """Default observer gain K_O [1/s] (time constant 5 ms). At the moving trocar's shallow insertion the
 tip error left by the wrist's Coulomb friction falls about as 1/K_O: 2.2 / 0.75 / 0.41 mm at 50 1/s
 and 0.59 / 0.20 / 0.10 mm at 200 1/s in case d. With the state estimate, 200 1/s stays stable with
-1e-5 rad encoder noise and two periods of delay; a higher gain passes more of that noise."""
+1e-5 rad encoder noise and two periods of delay at 0 and +20 % model mass (the robustness grid;
+at −20 % its cell stops at 5.4 s); a higher gain passes more of that noise."""
 
 OBSERVER_STATE_GAIN = 0.3
 """Smallest position-correction gain α of the observer's :class:`StateEstimator`."""
@@ -69,9 +70,10 @@ OBSERVER_STATE_GAIN = 0.3
 CONTROL_STATE_GAIN = 0.07
 """Default position-correction gain α of the estimate the controller runs on (β = 0.0025). Its
 velocity passes about 1/75 of the white encoder noise that a 50 Hz low-passed finite difference
-passes (7σ/s against 520σ/s). Across the observer cells of the robustness grid (case d, 10 s),
-α = 0.07 kept all 27 stable. 0.1 lost the one with 1e-5 rad noise, one period of delay and −20 %
-mass, and a single estimate shared with the observer (α = 0.3) lost three. The price is a slower
+passes (7σ/s against 520σ/s). When it was chosen, α = 0.07 kept all 27 observer cells of the
+robustness grid (case d, 10 s) stable; 0.1 lost the one with 1e-5 rad noise, one period of delay
+and −20 % mass, and a single estimate shared with the observer (α = 0.3) lost three. On the
+current code one cell stops (1e-5 rad, two periods, −20 %), as it does at 0.05 and 0.077. The price is a slower
 answer to what r has not caught up with yet. During an 8 N flange push at K_O = 200 1/s the mean
 RCM residual is 0.04 mm, against 0.013 mm at α = 0.3 and 0.18 mm without the observer; at
 K_O = 50 1/s it is 0.15–0.18 mm. With cleaner encoders a larger α can be given."""
@@ -251,6 +253,10 @@ class ObservedBackend(BackendWrapper):
     :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command for that
     state. False: both at the measured state, as given. ``history`` keeps t, r and both
     compensation parts per step.
+
+    With both weights 0 it adds nothing to the torque: the backend then runs on the estimate
+    alone, as sensing (the robustness grid's observer-off cells, with ``state_gain`` from
+    :func:`state_gain_for_noise`).
 
     The observer integrates the command that was sent: the loop reports it through
     :meth:`command_sent` (after the safety layer). A step whose command was not reported (the
