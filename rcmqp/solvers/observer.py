@@ -61,7 +61,8 @@ DEFAULT_GAIN = 200.0
 """Default observer gain K_O [1/s] (time constant 5 ms). At the moving trocar's shallow insertion the
 tip error left by the wrist's Coulomb friction falls about as 1/K_O: 2.2 / 0.75 / 0.41 mm at 50 1/s
 and 0.59 / 0.20 / 0.10 mm at 200 1/s in case d. With the state estimate, 200 1/s stays stable with
-1e-5 rad encoder noise and two periods of delay; a higher gain passes more of that noise."""
+1e-5 rad encoder noise and two periods of delay at 0 and +20 % model mass (the robustness grid;
+at −20 % its cell stops at 5.4 s); a higher gain passes more of that noise."""
 
 OBSERVER_STATE_GAIN = 0.3
 """Smallest position-correction gain α of the observer's :class:`StateEstimator`."""
@@ -69,12 +70,42 @@ OBSERVER_STATE_GAIN = 0.3
 CONTROL_STATE_GAIN = 0.07
 """Default position-correction gain α of the estimate the controller runs on (β = 0.0025). Its
 velocity passes about 1/75 of the white encoder noise that a 50 Hz low-passed finite difference
-passes (7σ/s against 520σ/s). Across the observer cells of the robustness grid (case d, 10 s),
-α = 0.07 kept all 27 stable. 0.1 lost the one with 1e-5 rad noise, one period of delay and −20 %
-mass, and a single estimate shared with the observer (α = 0.3) lost three. The price is a slower
+passes (7σ/s against 520σ/s). When it was chosen, α = 0.07 kept all 27 observer cells of the
+robustness grid (case d, 10 s) stable; 0.1 lost the one with 1e-5 rad noise, one period of delay
+and −20 % mass, and a single estimate shared with the observer (α = 0.3) lost three. On the
+current code one cell stops (1e-5 rad, two periods, −20 %), as it does at 0.05 and 0.077. The price is a slower
 answer to what r has not caught up with yet. During an 8 N flange push at K_O = 200 1/s the mean
 RCM residual is 0.04 mm, against 0.013 mm at α = 0.3 and 0.18 mm without the observer; at
 K_O = 50 1/s it is 0.15–0.18 mm. With cleaner encoders a larger α can be given."""
+
+SENSING_ACCELERATION_NOISE = 0.032
+"""σ_w [rad/s²]: the joint acceleration per period that the model (with r) does not explain, the
+process noise of :func:`state_gain_for_noise`. Chosen so that the FR3 default encoder noise
+(5e-7 rad) gives α = 0.3, :data:`OBSERVER_STATE_GAIN`; an assumption, not identified."""
+
+MAX_SENSING_STATE_GAIN = 0.5
+"""Largest α of :func:`state_gain_for_noise` (noise-free encoders): half of each innovation
+is still the model's, which keeps the prediction's smoothing when the arm sticks."""
+
+
+def state_gain_for_noise(noise_std: float, dt: float,
+                         acceleration_noise: float = SENSING_ACCELERATION_NOISE) -> float:
+    """Position-correction gain α of a :class:`StateEstimator` for encoder noise σ_n [rad] at
+    period dt [s]: the steady-state Kalman gain of a position–velocity filter whose model errs by
+    white acceleration σ_w [rad/s²] per period. With the tracking index Λ = σ_w dt² / σ_n,
+    r = (4 + Λ − √(8Λ + Λ²)) / 4 and α = 1 − r² (Kalata 1984; its β is the Benedict–Bordner
+    β = α²/(2 − α) of :class:`StateEstimator` to within 3 %), at most
+    :data:`MAX_SENSING_STATE_GAIN`. At 1 ms: 0.5 for σ_n ≤ 1.3e-7 rad, 0.3 at 5e-7, 0.077 at 1e-5."""
+    if not (np.isfinite(noise_std) and noise_std >= 0 and np.isfinite(dt) and dt > 0
+            and np.isfinite(acceleration_noise) and acceleration_noise > 0):
+        raise InvalidInputError(f"state_gain_for_noise: noise std [rad] must be non-negative, dt [s] and "
+                                f"acceleration noise [rad/s²] positive, got {noise_std}, {dt}, {acceleration_noise}")
+    if noise_std == 0:
+        return MAX_SENSING_STATE_GAIN
+    index = acceleration_noise * dt**2 / noise_std
+    r = (4.0 + index - np.sqrt(8.0 * index + index**2)) / 4.0
+    return float(min(1.0 - r**2, MAX_SENSING_STATE_GAIN))
+
 
 class MomentumObserver:
     """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm.
@@ -222,6 +253,10 @@ class ObservedBackend(BackendWrapper):
     :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command for that
     state. False: both at the measured state, as given. ``history`` keeps t, r and both
     compensation parts per step.
+
+    With both weights 0 it adds nothing to the torque: the backend then runs on the estimate
+    alone, as sensing (the robustness grid's observer-off cells, with ``state_gain`` from
+    :func:`state_gain_for_noise`).
 
     The observer integrates the command that was sent: the loop reports it through
     :meth:`command_sent` (after the safety layer). A step whose command was not reported (the
