@@ -18,7 +18,6 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog, write_json
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
-from rcmqp.tasks.rcm import RCM
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
@@ -133,16 +132,6 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
     return note
 
 
-def _worst_rcm(log: RunLog, rcm_names: list[str], k: int) -> np.ndarray:
-    """The largest RCM residual [m] of step k over every RCM task of the stack (one per tool)."""
-    worst = log.rcm_residual[k]
-    for name in rcm_names[1:]:
-        residual = log.task_errors[name][k]
-        if residual.dot(residual) > worst.dot(worst):
-            worst = residual
-    return worst
-
-
 def run_loop(
     controller: Controller,
     io: RobotIO,
@@ -179,10 +168,10 @@ def run_loop(
     robot_end = getattr(io, "finish", None) is not None
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
-    rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)]  # every tool's
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     check_state, safe, check_task, watch = safety.check_state, safety.filter, safety.check_task, safety.watch
-    record, terms, without_gravity = log.record, controller.terms, controller.torque_without_gravity
+    record, monitored = log.record, log.monitored
+    terms, without_gravity = controller.terms, controller.torque_without_gravity
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
@@ -205,7 +194,7 @@ def run_loop(
             controller.command_sent(command)
             write_done = clock()
             record(k, controller, command, elapsed, io)
-            reason = check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
+            reason = check_task(*monitored())
             if reason is not None:
                 raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
@@ -237,6 +226,7 @@ def run_loop(
         raise
     finally:
         bar.close()
+        log.flush()
     if log_path is not None:
         log.save(log_path)
     return log
