@@ -17,15 +17,14 @@ import mujoco
 import numpy as np
 
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.runtime.controller import _check_state
+from rcmqp.runtime.controller import valid_state
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, _worst_rcm, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.sim.scene import build_scene
 from rcmqp.solvers.registry import make_backend
-from rcmqp.tasks.rcm import RCM
 
-PARTS = ("read", "safety check_state", "controller input guard", "controller backend step", "without gravity",
+PARTS = ("read", "state check (safety layer + controller)", "controller step", "without gravity",
          "safety filter", "write (Simulation.step)", "command_sent", "log record", "task-space monitor",
          "watchdog")
 
@@ -42,8 +41,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
     safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=0.0)
     safety.reset()
     log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
-    rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)]
-    n, backend_step, terms, stack = controller.robot.n, controller.backend.step, controller.terms, controller.stack
+    n, terms = controller.robot.n, controller.terms
     times = np.zeros((steps, len(PARTS)))
     clock = time.perf_counter
     dt = io.dt
@@ -51,27 +49,26 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         c0 = clock()
         q, dq, t = io.read()
         c1 = clock()
-        safety.check_state(q, dq, t)
+        if not valid_state(n, q, dq, t):  # run_loop then asks the safety layer and the controller why
+            raise RuntimeError(f"invalid state at step {k}")
         c2 = clock()
-        _check_state(n, q, dq, t)  # controller(q, dq, t) is the guard, then the backend's step
+        tau = controller.step(q, dq, t)
         c3 = clock()
-        tau = backend_step(terms, stack, q, dq, t)
-        c4 = clock()
         command = controller.torque_without_gravity(tau)
-        c5 = clock()
+        c4 = clock()
         command = safety.filter(command, k, dt, terms.g)
-        c6 = clock()
+        c5 = clock()
         io.write(command)
-        c7 = clock()
+        c6 = clock()
         controller.command_sent(command)
+        c7 = clock()
+        log.record(k, controller, command, c4 - c2, io)
         c8 = clock()
-        log.record(k, controller, command, c5 - c2, io)
+        safety.check_task(*log.monitored())
         c9 = clock()
-        safety.check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
+        safety.watch(c5 - c1, c9 - c1, None)
         c10 = clock()
-        safety.watch(c6 - c1, c10 - c1, None)
-        c11 = clock()
-        times[k] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11])
+        times[k] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10])
     return {name: times[:, i] for i, name in enumerate(PARTS)} | {"sum of the parts": times.sum(axis=1)}
 
 

@@ -16,7 +16,7 @@ from rcmqp.app.trajectory import FixedPoint
 from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.robot import PANDA_READY_Q
-from rcmqp.runtime.controller import _check_state
+from rcmqp.runtime.controller import check_state
 from rcmqp.solvers.registry import make_backend
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from tests.conftest import tool_points
@@ -56,9 +56,9 @@ def test_controller_state_is_checked(robot, q, dq, t, match):
 def test_controller_state_guard_accepts_every_finite_state(q, dq, t):
     """The guard's fast path (float64 arrays, float t, finite sum) hands every other valid input to
     the full checks, which accept it."""
-    _check_state(7, q, dq, t)
+    check_state(7, q, dq, t)
     with pytest.raises(InvalidInputError, match="q contains NaN or inf"):
-        _check_state(7, np.where(np.arange(7) == 3, np.nan, q), dq, t)
+        check_state(7, np.where(np.arange(7) == 3, np.nan, q), dq, t)
 
 
 @pytest.mark.parametrize(

@@ -18,14 +18,20 @@ from rcmqp.tasks import RCM
 _FLOAT = np.dtype(float)
 
 
-def _check_state(n: int, q, dq, t) -> None:
+def valid_state(n: int, q, dq, t) -> bool:
+    """The usual case of a valid state in one expression: q and dq float64 numpy arrays of shape
+    (n,), t a float, all finite (their sum is: NaN and ±inf propagate into it). False also for
+    other valid states (int arrays, a numpy time, finite values whose sum overflows):
+    :func:`check_state` decides those."""
+    return (type(q) is np.ndarray and type(dq) is np.ndarray and q.dtype is _FLOAT and dq.dtype is _FLOAT
+            and q.shape == dq.shape == (n,) and type(t) is float
+            and math.isfinite(sum(q.tolist()) + sum(dq.tolist()) + t))
+
+
+def check_state(n: int, q, dq, t) -> None:
     """Raise :class:`InvalidInputError` unless q and dq are finite numpy arrays of shape (n,) and t
     is a finite number."""
-    # the usual case in one expression: float arrays of the right shape, float t, and a finite sum
-    # (NaN and ±inf propagate into it; finite values overflowing it go to the full checks)
-    if (type(q) is np.ndarray and type(dq) is np.ndarray and q.dtype is _FLOAT and dq.dtype is _FLOAT
-            and q.shape == dq.shape == (n,) and type(t) is float
-            and math.isfinite(sum(q.tolist()) + sum(dq.tolist()) + t)):
+    if valid_state(n, q, dq, t):
         return
     for name, x in (("q", q), ("dq", dq)):
         if not isinstance(x, np.ndarray):
@@ -86,7 +92,12 @@ class Controller:
     def __call__(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """Full joint torque [N m] at joint positions q [rad], velocities dq [rad/s] (numpy arrays of
         shape (n,), finite) and time t [s]."""
-        _check_state(self._n, q, dq, t)
+        check_state(self._n, q, dq, t)
+        return self.backend.step(self.terms, self.stack, q, dq, t)
+
+    def step(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """:meth:`__call__` without its input check, for a caller that has checked (q, dq, t) with
+        :func:`check_state` itself (the control loop checks each state once)."""
         return self.backend.step(self.terms, self.stack, q, dq, t)
 
     def problem_size_rcm(self) -> int:

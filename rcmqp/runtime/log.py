@@ -124,7 +124,6 @@ class _Plan:
     snapshot: _Snapshot | None = None
     monitored_views: list[np.ndarray] = field(default_factory=list)  # the same columns of the first step's sources
     tip_view: np.ndarray | None = None  # the first step's tip position source
-    snapshot_active: bool = False
 
 
 class RunLog:
@@ -193,19 +192,17 @@ class RunLog:
         if plan is None or plan.controller is not controller:
             self.flush()
             plan = self._plan = self._bind(controller, problem, terms, getattr(io, "simulation", None))
-            fixed = False
+            snapshot = None  # the first step is copied quantity by quantity
         else:
-            fixed = plan.snapshot is not None and (problem is plan.fixed[0] and terms.g is plan.fixed[1] and
-                                                   terms.frame(plan.ref) is plan.fixed[2] and
-                                                   terms.frame(plan.tip) is plan.fixed[3])
-        if fixed:
-            plan.snapshot.take(k, plan.dests)
-            plan.snapshot_active = True
+            snapshot = plan.snapshot
+        if snapshot is not None and (problem is plan.fixed[0] and terms.g is plan.fixed[1]
+                                     and terms.frame(plan.ref) is plan.fixed[2]
+                                     and terms.frame(plan.tip) is plan.fixed[3]):
+            snapshot.take(k, plan.dests)
         else:
-            if plan.snapshot_active:  # the problem is no longer the same object: copy each quantity from now on
-                plan.snapshot.cut(plan.dests)
+            if snapshot is not None:  # not the first step's problem again: copy each quantity from now on
+                snapshot.cut(plan.dests)
                 plan.snapshot = None
-                plan.snapshot_active = False
             for dest, source in zip(plan.dests, self._sources(problem, terms, plan), strict=True):
                 dest[k] = source
         t = problem.t
@@ -220,7 +217,7 @@ class RunLog:
         """What the task-space monitor checks at the last recorded step: the RCM residual of
         largest norm over every RCM task of the stack (one per tool) [m] and the tip position [m]."""
         plan = self._plan
-        if plan.snapshot_active and plan.snapshot.stop == self.count:  # the sources hold that step
+        if plan.snapshot is not None and plan.snapshot.stop == self.count:  # the sources hold that step
             return worst_residual(plan.monitored_views), plan.tip_view
         k = self.count - 1
         return worst_residual([dest[k] for dest in plan.monitored]), self.p_tip[k]
@@ -228,7 +225,7 @@ class RunLog:
     def flush(self) -> None:
         """Fill the per-quantity arrays of the steps recorded as memory snapshots."""
         plan = self._plan
-        if plan is not None and plan.snapshot_active:
+        if plan is not None and plan.snapshot is not None:
             plan.snapshot.cut(plan.dests)
 
     def _bind(self, controller: Controller, problem, terms, simulation) -> _Plan:

@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog, write_json
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
@@ -169,7 +169,8 @@ def run_loop(
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
-    check_state, safe, check_task, watch = safety.check_state, safety.filter, safety.check_task, safety.watch
+    finite_state, safe, check_task, watch = safety.check_state, safety.filter, safety.check_task, safety.watch
+    n, step = controller.robot.n, controller.step
     record, monitored = log.record, log.monitored
     terms, without_gravity = controller.terms, controller.torque_without_gravity
     k = 0
@@ -180,11 +181,13 @@ def run_loop(
             q, dq, t = read()
             pending = True
             read_done = clock()
-            reason = check_state(q, dq, t)
-            if reason is not None:
-                raise SafetyStop(reason, k)
+            if not valid_state(n, q, dq, t):  # the usual state passes one check; else the safety layer's
+                reason = finite_state(q, dq, t)  # finite guard, then the controller's input check say why
+                if reason is not None:
+                    raise SafetyStop(reason, k)
+                check_state(n, q, dq, t)
             start = clock()
-            tau = controller(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
+            tau = step(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
             command = without_gravity(tau)
             elapsed = clock() - start
             command = safe(command, k, dt, io.gravity if has_gravity else terms.g)

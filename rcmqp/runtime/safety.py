@@ -95,11 +95,6 @@ def _all_finite(x: np.ndarray) -> bool:
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
-def _float_array(x) -> np.ndarray:
-    """x as a float64 array (x itself if it is one)."""
-    return x if type(x) is np.ndarray and x.dtype is _FLOAT else np.asarray(x, dtype=float)
-
-
 def _stats_us(samples: list[float]) -> dict[str, float | None]:
     if not samples:
         return {"median_us": None, "p99_us": None, "max_us": None}
@@ -237,11 +232,15 @@ class SafetyLayer:
         (without sending anything) if the command is not finite or has the wrong shape; the loop
         then runs :meth:`stop_sequence`.
         """
-        command = _float_array(command)
+        if type(command) is not np.ndarray or command.dtype is not _FLOAT:  # as float64 (itself if it is)
+            command = np.asarray(command, dtype=float)
         shape = self._shape
         if command.shape != shape:
             raise SafetyStop(f"command has shape {command.shape}, expected {shape}", k)
-        g = self._zeros if gravity is None else _float_array(gravity)
+        if gravity is None:
+            g = self._zeros
+        else:
+            g = gravity if type(gravity) is np.ndarray and gravity.dtype is _FLOAT else np.asarray(gravity, dtype=float)
         # one finite test for both in the usual case (as _all_finite), the separate ones to say which
         if g.shape != shape or not math.isfinite(sum(command.tolist()) + sum(g.tolist())):
             if not _all_finite(command):

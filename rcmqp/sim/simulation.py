@@ -95,6 +95,7 @@ class Simulation:
         self._trocar_states: list[tuple[np.ndarray, np.ndarray]] = []
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
+        self._forces_added = True  # qfrc_applied may hold forces (zeroed before the next step)
 
     @property
     def time(self) -> float:
@@ -138,12 +139,16 @@ class Simulation:
         model, data = self.model, self.data
         self._place_trocars(data.time)
         self._ctrl[:] = command
-        self._qfrc.fill(0.0)
-        if not (self._tissue_active or self.external):
+        if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
+            if self._forces_added:
+                self._qfrc.fill(0.0)
+                self._forces_added = False
             mujoco.mj_step(model, data)
             return
         # the tissue and disturbances read the current kinematics: mj_step1 computes them (and
         # the velocity terms), mj_step2 the forces and the Euler step — together exactly mj_step
+        self._qfrc.fill(0.0)
+        self._forces_added = True
         mujoco.mj_step1(model, data)
         for tissue, (p_c, v_c) in zip(self.tissues, self._trocar_states, strict=True):
             tissue.apply(p_c, v_c)

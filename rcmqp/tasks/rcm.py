@@ -73,11 +73,12 @@ class RCM(RowTask):
         """(t [s], p_c [m]) of the last :meth:`signal` evaluation, for logging without re-evaluating."""
 
     def trocar_position(self, t: float) -> np.ndarray:
-        """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else evaluated."""
+        """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else evaluated
+        (a view of the signal, valid until its next evaluation)."""
         last = self._last_trocar
         if last is not None and last[0] == t:
             return last[1]
-        return self.trocar_state(t)[0]
+        return self.signal(t)[:3]
 
     def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """p_c, ṗ_c, p̈_c as the task uses them (zero rates without feed-forward)."""
