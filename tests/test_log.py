@@ -23,7 +23,8 @@ STEPS = SNAPSHOT_CHUNK + 150  # one full chunk of snapshots and a part of the ne
 
 class SwitchingProblem(CompiledClosedForm):
     """The compiled closed form that, from step ``switch`` on, hands out a new problem object each
-    step (the same arrays): the log must fall back to copying each quantity."""
+    step, with its own q (offset by 1 mrad, so a log that kept copying the first step's memory would
+    hold other numbers): the log must fall back to copying each quantity."""
 
     def __init__(self, switch: int) -> None:
         super().__init__(jit=False)
@@ -33,7 +34,7 @@ class SwitchingProblem(CompiledClosedForm):
         tau = super().step(terms, stack, q, dq, t)
         self.steps += 1
         if self.steps > self.switch:
-            self.problem = dataclasses.replace(self.problem)
+            self.problem = dataclasses.replace(self.problem, q=self.problem.q + 1e-3)
         return tau
 
 

@@ -96,13 +96,20 @@ def test_bad_monitor_settings(kwargs, match):
 
 def test_the_monitor_watches_every_tool_s_rcm():
     """On a platform the monitor takes the largest residual over every RCM task, not the first."""
-    from types import SimpleNamespace
+    from rcmqp.app.platform import PlatformScenario
 
-    from rcmqp.runtime.loop import _worst_rcm
-    from rcmqp.runtime.safety import TaskSpaceMonitor
-
-    log = SimpleNamespace(rcm_residual=np.array([[1e-4, 0.0]]),
-                          task_errors={"left/rcm": np.array([[1e-4, 0.0]]), "right/rcm": np.array([[0.0, 8e-3]])})
-    worst = _worst_rcm(log, ["left/rcm", "right/rcm"], 0)
-    np.testing.assert_array_equal(worst, [0.0, 8e-3])
-    assert "RCM residual 8.00 mm" in TaskSpaceMonitor().check(worst, np.zeros(3))
+    controller, simulation = PlatformScenario(clearance=False, duration=8.0).build(ClosedForm())
+    names = [task.name for task in controller.stack.row_tasks if task.name.startswith("rcm")]
+    assert len(names) == 3
+    log = RunLog(3, controller.robot.n, 2)
+    io = SimulatedRobot(simulation)
+    q, dq, t = io.read()
+    command = controller.torque_without_gravity(controller(q, dq, t))
+    io.write(command)
+    log.record(0, controller, command, 0.0, io)
+    residuals = {name: log.task_errors[name][0] for name in names}
+    worst = max(residuals.values(), key=lambda r: float(r.dot(r)))
+    assert not np.array_equal(worst, log.rcm_residual[0])  # the first tool's is not the worst here
+    residual, tip = log.monitored()
+    np.testing.assert_array_equal(residual, worst)
+    np.testing.assert_array_equal(tip, log.p_tip[0])
