@@ -51,6 +51,7 @@ class _Snapshot:
         self.roots = roots
         self.places = places  # per array: (element offset in a row, shape, strides [bytes])
         self.rows = np.zeros((SNAPSHOT_CHUNK, sum(r.size for r in roots)))
+        self._row = list(self.rows)  # the rows as views, made once
         self.start = self.stop = 0  # steps start..stop−1 are in rows[0 : stop − start]
 
     @classmethod
@@ -83,7 +84,7 @@ class _Snapshot:
         if k != self.stop or i == SNAPSHOT_CHUNK:  # not the next step, or the chunk is full
             self.cut(dests)
             self.start, i = k, 0
-        np.concatenate(self.roots, out=self.rows[i])
+        np.concatenate(self.roots, out=self._row[i])
         self.stop = k + 1
 
     def cut(self, dests: list[np.ndarray]) -> None:

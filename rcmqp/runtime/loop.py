@@ -170,7 +170,7 @@ def run_loop(
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, check_task, watch = safety.check_state, safety.filter, safety.check_task, safety.watch
-    n, step = controller.robot.n, controller.step
+    n, step, command_sent = controller.robot.n, controller.step, controller.command_sent
     record, monitored = log.record, log.monitored
     terms, without_gravity = controller.terms, controller.torque_without_gravity
     k = 0
@@ -194,7 +194,7 @@ def run_loop(
             write_call = clock()
             write(command)
             pending = False
-            controller.command_sent(command)
+            command_sent(command)
             write_done = clock()
             record(k, controller, command, elapsed, io)
             reason = check_task(*monitored())

@@ -73,12 +73,12 @@ class RCM(RowTask):
         """(t [s], p_c [m]) of the last :meth:`signal` evaluation, for logging without re-evaluating."""
 
     def trocar_position(self, t: float) -> np.ndarray:
-        """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else evaluated
-        (a view of the signal, valid until its next evaluation)."""
+        """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else the
+        trajectory's (read only: it may be the signal's buffer or the trajectory's own array)."""
         last = self._last_trocar
         if last is not None and last[0] == t:
             return last[1]
-        return self.signal(t)[:3]
+        return self.trocar(t)[0]
 
     def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """p_c, ṗ_c, p̈_c as the task uses them (zero rates without feed-forward)."""
