@@ -61,6 +61,50 @@ def test_commands_inside_the_limits_pass_unchanged():
     assert layer.rate_limited_steps == 0 and layer.clipped_steps == 0
 
 
+def _clipped_reference(layer: SafetyLayer, command, g, previous, dt: float):
+    """The filter's law written as the two clips on arrays: (result, bounds bound, rate bound)."""
+    bounded = np.minimum(np.maximum(command, -layer.tau_max - g), layer.tau_max - g)
+    step = layer.tau_rate_max * dt
+    limited = np.minimum(np.maximum(bounded, previous - step), previous + step)
+    return limited, bool(np.any(bounded != command)), bool(np.any(limited != bounded))
+
+
+def test_filter_equals_the_two_clips_bit_for_bit():
+    """Commands inside, on and beyond the torque bounds and the rate step (the layer tests the usual,
+    unbound step on floats and clips the others): the same bits and the same counters as the clips."""
+    rng = np.random.default_rng(3)
+    layer = SafetyLayer(ramp_time=0.0)
+    tau_max, step = layer.tau_max, layer.tau_rate_max * DT
+    clipped = limited = 0
+    for i in range(2500):
+        g = rng.normal(0.0, 5.0, 7)
+        previous = layer.previous.copy()
+        kind = i % 5
+        if kind == 0:  # inside everything
+            command = previous + rng.uniform(-0.9, 0.9, 7) * step
+        elif kind == 1:  # exactly on a rate or torque bound on some joints
+            command = previous + rng.uniform(-0.5, 0.5, 7) * step
+            joints = rng.random(7) < 0.3
+            command[joints] = np.where(rng.random(7) < 0.5, previous + step, previous - step)[joints]
+            command[0] = tau_max[0] - g[0] if i % 8 == 1 else command[0]
+        elif kind == 2:  # just beyond the rate step on one joint
+            command = previous.copy()
+            command[i % 7] += np.nextafter(step[i % 7], np.inf) * (1 if i % 3 else -1)
+        elif kind == 3:  # within the rate step, on or beyond the torque bound on one joint (through g)
+            command = previous + rng.uniform(-0.5, 0.5, 7) * step
+            g[i % 7] = tau_max[i % 7] - command[i % 7] + 1e-9 * (i % 2)
+        else:  # wild
+            command = rng.normal(0.0, 200.0, 7)
+        expected, clips, rates = _clipped_reference(layer, command, g, previous, DT)
+        out = layer.filter(command, i, DT, g)
+        assert out.tobytes() == expected.tobytes() and layer.previous.tobytes() == expected.tobytes(), i
+        clipped += clips
+        limited += rates
+        assert (layer.clipped_steps, layer.rate_limited_steps) == (clipped, limited), i
+        assert out is not command and out is not layer.previous
+    assert 0 < clipped < 2500 and 0 < limited < 2500
+
+
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_non_finite_command_raises_with_a_reason(bad):
     layer = SafetyLayer(ramp_time=0.0)

@@ -179,6 +179,7 @@ class SafetyLayer:
         if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
         self._neg_tau_max = -self.tau_max
+        self._tau_max_values = self.tau_max.tolist()
         self._shape = self.tau_max.shape
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
@@ -200,6 +201,7 @@ class SafetyLayer:
         self._zeros = np.zeros(self.n)
         self._step_dt: float | None = None  # the rate step tau_rate_max·dt [N m] of the last dt
         self._step = np.zeros(self.n)
+        self._step_values: list[float] = []  # the same as floats
         self.steps = 0
         self.rate_limited_steps = 0
         self.clipped_steps = 0
@@ -241,19 +243,34 @@ class SafetyLayer:
             g = self._zeros
         else:
             g = gravity if type(gravity) is np.ndarray and gravity.dtype is _FLOAT else np.asarray(gravity, dtype=float)
+        values, g_values = command.tolist(), g.tolist()
         # one finite test for both in the usual case (as _all_finite), the separate ones to say which
-        if g.shape != shape or not math.isfinite(sum(command.tolist()) + sum(g.tolist())):
+        if g.shape != shape or not math.isfinite(sum(values) + sum(g_values)):
             if not _all_finite(command):
                 raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
             if g.shape != shape or not _all_finite(g):
                 raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
         scale = 1.0 if self.ramp_time == 0 else self.ramp(k, dt)
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
-        # np.minimum(np.maximum(x, low), high) is np.clip for finite x, without clip's wrapper cost
-        bounded = np.minimum(np.maximum(scaled, self._neg_tau_max - g), self.tau_max - g)
         if dt != self._step_dt:
             self._step, self._step_dt = self.tau_rate_max * dt, dt
+            self._step_values = self._step.tolist()
         previous, step = self.previous, self._step
+        # the usual step binds no limit: each joint within its torque bounds and its rate step, the
+        # same float tests as the clips below (which then return the command itself, bit for bit),
+        # on Python floats: cheaper than eight ufunc calls on 7-vectors
+        if scale != 1.0:
+            values = scaled.tolist()
+        for x, g_i, tau_max, p, s in zip(values, g_values, self._tau_max_values, previous.tolist(),
+                                         self._step_values, strict=True):
+            if not (-tau_max - g_i <= x <= tau_max - g_i and p - s <= x <= p + s):
+                break
+        else:
+            self.previous = scaled.copy()
+            self.steps += 1
+            return self.previous.copy()
+        # np.minimum(np.maximum(x, low), high) is np.clip for finite x, without clip's wrapper cost
+        bounded = np.minimum(np.maximum(scaled, self._neg_tau_max - g), self.tau_max - g)
         limited = np.minimum(np.maximum(bounded, previous - step), previous + step)
         # the same bytes are the same numbers (only where they differ does the comparison decide)
         if bounded.tobytes() != scaled.tobytes() and (bounded != scaled).any():
