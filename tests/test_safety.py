@@ -101,7 +101,7 @@ def test_filter_equals_the_two_clips_bit_for_bit():
         clipped += clips
         limited += rates
         assert (layer.clipped_steps, layer.rate_limited_steps) == (clipped, limited), i
-        assert out is not command and out is not layer.previous
+        assert out is not command and out is not layer.previous and layer.previous is not command
     assert 0 < clipped < 2500 and 0 < limited < 2500
 
 
