@@ -64,7 +64,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         c7 = clock()
         log.record(k, controller, command, c4 - c2, io)
         c8 = clock()
-        safety.check_task(*log.monitored())
+        safety.monitor.check(*log.monitored())
         c9 = clock()
         safety.watch(c5 - c1, c9 - c1, None)
         c10 = clock()

@@ -219,7 +219,8 @@ class RunLog:
         largest norm over every RCM task of the stack (one per tool) [m] and the tip position [m]."""
         plan = self._plan
         if plan.snapshot is not None and plan.snapshot.stop == self.count:  # the sources hold that step
-            return worst_residual(plan.monitored_views), plan.tip_view
+            views = plan.monitored_views
+            return views[0] if len(views) == 1 else worst_residual(views), plan.tip_view
         k = self.count - 1
         return worst_residual([dest[k] for dest in plan.monitored]), self.p_tip[k]
 

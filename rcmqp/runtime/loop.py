@@ -169,7 +169,7 @@ def run_loop(
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
-    finite_state, safe, check_task, watch = safety.check_state, safety.filter, safety.check_task, safety.watch
+    finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
     n, step, command_sent = controller.robot.n, controller.step, controller.command_sent
     record, monitored = log.record, log.monitored
     terms, without_gravity = controller.terms, controller.torque_without_gravity
@@ -197,9 +197,10 @@ def run_loop(
             command_sent(command)
             write_done = clock()
             record(k, controller, command, elapsed, io)
-            reason = check_task(*monitored())
-            if reason is not None:
-                raise SafetyStop(reason, k)
+            if monitor is not None:  # the task-space monitor on the logged step
+                reason = monitor.check(*monitored())
+                if reason is not None:
+                    raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
                 bar.update(PROGRESS_CHUNK)
             end = clock()

@@ -223,10 +223,6 @@ class SafetyLayer:
             return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
         return None
 
-    def check_task(self, rcm_residual: np.ndarray, tip: np.ndarray) -> str | None:
-        """Reason to stop from the task-space monitor (RCM residual [m], tip position [m]), else None."""
-        return None if self.monitor is None else self.monitor.check(rcm_residual, tip)
-
     def filter(self, command: np.ndarray, k: int, dt: float, gravity: np.ndarray | None = None) -> np.ndarray:
         """The safe version of ``command`` [N m, without gravity] at step ``k`` with period ``dt`` [s].
 
