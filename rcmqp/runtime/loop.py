@@ -143,6 +143,9 @@ def run_loop(
 ) -> RunLog:
     """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
 
+    Each state read is checked once (finite, of the controller's shape: the safety layer's and
+    the controller's input checks in one), then ``controller.step`` computes the torque.
+
     Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the controller
     robot's torque and torque-rate limits and ramp-in time :data:`SIMULATION_RAMP_TIME`); its
     counters and timing report stay on the layer (``safety.report()``). During the ramp-in the
