@@ -4,7 +4,8 @@ Builds the spiral scenario (default: compiled closed form, no tissue; ``--tissue
 CLI's default 300 N/m, 5 N s/m), runs the calls of :func:`rcmqp.runtime.loop.run_loop`'s body for
 ``--steps`` steps with a clock read between the parts, and prints the median and p99 of each part
 [µs]; then times MuJoCo's ``mj_step`` alone on the simulated (bare) model and on the drawn scenes,
-and the whole ``run_loop`` unprofiled, whose real-time factor is what ``rcmqp bench`` reports.
+and the whole ``run_loop`` unprofiled (``--repeat`` times: best and median), whose real-time
+factor is what ``rcmqp bench`` reports.
 Timings are noisy on a shared machine: repeat them, and compare parts measured in the same run.
 """
 
@@ -112,6 +113,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5000, help="profiled steps (from the spiral's start)")
     parser.add_argument("--duration", type=float, default=20.0, help="of the unprofiled whole loop [s]")
     parser.add_argument("--tissue", action="store_true", help="trocar tissue on (300 N/m, 5 N s/m)")
+    parser.add_argument("--repeat", type=int, default=3, help="unprofiled whole-loop runs (best and median)")
     args = parser.parse_args()
     parts = profile_parts(scenario_of(args), args.backend, args.steps)
     print(f"loop parts over {args.steps} spiral steps, {args.backend} [µs]:   median      p99")
@@ -121,9 +123,10 @@ def main() -> None:
     for name, x in mj_variants(scenario_of(args), args.steps).items():
         print(f"  {name:44s} {np.median(x) * 1e6:8.2f} {np.percentile(x, 99) * 1e6:8.2f}")
     whole = scenario_of(args, args.duration)
-    wall = whole_loop(whole, args.backend)
-    print(f"run_loop over {args.duration:g} s, unprofiled: {wall:.3f} s wall, "
-          f"{wall / whole.steps * 1e6:.1f} µs per step, real-time factor {args.duration / wall:.1f}")
+    walls = [whole_loop(whole, args.backend) for _ in range(args.repeat)]
+    for what, wall in (("best", min(walls)), ("median", float(np.median(walls)))):
+        print(f"run_loop over {args.duration:g} s, unprofiled, {what} of {args.repeat}: {wall:.3f} s wall, "
+              f"{wall / whole.steps * 1e6:.1f} µs per step, real-time factor {args.duration / wall:.1f}")
 
 
 if __name__ == "__main__":
