@@ -109,6 +109,10 @@ class Spiral:
                 -r * (c * dth * dth + sn * ddth), r * (-sn * dth * dth + c * ddth), kz * ddth)
 
 
+_AT_REST = np.zeros(3)
+_AT_REST.flags.writeable = False  # the zero velocity and acceleration of a point at rest, shared (read only)
+
+
 @dataclass(frozen=True)
 class FixedPoint:
     """A point at rest [m]."""
@@ -119,7 +123,7 @@ class FixedPoint:
         object.__setattr__(self, "position", _vector3(self.position, "FixedPoint.position"))
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self.position, np.zeros(3), np.zeros(3)
+        return self.position, _AT_REST, _AT_REST
 
     def write(self, t: float, out: np.ndarray) -> None:
         """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²]."""
