@@ -48,10 +48,13 @@ class _Snapshot:
     are cut out of the copies afterwards, :data:`SNAPSHOT_CHUNK` steps at a time."""
 
     def __init__(self, roots: list[np.ndarray], places: list[tuple[int, tuple, tuple]]) -> None:
+        """places: per array, its element offset in a row of the copies, shape and strides [bytes]."""
         self.roots = roots
-        self.places = places  # per array: (element offset in a row, shape, strides [bytes])
-        self.rows = np.zeros((SNAPSHOT_CHUNK, sum(r.size for r in roots)))
-        self._row = list(self.rows)  # the rows as views, made once
+        rows = self.rows = np.zeros((SNAPSHOT_CHUNK, sum(r.size for r in roots)))
+        self._row = list(rows)  # the rows as views, made once
+        # each array's values in every row, as one view of the copies (None: an empty array)
+        self.values = [as_strided(rows[:, offset:], (SNAPSHOT_CHUNK, *shape), (rows.strides[0], *strides),
+                                  writeable=False) if np.prod(shape) else None for offset, shape, strides in places]
         self.start = self.stop = 0  # steps start..stop−1 are in rows[0 : stop − start]
 
     @classmethod
@@ -92,11 +95,9 @@ class _Snapshot:
         forget them."""
         count = self.stop - self.start
         if count:
-            rows = self.rows[:count]
-            for dest, (offset, shape, strides) in zip(dests, self.places, strict=True):
-                if dest.size:
-                    dest[self.start:self.stop] = as_strided(rows[:, offset:], (count, *shape),
-                                                            (rows.strides[0], *strides), writeable=False)
+            for dest, values in zip(dests, self.values, strict=True):
+                if values is not None:
+                    dest[self.start:self.stop] = values[:count]
         self.start = self.stop
 
 
