@@ -4,7 +4,8 @@ Builds the spiral scenario (default: compiled closed form, no tissue; ``--tissue
 CLI's default 300 N/m, 5 N s/m), runs the calls of :func:`rcmqp.runtime.loop.run_loop`'s body for
 ``--steps`` steps with a clock read between the parts, and prints the median and p99 of each part
 [µs]; then times MuJoCo's ``mj_step`` alone on the simulated (bare) model and on the drawn scenes,
-and the whole ``run_loop`` unprofiled, whose real-time factor is what ``rcmqp bench`` reports.
+and the whole ``run_loop`` unprofiled (``--repeat`` times: best and median), whose real-time
+factor is what ``rcmqp bench`` reports.
 Timings are noisy on a shared machine: repeat them, and compare parts measured in the same run.
 """
 
@@ -17,15 +18,14 @@ import mujoco
 import numpy as np
 
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.runtime.controller import _check_state
+from rcmqp.runtime.controller import valid_state
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, _worst_rcm, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.sim.scene import build_scene
 from rcmqp.solvers.registry import make_backend
-from rcmqp.tasks.rcm import RCM
 
-PARTS = ("read", "safety check_state", "controller input guard", "controller backend step", "without gravity",
+PARTS = ("read", "state check (safety layer + controller)", "controller step", "without gravity",
          "safety filter", "write (Simulation.step)", "command_sent", "log record", "task-space monitor",
          "watchdog")
 
@@ -42,8 +42,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
     safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=0.0)
     safety.reset()
     log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
-    rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)]
-    n, backend_step, terms, stack = controller.robot.n, controller.backend.step, controller.terms, controller.stack
+    n, terms = controller.robot.n, controller.terms
     times = np.zeros((steps, len(PARTS)))
     clock = time.perf_counter
     dt = io.dt
@@ -51,27 +50,26 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         c0 = clock()
         q, dq, t = io.read()
         c1 = clock()
-        safety.check_state(q, dq, t)
+        if not valid_state(n, q, dq, t):  # run_loop then asks the safety layer and the controller why
+            raise RuntimeError(f"invalid state at step {k}")
         c2 = clock()
-        _check_state(n, q, dq, t)  # controller(q, dq, t) is the guard, then the backend's step
+        tau = controller.step(q, dq, t)
         c3 = clock()
-        tau = backend_step(terms, stack, q, dq, t)
-        c4 = clock()
         command = controller.torque_without_gravity(tau)
-        c5 = clock()
+        c4 = clock()
         command = safety.filter(command, k, dt, terms.g)
-        c6 = clock()
+        c5 = clock()
         io.write(command)
-        c7 = clock()
+        c6 = clock()
         controller.command_sent(command)
+        c7 = clock()
+        log.record(k, controller, command, c4 - c2, io)
         c8 = clock()
-        log.record(k, controller, command, c5 - c2, io)
+        safety.monitor.check(*log.monitored())
         c9 = clock()
-        safety.check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
+        safety.watch(c5 - c1, c9 - c1, None)
         c10 = clock()
-        safety.watch(c6 - c1, c10 - c1, None)
-        c11 = clock()
-        times[k] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11])
+        times[k] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10])
     return {name: times[:, i] for i, name in enumerate(PARTS)} | {"sum of the parts": times.sum(axis=1)}
 
 
@@ -115,6 +113,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5000, help="profiled steps (from the spiral's start)")
     parser.add_argument("--duration", type=float, default=20.0, help="of the unprofiled whole loop [s]")
     parser.add_argument("--tissue", action="store_true", help="trocar tissue on (300 N/m, 5 N s/m)")
+    parser.add_argument("--repeat", type=int, default=3, help="unprofiled whole-loop runs (best and median)")
     args = parser.parse_args()
     parts = profile_parts(scenario_of(args), args.backend, args.steps)
     print(f"loop parts over {args.steps} spiral steps, {args.backend} [µs]:   median      p99")
@@ -124,9 +123,10 @@ def main() -> None:
     for name, x in mj_variants(scenario_of(args), args.steps).items():
         print(f"  {name:44s} {np.median(x) * 1e6:8.2f} {np.percentile(x, 99) * 1e6:8.2f}")
     whole = scenario_of(args, args.duration)
-    wall = whole_loop(whole, args.backend)
-    print(f"run_loop over {args.duration:g} s, unprofiled: {wall:.3f} s wall, "
-          f"{wall / whole.steps * 1e6:.1f} µs per step, real-time factor {args.duration / wall:.1f}")
+    walls = [whole_loop(whole, args.backend) for _ in range(args.repeat)]
+    for what, wall in (("best", min(walls)), ("median", float(np.median(walls)))):
+        print(f"run_loop over {args.duration:g} s, unprofiled, {what} of {args.repeat}: {wall:.3f} s wall, "
+              f"{wall / whole.steps * 1e6:.1f} µs per step, real-time factor {args.duration / wall:.1f}")
 
 
 if __name__ == "__main__":

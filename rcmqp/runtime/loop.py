@@ -14,11 +14,10 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog, write_json
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
-from rcmqp.tasks.rcm import RCM
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
@@ -133,16 +132,6 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
     return note
 
 
-def _worst_rcm(log: RunLog, rcm_names: list[str], k: int) -> np.ndarray:
-    """The largest RCM residual [m] of step k over every RCM task of the stack (one per tool)."""
-    worst = log.rcm_residual[k]
-    for name in rcm_names[1:]:
-        residual = log.task_errors[name][k]
-        if residual.dot(residual) > worst.dot(worst):
-            worst = residual
-    return worst
-
-
 def run_loop(
     controller: Controller,
     io: RobotIO,
@@ -153,6 +142,9 @@ def run_loop(
     log_path: str | Path | None = None,
 ) -> RunLog:
     """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
+
+    Each state read is checked once (finite, of the controller's shape: the safety layer's and
+    the controller's input checks in one), then ``controller.step`` computes the torque.
 
     Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the controller
     robot's torque and torque-rate limits and ramp-in time :data:`SIMULATION_RAMP_TIME`); its
@@ -179,10 +171,11 @@ def run_loop(
     robot_end = getattr(io, "finish", None) is not None
     bar = tqdm(total=steps, disable=not progress, unit="step", mininterval=0.5, desc="control loop")
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
-    rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)]  # every tool's
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
-    check_state, safe, check_task, watch = safety.check_state, safety.filter, safety.check_task, safety.watch
-    record, terms, without_gravity = log.record, controller.terms, controller.torque_without_gravity
+    finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
+    n, step, command_sent = controller.robot.n, controller.step, controller.command_sent
+    record, monitored = log.record, log.monitored
+    terms, without_gravity = controller.terms, controller.torque_without_gravity
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
@@ -191,23 +184,26 @@ def run_loop(
             q, dq, t = read()
             pending = True
             read_done = clock()
-            reason = check_state(q, dq, t)
-            if reason is not None:
-                raise SafetyStop(reason, k)
+            if not valid_state(n, q, dq, t):  # the usual state passes one check; else the safety layer's
+                reason = finite_state(q, dq, t)  # finite guard, then the controller's input check say why
+                if reason is not None:
+                    raise SafetyStop(reason, k)
+                check_state(n, q, dq, t)
             start = clock()
-            tau = controller(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
+            tau = step(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
             command = without_gravity(tau)
             elapsed = clock() - start
             command = safe(command, k, dt, io.gravity if has_gravity else terms.g)
             write_call = clock()
             write(command)
             pending = False
-            controller.command_sent(command)
+            command_sent(command)
             write_done = clock()
             record(k, controller, command, elapsed, io)
-            reason = check_task(_worst_rcm(log, rcm_names, k), log.p_tip[k])
-            if reason is not None:
-                raise SafetyStop(reason, k)
+            if monitor is not None:  # the task-space monitor on the logged step
+                reason = monitor.check(*monitored())
+                if reason is not None:
+                    raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
                 bar.update(PROGRESS_CHUNK)
             end = clock()
@@ -237,6 +233,7 @@ def run_loop(
         raise
     finally:
         bar.close()
+        log.flush()
     if log_path is not None:
         log.save(log_path)
     return log

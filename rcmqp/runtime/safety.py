@@ -95,11 +95,6 @@ def _all_finite(x: np.ndarray) -> bool:
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
-def _float_array(x) -> np.ndarray:
-    """x as a float64 array (x itself if it is one)."""
-    return x if type(x) is np.ndarray and x.dtype is _FLOAT else np.asarray(x, dtype=float)
-
-
 def _stats_us(samples: list[float]) -> dict[str, float | None]:
     if not samples:
         return {"median_us": None, "p99_us": None, "max_us": None}
@@ -184,6 +179,7 @@ class SafetyLayer:
         if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
         self._neg_tau_max = -self.tau_max
+        self._tau_max_values = self.tau_max.tolist()
         self._shape = self.tau_max.shape
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
@@ -205,6 +201,7 @@ class SafetyLayer:
         self._zeros = np.zeros(self.n)
         self._step_dt: float | None = None  # the rate step tau_rate_max·dt [N m] of the last dt
         self._step = np.zeros(self.n)
+        self._step_values: list[float] = []  # the same as floats
         self.steps = 0
         self.rate_limited_steps = 0
         self.clipped_steps = 0
@@ -226,10 +223,6 @@ class SafetyLayer:
             return f"non-finite robot state (q={q!r}, dq={dq!r}, t={t!r})"
         return None
 
-    def check_task(self, rcm_residual: np.ndarray, tip: np.ndarray) -> str | None:
-        """Reason to stop from the task-space monitor (RCM residual [m], tip position [m]), else None."""
-        return None if self.monitor is None else self.monitor.check(rcm_residual, tip)
-
     def filter(self, command: np.ndarray, k: int, dt: float, gravity: np.ndarray | None = None) -> np.ndarray:
         """The safe version of ``command`` [N m, without gravity] at step ``k`` with period ``dt`` [s].
 
@@ -237,24 +230,43 @@ class SafetyLayer:
         (without sending anything) if the command is not finite or has the wrong shape; the loop
         then runs :meth:`stop_sequence`.
         """
-        command = _float_array(command)
+        if type(command) is not np.ndarray or command.dtype is not _FLOAT:  # as float64 (itself if it is)
+            command = np.asarray(command, dtype=float)
         shape = self._shape
         if command.shape != shape:
             raise SafetyStop(f"command has shape {command.shape}, expected {shape}", k)
-        g = self._zeros if gravity is None else _float_array(gravity)
+        if gravity is None:
+            g = self._zeros
+        else:
+            g = gravity if type(gravity) is np.ndarray and gravity.dtype is _FLOAT else np.asarray(gravity, dtype=float)
+        values, g_values = command.tolist(), g.tolist()
         # one finite test for both in the usual case (as _all_finite), the separate ones to say which
-        if g.shape != shape or not math.isfinite(sum(command.tolist()) + sum(g.tolist())):
+        if g.shape != shape or not math.isfinite(sum(values) + sum(g_values)):
             if not _all_finite(command):
                 raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
             if g.shape != shape or not _all_finite(g):
                 raise SafetyStop(f"non-finite or mis-shaped gravity torque: {g!r}", k)
         scale = 1.0 if self.ramp_time == 0 else self.ramp(k, dt)
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
-        # np.minimum(np.maximum(x, low), high) is np.clip for finite x, without clip's wrapper cost
-        bounded = np.minimum(np.maximum(scaled, self._neg_tau_max - g), self.tau_max - g)
         if dt != self._step_dt:
             self._step, self._step_dt = self.tau_rate_max * dt, dt
+            self._step_values = self._step.tolist()
         previous, step = self.previous, self._step
+        # the usual step binds no limit: each joint within its torque bounds and its rate step, the
+        # same float tests as the clips below (which then return the command itself, bit for bit),
+        # on Python floats: cheaper than eight ufunc calls on 7-vectors
+        if scale != 1.0:
+            values = scaled.tolist()
+        for x, g_i, tau_max, p, s in zip(values, g_values, self._tau_max_values, previous.tolist(),
+                                         self._step_values, strict=True):
+            if not (-tau_max - g_i <= x <= tau_max - g_i and p - s <= x <= p + s):
+                break
+        else:
+            self.previous = scaled.copy()
+            self.steps += 1
+            return self.previous.copy()
+        # np.minimum(np.maximum(x, low), high) is np.clip for finite x, without clip's wrapper cost
+        bounded = np.minimum(np.maximum(scaled, self._neg_tau_max - g), self.tau_max - g)
         limited = np.minimum(np.maximum(bounded, previous - step), previous + step)
         # the same bytes are the same numbers (only where they differ does the comparison decide)
         if bounded.tobytes() != scaled.tobytes() and (bounded != scaled).any():
