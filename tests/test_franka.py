@@ -134,8 +134,8 @@ class Disturbed:
     def __getattr__(self, name):
         return getattr(self._controller, name)
 
-    def step(self, q, dq, t):  # what run_loop calls, after its state check
-        tau = self._controller.step(q, dq, t) + self.extra(self.k)
+    def step_unchecked(self, q, dq, t):  # what run_loop calls, after its state check
+        tau = self._controller.step_unchecked(q, dq, t) + self.extra(self.k)
         self.k += 1
         return tau
 

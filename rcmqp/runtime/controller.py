@@ -95,7 +95,7 @@ class Controller:
         check_state(self._n, q, dq, t)
         return self.backend.step(self.terms, self.stack, q, dq, t)
 
-    def step(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+    def step_unchecked(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """:meth:`__call__` without its input check, for a caller that has checked (q, dq, t) with
         :func:`check_state` itself (the control loop checks each state once)."""
         return self.backend.step(self.terms, self.stack, q, dq, t)

@@ -144,7 +144,7 @@ def run_loop(
     """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
 
     Each state read is checked once (finite, of the controller's shape: the safety layer's and
-    the controller's input checks in one), then ``controller.step`` computes the torque.
+    the controller's input checks in one), then ``controller.step_unchecked`` computes the torque.
 
     Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the controller
     robot's torque and torque-rate limits and ramp-in time :data:`SIMULATION_RAMP_TIME`); its
@@ -173,7 +173,7 @@ def run_loop(
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
-    n, step, command_sent = controller.robot.n, controller.step, controller.command_sent
+    n, step, command_sent = controller.robot.n, controller.step_unchecked, controller.command_sent
     record, monitored = log.record, log.monitored
     terms, without_gravity = controller.terms, controller.torque_without_gravity
     k = 0
