@@ -187,8 +187,7 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
     finite = values[np.isfinite(values)]
     low = max(finite.min(), 1e-6) if finite.size else 1e-6
     norm = LogNorm(vmin=low, vmax=max(finite.max() if finite.size else 1e-5, 1.01 * low))
-    cmap = matplotlib.colormaps["viridis"].copy()
-    cmap.set_bad("lightgrey")
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="lightgrey")
     image = ax.imshow(np.ma.masked_invalid(values), cmap=cmap, norm=norm, aspect="auto")
     for (i, j), r in cells.items():
         if r["stable"]:
