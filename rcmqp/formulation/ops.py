@@ -74,6 +74,13 @@ class NumpyOps:
         return np.array([0.0, -z, y, z, 0.0, -x, -y, x, 0.0]).reshape(3, 3)
 
     @staticmethod
+    def shift(d: Any) -> np.ndarray:
+        """[I [d]×] (3,6): a frame's (v, ω) to v + d × ω, the velocity of the point at −d from it."""
+        x, y, z = d.tolist()
+        return np.array([1.0, 0.0, 0.0, 0.0, -z, y, 0.0, 1.0, 0.0, z, 0.0, -x, 0.0, 0.0, 1.0, -y, x, 0.0]
+                        ).reshape(3, 6)
+
+    @staticmethod
     def cross(a: Any, b: Any) -> np.ndarray:
         ax, ay, az = a.tolist()
         bx, by, bz = b.tolist()
@@ -183,6 +190,10 @@ class CasadiOps:
     @staticmethod
     def skew(d: Any) -> ca.SX:
         return ca.vertcat(ca.horzcat(0, -d[2], d[1]), ca.horzcat(d[2], 0, -d[0]), ca.horzcat(-d[1], d[0], 0))
+
+    @staticmethod
+    def shift(d: Any) -> ca.SX:
+        return ca.horzcat(ca.SX.eye(3), CasadiOps.skew(d))
 
     @staticmethod
     def cross(a: Any, b: Any) -> ca.SX:

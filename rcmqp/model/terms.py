@@ -32,7 +32,8 @@ class ModelTerms:
 
     Frames are registered once with :meth:`require` (by tasks, when a stack is bound). After
     :meth:`update`, M, Minv, h and g are views of this object's pinocchio Data (overwritten by the
-    next update, as the compiled backends' views are); the frames are new arrays each step.
+    next update, as the compiled backends' views are), and so are the frames' rotation and position;
+    their Jacobian, velocity and drift are new arrays each step.
     """
 
     def __init__(self, robot: RobotModel, dt: float = 1e-3) -> None:
@@ -42,6 +43,7 @@ class ModelTerms:
         self.model = robot.model
         self.data = robot.model.createData()
         self._frames: dict[int, FrameState] = {}
+        self._placements: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         n = robot.n
         self.q = np.zeros(n)
         self.dq = np.zeros(n)
@@ -56,6 +58,8 @@ class ModelTerms:
         """Register a frame to evaluate each step; returns its id."""
         fid = self.robot.frame_id(frame)
         self._frames.setdefault(fid, None)
+        placement = self.data.oMf[fid]
+        self._placements[fid] = (placement.rotation, placement.translation)  # views of Data
         return fid
 
     def sibling(self) -> ModelTerms:
@@ -81,7 +85,7 @@ class ModelTerms:
 
         One computeAllTerms pass gives M, h = C q̇ + g and g (pinocchio fills data.g in the same
         pass); M⁻¹ comes from the Cholesky factor of that M (both triangles). Only registered
-        frames are placed.
+        frames are read.
         """
         model, data = self.model, self.data
         self.q, self.dq, self.t = q, dq, t
@@ -89,11 +93,11 @@ class ModelTerms:
         # classical accelerations below are the drift terms J̇q̇ (checked in tests).
         pin.computeAllTerms(model, data, q, dq)
         self.M, self.Minv, self.h, self.g = self._data_views
-        frames = self._frames
+        pin.updateFramePlacements(model, data)  # into data.oMf: the frames' rotation and position
+        frames, placements = self._frames, self._placements
         for fid in frames:
-            # [R p] as a new column-major (3,4) array: columns of R (and p) are contiguous
-            placement = np.asfortranarray(pin.updateFramePlacement(model, data, fid).homogeneous[:3])
-            frames[fid] = FrameState(placement[:3, :3], placement[:3, 3], pin.getFrameJacobian(model, data, fid, LWA),
+            rotation, position = placements[fid]
+            frames[fid] = FrameState(rotation, position, pin.getFrameJacobian(model, data, fid, LWA),
                                      pin.getFrameVelocity(model, data, fid, LWA).vector,
                                      pin.getFrameClassicalAcceleration(model, data, fid, LWA).vector)
         pin.cholesky.decompose(model, data)

@@ -18,19 +18,21 @@ def rcm_rows(ops, frame: FrameState, dq: Any, p_c: Any, v_c: Any, a_c: Any) -> t
     """Jacobian (2,n), bias (2,), residual x_c (2,) [m] and its rate (2,) [m/s] of the 2D RCM residual
     x_c = B_rᵀ (p_r − p_c) of a trocar at p_c, ṗ_c, p̈_c (B_r: the first two axes of the r-frame).
 
-    J_c = B_rᵀ (J_p + [d]× J_ω), b_c = B_rᵀ (a⁰ − p̈_c − α⁰ × d − 2 ω × (v_r − ṗ_c) + ω × (ω × d)),
-    d = p_r − p_c, with the frame's drift (a⁰, α⁰) at q̈ = 0.
+    J_c = B_rᵀ S J, b_c = B_rᵀ (S a⁰ − p̈_c + (v_p + v_r − 2 ṗ_c) × ω), with d = p_r − p_c,
+    S = [I [d]×] (a frame motion to the motion of the body point at the trocar), v_p = S v the
+    velocity of that point and (a⁰, α⁰) the frame's drift at q̈ = 0 (the same as
+    B_rᵀ (a⁰ − p̈_c − α⁰ × d − 2 ω × (v_r − ṗ_c) + ω × (ω × d))); ẋ_c = B_rᵀ (v_p − ṗ_c).
     """
+    matmul, velocity = ops.matmul, frame.velocity
     bt = frame.rotation[:, :2].T
     d = frame.position - p_c
-    skew_d = ops.skew(d)
-    matmul, jacobian, velocity, drift = ops.matmul, frame.jacobian, frame.velocity, frame.drift
-    jac = matmul(bt, jacobian[:3, :] + matmul(skew_d, jacobian[3:, :]))
-    w = velocity[3:]
-    rotating = ops.cross(w, ops.cross(w, d) - 2.0 * (velocity[:3] - v_c))  # ω × (ω × d) − 2 ω × (v_r − ṗ_c)
-    bias = matmul(bt, drift[:3] - a_c + matmul(skew_d, drift[3:]) + rotating)
+    shift = ops.shift(d)
+    jac = matmul(matmul(bt, shift), frame.jacobian)
+    v_point = matmul(shift, velocity)
+    rotating = ops.cross(v_point + velocity[:3] - 2.0 * v_c, velocity[3:])
+    bias = matmul(bt, matmul(shift, frame.drift) - a_c + rotating)
     error = matmul(bt, d)
-    error_rate = matmul(jac, dq) - matmul(bt, v_c)
+    error_rate = matmul(bt, v_point - v_c)
     return jac, bias, error, error_rate
 
 
