@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,11 @@ class ModelTerms:
 
     def frame(self, fid: int) -> FrameState:
         return self._frames[fid]
+
+    def frames(self, fids: Sequence[int]) -> list[FrameState]:
+        """The frames of ids ``fids``, in order."""
+        frames = self._frames
+        return [frames[i] for i in fids]
 
     def adopt(self, q: np.ndarray, dq: np.ndarray, t: float, data_views: dict, frames: dict[int, FrameState]) -> None:
         """Take a step evaluated elsewhere (a compiled backend): the state, M, M⁻¹, h, g as views of

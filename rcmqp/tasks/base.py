@@ -15,6 +15,7 @@ backends trace it into one casadi Function. Writing a task:
 
 from __future__ import annotations
 
+import operator
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -79,10 +80,9 @@ def pd_force(kp: Any, kd: Any, error: Any, error_rate: Any) -> Any:
 
 def cached_concat(owner: object, arrays: tuple[np.ndarray, ...]) -> np.ndarray:
     """np.concatenate(arrays), cached on ``owner`` until one of the arrays is replaced."""
-    key = tuple(map(id, arrays))
-    cache = getattr(owner, "_parameter_cache", None)
-    if cache is None or cache[0] != key:
-        cache = (key, np.concatenate(arrays), arrays)  # keep the arrays alive: their ids stay unique
+    cache = owner.__dict__.get("_parameter_cache")
+    if cache is None or len(arrays) != len(cache[0]) or not all(map(operator.is_, arrays, cache[0])):
+        cache = (arrays, np.concatenate(arrays))
         owner._parameter_cache = cache  # type: ignore[attr-defined]
     return cache[1]
 
@@ -220,7 +220,7 @@ class RowTask(Task):
 
     def evaluate(self, terms: ModelTerms, ops) -> tuple[TaskRows | None, BoundRows | None]:
         """Rows and bounds at ``terms``' state, with numpy (the per-step numpy path)."""
-        frames = [terms.frame(i) for i in self.frame_ids]
+        frames = terms.frames(self.frame_ids)
         signal, params = self.signal(terms.t), self.parameters()
         rows = self.rows(ops, frames, terms.q, terms.dq, signal, params) if self.size else None
         bounds = (self.bounds(ops, frames, terms.q, terms.dq, signal, params, terms.dt)

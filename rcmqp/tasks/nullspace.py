@@ -13,7 +13,7 @@ from rcmqp.tasks.base import Task, cached_concat, gains
 
 def posture_torque(q: Any, dq: Any, kp: Any, kd: Any, q_ref: Any) -> Any:
     """τ_0 = −K_n,D q̇ − K_n,P (q − q_ref) [N m]."""
-    return -(kd * dq + kp * (q - q_ref))
+    return kp * (q_ref - q) - kd * dq
 
 
 class NullSpaceImpedance(Task):

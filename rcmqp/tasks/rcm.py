@@ -14,25 +14,25 @@ from rcmqp.tasks.base import PointSignal, RowTask, TaskRows, gains, pd_force
 PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
-def rcm_rows(ops, frame: FrameState, dq: Any, p_c: Any, v_c: Any, a_c: Any) -> tuple[Any, Any, Any, Any]:
+def rcm_rows(ops, frame: FrameState, p_c: Any, v_c: Any, a_c: Any) -> tuple[Any, Any, Any, Any]:
     """Jacobian (2,n), bias (2,), residual x_c (2,) [m] and its rate (2,) [m/s] of the 2D RCM residual
     x_c = B_rᵀ (p_r − p_c) of a trocar at p_c, ṗ_c, p̈_c (B_r: the first two axes of the r-frame).
 
-    J_c = B_rᵀ S J, b_c = B_rᵀ (S a⁰ − p̈_c + (v_p + v_r − 2 ṗ_c) × ω), with d = p_r − p_c,
-    S = [I [d]×] (a frame motion to the motion of the body point at the trocar), v_p = S v the
-    velocity of that point and (a⁰, α⁰) the frame's drift at q̈ = 0 (the same as
-    B_rᵀ (a⁰ − p̈_c − α⁰ × d − 2 ω × (v_r − ṗ_c) + ω × (ω × d))); ẋ_c = B_rᵀ (v_p − ṗ_c).
+    J_c = B_rᵀ S J, b_c = B_rᵀ (S a⁰ − p̈_c + (u + v_r − ṗ_c) × ω), ẋ_c = B_rᵀ u, with d = p_r − p_c,
+    S = [I [d]×] (a frame motion to the motion of the body point at the trocar), u = S v − ṗ_c the
+    velocity of that point relative to the trocar and (a⁰, α⁰) the frame's drift at q̈ = 0 (the
+    same as B_rᵀ (a⁰ − p̈_c − α⁰ × d − 2 ω × (v_r − ṗ_c) + ω × (ω × d))).
     """
     matmul, velocity = ops.matmul, frame.velocity
     bt = frame.rotation[:, :2].T
     d = frame.position - p_c
     shift = ops.shift(d)
     jac = matmul(matmul(bt, shift), frame.jacobian)
-    v_point = matmul(shift, velocity)
-    rotating = ops.cross(v_point + velocity[:3] - 2.0 * v_c, velocity[3:])
+    relative = matmul(shift, velocity) - v_c
+    rotating = ops.cross(relative + (velocity[:3] - v_c), velocity[3:])
     bias = matmul(bt, matmul(shift, frame.drift) - a_c + rotating)
     error = matmul(bt, d)
-    error_rate = matmul(bt, v_point - v_c)
+    error_rate = matmul(bt, relative)
     return jac, bias, error, error_rate
 
 
@@ -71,14 +71,14 @@ class RCM(RowTask):
         self.frame = frame
         self.frames = (frame,)
         self.feed_forward = feed_forward
-        self._last_trocar: tuple[float, np.ndarray] | None = None
-        """(t [s], p_c [m]) of the last :meth:`signal` evaluation, for logging without re-evaluating."""
+        self._signal_time: list[float | None] = [None]
+        """t [s] of the last :meth:`signal` evaluation (its p_c is logged without re-evaluating); a
+        list, so that the per-step write is no attribute assignment (see :class:`Task`)."""
 
     def trocar_position(self, t: float) -> np.ndarray:
         """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else evaluated."""
-        last = self._last_trocar
-        if last is not None and last[0] == t:
-            return last[1]
+        if self._signal_time[0] == t:
+            return self._signal.out[:3]
         return self.trocar_state(t)[0]
 
     def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,7 +90,7 @@ class RCM(RowTask):
         s = self._signal(t)
         if not self.feed_forward:
             s[3:] = 0.0
-        self._last_trocar = (t, s[:3])  # private: a per-step cache, not a parameter
+        self._signal_time[0] = t
         return s
 
     def signal_expression(self, ops, t: Any) -> Any:
@@ -102,7 +102,7 @@ class RCM(RowTask):
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         m = self.size
         kp, kd = params[:m], params[m:2 * m]
-        jac, bias, error, error_rate = rcm_rows(ops, frames[0], dq, signal[:3], signal[3:6], signal[6:9])
+        jac, bias, error, error_rate = rcm_rows(ops, frames[0], signal[:3], signal[3:6], signal[6:9])
         if m == 3:
             jac = ops.vstack([jac, ops.zeros(1, jac.shape[1])])
             bias, error, error_rate = (ops.concat([x, ops.zeros(1)]) for x in (bias, error, error_rate))

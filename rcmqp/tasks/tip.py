@@ -57,7 +57,8 @@ class FramePosition(RowTask):
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         f, m, axes = frames[0], self.size, self._index
         kp, kd = params[:m], params[m:2 * m]
-        p_d, v_d, a_d = (signal[index] for index in self._signal_index)
+        positions, velocities, accelerations = self._signal_index
+        p_d, v_d, a_d = signal[positions], signal[velocities], signal[accelerations]
         error, error_rate = f.position[axes] - p_d, f.velocity[axes] - v_d
         return TaskRows(f.jacobian[axes, :], f.drift[axes], a_d, pd_force(kp, kd, error, error_rate), error, error_rate)
 
