@@ -27,7 +27,7 @@ def rcm_rows(ops, frame: FrameState, p_c: Any, v_c: Any, a_c: Any) -> tuple[Any,
     bt = frame.rotation[:, :2].T
     d = frame.position - p_c
     shift = ops.shift(d)
-    jac = matmul(matmul(bt, shift), frame.jacobian)
+    jac = matmul(bt, matmul(shift, frame.jacobian))  # the trocar point's Jacobian S J, then its lateral rows
     relative = matmul(shift, velocity) - v_c
     rotating = ops.cross(relative + (velocity[:3] - v_c), velocity[3:])
     bias = matmul(bt, matmul(shift, frame.drift) - a_c + rotating)
