@@ -87,3 +87,15 @@ def test_scalar_inverse_agrees_with_the_traced_one(log_value, log_scale):
     traced, traced_ill = _casadi(lambda m: CASADI.spd_inverse(m, scale, ILL_CONDITIONED, MAX_DAMPING), matrix)
     assert ill == bool(traced_ill) == (matrix.item() < ILL_CONDITIONED * scale)
     np.testing.assert_allclose(inverse, traced, rtol=1e-14)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_shift_moves_a_frame_motion_to_a_point(seed):
+    """[I [d]×] (v, ω) = v + d × ω, the velocity of the body point at −d from the frame, in both
+    namespaces."""
+    rng = np.random.default_rng(seed)
+    d, motion = rng.standard_normal(3), rng.standard_normal(6)
+    expected = motion[:3] + np.cross(d, motion[3:])
+    np.testing.assert_allclose(NUMPY.shift(d) @ motion, expected, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(_casadi(CASADI.shift, d)[0] @ motion, expected, rtol=0, atol=1e-14)
