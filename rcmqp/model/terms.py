@@ -18,7 +18,9 @@ class FrameState:
     """A frame at the current state, all in world-aligned axes.
 
     rotation (3,3); position [m] (3,); jacobian (6,n) linear rows first; velocity (6,) [m/s, rad/s];
-    drift (6,): classical acceleration at zero joint acceleration [m/s^2, rad/s^2].
+    drift (6,): classical acceleration at zero joint acceleration [m/s^2, rad/s^2]. From
+    :meth:`ModelTerms.update`, rotation and position are views of its pinocchio Data (the next
+    update overwrites them: copy what must outlive the step).
     """
 
     rotation: np.ndarray
