@@ -66,3 +66,24 @@ def test_traced_formula_equals_the_numerical_one(traj):
     for time in (-1.0, 0.0, 1e-9, 2.5, 4.0, 4.0 + 1e-12, 9.3, 16.0, 19.9, 20.0, 23.0):
         expected = np.concatenate(traj(time))
         np.testing.assert_allclose(np.array(traced(time)).ravel(), expected, rtol=1e-15, atol=1e-15)
+
+
+def test_trajectories_own_their_points():
+    """A point given to a trajectory is copied: changing (or freeing, for a view of pinocchio's
+    Data) the caller's array later does not move the trajectory."""
+    start = np.array([0.3, 0.0, 0.4])
+    trajectories = (FixedPoint(start), SinusoidalPoint(start, 0.01, 0.5), Spiral(start, 0.01, 0.0, 1.0))
+    before = [traj(0.7)[0].copy() for traj in trajectories]
+    start[:] = 9.0
+    for traj, p in zip(trajectories, before, strict=True):
+        np.testing.assert_array_equal(traj(0.7)[0], p)
+
+
+def test_scenario_points_outlive_their_model_terms():
+    """The scenario's initial tool points are own arrays, not views of a model's Data that is
+    gone once the call returns."""
+    from rcmqp.app.scenarios import SpiralScenario
+
+    scenario = SpiralScenario()
+    for p in scenario.initial_points(scenario.robot()):
+        assert p.flags.owndata

@@ -113,7 +113,8 @@ class SpiralScenario:
         terms = ModelTerms(robot)
         ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
         terms.update(self.q0, np.zeros(robot.n), 0.0)
-        return terms.frame(ref).position, terms.frame(tip).position, terms.frame(ref).rotation
+        # copies: the frames are views of this local Data, which goes with it
+        return terms.frame(ref).position.copy(), terms.frame(tip).position.copy(), terms.frame(ref).rotation.copy()
 
     def trocar_center(self, robot: RobotModel) -> np.ndarray:
         p_r, p_t, rotation = self._initial_frames(robot)

@@ -19,7 +19,9 @@ from rcmqp.formulation.ops import FLOATS
 
 
 def _vector3(value: np.ndarray, name: str) -> np.ndarray:
-    value = np.asarray(value, dtype=float)
+    """An own copy of a finite 3-vector (a caller's array, e.g. a view of pinocchio's Data, may
+    change or be freed after the trajectory is built)."""
+    value = np.array(value, dtype=float)
     if value.shape != (3,) or not np.all(np.isfinite(value)):
         raise InvalidInputError(f"{name} must be a finite 3-vector, got {value!r}")
     return value

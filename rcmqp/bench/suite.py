@@ -288,7 +288,7 @@ def bench_stack(platform: Platform, scenario: SpiralScenario, elbow: bool = Fals
     terms.update(platform.q0, np.zeros(platform.n), 0.0)
     trocars, references, elbows = {}, {}, []
     for a in platform.arms:
-        ref, tip, link4 = (terms.frame(i).position for i in frames[a.name])
+        ref, tip, link4 = (terms.frame(i).position.copy() for i in frames[a.name])  # views of terms' Data
         trocars[a.name] = FixedPoint(tip + scenario.alpha * (ref - tip))
         references[a.name] = Spiral(tip, scenario.radius, scenario.pitch, scenario.turns,
                                     profile=TrapezoidalProfile(scenario.duration))

@@ -36,7 +36,8 @@ class ModelTerms:
     Frames are registered once with :meth:`require` (by tasks, when a stack is bound). After
     :meth:`update`, M, Minv, h and g are views of this object's pinocchio Data (overwritten by the
     next update, as the compiled backends' views are), and so are the frames' rotation and position;
-    their Jacobian, velocity and drift are new arrays each step.
+    their Jacobian, velocity and drift are new arrays each step. The views do not keep the Data
+    alive: copy what must outlive this object or its next update.
     """
 
     def __init__(self, robot: RobotModel, dt: float = 1e-3) -> None:
