@@ -443,24 +443,30 @@ BOUNDED = [("qp", "daqp"), ("qp", "clarabel"), ("qp", "piqp"), ("qp", "proxqp"),
 
 
 @pytest.mark.parametrize(("name", "solver"), BOUNDED, ids=[s or n for n, s in BOUNDED])
-def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver):
+def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, monkeypatch):
     """A stage before the relaxed one may use half of what is left of 90 % of the budget, the
     relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap).
     A long budget (0.2 s), so that a loaded machine cannot leave a stage no time at all."""
+    import qpsolvers
+
     budget = 0.2
     be = backend(name, solver, robot, torque_limit_scale=0.3, time_budget=budget)
     assert be.bounded_solve
-    seen = []
+    seen, handed = [], []
     solve_qp = be._solve_qp
+    solve_problem = qpsolvers.solve_problem
 
     def recording(form):
         seen.append((form.stage, be.solve_time_limit))
-        x = solve_qp(form)
-        if "time_limit" in getattr(be, "solver_options", {}) and solver != "osqp":
-            assert be.solver_options["time_limit"] == max(be.solve_time_limit, 1e-6)
-        return x
+        return solve_qp(form)
+
+    def handing(problem, solver, **options):
+        handed.append((options.get("time_limit"), be.solve_time_limit))
+        return solve_problem(problem, solver=solver, **options)
 
     be._solve_qp = recording
+    monkeypatch.setattr(qpsolvers, "solve_problem", handing)
+
     for seed in range(4):
         q, dq, trocar, target = random_state(robot, terms, 40 + seed)
         controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)(q, dq, 0.0)
@@ -468,6 +474,10 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver):
     for stage, limit in seen:
         share = 1.0 if stage == "relaxed" else STAGE_SHARE
         assert 0.0 < limit <= share * (1.0 - FINISH_SHARE) * budget
+    if solver in ("clarabel", "daqp"):  # the solver itself is handed the stage's time
+        assert len(handed) == len(seen)
+        for time_limit, limit in handed:
+            assert time_limit == max(limit, 1e-6)
 
 
 @pytest.mark.parametrize(("name", "solver"), [("proxsuite", None), ("qp", "piqp"), ("qp", "proxqp")],
