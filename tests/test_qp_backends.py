@@ -445,8 +445,9 @@ BOUNDED = [("qp", "daqp"), ("qp", "clarabel"), ("qp", "piqp"), ("qp", "proxqp"),
 @pytest.mark.parametrize(("name", "solver"), BOUNDED, ids=[s or n for n, s in BOUNDED])
 def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, monkeypatch):
     """A stage before the relaxed one may use half of what is left of 90 % of the budget, the
-    relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap).
-    A long budget (0.2 s), so that a loaded machine cannot leave a stage no time at all."""
+    relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap; a
+    time limit less the part of the call outside the solver's clock). A long budget (0.2 s), so
+    that a loaded machine cannot leave a stage no time at all."""
     import qpsolvers
 
     budget = 0.2
@@ -461,7 +462,7 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, mon
         return solve_qp(form)
 
     def handing(problem, solver, **options):
-        handed.append((options.get("time_limit"), be.solve_time_limit))
+        handed.append((options.get("time_limit"), be.solve_time_limit, be._overhead))
         return solve_problem(problem, solver=solver, **options)
 
     be._solve_qp = recording
@@ -474,10 +475,30 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, mon
     for stage, limit in seen:
         share = 1.0 if stage == "relaxed" else STAGE_SHARE
         assert 0.0 < limit <= share * (1.0 - FINISH_SHARE) * budget
-    if solver in ("clarabel", "daqp"):  # the solver itself is handed the stage's time
+    if solver in ("clarabel", "daqp"):  # the solver is handed the stage's time less its call's own overhead
         assert len(handed) == len(seen)
-        for time_limit, limit in handed:
-            assert time_limit == max(limit, 1e-6)
+        for time_limit, limit, overhead in handed:
+            assert time_limit == max(limit - overhead, 1e-6)
+        # building the solver's problem, qpsolvers' checks: measured from the first call on
+        assert all(overhead > 0.0 for _, _, overhead in handed[1:]) and be._overhead < budget
+
+
+def test_a_stage_shorter_than_the_solvers_setup_is_not_started(robot, terms, monkeypatch):
+    """When building clarabel's problem alone took longer than a stage may last, the stage ends
+    at once (out of time: the fallback) instead of overrunning, and the solver is not called."""
+    import qpsolvers
+
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    be = backend("qp", "clarabel", robot, time_budget=0.05)  # a first call's warm-up fits
+    ctrl = controller(robot, q, trocar, target, be)
+    ctrl(q, dq, 0.0)
+    assert not be.status.startswith("fallback")
+    calls = []
+    monkeypatch.setattr(qpsolvers, "solve_problem", lambda *a, **k: calls.append(1))
+    be._overhead = 0.05  # as if its setup had taken the whole budget
+    tau = ctrl(q, dq, 1e-3)
+    assert be.status == "fallback:time" and not calls
+    assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
 
 
 @pytest.mark.parametrize(("name", "solver"), [("proxsuite", None), ("qp", "piqp"), ("qp", "proxqp")],

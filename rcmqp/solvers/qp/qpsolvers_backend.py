@@ -114,6 +114,8 @@ class QpsolversBackend(QPBackend):
         self.bounded_solve = solver in TIME_LIMIT or solver in ITERATION_CAP
         self._max_iter = self.solver_options.get("max_iter")
         self._solve_time = SolveTimeModel()
+        self._overhead = 0.0
+        """Time [s] of a solver call outside its own time limit (:meth:`_note_overhead`)."""
         self._layouts: dict[bytes, _Layout] = {}
         self._masks = np.zeros(0, dtype=bool)
 
@@ -194,14 +196,20 @@ class QpsolversBackend(QPBackend):
             lay.h[j:k] = form.ub[lay.box_hi]
             lay.h[k:] = -form.lb[lay.box_lo]
         problem = lay.problem
+        timed = self.solver in TIME_LIMIT
+        if timed and self.solve_time_limit <= self._overhead:
+            self.timed_out = True  # building the solver's problem alone would take the stage's time
+            return None
+        start, cpu_start = time.perf_counter(), time.thread_time()
         if self.solver in SPARSE_SOLVERS:
             G = None if lay.G is None else sp.csc_matrix(lay.G)
             problem = qpsolvers.Problem(sp.csc_matrix(form.H), form.g, G, lay.h, sp.csc_matrix(lay.A), lay.b,
                                         lay.lb, lay.ub)
         options = self._stage_options.get(form.stage, self.solver_options)
         capped = self._limit_solve(options)
-        start, cpu_start = time.perf_counter(), time.thread_time()
         solution = qpsolvers.solve_problem(problem, solver=self.solver, **options)
+        if timed:
+            self._note_overhead(time.perf_counter() - start, solution.solve_time)
         if self.solver in ITERATION_CAP:
             done = getattr(solution.extras.get("info"), ITERATION_CAP[self.solver], 0)
             self._solve_time.add(int(done), time.thread_time() - cpu_start)
@@ -212,13 +220,19 @@ class QpsolversBackend(QPBackend):
             return None
         return np.asarray(solution.x, dtype=float)
 
+    def _note_overhead(self, call_time: float, solver_time: float | None) -> None:
+        """Track the part of a call [s] outside the solver's own time limit (building its problem:
+        for clarabel 0.2-0.6 ms): the largest recent one, forgotten by 2 % per call."""
+        if solver_time is not None:
+            self._overhead = max(0.98 * self._overhead, call_time - solver_time)
+
     def _limit_solve(self, options: dict) -> bool:
         """Set the solver's time limit or iteration cap in ``options`` from :attr:`solve_time_limit`;
         True if the budget (not the configured ``max_iter``) sets the iteration cap."""
         limit = self.solve_time_limit
         if self.solver in TIME_LIMIT:
             if np.isfinite(limit):
-                options["time_limit"] = max(limit, 1e-6)
+                options["time_limit"] = max(limit - self._overhead, 1e-6)
             else:
                 options.pop("time_limit", None)
         elif self.solver in ITERATION_CAP and self._max_iter is not None:
