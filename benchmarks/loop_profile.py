@@ -53,7 +53,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         if not valid_state(n, q, dq, t):  # run_loop then asks the safety layer and the controller why
             raise RuntimeError(f"invalid state at step {k}")
         c2 = clock()
-        tau = controller.step(q, dq, t)
+        tau = controller.step_unchecked(q, dq, t)
         c3 = clock()
         command = controller.torque_without_gravity(tau)
         c4 = clock()

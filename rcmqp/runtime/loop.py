@@ -55,6 +55,12 @@ class SimulatedRobot:
     def __init__(self, simulation: Simulation) -> None:
         self.simulation = simulation
         self.dt = simulation.dt
+        # unless a subclass extends them, read and write are the simulation's own methods (one
+        # Python call less each at 1 kHz)
+        if type(self).read is SimulatedRobot.read:
+            self.read = simulation.state
+        if type(self).write is SimulatedRobot.write:
+            self.write = simulation.step
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         return self.simulation.state()

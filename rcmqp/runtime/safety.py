@@ -180,6 +180,7 @@ class SafetyLayer:
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
         self._neg_tau_max = -self.tau_max
         self._tau_max_values = self.tau_max.tolist()
+        self._neg_tau_max_values = self._neg_tau_max.tolist()
         self._shape = self.tau_max.shape
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
@@ -257,9 +258,9 @@ class SafetyLayer:
         # on Python floats: cheaper than eight ufunc calls on 7-vectors
         if scale != 1.0:
             values = scaled.tolist()
-        for x, g_i, tau_max, p, s in zip(values, g_values, self._tau_max_values, previous.tolist(),
-                                         self._step_values, strict=True):
-            if not (-tau_max - g_i <= x <= tau_max - g_i and p - s <= x <= p + s):
+        for x, g_i, low, high, p, s in zip(values, g_values, self._neg_tau_max_values, self._tau_max_values,
+                                           previous.tolist(), self._step_values, strict=True):
+            if not (low - g_i <= x <= high - g_i and p - s <= x <= p + s):
                 break
         else:
             self.previous = scaled.copy()

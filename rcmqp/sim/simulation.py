@@ -120,7 +120,7 @@ class Simulation:
 
     def state(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Joint positions [rad], velocities [rad/s] (copies) and time [s]."""
-        return self._qpos.copy(), self._qvel.copy(), float(self.data.time)
+        return self._qpos.copy(), self._qvel.copy(), self.data.time  # MjData.time is a Python float
 
     def _place_trocars(self, t: float) -> None:
         """Move the trocar bodies to their trajectories at t [s]; keeps (p, v) of each in
@@ -129,7 +129,7 @@ class Simulation:
         states.clear()
         for trajectory, row in self._placements:
             p, v, _ = trajectory(t)
-            row[:] = p
+            row[...] = p  # (an Ellipsis index is the cheapest whole-array assignment)
             states.append((p, v))
 
     def step(self, command: np.ndarray) -> None:
@@ -137,9 +137,11 @@ class Simulation:
         if command.shape != self._shape or not _finite(command):
             raise InvalidInputError(f"simulation command must be a finite ({self.robot.n},) array, got {command!r}")
         model, data = self.model, self.data
-        self._place_trocars(data.time)
-        self._ctrl[:] = command
+        self._ctrl[...] = command
         if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
+            t = data.time
+            for trajectory, row in self._placements:  # (as _place_trocars, without the tissue's states)
+                row[...] = trajectory(t)[0]
             if self._forces_added:
                 self._qfrc.fill(0.0)
                 self._forces_added = False
@@ -147,6 +149,7 @@ class Simulation:
             return
         # the tissue and disturbances read the current kinematics: mj_step1 computes them (and
         # the velocity terms), mj_step2 the forces and the Euler step — together exactly mj_step
+        self._place_trocars(data.time)
         self._qfrc.fill(0.0)
         self._forces_added = True
         mujoco.mj_step1(model, data)

@@ -81,8 +81,8 @@ class CompiledStep:
         pin.computeAllTerms(model, data, q, dq)
         pin.cholesky.decompose(model, data)
         pin.cholesky.computeMinv(model, data)  # into data.Minv, which the Function reads
-        self._q[:] = q
-        self._dq[:] = dq
+        self._q[...] = q  # (an Ellipsis index is the cheapest whole-array assignment)
+        self._dq[...] = dq
         self.state[self.n2] = t
         signals = self.signals
         for task, sl in self.signal_tasks:
