@@ -18,6 +18,7 @@ from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
 from rcmqp.solvers.qp.backend import FINISH_SHARE, STAGE_SHARE, STICKY_RETRY, QPBackend, SolveTimeModel
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+from rcmqp.solvers.qp.qpsolvers_backend import OVERHEAD_RANK, OVERHEAD_WINDOW
 from rcmqp.solvers.registry import available_solvers, make_backend
 
 # (backend name, solver, relative tolerance vs the closed form with inactive limits).
@@ -479,8 +480,10 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, mon
         assert len(handed) == len(seen)
         for time_limit, limit, overhead in handed:
             assert time_limit == max(limit - overhead, 1e-6)
-        # building the solver's problem, qpsolvers' checks: measured from the first call on
-        assert all(overhead > 0.0 for _, _, overhead in handed[1:]) and be._overhead < budget
+        # building the solver's problem, qpsolvers' checks: measured from the first calls on (a
+        # high rank of the recent ones: positive once OVERHEAD_RANK calls were measured)
+        assert len(handed) > OVERHEAD_RANK
+        assert all(overhead > 0.0 for _, _, overhead in handed[OVERHEAD_RANK:]) and be._overhead < budget
 
 
 def test_a_stage_shorter_than_the_solvers_setup_is_not_started(robot, terms, monkeypatch):
@@ -495,10 +498,43 @@ def test_a_stage_shorter_than_the_solvers_setup_is_not_started(robot, terms, mon
     assert not be.status.startswith("fallback")
     calls = []
     monkeypatch.setattr(qpsolvers, "solve_problem", lambda *a, **k: calls.append(1))
-    be._overhead = 0.05  # as if its setup had taken the whole budget
+    for _ in range(OVERHEAD_WINDOW):
+        be._note_overhead(0.05, 0.0)  # as if its setup had taken the whole budget, call after call
     tau = ctrl(q, dq, 1e-3)
     assert be.status == "fallback:time" and not calls
     assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
+
+
+def test_one_slow_call_does_not_stop_the_solver_and_skips_end(robot, terms, monkeypatch):
+    """The room a time limit leaves for the call's overhead ignores one slow call (a process
+    preempted once): the next stage runs. Where the overhead recurred until the solver was
+    skipped, the skips end within OVERHEAD_WINDOW stages: the solver is tried again, never
+    skipped for good."""
+    import qpsolvers
+
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    be = backend("qp", "daqp", robot, time_budget=0.05)
+    ctrl = controller(robot, q, trocar, target, be)
+    ctrl(q, dq, 0.0)
+    be._note_overhead(1.0, 0.0)  # one call 1 s outside the solver: 20x the budget
+    ctrl(q, dq, 1e-3)
+    assert not be.status.startswith("fallback") and be._overhead < 0.05
+    for _ in range(OVERHEAD_WINDOW):
+        be._note_overhead(0.05, 0.0)
+    solve_problem, calls = qpsolvers.solve_problem, []
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return solve_problem(*args, **kwargs)
+
+    monkeypatch.setattr(qpsolvers, "solve_problem", counting)
+    statuses = []
+    for k in range(OVERHEAD_WINDOW + 1):
+        ctrl(q, dq, (k + 2) * 1e-3)
+        statuses.append(be.status)
+        if calls:
+            break
+    assert statuses[0] == "fallback:time" and calls, statuses
 
 
 @pytest.mark.parametrize(("name", "solver"), [("proxsuite", None), ("qp", "piqp"), ("qp", "proxqp")],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +50,11 @@ ITERATION_CAP = {"piqp": "iter", "proxqp": "iter_ext"}
 budget and the measured time per iteration (the value: the ``info`` field counting what
 ``max_iter`` caps; proxqp's one-shot solve caps outer iterations only)."""
 
+
+OVERHEAD_WINDOW, OVERHEAD_RANK = 32, 4
+"""The overhead a time limit leaves room for is the OVERHEAD_RANK-th largest of the last
+OVERHEAD_WINDOW calls' (about their 90th percentile): a call the OS preempted once does not take
+the next stages' time, an overhead that recurs (clarabel's setup on some problems) does."""
 
 SPARSE_SOLVERS = ("osqp", "clarabel", "scs", "highs", "gurobi", "mosek", "ecos", "cvxopt")
 
@@ -114,6 +120,7 @@ class QpsolversBackend(QPBackend):
         self.bounded_solve = solver in TIME_LIMIT or solver in ITERATION_CAP
         self._max_iter = self.solver_options.get("max_iter")
         self._solve_time = SolveTimeModel()
+        self._overheads = deque([0.0] * OVERHEAD_WINDOW, maxlen=OVERHEAD_WINDOW)
         self._overhead = 0.0
         """Time [s] of a solver call outside its own time limit (:meth:`_note_overhead`)."""
         self._layouts: dict[bytes, _Layout] = {}
@@ -199,6 +206,7 @@ class QpsolversBackend(QPBackend):
         timed = self.solver in TIME_LIMIT
         if timed and self.solve_time_limit <= self._overhead:
             self.timed_out = True  # building the solver's problem alone would take the stage's time
+            self._note_overhead(0.0, 0.0)  # a skipped stage took none: skips end within the window
             return None
         start, cpu_start = time.perf_counter(), time.thread_time()
         if self.solver in SPARSE_SOLVERS:
@@ -222,9 +230,10 @@ class QpsolversBackend(QPBackend):
 
     def _note_overhead(self, call_time: float, solver_time: float | None) -> None:
         """Track the part of a call [s] outside the solver's own time limit (building its problem:
-        for clarabel 0.2-0.6 ms): the largest recent one, forgotten by 2 % per call."""
+        for clarabel 0.2-0.6 ms), as a high rank of the recent calls' (see ``OVERHEAD_RANK``)."""
         if solver_time is not None:
-            self._overhead = max(0.98 * self._overhead, call_time - solver_time)
+            self._overheads.append(call_time - solver_time)
+            self._overhead = sorted(self._overheads)[-OVERHEAD_RANK]
 
     def _limit_solve(self, options: dict) -> bool:
         """Set the solver's time limit or iteration cap in ``options`` from :attr:`solve_time_limit`;
