@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from rcmqp.app.metrics import high_frequency_energy, joint_limit_figures, limit_violations, summarize
+from rcmqp.formulation.problem import Problem
+from rcmqp.solvers.base import Backend
 
 DT = 1e-3
 
@@ -83,3 +85,31 @@ def test_metrics_json_has_the_joint_limit_figures(tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert 0.0 < metrics["max_joint_velocity_ratio"] < 1.0
     assert metrics["max_joint_position_violation_rad"] == 0.0
+
+
+class _Alternating(Backend):
+    """±30 N m on every joint, sign flipping each step (far beyond the FR3's rate limit, and beyond
+    the torque limits of joints 5-7)."""
+
+    name = "alternating"
+
+    def solve(self, problem: Problem) -> np.ndarray:
+        self.sign = -getattr(self, "sign", 1.0)
+        return problem.g + self.sign * 30.0
+
+
+def test_metrics_count_the_steps_the_safety_layer_changed():
+    """Each command of the alternating backend is rate-limited (until the task-space monitor stops
+    the run), and some are also clipped: metrics report the safety layer's counts. A QP that
+    bounds the command's rate and the torques itself is never changed."""
+    from rcmqp.app.scenarios import SpiralScenario
+    from rcmqp.app.session import simulate
+    from rcmqp.solvers.registry import make_backend
+
+    scenario = SpiralScenario(duration=0.05, turns=0.05)
+    _, metrics = simulate(scenario, _Alternating(), progress=False)
+    assert metrics["steps"] > 10 and metrics["safety_rate_limited_steps"] == metrics["steps"]
+    assert 0 < metrics["safety_clipped_steps"] <= metrics["steps"]
+    _, metrics = simulate(scenario, make_backend("qp-daqp", robot=scenario.robot()), progress=False)
+    assert metrics["steps"] == scenario.steps and metrics["stop_reason"] is None
+    assert metrics["safety_rate_limited_steps"] == 0 and metrics["safety_clipped_steps"] == 0
