@@ -486,6 +486,34 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, mon
         assert all(overhead > 0.0 for _, _, overhead in handed[OVERHEAD_RANK:]) and be._overhead < budget
 
 
+def test_the_budget_counts_from_the_start_of_the_step(robot, terms):
+    """The step's budget includes the evaluation of the stack: with an evaluation that takes
+    0.1 s of a 0.2 s budget, the first stage may use half of the 0.08 s left (not of 0.18 s)."""
+    import time as clock
+
+    budget, slow = 0.2, 0.1
+    be = backend("qp", "daqp", robot, torque_limit_scale=0.3, time_budget=budget)
+    q, dq, trocar, target = random_state(robot, terms, 40)
+    ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
+    evaluate, limits = ctrl.stack.evaluate, []
+    solve_qp = be._solve_qp
+
+    def slow_evaluate(terms):
+        clock.sleep(slow)
+        return evaluate(terms)
+
+    def recording(form):
+        limits.append(be.solve_time_limit)
+        return solve_qp(form)
+
+    ctrl.stack.evaluate, be._solve_qp = slow_evaluate, recording
+    ctrl(q, dq, 0.0)
+    assert limits and limits[0] <= STAGE_SHARE * ((1.0 - FINISH_SHARE) * budget - slow)
+    first = len(limits)
+    be.solve(ctrl.stack.evaluate(ctrl.terms))  # a problem given directly: the budget counts from solve
+    assert limits[first] > STAGE_SHARE * ((1.0 - FINISH_SHARE) * budget - slow)
+
+
 def test_a_stage_shorter_than_the_solvers_setup_is_not_started(robot, terms, monkeypatch):
     """When building clarabel's problem alone took longer than a stage may last, the stage ends
     at once (out of time: the fallback) instead of overrunning, and the solver is not called."""

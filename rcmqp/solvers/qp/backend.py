@@ -18,7 +18,8 @@ Per step (``status`` after :meth:`QPBackend.solve`):
   keeps the joint rows and the torque box (:func:`~rcmqp.solvers.qp.data.fallback_torque`), so the
   joint limits hold on these steps too.
 
-Bounded time (``QPSettings.time_budget``, wall time per step; each adapter has a default): the
+Bounded time (``QPSettings.time_budget``, wall time per step, counted from the start of
+:meth:`QPBackend.step`, so the model and stack evaluation included; each adapter has a default): the
 last :data:`FINISH_SHARE` of the budget is kept for the fallback and the end of the step. A stage
 before the relaxed one may use :data:`STAGE_SHARE` of what is left, the relaxed stage all of it;
 the adapter hands that to its solver as a native time limit or as an iteration cap from the
@@ -57,6 +58,7 @@ from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.qp import data
@@ -173,6 +175,7 @@ class QPBackend(Backend):
         self._closed_form_ok = True
         self._x_prev: np.ndarray | None = None
         self._deadline = float("inf")
+        self._step_start: float | None = None
         self.solve_time_limit = float("inf")
         self.timed_out = False
         self._hard_infeasible = False
@@ -213,12 +216,22 @@ class QPBackend(Backend):
         self.clipped_steps = 0
         self.raw_torque = None
 
+    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """As :meth:`Backend.step`, with the time budget counted from here (the evaluation of the
+        model and the stack is part of the step)."""
+        self._step_start = time.perf_counter()
+        try:
+            return super().step(terms, stack, q, dq, t)
+        finally:
+            self._step_start = None
+
     def solve(self, problem: Problem) -> np.ndarray:
         if self.form is None:
             raise InvalidInputError(f"{self.name}: no limits; pass limits= or use it in a Controller")
         form = self.form
         budget = self.settings.time_budget
-        self._deadline = time.perf_counter() + (1.0 - FINISH_SHARE) * budget if budget > 0 else float("inf")
+        start = time.perf_counter() if self._step_start is None else self._step_start
+        self._deadline = start + (1.0 - FINISH_SHARE) * budget if budget > 0 else float("inf")
         self.timed_out = False
         nx_before = form.nx
         form.build(problem, self.command_prev)

@@ -51,10 +51,10 @@ budget and the measured time per iteration (the value: the ``info`` field counti
 ``max_iter`` caps; proxqp's one-shot solve caps outer iterations only)."""
 
 
-OVERHEAD_WINDOW, OVERHEAD_RANK = 32, 4
+OVERHEAD_WINDOW, OVERHEAD_RANK = 32, 2
 """The overhead a time limit leaves room for is the OVERHEAD_RANK-th largest of the last
-OVERHEAD_WINDOW calls' (about their 90th percentile): a call the OS preempted once does not take
-the next stages' time, an overhead that recurs (clarabel's setup on some problems) does."""
+OVERHEAD_WINDOW calls' (about their 97th percentile): one call the OS preempted does not take the
+next stages' time, an overhead that recurs (clarabel's setup on some problems) does."""
 
 SPARSE_SOLVERS = ("osqp", "clarabel", "scs", "highs", "gurobi", "mosek", "ecos", "cvxopt")
 
@@ -217,7 +217,7 @@ class QpsolversBackend(QPBackend):
         capped = self._limit_solve(options)
         solution = qpsolvers.solve_problem(problem, solver=self.solver, **options)
         if timed:
-            self._note_overhead(time.perf_counter() - start, solution.solve_time)
+            self._note_overhead(time.perf_counter() - start, solution.solve_time, options.get("time_limit"))
         if self.solver in ITERATION_CAP:
             done = getattr(solution.extras.get("info"), ITERATION_CAP[self.solver], 0)
             self._solve_time.add(int(done), time.thread_time() - cpu_start)
@@ -228,11 +228,14 @@ class QpsolversBackend(QPBackend):
             return None
         return np.asarray(solution.x, dtype=float)
 
-    def _note_overhead(self, call_time: float, solver_time: float | None) -> None:
-        """Track the part of a call [s] outside the solver's own time limit (building its problem:
-        for clarabel 0.2-0.6 ms), as a high rank of the recent calls' (see ``OVERHEAD_RANK``)."""
+    def _note_overhead(self, call_time: float, solver_time: float | None, time_limit: float | None = None) -> None:
+        """Track the part of a call [s] its time limit does not control, as a high rank of the
+        recent calls' (see ``OVERHEAD_RANK``): building the solver's problem (for clarabel
+        0.2-0.6 ms) and, where the solver ran past ``time_limit`` (it checks its clock once per
+        iteration), the overshoot."""
         if solver_time is not None:
-            self._overheads.append(call_time - solver_time)
+            controlled = solver_time if time_limit is None else min(solver_time, time_limit)
+            self._overheads.append(call_time - controlled)
             self._overhead = sorted(self._overheads)[-OVERHEAD_RANK]
 
     def _limit_solve(self, options: dict) -> bool:
