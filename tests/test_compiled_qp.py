@@ -19,6 +19,7 @@ from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.solvers.compiled.qp import CompiledQP
 from rcmqp.solvers.qp.casadi_backend import CasadiBackend
+from rcmqp.solvers.qp.formulation import QPFormulation
 from rcmqp.solvers.registry import make_backend
 from rcmqp.tasks import RCM, FramePosition, NullSpaceImpedance, TipTracking, WorkspaceBox
 
@@ -87,11 +88,18 @@ def test_compiled_qp_equals_the_numpy_qp(robot, kind, plugin, seed, scale):
         q = q + 1e-3 * dq
 
 
+@pytest.fixture(scope="module")
+def scaled_form(robot) -> QPFormulation:
+    """The QP data of the FR3 limits with torques x10, to tell which states leave them inactive
+    (built once: tracing its limit Function costs ~60 ms, and many drawn states are rejected)."""
+    return QPFormulation(robot.limits.scaled_torque(10.0))
+
+
 @pytest.mark.parametrize("closed_form_first", [True, False])
 @pytest.mark.parametrize("plugin", PLUGINS)
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(seed=st.integers(0, 2**32 - 1))
-def test_inactive_limits_give_the_closed_form_torque(robot, plugin, closed_form_first, seed):
+def test_inactive_limits_give_the_closed_form_torque(robot, scaled_form, plugin, closed_form_first, seed):
     """Three levels, limits x10 and the closed form's acceleration strictly inside the joint rows:
     the compiled QP returns the closed-form torque, certified without a solve (closed_form_first)
     or solved."""
@@ -101,10 +109,8 @@ def test_inactive_limits_give_the_closed_form_torque(robot, plugin, closed_form_
     reference.reset(q)
     tau_cf = reference(q, dq, 0.0)
     limits = robot.limits.scaled_torque(10.0)
-    numpy = Controller(robot, stack, CasadiBackend(plugin, limits=limits, rate_from_zero=False, time_budget=0.0))
-    numpy.reset(q)
-    numpy(q, dq, 0.0)
-    form, problem = numpy.backend.form, reference.problem
+    form, problem = scaled_form, reference.problem
+    form.build(problem, None)  # the previous command unknown: no rate bound (as rate_from_zero=False)
     qdd = problem.Minv @ (tau_cf - problem.h)
     assume(reference.backend.status == "ok" and np.all(np.abs(tau_cf) < 0.99 * 10.0 * robot.limits.tau_max))
     assume(np.all(qdd > 0.99 * form.acc_lo) and np.all(qdd < 0.99 * form.acc_hi) and not form.joint_rows_widened)

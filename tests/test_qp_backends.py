@@ -89,11 +89,18 @@ def rcm_residual(problem, tau) -> float:
     return float(np.abs(lv.jacobian @ (problem.Minv @ (tau - problem.h)) - lv.target).max())
 
 
+@pytest.fixture(scope="module")
+def scaled_form(robot) -> QPFormulation:
+    """The QP data of the FR3 limits with torques x10, to tell which states leave them inactive
+    (built once: tracing its limit Function costs ~60 ms, and many drawn states are rejected)."""
+    return QPFormulation(robot.limits.scaled_torque(10.0))
+
+
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize(("name", "solver", "rtol"), BACKENDS, ids=BACKEND_IDS)
 @SETTINGS
 @given(seed=st.integers(0, 2**32 - 1))
-def test_inactive_limits_give_closed_form_torque(robot, terms, name, solver, rtol, mode, seed):
+def test_inactive_limits_give_closed_form_torque(robot, terms, scaled_form, name, solver, rtol, mode, seed):
     scale = 10.0  # FR3 torque limits x10: inactive on ~70 % of the random states
     q, dq, trocar, target = random_state(robot, terms, seed)
     reference = controller(robot, q, trocar, target)
@@ -101,7 +108,7 @@ def test_inactive_limits_give_closed_form_torque(robot, terms, name, solver, rto
     problem = reference.problem
     assume(not problem.ill_conditioned)  # a damped level is met in least squares by the closed form only
     # keep only states where the closed form is strictly inside every limit (1 % margin)
-    form = QPFormulation(robot.limits.scaled_torque(scale))
+    form = scaled_form
     form.build(problem, None)
     qdd = problem.Minv @ (tau_cf - problem.h)
     assume(np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max))

@@ -66,10 +66,17 @@ def qp(robot, **options):
         return make_backend("qp", solver="daqp", robot=robot, rate_from_zero=False, time_budget=0.0, **options)
 
 
+@pytest.fixture(scope="module")
+def scaled_form(robot) -> QPFormulation:
+    """The QP data of the FR3 limits with torques x SCALE, to tell which states leave them inactive
+    (built once: tracing its limit Function costs ~60 ms, and most drawn states are rejected)."""
+    return QPFormulation(robot.limits.scaled_torque(SCALE))
+
+
 @pytest.mark.parametrize("k", [2, 3, 4])
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(seed=st.integers(0, 2**32 - 1))
-def test_cascade_equals_closed_form_with_inactive_limits(robot, terms, k, seed):
+def test_cascade_equals_closed_form_with_inactive_limits(robot, terms, scaled_form, k, seed):
     """Exact active-set solver (daqp): measured ≤ 1e-11 relative, asserted 1e-8."""
     q, dq, trocar, near = random_state(robot, terms, seed)
     reference = Controller(robot, stack(k, trocar, near))
@@ -77,7 +84,7 @@ def test_cascade_equals_closed_form_with_inactive_limits(robot, terms, k, seed):
     tau_cf = reference(q, dq, 0.0)
     problem = reference.problem
     assume(not problem.ill_conditioned)
-    form = QPFormulation(robot.limits.scaled_torque(SCALE))
+    form = scaled_form
     form.build(problem, None)
     qdd = problem.Minv @ (tau_cf - problem.h)
     assume(np.all(np.abs(tau_cf) < 0.99 * SCALE * robot.limits.tau_max) and not form.joint_rows_widened)
