@@ -2,9 +2,10 @@
 
 Each trajectory is evaluated as ``traj(t) -> (p, v, a)``: position [m], velocity [m/s] and
 acceleration [m/s^2], each of shape (3,). Its formula is written once, in :meth:`expression`,
-with the scalar functions of an ops namespace (``sin``, ``cos``, ``if_else``): evaluated on floats
-(:data:`~rcmqp.formulation.ops.FLOATS`) by ``traj(t)`` and ``traj.write(t, out)``, and traced on a
-casadi time symbol into the compiled control step, which then evaluates it in machine code.
+with the scalar functions of an ops namespace (``sin``, ``cos``, ``if_else``, ``piecewise``):
+evaluated on floats (:data:`~rcmqp.formulation.ops.FLOATS`) by ``traj(t)`` and
+``traj.write(t, out)``, and traced on a casadi time symbol into the compiled control step, which
+then evaluates it in machine code.
 """
 
 from __future__ import annotations
@@ -55,16 +56,13 @@ class TrapezoidalProfile:
         v = 1.0 / (T - ta)  # cruise rate so that s(T) = 1
         a = v / ta
         r = T - t
-        phases = (  # (inside the phase, s, ṡ, s̈): rest, accelerate, cruise, decelerate
-            (t <= 0.0, 0.0, 0.0, 0.0),
-            (t < ta, 0.5 * a * t * t, a * t, a),
-            (t <= T - ta, 0.5 * a * ta * ta + v * (t - ta), v, 0.0),
-            (t < T, 1.0 - 0.5 * a * r * r, a * r, -a),
+        phases = (  # (inside the phase, (s, ṡ, s̈)): rest, accelerate, cruise, decelerate
+            (t <= 0.0, (0.0, 0.0, 0.0)),
+            (t < ta, (0.5 * a * t * t, a * t, a)),
+            (t <= T - ta, (0.5 * a * ta * ta + v * (t - ta), v, 0.0)),
+            (t < T, (1.0 - 0.5 * a * r * r, a * r, -a)),
         )
-        s, ds, dds = 1.0, 0.0, 0.0  # from T on
-        for inside, s_k, ds_k, dds_k in reversed(phases):  # the first phase that holds wins
-            s, ds, dds = ops.if_else(inside, s_k, s), ops.if_else(inside, ds_k, ds), ops.if_else(inside, dds_k, dds)
-        return s, ds, dds
+        return ops.piecewise(phases, (1.0, 0.0, 0.0))  # the first phase that holds; at rest from T on
 
 
 @dataclass(frozen=True)

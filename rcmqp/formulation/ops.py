@@ -9,9 +9,9 @@ casadi SX expressions (the compiled backends trace the whole step into one Funct
 
 Vectors are 1-D numpy arrays or SX columns; matrices are 2-D in both. ``ops.is_symbolic`` tells
 which one a formula is running on, for the rare branch that must differ (e.g. in-place work arrays).
-Scalar formulas of time (the trajectories behind the tasks' signals) use ``sin``, ``cos`` and
-``if_else`` only, so they also run on plain Python floats with :data:`FLOATS` (their per-step
-numerical form) and are traced into the compiled step with :data:`CASADI`.
+Scalar formulas of time (the trajectories behind the tasks' signals) use ``sin``, ``cos``,
+``if_else`` and ``piecewise`` only, so they also run on plain Python floats with :data:`FLOATS`
+(their per-step numerical form) and are traced into the compiled step with :data:`CASADI`.
 ``ops.matmul(a, b)`` is ``a @ b`` at about half its cost on numpy's small arrays (``ndarray.dot``),
 for the formulas of the per-step path.
 """
@@ -19,6 +19,7 @@ for the formulas of the per-step path.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import casadi as ca
@@ -229,6 +230,14 @@ class CasadiOps:
     cos = staticmethod(ca.cos)
 
     @staticmethod
+    def piecewise(cases: Sequence[tuple[Any, tuple]], otherwise: tuple) -> tuple:
+        """As :meth:`FloatOps.piecewise`, traced: one ``if_else`` chain per value."""
+        values = otherwise
+        for condition, case in reversed(cases):  # the first case that holds wins
+            values = tuple(ca.if_else(condition, v, w) for v, w in zip(case, values, strict=True))
+        return values
+
+    @staticmethod
     def spd_inverse(matrix: ca.SX, scale: Any, threshold: float, max_damping: float) -> tuple[ca.SX, ca.SX]:
         """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ give the damping
         (0 where well-conditioned), then one symbolic solve."""
@@ -266,6 +275,16 @@ class FloatOps:
     def if_else(condition: bool, then: float, otherwise: float) -> float:
         """Choice (both branches were evaluated by the caller, as in the array namespaces)."""
         return then if condition else otherwise
+
+    @staticmethod
+    def piecewise(cases: Sequence[tuple[bool, tuple]], otherwise: tuple) -> tuple:
+        """The values of the first case whose condition holds, else ``otherwise``: ``cases`` holds
+        (condition, values) pairs, values a tuple of scalars (all evaluated by the caller). One
+        choice for all values, about half the cost of an ``if_else`` per value and case."""
+        for condition, values in cases:
+            if condition:
+                return values
+        return otherwise
 
 
 NUMPY = NumpyOps()

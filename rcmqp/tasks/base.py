@@ -15,7 +15,6 @@ backends trace it into one casadi Function. Writing a task:
 
 from __future__ import annotations
 
-import operator
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -79,10 +78,11 @@ def pd_force(kp: Any, kd: Any, error: Any, error_rate: Any) -> Any:
 
 
 def cached_concat(owner: object, arrays: tuple[np.ndarray, ...]) -> np.ndarray:
-    """np.concatenate(arrays), cached on ``owner`` until one of the arrays is replaced."""
+    """np.concatenate(arrays), cached on ``owner`` until a public attribute of a task is assigned
+    (:data:`PARAMETER_REVISION`, the rule the compiled steps read parameters by)."""
     cache = owner.__dict__.get("_parameter_cache")
-    if cache is None or len(arrays) != len(cache[0]) or not all(map(operator.is_, arrays, cache[0])):
-        cache = (arrays, np.concatenate(arrays))
+    if cache is None or cache[0] != PARAMETER_REVISION[0]:
+        cache = (PARAMETER_REVISION[0], np.concatenate(arrays))
         owner._parameter_cache = cache  # type: ignore[attr-defined]
     return cache[1]
 
