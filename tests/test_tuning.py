@@ -141,12 +141,14 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
     assert all(not t.params for t in study.get_trials(states=(TrialState.RUNNING,)))
     killed = [t for t in study.trials if t.state == TrialState.FAIL and "failure" not in t.user_attrs]
     assert victim.number in [t.number for t in killed]
-    retried = {RetryHeartbeatStaleTrialCallback.retried_trial_number(t) for t in study.trials}
-    assert {t.number for t in killed} <= retried  # each killed trial was queued again with its parameters
+    # each killed trial was queued again with its parameters; a killed retry is retried in turn
+    # (Optuna's retry history lists every trial of the chain, "retried trial" only the first)
+    retried = {n for t in study.trials for n in RetryHeartbeatStaleTrialCallback.retry_history(t)}
+    assert {t.number for t in killed} <= retried
     victim = study.trials[victim.number]
-    for t in study.trials:
+    for t in study.trials:  # a retry takes the gains its trial had sampled (a kill mid-sampling leaves some)
         if RetryHeartbeatStaleTrialCallback.retried_trial_number(t) == victim.number:
-            assert t.params == victim.params
+            assert victim.params and victim.params.items() <= t.params.items()
     assert _workers(study) - first_run  # the rerun's processes ran the rest
     _check_outputs(study, out)
 
