@@ -110,3 +110,25 @@ def test_pacing_changes_timing_only():
     assert np.all(a["t"][:200] == 0.0)  # references held during the ramp-in
     assert m_paced["safety"]["ramp_time_s"] == 0.2
     assert "missed_cycles" in m_paced and "missed_cycles" not in m_free
+
+
+def test_every_sent_command_reaches_a_backend_hook_set_on_the_instance():
+    """The loop skips only the base hook that does nothing: a hook assigned to the backend (or a
+    controller subclass's) is told each command as sent, after the safety layer."""
+    scenario, steps = SpiralScenario(duration=0.5, turns=0.5), 50
+    controller, simulation = scenario.build()
+    told: list[np.ndarray] = []
+    controller.backend.command_sent = lambda command: told.append(command.copy())
+    log = run_loop(controller, SimulatedRobot(simulation), steps, _log(controller, steps), False)
+    assert len(told) == steps
+    np.testing.assert_array_equal(np.array(told), log.arrays()["tau"])
+
+    class Telling(type(controller)):
+        def command_sent(self, command):
+            told.append(command.copy())
+
+    controller, simulation = scenario.build()
+    controller.__class__ = Telling
+    told.clear()
+    run_loop(controller, SimulatedRobot(simulation), 5, _log(controller, 5), False)
+    assert len(told) == 5

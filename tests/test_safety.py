@@ -152,3 +152,13 @@ def test_watchdog_counts_overruns_and_reports_timing():
 def test_invalid_settings_are_rejected(kwargs):
     with pytest.raises(InvalidInputError):
         SafetyLayer(**kwargs)
+
+
+def test_an_assigned_previous_command_is_the_rate_limit_s_start():
+    layer = SafetyLayer(ramp_time=0.0)
+    layer.previous = np.full(7, 10.0)
+    np.testing.assert_array_equal(layer.filter(np.full(7, 10.5), 0, DT), np.full(7, 10.5))  # within a step
+    np.testing.assert_array_equal(layer.filter(np.zeros(7), 1, DT), np.full(7, 10.5 - STEP))
+    previous = layer.previous
+    previous[:] = 0.0  # a copy: the layer keeps its own
+    np.testing.assert_array_equal(layer.previous, np.full(7, 10.5 - STEP))

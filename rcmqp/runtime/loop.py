@@ -8,6 +8,7 @@ and every command passes the :class:`~rcmqp.runtime.safety.SafetyLayer` before i
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -18,6 +19,7 @@ from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog, write_json
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
+from rcmqp.solvers.base import Backend
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
@@ -138,6 +140,15 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
     return note
 
 
+def _sent_command_hook(controller: Controller) -> Callable[[np.ndarray], None] | None:
+    """``controller.command_sent``, or None when it ends in the backend's base hook (which does nothing)."""
+    hook = controller.command_sent
+    if (getattr(hook, "__func__", None) is Controller.command_sent
+            and getattr(controller.backend.command_sent, "__func__", None) is Backend.command_sent):
+        return None
+    return hook
+
+
 def run_loop(
     controller: Controller,
     io: RobotIO,
@@ -179,7 +190,7 @@ def run_loop(
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
-    n, step, command_sent = controller.robot.n, controller.step_unchecked, controller.command_sent
+    n, step, command_sent = controller.robot.n, controller.step_unchecked, _sent_command_hook(controller)
     record, monitored = log.record, log.monitored
     terms, without_gravity = controller.terms, controller.torque_without_gravity
     k = 0
@@ -203,7 +214,8 @@ def run_loop(
             write_call = clock()
             write(command)
             pending = False
-            command_sent(command)
+            if command_sent is not None:
+                command_sent(command)
             write_done = clock()
             record(k, controller, command, elapsed, io)
             if monitor is not None:  # the task-space monitor on the logged step

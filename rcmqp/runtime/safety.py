@@ -198,11 +198,11 @@ class SafetyLayer:
 
     def reset(self) -> None:
         """Forget the previous command (it is zero again) and all counters."""
-        self.previous = np.zeros(self.n)
+        self._previous = [0.0] * self.n  # the previous command [N m] as floats (what the fast path reads)
         self._zeros = np.zeros(self.n)
         self._step_dt: float | None = None  # the rate step tau_rate_max·dt [N m] of the last dt
         self._step = np.zeros(self.n)
-        self._step_values: list[float] = []  # the same as floats
+        self._limits: list[tuple[float, float, float]] = []  # per joint (−tau_max, tau_max, rate step) as floats
         self.steps = 0
         self.rate_limited_steps = 0
         self.clipped_steps = 0
@@ -210,6 +210,15 @@ class SafetyLayer:
         self.stop_reason: str | None = None
         self.stop_step: int | None = None
         self.timing = StepTiming()
+
+    @property
+    def previous(self) -> np.ndarray:
+        """The last command [N m] (zero before the first), as a new array."""
+        return np.array(self._previous)
+
+    @previous.setter
+    def previous(self, command: np.ndarray) -> None:
+        self._previous = np.asarray(command, dtype=float).tolist()
 
     def ramp(self, k: int, dt: float) -> float:
         """Ramp-in scale in [0, 1] of step ``k`` (time k·dt [s] since the start)."""
@@ -251,21 +260,20 @@ class SafetyLayer:
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
         if dt != self._step_dt:
             self._step, self._step_dt = self.tau_rate_max * dt, dt
-            self._step_values = self._step.tolist()
-        previous, step = self.previous, self._step
+            self._limits = list(zip(self._neg_tau_max_values, self._tau_max_values, self._step.tolist(), strict=True))
         # the usual step binds no limit: each joint within its torque bounds and its rate step, the
         # same float tests as the clips below (which then return the command itself, bit for bit),
         # on Python floats: cheaper than eight ufunc calls on 7-vectors
         if scale != 1.0:
             values = scaled.tolist()
-        for x, g_i, low, high, p, s in zip(values, g_values, self._neg_tau_max_values, self._tau_max_values,
-                                           previous.tolist(), self._step_values, strict=True):
+        for x, g_i, p, (low, high, s) in zip(values, g_values, self._previous, self._limits, strict=True):
             if not (low - g_i <= x <= high - g_i and p - s <= x <= p + s):
                 break
         else:
-            self.previous = scaled.copy()
+            self._previous = values
             self.steps += 1
-            return self.previous.copy()
+            return scaled.copy()
+        previous, step = self.previous, self._step
         # np.minimum(np.maximum(x, low), high) is np.clip for finite x, without clip's wrapper cost
         bounded = np.minimum(np.maximum(scaled, self._neg_tau_max - g), self.tau_max - g)
         limited = np.minimum(np.maximum(bounded, previous - step), previous + step)
@@ -274,9 +282,9 @@ class SafetyLayer:
             self.clipped_steps += 1
         if limited.tobytes() != bounded.tobytes() and (limited != bounded).any():
             self.rate_limited_steps += 1
-        self.previous = limited
+        self._previous = limited.tolist()
         self.steps += 1
-        return limited.copy()
+        return limited
 
     def stop_sequence(self, dt: float) -> list[np.ndarray]:
         """Commands that bring the last sent command to zero at the torque-rate limit.
@@ -285,9 +293,9 @@ class SafetyLayer:
         is just ``[zeros]`` if the last command already was (nearly) zero. The previous command
         is updated as if they were all sent.
         """
-        step = self.tau_rate_max * dt
-        count = max(1, int(np.ceil(np.max(np.abs(self.previous) / step))))
-        commands = [self.previous * (1.0 - (i + 1) / count) for i in range(count)]
+        step, previous = self.tau_rate_max * dt, self.previous
+        count = max(1, int(np.ceil(np.max(np.abs(previous) / step))))
+        commands = [previous * (1.0 - (i + 1) / count) for i in range(count)]
         commands[-1] = np.zeros(self.n)
         self.previous = np.zeros(self.n)
         return commands

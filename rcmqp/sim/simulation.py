@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 
+from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
@@ -30,12 +31,6 @@ def _per_arm(value, arms: int, what: str) -> list:
     if what == "trocar" and arms > 1:
         raise InvalidInputError(f"simulation: {arms} arms need one trocar trajectory each, got one")
     return [value] * arms
-
-
-def _finite(x: np.ndarray) -> bool:
-    """Whether every element of x is finite: their sum is iff all are (NaN and ±inf propagate),
-    except when finite values overflow it, where the element-wise test decides."""
-    return math.isfinite(sum(x.tolist())) or bool(np.isfinite(x).all())
 
 
 class Simulation:
@@ -92,6 +87,9 @@ class Simulation:
             PointSignal("simulation", f"trocar of arm {prefix[:-1]}" if prefix else "trocar", trajectory)(0.0)
         # per-step views, made once (MjData's arrays keep their memory for the data's lifetime)
         self._placements = list(zip(self.trocars, [data.mocap_pos[i] for i in mocap], strict=True))
+        # the trocars that move: one at rest stays where reset placed it (MuJoCo never moves a mocap body)
+        self._moving = [(trajectory, row) for trajectory, row in self._placements
+                        if not isinstance(trajectory, FixedPoint)]
         self._trocar_states: list[tuple[np.ndarray, np.ndarray]] = []
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
@@ -134,14 +132,15 @@ class Simulation:
 
     def step(self, command: np.ndarray) -> None:
         """Apply joint torque ``command`` [N m] (gravity excluded) for one timestep."""
-        if command.shape != self._shape or not _finite(command):
+        # finite: the sum is iff every element is (NaN and ±inf propagate), unless finite values overflow it
+        if command.shape != self._shape or not (math.isfinite(sum(command.tolist()))
+                                                or bool(np.isfinite(command).all())):
             raise InvalidInputError(f"simulation command must be a finite ({self.robot.n},) array, got {command!r}")
         model, data = self.model, self.data
         self._ctrl[...] = command
         if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
-            t = data.time
-            for trajectory, row in self._placements:  # (as _place_trocars, without the tissue's states)
-                row[...] = trajectory(t)[0]
+            for trajectory, row in self._moving:  # (as _place_trocars, without the tissue's states)
+                row[...] = trajectory(data.time)[0]
             if self._forces_added:
                 self._qfrc.fill(0.0)
                 self._forces_added = False
