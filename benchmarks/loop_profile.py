@@ -20,12 +20,12 @@ import numpy as np
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.runtime.controller import valid_state
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop, sent_command_hook
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.sim.scene import build_scene
 from rcmqp.solvers.registry import make_backend
 
-PARTS = ("read", "state check (safety layer + controller)", "controller step", "without gravity",
+PARTS = ("read", "state check (safety layer + controller)", "controller step (command without gravity)",
          "safety filter", "write (Simulation.step)", "command_sent", "log record", "task-space monitor",
          "watchdog")
 
@@ -43,6 +43,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
     safety.reset()
     log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
     n, terms = controller.robot.n, controller.terms
+    command_sent = sent_command_hook(controller)
     times = np.zeros((steps, len(PARTS)))
     clock = time.perf_counter
     dt = io.dt
@@ -53,23 +54,22 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         if not valid_state(n, q, dq, t):  # run_loop then asks the safety layer and the controller why
             raise RuntimeError(f"invalid state at step {k}")
         c2 = clock()
-        tau = controller.step_unchecked(q, dq, t)
+        command = controller.command_unchecked(q, dq, t)
         c3 = clock()
-        command = controller.torque_without_gravity(tau)
-        c4 = clock()
         command = safety.filter(command, k, dt, terms.g)
-        c5 = clock()
+        c4 = clock()
         io.write(command)
+        c5 = clock()
+        if command_sent is not None:
+            command_sent(command)
         c6 = clock()
-        controller.command_sent(command)
+        log.record(k, controller, command, c3 - c2, io)
         c7 = clock()
-        log.record(k, controller, command, c4 - c2, io)
-        c8 = clock()
         safety.monitor.check(*log.monitored())
+        c8 = clock()
+        safety.watch(c4 - c1, c8 - c1, None)
         c9 = clock()
-        safety.watch(c5 - c1, c9 - c1, None)
-        c10 = clock()
-        times[k] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10])
+        times[k] = np.diff([c0, c1, c2, c3, c4, c5, c6, c7, c8, c9])
     return {name: times[:, i] for i, name in enumerate(PARTS)} | {"sum of the parts": times.sum(axis=1)}
 
 

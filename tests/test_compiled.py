@@ -17,6 +17,8 @@ from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+from rcmqp.solvers.registry import make_backend
+from rcmqp.solvers.wrappers import Clipped
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from rcmqp.tasks.tip import FramePosition
 from tests.conftest import random_state, tool_points
@@ -224,3 +226,26 @@ def test_python_signals_and_assigned_parameters_are_used(robot):
     after = compiled(q, dq, 7.5)
     assert _rel(after, before) > 1e-3
     assert _rel(after, reference(q, dq, 7.5)) < _tolerance(reference.problem)
+
+
+@pytest.mark.parametrize("make", [
+    lambda robot: CompiledClosedForm(),  # τ − g from the Function
+    lambda robot: make_backend("qp-compiled-daqp", robot=robot, torque_limit_scale=0.05),  # a subclass's own step
+    lambda robot: Clipped(CompiledClosedForm(), 0.05 * robot.limits.tau_max),  # a wrapper
+    lambda robot: ClosedForm(),
+], ids=["compiled", "compiled-qp", "wrapped", "numpy"])
+def test_the_command_is_the_torque_without_gravity_bit_for_bit(robot, make):
+    """command_unchecked (the loop's call) equals step_unchecked then torque_without_gravity."""
+    rng = np.random.default_rng(5)
+    q0, _ = random_state(robot, rng)
+    stack = _stack(robot, rng, q0, True, True)
+    one, two = (Controller(robot, stack, make(robot)) for _ in range(2))
+    for controller in (one, two):
+        controller.reset(q0, check_trocar=False)
+    for k in range(4):
+        q, dq = random_state(robot, rng)
+        command = one.command_unchecked(q, dq, 0.1 * k)
+        expected = two.torque_without_gravity(two.step_unchecked(q, dq, 0.1 * k))
+        assert command.tobytes() == expected.tobytes(), k
+        assert one.backend.status == two.backend.status
+        np.testing.assert_array_equal(one.problem.levels[0].rows.error, two.problem.levels[0].rows.error)

@@ -132,3 +132,19 @@ def test_every_sent_command_reaches_a_backend_hook_set_on_the_instance():
     told.clear()
     run_loop(controller, SimulatedRobot(simulation), 5, _log(controller, 5), False)
     assert len(told) == 5
+
+
+def test_a_subclass_s_torque_without_gravity_is_the_command():
+    """The loop computes the command in one call unless a subclass replaces either of its steps."""
+    scenario, steps = SpiralScenario(duration=0.5, turns=0.5), 20
+    controller, simulation = scenario.build()
+    plain = run_loop(controller, SimulatedRobot(simulation), steps, _log(controller, steps), False).arrays()["tau"]
+
+    class Offset(type(controller)):
+        def torque_without_gravity(self, tau):
+            return super().torque_without_gravity(tau) + 1e-3
+
+    controller, simulation = scenario.build()
+    controller.__class__ = Offset
+    offset = run_loop(controller, SimulatedRobot(simulation), steps, _log(controller, steps), False).arrays()["tau"]
+    np.testing.assert_allclose(offset[0], plain[0] + 1e-3, rtol=0, atol=1e-12)

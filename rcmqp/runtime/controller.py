@@ -11,7 +11,7 @@ from rcmqp.formulation.problem import Problem
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.robot import RobotModel
 from rcmqp.model.terms import ModelTerms
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, torque_without_gravity
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM
 
@@ -100,6 +100,16 @@ class Controller:
         :func:`check_state` itself (the control loop checks each state once)."""
         return self.backend.step(self.terms, self.stack, q, dq, t)
 
+    def command_unchecked(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """:meth:`step_unchecked` followed by :meth:`torque_without_gravity` in one call: the command
+        [N m] a Franka arm takes, for a caller that has checked (q, dq, t). A backend that computes it
+        itself (``step_without_gravity``: the compiled closed form, in its Function) is asked for it."""
+        backend = self.backend
+        own = getattr(backend, "step_without_gravity", None)
+        if own is not None:
+            return own(self.terms, self.stack, q, dq, t)
+        return torque_without_gravity(backend.step(self.terms, self.stack, q, dq, t), self.terms.g)
+
     def problem_size_rcm(self) -> int:
         """Number of rows of the first task of the constraint level (the RCM residual size)."""
         return self.stack.levels[0][0].size
@@ -110,4 +120,4 @@ class Controller:
 
     def torque_without_gravity(self, tau: np.ndarray) -> np.ndarray:
         """tau minus the gravity torque at the last evaluated state [N m]."""
-        return tau - self.terms.g
+        return torque_without_gravity(tau, self.terms.g)

@@ -21,6 +21,12 @@ from rcmqp.formulation.problem import Problem
 from rcmqp.model.terms import ModelTerms
 
 
+def torque_without_gravity(tau, g):
+    """τ − g [N m]: the torque a Franka arm takes (it compensates gravity itself); numpy arrays or
+    casadi expressions (a compiled backend computes it in its Function)."""
+    return tau - g
+
+
 @dataclass(frozen=True)
 class Capabilities:
     """What a backend can solve: levels (the most row levels, None = any), inequality_rows (tasks'

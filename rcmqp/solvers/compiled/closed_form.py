@@ -10,7 +10,8 @@ M⁻¹, so both differ by round-off in the law only), the state and time, the
 signals that are not traced as formulas of time and the tasks' parameters (read again whenever a
 public attribute of a task was assigned, so :meth:`~rcmqp.tasks.base.RowTask.set_gains` and a new
 posture reference act at once) into own arrays, then one call of the Function through a preallocated
-buffer, which reads ``Data`` in place and writes τ and the step's problem. With ``jit=True``
+buffer, which reads ``Data`` in place and writes τ, τ − g (the command the control loop sends,
+:meth:`CompiledClosedForm.step_without_gravity`) and the step's problem. With ``jit=True``
 (default) the Function is compiled to machine code by the system C compiler at bind (about a
 second); without a compiler it is interpreted in casadi's SX virtual machine (a few µs slower).
 
@@ -21,11 +22,12 @@ rotation, position and velocity (not their Jacobians).
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pinocchio as pin
 
 from rcmqp.model.terms import ModelTerms
-from rcmqp.solvers.base import Capabilities
+from rcmqp.solvers.base import Capabilities, torque_without_gravity
 from rcmqp.solvers.closed_form import ClosedForm, _status
 from rcmqp.solvers.compiled.trace import BoundFunction, StepTrace, TracedProblem, check_views, compile_function
 from rcmqp.tasks.base import PARAMETER_REVISION
@@ -35,7 +37,8 @@ class CompiledStep:
     """The per-step inputs and outputs of a traced stack Function, bound to one pinocchio Data.
 
     ``extra_inputs`` (symbols and the arrays bound to them) and ``extra_outputs`` (expressions,
-    written into the flat arrays ``extra``, column-major) add a subclass's QP data.
+    written into the flat arrays ``extra``, column-major) add a subclass's QP data. ``command`` is
+    τ − g [N m], the torque without gravity (the Function reads g from ``Data``).
     """
 
     def __init__(self, trace: StepTrace, data: pin.Data, extra_inputs: list[tuple], extra_outputs: list, jit: bool,
@@ -43,19 +46,22 @@ class CompiledStep:
         n = trace.n
         self.trace = trace
         layout, index = trace.problem_layout()
-        outputs = [trace.tau, layout.expression(), *extra_outputs]
-        inputs = trace.inputs() + [s for s, _ in extra_inputs]
+        gravity = ca.SX.sym("g", n)
+        outputs = [trace.tau, layout.expression(), *extra_outputs, torque_without_gravity(trace.tau, gravity)]
+        inputs = trace.inputs() + [s for s, _ in extra_inputs] + [gravity]
         function, self.jit_active = compile_function(name, inputs, outputs, jit)
         self.tau = np.zeros(n)
+        self.command = np.zeros(n)
         self.problem_buffer = np.zeros(layout.size)
         self.state = np.zeros(2 * n + 1)  # q, q̇, t
         self.signals = np.zeros(trace.signals.numel())
         self.params = np.zeros(trace.params.numel())
-        self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(2, len(outputs))]
+        self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(2, len(outputs) - 1)]
         views = trace.data_views(data)
-        check_views(views, name)
+        check_views([*views, data.g], name)
         own = [self.state, self.signals, self.params, *(a for _, a in extra_inputs)]
-        self.bound = BoundFunction(function, [*views, *own], [self.tau, self.problem_buffer, *self.extra])
+        self.bound = BoundFunction(function, [*views, *own, data.g],
+                                   [self.tau, self.problem_buffer, *self.extra, self.command])
         self.traced = TracedProblem(trace, layout, index, self.problem_buffer, data, self.state)
         self.data, self.model, self.n = data, trace.robot.model, n
         self.call = self.bound.call
@@ -136,10 +142,19 @@ class CompiledClosedForm(ClosedForm):
             self._compiled = compiled
         return compiled
 
-    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+    def _evaluate(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> CompiledStep:
         compiled = self._compiled
         if compiled is None or compiled.data is not terms.data:
             compiled = self.prepare(terms)
         self.problem = compiled.evaluate(terms, q, dq, t)
-        self.status = "ok" if compiled.damped[0] == 0.0 else _status(self.problem)
-        return compiled.tau.copy()
+        self.status = "ok" if compiled.damped.item() == 0.0 else _status(self.problem)
+        return compiled
+
+    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        return self._evaluate(terms, q, dq, t).tau.copy()
+
+    def step_without_gravity(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """:meth:`step`'s torque without gravity [N m], as the Function computed it (τ − g)."""
+        if type(self).step is not CompiledClosedForm.step:  # a subclass's own torque (a QP's)
+            return torque_without_gravity(self.step(terms, stack, q, dq, t), terms.g)
+        return self._evaluate(terms, q, dq, t).command.copy()
