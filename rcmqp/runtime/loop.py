@@ -8,6 +8,7 @@ and every command passes the :class:`~rcmqp.runtime.safety.SafetyLayer` before i
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -18,6 +19,7 @@ from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog, write_json
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
+from rcmqp.solvers.base import Backend
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
@@ -138,6 +140,25 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
     return note
 
 
+def _command_of(controller: Controller) -> Callable[[np.ndarray, np.ndarray, float], np.ndarray]:
+    """(q, q̇, t) → the command without gravity [N m]: ``controller.command_unchecked``, or its two
+    steps where a subclass or wrapper replaces either (``step_unchecked``, ``torque_without_gravity``)."""
+    step, without_gravity = controller.step_unchecked, controller.torque_without_gravity
+    if (getattr(step, "__func__", None) is Controller.step_unchecked
+            and getattr(without_gravity, "__func__", None) is Controller.torque_without_gravity):
+        return controller.command_unchecked
+    return lambda q, dq, t: without_gravity(step(q, dq, t))
+
+
+def sent_command_hook(controller: Controller) -> Callable[[np.ndarray], None] | None:
+    """``controller.command_sent``, or None when it ends in the backend's base hook (which does nothing)."""
+    hook = controller.command_sent
+    if (getattr(hook, "__func__", None) is Controller.command_sent
+            and getattr(controller.backend.command_sent, "__func__", None) is Backend.command_sent):
+        return None
+    return hook
+
+
 def run_loop(
     controller: Controller,
     io: RobotIO,
@@ -150,7 +171,9 @@ def run_loop(
     """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
 
     Each state read is checked once (finite, of the controller's shape: the safety layer's and
-    the controller's input checks in one), then ``controller.step_unchecked`` computes the torque.
+    the controller's input checks in one), then ``controller.command_unchecked`` computes the torque
+    without gravity (``step_unchecked`` and ``torque_without_gravity`` where a subclass or wrapper
+    replaces either).
 
     Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the controller
     robot's torque and torque-rate limits and ramp-in time :data:`SIMULATION_RAMP_TIME`); its
@@ -179,9 +202,8 @@ def run_loop(
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
-    n, step, command_sent = controller.robot.n, controller.step_unchecked, controller.command_sent
-    record, monitored = log.record, log.monitored
-    terms, without_gravity = controller.terms, controller.torque_without_gravity
+    n, command_of, command_sent = controller.robot.n, _command_of(controller), sent_command_hook(controller)
+    record, monitored, terms = log.record, log.monitored, controller.terms
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
@@ -196,14 +218,14 @@ def run_loop(
                     raise SafetyStop(reason, k)
                 check_state(n, q, dq, t)
             start = clock()
-            tau = step(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
-            command = without_gravity(tau)
+            command = command_of(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
             elapsed = clock() - start
             command = safe(command, k, dt, io.gravity if has_gravity else terms.g)
             write_call = clock()
             write(command)
             pending = False
-            command_sent(command)
+            if command_sent is not None:
+                command_sent(command)
             write_done = clock()
             record(k, controller, command, elapsed, io)
             if monitor is not None:  # the task-space monitor on the logged step
