@@ -483,7 +483,7 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, mon
     for stage, limit in seen:
         share = 1.0 if stage == "relaxed" else STAGE_SHARE
         assert 0.0 < limit <= share * (1.0 - FINISH_SHARE) * budget
-    if solver in ("clarabel", "daqp"):  # the solver is handed the stage's time less its call's own overhead
+    if solver == "daqp":  # qpsolvers hands daqp the stage's time less its call's own overhead
         assert len(handed) == len(seen)
         for time_limit, limit, overhead in handed:
             assert time_limit == max(limit - overhead, 1e-6)
@@ -522,12 +522,13 @@ def test_the_budget_counts_from_the_start_of_the_step(robot, terms):
 
 
 def test_a_stage_shorter_than_the_solvers_setup_is_not_started(robot, terms, monkeypatch):
-    """When building clarabel's problem alone took longer than a stage may last, the stage ends
-    at once (out of time: the fallback) instead of overrunning, and the solver is not called."""
+    """When building a qpsolvers solver's problem alone took longer than a stage may last, the
+    stage ends at once (out of time: the fallback) instead of overrunning, and the solver is not
+    called."""
     import qpsolvers
 
     q, dq, trocar, target = random_state(robot, terms, 5)
-    be = backend("qp", "clarabel", robot, time_budget=0.05)  # a first call's warm-up fits
+    be = backend("qp", "daqp", robot, time_budget=0.05)  # a first call's warm-up fits
     ctrl = controller(robot, q, trocar, target, be)
     ctrl(q, dq, 0.0)
     assert not be.status.startswith("fallback")
@@ -663,3 +664,56 @@ def test_a_skipped_stage_is_retried_every_few_steps(robot, terms):
         tried.append(be.stage_log[0][0] == "weighted")
     assert be.status.startswith("relaxed:rcm")
     assert sum(tried) == 2 and tried[STICKY_RETRY - 1] and tried[-1]
+
+
+class _Movable:
+    """A point at rest whose position [m] is set from outside (one stack for many states)."""
+
+    def __init__(self) -> None:
+        self.p = np.zeros(3)
+
+    def __call__(self, t: float):
+        return self.p, np.zeros(3), np.zeros(3)
+
+
+def test_clarabel_updated_in_place_equals_a_fresh_solver(robot, terms):
+    """The persistent clarabel adapter updates its solver objects in place from step to step:
+    at each of several states its answer equals that of a fresh backend (which builds its solvers
+    there), with binding torque limits (so the slack and bound rows matter)."""
+    trocar, target = _Movable(), _Movable()
+    states = [random_state(robot, terms, 60 + k) for k in range(4)]
+    kept = backend("qp", "clarabel", robot, torque_limit_scale=0.3, time_budget=0.0)
+    ctrl = Controller(robot, TaskStack([RCM(trocar), TipTracking(target), NullSpaceImpedance()]), kept)
+    trocar.p, target.p = states[0][2], states[0][3]
+    ctrl.reset(states[0][0])
+    built = []
+    for k, (q, dq, p_c, p_t) in enumerate(states):
+        trocar.p, target.p = p_c, p_t + np.array([0.3, 0.0, 0.0])
+        kept.command_prev = None  # no rate bound: the fresh backend's first step has none either
+        tau = ctrl(q, dq, k * 1e-3)
+        fresh = backend("qp", "clarabel", robot, torque_limit_scale=0.3, rate_from_zero=False, time_budget=0.0)
+        same = TaskStack([RCM(FixedPoint(p_c)), TipTracking(FixedPoint(target.p)), NullSpaceImpedance()])
+        reference = Controller(robot, same, fresh)
+        reference.reset(states[0][0], check_trocar=False)  # the same posture reference as ctrl's
+        tau_fresh = reference(q, dq, k * 1e-3)
+        assert not kept.status.startswith("fallback") and kept.status == fresh.status, (kept.status, fresh.status)
+        assert np.linalg.norm(tau - tau_fresh) <= 1e-6 * np.linalg.norm(tau_fresh)
+        built.append(len(kept._layouts))
+    assert built[-1] == built[0]  # the same solver objects, updated: none built after the first step
+
+
+def test_clarabel_stops_at_the_stage_time(robot, terms):
+    """A stage of 1 µs, far shorter than a clarabel solve: its termination callback ends the solve
+    at the first iteration, which counts as out of time; the step then falls back inside the box."""
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    be = backend("qp", "clarabel", robot, torque_limit_scale=0.3, time_budget=0.0)
+    ctrl = controller(robot, q, trocar, target + np.array([0.3, 0.0, 0.0]), be)
+    ctrl(q, dq, 0.0)  # solvers built, the QP of this state in be.form
+    assert be.last_status == "Solved"
+    be.solve_time_limit, be.timed_out = 1e-6, False
+    assert be._solve_qp(be.form) is None
+    assert be.last_status == "CallbackTerminated" and be.timed_out
+    be.settings.time_budget = 1e-6  # the whole step: the fallback, inside the box
+    tau = ctrl(q, dq, 1e-3)
+    assert be.status == "fallback:time"
+    assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)

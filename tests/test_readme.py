@@ -27,3 +27,18 @@ def test_readme_examples_run_in_order():
     assert namespace["command"].shape == (7,) and np.all(np.isfinite(namespace["command"]))
     # the first step after a reset: the command rate is bounded from a zero command, as on the robot
     assert namespace["controller"].backend.status.startswith(("solved", "relaxed:"))
+
+
+def test_readme_layout_lists_every_module():
+    """Each module of the package is named in the README's layout line of its folder."""
+    root = Path(__file__).parent.parent
+    lines = (root / "README.md").read_text().split("## Layout", 1)[1].splitlines()
+    missing = []
+    for path in sorted((root / "rcmqp").rglob("*.py")):
+        if path.stem == "__init__" and path.parent != root / "rcmqp":
+            continue
+        folder = f"- `{path.parent.relative_to(root).as_posix()}/`:"
+        line = next((x for x in lines if x.startswith(folder)), "")
+        if f"`{path.stem}`" not in line:
+            missing.append(path.relative_to(root).as_posix())
+    assert not missing, f"modules missing from the README's layout: {missing}"

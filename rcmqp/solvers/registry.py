@@ -38,6 +38,10 @@ def _qp_factory(family: str, solver: str | None = None) -> Callable[..., Backend
             from rcmqp.solvers.qp.osqp_backend import OsqpBackend
 
             return OsqpBackend(limits=limits, **options)
+        if family == "clarabel":
+            from rcmqp.solvers.qp.clarabel_backend import ClarabelBackend
+
+            return ClarabelBackend(limits=limits, **options)
         if family == "casadi":
             from rcmqp.solvers.qp.casadi_backend import CasadiBackend
 
@@ -73,7 +77,8 @@ def registered_backends() -> dict[str, Callable[..., Backend]]:
     solvers = available_solvers()
     out = _closed_forms()
     out["qp-proxsuite"] = _qp_factory("proxsuite")
-    out |= {f"qp-{s}": _qp_factory("osqp" if s == "osqp" else "qpsolvers", s) for s in solvers["qpsolvers"]}
+    persistent = ("osqp", "clarabel")  # adapters of their own, kept across steps
+    out |= {f"qp-{s}": _qp_factory(s if s in persistent else "qpsolvers", s) for s in solvers["qpsolvers"]}
     out |= {f"qp-casadi-{p}": _qp_factory("casadi", p) for p in solvers["casadi"]}
     out |= {f"qp-compiled-{p}": _qp_factory("compiled", p) for p in PLUGINS if p in solvers["casadi"]}
     return out

@@ -1,0 +1,130 @@
+"""clarabel kept across control steps: one solver object per stage and row layout, built once on
+the QP's fixed sparsity pattern and updated in place (through qpsolvers every call converts the
+problem and builds the solver anew: 0.6-3 ms on a 2-core machine, outside clarabel's own clock).
+The stage's time is kept by a termination callback, which clarabel calls every iteration."""
+
+from __future__ import annotations
+
+import time
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.data import BIG
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+
+SETTINGS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200, "verbose": False}
+"""Default clarabel settings (tight tolerances; ``max_iter`` a backstop, the callback bounds a
+solve's time). Presolve is always off: it would drop rows, and a solver with dropped rows cannot
+be updated in place."""
+
+
+class _Layout:
+    """One row layout of the stacked constraints for clarabel (Ax + s = b, s in the cones):
+    the equality rows and the variables fixed by lb == ub in a zero cone, then the finite sides of
+    the task and joint rows and of the variable bounds as ``≤`` rows; the CSC patterns of P (the
+    upper triangle of H) and of that matrix, where their entries are in the formulation's dense
+    arrays, and the stage's solver (built on first use)."""
+
+    def __init__(self, form: QPFormulation, fixed: np.ndarray, hi: np.ndarray, lo: np.ndarray,
+                 ub_rows: np.ndarray, lb_rows: np.ndarray) -> None:
+        n, nx = form.n, form.nx
+        self.fixed, self.hi, self.lo, self.ub_rows, self.lb_rows = fixed, hi, lo, ub_rows, lb_rows
+        eye = np.eye(nx)
+        self.eye_fixed, self.eye_ub, self.eye_lb = eye[fixed], eye[ub_rows], -eye[lb_rows]
+        self.cones = [clarabel.ZeroConeT(form.m_eq + fixed.size),
+                      clarabel.NonnegativeConeT(hi.size + lo.size + ub_rows.size + lb_rows.size)]
+        hess = np.zeros((nx, nx), dtype=bool)
+        hess[:n, :n] = True  # M⁻¹ (times the stage's cost factor)
+        hess[np.arange(nx), np.arange(nx)] = True  # the slack weights
+        self.P, self.p_index = _pattern(np.triu(hess))
+        rows = self.stacked(form) != 0.0  # the constant slack and bound entries
+        rows[: form.m_eq, :n] = True  # J M⁻¹ and M⁻¹ change every step
+        task = form.m_eq + fixed.size
+        rows[task : task + hi.size + lo.size, :n] = True
+        self.A, self.a_index = _pattern(rows)
+        self.solver: clarabel.DefaultSolver | None = None
+
+    def stacked(self, form: QPFormulation) -> np.ndarray:
+        """The constraint matrix of this layout, dense (rows as in the class docstring)."""
+        return np.vstack([form.A, self.eye_fixed, form.C[self.hi], -form.C[self.lo], self.eye_ub, self.eye_lb])
+
+    def right_side(self, form: QPFormulation) -> np.ndarray:
+        """b of this layout."""
+        return np.concatenate([form.b, form.lb[self.fixed], form.u[self.hi], -form.l[self.lo], form.ub[self.ub_rows],
+                               -form.lb[self.lb_rows]])
+
+
+def _pattern(mask: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+    """The CSC matrix with the structure of ``mask`` (values 1) and, per stored entry, its index
+    in the flat row-major memory of a dense array of that shape."""
+    cols, rows = np.nonzero(mask.T)  # column-major order: CSC's
+    return sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape), rows * mask.shape[1] + cols
+
+
+class ClarabelBackend(QPBackend):
+    """One ``clarabel.DefaultSolver`` per stage (and row layout: which bounds are finite, which
+    variables are fixed), built on the first solve of that stage, then updated in place (the values
+    of P and A, q and b). Each solve ends by the stage's share of the step's time budget (a
+    termination callback on clarabel's iterations). ``solver_options`` override :data:`SETTINGS`.
+    """
+
+    name = "qp-clarabel"
+    bounded_solve = True
+
+    def __init__(self, limits=None, settings: QPSettings | None = None, solver_options: dict | None = None,
+                 feas_tol: float = 1e-6, **options) -> None:
+        super().__init__(limits, settings, feas_tol, **options)
+        self.solver_options = {**SETTINGS, **(solver_options or {})}
+        self._settings = clarabel.DefaultSettings()
+        for key, value in self.solver_options.items():
+            if not hasattr(self._settings, key):
+                raise InvalidInputError(f"{self.name}: unknown clarabel setting {key!r} in solver_options")
+            setattr(self._settings, key, value)
+        self._settings.presolve_enable = False
+        self._layouts: dict[tuple, _Layout] = {}
+        self._stage_deadline = float("inf")
+
+    def _setup(self, form: QPFormulation) -> None:
+        self._layouts = {}
+
+    def reset(self) -> None:
+        """Also drop the solver objects."""
+        super().reset()
+        self._layouts = {}
+
+    def _out_of_time(self, info) -> bool:
+        return time.perf_counter() > self._stage_deadline
+
+    def _layout(self, form: QPFormulation) -> _Layout:
+        fixed = form.lb == form.ub
+        masks = (fixed, form.u < BIG, form.l > -BIG, ~fixed & (form.ub < BIG), ~fixed & (form.lb > -BIG))
+        key = (form.stage, *(m.tobytes() for m in masks))
+        layout = self._layouts.get(key)
+        if layout is None:
+            layout = self._layouts[key] = _Layout(form, *(np.flatnonzero(m) for m in masks))
+        return layout
+
+    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+        self._stage_deadline = time.perf_counter() + self.solve_time_limit  # building the data counts
+        layout = self._layout(form)
+        p_values = form.H.reshape(-1)[layout.p_index]
+        a_values = layout.stacked(form).reshape(-1)[layout.a_index]
+        b = layout.right_side(form)
+        if layout.solver is None:
+            P, A = layout.P.copy(), layout.A.copy()
+            P.data, A.data = p_values, a_values
+            layout.solver = clarabel.DefaultSolver(P, form.g.copy(), A, b, layout.cones, self._settings)
+            layout.solver.set_termination_callback(self._out_of_time)
+        else:
+            layout.solver.update(P=p_values, q=form.g.copy(), A=a_values, b=b)
+        solution = layout.solver.solve()
+        status = str(solution.status)
+        self.last_status = status
+        if status != "Solved":
+            self.timed_out = self.timed_out or status == "CallbackTerminated"
+            return None
+        return np.array(solution.x)
