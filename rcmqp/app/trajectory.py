@@ -118,6 +118,8 @@ class FixedPoint:
     """A point at rest [m]."""
 
     position: np.ndarray
+    at_rest = True
+    """It never moves (the simulation places such a trocar once, at reset)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position", _vector3(self.position, "FixedPoint.position"))

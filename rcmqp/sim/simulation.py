@@ -8,7 +8,6 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 
-from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
@@ -39,7 +38,8 @@ class Simulation:
 
     robot: one arm or a :class:`~rcmqp.model.platform.Platform` (one scene from the same
     generator, :func:`~rcmqp.sim.scene.build_scene`). trocar: callable t -> (p, v, a) moving the
-    trocar body of the (first) tool, or one per arm in arm order; tissue: lateral trocar tissue,
+    trocar body of the (first) tool, or one per arm in arm order (one with ``at_rest = True`` is
+    placed at reset only); tissue: lateral trocar tissue,
     one for all tools or one per arm; realism: joint friction and armature; external: extra
     disturbance callbacks; reference_path: tip reference points [m], shape (N, 3) (or one array
     per arm), and abdomen: drawn in :meth:`drawn_model`.
@@ -87,9 +87,10 @@ class Simulation:
             PointSignal("simulation", f"trocar of arm {prefix[:-1]}" if prefix else "trocar", trajectory)(0.0)
         # per-step views, made once (MjData's arrays keep their memory for the data's lifetime)
         self._placements = list(zip(self.trocars, [data.mocap_pos[i] for i in mocap], strict=True))
-        # the trocars that move: one at rest stays where reset placed it (MuJoCo never moves a mocap body)
+        # the trocars that move: one whose trajectory says ``at_rest`` stays where reset placed it
+        # (MuJoCo never moves a mocap body)
         self._moving = [(trajectory, row) for trajectory, row in self._placements
-                        if not isinstance(trajectory, FixedPoint)]
+                        if not getattr(trajectory, "at_rest", False)]
         self._trocar_states: list[tuple[np.ndarray, np.ndarray]] = []
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
