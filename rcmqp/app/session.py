@@ -14,8 +14,7 @@ from rcmqp.app.watch import Watch, record, watched
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog, write_json
-from rcmqp.runtime.loop import SIMULATION_RAMP_TIME, SimulatedRobot, run_loop_until_stopped
-from rcmqp.runtime.safety import SafetyLayer
+from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
 from rcmqp.solvers.base import Backend
 
 
@@ -38,12 +37,12 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     """The one loop → log → metrics path of every simulated run: ``controller`` against ``io`` (the
     simulated robot, possibly behind sensing effects) for the scenario's steps, watched live or
     recorded as ``watch`` asks; (log arrays, metrics), metrics against ``limits`` (default the
-    controller robot's). The safety layer has the controller robot's torque and rate limits;
+    controller robot's). The safety layer is :func:`~rcmqp.runtime.loop.simulation_safety`;
     metrics count the steps on which it changed the controller's command
     (``safety_rate_limited_steps``, ``safety_clipped_steps``: 0 when the controller kept those
     limits itself)."""
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
-    safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
+    safety = simulation_safety(controller)
     start = time.perf_counter()
     with watched(io, simulation, scenario, watch) as watched_io:
         run_loop_until_stopped(controller, watched_io, scenario.steps, log, progress, safety)

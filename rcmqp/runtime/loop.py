@@ -140,6 +140,12 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
     return note
 
 
+def simulation_safety(controller: Controller) -> SafetyLayer:
+    """The safety layer of a simulated run: the controller robot's torque and torque-rate limits,
+    ramp-in :data:`SIMULATION_RAMP_TIME`."""
+    return SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
+
+
 def _command_of(controller: Controller) -> Callable[[np.ndarray, np.ndarray, float], np.ndarray]:
     """(q, q̇, t) → the command without gravity [N m]: ``controller.command_unchecked``, or its two
     steps where a subclass or wrapper replaces either (``step_unchecked``, ``torque_without_gravity``)."""
@@ -175,8 +181,7 @@ def run_loop(
     without gravity (``step_unchecked`` and ``torque_without_gravity`` where a subclass or wrapper
     replaces either).
 
-    Each command goes through ``safety`` (default: a :class:`SafetyLayer` with the controller
-    robot's torque and torque-rate limits and ramp-in time :data:`SIMULATION_RAMP_TIME`); its
+    Each command goes through ``safety`` (default: :func:`simulation_safety`); its
     counters and timing report stay on the layer (``safety.report()``). During the ramp-in the
     controller's clock is held at 0 (it sees time max(t − ramp_time, 0)), so the command ramps in
     while the references stay at their start; give ``steps`` that include the ramp (as
@@ -193,7 +198,7 @@ def run_loop(
       same safe stop, the log so far is saved, then the exception propagates.
     """
     if safety is None:
-        safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
+        safety = simulation_safety(controller)
     safety.reset()
     dt = io.dt
     hold = safety.ramp_time
