@@ -9,12 +9,11 @@ import time
 
 import clarabel
 import numpy as np
-import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.data import BIG
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure
 
 SETTINGS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200, "verbose": False}
 """Default clarabel settings (tight tolerances; ``max_iter`` a backstop, the callback bounds a
@@ -37,15 +36,12 @@ class _Layout:
         self.eye_fixed, self.eye_ub, self.eye_lb = eye[fixed], eye[ub_rows], -eye[lb_rows]
         self.cones = [clarabel.ZeroConeT(form.m_eq + fixed.size),
                       clarabel.NonnegativeConeT(hi.size + lo.size + ub_rows.size + lb_rows.size)]
-        hess = np.zeros((nx, nx), dtype=bool)
-        hess[:n, :n] = True  # M⁻¹ (times the stage's cost factor)
-        hess[np.arange(nx), np.arange(nx)] = True  # the slack weights
-        self.P, self.p_index = _pattern(np.triu(hess))
+        self.P, self.p_index = csc_structure(hessian_structure(form))
         rows = self.stacked(form) != 0.0  # the constant slack and bound entries
         rows[: form.m_eq, :n] = True  # J M⁻¹ and M⁻¹ change every step
         task = form.m_eq + fixed.size
         rows[task : task + hi.size + lo.size, :n] = True
-        self.A, self.a_index = _pattern(rows)
+        self.A, self.a_index = csc_structure(rows)
         self.solver: clarabel.DefaultSolver | None = None
 
     def stacked(self, form: QPFormulation) -> np.ndarray:
@@ -56,13 +52,6 @@ class _Layout:
         """b of this layout."""
         return np.concatenate([form.b, form.lb[self.fixed], form.u[self.hi], -form.l[self.lo], form.ub[self.ub_rows],
                                -form.lb[self.lb_rows]])
-
-
-def _pattern(mask: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
-    """The CSC matrix with the structure of ``mask`` (values 1) and, per stored entry, its index
-    in the flat row-major memory of a dense array of that shape."""
-    cols, rows = np.nonzero(mask.T)  # column-major order: CSC's
-    return sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape), rows * mask.shape[1] + cols
 
 
 class ClarabelBackend(QPBackend):

@@ -44,6 +44,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import NUMPY
@@ -125,6 +126,23 @@ class QPSettings:
 def as_limit_objects(limits: Sequence[Limit] | JointLimits) -> list[Limit]:
     """Limit objects from a :class:`JointLimits` (all four kinds) or a sequence of them."""
     return default_limits(limits) if isinstance(limits, JointLimits) else list(limits)
+
+
+def hessian_structure(form: QPFormulation) -> np.ndarray:
+    """Where H can be non-zero, upper triangle (bool, (nx, nx)): the torque block (M⁻¹ times the
+    stage's cost factor) and the diagonal (the slack weights)."""
+    n, nx = form.n, form.nx
+    mask = np.zeros((nx, nx), dtype=bool)
+    mask[:n, :n] = True
+    mask[np.arange(nx), np.arange(nx)] = True
+    return np.triu(mask)
+
+
+def csc_structure(mask: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
+    """The CSC matrix with the structure of ``mask`` (values 1), for sparse solvers set up once,
+    and per stored entry its index in the flat row-major memory of a dense array of that shape."""
+    cols, rows = np.nonzero(mask.T)  # column-major order: CSC's
+    return sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape), rows * mask.shape[1] + cols
 
 
 class QPFormulation:

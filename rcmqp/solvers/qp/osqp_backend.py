@@ -10,7 +10,7 @@ import scipy.sparse as sp
 
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.data import BIG
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure
 
 SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True, "verbose": False}
 """Default osqp settings: tight tolerances with polishing (at its default 1e-3 osqp was off by up
@@ -35,27 +35,16 @@ class _Pattern:
 
     def __init__(self, form: QPFormulation) -> None:
         n, nx, m_eq = form.n, form.nx, form.m_eq
-        hess = np.zeros((nx, nx), dtype=bool)
-        hess[:n, :n] = True  # M⁻¹ (times the stage's cost factor)
-        hess[np.arange(nx), np.arange(nx)] = True  # the slack weights
-        hess = np.triu(hess)
         rows = np.vstack([form.A, form.C]) != 0.0  # the constant slack entries of the task rows
         rows[:, :n] = True  # J M⁻¹ and M⁻¹ change every step
         m = rows.shape[0]
-        self.P = self._csc(hess)
-        self.A = self._csc(np.vstack([rows, np.eye(nx, dtype=bool)]))
-        cols, r = np.nonzero(hess.T)  # column-major order: CSC's
-        self.p_index = r * nx + cols  # into H's flat (row-major) memory
-        cols, r = np.nonzero(self.A.toarray().T != 0.0)
+        self.P, self.p_index = csc_structure(hessian_structure(form))  # p_index: into H's flat memory
+        self.A, flat = csc_structure(np.vstack([rows, np.eye(nx, dtype=bool)]))
+        r = flat // nx  # each stored entry's row in [A; C; I]
         in_a, in_c = r < m_eq, (r >= m_eq) & (r < m)
-        self.a_slots, self.a_index = np.flatnonzero(in_a), r[in_a] * nx + cols[in_a]  # entries from A
-        self.c_slots, self.c_index = np.flatnonzero(in_c), (r[in_c] - m_eq) * nx + cols[in_c]  # from C
+        self.a_slots, self.a_index = np.flatnonzero(in_a), flat[in_a]  # entries from A
+        self.c_slots, self.c_index = np.flatnonzero(in_c), flat[in_c] - m_eq * nx  # from C
         # the identity rows' entries stay 1
-
-    @staticmethod
-    def _csc(mask: np.ndarray) -> sp.csc_matrix:
-        cols, rows = np.nonzero(mask.T)  # column-major order: CSC's
-        return sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape)
 
 
 class OsqpBackend(QPBackend):
