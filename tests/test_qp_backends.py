@@ -717,3 +717,8 @@ def test_clarabel_stops_at_the_stage_time(robot, terms):
     tau = ctrl(q, dq, 1e-3)
     assert be.status == "fallback:time"
     assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
+
+
+def test_clarabel_refuses_an_unknown_setting(robot):
+    with pytest.raises(InvalidInputError, match="unknown clarabel setting 'tolerance'"):
+        backend("qp", "clarabel", robot, solver_options={"tolerance": 1e-8})
