@@ -155,4 +155,6 @@ class CompiledClosedForm(ClosedForm):
 
     def step_without_gravity(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """:meth:`step`'s torque without gravity [N m], as the Function computed it (τ − g)."""
+        if type(self).step is not CompiledClosedForm.step:  # a subclass's own torque (a QP's)
+            return torque_without_gravity(self.step(terms, stack, q, dq, t), terms.g)
         return self._evaluate(terms, q, dq, t).command.copy()

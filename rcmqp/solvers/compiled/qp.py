@@ -68,8 +68,6 @@ class CompiledQP(CompiledClosedForm):
     """
 
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
-    step_without_gravity = None
-    """Not the Function's τ − g: the torque is the QP's (the controller subtracts g from :meth:`step`'s)."""
 
     def __init__(self, plugin: str = "daqp", limits=None, settings: QPSettings | None = None, max_iter: int = 200,
                  feas_tol: float = 1e-6, jit: bool = True, closed_form_first: bool = True, **options) -> None:
