@@ -19,7 +19,7 @@ from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.solvers.registry import make_backend
 from rcmqp.solvers.wrappers import Clipped
-from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
+from rcmqp.tasks import RCM, AxisAlignment, NullSpaceImpedance, TipTracking
 from rcmqp.tasks.tip import FramePosition
 from tests.conftest import random_state, tool_points
 
@@ -149,11 +149,13 @@ def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
     wrist = FramePosition("panda_link6", FixedPoint(near[1] + 0.03 * rng.standard_normal(3)), kp=20.0, axes="x",
                           name="wrist")
     elbow.weight = 0.5
+    roll = AxisAlignment(rng.standard_normal(3), axis="x", target=0.1, kp=30.0)
     stacks = [
         [RCM(trocar)],
         [RCM(trocar), TipTracking(Spiral(p_t))],
         [RCM(trocar), TipTracking(Spiral(p_t)), elbow, NullSpaceImpedance()],
         [RCM(trocar), [TipTracking(Spiral(p_t)), elbow], wrist, NullSpaceImpedance(kp=3.0)],
+        [RCM(trocar), TipTracking(Spiral(p_t)), roll, NullSpaceImpedance()],
     ]
     for tasks in stacks:
         stack = TaskStack(tasks)

@@ -33,6 +33,7 @@ from rcmqp.app.platform import platform_stack
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate, write_json
 from rcmqp.app.trajectory import FixedPoint, Spiral, TrapezoidalProfile
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.model.catalog import default_tool
@@ -43,7 +44,7 @@ from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.solvers.registry import create_backend, registered_backends
-from rcmqp.tasks import RCM, FramePosition, NullSpaceImpedance
+from rcmqp.tasks import RCM, AxisAlignment, FramePosition, NullSpaceImpedance
 
 TARGETS = {
     "closed_form_step_over_T0": 15.0,
@@ -495,15 +496,23 @@ def scaling(settings: BenchSettings, scenario: SpiralScenario, arrays: dict, fac
     return rows
 
 
-def four_level_stack(robot, scenario: SpiralScenario) -> TaskStack:
-    """RCM; tip; the elbow (panda_link4) height held where it starts; posture."""
+def four_level_stack(robot, scenario: SpiralScenario, third: str = "elbow") -> TaskStack:
+    """RCM; tip; a third level; posture. ``third``: "elbow" (the panda_link4 height held where it
+    starts: near-singular below RCM and tip on some spiral states, where it is damped) or "roll"
+    (the tool's roll about its shaft held where it starts: always free below RCM and tip)."""
     paper = scenario.stack(robot)
     terms = ModelTerms(robot)
-    fid = terms.require("panda_link4")
+    frame = "panda_link4" if third == "elbow" else robot.ref_frame
+    fid = terms.require(frame)
     terms.update(scenario.q0, np.zeros(robot.n), 0.0)
-    elbow = FramePosition("panda_link4", FixedPoint(terms.frame(fid).position.copy()), kp=50.0, axes="z",
-                          name="elbow")
-    return TaskStack([paper.levels[0], paper.levels[1], elbow, paper.posture])
+    start = terms.frame(fid)
+    if third == "elbow":
+        level = FramePosition(frame, FixedPoint(start.position.copy()), kp=50.0, axes="z", name="elbow")
+    elif third == "roll":
+        level = AxisAlignment(start.rotation[:, 1].copy(), frame=frame, axis="x", kp=50.0, name="roll")
+    else:
+        raise InvalidInputError(f"four-level stack: third must be 'elbow' or 'roll', got {third!r}")
+    return TaskStack([paper.levels[0], paper.levels[1], level, paper.posture])
 
 
 def best_of_passes(passes: list[StepTimes]) -> dict:
@@ -524,13 +533,15 @@ def best_of_passes(passes: list[StepTimes]) -> dict:
 
 def stack_rows(settings: BenchSettings, scenario: SpiralScenario, states: States) -> list[dict]:
     """The numpy and compiled closed forms and the compiled QP with limits on the paper's stack
-    (RCM; tip; posture) and on a 4-level stack (RCM; tip; elbow height; posture), over the
+    (RCM; tip; posture) and on two 4-level stacks (RCM; tip; elbow height or tool roll; posture), over the
     replayed spiral states; ratios to T0 timed right before each step. Each backend replays the
     states ``settings.passes`` times from a fresh controller; the median and p99 are the first
     pass's, :func:`best_of_passes` adds the per-state best."""
     robot = scenario.robot()
     rows = []
-    stacks = (("paper (2 levels)", scenario.stack), ("4 levels", lambda r: four_level_stack(r, scenario)))
+    stacks = (("paper (2 levels)", scenario.stack),
+              ("4 levels (elbow)", lambda r: four_level_stack(r, scenario, "elbow")),
+              ("4 levels (roll)", lambda r: four_level_stack(r, scenario, "roll")))
     for label, make_stack in stacks:
         row = {"stack": label}
         reference = None
