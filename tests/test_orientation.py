@@ -99,3 +99,26 @@ def test_roll_below_rcm_and_tip_is_met_exactly_with_the_levels_above(robot, seed
         assert not levels[2].ill_conditioned
         for level in levels:
             np.testing.assert_allclose(level.jacobian @ ddq + level.bias, level.acc_des, atol=TOL_ACC)
+
+
+def test_the_bench_roll_level_is_never_damped_along_the_spiral():
+    """The 4-level stack of ``rcmqp bench`` with the tool roll: over the paper's spiral states no
+    level is damped (the elbow-height variant is, on some: it is near-singular below RCM and tip)."""
+    from dataclasses import replace
+
+    from rcmqp.app.scenarios import SpiralScenario
+    from rcmqp.app.session import simulate
+    from rcmqp.bench.suite import four_level_stack
+
+    scenario = SpiralScenario(duration=20.0)
+    arrays, _ = simulate(replace(scenario, duration=4.0), None, False)
+    robot = scenario.robot()
+    damped = {}
+    for third in ("roll", "elbow"):
+        ctrl = Controller(robot, four_level_stack(robot, scenario, third))
+        ctrl.reset(scenario.q0)
+        damped[third] = 0
+        for q, dq, t in zip(arrays["q"][::10], arrays["dq"][::10], arrays["t"][::10], strict=True):
+            ctrl(q, dq, float(t))
+            damped[third] += bool(ctrl.problem.ill_conditioned)
+    assert damped["roll"] == 0 and damped["elbow"] > 0
