@@ -94,7 +94,7 @@ class Spiral:
 
     def write(self, t: float, out: np.ndarray) -> None:
         """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²], without allocating (the control step's path)."""
-        out[:] = self.expression(FLOATS, t)
+        out[...] = self.expression(FLOATS, t)
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""
@@ -161,7 +161,7 @@ class SinusoidalPoint:
 
     def write(self, t: float, out: np.ndarray) -> None:
         """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²]."""
-        out[:] = self.expression(FLOATS, t)
+        out[...] = self.expression(FLOATS, t)
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""

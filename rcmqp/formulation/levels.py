@@ -20,7 +20,8 @@ level, with bounded torques and the levels above untouched.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from dataclasses import dataclass
+from typing import Any
 
 ILL_CONDITIONED = 1e-4
 """Default threshold: a level's smallest Cholesky pivot, relative to its unprojected scale, under
@@ -36,7 +37,8 @@ smallest pivot is zero (e.g. the tip level of a trocar at the tip: rank 1 of 3).
 inverse gave 7e10 N m there."""
 
 
-class ProjectedLevel(NamedTuple):
+@dataclass(slots=True)
+class ProjectedLevel:
     """One level after projection: Λ⁻¹, Λ (possibly damped), X = P_{i−1} Aᵀ, its desired acceleration
     and whether its Λ⁻¹ was ill-conditioned."""
 

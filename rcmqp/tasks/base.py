@@ -91,7 +91,8 @@ class PointSignal:
     """(p, ṗ, p̈) of a point trajectory t -> (p, v, a), written into one preallocated (9,) vector
     [m, m/s, m/s²]. The first call checks the callable's output (three finite 3-vectors) and
     raises an error naming the task; later calls only copy (the control step's budget), or call
-    the trajectory's ``write(t, out)`` where it has one."""
+    the trajectory's ``write(t, out)`` where it has one, or, for a trajectory that says it is
+    ``at_rest`` (it never moves), return the vector of the first call."""
 
     def __init__(self, task: str, what: str, trajectory) -> None:
         if not callable(trajectory):
@@ -100,10 +101,13 @@ class PointSignal:
         self.out = np.zeros(9)
         self._checked = False
         self._write = getattr(trajectory, "write", None)  # the trajectory's allocation-free form, if any
+        self._at_rest = getattr(trajectory, "at_rest", False) is True
 
     def __call__(self, t: float) -> np.ndarray:
         if not self._checked:
             return self._first(t)
+        if self._at_rest:
+            return self.out
         if self._write is not None:
             self._write(t, self.out)
             return self.out
