@@ -87,3 +87,11 @@ def test_scenario_points_outlive_their_model_terms():
     scenario = SpiralScenario()
     for p in scenario.initial_points(scenario.robot()):
         assert p.flags.owndata
+
+
+def test_a_fixed_point_cannot_be_moved_in_place():
+    """Its signal is read once and the simulation places it once: an in-place edit would be
+    ignored silently, so the position is read only."""
+    point = FixedPoint(np.array([0.3, -0.1, 0.2]))
+    with pytest.raises(ValueError, match="read-only"):
+        point.position[0] = 0.4

@@ -115,14 +115,17 @@ _AT_REST.flags.writeable = False  # the zero velocity and acceleration of a poin
 
 @dataclass(frozen=True)
 class FixedPoint:
-    """A point at rest [m]."""
+    """A point at rest [m]; its position is read only (a new point is a new FixedPoint)."""
 
     position: np.ndarray
     at_rest = True
-    """It never moves (the simulation places such a trocar once, at reset)."""
+    """It never moves (the simulation places such a trocar once, at reset, and a task reads its
+    signal once)."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "position", _vector3(self.position, "FixedPoint.position"))
+        position = _vector3(self.position, "FixedPoint.position")
+        position.flags.writeable = False  # an in-place edit would be ignored: it raises instead
+        object.__setattr__(self, "position", position)
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return self.position, _AT_REST, _AT_REST
