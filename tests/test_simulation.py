@@ -49,6 +49,42 @@ def test_tissue_pushes_shaft_towards_trocar(robot):
     assert not np.allclose(sim.qacc, free.qacc)
 
 
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), where=st.sampled_from([-0.2, 0.3, 0.8, 1.3]))
+def test_tissue_force_equals_the_spring_damper_computed_with_pinocchio(robot, seed, where):
+    """The force and its generalized force equal f = −(I − z zᵀ)(k (p − p_c) + c (v − v_c)) at the
+    shaft point p nearest to the trocar p_c (clamped to the shaft) and Jᵀ f, with the point's
+    position, velocity v and jacobian J from pinocchio (the trocar is placed before the shaft's
+    start, on it and past its end: ``where`` is its position along the shaft in tool lengths)."""
+    rng = np.random.default_rng(seed)
+    q, dq = random_state(robot, rng)
+    tissue = Tissue(stiffness=400.0, damping=7.0)
+    length = robot.tool.length
+    data = robot.model.createData()
+    ref = robot.model.getFrameId(robot.ref_frame)
+    pin.framesForwardKinematics(robot.model, data, q)
+    p_r, rotation = data.oMf[ref].translation.copy(), data.oMf[ref].rotation.copy()
+    z = rotation[:, 2]
+    p_c = p_r + where * length * z + 0.01 * rotation[:, 0] - 0.004 * rotation[:, 1]
+    v_c = rng.standard_normal(3) * 0.05
+    along = min(max(where * length, 0.0), length)
+    point = p_r + along * z
+    frame_jacobian = pin.computeFrameJacobian(robot.model, data, q, ref, pin.LOCAL_WORLD_ALIGNED)
+    arm = along * z  # from the frame origin to the point
+    jacobian = frame_jacobian[:3] - np.cross(arm, frame_jacobian[3:].T).T  # v + ω × arm
+    lateral = np.eye(3) - np.outer(z, z)
+    expected = -lateral @ (tissue.stiffness * (point - p_c) + tissue.damping * (jacobian @ dq - v_c))
+
+    sim = Simulation(robot, FixedPoint(p_c), tissue)
+    sim.reset(q, dq)
+    sim.data.qfrc_applied[:] = 0.0
+    mujoco.mj_step1(sim.model, sim.data)
+    sim.tissue.apply(p_c, v_c)
+    np.testing.assert_allclose(sim.tissue.force, expected, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(sim.data.qfrc_applied, jacobian.T @ expected, rtol=1e-9, atol=1e-10)
+    assert np.linalg.norm(expected) > 1.0  # the spring acts
+
+
 def test_tissue_between_mj_step1_and_mj_step2_equals_a_force_applied_before_mj_step(robot):
     """The tissue force is computed from the kinematics mj_step1 leaves and applied in the same
     step: the same trajectory as computing the kinematics first and then calling mj_step."""

@@ -87,11 +87,12 @@ class Simulation:
             PointSignal("simulation", f"trocar of arm {prefix[:-1]}" if prefix else "trocar", trajectory)(0.0)
         # per-step views, made once (MjData's arrays keep their memory for the data's lifetime)
         self._placements = list(zip(self.trocars, [data.mocap_pos[i] for i in mocap], strict=True))
-        # the trocars that move: one whose trajectory says ``at_rest`` stays where reset placed it
-        # (MuJoCo never moves a mocap body)
-        self._moving = [(trajectory, row) for trajectory, row in self._placements
+        # the trocars that move, with their arm's index: one whose trajectory says ``at_rest`` stays
+        # where it was placed and keeps the (p, v) of then (MuJoCo never moves a mocap body)
+        self._moving = [(i, trajectory, row) for i, (trajectory, row) in enumerate(self._placements)
                         if not getattr(trajectory, "at_rest", False)]
         self._trocar_states: list[tuple[np.ndarray, np.ndarray]] = []
+        self._place_trocars(0.0)
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
         self._forces_added = True  # qfrc_applied may hold forces (zeroed before the next step)
@@ -122,14 +123,21 @@ class Simulation:
         return self._qpos.copy(), self._qvel.copy(), self.data.time  # MjData.time is a Python float
 
     def _place_trocars(self, t: float) -> None:
-        """Move the trocar bodies to their trajectories at t [s]; keeps (p, v) of each in
+        """Move every trocar body to its trajectory at t [s]; keeps (p, v) of each in
         ``_trocar_states`` for the tissue."""
-        states = self._trocar_states
-        states.clear()
+        self._trocar_states = []
         for trajectory, row in self._placements:
             p, v, _ = trajectory(t)
             row[...] = p  # (an Ellipsis index is the cheapest whole-array assignment)
-            states.append((p, v))
+            self._trocar_states.append((p, v))
+
+    def _move_trocars(self, t: float) -> None:
+        """:meth:`_place_trocars` for the trocars that move (the others are where reset placed them)."""
+        states = self._trocar_states
+        for i, trajectory, row in self._moving:
+            p, v, _ = trajectory(t)
+            row[...] = p
+            states[i] = (p, v)
 
     def step(self, command: np.ndarray) -> None:
         """Apply joint torque ``command`` [N m] (gravity excluded) for one timestep."""
@@ -139,9 +147,8 @@ class Simulation:
             raise InvalidInputError(f"simulation command must be a finite ({self.robot.n},) array, got {command!r}")
         model, data = self.model, self.data
         self._ctrl[...] = command
+        self._move_trocars(data.time)
         if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
-            for trajectory, row in self._moving:  # (as _place_trocars, without the tissue's states)
-                row[...] = trajectory(data.time)[0]
             if self._forces_added:
                 self._qfrc.fill(0.0)
                 self._forces_added = False
@@ -149,7 +156,6 @@ class Simulation:
             return
         # the tissue and disturbances read the current kinematics: mj_step1 computes them (and
         # the velocity terms), mj_step2 the forces and the Euler step — together exactly mj_step
-        self._place_trocars(data.time)
         self._qfrc.fill(0.0)
         self._forces_added = True
         mujoco.mj_step1(model, data)

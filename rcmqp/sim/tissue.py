@@ -48,19 +48,31 @@ class TissueForce:
         self._qvel, self._qfrc = data.qvel, data.qfrc_applied
         self._jacp = np.zeros((3, model.nv))
         self._point = np.zeros(3)
-        self._eye = np.eye(3)
 
     def apply(self, p_c: np.ndarray, v_c: np.ndarray) -> None:
         """Add the tissue's generalized force for trocar position p_c [m] and velocity v_c [m/s]
-        (the data's kinematics must be current: after ``mj_step1`` or ``mj_kinematics`` + ``mj_comPos``)."""
+        (the data's kinematics must be current: after ``mj_step1`` or ``mj_kinematics`` + ``mj_comPos``).
+
+        At the shaft point p = p_r + a z nearest to p_c (a clamped to the shaft [0, length]), of
+        velocity v = J q̇ (J: MuJoCo's point jacobian), the force is f = −(I − z zᵀ) e with
+        e = stiffness (p − p_c) + damping (v − v_c); it adds Jᵀ f. The 3-vector arithmetic is on
+        Python floats (a numpy call on a 3-vector costs more than its arithmetic).
+        """
         tissue = self.tissue
         if not tissue.active:
             return
-        p_r, z, point, jacp = self._p_r, self._z, self._point, self._jacp
-        along = min(max(float(z @ (p_c - p_r)), 0.0), self.length)
-        np.add(p_r, along * z, out=point)
+        rx, ry, rz = self._p_r.tolist()
+        zx, zy, zz = self._z.tolist()
+        cx, cy, cz = p_c.tolist()
+        along = min(max(zx * (cx - rx) + zy * (cy - ry) + zz * (cz - rz), 0.0), self.length)
+        point = self._point
+        point[...] = px, py, pz = rx + along * zx, ry + along * zy, rz + along * zz
+        jacp = self._jacp
         mujoco.mj_jac(self.model, self.data, jacp, None, point, self.body)
-        lateral = self._eye - z[:, None] * z  # I − z zᵀ
-        velocity = jacp @ self._qvel
-        self.force = -lateral @ (tissue.stiffness * (point - p_c) + tissue.damping * (velocity - v_c))
-        self._qfrc += jacp.T @ self.force
+        vx, vy, vz = (jacp @ self._qvel).tolist()
+        ux, uy, uz = v_c.tolist()
+        k, b = tissue.stiffness, tissue.damping
+        ex, ey, ez = k * (px - cx) + b * (vx - ux), k * (py - cy) + b * (vy - uy), k * (pz - cz) + b * (vz - uz)
+        e_z = zx * ex + zy * ey + zz * ez  # zᵀ e
+        self.force = force = np.array([zx * e_z - ex, zy * e_z - ey, zz * e_z - ez])
+        self._qfrc += force @ jacp  # Jᵀ f
