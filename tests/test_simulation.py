@@ -57,7 +57,7 @@ def test_tissue_force_equals_the_spring_damper_computed_with_pinocchio(robot, se
     position, velocity v and jacobian J from pinocchio (the trocar is placed before the shaft's
     start, on it and past its end: ``where`` is its position along the shaft in tool lengths)."""
     rng = np.random.default_rng(seed)
-    q, dq = random_state(robot, rng)
+    q, dq = random_state(robot, rng, speed=0.1)  # the damping (≲ 2 N) cannot cancel the spring (≈ 4.3 N)
     tissue = Tissue(stiffness=400.0, damping=7.0)
     length = robot.tool.length
     data = robot.model.createData()

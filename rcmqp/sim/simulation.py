@@ -147,7 +147,8 @@ class Simulation:
             raise InvalidInputError(f"simulation command must be a finite ({self.robot.n},) array, got {command!r}")
         model, data = self.model, self.data
         self._ctrl[...] = command
-        self._move_trocars(data.time)
+        if self._moving:
+            self._move_trocars(data.time)
         if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
             if self._forces_added:
                 self._qfrc.fill(0.0)

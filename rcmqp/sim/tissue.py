@@ -69,10 +69,10 @@ class TissueForce:
         point[...] = px, py, pz = rx + along * zx, ry + along * zy, rz + along * zz
         jacp = self._jacp
         mujoco.mj_jac(self.model, self.data, jacp, None, point, self.body)
-        vx, vy, vz = (jacp @ self._qvel).tolist()
+        vx, vy, vz = jacp.dot(self._qvel).tolist()
         ux, uy, uz = v_c.tolist()
         k, b = tissue.stiffness, tissue.damping
         ex, ey, ez = k * (px - cx) + b * (vx - ux), k * (py - cy) + b * (vy - uy), k * (pz - cz) + b * (vz - uz)
         e_z = zx * ex + zy * ey + zz * ez  # zᵀ e
         self.force = force = np.array([zx * e_z - ex, zy * e_z - ey, zz * e_z - ez])
-        self._qfrc += force @ jacp  # Jᵀ f
+        self._qfrc += force.dot(jacp)  # Jᵀ f (ndarray.dot: the matmul operator costs more on small arrays)
