@@ -85,14 +85,14 @@ class Simulation:
         self._tissue_active = any(t.tissue.active for t in self.tissues)
         for (prefix, _, _), trajectory in zip(arms, self.trocars, strict=True):  # three finite 3-vectors, or raise
             PointSignal("simulation", f"trocar of arm {prefix[:-1]}" if prefix else "trocar", trajectory)(0.0)
-        # per-step views, made once (MjData's arrays keep their memory for the data's lifetime)
-        self._placements = list(zip(self.trocars, [data.mocap_pos[i] for i in mocap], strict=True))
-        # the trocars that move, with their arm's index: one whose trajectory says ``at_rest`` stays
-        # where it was placed and keeps the (p, v) of then (MuJoCo never moves a mocap body)
-        self._moving = [(i, trajectory, row) for i, (trajectory, row) in enumerate(self._placements)
-                        if not getattr(trajectory, "at_rest", False)]
-        self._trocar_states: list[tuple[np.ndarray, np.ndarray]] = []
-        self._place_trocars(0.0)
+        # per-step views, made once (MjData's arrays keep their memory for the data's lifetime):
+        # (arm index, trajectory, mocap row) of every trocar, and of those that move (one whose
+        # trajectory says ``at_rest`` stays where reset placed it: MuJoCo never moves a mocap body)
+        self._placements = [(i, trajectory, data.mocap_pos[body])
+                            for i, (trajectory, body) in enumerate(zip(self.trocars, mocap, strict=True))]
+        self._moving = [entry for entry in self._placements if not getattr(entry[1], "at_rest", False)]
+        self._trocar_states: list[tuple[np.ndarray, np.ndarray]] = [(np.zeros(3), np.zeros(3))] * len(mocap)
+        self._place_trocars(0.0, self._placements)
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
         self._forces_added = True  # qfrc_applied may hold forces (zeroed before the next step)
@@ -115,28 +115,20 @@ class Simulation:
         self._qpos[:] = self.robot.check_configuration(q0, "q0")
         if dq0 is not None:
             self._qvel[:] = self.robot.check_configuration(dq0, "dq0")
-        self._place_trocars(0.0)
+        self._place_trocars(0.0, self._placements)
         mujoco.mj_forward(self.model, self.data)
 
     def state(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Joint positions [rad], velocities [rad/s] (copies) and time [s]."""
         return self._qpos.copy(), self._qvel.copy(), self.data.time  # MjData.time is a Python float
 
-    def _place_trocars(self, t: float) -> None:
-        """Move every trocar body to its trajectory at t [s]; keeps (p, v) of each in
-        ``_trocar_states`` for the tissue."""
-        self._trocar_states = []
-        for trajectory, row in self._placements:
+    def _place_trocars(self, t: float, trocars: list) -> None:
+        """Move the trocar bodies of ``trocars`` (entries of ``_placements``) to their trajectories
+        at t [s]; keeps (p, v) of each in ``_trocar_states`` for the tissue."""
+        states = self._trocar_states
+        for i, trajectory, row in trocars:
             p, v, _ = trajectory(t)
             row[...] = p  # (an Ellipsis index is the cheapest whole-array assignment)
-            self._trocar_states.append((p, v))
-
-    def _move_trocars(self, t: float) -> None:
-        """:meth:`_place_trocars` for the trocars that move (the others are where reset placed them)."""
-        states = self._trocar_states
-        for i, trajectory, row in self._moving:
-            p, v, _ = trajectory(t)
-            row[...] = p
             states[i] = (p, v)
 
     def step(self, command: np.ndarray) -> None:
@@ -148,7 +140,7 @@ class Simulation:
         model, data = self.model, self.data
         self._ctrl[...] = command
         if self._moving:
-            self._move_trocars(data.time)
+            self._place_trocars(data.time, self._moving)
         if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
             if self._forces_added:
                 self._qfrc.fill(0.0)
