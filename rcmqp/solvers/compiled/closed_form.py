@@ -117,6 +117,8 @@ class CompiledClosedForm(ClosedForm):
         self.jit_active = False
         self._compiled: CompiledStep | None = None
         self._trace: StepTrace | None = None
+        self._command_in_function = type(self).step is CompiledClosedForm.step
+        """The Function's τ − g is the command (not where a subclass replaces :meth:`step`: a QP's torque)."""
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
@@ -155,6 +157,6 @@ class CompiledClosedForm(ClosedForm):
 
     def step_without_gravity(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """:meth:`step`'s torque without gravity [N m], as the Function computed it (τ − g)."""
-        if type(self).step is not CompiledClosedForm.step:  # a subclass's own torque (a QP's)
+        if not self._command_in_function:
             return torque_without_gravity(self.step(terms, stack, q, dq, t), terms.g)
         return self._evaluate(terms, q, dq, t).command.copy()
