@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.bench.suite import TARGETS, States, StepTimes, best_of_passes, ratios, time_steps
+from rcmqp.bench.suite import TARGETS, States, StepTimes, best_of_passes, four_level_stack, ratios, time_steps
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
@@ -80,3 +81,9 @@ def test_ratios_judge_each_target_on_its_side():
     assert rtf["target"] == TARGETS["compiled_sim_realtime_factor"] and not rtf["met"]  # larger is better: 39 < 40
     p99 = out["paper: closed-form-compiled p99/median"]
     assert not p99["met"] and p99["best_met"] and p99["best"] == 1.4
+
+
+def test_four_level_stack_names_an_unknown_third_level():
+    scenario = SpiralScenario()
+    with pytest.raises(InvalidInputError, match="third must be 'elbow' or 'roll', got 'wrist'"):
+        four_level_stack(scenario.robot(), scenario, "wrist")

@@ -500,6 +500,8 @@ def four_level_stack(robot, scenario: SpiralScenario, third: str = "elbow") -> T
     """RCM; tip; a third level; posture. ``third``: "elbow" (the panda_link4 height held where it
     starts: near-singular below RCM and tip on some spiral states, where it is damped) or "roll"
     (the tool's roll about its shaft held where it starts: always free below RCM and tip)."""
+    if third not in ("elbow", "roll"):
+        raise InvalidInputError(f"four-level stack: third must be 'elbow' or 'roll', got {third!r}")
     paper = scenario.stack(robot)
     terms = ModelTerms(robot)
     frame = "panda_link4" if third == "elbow" else robot.ref_frame
@@ -508,10 +510,8 @@ def four_level_stack(robot, scenario: SpiralScenario, third: str = "elbow") -> T
     start = terms.frame(fid)
     if third == "elbow":
         level = FramePosition(frame, FixedPoint(start.position.copy()), kp=50.0, axes="z", name="elbow")
-    elif third == "roll":
-        level = AxisAlignment(start.rotation[:, 1].copy(), frame=frame, axis="x", kp=50.0, name="roll")
     else:
-        raise InvalidInputError(f"four-level stack: third must be 'elbow' or 'roll', got {third!r}")
+        level = AxisAlignment(start.rotation[:, 1].copy(), frame=frame, axis="x", kp=50.0, name="roll")
     return TaskStack([paper.levels[0], paper.levels[1], level, paper.posture])
 
 
