@@ -15,7 +15,7 @@ from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.sim.simulation import Simulation
 from rcmqp.tasks import RowTask, TaskRows
-from rcmqp.tasks.base import cached_concat, gains, pd_force
+from rcmqp.tasks.base import Parameter, gains, pack_parameters, pd_force
 
 
 class FrameOnPlane(RowTask):
@@ -26,6 +26,9 @@ class FrameOnPlane(RowTask):
     """
 
     size = 1  # one equality row
+    kp = Parameter()  # parts of the task's parameter vector: set_gains or `task.kp = …` writes into it
+    kd = Parameter()
+    plane = Parameter()
 
     def __init__(self, frame: str, normal, offset: float, kp: float = 200.0, kd: float | None = None,
                  name: str = "plane") -> None:
@@ -34,12 +37,9 @@ class FrameOnPlane(RowTask):
             raise InvalidInputError(f"{name}: normal must be a unit 3-vector, got {normal}")
         self.name = name
         self.frames = (frame,)  # the frames rows() reads, in order
-        self.plane = np.concatenate([normal, [float(offset)]])
-        self.kp, self.kd = gains(name, kp, kd, self.size)  # validated; kd = 2·sqrt(kp) by default
-
-    def parameters(self) -> np.ndarray:
-        # gains first, then what else rows() needs; rebuilt only when an array is replaced
-        return cached_concat(self, (self.kp, self.kd, self.plane))
+        kp, kd = gains(name, kp, kd, self.size)  # validated; kd = 2·sqrt(kp) by default
+        # gains first, then what else rows() needs, in one vector that every backend reads each step
+        pack_parameters(self, kp=kp, kd=kd, plane=np.concatenate([normal, [float(offset)]]))
 
     def rows(self, ops, frames, q, dq, signal, params) -> TaskRows:
         frame = frames[0]  # position, rotation, jacobian (6×n, linear rows first), velocity, drift

@@ -77,14 +77,35 @@ def pd_force(kp: Any, kd: Any, error: Any, error_rate: Any) -> Any:
     return -(kd * error_rate + kp * error)
 
 
-def cached_concat(owner: object, arrays: tuple[np.ndarray, ...]) -> np.ndarray:
-    """np.concatenate(arrays), cached on ``owner`` until a public attribute of a task is assigned
-    (:data:`PARAMETER_REVISION`, the rule the compiled steps read parameters by)."""
-    cache = owner.__dict__.get("_parameter_cache")
-    if cache is None or cache[0] != PARAMETER_REVISION[0]:
-        cache = (PARAMETER_REVISION[0], np.concatenate(arrays))
-        owner._parameter_cache = cache  # type: ignore[attr-defined]
-    return cache[1]
+class Parameter:
+    """A task attribute kept in the task's parameter vector ``params``: reading it gives its part
+    (a view, or a float for a scalar), assigning it writes into the vector in place."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, task: Any, owner: type | None = None) -> Any:
+        return self if task is None else task.params[task.param_slices[self.name]]
+
+    def __set__(self, task: Any, value: Any) -> None:
+        task.params[task.param_slices[self.name]] = value
+
+
+def pack_parameters(task: Any, **parts: Any) -> None:
+    """Store ``parts`` (arrays or floats, in order) in ``task.params``, reusing its vector if the size
+    matches (a compiled step reads that very array), and their places in ``task.param_slices``."""
+    values = [np.atleast_1d(np.asarray(v, dtype=float)) for v in parts.values()]
+    slices, start = {}, 0
+    for name, value, raw in zip(parts, values, parts.values(), strict=True):
+        slices[name] = start if np.ndim(raw) == 0 else slice(start, start + value.size)
+        start += value.size
+    flat = np.concatenate(values) if values else np.zeros(0)
+    current = task.__dict__.get("params")
+    if current is not None and current.shape == flat.shape:
+        current[...] = flat
+    else:
+        task.params = flat
+    task.param_slices = slices
 
 
 class PointSignal:
@@ -150,20 +171,12 @@ class PointSignal:
         return self.out
 
 
-PARAMETER_REVISION = [0]
-"""Counts assignments to public attributes of any task: a compiled step reads the tasks'
-:meth:`~RowTask.parameters` again when it changed."""
-
-
 class Task(ABC):
     """A task of the stack: bound once to a model, then evaluated every control step."""
 
     name: str = "task"
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        object.__setattr__(self, name, value)
-        if not name.startswith("_"):
-            PARAMETER_REVISION[0] += 1
+    params: np.ndarray | None = None
+    """The task's parameter vector where it keeps one (see :func:`pack_parameters`)."""
 
     @abstractmethod
     def bind(self, terms: ModelTerms) -> None:
@@ -207,10 +220,9 @@ class RowTask(Task):
         return None
 
     def parameters(self) -> np.ndarray:
-        """The task's parameters (gains first) as one vector. The numpy path reads it every step,
-        a compiled step after any public attribute of a task was assigned (as :meth:`set_gains`
-        does); arrays are not watched for in-place edits."""
-        return cached_concat(self, (self.kp, self.kd))
+        """The task's parameters (gains first) as one vector, read by every backend at every step:
+        ``params`` where the task keeps one (read in place), else kp and kd."""
+        return self.params if self.params is not None else np.concatenate((self.kp, self.kd))
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         """The equality rows (see :class:`TaskRows`), written in ``ops``."""

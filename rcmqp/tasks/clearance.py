@@ -119,11 +119,8 @@ class InstrumentClearance(RowTask):
         self.name = name
         self.frames = (*shaft_a, *shaft_b)
         self.d_min = float(d_min)
-        self._params = np.array([d_min, v_max, brake_acc], dtype=float)
-
-    def parameters(self) -> np.ndarray:
+        self.params = np.array([d_min, v_max, brake_acc], dtype=float)
         """d_min [m], v_max [m/s], brake_acc [m/s²]."""
-        return self._params
 
     def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
                dt: float) -> BoundRows:

@@ -60,17 +60,14 @@ class InsertionDepth(RowTask):
         self.frame = frame
         self.frames = (frame,)
         self._signal = PointSignal(name, "trocar", trocar)
-        self._params = np.array([length, d_min, d_max, speed_max, brake], dtype=float)
+        self.params = np.array([length, d_min, d_max, speed_max, brake], dtype=float)
+        """length, d_min, d_max [m], speed_max [m/s], brake [m/s²]."""
 
     def signal(self, t: float) -> np.ndarray:
         return self._signal(t)
 
     def signal_expression(self, ops, t: Any) -> Any:
         return self._signal.expression(ops, t)
-
-    def parameters(self) -> np.ndarray:
-        """length, d_min, d_max [m], speed_max [m/s], brake [m/s²]."""
-        return self._params
 
     def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
                dt: float) -> BoundRows:

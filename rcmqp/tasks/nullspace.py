@@ -8,7 +8,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import ModelTerms
-from rcmqp.tasks.base import Task, cached_concat, gains
+from rcmqp.tasks.base import Parameter, Task, gains, pack_parameters
 
 
 def posture_torque(q: Any, dq: Any, kp: Any, kd: Any, q_ref: Any) -> Any:
@@ -23,6 +23,10 @@ class NullSpaceImpedance(Task):
     given to :meth:`reset` (the initial one).
     """
 
+    kp = Parameter()
+    kd = Parameter()
+    q_ref = Parameter()
+
     def __init__(
         self,
         kp: float | np.ndarray = 5.0,
@@ -33,15 +37,14 @@ class NullSpaceImpedance(Task):
         self.name = name
         self._kp_in, self._kd_in = kp, kd
         self._q_ref_in = q_ref
-        self.kp = self.kd = self.q_ref = np.zeros(0)
+        pack_parameters(self, kp=np.zeros(0), kd=np.zeros(0), q_ref=np.zeros(0))
 
     def bind(self, terms: ModelTerms) -> None:
         n = terms.robot.n
-        self.kp, self.kd = gains(self.name, self._kp_in, self._kd_in, n)
-        if self._q_ref_in is not None:
-            self.q_ref = terms.robot.check_configuration(self._q_ref_in, f"{self.name}: q_ref")
-        else:
-            self.q_ref = np.zeros(n)
+        kp, kd = gains(self.name, self._kp_in, self._kd_in, n)
+        q_ref = np.zeros(n) if self._q_ref_in is None else \
+            terms.robot.check_configuration(self._q_ref_in, f"{self.name}: q_ref")
+        pack_parameters(self, kp=kp, kd=kd, q_ref=q_ref)
 
     def set_gains(self, kp: float | np.ndarray, kd: float | np.ndarray | None = None) -> None:
         """Replace kp [N m/rad] and kd [N m s/rad] (default 2·sqrt(kp)); used from the next step on."""
@@ -51,13 +54,13 @@ class NullSpaceImpedance(Task):
 
     def reset(self, q: np.ndarray) -> None:
         if self._q_ref_in is None:
-            self.q_ref = np.array(q, dtype=float)
+            self.q_ref = q
 
     def parameters(self) -> np.ndarray:
         """kp, kd, q_ref as one (3n,) vector."""
         if not self.q_ref.size:
             raise InvalidInputError(f"{self.name}: not bound to a robot")
-        return cached_concat(self, (self.kp, self.kd, self.q_ref))
+        return self.params
 
     def torque(self, terms: ModelTerms) -> np.ndarray:
         """τ_0 at ``terms``' state [N m]."""

@@ -10,7 +10,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import FrameState
-from rcmqp.tasks.base import RowTask, TaskRows, cached_concat, gains, pd_force
+from rcmqp.tasks.base import Parameter, RowTask, TaskRows, gains, pack_parameters, pd_force
 from rcmqp.tasks.tip import AXES
 
 
@@ -39,6 +39,10 @@ class AxisAlignment(RowTask):
     """
 
     size = 1
+    kp = Parameter()
+    kd = Parameter()
+    direction = Parameter()
+    target = Parameter()
 
     def __init__(self, direction: Sequence[float], frame: str = "tool_ref", axis: str = "x", target: float = 0.0,
                  kp: float = 100.0, kd: float | None = None, name: str = "roll") -> None:
@@ -54,13 +58,8 @@ class AxisAlignment(RowTask):
         self.frame = frame
         self.frames = (frame,)
         self.axis = AXES[axis]
-        self.direction = r / norm
-        self.target = float(target)
-        self.kp, self.kd = gains(name, kp, kd, 1)
-
-    def parameters(self) -> np.ndarray:
-        """kp, kd, r (3), target."""
-        return cached_concat(self, (self.kp, self.kd, self.direction, [self.target]))
+        kp, kd = gains(name, kp, kd, 1)
+        pack_parameters(self, kp=kp, kd=kd, direction=r / norm, target=float(target))
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         kp, kd, direction, target = params[0:1], params[1:2], params[2:5], params[5]

@@ -9,7 +9,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import FrameState, ModelTerms
-from rcmqp.tasks.base import PointSignal, RowTask, TaskRows, gains, pd_force
+from rcmqp.tasks.base import Parameter, PointSignal, RowTask, TaskRows, gains, pack_parameters, pd_force
 
 PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -49,6 +49,8 @@ class RCM(RowTask):
     """
 
     signal_size = 9
+    kp = Parameter()
+    kd = Parameter()
 
     def __init__(
         self,
@@ -67,18 +69,18 @@ class RCM(RowTask):
         self._signal = PointSignal(name, "trocar", trocar)
         self.residual = residual
         self.size = 2 if residual == "2d" else 3
-        self.kp, self.kd = gains(name, kp, kd, self.size)
+        kp, kd = gains(name, kp, kd, self.size)
+        pack_parameters(self, kp=kp, kd=kd)
         self.frame = frame
         self.frames = (frame,)
         self.feed_forward = feed_forward
-        self._signal_time: list[float | None] = [None]
-        """t [s] of the last :meth:`signal` evaluation (its p_c is logged without re-evaluating); a
-        list, so that the per-step write is no attribute assignment (see :class:`Task`)."""
+        self._signal_time: float | None = None
+        """t [s] of the last :meth:`signal` evaluation (its p_c is logged without re-evaluating)."""
 
     def trocar_position(self, t: float) -> np.ndarray:
         """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else the
         trajectory's (read only: it may be the signal's buffer or the trajectory's own array)."""
-        if self._signal_time[0] == t:
+        if self._signal_time == t:
             return self._signal.out[:3]
         return self.trocar(t)[0]
 
@@ -91,7 +93,7 @@ class RCM(RowTask):
         s = self._signal(t)
         if not self.feed_forward:
             s[3:] = 0.0
-        self._signal_time[0] = t
+        self._signal_time = t
         return s
 
     def signal_expression(self, ops, t: Any) -> Any:

@@ -9,7 +9,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import FrameState
-from rcmqp.tasks.base import PointSignal, RowTask, TaskRows, gains, pd_force
+from rcmqp.tasks.base import Parameter, PointSignal, RowTask, TaskRows, gains, pack_parameters, pd_force
 from rcmqp.tasks.rcm import PointTrajectory
 
 AXES = {"x": 0, "y": 1, "z": 2}
@@ -24,6 +24,8 @@ class FramePosition(RowTask):
     """
 
     signal_size = 9
+    kp = Parameter()
+    kd = Parameter()
 
     def __init__(
         self,
@@ -46,7 +48,8 @@ class FramePosition(RowTask):
         self.size = len(axes)
         self._index = _index(self.axes)
         self._signal_index = tuple(_index([3 * k + i for i in self.axes]) for k in range(3))
-        self.kp, self.kd = gains(name, kp, kd, self.size)
+        kp, kd = gains(name, kp, kd, self.size)
+        pack_parameters(self, kp=kp, kd=kd)
 
     def signal(self, t: float) -> np.ndarray:
         return self._signal(t)

@@ -35,11 +35,8 @@ class WorkspaceBox(RowTask):
         self.name = name
         self.frame = frame
         self.frames = (frame,)
-        self._params = np.concatenate([lo, hi, [speed_max, brake]])
-
-    def parameters(self) -> np.ndarray:
+        self.params = np.concatenate([lo, hi, [speed_max, brake]])
         """lower (3), upper (3) [m], speed_max [m/s], brake [m/s²]."""
-        return self._params
 
     def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
                dt: float) -> BoundRows:

@@ -30,7 +30,6 @@ from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities, torque_without_gravity
 from rcmqp.solvers.closed_form import ClosedForm, _status
 from rcmqp.solvers.compiled.trace import BoundFunction, StepTrace, TracedProblem, check_views, compile_function
-from rcmqp.tasks.base import PARAMETER_REVISION
 
 
 class CompiledStep:
@@ -71,15 +70,9 @@ class CompiledStep:
         self.signal_tasks = [(t, trace.signal_slices[t.name]) for t in stack.row_tasks
                              if t.signal_size and t.name not in trace.traced_signals]
         self.param_tasks = [(t, trace.param_slices[t.name]) for t in stack.tasks]
-        self._revision = -1  # of the parameters last read
         self._q, self._dq, self.n2 = self.state[:n], self.state[n:2 * n], 2 * n
         self._adopted: ModelTerms | None = None
         self.data_views = {"M": data.M, "Minv": data.Minv, "h": data.nle, "g": data.g}
-
-    def _read_parameters(self) -> None:
-        self._revision = PARAMETER_REVISION[0]
-        for task, sl in self.param_tasks:
-            self.params[sl] = task.parameters()
 
     def evaluate(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float):
         """Model terms, signals, parameters and one Function call; returns the step's problem."""
@@ -93,8 +86,9 @@ class CompiledStep:
         signals = self.signals
         for task, sl in self.signal_tasks:
             signals[sl] = task.signal(t)
-        if PARAMETER_REVISION[0] != self._revision:  # a task attribute was assigned (set_gains, …)
-            self._read_parameters()
+        params = self.params
+        for task, sl in self.param_tasks:
+            params[sl] = task.parameters()
         self.call()
         problem = self.problem
         problem.t = t

@@ -1,0 +1,53 @@
+"""A task parameter changed between steps acts at the next step, on the numpy and the compiled backends."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.runtime.controller import Controller
+from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+from rcmqp.solvers.compiled.qp import CompiledQP
+
+SCENARIO = SpiralScenario()
+BACKENDS = {
+    "closed-form": lambda robot: ClosedForm(),
+    "closed-form-compiled": lambda robot: CompiledClosedForm(jit=False),
+    "qp-compiled": lambda robot: CompiledQP("daqp", limits=robot.limits, jit=False),
+    "qp-compiled-binding": lambda robot: CompiledQP("daqp", limits=robot.limits.scaled_torque(0.05), jit=False),
+}
+
+
+def _change(stack, q0: np.ndarray) -> None:
+    """New gains through set_gains, a plain assignment and an in-place edit, and a new posture reference."""
+    stack.task("tip").set_gains(3000.0)
+    stack.task("rcm").kd = np.full(2, 60.0)
+    stack.task("nullspace").kp[3] = 40.0
+    stack.task("nullspace").q_ref = q0 + 0.05
+
+
+@pytest.mark.parametrize("name", list(BACKENDS))
+def test_a_changed_parameter_acts_at_the_next_step(name):
+    robot = SCENARIO.robot()
+    q0 = SCENARIO.q0
+    rng = np.random.default_rng(11)
+    q, dq, t = q0 + 0.01 * rng.standard_normal(robot.n), 0.1 * rng.standard_normal(robot.n), 1.0
+    changed = Controller(robot, SCENARIO.stack(robot), BACKENDS[name](robot))
+    changed.reset(q0)
+    before = changed(q, dq, t)  # the step (and a compiled Function) built with the old parameters
+    changed.reset(q0)  # the same history as the fresh controller's (the QP's rate bound)
+    _change(changed.stack, q0)
+    after = changed(q, dq, t)
+
+    stack = SCENARIO.stack(robot)
+    fresh = Controller(robot, stack, BACKENDS[name](robot))
+    fresh.reset(q0)
+    _change(stack, q0)  # the new parameters before the first step
+    expected = fresh(q, dq, t)
+
+    scale = 1.0 + np.abs(expected).max()
+    assert np.abs(after - before).max() > 1e-3 * scale  # the change matters
+    np.testing.assert_allclose(after, expected, rtol=0, atol=1e-13 * scale)
+    assert changed.backend.status == fresh.backend.status
