@@ -67,7 +67,7 @@ def run(
     diverged_at = None
     for k in range(steps):
         t = k * dt
-        tau = ctrl(q, dq, t)
+        tau = ctrl.step(q, dq, t)
         p = ctrl.problem
         rcm[k] = np.linalg.norm(p.levels[0].rows.error)
         tip[k] = np.linalg.norm(p.levels[1].rows.error)

@@ -54,7 +54,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         if not valid_state(n, q, dq, t):  # run_loop then asks the safety layer and the controller why
             raise RuntimeError(f"invalid state at step {k}")
         c2 = clock()
-        command = controller.command_unchecked(q, dq, t)
+        command = controller.command(q, dq, t, check=False)
         c3 = clock()
         command = safety.filter(command, k, dt, terms.g)
         c4 = clock()

@@ -37,7 +37,7 @@ def closed_loop(backend, residual: str, duration: float, dt: float = 1e-3) -> tu
     steps = round(duration / dt)
     rcm, tip = np.zeros(steps), np.zeros(steps)
     for k in range(steps):
-        tau = ctrl(q, dq, k * dt)
+        tau = ctrl.step(q, dq, k * dt)
         rcm[k] = np.linalg.norm(ctrl.problem.levels[0].rows.error)
         tip[k] = np.linalg.norm(ctrl.problem.levels[1].rows.error)
         dq = dq + dt * pin.aba(ROBOT.model, data, q, dq, tau)

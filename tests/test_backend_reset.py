@@ -33,7 +33,7 @@ def _run(ctrl: Controller, q0: np.ndarray, steps: int = 40) -> np.ndarray:
     out = []
     for k in range(steps):
         dq = 0.3 * np.sin(0.1 * k + np.arange(q0.size))
-        out.append(ctrl(q0 + 1e-3 * k * dq, dq, 1e-3 * k))
+        out.append(ctrl.step(q0 + 1e-3 * k * dq, dq, 1e-3 * k))
     return np.array(out)
 
 

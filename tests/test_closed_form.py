@@ -42,7 +42,7 @@ def test_designed_accelerations_are_realized(robot, seed, t):
     rng = np.random.default_rng(seed)
     q, dq = random_state(robot, rng)
     ctrl = _controller(robot, rng, q)
-    tau = ctrl(q, dq, t)
+    tau = ctrl.step(q, dq, t)
     ddq = pin.aba(robot.model, robot.model.createData(), q, dq, tau)
     constraint, task = ctrl.problem.levels
     np.testing.assert_allclose(constraint.jacobian @ ddq + constraint.bias, constraint.acc_des, atol=TOL_ACC)
@@ -59,10 +59,10 @@ def test_free_torque_does_not_disturb_constraint_and_posture_stays_in_null_space
     rng = np.random.default_rng(seed)
     q, dq = random_state(robot, rng)
     ctrl = _controller(robot, rng, q)
-    tau_a = ctrl(q, dq, 1.0)
+    tau_a = ctrl.step(q, dq, 1.0)
     problem = ctrl.problem
     ctrl.stack.posture.q_ref = ctrl.stack.posture.q_ref + rng.standard_normal(robot.n)
-    tau_b = ctrl(q, dq, 1.0)
+    tau_b = ctrl.step(q, dq, 1.0)
     delta = np.linalg.solve(problem.M, tau_b - tau_a)
     assert np.linalg.norm(tau_b - tau_a) > 1e-3
     exact = []
@@ -84,7 +84,7 @@ def test_gains_enter_as_force_level_pd(robot):
     p_r, p_t, _ = tool_points(robot, q)
     rcm = RCM(FixedPoint(p_t + 0.5 * (p_r - p_t) + np.array([0.002, -0.001, 0.0])), kp=1500.0)
     ctrl = Controller(robot, TaskStack([rcm, TipTracking(FixedPoint(p_t))]))
-    ctrl(q, np.zeros(7), 0.0)
+    ctrl.step(q, np.zeros(7), 0.0)
     level = ctrl.problem.levels[0]
     Jc, Minv = level.jacobian, ctrl.problem.Minv
     expected = (Jc @ Minv @ Jc.T) @ (-1500.0 * level.rows.error)
@@ -168,7 +168,7 @@ def test_null_space_motion_is_gauss_optimal(robot, seed, compensate):
     q, dq = random_state(robot, rng)
     ctrl = _controller(robot, rng, q)
     ctrl.backend = ClosedForm(null_space_compensation=compensate)
-    tau = ctrl(q, dq, 3.0)
+    tau = ctrl.step(q, dq, 3.0)
     problem = ctrl.problem
     ddq = pin.aba(robot.model, robot.model.createData(), q, dq, tau)
     free = problem.tau0 if compensate else problem.tau0 - problem.h

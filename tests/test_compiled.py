@@ -69,17 +69,17 @@ def test_compiled_torque_and_log_quantities_equal_the_closed_form(robot, seed, f
     compiled = Controller(robot, stack, CompiledClosedForm(null_space_compensation=compensate, jit=False))
     reference.reset(q + 0.1 * rng.standard_normal(robot.n), check_trocar=False)  # trocar placed at q, not at q0
     for t in (0.0, rng.uniform(0.5, 19.0)):
-        tau_ref = reference(q, dq, t)
-        tau = compiled(q, dq, t)
+        tau_ref = reference.step(q, dq, t)
+        tau = compiled.step(q, dq, t)
         assert _rel(tau, tau_ref) < _tolerance(reference.problem)
-        np.testing.assert_array_equal(compiled.terms.g, reference.terms.g)
-        np.testing.assert_array_equal(compiled.torque_without_gravity(tau), tau - reference.terms.g)
+        np.testing.assert_array_equal(compiled.problem.g, reference.problem.g)
+        np.testing.assert_array_equal(compiled.command(q, dq, t), tau - reference.problem.g)
         _assert_same_problem(compiled.problem, reference.problem, t)
-        terms, ref_terms = compiled.terms, reference.terms
+        frames, ref_frames = compiled.problem.frames, reference.problem.frames
         for frame in (robot.ref_frame, robot.tip_frame):
             fid = robot.frame_id(frame)
-            np.testing.assert_allclose(terms.frame(fid).position, ref_terms.frame(fid).position, atol=1e-15)
-            np.testing.assert_allclose(terms.frame(fid).rotation, ref_terms.frame(fid).rotation, atol=1e-15)
+            np.testing.assert_allclose(frames[fid].position, ref_frames[fid].position, atol=1e-15)
+            np.testing.assert_allclose(frames[fid].rotation, ref_frames[fid].rotation, atol=1e-15)
 
 
 def _assert_same_problem(problem, expected, t):
@@ -111,7 +111,7 @@ def test_jit_compiled_function_matches(robot):
     reference.reset(q)
     for _ in range(5):
         q, dq = random_state(robot, rng)
-        assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < _tolerance(reference.problem)
+        assert _rel(compiled.step(q, dq, 1.0), reference.step(q, dq, 1.0)) < _tolerance(reference.problem)
 
 
 def test_replaced_posture_reference_is_used(robot):
@@ -121,9 +121,9 @@ def test_replaced_posture_reference_is_used(robot):
     compiled = Controller(robot, stack, CompiledClosedForm(jit=False))
     reference = Controller(robot, stack, ClosedForm())
     reference.reset(q, check_trocar=False)  # the stack's trocar has a random offset
-    compiled(q, dq, 1.0)
+    compiled.step(q, dq, 1.0)
     stack.posture.q_ref = stack.posture.q_ref + rng.standard_normal(robot.n)
-    assert _rel(compiled(q, dq, 1.0), reference(q, dq, 1.0)) < _tolerance(reference.problem)
+    assert _rel(compiled.step(q, dq, 1.0), reference.step(q, dq, 1.0)) < _tolerance(reference.problem)
 
 
 def test_unsupported_stacks_are_refused(robot):
@@ -162,7 +162,7 @@ def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
         reference = Controller(robot, stack, ClosedForm(null_space_compensation=compensate))
         compiled = Controller(robot, stack, CompiledClosedForm(null_space_compensation=compensate, jit=False))
         reference.reset(q, check_trocar=False)  # the trocar is placed off the shaft on purpose
-        tau_ref, tau = reference(q, dq, 2.0), compiled(q, dq, 2.0)
+        tau_ref, tau = reference.step(q, dq, 2.0), compiled.step(q, dq, 2.0)
         assert compiled.backend.status == reference.backend.status
         if reference.problem.ill_conditioned:
             # a damped level: the damping is a continuous function of the smallest pivot, which the
@@ -180,12 +180,12 @@ def test_changed_gains_are_used_at_the_next_step(robot):
     compiled = Controller(robot, stack, CompiledClosedForm(jit=False))
     reference = Controller(robot, stack, ClosedForm())
     reference.reset(q)
-    before = compiled(q, dq, 1.0)
+    before = compiled.step(q, dq, 1.0)
     stack.task("tip").set_gains(4000.0)
     stack.task("rcm").set_gains(500.0, 30.0)
-    after = compiled(q, dq, 1.0)
+    after = compiled.step(q, dq, 1.0)
     assert _rel(after, before) > 1e-3
-    assert _rel(after, reference(q, dq, 1.0)) < _tolerance(reference.problem)
+    assert _rel(after, reference.step(q, dq, 1.0)) < _tolerance(reference.problem)
 
 
 def test_simulation_log_matches_the_closed_form():
@@ -217,17 +217,17 @@ def test_python_signals_and_assigned_parameters_are_used(robot):
     tip = TipTracking(lambda t: spiral(t), kp=800.0)  # on purpose a plain callable: no .expression
     stack = TaskStack([RCM(FixedPoint(p_t + 0.5 * (p_r - p_t))), tip, NullSpaceImpedance()])
     compiled = Controller(robot, stack, CompiledClosedForm(jit=False))
-    assert "tip" not in compiled.backend._trace.traced_signals
-    assert "rcm" in compiled.backend._trace.traced_signals
+    assert "tip" in compiled.backend._trace.signal_slices  # evaluated in Python each step
+    assert "rcm" not in compiled.backend._trace.signal_slices  # traced
     reference = Controller(robot, stack, ClosedForm())
     reference.reset(q)
     for t in (3.0, 7.5):  # the spiral moves between them
-        assert _rel(compiled(q, dq, t), reference(q, dq, t)) < _tolerance(reference.problem)
-    before = compiled(q, dq, 7.5)
+        assert _rel(compiled.step(q, dq, t), reference.step(q, dq, t)) < _tolerance(reference.problem)
+    before = compiled.step(q, dq, 7.5)
     tip.kp = np.full(3, 3000.0)
-    after = compiled(q, dq, 7.5)
+    after = compiled.step(q, dq, 7.5)
     assert _rel(after, before) > 1e-3
-    assert _rel(after, reference(q, dq, 7.5)) < _tolerance(reference.problem)
+    assert _rel(after, reference.step(q, dq, 7.5)) < _tolerance(reference.problem)
 
 
 @pytest.mark.parametrize("make", [
@@ -237,7 +237,7 @@ def test_python_signals_and_assigned_parameters_are_used(robot):
     lambda robot: ClosedForm(),
 ], ids=["compiled", "compiled-qp", "wrapped", "numpy"])
 def test_the_command_is_the_torque_without_gravity_bit_for_bit(robot, make):
-    """command_unchecked (the loop's call) equals step_unchecked then torque_without_gravity."""
+    """command (the loop's call) equals step minus the step's gravity."""
     rng = np.random.default_rng(5)
     q0, _ = random_state(robot, rng)
     stack = _stack(robot, rng, q0, True, True)
@@ -246,8 +246,8 @@ def test_the_command_is_the_torque_without_gravity_bit_for_bit(robot, make):
         controller.reset(q0, check_trocar=False)
     for k in range(4):
         q, dq = random_state(robot, rng)
-        command = one.command_unchecked(q, dq, 0.1 * k)
-        expected = two.torque_without_gravity(two.step_unchecked(q, dq, 0.1 * k))
+        command = one.command(q, dq, 0.1 * k, check=False)
+        expected = two.step(q, dq, 0.1 * k, check=False) - two.problem.g
         assert command.tobytes() == expected.tobytes(), k
         assert one.backend.status == two.backend.status
         np.testing.assert_array_equal(one.problem.levels[0].rows.error, two.problem.levels[0].rows.error)

@@ -77,7 +77,7 @@ def test_compiled_qp_equals_the_numpy_qp(robot, kind, plugin, seed, scale):
     (the second with the rate bound of the first command)."""
     compiled, numpy, q, dq = _pair(robot, seed, kind, plugin, scale)
     for t in (0.0, 1e-3):
-        tau_c, tau_n = compiled(q, dq, t), numpy(q, dq, t)
+        tau_c, tau_n = compiled.step(q, dq, t), numpy.step(q, dq, t)
         assert compiled.backend.status == numpy.backend.status
         assert np.linalg.norm(tau_c - tau_n) <= REL * max(np.linalg.norm(tau_n), 1.0)
         raw = compiled.backend.raw_torque
@@ -107,7 +107,7 @@ def test_inactive_limits_give_the_closed_form_torque(robot, scaled_form, plugin,
     stack = _stack("three", trocar, target, elbow)
     reference = Controller(robot, stack)
     reference.reset(q)
-    tau_cf = reference(q, dq, 0.0)
+    tau_cf = reference.step(q, dq, 0.0)
     limits = robot.limits.scaled_torque(10.0)
     form, problem = scaled_form, reference.problem
     form.build(problem, None)  # the previous command unknown: no rate bound (as rate_from_zero=False)
@@ -117,7 +117,7 @@ def test_inactive_limits_give_the_closed_form_torque(robot, scaled_form, plugin,
     compiled = Controller(robot, stack, CompiledQP(plugin, limits=limits, rate_from_zero=False, jit=False,
                                                    closed_form_first=closed_form_first))
     compiled.reset(q)
-    tau = compiled(q, dq, 0.0)
+    tau = compiled.step(q, dq, 0.0)
     assert compiled.backend.status == "solved"
     assert compiled.backend._qp.stage == ("closed-form" if closed_form_first else "weighted")
     assert np.linalg.norm(tau - tau_cf) <= 1e-9 * np.linalg.norm(tau_cf)
@@ -135,8 +135,8 @@ def test_infeasible_hard_rows_relax_and_keep_the_joint_rows(robot):
     ctrl.reset(q, check_trocar=False)  # q[0] moved after placing the trocar
     numpy = Controller(robot, stack, CasadiBackend("daqp", time_budget=0.0))
     numpy.reset(q, check_trocar=False)
-    tau = ctrl(q, dq, 0.0)
-    numpy(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
+    numpy.step(q, dq, 0.0)
     assert ctrl.backend.status.startswith("relaxed:") and ctrl.backend.status == numpy.backend.status
     form = numpy.backend.form
     assert np.all(ctrl.backend.raw_torque >= form.torque_lower - 1e-7)
@@ -158,14 +158,14 @@ def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause)
     ctrl = Controller(robot, stack, backend)
     ctrl.reset(q)
     if cause == "solver error":
-        ctrl(q, dq, 0.0)  # builds the conic
+        ctrl.step(q, dq, 0.0)  # builds the conic
         assert backend.status.startswith(("solved", "relaxed"))
 
         def crash():
             raise RuntimeError("Ill-posed problem detected")
 
         monkeypatch.setattr(backend._qp.solver, "call", crash)
-    tau = ctrl(q, dq, 1e-3)
+    tau = ctrl.step(q, dq, 1e-3)
     assert backend.status == "fallback:solver" and backend.raw_torque is None
     n = robot.n
     assert np.all(np.isfinite(tau))
@@ -181,7 +181,7 @@ def test_jit_matches_the_interpreted_function(robot):
         pytest.skip("no C compiler for casadi's JIT")
     for ctrl in (jit, vm):
         ctrl.reset(q)
-    np.testing.assert_allclose(jit(q, dq, 0.0), vm(q, dq, 0.0), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(jit.step(q, dq, 0.0), vm.step(q, dq, 0.0), rtol=0, atol=1e-10)
 
 
 def test_spiral_runs_solved_and_logs_the_compiled_problem():

@@ -39,8 +39,8 @@ def test_custom_task_example_compiles_to_the_same_torques():
     rng = np.random.default_rng(1)
     for _ in range(5):
         q, dq = scenario.q0 + 0.1 * rng.standard_normal(7), 0.2 * rng.standard_normal(7)
-        expected = numeric(q, dq, 0.5)
-        np.testing.assert_allclose(compiled(q, dq, 0.5), expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+        expected = numeric.step(q, dq, 0.5)
+        np.testing.assert_allclose(compiled.step(q, dq, 0.5), expected, rtol=0, atol=1e-12 * np.abs(expected).max())
 
 
 def test_docstrings_have_no_accidental_markdown_reference_links():

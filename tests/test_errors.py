@@ -54,7 +54,7 @@ def test_wrong_state_shapes(robot):
     p_r, p_t, _ = tool_points(robot, Q)
     ctrl = Controller(robot, TaskStack([RCM(FixedPoint(0.5 * (p_r + p_t))), TipTracking(FixedPoint(p_t))]))
     with pytest.raises(InvalidInputError, match=r"shape \(7,\)"):
-        ctrl(np.zeros(6), np.zeros(7), 0.0)
+        ctrl.step(np.zeros(6), np.zeros(7), 0.0)
     with pytest.raises(InvalidInputError, match="q0"):
         ctrl.reset(np.zeros(3))
     with pytest.raises(InvalidInputError, match=r"Spiral\.start"):

@@ -134,10 +134,10 @@ class Disturbed:
     def __getattr__(self, name):
         return getattr(self._controller, name)
 
-    def step_unchecked(self, q, dq, t):  # what run_loop calls, after its state check
-        tau = self._controller.step_unchecked(q, dq, t) + self.extra(self.k)
+    def command(self, q, dq, t, check=True):  # what run_loop calls, after its state check
+        command = self._controller.command(q, dq, t, check) + self.extra(self.k)
         self.k += 1
-        return tau
+        return command
 
 
 def setup(duration: float = 0.3, extra=None, interrupt_at=None):

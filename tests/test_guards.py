@@ -44,7 +44,7 @@ def test_controller_state_is_checked(robot, q, dq, t, match):
     ctrl = _controller(robot)
     ctrl.reset(PANDA_READY_Q)
     with pytest.raises(InvalidInputError, match=match):
-        ctrl(q, dq, t)
+        ctrl.step(q, dq, t)
 
 
 @pytest.mark.parametrize(

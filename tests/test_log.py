@@ -37,6 +37,9 @@ class SwitchingProblem(CompiledClosedForm):
             self.problem = dataclasses.replace(self.problem, q=self.problem.q + 1e-3)
         return tau
 
+    def command(self, terms, stack, q, dq, t):  # the loop's call, through this step
+        return self.step(terms, stack, q, dq, t) - self.problem.g
+
 
 def _run(backend, snapshot: bool, steps: int = STEPS) -> tuple[RunLog, dict]:
     controller, simulation = SCENARIO.build(backend)

@@ -29,7 +29,7 @@ def test_default_loop_reproduces_the_loop_without_safety_layer():
     plain = []
     for _ in range(steps):  # the loop as it was before the safety layer
         q, dq, t = simulation.state()
-        command = controller.torque_without_gravity(controller(q, dq, t))
+        command = controller.command(q, dq, t)
         simulation.step(command)
         plain.append(command)
     controller, simulation = scenario.build()
@@ -134,15 +134,15 @@ def test_every_sent_command_reaches_a_backend_hook_set_on_the_instance():
     assert len(told) == 5
 
 
-def test_a_subclass_s_torque_without_gravity_is_the_command():
-    """The loop computes the command in one call unless a subclass replaces either of its steps."""
+def test_a_subclass_s_command_is_the_command():
+    """The loop sends what the controller's command method returns (a subclass's own too)."""
     scenario, steps = SpiralScenario(duration=0.5, turns=0.5), 20
     controller, simulation = scenario.build()
     plain = run_loop(controller, SimulatedRobot(simulation), steps, _log(controller, steps), False).arrays()["tau"]
 
     class Offset(type(controller)):
-        def torque_without_gravity(self, tau):
-            return super().torque_without_gravity(tau) + 1e-3
+        def command(self, q, dq, t, check=True):
+            return super().command(q, dq, t, check) + 1e-3
 
     controller, simulation = scenario.build()
     controller.__class__ = Offset

@@ -104,7 +104,7 @@ def test_the_monitor_watches_every_tool_s_rcm():
     log = RunLog(3, controller.robot.n, 2)
     io = SimulatedRobot(simulation)
     q, dq, t = io.read()
-    command = controller.torque_without_gravity(controller(q, dq, t))
+    command = controller.command(q, dq, t)
     io.write(command)
     log.record(0, controller, command, 0.0, io)
     residuals = {name: log.task_errors[name][0] for name in names}

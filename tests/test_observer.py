@@ -227,8 +227,7 @@ def test_logged_problem_is_the_measured_state_and_the_command_the_predicted_one(
     io = SensedRobot(SimulatedRobot(sim), Sensing(delay_steps=1))
     for _ in range(20):
         q, dq, t = io.read()
-        tau = controller(q, dq, t)
-        command = controller.torque_without_gravity(tau)
+        command = controller.command(q, dq, t)
         problem, predicted = controller.problem, backend.inner.problem
         assert problem.t == t and np.array_equal(problem.q, q) and np.array_equal(problem.dq, dq)
         assert predicted.t == pytest.approx(t + sc.dt)

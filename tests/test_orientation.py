@@ -91,7 +91,7 @@ def test_roll_below_rcm_and_tip_is_met_exactly_with_the_levels_above(robot, seed
     q, dq = random_state(robot, rng, speed=0.3)
     ctrl = Controller(robot, roll_stack(robot, q, rng))
     ctrl.reset(q, check_trocar=False)
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert np.all(np.isfinite(tau))
     ddq = pin.aba(robot.model, robot.model.createData(), q, dq, tau)
     levels = ctrl.problem.levels
@@ -119,6 +119,6 @@ def test_the_bench_roll_level_is_never_damped_along_the_spiral():
         ctrl.reset(scenario.q0)
         damped[third] = 0
         for q, dq, t in zip(arrays["q"][::10], arrays["dq"][::10], arrays["t"][::10], strict=True):
-            ctrl(q, dq, float(t))
+            ctrl.step(q, dq, float(t))
             damped[third] += bool(ctrl.problem.ill_conditioned)
     assert damped["roll"] == 0 and damped["elbow"] > 0

@@ -36,16 +36,16 @@ def test_a_changed_parameter_acts_at_the_next_step(name):
     q, dq, t = q0 + 0.01 * rng.standard_normal(robot.n), 0.1 * rng.standard_normal(robot.n), 1.0
     changed = Controller(robot, SCENARIO.stack(robot), BACKENDS[name](robot))
     changed.reset(q0)
-    before = changed(q, dq, t)  # the step (and a compiled Function) built with the old parameters
+    before = changed.step(q, dq, t)  # the step (and a compiled Function) built with the old parameters
     changed.reset(q0)  # the same history as the fresh controller's (the QP's rate bound)
     _change(changed.stack, q0)
-    after = changed(q, dq, t)
+    after = changed.step(q, dq, t)
 
     stack = SCENARIO.stack(robot)
     fresh = Controller(robot, stack, BACKENDS[name](robot))
     fresh.reset(q0)
     _change(stack, q0)  # the new parameters before the first step
-    expected = fresh(q, dq, t)
+    expected = fresh.step(q, dq, t)
 
     scale = 1.0 + np.abs(expected).max()
     assert np.abs(after - before).max() > 1e-3 * scale  # the change matters

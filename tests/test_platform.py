@@ -175,7 +175,7 @@ def test_arm_from_a_urdf_path_and_the_per_task_log():
     stack = scenario.stack(platform)
     controller = Controller(platform, stack, make_backend("qp", solver="proxsuite", robot=platform))  # a bound task
     controller.reset(platform.q0)
-    controller(platform.q0, np.zeros(platform.n), 0.0)
+    controller.step(platform.q0, np.zeros(platform.n), 0.0)
     log = RunLog(3, platform.n, 2)
     log.record(1, controller, np.zeros(platform.n), 0.0, None)
     assert set(log.task_errors) == {f"{kind}_{arm}" for kind in ("rcm", "tip") for arm in ("endoscope", LEFT, RIGHT)}

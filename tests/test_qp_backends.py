@@ -104,7 +104,7 @@ def test_inactive_limits_give_closed_form_torque(robot, terms, scaled_form, name
     scale = 10.0  # FR3 torque limits x10: inactive on ~70 % of the random states
     q, dq, trocar, target = random_state(robot, terms, seed)
     reference = controller(robot, q, trocar, target)
-    tau_cf = reference(q, dq, 0.0)
+    tau_cf = reference.step(q, dq, 0.0)
     problem = reference.problem
     assume(not problem.ill_conditioned)  # a damped level is met in least squares by the closed form only
     # keep only states where the closed form is strictly inside every limit (1 % margin)
@@ -117,7 +117,7 @@ def test_inactive_limits_give_closed_form_torque(robot, terms, scaled_form, name
     # no wall-time cut-off (this tests the answer, not the time): a loaded machine must not change it
     be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, rate_from_zero=False, time_budget=0.0)
     ctrl = controller(robot, q, trocar, target, be)
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert be.status == "solved"
     assert np.linalg.norm(tau - tau_cf) <= rtol * np.linalg.norm(tau_cf)
 
@@ -136,14 +136,14 @@ def test_active_limits_respected(robot, terms, name, solver, rtol, mode):
         q, dq, trocar, target = random_state(robot, terms, 1000 + seed)
         ctrl = controller(robot, q, trocar, target, be)
         reference = controller(robot, q, trocar, target)
-        tau_cf = reference(q, dq, 0.0)
+        tau_cf = reference.step(q, dq, 0.0)
         tau_prev = np.clip(
             tau_cf + rng.uniform(-3, 3, robot.n), -0.3 * robot.limits.tau_max, 0.3 * robot.limits.tau_max
         )
         g = reference.terms.g  # gravity at this state
         be.command_prev = tau_prev - g
         be_command = be.command_prev
-        tau = ctrl(q, dq, 0.0)
+        tau = ctrl.step(q, dq, 0.0)
         statuses.append(be.status)
         assert be.status == "solved" or be.status.startswith(("relaxed:", "fallback:solver"))
         assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 0.3 * robot.limits.tau_max + 1e-12)
@@ -172,14 +172,14 @@ def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol,
     dq[0] = 2.5
     be = backend(name, solver, robot, mode=mode, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be, check_trocar=False)  # q[0] moved: the trocar is off too
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert be.status.startswith(("relaxed:", "fallback"))
     assert np.all(np.isfinite(tau))
     assert np.all(np.abs(tau) <= robot.limits.tau_max + 1e-12)
     # and an impossible rate bound on top: previous command far from zero (full torque 0)
     g = ctrl.terms.g
     be.command_prev = -g
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert be.status.startswith(("relaxed:", "fallback"))
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= 1.0 + 1e-12)
 
@@ -202,7 +202,7 @@ def test_a_solver_that_cannot_be_built_falls_back(robot, terms):
     be = Unbuildable(robot.limits, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be)
     for _ in range(2):
-        tau = ctrl(q, dq, 0.0)
+        tau = ctrl.step(q, dq, 0.0)
         assert be.status == "fallback:solver" and np.all(np.isfinite(tau))
 
 
@@ -236,7 +236,7 @@ def test_fallback_keeps_the_joint_rows(robot, terms, scale):
         dq[3] = rng.uniform(0.0, 1.0)
         ctrl = controller(robot, q, trocar, target, be, check_trocar=False)  # q moved: the trocar is off
         be.command_prev = rng.uniform(-1.0, 1.0, robot.n)
-        tau = ctrl(q, dq, 0.0)
+        tau = ctrl.step(q, dq, 0.0)
         assert be.status == "fallback:solver"
         form, problem = be.form, ctrl.problem
         assert np.all(tau >= form.torque_lower) and np.all(tau <= form.torque_upper)
@@ -265,11 +265,11 @@ def test_compiled_fallback_equals_the_numpy_one(robot, terms, monkeypatch):
         numpy_be = Broken(lim, time_budget=0.0)
         ctrl = controller(robot, q, trocar, target, numpy_be, check_trocar=False)
         numpy_be.command_prev = previous
-        tau_n = ctrl(q, dq, 0.0)
+        tau_n = ctrl.step(q, dq, 0.0)
         compiled = CompiledQP("daqp", limits=lim, jit=False, closed_form_first=False)
         ctrl_c = controller(robot, q, trocar, target, compiled, check_trocar=False)
         compiled._qp.previous[:-1] = previous
-        tau_c = ctrl_c(q, dq, 0.0)
+        tau_c = ctrl_c.step(q, dq, 0.0)
         assert compiled.status == numpy_be.status == "fallback:solver"
         assert np.abs(tau_c - tau_n).max() <= 1e-9 * max(1.0, np.abs(tau_n).max())
 
@@ -285,7 +285,7 @@ def test_tip_is_relaxed_before_the_rcm(robot, terms):
         for seed in range(6):
             q, dq, trocar, target = random_state(robot, terms, 20 + seed)
             ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
-            tau = ctrl(q, dq, 0.0)
+            tau = ctrl.step(q, dq, 0.0)
             statuses.append(be.status)
             assert be.status in ("relaxed:tip", "relaxed:rcm+tip")
             if be.status == "relaxed:tip":
@@ -312,7 +312,7 @@ def _inactive_state(robot, terms, scale: float):
     for seed in range(100, 200):
         q, dq, trocar, target = random_state(robot, terms, seed)
         ref = controller(robot, q, trocar, target)
-        tau_cf = ref(q, dq, 0.0)
+        tau_cf = ref.step(q, dq, 0.0)
         form = QPFormulation(robot.limits.scaled_torque(scale))
         form.build(ref.problem, None)
         qdd = ref.problem.Minv @ (tau_cf - ref.problem.h)
@@ -335,7 +335,7 @@ def test_sticky_stage_choice(robot, terms, name, solver, rtol, mode, sticky):
                  rate_from_zero=False, time_budget=0.0)  # the stage choice, not the wall clock, is tested
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
-    far(q, dq, 0.0)
+    far.step(q, dq, 0.0)
     assert be.stage_log[0] == ("hard", False) and be.status == "relaxed:tip"
     be.command_prev = None
     be.solve(far.problem)
@@ -360,7 +360,7 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
     be = backend("proxsuite", None, robot, hard_first=True, sticky=False, rate_from_zero=False, time_budget=0.0)
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([100.0, 0.0, 0.0]), be)
-    far(q, dq, 0.0)
+    far.step(q, dq, 0.0)
     weighted = be._qps["weighted"]
     for _ in range(3):
         be.command_prev = None
@@ -381,7 +381,7 @@ def test_a_solver_cut_by_its_iteration_cap_ends_in_the_fallback(robot, terms, pl
     be = backend("qp", f"casadi:{plugin}", robot, max_iter=1, torque_limit_scale=0.3, rate_from_zero=False,
                  time_budget=0.0)
     ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert [stage for stage, _ in be.stage_log] == ["weighted", "relaxed"]
     assert be.status == "fallback:solver" and be.raw_torque is None
     form = be.form
@@ -401,7 +401,7 @@ def test_qpoases_relaxed_stage_has_its_own_cap(robot, terms):
     q, dq, trocar, target = random_state(robot, terms, 7)
     be = backend("qp", "casadi:qpoases", robot, torque_limit_scale=0.3, rate_from_zero=False, time_budget=0.0)
     ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
-    ctrl(q, dq, 0.0)
+    ctrl.step(q, dq, 0.0)
     assert be.stage_log == [("weighted", False), ("relaxed", True)]
     calls = {cap: buf.stats()["n_call_solver"] for cap, (_, buf, _) in be._conics.items()}
     assert calls == {be.max_iter: 1, be.relaxed_max_iter: 1} and be.max_iter < be.relaxed_max_iter
@@ -413,7 +413,7 @@ def test_qpoases_prints_nothing(robot, terms, solver, capfd):
     the user's standard output, while Python's own output still does."""
     q, dq, trocar, target = random_state(robot, terms, 7)
     ctrl = controller(robot, q, trocar, target, backend("qp", solver, robot))
-    ctrl(q, dq, 0.0)
+    ctrl.step(q, dq, 0.0)
     print("still here")
     out = capfd.readouterr().out
     assert "qpOASES" not in out and out.strip() == "still here"
@@ -425,7 +425,7 @@ def test_spent_budget_ends_in_the_fallback_without_error(robot, terms):
     q, dq, trocar, target = random_state(robot, terms, 5)
     be = backend("qp", "osqp", robot, time_budget=1e-9, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be)
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert be.status == "fallback:time" and np.all(np.isfinite(tau))
     assert be.solver_options.get("time_limit", 1.0) > 0  # never the invalid 0
 
@@ -437,7 +437,7 @@ def test_a_stage_that_would_overrun_is_not_started(robot, terms):
     be = backend("qp", "quadprog", robot, torque_limit_scale=10.0, hard_first=True, sticky=False,
                  rate_from_zero=False, time_budget=0.0)
     far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
-    far(q, dq, 0.0)
+    far.step(q, dq, 0.0)
     assert be.stage_log == [("hard", False), ("weighted", True)]
     be.settings.time_budget = 2e-3
     be._stage_time = 1.0  # as if a recent stage had taken 1 s
@@ -478,7 +478,7 @@ def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, mon
 
     for seed in range(4):
         q, dq, trocar, target = random_state(robot, terms, 40 + seed)
-        controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)(q, dq, 0.0)
+        controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be).step(q, dq, 0.0)
     assert seen
     for stage, limit in seen:
         share = 1.0 if stage == "relaxed" else STAGE_SHARE
@@ -514,7 +514,7 @@ def test_the_budget_counts_from_the_start_of_the_step(robot, terms):
         return solve_qp(form)
 
     ctrl.stack.evaluate, be._solve_qp = slow_evaluate, recording
-    ctrl(q, dq, 0.0)
+    ctrl.step(q, dq, 0.0)
     assert limits and limits[0] <= STAGE_SHARE * ((1.0 - FINISH_SHARE) * budget - slow)
     first = len(limits)
     be.solve(ctrl.stack.evaluate(ctrl.terms))  # a problem given directly: the budget counts from solve
@@ -530,13 +530,13 @@ def test_a_stage_shorter_than_the_solvers_setup_is_not_started(robot, terms, mon
     q, dq, trocar, target = random_state(robot, terms, 5)
     be = backend("qp", "daqp", robot, time_budget=0.05)  # a first call's warm-up fits
     ctrl = controller(robot, q, trocar, target, be)
-    ctrl(q, dq, 0.0)
+    ctrl.step(q, dq, 0.0)
     assert not be.status.startswith("fallback")
     calls = []
     monkeypatch.setattr(qpsolvers, "solve_problem", lambda *a, **k: calls.append(1))
     for _ in range(OVERHEAD_WINDOW):
         be._note_overhead(0.05, 0.0)  # as if its setup had taken the whole budget, call after call
-    tau = ctrl(q, dq, 1e-3)
+    tau = ctrl.step(q, dq, 1e-3)
     assert be.status == "fallback:time" and not calls
     assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
 
@@ -551,9 +551,9 @@ def test_one_slow_call_does_not_stop_the_solver_and_skips_end(robot, terms, monk
     q, dq, trocar, target = random_state(robot, terms, 5)
     be = backend("qp", "daqp", robot, time_budget=0.05)
     ctrl = controller(robot, q, trocar, target, be)
-    ctrl(q, dq, 0.0)
+    ctrl.step(q, dq, 0.0)
     be._note_overhead(1.0, 0.0)  # one call 1 s outside the solver: 20x the budget
-    ctrl(q, dq, 1e-3)
+    ctrl.step(q, dq, 1e-3)
     assert not be.status.startswith("fallback") and be._overhead < 0.05
     for _ in range(OVERHEAD_WINDOW):
         be._note_overhead(0.05, 0.0)
@@ -566,7 +566,7 @@ def test_one_slow_call_does_not_stop_the_solver_and_skips_end(robot, terms, monk
     monkeypatch.setattr(qpsolvers, "solve_problem", counting)
     statuses = []
     for k in range(OVERHEAD_WINDOW + 1):
-        ctrl(q, dq, (k + 2) * 1e-3)
+        ctrl.step(q, dq, (k + 2) * 1e-3)
         statuses.append(be.status)
         if calls:
             break
@@ -605,7 +605,7 @@ def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
                 return out
 
             be._limit_solve = recording
-        controller(robot, q, trocar, target, be)(q, dq, 0.0)
+        controller(robot, q, trocar, target, be).step(q, dq, 0.0)
         assert caps and max(caps) <= most
         assert (max(caps) == most) is (budget == 0.0)  # 0.9 s less the build: < 12 with the budget
 
@@ -634,7 +634,7 @@ def test_after_a_failed_weighted_stage_the_relaxed_one_runs_first(robot, terms, 
     q, dq, trocar, target = random_state(robot, terms, 21)
     ref = terms.frame(robot.frame_id("tool_ref")).rotation
     off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
-    off(q, dq, 0.0)
+    off.step(q, dq, 0.0)
     assert be.stage_log == [("weighted", False), ("relaxed", True)] and "rcm" in be.status
     be.command_prev = None
     be.solve(off.problem)
@@ -656,7 +656,7 @@ def test_a_skipped_stage_is_retried_every_few_steps(robot, terms):
     q, dq, trocar, target = random_state(robot, terms, 21)
     ref = terms.frame(robot.frame_id("tool_ref")).rotation
     off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
-    off(q, dq, 0.0)
+    off.step(q, dq, 0.0)
     tried = []
     for _ in range(2 * STICKY_RETRY):
         be.command_prev = None
@@ -690,12 +690,12 @@ def test_clarabel_updated_in_place_equals_a_fresh_solver(robot, terms):
     for k, (q, dq, p_c, p_t) in enumerate(states):
         trocar.p, target.p = p_c, p_t + np.array([0.3, 0.0, 0.0])
         kept.command_prev = None  # no rate bound: the fresh backend's first step has none either
-        tau = ctrl(q, dq, k * 1e-3)
+        tau = ctrl.step(q, dq, k * 1e-3)
         fresh = backend("qp", "clarabel", robot, torque_limit_scale=0.3, rate_from_zero=False, time_budget=0.0)
         same = TaskStack([RCM(FixedPoint(p_c)), TipTracking(FixedPoint(target.p)), NullSpaceImpedance()])
         reference = Controller(robot, same, fresh)
         reference.reset(states[0][0], check_trocar=False)  # the same posture reference as ctrl's
-        tau_fresh = reference(q, dq, k * 1e-3)
+        tau_fresh = reference.step(q, dq, k * 1e-3)
         assert not kept.status.startswith("fallback") and kept.status == fresh.status, (kept.status, fresh.status)
         assert np.linalg.norm(tau - tau_fresh) <= 1e-6 * np.linalg.norm(tau_fresh)
         built.append(len(kept._layouts))
@@ -708,13 +708,13 @@ def test_clarabel_stops_at_the_stage_time(robot, terms):
     q, dq, trocar, target = random_state(robot, terms, 5)
     be = backend("qp", "clarabel", robot, torque_limit_scale=0.3, time_budget=0.0)
     ctrl = controller(robot, q, trocar, target + np.array([0.3, 0.0, 0.0]), be)
-    ctrl(q, dq, 0.0)  # solvers built, the QP of this state in be.form
+    ctrl.step(q, dq, 0.0)  # solvers built, the QP of this state in be.form
     assert be.last_status == "Solved"
     be.solve_time_limit, be.timed_out = 1e-6, False
     assert be._solve_qp(be.form) is None
     assert be.last_status == "CallbackTerminated" and be.timed_out
     be.settings.time_budget = 1e-6  # the whole step: the fallback, inside the box
-    tau = ctrl(q, dq, 1e-3)
+    tau = ctrl.step(q, dq, 1e-3)
     assert be.status == "fallback:time"
     assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
 

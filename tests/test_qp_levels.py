@@ -81,7 +81,7 @@ def test_cascade_equals_closed_form_with_inactive_limits(robot, terms, scaled_fo
     q, dq, trocar, near = random_state(robot, terms, seed)
     reference = Controller(robot, stack(k, trocar, near))
     reference.reset(q)
-    tau_cf = reference(q, dq, 0.0)
+    tau_cf = reference.step(q, dq, 0.0)
     problem = reference.problem
     assume(not problem.ill_conditioned)
     form = scaled_form
@@ -92,7 +92,7 @@ def test_cascade_equals_closed_form_with_inactive_limits(robot, terms, scaled_fo
     be = qp(robot, torque_limit_scale=SCALE, mode="cascade")
     ctrl = Controller(robot, stack(k, trocar, near), be)
     ctrl.reset(q)
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert be.status == "solved"
     assert np.linalg.norm(tau - tau_cf) <= 1e-8 * np.linalg.norm(tau_cf)
 
@@ -115,7 +115,7 @@ def test_cascade_is_lexicographic(robot, terms):
             be = qp(robot, mode="cascade", limits=[TorqueLimit(lim.tau_max)])
             ctrl = Controller(robot, stack(k, trocar, near, np.array([1.0, 0.0, 0.0])), be)
             ctrl.reset(q)
-            ctrl(q, dq, 0.0)
+            ctrl.step(q, dq, 0.0)
             out[k] = (be.status, _level_violations(be, be.warm_start))
         if "rcm" in out[2][0]:
             continue
@@ -157,7 +157,7 @@ def test_inequality_rows_hold_and_the_closed_form_refuses_them(robot, terms):
     be = qp(robot)
     ctrl = Controller(robot, TaskStack([RCM(FixedPoint(trocar)), [tip, floor], NullSpaceImpedance()]), be)
     ctrl.reset(q)
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     lv = ctrl.problem.levels[1]
     acc = lv.bounds.jacobian @ (ctrl.problem.Minv @ (tau - ctrl.problem.h)) + lv.bounds.bias
     assert lv.bounds.lower[0] - 1e-6 <= acc[0] <= lv.bounds.upper[0] + 1e-6

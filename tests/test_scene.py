@@ -46,7 +46,7 @@ def test_visuals_leave_inertia_and_trajectory_unchanged(robot):
     q_bare, q_drawn, m_bare, m_drawn = [], [], [], []
     for _ in range(scenario.steps):
         q, dq, t = sim.state()
-        sim.step(controller.torque_without_gravity(controller(q, dq, t)))
+        sim.step(controller.command(q, dq, t))
         data.ctrl[:] = sim.data.ctrl
         data.qfrc_applied[:] = sim.data.qfrc_applied  # the tissue force of this step
         mujoco.mj_step(drawn, data)
@@ -70,7 +70,7 @@ def test_viewer_mirror_shows_the_simulated_state(robot):
     mirror = DrawnMirror(sim)
     for _ in range(scenario.steps):
         q, dq, t = sim.state()
-        sim.step(controller.torque_without_gravity(controller(q, dq, t)))
+        sim.step(controller.command(q, dq, t))
     mujoco.mj_forward(sim.model, sim.data)
     before = mirror.data.site_xpos.copy()
     mirror.update()

@@ -38,7 +38,7 @@ def test_trocar_at_the_tip_damps_the_tip_level(robot, make, seed):
                        NullSpaceImpedance()])
     ctrl = Controller(robot, stack, make())
     ctrl.reset(q)
-    tau = ctrl(q, dq, 1.0)
+    tau = ctrl.step(q, dq, 1.0)
     assert np.all(np.isfinite(tau))
     assert ctrl.backend.status == "damped:tip"
     # undamped, the inverse of the rank-1 Λ⁻¹ gave 7e10 N m; damped, the torque is what the
@@ -62,7 +62,7 @@ def test_a_task_with_more_rows_than_freedom_left_is_damped_least_squares(robot, 
     elbow = FramePosition("panda_link4", FixedPoint(np.array([-0.1, 0.05, 0.6])), kp=100.0, name="elbow")
     ctrl = Controller(robot, TaskStack([rcm, tip, elbow, NullSpaceImpedance()]), make())
     ctrl.reset(q)
-    tau = ctrl(q, dq, 0.0)
+    tau = ctrl.step(q, dq, 0.0)
     assert np.all(np.isfinite(tau)) and ctrl.backend.status == "damped:elbow"
     ddq = _realized(ctrl, q, dq, tau)
     for level in ctrl.problem.levels[:2]:
@@ -96,6 +96,6 @@ def test_a_one_row_level_left_without_mobility_is_damped(robot):
     for make in BACKENDS:
         ctrl = Controller(robot, stack, make())
         ctrl.reset(q)
-        tau = ctrl(q, dq, 0.0)
+        tau = ctrl.step(q, dq, 0.0)
         assert ctrl.backend.status == "damped:elbow"
         assert np.abs(tau - ctrl.problem.g).max() < 50.0  # undamped: 1.2e4 N m

@@ -45,7 +45,7 @@ def test_matrix_square_root_is_exact_and_real() -> None:
 def test_truncated_pinv_of_the_rank_two_3d_jacobian() -> None:
     ctrl = controller()
     for q, dq, t in states(4, seed=1):
-        ctrl(q, dq, t)
+        ctrl.step(q, dq, t)
         p = ctrl.problem
         Jc = p.levels[0].jacobian
         Pi = Jc @ spd_sqrt(p.M)[1]
@@ -62,7 +62,7 @@ def test_truncated_pinv_of_the_rank_two_3d_jacobian() -> None:
 def test_reformulated_law_identities() -> None:
     ctrl = controller()
     for q, dq, t in states(4, seed=2):
-        tau = ctrl(q, dq, t)
+        tau = ctrl.step(q, dq, t)
         p, parts = ctrl.problem, ctrl.backend.parts
         con = p.levels[0]
         ddq = p.Minv @ (tau - p.h)
@@ -81,8 +81,8 @@ def test_reformulated_law_identities() -> None:
 def test_original_variant_adds_tau_nic_unprojected() -> None:
     ctrl, ctrl_o = controller(), controller(original=True)
     for q, dq, t in states(3, seed=3):
-        tau = ctrl(q, dq, t)
-        tau_o = ctrl_o(q, dq, t)
+        tau = ctrl.step(q, dq, t)
+        tau_o = ctrl_o.step(q, dq, t)
         np.testing.assert_allclose(tau_o - tau, ctrl_o.backend.parts["tau_nic"], atol=1e-9)
         p = ctrl_o.problem
         con = p.levels[0]

@@ -32,7 +32,7 @@ def controller() -> Controller:
 def test_basis_spans_null_space_and_zsharp_is_left_inverse(controller: Controller) -> None:
     backend = controller.backend
     for q, dq, t in states(5):
-        controller(q, dq, t)
+        controller.step(q, dq, t)
         Jc, M = controller.problem.levels[0].jacobian, controller.problem.M
         Z, Zs = backend.Z, backend.Zsharp
         k = Jc.shape[0]
@@ -77,7 +77,7 @@ def test_basis_is_smooth_along_a_continuous_trajectory() -> None:
 def test_zsharp_rate_matches_a_finite_difference_along_the_motion(controller: Controller) -> None:
     backend = controller.backend
     for q, dq, t in states(3, seed=1):
-        controller(q, dq, t)
+        controller.step(q, dq, t)
         rate = backend._zsharp_rate(controller.problem, backend.Zsharp)
         h = 1e-4
         Jp, Mp = backend._jc_and_m(q + h * dq, t + h)
@@ -92,8 +92,8 @@ def test_constraint_and_tip_accelerations_are_exact(derivative: str) -> None:
     ctrl.reset(PANDA_READY_Q)
     for q, dq, t in states(4, seed=2):
         if derivative == "backward":
-            ctrl(q - 1e-3 * dq, dq, t - 1e-3)  # one previous step for the backward difference
-        tau = ctrl(q, dq, t)
+            ctrl.step(q - 1e-3 * dq, dq, t - 1e-3)  # one previous step for the backward difference
+        tau = ctrl.step(q, dq, t)
         p = ctrl.problem
         ddq = p.Minv @ (tau - p.h)
         con, tip = p.levels

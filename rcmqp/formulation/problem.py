@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rcmqp.model.terms import FrameState
 from rcmqp.tasks.base import BoundRows, TaskRows
 
 
@@ -73,6 +74,8 @@ class Problem:
     g: np.ndarray
     levels: list[Level]
     tau0: np.ndarray
+    frames: dict[int, FrameState]
+    """The evaluated frames by id (a compiled step's: rotation, position and velocity only)."""
 
     @property
     def n(self) -> int:

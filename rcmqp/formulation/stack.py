@@ -8,16 +8,13 @@ from typing import NamedTuple
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.formulation.levels import ILL_CONDITIONED, project_level
+from rcmqp.formulation.evaluate import StepInputs, evaluate
+from rcmqp.formulation.levels import ILL_CONDITIONED
 from rcmqp.formulation.ops import NUMPY
-from rcmqp.formulation.problem import Level, Problem
+from rcmqp.formulation.problem import Problem
 from rcmqp.model.terms import ModelTerms
-from rcmqp.tasks.base import BoundRows, RowTask, TaskRows
+from rcmqp.tasks.base import RowTask
 from rcmqp.tasks.nullspace import NullSpaceImpedance
-
-
-def _stack(parts: list) -> np.ndarray:
-    return np.vstack(parts) if np.ndim(parts[0]) == 2 else np.concatenate(parts)
 
 
 def _slices(sizes: list[int]) -> tuple[slice, ...]:
@@ -78,10 +75,11 @@ class TaskStack:
         self.dt = 1e-3
         """Control period [s], taken from the model terms at :meth:`bind`."""
         self.ill_conditioned = ill_conditioned
-        self._layouts = [LevelLayout.of(lv) for lv in self.levels]
-        self._exact_inverse = [_pinv if any(getattr(t, "residual", "") == "3d" for t in lv) else None
+        self.layouts = [LevelLayout.of(lv) for lv in self.levels]
+        self.exact_inverses = [_pinv if any(getattr(t, "residual", "") == "3d" for t in lv) else None
                                for lv in self.levels]
-        self._last_projected = max((i for i, lv in enumerate(self.levels) if any(t.size for t in lv)), default=-1)
+        """Per level, the numpy inverse of a structurally rank-deficient level's Λ⁻¹ (else None)."""
+        self.last_projected = max((i for i, lv in enumerate(self.levels) if any(t.size for t in lv)), default=-1)
         """The last level with equality rows (its projector P_k is not needed)."""
 
     @property
@@ -115,47 +113,12 @@ class TaskStack:
             t.reset(q)
 
     def evaluate(self, terms: ModelTerms) -> Problem:
-        """Rows and bounds of every level and their desired accelerations at ``terms``' state."""
-        n, minv = terms.robot.n, terms.Minv
-        levels: list[Level] = []
-        free_minv = minv
-        for i, (tasks, layout, exact) in enumerate(zip(self.levels, self._layouts, self._exact_inverse, strict=True)):
-            rows, bounds = _level_rows(tasks, terms, n)
-            if rows is not None:
-                p, free_minv = project_level(NUMPY, minv, free_minv, rows.jacobian, rows.acc_ff, rows.pd_force,
-                                             self.ill_conditioned, exact, last=i == self._last_projected)
-                level = Level(rows, layout.names, layout.slices, p.inertia_inv, p.inertia, p.projected, p.acc_des,
-                              p.ill_conditioned, bounds, layout.bound_names, layout.bound_slices)
-            else:
-                level = Level(TaskRows(np.zeros((0, n)), *(np.zeros(0),) * 5), (), (), np.zeros((0, 0)),
-                              np.zeros((0, 0)), np.zeros((n, 0)), np.zeros(0), False, bounds, layout.bound_names,
-                              layout.bound_slices)
-            levels.append(level)
-        tau0 = self.posture.torque(terms) if self.posture else np.zeros(n)
-        return Problem(terms.q, terms.dq, terms.t, terms.M, minv, terms.h, terms.g, levels, tau0)
-
-
-def _level_rows(tasks: list[RowTask], terms: ModelTerms, n: int) -> tuple[TaskRows | None, BoundRows | None]:
-    """The level's equality rows (its tasks' rows stacked, each weighted; None if it has none) and
-    inequality rows (stacked; None if it has none)."""
-    if len(tasks) == 1:  # the common case, without stacking
-        task = tasks[0]
-        rows, bounds = task.evaluate(terms, NUMPY)
-        return (rows if rows is None or task.weight == 1.0 else weighted_rows(rows, task.weight)), bounds
-    rows_each, bounds_each = [], []
-    for t in tasks:
-        rows, bounds = t.evaluate(terms, NUMPY)
-        if rows is not None:
-            rows_each.append(rows if t.weight == 1.0 else weighted_rows(rows, t.weight))
-        if bounds is not None:
-            bounds_each.append(bounds)
-    rows = _stacked(TaskRows, rows_each) if rows_each else None
-    return rows, _stacked(BoundRows, bounds_each) if bounds_each else None
-
-
-def _stacked(kind, parts: list):
-    """Row blocks of one kind (TaskRows or BoundRows) stacked field by field."""
-    return parts[0] if len(parts) == 1 else kind(*(_stack(list(x)) for x in zip(*parts, strict=True)))
+        """The stack's :class:`Problem` at ``terms``' state (numpy: the tasks' signals and parameters now)."""
+        t = terms.t
+        inputs = StepInputs(terms.q, terms.dq, t, terms.M, terms.Minv, terms.h, terms.g, terms.frame_states,
+                            {task.name: task.signal(t) for task in self.row_tasks},
+                            {task.name: task.parameters() for task in self.tasks}, terms.dt)
+        return evaluate(NUMPY, self, inputs)
 
 
 class LevelLayout(NamedTuple):
@@ -172,9 +135,3 @@ class LevelLayout(NamedTuple):
         bounded = [t for t in tasks if t.bound_size]
         return cls(tuple(t.name for t in rows), _slices([t.size for t in rows]),
                    tuple(t.name for t in bounded), _slices([t.bound_size for t in bounded]))
-
-
-def weighted_rows(rows: TaskRows, weight: float) -> TaskRows:
-    """Rows scaled by a task weight: a shared level then minimises Σ w_i² ‖violation_i‖²."""
-    return TaskRows(rows.jacobian * weight, rows.bias * weight, rows.acc_ff * weight, rows.pd_force / weight,
-                    rows.error, rows.error_rate)

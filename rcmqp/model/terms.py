@@ -46,7 +46,8 @@ class ModelTerms:
         """Control period [s] (the look-ahead of position bounds)."""
         self.model = robot.model
         self.data = robot.model.createData()
-        self._frames: dict[int, FrameState] = {}
+        self.frame_states: dict[int, FrameState] = {}
+        """The registered frames by id, evaluated at the last :meth:`update`."""
         self._placements: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         n = robot.n
         self.q = np.zeros(n)
@@ -61,7 +62,7 @@ class ModelTerms:
     def require(self, frame: str) -> int:
         """Register a frame to evaluate each step; returns its id."""
         fid = self.robot.frame_id(frame)
-        self._frames.setdefault(fid, None)
+        self.frame_states.setdefault(fid, None)
         placement = self.data.oMf[fid]
         self._placements[fid] = (placement.rotation, placement.translation)  # views of Data
         return fid
@@ -70,24 +71,17 @@ class ModelTerms:
         """New terms of the same robot and period with the same frames registered and an own
         ``Data``: a second state evaluated without overwriting this one's views."""
         other = ModelTerms(self.robot, self.dt)
-        for fid in self._frames:
+        for fid in self.frame_states:
             other.require(self.model.frames[fid].name)
         return other
 
     def frame(self, fid: int) -> FrameState:
-        return self._frames[fid]
+        return self.frame_states[fid]
 
     def frames(self, fids: Sequence[int]) -> list[FrameState]:
         """The frames of ids ``fids``, in order."""
-        frames = self._frames
+        frames = self.frame_states
         return [frames[i] for i in fids]
-
-    def adopt(self, q: np.ndarray, dq: np.ndarray, t: float, data_views: dict, frames: dict[int, FrameState]) -> None:
-        """Take a step evaluated elsewhere (a compiled backend): the state, M, M⁻¹, h, g as views of
-        this object's Data and the frames it computed (rotation, position, velocity)."""
-        self.q, self.dq, self.t = q, dq, t
-        self.M, self.Minv, self.h, self.g = (data_views[k] for k in ("M", "Minv", "h", "g"))
-        self._frames.update(frames)
 
     def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
         """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].
@@ -103,7 +97,7 @@ class ModelTerms:
         pin.computeAllTerms(model, data, q, dq)
         self.M, self.Minv, self.h, self.g = self._data_views
         pin.updateFramePlacements(model, data)  # into data.oMf: the frames' rotation and position
-        frames, placements = self._frames, self._placements
+        frames, placements = self.frame_states, self._placements
         for fid in frames:
             rotation, position = placements[fid]
             frames[fid] = FrameState(rotation, position, pin.getFrameJacobian(model, data, fid, LWA),

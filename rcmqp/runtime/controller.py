@@ -11,7 +11,7 @@ from rcmqp.formulation.problem import Problem
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.robot import RobotModel
 from rcmqp.model.terms import ModelTerms
-from rcmqp.solvers.base import Backend, torque_without_gravity
+from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM
 
@@ -45,11 +45,9 @@ def check_state(n: int, q, dq, t) -> None:
 
 
 class Controller:
-    """Binds a stack and a backend to a robot; ``controller(q, dq, t)`` returns the full joint torque
-    [N m] including gravity, :meth:`torque_without_gravity` what a Franka arm takes (it compensates
-    gravity itself). dt [s]: the control period (look-ahead of position bounds). The last step's
-    problem and the backend status are kept for logging.
-    """
+    """Binds a stack and a backend to a robot: :meth:`command` gives τ − g [N m] (the loop's call),
+    :meth:`step` the full torque τ; after each, :attr:`problem` is that step's problem.
+    dt [s]: the control period (look-ahead of position bounds)."""
 
     def __init__(self, robot: RobotModel, stack: TaskStack, backend: Backend | None = None,
                  dt: float = 1e-3) -> None:
@@ -62,6 +60,8 @@ class Controller:
         self.stack = stack
         self.backend = backend or ClosedForm()
         self.terms = ModelTerms(robot, dt)
+        for frame in (robot.ref_frame, robot.tip_frame):  # the tool's points, in every step's problem
+            self.terms.require(frame)
         for task in stack.row_tasks:
             task.signal(0.0)  # a trajectory of the wrong shape or non-finite raises here, naming the task
         stack.bind(self.terms)
@@ -74,12 +74,8 @@ class Controller:
         return self.backend.problem
 
     def reset(self, q0: np.ndarray, check_trocar: bool = True) -> None:
-        """Set the initial configuration (null-space reference) and reset the backend's state.
-
-        With ``check_trocar`` the RCM trocar must lie on the tool shaft at q0 at t = 0 (within
-        5 mm; :meth:`rcmqp.tasks.RCM.check_on_shaft`), else the run would start by yanking the
-        tool towards it. Off only for evaluations at arbitrary states (tests of the algebra).
-        """
+        """Set the initial configuration (null-space reference) and reset the backend's state; with
+        ``check_trocar`` each RCM trocar must lie on the tool shaft at q0, t = 0 (within 5 mm)."""
         q0 = self.robot.check_configuration(q0, "q0")
         if check_trocar:
             self.terms.update(q0, np.zeros(self.robot.n), 0.0)
@@ -89,26 +85,18 @@ class Controller:
         self.stack.reset(q0)
         self.backend.reset()
 
-    def __call__(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """Full joint torque [N m] at joint positions q [rad], velocities dq [rad/s] (numpy arrays of
-        shape (n,), finite) and time t [s]."""
-        check_state(self._n, q, dq, t)
+    def step(self, q: np.ndarray, dq: np.ndarray, t: float, check: bool = True) -> np.ndarray:
+        """Full joint torque τ [N m] at q [rad], q̇ [rad/s] (finite arrays of shape (n,)) and t [s];
+        ``check=False`` for a caller that checked the state with :func:`check_state`."""
+        if check:
+            check_state(self._n, q, dq, t)
         return self.backend.step(self.terms, self.stack, q, dq, t)
 
-    def step_unchecked(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """:meth:`__call__` without its input check, for a caller that has checked (q, dq, t) with
-        :func:`check_state` itself (the control loop checks each state once)."""
-        return self.backend.step(self.terms, self.stack, q, dq, t)
-
-    def command_unchecked(self, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """:meth:`step_unchecked` followed by :meth:`torque_without_gravity` in one call: the command
-        [N m] a Franka arm takes, for a caller that has checked (q, dq, t). A backend that computes it
-        itself (``step_without_gravity``: the compiled closed form, in its Function) is asked for it."""
-        backend = self.backend
-        own = getattr(backend, "step_without_gravity", None)
-        if own is not None:
-            return own(self.terms, self.stack, q, dq, t)
-        return torque_without_gravity(backend.step(self.terms, self.stack, q, dq, t), self.terms.g)
+    def command(self, q: np.ndarray, dq: np.ndarray, t: float, check: bool = True) -> np.ndarray:
+        """The command τ − g [N m] a Franka arm takes (it compensates gravity itself), as :meth:`step`."""
+        if check:
+            check_state(self._n, q, dq, t)
+        return self.backend.command(self.terms, self.stack, q, dq, t)
 
     def problem_size_rcm(self) -> int:
         """Number of rows of the first task of the constraint level (the RCM residual size)."""
@@ -117,7 +105,3 @@ class Controller:
     def command_sent(self, command: np.ndarray) -> None:
         """Tell the backend which command [N m, without gravity] was sent for the last step."""
         self.backend.command_sent(command)
-
-    def torque_without_gravity(self, tau: np.ndarray) -> np.ndarray:
-        """tau minus the gravity torque at the last evaluated state [N m]."""
-        return torque_without_gravity(tau, self.terms.g)

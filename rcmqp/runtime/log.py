@@ -178,7 +178,7 @@ class RunLog:
         levels = problem.levels
         out = [level.rows.error for level in levels]
         out += [levels[i].bounds.value for i in plan.bounds]
-        out += [problem.q, problem.dq, terms.g, terms.frame(plan.ref).position, terms.frame(plan.tip).position]
+        out += [problem.q, problem.dq, problem.g, problem.frames[plan.ref].position, problem.frames[plan.tip].position]
         if plan.qacc is not None:
             out.append(plan.qacc)
             for level in levels[:2]:
@@ -197,9 +197,9 @@ class RunLog:
             snapshot = None  # the first step is copied quantity by quantity
         else:
             snapshot = plan.snapshot
-        if snapshot is not None and (problem is plan.fixed[0] and terms.g is plan.fixed[1]
-                                     and terms.frame(plan.ref) is plan.fixed[2]
-                                     and terms.frame(plan.tip) is plan.fixed[3]):
+        if snapshot is not None and (problem is plan.fixed[0] and problem.g is plan.fixed[1]
+                                     and problem.frames[plan.ref] is plan.fixed[2]
+                                     and problem.frames[plan.tip] is plan.fixed[3]):
             snapshot.take(k, plan.dests)
         else:
             if snapshot is not None:  # not the first step's problem again: copy each quantity from now on
@@ -275,7 +275,7 @@ class RunLog:
         plan = _Plan(controller=controller, rcm=controller.stack.levels[0][0], bounds=bound_levels, ref=ref, tip=tip,
                      qacc=qacc, dests=dests, acc_inputs=acc_inputs, acc_errors=acc_errors, qacc_log=qacc_log,
                      monitored=[errors[i][:, sl] for i, sl in monitored],
-                     fixed=(problem, terms.g, terms.frame(ref), terms.frame(tip)))
+                     fixed=(problem, problem.g, problem.frames[ref], problem.frames[tip]))
         if self.snapshot:
             sources = self._sources(problem, terms, plan)
             plan.snapshot = _Snapshot.of(sources)

@@ -146,16 +146,6 @@ def simulation_safety(controller: Controller) -> SafetyLayer:
     return SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
 
 
-def _command_of(controller: Controller) -> Callable[[np.ndarray, np.ndarray, float], np.ndarray]:
-    """(q, q̇, t) → the command without gravity [N m]: ``controller.command_unchecked``, or its two
-    steps where a subclass or wrapper replaces either (``step_unchecked``, ``torque_without_gravity``)."""
-    step, without_gravity = controller.step_unchecked, controller.torque_without_gravity
-    if (getattr(step, "__func__", None) is Controller.step_unchecked
-            and getattr(without_gravity, "__func__", None) is Controller.torque_without_gravity):
-        return controller.command_unchecked
-    return lambda q, dq, t: without_gravity(step(q, dq, t))
-
-
 def sent_command_hook(controller: Controller) -> Callable[[np.ndarray], None] | None:
     """``controller.command_sent``, or None when it ends in the backend's base hook (which does nothing)."""
     hook = controller.command_sent
@@ -177,9 +167,8 @@ def run_loop(
     """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
 
     Each state read is checked once (finite, of the controller's shape: the safety layer's and
-    the controller's input checks in one), then ``controller.command_unchecked`` computes the torque
-    without gravity (``step_unchecked`` and ``torque_without_gravity`` where a subclass or wrapper
-    replaces either).
+    the controller's input checks in one), then ``controller.command`` computes the torque
+    without gravity.
 
     Each command goes through ``safety`` (default: :func:`simulation_safety`); its
     counters and timing report stay on the layer (``safety.report()``). During the ramp-in the
@@ -207,8 +196,8 @@ def run_loop(
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
-    n, command_of, command_sent = controller.robot.n, _command_of(controller), sent_command_hook(controller)
-    record, monitored, terms = log.record, log.monitored, controller.terms
+    n, command_of, command_sent = controller.robot.n, controller.command, sent_command_hook(controller)
+    record, monitored = log.record, log.monitored
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
@@ -223,9 +212,9 @@ def run_loop(
                     raise SafetyStop(reason, k)
                 check_state(n, q, dq, t)
             start = clock()
-            command = command_of(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
+            command = command_of(q, dq, t - hold if t > hold else 0.0, check=False)  # max(t − hold, 0)
             elapsed = clock() - start
-            command = safe(command, k, dt, io.gravity if has_gravity else terms.g)
+            command = safe(command, k, dt, io.gravity if has_gravity else controller.problem.g)
             write_call = clock()
             write(command)
             pending = False

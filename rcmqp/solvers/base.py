@@ -78,6 +78,11 @@ class Backend(ABC):
         self.problem = stack.evaluate(terms)
         return self.solve(self.problem)
 
+    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """τ − g [N m] of :meth:`step`: what a Franka arm takes (it compensates gravity itself)."""
+        tau = self.step(terms, stack, q, dq, t)
+        return torque_without_gravity(tau, self.problem.g)
+
     def command_sent(self, command: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Told, after each solve, the command [N m, without gravity] the loop actually sent
         (after the safety layer); backends that estimate from the applied torque use it."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
@@ -11,16 +13,31 @@ from rcmqp.formulation.problem import Problem
 from rcmqp.solvers.base import Backend, Capabilities
 
 
-class ClosedForm(Backend):
-    """τ = M q̈ + h with q̈ the prioritized acceleration of :mod:`rcmqp.formulation.levels`: each
-    level exact in what the levels above leave free, dynamically consistent (for two levels the
-    paper's τ = N_cᵀ τ_f + τ_c).
+def closed_form_torque(ops, problem: Problem, null_space_compensation: bool) -> Any:
+    """τ = M q̈ + h [N m], q̈ the prioritized acceleration from q̈_0 = M⁻¹ (τ_ref − h), τ_ref = τ_0 + h
+    with null-space compensation, else τ_0 (see docs/math.md)."""
+    torque = problem.tau0 if null_space_compensation else problem.tau0 - problem.h
+    levels = [(lv, lv.rows.jacobian, lv.rows.bias) for lv in problem.levels if lv.size]
+    qdd = prioritized_acceleration(ops, levels, ops.matmul(problem.Minv, torque))
+    return ops.matmul(problem.M, qdd) + problem.h
 
-    null_space_compensation=True (default) starts from q̈_0 = M⁻¹ τ_0 (the free reference τ_0 + h):
-    the projections remove it from every level, so the designed accelerations are unchanged, but
-    the null-space motion no longer falls under gravity (with τ_0 alone, as the paper prints it,
-    q̈ = N M⁻¹(τ_0 − h) there). Equality rows only: a stack with inequality rows is refused.
-    """
+
+def check_full_rank_constraint(stack) -> None:
+    """Raise unless the constraint level has full row rank (no 3-D RCM residual): the closed forms need it."""
+    if any(getattr(t, "residual", "2d") == "3d" for t in stack.levels[0]):
+        raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
+
+
+def closed_form_status(problem: Problem) -> str:
+    """"ok", or "damped:<levels>" where a level's Λ⁻¹ was ill-conditioned."""
+    damped = problem.ill_conditioned
+    return "damped:" + ",".join(damped) if damped else "ok"
+
+
+class ClosedForm(Backend):
+    """τ = M q̈ + h with each level exact in what the levels above leave free, dynamically consistent
+    (:func:`closed_form_torque`). ``null_space_compensation=False``: q̈_0 = M⁻¹ (τ_0 − h), as printed in
+    the paper. Equality rows only: a stack with inequality rows is refused."""
 
     name = "closed-form"
     capabilities = Capabilities(levels=None, inequality_rows=False, limits=False, compiled=False)
@@ -30,20 +47,8 @@ class ClosedForm(Backend):
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
-        if any(getattr(t, "residual", "2d") == "3d" for t in stack.levels[0]):
-            raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
+        check_full_rank_constraint(stack)
 
     def solve(self, problem: Problem) -> np.ndarray:
-        # q̈_0 = M⁻¹ (τ_ref − h), τ_ref = τ_0 + h with compensation (q̈_0 = M⁻¹ τ_0), else τ_0
-        torque = problem.tau0 if self.null_space_compensation else problem.tau0 - problem.h
-        levels = [(lv, lv.rows.jacobian, lv.rows.bias) for lv in problem.levels if lv.size]
-        qdd = prioritized_acceleration(NUMPY, levels, problem.Minv.dot(torque))
-        self.status = _status(problem)
-        return problem.M.dot(qdd) + problem.h
-
-
-def _status(problem: Problem) -> str:
-    for level in problem.levels:
-        if level.ill_conditioned:
-            return "damped:" + ",".join(problem.ill_conditioned)
-    return "ok"
+        self.status = closed_form_status(problem)
+        return closed_form_torque(NUMPY, problem, self.null_space_compensation)

@@ -234,11 +234,14 @@ class RowTask(Task):
         control period the position-to-acceleration (viability) rule looks ahead by."""
         raise NotImplementedError(f"{self.name}: {type(self).__name__} has no inequality rows")
 
-    def evaluate(self, terms: ModelTerms, ops) -> tuple[TaskRows | None, BoundRows | None]:
-        """Rows and bounds at ``terms``' state, with numpy (the per-step numpy path)."""
-        frames = terms.frames(self.frame_ids)
-        signal, params = self.signal(terms.t), self.parameters()
-        rows = self.rows(ops, frames, terms.q, terms.dq, signal, params) if self.size else None
-        bounds = (self.bounds(ops, frames, terms.q, terms.dq, signal, params, terms.dt)
-                  if self.bound_size else None)
+    def rows_and_bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
+                        dt: float) -> tuple[TaskRows | None, BoundRows | None]:
+        """:meth:`rows` and :meth:`bounds` (None where the task has none)."""
+        rows = self.rows(ops, frames, q, dq, signal, params) if self.size else None
+        bounds = self.bounds(ops, frames, q, dq, signal, params, dt) if self.bound_size else None
         return rows, bounds
+
+    def evaluate(self, terms: ModelTerms, ops) -> tuple[TaskRows | None, BoundRows | None]:
+        """Rows and bounds at ``terms``' state (numpy), unweighted."""
+        return self.rows_and_bounds(ops, terms.frames(self.frame_ids), terms.q, terms.dq, self.signal(terms.t),
+                                    self.parameters(), terms.dt)

@@ -62,8 +62,9 @@ class NullSpaceImpedance(Task):
             raise InvalidInputError(f"{self.name}: not bound to a robot")
         return self.params
 
-    def torque(self, terms: ModelTerms) -> np.ndarray:
-        """τ_0 at ``terms``' state [N m]."""
-        if self.q_ref.shape != terms.q.shape:
+    def torque(self, q: Any, dq: Any, params: Any) -> Any:
+        """τ_0 [N m] at q [rad], q̇ [rad/s] with ``params`` = :meth:`parameters` (numpy or casadi)."""
+        n = q.shape[0]
+        if params.shape[0] != 3 * n:
             raise InvalidInputError(f"{self.name}: not bound to this robot")
-        return posture_torque(terms.q, terms.dq, self.kp, self.kd, self.q_ref)
+        return posture_torque(q, dq, params[:n], params[n:2 * n], params[2 * n:])

@@ -28,6 +28,8 @@ answer before that clip.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import casadi as ca
 import numpy as np
 
@@ -36,9 +38,8 @@ from rcmqp.formulation.ops import CASADI
 from rcmqp.limits.base import LimitState
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.model.terms import ModelTerms
-from rcmqp.solvers.base import Capabilities
-from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
-from rcmqp.solvers.compiled.trace import BoundFunction, compile_function
+from rcmqp.solvers.base import Backend, Capabilities
+from rcmqp.solvers.compiled.trace import BoundFunction, CompiledStep, StepTrace, compile_function
 from rcmqp.solvers.qp import data
 from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
 from rcmqp.solvers.qp.data import BIG
@@ -55,16 +56,14 @@ CLIP_TOLERANCE = 1e-9
 """A solver answer moved by more than this [N m] into the box counts as a clipped step."""
 
 
-class CompiledQP(CompiledClosedForm):
-    """The weighted limited QP of any stack with compiled problem data and a casadi conic.
+class CompiledQP(Backend):
+    """The weighted limited QP of any stack with its data traced into one Function and a casadi conic.
 
-    plugin: "daqp" or "qpoases"; limits: limit objects or a :class:`JointLimits` (default: the
-    stack's limits, else the robot's, at bind); settings or keyword overrides of
-    :class:`~rcmqp.solvers.qp.formulation.QPSettings` (mode "weighted" only); max_iter caps the
-    solver's active-set iterations; feas_tol: scaled tolerance of the KKT certificate; jit: compile
-    the Functions to machine code (as :class:`CompiledClosedForm`); closed_form_first: return the
-    closed-form torque without solving when it meets every level and no limit binds it (it is then
-    the QP's minimizer, and the step costs about the closed form's), else solve.
+    plugin: "daqp" or "qpoases"; limits: limit objects or a :class:`JointLimits` (default: the stack's,
+    else the robot's); settings or keyword overrides of :class:`QPSettings` (mode "weighted" only);
+    max_iter caps the active-set iterations; feas_tol: the KKT certificate's scaled tolerance;
+    closed_form_first: return the closed-form torque unsolved when it meets every level and no limit
+    binds it (it is then the QP's minimizer). See docs/backends.md.
     """
 
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
@@ -83,7 +82,9 @@ class CompiledQP(CompiledClosedForm):
             raise InvalidInputError(f"compiled QP: unknown QP option ({err}); see QPSettings") from None
         if settings.mode != "weighted":
             raise InvalidInputError(f"compiled QP supports mode 'weighted' only, got {settings.mode!r}")
-        super().__init__(null_space_compensation=settings.null_space_compensation, jit=jit)
+        self.null_space_compensation = settings.null_space_compensation
+        self.jit = jit
+        self.jit_active = False
         self.plugin = plugin
         self.name = f"qp-compiled-{plugin}"
         self.settings = settings
@@ -94,117 +95,43 @@ class CompiledQP(CompiledClosedForm):
         self.status = "none"
         self.raw_torque: np.ndarray | None = None
         self.clipped_steps = 0
+        self._trace: StepTrace | None = None
+        self._compiled: CompiledStep | None = None
         self._qp: _CompiledConic | None = None
 
     def bind(self, robot, stack) -> None:
+        super().bind(robot, stack)
         limits = self.limits
         if limits is None:
             limits = stack.limits if stack.limits else robot.limits
         if isinstance(limits, JointLimits) and limits.n != robot.n:
             raise InvalidInputError(f"compiled QP: the limits have {limits.n} joints, the robot {robot.n}")
         self._sorted = data.sort_limits(as_limit_objects(limits), robot.n)
-        super().bind(robot, stack)
-        self._qp = None
+        self._trace = StepTrace(robot, stack, self.null_space_compensation)
+        self._compiled = self._qp = None
 
-    # ---- the traced QP --------------------------------------------------------------------------
+    def attach(self, terms: ModelTerms) -> None:
+        self._prepare(terms)
 
-    def _extras(self, terms: ModelTerms) -> tuple[list[tuple], list]:
-        """QP data (H, g, A, lba, uba, lbx, ubx), the fallback torque and the row scales,
-        from the trace's symbols plus two inputs: gravity (a view of Data) and the previous command
-        τ − g [N m] with the rate flag (this backend's array)."""
-        trace, s, lims = self._trace, self.settings, self._sorted
-        n = trace.n
-        sym = ca.SX.sym
-        gravity, previous = sym("g", n), sym("previous", n + 1)
-        self._previous = np.zeros(n + 1)
-        self._previous[-1] = 1.0 if s.rate_from_zero else 0.0
-        command_prev, rate_on = previous[:n], previous[n]
-        minv, h, mass = trace.minv, trace.h, trace.mass
-        minv_h = minv @ h
-        eq_a, eq_b, in_a, in_lo, in_hi, weights = [], [], [], [], [], []
-        for i, (projected, rows, bounds_each) in enumerate(trace.levels):
-            w = (0.0, 1.0) if i == 0 else s.level_weights(i)
-            if rows is not None:
-                a, b = data.task_rows(CASADI, rows.jacobian, projected.acc_des - rows.bias, minv, minv_h)
-                eq_a.append(a)
-                eq_b.append(b)
-                weights += [(w, i, "eq")] * rows.jacobian.shape[0]
-            for bd in bounds_each:
-                a, lo, hi = data.bound_rows(CASADI, bd.jacobian, bd.bias, bd.lower, bd.upper, minv, minv_h)
-                in_a.append(a)
-                in_lo.append(lo)
-                in_hi.append(hi)
-                weights += [(w, i, "in")] * bd.jacobian.shape[0]
-        m_eq = sum(a.shape[0] for a in eq_a)
-        m_in = sum(a.shape[0] for a in in_a)
-        r = m_eq + m_in
-        self._rows = (m_eq, m_in)
-        order = [k for k, (_, _, kind) in enumerate(weights) if kind == "eq"] + \
-                [k for k, (_, _, kind) in enumerate(weights) if kind == "in"]
-        ordered = [weights[k] for k in order]
-        self._row_levels = [lvl for _, lvl, _ in ordered]
-        w1 = ca.DM([w[0] for w, _, _ in ordered])
-        w2 = ca.DM([w[1] for w, _, _ in ordered])
-        slack_hi = ca.DM([0.0 if lvl == 0 else BIG for _, lvl, _ in ordered])
-        # joint rows and the torque ∩ rate box (QPFormulation.build, traced)
-        state = LimitState(trace.q, trace.dq, mass, minv, h, gravity, command_prev, rate_on, s.dt)
-        limits = data.step_limits(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
-        acc_lo, acc_hi, tau_lo, tau_hi = limits.acc_lo, limits.acc_hi, limits.tau_lo, limits.tau_hi
-        widened = ca.SX(limits.widened) > 0
-        row_lo = ca.fmax(ca.fmin(acc_lo + minv_h, BIG), -BIG)
-        row_hi = ca.fmax(ca.fmin(acc_hi + minv_h, BIG), -BIG)
-        free = trace.tau0 + h if self.null_space_compensation else trace.tau0
-        # x = [τ (n); p_eq; p_in; m_eq; m_in]
-        eye_eq, eye_in = ca.DM.eye(m_eq), ca.DM.eye(m_in)
-        z = ca.DM.zeros
-        blocks = []
-        if m_eq:
-            blocks.append(ca.horzcat(ca.vertcat(*eq_a), -eye_eq, z(m_eq, m_in), eye_eq, z(m_eq, m_in)))
-        blocks.append(ca.horzcat(minv, z(n, 2 * r)))
-        if m_in:
-            blocks.append(ca.horzcat(ca.vertcat(*in_a), z(m_in, m_eq), -eye_in, z(m_in, m_eq), eye_in))
-        a_rows = ca.vertcat(*blocks)
-        b_eq = ca.vertcat(*eq_b) if m_eq else ca.DM.zeros(0, 1)
-        lba = ca.vertcat(b_eq, row_lo, *(in_lo if m_in else []))
-        uba = ca.vertcat(b_eq, row_hi, *(in_hi if m_in else []))
-        hess = ca.diagcat(minv, ca.diag(ca.vertcat(w2, w2)))
-        grad = ca.vertcat(-(minv @ free), w1, w1)
-        lbx = ca.vertcat(tau_lo, ca.DM.zeros(2 * r))
-        ubx = ca.vertcat(tau_hi, slack_hi, slack_hi)
-        fallback = data.fallback_torque(CASADI, state, trace.tau, limits)
-        # the closed form τ_cf meets every level exactly (none damped) and no limit binds it: then it
-        # is the QP's minimizer (the same objective; constraints it satisfies cannot move a convex
-        # problem's optimum), certified without calling the solver
-        tau_cf = trace.tau
-        damped = sum((p.ill_conditioned for p, _, _ in trace.levels if p is not None), ca.SX(0))
-        limit_checks = [data.scaled_violation(CASADI, minv @ tau_cf, row_lo, row_hi),
-                        data.scaled_violation(CASADI, tau_cf, tau_lo, tau_hi)]
-        if m_in:
-            limit_checks.append(data.scaled_violation(CASADI, ca.vertcat(*in_a) @ tau_cf, ca.vertcat(*in_lo),
-                                                      ca.vertcat(*in_hi)))
-        rows_met = 1
-        if m_eq:
-            b_all = ca.vertcat(*eq_b)
-            rows_met = data.scaled_violation(CASADI, ca.vertcat(*eq_a) @ tau_cf, b_all, b_all) <= CLOSED_FORM_ROWS
-        closed_form_ok = ca.logic_and(ca.logic_and(damped == 0, rows_met), ca.mmax(ca.vertcat(*limit_checks)) <= 0.0)
-        scale = ca.vertcat(1.0 + ca.fabs(b_eq), *([1.0 + ca.fmin(ca.fabs(ca.vertcat(*in_lo)),
-                                                                    ca.fabs(ca.vertcat(*in_hi)))] if m_in else []))
-        self._nx, self._nc = n + 2 * r, a_rows.shape[0]
-        return [(gravity, terms.data.g), (previous, self._previous)], \
-            [hess, grad, a_rows, lba, uba, lbx, ubx, fallback, scale, widened, closed_form_ok]
-
-    def prepare(self, terms: ModelTerms):
+    def _prepare(self, terms: ModelTerms) -> CompiledStep:
+        """The compiled step and conic bound to ``terms``' Data (built at the first call for that Data)."""
         compiled = self._compiled
-        fresh = compiled is None or compiled.data is not terms.data
-        compiled = super().prepare(terms)
-        if fresh:
-            self._qp = _CompiledConic(self, compiled, terms)
+        if compiled is None or compiled.data is not terms.data:
+            if self._trace is None:
+                raise RuntimeError(f"{self.name}: bind() was not called")
+            previous = np.zeros(self._trace.n + 1)
+            previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
+            qp = _qp_data(self._trace, self.settings, self._sorted, self.null_space_compensation)
+            compiled = CompiledStep(self._trace, terms.data, self.jit, "qp_step", [(qp.previous, previous)],
+                                    qp.outputs)
+            self.jit_active = compiled.jit_active
+            self._compiled = compiled
+            self._qp = _CompiledConic(self, compiled, qp, previous)
         return compiled
 
     def reset(self) -> None:
         """Forget the previous command (the rate bound starts from a zero command, or is off for
         one step with ``rate_from_zero=False``) and the counters."""
-        super().reset()
         if self._qp is not None:
             self._qp.previous[:-1] = 0.0
             self._qp.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
@@ -228,12 +155,14 @@ class CompiledQP(CompiledClosedForm):
             qp.previous[:-1] = command
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        compiled = self.prepare(terms)
-        self.problem = compiled.evaluate(terms, q, dq, t)
+        compiled = self._compiled
+        if compiled is None or compiled.data is not terms.data:
+            compiled = self._prepare(terms)
+        self.problem = problem = compiled.run(q, dq, t)
         qp = self._qp
         n = len(q)
         if self.closed_form_first and qp.closed_form_ok[0] > 0.5:
-            tau = compiled.tau  # the certified minimizer (see _extras)
+            tau = compiled.tau  # the certified minimizer (see _qp_data)
             self.raw_torque = tau.copy()
             self.status = "solved+joint_braking" if qp.widened[0] > 0.5 else "solved"
             qp.stage = "closed-form"
@@ -250,7 +179,7 @@ class CompiledQP(CompiledClosedForm):
             self.raw_torque = None
             tau = qp.fallback
             self.status = "fallback:solver"
-        qp.previous[:n] = tau - terms.g
+        qp.previous[:n] = tau - problem.g
         qp.previous[n] = 1.0
         return tau.copy()
 
@@ -267,16 +196,106 @@ class CompiledQP(CompiledClosedForm):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")
 
 
+class _TracedQP(NamedTuple):
+    """The QP data traced from a step: the previous-command input, the outputs (H, g, A, lba, uba,
+    lbx, ubx, fallback, row scales, widened, closed_form_ok) and the row layout."""
+
+    previous: ca.SX
+    outputs: list
+    m_eq: int
+    m_in: int
+    row_levels: list[int]
+    nx: int
+    nc: int
+
+
+def _qp_data(trace: StepTrace, s: QPSettings, lims, compensate: bool) -> _TracedQP:
+    """The weighted QP in x = [τ; p; m] (s = p − m the row violations) from the traced problem, with
+    the joint rows and the torque ∩ rate box of :func:`~rcmqp.solvers.qp.data.step_limits`."""
+    problem, n = trace.problem, trace.n
+    previous = ca.SX.sym("previous", n + 1)  # the previous command τ − g [N m], the rate flag
+    command_prev, rate_on = previous[:n], previous[n]
+    minv, h, mass = problem.Minv, problem.h, problem.M
+    minv_h = minv @ h
+    eq_a, eq_b, in_a, in_lo, in_hi, weights = [], [], [], [], [], []
+    for i, level in enumerate(problem.levels):
+        w = (0.0, 1.0) if i == 0 else s.level_weights(i)
+        if level.size:
+            a, b = data.task_rows(CASADI, level.jacobian, level.target, minv, minv_h)
+            eq_a.append(a)
+            eq_b.append(b)
+            weights += [(w, i, "eq")] * level.size
+        if level.bounds is not None:
+            bd = level.bounds
+            a, lo, hi = data.bound_rows(CASADI, bd.jacobian, bd.bias, bd.lower, bd.upper, minv, minv_h)
+            in_a.append(a)
+            in_lo.append(lo)
+            in_hi.append(hi)
+            weights += [(w, i, "in")] * bd.jacobian.shape[0]
+    m_eq = sum(a.shape[0] for a in eq_a)
+    m_in = sum(a.shape[0] for a in in_a)
+    r = m_eq + m_in
+    ordered = [x for x in weights if x[2] == "eq"] + [x for x in weights if x[2] == "in"]
+    w1 = ca.DM([w[0] for w, _, _ in ordered])
+    w2 = ca.DM([w[1] for w, _, _ in ordered])
+    slack_hi = ca.DM([0.0 if lvl == 0 else BIG for _, lvl, _ in ordered])
+    # joint rows and the torque ∩ rate box (QPFormulation.build, traced)
+    state = LimitState(problem.q, problem.dq, mass, minv, h, problem.g, command_prev, rate_on, s.dt)
+    limits = data.step_limits(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
+    acc_lo, acc_hi, tau_lo, tau_hi = limits.acc_lo, limits.acc_hi, limits.tau_lo, limits.tau_hi
+    widened = ca.SX(limits.widened) > 0
+    row_lo = ca.fmax(ca.fmin(acc_lo + minv_h, BIG), -BIG)
+    row_hi = ca.fmax(ca.fmin(acc_hi + minv_h, BIG), -BIG)
+    free = problem.free_reference(compensate)
+    # x = [τ (n); p_eq; p_in; m_eq; m_in]
+    eye_eq, eye_in = ca.DM.eye(m_eq), ca.DM.eye(m_in)
+    z = ca.DM.zeros
+    blocks = []
+    if m_eq:
+        blocks.append(ca.horzcat(ca.vertcat(*eq_a), -eye_eq, z(m_eq, m_in), eye_eq, z(m_eq, m_in)))
+    blocks.append(ca.horzcat(minv, z(n, 2 * r)))
+    if m_in:
+        blocks.append(ca.horzcat(ca.vertcat(*in_a), z(m_in, m_eq), -eye_in, z(m_in, m_eq), eye_in))
+    a_rows = ca.vertcat(*blocks)
+    b_eq = ca.vertcat(*eq_b) if m_eq else ca.DM.zeros(0, 1)
+    lba = ca.vertcat(b_eq, row_lo, *(in_lo if m_in else []))
+    uba = ca.vertcat(b_eq, row_hi, *(in_hi if m_in else []))
+    hess = ca.diagcat(minv, ca.diag(ca.vertcat(w2, w2)))
+    grad = ca.vertcat(-(minv @ free), w1, w1)
+    lbx = ca.vertcat(tau_lo, ca.DM.zeros(2 * r))
+    ubx = ca.vertcat(tau_hi, slack_hi, slack_hi)
+    fallback = data.fallback_torque(CASADI, state, trace.tau, limits)
+    # the closed form τ_cf meets every level exactly (none damped) and no limit binds it: then it
+    # is the QP's minimizer (the same objective; constraints it satisfies cannot move a convex
+    # problem's optimum), certified without calling the solver
+    tau_cf = trace.tau
+    limit_checks = [data.scaled_violation(CASADI, minv @ tau_cf, row_lo, row_hi),
+                    data.scaled_violation(CASADI, tau_cf, tau_lo, tau_hi)]
+    if m_in:
+        limit_checks.append(data.scaled_violation(CASADI, ca.vertcat(*in_a) @ tau_cf, ca.vertcat(*in_lo),
+                                                  ca.vertcat(*in_hi)))
+    rows_met = 1
+    if m_eq:
+        b_all = ca.vertcat(*eq_b)
+        rows_met = data.scaled_violation(CASADI, ca.vertcat(*eq_a) @ tau_cf, b_all, b_all) <= CLOSED_FORM_ROWS
+    closed_form_ok = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met),
+                                  ca.mmax(ca.vertcat(*limit_checks)) <= 0.0)
+    scale = ca.vertcat(1.0 + ca.fabs(b_eq), *([1.0 + ca.fmin(ca.fabs(ca.vertcat(*in_lo)),
+                                                                ca.fabs(ca.vertcat(*in_hi)))] if m_in else []))
+    outputs = [hess, grad, a_rows, lba, uba, lbx, ubx, fallback, scale, widened, closed_form_ok]
+    return _TracedQP(previous, outputs, m_eq, m_in, [lvl for _, lvl, _ in ordered], n + 2 * r, a_rows.shape[0])
+
+
 class _CompiledConic:
     """The conic and the KKT check of a :class:`CompiledQP`, bound to its compiled step's arrays."""
 
-    def __init__(self, backend: CompiledQP, compiled, terms: ModelTerms) -> None:
-        n, nx, nc = backend._trace.n, backend._nx, backend._nc
+    def __init__(self, backend: CompiledQP, compiled: CompiledStep, traced: _TracedQP, previous: np.ndarray) -> None:
+        n, nx, nc = compiled.n, traced.nx, traced.nc
         (hess, grad, a_t, lba, uba, lbx, ubx, self.fallback, self.scale, self.widened,
          self.closed_form_ok) = compiled.extra
         self.hess, self.grad, self.lba, self.uba, self.lbx, self.ubx = hess, grad, lba, uba, lbx, ubx
         self.a = a_t  # column-major (nc, nx) output: the memory casadi reads as A
-        self.previous = backend._previous  # bound to the data Function: previous command, rate flag
+        self.previous = previous  # bound to the data Function: previous command, rate flag
         opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
         self.x, self.cost, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(1), np.zeros(nc), np.zeros(nx)
         self.x0 = np.zeros(nx)
@@ -290,12 +309,12 @@ class _CompiledConic:
         self.tau, self.verdict = np.zeros(n), np.zeros(1)
         self.checker = BoundFunction(check, [self.x, self.lam_a, self.lam_x, hess, grad, a_t, lba, uba, lbx, ubx],
                                      [self.tau, self.verdict])
-        self.n, self.m_eq, self.m_in = n, *backend._rows
+        self.n, self.m_eq, self.m_in = n, traced.m_eq, traced.m_in
         self.warm = backend.plugin == "qpoases"  # daqp takes no initial guess
-        self.problem = compiled.traced.problem
+        self.problem = compiled.problem
         # the relaxed stage (QPFormulation's "relaxed"): level 1 soft too, lower levels quadratic only
         r, s = self.m_eq + self.m_in, backend.settings
-        levels = np.array(backend._row_levels, dtype=int)
+        levels = np.array(traced.row_levels, dtype=int)
         slack = np.concatenate([n + np.arange(r), n + r + np.arange(r)])
         first = np.concatenate([levels, levels]) == 0
         self._slack, self._first = slack, first

@@ -1,14 +1,4 @@
-"""Any stack's control step traced into one casadi SX Function, read from pinocchio's Data in place.
-
-:class:`StepTrace` calls the same functions as the numpy path — each task's ``rows``, the level
-algebra of :mod:`rcmqp.formulation.levels`, the posture torque — with ``ops = CASADI`` on symbolic
-inputs, so nothing of the law is written twice. The Function's inputs are views of pinocchio's
-``Data`` (M, M⁻¹, h, the world joint Jacobians, the placement, velocity and drift acceleration of
-each joint that carries a used frame) plus three own arrays (state and time, the tasks' signals
-that are not traced as formulas of time, their parameters). Its outputs land in preallocated
-arrays that :class:`TracedProblem` exposes as a :class:`~rcmqp.formulation.problem.Problem` of
-numpy views (what the log and wrappers read).
-"""
+"""Any stack's step traced into one casadi Function that reads pinocchio's Data in place (see docs/backends.md)."""
 
 from __future__ import annotations
 
@@ -19,13 +9,14 @@ import numpy as np
 import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.formulation.levels import prioritized_acceleration, project_level
+from rcmqp.formulation.evaluate import StepInputs, evaluate
 from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.problem import Level, Problem
-from rcmqp.formulation.stack import LevelLayout, TaskStack, weighted_rows
+from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.terms import FrameState
+from rcmqp.solvers.base import torque_without_gravity
+from rcmqp.solvers.closed_form import closed_form_torque
 from rcmqp.tasks.base import BoundRows, TaskRows
-from rcmqp.tasks.nullspace import posture_torque
 
 
 def frame_from_joint(rotation_j, position_j, v_j, a_j, jac_world, placement: pin.SE3, support: np.ndarray
@@ -76,135 +67,71 @@ class _Layout:
 
 
 class StepTrace:
-    """The symbolic step of ``stack`` on ``robot`` (see the module doc).
-
-    ``tau`` [N m] is the prioritized closed-form torque, ``qdd0`` the free acceleration, ``levels``
-    the symbolic (ProjectedLevel, rows, bounds) per level; :meth:`compile` turns chosen outputs into
-    a Function bound to a Data and preallocated arrays.
-    """
+    """The symbolic step of ``stack`` on ``robot``: :func:`evaluate` and :func:`closed_form_torque` on casadi
+    symbols. ``problem`` is the symbolic Problem, ``tau`` the closed-form torque [N m], ``command`` τ − g."""
 
     def __init__(self, robot, stack: TaskStack, null_space_compensation: bool = True) -> None:
         model = robot.model
         n = model.nv
         self.robot, self.stack, self.n = robot, stack, n
         sym = ca.SX.sym
-        self.minv_t, self.mass, self.h = sym("MinvT", n, n), sym("M", n, n), sym("h", n)
+        self.minv_t, self.mass, self.h, self.g = sym("MinvT", n, n), sym("M", n, n), sym("h", n), sym("g", n)
         self.jac_world = sym("J", 6, n)
         self.state = sym("state", 2 * n + 1)  # q, q̇, t
         q, dq, time = self.state[:n], self.state[n:2 * n], self.state[2 * n]
-        self.q, self.dq = q, dq
-        minv = self.minv_t.T  # pinocchio's row-major M⁻¹ read as column-major is its transpose
-        self.minv = minv
-        # frames: the tasks' and the log's (the tool reference and tip), on their parent joints
-        self.frame_ids = sorted({f for t in stack.row_tasks for f in t.frame_ids}
-                                | {robot.frame_id(f) for f in (robot.ref_frame, robot.tip_frame)})
-        joints = sorted({model.frames[f].parentJoint for f in self.frame_ids})
-        self.joints = joints
-        self.joint_inputs = {j: (sym(f"R{j}", 3, 3), sym(f"p{j}", 3), sym(f"v{j}", 6), sym(f"a{j}", 6)) for j in joints}
-        self.frames: dict[int, FrameState] = {}
-        for fid in self.frame_ids:
-            frame = model.frames[fid]
-            support = np.zeros(n, dtype=bool)
-            for j in model.supports[frame.parentJoint]:
-                if j > 0:
-                    support[model.joints[j].idx_v:model.joints[j].idx_v + model.joints[j].nv] = True
-            self.frames[fid] = frame_from_joint(*self.joint_inputs[frame.parentJoint], self.jac_world,
-                                                frame.placement, support)
-        # signals and parameters of every task, in stack order
-        tasks = stack.row_tasks
-        self.signal_slices, self.param_slices = {}, {}
-        s_size = p_size = 0
-        for t in tasks:
-            self.signal_slices[t.name] = slice(s_size, s_size + t.signal_size)
-            s_size += t.signal_size
-            p = len(t.parameters())
-            self.param_slices[t.name] = slice(p_size, p_size + p)
-            p_size += p
-        if stack.posture is not None:
-            self.param_slices[stack.posture.name] = slice(p_size, p_size + 3 * n)
-            p_size += 3 * n
-        self.signals, self.params = sym("signals", s_size), sym("params", p_size)
+        # the tasks' frames and the tool reference and tip, on their parent joints
+        frame_ids = sorted({f for t in stack.row_tasks for f in t.frame_ids}
+                           | {robot.frame_id(f) for f in (robot.ref_frame, robot.tip_frame)})
+        self.joints = sorted({model.frames[f].parentJoint for f in frame_ids})
+        self.joint_inputs = {j: (sym(f"R{j}", 3, 3), sym(f"p{j}", 3), sym(f"v{j}", 6), sym(f"a{j}", 6))
+                             for j in self.joints}
+        frames = {fid: frame_from_joint(*self.joint_inputs[model.frames[fid].parentJoint], self.jac_world,
+                                        model.frames[fid].placement, _support(model, fid, n)) for fid in frame_ids}
         # a signal written as a formula of t is traced; the others are inputs, set each step
-        self.traced_signals = {}
-        for t in tasks:
+        signals, self.signal_slices, size = {}, {}, 0
+        for t in stack.row_tasks:
             expr = t.signal_expression(CASADI, time) if t.signal_size else None
-            if expr is not None:
-                if expr.shape != (t.signal_size, 1):
-                    raise InvalidInputError(f"{t.name}: signal_expression must give {t.signal_size} values, "
-                                            f"got shape {expr.shape}")
-                self.traced_signals[t.name] = expr
-        # the levels, with the same functions as TaskStack.evaluate
-        free = minv
-        self.levels: list = []
-        for tasks_i in stack.levels:
-            rows_each, bounds_each = [], []
-            for t in tasks_i:
-                frames = [self.frames[f] for f in t.frame_ids]
-                signal = self.traced_signals.get(t.name)
-                if signal is None:
-                    signal = self.signals[self.signal_slices[t.name]]
-                args = (CASADI, frames, q, dq, signal, self.params[self.param_slices[t.name]])
-                if t.size:
-                    rows = t.rows(*args)
-                    rows_each.append(rows if t.weight == 1.0 else weighted_rows(rows, t.weight))
-                if t.bound_size:
-                    bounds_each.append(t.bounds(*args, stack.dt))
-            rows = TaskRows(*(ca.vertcat(*x) for x in zip(*rows_each, strict=True))) if rows_each else None
-            projected = None
-            if rows is not None:
-                projected, free = project_level(CASADI, minv, free, rows.jacobian, rows.acc_ff, rows.pd_force,
-                                                stack.ill_conditioned)
-            self.levels.append((projected, rows, bounds_each))
-        posture = stack.posture
-        if posture is not None:
-            pp = self.params[self.param_slices[posture.name]]
-            self.tau0 = posture_torque(q, dq, pp[:n], pp[n:2 * n], pp[2 * n:])
-        else:
-            self.tau0 = ca.SX.zeros(n)
-        free_reference = self.tau0 + self.h if null_space_compensation else self.tau0
-        self.qdd0 = minv @ (free_reference - self.h)
-        qdd = prioritized_acceleration(CASADI, [(p, r.jacobian, r.bias) for p, r, _ in self.levels if p is not None],
-                                       self.qdd0)
-        self.tau = self.mass @ qdd + self.h
-
-    # ---- the problem as outputs -------------------------------------------------------------
-
-    def problem_layout(self) -> tuple[_Layout, list]:
-        """A flat layout of everything a :class:`Problem` holds, and the per-level block indices."""
-        layout = _Layout()
-        index = []
-        for projected, rows, bounds_each in self.levels:
-            bounds = None
-            if bounds_each:  # the level's inequality rows, stacked (jacobian, bias, lower, upper, value, rate)
-                stacked = zip(*bounds_each, strict=True)
-                bounds = [layout.add(ca.vertcat(*x), matrix=i == 0) for i, x in enumerate(stacked)]
-            if rows is None:
-                index.append((None, None, bounds))
-                continue
-            index.append((
-                [layout.add(x, matrix=i == 0) for i, x in enumerate(rows)],
-                [layout.add(x, matrix=i < 3) for i, x in enumerate(
-                    (projected.inertia_inv, projected.inertia, projected.projected, projected.acc_des,
-                     projected.ill_conditioned))],
-                bounds,
-            ))
-        tau0 = layout.add(self.tau0)
-        frames = {fid: [layout.add(f.rotation, matrix=True), layout.add(f.position), layout.add(f.velocity)]
-                  for fid, f in self.frames.items()}
-        flags = [p.ill_conditioned for p, _, _ in self.levels if p is not None]
-        damped = layout.add(ca.vertcat(sum(flags, ca.SX(0))))  # > 0: some level was damped
-        return layout, [index, tau0, frames, damped]
+            if expr is not None and expr.shape != (t.signal_size, 1):
+                raise InvalidInputError(f"{t.name}: signal_expression must give {t.signal_size} values, "
+                                        f"got shape {expr.shape}")
+            signals[t.name] = expr
+            if expr is None:
+                self.signal_slices[t.name] = slice(size, size + t.signal_size)
+                size += t.signal_size
+        self.signals = sym("signals", size)
+        for name, sl in self.signal_slices.items():
+            signals[name] = self.signals[sl]
+        self.params = {t.name: sym(f"params_{t.name}", len(t.parameters())) for t in stack.tasks}
+        minv = self.minv_t.T  # pinocchio's row-major M⁻¹ read as column-major is its transpose
+        inputs = StepInputs(q, dq, time, self.mass, minv, self.h, self.g, frames, signals, self.params, stack.dt)
+        self.problem = evaluate(CASADI, stack, inputs)
+        self.tau = closed_form_torque(CASADI, self.problem, null_space_compensation)
+        self.command = torque_without_gravity(self.tau, self.g)
+        flags = [lv.ill_conditioned for lv in self.problem.levels if lv.size]
+        self.damped = sum(flags, ca.SX(0))
+        """> 0 where some level's Λ⁻¹ was damped."""
 
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
-        return [self.minv_t, self.mass, self.h, self.jac_world, *joint_inputs, self.state, self.signals, self.params]
+        params = [self.params[t.name] for t in self.stack.tasks]
+        return [self.minv_t, self.mass, self.h, self.g, self.jac_world, *joint_inputs, self.state, self.signals,
+                *params]
 
     def data_views(self, data: pin.Data) -> list[np.ndarray]:
         """The arrays of ``data`` in the order of :meth:`inputs` (before the own arrays)."""
-        views = [data.Minv, data.M, data.nle, data.J]
+        views = [data.Minv, data.M, data.nle, data.g, data.J]
         for j in self.joints:
             views += [data.oMi[j].rotation, data.oMi[j].translation, data.v[j].vector, data.a[j].vector]
         return views
+
+
+def _support(model: pin.Model, fid: int, n: int) -> np.ndarray:
+    """The velocity indices of the joints that move frame ``fid`` (bool, (n,))."""
+    support = np.zeros(n, dtype=bool)
+    for j in model.supports[model.frames[fid].parentJoint]:
+        if j > 0:
+            support[model.joints[j].idx_v:model.joints[j].idx_v + model.joints[j].nv] = True
+    return support
 
 
 def compile_function(name: str, inputs: list, outputs: list, jit: bool) -> tuple[ca.Function, bool]:
@@ -246,30 +173,100 @@ def check_views(views: list[np.ndarray], owner: str) -> None:
             raise RuntimeError(f"{owner}: pinocchio returned a copy, not a view of Data")
 
 
-class TracedProblem:
-    """A :class:`Problem` whose arrays are views of a traced Function's output (refreshed in place)."""
+def _level_arrays(level: Level) -> list:
+    """A level's arrays in a fixed order: rows, Λ⁻¹, Λ, X, a, ill-conditioned, then its bounds."""
+    return [*level.rows, level.inertia_inv, level.inertia, level.projected, level.acc_des,
+            ca.SX(float(level.ill_conditioned)) if isinstance(level.ill_conditioned, bool) else level.ill_conditioned,
+            *(level.bounds or ())]
 
-    def __init__(self, trace: StepTrace, layout: _Layout, index: list, buffer: np.ndarray, data: pin.Data,
-                 state: np.ndarray) -> None:
-        n = trace.n
-        level_index, tau0, frames, damped = index
+
+_MATRICES = {0, 6, 7, 8, 11}
+"""The positions in :func:`_level_arrays` of matrices (the Jacobians, Λ⁻¹, Λ, X); the rest are vectors."""
+
+
+class ProblemOutput:
+    """A symbolic :class:`Problem` as one flat Function output, and the same Problem as numpy views of it."""
+
+    def __init__(self, problem: Problem) -> None:
+        self.layout = layout = _Layout()
+        self.levels = [[layout.add(x, matrix=i in _MATRICES) for i, x in enumerate(_level_arrays(lv))]
+                       for lv in problem.levels]
+        self.tau0 = layout.add(problem.tau0)
+        self.frames = {fid: (layout.add(f.rotation, matrix=True), layout.add(f.position), layout.add(f.velocity))
+                       for fid, f in problem.frames.items()}
+        self.symbolic = problem
+
+    def expression(self) -> ca.SX:
+        return self.layout.expression()
+
+    def views(self, buffer: np.ndarray, state: np.ndarray, data: pin.Data) -> Problem:
+        """The Problem whose arrays are views of ``buffer`` (the output), ``state`` and ``data``."""
+        view, n = self.layout.view, len(data.g)
         levels = []
-        for tasks, (row_idx, proj_idx, bound_idx) in zip(trace.stack.levels, level_index, strict=True):
-            lay = LevelLayout.of(tasks)
-            bounds = None if bound_idx is None else BoundRows(*(layout.view(buffer, i) for i in bound_idx))
-            if row_idx is None:
-                empty = np.zeros(0)
-                levels.append(Level(TaskRows(np.zeros((0, n)), *(empty,) * 5), (), (), np.zeros((0, 0)),
-                                    np.zeros((0, 0)), np.zeros((n, 0)), empty, False, bounds, lay.bound_names,
-                                    lay.bound_slices))
-                continue
-            views = [layout.view(buffer, i) for i in proj_idx]
-            levels.append(Level(TaskRows(*(layout.view(buffer, i) for i in row_idx)), lay.names, lay.slices,
-                                *views[:4], views[4], bounds, lay.bound_names, lay.bound_slices))
-        self.problem = Problem(q=state[:n], dq=state[n:2 * n], t=0.0, M=data.M, Minv=data.Minv,
-                               h=data.nle, g=data.g, levels=levels, tau0=layout.view(buffer, tau0))
-        self.damped = layout.view(buffer, damped)
-        """(1,) > 0 when some level's Λ⁻¹ was damped at the last step."""
-        # the frames' rotation, position and velocity (no Jacobian or drift: what the log reads)
-        self.frames = {fid: FrameState(layout.view(buffer, i[0]), layout.view(buffer, i[1]), None,
-                                       layout.view(buffer, i[2]), None) for fid, i in frames.items()}
+        for level, index in zip(self.symbolic.levels, self.levels, strict=True):
+            v = [view(buffer, i) for i in index]
+            bounds = BoundRows(*v[11:17]) if level.bounds is not None else None
+            levels.append(Level(TaskRows(*v[:6]), level.task_names, level.slices, v[6], v[7], v[8], v[9], v[10],
+                                bounds, level.bound_names, level.bound_slices))
+        frames = {fid: FrameState(view(buffer, r), view(buffer, p), None, view(buffer, v), None)
+                  for fid, (r, p, v) in self.frames.items()}
+        return Problem(state[:n], state[n:2 * n], 0.0, data.M, data.Minv, data.nle, data.g, levels,
+                       view(buffer, self.tau0), frames)
+
+
+class CompiledStep:
+    """A traced step's Function bound to one pinocchio Data and own arrays: :meth:`run` evaluates a step.
+
+    ``extra_inputs`` (symbols and the arrays bound to them) and ``extra_outputs`` (expressions, written
+    into the flat arrays ``extra``, column-major) add a backend's own data (a QP's)."""
+
+    def __init__(self, trace: StepTrace, data: pin.Data, jit: bool, name: str, extra_inputs: list[tuple] = (),
+                 extra_outputs: list = ()) -> None:
+        n = trace.n
+        self.output = ProblemOutput(trace.problem)
+        outputs = [trace.tau, trace.command, ca.vertcat(trace.damped), self.output.expression(), *extra_outputs]
+        inputs = trace.inputs() + [s for s, _ in extra_inputs]
+        function, self.jit_active = compile_function(name, inputs, outputs, jit)
+        self.tau, self.command, self.damped = np.zeros(n), np.zeros(n), np.zeros(1)
+        buffer = np.zeros(self.output.layout.size)
+        self.state = np.zeros(2 * n + 1)  # q, q̇, t
+        self.signals = np.zeros(trace.signals.numel())
+        self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(4, len(outputs))]
+        views = trace.data_views(data)
+        check_views(views, name)
+        # a task's parameter vector is read in place where parameters() always returns it, else copied
+        params, self.copied = [], []
+        for task in trace.stack.tasks:
+            vector = task.parameters()
+            if task.parameters() is not vector:
+                vector = np.zeros(len(vector))
+                self.copied.append((task, vector))
+            params.append(vector)
+        self.bound = BoundFunction(function, [*views, self.state, self.signals, *params, *(a for _, a in extra_inputs)],
+                                   [self.tau, self.command, self.damped, buffer, *self.extra])
+        self.problem = self.output.views(buffer, self.state, data)
+        self.data, self.model, self.n = data, trace.robot.model, n
+        self.call = self.bound.call
+        self.signal_tasks = [(t, sl) for t in trace.stack.row_tasks if (sl := trace.signal_slices.get(t.name))]
+        self._q, self._dq, self._t = self.state[:n], self.state[n:2 * n], 2 * n
+
+    def run(self, q: np.ndarray, dq: np.ndarray, t: float) -> Problem:
+        """Model terms, signals, parameters and one Function call at q [rad], q̇ [rad/s], t [s]."""
+        model, data = self.model, self.data
+        pin.computeAllTerms(model, data, q, dq)
+        pin.cholesky.decompose(model, data)
+        pin.cholesky.computeMinv(model, data)  # into data.Minv, which the Function reads
+        self._q[...] = q  # (an Ellipsis index is the cheapest whole-array assignment)
+        self._dq[...] = dq
+        self.state[self._t] = t
+        signals = self.signals
+        for task, sl in self.signal_tasks:
+            signals[sl] = task.signal(t)
+        for task, vector in self.copied:
+            vector[...] = task.parameters()
+        self.call()
+        problem = self.problem
+        problem.t = t
+        return problem
+
+
