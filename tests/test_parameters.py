@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.formulation.stack import TaskStack
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.solvers.compiled.qp import CompiledQP
+from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 SCENARIO = SpiralScenario()
 BACKENDS = {
@@ -51,3 +53,32 @@ def test_a_changed_parameter_acts_at_the_next_step(name):
     assert np.abs(after - before).max() > 1e-3 * scale  # the change matters
     np.testing.assert_allclose(after, expected, rtol=0, atol=1e-13 * scale)
     assert changed.backend.status == fresh.backend.status
+
+
+class CopiedParameters(TipTracking):
+    """A tip task whose parameters() builds a new vector at each call (as a task without
+    :func:`~rcmqp.tasks.base.pack_parameters` may): a compiled step must copy it every step."""
+
+    def parameters(self) -> np.ndarray:
+        return np.concatenate((self.kp, self.kd))
+
+
+def test_a_task_returning_new_parameter_arrays_is_read_each_step():
+    robot, q0 = SCENARIO.robot(), SCENARIO.q0
+    dq = np.full(robot.n, 0.05)
+
+    def controller(kp: float) -> Controller:
+        stack = TaskStack([RCM(SCENARIO.trocar(robot)), CopiedParameters(SCENARIO.reference(robot), kp=kp),
+                           NullSpaceImpedance()])
+        ctrl = Controller(robot, stack, CompiledClosedForm(jit=False))
+        ctrl.reset(q0)
+        return ctrl
+
+    changed = controller(1000.0)
+    before = changed.step(q0, dq, 1.0)
+    changed.stack.task("tip").set_gains(3000.0)
+    after = changed.step(q0, dq, 1.0)
+    expected = controller(3000.0).step(q0, dq, 1.0)
+    scale = 1.0 + np.abs(expected).max()
+    assert np.abs(after - before).max() > 1e-3 * scale
+    np.testing.assert_allclose(after, expected, rtol=0, atol=1e-13 * scale)

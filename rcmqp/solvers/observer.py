@@ -250,7 +250,7 @@ class ObservedBackend(BackendWrapper):
     The inner backend is evaluated at :attr:`control_estimator`'s state (α = ``state_gain``),
     predicted ``delay_steps`` periods ahead to when the command reaches the arm. The gravity in
     its torque is the arm's there, so
-    :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command for that
+    :meth:`~rcmqp.runtime.controller.Controller.command` gives the command for that
     state. False: both at the measured state, as given. ``history`` keeps t, r and both
     compensation parts per step.
 
