@@ -1,20 +1,5 @@
-"""The array namespace every formula is written in: numpy for the readable path, casadi SX for tracing.
-
-A formula takes ``ops`` as its first argument and uses only ``+ - * / @``, ``.T``, slicing and the
-functions below, so the same code runs on numpy arrays (the per-step numpy backends) and on
-casadi SX expressions (the compiled backends trace the whole step into one Function)::
-
-    def lateral_offset(ops, rotation, d):
-        return rotation[:, :2].T @ d
-
-Vectors are 1-D numpy arrays or SX columns; matrices are 2-D in both. ``ops.is_symbolic`` tells
-which one a formula is running on, for the rare branch that must differ (e.g. in-place work arrays).
-Scalar formulas of time (the trajectories behind the tasks' signals) use ``sin``, ``cos``,
-``if_else`` and ``piecewise`` only, so they also run on plain Python floats with :data:`FLOATS`
-(their per-step numerical form) and are traced into the compiled step with :data:`CASADI`.
-``ops.matmul(a, b)`` is ``a @ b`` at about half its cost on numpy's small arrays (``ndarray.dot``),
-for the formulas of the per-step path.
-"""
+"""The array namespace every formula is written in: numpy per step, casadi SX for tracing, floats for
+scalar formulas of time (how to write a formula in it: docs/custom-task.md)."""
 
 from __future__ import annotations
 
@@ -123,15 +108,8 @@ class NumpyOps:
     @staticmethod
     def spd_inverse(matrix: np.ndarray, scale: float, threshold: float, max_damping: float
                     ) -> tuple[np.ndarray, bool]:
-        """Inverse of a small symmetric positive semi-definite matrix A, damped where ill-conditioned.
-
-        With s a reference scale (for a projected level, the largest diagonal entry of the
-        unprojected matrix) and p the smallest Cholesky pivot (LDLᵀ) of A, A is ill-conditioned
-        when p < threshold·s; there (A + μ I)⁻¹ is returned with the damping
-        μ = max_damping·s·(1 − p / (threshold·s))², which grows continuously from 0 at the
-        threshold to max_damping·s at a singular A (so the torque does not jump when a level
-        becomes ill-conditioned). Returns (inverse, ill_conditioned). LAPACK dposv: ~1 µs for 3×3.
-        """
+        """(A⁻¹, False) of a small symmetric PSD A, or ((A + μ I)⁻¹, True) where its smallest Cholesky
+        pivot p < threshold·s, μ = max_damping·s·(1 − p / (threshold·s))² (docs/math.md, "k levels")."""
         n = matrix.shape[0]
         scale = float(scale)
         limit = threshold * scale

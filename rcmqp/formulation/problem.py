@@ -12,14 +12,9 @@ from rcmqp.tasks.base import BoundRows, TaskRows
 
 @dataclass(slots=True)
 class Level:
-    """One priority level: the stacked equality rows of its tasks, their desired acceleration, and
-    the inequality rows of its tasks (``bounds``, or None).
-
-    task_names / slices tell which equality rows belong to which task, bound_names / bound_slices
-    which inequality rows. inertia_inv is the level's projected task inertia inverse Λ⁻¹ (what the
-    levels above leave free), inertia its (possibly damped) inverse Λ, projected = N_{i−1} M⁻¹ Aᵀ;
-    acc_des = acc_ff + Λ⁻¹ pd_force. ill_conditioned: Λ⁻¹ was ill-conditioned and damped.
-    """
+    """One priority level: its tasks' stacked equality rows (named by task_names / slices) and
+    inequality rows (``bounds`` or None), Λ⁻¹, the possibly damped Λ, projected = N_{i−1} M⁻¹ Aᵀ and
+    acc_des = acc_ff + Λ⁻¹ pd_force."""
 
     rows: TaskRows
     task_names: tuple[str, ...]
@@ -59,11 +54,8 @@ class Level:
 
 @dataclass(slots=True)
 class Problem:
-    """Everything a solver needs at one state.
-
-    M, Minv (n,n); h = C q̇ + g and g (n,) [N m]; levels in priority order (levels[0] is the
-    constraint); tau0 (n,) the posture torque [N m] for what the levels leave free.
-    """
+    """Everything a solver needs at one state: M, Minv (n,n); h = C q̇ + g and g (n,) [N m]; levels in
+    priority order (levels[0] the constraint); tau0 (n,) the posture torque [N m]."""
 
     q: np.ndarray
     dq: np.ndarray

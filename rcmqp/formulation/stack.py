@@ -30,16 +30,9 @@ def _pinv(matrix: np.ndarray) -> np.ndarray:
 
 
 class TaskStack:
-    """Ordered levels of row tasks, then an optional :class:`NullSpaceImpedance`:
-    ``TaskStack([rcm, tip, [elbow, wrist], posture])``.
-
-    Each entry before the posture is a row task or a list of row tasks sharing one level (each
-    task's rows weighted by its own ``weight``, default 1). Level 1 is the constraint (e.g. the
-    RCM); every later level is strictly below all levels above it. A task may emit equality rows,
-    inequality rows (bounds) or both. ``limits``: joint and actuator limit objects
-    (:mod:`rcmqp.limits`) for the backends that take limits. ``ill_conditioned``: the relative
-    pivot threshold under which a level's Λ⁻¹ is damped (see :mod:`rcmqp.formulation.levels`).
-    """
+    """Levels of row tasks in priority order (a task, or a list sharing a level), then an optional
+    :class:`NullSpaceImpedance`: ``TaskStack([rcm, tip, [elbow, wrist], posture])``; ``limits`` for
+    the backends that take them; ``ill_conditioned``: the damping threshold (docs/concepts.md)."""
 
     def __init__(
         self,

@@ -15,13 +15,9 @@ LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 @dataclass(slots=True)
 class FrameState:
-    """A frame at the current state, all in world-aligned axes.
-
-    rotation (3,3); position [m] (3,); jacobian (6,n) linear rows first; velocity (6,) [m/s, rad/s];
-    drift (6,): classical acceleration at zero joint acceleration [m/s^2, rad/s^2]. From
-    :meth:`ModelTerms.update`, rotation and position are views of its pinocchio Data (the next
-    update overwrites them: copy what must outlive the step).
-    """
+    """A frame in world-aligned axes: rotation (3,3), position [m], jacobian (6,n) linear rows first,
+    velocity (6,) [m/s, rad/s], drift (6,) the classical acceleration at q̈ = 0 [m/s², rad/s²]
+    (rotation and position: views of pinocchio's Data, overwritten by the next update)."""
 
     rotation: np.ndarray
     position: np.ndarray
@@ -31,14 +27,9 @@ class FrameState:
 
 
 class ModelTerms:
-    """Computes M, M^-1, h, g and the registered frames' kinematics once per control step.
-
-    Frames are registered once with :meth:`require` (by tasks, when a stack is bound). After
-    :meth:`update`, M, Minv, h and g are views of this object's pinocchio Data (overwritten by the
-    next update, as the compiled backends' views are), and so are the frames' rotation and position;
-    their Jacobian, velocity and drift are new arrays each step. The views do not keep the Data
-    alive: copy what must outlive this object or its next update.
-    """
+    """M, M⁻¹, h, g and the kinematics of the frames registered with :meth:`require`, once per step
+    (:meth:`update`); M, Minv, h, g are views of this object's pinocchio Data, overwritten by the next
+    update (copy what must outlive it)."""
 
     def __init__(self, robot: RobotModel, dt: float = 1e-3) -> None:
         self.robot = robot
@@ -84,12 +75,8 @@ class ModelTerms:
         return [frames[i] for i in fids]
 
     def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
-        """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].
-
-        One computeAllTerms pass gives M, h = C q̇ + g and g (pinocchio fills data.g in the same
-        pass); M⁻¹ comes from the Cholesky factor of that M (both triangles). Only registered
-        frames are read.
-        """
+        """Evaluate everything at q [rad], q̇ [rad/s], t [s]: one computeAllTerms pass (M, h = C q̇ + g, g),
+        M⁻¹ from the Cholesky factor of that M, the registered frames."""
         model, data = self.model, self.data
         self.q, self.dq, self.t = q, dq, t
         # computeAllTerms runs forward kinematics with zero acceleration, so the frames'

@@ -19,10 +19,9 @@ _FLOAT = np.dtype(float)
 
 
 def valid_state(n: int, q, dq, t) -> bool:
-    """The usual case of a valid state in one expression: q and dq float64 numpy arrays of shape
-    (n,), t a float, all finite (their sum is: NaN and ±inf propagate into it). False also for
-    other valid states (int arrays, a numpy time, finite values whose sum overflows):
-    :func:`check_state` decides those."""
+    """True for the usual valid state (float64 arrays of shape (n,), a float t, all finite: NaN and ±inf
+    propagate into their sum), in one expression; False also for some valid states, which
+    :func:`check_state` decides."""
     return (type(q) is np.ndarray and type(dq) is np.ndarray and q.dtype is _FLOAT and dq.dtype is _FLOAT
             and q.shape == dq.shape == (n,) and type(t) is float
             and math.isfinite(sum(q.tolist()) + sum(dq.tolist()) + t))

@@ -1,13 +1,5 @@
-"""The backend protocol: one base for every backend, one base for every wrapper.
-
-A backend is bound once to a robot and a stack (:meth:`Backend.bind`, which refuses a stack it
-cannot solve, naming the task), then called once per control step through :meth:`Backend.step`:
-by default the numpy path (model terms, the stack's :class:`~rcmqp.formulation.problem.Problem`,
-:meth:`Backend.solve`); a compiled backend overrides :meth:`Backend.step` to evaluate the whole step
-itself. After a step, ``problem`` holds that step's problem (rows, targets: what the log reads) and
-``status`` names its outcome. A wrapper (:class:`BackendWrapper`) forwards all of it to its inner
-backend, so wrapping never drops the compiled step, the reset or the status.
-"""
+"""The backend protocol (bind, attach, step, command, solve) and the base of every wrapper, which forwards
+all of it to its inner backend (docs/concepts.md, "One step, written once")."""
 
 from __future__ import annotations
 
@@ -39,11 +31,8 @@ class Capabilities:
 
 
 class Backend(ABC):
-    """Maps a control step to joint torques [N m] (gravity included).
-
-    ``status`` names the outcome of the last step: "ok" for closed forms, "damped:<level>" where a
-    level was ill-conditioned, the QP stage or fallback for QPs (each backend documents its own).
-    """
+    """Maps a control step to joint torques [N m] (gravity included); ``problem`` is the last step's
+    problem and ``status`` names its outcome ("ok", "damped:<level>", a QP's stage or fallback)."""
 
     name: str = "backend"
     status: str = "ok"

@@ -9,11 +9,8 @@ from rcmqp.solvers.base import Backend, BackendWrapper
 
 
 class Clipped(BackendWrapper):
-    """Runs ``inner`` and clips each joint torque to ±tau_max [N m] (full torque, gravity included).
-
-    This is what a closed-form controller does on a robot with torque limits; the QP backends
-    instead respect the bounds inside the optimization. Status "clipped" on the steps it changed.
-    """
+    """Runs ``inner`` and clips each joint torque (gravity included) to ±tau_max [N m], as a closed form
+    on a torque-limited robot does; status "clipped" on the steps it changed."""
 
     def __init__(self, inner: Backend, tau_max: np.ndarray) -> None:
         super().__init__(inner, "clip")

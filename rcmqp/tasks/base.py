@@ -1,17 +1,5 @@
-"""What every task emits: its rows at the current state, read by every solver.
-
-A task's rows are a pure function of the kinematics of the frames it reads, the joint state, a
-*signal* (the time-dependent inputs, evaluated in Python each step: a reference, a trocar
-trajectory) and its *parameters* (gains, bounds). The function is written once in the array
-namespace ``ops`` (:mod:`rcmqp.formulation.ops`), so the numpy backends evaluate it and the compiled
-backends trace it into one casadi Function. Writing a task:
-
-1. list the frames it reads in ``frames``;
-2. return the numeric inputs of time ``t`` from :meth:`RowTask.signal` (``signal_size`` values);
-3. return gains and other parameters from :meth:`RowTask.parameters`;
-4. write :meth:`RowTask.rows` (an equality task) and/or :meth:`RowTask.bounds` (an inequality task)
-   with ``ops`` only: ``+ - * / @``, ``.T``, slicing and the functions of ``ops``.
-"""
+"""What every task emits: its rows at the current state, written once in ``ops`` and read by every
+backend (how to write a task: docs/custom-task.md)."""
 
 from __future__ import annotations
 
@@ -26,12 +14,8 @@ from rcmqp.model.terms import FrameState, ModelTerms
 
 
 class TaskRows(NamedTuple):
-    """A task's equality rows at one state: ẍ = jacobian @ q̈ + bias, to be driven to the desired
-    acceleration ``acc_ff + Λ⁻¹ pd_force`` (Λ the level's projected task inertia).
-
-    acc_ff: feed-forward acceleration of the reference; pd_force: −(K_D ė + K_P e) [N] (or [N m]);
-    error: x − x_d; error_rate: ẋ − ẋ_d.
-    """
+    """Equality rows ẍ = jacobian @ q̈ + bias, driven to ``acc_ff + Λ⁻¹ pd_force`` (Λ the level's projected
+    task inertia); pd_force = −(K_D ė + K_P e) [N or N m]; error x − x_d, error_rate ẋ − ẋ_d."""
 
     jacobian: Any
     bias: Any
@@ -42,11 +26,8 @@ class TaskRows(NamedTuple):
 
 
 class BoundRows(NamedTuple):
-    """A task's inequality rows at one state: lower ≤ jacobian @ q̈ + bias ≤ upper [m/s² or rad/s²].
-
-    value, rate: the bounded quantity x and ẋ = jacobian @ q̇ + (rheonomic part), e.g. a depth [m]
-    or a distance [m], for logging and checks.
-    """
+    """Inequality rows lower ≤ jacobian @ q̈ + bias ≤ upper [m/s² or rad/s²]; value, rate: the bounded
+    quantity (e.g. a depth [m]) and its rate, for logging and checks."""
 
     jacobian: Any
     bias: Any
@@ -109,11 +90,8 @@ def pack_parameters(task: Any, **parts: Any) -> None:
 
 
 class PointSignal:
-    """(p, ṗ, p̈) of a point trajectory t -> (p, v, a), written into one preallocated (9,) vector
-    [m, m/s, m/s²]. The first call checks the callable's output (three finite 3-vectors) and
-    raises an error naming the task; later calls only copy (the control step's budget), or call
-    the trajectory's ``write(t, out)`` where it has one, or, for a trajectory that says it is
-    ``at_rest`` (it never moves), return the vector of the first call."""
+    """(p, ṗ, p̈) [m, m/s, m/s²] of a point trajectory t -> (p, v, a) in one preallocated (9,) vector, the
+    first call checked (an error names the task); docs/concepts.md, "Point signals"."""
 
     def __init__(self, task: str, what: str, trajectory) -> None:
         if not callable(trajectory):
@@ -187,11 +165,8 @@ class Task(ABC):
 
 
 class RowTask(Task):
-    """A task expressed as acceleration rows: equalities (:meth:`rows`), bounds (:meth:`bounds`) or both.
-
-    Subclasses set ``size`` (equality rows, 0 for a bounds-only task), ``bound_size`` (inequality
-    rows), ``frames`` (names of the frames :meth:`rows` reads, in order) and ``signal_size``.
-    """
+    """A task of acceleration rows: equalities (:meth:`rows`), bounds (:meth:`bounds`) or both; subclasses
+    set ``size``, ``bound_size``, ``frames`` (read in order) and ``signal_size``."""
 
     size: int = 0
     bound_size: int = 0

@@ -1,23 +1,5 @@
-"""Instrument clearance: the minimum distance between two tool shafts stays above d_min.
-
-Each shaft is the segment from its tool reference r to its tip t. With closest points
-c_A = p_A + s e_A and c_B = p_B + u e_B (e = t − r, s, u ∈ [0, 1] the clamped minimiser of
-‖c_A − c_B‖), w = c_A − c_B, distance d = ‖w‖ and n = w / d:
-
-    ḋ = nᵀ ẇ_m,    ẇ_m = v_A(s) − v_B(u)        (velocities of the shaft points at s and u)
-    d̈ = J_d q̈ + b_d,  J_d = nᵀ (J_A(s) − J_B(u)),
-    b_d = nᵀ (a⁰_A(s) − a⁰_B(u) + ṡ ė_A − u̇ ė_B) + ẇᵀ (I − n nᵀ) ẇ_m / d
-
-with J(s) = (1 − s) J_r + s J_t, a⁰(s) the drift at q̈ = 0 (both affine along a rigid shaft) and
-ẇ = ẇ_m + ṡ e_A − u̇ e_B. ḋ needs no ṡ, u̇: where s is interior, nᵀ e_A = 0 (optimality), where
-it is clamped, ṡ = 0. The rates ṡ, u̇ of the interior parameters follow from differentiating the
-optimality conditions e_Aᵀ w = 0, e_Bᵀ w = 0. Exact wherever the closest points are unique
-(the shafts are not parallel with overlapping projections and do not touch).
-
-d ≥ d_min becomes acceleration bounds on d̈ by the viability rule
-(:func:`rcmqp.limits.viability.viable_acceleration_bounds`): the shafts may approach at most as
-fast as braking at ``brake_acc`` stops them at d_min.
-"""
+"""Instrument clearance: the minimum distance between two tool shafts stays above d_min (the
+formulas: docs/concepts.md, "Task formulas")."""
 
 from __future__ import annotations
 
@@ -96,15 +78,8 @@ def segment_distance_rows(ops, a_ref: FrameState, a_tip: FrameState, b_ref: Fram
 
 
 class InstrumentClearance(RowTask):
-    """Keeps two tool shafts at least ``d_min`` [m] apart (an inequality task, one bound row).
-
-    shaft_a, shaft_b: (reference frame, tip frame) of each tool, e.g.
-    ``("left/tool_ref", "left/tool_tip")``; v_max [m/s]: largest approach speed allowed;
-    brake_acc [m/s²]: deceleration the bound plans with (see the module docstring). The default
-    1 m/s² starts braking a few millimetres before d_min at the approach speeds of the platform run:
-    with 5 m/s² the stop came within one step (a 10 N m torque spike, the QP relaxing an RCM on 3
-    steps); with 1 m/s² the peak torque was 1.4 N m and no RCM was relaxed.
-    """
+    """Keeps two tool shafts, each a (reference frame, tip frame) pair, at least ``d_min`` [m] apart (one
+    bound row); v_max [m/s]: the largest approach speed; brake_acc [m/s²]: the deceleration planned with."""
 
     size = 0
     bound_size = 1

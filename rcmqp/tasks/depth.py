@@ -16,13 +16,8 @@ from rcmqp.tasks.rcm import PointTrajectory
 
 def depth_rows(ops, frame: FrameState, dq: Any, length: Any, p_c: Any, v_c: Any, a_c: Any
                ) -> tuple[Any, Any, Any, Any]:
-    """Jacobian (1,n), bias (1,), depth [m] and its rate [m/s] of the insertion depth
-    δ = L + z_rᵀ (p_r − p_c): the distance along the shaft axis z_r from the trocar to the tip.
-
-    With d = p_r − p_c, ω, v_r the r-frame's angular and linear velocity and (a⁰, α⁰) its drift:
-    J = zᵀ J_p + (z × d)ᵀ J_ω, δ̇ = (ω × z)·d + z·(v_r − ṗ_c),
-    b = (α⁰ × z + ω × (ω × z))·d + 2 (ω × z)·(v_r − ṗ_c) + z·(a⁰ − p̈_c).
-    """
+    """Jacobian (1,n), bias (1,), depth δ = L + z_rᵀ (p_r − p_c) [m] (trocar to tip along the shaft) and
+    its rate [m/s] (docs/concepts.md, "Task formulas")."""
     z = frame.rotation[:, 2]
     d = frame.position - p_c
     w = frame.velocity[3:]
@@ -38,12 +33,9 @@ def depth_rows(ops, frame: FrameState, dq: Any, length: Any, p_c: Any, v_c: Any,
 
 
 class InsertionDepth(RowTask):
-    """Keeps the insertion depth δ (trocar to tip along the shaft) in d_min ≤ δ ≤ d_max [m].
-
-    trocar: callable t -> (p_c, ṗ_c, p̈_c), as the RCM task's; length: the tool length L [m] from
-    the r-frame to the tip; speed_max [m/s] caps |δ̇|; brake [m/s²] is the deceleration the
-    viability rule plans with near a bound (see :mod:`rcmqp.limits.viability`). One inequality row.
-    """
+    """Keeps the insertion depth δ in d_min ≤ δ ≤ d_max [m] (one bound row): trocar as the RCM task's,
+    length L [m] from the r-frame to the tip, speed_max [m/s] caps |δ̇|, brake [m/s²] the planned
+    deceleration (:mod:`rcmqp.limits.viability`)."""
 
     bound_size = 1
     signal_size = 9

@@ -17,11 +17,8 @@ def posture_torque(q: Any, dq: Any, kp: Any, kd: Any, q_ref: Any) -> Any:
 
 
 class NullSpaceImpedance(Task):
-    """τ_0 = −K_n,D q̇ − K_n,P (q − q_ref), acting in what the higher levels leave free.
-
-    kp [N m/rad], kd [N m s/rad] (default 2·sqrt(kp)); q_ref [rad] defaults to the configuration
-    given to :meth:`reset` (the initial one).
-    """
+    """τ_0 = −K_n,D q̇ − K_n,P (q − q_ref), acting in what the higher levels leave free: kp [N m/rad],
+    kd [N m s/rad] (default 2·sqrt(kp)), q_ref [rad] (default: the configuration given to :meth:`reset`)."""
 
     kp = Parameter()
     kd = Parameter()

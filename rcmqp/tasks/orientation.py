@@ -15,12 +15,8 @@ from rcmqp.tasks.tip import AXES
 
 
 def alignment_rows(ops, frame: FrameState, axis: int, direction: Any) -> tuple[Any, Any, Any, Any]:
-    """Jacobian (1,n), bias (1,), value s = rᵀ a [1] and rate ṡ [1/s] of the alignment of the frame's
-    axis a (column ``axis`` of its rotation, world axes) with a fixed world unit vector r.
-
-    With ȧ = ω × a: ṡ = (a × r)ᵀ ω and s̈ = (a × r)ᵀ ω̇ + ((ω × a) × r)ᵀ ω, ω̇ = J_ω q̈ + α⁰
-    (α⁰ the frame's angular drift at q̈ = 0).
-    """
+    """Jacobian (1,n), bias (1,), value s = rᵀ a [1] and rate ṡ [1/s] of the frame's axis a (column
+    ``axis`` of its rotation) against a fixed world unit vector r (docs/concepts.md, "Task formulas")."""
     a, omega = frame.rotation[:, axis], frame.velocity[3:]
     lever = ops.cross(a, direction)
     jac = ops.row(ops.matmul(lever.T, frame.jacobian[3:, :]))
@@ -29,14 +25,9 @@ def alignment_rows(ops, frame: FrameState, axis: int, direction: Any) -> tuple[A
 
 
 class AxisAlignment(RowTask):
-    """Holds rᵀ a = target: a the frame's ``axis`` ("x", "y" or "z", in world axes), r a fixed world
-    direction (normalised here). One row; kp [1/s²·(task inertia)], kd (default 2·sqrt(kp)).
-
-    With a ⟂ the tool shaft and r ⟂ a, e.g. a = the tool frame's x axis and r its y axis at the
-    start (target 0), it holds the tool's roll about its shaft: a = x turns only by rotating about
-    the shaft or tilting it, and the RCM and tip rows fix the tilt. Near rᵀ a = ±1 (a ∥ r) the row
-    loses rank (a × r → 0): keep the target away from ±1.
-    """
+    """Holds rᵀ a = target (one row, target in (−1, 1)): a the frame's ``axis`` ("x", "y", "z"), r a fixed
+    world direction; e.g. the tool's roll about its shaft (docs/concepts.md); kp [1/s²·(task
+    inertia)], kd (default 2·sqrt(kp))."""
 
     size = 1
     kp = Parameter()

@@ -15,14 +15,8 @@ PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 def rcm_rows(ops, frame: FrameState, p_c: Any, v_c: Any, a_c: Any) -> tuple[Any, Any, Any, Any]:
-    """Jacobian (2,n), bias (2,), residual x_c (2,) [m] and its rate (2,) [m/s] of the 2D RCM residual
-    x_c = B_rᵀ (p_r − p_c) of a trocar at p_c, ṗ_c, p̈_c (B_r: the first two axes of the r-frame).
-
-    J_c = B_rᵀ S J, b_c = B_rᵀ (S a⁰ − p̈_c + (u + v_r − ṗ_c) × ω), ẋ_c = B_rᵀ u, with d = p_r − p_c,
-    S = [I [d]×] (a frame motion to the motion of the body point at the trocar), u = S v − ṗ_c the
-    velocity of that point relative to the trocar and (a⁰, α⁰) the frame's drift at q̈ = 0 (the
-    same as B_rᵀ (a⁰ − p̈_c − α⁰ × d − 2 ω × (v_r − ṗ_c) + ω × (ω × d))).
-    """
+    """Jacobian (2,n), bias (2,), residual x_c = B_rᵀ (p_r − p_c) [m] and its rate [m/s] for a trocar at
+    p_c, ṗ_c, p̈_c (B_r: the r-frame's first two axes; docs/concepts.md, "Task formulas")."""
     matmul, velocity = ops.matmul, frame.velocity
     bt = frame.rotation[:, :2].T
     d = frame.position - p_c
@@ -37,16 +31,9 @@ def rcm_rows(ops, frame: FrameState, p_c: Any, v_c: Any, a_c: Any) -> tuple[Any,
 
 
 class RCM(RowTask):
-    """Keeps the trocar point p_c(t) on the shaft line of the tool (rheonomic constraint).
-
-    residual="2d": x_c = B_rᵀ (p_r − p_c) ∈ R², B_r the first two columns of R_r (lateral offset
-    of the trocar from the shaft, in the r-frame). residual="3d": the vector from the trocar to
-    its closest point on the shaft line, in the r-frame, x = [B_rᵀ (p_r − p_c); 0]; its Jacobian has
-    rank 2 (the along-shaft row is zero), so only rank-revealing inverses may be used with it.
-
-    trocar: callable t -> (p_c, ṗ_c, p̈_c) [m, m/s, m/s^2]; kp [N/m], kd [N s/m] (default 2·sqrt(kp)).
-    feed_forward=False drops ṗ_c and p̈_c from the rows (as if the trocar were believed static).
-    """
+    """Keeps the trocar p_c(t) (callable t -> (p_c, ṗ_c, p̈_c) [m, m/s, m/s²]) on the tool's shaft line;
+    residual "2d" (x_c ∈ R²) or "3d" (rank 2); kp [N/m], kd [N s/m] (default 2·sqrt(kp));
+    feed_forward=False drops ṗ_c, p̈_c from the rows."""
 
     signal_size = 9
     kp = Parameter()

@@ -16,12 +16,8 @@ AXES = {"x": 0, "y": 1, "z": 2}
 
 
 class FramePosition(RowTask):
-    """Tracks p_d(t) with a frame's origin, on the chosen world axes: e = x − x_d,
-    pd_force = −(K_D ė + K_P e).
-
-    reference: callable t -> (p_d, ṗ_d, p̈_d) (3-vectors; only ``axes`` are used); axes: e.g. "xyz"
-    or "z"; kp [N/m], kd [N s/m] (default 2·sqrt(kp)).
-    """
+    """Tracks p_d(t) (callable t -> (p_d, ṗ_d, p̈_d) [m, m/s, m/s²]) with a frame's origin on the world
+    ``axes`` (e.g. "xyz" or "z"); kp [N/m], kd [N s/m] (default 2·sqrt(kp))."""
 
     signal_size = 9
     kp = Parameter()
@@ -76,10 +72,8 @@ def _index(positions: list[int]) -> slice | list[int]:
 
 
 class TipTracking(FramePosition):
-    """Tracks p_d(t) with the tool tip (default frame "tool_tip"), on all three axes.
-
-    reference: callable t -> (p_d, ṗ_d, p̈_d); kp [N/m], kd [N s/m] (default 2·sqrt(kp)).
-    """
+    """Tracks p_d(t) (callable t -> (p_d, ṗ_d, p̈_d)) with the tool tip on all three axes; kp [N/m],
+    kd [N s/m] (default 2·sqrt(kp))."""
 
     def __init__(
         self,

@@ -14,11 +14,8 @@ from rcmqp.tasks.base import BoundRows, RowTask
 
 
 class WorkspaceBox(RowTask):
-    """Keeps a frame's origin inside the axis-aligned box lower ≤ p ≤ upper [m] (world axes).
-
-    speed_max [m/s] caps the speed on each axis; brake [m/s²] is the deceleration the viability
-    rule plans with near a face (see :mod:`rcmqp.limits.viability`). Three inequality rows.
-    """
+    """Keeps a frame's origin inside the world box lower ≤ p ≤ upper [m] (three bound rows); speed_max
+    [m/s] caps each axis's speed, brake [m/s²] is the planned deceleration (:mod:`rcmqp.limits.viability`)."""
 
     bound_size = 3
 

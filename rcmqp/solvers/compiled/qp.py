@@ -1,30 +1,5 @@
-"""The limited QP of any stack with its data traced into one compiled casadi Function: :class:`CompiledQP`.
-
-A drop-in backend, ``Controller(robot, stack, CompiledQP("daqp"))`` or
-``make_backend("qp", solver="compiled:daqp", robot=robot)``, for every stack of tasks written to
-the task pattern (equality rows, inequality rows, any number of levels), in the weighted mode of
-:mod:`rcmqp.solvers.qp.formulation`: level 1 hard, every lower level slacked by exact penalties
-decreasing by level, with the limit objects of :mod:`rcmqp.limits` (joint position and velocity,
-torque, torque rate of the command). Per step:
-
-1. pinocchio's ``computeAllTerms`` and M⁻¹, the tasks' signals and parameters, then one call of a
-   Function traced (:class:`~rcmqp.solvers.compiled.trace.StepTrace`) from the same task rows and
-   level algebra as the numpy path and the same QP data functions as the numpy QP
-   (:mod:`rcmqp.solvers.qp.data`). It writes the QP in x = [τ; p; m] (s = p − m the row
-   violations), the fallback torque (keeping the joint rows and the box) and the step's problem
-   straight into the arrays bound to the conic's input buffer.
-2. ``casadi.conic`` (daqp by default, qpoases as option) through a preallocated buffer, iterations
-   capped.
-3. A second compiled Function certifies the answer by its KKT conditions (scaled primal
-   violation, stationarity, complementarity with sign-correct multipliers; NaN-safe).
-
-Status: "solved" (every row met), "relaxed:<tasks>" (the tasks whose rows the limits made it
-relax; after a failed weighted solve, the relaxed stage of the numpy QP: every row soft, the joint
-rows kept), "fallback:solver" (no certified answer, or a solver error: the closed-form torque moved towards the braking
-torque until it keeps the joint rows and the box, :func:`~rcmqp.solvers.qp.data.fallback_torque`).
-Every returned torque is inside the step's torque ∩ rate box; ``raw_torque`` is the solver's own
-answer before that clip.
-"""
+"""The weighted limited QP of any stack with its data traced into the compiled step, solved by a casadi
+conic and certified by its KKT conditions (see docs/backends.md, "Compiled backends in detail")."""
 
 from __future__ import annotations
 
@@ -49,22 +24,16 @@ PLUGINS = ("daqp", "qpoases")
 """conic plugins offered (exact active-set solvers)."""
 
 CLOSED_FORM_ROWS = 1e-9
-"""Scaled residual of a level's rows [1] under which the closed form counts as meeting them (its
-round-off is about 1e-14·cond(Λ⁻¹); a level the limits or a conflict leave unmet is far above)."""
+"""Scaled residual of a level's rows [1] under which the closed form counts as meeting them."""
 
 CLIP_TOLERANCE = 1e-9
 """A solver answer moved by more than this [N m] into the box counts as a clipped step."""
 
 
 class CompiledQP(Backend):
-    """The weighted limited QP of any stack with its data traced into one Function and a casadi conic.
-
-    plugin: "daqp" or "qpoases"; limits: limit objects or a :class:`JointLimits` (default: the stack's,
-    else the robot's); settings or keyword overrides of :class:`QPSettings` (mode "weighted" only);
-    max_iter caps the active-set iterations; feas_tol: the KKT certificate's scaled tolerance;
-    closed_form_first: return the closed-form torque unsolved when it meets every level and no limit
-    binds it (it is then the QP's minimizer). See docs/backends.md.
-    """
+    """The weighted limited QP of any stack, compiled: plugin "daqp" or "qpoases", limits (default the
+    stack's, else the robot's), QPSettings (mode "weighted"), max_iter, feas_tol (KKT certificate),
+    closed_form_first (return the closed form unsolved where it is the minimizer); docs/backends.md."""
 
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
 
@@ -369,13 +338,9 @@ class _CompiledConic:
 
 
 def _kkt_check(n: int, nx: int, nc: int, tol: float) -> tuple[list, list]:
-    """Inputs and outputs of the answer check of ``minimize ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba,
-    lbx ≤ x ≤ ubx`` from x and casadi's multipliers (λ > 0 at an upper, < 0 at a lower bound).
-
-    Outputs: τ = x[:n] clipped into the box [N m]; the verdict, 1 if every KKT measure (primal
-    violation, stationarity residual, complementarity, each scaled to be dimensionless) is at most
-    ``tol``, else 0 (also for a non-finite x or λ).
-    """
+    """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` from x
+    and casadi's multipliers: τ = x[:n] clipped into the box [N m], and 1 if every scaled KKT measure
+    is at most ``tol`` (0 also for a non-finite x or λ)."""
     sym = ca.SX.sym
     x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx, nx), sym("g", nx)
     a, l_a, u_a, l_x, u_x = sym("A", nc, nx), sym("lba", nc), sym("uba", nc), sym("lbx", nx), sym("ubx", nx)

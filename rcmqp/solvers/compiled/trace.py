@@ -215,10 +215,8 @@ class ProblemOutput:
 
 
 class CompiledStep:
-    """A traced step's Function bound to one pinocchio Data and own arrays: :meth:`run` evaluates a step.
-
-    ``extra_inputs`` (symbols and the arrays bound to them) and ``extra_outputs`` (expressions, written
-    into the flat arrays ``extra``, column-major) add a backend's own data (a QP's)."""
+    """A traced step's Function bound to one pinocchio Data and own arrays (:meth:`run`); ``extra_inputs``
+    (symbol, bound array) and ``extra_outputs`` (written into ``extra``, column-major) add a QP's data."""
 
     def __init__(self, trace: StepTrace, data: pin.Data, jit: bool, name: str, extra_inputs: list[tuple] = (),
                  extra_outputs: list = ()) -> None:
