@@ -124,6 +124,15 @@ class CompiledQP(Backend):
             qp.previous[:-1] = command
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        return self._step(terms, q, dq, t).copy()
+
+    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """τ − g [N m] of :meth:`step` (the previous command of the next step's rate bound)."""
+        self._step(terms, q, dq, t)
+        return self._qp.command.copy()
+
+    def _step(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """The step's torque [N m] (one of this backend's arrays: copy it to keep it)."""
         compiled = self._compiled
         if compiled is None or compiled.data is not terms.data:
             compiled = self._prepare(terms)
@@ -148,9 +157,9 @@ class CompiledQP(Backend):
             self.raw_torque = None
             tau = qp.fallback
             self.status = "fallback:solver"
-        qp.previous[:n] = tau - problem.g
+        np.subtract(tau, problem.g, out=qp.command)
         qp.previous[n] = 1.0
-        return tau.copy()
+        return tau
 
     @staticmethod
     def _solved(qp: _CompiledConic) -> bool:
@@ -265,6 +274,7 @@ class _CompiledConic:
         self.hess, self.grad, self.lba, self.uba, self.lbx, self.ubx = hess, grad, lba, uba, lbx, ubx
         self.a = a_t  # column-major (nc, nx) output: the memory casadi reads as A
         self.previous = previous  # bound to the data Function: previous command, rate flag
+        self.command = previous[:n]  # τ − g of the last step [N m]
         opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
         self.x, self.cost, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(1), np.zeros(nc), np.zeros(nx)
         self.x0 = np.zeros(nx)

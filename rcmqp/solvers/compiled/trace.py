@@ -244,6 +244,7 @@ class CompiledStep:
                                    [self.tau, self.command, self.damped, buffer, *self.extra])
         self.problem = self.output.views(buffer, self.state, data)
         self.data, self.model, self.n = data, trace.robot.model, n
+        self._terms = (pin.computeAllTerms, pin.cholesky.decompose, pin.cholesky.computeMinv)
         self.call = self.bound.call
         self.signal_tasks = [(t, sl) for t in trace.stack.row_tasks if (sl := trace.signal_slices.get(t.name))]
         self._q, self._dq, self._t = self.state[:n], self.state[n:2 * n], 2 * n
@@ -251,9 +252,10 @@ class CompiledStep:
     def run(self, q: np.ndarray, dq: np.ndarray, t: float) -> Problem:
         """Model terms, signals, parameters and one Function call at q [rad], q̇ [rad/s], t [s]."""
         model, data = self.model, self.data
-        pin.computeAllTerms(model, data, q, dq)
-        pin.cholesky.decompose(model, data)
-        pin.cholesky.computeMinv(model, data)  # into data.Minv, which the Function reads
+        all_terms, decompose, compute_minv = self._terms
+        all_terms(model, data, q, dq)
+        decompose(model, data)
+        compute_minv(model, data)  # into data.Minv, which the Function reads
         self._q[...] = q  # (an Ellipsis index is the cheapest whole-array assignment)
         self._dq[...] = dq
         self.state[self._t] = t
