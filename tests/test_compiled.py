@@ -251,3 +251,30 @@ def test_the_command_is_the_torque_without_gravity_bit_for_bit(robot, make):
         assert command.tobytes() == expected.tobytes(), k
         assert one.backend.status == two.backend.status
         np.testing.assert_array_equal(one.problem.levels[0].rows.error, two.problem.levels[0].rows.error)
+
+
+@pytest.mark.parametrize("make", [
+    lambda robot: ClosedForm(),
+    lambda robot: CompiledClosedForm(jit=False),
+    lambda robot: make_backend("qp-compiled-daqp", robot=robot, torque_limit_scale=0.05),
+], ids=["numpy", "compiled", "compiled-qp"])
+def test_command_and_step_check_the_state_and_leave_their_problem(robot, make):
+    """After command or step, controller.problem is that step's (state, time, gravity); both refuse a
+    non-finite state unless told it was checked."""
+    rng = np.random.default_rng(8)
+    q0, _ = random_state(robot, rng)
+    controller = Controller(robot, _stack(robot, rng, q0, True, True), make(robot))
+    controller.reset(q0, check_trocar=False)
+    for k, entry in enumerate((controller.command, controller.step, controller.command)):
+        q, dq = random_state(robot, rng)
+        entry(q, dq, 0.1 * k)
+        problem = controller.problem
+        assert problem.t == 0.1 * k and np.array_equal(problem.q, q) and np.array_equal(problem.dq, dq)
+        reference = ModelTerms(robot)
+        reference.update(q, dq, 0.1 * k)
+        np.testing.assert_array_equal(problem.g, reference.g)
+    bad = q.copy()
+    bad[2] = np.nan
+    for entry in (controller.command, controller.step):
+        with pytest.raises(InvalidInputError, match="NaN"):
+            entry(bad, dq, 1.0)
