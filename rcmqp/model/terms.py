@@ -15,13 +15,9 @@ LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 @dataclass(slots=True)
 class FrameState:
-    """A frame at the current state, all in world-aligned axes.
-
-    rotation (3,3); position [m] (3,); jacobian (6,n) linear rows first; velocity (6,) [m/s, rad/s];
-    drift (6,): classical acceleration at zero joint acceleration [m/s^2, rad/s^2]. From
-    :meth:`ModelTerms.update`, rotation and position are views of its pinocchio Data (the next
-    update overwrites them: copy what must outlive the step).
-    """
+    """A frame in world-aligned axes: rotation (3,3), position [m], jacobian (6,n) linear rows first,
+    velocity (6,) [m/s, rad/s], drift (6,) the classical acceleration at q̈ = 0 [m/s², rad/s²]
+    (rotation and position: views of pinocchio's Data, overwritten by the next update)."""
 
     rotation: np.ndarray
     position: np.ndarray
@@ -31,14 +27,9 @@ class FrameState:
 
 
 class ModelTerms:
-    """Computes M, M^-1, h, g and the registered frames' kinematics once per control step.
-
-    Frames are registered once with :meth:`require` (by tasks, when a stack is bound). After
-    :meth:`update`, M, Minv, h and g are views of this object's pinocchio Data (overwritten by the
-    next update, as the compiled backends' views are), and so are the frames' rotation and position;
-    their Jacobian, velocity and drift are new arrays each step. The views do not keep the Data
-    alive: copy what must outlive this object or its next update.
-    """
+    """M, M⁻¹, h, g and the kinematics of the frames registered with :meth:`require`, once per step
+    (:meth:`update`); M, Minv, h, g are views of this object's pinocchio Data, overwritten by the next
+    update (copy what must outlive it)."""
 
     def __init__(self, robot: RobotModel, dt: float = 1e-3) -> None:
         self.robot = robot
@@ -46,7 +37,8 @@ class ModelTerms:
         """Control period [s] (the look-ahead of position bounds)."""
         self.model = robot.model
         self.data = robot.model.createData()
-        self._frames: dict[int, FrameState] = {}
+        self.frame_states: dict[int, FrameState] = {}
+        """The registered frames by id, evaluated at the last :meth:`update`."""
         self._placements: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         n = robot.n
         self.q = np.zeros(n)
@@ -61,7 +53,7 @@ class ModelTerms:
     def require(self, frame: str) -> int:
         """Register a frame to evaluate each step; returns its id."""
         fid = self.robot.frame_id(frame)
-        self._frames.setdefault(fid, None)
+        self.frame_states.setdefault(fid, None)
         placement = self.data.oMf[fid]
         self._placements[fid] = (placement.rotation, placement.translation)  # views of Data
         return fid
@@ -70,32 +62,21 @@ class ModelTerms:
         """New terms of the same robot and period with the same frames registered and an own
         ``Data``: a second state evaluated without overwriting this one's views."""
         other = ModelTerms(self.robot, self.dt)
-        for fid in self._frames:
+        for fid in self.frame_states:
             other.require(self.model.frames[fid].name)
         return other
 
     def frame(self, fid: int) -> FrameState:
-        return self._frames[fid]
+        return self.frame_states[fid]
 
     def frames(self, fids: Sequence[int]) -> list[FrameState]:
         """The frames of ids ``fids``, in order."""
-        frames = self._frames
+        frames = self.frame_states
         return [frames[i] for i in fids]
 
-    def adopt(self, q: np.ndarray, dq: np.ndarray, t: float, data_views: dict, frames: dict[int, FrameState]) -> None:
-        """Take a step evaluated elsewhere (a compiled backend): the state, M, M⁻¹, h, g as views of
-        this object's Data and the frames it computed (rotation, position, velocity)."""
-        self.q, self.dq, self.t = q, dq, t
-        self.M, self.Minv, self.h, self.g = (data_views[k] for k in ("M", "Minv", "h", "g"))
-        self._frames.update(frames)
-
     def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
-        """Evaluate everything at joint positions q [rad], velocities dq [rad/s], time t [s].
-
-        One computeAllTerms pass gives M, h = C q̇ + g and g (pinocchio fills data.g in the same
-        pass); M⁻¹ comes from the Cholesky factor of that M (both triangles). Only registered
-        frames are read.
-        """
+        """Evaluate everything at q [rad], q̇ [rad/s], t [s]: one computeAllTerms pass (M, h = C q̇ + g, g),
+        M⁻¹ from the Cholesky factor of that M, the registered frames."""
         model, data = self.model, self.data
         self.q, self.dq, self.t = q, dq, t
         # computeAllTerms runs forward kinematics with zero acceleration, so the frames'
@@ -103,7 +84,7 @@ class ModelTerms:
         pin.computeAllTerms(model, data, q, dq)
         self.M, self.Minv, self.h, self.g = self._data_views
         pin.updateFramePlacements(model, data)  # into data.oMf: the frames' rotation and position
-        frames, placements = self._frames, self._placements
+        frames, placements = self.frame_states, self._placements
         for fid in frames:
             rotation, position = placements[fid]
             frames[fid] = FrameState(rotation, position, pin.getFrameJacobian(model, data, fid, LWA),

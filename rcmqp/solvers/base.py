@@ -1,13 +1,5 @@
-"""The backend protocol: one base for every backend, one base for every wrapper.
-
-A backend is bound once to a robot and a stack (:meth:`Backend.bind`, which refuses a stack it
-cannot solve, naming the task), then called once per control step through :meth:`Backend.step`:
-by default the numpy path (model terms, the stack's :class:`~rcmqp.formulation.problem.Problem`,
-:meth:`Backend.solve`); a compiled backend overrides :meth:`Backend.step` to evaluate the whole step
-itself. After a step, ``problem`` holds that step's problem (rows, targets: what the log reads) and
-``status`` names its outcome. A wrapper (:class:`BackendWrapper`) forwards all of it to its inner
-backend, so wrapping never drops the compiled step, the reset or the status.
-"""
+"""The backend protocol (bind, attach, step, command, solve) and the base of every wrapper, which forwards
+all of it to its inner backend (docs/concepts.md, "One step, written once")."""
 
 from __future__ import annotations
 
@@ -39,11 +31,8 @@ class Capabilities:
 
 
 class Backend(ABC):
-    """Maps a control step to joint torques [N m] (gravity included).
-
-    ``status`` names the outcome of the last step: "ok" for closed forms, "damped:<level>" where a
-    level was ill-conditioned, the QP stage or fallback for QPs (each backend documents its own).
-    """
+    """Maps a control step to joint torques [N m] (gravity included); ``problem`` is the last step's
+    problem and ``status`` names its outcome ("ok", "damped:<level>", a QP's stage or fallback)."""
 
     name: str = "backend"
     status: str = "ok"
@@ -77,6 +66,11 @@ class Backend(ABC):
         terms.update(q, dq, t)
         self.problem = stack.evaluate(terms)
         return self.solve(self.problem)
+
+    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """τ − g [N m] of :meth:`step`: what a Franka arm takes (it compensates gravity itself)."""
+        tau = self.step(terms, stack, q, dq, t)
+        return torque_without_gravity(tau, self.problem.g)
 
     def command_sent(self, command: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Told, after each solve, the command [N m, without gravity] the loop actually sent

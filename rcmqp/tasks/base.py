@@ -1,17 +1,5 @@
-"""What every task emits: its rows at the current state, read by every solver.
-
-A task's rows are a pure function of the kinematics of the frames it reads, the joint state, a
-*signal* (the time-dependent inputs, evaluated in Python each step: a reference, a trocar
-trajectory) and its *parameters* (gains, bounds). The function is written once in the array
-namespace ``ops`` (:mod:`rcmqp.formulation.ops`), so the numpy backends evaluate it and the compiled
-backends trace it into one casadi Function. Writing a task:
-
-1. list the frames it reads in ``frames``;
-2. return the numeric inputs of time ``t`` from :meth:`RowTask.signal` (``signal_size`` values);
-3. return gains and other parameters from :meth:`RowTask.parameters`;
-4. write :meth:`RowTask.rows` (an equality task) and/or :meth:`RowTask.bounds` (an inequality task)
-   with ``ops`` only: ``+ - * / @``, ``.T``, slicing and the functions of ``ops``.
-"""
+"""What every task emits: its rows at the current state, written once in ``ops`` and read by every
+backend (how to write a task: docs/custom-task.md)."""
 
 from __future__ import annotations
 
@@ -26,12 +14,8 @@ from rcmqp.model.terms import FrameState, ModelTerms
 
 
 class TaskRows(NamedTuple):
-    """A task's equality rows at one state: ẍ = jacobian @ q̈ + bias, to be driven to the desired
-    acceleration ``acc_ff + Λ⁻¹ pd_force`` (Λ the level's projected task inertia).
-
-    acc_ff: feed-forward acceleration of the reference; pd_force: −(K_D ė + K_P e) [N] (or [N m]);
-    error: x − x_d; error_rate: ẋ − ẋ_d.
-    """
+    """Equality rows ẍ = jacobian @ q̈ + bias, driven to ``acc_ff + Λ⁻¹ pd_force`` (Λ the level's projected
+    task inertia); pd_force = −(K_D ė + K_P e) [N or N m]; error x − x_d, error_rate ẋ − ẋ_d."""
 
     jacobian: Any
     bias: Any
@@ -42,11 +26,8 @@ class TaskRows(NamedTuple):
 
 
 class BoundRows(NamedTuple):
-    """A task's inequality rows at one state: lower ≤ jacobian @ q̈ + bias ≤ upper [m/s² or rad/s²].
-
-    value, rate: the bounded quantity x and ẋ = jacobian @ q̇ + (rheonomic part), e.g. a depth [m]
-    or a distance [m], for logging and checks.
-    """
+    """Inequality rows lower ≤ jacobian @ q̈ + bias ≤ upper [m/s² or rad/s²]; value, rate: the bounded
+    quantity (e.g. a depth [m]) and its rate, for logging and checks."""
 
     jacobian: Any
     bias: Any
@@ -77,22 +58,40 @@ def pd_force(kp: Any, kd: Any, error: Any, error_rate: Any) -> Any:
     return -(kd * error_rate + kp * error)
 
 
-def cached_concat(owner: object, arrays: tuple[np.ndarray, ...]) -> np.ndarray:
-    """np.concatenate(arrays), cached on ``owner`` until a public attribute of a task is assigned
-    (:data:`PARAMETER_REVISION`, the rule the compiled steps read parameters by)."""
-    cache = owner.__dict__.get("_parameter_cache")
-    if cache is None or cache[0] != PARAMETER_REVISION[0]:
-        cache = (PARAMETER_REVISION[0], np.concatenate(arrays))
-        owner._parameter_cache = cache  # type: ignore[attr-defined]
-    return cache[1]
+class Parameter:
+    """A task attribute kept in the task's parameter vector ``params``: reading it gives its part
+    (a view, or a float for a scalar), assigning it writes into the vector in place."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, task: Any, owner: type | None = None) -> Any:
+        return self if task is None else task.params[task.param_slices[self.name]]
+
+    def __set__(self, task: Any, value: Any) -> None:
+        task.params[task.param_slices[self.name]] = value
+
+
+def pack_parameters(task: Any, **parts: Any) -> None:
+    """Store ``parts`` (arrays or floats, in order) in ``task.params``, reusing its vector if the size
+    matches (a compiled step reads that very array), and their places in ``task.param_slices``."""
+    values = [np.atleast_1d(np.asarray(v, dtype=float)) for v in parts.values()]
+    slices, start = {}, 0
+    for name, value, raw in zip(parts, values, parts.values(), strict=True):
+        slices[name] = start if np.ndim(raw) == 0 else slice(start, start + value.size)
+        start += value.size
+    flat = np.concatenate(values) if values else np.zeros(0)
+    current = task.__dict__.get("params")
+    if current is not None and current.shape == flat.shape:
+        current[...] = flat
+    else:
+        task.params = flat
+    task.param_slices = slices
 
 
 class PointSignal:
-    """(p, ṗ, p̈) of a point trajectory t -> (p, v, a), written into one preallocated (9,) vector
-    [m, m/s, m/s²]. The first call checks the callable's output (three finite 3-vectors) and
-    raises an error naming the task; later calls only copy (the control step's budget), or call
-    the trajectory's ``write(t, out)`` where it has one, or, for a trajectory that says it is
-    ``at_rest`` (it never moves), return the vector of the first call."""
+    """(p, ṗ, p̈) [m, m/s, m/s²] of a point trajectory t -> (p, v, a) in one preallocated (9,) vector, the
+    first call checked (an error names the task); docs/concepts.md, "Point signals"."""
 
     def __init__(self, task: str, what: str, trajectory) -> None:
         if not callable(trajectory):
@@ -150,20 +149,12 @@ class PointSignal:
         return self.out
 
 
-PARAMETER_REVISION = [0]
-"""Counts assignments to public attributes of any task: a compiled step reads the tasks'
-:meth:`~RowTask.parameters` again when it changed."""
-
-
 class Task(ABC):
     """A task of the stack: bound once to a model, then evaluated every control step."""
 
     name: str = "task"
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        object.__setattr__(self, name, value)
-        if not name.startswith("_"):
-            PARAMETER_REVISION[0] += 1
+    params: np.ndarray | None = None
+    """The task's parameter vector where it keeps one (see :func:`pack_parameters`)."""
 
     @abstractmethod
     def bind(self, terms: ModelTerms) -> None:
@@ -174,11 +165,8 @@ class Task(ABC):
 
 
 class RowTask(Task):
-    """A task expressed as acceleration rows: equalities (:meth:`rows`), bounds (:meth:`bounds`) or both.
-
-    Subclasses set ``size`` (equality rows, 0 for a bounds-only task), ``bound_size`` (inequality
-    rows), ``frames`` (names of the frames :meth:`rows` reads, in order) and ``signal_size``.
-    """
+    """A task of acceleration rows: equalities (:meth:`rows`), bounds (:meth:`bounds`) or both; subclasses
+    set ``size``, ``bound_size``, ``frames`` (read in order) and ``signal_size``."""
 
     size: int = 0
     bound_size: int = 0
@@ -207,10 +195,9 @@ class RowTask(Task):
         return None
 
     def parameters(self) -> np.ndarray:
-        """The task's parameters (gains first) as one vector. The numpy path reads it every step,
-        a compiled step after any public attribute of a task was assigned (as :meth:`set_gains`
-        does); arrays are not watched for in-place edits."""
-        return cached_concat(self, (self.kp, self.kd))
+        """The task's parameters (gains first) as one vector, read by every backend at every step:
+        ``params`` where the task keeps one (read in place), else kp and kd."""
+        return self.params if self.params is not None else np.concatenate((self.kp, self.kd))
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         """The equality rows (see :class:`TaskRows`), written in ``ops``."""
@@ -222,11 +209,14 @@ class RowTask(Task):
         control period the position-to-acceleration (viability) rule looks ahead by."""
         raise NotImplementedError(f"{self.name}: {type(self).__name__} has no inequality rows")
 
-    def evaluate(self, terms: ModelTerms, ops) -> tuple[TaskRows | None, BoundRows | None]:
-        """Rows and bounds at ``terms``' state, with numpy (the per-step numpy path)."""
-        frames = terms.frames(self.frame_ids)
-        signal, params = self.signal(terms.t), self.parameters()
-        rows = self.rows(ops, frames, terms.q, terms.dq, signal, params) if self.size else None
-        bounds = (self.bounds(ops, frames, terms.q, terms.dq, signal, params, terms.dt)
-                  if self.bound_size else None)
+    def rows_and_bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
+                        dt: float) -> tuple[TaskRows | None, BoundRows | None]:
+        """:meth:`rows` and :meth:`bounds` (None where the task has none)."""
+        rows = self.rows(ops, frames, q, dq, signal, params) if self.size else None
+        bounds = self.bounds(ops, frames, q, dq, signal, params, dt) if self.bound_size else None
         return rows, bounds
+
+    def evaluate(self, terms: ModelTerms, ops) -> tuple[TaskRows | None, BoundRows | None]:
+        """Rows and bounds at ``terms``' state (numpy), unweighted."""
+        return self.rows_and_bounds(ops, terms.frames(self.frame_ids), terms.q, terms.dq, self.signal(terms.t),
+                                    self.parameters(), terms.dt)

@@ -9,21 +9,19 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import FrameState
-from rcmqp.tasks.base import PointSignal, RowTask, TaskRows, gains, pd_force
+from rcmqp.tasks.base import Parameter, PointSignal, RowTask, TaskRows, gains, pack_parameters, pd_force
 from rcmqp.tasks.rcm import PointTrajectory
 
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
 class FramePosition(RowTask):
-    """Tracks p_d(t) with a frame's origin, on the chosen world axes: e = x − x_d,
-    pd_force = −(K_D ė + K_P e).
-
-    reference: callable t -> (p_d, ṗ_d, p̈_d) (3-vectors; only ``axes`` are used); axes: e.g. "xyz"
-    or "z"; kp [N/m], kd [N s/m] (default 2·sqrt(kp)).
-    """
+    """Tracks p_d(t) (callable t -> (p_d, ṗ_d, p̈_d) [m, m/s, m/s²]) with a frame's origin on the world
+    ``axes`` (e.g. "xyz" or "z"); kp [N/m], kd [N s/m] (default 2·sqrt(kp))."""
 
     signal_size = 9
+    kp = Parameter()
+    kd = Parameter()
 
     def __init__(
         self,
@@ -46,7 +44,8 @@ class FramePosition(RowTask):
         self.size = len(axes)
         self._index = _index(self.axes)
         self._signal_index = tuple(_index([3 * k + i for i in self.axes]) for k in range(3))
-        self.kp, self.kd = gains(name, kp, kd, self.size)
+        kp, kd = gains(name, kp, kd, self.size)
+        pack_parameters(self, kp=kp, kd=kd)
 
     def signal(self, t: float) -> np.ndarray:
         return self._signal(t)
@@ -73,10 +72,8 @@ def _index(positions: list[int]) -> slice | list[int]:
 
 
 class TipTracking(FramePosition):
-    """Tracks p_d(t) with the tool tip (default frame "tool_tip"), on all three axes.
-
-    reference: callable t -> (p_d, ṗ_d, p̈_d); kp [N/m], kd [N s/m] (default 2·sqrt(kp)).
-    """
+    """Tracks p_d(t) (callable t -> (p_d, ṗ_d, p̈_d)) with the tool tip on all three axes; kp [N/m],
+    kd [N s/m] (default 2·sqrt(kp))."""
 
     def __init__(
         self,

@@ -14,11 +14,8 @@ from rcmqp.tasks.base import BoundRows, RowTask
 
 
 class WorkspaceBox(RowTask):
-    """Keeps a frame's origin inside the axis-aligned box lower ≤ p ≤ upper [m] (world axes).
-
-    speed_max [m/s] caps the speed on each axis; brake [m/s²] is the deceleration the viability
-    rule plans with near a face (see :mod:`rcmqp.limits.viability`). Three inequality rows.
-    """
+    """Keeps a frame's origin inside the world box lower ≤ p ≤ upper [m] (three bound rows); speed_max
+    [m/s] caps each axis's speed, brake [m/s²] is the planned deceleration (:mod:`rcmqp.limits.viability`)."""
 
     bound_size = 3
 
@@ -35,11 +32,8 @@ class WorkspaceBox(RowTask):
         self.name = name
         self.frame = frame
         self.frames = (frame,)
-        self._params = np.concatenate([lo, hi, [speed_max, brake]])
-
-    def parameters(self) -> np.ndarray:
+        self.params = np.concatenate([lo, hi, [speed_max, brake]])
         """lower (3), upper (3) [m], speed_max [m/s], brake [m/s²]."""
-        return self._params
 
     def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
                dt: float) -> BoundRows:
