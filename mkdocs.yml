@@ -38,10 +38,12 @@ nav:
   - Writing a task: custom-task.md
   - Backends and their status: backends.md
   - Scenarios and experiments: experiments.md
+  - Simulation and sensing: simulation.md
   - Viewer and video: watching.md
   - Several arms and other robots: platform.md
   - From simulation to the FR3: robot.md
   - The math: math.md
+  - Observer and state estimate: observer.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Tasks and stack: reference/tasks.md

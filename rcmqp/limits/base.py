@@ -1,14 +1,5 @@
-"""What every limit object reads and emits: the common base of :mod:`rcmqp.limits`.
-
-A limit is one of two kinds, each written once in the array namespace ``ops``
-(:mod:`rcmqp.formulation.ops`), so the numpy QP fills its arrays from it and a compiled QP traces it:
-
-- a :class:`JointMotionLimit` (joint position, joint velocity) says which next-step joint
-  velocities are viable, given the braking the actuators allow; the viability rule of
-  :mod:`rcmqp.limits.viability` turns the intersection of all of them into bounds on q̈ [rad/s²];
-- an :class:`ActuatorLimit` (torque, torque rate) bounds the full joint torque τ [N m] and says how
-  much braking it leaves: a deceleration [rad/s²] (torque) or a jerk [rad/s³] (torque rate).
-"""
+"""The common base of the limit objects: joint motion limits (viable next-step velocities) and actuator
+limits (torque bounds and the braking they leave), written in ``ops``."""
 
 from __future__ import annotations
 

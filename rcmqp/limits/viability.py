@@ -1,19 +1,5 @@
-"""Position and speed bounds as acceleration bounds: the viability rule shared by joint and task-space limits.
-
-Two steps, each written once in ``ops``:
-
-1. Every limit on a coordinate x says which next-step velocities ẋ⁺ = ẋ + ẍ dt are viable:
-   an interval [v_lo, v_hi] that always contains 0 (:func:`position_speed_bounds`: the speed from
-   which braking still stops at the bound, and no crossing within one step;
-   :func:`speed_cap_bounds`: the speed limit). The intersection of such intervals contains 0 too.
-2. :func:`acceleration_bounds` turns the interval into bounds on ẍ: ẍ ∈ [(v_lo − ẋ)/dt, (v_hi − ẋ)/dt],
-   never empty (it contains the stop-now acceleration −ẋ/dt). With a jerk j (the rate at which the
-   actuators can change the acceleration, from the torque-rate limit), the acceleration towards
-   a bound is also limited to about sqrt(2 j (v_hi − ẋ)) (exactly: what a ramp-down at j per step
-   can still end by v_hi): fast enough approaches are then ended
-   at the jerk the actuators have, instead of needing an acceleration jump at the bound. The jerk
-   terms never make the bounds empty (they give way to the one-step terms).
-"""
+"""Position and speed bounds as acceleration bounds: the viability rule shared by joint and task-space
+limits, written in ``ops`` (docs/math.md)."""
 
 from __future__ import annotations
 

@@ -1,16 +1,5 @@
-"""The arms of example-robot-data that rcmqp can drive: URDF, flange, tool mount, limits, start pose.
-
-Every entry has at least six joints once cut at its flange, a tool mount (the tool's placement
-on the flange, shaft along the mount's z-axis) and a start pose ``ready_q`` in which that shaft
-points straight down (world −z) with the arm away from singularities and joint limits (found
-once by a damped least-squares fit of the flange axis and position, with the joints kept near the
-middle of their ranges). Limits are the URDF's own, except the Panda's (the FR3 preset).
-
-Redundancy: a tool through a trocar uses 2 RCM rows + 3 tip rows = 5 of the arm's degrees of
-freedom. A 6-joint arm keeps one: the roll of the tool about its own shaft, which moves neither
-the RCM nor the tip; the null-space posture acts on that roll alone (it holds the wrist's start
-roll). A 7-joint arm keeps two (roll and an elbow motion).
-"""
+"""The arms of example-robot-data that rcmqp can drive: URDF, flange, tool mount, limits and a start
+pose with the shaft pointing down (docs/platform.md)."""
 
 from __future__ import annotations
 

@@ -1,16 +1,5 @@
-"""Several arms in one model: a platform is a :class:`~rcmqp.model.robot.RobotModel` of N arms.
-
-Each arm is given by an :class:`ArmSpec` — its name, its URDF (a catalog name of
-:mod:`rcmqp.model.catalog` or a file path with its flange), its tool and its base placement in the
-world. Each arm is first built alone (the same edited URDF as a single arm), then the arms are
-joined into one pinocchio model with ``pin.appendModel``, in the order given. Joints and frames of
-arm ``left`` are named ``left/<name>``: its tool frames are ``left/tool_ref`` and
-``left/tool_tip`` (:meth:`Platform.frame`). Joint limits are each arm's own, stacked in the same
-order as the joints; gravity is the world's (the same in every arm's description, checked).
-
-A platform is used wherever a RobotModel is (ModelTerms, TaskStack, Controller, backends); its
-``ref_frame`` / ``tip_frame`` are those of the first arm. A single arm stays a plain RobotModel.
-"""
+"""Several arms in one pinocchio model (a :class:`Platform` is a RobotModel of N arms, named
+``<arm>/<name>``; docs/platform.md)."""
 
 from __future__ import annotations
 

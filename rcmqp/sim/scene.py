@@ -246,16 +246,8 @@ def build_scene(
     robot: RobotModel, dt: float = 1e-3, realism: JointRealism | None = None, *, visuals: bool = True,
     reference: np.ndarray | Sequence[np.ndarray] | None = None, abdomen: Abdomen | None = None,
 ) -> mujoco.MjModel:
-    """Compile a MuJoCo model with the same kinematics and inertias as ``robot.model``.
-
-    Every arm (:func:`arm_spec`; one for a RobotModel, each arm of a
-    :class:`~rcmqp.model.platform.Platform` under its name prefix ``<arm>/`` at its base) and, per
-    tool, a mocap body ``<prefix>trocar`` that can move (:func:`add_trocar`). With ``visuals``:
-    the environment (a pedestal under each base), the tip ``reference`` paths (points [m], shape
-    (N, 3), one array per arm or one for the first) and the ``abdomen``. ``visuals=False`` gives
-    the bare dynamics model; the dynamics are the same either way. Joints and motors come in the
-    order of ``robot.model``'s joints (the arms in order).
-    """
+    """Compile a MuJoCo model with the same kinematics and inertias as ``robot.model`` (every arm, a mocap
+    trocar per tool; with ``visuals`` also the pedestal, reference paths and abdomen)."""
     arms = scene_arms(robot)
     if len(arms) == 1 and not arms[0][0]:  # one arm at the origin: its own spec is the scene
         spec = arm_spec(robot, realism, visuals)

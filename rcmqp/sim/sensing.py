@@ -1,18 +1,5 @@
-"""Measurement and actuation effects at the robot boundary, as a wrapper of a :class:`RobotIO`.
-
-:class:`SensedRobot` wraps e.g. :class:`rcmqp.runtime.loop.SimulatedRobot` and adds, each switchable:
-
-- encoder noise: q_meas = q + n, n ~ N(0, noise_std²) per joint and read [rad], seeded;
-- a velocity estimate from the measured positions instead of the simulator's true q̇:
-  backward finite difference (q_k − q_{k−1}) / dt, then a first-order low-pass with cutoff
-  ``velocity_cutoff_hz`` (discrete: v_k = v_{k−1} + a (fd_k − v_{k−1}), a = dt / (dt + 1/(2π f_c)));
-- command delay of ``delay_steps`` control periods: the torque written at step k reaches the
-  robot at step k + delay_steps (zero torque before the first command arrives);
-- a torque-rate limit [N m/s] on what reaches the robot: each joint's applied command moves at most
-  ``torque_rate_limit · dt`` per period from the previously applied one (as the FR3 bounds τ̇_d).
-
-Defaults (:data:`FR3_SENSING`) are documented there; :data:`IDEAL_SENSING` switches all off.
-"""
+"""Measurement and actuation effects at the robot boundary (encoder noise, velocity estimate, command
+delay, torque-rate limit) as a wrapper of a :class:`RobotIO` (docs/simulation.md)."""
 
 from __future__ import annotations
 

@@ -33,24 +33,8 @@ def _per_arm(value, arms: int, what: str) -> list:
 
 
 class Simulation:
-    """The simulated arm(s). Commands exclude gravity (the simulated arms compensate their own, as
-    the FR3 does); :meth:`step` applies a command for one timestep dt [s].
-
-    robot: one arm or a :class:`~rcmqp.model.platform.Platform` (one scene from the same
-    generator, :func:`~rcmqp.sim.scene.build_scene`). trocar: callable t -> (p, v, a) moving the
-    trocar body of the (first) tool, or one per arm in arm order (one with ``at_rest = True`` is
-    placed at reset only); tissue: lateral trocar tissue,
-    one for all tools or one per arm; realism: joint friction and armature; external: extra
-    disturbance callbacks; reference_path: tip reference points [m], shape (N, 3) (or one array
-    per arm), and abdomen: drawn in :meth:`drawn_model`.
-
-    ``model`` is the bare dynamics model (``build_scene(..., visuals=False)``): drawing costs
-    MuJoCo step time (every drawn geom is placed each step) and changes nothing in the dynamics,
-    so the drawn scene is a separate model (:meth:`drawn_model`) that the viewer mirrors.
-
-    Per arm (arm order): ``trocars``, ``ref_sites``, ``tip_sites``, ``tissues``; ``ref_site``,
-    ``tip_site`` and ``tissue`` are the first arm's.
-    """
+    """The simulated arm(s) in MuJoCo: commands [N m] exclude gravity (the arms compensate their own, as the
+    FR3 does); :meth:`step` applies one for a timestep dt [s] (options: docs/simulation.md)."""
 
     def __init__(
         self,

@@ -1,49 +1,5 @@
-"""Momentum-based external-torque observer (De Luca et al. 2006), a model-based estimate of the
-joint state over the command delay, and the observer's compensation (Remark 1).
-
-Observer, with generalized momentum p = M(q) q̇ and ṗ = τ + Cᵀ(q, q̇) q̇ − g(q) + τ_ext:
-
-    r(t) = K_O ( p(t) − ∫₀ᵗ (τ + Cᵀ q̇ − g + r) ds − p(0) ),
-
-so ṙ = K_O (τ_ext − r): each joint's estimate follows the true external torque through a
-first-order lag with time constant 1/K_O [s]. τ is the total torque *that reached the arm*: the
-command actually sent (after the safety layer's bounds and rate limit), ``delay_steps`` control
-periods old, plus the arm's gravity. Discretized with the control period: the integral is advanced
-with the previous period's values (zero-order hold of the command, as the robot applies it), which
-is stable for K_O·dt < 2. Any difference between that τ and what the arm got enters r as if it were
-an external torque, and the compensation −r feeds it back: the controller's own output instead of
-the rate-limited one winds up, a wrong delay makes r follow the command's step changes.
-
-State estimate (:class:`StateEstimator`). With realistic sensing (a velocity differentiated from
-encoder positions and low-passed, one or two periods of command delay) the compensated P-law is
-unstable at shallow insertion. The P-law's force-level gains act on the small effective mass
-of the shaft at a trocar near the tip, so its joint-space damping M⁻¹ ∂τ/∂q̇ has eigenvalues of
-300–600 rad/s at α = 0.25 (60 Hz closed-loop modes at the moving trocar's shallowest point); a
-sampled loop with d periods of delay keeps a damping rate λ only for λ·dt < 2 sin(π / (2(2d + 1))),
-i.e. < 1000 rad/s for d = 1 and < 620 rad/s for d = 2, and a 50 Hz velocity low-pass adds 3 ms of
-lag on top. Without the observer, Coulomb friction holds the wrist joints still and damps what is
-left. The observer cancels that friction, so the wrist slides. When a wrist joint then sticks at a
-velocity reversal the arm loses a degree of freedom and a mode rises above 1000 rad/s. The
-compensated loop then diverges within a period of the moving trocar, for any K_O tried (10–200
-1/s). So the fault is in the state the controller is given, not in the estimate −r.
-The backend therefore runs the controller on its own estimate. (q̂, q̇̂) is advanced each period
-with the model, the torque that acted and r, and corrected by the position innovation. That estimate
-is then predicted over the commands still in flight to the instant the new command reaches the arm.
-The model supplies the fast dynamics, so the estimate has no filter lag and a fraction of the
-differentiated encoder noise. The prediction removes the delay from the loop for the model.
-There are two such estimates. The observer needs one whose correction is faster than K_O (it
-turns the innovation into r); the controller gets one with a slow correction
-(:data:`CONTROL_STATE_GAIN`), because encoder noise in its velocity reaches the torque through the
-P-law's large joint-space gains and, at 1000 N m/s, the rate limit.
-
-Compensation (paper, Remark 1): τ̂_ext = −r, decomposed with the constraint's dynamically
-consistent projector into a free part N_cᵀ τ̂_ext (does not accelerate the RCM residual) and a
-constrained part (I − N_cᵀ) τ̂_ext; each part can be weighted. :class:`ObservedBackend` wraps
-any :class:`~rcmqp.solvers.base.Backend` and adds the compensation to its torque.
-
-Everything the robot does not model shows up in r: pushes, trocar tissue, joint friction and the
-controller's model mismatch.
-"""
+"""Momentum observer of external joint torques, a model-based state estimate over the command
+delay, and the observer's compensation as a backend wrapper (equations: docs/observer.md)."""
 
 from __future__ import annotations
 
@@ -58,44 +14,25 @@ from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend, BackendWrapper
 
 DEFAULT_GAIN = 200.0
-"""Default observer gain K_O [1/s] (time constant 5 ms). At the moving trocar's shallow insertion the
-tip error left by the wrist's Coulomb friction falls about as 1/K_O: 2.2 / 0.75 / 0.41 mm at 50 1/s
-and 0.59 / 0.20 / 0.10 mm at 200 1/s in case d. With the state estimate, 200 1/s stays stable with
-1e-5 rad encoder noise and two periods of delay at 0 and +20 % model mass (the robustness grid;
-at −20 % its cell stops at 5.4 s); a higher gain passes more of that noise."""
+"""Default observer gain K_O [1/s] (time constant 5 ms)."""
 
 OBSERVER_STATE_GAIN = 0.3
 """Smallest position-correction gain α of the observer's :class:`StateEstimator`."""
 
 CONTROL_STATE_GAIN = 0.07
-"""Default position-correction gain α of the estimate the controller runs on (β = 0.0025). Its
-velocity passes about 1/75 of the white encoder noise that a 50 Hz low-passed finite difference
-passes (7σ/s against 520σ/s). When it was chosen, α = 0.07 kept all 27 observer cells of the
-robustness grid (case d, 10 s) stable; 0.1 lost the one with 1e-5 rad noise, one period of delay
-and −20 % mass, and a single estimate shared with the observer (α = 0.3) lost three. On the
-current code one cell stops (1e-5 rad, two periods, −20 %), as it does at 0.05 and 0.077. The price is a slower
-answer to what r has not caught up with yet. During an 8 N flange push at K_O = 200 1/s the mean
-RCM residual is 0.04 mm, against 0.013 mm at α = 0.3 and 0.18 mm without the observer; at
-K_O = 50 1/s it is 0.15–0.18 mm. With cleaner encoders a larger α can be given."""
+"""Default position-correction gain α of the estimate the controller runs on (β = 0.0025)."""
 
 SENSING_ACCELERATION_NOISE = 0.032
-"""σ_w [rad/s²]: the joint acceleration per period that the model (with r) does not explain, the
-process noise of :func:`state_gain_for_noise`. Chosen so that the FR3 default encoder noise
-(5e-7 rad) gives α = 0.3, :data:`OBSERVER_STATE_GAIN`; an assumption, not identified."""
+"""σ_w [rad/s²]: the per-period joint acceleration the model does not explain (an assumption)."""
 
 MAX_SENSING_STATE_GAIN = 0.5
-"""Largest α of :func:`state_gain_for_noise` (noise-free encoders): half of each innovation
-is still the model's, which keeps the prediction's smoothing when the arm sticks."""
+"""Largest α of :func:`state_gain_for_noise` (noise-free encoders)."""
 
 
 def state_gain_for_noise(noise_std: float, dt: float,
                          acceleration_noise: float = SENSING_ACCELERATION_NOISE) -> float:
-    """Position-correction gain α of a :class:`StateEstimator` for encoder noise σ_n [rad] at
-    period dt [s]: the steady-state Kalman gain of a position–velocity filter whose model errs by
-    white acceleration σ_w [rad/s²] per period. With the tracking index Λ = σ_w dt² / σ_n,
-    r = (4 + Λ − √(8Λ + Λ²)) / 4 and α = 1 − r² (Kalata 1984; its β is the Benedict–Bordner
-    β = α²/(2 − α) of :class:`StateEstimator` to within 3 %), at most
-    :data:`MAX_SENSING_STATE_GAIN`. At 1 ms: 0.5 for σ_n ≤ 1.3e-7 rad, 0.3 at 5e-7, 0.077 at 1e-5."""
+    """Position-correction gain α of a :class:`StateEstimator` for encoder noise σ_n [rad] at period
+    dt [s]: the steady-state Kalman gain of a position–velocity filter, at most 0.5."""
     if not (np.isfinite(noise_std) and noise_std >= 0 and np.isfinite(dt) and dt > 0
             and np.isfinite(acceleration_noise) and acceleration_noise > 0):
         raise InvalidInputError(f"state_gain_for_noise: noise std [rad] must be non-negative, dt [s] and "
@@ -159,22 +96,9 @@ class MomentumObserver:
 
 
 class StateEstimator:
-    """Joint state (q̂ [rad], q̇̂ [rad/s]) from measured positions, the torque that acted and an
-    external-torque estimate, with the robot model (pinocchio's ABA).
-
-    Each period the previous estimate is advanced over the elapsed time dt with q̈ = M⁻¹(u + g + r
-    − h) (u the command that acted, the arm adding its own gravity g; semi-implicit Euler, as the
-    simulator and the robot's zero-order hold), then corrected by the position innovation
-    e = q_meas ⊖ q̂⁻: q̂ = q̂⁻ ⊕ α e, q̇̂ = q̇̂⁻ + (β/dt) e, β = α²/(2 − α) (the Benedict–Bordner
-    pair, the least velocity noise for a given α). gain α in (0, 1), scalar or per joint: smaller
-    passes less encoder noise and corrects the model's errors more slowly. With r from elsewhere
-    this is stable for every α. The measured velocity is used only to start.
-
-    Fed back into the momentum observer (:meth:`for_observer`), the innovation becomes r: per joint,
-    r/M changes by K_O β e/dt per period, so (q̂, q̇̂, r/M) is a third-order filter with gains
-    (α, β, γ = K_O β dt). Its error polynomial is w³ + (α + β + γ) w² + (β + 2γ) w + γ in w = z − 1,
-    stable only for K_O dt < α/(1 − α).
-    """
+    """Joint state (q̂ [rad], q̇̂ [rad/s]) from measured positions, the torque that acted and an external
+    torque estimate, advanced with the model (ABA) and corrected by the position innovation with gain α
+    in (0, 1), scalar or per joint (β = α²/(2 − α))."""
 
     def __init__(self, robot: RobotModel, gain: float | np.ndarray) -> None:
         n = robot.n
@@ -189,9 +113,8 @@ class StateEstimator:
 
     @classmethod
     def for_observer(cls, robot: RobotModel, observer_gain: float | np.ndarray, dt: float) -> StateEstimator:
-        """The estimate the momentum observer of gain K_O [1/s] runs on, at control period dt [s]:
-        per joint α = max(:data:`OBSERVER_STATE_GAIN`, 2 K_O dt / (1 + 2 K_O dt)), at least
-        half-way inside the stability bound. For K_O = 200 1/s and dt = 1 ms that is α = 0.3."""
+        """The estimate the momentum observer of gain K_O [1/s] runs on at period dt [s]:
+        α = max(0.3, 2 K_O dt / (1 + 2 K_O dt)) per joint."""
         k = np.asarray(observer_gain, dtype=float)
         if not (np.all(np.isfinite(k)) and np.all(k > 0) and np.isfinite(dt) and dt > 0):
             raise InvalidInputError(f"state estimate: observer gain K_O [1/s] and dt [s] must be positive, "
@@ -240,30 +163,9 @@ class StateEstimator:
 
 
 class ObservedBackend(BackendWrapper):
-    """A backend plus the observer's sign-inverted estimate, split by the RCM projector, run on a
-    model-based state estimate.
-
-    τ = τ_inner + w_f N_cᵀ (−r) + w_c (I − N_cᵀ)(−r), with N_cᵀ = I − J_cᵀ Λ_c J_c M⁻¹ from the
-    step's problem. free_weight w_f and constrained_weight w_c in [0, 1] (both 1: full
-    compensation τ̂_ext = −r); delay_steps: the robot's command latency [control periods].
-    estimate_state: the observer runs on :attr:`estimator` (:meth:`StateEstimator.for_observer`).
-    The inner backend is evaluated at :attr:`control_estimator`'s state (α = ``state_gain``),
-    predicted ``delay_steps`` periods ahead to when the command reaches the arm. The gravity in
-    its torque is the arm's there, so
-    :meth:`~rcmqp.runtime.controller.Controller.torque_without_gravity` gives the command for that
-    state. False: both at the measured state, as given. ``history`` keeps t, r and both
-    compensation parts per step.
-
-    With both weights 0 it adds nothing to the torque: the backend then runs on the estimate
-    alone, as sensing (the robustness grid's observer-off cells, with ``state_gain`` from
-    :func:`state_gain_for_noise`).
-
-    The observer integrates the command that was sent: the loop reports it through
-    :meth:`command_sent` (after the safety layer). A step whose command was not reported (the
-    backend used without the loop) counts as having sent this backend's own output. :attr:`problem`
-    is the problem at the measured state (what the log records). Estimate and prediction need
-    :meth:`step`; :meth:`solve` of a given problem uses that problem's state.
-    """
+    """A backend plus the observer's compensation τ_inner + w_f N_cᵀ(−r) + w_c (I − N_cᵀ)(−r), the inner
+    backend run on a state estimate predicted ``delay_steps`` periods ahead (``estimate_state``); the
+    observer integrates the command the loop reports through :meth:`command_sent`."""
 
     def __init__(
         self, inner: Backend, gain: float | np.ndarray = DEFAULT_GAIN, free_weight: float = 1.0,

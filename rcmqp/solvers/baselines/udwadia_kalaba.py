@@ -1,40 +1,5 @@
-"""The dynamical Udwadia–Kalaba baseline of the seed paper, Sec. III-C (after Minelli & Secchi 2022).
-
-Written consistently with M q̈ + h = τ (perfect model), the U–K decomposition is
-
-    M q̈ = Q + Q_ic + Q_nic,   τ = M q̈ + h = τ^# + Q_ic + Q_nic,
-
-with (Π = J_c M^{-1/2}, ⁺ a truncated-SVD pseudo-inverse, since the 3D RCM Jacobian has rank 2):
-
-- Q = τ^# − h, the free-motion generalized force of a Cartesian PD+ that ignores the constraint:
-  τ^# = Jᵀ f^# + h + N_Jᵀ τ_0, f^# = Λ (ẍ_d − J̇ q̇) + K_D ė + K_P e, N_Jᵀ = I − Jᵀ Λ J M⁻¹,
-  Λ = (J M⁻¹ Jᵀ)⁻¹ the *unconstrained* tip inertia (h fully compensated in joint space, so
-  Q = Jᵀ f^# + N_Jᵀ τ_0);
-- Q_ic = M^{1/2} Π⁺ (b_ic − J_c M⁻¹ Q), the ideal constraint force enforcing J_c q̈ = b_ic;
-- Q_nic = M^{1/2} (I − Π⁺ Π) M^{-1/2} τ_nic, τ_nic = J_cᵀ (Λ_c ẍ_c,d − K_D ẋ̃_c − K_P x̃_c).
-
-Where the paper's printed law is inconsistent, this module uses:
-
-- the paper writes M q̈ = Q + Q_ic + Q_nic + h with Q = τ^# − h; that double-counts h. Here
-  M q̈ = Q + Q_ic + Q_nic (Udwadia–Kalaba) and τ = M q̈ + h.
-- the paper's b_ic = Λ_c ẍ_c,d − K_D ẋ̃ − K_P x̃ is a force [N] but enters an acceleration equation
-  (J_c q̈ = b_ic). Here b_ic = a_c − b_c [m/s²] with a_c = ẍ_c,d + Λ_c⁻¹ pd_force (the constraint
-  level's ``target``, the same desired residual dynamics as the P-law).
-- Since M^{-1/2} τ_nic = Πᵀ(...) lies in range(Πᵀ), (I − Π⁺Π) annihilates it: the paper's
-  "consistently projected" Q_nic is identically zero (computed anyway, for fidelity).
-
-Consequently the reformulated U–K torque equals N_cᵀ τ^# + J_cᵀΛ_c(a_c − b_c + J_c M⁻¹ h): the
-RCM rows are exact, but the tip task is designed with the unconstrained Λ and bias, so the
-constraint force disturbs the tip (unlike the P-law, whose tip force uses Λ_f and N_c).
-
-``original=True`` is the variant of Minelli & Secchi that adds τ_nic unprojected:
-τ = τ^# + Q_ic + τ_nic. The ideal constraint force already imposes the residual dynamics, so τ_nic
-is an extra constraint-direction force (it also reaches the tip through M⁻¹).
-
-M^{1/2}, M^{-1/2} come from eigh of the symmetrized SPD M (real, no complex round-off).
-Requires the RCM task with residual="3d" (raises otherwise, as the paper evaluates U–K with the 3D
-residual). Torques [N m], forces [N], gains as in the tasks [N/m, N s/m].
-"""
+"""The dynamical Udwadia–Kalaba baseline (after Minelli & Secchi 2022), written consistently with
+M q̈ + h = τ; derivation and where it departs from the printed law in docs/math.md."""
 
 from __future__ import annotations
 

@@ -1,51 +1,5 @@
-"""The projection-Jacobian baseline ("Z-approach") of the seed paper, Sec. III-C.
-
-After Kastritsi & Doulgeri (2021), with the null-space coordinates of Ott (2008): the constraint
-coordinates ẋ_c = J_c q̇ are completed by null-space velocities ẋ_n = Z^# q̇ to a square extended
-Jacobian J_E = [J_c; Z^#], where Z (n × (n−k)) is a basis of the null space of J_c and
-Z^# = (ZᵀMZ)⁻¹ZᵀM its inertia-weighted left inverse.
-
-Derivation used here (M q̈ + h = τ, perfect model):
-
-- J_E⁻¹ = [M⁻¹J_cᵀΛ_c, Z], so Λ_E = J_E⁻ᵀ M J_E⁻¹ = blockdiag(Λ_c, Λ_n), Λ_n = ZᵀMZ, and
-  ``Λ_E ẍ_E + H_E = J_E⁻ᵀ τ`` with H_E = Λ_E (J_E M⁻¹ h − J̇_E q̇), i.e.
-  H_c = Λ_c (J_c M⁻¹ h − b_c) and H_n = Zᵀ h − Λ_n Ż^# q̇.
-  The constraint drift J̇_c q̇ is taken as the RCM rows' bias b_c (equal for a static trocar).
-- τ = J_Eᵀ([f_c; f_n] + H_E) = J_cᵀ (f_c + H_c) + Z^#ᵀ (f_n + H_n)  (the paper's law).
-- f_c = Λ_c ẍ_c,d − K_c,D ẋ̃_c − K_c,P x̃_c (``pd_force`` used directly as a force), giving
-  ẍ_c = Λ_c⁻¹ f_c.
-- f_n = Zᵀ (Jᵀ f_f + N̄ τ_0): the tip force and the posture torque mapped to null-space forces.
-- The tip: with q̈ = M⁻¹J_cᵀΛ_c(ẍ_c − b_c) + Z(Λ_n⁻¹ f_n − Ż^# q̇) and Z Λ_n⁻¹ Zᵀ = N_c M⁻¹,
-  ẍ = J q̈ + J̇q̇ gives Λ_f = (J Z Λ_n⁻¹ Zᵀ Jᵀ)⁻¹ (the same Λ_f as the P-law) and the consistent
-  "analogue of eq. constrained-OSF-F"
-  ``f_f = Λ_f ẍ_d + K_f,D ė + K_f,P e + h_f``,
-  ``h_f = Λ_f (J Z Ż^# q̇ − J̇q̇ − J M⁻¹J_cᵀΛ_c (ẍ_c − b_c))``.
-  The paper reuses the P-law's h_f (with J M_f⁻¹ P h); here h is already compensated by H_n,
-  so that h_f would count it twice: it is *not* used. N̄ = I − Jᵀ Λ_f J Z Λ_n⁻¹ Zᵀ keeps τ_0 out
-  of the tip (J Z Λ_n⁻¹ Zᵀ N̄ = 0).
-
-With a perfect model this gives ẍ_c = a_c and ẍ = a_t exactly, as the P-law; what differs is
-the self-motion (null space of [J_c; J]), where H_n also compensates h and Ż^# q̇.
-
-Choice of Z (``basis``): ``"reference"`` (default) projects a fixed reference basis Z_ref (an
-orthonormal null basis of J_c at the first solve, or set by :meth:`reset_basis`) onto the current
-null space and orthonormalizes it symmetrically (Löwdin): Z = P Z_ref (Z_refᵀ P Z_ref)^{-1/2},
-P = I − J_c⁺J_c. This is a smooth function of q alone (no sign flips or reordering, as an SVD or QR
-basis may show) while P Z_ref keeps full rank, i.e. while the null space has not turned by 90°
-from the reference. ``"continuation"`` uses the previous step's Z as the reference instead
-(path-dependent, always well conditioned); its Ż^# must come from the backward difference.
-``"svd"`` is an ablation: the raw SVD null basis of each step, which is only defined up to a
-rotation inside the null space and may jump between steps; with the backward difference those
-jumps enter Ż^# (shows what a careless basis does to the torques).
-
-Ż^# q̇ (``derivative``): ``"central"`` (default) differentiates Z^#(q, t) along the current
-motion by a central difference through the model, (Z^#(q + εq̇, t + ε) − Z^#(q − εq̇, t − ε))/2ε,
-which is the exact time derivative up to O(ε²) (no lag); ``"backward"`` uses
-(Z^#_k − Z^#_{k−1})/Δt over the control period (what a 1 kHz implementation does; one step of lag,
-zero at the first step).
-
-Units: torques [N m], forces [N], gains as in the tasks [N/m, N s/m].
-"""
+"""The projection-Jacobian baseline (Z-approach, after Kastritsi & Doulgeri 2021 with Ott's null-space
+coordinates); derivation and the choices of basis and derivative in docs/math.md."""
 
 from __future__ import annotations
 
@@ -89,7 +43,7 @@ def z_sharp(Z: np.ndarray, M: np.ndarray) -> np.ndarray:
 class ZApproach(Backend):
     """Projection-Jacobian controller τ = J_Eᵀ([f_c; Zᵀ(Jᵀ f_f + N̄ τ_0)] + H_E), J_E = [J_c; Z^#].
 
-    basis: "reference" | "continuation" | "svd" (see module doc); derivative: "central" | "backward";
+    basis: "reference" | "continuation" | "svd" (docs/math.md); derivative: "central" | "backward";
     eps [s]: step of the central difference. Needs a full-row-rank constraint (residual="2d"),
     one RCM task as the constraint level and at most one task level.
     Keeps state between calls: the reference basis and the previous Z^# and time.
