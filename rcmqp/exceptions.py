@@ -25,3 +25,12 @@ class TrocarNotOnShaftError(InvalidInputError):
 class DisplayError(RcmqpError):
     """No display for the live viewer, or no OpenGL context for offscreen video; the message says
     what to install or set."""
+
+
+class SimulationUnstableError(RcmqpError):
+    """MuJoCo found NaN, inf or huge values in the state at simulation step ``step`` (0-based)."""
+
+    def __init__(self, step: int, detail: str) -> None:
+        self.step = step
+        self.reason = f"simulation unstable at step {step} ({detail})"
+        super().__init__(self.reason)

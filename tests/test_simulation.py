@@ -5,10 +5,12 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pinocchio as pin
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
+from rcmqp.exceptions import SimulationUnstableError
 from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue, TissueForce
 from tests.conftest import random_state, tool_points
@@ -121,3 +123,28 @@ def test_trocar_body_follows_its_trajectory(robot):
     mujoco.mj_forward(sim.model, sim.data)
     # the trocar is placed at the start of each step: after 1250 steps it sits at t = 1.249 s
     np.testing.assert_allclose(sim.data.xpos[body], motion(1.249)[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("with_forces", [False, True])
+def test_an_unstable_simulation_stops_with_the_step_instead_of_resetting(robot, with_forces):
+    """A state MuJoCo finds non-finite raises at the step it happened, before anything reads the
+    state MuJoCo reset itself to (q = 0)."""
+    q0 = np.array([0.0, -0.6, 0.0, -2.2, 0.0, 1.6, 0.8])
+    blow_up_at = 7  # steps before the push turns NaN
+
+    def push(model, data, t):
+        if t >= (blow_up_at - 0.5) * 1e-3:
+            data.qfrc_applied[3] = np.nan
+
+    sim = Simulation(robot, FixedPoint([0.4, 0.0, 0.3]), external=[push] if with_forces else None)
+    sim.reset(q0)
+    for _ in range(blow_up_at):
+        sim.step(np.zeros(robot.n))
+    if not with_forces:
+        sim.data.qvel[2] = np.inf  # a state gone bad by other means (e.g. a huge tissue stiffness)
+    with pytest.raises(SimulationUnstableError, match=f"simulation unstable at step {blow_up_at}") as err:
+        sim.step(np.zeros(robot.n))
+    assert err.value.step == blow_up_at
+    assert ("qacc" if with_forces else "qvel") in err.value.reason
+    sim.reset(q0)  # a reset starts afresh: the warning counters are cleared
+    sim.step(np.zeros(robot.n))

@@ -8,13 +8,17 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 
-from rcmqp.exceptions import InvalidInputError
+from rcmqp.exceptions import InvalidInputError, SimulationUnstableError
 from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
 from rcmqp.sim.scene import TROCAR_BODY, Abdomen, JointRealism, build_scene, scene_arms
 from rcmqp.sim.tissue import Tissue, TissueForce
 from rcmqp.tasks.base import PointSignal
 from rcmqp.tasks.rcm import PointTrajectory
+
+_BAD_STATE = {int(mujoco.mjtWarning.mjWARN_BADQPOS): "qpos", int(mujoco.mjtWarning.mjWARN_BADQVEL): "qvel",
+              int(mujoco.mjtWarning.mjWARN_BADQACC): "qacc"}
+"""MuJoCo's warnings of a non-finite or huge state (it then resets the data), by index."""
 
 ExternalForce = Callable[[mujoco.MjModel, mujoco.MjData, float], None]
 """Adds a disturbance to ``data.qfrc_applied`` at time t [s] (e.g. a push on a link)."""
@@ -80,6 +84,9 @@ class Simulation:
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
         self._forces_added = True  # qfrc_applied may hold forces (zeroed before the next step)
+        self._warnings = data.warning.number  # a view: MuJoCo counts its warnings there
+        self._bad_q, self._bad_v, self._bad_a = _BAD_STATE
+        self._steps = 0
 
     @property
     def time(self) -> float:
@@ -96,6 +103,7 @@ class Simulation:
     def reset(self, q0: np.ndarray, dq0: np.ndarray | None = None) -> None:
         """Start at q0 [rad] (and dq0 [rad/s], default zero) at time 0."""
         mujoco.mj_resetData(self.model, self.data)
+        self._steps = 0
         self._qpos[:] = self.robot.check_configuration(q0, "q0")
         if dq0 is not None:
             self._qvel[:] = self.robot.check_configuration(dq0, "dq0")
@@ -130,9 +138,18 @@ class Simulation:
                 self._qfrc.fill(0.0)
                 self._forces_added = False
             mujoco.mj_step(model, data)
-            return
-        # the tissue and disturbances read the current kinematics: mj_step1 computes them (and
-        # the velocity terms), mj_step2 the forces and the Euler step — together exactly mj_step
+        else:
+            self._step_with_forces(model, data)
+        warnings = self._warnings
+        if warnings[self._bad_q] or warnings[self._bad_v] or warnings[self._bad_a]:
+            bad = [name for i, name in _BAD_STATE.items() if warnings[i]]
+            raise SimulationUnstableError(self._steps, f"MuJoCo found NaN, inf or huge values in {', '.join(bad)} "
+                                          f"at t = {self._steps * self.dt:.3f} s")
+        self._steps += 1
+
+    def _step_with_forces(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """One step with the tissue and disturbances, which read the current kinematics: mj_step1
+        computes them, mj_step2 the forces and the Euler step (together exactly mj_step)."""
         self._qfrc.fill(0.0)
         self._forces_added = True
         mujoco.mj_step1(model, data)
