@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from rcmqp.model.description import (
     panda_urdf_path,
     tool_urdf,
 )
+from rcmqp.model.mjcf import mjcf_arm
 
 PRESETS: dict[str, JointLimits] = {"fr3": FR3_LIMITS}
 
@@ -47,6 +49,10 @@ class RobotModel:
     ref_frame: str = TOOL_REF_FRAME
     tip_frame: str = TOOL_TIP_FRAME
     visuals: tuple[LinkVisual, ...] = ()
+    mjcf: str = ""
+    """The edited MJCF text both pinocchio and MuJoCo read, for an arm from an MJCF file (else empty)."""
+    source: str | None = None
+    """The model file the arm came from and its SHA-256, ``"path (sha256 …)"`` (None: built in)."""
 
     @property
     def n(self) -> int:
@@ -59,53 +65,59 @@ class RobotModel:
         urdf_path: str | Path,
         flange: str,
         tool: ToolSpec | None = None,
-        limits: JointLimits | str | None = None,
+        limits: JointLimits | str | dict | None = None,
         mount: ToolMount | None = None,
     ) -> RobotModel:
-        """Build from a user URDF: everything past ``flange`` is replaced by ``tool``.
-
-        ``limits`` is a JointLimits, a preset name (``"fr3"``) or None (the URDF's own limits);
-        ``mount`` the tool's placement on the flange, (xyz [m], rpy [rad]) (default: the flange
-        origin, shaft along the flange z-axis).
-        """
+        """Build from a user URDF, everything past ``flange`` replaced by ``tool`` at ``mount`` ((xyz [m],
+        rpy [rad]) on the flange). ``limits``: a JointLimits, a preset name (``"fr3"``), or the URDF's
+        own with a dict of overrides (see :func:`file_limits`)."""
         path = Path(urdf_path)
         if not path.is_file():
             raise InvalidInputError(f"URDF file not found: {path}")
-        return cls.from_urdf_text(path.read_text(), flange, tool, limits, urdf_dir=path.parent, mount=mount)
+        robot = cls.from_urdf_text(path.read_text(), flange, tool, limits, urdf_dir=path.parent, mount=mount)
+        return replace(robot, source=file_source(path))
+
+    @classmethod
+    def from_mjcf(cls, mjcf_path: str | Path, flange: str, tool: ToolSpec | None = None,
+                  limits: JointLimits | str | dict | None = None, mount: ToolMount | None = None) -> RobotModel:
+        """Build from an MJCF file cut past body ``flange``, carrying ``tool`` (MuJoCo simulates the same
+        edited MJCF). Position and effort limits come from the file, the rest from ``limits``."""
+        tool = tool or ToolSpec()
+        arm = mjcf_arm(mjcf_path, flange, tool, mount)
+        model = arm.model
+        names = tuple(model.names[1:])
+        if isinstance(limits, str | JointLimits):
+            resolved = _preset(limits)
+        else:
+            resolved = file_limits(str(mjcf_path), names, arm.q_min, arm.q_max, np.full(len(names), np.nan),
+                                   arm.tau_max, limits or {})
+        if resolved.n != model.nv:
+            raise InvalidInputError(f"limits are for {resolved.n} joints, {mjcf_path} has {model.nv}")
+        _add_tool_frames(model, tool)
+        return cls(model=model, urdf="", tool=tool, limits=resolved, joint_names=names, mjcf=arm.text,
+                   source=file_source(Path(mjcf_path)))
 
     @classmethod
     def from_urdf_text(
-        cls, text: str, flange: str, tool: ToolSpec | None = None, limits: JointLimits | str | None = None,
+        cls, text: str, flange: str, tool: ToolSpec | None = None, limits: JointLimits | str | dict | None = None,
         urdf_dir: str | Path | None = None, mount: ToolMount | None = None,
     ) -> RobotModel:
         """As :meth:`from_urdf`; ``urdf_dir`` is where relative and ``package://`` mesh paths are
         looked up (without it the arm is simulated and drawn without its meshes)."""
         tool = tool or ToolSpec()
-        if isinstance(limits, str):
-            if limits not in PRESETS:
-                raise InvalidInputError(f"unknown limits preset {limits!r}; available: {', '.join(PRESETS)}")
-            limits = PRESETS[limits]
-        urdf = tool_urdf(text, flange, tool, limits, mount)
+        preset = _preset(limits) if isinstance(limits, str | JointLimits) else None
+        urdf = tool_urdf(text, flange, tool, preset, mount)
         model = pin.buildModelFromXML(urdf)
         if model.nq != model.nv:
             raise InvalidInputError("only arms with revolute/prismatic joints (nq == nv) are supported")
-        if limits is None:
-            limits = JointLimits(
-                model.lowerPositionLimit.copy(),
-                model.upperPositionLimit.copy(),
-                model.velocityLimit.copy(),
-                model.effortLimit.copy(),
-                np.full(model.nv, 1000.0),
-            )
         names = tuple(model.names[1:])
+        if preset is None:
+            preset = file_limits("the URDF", names, model.lowerPositionLimit, model.upperPositionLimit,
+                                 model.velocityLimit, model.effortLimit, limits or {})
+        limits = preset
         if list(names) != moving_joint_names(urdf):
             raise InvalidInputError("the URDF joints are not a serial chain in file order")
-        tool_body = model.frames[model.getFrameId(TOOL_LINK)]
-        at_tip = pin.SE3(np.eye(3), np.array([0.0, 0.0, tool.length]))
-        model.addFrame(pin.Frame(TOOL_REF_FRAME, tool_body.parentJoint, tool_body.placement, pin.FrameType.OP_FRAME))
-        model.addFrame(
-            pin.Frame(TOOL_TIP_FRAME, tool_body.parentJoint, tool_body.placement * at_tip, pin.FrameType.OP_FRAME)
-        )
+        _add_tool_frames(model, tool)
         kept = {frame.name for frame in model.frames if frame.type == pin.FrameType.BODY}
         visuals = link_visuals(text, kept, Path(urdf_dir) if urdf_dir is not None else None)
         return cls(model=model, urdf=urdf, tool=tool, limits=limits, joint_names=names, visuals=visuals)
@@ -150,6 +162,62 @@ class RobotModel:
             else:
                 model.inertias[j] = _scaled_inertia(inertia, link_scale)
         return replace(self, model=model, tool=scaled)
+
+
+def _preset(limits: JointLimits | str) -> JointLimits:
+    if isinstance(limits, JointLimits):
+        return limits
+    if limits not in PRESETS:
+        raise InvalidInputError(f"unknown limits preset {limits!r}; available: {', '.join(PRESETS)}")
+    return PRESETS[limits]
+
+
+def _add_tool_frames(model: pin.Model, tool: ToolSpec) -> None:
+    """The tool reference (on the flange) and tip frames on the tool body."""
+    tool_body = model.frames[model.getFrameId(TOOL_LINK)]
+    at_tip = pin.SE3(np.eye(3), np.array([0.0, 0.0, tool.length]))
+    for name, placement in ((TOOL_REF_FRAME, tool_body.placement), (TOOL_TIP_FRAME, tool_body.placement * at_tip)):
+        model.addFrame(pin.Frame(name, tool_body.parentJoint, placement, pin.FrameType.OP_FRAME))
+
+
+def file_source(path: Path) -> str:
+    """``"path (sha256 <hex>)"`` of a model file."""
+    return f"{path.resolve()} (sha256 {hashlib.sha256(path.read_bytes()).hexdigest()})"
+
+
+LIMIT_KEYS = {"q_min": "lower position limit [rad]", "q_max": "upper position limit [rad]",
+              "dq_max": "velocity limit [rad/s]", "tau_max": "effort limit [N m]",
+              "tau_rate_max": "torque-rate limit [N m/s]"}
+
+DEFAULT_TORQUE_RATE = 1000.0
+"""Torque-rate limit [N m/s] of an arm whose file and options give none (the FR3's)."""
+
+
+def file_limits(source: str, joints: tuple[str, ...], q_min, q_max, dq_max, tau_max, override: dict) -> JointLimits:
+    """Joint limits from a model file's values, each replaced by ``override[key]`` where given (a scalar or
+    one value per joint; keys of :data:`LIMIT_KEYS`); a value the file lacks (NaN, inf, or a zero velocity
+    or effort) and no override gives is an error naming the joints and the key."""
+    unknown = set(override) - set(LIMIT_KEYS)
+    if unknown:
+        raise InvalidInputError(f"unknown limit key(s) {sorted(unknown)}; known: {', '.join(LIMIT_KEYS)}")
+    n = len(joints)
+    values = {"q_min": q_min, "q_max": q_max, "dq_max": dq_max, "tau_max": tau_max,
+              "tau_rate_max": np.full(n, DEFAULT_TORQUE_RATE)}
+    resolved = {}
+    for key, what in LIMIT_KEYS.items():
+        value = np.array(values[key], dtype=float)
+        if key in override:
+            given = np.asarray(override[key], dtype=float)
+            if given.shape not in ((), (n,)) or not np.all(np.isfinite(given)):
+                raise InvalidInputError(f"limit {key}: give a finite number or {n} of them, got {override[key]!r}")
+            value = np.broadcast_to(given, (n,)).copy()
+        missing = ~np.isfinite(value) | ((value <= 0) if key in ("dq_max", "tau_max", "tau_rate_max") else False)
+        if np.any(missing):
+            names = [joints[i] for i in np.flatnonzero(missing)]
+            raise InvalidInputError(f"{source} gives no {what} for joint(s) {', '.join(names)}; give it as the "
+                                    f"limit {key!r} (a number, or one per joint)")
+        resolved[key] = value
+    return JointLimits(**resolved)
 
 
 def _scaled_inertia(inertia: pin.Inertia, scale: float) -> pin.Inertia:

@@ -79,8 +79,11 @@ def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bo
     one-arm scene, or attached several times with a name prefix (``MjSpec.attach``) for several arms.
     """
     realism = realism or JointRealism()
-    start = robot.urdf.index(">", robot.urdf.index("<robot")) + 1
-    spec = mujoco.MjSpec.from_string(robot.urdf[:start] + MUJOCO_COMPILER + robot.urdf[start:])
+    if robot.mjcf:
+        spec = mujoco.MjSpec.from_string(robot.mjcf)
+    else:
+        start = robot.urdf.index(">", robot.urdf.index("<robot")) + 1
+        spec = mujoco.MjSpec.from_string(robot.urdf[:start] + MUJOCO_COMPILER + robot.urdf[start:])
     n = robot.n
     viscous = _per_joint(realism.viscous, n, "viscous")
     coulomb = _per_joint(realism.coulomb, n, "coulomb")
