@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral, TrapezoidalProfile
+from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, SmoothProfile, Spiral, TrapezoidalProfile
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
 
@@ -24,6 +24,7 @@ def test_trapezoid_boundaries_and_continuity():
 
 @pytest.mark.parametrize("traj", [
     Spiral(np.array([0.3, 0.0, 0.2]), turns=4.0),
+    Spiral(np.array([0.3, 0.0, 0.2]), turns=4.0, profile=SmoothProfile(20.0)),
     SinusoidalPoint(np.array([0.3, 0.0, 0.2]), 0.04, 0.2),
 ])
 @pytest.mark.parametrize("t", [1.3, 7.7, 12.1, 18.9])
@@ -32,6 +33,31 @@ def test_derivatives_match_finite_differences(traj, t):
     _, v, a = traj(t)
     np.testing.assert_allclose(v, (traj(t + h)[0] - traj(t - h)[0]) / (2 * h), atol=1e-8)
     np.testing.assert_allclose(a, (traj(t + h)[1] - traj(t - h)[1]) / (2 * h), atol=1e-7)
+
+
+def test_smooth_profile_keeps_the_trapezoids_path_and_has_a_continuous_acceleration():
+    """Same s at the phase ends and the same cruise as the trapezoid; ṡ and s̈ are the derivatives of
+    s (central differences inside each phase); s̈ is continuous with jerk at most π A / t_a, where the
+    trapezoid's s̈ steps by its whole acceleration at each corner."""
+    smooth, trapezoid = SmoothProfile(20.0, 0.2), TrapezoidalProfile(20.0, 0.2)
+    for t in (0.0, 4.0, 10.0, 16.0, 20.0, 25.0):
+        assert smooth(t)[0] == pytest.approx(trapezoid(t)[0], abs=1e-15), t
+    assert smooth(10.0)[1] == trapezoid(10.0)[1]
+    h = 1e-5
+    for t in np.linspace(0.05, 19.95, 200):
+        if min(abs(t - c) for c in (4.0, 16.0)) < 2 * h:
+            continue
+        _, ds, dds = smooth(t)
+        assert ds == pytest.approx((smooth(t + h)[0] - smooth(t - h)[0]) / (2 * h), abs=1e-9)
+        assert dds == pytest.approx((smooth(t + h)[1] - smooth(t - h)[1]) / (2 * h), abs=1e-8)
+    ts = np.linspace(-0.5, 20.5, 210001)
+    acc = np.array([smooth(t)[2] for t in ts])
+    peak = 2.0 / (16.0 * 4.0)  # A = 2 v / t_a, v = 1 / (T − t_a)
+    assert acc.max() == pytest.approx(peak, rel=1e-6)
+    step = ts[1] - ts[0]
+    assert np.abs(np.diff(acc)).max() <= np.pi * peak / 4.0 * step * (1 + 1e-6)
+    trapezoid_acc = np.array([trapezoid(t)[2] for t in ts])
+    assert np.abs(np.diff(trapezoid_acc)).max() == pytest.approx(1.0 / (16.0 * 4.0))
 
 
 def test_spiral_geometry():
@@ -55,6 +81,7 @@ def test_bad_profile():
 
 @pytest.mark.parametrize("traj", [
     Spiral(np.array([0.3, 0.0, 0.2]), turns=4.0),
+    Spiral(np.array([0.3, 0.0, 0.2]), turns=4.0, profile=SmoothProfile(20.0)),
     SinusoidalPoint(np.array([0.3, 0.0, 0.2]), 0.04, 0.2, axis=(1.0, 2.0, -1.0)),
     FixedPoint(np.array([0.3, -0.1, 0.2])),
 ])

@@ -66,6 +66,33 @@ class TrapezoidalProfile:
 
 
 @dataclass(frozen=True)
+class SmoothProfile(TrapezoidalProfile):
+    """As :class:`TrapezoidalProfile` (same phases, cruise rate and s(t) at the phase ends), with the
+    acceleration ramped by a raised cosine, s̈ = (A/2)(1 − cos 2πt/t_a): continuous, jerk ≤ πA/t_a."""
+
+    def expression(self, ops, t):
+        """(s, ṡ, s̈) at t, in ``ops``' scalar functions (floats or a casadi symbol)."""
+        T = self.duration
+        ta = self.accel_fraction * T
+        v = 1.0 / (T - ta)
+        half = v / ta  # A/2, A = 2v/t_a the peak acceleration
+        w = 2.0 * math.pi / ta
+        r = T - t
+        ct, st, cr, sr = ops.cos(w * t), ops.sin(w * t), ops.cos(w * r), ops.sin(w * r)
+        phases = (
+            (t <= 0.0, (0.0, 0.0, 0.0)),
+            (t < ta, (half * (0.5 * t * t + (ct - 1.0) / (w * w)), half * (t - st / w), half * (1.0 - ct))),
+            (t <= T - ta, (0.5 * v * ta + v * (t - ta), v, 0.0)),
+            (t < T, (1.0 - half * (0.5 * r * r + (cr - 1.0) / (w * w)), half * (r - sr / w), -half * (1.0 - cr))),
+        )
+        return ops.piecewise(phases, (1.0, 0.0, 0.0))
+
+
+PROFILES = {"trapezoid": TrapezoidalProfile, "smooth": SmoothProfile}
+"""Timing profiles of a reference by name: the paper's trapezoid, and its jerk-bounded variant."""
+
+
+@dataclass(frozen=True)
 class Spiral:
     """Helix along the world z-axis starting at ``start`` (the tip's initial position).
 
