@@ -11,6 +11,7 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError, SimulationUnstableError
 from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
+from rcmqp.sim.energy import EnergyAudit
 from rcmqp.sim.scene import TROCAR_BODY, Abdomen, JointRealism, build_scene, scene_arms
 from rcmqp.sim.tissue import Tissue, TissueForce
 from rcmqp.tasks.base import PointSignal
@@ -50,6 +51,7 @@ class Simulation:
         external: list[ExternalForce] | None = None,
         reference_path: np.ndarray | Sequence[np.ndarray] | None = None,
         abdomen: Abdomen | None = None,
+        energy_audit: bool = False,
     ) -> None:
         self.robot = robot
         self.realism = realism
@@ -87,6 +89,8 @@ class Simulation:
         self._warnings = data.warning.number  # a view: MuJoCo counts its warnings there
         self._bad_q, self._bad_v, self._bad_a = _BAD_STATE
         self._steps = 0
+        self.energy: EnergyAudit | None = EnergyAudit(model, data) if energy_audit else None
+        """The energy balance of the run (with ``energy_audit``), else None."""
 
     @property
     def time(self) -> float:
@@ -104,6 +108,8 @@ class Simulation:
         """Start at q0 [rad] (and dq0 [rad/s], default zero) at time 0."""
         mujoco.mj_resetData(self.model, self.data)
         self._steps = 0
+        if self.energy is not None:
+            self.energy.reset()
         self._qpos[:] = self.robot.check_configuration(q0, "q0")
         if dq0 is not None:
             self._qvel[:] = self.robot.check_configuration(dq0, "dq0")
@@ -133,6 +139,9 @@ class Simulation:
         self._ctrl[...] = command
         if self._moving:
             self._place_trocars(data.time, self._moving)
+        energy = self.energy
+        if energy is not None:
+            energy.before_step()
         if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
             if self._forces_added:
                 self._qfrc.fill(0.0)
@@ -140,6 +149,8 @@ class Simulation:
             mujoco.mj_step(model, data)
         else:
             self._step_with_forces(model, data)
+        if energy is not None:
+            energy.after_step(self.dt)
         warnings = self._warnings
         if warnings[self._bad_q] or warnings[self._bad_v] or warnings[self._bad_a]:
             bad = [name for i, name in _BAD_STATE.items() if warnings[i]]
