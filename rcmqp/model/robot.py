@@ -24,7 +24,6 @@ from rcmqp.model.description import (
     panda_urdf_path,
     tool_urdf,
 )
-from rcmqp.model.mjcf import mjcf_arm
 
 PRESETS: dict[str, JointLimits] = {"fr3": FR3_LIMITS}
 
@@ -82,6 +81,8 @@ class RobotModel:
                   limits: JointLimits | str | dict | None = None, mount: ToolMount | None = None) -> RobotModel:
         """Build from an MJCF file cut past body ``flange``, carrying ``tool`` (MuJoCo simulates the same
         edited MJCF). Position and effort limits come from the file, the rest from ``limits``."""
+        from rcmqp.model.mjcf import mjcf_arm  # MuJoCo reads the file: only an MJCF arm needs it
+
         tool = tool or ToolSpec()
         arm = mjcf_arm(mjcf_path, flange, tool, mount)
         model = arm.model
