@@ -8,13 +8,18 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 
-from rcmqp.exceptions import InvalidInputError
+from rcmqp.exceptions import InvalidInputError, SimulationUnstableError
 from rcmqp.model.description import TOOL_LINK, TOOL_REF_FRAME, TOOL_TIP_FRAME
 from rcmqp.model.robot import RobotModel
+from rcmqp.sim.energy import EnergyAudit
 from rcmqp.sim.scene import TROCAR_BODY, Abdomen, JointRealism, build_scene, scene_arms
 from rcmqp.sim.tissue import Tissue, TissueForce
 from rcmqp.tasks.base import PointSignal
 from rcmqp.tasks.rcm import PointTrajectory
+
+_BAD_STATE = {int(mujoco.mjtWarning.mjWARN_BADQPOS): "qpos", int(mujoco.mjtWarning.mjWARN_BADQVEL): "qvel",
+              int(mujoco.mjtWarning.mjWARN_BADQACC): "qacc"}
+"""MuJoCo's warnings of a non-finite or huge state (it then resets the data), by index."""
 
 ExternalForce = Callable[[mujoco.MjModel, mujoco.MjData, float], None]
 """Adds a disturbance to ``data.qfrc_applied`` at time t [s] (e.g. a push on a link)."""
@@ -33,24 +38,8 @@ def _per_arm(value, arms: int, what: str) -> list:
 
 
 class Simulation:
-    """The simulated arm(s). Commands exclude gravity (the simulated arms compensate their own, as
-    the FR3 does); :meth:`step` applies a command for one timestep dt [s].
-
-    robot: one arm or a :class:`~rcmqp.model.platform.Platform` (one scene from the same
-    generator, :func:`~rcmqp.sim.scene.build_scene`). trocar: callable t -> (p, v, a) moving the
-    trocar body of the (first) tool, or one per arm in arm order (one with ``at_rest = True`` is
-    placed at reset only); tissue: lateral trocar tissue,
-    one for all tools or one per arm; realism: joint friction and armature; external: extra
-    disturbance callbacks; reference_path: tip reference points [m], shape (N, 3) (or one array
-    per arm), and abdomen: drawn in :meth:`drawn_model`.
-
-    ``model`` is the bare dynamics model (``build_scene(..., visuals=False)``): drawing costs
-    MuJoCo step time (every drawn geom is placed each step) and changes nothing in the dynamics,
-    so the drawn scene is a separate model (:meth:`drawn_model`) that the viewer mirrors.
-
-    Per arm (arm order): ``trocars``, ``ref_sites``, ``tip_sites``, ``tissues``; ``ref_site``,
-    ``tip_site`` and ``tissue`` are the first arm's.
-    """
+    """The simulated arm(s) in MuJoCo: commands [N m] exclude gravity (the arms compensate their own, as the
+    FR3 does); :meth:`step` applies one for a timestep dt [s] (options: docs/simulation.md)."""
 
     def __init__(
         self,
@@ -62,6 +51,7 @@ class Simulation:
         external: list[ExternalForce] | None = None,
         reference_path: np.ndarray | Sequence[np.ndarray] | None = None,
         abdomen: Abdomen | None = None,
+        energy_audit: bool = False,
     ) -> None:
         self.robot = robot
         self.realism = realism
@@ -96,6 +86,11 @@ class Simulation:
         self._qpos, self._qvel, self._ctrl, self._qfrc = data.qpos, data.qvel, data.ctrl, data.qfrc_applied
         self._shape = (robot.n,)
         self._forces_added = True  # qfrc_applied may hold forces (zeroed before the next step)
+        self._warnings = data.warning.number  # a view: MuJoCo counts its warnings there
+        self._bad_q, self._bad_v, self._bad_a = _BAD_STATE
+        self._steps = 0
+        self.energy: EnergyAudit | None = EnergyAudit(model, data) if energy_audit else None
+        """The energy balance of the run (with ``energy_audit``), else None."""
 
     @property
     def time(self) -> float:
@@ -112,6 +107,9 @@ class Simulation:
     def reset(self, q0: np.ndarray, dq0: np.ndarray | None = None) -> None:
         """Start at q0 [rad] (and dq0 [rad/s], default zero) at time 0."""
         mujoco.mj_resetData(self.model, self.data)
+        self._steps = 0
+        if self.energy is not None:
+            self.energy.reset()
         self._qpos[:] = self.robot.check_configuration(q0, "q0")
         if dq0 is not None:
             self._qvel[:] = self.robot.check_configuration(dq0, "dq0")
@@ -141,14 +139,28 @@ class Simulation:
         self._ctrl[...] = command
         if self._moving:
             self._place_trocars(data.time, self._moving)
+        energy = self.energy
+        if energy is not None:
+            energy.before_step()
         if not (self._tissue_active or self.external):  # nothing adds to qfrc_applied: zero it once
             if self._forces_added:
                 self._qfrc.fill(0.0)
                 self._forces_added = False
             mujoco.mj_step(model, data)
-            return
-        # the tissue and disturbances read the current kinematics: mj_step1 computes them (and
-        # the velocity terms), mj_step2 the forces and the Euler step — together exactly mj_step
+        else:
+            self._step_with_forces(model, data)
+        if energy is not None:
+            energy.after_step(self.dt)
+        warnings = self._warnings
+        if warnings[self._bad_q] or warnings[self._bad_v] or warnings[self._bad_a]:
+            bad = [name for i, name in _BAD_STATE.items() if warnings[i]]
+            raise SimulationUnstableError(self._steps, f"MuJoCo found NaN, inf or huge values in {', '.join(bad)} "
+                                          f"at t = {self._steps * self.dt:.3f} s")
+        self._steps += 1
+
+    def _step_with_forces(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """One step with the tissue and disturbances, which read the current kinematics: mj_step1
+        computes them, mj_step2 the forces and the Euler step (together exactly mj_step)."""
         self._qfrc.fill(0.0)
         self._forces_added = True
         mujoco.mj_step1(model, data)
