@@ -7,11 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from rcmqp.app.controllers import make_controller_backend
-from rcmqp.cli.main import main
+from rcmqp.app.experiments import spiral
+from rcmqp.cli.main import build_parser, main
+from rcmqp.cli.options import backend_choice
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
+from rcmqp.limits.joint_limits import FR3_LIMITS
 from rcmqp.solvers.base import Backend
+from rcmqp.solvers.registry import CLASSES, backend_name, backends, make_backend
 from rcmqp.solvers.wrappers import Clipped
 
 
@@ -45,19 +48,25 @@ def test_clipped_passes_reset_on():
     assert calls == [1]
 
 
+def _choice(*argv: str):
+    return backend_choice(build_parser().parse_args(["run", "spiral", "--out", "x", *argv]))
+
+
 def test_controller_names_and_residuals(robot):
-    assert make_controller_backend("P")[1] == "2d"
-    assert make_controller_backend("UK")[1] == "3d"
-    assert make_controller_backend("P", torque_limit_scale=0.5, robot=robot)[0].name == "closed-form+clip"
-    with pytest.raises(InvalidInputError, match="available: P, Z, UK"):
-        make_controller_backend("X")
-    assert make_controller_backend("P", backend="compiled")[0].name == "closed-form-compiled"
+    assert _choice().residual == "2d"
+    assert _choice("--controller", "UK").residual == "3d"
+    assert _choice("--torque-limit-scale", "0.5").build(robot).name == "closed-form+clip"
+    with pytest.raises(InvalidInputError, match="aliases P, Z, UK"):
+        make_backend("X")
+    assert _choice("--backend", "compiled").build(robot).name == "closed-form-compiled"
     with pytest.raises(InvalidInputError, match="no compiled form"):
-        make_controller_backend("UK", backend="compiled")
+        _choice("--controller", "UK", "--backend", "compiled")
     with pytest.raises(InvalidInputError, match="no QP form"):
-        make_controller_backend("Z", backend="qp")
+        _choice("--controller", "Z", "--backend", "qp")
     with pytest.raises(InvalidInputError, match="qp only"):
-        make_controller_backend("P", solver="daqp")
+        _choice("--solver", "daqp")
+    with pytest.raises(InvalidInputError, match="unknown solver 'nosuch'; available: proxsuite"):
+        _choice("--backend", "qp", "--solver", "nosuch")
 
 
 def test_compare_writes_one_block_per_controller(tmp_path):
@@ -73,15 +82,56 @@ def test_compare_writes_one_block_per_controller(tmp_path):
 
 
 def test_one_registry_keyed_by_backend_name():
-    """Every registered backend builds, under the name it reports; unknown names and options are
-    refused naming them; the CLI's controllers resolve through it."""
-    from rcmqp.solvers.registry import create_backend, registered_backends
-
-    names = list(registered_backends())
+    """Every backend of the table builds, under the name it reports; unknown names and options are
+    refused naming them."""
+    names = list(backends())
     assert {"closed-form", "closed-form-compiled", "qp-proxsuite", "qp-daqp", "qp-compiled-daqp"} <= set(names)
     for name in names:
-        assert create_backend(name).name == name
+        assert make_backend(name).name == name
     with pytest.raises(InvalidInputError, match="registered: closed-form"):
-        create_backend("no-such-backend")
+        make_backend("no-such-backend")
     with pytest.raises(InvalidInputError, match="no_such_option"):
-        create_backend("qp-daqp", no_such_option=1)
+        make_backend("qp-daqp", no_such_option=1)
+
+
+@pytest.mark.parametrize(("spelling", "solver", "name"), [
+    ("P", None, "closed-form"), ("Z", None, "z-approach"), ("UK", None, "udwadia-kalaba"),
+    ("UK-original", None, "udwadia-kalaba-original"), ("compiled", None, "closed-form-compiled"),
+    ("compiled:closed-form", None, "closed-form-compiled"), ("qp", "daqp", "qp-daqp"), ("qp-daqp", None, "qp-daqp"),
+    ("qp", "compiled:daqp", "qp-compiled-daqp"), ("compiled:qp-daqp", None, "qp-compiled-daqp"),
+    ("qp", "casadi:qpoases", "qp-casadi-qpoases"), ("casadi", "daqp", "qp-casadi-daqp"),
+    ("proxsuite", None, "qp-proxsuite"), ("qp", "proxsuite", "qp-proxsuite"),
+])
+def test_every_spelling_is_an_alias_of_a_table_entry(spelling, solver, name):
+    assert backend_name(spelling, solver) == name
+    assert name in backends()
+
+
+def test_every_backend_class_is_exported_by_rcmqp_solvers():
+    import rcmqp.solvers as solvers
+
+    for cls in CLASSES:
+        assert cls in solvers.__all__ and isinstance(getattr(solvers, cls), type)
+    from rcmqp.solvers import CompiledClosedForm, CompiledQP, UdwadiaKalaba, ZApproach  # noqa: F401
+
+
+@pytest.mark.parametrize(("backend", "clipped"), [(["--backend", "qp", "--solver", "daqp"], False), ([], True)])
+def test_torque_limit_scale_is_applied_once_on_the_cli_path(tmp_path, monkeypatch, backend, clipped):
+    """The backend's torque box, the metrics' limits and the gravity check all see scale × FR3 τ_max."""
+    seen = {}
+    real = spiral.run_and_write
+
+    def spy(scenario, out, be, *args, limits=None, **kwargs):
+        seen.update(backend=be, limits=limits)
+        return real(scenario, out, be, *args, limits=limits, **kwargs)
+
+    monkeypatch.setattr(spiral, "run_and_write", spy)
+    checked = []
+    monkeypatch.setattr(spiral, "check_holds_gravity", lambda robot, tau_max, *a: checked.append(tau_max))
+    assert main(["run", "spiral", *backend, "--torque-limit-scale", "0.3", "--duration", "0.05", "--no-progress",
+                 "--out", str(tmp_path)]) == 0
+    expected = 0.3 * FR3_LIMITS.tau_max
+    box = seen["backend"].tau_max if clipped else seen["backend"].limits.tau_max
+    np.testing.assert_allclose(box, expected, rtol=1e-15)
+    np.testing.assert_allclose(seen["limits"].tau_max, expected, rtol=1e-15)
+    np.testing.assert_allclose(checked[0], expected, rtol=1e-15)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rcmqp import Controller, TaskStack
-from rcmqp.app.controllers import check_holds_gravity
+from rcmqp.app.experiments import check_holds_gravity
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import write_json
 from rcmqp.app.trajectory import FixedPoint
@@ -102,7 +102,7 @@ def test_trocar_off_the_shaft_through_the_controller_api(robot):
 def test_unwritable_out_is_refused_before_the_simulation(tmp_path, capsys, monkeypatch):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
-    monkeypatch.setattr("rcmqp.cli.main.run_and_write", lambda *a, **k: pytest.fail("simulation started"))
+    monkeypatch.setattr("rcmqp.app.experiments.spiral.run_and_write", lambda *a, **k: pytest.fail("simulation started"))
     assert main(["run", "spiral", "--out", str(blocker / "out"), *FAST]) == 2
     assert "--out" in capsys.readouterr().err
     assert main(["table", "--out", str(blocker / "out"), *FAST]) == 2

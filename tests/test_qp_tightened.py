@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from rcmqp import RCM, Controller, NullSpaceImpedance, TaskStack
-from rcmqp.app.controllers import make_controller_backend
+from rcmqp.app.experiments import BackendChoice
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
 from rcmqp.model.robot import PANDA_READY_Q
@@ -46,7 +46,8 @@ def spiral() -> dict:
     robot = scenario.robot()
     out = {}
     for name in ("closed-form", "qp"):
-        be, residual = make_controller_backend("P", name, "daqp" if name == "qp" else None, robot, SCALE)
+        choice = BackendChoice(name if name == "qp" else "P", "daqp" if name == "qp" else None, SCALE)
+        be, residual = choice.build(robot), choice.residual
         if name == "qp":
             be.settings.time_budget = 0.0  # no wall-time cut-off: a loaded machine must not change the run
         sc = replace(scenario, residual=residual)

@@ -11,10 +11,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from rcmqp.app.controllers import make_controller_backend
 from rcmqp.app.plots import norms, overlay, times
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import metrics_table, run_and_write, write_json
+from rcmqp.app.session import metrics_table, run_and_write
+from rcmqp.io import write_json
+from rcmqp.solvers.registry import entry, make_backend
 
 
 def compare(scenario: SpiralScenario, controllers: list[str], out: str | Path, progress: bool = True) -> dict:
@@ -23,11 +24,9 @@ def compare(scenario: SpiralScenario, controllers: list[str], out: str | Path, p
     out = Path(out)
     results: dict[str, dict] = {}
     logs: dict[str, dict] = {}
-    robot = scenario.robot()
     for name in controllers:
-        backend, residual = make_controller_backend(name, robot=robot)
-        run = replace(scenario, residual=residual)
-        results[name] = run_and_write(run, out / name, backend, progress, name=name)
+        run = replace(scenario, residual=entry(name).residual)
+        results[name] = run_and_write(run, out / name, make_backend(name), progress, name=name)
         logs[name] = dict(np.load(out / name / "log.npz"))
     write_json(out / "comparison.json", results)
     (out / "comparison.md").write_text(metrics_table(results))

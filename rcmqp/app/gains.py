@@ -1,22 +1,8 @@
-"""Gain sets, their JSON files, and the insertion-depth gain schedule applied at every step.
-
-A :class:`GainSet` holds the stiffness kp and damping ratio ζ of the RCM [N/m], tip [N/m] and
-null-space [N m/rad] tasks (kd = 2·ζ·√kp, so ζ = 1 is the critically damped default) and the
-momentum observer's gain K_O [1/s] (None: no observer).
-
-A :class:`GainSchedule` gives a gain set per insertion factor α (insertion depth / tool length) at
-a few knots and interpolates between them, either in α or in the lever-arm ratio (1 − α)/α (the
-length of the shaft outside the trocar over the length inside): kp and K_O geometrically
-(linearly in log), ζ linearly; outside the knots the nearest knot's set is held.
-:class:`DepthScheduledGains` measures the depth at every control step and sets the tasks' gains
-from the schedule through a first-order filter, so that the gains, and with them the torque,
-change smoothly even when the depth jumps (a noisy estimate or a knot of a steep schedule).
-"""
+"""Gain sets, their JSON files, and the insertion-depth gain schedule applied at every step (see docs/tuning.md)."""
 
 from __future__ import annotations
 
 import bisect
-import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -26,6 +12,7 @@ import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
+from rcmqp.io import read_json, write_json
 from rcmqp.solvers.base import Backend, BackendWrapper
 
 GAINS_FORMAT = "rcmqp-gains"
@@ -148,22 +135,8 @@ def gain_set(vector: np.ndarray, observer_gain: float | None = None) -> GainSet:
 # --- files ---------------------------------------------------------------------------------------
 
 
-def _write(path: str | Path, data: dict) -> Path:
-    from rcmqp.app.session import write_json
-
-    path = Path(path)
-    write_json(path, data)
-    return path
-
-
 def _read(path: str | Path, expected: str) -> dict:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InvalidInputError(f"{path}: no such gain file") from None
-    except json.JSONDecodeError as err:
-        raise InvalidInputError(f"{path}: not valid JSON ({err})") from None
+    data = read_json(path, "gain file")
     if not isinstance(data, dict) or data.get("format") != expected:
         found = data.get("format") if isinstance(data, dict) else None
         raise InvalidInputError(f"{path}: expected a {expected!r} file, found format {found!r}")
@@ -172,7 +145,8 @@ def _read(path: str | Path, expected: str) -> dict:
 
 def save_gains(path: str | Path, gains: GainSet, **info) -> Path:
     """Write ``gains`` (and JSON-ready ``info``, e.g. how they were chosen) as a gain file."""
-    return _write(path, {"format": GAINS_FORMAT, "version": 1, "gains": gains.to_dict(), **info})
+    write_json(path, {"format": GAINS_FORMAT, "version": 1, "gains": gains.to_dict(), **info})
+    return Path(path)
 
 
 def load_gains(path: str | Path) -> GainSet:
@@ -184,8 +158,9 @@ def load_gains(path: str | Path) -> GainSet:
 def save_schedule(path: str | Path, schedule: GainSchedule, **info) -> Path:
     """Write ``schedule`` (and JSON-ready ``info``) as a gain-schedule file."""
     points = [{"alpha": float(a), "gains": g.to_dict()} for a, g in zip(schedule.alphas, schedule.gains, strict=True)]
-    return _write(path, {"format": SCHEDULE_FORMAT, "version": 1, "variable": schedule.variable,
-                         "observer_gain": schedule.observer_gain, "points": points, **info})
+    write_json(path, {"format": SCHEDULE_FORMAT, "version": 1, "variable": schedule.variable,
+               "observer_gain": schedule.observer_gain, "points": points, **info})
+    return Path(path)
 
 
 def load_schedule(path: str | Path) -> GainSchedule:

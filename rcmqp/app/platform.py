@@ -34,10 +34,10 @@ from scipy.optimize import least_squares
 from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_platform
 from rcmqp.app.scenarios import posture
-from rcmqp.app.session import write_json
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
+from rcmqp.io import write_json
 from rcmqp.model.catalog import default_tool
 from rcmqp.model.platform import ArmSpec, Platform, PlatformArm
 from rcmqp.model.robot import RobotModel

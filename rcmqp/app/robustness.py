@@ -35,9 +35,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rcmqp.app.experiments import Realism, base_scenario, case_scenario, simulate_case
-from rcmqp.app.session import write_json
+from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scenario, simulate_case
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import write_json
 from rcmqp.runtime.safety import DEFAULT_RCM_THRESHOLD
 from rcmqp.solvers.observer import DEFAULT_GAIN
 
@@ -90,7 +90,7 @@ class Cell:
 def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers: Sequence[str] = OBSERVERS,
          noises: Sequence[float] = NOISES, mass_errors: Sequence[float] = MASS_ERRORS) -> list[Cell]:
     """All combinations, in a fixed order."""
-    unknown = [c for c in cases if c not in ("a", "b", "c", "d")]
+    unknown = [c for c in cases if c not in CASE_ALPHA]
     if unknown:
         raise InvalidInputError(f"robustness cases must be Table I cases a–d, got {unknown}")
     bad = [o for o in observers if o not in OBSERVER_MODES]

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -11,25 +9,11 @@ from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch, record, watched
-from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import write_json
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.runtime.log import RunLog, write_json
+from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
 from rcmqp.solvers.base import Backend
-
-
-def prepare_out(out: str | Path, option: str = "--out") -> Path:
-    """Create the output directory ``out`` and check that files can be written there, before any
-    simulation runs; raises :class:`~rcmqp.exceptions.InvalidInputError` naming ``option``."""
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=out, suffix=".probe.tmp")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as err:
-        raise InvalidInputError(f"{option} {str(out)!r} is not a writable directory: {err.strerror or err}") from None
-    return out
 
 
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,

@@ -42,16 +42,14 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 from tqdm import tqdm
 
-from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scenario, simulate_case
+from rcmqp.app.experiments import EXPERIMENTS, Realism, base_scenario, case_scenario, simulate_case
 from rcmqp.app.gains import GainSchedule, GainSet, save_gains, save_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError, RcmqpError
 from rcmqp.solvers.observer import DEFAULT_GAIN
 
-SCENARIOS = ("spiral", "insertion", "moving-trocar")
-"""spiral: static trocar at one α (default 0.5); insertion: the static depths of Table I cases a–c
-(α = 0.75, 0.5, 0.25), one study each and a schedule; moving-trocar: case d, the trocar moving
-±0.04 m along z at 0.2 Hz around α (default 0.25)."""
+SCENARIOS = tuple(name for name, e in EXPERIMENTS.items() if e.tune_case is not None)
+"""The tunable experiments: each runs its Table I case's spiral at its default α (several: one study each)."""
 
 SEARCH_SPACE: dict[str, tuple[float, float, bool]] = {
     "kp_rcm": (200.0, 20000.0, True),
@@ -120,8 +118,7 @@ class TuneSettings:
 def scenario_for(settings: TuneSettings, gains: GainSet) -> SpiralScenario:
     """The trial's scenario with ``gains``: the experiments' spiral (tissue on), static or moving trocar."""
     base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **gains.scenario_fields())
-    case = "d" if settings.scenario == "moving-trocar" else "b"
-    return replace(case_scenario(case, base), alpha=settings.alpha)
+    return replace(case_scenario(EXPERIMENTS[settings.scenario].tune_case, base), alpha=settings.alpha)
 
 
 def evaluate(settings: TuneSettings, gains: GainSet, realism: Realism | None = None) -> tuple[tuple[float, ...], dict]:
@@ -394,9 +391,7 @@ def schedule_from(alphas: list[float], gain_sets: list[GainSet]) -> GainSchedule
 
 def default_alphas(scenario: str) -> list[float]:
     """Insertion factors tuned when none are given."""
-    if scenario == "insertion":
-        return [CASE_ALPHA[c] for c in ("c", "b", "a")]
-    return [CASE_ALPHA["d"] if scenario == "moving-trocar" else CASE_ALPHA["b"]]
+    return list(EXPERIMENTS[scenario].tune_alphas)
 
 
 def tune(settings: TuneSettings, alphas: list[float], out: Path, progress: bool = True) -> dict:

@@ -31,10 +31,11 @@ from tqdm import tqdm
 
 from rcmqp.app.platform import platform_stack
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import simulate, write_json
+from rcmqp.app.session import simulate
 from rcmqp.app.trajectory import FixedPoint, Spiral, TrapezoidalProfile
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
+from rcmqp.io import write_json
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.model.catalog import default_tool
 from rcmqp.model.platform import ArmSpec, Platform, placement
@@ -43,7 +44,7 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
-from rcmqp.solvers.registry import create_backend, registered_backends
+from rcmqp.solvers.registry import backends, make_backend
 from rcmqp.tasks import RCM, AxisAlignment, FramePosition, NullSpaceImpedance
 
 TARGETS = {
@@ -244,8 +245,8 @@ def summary(times: StepTimes, reference_tau: np.ndarray | None) -> dict:
 
 
 def qp_backends() -> dict[str, Callable[..., Backend]]:
-    """Factories ``options -> Backend`` of every QP backend of the registry, by its registered name."""
-    return {name: factory for name, factory in registered_backends().items() if name.startswith("qp-")}
+    """Factories ``options -> Backend`` of every QP backend of the registry, by its table name."""
+    return {name: e.build for name, e in backends().items() if e.qp}
 
 
 def limit_options(variant: str, limits: JointLimits, active_scale: float) -> dict:
@@ -549,7 +550,7 @@ def stack_rows(settings: BenchSettings, scenario: SpiralScenario, states: States
             try:
                 passes = []
                 for k in range(settings.passes):
-                    ctrl = Controller(robot, make_stack(robot), create_backend(name))
+                    ctrl = Controller(robot, make_stack(robot), make_backend(name))
                     ctrl.reset(scenario.q0)
                     passes.append(time_steps(ctrl, states, f"{label}: {name} ({k + 1}/{settings.passes})",
                                              settings.progress))

@@ -1,27 +1,15 @@
-"""``rcmqp run insertion | moving-trocar | flange-push | nullspace-push`` and ``rcmqp table``."""
+"""``rcmqp run NAME`` (every experiment of the registry) and ``rcmqp table``: options, setup, report."""
 
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable
 from dataclasses import replace
-from pathlib import Path
 
-from rcmqp.app.experiments import (
-    Realism,
-    mm_list,
-    run_flange_push,
-    run_insertion,
-    run_moving_trocar,
-    run_nullspace_push,
-    run_table,
-)
-from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import prepare_out
-from rcmqp.cli.options import GIVEN_ONLY, scenario_from, tuned_observer_gain, watch_from
+from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Realism, Setup
+from rcmqp.cli.options import GIVEN_ONLY, backend_choice, scenario_from, tuned_observer_gain, watch_from
 from rcmqp.cli.status import stop_exit_code
-from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import prepare_out
 from rcmqp.sim.sensing import Sensing
 from rcmqp.solvers.observer import DEFAULT_GAIN
 
@@ -63,10 +51,6 @@ def realism_from(args: argparse.Namespace) -> Realism:
     )
 
 
-def _base_from(args: argparse.Namespace) -> SpiralScenario:
-    return scenario_from(args)
-
-
 def _observer_gain(args: argparse.Namespace) -> float | None:
     """A gain file's observer gain, else --observer-gain with --with-observer, else None."""
     tuned = tuned_observer_gain(args)
@@ -75,53 +59,28 @@ def _observer_gain(args: argparse.Namespace) -> float | None:
     return args.observer_gain if args.with_observer else None
 
 
-def _refuse(args: argparse.Namespace, names: list[str], what: str) -> None:
-    given = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) is not None]
-    if given:
-        raise InvalidInputError(f"{what} does not take {', '.join(given)}")
+def setup_from(args: argparse.Namespace, name: str) -> Setup:
+    """The :class:`Setup` of experiment ``name`` from the command line, its output folder checked first."""
+    from rcmqp.cli.platform import platform_options
+
+    given = {n: getattr(args, n) for n in GIVEN_ONLY if getattr(args, n) is not None}
+    EXPERIMENTS[name].check_given(given)
+    base = scenario_from(args)
+    backend = backend_choice(args) if "controller" in args else BackendChoice()
+    options = platform_options(args) if name == "platform" else {}
+    return Setup(
+        base=base, out=prepare_out(args.out), realism=realism_from(args), backend=backend,
+        compensation=_observer_gain(args), observer_gain=args.observer_gain, push_force=args.push_force, given=given,
+        options=options, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
+    )
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    """``rcmqp run NAME`` for the experiment names. Scenario options the user gave are used:
-    ``--alpha`` runs only that insertion (insertion, flange-push, nullspace-push);
-    ``--trocar-amplitude`` / ``--trocar-frequency`` replace the trocar motion (moving-trocar, and
-    a moving trocar in the push experiments); options an experiment cannot use are refused."""
-    base, realism = _base_from(args), realism_from(args)
-    out = prepare_out(args.out)
-    progress = not args.no_progress
-    gain = _observer_gain(args)
-    watch = watch_from(args)
-    if args.scenario == "insertion":
-        _refuse(args, ["trocar_amplitude", "trocar_frequency"], "rcmqp run insertion (static trocar, cases a–c)")
-        results = run_insertion(base, realism, out, progress, gain, args.alpha, watch=watch)
-    elif args.scenario == "moving-trocar":
-        _refuse(args, ["alpha"], "rcmqp run moving-trocar (case d, α = 0.25)")
-        results = run_moving_trocar(base, realism, out, progress, gain, args.trocar_amplitude, args.trocar_frequency,
-                                    watch=watch)
-    elif args.scenario == "flange-push":
-        results = run_flange_push(base, realism, out, progress, args.observer_gain, args.push_force or 8.0, watch=watch)
-    else:
-        results = run_nullspace_push(base, realism, out, progress, args.push_force or 6.0, watch=watch)
-    summary = {k: {"tip_error_mean_abs_mm": mm_list(r.metrics["tip_error_mean_abs_m"]),
-                   "rcm_residual_mean_abs_mm": mm_list(r.metrics["rcm_residual_mean_abs_m"]),
-                   "rcm_residual_max_abs_mm": round(r.metrics["rcm_residual_max_abs_m"] * 1e3, 4)}
-               for k, r in results.items()}
-    print(json.dumps(summary, indent=1))
-    print(f"wrote {out}/summary.md, summary.json, comparison.png and one directory per run")
-    return stop_exit_code({k: r.metrics for k, r in results.items()})
-
-
-def cmd_table(args: argparse.Namespace) -> int:
-    """``rcmqp table --out DIR``: the paper's cases, so α and the trocar motion are not options."""
-    _refuse(args, list(GIVEN_ONLY), "rcmqp table (the paper's cases a–d)")
-    base, realism = _base_from(args), realism_from(args)
-    prepare_out(args.out)
-    gain = _observer_gain(args)
-    table, data = run_table(base, realism, args.out, not args.no_progress, gain)
-    print(table)
-    print(f"wrote {Path(args.out) / 'table.md'} and table.json")
-    return stop_exit_code({k: {"stop_reason": c.get("stop_reason"), "stop_step": c.get("stop_step")}
-                           for k, c in data["cases"].items()})
+    """Run the experiment the command names, print its report; exit 3 if the safety layer stopped a run."""
+    name = getattr(args, "scenario", "table")
+    outcome = EXPERIMENTS[name](setup_from(args, name))
+    print(outcome.report)
+    return stop_exit_code(outcome.runs)
 
 
 def add_table_command(sub, add_scenario_options: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -130,5 +89,5 @@ def add_table_command(sub, add_scenario_options: Callable[[argparse.ArgumentPars
     table.add_argument("--out", required=True, help="output directory")
     add_scenario_options(table)
     add_experiment_options(table)
-    table.set_defaults(func=cmd_table)
+    table.set_defaults(func=cmd_experiment)
 

@@ -1,4 +1,4 @@
-"""Options shared by the commands: the spiral scenario and the controller / backend choice."""
+"""Options shared by the commands: the spiral scenario, the controller / backend choice, watching."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from rcmqp.app.controllers import CONTROLLERS
+from rcmqp.app.experiments import BackendChoice
 from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
@@ -14,6 +14,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
+from rcmqp.solvers.registry import CONTROLLERS, entry
 
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
@@ -76,10 +77,27 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=CONTROLLERS, default="P", help="P (proposed), Z, UK or UK-original")
     p.add_argument("--backend", choices=["closed-form", "compiled", "qp"], default="closed-form",
                    help="closed form, the same compiled with casadi (P only), or a QP (P only)")
-    p.add_argument("--solver", default=None, help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>")
+    p.add_argument("--solver", default=None,
+                   help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>, compiled:<plugin>")
     p.add_argument("--torque-limit-scale", type=float, default=None,
                    help="scale the FR3 torque limits (QP: constraints; closed forms: clipping)")
 
+
+def backend_choice(args: argparse.Namespace) -> BackendChoice:
+    """The backend of --controller, --backend and --solver (checked against the registry) and --torque-limit-scale."""
+    controller, backend, solver = args.controller, args.backend, args.solver
+    if backend == "qp":
+        if controller != "P":
+            raise InvalidInputError(f"controller {controller} has no QP form; use --backend closed-form")
+        name, solver = "qp", solver or "proxsuite"
+    elif solver is not None:
+        raise InvalidInputError("--solver applies to --backend qp only")
+    elif backend == "compiled" and controller != "P":
+        raise InvalidInputError(f"controller {controller} has no compiled form; use --backend closed-form")
+    else:
+        name = "compiled" if backend == "compiled" else controller
+    entry(name, solver)  # an unknown solver is named before any work
+    return BackendChoice(name, solver, args.torque_limit_scale)
 
 
 def add_watch_options(p: argparse.ArgumentParser) -> None:

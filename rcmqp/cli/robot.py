@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rcmqp.app.controllers import check_holds_gravity, make_controller_backend
-from rcmqp.app.session import prepare_out
-from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
+from rcmqp.app.experiments import check_holds_gravity
+from rcmqp.cli.options import add_controller_options, add_scenario_options, backend_choice, scenario_from
 from rcmqp.cli.status import SAFETY_STOP_EXIT
 from rcmqp.exceptions import RcmqpError
+from rcmqp.io import prepare_out
 
 
 def add_robot_command(sub) -> None:
@@ -45,9 +45,8 @@ def add_robot_command(sub) -> None:
             raise RcmqpError(f"the robot adapter drives a Franka FR3 (--robot panda), not {scenario.robot_name!r}; "
                              "use --dry-run for other arms")
         robot = scenario.robot()
-        backend, residual = make_controller_backend(
-            args.controller, args.backend, args.solver, robot, args.torque_limit_scale
-        )
+        choice = backend_choice(args)
+        backend, residual = choice.build(robot), choice.residual
         scenario = replace(scenario, residual=residual)
         if args.out is not None:
             prepare_out(args.out)

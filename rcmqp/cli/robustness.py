@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 from rcmqp.app import robustness
-from rcmqp.app.session import prepare_out
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import prepare_out
 
 
 def _floats(text: str, option: str) -> list[float]:

@@ -1,19 +1,37 @@
-"""Backends: the closed-form P-law, QP formulations and the paper's baselines."""
+"""Backends: the closed-form P-law, the paper's baselines, QP backends, wrappers, and the registry."""
 
-from rcmqp.solvers.base import Backend
-from rcmqp.solvers.baselines.udwadia_kalaba import UdwadiaKalaba as UdwadiaKalaba
-from rcmqp.solvers.baselines.z_approach import ZApproach as ZApproach
-from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.qp.backend import QPBackend
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
-from rcmqp.solvers.registry import available_solvers, make_backend
+from __future__ import annotations
 
-__all__ = [
-    "Backend",
-    "ClosedForm",
-    "QPBackend",
-    "QPFormulation",
-    "QPSettings",
-    "available_solvers",
-    "make_backend",
+import importlib
+
+from rcmqp.solvers.base import Backend, BackendWrapper, Capabilities
+from rcmqp.solvers.registry import (
+    ALIASES,
+    CLASSES,
+    CONTROLLERS,
+    available_solvers,
+    backend_name,
+    backends,
+    entry,
+    make_backend,
+)
+
+_LAZY = {
+    **CLASSES,
+    "QPFormulation": "rcmqp.solvers.qp.formulation",
+    "QPSettings": "rcmqp.solvers.qp.formulation",
+    "ObservedBackend": "rcmqp.solvers.observer",
+    "Clipped": "rcmqp.solvers.wrappers",
+}
+"""Exported names imported on first use (a solver package is loaded only when its backend is)."""
+
+__all__ = [  # the _LAZY names resolve through __getattr__
+    "ALIASES", "CONTROLLERS", "Backend", "BackendWrapper", "Capabilities", "available_solvers", "backend_name",
+    "backends", "entry", "make_backend", *_LAZY,
 ]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'rcmqp.solvers' has no attribute {name!r}")

@@ -1,99 +1,143 @@
-"""Backends by name: ``make_backend("qp", solver="daqp")`` and friends."""
+"""Every backend by name: one table (closed forms, baselines, ``qp-<solver>``), its aliases, one factory."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import importlib
+import importlib.util
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
-from rcmqp.solvers.closed_form import ClosedForm
+
+CLASSES: dict[str, str] = {
+    "ClosedForm": "rcmqp.solvers.closed_form",
+    "CompiledClosedForm": "rcmqp.solvers.compiled.closed_form",
+    "ZApproach": "rcmqp.solvers.baselines.z_approach",
+    "UdwadiaKalaba": "rcmqp.solvers.baselines.udwadia_kalaba",
+    "QPBackend": "rcmqp.solvers.qp.backend",
+    "ProxsuiteBackend": "rcmqp.solvers.qp.proxsuite_backend",
+    "OsqpBackend": "rcmqp.solvers.qp.osqp_backend",
+    "ClarabelBackend": "rcmqp.solvers.qp.clarabel_backend",
+    "QpsolversBackend": "rcmqp.solvers.qp.qpsolvers_backend",
+    "CasadiBackend": "rcmqp.solvers.qp.casadi_backend",
+    "CompiledQP": "rcmqp.solvers.compiled.qp",
+}
+"""Class name -> module of every backend class (``rcmqp.solvers`` exports them by these names)."""
+
+QP_ADAPTERS: dict[str, str] = {
+    "proxsuite": "ProxsuiteBackend",
+    "osqp": "OsqpBackend",
+    "clarabel": "ClarabelBackend",
+}
+"""Solver (its Python package) -> adapter class; other solvers run through qpsolvers or casadi."""
+
+ALIASES: dict[str, str] = {
+    "P": "closed-form", "Z": "z-approach", "UK": "udwadia-kalaba", "UK-original": "udwadia-kalaba-original",
+    "compiled": "closed-form-compiled", "compiled:closed-form": "closed-form-compiled", "proxsuite": "qp-proxsuite",
+}
+"""Other spellings of table names: the paper's controllers P, Z, UK and the CLI's ``--backend compiled``."""
+
+CONTROLLERS = ("P", "Z", "UK", "UK-original")
+_ALIAS = {k.lower(): v for k, v in ALIASES.items()}
+"""The paper's controllers (aliases above): the projected law, the Z and the Udwadia–Kalaba baselines."""
+
+
+def backend_class(name: str) -> type[Backend]:
+    """The class called ``name`` in :data:`CLASSES` (imported on first use)."""
+    return getattr(importlib.import_module(CLASSES[name]), name)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A row of the table: the class and its fixed arguments, the RCM residual its law needs
+    ("2d" or "3d"), and whether it is a QP (limits are constraints; else they clip its torque)."""
+
+    cls: str
+    args: tuple = ()
+    kwargs: dict = field(default_factory=dict)
+    residual: str = "2d"
+    qp: bool = False
+
+    def build(self, limits: JointLimits | Sequence[Limit] | None = None, **options) -> Backend:
+        backend = backend_class(self.cls)(*self.args, **self.kwargs, **({"limits": limits} if self.qp else {}),
+                                          **options)
+        if limits is not None and not self.qp:
+            from rcmqp.solvers.wrappers import Clipped
+
+            if not isinstance(limits, JointLimits):
+                raise InvalidInputError(f"backend {backend.name!r} clips to a JointLimits' tau_max, got {limits!r}")
+            backend = Clipped(backend, limits.tau_max)
+        return backend
+
+
+CLOSED_FORMS: dict[str, Entry] = {
+    "closed-form": Entry("ClosedForm"),
+    "closed-form-compiled": Entry("CompiledClosedForm"),
+    "z-approach": Entry("ZApproach"),
+    "udwadia-kalaba": Entry("UdwadiaKalaba", residual="3d"),
+    "udwadia-kalaba-original": Entry("UdwadiaKalaba", kwargs={"original": True}, residual="3d"),
+}
 
 
 def available_solvers() -> dict[str, list[str]]:
-    """Solvers usable on this machine, per backend family."""
+    """QP solvers usable on this machine: own adapters, qpsolvers' and casadi's conic plugins."""
     from rcmqp.solvers.qp.casadi_backend import installed_plugins
     from rcmqp.solvers.qp.qpsolvers_backend import installed_solvers
 
-    return {"proxsuite": ["proxsuite"], "qpsolvers": installed_solvers(), "casadi": installed_plugins()}
+    adapters = [s for s in QP_ADAPTERS if importlib.util.find_spec(s) is not None]
+    return {"adapters": adapters, "qpsolvers": installed_solvers(), "casadi": installed_plugins()}
 
 
-def _solver_list() -> str:
-    s = available_solvers()
-    return ", ".join(["proxsuite"] + s["qpsolvers"] + [f"casadi:{p}" for p in s["casadi"]])
-
-
-def _qp_factory(family: str, solver: str | None = None) -> Callable[..., Backend]:
-    def make(limits=None, **options) -> Backend:
-        if family == "proxsuite":
-            from rcmqp.solvers.qp.proxsuite_backend import ProxsuiteBackend
-
-            return ProxsuiteBackend(limits=limits, **options)
-        if family == "qpsolvers":
-            from rcmqp.solvers.qp.qpsolvers_backend import QpsolversBackend
-
-            return QpsolversBackend(solver, limits=limits, **options)
-        if family == "osqp":
-            from rcmqp.solvers.qp.osqp_backend import OsqpBackend
-
-            return OsqpBackend(limits=limits, **options)
-        if family == "clarabel":
-            from rcmqp.solvers.qp.clarabel_backend import ClarabelBackend
-
-            return ClarabelBackend(limits=limits, **options)
-        if family == "casadi":
-            from rcmqp.solvers.qp.casadi_backend import CasadiBackend
-
-            return CasadiBackend(solver, limits=limits, **options)
-        from rcmqp.solvers.compiled.qp import CompiledQP
-
-        return CompiledQP(solver, limits=limits, **options)
-
-    return make
-
-
-def _closed_forms() -> dict[str, Callable[..., Backend]]:
-    from rcmqp.solvers.baselines.udwadia_kalaba import UdwadiaKalaba
-    from rcmqp.solvers.baselines.z_approach import ZApproach
-    from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
-
-    return {
-        "closed-form": ClosedForm,
-        "closed-form-compiled": CompiledClosedForm,
-        "z-approach": ZApproach,
-        "udwadia-kalaba": UdwadiaKalaba,
-        "udwadia-kalaba-original": lambda **options: UdwadiaKalaba(original=True, **options),
-    }
-
-
-def registered_backends() -> dict[str, Callable[..., Backend]]:
-    """Every backend usable on this machine, keyed by its ``Backend.name``: the closed forms and
-    baselines, then the QPs ("qp-proxsuite", "qp-<qpsolvers solver>", "qp-casadi-<plugin>",
-    "qp-compiled-<plugin>"). Each value builds the backend; QP factories take ``limits=`` and the
-    :class:`~rcmqp.solvers.qp.formulation.QPSettings` keywords."""
+def backends() -> dict[str, Entry]:
+    """The table: every backend usable on this machine by its ``Backend.name``."""
     from rcmqp.solvers.compiled.qp import PLUGINS
 
     solvers = available_solvers()
-    out = _closed_forms()
-    out["qp-proxsuite"] = _qp_factory("proxsuite")
-    persistent = ("osqp", "clarabel")  # adapters of their own, kept across steps
-    out |= {f"qp-{s}": _qp_factory(s if s in persistent else "qpsolvers", s) for s in solvers["qpsolvers"]}
-    out |= {f"qp-casadi-{p}": _qp_factory("casadi", p) for p in solvers["casadi"]}
-    out |= {f"qp-compiled-{p}": _qp_factory("compiled", p) for p in PLUGINS if p in solvers["casadi"]}
-    return out
+    table = dict(CLOSED_FORMS)
+    table |= {f"qp-{s}": Entry(QP_ADAPTERS[s], qp=True) for s in solvers["adapters"]}
+    table |= {f"qp-{s}": Entry("QpsolversBackend", (s,), qp=True) for s in solvers["qpsolvers"] if s not in table}
+    table |= {f"qp-casadi-{p}": Entry("CasadiBackend", (p,), qp=True) for p in solvers["casadi"]}
+    table |= {f"qp-compiled-{p}": Entry("CompiledQP", (p,), qp=True) for p in PLUGINS if p in solvers["casadi"]}
+    return table
 
 
-def create_backend(name: str, **options) -> Backend:
-    """The backend registered as ``name`` (see :func:`registered_backends`), built with ``options``;
-    an unknown name or option raises :class:`~rcmqp.exceptions.InvalidInputError` naming it."""
-    registry = registered_backends()
-    if name not in registry:
-        raise InvalidInputError(f"unknown backend {name!r}; registered: {', '.join(registry)}")
-    try:
-        return registry[name](**options)
-    except TypeError as err:  # a keyword the backend's constructor does not take
-        raise InvalidInputError(f"backend {name!r}: unsupported option(s) {sorted(options)} ({err})") from None
+def _solver_list() -> str:
+    return ", ".join(name.removeprefix("qp-").replace("-", ":", 1) if name.startswith(("qp-casadi", "qp-compiled"))
+                     else name.removeprefix("qp-") for name, e in backends().items() if e.qp)
+
+
+def backend_name(name: str, solver: str | None = None) -> str:
+    """The table name of a spelling: an alias (P, Z, UK, compiled, ...), "compiled:<name>", or
+    "qp" / "casadi" with ``solver`` ("daqp", "casadi:qpoases", "compiled:daqp")."""
+    key = name.lower().replace("_", "-")
+    key = _ALIAS.get(key, key)
+    if key in ("qp", "casadi"):
+        if solver is None:
+            raise InvalidInputError(f"backend {name!r} needs a solver; available: {_solver_list()}")
+        s = solver.lower().replace("_", "-")
+        return f"qp-casadi-{s}" if key == "casadi" else backend_name(s if ":" in s else f"qp-{s}")
+    if solver is not None:
+        raise InvalidInputError(f"backend {name!r} takes no solver (got {solver!r}); solvers go with backend 'qp'")
+    if key.startswith(("compiled:", "compiled-")):
+        inner = key[len("compiled:"):]
+        return f"qp-compiled-{inner.removeprefix('qp-')}"
+    if key.startswith(("casadi:", "casadi-")):
+        return f"qp-casadi-{key[len('casadi:'):]}"
+    return key
+
+
+def entry(name: str, solver: str | None = None) -> Entry:
+    """The table's entry of a spelling (see :func:`backend_name`); unknown names list the table."""
+    key = backend_name(name, solver)
+    table = backends()
+    if key not in table:
+        what = f"solver {solver!r}; available: {_solver_list()}" if solver else \
+            f"backend {name!r}; registered: {', '.join(table)} (aliases {', '.join(ALIASES)})"
+        raise InvalidInputError(f"unknown {what}")
+    return table[key]
 
 
 def make_backend(
@@ -104,53 +148,18 @@ def make_backend(
     torque_limit_scale: float | None = None,
     **options,
 ) -> Backend:
-    """A backend by registered name (:func:`registered_backends`, e.g. "closed-form",
-    "qp-proxsuite", "qp-daqp", "qp-compiled-daqp") or as "qp" with solver= "proxsuite", a
-    qpsolvers name, "casadi:<plugin>" or "compiled:<plugin>". limits: a
-    :class:`JointLimits` (all four limit kinds) or a list of :mod:`rcmqp.limits` objects; default
-    ``robot.limits`` (or, without a robot, the stack's limits or the robot the controller binds);
-    torque_limit_scale multiplies tau_max of a :class:`JointLimits`. Other keywords go to the
-    backend (mode, dt, eps_abs, max_iter, solver_options, ...; see :class:`~rcmqp.solvers.qp.formulation.QPSettings`).
-    """
-    return _make(name, solver, robot, limits, torque_limit_scale, options)
+    """The backend ``name`` (any spelling of :func:`backend_name`) built with ``options``.
 
-
-def _make(name: str, solver: str | None, robot, limits: JointLimits | None, torque_limit_scale: float | None,
-          options: dict) -> Backend:
-    key = name.lower().replace("_", "-")
-    if key in _closed_forms():
-        if solver is not None or options:
-            raise InvalidInputError(f"the {key} backend takes no solver or options")
-        return create_backend(key)
-    if limits is None and robot is not None:
+    limits (default ``robot.limits`` for a QP) are QP constraints, or clip a closed form's torque;
+    torque_limit_scale multiplies their tau_max (the only place it is applied)."""
+    chosen = entry(name, solver)
+    if limits is None and robot is not None and (chosen.qp or torque_limit_scale is not None):
         limits = robot.limits
     if torque_limit_scale is not None:
         if not isinstance(limits, JointLimits):
             raise InvalidInputError("torque_limit_scale needs limits= (a JointLimits) or robot=")
         limits = limits.scaled_torque(torque_limit_scale)
-    return create_backend(registry_name(key, solver), limits=limits, **options)
-
-
-def registry_name(family: str, solver: str | None = None) -> str:
-    """The registered name of a QP family and solver: ("qp", "daqp") -> "qp-daqp", ("qp",
-    "casadi:qpoases") -> "qp-casadi-qpoases", ("qp", "compiled:daqp") -> "qp-compiled-daqp",
-    ("qp", "proxsuite") -> "qp-proxsuite"; the families "proxsuite", "qpsolvers", "casadi" and
-    "compiled-qp" with solver= likewise; a registered name passes through."""
-    if family.startswith("qp-") or family in _closed_forms():
-        return family
-    families = {"proxsuite": "qp-proxsuite", "qpsolvers": "qp-{}", "casadi": "qp-casadi-{}",
-                "compiled-qp": "qp-compiled-{}"}
-    defaults = {"qpsolvers": "daqp", "casadi": "qpoases", "compiled-qp": "daqp"}
-    if family in families:
-        if family == "proxsuite" and solver not in (None, "proxsuite"):
-            raise InvalidInputError(f"backend 'proxsuite' has no solver choice (got {solver!r})")
-        return families[family].format(solver or defaults.get(family, ""))
-    if family != "qp":
-        raise InvalidInputError(f"unknown backend {family!r}; registered: {', '.join(registered_backends())}")
-    if solver is None:
-        raise InvalidInputError(f"backend 'qp' needs solver=; available: {_solver_list()}")
-    solver = solver.lower()
-    for prefix in ("compiled", "casadi"):
-        if solver.startswith((f"{prefix}:", f"{prefix}-")):
-            return f"qp-{prefix}-{solver[len(prefix) + 1:]}"
-    return f"qp-{solver}"
+    try:
+        return chosen.build(limits, **options)
+    except TypeError as err:  # a keyword the backend's constructor does not take
+        raise InvalidInputError(f"backend {name!r}: unsupported option(s) {sorted(options)} ({err})") from None

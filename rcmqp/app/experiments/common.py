@@ -1,17 +1,4 @@
-"""The paper's Sec. IV experiments as MuJoCo scenarios, with the realism that makes them meaningful.
-
-Cases (Table I): a/b/c — static trocar at insertion factor α = 0.75/0.50/0.25; d — α = 0.25 with
-the trocar moving along z (0.2 Hz, ±0.04 m), ṗ_c and p̈_c fed to the RCM task (and, for
-comparison, without that feed-forward). Interaction (Fig. 6): a push at the flange with and
-without the momentum observer's compensation, and a push–pull on link 2 taken up by the
-null-space compliance (K_n,P = 5 N m/rad).
-
-Realism (:class:`Realism`, each part switchable; defaults below): joint friction and rotor
-armature in the simulated arm only, a controller model with scaled masses, and the sensing
-effects of :mod:`rcmqp.sim.sensing` (encoder noise, estimated velocity, one period of command
-delay, torque-rate limit). Errors are those the controller sees (from the measured state), as
-the paper reconstructs them from the robot state.
-"""
+"""What the experiments share: realism, force profiles, one simulated case, its outputs and Table I."""
 
 from __future__ import annotations
 
@@ -25,8 +12,9 @@ import numpy as np
 from rcmqp.app.plots import plot_run
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import metrics_table, run_simulation, write_json
+from rcmqp.app.session import metrics_table, run_simulation
 from rcmqp.app.watch import Watch, record
+from rcmqp.io import write_json
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot
 from rcmqp.sim.scene import JointRealism
@@ -35,9 +23,6 @@ from rcmqp.sim.simulation import ExternalForce
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.observer import DEFAULT_GAIN, ObservedBackend, state_gain_for_noise
-
-EXPERIMENTS = ("insertion", "moving-trocar", "flange-push", "nullspace-push")
-"""Scenario names of ``rcmqp run``."""
 
 FR3_JOINTS = JointRealism(
     viscous=0.03,
@@ -156,17 +141,6 @@ class BodyPush:
         mujoco.mj_applyFT(model, data, f, np.zeros(3), data.xpos[at].copy(), body, data.qfrc_applied)
 
 
-def flange_push(force: float = 8.0) -> BodyPush:
-    """The flange push: a sin² bump of ``force`` [N] along +x at 5–8 s, then along −y at 11–14 s."""
-    return BodyPush("panda_link8", Pulses(((5.0, 3.0, (force, 0.0, 0.0)), (11.0, 3.0, (0.0, -force, 0.0)))))
-
-
-def link2_push_pull(force: float = 6.0) -> BodyPush:
-    """Push–pull on link 2 at the elbow (the origin of link 3), ``force`` [N] along x and y at
-    0.25 Hz from 3 to 17 s."""
-    return BodyPush("panda_link2", PushPull((force, force, 0.0), 0.25, 3.0, 17.0), at_body="panda_link3")
-
-
 # --- running -------------------------------------------------------------------------------------
 
 
@@ -267,15 +241,6 @@ def case_scenario(case: str, base: SpiralScenario, feed_forward: bool = True) ->
                    trocar_feed_forward=feed_forward)
 
 
-def insertion_cases(alpha: float | None = None) -> dict[str, float]:
-    """Run name → α of the insertion experiment: cases a–c, or the one α the user gave (named by
-    its Table I case if it is one)."""
-    if alpha is None:
-        return {case: CASE_ALPHA[case] for case in ("a", "b", "c")}
-    named = [case for case in ("a", "b", "c") if CASE_ALPHA[case] == alpha]
-    return {named[0] if named else f"alpha{alpha:.2f}": alpha}
-
-
 def case_dir(case: str, alpha: float, suffix: str = "") -> str:
     return f"{case}_alpha{alpha:.2f}{suffix}"
 
@@ -317,123 +282,16 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", data
 
 
-def _comparison_md(results: dict[str, CaseResult], title: str) -> str:
+def comparison_md(results: dict[str, CaseResult], title: str) -> str:
     return f"## {title}\n\n" + metrics_table({k: r.metrics for k, r in results.items()})
 
 
-def _write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "") -> None:
-    md = _comparison_md(results, title) + extra
+def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "") -> None:
+    md = comparison_md(results, title) + extra
     (out / "summary.md").write_text(md)
     write_json(out / "summary.json", {k: r.metrics for k, r in results.items()})
     plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
 
 
-def _case_watch(watch: Watch | None, name: str) -> Watch | None:
+def case_watch(watch: Watch | None, name: str) -> Watch | None:
     return watch.for_case(name) if watch else None
-
-
-def run_insertion(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                  observer_gain: float | None = None, alpha: float | None = None,
-                  watch: Watch | None = None) -> dict[str, CaseResult]:
-    """Cases a–c (α = 0.75, 0.50, 0.25), or only ``alpha``; one subdirectory each, plus summary.md/json."""
-    out = Path(out)
-    results = {}
-    for case, case_alpha in insertion_cases(alpha).items():
-        scenario = replace(base, alpha=case_alpha, trocar_amplitude=0.0)
-        case_watch = _case_watch(watch, case)
-        result = simulate_case(case, scenario, realism, observer_gain, progress=progress, watch=case_watch)
-        write_case(result, out / case_dir(case, scenario.alpha), case_watch, progress)
-        results[case] = result
-    table, _ = table_one(results)
-    _write_summary(out, results, "insertion depth (cases a–c)", "\n" + table)
-    return results
-
-
-def run_moving_trocar(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                      observer_gain: float | None = None, amplitude: float | None = None,
-                      frequency: float | None = None, watch: Watch | None = None) -> dict[str, CaseResult]:
-    """Case d with the ṗ_c, p̈_c feed-forward and, for comparison, without it. ``amplitude`` [m] /
-    ``frequency`` [Hz] replace case d's trocar motion (the runs are then named "moving", not "d")."""
-    out = Path(out)
-    results = {}
-    amplitude = TROCAR_AMPLITUDE if amplitude is None else amplitude
-    frequency = TROCAR_FREQUENCY if frequency is None else frequency
-    name = "d" if (amplitude, frequency) == (TROCAR_AMPLITUDE, TROCAR_FREQUENCY) else "moving"
-    for key, ff in ((name, True), (f"{name}_no_feedforward", False)):
-        scenario = replace(case_scenario("d", base, feed_forward=ff), trocar_amplitude=amplitude,
-                           trocar_frequency=frequency)
-        case_watch = _case_watch(watch, key)
-        result = simulate_case(key, scenario, realism, observer_gain, progress=progress, watch=case_watch)
-        write_case(result, out / case_dir(name, scenario.alpha, "" if ff else "_no_feedforward"), case_watch,
-                   progress)
-        results[key] = result
-    table, _ = table_one(results)
-    _write_summary(out, results, "moving trocar (case d), with and without ṗ_c, p̈_c feed-forward", "\n" + table)
-    return results
-
-
-def run_flange_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                    observer_gain: float = DEFAULT_GAIN, force: float = 8.0, watch: Watch | None = None,
-                    ) -> dict[str, CaseResult]:
-    """``base`` (the spiral at α = 0.5, static trocar, unless the caller set others) with a push
-    at the flange, without and with observer compensation."""
-    out = Path(out)
-    scenario = base
-    results = {}
-    for key, gain in (("without_observer", None), ("with_observer", observer_gain)):
-        case_watch = _case_watch(watch, key)
-        result = simulate_case(key, scenario, realism, gain, [flange_push(force)], progress=progress, watch=case_watch)
-        write_case(result, out / key, case_watch, progress)
-        results[key] = result
-    _write_summary(out, results, f"flange push ({force} N peak), without / with observer K_O={observer_gain} 1/s")
-    return results
-
-
-def run_nullspace_push(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-                       force: float = 6.0, watch: Watch | None = None) -> dict[str, CaseResult]:
-    """``base`` (the spiral at α = 0.5, static trocar, unless the caller set others) with
-    K_n,P = 5 N m/rad, without and with a push–pull on link 2."""
-    out = Path(out)
-    scenario = replace(base, kp_null=5.0)
-    results = {}
-    for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force)])):
-        case_watch = _case_watch(watch, key)
-        result = simulate_case(key, scenario, realism, None, pushes, progress=progress, watch=case_watch)
-        q = result.arrays["q"]
-        result.metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist()
-        write_case(result, out / key, case_watch, progress)
-        results[key] = result
-    extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
-        f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()
-    )
-    _write_summary(out, results, f"null-space push–pull on link 2 ({force} N), K_n,P = 5 N m/rad", extra)
-    return results
-
-
-def run_table(base: SpiralScenario, realism: Realism, out: str | Path, progress: bool = True,
-              observer_gain: float | None = None) -> tuple[str, dict]:
-    """Cases a–d (and d without feed-forward, as an extra row); writes table.md and table.json."""
-    out = Path(out)
-    results: dict[str, CaseResult] = {}
-    for case in ("a", "b", "c", "d"):
-        scenario = case_scenario(case, base)
-        results[case] = simulate_case(case, scenario, realism, observer_gain, progress=progress)
-        write_case(results[case], out / case_dir(case, scenario.alpha))
-    scenario = case_scenario("d", base, feed_forward=False)
-    results["d_no_feedforward"] = simulate_case("d_no_feedforward", scenario, realism, observer_gain,
-                                                progress=progress)
-    write_case(results["d_no_feedforward"], out / case_dir("d", scenario.alpha, "_no_feedforward"))
-    table, data = table_one(results)
-    data.update(realism=realism.describe(), duration_s=base.duration, observer_gain=observer_gain,
-                tissue={"stiffness_n_m": base.tissue_stiffness, "damping_n_s_m": base.tissue_damping})
-    header = (f"# Table I — simulation (MuJoCo, realism {'on' if realism.active else 'off'}, "
-              f"T = {base.duration} s) vs the paper's FR3 hardware\n\nUnits 1e-3 m, mean absolute value.\n\n")
-    (out / "table.md").write_text(header + table + "\n" + _comparison_md(results, "all metrics"))
-    write_json(out / "table.json", data)
-    plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", "Table I cases")
-    return table, data
-
-
-# --- command line (hooked into rcmqp.cli.main) --------------------------------------------------------
-
-

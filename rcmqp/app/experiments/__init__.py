@@ -1,0 +1,56 @@
+"""The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
+
+from rcmqp.app.experiments import flange_push, insertion, moving_trocar, nullspace_push, platform, spiral, table
+from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup, check_holds_gravity
+from rcmqp.app.experiments.common import (
+    CASE_ALPHA,
+    FR3_JOINTS,
+    PAPER_TABLE_I,
+    TROCAR_AMPLITUDE,
+    TROCAR_FREQUENCY,
+    BodyPush,
+    CaseResult,
+    Pulses,
+    PushPull,
+    Realism,
+    base_scenario,
+    case_scenario,
+    simulate_case,
+    table_one,
+    write_case,
+)
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    spiral.EXPERIMENT,
+    insertion.EXPERIMENT,
+    moving_trocar.EXPERIMENT,
+    flange_push.EXPERIMENT,
+    nullspace_push.EXPERIMENT,
+    platform.EXPERIMENT,
+    table.EXPERIMENT,
+)}
+"""Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
+
+__all__ = [
+    "CASE_ALPHA",
+    "EXPERIMENTS",
+    "FR3_JOINTS",
+    "PAPER_TABLE_I",
+    "TROCAR_AMPLITUDE",
+    "TROCAR_FREQUENCY",
+    "BackendChoice",
+    "BodyPush",
+    "CaseResult",
+    "Experiment",
+    "Outcome",
+    "Pulses",
+    "PushPull",
+    "Realism",
+    "Setup",
+    "base_scenario",
+    "case_scenario",
+    "check_holds_gravity",
+    "simulate_case",
+    "table_one",
+    "write_case",
+]

@@ -1,0 +1,31 @@
+"""``rcmqp run flange-push``: a push at the flange, without and with the momentum observer's compensation."""
+
+from __future__ import annotations
+
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
+from rcmqp.app.experiments.common import BodyPush, Pulses, case_watch, simulate_case, write_case, write_summary
+
+DEFAULT_FORCE = 8.0
+"""Peak push [N]."""
+
+
+def flange_push(force: float = DEFAULT_FORCE) -> BodyPush:
+    """A sin² bump of ``force`` [N] along +x at 5–8 s, then along −y at 11–14 s."""
+    return BodyPush("panda_link8", Pulses(((5.0, 3.0, (force, 0.0, 0.0)), (11.0, 3.0, (0.0, -force, 0.0)))))
+
+
+def run(setup: Setup) -> Outcome:
+    force = DEFAULT_FORCE if setup.push_force is None else setup.push_force
+    results = {}
+    for key, gain in (("without_observer", None), ("with_observer", setup.observer_gain)):
+        watch = case_watch(setup.watch, key)
+        result = simulate_case(key, setup.base, setup.realism, gain, [flange_push(force)], progress=setup.progress,
+                               watch=watch)
+        write_case(result, setup.out / key, watch, setup.progress)
+        results[key] = result
+    write_summary(setup.out, results,
+                  f"flange push ({force} N peak), without / with observer K_O={setup.observer_gain} 1/s")
+    return case_report(results, setup.out)
+
+
+EXPERIMENT = Experiment("flange-push", "the spiral with a push at the flange", run)

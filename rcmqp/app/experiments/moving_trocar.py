@@ -1,0 +1,41 @@
+"""``rcmqp run moving-trocar``: case d with the trocar's ṗ_c, p̈_c feed-forward and without it."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
+from rcmqp.app.experiments.common import (
+    TROCAR_AMPLITUDE,
+    TROCAR_FREQUENCY,
+    case_dir,
+    case_scenario,
+    case_watch,
+    simulate_case,
+    table_one,
+    write_case,
+    write_summary,
+)
+
+
+def run(setup: Setup) -> Outcome:
+    """A given trocar amplitude [m] / frequency [Hz] replaces case d's (the runs are then named "moving")."""
+    amplitude = setup.given.get("trocar_amplitude", TROCAR_AMPLITUDE)
+    frequency = setup.given.get("trocar_frequency", TROCAR_FREQUENCY)
+    name = "d" if (amplitude, frequency) == (TROCAR_AMPLITUDE, TROCAR_FREQUENCY) else "moving"
+    results = {}
+    for key, ff in ((name, True), (f"{name}_no_feedforward", False)):
+        scenario = replace(case_scenario("d", setup.base, feed_forward=ff), trocar_amplitude=amplitude,
+                           trocar_frequency=frequency)
+        watch = case_watch(setup.watch, key)
+        result = simulate_case(key, scenario, setup.realism, setup.compensation, progress=setup.progress, watch=watch)
+        write_case(result, setup.out / case_dir(name, scenario.alpha, "" if ff else "_no_feedforward"), watch,
+                   setup.progress)
+        results[key] = result
+    write_summary(setup.out, results, "moving trocar (case d), with and without ṗ_c, p̈_c feed-forward",
+                  "\n" + table_one(results)[0])
+    return case_report(results, setup.out)
+
+
+EXPERIMENT = Experiment("moving-trocar", "case d, α = 0.25", run, refuses=("alpha",), tune_case="d",
+                        tune_alphas=(0.25,))

@@ -1,0 +1,46 @@
+"""``rcmqp run nullspace-push``: a push–pull on link 2 taken up by the null-space compliance (K_n,P = 5 N m/rad)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
+from rcmqp.app.experiments.common import (
+    BodyPush,
+    PushPull,
+    case_watch,
+    simulate_case,
+    write_case,
+    write_summary,
+)
+
+DEFAULT_FORCE = 6.0
+"""Peak push [N]."""
+
+
+def link2_push_pull(force: float = DEFAULT_FORCE) -> BodyPush:
+    """``force`` [N] along x and y at the elbow (origin of link 3), 0.25 Hz from 3 to 17 s."""
+    return BodyPush("panda_link2", PushPull((force, force, 0.0), 0.25, 3.0, 17.0), at_body="panda_link3")
+
+
+def run(setup: Setup) -> Outcome:
+    force = DEFAULT_FORCE if setup.push_force is None else setup.push_force
+    scenario = replace(setup.base, kp_null=5.0)
+    results = {}
+    for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force)])):
+        watch = case_watch(setup.watch, key)
+        result = simulate_case(key, scenario, setup.realism, None, pushes, progress=setup.progress, watch=watch)
+        q = result.arrays["q"]
+        result.metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist()
+        write_case(result, setup.out / key, watch, setup.progress)
+        results[key] = result
+    extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
+        f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()
+    )
+    write_summary(setup.out, results, f"null-space push–pull on link 2 ({force} N), K_n,P = 5 N m/rad", extra)
+    return case_report(results, setup.out)
+
+
+EXPERIMENT = Experiment("nullspace-push", "the spiral with a push–pull on link 2", run)
