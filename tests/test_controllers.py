@@ -128,9 +128,9 @@ def test_torque_limit_scale_is_applied_once_on_the_cli_path(tmp_path, monkeypatc
     monkeypatch.setattr(spiral, "run_and_write", spy)
     checked = []
     monkeypatch.setattr(spiral, "check_holds_gravity", lambda robot, tau_max, *a: checked.append(tau_max))
-    assert main(["run", "spiral", *backend, "--torque-limit-scale", "0.3", "--duration", "0.05", "--no-progress",
-                 "--out", str(tmp_path)]) == 0
-    expected = 0.3 * FR3_LIMITS.tau_max
+    assert main(["run", "spiral", *backend, "--torque-limit-scale", "0.5", "--duration", "0.05", "--turns", "0.01",
+                 "--no-progress", "--out", str(tmp_path)]) == 0
+    expected = 0.5 * FR3_LIMITS.tau_max
     box = seen["backend"].tau_max if clipped else seen["backend"].limits.tau_max
     np.testing.assert_allclose(box, expected, rtol=1e-15)
     np.testing.assert_allclose(seen["limits"].tau_max, expected, rtol=1e-15)
