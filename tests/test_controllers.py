@@ -88,6 +88,8 @@ def test_one_registry_keyed_by_backend_name():
     assert {"closed-form", "closed-form-compiled", "qp-proxsuite", "qp-daqp", "qp-compiled-daqp"} <= set(names)
     for name in names:
         assert make_backend(name).name == name
+    assert type(make_backend("qp-osqp")).__name__ == "OsqpBackend"  # an own adapter before qpsolvers' wrapper
+    assert type(make_backend("qp-clarabel")).__name__ == "ClarabelBackend"
     with pytest.raises(InvalidInputError, match="registered: closed-form"):
         make_backend("no-such-backend")
     with pytest.raises(InvalidInputError, match="no_such_option"):
@@ -135,3 +137,25 @@ def test_torque_limit_scale_is_applied_once_on_the_cli_path(tmp_path, monkeypatc
     np.testing.assert_allclose(box, expected, rtol=1e-15)
     np.testing.assert_allclose(seen["limits"].tau_max, expected, rtol=1e-15)
     np.testing.assert_allclose(checked[0], expected, rtol=1e-15)
+
+
+class DaqpAdapter(Backend):
+    """A stand-in adapter: one class, registered by one line of QP_ADAPTERS."""
+
+    name = "qp-daqp"
+
+    def __init__(self, limits=None, **options) -> None:
+        self.limits, self.options = limits, options
+
+    def solve(self, problem: Problem) -> np.ndarray:
+        raise NotImplementedError
+
+
+def test_a_qp_solver_is_added_by_one_registry_line(monkeypatch, robot):
+    from rcmqp.solvers import registry
+
+    monkeypatch.setitem(registry.QP_ADAPTERS, "daqp", f"{__name__}.DaqpAdapter")
+    backend = make_backend("qp", solver="daqp", robot=robot, mode="cascade")
+    assert isinstance(backend, DaqpAdapter) and backend.options == {"mode": "cascade"}
+    assert backend.limits is robot.limits
+    assert backends()["qp-daqp"].qp

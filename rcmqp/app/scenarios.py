@@ -1,9 +1,10 @@
-"""The paper's spiral scenario: trocar placed from the insertion factor α, spiral tip reference."""
+"""Scenarios: what a simulated run builds (:class:`Scenario`), and the paper's spiral (:class:`SpiralScenario`)."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -22,16 +23,26 @@ from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
+
+class Scenario(Protocol):
+    """A simulated setting: control period dt [s], duration [s], steps, and the controller and simulation it builds."""
+
+    dt: float
+    duration: float
+
+    @property
+    def steps(self) -> int: ...
+
+    def build(self, backend: Backend | None = None) -> tuple[Controller, Simulation]: ...
+
+
 REFERENCE_SAMPLES = 160
 """Points of the drawn tip reference path (4 turns: 40 segments per turn)."""
 
 
 def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float, zeta: float = 1.0) -> NullSpaceImpedance:
-    """Null-space impedance with stiffness ``kp`` [N m/rad] and damping 2ζ·sqrt(kp), except on a
-    joint where that damping would make the sampled loop unstable: the controller applies it from
-    the last measured velocity, which overshoots once kd·dt > 2 M_ii (e.g. the xarm7 wrist roll with
-    a thin tool, M_77 ≈ 1.4e-4 kg m²). There kd becomes M_ii(q0)/dt and kp at most (kd/2ζ)². The
-    Panda's gains (kp = 5, ζ = 1, or tuned ones up to kd ≈ 9.8 N m s/rad) are not changed."""
+    """Null-space impedance, stiffness ``kp`` [N m/rad], damping 2ζ·sqrt(kp); on a joint where kd·dt > 2 M_ii(q0)
+    (sampled-loop unstable) kd = M_ii/dt and kp ≤ (kd/2ζ)² (see docs/experiments.md)."""
     terms = ModelTerms(robot, dt)
     terms.update(np.asarray(q0, dtype=float), np.zeros(robot.n), 0.0)
     kd = np.full(robot.n, 2.0 * zeta * np.sqrt(kp))
@@ -43,20 +54,8 @@ def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float, zeta: float
 
 @dataclass
 class SpiralScenario:
-    """Settings of a spiral run (SI units).
-
-    alpha: insertion factor — the trocar starts on the shaft α·L from the tip, so the insertion
-    depth is α·L (as the paper's text and Table I say; its printed formula measures from the reference
-    point instead). duration [s]; turns of the helix (not given in the paper; 4 by default);
-    gains kp_* [N/m, N m/rad] with kd = 2·ζ·sqrt(kp), ζ the damping ratios zeta_* (1: critical);
-    gain_schedule: gains set per step from the measured insertion depth instead (the kp_*/zeta_*
-    fields are then unused; see :mod:`rcmqp.app.gains`); tissue stiffness [N/m] / damping [N s/m];
-    trocar_amplitude [m] and trocar_frequency [Hz] of a sinusoidal trocar motion along z
-    (amplitude 0: static); trocar_feed_forward feeds ṗ_c, p̈_c to the RCM task; trocar_offset [m]
-    moves the trocar off the shaft at the start (along the r-frame x-axis), so the RCM task first
-    has to pull the shaft onto it. robot: an arm of :data:`rcmqp.model.catalog.ARMS` (its tool length,
-    limits and, unless ``q0`` is given, its start pose ``ready_q``).
-    """
+    """Settings of a spiral run (SI units; each field is explained in docs/experiments.md): the trocar α·L from the
+    tip, the helix, gains kp_* with kd = 2ζ·sqrt(kp) (or a gain schedule), tissue, trocar motion, the arm."""
 
     alpha: float = 0.5
     duration: float = 20.0

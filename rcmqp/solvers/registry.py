@@ -12,27 +12,25 @@ from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
 
+QP_ADAPTERS: dict[str, str] = {
+    "proxsuite": "rcmqp.solvers.qp.proxsuite_backend.ProxsuiteBackend",
+    "osqp": "rcmqp.solvers.qp.osqp_backend.OsqpBackend",
+    "clarabel": "rcmqp.solvers.qp.clarabel_backend.ClarabelBackend",
+}
+"""Solver (its Python package) -> its adapter class; other solvers run through qpsolvers or casadi."""
+
 CLASSES: dict[str, str] = {
     "ClosedForm": "rcmqp.solvers.closed_form",
     "CompiledClosedForm": "rcmqp.solvers.compiled.closed_form",
     "ZApproach": "rcmqp.solvers.baselines.z_approach",
     "UdwadiaKalaba": "rcmqp.solvers.baselines.udwadia_kalaba",
     "QPBackend": "rcmqp.solvers.qp.backend",
-    "ProxsuiteBackend": "rcmqp.solvers.qp.proxsuite_backend",
-    "OsqpBackend": "rcmqp.solvers.qp.osqp_backend",
-    "ClarabelBackend": "rcmqp.solvers.qp.clarabel_backend",
     "QpsolversBackend": "rcmqp.solvers.qp.qpsolvers_backend",
     "CasadiBackend": "rcmqp.solvers.qp.casadi_backend",
     "CompiledQP": "rcmqp.solvers.compiled.qp",
+    **{path.rpartition(".")[2]: path.rpartition(".")[0] for path in QP_ADAPTERS.values()},
 }
 """Class name -> module of every backend class (``rcmqp.solvers`` exports them by these names)."""
-
-QP_ADAPTERS: dict[str, str] = {
-    "proxsuite": "ProxsuiteBackend",
-    "osqp": "OsqpBackend",
-    "clarabel": "ClarabelBackend",
-}
-"""Solver (its Python package) -> adapter class; other solvers run through qpsolvers or casadi."""
 
 ALIASES: dict[str, str] = {
     "P": "closed-form", "Z": "z-approach", "UK": "udwadia-kalaba", "UK-original": "udwadia-kalaba-original",
@@ -46,13 +44,14 @@ _ALIAS = {k.lower(): v for k, v in ALIASES.items()}
 
 
 def backend_class(name: str) -> type[Backend]:
-    """The class called ``name`` in :data:`CLASSES` (imported on first use)."""
-    return getattr(importlib.import_module(CLASSES[name]), name)
+    """The class called ``name`` in :data:`CLASSES`, or at the dotted path ``name`` (imported on first use)."""
+    module, _, cls = f"{CLASSES[name]}.{name}".rpartition(".") if name in CLASSES else name.rpartition(".")
+    return getattr(importlib.import_module(module), cls)
 
 
 @dataclass(frozen=True)
 class Entry:
-    """A row of the table: the class and its fixed arguments, the RCM residual its law needs
+    """A row of the table: the class (name or dotted path) and its fixed arguments, the RCM residual its law needs
     ("2d" or "3d"), and whether it is a QP (limits are constraints; else they clip its torque)."""
 
     cls: str
@@ -98,7 +97,8 @@ def backends() -> dict[str, Entry]:
     solvers = available_solvers()
     table = dict(CLOSED_FORMS)
     table |= {f"qp-{s}": Entry(QP_ADAPTERS[s], qp=True) for s in solvers["adapters"]}
-    table |= {f"qp-{s}": Entry("QpsolversBackend", (s,), qp=True) for s in solvers["qpsolvers"] if s not in table}
+    wrapped = [s for s in solvers["qpsolvers"] if f"qp-{s}" not in table]  # own adapters first
+    table |= {f"qp-{s}": Entry("QpsolversBackend", (s,), qp=True) for s in wrapped}
     table |= {f"qp-casadi-{p}": Entry("CasadiBackend", (p,), qp=True) for p in solvers["casadi"]}
     table |= {f"qp-compiled-{p}": Entry("CompiledQP", (p,), qp=True) for p in PLUGINS if p in solvers["casadi"]}
     return table
