@@ -90,3 +90,24 @@ def test_table_command_writes_table_one(tmp_path):
     assert "paper (FR3)" in md and "0.4152" in md
     for sub in ("a_alpha0.75", "b_alpha0.50", "c_alpha0.25", "d_alpha0.25", "d_alpha0.25_no_feedforward"):
         assert (tmp_path / sub / "rcm_3d.png").is_file() and (tmp_path / sub / "tip_error.png").is_file()
+
+
+def test_the_guides_new_experiment_is_one_file_and_one_registration(tmp_path, monkeypatch):
+    """The example of docs/experiments.md, registered, runs as ``rcmqp run flange-tap``."""
+    import re
+    import types
+    from pathlib import Path
+
+    from rcmqp.app import experiments
+
+    text = (Path(__file__).parent.parent / "docs" / "experiments.md").read_text()
+    source = re.search(r"## Adding an experiment.*?```python\n(.*?)```", text, re.S).group(1)
+    module = types.ModuleType("flange_tap")
+    exec(source, module.__dict__)
+    monkeypatch.setitem(experiments.EXPERIMENTS, "flange-tap", module.EXPERIMENT)
+    out = tmp_path / "tap"
+    assert main(["run", "flange-tap", "--duration", "0.3", "--turns", "0.05", "--push-force", "3", "--no-progress",
+                 "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"without_observer", "with_observer"} and summary["with_observer"]["steps"] == 300
+    assert (out / "with_observer" / "log.npz").is_file()
