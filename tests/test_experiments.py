@@ -111,3 +111,11 @@ def test_the_guides_new_experiment_is_one_file_and_one_registration(tmp_path, mo
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"without_observer", "with_observer"} and summary["with_observer"]["steps"] == 300
     assert (out / "with_observer" / "log.npz").is_file()
+
+
+def test_both_scenarios_follow_the_scenario_protocol():
+    from rcmqp.app.platform import PlatformScenario
+    from rcmqp.app.scenarios import Scenario, SpiralScenario
+
+    for scenario in (SpiralScenario(duration=1.0), PlatformScenario(duration=1.0)):
+        assert isinstance(scenario, Scenario) and scenario.steps == 1000

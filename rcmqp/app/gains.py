@@ -21,9 +21,7 @@ SCHEDULE_VARIABLES = ("alpha", "lever_ratio")
 DEFAULT_SMOOTHING = 0.05
 """Time constant [s] of the filter between the scheduled and the applied gains."""
 GAIN_RESOLUTION = 1e-4
-"""The tasks' gains are replaced once the filtered ones moved by this much (in log kp, i.e. 0.01 %,
-and in ζ) since the last replacement: a torque change of ~1e-4 of the task force, while replacing
-gains (validated, ~15 µs per task) every step would triple the schedule's cost."""
+"""The tasks' gains are replaced once the filtered ones moved this much (in log kp and ζ) since the last time."""
 
 
 @dataclass(frozen=True)
@@ -185,17 +183,9 @@ def load_schedule(path: str | Path) -> GainSchedule:
 
 
 class DepthScheduledGains(BackendWrapper):
-    """Runs ``inner`` and, at every step, sets the RCM, tip and null-space gains from ``schedule``
-    at the measured insertion factor.
-
-    α = d / L with d = L − z_rᵀ (p_c − p_r) the distance along the shaft from the trocar p_c to
-    the tip (p_r, z_r: the tool reference frame's origin and shaft axis at the measured q, by
-    pinocchio; L the tool length). The applied gains follow the scheduled ones through a first-order
-    filter of time constant ``smoothing`` [s] (on log kp and ζ); the first step takes the scheduled
-    gains as they are. They are given to the tasks once they have moved by :data:`GAIN_RESOLUTION`
-    since the last time; new gains act from the next step on, as :meth:`RowTask.set_gains` says.
-    ``alpha`` and ``applied`` hold the last measured α and filtered gain vector.
-    """
+    """Runs ``inner`` and sets the RCM, tip and null-space gains each step from ``schedule`` at the measured insertion
+    factor α = d / L, filtered with time constant ``smoothing`` [s] (docs/tuning.md); ``alpha`` and ``applied`` hold
+    the last measured α and the filtered gain vector."""
 
     def __init__(self, inner: Backend, schedule: GainSchedule, smoothing: float = DEFAULT_SMOOTHING) -> None:
         if not smoothing >= 0:

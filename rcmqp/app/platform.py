@@ -1,24 +1,4 @@
-"""The three-arm platform: an endoscope and two instruments, each through its own trocar.
-
-Placements (world frame, z up, metres). A shared abdomen, an ellipsoid centred at the origin
-with semi-axes (0.22, 0.18, 0.12), carries the three trocars on its upper surface: the
-endoscope's at (−0.10, 0, 0.107), the left instrument's at (0, 0.11, 0.095) and the right one's
-at (0, −0.11, 0.095). The tools start with their tips inside: the endoscope at (−0.03, 0, −0.04)
-looking at the site, the instruments at (0.06, ±0.05, −0.08) (insertion depths 0.16–0.20 m).
-Each shaft starts on the line from its trocar through its tip; the arm base stands
-``base_distance`` (0.45 m) further out along the shaft's horizontal direction, ``base_height``
-(0.6 m) below the flange, facing the tool, and the start pose is the one that puts the tool
-there (a bounded least-squares fit of pinocchio's kinematics).
-
-References: the endoscope holds its view (``pan`` [m] > 0: it pans slowly along x, amplitude
-``pan`` at 0.05 Hz); each instrument goes from its start to a meeting point (0.06, 0, −0.08) and back,
-twice, on a smooth sin² profile — at the meeting point the two tips would coincide, so the
-references bring the shafts closer than any clearance. With ``clearance`` an
-:class:`~rcmqp.tasks.clearance.InstrumentClearance` bound (d ≥ d_min) joins the constraint level.
-
-One controller: level 1 the three RCMs (and the clearance bound: a constraint like the RCMs, never
-traded against the tips), level 2 the three tip tasks, then the posture.
-"""
+"""The three-arm platform: an endoscope and two instruments, each through its own trocar (see docs/experiments.md)."""
 
 from __future__ import annotations
 
@@ -84,10 +64,8 @@ class Approach:
 
 def tool_pose(robot: RobotModel, base: pin.SE3, tip: np.ndarray, axis: np.ndarray, guess: np.ndarray,
               name: str) -> np.ndarray:
-    """Joint angles [rad] that put the tool tip at ``tip`` with the shaft along ``axis`` (unit,
-    reference → tip), for the arm ``robot`` standing at ``base``: a bounded least-squares fit
-    (scipy) on pinocchio's forward kinematics, from ``guess``, joints kept 5 % inside their
-    limits. Raises if the fit misses by more than 0.1 mm / 1e-4 rad."""
+    """Joint angles [rad] putting the tool tip at ``tip`` with the shaft along ``axis`` for ``robot`` at ``base``
+    (bounded least squares from ``guess``, joints 5 % inside their limits); raises on a miss > 0.1 mm / 1e-4 rad."""
     model, data = robot.model, robot.model.createData()
     fid = robot.frame_id(robot.tip_frame)
     local_tip, local_axis = base.actInv(pin.SE3(np.eye(3), tip)).translation, base.rotation.T @ axis
@@ -111,16 +89,8 @@ def tool_pose(robot: RobotModel, base: pin.SE3, tip: np.ndarray, axis: np.ndarra
 
 @dataclass
 class PlatformScenario:
-    """Settings of the three-arm run (SI units; placements in the module docstring).
-
-    robots: catalog arm of the endoscope, the left and the right instrument; duration [s];
-    clearance: add the shaft-clearance bound with d_min [m]; pan [m]: endoscope pan amplitude
-    (0: it holds its view); gains kp_* [N/m, N m/rad]; tissue stiffness [N/m] / damping [N s/m]
-    at each trocar; base_distance, base_height [m]: base placement (see the module docstring);
-    mass_scale: the controller's model has every link and tool mass scaled by it (the simulated arms
-    keep the true ones); sensing: encoder noise, estimated velocity, command delay and rate limit
-    between the controller and the simulation (:mod:`rcmqp.sim.sensing`; None: ideal).
-    """
+    """Settings of the three-arm run (SI units; placements, references and fields in docs/experiments.md):
+    the arms, duration, clearance bound d_min, endoscope pan, gains, tissue, base placement, mass scale, sensing."""
 
     robots: tuple[str, str, str] = ("panda", "panda", "panda")
     duration: float = 8.0
@@ -153,7 +123,7 @@ class PlatformScenario:
         return round(self.duration / self.dt)
 
     def platform(self) -> Platform:
-        """The three arms, based and posed as in the module docstring."""
+        """The three arms, based and posed as docs/experiments.md says."""
         arms = []
         for name, robot_name in zip(self.names, self.robots, strict=True):
             spec = ArmSpec(name, robot_name, tool=default_tool(robot_name, self.tool_mass))
@@ -231,10 +201,8 @@ def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: 
 
 def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
                       steps: int | None = None) -> tuple[dict, dict, Simulation]:
-    """Run the scenario (its first ``steps`` steps, default all); return (log arrays, metrics,
-    simulation). The log also holds MuJoCo's own
-    shaft and trocar geometry per arm (``sim_lateral:<arm>``: the trocar's distance from the
-    simulated shaft line [m]) and the simulated shaft-to-shaft distance (``sim_distance``)."""
+    """Run the scenario's first ``steps`` (default all); (log arrays, metrics, simulation). The log adds MuJoCo's
+    trocar-to-shaft distance per arm (``sim_lateral:<arm>`` [m]) and shaft-to-shaft distance (``sim_distance``)."""
     controller, simulation = scenario.build(backend)
     platform: Platform = controller.robot
     steps = scenario.steps if steps is None else min(steps, scenario.steps)

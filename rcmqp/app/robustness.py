@@ -1,26 +1,5 @@
-"""The robustness grid: the paper's spiral off the ideal, one simulated cell per combination of
-command delay, observer, encoder noise, controller mass error and insertion case.
-
-Every cell runs :func:`rcmqp.app.experiments.simulate_case` with the FR3 realism of
-:mod:`rcmqp.app.experiments` (joint friction and armature, estimated velocity, torque-rate limit)
-and the cell's delay, noise and mass error in place of the defaults. Cells run in parallel
-processes.
-
-Observer modes (:data:`OBSERVER_MODES`): **on** adds the momentum observer's compensation
-(K_O = :data:`OBSERVER_GAIN`; the P-law runs on the observer's slowly corrected, delay-predicted
-state estimate). **off** adds no compensation: the paper's P-law runs on a state estimate (the
-sensing of :class:`~rcmqp.solvers.observer.ObservedBackend` with both compensation weights 0),
-predicted over the command delay, its correction gain α set from the cell's encoder noise by
-:func:`~rcmqp.solvers.observer.state_gain_for_noise`. **raw** is the P-law on the sensing's own
-state (encoder position, low-passed finite-difference velocity), as ``rcmqp table`` runs it
-without the observer; it is not in the default grid.
-
-Stability criterion (documented, as stored in ``robustness.json``): a cell is **stable** when the
-run reaches its end without a safety stop, i.e. every state and command stayed finite and the RCM
-residual stayed within the task-space monitor's threshold (5 mm,
-:data:`rcmqp.runtime.safety.DEFAULT_RCM_THRESHOLD`) at every step. Accuracy is reported beside it
-(tip and RCM mean errors, peak torque, share of rate-limited steps), not folded into it.
-"""
+"""The robustness grid: the spiral off the ideal, one simulated cell per delay, observer mode, encoder noise,
+mass error and case (modes and stability criterion in docs/experiments.md)."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -24,6 +24,7 @@ from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 
+@runtime_checkable
 class Scenario(Protocol):
     """A simulated setting: control period dt [s], duration [s], steps, and the controller and simulation it builds."""
 

@@ -18,13 +18,9 @@ from rcmqp.solvers.base import Backend
 
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None) -> tuple[dict, dict]:
-    """The one loop → log → metrics path of every simulated run: ``controller`` against ``io`` (the
-    simulated robot, possibly behind sensing effects) for the scenario's steps, watched live or
-    recorded as ``watch`` asks; (log arrays, metrics), metrics against ``limits`` (default the
-    controller robot's). The safety layer is :func:`~rcmqp.runtime.loop.simulation_safety`;
-    metrics count the steps on which it changed the controller's command
-    (``safety_rate_limited_steps``, ``safety_clipped_steps``: 0 when the controller kept those
-    limits itself)."""
+    """The loop → log → metrics path of every simulated run: ``controller`` against ``io`` for the scenario's steps;
+    (log arrays, metrics against ``limits``, default the robot's). Metrics count the steps on which the safety layer
+    changed the command (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     safety = simulation_safety(controller)
     start = time.perf_counter()
@@ -47,13 +43,8 @@ def simulate(
     limits: JointLimits | None = None,
     watch: Watch | None = None,
 ) -> tuple[dict, dict]:
-    """Run the scenario; return (log arrays, metrics).
-
-    ``limits`` (default the robot's) are what the limit-violation metrics are measured against;
-    ``watch.viewer`` shows the run live. A run the safety layer stops early (e.g. the task-space
-    monitor) returns what was logged up to the stop, with ``metrics["stop_reason"]`` and
-    ``metrics["stop_step"]`` set.
-    """
+    """Run the scenario; (log arrays, metrics against ``limits``, default the robot's). A run the safety layer stops
+    returns what was logged up to the stop, with ``metrics["stop_reason"]`` and ``metrics["stop_step"]``."""
     controller, simulation = scenario.build(backend, controller_robot)
     arrays, metrics = run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch,
                                      limits)

@@ -1,12 +1,5 @@
-"""Reference trajectories: the paper's spiral for the tool tip, and trocar motions.
-
-Each trajectory is evaluated as ``traj(t) -> (p, v, a)``: position [m], velocity [m/s] and
-acceleration [m/s^2], each of shape (3,). Its formula is written once, in :meth:`expression`,
-with the scalar functions of an ops namespace (``sin``, ``cos``, ``if_else``, ``piecewise``):
-evaluated on floats (:data:`~rcmqp.formulation.ops.FLOATS`) by ``traj(t)`` and
-``traj.write(t, out)``, and traced on a casadi time symbol into the compiled control step, which
-then evaluates it in machine code.
-"""
+"""Reference trajectories ``traj(t) -> (p, v, a)`` [m, m/s, m/s²]: the paper's spiral and trocar motions, each formula
+written once in :meth:`expression` on an ops namespace (floats, or traced into the compiled step)."""
 
 from __future__ import annotations
 
@@ -30,11 +23,8 @@ def _vector3(value: np.ndarray, name: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class TrapezoidalProfile:
-    """Path parameter s(t) in [0, 1] with a trapezoidal velocity profile.
-
-    duration [s]; accel_fraction: share of the duration spent accelerating (and as much
-    decelerating), in (0, 0.5].
-    """
+    """Path parameter s(t) in [0, 1] with a trapezoidal velocity profile over ``duration`` [s]; ``accel_fraction``
+    in (0, 0.5]: share of the duration spent accelerating (and as much decelerating)."""
 
     duration: float
     accel_fraction: float = 0.2
@@ -67,11 +57,8 @@ class TrapezoidalProfile:
 
 @dataclass(frozen=True)
 class Spiral:
-    """Helix along the world z-axis starting at ``start`` (the tip's initial position).
-
-    radius [m]; pitch [m per turn]; turns; direction +1 (up) or -1 (down, deeper into the body);
-    profile gives the timing. The helix axis sits one radius away from ``start`` along -x.
-    """
+    """Helix along world z from ``start`` (the tip's first position), axis one ``radius`` [m] away along −x; ``pitch``
+    [m per turn], ``turns``, ``direction`` +1 up or −1 down (deeper), timed by ``profile``."""
 
     start: np.ndarray
     radius: float = 0.02

@@ -1,26 +1,4 @@
-"""Gain tuning with Optuna: a multi-objective study over a simulated experiment with the realism on.
-
-One trial samples a :class:`~rcmqp.app.gains.GainSet` from :data:`SEARCH_SPACE`, runs the scenario
-(:func:`scenario_for`) for a short ``duration`` and returns three objectives, all minimized:
-
-1. tip error [mm]: mean over the x, y, z axes of the mean absolute tip error (Table I's numbers);
-2. RCM residual [mm]: mean over the two lateral axes of the mean absolute residual;
-3. torque rate [N m/s]: mean absolute rate of the commanded joint torque (effort and chatter).
-
-A trial whose run ends in a safety stop (non-finite state or command), has non-finite metrics or
-diverges (:data:`DIVERGENCE`) is recorded as FAIL with the reason in its ``failure`` user attribute;
-it counts towards ``trials``. Workers share one study in an Optuna RDB storage (default: an SQLite
-file in the output directory; a PostgreSQL URL for several machines) with a heartbeat: the trial of
-a killed worker is failed once its heartbeat is stale and re-queued with the same parameters
-(``RetryHeartbeatStaleTrialCallback``); it does not count. Running the same command again resumes the study
-until ``trials`` trials have finished.
-
-Selection (:func:`select`), the balanced compromise of the Pareto front: the candidates are the
-Pareto-optimal trials no worse than the reference (the default gains without observer, evaluated
-once per study) in any objective, or the whole front if there are none. Each objective's logarithm
-is scaled to [0, 1] over the candidates; best_gains.json is the candidate nearest (Euclidean) to
-the ideal point 0, where every objective would be at its best.
-"""
+"""Gain tuning with Optuna: a multi-objective study over a simulated experiment with the realism on (docs/tuning.md)."""
 
 from __future__ import annotations
 
@@ -79,10 +57,9 @@ class UnstableTrial(RcmqpError):
 
 @dataclass(frozen=True)
 class TuneSettings:
-    """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration``
-    [s], ``observer`` in the search space or not, sampler ``seed``, ``trials`` to finish with
-    ``jobs`` local worker processes, the Optuna ``storage`` URL and ``study`` name, and the
-    heartbeat interval / grace period [s] after which a silent worker's trial is retried."""
+    """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration`` [s], observer
+    searched or not, sampler ``seed``, ``trials`` to finish with ``jobs`` workers, the Optuna ``storage`` and
+    ``study``, heartbeat interval / grace period [s] after which a silent worker's trial is retried."""
 
     scenario: str
     alpha: float
@@ -181,11 +158,8 @@ def _experimental():
 
 
 def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
-    """The RDB storage with heartbeat and retry of the trials of dead workers.
-
-    Machines that start together on an empty database race to create its tables; the loser's
-    attempt fails with an integrity error and is repeated (the tables exist by then).
-    """
+    """The RDB storage with heartbeat and retry of dead workers' trials; a connection that lost the race to
+    create the tables of an empty database (integrity error, or "table ... already exists") is repeated."""
     kwargs = {"connect_args": {"timeout": 60}} if settings.storage.startswith("sqlite") else {"pool_pre_ping": True}
 
     def connect() -> RDBStorage:
@@ -198,6 +172,10 @@ def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
         try:
             return connect()
         except sqlalchemy.exc.IntegrityError:
+            time.sleep(0.5 * (attempt + 1))
+        except sqlalchemy.exc.OperationalError as err:
+            if "already exists" not in str(err):
+                raise
             time.sleep(0.5 * (attempt + 1))
     return connect()
 
@@ -263,11 +241,8 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
 
 
 def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
-    """Run (or resume) the study with ``settings.jobs`` workers and a progress bar over trials.
-
-    This process is worker 0 (alone: reproducible with the seed); ``jobs − 1`` spawned processes
-    share the storage with it. Raises if the target was not reached (e.g. the workers were killed).
-    """
+    """Run (or resume) the study: this process is worker 0 (alone: reproducible with the seed), ``jobs − 1``
+    spawned ones share the storage; raises if the target was not reached (e.g. the workers were killed)."""
     study = open_study(settings)
     reference(settings, study)
     context = multiprocessing.get_context("spawn")

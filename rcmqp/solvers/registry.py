@@ -148,10 +148,9 @@ def make_backend(
     torque_limit_scale: float | None = None,
     **options,
 ) -> Backend:
-    """The backend ``name`` (any spelling of :func:`backend_name`) built with ``options``.
-
-    limits (default ``robot.limits`` for a QP) are QP constraints, or clip a closed form's torque;
-    torque_limit_scale multiplies their tau_max (the only place it is applied)."""
+    """The backend ``name`` (any spelling of :func:`backend_name`) built with ``options``; ``limits`` (default
+    ``robot.limits`` for a QP) are a QP's constraints or clip a closed form's torque, their tau_max times
+    ``torque_limit_scale``."""
     chosen = entry(name, solver)
     if limits is None and robot is not None and (chosen.qp or torque_limit_scale is not None):
         limits = robot.limits

@@ -29,10 +29,7 @@ FR3_JOINTS = JointRealism(
     coulomb=np.array([0.05, 0.05, 0.05, 0.05, 0.03, 0.03, 0.03]),
     armature=np.array([0.03, 0.03, 0.03, 0.03, 0.01, 0.01, 0.01]),
 )
-"""Default joint effects of the simulated arm: viscous 0.03 N m s/rad, Coulomb 0.05 N m (joints
-1–4) / 0.03 N m (5–7), armature 0.03 / 0.01 kg m². Meant as what is left after the FR3's own
-link-side joint-torque loop (which compensates most motor friction and rotor inertia), not raw
-gear friction; an assumption, not identified on hardware."""
+"""Default joint friction and armature of the simulated arm, an assumption (docs/experiments.md)."""
 
 PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
     "a": (0.5066, 0.2504, 0.8444, 0.4152, 0.6824),
@@ -51,12 +48,8 @@ TROCAR_FREQUENCY = 0.2
 
 @dataclass(frozen=True)
 class Realism:
-    """What the simulated robot does that the controller's model does not (see module doc).
-
-    joints: friction/armature of the simulated arm (None: off); link_mass_scale / tool_mass_scale:
-    the controller model's masses relative to the simulated ones (1: exact model); sensing:
-    measurement and actuation effects.
-    """
+    """What the simulated robot does that the controller's model does not: joint friction/armature (None: off),
+    the controller model's link and tool masses relative to the simulated ones (1: exact), sensing effects."""
 
     joints: JointRealism | None = field(default_factory=lambda: FR3_JOINTS)
     link_mass_scale: float = 1.10
@@ -161,16 +154,9 @@ def simulate_case(
     disturbances: Sequence[ExternalForce] = (), backend: Backend | None = None, progress: bool = True,
     watch: Watch | None = None, state_estimate: bool = False,
 ) -> CaseResult:
-    """Run ``scenario`` with ``realism`` (its joint part replaces ``scenario.realism``), an optional
-    observer of gain K_O [1/s] whose compensation is added to the backend's torque, and extra
-    disturbances on the simulated arm; ``watch.viewer`` shows it live. A run stopped by the safety
-    layer keeps what was logged up to the stop (``metrics["stop_reason"]``, ``metrics["stop_step"]``).
-
-    state_estimate (without an observer gain): the backend runs on the model-based state estimate
-    of :class:`~rcmqp.solvers.observer.ObservedBackend`, predicted over the command delay, with no
-    compensation (both weights 0; the momentum observer at :data:`DEFAULT_GAIN` only feeds the
-    estimate) and the correction gain α of :func:`state_gain_for_noise` for the encoder noise.
-    False: the backend gets the sensing's state (the paper's P-law on the filtered velocity)."""
+    """One case: ``scenario`` with ``realism``, an observer of gain K_O [1/s] compensating (None: none), extra
+    disturbances; ``state_estimate``: the backend runs on the observer's state estimate without compensation
+    (the robustness grid's "off" mode, docs/experiments.md). A safety stop keeps what was logged up to it."""
     scenario = replace(scenario, realism=realism.joints)
     robot = scenario.robot()
     model = None
