@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import importlib.util
+import itertools
 import math
 import multiprocessing
 import os
@@ -157,27 +159,37 @@ def _experimental():
         yield
 
 
+def storage_url(url: str) -> str:
+    """``url`` with a bare ``postgresql://`` on the installed driver (psycopg2 when psycopg 3 is missing)."""
+    if url.startswith("postgresql://") and importlib.util.find_spec("psycopg") is None:
+        return "postgresql+psycopg2://" + url.removeprefix("postgresql://")
+    return url
+
+
 def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
     """The RDB storage with heartbeat and retry of dead workers' trials; a connection that lost the race to
     create the tables of an empty database (integrity error, or "table ... already exists") is repeated."""
-    kwargs = {"connect_args": {"timeout": 60}} if settings.storage.startswith("sqlite") else {"pool_pre_ping": True}
+    url = storage_url(settings.storage)
+    kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
 
     def connect() -> RDBStorage:
         with _experimental():
-            return RDBStorage(settings.storage, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
+            return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
                               grace_period=settings.grace_period,
                               heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
 
-    for attempt in range(attempts - 1):
+    for attempt in itertools.count(1):
         try:
             return connect()
-        except sqlalchemy.exc.IntegrityError:
-            time.sleep(0.5 * (attempt + 1))
-        except sqlalchemy.exc.OperationalError as err:
-            if "already exists" not in str(err):
-                raise
-            time.sleep(0.5 * (attempt + 1))
-    return connect()
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as err:
+            lost_race = isinstance(err, sqlalchemy.exc.IntegrityError) or "already exists" in str(err)
+            if not lost_race or attempt == attempts:
+                raise InvalidInputError(f"--storage {settings.storage!r}: cannot open the database "
+                                        f"({str(err.orig or err).splitlines()[0]})") from None
+            time.sleep(0.5 * attempt)
+        except (sqlalchemy.exc.ArgumentError, ImportError, ValueError) as err:
+            raise InvalidInputError(f"--storage {settings.storage!r}: not a database URL that SQLAlchemy can use "
+                                    f"(e.g. sqlite:///FILE or postgresql://USER@HOST/DB): {err}") from None
 
 
 def finished(study: optuna.Study) -> int:

@@ -9,6 +9,7 @@ from dataclasses import replace
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Realism, Setup
 from rcmqp.cli.options import GIVEN_ONLY, backend_choice, scenario_from, tuned_observer_gain, watch_from
 from rcmqp.cli.status import stop_exit_code
+from rcmqp.cli.types import number, output_dir
 from rcmqp.io import prepare_out
 from rcmqp.sim.sensing import Sensing
 from rcmqp.solvers.observer import DEFAULT_GAIN
@@ -23,13 +24,13 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-noise", action="store_true", help="no encoder noise, true joint velocity")
     g.add_argument("--no-delay", action="store_true", help="no command delay (default one period)")
     g.add_argument("--no-rate-limit", action="store_true", help="no torque-rate limit (default 1000 N m/s)")
-    g.add_argument("--seed", type=int, default=0, help="encoder-noise seed (default 0)")
-    g.add_argument("--observer-gain", type=float, default=DEFAULT_GAIN,
+    g.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=0, help="encoder-noise seed (default 0)")
+    g.add_argument("--observer-gain", type=number(0, 1e4, low_open=True), default=DEFAULT_GAIN,
                    help=f"momentum observer K_O [1/s] (flange-push, and --with-observer; default {DEFAULT_GAIN:g})")
     g.add_argument("--with-observer", action="store_true",
                    help="also compensate with the observer in insertion / moving-trocar / table")
-    g.add_argument("--push-force", type=float, default=None,
-                   help="peak push [N] (flange-push default 8, nullspace-push default 6)")
+    g.add_argument("--push-force", type=number(0, 200, low_open=True), default=None,
+                   help="peak push [N], in (0, 200] (flange-push default 8, nullspace-push default 6)")
 
 
 def realism_from(args: argparse.Namespace) -> Realism:
@@ -86,7 +87,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def add_table_command(sub, add_scenario_options: Callable[[argparse.ArgumentParser], None]) -> None:
     """Register ``rcmqp table`` on the CLI's subparsers."""
     table = sub.add_parser("table", help="run cases a–d with realism and write the paper's Table I")
-    table.add_argument("--out", required=True, help="output directory")
+    table.add_argument("--out", type=output_dir, required=True, help="output directory")
     add_scenario_options(table)
     add_experiment_options(table)
     table.set_defaults(func=cmd_experiment)

@@ -14,6 +14,7 @@ from rcmqp.cli.robot import add_robot_command
 from rcmqp.cli.robustness import add_robustness_command
 from rcmqp.cli.status import stop_exit_code
 from rcmqp.cli.tune import add_tune_command
+from rcmqp.cli.types import Parser, names, output_dir
 from rcmqp.exceptions import RcmqpError
 from rcmqp.io import prepare_out
 from rcmqp.solvers.registry import CONTROLLERS
@@ -22,13 +23,9 @@ from rcmqp.solvers.registry import CONTROLLERS
 def _cmd_compare(args: argparse.Namespace) -> int:
     from rcmqp.app.compare import compare
 
-    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
-    unknown = [c for c in names if c not in CONTROLLERS]
-    if unknown or not names:
-        raise RcmqpError(f"unknown controllers {unknown}; available: {', '.join(CONTROLLERS)}")
     scenario = scenario_from(args)
     prepare_out(args.out)
-    results = compare(scenario, names, args.out, not args.no_progress)
+    results = compare(scenario, args.controllers, args.out, not args.no_progress)
     print((Path(args.out) / "comparison.md").read_text())
     return stop_exit_code(results) if results else 1
 
@@ -44,11 +41,11 @@ def add_bench_command(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rcmqp", description=__doc__)
+    parser = Parser(prog="rcmqp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
     run.add_argument("scenario", choices=[n for n in EXPERIMENTS if n != "table"], help="experiment name")
-    run.add_argument("--out", required=True, help="output directory")
+    run.add_argument("--out", type=output_dir, required=True, help="output directory")
     add_scenario_options(run)
     add_controller_options(run)
     add_experiment_options(run)
@@ -58,8 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_table_command(sub, add_scenario_options)
     cmp = sub.add_parser("compare", help="run several controllers on one scenario and compare them")
     cmp.add_argument("scenario", choices=["spiral"], help="scenario name")
-    cmp.add_argument("--controllers", default="P,Z,UK", help="comma-separated, from " + ", ".join(CONTROLLERS))
-    cmp.add_argument("--out", required=True, help="output directory")
+    cmp.add_argument("--controllers", type=names(CONTROLLERS), default=["P", "Z", "UK"],
+                     help="comma-separated, from " + ", ".join(CONTROLLERS))
+    cmp.add_argument("--out", type=output_dir, required=True, help="output directory")
     add_scenario_options(cmp)
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)

@@ -10,6 +10,7 @@ from rcmqp.app.experiments import BackendChoice
 from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
+from rcmqp.cli.types import MAX_DURATION, existing_file, new_file, number, text
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
@@ -19,25 +20,31 @@ from rcmqp.solvers.registry import CONTROLLERS, entry
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     """Options shared by every spiral-based command."""
-    p.add_argument("--alpha", type=float, default=None, help="insertion factor: trocar α·L from the tip (default 0.5)")
-    p.add_argument("--duration", type=float, default=20.0, help="spiral duration T [s] (default 20)")
-    p.add_argument("--turns", type=float, default=4.0, help="helix turns (default 4)")
-    p.add_argument("--kp-rcm", type=float, default=1500.0, help="RCM stiffness [N/m] (default 1500)")
-    p.add_argument("--kp-tip", type=float, default=1000.0, help="tip stiffness [N/m] (default 1000)")
-    p.add_argument("--kp-null", type=float, default=5.0, help="null-space stiffness [N m/rad] (default 5)")
-    p.add_argument("--tissue-stiffness", type=float, default=300.0, help="trocar tissue [N/m], 0 = off (default 300)")
-    p.add_argument("--tissue-damping", type=float, default=5.0, help="trocar tissue [N s/m] (default 5)")
-    p.add_argument("--trocar-amplitude", type=float, default=None, help="trocar motion along z [m] (default 0)")
-    p.add_argument("--trocar-frequency", type=float, default=None, help="trocar motion frequency [Hz] (default 0.2)")
-    p.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
-    p.add_argument("--trocar-offset", type=float, default=0.0,
+    positive, gain = number(0, MAX_DURATION, low_open=True), number(0, 1e6, low_open=True)
+    p.add_argument("--alpha", type=number(0, 1, True, True), default=None,
+                   help="insertion factor in (0, 1): trocar α·L from the tip (default 0.5)")
+    p.add_argument("--duration", type=positive, default=20.0,
+                   help=f"spiral duration T [s], at most {MAX_DURATION:g} (default 20)")
+    p.add_argument("--turns", type=number(0, 100, low_open=True), default=4.0, help="helix turns (default 4)")
+    p.add_argument("--kp-rcm", type=gain, default=1500.0, help="RCM stiffness [N/m] (default 1500)")
+    p.add_argument("--kp-tip", type=gain, default=1000.0, help="tip stiffness [N/m] (default 1000)")
+    p.add_argument("--kp-null", type=gain, default=5.0, help="null-space stiffness [N m/rad] (default 5)")
+    p.add_argument("--tissue-stiffness", type=number(0, 1e5), default=300.0,
+                   help="trocar tissue [N/m], 0 = off (default 300)")
+    p.add_argument("--tissue-damping", type=number(0, 1e4), default=5.0, help="trocar tissue [N s/m] (default 5)")
+    p.add_argument("--trocar-amplitude", type=number(0, 0.1), default=None,
+                   help="trocar motion along z [m] (default 0)")
+    p.add_argument("--trocar-frequency", type=number(0, 10, low_open=True), default=None,
+                   help="trocar motion frequency [Hz] (default 0.2)")
+    p.add_argument("--tool-mass", type=number(0, 5, low_open=True), default=0.2, help="tool mass [kg] (default 0.2)")
+    p.add_argument("--trocar-offset", type=number(0, 0.005), default=0.0,
                    help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
     p.add_argument("--robot", choices=list(ARMS), default="panda", metavar="NAME",
                    help="arm of example-robot-data (>= 6 joints) with its tool mount, limits and start pose: "
                         + ", ".join(ARMS) + " (default panda)")
-    p.add_argument("--gains", default=None, metavar="FILE",
+    p.add_argument("--gains", type=existing_file, default=None, metavar="FILE",
                    help="gain file (best_gains.json of rcmqp tune): replaces --kp-* and sets the observer gain")
-    p.add_argument("--gain-schedule", default=None, metavar="FILE",
+    p.add_argument("--gain-schedule", type=existing_file, default=None, metavar="FILE",
                    help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -57,18 +64,25 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     if args.gains is not None and args.gain_schedule is not None:
         raise InvalidInputError("give either --gains or --gain-schedule, not both")
     if args.gains is not None:
-        scenario = replace(scenario, **load_gains(args.gains).scenario_fields())
+        scenario = replace(scenario, **_load("--gains", load_gains, args.gains).scenario_fields())
     if args.gain_schedule is not None:
-        scenario = replace(scenario, gain_schedule=load_schedule(args.gain_schedule))
+        scenario = replace(scenario, gain_schedule=_load("--gain-schedule", load_schedule, args.gain_schedule))
     return scenario
+
+
+def _load(option: str, load, path):
+    try:
+        return load(path)
+    except InvalidInputError as err:
+        raise InvalidInputError(f"{option}: {err}") from None
 
 
 def tuned_observer_gain(args: argparse.Namespace) -> float | None:
     """The observer gain [1/s] of ``--gains`` / ``--gain-schedule`` (None: no file or no observer)."""
     if args.gains is not None:
-        return load_gains(args.gains).observer_gain
+        return _load("--gains", load_gains, args.gains).observer_gain
     if args.gain_schedule is not None:
-        return load_schedule(args.gain_schedule).observer_gain
+        return _load("--gain-schedule", load_schedule, args.gain_schedule).observer_gain
     return None
 
 
@@ -77,10 +91,10 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=CONTROLLERS, default="P", help="P (proposed), Z, UK or UK-original")
     p.add_argument("--backend", choices=["closed-form", "compiled", "qp"], default="closed-form",
                    help="closed form, the same compiled with casadi (P only), or a QP (P only)")
-    p.add_argument("--solver", default=None,
+    p.add_argument("--solver", type=text, default=None,
                    help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>, compiled:<plugin>")
-    p.add_argument("--torque-limit-scale", type=float, default=None,
-                   help="scale the FR3 torque limits (QP: constraints; closed forms: clipping)")
+    p.add_argument("--torque-limit-scale", type=number(0, 10, low_open=True), default=None,
+                   help="scale the FR3 torque limits, in (0, 10] (QP: constraints; closed forms: clipping)")
 
 
 def backend_choice(args: argparse.Namespace) -> BackendChoice:
@@ -96,7 +110,10 @@ def backend_choice(args: argparse.Namespace) -> BackendChoice:
         raise InvalidInputError(f"controller {controller} has no compiled form; use --backend closed-form")
     else:
         name = "compiled" if backend == "compiled" else controller
-    entry(name, solver)  # an unknown solver is named before any work
+    try:
+        entry(name, solver)  # an unknown solver is named before any work
+    except InvalidInputError as err:
+        raise InvalidInputError(f"--solver: {err}") from None
     return BackendChoice(name, solver, args.torque_limit_scale)
 
 
@@ -104,7 +121,7 @@ def add_watch_options(p: argparse.ArgumentParser) -> None:
     """Live viewer and video of the run."""
     g = p.add_argument_group("watching the run")
     g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
-    g.add_argument("--video", metavar="FILE.mp4", default=None,
+    g.add_argument("--video", type=new_file(".mp4"), metavar="FILE.mp4", default=None,
                    help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
                         "experiments write FILE_<case>.mp4 per case")
     g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
