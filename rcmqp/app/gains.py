@@ -98,7 +98,9 @@ class GainSchedule:
         if self.variable not in SCHEDULE_VARIABLES:
             raise InvalidInputError(f"gain schedule: variable must be one of {SCHEDULE_VARIABLES}, "
                                     f"got {self.variable!r}")
-        if self.observer_gain is not None and not (math.isfinite(self.observer_gain) and self.observer_gain > 0):
+        k_o = self.observer_gain
+        if k_o is not None and (isinstance(k_o, bool) or not isinstance(k_o, (int, float))
+                                or not (math.isfinite(k_o) and k_o > 0)):
             raise InvalidInputError(f"gain schedule: observer_gain must be positive, got {self.observer_gain}")
         x = a if self.variable == "alpha" else -lever_ratio(a)  # increasing in α either way
         values = np.array([[getattr(g, p) for p in PARAMETERS] for g in self.gains])
@@ -171,7 +173,10 @@ def load_schedule(path: str | Path) -> GainSchedule:
     for i, point in enumerate(points):
         if not isinstance(point, dict) or "alpha" not in point or "gains" not in point:
             raise InvalidInputError(f"{path}: points[{i}] needs 'alpha' and 'gains'")
-        alphas.append(float(point["alpha"]))
+        alpha = point["alpha"]
+        if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
+            raise InvalidInputError(f"{path}: points[{i}].alpha must be a number in (0, 1), got {alpha!r}")
+        alphas.append(float(alpha))
         sets.append(GainSet.from_dict(point["gains"], f"{path}: points[{i}].gains"))
     try:
         return GainSchedule(tuple(alphas), tuple(sets), data.get("variable", "alpha"), data.get("observer_gain"))

@@ -65,6 +65,9 @@ def setup_from(args: argparse.Namespace, name: str) -> Setup:
     from rcmqp.cli.platform import platform_options
 
     given = {n: getattr(args, n) for n in GIVEN_ONLY if getattr(args, n) is not None}
+    if "controller" in args:
+        defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
+        given |= {n: getattr(args, n) for n, default in defaults.items() if getattr(args, n) != default}
     EXPERIMENTS[name].check_given(given)
     base = scenario_from(args)
     backend = backend_choice(args) if "controller" in args else BackendChoice()

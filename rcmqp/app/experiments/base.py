@@ -30,6 +30,10 @@ def check_holds_gravity(robot: RobotModel, tau_max: np.ndarray, q0: np.ndarray, 
         raise InvalidInputError(f"{what} cannot hold the arm against gravity at q0: {joints}")
 
 
+BACKEND_OPTIONS = ("controller", "backend", "solver", "torque_limit_scale")
+"""The options of the backend choice, refused by an experiment that runs the closed form."""
+
+
 @dataclass(frozen=True)
 class BackendChoice:
     """A backend by table spelling (:func:`~rcmqp.solvers.registry.backend_name`) and the torque
@@ -90,19 +94,22 @@ class Outcome:
 
 @dataclass(frozen=True)
 class Experiment:
-    """A named experiment: ``run(setup) -> Outcome``; ``refuses`` names the scenario options it cannot use;
-    ``tune_case``: the Table I case whose spiral ``rcmqp tune`` runs for it (None: not tunable), at ``tune_alphas``."""
+    """A named experiment: ``run(setup) -> Outcome``; ``refuses`` names the scenario options it cannot use,
+    ``uses_backend`` whether it runs the chosen backend (else the closed form); ``tune_case``: the Table I case
+    whose spiral ``rcmqp tune`` runs for it (None: not tunable), at ``tune_alphas``."""
 
     name: str
     help: str
     run: Callable[[Setup], Outcome]
     refuses: tuple[str, ...] = ()
+    uses_backend: bool = False
     tune_case: str | None = None
     tune_alphas: tuple[float, ...] = ()
 
     def check_given(self, given: dict) -> None:
-        """Refuse the scenario options (by name) this experiment cannot use."""
-        refused = [f"--{n.replace('_', '-')}" for n in self.refuses if n in given]
+        """Refuse the options (by name) this experiment cannot use."""
+        backend = () if self.uses_backend else BACKEND_OPTIONS
+        refused = [f"--{n.replace('_', '-')}" for n in (*self.refuses, *backend) if n in given]
         if refused:
             raise InvalidInputError(f"{self.name} ({self.help}) does not take {', '.join(refused)}")
 

@@ -35,4 +35,4 @@ def run(setup: Setup) -> Outcome:
 
 
 EXPERIMENT = Experiment("platform", "three arms: endoscope, left and right instrument", run,
-                        refuses=("alpha", "trocar_amplitude", "trocar_frequency"))
+                        refuses=("alpha", "trocar_amplitude", "trocar_frequency"), uses_backend=True)

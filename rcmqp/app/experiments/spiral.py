@@ -27,4 +27,5 @@ def run(setup: Setup) -> Outcome:
     return Outcome({"spiral": metrics}, report)
 
 
-EXPERIMENT = Experiment("spiral", "the paper's spiral, one run", run, tune_case="b", tune_alphas=(0.5,))
+EXPERIMENT = Experiment("spiral", "the paper's spiral, one run", run, uses_backend=True, tune_case="b",
+                        tune_alphas=(0.5,))

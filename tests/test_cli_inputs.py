@@ -1,0 +1,181 @@
+"""Every numeric, path and name option of run, table, compare, robustness and tune, driven with NaN, inf, 0, -1,
+1e12, '', a wrong type and an in-range value: a bad one exits 2 naming the option and its range before any work,
+a good one reaches the work (stubbed here, so that the test stays fast)."""
+
+from __future__ import annotations
+
+import pytest
+
+from rcmqp.app import robustness
+from rcmqp.app.experiments import Experiment, spiral
+from rcmqp.cli.main import main
+
+BAD = ("nan", "inf", "0", "-1", "1e12", "", "abc")
+
+SCENARIO = {
+    "--alpha": (0, 1, True, True, False), "--duration": (0, 600, True, False, False),
+    "--turns": (0, 100, True, False, False), "--kp-rcm": (0, 1e6, True, False, False),
+    "--kp-tip": (0, 1e6, True, False, False), "--kp-null": (0, 1e6, True, False, False),
+    "--tissue-stiffness": (0, 1e5, False, False, False), "--tissue-damping": (0, 1e4, False, False, False),
+    "--trocar-amplitude": (0, 0.1, False, False, False), "--trocar-frequency": (0, 10, True, False, False),
+    "--tool-mass": (0, 5, True, False, False), "--trocar-offset": (0, 0.005, False, False, False),
+}
+EXPERIMENT = {"--seed": (0, 2**32 - 1, False, False, True), "--observer-gain": (0, 1e4, True, False, False),
+              "--push-force": (0, 200, True, False, False)}
+NUMERIC = {
+    "run": {**SCENARIO, **EXPERIMENT, "--torque-limit-scale": (0, 10, True, False, False),
+            "--d-min": (0, 0.1, True, False, False), "--pan": (0, 0.1, False, False, False)},
+    "table": {k: v for k, v in {**SCENARIO, **EXPERIMENT}.items()  # the paper's cases fix α and the trocar motion
+              if k not in ("--alpha", "--trocar-amplitude", "--trocar-frequency")},
+    "compare": SCENARIO,
+    "robustness": {"--duration": (0, 600, True, False, False), "--jobs": (1, 256, False, False, True),
+                   "--delays": (0, 100, False, False, True), "--noises": (0, 0.01, False, False, False),
+                   "--mass-errors": (-1, 1, True, False, False)},
+    "tune": {"--trials": (1, 100_000, False, False, True), "--jobs": (1, 256, False, False, True),
+             "--alpha": (0, 1, True, True, False), "--alphas": (0, 1, True, True, False),
+             "--duration": (0, 600, True, False, False), "--seed": (0, 2**32 - 1, False, False, True),
+             "--heartbeat-interval": (1, 3600, False, False, True)},
+}
+"""Accepted range per option: (low, high, low excluded, high excluded, integer)."""
+
+PREFIX = {"run": ["run", "spiral"], "table": ["table"], "compare": ["compare", "spiral"],
+          "robustness": ["robustness"], "tune": ["tune", "spiral", "--grace-period", "86400"]}
+
+
+RUN = Experiment.__call__
+
+
+class Started(Exception):
+    """The command got past its checks to the long work."""
+
+
+@pytest.fixture(autouse=True)
+def _no_long_work(monkeypatch):
+    def start(*args, **kwargs):
+        raise Started
+
+    monkeypatch.setattr(Experiment, "__call__", start)
+    monkeypatch.setattr("rcmqp.app.compare.compare", start)
+    monkeypatch.setattr(robustness, "run_grid", start)
+    monkeypatch.setattr("rcmqp.cli.tune.tune", start)
+
+
+def _accepted(value: str, low, high, low_open, high_open, integer) -> bool:
+    try:
+        x = int(value) if integer else float(value)
+    except ValueError:
+        return False
+    return (x > low if low_open else x >= low) and (x < high if high_open else x <= high) and abs(x) < float("inf")
+
+
+def _run(argv: list[str], capsys) -> tuple[str, str]:
+    """("started" | "exit 2", stderr) of ``rcmqp ARGV``; any other outcome fails."""
+    try:
+        code = main(argv)
+    except Started:
+        return "started", capsys.readouterr().err
+    except SystemExit as stop:
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err, (argv, code, err)
+    return "exit 2", err
+
+
+def _cases():
+    for command, options in NUMERIC.items():
+        for option, spec in options.items():
+            low, high, _, _, integer = spec
+            inside = str(int((low + high) // 2) if integer else (low + high) / 2)
+            for value in (*BAD, inside):
+                yield pytest.param(command, option, value, spec, id=f"{command} {option} {value!r}")
+
+
+@pytest.mark.parametrize(("command", "option", "value", "spec"), list(_cases()))
+def test_numeric_options_are_checked_before_any_work(tmp_path, capsys, command, option, value, spec):
+    outcome, err = _run([*PREFIX[command], option, value, "--out", str(tmp_path / "out"), "--no-progress"], capsys)
+    if _accepted(value, *spec):
+        assert outcome == "started", err
+    else:
+        low, high, low_open, high_open, _ = spec
+        interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+        assert outcome == "exit 2" and option in err and interval in err, err
+
+
+@pytest.fixture
+def files(tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "binary").write_bytes(b"\xff\xfe\x00")
+    (tmp_path / "folder").mkdir()
+    return tmp_path
+
+
+NAMES = [
+    ("run", "--robot", ["", "abc"], ["ur5"]),
+    ("run", "--controller", ["", "abc"], ["UK"]),
+    ("run", "--backend", ["", "abc"], ["compiled"]),
+    ("run", "--solver", ["", "abc"], []),
+    ("run", "--camera", ["", "abc"], ["closeup"]),
+    ("run", "--robots", ["", "abc", "panda,panda", "panda,panda,foo"], ["panda,ur5,panda"]),
+    ("run", "--gains", ["", "{d}/missing.json", "{d}/folder", "{d}/binary", "{d}/a_file"], []),
+    ("run", "--gain-schedule", ["", "{d}/missing.json", "{d}/folder", "{d}/a_file"], []),
+    ("run", "--video", ["", "abc", "{d}/no/such/dir/v.mp4", "{d}/folder"], ["{d}/v.mp4"]),
+    ("run", "--out", ["", "{d}/a_file"], ["{d}/new"]),
+    ("table", "--out", ["", "{d}/a_file"], ["{d}/new"]),
+    ("compare", "--controllers", ["", "abc", "P,X", "P,,Z"], ["P,Z", "UK-original"]),
+    ("robustness", "--observer", ["", "abc", "on,"], ["raw", "off,on"]),
+    ("robustness", "--cases", ["", "e", "a,e"], ["a,b,c,d"]),
+    ("robustness", "--delays", ["0,1.5", "0,-1"], ["0,1,2"]),
+    ("robustness", "--mass-errors", ["-1,0", "-0.2,nan"], ["-0.2,0,0.2", "-0.5"]),
+    ("robustness", "--out", ["", "{d}/a_file"], ["{d}/new"]),
+    ("tune", "--storage", [""], []),
+    ("tune", "--study", [""], ["mine"]),
+    ("tune", "--alphas", ["0.2,0.2", "0.2,1"], ["0.2,0.5"]),
+    ("tune", "--out", ["", "{d}/a_file"], ["{d}/new"]),
+]
+
+
+@pytest.mark.parametrize(("command", "option", "bad", "good"), NAMES, ids=[f"{c} {o}" for c, o, _, _ in NAMES])
+def test_name_and_path_options_are_checked_before_any_work(files, capsys, command, option, bad, good):
+    out = [] if option == "--out" else ["--out", str(files / "out")]
+    for value in bad:
+        outcome, err = _run([*PREFIX[command], option, value.format(d=files), *out, "--no-progress"], capsys)
+        assert outcome == "exit 2" and option in err, (value, err)
+    for value in good:
+        outcome, err = _run([*PREFIX[command], option, value.format(d=files), *out, "--no-progress"], capsys)
+        assert outcome == "started", (value, err)
+
+
+def test_a_negative_list_parses_without_the_equals_sign(tmp_path, capsys, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(robustness, "grid", lambda **kwargs: seen.update(kwargs) or [])
+    assert _run(["robustness", "--mass-errors", "-0.2,0,0.2", "--noises", "0,1e-5", "--out", str(tmp_path)],
+                capsys)[0] == "started"
+    assert seen["mass_errors"] == [-0.2, 0.0, 0.2] and seen["noises"] == [0.0, 1e-5]
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "spiral", "--torque-limit-scale", "0.18"],  # below gravity at the start pose
+    ["run", "insertion", "--trocar-amplitude", "0.01"],  # an option the experiment cannot use
+    ["run", "flange-push", "--backend", "qp"],  # it runs the closed form
+    ["run", "insertion", "--torque-limit-scale", "0.5"],
+    ["tune", "spiral", "--alpha", "0.3", "--alphas", "0.3,0.4"],
+    ["tune", "spiral", "--heartbeat-interval", "30", "--grace-period", "20"],
+])
+def test_combinations_are_refused_before_any_work(tmp_path, capsys, monkeypatch, argv):
+    monkeypatch.setattr(Experiment, "__call__", RUN)  # the experiment's own checks run, its simulation does not
+    monkeypatch.setattr(spiral, "run_and_write", lambda *a, **k: pytest.fail("the simulation started"))
+    assert _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)[0] == "exit 2"
+
+
+@pytest.mark.parametrize(("storage", "says"), [
+    ("garbage", "not a database URL"),
+    ("sqlite:////no/such/dir/x.db", "cannot open the database"),
+    ("postgresql://user@127.0.0.1:1/x", "cannot open the database"),
+])
+def test_a_bad_tune_storage_is_a_named_error(tmp_path, capsys, monkeypatch, storage, says):
+    from rcmqp.app.tuning import tune
+
+    monkeypatch.setattr("rcmqp.cli.tune.tune", tune)
+    outcome, err = _run(["tune", "spiral", "--storage", storage, "--trials", "1", "--out", str(tmp_path),
+                         "--no-progress"], capsys)
+    assert outcome == "exit 2" and f"--storage {storage!r}" in err and says in err
