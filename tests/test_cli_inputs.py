@@ -71,11 +71,9 @@ def _accepted(value: str, low, high, low_open, high_open, integer) -> bool:
 def _run(argv: list[str], capsys) -> tuple[str, str]:
     """("started" | "exit 2", stderr) of ``rcmqp ARGV``; any other outcome fails."""
     try:
-        code = main(argv)
+        code = main(argv)  # argparse's usage errors are returned, not raised
     except Started:
         return "started", capsys.readouterr().err
-    except SystemExit as stop:
-        code = stop.code
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err, (argv, code, err)
     return "exit 2", err

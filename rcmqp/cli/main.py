@@ -68,8 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
+        return stop.code
     try:
         return args.func(args)
     except RcmqpError as err:
