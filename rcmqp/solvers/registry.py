@@ -11,6 +11,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
+from rcmqp.solvers.wrappers import Clipped
 
 QP_ADAPTERS: dict[str, str] = {
     "proxsuite": "rcmqp.solvers.qp.proxsuite_backend.ProxsuiteBackend",
@@ -38,8 +39,9 @@ ALIASES: dict[str, str] = {
 }
 """Other spellings of table names: the paper's controllers P, Z, UK and the CLI's ``--backend compiled``."""
 
-CONTROLLERS = ("P", "Z", "UK", "UK-original")
 _ALIAS = {k.lower(): v for k, v in ALIASES.items()}
+
+CONTROLLERS = ("P", "Z", "UK", "UK-original")
 """The paper's controllers (aliases above): the projected law, the Z and the Udwadia–Kalaba baselines."""
 
 
@@ -64,8 +66,6 @@ class Entry:
         backend = backend_class(self.cls)(*self.args, **self.kwargs, **({"limits": limits} if self.qp else {}),
                                           **options)
         if limits is not None and not self.qp:
-            from rcmqp.solvers.wrappers import Clipped
-
             if not isinstance(limits, JointLimits):
                 raise InvalidInputError(f"backend {backend.name!r} clips to a JointLimits' tau_max, got {limits!r}")
             backend = Clipped(backend, limits.tau_max)
@@ -121,11 +121,9 @@ def backend_name(name: str, solver: str | None = None) -> str:
         return f"qp-casadi-{s}" if key == "casadi" else backend_name(s if ":" in s else f"qp-{s}")
     if solver is not None:
         raise InvalidInputError(f"backend {name!r} takes no solver (got {solver!r}); solvers go with backend 'qp'")
-    if key.startswith(("compiled:", "compiled-")):
-        inner = key[len("compiled:"):]
-        return f"qp-compiled-{inner.removeprefix('qp-')}"
-    if key.startswith(("casadi:", "casadi-")):
-        return f"qp-casadi-{key[len('casadi:'):]}"
+    for family in ("compiled", "casadi"):
+        if key.startswith((f"{family}:", f"{family}-")):
+            return f"qp-{family}-{key[len(family) + 1:].removeprefix('qp-')}"
     return key
 
 
