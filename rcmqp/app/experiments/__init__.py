@@ -6,18 +6,13 @@ from rcmqp.app.experiments.common import (
     CASE_ALPHA,
     FR3_JOINTS,
     PAPER_TABLE_I,
-    TROCAR_AMPLITUDE,
-    TROCAR_FREQUENCY,
     BodyPush,
-    CaseResult,
     Pulses,
     PushPull,
     Realism,
     base_scenario,
     case_scenario,
     simulate_case,
-    table_one,
-    write_case,
 )
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
