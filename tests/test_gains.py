@@ -87,6 +87,19 @@ def test_schedule_file_round_trip_and_errors(tmp_path):
         GainSchedule((0.5,), (LOW,), "depth")
     with pytest.raises(InvalidInputError, match="one gain set per"):
         GainSchedule((0.25, 0.5), (LOW,))
+    for point, value, match in ((0, "abc", r"points\[0\]\.alpha must be a number"), (1, None, r"points\[1\]\.alpha"),
+                                ("observer_gain", "abc", "observer_gain must be positive")):
+        wrong = json.loads((tmp_path / "s.json").read_text())
+        if point == "observer_gain":
+            wrong["observer_gain"] = value
+        else:
+            wrong["points"][point]["alpha"] = value
+        (tmp_path / "wrong.json").write_text(json.dumps(wrong))
+        with pytest.raises(InvalidInputError, match=match):
+            load_schedule(tmp_path / "wrong.json")
+    (tmp_path / "binary.json").write_bytes(b"\xff\xfe")
+    with pytest.raises(InvalidInputError, match="not a readable gain file"):
+        load_schedule(tmp_path / "binary.json")
 
 
 def _close(a: GainSet, b: GainSet) -> bool:
