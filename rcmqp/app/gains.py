@@ -80,7 +80,7 @@ def lever_ratio(alpha: float | np.ndarray) -> float | np.ndarray:
 @dataclass(frozen=True)
 class GainSchedule:
     """Gain sets at insertion factors ``alphas`` (strictly increasing, in (0, 1)), interpolated in
-    ``variable`` ("alpha" or "lever_ratio") as the module doc says. ``observer_gain`` [1/s] (or
+    ``variable`` ("alpha" or "lever_ratio"; docs/tuning.md). ``observer_gain`` [1/s] (or
     None) is one value for the whole run: the observer's estimate would jump if K_O changed."""
 
     alphas: tuple[float, ...]

@@ -23,7 +23,7 @@ from rcmqp.solvers.observer import DEFAULT_GAIN
 DELAYS = (0, 1, 2)
 """Command delay [control periods]."""
 OBSERVER_MODES = ("off", "on", "raw")
-"""Observer modes of a cell (see the module doc)."""
+"""Observer modes of a cell (docs/experiments.md, the robustness grid)."""
 OBSERVERS = ("off", "on")
 """The grid's default observer modes: no compensation on the state estimate, and compensation."""
 NOISES = (0.0, 5e-7, 1e-5)

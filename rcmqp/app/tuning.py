@@ -285,7 +285,7 @@ def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
 
 
 def select(study: optuna.Study) -> FrozenTrial:
-    """The chosen Pareto-optimal trial (see module doc)."""
+    """The chosen Pareto-optimal trial (docs/tuning.md: which trial becomes best_gains.json)."""
     ref = np.asarray(study.user_attrs["reference"])
     front = study.best_trials
     if not front:
