@@ -1,22 +1,8 @@
-"""Gain sets, their JSON files, and the insertion-depth gain schedule applied at every step.
-
-A :class:`GainSet` holds the stiffness kp and damping ratio ζ of the RCM [N/m], tip [N/m] and
-null-space [N m/rad] tasks (kd = 2·ζ·√kp, so ζ = 1 is the critically damped default) and the
-momentum observer's gain K_O [1/s] (None: no observer).
-
-A :class:`GainSchedule` gives a gain set per insertion factor α (insertion depth / tool length) at
-a few knots and interpolates between them, either in α or in the lever-arm ratio (1 − α)/α (the
-length of the shaft outside the trocar over the length inside): kp and K_O geometrically
-(linearly in log), ζ linearly; outside the knots the nearest knot's set is held.
-:class:`DepthScheduledGains` measures the depth at every control step and sets the tasks' gains
-from the schedule through a first-order filter, so that the gains, and with them the torque,
-change smoothly even when the depth jumps (a noisy estimate or a knot of a steep schedule).
-"""
+"""Gain sets, their JSON files, and the insertion-depth gain schedule applied at every step (see docs/tuning.md)."""
 
 from __future__ import annotations
 
 import bisect
-import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -26,6 +12,7 @@ import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
+from rcmqp.io import read_json, write_json
 from rcmqp.solvers.base import Backend, BackendWrapper
 
 GAINS_FORMAT = "rcmqp-gains"
@@ -34,9 +21,7 @@ SCHEDULE_VARIABLES = ("alpha", "lever_ratio")
 DEFAULT_SMOOTHING = 0.05
 """Time constant [s] of the filter between the scheduled and the applied gains."""
 GAIN_RESOLUTION = 1e-4
-"""The tasks' gains are replaced once the filtered ones moved by this much (in log kp, i.e. 0.01 %,
-and in ζ) since the last replacement: a torque change of ~1e-4 of the task force, while replacing
-gains (validated, ~15 µs per task) every step would triple the schedule's cost."""
+"""The tasks' gains are replaced once the filtered ones moved this much (in log kp and ζ) since the last time."""
 
 
 @dataclass(frozen=True)
@@ -95,7 +80,7 @@ def lever_ratio(alpha: float | np.ndarray) -> float | np.ndarray:
 @dataclass(frozen=True)
 class GainSchedule:
     """Gain sets at insertion factors ``alphas`` (strictly increasing, in (0, 1)), interpolated in
-    ``variable`` ("alpha" or "lever_ratio") as the module doc says. ``observer_gain`` [1/s] (or
+    ``variable`` ("alpha" or "lever_ratio"; docs/tuning.md). ``observer_gain`` [1/s] (or
     None) is one value for the whole run: the observer's estimate would jump if K_O changed."""
 
     alphas: tuple[float, ...]
@@ -113,7 +98,9 @@ class GainSchedule:
         if self.variable not in SCHEDULE_VARIABLES:
             raise InvalidInputError(f"gain schedule: variable must be one of {SCHEDULE_VARIABLES}, "
                                     f"got {self.variable!r}")
-        if self.observer_gain is not None and not (math.isfinite(self.observer_gain) and self.observer_gain > 0):
+        k_o = self.observer_gain
+        if k_o is not None and (isinstance(k_o, bool) or not isinstance(k_o, (int, float))
+                                or not (math.isfinite(k_o) and k_o > 0)):
             raise InvalidInputError(f"gain schedule: observer_gain must be positive, got {self.observer_gain}")
         x = a if self.variable == "alpha" else -lever_ratio(a)  # increasing in α either way
         values = np.array([[getattr(g, p) for p in PARAMETERS] for g in self.gains])
@@ -148,22 +135,8 @@ def gain_set(vector: np.ndarray, observer_gain: float | None = None) -> GainSet:
 # --- files ---------------------------------------------------------------------------------------
 
 
-def _write(path: str | Path, data: dict) -> Path:
-    from rcmqp.app.session import write_json
-
-    path = Path(path)
-    write_json(path, data)
-    return path
-
-
 def _read(path: str | Path, expected: str) -> dict:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InvalidInputError(f"{path}: no such gain file") from None
-    except json.JSONDecodeError as err:
-        raise InvalidInputError(f"{path}: not valid JSON ({err})") from None
+    data = read_json(path, "gain file")
     if not isinstance(data, dict) or data.get("format") != expected:
         found = data.get("format") if isinstance(data, dict) else None
         raise InvalidInputError(f"{path}: expected a {expected!r} file, found format {found!r}")
@@ -172,7 +145,8 @@ def _read(path: str | Path, expected: str) -> dict:
 
 def save_gains(path: str | Path, gains: GainSet, **info) -> Path:
     """Write ``gains`` (and JSON-ready ``info``, e.g. how they were chosen) as a gain file."""
-    return _write(path, {"format": GAINS_FORMAT, "version": 1, "gains": gains.to_dict(), **info})
+    write_json(path, {"format": GAINS_FORMAT, "version": 1, "gains": gains.to_dict(), **info})
+    return Path(path)
 
 
 def load_gains(path: str | Path) -> GainSet:
@@ -184,8 +158,9 @@ def load_gains(path: str | Path) -> GainSet:
 def save_schedule(path: str | Path, schedule: GainSchedule, **info) -> Path:
     """Write ``schedule`` (and JSON-ready ``info``) as a gain-schedule file."""
     points = [{"alpha": float(a), "gains": g.to_dict()} for a, g in zip(schedule.alphas, schedule.gains, strict=True)]
-    return _write(path, {"format": SCHEDULE_FORMAT, "version": 1, "variable": schedule.variable,
-                         "observer_gain": schedule.observer_gain, "points": points, **info})
+    write_json(path, {"format": SCHEDULE_FORMAT, "version": 1, "variable": schedule.variable,
+               "observer_gain": schedule.observer_gain, "points": points, **info})
+    return Path(path)
 
 
 def load_schedule(path: str | Path) -> GainSchedule:
@@ -198,7 +173,10 @@ def load_schedule(path: str | Path) -> GainSchedule:
     for i, point in enumerate(points):
         if not isinstance(point, dict) or "alpha" not in point or "gains" not in point:
             raise InvalidInputError(f"{path}: points[{i}] needs 'alpha' and 'gains'")
-        alphas.append(float(point["alpha"]))
+        alpha = point["alpha"]
+        if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
+            raise InvalidInputError(f"{path}: points[{i}].alpha must be a number in (0, 1), got {alpha!r}")
+        alphas.append(float(alpha))
         sets.append(GainSet.from_dict(point["gains"], f"{path}: points[{i}].gains"))
     try:
         return GainSchedule(tuple(alphas), tuple(sets), data.get("variable", "alpha"), data.get("observer_gain"))
@@ -210,17 +188,9 @@ def load_schedule(path: str | Path) -> GainSchedule:
 
 
 class DepthScheduledGains(BackendWrapper):
-    """Runs ``inner`` and, at every step, sets the RCM, tip and null-space gains from ``schedule``
-    at the measured insertion factor.
-
-    α = d / L with d = L − z_rᵀ (p_c − p_r) the distance along the shaft from the trocar p_c to
-    the tip (p_r, z_r: the tool reference frame's origin and shaft axis at the measured q, by
-    pinocchio; L the tool length). The applied gains follow the scheduled ones through a first-order
-    filter of time constant ``smoothing`` [s] (on log kp and ζ); the first step takes the scheduled
-    gains as they are. They are given to the tasks once they have moved by :data:`GAIN_RESOLUTION`
-    since the last time; new gains act from the next step on, as :meth:`RowTask.set_gains` says.
-    ``alpha`` and ``applied`` hold the last measured α and filtered gain vector.
-    """
+    """Runs ``inner`` and sets the RCM, tip and null-space gains each step from ``schedule`` at the measured insertion
+    factor α = d / L, filtered with time constant ``smoothing`` [s] (docs/tuning.md); ``alpha`` and ``applied`` hold
+    the last measured α and the filtered gain vector."""
 
     def __init__(self, inner: Backend, schedule: GainSchedule, smoothing: float = DEFAULT_SMOOTHING) -> None:
         if not smoothing >= 0:

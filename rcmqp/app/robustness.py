@@ -1,26 +1,5 @@
-"""The robustness grid: the paper's spiral off the ideal, one simulated cell per combination of
-command delay, observer, encoder noise, controller mass error and insertion case.
-
-Every cell runs :func:`rcmqp.app.experiments.simulate_case` with the FR3 realism of
-:mod:`rcmqp.app.experiments` (joint friction and armature, estimated velocity, torque-rate limit)
-and the cell's delay, noise and mass error in place of the defaults. Cells run in parallel
-processes.
-
-Observer modes (:data:`OBSERVER_MODES`): **on** adds the momentum observer's compensation
-(K_O = :data:`OBSERVER_GAIN`; the P-law runs on the observer's slowly corrected, delay-predicted
-state estimate). **off** adds no compensation: the paper's P-law runs on a state estimate (the
-sensing of :class:`~rcmqp.solvers.observer.ObservedBackend` with both compensation weights 0),
-predicted over the command delay, its correction gain α set from the cell's encoder noise by
-:func:`~rcmqp.solvers.observer.state_gain_for_noise`. **raw** is the P-law on the sensing's own
-state (encoder position, low-passed finite-difference velocity), as ``rcmqp table`` runs it
-without the observer; it is not in the default grid.
-
-Stability criterion (documented, as stored in ``robustness.json``): a cell is **stable** when the
-run reaches its end without a safety stop, i.e. every state and command stayed finite and the RCM
-residual stayed within the task-space monitor's threshold (5 mm,
-:data:`rcmqp.runtime.safety.DEFAULT_RCM_THRESHOLD`) at every step. Accuracy is reported beside it
-(tip and RCM mean errors, peak torque, share of rate-limited steps), not folded into it.
-"""
+"""The robustness grid: the spiral off the ideal, one simulated cell per delay, observer mode, encoder noise,
+mass error and case (modes and stability criterion in docs/experiments.md)."""
 
 from __future__ import annotations
 
@@ -35,16 +14,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rcmqp.app.experiments import Realism, base_scenario, case_scenario, simulate_case
-from rcmqp.app.session import write_json
+from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scenario, simulate_case
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import write_json
 from rcmqp.runtime.safety import DEFAULT_RCM_THRESHOLD
 from rcmqp.solvers.observer import DEFAULT_GAIN
 
 DELAYS = (0, 1, 2)
 """Command delay [control periods]."""
 OBSERVER_MODES = ("off", "on", "raw")
-"""Observer modes of a cell (see the module doc)."""
+"""Observer modes of a cell (docs/experiments.md, the robustness grid)."""
 OBSERVERS = ("off", "on")
 """The grid's default observer modes: no compensation on the state estimate, and compensation."""
 NOISES = (0.0, 5e-7, 1e-5)
@@ -90,7 +69,7 @@ class Cell:
 def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers: Sequence[str] = OBSERVERS,
          noises: Sequence[float] = NOISES, mass_errors: Sequence[float] = MASS_ERRORS) -> list[Cell]:
     """All combinations, in a fixed order."""
-    unknown = [c for c in cases if c not in ("a", "b", "c", "d")]
+    unknown = [c for c in cases if c not in CASE_ALPHA]
     if unknown:
         raise InvalidInputError(f"robustness cases must be Table I cases a–d, got {unknown}")
     bad = [o for o in observers if o not in OBSERVER_MODES]

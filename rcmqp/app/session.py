@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -11,36 +9,18 @@ from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch, record, watched
-from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import write_json
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.runtime.log import RunLog, write_json
+from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
 from rcmqp.solvers.base import Backend
 
 
-def prepare_out(out: str | Path, option: str = "--out") -> Path:
-    """Create the output directory ``out`` and check that files can be written there, before any
-    simulation runs; raises :class:`~rcmqp.exceptions.InvalidInputError` naming ``option``."""
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=out, suffix=".probe.tmp")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as err:
-        raise InvalidInputError(f"{option} {str(out)!r} is not a writable directory: {err.strerror or err}") from None
-    return out
-
-
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None) -> tuple[dict, dict]:
-    """The one loop → log → metrics path of every simulated run: ``controller`` against ``io`` (the
-    simulated robot, possibly behind sensing effects) for the scenario's steps, watched live or
-    recorded as ``watch`` asks; (log arrays, metrics), metrics against ``limits`` (default the
-    controller robot's). The safety layer is :func:`~rcmqp.runtime.loop.simulation_safety`;
-    metrics count the steps on which it changed the controller's command
-    (``safety_rate_limited_steps``, ``safety_clipped_steps``: 0 when the controller kept those
-    limits itself)."""
+    """The loop → log → metrics path of every simulated run: ``controller`` against ``io`` for the scenario's steps;
+    (log arrays, metrics against ``limits``, default the robot's). Metrics count the steps on which the safety layer
+    changed the command (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
     safety = simulation_safety(controller)
     start = time.perf_counter()
@@ -63,13 +43,8 @@ def simulate(
     limits: JointLimits | None = None,
     watch: Watch | None = None,
 ) -> tuple[dict, dict]:
-    """Run the scenario; return (log arrays, metrics).
-
-    ``limits`` (default the robot's) are what the limit-violation metrics are measured against;
-    ``watch.viewer`` shows the run live. A run the safety layer stops early (e.g. the task-space
-    monitor) returns what was logged up to the stop, with ``metrics["stop_reason"]`` and
-    ``metrics["stop_step"]`` set.
-    """
+    """Run the scenario; (log arrays, metrics against ``limits``, default the robot's). A run the safety layer stops
+    returns what was logged up to the stop, with ``metrics["stop_reason"]`` and ``metrics["stop_step"]``."""
     controller, simulation = scenario.build(backend, controller_robot)
     arrays, metrics = run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch,
                                      limits)

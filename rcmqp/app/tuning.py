@@ -1,31 +1,11 @@
-"""Gain tuning with Optuna: a multi-objective study over a simulated experiment with the realism on.
-
-One trial samples a :class:`~rcmqp.app.gains.GainSet` from :data:`SEARCH_SPACE`, runs the scenario
-(:func:`scenario_for`) for a short ``duration`` and returns three objectives, all minimized:
-
-1. tip error [mm]: mean over the x, y, z axes of the mean absolute tip error (Table I's numbers);
-2. RCM residual [mm]: mean over the two lateral axes of the mean absolute residual;
-3. torque rate [N m/s]: mean absolute rate of the commanded joint torque (effort and chatter).
-
-A trial whose run ends in a safety stop (non-finite state or command), has non-finite metrics or
-diverges (:data:`DIVERGENCE`) is recorded as FAIL with the reason in its ``failure`` user attribute;
-it counts towards ``trials``. Workers share one study in an Optuna RDB storage (default: an SQLite
-file in the output directory; a PostgreSQL URL for several machines) with a heartbeat: the trial of
-a killed worker is failed once its heartbeat is stale and re-queued with the same parameters
-(``RetryHeartbeatStaleTrialCallback``); it does not count. Running the same command again resumes the study
-until ``trials`` trials have finished.
-
-Selection (:func:`select`), the balanced compromise of the Pareto front: the candidates are the
-Pareto-optimal trials no worse than the reference (the default gains without observer, evaluated
-once per study) in any objective, or the whole front if there are none. Each objective's logarithm
-is scaled to [0, 1] over the candidates; best_gains.json is the candidate nearest (Euclidean) to
-the ideal point 0, where every objective would be at its best.
-"""
+"""Gain tuning with Optuna: a multi-objective study over a simulated experiment with the realism on (docs/tuning.md)."""
 
 from __future__ import annotations
 
 import contextlib
 import csv
+import importlib.util
+import itertools
 import math
 import multiprocessing
 import os
@@ -42,16 +22,14 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 from tqdm import tqdm
 
-from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scenario, simulate_case
+from rcmqp.app.experiments import EXPERIMENTS, Realism, base_scenario, case_scenario, simulate_case
 from rcmqp.app.gains import GainSchedule, GainSet, save_gains, save_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError, RcmqpError
 from rcmqp.solvers.observer import DEFAULT_GAIN
 
-SCENARIOS = ("spiral", "insertion", "moving-trocar")
-"""spiral: static trocar at one α (default 0.5); insertion: the static depths of Table I cases a–c
-(α = 0.75, 0.5, 0.25), one study each and a schedule; moving-trocar: case d, the trocar moving
-±0.04 m along z at 0.2 Hz around α (default 0.25)."""
+SCENARIOS = tuple(name for name, e in EXPERIMENTS.items() if e.tune_case is not None)
+"""The tunable experiments: each runs its Table I case's spiral at its default α (several: one study each)."""
 
 SEARCH_SPACE: dict[str, tuple[float, float, bool]] = {
     "kp_rcm": (200.0, 20000.0, True),
@@ -81,10 +59,9 @@ class UnstableTrial(RcmqpError):
 
 @dataclass(frozen=True)
 class TuneSettings:
-    """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration``
-    [s], ``observer`` in the search space or not, sampler ``seed``, ``trials`` to finish with
-    ``jobs`` local worker processes, the Optuna ``storage`` URL and ``study`` name, and the
-    heartbeat interval / grace period [s] after which a silent worker's trial is retried."""
+    """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration`` [s], observer
+    searched or not, sampler ``seed``, ``trials`` to finish with ``jobs`` workers, the Optuna ``storage`` and
+    ``study``, heartbeat interval / grace period [s] after which a silent worker's trial is retried."""
 
     scenario: str
     alpha: float
@@ -120,8 +97,7 @@ class TuneSettings:
 def scenario_for(settings: TuneSettings, gains: GainSet) -> SpiralScenario:
     """The trial's scenario with ``gains``: the experiments' spiral (tissue on), static or moving trocar."""
     base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **gains.scenario_fields())
-    case = "d" if settings.scenario == "moving-trocar" else "b"
-    return replace(case_scenario(case, base), alpha=settings.alpha)
+    return replace(case_scenario(EXPERIMENTS[settings.scenario].tune_case, base), alpha=settings.alpha)
 
 
 def evaluate(settings: TuneSettings, gains: GainSet, realism: Realism | None = None) -> tuple[tuple[float, ...], dict]:
@@ -183,26 +159,37 @@ def _experimental():
         yield
 
 
-def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
-    """The RDB storage with heartbeat and retry of the trials of dead workers.
+def storage_url(url: str) -> str:
+    """``url`` with a bare ``postgresql://`` on the installed driver (psycopg2 when psycopg 3 is missing)."""
+    if url.startswith("postgresql://") and importlib.util.find_spec("psycopg") is None:
+        return "postgresql+psycopg2://" + url.removeprefix("postgresql://")
+    return url
 
-    Machines that start together on an empty database race to create its tables; the loser's
-    attempt fails with an integrity error and is repeated (the tables exist by then).
-    """
-    kwargs = {"connect_args": {"timeout": 60}} if settings.storage.startswith("sqlite") else {"pool_pre_ping": True}
+
+def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
+    """The RDB storage with heartbeat and retry of dead workers' trials; a connection that lost the race to
+    create the tables of an empty database (integrity error, or "table ... already exists") is repeated."""
+    url = storage_url(settings.storage)
+    kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
 
     def connect() -> RDBStorage:
         with _experimental():
-            return RDBStorage(settings.storage, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
+            return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
                               grace_period=settings.grace_period,
                               heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
 
-    for attempt in range(attempts - 1):
+    for attempt in itertools.count(1):
         try:
             return connect()
-        except sqlalchemy.exc.IntegrityError:
-            time.sleep(0.5 * (attempt + 1))
-    return connect()
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as err:
+            lost_race = isinstance(err, sqlalchemy.exc.IntegrityError) or "already exists" in str(err)
+            if not lost_race or attempt == attempts:
+                raise InvalidInputError(f"--storage {settings.storage!r}: cannot open the database "
+                                        f"({str(err.orig or err).splitlines()[0]})") from None
+            time.sleep(0.5 * attempt)
+        except (sqlalchemy.exc.ArgumentError, ImportError, ValueError) as err:
+            raise InvalidInputError(f"--storage {settings.storage!r}: not a database URL that SQLAlchemy can use "
+                                    f"(e.g. sqlite:///FILE or postgresql://USER@HOST/DB): {err}") from None
 
 
 def finished(study: optuna.Study) -> int:
@@ -266,11 +253,8 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
 
 
 def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
-    """Run (or resume) the study with ``settings.jobs`` workers and a progress bar over trials.
-
-    This process is worker 0 (alone: reproducible with the seed); ``jobs − 1`` spawned processes
-    share the storage with it. Raises if the target was not reached (e.g. the workers were killed).
-    """
+    """Run (or resume) the study: this process is worker 0 (alone: reproducible with the seed), ``jobs − 1``
+    spawned ones share the storage; raises if the target was not reached (e.g. the workers were killed)."""
     study = open_study(settings)
     reference(settings, study)
     context = multiprocessing.get_context("spawn")
@@ -301,7 +285,7 @@ def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
 
 
 def select(study: optuna.Study) -> FrozenTrial:
-    """The chosen Pareto-optimal trial (see module doc)."""
+    """The chosen Pareto-optimal trial (docs/tuning.md: which trial becomes best_gains.json)."""
     ref = np.asarray(study.user_attrs["reference"])
     front = study.best_trials
     if not front:
@@ -394,9 +378,7 @@ def schedule_from(alphas: list[float], gain_sets: list[GainSet]) -> GainSchedule
 
 def default_alphas(scenario: str) -> list[float]:
     """Insertion factors tuned when none are given."""
-    if scenario == "insertion":
-        return [CASE_ALPHA[c] for c in ("c", "b", "a")]
-    return [CASE_ALPHA["d"] if scenario == "moving-trocar" else CASE_ALPHA["b"]]
+    return list(EXPERIMENTS[scenario].tune_alphas)
 
 
 def tune(settings: TuneSettings, alphas: list[float], out: Path, progress: bool = True) -> dict:
