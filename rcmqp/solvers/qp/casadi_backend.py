@@ -1,15 +1,5 @@
-"""casadi ``conic`` (qpoases, daqp, ...) built once and called through a preallocated buffer.
-
-Bounded time: the conic plugins take no per-call limit, only a cap fixed when the conic is built
-(qpoases ``nWSR``, daqp ``iter_limit``). qpoases's ``CPUtime`` is refused: casadi's build of qpOASES
-compiles its clock (``getCPUtime``) to a constant -1, so the limit never triggers (seen in the
-disassembly of casadi 3.7's ``libcasadi_conic_qpoases.so``, and measured: 50 µs let 360 µs solves
-through). casadi's daqp interface takes no ``time_limit``. So each stage's cap is set from the
-measured iterations (:data:`MAX_ITER`, :data:`RELAXED_MAX_ITER`): at ~6 µs per qpoases working-set
-change in a control loop a stage before the relaxed one takes at most ~0.4 ms, the relaxed one
-~0.65 ms; a stage cut by its cap fails (the next stage, or the fallback). On top, a stage starts only
-if the time left covers its recent CPU time (:class:`~rcmqp.solvers.qp.backend.QPBackend`).
-"""
+"""casadi ``conic`` (qpoases, daqp, ...) built once and called through a preallocated buffer; the
+work cap is the plugin's iteration limit (qpoases ``nWSR``, daqp ``iter_limit``), fixed at build."""
 
 from __future__ import annotations
 
@@ -21,21 +11,17 @@ import casadi as ca
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, QPBackend
+from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.budget import Allowance
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 """conic plugins this backend knows options for (others get only ``error_on_fail``)."""
 
 
-MAX_ITER = {"qpoases": 60}
-"""Default iteration caps per plugin (else 200) of the stages before the relaxed one. On fuzzed
-states (benchmarks/qp_worst_case.py) qpoases needed at most 40 working-set recalculations there
-(~5 µs each), daqp at most 40 iterations in any stage (every solve ≤ 25 µs)."""
-
-RELAXED_MAX_ITER = {"qpoases": 100}
-"""Default iteration caps per plugin of the relaxed stage (else :data:`MAX_ITER`'s): qpoases needed at
-most 50 there; the relaxed stage may use all of the step's time that is left."""
+ITERATIONS = {"qpoases": 100}
+"""Default work cap per plugin (else 200): on fuzzed states (benchmarks/qp_worst_case.py) qpoases
+needed at most 50 working-set recalculations in a stage, daqp at most 40 iterations."""
 
 
 def installed_plugins() -> list[str]:
@@ -70,15 +56,12 @@ def _default_options(plugin: str, max_iter: int) -> dict:
 
 
 class CasadiBackend(QPBackend):
-    """``casadi.conic(plugin)`` on dense sparsity patterns, created once per QP size (one per
-    iteration cap: the relaxed stage's may differ).
+    """``casadi.conic(plugin)`` on dense sparsity patterns, created once per QP size, called through
+    numpy arrays bound to its buffer (the constraint matrix kept transposed: casadi is column-major).
 
-    Inputs and outputs are numpy arrays bound once to the Functions' buffers (casadi matrices are
-    column-major, so the constraint matrix is kept transposed); each step copies the formulation's
-    arrays into them and triggers the call. ``max_iter`` caps active-set iterations (nWSR for
-    qpoases) in every stage; default :data:`MAX_ITER` and :data:`RELAXED_MAX_ITER`, else 200.
-    ``plugin_options`` are merged into the conic options (qpoases ``CPUtime`` is refused: it has no
-    effect through casadi, see the module docstring). With daqp the budget is 1 ms.
+    The work cap (default :data:`ITERATIONS`, else 200) is the plugin's iteration limit; casadi's
+    plugins take no time limit (qpoases ``CPUtime`` is refused: casadi's qpOASES has no clock), so a
+    deadline is kept between stages only. ``plugin_options`` are merged into the conic options.
     """
 
     def __init__(
@@ -86,7 +69,6 @@ class CasadiBackend(QPBackend):
         plugin: str = "qpoases",
         limits=None,
         settings: QPSettings | None = None,
-        max_iter: int | None = None,
         plugin_options: dict | None = None,
         feas_tol: float = 1e-6,
         **options,
@@ -95,19 +77,13 @@ class CasadiBackend(QPBackend):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available; available: {installed_plugins()}")
         if plugin == "qpoases" and "CPUtime" in (plugin_options or {}):
             raise InvalidInputError("casadi:qpoases: plugin option 'CPUtime' has no effect (casadi's qpOASES has no "
-                                    "clock); bound a solve with max_iter (nWSR) and the step with time_budget")
-        if plugin == "daqp":
-            self.default_time_budget = DAQP_TIME_BUDGET
+                                    "clock); bound a solve with budget=Budget(iterations=...) (nWSR)")
+        self.default_iterations = ITERATIONS.get(plugin, 200)
         super().__init__(limits, settings, feas_tol, **options)
         self.plugin = plugin
         self.name = f"qp-casadi-{plugin}"
-        self.max_iter = MAX_ITER.get(plugin, 200) if max_iter is None else max_iter
-        self.relaxed_max_iter = RELAXED_MAX_ITER.get(plugin, self.max_iter) if max_iter is None else max_iter
         self.plugin_options = plugin_options or {}
-        self._conics: dict[int, tuple] = {}
-
-    def _cap(self, stage: str) -> int:
-        return self.relaxed_max_iter if stage == "relaxed" else self.max_iter
+        self._conic: tuple | None = None
 
     def _setup(self, form: QPFormulation) -> None:
         nx, nc = form.nx, form.m_eq + form.C.shape[0]
@@ -122,19 +98,17 @@ class CasadiBackend(QPBackend):
         self._x = np.zeros(nx)
         self._cost = np.zeros(1)
         structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
-        self._conics = {}
-        for cap in {self.max_iter, self.relaxed_max_iter}:
-            opts = {"error_on_fail": False, **_default_options(self.plugin, cap), **self.plugin_options}
-            with quiet_stdout():
-                fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
-                buf, call = fn.buffer()
-            for i, arr in enumerate((self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0)):
-                buf.set_arg(i, memoryview(arr))
-            buf.set_res(0, memoryview(self._x))
-            buf.set_res(1, memoryview(self._cost))
-            self._conics[cap] = (fn, buf, call)
+        opts = {"error_on_fail": False, **_default_options(self.plugin, self.budget.iterations), **self.plugin_options}
+        with quiet_stdout():
+            fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
+            buf, call = fn.buffer()
+        for i, arr in enumerate((self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0)):
+            buf.set_arg(i, memoryview(arr))
+        buf.set_res(0, memoryview(self._x))
+        buf.set_res(1, memoryview(self._cost))
+        self._conic = (fn, buf, call)
 
-    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         m = form.m_eq
         self._H[:] = form.H
         self._g[:] = form.g
@@ -149,8 +123,9 @@ class CasadiBackend(QPBackend):
         warm = self.warm_start
         if warm is not None:
             self._x0[:] = warm
-        _, buf, call = self._conics[self._cap(form.stage)]
+        _, buf, call = self._conic
         call()
-        if not buf.stats().get("success", False):
-            return None
-        return self._x.copy()
+        stats = buf.stats()
+        if not stats.get("success", False):
+            return None, "iterations" if "iter" in str(stats.get("return_status", "")).lower() else "failed"
+        return self._x.copy(), "solved"

@@ -1,24 +1,23 @@
 """clarabel kept across control steps: one solver object per stage and row layout, built once on
-the QP's fixed sparsity pattern and updated in place (through qpsolvers every call converts the
-problem and builds the solver anew: 0.6-3 ms on a 2-core machine, outside clarabel's own clock).
-The stage's time is kept by a termination callback, which clarabel calls every iteration."""
+the QP's fixed sparsity pattern and updated in place."""
 
 from __future__ import annotations
-
-import time
 
 import clarabel
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.budget import Allowance
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure
 
-SETTINGS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200, "verbose": False}
-"""Default clarabel settings (tight tolerances; ``max_iter`` a backstop, the callback bounds a
-solve's time). Presolve is always off: it would drop rows, and a solver with dropped rows cannot
-be updated in place."""
+SETTINGS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "verbose": False}
+"""Default clarabel settings (tight tolerances; ``max_iter`` comes from the budget). Presolve is
+always off: it would drop rows, and a solver with dropped rows cannot be updated in place."""
+
+_REASONS = {"CallbackTerminated": "time", "MaxIterations": "iterations", "PrimalInfeasible": "infeasible",
+            "AlmostPrimalInfeasible": "infeasible"}
 
 
 class _Layout:
@@ -55,19 +54,16 @@ class _Layout:
 
 
 class ClarabelBackend(QPBackend):
-    """One ``clarabel.DefaultSolver`` per stage (and row layout: which bounds are finite, which
-    variables are fixed), built on the first solve of that stage, then updated in place (the values
-    of P and A, q and b). Each solve ends by the stage's share of the step's time budget (a
-    termination callback on clarabel's iterations). ``solver_options`` override :data:`SETTINGS`.
-    """
+    """One ``clarabel.DefaultSolver`` per stage and row layout (which bounds are finite, which
+    variables fixed), built on first use, then updated in place. The work cap is its ``max_iter``; a
+    deadline ends a solve through a termination callback. ``solver_options`` override :data:`SETTINGS`."""
 
     name = "qp-clarabel"
-    bounded_solve = True
 
     def __init__(self, limits=None, settings: QPSettings | None = None, solver_options: dict | None = None,
                  feas_tol: float = 1e-6, **options) -> None:
         super().__init__(limits, settings, feas_tol, **options)
-        self.solver_options = {**SETTINGS, **(solver_options or {})}
+        self.solver_options = {**SETTINGS, "max_iter": self.budget.iterations, **(solver_options or {})}
         self._settings = clarabel.DefaultSettings()
         for key, value in self.solver_options.items():
             if not hasattr(self._settings, key):
@@ -75,7 +71,7 @@ class ClarabelBackend(QPBackend):
             setattr(self._settings, key, value)
         self._settings.presolve_enable = False
         self._layouts: dict[tuple, _Layout] = {}
-        self._stage_deadline = float("inf")
+        self._allowance = Allowance(None)
 
     def _setup(self, form: QPFormulation) -> None:
         self._layouts = {}
@@ -86,7 +82,7 @@ class ClarabelBackend(QPBackend):
         self._layouts = {}
 
     def _out_of_time(self, info) -> bool:
-        return time.perf_counter() > self._stage_deadline
+        return self._allowance.expired()
 
     def _layout(self, form: QPFormulation) -> _Layout:
         fixed = form.lb == form.ub
@@ -97,8 +93,8 @@ class ClarabelBackend(QPBackend):
             layout = self._layouts[key] = _Layout(form, *(np.flatnonzero(m) for m in masks))
         return layout
 
-    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
-        self._stage_deadline = time.perf_counter() + self.solve_time_limit  # building the data counts
+    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
+        self._allowance = allowance  # building the data counts
         layout = self._layout(form)
         p_values = form.H.reshape(-1)[layout.p_index]
         a_values = layout.stacked(form).reshape(-1)[layout.a_index]
@@ -107,13 +103,13 @@ class ClarabelBackend(QPBackend):
             P, A = layout.P.copy(), layout.A.copy()
             P.data, A.data = p_values, a_values
             layout.solver = clarabel.DefaultSolver(P, form.g.copy(), A, b, layout.cones, self._settings)
-            layout.solver.set_termination_callback(self._out_of_time)
+            if self.budget.deadline:
+                layout.solver.set_termination_callback(self._out_of_time)
         else:
             layout.solver.update(P=p_values, q=form.g.copy(), A=a_values, b=b)
         solution = layout.solver.solve()
         status = str(solution.status)
         self.last_status = status
         if status != "Solved":
-            self.timed_out = self.timed_out or status == "CallbackTerminated"
-            return None
-        return np.array(solution.x)
+            return None, _REASONS.get(status, "failed")
+        return np.array(solution.x), "solved"

@@ -41,7 +41,7 @@ All arrays are allocated once per row pattern (:meth:`QPFormulation.allocate`) a
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -53,6 +53,7 @@ from rcmqp.limits import default_limits
 from rcmqp.limits.base import Limit, LimitState
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.qp import data
+from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.qp.data import BIG
 
 MODES = ("weighted", "cascade")
@@ -63,27 +64,8 @@ CACHED_STAGES = ("hard", "weighted", "relaxed")
 
 @dataclass
 class QPSettings:
-    """Options of the QP formulation.
-
-    mode: "weighted" (default; one QP per step: level 1 hard, the lower levels slacked by exact
-    penalties decreasing by level, so it equals the closed form whenever the hard problem is
-    feasible) or "cascade" (strict lexicographic priority over the levels: the hard QP, and if it
-    is infeasible one QP per level, each minimising its own violation with the levels above held).
-    dt [s]: the look-ahead of the rate and joint-limit bounds. level_l1 [N], level_l2, level_ratio,
-    relaxed_l1, relaxed_l2, cascade_reg: the slack weights of the stages (module doc).
-    brake_fraction: share of the torque margin (and torque rate) the joint braking curves count on
-    (see :func:`~rcmqp.solvers.qp.data.braking`);
-    brake_acc [rad/s²]: their deceleration without a torque limit; brake_acc_min [rad/s²]: the least
-    they assume with one. null_space_compensation: the cost is centred on τ_0 + h (as the closed
-    form's option). hard_first: in weighted mode, try the all-hard QP first (for solvers, like osqp,
-    that converge badly with the large L1 weights). time_budget [s]: wall time per step; the stages
-    and their solvers share it and the step ends in the fallback (status "fallback:time") when it
-    is spent (see :mod:`rcmqp.solvers.qp.backend`); the backends set it (2 ms, daqp 1 ms) unless
-    given; 0 = off. sticky: skip the all-hard stage, and the weighted one, after it failed until a
-    later stage finds it feasible again. rate_from_zero: after a reset
-    the rate bound starts from a zero command (as the robot and the safety layer do); False: no
-    rate bound on the first step.
-    """
+    """Options of the step QP (the table in docs/backends.md): priority mode ("weighted" or "cascade"),
+    look-ahead dt [s], slack weights, braking, the stage choice and the :class:`Budget` of a step."""
 
     mode: str = "weighted"
     dt: float = 1e-3
@@ -98,7 +80,7 @@ class QPSettings:
     brake_acc_min: float = 0.5
     null_space_compensation: bool = True
     hard_first: bool = False
-    time_budget: float = 2e-3
+    budget: Budget = field(default_factory=Budget)
     sticky: bool = True
     rate_from_zero: bool = True
 
@@ -107,7 +89,9 @@ class QPSettings:
             raise InvalidInputError(f"QP mode must be one of {MODES}, got {self.mode!r}")
         if not self.dt > 0:
             raise InvalidInputError(f"dt must be positive [s], got {self.dt}")
-        for name in ("level_l1", "relaxed_l1", "time_budget"):
+        if not isinstance(self.budget, Budget):
+            raise InvalidInputError(f"budget must be a rcmqp.solvers.qp.budget.Budget, got {self.budget!r}")
+        for name in ("level_l1", "relaxed_l1"):
             if not getattr(self, name) >= 0:
                 raise InvalidInputError(f"{name} must be non-negative, got {getattr(self, name)}")
         for name in ("level_l2", "relaxed_l2", "cascade_reg", "brake_acc", "brake_acc_min"):

@@ -1,6 +1,5 @@
 """osqp kept across control steps: one solver object per stage, set up once on the QP's fixed
-sparsity pattern and updated in place (through qpsolvers every call converts to CSC and sets up
-anew: ~1-2 ms, the whole step budget)."""
+sparsity pattern and updated in place."""
 
 from __future__ import annotations
 
@@ -9,24 +8,22 @@ import osqp
 import scipy.sparse as sp
 
 from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.budget import Allowance
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure
 
-SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True, "verbose": False}
+SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "verbose": False}
 """Default osqp settings: tight tolerances with polishing (at its default 1e-3 osqp was off by up
-to 0.07 N m with a bound active); ``max_iter`` is a backstop, the time limit bounds a solve."""
+to 0.07 N m with a bound active); ``max_iter`` comes from the budget."""
 
 RELAXED_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-8}
 """The relaxed stage's tolerances: on fuzzed states osqp reached 1e-9 within 20,000 iterations on
 half of the relaxed stages, 1e-8 on 4 of 5 (where the answer is then accepted, it is checked
 like every other solver's)."""
 
-TIME_SHARE = 0.75
-"""Share of the stage's time that osqp gets as ``time_limit``: it checks the time only every
-``check_termination`` iterations and polishes after, and overran its limit by up to 0.3 ms."""
-
 _SOLVED = osqp.constant("OSQP_SOLVED")
-_TIME_LIMIT_REACHED = osqp.constant("OSQP_TIME_LIMIT_REACHED")
+_REASONS = {osqp.constant("OSQP_TIME_LIMIT_REACHED"): "time", osqp.constant("OSQP_MAX_ITER_REACHED"): "iterations",
+            osqp.constant("OSQP_PRIMAL_INFEASIBLE"): "infeasible"}
 
 
 class _Pattern:
@@ -48,23 +45,19 @@ class _Pattern:
 
 
 class OsqpBackend(QPBackend):
-    """One ``osqp.OSQP`` object per stage (hard, weighted, relaxed, ...), set up on the first
-    solve of that stage, then updated (q, l, u and the values of P and A) and warm started from its
-    own previous solution. Each solve gets the stage's share of the step's time budget as osqp's
-    ``time_limit``. Runs ``hard_first`` by default (ADMM converges badly with the large L1 slack
-    weights, and an all-hard QP that is feasible gives the same torque). ``solver_options``
-    override :data:`SETTINGS`.
-    """
+    """One ``osqp.OSQP`` object per stage, set up on its first solve, then updated in place and warm
+    started; the work cap is its ``max_iter``, a deadline its ``time_limit``. ``hard_first`` by
+    default (ADMM converges badly with the large L1 weights). ``solver_options`` override :data:`SETTINGS`."""
 
     name = "qp-osqp"
-    bounded_solve = True
+    default_iterations = 20000
 
     def __init__(self, limits=None, settings: QPSettings | None = None, solver_options: dict | None = None,
                  feas_tol: float = 1e-6, **options) -> None:
         if settings is None:
             options.setdefault("hard_first", True)
         super().__init__(limits, settings, feas_tol, **options)
-        self.solver_options = {**SETTINGS, **(solver_options or {})}
+        self.solver_options = {**SETTINGS, "max_iter": self.budget.iterations, **(solver_options or {})}
         self._solvers: dict[str, osqp.OSQP] = {}
         self._pattern: _Pattern | None = None
 
@@ -82,7 +75,7 @@ class OsqpBackend(QPBackend):
         super().reset()
         self._solvers = {}
 
-    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         pattern = self._pattern
         m_eq, m = form.m_eq, form.m_eq + form.C.shape[0]
         l, u = self._l, self._u
@@ -102,16 +95,15 @@ class OsqpBackend(QPBackend):
                          **options)
         else:
             solver.update(q=form.g, l=l, u=u, Px=p_values, Ax=a_values)
-        if np.isfinite(self.solve_time_limit):
-            solver.update_settings(time_limit=max(TIME_SHARE * self.solve_time_limit, 1e-6))  # osqp rejects 0
+        if np.isfinite(allowance.seconds):
+            solver.update_settings(time_limit=max(allowance.seconds, 1e-6))  # osqp rejects 0
         result = solver.solve(raise_error=False)
         status = result.info.status_val
         self.last_status = result.info.status
         if status != _SOLVED:
-            self.timed_out = self.timed_out or status == _TIME_LIMIT_REACHED
             solver.warm_start(x=self._zeros_x, y=self._zeros_y)  # a failed iterate is no start for the next step
-            return None
-        return np.array(result.x)
+            return None, _REASONS.get(status, "failed")
+        return np.array(result.x), "solved"
 
     @staticmethod
     def _with(pattern: sp.csc_matrix, values: np.ndarray) -> sp.csc_matrix:

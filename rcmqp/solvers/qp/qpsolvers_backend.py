@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -11,22 +9,24 @@ import qpsolvers
 import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.qp.backend import DAQP_TIME_BUDGET, QPBackend, SolveTimeModel
+from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.budget import Allowance
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 
 TIGHT_SETTINGS: dict[str, dict] = {
-    "daqp": {},
-    "quadprog": {},
-    # proxqp through qpsolvers (one-shot dense.solve) takes no inner-iteration cap: max_iter bounds
-    # the outer iterations only; the persistent "proxsuite" backend bounds both
-    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 30, "check_duality_gap": True},
-    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "polishing": True, "verbose": False},
-    "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200},
-    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "max_iter": 200, "verbose": False},
+    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "check_duality_gap": True},
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "verbose": False},
+    "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-10},
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "verbose": False},
 }
-"""Per-solver settings used by default: tight tolerances (the exact active-set solvers need none)
-and capped iterations. Keyword ``solver_options`` override them."""
+"""Per-solver settings used by default: tight tolerances (the exact active-set solvers need none).
+Keyword ``solver_options`` override them."""
+
+ITERATION_OPTION = {"daqp": ("iter_limit", 200), "proxqp": ("max_iter", 30), "osqp": ("max_iter", 20000),
+                    "piqp": ("max_iter", 200), "clarabel": ("max_iter", 200)}
+"""Per solver, the option the work cap sets and its default cap (proxqp's one-shot solve caps outer
+iterations only: the persistent "proxsuite" backend bounds the total)."""
 
 STAGE_SETTINGS: dict[str, dict[str, dict]] = {
     "proxqp": {"relaxed": {"eps_abs": 1e-7, "eps_rel": 1e-9, "eps_duality_gap_abs": 1e-7, "eps_duality_gap_rel": 1e-9}},
@@ -41,20 +41,8 @@ BOX_AS_ROWS = ("quadprog", "clarabel", "cvxopt", "ecos", "scs")
 """Solvers without native bounds: their finite bounds are passed as inequality rows."""
 
 TIME_LIMIT = ("osqp", "clarabel", "daqp")
-"""Solvers given the stage's share of the step's time budget as their ``time_limit`` [s]. osqp 1.1
-rejects ``time_limit=0`` (an ``OSQPException``, it does not mean "off") and daqp reads 0 as "off":
-without a budget the setting is left out."""
-
-ITERATION_CAP = {"piqp": "iter", "proxqp": "iter_ext"}
-"""Solvers without a time limit whose ``max_iter`` is set per stage from the stage's share of the
-budget and the measured time per iteration (the value: the ``info`` field counting what
-``max_iter`` caps; proxqp's one-shot solve caps outer iterations only)."""
-
-
-OVERHEAD_WINDOW, OVERHEAD_RANK = 32, 2
-"""The overhead a time limit leaves room for is the OVERHEAD_RANK-th largest of the last
-OVERHEAD_WINDOW calls' (about their 97th percentile): one call the OS preempted does not take the
-next stages' time, an overhead that recurs (clarabel's setup on some problems) does."""
+"""Solvers given a deadline's stage time as their ``time_limit`` [s] (left out without one: osqp
+rejects 0, daqp reads it as "off")."""
 
 SPARSE_SOLVERS = ("osqp", "clarabel", "scs", "highs", "gurobi", "mosek", "ecos", "cvxopt")
 
@@ -109,20 +97,15 @@ class QpsolversBackend(QPBackend):
             )
         if solver in HARD_FIRST and settings is None:
             options.setdefault("hard_first", True)
-        if solver == "daqp":
-            self.default_time_budget = DAQP_TIME_BUDGET
+        self.default_iterations = ITERATION_OPTION.get(solver, (None, None))[1]
         super().__init__(limits, settings, feas_tol, **options)
         self.solver = solver
         self.name = f"qp-{solver}"
-        self.solver_options = {**TIGHT_SETTINGS.get(solver, {}), **(solver_options or {})}
+        cap = ITERATION_OPTION[solver][0] if solver in ITERATION_OPTION else None
+        budget_options = {cap: self.budget.iterations} if cap else {}
+        self.solver_options = {**TIGHT_SETTINGS.get(solver, {}), **budget_options, **(solver_options or {})}
         self._stage_options = {stage: {**self.solver_options, **override, **(solver_options or {})}
                                for stage, override in STAGE_SETTINGS.get(solver, {}).items()}
-        self.bounded_solve = solver in TIME_LIMIT or solver in ITERATION_CAP
-        self._max_iter = self.solver_options.get("max_iter")
-        self._solve_time = SolveTimeModel()
-        self._overheads = deque([0.0] * OVERHEAD_WINDOW, maxlen=OVERHEAD_WINDOW)
-        self._overhead = 0.0
-        """Time [s] of a solver call outside its own time limit (:meth:`_note_overhead`)."""
         self._layouts: dict[bytes, _Layout] = {}
         self._masks = np.zeros(0, dtype=bool)
 
@@ -179,7 +162,7 @@ class QpsolversBackend(QPBackend):
         problem = qpsolvers.Problem(form.H, form.g, G, h, A, b, lb, ub)
         return _Layout(problem, A, b, fixed, lb, ub, lb_off, ub_off, G, h, row_hi, row_lo, box_hi, box_lo)
 
-    def _solve_qp(self, form: QPFormulation) -> np.ndarray | None:
+    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         # Fixed variables (lb == ub: hard task rows) become equalities and "unbounded" (±BIG)
         # bounds are left out: quadprog reports degenerate pairs x ≤ 0, −x ≤ 0 as inconsistent.
         lay = self._layout(form)
@@ -203,52 +186,14 @@ class QpsolversBackend(QPBackend):
             lay.h[j:k] = form.ub[lay.box_hi]
             lay.h[k:] = -form.lb[lay.box_lo]
         problem = lay.problem
-        timed = self.solver in TIME_LIMIT
-        if timed and self.solve_time_limit <= self._overhead:
-            self.timed_out = True  # building the solver's problem alone would take the stage's time
-            self._note_overhead(0.0, 0.0)  # a skipped stage took none: skips end within the window
-            return None
-        start, cpu_start = time.perf_counter(), time.thread_time()
         if self.solver in SPARSE_SOLVERS:
             G = None if lay.G is None else sp.csc_matrix(lay.G)
             problem = qpsolvers.Problem(sp.csc_matrix(form.H), form.g, G, lay.h, sp.csc_matrix(lay.A), lay.b,
                                         lay.lb, lay.ub)
         options = self._stage_options.get(form.stage, self.solver_options)
-        capped = self._limit_solve(options)
+        if self.solver in TIME_LIMIT and np.isfinite(allowance.seconds):
+            options = {**options, "time_limit": max(allowance.seconds, 1e-6)}
         solution = qpsolvers.solve_problem(problem, solver=self.solver, **options)
-        if timed:
-            self._note_overhead(time.perf_counter() - start, solution.solve_time, options.get("time_limit"))
-        if self.solver in ITERATION_CAP:
-            done = getattr(solution.extras.get("info"), ITERATION_CAP[self.solver], 0)
-            self._solve_time.add(int(done), time.thread_time() - cpu_start)
         if not solution.found or solution.x is None:
-            # cut by the budget: by the iteration cap it set, or at the time limit it gave
-            out_of_time = self.solver in TIME_LIMIT and time.perf_counter() - start >= 0.9 * self.solve_time_limit
-            self.timed_out = self.timed_out or capped or out_of_time
-            return None
-        return np.asarray(solution.x, dtype=float)
-
-    def _note_overhead(self, call_time: float, solver_time: float | None, time_limit: float | None = None) -> None:
-        """Track the part of a call [s] its time limit does not control, as a high rank of the
-        recent calls' (see ``OVERHEAD_RANK``): building the solver's problem (for clarabel
-        0.2-0.6 ms) and, where the solver ran past ``time_limit`` (it checks its clock once per
-        iteration), the overshoot."""
-        if solver_time is not None:
-            controlled = solver_time if time_limit is None else min(solver_time, time_limit)
-            self._overheads.append(call_time - controlled)
-            self._overhead = sorted(self._overheads)[-OVERHEAD_RANK]
-
-    def _limit_solve(self, options: dict) -> bool:
-        """Set the solver's time limit or iteration cap in ``options`` from :attr:`solve_time_limit`;
-        True if the budget (not the configured ``max_iter``) sets the iteration cap."""
-        limit = self.solve_time_limit
-        if self.solver in TIME_LIMIT:
-            if np.isfinite(limit):
-                options["time_limit"] = max(limit - self._overhead, 1e-6)
-            else:
-                options.pop("time_limit", None)
-        elif self.solver in ITERATION_CAP and self._max_iter is not None:
-            cap = int(min(self._solve_time.iterations(limit), self._max_iter))
-            options["max_iter"] = max(1, cap)
-            return cap < self._max_iter
-        return False
+            return None, "time" if allowance.expired() else "failed"
+        return np.asarray(solution.x, dtype=float), "solved"

@@ -1,0 +1,92 @@
+"""How much a QP step may do: a work cap (iterations per stage; deterministic) or a wall-clock deadline per step."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+
+from rcmqp.exceptions import InvalidInputError
+
+ROBOT_DEADLINE = 0.8e-3
+"""Default wall-clock deadline of a step on the robot [s]: the FR3's 1 ms period less room to send the command."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """iterations: cap per stage (None: the solver's default); seconds: wall-clock deadline per step
+    (None: none, the default; the results then never depend on the machine's load)."""
+
+    iterations: int | None = None
+    seconds: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.iterations is not None and (isinstance(self.iterations, bool) or not isinstance(self.iterations, int)
+                                            or self.iterations < 1):
+            raise InvalidInputError(f"budget: iterations must be a positive integer, got {self.iterations!r}")
+        if self.seconds is not None and not (isinstance(self.seconds, (int, float)) and math.isfinite(self.seconds)
+                                             and self.seconds > 0):
+            raise InvalidInputError(f"budget: the deadline must be a positive finite time [s], got {self.seconds!r}")
+
+    @classmethod
+    def wall_clock(cls, microseconds: float, option: str = "time budget") -> Budget:
+        """A deadline of ``microseconds`` [µs] per step; a bad value raises naming ``option``."""
+        if not (isinstance(microseconds, (int, float)) and math.isfinite(microseconds) and microseconds > 0):
+            raise InvalidInputError(f"{option} must be a positive finite number of µs, got {microseconds!r}")
+        return cls(seconds=microseconds * 1e-6)
+
+    @property
+    def deadline(self) -> bool:
+        """True if the wall clock bounds a step (results then depend on the machine's speed and load)."""
+        return self.seconds is not None
+
+    def with_default(self, iterations: int | None) -> Budget:
+        """This budget with ``iterations`` where it gives none (an adapter's default cap)."""
+        return self if self.iterations is not None else replace(self, iterations=iterations)
+
+    def describe(self) -> str:
+        """One line for a run's outputs, e.g. "work cap: 200 iterations per stage"."""
+        cap = "the solver's own" if self.iterations is None else str(self.iterations)
+        if self.deadline:
+            return f"wall clock: {self.seconds * 1e6:.0f} µs per step (and at most {cap} iterations per stage)"
+        return f"work cap: {cap} iterations per stage"
+
+    def start(self) -> StepClock:
+        """The clock of one step, from now."""
+        return StepClock(self)
+
+
+@dataclass(frozen=True)
+class Allowance:
+    """What one stage may use: ``iterations`` (None: the solver's default) and, with a deadline,
+    ``seconds`` until its end (inf without one)."""
+
+    iterations: int | None
+    seconds: float = math.inf
+    ends_at: float = math.inf
+
+    def expired(self) -> bool:
+        """True once the stage's time is up (never without a deadline)."""
+        return self.ends_at < math.inf and time.perf_counter() > self.ends_at
+
+
+class StepClock:
+    """Hands each stage of one step its :class:`Allowance`: with a deadline, a stage before the last
+    may use half of the time left, the last all of it; no clock is read without one."""
+
+    def __init__(self, budget: Budget) -> None:
+        self.budget = budget
+        self.step_ends = time.perf_counter() + budget.seconds if budget.deadline else math.inf
+        self.ran_out = False
+
+    def allowance(self, last: bool) -> Allowance | None:
+        """The next stage's allowance, or None (and ``ran_out``) if the step's time is spent."""
+        if not self.budget.deadline:
+            return Allowance(self.budget.iterations)
+        now = time.perf_counter()
+        left = self.step_ends - now
+        if left <= 0.0:
+            self.ran_out = True
+            return None
+        seconds = left if last else 0.5 * left
+        return Allowance(self.budget.iterations, seconds, now + seconds)
