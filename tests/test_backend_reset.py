@@ -23,7 +23,7 @@ def _backend(kind: str, robot: RobotModel):
         return ZApproach()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return make_backend("qp", solver=kind, robot=robot, torque_limit_scale=0.3, time_budget=0.0)  # no timing
+        return make_backend("qp", solver=kind, robot=robot, torque_limit_scale=0.3)
 
 
 def _run(ctrl: Controller, q0: np.ndarray, steps: int = 40) -> np.ndarray:

@@ -16,9 +16,10 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits import TorqueLimit, TorqueRateLimit
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
-from rcmqp.solvers.qp.backend import FINISH_SHARE, STAGE_SHARE, STICKY_RETRY, QPBackend, SolveTimeModel
+from rcmqp.solvers.qp.backend import QPBackend
+from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
-from rcmqp.solvers.qp.qpsolvers_backend import OVERHEAD_RANK, OVERHEAD_WINDOW
+from rcmqp.solvers.qp.stages import STICKY_RETRY
 from rcmqp.solvers.registry import available_solvers, make_backend
 
 # (backend name, solver, relative tolerance vs the closed form with inactive limits).
@@ -114,8 +115,7 @@ def test_inactive_limits_give_closed_form_torque(robot, terms, scaled_form, name
     assume(np.all(np.abs(tau_cf) < 0.99 * scale * robot.limits.tau_max))
     assume(np.all(qdd > 0.99 * form.acc_lo) and np.all(qdd < 0.99 * form.acc_hi))
     assume(not form.joint_rows_widened)  # widened rows: the true joint rows are active
-    # no wall-time cut-off (this tests the answer, not the time): a loaded machine must not change it
-    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, rate_from_zero=False, time_budget=0.0)
+    be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl(q, dq, 0.0)
     assert be.status == "solved"
@@ -128,8 +128,7 @@ def test_active_limits_respected(robot, terms, name, solver, rtol, mode):
     """FR3 torque limits x0.3 and a rate bound around a perturbed previous command: the solver's own
     torque (before the clip into the box) within the torque and rate bounds to the solver tolerance,
     the RCM held whenever the status does not name it."""
-    # no wall-time cut-off: the test is about the bounds; a loaded machine must not turn it into fallbacks
-    be = backend(name, solver, robot, torque_limit_scale=0.3, mode=mode, time_budget=0.0)
+    be = backend(name, solver, robot, torque_limit_scale=0.3, mode=mode)
     rng = np.random.default_rng(7)
     statuses = []
     for seed in range(12):
@@ -187,7 +186,7 @@ def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol,
 class Broken(QPBackend):
     """A QP backend whose solver always raises: every step ends in the fallback."""
 
-    def _solve_qp(self, form):
+    def _solve_qp(self, form, allowance):
         raise RuntimeError("solver crashed")
 
 
@@ -209,7 +208,7 @@ def test_a_solver_that_cannot_be_built_falls_back(robot, terms):
 def test_failing_solver_falls_back_to_the_closed_form(robot, terms):
     """Where the closed form keeps the limits (FR3 torques x10), the fallback is the closed-form torque."""
     problem, tau_cf = _inactive_state(robot, terms, 10.0)
-    be = Broken(robot.limits.scaled_torque(10.0), rate_from_zero=False, time_budget=0.0)
+    be = Broken(robot.limits.scaled_torque(10.0), rate_from_zero=False)
     point = FixedPoint(np.zeros(3))
     be.bind(robot, TaskStack([RCM(point), TipTracking(point), NullSpaceImpedance()]))  # the stack of _inactive_state
     be.command_prev = None
@@ -224,7 +223,7 @@ def test_fallback_keeps_the_joint_rows(robot, terms, scale):
     away (FR3 torques x scale, a rate bound around the gravity torque): the fallback's
     acceleration lies within the step's joint rows (those every QP stage keeps) and its torque in
     the box, on every state, while the clipped closed form leaves the rows on many of them."""
-    be = Broken(robot.limits.scaled_torque(scale), time_budget=0.0)
+    be = Broken(robot.limits.scaled_torque(scale))
     lim = robot.limits
     rng = np.random.default_rng(11)
     outside = 0
@@ -262,7 +261,7 @@ def test_compiled_fallback_equals_the_numpy_one(robot, terms, monkeypatch):
         q[0] = lim.q_max[0] - rng.uniform(1e-3, 0.1)
         dq[0] = rng.uniform(0.5, 2.5)
         previous = rng.uniform(-1.0, 1.0, robot.n)
-        numpy_be = Broken(lim, time_budget=0.0)
+        numpy_be = Broken(lim)
         ctrl = controller(robot, q, trocar, target, numpy_be, check_trocar=False)
         numpy_be.command_prev = previous
         tau_n = ctrl(q, dq, 0.0)
@@ -280,7 +279,7 @@ def test_tip_is_relaxed_before_the_rcm(robot, terms):
     lim = robot.limits
     for mode in MODES:
         limits = [TorqueLimit(lim.tau_max), TorqueRateLimit(lim.tau_rate_max)]
-        be = backend("qp", "daqp", robot, mode=mode, limits=limits, rate_from_zero=False, time_budget=0.0)
+        be = backend("qp", "daqp", robot, mode=mode, limits=limits, rate_from_zero=False)
         statuses = []
         for seed in range(6):
             q, dq, trocar, target = random_state(robot, terms, 20 + seed)
@@ -332,7 +331,7 @@ def test_sticky_stage_choice(robot, terms, name, solver, rtol, mode, sticky):
     hard stage runs every step."""
     scale = 10.0
     be = backend(name, solver, robot, torque_limit_scale=scale, mode=mode, hard_first=True, sticky=sticky,
-                 rate_from_zero=False, time_budget=0.0)  # the stage choice, not the wall clock, is tested
+                 rate_from_zero=False)
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
     far(q, dq, 0.0)
@@ -357,7 +356,7 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
     """proxsuite keeps one object per stage: a failing hard stage rebuilds only its own object, the
     weighted stage keeps its warm start (it solves consecutive infeasible steps in few iterations)
     and the hard stage runs with its own low iteration cap."""
-    be = backend("proxsuite", None, robot, hard_first=True, sticky=False, rate_from_zero=False, time_budget=0.0)
+    be = backend("proxsuite", None, robot, hard_first=True, sticky=False, rate_from_zero=False)
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([100.0, 0.0, 0.0]), be)
     far(q, dq, 0.0)
@@ -378,8 +377,8 @@ def test_a_solver_cut_by_its_iteration_cap_ends_in_the_fallback(robot, terms, pl
     (limits x0.3, a target 1 m away): every stage is cut, the step is "fallback:solver" with a
     finite torque inside the step's torque box and no solver answer."""
     q, dq, trocar, target = random_state(robot, terms, 7)
-    be = backend("qp", f"casadi:{plugin}", robot, max_iter=1, torque_limit_scale=0.3, rate_from_zero=False,
-                 time_budget=0.0)
+    be = backend("qp", f"casadi:{plugin}", robot, budget=Budget(iterations=1), torque_limit_scale=0.3,
+                 rate_from_zero=False)
     ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
     tau = ctrl(q, dq, 0.0)
     assert [stage for stage, _ in be.stage_log] == ["weighted", "relaxed"]
@@ -395,18 +394,6 @@ def test_qpoases_refuses_a_cpu_time_limit_it_would_ignore(robot):
         backend("qp", "casadi:qpoases", robot, plugin_options={"CPUtime": 1e-4})
 
 
-def test_qpoases_relaxed_stage_has_its_own_cap(robot, terms):
-    """The relaxed stage runs on its own conic with the larger cap (it may use the rest of the
-    step's time), the stages before it on the tighter one."""
-    q, dq, trocar, target = random_state(robot, terms, 7)
-    be = backend("qp", "casadi:qpoases", robot, torque_limit_scale=0.3, rate_from_zero=False, time_budget=0.0)
-    ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
-    ctrl(q, dq, 0.0)
-    assert be.stage_log == [("weighted", False), ("relaxed", True)]
-    calls = {cap: buf.stats()["n_call_solver"] for cap, (_, buf, _) in be._conics.items()}
-    assert calls == {be.max_iter: 1, be.relaxed_max_iter: 1} and be.max_iter < be.relaxed_max_iter
-
-
 @pytest.mark.parametrize("solver", ["casadi:qpoases", "compiled:qpoases"])
 def test_qpoases_prints_nothing(robot, terms, solver, capfd):
     """qpOASES's licence banner (printed from C whenever casadi creates its memory) does not reach
@@ -419,209 +406,6 @@ def test_qpoases_prints_nothing(robot, terms, solver, capfd):
     assert "qpOASES" not in out and out.strip() == "still here"
 
 
-def test_spent_budget_ends_in_the_fallback_without_error(robot, terms):
-    """osqp with its budget already spent when it is called (osqp 1.1 rejects time_limit=0) and a
-    backend whose solver raises: both return the clipped closed form with a status saying why."""
-    q, dq, trocar, target = random_state(robot, terms, 5)
-    be = backend("qp", "osqp", robot, time_budget=1e-9, rate_from_zero=False)
-    ctrl = controller(robot, q, trocar, target, be)
-    tau = ctrl(q, dq, 0.0)
-    assert be.status == "fallback:time" and np.all(np.isfinite(tau))
-    assert be.solver_options.get("time_limit", 1.0) > 0  # never the invalid 0
-
-
-def test_a_stage_that_would_overrun_is_not_started(robot, terms):
-    """With a solver that has no limit of its own (quadprog): after a stage took longer than what
-    is left of the budget, no further stage starts."""
-    q, dq, trocar, target = random_state(robot, terms, 21)
-    be = backend("qp", "quadprog", robot, torque_limit_scale=10.0, hard_first=True, sticky=False,
-                 rate_from_zero=False, time_budget=0.0)
-    far = controller(robot, q, trocar, target + np.array([20.0, 0.0, 0.0]), be)
-    far(q, dq, 0.0)
-    assert be.stage_log == [("hard", False), ("weighted", True)]
-    be.settings.time_budget = 2e-3
-    be._stage_time = 1.0  # as if a recent stage had taken 1 s
-    be.command_prev = None
-    be.solve(far.problem)
-    assert be.stage_log == [("hard", False), ("weighted", False), ("relaxed", False)]
-    assert be.status == "fallback:time"
-
-
-BOUNDED = [("qp", "daqp"), ("qp", "clarabel"), ("qp", "piqp"), ("qp", "proxqp"), ("proxsuite", None), ("qp", "osqp")]
-
-
-@pytest.mark.parametrize(("name", "solver"), BOUNDED, ids=[s or n for n, s in BOUNDED])
-def test_each_stage_gets_its_share_of_the_budget(robot, terms, name, solver, monkeypatch):
-    """A stage before the relaxed one may use half of what is left of 90 % of the budget, the
-    relaxed stage all of it; the solver is handed that (as its time limit or an iteration cap; a
-    time limit less the part of the call outside the solver's clock). A long budget (0.2 s), so
-    that a loaded machine cannot leave a stage no time at all."""
-    import qpsolvers
-
-    budget = 0.2
-    be = backend(name, solver, robot, torque_limit_scale=0.3, time_budget=budget)
-    assert be.bounded_solve
-    seen, handed = [], []
-    solve_qp = be._solve_qp
-    solve_problem = qpsolvers.solve_problem
-
-    def recording(form):
-        seen.append((form.stage, be.solve_time_limit))
-        return solve_qp(form)
-
-    def handing(problem, solver, **options):
-        handed.append((options.get("time_limit"), be.solve_time_limit, be._overhead))
-        return solve_problem(problem, solver=solver, **options)
-
-    be._solve_qp = recording
-    monkeypatch.setattr(qpsolvers, "solve_problem", handing)
-
-    for seed in range(4):
-        q, dq, trocar, target = random_state(robot, terms, 40 + seed)
-        controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)(q, dq, 0.0)
-    assert seen
-    for stage, limit in seen:
-        share = 1.0 if stage == "relaxed" else STAGE_SHARE
-        assert 0.0 < limit <= share * (1.0 - FINISH_SHARE) * budget
-    if solver == "daqp":  # qpsolvers hands daqp the stage's time less its call's own overhead
-        assert len(handed) == len(seen)
-        for time_limit, limit, overhead in handed:
-            assert time_limit == max(limit - overhead, 1e-6)
-        # building the solver's problem, qpsolvers' checks: measured from the first calls on (a
-        # high rank of the recent ones: positive once OVERHEAD_RANK calls were measured)
-        assert len(handed) > OVERHEAD_RANK
-        assert all(overhead > 0.0 for _, _, overhead in handed[OVERHEAD_RANK:]) and be._overhead < budget
-
-
-def test_the_budget_counts_from_the_start_of_the_step(robot, terms):
-    """The step's budget includes the evaluation of the stack: with an evaluation that takes
-    0.1 s of a 0.2 s budget, the first stage may use half of the 0.08 s left (not of 0.18 s)."""
-    import time as clock
-
-    budget, slow = 0.2, 0.1
-    be = backend("qp", "daqp", robot, torque_limit_scale=0.3, time_budget=budget)
-    q, dq, trocar, target = random_state(robot, terms, 40)
-    ctrl = controller(robot, q, trocar, target + np.array([1.0, 0.0, 0.0]), be)
-    evaluate, limits = ctrl.stack.evaluate, []
-    solve_qp = be._solve_qp
-
-    def slow_evaluate(terms):
-        clock.sleep(slow)
-        return evaluate(terms)
-
-    def recording(form):
-        limits.append(be.solve_time_limit)
-        return solve_qp(form)
-
-    ctrl.stack.evaluate, be._solve_qp = slow_evaluate, recording
-    ctrl(q, dq, 0.0)
-    assert limits and limits[0] <= STAGE_SHARE * ((1.0 - FINISH_SHARE) * budget - slow)
-    first = len(limits)
-    be.solve(ctrl.stack.evaluate(ctrl.terms))  # a problem given directly: the budget counts from solve
-    assert limits[first] > STAGE_SHARE * ((1.0 - FINISH_SHARE) * budget - slow)
-
-
-def test_a_stage_shorter_than_the_solvers_setup_is_not_started(robot, terms, monkeypatch):
-    """When building a qpsolvers solver's problem alone took longer than a stage may last, the
-    stage ends at once (out of time: the fallback) instead of overrunning, and the solver is not
-    called."""
-    import qpsolvers
-
-    q, dq, trocar, target = random_state(robot, terms, 5)
-    be = backend("qp", "daqp", robot, time_budget=0.05)  # a first call's warm-up fits
-    ctrl = controller(robot, q, trocar, target, be)
-    ctrl(q, dq, 0.0)
-    assert not be.status.startswith("fallback")
-    calls = []
-    monkeypatch.setattr(qpsolvers, "solve_problem", lambda *a, **k: calls.append(1))
-    for _ in range(OVERHEAD_WINDOW):
-        be._note_overhead(0.05, 0.0)  # as if its setup had taken the whole budget, call after call
-    tau = ctrl(q, dq, 1e-3)
-    assert be.status == "fallback:time" and not calls
-    assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
-
-
-def test_one_slow_call_does_not_stop_the_solver_and_skips_end(robot, terms, monkeypatch):
-    """The room a time limit leaves for the call's overhead ignores one slow call (a process
-    preempted once): the next stage runs. Where the overhead recurred until the solver was
-    skipped, the skips end within OVERHEAD_WINDOW stages: the solver is tried again, never
-    skipped for good."""
-    import qpsolvers
-
-    q, dq, trocar, target = random_state(robot, terms, 5)
-    be = backend("qp", "daqp", robot, time_budget=0.05)
-    ctrl = controller(robot, q, trocar, target, be)
-    ctrl(q, dq, 0.0)
-    be._note_overhead(1.0, 0.0)  # one call 1 s outside the solver: 20x the budget
-    ctrl(q, dq, 1e-3)
-    assert not be.status.startswith("fallback") and be._overhead < 0.05
-    for _ in range(OVERHEAD_WINDOW):
-        be._note_overhead(0.05, 0.0)
-    solve_problem, calls = qpsolvers.solve_problem, []
-
-    def counting(*args, **kwargs):
-        calls.append(1)
-        return solve_problem(*args, **kwargs)
-
-    monkeypatch.setattr(qpsolvers, "solve_problem", counting)
-    statuses = []
-    for k in range(OVERHEAD_WINDOW + 1):
-        ctrl(q, dq, (k + 2) * 1e-3)
-        statuses.append(be.status)
-        if calls:
-            break
-    assert statuses[0] == "fallback:time" and calls, statuses
-
-
-@pytest.mark.parametrize(("name", "solver"), [("proxsuite", None), ("qp", "piqp"), ("qp", "proxqp")],
-                         ids=["proxsuite", "piqp", "proxqp"])
-def test_iteration_caps_fit_the_stage_time(robot, terms, name, solver):
-    """Solvers without a time limit get iteration caps that fit the stage's time at the measured
-    time per iteration: here (as if on a very slow machine, so that a loaded one cannot change the
-    outcome) 50 ms per iteration (x1.5 margin) and at most 0.9 s of a 1 s budget, so at most 12
-    iterations (for proxsuite: outer x (inner + 1), what it may count); without a budget the
-    configured caps."""
-    q, dq, trocar, target = random_state(robot, terms, 5)
-    for budget in (1.0, 0.0):
-        be = backend(name, solver, robot, time_budget=budget, rate_from_zero=False)
-        most = 12 if budget else (30 * 21 if name == "proxsuite" else be._max_iter)
-        be._solve_time = SolveTimeModel(prior=0.05)
-        caps = []
-        if name == "proxsuite":
-            cap = be._cap_iterations
-
-            def recording(qp, stage, cap=cap, caps=caps):
-                out = cap(qp, stage)
-                caps.append(qp.settings.max_iter * (qp.settings.max_iter_in + 1))
-                return out
-
-            be._cap_iterations = recording
-        else:
-            limit = be._limit_solve
-
-            def recording(options, limit=limit, caps=caps):
-                out = limit(options)
-                caps.append(options["max_iter"])
-                return out
-
-            be._limit_solve = recording
-        controller(robot, q, trocar, target, be)(q, dq, 0.0)
-        assert caps and max(caps) <= most
-        assert (max(caps) == most) is (budget == 0.0)  # 0.9 s less the build: < 12 with the budget
-
-
-def test_solve_time_model_fits_fixed_and_per_iteration_time():
-    rng = np.random.default_rng(0)
-    model = SolveTimeModel(prior=1e-3)
-    assert model.iterations(1e-2) == pytest.approx(1e-2 / 1.5e-3)  # the prior until 5 solves are seen
-    for _ in range(200):
-        k = int(rng.integers(1, 100))
-        model.add(k, 1e-4 + 1e-5 * k + rng.uniform(0, 1e-7))
-    assert model.fixed == pytest.approx(1e-4, rel=1e-2) and model.per_iteration == pytest.approx(1e-5, rel=1e-3)
-    assert model.iterations(1e-3) == pytest.approx((1e-3 - 1.5 * model.fixed) / (1.5 * model.per_iteration))
-    assert model.iterations(1e-4) == 0.0 and model.iterations(float("inf")) == float("inf")
-
-
 @pytest.mark.parametrize("sticky", [True, False])
 def test_after_a_failed_weighted_stage_the_relaxed_one_runs_first(robot, terms, sticky):
     """A trocar 30 cm off the shaft under the FR3 torques: the RCM cannot be held, the weighted
@@ -629,8 +413,7 @@ def test_after_a_failed_weighted_stage_the_relaxed_one_runs_first(robot, terms, 
     the RCM can be held again the weighted stage is tried in the same step and its answer (the
     closed form) used, and from then on it runs first again."""
     scale = 1.0
-    be = backend("qp", "daqp", robot, torque_limit_scale=scale, sticky=sticky, rate_from_zero=False,
-                 time_budget=0.0)
+    be = backend("qp", "daqp", robot, torque_limit_scale=scale, sticky=sticky, rate_from_zero=False)
     q, dq, trocar, target = random_state(robot, terms, 21)
     ref = terms.frame(robot.frame_id("tool_ref")).rotation
     off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
@@ -652,7 +435,7 @@ def test_after_a_failed_weighted_stage_the_relaxed_one_runs_first(robot, terms, 
 def test_a_skipped_stage_is_retried_every_few_steps(robot, terms):
     """A weighted stage that keeps failing is skipped (sticky) but tried again every STICKY_RETRY
     steps, so that a solver never showing it feasible again is not kept from it for good."""
-    be = backend("qp", "daqp", robot, rate_from_zero=False, time_budget=0.0)
+    be = backend("qp", "daqp", robot, rate_from_zero=False)
     q, dq, trocar, target = random_state(robot, terms, 21)
     ref = terms.frame(robot.frame_id("tool_ref")).rotation
     off = controller(robot, q, trocar + 0.3 * ref[:, 0], target, be, check_trocar=False)
@@ -682,7 +465,7 @@ def test_clarabel_updated_in_place_equals_a_fresh_solver(robot, terms):
     there), with binding torque limits (so the slack and bound rows matter)."""
     trocar, target = _Movable(), _Movable()
     states = [random_state(robot, terms, 60 + k) for k in range(4)]
-    kept = backend("qp", "clarabel", robot, torque_limit_scale=0.3, time_budget=0.0)
+    kept = backend("qp", "clarabel", robot, torque_limit_scale=0.3)
     ctrl = Controller(robot, TaskStack([RCM(trocar), TipTracking(target), NullSpaceImpedance()]), kept)
     trocar.p, target.p = states[0][2], states[0][3]
     ctrl.reset(states[0][0])
@@ -691,7 +474,7 @@ def test_clarabel_updated_in_place_equals_a_fresh_solver(robot, terms):
         trocar.p, target.p = p_c, p_t + np.array([0.3, 0.0, 0.0])
         kept.command_prev = None  # no rate bound: the fresh backend's first step has none either
         tau = ctrl(q, dq, k * 1e-3)
-        fresh = backend("qp", "clarabel", robot, torque_limit_scale=0.3, rate_from_zero=False, time_budget=0.0)
+        fresh = backend("qp", "clarabel", robot, torque_limit_scale=0.3, rate_from_zero=False)
         same = TaskStack([RCM(FixedPoint(p_c)), TipTracking(FixedPoint(target.p)), NullSpaceImpedance()])
         reference = Controller(robot, same, fresh)
         reference.reset(states[0][0], check_trocar=False)  # the same posture reference as ctrl's
@@ -702,23 +485,34 @@ def test_clarabel_updated_in_place_equals_a_fresh_solver(robot, terms):
     assert built[-1] == built[0]  # the same solver objects, updated: none built after the first step
 
 
-def test_clarabel_stops_at_the_stage_time(robot, terms):
-    """A stage of 1 µs, far shorter than a clarabel solve: its termination callback ends the solve
-    at the first iteration, which counts as out of time; the step then falls back inside the box."""
-    q, dq, trocar, target = random_state(robot, terms, 5)
-    be = backend("qp", "clarabel", robot, torque_limit_scale=0.3, time_budget=0.0)
-    ctrl = controller(robot, q, trocar, target + np.array([0.3, 0.0, 0.0]), be)
-    ctrl(q, dq, 0.0)  # solvers built, the QP of this state in be.form
-    assert be.last_status == "Solved"
-    be.solve_time_limit, be.timed_out = 1e-6, False
-    assert be._solve_qp(be.form) is None
-    assert be.last_status == "CallbackTerminated" and be.timed_out
-    be.settings.time_budget = 1e-6  # the whole step: the fallback, inside the box
-    tau = ctrl(q, dq, 1e-3)
-    assert be.status == "fallback:time"
-    assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
-
-
 def test_clarabel_refuses_an_unknown_setting(robot):
     with pytest.raises(InvalidInputError, match="unknown clarabel setting 'tolerance'"):
         backend("qp", "clarabel", robot, solver_options={"tolerance": 1e-8})
+
+
+@pytest.mark.parametrize(("name", "solver"), [("qp", "osqp"), ("qp", "daqp"), ("proxsuite", None)])
+def test_a_spent_deadline_ends_in_the_fallback_inside_the_box(robot, terms, name, solver):
+    """A wall-clock deadline spent before the first stage: no stage starts, the step is
+    "fallback:time" with a finite torque inside the step's torque box."""
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    be = backend(name, solver, robot, budget=Budget(seconds=1e-9), rate_from_zero=False)
+    ctrl = controller(robot, q, trocar, target, be)
+    tau = ctrl(q, dq, 0.0)
+    assert be.status == "fallback:time" and be.outcome.out_of_time
+    assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
+
+
+def test_clarabel_stops_at_the_stage_deadline(robot, terms):
+    """With a deadline, clarabel's termination callback ends a solve whose stage time (1 µs) is up:
+    reason "time"; with a work cap no callback is set."""
+    import time
+
+    from rcmqp.solvers.qp.budget import Allowance
+
+    q, dq, trocar, target = random_state(robot, terms, 5)
+    be = backend("qp", "clarabel", robot, torque_limit_scale=0.3, budget=Budget(seconds=10.0))
+    ctrl = controller(robot, q, trocar, target + np.array([0.3, 0.0, 0.0]), be)
+    ctrl(q, dq, 0.0)  # solvers built, the QP of this state in be.form
+    assert be.last_status == "Solved"
+    x, reason = be._solve_qp(be.form, Allowance(None, 1e-6, time.perf_counter() + 1e-6))
+    assert x is None and reason == "time" and be.last_status == "CallbackTerminated"

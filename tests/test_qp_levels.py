@@ -63,7 +63,7 @@ def stack(k: int, trocar, near, tip_offset: np.ndarray | None = None) -> TaskSta
 def qp(robot, **options):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return make_backend("qp", solver="daqp", robot=robot, rate_from_zero=False, time_budget=0.0, **options)
+        return make_backend("qp", solver="daqp", robot=robot, rate_from_zero=False, **options)
 
 
 @pytest.fixture(scope="module")

@@ -47,8 +47,6 @@ def spiral() -> dict:
     out = {}
     for name in ("closed-form", "qp"):
         be, residual = make_controller_backend("P", name, "daqp" if name == "qp" else None, robot, SCALE)
-        if name == "qp":
-            be.settings.time_budget = 0.0  # no wall-time cut-off: a loaded machine must not change the run
         sc = replace(scenario, residual=residual)
         if name == "closed-form":
             out[name] = simulate(sc, be, progress=False, limits=robot.limits.scaled_torque(SCALE))[1]
@@ -117,7 +115,7 @@ def _pushed_joint(backend, monitor: bool = True) -> tuple[dict, SafetyLayer, obj
 def test_posture_pushing_a_joint_onto_its_limit_stops_there():
     """The simulated joint reaches its limit (to 0.02 rad) and stays inside it, below its speed limit."""
     robot = SpiralScenario().robot()
-    arrays, safety, robot = _pushed_joint(make_backend("qp", solver="daqp", robot=robot, time_budget=0.0))
+    arrays, safety, robot = _pushed_joint(make_backend("qp", solver="daqp", robot=robot))
     _assert_joint_limits_held(arrays, robot.limits)
     assert arrays["q"][:, 3].max() > robot.limits.q_max[3] - 0.02  # it was really driven onto the limit
     assert safety.rate_limited_steps == 0 and safety.clipped_steps == 0
@@ -129,7 +127,7 @@ def test_the_fallback_alone_stops_a_pushed_joint_at_its_limit():
     clips joint by joint, so it cannot keep the RCM against this push (the RCM monitor is off: this
     is about the joint limit)."""
     robot = SpiralScenario().robot()
-    arrays, safety, robot = _pushed_joint(Broken(robot.limits, time_budget=0.0), monitor=False)
+    arrays, safety, robot = _pushed_joint(Broken(robot.limits), monitor=False)
     assert all(str(s) == "fallback:solver" for s in arrays["status"])
     _assert_joint_limits_held(arrays, robot.limits)
     assert arrays["q"][:, 3].max() > robot.limits.q_max[3] - 0.05
