@@ -106,9 +106,7 @@ def test_closed_form_refuses_the_clearance_bound():
 def _qp_with_bounds():
     from rcmqp.solvers.registry import make_backend
 
-    # no per-step wall-time budget: the simulation is not paced, and the fallback after a spent
-    # budget (the clipped closed form) ignores inequality rows
-    backend = make_backend("qp", solver="proxsuite", time_budget=0.0)
+    backend = make_backend("qp", solver="proxsuite")
     if not backend.capabilities.inequality_rows:
         pytest.skip("no QP backend enforces inequality rows yet (Capabilities.inequality_rows is False)")
     return backend

@@ -79,6 +79,9 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", default=None, help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>")
     p.add_argument("--torque-limit-scale", type=float, default=None,
                    help="scale the FR3 torque limits (QP: constraints; closed forms: clipping)")
+    p.add_argument("--time-budget-us", type=float, default=None,
+                   help="QP: bound each step by this wall-clock deadline [µs] (results then depend on the machine's "
+                        "load) instead of the deterministic work cap")
 
 
 

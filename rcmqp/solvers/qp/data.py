@@ -1,22 +1,5 @@
-"""The data of the step QP, written once in ``ops`` (numpy for :class:`~rcmqp.solvers.qp.formulation.QPFormulation`,
-casadi SX for a compiled QP that traces the same functions).
-
-In the torque τ [N m] with q̈ = M⁻¹ (τ − h):
-
-- task equality rows J q̈ + b = a: A τ = b_A with A = J M⁻¹, b_A = r + J M⁻¹ h (r = a − b);
-- task inequality rows lower ≤ J q̈ + b ≤ upper: the same A between lower − b + J M⁻¹ h and
-  upper − b + J M⁻¹ h;
-- joint rows q̈_lo ≤ q̈ ≤ q̈_hi: M⁻¹ τ between q̈_lo + M⁻¹ h and q̈_hi + M⁻¹ h, with the acceleration
-  bounds of the joint position and velocity limits (:func:`joint_acceleration_bounds`), braking
-  at what the torque and torque-rate limits leave (:func:`braking`);
-- the torque box: torque limits ∩ torque-rate box, the torque limits taking precedence
-  (:func:`torque_box`);
-- :func:`compatible_acceleration_bounds` makes the joint rows and the box feasible together by
-  construction, so a stage whose task rows are all slacked always has a solution;
-- :func:`step_limits` gathers all of these for one step, :func:`fallback_torque` moves any torque
-  (the closed form's, when no QP stage gave an answer) towards τ_b until it keeps the joint rows
-  and the box, and :class:`CompiledStepLimits` evaluates :func:`step_limits` through a traced Function.
-"""
+"""The data of the step QP written once in ``ops`` (numpy, or casadi SX for a compiled QP): task and
+joint rows in τ, the torque ∩ rate box, braking and the fallback torque (docs/backends.md)."""
 
 from __future__ import annotations
 

@@ -1,42 +1,5 @@
-"""Solver-agnostic QP of one control step for any number of priority levels, in the joint torque τ.
-
-The Gauss-principle QP of the stack plus limits, every task row with a slack::
-
-    minimize    ½ c (τ − τ_f)ᵀ M⁻¹ (τ − τ_f) + Σ_rows w1 (p + m) + ½ w2 (p² + m²)
-    over        x = [τ (n); p (r); m (r)]                     (r task rows: equalities, then inequalities)
-    subject to  A_eq τ − (p − m)_eq = b_eq                     (task equality rows, every level)
-                l_in ≤ A_in τ − (p − m)_in ≤ u_in              (task inequality rows, every level)
-                q̈_lo + M⁻¹ h ≤ M⁻¹ τ ≤ q̈_hi + M⁻¹ h            (joint rows: position and velocity limits)
-                τ_lo ≤ τ ≤ τ_hi,  0 ≤ p, m                     (torque ∩ rate box)
-
-with the row data of :mod:`rcmqp.solvers.qp.data` and τ_f the free reference (τ_0 + h with
-null-space compensation). s = p − m is a row's violation [m/s² or rad/s²]. Fixing p = m = 0 makes a
-row hard; opening them makes it soft with the exact penalty w1‖s‖₁ + ½ w2‖s‖²: if the hard problem
-is feasible and w1 exceeds the row's Lagrange multiplier (a task force [N]), s = 0 is optimal, so
-a slacked QP returns the hard-QP torque, and with no limit active that is the closed-form torque.
-
-Stages (:meth:`QPFormulation.configure`) change only bounds and weights, so every stage of every
-step has the same dimensions and one persistent solver object serves them:
-
-- ``hard``: every task row hard.
-- ``weighted``: level 1 hard, each lower level i soft with w1 = ``level_l1`` ρ^(i−2), w2 = ``level_l2``
-  ρ^(i−2) (ρ = ``level_ratio`` < 1: weights decreasing by level).
-- ``level:i`` (cascade, 0-based i): the levels above i fixed at the violation they were found to
-  need, level i's violation ½‖s_i‖² minimised, the levels below free (weight ``cascade_reg``), the
-  posture cost scaled by ``cascade_reg`` as a tie-breaker.
-- ``fixed`` (cascade, last): every level fixed at its violation, the posture cost in full.
-- ``relaxed``: every level soft (level 1 with ``relaxed_l1``, ``relaxed_l2``; the lower ones quadratic,
-  ``level_l2`` ρ^(i−2)); the joint rows stay. It always has a solution: the joint rows are made
-  compatible with the torque box by construction
-  (:func:`~rcmqp.solvers.qp.data.compatible_acceleration_bounds`), every task row is slacked.
-
-Joint limits are never dropped. Where the torque box cannot deliver what the joint rows ask for
-(the arm is off its braking curves, e.g. from model error or a state it was put in), those rows
-open until they contain the acceleration of the braking torque (a torque in the box), in every
-stage of that step; ``joint_rows_widened`` tells, and the status names it ("+joint_braking").
-
-All arrays are allocated once per row pattern (:meth:`QPFormulation.allocate`) and filled in place.
-"""
+"""The step QP in x = [τ; p; m] for any number of priority levels, filled in place per step and
+stage (the form and the stages: docs/backends.md)."""
 
 from __future__ import annotations
 
