@@ -14,6 +14,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
+from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 
 
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
@@ -82,6 +83,13 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-budget-us", type=float, default=None,
                    help="QP: bound each step by this wall-clock deadline [µs] (results then depend on the machine's "
                         "load) instead of the deterministic work cap")
+
+
+def budget_from(args: argparse.Namespace, robot: bool = False) -> Budget:
+    """The QP budget of ``--time-budget-us``: a deadline if given (on the robot by default), else the work cap."""
+    if args.time_budget_us is not None:
+        return Budget.wall_clock(args.time_budget_us, "--time-budget-us")
+    return Budget(seconds=ROBOT_DEADLINE) if robot else Budget()
 
 
 
