@@ -14,8 +14,8 @@ Method: for each backend one controller runs on a stack whose references are re-
 The previous command (the rate bound's centre) is the state's closed-form command ± 0.5 N m. Per
 step only ``backend.solve(problem)`` is timed (the model terms and task rows are evaluated
 before, as the controller does; a compiled backend, ``compiled:daqp``, evaluates whole steps and
-is timed with its model terms and rows), with the backend's default settings (time budget 1 ms for daqp,
-2 ms for the others; a wall-time budget, so on a loaded machine more steps end in the fallback).
+is timed with its model terms and rows), with the backend's default settings (a work cap of
+iterations per stage: the same steps end in the fallback on any machine).
 The first ``--warmup`` steps of a backend (its solver objects
 are built then) are left out. With ``--repeats R`` every backend runs the same states R times
 (fresh solver objects each time, so the same work per step): a step's time is then its least over
@@ -24,7 +24,7 @@ without the interruptions of a shared machine, which only ever add (a preempted 
 fault, a busy sibling core). Reported per backend and family: median, p99 and max wall time [µs],
 p99 and max CPU time of the calling thread [µs] (``time.thread_time``: what the step costs without
 the waits of a loaded machine, where the wall-clock maximum is set by the scheduler), and the
-steps that ended in the fallback, and for proxsuite the most iterations of one step. Targets:
+steps that ended in the fallback, and for proxsuite the most iterations of a last stage. Targets:
 max ≤ 1 ms for daqp, ≤ 2 ms for the others.
 
 Usage: ``python benchmarks/qp_worst_case.py [--states 300] [--repeats 3] [--backends daqp,proxsuite,...]
@@ -153,7 +153,7 @@ def _timed_run(solver, robot, stack, trocar, target, picked, scale, warmup, iter
                 times.append(elapsed * 1e6)
                 cpus.append(cpu * 1e6)
                 paths.append((backend.status, tuple(getattr(backend, "stage_log", ()))))
-                iters[family] = max(iters[family], getattr(backend, "max_step_iterations", 0))
+                iters[family] = max(iters[family], getattr(backend, "iterations", 0))
     return times, cpus, paths
 
 
