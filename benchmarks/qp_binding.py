@@ -1,0 +1,167 @@
+"""Where the compiled QP's time goes when limits bind: the tightened spiral's states replayed with the
+torque box at several scales, per step as a ratio to T0 (pinocchio ``computeAllTerms`` timed right
+before each step), with the share of steps that run a second (relaxed) solve and the time per part;
+then the same steps' weighted QP (box x0.18) through daqp itself: cold, warm started from the previous
+step's multipliers, and a persistent ``daqp.Model`` (update + solve, its working set kept).
+
+Usage: ``python benchmarks/qp_binding.py [--steps 2000] [--scales 1,0.28,0.18]``.
+Not a test: the numbers depend on the machine and its load (compare ratios of one run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+from dataclasses import replace
+
+import daqp
+import numpy as np
+import pinocchio as pin
+
+from rcmqp import Controller
+from rcmqp.app.controllers import make_controller_backend
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate
+from rcmqp.solvers.compiled.qp import CompiledQP
+from rcmqp.solvers.registry import make_backend
+
+
+def tightened_states(steps: int):
+    """q, dq, t of `rcmqp run spiral --duration 2 --torque-limit-scale 0.28 --backend qp --solver daqp`."""
+    scenario = SpiralScenario(duration=2.0)
+    robot = scenario.robot()
+    backend, residual = make_controller_backend("P", "qp", "daqp", robot, 0.28)
+    arrays, _ = simulate(replace(scenario, residual=residual), backend, progress=False)
+    return scenario, robot, arrays["q"][:steps], arrays["dq"][:steps], arrays["t"][:steps]
+
+
+class PartTimer:
+    """Wraps a bound call and sums its time per step [s]."""
+
+    def __init__(self, owner, attribute: str) -> None:
+        self.call, self.spent, self.calls = getattr(owner, attribute), 0.0, 0
+        setattr(owner, attribute, self)
+
+    def __call__(self):
+        start = time.perf_counter()
+        out = self.call()
+        self.spent += time.perf_counter() - start
+        self.calls += 1
+        return out
+
+
+def replay(scenario, robot, q, dq, t, scale: float) -> dict:
+    backend = CompiledQP("daqp", limits=robot.limits.scaled_torque(scale))
+    ctrl = Controller(robot, scenario.stack(robot), backend)
+    ctrl.reset(scenario.q0)
+    ctrl(q[0], dq[0], float(t[0]))  # build and warm up
+    conic = backend._qp
+    solver, checker = PartTimer(conic.solver, "call"), PartTimer(conic.checker, "call")
+    model_data = robot.model.createData()
+    step, t0, solves, conic_time, check_time, statuses = [], [], [], [], [], []
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(1, len(t)):
+            a = time.perf_counter()
+            pin.computeAllTerms(robot.model, model_data, q[k], dq[k])
+            b = time.perf_counter()
+            calls, spent_s, spent_c = solver.calls, solver.spent, checker.spent
+            ctrl(q[k], dq[k], float(t[k]))
+            c = time.perf_counter()
+            t0.append(b - a)
+            step.append(c - b)
+            solves.append(solver.calls - calls)
+            conic_time.append(solver.spent - spent_s)
+            check_time.append(checker.spent - spent_c)
+            statuses.append(backend.status)
+    finally:
+        gc.enable()
+    t0_med = float(np.median(t0))
+    step, solves = np.array(step), np.array(solves)
+    kinds, counts = np.unique(statuses, return_counts=True)
+    return {
+        "scale": scale, "T0_us": t0_med * 1e6,
+        "median_over_T0": float(np.median(step)) / t0_med, "p99_over_T0": float(np.percentile(step, 99)) / t0_med,
+        "two_solve_share": float(np.mean(solves == 2)), "no_solve_share": float(np.mean(solves == 0)),
+        "one_solve_median_over_T0": float(np.median(step[solves == 1])) / t0_med if np.any(solves == 1) else None,
+        "two_solve_median_over_T0": float(np.median(step[solves == 2])) / t0_med if np.any(solves == 2) else None,
+        "conic_per_solve_us": 1e6 * float(np.sum(conic_time)) / max(1, int(np.sum(solves))),
+        "check_per_solve_us": 1e6 * float(np.sum(check_time)) / max(1, int(np.sum(solves))),
+        "status": dict(zip(kinds.tolist(), counts.tolist(), strict=True)),
+    }
+
+
+def weighted_qps(scenario, robot, q, dq, t, scale: float) -> list[tuple]:
+    """The weighted stage's QP of each step (numpy QP, daqp) in daqp's form (H, f, A, bupper, blower, sense)."""
+    backend = make_backend("qp", solver="daqp", limits=robot.limits.scaled_torque(scale))
+    out, solve = [], backend._solve_qp
+
+    def record(form, allowance):
+        if form.stage == "weighted":
+            upper = np.minimum(np.concatenate([form.ub, form.u, form.b]), 1e30)
+            lower = np.maximum(np.concatenate([form.lb, form.l, form.b]), -1e30)
+            sense = np.zeros(upper.size, dtype=np.intc)
+            sense[form.nx + form.C.shape[0]:] = 5  # the task equality rows
+            out.append((form.H.copy(), form.g.copy(), np.vstack([form.C, form.A]), upper, lower, sense))
+        return solve(form, allowance)
+
+    backend._solve_qp = record
+    ctrl = Controller(robot, scenario.stack(robot), backend)
+    ctrl.reset(scenario.q0)
+    for k in range(len(t)):
+        ctrl(q[k], dq[k], float(t[k]))
+    return out
+
+
+def native_daqp(qps: list[tuple]) -> None:
+    """daqp on the recorded QPs: cold, warm started (dual_start), persistent Model; solve time,
+    iterations and the whole Python call [µs], and the largest torque difference to cold [N m]."""
+    cold = None
+    for mode in ("cold", "dual_start", "model"):
+        wall, solve, iterations, xs, lam, model = [], [], [], [], None, None
+        for H, f, A, upper, lower, sense in qps:
+            start = time.perf_counter()
+            if mode == "model":
+                if model is None:
+                    model = daqp.Model()
+                    model.setup(H, f, A, upper, lower, sense)
+                    model.settings = {"zero_tol": 1e-13}
+                else:
+                    model.update(H=H, f=f, A=A, bupper=upper, blower=lower)
+                x, _, _, info = model.solve()
+            else:
+                warm = {"dual_start": lam} if mode == "dual_start" and lam is not None else {}
+                x, _, _, info = daqp.solve(H, f, A, upper, lower, sense, zero_tol=1e-13, **warm)
+            wall.append(time.perf_counter() - start)
+            solve.append(info["solve_time"])
+            iterations.append(info["iterations"])
+            lam = np.array(info["lam"])
+            xs.append(np.array(x))
+        xs = np.array(xs)
+        cold = xs if cold is None else cold
+        print(f"daqp {mode:10s}: solve median {1e6 * np.median(solve):.1f} µs, iterations median "
+              f"{np.median(iterations):.0f} max {max(iterations)}, Python call median {1e6 * np.median(wall):.1f} µs "
+              f"p99 {1e6 * np.percentile(wall, 99):.1f} µs; "
+              f"max |τ − cold τ| {np.abs(xs[:, :7] - cold[:, :7]).max():.1e} N m")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--scales", default="1,0.28,0.18")
+    args = parser.parse_args()
+    states = tightened_states(args.steps)
+    for scale in (float(s) for s in args.scales.split(",")):
+        r = replay(*states, scale)
+        print(f"box x{r['scale']:.2f}: median {r['median_over_T0']:.1f}·T0, p99 {r['p99_over_T0']:.1f}·T0 "
+              f"(T0 {r['T0_us']:.2f} µs); no solve {r['no_solve_share']:.0%}, two solves {r['two_solve_share']:.0%}; "
+              f"1 solve {r['one_solve_median_over_T0']}, 2 solves {r['two_solve_median_over_T0']} (·T0 medians); "
+              f"conic {r['conic_per_solve_us']:.1f} µs, check {r['check_per_solve_us']:.1f} µs per solve")
+        print("   status:", r["status"])
+    native_daqp(weighted_qps(*states, 0.18))
+
+
+if __name__ == "__main__":
+    main()
