@@ -15,9 +15,7 @@ from rcmqp.app.controllers import make_controller_backend
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
 
-SOLVERS = ("daqp", "osqp", "clarabel", "compiled:daqp")
-"""proxsuite is left out: its warm-started solves (WARM_START_WITH_PREVIOUS_RESULT) differ in round-off
-between identical runs in one process on a quiet machine too (in about 1 run of 2), without any clock."""
+SOLVERS = ("daqp", "proxsuite", "osqp", "clarabel", "compiled:daqp")
 SCALE = 0.28
 WALL_CLOCK = ("compute_time",)
 """Log arrays that measure the machine, not the run."""
