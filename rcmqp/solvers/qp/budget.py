@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 from rcmqp.exceptions import InvalidInputError
 
@@ -52,7 +53,11 @@ class Budget:
         return f"work cap: {cap} iterations per stage"
 
     def start(self) -> StepClock:
-        """The clock of one step, from now."""
+        """The clock of one step, from now (without a deadline one shared clock that never reads the time)."""
+        return StepClock(self) if self.deadline else self._untimed
+
+    @cached_property
+    def _untimed(self) -> StepClock:
         return StepClock(self)
 
 
@@ -77,16 +82,15 @@ class StepClock:
     def __init__(self, budget: Budget) -> None:
         self.budget = budget
         self.step_ends = time.perf_counter() + budget.seconds if budget.deadline else math.inf
-        self.ran_out = False
+        self._untimed = Allowance(budget.iterations)
 
     def allowance(self, last: bool) -> Allowance | None:
-        """The next stage's allowance, or None (and ``ran_out``) if the step's time is spent."""
+        """The next stage's allowance, or None if the step's time is spent."""
         if not self.budget.deadline:
-            return Allowance(self.budget.iterations)
+            return self._untimed
         now = time.perf_counter()
         left = self.step_ends - now
         if left <= 0.0:
-            self.ran_out = True
             return None
         seconds = left if last else 0.5 * left
         return Allowance(self.budget.iterations, seconds, now + seconds)
