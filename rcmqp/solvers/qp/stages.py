@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 
 import numpy as np
 
@@ -23,6 +24,7 @@ class Stage:
     assume: int | None = None
 
 
+@cache
 def plan(mode: str, levels: int, hard_first: bool = False) -> tuple[Stage, ...]:
     """The stages of a step with ``levels`` priority levels: weighted: [hard if hard_first], weighted,
     relaxed; cascade: hard, one per level (level 1 first with level 0 assumed exact), fixed, relaxed."""
@@ -136,7 +138,7 @@ def _recheck(out: Outcome, stage: Stage, x: np.ndarray, skipped: list[Stage], fa
     for other in sorted(candidates, key=lambda s: -s.exact):
         if not nearly_met(x, other.exact):
             continue
-        skipped.remove(other) if other in skipped else failed.remove(other)
+        (skipped if other in skipped else failed).remove(other)
         if not now:
             sticky.cleared(other.name)
             continue
