@@ -43,9 +43,9 @@ class PartTimer:
         self.call, self.spent, self.calls = getattr(owner, attribute), 0.0, 0
         setattr(owner, attribute, self)
 
-    def __call__(self):
+    def __call__(self, *args):
         start = time.perf_counter()
-        out = self.call()
+        out = self.call(*args)
         self.spent += time.perf_counter() - start
         self.calls += 1
         return out
@@ -58,8 +58,9 @@ def replay(scenario, robot, q, dq, t, scale: float) -> dict:
     ctrl(q[0], dq[0], float(t[0]))  # build and warm up
     conic = backend._qp
     solver, checker = PartTimer(conic.solver, "call"), PartTimer(conic.checker, "call")
+    names, data_fn = PartTimer(conic, "relaxed_tasks"), PartTimer(backend.prepare(ctrl.terms), "evaluate")
     model_data = robot.model.createData()
-    step, t0, solves, conic_time, check_time, statuses = [], [], [], [], [], []
+    step, t0, solves, conic_time, check_time, names_time, data_time, statuses = [], [], [], [], [], [], [], []
     gc.collect()
     gc.disable()
     try:
@@ -68,6 +69,7 @@ def replay(scenario, robot, q, dq, t, scale: float) -> dict:
             pin.computeAllTerms(robot.model, model_data, q[k], dq[k])
             b = time.perf_counter()
             calls, spent_s, spent_c = solver.calls, solver.spent, checker.spent
+            spent_n, spent_d = names.spent, data_fn.spent
             ctrl(q[k], dq[k], float(t[k]))
             c = time.perf_counter()
             t0.append(b - a)
@@ -75,6 +77,8 @@ def replay(scenario, robot, q, dq, t, scale: float) -> dict:
             solves.append(solver.calls - calls)
             conic_time.append(solver.spent - spent_s)
             check_time.append(checker.spent - spent_c)
+            names_time.append(names.spent - spent_n)
+            data_time.append(data_fn.spent - spent_d)
             statuses.append(backend.status)
     finally:
         gc.enable()
@@ -89,6 +93,9 @@ def replay(scenario, robot, q, dq, t, scale: float) -> dict:
         "two_solve_median_over_T0": float(np.median(step[solves == 2])) / t0_med if np.any(solves == 2) else None,
         "conic_per_solve_us": 1e6 * float(np.sum(conic_time)) / max(1, int(np.sum(solves))),
         "check_per_solve_us": 1e6 * float(np.sum(check_time)) / max(1, int(np.sum(solves))),
+        "parts_median_over_T0": {part: float(np.median(v)) / t0_med for part, v in
+                                 (("data Function", data_time), ("conic", conic_time), ("check", check_time),
+                                  ("relaxed_tasks", names_time))},
         "status": dict(zip(kinds.tolist(), counts.tolist(), strict=True)),
     }
 
@@ -159,6 +166,7 @@ def main() -> None:
               f"(T0 {r['T0_us']:.2f} µs); no solve {r['no_solve_share']:.0%}, two solves {r['two_solve_share']:.0%}; "
               f"1 solve {r['one_solve_median_over_T0']}, 2 solves {r['two_solve_median_over_T0']} (·T0 medians); "
               f"conic {r['conic_per_solve_us']:.1f} µs, check {r['check_per_solve_us']:.1f} µs per solve")
+        print("   parts (median ·T0):", {k: round(v, 2) for k, v in r["parts_median_over_T0"].items()})
         print("   status:", r["status"])
     native_daqp(weighted_qps(*states, 0.18))
 
