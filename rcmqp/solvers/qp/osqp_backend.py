@@ -21,9 +21,10 @@ RELAXED_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-8}
 half of the relaxed stages, 1e-8 on 4 of 5 (where the answer is then accepted, it is checked
 like every other solver's)."""
 
-_SOLVED = osqp.constant("OSQP_SOLVED")
-_REASONS = {osqp.constant("OSQP_TIME_LIMIT_REACHED"): "time", osqp.constant("OSQP_MAX_ITER_REACHED"): "iterations",
-            osqp.constant("OSQP_PRIMAL_INFEASIBLE"): "infeasible"}
+_STATUS = osqp.SolverStatus
+_SOLVED = int(_STATUS.OSQP_SOLVED)
+_REASONS = {int(_STATUS.OSQP_TIME_LIMIT_REACHED): "time", int(_STATUS.OSQP_MAX_ITER_REACHED): "iterations",
+            int(_STATUS.OSQP_PRIMAL_INFEASIBLE): "infeasible"}
 
 
 class _Pattern:
