@@ -2,7 +2,8 @@
 torque box at several scales, per step as a ratio to T0 (pinocchio ``computeAllTerms`` timed right
 before each step), with the share of steps that run a second (relaxed) solve and the time per part;
 then the same steps' weighted QP (box x0.18) through daqp itself: cold, warm started from the previous
-step's multipliers, and a persistent ``daqp.Model`` (update + solve, its working set kept).
+step's multipliers, a persistent ``daqp.Model`` (update + solve, its working set kept), and casadi's
+daqp conic cold and given the previous multipliers.
 
 Usage: ``python benchmarks/qp_binding.py [--steps 2000] [--scales 1,0.28,0.18]``.
 Not a test: the numbers depend on the machine and its load (compare ratios of one run).
@@ -15,6 +16,7 @@ import gc
 import time
 from dataclasses import replace
 
+import casadi as ca
 import daqp
 import numpy as np
 import pinocchio as pin
@@ -154,6 +156,40 @@ def native_daqp(qps: list[tuple]) -> None:
               f"max |τ − cold τ| {np.abs(xs[:, :7] - cold[:, :7]).max():.1e} N m")
 
 
+def casadi_daqp(qps: list[tuple]) -> None:
+    """casadi's daqp conic (through its buffer, as the compiled QP calls it) on the recorded QPs, cold
+    and with the previous multipliers as lam_x0 / lam_a0: whether casadi passes a warm start on."""
+    nx, nc = qps[0][0].shape[0], qps[0][2].shape[0]
+    conic = ca.conic("daqp_bench", "daqp", {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)},
+                     {"error_on_fail": False, "daqp": {"iter_limit": 200, "zero_tol": 1e-13}})
+    h, g, a, lba, uba, lbx, ubx, x0, lam_x0, lam_a0 = (np.zeros(shape) for shape in (
+        (nx, nx), nx, (nx, nc), nc, nc, nx, nx, nx, nx, nc))
+    x, cost, lam_a, lam_x = np.zeros(nx), np.zeros(1), np.zeros(nc), np.zeros(nx)
+    buffer, call = conic.buffer()
+    for i, arr in enumerate((h, g, a, lba, uba, lbx, ubx, x0, lam_x0, lam_a0)):
+        buffer.set_arg(i, memoryview(arr))
+    for i, arr in enumerate((x, cost, lam_a, lam_x)):
+        buffer.set_res(i, memoryview(arr))
+    cold = None
+    for warm in (False, True):
+        lam_x0[:], lam_a0[:] = 0.0, 0.0
+        times, xs = [], []
+        for H, f, A, upper, lower, _ in qps:
+            h[:], g[:], a[:] = H.T, f, A.T  # column-major
+            lba[:], uba[:], lbx[:], ubx[:] = lower[nx:], upper[nx:], lower[:nx], upper[:nx]
+            start = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - start)
+            xs.append(x.copy())
+            if warm:
+                lam_x0[:], lam_a0[:] = lam_x, lam_a
+        xs = np.array(xs)
+        cold = xs if cold is None else cold
+        print(f"casadi daqp {'lam0 warm' if warm else 'cold':9s}: call median {1e6 * np.median(times):.1f} µs, "
+              f"p99 {1e6 * np.percentile(times, 99):.1f} µs; "
+              f"max |τ − cold τ| {np.abs(xs[:, :7] - cold[:, :7]).max():.1e}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2000)
@@ -168,7 +204,9 @@ def main() -> None:
               f"conic {r['conic_per_solve_us']:.1f} µs, check {r['check_per_solve_us']:.1f} µs per solve")
         print("   parts (median ·T0):", {k: round(v, 2) for k, v in r["parts_median_over_T0"].items()})
         print("   status:", r["status"])
-    native_daqp(weighted_qps(*states, 0.18))
+    qps = weighted_qps(*states, 0.18)
+    native_daqp(qps)
+    casadi_daqp(qps)
 
 
 if __name__ == "__main__":
