@@ -61,7 +61,7 @@ def _pair(robot, seed, kind, plugin, scale):
     limits = robot.limits.scaled_torque(scale)
     stack = _stack(kind, trocar, target, elbow)
     compiled = Controller(robot, stack, CompiledQP(plugin, limits=limits, jit=False))
-    numpy = Controller(robot, stack, CasadiBackend(plugin, limits=limits, time_budget=0.0))
+    numpy = Controller(robot, stack, CasadiBackend(plugin, limits=limits))
     for ctrl in (compiled, numpy):
         ctrl.reset(q)
     return compiled, numpy, q, dq
@@ -133,7 +133,7 @@ def test_infeasible_hard_rows_relax_and_keep_the_joint_rows(robot):
     stack = _stack("paper", trocar, target, elbow)
     ctrl = Controller(robot, stack, CompiledQP("daqp", jit=False))
     ctrl.reset(q, check_trocar=False)  # q[0] moved after placing the trocar
-    numpy = Controller(robot, stack, CasadiBackend("daqp", time_budget=0.0))
+    numpy = Controller(robot, stack, CasadiBackend("daqp"))
     numpy.reset(q, check_trocar=False)
     tau = ctrl.step(q, dq, 0.0)
     numpy.step(q, dq, 0.0)

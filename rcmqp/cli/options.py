@@ -15,6 +15,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
+from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 from rcmqp.solvers.registry import CONTROLLERS, entry
 
 
@@ -95,10 +96,21 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
                    help="QP solver: proxsuite (default), a qpsolvers name, casadi:<plugin>, compiled:<plugin>")
     p.add_argument("--torque-limit-scale", type=number(0, 10, low_open=True), default=None,
                    help="scale the FR3 torque limits, in (0, 10] (QP: constraints; closed forms: clipping)")
+    p.add_argument("--time-budget-us", type=number(1.0, 1e6), default=None,
+                   help="QP: bound each step by this wall-clock deadline [µs], in [1, 1e6] (results then depend on "
+                        "the machine's load) instead of the deterministic work cap")
 
 
-def backend_choice(args: argparse.Namespace) -> BackendChoice:
-    """The backend of --controller, --backend and --solver (checked against the registry) and --torque-limit-scale."""
+def budget_from(args: argparse.Namespace, robot: bool = False) -> Budget:
+    """The QP budget of ``--time-budget-us``: a deadline if given (on the robot by default), else the work cap."""
+    if getattr(args, "time_budget_us", None) is not None:
+        return Budget.wall_clock(args.time_budget_us, "--time-budget-us")
+    return Budget(seconds=ROBOT_DEADLINE) if robot else Budget()
+
+
+def backend_choice(args: argparse.Namespace, robot: bool = False) -> BackendChoice:
+    """The backend of --controller, --backend and --solver (checked against the registry), --torque-limit-scale
+    and the QP budget (``robot``: a wall-clock deadline by default)."""
     controller, backend, solver = args.controller, args.backend, args.solver
     if backend == "qp":
         if controller != "P":
@@ -114,7 +126,7 @@ def backend_choice(args: argparse.Namespace) -> BackendChoice:
         entry(name, solver)  # an unknown solver is named before any work
     except InvalidInputError as err:
         raise InvalidInputError(f"--solver: {err}") from None
-    return BackendChoice(name, solver, args.torque_limit_scale)
+    return BackendChoice(name, solver, args.torque_limit_scale, budget_from(args, robot))
 
 
 def add_watch_options(p: argparse.ArgumentParser) -> None:

@@ -45,7 +45,7 @@ def add_robot_command(sub) -> None:
             raise RcmqpError(f"the robot adapter drives a Franka FR3 (--robot panda), not {scenario.robot_name!r}; "
                              "use --dry-run for other arms")
         robot = scenario.robot()
-        choice = backend_choice(args)
+        choice = backend_choice(args, robot=True)
         backend, residual = choice.build(robot), choice.residual
         scenario = replace(scenario, residual=residual)
         if args.out is not None:

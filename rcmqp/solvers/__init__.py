@@ -20,6 +20,7 @@ _LAZY = {
     **CLASSES,
     "QPFormulation": "rcmqp.solvers.qp.formulation",
     "QPSettings": "rcmqp.solvers.qp.formulation",
+    "Budget": "rcmqp.solvers.qp.budget",
     "ObservedBackend": "rcmqp.solvers.observer",
     "Clipped": "rcmqp.solvers.wrappers",
 }

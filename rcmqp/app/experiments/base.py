@@ -18,6 +18,7 @@ from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.observer import DEFAULT_GAIN
+from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.registry import entry, make_backend
 
 
@@ -42,6 +43,8 @@ class BackendChoice:
     name: str = "closed-form"
     solver: str | None = None
     torque_limit_scale: float | None = None
+    budget: Budget | None = None
+    """How a QP's stages are bounded (None: the work cap)."""
 
     @property
     def residual(self) -> str:
@@ -58,6 +61,8 @@ class BackendChoice:
 
     def build(self, robot: RobotModel, **qp_options) -> Backend:
         """The backend for ``robot`` (QP options are ignored by a closed form)."""
+        if self.qp and self.budget is not None:
+            qp_options.setdefault("budget", self.budget)
         return make_backend(self.name, self.solver, robot=robot, limits=self.limits(robot),
                             **(qp_options if self.qp else {}))
 

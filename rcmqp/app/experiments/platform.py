@@ -22,7 +22,7 @@ def run(setup: Setup) -> Outcome:
 
     def backend():
         # no wall-time budget: its fallback drops the clearance when the machine is slow
-        return setup.backend.build(platform, time_budget=0.0)
+        return setup.backend.build(platform)
 
     chosen = backend()
     if scenario.clearance and not chosen.capabilities.inequality_rows:

@@ -17,6 +17,7 @@ from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledStep, StepTrace, compile_function
 from rcmqp.solvers.qp import data
 from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
+from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPSettings, as_limit_objects
 
@@ -32,7 +33,8 @@ CLIP_TOLERANCE = 1e-9
 
 class CompiledQP(Backend):
     """The weighted limited QP of any stack, compiled: plugin "daqp" or "qpoases", limits (default the
-    stack's, else the robot's), QPSettings (mode "weighted"), max_iter, feas_tol (KKT certificate),
+    stack's, else the robot's), QPSettings (mode "weighted"; its budget's iterations replace max_iter), max_iter,
+    feas_tol (KKT certificate),
     closed_form_first (return the closed form unsolved where it is the minimizer); docs/backends.md."""
 
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
@@ -58,7 +60,9 @@ class CompiledQP(Backend):
         self.name = f"qp-compiled-{plugin}"
         self.settings = settings
         self.limits = limits
-        self.max_iter = max_iter
+        self.max_iter = settings.budget.iterations or max_iter
+        self.budget = Budget(iterations=self.max_iter)
+        """Its solve is bounded by iterations only (casadi's conics take no time limit), also under a deadline."""
         self.feas_tol = feas_tol
         self.closed_form_first = closed_form_first
         self.status = "none"

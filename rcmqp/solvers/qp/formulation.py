@@ -1,47 +1,10 @@
-"""Solver-agnostic QP of one control step for any number of priority levels, in the joint torque τ.
-
-The Gauss-principle QP of the stack plus limits, every task row with a slack::
-
-    minimize    ½ c (τ − τ_f)ᵀ M⁻¹ (τ − τ_f) + Σ_rows w1 (p + m) + ½ w2 (p² + m²)
-    over        x = [τ (n); p (r); m (r)]                     (r task rows: equalities, then inequalities)
-    subject to  A_eq τ − (p − m)_eq = b_eq                     (task equality rows, every level)
-                l_in ≤ A_in τ − (p − m)_in ≤ u_in              (task inequality rows, every level)
-                q̈_lo + M⁻¹ h ≤ M⁻¹ τ ≤ q̈_hi + M⁻¹ h            (joint rows: position and velocity limits)
-                τ_lo ≤ τ ≤ τ_hi,  0 ≤ p, m                     (torque ∩ rate box)
-
-with the row data of :mod:`rcmqp.solvers.qp.data` and τ_f the free reference (τ_0 + h with
-null-space compensation). s = p − m is a row's violation [m/s² or rad/s²]. Fixing p = m = 0 makes a
-row hard; opening them makes it soft with the exact penalty w1‖s‖₁ + ½ w2‖s‖²: if the hard problem
-is feasible and w1 exceeds the row's Lagrange multiplier (a task force [N]), s = 0 is optimal, so
-a slacked QP returns the hard-QP torque, and with no limit active that is the closed-form torque.
-
-Stages (:meth:`QPFormulation.configure`) change only bounds and weights, so every stage of every
-step has the same dimensions and one persistent solver object serves them:
-
-- ``hard``: every task row hard.
-- ``weighted``: level 1 hard, each lower level i soft with w1 = ``level_l1`` ρ^(i−2), w2 = ``level_l2``
-  ρ^(i−2) (ρ = ``level_ratio`` < 1: weights decreasing by level).
-- ``level:i`` (cascade, 0-based i): the levels above i fixed at the violation they were found to
-  need, level i's violation ½‖s_i‖² minimised, the levels below free (weight ``cascade_reg``), the
-  posture cost scaled by ``cascade_reg`` as a tie-breaker.
-- ``fixed`` (cascade, last): every level fixed at its violation, the posture cost in full.
-- ``relaxed``: every level soft (level 1 with ``relaxed_l1``, ``relaxed_l2``; the lower ones quadratic,
-  ``level_l2`` ρ^(i−2)); the joint rows stay. It always has a solution: the joint rows are made
-  compatible with the torque box by construction
-  (:func:`~rcmqp.solvers.qp.data.compatible_acceleration_bounds`), every task row is slacked.
-
-Joint limits are never dropped. Where the torque box cannot deliver what the joint rows ask for
-(the arm is off its braking curves, e.g. from model error or a state it was put in), those rows
-open until they contain the acceleration of the braking torque (a torque in the box), in every
-stage of that step; ``joint_rows_widened`` tells, and the status names it ("+joint_braking").
-
-All arrays are allocated once per row pattern (:meth:`QPFormulation.allocate`) and filled in place.
-"""
+"""The step QP in x = [τ; p; m] for any number of priority levels, filled in place per step and
+stage (the form and the stages: docs/backends.md)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
@@ -53,6 +16,7 @@ from rcmqp.limits import default_limits
 from rcmqp.limits.base import Limit, LimitState
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.qp import data
+from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.qp.data import BIG
 
 MODES = ("weighted", "cascade")
@@ -63,27 +27,8 @@ CACHED_STAGES = ("hard", "weighted", "relaxed")
 
 @dataclass
 class QPSettings:
-    """Options of the QP formulation.
-
-    mode: "weighted" (default; one QP per step: level 1 hard, the lower levels slacked by exact
-    penalties decreasing by level, so it equals the closed form whenever the hard problem is
-    feasible) or "cascade" (strict lexicographic priority over the levels: the hard QP, and if it
-    is infeasible one QP per level, each minimising its own violation with the levels above held).
-    dt [s]: the look-ahead of the rate and joint-limit bounds. level_l1 [N], level_l2, level_ratio,
-    relaxed_l1, relaxed_l2, cascade_reg: the slack weights of the stages (module doc).
-    brake_fraction: share of the torque margin (and torque rate) the joint braking curves count on
-    (see :func:`~rcmqp.solvers.qp.data.braking`);
-    brake_acc [rad/s²]: their deceleration without a torque limit; brake_acc_min [rad/s²]: the least
-    they assume with one. null_space_compensation: the cost is centred on τ_0 + h (as the closed
-    form's option). hard_first: in weighted mode, try the all-hard QP first (for solvers, like osqp,
-    that converge badly with the large L1 weights). time_budget [s]: wall time per step; the stages
-    and their solvers share it and the step ends in the fallback (status "fallback:time") when it
-    is spent (see :mod:`rcmqp.solvers.qp.backend`); the backends set it (2 ms, daqp 1 ms) unless
-    given; 0 = off. sticky: skip the all-hard stage, and the weighted one, after it failed until a
-    later stage finds it feasible again. rate_from_zero: after a reset
-    the rate bound starts from a zero command (as the robot and the safety layer do); False: no
-    rate bound on the first step.
-    """
+    """Options of the step QP (the table in docs/backends.md): priority mode ("weighted" or "cascade"),
+    look-ahead dt [s], slack weights, braking, the stage choice and the :class:`Budget` of a step."""
 
     mode: str = "weighted"
     dt: float = 1e-3
@@ -98,7 +43,7 @@ class QPSettings:
     brake_acc_min: float = 0.5
     null_space_compensation: bool = True
     hard_first: bool = False
-    time_budget: float = 2e-3
+    budget: Budget = field(default_factory=Budget)
     sticky: bool = True
     rate_from_zero: bool = True
 
@@ -107,7 +52,9 @@ class QPSettings:
             raise InvalidInputError(f"QP mode must be one of {MODES}, got {self.mode!r}")
         if not self.dt > 0:
             raise InvalidInputError(f"dt must be positive [s], got {self.dt}")
-        for name in ("level_l1", "relaxed_l1", "time_budget"):
+        if not isinstance(self.budget, Budget):
+            raise InvalidInputError(f"budget must be a rcmqp.solvers.qp.budget.Budget, got {self.budget!r}")
+        for name in ("level_l1", "relaxed_l1"):
             if not getattr(self, name) >= 0:
                 raise InvalidInputError(f"{name} must be non-negative, got {getattr(self, name)}")
         for name in ("level_l2", "relaxed_l2", "cascade_reg", "brake_acc", "brake_acc_min"):
