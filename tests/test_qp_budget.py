@@ -185,10 +185,9 @@ def test_a_work_cap_bounds_proxsuites_total_iterations(robot, cap):
         return out
 
     be._solve_qp = counting
-    tau = _far_tip(robot, be)(PANDA_READY_Q, np.zeros(robot.n), 0.0)
+    tau = _far_tip(robot, be).step(PANDA_READY_Q, np.zeros(robot.n), 0.0)
     assert seen[0][0] == "hard" and seen[0][2] in ("iterations", "infeasible")
     assert all(iterations <= cap for _, iterations, _ in seen)
-    print(cap, seen)
     if cap <= 12:
         assert any(iterations == cap for _, iterations, _ in seen)  # the cap really bound
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= robot.limits.tau_max + 1e-12)
@@ -202,6 +201,6 @@ def test_a_work_cap_of_one_iteration_ends_in_the_fallback(robot, solver):
 
     be = make_backend("qp", solver=solver, robot=robot, budget=Budget(iterations=1), rate_from_zero=False)
     assert be.budget.describe() == "work cap: 1 iterations per stage"
-    tau = _far_tip(robot, be)(PANDA_READY_Q, np.zeros(robot.n), 0.0)
+    tau = _far_tip(robot, be).step(PANDA_READY_Q, np.zeros(robot.n), 0.0)
     assert be.status == "fallback:solver" and not be.outcome.out_of_time
     assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)

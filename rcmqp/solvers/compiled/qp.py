@@ -16,8 +16,8 @@ from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledStep, StepTrace, compile_function
 from rcmqp.solvers.qp import data
-from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
 from rcmqp.solvers.qp.budget import Budget
+from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
 from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.qp.formulation import QPSettings, as_limit_objects
 
