@@ -74,7 +74,8 @@ class FakeControl:
         assert not self.expect_write, "two readOnce without a writeOnce"
         self.expect_write = True
         q, dq, t = fake.simulation.state()
-        state = SimpleNamespace(q=list(q), dq=list(dq), time=FakeDuration(fake.t_offset + t))
+        state = SimpleNamespace(q=list(q), dq=list(dq), time=FakeDuration(fake.t_offset + t),
+                                control_command_success_rate=1.0)
         return state, FakeDuration(DT)
 
     def writeOnce(self, torques) -> None:

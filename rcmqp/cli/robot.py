@@ -8,8 +8,6 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 from rcmqp.app.controllers import check_holds_gravity, make_controller_backend
 from rcmqp.app.session import prepare_out
 from rcmqp.cli.options import add_controller_options, add_scenario_options, scenario_from
@@ -59,12 +57,11 @@ def add_robot_command(sub) -> None:
             io = SimulatedRobot(simulation) if args.no_pace else PacedRobot(SimulatedRobot(simulation))
             what = "dry run (simulation" + (")" if args.no_pace else ", paced to 1 kHz wall clock)")
         else:
-            from rcmqp.runtime.franka import FrankaRobot
+            from rcmqp.runtime.franka import FrankaRobot, check_start
 
             io = FrankaRobot(args.ip, realtime=not args.realtime_ignore, dt=scenario.dt)
             q0, dq0 = io.initial_state()
-            if np.max(np.abs(dq0)) > 0.05:
-                raise RcmqpError(f"the robot is moving (|dq| up to {np.max(np.abs(dq0)):.3f} rad/s); start at rest")
+            check_start(q0, dq0, scenario.q0)
             scenario = replace(scenario, q0=q0)  # trocar and references from where the arm is
             controller, _ = scenario.build(backend)
             what = f"FR3 at {args.ip}"
@@ -92,9 +89,10 @@ def add_robot_command(sub) -> None:
         except RuntimeError as err:  # libfranka's Control/Network/Realtime exceptions
             if dry:
                 raise
-            print(f"rcmqp: robot error: {type(err).__name__}: {err}; {safety.report()['steps']} steps"
-                  + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
-            return 4
+            reflex = type(err).__name__ == "ControlException"  # the robot's own safety stop (a reflex)
+            print(f"rcmqp: robot {'stopped' if reflex else 'error'}: {type(err).__name__}: {err}; "
+                  f"{safety.report()['steps']} steps" + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
+            return SAFETY_STOP_EXIT if reflex else 4
         report = metrics["safety"]
         keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s")
         print(json.dumps({k: metrics[k] for k in keys}, indent=1))

@@ -321,6 +321,8 @@ def run_session(
         missed = getattr(io, "missed", getattr(io, "lost_cycles", None))
         if missed is not None:
             result["missed_cycles"] = int(missed)
+        if hasattr(io, "report"):  # the robot's own account of the link (rate, missed cycles)
+            result["robot"] = io.report()
         if out is not None:
             write_json(out / "metrics.json", result)
         return result
