@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -36,3 +37,13 @@ def tool_points(robot: RobotModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarra
     ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
     terms.update(q, np.zeros(robot.n), 0.0)
     return terms.frame(ref).position, terms.frame(tip).position, terms.frame(ref).rotation[:, 2]
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """What the franka-sim tests measured (rates, errors, outcomes), when they ran."""
+    server = sys.modules.get("tests.franka_server")
+    if server is not None and server.SUMMARY:
+        terminalreporter.section("rcmqp robot against the franka-sim server")
+        for line in server.SUMMARY:
+            terminalreporter.write_line(line)
+

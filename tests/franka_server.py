@@ -35,6 +35,8 @@ START_TIMEOUT = 60.0
 """[s] for the server to compile its model and start its physics loop."""
 STOP_TIMEOUT = 10.0
 """[s] for the server to end after SIGTERM before its process group is killed."""
+SUMMARY: list[str] = []
+"""Lines the tests report (rates, errors, outcomes); printed at the end of the pytest run."""
 
 
 def server_python() -> tuple[str | None, str]:

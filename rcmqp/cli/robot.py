@@ -30,6 +30,8 @@ def add_robot_command(sub) -> None:
     p.add_argument("--realtime-ignore", action="store_true",
                    help="robot: accept a non-real-time kernel (pylibfranka RealtimeConfig.kIgnore)")
     p.add_argument("--yes", action="store_true", help="robot: do not ask for confirmation before moving")
+    p.add_argument("--observer-gain", type=float, default=None,
+                   help="add the momentum observer's compensation, gain K_O [1/s] (default: off)")
     add_scenario_options(p)
     add_controller_options(p)
 
@@ -47,6 +49,10 @@ def add_robot_command(sub) -> None:
             args.controller, args.backend, args.solver, robot, args.torque_limit_scale
         )
         scenario = replace(scenario, residual=residual)
+        if args.observer_gain:
+            from rcmqp.solvers.observer import ObservedBackend
+
+            backend = ObservedBackend(backend, args.observer_gain)
         if args.out is not None:
             prepare_out(args.out)
         safety = SafetyLayer.from_limits(robot.limits,

@@ -1,0 +1,238 @@
+"""``rcmqp robot`` on libfranka's own protocol: pylibfranka against a franka-sim server that
+simulates rcmqp's arm and tool (tests/franka_server.py), the spiral end to end and faults injected.
+
+The server's joints have friction, damping and armature the controller does not model, so its
+runs are compared with rcmqp's own simulation carrying the same joint effects, not with the
+perfect-model dry run (docs/rehearse.md has both). Rates are reported, not asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rcmqp.app.controllers import make_controller_backend
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.model.terms import ModelTerms
+from rcmqp.runtime.loop import SimulatedRobot, run_session
+from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer
+from rcmqp.sim.export import FR3_SIM_JOINTS
+from tests.franka_server import REPO, SUMMARY, SimServer, start_server
+
+DURATION = 5.0
+SCENARIO = SpiralScenario(duration=DURATION)
+FAULTS = Path(__file__).with_name("robot_with_faults.py")
+RUN_TIMEOUT = 120.0
+"""[s] for one ``rcmqp robot`` process (its start, a 5 s spiral and the ramps, on a loaded machine)."""
+AGREEMENT = 0.3
+"""Relative agreement of the server run's mean tip error and RCM residual with rcmqp's simulation
+carrying the server's joint effects (measured: within 4 %; the rest is the server's timing on a
+shared machine: its physics falls behind the wall clock and a lost command cycle holds the torque)."""
+END_AFTER_KILL = 10.0
+"""[s]: a run whose server died ends within this (libfranka's state timeout is 1 s)."""
+
+
+@pytest.fixture
+def server(request, tmp_path):
+    """A server at the spiral's start pose; ``request.param`` holds start_server's keywords."""
+    options = dict(getattr(request, "param", {}))
+    q0 = options.pop("q0", SCENARIO.q0)
+    started = start_server(SCENARIO.robot(), q0, tmp_path / "server", **options)
+    yield started
+    started.stop()
+
+
+def robot_command(server: SimServer, out: Path, *options: str, faults: tuple[str, ...] = (),
+                  duration: float = DURATION) -> list[str]:
+    runner = [str(FAULTS), *faults, "--"] if faults else ["-m", "rcmqp"]
+    return [sys.executable, *runner, "robot", "--ip", server.host, "--realtime-ignore", "--yes",
+            "--duration", str(duration), "--out", str(out), "--no-progress", *options]
+
+
+def run_robot(server: SimServer, out: Path, *options: str, faults: tuple[str, ...] = (),
+              duration: float = DURATION) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run(robot_command(server, out, *options, faults=faults, duration=duration), env=env,
+                          capture_output=True, text=True, timeout=RUN_TIMEOUT)
+
+
+def logged(out: Path) -> dict[str, np.ndarray]:
+    """The run's log (log.npz, else the streamed log.h5)."""
+    if (out / "log.npz").exists():
+        with np.load(out / "log.npz") as log:
+            return {k: log[k] for k in log.files}
+    from rcmqp.runtime.logfile import read_log
+
+    return read_log(out / "log.h5")
+
+
+def errors_from_q(log: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Tip error and RCM residual [m] per step, from the joint positions the robot reported: the
+    tip's distance from the spiral (started where the arm stood) and the
+    logged trocar's distance from the shaft line."""
+    robot = SCENARIO.robot()
+    reference = replace(SCENARIO, q0=log["q"][0]).reference(robot)
+    terms = ModelTerms(robot)
+    ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
+    tip_error, residual = np.empty(len(log["q"])), np.empty(len(log["q"]))
+    for k, (q, t) in enumerate(zip(log["q"], log["t"], strict=True)):
+        terms.update(q, np.zeros(robot.n), 0.0)
+        p_r, p_t = terms.frame(ref).position, terms.frame(tip).position
+        axis = (p_t - p_r) / np.linalg.norm(p_t - p_r)
+        offset = log["trocar"][k] - p_r
+        tip_error[k] = np.linalg.norm(p_t - reference(t)[0])  # t: the controller's clock, 0 in the ramp-in
+        residual[k] = np.linalg.norm(offset - (offset @ axis) * axis)
+    return tip_error, residual
+
+
+@pytest.fixture(scope="module")
+def reference() -> tuple[float, float]:
+    """Mean tip error and RCM residual [m] of the P-law in rcmqp's simulation with the server's joints."""
+    scenario = SpiralScenario(duration=DURATION, realism=FR3_SIM_JOINTS)
+    backend, residual = make_controller_backend("P", "closed-form", None, scenario.robot())
+    controller, simulation = replace(scenario, residual=residual).build(backend)
+    safety = SafetyLayer.from_limits(scenario.robot().limits, ramp_time=DEFAULT_RAMP_TIME)
+    arrays, _ = run_session(controller, SimulatedRobot(simulation), scenario.steps, safety, None, False)
+    return (float(np.mean(np.linalg.norm(arrays["tip_error"], axis=1))),
+            float(np.mean(np.linalg.norm(arrays["rcm_residual"], axis=1))))
+
+
+def summarize(name: str, metrics: dict, tip: float, rcm: float) -> None:
+    robot, compute = metrics["robot"], metrics["safety"]["compute"]
+    SUMMARY.append(f"{name:12s} tip error mean {tip * 1e3:6.2f} mm, RCM residual mean {rcm * 1e3:6.3f} mm, "
+                   f"rate {robot['rate_hz']:5.0f} Hz (robot clock {robot['robot_rate_hz']:5.0f} Hz), "
+                   f"missed cycles {robot['missed_cycles']}, command success >= "
+                   f"{robot['command_success_rate_min']:.2f}, controller {compute['median_us']:.0f} µs median, "
+                   f"{compute['p99_us']:.0f} µs p99")
+
+
+P_LAW = {"closed form": (), "compiled": ("--backend", "compiled"), "QP": ("--backend", "qp")}
+
+
+@pytest.mark.parametrize("name", list(P_LAW))
+def test_spiral_on_the_server_agrees_with_the_simulation_of_its_joints(server, tmp_path, reference, name):
+    out = tmp_path / "run"
+    result = run_robot(server, out, *P_LAW[name])
+    assert result.returncode == 0, result.stdout + result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    log = logged(out)
+    assert len(log["q"]) == metrics["steps"] == round((DURATION + 0.5) * 1e3) <= metrics["robot"]["cycles"]
+    tip_error, residual = errors_from_q(log)
+    # the log's task errors are the controller's at the states libfranka reported
+    np.testing.assert_allclose(tip_error, np.linalg.norm(log["tip_error"], axis=1), atol=1e-7)
+    np.testing.assert_allclose(residual, np.linalg.norm(log["rcm_residual"], axis=1), atol=1e-9)
+    tip, rcm = float(np.mean(tip_error)), float(np.mean(residual))
+    summarize(name, metrics, tip, rcm)
+    assert tip == pytest.approx(reference[0], rel=AGREEMENT)
+    assert rcm == pytest.approx(reference[1], rel=AGREEMENT)
+    assert metrics["robot"]["robot_rate_hz"] == pytest.approx(1000.0, rel=1e-3)  # one state per ms of robot time
+    assert metrics["safety"]["compute"]["median_us"] > 0
+
+
+def test_observer_on_the_server_ends_cleanly(server, tmp_path):
+    """The observer's compensation (no ramp-in: its estimate needs the controller's clock to run)
+    completes or is stopped by the task-space monitor; either way with its log and reason."""
+    out = tmp_path / "run"
+    result = run_robot(server, out, "--observer-gain", "200", "--ramp-time", "0")
+    assert result.returncode in (0, 3), result.stdout + result.stderr
+    assert "Traceback" not in result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    log = logged(out)
+    assert len(log["q"]) == metrics["steps"] > 0
+    if result.returncode == 3:
+        assert "RCM residual" in metrics["safety"]["stop_reason"] and "safety stop" in result.stderr
+    tip_error, residual = errors_from_q(log)
+    summarize("observer", metrics, float(np.mean(tip_error)), float(np.mean(residual)))
+
+
+def assert_stopped_with_log(result: subprocess.CompletedProcess, out: Path, reason: str, steps: int | None = None):
+    """The run ended with ``reason`` named in its message and metrics, no traceback, its log kept."""
+    assert reason in result.stderr, result.stdout + result.stderr
+    assert "Traceback" not in result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert reason in metrics["safety"]["stop_reason"]
+    log = logged(out)
+    assert len(log["q"]) == metrics["steps"] == metrics["safety"]["stop_step"]
+    if steps is not None:
+        assert metrics["steps"] == steps
+    return metrics
+
+
+@pytest.mark.parametrize("server", [{"enforce_comm_constraints": True}], indirect=True)
+def test_controller_late_past_the_limit_ends_in_the_violation_reflex(server, tmp_path):
+    out = tmp_path / "run"
+    result = run_robot(server, out, faults=("--delay", "1500:0.05"), duration=2.0)  # 50 lost cycles in a row
+    assert result.returncode == 3
+    assert_stopped_with_log(result, out, "communication_constraints_violation", steps=1500)
+    assert "communication_constraints_violation" in server.log()
+
+
+@pytest.mark.parametrize("server", [{"enforce_comm_constraints": True}], indirect=True)
+def test_controller_late_within_the_limit_rides_it_out(server, tmp_path):
+    out = tmp_path / "run"
+    result = run_robot(server, out, faults=("--delay", "1000:0.006", "--delay", "1800:0.008"), duration=2.0)
+    assert result.returncode == 0, result.stdout + result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["safety"]["stop_reason"] is None and metrics["steps"] == 2500
+    assert metrics["robot"]["command_success_rate_min"] <= 0.95  # the robot lost (at least) the late commands
+    assert "communication_constraints_violation" not in server.log()
+
+
+@pytest.mark.parametrize("server", [{"enforce_motion_limits": True}], indirect=True)
+def test_torque_discontinuity_ends_in_the_reflex(server, tmp_path):
+    out = tmp_path / "run"
+    result = run_robot(server, out, faults=("--torque-step", "1200:5"), duration=2.0)  # 5 N m in 1 ms
+    assert result.returncode == 3
+    assert_stopped_with_log(result, out, "controller_torque_discontinuity", steps=1200)
+
+
+def test_server_killed_mid_run_ends_the_run_in_bounded_time(server, tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    run = subprocess.Popen(robot_command(server, out), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT
+        while "Switching control mode to: torque" not in server.log():
+            assert run.poll() is None and time.monotonic() < deadline, "the run did not start"
+            time.sleep(0.05)
+        time.sleep(1.0)
+        server.signal(9)
+        killed = time.monotonic()
+        stdout, stderr = run.communicate(timeout=END_AFTER_KILL)
+        ended = time.monotonic() - killed
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    SUMMARY.append(f"server killed mid-run: the run ended {ended:.1f} s later")
+    assert run.returncode == 4
+    metrics = assert_stopped_with_log(subprocess.CompletedProcess(run.args, 4, stdout, stderr), out,
+                                      "NetworkException")
+    assert 0 < metrics["steps"] < round((DURATION + 0.5) * 1e3)  # stopped mid-run
+
+
+@pytest.mark.parametrize("server", [{"realism": None}], indirect=True)
+def test_start_refused_while_the_arm_moves(server, tmp_path):
+    """Without armature the server's position hold cannot hold the wrist still (an explicit 200
+    N m s/rad servo on ~1e-4 kg m²): the arm is moving when the run would start."""
+    result = run_robot(server, tmp_path / "run")
+    assert result.returncode == 2
+    assert "the robot is moving" in result.stderr and "start at rest" in result.stderr
+    assert "Switching control mode to: torque" not in server.log()
+
+
+@pytest.mark.parametrize("server", [{"q0": np.array([0.0, 0.0, 0.0, -1.57, 0.0, 1.57, 0.785])}], indirect=True)
+def test_start_refused_far_from_the_start_pose(server, tmp_path):
+    result = run_robot(server, tmp_path / "run")
+    assert result.returncode == 2
+    assert "from the start pose at joint 4" in result.stderr and "move it to q0" in result.stderr
+    assert "Switching control mode to: torque" not in server.log()
