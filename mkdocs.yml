@@ -41,6 +41,7 @@ nav:
   - Viewer and video: watching.md
   - Several arms and other robots: platform.md
   - From simulation to the FR3: robot.md
+  - Rehearse on a simulated FR3: rehearse.md
   - The math: math.md
   - Benchmarks: benchmarks.md
   - API reference:

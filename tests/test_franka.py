@@ -14,9 +14,10 @@ import pinocchio as pin
 import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.exceptions import RcmqpError
 from rcmqp.limits.joint_limits import FR3_LIMITS
 from rcmqp.runtime import franka
-from rcmqp.runtime.franka import FrankaRobot, FrankaUnavailableError
+from rcmqp.runtime.franka import START_POSE_TOLERANCE, FrankaRobot, FrankaUnavailableError, check_start
 from rcmqp.runtime.loop import run_loop, run_session
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 
@@ -67,7 +68,11 @@ class FakeControl:
     def readOnce(self):
         fake = self.fake
         assert not fake.finished, "readOnce after motion_finished"
+        assert not fake.aborted, "readOnce after the motion was aborted (libfranka waits for ever)"
         fake.reads += 1
+        if fake.reflex_at is not None and fake.reads == fake.reflex_at + 1:
+            fake.aborted = True
+            raise RuntimeError('libfranka: motion aborted by reflex! ["joint_velocity_violation"]')
         if fake.interrupt_at is not None and fake.reads == fake.interrupt_at + 1:
             fake.interrupt_at = None
             raise KeyboardInterrupt
@@ -96,10 +101,12 @@ class FakeControl:
 class FakeFrankaRobot:
     """pylibfranka.Robot: read_once, load_model, start_torque_control, stop."""
 
-    def __init__(self, simulation, robot, interrupt_at: int | None = None) -> None:
+    def __init__(self, simulation, robot, interrupt_at: int | None = None, reflex_at: int | None = None) -> None:
         self.simulation = simulation
         self.robot = robot
         self.interrupt_at = interrupt_at
+        self.reflex_at = reflex_at  # readOnce raises as libfranka does when a reflex ended the motion
+        self.aborted = False
         self.t_offset = 1234.5  # the robot's clock does not start at 0
         self.commands: list[np.ndarray] = []
         self.full: list[np.ndarray] = []  # command + the robot's gravity [N m]: what the motors give
@@ -141,12 +148,12 @@ class Disturbed:
         return tau
 
 
-def setup(duration: float = 0.3, extra=None, interrupt_at=None):
+def setup(duration: float = 0.3, extra=None, interrupt_at=None, reflex_at=None):
     scenario = SpiralScenario(duration=duration, tissue_stiffness=300.0, tissue_damping=5.0)
     controller, simulation = scenario.build()
     if extra is not None:
         controller = Disturbed(controller, extra)
-    fake = FakeFrankaRobot(simulation, controller.robot, interrupt_at)
+    fake = FakeFrankaRobot(simulation, controller.robot, interrupt_at, reflex_at)
     io = FrankaRobot(robot=fake, library=LIBRARY)
     return scenario, controller, fake, io
 
@@ -244,6 +251,30 @@ def test_ctrl_c_writes_the_log_so_far(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_a_reflex_ends_the_motion_without_another_call_into_it(tmp_path):
+    k = 30
+    scenario, controller, fake, io = setup(reflex_at=k)
+    safety = SafetyLayer(ramp_time=0.01)
+    with pytest.raises(RuntimeError, match="joint_velocity_violation"):
+        run_session(controller, io, scenario.steps, safety, tmp_path, progress=False)
+    assert fake.reads == k + 1 and fake.started == 1  # no readOnce after it, no new torque control
+    assert "joint_velocity_violation" in safety.report()["stop_reason"]
+    assert len(np.load(tmp_path / "log.npz")["t"]) == k
+    with pytest.raises(RcmqpError, match="libfranka ended the motion"):
+        io.read()
+
+
+def test_start_needs_the_arm_at_rest_at_the_start_pose():
+    q0 = SpiralScenario().q0
+    check_start(q0 + 0.9 * START_POSE_TOLERANCE, np.full(7, 0.04), q0)
+    with pytest.raises(RcmqpError, match="moving"):
+        check_start(q0, np.array([0, 0, 0.06, 0, 0, 0, 0]), q0)
+    off = q0.copy()
+    off[2] += 1.1 * START_POSE_TOLERANCE
+    with pytest.raises(RcmqpError, match="at joint 3"):
+        check_start(off, np.zeros(7), q0)
+
+
 def test_lost_cycles_are_counted():
     _, controller, fake, io = setup()
     control = fake.start_torque_control()
@@ -257,6 +288,9 @@ def test_lost_cycles_are_counted():
     control.readOnce = late_read
     run_loop(controller, io, 10, _log(controller, 10), False, SafetyLayer(ramp_time=0))
     assert io.lost_cycles == 2
+    report = io.report()
+    assert report["missed_cycles"] == 2 and report["cycles"] >= 10
+    assert report["robot_rate_hz"] == pytest.approx(1 / DT)  # the fake's clock: one state per ms
 
 
 def test_missing_pylibfranka_gives_an_install_hint(monkeypatch):
@@ -298,5 +332,7 @@ def test_cli_robot_command_runs_the_fake_robot(tmp_path, monkeypatch, capsys):
     assert_commands_safe(fake, made[0])
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["steps"] == 2100 and metrics["safety"]["stop_reason"] is None
-    assert metrics["missed_cycles"] == 0
+    assert metrics["missed_cycles"] == metrics["robot"]["missed_cycles"] == 0
+    assert metrics["robot"]["robot_rate_hz"] == pytest.approx(1000.0)
+    assert metrics["robot"]["command_success_rate_min"] == 1.0
     assert "FR3 at 172.16.0.2" in capsys.readouterr().out
