@@ -236,3 +236,38 @@ def test_start_refused_far_from_the_start_pose(server, tmp_path):
     assert result.returncode == 2
     assert "from the start pose at joint 4" in result.stderr and "move it to q0" in result.stderr
     assert "Switching control mode to: torque" not in server.log()
+
+
+def test_exported_models_have_rcmqps_dynamics(tmp_path):
+    """The MJCF's mass matrix is pinocchio's plus the armature (to the digits MuJoCo writes), the
+    URDF's model is rcmqp's, with
+    the flange and the joint elements libfranka needs (no server needed)."""
+    import mujoco
+    import pinocchio as pin
+
+    from rcmqp.sim.export import FR3_VELOCITY_LIMITS, LIBFRANKA_FLANGE, write_mjcf, write_urdf
+
+    robot = SCENARIO.robot()
+    model = mujoco.MjModel.from_xml_path(str(write_mjcf(robot, tmp_path / "arm.xml")))
+    urdf = write_urdf(robot, tmp_path / "arm.urdf").read_text()
+    served = pin.buildModelFromXML(urdf)
+    assert served.existFrame(LIBFRANKA_FLANGE) and not served.existFrame("panda_link8")
+    assert urdf.count("<position_based_velocity_limits") == len(FR3_VELOCITY_LIMITS) == robot.n
+    data, mass = mujoco.MjData(model), np.zeros((robot.n, robot.n))
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = robot.limits.q_min + (robot.limits.q_max - robot.limits.q_min) * rng.uniform(0.1, 0.9, robot.n)
+        expected = pin.crba(robot.model, robot.model.createData(), q)
+        expected = np.triu(expected) + np.triu(expected, 1).T
+        data.qpos[:] = q
+        mujoco.mj_forward(model, data)
+        mujoco.mj_fullM(model, data, mass)
+        # MjSpec.to_xml writes six significant digits: up to 1.5e-6 of the largest entry here
+        expected += np.diag(np.full(robot.n, FR3_SIM_JOINTS.armature))
+        assert np.abs(mass - expected).max() <= 1e-5 * np.abs(expected).max()
+        np.testing.assert_allclose(pin.crba(served, served.createData(), q),
+                                   pin.crba(robot.model, robot.model.createData(), q), atol=1e-12)
+        np.testing.assert_allclose(pin.computeGeneralizedGravity(served, served.createData(), q),
+                                   pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q), atol=1e-12)
+    np.testing.assert_allclose(model.dof_frictionloss, FR3_SIM_JOINTS.coulomb)
+    np.testing.assert_allclose(model.dof_damping, FR3_SIM_JOINTS.viscous)
