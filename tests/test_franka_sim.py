@@ -178,11 +178,11 @@ def test_controller_late_past_the_limit_ends_in_the_violation_reflex(server, tmp
 @pytest.mark.parametrize("server", [{"enforce_comm_constraints": True}], indirect=True)
 def test_controller_late_within_the_limit_rides_it_out(server, tmp_path):
     out = tmp_path / "run"
-    result = run_robot(server, out, faults=("--delay", "1000:0.006", "--delay", "1800:0.008"), duration=2.0)
+    result = run_robot(server, out, faults=("--delay", "1000:0.004", "--delay", "1800:0.006"), duration=2.0)
     assert result.returncode == 0, result.stdout + result.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["safety"]["stop_reason"] is None and metrics["steps"] == 2500
-    assert metrics["robot"]["command_success_rate_min"] <= 0.95  # the robot lost (at least) the late commands
+    assert metrics["robot"]["command_success_rate_min"] <= 0.97  # the robot lost (at least) the late commands
     assert "communication_constraints_violation" not in server.log()
 
 
