@@ -52,6 +52,8 @@ def add_robot_command(sub) -> None:
         if args.observer_gain:
             from rcmqp.solvers.observer import ObservedBackend
 
+            if args.ramp_time != 0:  # the ramp-in holds the controller's clock, the estimate needs it to run
+                raise RcmqpError("--observer-gain needs --ramp-time 0 (its state estimate needs the clock to advance)")
             backend = ObservedBackend(backend, args.observer_gain)
         if args.out is not None:
             prepare_out(args.out)
