@@ -271,3 +271,12 @@ def test_exported_models_have_rcmqps_dynamics(tmp_path):
                                    pin.computeGeneralizedGravity(robot.model, robot.model.createData(), q), atol=1e-12)
     np.testing.assert_allclose(model.dof_frictionloss, FR3_SIM_JOINTS.coulomb)
     np.testing.assert_allclose(model.dof_damping, FR3_SIM_JOINTS.viscous)
+
+
+def test_export_command_writes_the_rehearsal_files(tmp_path, capsys):
+    from rcmqp.sim.export import main
+
+    main([str(tmp_path / "sim")])
+    assert {p.name for p in (tmp_path / "sim").iterdir()} == {"arm.xml", "arm.urdf", "q0.txt"}
+    np.testing.assert_array_equal(np.array((tmp_path / "sim" / "q0.txt").read_text().split(), dtype=float), SCENARIO.q0)
+    assert "arm.urdf" in capsys.readouterr().out
