@@ -3,9 +3,9 @@ given MJCF as its physics model, a given URDF served to the client and a given s
 
 Runs in franka-sim's own environment (it needs franka_sim, not rcmqp): ``python
 tests/franka_sim_launcher.py --mjcf arm.xml --urdf arm.urdf --q0 "$(cat q0.txt)"``. Stopped by
-SIGTERM or SIGINT. Two changes to franka-sim's server: the start pose replaces its fixed initial
-pose (its idle hold, a joint position servo, holds it until a client takes over), and the state
-reports the base at rest under gravity (``O_ddP_O``), as the FR3 does.
+SIGTERM or SIGINT. Changes to franka-sim's server: the start pose replaces its fixed initial pose
+(its idle hold, a joint position servo, holds it until a client takes over), the state reports
+the base at rest under gravity (``O_ddP_O``), as the FR3 does, and its UDP socket is on --host too.
 """
 
 from __future__ import annotations
@@ -15,11 +15,26 @@ import ipaddress
 import logging
 import os
 import signal
+import socket
 import sys
+import types
 
 GRAVITY = 9.81
 """[m/s²]: libfranka's Model.gravity takes the gravity vector from the state's O_ddP_O, which
 franka-sim leaves at zero."""
+
+
+def loopback_udp(host: str) -> types.SimpleNamespace:
+    """The ``socket`` module with UDP sockets bound to ``host`` when made (the server's state and
+    command socket would otherwise bind all interfaces on its first send)."""
+
+    class BoundSocket(socket.socket):
+        def __init__(self, family=socket.AF_INET, kind=socket.SOCK_STREAM, *args, **kwargs):
+            super().__init__(family, kind, *args, **kwargs)
+            if kind == socket.SOCK_DGRAM:
+                self.bind((host, 0))
+
+    return types.SimpleNamespace(**{**vars(socket), "socket": BoundSocket})
 
 
 def main() -> None:
@@ -44,6 +59,7 @@ def main() -> None:
 
     from franka_sim import mujoco_franka_sim, robot_state
     from franka_sim.franka_sim_server import FrankaSimServer
+    from franka_sim.server import state_stream
 
     mujoco_franka_sim.ARM_INITIAL_Q[:] = q0  # in place: every module holding the array sees it
     fresh_state = robot_state.RobotState.__init__
@@ -53,6 +69,7 @@ def main() -> None:
         self.state["O_ddP_O"] = [0.0, 0.0, -GRAVITY]
 
     robot_state.RobotState.__init__ = state_at_rest_under_gravity
+    state_stream.socket = loopback_udp(args.host)
     server = FrankaSimServer(host=args.host, port=args.port, urdf_path=os.path.abspath(args.urdf),
                              enable_gripper=False, physics="mujoco",
                              enforce_comm_constraints=args.enforce_comm_constraints,
