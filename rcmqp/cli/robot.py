@@ -11,6 +11,7 @@ from pathlib import Path
 from rcmqp.app.experiments import check_holds_gravity
 from rcmqp.cli.options import add_controller_options, add_scenario_options, backend_choice, scenario_from
 from rcmqp.cli.status import SAFETY_STOP_EXIT
+from rcmqp.cli.types import number
 from rcmqp.exceptions import RcmqpError
 from rcmqp.io import prepare_out
 
@@ -30,8 +31,8 @@ def add_robot_command(sub) -> None:
     p.add_argument("--realtime-ignore", action="store_true",
                    help="robot: accept a non-real-time kernel (pylibfranka RealtimeConfig.kIgnore)")
     p.add_argument("--yes", action="store_true", help="robot: do not ask for confirmation before moving")
-    p.add_argument("--observer-gain", type=float, default=None,
-                   help="add the momentum observer's compensation, gain K_O [1/s] (default: off)")
+    p.add_argument("--observer-gain", type=number(0.0, 1e4, low_open=True), default=None,
+                   help="add the momentum observer's compensation, gain K_O [1/s] in (0, 1e4] (default: off)")
     add_scenario_options(p)
     add_controller_options(p)
 
