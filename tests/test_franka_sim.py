@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from rcmqp.app.controllers import make_controller_backend
+
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.loop import SimulatedRobot, run_session
