@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from rcmqp.app.controllers import make_controller_backend
 
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.loop import SimulatedRobot, run_session
 from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer
 from rcmqp.sim.export import FR3_SIM_JOINTS
+from rcmqp.solvers import ClosedForm
 from tests.franka_server import REPO, SUMMARY, SimServer, start_server
 
 DURATION = 5.0
@@ -97,8 +97,7 @@ def errors_from_q(log: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 def reference() -> tuple[float, float]:
     """Mean tip error and RCM residual [m] of the P-law in rcmqp's simulation with the server's joints."""
     scenario = SpiralScenario(duration=DURATION, realism=FR3_SIM_JOINTS)
-    backend, residual = make_controller_backend("P", "closed-form", None, scenario.robot())
-    controller, simulation = replace(scenario, residual=residual).build(backend)
+    controller, simulation = scenario.build(ClosedForm())
     safety = SafetyLayer.from_limits(scenario.robot().limits, ramp_time=DEFAULT_RAMP_TIME)
     arrays, _ = run_session(controller, SimulatedRobot(simulation), scenario.steps, safety, None, False)
     return (float(np.mean(np.linalg.norm(arrays["tip_error"], axis=1))),
