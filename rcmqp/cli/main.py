@@ -14,9 +14,10 @@ from rcmqp.cli.robot import add_robot_command
 from rcmqp.cli.robustness import add_robustness_command
 from rcmqp.cli.status import stop_exit_code
 from rcmqp.cli.tune import add_tune_command
-from rcmqp.cli.types import Parser, names, output_dir
+from rcmqp.cli.types import Parser, names, number, output_dir
 from rcmqp.exceptions import RcmqpError
 from rcmqp.io import prepare_out
+from rcmqp.provenance import version
 from rcmqp.solvers.registry import CONTROLLERS
 
 
@@ -40,8 +41,30 @@ def add_bench_command(sub) -> None:
     p.set_defaults(func=run_from_args)
 
 
+def _cmd_qp_export(args: argparse.Namespace) -> int:
+    from rcmqp.bench.qp_export import MODULE, export
+
+    for name, count in export(args.out, args.count, args.seed, tuple(args.families)).items():
+        print(f"{name}: {count} QPs")
+    print(f"test set in {args.out}; run it with: python {Path(args.out) / (MODULE + '.py')} run")
+    return 0
+
+
+def add_qp_export_command(sub) -> None:
+    """``rcmqp qp-export --out DIR``: the controller's QPs as a qpbenchmark test set."""
+    families = ("spiral_tight", "random", "four_level", "platform_clearance")
+    p = sub.add_parser("qp-export", help="write the controller's QPs as a qpbenchmark test set")
+    p.add_argument("--out", type=output_dir, required=True, help="folder of the test set")
+    p.add_argument("--count", type=number(1, 1000, integer=True), default=25, help="QPs per family, in [1, 1000]")
+    p.add_argument("--families", type=names(families), default=(),
+                   help=f"comma-separated subset of {', '.join(families)} (default all)")
+    p.add_argument("--seed", type=number(0, 2**31, integer=True), default=0, help="seed of the random states")
+    p.set_defaults(func=_cmd_qp_export)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="rcmqp", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"rcmqp {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
     run.add_argument("scenario", choices=[n for n in EXPERIMENTS if n != "table"], help="experiment name")
@@ -62,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)
     add_bench_command(sub)
+    add_qp_export_command(sub)
     add_tune_command(sub)
     add_robustness_command(sub)
     return parser

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.model.catalog import default_tool, load_arm, ready_q
 from rcmqp.model.description import TOOL_LINK
 from rcmqp.model.robot import RobotModel
 from rcmqp.sim.scene import JointRealism, arm_spec, set_options
@@ -62,19 +63,16 @@ def write_urdf(robot: RobotModel, path: str | Path, velocity_limits=FR3_VELOCITY
 
 def main(argv: list[str] | None = None) -> None:
     """Write ``arm.xml``, ``arm.urdf`` and ``q0.txt`` (the spiral's start pose [rad]) into a folder."""
-    from rcmqp.app.scenarios import SpiralScenario
-
     parser = argparse.ArgumentParser(prog="python -m rcmqp.sim.export", description=main.__doc__)
     parser.add_argument("out", help="folder to write into")
     parser.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scenario = SpiralScenario(tool_mass=args.tool_mass)
-    robot = scenario.robot()
+    robot = load_arm("panda", default_tool("panda", args.tool_mass))
     write_mjcf(robot, out / "arm.xml")
     write_urdf(robot, out / "arm.urdf")
-    (out / "q0.txt").write_text(" ".join(f"{v:.17g}" for v in np.asarray(scenario.q0)) + "\n")
+    (out / "q0.txt").write_text(" ".join(f"{v:.17g}" for v in np.asarray(ready_q("panda"))) + "\n")
     print(f"wrote {out / 'arm.xml'}, {out / 'arm.urdf'} and {out / 'q0.txt'}")
 
 

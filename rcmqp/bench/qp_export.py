@@ -1,0 +1,179 @@
+"""The controller's QPs as a qpbenchmark test set: at chosen control steps the QP whose answer the controller
+used, written as qpsolvers problems with the test-set module qpbenchmark loads."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import qpsolvers
+
+from rcmqp.app.platform import PlatformScenario, simulate_platform
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate
+from rcmqp.bench.suite import four_level_stack
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.runtime.controller import Controller
+from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.qp.data import BIG
+from rcmqp.solvers.registry import make_backend
+
+TIGHT_SCALE = 0.28
+"""Torque-limit scale of the tightened spiral (some steps bind)."""
+
+MODULE = "rcmqp_qps"
+"""The test-set module's name; qpbenchmark loads its class ``RcmqpQps``."""
+
+TEST_SET = '''"""rcmqp's control-step QPs (written by `rcmqp qp-export`): `python rcmqp_qps.py run`, then
+`python rcmqp_qps.py report --author NAME` (results in results/), or `qpbenchmark rcmqp_qps.py ...`."""
+
+from pathlib import Path
+
+from qpbenchmark.benchmark import main
+from qpbenchmark.problem import Problem
+from qpbenchmark.test_set import TestSet
+
+
+class RcmqpQps(TestSet):
+    """Weighted-stage QPs of rcmqp's torque controller, one .npz per control step in data/."""
+
+    @property
+    def description(self) -> str:
+        return ("Small dense QPs of a torque controller holding a tool through a trocar: hard RCM rows, "
+                "slacked tip and posture levels, joint, torque and torque-rate bounds.")
+
+    @property
+    def title(self) -> str:
+        return "rcmqp control-step QPs"
+
+    @property
+    def sparse_only(self) -> bool:
+        return False
+
+    def __iter__(self):
+        for path in sorted((Path(__file__).parent / "data").glob("*.npz")):
+            yield Problem.load(str(path))
+
+
+if __name__ == "__main__":
+    here = Path(__file__).resolve().parent
+    main(test_set_path=str(here / "rcmqp_qps.py"), results_path=str(here / "results" / "rcmqp_qps.csv"))
+'''
+
+
+def qp_problem(form) -> qpsolvers.Problem:
+    """The configured stage of a :class:`~rcmqp.solvers.qp.formulation.QPFormulation` as a qpsolvers
+    problem: two-sided rows split into G x ≤ h (unbounded sides dropped), ±BIG bounds as ±inf."""
+    upper, lower = form.u < BIG, form.l > -BIG
+    G = np.vstack([form.C[upper], -form.C[lower]])
+    h = np.concatenate([form.u[upper], -form.l[lower]])
+    lb = np.where(form.lb <= -BIG, -np.inf, form.lb)
+    ub = np.where(form.ub >= BIG, np.inf, form.ub)
+    return qpsolvers.Problem(0.5 * (form.H + form.H.T), form.g.copy(), G, h, form.A.copy(), form.b.copy(), lb, ub)
+
+
+def known_solution(problem: qpsolvers.Problem, controller: Controller) -> np.ndarray | None:
+    """x = [τ; 0; 0] of the closed form where it is the QP's minimizer (a stack of equality rows, and a
+    high-accuracy daqp solve agreeing to 1e-8 relative), else None."""
+    if controller.stack.has_bounds:
+        return None
+    tau = ClosedForm().solve(controller.problem)
+    x = np.zeros(problem.P.shape[0])
+    x[: tau.size] = tau
+    solution = qpsolvers.solve_problem(problem, solver="daqp")
+    if not solution.found or np.max(np.abs(solution.x - x)) > 1e-8 * (1.0 + np.max(np.abs(x))):
+        return None
+    return x
+
+
+def _capture(controller: Controller, states: Iterator[tuple], picks: set[int], name: str, out: Path) -> int:
+    """Step the controller through ``states`` (q, dq, t), writing at the picked steps the QP of the stage whose
+    answer the backend used (none where it fell back)."""
+    written = 0
+    for k, (q, dq, t) in enumerate(states):
+        controller.command(q, dq, t)
+        accepted = [stage for stage, ok in controller.backend.stage_log if ok]
+        if k not in picks or not accepted:
+            continue
+        form = controller.backend.form
+        form.configure(accepted[-1])
+        problem = qp_problem(form)
+        known = known_solution(problem, controller)
+        extra = {} if known is None else {"x_known": known}
+        np.savez(out / f"{name}_{k:05d}_{accepted[-1]}.npz", P=problem.P, q=problem.q, G=problem.G, h=problem.h,
+                 A=problem.A, b=problem.b, lb=problem.lb, ub=problem.ub, **extra)
+        written += 1
+    return written
+
+
+def _picks(total: int, count: int) -> set[int]:
+    return set(np.linspace(total // 10, total - 1, min(count, total)).astype(int).tolist())
+
+
+def _spiral_family(count: int, scale: float | None, third: str | None) -> Callable[[Path, str], int]:
+    def run(out: Path, name: str) -> int:
+        scenario = SpiralScenario(duration=4.0)
+        robot = scenario.robot()
+        limits = None if scale is None else robot.limits.scaled_torque(scale)
+        arrays, _ = simulate(scenario, make_backend("qp", "daqp", robot=robot, limits=limits), progress=False)
+        stack = scenario.stack(robot) if third is None else four_level_stack(robot, scenario, third)
+        controller = Controller(robot, stack, make_backend("qp", "daqp", robot=robot, limits=limits))
+        controller.reset(scenario.q0)
+        states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
+        return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
+    return run
+
+
+def _random_family(count: int, seed: int) -> Callable[[Path, str], int]:
+    def run(out: Path, name: str) -> int:
+        scenario = SpiralScenario(duration=4.0)
+        robot = scenario.robot()
+        rng = np.random.default_rng(seed)
+        lim, written = robot.limits, 0
+        for i in range(count):
+            q0 = lim.q_min + (lim.q_max - lim.q_min) * rng.uniform(0.1, 0.9, robot.n)
+            dq = 0.3 * lim.dq_max * rng.uniform(-1.0, 1.0, robot.n)
+            local = replace(scenario, q0=q0)
+            controller = Controller(robot, local.stack(robot),
+                                    make_backend("qp", "daqp", robot=robot, rate_from_zero=False))
+            controller.reset(q0)
+            written += _capture(controller, iter([(q0, dq, 0.5)]), {0}, f"{name}{i:03d}", out)
+        return written
+    return run
+
+
+def _platform_family(count: int) -> Callable[[Path, str], int]:
+    def run(out: Path, name: str) -> int:
+        scenario = PlatformScenario(clearance=True, duration=2.0)
+        arrays, _, _ = simulate_platform(scenario, make_backend("qp", "daqp", robot=scenario.platform()),
+                                         progress=False)
+        controller, _ = scenario.build(make_backend("qp", "daqp", robot=scenario.platform()))
+        states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
+        return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
+    return run
+
+
+def families(count: int, seed: int = 0) -> dict[str, Callable[[Path, str], int]]:
+    """The problem families by name: each writes ``count`` QPs into a folder."""
+    return {
+        "spiral_tight": _spiral_family(count, TIGHT_SCALE, None),
+        "random": _random_family(count, seed),
+        "four_level": _spiral_family(count, None, "elbow"),
+        "platform_clearance": _platform_family(count),
+    }
+
+
+def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...] = ()) -> dict[str, int]:
+    """Write the test set into ``out`` (``rcmqp_qps.py`` and ``data/*.npz``); the number of QPs per family."""
+    out = Path(out)
+    data = out / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    (out / "results").mkdir(exist_ok=True)
+    (out / f"{MODULE}.py").write_text(TEST_SET)
+    chosen = families(count, seed)
+    unknown = set(only) - set(chosen)
+    if unknown:
+        raise InvalidInputError(f"qp-export: unknown famil(ies) {sorted(unknown)}; known: {', '.join(chosen)}")
+    return {name: run(data, name) for name, run in chosen.items() if not only or name in only}
