@@ -126,3 +126,21 @@ def test_mjcf_and_modified_urdf_arms_run_the_spiral_as_the_catalog_panda(tmp_pat
     for robot in (mjcf, mounted):
         rcm, tip = _spiral_errors(robot, PANDA_READY_Q)
         assert rcm < 2.0 * reference[0] + 1e-7 and tip < 2.0 * reference[1] + 1e-6, (rcm, tip, reference)
+
+
+def test_run_spiral_on_an_mjcf_arm_from_the_command_line(tmp_path):
+    """`rcmqp run spiral --mjcf FILE --flange F --start-q ... --velocity-limit ...` runs and records the file and
+    its hash; without the velocity limit (MJCF has none) or the start pose it stops with a named error."""
+    import json
+
+    from rcmqp.cli.main import main
+
+    path = _write_mjcf(tmp_path)
+    q0 = ",".join(f"{v:.6f}" for v in PANDA_READY_Q)
+    base = ["run", "spiral", "--mjcf", str(path), "--flange", PANDA_FLANGE, "--duration", "4", "--no-progress"]
+    assert main([*base, "--start-q", q0, "--out", str(tmp_path / "no_limit")]) == 2
+    assert main([*base, "--out", str(tmp_path / "no_q0")]) == 2
+    velocity = ",".join(str(v) for v in FR3_LIMITS.dq_max)
+    assert main([*base, "--start-q", q0, "--velocity-limit", velocity, "--out", str(tmp_path / "ok")]) == 0
+    metrics = json.loads((tmp_path / "ok" / "metrics.json").read_text())
+    assert max(metrics["rcm_residual_mean_abs_m"]) < 1e-5 and max(metrics["tip_error_mean_abs_m"]) < 1e-3

@@ -122,3 +122,22 @@ def test_a_fixed_point_cannot_be_moved_in_place():
     point = FixedPoint(np.array([0.3, -0.1, 0.2]))
     with pytest.raises(ValueError, match="read-only"):
         point.position[0] = 0.4
+
+
+def test_smooth_timing_removes_the_torque_rate_spikes_of_the_trapezoid():
+    """The spiral (10 s, perfect model, no tissue) with each timing: the trapezoid's acceleration steps at
+    its corners give torque-rate peaks far above the smooth timing's, with the same path."""
+    from dataclasses import replace
+
+    from rcmqp.app.scenarios import SpiralScenario
+    from rcmqp.app.session import simulate
+
+    peaks, ends = {}, {}
+    for timing in ("trapezoid", "smooth"):
+        scenario = SpiralScenario(duration=10.0, timing=timing)
+        arrays, metrics = simulate(replace(scenario), progress=False)
+        peaks[timing], ends[timing] = metrics["torque_rate_max_abs_nm_s"], arrays["p_tip"][-1]
+    assert peaks["smooth"] < 0.1 * peaks["trapezoid"], peaks
+    np.testing.assert_allclose(ends["smooth"], ends["trapezoid"], atol=1e-4)
+    with pytest.raises(InvalidInputError, match="timing"):
+        SpiralScenario(timing="cubic")

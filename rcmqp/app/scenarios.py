@@ -9,11 +9,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from rcmqp.app.gains import DepthScheduledGains, GainSchedule, GainSet
-from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint, Spiral, TrapezoidalProfile
+from rcmqp.app.trajectory import PROFILES, FixedPoint, SinusoidalPoint, Spiral
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.catalog import ARMS, default_tool, load_arm, ready_q
-from rcmqp.model.robot import RobotModel
+from rcmqp.model.robot import RobotFile, RobotModel
 from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.controller import Controller
 from rcmqp.sim.scene import JointRealism
@@ -82,10 +82,18 @@ class SpiralScenario:
     q0: np.ndarray | None = None
     realism: JointRealism | None = None
     robot_name: str = "panda"
+    robot_file: RobotFile | None = None
+    """An arm from a URDF or MJCF file instead of the catalog's ``robot_name`` (q0 must then be given)."""
+    timing: str = "trapezoid"
+    """The reference's timing: the paper's "trapezoid" or its jerk-bounded variant "smooth"."""
 
     def __post_init__(self) -> None:
         if self.robot_name not in ARMS:
             raise InvalidInputError(f"unknown robot {self.robot_name!r}; available: {', '.join(ARMS)}")
+        if self.timing not in PROFILES:
+            raise InvalidInputError(f"unknown timing {self.timing!r}; available: {', '.join(PROFILES)}")
+        if self.q0 is None and self.robot_file is not None:
+            raise InvalidInputError(f"an arm from {self.robot_file.path} needs its start pose (q0, --start-q)")
         if self.q0 is None:
             self.q0 = ready_q(self.robot_name)
         if not 0.0 < self.alpha < 1.0:
@@ -102,6 +110,8 @@ class SpiralScenario:
         return round(self.duration / self.dt)
 
     def robot(self) -> RobotModel:
+        if self.robot_file is not None:
+            return self.robot_file.load(self.tool_mass)
         return load_arm(self.robot_name, default_tool(self.robot_name, self.tool_mass))
 
     def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
@@ -128,7 +138,7 @@ class SpiralScenario:
 
     def reference(self, robot: RobotModel) -> Spiral:
         _, p_t = self.initial_points(robot)
-        return Spiral(p_t, self.radius, self.pitch, self.turns, profile=TrapezoidalProfile(self.duration))
+        return Spiral(p_t, self.radius, self.pitch, self.turns, profile=PROFILES[self.timing](self.duration))
 
     def reference_points(self, robot: RobotModel, samples: int = REFERENCE_SAMPLES) -> np.ndarray:
         """The tip reference path sampled evenly in time [m], shape (samples, 3), for drawing."""

@@ -6,13 +6,16 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from rcmqp.app.experiments import BackendChoice
 from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
-from rcmqp.cli.types import MAX_DURATION, existing_file, new_file, number, text
+from rcmqp.cli.types import MAX_DURATION, existing_file, new_file, number, numbers, text
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
+from rcmqp.model.robot import RobotFile
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
 from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
@@ -47,7 +50,43 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
                    help="gain file (best_gains.json of rcmqp tune): replaces --kp-* and sets the observer gain")
     p.add_argument("--gain-schedule", type=existing_file, default=None, metavar="FILE",
                    help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
+    p.add_argument("--timing", choices=["trapezoid", "smooth"], default="trapezoid",
+                   help="the spiral's timing: the paper's trapezoid (default) or its jerk-bounded variant")
+    add_robot_file_options(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def add_robot_file_options(p: argparse.ArgumentParser) -> None:
+    """An arm from a URDF or MJCF file instead of a catalog arm."""
+    file = p.add_mutually_exclusive_group()
+    file.add_argument("--urdf", type=existing_file, default=None, metavar="PATH", help="the arm's URDF file")
+    file.add_argument("--mjcf", type=existing_file, default=None, metavar="PATH",
+                      help="the arm's MJCF file (MuJoCo simulates it, pinocchio reads the same)")
+    p.add_argument("--flange", type=text, default=None, help="with --urdf/--mjcf: the link or body the tool goes on")
+    p.add_argument("--tool-length", type=number(0, 2, low_open=True), default=0.59,
+                   help="tool length [m], in (0, 2] (default 0.59)")
+    p.add_argument("--start-q", type=numbers(-100, 100), default=None, metavar="Q1,Q2,...",
+                   help="with --urdf/--mjcf: the start pose [rad], one value per joint")
+    for key, option, what in (("dq_max", "--velocity-limit", "velocity limit [rad/s]"),
+                              ("tau_max", "--effort-limit", "effort limit [N m]"),
+                              ("tau_rate_max", "--torque-rate-limit", "torque-rate limit [N m/s]")):
+        p.add_argument(option, dest=key, type=numbers(0, 1e6, low_open=True), default=None,
+                       help=f"with --urdf/--mjcf: the {what}, one value or one per joint (default: the file's)")
+
+
+def robot_file_from(args: argparse.Namespace) -> RobotFile | None:
+    """The arm file of --urdf/--mjcf (None: a catalog arm)."""
+    path = getattr(args, "urdf", None) or getattr(args, "mjcf", None)
+    if path is None:
+        given = [o for o, v in (("--flange", args.flange), ("--start-q", args.start_q)) if v is not None]
+        if given:
+            raise InvalidInputError(f"{', '.join(given)} applies to an arm from --urdf or --mjcf only")
+        return None
+    if args.flange is None or args.start_q is None:
+        raise InvalidInputError("an arm from --urdf or --mjcf needs --flange and --start-q")
+    limits = tuple((key, tuple(getattr(args, key))) for key in ("dq_max", "tau_max", "tau_rate_max")
+                   if getattr(args, key) is not None)
+    return RobotFile(str(path), args.flange, args.tool_length, limits)
 
 
 GIVEN_ONLY = ("alpha", "trocar_amplitude", "trocar_frequency")
@@ -60,8 +99,14 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     scenario = SpiralScenario(
         **given, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
-        tool_mass=args.tool_mass, trocar_offset=args.trocar_offset, robot_name=args.robot,
+        tool_mass=args.tool_mass, trocar_offset=args.trocar_offset, robot_name=args.robot, timing=args.timing,
     )
+    robot_file = robot_file_from(args)
+    if robot_file is not None:
+        scenario = replace(scenario, robot_file=robot_file, q0=np.array(args.start_q))
+        robot = scenario.robot()  # a bad file, flange or limit is named before any long work
+        if robot.n != len(args.start_q):
+            raise InvalidInputError(f"--start-q: {robot_file.path} has {robot.n} joints, got {len(args.start_q)}")
     if args.gains is not None and args.gain_schedule is not None:
         raise InvalidInputError("give either --gains or --gain-schedule, not both")
     if args.gains is not None:

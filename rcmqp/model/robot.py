@@ -165,6 +165,25 @@ class RobotModel:
         return replace(self, model=model, tool=scaled)
 
 
+@dataclass(frozen=True)
+class RobotFile:
+    """An arm from a model file: ``path`` (a URDF, or an MJCF ending in .xml/.mjcf), the ``flange`` the tool
+    goes on, the tool's length [m] and limit overrides (keys of :data:`LIMIT_KEYS`)."""
+
+    path: str
+    flange: str
+    tool_length: float = 0.59
+    limits: tuple[tuple[str, tuple[float, ...]], ...] = ()
+
+    def load(self, tool_mass: float = 0.2) -> RobotModel:
+        """The arm with a straight tool of ``tool_mass`` [kg]."""
+        tool = ToolSpec(length=self.tool_length, mass=tool_mass)
+        overrides = {key: np.array(values) if len(values) > 1 else values[0] for key, values in self.limits}
+        if Path(self.path).suffix.lower() in (".xml", ".mjcf"):
+            return RobotModel.from_mjcf(self.path, self.flange, tool, overrides)
+        return RobotModel.from_urdf(self.path, self.flange, tool, overrides)
+
+
 def _preset(limits: JointLimits | str) -> JointLimits:
     if isinstance(limits, JointLimits):
         return limits
