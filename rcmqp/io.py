@@ -1,27 +1,50 @@
-"""File helpers every layer may use: atomic JSON writes and checked output folders."""
+"""File helpers every layer may use: atomic writes with the user's umask, JSON, and checked output folders."""
 
 from __future__ import annotations
 
 import json
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from rcmqp.exceptions import InvalidInputError
 
 
-def write_json(path: str | Path, data: dict) -> None:
-    """Write JSON atomically (temporary file, then rename; no temporary file is left on failure)."""
+def file_mode() -> int:
+    """The mode a new file gets under the process's umask (0o644 for the usual 022)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; on success it becomes ``path`` (mode from the umask) in
+    one rename, on failure it is removed, so ``path`` is never half written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
+        yield Path(tmp)
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """Write text atomically (:func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_json(path: str | Path, data: dict) -> None:
+    """Write JSON atomically (:func:`atomic_path`)."""
+    write_text(path, json.dumps(data, indent=2))
 
 
 def read_json(path: str | Path, what: str) -> object:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from rcmqp.app.experiments import EXPERIMENTS
+from rcmqp.cli.config import config_arguments, write_config
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.cli.options import add_controller_options, add_scenario_options, add_watch_options, scenario_from
 from rcmqp.cli.platform import add_platform_options
@@ -88,15 +89,47 @@ def build_parser() -> argparse.ArgumentParser:
     add_qp_export_command(sub)
     add_tune_command(sub)
     add_robustness_command(sub)
+    for command in sub.choices.values():
+        command.add_argument("--config", metavar="FILE.toml", default=None,
+                             help="read the settings from a config.toml (as each run writes); options given here win")
     return parser
 
 
+def _commands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
+def _with_config(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``argv`` with the settings of its ``--config FILE`` put before its own options."""
+    for i, token in enumerate(argv):
+        if token == "--config" or token.startswith("--config="):
+            path = token.partition("=")[2] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
+            rest = argv[:i] + argv[i + (1 if "=" in token else 2):]
+            if not path or not rest or rest[0] not in _commands(parser):
+                return argv  # argparse names the error
+            return [rest[0], *config_arguments(path, _commands(parser)[rest[0]], rest[1:]), *rest[1:]]
+    return argv
+
+
+def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """``config.toml`` in the command's output folder, if it writes one."""
+    command = _commands(parser)[args.command]
+    out = next((a for a in command._actions if a.dest == "out"), None)
+    if out is not None and out.type is output_dir and args.out is not None:
+        write_config(prepare_out(args.out) / "config.toml", command, args)
+
+
 def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     try:
-        args = build_parser().parse_args(argv)
+        args = parser.parse_args(_with_config(parser, list(sys.argv[1:] if argv is None else argv)))
     except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
         return stop.code
+    except RcmqpError as err:
+        print(f"rcmqp: error: {err}", file=sys.stderr)
+        return 2
     try:
+        _write_settings(parser, args)
         return args.func(args)
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)

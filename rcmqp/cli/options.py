@@ -56,6 +56,12 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+LIMIT_OPTIONS = {"dq_max": ("--velocity-limit", "velocity limit [rad/s]"),
+                 "tau_max": ("--effort-limit", "effort limit [N m]"),
+                 "tau_rate_max": ("--torque-rate-limit", "torque-rate limit [N m/s]")}
+"""The limit overrides of an arm file by limit key: option and what it sets."""
+
+
 def add_robot_file_options(p: argparse.ArgumentParser) -> None:
     """An arm from a URDF or MJCF file instead of a catalog arm."""
     file = p.add_mutually_exclusive_group()
@@ -67,10 +73,8 @@ def add_robot_file_options(p: argparse.ArgumentParser) -> None:
                    help="tool length [m], in (0, 2] (default 0.59)")
     p.add_argument("--start-q", type=numbers(-100, 100), default=None, metavar="Q1,Q2,...",
                    help="with --urdf/--mjcf: the start pose [rad], one value per joint")
-    for key, option, what in (("dq_max", "--velocity-limit", "velocity limit [rad/s]"),
-                              ("tau_max", "--effort-limit", "effort limit [N m]"),
-                              ("tau_rate_max", "--torque-rate-limit", "torque-rate limit [N m/s]")):
-        p.add_argument(option, dest=key, type=numbers(0, 1e6, low_open=True), default=None,
+    for option, what in LIMIT_OPTIONS.values():
+        p.add_argument(option, type=numbers(0, 1e6, low_open=True), default=None,
                        help=f"with --urdf/--mjcf: the {what}, one value or one per joint (default: the file's)")
 
 
@@ -84,8 +88,8 @@ def robot_file_from(args: argparse.Namespace) -> RobotFile | None:
         return None
     if args.flange is None or args.start_q is None:
         raise InvalidInputError("an arm from --urdf or --mjcf needs --flange and --start-q")
-    limits = tuple((key, tuple(getattr(args, key))) for key in ("dq_max", "tau_max", "tau_rate_max")
-                   if getattr(args, key) is not None)
+    given = {key: getattr(args, option[2:].replace("-", "_")) for key, (option, _) in LIMIT_OPTIONS.items()}
+    limits = tuple((key, tuple(values)) for key, values in given.items() if values is not None)
     return RobotFile(str(path), args.flange, args.tool_length, limits)
 
 
