@@ -3,13 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
 from pathlib import Path
 
 from rcmqp.app.experiments import EXPERIMENTS
 from rcmqp.cli.config import config_arguments, write_config
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
-from rcmqp.cli.options import add_controller_options, add_scenario_options, add_watch_options, scenario_from
+from rcmqp.cli.options import (
+    add_controller_options,
+    add_scenario_options,
+    add_watch_options,
+    budget_from,
+    scenario_from,
+)
 from rcmqp.cli.platform import add_platform_options
 from rcmqp.cli.robot import add_robot_command
 from rcmqp.cli.robustness import add_robustness_command
@@ -17,8 +25,8 @@ from rcmqp.cli.status import stop_exit_code
 from rcmqp.cli.tune import add_tune_command
 from rcmqp.cli.types import Parser, names, number, output_dir
 from rcmqp.exceptions import RcmqpError
-from rcmqp.io import prepare_out
-from rcmqp.provenance import version
+from rcmqp.io import prepare_out, write_json
+from rcmqp.provenance import run_info, version
 from rcmqp.solvers.registry import CONTROLLERS
 
 
@@ -121,19 +129,43 @@ def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    given = list(sys.argv[1:] if argv is None else argv)
     try:
-        args = parser.parse_args(_with_config(parser, list(sys.argv[1:] if argv is None else argv)))
+        args = parser.parse_args(_with_config(parser, given))
     except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
         return stop.code
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)
         return 2
+    started = time.time()
     try:
         _write_settings(parser, args)
         return args.func(args)
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        _stamp_metrics(args, started, ["rcmqp", *given])
+
+
+def _time_bound(args: argparse.Namespace) -> str:
+    """How the command's QP stages were bounded."""
+    if getattr(args, "backend", None) != "qp":
+        return "closed form: no iterative solver"
+    return budget_from(args, robot=args.command == "robot").describe()
+
+
+def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -> None:
+    """Add the ``run`` section to every metrics.json the command wrote under its output folder."""
+    out = getattr(args, "out", None)
+    if out is None or not Path(out).is_dir():
+        return
+    info = run_info(command, getattr(args, "solver", None), _time_bound(args))
+    for path in Path(out).rglob("metrics.json"):
+        if path.stat().st_mtime >= since - 1.0:
+            metrics = json.loads(path.read_text())
+            if isinstance(metrics, dict):
+                write_json(path, {"run": info, **{k: v for k, v in metrics.items() if k != "run"}})
 
 
 if __name__ == "__main__":
