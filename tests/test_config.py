@@ -33,8 +33,7 @@ def test_a_run_reproduces_from_its_config_toml(tmp_path):
         assert np.array_equal(a[key], b[key]), key
     assert (second / "config.toml").read_text() == text
     run = json.loads((second / "metrics.json").read_text())["run"]
-    assert run["command"] == ["rcmqp", "run", "--config", str(first / "config.toml"), "--out", str(second),
-                              "--no-progress"]
+    assert run["command"] == ["rcmqp", "run", "--config", str(first / "config.toml"), "--out", str(second)]
     assert run["packages"]["pin"] and run["time_bound"].startswith("closed form")
     # the command line wins over the file
     assert main(["run", "--config", str(first / "config.toml"), "--duration", "1.5", "--out", str(third)]) in (0, 3)
