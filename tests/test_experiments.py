@@ -7,6 +7,7 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from rcmqp.app.experiments import (
     PAPER_TABLE_I,
@@ -119,3 +120,23 @@ def test_both_scenarios_follow_the_scenario_protocol():
 
     for scenario in (SpiralScenario(duration=1.0), PlatformScenario(duration=1.0)):
         assert isinstance(scenario, Scenario) and scenario.steps == 1000
+
+
+@pytest.mark.parametrize("duration", [5.0, 20.0, 60.0])
+def test_timed_pushes_keep_their_place_in_a_run_of_any_duration(duration):
+    """The flange push and the link-2 push–pull sit at the same fractions of the run whatever --duration
+    (at 5 s the paper's fixed 5–8 s and 11–14 s pushes fell outside it): the whole peak inside the run,
+    nothing before its first or after its last event."""
+    from rcmqp.app.experiments.flange_push import flange_push
+    from rcmqp.app.experiments.nullspace_push import link2_push_pull
+
+    t = np.linspace(0.0, duration, 4001)
+    flange = np.array([flange_push(8.0, duration).force(x) for x in t])
+    assert np.abs(flange[:, 0]).max() == pytest.approx(8.0, rel=1e-3)
+    assert np.abs(flange[:, 1]).max() == pytest.approx(8.0, rel=1e-3)
+    assert np.all(flange[t < 0.25 * duration] == 0.0) and np.all(flange[t > 0.7 * duration] == 0.0)
+    push_pull = np.array([link2_push_pull(6.0, duration).force(x) for x in t])
+    assert np.abs(push_pull[:, 0]).max() > 0.95 * 6.0
+    assert np.all(push_pull[t < 0.15 * duration] == 0.0) and np.all(push_pull[t > 0.85 * duration] == 0.0)
+    crossings = np.count_nonzero(np.diff(np.sign(push_pull[(t > 0.15 * duration) & (t < 0.85 * duration), 0])))
+    assert crossings == 6  # 3.5 cycles (7 half-cycles of push or pull), as in the paper's 20 s

@@ -9,22 +9,27 @@ DEFAULT_FORCE = 8.0
 """Peak push [N]."""
 
 
-def flange_push(force: float = DEFAULT_FORCE) -> BodyPush:
-    """A sin² bump of ``force`` [N] along +x at 5–8 s, then along −y at 11–14 s."""
-    return BodyPush("panda_link8", Pulses(((5.0, 3.0, (force, 0.0, 0.0)), (11.0, 3.0, (0.0, -force, 0.0)))))
+def flange_push(force: float = DEFAULT_FORCE, duration: float = 20.0) -> BodyPush:
+    """A sin² bump of ``force`` [N] along +x over 25–40 % of a ``duration`` [s] run (5–8 s of the paper's
+    20 s), then along −y over 55–70 %."""
+    s = duration / 20.0
+    pulses = ((5.0 * s, 3.0 * s, (force, 0.0, 0.0)), (11.0 * s, 3.0 * s, (0.0, -force, 0.0)))
+    return BodyPush("panda_link8", Pulses(pulses))
 
 
 def run(setup: Setup) -> Outcome:
     force = DEFAULT_FORCE if setup.push_force is None else setup.push_force
+    T = setup.base.duration
     results = {}
     for key, gain in (("without_observer", None), ("with_observer", setup.observer_gain)):
         watch = case_watch(setup.watch, key)
-        result = simulate_case(key, setup.base, setup.realism, gain, [flange_push(force)], progress=setup.progress,
-                               watch=watch)
+        result = simulate_case(key, setup.base, setup.realism, gain, [flange_push(force, T)],
+                               progress=setup.progress, watch=watch)
         write_case(result, setup.out / key, watch, setup.progress)
         results[key] = result
     write_summary(setup.out, results,
-                  f"flange push ({force} N peak), without / with observer K_O={setup.observer_gain} 1/s")
+                  f"flange push ({force} N peak at {0.25 * T:g}–{0.4 * T:g} s and {0.55 * T:g}–{0.7 * T:g} s), "
+                  f"without / with observer K_O={setup.observer_gain} 1/s")
     return case_report(results, setup.out)
 
 

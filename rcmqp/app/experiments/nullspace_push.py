@@ -20,16 +20,19 @@ DEFAULT_FORCE = 6.0
 """Peak push [N]."""
 
 
-def link2_push_pull(force: float = DEFAULT_FORCE) -> BodyPush:
-    """``force`` [N] along x and y at the elbow (origin of link 3), 0.25 Hz from 3 to 17 s."""
-    return BodyPush("panda_link2", PushPull((force, force, 0.0), 0.25, 3.0, 17.0), at_body="panda_link3")
+def link2_push_pull(force: float = DEFAULT_FORCE, duration: float = 20.0) -> BodyPush:
+    """``force`` [N] along x and y at the elbow (origin of link 3) over 15–85 % of a ``duration`` [s] run,
+    3.5 cycles (0.25 Hz from 3 to 17 s of the paper's 20 s)."""
+    s = duration / 20.0
+    return BodyPush("panda_link2", PushPull((force, force, 0.0), 0.25 / s, 3.0 * s, 17.0 * s, 0.5 * s),
+                    at_body="panda_link3")
 
 
 def run(setup: Setup) -> Outcome:
     force = DEFAULT_FORCE if setup.push_force is None else setup.push_force
     scenario = replace(setup.base, kp_null=5.0)
     results = {}
-    for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force)])):
+    for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force, scenario.duration)])):
         watch = case_watch(setup.watch, key)
         result = simulate_case(key, scenario, setup.realism, None, pushes, progress=setup.progress, watch=watch)
         q = result.arrays["q"]
@@ -39,7 +42,9 @@ def run(setup: Setup) -> Outcome:
     extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
         f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()
     )
-    write_summary(setup.out, results, f"null-space push–pull on link 2 ({force} N), K_n,P = 5 N m/rad", extra)
+    T = scenario.duration
+    write_summary(setup.out, results, f"null-space push–pull on link 2 ({force} N, {0.15 * T:g}–{0.85 * T:g} s), "
+                  "K_n,P = 5 N m/rad", extra)
     return case_report(results, setup.out)
 
 
