@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import numpy as np
-import pandas
 import pytest
 import qpsolvers
 
@@ -71,6 +70,8 @@ def test_the_sets_own_script_runs_qpbenchmark(test_set):
     run = subprocess.run([sys.executable, str(out / f"{MODULE}.py"), "run", "--solver", "daqp", "--author",
                           "rcmqp-test"], capture_output=True, text=True, timeout=300, cwd=out)
     assert run.returncode == 0, run.stderr[-2000:]
+    import pandas
+
     results = pandas.read_csv(out / "results" / f"{MODULE}.csv")
     default = results[results["settings"] == "default"]
     assert len(default) == sum(written.values()) and default["found"].all()
