@@ -82,7 +82,7 @@ def test_dry_run_gives_the_simulation_metrics(tmp_path, capsys):
     assert main(["run", "spiral", "--out", str(tmp_path / "sim"), *common]) == 0
     assert main(["robot", "--dry-run", "--ramp-time", "0", "--out", str(tmp_path / "dry"), *common]) == 0
     sim, dry = _metrics(tmp_path / "sim"), _metrics(tmp_path / "dry")
-    shared = (set(sim) & set(dry)) - TIMING
+    shared = (set(sim) & set(dry)) - TIMING - {"run"}  # run: how each was made (its own command line)
     assert {"tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm"} <= shared
     assert {k: sim[k] for k in shared} == {k: dry[k] for k in shared}
     np.testing.assert_array_equal(np.load(tmp_path / "sim" / "log.npz")["tau"],
