@@ -162,3 +162,19 @@ def test_an_assigned_previous_command_is_the_rate_limit_s_start():
     previous = layer.previous
     previous[:] = 0.0  # a copy: the layer keeps its own
     np.testing.assert_array_equal(layer.previous, np.full(7, 10.5 - STEP))
+
+
+def test_timing_report_matches_numpy_percentiles_to_the_bin_width():
+    rng = np.random.default_rng(3)
+    period = 1e-3 + rng.normal(0.0, 2e-5, 50_000)
+    layer = SafetyLayer()
+    for p in period:
+        layer.watch(p / 3, p / 2, p)
+    report = layer.report()
+    spacing = 1e6 * np.max(np.diff(np.sort(period)))  # a nearest rank is at most one sample from numpy's
+    jitter = np.abs(period - np.median(period))
+    for key, x in (("period", period), ("period_jitter", jitter)):
+        for q, name in ((50, "median_us"), (99, "p99_us")):
+            assert abs(report[key][name] - 1e6 * np.percentile(x, q)) <= 0.1 + 0.2 + spacing
+    assert report["period"]["max_us"] == pytest.approx(1e6 * period.max(), rel=1e-12)
+    assert report["period_jitter"]["max_us"] == pytest.approx(1e6 * jitter.max(), rel=1e-9, abs=0.2)

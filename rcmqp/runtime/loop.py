@@ -314,7 +314,7 @@ def run_session(
 
     def metrics() -> dict:
         arrays = log.arrays()
-        wall = float(np.sum(safety.timing.period)) if safety.timing.period else 0.0
+        wall = safety.timing.wall
         result = (run_metrics(arrays, io.dt, wall, controller.backend.name, alpha, controller.robot.limits)
                   if log.count else {"steps": 0})
         result["safety"] = safety.report()

@@ -73,33 +73,81 @@ class SafetyStop(RcmqpError):
         super().__init__(f"safety stop at step {step}: {reason}{where}")
 
 
+TIMING_BIN = 1e-7
+"""Width of a timing histogram bin [s]: percentiles are exact to this (0.1 µs)."""
+
+TIMING_BINS = 100_000
+"""Bins of a timing histogram (10 ms; longer samples share the last bin, the maximum stays exact)."""
+
+
+class TimingStats:
+    """Median, p99 and maximum of timing samples [s] in fixed memory (a histogram of :data:`TIMING_BIN`)."""
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(TIMING_BINS, dtype=np.int64)
+        self.sums = np.zeros(TIMING_BINS)
+        self.pending: list[float] = []
+        self.low, self.high = math.inf, -math.inf
+
+    def add(self, x: float) -> None:
+        self.pending.append(x)
+        if len(self.pending) >= 4096:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.pending:
+            return
+        x = np.asarray(self.pending)
+        self.pending = []
+        bins = np.minimum((x / TIMING_BIN).astype(np.int64).clip(0), TIMING_BINS - 1)
+        self.counts += np.bincount(bins, minlength=TIMING_BINS)
+        self.sums += np.bincount(bins, weights=x, minlength=TIMING_BINS)
+        self.low, self.high = min(self.low, float(x.min())), max(self.high, float(x.max()))
+
+    def _used(self) -> tuple[np.ndarray, np.ndarray]:
+        """The non-empty bins' counts and sample means [s]."""
+        self.flush()
+        used = np.flatnonzero(self.counts)
+        return self.counts[used], self.sums[used] / self.counts[used]
+
+    def stats_us(self, of_distance_to_median: bool = False) -> dict[str, float | None]:
+        """Median, p99 and max [µs]; of |x − median| with ``of_distance_to_median`` (the jitter)."""
+        counts, means = self._used()
+        if not len(counts):
+            return {"median_us": None, "p99_us": None, "max_us": None}
+        high = self.high
+        if of_distance_to_median:
+            median = _percentile(counts, means, 50.0)
+            means = np.abs(means - median)
+            order = np.argsort(means, kind="stable")
+            counts, means = counts[order], means[order]
+            high = max(self.high - median, median - self.low)
+        return {"median_us": _percentile(counts, means, 50.0) * 1e6, "p99_us": _percentile(counts, means, 99.0) * 1e6,
+                "max_us": high * 1e6}
+
+
+def _percentile(counts: np.ndarray, values: np.ndarray, q: float) -> float:
+    """The q-th percentile of samples given as sorted ``values`` with their ``counts`` (nearest rank)."""
+    rank = q / 100.0 * (counts.sum() - 1)
+    return float(values[np.searchsorted(np.cumsum(counts), rank, side="right")])
+
+
 @dataclass
 class StepTiming:
-    """Per-step timing samples [s], appended by the loop (wall clock, ``time.perf_counter``).
+    """Per-step timing [s] (``time.perf_counter``): compute = read returned → write called; busy = all
+    Python-side work of the step but read/write; period = between consecutive returns of ``read``."""
 
-    compute: read returned → write called (controller + safety layer);
-    busy: all Python-side work of the step (compute, logging, progress bar), without read/write;
-    period: time between consecutive returns of ``read`` (the step-time jitter on a paced robot).
-    """
-
-    compute: list[float] = field(default_factory=list)
-    busy: list[float] = field(default_factory=list)
-    period: list[float] = field(default_factory=list)
+    compute: TimingStats = field(default_factory=TimingStats)
+    busy: TimingStats = field(default_factory=TimingStats)
+    period: TimingStats = field(default_factory=TimingStats)
+    wall: float = 0.0  # the periods' sum [s]
 
 
 def _all_finite(x: np.ndarray) -> bool:
-    """Whether every element of x is finite: the sum of a vector is finite iff all are (NaN and ±inf
-    propagate), except when finite values overflow it, where the element-wise test decides."""
+    """Whether every element of x is finite (sum test first, element-wise when the sum is not finite)."""
     if type(x) is np.ndarray and x.ndim == 1 and math.isfinite(sum(x.tolist())):
         return True
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
-
-
-def _stats_us(samples: list[float]) -> dict[str, float | None]:
-    if not samples:
-        return {"median_us": None, "p99_us": None, "max_us": None}
-    x = np.asarray(samples) * 1e6
-    return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99)), "max_us": float(x.max())}
 
 
 @dataclass(frozen=True)
@@ -307,17 +355,18 @@ class SafetyLayer:
 
     def watch(self, compute: float, busy: float, period: float | None) -> None:
         """Watchdog: record one step's timing [s]; count it as an overrun if ``busy`` > budget."""
-        self.timing.compute.append(compute)
-        self.timing.busy.append(busy)
+        timing = self.timing
+        timing.compute.add(compute)
+        timing.busy.add(busy)
         if period is not None:
-            self.timing.period.append(period)
+            timing.period.add(period)
+            timing.wall += period
         if busy > self.step_budget:
             self.overruns += 1
 
     def report(self) -> dict:
         """Summary of the run so far (JSON-ready): counters, stop reason, timing stats [µs]."""
-        period = self.timing.period
-        jitter = [abs(p - np.median(period)) for p in period] if period else []
+        timing = self.timing
         return {
             "steps": self.steps,
             "stop_reason": self.stop_reason,
@@ -328,8 +377,8 @@ class SafetyLayer:
             "clipped_steps": self.clipped_steps,
             "step_budget_us": self.step_budget * 1e6,
             "watchdog_overruns": self.overruns,
-            "compute": _stats_us(self.timing.compute),
-            "busy": _stats_us(self.timing.busy),
-            "period": _stats_us(period),
-            "period_jitter": _stats_us(jitter),
+            "compute": timing.compute.stats_us(),
+            "busy": timing.busy.stats_us(),
+            "period": timing.period.stats_us(),
+            "period_jitter": timing.period.stats_us(of_distance_to_median=True),
         }
