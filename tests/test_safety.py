@@ -171,10 +171,11 @@ def test_timing_report_matches_numpy_percentiles_to_the_bin_width():
     for p in period:
         layer.watch(p / 3, p / 2, p)
     report = layer.report()
-    spacing = 1e6 * np.max(np.diff(np.sort(period)))  # a nearest rank is at most one sample from numpy's
     jitter = np.abs(period - np.median(period))
     for key, x in (("period", period), ("period_jitter", jitter)):
+        x = np.sort(x)
         for q, name in ((50, "median_us"), (99, "p99_us")):
-            assert abs(report[key][name] - 1e6 * np.percentile(x, q)) <= 0.1 + 0.2 + spacing
+            rank = int(q / 100 * (len(x) - 1))  # a nearest rank is within a sample of numpy's, each to the bin width
+            assert abs(report[key][name] - 1e6 * np.percentile(x, q)) <= 0.3 + 1e6 * (x[rank + 2] - x[rank - 1])
     assert report["period"]["max_us"] == pytest.approx(1e6 * period.max(), rel=1e-12)
     assert report["period_jitter"]["max_us"] == pytest.approx(1e6 * jitter.max(), rel=1e-9, abs=0.2)
