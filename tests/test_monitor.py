@@ -110,6 +110,6 @@ def test_the_monitor_watches_every_tool_s_rcm():
     residuals = {name: log.task_errors[name][0] for name in names}
     worst = max(residuals.values(), key=lambda r: float(r.dot(r)))
     assert not np.array_equal(worst, log.rcm_residual[0])  # the first tool's is not the worst here
-    residual, tip = log.monitored()
+    residual, tip = log.monitored(tip=True)
     np.testing.assert_array_equal(residual, worst)
     np.testing.assert_array_equal(tip, log.p_tip[0])

@@ -41,7 +41,8 @@ def test_three_component_residual_reported_as_its_two_lateral_components():
     steps = 100
     log = {
         "t": np.arange(steps) * 1e-3, "tau": np.zeros((steps, 7)), "gravity": np.zeros((steps, 7)),
-        "tip_error": np.zeros((steps, 3)), "rcm_residual": np.tile([1e-4, -2e-4, 0.0], (steps, 1)),
+        "tip_task": np.array("tip"), "error:tip": np.zeros((steps, 3)),
+        "rcm_task": np.array("rcm"), "error:rcm": np.tile([1e-4, -2e-4, 0.0], (steps, 1)),
         "compute_time": np.full(steps, 1e-5), "status": np.array(["ok"] * steps),
         "constraint_acc_error": np.full((steps, 3), np.nan), "task_acc_error": np.full((steps, 3), np.nan),
     }

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
+
+from rcmqp.runtime.safety import TimingStats
 
 
 def _list(x: np.ndarray) -> list[float]:
@@ -10,30 +14,25 @@ def _list(x: np.ndarray) -> list[float]:
 
 
 def lateral_rcm(log: dict[str, np.ndarray]) -> np.ndarray:
-    """The RCM residual's two lateral components [m] (trocar offset across the shaft, r-frame x, y),
-    the same shape for every controller: the 3D residual's along-shaft component is zero by
-    construction, so dropping it loses nothing."""
-    return log["rcm_residual"][:, :2]
+    """The RCM residual's two lateral components [m] (r-frame x, y; the along-shaft one is zero)."""
+    return role(log, "rcm")[:, :2]
 
 
 def high_frequency_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> float:
     """Share of the torque signal's energy above ``cutoff_hz`` (mean removed), in [0, 1]."""
-    if len(tau) < 4:
-        return 0.0
-    centered = tau - tau.mean(axis=0)
-    spectrum = np.abs(np.fft.rfft(centered, axis=0)) ** 2
-    freqs = np.fft.rfftfreq(len(tau), dt)
-    total = spectrum.sum()
-    return float(spectrum[freqs > cutoff_hz].sum() / total) if total > 0 else 0.0
+    high, total = _band_energy(tau, dt, cutoff_hz)
+    return high / total if total > 0 else 0.0
 
 
-def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray, rate_max: np.ndarray) -> dict:
+def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray, rate_max: np.ndarray,
+                     rate: np.ndarray | None = None) -> dict:
     """Largest excess of the full torque (command + model gravity) over ±tau_max [N m] and of the
-    command's rate (without gravity: what the robot rate-limits) over rate_max [N m/s]; zero when
-    the limits were held."""
+    command's rate (without gravity; ``rate`` if given, else from ``tau``) over rate_max [N m/s]; 0 when held."""
     full = log["tau"] + log["gravity"]
     command = log["tau"]
-    rate = np.abs(np.diff(command, axis=0)) / dt if len(command) > 1 else np.zeros((0, command.shape[1]))
+    if rate is None:
+        rate = np.diff(command, axis=0) / dt if len(command) > 1 else np.zeros((0, command.shape[1]))
+    rate = np.abs(rate)
     return {
         "max_torque_limit_violation_nm": float(max(0.0, (np.abs(full) - tau_max).max())),
         "max_torque_rate_violation_nm_s": float(max(0.0, (rate - rate_max).max())) if len(rate) else 0.0,
@@ -55,41 +54,117 @@ def joint_limit_figures(log: dict[str, np.ndarray], q_min: np.ndarray, q_max: np
     }
 
 
-def summarize(log: dict[str, np.ndarray], dt: float, wall_time: float, controller: str, alpha: float) -> dict:
-    """Metrics of a logged run. Torques are the commands, i.e. without gravity; the RCM residual is
-    its two lateral components (:func:`lateral_rcm`) for every controller. ``stop_reason`` and
-    ``stop_step`` say why and when the safety layer stopped the run early (None: it ran to the end)."""
-    tau = log["tau"]
-    rate = np.diff(tau, axis=0) / dt if len(tau) > 1 else np.zeros_like(tau)
-    status, counts = np.unique(log["status"], return_counts=True)
-    step_us = log["compute_time"] * 1e6
-    rcm = lateral_rcm(log)
-    return {
+def role(log: dict[str, np.ndarray], name: str) -> np.ndarray | None:
+    """The errors of the task the log names as its ``name`` (``"rcm"`` or ``"tip"``), or None."""
+    task = log.get(f"{name}_task")
+    return None if task is None else log[f"error:{task}"]
+
+
+class _AbsStats:
+    """Running mean and max of |x| per column over blocks of rows."""
+
+    def __init__(self) -> None:
+        self.sum, self.count, self.peak = None, 0, None
+
+    def add(self, x: np.ndarray) -> None:
+        a = np.abs(x)
+        if not len(a):
+            return
+        s, p = a.sum(axis=0), a.max(axis=0)
+        self.sum = s if self.sum is None else self.sum + s
+        self.peak = p if self.peak is None else np.maximum(self.peak, p)
+        self.count += len(a)
+
+    def mean(self) -> np.ndarray:
+        return self.sum / self.count
+
+
+def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, limits=None) -> dict:
+    """Metrics of a logged run: ``log`` is a dict of arrays or an iterable of such blocks (in time
+    order, e.g. :func:`rcmqp.runtime.logfile.iter_blocks`); torques are the commands (without gravity),
+    the RCM residual its two lateral components (:func:`lateral_rcm`). With ``limits`` (a JointLimits)
+    also the limit figures of :func:`limit_violations` and :func:`joint_limit_figures`."""
+    blocks = [log] if isinstance(log, dict) else log
+    tau, rate, tip, rcm = _AbsStats(), _AbsStats(), _AbsStats(), _AbsStats()
+    compute, statuses = TimingStats(), Counter()
+    high = total = 0.0
+    acc = {"constraint_acc_error": None, "task_acc_error": None}
+    figures = {"max_torque_limit_violation_nm": 0.0, "max_torque_rate_violation_nm_s": 0.0,
+               "max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
+    last, stop = None, (None, None)
+    for block in blocks:
+        t = block["tau"]
+        with_last = t if last is None else np.vstack([last, t])
+        rates = np.diff(with_last, axis=0) / dt
+        tau.add(t)
+        rate.add(rates)
+        if last is None and len(t) == 1:
+            rate.add(np.zeros_like(t))
+        for stats, x in ((tip, role(block, "tip")), (rcm, role(block, "rcm"))):
+            if x is not None:
+                stats.add(x if stats is tip else lateral_rcm(block))
+        compute.add_all(block["compute_time"])
+        statuses.update(block["status"].tolist())
+        h, e = _band_energy(t, dt)
+        high, total = high + h, total + e
+        for key in acc:
+            if key in block:
+                acc[key] = _max_none(acc[key], _nanmax(block[key]))
+        if limits is not None and len(t):
+            _limit_figures(figures, block, rates, limits)
+        if len(t):
+            last = t[-1:]
+        if "stop_reason" in block:
+            stop = (str(block["stop_reason"]), int(block["stop_step"]))
+    step = compute.stats_us()
+    out = {
         "controller": controller,
         "alpha": alpha,
-        "steps": len(tau),
+        "steps": tau.count,
         "wall_time_s": float(wall_time),
-        "control_step_median_us": float(np.median(step_us)),
-        "control_step_p99_us": float(np.percentile(step_us, 99)),
-        "control_step_max_us": float(step_us.max()),
-        "tip_error_mean_abs_m": _list(np.abs(log["tip_error"]).mean(axis=0)),
-        "tip_error_max_abs_m": float(np.abs(log["tip_error"]).max()),
-        "rcm_residual_mean_abs_m": _list(np.abs(rcm).mean(axis=0)),
-        "rcm_residual_max_abs_m": float(np.abs(rcm).max()),
-        "torque_mean_abs_nm": float(np.abs(tau).mean()),
-        "torque_mean_abs_per_joint_nm": _list(np.abs(tau).mean(axis=0)),
-        "torque_peak_nm": float(np.abs(tau).max()),
-        "torque_peak_per_joint_nm": _list(np.abs(tau).max(axis=0)),
-        "torque_sum_abs_nm": float(np.abs(tau).sum()),
-        "torque_rate_mean_abs_nm_s": float(np.abs(rate).mean()),
-        "torque_rate_max_abs_nm_s": float(np.abs(rate).max()) if len(rate) else 0.0,
-        "torque_high_frequency_energy": high_frequency_energy(tau, dt),
-        "status_counts": {str(s): int(c) for s, c in zip(status, counts, strict=True)},
-        "constraint_acc_error_max": _nanmax(log["constraint_acc_error"]),
-        "task_acc_error_max": _nanmax(log["task_acc_error"]),
-        "stop_reason": str(log["stop_reason"]) if "stop_reason" in log else None,
-        "stop_step": int(log["stop_step"]) if "stop_step" in log else None,
+        "control_step_median_us": step["median_us"],
+        "control_step_p99_us": step["p99_us"],
+        "control_step_max_us": step["max_us"],
+        "tip_error_mean_abs_m": _list(tip.mean()) if tip.count else None,
+        "tip_error_max_abs_m": float(tip.peak.max()) if tip.count else None,
+        "rcm_residual_mean_abs_m": _list(rcm.mean()) if rcm.count else None,
+        "rcm_residual_max_abs_m": float(rcm.peak.max()) if rcm.count else None,
+        "torque_mean_abs_nm": float(tau.sum.sum() / (tau.count * len(tau.sum))),
+        "torque_mean_abs_per_joint_nm": _list(tau.mean()),
+        "torque_peak_nm": float(tau.peak.max()),
+        "torque_peak_per_joint_nm": _list(tau.peak),
+        "torque_sum_abs_nm": float(tau.sum.sum()),
+        "torque_rate_mean_abs_nm_s": float(rate.sum.sum() / (rate.count * len(rate.sum))) if rate.count else 0.0,
+        "torque_rate_max_abs_nm_s": float(rate.peak.max()) if rate.count and tau.count > 1 else 0.0,
+        "torque_high_frequency_energy": float(high / total) if total > 0 else 0.0,
+        "status_counts": {str(s): int(c) for s, c in sorted(statuses.items())},
+        "constraint_acc_error_max": acc["constraint_acc_error"],
+        "task_acc_error_max": acc["task_acc_error"],
+        "stop_reason": stop[0],
+        "stop_step": stop[1],
     }
+    if limits is not None:
+        out.update(figures)
+    return out
+
+
+def _band_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> tuple[float, float]:
+    """Spectral energy of ``tau`` (mean removed) above ``cutoff_hz`` and in all (0, 0 below 4 samples)."""
+    if len(tau) < 4:
+        return 0.0, 0.0
+    spectrum = np.abs(np.fft.rfft(tau - tau.mean(axis=0), axis=0)) ** 2
+    return float(spectrum[np.fft.rfftfreq(len(tau), dt) > cutoff_hz].sum()), float(spectrum.sum())
+
+
+def _limit_figures(figures: dict, block: dict, rates: np.ndarray, limits) -> None:
+    """Raise ``figures`` to this block's limit excesses (see :func:`limit_violations`, :func:`joint_limit_figures`)."""
+    for key, value in {**limit_violations(block, 1.0, limits.tau_max, limits.tau_rate_max, rates),
+                       **joint_limit_figures(block, limits.q_min, limits.q_max, limits.dq_max)}.items():
+        figures[key] = max(figures[key], value)
+
+
+def _max_none(a: float | None, b: float | None) -> float | None:
+    return b if a is None else a if b is None else max(a, b)
 
 
 def _nanmax(x: np.ndarray) -> float | None:
@@ -98,11 +173,7 @@ def _nanmax(x: np.ndarray) -> float | None:
     return float(np.nanmax(np.abs(x)))
 
 
-def run_metrics(log: dict[str, np.ndarray], dt: float, wall_time: float, controller: str, alpha: float,
-                limits) -> dict:
-    """:func:`summarize` plus the limit figures against ``limits`` (a JointLimits): what every run
+def run_metrics(log, dt: float, wall_time: float, controller: str, alpha: float, limits) -> dict:
+    """:func:`summarize` with the limit figures against ``limits`` (a JointLimits): what every run
     writes to metrics.json, in simulation, in the experiments and on the robot."""
-    metrics = summarize(log, dt, wall_time, controller, alpha)
-    metrics.update(limit_violations(log, dt, limits.tau_max, limits.tau_rate_max))
-    metrics.update(joint_limit_figures(log, limits.q_min, limits.q_max, limits.dq_max))
-    return metrics
+    return summarize(log, dt, wall_time, controller, alpha, limits)

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from rcmqp.app.metrics import lateral_rcm
+from rcmqp.app.metrics import lateral_rcm, role
 
 LINE_STYLES = ("-", "--", ":", "-.")
 MARKERS = ("", "o", "s", "^", "v", "D")
@@ -89,16 +89,18 @@ def _panel(ax, t: np.ndarray, y: np.ndarray, labels: list[str], ylabel: str, sca
 
 
 def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> list[Path]:
-    """Write tip_error.png, rcm_residual.png, torques.png and the combined overview.png."""
+    """Write tip_error.png, rcm_residual.png (for a log with those tasks), torques.png and overview.png."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t = log["t"]
     axes_xyz = ["x", "y", "z"]
-    panels = [
-        ("tip_error", log["tip_error"], axes_xyz, "tip error [mm]", 1e3),
-        ("rcm_residual", lateral_rcm(log), ["$x_{c,x}$", "$x_{c,y}$"], "RCM residual (lateral) [mm]", 1e3),
-        ("torques", log["tau"], [f"τ{i + 1}" for i in range(log["tau"].shape[1])], "torque w/o gravity [N m]", 1.0),
-    ]
+    tip = role(log, "tip")
+    panels = [] if tip is None else [("tip_error", tip, axes_xyz[:tip.shape[1]], "tip error [mm]", 1e3)]
+    if role(log, "rcm") is not None:
+        panels.append(("rcm_residual", lateral_rcm(log), ["$x_{c,x}$", "$x_{c,y}$"], "RCM residual (lateral) [mm]",
+                       1e3))
+    panels.append(("torques", log["tau"], [f"τ{i + 1}" for i in range(log["tau"].shape[1])],
+                   "torque w/o gravity [N m]", 1.0))
     written = []
     for name, y, labels, ylabel, scale in panels:
         fig, ax = plt.subplots(figsize=(8, 2.8))
@@ -110,7 +112,8 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)
-    fig, axs = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    fig, axs = plt.subplots(len(panels), 1, figsize=(9, 2.5 * len(panels)), sharex=True)
+    axs = np.atleast_1d(axs)
     for ax, (_, y, labels, ylabel, scale) in zip(axs, panels, strict=True):
         _panel(ax, t, y, labels, ylabel, scale)
     axs[-1].set_xlabel("time [s]")

@@ -14,6 +14,7 @@ from rcmqp.app.session import prepare_out, run_and_write
 from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
 from rcmqp.cli.options import add_controller_options, add_scenario_options, add_watch_options, scenario_from, watch_from
 from rcmqp.cli.platform import add_platform_options, cmd_platform
+from rcmqp.cli.report import add_report_command
 from rcmqp.cli.robot import add_robot_command
 from rcmqp.cli.robustness import add_robustness_command
 from rcmqp.cli.status import stop_exit_code
@@ -89,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_options(cmp)
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)
+    add_report_command(sub)
     add_bench_command(sub)
     add_tune_command(sub)
     add_robustness_command(sub)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -16,14 +17,19 @@ from rcmqp.cli.options import add_controller_options, add_scenario_options, scen
 from rcmqp.cli.status import SAFETY_STOP_EXIT
 from rcmqp.exceptions import RcmqpError
 
+OPEN_ENDED_TRAJECTORY = 20.0
+"""Trajectory length [s] of a session run until stopped (``--duration 0``)."""
+
 
 def add_robot_command(sub) -> None:
     """``rcmqp robot --ip IP --scenario spiral [--dry-run]``: the same loop on the FR3 or, paced to
     the wall clock, against the simulation."""
-    p = sub.add_parser("robot", help="run a scenario on the FR3 (pylibfranka) or as a timed dry run in MuJoCo")
+    p = sub.add_parser("robot", help="run a scenario on the FR3 (pylibfranka) or as a timed dry run in MuJoCo",
+                       description="--duration 0 runs until stopped (Ctrl-C, SIGTERM or SIGHUP).")
     p.add_argument("--ip", default=None, help="robot (FCI) address; without it the run is a dry run")
     p.add_argument("--scenario", choices=["spiral"], default="spiral", help="scenario name (default spiral)")
-    p.add_argument("--out", default=None, help="output directory for log.npz and metrics.json (default: none)")
+    p.add_argument("--out", default=None,
+                   help="output directory for log.h5 (streamed), metrics.json and, up to 2 min, log.npz")
     p.add_argument("--dry-run", action="store_true", help="run against the simulation at wall-clock 1 kHz")
     p.add_argument("--ramp-time", type=float, default=None,
                    help="ramp-in of the command from zero torque [s] (default 0.5; 0 = off)")
@@ -36,9 +42,12 @@ def add_robot_command(sub) -> None:
     add_controller_options(p)
 
     def run(args: argparse.Namespace) -> int:
-        from rcmqp.runtime.loop import PacedRobot, SimulatedRobot, run_session
+        from rcmqp.runtime.loop import Interrupted, PacedRobot, SimulatedRobot, run_session
         from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
+        until_stopped = args.duration == 0  # the trajectory then lasts the default; trocar and tip held after it
+        if until_stopped:
+            args = argparse.Namespace(**{**vars(args), "duration": OPEN_ENDED_TRAJECTORY})
         scenario = scenario_from(args)
         dry = args.dry_run or args.ip is None
         if not dry and scenario.robot_name != "panda":
@@ -73,19 +82,22 @@ def add_robot_command(sub) -> None:
             check_holds_gravity(controller.robot, limits.tau_max, scenario.q0,
                                 f"--torque-limit-scale {args.torque_limit_scale}")
         if not dry:
-            if not args.yes and input(f"torque control of the {what} for {scenario.duration} s; "
+            length = "until stopped" if until_stopped else f"for {scenario.duration} s"
+            if not args.yes and input(f"torque control of the {what} {length}; "
                                       "workspace clear, E-stop in hand? [y/N] ").strip().lower() != "y":
                 print("aborted")
                 return 1
-        print(f"rcmqp robot: {what}, {scenario.steps} steps, ramp-in {safety.ramp_time} s, "
-              f"budget {args.budget_us:.0f} µs")
+        steps = None if until_stopped else scenario.steps
+        print(f"rcmqp robot: {what}, {'until stopped' if until_stopped else f'{steps} steps'}, ramp-in "
+              f"{safety.ramp_time} s, budget {args.budget_us:.0f} µs")
         try:
-            _, metrics = run_session(controller, io, scenario.steps, safety, args.out, not args.no_progress,
+            _, metrics = run_session(controller, io, steps, safety, args.out, not args.no_progress,
                                      args.scenario, scenario.alpha)
-        except KeyboardInterrupt:
-            print(f"interrupted; command ramped to zero. {safety.report()['steps']} steps"
-                  + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
-            return 130
+        except KeyboardInterrupt as err:
+            signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
+            print(f"interrupted ({signal.Signals(signum).name}); command ramped to zero. {safety.report()['steps']} "
+                  "steps" + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
+            return 128 + signum
         except SafetyStop as stop:
             print(f"rcmqp: safety stop: {stop.reason} at step {stop.step}", file=sys.stderr)
             return SAFETY_STOP_EXIT
@@ -108,7 +120,7 @@ def add_robot_command(sub) -> None:
               f"{metrics.get('missed_cycles', 0)}, rate-limited steps: {report['rate_limited_steps']}, "
               f"clipped steps: {report['clipped_steps']}")
         if args.out:
-            print(f"wrote {Path(args.out) / 'metrics.json'} and log.npz")
+            print(f"wrote {Path(args.out) / 'metrics.json'} and the log")
         return 0
 
     p.set_defaults(func=run)

@@ -1,26 +1,18 @@
-"""Preallocated time series of a run, saved as ``log.npz``."""
+"""The run log: each step's problem residuals, state and command, in fixed-size chunks (kept or streamed)."""
 
 from __future__ import annotations
 
 import json
 import os
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
+import pinocchio as pin
 
-from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.logfile import CHUNK, LogFile, arrays_of, read_log
 from rcmqp.tasks.rcm import RCM
-
-SNAPSHOT_CHUNK = 1024
-"""Steps of memory snapshots kept before they are cut into the per-quantity arrays (bounds the
-snapshot memory on long runs; one cut costs a few tens of µs)."""
-
-SNAPSHOT_MAX_SIZE = 4096
-"""Largest memory [float64 values] copied per step as a snapshot; behind larger buffers each
-quantity is copied instead."""
+from rcmqp.tasks.tip import TipTracking
 
 
 def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
@@ -32,289 +24,218 @@ def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
     return worst
 
 
-def _flat_root(x: np.ndarray) -> np.ndarray | None:
-    """The contiguous float64 memory ``x`` is a view of, flat (None if there is none)."""
-    root = x
-    while isinstance(root.base, np.ndarray):
-        root = root.base
-    if root.dtype != np.float64 or not root.flags.c_contiguous:
-        return None
-    return root.reshape(-1)
-
-
-class _Snapshot:
-    """The memory behind a fixed set of arrays (views of a few flat buffers, as a compiled
-    backend's problem is), copied whole in one call per step; the arrays' values of those steps
-    are cut out of the copies afterwards, :data:`SNAPSHOT_CHUNK` steps at a time."""
-
-    def __init__(self, roots: list[np.ndarray], places: list[tuple[int, tuple, tuple]]) -> None:
-        """places: per array, its element offset in a row of the copies, shape and strides [bytes]."""
-        self.roots = roots
-        rows = self.rows = np.zeros((SNAPSHOT_CHUNK, sum(r.size for r in roots)))
-        self._row = list(rows)  # the rows as views, made once
-        # each array's values in every row, as one view of the copies (None: an empty array)
-        self.values = [as_strided(rows[:, offset:], (SNAPSHOT_CHUNK, *shape), (rows.strides[0], *strides),
-                                  writeable=False) if np.prod(shape) else None for offset, shape, strides in places]
-        self.start = self.stop = 0  # steps start..stop−1 are in rows[0 : stop − start]
-
-    @classmethod
-    def of(cls, arrays: list[np.ndarray]) -> _Snapshot | None:
-        """A snapshot of the memory behind ``arrays`` (None if one of them is not a view of
-        contiguous float64 memory)."""
-        roots: dict[int, tuple[int, np.ndarray]] = {}  # address → (element offset in a row, flat root)
-        places = []
-        size = 0
-        for x in arrays:
-            if x.size == 0:
-                places.append((0, x.shape, x.strides))
-                continue
-            root = _flat_root(x)
-            if root is None:
-                return None
-            address = root.ctypes.data
-            if address not in roots:
-                roots[address] = (size, root)
-                size += root.size
-            offset, _ = roots[address]
-            places.append((offset + (x.ctypes.data - address) // 8, x.shape, x.strides))
-        if size > SNAPSHOT_MAX_SIZE:
-            return None
-        return cls([root for _, root in roots.values()], places)
-
-    def take(self, k: int, dests: list[np.ndarray]) -> None:
-        """Copy the memory of step ``k``."""
-        i = k - self.start
-        if k != self.stop or i == SNAPSHOT_CHUNK:  # not the next step, or the chunk is full
-            self.cut(dests)
-            self.start, i = k, 0
-        np.concatenate(self.roots, out=self._row[i])
-        self.stop = k + 1
-
-    def cut(self, dests: list[np.ndarray]) -> None:
-        """Write the steps taken so far into ``dests`` (arrays (steps, *shape), one per array) and
-        forget them."""
-        count = self.stop - self.start
-        if count:
-            for dest, values in zip(dests, self.values, strict=True):
-                if values is not None:
-                    dest[self.start:self.stop] = values[:count]
-        self.start = self.stop
-
-
-@dataclass
-class _Plan:
-    """Where :meth:`RunLog.record` puts each step's values (made at the first step of a controller).
-
-    The arrays of :meth:`RunLog._sources` are copied into their ``dests`` each step; while the
-    controller hands out the same problem, model gravity and frames as at the first step
-    (``fixed``: a compiled backend's views, refreshed in place), ``snapshot`` copies the memory
-    behind them instead.
-    """
-
-    controller: Controller
-    rcm: RCM  # the first task of the constraint level: its trocar is logged
-    bounds: list[int]  # the levels with bounds
-    ref: int  # frame ids of the tool reference point and the tip
-    tip: int
-    qacc: np.ndarray | None  # the simulation's joint acceleration (a view), if there is one
-    dests: list[np.ndarray]  # per source, (steps, *shape)
-    acc_inputs: list[tuple[np.ndarray, np.ndarray, np.ndarray]]  # of the first two levels: J, bias, acc_des
-    acc_errors: list[np.ndarray]  # of the first two levels, (steps, rows): J q̈ + bias − acc_des
-    qacc_log: np.ndarray | None  # (steps, n)
-    monitored: list[np.ndarray]  # the dests of the monitored RCM residuals (columns of the level errors)
-    fixed: tuple  # the problem, gravity and frames of the first step
-    snapshot: _Snapshot | None = None
-    monitored_views: list[np.ndarray] = field(default_factory=list)  # the same columns of the first step's sources
-    tip_view: np.ndarray | None = None  # the first step's tip position source
+def _layout(problem, n: int, simulated: bool) -> list[tuple[str, tuple[int, ...]]]:
+    """(column name, shape) of one step's row, in the order of :meth:`RunLog._sources`."""
+    levels = problem.levels
+    columns = [(f"level_error:{i}", (lv.size,)) for i, lv in enumerate(levels)]
+    columns += [(f"level_error_rate:{i}", (lv.size,)) for i, lv in enumerate(levels)]
+    columns += [(f"level_bound:{i}", (len(lv.bounds.value),)) for i, lv in enumerate(levels) if lv.bounds is not None]
+    columns += [("q", (n,)), ("dq", (n,)), ("gravity", (n,)), ("tau", (n,))]
+    if simulated:
+        columns.append(("qacc", (n,)))
+        for i, lv in enumerate(levels):
+            columns += [(f"jacobian:{i}", (lv.size, n)), (f"bias:{i}", (lv.size,)), (f"acc_des:{i}", (lv.size,))]
+    return [*columns, ("t", ()), ("compute_time", ()), ("status", ())]
 
 
 class RunLog:
-    """Per-step record: time [s], q [rad], dq [rad/s], command torque without gravity and the
-    controller model's gravity torque [N m],
-    tip error x − x_d [m], RCM residual [m], trocar / tool-reference / tip positions [m], compute
-    time [s], backend status, and the acceleration mismatch of the first two levels (designed vs
-    simulated, when the robot reports its joint acceleration: their jacobian, bias and desired
-    acceleration and q̈ are stored each step, the mismatch is computed for all steps by :meth:`arrays`).
+    """Per step: every level's task errors, error rates and bound values (by task name), t [s], q [rad],
+    dq [rad/s], the command and gravity [N m], compute time [s] and backend status.
 
-    Every task of every level is recorded too: ``task_errors[name]`` (steps, size) holds the error
-    x − x_d of each equality task, ``bound_values[name]`` (steps, bound_size) the bounded quantity of
-    each inequality task (e.g. a distance [m]); in :meth:`arrays` they appear as ``error:<name>``
-    and ``bound:<name>``.
-
-    A backend that hands out the same problem object at consecutive steps refreshes its arrays in
-    place (the compiled backends' problem of views); then each step copies the few buffers behind
-    them in one call and the per-quantity arrays are filled from those copies in batches: call
-    :meth:`flush` (:meth:`arrays` and :func:`~rcmqp.runtime.loop.run_loop` do) before reading the
-    attributes. ``snapshot=False`` copies every quantity each step instead (the same numbers).
+    Rows fill chunks of :data:`~rcmqp.runtime.logfile.CHUNK` steps; with ``path`` each full chunk is
+    appended to an HDF5 file by a background thread (memory: a few chunks), else kept in memory.
+    ``sizes`` are ignored (the layout comes from the first recorded problem). ``rcm``/``tip`` name
+    the tasks of the RCM residual and tip error (default: the stack's first RCM and tip tasks).
     """
 
-    def __init__(self, steps: int, n: int, rcm_size: int, snapshot: bool = True) -> None:
+    def __init__(self, steps: int | None = None, *sizes: int, path: str | Path | None = None,
+                 rcm: str | None = None, tip: str | None = None, attrs: dict | None = None) -> None:
         self.steps = steps
-        self.snapshot = snapshot
-        self.t = np.zeros(steps)
-        self.q = np.zeros((steps, n))
-        self.dq = np.zeros((steps, n))
-        self.tau = np.zeros((steps, n))
-        self.gravity = np.zeros((steps, n))
-        self.tip_error = np.zeros((steps, 3))
-        self.rcm_residual = np.zeros((steps, rcm_size))
-        self.trocar = np.zeros((steps, 3))
-        self.p_ref = np.zeros((steps, 3))
-        self.p_tip = np.zeros((steps, 3))
-        self.compute_time = np.zeros(steps)
-        self.status: list[str] = [""] * steps
-        self.constraint_acc_error = np.full((steps, rcm_size), np.nan)
-        self.task_acc_error = np.full((steps, 3), np.nan)
-        self.task_errors: dict[str, np.ndarray] = {}
-        self.bound_values: dict[str, np.ndarray] = {}
+        self.path = None if path is None else Path(path)
+        self.roles = {"rcm": rcm, "tip": tip}
+        self.attrs = dict(attrs or {})
         self.count = 0
         self.stop_reason: str | None = None
         self.stop_step: int | None = None
-        self._plan: _Plan | None = None
+        self.status_names: list[str] = [""]
+        self._codes = {"": 0}
+        self._chunks: list[np.ndarray] = []  # full chunks kept in memory (without a path)
+        self._file: LogFile | None = None
+        self._controller = None
+        self._problem = None
+        self._rows: np.ndarray | None = None
+        self._start = 0  # step of the current chunk's first row
 
-    @staticmethod
-    def _sources(problem, terms, plan: _Plan) -> list[np.ndarray]:
-        """The arrays recorded at each step, in the order of ``plan.dests``."""
+    def _bind(self, controller, problem, io) -> None:
+        """The row layout of this controller's problem; the task names of each level's columns."""
+        simulation = getattr(io, "simulation", None)
+        self._qacc = None if simulation is None else simulation.data.qacc
+        n = len(problem.q)
+        self.layout = _layout(problem, n, self._qacc is not None)
+        self.width = sum(int(np.prod(shape)) for _, shape in self.layout)
+        self.levels = [{"tasks": list(lv.task_names), "slices": [[s.start, s.stop] for s in lv.slices],
+                        "bounds": list(lv.bound_names), "bound_slices": [[s.start, s.stop] for s in lv.bound_slices]}
+                       for lv in problem.levels]
+        stack, robot = controller.stack, controller.robot
+        for role, kind in (("rcm", RCM), ("tip", TipTracking)):
+            if self.roles[role] is None:
+                self.roles[role] = next((t.name for t in stack.row_tasks if isinstance(t, kind)), None)
+        self._rcm_tasks = [t for t in stack.row_tasks if isinstance(t, RCM)]
+        self._robot = robot
+        self._controller = controller
+        meta = {"levels": self.levels, "roles": self.roles, "dt": getattr(io, "dt", None), "n": n,
+                "limits": {k: getattr(robot.limits, k).tolist() for k in ("tau_max", "tau_rate_max", "q_min",
+                                                                          "q_max", "dq_max")},
+                "backend": controller.backend.name, **self.attrs}
+        if self.path is not None and self._file is None:
+            self._file = LogFile.create(self.path, self.layout, meta)
+        self.meta = meta
+        self._new_chunk()
+
+    def _sources(self, problem) -> list[np.ndarray]:
+        """The arrays copied into a step's row, in the layout's order (the command last but the scalars)."""
         levels = problem.levels
-        out = [level.rows.error for level in levels]
-        out += [levels[i].bounds.value for i in plan.bounds]
-        out += [problem.q, problem.dq, terms.g, terms.frame(plan.ref).position, terms.frame(plan.tip).position]
-        if plan.qacc is not None:
-            out.append(plan.qacc)
-            for level in levels[:2]:
-                out += [level.jacobian, level.bias, level.acc_des]
-        return out
+        out = [lv.rows.error for lv in levels] + [lv.rows.error_rate for lv in levels]
+        out += [lv.bounds.value for lv in levels if lv.bounds is not None]
+        out += [problem.q, problem.dq, problem.g]
+        self._command_at = len(out)
+        out.append(problem.g)  # the command's place, set each step
+        if self._qacc is not None:
+            out.append(self._qacc)
+            for lv in levels:
+                out += [lv.rows.jacobian, lv.rows.bias, lv.acc_des]
+        return [*out, self._scalars]
 
-    def record(self, k: int, controller: Controller, command: np.ndarray, compute_time: float, io) -> None:
-        """Store step ``k``: the controller's last evaluation, the sent ``command`` [N m] and the
-        step's ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
+    def _new_chunk(self) -> None:
+        self._rows = np.full((CHUNK, self.width), np.nan)
+        self._scalars = np.zeros(3)
+        rcm_views = []
+        for task in self._rcm_tasks:
+            level, sl = self._where(task.name)
+            column = self.column(f"level_error:{level}")
+            rcm_views.append(self._rows[:, column.start + sl.start:column.start + sl.stop])
+        self._rcm_views = rcm_views
+        self._problem = None  # the sources are made again for the new scalars array
+
+    def _where(self, task: str) -> tuple[int, slice]:
+        for i, level in enumerate(self.levels):
+            if task in level["tasks"]:
+                a, b = level["slices"][level["tasks"].index(task)]
+                return i, slice(a, b)
+        raise KeyError(task)
+
+    def column(self, name: str) -> slice:
+        """The columns of ``name`` in a row."""
+        start = 0
+        for key, shape in self.layout:
+            size = int(np.prod(shape))
+            if key == name:
+                return slice(start, start + size)
+            start += size
+        raise KeyError(name)
+
+    def record(self, k: int, controller, command: np.ndarray, compute_time: float, io) -> None:
+        """Store step ``k``: the controller's last problem and backend status, the sent ``command``
+        [N m] and ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
+        if controller is not self._controller:
+            self._flush_chunk()
+            self._bind(controller, controller.problem, io)
+        i = k - self._start
+        while i >= CHUNK:
+            self._flush_chunk()
+            i = k - self._start
         problem = controller.problem
-        terms = controller.terms
-        plan = self._plan
-        if plan is None or plan.controller is not controller:
-            self.flush()
-            plan = self._plan = self._bind(controller, problem, terms, getattr(io, "simulation", None))
-            snapshot = None  # the first step is copied quantity by quantity
-        else:
-            snapshot = plan.snapshot
-        if snapshot is not None and (problem is plan.fixed[0] and terms.g is plan.fixed[1]
-                                     and terms.frame(plan.ref) is plan.fixed[2]
-                                     and terms.frame(plan.tip) is plan.fixed[3]):
-            snapshot.take(k, plan.dests)
-        else:
-            if snapshot is not None:  # not the first step's problem again: copy each quantity from now on
-                snapshot.cut(plan.dests)
-                plan.snapshot = None
-            for dest, source in zip(plan.dests, self._sources(problem, terms, plan), strict=True):
-                dest[k] = source
-        t = problem.t
-        self.t[k] = t
-        self.tau[k] = command
-        self.trocar[k] = plan.rcm.trocar_position(t)
-        self.compute_time[k] = compute_time
-        self.status[k] = controller.backend.status
+        if problem is not self._problem:  # a new problem object (the numpy backends'): its arrays
+            self._problem, self._source_list = problem, self._sources(problem)
+        sources = self._source_list
+        sources[self._command_at] = command
+        status = controller.backend.status
+        code = self._codes.get(status)
+        if code is None:
+            code = self._codes[status] = len(self.status_names)
+            self.status_names.append(status)
+        scalars = self._scalars
+        scalars[0], scalars[1], scalars[2] = problem.t, compute_time, code
+        np.concatenate(sources, axis=None, out=self._rows[i])
+        self._last = i
         self.count = k + 1
 
-    def monitored(self) -> tuple[np.ndarray, np.ndarray]:
-        """What the task-space monitor checks at the last recorded step: the RCM residual of
-        largest norm over every RCM task of the stack (one per tool) [m] and the tip position [m]."""
-        plan = self._plan
-        if plan.snapshot is not None and plan.snapshot.stop == self.count:  # the sources hold that step
-            views = plan.monitored_views
-            return views[0] if len(views) == 1 else worst_residual(views), plan.tip_view
-        k = self.count - 1
-        return worst_residual([dest[k] for dest in plan.monitored]), self.p_tip[k]
+    def monitored(self, tip: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """At the last recorded step: the RCM residual of largest norm over the stack's RCM tasks [m]
+        (None without one) and, if ``tip``, the tip position from q by forward kinematics [m]."""
+        i = self._last
+        views = self._rcm_views
+        residual = None if not views else views[0][i] if len(views) == 1 else worst_residual([v[i] for v in views])
+        if not tip:
+            return residual, None
+        q = self._rows[i, self.column("q")]
+        return residual, frame_positions(self._robot, q[None], [self._robot.tip_frame])[0][0]
 
-    def flush(self) -> None:
-        """Fill the per-quantity arrays of the steps recorded as memory snapshots."""
-        plan = self._plan
-        if plan is not None and plan.snapshot is not None:
-            plan.snapshot.cut(plan.dests)
-
-    def _bind(self, controller: Controller, problem, terms, simulation) -> _Plan:
-        """Where each step's values go, for this controller's problem layout: each level's error
-        rows (and bounded values) in one array per level, the per-task arrays and the RCM
-        residual / tip error as column views of them."""
-        levels = problem.levels
-        steps, robot = self.steps, controller.robot
-        errors = [np.full((steps, level.size), np.nan) for level in levels]
-        bound_levels = [i for i, level in enumerate(levels) if level.bounds is not None]
-        bounds = [np.full((steps, len(levels[i].bounds.value)), np.nan) for i in bound_levels]
-        for level, array in zip(levels, errors, strict=True):
-            for name, sl in zip(level.task_names, level.slices, strict=True):
-                self.task_errors[name] = array[:, sl]
-        for i, array in zip(bound_levels, bounds, strict=True):
-            for name, sl in zip(levels[i].bound_names, levels[i].bound_slices, strict=True):
-                self.bound_values[name] = array[:, sl]
-        self.rcm_residual = errors[0][:, levels[0].slices[0]]
-        tip_rows = levels[1].size if len(levels) > 1 else 0
-        if tip_rows >= 3:
-            self.tip_error = errors[1][:, :3]
-        elif tip_rows:
-            self.tip_error = np.full((steps, 3), np.nan)  # a level 2 of fewer than three rows is no tip
-        qacc = None if simulation is None else simulation.data.qacc
-        acc_errors = [np.full((steps, level.size), np.nan) for level in levels[:2]] if qacc is not None else []
-        acc_inputs = [(np.full((steps, level.size, robot.n), np.nan), np.full((steps, level.size), np.nan),
-                       np.full((steps, level.size), np.nan)) for level in levels[:2]] if qacc is not None else []
-        if acc_errors:
-            self.constraint_acc_error = acc_errors[0][:, levels[0].slices[0]]
-            if tip_rows >= 3:
-                self.task_acc_error = acc_errors[1][:, :3]
-        qacc_log = None if qacc is None else np.full((steps, robot.n), np.nan)
-        dests = [*errors, *bounds, self.q, self.dq, self.gravity, self.p_ref, self.p_tip]
-        if qacc_log is not None:
-            dests.append(qacc_log)
-            dests += [x for inputs in acc_inputs for x in inputs]
-        # the monitored RCM residuals: the constraint level's first task, then every further RCM task
-        where = {name: (i, sl) for i, level in enumerate(levels) for name, sl in zip(level.task_names, level.slices,
-                                                                                     strict=True)}
-        rcm_names = [task.name for task in controller.stack.row_tasks if isinstance(task, RCM)][1:]
-        monitored = [(0, levels[0].slices[0])] + [where[name] for name in rcm_names]
-        model = robot.model
-        ref, tip = model.getFrameId(robot.ref_frame), model.getFrameId(robot.tip_frame)
-        plan = _Plan(controller=controller, rcm=controller.stack.levels[0][0], bounds=bound_levels, ref=ref, tip=tip,
-                     qacc=qacc, dests=dests, acc_inputs=acc_inputs, acc_errors=acc_errors, qacc_log=qacc_log,
-                     monitored=[errors[i][:, sl] for i, sl in monitored],
-                     fixed=(problem, terms.g, terms.frame(ref), terms.frame(tip)))
-        if self.snapshot:
-            sources = self._sources(problem, terms, plan)
-            plan.snapshot = _Snapshot.of(sources)
-            plan.monitored_views = [sources[i][sl] for i, sl in monitored]
-            plan.tip_view = next(x for x, dest in zip(sources, dests, strict=True) if dest is self.p_tip)
-        return plan
-
-    def _fill_acc_errors(self) -> None:
-        """The acceleration mismatch J q̈ + bias − acc_des of every recorded step, at once."""
-        plan, c = self._plan, self.count
-        if plan is None or plan.qacc_log is None:
+    def _flush_chunk(self) -> None:
+        """Hand the current chunk to the file (or keep it) and start the next one."""
+        if self._rows is None:
             return
-        qacc = plan.qacc_log[:c, :, None]
-        for (jacobian, bias, acc_des), out in zip(plan.acc_inputs, plan.acc_errors, strict=True):
-            out[:c] = np.matmul(jacobian[:c], qacc)[:, :, 0] + bias[:c] - acc_des[:c]
+        rows = self._rows[:max(0, min(CHUNK, self.count - self._start))]
+        if self._file is not None:
+            self._file.append(rows, self.status_names)
+        else:
+            self._chunks.append(rows)
+        self._start += CHUNK
+        self._new_chunk()
 
     def note_stop(self, reason: str, step: int) -> None:
         """Record why and at which (0-based) step the run stopped early."""
         self.stop_reason = reason
         self.stop_step = step
 
+    def close(self) -> None:
+        """Write the last part chunk and the stop reason; close the file (waits for the writer)."""
+        if self._file is not None:
+            rows = self._rows[:max(0, self.count - self._start)]
+            self._file.append(rows, self.status_names)
+            self._file.close(self.stop_reason, self.stop_step)
+            self._file = None
+            self._rows = None
+
+    def rows(self) -> np.ndarray:
+        """All recorded rows (in memory; without a path)."""
+        parts = [*self._chunks]
+        if self._rows is not None:
+            parts.append(self._rows[:max(0, self.count - self._start)])
+        return np.concatenate(parts) if parts else np.zeros((0, getattr(self, "width", 0)))
+
     def arrays(self) -> dict[str, np.ndarray]:
-        """The recorded steps; with an early stop also ``stop_reason`` (str) and ``stop_step``."""
-        c = self.count
-        self.flush()
-        self._fill_acc_errors()
-        names = ("t", "q", "dq", "tau", "gravity", "tip_error", "rcm_residual", "trocar", "p_ref", "p_tip",
-                 "compute_time", "constraint_acc_error", "task_acc_error")
-        out = {name: getattr(self, name)[:c] for name in names}
-        out["status"] = np.array(self.status[:c])
-        out.update({f"error:{name}": x[:c] for name, x in self.task_errors.items()})
-        out.update({f"bound:{name}": x[:c] for name, x in self.bound_values.items()})
-        if self.stop_reason is not None:
-            out["stop_reason"] = np.array(self.stop_reason)
-            out["stop_step"] = np.array(self.stop_step)
+        """The recorded steps by name (``error:<task>``, ``bound:<name>``, ``t``, ``q``, …), with the
+        RCM/tip views, frame positions and trocar when the log knows its controller."""
+        if self._controller is None:
+            return {"t": np.zeros(0)}
+        if self.path is not None:
+            self.close()
+            out = read_log(self.path)
+        else:
+            out = arrays_of(self.rows(), self.layout, {**self.meta, "status_names": self.status_names},
+                            self.stop_reason, self.stop_step)
+        add_positions(out, self._robot, self._controller.stack)
         return out
 
+    def __getattr__(self, name: str) -> np.ndarray:
+        """A recorded array by name (``log.q``, ``log.tip_error``, …; see :meth:`arrays`)."""
+        if not name.startswith("_"):
+            arrays = self.arrays()
+            if name in arrays:
+                return arrays[name]
+        raise AttributeError(name)
+
+    @property
+    def task_errors(self) -> dict[str, np.ndarray]:
+        return {k[6:]: v for k, v in self.arrays().items() if k.startswith("error:")}
+
+    @property
+    def bound_values(self) -> dict[str, np.ndarray]:
+        return {k[6:]: v for k, v in self.arrays().items() if k.startswith("bound:")}
+
     def save(self, path: str | Path) -> Path:
-        """Write the recorded part atomically (temporary file, then rename)."""
+        """Write the recorded part as .npz atomically (temporary file, then rename)."""
         return self.save_arrays(self.arrays(), path)
 
     @staticmethod
@@ -331,6 +252,32 @@ class RunLog:
             if os.path.exists(tmp):
                 os.unlink(tmp)
         return path
+
+
+def frame_positions(robot, q: np.ndarray, frames: list[str]) -> list[np.ndarray]:
+    """World positions [m] of ``frames`` at each row of ``q`` (pinocchio forward kinematics), (steps, 3) each."""
+    model = robot.model
+    data = model.createData()
+    ids = [model.getFrameId(name) for name in frames]
+    out = [np.zeros((len(q), 3)) for _ in frames]
+    for k, qk in enumerate(q):
+        pin.forwardKinematics(model, data, qk)
+        for frame, dest in zip(ids, out, strict=True):
+            dest[k] = pin.updateFramePlacement(model, data, frame).translation
+    return out
+
+
+def add_positions(arrays: dict[str, np.ndarray], robot, stack) -> None:
+    """Add ``p_ref``/``p_tip`` (tool reference and tip [m], from q) and ``trocar`` (the RCM task's p_c(t) [m])."""
+    q = arrays["q"]
+    finite = np.isfinite(q).all(axis=1)
+    p_ref, p_tip = np.full((len(q), 3), np.nan), np.full((len(q), 3), np.nan)
+    p_ref[finite], p_tip[finite] = frame_positions(robot, q[finite], [robot.ref_frame, robot.tip_frame])
+    arrays["p_ref"], arrays["p_tip"] = p_ref, p_tip
+    rcm = str(arrays["rcm_task"]) if "rcm_task" in arrays else None
+    if rcm:
+        task = stack.task(rcm)
+        arrays["trocar"] = np.array([task.trocar_position(t) for t in arrays["t"]]).reshape(-1, 3)
 
 
 def write_json(path: str | Path, data: dict) -> None:

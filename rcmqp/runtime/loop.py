@@ -1,14 +1,14 @@
-"""The control loop at the robot boundary: read state, compute torque, make it safe, write it.
-
-The same loop drives the MuJoCo simulation, the wall-clock-paced dry run (:class:`PacedRobot`) and
-the real FR3 (:class:`rcmqp.runtime.franka.FrankaRobot`). Commands exclude gravity, as the FR3 takes them,
-and every command passes the :class:`~rcmqp.runtime.safety.SafetyLayer` before it is written.
-"""
+"""The control loop at the robot boundary: read state, compute torque, make it safe, write it, log it."""
 
 from __future__ import annotations
 
+import itertools
+import signal
+import tempfile
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Protocol
 
@@ -22,13 +22,41 @@ from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.base import Backend
 
 SIMULATION_RAMP_TIME = 0.0
-"""Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
+"""Ramp-in time [s] of the plain simulation's safety layer (off: the simulation reproduces the controller)."""
 
-Off, so that the perfect-model simulation reproduces the controller exactly from the first step (a
-0.5 s ramp raises the spiral's peak tip error from ~2e-6 m to ~2e-4 m); the robot and the dry run
-use :data:`rcmqp.runtime.safety.DEFAULT_RAMP_TIME`. Rate limit, bounds, finite guard and watchdog are on in
-every case.
-"""
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+"""Signals that stop a session as Ctrl-C does (ramp to zero, log closed, exit status 128 + signal)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A stop signal arrived (``signum``); handled as Ctrl-C."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)
+
+
+def interruption(err: KeyboardInterrupt) -> str:
+    """How a stop by ``err`` is named in the stop reason."""
+    return f"interrupted ({err.args[0]})" if isinstance(err, Interrupted) else "interrupted (Ctrl-C)"
+
+
+@contextmanager
+def stop_signals() -> Iterator[None]:
+    """Within: SIGTERM and SIGHUP raise :class:`Interrupted` (as SIGINT raises KeyboardInterrupt)."""
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield
+        return
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 PROGRESS_CHUNK = 100
@@ -168,35 +196,16 @@ def sent_command_hook(controller: Controller) -> Callable[[np.ndarray], None] | 
 def run_loop(
     controller: Controller,
     io: RobotIO,
-    steps: int,
+    steps: int | None,
     log: RunLog,
     progress: bool = True,
     safety: SafetyLayer | None = None,
     log_path: str | Path | None = None,
 ) -> RunLog:
-    """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
-
-    Each state read is checked once (finite, of the controller's shape: the safety layer's and
-    the controller's input checks in one), then ``controller.command_unchecked`` computes the torque
-    without gravity (``step_unchecked`` and ``torque_without_gravity`` where a subclass or wrapper
-    replaces either).
-
-    Each command goes through ``safety`` (default: :func:`simulation_safety`); its
-    counters and timing report stay on the layer (``safety.report()``). During the ramp-in the
-    controller's clock is held at 0 (it sees time max(t − ramp_time, 0)), so the command ramps in
-    while the references stay at their start; give ``steps`` that include the ramp (as
-    :func:`run_session` does). If ``log_path`` is given the log
-    is saved there (atomically) however the loop ends.
-
-    Ends early by
-
-    - a non-finite state or command, or a task-space monitor condition (RCM residual above its
-      threshold, tip outside its box; checked on the logged step): the command is ramped to zero
-      at the rate limit (the FR3 then holds the arm under its own gravity compensation), the
-      reason and step go to the safety layer and the log, and :class:`SafetyStop` is raised;
-    - Ctrl-C (``KeyboardInterrupt``) or any other exception in the controller or the io: the
-      same safe stop, the log so far is saved, then the exception propagates.
-    """
+    """Run ``steps`` control periods (None: until stopped), each checked by ``safety`` (default
+    :func:`simulation_safety`) and recorded in ``log`` (closed however the loop ends; with
+    ``log_path`` also saved there as .npz). A safety stop raises :class:`SafetyStop`, Ctrl-C or any
+    other exception propagates, both after ramping the command to zero (see docs/robot.md)."""
     if safety is None:
         safety = simulation_safety(controller)
     safety.reset()
@@ -208,12 +217,13 @@ def run_loop(
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
     n, command_of, command_sent = controller.robot.n, _command_of(controller), sent_command_hook(controller)
-    record, monitored, terms = log.record, log.monitored, controller.terms
+    record, monitored = log.record, log.monitored
+    watch_tip = monitor is not None and monitor.tip_lower is not None
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
     try:
-        for k in range(steps):
+        for k in range(steps) if steps is not None else itertools.count():
             q, dq, t = read()
             pending = True
             read_done = clock()
@@ -225,7 +235,7 @@ def run_loop(
             start = clock()
             command = command_of(q, dq, t - hold if t > hold else 0.0)  # max(t − hold, 0)
             elapsed = clock() - start
-            command = safe(command, k, dt, io.gravity if has_gravity else terms.g)
+            command = safe(command, k, dt, io.gravity if has_gravity else controller.problem.g)
             write_call = clock()
             write(command)
             pending = False
@@ -234,7 +244,7 @@ def run_loop(
             write_done = clock()
             record(k, controller, command, elapsed, io)
             if monitor is not None:  # the task-space monitor on the logged step
-                reason = monitor.check(*monitored())
+                reason = monitor.check(*monitored(watch_tip))
                 if reason is not None:
                     raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
@@ -254,19 +264,21 @@ def run_loop(
         reason = stop.reason if note is None else f"{stop.reason}; {note}"
         safety.note_stop(reason, k)
         log.note_stop(reason, k)
-        path = log.save(log_path) if log_path is not None else None
+        log.close()
+        path = log.save(log_path) if log_path is not None else log.path
         raise SafetyStop(reason, k, path) from None
     except BaseException as err:
         note = _stop_safely(io, safety, pending)
-        what = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
+        what = interruption(err) if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
         safety.note_stop(what if note is None else f"{what}; {note}", k)
         log.note_stop(safety.stop_reason, k)
+        log.close()
         if log_path is not None:
             log.save(log_path)
         raise
     finally:
         bar.close()
-        log.flush()
+    log.close()
     if log_path is not None:
         log.save(log_path)
     return log
@@ -284,39 +296,43 @@ def run_loop_until_stopped(controller: Controller, io: RobotIO, steps: int, log:
     return None
 
 
+NPZ_EXPORT_STEPS = 120_000
+"""Sessions up to this many steps (2 min at 1 kHz) also write ``log.npz`` and return their arrays."""
+
+
 def run_session(
     controller: Controller,
     io: RobotIO,
-    steps: int,
+    steps: int | None,
     safety: SafetyLayer,
     out: str | Path | None = None,
     progress: bool = True,
     name: str = "robot",
     alpha: float = float("nan"),
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """One robot or dry run: :func:`run_loop` with ``safety``, then metrics and the safety report.
+    """One robot or dry run of ``steps`` (None: until stopped) after the ramp-in: :func:`run_loop`
+    with the log streamed to ``out``/log.h5, then metrics.json (also after a stop; see docs/robot.md).
 
-    ``steps`` is the scenario's length; the ramp-in (``safety.ramp_time``, references held at
-    their start) is added before it.
-
-    Returns (log arrays, metrics); metrics are :func:`rcmqp.app.metrics.summarize`'s plus ``"safety"``
-    (:meth:`SafetyLayer.report`) and, for a paced or real robot, ``"missed_cycles"``. With ``out``,
-    writes ``log.npz`` (also, atomically, when the run stops early or is interrupted: the log so far)
-    and ``metrics.json``; an early stop still raises after writing.
-    """
-
+    Returns (log arrays — empty beyond :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
     from rcmqp.app.metrics import run_metrics
+    from rcmqp.runtime.logfile import iter_blocks
 
-    steps += round(safety.ramp_time / io.dt)
-    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    if steps is not None:
+        steps += round(safety.ramp_time / io.dt)
+    short = steps is not None and steps <= NPZ_EXPORT_STEPS
+    scratch = tempfile.TemporaryDirectory() if out is None and not short else None
     out = Path(out) if out is not None else None
-    log_path = out / "log.npz" if out is not None else None
+    where = out if out is not None else None if scratch is None else Path(scratch.name)
+    log = RunLog(steps, path=None if where is None else where / "log.h5", attrs={"name": name, "alpha": alpha})
+    npz = out / "log.npz" if out is not None and short else None
 
     def metrics() -> dict:
-        arrays = log.arrays()
-        wall = safety.timing.wall
-        result = (run_metrics(arrays, io.dt, wall, controller.backend.name, alpha, controller.robot.limits)
-                  if log.count else {"steps": 0})
+        if not log.count:
+            result = {"steps": 0}
+        else:
+            source = iter_blocks(log.path) if log.path is not None else log.arrays()
+            result = run_metrics(source, io.dt, safety.timing.wall, controller.backend.name, alpha,
+                                 controller.robot.limits)
         result["safety"] = safety.report()
         missed = getattr(io, "missed", getattr(io, "lost_cycles", None))
         if missed is not None:
@@ -326,8 +342,12 @@ def run_session(
         return result
 
     try:
-        run_loop(controller, io, steps, log, progress, safety, log_path)
+        with stop_signals():
+            run_loop(controller, io, steps, log, progress, safety, npz)
+        return (log.arrays() if short else {}), metrics()
     except BaseException:
         metrics()
         raise
-    return log.arrays(), metrics()
+    finally:
+        if scratch is not None:
+            scratch.cleanup()

@@ -95,10 +95,15 @@ class TimingStats:
             self.flush()
 
     def flush(self) -> None:
-        if not self.pending:
+        if self.pending:
+            x, self.pending = np.asarray(self.pending), []
+            self.add_all(x)
+
+    def add_all(self, x: np.ndarray) -> None:
+        """Add the samples ``x`` [s] (NaN ones are left out)."""
+        x = x[np.isfinite(x)]
+        if not len(x):
             return
-        x = np.asarray(self.pending)
-        self.pending = []
         bins = np.minimum((x / TIMING_BIN).astype(np.int64).clip(0), TIMING_BINS - 1)
         self.counts += np.bincount(bins, minlength=TIMING_BINS)
         self.sums += np.bincount(bins, weights=x, minlength=TIMING_BINS)
