@@ -1,6 +1,6 @@
-"""The run log: recorded from memory snapshots of a compiled backend's problem it holds exactly
-the numbers of the copy-each-quantity path (over chunk boundaries, and when a backend stops handing
-out the same problem); the task-space monitor reads the last step's worst RCM residual in both."""
+"""The run log holds each step's problem numbers bit for bit, in memory and streamed to HDF5, over
+chunk boundaries and when a backend hands out a new problem object; a stack without an RCM task
+runs through the loop, the log, the metrics and the plots."""
 
 from __future__ import annotations
 
@@ -9,22 +9,28 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.runtime.log import SNAPSHOT_CHUNK, RunLog, worst_residual
+from rcmqp.app.metrics import run_metrics
+from rcmqp.app.plots import plot_run
+from rcmqp.app.scenarios import SpiralScenario, posture
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.log import RunLog, worst_residual
+from rcmqp.runtime.logfile import CHUNK, iter_blocks, read_log
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.solvers.observer import ObservedBackend
 from rcmqp.solvers.registry import make_backend
+from rcmqp.tasks import TipTracking
 
 SCENARIO = SpiralScenario(duration=8.0, tissue_stiffness=300.0, tissue_damping=5.0)
-STEPS = SNAPSHOT_CHUNK + 150  # one full chunk of snapshots and a part of the next
+STEPS = CHUNK + 150  # one full chunk and a part of the next
 
 
 class SwitchingProblem(CompiledClosedForm):
     """The compiled closed form that, from step ``switch`` on, hands out a new problem object each
-    step, with its own q (offset by 1 mrad, so a log that kept copying the first step's memory would
-    hold other numbers): the log must fall back to copying each quantity."""
+    step with its own q (offset by 1 mrad): a log that kept the first problem's arrays would differ."""
 
     def __init__(self, switch: int) -> None:
         super().__init__(jit=False)
@@ -38,53 +44,106 @@ class SwitchingProblem(CompiledClosedForm):
         return tau
 
 
-def _run(backend, snapshot: bool, steps: int = STEPS) -> tuple[RunLog, dict]:
+class Witness(SimulatedRobot):
+    """Copies, quantity by quantity, what the controller's problem held at each step (read at the
+    next read, before the next step) and each written command: the reference a log must equal."""
+
+    def __init__(self, simulation, controller) -> None:
+        super().__init__(simulation)
+        self.controller, self.seen, self.commands = controller, [], []
+
+    def read(self):
+        if self.commands:
+            p = self.controller.problem
+            row = {"q": p.q.copy(), "dq": p.dq.copy(), "gravity": p.g.copy(), "t": p.t,
+                   "status": self.controller.backend.status}
+            for level in p.levels:
+                for name, sl in zip(level.task_names, level.slices, strict=True):
+                    row[f"error:{name}"] = level.rows.error[sl].copy()
+                    row[f"error_rate:{name}"] = level.rows.error_rate[sl].copy()
+            self.seen.append(row)
+        return self.simulation.state()
+
+    def write(self, command):
+        self.commands.append(command.copy())
+        self.simulation.step(command)
+
+
+def _run(backend, path=None) -> tuple[dict, Witness, list]:
     controller, simulation = SCENARIO.build(backend)
-    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm(), snapshot=snapshot)
+    io = Witness(simulation, controller)
+    log = RunLog(STEPS, path=path)
     monitored = []
+    record = log.record
 
-    class Monitored(SimulatedRobot):  # what the loop's monitor saw after each step (record, then check)
-        def read(self):
-            if log.count:
-                residual, tip = log.monitored()
-                monitored.append(np.concatenate([residual, tip]))
-            return super().read()
+    def record_and_watch(*args):
+        record(*args)
+        monitored.append(log.monitored()[0].copy())
 
-    run_loop(controller, Monitored(simulation), steps, log, progress=False)
-    arrays = log.arrays()
-    arrays["monitored"] = np.array(monitored)
-    return log, arrays
+    log.record = record_and_watch
+    run_loop(controller, io, STEPS + 1, log, progress=False)  # the witness sees steps 0 … STEPS − 1
+    return log.arrays(), io, monitored
 
 
-@pytest.mark.parametrize(("name", "factory", "snapshots"), [
-    ("numpy closed form", ClosedForm, False),
-    ("compiled closed form", lambda: CompiledClosedForm(jit=False), True),
-    ("compiled QP", lambda: make_backend("qp-compiled-daqp", robot=SCENARIO.robot()), True),
-    ("observer, measured state", lambda: ObservedBackend(CompiledClosedForm(jit=False), estimate_state=False), True),
-    ("observer, predicted state", lambda: ObservedBackend(CompiledClosedForm(jit=False), delay_steps=1), False),
-    ("problem object changes", lambda: SwitchingProblem(switch=SNAPSHOT_CHUNK // 2), False),
+@pytest.mark.parametrize(("name", "factory"), [
+    ("numpy closed form", ClosedForm),
+    ("compiled closed form", lambda: CompiledClosedForm(jit=False)),
+    ("compiled QP", lambda: make_backend("qp-compiled-daqp", robot=SCENARIO.robot())),
+    ("observer, predicted state", lambda: ObservedBackend(CompiledClosedForm(jit=False), delay_steps=1)),
+    ("problem object changes", lambda: SwitchingProblem(switch=CHUNK // 2)),
 ])
-def test_snapshot_log_holds_the_copied_numbers(name, factory, snapshots):
-    """Bit for bit the same arrays (timing aside) as a log that copies each quantity each step,
-    and the same monitored values."""
-    log, fast = _run(factory(), snapshot=True)
-    _, copied = _run(factory(), snapshot=False)
-    assert (log._plan.snapshot is not None) == snapshots, name  # the path this case is about
-    assert fast.keys() == copied.keys()
-    for key in fast.keys() - {"compute_time"}:
-        np.testing.assert_array_equal(fast[key], copied[key], err_msg=f"{name}: {key}")
-    # seen after steps 0 … STEPS − 2: that step's RCM residual and tip position (one tool here)
-    np.testing.assert_array_equal(fast["monitored"], np.hstack([fast["rcm_residual"][:-1], fast["p_tip"][:-1]]))
-    assert np.all(np.isfinite(fast["error:tip"])) and np.all(np.isfinite(fast["constraint_acc_error"]))
+def test_log_holds_each_step_s_problem(name, factory, tmp_path):
+    """In memory and streamed: bit for bit the witness's copies, and the monitor's residual."""
+    memory, io, monitored = _run(factory())
+    streamed, _, _ = _run(factory(), tmp_path / "log.h5")
+    assert memory.keys() == streamed.keys()
+    for key in memory.keys() - {"compute_time"}:
+        np.testing.assert_array_equal(memory[key], streamed[key], err_msg=f"{name}: {key}")
+    for key in io.seen[0]:
+        expected = np.array([row[key] for row in io.seen])
+        np.testing.assert_array_equal(memory[key][:STEPS], expected, err_msg=f"{name}: {key}")
+    np.testing.assert_array_equal(memory["tau"], np.array(io.commands), err_msg=name)
+    np.testing.assert_array_equal(np.array(monitored), memory["error:rcm"], err_msg=name)
+    np.testing.assert_array_equal(memory["rcm_residual"], memory["error:rcm"])
+    assert np.all(np.isfinite(memory["constraint_acc_error"])) and np.all(np.isfinite(memory["p_tip"]))
 
 
-def test_attributes_are_complete_after_the_loop():
-    """run_loop flushes the snapshots: the attributes read after it (not only arrays()) hold every step."""
+def test_blocks_of_a_file_are_the_whole_log(tmp_path):
     controller, simulation = SCENARIO.build(CompiledClosedForm(jit=False))
-    log = RunLog(300, controller.robot.n, controller.problem_size_rcm())
-    run_loop(controller, SimulatedRobot(simulation), 300, log, progress=False)
-    assert not np.any(np.isnan(log.rcm_residual)) and not np.any(log.p_tip == 0.0)
-    np.testing.assert_array_equal(log.task_errors["tip"], log.arrays()["error:tip"])
+    log = RunLog(path=tmp_path / "log.h5")
+    run_loop(controller, SimulatedRobot(simulation), 2 * CHUNK + 10, log, progress=False)
+    whole = read_log(tmp_path / "log.h5")
+    blocks = list(iter_blocks(tmp_path / "log.h5", size=CHUNK // 3))
+    assert len(blocks) == -(-(2 * CHUNK + 10) // (CHUNK // 3))
+    np.testing.assert_array_equal(np.vstack([b["tau"] for b in blocks]), whole["tau"])
+    one = run_metrics(whole, SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
+    many = run_metrics(iter(blocks), SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
+    for key in ("tip_error_max_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s", "max_joint_velocity_ratio",
+                "steps", "status_counts", "control_step_median_us"):
+        assert many[key] == one[key], key
+    for key in ("tip_error_mean_abs_m", "torque_mean_abs_nm", "torque_rate_mean_abs_nm_s"):
+        np.testing.assert_allclose(many[key], one[key], rtol=1e-12, err_msg=key)
+
+
+def test_a_stack_without_an_rcm_task_runs_through_loop_log_and_metrics(tmp_path):
+    """Tip tracking and posture only: no RCM residual anywhere, the tip error is logged by name."""
+    scenario = SpiralScenario(duration=1.0)
+    robot = scenario.robot()
+    stack = TaskStack([TipTracking(scenario.reference(robot), kp=1000.0, kd=2.0 * np.sqrt(1000.0)),
+                       posture(robot, scenario.q0, 5.0, scenario.dt)])
+    controller = Controller(robot, stack, ClosedForm())
+    controller.reset(scenario.q0)
+    simulation = Simulation(robot, scenario.trocar(robot), dt=scenario.dt)  # a trocar drawn, no tissue
+    simulation.reset(scenario.q0)
+    log = RunLog(path=tmp_path / "log.h5")
+    run_loop(controller, SimulatedRobot(simulation), 500, log, progress=False)
+    arrays = log.arrays()
+    assert "rcm_residual" not in arrays and "trocar" not in arrays and str(arrays["tip_task"]) == "tip"
+    metrics = run_metrics(arrays, scenario.dt, 1.0, "closed-form", 0.5, robot.limits)
+    assert metrics["rcm_residual_max_abs_m"] is None and metrics["steps"] == 500
+    assert 0 < metrics["tip_error_max_abs_m"] < 1e-3
+    names = {p.name for p in plot_run(arrays, tmp_path)}
+    assert names == {"tip_error.png", "torques.png", "overview.png"}
 
 
 def test_worst_residual_is_the_largest_norm():

@@ -179,14 +179,14 @@ class TaskSpaceMonitor:
                 raise InvalidInputError(f"TaskSpaceMonitor: tip_lower {self.tip_lower} must be below tip_upper "
                                         f"{self.tip_upper} on every axis")
 
-    def check(self, rcm_residual: np.ndarray, tip: np.ndarray) -> str | None:
-        """Reason to stop for this RCM residual [m] and tip position [m], else None."""
-        if self.rcm_threshold is not None:
+    def check(self, rcm_residual: np.ndarray | None, tip: np.ndarray | None) -> str | None:
+        """Reason to stop for this RCM residual [m] and tip position [m] (None: not known), else None."""
+        if self.rcm_threshold is not None and rcm_residual is not None:
             norm = math.hypot(*rcm_residual.tolist())
             if not norm <= self.rcm_threshold:  # also stops on NaN
                 return (f"RCM residual {norm * 1e3:.2f} mm above the monitor threshold "
                         f"{self.rcm_threshold * 1e3:.2f} mm")
-        if self.tip_lower is not None:
+        if self.tip_lower is not None and tip is not None:
             if not (np.all(tip >= self.tip_lower) and np.all(tip <= self.tip_upper)):
                 return (f"tool tip at {np.round(tip, 4).tolist()} m outside the monitor box "
                         f"[{list(self.tip_lower)}, {list(self.tip_upper)}] m")
