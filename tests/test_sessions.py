@@ -1,0 +1,144 @@
+"""Long sessions: every stop signal is a clean stop, a kill -9 leaves a readable log up to the last
+chunk, memory does not grow with the duration, and an open-ended session holds its last reference."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.cli.main import main
+from rcmqp.runtime.logfile import CHUNK, open_log, read_log
+from rcmqp.runtime.loop import Interrupted, SimulatedRobot, run_session
+from rcmqp.runtime.safety import SafetyLayer
+from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _dry_run(out: Path, *options: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    code = "import sys; from rcmqp.cli.main import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.Popen([sys.executable, "-c", code, "robot", "--dry-run", "--backend", "compiled", "--out",
+                             str(out), "--no-progress", *options], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_rows(process: subprocess.Popen, path: Path, rows: int, timeout: float = 120.0) -> int:
+    """Wait until the streamed log at ``path`` holds at least ``rows`` steps; returns how many."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        assert process.poll() is None, process.communicate()
+        if path.exists():
+            try:
+                with open_log(path) as file:
+                    if len(file["rows"]) >= rows:
+                        return len(file["rows"])
+            except OSError:  # created but not yet in SWMR mode
+                pass
+        time.sleep(0.2)
+    raise AssertionError(f"{path} did not reach {rows} rows")
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+def test_each_stop_signal_ends_the_session_cleanly(signum, tmp_path):
+    """Exit status 128 + signal, the stop reason in metrics.json and in the log, the log closed."""
+    process = _dry_run(tmp_path, "--duration", "0")
+    _wait_for_rows(process, tmp_path / "log.h5", CHUNK)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 128 + signum, err
+    name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["stop_reason"] == metrics["safety"]["stop_reason"] == f"interrupted ({name})"
+    with h5py.File(tmp_path / "log.h5", "r") as file:  # opens without SWMR: it was closed
+        assert file["stop_reason"][0].decode() == f"interrupted ({name})"
+        assert len(file["rows"]) == metrics["steps"] >= CHUNK
+
+
+def test_sigterm_ramps_the_command_to_zero():
+    """In process: a SIGTERM at step 600 (the command well away from zero) is followed by commands
+    that fall to exactly zero at the torque-rate limit, then the stop propagates."""
+    scenario = SpiralScenario(duration=2.0)
+    controller, simulation = scenario.build(CompiledClosedForm(jit=False))
+    written = []
+
+    class Signalling(SimulatedRobot):
+        def write(self, command):
+            written.append(np.array(command))
+            super().write(command)
+            if len(written) == 600:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=0.1)
+    with pytest.raises(Interrupted):
+        run_session(controller, Signalling(simulation), scenario.steps, safety, progress=False)
+    assert safety.stop_reason == "interrupted (SIGTERM)" and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    ramp = np.array(written[599:])
+    assert np.abs(ramp[0]).max() > 1.0 and len(ramp) > 2
+    assert np.all(ramp[-1] == 0.0)
+    assert np.all(np.abs(np.diff(ramp, axis=0)) <= safety.tau_rate_max * scenario.dt + 1e-12)
+
+
+def test_kill_9_leaves_the_log_up_to_the_last_chunk(tmp_path):
+    """SIGKILL mid-session: the log opens with whole chunks of finite steps, and ``rcmqp report``
+    recomputes the metrics and plots from it."""
+    process = _dry_run(tmp_path, "--duration", "0", "--no-pace")
+    _wait_for_rows(process, tmp_path / "log.h5", 5 * CHUNK)
+    process.kill()
+    process.communicate(timeout=30)
+    assert process.returncode == -signal.SIGKILL
+    arrays = read_log(tmp_path / "log.h5")
+    steps = len(arrays["t"])
+    assert steps >= 5 * CHUNK and steps % CHUNK == 0
+    assert np.all(np.isfinite(arrays["tau"])) and np.all(np.diff(arrays["t"]) >= 0)
+    assert main(["report", str(tmp_path)]) == 0
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["steps"] == steps and metrics["stop_reason"] is None
+    assert metrics["rcm_residual_max_abs_m"] < 1e-3
+    assert (tmp_path / "report" / "overview.png").stat().st_size > 0
+
+
+def _peak_rss_mb(out: Path, duration: float) -> float:
+    code = ("import resource, sys; from rcmqp.cli.main import main; rc = main(sys.argv[1:]); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+    done = subprocess.run([sys.executable, "-c", code, "robot", "--dry-run", "--no-pace", "--backend", "compiled",
+                           "--duration", str(duration), "--out", str(out), "--no-progress"],
+                          env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    return int(done.stdout.splitlines()[-1]) / 1024
+
+
+def test_memory_of_a_600_s_session_stays_near_a_30_s_one(tmp_path):
+    """Peak RSS of an unpaced 600 s dry run within 30 MB of a 30 s one (the log is streamed, the
+    metrics are computed over blocks of the file)."""
+    short = _peak_rss_mb(tmp_path / "short", 30.0)
+    long = _peak_rss_mb(tmp_path / "long", 600.0)
+    with h5py.File(tmp_path / "long" / "log.h5", "r") as file:
+        assert len(file["rows"]) == 600_500  # the whole session is on disk
+    assert long - short < 30.0, (short, long)
+
+
+def test_an_open_ended_session_holds_the_last_reference(tmp_path):
+    """``--duration 0``: beyond the trajectory (20 s) the tip reference is held; the tip error and
+    the RCM residual stay small and the joints come to rest."""
+    process = _dry_run(tmp_path, "--duration", "0", "--no-pace")
+    _wait_for_rows(process, tmp_path / "log.h5", 26 * CHUNK)
+    process.send_signal(signal.SIGTERM)
+    process.communicate(timeout=60)
+    assert process.returncode == 128 + signal.SIGTERM
+    arrays = read_log(tmp_path / "log.h5")
+    after = arrays["t"] > 22.0
+    assert after.sum() > 2 * CHUNK
+    assert np.abs(arrays["tip_error"][after]).max() < 1e-4
+    assert np.abs(arrays["rcm_residual"][after]).max() < 1e-4
+    assert np.abs(arrays["dq"][after][-CHUNK:]).max() < 1e-3
