@@ -41,8 +41,8 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
     io = SimulatedRobot(simulation)
     safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=0.0)
     safety.reset()
-    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
-    n, terms = controller.robot.n, controller.terms
+    log = RunLog(steps)
+    n = controller.robot.n
     command_sent = sent_command_hook(controller)
     times = np.zeros((steps, len(PARTS)))
     clock = time.perf_counter
@@ -56,7 +56,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         c2 = clock()
         command = controller.command_unchecked(q, dq, t)
         c3 = clock()
-        command = safety.filter(command, k, dt, terms.g)
+        command = safety.filter(command, k, dt, controller.problem.g)
         c4 = clock()
         io.write(command)
         c5 = clock()
@@ -101,7 +101,7 @@ def mj_variants(scenario: SpiralScenario, steps: int) -> dict[str, np.ndarray]:
 def whole_loop(scenario: SpiralScenario, backend: str) -> float:
     """Wall time [s] of run_loop over the scenario (as run_simulation measures it)."""
     controller, simulation = scenario.build(make_backend(backend, robot=scenario.robot()))
-    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
+    log = RunLog(scenario.steps)
     start = time.perf_counter()
     run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress=False)
     return time.perf_counter() - start

@@ -1,8 +1,10 @@
 """Report time and peak memory of unpaced dry runs by length: ``python benchmarks/session_length.py``.
 
 Runs ``rcmqp robot --dry-run --no-pace --backend compiled --duration D`` in a subprocess per D and
-prints the whole command's time, the loop's (``wall_time_s`` of metrics.json), the end-of-run time per
-step (whole − loop − a 1-step run's whole) and the peak RSS of the child.
+prints the whole command's time, the loop's (``wall_time_s`` of metrics.json) and per step, the
+end-of-run time per step (whole − loop − a 1-step run's whole) and the peak RSS of the child.
+``--paced D``: instead, paced dry runs of D s with the log streamed (``--out``) and without an output
+directory, alternated ``--repeat`` times, and their step period's p99 and max.
 """
 
 from __future__ import annotations
@@ -10,48 +12,65 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+CODE = ("import resource, sys; from rcmqp.cli.main import main; rc = main(sys.argv[1:]); "
+        "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")
+PERIOD = re.compile(r"step period \[µs\]: median ([\d.]+), p99 ([\d.]+), max ([\d.]+); "
+                    r"jitter \|period − median\| p99 ([\d.]+), max ([\d.]+)")
 
-def run(duration: float, root: str | None) -> dict:
-    """One dry run of ``duration`` [s]: whole [s], loop [s], peak RSS [MB]."""
+
+def run(duration: float, root: str | None, paced: bool = False, out: bool = True) -> dict:
+    """One dry run of ``duration`` [s]: whole [s], loop [s], steps, peak RSS [MB], period figures [µs]."""
     env = dict(os.environ)
     if root is not None:
         env["PYTHONPATH"] = root
-    with tempfile.TemporaryDirectory() as out:
-        code = ("import resource, sys; from rcmqp.cli.main import main; rc = main(sys.argv[1:]); "
-                "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); "
-                "sys.exit(rc)")
+    with tempfile.TemporaryDirectory() as folder:
+        options = ([] if paced else ["--no-pace"]) + (["--out", folder] if out else [])
         start = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", code, "robot", "--dry-run", "--no-pace", "--backend", "compiled",
-                               "--duration", str(duration), "--out", out, "--no-progress"],
-                              env=env, capture_output=True, text=True)
+        done = subprocess.run([sys.executable, "-c", CODE, "robot", "--dry-run", "--backend", "compiled", "--duration",
+                               str(duration), "--no-progress", *options], env=env, capture_output=True, text=True,
+                              cwd=folder)  # not the caller's folder: its rcmqp would come first on sys.path
         whole = time.perf_counter() - start
         if done.returncode != 0:
             raise RuntimeError(f"dry run of {duration} s failed ({done.returncode}): {done.stderr[-2000:]}")
         rss = next(int(line.split()[1]) for line in done.stderr.splitlines() if line.startswith("maxrss_kb"))
-        metrics = json.loads((Path(out) / "metrics.json").read_text())
-    return {"whole_s": whole, "loop_s": metrics["wall_time_s"], "steps": metrics["steps"], "rss_mb": rss / 1024}
+        metrics = json.loads((Path(folder) / "metrics.json").read_text()) if out else {}
+    period = [float(x) for x in PERIOD.search(done.stdout).groups()]
+    return {"whole_s": whole, "loop_s": metrics.get("wall_time_s"), "steps": metrics.get("steps"),
+            "rss_mb": rss / 1024, "period_us": period}
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("durations", nargs="*", type=float, default=[10.0, 60.0, 600.0])
     parser.add_argument("--root", default=None, help="PYTHONPATH of the rcmqp to time (default: the installed one)")
+    parser.add_argument("--paced", type=float, default=None, help="compare paced runs of this length [s] instead")
+    parser.add_argument("--repeat", type=int, default=2)
     args = parser.parse_args()
+    if args.paced is not None:
+        print("| log | period median [µs] | p99 [µs] | max [µs] | jitter p99 [µs] | jitter max [µs] |")
+        print("|---|---|---|---|---|---|")
+        for _ in range(args.repeat):
+            for out in (True, False):
+                p = run(args.paced, args.root, paced=True, out=out)["period_us"]
+                print(f"| {'streamed (--out)' if out else 'no --out'} | " + " | ".join(f"{x:.1f}" for x in p) + " |",
+                      flush=True)
+        return
     base = run(0.001, args.root)
     print(f"start-up (1-step run): {base['whole_s']:.2f} s, {base['rss_mb']:.0f} MB peak RSS")
-    print("| session [s] | whole command [s] | loop [s] | end of run [µs/step] | peak RSS [MB] |")
-    print("|---|---|---|---|---|")
+    print("| session [s] | whole command [s] | loop [s] | loop [µs/step] | end of run [µs/step] | peak RSS [MB] |")
+    print("|---|---|---|---|---|---|")
     for duration in args.durations:
         r = run(duration, args.root)
         after = r["whole_s"] - r["loop_s"] - base["whole_s"]
-        print(f"| {duration:g} | {r['whole_s']:.1f} | {r['loop_s']:.1f} | {after / r['steps'] * 1e6:.1f} | "
-              f"{r['rss_mb']:.0f} |", flush=True)
+        print(f"| {duration:g} | {r['whole_s']:.1f} | {r['loop_s']:.1f} | {r['loop_s'] / r['steps'] * 1e6:.1f} | "
+              f"{after / r['steps'] * 1e6:.1f} | {r['rss_mb']:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -60,15 +60,12 @@ def stop_signals() -> Iterator[None]:
 
 
 PROGRESS_CHUNK = 100
-"""The progress bar is advanced every this many steps (a tqdm update costs about a microsecond)."""
+"""The progress bar is advanced every this many steps."""
 
 
 class RobotIO(Protocol):
-    """State in, torque out. ``dt`` is the control period [s].
-
-    Optional: ``finish()`` ends the motion after the last (zero) command — a robot adapter has it;
-    when present, :func:`run_loop` also ramps the command down to zero at the end of a normal run.
-    """
+    """State in, torque out, period ``dt`` [s]; an optional ``finish()`` ends the motion (then a normal
+    run also ends with a ramp to zero)."""
 
     dt: float
 
@@ -85,8 +82,7 @@ class SimulatedRobot:
     def __init__(self, simulation: Simulation) -> None:
         self.simulation = simulation
         self.dt = simulation.dt
-        # unless a subclass extends them, read and write are the simulation's own methods (one
-        # Python call less each at 1 kHz)
+        # unless a subclass extends them, read and write are the simulation's own methods
         if type(self).read is SimulatedRobot.read:
             self.read = simulation.state
         if type(self).write is SimulatedRobot.write:
@@ -100,16 +96,8 @@ class SimulatedRobot:
 
 
 class PacedRobot:
-    """Any :class:`RobotIO` paced to the wall clock: :meth:`read` waits for the next period.
-
-    This is what ``readOnce`` does on the FR3 (it blocks until the next 1 kHz state arrives), so a
-    dry run against the simulation measures the loop's step-time jitter as on the robot, while the
-    simulated physics (one step per write) stays exactly that of the unpaced simulation.
-
-    spin [s]: the last part of each wait is busy-waited instead of slept (Linux adds ~50 µs of
-    timer slack to every sleep). A period that is missed entirely is counted in ``missed`` and the
-    schedule restarts from now, as the robot would drop that cycle.
-    """
+    """Any :class:`RobotIO` paced to the wall clock as ``readOnce`` is on the FR3; the last ``spin`` [s]
+    of each wait is busy-waited, a period missed entirely is counted in ``missed`` (docs/robot.md)."""
 
     def __init__(self, io: RobotIO, spin: float = 1e-4) -> None:
         self.io = io
@@ -146,10 +134,8 @@ class PacedRobot:
 
 
 def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) -> str | None:
-    """Bring the command to zero at the rate limit (one read before each write, as the robot
-    needs; ``state_pending``: a state was read but not yet answered, so the first write needs no
-    read), then ``finish`` the io if it can. Returns a note if that failed (the robot may have
-    stopped already)."""
+    """Ramp the command to zero (a read before each write but the first if ``state_pending``), then
+    ``finish`` the io; returns a note if that failed."""
     note = None
     try:
         for i, command in enumerate(safety.stop_sequence(io.dt)):
@@ -169,8 +155,7 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
 
 
 def simulation_safety(controller: Controller) -> SafetyLayer:
-    """The safety layer of a simulated run: the controller robot's torque and torque-rate limits,
-    ramp-in :data:`SIMULATION_RAMP_TIME`."""
+    """The safety layer of a simulated run: the robot's torque and rate limits, no ramp-in."""
     return SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
 
 
@@ -286,9 +271,7 @@ def run_loop(
 
 def run_loop_until_stopped(controller: Controller, io: RobotIO, steps: int, log: RunLog, progress: bool = True,
                            safety: SafetyLayer | None = None) -> SafetyStop | None:
-    """:func:`run_loop` that returns a :class:`SafetyStop` instead of raising it (None: the run
-    completed); the stop's reason and step are in ``log`` too. For simulations that write their
-    results whether or not they stopped."""
+    """:func:`run_loop` that returns its :class:`SafetyStop` instead of raising it (None: completed)."""
     try:
         run_loop(controller, io, steps, log, progress, safety)
     except SafetyStop as stop:
@@ -344,7 +327,8 @@ def run_session(
     try:
         with stop_signals():
             run_loop(controller, io, steps, log, progress, safety, npz)
-        return (log.arrays() if short else {}), metrics()
+        arrays = {} if not short else dict(np.load(npz)) if npz is not None else log.arrays()
+        return arrays, metrics()
     except BaseException:
         metrics()
         raise

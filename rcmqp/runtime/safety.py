@@ -1,37 +1,5 @@
-"""The safety layer between a controller and a robot, applied to every command (also in simulation).
-
-Every command passes, in this order:
-
-1. **finite guard** — a NaN/inf command (or state) stops the loop: :class:`SafetyStop` is raised
-   after the loop has brought the command back to zero (see :meth:`SafetyLayer.stop_sequence`).
-   Zero torque *without gravity* is the safe command of a Franka arm: the robot keeps compensating
-   gravity itself, so the arm holds (it is not dropped).
-2. **ramp-in** — the command is scaled by a smooth factor s(t) = ½(1 − cos(π t / T)) that goes from
-   0 at the first step to 1 after ``ramp_time`` T [s] (C¹: no jump in torque rate at either end), so a
-   run starts from zero torque whatever the controller asks for first. ``ramp_time = 0`` disables it.
-3. **torque bounds** — the full joint torque, command + gravity g [N m] (the robot adds g itself),
-   stays within ±``tau_max``: the command is clipped to [−tau_max − g, tau_max − g]. g is the robot's
-   own model value when the io reports it (``io.gravity``, pylibfranka's ``Model.gravity``), else the
-   controller model's.
-4. **torque-rate limit** — |τ_k − τ_{k−1}| ≤ ``tau_rate_max`` · dt per joint [N m/s · s] on the
-   command; the previous command of the first step is zero. Applied last, so it always holds; the
-   bounds then hold too as long as g drifts by less than tau_rate_max · dt per step (always on the
-   FR3: ~0.05 N m per ms against 1 N m per ms), since the result lies between the previous
-   (bounded) command and the bounded target.
-
-5. **task-space monitor** — after each step the RCM residual (the trocar's distance from the
-   shaft line) and, optionally, the tool-tip position are checked by a :class:`TaskSpaceMonitor`:
-   a residual above ``rcm_threshold`` (default :data:`DEFAULT_RCM_THRESHOLD`, 5 mm) or a tip
-   outside the box [``tip_lower``, ``tip_upper``] stops the loop the way a non-finite command
-   does (ramp to zero, reason and step recorded). The joint-torque checks above cannot see a
-   controller that leaves the trocar with moderate torques; this one does.
-
-The layer also holds the **watchdog**: it counts control steps whose Python-side work (everything
-between the return of ``read`` and the call of the next ``read``, except the time spent in
-``write``) exceeds ``step_budget`` [s] (1 ms, the FR3 control period), and records per-step timing
-for a jitter report. A step exceeding its budget is counted, not stopped: libfranka itself stops the
-robot when too many commands miss their cycle.
-"""
+"""The safety layer between a controller and a robot, applied to every command (also in simulation):
+finite guard, ramp-in, torque bounds, torque-rate limit, task-space monitor, watchdog (docs/robot.md)."""
 
 from __future__ import annotations
 
@@ -52,18 +20,12 @@ DEFAULT_STEP_BUDGET = 1e-3
 """Default compute budget of one control step [s] (the FR3 control period)."""
 
 DEFAULT_RCM_THRESHOLD = 5e-3
-"""Default stop threshold of the RCM residual [m]: 5 mm of lateral offset between the trocar and
-the shaft line. The controllers hold it below 0.1 mm in every Table I case; the tissue of a port
-tolerates a few millimetres; beyond that the tool tears it or leaves it. A start with the trocar up
-to 5 mm off the shaft (``--trocar-offset``) stays just inside."""
+"""Default stop threshold of the RCM residual [m] (5 mm; see docs/robot.md)."""
 
 
 class SafetyStop(RcmqpError):
-    """The safety layer stopped the loop; ``reason`` says why and ``step`` when (0-based).
-
-    The robot was left with a zero command (torque without gravity), i.e. holding under its own
-    gravity compensation. ``log_path`` is where the log collected so far was written (or None).
-    """
+    """The safety layer stopped the loop (the command ramped to zero): ``reason``, ``step`` (0-based)
+    and ``log_path``, where the log so far was written (or None)."""
 
     def __init__(self, reason: str, step: int, log_path=None) -> None:
         self.reason = reason
@@ -157,9 +119,8 @@ def _all_finite(x: np.ndarray) -> bool:
 
 @dataclass(frozen=True)
 class TaskSpaceMonitor:
-    """Stop conditions in task space: RCM residual norm above ``rcm_threshold`` [m] (None: not
-    checked), tool-tip position [m] outside the world-frame box from ``tip_lower`` to ``tip_upper``
-    (None: not checked)."""
+    """Stop when the RCM residual norm exceeds ``rcm_threshold`` [m] or the tool tip [m] leaves the
+    world box ``tip_lower``…``tip_upper`` (None: not checked)."""
 
     rcm_threshold: float | None = DEFAULT_RCM_THRESHOLD
     tip_lower: tuple[float, float, float] | None = None
@@ -200,14 +161,8 @@ class TaskSpaceMonitor:
 
 
 class SafetyLayer:
-    """Ramp-in, torque-rate limit, torque bounds, finite guard and watchdog (see module doc).
-
-    tau_max [N m] and tau_rate_max [N m/s]: per-joint arrays (default: the FR3's);
-    ramp_time [s]: smooth 0 → 1 scale of the command at the start (0: off);
-    step_budget [s]: watchdog budget of one step's Python-side work; monitor: the task-space stop
-    conditions (default :class:`TaskSpaceMonitor` with the 5 mm RCM threshold; None: off).
-    Call :meth:`reset` before a run (``run_loop`` does).
-    """
+    """Per-joint tau_max [N m] and tau_rate_max [N m/s] (default the FR3's), ramp_time [s] (0: off),
+    step_budget [s] of the watchdog and the task-space ``monitor`` (None: off); :meth:`reset` before a run."""
 
     def __init__(
         self,
@@ -287,12 +242,8 @@ class SafetyLayer:
         return None
 
     def filter(self, command: np.ndarray, k: int, dt: float, gravity: np.ndarray | None = None) -> np.ndarray:
-        """The safe version of ``command`` [N m, without gravity] at step ``k`` with period ``dt`` [s].
-
-        gravity [N m]: the gravity torque the robot adds (None: zero). Raises :class:`SafetyStop`
-        (without sending anything) if the command is not finite or has the wrong shape; the loop
-        then runs :meth:`stop_sequence`.
-        """
+        """The safe ``command`` [N m, without gravity] at step ``k``, period ``dt`` [s], with the robot adding
+        ``gravity`` [N m] (None: zero); raises :class:`SafetyStop` on a non-finite or mis-shaped one."""
         if type(command) is not np.ndarray or command.dtype is not _FLOAT:  # as float64 (itself if it is)
             command = np.asarray(command, dtype=float)
         shape = self._shape
@@ -340,12 +291,8 @@ class SafetyLayer:
         return limited
 
     def stop_sequence(self, dt: float) -> list[np.ndarray]:
-        """Commands that bring the last sent command to zero at the torque-rate limit.
-
-        The last element is exactly zero (hold under the robot's gravity compensation); the list
-        is just ``[zeros]`` if the last command already was (nearly) zero. The previous command
-        is updated as if they were all sent.
-        """
+        """Commands from the last sent one to exactly zero at the torque-rate limit (``[zeros]`` if it
+        was near zero); the previous command becomes zero."""
         step, previous = self.tau_rate_max * dt, self.previous
         count = max(1, int(np.ceil(np.max(np.abs(previous) / step))))
         commands = [previous * (1.0 - (i + 1) / count) for i in range(count)]
