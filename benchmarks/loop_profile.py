@@ -41,7 +41,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
     io = SimulatedRobot(simulation)
     safety = SafetyLayer.from_limits(controller.robot.limits, ramp_time=0.0)
     safety.reset()
-    log = RunLog(steps)
+    log = RunLog()
     n = controller.robot.n
     command_sent = sent_command_hook(controller)
     times = np.zeros((steps, len(PARTS)))
@@ -101,7 +101,7 @@ def mj_variants(scenario: SpiralScenario, steps: int) -> dict[str, np.ndarray]:
 def whole_loop(scenario: SpiralScenario, backend: str) -> float:
     """Wall time [s] of run_loop over the scenario (as run_simulation measures it)."""
     controller, simulation = scenario.build(make_backend(backend, robot=scenario.robot()))
-    log = RunLog(scenario.steps)
+    log = RunLog()
     start = time.perf_counter()
     run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress=False)
     return time.perf_counter() - start

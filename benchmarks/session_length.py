@@ -2,7 +2,8 @@
 
 Runs ``rcmqp robot --dry-run --no-pace --backend compiled --duration D`` in a subprocess per D and
 prints the whole command's time, the loop's (``wall_time_s`` of metrics.json) and per step, the
-end-of-run time per step (whole − loop − a 1-step run's whole) and the peak RSS of the child.
+end-of-run time per step (from the start line the command prints before its loop to its exit,
+minus the loop) and the peak RSS of the child.
 ``--paced D``: instead, paced dry runs of D s with the log streamed (``--out``) and without an output
 directory, alternated ``--repeat`` times, and their step period's p99 and max.
 """
@@ -33,17 +34,21 @@ def run(duration: float, root: str | None, paced: bool = False, out: bool = True
     with tempfile.TemporaryDirectory() as folder:
         options = ([] if paced else ["--no-pace"]) + (["--out", folder] if out else [])
         start = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", CODE, "robot", "--dry-run", "--backend", "compiled", "--duration",
-                               str(duration), "--no-progress", *options], env=env, capture_output=True, text=True,
-                              cwd=folder)  # not the caller's folder: its rcmqp would come first on sys.path
-        whole = time.perf_counter() - start
-        if done.returncode != 0:
-            raise RuntimeError(f"dry run of {duration} s failed ({done.returncode}): {done.stderr[-2000:]}")
-        rss = next(int(line.split()[1]) for line in done.stderr.splitlines() if line.startswith("maxrss_kb"))
+        child = subprocess.Popen([sys.executable, "-c", CODE, "robot", "--dry-run", "--backend", "compiled",
+                                  "--duration", str(duration), "--no-progress", *options], env=env, text=True,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 cwd=folder)  # not the caller's folder: its rcmqp would come first on sys.path
+        first = child.stdout.readline()  # "rcmqp robot: ...", printed just before the loop
+        started = time.perf_counter()
+        stdout, stderr = child.communicate()
+        end = time.perf_counter()
+        if child.returncode != 0:
+            raise RuntimeError(f"dry run of {duration} s failed ({child.returncode}): {stderr[-2000:]}")
+        rss = next(int(line.split()[1]) for line in stderr.splitlines() if line.startswith("maxrss_kb"))
         metrics = json.loads((Path(folder) / "metrics.json").read_text()) if out else {}
-    period = [float(x) for x in PERIOD.search(done.stdout).groups()]
-    return {"whole_s": whole, "loop_s": metrics.get("wall_time_s"), "steps": metrics.get("steps"),
-            "rss_mb": rss / 1024, "period_us": period}
+    period = [float(x) for x in PERIOD.search(first + stdout).groups()]
+    return {"whole_s": end - start, "after_start_s": end - started, "loop_s": metrics.get("wall_time_s"),
+            "steps": metrics.get("steps"), "rss_mb": rss / 1024, "period_us": period}
 
 
 def main() -> None:
@@ -62,13 +67,11 @@ def main() -> None:
                 print(f"| {'streamed (--out)' if out else 'no --out'} | " + " | ".join(f"{x:.1f}" for x in p) + " |",
                       flush=True)
         return
-    base = run(0.001, args.root)
-    print(f"start-up (1-step run): {base['whole_s']:.2f} s, {base['rss_mb']:.0f} MB peak RSS")
     print("| session [s] | whole command [s] | loop [s] | loop [µs/step] | end of run [µs/step] | peak RSS [MB] |")
     print("|---|---|---|---|---|---|")
     for duration in args.durations:
         r = run(duration, args.root)
-        after = r["whole_s"] - r["loop_s"] - base["whole_s"]
+        after = r["after_start_s"] - r["loop_s"]
         print(f"| {duration:g} | {r['whole_s']:.1f} | {r['loop_s']:.1f} | {r['loop_s'] / r['steps'] * 1e6:.1f} | "
               f"{after / r['steps'] * 1e6:.1f} | {r['rss_mb']:.0f} |", flush=True)
 

@@ -72,7 +72,7 @@ class Witness(SimulatedRobot):
 def _run(backend, path=None) -> tuple[dict, Witness, list]:
     controller, simulation = SCENARIO.build(backend)
     io = Witness(simulation, controller)
-    log = RunLog(STEPS, path=path)
+    log = RunLog(path=path)
     monitored = []
     record = log.record
 
@@ -150,3 +150,28 @@ def test_worst_residual_is_the_largest_norm():
     residuals = [np.array([1e-4, 0.0]), np.array([0.0, 8e-3]), np.array([-5e-3, 5e-3])]
     np.testing.assert_array_equal(worst_residual(residuals), [0.0, 8e-3])
     np.testing.assert_array_equal(worst_residual(residuals[:1]), residuals[0])
+
+
+def test_a_long_log_without_a_path_streams_to_a_temporary_file(monkeypatch):
+    """Beyond SPILL_CHUNKS chunks the rows go to disk (memory stays bounded), with the same numbers."""
+    import rcmqp.runtime.log as log_module
+
+    def run():
+        controller, simulation = SCENARIO.build(CompiledClosedForm(jit=False))
+        log = RunLog()
+        run_loop(controller, SimulatedRobot(simulation), 3 * CHUNK + 7, log, progress=False)
+        return log
+
+    kept = run()
+    monkeypatch.setattr(log_module, "SPILL_CHUNKS", 2)
+    spilled = run()
+    assert kept.path is None and spilled.path is not None and spilled.path.exists() and not spilled._chunks
+    a, b = kept.arrays(), spilled.arrays()
+    for key in a.keys() - {"compute_time"}:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    path = spilled.path
+    del spilled
+    import gc
+
+    gc.collect()
+    assert not path.exists()  # the temporary file goes with the log

@@ -40,10 +40,8 @@ def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray,
 
 
 def joint_limit_figures(log: dict[str, np.ndarray], q_min: np.ndarray, q_max: np.ndarray, dq_max: np.ndarray) -> dict:
-    """``max_joint_velocity_ratio``: the largest |q̇_i| / q̇_max,i over joints and steps (≤ 1 when
-    the velocity limits were held); ``max_joint_position_violation_rad``: the largest excursion of
-    q beyond q_min..q_max [rad] (0 when the position limits were held). From the logged
-    (measured) state."""
+    """From the logged state: the largest |q̇_i| / q̇_max,i (≤ 1 when held) and the largest excursion
+    of q beyond q_min..q_max [rad] (0 when held)."""
     q, dq = log["q"], log["dq"]
     if len(q) == 0:
         return {"max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
@@ -80,10 +78,9 @@ class _AbsStats:
 
 
 def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, limits=None) -> dict:
-    """Metrics of a logged run: ``log`` is a dict of arrays or an iterable of such blocks (in time
-    order, e.g. :func:`rcmqp.runtime.logfile.iter_blocks`); torques are the commands (without gravity),
-    the RCM residual its two lateral components (:func:`lateral_rcm`). With ``limits`` (a JointLimits)
-    also the limit figures of :func:`limit_violations` and :func:`joint_limit_figures`."""
+    """Metrics of a log (a dict of arrays, or blocks of one in time order as from
+    :func:`~rcmqp.runtime.logfile.iter_blocks`): commands without gravity, the lateral RCM residual;
+    with ``limits`` (a JointLimits) also the limit figures."""
     blocks = [log] if isinstance(log, dict) else log
     tau, rate, tip, rcm = _AbsStats(), _AbsStats(), _AbsStats(), _AbsStats()
     compute, statuses = TimingStats(), Counter()
@@ -174,6 +171,5 @@ def _nanmax(x: np.ndarray) -> float | None:
 
 
 def run_metrics(log, dt: float, wall_time: float, controller: str, alpha: float, limits) -> dict:
-    """:func:`summarize` with the limit figures against ``limits`` (a JointLimits): what every run
-    writes to metrics.json, in simulation, in the experiments and on the robot."""
+    """:func:`summarize` with the limit figures against ``limits``: every run's metrics.json."""
     return summarize(log, dt, wall_time, controller, alpha, limits)

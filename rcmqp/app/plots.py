@@ -135,10 +135,8 @@ def _save(fig, path: Path) -> Path:
 
 def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, slice], d_min: float | None = None,
                   title: str = "") -> list[Path]:
-    """One figure per arm (``<arm>.png``: its RCM residual, tip error and joint torques, from the
-    ``error:rcm_<arm>`` / ``error:tip_<arm>`` records and its joints' slice of ``tau``) and
-    ``shaft_distance.png`` (the simulated shaft-to-shaft distance ``sim_distance`` against
-    ``d_min``) when the log has it."""
+    """``<arm>.png`` per arm (``error:rcm_<arm>``, ``error:tip_<arm>``, its joints' torques) and, when
+    logged, ``shaft_distance.png`` (``sim_distance`` against ``d_min`` [m])."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t, written = log["t"], []

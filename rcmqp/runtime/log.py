@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,10 @@ import pinocchio as pin
 from rcmqp.runtime.logfile import CHUNK, LogFile, arrays_of, read_log
 from rcmqp.tasks.rcm import RCM
 from rcmqp.tasks.tip import TipTracking
+
+
+SPILL_CHUNKS = 60
+"""A log without a path keeps this many chunks (1 min at 1 kHz) in memory, then streams to a temporary file."""
 
 
 def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
@@ -39,18 +44,12 @@ def _layout(problem, n: int, simulated: bool) -> list[tuple[str, tuple[int, ...]
 
 
 class RunLog:
-    """Per step: every level's task errors, error rates and bound values (by task name), t [s], q [rad],
-    dq [rad/s], the command and gravity [N m], compute time [s] and backend status.
+    """Each step's level errors, error rates and bounds by task name, t, q, dq, command, gravity, compute
+    time and status, in 1000-step chunks: kept in memory, or streamed to ``path`` (HDF5; docs/robot.md).
+    Positional ``sizes`` (the former preallocation) are ignored; ``rcm``/``tip`` name the roles' tasks."""
 
-    Rows fill chunks of :data:`~rcmqp.runtime.logfile.CHUNK` steps; with ``path`` each full chunk is
-    appended to an HDF5 file by a background thread (memory: a few chunks), else kept in memory.
-    ``sizes`` are ignored (the layout comes from the first recorded problem). ``rcm``/``tip`` name
-    the tasks of the RCM residual and tip error (default: the stack's first RCM and tip tasks).
-    """
-
-    def __init__(self, steps: int | None = None, *sizes: int, path: str | Path | None = None,
-                 rcm: str | None = None, tip: str | None = None, attrs: dict | None = None) -> None:
-        self.steps = steps
+    def __init__(self, *sizes: int, path: str | Path | None = None, rcm: str | None = None, tip: str | None = None,
+                 attrs: dict | None = None) -> None:
         self.path = None if path is None else Path(path)
         self.roles = {"rcm": rcm, "tip": tip}
         self.attrs = dict(attrs or {})
@@ -83,6 +82,9 @@ class RunLog:
         self._rcm_tasks = [t for t in stack.row_tasks if isinstance(t, RCM)]
         self._robot = robot
         self._controller = controller
+        model = robot.model
+        self._tip_kinematics = (model, model.createData(), model.getFrameId(robot.tip_frame))
+        self._q_columns = self.column("q")
         meta = {"levels": self.levels, "roles": self.roles, "dt": getattr(io, "dt", None), "n": n,
                 "limits": {k: getattr(robot.limits, k).tolist() for k in ("tau_max", "tau_rate_max", "q_min",
                                                                           "q_max", "dq_max")},
@@ -168,14 +170,24 @@ class RunLog:
         residual = None if not views else views[0][i] if len(views) == 1 else worst_residual([v[i] for v in views])
         if not tip:
             return residual, None
-        q = self._rows[i, self.column("q")]
-        return residual, frame_positions(self._robot, q[None], [self._robot.tip_frame])[0][0]
+        model, data, frame = self._tip_kinematics
+        pin.forwardKinematics(model, data, self._rows[i, self._q_columns])
+        return residual, pin.updateFramePlacement(model, data, frame).translation.copy()
 
     def _flush_chunk(self) -> None:
         """Hand the current chunk to the file (or keep it) and start the next one."""
         if self._rows is None:
             return
         rows = self._rows[:max(0, min(CHUNK, self.count - self._start))]
+        if self._file is None and len(self._chunks) >= SPILL_CHUNKS:  # a long run: stream it from now on
+            fd, name = tempfile.mkstemp(suffix=".h5", prefix="rcmqp-log-")
+            os.close(fd)
+            self.path = Path(name)
+            weakref.finalize(self, self.path.unlink, missing_ok=True)
+            self._file = LogFile.create(self.path, self.layout, self.meta)
+            for chunk in self._chunks:
+                self._file.append(chunk, self.status_names)
+            self._chunks = []
         if self._file is not None:
             self._file.append(rows, self.status_names)
         else:

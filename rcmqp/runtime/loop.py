@@ -187,10 +187,9 @@ def run_loop(
     safety: SafetyLayer | None = None,
     log_path: str | Path | None = None,
 ) -> RunLog:
-    """Run ``steps`` control periods (None: until stopped), each checked by ``safety`` (default
-    :func:`simulation_safety`) and recorded in ``log`` (closed however the loop ends; with
-    ``log_path`` also saved there as .npz). A safety stop raises :class:`SafetyStop`, Ctrl-C or any
-    other exception propagates, both after ramping the command to zero (see docs/robot.md)."""
+    """Run ``steps`` periods (None: until stopped) through ``safety`` (default :func:`simulation_safety`)
+    into ``log`` (closed however it ends; also saved to ``log_path`` as .npz); a stop ramps the command
+    to zero, then :class:`SafetyStop` or the exception (Ctrl-C, …) is raised (docs/robot.md)."""
     if safety is None:
         safety = simulation_safety(controller)
     safety.reset()
@@ -293,10 +292,9 @@ def run_session(
     name: str = "robot",
     alpha: float = float("nan"),
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """One robot or dry run of ``steps`` (None: until stopped) after the ramp-in: :func:`run_loop`
-    with the log streamed to ``out``/log.h5, then metrics.json (also after a stop; see docs/robot.md).
-
-    Returns (log arrays — empty beyond :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
+    """A robot or dry run of ``steps`` (None: until stopped) after the ramp-in, the log streamed to
+    ``out``/log.h5, metrics.json written also after a stop; (log arrays — empty beyond
+    :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
     from rcmqp.app.metrics import run_metrics
     from rcmqp.runtime.logfile import iter_blocks
 
@@ -306,7 +304,7 @@ def run_session(
     scratch = tempfile.TemporaryDirectory() if out is None and not short else None
     out = Path(out) if out is not None else None
     where = out if out is not None else None if scratch is None else Path(scratch.name)
-    log = RunLog(steps, path=None if where is None else where / "log.h5", attrs={"name": name, "alpha": alpha})
+    log = RunLog(path=None if where is None else where / "log.h5", attrs={"name": name, "alpha": alpha})
     npz = out / "log.npz" if out is not None and short else None
 
     def metrics() -> dict:
