@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.logfile import CHUNK, LogFile, arrays_of, read_log
 from rcmqp.tasks.rcm import RCM
 from rcmqp.tasks.tip import TipTracking
-
 
 SPILL_CHUNKS = 60
 """A log without a path keeps this many chunks (1 min at 1 kHz) in memory, then streams to a temporary file."""
@@ -140,7 +140,8 @@ class RunLog:
         """Store step ``k``: the controller's last problem and backend status, the sent ``command``
         [N m] and ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
         if controller is not self._controller:
-            self._flush_chunk()
+            if self._controller is not None:
+                raise InvalidInputError("RunLog: one log records one controller; make a new log for another")
             self._bind(controller, controller.problem, io)
         i = k - self._start
         while i >= CHUNK:
