@@ -79,7 +79,8 @@ class RunLog:
         for role, kind in (("rcm", RCM), ("tip", TipTracking)):
             if self.roles[role] is None:
                 self.roles[role] = next((t.name for t in stack.row_tasks if isinstance(t, kind)), None)
-        self._rcm_tasks = [t for t in stack.row_tasks if isinstance(t, RCM)]
+        self._rcm_columns = [self._error_columns(t.name) for t in stack.row_tasks if isinstance(t, RCM)]
+        self._scalars = np.zeros(3)  # t, compute time, status code of the step
         self._robot = robot
         self._controller = controller
         model = robot.model
@@ -110,20 +111,15 @@ class RunLog:
 
     def _new_chunk(self) -> None:
         self._rows = np.full((CHUNK, self.width), np.nan)
-        self._scalars = np.zeros(3)
-        rcm_views = []
-        for task in self._rcm_tasks:
-            level, sl = self._where(task.name)
-            column = self.column(f"level_error:{level}")
-            rcm_views.append(self._rows[:, column.start + sl.start:column.start + sl.stop])
-        self._rcm_views = rcm_views
-        self._problem = None  # the sources are made again for the new scalars array
+        self._rcm_views = [self._rows[:, columns] for columns in self._rcm_columns]
 
-    def _where(self, task: str) -> tuple[int, slice]:
+    def _error_columns(self, task: str) -> slice:
+        """The columns of ``task``'s error in a row."""
         for i, level in enumerate(self.levels):
             if task in level["tasks"]:
                 a, b = level["slices"][level["tasks"].index(task)]
-                return i, slice(a, b)
+                start = self.column(f"level_error:{i}").start
+                return slice(start + a, start + b)
         raise KeyError(task)
 
     def column(self, name: str) -> slice:
