@@ -3,7 +3,7 @@
 Runs ``rcmqp robot --dry-run --no-pace --backend compiled --duration D`` in a subprocess per D and
 prints the whole command's time, the loop's (``wall_time_s`` of metrics.json) and per step, the
 end-of-run time per step (from the start line the command prints before its loop to its exit,
-minus the loop) and the peak RSS of the child.
+minus the loop) and the peak RSS of the child (plus its log writer's).
 ``--paced D``: instead, paced dry runs of D s with the log streamed (``--out``) and without an output
 directory, alternated ``--repeat`` times, and their step period's p99 and max.
 """
@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 CODE = ("import resource, sys; from rcmqp.cli.main import main; rc = main(sys.argv[1:]); "
-        "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")
+        "print('maxrss_kb', sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, "
+        "resource.RUSAGE_CHILDREN)), file=sys.stderr); sys.exit(rc)")  # with the log writer's
 PERIOD = re.compile(r"step period \[µs\]: median ([\d.]+), p99 ([\d.]+), max ([\d.]+); "
                     r"jitter \|period − median\| p99 ([\d.]+), max ([\d.]+)")
 

@@ -59,7 +59,7 @@ class RunLog:
         self.status_names: list[str] = [""]
         self._codes = {"": 0}
         self._chunks: list[np.ndarray] = []  # full chunks kept in memory (without a path)
-        self._file: LogFile | None = None
+        self._file = None if path is None else LogFile(self.path)
         self._controller = None
         self._problem = None
         self._rows: np.ndarray | None = None
@@ -90,8 +90,8 @@ class RunLog:
                 "limits": {k: getattr(robot.limits, k).tolist() for k in ("tau_max", "tau_rate_max", "q_min",
                                                                           "q_max", "dq_max")},
                 "backend": controller.backend.name, **self.attrs}
-        if self.path is not None and self._file is None:
-            self._file = LogFile.create(self.path, self.layout, meta)
+        if self._file is not None:
+            self._file.start(self.layout, meta)
         self.meta = meta
         self._new_chunk()
 
@@ -181,16 +181,18 @@ class RunLog:
             os.close(fd)
             self.path = Path(name)
             weakref.finalize(self, self.path.unlink, missing_ok=True)
-            self._file = LogFile.create(self.path, self.layout, self.meta)
+            self._file = LogFile(self.path)
+            self._file.start(self.layout, self.meta)
             for chunk in self._chunks:
                 self._file.append(chunk, self.status_names)
             self._chunks = []
+        self._start += CHUNK
         if self._file is not None:
-            self._file.append(rows, self.status_names)
+            self._file.append(rows, self.status_names)  # copied: the chunk is used again
+            self._rows.fill(np.nan)
         else:
             self._chunks.append(rows)
-        self._start += CHUNK
-        self._new_chunk()
+            self._new_chunk()
 
     def note_stop(self, reason: str, step: int) -> None:
         """Record why and at which (0-based) step the run stopped early."""
@@ -200,8 +202,8 @@ class RunLog:
     def close(self) -> None:
         """Write the last part chunk and the stop reason; close the file (waits for the writer)."""
         if self._file is not None:
-            rows = self._rows[:max(0, self.count - self._start)]
-            self._file.append(rows, self.status_names)
+            if self._rows is not None:
+                self._file.append(self._rows[:max(0, self.count - self._start)], self.status_names)
             self._file.close(self.stop_reason, self.stop_step)
             self._file = None
             self._rows = None

@@ -1,11 +1,14 @@
-"""The log on disk: HDF5 (SWMR), one row per step, appended a chunk at a time by a background thread."""
+"""The log on disk: HDF5 (SWMR), one row per step, appended a chunk at a time by a writer process."""
 
 from __future__ import annotations
 
 import json
-import queue
-import threading
+import select
+import signal
+import subprocess
+import sys
 from collections.abc import Iterator
+from multiprocessing import resource_tracker, shared_memory
 from pathlib import Path
 
 import h5py
@@ -13,6 +16,9 @@ import numpy as np
 
 CHUNK = 1000
 """Steps per chunk: the rows kept in memory before they are written (1 s at 1 kHz; what a crash can lose)."""
+
+SLOTS = 4
+"""Chunks the writer may be behind before :meth:`LogFile.append` waits for it."""
 
 READ_BLOCK = 32768
 """Rows read at once by :func:`iter_blocks` (a few MB)."""
@@ -22,64 +28,130 @@ _REASON = "S4096"
 
 
 class LogFile:
-    """Appends row chunks to ``path`` from a background thread; flushed after each chunk (SWMR: a
-    reader, or a crash, sees the file as of the last flush)."""
+    """Appends row chunks to an HDF5 file from a writer process (``python -m rcmqp.runtime.logfile``;
+    the loop's process never calls HDF5): each chunk is copied into one of :data:`SLOTS` shared-memory
+    buffers, written, then flushed (SWMR: a reader, or a crash, sees the file as of the last flush)."""
 
-    def __init__(self, file: h5py.File) -> None:
-        self.file = file
-        self.rows, self.names = file["rows"], file["status_names"]
-        self.queue: queue.Queue = queue.Queue()
-        self.error: BaseException | None = None
-        self.thread = threading.Thread(target=self._write, name="rcmqp-log-writer", daemon=True)
-        self.thread.start()
-
-    @classmethod
-    def create(cls, path: Path, layout: list[tuple[str, tuple[int, ...]]], meta: dict) -> LogFile:
+    def __init__(self, path: Path) -> None:
+        """Start the writer (before the loop: its start-up takes a few hundred ms)."""
         path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.process = subprocess.Popen([sys.executable, "-m", "rcmqp.runtime.logfile"], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, start_new_session=True)  # no terminal signals
+        self.memory: shared_memory.SharedMemory | None = None
+        self.free: list[int] = []
+        self.names = 0  # status names sent so far
+
+    def start(self, layout: list[tuple[str, tuple[int, ...]]], meta: dict) -> None:
+        """Have the file created with this row layout and metadata."""
         width = sum(int(np.prod(shape)) for _, shape in layout)
-        file = h5py.File(path, "w", libver="latest")
-        file.create_dataset("rows", (0, width), maxshape=(None, width), chunks=(CHUNK, width), dtype="f8")
-        file.create_dataset("status_names", (0,), maxshape=(None,), chunks=(64,), dtype=_NAME)
-        file.create_dataset("stop_reason", (0,), maxshape=(1,), dtype=_REASON)
-        file.create_dataset("stop_step", (0,), maxshape=(1,), dtype="i8")
-        file.attrs["layout"] = json.dumps([[name, list(shape)] for name, shape in layout])
-        file.attrs["meta"] = json.dumps(meta)
-        file.swmr_mode = True
-        return cls(file)
+        self.memory = shared_memory.SharedMemory(create=True, size=SLOTS * CHUNK * width * 8)
+        self.slots = np.ndarray((SLOTS, CHUNK, width), buffer=self.memory.buf)
+        self.free = list(range(SLOTS))
+        self._send({"path": str(self.path), "layout": layout, "meta": meta, "memory": self.memory.name})
+
+    def _send(self, message) -> None:
+        self.process.stdin.write(json.dumps(message).encode() + b"\n")
+        self.process.stdin.flush()
+
+    def _answer(self, line: bytes) -> None:
+        """A slot written (its number), ``ready``, ``closed`` or an error."""
+        text = line.decode().strip()
+        if text.isdigit():
+            self.free.append(int(text))
+        elif text not in ("ready", "closed"):
+            raise RuntimeError(f"log writer failed: {text or 'it ended'}")
 
     def append(self, rows: np.ndarray, status_names: list[str]) -> None:
-        """Queue ``rows`` (not to be changed afterwards) and the status names so far."""
-        if self.error is not None:
-            raise RuntimeError(f"log writer failed: {self.error}") from self.error
-        self.queue.put((rows, list(status_names)))
-
-    def _write(self) -> None:
-        while (item := self.queue.get()) is not None:
-            rows, names = item
-            try:
-                start = len(self.rows)
-                self.rows.resize(start + len(rows), axis=0)
-                self.rows[start:] = rows
-                known = len(self.names)
-                if len(names) > known:
-                    self.names.resize(len(names), axis=0)
-                    self.names[known:] = [n.encode()[:256] for n in names[known:]]
-                self.file.flush()
-            except BaseException as err:  # reported at the next append or at close
-                self.error = err
+        """Hand ``rows`` (copied) and the status names not sent yet to the writer."""
+        out = self.process.stdout
+        while select.select([out], [], [], 0)[0]:
+            self._answer(out.readline())
+        while not self.free:  # the writer is SLOTS chunks behind: wait (memory stays bounded)
+            self._answer(out.readline())
+        slot = self.free.pop()
+        self.slots[slot, :len(rows)] = rows
+        self._send([slot, len(rows), status_names[self.names:]])
+        self.names = len(status_names)
 
     def close(self, stop_reason: str | None, stop_step: int | None) -> None:
-        """Wait for the queued chunks, write the stop reason, close the file."""
-        self.queue.put(None)
-        self.thread.join()
-        if stop_reason is not None:
-            self.file["stop_reason"].resize(1, axis=0)
-            self.file["stop_reason"][0] = stop_reason.encode()[:4096]
-            self.file["stop_step"].resize(1, axis=0)
-            self.file["stop_step"][0] = stop_step
-        self.file.close()
-        if self.error is not None:
-            raise RuntimeError(f"log writer failed: {self.error}") from self.error
+        """Wait for the chunks sent, write the stop reason, close the file."""
+        try:
+            if self.memory is not None:
+                self._send({"stop_reason": stop_reason, "stop_step": stop_step})
+                while (line := self.process.stdout.readline()).strip() != b"closed":
+                    self._answer(line)
+        finally:
+            self.process.stdin.close()
+            self.process.wait()
+            if self.memory is not None:
+                del self.slots
+                self.memory.close()
+                self.memory.unlink()
+
+
+def _write() -> None:
+    """The writer process: create the file, append each chunk announced on stdin and flush, answer
+    with the slot on stdout; at the close message (or the parent's end: end of stdin) close the file."""
+    for s in (signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
+    first = sys.stdin.buffer.readline()
+    if not first:  # closed before the first step
+        return
+    settings = json.loads(first)
+    layout = settings["layout"]
+    memory = shared_memory.SharedMemory(name=settings["memory"])
+    resource_tracker.unregister(memory._name, "shared_memory")  # the parent owns (and unlinks) it
+    width = sum(int(np.prod(shape)) for _, shape in layout)
+    slots = np.ndarray((SLOTS, CHUNK, width), buffer=memory.buf)
+    answer = sys.stdout.buffer
+    try:
+        file = h5py.File(settings["path"], "w", libver="latest")
+        rows = file.create_dataset("rows", (0, width), maxshape=(None, width), chunks=(CHUNK, width), dtype="f8")
+        names = file.create_dataset("status_names", (0,), maxshape=(None,), chunks=(64,), dtype=_NAME)
+        file.create_dataset("stop_reason", (0,), maxshape=(1,), dtype=_REASON)
+        file.create_dataset("stop_step", (0,), maxshape=(1,), dtype="i8")
+        file.attrs["layout"] = json.dumps(layout)
+        file.attrs["meta"] = json.dumps(settings["meta"])
+        file.swmr_mode = True
+    except Exception as err:
+        answer.write(f"{type(err).__name__}: {err}\n".encode())
+        answer.flush()
+        return
+    answer.write(b"ready\n")
+    answer.flush()
+    try:
+        for line in sys.stdin.buffer:  # ends with the parent
+            message = json.loads(line)
+            if isinstance(message, dict):  # the close
+                if message["stop_reason"] is not None:
+                    file["stop_reason"].resize(1, axis=0)
+                    file["stop_reason"][0] = message["stop_reason"].encode()[:4096]
+                    file["stop_step"].resize(1, axis=0)
+                    file["stop_step"][0] = message["stop_step"]
+                break
+            slot, count, new_names = message
+            start = len(rows)
+            rows.resize(start + count, axis=0)
+            rows[start:] = slots[slot, :count]
+            if new_names:
+                names.resize(len(names) + len(new_names), axis=0)
+                names[-len(new_names):] = [n.encode()[:256] for n in new_names]
+            file.flush()
+            answer.write(f"{slot}\n".encode())
+            answer.flush()
+        file.close()
+        answer.write(b"closed\n")
+    except Exception as err:
+        file.close()
+        answer.write(f"{type(err).__name__}: {err}\n".encode())
+    finally:
+        del slots
+        memory.close()
+    try:
+        answer.flush()
+    except BrokenPipeError:
+        pass
 
 
 def open_log(path: str | Path) -> h5py.File:
@@ -161,3 +233,7 @@ def arrays_of(rows: np.ndarray, layout: list[tuple[str, tuple[int, ...]]], meta:
         out["stop_reason"] = np.array(stop_reason)
         out["stop_step"] = np.array(stop_step)
     return out
+
+
+if __name__ == "__main__":
+    _write()
