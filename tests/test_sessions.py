@@ -110,8 +110,8 @@ def test_kill_9_leaves_the_log_up_to_the_last_chunk(tmp_path):
 
 def _peak_rss_mb(out: Path, duration: float) -> float:
     code = ("import resource, sys; from rcmqp.cli.main import main; rc = main(sys.argv[1:]); "
-            "print(sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))); "
-            "sys.exit(rc)")  # the command and its log writer
+            "print(sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, "
+            "resource.RUSAGE_CHILDREN))); sys.exit(rc)")  # the command and its log writer
     done = subprocess.run([sys.executable, "-c", code, "robot", "--dry-run", "--no-pace", "--backend", "compiled",
                            "--duration", str(duration), "--out", str(out), "--no-progress"],
                           env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=600)
