@@ -17,6 +17,10 @@ import numpy as np
 CHUNK = 1000
 """Steps per chunk: the rows kept in memory before they are written (1 s at 1 kHz; what a crash can lose)."""
 
+WRITER = ("import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)); os.nice(10); "
+          "from rcmqp.runtime.logfile import _write; _write()")
+"""The writer process: first below the loop's priority (under ``chrt -f``, before any import), then :func:`_write`."""
+
 SLOTS = 4
 """Chunks the writer may be behind before :meth:`LogFile.append` waits for it."""
 
@@ -28,16 +32,16 @@ _REASON = "S4096"
 
 
 class LogFile:
-    """Appends row chunks to an HDF5 file from a writer process (``python -m rcmqp.runtime.logfile``;
-    the loop's process never calls HDF5): each chunk is copied into one of :data:`SLOTS` shared-memory
+    """Appends row chunks to an HDF5 file from a writer process (:data:`WRITER`; the loop's process
+    never calls HDF5): each chunk is copied into one of :data:`SLOTS` shared-memory
     buffers, written, then flushed (SWMR: a reader, or a crash, sees the file as of the last flush)."""
 
     def __init__(self, path: Path) -> None:
         """Start the writer (before the loop: its start-up takes a few hundred ms)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self.process = subprocess.Popen([sys.executable, "-m", "rcmqp.runtime.logfile"], stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE, start_new_session=True)  # no terminal signals
+        self.process = subprocess.Popen([sys.executable, "-c", WRITER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        start_new_session=True)  # no terminal signals
         self.memory: shared_memory.SharedMemory | None = None
         self.free: list[int] = []
         self.names = 0  # status names sent so far
@@ -234,6 +238,3 @@ def arrays_of(rows: np.ndarray, layout: list[tuple[str, tuple[int, ...]]], meta:
         out["stop_step"] = np.array(stop_step)
     return out
 
-
-if __name__ == "__main__":
-    _write()

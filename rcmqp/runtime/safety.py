@@ -41,41 +41,44 @@ TIMING_BIN = 1e-7
 TIMING_BINS = 100_000
 """Bins of a timing histogram (10 ms; longer samples share the last bin, the maximum stays exact)."""
 
+_PER_BIN = 1.0 / TIMING_BIN
+
 
 class TimingStats:
-    """Median, p99 and maximum of timing samples [s] in fixed memory (a histogram of :data:`TIMING_BIN`)."""
+    """Median, p99 and maximum of timing samples [s] in fixed memory (a histogram of :data:`TIMING_BIN`),
+    updated per sample in constant time (no periodic flush that would stall the loop)."""
 
     def __init__(self) -> None:
-        self.counts = np.zeros(TIMING_BINS, dtype=np.int64)
-        self.sums = np.zeros(TIMING_BINS)
-        self.pending: list[float] = []
+        self.counts = [0] * TIMING_BINS
+        self.sums = [0.0] * TIMING_BINS
         self.low, self.high = math.inf, -math.inf
 
     def add(self, x: float) -> None:
-        self.pending.append(x)
-        if len(self.pending) >= 4096:
-            self.flush()
-
-    def flush(self) -> None:
-        if self.pending:
-            x, self.pending = np.asarray(self.pending), []
-            self.add_all(x)
+        i = int(x * _PER_BIN)
+        if i >= TIMING_BINS:
+            i = TIMING_BINS - 1
+        self.counts[i] += 1
+        self.sums[i] += x
+        if x > self.high:
+            self.high = x
+        if x < self.low:
+            self.low = x
 
     def add_all(self, x: np.ndarray) -> None:
         """Add the samples ``x`` [s] (NaN ones are left out)."""
         x = x[np.isfinite(x)]
         if not len(x):
             return
-        bins = np.minimum((x / TIMING_BIN).astype(np.int64).clip(0), TIMING_BINS - 1)
-        self.counts += np.bincount(bins, minlength=TIMING_BINS)
-        self.sums += np.bincount(bins, weights=x, minlength=TIMING_BINS)
+        bins = np.minimum((x * _PER_BIN).astype(np.int64).clip(0), TIMING_BINS - 1)
+        self.counts = (np.asarray(self.counts) + np.bincount(bins, minlength=TIMING_BINS)).tolist()
+        self.sums = (np.asarray(self.sums) + np.bincount(bins, weights=x, minlength=TIMING_BINS)).tolist()
         self.low, self.high = min(self.low, float(x.min())), max(self.high, float(x.max()))
 
     def _used(self) -> tuple[np.ndarray, np.ndarray]:
         """The non-empty bins' counts and sample means [s]."""
-        self.flush()
-        used = np.flatnonzero(self.counts)
-        return self.counts[used], self.sums[used] / self.counts[used]
+        counts = np.asarray(self.counts)
+        used = np.flatnonzero(counts)
+        return counts[used], np.asarray(self.sums)[used] / counts[used]
 
     def stats_us(self, of_distance_to_median: bool = False) -> dict[str, float | None]:
         """Median, p99 and max [µs]; of |x − median| with ``of_distance_to_median`` (the jitter)."""
