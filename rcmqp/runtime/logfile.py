@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import select
 import signal
-import subprocess
 import sys
 from collections.abc import Iterator
 from multiprocessing import resource_tracker, shared_memory
@@ -17,9 +17,8 @@ import numpy as np
 CHUNK = 1000
 """Steps per chunk: the rows kept in memory before they are written (1 s at 1 kHz; what a crash can lose)."""
 
-WRITER = ("import os; os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)); os.nice(10); "
-          "from rcmqp.runtime.logfile import _write; _write()")
-"""The writer process: first below the loop's priority (under ``chrt -f``, before any import), then :func:`_write`."""
+WRITER = "import os; os.nice(10); from rcmqp.runtime.logfile import _write; _write()"
+"""The writer process's program (started below the loop's priority, see :class:`LogFile`)."""
 
 SLOTS = 4
 """Chunks the writer may be behind before :meth:`LogFile.append` waits for it."""
@@ -40,8 +39,15 @@ class LogFile:
         """Start the writer (before the loop: its start-up takes a few hundred ms)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self.process = subprocess.Popen([sys.executable, "-c", WRITER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                        start_new_session=True)  # no terminal signals
+        to_child, self.to_writer = os.pipe()
+        self.from_writer, from_child = os.pipe()
+        pipes = [(os.POSIX_SPAWN_DUP2, to_child, 0), (os.POSIX_SPAWN_DUP2, from_child, 1)]
+        self.pid = os.posix_spawn(sys.executable, [sys.executable, "-c", WRITER], os.environ, file_actions=pipes,
+                                  setsid=True,  # no terminal signals
+                                  scheduler=(os.SCHED_OTHER, os.sched_param(0)))  # never at the loop's priority
+        os.close(to_child)
+        os.close(from_child)
+        self.stdin, self.stdout = os.fdopen(self.to_writer, "wb"), os.fdopen(self.from_writer, "rb")
         self.memory: shared_memory.SharedMemory | None = None
         self.free: list[int] = []
         self.names = 0  # status names sent so far
@@ -55,8 +61,8 @@ class LogFile:
         self._send({"path": str(self.path), "layout": layout, "meta": meta, "memory": self.memory.name})
 
     def _send(self, message) -> None:
-        self.process.stdin.write(json.dumps(message).encode() + b"\n")
-        self.process.stdin.flush()
+        self.stdin.write(json.dumps(message).encode() + b"\n")
+        self.stdin.flush()
 
     def _answer(self, line: bytes) -> None:
         """A slot written (its number), ``ready``, ``closed`` or an error."""
@@ -68,7 +74,7 @@ class LogFile:
 
     def append(self, rows: np.ndarray, status_names: list[str]) -> None:
         """Hand ``rows`` (copied) and the status names not sent yet to the writer."""
-        out = self.process.stdout
+        out = self.stdout
         while select.select([out], [], [], 0)[0]:
             self._answer(out.readline())
         while not self.free:  # the writer is SLOTS chunks behind: wait (memory stays bounded)
@@ -83,11 +89,12 @@ class LogFile:
         try:
             if self.memory is not None:
                 self._send({"stop_reason": stop_reason, "stop_step": stop_step})
-                while (line := self.process.stdout.readline()).strip() != b"closed":
+                while (line := self.stdout.readline()).strip() != b"closed":
                     self._answer(line)
         finally:
-            self.process.stdin.close()
-            self.process.wait()
+            self.stdin.close()
+            self.stdout.close()
+            os.waitpid(self.pid, 0)
             if self.memory is not None:
                 del self.slots
                 self.memory.close()
