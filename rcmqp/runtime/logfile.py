@@ -17,8 +17,6 @@ import numpy as np
 CHUNK = 1000
 """Steps per chunk: the rows kept in memory before they are written (1 s at 1 kHz; what a crash can lose)."""
 
-WRITER = "import os; os.nice(10); from rcmqp.runtime.logfile import _write; _write()"
-"""The writer process's program (started below the loop's priority, see :class:`LogFile`)."""
 
 SLOTS = 4
 """Chunks the writer may be behind before :meth:`LogFile.append` waits for it."""
@@ -31,8 +29,8 @@ _REASON = "S4096"
 
 
 class LogFile:
-    """Appends row chunks to an HDF5 file from a writer process (:data:`WRITER`; the loop's process
-    never calls HDF5): each chunk is copied into one of :data:`SLOTS` shared-memory
+    """Appends row chunks to an HDF5 file from a writer process (this file run alone: h5py and numpy
+    only; the loop's process never calls HDF5): each chunk is copied into one of :data:`SLOTS` shared-memory
     buffers, written, then flushed (SWMR: a reader, or a crash, sees the file as of the last flush)."""
 
     def __init__(self, path: Path) -> None:
@@ -42,7 +40,7 @@ class LogFile:
         to_child, self.to_writer = os.pipe()
         self.from_writer, from_child = os.pipe()
         pipes = [(os.POSIX_SPAWN_DUP2, to_child, 0), (os.POSIX_SPAWN_DUP2, from_child, 1)]
-        self.pid = os.posix_spawn(sys.executable, [sys.executable, "-c", WRITER], os.environ, file_actions=pipes,
+        self.pid = os.posix_spawn(sys.executable, [sys.executable, "-I", __file__], os.environ, file_actions=pipes,
                                   setsid=True,  # no terminal signals
                                   scheduler=(os.SCHED_OTHER, os.sched_param(0)))  # never at the loop's priority
         os.close(to_child)
@@ -106,6 +104,7 @@ def _write() -> None:
     with the slot on stdout; at the close message (or the parent's end: end of stdin) close the file."""
     for s in (signal.SIGINT, signal.SIGHUP):
         signal.signal(s, signal.SIG_IGN)
+    os.nice(10)
     first = sys.stdin.buffer.readline()
     if not first:  # closed before the first step
         return
@@ -245,3 +244,6 @@ def arrays_of(rows: np.ndarray, layout: list[tuple[str, tuple[int, ...]]], meta:
         out["stop_step"] = np.array(stop_step)
     return out
 
+
+if __name__ == "__main__":
+    _write()
