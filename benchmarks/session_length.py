@@ -3,7 +3,7 @@
 Runs ``rcmqp robot --dry-run --no-pace --backend compiled --duration D`` in a subprocess per D and
 prints the whole command's time, the loop's (``wall_time_s`` of metrics.json) and per step, the
 end-of-run time per step (from the start line the command prints before its loop to its exit,
-minus the loop) and the peak RSS of the child (plus its log writer's).
+minus the loop), the peak RSS of the child and of its log writer.
 ``--paced D``: instead, paced dry runs of D s with the log streamed (``--out``) and without an output
 directory, alternated ``--repeat`` times, and their step period's p99 and max.
 """
@@ -21,8 +21,7 @@ import time
 from pathlib import Path
 
 CODE = ("import resource, sys; from rcmqp.cli.main import main; rc = main(sys.argv[1:]); "
-        "print('maxrss_kb', sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, "
-        "resource.RUSAGE_CHILDREN)), file=sys.stderr); sys.exit(rc)")  # with the log writer's
+        "print('maxrss_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr); sys.exit(rc)")
 PERIOD = re.compile(r"step period \[µs\]: median ([\d.]+), p99 ([\d.]+), max ([\d.]+); "
                     r"jitter \|period − median\| p99 ([\d.]+), max ([\d.]+)")
 
@@ -49,7 +48,8 @@ def run(duration: float, root: str | None, paced: bool = False, out: bool = True
         metrics = json.loads((Path(folder) / "metrics.json").read_text()) if out else {}
     period = [float(x) for x in PERIOD.search(first + stdout).groups()]
     return {"whole_s": end - start, "after_start_s": end - started, "loop_s": metrics.get("wall_time_s"),
-            "steps": metrics.get("steps"), "rss_mb": rss / 1024, "period_us": period}
+            "steps": metrics.get("steps"), "rss_mb": rss / 1024, "period_us": period,
+            "writer_mb": metrics.get("log_writer_peak_rss_mb")}
 
 
 def main() -> None:
@@ -68,13 +68,15 @@ def main() -> None:
                 print(f"| {'streamed (--out)' if out else 'no --out'} | " + " | ".join(f"{x:.1f}" for x in p) + " |",
                       flush=True)
         return
-    print("| session [s] | whole command [s] | loop [s] | loop [µs/step] | end of run [µs/step] | peak RSS [MB] |")
-    print("|---|---|---|---|---|---|")
+    print("| session [s] | whole command [s] | loop [s] | loop [µs/step] | end of run [µs/step] | peak RSS [MB] | "
+          "log writer's [MB] |")
+    print("|---|---|---|---|---|---|---|")
     for duration in args.durations:
         r = run(duration, args.root)
         after = r["after_start_s"] - r["loop_s"]
         print(f"| {duration:g} | {r['whole_s']:.1f} | {r['loop_s']:.1f} | {r['loop_s'] / r['steps'] * 1e6:.1f} | "
-              f"{after / r['steps'] * 1e6:.1f} | {r['rss_mb']:.0f} |", flush=True)
+              f"{after / r['steps'] * 1e6:.1f} | {r['rss_mb']:.0f} | "
+              f"{'—' if r['writer_mb'] is None else round(r['writer_mb'])} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -110,13 +110,13 @@ def test_kill_9_leaves_the_log_up_to_the_last_chunk(tmp_path):
 
 def _peak_rss_mb(out: Path, duration: float) -> float:
     code = ("import resource, sys; from rcmqp.cli.main import main; rc = main(sys.argv[1:]); "
-            "print(sum(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, "
-            "resource.RUSAGE_CHILDREN))); sys.exit(rc)")  # the command and its log writer
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
     done = subprocess.run([sys.executable, "-c", code, "robot", "--dry-run", "--no-pace", "--backend", "compiled",
                            "--duration", str(duration), "--out", str(out), "--no-progress"],
                           env={**os.environ, "PYTHONPATH": str(ROOT)}, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
-    return int(done.stdout.splitlines()[-1]) / 1024
+    writer = json.loads((out / "metrics.json").read_text())["log_writer_peak_rss_mb"]
+    return int(done.stdout.splitlines()[-1]) / 1024 + writer  # the command and its log writer
 
 
 def test_memory_of_a_600_s_session_stays_near_a_30_s_one(tmp_path):

@@ -54,6 +54,7 @@ class RunLog:
         self.roles = {"rcm": rcm, "tip": tip}
         self.attrs = dict(attrs or {})
         self.count = 0
+        self.writer_peak_rss_mb: float | None = None  # of the process that wrote the file
         self.stop_reason: str | None = None
         self.stop_step: int | None = None
         self.status_names: list[str] = [""]
@@ -205,6 +206,7 @@ class RunLog:
             if self._rows is not None:
                 self._file.append(self._rows[:max(0, self.count - self._start)], self.status_names)
             self._file.close(self.stop_reason, self.stop_step)
+            self.writer_peak_rss_mb = self._file.peak_rss_mb
             self._file = None
             self._rows = None
 

@@ -49,6 +49,7 @@ class LogFile:
         self.memory: shared_memory.SharedMemory | None = None
         self.free: list[int] = []
         self.names = 0  # status names sent so far
+        self.peak_rss_mb: float | None = None  # the writer's, told when it closes
 
     def start(self, layout: list[tuple[str, tuple[int, ...]]], meta: dict) -> None:
         """Have the file created with this row layout and metadata."""
@@ -63,11 +64,13 @@ class LogFile:
         self.stdin.flush()
 
     def _answer(self, line: bytes) -> None:
-        """A slot written (its number), ``ready``, ``closed`` or an error."""
+        """A slot written (its number), ``ready``, ``closed <peak RSS kB>`` or an error."""
         text = line.decode().strip()
         if text.isdigit():
             self.free.append(int(text))
-        elif text not in ("ready", "closed"):
+        elif text.startswith("closed "):
+            self.peak_rss_mb = int(text.split()[1]) / 1024
+        elif text != "ready":
             raise RuntimeError(f"log writer failed: {text or 'it ended'}")
 
     def append(self, rows: np.ndarray, status_names: list[str]) -> None:
@@ -87,8 +90,9 @@ class LogFile:
         try:
             if self.memory is not None:
                 self._send({"stop_reason": stop_reason, "stop_step": stop_step})
-                while (line := self.stdout.readline()).strip() != b"closed":
+                while not (line := self.stdout.readline()).startswith(b"closed"):
                     self._answer(line)
+                self._answer(line)
         finally:
             self.stdin.close()
             self.stdout.close()
@@ -97,6 +101,12 @@ class LogFile:
                 del self.slots
                 self.memory.close()
                 self.memory.unlink()
+
+
+def _peak_rss_kb() -> int:
+    """This process's peak resident memory [kB] since its exec (VmHWM; ru_maxrss would count the spawner's)."""
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
 
 
 def _write() -> None:
@@ -151,7 +161,7 @@ def _write() -> None:
             answer.write(f"{slot}\n".encode())
             answer.flush()
         file.close()
-        answer.write(b"closed\n")
+        answer.write(f"closed {_peak_rss_kb()}\n".encode())
     except Exception as err:
         file.close()
         answer.write(f"{type(err).__name__}: {err}\n".encode())

@@ -315,6 +315,8 @@ def run_session(
             result = run_metrics(source, io.dt, safety.timing.wall, controller.backend.name, alpha,
                                  controller.robot.limits)
         result["safety"] = safety.report()
+        if log.writer_peak_rss_mb is not None:
+            result["log_writer_peak_rss_mb"] = log.writer_peak_rss_mb
         missed = getattr(io, "missed", getattr(io, "lost_cycles", None))
         if missed is not None:
             result["missed_cycles"] = int(missed)
