@@ -97,9 +97,10 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         rate.add(rates)
         if last is None and len(t) == 1:
             rate.add(np.zeros_like(t))
-        for stats, x in ((tip, role(block, "tip")), (rcm, role(block, "rcm"))):
-            if x is not None:
-                stats.add(x if stats is tip else lateral_rcm(block))
+        if role(block, "tip") is not None:
+            tip.add(role(block, "tip"))
+        if role(block, "rcm") is not None:
+            rcm.add(lateral_rcm(block))
         compute.add_all(block["compute_time"])
         statuses.update(block["status"].tolist())
         h, e = _band_energy(t, dt)
