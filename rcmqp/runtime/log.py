@@ -39,7 +39,7 @@ def _layout(problem, n: int, simulated: bool) -> list[tuple[str, tuple[int, ...]
     if simulated:
         columns.append(("qacc", (n,)))
         for i, lv in enumerate(levels):
-            columns += [(f"jacobian:{i}", (lv.size, n)), (f"bias:{i}", (lv.size,)), (f"acc_des:{i}", (lv.size,))]
+            columns += [(f"jacobian_t:{i}", (n, lv.size)), (f"bias:{i}", (lv.size,)), (f"acc_des:{i}", (lv.size,))]
     return [*columns, ("t", ()), ("compute_time", ()), ("status", ())]
 
 
@@ -107,8 +107,11 @@ class RunLog:
         if self._qacc is not None:
             out.append(self._qacc)
             for lv in levels:
-                out += [lv.rows.jacobian, lv.rows.bias, lv.acc_des]
-        return [*out, self._scalars]
+                out += [lv.rows.jacobian.T, lv.rows.bias, lv.acc_des]  # Jᵀ: a compiled J is column-major
+        # 1-D views where they exist (a C-contiguous matrix's reshape is one), else axis=None flattens each step
+        flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for x in out]
+        self._axis = 0 if all(x.ndim == 1 for x in flat) else None
+        return [*flat, self._scalars]
 
     def _new_chunk(self) -> None:
         self._rows = np.full((CHUNK, self.width), np.nan)
@@ -156,7 +159,7 @@ class RunLog:
             self.status_names.append(status)
         scalars = self._scalars
         scalars[0], scalars[1], scalars[2] = problem.t, compute_time, code
-        np.concatenate(sources, axis=None, out=self._rows[i])
+        np.concatenate(sources, axis=self._axis, out=self._rows[i])
         self._last = i
         self.count = k + 1
 

@@ -233,7 +233,7 @@ def arrays_of(rows: np.ndarray, layout: list[tuple[str, tuple[int, ...]]], meta:
     for i, level in enumerate(meta["levels"]):
         parts = [("error", columns[f"level_error:{i}"]), ("error_rate", columns[f"level_error_rate:{i}"])]
         if qacc is not None:
-            acc = np.einsum("kij,kj->ki", columns[f"jacobian:{i}"], qacc) + columns[f"bias:{i}"]
+            acc = np.einsum("kji,kj->ki", columns[f"jacobian_t:{i}"], qacc) + columns[f"bias:{i}"]
             parts.append(("acc_error", acc - columns[f"acc_des:{i}"]))
         for kind, values in parts:
             for task, (a, b) in zip(level["tasks"], level["slices"], strict=True):
