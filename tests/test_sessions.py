@@ -143,3 +143,11 @@ def test_an_open_ended_session_holds_the_last_reference(tmp_path):
     assert np.abs(arrays["tip_error"][after]).max() < 1e-4
     assert np.abs(arrays["rcm_residual"][after]).max() < 1e-4
     assert np.abs(arrays["dq"][after][-CHUNK:]).max() < 1e-3
+
+
+def test_report_names_what_is_missing(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    (tmp_path / "log.h5").write_bytes(b"not hdf5")
+    assert main(["report", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "no log.h5 there" in err and "cannot be read as a log" in err

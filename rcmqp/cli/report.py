@@ -23,17 +23,23 @@ def add_report_command(sub) -> None:
         from rcmqp.app.metrics import run_metrics
         from rcmqp.app.plots import plot_run
         from rcmqp.runtime.log import write_json
-        from rcmqp.runtime.logfile import iter_blocks, log_meta, open_log, read_log
+        from rcmqp.runtime.logfile import CHUNK, iter_blocks, log_meta, open_log, read_log
 
         path = Path(args.dir) / "log.h5"
         if not path.is_file():
             raise InvalidInputError(f"{args.dir}: no log.h5 there")
-        meta = log_meta(path)
+        try:
+            meta = log_meta(path)
+            with open_log(path) as file:
+                steps = len(file["rows"])
+        except OSError as err:  # e.g. cut off while it was being created
+            raise InvalidInputError(f"{path} cannot be read as a log: {err}") from None
+        if not steps:
+            raise InvalidInputError(f"{path} holds no steps yet (the first chunk is written after {CHUNK} steps)")
         limits = SimpleNamespace(**{k: np.asarray(v) for k, v in meta["limits"].items()})
         metrics = run_metrics(iter_blocks(path), meta["dt"], float("nan"), meta["backend"], meta.get("alpha", np.nan),
                               limits)
-        with open_log(path) as file:
-            every = max(1, -(-len(file["rows"]) // PLOT_POINTS))
+        every = max(1, -(-steps // PLOT_POINTS))
         arrays = read_log(path, every)
         out = Path(args.out) if args.out is not None else Path(args.dir) / "report"
         write_json(out / "metrics.json", metrics)
