@@ -89,6 +89,31 @@ def test_sigterm_ramps_the_command_to_zero():
     assert np.all(np.abs(np.diff(ramp, axis=0)) <= safety.tau_rate_max * scenario.dt + 1e-12)
 
 
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_a_stop_signal_on_the_robot_ramps_to_zero_and_ends_the_motion(signum, tmp_path):
+    """The FR3 adapter (pylibfranka's interface, faked): after the signal the commands fall at the rate
+    limit to zero, the motion ends with ``motion_finished``, the streamed log holds the stop reason."""
+    from tests.test_franka import assert_commands_safe, setup
+
+    scenario, controller, fake, io = setup(duration=1.0)
+    write = io.write
+
+    def write_then_signal(command):
+        write(command)
+        if len(fake.commands) == 400:
+            os.kill(os.getpid(), signum)
+
+    io.write = write_then_signal
+    with pytest.raises(Interrupted):
+        run_session(controller, io, scenario.steps, SafetyLayer(ramp_time=0.1), tmp_path, progress=False)
+    assert_commands_safe(fake, io)
+    assert len(fake.commands) > 401 and np.abs(fake.commands[399]).max() > 1.0  # a ramp, not a jump
+    reason = f"interrupted ({signal.Signals(signum).name})"
+    assert json.loads((tmp_path / "metrics.json").read_text())["stop_reason"] == reason
+    with h5py.File(tmp_path / "log.h5", "r") as file:
+        assert file["stop_reason"][0].decode() == reason and len(file["rows"]) == 400
+
+
 def test_kill_9_leaves_the_log_up_to_the_last_chunk(tmp_path):
     """SIGKILL mid-session: the log opens with whole chunks of finite steps, and ``rcmqp report``
     recomputes the metrics and plots from it."""

@@ -24,8 +24,11 @@ from rcmqp.solvers.base import Backend
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the plain simulation's safety layer (off: the simulation reproduces the controller)."""
 
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
-"""Signals that stop a session as Ctrl-C does (ramp to zero, log closed, exit status 128 + signal)."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Signals that stop a session (ramp to zero, log closed, exit status 128 + signal)."""
+
+_STOP_REQUESTS: list[int] = []
+"""Stop signals received within :func:`stop_signals`, acted on by :func:`run_loop` at its next step."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -33,7 +36,7 @@ class Interrupted(KeyboardInterrupt):
 
     def __init__(self, signum: int) -> None:
         self.signum = signum
-        super().__init__(signal.Signals(signum).name)
+        super().__init__("Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
 
 
 def interruption(err: KeyboardInterrupt) -> str:
@@ -43,20 +46,25 @@ def interruption(err: KeyboardInterrupt) -> str:
 
 @contextmanager
 def stop_signals() -> Iterator[None]:
-    """Within: SIGTERM and SIGHUP raise :class:`Interrupted` (as SIGINT raises KeyboardInterrupt)."""
+    """Within: a stop signal is noted and :func:`run_loop` raises :class:`Interrupted` at the start of
+    its next step (never between a write and its bookkeeping); a second one raises at once."""
 
     def handler(signum, frame):
-        raise Interrupted(signum)
+        if _STOP_REQUESTS:
+            raise Interrupted(signum)
+        _STOP_REQUESTS.append(signum)
 
     if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
         yield
         return
+    _STOP_REQUESTS.clear()
     previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
     try:
         yield
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        _STOP_REQUESTS.clear()
 
 
 PROGRESS_CHUNK = 100
@@ -201,13 +209,15 @@ def run_loop(
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
     n, command_of, command_sent = controller.robot.n, _command_of(controller), sent_command_hook(controller)
-    record, monitored = log.record, log.monitored
+    record, monitored, stop_requests = log.record, log.monitored, _STOP_REQUESTS
     watch_tip = monitor is not None and monitor.tip_lower is not None
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
     try:
         for k in range(steps) if steps is not None else itertools.count():
+            if stop_requests:
+                raise Interrupted(stop_requests[0])
             q, dq, t = read()
             pending = True
             read_done = clock()
