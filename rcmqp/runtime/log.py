@@ -213,8 +213,8 @@ class RunLog:
             self._file = None
             self._rows = None
 
-    def rows(self) -> np.ndarray:
-        """All recorded rows (in memory; without a path)."""
+    def _kept_rows(self) -> np.ndarray:
+        """All recorded rows of a log kept in memory."""
         parts = [*self._chunks]
         if self._rows is not None:
             parts.append(self._rows[:max(0, self.count - self._start)])
@@ -225,11 +225,12 @@ class RunLog:
         RCM/tip views, frame positions and trocar when the log knows its controller."""
         if self._controller is None:
             return {"t": np.zeros(0)}
+        if self._file is not None:
+            raise InvalidInputError(f"RunLog: the log is still being written to {self.path}; close() it first")
         if self.path is not None:
-            self.close()
             out = read_log(self.path)
         else:
-            out = arrays_of(self.rows(), self.layout, {**self.meta, "status_names": self.status_names},
+            out = arrays_of(self._kept_rows(), self.layout, {**self.meta, "status_names": self.status_names},
                             self.stop_reason, self.stop_step)
         add_positions(out, self._robot, self._controller.stack)
         return out
