@@ -40,7 +40,7 @@ class LogFile:
         to_child, self.to_writer = os.pipe()
         self.from_writer, from_child = os.pipe()
         pipes = [(os.POSIX_SPAWN_DUP2, to_child, 0), (os.POSIX_SPAWN_DUP2, from_child, 1)]
-        self.pid = os.posix_spawn(sys.executable, [sys.executable, "-I", __file__], os.environ, file_actions=pipes,
+        self.pid = os.posix_spawn(sys.executable, [sys.executable, __file__], os.environ, file_actions=pipes,
                                   setsid=True,  # no terminal signals
                                   scheduler=(os.SCHED_OTHER, os.sched_param(0)))  # never at the loop's priority
         os.close(to_child)
