@@ -162,3 +162,20 @@ def test_an_assigned_previous_command_is_the_rate_limit_s_start():
     previous = layer.previous
     previous[:] = 0.0  # a copy: the layer keeps its own
     np.testing.assert_array_equal(layer.previous, np.full(7, 10.5 - STEP))
+
+
+def test_timing_report_matches_numpy_percentiles_to_the_bin_width():
+    rng = np.random.default_rng(3)
+    period = 1e-3 + rng.normal(0.0, 2e-5, 50_000)
+    layer = SafetyLayer()
+    for p in period:
+        layer.watch(p / 3, p / 2, p)
+    report = layer.report()
+    jitter = np.abs(period - np.median(period))
+    for key, x in (("period", period), ("period_jitter", jitter)):
+        x = np.sort(x)
+        for q, name in ((50, "median_us"), (99, "p99_us")):
+            rank = int(q / 100 * (len(x) - 1))  # a nearest rank is within a sample of numpy's, each to the bin width
+            assert abs(report[key][name] - 1e6 * np.percentile(x, q)) <= 0.3 + 1e6 * (x[rank + 2] - x[rank - 1])
+    assert report["period"]["max_us"] == pytest.approx(1e6 * period.max(), rel=1e-12)
+    assert report["period_jitter"]["max_us"] == pytest.approx(1e6 * jitter.max(), rel=1e-9, abs=0.2)

@@ -19,6 +19,7 @@ from rcmqp.cli.options import (
     scenario_from,
 )
 from rcmqp.cli.platform import add_platform_options
+from rcmqp.cli.report import add_report_command
 from rcmqp.cli.robot import add_robot_command
 from rcmqp.cli.robustness import add_robustness_command
 from rcmqp.cli.status import stop_exit_code
@@ -93,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_scenario_options(cmp)
     cmp.set_defaults(func=_cmd_compare)
     add_robot_command(sub)
+    add_report_command(sub)
     add_bench_command(sub)
     add_qp_export_command(sub)
     add_tune_command(sub)

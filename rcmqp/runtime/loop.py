@@ -1,46 +1,81 @@
-"""The control loop at the robot boundary: read state, compute torque, make it safe, write it.
-
-The same loop drives the MuJoCo simulation, the wall-clock-paced dry run (:class:`PacedRobot`) and
-the real FR3 (:class:`rcmqp.runtime.franka.FrankaRobot`). Commands exclude gravity, as the FR3 takes them,
-and every command passes the :class:`~rcmqp.runtime.safety.SafetyLayer` before it is written.
-"""
+"""The control loop at the robot boundary: read state, compute torque, make it safe, write it, log it."""
 
 from __future__ import annotations
 
+import itertools
+import signal
+import tempfile
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
 
+from rcmqp.exceptions import SimulationUnstableError
+from rcmqp.io import write_json
 from rcmqp.runtime.controller import Controller, check_state, valid_state
-from rcmqp.runtime.log import RunLog, write_json
+from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.base import Backend
 
 SIMULATION_RAMP_TIME = 0.0
-"""Ramp-in time [s] of the default safety layer of :func:`run_loop` (the plain simulation).
+"""Ramp-in time [s] of the plain simulation's safety layer (off: the simulation reproduces the controller)."""
 
-Off, so that the perfect-model simulation reproduces the controller exactly from the first step (a
-0.5 s ramp raises the spiral's peak tip error from ~2e-6 m to ~2e-4 m); the robot and the dry run
-use :data:`rcmqp.runtime.safety.DEFAULT_RAMP_TIME`. Rate limit, bounds, finite guard and watchdog are on in
-every case.
-"""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Signals that stop a session (ramp to zero, log closed, exit status 128 + signal)."""
+
+_STOP_REQUESTS: list[int] = []
+"""Stop signals received within :func:`stop_signals`, acted on by :func:`run_loop` at its next step."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """A stop signal arrived (``signum``); handled as Ctrl-C."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        super().__init__("Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
+
+
+def interruption(err: KeyboardInterrupt) -> str:
+    """How a stop by ``err`` is named in the stop reason."""
+    return f"interrupted ({err.args[0]})" if isinstance(err, Interrupted) else "interrupted (Ctrl-C)"
+
+
+@contextmanager
+def stop_signals() -> Iterator[None]:
+    """Within: a stop signal is noted and :func:`run_loop` raises :class:`Interrupted` at the start of
+    its next step (never between a write and its bookkeeping); a second one raises at once."""
+
+    def handler(signum, frame):
+        if _STOP_REQUESTS:
+            raise Interrupted(signum)
+        _STOP_REQUESTS.append(signum)
+
+    if threading.current_thread() is not threading.main_thread():  # signals reach the main thread only
+        yield
+        return
+    _STOP_REQUESTS.clear()
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        _STOP_REQUESTS.clear()
 
 
 PROGRESS_CHUNK = 100
-"""The progress bar is advanced every this many steps (a tqdm update costs about a microsecond)."""
+"""The progress bar is advanced every this many steps."""
 
 
 class RobotIO(Protocol):
-    """State in, torque out. ``dt`` is the control period [s].
-
-    Optional: ``finish()`` ends the motion after the last (zero) command — a robot adapter has it;
-    when present, :func:`run_loop` also ramps the command down to zero at the end of a normal run.
-    """
+    """State in, torque out, period ``dt`` [s]; an optional ``finish()`` ends the motion (then a normal
+    run also ends with a ramp to zero)."""
 
     dt: float
 
@@ -57,8 +92,7 @@ class SimulatedRobot:
     def __init__(self, simulation: Simulation) -> None:
         self.simulation = simulation
         self.dt = simulation.dt
-        # unless a subclass extends them, read and write are the simulation's own methods (one
-        # Python call less each at 1 kHz)
+        # unless a subclass extends them, read and write are the simulation's own methods
         if type(self).read is SimulatedRobot.read:
             self.read = simulation.state
         if type(self).write is SimulatedRobot.write:
@@ -72,16 +106,8 @@ class SimulatedRobot:
 
 
 class PacedRobot:
-    """Any :class:`RobotIO` paced to the wall clock: :meth:`read` waits for the next period.
-
-    This is what ``readOnce`` does on the FR3 (it blocks until the next 1 kHz state arrives), so a
-    dry run against the simulation measures the loop's step-time jitter as on the robot, while the
-    simulated physics (one step per write) stays exactly that of the unpaced simulation.
-
-    spin [s]: the last part of each wait is busy-waited instead of slept (Linux adds ~50 µs of
-    timer slack to every sleep). A period that is missed entirely is counted in ``missed`` and the
-    schedule restarts from now, as the robot would drop that cycle.
-    """
+    """Any :class:`RobotIO` paced to the wall clock as ``readOnce`` is on the FR3; the last ``spin`` [s]
+    of each wait is busy-waited, a period missed entirely is counted in ``missed`` (docs/robot.md)."""
 
     def __init__(self, io: RobotIO, spin: float = 1e-4) -> None:
         self.io = io
@@ -118,10 +144,8 @@ class PacedRobot:
 
 
 def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) -> str | None:
-    """Bring the command to zero at the rate limit (one read before each write, as the robot
-    needs; ``state_pending``: a state was read but not yet answered, so the first write needs no
-    read), then ``finish`` the io if it can. Returns a note if that failed (the robot may have
-    stopped already)."""
+    """Ramp the command to zero (a read before each write but the first if ``state_pending``), then
+    ``finish`` the io; returns a note if that failed."""
     note = None
     try:
         for i, command in enumerate(safety.stop_sequence(io.dt)):
@@ -141,8 +165,7 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
 
 
 def simulation_safety(controller: Controller) -> SafetyLayer:
-    """The safety layer of a simulated run: the controller robot's torque and torque-rate limits,
-    ramp-in :data:`SIMULATION_RAMP_TIME`."""
+    """The safety layer of a simulated run: the robot's torque and rate limits, no ramp-in."""
     return SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
 
 
@@ -158,34 +181,15 @@ def sent_command_hook(controller: Controller) -> Callable[[np.ndarray], None] | 
 def run_loop(
     controller: Controller,
     io: RobotIO,
-    steps: int,
+    steps: int | None,
     log: RunLog,
     progress: bool = True,
     safety: SafetyLayer | None = None,
     log_path: str | Path | None = None,
 ) -> RunLog:
-    """Run ``steps`` control periods; every step is recorded in ``log`` (with its compute time).
-
-    Each state read is checked once (finite, of the controller's shape: the safety layer's and
-    the controller's input checks in one), then ``controller.command`` computes the torque
-    without gravity.
-
-    Each command goes through ``safety`` (default: :func:`simulation_safety`); its
-    counters and timing report stay on the layer (``safety.report()``). During the ramp-in the
-    controller's clock is held at 0 (it sees time max(t − ramp_time, 0)), so the command ramps in
-    while the references stay at their start; give ``steps`` that include the ramp (as
-    :func:`run_session` does). If ``log_path`` is given the log
-    is saved there (atomically) however the loop ends.
-
-    Ends early by
-
-    - a non-finite state or command, or a task-space monitor condition (RCM residual above its
-      threshold, tip outside its box; checked on the logged step): the command is ramped to zero
-      at the rate limit (the FR3 then holds the arm under its own gravity compensation), the
-      reason and step go to the safety layer and the log, and :class:`SafetyStop` is raised;
-    - Ctrl-C (``KeyboardInterrupt``) or any other exception in the controller or the io: the
-      same safe stop, the log so far is saved, then the exception propagates.
-    """
+    """Run ``steps`` periods (None: until stopped) through ``safety`` (default :func:`simulation_safety`)
+    into ``log`` (closed however it ends; also saved to ``log_path`` as .npz); a stop ramps the command
+    to zero, then :class:`SafetyStop` or the exception (Ctrl-C, …) is raised (docs/robot.md)."""
     if safety is None:
         safety = simulation_safety(controller)
     safety.reset()
@@ -197,12 +201,15 @@ def run_loop(
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
     n, command_of, command_sent = controller.robot.n, controller.command, sent_command_hook(controller)
-    record, monitored = log.record, log.monitored
+    record, monitored, stop_requests = log.record, log.monitored, _STOP_REQUESTS
+    watch_tip = monitor is not None and monitor.tip_lower is not None
     k = 0
     pending = False  # a state was read and awaits its command
     previous_read: float | None = None
     try:
-        for k in range(steps):
+        for k in range(steps) if steps is not None else itertools.count():
+            if stop_requests:
+                raise Interrupted(stop_requests[0])
             q, dq, t = read()
             pending = True
             read_done = clock()
@@ -223,7 +230,7 @@ def run_loop(
             write_done = clock()
             record(k, controller, command, elapsed, io)
             if monitor is not None:  # the task-space monitor on the logged step
-                reason = monitor.check(*monitored())
+                reason = monitor.check(*monitored(watch_tip))
                 if reason is not None:
                     raise SafetyStop(reason, k)
             if k % PROGRESS_CHUNK == PROGRESS_CHUNK - 1:
@@ -238,24 +245,26 @@ def run_loop(
             note = _stop_safely(io, safety)
             if note is not None:
                 safety.note_stop(f"end of run; {note}", k)
-    except SafetyStop as stop:
+    except (SafetyStop, SimulationUnstableError) as stop:  # both name their reason
         note = _stop_safely(io, safety, pending)
         reason = stop.reason if note is None else f"{stop.reason}; {note}"
         safety.note_stop(reason, k)
         log.note_stop(reason, k)
-        path = log.save(log_path) if log_path is not None else None
+        log.close()
+        path = log.save(log_path) if log_path is not None else log.path
         raise SafetyStop(reason, k, path) from None
     except BaseException as err:
         note = _stop_safely(io, safety, pending)
-        what = "interrupted (Ctrl-C)" if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
+        what = interruption(err) if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
         safety.note_stop(what if note is None else f"{what}; {note}", k)
         log.note_stop(safety.stop_reason, k)
+        log.close()
         if log_path is not None:
             log.save(log_path)
         raise
     finally:
         bar.close()
-        log.flush()
+    log.close()
     if log_path is not None:
         log.save(log_path)
     return log
@@ -263,9 +272,7 @@ def run_loop(
 
 def run_loop_until_stopped(controller: Controller, io: RobotIO, steps: int, log: RunLog, progress: bool = True,
                            safety: SafetyLayer | None = None) -> SafetyStop | None:
-    """:func:`run_loop` that returns a :class:`SafetyStop` instead of raising it (None: the run
-    completed); the stop's reason and step are in ``log`` too. For simulations that write their
-    results whether or not they stopped."""
+    """:func:`run_loop` that returns its :class:`SafetyStop` instead of raising it (None: completed)."""
     try:
         run_loop(controller, io, steps, log, progress, safety)
     except SafetyStop as stop:
@@ -273,40 +280,45 @@ def run_loop_until_stopped(controller: Controller, io: RobotIO, steps: int, log:
     return None
 
 
+NPZ_EXPORT_STEPS = 120_000
+"""Sessions up to this many steps (2 min at 1 kHz) also write ``log.npz`` and return their arrays."""
+
+
 def run_session(
     controller: Controller,
     io: RobotIO,
-    steps: int,
+    steps: int | None,
     safety: SafetyLayer,
     out: str | Path | None = None,
     progress: bool = True,
     name: str = "robot",
     alpha: float = float("nan"),
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """One robot or dry run: :func:`run_loop` with ``safety``, then metrics and the safety report.
-
-    ``steps`` is the scenario's length; the ramp-in (``safety.ramp_time``, references held at
-    their start) is added before it.
-
-    Returns (log arrays, metrics); metrics are :func:`rcmqp.app.metrics.summarize`'s plus ``"safety"``
-    (:meth:`SafetyLayer.report`) and, for a paced or real robot, ``"missed_cycles"``. With ``out``,
-    writes ``log.npz`` (also, atomically, when the run stops early or is interrupted: the log so far)
-    and ``metrics.json``; an early stop still raises after writing.
-    """
-
+    """A robot or dry run of ``steps`` (None: until stopped) after the ramp-in, the log streamed to
+    ``out``/log.h5, metrics.json written also after a stop; (log arrays — empty beyond
+    :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
     from rcmqp.app.metrics import run_metrics
+    from rcmqp.runtime.logfile import iter_blocks
 
-    steps += round(safety.ramp_time / io.dt)
-    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    if steps is not None:
+        steps += round(safety.ramp_time / io.dt)
+    short = steps is not None and steps <= NPZ_EXPORT_STEPS
+    scratch = tempfile.TemporaryDirectory() if out is None and not short else None
     out = Path(out) if out is not None else None
-    log_path = out / "log.npz" if out is not None else None
+    where = out if out is not None else None if scratch is None else Path(scratch.name)
+    log = RunLog(path=None if where is None else where / "log.h5", attrs={"name": name, "alpha": alpha})
+    npz = out / "log.npz" if out is not None and short else None
 
     def metrics() -> dict:
-        arrays = log.arrays()
-        wall = float(np.sum(safety.timing.period)) if safety.timing.period else 0.0
-        result = (run_metrics(arrays, io.dt, wall, controller.backend.name, alpha, controller.robot.limits)
-                  if log.count else {"steps": 0})
+        if not log.count:
+            result = {"steps": 0}
+        else:
+            source = iter_blocks(log.path) if log.path is not None else log.arrays()
+            result = run_metrics(source, io.dt, safety.timing.wall, controller.backend.name, alpha,
+                                 controller.robot.limits)
         result["safety"] = safety.report()
+        if log.writer_peak_rss_mb is not None:
+            result["log_writer_peak_rss_mb"] = log.writer_peak_rss_mb
         missed = getattr(io, "missed", getattr(io, "lost_cycles", None))
         if missed is not None:
             result["missed_cycles"] = int(missed)
@@ -317,8 +329,13 @@ def run_session(
         return result
 
     try:
-        run_loop(controller, io, steps, log, progress, safety, log_path)
+        with stop_signals():
+            run_loop(controller, io, steps, log, progress, safety, npz)
+        arrays = {} if not short else dict(np.load(npz)) if npz is not None else log.arrays()
+        return arrays, metrics()
     except BaseException:
         metrics()
         raise
-    return log.arrays(), metrics()
+    finally:
+        if scratch is not None:
+            scratch.cleanup()

@@ -1,37 +1,5 @@
-"""The safety layer between a controller and a robot, applied to every command (also in simulation).
-
-Every command passes, in this order:
-
-1. **finite guard** — a NaN/inf command (or state) stops the loop: :class:`SafetyStop` is raised
-   after the loop has brought the command back to zero (see :meth:`SafetyLayer.stop_sequence`).
-   Zero torque *without gravity* is the safe command of a Franka arm: the robot keeps compensating
-   gravity itself, so the arm holds (it is not dropped).
-2. **ramp-in** — the command is scaled by a smooth factor s(t) = ½(1 − cos(π t / T)) that goes from
-   0 at the first step to 1 after ``ramp_time`` T [s] (C¹: no jump in torque rate at either end), so a
-   run starts from zero torque whatever the controller asks for first. ``ramp_time = 0`` disables it.
-3. **torque bounds** — the full joint torque, command + gravity g [N m] (the robot adds g itself),
-   stays within ±``tau_max``: the command is clipped to [−tau_max − g, tau_max − g]. g is the robot's
-   own model value when the io reports it (``io.gravity``, pylibfranka's ``Model.gravity``), else the
-   controller model's.
-4. **torque-rate limit** — |τ_k − τ_{k−1}| ≤ ``tau_rate_max`` · dt per joint [N m/s · s] on the
-   command; the previous command of the first step is zero. Applied last, so it always holds; the
-   bounds then hold too as long as g drifts by less than tau_rate_max · dt per step (always on the
-   FR3: ~0.05 N m per ms against 1 N m per ms), since the result lies between the previous
-   (bounded) command and the bounded target.
-
-5. **task-space monitor** — after each step the RCM residual (the trocar's distance from the
-   shaft line) and, optionally, the tool-tip position are checked by a :class:`TaskSpaceMonitor`:
-   a residual above ``rcm_threshold`` (default :data:`DEFAULT_RCM_THRESHOLD`, 5 mm) or a tip
-   outside the box [``tip_lower``, ``tip_upper``] stops the loop the way a non-finite command
-   does (ramp to zero, reason and step recorded). The joint-torque checks above cannot see a
-   controller that leaves the trocar with moderate torques; this one does.
-
-The layer also holds the **watchdog**: it counts control steps whose Python-side work (everything
-between the return of ``read`` and the call of the next ``read``, except the time spent in
-``write``) exceeds ``step_budget`` [s] (1 ms, the FR3 control period), and records per-step timing
-for a jitter report. A step exceeding its budget is counted, not stopped: libfranka itself stops the
-robot when too many commands miss their cycle.
-"""
+"""The safety layer between a controller and a robot, applied to every command (also in simulation):
+finite guard, ramp-in, torque bounds, torque-rate limit, task-space monitor, watchdog (docs/robot.md)."""
 
 from __future__ import annotations
 
@@ -52,18 +20,12 @@ DEFAULT_STEP_BUDGET = 1e-3
 """Default compute budget of one control step [s] (the FR3 control period)."""
 
 DEFAULT_RCM_THRESHOLD = 5e-3
-"""Default stop threshold of the RCM residual [m]: 5 mm of lateral offset between the trocar and
-the shaft line. The controllers hold it below 0.1 mm in every Table I case; the tissue of a port
-tolerates a few millimetres; beyond that the tool tears it or leaves it. A start with the trocar up
-to 5 mm off the shaft (``--trocar-offset``) stays just inside."""
+"""Default stop threshold of the RCM residual [m] (5 mm; see docs/robot.md)."""
 
 
 class SafetyStop(RcmqpError):
-    """The safety layer stopped the loop; ``reason`` says why and ``step`` when (0-based).
-
-    The robot was left with a zero command (torque without gravity), i.e. holding under its own
-    gravity compensation. ``log_path`` is where the log collected so far was written (or None).
-    """
+    """The safety layer stopped the loop (the command ramped to zero): ``reason``, ``step`` (0-based)
+    and ``log_path``, where the log so far was written (or None)."""
 
     def __init__(self, reason: str, step: int, log_path=None) -> None:
         self.reason = reason
@@ -73,40 +35,95 @@ class SafetyStop(RcmqpError):
         super().__init__(f"safety stop at step {step}: {reason}{where}")
 
 
+TIMING_BIN = 1e-7
+"""Width of a timing histogram bin [s]: percentiles are exact to this (0.1 µs)."""
+
+TIMING_BINS = 100_000
+"""Bins of a timing histogram (10 ms; longer samples share the last bin, the maximum stays exact)."""
+
+_PER_BIN = 1.0 / TIMING_BIN
+
+
+class TimingStats:
+    """Median, p99 and maximum of timing samples [s] in fixed memory (a histogram of :data:`TIMING_BIN`),
+    updated per sample in constant time (no periodic flush that would stall the loop)."""
+
+    def __init__(self) -> None:
+        self.counts = [0] * TIMING_BINS
+        self.sums = [0.0] * TIMING_BINS
+        self.low, self.high = math.inf, -math.inf
+
+    def add(self, x: float) -> None:
+        i = int(x * _PER_BIN)
+        if i >= TIMING_BINS:
+            i = TIMING_BINS - 1
+        self.counts[i] += 1
+        self.sums[i] += x
+        if x > self.high:
+            self.high = x
+        if x < self.low:
+            self.low = x
+
+    def add_all(self, x: np.ndarray) -> None:
+        """Add the samples ``x`` [s] (NaN ones are left out)."""
+        x = x[np.isfinite(x)]
+        if not len(x):
+            return
+        bins = np.minimum((x * _PER_BIN).astype(np.int64).clip(0), TIMING_BINS - 1)
+        self.counts = (np.asarray(self.counts) + np.bincount(bins, minlength=TIMING_BINS)).tolist()
+        self.sums = (np.asarray(self.sums) + np.bincount(bins, weights=x, minlength=TIMING_BINS)).tolist()
+        self.low, self.high = min(self.low, float(x.min())), max(self.high, float(x.max()))
+
+    def _used(self) -> tuple[np.ndarray, np.ndarray]:
+        """The non-empty bins' counts and sample means [s]."""
+        counts = np.asarray(self.counts)
+        used = np.flatnonzero(counts)
+        return counts[used], np.asarray(self.sums)[used] / counts[used]
+
+    def stats_us(self, of_distance_to_median: bool = False) -> dict[str, float | None]:
+        """Median, p99 and max [µs]; of |x − median| with ``of_distance_to_median`` (the jitter)."""
+        counts, means = self._used()
+        if not len(counts):
+            return {"median_us": None, "p99_us": None, "max_us": None}
+        high = self.high
+        if of_distance_to_median:
+            median = _percentile(counts, means, 50.0)
+            means = np.abs(means - median)
+            order = np.argsort(means, kind="stable")
+            counts, means = counts[order], means[order]
+            high = max(self.high - median, median - self.low)
+        return {"median_us": _percentile(counts, means, 50.0) * 1e6, "p99_us": _percentile(counts, means, 99.0) * 1e6,
+                "max_us": high * 1e6}
+
+
+def _percentile(counts: np.ndarray, values: np.ndarray, q: float) -> float:
+    """The q-th percentile of samples given as sorted ``values`` with their ``counts`` (nearest rank)."""
+    rank = q / 100.0 * (counts.sum() - 1)
+    return float(values[np.searchsorted(np.cumsum(counts), rank, side="right")])
+
+
 @dataclass
 class StepTiming:
-    """Per-step timing samples [s], appended by the loop (wall clock, ``time.perf_counter``).
+    """Per-step timing [s] (``time.perf_counter``): compute = read returned → write called; busy = all
+    Python-side work of the step but read/write; period = between consecutive returns of ``read``."""
 
-    compute: read returned → write called (controller + safety layer);
-    busy: all Python-side work of the step (compute, logging, progress bar), without read/write;
-    period: time between consecutive returns of ``read`` (the step-time jitter on a paced robot).
-    """
-
-    compute: list[float] = field(default_factory=list)
-    busy: list[float] = field(default_factory=list)
-    period: list[float] = field(default_factory=list)
+    compute: TimingStats = field(default_factory=TimingStats)
+    busy: TimingStats = field(default_factory=TimingStats)
+    period: TimingStats = field(default_factory=TimingStats)
+    wall: float = 0.0  # the periods' sum [s]
 
 
 def _all_finite(x: np.ndarray) -> bool:
-    """Whether every element of x is finite: the sum of a vector is finite iff all are (NaN and ±inf
-    propagate), except when finite values overflow it, where the element-wise test decides."""
+    """Whether every element of x is finite (sum test first, element-wise when the sum is not finite)."""
     if type(x) is np.ndarray and x.ndim == 1 and math.isfinite(sum(x.tolist())):
         return True
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
-def _stats_us(samples: list[float]) -> dict[str, float | None]:
-    if not samples:
-        return {"median_us": None, "p99_us": None, "max_us": None}
-    x = np.asarray(samples) * 1e6
-    return {"median_us": float(np.median(x)), "p99_us": float(np.percentile(x, 99)), "max_us": float(x.max())}
-
-
 @dataclass(frozen=True)
 class TaskSpaceMonitor:
-    """Stop conditions in task space: RCM residual norm above ``rcm_threshold`` [m] (None: not
-    checked), tool-tip position [m] outside the world-frame box from ``tip_lower`` to ``tip_upper``
-    (None: not checked)."""
+    """Stop when the RCM residual norm exceeds ``rcm_threshold`` [m] or the tool tip [m] leaves the
+    world box ``tip_lower``…``tip_upper`` (None: not checked)."""
 
     rcm_threshold: float | None = DEFAULT_RCM_THRESHOLD
     tip_lower: tuple[float, float, float] | None = None
@@ -126,14 +143,14 @@ class TaskSpaceMonitor:
                 raise InvalidInputError(f"TaskSpaceMonitor: tip_lower {self.tip_lower} must be below tip_upper "
                                         f"{self.tip_upper} on every axis")
 
-    def check(self, rcm_residual: np.ndarray, tip: np.ndarray) -> str | None:
-        """Reason to stop for this RCM residual [m] and tip position [m], else None."""
-        if self.rcm_threshold is not None:
+    def check(self, rcm_residual: np.ndarray | None, tip: np.ndarray | None) -> str | None:
+        """Reason to stop for this RCM residual [m] and tip position [m] (None: not known), else None."""
+        if self.rcm_threshold is not None and rcm_residual is not None:
             norm = math.hypot(*rcm_residual.tolist())
             if not norm <= self.rcm_threshold:  # also stops on NaN
                 return (f"RCM residual {norm * 1e3:.2f} mm above the monitor threshold "
                         f"{self.rcm_threshold * 1e3:.2f} mm")
-        if self.tip_lower is not None:
+        if self.tip_lower is not None and tip is not None:
             if not (np.all(tip >= self.tip_lower) and np.all(tip <= self.tip_upper)):
                 return (f"tool tip at {np.round(tip, 4).tolist()} m outside the monitor box "
                         f"[{list(self.tip_lower)}, {list(self.tip_upper)}] m")
@@ -147,14 +164,8 @@ class TaskSpaceMonitor:
 
 
 class SafetyLayer:
-    """Ramp-in, torque-rate limit, torque bounds, finite guard and watchdog (see module doc).
-
-    tau_max [N m] and tau_rate_max [N m/s]: per-joint arrays (default: the FR3's);
-    ramp_time [s]: smooth 0 → 1 scale of the command at the start (0: off);
-    step_budget [s]: watchdog budget of one step's Python-side work; monitor: the task-space stop
-    conditions (default :class:`TaskSpaceMonitor` with the 5 mm RCM threshold; None: off).
-    Call :meth:`reset` before a run (``run_loop`` does).
-    """
+    """Per-joint tau_max [N m] and tau_rate_max [N m/s] (default the FR3's), ramp_time [s] (0: off),
+    step_budget [s] of the watchdog and the task-space ``monitor`` (None: off); :meth:`reset` before a run."""
 
     def __init__(
         self,
@@ -234,12 +245,8 @@ class SafetyLayer:
         return None
 
     def filter(self, command: np.ndarray, k: int, dt: float, gravity: np.ndarray | None = None) -> np.ndarray:
-        """The safe version of ``command`` [N m, without gravity] at step ``k`` with period ``dt`` [s].
-
-        gravity [N m]: the gravity torque the robot adds (None: zero). Raises :class:`SafetyStop`
-        (without sending anything) if the command is not finite or has the wrong shape; the loop
-        then runs :meth:`stop_sequence`.
-        """
+        """The safe ``command`` [N m, without gravity] at step ``k``, period ``dt`` [s], with the robot adding
+        ``gravity`` [N m] (None: zero); raises :class:`SafetyStop` on a non-finite or mis-shaped one."""
         if type(command) is not np.ndarray or command.dtype is not _FLOAT:  # as float64 (itself if it is)
             command = np.asarray(command, dtype=float)
         shape = self._shape
@@ -287,12 +294,8 @@ class SafetyLayer:
         return limited
 
     def stop_sequence(self, dt: float) -> list[np.ndarray]:
-        """Commands that bring the last sent command to zero at the torque-rate limit.
-
-        The last element is exactly zero (hold under the robot's gravity compensation); the list
-        is just ``[zeros]`` if the last command already was (nearly) zero. The previous command
-        is updated as if they were all sent.
-        """
+        """Commands from the last sent one to exactly zero at the torque-rate limit (``[zeros]`` if it
+        was near zero); the previous command becomes zero."""
         step, previous = self.tau_rate_max * dt, self.previous
         count = max(1, int(np.ceil(np.max(np.abs(previous) / step))))
         commands = [previous * (1.0 - (i + 1) / count) for i in range(count)]
@@ -307,17 +310,18 @@ class SafetyLayer:
 
     def watch(self, compute: float, busy: float, period: float | None) -> None:
         """Watchdog: record one step's timing [s]; count it as an overrun if ``busy`` > budget."""
-        self.timing.compute.append(compute)
-        self.timing.busy.append(busy)
+        timing = self.timing
+        timing.compute.add(compute)
+        timing.busy.add(busy)
         if period is not None:
-            self.timing.period.append(period)
+            timing.period.add(period)
+            timing.wall += period
         if busy > self.step_budget:
             self.overruns += 1
 
     def report(self) -> dict:
         """Summary of the run so far (JSON-ready): counters, stop reason, timing stats [µs]."""
-        period = self.timing.period
-        jitter = [abs(p - np.median(period)) for p in period] if period else []
+        timing = self.timing
         return {
             "steps": self.steps,
             "stop_reason": self.stop_reason,
@@ -328,8 +332,8 @@ class SafetyLayer:
             "clipped_steps": self.clipped_steps,
             "step_budget_us": self.step_budget * 1e6,
             "watchdog_overruns": self.overruns,
-            "compute": _stats_us(self.timing.compute),
-            "busy": _stats_us(self.timing.busy),
-            "period": _stats_us(period),
-            "period_jitter": _stats_us(jitter),
+            "compute": timing.compute.stats_us(),
+            "busy": timing.busy.stats_us(),
+            "period": timing.period.stats_us(),
+            "period_jitter": timing.period.stats_us(of_distance_to_median=True),
         }
