@@ -148,3 +148,29 @@ def test_an_unstable_simulation_stops_with_the_step_instead_of_resetting(robot, 
     assert ("qacc" if with_forces else "qvel") in err.value.reason
     sim.reset(q0)  # a reset starts afresh: the warning counters are cleared
     sim.step(np.zeros(robot.n))
+
+
+def test_an_unstable_simulation_ends_the_loop_with_its_reason_and_keeps_the_log(tmp_path):
+    """In the closed loop: a safety stop naming the step (not a residual of the state MuJoCo reset to),
+    the log kept up to it."""
+    from rcmqp.app.scenarios import SpiralScenario
+    from rcmqp.runtime.log import RunLog
+    from rcmqp.runtime.loop import SimulatedRobot, run_loop
+    from rcmqp.runtime.safety import SafetyStop
+    from rcmqp.solvers import ClosedForm
+
+    scenario = SpiralScenario(duration=1.0)
+    controller, simulation = scenario.build(ClosedForm())
+
+    def blow_up(model, data, t):
+        if t >= 0.1995:
+            data.qfrc_applied[1] = np.inf
+
+    simulation.external.append(blow_up)
+    log = RunLog()
+    with pytest.raises(SafetyStop, match=r"simulation unstable at step 200") as stop:
+        run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress=False,
+                 log_path=tmp_path / "log.npz")
+    assert stop.value.step == 200
+    arrays = np.load(tmp_path / "log.npz")
+    assert len(arrays["t"]) >= 200 and np.all(np.isfinite(arrays["q"][:200]))
