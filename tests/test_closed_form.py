@@ -10,12 +10,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rcmqp import ClosedForm, Controller, TaskStack
-from rcmqp.app.metrics import summarize
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.trajectory import FixedPoint, Spiral
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.metrics import summarize
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from tests.conftest import random_state, tool_points
 

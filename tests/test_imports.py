@@ -27,14 +27,6 @@ LAYERS = (
 """Lowest first; a module belongs to the layer of its longest matching prefix and may import only
 from its own layer or lower ones."""
 
-KNOWN_VIOLATIONS = {
-    # run_session writes metrics with app.metrics (which imports only numpy): runtime/ and
-    # app/metrics.py are being rebuilt by other work; moving metrics.py below runtime ends this
-    ("rcmqp.runtime.loop", "rcmqp.app.metrics"),
-}
-"""(importer, imported) pairs owned by other work in progress; the lead empties this after merging."""
-
-
 def module_name(path: Path) -> str:
     parts = path.relative_to(ROOT.parent).with_suffix("").parts
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -112,18 +104,10 @@ def test_the_graph_sees_every_module_and_its_imports():
 
 
 def test_no_import_cycle_between_modules():
-    graph = import_graph()
-    graph = {m: {e for e in edges if (m, e) not in KNOWN_VIOLATIONS} for m, edges in graph.items()}
-    assert cycles(graph) == []
+    assert cycles(import_graph()) == []
 
 
 def test_no_import_from_a_higher_layer():
     graph = import_graph()
     upward = {(m, e) for m, edges in graph.items() for e in edges if layer_of(e) > layer_of(m)}
-    assert upward - KNOWN_VIOLATIONS == set()
-
-
-def test_the_known_violations_still_exist():
-    """An entry fixed by its owner must leave the allow-list (so that it cannot come back unseen)."""
-    graph = import_graph()
-    assert {(m, e) for m, e in KNOWN_VIOLATIONS if e not in graph.get(m, set())} == set()
+    assert upward == set()

@@ -9,7 +9,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario, posture
 from rcmqp.formulation.stack import TaskStack
@@ -17,6 +16,7 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog, worst_residual
 from rcmqp.runtime.logfile import CHUNK, iter_blocks, read_log
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.metrics import run_metrics
 from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm

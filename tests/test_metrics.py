@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcmqp.app.metrics import high_frequency_energy, joint_limit_figures, limit_violations, summarize
 from rcmqp.formulation.problem import Problem
+from rcmqp.runtime.metrics import high_frequency_energy, joint_limit_figures, limit_violations, summarize
 from rcmqp.solvers.base import Backend
 
 DT = 1e-3

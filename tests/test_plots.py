@@ -8,9 +8,9 @@ import json
 import matplotlib.pyplot as plt
 import numpy as np
 
-from rcmqp.app.metrics import summarize
 from rcmqp.app.plots import coincidence_labels, overlay, run_style
 from rcmqp.cli.main import main
+from rcmqp.runtime.metrics import summarize
 
 
 def test_coinciding_curves_are_named_and_drawn_differently():

@@ -11,7 +11,6 @@ import numpy as np
 import pinocchio as pin
 from scipy.optimize import least_squares
 
-from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_platform
 from rcmqp.app.scenarios import posture
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
@@ -24,6 +23,7 @@ from rcmqp.model.robot import RobotModel
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.metrics import run_metrics
 from rcmqp.sim.scene import Abdomen
 from rcmqp.sim.sensing import SensedRobot, Sensing
 from rcmqp.sim.simulation import Simulation

@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from rcmqp.app.metrics import lateral_rcm, role
+from rcmqp.runtime.metrics import lateral_rcm, role
 
 LINE_STYLES = ("-", "--", ":", "-.")
 MARKERS = ("", "o", "s", "^", "v", "D")

@@ -12,8 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from rcmqp.app.metrics import lateral_rcm
 from rcmqp.app.plots import norms, overlay, times
+from rcmqp.runtime.metrics import lateral_rcm
 
 
 def reconstruct_rcm(p_ref: np.ndarray, p_tip: np.ndarray, trocar: np.ndarray, length: float) -> np.ndarray:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from rcmqp.app.metrics import run_metrics
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch, record, watched
@@ -13,6 +12,7 @@ from rcmqp.io import write_json
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
+from rcmqp.runtime.metrics import run_metrics
 from rcmqp.solvers.base import Backend
 
 

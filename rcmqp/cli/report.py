@@ -20,10 +20,10 @@ def add_report_command(sub) -> None:
     p.add_argument("--out", default=None, help="where to write them (default DIR/report)")
 
     def run(args: argparse.Namespace) -> int:
-        from rcmqp.app.metrics import run_metrics
         from rcmqp.app.plots import plot_run
         from rcmqp.io import write_json
         from rcmqp.runtime.logfile import CHUNK, iter_blocks, log_meta, open_log, read_log
+        from rcmqp.runtime.metrics import run_metrics
 
         path = Path(args.dir) / "log.h5"
         if not path.is_file():

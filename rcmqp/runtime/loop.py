@@ -297,8 +297,8 @@ def run_session(
     """A robot or dry run of ``steps`` (None: until stopped) after the ramp-in, the log streamed to
     ``out``/log.h5, metrics.json written also after a stop; (log arrays — empty beyond
     :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
-    from rcmqp.app.metrics import run_metrics
     from rcmqp.runtime.logfile import iter_blocks
+    from rcmqp.runtime.metrics import run_metrics
 
     if steps is not None:
         steps += round(safety.ramp_time / io.dt)
