@@ -21,14 +21,21 @@ from rcmqp.sim.scene import CAMERAS
 from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 from rcmqp.solvers.registry import CONTROLLERS, entry
 
+MAX_SESSION = 1e6
+"""Longest robot session [s] (about 11 days): its log streams to disk, its memory does not grow."""
 
-def add_scenario_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by every spiral-based command."""
-    positive, gain = number(0, MAX_DURATION, low_open=True), number(0, 1e6, low_open=True)
+
+def add_scenario_options(p: argparse.ArgumentParser, session: bool = False) -> None:
+    """Options shared by every spiral-based command (``session``: a robot session, which may be open-ended)."""
+    gain = number(0, 1e6, low_open=True)
     p.add_argument("--alpha", type=number(0, 1, True, True), default=None,
                    help="insertion factor in (0, 1): trocar α·L from the tip (default 0.5)")
-    p.add_argument("--duration", type=positive, default=20.0,
-                   help=f"spiral duration T [s], at most {MAX_DURATION:g} (default 20)")
+    if session:
+        p.add_argument("--duration", type=number(0, MAX_SESSION), default=20.0,
+                       help=f"session length [s] in [0, {MAX_SESSION:g}], 0: until stopped (default 20)")
+    else:
+        p.add_argument("--duration", type=number(0, MAX_DURATION, low_open=True), default=20.0,
+                       help=f"spiral duration T [s], at most {MAX_DURATION:g} (default 20)")
     p.add_argument("--turns", type=number(0, 100, low_open=True), default=4.0, help="helix turns (default 4)")
     p.add_argument("--kp-rcm", type=gain, default=1500.0, help="RCM stiffness [N/m] (default 1500)")
     p.add_argument("--kp-tip", type=gain, default=1000.0, help="tip stiffness [N/m] (default 1000)")

@@ -39,7 +39,7 @@ def add_robot_command(sub) -> None:
     p.add_argument("--yes", action="store_true", help="robot: do not ask for confirmation before moving")
     p.add_argument("--observer-gain", type=number(0.0, 1e4, low_open=True), default=None,
                    help="add the momentum observer's compensation, gain K_O [1/s] in (0, 1e4] (default: off)")
-    add_scenario_options(p)
+    add_scenario_options(p, session=True)
     add_controller_options(p)
 
     def run(args: argparse.Namespace) -> int:
