@@ -1,16 +1,5 @@
-"""The real Franka FR3 as a :class:`~rcmqp.runtime.loop.RobotIO`, through Franka's Python binding pylibfranka.
-
-pylibfranka is an optional extra (``pip install rcmqp[franka]``) and is imported only when a
-:class:`FrankaRobot` is created, so the rest of rcmqp works without it. API used (pylibfranka 0.21):
-``Robot(ip, RealtimeConfig)``, ``Robot.read_once() -> RobotState``, ``Robot.load_model() -> Model``,
-``Robot.start_torque_control() -> ActiveControlBase``, ``ActiveControlBase.readOnce() ->
-(RobotState, Duration)``, ``ActiveControlBase.writeOnce(Torques)``, ``Torques(list of 7)`` with
-``motion_finished``, ``RobotState.q / dq / time`` (``time`` a ``Duration``, ``to_sec()``),
-``Model.gravity(state)`` and ``Model.coriolis(state)`` [N m], ``Robot.stop()``.
-
-The torque written is the joint torque *without gravity*: the FR3 adds its own gravity
-compensation (for the end effector and load configured in Desk or with ``Robot.set_load``).
-"""
+"""The real Franka FR3 as a :class:`~rcmqp.runtime.loop.RobotIO` through pylibfranka (an optional extra, imported
+when a :class:`FrankaRobot` is made); it writes the joint torque without gravity (docs/robot.md)."""
 
 from __future__ import annotations
 
@@ -58,20 +47,9 @@ def load_pylibfranka() -> ModuleType:
 
 
 class FrankaRobot:
-    """:class:`~rcmqp.runtime.loop.RobotIO` of an FR3 in pylibfranka's active torque control.
-
-    ip: robot (FCI) address; realtime: require a real-time kernel (``RealtimeConfig.kEnforce``,
-    libfranka's default) or not (``kIgnore``, for a non-RT machine: more missed cycles);
-    dt: the control period [s] (1 kHz); model_values: evaluate the robot's own gravity and
-    Coriolis torques [N m] every read (``gravity``, ``coriolis``; ~tens of µs per step).
-    robot / library: inject a connected robot object and the module providing ``Torques``
-    (tests use a fake with pylibfranka's interface).
-
-    :meth:`read` starts torque control on its first call; the time it returns [s] is the robot's
-    ``RobotState.time`` relative to that first state. ``lost_cycles`` counts periods in which the
-    robot reported more than one dt since the previous read (commands that missed their cycle);
-    :meth:`report` gives the achieved control rate.
-    """
+    """The FR3 in pylibfranka's active torque control as a :class:`~rcmqp.runtime.loop.RobotIO`: ip, realtime
+    (``kEnforce`` or ``kIgnore``), dt [s], model_values (the robot's gravity and Coriolis [N m] each read);
+    robot / library inject a connected robot and the module providing ``Torques`` (docs/robot.md)."""
 
     def __init__(
         self,
