@@ -178,3 +178,19 @@ def test_a_long_log_without_a_path_streams_to_a_temporary_file(monkeypatch):
 
     gc.collect()
     assert not path.exists()  # the temporary file goes with the log
+
+
+def test_log_npz_names_its_joints_and_the_unit_of_every_array(tmp_path):
+    import json
+
+    from rcmqp.cli.main import main
+
+    assert main(["run", "spiral", "--duration", "1", "--tissue-stiffness", "0", "--out", str(tmp_path),
+                 "--no-progress"]) in (0, 3)
+    log = np.load(tmp_path / "log.npz")
+    assert list(log["joint_names"]) == [f"panda_joint{i}" for i in range(1, 8)]
+    units = json.loads(str(log["units"]))
+    arrays = set(log) - {"units", "joint_names"}
+    assert set(units) == arrays
+    assert units["q"] == "rad" and units["tau"] == "N m" and units["t"] == "s" and units["tip_error"] == "m"
+    assert all(units[key] for key in arrays), [key for key in arrays if not units[key]]

@@ -338,7 +338,7 @@ def run_platform(scenario: PlatformScenario, backend_factory, out: str | Path, p
                                     "use one that does, or run without the clearance")
         arrays, metrics, sim = simulate_platform(sc, backend, progress)
         folder = out / case
-        RunLog.save_arrays(arrays, folder / "log.npz")
+        RunLog.save_arrays(arrays, folder / "log.npz", sim.robot.joint_names)
         write_json(folder / "metrics.json", metrics)
         plot_platform(arrays, folder, {a.name: a.joints for a in sim.robot.arms}, sc.d_min,
                       title=f"{case} ({metrics['controller']})")

@@ -76,7 +76,7 @@ def run_and_write(
     ``watch`` asks for)."""
     out = Path(out)
     arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
-    RunLog.save_arrays(arrays, out / "log.npz")
+    RunLog.save_arrays(arrays, out / "log.npz", scenario.robot().joint_names)
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))
     title = f"{name} α={scenario.alpha} ({metrics['controller']})"

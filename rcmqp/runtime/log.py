@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import weakref
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +64,7 @@ class RunLog:
         self._chunks: list[np.ndarray] = []  # full chunks kept in memory (without a path)
         self._file = None if path is None else LogFile(self.path)
         self._controller = None
+        self._robot = None
         self._problem = None
         self._rows: np.ndarray | None = None
         self._start = 0  # step of the current chunk's first row
@@ -253,15 +256,38 @@ class RunLog:
 
     def save(self, path: str | Path) -> Path:
         """Write the recorded part as .npz atomically (temporary file, then rename)."""
-        return self.save_arrays(self.arrays(), path)
+        return self.save_arrays(self.arrays(), path, None if self._robot is None else self._robot.joint_names)
 
     @staticmethod
-    def save_arrays(arrays: dict[str, np.ndarray], path: str | Path) -> Path:
-        """Write ``arrays`` to ``path`` as .npz atomically (temporary file, then rename)."""
+    def save_arrays(arrays: dict[str, np.ndarray], path: str | Path, joint_names: Sequence[str] | None = None) -> Path:
+        """Write ``arrays`` to ``path`` as .npz atomically, with ``joint_names`` (if given) and ``units``, a
+        JSON table of every array's unit."""
         path = Path(path)
+        extra = {"units": np.array(json.dumps({key: unit_of(key) for key in arrays}))}
+        if joint_names is not None:
+            extra["joint_names"] = np.array(list(joint_names))
         with atomic_path(path) as tmp, open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+            np.savez_compressed(f, **arrays, **extra)
         return path
+
+
+UNITS = {"t": "s", "compute_time": "s", "q": "rad", "dq": "rad/s", "tau": "N m", "gravity": "N m",
+         "tip_error": "m", "rcm_residual": "m", "trocar": "m", "p_ref": "m", "p_tip": "m", "status": "name",
+         "rcm_task": "name", "tip_task": "name", "stop_reason": "text", "stop_step": "step (0-based)",
+         "constraint_acc_error": "m/s^2", "task_acc_error": "m/s^2",
+         "r": "N m", "free": "N m", "constrained": "N m", "sim_distance": "m"}
+"""Units of the log's arrays by name (the observer's too)."""
+
+TASK_UNITS = {"error": "task units (m: RCM, tip, frame positions; rad: joints; 1: axis alignment)",
+              "error_rate": "task units/s", "acc_error": "task units/s^2", "bound": "task units",
+              "sim_lateral": "m"}
+"""Units of the per-task arrays (``<kind>:<task>``)."""
+
+
+def unit_of(key: str) -> str:
+    """The unit of log array ``key``."""
+    kind, _, task = key.partition(":")
+    return TASK_UNITS.get(kind, "") if task else UNITS.get(key, "")
 
 
 def frame_positions(robot, q: np.ndarray, frames: list[str]) -> list[np.ndarray]:

@@ -199,7 +199,7 @@ def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, 
     """Write log.npz, metrics.json, table.md, the time-series plots, rcm_3d.png and (with a push
     or observer) interaction.png into ``out``, and the video ``watch`` asks for."""
     out = Path(out)
-    RunLog.save_arrays(result.arrays, out / "log.npz")
+    RunLog.save_arrays(result.arrays, out / "log.npz", result.scenario.robot().joint_names)
     if result.observer is not None:
         RunLog.save_arrays(result.observer, out / "observer.npz")
     write_json(out / "metrics.json", result.metrics)
