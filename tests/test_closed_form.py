@@ -176,3 +176,27 @@ def test_null_space_motion_is_gauss_optimal(robot, seed, compensate):
     rhs = problem.M @ ddq - free
     lam, *_ = np.linalg.lstsq(A.T, rhs, rcond=None)
     np.testing.assert_allclose(A.T @ lam, rhs, atol=1e-9 * (1 + np.linalg.norm(rhs)))
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_a_closed_form_step_beyond_the_torque_limit_says_so(robot, compiled):
+    """On random states inside the joint limits with joint speeds up to their limits, the status names
+    the steps whose τ − g leaves the FR3's torque box (the closed form keeps no limit), and only those."""
+    from rcmqp.solvers import CompiledClosedForm
+
+    rng = np.random.default_rng(11)
+    over = within = 0
+    for _ in range(60):
+        q, _ = random_state(robot, rng)
+        dq = robot.limits.dq_max * rng.uniform(-1.0, 1.0, robot.n) * rng.uniform(0.0, 1.0) ** 2
+        _, p_t, _ = tool_points(robot, q)
+        stack = TaskStack([RCM(FixedPoint(p_t + 0.3 * (tool_points(robot, q)[0] - p_t))),
+                           TipTracking(FixedPoint(p_t)), NullSpaceImpedance()])
+        ctrl = Controller(robot, stack, CompiledClosedForm(jit=False) if compiled else ClosedForm())
+        ctrl.reset(q)
+        command = ctrl.command(q, dq, 0.5)
+        exceeded = bool(np.any(np.abs(command) > robot.limits.tau_max))
+        assert ctrl.backend.status.endswith("over_torque_limit") == exceeded, (ctrl.backend.status, command)
+        over += exceeded
+        within += not exceeded
+    assert over > 0 and within > 0

@@ -61,7 +61,8 @@ def _pair(robot, seed, kind, plugin, scale):
     limits = robot.limits.scaled_torque(scale)
     stack = _stack(kind, trocar, target, elbow)
     compiled = Controller(robot, stack, CompiledQP(plugin, limits=limits, jit=False))
-    numpy = Controller(robot, stack, CasadiBackend(plugin, limits=limits))
+    # the compiled QP has no sticky stage choice: the numpy QP without it takes the same stages
+    numpy = Controller(robot, stack, CasadiBackend(plugin, limits=limits, sticky=False))
     for ctrl in (compiled, numpy):
         ctrl.reset(q)
     return compiled, numpy, q, dq

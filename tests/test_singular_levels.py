@@ -40,7 +40,9 @@ def test_trocar_at_the_tip_damps_the_tip_level(robot, make, seed):
     ctrl.reset(q)
     tau = ctrl.step(q, dq, 1.0)
     assert np.all(np.isfinite(tau))
-    assert ctrl.backend.status == "damped:tip"
+    # damped and named; a torque beyond the FR3's box (up to 2.5e3 N m here) is said, never "ok"
+    over = bool(np.any(np.abs(tau - ctrl.problem.g) > robot.limits.tau_max))
+    assert ctrl.backend.status == ("damped:tip+over_torque_limit" if over else "damped:tip")
     # undamped, the inverse of the rank-1 Λ⁻¹ gave 7e10 N m; damped, the torque is what the
     # remaining (well-conditioned, possibly low-mobility) tip direction asks for: at most 2.5e3 N m
     # over 300 random states at 0.3 rad/s

@@ -28,10 +28,20 @@ def check_full_rank_constraint(stack) -> None:
         raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
 
 
-def closed_form_status(problem: Problem) -> str:
-    """"ok", or "damped:<levels>" where a level's Λ⁻¹ was ill-conditioned."""
+OVER_TORQUE = "over_torque_limit"
+"""Status part of a closed-form step whose command exceeds the robot's torque limit (it keeps no limits)."""
+
+
+def closed_form_status(problem: Problem, over_torque: bool = False) -> str:
+    """"ok", "damped:<levels>" where a level's Λ⁻¹ was ill-conditioned, and/or "over_torque_limit"."""
     damped = problem.ill_conditioned
-    return "damped:" + ",".join(damped) if damped else "ok"
+    parts = (["damped:" + ",".join(damped)] if damped else []) + ([OVER_TORQUE] if over_torque else [])
+    return "+".join(parts) if parts else "ok"
+
+
+def exceeds(tau: np.ndarray, problem: Problem, tau_max: np.ndarray) -> bool:
+    """Whether the command τ − g [N m] leaves the torque box ±``tau_max``."""
+    return bool(np.any(np.abs(tau - problem.g) > tau_max))
 
 
 class ClosedForm(Backend):
@@ -44,11 +54,14 @@ class ClosedForm(Backend):
 
     def __init__(self, null_space_compensation: bool = True) -> None:
         self.null_space_compensation = null_space_compensation
+        self._tau_max: np.ndarray | None = None  # the robot's, at bind (its status then says when τ − g exceeds it)
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
         check_full_rank_constraint(stack)
+        self._tau_max = robot.limits.tau_max
 
     def solve(self, problem: Problem) -> np.ndarray:
-        self.status = closed_form_status(problem)
-        return closed_form_torque(NUMPY, problem, self.null_space_compensation)
+        tau = closed_form_torque(NUMPY, problem, self.null_space_compensation)
+        self.status = closed_form_status(problem, self._tau_max is not None and exceeds(tau, problem, self._tau_max))
+        return tau

@@ -8,7 +8,7 @@ from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
-from rcmqp.solvers.closed_form import check_full_rank_constraint, closed_form_status, closed_form_torque
+from rcmqp.solvers.closed_form import check_full_rank_constraint, closed_form_status, closed_form_torque, exceeds
 from rcmqp.solvers.compiled.trace import CompiledStep, StepTrace
 
 
@@ -50,7 +50,8 @@ class CompiledClosedForm(Backend):
         if compiled is None or compiled.data is not terms.data:
             compiled = self._prepare(terms)
         self.problem = compiled.run(q, dq, t)
-        self.status = "ok" if compiled.damped.item() == 0.0 else closed_form_status(self.problem)
+        damped, over = compiled.flags
+        self.status = "ok" if damped == 0.0 and over <= 0.0 else closed_form_status(self.problem, over > 0.0)
         return compiled
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
@@ -62,5 +63,6 @@ class CompiledClosedForm(Backend):
 
     def solve(self, problem: Problem) -> np.ndarray:
         """The closed form of a given problem (numpy)."""
-        self.status = closed_form_status(problem)
-        return closed_form_torque(NUMPY, problem, self.null_space_compensation)
+        tau = closed_form_torque(NUMPY, problem, self.null_space_compensation)
+        self.status = closed_form_status(problem, exceeds(tau, problem, self._trace.robot.limits.tau_max))
+        return tau

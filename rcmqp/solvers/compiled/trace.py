@@ -110,6 +110,8 @@ class StepTrace:
         flags = [lv.ill_conditioned for lv in self.problem.levels if lv.size]
         self.damped = sum(flags, ca.SX(0))
         """> 0 where some level's Λ⁻¹ was damped."""
+        self.over_torque = ca.mmax(ca.fabs(self.command) - ca.DM(robot.limits.tau_max))
+        """> 0 where the command exceeds the robot's torque limit [N m] (which a closed form does not keep)."""
 
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
@@ -222,10 +224,11 @@ class CompiledStep:
                  extra_outputs: list = ()) -> None:
         n = trace.n
         self.output = ProblemOutput(trace.problem)
-        outputs = [trace.tau, trace.command, ca.vertcat(trace.damped), self.output.expression(), *extra_outputs]
+        outputs = [trace.tau, trace.command, ca.vertcat(trace.damped, trace.over_torque), self.output.expression(),
+                   *extra_outputs]
         inputs = trace.inputs() + [s for s, _ in extra_inputs]
         function, self.jit_active = compile_function(name, inputs, outputs, jit)
-        self.tau, self.command, self.damped = np.zeros(n), np.zeros(n), np.zeros(1)
+        self.tau, self.command, self.flags = np.zeros(n), np.zeros(n), np.zeros(2)  # damped, torque excess
         buffer = np.zeros(self.output.layout.size)
         self.state = np.zeros(2 * n + 1)  # q, q̇, t
         self.signals = np.zeros(trace.signals.numel())
@@ -241,7 +244,7 @@ class CompiledStep:
                 self.copied.append((task, vector))
             params.append(vector)
         self.bound = BoundFunction(function, [*views, self.state, self.signals, *params, *(a for _, a in extra_inputs)],
-                                   [self.tau, self.command, self.damped, buffer, *self.extra])
+                                   [self.tau, self.command, self.flags, buffer, *self.extra])
         self.problem = self.output.views(buffer, self.state, data)
         self.data, self.model, self.n = data, trace.robot.model, n
         self._terms = (pin.computeAllTerms, pin.cholesky.decompose, pin.cholesky.computeMinv)
