@@ -18,6 +18,11 @@ from rcmqp.tasks import RCM
 _FLOAT = np.dtype(float)
 
 
+JOINT_LIMIT_TOLERANCE = 0.05
+"""How far [rad] a checked state's q may lie beyond the joint limits (a measured arm rests on them; more is
+a wrong state or unit)."""
+
+
 def valid_state(n: int, q, dq, t) -> bool:
     """True for the usual valid state (float64 arrays of shape (n,), a float t, all finite: NaN and ±inf
     propagate into their sum), in one expression; False also for some valid states, which
@@ -72,6 +77,9 @@ class Controller:
         """The problem of the last step (rows, targets, model terms at that state)."""
         return self.backend.problem
 
+    _last_t = -math.inf
+    """The time [s] of the last checked step (time may not go back without a reset)."""
+
     def reset(self, q0: np.ndarray, check_trocar: bool = True) -> None:
         """Set the initial configuration (null-space reference) and reset the backend's state; with
         ``check_trocar`` each RCM trocar must lie on the tool shaft at q0, t = 0 (within 5 mm)."""
@@ -83,19 +91,37 @@ class Controller:
                     task.check_on_shaft(self.terms, self.robot.tool.length)
         self.stack.reset(q0)
         self.backend.reset()
+        self._last_t = -math.inf
 
     def step(self, q: np.ndarray, dq: np.ndarray, t: float, check: bool = True) -> np.ndarray:
         """Full joint torque τ [N m] at q [rad], q̇ [rad/s] (finite arrays of shape (n,)) and t [s];
         ``check=False`` for a caller that checked the state with :func:`check_state`."""
         if check:
-            check_state(self._n, q, dq, t)
+            self._check(q, dq, t, run=False)
         return self.backend.step(self.terms, self.stack, q, dq, t)
 
     def command(self, q: np.ndarray, dq: np.ndarray, t: float, check: bool = True) -> np.ndarray:
-        """The command τ − g [N m] a Franka arm takes (it compensates gravity itself), as :meth:`step`."""
+        """The command τ − g [N m] a Franka arm takes (it compensates gravity itself), as :meth:`step`; the steps
+        of a run, so t may not go back without a :meth:`reset` (:meth:`step` analyses any state at any t)."""
         if check:
-            check_state(self._n, q, dq, t)
+            self._check(q, dq, t)
         return self.backend.command(self.terms, self.stack, q, dq, t)
+
+    def _check(self, q: np.ndarray, dq: np.ndarray, t: float, run: bool = True) -> None:
+        """The state's form, q within the joint limits widened by :data:`JOINT_LIMIT_TOLERANCE` and, for the
+        steps of a ``run``, time not going back since the last one (without a reset)."""
+        check_state(self._n, q, dq, t)
+        if run and t < self._last_t:
+            raise InvalidInputError(f"t = {t} s is before the previous step's t = {self._last_t} s; "
+                                    "reset() the controller to start a new run")
+        limits, tol = self.robot.limits, JOINT_LIMIT_TOLERANCE
+        outside = np.flatnonzero((q < limits.q_min - tol) | (q > limits.q_max + tol))
+        if outside.size:
+            j = int(outside[0])
+            raise InvalidInputError(f"q[{j}] ({self.robot.joint_names[j]}) = {q[j]} rad is outside its limits "
+                                    f"[{limits.q_min[j]}, {limits.q_max[j]}] by more than {tol} rad")
+        if run:
+            self._last_t = t
 
     def problem_size_rcm(self) -> int:
         """Number of rows of the first task of the constraint level (the RCM residual size)."""
