@@ -23,6 +23,9 @@ from rcmqp.solvers.registry import make_backend
 TIGHT_SCALE = 0.28
 """Torque-limit scale of the tightened spiral (some steps bind)."""
 
+FAMILIES = ("spiral_tight", "random", "four_level", "platform_clearance")
+"""The problem families, in the order they are written."""
+
 MODULE = "rcmqp_qps"
 """The test-set module's name; qpbenchmark loads its class ``RcmqpQps``."""
 
@@ -157,12 +160,9 @@ def _platform_family(count: int) -> Callable[[Path, str], int]:
 
 def families(count: int, seed: int = 0) -> dict[str, Callable[[Path, str], int]]:
     """The problem families by name: each writes ``count`` QPs into a folder."""
-    return {
-        "spiral_tight": _spiral_family(count, TIGHT_SCALE, None),
-        "random": _random_family(count, seed),
-        "four_level": _spiral_family(count, None, "elbow"),
-        "platform_clearance": _platform_family(count),
-    }
+    runs = (_spiral_family(count, TIGHT_SCALE, None), _random_family(count, seed),
+            _spiral_family(count, None, "elbow"), _platform_family(count))
+    return dict(zip(FAMILIES, runs, strict=True))
 
 
 def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...] = ()) -> dict[str, int]:

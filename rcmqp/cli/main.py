@@ -62,7 +62,8 @@ def _cmd_qp_export(args: argparse.Namespace) -> int:
 
 def add_qp_export_command(sub) -> None:
     """``rcmqp qp-export --out DIR``: the controller's QPs as a qpbenchmark test set."""
-    families = ("spiral_tight", "random", "four_level", "platform_clearance")
+    from rcmqp.bench.qp_export import FAMILIES as families
+
     p = sub.add_parser("qp-export", help="write the controller's QPs as a qpbenchmark test set")
     p.add_argument("--out", type=output_dir, required=True, help="folder of the test set")
     p.add_argument("--count", type=number(1, 1000, integer=True), default=25, help="QPs per family, in [1, 1000]")
