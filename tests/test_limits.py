@@ -38,7 +38,7 @@ def test_invalid_limits(change, match):
 
 def test_limit_objects_validate_and_sort():
     from rcmqp.limits import JointPositionLimit, TorqueLimit, default_limits
-    from rcmqp.solvers.qp.data import sort_limits
+    from rcmqp.limits.step import sort_limits
 
     with pytest.raises(InvalidInputError, match="tau_max"):
         TorqueLimit([1.0, -1.0])

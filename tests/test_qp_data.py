@@ -1,4 +1,4 @@
-"""The QP data of :mod:`rcmqp.solvers.qp.data`: joint-limit bounds from the viability rule, the torque
+"""The QP data of :mod:`rcmqp.limits.step`: joint-limit bounds from the viability rule, the torque
 box, and joint rows that are compatible with the box by construction."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from rcmqp.formulation.ops import CASADI, NUMPY
 from rcmqp.limits import FR3_LIMITS, LimitState, default_limits
 from rcmqp.limits.viability import viable_acceleration_bounds
 from rcmqp.model.robot import RobotModel
-from rcmqp.solvers.qp import data
+from rcmqp.limits import step as limits_step
 
 DT = 1e-3
 
@@ -83,23 +83,23 @@ def test_same_data_from_numpy_and_casadi():
 
     rng = np.random.default_rng(0)
     robot = RobotModel.panda()
-    sorted_limits = data.sort_limits(default_limits(FR3_LIMITS.scaled_torque(0.3)), 7)
+    sorted_limits = limits_step.sort_limits(default_limits(FR3_LIMITS.scaled_torque(0.3)), 7)
     syms = [ca.SX.sym(k, 7) for k in ("q", "dq", "h", "g", "c")]
     m_sym = ca.SX.sym("M", 7, 7)
     minv_sym = ca.SX.sym("Minv", 7, 7)
 
     def evaluate(ops, q, dq, M, Minv, h, g, c):
         state = LimitState(q, dq, M, Minv, h, g, c, 1.0, DT)
-        acc, jerk = data.braking(ops, sorted_limits, state, 0.5, 5.0, 0.5)
-        lo, hi = data.joint_acceleration_bounds(ops, sorted_limits, state, acc, jerk)
-        t_lo, t_hi = data.torque_box(ops, sorted_limits, state)
-        w_lo, w_hi = data.compatible_acceleration_bounds(ops, state, lo, hi, t_lo, t_hi)
-        step = data.step_limits(ops, sorted_limits, state, 0.5, 5.0, 0.5)
-        return [lo, hi, t_lo, t_hi, w_lo, w_hi, *step, data.fallback_torque(ops, state, 20.0 * h, step)]
+        acc, jerk = limits_step.braking(ops, sorted_limits, state, 0.5, 5.0, 0.5)
+        lo, hi = limits_step.joint_acceleration_bounds(ops, sorted_limits, state, acc, jerk)
+        t_lo, t_hi = limits_step.torque_box(ops, sorted_limits, state)
+        w_lo, w_hi = limits_step.compatible_acceleration_bounds(ops, state, lo, hi, t_lo, t_hi)
+        step = limits_step.step_limits(ops, sorted_limits, state, 0.5, 5.0, 0.5)
+        return [lo, hi, t_lo, t_hi, w_lo, w_hi, *step, limits_step.fallback_torque(ops, state, 20.0 * h, step)]
 
     fn = ca.Function("limits", [syms[0], syms[1], m_sym, minv_sym, *syms[2:]],
                      evaluate(CASADI, syms[0], syms[1], m_sym, minv_sym, *syms[2:]))
-    step_fn = data.CompiledStepLimits(sorted_limits, 7)
+    step_fn = limits_step.CompiledStepLimits(sorted_limits, 7)
     for _ in range(20):
         q = rng.uniform(FR3_LIMITS.q_min, FR3_LIMITS.q_max)
         dq = rng.normal(0, 2.0, 7)
@@ -129,7 +129,7 @@ def test_compatible_joint_rows_meet_the_torque_box(scale):
     any torque, and is the torque itself where that keeps them (the midpoint of τ_b and a kept torque)."""
     rng = np.random.default_rng(1)
     robot = RobotModel.panda()
-    sorted_limits = data.sort_limits(default_limits(FR3_LIMITS.scaled_torque(scale)), 7)
+    sorted_limits = limits_step.sort_limits(default_limits(FR3_LIMITS.scaled_torque(scale)), 7)
     widened = 0
     for _ in range(200):
         q = rng.uniform(FR3_LIMITS.q_min, FR3_LIMITS.q_max)
@@ -138,20 +138,20 @@ def test_compatible_joint_rows_meet_the_torque_box(scale):
         Minv = np.linalg.inv(M)
         h = rng.normal(0, 5, 7)
         state = LimitState(q, dq, M, Minv, h, h, rng.normal(0, 3, 7), 1.0, DT)
-        lo, hi = data.joint_acceleration_bounds(NUMPY, sorted_limits, state,
-                                                *data.braking(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5))
-        t_lo, t_hi = data.torque_box(NUMPY, sorted_limits, state)
+        lo, hi = limits_step.joint_acceleration_bounds(NUMPY, sorted_limits, state,
+                                                *limits_step.braking(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5))
+        t_lo, t_hi = limits_step.torque_box(NUMPY, sorted_limits, state)
         assert np.all(t_lo <= t_hi) and np.all(np.abs(t_lo) <= FR3_LIMITS.tau_max * scale + 1e-12)
-        w_lo, w_hi = data.compatible_acceleration_bounds(NUMPY, state, lo, hi, t_lo, t_hi)
-        tau_b, qdd_b = data.braking_torque(NUMPY, state, lo, hi, t_lo, t_hi)
+        w_lo, w_hi = limits_step.compatible_acceleration_bounds(NUMPY, state, lo, hi, t_lo, t_hi)
+        tau_b, qdd_b = limits_step.braking_torque(NUMPY, state, lo, hi, t_lo, t_hi)
         assert np.all(tau_b >= t_lo) and np.all(tau_b <= t_hi)
         assert np.all(w_lo <= qdd_b) and np.all(qdd_b <= w_hi)
         assert np.all(w_lo <= lo) and np.all(w_hi >= hi)
         # the fallback keeps the rows and the box for any torque, and leaves a torque that keeps them as it is
-        step = data.step_limits(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5)
-        far = data.fallback_torque(NUMPY, state, h + M @ rng.normal(0, 200, 7), step)
+        step = limits_step.step_limits(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5)
+        far = limits_step.fallback_torque(NUMPY, state, h + M @ rng.normal(0, 200, 7), step)
         for tau in (h + M @ rng.normal(0, 200, 7), 0.5 * (far + step.tau_brake)):  # the 2nd keeps them (convex)
-            kept = data.fallback_torque(NUMPY, state, tau, step)
+            kept = limits_step.fallback_torque(NUMPY, state, tau, step)
             qdd = Minv @ (kept - h)
             room = 1e-9 * (1 + np.abs(qdd))
             assert np.all(kept >= t_lo - 1e-12) and np.all(kept <= t_hi + 1e-12)

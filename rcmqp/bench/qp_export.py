@@ -15,9 +15,9 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
 from rcmqp.bench.suite import four_level_stack
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits.step import BIG
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.qp.data import BIG
 from rcmqp.solvers.registry import make_backend
 
 TIGHT_SCALE = 0.28

@@ -49,6 +49,9 @@ class NumpyOps:
         """Matrices (or row blocks) stacked vertically."""
         return np.vstack(parts)
 
+    hstack = staticmethod(np.hstack)
+    """Matrices side by side."""
+
     @staticmethod
     def zeros(rows: int, cols: int | None = None) -> np.ndarray:
         return np.zeros(rows) if cols is None else np.zeros((rows, cols))
@@ -161,6 +164,10 @@ class CasadiOps:
     @staticmethod
     def vstack(parts: list) -> ca.SX:
         return ca.vertcat(*parts)
+
+    @staticmethod
+    def hstack(parts: list) -> ca.SX:
+        return ca.horzcat(*parts)
 
     @staticmethod
     def zeros(rows: int, cols: int | None = None) -> ca.SX:

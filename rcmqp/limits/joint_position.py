@@ -14,7 +14,7 @@ class JointPositionLimit(JointMotionLimit):
 
     Viable next-step velocities from :func:`~rcmqp.limits.viability.position_speed_bounds`, with
     the deceleration and jerk the torque and torque-rate limits leave (see
-    :func:`rcmqp.solvers.qp.data.braking`).
+    :func:`rcmqp.limits.step.braking`).
     """
 
     name = "joint_position"

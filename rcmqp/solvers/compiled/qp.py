@@ -3,23 +3,22 @@ conic and certified by its KKT conditions (see docs/backends.md, "Compiled backe
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import casadi as ca
+import daqp
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
+from rcmqp.formulation.qp import level_pattern, qp_data, relaxed_names, scaled_violation, stage_slack, task_groups
 from rcmqp.limits.base import LimitState
 from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.limits.step import SortedLimits, fallback_torque, sort_limits, step_limits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledStep, StepTrace, compile_function
-from rcmqp.solvers.qp import data
 from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
-from rcmqp.solvers.qp.data import BIG
-from rcmqp.solvers.qp.formulation import QPSettings, as_limit_objects
+from rcmqp.solvers.qp.formulation import QPSettings
 
 PLUGINS = ("daqp", "qpoases")
 """conic plugins offered (exact active-set solvers)."""
@@ -79,7 +78,7 @@ class CompiledQP(Backend):
             limits = stack.limits if stack.limits else robot.limits
         if isinstance(limits, JointLimits) and limits.n != robot.n:
             raise InvalidInputError(f"compiled QP: the limits have {limits.n} joints, the robot {robot.n}")
-        self._sorted = data.sort_limits(as_limit_objects(limits), robot.n)
+        self._sorted = sort_limits(limits, robot.n)
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = self._qp = None
 
@@ -87,27 +86,27 @@ class CompiledQP(Backend):
         self._prepare(terms)
 
     def _prepare(self, terms: ModelTerms) -> CompiledStep:
-        """The compiled step and conic bound to ``terms``' Data (built at the first call for that Data)."""
+        """The compiled step and solver bound to ``terms``' Data (built at the first call for that Data)."""
         compiled = self._compiled
         if compiled is None or compiled.data is not terms.data:
             if self._trace is None:
                 raise RuntimeError(f"{self.name}: bind() was not called")
             previous = np.zeros(self._trace.n + 1)
             previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-            qp = _qp_data(self._trace, self.settings, self._sorted, self.null_space_compensation)
-            compiled = CompiledStep(self._trace, terms.data, self.jit, "qp_step", [(qp.previous, previous)],
-                                    qp.outputs)
+            previous_sym, outputs = _qp_outputs(self._trace, self.settings, self._sorted, self.plugin == "daqp")
+            compiled = CompiledStep(self._trace, terms.data, self.jit, "qp_step", [(previous_sym, previous)], outputs)
             self.jit_active = compiled.jit_active
             self._compiled = compiled
-            self._qp = _CompiledConic(self, compiled, qp, previous)
+            self._qp = _CompiledConic(self, compiled, previous)
         return compiled
 
     def reset(self) -> None:
         """Forget the previous command (the rate bound starts from a zero command, or is off for
-        one step with ``rate_from_zero=False``) and the counters."""
+        one step with ``rate_from_zero=False``), the solver's working set and the counters."""
         if self._qp is not None:
             self._qp.previous[:-1] = 0.0
             self._qp.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
+            self._qp.model = None
         self.status = "none"
         self.clipped_steps = 0
         self.raw_torque = None
@@ -142,222 +141,173 @@ class CompiledQP(Backend):
             compiled = self._prepare(terms)
         self.problem = problem = compiled.run(q, dq, t)
         qp = self._qp
-        n = len(q)
+        braking = "+joint_braking" if qp.widened[0] > 0.5 else ""
         if self.closed_form_first and qp.closed_form_ok[0] > 0.5:
-            tau = compiled.tau  # the certified minimizer (see _qp_data)
+            tau = compiled.tau  # the certified minimizer (see _qp_outputs)
             self.raw_torque = tau.copy()
-            self.status = "solved+joint_braking" if qp.widened[0] > 0.5 else "solved"
+            self.status = "solved" + braking
             qp.stage = "closed-form"
         elif self._solved(qp):
-            self.raw_torque = qp.x[:n].copy()
+            self.raw_torque = qp.x[:qp.n].copy()
             tau = qp.tau
             if np.max(np.abs(tau - self.raw_torque)) > CLIP_TOLERANCE:
                 self.clipped_steps += 1
-            names = qp.relaxed_tasks(self.feas_tol)
-            self.status = "relaxed:" + "+".join(names) if names else "solved"
-            if qp.widened[0] > 0.5:
-                self.status += "+joint_braking"
+            self.status = qp.relaxed_status() + braking
         else:
             self.raw_torque = None
             tau = qp.fallback
             self.status = "fallback:solver"
         np.subtract(tau, problem.g, out=qp.command)
-        qp.previous[n] = 1.0
+        qp.previous[-1] = 1.0
         return tau
 
     @staticmethod
     def _solved(qp: _CompiledConic) -> bool:
-        """Whether the conic gave a certified answer; a solver error (casadi refuses ill-posed data
+        """Whether the solver gave a certified answer; a solver error (casadi refuses ill-posed data
         with an exception) is a failed solve, so the step ends in the fallback, never in a crash."""
         try:
             return qp.solve()
         except Exception:
+            qp.model = None
             return False
 
     def solve(self, problem):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")
 
 
-class _TracedQP(NamedTuple):
-    """The QP data traced from a step: the previous-command input, the outputs (H, g, A, lba, uba,
-    lbx, ubx, fallback, row scales, widened, closed_form_ok) and the row layout."""
-
-    previous: ca.SX
-    outputs: list
-    m_eq: int
-    m_in: int
-    row_levels: list[int]
-    nx: int
-    nc: int
-
-
-def _qp_data(trace: StepTrace, s: QPSettings, lims, compensate: bool) -> _TracedQP:
-    """The weighted QP in x = [τ; p; m] (s = p − m the row violations) from the traced problem, with
-    the joint rows and the torque ∩ rate box of :func:`~rcmqp.solvers.qp.data.step_limits`."""
+def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> tuple[ca.SX, list]:
+    """The previous-command input (τ − g [N m], then the rate flag) and the QP outputs of the traced step:
+    H, g, the rows [A; C] (``row_major``: their transpose, daqp's memory order), [lb; b; l], [ub; b; u],
+    the fallback torque, the row scales, widened, and whether the closed form is the minimizer."""
     problem, n = trace.problem, trace.n
-    previous = ca.SX.sym("previous", n + 1)  # the previous command τ − g [N m], the rate flag
-    command_prev, rate_on = previous[:n], previous[n]
-    minv, h, mass = problem.Minv, problem.h, problem.M
-    minv_h = minv @ h
-    eq_a, eq_b, in_a, in_lo, in_hi, weights = [], [], [], [], [], []
-    for i, level in enumerate(problem.levels):
-        w = (0.0, 1.0) if i == 0 else s.level_weights(i)
-        if level.size:
-            a, b = data.task_rows(CASADI, level.jacobian, level.target, minv, minv_h)
-            eq_a.append(a)
-            eq_b.append(b)
-            weights += [(w, i, "eq")] * level.size
-        if level.bounds is not None:
-            bd = level.bounds
-            a, lo, hi = data.bound_rows(CASADI, bd.jacobian, bd.bias, bd.lower, bd.upper, minv, minv_h)
-            in_a.append(a)
-            in_lo.append(lo)
-            in_hi.append(hi)
-            weights += [(w, i, "in")] * bd.jacobian.shape[0]
-    m_eq = sum(a.shape[0] for a in eq_a)
-    m_in = sum(a.shape[0] for a in in_a)
-    r = m_eq + m_in
-    ordered = [x for x in weights if x[2] == "eq"] + [x for x in weights if x[2] == "in"]
-    w1 = ca.DM([w[0] for w, _, _ in ordered])
-    w2 = ca.DM([w[1] for w, _, _ in ordered])
-    slack_hi = ca.DM([0.0 if lvl == 0 else BIG for _, lvl, _ in ordered])
-    # joint rows and the torque ∩ rate box (QPFormulation.build, traced)
-    state = LimitState(problem.q, problem.dq, mass, minv, h, problem.g, command_prev, rate_on, s.dt)
-    limits = data.step_limits(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
-    acc_lo, acc_hi, tau_lo, tau_hi = limits.acc_lo, limits.acc_hi, limits.tau_lo, limits.tau_hi
-    widened = ca.SX(limits.widened) > 0
-    row_lo = ca.fmax(ca.fmin(acc_lo + minv_h, BIG), -BIG)
-    row_hi = ca.fmax(ca.fmin(acc_hi + minv_h, BIG), -BIG)
-    free = problem.free_reference(compensate)
-    # x = [τ (n); p_eq; p_in; m_eq; m_in]
-    eye_eq, eye_in = ca.DM.eye(m_eq), ca.DM.eye(m_in)
-    z = ca.DM.zeros
-    blocks = []
-    if m_eq:
-        blocks.append(ca.horzcat(ca.vertcat(*eq_a), -eye_eq, z(m_eq, m_in), eye_eq, z(m_eq, m_in)))
-    blocks.append(ca.horzcat(minv, z(n, 2 * r)))
-    if m_in:
-        blocks.append(ca.horzcat(ca.vertcat(*in_a), z(m_in, m_eq), -eye_in, z(m_in, m_eq), eye_in))
-    a_rows = ca.vertcat(*blocks)
-    b_eq = ca.vertcat(*eq_b) if m_eq else ca.DM.zeros(0, 1)
-    lba = ca.vertcat(b_eq, row_lo, *(in_lo if m_in else []))
-    uba = ca.vertcat(b_eq, row_hi, *(in_hi if m_in else []))
-    hess = ca.diagcat(minv, ca.diag(ca.vertcat(w2, w2)))
-    grad = ca.vertcat(-(minv @ free), w1, w1)
-    lbx = ca.vertcat(tau_lo, ca.DM.zeros(2 * r))
-    ubx = ca.vertcat(tau_hi, slack_hi, slack_hi)
-    fallback = data.fallback_torque(CASADI, state, trace.tau, limits)
-    # the closed form τ_cf meets every level exactly (none damped) and no limit binds it: then it
-    # is the QP's minimizer (the same objective; constraints it satisfies cannot move a convex
-    # problem's optimum), certified without calling the solver
-    tau_cf = trace.tau
-    limit_checks = [data.scaled_violation(CASADI, minv @ tau_cf, row_lo, row_hi),
-                    data.scaled_violation(CASADI, tau_cf, tau_lo, tau_hi)]
-    if m_in:
-        limit_checks.append(data.scaled_violation(CASADI, ca.vertcat(*in_a) @ tau_cf, ca.vertcat(*in_lo),
-                                                  ca.vertcat(*in_hi)))
-    rows_met = 1
-    if m_eq:
-        b_all = ca.vertcat(*eq_b)
-        rows_met = data.scaled_violation(CASADI, ca.vertcat(*eq_a) @ tau_cf, b_all, b_all) <= CLOSED_FORM_ROWS
-    closed_form_ok = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met),
-                                  ca.mmax(ca.vertcat(*limit_checks)) <= 0.0)
-    scale = ca.vertcat(1.0 + ca.fabs(b_eq), *([1.0 + ca.fmin(ca.fabs(ca.vertcat(*in_lo)),
-                                                                ca.fabs(ca.vertcat(*in_hi)))] if m_in else []))
-    outputs = [hess, grad, a_rows, lba, uba, lbx, ubx, fallback, scale, widened, closed_form_ok]
-    return _TracedQP(previous, outputs, m_eq, m_in, [lvl for _, lvl, _ in ordered], n + 2 * r, a_rows.shape[0])
+    previous = ca.SX.sym("previous", n + 1)
+    state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
+                       previous[n], s.dt)
+    limits = step_limits(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
+    qp = qp_data(CASADI, problem, limits, s)
+    rows = ca.vertcat(qp.A, qp.C)
+    # the closed form τ_cf meets every level exactly (none damped) and no limit binds it: then it is the
+    # QP's minimizer (the same objective; constraints it satisfies cannot move a convex problem's optimum)
+    tau = trace.tau
+    rows_met = scaled_violation(CASADI, qp.A[:, :n] @ tau, qp.b, qp.b) <= CLOSED_FORM_ROWS if qp.b.numel() else 1
+    free = ca.fmax(scaled_violation(CASADI, qp.C[:, :n] @ tau, qp.l, qp.u),
+                   scaled_violation(CASADI, tau, qp.lb[:n], qp.ub[:n])) <= 0.0
+    certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
+    outputs = [qp.H, qp.g, rows.T if row_major else rows, ca.vertcat(qp.lb, qp.b, qp.l), ca.vertcat(qp.ub, qp.b, qp.u),
+               fallback_torque(CASADI, state, tau, limits), qp.scale, ca.SX(limits.widened) > 0, certified]
+    return previous, outputs
 
 
 class _CompiledConic:
-    """The conic and the KKT check of a :class:`CompiledQP`, bound to its compiled step's arrays."""
+    """The solver and the KKT check of a :class:`CompiledQP`, bound to its compiled step's arrays: daqp called
+    directly on them (its working set kept from step to step: the warm start), or a casadi conic (qpoases)."""
 
-    def __init__(self, backend: CompiledQP, compiled: CompiledStep, traced: _TracedQP, previous: np.ndarray) -> None:
-        n, nx, nc = compiled.n, traced.nx, traced.nc
-        (hess, grad, a_t, lba, uba, lbx, ubx, self.fallback, self.scale, self.widened,
-         self.closed_form_ok) = compiled.extra
-        self.hess, self.grad, self.lba, self.uba, self.lbx, self.ubx = hess, grad, lba, uba, lbx, ubx
-        self.a = a_t  # column-major (nc, nx) output: the memory casadi reads as A
+    def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray) -> None:
+        n, problem = compiled.n, compiled.problem
+        hess, grad, rows, lower, upper, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
+        nx = grad.size
+        nc = lower.size - nx
         self.previous = previous  # bound to the data Function: previous command, rate flag
         self.command = previous[:n]  # τ − g of the last step [N m]
-        opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
-        self.x, self.cost, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(1), np.zeros(nc), np.zeros(nx)
-        self.x0 = np.zeros(nx)
-        with quiet_stdout():
-            self.conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
-                                                                  "a": ca.Sparsity.dense(nc, nx)}, opts)
-            self.solver = BoundFunction(self.conic, [hess, grad, a_t, lba, uba, lbx, ubx, self.x0],
-                                        [self.x, self.cost, self.lam_a, self.lam_x])
-        check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol),
+        self.lbx, self.ubx = lower[:nx], upper[:nx]
+        self.x, self.lam = np.zeros(nx), np.zeros(nx + nc)
+        self.n, self.stage, self.model = n, "weighted", None
+        self.daqp = backend.plugin == "daqp"
+        if self.daqp:
+            self.data = (hess.reshape(nx, nx), grad, rows.reshape(nc, nx), upper, lower)
+            self.sense = np.zeros(nx + nc, dtype=np.intc)
+            self.sense[nx:nx + sum(lv.size for lv in problem.levels)] = 5  # the task equality rows
+            self.settings = {"iter_limit": backend.max_iter, "zero_tol": 1e-13}
+            self.solver = _Call(self._daqp)
+        else:
+            opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
+            self.x0, cost = np.zeros(nx), np.zeros(1)
+            with quiet_stdout():
+                self.conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
+                                                                      "a": ca.Sparsity.dense(nc, nx)}, opts)
+                self.solver = BoundFunction(self.conic, [hess, grad, rows, lower[nx:], upper[nx:], self.lbx, self.ubx,
+                                                         self.x0], [self.x, cost, self.lam[nx:], self.lam[:nx]])
+        groups = task_groups(problem.levels)
+        check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
                                     backend.jit_active)
-        self.tau, self.verdict = np.zeros(n), np.zeros(1)
-        self.checker = BoundFunction(check, [self.x, self.lam_a, self.lam_x, hess, grad, a_t, lba, uba, lbx, ubx],
-                                     [self.tau, self.verdict])
-        self.n, self.m_eq, self.m_in = n, traced.m_eq, traced.m_in
-        self.warm = backend.plugin == "qpoases"  # daqp takes no initial guess
-        self.problem = compiled.problem
-        # the relaxed stage (QPFormulation's "relaxed"): level 1 soft too, lower levels quadratic only
-        r, s = self.m_eq + self.m_in, backend.settings
-        levels = np.array(traced.row_levels, dtype=int)
-        slack = np.concatenate([n + np.arange(r), n + r + np.arange(r)])
-        first = np.concatenate([levels, levels]) == 0
-        self._slack, self._first = slack, first
-        self._relaxed = (np.full(2 * r, BIG), np.where(first, s.relaxed_l1, 0.0), np.where(first, s.relaxed_l2, np.nan))
-        self.stage = "weighted"
+        self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(1), np.zeros(len(groups))
+        self.checker = BoundFunction(check, [self.x, self.lam[nx:], self.lam[:nx], hess, grad, rows, lower[nx:],
+                                             upper[nx:], self.lbx, self.ubx, scale],
+                                     [self.tau, self.verdict, self.violated])
+        self.groups, self._statuses = groups, {}
+        lb_s, ub_s, g_s, h_s = stage_slack(level_pattern(problem), backend.settings, "relaxed")
+        diagonal = np.arange(n, nx) * (nx + 1)  # the slacks' entries of H's flat memory
+        self._relaxed = ((lower, slice(n, nx), lb_s), (upper, slice(n, nx), ub_s), (grad, slice(n, nx), g_s),
+                         (hess, diagonal, h_s))
 
     def solve(self) -> bool:
         """Solve the weighted QP in the buffers, then, if it has no certified answer, the relaxed
         one (every task row soft, the joint rows kept); True if one was accepted."""
+        self.stage = "weighted"
         if self._solve():
-            self.stage = "weighted"
             return True
-        slack, first, nx = self._slack, self._first, len(self.x)
-        diagonal = slack * (nx + 1)  # the flat column-major H's diagonal entries of the slacks
-        saved = self.ubx[slack].copy(), self.grad[slack].copy(), self.hess[diagonal].copy()
-        ub, g1, h2 = self._relaxed
-        self.ubx[slack], self.grad[slack] = ub, g1
-        self.hess[diagonal] = np.where(first, h2, saved[2])
+        for array, index, value in self._relaxed:  # the next step's data Function call rewrites them
+            array[index] = value
         self.stage = "relaxed"
-        try:
-            return self._solve()
-        finally:
-            self.ubx[slack], self.grad[slack], self.hess[diagonal] = saved
+        return self._solve()
 
     def _solve(self) -> bool:
-        self.solver.call()
-        self.checker.call()
-        ok = bool(self.verdict[0] > 0.5)
-        if ok and self.warm:
-            self.x0[:] = self.x
+        ok = self.solver.call() is not False  # daqp's call says whether it found an answer
+        if ok:
+            self.checker.call()
+            ok = bool(self.verdict[0] > 0.5)
+        if ok and not self.daqp:
+            self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
+        elif not ok:
+            self.model = None  # daqp: a failed solve leaves no working set worth keeping
         return ok
 
-    def relaxed_tasks(self, tol: float) -> list[str]:
-        """Tasks with a row violated by more than ``tol`` (scaled by 1 + the row's target)."""
-        n, r = self.n, self.m_eq + self.m_in
-        slack = self.x[n:n + r] - self.x[n + r:]
-        bad = np.abs(slack) > tol * self.scale
-        if not bad.any():
-            return []
-        names: list[str] = []
-        eq, ineq = 0, self.m_eq
-        for lv in self.problem.levels:  # by priority: each level's equality tasks, then its bounds
-            for name, sl in zip(lv.task_names, lv.slices, strict=True):
-                if bad[eq + sl.start:eq + sl.stop].any() and name not in names:
-                    names.append(name)
-            for name, sl in zip(lv.bound_names, lv.bound_slices, strict=True):
-                if bad[ineq + sl.start:ineq + sl.stop].any() and name not in names:
-                    names.append(name)
-            eq += lv.size
-            ineq += sum(s.stop - s.start for s in lv.bound_slices)
-        return names
+    def _daqp(self) -> bool:
+        """daqp on the buffers: set up on the first step (or after a failure), else updated in place, so
+        each solve starts from the previous one's working set."""
+        if self.model is None:
+            self.model = daqp.Model()
+            self.model.setup(*self.data, self.sense)
+            self.model.settings = self.settings
+        else:
+            hess, grad, rows, upper, lower = self.data
+            self.model.update(H=hess, f=grad, A=rows, bupper=upper, blower=lower)
+        x, _, flag, info = self.model.solve()
+        if flag != 1:
+            return False
+        self.x[:] = x
+        self.lam[:] = info["lam"]
+        return True
+
+    def relaxed_status(self) -> str:
+        """"solved", or "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance."""
+        key = self.violated.tobytes()
+        status = self._statuses.get(key)
+        if status is None:
+            names = relaxed_names(self.groups, self.violated > 0.5)
+            status = self._statuses[key] = "relaxed:" + "+".join(names) if names else "solved"
+        return status
 
 
-def _kkt_check(n: int, nx: int, nc: int, tol: float) -> tuple[list, list]:
+class _Call:
+    """A Python callable under the name of a bound Function's ``call``."""
+
+    def __init__(self, call) -> None:
+        self.call = call
+
+
+def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
     """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` from x
-    and casadi's multipliers: τ = x[:n] clipped into the box [N m], and 1 if every scaled KKT measure
-    is at most ``tol`` (0 also for a non-finite x or λ)."""
+    and the multipliers (A given as Aᵀ if ``transposed``): τ = x[:n] clipped into the box [N m], 1 if every
+    scaled KKT measure is at most ``tol`` (0 also for a non-finite x or λ), and per task group of
+    :func:`~rcmqp.formulation.qp.task_groups` 1 if a row's violation exceeds ``tol`` (scaled)."""
     sym = ca.SX.sym
     x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx, nx), sym("g", nx)
-    a, l_a, u_a, l_x, u_x = sym("A", nc, nx), sym("lba", nc), sym("uba", nc), sym("lbx", nx), sym("ubx", nx)
+    a_in = sym("A", *((nx, nc) if transposed else (nc, nx)))
+    a = a_in.T if transposed else a_in
+    l_a, u_a, l_x, u_x = sym("lba", nc), sym("uba", nc), sym("lbx", nx), sym("ubx", nx)
+    r = (nx - n) // 2
+    scale = sym("scale", r)
     ax = a @ x
     scale_a = 1.0 + ca.fmin(ca.fabs(l_a), ca.fabs(u_a))
     scale_x = 1.0 + ca.fmin(ca.fabs(l_x), ca.fabs(u_x))
@@ -372,7 +322,10 @@ def _kkt_check(n: int, nx: int, nc: int, tol: float) -> tuple[list, list]:
         return ca.mmax(product / ((1.0 + ca.fabs(lam)) * scale))
 
     complementarity = ca.fmax(gap(lam_a, ax, l_a, u_a, scale_a), gap(lam_x, x, l_x, u_x, scale_x))
-    not_finite = ca.sum1(0.0 * x) + ca.sum1(0.0 * lam_a) + ca.sum1(0.0 * lam_x)  # NaN if any is (fmax drops NaN)
-    worst = ca.mmax(ca.vertcat(primal, stationarity, complementarity)) + not_finite
+    # fmax drops NaN and SX simplifies 0·x to 0: a sum of magnitudes is what a NaN or inf reaches
+    finite = ca.sum1(ca.fabs(x)) + ca.sum1(ca.fabs(lam_a)) + ca.sum1(ca.fabs(lam_x)) < ca.inf
+    worst = ca.mmax(ca.vertcat(primal, stationarity, complementarity))
     tau = ca.fmin(ca.fmax(x[:n], l_x[:n]), u_x[:n])
-    return [x, lam_a, lam_x, hess, grad, a, l_a, u_a, l_x, u_x], [tau, worst <= tol]
+    bad = ca.fabs(x[n:n + r] - x[n + r:]) > tol * scale
+    violated = ca.vertcat(*[ca.mmax(bad[rows.tolist()]) for _, rows in groups]) if groups else ca.SX(0, 1)
+    return [x, lam_a, lam_x, hess, grad, a_in, l_a, u_a, l_x, u_x, scale], [tau, ca.logic_and(worst <= tol, finite), violated]

@@ -13,10 +13,10 @@ from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.limits.step import fallback_torque
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.qp import data
 from rcmqp.solvers.qp.budget import Allowance, Budget, StepClock
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 from rcmqp.solvers.qp.stages import Outcome, Stage, StickyChoice, plan, walk
@@ -166,12 +166,12 @@ class QPBackend(Backend):
     def _nearly_met(self, x: np.ndarray, levels: int) -> bool:
         """Whether the first ``levels`` levels' row violations in x are all within √feas_tol (scaled)."""
         form, tol = self.form, np.sqrt(self.feas_tol)
-        return all(bool(np.all(np.abs(form.level_violation(x, i)) <= tol * form._scale[form.level_slack[i]]))
+        return all(bool(np.all(np.abs(form.level_violation(x, i)) <= tol * form.scale[form.level_slack[i]]))
                    for i in range(levels))
 
     def _fallback(self, problem: Problem) -> np.ndarray:
         """The closed-form torque (else the previous command's) made to keep the joint rows and the
-        torque box (:func:`~rcmqp.solvers.qp.data.fallback_torque`)."""
+        torque box (:func:`~rcmqp.limits.step.fallback_torque`)."""
         form = self.form
         tau = None
         if self._closed_form_ok:
@@ -183,7 +183,7 @@ class QPBackend(Backend):
             tau = np.array(problem.g if self.command_prev is None else self.command_prev + problem.g, dtype=float)
             if not np.all(np.isfinite(tau)):
                 tau = np.zeros(form.n)
-        kept = data.fallback_torque(NUMPY, form.state, tau, form.step_limits)
+        kept = fallback_torque(NUMPY, form.state, tau, form.step_limits)
         return form.clip_torque(kept if np.all(np.isfinite(kept)) else tau)
 
     @property

@@ -1,5 +1,5 @@
-"""The data of the step QP written once in ``ops`` (numpy, or casadi SX for a compiled QP): task and
-joint rows in τ, the torque ∩ rate box, braking and the fallback torque (docs/backends.md)."""
+"""One step's limit data written once in ``ops`` (numpy, or casadi SX when traced): braking, the joint
+rows' acceleration bounds, the torque ∩ rate box and the fallback torque (docs/backends.md)."""
 
 from __future__ import annotations
 
@@ -11,12 +11,14 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
+from rcmqp.limits import default_limits
 from rcmqp.limits.base import JointMotionLimit, Limit, LimitState
+from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.limits.torque import TorqueLimit
-from rcmqp.limits.torque_rate import TorqueRateLimit
+from rcmqp.limits.torque_rate import NO_BOUND, TorqueRateLimit
 from rcmqp.limits.viability import acceleration_bounds
 
-BIG = 1e9
+BIG = NO_BOUND
 """Stands for "unbounded" in bounds handed to solvers (finite: some solvers reject inf)."""
 
 
@@ -28,9 +30,11 @@ class SortedLimits(NamedTuple):
     rate: TorqueRateLimit | None
 
 
-def sort_limits(limits: Sequence[Limit], n: int) -> SortedLimits:
-    """Check every limit against ``n`` joints and sort them by role (one torque and one rate limit
-    at most; their intersection would be a single limit with the smaller values)."""
+def sort_limits(limits: Sequence[Limit] | JointLimits, n: int) -> SortedLimits:
+    """Check every limit (or all four of a :class:`JointLimits`) against ``n`` joints and sort them by role
+    (one torque and one rate limit at most)."""
+    if isinstance(limits, JointLimits):
+        limits = default_limits(limits)
     motion, torque, rate = [], [], []
     for lim in limits:
         if not isinstance(lim, Limit):
@@ -48,19 +52,6 @@ def sort_limits(limits: Sequence[Limit], n: int) -> SortedLimits:
         if len(found) > 1:
             raise InvalidInputError(f"give at most one {what}, got {len(found)}")
     return SortedLimits(tuple(motion), torque[0] if torque else None, rate[0] if rate else None)
-
-
-def task_rows(ops, jacobian: Any, target: Any, minv: Any, minv_h: Any) -> tuple[Any, Any]:
-    """(A, b_A) of equality rows J q̈ = r in τ: A = J M⁻¹, b_A = r + J M⁻¹ h."""
-    a = jacobian @ minv
-    return a, target + jacobian @ minv_h
-
-
-def bound_rows(ops, jacobian: Any, bias: Any, lower: Any, upper: Any, minv: Any, minv_h: Any) -> tuple[Any, Any, Any]:
-    """(A, l, u) of inequality rows lower ≤ J q̈ + b ≤ upper in τ (infinite bounds become ±BIG)."""
-    a = jacobian @ minv
-    shift = jacobian @ minv_h - bias
-    return a, ops.maximum(lower + shift, -BIG), ops.minimum(upper + shift, BIG)
 
 
 def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
@@ -172,13 +163,6 @@ def widened(ops, acc_lo: Any, acc_hi: Any, wide_lo: Any, wide_hi: Any) -> Any:
     less a round-off allowance (M⁻¹ M = I to ~cond(M) ε): > 0 where the rows were widened."""
     tol = 1e-6 * (1.0 + ops.abs(acc_lo) + ops.abs(acc_hi))
     return ops.maximum(acc_lo - wide_lo - tol, wide_hi - acc_hi - tol)
-
-
-def scaled_violation(ops, value: Any, lower: Any, upper: Any) -> Any:
-    """Largest violation of lower ≤ value ≤ upper, each row scaled by 1 + its smaller bound's
-    magnitude (dimensionless; ≤ 0 when every row holds)."""
-    scale = 1.0 + ops.minimum(ops.abs(lower), ops.abs(upper))
-    return ops.max_entry(ops.maximum(lower - value, value - upper) / scale)
 
 
 class StepLimits(NamedTuple):
