@@ -150,7 +150,7 @@ class CompiledQP(Backend):
         elif self._solved(qp):
             self.raw_torque = qp.x[:qp.n].copy()
             tau = qp.tau
-            if np.max(np.abs(tau - self.raw_torque)) > CLIP_TOLERANCE:
+            if qp.verdict[1] > 0.5:
                 self.clipped_steps += 1
             self.status = qp.relaxed_status() + braking
         else:
@@ -230,7 +230,7 @@ class _CompiledConic:
         groups = task_groups(problem.levels)
         check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
                                     backend.jit_active)
-        self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(1), np.zeros(len(groups))
+        self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(2), np.zeros(len(groups))
         self.checker = BoundFunction(check, [self.x, self.lam[nx:], self.lam[:nx], hess, grad, rows, lower[nx:],
                                              upper[nx:], self.lbx, self.ubx, scale],
                                      [self.tau, self.verdict, self.violated])
@@ -249,7 +249,10 @@ class _CompiledConic:
         for array, index, value in self._relaxed:  # the next step's data Function call rewrites them
             array[index] = value
         self.stage = "relaxed"
-        return self._solve()
+        if self._solve():
+            return True
+        self.model = None  # daqp: set up afresh after a step without an answer
+        return False
 
     def _solve(self) -> bool:
         ok = self.solver.call() is not False  # daqp's call says whether it found an answer
@@ -258,8 +261,6 @@ class _CompiledConic:
             ok = bool(self.verdict[0] > 0.5)
         if ok and not self.daqp:
             self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
-        elif not ok:
-            self.model = None  # daqp: a failed solve leaves no working set worth keeping
         return ok
 
     def _daqp(self) -> bool:
@@ -299,7 +300,8 @@ class _Call:
 def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
     """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` from x
     and the multipliers (A given as Aᵀ if ``transposed``): τ = x[:n] clipped into the box [N m], 1 if every
-    scaled KKT measure is at most ``tol`` (0 also for a non-finite x or λ), and per task group of
+    scaled KKT measure is at most ``tol`` (0 also for a non-finite x or λ) and 1 if the clip moved τ by more
+    than :data:`CLIP_TOLERANCE`, and per task group of
     :func:`~rcmqp.formulation.qp.task_groups` 1 if a row's violation exceeds ``tol`` (scaled)."""
     sym = ca.SX.sym
     x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx, nx), sym("g", nx)
@@ -328,4 +330,5 @@ def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: b
     tau = ca.fmin(ca.fmax(x[:n], l_x[:n]), u_x[:n])
     bad = ca.fabs(x[n:n + r] - x[n + r:]) > tol * scale
     violated = ca.vertcat(*[ca.mmax(bad[rows.tolist()]) for _, rows in groups]) if groups else ca.SX(0, 1)
-    return [x, lam_a, lam_x, hess, grad, a_in, l_a, u_a, l_x, u_x, scale], [tau, ca.logic_and(worst <= tol, finite), violated]
+    verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - x[:n])) > CLIP_TOLERANCE)
+    return [x, lam_a, lam_x, hess, grad, a_in, l_a, u_a, l_x, u_x, scale], [tau, verdict, violated]
