@@ -200,3 +200,34 @@ def test_a_closed_form_step_beyond_the_torque_limit_says_so(robot, compiled):
         over += exceeded
         within += not exceeded
     assert over > 0 and within > 0
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["numpy", "compiled"])
+def test_a_closed_form_step_beyond_the_torque_rate_limit_says_so(robot, compiled):
+    """Two steps from random states: the second's status names the torque-rate limit exactly when its command
+    changed from the first's by more than τ̇_max dt on some joint; the first step after a reset (no previous
+    command) never does."""
+    from rcmqp.solvers import CompiledClosedForm
+
+    rng = np.random.default_rng(12)
+    over = within = 0
+    rate_step = robot.limits.tau_rate_max * 1e-3
+    for _ in range(40):
+        q, _ = random_state(robot, rng)
+        dq = rng.normal(0.0, 0.2, robot.n)
+        _, p_t, _ = tool_points(robot, q)
+        stack = TaskStack([RCM(FixedPoint(p_t + 0.3 * (tool_points(robot, q)[0] - p_t))),
+                           TipTracking(FixedPoint(p_t)), NullSpaceImpedance()])
+        ctrl = Controller(robot, stack, CompiledClosedForm(jit=False) if compiled else ClosedForm())
+        moved = q + rng.normal(0.0, 1e-3, robot.n) * rng.uniform(0.0, 1.0) ** 2
+        for _ in range(2):  # the second time after a reset: the previous run's command is forgotten
+            ctrl.reset(q)
+            first = ctrl.command(q, dq, 0.5)
+            assert "over_torque_rate_limit" not in ctrl.backend.status
+            second = ctrl.command(moved, dq, 0.501)
+            exceeded = bool(np.any(np.abs(second - first) > rate_step))
+            assert ctrl.backend.status.endswith("over_torque_rate_limit") == exceeded, (ctrl.backend.status,
+                                                                                         second - first)
+        over += exceeded
+        within += not exceeded
+    assert over > 0 and within > 0

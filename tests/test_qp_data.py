@@ -11,9 +11,9 @@ from hypothesis.extra import numpy as hnp
 
 from rcmqp.formulation.ops import CASADI, NUMPY
 from rcmqp.limits import FR3_LIMITS, LimitState, default_limits
+from rcmqp.limits import step as limits_step
 from rcmqp.limits.viability import viable_acceleration_bounds
 from rcmqp.model.robot import RobotModel
-from rcmqp.limits import step as limits_step
 
 DT = 1e-3
 

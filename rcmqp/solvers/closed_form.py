@@ -28,20 +28,23 @@ def check_full_rank_constraint(stack) -> None:
         raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
 
 
-OVER_TORQUE = "over_torque_limit"
-"""Status part of a closed-form step whose command exceeds the robot's torque limit (it keeps no limits)."""
+OVER_TORQUE, OVER_RATE = "over_torque_limit", "over_torque_rate_limit"
+"""Status parts of a closed-form step whose command exceeds the robot's torque limit, or changes from the
+previous step's command by more than its torque-rate limit × dt (the closed form keeps no limits)."""
 
 
-def closed_form_status(problem: Problem, over_torque: bool = False) -> str:
-    """"ok", "damped:<levels>" where a level's Λ⁻¹ was ill-conditioned, and/or "over_torque_limit"."""
+def closed_form_status(problem: Problem, over_torque: bool = False, over_rate: bool = False) -> str:
+    """"ok", or "damped:<levels>" where a level's Λ⁻¹ was ill-conditioned, "over_torque_limit" and
+    "over_torque_rate_limit", joined by "+"."""
     damped = problem.ill_conditioned
-    parts = (["damped:" + ",".join(damped)] if damped else []) + ([OVER_TORQUE] if over_torque else [])
+    flags = ((damped, "damped:" + ",".join(damped)), (over_torque, OVER_TORQUE), (over_rate, OVER_RATE))
+    parts = [part for on, part in flags if on]
     return "+".join(parts) if parts else "ok"
 
 
-def exceeds(tau: np.ndarray, problem: Problem, tau_max: np.ndarray) -> bool:
-    """Whether the command τ − g [N m] leaves the torque box ±``tau_max``."""
-    return bool(np.any(np.abs(tau - problem.g) > tau_max))
+def excess(ops, value: Any, bound: Any) -> Any:
+    """max_j |value_j| − bound_j: > 0 where some entry leaves ±bound."""
+    return ops.max_entry(ops.abs(value) - bound)
 
 
 class ClosedForm(Backend):
@@ -54,14 +57,24 @@ class ClosedForm(Backend):
 
     def __init__(self, null_space_compensation: bool = True) -> None:
         self.null_space_compensation = null_space_compensation
-        self._tau_max: np.ndarray | None = None  # the robot's, at bind (its status then says when τ − g exceeds it)
+        self._limits = None  # the robot's, at bind (its status then says when τ − g exceeds them)
+        self._previous: np.ndarray | None = None  # the last command τ − g [N m] (None after a reset)
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
         check_full_rank_constraint(stack)
-        self._tau_max = robot.limits.tau_max
+        self._limits, self._dt = robot.limits, stack.dt
+
+    def reset(self) -> None:
+        self._previous = None
 
     def solve(self, problem: Problem) -> np.ndarray:
         tau = closed_form_torque(NUMPY, problem, self.null_space_compensation)
-        self.status = closed_form_status(problem, self._tau_max is not None and exceeds(tau, problem, self._tau_max))
+        command, lim, previous = tau - problem.g, self._limits, self._previous
+        if lim is None:  # not bound (e.g. the fallback of a QP backend): no limits to report on
+            self.status = closed_form_status(problem)
+            return tau
+        self.status = closed_form_status(problem, excess(NUMPY, command, lim.tau_max) > 0, previous is not None
+                                         and excess(NUMPY, command - previous, lim.tau_rate_max * self._dt) > 0)
+        self._previous = command
         return tau

@@ -8,7 +8,7 @@ from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
-from rcmqp.solvers.closed_form import check_full_rank_constraint, closed_form_status, closed_form_torque, exceeds
+from rcmqp.solvers.closed_form import check_full_rank_constraint, closed_form_status, closed_form_torque, excess
 from rcmqp.solvers.compiled.trace import CompiledStep, StepTrace
 
 
@@ -50,9 +50,17 @@ class CompiledClosedForm(Backend):
         if compiled is None or compiled.data is not terms.data:
             compiled = self._prepare(terms)
         self.problem = compiled.run(q, dq, t)
-        damped, over = compiled.flags
-        self.status = "ok" if damped == 0.0 and over <= 0.0 else closed_form_status(self.problem, over > 0.0)
+        damped, over, rate = compiled.flags
+        self.status = "ok" if damped == 0.0 and over <= 0.0 and rate <= 0.0 else \
+            closed_form_status(self.problem, over > 0.0, rate > 0.0)
+        compiled.previous[:-1] = compiled.command
+        compiled.previous[-1] = 1.0
         return compiled
+
+    def reset(self) -> None:
+        """Forget the previous command (the first step after a reset has no rate flag)."""
+        if self._compiled is not None:
+            self._compiled.previous[-1] = 0.0
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         return self._run(terms, q, dq, t).tau.copy()
@@ -62,7 +70,7 @@ class CompiledClosedForm(Backend):
         return self._run(terms, q, dq, t).command.copy()
 
     def solve(self, problem: Problem) -> np.ndarray:
-        """The closed form of a given problem (numpy)."""
+        """The closed form of a given problem (numpy; its status without the rate part)."""
         tau = closed_form_torque(NUMPY, problem, self.null_space_compensation)
-        self.status = closed_form_status(problem, exceeds(tau, problem, self._trace.robot.limits.tau_max))
+        self.status = closed_form_status(problem, excess(NUMPY, tau - problem.g, self._trace.robot.limits.tau_max) > 0)
         return tau

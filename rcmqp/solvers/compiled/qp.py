@@ -91,13 +91,12 @@ class CompiledQP(Backend):
         if compiled is None or compiled.data is not terms.data:
             if self._trace is None:
                 raise RuntimeError(f"{self.name}: bind() was not called")
-            previous = np.zeros(self._trace.n + 1)
-            previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-            previous_sym, outputs = _qp_outputs(self._trace, self.settings, self._sorted, self.plugin == "daqp")
-            compiled = CompiledStep(self._trace, terms.data, self.jit, "qp_step", [(previous_sym, previous)], outputs)
+            outputs = _qp_outputs(self._trace, self.settings, self._sorted, self.plugin == "daqp")
+            compiled = CompiledStep(self._trace, terms.data, self.jit, "qp_step", outputs)
+            compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
             self.jit_active = compiled.jit_active
             self._compiled = compiled
-            self._qp = _CompiledConic(self, compiled, previous)
+            self._qp = _CompiledConic(self, compiled, compiled.previous)
         return compiled
 
     def reset(self) -> None:
@@ -175,12 +174,11 @@ class CompiledQP(Backend):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")
 
 
-def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> tuple[ca.SX, list]:
-    """The previous-command input (τ − g [N m], then the rate flag) and the QP outputs of the traced step:
-    H, g, the rows [A; C] (``row_major``: their transpose, daqp's memory order), [lb; b; l], [ub; b; u],
-    the fallback torque, the row scales, widened, and whether the closed form is the minimizer."""
-    problem, n = trace.problem, trace.n
-    previous = ca.SX.sym("previous", n + 1)
+def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
+    """The QP outputs of the traced step (its rate bound on the trace's previous command): H, g, the rows
+    [A; C] (``row_major``: their transpose, daqp's memory order), [lb; b; l], [ub; b; u], the fallback
+    torque, the row scales, widened, and whether the closed form is the minimizer."""
+    problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
     limits = step_limits(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
@@ -195,7 +193,7 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
     certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
     outputs = [qp.H, qp.g, rows.T if row_major else rows, ca.vertcat(qp.lb, qp.b, qp.l), ca.vertcat(qp.ub, qp.b, qp.u),
                fallback_torque(CASADI, state, tau, limits), qp.scale, ca.SX(limits.widened) > 0, certified]
-    return previous, outputs
+    return outputs
 
 
 class _CompiledConic:

@@ -15,7 +15,7 @@ from rcmqp.formulation.problem import Level, Problem
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.terms import FrameState
 from rcmqp.solvers.base import torque_without_gravity
-from rcmqp.solvers.closed_form import closed_form_torque
+from rcmqp.solvers.closed_form import closed_form_torque, excess
 from rcmqp.tasks.base import BoundRows, TaskRows
 
 
@@ -110,14 +110,20 @@ class StepTrace:
         flags = [lv.ill_conditioned for lv in self.problem.levels if lv.size]
         self.damped = sum(flags, ca.SX(0))
         """> 0 where some level's Λ⁻¹ was damped."""
-        self.over_torque = ca.mmax(ca.fabs(self.command) - ca.DM(robot.limits.tau_max))
+        self.previous = sym("previous", n + 1)
+        """The previous command τ − g [N m], then 1 if there is one (0: none, e.g. after a reset)."""
+        lim = robot.limits
+        self.over_torque = excess(CASADI, self.command, lim.tau_max)
         """> 0 where the command exceeds the robot's torque limit [N m] (which a closed form does not keep)."""
+        self.over_rate = ca.if_else(self.previous[n] > 0, excess(CASADI, self.command - self.previous[:n],
+                                                                 lim.tau_rate_max * stack.dt), -1.0)
+        """> 0 where the command's change since the previous one exceeds the robot's torque rate × dt."""
 
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
         params = [self.params[t.name] for t in self.stack.tasks]
-        return [self.minv_t, self.mass, self.h, self.g, self.jac_world, *joint_inputs, self.state, self.signals,
-                *params]
+        return [self.minv_t, self.mass, self.h, self.g, self.jac_world, *joint_inputs, self.state, self.previous,
+                self.signals, *params]
 
     def data_views(self, data: pin.Data) -> list[np.ndarray]:
         """The arrays of ``data`` in the order of :meth:`inputs` (before the own arrays)."""
@@ -217,20 +223,19 @@ class ProblemOutput:
 
 
 class CompiledStep:
-    """A traced step's Function bound to one pinocchio Data and own arrays (:meth:`run`); ``extra_inputs``
-    (symbol, bound array) and ``extra_outputs`` (written into ``extra``, column-major) add a QP's data."""
+    """A traced step's Function bound to one pinocchio Data and own arrays (:meth:`run`; ``previous``: the
+    trace's previous command and flag); ``extra_outputs`` (written into ``extra``, column-major) add a QP's data."""
 
-    def __init__(self, trace: StepTrace, data: pin.Data, jit: bool, name: str, extra_inputs: list[tuple] = (),
-                 extra_outputs: list = ()) -> None:
+    def __init__(self, trace: StepTrace, data: pin.Data, jit: bool, name: str, extra_outputs: list = ()) -> None:
         n = trace.n
         self.output = ProblemOutput(trace.problem)
-        outputs = [trace.tau, trace.command, ca.vertcat(trace.damped, trace.over_torque), self.output.expression(),
-                   *extra_outputs]
-        inputs = trace.inputs() + [s for s, _ in extra_inputs]
-        function, self.jit_active = compile_function(name, inputs, outputs, jit)
-        self.tau, self.command, self.flags = np.zeros(n), np.zeros(n), np.zeros(2)  # damped, torque excess
+        outputs = [trace.tau, trace.command, ca.vertcat(trace.damped, trace.over_torque, trace.over_rate),
+                   self.output.expression(), *extra_outputs]
+        function, self.jit_active = compile_function(name, trace.inputs(), outputs, jit)
+        self.tau, self.command, self.flags = np.zeros(n), np.zeros(n), np.zeros(3)  # damped, torque and rate excess
         buffer = np.zeros(self.output.layout.size)
         self.state = np.zeros(2 * n + 1)  # q, q̇, t
+        self.previous = np.zeros(n + 1)
         self.signals = np.zeros(trace.signals.numel())
         self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(4, len(outputs))]
         views = trace.data_views(data)
@@ -243,7 +248,7 @@ class CompiledStep:
                 vector = np.zeros(len(vector))
                 self.copied.append((task, vector))
             params.append(vector)
-        self.bound = BoundFunction(function, [*views, self.state, self.signals, *params, *(a for _, a in extra_inputs)],
+        self.bound = BoundFunction(function, [*views, self.state, self.previous, self.signals, *params],
                                    [self.tau, self.command, self.flags, buffer, *self.extra])
         self.problem = self.output.views(buffer, self.state, data)
         self.data, self.model, self.n = data, trace.robot.model, n
