@@ -20,7 +20,7 @@ import numpy as np
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.runtime.controller import valid_state
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop, sent_command_hook
+from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
 from rcmqp.sim.scene import build_scene
 from rcmqp.solvers.registry import make_backend
@@ -43,7 +43,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
     safety.reset()
     log = RunLog()
     n = controller.robot.n
-    command_sent = sent_command_hook(controller)
+    command_sent = controller.command_sent
     times = np.zeros((steps, len(PARTS)))
     clock = time.perf_counter
     dt = io.dt
@@ -60,8 +60,7 @@ def profile_parts(scenario: SpiralScenario, backend: str, steps: int) -> dict[st
         c4 = clock()
         io.write(command)
         c5 = clock()
-        if command_sent is not None:
-            command_sent(command)
+        command_sent(command)
         c6 = clock()
         log.record(k, controller, command, c3 - c2, io)
         c7 = clock()

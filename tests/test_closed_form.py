@@ -142,7 +142,7 @@ def test_closed_loop_spiral_is_exact_with_perfect_model(duration, amplitude):
     scenario = SpiralScenario(alpha=0.5, duration=duration, trocar_amplitude=amplitude)
     controller, simulation = scenario.build()
     io = Recorded(simulation, controller)
-    log = run_loop(controller, io, scenario.steps, RunLog(scenario.steps, 7, 2), False)
+    log = run_loop(controller, io, scenario.steps, RunLog(), False)
     metrics = summarize(log.arrays(), scenario.dt, 0.0, "closed-form", 0.5)
     assert metrics["steps"] == scenario.steps
     assert max(metrics["rcm_residual_mean_abs_m"]) < 1e-5

@@ -193,7 +193,7 @@ def test_simulation_log_matches_the_closed_form():
     logs = []
     for backend in (ClosedForm(), CompiledClosedForm(jit=False)):
         controller, simulation = scenario.build(backend)
-        log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+        log = RunLog()
         run_loop(controller, SimulatedRobot(simulation), steps, log, progress=False)
         logs.append(log.arrays())
     ref, comp = logs

@@ -190,7 +190,7 @@ def test_spiral_runs_solved_and_logs_the_compiled_problem():
     safety layer never changes a command (the QP bounds the command's rate itself)."""
     scenario, steps = SpiralScenario(), 300
     controller, simulation = scenario.build(make_backend("qp", solver="compiled:daqp", robot=scenario.robot()))
-    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    log = RunLog()
     run_loop(controller, SimulatedRobot(simulation), steps, log, progress=False)
     arrays = log.arrays()
     assert set(arrays["status"].tolist()) == {"solved"}

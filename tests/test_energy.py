@@ -33,7 +33,7 @@ def _audited_run(scenario: SpiralScenario, dt: float):
             velocities.append(simulation.data.qvel.copy())
             commands.append(np.array(command))
 
-    run_loop(controller, Recorded(simulation), scenario.steps, RunLog(scenario.steps, robot.n, 2), progress=False)
+    run_loop(controller, Recorded(simulation), scenario.steps, RunLog(), progress=False)
     return simulation.energy.series(), np.array(commands), np.array(velocities)
 
 

@@ -310,7 +310,7 @@ def test_rcmqp_does_not_import_pylibfranka():
 def _log(controller, steps):
     from rcmqp.runtime.log import RunLog
 
-    return RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    return RunLog()
 
 
 def test_cli_robot_command_runs_the_fake_robot(tmp_path, monkeypatch, capsys):

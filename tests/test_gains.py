@@ -161,7 +161,7 @@ def _scheduled_run(case: str, schedule: GainSchedule, duration: float, realism: 
         return tau
 
     backend.step = recording_step
-    log = RunLog(s.steps, 7, 2)
+    log = RunLog()
     run_loop(controller, io, s.steps, log, False, SafetyLayer(FR3_LIMITS.tau_max, np.full(7, 1e9), ramp_time=0))
     return log.arrays(), np.array(alphas), controller, s
 

@@ -18,7 +18,7 @@ TIMING = {"wall_time_s", "control_step_median_us", "control_step_p99_us", "contr
 
 
 def _log(controller, steps: int) -> RunLog:
-    return RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    return RunLog()
 
 
 def test_default_loop_reproduces_the_loop_without_safety_layer():

@@ -106,7 +106,7 @@ def _spiral_errors(robot: RobotModel, q0: np.ndarray) -> tuple[float, float]:
     scenario = SpiralScenario(duration=4.0, q0=q0)
     scenario.robot = lambda: robot
     controller, simulation = scenario.build(ClosedForm())
-    log = RunLog(scenario.steps, robot.n, 2)
+    log = RunLog()
     run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress=False)
     return float(np.abs(log.rcm_residual).max()), float(np.abs(log.tip_error).max())
 

@@ -38,7 +38,7 @@ class Diverging(Backend):
 
 def _run(safety: SafetyLayer, steps: int = 1500):
     controller, simulation = SpiralScenario(duration=steps * 1e-3).build(Diverging())
-    log = RunLog(steps, 7, controller.problem_size_rcm())
+    log = RunLog()
     return controller, log, lambda: run_loop(controller, SimulatedRobot(simulation), steps, log, False, safety)
 
 
@@ -69,7 +69,7 @@ def test_tip_box_stops_too():
     controller, simulation = SpiralScenario(duration=0.5).build()
     tip0 = controller.stack.levels[1][0].reference(0.0)[0]
     box = TaskSpaceMonitor(tip_lower=tuple(tip0 - 0.01), tip_upper=tuple(tip0 + 0.01))  # the spiral's radius is 2 cm
-    log = RunLog(500, 7, 2)
+    log = RunLog()
     with pytest.raises(SafetyStop, match=r"tool tip .* outside the monitor box"):
         run_loop(controller, SimulatedRobot(simulation), 500, log, False, SafetyLayer(ramp_time=0.0, monitor=box))
 
@@ -101,7 +101,7 @@ def test_the_monitor_watches_every_tool_s_rcm():
     controller, simulation = PlatformScenario(clearance=False, duration=8.0).build(ClosedForm())
     names = [task.name for task in controller.stack.row_tasks if task.name.startswith("rcm")]
     assert len(names) == 3
-    log = RunLog(3, controller.robot.n, 2)
+    log = RunLog()
     io = SimulatedRobot(simulation)
     q, dq, t = io.read()
     command = controller.command(q, dq, t)

@@ -36,7 +36,7 @@ def _run(weight: float, duration: float = 1.5):
     backend = ObservedBackend(ClosedForm(), GAIN, free_weight=weight, constrained_weight=weight)
     controller, sim = sc.build(backend)
     sim.external.append(lambda model, data, t: data.qfrc_applied.__iadd__(TAU_EXT))
-    log = RunLog(sc.steps, 7, controller.problem_size_rcm())
+    log = RunLog()
     run_loop(controller, SimulatedRobot(sim), sc.steps, log, progress=False)
     return backend, log, controller
 
@@ -72,7 +72,7 @@ def test_observer_reads_zero_without_disturbance():
     sc = SpiralScenario(alpha=0.5, duration=1.0, turns=0.25)  # exact model: only the Euler error remains
     backend = ObservedBackend(ClosedForm(), GAIN, free_weight=0.0, constrained_weight=0.0)
     controller, sim = sc.build(backend)
-    log = RunLog(sc.steps, 7, controller.problem_size_rcm())
+    log = RunLog()
     run_loop(controller, SimulatedRobot(sim), sc.steps, log, progress=False)
     assert np.abs(backend.arrays()["r"]).max() < 5e-3
     assert backend.name == "closed-form+observer" and backend.status == "ok"
@@ -88,7 +88,7 @@ def _observe_offset_start(observer_delay: int, robot_delay: int, report_sent: bo
     controller, sim = sc.build(backend)
     safety = SafetyLayer(ramp_time=0.0)
     io = SensedRobot(SimulatedRobot(sim), Sensing(delay_steps=robot_delay))
-    run_loop(controller, io, sc.steps, RunLog(sc.steps, 7, 2), False, safety)
+    run_loop(controller, io, sc.steps, RunLog(), False, safety)
     assert safety.rate_limited_steps > 20
     return float(np.abs(backend.arrays()["r"]).max())
 

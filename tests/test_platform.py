@@ -113,7 +113,7 @@ def test_six_and_seven_joint_arms_hold_the_rcm_in_mujoco(name):
     scenario = SpiralScenario(robot_name=name, duration=4.0)
     controller, simulation = scenario.build(ClosedForm())
     steps = 1500
-    log = RunLog(steps, controller.robot.n, 2)
+    log = RunLog()
     lateral = []
 
     class Watched(SimulatedRobot):
@@ -176,7 +176,7 @@ def test_arm_from_a_urdf_path_and_the_per_task_log():
     controller = Controller(platform, stack, make_backend("qp", solver="proxsuite", robot=platform))  # a bound task
     controller.reset(platform.q0)
     controller.step(platform.q0, np.zeros(platform.n), 0.0)
-    log = RunLog(3, platform.n, 2)
+    log = RunLog()
     log.record(1, controller, np.zeros(platform.n), 0.0, None)
     assert set(log.task_errors) == {f"{kind}_{arm}" for kind in ("rcm", "tip") for arm in ("endoscope", LEFT, RIGHT)}
     distance = stack.task("clearance").distance(controller.terms)

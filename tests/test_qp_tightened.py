@@ -35,7 +35,7 @@ SCALE = 0.28
 
 def _closed_loop(controller: Controller, simulation, steps: int, monitor: bool = True) -> tuple[dict, SafetyLayer]:
     safety = SafetyLayer(ramp_time=0.0) if monitor else SafetyLayer(ramp_time=0.0, monitor=None)
-    log = RunLog(steps, controller.robot.n, controller.problem_size_rcm())
+    log = RunLog()
     run_loop(controller, SimulatedRobot(simulation), steps, log, progress=False, safety=safety)
     return log.arrays(), safety
 

@@ -73,7 +73,7 @@ def main(duration: float = 5.0) -> dict[str, float]:
     controller.reset(scenario.q0)
     simulation = Simulation(robot, scenario.trocar(robot), dt=scenario.dt)
     simulation.reset(scenario.q0)
-    log = RunLog(scenario.steps, robot.n, controller.problem_size_rcm())
+    log = RunLog()
     run_loop(controller, SimulatedRobot(simulation), scenario.steps, log, progress=False)
     arrays = log.arrays()
     offsets = _frame_y(robot, "panda_link4", arrays["q"]) - 0.02

@@ -21,7 +21,7 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     """The loop → log → metrics path of every simulated run: ``controller`` against ``io`` for the scenario's steps;
     (log arrays, metrics against ``limits``, default the robot's). Metrics count the steps on which the safety layer
     changed the command (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
-    log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
+    log = RunLog()
     safety = simulation_safety(controller)
     start = time.perf_counter()
     with watched(io, simulation, scenario, watch) as watched_io:

@@ -123,10 +123,6 @@ class Controller:
         if run:
             self._last_t = t
 
-    def problem_size_rcm(self) -> int:
-        """Number of rows of the first task of the constraint level (the RCM residual size)."""
-        return self.stack.levels[0][0].size
-
     def command_sent(self, command: np.ndarray) -> None:
         """Tell the backend which command [N m, without gravity] was sent for the last step."""
         self.backend.command_sent(command)

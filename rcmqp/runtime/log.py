@@ -47,10 +47,10 @@ def _layout(problem, n: int, simulated: bool) -> list[tuple[str, tuple[int, ...]
 
 class RunLog:
     """Each step's level errors, error rates and bounds by task name, t, q, dq, command, gravity, compute
-    time and status, in 1000-step chunks: kept in memory, or streamed to ``path`` (HDF5; docs/robot.md).
-    Positional ``sizes`` (the former preallocation) are ignored; ``rcm``/``tip`` name the roles' tasks."""
+    time and status, in 1000-step chunks: kept in memory, or streamed to ``path`` (HDF5; docs/robot.md),
+    laid out from the first step's problem; ``rcm``/``tip`` name the roles' tasks."""
 
-    def __init__(self, *sizes: int, path: str | Path | None = None, rcm: str | None = None, tip: str | None = None,
+    def __init__(self, *, path: str | Path | None = None, rcm: str | None = None, tip: str | None = None,
                  attrs: dict | None = None) -> None:
         self.path = None if path is None else Path(path)
         self.roles = {"rcm": rcm, "tip": tip}

@@ -7,7 +7,7 @@ import signal
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Protocol
@@ -21,7 +21,6 @@ from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
 from rcmqp.sim.simulation import Simulation
-from rcmqp.solvers.base import Backend
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the plain simulation's safety layer (off: the simulation reproduces the controller)."""
@@ -169,15 +168,6 @@ def simulation_safety(controller: Controller) -> SafetyLayer:
     return SafetyLayer.from_limits(controller.robot.limits, ramp_time=SIMULATION_RAMP_TIME)
 
 
-def sent_command_hook(controller: Controller) -> Callable[[np.ndarray], None] | None:
-    """``controller.command_sent``, or None when it ends in the backend's base hook (which does nothing)."""
-    hook = controller.command_sent
-    if (getattr(hook, "__func__", None) is Controller.command_sent
-            and getattr(controller.backend.command_sent, "__func__", None) is Backend.command_sent):
-        return None
-    return hook
-
-
 def run_loop(
     controller: Controller,
     io: RobotIO,
@@ -200,7 +190,7 @@ def run_loop(
     has_gravity = hasattr(io, "gravity")  # the robot's own gravity model (else the controller's)
     read, write, clock = io.read, io.write, time.perf_counter  # bound once: the loop body runs at 1 kHz
     finite_state, safe, watch, monitor = safety.check_state, safety.filter, safety.watch, safety.monitor
-    n, command_of, command_sent = controller.robot.n, controller.command, sent_command_hook(controller)
+    n, command_of, command_sent = controller.robot.n, controller.command, controller.command_sent
     record, monitored, stop_requests = log.record, log.monitored, _STOP_REQUESTS
     watch_tip = monitor is not None and monitor.tip_lower is not None
     k = 0
@@ -225,8 +215,7 @@ def run_loop(
             write_call = clock()
             write(command)
             pending = False
-            if command_sent is not None:
-                command_sent(command)
+            command_sent(command)
             write_done = clock()
             record(k, controller, command, elapsed, io)
             if monitor is not None:  # the task-space monitor on the logged step
