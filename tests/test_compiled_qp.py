@@ -168,9 +168,8 @@ def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause)
         monkeypatch.setattr(backend._qp.solver, "call", crash)
     tau = ctrl.step(q, dq, 1e-3)
     assert backend.status == "fallback:solver" and backend.raw_torque is None
-    n = robot.n
     assert np.all(np.isfinite(tau))
-    assert np.all(tau >= backend._qp.lbx[:n]) and np.all(tau <= backend._qp.ubx[:n])
+    assert np.all(tau >= backend._qp.tau_lo) and np.all(tau <= backend._qp.tau_hi)
 
 
 def test_jit_matches_the_interpreted_function(robot):

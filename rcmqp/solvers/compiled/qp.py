@@ -12,7 +12,7 @@ from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.qp import level_pattern, qp_data, relaxed_names, scaled_violation, stage_slack, task_groups
 from rcmqp.limits.base import LimitState
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.limits.step import SortedLimits, fallback_torque, sort_limits, step_limits
+from rcmqp.limits.step import BIG, SortedLimits, fallback_torque, sort_limits, step_limits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledStep, StepTrace, compile_function
@@ -147,7 +147,7 @@ class CompiledQP(Backend):
             self.status = "solved" + braking
             qp.stage = "closed-form"
         elif self._solved(qp):
-            self.raw_torque = qp.x[:qp.n].copy()
+            self.raw_torque = qp.raw.copy()
             tau = qp.tau
             if qp.verdict[1] > 0.5:
                 self.clipped_steps += 1
@@ -183,7 +183,6 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
                        previous[n], s.dt)
     limits = step_limits(CASADI, lims, state, s.brake_fraction, s.brake_acc, s.brake_acc_min)
     qp = qp_data(CASADI, problem, limits, s)
-    rows = ca.vertcat(qp.A, qp.C)
     # the closed form τ_cf meets every level exactly (none damped) and no limit binds it: then it is the
     # QP's minimizer (the same objective; constraints it satisfies cannot move a convex problem's optimum)
     tau = trace.tau
@@ -191,9 +190,28 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
     free = ca.fmax(scaled_violation(CASADI, qp.C[:, :n] @ tau, qp.l, qp.u),
                    scaled_violation(CASADI, tau, qp.lb[:n], qp.ub[:n])) <= 0.0
     certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
-    outputs = [qp.H, qp.g, rows.T if row_major else rows, ca.vertcat(qp.lb, qp.b, qp.l), ca.vertcat(qp.ub, qp.b, qp.u),
-               fallback_torque(CASADI, state, tau, limits), qp.scale, ca.SX(limits.widened) > 0, certified]
-    return outputs
+    # solved in x' = [p; m; y] with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant, the torque box
+    # becomes rows L y, the slack bounds stay simple bounds (daqp's go first)
+    chol = _cholesky(problem.M)
+    slack = qp.g.numel() - n
+    rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, slack), chol), ca.horzcat(qp.A[:, n:], qp.A[:, :n] @ chol),
+                      ca.horzcat(qp.C[:, n:], qp.C[:, :n] @ chol))
+    grad = ca.vertcat(qp.g[n:], chol.T @ qp.g[:n])
+    lower = ca.vertcat(qp.lb[n:], qp.lb[:n], qp.b, qp.l)
+    upper = ca.vertcat(qp.ub[n:], qp.ub[:n], qp.b, qp.u)
+    return [grad, rows.T if row_major else rows, lower, upper, chol, fallback_torque(CASADI, state, tau, limits),
+            qp.scale, ca.SX(limits.widened) > 0, certified]
+
+
+def _cholesky(m: ca.SX) -> ca.SX:
+    """The lower triangular L with m = L Lᵀ of a symmetric positive definite m, unrolled."""
+    n = m.shape[0]
+    low = [[ca.SX(0)] * n for _ in range(n)]
+    for j in range(n):
+        low[j][j] = ca.sqrt(m[j, j] - sum((low[j][k] ** 2 for k in range(j)), ca.SX(0)))
+        for i in range(j + 1, n):
+            low[i][j] = (m[i, j] - sum((low[i][k] * low[j][k] for k in range(j)), ca.SX(0))) / low[j][j]
+    return ca.vertcat(*[ca.horzcat(*row) for row in low])
 
 
 class _CompiledConic:
@@ -202,41 +220,50 @@ class _CompiledConic:
 
     def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray) -> None:
         n, problem = compiled.n, compiled.problem
-        hess, grad, rows, lower, upper, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
+        grad, rows, lower, upper, chol, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
         nx = grad.size
-        nc = lower.size - nx
+        nc, slack = lower.size - (nx - n), nx - n
         self.previous = previous  # bound to the data Function: previous command, rate flag
         self.command = previous[:n]  # τ − g of the last step [N m]
-        self.lbx, self.ubx = lower[:nx], upper[:nx]
-        self.x, self.lam = np.zeros(nx), np.zeros(nx + nc)
+        self.tau_lo, self.tau_hi = lower[slack:slack + n], upper[slack:slack + n]  # the torque box [N m]
+        self.x, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(nc), np.zeros(nx)
         self.n, self.stage, self.model = n, "weighted", None
         self.daqp = backend.plugin == "daqp"
+        # the stages' constant parts: H', and the bounds and weights of the slacks (in x' order)
+        pattern = level_pattern(problem)
+        self.hess = np.zeros((nx, nx))
+        self.lbx, self.ubx = np.full(nx, -BIG), np.full(nx, BIG)
+        self._stages = {}
+        for stage in ("weighted", "relaxed"):
+            lb_s, ub_s, g_s, h_s = stage_slack(pattern, backend.settings, stage)
+            self._stages[stage] = (np.diag(np.concatenate([h_s, np.ones(n)])), lb_s, ub_s, g_s)
+        self.hess[...] = self._stages["weighted"][0]
+        self.lbx[:slack], self.ubx[:slack] = self._stages["weighted"][1:3]
         if self.daqp:
-            self.data = (hess.reshape(nx, nx), grad, rows.reshape(nc, nx), upper, lower)
-            self.sense = np.zeros(nx + nc, dtype=np.intc)
-            self.sense[nx:nx + sum(lv.size for lv in problem.levels)] = 5  # the task equality rows
-            self.settings = {"iter_limit": backend.max_iter, "zero_tol": 1e-13}
+            self.data = (self.hess, grad, rows.reshape(nc, nx), upper, lower)
+            self.sense = np.zeros(slack + nc, dtype=np.intc)
+            eq = slack + n + sum(lv.size for lv in problem.levels)
+            self.sense[slack + n:eq] = 5  # the task equality rows
+            self.settings = {"iter_limit": backend.max_iter, "zero_tol": 1e-13, "primal_tol": 1e-9}
             self.solver = _Call(self._daqp)
+            self._hess_changed = False
         else:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
             self.x0, cost = np.zeros(nx), np.zeros(1)
             with quiet_stdout():
                 self.conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
                                                                       "a": ca.Sparsity.dense(nc, nx)}, opts)
-                self.solver = BoundFunction(self.conic, [hess, grad, rows, lower[nx:], upper[nx:], self.lbx, self.ubx,
-                                                         self.x0], [self.x, cost, self.lam[nx:], self.lam[:nx]])
+                self.solver = BoundFunction(self.conic, [self.hess, grad, rows, lower[slack:], upper[slack:], self.lbx,
+                                                         self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
         groups = task_groups(problem.levels)
         check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
                                     backend.jit_active)
-        self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(2), np.zeros(len(groups))
-        self.checker = BoundFunction(check, [self.x, self.lam[nx:], self.lam[:nx], hess, grad, rows, lower[nx:],
-                                             upper[nx:], self.lbx, self.ubx, scale],
-                                     [self.tau, self.verdict, self.violated])
+        self.raw, self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(n), np.zeros(2), np.zeros(len(groups))
+        self.checker = BoundFunction(check, [self.x, self.lam_a, self.lam_x, self.hess, grad, rows, lower[slack:],
+                                             upper[slack:], self.lbx, self.ubx, scale, chol],
+                                     [self.raw, self.tau, self.verdict, self.violated])
         self.groups, self._statuses = groups, {}
-        lb_s, ub_s, g_s, h_s = stage_slack(level_pattern(problem), backend.settings, "relaxed")
-        diagonal = np.arange(n, nx) * (nx + 1)  # the slacks' entries of H's flat memory
-        self._relaxed = ((lower, slice(n, nx), lb_s), (upper, slice(n, nx), ub_s), (grad, slice(n, nx), g_s),
-                         (hess, diagonal, h_s))
+        self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
 
     def solve(self) -> bool:
         """Solve the weighted QP in the buffers, then, if it has no certified answer, the relaxed
@@ -244,13 +271,23 @@ class _CompiledConic:
         self.stage = "weighted"
         if self._solve():
             return True
-        for array, index, value in self._relaxed:  # the next step's data Function call rewrites them
-            array[index] = value
-        self.stage = "relaxed"
-        if self._solve():
-            return True
-        self.model = None  # daqp: set up afresh after a step without an answer
-        return False
+        self._configure("relaxed")
+        try:
+            if self._solve():
+                return True
+            self.model = None  # daqp: set up afresh after a step without an answer
+            return False
+        finally:
+            self._configure("weighted")
+
+    def _configure(self, stage: str) -> None:
+        """The stage's H' and slack bounds and weights (the next data Function call rewrites the latter)."""
+        hess, lb_s, ub_s, g_s = self._stages[stage]
+        k = self._slack
+        self.hess[...] = hess
+        self.lbx[:k], self.ubx[:k] = lb_s, ub_s
+        self._lower[:k], self._upper[:k], self._grad[:k] = lb_s, ub_s, g_s
+        self.stage, self._hess_changed = stage, True
 
     def _solve(self) -> bool:
         ok = self.solver.call() is not False  # daqp's call says whether it found an answer
@@ -262,20 +299,23 @@ class _CompiledConic:
         return ok
 
     def _daqp(self) -> bool:
-        """daqp on the buffers: set up on the first step (or after a failure), else updated in place, so
-        each solve starts from the previous one's working set."""
+        """daqp on the buffers (it keeps pointers to them): set up on the first step (or after a failure),
+        else refreshed, so each solve starts from the previous one's working set."""
         if self.model is None:
             self.model = daqp.Model()
             self.model.setup(*self.data, self.sense)
             self.model.settings = self.settings
         else:
             hess, grad, rows, upper, lower = self.data
-            self.model.update(H=hess, f=grad, A=rows, bupper=upper, blower=lower)
+            self.model.update(H=hess if self._hess_changed else None, f=grad, A=rows, bupper=upper, blower=lower)
+        self._hess_changed = False
         x, _, flag, info = self.model.solve()
         if flag != 1:
             return False
         self.x[:] = x
-        self.lam[:] = info["lam"]
+        lam, k = info["lam"], self._slack
+        self.lam_x[:k] = lam[:k]
+        self.lam_a[:] = lam[k:]
         return True
 
     def relaxed_status(self) -> str:
@@ -296,18 +336,18 @@ class _Call:
 
 
 def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
-    """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` from x
-    and the multipliers (A given as Aᵀ if ``transposed``): τ = x[:n] clipped into the box [N m], 1 if every
-    scaled KKT measure is at most ``tol`` (0 also for a non-finite x or λ) and 1 if the clip moved τ by more
-    than :data:`CLIP_TOLERANCE`, and per task group of
-    :func:`~rcmqp.formulation.qp.task_groups` 1 if a row's violation exceeds ``tol`` (scaled)."""
+    """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` in
+    x = [p; m; y] from x and the multipliers (A given as Aᵀ if ``transposed``), with τ = L y [N m] and the
+    torque box the first rows: the raw τ, τ clipped into the box, 1 if every scaled KKT measure is at most
+    ``tol`` (0 also for a non-finite x or λ) and 1 if the clip moved τ by more than :data:`CLIP_TOLERANCE`,
+    and per task group of :func:`~rcmqp.formulation.qp.task_groups` 1 if a row's violation exceeds ``tol``."""
     sym = ca.SX.sym
     x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx, nx), sym("g", nx)
     a_in = sym("A", *((nx, nc) if transposed else (nc, nx)))
     a = a_in.T if transposed else a_in
     l_a, u_a, l_x, u_x = sym("lba", nc), sym("uba", nc), sym("lbx", nx), sym("ubx", nx)
     r = (nx - n) // 2
-    scale = sym("scale", r)
+    scale, chol = sym("scale", r), sym("L", n, n)
     ax = a @ x
     scale_a = 1.0 + ca.fmin(ca.fabs(l_a), ca.fabs(u_a))
     scale_x = 1.0 + ca.fmin(ca.fabs(l_x), ca.fabs(u_x))
@@ -325,8 +365,9 @@ def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: b
     # fmax drops NaN and SX simplifies 0·x to 0: a sum of magnitudes is what a NaN or inf reaches
     finite = ca.sum1(ca.fabs(x)) + ca.sum1(ca.fabs(lam_a)) + ca.sum1(ca.fabs(lam_x)) < ca.inf
     worst = ca.mmax(ca.vertcat(primal, stationarity, complementarity))
-    tau = ca.fmin(ca.fmax(x[:n], l_x[:n]), u_x[:n])
-    bad = ca.fabs(x[n:n + r] - x[n + r:]) > tol * scale
+    raw = chol @ x[2 * r:]
+    tau = ca.fmin(ca.fmax(raw, l_a[:n]), u_a[:n])
+    bad = ca.fabs(x[:r] - x[r:2 * r]) > tol * scale
     violated = ca.vertcat(*[ca.mmax(bad[rows.tolist()]) for _, rows in groups]) if groups else ca.SX(0, 1)
-    verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - x[:n])) > CLIP_TOLERANCE)
-    return [x, lam_a, lam_x, hess, grad, a_in, l_a, u_a, l_x, u_x, scale], [tau, verdict, violated]
+    verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE)
+    return [x, lam_a, lam_x, hess, grad, a_in, l_a, u_a, l_x, u_x, scale, chol], [raw, tau, verdict, violated]
