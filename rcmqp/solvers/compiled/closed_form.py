@@ -7,12 +7,12 @@ import numpy as np
 from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.model.terms import ModelTerms
-from rcmqp.solvers.base import Backend, Capabilities
+from rcmqp.solvers.base import Capabilities
 from rcmqp.solvers.closed_form import check_full_rank_constraint, closed_form_status, closed_form_torque, excess
-from rcmqp.solvers.compiled.trace import CompiledStep, StepTrace
+from rcmqp.solvers.compiled.trace import CompiledBackend, CompiledStep, StepTrace
 
 
-class CompiledClosedForm(Backend):
+class CompiledClosedForm(CompiledBackend):
     """:class:`~rcmqp.solvers.closed_form.ClosedForm`'s functions traced into one Function (``jit``: compiled
     to machine code where a C compiler exists); the same torque to round-off."""
 
@@ -22,9 +22,6 @@ class CompiledClosedForm(Backend):
     def __init__(self, null_space_compensation: bool = True, jit: bool = True) -> None:
         self.null_space_compensation = null_space_compensation
         self.jit = jit
-        self.jit_active = False
-        self._trace: StepTrace | None = None
-        self._compiled: CompiledStep | None = None
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
@@ -32,23 +29,11 @@ class CompiledClosedForm(Backend):
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = None
 
-    def attach(self, terms: ModelTerms) -> None:
-        self._prepare(terms)
-
-    def _prepare(self, terms: ModelTerms) -> CompiledStep:
-        """The compiled step bound to ``terms``' Data (built at the first call for that Data)."""
-        compiled = self._compiled
-        if compiled is None or compiled.data is not terms.data:
-            if self._trace is None:
-                raise RuntimeError(f"{self.name}: bind() was not called")
-            compiled = self._compiled = CompiledStep(self._trace, terms.data, self.jit, "closed_form_step")
-            self.jit_active = compiled.jit_active
-        return compiled
+    def _build(self, data) -> CompiledStep:
+        return CompiledStep(self._trace, data, self.jit, "closed_form_step")
 
     def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> CompiledStep:
-        compiled = self._compiled
-        if compiled is None or compiled.data is not terms.data:
-            compiled = self._prepare(terms)
+        compiled = self._prepare(terms)
         self.problem = compiled.run(q, dq, t)
         damped, over, rate = compiled.flags
         self.status = "ok" if damped == 0.0 and over <= 0.0 and rate <= 0.0 else \

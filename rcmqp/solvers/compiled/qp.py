@@ -14,8 +14,8 @@ from rcmqp.limits.base import LimitState
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.limits.step import BIG, SortedLimits, fallback_torque, sort_limits, step_limits
 from rcmqp.model.terms import ModelTerms
-from rcmqp.solvers.base import Backend, Capabilities
-from rcmqp.solvers.compiled.trace import BoundFunction, CompiledStep, StepTrace, compile_function
+from rcmqp.solvers.base import Capabilities
+from rcmqp.solvers.compiled.trace import BoundFunction, CompiledBackend, CompiledStep, StepTrace, compile_function
 from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
 from rcmqp.solvers.qp.formulation import QPSettings
@@ -30,11 +30,10 @@ CLIP_TOLERANCE = 1e-9
 """A solver answer moved by more than this [N m] into the box counts as a clipped step."""
 
 
-class CompiledQP(Backend):
-    """The weighted limited QP of any stack, compiled: plugin "daqp" or "qpoases", limits (default the
-    stack's, else the robot's), QPSettings (mode "weighted"; its budget's iterations replace max_iter), max_iter,
-    feas_tol (KKT certificate),
-    closed_form_first (return the closed form unsolved where it is the minimizer); docs/backends.md."""
+class CompiledQP(CompiledBackend):
+    """The weighted limited QP of any stack, compiled: plugin "daqp" or "qpoases", limits (default the stack's,
+    else the robot's), QPSettings (mode "weighted"; its budget's iterations replace max_iter), feas_tol (KKT
+    certificate), closed_form_first (the closed form unsolved where it is the minimizer); docs/backends.md."""
 
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
 
@@ -54,7 +53,6 @@ class CompiledQP(Backend):
             raise InvalidInputError(f"compiled QP supports mode 'weighted' only, got {settings.mode!r}")
         self.null_space_compensation = settings.null_space_compensation
         self.jit = jit
-        self.jit_active = False
         self.plugin = plugin
         self.name = f"qp-compiled-{plugin}"
         self.settings = settings
@@ -67,8 +65,6 @@ class CompiledQP(Backend):
         self.status = "none"
         self.raw_torque: np.ndarray | None = None
         self.clipped_steps = 0
-        self._trace: StepTrace | None = None
-        self._compiled: CompiledStep | None = None
         self._qp: _CompiledConic | None = None
 
     def bind(self, robot, stack) -> None:
@@ -82,21 +78,11 @@ class CompiledQP(Backend):
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = self._qp = None
 
-    def attach(self, terms: ModelTerms) -> None:
-        self._prepare(terms)
-
-    def _prepare(self, terms: ModelTerms) -> CompiledStep:
-        """The compiled step and solver bound to ``terms``' Data (built at the first call for that Data)."""
-        compiled = self._compiled
-        if compiled is None or compiled.data is not terms.data:
-            if self._trace is None:
-                raise RuntimeError(f"{self.name}: bind() was not called")
-            outputs = _qp_outputs(self._trace, self.settings, self._sorted, self.plugin == "daqp")
-            compiled = CompiledStep(self._trace, terms.data, self.jit, "qp_step", outputs)
-            compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-            self.jit_active = compiled.jit_active
-            self._compiled = compiled
-            self._qp = _CompiledConic(self, compiled, compiled.previous)
+    def _build(self, data) -> CompiledStep:
+        outputs = _qp_outputs(self._trace, self.settings, self._sorted, self.plugin == "daqp")
+        compiled = CompiledStep(self._trace, data, self.jit, "qp_step", outputs)
+        compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
+        self._qp = _CompiledConic(self, compiled, compiled.previous)
         return compiled
 
     def reset(self) -> None:
@@ -135,9 +121,7 @@ class CompiledQP(Backend):
 
     def _step(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """The step's torque [N m] (one of this backend's arrays: copy it to keep it)."""
-        compiled = self._compiled
-        if compiled is None or compiled.data is not terms.data:
-            compiled = self._prepare(terms)
+        compiled = self._prepare(terms)
         self.problem = problem = compiled.run(q, dq, t)
         qp = self._qp
         braking = "+joint_braking" if qp.widened[0] > 0.5 else ""

@@ -14,7 +14,7 @@ from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.problem import Level, Problem
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.terms import FrameState
-from rcmqp.solvers.base import torque_without_gravity
+from rcmqp.solvers.base import Backend, torque_without_gravity
 from rcmqp.solvers.closed_form import closed_form_torque, excess
 from rcmqp.tasks.base import BoundRows, TaskRows
 
@@ -278,3 +278,28 @@ class CompiledStep:
         return problem
 
 
+
+
+class CompiledBackend(Backend):
+    """A backend whose step is a traced Function (:meth:`_build`), built on the Data of the terms it is
+    attached to (or first stepped with); ``jit``: compiled to machine code where a C compiler exists."""
+
+    jit_active = False
+    _trace: StepTrace | None = None
+    _compiled: CompiledStep | None = None
+
+    def attach(self, terms) -> None:
+        self._prepare(terms)
+
+    def _prepare(self, terms) -> CompiledStep:
+        """The compiled step bound to ``terms``' Data (built at the first call for that Data)."""
+        compiled = self._compiled
+        if compiled is None or compiled.data is not terms.data:
+            if self._trace is None:
+                raise RuntimeError(f"{self.name}: bind() was not called")
+            compiled = self._compiled = self._build(terms.data)
+            self.jit_active = compiled.jit_active
+        return compiled
+
+    def _build(self, data: pin.Data) -> CompiledStep:
+        raise NotImplementedError
