@@ -73,14 +73,9 @@ def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
 
 def braking(ops, sorted_limits: SortedLimits, state: LimitState, fraction: float, brake_acc: Any,
             brake_acc_min: float) -> tuple[Any, Any]:
-    """Deceleration [rad/s²] and jerk [rad/s³] per joint the braking curves may count on.
-
-    With a torque limit: ``fraction`` of :func:`single_joint_capacity` of the torque margin
-    τ_max − |h| (what is left over holding the arm; the fraction leaves room for several joints
-    braking at once), at least ``brake_acc_min``; without one, ``brake_acc``. With a rate limit the
-    jerk is ``fraction`` of :func:`single_joint_capacity` of the torque rate (how fast that
-    deceleration can be built up); without one, None (unlimited).
-    """
+    """Deceleration [rad/s²] and jerk [rad/s³] per joint the braking curves may count on: ``fraction`` of the
+    :func:`single_joint_capacity` of the torque margin τ_max − |h| (at least ``brake_acc_min``; ``brake_acc``
+    without a torque limit) and of the torque rate (None without a rate limit); docs/backends.md."""
     torque, rate = sorted_limits.torque, sorted_limits.rate
     if torque is None:
         acc = brake_acc + 0.0 * state.dq
@@ -125,10 +120,8 @@ def torque_box(ops, sorted_limits: SortedLimits, state: LimitState) -> tuple[Any
 
 
 def braking_torque(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any, tau_hi: Any) -> tuple[Any, Any]:
-    """A torque in the box near what the joint rows ask for, and its q̈: τ_b = clip(h + M q̈_t, τ_lo, τ_hi),
-    q̈_b = M⁻¹ (τ_b − h), with q̈_t the acceleration of the previous torque (zero without one)
-    clipped into [q̈_lo, q̈_hi]: the smallest change of each joint's acceleration the rows allow,
-    reachable within the rate box where the rows are viable."""
+    """(τ_b, q̈_b): τ_b = clip(h + M q̈_t, τ_lo, τ_hi) [N m], q̈_b = M⁻¹ (τ_b − h), q̈_t the previous torque's
+    acceleration (zero without one) clipped into [acc_lo, acc_hi] (docs/backends.md)."""
     previous = state.rate_on * (state.Minv @ (state.g + state.command_prev - state.h))
     target = ops.minimum(ops.maximum(previous, acc_lo), acc_hi)
     tau_b = ops.minimum(ops.maximum(state.h + state.M @ target, tau_lo), tau_hi)
@@ -142,13 +135,8 @@ that τ_b satisfies the joint rows also after rounding (e.g. when the box fixes 
 
 def compatible_acceleration_bounds(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any,
                                    tau_hi: Any) -> tuple[Any, Any]:
-    """The joint acceleration bounds widened, where needed, to contain q̈_b of :func:`braking_torque`
-    (with :data:`ROUNDING` of room): then τ_b satisfies the joint rows and the torque box, so they
-    are never infeasible together.
-
-    Nothing changes where q̈_b already lies in the bounds (the usual case while the arm is on its
-    braking curves); elsewhere the bounds open only up to q̈_b, on the joints that need it.
-    """
+    """The joint acceleration bounds [rad/s²] widened, only where needed, to contain q̈_b of
+    :func:`braking_torque` (with :data:`ROUNDING` of room): the rows and the torque box are never infeasible."""
     _, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
     return _widen(ops, acc_lo, acc_hi, qdd_b)
 
@@ -166,13 +154,8 @@ def widened(ops, acc_lo: Any, acc_hi: Any, wide_lo: Any, wide_hi: Any) -> Any:
 
 
 class StepLimits(NamedTuple):
-    """The limit data of one step (numpy arrays or SX).
-
-    acc_lo, acc_hi [rad/s²]: the joint rows' bounds on q̈, widened where needed
-    (:func:`compatible_acceleration_bounds`); tau_lo, tau_hi [N m]: the torque ∩ rate box;
-    tau_brake [N m]: the braking torque τ_b of :func:`braking_torque` (in the box, its q̈ within the
-    rows); widened: > 0 if the rows were widened anywhere (the summed amount of :func:`widened`).
-    """
+    """One step's limit data (numpy or SX): the joint rows' bounds on q̈ [rad/s²] (widened where needed), the
+    torque ∩ rate box [N m], the braking torque τ_b [N m] and ``widened`` (> 0 if the rows were widened)."""
 
     acc_lo: Any
     acc_hi: Any
@@ -199,12 +182,8 @@ def step_limits(ops, sorted_limits: SortedLimits, state: LimitState, fraction: A
 
 
 def fallback_torque(ops, state: LimitState, tau: Any, limits: StepLimits) -> Any:
-    """The torque on the way from the braking torque τ_b to ``tau`` [N m] (e.g. the closed form's)
-    that goes as far as the joint rows and the box allow: τ_b + α (τ − τ_b) with the largest
-    α ∈ [0, 1] keeping both (τ itself where it keeps them). τ_b keeps them by construction and the
-    set they bound is convex, so the whole way up to α does too. What a step returns when no QP
-    stage gave an answer: the joint limits hold also then, and after good steps τ_b is close to
-    the previous command, so one failed step does not jump."""
+    """τ_b + α (τ − τ_b) [N m] with the largest α ∈ [0, 1] keeping the joint rows and the box: the torque
+    of a step without a QP answer, as far towards ``tau`` (e.g. the closed form's) as the limits allow."""
     change = tau - limits.tau_brake
     alpha = ops.minimum(_smallest(ops, _room_along(ops, limits.tau_brake, change, limits.tau_lo, limits.tau_hi)),
                         _smallest(ops, _room_along(ops, state.Minv @ (limits.tau_brake - state.h), state.Minv @ change,
@@ -231,12 +210,8 @@ def _smallest(ops, v: Any) -> Any:
 
 
 class CompiledStepLimits:
-    """:func:`step_limits` of one set of limits traced into a casadi Function and evaluated in
-    place (~5 µs; the same formulas with numpy take ~65 µs of small array operations).
-
-    :meth:`evaluate` copies a step's state into the Function's bound inputs; ``limits`` holds views of
-    its outputs (a :class:`StepLimits` of numpy arrays, ``widened`` a 1-element array).
-    """
+    """:func:`step_limits` of one set of limits traced into a casadi Function (the numpy QP's evaluator:
+    the same formulas in numpy are many small array operations); ``limits`` views its outputs."""
 
     def __init__(self, sorted_limits: SortedLimits, n: int) -> None:
         sym = ca.SX.sym
