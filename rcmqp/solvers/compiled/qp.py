@@ -16,6 +16,7 @@ from rcmqp.limits.step import BIG, SortedLimits, fallback_torque, sort_limits, s
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledBackend, CompiledStep, StepTrace, compile_function
+from rcmqp.solvers.qp.backend import CLIP_TOLERANCE
 from rcmqp.solvers.qp.budget import Budget
 from rcmqp.solvers.qp.casadi_backend import _default_options, quiet_stdout
 from rcmqp.solvers.qp.formulation import QPSettings
@@ -25,10 +26,6 @@ PLUGINS = ("daqp", "qpoases")
 
 CLOSED_FORM_ROWS = 1e-9
 """Scaled residual of a level's rows [1] under which the closed form counts as meeting them."""
-
-CLIP_TOLERANCE = 1e-9
-"""A solver answer moved by more than this [N m] into the box counts as a clipped step."""
-
 
 class CompiledQP(CompiledBackend):
     """The weighted limited QP of any stack, compiled: plugin "daqp" or "qpoases", limits (default the stack's,
@@ -43,12 +40,7 @@ class CompiledQP(CompiledBackend):
             raise InvalidInputError(f"compiled QP: plugin must be one of {PLUGINS}, got {plugin!r}")
         if not ca.has_conic(plugin):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available on this machine")
-        if settings is not None and options:
-            raise InvalidInputError("give either settings or keyword options, not both")
-        try:
-            settings = settings or QPSettings(**options)
-        except TypeError as err:
-            raise InvalidInputError(f"compiled QP: unknown QP option ({err}); see QPSettings") from None
+        settings = QPSettings.resolve(settings, options, "compiled QP")
         if settings.mode != "weighted":
             raise InvalidInputError(f"compiled QP supports mode 'weighted' only, got {settings.mode!r}")
         self.null_space_compensation = settings.null_space_compensation

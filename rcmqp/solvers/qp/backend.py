@@ -42,12 +42,7 @@ class QPBackend(Backend):
         self, limits: Sequence[Limit] | JointLimits | None = None, settings: QPSettings | None = None,
         feas_tol: float = 1e-6, **options,
     ) -> None:
-        if settings is not None and options:
-            raise InvalidInputError("give either settings or keyword options, not both")
-        try:
-            self.settings = settings or QPSettings(**options)
-        except TypeError as err:
-            raise InvalidInputError(f"{self.name}: unknown QP option ({err}); see QPSettings") from None
+        self.settings = QPSettings.resolve(settings, options, self.name)
         self.budget: Budget = self.settings.budget.with_default(self.default_iterations)
         self.limits = limits
         self.feas_tol = feas_tol

@@ -64,6 +64,16 @@ class QPSettings:
             if not 0 < getattr(self, name) <= 1:
                 raise InvalidInputError(f"{name} must be in (0, 1], got {getattr(self, name)}")
 
+    @classmethod
+    def resolve(cls, settings: QPSettings | None, options: dict, owner: str) -> QPSettings:
+        """``settings``, or those of keyword ``options`` (not both); an unknown option raises naming ``owner``."""
+        if settings is not None and options:
+            raise InvalidInputError("give either settings or keyword options, not both")
+        try:
+            return settings or cls(**options)
+        except TypeError as err:
+            raise InvalidInputError(f"{owner}: unknown QP option ({err}); see QPSettings") from None
+
     def level_weights(self, i: int) -> tuple[float, float]:
         """(w1, w2) of level i ≥ 1 (0-based) in the weighted stage."""
         f = self.level_ratio ** (i - 1)
