@@ -49,8 +49,10 @@ class NumpyOps:
         """Matrices (or row blocks) stacked vertically."""
         return np.vstack(parts)
 
-    hstack = staticmethod(np.hstack)
-    """Matrices side by side."""
+    @staticmethod
+    def hstack(parts: list) -> np.ndarray:
+        """Matrices side by side."""
+        return np.concatenate(parts, axis=1)
 
     @staticmethod
     def zeros(rows: int, cols: int | None = None) -> np.ndarray:

@@ -3,6 +3,7 @@ per step, casadi when traced into the compiled QP (the form and the stages: docs
 
 from __future__ import annotations
 
+from functools import cache
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -85,7 +86,25 @@ def relaxed_names(groups: list[tuple[str, np.ndarray]], violated) -> list[str]:
 def stage_slack(pattern: tuple[tuple[int, int], ...], settings, stage: str, fixed: dict[int, np.ndarray] | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(lb, ub, g, diag H) of the slacks [p; m] in ``stage`` (hard, weighted, level:<i>, fixed, relaxed; ``settings``
-    a QPSettings); ``fixed`` maps a level to the violation its rows are held at (stages level:<i> and fixed)."""
+    a QPSettings); ``fixed`` maps a level to the violation its rows are held at (stages level:<i> and fixed).
+    Read-only arrays, shared by the calls with the same arguments (but ``fixed``)."""
+    s = settings
+    key = (pattern, stage, s.level_l1, s.level_l2, s.level_ratio, s.relaxed_l1, s.relaxed_l2, s.cascade_reg)
+    cached = _STAGE_SLACK.get(key) if fixed is None else None
+    if cached is None:
+        cached = _stage_slack(pattern, s, stage, fixed)
+        for a in cached:
+            a.setflags(write=False)
+        if fixed is None:
+            _STAGE_SLACK[key] = cached
+    return cached
+
+
+_STAGE_SLACK: dict[tuple, tuple] = {}
+
+
+def _stage_slack(pattern: tuple[tuple[int, int], ...], settings, stage: str, fixed: dict[int, np.ndarray] | None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     s, k, slack, fixed = settings, len(pattern), level_slack(pattern), fixed or {}
     r = sum(e + i for e, i in pattern)
     lo, hi, w1, w2 = np.zeros(2 * r), np.zeros(2 * r), np.zeros(2 * r), np.zeros(2 * r)
@@ -133,21 +152,31 @@ def qp_data(ops, problem: Problem, limits: StepLimits, settings) -> QP:
             for bd in (lv.bounds for lv in problem.levels) if bd is not None]
     pattern = level_pattern(problem)
     m_eq, m_in = sum(e for e, _ in pattern), sum(i for _, i in pattern)
-    r = m_eq + m_in
     lo_s, hi_s, w1, w2 = stage_slack(pattern, settings, "weighted")
-    z, eye_eq, eye_in = np.zeros, np.eye(m_eq), np.eye(m_in)
+    s_eq, s_in, z_tau, w_rows = _slack_blocks(n, m_eq, m_in, w2.tobytes())
+    z = np.zeros
     a_eq = ops.vstack([a for a, _ in eq]) if eq else z((0, n))
     a_in = ops.vstack([a for a, _, _ in ineq]) if ineq else z((0, n))
     b = ops.concat([b for _, b in eq]) if eq else z(0)
     in_lo = ops.concat([lo for _, lo, _ in ineq]) if ineq else z(0)
     in_hi = ops.concat([hi for _, _, hi in ineq]) if ineq else z(0)
-    A = ops.hstack([a_eq, -eye_eq, z((m_eq, m_in)), eye_eq, z((m_eq, m_in))])
-    C = ops.vstack([ops.hstack([minv, z((n, 2 * r))]),
-                    ops.hstack([a_in, z((m_in, m_eq)), -eye_in, z((m_in, m_eq)), eye_in])])
-    H = ops.vstack([ops.hstack([minv, z((n, 2 * r))]), ops.hstack([z((2 * r, n)), np.diag(w2)])])
+    joint = ops.hstack([minv, z_tau])
+    A = ops.hstack([a_eq, s_eq])
+    C = ops.vstack([joint, ops.hstack([a_in, s_in])])
+    H = ops.vstack([joint, w_rows])
     g = ops.concat([-(minv @ problem.free_reference(settings.null_space_compensation)), w1])
     row_lo = ops.minimum(ops.maximum(limits.acc_lo + minv_h, -BIG), BIG)
     row_hi = ops.minimum(ops.maximum(limits.acc_hi + minv_h, -BIG), BIG)
     scale = ops.concat([1.0 + ops.abs(b), 1.0 + ops.minimum(ops.abs(in_lo), ops.abs(in_hi))])
     return QP(H, g, A, b, C, ops.concat([row_lo, in_lo]), ops.concat([row_hi, in_hi]),
               ops.concat([limits.tau_lo, lo_s]), ops.concat([limits.tau_hi, hi_s]), scale)
+
+
+@cache
+def _slack_blocks(n: int, m_eq: int, m_in: int, w2: bytes) -> tuple[np.ndarray, ...]:
+    """The constant blocks of x = [τ; p; m]: the slack columns of the equality and inequality rows
+    (s = p − m enters as −s), the zero slack columns of the joint rows, and H's slack rows [0, diag(w2)]."""
+    r, z, eye_eq, eye_in = m_eq + m_in, np.zeros, np.eye(m_eq), np.eye(m_in)
+    s_eq = np.hstack([-eye_eq, z((m_eq, m_in)), eye_eq, z((m_eq, m_in))])
+    s_in = np.hstack([z((m_in, m_eq)), -eye_in, z((m_in, m_eq)), eye_in])
+    return s_eq, s_in, z((n, 2 * r)), np.hstack([z((2 * r, n)), np.diag(np.frombuffer(w2))])

@@ -154,19 +154,13 @@ class QPFormulation:
         self.tau, self.pos, self.neg = slice(0, n), slice(n, n + r), slice(n + r, nx)
         self.level_slack = level_slack(pattern)
         self._slack_diagonal = np.arange(n, nx) * (nx + 1)  # H's slack diagonal in its flat (C-order) memory
-        self._stage_slack: dict[tuple, tuple] = {}
         self._grad_tau = np.zeros(n)
 
     def configure(self, stage: str, fixed: dict[int, np.ndarray] | None = None) -> None:
         """Set bounds and weights for ``stage`` (:func:`~rcmqp.formulation.qp.stage_slack`); ``fixed`` maps
         a level index to the violation its rows are held at (stages "level:i" and "fixed")."""
         s, n = self.settings, self.n
-        key = (stage, s.level_l1, s.level_l2, s.level_ratio, s.relaxed_l1, s.relaxed_l2, s.cascade_reg)
-        slack = self._stage_slack.get(key) if stage in CACHED_STAGES else None
-        if slack is None:
-            slack = stage_slack(self.pattern, s, stage, fixed)
-            if stage in CACHED_STAGES:
-                self._stage_slack[key] = slack
+        slack = stage_slack(self.pattern, s, stage, fixed if stage not in CACHED_STAGES else None)
         self.lb[n:], self.ub[n:], self.g[n:] = slack[:3]
         self.H.reshape(-1)[self._slack_diagonal] = slack[3]
         cost = s.cascade_reg if stage.startswith("level:") else 1.0
