@@ -87,15 +87,15 @@ def stage_slack(pattern: tuple[tuple[int, int], ...], settings, stage: str, fixe
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(lb, ub, g, diag H) of the slacks [p; m] in ``stage`` (hard, weighted, level:<i>, fixed, relaxed; ``settings``
     a QPSettings); ``fixed`` maps a level to the violation its rows are held at (stages level:<i> and fixed).
-    Read-only arrays, shared by the calls with the same arguments (but ``fixed``)."""
-    s = settings
+    Read-only arrays, shared by the calls of a stage that holds no level fixed."""
+    s, held = settings, stage == "fixed" or stage.startswith("level:")
     key = (pattern, stage, s.level_l1, s.level_l2, s.level_ratio, s.relaxed_l1, s.relaxed_l2, s.cascade_reg)
-    cached = _STAGE_SLACK.get(key) if fixed is None else None
+    cached = None if held else _STAGE_SLACK.get(key)
     if cached is None:
         cached = _stage_slack(pattern, s, stage, fixed)
         for a in cached:
             a.setflags(write=False)
-        if fixed is None:
+        if not held:
             _STAGE_SLACK[key] = cached
     return cached
 

@@ -3,6 +3,8 @@ conic and certified by its KKT conditions (see docs/backends.md, "Compiled backe
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import casadi as ca
 import daqp
 import numpy as np
@@ -221,7 +223,7 @@ class _CompiledConic:
             eq = slack + n + sum(lv.size for lv in problem.levels)
             self.sense[slack + n:eq] = 5  # the task equality rows
             self.settings = {"iter_limit": backend.max_iter, "zero_tol": 1e-13, "primal_tol": 1e-9}
-            self.solver = _Call(self._daqp)
+            self.solver = SimpleNamespace(call=self._daqp)  # under the name of a bound Function's call
             self._hess_changed = False
         else:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
@@ -302,13 +304,6 @@ class _CompiledConic:
             names = relaxed_names(self.groups, self.violated > 0.5)
             status = self._statuses[key] = "relaxed:" + "+".join(names) if names else "solved"
         return status
-
-
-class _Call:
-    """A Python callable under the name of a bound Function's ``call``."""
-
-    def __init__(self, call) -> None:
-        self.call = call
 
 
 def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:

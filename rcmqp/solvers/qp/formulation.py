@@ -21,9 +21,6 @@ from rcmqp.solvers.qp.budget import Budget
 
 MODES = ("weighted", "cascade")
 
-CACHED_STAGES = ("hard", "weighted", "relaxed")
-"""Stages whose slack bounds and weights do not depend on the step (see :meth:`QPFormulation.configure`)."""
-
 
 @dataclass
 class QPSettings:
@@ -160,7 +157,7 @@ class QPFormulation:
         """Set bounds and weights for ``stage`` (:func:`~rcmqp.formulation.qp.stage_slack`); ``fixed`` maps
         a level index to the violation its rows are held at (stages "level:i" and "fixed")."""
         s, n = self.settings, self.n
-        slack = stage_slack(self.pattern, s, stage, fixed if stage not in CACHED_STAGES else None)
+        slack = stage_slack(self.pattern, s, stage, fixed)
         self.lb[n:], self.ub[n:], self.g[n:] = slack[:3]
         self.H.reshape(-1)[self._slack_diagonal] = slack[3]
         cost = s.cascade_reg if stage.startswith("level:") else 1.0
