@@ -209,13 +209,14 @@ class _CompiledConic:
         self.daqp = backend.plugin == "daqp"
         # the stages' constant parts: H', and the bounds and weights of the slacks (in x' order)
         pattern = level_pattern(problem)
-        self.hess = np.zeros((nx, nx))
+        self.hess, self.hess_diagonal = np.zeros((nx, nx)), np.zeros(nx)
         self.lbx, self.ubx = np.full(nx, -BIG), np.full(nx, BIG)
         self._stages = {}
         for stage in ("weighted", "relaxed"):
             lb_s, ub_s, g_s, h_s = stage_slack(pattern, backend.settings, stage)
             self._stages[stage] = (np.diag(np.concatenate([h_s, np.ones(n)])), lb_s, ub_s, g_s)
         self.hess[...] = self._stages["weighted"][0]
+        self.hess_diagonal[:] = self.hess.diagonal()
         self.lbx[:slack], self.ubx[:slack] = self._stages["weighted"][1:3]
         if self.daqp:
             self.data = (self.hess, grad, rows.reshape(nc, nx), upper, lower)
@@ -235,10 +236,10 @@ class _CompiledConic:
                                                          self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
         groups = task_groups(problem.levels)
         check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
-                                    backend.jit_active)
+                                    compiled.jit_active)
         self.raw, self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(n), np.zeros(2), np.zeros(len(groups))
-        self.checker = BoundFunction(check, [self.x, self.lam_a, self.lam_x, self.hess, grad, rows, lower[slack:],
-                                             upper[slack:], self.lbx, self.ubx, scale, chol],
+        self.checker = BoundFunction(check, [self.x, self.lam_a, self.lam_x, self.hess_diagonal, grad, rows,
+                                             lower[slack:], upper[slack:], self.lbx, self.ubx, scale, chol],
                                      [self.raw, self.tau, self.verdict, self.violated])
         self.groups, self._statuses = groups, {}
         self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
@@ -263,6 +264,7 @@ class _CompiledConic:
         hess, lb_s, ub_s, g_s = self._stages[stage]
         k = self._slack
         self.hess[...] = hess
+        self.hess_diagonal[:] = hess.diagonal()
         self.lbx[:k], self.ubx[:k] = lb_s, ub_s
         self._lower[:k], self._upper[:k], self._grad[:k] = lb_s, ub_s, g_s
         self.stage, self._hess_changed = stage, True
@@ -284,8 +286,9 @@ class _CompiledConic:
             self.model.setup(*self.data, self.sense)
             self.model.settings = self.settings
         else:
-            hess, grad, rows, upper, lower = self.data
-            self.model.update(H=hess if self._hess_changed else None, f=grad, A=rows, bupper=upper, blower=lower)
+            hess, grad, rows, upper, _ = self.data
+            # daqp keeps pointers to these arrays: naming them refreshes its data (blower with bupper)
+            self.model.update(H=hess if self._hess_changed else None, f=grad, A=rows, bupper=upper)
         self._hess_changed = False
         x, _, flag, info = self.model.solve()
         if flag != 1:
@@ -307,13 +310,13 @@ class _CompiledConic:
 
 
 def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
-    """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` in
+    """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` (H diagonal) in
     x = [p; m; y] from x and the multipliers (A given as Aᵀ if ``transposed``), with τ = L y [N m] and the
     torque box the first rows: the raw τ, τ clipped into the box, 1 if every scaled KKT measure is at most
     ``tol`` (0 also for a non-finite x or λ) and 1 if the clip moved τ by more than :data:`CLIP_TOLERANCE`,
     and per task group of :func:`~rcmqp.formulation.qp.task_groups` 1 if a row's violation exceeds ``tol``."""
     sym = ca.SX.sym
-    x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx, nx), sym("g", nx)
+    x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx), sym("g", nx)
     a_in = sym("A", *((nx, nc) if transposed else (nc, nx)))
     a = a_in.T if transposed else a_in
     l_a, u_a, l_x, u_x = sym("lba", nc), sym("uba", nc), sym("lbx", nx), sym("ubx", nx)
@@ -323,7 +326,7 @@ def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: b
     scale_a = 1.0 + ca.fmin(ca.fabs(l_a), ca.fabs(u_a))
     scale_x = 1.0 + ca.fmin(ca.fabs(l_x), ca.fabs(u_x))
     primal = ca.fmax(ca.mmax(ca.fmax(l_a - ax, ax - u_a) / scale_a), ca.mmax(ca.fmax(l_x - x, x - u_x) / scale_x))
-    hx, at_lam = hess @ x, a.T @ lam_a
+    hx, at_lam = hess * x, a.T @ lam_a
     stationarity = ca.mmax(ca.fabs(hx + grad + at_lam + lam_x)
                            / (1.0 + ca.fabs(hx) + ca.fabs(grad) + ca.fabs(at_lam) + ca.fabs(lam_x)))
 
