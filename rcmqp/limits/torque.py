@@ -22,13 +22,3 @@ class TorqueLimit(ActuatorLimit):
 
     def torque_bounds(self, ops, state: LimitState) -> tuple[Any, Any]:
         return -self.tau_max, self.tau_max + 0.0 * state.h
-
-    def braking_acceleration(self, ops, state: LimitState) -> Any:
-        """Deceleration [rad/s²] each joint gets from its own torque margin over h, the other joints
-        holding theirs: (M⁻¹)_jj (τ_max,j − |h_j|), ≥ 0."""
-        return ops.maximum(self.tau_max - ops.abs(state.h), 0.0) * _diagonal(ops, state.Minv)
-
-
-def _diagonal(ops, matrix: Any) -> Any:
-    return ops.concat([matrix[j, j : j + 1] for j in range(matrix.shape[0])]) if ops.is_symbolic \
-        else matrix.diagonal()

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Any
 
 from rcmqp.limits.base import ActuatorLimit, LimitState, per_joint
-from rcmqp.limits.torque import _diagonal
 
 NO_BOUND = 1e9
 """Half-width [N m] of the rate box on a step without a previous command (stands for unbounded)."""
@@ -35,8 +34,3 @@ class TorqueRateLimit(ActuatorLimit):
                            NO_BOUND + 0.0 * self.tau_rate_max)
         centre = state.g + state.command_prev
         return centre - step, centre + step
-
-    def braking_jerk(self, ops, state: LimitState) -> Any:
-        """Rate of change of the deceleration [rad/s³] each joint gets from its own torque rate:
-        (M⁻¹)_jj tau_rate_max,j."""
-        return self.tau_rate_max * _diagonal(ops, state.Minv)
