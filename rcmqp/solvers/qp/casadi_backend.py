@@ -56,13 +56,9 @@ def _default_options(plugin: str, max_iter: int) -> dict:
 
 
 class CasadiBackend(QPBackend):
-    """``casadi.conic(plugin)`` on dense sparsity patterns, created once per QP size, called through
-    numpy arrays bound to its buffer (the constraint matrix kept transposed: casadi is column-major).
-
-    The work cap (default :data:`ITERATIONS`, else 200) is the plugin's iteration limit; casadi's
-    plugins take no time limit (qpoases ``CPUtime`` is refused: casadi's qpOASES has no clock), so a
-    deadline is kept between stages only. ``plugin_options`` are merged into the conic options.
-    """
+    """``casadi.conic(plugin)`` on dense patterns, created once per QP size, called through numpy arrays bound
+    to its buffer; the work cap is the plugin's iteration limit (:data:`ITERATIONS`, else 200), a deadline is
+    kept between stages only; ``plugin_options`` are merged into the conic's (docs/backends.md, "Adapters")."""
 
     def __init__(
         self,

@@ -21,12 +21,9 @@ declared it infeasible after warm starts)."""
 
 
 class ProxsuiteBackend(QPBackend):
-    """One ``proxsuite.proxqp.dense.QP`` object per stage, kept for the run and rebuilt after a failure.
-
-    eps_abs, eps_rel: residual tolerances; max_iter: outer iterations at most, the inner ones chosen
-    so that the total (outer × (inner + 1), what proxsuite counts) stays within the work cap; mu_eq
-    goes to ``init``; the duality-gap check stays on; ``warm=False``: no warm start.
-    """
+    """One ``proxsuite.proxqp.dense.QP`` per stage, kept for the run (rebuilt after a failure): eps_abs, eps_rel
+    tolerances; max_iter outer iterations, the inner ones keeping the total within the work cap; mu_eq to
+    ``init``; the duality-gap check on; ``warm=False``: no warm start (docs/backends.md, "Adapters")."""
 
     name = "qp-proxsuite"
     default_iterations = 630

@@ -74,13 +74,9 @@ class _Layout:
 
 
 class QpsolversBackend(QPBackend):
-    """``qpsolvers.solve_problem`` with ``solver`` (daqp, quadprog, osqp, piqp, clarabel, proxqp, ...).
-
-    qpsolvers builds a new solver problem per call (no warm start): a reference backend and for
-    breadth, not the fastest 1 kHz path. Its input arrays, though, are allocated once per
-    constraint pattern (a few per run: one per stage) and refilled in place each call; only the
-    sparse solvers convert to CSC per call. Rows and bounds at ±BIG (unbounded) are left out.
-    """
+    """``qpsolvers.solve_problem`` with ``solver`` (daqp, quadprog, osqp, piqp, clarabel, proxqp, ...): a new
+    solver problem per call (a reference, not the 1 kHz path), its arrays allocated once per constraint
+    pattern; rows and bounds at ±BIG are left out (docs/backends.md, "Adapters")."""
 
     def __init__(
         self,
