@@ -85,7 +85,7 @@ class CompiledQP(CompiledBackend):
         if self._qp is not None:
             self._qp.previous[:-1] = 0.0
             self._qp.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-            self._qp.model = None
+            self._qp.models.clear()
         self.status = "none"
         self.clipped_steps = 0
         self.raw_torque = None
@@ -145,7 +145,7 @@ class CompiledQP(CompiledBackend):
         try:
             return qp.solve()
         except Exception:
-            qp.model = None
+            qp.models.clear()
             return False
 
     def solve(self, problem):
@@ -205,7 +205,7 @@ class _CompiledConic:
         self.command = previous[:n]  # τ − g of the last step [N m]
         self.tau_lo, self.tau_hi = lower[slack:slack + n], upper[slack:slack + n]  # the torque box [N m]
         self.x, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(nc), np.zeros(nx)
-        self.n, self.stage, self.model = n, "weighted", None
+        self.n, self.stage, self.models = n, "weighted", {}
         self.daqp = backend.plugin == "daqp"
         # the stages' constant parts: H', and the bounds and weights of the slacks (in x' order)
         pattern = level_pattern(problem)
@@ -219,13 +219,12 @@ class _CompiledConic:
         self.hess_diagonal[:] = self.hess.diagonal()
         self.lbx[:slack], self.ubx[:slack] = self._stages["weighted"][1:3]
         if self.daqp:
-            self.data = (self.hess, grad, rows.reshape(nc, nx), upper, lower)
+            self.data = (grad, rows.reshape(nc, nx), upper, lower)
             self.sense = np.zeros(slack + nc, dtype=np.intc)
             eq = slack + n + sum(lv.size for lv in problem.levels)
             self.sense[slack + n:eq] = 5  # the task equality rows
             self.settings = {"iter_limit": backend.max_iter, "zero_tol": 1e-13, "primal_tol": 1e-9}
             self.solver = SimpleNamespace(call=self._daqp)  # under the name of a bound Function's call
-            self._hess_changed = False
         else:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
             self.x0, cost = np.zeros(nx), np.zeros(1)
@@ -254,7 +253,7 @@ class _CompiledConic:
         try:
             if self._solve():
                 return True
-            self.model = None  # daqp: set up afresh after a step without an answer
+            self.models.clear()  # daqp: set up afresh after a step without an answer
             return False
         finally:
             self._configure("weighted")
@@ -267,7 +266,7 @@ class _CompiledConic:
         self.hess_diagonal[:] = hess.diagonal()
         self.lbx[:k], self.ubx[:k] = lb_s, ub_s
         self._lower[:k], self._upper[:k], self._grad[:k] = lb_s, ub_s, g_s
-        self.stage, self._hess_changed = stage, True
+        self.stage = stage
 
     def _solve(self) -> bool:
         ok = self.solver.call() is not False  # daqp's call says whether it found an answer
@@ -279,18 +278,18 @@ class _CompiledConic:
         return ok
 
     def _daqp(self) -> bool:
-        """daqp on the buffers (it keeps pointers to them): set up on the first step (or after a failure),
-        else refreshed, so each solve starts from the previous one's working set."""
-        if self.model is None:
-            self.model = daqp.Model()
-            self.model.setup(*self.data, self.sense)
-            self.model.settings = self.settings
-        else:
-            hess, grad, rows, upper, _ = self.data
-            # daqp keeps pointers to these arrays: naming them refreshes its data (blower with bupper)
-            self.model.update(H=hess if self._hess_changed else None, f=grad, A=rows, bupper=upper)
-        self._hess_changed = False
-        x, _, flag, info = self.model.solve()
+        """daqp on the buffers, one model per stage (each keeps pointers to them and its own constant H'): set
+        up on first use (or after a step without an answer), else refreshed, so each solve starts from the
+        working set of that stage's previous solve."""
+        model = self.models.get(self.stage)
+        grad, rows, upper, lower = self.data
+        if model is None:
+            model = self.models[self.stage] = daqp.Model()
+            model.setup(self._stages[self.stage][0], grad, rows, upper, lower, self.sense)
+            model.settings = self.settings
+        else:  # naming the arrays refreshes daqp's data from them (blower with bupper)
+            model.update(f=grad, A=rows, bupper=upper)
+        x, _, flag, info = model.solve()
         if flag != 1:
             return False
         self.x[:] = x
