@@ -205,3 +205,24 @@ def test_refusals(robot):
     with pytest.raises(InvalidInputError, match="unknown QP option"):
         CompiledQP("daqp", no_such_option=1)
     assert make_backend("qp", solver="compiled:qpoases", robot=robot).name == "qp-compiled-qpoases"
+
+
+def test_the_kkt_check_refuses_a_non_finite_answer(robot):
+    """The check certifies a solver's answer; NaN or inf in x or a multiplier is never certified (casadi's
+    fmax drops NaN, so the check must catch it on its own)."""
+    q, dq, trocar, target, elbow = _state(robot, 7)
+    backend = CompiledQP("daqp", limits=robot.limits.scaled_torque(10.0), closed_form_first=False, jit=False,
+                         rate_from_zero=False)
+    ctrl = Controller(robot, _stack("paper", trocar, target, elbow), backend)
+    ctrl.reset(q)
+    ctrl.step(q, dq, 0.0)
+    qp = backend._qp
+    assert qp.stage == "weighted" and qp.verdict[0] == 1.0
+    for array, bad in ((qp.x, np.nan), (qp.lam_a, np.nan), (qp.x, np.inf)):
+        kept = array[3]
+        array[3] = bad
+        qp.checker.call()
+        assert qp.verdict[0] == 0.0
+        array[3] = kept
+        qp.checker.call()
+        assert qp.verdict[0] == 1.0

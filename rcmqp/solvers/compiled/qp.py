@@ -256,7 +256,8 @@ class _CompiledConic:
             self.models.clear()  # daqp: set up afresh after a step without an answer
             return False
         finally:
-            self._configure("weighted")
+            self._configure("weighted")  # the buffers as the next step's weighted stage expects them
+            self.stage = "relaxed"
 
     def _configure(self, stage: str) -> None:
         """The stage's H' and slack bounds and weights (the next data Function call rewrites the latter)."""
