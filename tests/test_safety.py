@@ -75,7 +75,7 @@ def test_filter_equals_the_two_clips_bit_for_bit():
     rng = np.random.default_rng(3)
     layer = SafetyLayer(ramp_time=0.0)
     tau_max, step = layer.tau_max, layer.tau_rate_max * DT
-    clipped = limited = 0
+    clipped = limited = changed = 0
     for i in range(2500):
         g = rng.normal(0.0, 5.0, 7)
         previous = layer.previous.copy()
@@ -100,9 +100,15 @@ def test_filter_equals_the_two_clips_bit_for_bit():
         assert out.tobytes() == expected.tobytes() and layer.previous.tobytes() == expected.tobytes(), i
         clipped += clips
         limited += rates
-        assert (layer.clipped_steps, layer.rate_limited_steps) == (clipped, limited), i
+        changed += clips or rates
+        assert (layer.clipped_steps, layer.rate_limited_steps, layer.changed_steps) == (clipped, limited, changed), i
         assert out is not command and out is not layer.previous and layer.previous is not command
-    assert 0 < clipped < 2500 and 0 < limited < 2500
+    assert 0 < clipped < 2500 and 0 < limited < 2500 and max(clipped, limited) < changed < clipped + limited
+    note = layer.changes(keeps_limits=False)
+    assert f"changed the command on {changed} of 2500 steps ({clipped} clipped, {limited} rate-limited)" in note
+    assert "--backend qp" in note and "--backend qp" not in layer.changes(keeps_limits=True)
+    layer.reset()
+    assert layer.changes(keeps_limits=False) == ""
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])

@@ -247,7 +247,7 @@ def run_loop(
                 safety.note_stop(f"end of run; {note}", k)
     except (SafetyStop, SimulationUnstableError) as stop:  # both name their reason
         note = _stop_safely(io, safety, pending)
-        reason = stop.reason if note is None else f"{stop.reason}; {note}"
+        reason = stop.reason + safety.changes(controller.backend.capabilities.limits) + (f"; {note}" if note else "")
         safety.note_stop(reason, k)
         log.note_stop(reason, k)
         log.close()

@@ -217,6 +217,7 @@ class SafetyLayer:
         self.steps = 0
         self.rate_limited_steps = 0
         self.clipped_steps = 0
+        self.changed_steps = 0  # clipped, rate-limited or both
         self.overruns = 0
         self.stop_reason: str | None = None
         self.stop_step: int | None = None
@@ -285,10 +286,11 @@ class SafetyLayer:
         bounded = np.minimum(np.maximum(scaled, self._neg_tau_max - g), self.tau_max - g)
         limited = np.minimum(np.maximum(bounded, previous - step), previous + step)
         # the same bytes are the same numbers (only where they differ does the comparison decide)
-        if bounded.tobytes() != scaled.tobytes() and (bounded != scaled).any():
-            self.clipped_steps += 1
-        if limited.tobytes() != bounded.tobytes() and (limited != bounded).any():
-            self.rate_limited_steps += 1
+        clipped = bounded.tobytes() != scaled.tobytes() and bool((bounded != scaled).any())
+        rate_limited = limited.tobytes() != bounded.tobytes() and bool((limited != bounded).any())
+        self.clipped_steps += clipped
+        self.rate_limited_steps += rate_limited
+        self.changed_steps += clipped or rate_limited
         self._previous = limited.tolist()
         self.steps += 1
         return limited
@@ -302,6 +304,15 @@ class SafetyLayer:
         commands[-1] = np.zeros(self.n)
         self.previous = np.zeros(self.n)
         return commands
+
+    def changes(self, keeps_limits: bool) -> str:
+        """How often the command was changed so far ('' if never), and, unless the controller ``keeps_limits``
+        itself, the advice to use one that does: what a stop's reason adds."""
+        if not self.changed_steps:
+            return ""
+        advice = "" if keeps_limits else ": the controller does not keep the limits itself, try --backend qp"
+        return (f"; the safety layer changed the command on {self.changed_steps} of {self.steps} steps "
+                f"({self.clipped_steps} clipped, {self.rate_limited_steps} rate-limited){advice}")
 
     def note_stop(self, reason: str, step: int) -> None:
         """Record why and when (0-based step) the loop stopped."""
@@ -330,6 +341,7 @@ class SafetyLayer:
             "monitor": None if self.monitor is None else self.monitor.describe(),
             "rate_limited_steps": self.rate_limited_steps,
             "clipped_steps": self.clipped_steps,
+            "changed_steps": self.changed_steps,
             "step_budget_us": self.step_budget * 1e6,
             "watchdog_overruns": self.overruns,
             "compute": timing.compute.stats_us(),
