@@ -45,10 +45,11 @@ class Demand:
     rate_ratio: float
     """Largest |Δτ| / (tau_rate_max·dt) over joints and steps (> 1: rate-limited)."""
 
-    def describe(self) -> dict:
-        """JSON-ready figures."""
+    def describe(self, keeps_limits: bool) -> dict:
+        """JSON-ready figures and the :meth:`warning` for a controller that keeps the limits or not."""
         return {"steps": self.steps, "clipped_steps": self.clipped, "rate_limited_steps": self.rate_limited,
-                "torque_to_limit_max": round(self.torque_ratio, 4), "rate_to_limit_max": round(self.rate_ratio, 4)}
+                "torque_to_limit_max": round(self.torque_ratio, 4), "rate_to_limit_max": round(self.rate_ratio, 4),
+                "warning": self.warning(keeps_limits)}
 
     def warning(self, keeps_limits: bool) -> str | None:
         """A one-line warning when the limits bind (None when they do not)."""
@@ -56,9 +57,9 @@ class Demand:
             return None
         then = ("the QP will hold them and the tip lag" if keeps_limits else
                 "the closed form's command will be clipped or rate-limited (try --backend qp or a longer --duration)")
-        return (f"warning: the reference demands up to {self.torque_ratio:.2f}× the torque limit and "
-                f"{self.rate_ratio:.2f}× the torque-rate limit at the start pose (over the limit on "
-                f"{self.clipped} / {self.rate_limited} of {self.steps} steps): {then}")
+        return (f"at the start pose the reference demands up to {self.torque_ratio:.2f}× the torque limit (over it on "
+                f"{self.clipped} of {self.steps} steps) and {self.rate_ratio:.2f}× the torque-rate limit (on "
+                f"{self.rate_limited}): {then}")
 
 
 def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,11 +101,14 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
 
     e = np.eye(k)
     diagonal = [quadratic(x) for x in e]
-    H = np.array([[diagonal[a] if a == b else (quadratic(e[a] + e[b]) - diagonal[a] - diagonal[b]) / 2
-                   for b in range(k)] for a in range(k)])
+    H = np.zeros((k, k, model.nv))
+    for a, b in zip(*np.triu_indices(k, 1), strict=True):  # the symmetric form's off-diagonal halves
+        H[a, b] = H[b, a] = (quadratic(e[a] + e[b]) - diagonal[a] - diagonal[b]) / 2
+    H[range(k), range(k)] = diagonal
     M = pin.crba(model, data, q0)
     M = np.triu(M) + np.triu(M, 1).T
-    return acceleration @ (M @ P).T + np.einsum("na,nb,abj->nj", velocity, velocity, H), g
+    pairs = (velocity[:, :, None] * velocity[:, None, :]).reshape(len(t), k * k)
+    return acceleration @ (M @ P).T + pairs @ H.reshape(k * k, -1), g
 
 
 def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, dt: float,
@@ -112,7 +116,7 @@ def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, d
     """The :class:`Demand` of :func:`feed_forward` on the control steps of ``duration`` [s] against ``limits``
     (default the robot's)."""
     limits = limits or robot.limits
-    t = np.arange(round(duration / dt) + 1) * dt
+    t = np.arange(round(duration / dt)) * dt
     tau, g = feed_forward(robot, q0, arms, t)
     full = np.abs(tau + g) / limits.tau_max
     rate = np.abs(np.diff(tau, axis=0, prepend=0.0)) / (limits.tau_rate_max * dt)
@@ -120,16 +124,18 @@ def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, d
                   float(full.max()), float(rate.max()))
 
 
-def spiral_demand(scenario, limits: JointLimits | None = None) -> Demand:
-    """The :class:`Demand` of a :class:`~rcmqp.app.scenarios.SpiralScenario`'s trocar and tip reference."""
+def spiral_demand(scenario, keeps_limits: bool, limits: JointLimits | None = None, name: str = "") -> dict:
+    """:meth:`Demand.describe` of a :class:`~rcmqp.app.scenarios.SpiralScenario`'s trocar and tip reference
+    against ``limits`` (default the robot's); the warning, if any, also on stderr (naming the run ``name``)."""
     robot = scenario.robot()
     arms = [(robot.ref_frame, robot.tip_frame, scenario.trocar(robot), scenario.reference(robot))]
-    return reference_demand(robot, scenario.q0, arms, scenario.duration, scenario.dt, limits)
+    return announce(reference_demand(robot, scenario.q0, arms, scenario.duration, scenario.dt, limits), keeps_limits,
+                    name)
 
 
-def warn(demand: Demand, keeps_limits: bool) -> str | None:
-    """Print the demand's warning to stderr and return it (None when the limits do not bind)."""
-    line = demand.warning(keeps_limits)
-    if line is not None:
-        print(f"rcmqp: {line}", file=sys.stderr, flush=True)
-    return line
+def announce(demand: Demand, keeps_limits: bool, name: str = "") -> dict:
+    """:meth:`Demand.describe`, its warning (if any) printed to stderr first (naming the run ``name``)."""
+    figures = demand.describe(keeps_limits)
+    if figures["warning"] is not None:
+        print(f"rcmqp: warning{f' ({name})' if name else ''}: {figures['warning']}", file=sys.stderr, flush=True)
+    return figures

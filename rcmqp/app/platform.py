@@ -4,25 +4,24 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
 from scipy.optimize import least_squares
 
-from rcmqp.app.plots import plot_platform
+from rcmqp.app.demand import Demand, reference_demand
 from rcmqp.app.scenarios import posture
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import FLOATS
 from rcmqp.formulation.stack import TaskStack
-from rcmqp.io import write_json
 from rcmqp.model.catalog import default_tool
 from rcmqp.model.platform import ArmSpec, Platform, PlatformArm
 from rcmqp.model.robot import RobotModel
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
-from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
 from rcmqp.runtime.metrics import run_metrics
 from rcmqp.sim.scene import Abdomen
 from rcmqp.sim.sensing import SensedRobot, Sensing
@@ -53,13 +52,20 @@ class Approach:
     cycles: float = 2.0
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = np.array(self.expression(FLOATS, t))
+        return out[:3], out[3:6], out[6:]
+
+    def expression(self, ops, t) -> tuple:
+        """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions (held at the end from ``duration`` on)."""
         w = math.pi * self.cycles / self.duration
-        if t >= self.duration:
-            t = self.duration
-        x = w * t
-        s, ds, dds = math.sin(x) ** 2, w * math.sin(2 * x), 2 * w * w * math.cos(2 * x)
-        d = self.target - self.start
-        return self.start + s * d, ds * d, dds * d
+
+        def at(x) -> tuple:
+            s, ds, dds = ops.sin(x) ** 2, w * ops.sin(2 * x), 2 * w * w * ops.cos(2 * x)
+            return (*(p + s * d for p, d in zip(self.start.tolist(), (self.target - self.start).tolist(), strict=True)),
+                    *(ds * d for d in (self.target - self.start).tolist()),
+                    *(dds * d for d in (self.target - self.start).tolist()))
+
+        return ops.piecewise(((t >= self.duration, at(w * self.duration)),), at(w * t))
 
 
 def tool_pose(robot: RobotModel, base: pin.SE3, tip: np.ndarray, axis: np.ndarray, guess: np.ndarray,
@@ -150,6 +156,13 @@ class PlatformScenario:
             out[arm.name] = (tip + axis * float(axis @ (np.array(TROCARS[arm.name]) - tip)), tip)
         return out
 
+    def demand(self, platform: Platform) -> Demand:
+        """The torque and torque rate the tip references demand at the start pose (:mod:`rcmqp.app.demand`)."""
+        points = self.start_points(platform)
+        arms = [(a.ref_frame, a.tip_frame, self.trocar(points, a.name), self.reference(points, a.name))
+                for a in platform.arms]
+        return reference_demand(platform, platform.q0, arms, self.duration, self.dt)
+
     def trocar(self, points: dict, name: str) -> FixedPoint:
         return FixedPoint(points[name][0])
 
@@ -201,8 +214,9 @@ def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: 
 
 def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
                       steps: int | None = None) -> tuple[dict, dict, Simulation]:
-    """Run the scenario's first ``steps`` (default all); (log arrays, metrics, simulation). The log adds MuJoCo's
-    trocar-to-shaft distance per arm (``sim_lateral:<arm>`` [m]) and shaft-to-shaft distance (``sim_distance``)."""
+    """Run the scenario's first ``steps`` (default all); (log arrays, metrics, simulation), up to a safety stop if
+    one comes (named in the metrics). The log adds MuJoCo's trocar-to-shaft distance per arm (``sim_lateral:<arm>``
+    [m]) and shaft-to-shaft distance (``sim_distance``)."""
     controller, simulation = scenario.build(backend)
     platform: Platform = controller.robot
     steps = scenario.steps if steps is None else min(steps, scenario.steps)
@@ -210,8 +224,8 @@ def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None
     witness = ShaftWitness(simulation, platform, steps)
     start = time.perf_counter()
     io = SimulatedRobot(simulation)
-    run_loop(controller, _Witnessed(io if scenario.sensing is None else SensedRobot(io, scenario.sensing), witness),
-             steps, log, progress)
+    run_loop_until_stopped(controller, _Witnessed(io if scenario.sensing is None else SensedRobot(io, scenario.sensing),
+                                                  witness), steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays() | witness.arrays(log.count)
     return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
@@ -305,44 +319,3 @@ def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platfor
 
 def _arm_robot_name(scenario: PlatformScenario, arm: str) -> str:
     return scenario.robots[scenario.names.index(arm)]
-
-
-def summary_table(runs: dict[str, dict], names: tuple[str, ...]) -> str:
-    """Markdown: per run and arm, RCM residual max, simulated trocar-to-shaft max, tip error max
-    [mm], torque peak [N m]; and the run's minimum shaft distance [mm]."""
-    lines = ["| run | arm | RCM residual max [mm] | MuJoCo trocar-to-shaft max [mm] | tip error max [mm] | "
-             "torque peak [N m] | min shaft distance [mm] |", "|" + "---|" * 7]
-    for run, m in runs.items():
-        for i, n in enumerate(names):
-            dist = f"{m['shaft_distance_min_m'] * 1e3:.2f}" if i == 0 else ""
-            rcm, sim = m[f"{n}/rcm_residual_max_abs_m"] * 1e3, m[f"{n}/sim_trocar_to_shaft_max_m"] * 1e3
-            lines.append(f"| {run if i == 0 else ''} | {n} | {rcm:.4f} | {sim:.4f} | "
-                         f"{m[f'{n}/tip_error_max_abs_m'] * 1e3:.3f} | {m[f'{n}/torque_peak_nm']:.2f} | {dist} |")
-    return "\n".join(lines) + "\n"
-
-
-def run_platform(scenario: PlatformScenario, backend_factory, out: str | Path, progress: bool = True,
-                 compare_without: bool = True) -> dict[str, dict]:
-    """The scenario with ``backend_factory()`` (and, with ``compare_without`` and the clearance on,
-    once more without the clearance bound); per run a folder with log.npz, metrics.json and one
-    plot per arm; summary.md / summary.json over the runs."""
-    out = Path(out)
-    cases = {"with_clearance" if scenario.clearance else "without_clearance": scenario}
-    if scenario.clearance and compare_without:
-        cases["without_clearance"] = replace(scenario, clearance=False)
-    results: dict[str, dict] = {}
-    for case, sc in cases.items():
-        backend = backend_factory()
-        if sc.clearance and not backend.capabilities.inequality_rows:
-            raise InvalidInputError(f"backend {backend.name} takes no inequality rows (the clearance bound); "
-                                    "use one that does, or run without the clearance")
-        arrays, metrics, sim = simulate_platform(sc, backend, progress)
-        folder = out / case
-        RunLog.save_arrays(arrays, folder / "log.npz", sim.robot.joint_names)
-        write_json(folder / "metrics.json", metrics)
-        plot_platform(arrays, folder, {a.name: a.joints for a in sim.robot.arms}, sc.d_min,
-                      title=f"{case} ({metrics['controller']})")
-        results[case] = metrics
-    (out / "summary.md").write_text(summary_table(results, scenario.names))
-    write_json(out / "summary.json", results)
-    return results

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from rcmqp.app.demand import spiral_demand
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch, record, watched
@@ -73,9 +74,11 @@ def run_and_write(
     name: str = "spiral", controller_robot=None, limits: JointLimits | None = None, watch: Watch | None = None,
 ) -> dict:
     """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
-    ``watch`` asks for)."""
+    ``watch`` asks for); first the reference's demand is checked against the limits (:mod:`rcmqp.app.demand`)."""
     out = Path(out)
+    demand = spiral_demand(scenario, backend is not None and backend.capabilities.limits, limits, name)
     arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
+    metrics["reference_demand"] = demand
     RunLog.save_arrays(arrays, out / "log.npz", scenario.robot().joint_names)
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))

@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from rcmqp.app.demand import spiral_demand
 from rcmqp.app.plots import plot_run
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, run_simulation
 from rcmqp.app.watch import Watch, record
+from rcmqp.exceptions import RcmqpError
 from rcmqp.io import write_json
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot
@@ -169,6 +172,7 @@ def simulate_case(
     elif state_estimate:
         gain = state_gain_for_noise(realism.sensing.noise_std, scenario.dt)
         backend = ObservedBackend(backend, DEFAULT_GAIN, 0.0, 0.0, delay_steps=delay, state_gain=gain)
+    demand = spiral_demand(scenario, backend.capabilities.limits, name=name)
     controller, simulation = scenario.build(backend, model)
     simulation.external.extend(disturbances)
     io = SimulatedRobot(simulation)
@@ -183,6 +187,7 @@ def simulate_case(
         trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,
         trocar_feed_forward=scenario.trocar_feed_forward,
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
+        reference_demand=demand,
     )
     observer = backend.arrays() if isinstance(backend, ObservedBackend) else None
     return CaseResult(name, scenario, arrays, metrics, observer, list(disturbances))
@@ -268,15 +273,51 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", data
 
 
-def comparison_md(results: dict[str, CaseResult], title: str) -> str:
-    return f"## {title}\n\n" + metrics_table({k: r.metrics for k, r in results.items()})
+class Failures(dict):
+    """The cases of an experiment that raised, by name: their error; the other cases still run."""
+
+    @contextmanager
+    def case(self, name: str) -> Iterator[None]:
+        """Within: an exception (not Ctrl-C) is noted as case ``name``'s failure instead of raised."""
+        try:
+            yield
+        except Exception as err:
+            self[name] = f"{type(err).__name__}: {err}"
+
+    def raise_any(self, out: Path) -> None:
+        """Raise :class:`~rcmqp.exceptions.RcmqpError` naming the failed cases, if any."""
+        if self:
+            raise RcmqpError(f"{len(self)} case(s) failed: " + "; ".join(f"{k}: {v}" for k, v in self.items())
+                             + f" (the other cases and the summary are in {out})")
 
 
-def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "") -> None:
-    md = comparison_md(results, title) + extra
-    (out / "summary.md").write_text(md)
-    write_json(out / "summary.json", {k: r.metrics for k, r in results.items()})
-    plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
+def notes_md(results: dict[str, CaseResult], failures: dict[str, str] | None = None) -> str:
+    """Markdown lines on the cases that failed, stopped or whose reference the limits cannot follow ('' if none)."""
+    lines = [f"- {k}: failed, {v}" for k, v in (failures or {}).items()]
+    for k, r in results.items():
+        m = r.metrics
+        if m.get("stop_reason"):
+            lines.append(f"- {k}: safety stop at step {m['stop_step']}: {m['stop_reason']}")
+        if (m.get("reference_demand") or {}).get("warning"):
+            lines.append(f"- {k}: warning: {m['reference_demand']['warning']}")
+    return "\n**Notes**\n\n" + "\n".join(lines) + "\n" if lines else ""
+
+
+def comparison_md(results: dict[str, CaseResult], title: str, failures: dict[str, str] | None = None) -> str:
+    table = metrics_table({k: r.metrics for k, r in results.items()}) if results else ""
+    return f"## {title}\n\n" + table + notes_md(results, failures)
+
+
+def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "",
+                  failures: Failures | None = None) -> None:
+    """summary.md, summary.json and comparison.png of the cases run; then raise if any case failed."""
+    (out / "summary.md").write_text(comparison_md(results, title, failures) + (extra if results else ""))
+    write_json(out / "summary.json", {k: r.metrics for k, r in results.items()}
+               | ({"failed_cases": dict(failures)} if failures else {}))
+    if results:
+        plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
+    if failures:
+        failures.raise_any(out)
 
 
 def case_watch(watch: Watch | None, name: str) -> Watch | None:

@@ -8,6 +8,7 @@ from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
 from rcmqp.app.experiments.common import (
     TROCAR_AMPLITUDE,
     TROCAR_FREQUENCY,
+    Failures,
     case_dir,
     case_scenario,
     case_watch,
@@ -23,17 +24,19 @@ def run(setup: Setup) -> Outcome:
     amplitude = setup.given.get("trocar_amplitude", TROCAR_AMPLITUDE)
     frequency = setup.given.get("trocar_frequency", TROCAR_FREQUENCY)
     name = "d" if (amplitude, frequency) == (TROCAR_AMPLITUDE, TROCAR_FREQUENCY) else "moving"
-    results = {}
+    results, failures = {}, Failures()
     for key, ff in ((name, True), (f"{name}_no_feedforward", False)):
-        scenario = replace(case_scenario("d", setup.base, feed_forward=ff), trocar_amplitude=amplitude,
-                           trocar_frequency=frequency)
-        watch = case_watch(setup.watch, key)
-        result = simulate_case(key, scenario, setup.realism, setup.compensation, progress=setup.progress, watch=watch)
-        write_case(result, setup.out / case_dir(name, scenario.alpha, "" if ff else "_no_feedforward"), watch,
-                   setup.progress)
-        results[key] = result
+        with failures.case(key):
+            scenario = replace(case_scenario("d", setup.base, feed_forward=ff), trocar_amplitude=amplitude,
+                               trocar_frequency=frequency)
+            watch = case_watch(setup.watch, key)
+            result = simulate_case(key, scenario, setup.realism, setup.compensation, progress=setup.progress,
+                                   watch=watch)
+            write_case(result, setup.out / case_dir(name, scenario.alpha, "" if ff else "_no_feedforward"), watch,
+                       setup.progress)
+            results[key] = result
     write_summary(setup.out, results, "moving trocar (case d), with and without ṗ_c, p̈_c feed-forward",
-                  "\n" + table_one(results)[0])
+                  "\n" + table_one(results)[0], failures)
     return case_report(results, setup.out)
 
 

@@ -9,6 +9,7 @@ import numpy as np
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
 from rcmqp.app.experiments.common import (
     BodyPush,
+    Failures,
     PushPull,
     case_watch,
     simulate_case,
@@ -31,20 +32,21 @@ def link2_push_pull(force: float = DEFAULT_FORCE, duration: float = 20.0) -> Bod
 def run(setup: Setup) -> Outcome:
     force = DEFAULT_FORCE if setup.push_force is None else setup.push_force
     scenario = replace(setup.base, kp_null=5.0)
-    results = {}
+    results, failures = {}, Failures()
     for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force, scenario.duration)])):
-        watch = case_watch(setup.watch, key)
-        result = simulate_case(key, scenario, setup.realism, None, pushes, progress=setup.progress, watch=watch)
-        q = result.arrays["q"]
-        result.metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist()
-        write_case(result, setup.out / key, watch, setup.progress)
-        results[key] = result
+        with failures.case(key):
+            watch = case_watch(setup.watch, key)
+            result = simulate_case(key, scenario, setup.realism, None, pushes, progress=setup.progress, watch=watch)
+            q = result.arrays["q"]
+            result.metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist()
+            write_case(result, setup.out / key, watch, setup.progress)
+            results[key] = result
     extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
         f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()
     )
     T = scenario.duration
     write_summary(setup.out, results, f"null-space push–pull on link 2 ({force} N, {0.15 * T:g}–{0.85 * T:g} s), "
-                  "K_n,P = 5 N m/rad", extra)
+                  "K_n,P = 5 N m/rad", extra, failures)
     return case_report(results, setup.out)
 
 

@@ -22,7 +22,8 @@ def run(setup: Setup) -> Outcome:
     metrics = run_and_write(scenario, setup.out, setup.backend.build(robot), setup.progress, name="spiral",
                             limits=limits, watch=setup.watch)
     video = f" and {setup.watch.video.path}" if setup.watch and setup.watch.video else ""
-    report = (json.dumps({k: metrics[k] for k in HEADLINE}, indent=1)
+    warning = metrics["reference_demand"]["warning"]
+    report = (json.dumps({k: metrics[k] for k in HEADLINE}, indent=1) + (f"\nwarning: {warning}" if warning else "")
               + f"\nwrote {setup.out / 'metrics.json'}, log.npz, table.md and plots{video}")
     return Outcome({"spiral": metrics}, report)
 
