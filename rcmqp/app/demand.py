@@ -10,6 +10,7 @@ import pinocchio as pin
 
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.model.robot import RobotModel
+from rcmqp.runtime.safety import SafetyLayer
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -34,8 +35,8 @@ def _sample(trajectory, t: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Demand:
-    """The feed-forward command [N m, without gravity] along the references at the start pose: the steps whose full
-    torque leaves ±tau_max (``clipped``) or whose change exceeds tau_rate_max·dt (``rate_limited``), of ``steps``."""
+    """The feed-forward command [N m, without gravity] along the references at the start pose: of its ``steps``, those
+    the safety layer would clip into ±tau_max (``clipped``) or rate-limit to tau_rate_max·dt (``rate_limited``)."""
 
     steps: int
     clipped: int
@@ -80,7 +81,11 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
         moving, path = _sample(trocar, t), _sample(reference, t)
         targets.append(np.hstack([moving[:, 3:6] @ lateral.T, path[:, 3:6], moving[:, 6:] @ lateral.T, path[:, 6:]]))
         points.append((ref, tip, lateral, c))
-    P = np.linalg.pinv(np.vstack(rows))
+    J = np.vstack(rows)
+    M = pin.crba(model, data, q0)
+    M = np.triu(M) + np.triu(M, 1).T
+    MinvJt = np.linalg.solve(M, J.T)
+    P = MinvJt @ np.linalg.inv(J @ MinvJt)  # the dynamically consistent inverse M⁻¹Jᵀ(JM⁻¹Jᵀ)⁻¹
     k = P.shape[1]
     velocity = np.hstack([x[:, :5] for x in targets])  # per arm 2 lateral + 3 tip rows
     acceleration = np.hstack([x[:, 5:] for x in targets])
@@ -105,8 +110,6 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
     for a, b in zip(*np.triu_indices(k, 1), strict=True):  # the symmetric form's off-diagonal halves
         H[a, b] = H[b, a] = (quadratic(e[a] + e[b]) - diagonal[a] - diagonal[b]) / 2
     H[range(k), range(k)] = diagonal
-    M = pin.crba(model, data, q0)
-    M = np.triu(M) + np.triu(M, 1).T
     pairs = (velocity[:, :, None] * velocity[:, None, :]).reshape(len(t), k * k)
     return acceleration @ (M @ P).T + pairs @ H.reshape(k * k, -1), g
 
@@ -114,14 +117,17 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
 def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, dt: float,
                      limits: JointLimits | None = None) -> Demand:
     """The :class:`Demand` of :func:`feed_forward` on the control steps of ``duration`` [s] against ``limits``
-    (default the robot's)."""
+    (default the robot's); when a step is over them, the safety layer filters the command to count its changes."""
     limits = limits or robot.limits
     t = np.arange(round(duration / dt)) * dt
     tau, g = feed_forward(robot, q0, arms, t)
-    full = np.abs(tau + g) / limits.tau_max
-    rate = np.abs(np.diff(tau, axis=0, prepend=0.0)) / (limits.tau_rate_max * dt)
-    return Demand(len(t), int((full > 1).any(axis=1).sum()), int((rate > 1).any(axis=1).sum()),
-                  float(full.max()), float(rate.max()))
+    full = float((np.abs(tau + g) / limits.tau_max).max())
+    rate = float((np.abs(np.diff(tau, axis=0, prepend=0.0)) / (limits.tau_rate_max * dt)).max())
+    safety = SafetyLayer.from_limits(limits, ramp_time=0.0, monitor=None)
+    if full > 1 or rate > 1:
+        for k, command in enumerate(tau):
+            safety.filter(command, k, dt, g)
+    return Demand(len(t), safety.clipped_steps, safety.rate_limited_steps, full, rate)
 
 
 def spiral_demand(scenario, keeps_limits: bool, limits: JointLimits | None = None, name: str = "") -> dict:
