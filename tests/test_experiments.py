@@ -140,3 +140,29 @@ def test_timed_pushes_keep_their_place_in_a_run_of_any_duration(duration):
     assert np.all(push_pull[t < 0.15 * duration] == 0.0) and np.all(push_pull[t > 0.85 * duration] == 0.0)
     crossings = np.count_nonzero(np.diff(np.sign(push_pull[(t > 0.15 * duration) & (t < 0.85 * duration), 0])))
     assert crossings == 6  # 3.5 cycles (7 half-cycles of push or pull), as in the paper's 20 s
+
+
+def test_a_failing_case_keeps_the_others_and_the_summary_names_it(tmp_path, monkeypatch, capsys):
+    """flange-push whose second case raises: the first case's outputs and the summary (naming the failure and
+    the first case's warning) are written, then the command fails naming the case."""
+    from rcmqp.app.experiments import flange_push
+
+    def simulate_or_fail(name, *args, **kwargs):
+        if name == "with_observer":
+            raise RuntimeError("observer exploded")
+        return simulate_case(name, *args, **kwargs)
+
+    monkeypatch.setattr(flange_push, "simulate_case", simulate_or_fail)
+    out = tmp_path / "push"
+    assert main(["run", "flange-push", "--duration", "0.3", "--ideal", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "case(s) failed: with_observer: RuntimeError: observer exploded" in err and str(out) in err
+    for name in ("log.npz", "metrics.json", "table.md", "overview.png"):
+        assert (out / "without_observer" / name).stat().st_size > 0
+    assert not (out / "with_observer").exists()
+    summary = (out / "summary.md").read_text()
+    assert "- with_observer: failed, RuntimeError: observer exploded" in summary
+    assert "| without_observer |" in summary and "- without_observer: warning: at the start pose" in summary
+    data = json.loads((out / "summary.json").read_text())
+    assert set(data) == {"without_observer", "failed_cases"} and "exploded" in data["failed_cases"]["with_observer"]
+    assert (out / "comparison.png").stat().st_size > 0

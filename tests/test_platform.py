@@ -182,3 +182,41 @@ def test_arm_from_a_urdf_path_and_the_per_task_log():
     distance = stack.task("clearance").distance(controller.terms)
     assert log.bound_values["clearance"][1, 0] == distance and distance > scenario.d_min
     assert np.isnan(log.bound_values["clearance"][0, 0])
+
+
+def test_approach_formula_is_the_sin2_bump_held_at_the_end():
+    """p = start + (target − start)·sin²(πct/T) with its two derivatives, held from T on, on floats and arrays."""
+    from rcmqp.app.demand import _sample
+    from rcmqp.app.platform import Approach
+
+    start, target, T, c = np.array([0.1, 0.2, 0.3]), np.array([0.15, 0.1, 0.25]), 2.0, 2.0
+    approach = Approach(start, target, T, c)
+    t = np.array([0.0, 0.3, 1.0, 1.999, 2.0, 3.0])
+    w, d = np.pi * c / T, target - start
+    x = w * np.minimum(t, T)[:, None]
+    expected = np.hstack([start + np.sin(x) ** 2 * d, w * np.sin(2 * x) * d, 2 * w * w * np.cos(2 * x) * d])
+    np.testing.assert_allclose(np.array([np.concatenate(approach(s)) for s in t]), expected, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(_sample(approach, t), expected, rtol=0, atol=1e-14)
+
+
+def test_a_platform_run_that_stops_exits_3_and_keeps_what_it_logged(tmp_path, capsys):
+    """At 1 s the instruments' approach is too fast: warned before, stopped by the RCM monitor, and the log up to
+    the stop, its metrics, plots and the summary naming the stop are written."""
+    import json
+
+    from rcmqp.cli.main import main
+
+    out = tmp_path / "platform"
+    assert main(["run", "platform", "--duration", "1", "--no-compare", "--out", str(out), "--no-progress"]) == 3
+    err = capsys.readouterr().err
+    assert "rcmqp: warning: at the start pose" in err and "safety stop in without_clearance at step" in err
+    metrics = json.loads((out / "without_clearance" / "metrics.json").read_text())
+    assert metrics["stop_reason"].startswith("RCM residual") and metrics["stop_step"] > 0
+    assert metrics["reference_demand"]["rate_limited_steps"] > 0
+    log = np.load(out / "without_clearance" / "log.npz")
+    assert len(log["t"]) == metrics["stop_step"] + 1 == len(log["sim_lateral:left"])
+    for name in ("left.png", "right.png", "endoscope.png", "shaft_distance.png"):
+        assert (out / "without_clearance" / name).stat().st_size > 0
+    summary = (out / "summary.md").read_text()
+    assert f"without_clearance: safety stop at step {metrics['stop_step']}: RCM residual" in summary
+    assert json.loads((out / "summary.json").read_text())["without_clearance"]["stop_step"] == metrics["stop_step"]
