@@ -128,17 +128,15 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
     assert finished(study) < trials
     assert study.trials[victim.number].state in (TrialState.RUNNING, TrialState.FAIL)  # stale, or failed by the other
 
-    # a rerun comes after the crash: wait until every killed trial's heartbeat is past the grace
-    # period (2 s, beats every 1 s), else a fast rerun can finish before Optuna sees them as stale
-    time.sleep(3.5)
+    # the rerun comes at once, within the grace period: it fails the dead workers' trials itself
     rerun = subprocess.run(_tune_command(out, trials), env=_env(), capture_output=True, text=True, timeout=120)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     study = _load(storage)
     assert {n: study.trials[n].values for n in kept} == kept  # every completed trial kept as it was
     assert trials <= finished(study) <= trials + 1  # two workers may each finish one trial past the target
-    # a process killed between creating a trial and its first heartbeat leaves it RUNNING for good
-    # (Optuna only fails trials whose heartbeat went stale); such a trial never sampled a gain
-    assert all(not t.params for t in study.get_trials(states=(TrialState.RUNNING,)))
+    assert not study.get_trials(states=(TrialState.RUNNING,)) and not study.get_trials(states=(TrialState.WAITING,))
+    with (out / "trials.csv").open() as f:
+        assert {row["state"] for row in csv.DictReader(f)} <= {"COMPLETE", "FAIL"}
     killed = [t for t in study.trials if t.state == TrialState.FAIL and "failure" not in t.user_attrs]
     assert victim.number in [t.number for t in killed]
     # each killed trial was queued again with its parameters; a killed retry is retried in turn
@@ -151,6 +149,31 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
             assert victim.params and victim.params.items() <= t.params.items()
     assert _workers(study) - first_run  # the rerun's processes ran the rest
     _check_outputs(study, out)
+
+
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage")
+def test_recover_fails_and_requeues_the_trials_of_dead_workers_of_this_host(tmp_path):
+    """Without waiting for heartbeats: a running trial of a worker of this host, or (SQLite) one no worker claimed,
+    is failed and queued again with its gains when no worker of this host holds the lease; another host's is kept;
+    while a worker runs, nothing is touched."""
+    from rcmqp.app.tuning import _lease, recover
+
+    settings = TuneSettings("spiral", 0.5, STUDY, f"sqlite:///{tmp_path / 'study.db'}", heartbeat_interval=1,
+                            grace_period=2)
+    study = open_study(settings)
+    trials = [study.ask() for _ in range(3)]
+    trials[0].set_user_attr("worker", f"{socket.gethostname()}:999999")
+    trials[0].suggest_float("kp_tip", 100.0, 10000.0, log=True)
+    trials[2].set_user_attr("worker", "elsewhere:12")
+    with _lease(settings):  # a live worker on this host: its trials may still run
+        assert recover(settings, study) == []
+    assert recover(settings, study) == [trials[0].number, trials[1].number]
+    states = [study._storage.get_trial(t._trial_id).state for t in trials]
+    assert states == [TrialState.FAIL, TrialState.FAIL, TrialState.RUNNING]
+    queued = study.get_trials(states=(TrialState.WAITING,))
+    assert [RetryHeartbeatStaleTrialCallback.retried_trial_number(t) for t in queued] == [0, 1]
+    assert queued[0].params == study.trials[0].params and "kp_tip" in queued[0].params
+    assert recover(settings, study) == []  # each dead trial once
 
 
 def _postgres_binaries() -> tuple[str, str] | None:
@@ -276,3 +299,21 @@ def test_selection_takes_the_balanced_pareto_trial_no_worse_than_the_defaults():
         worse.add_trial(optuna.trial.create_trial(values=list(values), params={"kp_rcm": 1.0 + i},
                                                   distributions=distribution))
     assert select(worse).values == [0.03, 0.1, 1.1]  # log-scaled distances 1.32, 1.12, 1.11 to the ideal
+
+
+def test_the_pareto_plot_names_each_marker(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from rcmqp.app.tuning import plot_pareto
+
+    study = optuna.create_study(directions=["minimize"] * 3)
+    for values in ([1.0, 2.0, 30.0], [2.0, 1.0, 20.0], [3.0, 3.0, 40.0]):
+        study.add_trial(optuna.trial.create_trial(values=values))
+    study.set_user_attr("reference", [2.5, 2.5, 35.0])
+    legends = []
+    save = matplotlib.figure.Figure.savefig
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, *a, **k: (legends.append(
+        [t.get_text() for t in fig.axes[0].get_legend().get_texts()]), save(fig, *a, **k)))
+    plot_pareto(study, study.trials[0], tmp_path / "pareto.png")
+    assert legends == [["complete trials, dominated", "Pareto front", "default gains, no observer",
+                        "chosen trial (best_gains.json)"]]

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fcntl
+import hashlib
 import importlib.util
 import itertools
 import math
 import multiprocessing
 import os
 import socket
+import tempfile
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -133,7 +137,7 @@ def gains_of(trial: FrozenTrial) -> GainSet:
 
 def _objective(settings: TuneSettings):
     def objective(trial: optuna.Trial) -> tuple[float, ...]:
-        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        trial.set_user_attr("worker", _worker_name())
         gains = sample(trial, settings.observer)
         try:
             values, m = evaluate(settings, gains)
@@ -192,6 +196,50 @@ def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
                                     f"(e.g. sqlite:///FILE or postgresql://USER@HOST/DB): {err}") from None
 
 
+def _worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@contextlib.contextmanager
+def _lease(settings: TuneSettings, exclusive: bool = False) -> Iterator[bool]:
+    """This host's lease on the study, a lock file every worker holds shared while it runs; ``exclusive``: yields
+    whether no worker on this host holds it (so none of its trials still runs), without waiting."""
+    key = hashlib.sha256(f"{storage_url(settings.storage)}\0{settings.study}".encode()).hexdigest()[:20]
+    with open(Path(tempfile.gettempdir()) / f"rcmqp-tune-{key}.lock", "a") as file:
+        try:
+            fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB if exclusive else fcntl.LOCK_SH)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(file, fcntl.LOCK_UN)
+
+
+def recover(settings: TuneSettings, study: optuna.Study) -> list[int]:
+    """Fail and queue again (as the heartbeat does, without waiting for it) the running trials of this host's dead
+    workers, when no worker of this host runs; with SQLite also those no worker had claimed yet. Their numbers."""
+    host, local = socket.gethostname(), storage_url(settings.storage).startswith("sqlite")
+    with _lease(settings, exclusive=True) as alone:
+        if not alone:
+            return []
+        dead = [t for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+                if t.user_attrs.get("worker", "").rpartition(":")[0] == host
+                or ("worker" not in t.user_attrs and local)]
+        retry = RetryHeartbeatStaleTrialCallback(max_retry=3)
+        for trial in dead:
+            with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
+                if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
+                    with _experimental():
+                        retry(study, study._storage.get_trial(trial._trial_id))
+    return [t.number for t in dead]
+
+
+def _waiting(study: optuna.Study) -> bool:
+    return bool(study.get_trials(deepcopy=False, states=(TrialState.WAITING,)))
+
+
 def finished(study: optuna.Study) -> int:
     """Trials that count towards the target: complete ones and those failed as unstable."""
     trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.FAIL))
@@ -244,19 +292,22 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
         count = finished(study)
         if bar is not None:
             _advance(bar, study, count, settings.trials)
-        if count >= settings.trials:
+        if count >= settings.trials and not _waiting(study):
             study.stop()
 
-    if finished(study) < settings.trials:
-        study.optimize(_objective(settings), callbacks=[stop_when_done], catch=(UnstableTrial,),
-                       gc_after_trial=False)
+    with _lease(settings):
+        if finished(study) < settings.trials or _waiting(study):
+            study.optimize(_objective(settings), callbacks=[stop_when_done], catch=(UnstableTrial,),
+                           gc_after_trial=False)
 
 
 def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
     """Run (or resume) the study: this process is worker 0 (alone: reproducible with the seed), ``jobs − 1``
-    spawned ones share the storage; raises if the target was not reached (e.g. the workers were killed)."""
+    spawned ones share the storage; a resumed study first :func:`recover` s the trials of killed workers (queued
+    again, they run first, also when the target is met); raises if the target was not reached."""
     study = open_study(settings)
     reference(settings, study)
+    recover(settings, study)
     context = multiprocessing.get_context("spawn")
     jobs = settings.jobs if finished(study) < settings.trials else 1  # nothing to do: no processes to spawn
     workers = [context.Process(target=run_worker, args=(settings, i), daemon=True) for i in range(1, jobs)]
@@ -330,10 +381,11 @@ def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
     ref = np.asarray(study.user_attrs["reference"])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
     for ax, j, label in ((axes[0], 1, "RCM residual [mm]"), (axes[1], 2, "torque rate mean abs [N m/s]")):
-        ax.scatter(values[~on_front, 0], values[~on_front, j], c="0.7", s=14, label="trials")
+        ax.scatter(values[~on_front, 0], values[~on_front, j], c="0.7", s=14, label="complete trials, dominated")
         ax.scatter(values[on_front, 0], values[on_front, j], c="tab:blue", s=22, label="Pareto front")
-        ax.scatter([ref[0]], [ref[j]], c="k", marker="x", s=60, label="default gains")
-        ax.scatter([chosen.values[0]], [chosen.values[j]], c="tab:red", marker="*", s=160, label="best_gains.json")
+        ax.scatter([ref[0]], [ref[j]], c="k", marker="x", s=60, label="default gains, no observer")
+        ax.scatter([chosen.values[0]], [chosen.values[j]], c="tab:red", marker="*", s=160,
+                   label="chosen trial (best_gains.json)")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("tip error mean abs [mm]")
