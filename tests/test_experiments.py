@@ -145,14 +145,14 @@ def test_timed_pushes_keep_their_place_in_a_run_of_any_duration(duration):
 def test_a_failing_case_keeps_the_others_and_the_summary_names_it(tmp_path, monkeypatch, capsys):
     """flange-push whose second case raises: the first case's outputs and the summary (naming the failure and
     the first case's warning) are written, then the command fails naming the case."""
-    from rcmqp.app.experiments import flange_push
+    from rcmqp.app.experiments import common
 
     def simulate_or_fail(name, *args, **kwargs):
         if name == "with_observer":
             raise RuntimeError("observer exploded")
         return simulate_case(name, *args, **kwargs)
 
-    monkeypatch.setattr(flange_push, "simulate_case", simulate_or_fail)
+    monkeypatch.setattr(common, "simulate_case", simulate_or_fail)
     out = tmp_path / "push"
     assert main(["run", "flange-push", "--duration", "0.3", "--ideal", "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err

@@ -218,5 +218,6 @@ def test_a_platform_run_that_stops_exits_3_and_keeps_what_it_logged(tmp_path, ca
     for name in ("left.png", "right.png", "endoscope.png", "shaft_distance.png"):
         assert (out / "without_clearance" / name).stat().st_size > 0
     summary = (out / "summary.md").read_text()
+    assert "- without_clearance: warning: at the start pose" in summary
     assert f"without_clearance: safety stop at step {metrics['stop_step']}: RCM residual" in summary
     assert json.loads((out / "summary.json").read_text())["without_clearance"]["stop_step"] == metrics["stop_step"]

@@ -189,6 +189,8 @@ def simulate_case(
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
         reference_demand=demand,
     )
+    q = arrays["q"]
+    metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None
     observer = backend.arrays() if isinstance(backend, ObservedBackend) else None
     return CaseResult(name, scenario, arrays, metrics, observer, list(disturbances))
 
@@ -291,21 +293,33 @@ class Failures(dict):
                              + f" (the other cases and the summary are in {out})")
 
 
-def notes_md(results: dict[str, CaseResult], failures: dict[str, str] | None = None) -> str:
-    """Markdown lines on the cases that failed, stopped or whose reference the limits cannot follow ('' if none)."""
+def notes_md(runs: dict[str, dict], failures: dict[str, str] | None = None) -> str:
+    """Markdown lines on the runs (metrics by name) that failed, were warned of or stopped ('' if none)."""
     lines = [f"- {k}: failed, {v}" for k, v in (failures or {}).items()]
-    for k, r in results.items():
-        m = r.metrics
-        if m.get("stop_reason"):
-            lines.append(f"- {k}: safety stop at step {m['stop_step']}: {m['stop_reason']}")
+    for k, m in runs.items():
         if (m.get("reference_demand") or {}).get("warning"):
             lines.append(f"- {k}: warning: {m['reference_demand']['warning']}")
+        if m.get("stop_reason"):
+            lines.append(f"- {k}: safety stop at step {m['stop_step']}: {m['stop_reason']}")
     return "\n**Notes**\n\n" + "\n".join(lines) + "\n" if lines else ""
 
 
+def run_cases(setup, cases) -> tuple[dict[str, CaseResult], Failures]:
+    """Each of ``cases``, (name, folder, scenario, :func:`simulate_case` keywords), simulated with the setup's
+    realism and written to its folder under ``setup.out``; a case that raises is noted and the next one runs."""
+    results, failures = {}, Failures()
+    for name, folder, scenario, options in cases:
+        with failures.case(name):
+            watch = case_watch(setup.watch, name)
+            result = simulate_case(name, scenario, setup.realism, progress=setup.progress, watch=watch, **options)
+            write_case(result, setup.out / folder, watch, setup.progress)
+            results[name] = result
+    return results, failures
+
+
 def comparison_md(results: dict[str, CaseResult], title: str, failures: dict[str, str] | None = None) -> str:
-    table = metrics_table({k: r.metrics for k, r in results.items()}) if results else ""
-    return f"## {title}\n\n" + table + notes_md(results, failures)
+    runs = {k: r.metrics for k, r in results.items()}
+    return f"## {title}\n\n" + (metrics_table(runs) if runs else "") + notes_md(runs, failures)
 
 
 def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "",

@@ -3,15 +3,7 @@
 from __future__ import annotations
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
-from rcmqp.app.experiments.common import (
-    BodyPush,
-    Failures,
-    Pulses,
-    case_watch,
-    simulate_case,
-    write_case,
-    write_summary,
-)
+from rcmqp.app.experiments.common import BodyPush, Pulses, run_cases, write_summary
 
 DEFAULT_FORCE = 8.0
 """Peak push [N]."""
@@ -28,14 +20,9 @@ def flange_push(force: float = DEFAULT_FORCE, duration: float = 20.0) -> BodyPus
 def run(setup: Setup) -> Outcome:
     force = DEFAULT_FORCE if setup.push_force is None else setup.push_force
     T = setup.base.duration
-    results, failures = {}, Failures()
-    for key, gain in (("without_observer", None), ("with_observer", setup.observer_gain)):
-        with failures.case(key):
-            watch = case_watch(setup.watch, key)
-            result = simulate_case(key, setup.base, setup.realism, gain, [flange_push(force, T)],
-                                   progress=setup.progress, watch=watch)
-            write_case(result, setup.out / key, watch, setup.progress)
-            results[key] = result
+    results, failures = run_cases(setup, [
+        (key, key, setup.base, {"observer_gain": gain, "disturbances": [flange_push(force, T)]})
+        for key, gain in (("without_observer", None), ("with_observer", setup.observer_gain))])
     write_summary(setup.out, results,
                   f"flange push ({force} N peak at {0.25 * T:g}–{0.4 * T:g} s and {0.55 * T:g}–{0.7 * T:g} s), "
                   f"without / with observer K_O={setup.observer_gain} 1/s", failures=failures)

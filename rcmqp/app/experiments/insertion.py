@@ -5,16 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
-from rcmqp.app.experiments.common import (
-    CASE_ALPHA,
-    Failures,
-    case_dir,
-    case_watch,
-    simulate_case,
-    table_one,
-    write_case,
-    write_summary,
-)
+from rcmqp.app.experiments.common import CASE_ALPHA, case_dir, run_cases, table_one, write_summary
 
 
 def insertion_cases(alpha: float | None = None) -> dict[str, float]:
@@ -26,15 +17,9 @@ def insertion_cases(alpha: float | None = None) -> dict[str, float]:
 
 
 def run(setup: Setup) -> Outcome:
-    results, failures = {}, Failures()
-    for case, alpha in insertion_cases(setup.given.get("alpha")).items():
-        with failures.case(case):
-            scenario = replace(setup.base, alpha=alpha, trocar_amplitude=0.0)
-            watch = case_watch(setup.watch, case)
-            result = simulate_case(case, scenario, setup.realism, setup.compensation, progress=setup.progress,
-                                   watch=watch)
-            write_case(result, setup.out / case_dir(case, scenario.alpha), watch, setup.progress)
-            results[case] = result
+    results, failures = run_cases(setup, [
+        (case, case_dir(case, alpha), replace(setup.base, alpha=alpha, trocar_amplitude=0.0),
+         {"observer_gain": setup.compensation}) for case, alpha in insertion_cases(setup.given.get("alpha")).items()])
     write_summary(setup.out, results, "insertion depth (cases a–c)", "\n" + table_one(results)[0], failures)
     return case_report(results, setup.out)
 

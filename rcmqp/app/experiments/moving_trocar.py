@@ -6,15 +6,13 @@ from dataclasses import replace
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
 from rcmqp.app.experiments.common import (
+    CASE_ALPHA,
     TROCAR_AMPLITUDE,
     TROCAR_FREQUENCY,
-    Failures,
     case_dir,
     case_scenario,
-    case_watch,
-    simulate_case,
+    run_cases,
     table_one,
-    write_case,
     write_summary,
 )
 
@@ -24,17 +22,11 @@ def run(setup: Setup) -> Outcome:
     amplitude = setup.given.get("trocar_amplitude", TROCAR_AMPLITUDE)
     frequency = setup.given.get("trocar_frequency", TROCAR_FREQUENCY)
     name = "d" if (amplitude, frequency) == (TROCAR_AMPLITUDE, TROCAR_FREQUENCY) else "moving"
-    results, failures = {}, Failures()
-    for key, ff in ((name, True), (f"{name}_no_feedforward", False)):
-        with failures.case(key):
-            scenario = replace(case_scenario("d", setup.base, feed_forward=ff), trocar_amplitude=amplitude,
-                               trocar_frequency=frequency)
-            watch = case_watch(setup.watch, key)
-            result = simulate_case(key, scenario, setup.realism, setup.compensation, progress=setup.progress,
-                                   watch=watch)
-            write_case(result, setup.out / case_dir(name, scenario.alpha, "" if ff else "_no_feedforward"), watch,
-                       setup.progress)
-            results[key] = result
+    results, failures = run_cases(setup, [
+        (f"{name}{suffix}", case_dir(name, CASE_ALPHA["d"], suffix),
+         replace(case_scenario("d", setup.base, feed_forward=not suffix), trocar_amplitude=amplitude,
+                 trocar_frequency=frequency), {"observer_gain": setup.compensation})
+        for suffix in ("", "_no_feedforward")])
     write_summary(setup.out, results, "moving trocar (case d), with and without ṗ_c, p̈_c feed-forward",
                   "\n" + table_one(results)[0], failures)
     return case_report(results, setup.out)

@@ -4,18 +4,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-import numpy as np
-
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
-from rcmqp.app.experiments.common import (
-    BodyPush,
-    Failures,
-    PushPull,
-    case_watch,
-    simulate_case,
-    write_case,
-    write_summary,
-)
+from rcmqp.app.experiments.common import BodyPush, PushPull, run_cases, write_summary
 
 DEFAULT_FORCE = 6.0
 """Peak push [N]."""
@@ -32,15 +22,8 @@ def link2_push_pull(force: float = DEFAULT_FORCE, duration: float = 20.0) -> Bod
 def run(setup: Setup) -> Outcome:
     force = DEFAULT_FORCE if setup.push_force is None else setup.push_force
     scenario = replace(setup.base, kp_null=5.0)
-    results, failures = {}, Failures()
-    for key, pushes in (("no_push", []), ("push_pull", [link2_push_pull(force, scenario.duration)])):
-        with failures.case(key):
-            watch = case_watch(setup.watch, key)
-            result = simulate_case(key, scenario, setup.realism, None, pushes, progress=setup.progress, watch=watch)
-            q = result.arrays["q"]
-            result.metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist()
-            write_case(result, setup.out / key, watch, setup.progress)
-            results[key] = result
+    pushes = {"no_push": [], "push_pull": [link2_push_pull(force, scenario.duration)]}
+    results, failures = run_cases(setup, [(k, k, scenario, {"disturbances": p}) for k, p in pushes.items()])
     extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
         f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()
     )

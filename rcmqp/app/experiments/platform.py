@@ -7,7 +7,7 @@ from pathlib import Path
 
 from rcmqp.app.demand import announce
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
-from rcmqp.app.experiments.common import Failures
+from rcmqp.app.experiments.common import Failures, notes_md
 from rcmqp.app.platform import PlatformScenario, simulate_platform
 from rcmqp.app.plots import plot_platform
 from rcmqp.exceptions import InvalidInputError
@@ -55,12 +55,7 @@ def run_platform(scenario: PlatformScenario, backend_factory, out: str | Path, p
             plot_platform(arrays, out / case, {a.name: a.joints for a in sim.robot.arms}, sc.d_min,
                           title=f"{case} ({metrics['controller']})")
             results[case] = metrics
-    notes = [f"- {k}: failed, {v}" for k, v in failures.items()]
-    notes += [f"- {k}: safety stop at step {m['stop_step']}: {m['stop_reason']}" for k, m in results.items()
-              if m.get("stop_reason")]
-    notes += [f"- warning: {demand['warning']}"] if demand["warning"] else []
-    (out / "summary.md").write_text(summary_table(results, scenario.names)
-                                    + ("\n**Notes**\n\n" + "\n".join(notes) + "\n" if notes else ""))
+    (out / "summary.md").write_text(summary_table(results, scenario.names) + notes_md(results, failures))
     write_json(out / "summary.json", results | ({"failed_cases": dict(failures)} if failures else {}))
     failures.raise_any(out)
     return results

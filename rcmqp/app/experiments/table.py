@@ -3,31 +3,17 @@
 from __future__ import annotations
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
-from rcmqp.app.experiments.common import (
-    CaseResult,
-    Failures,
-    case_dir,
-    case_scenario,
-    comparison_md,
-    simulate_case,
-    table_one,
-    write_case,
-)
+from rcmqp.app.experiments.common import CASE_ALPHA, case_dir, case_scenario, comparison_md, run_cases, table_one
 from rcmqp.app.plots3d import plot_comparison
 from rcmqp.io import write_json
 
 
 def run(setup: Setup) -> Outcome:
     base, realism, out = setup.base, setup.realism, setup.out
-    results: dict[str, CaseResult] = {}
-    failures = Failures()
-    for key, case, ff in (("a", "a", True), ("b", "b", True), ("c", "c", True), ("d", "d", True),
-                          ("d_no_feedforward", "d", False)):
-        with failures.case(key):
-            scenario = case_scenario(case, base, feed_forward=ff)
-            result = simulate_case(key, scenario, realism, setup.compensation, progress=setup.progress)
-            write_case(result, out / case_dir(case, scenario.alpha, "" if ff else "_no_feedforward"))
-            results[key] = result
+    results, failures = run_cases(setup, [
+        (case + suffix, case_dir(case, CASE_ALPHA[case], suffix), case_scenario(case, base, feed_forward=not suffix),
+         {"observer_gain": setup.compensation}) for case, suffix in
+        (("a", ""), ("b", ""), ("c", ""), ("d", ""), ("d", "_no_feedforward"))])
     table, data = table_one(results)
     data.update(realism=realism.describe(), duration_s=base.duration, observer_gain=setup.compensation,
                 tissue={"stiffness_n_m": base.tissue_stiffness, "damping_n_s_m": base.tissue_damping},
