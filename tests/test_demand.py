@@ -32,16 +32,18 @@ def test_feed_forward_is_the_closed_form_command_near_the_start_pose():
     assert error[1] < 5e-3 and error[2] < 1e-2, error
 
 
-def test_a_fast_spiral_warns_and_the_default_does_not():
-    fast, default = SpiralScenario(duration=1.0), SpiralScenario()
+def test_a_fast_spiral_warns_and_the_default_does_not(capsys):
+    fast = SpiralScenario(duration=1.0)
     robot = fast.robot()
-    demand = reference_demand(robot, fast.q0, _arms(fast, robot), fast.duration, fast.dt)
-    assert demand.steps == 1000 and demand.clipped > 50 and demand.rate_limited > 500
-    assert demand.torque_ratio > 1 and demand.rate_ratio > 1
-    assert "--backend qp" in demand.warning(keeps_limits=False) and "--backend qp" not in demand.warning(True)
-    figures = spiral_demand(default, keeps_limits=False)
+    figures = reference_demand(robot, fast.q0, _arms(fast, robot), fast.duration, fast.dt, False, name="fast")
+    assert figures["steps"] == 1000 and figures["clipped_steps"] > 50 and figures["rate_limited_steps"] > 500
+    assert figures["torque_to_limit_max"] > 1 and figures["rate_to_limit_max"] > 1
+    assert capsys.readouterr().err == f"rcmqp: warning (fast): {figures['warning']}\n"
+    assert "--backend qp" in figures["warning"] and "the QP will hold them" in spiral_demand(fast, True)["warning"]
+    capsys.readouterr()
+    figures = spiral_demand(SpiralScenario(), keeps_limits=False)
     assert figures["warning"] is None and figures["clipped_steps"] == figures["rate_limited_steps"] == 0
-    assert figures["torque_to_limit_max"] < 0.3
+    assert figures["torque_to_limit_max"] < 0.3 and capsys.readouterr().err == ""
 
 
 def test_spiral_run_warns_first_and_its_stop_counts_the_changes(tmp_path, capsys):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -33,39 +32,10 @@ def _sample(trajectory, t: np.ndarray) -> np.ndarray:
     return np.column_stack([np.broadcast_to(x, t.shape) for x in trajectory.expression(_ArrayOps, t)])
 
 
-@dataclass(frozen=True)
-class Demand:
-    """The feed-forward command [N m, without gravity] along the references at the start pose: of its ``steps``, those
-    the safety layer would clip into ±tau_max (``clipped``) or rate-limit to tau_rate_max·dt (``rate_limited``)."""
-
-    steps: int
-    clipped: int
-    rate_limited: int
-    torque_ratio: float
-    """Largest |τ + g| / tau_max over joints and steps (> 1: clipped)."""
-    rate_ratio: float
-    """Largest |Δτ| / (tau_rate_max·dt) over joints and steps (> 1: rate-limited)."""
-
-    def describe(self, keeps_limits: bool) -> dict:
-        """JSON-ready figures and the :meth:`warning` for a controller that keeps the limits or not."""
-        return {"steps": self.steps, "clipped_steps": self.clipped, "rate_limited_steps": self.rate_limited,
-                "torque_to_limit_max": round(self.torque_ratio, 4), "rate_to_limit_max": round(self.rate_ratio, 4),
-                "warning": self.warning(keeps_limits)}
-
-    def warning(self, keeps_limits: bool) -> str | None:
-        """A one-line warning when the limits bind (None when they do not)."""
-        if not (self.clipped or self.rate_limited):
-            return None
-        then = ("the QP will hold them and the tip lag" if keeps_limits else
-                "the closed form's command will be clipped or rate-limited (try --backend qp or a longer --duration)")
-        return (f"at the start pose the reference demands up to {self.torque_ratio:.2f}× the torque limit (over it on "
-                f"{self.clipped} of {self.steps} steps) and {self.rate_ratio:.2f}× the torque-rate limit (on "
-                f"{self.rate_limited}): {then}")
-
-
 def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(τ − g per time of ``t`` [N m], g at ``q0``) that ``arms``, (ref frame, tip frame, trocar, tip reference) each,
-    demand: ``q̈ = J⁺(ẍ − J̇q̇)``, ``q̇ = J⁺ẋ`` with J the lateral RCM and tip rows at ``q0``, τ by RNEA."""
+    demand: ``q̈ = J#(ẍ − J̇q̇)``, ``q̇ = J#ẋ`` with J# the dynamically consistent inverse of the lateral RCM and tip
+    rows at ``q0``, τ by RNEA (docs/experiments.md)."""
     model, data = robot.model, robot.model.createData()
     q0 = np.asarray(q0, dtype=float)
     pin.computeJointJacobians(model, data, q0)
@@ -104,20 +74,18 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
                       pin.getFrameClassicalAcceleration(model, data, tip, _LWA).linear]
         return pin.rnea(model, data, q0, dq, -P @ np.concatenate(drift)) - g
 
-    e = np.eye(k)
-    diagonal = [quadratic(x) for x in e]
-    H = np.zeros((k, k, model.nv))
-    for a, b in zip(*np.triu_indices(k, 1), strict=True):  # the symmetric form's off-diagonal halves
-        H[a, b] = H[b, a] = (quadratic(e[a] + e[b]) - diagonal[a] - diagonal[b]) / 2
-    H[range(k), range(k)] = diagonal
+    e = np.eye(k)  # the symmetric form by polarization: H_ab = (f(e_a + e_b) − f(e_a − e_b)) / 4
+    H = np.array([[(quadratic(e[a] + e[b]) - quadratic(e[a] - e[b])) / 4 for b in range(k)] for a in range(k)])
     pairs = (velocity[:, :, None] * velocity[:, None, :]).reshape(len(t), k * k)
     return acceleration @ (M @ P).T + pairs @ H.reshape(k * k, -1), g
 
 
-def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, dt: float,
-                     limits: JointLimits | None = None) -> Demand:
-    """The :class:`Demand` of :func:`feed_forward` on the control steps of ``duration`` [s] against ``limits``
-    (default the robot's); when a step is over them, the safety layer filters the command to count its changes."""
+def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, dt: float, keeps_limits: bool,
+                     limits: JointLimits | None = None, name: str = "") -> dict:
+    """:func:`feed_forward` on the control steps of ``duration`` [s] against ``limits`` (default the robot's): the
+    steps the safety layer would clip or rate-limit, the largest torque and rate relative to the limits, and a warning
+    (None when no limit binds, else also printed to stderr naming the run ``name``) for a controller that
+    ``keeps_limits`` itself or not."""
     limits = limits or robot.limits
     t = np.arange(round(duration / dt)) * dt
     tau, g = feed_forward(robot, q0, arms, t)
@@ -127,21 +95,20 @@ def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, d
     if full > 1 or rate > 1:
         for k, command in enumerate(tau):
             safety.filter(command, k, dt, g)
-    return Demand(len(t), safety.clipped_steps, safety.rate_limited_steps, full, rate)
+    warning = None
+    if safety.changed_steps:
+        then = ("the QP will hold them and the tip lag" if keeps_limits else
+                "the closed form's command will be clipped or rate-limited (try --backend qp or a longer --duration)")
+        warning = (f"at the start pose the reference demands up to {full:.2f}× the torque limit (over it on "
+                   f"{safety.clipped_steps} of {len(t)} steps) and {rate:.2f}× the torque-rate limit (on "
+                   f"{safety.rate_limited_steps}): {then}")
+        print(f"rcmqp: warning{f' ({name})' if name else ''}: {warning}", file=sys.stderr, flush=True)
+    return {"steps": len(t), "clipped_steps": safety.clipped_steps, "rate_limited_steps": safety.rate_limited_steps,
+            "torque_to_limit_max": round(full, 4), "rate_to_limit_max": round(rate, 4), "warning": warning}
 
 
 def spiral_demand(scenario, keeps_limits: bool, limits: JointLimits | None = None, name: str = "") -> dict:
-    """:meth:`Demand.describe` of a :class:`~rcmqp.app.scenarios.SpiralScenario`'s trocar and tip reference
-    against ``limits`` (default the robot's); the warning, if any, also on stderr (naming the run ``name``)."""
+    """:func:`reference_demand` of a :class:`~rcmqp.app.scenarios.SpiralScenario`'s trocar and tip reference."""
     robot = scenario.robot()
     arms = [(robot.ref_frame, robot.tip_frame, scenario.trocar(robot), scenario.reference(robot))]
-    return announce(reference_demand(robot, scenario.q0, arms, scenario.duration, scenario.dt, limits), keeps_limits,
-                    name)
-
-
-def announce(demand: Demand, keeps_limits: bool, name: str = "") -> dict:
-    """:meth:`Demand.describe`, its warning (if any) printed to stderr first (naming the run ``name``)."""
-    figures = demand.describe(keeps_limits)
-    if figures["warning"] is not None:
-        print(f"rcmqp: warning{f' ({name})' if name else ''}: {figures['warning']}", file=sys.stderr, flush=True)
-    return figures
+    return reference_demand(robot, scenario.q0, arms, scenario.duration, scenario.dt, keeps_limits, limits, name)

@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.optimize import least_squares
 
-from rcmqp.app.demand import Demand, reference_demand
+from rcmqp.app.demand import reference_demand
 from rcmqp.app.scenarios import posture
 from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
@@ -156,12 +156,12 @@ class PlatformScenario:
             out[arm.name] = (tip + axis * float(axis @ (np.array(TROCARS[arm.name]) - tip)), tip)
         return out
 
-    def demand(self, platform: Platform) -> Demand:
+    def demand(self, platform: Platform, keeps_limits: bool) -> dict:
         """The torque and torque rate the tip references demand at the start pose (:mod:`rcmqp.app.demand`)."""
         points = self.start_points(platform)
         arms = [(a.ref_frame, a.tip_frame, self.trocar(points, a.name), self.reference(points, a.name))
                 for a in platform.arms]
-        return reference_demand(platform, platform.q0, arms, self.duration, self.dt)
+        return reference_demand(platform, platform.q0, arms, self.duration, self.dt, keeps_limits)
 
     def trocar(self, points: dict, name: str) -> FixedPoint:
         return FixedPoint(points[name][0])

@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from rcmqp.app.demand import announce
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import Failures, notes_md
 from rcmqp.app.platform import PlatformScenario, simulate_platform
@@ -39,7 +38,7 @@ def run_platform(scenario: PlatformScenario, backend_factory, out: str | Path, p
     cases = {"with_clearance" if scenario.clearance else "without_clearance": scenario}
     if scenario.clearance and compare_without:
         cases["without_clearance"] = replace(scenario, clearance=False)
-    demand = announce(scenario.demand(scenario.platform()), backend_factory().capabilities.limits)
+    demand = scenario.demand(scenario.platform(), backend_factory().capabilities.limits)
     results: dict[str, dict] = {}
     failures = Failures()
     for case, sc in cases.items():
