@@ -221,36 +221,36 @@ def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None
     platform: Platform = controller.robot
     steps = scenario.steps if steps is None else min(steps, scenario.steps)
     log = RunLog(steps, platform.n, 2)
-    witness = ShaftWitness(simulation, platform, steps)
-    start = time.perf_counter()
     io = SimulatedRobot(simulation)
-    run_loop_until_stopped(controller, _Witnessed(io if scenario.sensing is None else SensedRobot(io, scenario.sensing),
-                                                  witness), steps, log, progress)
+    witness = ShaftWitness(io if scenario.sensing is None else SensedRobot(io, scenario.sensing), platform, steps)
+    start = time.perf_counter()
+    run_loop_until_stopped(controller, witness, steps, log, progress)
     wall = time.perf_counter() - start
     arrays = log.arrays() | witness.arrays(log.count)
     return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
 
 
 class ShaftWitness:
-    """Records, from MuJoCo's state after each step, each shaft's lateral distance from its
+    """A RobotIO ``io`` that records, from MuJoCo's state after each write, each shaft's lateral distance from its
     trocar and the left–right shaft distance: an independent check of the controller's rows."""
 
-    def __init__(self, simulation: Simulation, platform: Platform, steps: int) -> None:
-        self.sim = simulation
+    def __init__(self, io, platform: Platform, steps: int) -> None:
+        self.io, self.dt, self.simulation, self.read = io, io.dt, io.simulation, io.read
         self.names = [a.name for a in platform.arms]
         self.lateral = np.zeros((steps, len(self.names)))
         self.distance = np.zeros(steps)
         self.k = 0
 
-    def record(self) -> None:
+    def write(self, command: np.ndarray) -> None:
+        self.io.write(command)
         if self.k >= len(self.distance):
             return
-        data, sim = self.sim.data, self.sim
+        data, sim = self.simulation.data, self.simulation
         shafts = []
         for i in range(len(self.names)):
             p_r, p_t = data.site_xpos[sim.ref_sites[i]], data.site_xpos[sim.tip_sites[i]]
             axis = (p_t - p_r) / np.linalg.norm(p_t - p_r)
-            d = self.sim.trocars[i].position - p_r
+            d = sim.trocars[i].position - p_r
             self.lateral[self.k, i] = np.linalg.norm(d - (axis @ d) * axis)
             shafts.append((p_r.copy(), p_t.copy()))
         if LEFT in self.names and RIGHT in self.names:
@@ -275,21 +275,6 @@ def _segment_distance_sampled(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1
     return float(np.min(np.linalg.norm(points - (b0 + u * e), axis=1)))
 
 
-class _Witnessed:
-    """A RobotIO that lets a :class:`ShaftWitness` look at the simulation after every write."""
-
-    def __init__(self, io, witness: ShaftWitness) -> None:
-        self.io, self.witness = io, witness
-        self.dt, self.simulation = io.dt, io.simulation
-
-    def read(self):
-        return self.io.read()
-
-    def write(self, command: np.ndarray) -> None:
-        self.io.write(command)
-        self.witness.record()
-
-
 def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platform, controller: Controller,
                      wall: float) -> dict:
     """Whole-run metrics plus, per arm (keys prefixed ``<arm>/``), its RCM residual and tip error
@@ -300,7 +285,7 @@ def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platfor
         rcm, tip = arrays[f"error:rcm_{n}"], arrays[f"error:tip_{n}"]
         tau = arrays["tau"][:, arm.joints]
         metrics |= {
-            f"{n}/robot": _arm_robot_name(scenario, n),
+            f"{n}/robot": scenario.robots[scenario.names.index(n)],
             f"{n}/rcm_residual_mean_abs_m": np.abs(rcm).mean(axis=0).tolist(),
             f"{n}/rcm_residual_max_abs_m": float(np.abs(rcm).max()),
             f"{n}/tip_error_mean_abs_m": np.abs(tip).mean(axis=0).tolist(),
@@ -315,7 +300,3 @@ def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platfor
     if "bound:clearance" in arrays:
         metrics["clearance_row_distance_min_m"] = float(np.nanmin(arrays["bound:clearance"]))
     return metrics
-
-
-def _arm_robot_name(scenario: PlatformScenario, arm: str) -> str:
-    return scenario.robots[scenario.names.index(arm)]
