@@ -31,11 +31,8 @@ __all__ = [
     "EXPERIMENTS",
     "FR3_JOINTS",
     "PAPER_TABLE_I",
-    "TROCAR_AMPLITUDE",
-    "TROCAR_FREQUENCY",
     "BackendChoice",
     "BodyPush",
-    "CaseResult",
     "Experiment",
     "Outcome",
     "Pulses",
@@ -46,6 +43,4 @@ __all__ = [
     "case_scenario",
     "check_holds_gravity",
     "simulate_case",
-    "table_one",
-    "write_case",
 ]
