@@ -98,7 +98,7 @@ def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, d
     warning = None
     if safety.changed_steps:
         then = ("the QP will hold them and the tip lag" if keeps_limits else
-                "the closed form's command will be clipped or rate-limited (try --backend qp or a longer --duration)")
+                "the command will be clipped or rate-limited (try --backend qp or a longer --duration)")
         warning = (f"at the start pose the reference demands up to {full:.2f}× the torque limit (over it on "
                    f"{safety.clipped_steps} of {len(t)} steps) and {rate:.2f}× the torque-rate limit (on "
                    f"{safety.rate_limited_steps}): {then}")
