@@ -137,7 +137,7 @@ def gains_of(trial: FrozenTrial) -> GainSet:
 
 def _objective(settings: TuneSettings):
     def objective(trial: optuna.Trial) -> tuple[float, ...]:
-        trial.set_user_attr("worker", _worker_name())
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
         gains = sample(trial, settings.observer)
         try:
             values, m = evaluate(settings, gains)
@@ -194,10 +194,6 @@ def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
         except (sqlalchemy.exc.ArgumentError, ImportError, ValueError) as err:
             raise InvalidInputError(f"--storage {settings.storage!r}: not a database URL that SQLAlchemy can use "
                                     f"(e.g. sqlite:///FILE or postgresql://USER@HOST/DB): {err}") from None
-
-
-def _worker_name() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 @contextlib.contextmanager
