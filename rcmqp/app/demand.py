@@ -82,10 +82,9 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
 
 def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, dt: float, keeps_limits: bool,
                      limits: JointLimits | None = None, name: str = "") -> dict:
-    """:func:`feed_forward` on the control steps of ``duration`` [s] against ``limits`` (default the robot's): the
-    steps the safety layer would clip or rate-limit, the largest torque and rate relative to the limits, and a warning
-    (None when no limit binds, else also printed to stderr naming the run ``name``) for a controller that
-    ``keeps_limits`` itself or not."""
+    """:func:`feed_forward` on the control steps of ``duration`` [s] against ``limits`` (default the robot's): the steps
+    the safety layer would change, the largest torque and rate over their limits, and a warning (None if none binds,
+    else also on stderr, naming the run ``name``) for a controller that ``keeps_limits`` or not."""
     limits = limits or robot.limits
     t = np.arange(round(duration / dt)) * dt
     tau, g = feed_forward(robot, q0, arms, t)
