@@ -310,7 +310,7 @@ def run_cases(setup, cases) -> tuple[dict[str, CaseResult], Failures]:
     results, failures = {}, Failures()
     for name, folder, scenario, options in cases:
         with failures.case(name):
-            watch = case_watch(setup.watch, name)
+            watch = setup.watch.for_case(name) if setup.watch else None
             result = simulate_case(name, scenario, setup.realism, progress=setup.progress, watch=watch, **options)
             write_case(result, setup.out / folder, watch, setup.progress)
             results[name] = result
@@ -332,7 +332,3 @@ def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: 
         plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
     if failures:
         failures.raise_any(out)
-
-
-def case_watch(watch: Watch | None, name: str) -> Watch | None:
-    return watch.for_case(name) if watch else None
