@@ -285,12 +285,13 @@ class Failures(dict):
             yield
         except Exception as err:
             self[name] = f"{type(err).__name__}: {err}"
+            self.first = getattr(self, "first", err)
 
     def raise_any(self, out: Path) -> None:
-        """Raise :class:`~rcmqp.exceptions.RcmqpError` naming the failed cases, if any."""
+        """Raise :class:`~rcmqp.exceptions.RcmqpError` naming the failed cases (from the first error), if any."""
         if self:
             raise RcmqpError(f"{len(self)} case(s) failed: " + "; ".join(f"{k}: {v}" for k, v in self.items())
-                             + f" (the other cases and the summary are in {out})")
+                             + f" (the other cases and the summary are in {out})") from self.first
 
 
 def notes_md(runs: dict[str, dict], failures: dict[str, str] | None = None) -> str:
