@@ -166,3 +166,19 @@ def test_a_failing_case_keeps_the_others_and_the_summary_names_it(tmp_path, monk
     data = json.loads((out / "summary.json").read_text())
     assert set(data) == {"without_observer", "failed_cases"} and "exploded" in data["failed_cases"]["with_observer"]
     assert (out / "comparison.png").stat().st_size > 0
+
+
+def test_a_stopped_case_keeps_its_outputs_and_the_summary_names_the_stop(tmp_path, capsys):
+    """Case c in 1 s is warned of, then stopped by the RCM monitor: exit 3, its log up to the stop and plots kept."""
+    out = tmp_path / "insertion"
+    assert main(["run", "insertion", "--alpha", "0.25", "--duration", "1", "--ideal", "--out", str(out),
+                 "--no-progress"]) == 3
+    err = capsys.readouterr().err
+    metrics = json.loads((out / "c_alpha0.25" / "metrics.json").read_text())
+    assert metrics["stop_reason"].startswith("RCM residual") and 0 < metrics["stop_step"] < 999
+    assert f"safety stop in c at step {metrics['stop_step']}" in err and "rcmqp: warning (c)" in err
+    assert len(np.load(out / "c_alpha0.25" / "log.npz")["t"]) == metrics["stop_step"] + 1
+    assert (out / "c_alpha0.25" / "overview.png").stat().st_size > 0
+    summary = (out / "summary.md").read_text()
+    assert f"- c: safety stop at step {metrics['stop_step']}: RCM residual" in summary and "- c: warning:" in summary
+    assert "c — safety stop at step" in summary and "no (stopped)" in summary  # Table I marks the stopped run
