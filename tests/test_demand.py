@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from rcmqp.app.demand import feed_forward, reference_demand, spiral_demand
 from rcmqp.app.scenarios import SpiralScenario
@@ -26,7 +27,8 @@ def test_feed_forward_is_the_closed_form_command_near_the_start_pose():
     steps = 3
     arrays = run_loop(controller, SimulatedRobot(simulation), steps, RunLog(steps, 7, 2), progress=False).arrays()
     robot = scenario.robot()
-    tau, g = feed_forward(robot, scenario.q0, _arms(scenario, robot), arrays["t"])
+    torque, g = feed_forward(robot, scenario.q0, _arms(scenario, robot))
+    tau = torque(arrays["t"])
     np.testing.assert_allclose(g, controller.problem.g, atol=1e-6)  # the same arm (q moved by < 1e-6 rad)
     error = np.linalg.norm(tau - arrays["tau"], axis=1) / np.linalg.norm(arrays["tau"], axis=1)
     assert error[1] < 5e-3 and error[2] < 1e-2, error
@@ -44,6 +46,18 @@ def test_a_fast_spiral_warns_and_the_default_does_not(capsys):
     figures = spiral_demand(SpiralScenario(), keeps_limits=False)
     assert figures["warning"] is None and figures["clipped_steps"] == figures["rate_limited_steps"] == 0
     assert figures["torque_to_limit_max"] < 0.3 and capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("timing", ["trapezoid", "smooth"])
+def test_the_figures_do_not_depend_on_the_chunks(timing, monkeypatch):
+    """Evaluated in chunks of 7 steps (the rate across each boundary, the smooth spiral's filter starting mid-run)
+    or all at once."""
+    import rcmqp.app.demand as demand
+
+    scenario = SpiralScenario(duration=1.0, timing=timing)
+    whole = spiral_demand(scenario, False)
+    monkeypatch.setattr(demand, "CHUNK", 7)
+    assert spiral_demand(scenario, False) == whole and whole["rate_limited_steps"] > 0
 
 
 def test_spiral_run_warns_first_and_its_stop_counts_the_changes(tmp_path, capsys):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
@@ -12,6 +13,8 @@ from rcmqp.model.robot import RobotModel
 from rcmqp.runtime.safety import SafetyLayer
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+CHUNK = 10_000
+"""Steps evaluated at once (bounded memory on runs of any length)."""
 
 
 class _ArrayOps:
@@ -32,33 +35,29 @@ def _sample(trajectory, t: np.ndarray) -> np.ndarray:
     return np.column_stack([np.broadcast_to(x, t.shape) for x in trajectory.expression(_ArrayOps, t)])
 
 
-def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(τ − g per time of ``t`` [N m], g at ``q0``) that ``arms``, (ref frame, tip frame, trocar, tip reference) each,
-    demand: ``q̈ = J#(ẍ − J̇q̇)``, ``q̇ = J#ẋ`` with J# the dynamically consistent inverse of the lateral RCM and tip
-    rows at ``q0``, τ by RNEA (docs/experiments.md)."""
+def feed_forward(robot: RobotModel, q0: np.ndarray, arms) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
+    """(τ − g [N m] at an array of times [s], g at ``q0``) that ``arms``, (ref frame, tip frame, trocar, tip reference)
+    each, demand: ``q̈ = J#(ẍ − J̇q̇)``, ``q̇ = J#ẋ`` with J# the dynamically consistent inverse of the lateral RCM and
+    tip rows at ``q0``, τ by RNEA (docs/experiments.md)."""
     model, data = robot.model, robot.model.createData()
     q0 = np.asarray(q0, dtype=float)
     pin.computeJointJacobians(model, data, q0)
     pin.framesForwardKinematics(model, data, q0)
-    rows, targets, points = [], [], []
+    rows, points = [], []
     for ref_name, tip_name, trocar, reference in arms:
         ref, tip = robot.frame_id(ref_name), robot.frame_id(tip_name)
         pose = data.oMf[ref]
         lateral = pose.rotation[:, :2].T
-        c = _sample(trocar, t[:1])[0, :3] - pose.translation  # the trocar from the ref frame [m]
+        c = _sample(trocar, np.zeros(1))[0, :3] - pose.translation  # the trocar from the ref frame [m]
         J = pin.getFrameJacobian(model, data, ref, _LWA)
         rows += [lateral @ (J[:3] - pin.skew(c) @ J[3:]), pin.getFrameJacobian(model, data, tip, _LWA)[:3]]
-        moving, path = _sample(trocar, t), _sample(reference, t)
-        targets.append(np.hstack([moving[:, 3:6] @ lateral.T, path[:, 3:6], moving[:, 6:] @ lateral.T, path[:, 6:]]))
-        points.append((ref, tip, lateral, c))
+        points.append((ref, tip, lateral, c, trocar, reference))
     J = np.vstack(rows)
     M = pin.crba(model, data, q0)
     M = np.triu(M) + np.triu(M, 1).T
     MinvJt = np.linalg.solve(M, J.T)
     P = MinvJt @ np.linalg.inv(J @ MinvJt)  # the dynamically consistent inverse M⁻¹Jᵀ(JM⁻¹Jᵀ)⁻¹
     k = P.shape[1]
-    velocity = np.hstack([x[:, :5] for x in targets])  # per arm 2 lateral + 3 tip rows
-    acceleration = np.hstack([x[:, 5:] for x in targets])
     g = pin.computeGeneralizedGravity(model, data, q0)
 
     def quadratic(x: np.ndarray) -> np.ndarray:
@@ -67,7 +66,7 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
         pin.forwardKinematics(model, data, q0, dq, np.zeros(model.nv))
         pin.updateFramePlacements(model, data)
         drift = []
-        for ref, tip, lateral, c in points:
+        for ref, tip, lateral, c, _, _ in points:
             a, w = (pin.getFrameClassicalAcceleration(model, data, ref, _LWA),
                     pin.getFrameVelocity(model, data, ref, _LWA).angular)
             drift += [lateral @ (a.linear + np.cross(a.angular, c) + np.cross(w, np.cross(w, c))),
@@ -76,8 +75,19 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms, t: np.ndarray) -> tupl
 
     e = np.eye(k)  # the symmetric form by polarization: H_ab = (f(e_a + e_b) − f(e_a − e_b)) / 4
     H = np.array([[(quadratic(e[a] + e[b]) - quadratic(e[a] - e[b])) / 4 for b in range(k)] for a in range(k)])
-    pairs = (velocity[:, :, None] * velocity[:, None, :]).reshape(len(t), k * k)
-    return acceleration @ (M @ P).T + pairs @ H.reshape(k * k, -1), g
+    H, A = H.reshape(k * k, -1), (M @ P).T
+
+    def torque(t: np.ndarray) -> np.ndarray:
+        targets = []
+        for _, _, lateral, _, trocar, reference in points:
+            moving, path = _sample(trocar, t), _sample(reference, t)
+            targets.append(np.hstack([moving[:, 3:6] @ lateral.T, path[:, 3:6], moving[:, 6:] @ lateral.T,
+                                      path[:, 6:]]))
+        velocity = np.hstack([x[:, :5] for x in targets])  # per arm 2 lateral + 3 tip rows
+        return np.hstack([x[:, 5:] for x in targets]) @ A + (velocity[:, :, None] * velocity[:, None, :]).reshape(
+            len(t), k * k) @ H
+
+    return torque, g
 
 
 def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, dt: float, keeps_limits: bool,
@@ -85,24 +95,29 @@ def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, d
     """:func:`feed_forward` on the control steps of ``duration`` [s] against ``limits`` (default the robot's): the steps
     the safety layer would change, the largest torque and rate over their limits, and a warning (None if none binds,
     else also on stderr, naming the run ``name``) for a controller that ``keeps_limits`` or not."""
-    limits = limits or robot.limits
-    t = np.arange(round(duration / dt)) * dt
-    tau, g = feed_forward(robot, q0, arms, t)
-    full = float((np.abs(tau + g) / limits.tau_max).max())
-    rate = float((np.abs(np.diff(tau, axis=0, prepend=0.0)) / (limits.tau_rate_max * dt)).max())
+    limits, steps = limits or robot.limits, round(duration / dt)
+    torque, g = feed_forward(robot, q0, arms)
     safety = SafetyLayer.from_limits(limits, ramp_time=0.0, monitor=None)
-    if full > 1 or rate > 1:
-        for k, command in enumerate(tau):
+    full = rate = 0.0
+    last, filtering = np.zeros(len(g)), False  # the previous command; the filter changes none until one is over
+    for start in range(0, steps, CHUNK):
+        tau = torque(np.arange(start, min(start + CHUNK, steps)) * dt)
+        full = max(full, float((np.abs(tau + g) / limits.tau_max).max()))
+        rate = max(rate, float((np.abs(np.diff(tau, axis=0, prepend=last[None])) / (limits.tau_rate_max * dt)).max()))
+        if not filtering and (full > 1 or rate > 1):
+            filtering, safety.previous = True, last
+        for k, command in enumerate(tau if filtering else (), start):
             safety.filter(command, k, dt, g)
+        last = tau[-1]
     warning = None
     if safety.changed_steps:
         then = ("the QP will hold them and the tip lag" if keeps_limits else
                 "the command will be clipped or rate-limited (try --backend qp or a longer --duration)")
         warning = (f"at the start pose the reference demands up to {full:.2f}× the torque limit (over it on "
-                   f"{safety.clipped_steps} of {len(t)} steps) and {rate:.2f}× the torque-rate limit (on "
+                   f"{safety.clipped_steps} of {steps} steps) and {rate:.2f}× the torque-rate limit (on "
                    f"{safety.rate_limited_steps}): {then}")
         print(f"rcmqp: warning{f' ({name})' if name else ''}: {warning}", file=sys.stderr, flush=True)
-    return {"steps": len(t), "clipped_steps": safety.clipped_steps, "rate_limited_steps": safety.rate_limited_steps,
+    return {"steps": steps, "clipped_steps": safety.clipped_steps, "rate_limited_steps": safety.rate_limited_steps,
             "torque_to_limit_max": round(full, 4), "rate_to_limit_max": round(rate, 4), "warning": warning}
 
 
