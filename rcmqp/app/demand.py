@@ -78,14 +78,13 @@ def feed_forward(robot: RobotModel, q0: np.ndarray, arms) -> tuple[Callable[[np.
     H, A = H.reshape(k * k, -1), (M @ P).T
 
     def torque(t: np.ndarray) -> np.ndarray:
-        targets = []
-        for _, _, lateral, _, trocar, reference in points:
+        velocity, acceleration = [], []
+        for _, _, lateral, _, trocar, reference in points:  # per arm 2 lateral RCM rows and 3 tip rows
             moving, path = _sample(trocar, t), _sample(reference, t)
-            targets.append(np.hstack([moving[:, 3:6] @ lateral.T, path[:, 3:6], moving[:, 6:] @ lateral.T,
-                                      path[:, 6:]]))
-        velocity = np.hstack([x[:, :5] for x in targets])  # per arm 2 lateral + 3 tip rows
-        return np.hstack([x[:, 5:] for x in targets]) @ A + (velocity[:, :, None] * velocity[:, None, :]).reshape(
-            len(t), k * k) @ H
+            velocity += [moving[:, 3:6] @ lateral.T, path[:, 3:6]]
+            acceleration += [moving[:, 6:] @ lateral.T, path[:, 6:]]
+        v = np.hstack(velocity)
+        return np.hstack(acceleration) @ A + (v[:, :, None] * v[:, None, :]).reshape(len(t), -1) @ H
 
     return torque, g
 
