@@ -1,14 +1,10 @@
-"""Per-step controller benchmarks: ``python benchmarks/bench.py --out DIR [--quick]``.
-
-The implementation lives in :mod:`rcmqp.bench.suite` (also ``rcmqp bench --out DIR``); see its docstring
-for the method. Writes DIR/bench.json and DIR/bench.md.
-"""
+"""``python benchmarks/bench.py --out DIR [--quick]``: the same as ``rcmqp bench`` (:mod:`rcmqp.bench.suite`)."""
 
 from __future__ import annotations
 
 import sys
 
-from rcmqp.bench.suite import main
+from rcmqp.cli.main import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(["bench", *sys.argv[1:]]))

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from rcmqp.app.experiments import EXPERIMENTS
@@ -26,7 +27,7 @@ from rcmqp.cli.status import stop_exit_code
 from rcmqp.cli.tune import add_tune_command
 from rcmqp.cli.types import Parser, names, number, output_dir
 from rcmqp.exceptions import RcmqpError
-from rcmqp.io import prepare_out, write_json
+from rcmqp.io import prepare_out, write_json, write_text
 from rcmqp.provenance import run_info, version
 from rcmqp.solvers.registry import CONTROLLERS
 
@@ -41,14 +42,36 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return stop_exit_code(results) if results else 1
 
 
-def add_bench_command(sub) -> None:
-    """``rcmqp bench --out DIR [--quick]``: per-step timing of every backend, scaling and simulation
-    throughput (see :mod:`rcmqp.bench.suite`)."""
-    from rcmqp.bench.suite import add_arguments, run_from_args
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from rcmqp.bench.suite import BenchSettings, markdown, run_benchmarks
 
-    p = sub.add_parser("bench", help="time the control step of every backend, scaling and simulation throughput")
-    add_arguments(p)
-    p.set_defaults(func=run_from_args)
+    settings = BenchSettings.quick() if args.quick else BenchSettings()
+    given = {k: getattr(args, k) for k in ("steps", "passes", "arms") if getattr(args, k) is not None}
+    result = run_benchmarks(replace(settings, **given, progress=not args.no_progress))
+    out, text = prepare_out(args.out), markdown(result)
+    write_json(out / "bench.json", result)
+    write_text(out / "bench.md", text)
+    print(text)
+    print(f"wrote {out / 'bench.json'} and {out / 'bench.md'} in {result['wall_time_s']:.0f} s")
+    return 0
+
+
+def add_bench_command(sub) -> None:
+    """``rcmqp bench --out DIR [--quick]``: the whole control step per backend, the closed loop, scaling with arms."""
+    from rcmqp.bench.suite import MAX_STEPS
+
+    p = sub.add_parser("bench", help="time the whole control step per backend as ratios to T0, the closed loop and "
+                                     "scaling with arms (solver against solver: qp-export)")
+    p.add_argument("--out", type=output_dir, required=True, help="output directory for bench.json and bench.md")
+    p.add_argument("--quick", action="store_true", help="short run: 800 states per set, 2 replays, 400 for scaling")
+    p.add_argument("--steps", type=number(100, MAX_STEPS, integer=True), default=None,
+                   help=f"replayed states per set, in [100, {MAX_STEPS}] (default 4000; the 2 s sets have 2000)")
+    p.add_argument("--passes", type=number(1, 10, integer=True), default=None,
+                   help="replays of each backend, in [1, 10] (default 3)")
+    p.add_argument("--arms", type=number(1, 6, integer=True), default=None,
+                   help="scaling up to this many arms, in [1, 6] (default 3)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=_cmd_bench)
 
 
 def _cmd_qp_export(args: argparse.Namespace) -> int:
