@@ -1,11 +1,11 @@
-"""The bench's bookkeeping: replayed steps compute the controllers' torques, the per-state best of
-several passes removes noise that hits one pass only, and the targets are judged as stated."""
+"""The bench's bookkeeping: replayed steps compute the controllers' torques, the per-state best of several
+replays removes noise that hits one replay only, and the targets are judged as stated."""
 
 import numpy as np
 import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.bench.suite import TARGETS, States, StepTimes, best_of_passes, four_level_stack, ratios, time_steps
+from rcmqp.bench.suite import CASES, Replay, States, four_level_stack, judged, markdown, summary, time_steps, timed
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
@@ -22,65 +22,91 @@ def spiral_states():
     return scenario, States(q, dq, 2.0 + scenario.dt * np.arange(count))
 
 
-def test_replay_times_every_part_and_keeps_the_torques(spiral_states):
+def test_replay_times_every_step_and_keeps_the_commands(spiral_states):
     scenario, states = spiral_states
     robot = scenario.robot()
-    timed = {}
+    timed_runs = {}
     for backend in (ClosedForm(), CompiledClosedForm()):
         ctrl = Controller(robot, scenario.stack(robot), backend)
         ctrl.reset(scenario.q0)
-        timed[backend.name] = time_steps(ctrl, states, progress=False)
-    numpy_run, compiled_run = timed["closed-form"], timed["closed-form-compiled"]
+        timed_runs[backend.name] = time_steps(ctrl, states)
+    numpy_run, compiled_run = timed_runs["closed-form"], timed_runs["closed-form-compiled"]
     assert numpy_run.tau.shape == (len(states), 7) and len(numpy_run.status) == len(states)
-    assert (numpy_run.terms > 0).all() and (numpy_run.assembly > 0).all() and (numpy_run.solve > 0).all()
-    assert (numpy_run.compute_all_terms > 0).all()
-    # the compiled step is timed whole ("solve"): its terms and assembly parts are zero
-    assert (compiled_run.terms == 0).all() and (compiled_run.solve > 0).all()
+    assert (numpy_run.step > 0).all() and (numpy_run.t0 > 0).all()
+    # each replayed command and status is the one a fresh controller gives at that state
+    ctrl = Controller(robot, scenario.stack(robot), ClosedForm())
+    ctrl.reset(scenario.q0)
+    direct, statuses = [], []
+    for q, dq, t in zip(states.q, states.dq, states.t, strict=True):
+        direct.append(ctrl.command(q, dq, t))
+        statuses.append(ctrl.backend.status)
+    np.testing.assert_array_equal(numpy_run.tau, direct)
+    assert numpy_run.status == statuses
     # two independent evaluations of the same law on the replayed states (round-off of ~1e3 flops)
     scale = np.abs(numpy_run.tau).max()
     np.testing.assert_allclose(compiled_run.tau, numpy_run.tau, rtol=0, atol=1e-10 * scale)
 
 
-def _times(step: np.ndarray, t0: np.ndarray, tau: np.ndarray) -> StepTimes:
-    zeros = np.zeros_like(step)
-    return StepTimes(zeros, zeros, step, tau, ["ok"] * len(step), np.zeros(len(step), bool), t0)
+def test_a_failing_backend_is_recorded_not_raised(spiral_states):
+    scenario, states = spiral_states
+    robot = scenario.robot()
+    entry, replay = timed(robot, scenario.stack(robot), "qp-no-such-solver", None, states, scenario.q0, 1)
+    assert replay is None and entry["error"].startswith("InvalidInputError: unknown backend 'qp-no-such-solver'")
 
 
-def test_best_of_passes_drops_noise_of_one_pass_but_keeps_slow_states():
+def _replay(step: np.ndarray, t0: np.ndarray, tau: np.ndarray) -> Replay:
+    return Replay(step, t0, tau, ["ok"] * len(step))
+
+
+def test_the_best_of_replays_drops_noise_of_one_replay_but_keeps_slow_states():
     n = 1000
     base, t0 = np.full(n, 10.0), np.full(n, 4.0)
     tau = np.zeros((n, 7))
     first, second = base.copy(), base.copy()
-    first[:30] = 100.0          # machine noise: slow in one pass only
+    first[:30] = 100.0          # machine noise: slow in one replay only
     second[30:60] = 100.0
-    clean = best_of_passes([_times(first, t0, tau), _times(second, t0, tau)])
-    assert clean["best_p99_over_median"] == pytest.approx(1.0)
-    assert clean["torque_spread"] == 0.0
-    first[500:520] = second[500:520] = 50.0  # 2 % of the states slow in every pass: their own cost
-    slow = best_of_passes([_times(first, t0, tau), _times(second, t0, tau + 1e-3)])
-    assert slow["best_p99_over_median"] == pytest.approx(5.0)
-    assert slow["torque_spread"] == pytest.approx(1e-3)
+    clean = summary([_replay(first, t0, tau), _replay(second, t0, tau)])
+    assert clean["median_over_T0"] == pytest.approx(2.5) and clean["p99_over_T0"] == pytest.approx(25.0)
+    assert clean["best_p99_over_T0"] == pytest.approx(2.5)
+    assert clean["torque_spread_nm"] == 0.0 and clean["max_torque_diff_nm"] is None
+    first[500:520] = second[500:520] = 50.0  # 2 % of the states slow in every replay: their own cost
+    slow = summary([_replay(first, t0, tau), _replay(second, t0, tau + 1e-3)], _replay(base, t0, tau - 2e-3))
+    assert slow["best_p99_over_T0"] == pytest.approx(12.5)
+    assert slow["torque_spread_nm"] == pytest.approx(1e-3) and slow["max_torque_diff_nm"] == pytest.approx(2e-3)
 
 
-def test_ratios_judge_each_target_on_its_side():
-    stack_entry = {"step_over_T0": 2.4, "p99_over_median": 2.6, "T0_p99_over_median": 2.2,
-                   "best_p99_over_median": 1.4, "T0_best_p99_over_median": 1.1}
-    result = {
-        "T0_standalone_us": 4.0,
-        "backends": {
-            "closed-form": {"step_median_us": 64.0, "T0_us": 4.0, "step_over_T0": 16.0},
-            "closed-form-compiled": {"step_median_us": 8.0, "T0_us": 4.0, "step_over_T0": 2.0,
-                                     "p99_over_median": 1.5, "T0_p99_over_median": 1.3, "sim_realtime_factor": 39.0},
-        },
-        "stacks": [{"stack": "paper", "closed-form-compiled": stack_entry}],
-    }
-    out = ratios(result)
-    assert out["closed_form_step_over_T0"]["value"] == 16.0 and not out["closed_form_step_over_T0"]["met"]
-    assert out["compiled_closed_form_step_over_T0"]["met"]
-    rtf = out["compiled_closed_form_sim_realtime_factor"]
-    assert rtf["target"] == TARGETS["compiled_sim_realtime_factor"] and not rtf["met"]  # larger is better: 39 < 40
-    p99 = out["paper: closed-form-compiled p99/median"]
-    assert not p99["met"] and p99["best_met"] and p99["best"] == 1.4
+def test_targets_are_judged_each_on_its_side():
+    row = {"states": "all bind", "stack": "paper", "backend": "qp-compiled-daqp", "median_over_T0": 4.9,
+           "p99_over_T0": 9.0, "best_p99_over_T0": 7.5, "targets": {"median": 5.0, "p99": 8.0}}
+    result = {"replays": [row, {"states": "spiral", "stack": "paper", "backend": "x", "error": "E: no",
+                                "targets": {"median": 2.4}}],
+              "closed_loop": {"compiled closed form, spiral 20 s": {"realtime_factor": 39.0}}}
+    median, p99, rtf = judged(result)
+    assert median["met"] and median["value"] == 4.9 and median["target"] == 5.0
+    assert not p99["met"] and p99["best_met"] and p99["best"] == 7.5
+    assert rtf["larger"] and not rtf["met"]  # larger is better: 39 < 40
+
+
+def test_the_bench_times_the_three_state_sets_with_the_stated_targets():
+    targets = {(s, b): t for s, stack, b, t in CASES if stack == "paper"}
+    assert targets["spiral", "closed-form-compiled"] == {"median": 2.4}
+    assert targets["spiral", "qp-compiled-daqp"] == {"median": 3.6}
+    assert targets["all bind", "qp-compiled-daqp"] == {"median": 5.0, "p99": 8.0}
+    assert {("tightened", "qp-daqp"), ("tightened", "qp-compiled-daqp"), ("all bind", "qp-daqp")} <= set(targets)
+
+
+def test_the_report_points_to_the_solver_comparison():
+    entry = summary([_replay(np.full(200, 10.0), np.full(200, 4.0), np.zeros((200, 7)))])
+    result = {"machine": {"cpu": "c", "cores": 2, "platform": "p", "python": "3", "packages": {},
+                          "load_average_at_start": [0.1, 0.2, 0.3]}, "wall_time_s": 1.0,
+              "states": {name: {"count": 200, "t_from_s": 2.0} for name in ("spiral", "tightened", "all bind")},
+              "replays": [{"states": "spiral", "stack": "paper", "backend": "closed-form"} | entry,
+                          {"states": "spiral", "stack": "paper", "backend": "qp-x", "error": "E: no"}],
+              "closed_loop": {"c": {"steps": 10, "wall_time_s": 0.1, "realtime_factor": 0.1, "stop_reason": None}},
+              "scaling": [], "targets": []}
+    text = markdown(result)
+    assert "| spiral | paper | closed-form | 4.00 | 10.0 | 2.50 | 2.50 |" in text
+    assert "| spiral | paper | qp-x | error: E: no |" in text and "`rcmqp qp-export --out DIR`" in text
 
 
 def test_four_level_stack_names_an_unknown_third_level():
