@@ -1,6 +1,6 @@
-"""Every numeric, path and name option of run, table, compare, robustness and tune, driven with NaN, inf, 0, -1,
-1e12, '', a wrong type and an in-range value: a bad one exits 2 naming the option and its range before any work,
-a good one reaches the work (stubbed here, so that the test stays fast)."""
+"""Every numeric, path and name option of run, table, compare, robustness, tune, bench and robot (its dry run),
+driven with NaN, inf, 0, -1, 1e12, '', a wrong type and an in-range value: a bad one exits 2 naming the option and
+its range before any work, a good one reaches the work (stubbed here, so that the test stays fast)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import pytest
 
 from rcmqp.app import robustness
 from rcmqp.app.experiments import Experiment, spiral
+from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.cli.main import main
 
 BAD = ("nan", "inf", "0", "-1", "1e12", "", "abc")
@@ -35,11 +36,18 @@ NUMERIC = {
              "--alpha": (0, 1, True, True, False), "--alphas": (0, 1, True, True, False),
              "--duration": (0, 600, True, False, False), "--seed": (0, 2**32 - 1, False, False, True),
              "--heartbeat-interval": (1, 3600, False, False, True)},
+    "bench": {"--steps": (100, 18000, False, False, True), "--passes": (1, 10, False, False, True),
+              "--arms": (1, 6, False, False, True)},
+    "robot": {**SCENARIO, "--duration": (0, 1e6, False, False, False),  # 0: until stopped
+              "--observer-gain": (0, 1e4, True, False, False), "--ramp-time": (0, 10, False, False, False),
+              "--budget-us": (1, 1e6, False, False, False), "--torque-limit-scale": (0, 10, True, False, False),
+              "--time-budget-us": (1, 1e6, False, False, False)},
 }
 """Accepted range per option: (low, high, low excluded, high excluded, integer)."""
 
 PREFIX = {"run": ["run", "spiral"], "table": ["table"], "compare": ["compare", "spiral"],
-          "robustness": ["robustness"], "tune": ["tune", "spiral", "--grace-period", "86400"]}
+          "robustness": ["robustness"], "tune": ["tune", "spiral", "--grace-period", "86400"], "bench": ["bench"],
+          "robot": ["robot", "--dry-run", "--no-pace", "--ramp-time", "0"]}
 
 
 RUN = Experiment.__call__
@@ -58,6 +66,13 @@ def _no_long_work(monkeypatch):
     monkeypatch.setattr("rcmqp.app.compare.compare", start)
     monkeypatch.setattr(robustness, "run_grid", start)
     monkeypatch.setattr("rcmqp.cli.tune.tune", start)
+    monkeypatch.setattr("rcmqp.bench.suite.run_benchmarks", start)
+
+
+@pytest.fixture
+def _no_robot_session(monkeypatch):
+    """The robot command's long work starts with building the controller and its simulation."""
+    monkeypatch.setattr(SpiralScenario, "build", lambda *args, **kwargs: (_ for _ in ()).throw(Started()))
 
 
 def _accepted(value: str, low, high, low_open, high_open, integer) -> bool:
@@ -88,6 +103,7 @@ def _cases():
                 yield pytest.param(command, option, value, spec, id=f"{command} {option} {value!r}")
 
 
+@pytest.mark.usefixtures("_no_robot_session")
 @pytest.mark.parametrize(("command", "option", "value", "spec"), list(_cases()))
 def test_numeric_options_are_checked_before_any_work(tmp_path, capsys, command, option, value, spec):
     outcome, err = _run([*PREFIX[command], option, value, "--out", str(tmp_path / "out"), "--no-progress"], capsys)
@@ -129,9 +145,19 @@ NAMES = [
     ("tune", "--study", [""], ["mine"]),
     ("tune", "--alphas", ["0.2,0.2", "0.2,1"], ["0.2,0.5"]),
     ("tune", "--out", ["", "{d}/a_file"], ["{d}/new"]),
+    ("bench", "--out", ["", "{d}/a_file"], ["{d}/new"]),
+    ("robot", "--out", ["", "{d}/a_file"], ["{d}/new"]),
+    ("robot", "--ip", ["", "abc def", "http://fr3", "999.1.1.1", "fr3-"], ["192.0.2.1", "fr3.local", "::1"]),
+    ("robot", "--scenario", ["", "abc"], ["spiral"]),
+    ("robot", "--robot", ["", "abc"], ["ur5"]),
+    ("robot", "--backend", ["", "abc"], ["compiled"]),
+    ("robot", "--solver", ["", "abc"], []),
+    ("robot", "--gains", ["", "{d}/missing.json", "{d}/folder", "{d}/binary", "{d}/a_file"], []),
+    ("robot", "--urdf", ["", "{d}/missing.urdf", "{d}/folder"], []),
 ]
 
 
+@pytest.mark.usefixtures("_no_robot_session")
 @pytest.mark.parametrize(("command", "option", "bad", "good"), NAMES, ids=[f"{c} {o}" for c, o, _, _ in NAMES])
 def test_name_and_path_options_are_checked_before_any_work(files, capsys, command, option, bad, good):
     out = [] if option == "--out" else ["--out", str(files / "out")]
@@ -158,7 +184,11 @@ def test_a_negative_list_parses_without_the_equals_sign(tmp_path, capsys, monkey
     ["run", "insertion", "--torque-limit-scale", "0.5"],
     ["tune", "spiral", "--alpha", "0.3", "--alphas", "0.3,0.4"],
     ["tune", "spiral", "--heartbeat-interval", "30", "--grace-period", "20"],
+    ["robot", "--dry-run", "--torque-limit-scale", "0.18"],  # below gravity at the start pose
+    ["robot", "--dry-run", "--observer-gain", "5"],  # the ramp-in would hold the estimate's clock
+    ["robot", "--ip", "192.0.2.1", "--robot", "ur5"],  # the adapter drives an FR3
 ])
+@pytest.mark.usefixtures("_no_robot_session")
 def test_combinations_are_refused_before_any_work(tmp_path, capsys, monkeypatch, argv):
     monkeypatch.setattr(Experiment, "__call__", RUN)  # the experiment's own checks run, its simulation does not
     monkeypatch.setattr(spiral, "run_and_write", lambda *a, **k: pytest.fail("the simulation started"))

@@ -12,7 +12,7 @@ from pathlib import Path
 from rcmqp.app.experiments import check_holds_gravity
 from rcmqp.cli.options import add_controller_options, add_scenario_options, backend_choice, scenario_from
 from rcmqp.cli.status import SAFETY_STOP_EXIT
-from rcmqp.cli.types import number
+from rcmqp.cli.types import host, number, output_dir
 from rcmqp.exceptions import RcmqpError
 from rcmqp.io import prepare_out
 
@@ -25,14 +25,15 @@ def add_robot_command(sub) -> None:
     the wall clock, against the simulation."""
     p = sub.add_parser("robot", help="run a scenario on the FR3 (pylibfranka) or as a timed dry run in MuJoCo",
                        description="--duration 0 runs until stopped (Ctrl-C, SIGTERM or SIGHUP).")
-    p.add_argument("--ip", default=None, help="robot (FCI) address; without it the run is a dry run")
+    p.add_argument("--ip", type=host, default=None, help="robot (FCI) address; without it the run is a dry run")
     p.add_argument("--scenario", choices=["spiral"], default="spiral", help="scenario name (default spiral)")
-    p.add_argument("--out", default=None,
+    p.add_argument("--out", type=output_dir, default=None,
                    help="output directory for log.h5 (streamed), metrics.json and, up to 2 min, log.npz")
     p.add_argument("--dry-run", action="store_true", help="run against the simulation at wall-clock 1 kHz")
-    p.add_argument("--ramp-time", type=float, default=None,
-                   help="ramp-in of the command from zero torque [s] (default 0.5; 0 = off)")
-    p.add_argument("--budget-us", type=float, default=1000.0, help="watchdog budget per step [µs] (default 1000)")
+    p.add_argument("--ramp-time", type=number(0, 10), default=None,
+                   help="ramp-in of the command from zero torque [s] in [0, 10] (default 0.5; 0 = off)")
+    p.add_argument("--budget-us", type=number(1, 1e6), default=1000.0,
+                   help="watchdog budget per step [µs] in [1, 1e6] (default 1000)")
     p.add_argument("--no-pace", action="store_true", help="dry run: do not pace to the wall clock")
     p.add_argument("--realtime-ignore", action="store_true",
                    help="robot: accept a non-real-time kernel (pylibfranka RealtimeConfig.kIgnore)")
@@ -64,6 +65,10 @@ def add_robot_command(sub) -> None:
             if args.ramp_time != 0:  # the ramp-in holds the controller's clock, the estimate needs it to run
                 raise RcmqpError("--observer-gain needs --ramp-time 0 (its state estimate needs the clock to advance)")
             backend = ObservedBackend(backend, args.observer_gain)
+        scale = args.torque_limit_scale
+        box = None if scale is None else robot.limits.scaled_torque(scale).tau_max
+        if box is not None:  # at the nominal start before any work; on the FR3 again where the arm is
+            check_holds_gravity(robot, box, scenario.q0, f"--torque-limit-scale {scale}")
         if args.out is not None:
             prepare_out(args.out)
         safety = SafetyLayer.from_limits(robot.limits,
@@ -79,13 +84,11 @@ def add_robot_command(sub) -> None:
             io = FrankaRobot(args.ip, realtime=not args.realtime_ignore, dt=scenario.dt)
             q0, dq0 = io.initial_state()
             check_start(q0, dq0, scenario.q0)
+            if box is not None:
+                check_holds_gravity(robot, box, q0, f"--torque-limit-scale {scale}")
             scenario = replace(scenario, q0=q0)  # trocar and references from where the arm is
             controller, _ = scenario.build(backend)
             what = f"FR3 at {args.ip}"
-        if args.torque_limit_scale is not None:
-            limits = scenario.robot().limits.scaled_torque(args.torque_limit_scale)
-            check_holds_gravity(controller.robot, limits.tau_max, scenario.q0,
-                                f"--torque-limit-scale {args.torque_limit_scale}")
         if not dry:
             length = "until stopped" if until_stopped else f"for {scenario.duration} s"
             if not args.yes and input(f"torque control of the {what} {length}; "

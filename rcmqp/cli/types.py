@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import math
 import re
 from collections.abc import Callable, Sequence
@@ -80,6 +81,18 @@ def text(value: str) -> str:
     if not value.strip():
         raise argparse.ArgumentTypeError("must not be empty")
     return value
+
+
+def host(value: str) -> str:
+    """An IP address or a host name (dot-separated labels of letters, digits and inner hyphens)."""
+    try:
+        return str(ipaddress.ip_address(text(value)))
+    except ValueError:
+        labels = value.split(".")
+        if labels[-1].isdigit() or not all(re.fullmatch(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?", v)
+                                           for v in labels):
+            raise argparse.ArgumentTypeError(f"must be an IP address or a host name, got {value!r}") from None
+        return value
 
 
 def existing_file(value: str) -> Path:
