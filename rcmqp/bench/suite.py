@@ -167,7 +167,6 @@ def backend(name: str, robot, scale: float | None = None):
     return make_backend(name, robot=robot, limits=None if scale is None else robot.limits.scaled_torque(scale))
 
 
-
 def four_level_stack(robot, scenario: SpiralScenario, third: str = "elbow") -> TaskStack:
     """RCM; tip; a third level; posture. ``third``: "elbow" (panda_link4's height held where it starts: damped on
     some spiral states) or "roll" (the tool's roll about its shaft held where it starts: always free)."""
@@ -213,7 +212,6 @@ def bench_stack(platform: Platform, scenario: SpiralScenario) -> TaskStack:
                                     profile=TrapezoidalProfile(scenario.duration))
     return platform_stack(platform, trocars, references, scenario.kp_rcm, scenario.kp_tip,
                           NullSpaceImpedance(kp=scenario.kp_null))
-
 
 
 def closed_loop(scenario: SpiralScenario, name: str, robot, scale: float | None = None) -> tuple[dict, dict]:
@@ -290,10 +288,8 @@ def scaling(settings: BenchSettings, scenario: SpiralScenario, base: States, bar
 def judged(result: dict) -> list[dict]:
     """Each target with its measured value (and, for a p99, the per-state best over the replays) and whether met."""
     out = []
-    for row in result["replays"]:
+    for row in (r for r in result["replays"] if "error" not in r):
         for stat, target in row["targets"].items():
-            if "error" in row:
-                continue
             value = row[f"{stat}_over_T0"]
             entry = {"what": f"{row['states']}, {row['stack']}: {row['backend']} {stat}/T0", "value": value,
                      "target": target, "met": value <= target}
@@ -305,7 +301,6 @@ def judged(result: dict) -> list[dict]:
     out.append({"what": f"closed loop, {label}: real-time factor", "value": rtf, "target": target,
                 "larger": True, "met": rtf >= target})
     return out
-
 
 
 def _f(x, digits: int = 2) -> str:
@@ -320,12 +315,9 @@ def markdown(result: dict) -> str:
     lines = [f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}; Python {m['python']}, "
              f"pinocchio {m['packages'].get('pin')}, numpy {m['packages'].get('numpy')}; load average at start "
              f"{', '.join(f'{x:.1f}' for x in m['load_average_at_start'])}; {result['wall_time_s']:.0f} s.", "",
-             f"States: *spiral* {s['spiral']['count']} of the paper's 20 s spiral from t = "
-             f"{s['spiral']['t_from_s']:.1f} s (FR3 limits, free); *tightened* {s['tightened']['count']} of the 2 s "
-             f"spiral run with the torque box at {TIGHT_SCALE} of the FR3's (a few bind); *all bind* the same states, "
-             f"box at {BIND_SCALE} (every step binds). ×T0: to the median of one `computeAllTerms` timed before each "
-             "step; best p99: over the per-state fastest of the replays; |Δτ|: to the first row of the same states "
-             "and stack [N m].", "",
+             f"States: *spiral* {s['spiral']['count']} of the paper's 20 s spiral from t = {START_TIME} s (limits "
+             f"free); *tightened* {s['tightened']['count']} of the 2 s spiral with the torque box at {TIGHT_SCALE} of "
+             f"the FR3's; *all bind* the same, box at {BIND_SCALE}. The columns: docs/benchmarks.md.", "",
              "| states | stack | backend | T0 [µs] | median [µs] | median ×T0 | p99 ×T0 | best p99 ×T0 | T0 p99/median "
              "| max \\|Δτ\\| | statuses |", "|" + "---|" * 11]
     for r in result["replays"]:
