@@ -33,9 +33,6 @@ TIGHT_SCALE, BIND_SCALE = 0.28, 0.18
 START_TIME = 2.0
 """First replayed state of the paper's spiral [s]."""
 
-MAX_STEPS = 18000
-"""Most replayed states per set: the 20 s spiral from START_TIME."""
-
 
 CASES = (
     ("spiral", "paper", "closed-form", {}),

@@ -42,6 +42,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return stop_exit_code(results) if results else 1
 
 
+BENCH_MAX_STEPS = 18000
+"""Most replayed states per set of ``rcmqp bench``: the 20 s spiral from t = 2 s."""
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from rcmqp.bench.suite import BenchSettings, markdown, run_benchmarks
 
@@ -58,14 +62,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def add_bench_command(sub) -> None:
     """``rcmqp bench --out DIR [--quick]``: the whole control step per backend, the closed loop, scaling with arms."""
-    from rcmqp.bench.suite import MAX_STEPS
-
     p = sub.add_parser("bench", help="time the whole control step per backend as ratios to T0, the closed loop and "
                                      "scaling with arms (solver against solver: qp-export)")
     p.add_argument("--out", type=output_dir, required=True, help="output directory for bench.json and bench.md")
-    p.add_argument("--quick", action="store_true", help="short run: 800 states per set, 2 replays, 400 for scaling")
-    p.add_argument("--steps", type=number(100, MAX_STEPS, integer=True), default=None,
-                   help=f"replayed states per set, in [100, {MAX_STEPS}] (default 4000; the 2 s sets have 2000)")
+    p.add_argument("--quick", action="store_true",
+                   help="short run (~1 min): 800 states per set, 2 replays, scaling to 2 arms on 400 states")
+    p.add_argument("--steps", type=number(100, BENCH_MAX_STEPS, integer=True), default=None,
+                   help=f"replayed states per set, in [100, {BENCH_MAX_STEPS}] (default 4000; the 2 s sets have 2000)")
     p.add_argument("--passes", type=number(1, 10, integer=True), default=None,
                    help="replays of each backend, in [1, 10] (default 3)")
     p.add_argument("--arms", type=number(1, 6, integer=True), default=None,
