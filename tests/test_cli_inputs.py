@@ -37,7 +37,7 @@ NUMERIC = {
              "--duration": (0, 600, True, False, False), "--seed": (0, 2**32 - 1, False, False, True),
              "--heartbeat-interval": (1, 3600, False, False, True)},
     "bench": {"--steps": (100, 18000, False, False, True), "--passes": (1, 10, False, False, True),
-              "--arms": (1, 6, False, False, True)},
+              "--arms": (1, 4, False, False, True)},
     "robot": {**SCENARIO, "--duration": (0, 1e6, False, False, False),  # 0: until stopped
               "--observer-gain": (0, 1e4, True, False, False), "--ramp-time": (0, 10, False, False, False),
               "--budget-us": (1, 1e6, False, False, False), "--torque-limit-scale": (0, 10, True, False, False),

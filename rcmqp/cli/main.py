@@ -71,8 +71,8 @@ def add_bench_command(sub) -> None:
                    help=f"replayed states per set, in [100, {BENCH_MAX_STEPS}] (default 4000; the 2 s sets have 2000)")
     p.add_argument("--passes", type=number(1, 10, integer=True), default=None,
                    help="replays of each backend, in [1, 10] (default 3)")
-    p.add_argument("--arms", type=number(1, 6, integer=True), default=None,
-                   help="scaling up to this many arms, in [1, 6] (default 3)")
+    p.add_argument("--arms", type=number(1, 4, integer=True), default=None,
+                   help="scaling up to this many arms, in [1, 4] (default 3)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=_cmd_bench)
 
