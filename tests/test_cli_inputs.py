@@ -41,7 +41,7 @@ NUMERIC = {
     "robot": {**SCENARIO, "--duration": (0, 1e6, False, False, False),  # 0: until stopped
               "--observer-gain": (0, 1e4, True, False, False), "--ramp-time": (0, 10, False, False, False),
               "--budget-us": (1, 1e6, False, False, False), "--torque-limit-scale": (0, 10, True, False, False),
-              "--time-budget-us": (1, 1e6, False, False, False)},
+              "--time-budget-us": (1, 1e6, False, False, False), "--tool-length": (0, 2, True, False, False)},
 }
 """Accepted range per option: (low, high, low excluded, high excluded, integer)."""
 
@@ -154,6 +154,11 @@ NAMES = [
     ("robot", "--solver", ["", "abc"], []),
     ("robot", "--gains", ["", "{d}/missing.json", "{d}/folder", "{d}/binary", "{d}/a_file"], []),
     ("robot", "--urdf", ["", "{d}/missing.urdf", "{d}/folder"], []),
+    ("robot", "--mjcf", ["", "{d}/missing.xml", "{d}/folder"], []),
+    ("robot", "--flange", ["", "panda_link8"], []),  # a flange without an arm file is refused too
+    ("robot", "--start-q", ["", "abc", "0,nan", "0,1e12"], []),
+    ("robot", "--config", ["{d}/missing.toml", "{d}/binary", "{d}/folder"], []),
+    ("bench", "--config", ["{d}/missing.toml", "{d}/binary", "{d}/folder"], []),
 ]
 
 
