@@ -33,7 +33,6 @@ TIGHT_SCALE, BIND_SCALE = 0.28, 0.18
 START_TIME = 2.0
 """First replayed state of the paper's spiral [s]."""
 
-
 CASES = (
     ("spiral", "paper", "closed-form", {}),
     ("spiral", "paper", "closed-form-compiled", {"median": 2.4}),
