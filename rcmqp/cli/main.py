@@ -3,29 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
 from pathlib import Path
 
-from rcmqp.app.experiments import EXPERIMENTS
 from rcmqp.cli.config import config_arguments, write_config
-from rcmqp.cli.experiments import add_experiment_options, add_table_command, cmd_experiment
-from rcmqp.cli.options import (
-    add_controller_options,
-    add_scenario_options,
-    add_watch_options,
-    budget_from,
-    scenario_from,
-)
-from rcmqp.cli.platform import add_platform_options
-from rcmqp.cli.report import add_report_command
-from rcmqp.cli.robot import add_robot_command
-from rcmqp.cli.robustness import add_robustness_command
 from rcmqp.cli.status import stop_exit_code
-from rcmqp.cli.tune import add_tune_command
 from rcmqp.cli.types import Parser, names, number, output_dir
 from rcmqp.exceptions import RcmqpError
+from rcmqp.extras import extra_of, missing, needs
 from rcmqp.io import prepare_out, write_json
 from rcmqp.provenance import run_info, version
 from rcmqp.solvers.registry import CONTROLLERS
@@ -33,6 +21,7 @@ from rcmqp.solvers.registry import CONTROLLERS
 
 def _cmd_compare(args: argparse.Namespace) -> int:
     from rcmqp.app.compare import compare
+    from rcmqp.cli.options import scenario_from
 
     scenario = scenario_from(args)
     prepare_out(args.out)
@@ -73,10 +62,13 @@ def add_qp_export_command(sub) -> None:
     p.set_defaults(func=_cmd_qp_export)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="rcmqp", description=__doc__)
-    parser.add_argument("--version", action="version", version=f"rcmqp {version()}")
-    sub = parser.add_subparsers(dest="command", required=True)
+def add_run_command(sub) -> None:
+    """``rcmqp run NAME --out DIR``: an experiment of the registry."""
+    from rcmqp.app.experiments import EXPERIMENTS
+    from rcmqp.cli.experiments import add_experiment_options, cmd_experiment
+    from rcmqp.cli.options import add_controller_options, add_scenario_options, add_watch_options
+    from rcmqp.cli.platform import add_platform_options
+
     run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
     run.add_argument("scenario", choices=[n for n in EXPERIMENTS if n != "table"], help="experiment name")
     run.add_argument("--out", type=output_dir, required=True, help="output directory")
@@ -86,7 +78,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_platform_options(run)
     add_watch_options(run)
     run.set_defaults(func=cmd_experiment)
-    add_table_command(sub, add_scenario_options)
+
+
+def add_table_command(sub) -> None:
+    from rcmqp.cli import experiments
+    from rcmqp.cli.options import add_scenario_options
+
+    experiments.add_table_command(sub, add_scenario_options)
+
+
+def add_compare_command(sub) -> None:
+    from rcmqp.cli.options import add_scenario_options
+
     cmp = sub.add_parser("compare", help="run several controllers on one scenario and compare them")
     cmp.add_argument("scenario", choices=["spiral"], help="scenario name")
     cmp.add_argument("--controllers", type=names(CONTROLLERS), default=["P", "Z", "UK"],
@@ -94,16 +97,53 @@ def build_parser() -> argparse.ArgumentParser:
     cmp.add_argument("--out", type=output_dir, required=True, help="output directory")
     add_scenario_options(cmp)
     cmp.set_defaults(func=_cmd_compare)
-    add_robot_command(sub)
-    add_report_command(sub)
-    add_bench_command(sub)
-    add_qp_export_command(sub)
-    add_tune_command(sub)
-    add_robustness_command(sub)
+
+
+def _from(module: str):
+    """The ``add_<command>_command`` of ``module``, imported when called."""
+    return lambda sub: getattr(importlib.import_module(module), f"add_{module.rpartition('.')[2]}_command")(sub)
+
+
+COMMANDS = {
+    "run": (add_run_command, ("sim",)),
+    "table": (add_table_command, ("sim",)),
+    "compare": (add_compare_command, ("sim",)),
+    "robot": (_from("rcmqp.cli.robot"), ("sim",)),
+    "report": (_from("rcmqp.cli.report"), ("sim",)),
+    "bench": (add_bench_command, ("sim",)),
+    "qp-export": (add_qp_export_command, ("sim",)),
+    "tune": (_from("rcmqp.cli.tune"), ("sim", "tune")),
+    "robustness": (_from("rcmqp.cli.robustness"), ("sim",)),
+}
+"""Command -> its registration (which imports its modules) and the extras it needs (docs/index.md)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The commands whose extras are installed; the others are listed with the extras they need."""
+    absent = {name: missing(*extras) for name, (_, extras) in COMMANDS.items()}
+    unavailable = ", ".join(f"{name} ({'+'.join(extras)})" for name, extras in absent.items() if extras)
+    parser = Parser(prog="rcmqp", description=__doc__,
+                    epilog=f"needing an extra not installed: {unavailable}" if unavailable else None)
+    parser.add_argument("--version", action="version", version=f"rcmqp {version()}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (register, _) in COMMANDS.items():
+        if not absent[name]:
+            register(sub)
     for command in sub.choices.values():
         command.add_argument("--config", metavar="FILE.toml", default=None,
                              help="read the settings from a config.toml (as each run writes); options given here win")
     return parser
+
+
+def _command_of(argv: list[str]) -> str | None:
+    """The command named in ``argv`` (the first word that is not an option or the value of --config)."""
+    words = iter(argv)
+    for word in words:
+        if word == "--config":
+            next(words, None)
+        elif not word.startswith("-"):
+            return word
+    return None
 
 
 def _commands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -131,8 +171,13 @@ def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     given = list(sys.argv[1:] if argv is None else argv)
+    command = _command_of(given)
+    absent = missing(*COMMANDS[command][1]) if command in COMMANDS else []
+    if absent:
+        print(f"rcmqp: error: {needs(f'rcmqp {command}', absent)}", file=sys.stderr)
+        return 2
+    parser = build_parser()
     try:
         args = parser.parse_args(_with_config(parser, given))
     except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
@@ -147,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)
         return 2
+    except ModuleNotFoundError as err:  # an option's extra (e.g. a solver's) not installed
+        if extra_of(err.name) is None:
+            raise
+        print(f"rcmqp: error: {needs(f'rcmqp {args.command}', [extra_of(err.name)])} ({err})", file=sys.stderr)
+        return 2
     finally:
         _stamp_metrics(args, started, ["rcmqp", *given])
 
@@ -155,6 +205,8 @@ def _time_bound(args: argparse.Namespace) -> str:
     """How the command's QP stages were bounded."""
     if getattr(args, "backend", None) != "qp":
         return "closed form: no iterative solver"
+    from rcmqp.cli.options import budget_from
+
     return budget_from(args, robot=args.command == "robot").describe()
 
 

@@ -14,6 +14,7 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
 from rcmqp.cli.types import MAX_DURATION, existing_file, new_file, number, numbers, text
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.extras import require
 from rcmqp.model.catalog import ARMS
 from rcmqp.model.robot import RobotFile
 from rcmqp.sim.render import VideoSettings
@@ -198,5 +199,7 @@ def add_watch_options(p: argparse.ArgumentParser) -> None:
 def watch_from(args: argparse.Namespace) -> Watch | None:
     if not args.viewer and args.video is None:
         return None
+    if args.video is not None:
+        require("--video", "video")
     video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
     return Watch(viewer=args.viewer, video=video)

@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -20,8 +20,10 @@ from rcmqp.io import write_json
 from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
-from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.base import Backend
+
+if TYPE_CHECKING:  # the simulation is the 'sim' extra; the loop is core
+    from rcmqp.sim.simulation import Simulation
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the plain simulation's safety layer (off: the simulation reproduces the controller)."""

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import importlib
-import importlib.util
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.extras import installed
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
@@ -86,7 +86,7 @@ def available_solvers() -> dict[str, list[str]]:
     from rcmqp.solvers.qp.casadi_backend import installed_plugins
     from rcmqp.solvers.qp.qpsolvers_backend import installed_solvers
 
-    adapters = [s for s in QP_ADAPTERS if importlib.util.find_spec(s) is not None]
+    adapters = [s for s in QP_ADAPTERS if installed(s)]
     return {"adapters": adapters, "qpsolvers": installed_solvers(), "casadi": installed_plugins()}
 
 
