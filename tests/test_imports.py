@@ -11,7 +11,8 @@ import rcmqp
 ROOT = Path(rcmqp.__file__).parent
 
 LAYERS = (
-    ("rcmqp.exceptions", "rcmqp.io", "rcmqp.provenance", "rcmqp.formulation.ops", "rcmqp.formulation.levels"),
+    ("rcmqp.exceptions", "rcmqp.extras", "rcmqp.io", "rcmqp.provenance", "rcmqp.formulation.ops",
+     "rcmqp.formulation.levels"),
     ("rcmqp.limits",),
     ("rcmqp.model",),
     ("rcmqp.tasks",),

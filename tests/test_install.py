@@ -1,0 +1,172 @@
+"""The core install: rcmqp imported and its controller run with every optional package made unimportable,
+each command needing an extra naming it (exit 2), and pyproject.toml's extras matching what rcmqp checks."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import tomllib
+
+from rcmqp.extras import EXTRAS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+OPTIONAL = ("mujoco", "glfw", "OpenGL", "trimesh", "collada", "matplotlib", "optuna", "sqlalchemy", "alembic",
+            "psycopg2", "psycopg", "imageio", "imageio_ffmpeg", "PIL", "pylibfranka", "osqp", "clarabel", "piqp",
+            "quadprog", "qpbenchmark", "pandas", "pytest", "hypothesis")
+"""Top-level modules the core must not need: those of the extras and of the test tools."""
+
+BLOCK = """
+import sys
+
+class NotInstalled:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in {blocked!r}:
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+
+sys.meta_path.insert(0, NotInstalled())
+"""
+"""Code that makes the ``blocked`` top-level modules fail to import, as if they were not installed."""
+
+
+def _run(blocked: tuple[str, ...], code: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "disabled"}
+    return subprocess.run([sys.executable, "-c", BLOCK.format(blocked=set(blocked)) + code], env=env, cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+CONTROLLER = """
+import json
+import numpy as np
+import pinocchio as pin
+import rcmqp.runtime.franka, rcmqp.runtime.log, rcmqp.runtime.loop  # the loop at the robot boundary is core too
+from rcmqp import Controller
+from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.solvers import ClosedForm, make_backend
+from rcmqp.solvers.registry import backends
+from tests.aba_loop import ROBOT, make_stack
+
+def run(backend, steps=300, dt=1e-3):
+    controller = Controller(ROBOT, make_stack(20.0), backend)
+    q, dq, data, torques = PANDA_READY_Q.copy(), np.zeros(ROBOT.n), ROBOT.model.createData(), []
+    controller.reset(q)
+    for k in range(steps):
+        torques.append(controller.step(q, dq, k * dt))
+        dq = dq + dt * pin.aba(ROBOT.model, data, q, dq, torques[-1])
+        q = pin.integrate(ROBOT.model, q, dt * dq)
+    return np.array(torques)
+
+reference = run(ClosedForm())
+qp = {"limits": ROBOT.limits, "rate_from_zero": False}
+gaps = {f"{name}:{solver}": float(np.abs(run(make_backend(name, solver, **options)) - reference).max())
+        for name, solver, options in (("compiled", None, {}), ("qp", "proxsuite", qp), ("qp", "daqp", qp),
+                                      ("qp", "compiled:daqp", qp))}
+print(json.dumps({"gaps": gaps, "peak": float(np.abs(reference).max()), "backends": sorted(backends()),
+                  "finite": bool(np.isfinite(reference).all())}))
+"""
+
+
+def test_the_controller_runs_on_the_core_alone():
+    """Closed form, compiled closed form, proxsuite, daqp and the compiled daqp QP on the first 0.3 s of the
+    20 s spiral (no limit binds): the QPs give the closed-form torque to their tolerance (1e-7 N m of a
+    19.5 N m peak), the compiled law to round-off."""
+    done = _run(OPTIONAL, CONTROLLER)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.splitlines()[-1])
+    assert result["finite"] and result["peak"] > 10.0
+    gaps = result["gaps"]
+    assert gaps.pop("compiled:None") < 1e-12, gaps
+    assert all(gap < 1e-7 for gap in gaps.values()), gaps
+    assert {"closed-form", "qp-proxsuite", "qp-daqp", "qp-compiled-daqp"} <= set(result["backends"])
+    assert not {"qp-osqp", "qp-clarabel", "qp-piqp", "qp-quadprog"} & set(result["backends"])
+
+
+COMMANDS = """
+import contextlib, io, json
+from rcmqp.cli.main import main
+
+results = []
+for argv in {argvs!r}:
+    err, out = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+        try:
+            code = main(argv)
+        except SystemExit as stop:
+            code = stop.code
+    results.append([code, out.getvalue(), err.getvalue()])
+print(json.dumps(results))
+"""
+
+
+def _commands(blocked: tuple[str, ...], *argvs: list[str]) -> list[tuple[int, str, str]]:
+    done = _run(blocked, COMMANDS.format(argvs=list(argvs)))
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    return json.loads(done.stdout.splitlines()[-1])
+
+
+def test_each_command_names_the_extra_it_needs_on_the_core(tmp_path):
+    config = tmp_path / "config.toml"
+    config.write_text("duration = 2.0\n")
+    out = str(tmp_path / "out")
+    sim = "needs the 'sim' extra: pip install 'rcmqp[sim]'"
+    expected = {
+        ("run", "spiral", "--out", out): f"rcmqp run {sim}",
+        ("robot", "--dry-run", "--duration", "1"): f"rcmqp robot {sim}",
+        ("robustness", "--out", out): f"rcmqp robustness {sim}",
+        ("--config", str(config), "table", "--out", out): f"rcmqp table {sim}",
+        ("tune", "spiral", "--out", out): "rcmqp tune needs the 'sim' and 'tune' extras: pip install 'rcmqp[sim,tune]'",
+    }
+    results = _commands(OPTIONAL, ["--help"], *map(list, expected))
+    code, usage, _ = results[0]
+    assert code == 0 and re.search(r"needing an extra not installed: run \(sim\), .*tune \(sim\+tune\)",
+                                   " ".join(usage.split()))
+    for (code, _, err), message in zip(results[1:], expected.values(), strict=True):
+        assert (code, err) == (2, f"rcmqp: error: {message}\n")
+    assert not Path(out).exists()
+
+
+def test_an_option_names_its_extra_when_the_command_has_its_own(tmp_path):
+    """MuJoCo there, the video, solver and tuning packages not: --video, an osqp solver and tune name theirs."""
+    run = ["run", "spiral", "--duration", "0.01", "--no-progress", "--out", str(tmp_path / "run")]
+    results = _commands(("imageio_ffmpeg", "osqp", "clarabel", "piqp", "quadprog", "optuna"),
+                        [*run, "--video", str(tmp_path / "run.mp4")], [*run, "--backend", "qp", "--solver", "osqp"],
+                        ["tune", "spiral", "--out", str(tmp_path / "tune")])
+    assert [(code, err) for code, _, err in results] == [
+        (2, "rcmqp: error: --video needs the 'video' extra: pip install 'rcmqp[video]'\n"),
+        (2, "rcmqp: error: solver 'osqp' needs the 'solvers' extra: pip install 'rcmqp[solvers]'\n"),
+        (2, "rcmqp: error: rcmqp tune needs the 'tune' extra: pip install 'rcmqp[tune]'\n"),
+    ]
+
+
+def _requirements(extra: str | None, project: dict) -> set[str]:
+    """Distribution names (normalised) an extra installs, its references to other extras followed."""
+    listed = project["dependencies"] if extra is None else project["optional-dependencies"][extra]
+    names = set()
+    for requirement in listed:
+        name, extras = re.match(r"([A-Za-z0-9_.-]+)(?:\[([^]]*)\])?", requirement).groups()
+        if name == project["name"]:
+            names |= set().union(*(_requirements(e.strip(), project) for e in extras.split(",")))
+        else:
+            names.add(re.sub(r"[-_.]+", "-", name).lower())
+    return names
+
+
+def test_pyproject_extras_bring_the_modules_rcmqp_checks_and_the_core_none_of_them():
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    providers = metadata.packages_distributions()
+    core = _requirements(None, project)
+    for extra, modules in EXTRAS.items():
+        listed = _requirements(extra, project)
+        for module in modules:
+            dists = {re.sub(r"[-_.]+", "-", d).lower() for d in providers[module]}
+            assert dists & listed, (extra, module, dists)
+            assert not dists & core, (module, dists)
+    assert set(project["optional-dependencies"]) == {*EXTRAS, "all", "test", "docs"}
+    assert _requirements("all", project) == set().union(*(_requirements(e, project) for e in EXTRAS))
+    assert _requirements("all", project) <= _requirements("test", project)
