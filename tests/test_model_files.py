@@ -11,7 +11,7 @@ import pytest
 from rcmqp import FR3_LIMITS, RobotModel, ToolSpec
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.description import PANDA_FLANGE, TOOL_LINK
-from rcmqp.model.robot import PANDA_READY_Q
+from rcmqp.model.robot import PANDA_READY_Q, RobotFile
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.sim.scene import MUJOCO_COMPILER, build_scene
@@ -144,3 +144,78 @@ def test_run_spiral_on_an_mjcf_arm_from_the_command_line(tmp_path):
     assert main([*base, "--start-q", q0, "--velocity-limit", velocity, "--out", str(tmp_path / "ok")]) == 0
     metrics = json.loads((tmp_path / "ok" / "metrics.json").read_text())
     assert max(metrics["rcm_residual_mean_abs_m"]) < 1e-5 and max(metrics["tip_error_mean_abs_m"]) < 1e-3
+
+
+def _file_options(path) -> list[str]:
+    """--mjcf PATH with its flange, start pose and the velocity limit an MJCF does not give."""
+    return ["--mjcf", str(path), "--flange", PANDA_FLANGE, "--start-q", ",".join(f"{v:.6f}" for v in PANDA_READY_Q),
+            "--velocity-limit", ",".join(str(v) for v in FR3_LIMITS.dq_max)]
+
+
+def test_robustness_cells_run_on_an_arm_from_a_file_in_their_worker_processes(tmp_path):
+    """`rcmqp robustness --mjcf ...`: the cell's worker process rebuilds the MJCF arm (its 3.1 kg payload on
+    link 5 changes the torque command τ − g from the catalog Panda's; the worker's is the one computed here),
+    robustness.json records the file and its hash, and the run's config.toml reruns it."""
+    import json
+
+    from rcmqp.app.robustness import grid, run_cell
+    from rcmqp.cli.main import main
+
+    path = _write_mjcf(tmp_path)
+    grid_options = ["--duration", "0.5", "--jobs", "1", "--delays", "1", "--observer", "on", "--noises", "0",
+                    "--mass-errors", "0", "--cases", "a", "--no-progress"]
+    assert main(["robustness", *_file_options(path), *grid_options, "--out", str(tmp_path / "rob")]) == 0
+    data = json.loads((tmp_path / "rob" / "robustness.json").read_text())
+    (cell,) = data["cells"]
+    assert data["arm"]["robot"]["file"].startswith(str(path.resolve())) and "sha256" in data["arm"]["robot"]["file"]
+    assert data["arm"]["start_q"] == pytest.approx(PANDA_READY_Q, abs=1e-6)
+    assert cell["stable"] and cell["steps"] == 500 and cell["rcm_residual_max_abs_m"] < 1e-4
+    (here,) = grid(["a"], [1], ["on"], [0.0], [0.0])
+    arm = {"robot_file": RobotFile(str(path), PANDA_FLANGE, limits=(("dq_max", tuple(FR3_LIMITS.dq_max)),)),
+           "q0": np.round(PANDA_READY_Q, 6)}
+    assert run_cell(here, 0.5, arm)["torque_peak_nm"] == cell["torque_peak_nm"]  # deterministic: the same arm
+    catalog = run_cell(here, 0.5)["torque_peak_nm"]  # the catalog Panda's: 0.40 N m of τ − g against 0.54
+    assert abs(catalog - cell["torque_peak_nm"]) > 0.1 * cell["torque_peak_nm"]
+    config = str(tmp_path / "rob" / "config.toml")
+    assert main(["robustness", "--config", config, "--out", str(tmp_path / "again")]) == 0
+    (again,) = json.loads((tmp_path / "again" / "robustness.json").read_text())["cells"]
+    assert {**again, "wall_time_s": 0} == {**cell, "wall_time_s": 0}
+
+
+def test_tune_runs_trials_on_an_arm_from_a_file_and_its_spawned_workers_rebuild_it(tmp_path):
+    """`rcmqp tune spiral --mjcf ...` records the file and its hash in best_gains.json; config.toml resumes the
+    study, a file edited since (its hash) is refused; a spawned worker's trial runs on the file's arm (its torque
+    peak is the one this process computes for the same gains, not the catalog Panda's)."""
+    import json
+    import multiprocessing
+    import os
+    from dataclasses import replace
+
+    from rcmqp.app.tuning import TuneSettings, evaluate, gains_of, open_study, reference, run_worker
+    from rcmqp.cli.main import main
+
+    path = _write_mjcf(tmp_path)
+    out = tmp_path / "tune"
+    assert main(["tune", "spiral", *_file_options(path), "--trials", "2", "--duration", "0.3", "--no-observer",
+                 "--no-progress", "--out", str(out)]) == 0
+    summary = json.loads((out / "best_gains.json").read_text())["tuning"]
+    assert summary["arm"]["robot"]["file"].startswith(str(path.resolve())) and summary["trials_finished"] == 2
+    assert main(["tune", "--config", str(out / "config.toml"), "--out", str(out)]) == 0  # the same study: resumed
+    path.write_text(path.read_text() + "<!-- edited -->\n")
+    assert main(["tune", "--config", str(out / "config.toml"), "--out", str(out)]) == 2  # another file: refused
+
+    arm = {"robot_file": RobotFile(str(path), PANDA_FLANGE, limits=(("dq_max", tuple(FR3_LIMITS.dq_max)),)),
+           "q0": PANDA_READY_Q, "tool_mass": 0.2}
+    settings = TuneSettings("spiral", 0.5, "spawned", f"sqlite:///{tmp_path / 'spawned.db'}", duration=0.3,
+                            observer=False, trials=1, arm=arm)
+    reference(settings, open_study(settings))
+    worker = multiprocessing.get_context("spawn").Process(target=run_worker, args=(settings, 1))
+    worker.start()
+    worker.join(timeout=300)
+    assert worker.exitcode == 0
+    (trial,) = open_study(settings).trials
+    assert not trial.user_attrs["worker"].endswith(f":{os.getpid()}")
+    _, here = evaluate(settings, gains_of(trial))
+    _, catalog = evaluate(replace(settings, arm={}), gains_of(trial))
+    assert trial.user_attrs["torque_peak_nm"] == here["torque_peak_nm"]
+    assert abs(catalog["torque_peak_nm"] - here["torque_peak_nm"]) > 0.1 * here["torque_peak_nm"]

@@ -89,12 +89,14 @@ def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers
             for c, d, o, n, m in itertools.product(cases, delays, observers, noises, mass_errors)]
 
 
-def run_cell(cell: Cell, duration: float) -> dict:
-    """Simulate one cell for ``duration`` [s] (at the paper's path speed); its JSON-ready result."""
+def run_cell(cell: Cell, duration: float, arm: dict | None = None) -> dict:
+    """Simulate one cell for ``duration`` [s] (at the paper's path speed) on the arm of the :class:`SpiralScenario`
+    fields ``arm`` (default the Panda); its JSON-ready result."""
     realism = Realism()
     realism = replace(realism, link_mass_scale=1.0 + cell.mass_error, tool_mass_scale=1.0 + cell.mass_error,
                       sensing=replace(realism.sensing, delay_steps=cell.delay_steps, noise_std=cell.noise_std))
-    scenario = case_scenario(cell.case, base_scenario(duration, turns=PAPER_TURNS * duration / PAPER_DURATION))
+    scenario = case_scenario(cell.case, base_scenario(duration, turns=PAPER_TURNS * duration / PAPER_DURATION,
+                                                      **(arm or {})))
     start = time.perf_counter()
     result = simulate_case(cell.name, scenario, realism, OBSERVER_GAIN if cell.observer == "on" else None,
                            progress=False, state_estimate=cell.observer == "off")
@@ -115,26 +117,27 @@ def run_cell(cell: Cell, duration: float) -> dict:
 
 
 def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int | None = None,
-             progress: bool = True) -> dict:
-    """Run ``cells`` in ``jobs`` processes (default: all cores); write robustness.json and
-    robustness.png into ``out``; return the JSON-ready summary."""
+             progress: bool = True, arm: dict | None = None) -> dict:
+    """Run ``cells`` in ``jobs`` processes (default: all cores) on ``arm`` (see :func:`run_cell`); write
+    robustness.json and robustness.png into ``out``; return the JSON-ready summary."""
     if not (np.isfinite(duration) and duration > 0):
         raise InvalidInputError(f"robustness --duration must be positive and finite [s], got {duration}")
     jobs = jobs or os.cpu_count() or 1
     if jobs < 1:
         raise InvalidInputError(f"robustness --jobs must be at least 1, got {jobs}")
-    base_scenario(duration)  # refuse a bad duration here, not in every worker
+    arm_record = base_scenario(duration, **(arm or {})).arm()  # a bad duration refused here, not in every worker
     out = Path(out)
     results: list[dict] = []
     with ProcessPoolExecutor(max_workers=min(jobs, len(cells))) as pool:
-        futures = [pool.submit(run_cell, cell, duration) for cell in cells]
+        futures = [pool.submit(run_cell, cell, duration, arm) for cell in cells]
         for future in tqdm(as_completed(futures), total=len(futures), desc="robustness cells", unit="cell",
                            disable=not progress):
             results.append(future.result())
     order = {cell.name: i for i, cell in enumerate(cells)}
     results.sort(key=lambda r: order[r["name"]])
     summary = {
-        "criterion": CRITERION, "duration_s": duration, "observer_gain": OBSERVER_GAIN, "observer_modes": OBSERVER_DOC,
+        "criterion": CRITERION, "duration_s": duration, "arm": arm_record, "observer_gain": OBSERVER_GAIN,
+        "observer_modes": OBSERVER_DOC,
         "realism": Realism().describe(), "stable_cells": sum(r["stable"] for r in results),
         "unstable_cells": [r["name"] for r in results if not r["stable"]], "cells": results,
     }

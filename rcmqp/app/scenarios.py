@@ -114,6 +114,12 @@ class SpiralScenario:
             return self.robot_file.load(self.tool_mass)
         return load_arm(self.robot_name, default_tool(self.robot_name, self.tool_mass))
 
+    def arm(self) -> dict:
+        """JSON-ready: the catalog arm's name or the model file (:meth:`RobotFile.describe`), start pose [rad]
+        and tool mass [kg]."""
+        robot = self.robot_file.describe() if self.robot_file is not None else self.robot_name
+        return {"robot": robot, "start_q": [float(v) for v in self.q0], "tool_mass_kg": self.tool_mass}
+
     def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
         """Tool reference and tip positions [m] at q0."""
         p_r, p_t, _ = self._initial_frames(robot)

@@ -12,7 +12,7 @@ import os
 import socket
 import time
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +61,8 @@ class UnstableTrial(RcmqpError):
 class TuneSettings:
     """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration`` [s], observer
     searched or not, sampler ``seed``, ``trials`` to finish with ``jobs`` workers, the Optuna ``storage`` and
-    ``study``, heartbeat interval / grace period [s] after which a silent worker's trial is retried."""
+    ``study``, heartbeat interval / grace period [s] after which a silent worker's trial is retried, and the
+    ``arm``'s :class:`SpiralScenario` fields (tool_mass; robot_file and q0 for an arm from a file)."""
 
     scenario: str
     alpha: float
@@ -74,6 +75,7 @@ class TuneSettings:
     jobs: int = 1
     heartbeat_interval: int = 5
     grace_period: int = 20
+    arm: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -91,12 +93,13 @@ class TuneSettings:
     def identity(self) -> dict:
         """What must match when a study is resumed (stored in its user attributes)."""
         return {"scenario": self.scenario, "alpha": self.alpha, "duration_s": self.duration,
-                "observer": self.observer}
+                "observer": self.observer, "arm": scenario_for(self, GainSet()).arm()}
 
 
 def scenario_for(settings: TuneSettings, gains: GainSet) -> SpiralScenario:
     """The trial's scenario with ``gains``: the experiments' spiral (tissue on), static or moving trocar."""
-    base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **gains.scenario_fields())
+    base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **settings.arm,
+                         **gains.scenario_fields())
     return replace(case_scenario(EXPERIMENTS[settings.scenario].tune_case, base), alpha=settings.alpha)
 
 

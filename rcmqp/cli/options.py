@@ -48,7 +48,6 @@ def add_scenario_options(p: argparse.ArgumentParser, session: bool = False) -> N
                    help="trocar motion along z [m] (default 0)")
     p.add_argument("--trocar-frequency", type=number(0, 10, low_open=True), default=None,
                    help="trocar motion frequency [Hz] (default 0.2)")
-    p.add_argument("--tool-mass", type=number(0, 5, low_open=True), default=0.2, help="tool mass [kg] (default 0.2)")
     p.add_argument("--trocar-offset", type=number(0, 0.005), default=0.0,
                    help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
     p.add_argument("--robot", choices=list(ARMS), default="panda", metavar="NAME",
@@ -71,7 +70,8 @@ LIMIT_OPTIONS = {"dq_max": ("--velocity-limit", "velocity limit [rad/s]"),
 
 
 def add_robot_file_options(p: argparse.ArgumentParser) -> None:
-    """An arm from a URDF or MJCF file instead of a catalog arm."""
+    """The tool's mass and an arm from a URDF or MJCF file instead of a catalog arm."""
+    p.add_argument("--tool-mass", type=number(0, 5, low_open=True), default=0.2, help="tool mass [kg] (default 0.2)")
     file = p.add_mutually_exclusive_group()
     file.add_argument("--urdf", type=existing_file, default=None, metavar="PATH", help="the arm's URDF file")
     file.add_argument("--mjcf", type=existing_file, default=None, metavar="PATH",
@@ -101,6 +101,18 @@ def robot_file_from(args: argparse.Namespace) -> RobotFile | None:
     return RobotFile(str(path), args.flange, args.tool_length, limits)
 
 
+def arm_from(args: argparse.Namespace) -> dict:
+    """The :class:`SpiralScenario` fields of the arm: the tool mass and, with --urdf/--mjcf, the file and the start
+    pose (the file is read here: a bad file, flange, limit or joint count is named before any long work)."""
+    robot_file = robot_file_from(args)
+    if robot_file is None:
+        return {"tool_mass": args.tool_mass}
+    robot = robot_file.load(args.tool_mass)
+    if robot.n != len(args.start_q):
+        raise InvalidInputError(f"--start-q: {robot_file.path} has {robot.n} joints, got {len(args.start_q)}")
+    return {"tool_mass": args.tool_mass, "robot_file": robot_file, "q0": np.array(args.start_q)}
+
+
 GIVEN_ONLY = ("alpha", "trocar_amplitude", "trocar_frequency")
 """Scenario options whose default is None on the command line, so that an experiment can tell
 whether the user gave them (``None``: the SpiralScenario default, or the experiment's own)."""
@@ -111,14 +123,8 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     scenario = SpiralScenario(
         **given, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
-        tool_mass=args.tool_mass, trocar_offset=args.trocar_offset, robot_name=args.robot, timing=args.timing,
+        trocar_offset=args.trocar_offset, robot_name=args.robot, timing=args.timing, **arm_from(args),
     )
-    robot_file = robot_file_from(args)
-    if robot_file is not None:
-        scenario = replace(scenario, robot_file=robot_file, q0=np.array(args.start_q))
-        robot = scenario.robot()  # a bad file, flange or limit is named before any long work
-        if robot.n != len(args.start_q):
-            raise InvalidInputError(f"--start-q: {robot_file.path} has {robot.n} joints, got {len(args.start_q)}")
     if args.gains is not None and args.gain_schedule is not None:
         raise InvalidInputError("give either --gains or --gain-schedule, not both")
     if args.gains is not None:

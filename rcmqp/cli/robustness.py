@@ -7,6 +7,7 @@ from pathlib import Path
 
 from rcmqp.app import robustness
 from rcmqp.app.experiments import CASE_ALPHA
+from rcmqp.cli.options import add_robot_file_options, arm_from
 from rcmqp.cli.types import MAX_DURATION, names, number, numbers, output_dir
 from rcmqp.io import prepare_out
 
@@ -30,6 +31,7 @@ def add_robustness_command(sub) -> None:
                    help="controller mass error, relative, in (-1, 1] (default -0.2,0,0.2)")
     p.add_argument("--cases", type=names(list(CASE_ALPHA)), default=list(robustness.CASES),
                    help="Table I cases: a = α 0.75 static trocar, d = α 0.25 moving trocar (default a,d)")
+    add_robot_file_options(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=cmd_robustness)
 
@@ -37,8 +39,9 @@ def add_robustness_command(sub) -> None:
 def cmd_robustness(args: argparse.Namespace) -> int:
     cells = robustness.grid(cases=args.cases, delays=args.delays, observers=args.observer, noises=args.noises,
                             mass_errors=args.mass_errors)
+    arm = arm_from(args)
     out = prepare_out(args.out)
-    summary = robustness.run_grid(cells, args.duration, out, args.jobs, not args.no_progress)
+    summary = robustness.run_grid(cells, args.duration, out, args.jobs, not args.no_progress, arm)
     unstable = summary["unstable_cells"]
     print(f"{summary['stable_cells']} of {len(cells)} cells stable ({robustness.CRITERION})")
     for name in unstable:

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from rcmqp.app.tuning import SCENARIOS, TuneSettings, default_alphas, tune
+from rcmqp.cli.options import add_robot_file_options, arm_from
 from rcmqp.cli.types import MAX_DURATION, number, numbers, output_dir, text
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.io import prepare_out
@@ -28,7 +29,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     settings = TuneSettings(
         scenario=args.scenario, alpha=alphas[0], study=args.study or f"rcmqp-{args.scenario}", storage=storage,
         duration=args.duration, observer=not args.no_observer, seed=args.seed, trials=args.trials, jobs=args.jobs,
-        heartbeat_interval=args.heartbeat_interval, grace_period=args.grace_period,
+        heartbeat_interval=args.heartbeat_interval, grace_period=args.grace_period, arm=arm_from(args),
     )
     prepare_out(out)
     results = tune(settings, alphas, out, not args.no_progress)
@@ -70,5 +71,6 @@ def add_tune_command(sub) -> None:
                    help="worker heartbeat [s] (default 5)")
     p.add_argument("--grace-period", type=number(2, 86400, integer=True), default=20,
                    help="a trial without heartbeat for this long [s] is failed and retried (default 20)")
+    add_robot_file_options(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=cmd_tune)

@@ -183,6 +183,11 @@ class RobotFile:
             return RobotModel.from_mjcf(self.path, self.flange, tool, overrides)
         return RobotModel.from_urdf(self.path, self.flange, tool, overrides)
 
+    def describe(self) -> dict:
+        """JSON-ready: the file with its SHA-256, the flange, the tool length [m] and the limit overrides."""
+        return {"file": file_source(Path(self.path)), "flange": self.flange, "tool_length_m": self.tool_length,
+                "limits": {key: list(values) for key, values in self.limits}}
+
 
 def _preset(limits: JointLimits | str) -> JointLimits:
     if isinstance(limits, JointLimits):
