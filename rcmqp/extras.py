@@ -33,12 +33,6 @@ def missing(*extras: str) -> list[str]:
     return [extra for extra in extras if not all(installed(m) for m in EXTRAS[extra])]
 
 
-def extra_of(module: str | None) -> str | None:
-    """The extra that brings the (possibly dotted) ``module``, None for a core or unknown one."""
-    top = (module or "").partition(".")[0]
-    return next((extra for extra, modules in EXTRAS.items() if top in modules), None)
-
-
 def needs(what: str, extras: list[str]) -> MissingExtraError:
     """The error saying that ``what`` needs ``extras``, with the pip command installing them."""
     names = " and ".join(repr(e) for e in extras)

@@ -13,7 +13,7 @@ from rcmqp.cli.config import config_arguments, write_config
 from rcmqp.cli.status import stop_exit_code
 from rcmqp.cli.types import Parser, names, number, output_dir
 from rcmqp.exceptions import RcmqpError
-from rcmqp.extras import extra_of, missing, needs
+from rcmqp.extras import missing, needs
 from rcmqp.io import prepare_out, write_json
 from rcmqp.provenance import run_info, version
 from rcmqp.solvers.registry import CONTROLLERS
@@ -191,11 +191,6 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)
-        return 2
-    except ModuleNotFoundError as err:  # an option's extra (e.g. a solver's) not installed
-        if extra_of(err.name) is None:
-            raise
-        print(f"rcmqp: error: {needs(f'rcmqp {args.command}', [extra_of(err.name)])} ({err})", file=sys.stderr)
         return 2
     finally:
         _stamp_metrics(args, started, ["rcmqp", *given])
