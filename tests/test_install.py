@@ -42,10 +42,10 @@ def _run(blocked: tuple[str, ...], code: str) -> subprocess.CompletedProcess:
 
 
 CONTROLLER = """
-import json
+import importlib, json, pkgutil
 import numpy as np
 import pinocchio as pin
-import rcmqp.runtime.franka, rcmqp.runtime.log, rcmqp.runtime.loop  # the loop at the robot boundary is core too
+import rcmqp
 from rcmqp import Controller
 from rcmqp.model.robot import PANDA_READY_Q
 from rcmqp.solvers import ClosedForm, make_backend
@@ -67,15 +67,24 @@ qp = {"limits": ROBOT.limits, "rate_from_zero": False}
 gaps = {f"{name}:{solver}": float(np.abs(run(make_backend(name, solver, **options)) - reference).max())
         for name, solver, options in (("compiled", None, {}), ("qp", "proxsuite", qp), ("qp", "daqp", qp),
                                       ("qp", "compiled:daqp", qp))}
+unimportable = []
+for module in pkgutil.walk_packages(rcmqp.__path__, "rcmqp."):
+    if module.name.split(".")[1] in ("exceptions", "extras", "io", "provenance", "formulation", "limits", "model",
+                                     "tasks", "solvers", "runtime"):
+        try:
+            importlib.import_module(module.name)
+        except ModuleNotFoundError as err:
+            unimportable.append([module.name, err.name])
 print(json.dumps({"gaps": gaps, "peak": float(np.abs(reference).max()), "backends": sorted(backends()),
-                  "finite": bool(np.isfinite(reference).all())}))
+                  "finite": bool(np.isfinite(reference).all()), "unimportable": unimportable}))
 """
 
 
 def test_the_controller_runs_on_the_core_alone():
     """Closed form, compiled closed form, proxsuite, daqp and the compiled daqp QP on the first 0.3 s of the
     20 s spiral (no limit binds): the QPs give the closed-form torque to their tolerance (1e-7 N m of a
-    19.5 N m peak), the compiled law to round-off."""
+    19.5 N m peak), the compiled law to round-off. Every module below the simulation layer imports, but the
+    MJCF reader (MuJoCo's) and the adapters of the solvers extra."""
     done = _run(OPTIONAL, CONTROLLER)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout.splitlines()[-1])
@@ -85,6 +94,8 @@ def test_the_controller_runs_on_the_core_alone():
     assert all(gap < 1e-7 for gap in gaps.values()), gaps
     assert {"closed-form", "qp-proxsuite", "qp-daqp", "qp-compiled-daqp"} <= set(result["backends"])
     assert not {"qp-osqp", "qp-clarabel", "qp-piqp", "qp-quadprog"} & set(result["backends"])
+    assert result["unimportable"] == [["rcmqp.model.mjcf", "mujoco"], ["rcmqp.solvers.qp.clarabel_backend", "clarabel"],
+                                      ["rcmqp.solvers.qp.osqp_backend", "osqp"]]
 
 
 COMMANDS = """
