@@ -59,10 +59,9 @@ class UnstableTrial(RcmqpError):
 
 @dataclass(frozen=True)
 class TuneSettings:
-    """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration`` [s], observer
-    searched or not, sampler ``seed``, ``trials`` to finish with ``jobs`` workers, the Optuna ``storage`` and
-    ``study``, heartbeat interval / grace period [s] after which a silent worker's trial is retried, and the
-    ``arm``'s :class:`SpiralScenario` fields (tool_mass; robot_file and q0 for an arm from a file)."""
+    """One study: scenario (:data:`SCENARIOS`) at ``alpha``, trial ``duration`` [s], observer searched or not, sampler
+    ``seed``, ``trials`` to finish with ``jobs`` workers, Optuna ``storage`` and ``study``, heartbeat / grace period
+    [s] (a silent worker's trial is retried), the ``arm``'s SpiralScenario fields (tool_mass, robot_file, q0)."""
 
     scenario: str
     alpha: float
