@@ -36,7 +36,7 @@ sys.meta_path.insert(0, NotInstalled())
 
 
 def _run(blocked: tuple[str, ...], code: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "disabled"}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run([sys.executable, "-c", BLOCK.format(blocked=set(blocked)) + code], env=env, cwd=ROOT,
                           capture_output=True, text=True, timeout=300)
 
