@@ -33,15 +33,11 @@ def missing(*extras: str) -> list[str]:
     return [extra for extra in extras if not all(installed(m) for m in EXTRAS[extra])]
 
 
-def needs(what: str, extras: list[str]) -> MissingExtraError:
-    """The error saying that ``what`` needs ``extras``, with the pip command installing them."""
-    names = " and ".join(repr(e) for e in extras)
-    return MissingExtraError(f"{what} needs the {names} extra{'s' * (len(extras) > 1)}: "
-                             f"pip install 'rcmqp[{','.join(extras)}]'")
-
-
 def require(what: str, *extras: str) -> None:
-    """Raise :class:`MissingExtraError` if one of ``extras`` is not installed."""
+    """Raise :class:`MissingExtraError` if one of ``extras`` is not installed: ``what`` needs them, and how to
+    install them."""
     absent = missing(*extras)
     if absent:
-        raise needs(what, absent)
+        names = " and ".join(repr(e) for e in absent)
+        raise MissingExtraError(f"{what} needs the {names} extra{'s' * (len(absent) > 1)}: "
+                                f"pip install 'rcmqp[{','.join(absent)}]'")

@@ -13,7 +13,7 @@ from rcmqp.cli.config import config_arguments, write_config
 from rcmqp.cli.status import stop_exit_code
 from rcmqp.cli.types import Parser, names, number, output_dir
 from rcmqp.exceptions import RcmqpError
-from rcmqp.extras import missing, needs
+from rcmqp.extras import missing, require
 from rcmqp.io import prepare_out, write_json
 from rcmqp.provenance import run_info, version
 from rcmqp.solvers.registry import CONTROLLERS
@@ -172,13 +172,11 @@ def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 def main(argv: list[str] | None = None) -> int:
     given = list(sys.argv[1:] if argv is None else argv)
-    command = _command_of(given)
-    absent = missing(*COMMANDS[command][1]) if command in COMMANDS else []
-    if absent:
-        print(f"rcmqp: error: {needs(f'rcmqp {command}', absent)}", file=sys.stderr)
-        return 2
-    parser = build_parser()
     try:
+        command = _command_of(given)
+        if command in COMMANDS:
+            require(f"rcmqp {command}", *COMMANDS[command][1])
+        parser = build_parser()
         args = parser.parse_args(_with_config(parser, given))
     except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
         return stop.code

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.extras import EXTRAS, installed, needs
+from rcmqp.extras import EXTRAS, installed, require
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
@@ -133,7 +133,7 @@ def entry(name: str, solver: str | None = None) -> Entry:
     table = backends()
     if key not in table:
         if key.removeprefix("qp-") in EXTRAS["solvers"]:
-            raise needs(f"solver {key.removeprefix('qp-')!r}", ["solvers"])
+            require(f"solver {key.removeprefix('qp-')!r}", "solvers")
         what = f"solver {solver!r}; available: {_solver_list()}" if solver else \
             f"backend {name!r}; registered: {', '.join(table)} (aliases {', '.join(ALIASES)})"
         raise InvalidInputError(f"unknown {what}")
