@@ -16,7 +16,7 @@ import tempfile
 import time
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -63,9 +63,9 @@ class UnstableTrial(RcmqpError):
 
 @dataclass(frozen=True)
 class TuneSettings:
-    """One study: scenario (:data:`SCENARIOS`) at insertion factor ``alpha``, trial ``duration`` [s], observer
-    searched or not, sampler ``seed``, ``trials`` to finish with ``jobs`` workers, the Optuna ``storage`` and
-    ``study``, heartbeat interval / grace period [s] after which a silent worker's trial is retried."""
+    """One study: scenario (:data:`SCENARIOS`) at ``alpha``, trial ``duration`` [s], observer searched or not, sampler
+    ``seed``, ``trials`` to finish with ``jobs`` workers, Optuna ``storage`` and ``study``, heartbeat / grace period
+    [s] (a silent worker's trial is retried), the ``arm``'s SpiralScenario fields (tool_mass, robot_file, q0)."""
 
     scenario: str
     alpha: float
@@ -78,6 +78,7 @@ class TuneSettings:
     jobs: int = 1
     heartbeat_interval: int = 5
     grace_period: int = 20
+    arm: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -95,12 +96,13 @@ class TuneSettings:
     def identity(self) -> dict:
         """What must match when a study is resumed (stored in its user attributes)."""
         return {"scenario": self.scenario, "alpha": self.alpha, "duration_s": self.duration,
-                "observer": self.observer}
+                "observer": self.observer, "arm": scenario_for(self, GainSet()).arm()}
 
 
 def scenario_for(settings: TuneSettings, gains: GainSet) -> SpiralScenario:
     """The trial's scenario with ``gains``: the experiments' spiral (tissue on), static or moving trocar."""
-    base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **gains.scenario_fields())
+    base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **settings.arm,
+                         **gains.scenario_fields())
     return replace(case_scenario(EXPERIMENTS[settings.scenario].tune_case, base), alpha=settings.alpha)
 
 
