@@ -1,6 +1,15 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
-from rcmqp.app.experiments import flange_push, insertion, moving_trocar, nullspace_push, platform, spiral, table
+from rcmqp.app.experiments import (
+    flange_push,
+    hand_guide,
+    insertion,
+    moving_trocar,
+    nullspace_push,
+    platform,
+    spiral,
+    table,
+)
 from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup, check_holds_gravity
 from rcmqp.app.experiments.common import (
     CASE_ALPHA,
@@ -21,6 +30,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     moving_trocar.EXPERIMENT,
     flange_push.EXPERIMENT,
     nullspace_push.EXPERIMENT,
+    hand_guide.EXPERIMENT,
     platform.EXPERIMENT,
     table.EXPERIMENT,
 )}

@@ -1,0 +1,156 @@
+"""``rcmqp run hand-guide``: a hand pushes the tool tip and the tip follows an admittance (docs/admittance.md),
+in each mode on the observer's estimate, and in 3D on a force sensor and with the estimate off."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import fields, replace
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import mujoco
+import numpy as np
+
+from rcmqp.app.admittance import MODES, GuideScenario, HandGuide, admittance_response, guided
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup
+from rcmqp.app.experiments.common import (
+    BodyPush,
+    CaseResult,
+    Pulses,
+    Realism,
+    case_watch,
+    simulate_case,
+    write_case,
+    write_summary,
+)
+from rcmqp.app.watch import Watch
+from rcmqp.model.description import TOOL_LINK, TOOL_TIP_FRAME
+from rcmqp.solvers.base import Backend
+from rcmqp.solvers.closed_form import ClosedForm
+
+DEFAULT_FORCE = 5.0
+"""Peak push [N]."""
+
+
+def hand_push(force: float = DEFAULT_FORCE, duration: float = 20.0) -> Pulses:
+    """sin² bumps of ``force`` [N] along +x over 10–30 % of a ``duration`` [s] run, −y over 40–60 % and
+    −z (deeper) over 70–90 % (2–6, 8–12 and 14–18 s of 20 s)."""
+    s = duration / 20.0
+    return Pulses(((2.0 * s, 4.0 * s, (force, 0.0, 0.0)), (8.0 * s, 4.0 * s, (0.0, -force, 0.0)),
+                   (14.0 * s, 4.0 * s, (0.0, 0.0, -force))))
+
+
+class TipPush(BodyPush):
+    """force(t) [N] on ``body`` (the tool), applied at the tool tip (world axes)."""
+
+    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> None:
+        if self._ids is None:
+            self._ids = (model.body(self.body).id, model.site(TOOL_TIP_FRAME).id)
+        body, tip = self._ids
+        f = np.asarray(self.force(t), dtype=float)
+        if np.any(f):
+            mujoco.mj_applyFT(model, data, f, np.zeros(3), data.site_xpos[tip].copy(), body, data.qfrc_applied)
+
+
+def guide_metrics(result: CaseResult, guide: HandGuide, force: Callable[[float], np.ndarray]) -> dict:
+    """The tip against the admittance driven by the applied force [mm], the estimate against the applied
+    force [N], the RCM residual [mm] and how far the tip left the mode's line or sphere [mm]."""
+    t, tip = result.arrays["t"], result.arrays["p_tip"]
+    history = guide.arrays()
+    k = min(len(t), len(history["t"]))
+    t, tip, estimate = t[:k], tip[:k], history["force"][:k]
+    reference = guide.reference
+    ideal = admittance_response(reference, t, force)
+    applied = np.array([force(ti) for ti in t])
+    offset = tip - reference.rest
+    radial = tip - reference.trocar
+    lateral = offset - np.outer(offset @ reference.axis, reference.axis)
+    mm = 1e3
+    return {
+        "mode": reference.mode, "mass_kg": reference.mass, "damping_n_s_m": reference.damping,
+        "stiffness_n_m": reference.stiffness,
+        "tip_vs_admittance_max_mm": float(np.linalg.norm(tip - ideal, axis=1).max() * mm),
+        "tip_vs_admittance_rms_mm": float(np.sqrt(np.mean(np.sum((tip - ideal) ** 2, axis=1))) * mm),
+        "admittance_peak_mm": float(np.linalg.norm(ideal - reference.rest, axis=1).max() * mm),
+        "tip_excursion_max_mm": float(np.linalg.norm(offset, axis=1).max() * mm),
+        "admittance_speed_max_m_s": float((np.linalg.norm(np.diff(ideal, axis=0), axis=1) / np.diff(t)).max()),
+        "force_error_max_n": float(np.linalg.norm(estimate - applied, axis=1).max()),
+        "force_error_rms_n": float(np.sqrt(np.mean(np.sum((estimate - applied) ** 2, axis=1)))),
+        "force_applied_max_n": float(np.linalg.norm(applied, axis=1).max()),
+        "rcm_residual_max_mm": result.metrics["rcm_residual_max_abs_m"] * mm,
+        "off_shaft_line_max_mm": float(np.linalg.norm(lateral, axis=1).max() * mm),
+        "off_sphere_max_mm": float(np.abs(np.linalg.norm(radial, axis=1) - reference.radius).max() * mm),
+        "series": {"t": t, "tip": tip, "ideal": ideal, "estimate": estimate, "applied": applied,
+                   "rest": reference.rest},
+    }
+
+
+def plot_guide(series: dict, path: str | Path, title: str = "") -> Path:
+    """Tip and the admittance driven by the applied force (displacement from rest [mm]) and the estimated
+    against the applied force [N], per axis."""
+    t = series["t"]
+    fig, axs = plt.subplots(2, 1, figsize=(9, 5.2), sharex=True)
+    for i, axis in enumerate("xyz"):
+        axs[0].plot(t, (series["tip"][:, i] - series["rest"][i]) * 1e3, color=f"C{i}", lw=1.0, label=f"tip {axis}")
+        axs[0].plot(t, (series["ideal"][:, i] - series["rest"][i]) * 1e3, color=f"C{i}", ls="--", lw=1.0,
+                    label=f"admittance {axis}")
+        axs[1].plot(t, series["applied"][:, i], color=f"C{i}", lw=1.0, label=f"applied {axis}")
+        axs[1].plot(t, series["estimate"][:, i], color=f"C{i}", ls="--", lw=1.0, label=f"estimated {axis}")
+    axs[0].set_ylabel("p − p_rest [mm]")
+    axs[1].set_ylabel("force at the tip [N]")
+    axs[1].set_xlabel("time [s]")
+    for ax in axs:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=3, loc="upper right")
+    axs[0].set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def guide_case(name: str, scenario: GuideScenario, realism: Realism, source: str, force: Callable[[float], np.ndarray],
+               observer_gain: float, inner: Backend | None = None, progress: bool = False,
+               watch: Watch | None = None) -> CaseResult:
+    """One guided run: the hand ``force(t)`` [N] at the tip, the admittance driven by ``source`` (observer, sensor
+    or off, see :func:`~rcmqp.app.admittance.guided`); ``result.metrics["guide"]`` holds :func:`guide_metrics`."""
+    backend, guide = guided(inner or ClosedForm(), source, force if source == "sensor" else None, observer_gain,
+                            realism.sensing.delay_steps)
+    result = simulate_case(name, scenario, realism, None, [TipPush(TOOL_LINK, force)], backend, progress, watch)
+    result.metrics.update(observer_gain=observer_gain, guide_source=source, guide=guide_metrics(result, guide, force))
+    return result
+
+
+CASES = {**{mode: (mode, "observer") for mode in MODES}, "3d_sensor": ("3d", "sensor"), "3d_off": ("3d", "off")}
+"""Run name → (mode, force source)."""
+
+
+def run(setup: Setup) -> Outcome:
+    force = hand_push(DEFAULT_FORCE if setup.push_force is None else setup.push_force, setup.base.duration)
+    base = GuideScenario(**{f.name: getattr(setup.base, f.name) for f in fields(setup.base)})
+    results, table = {}, {}
+    for key, (mode, source) in CASES.items():
+        scenario = replace(base, mode=mode, trocar_amplitude=0.0)
+        watch = case_watch(setup.watch, key)
+        result = guide_case(key, scenario, setup.realism, source, force, setup.observer_gain,
+                            setup.backend.build(scenario.robot()), setup.progress, watch)
+        series = result.metrics["guide"].pop("series")
+        write_case(result, setup.out / key, watch, setup.progress)
+        plot_guide(series, setup.out / key / "admittance.png", f"{key}: tip and admittance, forces")
+        results[key], table[key] = result, result.metrics["guide"]
+    columns = ("tip_vs_admittance_max_mm", "tip_vs_admittance_rms_mm", "admittance_peak_mm", "force_error_rms_n",
+               "rcm_residual_max_mm", "off_shaft_line_max_mm", "off_sphere_max_mm")
+    extra = ("\n| run | " + " | ".join(columns) + " |\n|" + "---|" * (len(columns) + 1) + "\n"
+             + "".join(f"| {k} | " + " | ".join(f"{m[c]:.4g}" for c in columns) + " |\n" for k, m in table.items()))
+    write_summary(setup.out, results, f"hand guide ({force.pulses[0][2][0]:g} N pushes at the tip), "
+                  f"M={base.mass} kg D={base.damping} N s/m K={base.stiffness} N/m", extra)
+    report = {k: {c: round(m[c], 4) for c in columns} for k, m in table.items()}
+    return Outcome({k: r.metrics for k, r in results.items()},
+                   json.dumps(report, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
+
+
+EXPERIMENT = Experiment("hand-guide", "a hand pushes the tool tip, the tip follows an admittance", run,
+                        refuses=("trocar_amplitude", "trocar_frequency"), uses_backend=True)
