@@ -95,8 +95,8 @@ def plot_guide(series: dict, path: str | Path, title: str = "") -> Path:
         axs[0].plot(t, (series["tip"][:, i] - series["rest"][i]) * 1e3, color=f"C{i}", lw=1.0, label=f"tip {axis}")
         axs[0].plot(t, (series["ideal"][:, i] - series["rest"][i]) * 1e3, color=f"C{i}", ls="--", lw=1.0,
                     label=f"admittance {axis}")
-        axs[1].plot(t, series["applied"][:, i], color=f"C{i}", lw=1.0, label=f"applied {axis}")
-        axs[1].plot(t, series["estimate"][:, i], color=f"C{i}", ls="--", lw=1.0, label=f"estimated {axis}")
+        axs[1].plot(t, series["estimate"][:, i], color=f"C{i}", lw=0.6, alpha=0.6, label=f"estimated {axis}")
+        axs[1].plot(t, series["applied"][:, i], color=f"C{i}", ls="--", lw=1.8, label=f"applied {axis}")
     axs[0].set_ylabel("p − p_rest [mm]")
     axs[1].set_ylabel("force at the tip [N]")
     axs[1].set_xlabel("time [s]")
