@@ -10,9 +10,8 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from rcmqp.app.admittance import Admittance, GuideScenario, TipForce
-from rcmqp.app.experiments import EXPERIMENTS
-from rcmqp.app.experiments.common import Pulses, Realism
-from rcmqp.app.experiments.hand_guide import guide_case
+from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Pulses, Realism, Setup, base_scenario
+from rcmqp.app.experiments.hand_guide import CASES, guide_case, hand_push
 from rcmqp.exceptions import InvalidInputError
 
 REST, TROCAR = np.array([0.3, 0.0, 0.0]), np.array([0.3, 0.0, 0.3])
@@ -193,5 +192,31 @@ def test_with_model_error_friction_noise_and_delay():
     assert g["rcm_residual_max_mm"] < 0.15
 
 
-def test_registered():
-    assert "hand-guide" in EXPERIMENTS
+@pytest.mark.parametrize(("name", "solver"), [("closed-form-compiled", None), ("qp", "proxsuite")])
+def test_every_backend_follows_the_same_reference(name, solver):
+    # the admittance is the tip task's reference: a compiled step and a QP take it as the closed form does
+    scenario = GuideScenario(duration=1.0, tissue_stiffness=300.0, tissue_damping=5.0)
+    force = Pulses(((0.1, 0.8, (4.0, -3.0, -3.0)),))
+    tips = [guide_case(b, scenario, Realism.ideal(), "observer", force, OBSERVER_GAIN,
+                       BackendChoice(b, s).build(scenario.robot())).arrays["p_tip"]
+            for b, s in (("closed-form", None), (name, solver))]
+    assert np.linalg.norm(tips[0][-1] - tips[0][0]) > 5e-3
+    assert np.abs(tips[1] - tips[0]).max() < 1e-9
+
+
+@pytest.mark.parametrize("duration", [5.0, 20.0])
+def test_hand_pushes_scale_with_the_duration(duration):
+    t = np.linspace(0.0, duration, 4001)
+    f = np.array([hand_push(5.0, duration)(x) for x in t])
+    for axis, (start, stop) in enumerate(((0.1, 0.3), (0.4, 0.6), (0.7, 0.9))):
+        inside = (t >= start * duration) & (t <= stop * duration)
+        assert np.abs(f[inside, axis]).max() == pytest.approx(5.0, rel=1e-3)
+        assert np.all(f[~inside, axis] == 0.0)
+
+
+def test_the_experiment_writes_every_case(tmp_path):
+    setup = Setup(base=base_scenario(duration=0.4), out=tmp_path, realism=Realism.ideal(), progress=False)
+    outcome = EXPERIMENTS["hand-guide"](setup)
+    assert set(outcome.runs) == set(CASES)
+    assert all((tmp_path / case / "admittance.png").is_file() for case in CASES)
+    assert "tip_vs_admittance_max_mm" in (tmp_path / "summary.md").read_text()

@@ -131,7 +131,7 @@ class TipForce:
     def __init__(self, robot: RobotModel, damping: float = ESTIMATE_DAMPING) -> None:
         self.model, self.data = robot.model, robot.model.createData()
         self.tip, self.ref = robot.frame_id(robot.tip_frame), robot.frame_id(robot.ref_frame)
-        self.damping2 = float(damping) ** 2
+        self._damping = float(damping) ** 2 * np.eye(5)
         self.trocar_reaction = np.zeros(2)
 
     def __call__(self, q: np.ndarray, tau_ext: np.ndarray, trocar: np.ndarray) -> np.ndarray:
@@ -142,9 +142,11 @@ class TipForce:
         j_tip = pin.getFrameJacobian(model, data, self.tip, pin.LOCAL_WORLD_ALIGNED)[:3]
         j_ref = pin.getFrameJacobian(model, data, self.ref, pin.LOCAL_WORLD_ALIGNED)
         placement = data.oMf[self.ref]
-        j_point = j_ref[:3] - np.cross(trocar - placement.translation, j_ref[3:].T).T  # the shaft point at the trocar
+        dx, dy, dz = (placement.translation - trocar).tolist()
+        skew = np.array([[0.0, -dz, dy], [dz, 0.0, -dx], [-dy, dx, 0.0]])  # [p_r − p_c]×
+        j_point = j_ref[:3] + skew @ j_ref[3:]  # the shaft point at the trocar
         A = np.vstack((j_tip, placement.rotation[:, :2].T @ j_point)).T  # (n, 5)
-        x = np.linalg.solve(A.T @ A + self.damping2 * np.eye(5), A.T @ tau_ext)
+        x = np.linalg.solve(A.T @ A + self._damping, A.T @ tau_ext)
         self.trocar_reaction = x[3:]
         return x[:3]
 
