@@ -153,12 +153,14 @@ class TipForce:
 
 class HandGuide(BackendWrapper):
     """``inner`` with the tip task's :class:`Admittance` reference advanced each step by the hand's force:
-    ``sensor(t)`` [N] where a sensor measures it, else the estimate from ``torques()`` (τ_ext [N m]), else none."""
+    ``sensor(t)`` [N] where a sensor measures it, else the estimate from ``torques()`` (τ_ext [N m]), else none;
+    ``delay_steps``: periods the state it is given runs ahead of the measurement (the sensor is read at that)."""
 
     def __init__(self, inner: Backend, sensor: Callable[[float], np.ndarray] | None = None,
-                 torques: Callable[[], np.ndarray] | None = None, tip: str = "tip") -> None:
+                 torques: Callable[[], np.ndarray] | None = None, tip: str = "tip", delay_steps: int = 0) -> None:
         super().__init__(inner, "guide")
-        self.sensor, self.torques, self.tip = sensor, torques, tip
+        self.sensor, self.torques, self.tip, self.delay_steps = sensor, torques, tip, delay_steps
+        self.lead = 0.0
         self.history: dict[str, list] = {"t": [], "force": [], "reference": []}
 
     def bind(self, robot, stack) -> None:
@@ -166,9 +168,15 @@ class HandGuide(BackendWrapper):
         reference = getattr(stack.task(self.tip), "reference", None)
         if not isinstance(reference, Admittance):
             raise InvalidInputError(f"hand guide: task {self.tip!r} must track an Admittance reference")
-        self.reference = reference
-        self.rcm = next(t for t in stack.tasks if isinstance(t, RCM))
+        rcm = [t for t in stack.tasks if isinstance(t, RCM)]
+        if not rcm:
+            raise InvalidInputError("hand guide: the stack needs an RCM task (the trocar the admittance is about)")
+        self.reference, self.rcm = reference, rcm[0]
         self.estimate = TipForce(robot)
+
+    def attach(self, terms) -> None:
+        super().attach(terms)
+        self.lead = self.delay_steps * terms.dt
 
     def reset(self) -> None:
         super().reset()
@@ -178,7 +186,7 @@ class HandGuide(BackendWrapper):
     def force(self, q: np.ndarray, t: float) -> np.ndarray:
         """The hand's force at the tip [N] at q [rad], t [s]."""
         if self.sensor is not None:
-            return _vector(self.sensor(t), "sensor force")
+            return _vector(self.sensor(t - self.lead), "sensor force")
         if self.torques is not None:
             return self.estimate(q, self.torques(), self.rcm.trocar_position(t))
         return np.zeros(3)
@@ -208,7 +216,7 @@ def guided(inner: Backend, source: str = "observer", sensor: Callable[[float], n
         raise InvalidInputError(f"hand guide: source must be observer, sensor or off, got {source!r}")
     if (source == "sensor") != (sensor is not None):
         raise InvalidInputError("hand guide: a sensor function is given with source 'sensor' only, and needed there")
-    guide = HandGuide(inner, sensor)
+    guide = HandGuide(inner, sensor, delay_steps=delay_steps)
     backend = ObservedBackend(guide, observer_gain, delay_steps=delay_steps)
     if source == "observer":
         guide.torques = lambda: backend.observer.r
