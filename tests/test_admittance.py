@@ -172,6 +172,10 @@ def test_each_mode_moves_the_tip_in_its_subspace(mode, key):
 def test_without_a_force_the_arm_stays():
     _, g = guided_run("3d", peak=(0.0, 0.0, 0.0))
     assert g["tip_excursion_max_mm"] < 1e-3
+    # with friction, model error, noise and delay and the estimate off, too (the estimate's noise alone, about
+    # 0.7 N RMS at K_O = 500 1/s, lets the tip wander 0.5 mm: docs/admittance.md)
+    _, g = guided_run("3d", source="off", peak=(0.0, 0.0, 0.0), ideal=False)
+    assert g["tip_excursion_max_mm"] < 0.01
 
 
 def test_with_the_estimate_off_the_push_does_not_move_the_tip_reference():
