@@ -17,9 +17,9 @@ from rcmqp.app.experiments.base import Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import (
     BodyPush,
     CaseResult,
+    Failures,
     Pulses,
     Realism,
-    case_watch,
     simulate_case,
     write_case,
     write_summary,
@@ -131,22 +131,23 @@ CASES = {**{mode: (mode, "observer") for mode in MODES}, "3d_sensor": ("3d", "se
 def run(setup: Setup) -> Outcome:
     force = hand_push(DEFAULT_FORCE if setup.push_force is None else setup.push_force, setup.base.duration)
     base = GuideScenario(**{f.name: getattr(setup.base, f.name) for f in fields(setup.base)})
-    results, table = {}, {}
+    results, table, failures = {}, {}, Failures()
     for key, (mode, source) in CASES.items():
-        scenario = replace(base, mode=mode, trocar_amplitude=0.0)
-        watch = case_watch(setup.watch, key)
-        result = guide_case(key, scenario, setup.realism, source, force, setup.observer_gain,
-                            setup.backend.build(scenario.robot()), setup.progress, watch)
-        series = result.metrics["guide"].pop("series")
-        write_case(result, setup.out / key, watch, setup.progress)
-        plot_guide(series, setup.out / key / "admittance.png", f"{key}: tip and admittance, forces")
-        results[key], table[key] = result, result.metrics["guide"]
+        with failures.case(key):
+            scenario = replace(base, mode=mode, trocar_amplitude=0.0)
+            watch = setup.watch.for_case(key) if setup.watch else None
+            result = guide_case(key, scenario, setup.realism, source, force, setup.observer_gain,
+                                setup.backend.build(scenario.robot()), setup.progress, watch)
+            series = result.metrics["guide"].pop("series")
+            write_case(result, setup.out / key, watch, setup.progress)
+            plot_guide(series, setup.out / key / "admittance.png", f"{key}: tip and admittance, forces")
+            results[key], table[key] = result, result.metrics["guide"]
     columns = ("tip_vs_admittance_max_mm", "tip_vs_admittance_rms_mm", "admittance_peak_mm", "force_error_rms_n",
                "rcm_residual_max_mm", "off_shaft_line_max_mm", "off_sphere_max_mm")
     extra = ("\n| run | " + " | ".join(columns) + " |\n|" + "---|" * (len(columns) + 1) + "\n"
              + "".join(f"| {k} | " + " | ".join(f"{m[c]:.4g}" for c in columns) + " |\n" for k, m in table.items()))
     write_summary(setup.out, results, f"hand guide ({force.pulses[0][2][0]:g} N pushes at the tip), "
-                  f"M={base.mass} kg D={base.damping} N s/m K={base.stiffness} N/m", extra)
+                  f"M={base.mass} kg D={base.damping} N s/m K={base.stiffness} N/m", extra, failures)
     report = {k: {c: round(m[c], 4) for c in columns} for k, m in table.items()}
     return Outcome({k: r.metrics for k, r in results.items()},
                    json.dumps(report, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
