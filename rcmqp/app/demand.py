@@ -120,8 +120,12 @@ def reference_demand(robot: RobotModel, q0: np.ndarray, arms, duration: float, d
             "torque_to_limit_max": round(full, 4), "rate_to_limit_max": round(rate, 4), "warning": warning}
 
 
-def spiral_demand(scenario, keeps_limits: bool, limits: JointLimits | None = None, name: str = "") -> dict:
-    """:func:`reference_demand` of a :class:`~rcmqp.app.scenarios.SpiralScenario`'s trocar and tip reference."""
+def spiral_demand(scenario, keeps_limits: bool, limits: JointLimits | None = None, name: str = "") -> dict | None:
+    """:func:`reference_demand` of a :class:`~rcmqp.app.scenarios.SpiralScenario`'s trocar and tip reference (None
+    for a reference the run itself drives, such as an admittance: it has no demand known before the run)."""
     robot = scenario.robot()
-    arms = [(robot.ref_frame, robot.tip_frame, scenario.trocar(robot), scenario.reference(robot))]
+    trocar, reference = scenario.trocar(robot), scenario.reference(robot)
+    if not (hasattr(trocar, "expression") and hasattr(reference, "expression")):
+        return None
+    arms = [(robot.ref_frame, robot.tip_frame, trocar, reference)]
     return reference_demand(robot, scenario.q0, arms, scenario.duration, scenario.dt, keeps_limits, limits, name)
