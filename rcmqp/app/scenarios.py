@@ -21,6 +21,7 @@ from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.tank import EnergyTank, TankSettings
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 
@@ -86,6 +87,8 @@ class SpiralScenario:
     """An arm from a URDF or MJCF file instead of the catalog's ``robot_name`` (q0 must then be given)."""
     timing: str = "trapezoid"
     """The reference's timing: the paper's "trapezoid" or its jerk-bounded variant "smooth"."""
+    tank: TankSettings | None = None
+    """An energy tank for the null-space compliance (None: the plain compliance; docs/energy.md)."""
 
     def __post_init__(self) -> None:
         if self.robot_name not in ARMS:
@@ -168,6 +171,8 @@ class SpiralScenario:
         gain schedule, ``backend`` is wrapped in :class:`~rcmqp.app.gains.DepthScheduledGains`."""
         robot = self.robot()
         model = controller_robot or robot
+        if self.tank is not None:
+            backend = EnergyTank(backend or ClosedForm(), self.tank)
         if self.gain_schedule is not None:
             backend = DepthScheduledGains(backend or ClosedForm(), self.gain_schedule)
         controller = Controller(model, self.stack(model), backend)

@@ -13,6 +13,7 @@ from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
 from rcmqp.runtime.metrics import run_metrics
+from rcmqp.sim.energy import EnergyAudit, energy_report
 from rcmqp.solvers.base import Backend
 
 
@@ -22,6 +23,8 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     (log arrays, metrics against ``limits``, default the robot's). Metrics count the steps on which the safety layer
     changed the command (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
     log = RunLog(scenario.steps, controller.robot.n, controller.problem_size_rcm())
+    if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
+        simulation.energy = EnergyAudit(simulation.model, simulation.data)
     safety = simulation_safety(controller)
     start = time.perf_counter()
     with watched(io, simulation, scenario, watch) as watched_io:
@@ -32,6 +35,7 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
                           limits or controller.robot.limits)
     metrics["safety_rate_limited_steps"] = safety.rate_limited_steps
     metrics["safety_clipped_steps"] = safety.clipped_steps
+    metrics["energy_j"] = energy_report(controller, simulation.energy, arrays, scenario.dt)
     return arrays, metrics
 
 

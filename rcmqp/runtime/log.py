@@ -15,6 +15,7 @@ import pinocchio as pin
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.io import atomic_path
 from rcmqp.runtime.logfile import CHUNK, LogFile, arrays_of, read_log
+from rcmqp.solvers.tank import tank_of
 from rcmqp.tasks.rcm import RCM
 from rcmqp.tasks.tip import TipTracking
 
@@ -31,7 +32,7 @@ def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
     return worst
 
 
-def _layout(problem, n: int, simulated: bool) -> list[tuple[str, tuple[int, ...]]]:
+def _layout(problem, n: int, simulated: bool, tank: bool = False) -> list[tuple[str, tuple[int, ...]]]:
     """(column name, shape) of one step's row, in the order of :meth:`RunLog._sources`."""
     levels = problem.levels
     columns = [(f"level_error:{i}", (lv.size,)) for i, lv in enumerate(levels)]
@@ -42,6 +43,8 @@ def _layout(problem, n: int, simulated: bool) -> list[tuple[str, tuple[int, ...]
         columns.append(("qacc", (n,)))
         for i, lv in enumerate(levels):
             columns += [(f"jacobian_t:{i}", (n, lv.size)), (f"bias:{i}", (lv.size,)), (f"acc_des:{i}", (lv.size,))]
+    if tank:
+        columns += [("tank_level", ()), ("tank_scale", ())]
     return [*columns, ("t", ()), ("compute_time", ()), ("status", ())]
 
 
@@ -74,7 +77,9 @@ class RunLog:
         simulation = getattr(io, "simulation", None)
         self._qacc = None if simulation is None else simulation.data.qacc
         n = len(problem.q)
-        self.layout = _layout(problem, n, self._qacc is not None)
+        tank = tank_of(controller.backend)
+        self._tank = None if tank is None else tank.state  # [level, scale], updated in place each step
+        self.layout = _layout(problem, n, self._qacc is not None, tank is not None)
         self.width = sum(int(np.prod(shape)) for _, shape in self.layout)
         self.levels = [{"tasks": list(lv.task_names), "slices": [[s.start, s.stop] for s in lv.slices],
                         "bounds": list(lv.bound_names), "bound_slices": [[s.start, s.stop] for s in lv.bound_slices]}
@@ -111,6 +116,8 @@ class RunLog:
             out.append(self._qacc)
             for lv in levels:
                 out += [lv.rows.jacobian.T, lv.rows.bias, lv.acc_des]  # Jᵀ: a compiled J is column-major
+        if self._tank is not None:
+            out += [self._tank[:1], self._tank[1:]]
         # 1-D views where they exist (a C-contiguous matrix's reshape is one), else axis=None flattens each step
         flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for x in out]
         self._axis = 0 if all(x.ndim == 1 for x in flat) else None
@@ -275,7 +282,7 @@ UNITS = {"t": "s", "compute_time": "s", "q": "rad", "dq": "rad/s", "tau": "N m",
          "tip_error": "m", "rcm_residual": "m", "trocar": "m", "p_ref": "m", "p_tip": "m", "status": "name",
          "rcm_task": "name", "tip_task": "name", "stop_reason": "text", "stop_step": "step (0-based)",
          "constraint_acc_error": "m/s^2", "task_acc_error": "m/s^2",
-         "r": "N m", "free": "N m", "constrained": "N m", "sim_distance": "m"}
+         "r": "N m", "free": "N m", "constrained": "N m", "sim_distance": "m", "tank_level": "J", "tank_scale": "1"}
 """Units of the log's arrays by name (the observer's too)."""
 
 TASK_UNITS = {"error": "task units (m: RCM, tip, frame positions; rad: joints; 1: axis alignment)",

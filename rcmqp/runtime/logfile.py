@@ -229,6 +229,9 @@ def arrays_of(rows: np.ndarray, layout: list[tuple[str, tuple[int, ...]]], meta:
            "status": np.array(meta["status_names"])[codes] if steps else np.zeros(0, dtype=str)}
     for name in ("q", "dq", "tau", "gravity"):
         out[name] = columns[name]
+    for name in ("tank_level", "tank_scale"):  # the energy tank's, in a run with one
+        if name in columns:
+            out[name] = columns[name]
     qacc = columns.get("qacc")
     for i, level in enumerate(meta["levels"]):
         parts = [("error", columns[f"level_error:{i}"]), ("error_rate", columns[f"level_error_rate:{i}"])]

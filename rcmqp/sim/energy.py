@@ -6,6 +6,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from rcmqp.solvers.shares import command_shares, projected_torque
+
 FLOWS = ("command", "gravity_compensation", "damping", "constraint", "external")
 """The works recorded: the controller's command (the motors), the arm's own gravity compensation,
 joint damping, constraint forces (Coulomb friction, joint limits) and applied forces (tissue, pushes)."""
@@ -73,3 +75,67 @@ class EnergyAudit:
         largest = max(abs(totals[name]) for name in FLOWS)
         totals["relative_residual"] = abs(totals["residual"]) / largest if largest > 0 else 0.0
         return totals
+
+
+def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.ndarray | None = None,
+                compensate: bool = True) -> dict[str, np.ndarray]:
+    """Works [J] since step 0 at each logged step's start (as :meth:`EnergyAudit.series`) of each share of
+    the command (:func:`~rcmqp.solvers.shares.command_shares`, the null-space one times the tank's ``scale``)
+    and ``other`` (what the shares miss: limits, observer), from the logged states evaluated with
+    ``controller``'s stack; not summed: ``nullspace_damping`` (the −K_n,D q̇ part of ``nullspace``) and
+    ``potential``, the compliance's ½ s (q − q_ref)ᵀ K_n,P (q − q_ref) [J]."""
+    q, dq, t, command = arrays["q"], arrays["dq"], arrays["t"], arrays["tau"]
+    finite = np.isfinite(q).all(axis=1) & np.isfinite(dq).all(axis=1) & np.isfinite(command).all(axis=1)
+    steps = int(np.argmin(finite)) if not finite.all() else len(t)  # up to the first non-finite row
+    terms, stack, posture = controller.terms, controller.stack, controller.stack.posture
+    scale = np.ones(steps) if scale is None else scale[:steps]
+    power: dict[str, np.ndarray] = {}
+    for k in range(steps):
+        terms.update(q[k], dq[k], float(t[k]))
+        problem = stack.evaluate(terms)
+        shares = command_shares(problem, compensate)
+        shares["nullspace"] = shares["nullspace"] * scale[k]
+        shares["other"] = command[k] - sum(shares.values())
+        if posture is not None:
+            shares["nullspace_damping"] = projected_torque(problem, -scale[k] * posture.kd * dq[k])
+        v = 0.5 * (dq[k] + dq[k + 1]) if k + 1 < steps else dq[k]
+        for name, share in shares.items():
+            power.setdefault(name, np.zeros(steps))[k] = v.dot(share)
+    works = {name: np.concatenate([[0.0], np.cumsum(dt * p)[:-1]]) for name, p in power.items()}
+    if posture is not None:
+        e = q[:steps] - posture.q_ref
+        works["potential"] = 0.5 * scale * np.einsum("ij,j,ij->i", e, posture.kp, e)
+    return works
+
+
+def worst_window(x: np.ndarray) -> float:
+    """The largest rise x[j] − x[i] over i ≤ j (0 for a non-increasing ``x``): over the worst window."""
+    return float(np.max(x - np.minimum.accumulate(x))) if len(x) else 0.0
+
+
+def energy_report(controller, audit: EnergyAudit | None, arrays: dict[str, np.ndarray], dt: float) -> dict:
+    """The energy section of a run's metrics [J]: the audit's totals, the command's works by share
+    (:func:`power_split`), the compliance's work, damping work, potential change and injection W_n + Δ(s V)
+    (at the end and over the worst window) and, with a tank, its level and scale."""
+    if len(arrays.get("t", ())) < 2:
+        return {}
+    scale = arrays.get("tank_scale")
+    backend = controller.backend
+    while not hasattr(backend, "null_space_compensation") and hasattr(backend, "inner"):
+        backend = backend.inner
+    works = power_split(controller, arrays, dt, scale, getattr(backend, "null_space_compensation", True))
+    steps = len(works["nullspace"])
+    potential = works.pop("potential", np.zeros(steps))
+    damping = works.pop("nullspace_damping", np.zeros(steps))
+    injected = works["nullspace"] + potential - potential[0]
+    out = {"audit": audit.summary() if audit is not None else None,
+           "command_split": {name: float(w[-1]) for name, w in works.items()},
+           "nullspace": {"work": float(works["nullspace"][-1]), "damping_work": float(damping[-1]),
+                         "potential_change": float(potential[-1] - potential[0]), "injected": float(injected[-1]),
+                         "injected_worst_window": worst_window(injected)}}
+    if scale is not None:
+        level = arrays["tank_level"][:steps]
+        out["tank"] = {"level_min": float(level.min()), "level_max": float(level.max()), "level_end": float(level[-1]),
+                       "scale_min": float(scale.min()), "scale_mean": float(scale.mean()),
+                       "storage_rise_worst_window": worst_window(injected + level - level[0])}
+    return out

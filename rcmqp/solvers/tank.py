@@ -1,0 +1,114 @@
+"""An energy tank that keeps the null-space compliance passive by scaling its gains (docs/energy.md)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.solvers.base import Backend, BackendWrapper
+from rcmqp.solvers.shares import projected_torque
+from rcmqp.tasks.nullspace import posture_torque
+
+
+@dataclass(frozen=True)
+class TankSettings:
+    """Tank levels [J]: ``minimum`` ≤ ``initial`` ≤ ``maximum``; ``fill`` the share [1] of the compliance's
+    dissipated energy it stores; ``band`` [J] above the minimum over which the gains fade out."""
+
+    minimum: float = 0.05
+    maximum: float = 1.0
+    initial: float = 0.5
+    fill: float = 1.0
+    band: float = 0.05
+
+    def __post_init__(self) -> None:
+        values = (self.minimum, self.initial, self.maximum, self.fill, self.band)
+        if not (all(math.isfinite(v) for v in values) and 0.0 <= self.minimum <= self.initial <= self.maximum
+                and 0.0 <= self.fill <= 1.0 and self.band > 0.0):
+            raise InvalidInputError("energy tank: needs 0 <= minimum <= initial <= maximum [J], fill in [0, 1] and "
+                                    f"band > 0 [J], got minimum={self.minimum}, initial={self.initial}, "
+                                    f"maximum={self.maximum}, fill={self.fill}, band={self.band}")
+
+
+class EnergyTank(BackendWrapper):
+    """Runs ``inner`` with the posture task's kp and kd scaled by s ∈ [0, 1] each step, s chosen so that the tank,
+    which pays what the compliance injects beyond its own potential s·V and stores (a share of) what it
+    dissipates, stays in [minimum, maximum]; ``state`` = [level [J], s] of the last step."""
+
+    def __init__(self, inner: Backend, settings: TankSettings | None = None) -> None:
+        super().__init__(inner, "tank")
+        self.settings = settings or TankSettings()
+        self.state = np.zeros(2)
+        self.reset_tank()
+
+    def bind(self, robot, stack) -> None:
+        super().bind(robot, stack)
+        if stack.posture is None:
+            raise InvalidInputError("energy tank: the stack has no null-space compliance (NullSpaceImpedance)")
+        self._posture = stack.posture
+
+    def reset(self) -> None:
+        super().reset()
+        self.reset_tank()
+
+    def reset_tank(self) -> None:
+        """Fill the tank to its initial level, s = 1, no history."""
+        self.state[:] = self.settings.initial, 1.0
+        self._last: tuple | None = None  # q̇, t, V_1 and the unscaled compliance torque of the last step
+
+    def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        posture = self._posture
+        kp, kd, q_ref = posture.kp, posture.kd, posture.q_ref
+        gradient = kp * (q - q_ref)  # ∂V_1/∂q [N m] of the unscaled spring V_1
+        potential = 0.5 * float((q - q_ref).dot(gradient))
+        scale = self._scale(dq, t, potential, gradient)
+        nominal = posture.params.copy()
+        kp *= scale
+        kd *= scale
+        try:
+            tau = self.inner.step(terms, stack, q, dq, t)
+        finally:
+            posture.params[...] = nominal
+        torque = projected_torque(self.inner.problem, posture_torque(q, dq, kp, kd, q_ref))
+        self._last = (dq, t, potential, torque)
+        return tau
+
+    def _scale(self, dq: np.ndarray, t: float, potential: float, gradient: np.ndarray) -> float:
+        """Book the last period's injection [J] into the tank, then choose s for the coming one."""
+        level, scale = self.state
+        s = self.settings
+        if self._last is None:
+            self.state[:] = level, 1.0
+            return 1.0
+        dq0, t0, potential0, torque = self._last
+        dt = t - t0
+        mean = 0.5 * (dq0 + dq)
+        level = self._book(level, scale * (dt * float(mean.dot(torque)) + potential - potential0))
+        rate = float(dq.dot(torque + gradient))  # the injection rate [W] at s = 1 now, with the last projector
+        margin = level - s.minimum
+        target = 1.0
+        if rate > 0.0:
+            target = min(1.0, margin / s.band, margin / (2.0 * rate * dt) if dt > 0 else 1.0)
+        if target > scale and potential > 0.0:  # a stiffer spring holds more energy: the tank pays for it
+            target = min(target, scale + 0.5 * margin / potential)
+        target = max(0.0, target)
+        level = self._book(level, (target - scale) * potential)
+        self.state[:] = level, target
+        return target
+
+    def _book(self, level: float, injected: float) -> float:
+        """The level [J] after the compliance injected ``injected`` [J] (< 0: it dissipated; a share is stored)."""
+        s = self.settings
+        return min(s.maximum, level - injected if injected > 0.0 else level - s.fill * injected)
+
+
+def tank_of(backend: Backend) -> EnergyTank | None:
+    """The energy tank among ``backend`` and the backends it wraps, or None."""
+    while backend is not None:
+        if isinstance(backend, EnergyTank):
+            return backend
+        backend = getattr(backend, "inner", None)
+    return None
