@@ -12,6 +12,9 @@ from rcmqp.solvers.base import Backend, BackendWrapper
 from rcmqp.solvers.shares import projected_torque
 from rcmqp.tasks.nullspace import posture_torque
 
+RISE_TIME = 0.1
+"""Shortest time [s] over which the gains' scale s may rise from 0 to 1 (it falls at once)."""
+
 
 @dataclass(frozen=True)
 class TankSettings:
@@ -89,11 +92,11 @@ class EnergyTank(BackendWrapper):
         level = self._book(level, scale * (dt * float(mean.dot(torque)) + potential - potential0))
         rate = float(dq.dot(torque + gradient))  # the injection rate [W] at s = 1 now, with the last projector
         margin = level - s.minimum
-        target = 1.0
-        if rate > 0.0:
-            target = min(1.0, margin / s.band, margin / (2.0 * rate * dt) if dt > 0 else 1.0)
-        if target > scale and potential > 0.0:  # a stiffer spring holds more energy: the tank pays for it
-            target = min(target, scale + 0.5 * margin / potential)
+        target = min(1.0, margin / s.band)  # the gains fade out over the band above the minimum
+        if rate > 0.0 and dt > 0:  # and the coming period spends at most half the margin
+            target = min(target, margin / (2.0 * rate * dt))
+        if target > scale:  # s rises at most at 1/RISE_TIME; a stiffer spring holds more energy: the tank pays it
+            target = min(target, scale + dt / RISE_TIME, scale + 0.5 * margin / potential if potential > 0 else 1.0)
         target = max(0.0, target)
         level = self._book(level, (target - scale) * potential)
         self.state[:] = level, target
