@@ -123,7 +123,46 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
     fig.savefig(path, dpi=110)
     plt.close(fig)
     written.append(path)
+    if "work:nullspace" in log:
+        written.append(plot_energy(log, out / "energy.png", title))
     return written
+
+
+NOT_SHARES = ("work:potential", "work:injected", "work:nullspace_damping")
+"""Energy series that are not shares of the command (they do not add up to it)."""
+
+
+def plot_energy(log: dict[str, np.ndarray], path: Path, title: str = "") -> Path:
+    """energy.png: the arm's energy balance (audit), the command's work by share, the null-space compliance's
+    work, potential and injection, and the tank's level and scale where the run has one [J]."""
+    t = log["t"][:len(log["work:nullspace"])]
+    tank = "tank_level" in log
+    fig, axs = plt.subplots(3 + tank, 1, figsize=(9, 2.6 * (3 + tank)), sharex=True)
+    panels = (("audit:", (), "arm's energy balance [J]"), ("work:", NOT_SHARES, "command's work by share [J]"),
+              ("work:nullspace", (), "null-space compliance [J]"))
+    for ax, (prefix, skip, ylabel) in zip(axs, panels, strict=False):
+        for key, y in log.items():
+            if key.startswith(prefix) and key not in skip and (prefix != "work:" or key != "work:other" or
+                                                                np.abs(y).max() > 0):
+                ax.plot(t, y[:len(t)], lw=0.9, label=key.partition(":")[2])
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=7, ncol=4)
+    for key in NOT_SHARES[:2]:
+        axs[2].plot(t, log[key][:len(t)], lw=0.9, label=key.partition(":")[2])
+    axs[2].legend(loc="upper left", fontsize=7, ncol=4)
+    if tank:
+        ax = axs[3]
+        ax.plot(t, log["tank_level"][:len(t)], lw=0.9, label="tank level [J]")
+        ax.set_ylabel("tank level [J]")
+        scale = ax.twinx()
+        scale.plot(t, log["tank_scale"][:len(t)], lw=0.9, color="C1", label="gain scale s")
+        scale.set_ylabel("gain scale s [1]")
+        scale.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+    axs[-1].set_xlabel("time [s]")
+    axs[0].set_title(f"{title} energy".strip())
+    return _save(fig, path)
 
 
 def _save(fig, path: Path) -> Path:

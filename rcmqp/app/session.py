@@ -13,7 +13,7 @@ from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
 from rcmqp.runtime.metrics import run_metrics
-from rcmqp.sim.energy import EnergyAudit, energy_report
+from rcmqp.sim.energy import EnergyAudit, energy_series, energy_summary
 from rcmqp.solvers.base import Backend
 
 
@@ -35,7 +35,9 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
                           limits or controller.robot.limits)
     metrics["safety_rate_limited_steps"] = safety.rate_limited_steps
     metrics["safety_clipped_steps"] = safety.clipped_steps
-    metrics["energy_j"] = energy_report(controller, simulation.energy, arrays, scenario.dt)
+    energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
+    arrays.update(energy)
+    metrics["energy_j"] = energy_summary(energy, arrays)
     return arrays, metrics
 
 

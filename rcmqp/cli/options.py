@@ -20,6 +20,7 @@ from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
 from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 from rcmqp.solvers.registry import CONTROLLERS, entry
+from rcmqp.solvers.tank import TankSettings
 
 MAX_SESSION = 1e6
 """Longest robot session [s] (about 11 days): its log streams to disk, its memory does not grow."""
@@ -59,6 +60,9 @@ def add_scenario_options(p: argparse.ArgumentParser, session: bool = False) -> N
                    help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
     p.add_argument("--timing", choices=["trapezoid", "smooth"], default="trapezoid",
                    help="the spiral's timing: the paper's trapezoid (default) or its jerk-bounded variant")
+    p.add_argument("--tank", type=numbers(0, 1e3), nargs="?", const=[], default=None, metavar="MIN,INITIAL,MAX",
+                   help="an energy tank keeps the null-space compliance passive; levels [J] (default "
+                        f"{TankSettings.minimum:g},{TankSettings.initial:g},{TankSettings.maximum:g}; docs/energy.md)")
     add_robot_file_options(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -112,6 +116,8 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
         tool_mass=args.tool_mass, trocar_offset=args.trocar_offset, robot_name=args.robot, timing=args.timing,
     )
+    if getattr(args, "tank", None) is not None:
+        scenario = replace(scenario, tank=tank_from(args.tank))
     robot_file = robot_file_from(args)
     if robot_file is not None:
         scenario = replace(scenario, robot_file=robot_file, q0=np.array(args.start_q))
@@ -125,6 +131,16 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     if args.gain_schedule is not None:
         scenario = replace(scenario, gain_schedule=_load("--gain-schedule", load_schedule, args.gain_schedule))
     return scenario
+
+
+def tank_from(levels: list[float]) -> TankSettings:
+    """The tank of ``--tank`` (no levels: the defaults)."""
+    if levels and len(levels) != 3:
+        raise InvalidInputError(f"--tank takes three levels MIN,INITIAL,MAX [J], got {len(levels)}")
+    try:
+        return TankSettings(*levels) if levels else TankSettings()
+    except InvalidInputError as err:
+        raise InvalidInputError(f"--tank: {err}") from None
 
 
 def _load(option: str, load, path):

@@ -287,7 +287,7 @@ UNITS = {"t": "s", "compute_time": "s", "q": "rad", "dq": "rad/s", "tau": "N m",
 
 TASK_UNITS = {"error": "task units (m: RCM, tip, frame positions; rad: joints; 1: axis alignment)",
               "error_rate": "task units/s", "acc_error": "task units/s^2", "bound": "task units",
-              "sim_lateral": "m"}
+              "sim_lateral": "m", "work": "J", "audit": "J"}
 """Units of the per-task arrays (``<kind>:<task>``)."""
 
 

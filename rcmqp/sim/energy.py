@@ -113,28 +113,48 @@ def worst_window(x: np.ndarray) -> float:
     return float(np.max(x - np.minimum.accumulate(x))) if len(x) else 0.0
 
 
-def energy_report(controller, audit: EnergyAudit | None, arrays: dict[str, np.ndarray], dt: float) -> dict:
-    """The energy section of a run's metrics [J]: the audit's totals, the command's works by share
-    (:func:`power_split`), the compliance's work, damping work, potential change and injection W_n + Δ(s V)
-    (at the end and over the worst window) and, with a tank, its level and scale."""
+def energy_series(controller, audit: EnergyAudit | None, arrays: dict[str, np.ndarray], dt: float
+                  ) -> dict[str, np.ndarray]:
+    """Per logged step [J]: ``work:<share>`` of :func:`power_split`, ``work:potential`` (the compliance's s V),
+    ``work:injected`` (its work plus the change of s V) and the audit's ``audit:<flow>``, ``audit:energy``,
+    ``audit:residual`` (:meth:`EnergyAudit.series`)."""
     if len(arrays.get("t", ())) < 2:
         return {}
-    scale = arrays.get("tank_scale")
     backend = controller.backend
     while not hasattr(backend, "null_space_compensation") and hasattr(backend, "inner"):
         backend = backend.inner
-    works = power_split(controller, arrays, dt, scale, getattr(backend, "null_space_compensation", True))
+    works = power_split(controller, arrays, dt, arrays.get("tank_scale"),
+                        getattr(backend, "null_space_compensation", True))
     steps = len(works["nullspace"])
-    potential = works.pop("potential", np.zeros(steps))
-    damping = works.pop("nullspace_damping", np.zeros(steps))
-    injected = works["nullspace"] + potential - potential[0]
-    out = {"audit": audit.summary() if audit is not None else None,
-           "command_split": {name: float(w[-1]) for name, w in works.items()},
-           "nullspace": {"work": float(works["nullspace"][-1]), "damping_work": float(damping[-1]),
-                         "potential_change": float(potential[-1] - potential[0]), "injected": float(injected[-1]),
-                         "injected_worst_window": worst_window(injected)}}
+    potential = works.setdefault("potential", np.zeros(steps))
+    works["injected"] = works["nullspace"] + potential - potential[0]
+    out = {f"work:{name}": w for name, w in works.items()}
+    if audit is not None:
+        out.update({f"audit:{name}": w[:steps] for name, w in audit.series().items()})
+    return out
+
+
+def energy_summary(series: dict[str, np.ndarray], arrays: dict[str, np.ndarray]) -> dict:
+    """The energy section of a run's metrics [J] from :func:`energy_series`: each series' last value, the
+    compliance's injection over the worst window and, with a tank, its level and scale."""
+    if not series:
+        return {}
+    last = {key: float(w[-1]) for key, w in series.items() if len(w)}
+    audit = {k[6:]: v for k, v in last.items() if k.startswith("audit:")}
+    if audit:
+        largest = max(abs(audit[name]) for name in FLOWS)
+        audit["relative_residual"] = abs(audit["residual"]) / largest if largest > 0 else 0.0
+    out = {"audit": audit,
+           "command_split": {k[5:]: v for k, v in last.items() if k.startswith("work:")
+                             and k[5:] not in ("potential", "injected", "nullspace_damping")}}
+    injected, potential = series["work:injected"], series["work:potential"]
+    out["nullspace"] = {"work": last["work:nullspace"], "damping_work": last.get("work:nullspace_damping", 0.0),
+                        "potential_change": float(potential[-1] - potential[0]), "injected": last["work:injected"],
+                        "injected_worst_window": worst_window(injected)}
+    scale = arrays.get("tank_scale")
     if scale is not None:
-        level = arrays["tank_level"][:steps]
+        steps = len(injected)
+        level, scale = arrays["tank_level"][:steps], scale[:steps]
         out["tank"] = {"level_min": float(level.min()), "level_max": float(level.max()), "level_end": float(level[-1]),
                        "scale_min": float(scale.min()), "scale_mean": float(scale.mean()),
                        "storage_rise_worst_window": worst_window(injected + level - level[0])}

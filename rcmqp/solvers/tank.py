@@ -22,8 +22,8 @@ class TankSettings:
     dissipated energy it stores; ``band`` [J] above the minimum over which the gains fade out."""
 
     minimum: float = 0.05
-    maximum: float = 1.0
-    initial: float = 0.5
+    initial: float = 1.0
+    maximum: float = 2.0
     fill: float = 1.0
     band: float = 0.05
 

@@ -1,6 +1,15 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
-from rcmqp.app.experiments import flange_push, insertion, moving_trocar, nullspace_push, platform, spiral, table
+from rcmqp.app.experiments import (
+    energy_tank,
+    flange_push,
+    insertion,
+    moving_trocar,
+    nullspace_push,
+    platform,
+    spiral,
+    table,
+)
 from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup, check_holds_gravity
 from rcmqp.app.experiments.common import (
     CASE_ALPHA,
@@ -23,6 +32,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     nullspace_push.EXPERIMENT,
     platform.EXPERIMENT,
     table.EXPERIMENT,
+    energy_tank.EXPERIMENT,
 )}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 

@@ -1,0 +1,34 @@
+"""``rcmqp run energy-tank``: case d's null-space compliance plain and with an energy tank (docs/energy.md)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup
+from rcmqp.app.experiments.common import case_scenario, case_watch, simulate_case, table_one, write_case, write_summary
+from rcmqp.solvers.tank import TankSettings
+
+DEFAULT_TANK = TankSettings(minimum=0.05, initial=0.1, maximum=1.0)
+"""The tank of the "tank" run unless ``--tank`` gives one: 0.05 J to spend, less than the plain compliance injects."""
+
+
+def run(setup: Setup) -> Outcome:
+    tank = setup.base.tank or DEFAULT_TANK
+    results = {}
+    for key, settings in (("plain", None), ("tank", tank)):
+        given = {k: v for k, v in setup.given.items() if k in ("trocar_amplitude", "trocar_frequency")}
+        scenario = replace(case_scenario("d", setup.base), tank=settings, **given)
+        watch = case_watch(setup.watch, key)
+        results[key] = simulate_case(key, scenario, setup.realism, setup.compensation, progress=setup.progress,
+                                     watch=watch)
+        write_case(results[key], setup.out / key, watch, setup.progress)
+    write_summary(setup.out, results, "case d: the null-space compliance plain and with an energy tank",
+                  "\n" + table_one(results)[0])
+    summary = {key: {k: v for k, v in r.metrics["energy_j"].items() if k in ("nullspace", "tank")}
+               for key, r in results.items()}
+    return Outcome({k: r.metrics for k, r in results.items()},
+                   json.dumps(summary, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
+
+
+EXPERIMENT = Experiment("energy-tank", "case d, plain compliance vs energy tank", run, refuses=("alpha",))

@@ -1,0 +1,92 @@
+"""The energy tank keeps the null-space compliance passive on the moving trocar (case d), where the plain
+compliance is not, on the numpy closed form, a QP and a compiled backend; it stays within its bounds and
+leaves the tracking (Table I's figures) nearly unchanged."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from functools import cache
+
+import numpy as np
+import pytest
+
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import simulate
+from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.stack import TaskStack
+from rcmqp.runtime.controller import Controller
+from rcmqp.solvers import ClosedForm
+from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
+from rcmqp.solvers.registry import make_backend
+from rcmqp.solvers.tank import EnergyTank, TankSettings
+
+CASE_D = SpiralScenario(duration=3.0, alpha=0.25, trocar_amplitude=0.04, trocar_frequency=0.2)
+TIGHT = TankSettings(minimum=0.05, initial=0.1, maximum=1.0)
+"""A tank with 0.05 J to spend: less than the plain compliance injects in case d."""
+
+BACKENDS = {
+    "closed-form": lambda robot: ClosedForm(),
+    "qp-daqp": lambda robot: make_backend("qp", "daqp", robot=robot, limits=robot.limits),
+    "closed-form-compiled": lambda robot: CompiledClosedForm(jit=False),
+}
+
+ROUND_OFF = 1e-9
+"""[J] The tank books each period's injection with the audit's quadrature (the zero-order-held torque times
+the mean of the velocities at the period's ends): tank and audit then agree to round-off over the run (measured
+2e-15 J numpy, 3e-14 J compiled); the audit itself closes with MuJoCo's energy to 0.15 % (tests/test_energy.py)."""
+
+
+@cache
+def _run(backend: str, tank: TankSettings | None) -> tuple[dict, dict]:
+    scenario = replace(CASE_D, tank=tank)
+    return simulate(scenario, BACKENDS[backend](scenario.robot()), progress=False)
+
+
+def _mean_errors(arrays: dict) -> np.ndarray:
+    tip, rcm = np.abs(arrays["tip_error"]).mean(axis=0), np.abs(arrays["rcm_residual"][:, :2]).mean(axis=0)
+    return np.concatenate([tip, rcm])
+
+
+def test_the_plain_compliance_injects_energy_in_case_d():
+    """Its work W_n plus the change of its potential V rises by more than the tight tank holds over some window:
+    the levels above load its spring through no work of its own (measured 0.33 J over 3 s)."""
+    _, metrics = _run("closed-form", None)
+    null = metrics["energy_j"]["nullspace"]
+    assert null["injected_worst_window"] > 4 * (TIGHT.initial - TIGHT.minimum), null
+    assert "tank" not in metrics["energy_j"]
+
+
+@pytest.mark.parametrize("backend", list(BACKENDS))
+def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
+    """Over every window the compliance's work plus the change of its storage (s V + tank level) is ≤ 0; from the
+    start it injects at most what the tank held above its minimum; the level stays in [minimum, maximum]."""
+    arrays, metrics = _run(backend, TIGHT)
+    energy = metrics["energy_j"]
+    tank, null = energy["tank"], energy["nullspace"]
+    assert tank["storage_rise_worst_window"] <= ROUND_OFF, tank
+    assert null["injected_worst_window"] <= TIGHT.initial - TIGHT.minimum + ROUND_OFF, null
+    level = arrays["tank_level"]
+    assert level.min() >= TIGHT.minimum and level.max() <= TIGHT.maximum
+    assert arrays["tank_scale"].min() < 0.2  # the tank acted (measured 0.04)
+    # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 3 % and 7 %)
+    plain = _mean_errors(_run("closed-form", None)[0])
+    np.testing.assert_allclose(_mean_errors(arrays), plain, rtol=0.15)
+    assert set(arrays["status"]) <= {"ok", "solved"}
+
+
+def test_a_tank_that_never_runs_low_changes_nothing():
+    """The default tank (0.95 J to spend) on case d: the gains are never scaled, the run is the plain one."""
+    arrays, metrics = _run("closed-form", TankSettings())
+    assert metrics["energy_j"]["tank"]["scale_min"] == 1.0
+    np.testing.assert_array_equal(arrays["tau"], _run("closed-form", None)[0]["tau"])
+
+
+def test_bad_tank_settings_and_a_stack_without_compliance_are_refused():
+    for bad in ({"minimum": 0.2, "initial": 0.1}, {"initial": 2.0}, {"fill": 1.5}, {"band": 0.0},
+                {"maximum": float("inf")}):
+        with pytest.raises(InvalidInputError, match="energy tank"):
+            TankSettings(**bad)
+    robot = CASE_D.robot()
+    stack = TaskStack(CASE_D.stack(robot).levels)  # the rows without the posture task
+    with pytest.raises(InvalidInputError, match="no null-space compliance"):
+        Controller(robot, stack, EnergyTank(ClosedForm()))
