@@ -68,6 +68,9 @@ def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
     level = arrays["tank_level"]
     assert level.min() >= TIGHT.minimum and level.max() <= TIGHT.maximum
     assert arrays["tank_scale"].min() < 0.2  # the tank acted (measured 0.04)
+    # the logged scale is the one the backend applied: the shares explain the command but for the safety layer's
+    # three rate-limited steps (measured 1.2e-3 J, as without the tank; 2e-2 J if the gains were left unscaled)
+    assert np.abs(arrays["work:other"]).max() < 3e-3
     # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 3 % and 7 %)
     plain = _mean_errors(_run("closed-form", None)[0])
     np.testing.assert_allclose(_mean_errors(arrays), plain, rtol=0.15)
@@ -82,7 +85,7 @@ def test_a_tank_that_never_runs_low_changes_nothing():
 
 
 def test_bad_tank_settings_and_a_stack_without_compliance_are_refused():
-    for bad in ({"minimum": 0.2, "initial": 0.1}, {"initial": 2.0}, {"fill": 1.5}, {"band": 0.0},
+    for bad in ({"minimum": 0.2, "initial": 0.1}, {"initial": 3.0}, {"fill": 1.5}, {"band": 0.0},
                 {"maximum": float("inf")}):
         with pytest.raises(InvalidInputError, match="energy tank"):
             TankSettings(**bad)
