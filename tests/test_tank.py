@@ -12,6 +12,8 @@ import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
+from rcmqp.cli.main import build_parser
+from rcmqp.cli.options import scenario_from
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.runtime.controller import Controller
@@ -49,7 +51,7 @@ def _mean_errors(arrays: dict) -> np.ndarray:
 
 def test_the_plain_compliance_injects_energy_in_case_d():
     """Its work W_n plus the change of its potential V rises by more than the tight tank holds over some window:
-    the levels above load its spring through no work of its own (measured 0.33 J over 3 s)."""
+    the levels above load its spring through no work of its own (measured 0.48 J over 3 s)."""
     _, metrics = _run("closed-form", None)
     null = metrics["energy_j"]["nullspace"]
     assert null["injected_worst_window"] > 4 * (TIGHT.initial - TIGHT.minimum), null
@@ -93,3 +95,14 @@ def test_bad_tank_settings_and_a_stack_without_compliance_are_refused():
     stack = TaskStack(CASE_D.stack(robot).levels)  # the rows without the posture task
     with pytest.raises(InvalidInputError, match="no null-space compliance"):
         Controller(robot, stack, EnergyTank(ClosedForm()))
+
+
+def test_the_command_line_turns_the_tank_on(tmp_path):
+    parser = build_parser()
+    base = ["run", "spiral", "--out", str(tmp_path / "out")]
+    assert scenario_from(parser.parse_args(base)).tank is None
+    assert scenario_from(parser.parse_args([*base, "--tank"])).tank == TankSettings()
+    assert scenario_from(parser.parse_args([*base, "--tank", "0.1,0.5,2"])).tank == TankSettings(0.1, 0.5, 2.0)
+    for bad in ("0.1,0.5", "0.5,0.1,2"):
+        with pytest.raises(InvalidInputError, match="--tank"):
+            scenario_from(parser.parse_args([*base, "--tank", bad]))
