@@ -12,7 +12,8 @@ import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
-from rcmqp.cli.main import build_parser
+from rcmqp.cli.config import write_config
+from rcmqp.cli.main import _commands, _with_config, build_parser
 from rcmqp.cli.options import scenario_from
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
@@ -106,3 +107,8 @@ def test_the_command_line_turns_the_tank_on(tmp_path):
     for bad in ("0.1,0.5", "0.5,0.1,2"):
         with pytest.raises(InvalidInputError, match="--tank"):
             scenario_from(parser.parse_args([*base, "--tank", bad]))
+    for given in (["--tank"], ["--tank", "0.1,0.5,2"]):  # a run's settings file gives the same tank again
+        args = parser.parse_args([*base, *given])
+        write_config(tmp_path / "config.toml", _commands(parser)["run"], args)
+        again = parser.parse_args(_with_config(parser, ["run", "--config", str(tmp_path / "config.toml"), *base[1:]]))
+        assert scenario_from(again).tank == scenario_from(args).tank

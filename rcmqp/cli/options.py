@@ -60,7 +60,7 @@ def add_scenario_options(p: argparse.ArgumentParser, session: bool = False) -> N
                    help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
     p.add_argument("--timing", choices=["trapezoid", "smooth"], default="trapezoid",
                    help="the spiral's timing: the paper's trapezoid (default) or its jerk-bounded variant")
-    p.add_argument("--tank", type=numbers(0, 1e3), nargs="?", const=[], default=None, metavar="MIN,INITIAL,MAX",
+    p.add_argument("--tank", type=_tank_levels, nargs="?", const=[], default=None, metavar="MIN,INITIAL,MAX",
                    help="an energy tank keeps the null-space compliance passive; levels [J] (default "
                         f"{TankSettings.minimum:g},{TankSettings.initial:g},{TankSettings.maximum:g}; docs/energy.md)")
     add_robot_file_options(p)
@@ -131,6 +131,11 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     if args.gain_schedule is not None:
         scenario = replace(scenario, gain_schedule=_load("--gain-schedule", load_schedule, args.gain_schedule))
     return scenario
+
+
+def _tank_levels(text: str) -> list[float]:
+    """Levels [J] of ``--tank``; empty (as a settings file writes the bare option): the defaults."""
+    return [] if not text.strip() else numbers(0, 1e3)(text)
 
 
 def tank_from(levels: list[float]) -> TankSettings:
