@@ -4,12 +4,14 @@ leaves the tracking (Table I's figures) nearly unchanged."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from functools import cache
 
 import numpy as np
 import pytest
 
+from rcmqp.app.plots import plot_energy
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
 from rcmqp.cli.config import write_config
@@ -18,6 +20,7 @@ from rcmqp.cli.options import scenario_from
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.log import RunLog
 from rcmqp.solvers import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.solvers.registry import make_backend
@@ -112,3 +115,13 @@ def test_the_command_line_turns_the_tank_on(tmp_path):
         write_config(tmp_path / "config.toml", _commands(parser)["run"], args)
         again = parser.parse_args(_with_config(parser, ["run", "--config", str(tmp_path / "config.toml"), *base[1:]]))
         assert scenario_from(again).tank == scenario_from(args).tank
+
+
+def test_the_tank_is_logged_with_units_and_plotted(tmp_path):
+    arrays, _ = _run("closed-form", TIGHT)
+    RunLog.save_arrays(arrays, tmp_path / "log.npz")
+    saved = np.load(tmp_path / "log.npz")
+    units = json.loads(str(saved["units"]))
+    assert units["tank_level"] == "J" and units["tank_scale"] == "1" and units["work:nullspace"] == "J"
+    np.testing.assert_array_equal(saved["tank_level"], arrays["tank_level"])
+    assert plot_energy(arrays, tmp_path / "energy.png").stat().st_size > 10_000

@@ -1,5 +1,5 @@
-"""The energy balance of the simulated arm: the work [J] each generalized force does on it, step by
-step, against MuJoCo's own mechanical energy (kinetic + gravitational potential)."""
+"""The energy balance of the simulated arm: the work [J] each generalized force does on it, step by step,
+against MuJoCo's own mechanical energy; after a run, the works of the command's shares (docs/energy.md)."""
 
 from __future__ import annotations
 
@@ -64,26 +64,12 @@ class EnergyAudit:
         out["residual"] = out["energy"] - works.sum(axis=1)
         return out
 
-    def summary(self) -> dict[str, float]:
-        """Totals over the run [J]: the change of energy, each work, the residual and the residual
-        relative to the largest work (dimensionless)."""
-        s = self.series()
-        if s["energy"].size == 0:
-            return {}
-        totals = {name: float(s[name][-1]) for name in ("energy", *FLOWS)}
-        totals["residual"] = float(s["residual"][-1])
-        largest = max(abs(totals[name]) for name in FLOWS)
-        totals["relative_residual"] = abs(totals["residual"]) / largest if largest > 0 else 0.0
-        return totals
-
 
 def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.ndarray | None = None,
                 compensate: bool = True) -> dict[str, np.ndarray]:
-    """Works [J] since step 0 at each logged step's start (as :meth:`EnergyAudit.series`) of each share of
-    the command (:func:`~rcmqp.solvers.shares.command_shares`, the null-space one times the tank's ``scale``)
-    and ``other`` (what the shares miss: limits, observer), from the logged states evaluated with
-    ``controller``'s stack; not summed: ``nullspace_damping`` (the −K_n,D q̇ part of ``nullspace``) and
-    ``potential``, the compliance's ½ s (q − q_ref)ᵀ K_n,P (q − q_ref) [J]."""
+    """Works [J] up to each logged step of every :func:`~rcmqp.solvers.shares.command_shares` share (``controller``'s
+    stack at the logged states, the null-space one times the tank's ``scale``), ``other`` (what they miss), and,
+    not part of the sum, ``nullspace_damping`` and ``potential`` (the compliance's s V) [J]; docs/energy.md."""
     q, dq, t, command = arrays["q"], arrays["dq"], arrays["t"], arrays["tau"]
     finite = np.isfinite(q).all(axis=1) & np.isfinite(dq).all(axis=1) & np.isfinite(command).all(axis=1)
     steps = int(np.argmin(finite)) if not finite.all() else len(t)  # up to the first non-finite row
@@ -126,6 +112,8 @@ def energy_series(controller, audit: EnergyAudit | None, arrays: dict[str, np.nd
     works = power_split(controller, arrays, dt, arrays.get("tank_scale"),
                         getattr(backend, "null_space_compensation", True))
     steps = len(works["nullspace"])
+    if steps < 2:
+        return {}
     potential = works.setdefault("potential", np.zeros(steps))
     works["injected"] = works["nullspace"] + potential - potential[0]
     out = {f"work:{name}": w for name, w in works.items()}
