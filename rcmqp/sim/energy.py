@@ -75,7 +75,7 @@ def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.
     steps = int(np.argmin(finite)) if not finite.all() else len(t)  # up to the first non-finite row
     terms, stack, posture = controller.terms, controller.stack, controller.stack.posture
     scale = np.ones(steps) if scale is None else scale[:steps]
-    power: dict[str, np.ndarray] = {}
+    torques = None  # (steps, n, shares): each step's share torques
     for k in range(steps):
         terms.update(q[k], dq[k], float(t[k]))
         problem = stack.evaluate(terms)
@@ -84,10 +84,14 @@ def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.
         shares["other"] = command[k] - sum(shares.values())
         if posture is not None:
             shares["nullspace_damping"] = projected_torque(problem, -scale[k] * posture.kd * dq[k])
-        v = 0.5 * (dq[k] + dq[k + 1]) if k + 1 < steps else dq[k]
-        for name, share in shares.items():
-            power.setdefault(name, np.zeros(steps))[k] = v.dot(share)
-    works = {name: np.concatenate([[0.0], np.cumsum(dt * p)[:-1]]) for name, p in power.items()}
+        if torques is None:
+            names, torques = list(shares), np.zeros((steps, len(q[k]), len(shares)))
+        torques[k] = np.column_stack(list(shares.values()))
+    if torques is None:
+        return {"nullspace": np.zeros(0)}
+    mean = 0.5 * (dq[:steps] + np.vstack([dq[1:steps], dq[steps - 1:steps]]))  # the last step: its start velocity
+    work = np.vstack([np.zeros(len(names)), np.cumsum(dt * np.einsum("kn,kns->ks", mean, torques), axis=0)[:-1]])
+    works = dict(zip(names, work.T, strict=True))
     if posture is not None:
         e = q[:steps] - posture.q_ref
         works["potential"] = 0.5 * scale * np.einsum("ij,j,ij->i", e, posture.kp, e)

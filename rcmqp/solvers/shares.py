@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from rcmqp.formulation.levels import prioritized_acceleration
@@ -9,15 +11,17 @@ from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 
 
-def _sources(problem: Problem) -> list:
-    """(level, A_i, b_i) of the levels with rows, in priority order."""
-    return [(lv, lv.rows.jacobian, lv.rows.bias) for lv in problem.levels if lv.size]
+class _Targets(NamedTuple):
+    """A level's projection (X_i, Λ_i) with a matrix of targets r_i, one column per source."""
+
+    projected: np.ndarray
+    inertia: np.ndarray
+    acc_des: np.ndarray
 
 
 def projected_torque(problem: Problem, torque: np.ndarray) -> np.ndarray:
-    """``torque`` [N m] as the stack lets it act on the free motion: M q̈ with q̈ = M⁻¹ torque carried through
-    every level with a zero target (for the posture torque τ_0: N_kᵀ τ_0)."""
-    free = [(lv, jacobian, lv.acc_des) for lv, jacobian, _ in _sources(problem)]
+    """``torque`` [N m] as the stack lets it act: carried through every level with a zero target (τ_0 → N_kᵀ τ_0)."""
+    free = [(lv, lv.rows.jacobian, lv.acc_des) for lv in problem.levels if lv.size]  # b = acc_des: r = 0
     return problem.M @ prioritized_acceleration(NUMPY, free, problem.Minv @ torque)
 
 
@@ -26,18 +30,20 @@ def command_shares(problem: Problem, compensate: bool = True) -> dict[str, np.nd
     ``<level>:feedback`` (target Λ⁻¹ pd_force) and ``<level>:feedforward`` (acc_ff − bias: the references', the
     trocar's and the velocity terms), each carried through the levels below; ``nullspace`` the projected τ_0;
     ``dynamics`` h − g and, without compensation, the projected −h."""
-    sources = _sources(problem)
-    shares = {"nullspace": projected_torque(problem, problem.tau0)}
-    dynamics = problem.h - problem.g
+    levels = [lv for lv in problem.levels if lv.size]
+    names = ["nullspace", "dynamics"] + [f"{lv.name}:{part}" for lv in levels for part in ("feedback", "feedforward")]
+    start = np.zeros((problem.n, len(names)))
+    start[:, 0] = problem.Minv @ problem.tau0
     if not compensate:
-        dynamics = dynamics - projected_torque(problem, problem.h)
-    shares["dynamics"] = dynamics
-    start = np.zeros(problem.n)
-    for i, (level, _, bias) in enumerate(sources):
-        feedback = level.acc_des - level.rows.acc_ff  # Λ⁻¹ pd_force
-        for part, target in (("feedback", feedback), ("feedforward", level.acc_des - feedback - bias)):
-            # every other level with a zero target (b = acc_des), this one with b = acc_des − target
-            only = [(lv, jacobian, lv.acc_des - target if j == i else lv.acc_des)
-                    for j, (lv, jacobian, _) in enumerate(sources)]
-            shares[f"{level.name}:{part}"] = problem.M @ prioritized_acceleration(NUMPY, only, start)
-    return shares
+        start[:, 1] = -(problem.Minv @ problem.h)
+    targets = []
+    for i, lv in enumerate(levels):
+        r = np.zeros((lv.size, len(names)))
+        r[:, 2 + 2 * i] = lv.acc_des - lv.rows.acc_ff
+        r[:, 3 + 2 * i] = lv.rows.acc_ff - lv.rows.bias
+        targets.append(r)
+    sources = [(_Targets(lv.projected, lv.inertia, r), lv.rows.jacobian, 0.0) for lv, r in zip(levels, targets,
+                                                                                                strict=True)]
+    torques = problem.M @ prioritized_acceleration(NUMPY, sources, start)
+    torques[:, 1] += problem.h - problem.g
+    return dict(zip(names, torques.T, strict=True))
