@@ -52,6 +52,7 @@ class EnergyTank(BackendWrapper):
         if stack.posture is None:
             raise InvalidInputError("energy tank: the stack has no null-space compliance (NullSpaceImpedance)")
         self._posture = stack.posture
+        self._nominal = stack.posture.params.copy()  # the gains as given, restored after each step
 
     def reset(self) -> None:
         super().reset()
@@ -68,7 +69,8 @@ class EnergyTank(BackendWrapper):
         gradient = kp * (q - q_ref)  # ∂V_1/∂q [N m] of the unscaled spring V_1
         potential = 0.5 * float((q - q_ref).dot(gradient))
         scale = self._scale(dq, t, potential, gradient)
-        nominal = posture.params.copy()
+        nominal = self._nominal
+        nominal[...] = posture.params
         kp *= scale
         kd *= scale
         try:
