@@ -64,15 +64,17 @@ def test_the_plain_compliance_injects_energy_in_case_d():
 
 @pytest.mark.parametrize("backend", list(BACKENDS))
 def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
-    """Over every window the compliance's work plus the change of its storage (s V + tank level) is ≤ 0; from the
-    start it injects at most what the tank held above its minimum; the level stays in [minimum, maximum]."""
+    """Over every window the compliance's work plus the change of its storage (s V + tank level) is ≤ 0; it injects
+    at most what the tank held above its minimum (from the start, or at a window's start); the level stays in
+    [minimum, maximum]."""
     arrays, metrics = _run(backend, TIGHT)
     energy = metrics["energy_j"]
     tank, null = energy["tank"], energy["nullspace"]
     assert tank["storage_rise_worst_window"] <= ROUND_OFF, tank
-    assert null["injected_worst_window"] <= TIGHT.initial - TIGHT.minimum + ROUND_OFF, null
     level = arrays["tank_level"]
     assert level.min() >= TIGHT.minimum and level.max() <= TIGHT.maximum
+    assert arrays["work:injected"].max() <= TIGHT.initial - TIGHT.minimum + ROUND_OFF  # from the start
+    assert null["injected_worst_window"] <= level.max() - TIGHT.minimum + ROUND_OFF, null  # measured 0.048 J
     assert arrays["tank_scale"].min() < 0.2  # the tank acted (measured 0.04)
     # the logged scale is the one the backend applied: the shares explain the command but for the safety layer's
     # three rate-limited steps (measured 1.2e-3 J, as without the tank; 2e-2 J if the gains were left unscaled)
