@@ -46,6 +46,7 @@ nav:
   - The math: math.md
   - Observer and state estimate: observer.md
   - Admittance, guiding by hand: admittance.md
+  - Energy and the energy tank: energy.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Tasks and stack: reference/tasks.md

@@ -1,10 +1,12 @@
-"""The energy balance of the simulated arm: the work [J] each generalized force does on it, step by
-step, against MuJoCo's own mechanical energy (kinetic + gravitational potential)."""
+"""The energy balance of the simulated arm: the work [J] each generalized force does on it, step by step,
+against MuJoCo's own mechanical energy; after a run, the works of the command's shares (docs/energy.md)."""
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
+
+from rcmqp.solvers.shares import command_shares, projected_torque
 
 FLOWS = ("command", "gravity_compensation", "damping", "constraint", "external")
 """The works recorded: the controller's command (the motors), the arm's own gravity compensation,
@@ -62,14 +64,90 @@ class EnergyAudit:
         out["residual"] = out["energy"] - works.sum(axis=1)
         return out
 
-    def summary(self) -> dict[str, float]:
-        """Totals over the run [J]: the change of energy, each work, the residual and the residual
-        relative to the largest work (dimensionless)."""
-        s = self.series()
-        if s["energy"].size == 0:
-            return {}
-        totals = {name: float(s[name][-1]) for name in ("energy", *FLOWS)}
-        totals["residual"] = float(s["residual"][-1])
-        largest = max(abs(totals[name]) for name in FLOWS)
-        totals["relative_residual"] = abs(totals["residual"]) / largest if largest > 0 else 0.0
-        return totals
+
+def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.ndarray | None = None,
+                compensate: bool = True) -> dict[str, np.ndarray]:
+    """Works [J] up to each logged step of every :func:`~rcmqp.solvers.shares.command_shares` share (``controller``'s
+    stack at the logged states, the null-space one times the tank's ``scale``), ``other`` (what they miss), and,
+    not part of the sum, ``nullspace_damping`` and ``potential`` (the compliance's s V) [J]; docs/energy.md."""
+    q, dq, t, command = arrays["q"], arrays["dq"], arrays["t"], arrays["tau"]
+    finite = np.isfinite(q).all(axis=1) & np.isfinite(dq).all(axis=1) & np.isfinite(command).all(axis=1)
+    steps = int(np.argmin(finite)) if not finite.all() else len(t)  # up to the first non-finite row
+    terms, stack, posture = controller.terms, controller.stack, controller.stack.posture
+    scale = np.ones(steps) if scale is None else scale[:steps]
+    torques = None  # (steps, n, shares): each step's share torques
+    for k in range(steps):
+        terms.update(q[k], dq[k], float(t[k]))
+        problem = stack.evaluate(terms)
+        shares = command_shares(problem, compensate)
+        shares["nullspace"] = shares["nullspace"] * scale[k]
+        shares["other"] = command[k] - sum(shares.values())
+        if posture is not None:
+            shares["nullspace_damping"] = projected_torque(problem, -scale[k] * posture.kd * dq[k])
+        if torques is None:
+            names, torques = list(shares), np.zeros((steps, len(q[k]), len(shares)))
+        torques[k] = np.column_stack(list(shares.values()))
+    if torques is None:
+        return {"nullspace": np.zeros(0)}
+    mean = 0.5 * (dq[:steps] + np.vstack([dq[1:steps], dq[steps - 1:steps]]))  # the last step: its start velocity
+    work = np.vstack([np.zeros(len(names)), np.cumsum(dt * np.einsum("kn,kns->ks", mean, torques), axis=0)[:-1]])
+    works = dict(zip(names, work.T, strict=True))
+    if posture is not None:
+        e = q[:steps] - posture.q_ref
+        works["potential"] = 0.5 * scale * np.einsum("ij,j,ij->i", e, posture.kp, e)
+    return works
+
+
+def worst_window(x: np.ndarray) -> float:
+    """The largest rise x[j] − x[i] over i ≤ j (0 for a non-increasing ``x``): over the worst window."""
+    return float(np.max(x - np.minimum.accumulate(x))) if len(x) else 0.0
+
+
+def energy_series(controller, audit: EnergyAudit | None, arrays: dict[str, np.ndarray], dt: float
+                  ) -> dict[str, np.ndarray]:
+    """Per logged step [J]: ``work:<share>`` of :func:`power_split`, ``work:potential`` (the compliance's s V),
+    ``work:injected`` (its work plus the change of s V) and the audit's ``audit:<flow>``, ``audit:energy``,
+    ``audit:residual`` (:meth:`EnergyAudit.series`)."""
+    if len(arrays.get("t", ())) < 2:
+        return {}
+    backend = controller.backend
+    while not hasattr(backend, "null_space_compensation") and hasattr(backend, "inner"):
+        backend = backend.inner
+    works = power_split(controller, arrays, dt, arrays.get("tank_scale"),
+                        getattr(backend, "null_space_compensation", True))
+    steps = len(works["nullspace"])
+    if steps < 2:
+        return {}
+    potential = works.setdefault("potential", np.zeros(steps))
+    works["injected"] = works["nullspace"] + potential - potential[0]
+    out = {f"work:{name}": w for name, w in works.items()}
+    if audit is not None:
+        out.update({f"audit:{name}": w[:steps] for name, w in audit.series().items()})
+    return out
+
+
+def energy_summary(series: dict[str, np.ndarray], arrays: dict[str, np.ndarray]) -> dict:
+    """The energy section of a run's metrics [J] from :func:`energy_series`: each series' last value, the
+    compliance's injection over the worst window and, with a tank, its level and scale."""
+    if not series:
+        return {}
+    last = {key: float(w[-1]) for key, w in series.items() if len(w)}
+    audit = {k[6:]: v for k, v in last.items() if k.startswith("audit:")}
+    if audit:
+        largest = max(abs(audit[name]) for name in FLOWS)
+        audit["relative_residual"] = abs(audit["residual"]) / largest if largest > 0 else 0.0
+    out = {"audit": audit,
+           "command_split": {k[5:]: v for k, v in last.items() if k.startswith("work:")
+                             and k[5:] not in ("potential", "injected", "nullspace_damping")}}
+    injected, potential = series["work:injected"], series["work:potential"]
+    out["nullspace"] = {"work": last["work:nullspace"], "damping_work": last.get("work:nullspace_damping", 0.0),
+                        "potential_change": float(potential[-1] - potential[0]), "injected": last["work:injected"],
+                        "injected_worst_window": worst_window(injected)}
+    scale = arrays.get("tank_scale")
+    if scale is not None:
+        steps = len(injected)
+        level, scale = arrays["tank_level"][:steps], scale[:steps]
+        out["tank"] = {"level_min": float(level.min()), "level_max": float(level.max()), "level_end": float(level[-1]),
+                       "scale_min": float(scale.min()), "scale_mean": float(scale.mean()),
+                       "storage_rise_worst_window": worst_window(injected + level - level[0])}
+    return out

@@ -1,6 +1,7 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
 from rcmqp.app.experiments import (
+    energy_tank,
     flange_push,
     hand_guide,
     insertion,
@@ -33,6 +34,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     hand_guide.EXPERIMENT,
     platform.EXPERIMENT,
     table.EXPERIMENT,
+    energy_tank.EXPERIMENT,
 )}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
