@@ -6,7 +6,7 @@ import json
 from dataclasses import replace
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
-from rcmqp.app.experiments.common import case_scenario, case_watch, simulate_case, table_one, write_case, write_summary
+from rcmqp.app.experiments.common import case_scenario, run_cases, table_one, write_summary
 from rcmqp.solvers.tank import TankSettings
 
 DEFAULT_TANK = TankSettings(minimum=0.05, initial=0.1, maximum=1.0)
@@ -15,16 +15,12 @@ DEFAULT_TANK = TankSettings(minimum=0.05, initial=0.1, maximum=1.0)
 
 def run(setup: Setup) -> Outcome:
     tank = setup.base.tank or DEFAULT_TANK
-    results = {}
-    for key, settings in (("plain", None), ("tank", tank)):
-        given = {k: v for k, v in setup.given.items() if k in ("trocar_amplitude", "trocar_frequency")}
-        scenario = replace(case_scenario("d", setup.base), tank=settings, **given)
-        watch = case_watch(setup.watch, key)
-        results[key] = simulate_case(key, scenario, setup.realism, setup.compensation, progress=setup.progress,
-                                     watch=watch)
-        write_case(results[key], setup.out / key, watch, setup.progress)
+    given = {k: v for k, v in setup.given.items() if k in ("trocar_amplitude", "trocar_frequency")}
+    results, failures = run_cases(setup, [
+        (key, key, replace(case_scenario("d", setup.base), tank=settings, **given),
+         {"observer_gain": setup.compensation}) for key, settings in (("plain", None), ("tank", tank))])
     write_summary(setup.out, results, "case d: the null-space compliance plain and with an energy tank",
-                  "\n" + table_one(results)[0])
+                  "\n" + table_one(results)[0], failures)
     summary = {key: {k: v for k, v in r.metrics["energy_j"].items() if k in ("nullspace", "tank")}
                for key, r in results.items()}
     return Outcome({k: r.metrics for k, r in results.items()},
