@@ -140,3 +140,45 @@ def test_timed_pushes_keep_their_place_in_a_run_of_any_duration(duration):
     assert np.all(push_pull[t < 0.15 * duration] == 0.0) and np.all(push_pull[t > 0.85 * duration] == 0.0)
     crossings = np.count_nonzero(np.diff(np.sign(push_pull[(t > 0.15 * duration) & (t < 0.85 * duration), 0])))
     assert crossings == 6  # 3.5 cycles (7 half-cycles of push or pull), as in the paper's 20 s
+
+
+def test_a_failing_case_keeps_the_others_and_the_summary_names_it(tmp_path, monkeypatch, capsys):
+    """flange-push whose second case raises: the first case's outputs and the summary (naming the failure and
+    the first case's warning) are written, then the command fails naming the case."""
+    from rcmqp.app.experiments import common
+
+    def simulate_or_fail(name, *args, **kwargs):
+        if name == "with_observer":
+            raise RuntimeError("observer exploded")
+        return simulate_case(name, *args, **kwargs)
+
+    monkeypatch.setattr(common, "simulate_case", simulate_or_fail)
+    out = tmp_path / "push"
+    assert main(["run", "flange-push", "--duration", "0.3", "--ideal", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "case(s) failed: with_observer: RuntimeError: observer exploded" in err and str(out) in err
+    for name in ("log.npz", "metrics.json", "table.md", "overview.png"):
+        assert (out / "without_observer" / name).stat().st_size > 0
+    assert not (out / "with_observer").exists()
+    summary = (out / "summary.md").read_text()
+    assert "- with_observer: failed, RuntimeError: observer exploded" in summary
+    assert "| without_observer |" in summary and "- without_observer: warning: at the start pose" in summary
+    data = json.loads((out / "summary.json").read_text())
+    assert set(data) == {"without_observer", "failed_cases"} and "exploded" in data["failed_cases"]["with_observer"]
+    assert (out / "comparison.png").stat().st_size > 0
+
+
+def test_a_stopped_case_keeps_its_outputs_and_the_summary_names_the_stop(tmp_path, capsys):
+    """Case c in 1 s is warned of, then stopped by the RCM monitor: exit 3, its log up to the stop and plots kept."""
+    out = tmp_path / "insertion"
+    assert main(["run", "insertion", "--alpha", "0.25", "--duration", "1", "--ideal", "--out", str(out),
+                 "--no-progress"]) == 3
+    err = capsys.readouterr().err
+    metrics = json.loads((out / "c_alpha0.25" / "metrics.json").read_text())
+    assert metrics["stop_reason"].startswith("RCM residual") and 0 < metrics["stop_step"] < 999
+    assert f"safety stop in c at step {metrics['stop_step']}" in err and "rcmqp: warning (c)" in err
+    assert len(np.load(out / "c_alpha0.25" / "log.npz")["t"]) == metrics["stop_step"] + 1
+    assert (out / "c_alpha0.25" / "overview.png").stat().st_size > 0
+    summary = (out / "summary.md").read_text()
+    assert f"- c: safety stop at step {metrics['stop_step']}: RCM residual" in summary and "- c: warning:" in summary
+    assert "c — safety stop at step" in summary and "no (stopped)" in summary  # Table I marks the stopped run

@@ -21,6 +21,7 @@ from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.tank import EnergyTank, TankSettings
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
 
@@ -86,6 +87,8 @@ class SpiralScenario:
     """An arm from a URDF or MJCF file instead of the catalog's ``robot_name`` (q0 must then be given)."""
     timing: str = "trapezoid"
     """The reference's timing: the paper's "trapezoid" or its jerk-bounded variant "smooth"."""
+    tank: TankSettings | None = None
+    """An energy tank for the null-space compliance (None: the plain compliance; docs/energy.md)."""
 
     def __post_init__(self) -> None:
         if self.robot_name not in ARMS:
@@ -113,6 +116,12 @@ class SpiralScenario:
         if self.robot_file is not None:
             return self.robot_file.load(self.tool_mass)
         return load_arm(self.robot_name, default_tool(self.robot_name, self.tool_mass))
+
+    def arm(self) -> dict:
+        """JSON-ready: the catalog arm's name or the model file (:meth:`RobotFile.describe`), start pose [rad]
+        and tool mass [kg]."""
+        robot = self.robot_file.describe() if self.robot_file is not None else self.robot_name
+        return {"robot": robot, "start_q": [float(v) for v in self.q0], "tool_mass_kg": self.tool_mass}
 
     def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
         """Tool reference and tip positions [m] at q0."""
@@ -168,6 +177,8 @@ class SpiralScenario:
         gain schedule, ``backend`` is wrapped in :class:`~rcmqp.app.gains.DepthScheduledGains`."""
         robot = self.robot()
         model = controller_robot or robot
+        if self.tank is not None:
+            backend = EnergyTank(backend or ClosedForm(), self.tank)
         if self.gain_schedule is not None:
             backend = DepthScheduledGains(backend or ClosedForm(), self.gain_schedule)
         controller = Controller(model, self.stack(model), backend)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from rcmqp.app.demand import spiral_demand
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch, record, watched
@@ -13,6 +14,7 @@ from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
 from rcmqp.runtime.metrics import run_metrics
+from rcmqp.sim.energy import EnergyAudit, energy_series, energy_summary
 from rcmqp.solvers.base import Backend
 
 
@@ -22,6 +24,8 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     (log arrays, metrics against ``limits``, default the robot's). Metrics count the steps on which the safety layer
     changed the command (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
     log = RunLog()
+    if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
+        simulation.energy = EnergyAudit(simulation.model, simulation.data)
     safety = simulation_safety(controller)
     start = time.perf_counter()
     with watched(io, simulation, scenario, watch) as watched_io:
@@ -32,6 +36,9 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
                           limits or controller.robot.limits)
     metrics["safety_rate_limited_steps"] = safety.rate_limited_steps
     metrics["safety_clipped_steps"] = safety.clipped_steps
+    energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
+    arrays.update(energy)
+    metrics["energy_j"] = energy_summary(energy, arrays)
     return arrays, metrics
 
 
@@ -73,9 +80,11 @@ def run_and_write(
     name: str = "spiral", controller_robot=None, limits: JointLimits | None = None, watch: Watch | None = None,
 ) -> dict:
     """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
-    ``watch`` asks for)."""
+    ``watch`` asks for); first the reference's demand is checked against the limits (:mod:`rcmqp.app.demand`)."""
     out = Path(out)
+    demand = spiral_demand(scenario, backend is not None and backend.capabilities.limits, limits, name)
     arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
+    metrics["reference_demand"] = demand
     RunLog.save_arrays(arrays, out / "log.npz", scenario.robot().joint_names)
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))

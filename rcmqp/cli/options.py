@@ -14,12 +14,14 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
 from rcmqp.cli.types import MAX_DURATION, existing_file, new_file, number, numbers, text
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.extras import require
 from rcmqp.model.catalog import ARMS
 from rcmqp.model.robot import RobotFile
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
 from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 from rcmqp.solvers.registry import CONTROLLERS, entry
+from rcmqp.solvers.tank import TankSettings
 
 MAX_SESSION = 1e6
 """Longest robot session [s] (about 11 days): its log streams to disk, its memory does not grow."""
@@ -47,7 +49,6 @@ def add_scenario_options(p: argparse.ArgumentParser, session: bool = False) -> N
                    help="trocar motion along z [m] (default 0)")
     p.add_argument("--trocar-frequency", type=number(0, 10, low_open=True), default=None,
                    help="trocar motion frequency [Hz] (default 0.2)")
-    p.add_argument("--tool-mass", type=number(0, 5, low_open=True), default=0.2, help="tool mass [kg] (default 0.2)")
     p.add_argument("--trocar-offset", type=number(0, 0.005), default=0.0,
                    help="trocar off the shaft at the start [m], at most 0.005 (default 0)")
     p.add_argument("--robot", choices=list(ARMS), default="panda", metavar="NAME",
@@ -59,6 +60,9 @@ def add_scenario_options(p: argparse.ArgumentParser, session: bool = False) -> N
                    help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
     p.add_argument("--timing", choices=["trapezoid", "smooth"], default="trapezoid",
                    help="the spiral's timing: the paper's trapezoid (default) or its jerk-bounded variant")
+    p.add_argument("--tank", type=_tank_levels, nargs="?", const=[], default=None, metavar="MIN,INITIAL,MAX",
+                   help="an energy tank keeps the null-space compliance passive; levels [J] (default "
+                        f"{TankSettings.minimum:g},{TankSettings.initial:g},{TankSettings.maximum:g}; docs/energy.md)")
     add_robot_file_options(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -70,7 +74,8 @@ LIMIT_OPTIONS = {"dq_max": ("--velocity-limit", "velocity limit [rad/s]"),
 
 
 def add_robot_file_options(p: argparse.ArgumentParser) -> None:
-    """An arm from a URDF or MJCF file instead of a catalog arm."""
+    """The tool's mass and an arm from a URDF or MJCF file instead of a catalog arm."""
+    p.add_argument("--tool-mass", type=number(0, 5, low_open=True), default=0.2, help="tool mass [kg] (default 0.2)")
     file = p.add_mutually_exclusive_group()
     file.add_argument("--urdf", type=existing_file, default=None, metavar="PATH", help="the arm's URDF file")
     file.add_argument("--mjcf", type=existing_file, default=None, metavar="PATH",
@@ -100,6 +105,18 @@ def robot_file_from(args: argparse.Namespace) -> RobotFile | None:
     return RobotFile(str(path), args.flange, args.tool_length, limits)
 
 
+def arm_from(args: argparse.Namespace) -> dict:
+    """The :class:`SpiralScenario` fields of the arm: the tool mass and, with --urdf/--mjcf, the file and the start
+    pose (the file is read here: a bad file, flange, limit or joint count is named before any long work)."""
+    robot_file = robot_file_from(args)
+    if robot_file is None:
+        return {"tool_mass": args.tool_mass}
+    robot = robot_file.load(args.tool_mass)
+    if robot.n != len(args.start_q):
+        raise InvalidInputError(f"--start-q: {robot_file.path} has {robot.n} joints, got {len(args.start_q)}")
+    return {"tool_mass": args.tool_mass, "robot_file": robot_file, "q0": np.array(args.start_q)}
+
+
 GIVEN_ONLY = ("alpha", "trocar_amplitude", "trocar_frequency")
 """Scenario options whose default is None on the command line, so that an experiment can tell
 whether the user gave them (``None``: the SpiralScenario default, or the experiment's own)."""
@@ -110,14 +127,10 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     scenario = SpiralScenario(
         **given, duration=args.duration, turns=args.turns, kp_rcm=args.kp_rcm, kp_tip=args.kp_tip,
         kp_null=args.kp_null, tissue_stiffness=args.tissue_stiffness, tissue_damping=args.tissue_damping,
-        tool_mass=args.tool_mass, trocar_offset=args.trocar_offset, robot_name=args.robot, timing=args.timing,
+        trocar_offset=args.trocar_offset, robot_name=args.robot, timing=args.timing, **arm_from(args),
     )
-    robot_file = robot_file_from(args)
-    if robot_file is not None:
-        scenario = replace(scenario, robot_file=robot_file, q0=np.array(args.start_q))
-        robot = scenario.robot()  # a bad file, flange or limit is named before any long work
-        if robot.n != len(args.start_q):
-            raise InvalidInputError(f"--start-q: {robot_file.path} has {robot.n} joints, got {len(args.start_q)}")
+    if getattr(args, "tank", None) is not None:
+        scenario = replace(scenario, tank=tank_from(args.tank))
     if args.gains is not None and args.gain_schedule is not None:
         raise InvalidInputError("give either --gains or --gain-schedule, not both")
     if args.gains is not None:
@@ -125,6 +138,21 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     if args.gain_schedule is not None:
         scenario = replace(scenario, gain_schedule=_load("--gain-schedule", load_schedule, args.gain_schedule))
     return scenario
+
+
+def _tank_levels(text: str) -> list[float]:
+    """Levels [J] of ``--tank``; empty (as a settings file writes the bare option): the defaults."""
+    return [] if not text.strip() else numbers(0, 1e3)(text)
+
+
+def tank_from(levels: list[float]) -> TankSettings:
+    """The tank of ``--tank`` (no levels: the defaults)."""
+    if levels and len(levels) != 3:
+        raise InvalidInputError(f"--tank takes three levels MIN,INITIAL,MAX [J], got {len(levels)}")
+    try:
+        return TankSettings(*levels) if levels else TankSettings()
+    except InvalidInputError as err:
+        raise InvalidInputError(f"--tank: {err}") from None
 
 
 def _load(option: str, load, path):
@@ -198,5 +226,7 @@ def add_watch_options(p: argparse.ArgumentParser) -> None:
 def watch_from(args: argparse.Namespace) -> Watch | None:
     if not args.viewer and args.video is None:
         return None
+    if args.video is not None:
+        require("--video", "video")
     video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
     return Watch(viewer=args.viewer, video=video)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import math
 import re
 from collections.abc import Callable, Sequence
@@ -82,6 +83,18 @@ def text(value: str) -> str:
     return value
 
 
+def host(value: str) -> str:
+    """An IP address or a host name (dot-separated labels of letters, digits and inner hyphens)."""
+    try:
+        return str(ipaddress.ip_address(text(value)))
+    except ValueError:
+        labels = value.split(".")
+        if labels[-1].isdigit() or not all(re.fullmatch(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?", v)
+                                           for v in labels):
+            raise argparse.ArgumentTypeError(f"must be an IP address or a host name, got {value!r}") from None
+        return value
+
+
 def existing_file(value: str) -> Path:
     """A path to an existing regular file."""
     path = Path(text(value))
@@ -95,6 +108,12 @@ def output_dir(value: str) -> str:
     if Path(text(value)).exists() and not Path(value).is_dir():
         raise argparse.ArgumentTypeError(f"{value!r} exists and is not a directory")
     return value
+
+
+def session_dir(value: str) -> str:
+    """A robot session's output folder, checked as :func:`output_dir`; no config.toml is written into it (a replayed
+    file must not carry ``--ip`` and ``--yes`` to the robot)."""
+    return output_dir(value)
 
 
 def new_file(suffix: str) -> Callable[[str], str]:

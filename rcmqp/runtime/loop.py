@@ -10,7 +10,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from tqdm import tqdm
@@ -20,7 +20,9 @@ from rcmqp.io import write_json
 from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.safety import SafetyLayer, SafetyStop
-from rcmqp.sim.simulation import Simulation
+
+if TYPE_CHECKING:  # the simulation is the 'sim' extra; the loop is core
+    from rcmqp.sim.simulation import Simulation
 
 SIMULATION_RAMP_TIME = 0.0
 """Ramp-in time [s] of the plain simulation's safety layer (off: the simulation reproduces the controller)."""
@@ -236,7 +238,7 @@ def run_loop(
                 safety.note_stop(f"end of run; {note}", k)
     except (SafetyStop, SimulationUnstableError) as stop:  # both name their reason
         note = _stop_safely(io, safety, pending)
-        reason = stop.reason if note is None else f"{stop.reason}; {note}"
+        reason = stop.reason + safety.changes(controller.backend.capabilities.limits) + (f"; {note}" if note else "")
         safety.note_stop(reason, k)
         log.note_stop(reason, k)
         log.close()

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import importlib
-import importlib.util
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.extras import EXTRAS, installed, require
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
@@ -86,7 +86,7 @@ def available_solvers() -> dict[str, list[str]]:
     from rcmqp.solvers.qp.casadi_backend import installed_plugins
     from rcmqp.solvers.qp.qpsolvers_backend import installed_solvers
 
-    adapters = [s for s in QP_ADAPTERS if importlib.util.find_spec(s) is not None]
+    adapters = [s for s in QP_ADAPTERS if installed(s)]
     return {"adapters": adapters, "qpsolvers": installed_solvers(), "casadi": installed_plugins()}
 
 
@@ -132,6 +132,8 @@ def entry(name: str, solver: str | None = None) -> Entry:
     key = backend_name(name, solver)
     table = backends()
     if key not in table:
+        if key.removeprefix("qp-") in EXTRAS["solvers"]:
+            require(f"solver {key.removeprefix('qp-')!r}", "solvers")
         what = f"solver {solver!r}; available: {_solver_list()}" if solver else \
             f"backend {name!r}; registered: {', '.join(table)} (aliases {', '.join(ALIASES)})"
         raise InvalidInputError(f"unknown {what}")

@@ -1,6 +1,16 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
-from rcmqp.app.experiments import flange_push, insertion, moving_trocar, nullspace_push, platform, spiral, table
+from rcmqp.app.experiments import (
+    energy_tank,
+    flange_push,
+    hand_guide,
+    insertion,
+    moving_trocar,
+    nullspace_push,
+    platform,
+    spiral,
+    table,
+)
 from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup, check_holds_gravity
 from rcmqp.app.experiments.common import (
     CASE_ALPHA,
@@ -21,8 +31,10 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     moving_trocar.EXPERIMENT,
     flange_push.EXPERIMENT,
     nullspace_push.EXPERIMENT,
+    hand_guide.EXPERIMENT,
     platform.EXPERIMENT,
     table.EXPERIMENT,
+    energy_tank.EXPERIMENT,
 )}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
@@ -31,11 +43,8 @@ __all__ = [
     "EXPERIMENTS",
     "FR3_JOINTS",
     "PAPER_TABLE_I",
-    "TROCAR_AMPLITUDE",
-    "TROCAR_FREQUENCY",
     "BackendChoice",
     "BodyPush",
-    "CaseResult",
     "Experiment",
     "Outcome",
     "Pulses",
@@ -46,6 +55,4 @@ __all__ = [
     "case_scenario",
     "check_holds_gravity",
     "simulate_case",
-    "table_one",
-    "write_case",
 ]
