@@ -17,6 +17,17 @@ def test_readme_stack_example_runs():
     assert np.all(np.isfinite(namespace["command"]))
 
 
+def test_readme_stack_example_commands_nothing_at_rest_on_target():
+    """At rest at PANDA_READY_Q with the tip on the spiral's start and the trocar on the shaft, every
+    task error and rate is zero, so τ − g is round-off (1e-12 N m seen). 1e-9 N m is far above that and
+    far below what a wrong start gives: a tip 1 µm off commands about 0.03 N m (0.11 mm: 3.3 N m)."""
+    text = (Path(__file__).parent.parent / "README.md").read_text()
+    block = re.search(r"## Declaring a stack\n\n```python\n(.*?)```", text, re.S).group(1)
+    namespace: dict = {}
+    exec(block, namespace)
+    assert np.abs(namespace["command"]).max() < 1e-9
+
+
 def test_readme_examples_run_in_order():
     """Every python block of the README, run one after the other (the second builds on the first):
     a 3-level stack with a bound row on the compiled QP gives a finite command and a status."""

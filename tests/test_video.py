@@ -138,7 +138,7 @@ def test_video_without_gl_fails_clearly(tmp_path):
 
 def test_overlay_text_uses_readable_units():
     arrays = {"t": np.array([1.5]), "tip_error": np.array([[3e-3, 4e-3, 0.0]]), "rcm_residual": np.array([[3e-8, 0.0]])}
-    assert overlay_lines(arrays, 0) == ["t =   1.50 s", "tip error    5 mm", "RCM residual 0.03 µm"]
+    assert overlay_lines(arrays, 0) == ["t =   1.50 s", "tip error    5 mm", "RCM residual 0.00003 mm"]
 
 
 def test_viewer_runs_live_on_a_virtual_display(tmp_path):

@@ -76,10 +76,8 @@ def frame_steps(t: np.ndarray, fps: float) -> np.ndarray:
 
 
 def length_text(meters: float) -> str:
-    """A length for a person: 3 significant digits, in µm below 1 mm, else in mm."""
-    if abs(meters) < 1e-3:
-        return f"{meters * 1e6:.3g} µm"
-    return f"{meters * 1e3:.3g} mm"
+    """A length in mm (the unit of the run's tables), 3 significant digits without an exponent."""
+    return f"{np.format_float_positional(meters * 1e3, precision=3, fractional=False, trim='-')} mm"
 
 
 def overlay_lines(arrays: dict[str, np.ndarray], k: int) -> list[str]:
