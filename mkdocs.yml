@@ -38,6 +38,7 @@ nav:
   - Writing a task: custom-task.md
   - Backends and their status: backends.md
   - Scenarios and experiments: experiments.md
+  - Gain tuning: tuning.md
   - Simulation and sensing: simulation.md
   - Viewer and video: watching.md
   - Several arms and other robots: platform.md
@@ -48,6 +49,7 @@ nav:
   - Benchmarks: benchmarks.md
   - API reference:
       - Tasks and stack: reference/tasks.md
+      - Limits: reference/limits.md
       - Backends: reference/solvers.md
       - Runtime: reference/runtime.md
       - Simulation: reference/sim.md

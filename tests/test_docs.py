@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import runpy
 from pathlib import Path
 
@@ -57,3 +58,115 @@ def test_docstrings_have_no_accidental_markdown_reference_links():
             if isinstance(text, str):
                 found += [f"{path.name}: {m.group()}" for m in pattern.finditer(text)]
     assert not found, found
+
+
+def _defining_module(package, name: str) -> str:
+    """The module of ``package`` whose top level defines ``name`` (a class, function or constant)."""
+    import ast
+    import importlib
+    import pkgutil
+
+    obj = getattr(package, name)
+    if hasattr(obj, "__module__") and hasattr(obj, "__qualname__"):
+        return obj.__module__
+    modules = [package.__name__] + [m.name for m in pkgutil.walk_packages(package.__path__, package.__name__ + ".")]
+    for module in modules:
+        tree = ast.parse(Path(importlib.import_module(module).__file__).read_text())
+        targets = [t.id for node in tree.body if isinstance(node, ast.Assign | ast.AnnAssign)
+                   for t in (node.targets if isinstance(node, ast.Assign) else [node.target]) if isinstance(t, ast.Name)]
+        if name in targets:
+            return module
+    raise AssertionError(f"{package.__name__}.{name}: no module defines it")
+
+
+def _has_docstring(module_name: str, name: str) -> bool:
+    """The API pages render a member only with a docstring: a class's or function's own, or for a
+    constant the string right after its assignment."""
+    import ast
+    import importlib
+
+    module = importlib.import_module(module_name)
+    obj = getattr(module, name)
+    if hasattr(obj, "__qualname__"):
+        return bool(obj.__dict__.get("__doc__") if isinstance(obj, type) else obj.__doc__)
+    body = ast.parse(Path(module.__file__).read_text()).body
+    for node, after in zip(body, body[1:]):
+        targets = node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)]
+        if any(isinstance(t, ast.Name) and t.id == name for t in targets):
+            return isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)
+    return False
+
+
+def test_api_reference_lists_every_public_name_of_solvers_tasks_and_limits():
+    """Every name of the three packages' ``__all__`` is rendered by an API page: its defining module
+    (or the name itself) is a ``::: ...`` entry of docs/reference/, and it has a docstring to render."""
+    import re
+
+    import rcmqp.limits
+    import rcmqp.solvers
+    import rcmqp.tasks
+
+    pages = (EXAMPLES.parent / "reference").glob("*.md")
+    rendered = {m for page in pages for m in re.findall(r"^::: ([\w.]+)", page.read_text(), re.M)}
+    missing, undocumented = [], []
+    for package in (rcmqp.solvers, rcmqp.tasks, rcmqp.limits):
+        for name in package.__all__:
+            module = _defining_module(package, name)
+            if not {module, f"{module}.{name}", f"{package.__name__}.{name}"} & rendered:
+                missing.append(f"{package.__name__}.{name} (defined in {module})")
+            elif not _has_docstring(module, name):
+                undocumented.append(f"{module}.{name}")
+    assert not missing, f"not on any API page: {missing}"
+    assert not undocumented, f"on an API page but without a docstring, so not rendered: {undocumented}"
+
+
+ROOT = EXAMPLES.parents[1]
+NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+
+def _figures() -> dict:
+    return runpy.run_path(str(ROOT / "docs" / "figures.py"))
+
+
+def _differences(expected: str, actual: str) -> list[str]:
+    """Where two texts differ: words exactly, numbers by more than one unit of their last printed digit."""
+    words_e, words_a = NUMBER.split(expected), NUMBER.split(actual)
+    numbers_e, numbers_a = NUMBER.findall(expected), NUMBER.findall(actual)
+    if words_e != words_a or len(numbers_e) != len(numbers_a):
+        return [f"the text differs:\n{expected}\n---\n{actual}"]
+    out = []
+    for e, a in zip(numbers_e, numbers_a):
+        mantissa, _, exponent = e.partition("e")
+        digits = len(mantissa.partition(".")[2])
+        if abs(float(e) - float(a)) > 1.0001 * 10.0 ** (int(exponent or 0) - digits):
+            out.append(f"{e} is now {a}")
+    return out
+
+
+def test_fast_figures_are_what_their_commands_print_today(tmp_path):
+    """The fast generated figures (a few seconds each) rerun and compared with the committed files:
+    to one unit of the last printed digit (the runs are deterministic: the margin is for rounding
+    on another CPU). The slow ones (Table I, tuning) are rerun only by ``python docs/figures.py``."""
+    figures = _figures()
+    fast = [name for name, f in figures["FIGURES"].items() if f.fast]
+    assert len(fast) >= 4
+    fresh = figures["generate"](fast, tmp_path)
+    stale = {name: d for name, text in fresh.items()
+             if (d := _differences((ROOT / "docs" / "generated" / f"{name}.md").read_text(), text))}
+    assert not stale, f"regenerate with `python docs/figures.py --fast`: {stale}"
+
+
+def test_every_figure_is_generated_and_shown_and_the_readme_carries_it_unchanged():
+    """Each figure's file exists and is included by a page or the README, each include names a figure,
+    and the README's generated blocks are the files' text (``python docs/figures.py`` writes both)."""
+    figures = _figures()
+    names = set(figures["FIGURES"])
+    generated = {p.stem for p in (ROOT / "docs" / "generated").glob("*.md")}
+    assert generated == names, f"generated files {sorted(generated)} vs figures {sorted(names)}"
+    readme = (ROOT / "README.md").read_text()
+    blocks = {m[2]: m[3] for m in figures["README_BLOCK"].finditer(readme)}
+    pages = " ".join(p.read_text() for p in (ROOT / "docs").rglob("*.md"))
+    included = set(re.findall(r'--8<-- "docs/generated/([\w-]+)\.md"', pages)) | set(blocks)
+    assert included == names, f"included {sorted(included)} vs figures {sorted(names)}"
+    changed = [name for name, text in blocks.items() if text != (ROOT / "docs" / "generated" / f"{name}.md").read_text()]
+    assert not changed, f"README blocks edited by hand (run `python docs/figures.py {' '.join(changed)}`): {changed}"

@@ -96,6 +96,10 @@ def _frame_y(robot: RobotModel, frame: str, qs: np.ndarray) -> np.ndarray:
     return out
 
 
+def report(result: dict[str, float]) -> str:
+    """The result as lines of name and value in mm (the keys end in _m: the values are in m)."""
+    return "\n".join(f"{key.removesuffix('_m'):36s} {value * 1e3:9.4f} mm" for key, value in result.items())
+
+
 if __name__ == "__main__":
-    for key, value in main().items():
-        print(f"{key:38s} {value * 1e3:9.4f} mm")
+    print(report(main()))

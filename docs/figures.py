@@ -1,0 +1,268 @@
+"""Regenerate the figures that the user guide and the README quote from rcmqp's commands.
+
+``python docs/figures.py [NAME ...] [--fast]`` runs each figure's commands and writes
+``docs/generated/<name>.md``. The guide's pages include those files (``--8<-- "docs/generated/…"``);
+README.md carries the same text between ``<!-- generated: <name> -->`` and ``<!-- end generated -->``,
+which this script rewrites too. Fast figures take seconds and tests/test_docs.py checks them against
+a fresh run; slow ones (Table I, tuning) are regenerated only here. ``--list`` names them all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import runpy
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+GENERATED = ROOT / "docs" / "generated"
+README_BLOCK = re.compile(r"(<!-- generated: ([\w-]+) -->\n)(.*?)(<!-- end generated -->)", re.S)
+CASES = ("a", "b", "c", "d", "d_no_feedforward")
+
+
+class Runner:
+    """Runs ``rcmqp`` commands once each, in a scratch folder, and remembers their wall times [s]."""
+
+    def __init__(self, work: Path) -> None:
+        self.work, self.done, self.wall = work, {}, {}
+
+    def __call__(self, *args: str) -> Path:
+        """The output folder of ``rcmqp ARGS --out DIR``, run now or earlier in this process."""
+        if args not in self.done:
+            out = self.work / f"run{len(self.done)}"
+            command = [sys.executable, "-m", "rcmqp", *args, "--no-progress", "--out", str(out)]
+            start = time.perf_counter()
+            done = subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(ROOT)})
+            if done.returncode not in (0, 3):  # 3: a run was stopped by the safety layer, which the figure shows
+                raise subprocess.CalledProcessError(done.returncode, command)
+            self.wall[args], self.done[args] = time.perf_counter() - start, out
+        return self.done[args]
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One generated file: ``make(run)`` returns its Markdown; ``fast`` if it takes seconds."""
+
+    name: str
+    fast: bool
+    make: Callable[[Runner], str]
+
+
+def metrics(folder: Path) -> dict:
+    return json.loads((folder / "metrics.json").read_text())
+
+
+def g3(value: float) -> str:
+    """3 significant digits, no exponent."""
+    return f"{float(f'{value:.3g}'):g}" if abs(value) >= 1e-4 else f"{value:.3g}"
+
+
+def mm(values) -> str:
+    return " / ".join(g3(v * 1e3) for v in values)
+
+
+def command_line(*args: str) -> str:
+    return "`rcmqp " + " ".join(args) + " --out DIR`"
+
+
+def without_timing(text: str) -> str:
+    """Markdown without the last column of its step-time table, which depends on the machine."""
+    lines, cut = [], False
+    for line in text.strip().splitlines():
+        cut = line.startswith("|") and (cut or "step median" in line)
+        lines.append(line.rsplit("|", 2)[0] + "|" if cut else line)
+    return "\n".join(lines)
+
+
+def quick_start(run: Runner) -> str:
+    args = ("run", "spiral", "--alpha", "0.5")
+    table = (run(*args) / "table.md").read_text()
+    return (f"`table.md` of {command_line(*args)} (the step time, which depends on the machine, left out):\n\n"
+            f"{without_timing(table)}\n")
+
+
+def ideal_spiral(run: Runner) -> str:
+    args = ("run", "spiral", "--tissue-stiffness", "0", "--tissue-damping", "0")
+    m = metrics(run(*args))
+    acc = max(m["task_acc_error_max"], m["constraint_acc_error_max"])
+    um = [" / ".join(g3(v * 1e6) for v in m[key]) for key in ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m")]
+    return (f"On the 20 s spiral without tissue ({command_line(*args)}) the simulated task accelerations "
+            f"equal the designed ones to {acc:.0e} at every step; mean absolute tip error {um[0]} µm "
+            f"(x / y / z), mean RCM residual {um[1]} µm per axis.\n")
+
+
+def smooth_timing(run: Runner) -> str:
+    base = ("run", "spiral", "--tissue-stiffness", "0", "--tissue-damping", "0")
+    peaks = {t: metrics(run(*base, "--timing", t))["torque_rate_max_abs_nm_s"] for t in ("trapezoid", "smooth")}
+    return (f"On the 20 s spiral without tissue its torque-rate peak is {g3(peaks['smooth'])} N m/s against "
+            f"the trapezoid's {g3(peaks['trapezoid'])} N m/s, on the same path "
+            f"({command_line(*base, '--timing', 'smooth')}, `metrics.json`'s `torque_rate_max_abs_nm_s`).\n")
+
+
+def custom_task(run: Runner) -> str:
+    example = runpy.run_path(str(ROOT / "docs" / "examples" / "custom_task.py"))
+    return "```\n" + example["report"](example["main"]()) + "\n```\n"
+
+
+def _table_args(*extra: str) -> tuple[str, ...]:
+    return ("table", *extra)
+
+
+def table_one(run: Runner) -> str:
+    text = (run(*_table_args()) / "table.md").read_text().split("\n", 2)[2]
+    return f"From {command_line('table')} (the step time left out):\n\n{without_timing(text).replace('## all', '### All')}\n"
+
+
+def table_observer(run: Runner) -> str:
+    args = _table_args("--with-observer")
+    lines = (run(*args) / "table.md").read_text().split("## all metrics")[0].strip().splitlines()
+    return f"From {command_line(*args)}:\n\n" + "\n".join(line for line in lines if line.startswith("|")) + "\n"
+
+
+def _cases(folder: Path) -> dict:
+    return json.loads((folder / "table.json").read_text())["cases"]
+
+
+def table_brief(run: Runner) -> str:
+    plain, observed = _cases(run(*_table_args())), _cases(run(*_table_args("--with-observer")))
+    rows = ["| case | tip x / y / z, default | with the observer | paper (FR3) | RCM x / y, default "
+            "| with the observer | paper (FR3) |", "|---|---|---|---|---|---|---|"]
+    for case in CASES[:4]:
+        sources = (plain[case]["simulation"], observed[case]["simulation"], plain[case]["paper_fr3"])
+        cells = [" / ".join(g3(v) for v in source[key])
+                 for key in ("tip_error_mean_abs", "rcm_residual_mean_abs") for source in sources]
+        rows.append(f"| {case} (α {plain[case]['alpha']:.2f}) | " + " | ".join(cells) + " |")
+    return (f"Mean absolute errors [mm], 20 s runs, realism on: {command_line('table')} and "
+            f"{command_line('table', '--with-observer')}.\n\n" + "\n".join(rows) + "\n")
+
+
+TUNE_TRIALS = 40
+TUNE = {"observer": ("tune", "insertion", "--trials", str(TUNE_TRIALS), "--jobs", "1"),
+        "no observer": ("tune", "insertion", "--no-observer", "--trials", str(TUNE_TRIALS), "--jobs", "1")}
+
+
+def _tuning_runs(run: Runner) -> dict[str, tuple[str, Path]]:
+    """The four Table I settings of the tuning page: label -> (command args, folder)."""
+    schedules = {k: str(run(*args) / "gain_schedule.json") for k, args in TUNE.items()}
+    k_o = json.loads(Path(schedules["observer"]).read_text())["observer_gain"]
+    from rcmqp.solvers.observer import DEFAULT_GAIN
+
+    settings = {"default": _table_args(),
+                f"default + observer ({g3(DEFAULT_GAIN)} 1/s)": _table_args("--with-observer"),
+                "tuned schedule, no observer": _table_args("--gain-schedule", schedules["no observer"]),
+                f"tuned schedule + observer ({g3(k_o)} 1/s)": _table_args("--gain-schedule", schedules["observer"])}
+    return {label: (args, run(*args)) for label, args in settings.items()}
+
+
+def tuning(run: Runner) -> str:
+    runs = _tuning_runs(run)
+    rows = ["| case | α | gains | tip e_x | tip e_y | tip e_z | RCM x_c,x | RCM x_c,y "
+            "| torque rate mean [N m/s] | torque peak [N m] |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for case in CASES:
+        for label, (_, folder) in runs.items():
+            sim, alpha = _cases(folder)[case]["simulation"], _cases(folder)[case]["alpha"]
+            m = metrics(folder / f"{case[0]}_alpha{alpha:.2f}{case[1:]}")
+            stop = " (stopped)" if m["stop_reason"] else ""
+            rows.append(f"| {case} | {alpha:.2f} | {label}{stop} | " + " | ".join(
+                f"{v:.4f}" for v in sim["tip_error_mean_abs"] + sim["rcm_residual_mean_abs"])
+                + f" | {m['torque_rate_mean_abs_nm_s']:.1f} | {m['torque_peak_nm']:.2f} |")
+        paper = _cases(folder)[case].get("paper_fr3")
+        if paper:
+            rows.append(f"| {case} | | paper (FR3 hardware) | " + " | ".join(
+                f"{v:.4f}" for v in paper["tip_error_mean_abs"] + paper["rcm_residual_mean_abs"]) + " | | |")
+    walls = "\n".join(f"| `rcmqp {' '.join(args)}` | {run.wall[args]:.0f} s | {_unstable(run(*args))} |"
+                      for args in TUNE.values())
+    return (f"Each schedule from `rcmqp {' '.join(TUNE['observer'])}` (and the same with `--no-observer`), "
+            "2 s trials at α = 0.25, 0.5 and 0.75, then `rcmqp table --gain-schedule FILE`. "
+            "Errors in mm, mean absolute values, 20 s runs, realism on:\n\n" + "\n".join(rows)
+            + f"\n\nWall times of the two studies on the machine that made this table ({_machine()}):\n\n"
+            "| command | wall time | unstable trials of those finished, per α |\n|---|---|---|\n" + walls + "\n")
+
+
+def _unstable(study: Path) -> str:
+    """"α: unstable of finished" for each depth of a study folder (its trials.csv files)."""
+    import csv
+
+    counts = []
+    for folder in sorted(study.glob("alpha*")):
+        states = [row["state"] for row in csv.DictReader((folder / "trials.csv").open())]
+        counts.append(f"{folder.name[5:]}: {states.count('FAIL')} of {len(states)}")
+    return ", ".join(counts)
+
+
+def tuning_brief(run: Runner) -> str:
+    runs = list(_tuning_runs(run).items())
+    shown = [runs[0], runs[2], runs[3]]
+    rows = ["| case | " + " | ".join(label for label, _ in shown) + " |", "|---" * (len(shown) + 1) + "|"]
+    for case in CASES[:4]:
+        cells = [" / ".join(g3(v) for v in _cases(folder)[case]["simulation"]["tip_error_mean_abs"])
+                 for _, (_, folder) in shown]
+        rows.append(f"| {case} | " + " | ".join(cells) + " |")
+    return ("Mean tip error x / y / z [mm], Table I (20 s, realism on) with `rcmqp table --gain-schedule FILE`, "
+            f"the schedules from `rcmqp {' '.join(TUNE['observer'])}` (with and without `--no-observer`):\n\n"
+            + "\n".join(rows) + "\n")
+
+
+def _machine() -> str:
+    return f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end"
+
+
+FIGURES = {f.name: f for f in (
+    Figure("quick-start", True, quick_start),
+    Figure("ideal-spiral", True, ideal_spiral),
+    Figure("smooth-timing", True, smooth_timing),
+    Figure("custom-task", True, custom_task),
+    Figure("table-one", False, table_one),
+    Figure("table-one-observer", False, table_observer),
+    Figure("table-one-brief", False, table_brief),
+    Figure("tuning", False, tuning),
+    Figure("tuning-brief", False, tuning_brief),
+)}
+
+
+def generate(names: list[str], work: Path) -> dict[str, str]:
+    """The text of each named figure, from fresh runs in ``work``."""
+    run = Runner(work)
+    return {name: FIGURES[name].make(run) for name in names}
+
+
+def readme_with(text: str, figures: dict[str, str]) -> str:
+    """README text with its generated blocks replaced by the given figures (others kept)."""
+    return README_BLOCK.sub(lambda m: m[1] + figures.get(m[2], m[3]) + m[4], text)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("names", nargs="*", help="figures to regenerate (default: all)")
+    parser.add_argument("--fast", action="store_true", help="only the fast figures")
+    parser.add_argument("--list", action="store_true", help="list the figures and stop")
+    args = parser.parse_args()
+    if args.list:
+        for f in FIGURES.values():
+            print(f"{f.name:20s} {'fast' if f.fast else 'slow'}")
+        return
+    names = args.names or [n for n, f in FIGURES.items() if f.fast or not args.fast]
+    unknown = set(names) - set(FIGURES)
+    if unknown:
+        parser.error(f"unknown figures {sorted(unknown)}; known: {', '.join(FIGURES)}")
+    with tempfile.TemporaryDirectory() as work:
+        figures = generate(names, Path(work))
+    GENERATED.mkdir(exist_ok=True)
+    for name, text in figures.items():
+        (GENERATED / f"{name}.md").write_text(text)
+        print(f"wrote docs/generated/{name}.md")
+    readme = ROOT / "README.md"
+    readme.write_text(readme_with(readme.read_text(), figures))
+
+
+if __name__ == "__main__":
+    main()
