@@ -3,6 +3,9 @@ site_description: Torque-level, constraint-consistent control of surgical robots
 docs_dir: docs
 site_dir: site
 strict: true
+exclude_docs: |
+  generated/
+  figures.py
 theme:
   name: material
   features:

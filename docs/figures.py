@@ -10,11 +10,12 @@ a fresh run; slow ones (Table I, tuning) are regenerated only here. ``--list`` n
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import platform
 import re
-import runpy
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -23,6 +24,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+import tomllib
+
 ROOT = Path(__file__).resolve().parents[1]
 GENERATED = ROOT / "docs" / "generated"
 README_BLOCK = re.compile(r"(<!-- generated: ([\w-]+) -->\n)(.*?)(<!-- end generated -->)", re.S)
@@ -30,22 +34,28 @@ CASES = ("a", "b", "c", "d", "d_no_feedforward")
 
 
 class Runner:
-    """Runs ``rcmqp`` commands once each, in a scratch folder, and remembers their wall times [s]."""
+    """Runs ``rcmqp`` commands once each in a work folder, which keeps their outputs and wall times [s]:
+    a rerun on the same folder (``--work``) reuses what was run there."""
 
     def __init__(self, work: Path) -> None:
-        self.work, self.done, self.wall = work, {}, {}
+        self.work, self.wall = work, {}
 
     def __call__(self, *args: str) -> Path:
-        """The output folder of ``rcmqp ARGS --out DIR``, run now or earlier in this process."""
-        if args not in self.done:
-            out = self.work / f"run{len(self.done)}"
+        """The output folder of ``rcmqp ARGS --out DIR``, run now or earlier in this work folder."""
+        key = json.dumps(args)
+        done = {json.loads(p.read_text())["args"]: p.parent for p in self.work.glob("run*/done.json")}
+        if key not in done:
+            out = self.work / f"run{len(list(self.work.glob('run*')))}"
             command = [sys.executable, "-m", "rcmqp", *args, "--no-progress", "--out", str(out)]
             start = time.perf_counter()
-            done = subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(ROOT)})
-            if done.returncode not in (0, 3):  # 3: a run was stopped by the safety layer, which the figure shows
-                raise subprocess.CalledProcessError(done.returncode, command)
-            self.wall[args], self.done[args] = time.perf_counter() - start, out
-        return self.done[args]
+            ran = subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL, env=_env())
+            if ran.returncode not in (0, 3):  # 3: a run was stopped by the safety layer, which the figure shows
+                raise subprocess.CalledProcessError(ran.returncode, command)
+            record = {"args": key, "wall_time_s": time.perf_counter() - start, "machine": _machine()}
+            (out / "done.json").write_text(json.dumps(record))
+            done[key] = out
+        self.wall[args] = json.loads((done[key] / "done.json").read_text())["wall_time_s"]
+        return done[key]
 
 
 @dataclass(frozen=True)
@@ -55,6 +65,11 @@ class Figure:
     name: str
     fast: bool
     make: Callable[[Runner], str]
+
+
+def _env() -> dict:
+    """The environment of the commands: this repository's rcmqp first."""
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 
 
 def metrics(folder: Path) -> dict:
@@ -109,23 +124,30 @@ def smooth_timing(run: Runner) -> str:
 
 
 def custom_task(run: Runner) -> str:
-    example = runpy.run_path(str(ROOT / "docs" / "examples" / "custom_task.py"))
-    return "```\n" + example["report"](example["main"]()) + "\n```\n"
-
-
-def _table_args(*extra: str) -> tuple[str, ...]:
-    return ("table", *extra)
+    example = ROOT / "docs" / "examples" / "custom_task.py"
+    printed = subprocess.run([sys.executable, str(example)], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                             check=True).stdout
+    return "```\n" + printed + "```\n"
 
 
 def table_one(run: Runner) -> str:
-    text = (run(*_table_args()) / "table.md").read_text().split("\n", 2)[2]
-    return f"From {command_line('table')} (the step time left out):\n\n{without_timing(text).replace('## all', '### All')}\n"
+    text = (run("table") / "table.md").read_text().split("\n", 2)[2]
+    text = without_timing(text).replace("## all", "### All")
+    return f"From {command_line('table')} (the step time left out):\n\n{text}\n"
 
 
 def table_observer(run: Runner) -> str:
-    args = _table_args("--with-observer")
+    args = ("table", "--with-observer")
     lines = (run(*args) / "table.md").read_text().split("## all metrics")[0].strip().splitlines()
-    return f"From {command_line(*args)}:\n\n" + "\n".join(line for line in lines if line.startswith("|")) + "\n"
+    low = ("table", "--with-observer", "--observer-gain", "50")
+    d = _cases(run(*low))["d"]["simulation"]["tip_error_mean_abs"]
+    return (f"From {command_line(*args)}:\n\n" + "\n".join(line for line in lines if line.startswith("|"))
+            + f"\n\nAt K_O = 50 1/s ({command_line(*low)}) case d's tip error is {' / '.join(g3(v) for v in d)} mm.\n")
+
+
+def _config(folder: Path) -> dict:
+    """The resolved options a command wrote to its folder."""
+    return tomllib.loads((folder / "config.toml").read_text())
 
 
 def _cases(folder: Path) -> dict:
@@ -133,7 +155,7 @@ def _cases(folder: Path) -> dict:
 
 
 def table_brief(run: Runner) -> str:
-    plain, observed = _cases(run(*_table_args())), _cases(run(*_table_args("--with-observer")))
+    plain, observed = _cases(run("table")), _cases(run("table", "--with-observer"))
     rows = ["| case | tip x / y / z, default | with the observer | paper (FR3) | RCM x / y, default "
             "| with the observer | paper (FR3) |", "|---|---|---|---|---|---|---|"]
     for case in CASES[:4]:
@@ -145,6 +167,20 @@ def table_brief(run: Runner) -> str:
             f"{command_line('table', '--with-observer')}.\n\n" + "\n".join(rows) + "\n")
 
 
+def flange_push(run: Runner) -> str:
+    folder = run("run", "flange-push")
+    runs = json.loads((folder / "summary.json").read_text())
+    without, with_ = runs["without_observer"], runs["with_observer"]
+    log = np.load(folder / "without_observer" / "log.npz")
+    low = int(np.argmin(log["q"][:, 1]))
+    return (f"`rcmqp run flange-push --out DIR` applies 8 N at the flange. Without the observer the mean tip "
+            f"error is {mm(without['tip_error_mean_abs_m'])} mm, with a {g3(without['tip_error_max_abs_m'] * 1e3)} mm "
+            f"peak; joint 2 reaches {log['q'][low, 1]:.2f} rad at t = {log['t'][low]:.2f} s. "
+            f"With the observer (K_O = {g3(_config(folder)['observer_gain'])} 1/s) the mean tip error is "
+            f"{mm(with_['tip_error_mean_abs_m'])} mm and the RCM residual {mm(with_['rcm_residual_mean_abs_m'])} mm "
+            f"({mm(without['rcm_residual_mean_abs_m'])} mm without).\n")
+
+
 TUNE_TRIALS = 40
 TUNE = {"observer": ("tune", "insertion", "--trials", str(TUNE_TRIALS), "--jobs", "1"),
         "no observer": ("tune", "insertion", "--no-observer", "--trials", str(TUNE_TRIALS), "--jobs", "1")}
@@ -154,12 +190,11 @@ def _tuning_runs(run: Runner) -> dict[str, tuple[str, Path]]:
     """The four Table I settings of the tuning page: label -> (command args, folder)."""
     schedules = {k: str(run(*args) / "gain_schedule.json") for k, args in TUNE.items()}
     k_o = json.loads(Path(schedules["observer"]).read_text())["observer_gain"]
-    from rcmqp.solvers.observer import DEFAULT_GAIN
-
-    settings = {"default": _table_args(),
-                f"default + observer ({g3(DEFAULT_GAIN)} 1/s)": _table_args("--with-observer"),
-                "tuned schedule, no observer": _table_args("--gain-schedule", schedules["no observer"]),
-                f"tuned schedule + observer ({g3(k_o)} 1/s)": _table_args("--gain-schedule", schedules["observer"])}
+    settings = {"default": ("table",),
+                f"default + observer ({g3(_config(run('table', '--with-observer'))['observer_gain'])} 1/s)":
+                    ("table", "--with-observer"),
+                "tuned schedule, no observer": ("table", "--gain-schedule", schedules["no observer"]),
+                f"tuned schedule + observer ({g3(k_o)} 1/s)": ("table", "--gain-schedule", schedules["observer"])}
     return {label: (args, run(*args)) for label, args in settings.items()}
 
 
@@ -179,24 +214,31 @@ def tuning(run: Runner) -> str:
         if paper:
             rows.append(f"| {case} | | paper (FR3 hardware) | " + " | ".join(
                 f"{v:.4f}" for v in paper["tip_error_mean_abs"] + paper["rcm_residual_mean_abs"]) + " | | |")
-    walls = "\n".join(f"| `rcmqp {' '.join(args)}` | {run.wall[args]:.0f} s | {_unstable(run(*args))} |"
-                      for args in TUNE.values())
+    walls = "\n".join(f"| `rcmqp {' '.join(args)}` | {run.wall[args]:.0f} s | {_trial_time(run(*args))} "
+                      f"| {_unstable(run(*args))} |" for args in TUNE.values())
     return (f"Each schedule from `rcmqp {' '.join(TUNE['observer'])}` (and the same with `--no-observer`), "
             "2 s trials at α = 0.25, 0.5 and 0.75, then `rcmqp table --gain-schedule FILE`. "
             "Errors in mm, mean absolute values, 20 s runs, realism on:\n\n" + "\n".join(rows)
-            + f"\n\nWall times of the two studies on the machine that made this table ({_machine()}):\n\n"
-            "| command | wall time | unstable trials of those finished, per α |\n|---|---|---|\n" + walls + "\n")
+            + f"\n\nWall times of the two studies on the machine that made this table "
+            f"({json.loads((run(*TUNE['observer']) / 'done.json').read_text())['machine']}):\n\n"
+            "| command | wall time | median trial | unstable trials of those finished, per α |\n"
+            "|---|---|---|---|\n" + walls + "\n")
 
 
 def _unstable(study: Path) -> str:
     """"α: unstable of finished" for each depth of a study folder (its trials.csv files)."""
-    import csv
-
     counts = []
     for folder in sorted(study.glob("alpha*")):
         states = [row["state"] for row in csv.DictReader((folder / "trials.csv").open())]
         counts.append(f"{folder.name[5:]}: {states.count('FAIL')} of {len(states)}")
     return ", ".join(counts)
+
+
+def _trial_time(study: Path) -> str:
+    """The median wall time [s] of a study's trials (all depths)."""
+    times = [float(row["duration_s"]) for folder in study.glob("alpha*")
+             for row in csv.DictReader((folder / "trials.csv").open())]
+    return f"{statistics.median(times):.2f} s"
 
 
 def tuning_brief(run: Runner) -> str:
@@ -213,7 +255,7 @@ def tuning_brief(run: Runner) -> str:
 
 
 def _machine() -> str:
-    return f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the end"
+    return f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} when it ended"
 
 
 FIGURES = {f.name: f for f in (
@@ -224,6 +266,7 @@ FIGURES = {f.name: f for f in (
     Figure("table-one", False, table_one),
     Figure("table-one-observer", False, table_observer),
     Figure("table-one-brief", False, table_brief),
+    Figure("flange-push", False, flange_push),
     Figure("tuning", False, tuning),
     Figure("tuning-brief", False, tuning_brief),
 )}
@@ -245,6 +288,7 @@ def main() -> None:
     parser.add_argument("names", nargs="*", help="figures to regenerate (default: all)")
     parser.add_argument("--fast", action="store_true", help="only the fast figures")
     parser.add_argument("--list", action="store_true", help="list the figures and stop")
+    parser.add_argument("--work", type=Path, help="keep the runs in this folder and reuse those it has")
     args = parser.parse_args()
     if args.list:
         for f in FIGURES.values():
@@ -254,8 +298,12 @@ def main() -> None:
     unknown = set(names) - set(FIGURES)
     if unknown:
         parser.error(f"unknown figures {sorted(unknown)}; known: {', '.join(FIGURES)}")
-    with tempfile.TemporaryDirectory() as work:
-        figures = generate(names, Path(work))
+    if args.work:
+        args.work.mkdir(parents=True, exist_ok=True)
+        figures = generate(names, args.work)
+    else:
+        with tempfile.TemporaryDirectory() as work:
+            figures = generate(names, Path(work))
     GENERATED.mkdir(exist_ok=True)
     for name, text in figures.items():
         (GENERATED / f"{name}.md").write_text(text)

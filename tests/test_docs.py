@@ -72,8 +72,9 @@ def _defining_module(package, name: str) -> str:
     modules = [package.__name__] + [m.name for m in pkgutil.walk_packages(package.__path__, package.__name__ + ".")]
     for module in modules:
         tree = ast.parse(Path(importlib.import_module(module).__file__).read_text())
-        targets = [t.id for node in tree.body if isinstance(node, ast.Assign | ast.AnnAssign)
-                   for t in (node.targets if isinstance(node, ast.Assign) else [node.target]) if isinstance(t, ast.Name)]
+        assigned = [node.targets if isinstance(node, ast.Assign) else [node.target]
+                    for node in tree.body if isinstance(node, ast.Assign | ast.AnnAssign)]
+        targets = [t.id for group in assigned for t in group if isinstance(t, ast.Name)]
         if name in targets:
             return module
     raise AssertionError(f"{package.__name__}.{name}: no module defines it")
@@ -84,16 +85,17 @@ def _has_docstring(module_name: str, name: str) -> bool:
     constant the string right after its assignment."""
     import ast
     import importlib
+    import itertools
 
     module = importlib.import_module(module_name)
     obj = getattr(module, name)
     if hasattr(obj, "__qualname__"):
         return bool(obj.__dict__.get("__doc__") if isinstance(obj, type) else obj.__doc__)
     body = ast.parse(Path(module.__file__).read_text()).body
-    for node, after in zip(body, body[1:]):
+    for node, after in itertools.pairwise(body):
         targets = node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)]
         if any(isinstance(t, ast.Name) and t.id == name for t in targets):
-            return isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)
+            return isinstance(after, ast.Expr) and isinstance(getattr(after.value, "value", None), str)
     return False
 
 
@@ -135,7 +137,7 @@ def _differences(expected: str, actual: str) -> list[str]:
     if words_e != words_a or len(numbers_e) != len(numbers_a):
         return [f"the text differs:\n{expected}\n---\n{actual}"]
     out = []
-    for e, a in zip(numbers_e, numbers_a):
+    for e, a in zip(numbers_e, numbers_a, strict=True):
         mantissa, _, exponent = e.partition("e")
         digits = len(mantissa.partition(".")[2])
         if abs(float(e) - float(a)) > 1.0001 * 10.0 ** (int(exponent or 0) - digits):
@@ -168,5 +170,5 @@ def test_every_figure_is_generated_and_shown_and_the_readme_carries_it_unchanged
     pages = " ".join(p.read_text() for p in (ROOT / "docs").rglob("*.md"))
     included = set(re.findall(r'--8<-- "docs/generated/([\w-]+)\.md"', pages)) | set(blocks)
     assert included == names, f"included {sorted(included)} vs figures {sorted(names)}"
-    changed = [name for name, text in blocks.items() if text != (ROOT / "docs" / "generated" / f"{name}.md").read_text()]
+    changed = [name for name, text in blocks.items() if text != (ROOT / "docs/generated" / f"{name}.md").read_text()]
     assert not changed, f"README blocks edited by hand (run `python docs/figures.py {' '.join(changed)}`): {changed}"
