@@ -167,6 +167,43 @@ def table_brief(run: Runner) -> str:
             f"{command_line('table', '--with-observer')}.\n\n" + "\n".join(rows) + "\n")
 
 
+ABLATION = {"all on (`rcmqp table`)": None,
+            "without joint friction and armature (`--no-friction`)": ("--no-friction",),
+            "mass mismatch only": ("--no-friction", "--no-noise", "--no-delay", "--no-rate-limit"),
+            "sensing only (noise, delay, rate limit)": ("--no-friction", "--no-mismatch"),
+            "none (`--ideal`)": ("--ideal",)}
+
+
+def ablation(run: Runner) -> str:
+    rows = ["| realism in `rcmqp run insertion` | case c tip error x / y / z [mm] |", "|---|---|"]
+    for label, switches in ABLATION.items():
+        if switches is None:
+            tip = [v * 1e-3 for v in _cases(run("table"))["c"]["simulation"]["tip_error_mean_abs"]]
+        else:
+            summary = json.loads((run("run", "insertion", *switches) / "summary.json").read_text())
+            tip = summary["c"]["tip_error_mean_abs_m"]
+        rows.append(f"| {label} | {mm(tip)} |")
+    return "\n".join(rows) + "\n"
+
+
+def _case_metrics(folder: Path, case: str) -> dict:
+    """metrics.json of one case of a ``rcmqp table`` folder (full precision; table.json is rounded)."""
+    alpha = _cases(folder)[case]["alpha"]
+    return metrics(folder / f"{case[0]}_alpha{alpha:.2f}{case[1:]}")
+
+
+def table_ideal(run: Runner) -> str:
+    folder = run("table", "--ideal")
+    tips = ", ".join(f"{c} {g3(max(_case_metrics(folder, c)['tip_error_mean_abs_m']) * 1e6)}" for c in CASES[:4])
+    rcm = max(max(_case_metrics(folder, c)["rcm_residual_mean_abs_m"]) for c in CASES[:4])
+    stopped = _cases(folder)["d_no_feedforward"]
+    stop = (f"the safety layer stops it at step {stopped['stop_step']}, {stopped['stop_step'] / 1000:.2f} s at 1 kHz "
+            f"({stopped['stop_reason']})" if stopped["stop_reason"] else "it finishes")
+    return (f"In the ideal simulation ({command_line('table', '--ideal')}) the largest mean tip error per axis "
+            f"is, per case, {tips} µm, and the mean RCM residual at most {g3(rcm * 1e6)} µm; "
+            f"d without feed-forward: {stop}.\n")
+
+
 def flange_push(run: Runner) -> str:
     folder = run("run", "flange-push")
     runs = json.loads((folder / "summary.json").read_text())
@@ -205,7 +242,7 @@ def tuning(run: Runner) -> str:
     for case in CASES:
         for label, (_, folder) in runs.items():
             sim, alpha = _cases(folder)[case]["simulation"], _cases(folder)[case]["alpha"]
-            m = metrics(folder / f"{case[0]}_alpha{alpha:.2f}{case[1:]}")
+            m = _case_metrics(folder, case)
             stop = " (stopped)" if m["stop_reason"] else ""
             rows.append(f"| {case} | {alpha:.2f} | {label}{stop} | " + " | ".join(
                 f"{v:.4f}" for v in sim["tip_error_mean_abs"] + sim["rcm_residual_mean_abs"])
@@ -267,6 +304,8 @@ FIGURES = {f.name: f for f in (
     Figure("table-one-observer", False, table_observer),
     Figure("table-one-brief", False, table_brief),
     Figure("flange-push", False, flange_push),
+    Figure("ablation", False, ablation),
+    Figure("table-one-ideal", False, table_ideal),
     Figure("tuning", False, tuning),
     Figure("tuning-brief", False, tuning_brief),
 )}
