@@ -314,7 +314,12 @@ FIGURES = {f.name: f for f in (
 def generate(names: list[str], work: Path) -> dict[str, str]:
     """The text of each named figure, from fresh runs in ``work``."""
     run = Runner(work)
-    return {name: FIGURES[name].make(run) for name in names}
+    return {name: FIGURES[name].make(run) + _provenance(FIGURES[name]) for name in names}
+
+
+def _provenance(figure: Figure) -> str:
+    checked = "`tests/test_docs.py` reruns it and compares" if figure.fast else "slow: the tests do not rerun it"
+    return f"\n*Written by `python docs/figures.py {figure.name}` ({checked}).*\n"
 
 
 def readme_with(text: str, figures: dict[str, str]) -> str:
