@@ -218,6 +218,34 @@ def flange_push(run: Runner) -> str:
             f"({mm(without['rcm_residual_mean_abs_m'])} mm without).\n")
 
 
+PLATFORM = {"closed form, 20 s": ("run", "platform"),
+            "closed form, 8 s, `--realism`": ("run", "platform", "--realism", "--duration", "8"),
+            "QP with the clearance bound, 8 s": ("run", "platform", "--backend", "qp", "--solver", "proxsuite",
+                                                 "--duration", "8", "--no-compare"),
+            "the same, `--realism`": ("run", "platform", "--backend", "qp", "--solver", "proxsuite", "--duration", "8",
+                                      "--no-compare", "--realism")}
+
+
+def platform_runs(run: Runner) -> str:
+    rows = ["| run | command | RCM: trocar-to-shaft max in MuJoCo [µm] | tip error max [mm] "
+            "| shaft distance min [mm] | statuses (steps) |", "|---|---|---|---|---|---|"]
+    for label, args in PLATFORM.items():
+        summary = json.loads((run(*args) / "summary.json").read_text())
+        m = summary.get("with_clearance") or summary["without_clearance"]
+        arms = ("left", "right")
+        rcm = " / ".join(g3(m[f"{a}/sim_trocar_to_shaft_max_m"] * 1e6) for a in arms)
+        tip = " / ".join(g3(m[f"{a}/tip_error_max_abs_m"] * 1e3) for a in arms)
+        kinds = {}
+        for status, steps in m["status_counts"].items():
+            kind = "relaxed, an RCM too" if status.startswith("relaxed:rcm") else status.split(":")[0]
+            kinds[kind] = kinds.get(kind, 0) + steps
+        statuses = ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
+        rows.append(f"| {label} | `rcmqp {' '.join(args)} --out DIR` | {rcm} | {tip} "
+                    f"| {m['shaft_distance_min_m'] * 1e3:.4f} | {statuses} |")
+    return ("The two instruments (left / right); the endoscope holds its view. The shaft distance is the "
+            "instruments' closest approach (the bound asks for at least 15 mm):\n\n" + "\n".join(rows) + "\n")
+
+
 TUNE_TRIALS = 40
 TUNE = {"observer": ("tune", "insertion", "--trials", str(TUNE_TRIALS), "--jobs", "1"),
         "no observer": ("tune", "insertion", "--no-observer", "--trials", str(TUNE_TRIALS), "--jobs", "1")}
@@ -305,6 +333,7 @@ FIGURES = {f.name: f for f in (
     Figure("table-one-brief", False, table_brief),
     Figure("flange-push", False, flange_push),
     Figure("ablation", False, ablation),
+    Figure("platform", False, platform_runs),
     Figure("table-one-ideal", False, table_ideal),
     Figure("tuning", False, tuning),
     Figure("tuning-brief", False, tuning_brief),
