@@ -15,6 +15,7 @@ import json
 import os
 import platform
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -246,6 +247,43 @@ def platform_runs(run: Runner) -> str:
             "instruments' closest approach (the bound asks for at least 15 mm):\n\n" + "\n".join(rows) + "\n")
 
 
+ROBUSTNESS = ("robustness", "--duration", "10", "--jobs", "1")
+
+
+def robustness(run: Runner) -> str:
+    """The grid's stable counts per case and observer mode and its unstable cells; also copies the
+    heatmap to docs/images/robustness.png."""
+    folder = run(*ROBUSTNESS)
+    cells = json.loads((folder / "robustness.json").read_text())["cells"]
+    shutil.copyfile(folder / "robustness.png", ROOT / "docs" / "images" / "robustness.png")
+    groups = {}
+    for c in cells:
+        groups.setdefault((c["case"], c["observer"]), []).append(c["stable"])
+    counts = ["| case | observer | stable cells |", "|---|---|---|"] + [
+        f"| {case} | `{mode}` | {sum(s)} of {len(s)} |" for (case, mode), s in sorted(groups.items())]
+    unstable = ["| case | observer | delay [periods] | encoder noise [rad] | mass error | stopped at [s] "
+                "| torque peak [N m] | rate-limited steps |", "|---|---|---|---|---|---|---|---|"] + [
+        f"| {c['case']} | `{c['observer']}` | {c['delay_steps']} | {c['noise_std']:g} | {c['mass_error']:+.0%} "
+        f"| {c['stop_time_s']:.2f} | {g3(c['torque_peak_nm'])} | {c['rate_limited_share']:.0%} |"
+        for c in cells if not c["stable"]]
+    stable = sum(c["stable"] for c in cells)
+    return (f"{command_line(*ROBUSTNESS)}: **{stable} of {len(cells)} cells are stable.**\n\n" + "\n".join(counts)
+            + ("\n\nThe unstable cells:\n\n" + "\n".join(unstable) if stable < len(cells) else "") + "\n")
+
+
+def robustness_brief(run: Runner) -> str:
+    cells = json.loads((run(*ROBUSTNESS) / "robustness.json").read_text())["cells"]
+    unstable = {}
+    for c in cells:
+        if not c["stable"]:
+            key = f"case {c['case']} `{c['observer']}` with {c['noise_std']:g} rad of noise"
+            unstable[key] = unstable.get(key, 0) + 1
+    where = "; ".join(f"{n} in {key}" for key, n in unstable.items()) or "none"
+    return (f"{command_line(*ROBUSTNESS)} (cells: delay 0–2 periods, observer off / on, encoder noise 0 to "
+            f"1e-5 rad, ±20 % mass error, cases a and d): {sum(c['stable'] for c in cells)} of {len(cells)} "
+            f"cells stable. Unstable: {where}.\n")
+
+
 TUNE_TRIALS = 40
 TUNE = {"observer": ("tune", "insertion", "--trials", str(TUNE_TRIALS), "--jobs", "1"),
         "no observer": ("tune", "insertion", "--no-observer", "--trials", str(TUNE_TRIALS), "--jobs", "1")}
@@ -334,6 +372,8 @@ FIGURES = {f.name: f for f in (
     Figure("flange-push", False, flange_push),
     Figure("ablation", False, ablation),
     Figure("platform", False, platform_runs),
+    Figure("robustness", False, robustness),
+    Figure("robustness-brief", False, robustness_brief),
     Figure("table-one-ideal", False, table_ideal),
     Figure("tuning", False, tuning),
     Figure("tuning-brief", False, tuning_brief),

@@ -1,4 +1,5 @@
-"""The user guide's runnable examples do what the guide says."""
+"""The user guide says what is true: its examples run, its figures are what the commands print
+today, its API pages list every public name."""
 
 from __future__ import annotations
 
