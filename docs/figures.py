@@ -267,8 +267,19 @@ def robustness(run: Runner) -> str:
         f"| {c['stop_time_s']:.2f} | {g3(c['torque_peak_nm'])} | {c['rate_limited_share']:.0%} |"
         for c in cells if not c["stable"]]
     stable = sum(c["stable"] for c in cells)
+    low = [c for c in cells if c["case"] == "d" and c["observer"] == "off" and c["noise_std"] <= 5e-7 and c["stable"]]
+    tip = " / ".join(f"{g3(min(c['tip_error_mean_abs_m'][i] for c in low) * 1e3)}–"
+                     f"{g3(max(c['tip_error_mean_abs_m'][i] for c in low) * 1e3)}" for i in range(3))
+    rcm = " / ".join(g3(max(c["rcm_residual_mean_abs_m"][i] for c in low) * 1e3) for i in range(2))
+    heavy = sorted((c for c in low if c["noise_std"] == 5e-7 and c["mass_error"] > 0 and c["delay_steps"] > 0),
+                   key=lambda c: c["delay_steps"])
+    shares = ", ".join(f"{c['rate_limited_share']:.0%} with {c['delay_steps']} period(s) of delay" for c in heavy)
+    peaks = " / ".join(g3(c["torque_peak_nm"]) for c in heavy)
     return (f"{command_line(*ROBUSTNESS)}: **{stable} of {len(cells)} cells are stable.**\n\n" + "\n".join(counts)
-            + ("\n\nThe unstable cells:\n\n" + "\n".join(unstable) if stable < len(cells) else "") + "\n")
+            + ("\n\nThe unstable cells:\n\n" + "\n".join(unstable) if stable < len(cells) else "")
+            + f"\n\nThe {len(low)} stable case-d `off` cells up to 5e-7 rad have a mean tip error of {tip} mm "
+            f"(x / y / z, range over the cells) and a mean RCM residual of at most {rcm} mm. With +20 % mass and "
+            f"5e-7 rad the command is rate-limited on {shares} (torque peaks {peaks} N m).\n")
 
 
 def robustness_brief(run: Runner) -> str:
