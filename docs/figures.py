@@ -4,7 +4,9 @@
 ``docs/generated/<name>.md``. The guide's pages include those files (``--8<-- "docs/generated/…"``);
 README.md carries the same text between ``<!-- generated: <name> -->`` and ``<!-- end generated -->``,
 which this script rewrites too. Fast figures take seconds and tests/test_docs.py checks them against
-a fresh run; slow ones (Table I, tuning) are regenerated only here. ``--list`` names them all.
+a fresh run; slow ones (Table I, tuning, the robustness grid) are regenerated only here: all of them
+took 17 min on a loaded 2-core machine, ``--fast`` 20 s. ``--list`` names them all; ``--work DIR``
+keeps the runs and reuses them on the next call (to change a figure's text without rerunning).
 """
 
 from __future__ import annotations
