@@ -36,8 +36,9 @@ def test_readme_examples_run_in_order():
     for block in re.findall(r"```python\n(.*?)```", text, re.S):
         exec(block, namespace)
     assert namespace["command"].shape == (7,) and np.all(np.isfinite(namespace["command"]))
-    # the first step after a reset: the command rate is bounded from a zero command, as on the robot
-    assert namespace["controller"].backend.status.startswith(("solved", "relaxed:"))
+    # the first step after a reset, at rest on target: the command (~0) is inside the rate box from zero
+    assert namespace["controller"].backend.status == "solved"
+    assert np.abs(namespace["command"]).max() < 1e-6
 
 
 def test_readme_layout_lists_every_module():
