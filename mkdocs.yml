@@ -3,6 +3,9 @@ site_description: Torque-level, constraint-consistent control of surgical robots
 docs_dir: docs
 site_dir: site
 strict: true
+exclude_docs: |
+  generated/
+  figures.py
 theme:
   name: material
   features:
@@ -38,6 +41,7 @@ nav:
   - Writing a task: custom-task.md
   - Backends and their status: backends.md
   - Scenarios and experiments: experiments.md
+  - Gain tuning: tuning.md
   - Simulation and sensing: simulation.md
   - Viewer and video: watching.md
   - Several arms and other robots: platform.md
@@ -50,6 +54,7 @@ nav:
   - Benchmarks: benchmarks.md
   - API reference:
       - Tasks and stack: reference/tasks.md
+      - Limits: reference/limits.md
       - Backends: reference/solvers.md
       - Runtime: reference/runtime.md
       - Simulation: reference/sim.md
