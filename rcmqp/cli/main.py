@@ -55,7 +55,7 @@ def add_bench_command(sub) -> None:
                                      "scaling with arms (solver against solver: qp-export)")
     p.add_argument("--out", type=output_dir, required=True, help="output directory for bench.json and bench.md")
     p.add_argument("--quick", action="store_true",
-                   help="short run (~1 min): 800 states per set, 2 replays, scaling to 2 arms on 400 states")
+                   help="short run (~70 s on 2 cores): 800 states per set, 2 replays, scaling to 2 arms on 400 states")
     p.add_argument("--steps", type=number(100, BENCH_MAX_STEPS, integer=True), default=None,
                    help=f"replayed states per set, in [100, {BENCH_MAX_STEPS}] (default 4000; the 2 s sets have 2000)")
     p.add_argument("--passes", type=number(1, 10, integer=True), default=None,
