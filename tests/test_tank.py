@@ -82,7 +82,8 @@ def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
     # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 3 % and 7 %)
     plain = _mean_errors(_run("closed-form", None)[0])
     np.testing.assert_allclose(_mean_errors(arrays), plain, rtol=0.15)
-    assert set(arrays["status"]) <= {"ok", "solved"}
+    # no status the plain run lacks: its three steps over the torque-rate limit are the scenario's (case d's demand)
+    assert set(arrays["status"]) - {"ok", "solved"} <= set(_run("closed-form", None)[0]["status"]) - {"ok"}
 
 
 def test_a_tank_that_never_runs_low_changes_nothing():
