@@ -1,7 +1,5 @@
-"""Which OpenGL backend MuJoCo renders with: ``MUJOCO_GL`` (``glfw`` on a desktop, ``osmesa`` or
-``egl`` headless), read once when MuJoCo is first imported. This module imports no MuJoCo, so it
-can set the variable in time. On Debian, ``libosmesa6`` provides OSMesa and ``libegl1`` EGL.
-"""
+"""Which OpenGL backend MuJoCo renders with (``MUJOCO_GL``, read when MuJoCo is first imported: this module
+imports no MuJoCo, so it can set it in time)."""
 
 from __future__ import annotations
 
@@ -10,10 +8,8 @@ import os
 
 
 def default_gl_backend() -> str | None:
-    """Set ``MUJOCO_GL`` for offscreen rendering where nothing chose it and no display exists:
-    ``osmesa`` if libOSMesa is installed (software, needs no device), else ``egl``. Returns the
-    backend in force (None: MuJoCo's default, GLFW on a desktop). Has effect only before MuJoCo's
-    rendering module is first imported."""
+    """Where nothing chose it and no display exists, set ``MUJOCO_GL`` to ``osmesa`` if libOSMesa is installed,
+    else ``egl``; returns the backend in force (None: MuJoCo's default, GLFW)."""
     if os.environ.get("MUJOCO_GL"):
         return os.environ["MUJOCO_GL"]
     if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"):

@@ -1,10 +1,5 @@
-"""Offscreen video of a run: the logged states replayed in the scene at 30 frames per second, seen
-from a named camera, with an overlay of time, tip error and RCM residual, encoded to MP4 (H.264)
-by the ffmpeg that the imageio-ffmpeg package ships.
-
-Headless machines render through OSMesa or EGL, chosen by ``MUJOCO_GL`` before MuJoCo is first
-imported (:func:`rcmqp.sim.gl.default_gl_backend`; the ``rcmqp`` command calls it).
-"""
+"""Offscreen MP4 video of a run: the logged states replayed from a named camera with an overlay of time, tip
+error and RCM residual (headless: OSMesa or EGL, see :func:`rcmqp.sim.gl.default_gl_backend`)."""
 
 from __future__ import annotations
 
@@ -150,9 +145,8 @@ class FrameRenderer:
 
 def render_video(model: mujoco.MjModel, arrays: dict[str, np.ndarray], settings: VideoSettings,
                  reference: PointTrajectory | None = None, title: str = "", progress: bool = True) -> Path:
-    """Replay a run's log (``t``, ``q``, ``trocar``, ``tip_error``, ``rcm_residual``) in ``model``
-    and write it as a video; returns the path. ``reference`` (t -> (p, v, a)) places the marker of
-    the current tip reference; ``title`` heads the overlay."""
+    """Replay a run's log (``t``, ``q``, ``trocar``, ``tip_error``, ``rcm_residual``) in ``model`` as a video, a
+    marker on the ``reference`` tip point (t -> (p, v, a)), ``title`` heading the overlay; returns the path."""
     import imageio_ffmpeg
 
     if len(arrays["t"]) == 0:

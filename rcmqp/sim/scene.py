@@ -1,9 +1,5 @@
-"""MuJoCo scene generated from the robot's edited URDF: arm + tool, torque motors, trocar body, and
-what a person looks at — link meshes, tool shaft, trocar, tissue, tip reference path, cameras.
-
-Everything drawn is visual only (contype = conaffinity = 0, and body inertias come from the URDF,
-never from geometry), so the dynamics are the same with or without it.
-"""
+"""MuJoCo scene from the robot's URDF: arm + tool, torque motors, trocar body, and what is drawn (meshes, shaft,
+tissue, reference path, cameras); drawn geometry is visual only, so the dynamics are the same without it."""
 
 from __future__ import annotations
 
@@ -43,51 +39,42 @@ PATH_RGBA = (0.1, 0.75, 0.2, 1.0)
 
 @dataclass(frozen=True)
 class JointRealism:
-    """Joint effects the simulated robot has and the controller model does not.
-
-    viscous [N m s/rad], coulomb [N m] (MuJoCo frictionloss), armature [kg m^2] (rotor inertia);
-    scalars or per-joint arrays. All zero: the simulated arm equals the controller's model.
-    """
+    """Joint effects the controller's model lacks: viscous [N m s/rad], coulomb [N m] (frictionloss), armature
+    [kg m^2] (rotor inertia); scalars or per-joint arrays, all zero by default."""
 
     viscous: float | np.ndarray = 0.0
     coulomb: float | np.ndarray = 0.0
     armature: float | np.ndarray = 0.0
 
-
-def _per_joint(value: float | np.ndarray, n: int, name: str) -> np.ndarray:
-    arr = np.full(n, float(value)) if np.ndim(value) == 0 else np.asarray(value, dtype=float)
-    if arr.shape != (n,) or np.any(arr < 0) or not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"JointRealism.{name} must be non-negative, scalar or shape ({n},)")
-    return arr
+    def per_joint(self, n: int) -> list[np.ndarray]:
+        """viscous, coulomb and armature as arrays of shape (n,)."""
+        arrays = []
+        for name in ("viscous", "coulomb", "armature"):
+            value = getattr(self, name)
+            arr = np.full(n, float(value)) if np.ndim(value) == 0 else np.asarray(value, dtype=float)
+            if arr.shape != (n,) or np.any(arr < 0) or not np.all(np.isfinite(arr)):
+                raise InvalidInputError(f"JointRealism.{name} must be non-negative, scalar or shape ({n},)")
+            arrays.append(arr)
+        return arrays
 
 
 def _visual(geom: mujoco.MjsGeom, rgba: Sequence[float]) -> None:
-    geom.contype = 0
-    geom.conaffinity = 0
-    geom.mass = 0.0
-    geom.density = 0.0
+    geom.contype = geom.conaffinity = 0
+    geom.mass = geom.density = 0.0
     geom.group = VISUAL_GROUP
     geom.rgba = list(rgba)
 
 
 def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bool = True) -> mujoco.MjSpec:
-    """One arm as its own MuJoCo spec: links, joints (with ``realism``), torque motors named like
-    the joints (gear 1, no clipping: the controller enforces its limits), gravity compensation by
-    the arm itself (as the FR3 does: commands exclude gravity), sites ``tool_ref``/``tool_tip``.
-
-    With ``visuals`` the link meshes, tool shaft and tip marker are added. Used as the root of a
-    one-arm scene, or attached several times with a name prefix (``MjSpec.attach``) for several arms.
-    """
-    realism = realism or JointRealism()
+    """One arm's MuJoCo spec: joints with ``realism``, unclipped torque motors named like the joints, the arm's own
+    gravity compensation (commands exclude gravity, as on the FR3), sites ``tool_ref``/``tool_tip``; with
+    ``visuals`` link meshes, shaft and tip marker. Attached with a name prefix for several arms."""
     if robot.mjcf:
         spec = mujoco.MjSpec.from_string(robot.mjcf)
     else:
         start = robot.urdf.index(">", robot.urdf.index("<robot")) + 1
         spec = mujoco.MjSpec.from_string(robot.urdf[:start] + MUJOCO_COMPILER + robot.urdf[start:])
-    n = robot.n
-    viscous = _per_joint(realism.viscous, n, "viscous")
-    coulomb = _per_joint(realism.coulomb, n, "coulomb")
-    armature = _per_joint(realism.armature, n, "armature")
+    viscous, coulomb, armature = (realism or JointRealism()).per_joint(robot.n)
     for i, name in enumerate(robot.joint_names):
         joint = spec.joint(name)
         joint.damping = [viscous[i], 0.0, 0.0]
@@ -200,9 +187,8 @@ def set_options(spec: mujoco.MjSpec, dt: float) -> None:
 
 
 def world_spec(dt: float = 1e-3) -> mujoco.MjSpec:
-    """An empty scene with the compiler settings and options of :func:`build_scene`, to which
-    several arms are attached: ``spec.attach(arm_spec(robot), prefix="arm0_", frame=...)`` (all
-    names of that arm get the prefix), then :func:`add_trocar` per arm and :func:`add_environment`."""
+    """An empty scene with :func:`build_scene`'s compiler settings and options, to attach arms to
+    (``spec.attach(arm_spec(robot), prefix="arm0_", frame=...)``)."""
     spec = mujoco.MjSpec()
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
     set_options(spec, dt)
@@ -231,20 +217,6 @@ def scene_arms(robot: RobotModel) -> list[tuple[str, RobotModel, pin.SE3]]:
     return [("", robot, pin.SE3.Identity())]
 
 
-def _arm_realism(realism: JointRealism | None, joints: slice, n: int) -> JointRealism | None:
-    if realism is None:
-        return None
-    return JointRealism(*(_per_joint(getattr(realism, f), n, f)[joints]
-                          for f in ("viscous", "coulomb", "armature")))
-
-
-def add_abdomen(spec: mujoco.MjSpec, abdomen: Abdomen) -> None:
-    """The :class:`Abdomen` ellipsoid (visual only)."""
-    geom = spec.worldbody.add_geom(name="abdomen", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(abdomen.radii),
-                                   pos=list(abdomen.center))
-    _visual(geom, ABDOMEN_RGBA)
-
-
 def build_scene(
     robot: RobotModel, dt: float = 1e-3, realism: JointRealism | None = None, *, visuals: bool = True,
     reference: np.ndarray | Sequence[np.ndarray] | None = None, abdomen: Abdomen | None = None,
@@ -257,9 +229,10 @@ def build_scene(
     else:
         spec = world_spec(dt)
         spec.compiler.fusestatic = False
-        start = 0
+        start, per_joint = 0, None if realism is None else realism.per_joint(robot.n)
         for prefix, arm, base in arms:
-            child = arm_spec(arm, _arm_realism(realism, slice(start, start + arm.n), robot.n), visuals)
+            part = None if per_joint is None else JointRealism(*(v[start:start + arm.n] for v in per_joint))
+            child = arm_spec(arm, part, visuals)
             start += arm.n
             quat = pin.Quaternion(base.rotation)
             frame = spec.worldbody.add_frame(pos=base.translation.tolist(), quat=[quat.w, quat.x, quat.y, quat.z])
@@ -271,7 +244,8 @@ def build_scene(
         for i, points in enumerate(paths):
             add_reference_path(spec, points, REFERENCE_PATH if i == 0 else f"{REFERENCE_PATH}{i}_")
         if abdomen is not None:
-            add_abdomen(spec, abdomen)
+            _visual(spec.worldbody.add_geom(name="abdomen", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+                                            size=list(abdomen.radii), pos=list(abdomen.center)), ABDOMEN_RGBA)
     for prefix, _, _ in arms:
         add_trocar(spec, prefix + TROCAR_BODY, visuals)
     return spec.compile()

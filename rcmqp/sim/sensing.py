@@ -13,13 +13,9 @@ from rcmqp.exceptions import InvalidInputError
 
 @dataclass(frozen=True)
 class Sensing:
-    """Settings of :class:`SensedRobot` (SI units); ``None`` / 0 switches an effect off.
-
-    noise_std [rad]: encoder noise standard deviation; velocity_cutoff_hz [Hz]: estimate q̇ from
-    the measured q by finite difference + first-order low-pass (None: the simulator's true q̇);
-    delay_steps: command delay in control periods; torque_rate_limit [N m/s]; seed of the noise
-    generator.
-    """
+    """Settings of :class:`SensedRobot`: encoder noise_std [rad], velocity_cutoff_hz [Hz] of the low-passed finite
+    difference giving q̇ (None: the true q̇), delay_steps [periods], torque_rate_limit [N m/s], the noise's seed;
+    ``None`` / 0 switches an effect off."""
 
     noise_std: float = 0.0
     velocity_cutoff_hz: float | None = None
@@ -46,26 +42,13 @@ IDEAL_SENSING = Sensing()
 """Perfect state, no delay, no rate limit."""
 
 FR3_SENSING = Sensing(noise_std=5e-7, velocity_cutoff_hz=50.0, delay_steps=1, torque_rate_limit=1000.0, seed=0)
-"""Realism defaults: 5e-7 rad encoder noise (std; about the quantization of a 22-bit encoder,
-2π/2²²/√12 ≈ 4e-7 rad — an assumption, not an FR3 datasheet value), q̇ from finite difference
-low-passed at 50 Hz, one 1 ms control period of command delay, and the FR3's 1000 N m/s
-torque-rate limit. Sensitivity: at the shallow insertion of case d (α = 0.25, moving trocar) the
-P-law's effective joint-space gains (~4e3 N m s/rad, ~8e4 N m/rad) turn 1e-6 rad of noise into a
-rate-limited torque that destabilizes the loop; 5e-7 rad is stable (but about a quarter of case
-d's commands are rate-limited). At 1e-5 rad, case c (α = 0.25, static trocar) needs a 10 Hz cutoff
-to stay stable and case d is unstable at every cutoff tried (50, 20, 10 Hz), also without delay.
-All of this is for a controller that uses this velocity. With the observer,
-:class:`~rcmqp.solvers.observer.ObservedBackend` runs the controller on a model-based estimate from
-the measured positions instead, and cases c and d stay stable at 1e-5 rad with up to two periods
-of delay."""
+"""Realism defaults: 5e-7 rad encoder noise, q̇ low-passed at 50 Hz, one period of command delay, the FR3's
+1000 N m/s torque-rate limit (why these, and how sensitive the runs are: docs/simulation.md)."""
 
 
 class SensedRobot:
-    """A :class:`~rcmqp.runtime.loop.RobotIO` adding :class:`Sensing` effects to another RobotIO.
-
-    ``simulation`` (if the wrapped IO has one) is exposed so the run log can read the true
-    joint acceleration. ``applied`` is the torque that reached the robot at the last write [N m].
-    """
+    """A :class:`~rcmqp.runtime.loop.RobotIO` adding :class:`Sensing` effects to another; ``applied`` is the
+    torque [N m] that reached the robot at the last write, ``simulation`` the wrapped IO's (for the log)."""
 
     def __init__(self, io, sensing: Sensing) -> None:
         self.io = io

@@ -174,6 +174,3 @@ class Simulation:
     def qacc(self) -> np.ndarray:
         """Joint acceleration [rad/s^2] used by the last step."""
         return self.data.qacc.copy()
-
-    def site_position(self, site: int) -> np.ndarray:
-        return self.data.site_xpos[site].copy()

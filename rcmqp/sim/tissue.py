@@ -12,11 +12,8 @@ from rcmqp.exceptions import InvalidInputError
 
 @dataclass(frozen=True)
 class Tissue:
-    """Lateral spring-damper between the trocar point and the shaft point nearest to it.
-
-    stiffness [N/m], damping [N s/m]; both zero turns the tissue off. The force acts on the tool
-    body at that shaft point, perpendicular to the shaft.
-    """
+    """Lateral spring-damper of ``stiffness`` [N/m] and ``damping`` [N s/m] (both zero: off) between the trocar
+    point and the nearest shaft point, acting on the tool there, perpendicular to the shaft."""
 
     stiffness: float = 0.0
     damping: float = 0.0
@@ -50,14 +47,8 @@ class TissueForce:
         self._point = np.zeros(3)
 
     def apply(self, p_c: np.ndarray, v_c: np.ndarray) -> None:
-        """Add the tissue's generalized force for trocar position p_c [m] and velocity v_c [m/s]
-        (the data's kinematics must be current: after ``mj_step1`` or ``mj_kinematics`` + ``mj_comPos``).
-
-        At the shaft point p = p_r + a z nearest to p_c (a clamped to the shaft [0, length]), of
-        velocity v = J q̇ (J: MuJoCo's point jacobian), the force is f = −(I − z zᵀ) e with
-        e = stiffness (p − p_c) + damping (v − v_c); it adds Jᵀ f. The 3-vector arithmetic is on
-        Python floats (a numpy call on a 3-vector costs more than its arithmetic).
-        """
+        """Add Jᵀ f for trocar position p_c [m] and velocity v_c [m/s] to ``qfrc_applied`` (kinematics current:
+        after ``mj_step1``); f = −(I − z zᵀ)(k (p − p_c) + b (v − v_c)) at the nearest shaft point p (docs)."""
         tissue = self.tissue
         if not tissue.active:
             return

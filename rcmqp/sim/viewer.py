@@ -1,10 +1,5 @@
-"""The run, live in MuJoCo's passive viewer: a :class:`~rcmqp.runtime.loop.RobotIO` wrapper that
-shows the simulated arm, paced to the wall clock, with the trocar, the tip reference path and a
-marker on the current reference point.
-
-The viewer shows the simulation's drawn scene (:meth:`~rcmqp.sim.simulation.Simulation.drawn_model`),
-a separate model whose state is copied from the simulation at each refresh: the simulated model
-itself is bare (drawing would cost step time), and the mouse cannot push the simulated arm."""
+"""The run live in MuJoCo's passive viewer, paced to the wall clock: the simulation's drawn scene, a separate
+model its state is copied to at each refresh (the simulated model stays bare; the mouse cannot push it)."""
 
 from __future__ import annotations
 
@@ -25,8 +20,7 @@ VIEWER_FPS = 60
 
 
 def check_display() -> None:
-    """Raise :class:`DisplayError` where no window can be opened (no X11 or Wayland display on
-    Linux)."""
+    """Raise :class:`DisplayError` where no window can be opened (no X11 or Wayland display on Linux)."""
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise DisplayError(
             "--viewer needs a display (DISPLAY and WAYLAND_DISPLAY are unset); run it in a desktop session, "
@@ -56,10 +50,8 @@ class DrawnMirror:
 
 
 class ViewedRobot:
-    """Wraps ``io`` (whose steps advance ``simulation``): every 1/:data:`VIEWER_FPS` s of simulated
-    time the viewer is refreshed and the run waits for the wall clock (``realtime``). Closing the
-    window lets the run finish at full speed. Use as a context manager (opens and closes the window).
-    """
+    """Wraps ``io`` (its steps advance ``simulation``): every 1/:data:`VIEWER_FPS` s simulated, refresh the viewer
+    and wait for the wall clock (``realtime``); closing the window lets the run finish. A context manager."""
 
     def __init__(self, io, simulation: Simulation, reference: PointTrajectory | None = None,
                  realtime: bool = True) -> None:
