@@ -235,29 +235,25 @@ def run_loop(
         if robot_end:
             note = _stop_safely(io, safety)
             if note is not None:
-                safety.note_stop(f"end of run; {note}", k)
-    except (SafetyStop, SimulationUnstableError) as stop:  # both name their reason
-        note = _stop_safely(io, safety, pending)
-        reason = stop.reason + safety.changes(controller.backend.capabilities.limits) + (f"; {note}" if note else "")
-        safety.note_stop(reason, k)
-        log.note_stop(reason, k)
-        log.close()
-        path = log.save(log_path) if log_path is not None else log.path
-        raise SafetyStop(reason, k, path) from None
+                safety.stop_reason, safety.stop_step = f"end of run; {note}", k
     except BaseException as err:
         note = _stop_safely(io, safety, pending)
-        what = interruption(err) if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
-        safety.note_stop(what if note is None else f"{what}; {note}", k)
-        log.note_stop(safety.stop_reason, k)
-        log.close()
-        if log_path is not None:
-            log.save(log_path)
+        stopped = isinstance(err, (SafetyStop, SimulationUnstableError))  # both name their reason
+        if stopped:
+            reason = err.reason + safety.changes(controller.backend.capabilities.limits)
+        else:
+            reason = interruption(err) if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
+        reason += f"; {note}" if note else ""
+        safety.stop_reason, safety.stop_step = reason, k
+        log.note_stop(reason, k)
+        if stopped:  # the log is closed and saved (finally) before the caller sees the stop
+            raise SafetyStop(reason, k, Path(log_path) if log_path is not None else log.path) from None
         raise
     finally:
         bar.close()
-    log.close()
-    if log_path is not None:
-        log.save(log_path)
+        log.close()
+        if log_path is not None:
+            log.save(log_path)
     return log
 
 

@@ -74,18 +74,13 @@ class TimingStats:
         self.sums = (np.asarray(self.sums) + np.bincount(bins, weights=x, minlength=TIMING_BINS)).tolist()
         self.low, self.high = min(self.low, float(x.min())), max(self.high, float(x.max()))
 
-    def _used(self) -> tuple[np.ndarray, np.ndarray]:
-        """The non-empty bins' counts and sample means [s]."""
-        counts = np.asarray(self.counts)
-        used = np.flatnonzero(counts)
-        return counts[used], np.asarray(self.sums)[used] / counts[used]
-
     def stats_us(self, of_distance_to_median: bool = False) -> dict[str, float | None]:
         """Median, p99 and max [µs]; of |x − median| with ``of_distance_to_median`` (the jitter)."""
-        counts, means = self._used()
-        if not len(counts):
+        counts = np.asarray(self.counts)
+        used = np.flatnonzero(counts)
+        if not len(used):
             return {"median_us": None, "p99_us": None, "max_us": None}
-        high = self.high
+        counts, means, high = counts[used], np.asarray(self.sums)[used] / counts[used], self.high  # bins' means [s]
         if of_distance_to_median:
             median = _percentile(counts, means, 50.0)
             means = np.abs(means - median)
@@ -313,11 +308,6 @@ class SafetyLayer:
         advice = "" if keeps_limits else ": the controller does not keep the limits itself, try --backend qp"
         return (f"; the safety layer changed the command on {self.changed_steps} of {self.steps} steps "
                 f"({self.clipped_steps} clipped, {self.rate_limited_steps} rate-limited){advice}")
-
-    def note_stop(self, reason: str, step: int) -> None:
-        """Record why and when (0-based step) the loop stopped."""
-        self.stop_reason = reason
-        self.stop_step = step
 
     def watch(self, compute: float, busy: float, period: float | None) -> None:
         """Watchdog: record one step's timing [s]; count it as an overrun if ``busy`` > budget."""
