@@ -124,7 +124,7 @@ def _write() -> None:
     resource_tracker.unregister(memory._name, "shared_memory")  # the parent owns (and unlinks) it
     width = sum(int(np.prod(shape)) for _, shape in layout)
     slots = np.ndarray((SLOTS, CHUNK, width), buffer=memory.buf)
-    answer = sys.stdout.buffer
+    answer, file, error = sys.stdout.buffer, None, None
     try:
         file = h5py.File(settings["path"], "w", libver="latest")
         rows = file.create_dataset("rows", (0, width), maxshape=(None, width), chunks=(CHUNK, width), dtype="f8")
@@ -134,13 +134,8 @@ def _write() -> None:
         file.attrs["layout"] = json.dumps(layout)
         file.attrs["meta"] = json.dumps(settings["meta"])
         file.swmr_mode = True
-    except Exception as err:
-        answer.write(f"{type(err).__name__}: {err}\n".encode())
+        answer.write(b"ready\n")
         answer.flush()
-        return
-    answer.write(b"ready\n")
-    answer.flush()
-    try:
         for line in sys.stdin.buffer:  # ends with the parent
             message = json.loads(line)
             if isinstance(message, dict):  # the close
@@ -160,15 +155,16 @@ def _write() -> None:
             file.flush()
             answer.write(f"{slot}\n".encode())
             answer.flush()
-        file.close()
-        answer.write(f"closed {_peak_rss_kb()}\n".encode())
     except Exception as err:
-        file.close()
-        answer.write(f"{type(err).__name__}: {err}\n".encode())
+        error = err
     finally:
+        if file is not None:
+            file.close()
         del slots
         memory.close()
     try:
+        text = f"closed {_peak_rss_kb()}" if error is None else f"{type(error).__name__}: {error}"
+        answer.write(f"{text}\n".encode())
         answer.flush()
     except BrokenPipeError:
         pass
@@ -201,8 +197,7 @@ def iter_blocks(path: str | Path, size: int = READ_BLOCK) -> Iterator[dict[str, 
     with open_log(path) as file:
         layout, meta, reason, step = _info(file)
         rows = file["rows"]
-        total = len(rows)
-        for start in range(0, max(total, 1), size):
+        for start in range(0, max(len(rows), 1), size):
             block = arrays_of(rows[start:start + size], layout, meta, reason, step)
             block["meta"] = meta
             yield block
@@ -227,11 +222,8 @@ def arrays_of(rows: np.ndarray, layout: list[tuple[str, tuple[int, ...]]], meta:
     codes = np.nan_to_num(columns.pop("status"), nan=0.0).astype(int)
     out = {"t": columns.pop("t"), "compute_time": columns.pop("compute_time"),
            "status": np.array(meta["status_names"])[codes] if steps else np.zeros(0, dtype=str)}
-    for name in ("q", "dq", "tau", "gravity"):
-        out[name] = columns[name]
-    for name in ("tank_level", "tank_scale"):  # the energy tank's, in a run with one
-        if name in columns:
-            out[name] = columns[name]
+    out.update({name: columns[name] for name in ("q", "dq", "tau", "gravity")})
+    out.update({name: columns[name] for name in ("tank_level", "tank_scale") if name in columns})  # with a tank
     qacc = columns.get("qacc")
     for i, level in enumerate(meta["levels"]):
         parts = [("error", columns[f"level_error:{i}"]), ("error_rate", columns[f"level_error_rate:{i}"])]
