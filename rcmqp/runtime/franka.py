@@ -37,15 +37,6 @@ def check_start(q: np.ndarray, dq: np.ndarray, q_start: np.ndarray) -> None:
                          f"{START_POSE_TOLERANCE} rad); move it to q0 = {np.round(q_start, 4).tolist()} rad first")
 
 
-def load_pylibfranka() -> ModuleType:
-    """Import pylibfranka, or raise :class:`FrankaUnavailableError` with the install hint."""
-    try:
-        return importlib.import_module("pylibfranka")
-    except ImportError as err:
-        raise FrankaUnavailableError(
-            f"the robot needs pylibfranka ({err}); install it with `pip install rcmqp[franka]`") from err
-
-
 class FrankaRobot:
     """The FR3 in pylibfranka's active torque control as a :class:`~rcmqp.runtime.loop.RobotIO`: ip, realtime
     (``kEnforce`` or ``kIgnore``), dt [s], model_values (the robot's gravity and Coriolis [N m] each read);
@@ -62,7 +53,13 @@ class FrankaRobot:
     ) -> None:
         if robot is None and ip is None:
             raise RcmqpError("FrankaRobot needs the robot's ip (or a robot object)")
-        self.library = library if library is not None else load_pylibfranka()
+        if library is None:
+            try:
+                library = importlib.import_module("pylibfranka")
+            except ImportError as err:
+                raise FrankaUnavailableError(f"the robot needs pylibfranka ({err}); install it with "
+                                             "`pip install rcmqp[franka]`") from err
+        self.library = library
         if robot is None:
             config = self.library.RealtimeConfig
             try:
@@ -131,12 +128,11 @@ class FrankaRobot:
         if self.model is not None:
             self.gravity = np.array(self.model.gravity(state), dtype=float)
             self.coriolis = np.array(self.model.coriolis(state), dtype=float)
-        return np.array(state.q, dtype=float), np.array(state.dq, dtype=float), t - self._t0
+        return np.array(state.q, dtype=float), np.array(state.dq, dtype=float), self._t
 
     def report(self) -> dict:
-        """Cycles read, achieved rate [Hz] by the wall clock and by the robot's clock, missed cycles,
-        and the lowest ``control_command_success_rate`` the robot reported once its window was full
-        (1: no command lost)."""
+        """Cycles read, rate [Hz] by the wall clock and the robot's, missed cycles, and the lowest
+        ``control_command_success_rate`` (1: no command lost) once the robot's window was full."""
         wall = self._last_read - self._first_read if self._first_read is not None else 0.0
         return {"cycles": self.cycles, "rate_hz": (self.cycles - 1) / wall if wall > 0 else None,
                 "robot_rate_hz": (self.cycles - 1) / self._t if self._t > 0 else None,

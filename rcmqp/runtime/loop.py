@@ -147,22 +147,21 @@ class PacedRobot:
 def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) -> str | None:
     """Ramp the command to zero (a read before each write but the first if ``state_pending``), then
     ``finish`` the io; returns a note if that failed."""
-    note = None
+    notes = []
     try:
         for i, command in enumerate(safety.stop_sequence(io.dt)):
             if i > 0 or not state_pending:
                 io.read()
             io.write(command)
     except BaseException as err:  # a second Ctrl-C or a dead connection: nothing more we can send
-        note = f"ramp-down to zero failed ({type(err).__name__}: {err})"
+        notes.append(f"ramp-down to zero failed ({type(err).__name__}: {err})")
     finish = getattr(io, "finish", None)
     if finish is not None:
         try:
             finish()
         except Exception as err:
-            note = f"{note}; " if note else ""
-            note += f"finish failed ({type(err).__name__}: {err})"
-    return note
+            notes.append(f"finish failed ({type(err).__name__}: {err})")
+    return "; ".join(notes) or None
 
 
 def simulation_safety(controller: Controller) -> SafetyLayer:

@@ -176,7 +176,7 @@ class SafetyLayer:
             raise InvalidInputError(
                 f"SafetyLayer: tau_max and tau_rate_max must be 1-D of equal size, got {self.tau_max.shape} "
                 f"and {self.tau_rate_max.shape}")
-        if np.any(~(self.tau_max > 0)) or np.any(~(self.tau_rate_max > 0)):
+        if not (np.all(self.tau_max > 0) and np.all(self.tau_rate_max > 0)):
             raise InvalidInputError("SafetyLayer: tau_max and tau_rate_max must be positive on every joint")
         if not ramp_time >= 0:
             raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
@@ -185,8 +185,6 @@ class SafetyLayer:
         if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
         self._neg_tau_max = -self.tau_max
-        self._tau_max_values = self.tau_max.tolist()
-        self._neg_tau_max_values = self._neg_tau_max.tolist()
         self._shape = self.tau_max.shape
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
@@ -263,7 +261,8 @@ class SafetyLayer:
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
         if dt != self._step_dt:
             self._step, self._step_dt = self.tau_rate_max * dt, dt
-            self._limits = list(zip(self._neg_tau_max_values, self._tau_max_values, self._step.tolist(), strict=True))
+            per_joint = zip(self._neg_tau_max.tolist(), self.tau_max.tolist(), self._step.tolist(), strict=True)
+            self._limits = list(per_joint)
         # the usual step binds no limit: each joint within its torque bounds and its rate step, the
         # same float tests as the clips below (which then return the command itself, bit for bit),
         # on Python floats: cheaper than eight ufunc calls on 7-vectors

@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,6 +76,4 @@ def _convert(path: Path, folder: Path) -> None:
     try:
         os.replace(tmp, folder)
     except OSError:  # another process converted the same file meanwhile: keep its result
-        for child in tmp.iterdir():
-            child.unlink()
-        tmp.rmdir()
+        shutil.rmtree(tmp)
