@@ -58,11 +58,9 @@ class JointRealism:
         return arrays
 
 
-def _visual(geom: mujoco.MjsGeom, rgba: Sequence[float]) -> None:
-    geom.contype = geom.conaffinity = 0
-    geom.mass = geom.density = 0.0
-    geom.group = VISUAL_GROUP
-    geom.rgba = list(rgba)
+def _add_drawn(parent: mujoco.MjsBody, rgba: Sequence[float], **geom) -> None:
+    """A visual-only geom (no contact, no mass) on ``parent``."""
+    parent.add_geom(contype=0, conaffinity=0, mass=0.0, density=0.0, group=VISUAL_GROUP, rgba=list(rgba), **geom)
 
 
 def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bool = True) -> mujoco.MjSpec:
@@ -80,10 +78,8 @@ def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bo
         joint.damping = [viscous[i], 0.0, 0.0]
         joint.frictionloss = float(coulomb[i])
         joint.armature = float(armature[i])
-        actuator = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        actuator.set_to_motor()
-        actuator.ctrllimited = False
-        actuator.forcelimited = False
+        spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT, ctrllimited=False,
+                          forcelimited=False).set_to_motor()
     for body in spec.bodies:
         if body.name != "world":
             body.gravcomp = 1.0
@@ -93,9 +89,8 @@ def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bo
     tool.add_site(name=TOOL_TIP_FRAME, pos=[0, 0, length], size=[0.003, 0, 0], rgba=list(TIP_RGBA),
                   group=VISUAL_GROUP)
     if visuals:
-        shaft = tool.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, length],
-                              size=[robot.tool.radius, 0, 0])
-        _visual(shaft, SHAFT_RGBA)
+        _add_drawn(tool, SHAFT_RGBA, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, length],
+                   size=[robot.tool.radius, 0, 0])
         _add_link_meshes(spec, robot)
     return spec
 
@@ -108,9 +103,8 @@ def _add_link_meshes(spec: mujoco.MjSpec, robot: RobotModel) -> None:
         for j, part in enumerate(mesh_parts(visual.mesh)):
             mesh = spec.add_mesh(name=f"visual{k}_{j}", file=str(part.path), scale=list(visual.scale))
             mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-            geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh.name, pos=list(visual.xyz),
-                                 quat=[quat.w, quat.x, quat.y, quat.z])
-            _visual(geom, visual.rgba or part.rgba or (0.85, 0.85, 0.85, 1.0))
+            _add_drawn(body, visual.rgba or part.rgba or (0.85, 0.85, 0.85, 1.0), type=mujoco.mjtGeom.mjGEOM_MESH,
+                       meshname=mesh.name, pos=list(visual.xyz), quat=[quat.w, quat.x, quat.y, quat.z])
 
 
 def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = ((0.0, 0.0),)) -> None:
@@ -129,13 +123,11 @@ def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = 
                      width=512, height=512)
     spec.add_material(name="floor", textures=["", "floor_checker"], texrepeat=[8, 8], reflectance=0.05)
     world = spec.worldbody
-    floor = world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05],
-                           pos=[0, 0, FLOOR_HEIGHT], material="floor")
-    _visual(floor, (1, 1, 1, 1))
+    _add_drawn(world, (1, 1, 1, 1), name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05],
+               pos=[0, 0, FLOOR_HEIGHT], material="floor")
     for i, (x, y) in enumerate(pedestals):
-        pedestal = world.add_geom(name=f"pedestal{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                                  size=[0.12, 0.12, -FLOOR_HEIGHT / 2], pos=[x - 0.03, y, FLOOR_HEIGHT / 2])
-        _visual(pedestal, (0.3, 0.32, 0.35, 1))
+        _add_drawn(world, (0.3, 0.32, 0.35, 1), name=f"pedestal{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                   size=[0.12, 0.12, -FLOOR_HEIGHT / 2], pos=[x - 0.03, y, FLOOR_HEIGHT / 2])
     world.add_light(name="key", pos=[0.8, -0.8, 2.0], dir=[-0.3, 0.3, -1.0], diffuse=[0.6, 0.6, 0.6],
                     castshadow=True)
     for name, (eye, target) in CAMERAS.items():
@@ -157,10 +149,8 @@ def add_trocar(spec: mujoco.MjSpec, name: str = TROCAR_BODY, visuals: bool = Tru
     cannula along world z and a patch of tissue (abdominal wall) around it, both moving with it."""
     trocar = spec.worldbody.add_body(name=name, mocap=True)
     if visuals:
-        cannula = trocar.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.008, 0.025, 0])
-        _visual(cannula, TROCAR_RGBA)
-        tissue = trocar.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.09, 0.09, 0.006])
-        _visual(tissue, TISSUE_RGBA)
+        _add_drawn(trocar, TROCAR_RGBA, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.008, 0.025, 0])  # cannula
+        _add_drawn(trocar, TISSUE_RGBA, type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.09, 0.09, 0.006])
     return trocar
 
 
@@ -172,9 +162,8 @@ def add_reference_path(spec: mujoco.MjSpec, points: np.ndarray, name: str = REFE
     for k, (a, b) in enumerate(itertools.pairwise(points)):
         if np.linalg.norm(b - a) < 1e-9:
             continue
-        segment = spec.worldbody.add_geom(name=f"{name}{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                                          fromto=[*a, *b], size=[0.0008, 0, 0])
-        _visual(segment, PATH_RGBA)
+        _add_drawn(spec.worldbody, PATH_RGBA, name=f"{name}{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                   fromto=[*a, *b], size=[0.0008, 0, 0])
 
 
 def set_options(spec: mujoco.MjSpec, dt: float) -> None:
@@ -244,8 +233,8 @@ def build_scene(
         for i, points in enumerate(paths):
             add_reference_path(spec, points, REFERENCE_PATH if i == 0 else f"{REFERENCE_PATH}{i}_")
         if abdomen is not None:
-            _visual(spec.worldbody.add_geom(name="abdomen", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
-                                            size=list(abdomen.radii), pos=list(abdomen.center)), ABDOMEN_RGBA)
+            _add_drawn(spec.worldbody, ABDOMEN_RGBA, name="abdomen", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+                       size=list(abdomen.radii), pos=list(abdomen.center))
     for prefix, _, _ in arms:
         add_trocar(spec, prefix + TROCAR_BODY, visuals)
     return spec.compile()
