@@ -115,6 +115,7 @@ class PacedRobot:
         self.dt = io.dt
         self.spin = spin
         self.simulation = getattr(io, "simulation", None)
+        self.write = io.write  # unpaced
         self.missed = 0
         self._deadline: float | None = None
 
@@ -133,9 +134,6 @@ class PacedRobot:
             while time.perf_counter() < self._deadline:
                 pass
         return self.io.read()
-
-    def write(self, command: np.ndarray) -> None:
-        self.io.write(command)
 
     def finish(self) -> None:
         """Nothing to end in a simulation; present so the dry run rehearses the robot's end."""
@@ -300,7 +298,7 @@ def run_session(
             result = {"steps": 0}
         else:
             source = iter_blocks(log.path) if log.path is not None else log.arrays()
-            result = run_metrics(source, io.dt, safety.timing.wall, controller.backend.name, alpha,
+            result = run_metrics(source, io.dt, safety.wall, controller.backend.name, alpha,
                                  controller.robot.limits)
         result["safety"] = safety.report()
         if log.writer_peak_rss_mb is not None:

@@ -4,7 +4,7 @@ finite guard, ramp-in, torque bounds, torque-rate limit, task-space monitor, wat
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -95,17 +95,6 @@ def _percentile(counts: np.ndarray, values: np.ndarray, q: float) -> float:
     """The q-th percentile of samples given as sorted ``values`` with their ``counts`` (nearest rank)."""
     rank = q / 100.0 * (counts.sum() - 1)
     return float(values[np.searchsorted(np.cumsum(counts), rank, side="right")])
-
-
-@dataclass
-class StepTiming:
-    """Per-step timing [s] (``time.perf_counter``): compute = read returned → write called; busy = all
-    Python-side work of the step but read/write; period = between consecutive returns of ``read``."""
-
-    compute: TimingStats = field(default_factory=TimingStats)
-    busy: TimingStats = field(default_factory=TimingStats)
-    period: TimingStats = field(default_factory=TimingStats)
-    wall: float = 0.0  # the periods' sum [s]
 
 
 def _all_finite(x: np.ndarray) -> bool:
@@ -214,7 +203,9 @@ class SafetyLayer:
         self.overruns = 0
         self.stop_reason: str | None = None
         self.stop_step: int | None = None
-        self.timing = StepTiming()
+        # per-step timing [s] (perf_counter): compute = read returned → write called, busy = all Python-side work
+        # of the step but read/write, period = between consecutive returns of read; wall = the periods' sum
+        self.compute, self.busy, self.period, self.wall = TimingStats(), TimingStats(), TimingStats(), 0.0
 
     @property
     def previous(self) -> np.ndarray:
@@ -310,18 +301,16 @@ class SafetyLayer:
 
     def watch(self, compute: float, busy: float, period: float | None) -> None:
         """Watchdog: record one step's timing [s]; count it as an overrun if ``busy`` > budget."""
-        timing = self.timing
-        timing.compute.add(compute)
-        timing.busy.add(busy)
+        self.compute.add(compute)
+        self.busy.add(busy)
         if period is not None:
-            timing.period.add(period)
-            timing.wall += period
+            self.period.add(period)
+            self.wall += period
         if busy > self.step_budget:
             self.overruns += 1
 
     def report(self) -> dict:
         """Summary of the run so far (JSON-ready): counters, stop reason, timing stats [µs]."""
-        timing = self.timing
         return {
             "steps": self.steps,
             "stop_reason": self.stop_reason,
@@ -333,8 +322,8 @@ class SafetyLayer:
             "changed_steps": self.changed_steps,
             "step_budget_us": self.step_budget * 1e6,
             "watchdog_overruns": self.overruns,
-            "compute": timing.compute.stats_us(),
-            "busy": timing.busy.stats_us(),
-            "period": timing.period.stats_us(),
-            "period_jitter": timing.period.stats_us(of_distance_to_median=True),
+            "compute": self.compute.stats_us(),
+            "busy": self.busy.stats_us(),
+            "period": self.period.stats_us(),
+            "period_jitter": self.period.stats_us(of_distance_to_median=True),
         }
