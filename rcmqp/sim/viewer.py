@@ -66,7 +66,7 @@ class ViewedRobot:
         self._start = 0.0
         self._mirror: DrawnMirror | None = None
 
-    def __getattr__(self, name: str):  # optional RobotIO parts (finish, gravity) of the wrapped io
+    def __getattr__(self, name: str):  # read and the optional RobotIO parts (finish, gravity) of the wrapped io
         if name == "io":
             raise AttributeError(name)
         return getattr(self.io, name)
@@ -87,9 +87,6 @@ class ViewedRobot:
         if self._viewer is not None:
             self._viewer.close()
             self._viewer = None
-
-    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
-        return self.io.read()
 
     def write(self, command: np.ndarray) -> None:
         self.io.write(command)
