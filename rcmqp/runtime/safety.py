@@ -4,7 +4,7 @@ finite guard, ramp-in, torque bounds, torque-rate limit, task-space monitor, wat
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -74,18 +74,13 @@ class TimingStats:
         self.sums = (np.asarray(self.sums) + np.bincount(bins, weights=x, minlength=TIMING_BINS)).tolist()
         self.low, self.high = min(self.low, float(x.min())), max(self.high, float(x.max()))
 
-    def _used(self) -> tuple[np.ndarray, np.ndarray]:
-        """The non-empty bins' counts and sample means [s]."""
-        counts = np.asarray(self.counts)
-        used = np.flatnonzero(counts)
-        return counts[used], np.asarray(self.sums)[used] / counts[used]
-
     def stats_us(self, of_distance_to_median: bool = False) -> dict[str, float | None]:
         """Median, p99 and max [µs]; of |x − median| with ``of_distance_to_median`` (the jitter)."""
-        counts, means = self._used()
-        if not len(counts):
+        counts = np.asarray(self.counts)
+        used = np.flatnonzero(counts)
+        if not len(used):
             return {"median_us": None, "p99_us": None, "max_us": None}
-        high = self.high
+        counts, means, high = counts[used], np.asarray(self.sums)[used] / counts[used], self.high  # bins' means [s]
         if of_distance_to_median:
             median = _percentile(counts, means, 50.0)
             means = np.abs(means - median)
@@ -100,17 +95,6 @@ def _percentile(counts: np.ndarray, values: np.ndarray, q: float) -> float:
     """The q-th percentile of samples given as sorted ``values`` with their ``counts`` (nearest rank)."""
     rank = q / 100.0 * (counts.sum() - 1)
     return float(values[np.searchsorted(np.cumsum(counts), rank, side="right")])
-
-
-@dataclass
-class StepTiming:
-    """Per-step timing [s] (``time.perf_counter``): compute = read returned → write called; busy = all
-    Python-side work of the step but read/write; period = between consecutive returns of ``read``."""
-
-    compute: TimingStats = field(default_factory=TimingStats)
-    busy: TimingStats = field(default_factory=TimingStats)
-    period: TimingStats = field(default_factory=TimingStats)
-    wall: float = 0.0  # the periods' sum [s]
 
 
 def _all_finite(x: np.ndarray) -> bool:
@@ -181,7 +165,7 @@ class SafetyLayer:
             raise InvalidInputError(
                 f"SafetyLayer: tau_max and tau_rate_max must be 1-D of equal size, got {self.tau_max.shape} "
                 f"and {self.tau_rate_max.shape}")
-        if np.any(~(self.tau_max > 0)) or np.any(~(self.tau_rate_max > 0)):
+        if not (np.all(self.tau_max > 0) and np.all(self.tau_rate_max > 0)):
             raise InvalidInputError("SafetyLayer: tau_max and tau_rate_max must be positive on every joint")
         if not ramp_time >= 0:
             raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
@@ -190,8 +174,6 @@ class SafetyLayer:
         if monitor is not None and not isinstance(monitor, TaskSpaceMonitor):
             raise InvalidInputError(f"SafetyLayer: monitor must be a TaskSpaceMonitor or None, got {monitor!r}")
         self._neg_tau_max = -self.tau_max
-        self._tau_max_values = self.tau_max.tolist()
-        self._neg_tau_max_values = self._neg_tau_max.tolist()
         self._shape = self.tau_max.shape
         self.ramp_time = float(ramp_time)
         self.step_budget = float(step_budget)
@@ -221,7 +203,9 @@ class SafetyLayer:
         self.overruns = 0
         self.stop_reason: str | None = None
         self.stop_step: int | None = None
-        self.timing = StepTiming()
+        # per-step timing [s] (perf_counter): compute = read returned → write called, busy = all Python-side work
+        # of the step but read/write, period = between consecutive returns of read; wall = the periods' sum
+        self.compute, self.busy, self.period, self.wall = TimingStats(), TimingStats(), TimingStats(), 0.0
 
     @property
     def previous(self) -> np.ndarray:
@@ -268,7 +252,8 @@ class SafetyLayer:
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
         if dt != self._step_dt:
             self._step, self._step_dt = self.tau_rate_max * dt, dt
-            self._limits = list(zip(self._neg_tau_max_values, self._tau_max_values, self._step.tolist(), strict=True))
+            per_joint = zip(self._neg_tau_max.tolist(), self.tau_max.tolist(), self._step.tolist(), strict=True)
+            self._limits = list(per_joint)
         # the usual step binds no limit: each joint within its torque bounds and its rate step, the
         # same float tests as the clips below (which then return the command itself, bit for bit),
         # on Python floats: cheaper than eight ufunc calls on 7-vectors
@@ -314,25 +299,18 @@ class SafetyLayer:
         return (f"; the safety layer changed the command on {self.changed_steps} of {self.steps} steps "
                 f"({self.clipped_steps} clipped, {self.rate_limited_steps} rate-limited){advice}")
 
-    def note_stop(self, reason: str, step: int) -> None:
-        """Record why and when (0-based step) the loop stopped."""
-        self.stop_reason = reason
-        self.stop_step = step
-
     def watch(self, compute: float, busy: float, period: float | None) -> None:
         """Watchdog: record one step's timing [s]; count it as an overrun if ``busy`` > budget."""
-        timing = self.timing
-        timing.compute.add(compute)
-        timing.busy.add(busy)
+        self.compute.add(compute)
+        self.busy.add(busy)
         if period is not None:
-            timing.period.add(period)
-            timing.wall += period
+            self.period.add(period)
+            self.wall += period
         if busy > self.step_budget:
             self.overruns += 1
 
     def report(self) -> dict:
         """Summary of the run so far (JSON-ready): counters, stop reason, timing stats [µs]."""
-        timing = self.timing
         return {
             "steps": self.steps,
             "stop_reason": self.stop_reason,
@@ -344,8 +322,8 @@ class SafetyLayer:
             "changed_steps": self.changed_steps,
             "step_budget_us": self.step_budget * 1e6,
             "watchdog_overruns": self.overruns,
-            "compute": timing.compute.stats_us(),
-            "busy": timing.busy.stats_us(),
-            "period": timing.period.stats_us(),
-            "period_jitter": timing.period.stats_us(of_distance_to_median=True),
+            "compute": self.compute.stats_us(),
+            "busy": self.busy.stats_us(),
+            "period": self.period.stats_us(),
+            "period_jitter": self.period.stats_us(of_distance_to_median=True),
         }
