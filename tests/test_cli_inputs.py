@@ -157,8 +157,8 @@ NAMES = [
     ("robot", "--mjcf", ["", "{d}/missing.xml", "{d}/folder"], []),
     ("robot", "--flange", ["", "panda_link8"], []),  # a flange without an arm file is refused too
     ("robot", "--start-q", ["", "abc", "0,nan", "0,1e12"], []),
-    ("robot", "--config", ["{d}/missing.toml", "{d}/binary", "{d}/folder"], []),
-    ("bench", "--config", ["{d}/missing.toml", "{d}/binary", "{d}/folder"], []),
+    ("robot", "--config", ["", "{d}/missing.toml", "{d}/binary", "{d}/folder"], []),
+    ("bench", "--config", ["", "{d}/missing.toml", "{d}/binary", "{d}/folder"], []),
 ]
 
 

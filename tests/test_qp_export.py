@@ -3,8 +3,10 @@ problem the one the backend solved, known solutions the closed form's."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,3 +83,12 @@ def test_the_sets_own_script_runs_qpbenchmark(test_set):
 def test_the_command_names_a_bad_family(tmp_path, capsys):
     assert main(["qp-export", "--out", str(tmp_path), "--families", "nope"]) == 2
     assert "--families" in capsys.readouterr().err
+
+
+def test_building_the_parser_imports_no_benchmark():
+    code = ("import sys; from rcmqp.cli.main import build_parser; build_parser(); "
+            "loaded = sorted(m for m in sys.modules if m.startswith('rcmqp.bench.') or m == 'qpsolvers'); "
+            "assert not loaded, loaded")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert run.returncode == 0, run.stderr

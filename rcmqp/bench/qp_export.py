@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -13,18 +14,13 @@ import qpsolvers
 from rcmqp.app.platform import PlatformScenario, simulate_platform
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
-from rcmqp.bench.suite import four_level_stack
+from rcmqp.bench import QP_FAMILIES
+from rcmqp.bench.suite import TIGHT_SCALE, four_level_stack
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.step import BIG
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.registry import make_backend
-
-TIGHT_SCALE = 0.28
-"""Torque-limit scale of the tightened spiral (some steps bind)."""
-
-FAMILIES = ("spiral_tight", "random", "four_level", "platform_clearance")
-"""The problem families, in the order they are written."""
 
 MODULE = "rcmqp_qps"
 """The test-set module's name; qpbenchmark loads its class ``RcmqpQps``."""
@@ -115,65 +111,57 @@ def _picks(total: int, count: int) -> set[int]:
     return set(np.linspace(total // 10, total - 1, min(count, total)).astype(int).tolist())
 
 
-def _spiral_family(count: int, scale: float | None, third: str | None) -> Callable[[Path, str], int]:
-    def run(out: Path, name: str) -> int:
-        scenario = SpiralScenario(duration=4.0)
-        robot = scenario.robot()
-        limits = None if scale is None else robot.limits.scaled_torque(scale)
-        arrays, _ = simulate(scenario, make_backend("qp", "daqp", robot=robot, limits=limits), progress=False)
-        stack = scenario.stack(robot) if third is None else four_level_stack(robot, scenario, third)
-        controller = Controller(robot, stack, make_backend("qp", "daqp", robot=robot, limits=limits))
-        controller.reset(scenario.q0)
-        states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
-        return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
-    return run
+def _spiral(out: Path, name: str, count: int, seed: int, scale: float | None = None, third: str | None = None) -> int:
+    """QPs along the 4 s spiral (torque box times ``scale``; ``third``: the four-level stack's third level)."""
+    scenario = SpiralScenario(duration=4.0)
+    robot = scenario.robot()
+    limits = None if scale is None else robot.limits.scaled_torque(scale)
+    arrays, _ = simulate(scenario, make_backend("qp", "daqp", robot=robot, limits=limits), progress=False)
+    stack = scenario.stack(robot) if third is None else four_level_stack(robot, scenario, third)
+    controller = Controller(robot, stack, make_backend("qp", "daqp", robot=robot, limits=limits))
+    controller.reset(scenario.q0)
+    states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
+    return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
 
 
-def _random_family(count: int, seed: int) -> Callable[[Path, str], int]:
-    def run(out: Path, name: str) -> int:
-        scenario = SpiralScenario(duration=4.0)
-        robot = scenario.robot()
-        rng = np.random.default_rng(seed)
-        lim, written = robot.limits, 0
-        for i in range(count):
-            q0 = lim.q_min + (lim.q_max - lim.q_min) * rng.uniform(0.1, 0.9, robot.n)
-            dq = 0.3 * lim.dq_max * rng.uniform(-1.0, 1.0, robot.n)
-            local = replace(scenario, q0=q0)
-            controller = Controller(robot, local.stack(robot),
-                                    make_backend("qp", "daqp", robot=robot, rate_from_zero=False))
-            controller.reset(q0)
-            written += _capture(controller, iter([(q0, dq, 0.5)]), {0}, f"{name}{i:03d}", out)
-        return written
-    return run
+def _random(out: Path, name: str, count: int, seed: int) -> int:
+    """One QP at each of ``count`` random states within the joint ranges."""
+    scenario = SpiralScenario(duration=4.0)
+    robot = scenario.robot()
+    rng = np.random.default_rng(seed)
+    lim, written = robot.limits, 0
+    for i in range(count):
+        q0 = lim.q_min + (lim.q_max - lim.q_min) * rng.uniform(0.1, 0.9, robot.n)
+        dq = 0.3 * lim.dq_max * rng.uniform(-1.0, 1.0, robot.n)
+        controller = Controller(robot, replace(scenario, q0=q0).stack(robot),
+                                make_backend("qp", "daqp", robot=robot, rate_from_zero=False))
+        controller.reset(q0)
+        written += _capture(controller, iter([(q0, dq, 0.5)]), {0}, f"{name}{i:03d}", out)
+    return written
 
 
-def _platform_family(count: int) -> Callable[[Path, str], int]:
-    def run(out: Path, name: str) -> int:
-        scenario = PlatformScenario(clearance=True, duration=2.0)
-        arrays, _, _ = simulate_platform(scenario, make_backend("qp", "daqp", robot=scenario.platform()),
-                                         progress=False)
-        controller, _ = scenario.build(make_backend("qp", "daqp", robot=scenario.platform()))
-        states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
-        return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
-    return run
+def _platform(out: Path, name: str, count: int, seed: int) -> int:
+    """QPs along the three-arm platform's run with the clearance bound."""
+    scenario = PlatformScenario(clearance=True, duration=2.0)
+    arrays, _, _ = simulate_platform(scenario, make_backend("qp", "daqp", robot=scenario.platform()), progress=False)
+    controller, _ = scenario.build(make_backend("qp", "daqp", robot=scenario.platform()))
+    states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
+    return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
 
 
-def families(count: int, seed: int = 0) -> dict[str, Callable[[Path, str], int]]:
-    """The problem families by name: each writes ``count`` QPs into a folder."""
-    runs = (_spiral_family(count, TIGHT_SCALE, None), _random_family(count, seed),
-            _spiral_family(count, None, "elbow"), _platform_family(count))
-    return dict(zip(FAMILIES, runs, strict=True))
+FAMILIES: dict[str, Callable[[Path, str, int, int], int]] = dict(zip(QP_FAMILIES, (
+    partial(_spiral, scale=TIGHT_SCALE), _random, partial(_spiral, third="elbow"), _platform), strict=True))
+"""Each family's writer: (folder, file prefix, QPs, seed) -> QPs written."""
 
 
 def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...] = ()) -> dict[str, int]:
     """Write the test set into ``out`` (``rcmqp_qps.py`` and ``data/*.npz``); the number of QPs per family."""
+    unknown = set(only) - set(FAMILIES)
+    if unknown:
+        raise InvalidInputError(f"qp-export: unknown famil(ies) {sorted(unknown)}; known: {', '.join(FAMILIES)}")
     out = Path(out)
     data = out / "data"
     data.mkdir(parents=True, exist_ok=True)
     (out / "results").mkdir(exist_ok=True)
     (out / f"{MODULE}.py").write_text(TEST_SET)
-    chosen = families(count, seed)
-    unknown = set(only) - set(chosen)
-    if unknown:
-        raise InvalidInputError(f"qp-export: unknown famil(ies) {sorted(unknown)}; known: {', '.join(chosen)}")
-    return {name: run(data, name) for name, run in chosen.items() if not only or name in only}
+    return {name: run(data, name, count, seed) for name, run in FAMILIES.items() if not only or name in only}

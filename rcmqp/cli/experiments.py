@@ -1,18 +1,30 @@
-"""``rcmqp run NAME`` (every experiment of the registry) and ``rcmqp table``: options, setup, report."""
+"""``rcmqp run NAME`` (every experiment of the registry), ``rcmqp table`` and ``rcmqp compare``: options, setup,
+report."""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Realism, Setup
-from rcmqp.cli.options import GIVEN_ONLY, backend_choice, scenario_from, tuned_observer_gain, watch_from
+from rcmqp.cli.options import (
+    GIVEN_ONLY,
+    add_controller_options,
+    add_scenario_options,
+    add_watch_options,
+    backend_choice,
+    scenario_from,
+    tuned_observer_gain,
+    watch_from,
+)
 from rcmqp.cli.status import stop_exit_code
-from rcmqp.cli.types import number, output_dir
+from rcmqp.cli.types import names, number, output_dir
 from rcmqp.io import prepare_out
+from rcmqp.model.catalog import ARMS
 from rcmqp.sim.sensing import Sensing
 from rcmqp.solvers.observer import DEFAULT_GAIN
+from rcmqp.solvers.registry import CONTROLLERS
 
 
 def add_experiment_options(p: argparse.ArgumentParser) -> None:
@@ -31,6 +43,23 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
                    help="also compensate with the observer in insertion / moving-trocar / table")
     g.add_argument("--push-force", type=number(0, 200, low_open=True), default=None,
                    help="peak push [N], in (0, 200] (flange-push default 8, nullspace-push default 6)")
+
+
+def add_platform_options(p: argparse.ArgumentParser) -> None:
+    """Options of ``rcmqp run platform`` (ignored by the other scenarios)."""
+    g = p.add_argument_group("platform (three arms: endoscope, left and right instrument)")
+    g.add_argument("--d-min", type=number(0, 0.1, low_open=True), default=0.015,
+                   help="instrument shaft clearance [m] (default 0.015)")
+    g.add_argument("--no-clearance", action="store_true", help="run without the clearance bound only")
+    g.add_argument("--no-compare", action="store_true", help="do not also run without the clearance bound")
+    g.add_argument("--pan", type=number(0, 0.1), default=0.0,
+                   help="endoscope pan amplitude along x [m] (default 0: hold)")
+    g.add_argument("--realism", action="store_true",
+                   help="controller model masses +10 %%, encoder noise, filtered velocity, one period of delay, "
+                        "rate limit (rcmqp.sim.sensing.FR3_SENSING)")
+    g.add_argument("--robots", type=names(list(ARMS), 3), default=["panda"] * 3, metavar="E,L,R",
+                   help="catalog arms of endoscope, left, right (default panda,panda,panda; from "
+                        + ", ".join(ARMS) + ")")
 
 
 def realism_from(args: argparse.Namespace) -> Realism:
@@ -62,8 +91,6 @@ def _observer_gain(args: argparse.Namespace) -> float | None:
 
 def setup_from(args: argparse.Namespace, name: str) -> Setup:
     """The :class:`Setup` of experiment ``name`` from the command line, its output folder checked first."""
-    from rcmqp.cli.platform import platform_options
-
     given = {n: getattr(args, n) for n in GIVEN_ONLY if getattr(args, n) is not None}
     if "controller" in args:
         defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
@@ -71,7 +98,8 @@ def setup_from(args: argparse.Namespace, name: str) -> Setup:
     EXPERIMENTS[name].check_given(given)
     base = scenario_from(args)
     backend = backend_choice(args) if "controller" in args else BackendChoice()
-    options = platform_options(args) if name == "platform" else {}
+    options = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
+               "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
     return Setup(
         base=base, out=prepare_out(args.out), realism=realism_from(args), backend=backend,
         compensation=_observer_gain(args), observer_gain=args.observer_gain, push_force=args.push_force, given=given,
@@ -87,11 +115,41 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return stop_exit_code(outcome.runs)
 
 
-def add_table_command(sub, add_scenario_options: Callable[[argparse.ArgumentParser], None]) -> None:
-    """Register ``rcmqp table`` on the CLI's subparsers."""
+def add_run_command(sub) -> None:
+    run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
+    run.add_argument("scenario", choices=[n for n in EXPERIMENTS if n != "table"], help="experiment name")
+    run.add_argument("--out", type=output_dir, required=True, help="output directory")
+    add_scenario_options(run)
+    add_controller_options(run)
+    add_experiment_options(run)
+    add_platform_options(run)
+    add_watch_options(run)
+    run.set_defaults(func=cmd_experiment)
+
+
+def add_table_command(sub) -> None:
     table = sub.add_parser("table", help="run cases a–d with realism and write the paper's Table I")
     table.add_argument("--out", type=output_dir, required=True, help="output directory")
     add_scenario_options(table)
     add_experiment_options(table)
     table.set_defaults(func=cmd_experiment)
 
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from rcmqp.app.compare import compare
+
+    scenario = scenario_from(args)
+    prepare_out(args.out)
+    results = compare(scenario, args.controllers, args.out, not args.no_progress)
+    print((Path(args.out) / "comparison.md").read_text())
+    return stop_exit_code(results) if results else 1
+
+
+def add_compare_command(sub) -> None:
+    cmp = sub.add_parser("compare", help="run several controllers on one scenario and compare them")
+    cmp.add_argument("scenario", choices=["spiral"], help="scenario name")
+    cmp.add_argument("--controllers", type=names(CONTROLLERS), default=["P", "Z", "UK"],
+                     help="comma-separated, from " + ", ".join(CONTROLLERS))
+    cmp.add_argument("--out", type=output_dir, required=True, help="output directory")
+    add_scenario_options(cmp)
+    cmp.set_defaults(func=cmd_compare)
