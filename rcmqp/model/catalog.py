@@ -3,25 +3,19 @@ pose with the shaft pointing down (docs/platform.md)."""
 
 from __future__ import annotations
 
-import importlib.metadata
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.model.description import ToolMount, ToolSpec
+from rcmqp.model.description import ToolMount, ToolSpec, robots_dir
 from rcmqp.model.robot import PANDA_READY_Q, RobotModel
-
-ROBOTS_IN_PACKAGE = "cmeel.prefix/share/example-robot-data/robots"
 
 
 @dataclass(frozen=True)
 class ArmType:
-    """An arm of example-robot-data: ``urdf`` (path under its robots/ folder), ``flange`` (the link
-    the tool is mounted on), ``mount`` (tool placement on the flange, xyz [m] and rpy [rad]),
-    ``limits`` (preset name or None for the URDF's), ``ready_q`` [rad] (start pose, tool down),
-    ``tool_length`` [m] (default tool for the arm's size)."""
+    """An arm of example-robot-data: URDF under its robots/ folder, the flange link, the start pose [rad] (tool
+    down), the tool's mount on the flange, a limits preset (None: the URDF's) and the tool length [m] for its size."""
 
     urdf: str
     flange: str
@@ -47,15 +41,6 @@ ARMS: dict[str, ArmType] = {
                          tool_length=0.35),
 }
 """Arms by name (``rcmqp run spiral --robot NAME``)."""
-
-
-def robots_dir() -> Path:
-    """The robots/ folder of the installed example-robot-data package."""
-    try:
-        dist = importlib.metadata.distribution("example-robot-data")
-    except importlib.metadata.PackageNotFoundError as err:
-        raise InvalidInputError("the example-robot-data package is not installed") from err
-    return Path(str(dist.locate_file(ROBOTS_IN_PACKAGE)))
 
 
 def arm_type(name: str) -> ArmType:

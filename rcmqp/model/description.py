@@ -1,11 +1,5 @@
-"""Robot descriptions: the Panda URDF from example-robot-data, edited to carry a straight tool.
-
-The same edited URDF text feeds pinocchio (controller model) and MuJoCo (simulator), so both see
-identical kinematics and inertias. Editing removes everything past the flange (hand, fingers),
-drops visual and collision geometry (only dynamics matter here), drops joint damping tags, applies
-the chosen joint limits, and adds the tool as a rigid link on the flange. The visual meshes of the
-kept links are read separately (:func:`link_visuals`) for drawing the arm.
-"""
+"""Robot descriptions: a URDF cut at the flange and carrying a straight tool (the same text feeds pinocchio and
+MuJoCo; docs/concepts.md), and the visual meshes of its links for drawing."""
 
 from __future__ import annotations
 
@@ -19,11 +13,12 @@ import numpy as np
 from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
 from rcmqp.limits.joint_limits import JointLimits
 
-PANDA_URDF_IN_PACKAGE = "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"
+ROBOTS_IN_PACKAGE = "cmeel.prefix/share/example-robot-data/robots"
 PANDA_FLANGE = "panda_link8"
 TOOL_LINK = "tool"
 TOOL_REF_FRAME = "tool_ref"
 TOOL_TIP_FRAME = "tool_tip"
+MOVING_JOINTS = ("revolute", "continuous", "prismatic")
 
 
 @dataclass(frozen=True)
@@ -41,11 +36,8 @@ class LinkVisual:
 
 @dataclass(frozen=True)
 class ToolSpec:
-    """A straight rigid tool on the flange, shaft along the flange z-axis.
-
-    length [m] from the tool reference (r-frame, on the flange) to the tip (t-frame);
-    mass [kg], spread uniformly along the shaft; radius [m] of the shaft (inertia and drawing).
-    """
+    """A straight rigid tool on the flange, shaft along its z-axis: length [m] from the r-frame (on the flange) to
+    the tip (t-frame), mass [kg] spread uniformly along the shaft, shaft radius [m]."""
 
     length: float = 0.59
     mass: float = 0.2
@@ -66,13 +58,18 @@ class ToolSpec:
         return np.diag([lateral, lateral, 0.5 * m * r**2])
 
 
-def panda_urdf_path() -> Path:
-    """Location of the Panda URDF shipped by the ``example-robot-data`` package."""
+def robots_dir() -> Path:
+    """The robots/ folder of the installed example-robot-data package."""
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as err:
         raise InvalidInputError("the example-robot-data package is not installed") from err
-    path = Path(str(dist.locate_file(PANDA_URDF_IN_PACKAGE)))
+    return Path(str(dist.locate_file(ROBOTS_IN_PACKAGE)))
+
+
+def panda_urdf_path() -> Path:
+    """Location of the Panda URDF shipped by the ``example-robot-data`` package."""
+    path = robots_dir() / "panda_description/urdf/panda.urdf"
     if not path.is_file():
         raise InvalidInputError(f"example-robot-data has no Panda URDF at {path}")
     return path
@@ -102,14 +99,9 @@ ToolMount = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits | None,
               mount: ToolMount | None = None) -> str:
-    """Return URDF text of the arm cut at ``flange`` with ``tool`` rigidly attached there.
-
-    ``limits`` (if given) replaces the position, velocity and effort limits of the revolute and
-    prismatic joints in kinematic order; without it, a continuous joint becomes revolute within
-    ±2π (one turn each way), so that every joint has one angle coordinate. ``mount``: the tool's
-    placement on the flange as (xyz [m], rpy [rad]) (default: at the flange origin, shaft along the
-    flange z-axis).
-    """
+    """URDF text of the arm cut at ``flange`` with ``tool`` rigidly attached at ``mount`` ((xyz [m], rpy [rad]) on
+    the flange). ``limits`` replaces the moving joints' position, velocity and effort limits in kinematic order;
+    without it a continuous joint becomes revolute within ±2π."""
     root = ET.fromstring(urdf_text)
     links = [link.get("name") for link in root.findall("link")]
     if flange not in links:
@@ -119,9 +111,8 @@ def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits |
         if link.get("name") in removed:
             root.remove(link)
         else:
-            for tag in ("visual", "collision"):
-                for element in link.findall(tag):
-                    link.remove(element)
+            for element in link.findall("visual") + link.findall("collision"):
+                link.remove(element)
     for joint in root.findall("joint"):
         if joint.find("child").get("link") in removed:
             root.remove(joint)
@@ -131,44 +122,35 @@ def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits |
     for element in root.findall("transmission") + root.findall("gazebo"):
         root.remove(element)
 
-    moving = [j for j in root.findall("joint") if j.get("type") in ("revolute", "continuous", "prismatic")]
-    if limits is not None:
-        if len(moving) != limits.n:
-            raise InvalidInputError(f"limits are for {limits.n} joints, the URDF has {len(moving)} moving joints")
-        for i, joint in enumerate(moving):
-            limit = joint.find("limit")
-            if limit is None:
-                limit = ET.SubElement(joint, "limit")
-            limit.set("lower", repr(float(limits.q_min[i])))
-            limit.set("upper", repr(float(limits.q_max[i])))
-            limit.set("velocity", repr(float(limits.dq_max[i])))
-            limit.set("effort", repr(float(limits.tau_max[i])))
-            if joint.get("type") == "continuous":
-                joint.set("type", "revolute")
-    else:
-        for joint in moving:
-            if joint.get("type") == "continuous":
-                joint.set("type", "revolute")
-                limit = joint.find("limit")
-                if limit is None:
-                    limit = ET.SubElement(joint, "limit", effort="0", velocity="0")
-                limit.set("lower", repr(-2 * np.pi))
-                limit.set("upper", repr(2 * np.pi))
+    moving = [j for j in root.findall("joint") if j.get("type") in MOVING_JOINTS]
+    if limits is not None and len(moving) != limits.n:
+        raise InvalidInputError(f"limits are for {limits.n} joints, the URDF has {len(moving)} moving joints")
+    for i, joint in enumerate(moving):
+        continuous = joint.get("type") == "continuous"
+        if limits is None and not continuous:
+            continue
+        if continuous:
+            joint.set("type", "revolute")
+        limit = joint.find("limit")
+        if limit is None:
+            limit = ET.SubElement(joint, "limit", effort="0", velocity="0")
+        bounds = {"lower": -2 * np.pi, "upper": 2 * np.pi} if limits is None else {
+            "lower": limits.q_min[i], "upper": limits.q_max[i], "velocity": limits.dq_max[i],
+            "effort": limits.tau_max[i]}
+        for key, value in bounds.items():
+            limit.set(key, repr(float(value)))
 
     tool_link = ET.SubElement(root, "link", name=TOOL_LINK)
     inertial = ET.SubElement(tool_link, "inertial")
     ET.SubElement(inertial, "origin", xyz=_fmt([0, 0, tool.length / 2]), rpy="0 0 0")
     ET.SubElement(inertial, "mass", value=repr(float(max(tool.mass, 1e-9))))
-    inertia = tool.inertia_about_com()
-    ET.SubElement(
-        inertial, "inertia", ixx=repr(float(inertia[0, 0])), iyy=repr(float(inertia[1, 1])),
-        izz=repr(float(inertia[2, 2])),
-        ixy="0", ixz="0", iyz="0",
-    )
+    inertia = np.diag(tool.inertia_about_com())
+    diagonal = {k: repr(float(v)) for k, v in zip(("ixx", "iyy", "izz"), inertia, strict=True)}
+    ET.SubElement(inertial, "inertia", ixy="0", ixz="0", iyz="0", **diagonal)
     joint = ET.SubElement(root, "joint", name=f"{TOOL_LINK}_joint", type="fixed")
     ET.SubElement(joint, "parent", link=flange)
     ET.SubElement(joint, "child", link=TOOL_LINK)
-    xyz, rpy = mount or ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    xyz, rpy = mount or ((0.0,) * 3, (0.0,) * 3)
     ET.SubElement(joint, "origin", xyz=_fmt(xyz), rpy=_fmt(rpy))
     return ET.tostring(root, encoding="unicode")
 
@@ -194,11 +176,8 @@ def _floats(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
 
 
 def link_visuals(urdf_text: str, links: set[str], urdf_dir: Path | None) -> tuple[LinkVisual, ...]:
-    """The mesh visuals of ``links`` in a URDF, in file order.
-
-    Mesh files that cannot be found (e.g. a ``package://`` reference outside ``urdf_dir``'s
-    ancestors) are left out: drawing is optional, dynamics never depend on it.
-    """
+    """The mesh visuals of ``links`` in a URDF, in file order; meshes not found (e.g. a ``package://`` reference
+    outside ``urdf_dir``'s ancestors) are left out: dynamics never depend on them."""
     root = ET.fromstring(urdf_text)
     colours = {
         m.get("name"): _floats(m.find("color").get("rgba"), (1.0, 1.0, 1.0, 1.0))
@@ -213,22 +192,18 @@ def link_visuals(urdf_text: str, links: set[str], urdf_dir: Path | None) -> tupl
             path = None if mesh is None else _resolve_mesh(mesh.get("filename", ""), urdf_dir)
             if path is None:
                 continue
-            origin = visual.find("origin")
-            material = visual.find("material")
+            origin, material = visual.find("origin"), visual.find("material")
             rgba = None
             if material is not None:
                 colour = material.find("color")
                 rgba = _floats(colour.get("rgba"), ()) if colour is not None else colours.get(material.get("name"))
-            found.append(LinkVisual(
-                link=link.get("name"), mesh=path,
-                xyz=_floats(None if origin is None else origin.get("xyz"), (0.0, 0.0, 0.0)),
-                rpy=_floats(None if origin is None else origin.get("rpy"), (0.0, 0.0, 0.0)),
-                scale=_floats(mesh.get("scale"), (1.0, 1.0, 1.0)), rgba=rgba,
-            ))
+            xyz, rpy = (None, None) if origin is None else (origin.get("xyz"), origin.get("rpy"))
+            found.append(LinkVisual(link.get("name"), path, _floats(xyz, (0.0,) * 3), _floats(rpy, (0.0,) * 3),
+                                    _floats(mesh.get("scale"), (1.0,) * 3), rgba))
     return tuple(found)
 
 
 def moving_joint_names(urdf_text: str) -> list[str]:
     """Names of the revolute, continuous and prismatic joints, in file order."""
     root = ET.fromstring(urdf_text)
-    return [j.get("name") for j in root.findall("joint") if j.get("type") in ("revolute", "continuous", "prismatic")]
+    return [j.get("name") for j in root.findall("joint") if j.get("type") in MOVING_JOINTS]

@@ -43,7 +43,7 @@ def _fixed_inertials(spec: mujoco.MjSpec) -> None:
         body.fullinertia = [np.nan] * 6
 
 
-def _effort_limits(spec: mujoco.MjSpec, compiled: mujoco.MjModel, joints: list[str]) -> np.ndarray:
+def _effort_limits(compiled: mujoco.MjModel, joints: list[str]) -> np.ndarray:
     """Per joint its torque bound [N m] from the joint's actuatorfrcrange or a joint actuator's
     forcerange (NaN where the file gives neither)."""
     tau = np.full(len(joints), np.nan)
@@ -59,11 +59,6 @@ def _effort_limits(spec: mujoco.MjSpec, compiled: mujoco.MjModel, joints: list[s
             gear = abs(float(compiled.actuator_gear[a, 0])) or 1.0
             tau[joints.index(name)] = gear * float(np.min(np.abs(compiled.actuator_forcerange[a])))
     return tau
-
-
-def _remove_past_flange(spec: mujoco.MjSpec, flange: mujoco.MjsBody) -> None:
-    for child in list(flange.bodies):
-        spec.delete(child)
 
 
 def _strip(spec: mujoco.MjSpec) -> None:
@@ -100,20 +95,21 @@ def mjcf_arm(path: str | Path, flange: str, tool: ToolSpec, mount: ToolMount | N
     if not kinds <= {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}:
         raise InvalidInputError(f"{path}: only fixed-base arms of hinge and slide joints are supported")
     flange_body = spec.body(flange)
-    _remove_past_flange(spec, flange_body)
+    for child in list(flange_body.bodies):
+        spec.delete(child)
     _fixed_inertials(spec)
     joints = [j.name for j in spec.joints]
     if any(not name for name in joints):
         raise InvalidInputError(f"{path}: every joint of the arm needs a name")
     kept = spec.compile()
-    tau = _effort_limits(spec, compiled, joints)
+    tau = _effort_limits(compiled, joints)
     q_min, q_max = np.full(len(joints), np.nan), np.full(len(joints), np.nan)
     for i, name in enumerate(joints):
         j = kept.joint(name).id
         if kept.jnt_limited[j]:
             q_min[i], q_max[i] = kept.jnt_range[j]
     _strip(spec)
-    xyz, rpy = mount or ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    xyz, rpy = mount or ((0.0,) * 3, (0.0,) * 3)
     quat = pin.Quaternion(pin.rpy.rpyToMatrix(np.array(rpy, dtype=float)))
     body = flange_body.add_body(name=TOOL_LINK, pos=list(xyz), quat=[quat.w, quat.x, quat.y, quat.z])
     body.explicitinertial = True
@@ -122,12 +118,7 @@ def mjcf_arm(path: str | Path, flange: str, tool: ToolSpec, mount: ToolMount | N
     body.inertia = np.diag(tool.inertia_about_com()).tolist()
     spec.compiler.degree = False
     text = spec.to_xml()
-    return MjcfArm(text, model_from_mjcf_text(text), q_min, q_max, tau)
-
-
-def model_from_mjcf_text(text: str) -> pin.Model:
-    """pinocchio's model of MJCF text (its parser reads files only)."""
-    with tempfile.TemporaryDirectory() as folder:
+    with tempfile.TemporaryDirectory() as folder:  # pinocchio's MJCF parser reads files only
         file = Path(folder) / "arm.xml"
         file.write_text(text)
-        return pin.buildModelFromMJCF(str(file))
+        return MjcfArm(text, pin.buildModelFromMJCF(str(file)), q_min, q_max, tau)

@@ -26,15 +26,9 @@ def placement(xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> pin.SE3:
 
 @dataclass(frozen=True)
 class ArmSpec:
-    """One arm of a platform.
-
-    name: prefix of its joints and frames (no ``/``); robot: a catalog name (``"panda"``,
-    ``"ur5"``, …, see :data:`rcmqp.model.catalog.ARMS`) or a URDF path (then ``flange`` is needed);
-    tool (default: the catalog's tool for that arm, else :class:`ToolSpec`); base: the arm base in
-    the world [m, rad]; mount: tool placement on the flange (default: the catalog's, else the
-    flange origin); limits: JointLimits, a preset name or None (catalog / URDF limits); q0: start
-    pose [rad] (default: the catalog's ready pose, else the middle of the joint ranges).
-    """
+    """One arm of a platform: ``name`` prefixes its joints and frames; ``robot`` is a catalog name or a URDF path
+    (with ``flange``, ``mount`` and ``limits``); tool, start pose ``q0`` [rad] and limits default to the catalog's
+    (a URDF's: its limits and the middle of its joint ranges); ``base`` places it in the world."""
 
     name: str
     robot: str | Path = "panda"

@@ -33,12 +33,8 @@ PANDA_READY_Q = np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, 
 
 @dataclass(frozen=True)
 class RobotModel:
-    """A fixed-base arm with a straight tool.
-
-    Attributes: ``model`` (pinocchio), ``urdf`` (edited URDF text, the same one the simulator
-    loads), ``tool``, ``limits``, ``ref_frame``/``tip_frame`` (frame names of r and t),
-    ``joint_names``, ``visuals`` (meshes of the arm's links, for drawing only).
-    """
+    """A fixed-base arm with a straight tool: pinocchio's ``model``, the edited ``urdf`` the simulator loads too,
+    the frame names of r and t, and the meshes of the arm's links (``visuals``, for drawing only)."""
 
     model: pin.Model
     urdf: str
@@ -59,14 +55,8 @@ class RobotModel:
         return self.model.nv
 
     @classmethod
-    def from_urdf(
-        cls,
-        urdf_path: str | Path,
-        flange: str,
-        tool: ToolSpec | None = None,
-        limits: JointLimits | str | dict | None = None,
-        mount: ToolMount | None = None,
-    ) -> RobotModel:
+    def from_urdf(cls, urdf_path: str | Path, flange: str, tool: ToolSpec | None = None,
+                  limits: JointLimits | str | dict | None = None, mount: ToolMount | None = None) -> RobotModel:
         """Build from a user URDF, everything past ``flange`` replaced by ``tool`` at ``mount`` ((xyz [m],
         rpy [rad]) on the flange). ``limits``: a JointLimits, a preset name (``"fr3"``), or the URDF's
         own with a dict of overrides (see :func:`file_limits`)."""
@@ -87,11 +77,8 @@ class RobotModel:
         arm = mjcf_arm(mjcf_path, flange, tool, mount)
         model = arm.model
         names = tuple(model.names[1:])
-        if isinstance(limits, str | JointLimits):
-            resolved = _preset(limits)
-        else:
-            resolved = file_limits(str(mjcf_path), names, arm.q_min, arm.q_max, np.full(len(names), np.nan),
-                                   arm.tau_max, limits or {})
+        resolved = _preset(limits) if isinstance(limits, str | JointLimits) else file_limits(
+            str(mjcf_path), names, arm.q_min, arm.q_max, np.full(len(names), np.nan), arm.tau_max, limits or {})
         if resolved.n != model.nv:
             raise InvalidInputError(f"limits are for {resolved.n} joints, {mjcf_path} has {model.nv}")
         _add_tool_frames(model, tool)
@@ -99,10 +86,9 @@ class RobotModel:
                    source=file_source(Path(mjcf_path)))
 
     @classmethod
-    def from_urdf_text(
-        cls, text: str, flange: str, tool: ToolSpec | None = None, limits: JointLimits | str | dict | None = None,
-        urdf_dir: str | Path | None = None, mount: ToolMount | None = None,
-    ) -> RobotModel:
+    def from_urdf_text(cls, text: str, flange: str, tool: ToolSpec | None = None,
+                       limits: JointLimits | str | dict | None = None, urdf_dir: str | Path | None = None,
+                       mount: ToolMount | None = None) -> RobotModel:
         """As :meth:`from_urdf`; ``urdf_dir`` is where relative and ``package://`` mesh paths are
         looked up (without it the arm is simulated and drawn without its meshes)."""
         tool = tool or ToolSpec()
@@ -112,10 +98,8 @@ class RobotModel:
         if model.nq != model.nv:
             raise InvalidInputError("only arms with revolute/prismatic joints (nq == nv) are supported")
         names = tuple(model.names[1:])
-        if preset is None:
-            preset = file_limits("the URDF", names, model.lowerPositionLimit, model.upperPositionLimit,
-                                 model.velocityLimit, model.effortLimit, limits or {})
-        limits = preset
+        limits = preset or file_limits("the URDF", names, model.lowerPositionLimit, model.upperPositionLimit,
+                                       model.velocityLimit, model.effortLimit, limits or {})
         if list(names) != moving_joint_names(urdf):
             raise InvalidInputError("the URDF joints are not a serial chain in file order")
         _add_tool_frames(model, tool)
@@ -144,10 +128,8 @@ class RobotModel:
         return q
 
     def with_scaled_masses(self, link_scale: float = 1.0, tool_scale: float = 1.0) -> RobotModel:
-        """A copy whose link inertias are scaled by ``link_scale`` and tool inertia by ``tool_scale``.
-
-        Used to give a controller a mismatched model of the simulated robot.
-        """
+        """A copy whose link inertias are scaled by ``link_scale`` and the tool's by ``tool_scale`` (a controller's
+        mismatched model of the simulated robot)."""
         if link_scale <= 0 or tool_scale <= 0:
             raise InvalidInputError("mass scales must be positive")
         scaled = replace(self.tool, mass=self.tool.mass * tool_scale)
@@ -155,13 +137,11 @@ class RobotModel:
         tool_inertia = _tool_inertia_in_joint(self)
         last = model.frames[model.getFrameId(TOOL_LINK)].parentJoint
         for j in range(1, model.njoints):
-            inertia = model.inertias[j]
             if j == last:
-                arm = inertia - tool_inertia
-                inertia = pin.Inertia(arm.mass * link_scale, arm.lever, arm.inertia * link_scale)
-                model.inertias[j] = inertia + _scaled_inertia(tool_inertia, tool_scale)
+                arm = _scaled_inertia(model.inertias[j] - tool_inertia, link_scale)
+                model.inertias[j] = arm + _scaled_inertia(tool_inertia, tool_scale)
             else:
-                model.inertias[j] = _scaled_inertia(inertia, link_scale)
+                model.inertias[j] = _scaled_inertia(model.inertias[j], link_scale)
         return replace(self, model=model, tool=scaled)
 
 
