@@ -12,24 +12,19 @@ from pathlib import Path
 from rcmqp.exceptions import InvalidInputError
 
 
-def file_mode() -> int:
-    """The mode a new file gets under the process's umask (0o644 for the usual 022)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """A temporary path beside ``path`` to write to; on success it becomes ``path`` (mode from the umask) in
-    one rename, on failure it is removed, so ``path`` is never half written."""
+    """A temporary path beside ``path`` to write to; on success it becomes ``path`` (mode 0666 less the umask, as
+    a new file gets) in one rename, on failure it is removed, so ``path`` is never half written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         yield Path(tmp)
-        os.chmod(tmp, file_mode())
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

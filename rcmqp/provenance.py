@@ -18,14 +18,6 @@ SOLVER_PACKAGES = {"daqp": "daqp", "proxsuite": "proxsuite", "proxqp": "proxsuit
 """The distribution behind each QP solver name."""
 
 
-def version() -> str:
-    """rcmqp's installed version."""
-    try:
-        return importlib.metadata.version("rcmqp")
-    except importlib.metadata.PackageNotFoundError:
-        return "unknown"
-
-
 def package_version(name: str) -> str | None:
     """The installed version of distribution ``name``, or None."""
     try:
@@ -48,6 +40,11 @@ def git_commit() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return commit + ("+dirty" if dirty else "")
+
+
+def version() -> str:
+    """rcmqp's installed version."""
+    return package_version("rcmqp") or "unknown"
 
 
 def run_info(argv: Sequence[str] | None = None, solver: str | None = None, time_bound: str | None = None) -> dict:

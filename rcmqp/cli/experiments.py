@@ -8,20 +8,15 @@ from dataclasses import replace
 from pathlib import Path
 
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Realism, Setup
-from rcmqp.cli.options import (
-    GIVEN_ONLY,
-    add_controller_options,
-    add_scenario_options,
-    add_watch_options,
-    backend_choice,
-    scenario_from,
-    tuned_observer_gain,
-    watch_from,
-)
+from rcmqp.app.watch import Watch
+from rcmqp.cli import options
 from rcmqp.cli.status import stop_exit_code
-from rcmqp.cli.types import names, number, output_dir
+from rcmqp.cli.types import names, new_file, number, output_dir
+from rcmqp.extras import require
 from rcmqp.io import prepare_out
 from rcmqp.model.catalog import ARMS
+from rcmqp.sim.render import VideoSettings
+from rcmqp.sim.scene import CAMERAS
 from rcmqp.sim.sensing import Sensing
 from rcmqp.solvers.observer import DEFAULT_GAIN
 from rcmqp.solvers.registry import CONTROLLERS
@@ -62,6 +57,25 @@ def add_platform_options(p: argparse.ArgumentParser) -> None:
                         + ", ".join(ARMS) + ")")
 
 
+def add_watch_options(p: argparse.ArgumentParser) -> None:
+    """Live viewer and video of the run."""
+    g = p.add_argument_group("watching the run")
+    g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
+    g.add_argument("--video", type=new_file(".mp4"), metavar="FILE.mp4", default=None,
+                   help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
+                        "experiments write FILE_<case>.mp4 per case")
+    g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
+
+
+def watch_from(args: argparse.Namespace) -> Watch | None:
+    if not args.viewer and args.video is None:
+        return None
+    if args.video is not None:
+        require("--video", "video")
+    video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
+    return Watch(viewer=args.viewer, video=video)
+
+
 def realism_from(args: argparse.Namespace) -> Realism:
     if args.ideal:
         return Realism.ideal()
@@ -83,7 +97,7 @@ def realism_from(args: argparse.Namespace) -> Realism:
 
 def _observer_gain(args: argparse.Namespace) -> float | None:
     """A gain file's observer gain, else --observer-gain with --with-observer, else None."""
-    tuned = tuned_observer_gain(args)
+    tuned = getattr(options.gain_file(args), "observer_gain", None)
     if tuned is not None:
         return tuned
     return args.observer_gain if args.with_observer else None
@@ -91,19 +105,19 @@ def _observer_gain(args: argparse.Namespace) -> float | None:
 
 def setup_from(args: argparse.Namespace, name: str) -> Setup:
     """The :class:`Setup` of experiment ``name`` from the command line, its output folder checked first."""
-    given = {n: getattr(args, n) for n in GIVEN_ONLY if getattr(args, n) is not None}
+    given = {n: getattr(args, n) for n in options.GIVEN_ONLY if getattr(args, n) is not None}
     if "controller" in args:
         defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
         given |= {n: getattr(args, n) for n, default in defaults.items() if getattr(args, n) != default}
     EXPERIMENTS[name].check_given(given)
-    base = scenario_from(args)
-    backend = backend_choice(args) if "controller" in args else BackendChoice()
-    options = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
-               "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
+    base = options.scenario_from(args)
+    backend = options.backend_choice(args) if "controller" in args else BackendChoice()
+    platform = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
+                "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
     return Setup(
         base=base, out=prepare_out(args.out), realism=realism_from(args), backend=backend,
         compensation=_observer_gain(args), observer_gain=args.observer_gain, push_force=args.push_force, given=given,
-        options=options, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
+        options=platform, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
     )
 
 
@@ -119,8 +133,8 @@ def add_run_command(sub) -> None:
     run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
     run.add_argument("scenario", choices=[n for n in EXPERIMENTS if n != "table"], help="experiment name")
     run.add_argument("--out", type=output_dir, required=True, help="output directory")
-    add_scenario_options(run)
-    add_controller_options(run)
+    options.add_scenario_options(run)
+    options.add_controller_options(run)
     add_experiment_options(run)
     add_platform_options(run)
     add_watch_options(run)
@@ -130,7 +144,7 @@ def add_run_command(sub) -> None:
 def add_table_command(sub) -> None:
     table = sub.add_parser("table", help="run cases a–d with realism and write the paper's Table I")
     table.add_argument("--out", type=output_dir, required=True, help="output directory")
-    add_scenario_options(table)
+    options.add_scenario_options(table)
     add_experiment_options(table)
     table.set_defaults(func=cmd_experiment)
 
@@ -138,7 +152,7 @@ def add_table_command(sub) -> None:
 def cmd_compare(args: argparse.Namespace) -> int:
     from rcmqp.app.compare import compare
 
-    scenario = scenario_from(args)
+    scenario = options.scenario_from(args)
     prepare_out(args.out)
     results = compare(scenario, args.controllers, args.out, not args.no_progress)
     print((Path(args.out) / "comparison.md").read_text())
@@ -151,5 +165,5 @@ def add_compare_command(sub) -> None:
     cmp.add_argument("--controllers", type=names(CONTROLLERS), default=["P", "Z", "UK"],
                      help="comma-separated, from " + ", ".join(CONTROLLERS))
     cmp.add_argument("--out", type=output_dir, required=True, help="output directory")
-    add_scenario_options(cmp)
+    options.add_scenario_options(cmp)
     cmp.set_defaults(func=cmd_compare)

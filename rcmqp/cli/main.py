@@ -90,27 +90,23 @@ def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    given = list(sys.argv[1:] if argv is None else argv)
+    given, args, started = list(sys.argv[1:] if argv is None else argv), None, time.time()
     try:
         command = _command_of(given)
         if command in COMMANDS:
             require(f"rcmqp {command}", *COMMANDS[command][1])
         parser = build_parser()
         args = parser.parse_args(_with_config(parser, given))
+        _write_settings(parser, args)
+        return args.func(args)
     except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
         return stop.code
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)
         return 2
-    started = time.time()
-    try:
-        _write_settings(parser, args)
-        return args.func(args)
-    except RcmqpError as err:
-        print(f"rcmqp: error: {err}", file=sys.stderr)
-        return 2
     finally:
-        _stamp_metrics(args, started, ["rcmqp", *given])
+        if args is not None:
+            _stamp_metrics(args, started, ["rcmqp", *given])
 
 
 def _time_bound(args: argparse.Namespace) -> str:

@@ -4,21 +4,16 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
 from rcmqp.app.experiments import BackendChoice
-from rcmqp.app.gains import load_gains, load_schedule
+from rcmqp.app.gains import GainSchedule, GainSet, load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.watch import Watch
-from rcmqp.cli.types import MAX_DURATION, existing_file, new_file, number, numbers, text
+from rcmqp.cli.types import MAX_DURATION, existing_file, number, numbers, text
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.extras import require
 from rcmqp.model.catalog import ARMS
 from rcmqp.model.robot import RobotFile
-from rcmqp.sim.render import VideoSettings
-from rcmqp.sim.scene import CAMERAS
 from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 from rcmqp.solvers.registry import CONTROLLERS, entry
 from rcmqp.solvers.tank import TankSettings
@@ -131,12 +126,10 @@ def scenario_from(args: argparse.Namespace) -> SpiralScenario:
     )
     if getattr(args, "tank", None) is not None:
         scenario = replace(scenario, tank=tank_from(args.tank))
-    if args.gains is not None and args.gain_schedule is not None:
-        raise InvalidInputError("give either --gains or --gain-schedule, not both")
-    if args.gains is not None:
-        scenario = replace(scenario, **_load("--gains", load_gains, args.gains).scenario_fields())
-    if args.gain_schedule is not None:
-        scenario = replace(scenario, gain_schedule=_load("--gain-schedule", load_schedule, args.gain_schedule))
+    tuned = gain_file(args)
+    if tuned is not None:
+        fields = tuned.scenario_fields() if isinstance(tuned, GainSet) else {"gain_schedule": tuned}
+        scenario = replace(scenario, **fields)
     return scenario
 
 
@@ -147,28 +140,24 @@ def _tank_levels(text: str) -> list[float]:
 
 def tank_from(levels: list[float]) -> TankSettings:
     """The tank of ``--tank`` (no levels: the defaults)."""
-    if levels and len(levels) != 3:
+    if len(levels) not in (0, 3):
         raise InvalidInputError(f"--tank takes three levels MIN,INITIAL,MAX [J], got {len(levels)}")
     try:
-        return TankSettings(*levels) if levels else TankSettings()
+        return TankSettings(*levels)
     except InvalidInputError as err:
         raise InvalidInputError(f"--tank: {err}") from None
 
 
-def _load(option: str, load, path):
+def gain_file(args: argparse.Namespace) -> GainSet | GainSchedule | None:
+    """The gains of ``--gains`` or the schedule of ``--gain-schedule`` (None: neither given)."""
+    if args.gains is not None and args.gain_schedule is not None:
+        raise InvalidInputError("give either --gains or --gain-schedule, not both")
+    option, load, path = (("--gains", load_gains, args.gains) if args.gains is not None
+                          else ("--gain-schedule", load_schedule, args.gain_schedule))
     try:
-        return load(path)
+        return None if path is None else load(path)
     except InvalidInputError as err:
         raise InvalidInputError(f"{option}: {err}") from None
-
-
-def tuned_observer_gain(args: argparse.Namespace) -> float | None:
-    """The observer gain [1/s] of ``--gains`` / ``--gain-schedule`` (None: no file or no observer)."""
-    if args.gains is not None:
-        return _load("--gains", load_gains, args.gains).observer_gain
-    if args.gain_schedule is not None:
-        return _load("--gain-schedule", load_schedule, args.gain_schedule).observer_gain
-    return None
 
 
 def add_controller_options(p: argparse.ArgumentParser) -> None:
@@ -211,22 +200,3 @@ def backend_choice(args: argparse.Namespace, robot: bool = False) -> BackendChoi
     except InvalidInputError as err:
         raise InvalidInputError(f"--solver: {err}") from None
     return BackendChoice(name, solver, args.torque_limit_scale, budget_from(args, robot))
-
-
-def add_watch_options(p: argparse.ArgumentParser) -> None:
-    """Live viewer and video of the run."""
-    g = p.add_argument_group("watching the run")
-    g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
-    g.add_argument("--video", type=new_file(".mp4"), metavar="FILE.mp4", default=None,
-                   help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
-                        "experiments write FILE_<case>.mp4 per case")
-    g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
-
-
-def watch_from(args: argparse.Namespace) -> Watch | None:
-    if not args.viewer and args.video is None:
-        return None
-    if args.video is not None:
-        require("--video", "video")
-    video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
-    return Watch(viewer=args.viewer, video=video)

@@ -82,10 +82,6 @@ class PlatformArm:
     def tip_frame(self) -> str:
         return self.frame(TOOL_TIP_FRAME)
 
-    @property
-    def tool(self) -> ToolSpec:
-        return self.robot.tool
-
 
 def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
     """A copy of ``model`` with every joint and frame name (but the universe) prefixed."""
@@ -137,7 +133,7 @@ class Platform(RobotModel):
         model.gravity = pin.Motion(gravity, np.zeros(3))
         first = placed[0]
         return cls(
-            model=model, urdf="", tool=first.tool, limits=_stack_limits([a.robot.limits for a in placed]),
+            model=model, urdf="", tool=first.robot.tool, limits=_stack_limits([a.robot.limits for a in placed]),
             joint_names=tuple(model.names[1:]), ref_frame=first.ref_frame, tip_frame=first.tip_frame,
             arms=tuple(placed),
         )
