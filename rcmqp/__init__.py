@@ -9,19 +9,6 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.solvers import ClosedForm
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 
-__all__ = [
-    "FR3_LIMITS",
-    "RCM",
-    "ClosedForm",
-    "Controller",
-    "FrameNotFoundError",
-    "InvalidInputError",
-    "JointLimits",
-    "NullSpaceImpedance",
-    "RcmqpError",
-    "RobotModel",
-    "TaskStack",
-    "TipTracking",
-    "ToolSpec",
-]
+__all__ = ["FR3_LIMITS", "RCM", "ClosedForm", "Controller", "FrameNotFoundError", "InvalidInputError", "JointLimits",
+           "NullSpaceImpedance", "RcmqpError", "RobotModel", "TaskStack", "TipTracking", "ToolSpec"]
 __version__ = "0.1.0"

@@ -38,18 +38,10 @@ from qpbenchmark.test_set import TestSet
 class RcmqpQps(TestSet):
     """Weighted-stage QPs of rcmqp's torque controller, one .npz per control step in data/."""
 
-    @property
-    def description(self) -> str:
-        return ("Small dense QPs of a torque controller holding a tool through a trocar: hard RCM rows, "
-                "slacked tip and posture levels, joint, torque and torque-rate bounds.")
-
-    @property
-    def title(self) -> str:
-        return "rcmqp control-step QPs"
-
-    @property
-    def sparse_only(self) -> bool:
-        return False
+    description = ("Small dense QPs of a torque controller holding a tool through a trocar: hard RCM rows, "
+                   "slacked tip and posture levels, joint, torque and torque-rate bounds.")
+    title = "rcmqp control-step QPs"
+    sparse_only = False
 
     def __iter__(self):
         for path in sorted((Path(__file__).parent / "data").glob("*.npz")):

@@ -1,4 +1,4 @@
-"""Options shared by the commands: the spiral scenario, the controller / backend choice, watching."""
+"""Options shared by the commands: the spiral scenario, the arm, the controller / backend choice."""
 
 from __future__ import annotations
 
@@ -85,30 +85,23 @@ def add_robot_file_options(p: argparse.ArgumentParser) -> None:
                        help=f"with --urdf/--mjcf: the {what}, one value or one per joint (default: the file's)")
 
 
-def robot_file_from(args: argparse.Namespace) -> RobotFile | None:
-    """The arm file of --urdf/--mjcf (None: a catalog arm)."""
+def arm_from(args: argparse.Namespace) -> dict:
+    """The :class:`SpiralScenario` fields of the arm: the tool mass and, with --urdf/--mjcf, the file and the start
+    pose (the file is read here: a bad file, flange, limit or joint count is named before any long work)."""
     path = getattr(args, "urdf", None) or getattr(args, "mjcf", None)
     if path is None:
         given = [o for o, v in (("--flange", args.flange), ("--start-q", args.start_q)) if v is not None]
         if given:
             raise InvalidInputError(f"{', '.join(given)} applies to an arm from --urdf or --mjcf only")
-        return None
+        return {"tool_mass": args.tool_mass}
     if args.flange is None or args.start_q is None:
         raise InvalidInputError("an arm from --urdf or --mjcf needs --flange and --start-q")
     given = {key: getattr(args, option[2:].replace("-", "_")) for key, (option, _) in LIMIT_OPTIONS.items()}
     limits = tuple((key, tuple(values)) for key, values in given.items() if values is not None)
-    return RobotFile(str(path), args.flange, args.tool_length, limits)
-
-
-def arm_from(args: argparse.Namespace) -> dict:
-    """The :class:`SpiralScenario` fields of the arm: the tool mass and, with --urdf/--mjcf, the file and the start
-    pose (the file is read here: a bad file, flange, limit or joint count is named before any long work)."""
-    robot_file = robot_file_from(args)
-    if robot_file is None:
-        return {"tool_mass": args.tool_mass}
+    robot_file = RobotFile(str(path), args.flange, args.tool_length, limits)
     robot = robot_file.load(args.tool_mass)
     if robot.n != len(args.start_q):
-        raise InvalidInputError(f"--start-q: {robot_file.path} has {robot.n} joints, got {len(args.start_q)}")
+        raise InvalidInputError(f"--start-q: {path} has {robot.n} joints, got {len(args.start_q)}")
     return {"tool_mass": args.tool_mass, "robot_file": robot_file, "q0": np.array(args.start_q)}
 
 

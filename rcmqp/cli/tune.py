@@ -17,14 +17,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.alphas is not None and args.alpha is not None:
         raise InvalidInputError("give either --alpha or --alphas, not both")
-    if args.alphas is not None:
-        alphas = args.alphas
-        if len(set(alphas)) != len(alphas):
-            raise InvalidInputError(f"--alphas must list distinct insertion factors, got {alphas}")
-    elif args.alpha is not None:
-        alphas = [args.alpha]
-    else:
-        alphas = default_alphas(args.scenario)
+    alphas = args.alphas or ([args.alpha] if args.alpha is not None else default_alphas(args.scenario))
+    if len(set(alphas)) != len(alphas):
+        raise InvalidInputError(f"--alphas must list distinct insertion factors, got {alphas}")
     storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"
     settings = TuneSettings(
         scenario=args.scenario, alpha=alphas[0], study=args.study or f"rcmqp-{args.scenario}", storage=storage,

@@ -78,10 +78,8 @@ def panda_urdf_path() -> Path:
 def _descendant_links(root: ET.Element, link: str) -> set[str]:
     children: dict[str, list[str]] = {}
     for joint in root.findall("joint"):
-        parent = joint.find("parent").get("link")
-        children.setdefault(parent, []).append(joint.find("child").get("link"))
-    found: set[str] = set()
-    stack = list(children.get(link, []))
+        children.setdefault(joint.find("parent").get("link"), []).append(joint.find("child").get("link"))
+    found, stack = set(), list(children.get(link, []))
     while stack:
         name = stack.pop()
         found.add(name)
