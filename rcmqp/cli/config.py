@@ -22,13 +22,8 @@ def settings(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
 
 
 def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | float):
-        return repr(value)
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    return json.dumps(str(value))  # a JSON string is a TOML basic string
+    """``value`` in TOML: a JSON boolean, number, string or array is one (other objects: their string)."""
+    return json.dumps(value if isinstance(value, bool | int | float | str | list | tuple) else str(value))
 
 
 def write_config(path: str | Path, parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:

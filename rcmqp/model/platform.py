@@ -50,11 +50,10 @@ class ArmSpec:
             robot = load_arm(self.robot, self.tool or default_tool(self.robot))
             q0 = ready_q(self.robot) if self.q0 is None else self.q0
         else:
-            path = Path(self.robot)
             if self.flange is None:
                 raise InvalidInputError(f"arm {self.name}: {self.robot!r} is no catalog arm ({', '.join(ARMS)}); "
                                         "give a URDF path and its flange link")
-            robot = RobotModel.from_urdf(path, self.flange, self.tool, self.limits, mount=self.mount)
+            robot = RobotModel.from_urdf(Path(self.robot), self.flange, self.tool, self.limits, mount=self.mount)
             q0 = (robot.limits.q_min + robot.limits.q_max) / 2 if self.q0 is None else self.q0
         return robot, robot.check_configuration(q0, f"arm {self.name}: q0")
 
