@@ -144,7 +144,7 @@ def tool_urdf(urdf_text: str, flange: str, tool: ToolSpec, limits: JointLimits |
     ET.SubElement(inertial, "mass", value=repr(float(max(tool.mass, 1e-9))))
     inertia = np.diag(tool.inertia_about_com())
     diagonal = {k: repr(float(v)) for k, v in zip(("ixx", "iyy", "izz"), inertia, strict=True)}
-    ET.SubElement(inertial, "inertia", ixy="0", ixz="0", iyz="0", **diagonal)
+    ET.SubElement(inertial, "inertia", **diagonal, ixy="0", ixz="0", iyz="0")
     joint = ET.SubElement(root, "joint", name=f"{TOOL_LINK}_joint", type="fixed")
     ET.SubElement(joint, "parent", link=flange)
     ET.SubElement(joint, "child", link=TOOL_LINK)

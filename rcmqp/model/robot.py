@@ -58,13 +58,27 @@ class RobotModel:
     def from_urdf(cls, urdf_path: str | Path, flange: str, tool: ToolSpec | None = None,
                   limits: JointLimits | str | dict | None = None, mount: ToolMount | None = None) -> RobotModel:
         """Build from a user URDF, everything past ``flange`` replaced by ``tool`` at ``mount`` ((xyz [m],
-        rpy [rad]) on the flange). ``limits``: a JointLimits, a preset name (``"fr3"``), or the URDF's
-        own with a dict of overrides (see :func:`file_limits`)."""
+        rpy [rad]) on the flange; meshes are looked up beside it). ``limits``: a JointLimits, a preset name
+        (``"fr3"``), or the URDF's own with a dict of overrides (see :func:`file_limits`)."""
         path = Path(urdf_path)
         if not path.is_file():
             raise InvalidInputError(f"URDF file not found: {path}")
-        robot = cls.from_urdf_text(path.read_text(), flange, tool, limits, urdf_dir=path.parent, mount=mount)
-        return replace(robot, source=file_source(path))
+        tool = tool or ToolSpec()
+        preset = _preset(limits) if isinstance(limits, str | JointLimits) else None
+        text = path.read_text()
+        urdf = tool_urdf(text, flange, tool, preset, mount)
+        model = pin.buildModelFromXML(urdf)
+        if model.nq != model.nv:
+            raise InvalidInputError("only arms with revolute/prismatic joints (nq == nv) are supported")
+        names = tuple(model.names[1:])
+        limits = preset or file_limits("the URDF", names, model.lowerPositionLimit, model.upperPositionLimit,
+                                       model.velocityLimit, model.effortLimit, limits or {})
+        if list(names) != moving_joint_names(urdf):
+            raise InvalidInputError("the URDF joints are not a serial chain in file order")
+        _add_tool_frames(model, tool)
+        kept = {frame.name for frame in model.frames if frame.type == pin.FrameType.BODY}
+        return cls(model=model, urdf=urdf, tool=tool, limits=limits, joint_names=names,
+                   visuals=link_visuals(text, kept, path.parent), source=file_source(path))
 
     @classmethod
     def from_mjcf(cls, mjcf_path: str | Path, flange: str, tool: ToolSpec | None = None,
@@ -84,28 +98,6 @@ class RobotModel:
         _add_tool_frames(model, tool)
         return cls(model=model, urdf="", tool=tool, limits=resolved, joint_names=names, mjcf=arm.text,
                    source=file_source(Path(mjcf_path)))
-
-    @classmethod
-    def from_urdf_text(cls, text: str, flange: str, tool: ToolSpec | None = None,
-                       limits: JointLimits | str | dict | None = None, urdf_dir: str | Path | None = None,
-                       mount: ToolMount | None = None) -> RobotModel:
-        """As :meth:`from_urdf`; ``urdf_dir`` is where relative and ``package://`` mesh paths are
-        looked up (without it the arm is simulated and drawn without its meshes)."""
-        tool = tool or ToolSpec()
-        preset = _preset(limits) if isinstance(limits, str | JointLimits) else None
-        urdf = tool_urdf(text, flange, tool, preset, mount)
-        model = pin.buildModelFromXML(urdf)
-        if model.nq != model.nv:
-            raise InvalidInputError("only arms with revolute/prismatic joints (nq == nv) are supported")
-        names = tuple(model.names[1:])
-        limits = preset or file_limits("the URDF", names, model.lowerPositionLimit, model.upperPositionLimit,
-                                       model.velocityLimit, model.effortLimit, limits or {})
-        if list(names) != moving_joint_names(urdf):
-            raise InvalidInputError("the URDF joints are not a serial chain in file order")
-        _add_tool_frames(model, tool)
-        kept = {frame.name for frame in model.frames if frame.type == pin.FrameType.BODY}
-        visuals = link_visuals(text, kept, Path(urdf_dir) if urdf_dir is not None else None)
-        return cls(model=model, urdf=urdf, tool=tool, limits=limits, joint_names=names, visuals=visuals)
 
     @classmethod
     def panda(cls, tool: ToolSpec | None = None, preset: str | None = "fr3") -> RobotModel:
