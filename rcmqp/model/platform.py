@@ -26,15 +26,9 @@ def placement(xyz=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0)) -> pin.SE3:
 
 @dataclass(frozen=True)
 class ArmSpec:
-    """One arm of a platform.
-
-    name: prefix of its joints and frames (no ``/``); robot: a catalog name (``"panda"``,
-    ``"ur5"``, …, see :data:`rcmqp.model.catalog.ARMS`) or a URDF path (then ``flange`` is needed);
-    tool (default: the catalog's tool for that arm, else :class:`ToolSpec`); base: the arm base in
-    the world [m, rad]; mount: tool placement on the flange (default: the catalog's, else the
-    flange origin); limits: JointLimits, a preset name or None (catalog / URDF limits); q0: start
-    pose [rad] (default: the catalog's ready pose, else the middle of the joint ranges).
-    """
+    """One arm of a platform: ``name`` prefixes its joints and frames; ``robot`` is a catalog name or a URDF path
+    (with ``flange``, ``mount`` and ``limits``); tool, start pose ``q0`` [rad] and limits default to the catalog's
+    (a URDF's: its limits and the middle of its joint ranges); ``base`` places it in the world."""
 
     name: str
     robot: str | Path = "panda"
@@ -56,11 +50,10 @@ class ArmSpec:
             robot = load_arm(self.robot, self.tool or default_tool(self.robot))
             q0 = ready_q(self.robot) if self.q0 is None else self.q0
         else:
-            path = Path(self.robot)
             if self.flange is None:
                 raise InvalidInputError(f"arm {self.name}: {self.robot!r} is no catalog arm ({', '.join(ARMS)}); "
                                         "give a URDF path and its flange link")
-            robot = RobotModel.from_urdf(path, self.flange, self.tool, self.limits, mount=self.mount)
+            robot = RobotModel.from_urdf(Path(self.robot), self.flange, self.tool, self.limits, mount=self.mount)
             q0 = (robot.limits.q_min + robot.limits.q_max) / 2 if self.q0 is None else self.q0
         return robot, robot.check_configuration(q0, f"arm {self.name}: q0")
 
@@ -87,10 +80,6 @@ class PlatformArm:
     @property
     def tip_frame(self) -> str:
         return self.frame(TOOL_TIP_FRAME)
-
-    @property
-    def tool(self) -> ToolSpec:
-        return self.robot.tool
 
 
 def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
@@ -143,7 +132,7 @@ class Platform(RobotModel):
         model.gravity = pin.Motion(gravity, np.zeros(3))
         first = placed[0]
         return cls(
-            model=model, urdf="", tool=first.tool, limits=_stack_limits([a.robot.limits for a in placed]),
+            model=model, urdf="", tool=first.robot.tool, limits=_stack_limits([a.robot.limits for a in placed]),
             joint_names=tuple(model.names[1:]), ref_frame=first.ref_frame, tip_frame=first.tip_frame,
             arms=tuple(placed),
         )
