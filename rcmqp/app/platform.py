@@ -12,9 +12,8 @@ from scipy.optimize import least_squares
 
 from rcmqp.app.demand import reference_demand
 from rcmqp.app.scenarios import posture
-from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
+from rcmqp.app.trajectory import FixedPoint, PointFormula, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.formulation.ops import FLOATS
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.catalog import default_tool
 from rcmqp.model.platform import ArmSpec, Platform, PlatformArm
@@ -42,7 +41,7 @@ MEETING_POINT = (0.06, 0.0, -0.08)
 
 
 @dataclass(frozen=True)
-class Approach:
+class Approach(PointFormula):
     """From ``start`` to ``target`` and back, ``cycles`` times in ``duration`` [s]:
     p = start + (target − start)·sin²(π cycles t / duration), at rest at both ends."""
 
@@ -50,10 +49,6 @@ class Approach:
     target: np.ndarray
     duration: float
     cycles: float = 2.0
-
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.array(self.expression(FLOATS, t))
-        return out[:3], out[3:6], out[6:]
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions (held at the end from ``duration`` on)."""

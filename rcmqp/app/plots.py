@@ -70,6 +70,16 @@ def overlay(ax, t: dict[str, np.ndarray], series: dict[str, np.ndarray], log_sca
     ax.legend(loc="upper right", fontsize=7)
 
 
+def save(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Lay out, write (creating the folder) and close ``fig``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def norms(logs: dict[str, dict], key: str, scale: float = 1.0) -> dict[str, np.ndarray]:
     """Row norm of one logged quantity (the lateral RCM residual for ``rcm_residual``) per run."""
     pick = lateral_rcm if key == "rcm_residual" else (lambda log: log[key])
@@ -91,7 +101,6 @@ def _panel(ax, t: np.ndarray, y: np.ndarray, labels: list[str], ylabel: str, sca
 def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> list[Path]:
     """Write tip_error.png, rcm_residual.png (for a log with those tasks), torques.png and overview.png."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     t = log["t"]
     axes_xyz = ["x", "y", "z"]
     tip = role(log, "tip")
@@ -107,22 +116,14 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
         _panel(ax, t, y, labels, ylabel, scale)
         ax.set_xlabel("time [s]")
         ax.set_title(f"{title} {name.replace('_', ' ')}".strip())
-        fig.tight_layout()
-        path = out / f"{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        written.append(path)
+        written.append(save(fig, out / f"{name}.png"))
     fig, axs = plt.subplots(len(panels), 1, figsize=(9, 2.5 * len(panels)), sharex=True)
     axs = np.atleast_1d(axs)
     for ax, (_, y, labels, ylabel, scale) in zip(axs, panels, strict=True):
         _panel(ax, t, y, labels, ylabel, scale)
     axs[-1].set_xlabel("time [s]")
     axs[0].set_title(title)
-    fig.tight_layout()
-    path = out / "overview.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    written.append(path)
+    written.append(save(fig, out / "overview.png"))
     if "work:nullspace" in log:
         written.append(plot_energy(log, out / "energy.png", title))
     return written
@@ -162,23 +163,14 @@ def plot_energy(log: dict[str, np.ndarray], path: Path, title: str = "") -> Path
         ax.grid(alpha=0.3)
     axs[-1].set_xlabel("time [s]")
     axs[0].set_title(f"{title} energy".strip())
-    return _save(fig, path)
-
-
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, slice], d_min: float | None = None,
                   title: str = "") -> list[Path]:
     """``<arm>.png`` per arm (``error:rcm_<arm>``, ``error:tip_<arm>``, its joints' torques) and, when
     logged, ``shaft_distance.png`` (``sim_distance`` against ``d_min`` [m])."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    t, written = log["t"], []
+    out, t, written = Path(out), log["t"], []
     for arm, joints in arms.items():
         rcm, tip = log[f"error:rcm_{arm}"], log[f"error:tip_{arm}"]
         fig, axs = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
@@ -188,7 +180,7 @@ def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, s
         _panel(axs[2], t, tau, [f"τ{i + 1}" for i in range(tau.shape[1])], "torque w/o gravity [N m]", 1.0)
         axs[-1].set_xlabel("time [s]")
         axs[0].set_title(f"{title} {arm}".strip())
-        written.append(_save(fig, out / f"{arm}.png"))
+        written.append(save(fig, out / f"{arm}.png"))
     if "sim_distance" in log:
         fig, ax = plt.subplots(figsize=(8, 2.8))
         ax.plot(t, log["sim_distance"] * 1e3, lw=0.9, label="shaft distance (MuJoCo)")
@@ -199,5 +191,5 @@ def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, s
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
         ax.set_title(f"{title} shaft-to-shaft distance".strip())
-        written.append(_save(fig, out / "shaft_distance.png"))
+        written.append(save(fig, out / "shaft_distance.png"))
     return written

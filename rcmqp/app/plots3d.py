@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from rcmqp.app.plots import norms, overlay, times
+from rcmqp.app.plots import norms, overlay, save, times
 from rcmqp.runtime.metrics import lateral_rcm
 
 
@@ -30,8 +30,6 @@ def plot_rcm_3d(log: dict[str, np.ndarray], length: float, path: str | Path, tit
                 markers: int = 60) -> Path:
     """3D view: desired trocar p_c (blue crosses), reconstructed p_rcm (magenta circles), tool
     reference trace p_r (green) and tip trace (grey), in mm; ``markers`` samples are marked."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     p_rcm = reconstruct_rcm(log["p_ref"], log["p_tip"], log["trocar"], length) * 1e3
     p_c, p_r, p_t = log["trocar"] * 1e3, log["p_ref"] * 1e3, log["p_tip"] * 1e3
     idx = np.linspace(0, len(p_c) - 1, min(markers, len(p_c))).astype(int)
@@ -52,17 +50,12 @@ def plot_rcm_3d(log: dict[str, np.ndarray], length: float, path: str | Path, tit
         setter(c - half, c + half)
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_comparison(runs: dict[str, dict[str, np.ndarray]], path: str | Path, title: str = "") -> Path:
     """Tip error norm and lateral RCM residual norm [mm] of several runs over time, overlaid
     (coinciding runs are named in the legend)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, axs = plt.subplots(2, 1, figsize=(8.5, 5), sharex=True)
     overlay(axs[0], times(runs), norms(runs, "tip_error", 1e3))
     overlay(axs[1], times(runs), norms(runs, "rcm_residual", 1e3))
@@ -70,18 +63,13 @@ def plot_comparison(runs: dict[str, dict[str, np.ndarray]], path: str | Path, ti
     axs[1].set_ylabel("|RCM residual| [mm]")
     axs[1].set_xlabel("time [s]")
     axs[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def plot_interaction(log: dict[str, np.ndarray], path: str | Path, force: Callable[[float], np.ndarray] | None = None,
                      observer: dict[str, np.ndarray] | None = None, title: str = "") -> Path:
     """Paper Fig. 6 layout: applied force [N], joint motion q − q(0) [rad], commanded torques
     [N m], observed external torque (if given) [N m], tip error and RCM residual [mm]."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     t = log["t"]
     rows = [("q − q(0) [rad]", log["q"] - log["q"][0], "q")]
     rows.append(("torque w/o gravity [N m]", log["tau"], "τ"))
@@ -109,7 +97,4 @@ def plot_interaction(log: dict[str, np.ndarray], path: str | Path, force: Callab
         ax.legend(fontsize=6, loc="upper right", ncol=7)
     axs[-1].set_xlabel("time [s]")
     axs[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)

@@ -150,10 +150,10 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
     """Mean RCM residual norm [mm] (log colour scale) per cell; rows case × observer × delay,
     columns noise × mass error; unstable cells grey, crossed and labelled with their stop time."""
     import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
+
+    from rcmqp.app.plots import save
 
     row_keys = sorted({(r["case"], r["observer"], r["delay_steps"]) for r in results})
     col_keys = sorted({(r["noise_std"], r["mass_error"]) for r in results})
@@ -182,8 +182,4 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
     ax.set_title(f"mean RCM residual [mm] over {duration:g} s; grey ✕ = safety stop (unstable) at the time shown",
                  fontsize=9)
     fig.colorbar(image, ax=ax, label="mean RCM residual [mm]")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path, dpi=120)

@@ -13,12 +13,23 @@ from rcmqp.formulation.ops import FLOATS
 
 
 def _vector3(value: np.ndarray, name: str) -> np.ndarray:
-    """An own copy of a finite 3-vector (a caller's array, e.g. a view of pinocchio's Data, may
-    change or be freed after the trajectory is built)."""
+    """An own copy of a finite 3-vector (a caller's array may change after the trajectory is built)."""
     value = np.array(value, dtype=float)
     if value.shape != (3,) or not np.all(np.isfinite(value)):
         raise InvalidInputError(f"{name} must be a finite 3-vector, got {value!r}")
     return value
+
+
+class PointFormula:
+    """A point trajectory written once as ``expression(ops, t)``: the 9 scalars p, ṗ, p̈ [m, m/s, m/s²] at t."""
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = np.array(self.expression(FLOATS, t))
+        return out[:3], out[3:6], out[6:]
+
+    def write(self, t: float, out: np.ndarray) -> None:
+        """p, ṗ, p̈ at t into ``out`` (9,), without allocating (the control step's path)."""
+        out[...] = self.expression(FLOATS, t)
 
 
 @dataclass(frozen=True)
@@ -83,7 +94,7 @@ PROFILES = {"trapezoid": TrapezoidalProfile, "smooth": SmoothProfile}
 
 
 @dataclass(frozen=True)
-class Spiral:
+class Spiral(PointFormula):
     """Helix along world z from ``start`` (the tip's first position), axis one ``radius`` [m] away along −x; ``pitch``
     [m per turn], ``turns``, ``direction`` +1 up or −1 down (deeper), timed by ``profile``."""
 
@@ -101,14 +112,6 @@ class Spiral:
             raise InvalidInputError("Spiral radius and turns must be positive")
         if self.direction not in (-1.0, 1.0):
             raise InvalidInputError("Spiral direction must be +1 or -1")
-
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.array(self.expression(FLOATS, t))
-        return out[:3], out[3:6], out[6:]
-
-    def write(self, t: float, out: np.ndarray) -> None:
-        """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²], without allocating (the control step's path)."""
-        out[...] = self.expression(FLOATS, t)
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""
@@ -133,8 +136,7 @@ class FixedPoint:
 
     position: np.ndarray
     at_rest = True
-    """It never moves (the simulation places such a trocar once, at reset, and a task reads its
-    signal once)."""
+    """It never moves: the simulation places it once, a task reads its signal once."""
 
     def __post_init__(self) -> None:
         position = _vector3(self.position, "FixedPoint.position")
@@ -155,7 +157,7 @@ class FixedPoint:
 
 
 @dataclass(frozen=True)
-class SinusoidalPoint:
+class SinusoidalPoint(PointFormula):
     """``center + amplitude * sin(2 pi f t) * axis``: amplitude [m], frequency [Hz], unit axis."""
 
     center: np.ndarray
@@ -171,14 +173,6 @@ class SinusoidalPoint:
         object.__setattr__(self, "axis", axis / np.linalg.norm(axis))
         if self.frequency < 0:
             raise InvalidInputError("SinusoidalPoint.frequency must be non-negative [Hz]")
-
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.array(self.expression(FLOATS, t))
-        return out[:3], out[3:6], out[6:]
-
-    def write(self, t: float, out: np.ndarray) -> None:
-        """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²]."""
-        out[...] = self.expression(FLOATS, t)
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""

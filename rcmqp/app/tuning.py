@@ -367,10 +367,9 @@ def write_trials(study: optuna.Study, path: Path) -> Path:
 def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
     """pareto.png: tip error vs RCM residual and vs torque rate of every complete trial, the
     Pareto front, the reference (default gains) and the chosen trial."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from rcmqp.app.plots import save
 
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     front = {t.number for t in study.best_trials}
@@ -391,10 +390,7 @@ def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{study.study_name}: {len(complete)} complete trials, {len(front)} on the Pareto front")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def write_outputs(study: optuna.Study, settings: TuneSettings, out: Path) -> tuple[GainSet, dict]:
