@@ -139,45 +139,36 @@ class PlatformScenario:
             arms.append((name, robot, base, tool_pose(robot, base, tip, axis, guess, name)))
         return Platform.join(arms)
 
-    def start_points(self, platform: Platform) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Per arm, (trocar, tip) [m] at the start pose: the tip where the pose puts it, the trocar
-        the point of that shaft nearest to its nominal place (so each RCM starts exactly held)."""
+    def trajectories(self, platform: Platform) -> dict[str, tuple[FixedPoint, PointFormula | FixedPoint]]:
+        """Per arm, (trocar, tip reference) from the start pose: the trocar the point of the shaft nearest to its
+        nominal place (each RCM starts exactly held), the reference starting where the pose puts the tip."""
         data = platform.model.createData()
         pin.framesForwardKinematics(platform.model, data, platform.q0)
         out = {}
         for arm in platform.arms:
             tip = data.oMf[platform.frame_id(arm.tip_frame)].translation.copy()
             axis = data.oMf[platform.frame_id(arm.ref_frame)].rotation[:, 2]
-            out[arm.name] = (tip + axis * float(axis @ (np.array(TROCARS[arm.name]) - tip)), tip)
+            if arm.name != ENDOSCOPE:
+                reference = Approach(tip, np.array(MEETING_POINT), self.duration)
+            else:
+                reference = SinusoidalPoint(tip, self.pan, 0.05, (1.0, 0.0, 0.0)) if self.pan > 0 else FixedPoint(tip)
+            out[arm.name] = (FixedPoint(tip + axis * float(axis @ (np.array(TROCARS[arm.name]) - tip))), reference)
         return out
 
     def demand(self, platform: Platform, keeps_limits: bool) -> dict:
         """The torque and torque rate the tip references demand at the start pose (:mod:`rcmqp.app.demand`)."""
-        points = self.start_points(platform)
-        arms = [(a.ref_frame, a.tip_frame, self.trocar(points, a.name), self.reference(points, a.name))
-                for a in platform.arms]
+        paths = self.trajectories(platform)
+        arms = [(a.ref_frame, a.tip_frame, *paths[a.name]) for a in platform.arms]
         return reference_demand(platform, platform.q0, arms, self.duration, self.dt, keeps_limits)
-
-    def trocar(self, points: dict, name: str) -> FixedPoint:
-        return FixedPoint(points[name][0])
-
-    def reference(self, points: dict, name: str):
-        start = points[name][1]
-        if name == ENDOSCOPE:
-            return SinusoidalPoint(start, self.pan, 0.05, (1.0, 0.0, 0.0)) if self.pan > 0 else FixedPoint(start)
-        return Approach(start, np.array(MEETING_POINT), self.duration)
 
     def stack(self, platform: Platform) -> TaskStack:
         """Level 1: one RCM per tool (and the clearance); level 2: the tips; then the posture."""
-        points = self.start_points(platform)
-        return platform_stack(platform, {a.name: self.trocar(points, a.name) for a in platform.arms},
-                              {a.name: self.reference(points, a.name) for a in platform.arms}, self.kp_rcm, self.kp_tip,
-                              posture(platform, platform.q0, self.kp_null, self.dt),
-                              [self.clearance_task()] if self.clearance else [])
-
-    def clearance_task(self) -> InstrumentClearance:
+        paths = self.trajectories(platform)
         shaft = {n: (f"{n}/tool_ref", f"{n}/tool_tip") for n in (LEFT, RIGHT)}
-        return InstrumentClearance(shaft[LEFT], shaft[RIGHT], self.d_min, name="clearance")
+        clearance = [InstrumentClearance(shaft[LEFT], shaft[RIGHT], self.d_min, name="clearance")]
+        return platform_stack(platform, {n: p[0] for n, p in paths.items()}, {n: p[1] for n, p in paths.items()},
+                              self.kp_rcm, self.kp_tip, posture(platform, platform.q0, self.kp_null, self.dt),
+                              clearance if self.clearance else [])
 
     def build(self, backend: Backend | None = None) -> tuple[Controller, Simulation]:
         """Controller and simulation of the platform (the same model on both sides)."""
@@ -185,12 +176,11 @@ class PlatformScenario:
         model = platform if self.mass_scale == 1.0 else platform.with_scaled_masses(self.mass_scale, self.mass_scale)
         controller = Controller(model, self.stack(model), backend, self.dt)
         controller.reset(platform.q0)
-        tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
-        points = self.start_points(platform)
-        paths = [np.array([self.reference(points, a.name)(t)[0] for t in np.linspace(0, self.duration, 120)])
-                 for a in platform.arms]
-        simulation = Simulation(platform, [self.trocar(points, a.name) for a in platform.arms], tissue, self.dt,
-                                reference_path=paths, abdomen=ABDOMEN)
+        paths = self.trajectories(platform)
+        drawn = [np.array([paths[a.name][1](t)[0] for t in np.linspace(0, self.duration, 120)]) for a in platform.arms]
+        simulation = Simulation(platform, [paths[a.name][0] for a in platform.arms],
+                                Tissue(self.tissue_stiffness, self.tissue_damping), self.dt, reference_path=drawn,
+                                abdomen=ABDOMEN)
         simulation.reset(platform.q0)
         return controller, simulation
 

@@ -32,6 +32,9 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError, RcmqpError
 from rcmqp.solvers.observer import DEFAULT_GAIN
 
+warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)  # heartbeat, retry, metric
+# names and the multivariate sampler are marked experimental; we use them
+
 SCENARIOS = tuple(name for name, e in EXPERIMENTS.items() if e.tune_case is not None)
 """The tunable experiments: each runs its Table I case's spiral at its default α (several: one study each)."""
 
@@ -157,14 +160,6 @@ def _objective(settings: TuneSettings):
 # --- storage, study, workers ---------------------------------------------------------------------
 
 
-@contextlib.contextmanager
-def _experimental():
-    """Optuna marks heartbeat, retry, metric names and the multivariate sampler experimental; we use them."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        yield
-
-
 def storage_url(url: str) -> str:
     """``url`` with a bare ``postgresql://`` on the installed driver (psycopg2 when psycopg 3 is missing)."""
     if url.startswith("postgresql://") and importlib.util.find_spec("psycopg") is None:
@@ -177,16 +172,11 @@ def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
     create the tables of an empty database (integrity error, or "table ... already exists") is repeated."""
     url = storage_url(settings.storage)
     kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
-
-    def connect() -> RDBStorage:
-        with _experimental():
+    for attempt in itertools.count(1):
+        try:
             return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
                               grace_period=settings.grace_period,
                               heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
-
-    for attempt in itertools.count(1):
-        try:
-            return connect()
         except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as err:
             lost_race = isinstance(err, sqlalchemy.exc.IntegrityError) or "already exists" in str(err)
             if not lost_race or attempt == attempts:
@@ -229,8 +219,7 @@ def recover(settings: TuneSettings, study: optuna.Study) -> list[int]:
         for trial in dead:
             with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
                 if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
-                    with _experimental():
-                        retry(study, study._storage.get_trial(trial._trial_id))
+                    retry(study, study._storage.get_trial(trial._trial_id))
     return [t.number for t in dead]
 
 
@@ -250,21 +239,16 @@ def _advance(bar: tqdm, study: optuna.Study, count: int, target: int) -> None:
     bar.update(min(count, target) - bar.n)
 
 
-def _sampler(seed: int) -> optuna.samplers.BaseSampler:
-    with _experimental():
-        return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10, multivariate=True)
-
-
 def open_study(settings: TuneSettings, seed: int | None = None) -> optuna.Study:
     """Create the study, or load it and check it was made with the same settings."""
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # failures go to trials.csv
     study = optuna.create_study(storage=storage_for(settings), study_name=settings.study, load_if_exists=True,
                                 directions=["minimize"] * len(OBJECTIVES),
-                                sampler=_sampler(settings.seed if seed is None else seed))
+                                sampler=optuna.samplers.TPESampler(seed=settings.seed if seed is None else seed,
+                                                                   n_startup_trials=10, multivariate=True))
     stored = study.user_attrs.get("settings")
     if stored is None:
-        with _experimental():
-            study.set_metric_names(list(OBJECTIVES))
+        study.set_metric_names(list(OBJECTIVES))
         study.set_user_attr("settings", settings.identity())
     elif stored != settings.identity():
         raise InvalidInputError(f"study {settings.study!r} in {settings.storage} was made with {stored}, not "
@@ -356,8 +340,7 @@ def write_trials(study: optuna.Study, path: Path) -> Path:
         for t in study.get_trials(deepcopy=False):
             duration = t.duration.total_seconds() if t.duration is not None else ""
             values = t.values if t.values is not None else [""] * len(OBJECTIVES)
-            with _experimental():
-                retry = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
+            retry = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
             w.writerow([t.number, t.state.name, t.user_attrs.get("worker", ""), duration, *values,
                         *(t.params.get(n, "") for n in names), t.user_attrs.get("failure", ""),
                         "" if retry is None else retry])
