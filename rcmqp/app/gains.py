@@ -24,6 +24,11 @@ GAIN_RESOLUTION = 1e-4
 """The tasks' gains are replaced once the filtered ones moved this much (in log kp and ζ) since the last time."""
 
 
+def _positive(value) -> bool:
+    """Whether ``value`` is a positive finite number (not a bool)."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+
+
 @dataclass(frozen=True)
 class GainSet:
     """Task gains: kp_* stiffness (RCM, tip [N/m]; null space [N m/rad]), zeta_* damping ratios
@@ -40,17 +45,12 @@ class GainSet:
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
-            if value is None and f.name == "observer_gain":
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            if not _positive(value) and not (value is None and f.name == "observer_gain"):
                 raise InvalidInputError(f"gain {f.name} must be a positive finite number, got {value!r}")
 
     def scenario_fields(self) -> dict[str, float]:
         """The gains as :class:`~rcmqp.app.scenarios.SpiralScenario` fields (without the observer)."""
         return {k: v for k, v in asdict(self).items() if k != "observer_gain"}
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "gains") -> GainSet:
@@ -98,17 +98,15 @@ class GainSchedule:
         if self.variable not in SCHEDULE_VARIABLES:
             raise InvalidInputError(f"gain schedule: variable must be one of {SCHEDULE_VARIABLES}, "
                                     f"got {self.variable!r}")
-        k_o = self.observer_gain
-        if k_o is not None and (isinstance(k_o, bool) or not isinstance(k_o, (int, float))
-                                or not (math.isfinite(k_o) and k_o > 0)):
+        if self.observer_gain is not None and not _positive(self.observer_gain):
             raise InvalidInputError(f"gain schedule: observer_gain must be positive, got {self.observer_gain}")
-        x = a if self.variable == "alpha" else -lever_ratio(a)  # increasing in α either way
         values = np.array([[getattr(g, p) for p in PARAMETERS] for g in self.gains])
         values[:, _LOG] = np.log(values[:, _LOG])
-        object.__setattr__(self, "_x", x.tolist())
+        object.__setattr__(self, "_x", self._coordinate(a).tolist())
         object.__setattr__(self, "_values", values)
 
-    def _coordinate(self, alpha: float) -> float:
+    def _coordinate(self, alpha: float | np.ndarray) -> float | np.ndarray:
+        """The interpolation coordinate of α, increasing in α for either variable."""
         return alpha if self.variable == "alpha" else -lever_ratio(alpha)
 
     def vector(self, alpha: float) -> np.ndarray:
@@ -123,13 +121,9 @@ class GainSchedule:
 
     def at(self, alpha: float) -> GainSet:
         """The gain set at insertion factor α (with the schedule's observer gain)."""
-        return gain_set(self.vector(alpha), self.observer_gain)
-
-
-def gain_set(vector: np.ndarray, observer_gain: float | None = None) -> GainSet:
-    """The :class:`GainSet` of a :meth:`GainSchedule.vector`."""
-    v = np.where(_LOG, np.exp(vector), vector)
-    return GainSet(**{p: float(x) for p, x in zip(PARAMETERS, v, strict=True)}, observer_gain=observer_gain)
+        v = self.vector(alpha)
+        v[_LOG] = np.exp(v[_LOG])
+        return GainSet(**{p: float(x) for p, x in zip(PARAMETERS, v, strict=True)}, observer_gain=self.observer_gain)
 
 
 # --- files ---------------------------------------------------------------------------------------
@@ -145,7 +139,7 @@ def _read(path: str | Path, expected: str) -> dict:
 
 def save_gains(path: str | Path, gains: GainSet, **info) -> Path:
     """Write ``gains`` (and JSON-ready ``info``, e.g. how they were chosen) as a gain file."""
-    write_json(path, {"format": GAINS_FORMAT, "version": 1, "gains": gains.to_dict(), **info})
+    write_json(path, {"format": GAINS_FORMAT, "version": 1, "gains": asdict(gains), **info})
     return Path(path)
 
 
@@ -157,7 +151,7 @@ def load_gains(path: str | Path) -> GainSet:
 
 def save_schedule(path: str | Path, schedule: GainSchedule, **info) -> Path:
     """Write ``schedule`` (and JSON-ready ``info``) as a gain-schedule file."""
-    points = [{"alpha": float(a), "gains": g.to_dict()} for a, g in zip(schedule.alphas, schedule.gains, strict=True)]
+    points = [{"alpha": float(a), "gains": asdict(g)} for a, g in zip(schedule.alphas, schedule.gains, strict=True)]
     write_json(path, {"format": SCHEDULE_FORMAT, "version": 1, "variable": schedule.variable,
                "observer_gain": schedule.observer_gain, "points": points, **info})
     return Path(path)
@@ -247,7 +241,6 @@ class DepthScheduledGains(BackendWrapper):
         if self._given is not None and float(np.max(np.abs(self.applied - self._given))) < GAIN_RESOLUTION:
             return
         self._given = self.applied
-        kp_rcm, z_rcm, kp_tip, z_tip, kp_null, z_null = np.where(_LOG, np.exp(self.applied), self.applied).tolist()
-        self._rcm.set_gains(kp_rcm, 2.0 * z_rcm * math.sqrt(kp_rcm))
-        self._tip.set_gains(kp_tip, 2.0 * z_tip * math.sqrt(kp_tip))
-        self._null.set_gains(kp_null, 2.0 * z_null * math.sqrt(kp_null))
+        v = np.where(_LOG, np.exp(self.applied), self.applied).tolist()  # kp_rcm, ζ_rcm, kp_tip, ζ_tip, kp_null, ζ_null
+        for task, kp, zeta in zip((self._rcm, self._tip, self._null), v[::2], v[1::2], strict=True):
+            task.set_gains(kp, 2.0 * zeta * math.sqrt(kp))
