@@ -69,22 +69,14 @@ class Cell:
 def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers: Sequence[str] = OBSERVERS,
          noises: Sequence[float] = NOISES, mass_errors: Sequence[float] = MASS_ERRORS) -> list[Cell]:
     """All combinations, in a fixed order."""
-    unknown = [c for c in cases if c not in CASE_ALPHA]
-    if unknown:
-        raise InvalidInputError(f"robustness cases must be Table I cases a–d, got {unknown}")
-    bad = [o for o in observers if o not in OBSERVER_MODES]
-    if bad or not len(observers):
-        raise InvalidInputError(f"robustness observers must be a non-empty list of {', '.join(OBSERVER_MODES)}, "
-                                f"got {list(observers)}")
-    for name, values in (("delays", delays), ("noises", noises), ("mass_errors", mass_errors)):
-        if not len(values):
-            raise InvalidInputError(f"robustness: {name} must not be empty")
-    if any(int(d) != d or d < 0 for d in delays):
-        raise InvalidInputError(f"robustness delays must be non-negative integers [periods], got {list(delays)}")
-    if any(not (np.isfinite(n) and n >= 0) for n in noises):
-        raise InvalidInputError(f"robustness noises must be non-negative [rad], got {list(noises)}")
-    if any(not (np.isfinite(m) and m > -1) for m in mass_errors):
-        raise InvalidInputError(f"robustness mass errors must be > -1 (relative), got {list(mass_errors)}")
+    checks = (("cases", cases, lambda c: c in CASE_ALPHA, "Table I cases a–d"),
+              ("observers", observers, lambda o: o in OBSERVER_MODES, ", ".join(OBSERVER_MODES)),
+              ("delays", delays, lambda d: int(d) == d and d >= 0, "non-negative integers [periods]"),
+              ("noises", noises, lambda n: np.isfinite(n) and n >= 0, "non-negative numbers [rad]"),
+              ("mass errors", mass_errors, lambda m: np.isfinite(m) and m > -1, "numbers > -1 (relative)"))
+    for name, values, valid, what in checks:
+        if not len(values) or not all(valid(v) for v in values):
+            raise InvalidInputError(f"robustness {name} must be a non-empty list of {what}, got {list(values)}")
     return [Cell(c, int(d), o, float(n), float(m))
             for c, d, o, n, m in itertools.product(cases, delays, observers, noises, mass_errors)]
 
