@@ -85,10 +85,17 @@ def run_and_write(
     demand = spiral_demand(scenario, backend is not None and backend.capabilities.limits, limits, name)
     arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
     metrics["reference_demand"] = demand
+    write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
+              progress)
+    return metrics
+
+
+def write_run(out: Path, name: str, scenario: SpiralScenario, arrays: dict, metrics: dict, title: str,
+              watch: Watch | None = None, progress: bool = True) -> None:
+    """Write log.npz, metrics.json, table.md and the time-series plots of run ``name`` into ``out``, and the video
+    ``watch`` asks for."""
     RunLog.save_arrays(arrays, out / "log.npz", scenario.robot().joint_names)
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))
-    title = f"{name} α={scenario.alpha} ({metrics['controller']})"
     plot_run(arrays, out, title=title)
     record(scenario, arrays, watch, title, progress)
-    return metrics

@@ -26,16 +26,8 @@ from rcmqp.app.experiments.common import (
 )
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    spiral.EXPERIMENT,
-    insertion.EXPERIMENT,
-    moving_trocar.EXPERIMENT,
-    flange_push.EXPERIMENT,
-    nullspace_push.EXPERIMENT,
-    hand_guide.EXPERIMENT,
-    platform.EXPERIMENT,
-    table.EXPERIMENT,
-    energy_tank.EXPERIMENT,
-)}
+    spiral.EXPERIMENT, insertion.EXPERIMENT, moving_trocar.EXPERIMENT, flange_push.EXPERIMENT,
+    nullspace_push.EXPERIMENT, hand_guide.EXPERIMENT, platform.EXPERIMENT, table.EXPERIMENT, energy_tank.EXPERIMENT)}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
 __all__ = [

@@ -11,11 +11,10 @@ import mujoco
 import numpy as np
 
 from rcmqp.app.demand import spiral_demand
-from rcmqp.app.plots import plot_run
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import metrics_table, run_simulation
-from rcmqp.app.watch import Watch, record
+from rcmqp.app.session import metrics_table, run_simulation, write_run
+from rcmqp.app.watch import Watch
 from rcmqp.exceptions import RcmqpError
 from rcmqp.io import write_json
 from rcmqp.runtime.log import RunLog
@@ -195,29 +194,18 @@ def simulate_case(
     return CaseResult(name, scenario, arrays, metrics, observer, list(disturbances))
 
 
-def _force_of(result: CaseResult) -> Callable[[float], np.ndarray] | None:
-    forces = [d.force for d in result.disturbances if isinstance(d, BodyPush)]
-    if not forces:
-        return None
-    return lambda t: sum((f(t) for f in forces), np.zeros(3))
-
-
 def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, progress: bool = True) -> Path:
     """Write log.npz, metrics.json, table.md, the time-series plots, rcm_3d.png and (with a push
     or observer) interaction.png into ``out``, and the video ``watch`` asks for."""
-    out = Path(out)
-    RunLog.save_arrays(result.arrays, out / "log.npz", result.scenario.robot().joint_names)
+    out, title = Path(out), f"{result.name} α={result.scenario.alpha}"
+    write_run(out, result.name, result.scenario, result.arrays, result.metrics, title, watch, progress)
     if result.observer is not None:
         RunLog.save_arrays(result.observer, out / "observer.npz")
-    write_json(out / "metrics.json", result.metrics)
-    (out / "table.md").write_text(metrics_table({result.name: result.metrics}))
-    title = f"{result.name} α={result.scenario.alpha}"
-    plot_run(result.arrays, out, title=title)
     plot_rcm_3d(result.arrays, result.scenario.robot().tool.length, out / "rcm_3d.png", title)
-    force = _force_of(result)
-    if force is not None or result.observer is not None:
+    forces = [d.force for d in result.disturbances if isinstance(d, BodyPush)]
+    if forces or result.observer is not None:
+        force = (lambda t: sum((f(t) for f in forces), np.zeros(3))) if forces else None
         plot_interaction(result.arrays, out / "interaction.png", force, result.observer, title)
-    record(result.scenario, result.arrays, watch, title, progress)
     return out
 
 
@@ -250,28 +238,25 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
     ]
     data: dict = {"units": "1e-3 m (mean absolute value over the run)", "cases": {}}
     for key, result in results.items():
-        m = result.metrics
+        m, alpha, paper = result.metrics, result.scenario.alpha, PAPER_TABLE_I.get(key)
         tip, rcm = mm_list(m["tip_error_mean_abs_m"]), mm_list(m["rcm_residual_mean_abs_m"])
-        paper = PAPER_TABLE_I.get(key)
-        entry = {"alpha": result.scenario.alpha, "trocar_feed_forward": result.scenario.trocar_feed_forward,
-                 "trocar_amplitude_m": result.scenario.trocar_amplitude,
-                 "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm},
-                 "stop_reason": m.get("stop_reason"), "stop_step": m.get("stop_step")}
+        stopped = bool(m.get("stop_reason"))  # a stopped run's means are not comparable
+        entry = data["cases"][key] = {
+            "alpha": alpha, "trocar_feed_forward": result.scenario.trocar_feed_forward,
+            "trocar_amplitude_m": result.scenario.trocar_amplitude,
+            "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm},
+            "stop_reason": m.get("stop_reason"), "stop_step": m.get("stop_step")}
+        label = (key if paper is not None else f"{key} (extra)") + (
+            f" — safety stop at step {m['stop_step']}" if stopped else "")
         below = ""
         if paper is not None:
             entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
-            stopped = bool(m.get("stop_reason"))  # a stopped run's means are not comparable
             entry["rcm_at_or_below_paper"] = [bool(s <= p and not stopped) for s, p in zip(rcm, paper[3:], strict=True)]
             below = "no (stopped)" if stopped else "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
-        data["cases"][key] = entry
-        label = key if paper is not None else f"{key} (extra)"
-        if m.get("stop_reason"):
-            label += f" — safety stop at step {m['stop_step']}"
-        lines.append(f"| {label} | {result.scenario.alpha:.2f} | simulation | "
-                     + " | ".join(f"{v:.4f}" for v in tip + rcm) + f" | {below} |")
+        lines.append(f"| {label} | {alpha:.2f} | simulation | " + " | ".join(f"{v:.4f}" for v in tip + rcm)
+                     + f" | {below} |")
         if paper is not None:
-            lines.append(f"| {key} | {result.scenario.alpha:.2f} | paper (FR3) | "
-                         + " | ".join(f"{v:.4f}" for v in paper) + " | |")
+            lines.append(f"| {key} | {alpha:.2f} | paper (FR3) | " + " | ".join(f"{v:.4f}" for v in paper) + " | |")
     return "\n".join(lines) + "\n", data
 
 
