@@ -114,8 +114,7 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
     for name, y, labels, ylabel, scale in panels:
         fig, ax = plt.subplots(figsize=(8, 2.8))
         _panel(ax, t, y, labels, ylabel, scale)
-        ax.set_xlabel("time [s]")
-        ax.set_title(f"{title} {name.replace('_', ' ')}".strip())
+        ax.set(xlabel="time [s]", title=f"{title} {name.replace('_', ' ')}".strip())
         written.append(save(fig, out / f"{name}.png"))
     fig, axs = plt.subplots(len(panels), 1, figsize=(9, 2.5 * len(panels)), sharex=True)
     axs = np.atleast_1d(axs)
@@ -158,8 +157,7 @@ def plot_energy(log: dict[str, np.ndarray], path: Path, title: str = "") -> Path
         ax.set_ylabel("tank level [J]")
         scale = ax.twinx()
         scale.plot(t, log["tank_scale"][:len(t)], lw=0.9, color="C1", label="gain scale s")
-        scale.set_ylabel("gain scale s [1]")
-        scale.set_ylim(-0.05, 1.05)
+        scale.set(ylabel="gain scale s [1]", ylim=(-0.05, 1.05))
         ax.grid(alpha=0.3)
     axs[-1].set_xlabel("time [s]")
     axs[0].set_title(f"{title} energy".strip())
@@ -186,10 +184,8 @@ def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, s
         ax.plot(t, log["sim_distance"] * 1e3, lw=0.9, label="shaft distance (MuJoCo)")
         if d_min is not None:
             ax.axhline(d_min * 1e3, color="r", ls="--", lw=0.8, label="d_min")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("distance [mm]")
+        ax.set(xlabel="time [s]", ylabel="distance [mm]", title=f"{title} shaft-to-shaft distance".strip())
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
-        ax.set_title(f"{title} shaft-to-shaft distance".strip())
         written.append(save(fig, out / "shaft_distance.png"))
     return written

@@ -41,9 +41,7 @@ def plot_rcm_3d(log: dict[str, np.ndarray], length: float, path: str | Path, tit
     ax.scatter(*p_rcm[idx].T, marker="o", facecolors="none", edgecolors="m", s=22, label="reconstructed $p_{rcm}$")
     for i in idx[:: max(1, len(idx) // 12)]:
         ax.plot(*np.stack([p_r[i], p_t[i]]).T, color="0.75", lw=0.5)
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("y [mm]")
-    ax.set_zlabel("z [mm]")
+    ax.set(xlabel="x [mm]", ylabel="y [mm]", zlabel="z [mm]")
     pts = np.vstack([p_r, p_t, p_c])
     center, half = pts.mean(axis=0), (pts.max(axis=0) - pts.min(axis=0)).max() / 2
     for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), center, strict=True):
@@ -59,10 +57,8 @@ def plot_comparison(runs: dict[str, dict[str, np.ndarray]], path: str | Path, ti
     fig, axs = plt.subplots(2, 1, figsize=(8.5, 5), sharex=True)
     overlay(axs[0], times(runs), norms(runs, "tip_error", 1e3))
     overlay(axs[1], times(runs), norms(runs, "rcm_residual", 1e3))
-    axs[0].set_ylabel("|tip error| [mm]")
-    axs[1].set_ylabel("|RCM residual| [mm]")
-    axs[1].set_xlabel("time [s]")
-    axs[0].set_title(title)
+    axs[0].set(ylabel="|tip error| [mm]", title=title)
+    axs[1].set(ylabel="|RCM residual| [mm]", xlabel="time [s]")
     return save(fig, path)
 
 
@@ -71,28 +67,18 @@ def plot_interaction(log: dict[str, np.ndarray], path: str | Path, force: Callab
     """Paper Fig. 6 layout: applied force [N], joint motion q − q(0) [rad], commanded torques
     [N m], observed external torque (if given) [N m], tip error and RCM residual [mm]."""
     t = log["t"]
-    rows = [("q − q(0) [rad]", log["q"] - log["q"][0], "q")]
-    rows.append(("torque w/o gravity [N m]", log["tau"], "τ"))
+    rows = [("q − q(0) [rad]", log["q"] - log["q"][0], "q"), ("torque w/o gravity [N m]", log["tau"], "τ")]
     if observer is not None and len(observer.get("r", [])):
         rows.append(("observed τ_ext [N m]", observer["r"], "r"))
-    rows.append(("tip error [mm]", log["tip_error"] * 1e3, "e"))
-    rows.append(("RCM residual [mm]", lateral_rcm(log) * 1e3, "x_c"))
-    n_rows = len(rows) + (force is not None)
-    fig, axs = plt.subplots(n_rows, 1, figsize=(9, 1.9 * n_rows), sharex=True)
-    axs = np.atleast_1d(axs)
-    k = 0
+    rows += [("tip error [mm]", log["tip_error"] * 1e3, "e"), ("RCM residual [mm]", lateral_rcm(log) * 1e3, "x_c")]
     if force is not None:
-        f = np.array([force(ti) for ti in t])
-        for i, lab in enumerate("xyz"):
-            axs[0].plot(t, f[:, i], lw=0.9, label=f"F{lab}")
-        axs[0].set_ylabel("push [N]")
-        k = 1
-    for ax, (ylabel, y, sym) in zip(axs[k:], rows, strict=True):
+        rows.insert(0, ("push [N]", np.array([force(ti) for ti in t]), "F"))
+    fig, axs = plt.subplots(len(rows), 1, figsize=(9, 1.9 * len(rows)), sharex=True)
+    for ax, (ylabel, y, sym) in zip(np.atleast_1d(axs), rows, strict=True):
         t_y = observer["t"] if sym == "r" else t
         for i in range(y.shape[1]):
             ax.plot(t_y, y[:, i], lw=0.8, label=f"{sym}{i + 1}" if y.shape[1] > 3 else f"{sym} {'xyz'[i]}")
         ax.set_ylabel(ylabel, fontsize=8)
-    for ax in axs:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, loc="upper right", ncol=7)
     axs[-1].set_xlabel("time [s]")

@@ -366,10 +366,7 @@ def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
         ax.scatter([ref[0]], [ref[j]], c="k", marker="x", s=60, label="default gains, no observer")
         ax.scatter([chosen.values[0]], [chosen.values[j]], c="tab:red", marker="*", s=160,
                    label="chosen trial (best_gains.json)")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("tip error mean abs [mm]")
-        ax.set_ylabel(label)
+        ax.set(xscale="log", yscale="log", xlabel="tip error mean abs [mm]", ylabel=label)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{study.study_name}: {len(complete)} complete trials, {len(front)} on the Pareto front")
