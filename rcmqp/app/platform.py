@@ -52,13 +52,12 @@ class Approach(PointFormula):
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions (held at the end from ``duration`` on)."""
-        w = math.pi * self.cycles / self.duration
+        w, d = math.pi * self.cycles / self.duration, (self.target - self.start).tolist()
 
         def at(x) -> tuple:
             s, ds, dds = ops.sin(x) ** 2, w * ops.sin(2 * x), 2 * w * w * ops.cos(2 * x)
-            return (*(p + s * d for p, d in zip(self.start.tolist(), (self.target - self.start).tolist(), strict=True)),
-                    *(ds * d for d in (self.target - self.start).tolist()),
-                    *(dds * d for d in (self.target - self.start).tolist()))
+            return (*(p + s * e for p, e in zip(self.start.tolist(), d, strict=True)), *(ds * e for e in d),
+                    *(dds * e for e in d))
 
         return ops.piecewise(((t >= self.duration, at(w * self.duration)),), at(w * t))
 

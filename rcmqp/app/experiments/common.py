@@ -42,10 +42,8 @@ PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
 """The paper's FR3 hardware values [1e-3 m]: tip error e_x, e_y, e_z | RCM residual x_c,x, x_c,y."""
 
 CASE_ALPHA = {"a": 0.75, "b": 0.50, "c": 0.25, "d": 0.25}
-TROCAR_AMPLITUDE = 0.04
-"""Moving-trocar amplitude [m] along z of case d."""
-TROCAR_FREQUENCY = 0.2
-"""Moving-trocar frequency [Hz] of case d."""
+TROCAR_AMPLITUDE, TROCAR_FREQUENCY = 0.04, 0.2
+"""Moving-trocar amplitude [m] along z and frequency [Hz] of case d."""
 
 
 @dataclass(frozen=True)
@@ -160,10 +158,8 @@ def simulate_case(
     disturbances; ``state_estimate``: the backend runs on the observer's state estimate without compensation
     (the robustness grid's "off" mode, docs/experiments.md). A safety stop keeps what was logged up to it."""
     scenario = replace(scenario, realism=realism.joints)
-    robot = scenario.robot()
-    model = None
-    if realism.link_mass_scale != 1.0 or realism.tool_mass_scale != 1.0:
-        model = robot.with_scaled_masses(realism.link_mass_scale, realism.tool_mass_scale)
+    scales = (realism.link_mass_scale, realism.tool_mass_scale)
+    model = scenario.robot().with_scaled_masses(*scales) if scales != (1.0, 1.0) else None
     backend = backend or ClosedForm()
     delay = realism.sensing.delay_steps
     if observer_gain:
@@ -180,18 +176,16 @@ def simulate_case(
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
     arrays, metrics = run_simulation(controller, io, simulation, scenario, progress, watch)
-    estimate = backend.state_gain if isinstance(backend, ObservedBackend) and backend.estimate_state else None
+    observed, q = isinstance(backend, ObservedBackend), arrays["q"]
     metrics.update(
-        case=name, realism=realism.describe(), observer_gain=observer_gain, state_estimate_gain=estimate,
+        case=name, realism=realism.describe(), observer_gain=observer_gain,
+        state_estimate_gain=backend.state_gain if observed and backend.estimate_state else None,
         trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,
         trocar_feed_forward=scenario.trocar_feed_forward,
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
-        reference_demand=demand,
+        reference_demand=demand, joint_excursion_max_rad=np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None,
     )
-    q = arrays["q"]
-    metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None
-    observer = backend.arrays() if isinstance(backend, ObservedBackend) else None
-    return CaseResult(name, scenario, arrays, metrics, observer, list(disturbances))
+    return CaseResult(name, scenario, arrays, metrics, backend.arrays() if observed else None, list(disturbances))
 
 
 def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, progress: bool = True) -> Path:
