@@ -55,15 +55,19 @@ class TrapezoidalProfile:
         T = self.duration
         ta = self.accel_fraction * T
         v = 1.0 / (T - ta)  # cruise rate so that s(T) = 1
-        a = v / ta
-        r = T - t
-        phases = (  # (inside the phase, (s, ṡ, s̈)): rest, accelerate, cruise, decelerate
+        up, down = self.ramp(ops, t, ta, v), self.ramp(ops, T - t, ta, v)
+        phases = (  # (inside the phase, (s, ṡ, s̈)): rest, accelerate, cruise, decelerate (the ramp mirrored)
             (t <= 0.0, (0.0, 0.0, 0.0)),
-            (t < ta, (0.5 * a * t * t, a * t, a)),
-            (t <= T - ta, (0.5 * a * ta * ta + v * (t - ta), v, 0.0)),
-            (t < T, (1.0 - 0.5 * a * r * r, a * r, -a)),
+            (t < ta, up),
+            (t <= T - ta, (self.ramp(FLOATS, ta, ta, v)[0] + v * (t - ta), v, 0.0)),
+            (t < T, (1.0 - down[0], down[1], -down[2])),
         )
         return ops.piecewise(phases, (1.0, 0.0, 0.0))  # the first phase that holds; at rest from T on
+
+    def ramp(self, ops, t, ta: float, v: float) -> tuple:
+        """(s, ṡ, s̈) at t [s] into the accelerating phase of length ``ta`` [s] up to the rate ``v`` [1/s]."""
+        a = v / ta
+        return 0.5 * a * t * t, a * t, a
 
 
 @dataclass(frozen=True)
@@ -71,22 +75,10 @@ class SmoothProfile(TrapezoidalProfile):
     """As :class:`TrapezoidalProfile` (same phases, cruise rate and s(t) at the phase ends), with the
     acceleration ramped by a raised cosine, s̈ = (A/2)(1 − cos 2πt/t_a): continuous, jerk ≤ πA/t_a."""
 
-    def expression(self, ops, t):
-        """(s, ṡ, s̈) at t, in ``ops``' scalar functions (floats or a casadi symbol)."""
-        T = self.duration
-        ta = self.accel_fraction * T
-        v = 1.0 / (T - ta)
-        half = v / ta  # A/2, A = 2v/t_a the peak acceleration
-        w = 2.0 * math.pi / ta
-        r = T - t
-        ct, st, cr, sr = ops.cos(w * t), ops.sin(w * t), ops.cos(w * r), ops.sin(w * r)
-        phases = (
-            (t <= 0.0, (0.0, 0.0, 0.0)),
-            (t < ta, (half * (0.5 * t * t + (ct - 1.0) / (w * w)), half * (t - st / w), half * (1.0 - ct))),
-            (t <= T - ta, (0.5 * v * ta + v * (t - ta), v, 0.0)),
-            (t < T, (1.0 - half * (0.5 * r * r + (cr - 1.0) / (w * w)), half * (r - sr / w), -half * (1.0 - cr))),
-        )
-        return ops.piecewise(phases, (1.0, 0.0, 0.0))
+    def ramp(self, ops, t, ta: float, v: float) -> tuple:
+        half, w = v / ta, 2.0 * math.pi / ta  # A/2, A = 2v/t_a the peak acceleration
+        c = ops.cos(w * t)
+        return half * (0.5 * t * t + (c - 1.0) / (w * w)), half * (t - ops.sin(w * t) / w), half * (1.0 - c)
 
 
 PROFILES = {"trapezoid": TrapezoidalProfile, "smooth": SmoothProfile}
