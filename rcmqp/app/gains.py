@@ -79,9 +79,8 @@ def lever_ratio(alpha: float | np.ndarray) -> float | np.ndarray:
 
 @dataclass(frozen=True)
 class GainSchedule:
-    """Gain sets at insertion factors ``alphas`` (strictly increasing, in (0, 1)), interpolated in
-    ``variable`` ("alpha" or "lever_ratio"; docs/tuning.md). ``observer_gain`` [1/s] (or
-    None) is one value for the whole run: the observer's estimate would jump if K_O changed."""
+    """Gain sets at insertion factors ``alphas`` (increasing, in (0, 1)), interpolated in ``variable`` ("alpha" or
+    "lever_ratio"; docs/tuning.md); one ``observer_gain`` [1/s] or None for the run (K_O must not jump)."""
 
     alphas: tuple[float, ...]
     gains: tuple[GainSet, ...]
@@ -182,9 +181,8 @@ def load_schedule(path: str | Path) -> GainSchedule:
 
 
 class DepthScheduledGains(BackendWrapper):
-    """Runs ``inner`` and sets the RCM, tip and null-space gains each step from ``schedule`` at the measured insertion
-    factor α = d / L, filtered with time constant ``smoothing`` [s] (docs/tuning.md); ``alpha`` and ``applied`` hold
-    the last measured α and the filtered gain vector."""
+    """Runs ``inner`` and sets the RCM, tip and null-space gains each step from ``schedule`` at the measured α = d / L,
+    filtered with time constant ``smoothing`` [s]; ``alpha``, ``applied``: the last α and filtered gain vector."""
 
     def __init__(self, inner: Backend, schedule: GainSchedule, smoothing: float = DEFAULT_SMOOTHING) -> None:
         if not smoothing >= 0:

@@ -186,9 +186,8 @@ class PlatformScenario:
 
 def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: float = 1500.0,
                    kp_tip: float = 1000.0, posture_task=None, constraints: list | None = None) -> TaskStack:
-    """One RCM per tool (``trocars``: arm name → trajectory) plus ``constraints`` (e.g. a clearance
-    bound) in level 1, one tip task per arm (``references``: arm name → trajectory) in level 2,
-    then the posture. Task names are ``rcm_<arm>`` and ``tip_<arm>``."""
+    """Level 1: ``rcm_<arm>`` per arm (``trocars``: arm name → trajectory) and ``constraints``; level 2: ``tip_<arm>``
+    (``references``: arm name → trajectory); then the posture."""
     arms: list[PlatformArm] = list(platform.arms)
     rcms = [RCM(trocars[a.name], kp=kp_rcm, frame=a.ref_frame, name=f"rcm_{a.name}") for a in arms]
     tips = [TipTracking(references[a.name], kp=kp_tip, frame=a.tip_frame, name=f"tip_{a.name}") for a in arms]
@@ -198,9 +197,8 @@ def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: 
 
 def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
                       steps: int | None = None) -> tuple[dict, dict, Simulation]:
-    """Run the scenario's first ``steps`` (default all); (log arrays, metrics, simulation), up to a safety stop if
-    one comes (named in the metrics). The log adds MuJoCo's trocar-to-shaft distance per arm (``sim_lateral:<arm>``
-    [m]) and shaft-to-shaft distance (``sim_distance``)."""
+    """(log arrays, metrics, simulation) of the scenario's first ``steps`` (default all) or up to a safety stop; the log
+    adds MuJoCo's trocar-to-shaft (``sim_lateral:<arm>``) and shaft-to-shaft (``sim_distance``) distances [m]."""
     controller, simulation = scenario.build(backend)
     platform: Platform = controller.robot
     steps = scenario.steps if steps is None else min(steps, scenario.steps)

@@ -1,6 +1,4 @@
-"""PNG figures of a run, laid out like the paper's: tip error, RCM residual, joint torques; and the
-helpers every overlay of several runs uses (distinct line styles, coinciding curves named in the
-legend, log axes without the t = 0 sample)."""
+"""PNG figures of a run (tip error, RCM residual, torques, energy, the platform's arms) and the overlay helpers."""
 
 from __future__ import annotations
 
@@ -17,8 +15,7 @@ from rcmqp.runtime.metrics import lateral_rcm, role
 LINE_STYLES = ("-", "--", ":", "-.")
 MARKERS = ("", "o", "s", "^", "v", "D")
 COINCIDE_RTOL = 5e-3
-"""Two curves coincide when they differ by at most this share of the panel's value range:
-indistinguishable at the size the figures are drawn."""
+"""Curves coincide (indistinguishable as drawn) when they differ by at most this share of the panel's range."""
 
 LOG_DECADES = 6
 """Depth of a log axis below the panel's peak: start-up transients near zero do not squash the rest."""

@@ -17,9 +17,8 @@ from rcmqp.runtime.metrics import lateral_rcm
 
 
 def reconstruct_rcm(p_ref: np.ndarray, p_tip: np.ndarray, trocar: np.ndarray, length: float) -> np.ndarray:
-    """Instantaneous RCM point [m] (paper Sec. IV, after Sandoval 2017), per row:
-    p_rcm = p_r + (1/L²)(p_rtᵀ p_rc) p_rt, p_rt = p_t − p_r, p_rc = p_c − p_r, L the tool length [m].
-    """
+    """Instantaneous RCM point [m] per row: p_rcm = p_r + (1/L²)(p_rtᵀ p_rc) p_rt, p_rt = p_t − p_r,
+    p_rc = p_c − p_r, L the tool length [m]."""
     p_rt = p_tip - p_ref
     p_rc = trocar - p_ref
     along = np.einsum("ij,ij->i", p_rt, p_rc) / length**2

@@ -20,9 +20,8 @@ from rcmqp.solvers.base import Backend
 
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None) -> tuple[dict, dict]:
-    """The loop → log → metrics path of every simulated run: ``controller`` against ``io`` for the scenario's steps;
-    (log arrays, metrics against ``limits``, default the robot's). Metrics count the steps on which the safety layer
-    changed the command (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
+    """The loop → log → metrics path of every simulated run: (log arrays, metrics against ``limits``, default the
+    robot's), with the steps the safety layer changed (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
     log = RunLog()
     if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
         simulation.energy = EnergyAudit(simulation.model, simulation.data)
@@ -92,8 +91,7 @@ def run_and_write(
 
 def write_run(out: Path, name: str, scenario: SpiralScenario, arrays: dict, metrics: dict, title: str,
               watch: Watch | None = None, progress: bool = True) -> None:
-    """Write log.npz, metrics.json, table.md and the time-series plots of run ``name`` into ``out``, and the video
-    ``watch`` asks for."""
+    """Write log.npz, metrics.json, table.md, the plots of run ``name`` and the video ``watch`` asks for in ``out``."""
     RunLog.save_arrays(arrays, out / "log.npz", scenario.robot().joint_names)
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))

@@ -284,9 +284,8 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
 
 
 def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
-    """Run (or resume) the study: this process is worker 0 (alone: reproducible with the seed), ``jobs − 1``
-    spawned ones share the storage; a resumed study first :func:`recover` s the trials of killed workers (queued
-    again, they run first, also when the target is met); raises if the target was not reached."""
+    """Run (or resume, first queuing again the trials of killed workers: :func:`recover`) the study; this process is
+    worker 0 (alone: reproducible with the seed), ``jobs − 1`` spawned ones share the storage; raises if unfinished."""
     study = open_study(settings)
     reference(settings, study)
     recover(settings, study)
