@@ -16,7 +16,7 @@ from rcmqp.app.trajectory import FixedPoint, PointFormula, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.catalog import default_tool
-from rcmqp.model.platform import ArmSpec, Platform, PlatformArm
+from rcmqp.model.platform import ArmSpec, Platform
 from rcmqp.model.robot import RobotModel
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
@@ -188,11 +188,9 @@ def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: 
                    kp_tip: float = 1000.0, posture_task=None, constraints: list | None = None) -> TaskStack:
     """Level 1: ``rcm_<arm>`` per arm (``trocars``: arm name → trajectory) and ``constraints``; level 2: ``tip_<arm>``
     (``references``: arm name → trajectory); then the posture."""
-    arms: list[PlatformArm] = list(platform.arms)
-    rcms = [RCM(trocars[a.name], kp=kp_rcm, frame=a.ref_frame, name=f"rcm_{a.name}") for a in arms]
-    tips = [TipTracking(references[a.name], kp=kp_tip, frame=a.tip_frame, name=f"tip_{a.name}") for a in arms]
-    entries: list = [rcms + list(constraints or []), tips]
-    return TaskStack(entries + ([posture_task] if posture_task is not None else []))
+    rcms = [RCM(trocars[a.name], kp=kp_rcm, frame=a.ref_frame, name=f"rcm_{a.name}") for a in platform.arms]
+    tips = [TipTracking(references[a.name], kp=kp_tip, frame=a.tip_frame, name=f"tip_{a.name}") for a in platform.arms]
+    return TaskStack([rcms + list(constraints or []), tips] + ([posture_task] if posture_task is not None else []))
 
 
 def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
@@ -241,9 +239,8 @@ class ShaftWitness:
         self.k += 1
 
     def arrays(self, count: int) -> dict:
-        out = {f"sim_lateral:{name}": self.lateral[:count, i] for i, name in enumerate(self.names)}
-        out["sim_distance"] = self.distance[:count]
-        return out
+        lateral = {f"sim_lateral:{name}": self.lateral[:count, i] for i, name in enumerate(self.names)}
+        return lateral | {"sim_distance": self.distance[:count]}
 
 
 def _segment_distance_sampled(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray,
@@ -276,9 +273,8 @@ def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platfor
             f"{n}/torque_peak_nm": float(np.abs(tau).max()),
             f"{n}/torque_mean_abs_nm": float(np.abs(tau).mean()),
         }
-    metrics["clearance_task"] = scenario.clearance
-    metrics["d_min_m"] = scenario.d_min
-    metrics["shaft_distance_min_m"] = float(arrays["sim_distance"].min())
+    metrics |= {"clearance_task": scenario.clearance, "d_min_m": scenario.d_min,
+                "shaft_distance_min_m": float(arrays["sim_distance"].min())}
     if "bound:clearance" in arrays:
         metrics["clearance_row_distance_min_m"] = float(np.nanmin(arrays["bound:clearance"]))
     return metrics
