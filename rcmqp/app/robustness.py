@@ -118,23 +118,20 @@ def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int 
     if jobs < 1:
         raise InvalidInputError(f"robustness --jobs must be at least 1, got {jobs}")
     arm_record = base_scenario(duration, **(arm or {})).arm()  # a bad duration refused here, not in every worker
-    out = Path(out)
-    results: list[dict] = []
     with ProcessPoolExecutor(max_workers=min(jobs, len(cells))) as pool:
         futures = [pool.submit(run_cell, cell, duration, arm) for cell in cells]
         for future in tqdm(as_completed(futures), total=len(futures), desc="robustness cells", unit="cell",
                            disable=not progress):
-            results.append(future.result())
-    order = {cell.name: i for i, cell in enumerate(cells)}
-    results.sort(key=lambda r: order[r["name"]])
+            future.result()  # a failed cell raises as soon as it ends
+    results = [future.result() for future in futures]  # in the cells' order
     summary = {
         "criterion": CRITERION, "duration_s": duration, "arm": arm_record, "observer_gain": OBSERVER_GAIN,
         "observer_modes": OBSERVER_DOC,
         "realism": Realism().describe(), "stable_cells": sum(r["stable"] for r in results),
         "unstable_cells": [r["name"] for r in results if not r["stable"]], "cells": results,
     }
-    write_json(out / "robustness.json", summary)
-    plot_heatmap(results, out / "robustness.png", duration)
+    write_json(Path(out) / "robustness.json", summary)
+    plot_heatmap(results, Path(out) / "robustness.png", duration)
     return summary
 
 
