@@ -140,23 +140,6 @@ def gains_of(trial: FrozenTrial) -> GainSet:
     return GainSet(**trial.params)
 
 
-def _objective(settings: TuneSettings):
-    def objective(trial: optuna.Trial) -> tuple[float, ...]:
-        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
-        gains = sample(trial, settings.observer)
-        try:
-            values, m = evaluate(settings, gains)
-        except UnstableTrial as err:
-            trial.set_user_attr("failure", str(err))
-            raise
-        trial.set_user_attr("tip_error_mean_abs_mm", [1e3 * v for v in m["tip_error_mean_abs_m"]])
-        trial.set_user_attr("rcm_residual_mean_abs_mm", [1e3 * v for v in m["rcm_residual_mean_abs_m"]])
-        trial.set_user_attr("torque_peak_nm", m["torque_peak_nm"])
-        return values
-
-    return objective
-
-
 # --- storage, study, workers ---------------------------------------------------------------------
 
 
@@ -270,6 +253,18 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
     """Run trials until the study has ``settings.trials`` finished ones (sampler seed + ``index``)."""
     study = open_study(settings, settings.seed + index)
 
+    def objective(trial: optuna.Trial) -> tuple[float, ...]:
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        try:
+            values, m = evaluate(settings, sample(trial, settings.observer))
+        except UnstableTrial as err:
+            trial.set_user_attr("failure", str(err))
+            raise
+        trial.set_user_attr("tip_error_mean_abs_mm", [1e3 * v for v in m["tip_error_mean_abs_m"]])
+        trial.set_user_attr("rcm_residual_mean_abs_mm", [1e3 * v for v in m["rcm_residual_mean_abs_m"]])
+        trial.set_user_attr("torque_peak_nm", m["torque_peak_nm"])
+        return values
+
     def stop_when_done(study: optuna.Study, trial: FrozenTrial) -> None:
         count = finished(study)
         if bar is not None:
@@ -279,7 +274,7 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
 
     with _lease(settings):
         if finished(study) < settings.trials or _waiting(study):
-            study.optimize(_objective(settings), callbacks=[stop_when_done], catch=(UnstableTrial,),
+            study.optimize(objective, callbacks=[stop_when_done], catch=(UnstableTrial,),
                            gc_after_trial=False)
 
 
