@@ -126,8 +126,7 @@ class PlatformScenario:
         """The three arms, based and posed as docs/experiments.md says."""
         arms = []
         for name, robot_name in zip(self.names, self.robots, strict=True):
-            spec = ArmSpec(name, robot_name, tool=default_tool(robot_name, self.tool_mass))
-            robot, guess = spec.build()
+            robot, guess = ArmSpec(name, robot_name, tool=default_tool(robot_name, self.tool_mass)).build()
             trocar, tip = np.array(TROCARS[name]), np.array(TIPS[name])
             axis = (tip - trocar) / np.linalg.norm(tip - trocar)
             flange = tip - robot.tool.length * axis

@@ -68,12 +68,11 @@ class Realism:
 
     def describe(self) -> dict:
         """JSON-ready description."""
-        joints = None
-        if self.joints is not None:
-            joints = {k: np.atleast_1d(getattr(self.joints, k)).tolist() for k in ("viscous", "coulomb", "armature")}
-        s = self.sensing
+        s, j = self.sensing, self.joints
         return {
-            "joints": joints, "link_mass_scale": self.link_mass_scale, "tool_mass_scale": self.tool_mass_scale,
+            "joints": None if j is None else {k: np.atleast_1d(getattr(j, k)).tolist()
+                                              for k in ("viscous", "coulomb", "armature")},
+            "link_mass_scale": self.link_mass_scale, "tool_mass_scale": self.tool_mass_scale,
             "sensing": {"noise_std_rad": s.noise_std, "velocity_cutoff_hz": s.velocity_cutoff_hz,
                         "delay_steps": s.delay_steps, "torque_rate_limit_nm_s": s.torque_rate_limit, "seed": s.seed},
         }
