@@ -69,22 +69,14 @@ class Cell:
 def grid(cases: Sequence[str] = CASES, delays: Sequence[int] = DELAYS, observers: Sequence[str] = OBSERVERS,
          noises: Sequence[float] = NOISES, mass_errors: Sequence[float] = MASS_ERRORS) -> list[Cell]:
     """All combinations, in a fixed order."""
-    unknown = [c for c in cases if c not in CASE_ALPHA]
-    if unknown:
-        raise InvalidInputError(f"robustness cases must be Table I cases a–d, got {unknown}")
-    bad = [o for o in observers if o not in OBSERVER_MODES]
-    if bad or not len(observers):
-        raise InvalidInputError(f"robustness observers must be a non-empty list of {', '.join(OBSERVER_MODES)}, "
-                                f"got {list(observers)}")
-    for name, values in (("delays", delays), ("noises", noises), ("mass_errors", mass_errors)):
-        if not len(values):
-            raise InvalidInputError(f"robustness: {name} must not be empty")
-    if any(int(d) != d or d < 0 for d in delays):
-        raise InvalidInputError(f"robustness delays must be non-negative integers [periods], got {list(delays)}")
-    if any(not (np.isfinite(n) and n >= 0) for n in noises):
-        raise InvalidInputError(f"robustness noises must be non-negative [rad], got {list(noises)}")
-    if any(not (np.isfinite(m) and m > -1) for m in mass_errors):
-        raise InvalidInputError(f"robustness mass errors must be > -1 (relative), got {list(mass_errors)}")
+    checks = (("cases", cases, lambda c: c in CASE_ALPHA, "Table I cases a–d"),
+              ("observers", observers, lambda o: o in OBSERVER_MODES, ", ".join(OBSERVER_MODES)),
+              ("delays", delays, lambda d: int(d) == d and d >= 0, "non-negative integers [periods]"),
+              ("noises", noises, lambda n: np.isfinite(n) and n >= 0, "non-negative numbers [rad]"),
+              ("mass errors", mass_errors, lambda m: np.isfinite(m) and m > -1, "numbers > -1 (relative)"))
+    for name, values, valid, what in checks:
+        if not len(values) or not all(valid(v) for v in values):
+            raise InvalidInputError(f"robustness {name} must be a non-empty list of {what}, got {list(values)}")
     return [Cell(c, int(d), o, float(n), float(m))
             for c, d, o, n, m in itertools.product(cases, delays, observers, noises, mass_errors)]
 
@@ -126,23 +118,20 @@ def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int 
     if jobs < 1:
         raise InvalidInputError(f"robustness --jobs must be at least 1, got {jobs}")
     arm_record = base_scenario(duration, **(arm or {})).arm()  # a bad duration refused here, not in every worker
-    out = Path(out)
-    results: list[dict] = []
     with ProcessPoolExecutor(max_workers=min(jobs, len(cells))) as pool:
         futures = [pool.submit(run_cell, cell, duration, arm) for cell in cells]
         for future in tqdm(as_completed(futures), total=len(futures), desc="robustness cells", unit="cell",
                            disable=not progress):
-            results.append(future.result())
-    order = {cell.name: i for i, cell in enumerate(cells)}
-    results.sort(key=lambda r: order[r["name"]])
+            future.result()  # a failed cell raises as soon as it ends
+    results = [future.result() for future in futures]  # in the cells' order
     summary = {
         "criterion": CRITERION, "duration_s": duration, "arm": arm_record, "observer_gain": OBSERVER_GAIN,
         "observer_modes": OBSERVER_DOC,
         "realism": Realism().describe(), "stable_cells": sum(r["stable"] for r in results),
         "unstable_cells": [r["name"] for r in results if not r["stable"]], "cells": results,
     }
-    write_json(out / "robustness.json", summary)
-    plot_heatmap(results, out / "robustness.png", duration)
+    write_json(Path(out) / "robustness.json", summary)
+    plot_heatmap(results, Path(out) / "robustness.png", duration)
     return summary
 
 
@@ -150,10 +139,10 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
     """Mean RCM residual norm [mm] (log colour scale) per cell; rows case × observer × delay,
     columns noise × mass error; unstable cells grey, crossed and labelled with their stop time."""
     import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
+
+    from rcmqp.app.plots import save
 
     row_keys = sorted({(r["case"], r["observer"], r["delay_steps"]) for r in results})
     col_keys = sorted({(r["noise_std"], r["mass_error"]) for r in results})
@@ -182,8 +171,4 @@ def plot_heatmap(results: Sequence[dict], path: str | Path, duration: float) -> 
     ax.set_title(f"mean RCM residual [mm] over {duration:g} s; grey ✕ = safety stop (unstable) at the time shown",
                  fontsize=9)
     fig.colorbar(image, ax=ax, label="mean RCM residual [mm]")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path, dpi=120)

@@ -13,12 +13,23 @@ from rcmqp.formulation.ops import FLOATS
 
 
 def _vector3(value: np.ndarray, name: str) -> np.ndarray:
-    """An own copy of a finite 3-vector (a caller's array, e.g. a view of pinocchio's Data, may
-    change or be freed after the trajectory is built)."""
+    """An own copy of a finite 3-vector (a caller's array may change after the trajectory is built)."""
     value = np.array(value, dtype=float)
     if value.shape != (3,) or not np.all(np.isfinite(value)):
         raise InvalidInputError(f"{name} must be a finite 3-vector, got {value!r}")
     return value
+
+
+class PointFormula:
+    """A point trajectory written once as ``expression(ops, t)``: the 9 scalars p, ṗ, p̈ [m, m/s, m/s²] at t."""
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = np.array(self.expression(FLOATS, t))
+        return out[:3], out[3:6], out[6:]
+
+    def write(self, t: float, out: np.ndarray) -> None:
+        """p, ṗ, p̈ at t into ``out`` (9,), without allocating (the control step's path)."""
+        out[...] = self.expression(FLOATS, t)
 
 
 @dataclass(frozen=True)
@@ -44,15 +55,19 @@ class TrapezoidalProfile:
         T = self.duration
         ta = self.accel_fraction * T
         v = 1.0 / (T - ta)  # cruise rate so that s(T) = 1
-        a = v / ta
-        r = T - t
-        phases = (  # (inside the phase, (s, ṡ, s̈)): rest, accelerate, cruise, decelerate
+        up, down = self.ramp(ops, t, ta, v), self.ramp(ops, T - t, ta, v)
+        phases = (  # (inside the phase, (s, ṡ, s̈)): rest, accelerate, cruise, decelerate (the ramp mirrored)
             (t <= 0.0, (0.0, 0.0, 0.0)),
-            (t < ta, (0.5 * a * t * t, a * t, a)),
-            (t <= T - ta, (0.5 * a * ta * ta + v * (t - ta), v, 0.0)),
-            (t < T, (1.0 - 0.5 * a * r * r, a * r, -a)),
+            (t < ta, up),
+            (t <= T - ta, (self.ramp(FLOATS, ta, ta, v)[0] + v * (t - ta), v, 0.0)),
+            (t < T, (1.0 - down[0], down[1], -down[2])),
         )
         return ops.piecewise(phases, (1.0, 0.0, 0.0))  # the first phase that holds; at rest from T on
+
+    def ramp(self, ops, t, ta: float, v: float) -> tuple:
+        """(s, ṡ, s̈) at t [s] into the accelerating phase of length ``ta`` [s] up to the rate ``v`` [1/s]."""
+        a = v / ta
+        return 0.5 * a * t * t, a * t, a
 
 
 @dataclass(frozen=True)
@@ -60,22 +75,10 @@ class SmoothProfile(TrapezoidalProfile):
     """As :class:`TrapezoidalProfile` (same phases, cruise rate and s(t) at the phase ends), with the
     acceleration ramped by a raised cosine, s̈ = (A/2)(1 − cos 2πt/t_a): continuous, jerk ≤ πA/t_a."""
 
-    def expression(self, ops, t):
-        """(s, ṡ, s̈) at t, in ``ops``' scalar functions (floats or a casadi symbol)."""
-        T = self.duration
-        ta = self.accel_fraction * T
-        v = 1.0 / (T - ta)
-        half = v / ta  # A/2, A = 2v/t_a the peak acceleration
-        w = 2.0 * math.pi / ta
-        r = T - t
-        ct, st, cr, sr = ops.cos(w * t), ops.sin(w * t), ops.cos(w * r), ops.sin(w * r)
-        phases = (
-            (t <= 0.0, (0.0, 0.0, 0.0)),
-            (t < ta, (half * (0.5 * t * t + (ct - 1.0) / (w * w)), half * (t - st / w), half * (1.0 - ct))),
-            (t <= T - ta, (0.5 * v * ta + v * (t - ta), v, 0.0)),
-            (t < T, (1.0 - half * (0.5 * r * r + (cr - 1.0) / (w * w)), half * (r - sr / w), -half * (1.0 - cr))),
-        )
-        return ops.piecewise(phases, (1.0, 0.0, 0.0))
+    def ramp(self, ops, t, ta: float, v: float) -> tuple:
+        half, w = v / ta, 2.0 * math.pi / ta  # A/2, A = 2v/t_a the peak acceleration
+        c = ops.cos(w * t)
+        return half * (0.5 * t * t + (c - 1.0) / (w * w)), half * (t - ops.sin(w * t) / w), half * (1.0 - c)
 
 
 PROFILES = {"trapezoid": TrapezoidalProfile, "smooth": SmoothProfile}
@@ -83,7 +86,7 @@ PROFILES = {"trapezoid": TrapezoidalProfile, "smooth": SmoothProfile}
 
 
 @dataclass(frozen=True)
-class Spiral:
+class Spiral(PointFormula):
     """Helix along world z from ``start`` (the tip's first position), axis one ``radius`` [m] away along −x; ``pitch``
     [m per turn], ``turns``, ``direction`` +1 up or −1 down (deeper), timed by ``profile``."""
 
@@ -101,14 +104,6 @@ class Spiral:
             raise InvalidInputError("Spiral radius and turns must be positive")
         if self.direction not in (-1.0, 1.0):
             raise InvalidInputError("Spiral direction must be +1 or -1")
-
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.array(self.expression(FLOATS, t))
-        return out[:3], out[3:6], out[6:]
-
-    def write(self, t: float, out: np.ndarray) -> None:
-        """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²], without allocating (the control step's path)."""
-        out[...] = self.expression(FLOATS, t)
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""
@@ -133,8 +128,7 @@ class FixedPoint:
 
     position: np.ndarray
     at_rest = True
-    """It never moves (the simulation places such a trocar once, at reset, and a task reads its
-    signal once)."""
+    """It never moves: the simulation places it once, a task reads its signal once."""
 
     def __post_init__(self) -> None:
         position = _vector3(self.position, "FixedPoint.position")
@@ -155,7 +149,7 @@ class FixedPoint:
 
 
 @dataclass(frozen=True)
-class SinusoidalPoint:
+class SinusoidalPoint(PointFormula):
     """``center + amplitude * sin(2 pi f t) * axis``: amplitude [m], frequency [Hz], unit axis."""
 
     center: np.ndarray
@@ -171,14 +165,6 @@ class SinusoidalPoint:
         object.__setattr__(self, "axis", axis / np.linalg.norm(axis))
         if self.frequency < 0:
             raise InvalidInputError("SinusoidalPoint.frequency must be non-negative [Hz]")
-
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.array(self.expression(FLOATS, t))
-        return out[:3], out[3:6], out[6:]
-
-    def write(self, t: float, out: np.ndarray) -> None:
-        """p, ṗ, p̈ at t into ``out`` (9,) [m, m/s, m/s²]."""
-        out[...] = self.expression(FLOATS, t)
 
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions."""

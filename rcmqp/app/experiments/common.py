@@ -11,11 +11,10 @@ import mujoco
 import numpy as np
 
 from rcmqp.app.demand import spiral_demand
-from rcmqp.app.plots import plot_run
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import metrics_table, run_simulation
-from rcmqp.app.watch import Watch, record
+from rcmqp.app.session import metrics_table, run_simulation, write_run
+from rcmqp.app.watch import Watch
 from rcmqp.exceptions import RcmqpError
 from rcmqp.io import write_json
 from rcmqp.runtime.log import RunLog
@@ -43,10 +42,8 @@ PAPER_TABLE_I: dict[str, tuple[float, ...]] = {
 """The paper's FR3 hardware values [1e-3 m]: tip error e_x, e_y, e_z | RCM residual x_c,x, x_c,y."""
 
 CASE_ALPHA = {"a": 0.75, "b": 0.50, "c": 0.25, "d": 0.25}
-TROCAR_AMPLITUDE = 0.04
-"""Moving-trocar amplitude [m] along z of case d."""
-TROCAR_FREQUENCY = 0.2
-"""Moving-trocar frequency [Hz] of case d."""
+TROCAR_AMPLITUDE, TROCAR_FREQUENCY = 0.04, 0.2
+"""Moving-trocar amplitude [m] along z and frequency [Hz] of case d."""
 
 
 @dataclass(frozen=True)
@@ -71,12 +68,11 @@ class Realism:
 
     def describe(self) -> dict:
         """JSON-ready description."""
-        joints = None
-        if self.joints is not None:
-            joints = {k: np.atleast_1d(getattr(self.joints, k)).tolist() for k in ("viscous", "coulomb", "armature")}
-        s = self.sensing
+        s, j = self.sensing, self.joints
         return {
-            "joints": joints, "link_mass_scale": self.link_mass_scale, "tool_mass_scale": self.tool_mass_scale,
+            "joints": None if j is None else {k: np.atleast_1d(getattr(j, k)).tolist()
+                                              for k in ("viscous", "coulomb", "armature")},
+            "link_mass_scale": self.link_mass_scale, "tool_mass_scale": self.tool_mass_scale,
             "sensing": {"noise_std_rad": s.noise_std, "velocity_cutoff_hz": s.velocity_cutoff_hz,
                         "delay_steps": s.delay_steps, "torque_rate_limit_nm_s": s.torque_rate_limit, "seed": s.seed},
         }
@@ -161,10 +157,8 @@ def simulate_case(
     disturbances; ``state_estimate``: the backend runs on the observer's state estimate without compensation
     (the robustness grid's "off" mode, docs/experiments.md). A safety stop keeps what was logged up to it."""
     scenario = replace(scenario, realism=realism.joints)
-    robot = scenario.robot()
-    model = None
-    if realism.link_mass_scale != 1.0 or realism.tool_mass_scale != 1.0:
-        model = robot.with_scaled_masses(realism.link_mass_scale, realism.tool_mass_scale)
+    scales = (realism.link_mass_scale, realism.tool_mass_scale)
+    model = scenario.robot().with_scaled_masses(*scales) if scales != (1.0, 1.0) else None
     backend = backend or ClosedForm()
     delay = realism.sensing.delay_steps
     if observer_gain:
@@ -181,43 +175,30 @@ def simulate_case(
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
     arrays, metrics = run_simulation(controller, io, simulation, scenario, progress, watch)
-    estimate = backend.state_gain if isinstance(backend, ObservedBackend) and backend.estimate_state else None
+    observed, q = isinstance(backend, ObservedBackend), arrays["q"]
     metrics.update(
-        case=name, realism=realism.describe(), observer_gain=observer_gain, state_estimate_gain=estimate,
+        case=name, realism=realism.describe(), observer_gain=observer_gain,
+        state_estimate_gain=backend.state_gain if observed and backend.estimate_state else None,
         trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,
         trocar_feed_forward=scenario.trocar_feed_forward,
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
-        reference_demand=demand,
+        reference_demand=demand, joint_excursion_max_rad=np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None,
     )
-    q = arrays["q"]
-    metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None
-    observer = backend.arrays() if isinstance(backend, ObservedBackend) else None
-    return CaseResult(name, scenario, arrays, metrics, observer, list(disturbances))
-
-
-def _force_of(result: CaseResult) -> Callable[[float], np.ndarray] | None:
-    forces = [d.force for d in result.disturbances if isinstance(d, BodyPush)]
-    if not forces:
-        return None
-    return lambda t: sum((f(t) for f in forces), np.zeros(3))
+    return CaseResult(name, scenario, arrays, metrics, backend.arrays() if observed else None, list(disturbances))
 
 
 def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, progress: bool = True) -> Path:
     """Write log.npz, metrics.json, table.md, the time-series plots, rcm_3d.png and (with a push
     or observer) interaction.png into ``out``, and the video ``watch`` asks for."""
-    out = Path(out)
-    RunLog.save_arrays(result.arrays, out / "log.npz", result.scenario.robot().joint_names)
+    out, title = Path(out), f"{result.name} α={result.scenario.alpha}"
+    write_run(out, result.name, result.scenario, result.arrays, result.metrics, title, watch, progress)
     if result.observer is not None:
         RunLog.save_arrays(result.observer, out / "observer.npz")
-    write_json(out / "metrics.json", result.metrics)
-    (out / "table.md").write_text(metrics_table({result.name: result.metrics}))
-    title = f"{result.name} α={result.scenario.alpha}"
-    plot_run(result.arrays, out, title=title)
     plot_rcm_3d(result.arrays, result.scenario.robot().tool.length, out / "rcm_3d.png", title)
-    force = _force_of(result)
-    if force is not None or result.observer is not None:
+    forces = [d.force for d in result.disturbances if isinstance(d, BodyPush)]
+    if forces or result.observer is not None:
+        force = (lambda t: sum((f(t) for f in forces), np.zeros(3))) if forces else None
         plot_interaction(result.arrays, out / "interaction.png", force, result.observer, title)
-    record(result.scenario, result.arrays, watch, title, progress)
     return out
 
 
@@ -250,28 +231,25 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
     ]
     data: dict = {"units": "1e-3 m (mean absolute value over the run)", "cases": {}}
     for key, result in results.items():
-        m = result.metrics
+        m, alpha, paper = result.metrics, result.scenario.alpha, PAPER_TABLE_I.get(key)
         tip, rcm = mm_list(m["tip_error_mean_abs_m"]), mm_list(m["rcm_residual_mean_abs_m"])
-        paper = PAPER_TABLE_I.get(key)
-        entry = {"alpha": result.scenario.alpha, "trocar_feed_forward": result.scenario.trocar_feed_forward,
-                 "trocar_amplitude_m": result.scenario.trocar_amplitude,
-                 "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm},
-                 "stop_reason": m.get("stop_reason"), "stop_step": m.get("stop_step")}
+        stopped = bool(m.get("stop_reason"))  # a stopped run's means are not comparable
+        entry = data["cases"][key] = {
+            "alpha": alpha, "trocar_feed_forward": result.scenario.trocar_feed_forward,
+            "trocar_amplitude_m": result.scenario.trocar_amplitude,
+            "simulation": {"tip_error_mean_abs": tip, "rcm_residual_mean_abs": rcm},
+            "stop_reason": m.get("stop_reason"), "stop_step": m.get("stop_step")}
+        label = (key if paper is not None else f"{key} (extra)") + (
+            f" — safety stop at step {m['stop_step']}" if stopped else "")
         below = ""
         if paper is not None:
             entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
-            stopped = bool(m.get("stop_reason"))  # a stopped run's means are not comparable
             entry["rcm_at_or_below_paper"] = [bool(s <= p and not stopped) for s, p in zip(rcm, paper[3:], strict=True)]
             below = "no (stopped)" if stopped else "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
-        data["cases"][key] = entry
-        label = key if paper is not None else f"{key} (extra)"
-        if m.get("stop_reason"):
-            label += f" — safety stop at step {m['stop_step']}"
-        lines.append(f"| {label} | {result.scenario.alpha:.2f} | simulation | "
-                     + " | ".join(f"{v:.4f}" for v in tip + rcm) + f" | {below} |")
+        lines.append(f"| {label} | {alpha:.2f} | simulation | " + " | ".join(f"{v:.4f}" for v in tip + rcm)
+                     + f" | {below} |")
         if paper is not None:
-            lines.append(f"| {key} | {result.scenario.alpha:.2f} | paper (FR3) | "
-                         + " | ".join(f"{v:.4f}" for v in paper) + " | |")
+            lines.append(f"| {key} | {alpha:.2f} | paper (FR3) | " + " | ".join(f"{v:.4f}" for v in paper) + " | |")
     return "\n".join(lines) + "\n", data
 
 
