@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scenario, simulate_case
+from rcmqp.app.experiments import CASE_ALPHA, Realism, base_scenario, case_scenario, paper_speed_turns, simulate_case
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.io import write_json
 from rcmqp.runtime.safety import DEFAULT_RCM_THRESHOLD
@@ -32,9 +32,6 @@ MASS_ERRORS = (-0.2, 0.0, 0.2)
 """Controller model mass error (links and tool) relative to the simulated arm."""
 CASES = ("a", "d")
 """Table I cases: a (α = 0.75, static trocar) and d (α = 0.25, moving trocar)."""
-PAPER_DURATION, PAPER_TURNS = 20.0, 4.0
-"""The spiral of the Table I runs: 4 turns in 20 s. A cell of ``duration`` T runs T/20 of it at the
-same path speed (T/5 turns), so a shorter grid is the start of the same motion, not a faster one."""
 OBSERVER_GAIN = DEFAULT_GAIN
 """K_O [1/s] of the observer cells (the observer's default)."""
 
@@ -87,7 +84,7 @@ def run_cell(cell: Cell, duration: float, arm: dict | None = None) -> dict:
     realism = Realism()
     realism = replace(realism, link_mass_scale=1.0 + cell.mass_error, tool_mass_scale=1.0 + cell.mass_error,
                       sensing=replace(realism.sensing, delay_steps=cell.delay_steps, noise_std=cell.noise_std))
-    scenario = case_scenario(cell.case, base_scenario(duration, turns=PAPER_TURNS * duration / PAPER_DURATION,
+    scenario = case_scenario(cell.case, base_scenario(duration, turns=paper_speed_turns(duration),
                                                       **(arm or {})))
     start = time.perf_counter()
     result = simulate_case(cell.name, scenario, realism, OBSERVER_GAIN if cell.observer == "on" else None,

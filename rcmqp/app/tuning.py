@@ -26,7 +26,7 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 from tqdm import tqdm
 
-from rcmqp.app.experiments import EXPERIMENTS, Realism, base_scenario, case_scenario, simulate_case
+from rcmqp.app.experiments import EXPERIMENTS, Realism, base_scenario, case_scenario, paper_speed_turns, simulate_case
 from rcmqp.app.gains import GainSchedule, GainSet, save_gains, save_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError, RcmqpError
@@ -54,11 +54,6 @@ OBJECTIVES = ("tip_error_mm", "rcm_residual_mm", "torque_rate_nm_s")
 
 DIVERGENCE = {"tip_error_max_abs_m": 0.05, "rcm_residual_max_abs_m": 0.01}
 """A trial whose largest tip error or RCM residual [m] exceeds these has diverged."""
-
-SPEED_DURATION = 30.0
-"""The spiral of a trial of ``duration`` T has 4·T/30 turns: the tip moves as fast as in the 30 s
-Table I run, only for a shorter time."""
-
 
 class UnstableTrial(RcmqpError):
     """The gains of a trial made the run stop, blow up or diverge; the message says how."""
@@ -104,7 +99,7 @@ class TuneSettings:
 
 def scenario_for(settings: TuneSettings, gains: GainSet) -> SpiralScenario:
     """The trial's scenario with ``gains``: the experiments' spiral (tissue on), static or moving trocar."""
-    base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **settings.arm,
+    base = base_scenario(settings.duration, turns=paper_speed_turns(settings.duration), **settings.arm,
                          **gains.scenario_fields())
     return replace(case_scenario(EXPERIMENTS[settings.scenario].tune_case, base), alpha=settings.alpha)
 

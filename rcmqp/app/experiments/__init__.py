@@ -22,6 +22,7 @@ from rcmqp.app.experiments.common import (
     Realism,
     base_scenario,
     case_scenario,
+    paper_speed_turns,
     simulate_case,
 )
 
@@ -46,5 +47,6 @@ __all__ = [
     "base_scenario",
     "case_scenario",
     "check_holds_gravity",
+    "paper_speed_turns",
     "simulate_case",
 ]

@@ -208,6 +208,11 @@ def base_scenario(duration: float = 20.0, **overrides) -> SpiralScenario:
     return SpiralScenario(duration=duration, **settings)
 
 
+def paper_speed_turns(duration: float) -> float:
+    """Turns of a ``duration`` [s] spiral at Table I's path speed (4 turns in 20 s): the start of the same motion."""
+    return SpiralScenario.turns * duration / SpiralScenario.duration
+
+
 def case_scenario(case: str, base: SpiralScenario, feed_forward: bool = True) -> SpiralScenario:
     """Scenario of Table I case a–d derived from ``base`` (α and trocar motion set by the case)."""
     amplitude = TROCAR_AMPLITUDE if case == "d" else 0.0
