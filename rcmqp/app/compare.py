@@ -11,6 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from rcmqp.app.experiments.common import notes_md
 from rcmqp.app.plots import norms, overlay, times
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, run_and_write
@@ -19,18 +20,20 @@ from rcmqp.solvers.registry import entry, make_backend
 
 
 def compare(scenario: SpiralScenario, controllers: list[str], out: str | Path, progress: bool = True) -> dict:
-    """Run each controller on ``scenario`` (same gains for all) and write ``comparison.json``,
-    ``comparison.md`` and ``comparison.png`` into ``out`` (plus each run's own folder)."""
+    """Run each controller on ``scenario`` (same gains for all) and write ``comparison.json``, ``comparison.md``
+    (with notes on warnings and stops) and ``comparison.png`` into ``out`` (plus each run's own folder)."""
     out = Path(out)
     results: dict[str, dict] = {}
     logs: dict[str, dict] = {}
     for name in controllers:
         run = replace(scenario, residual=entry(name).residual)
         results[name] = run_and_write(run, out / name, make_backend(name), progress, name=name)
-        logs[name] = dict(np.load(out / name / "log.npz"))
+        if results[name]["steps"]:  # a run stopped before its first step has nothing to draw
+            logs[name] = dict(np.load(out / name / "log.npz"))
     write_json(out / "comparison.json", results)
-    (out / "comparison.md").write_text(metrics_table(results))
-    plot_overlay(logs, out / "comparison.png", title=f"spiral α={scenario.alpha}")
+    (out / "comparison.md").write_text(metrics_table(results) + notes_md(results))
+    if logs:
+        plot_overlay(logs, out / "comparison.png", title=f"spiral α={scenario.alpha}")
     return results
 
 

@@ -65,14 +65,19 @@ def metrics_table(rows: dict[str, dict]) -> str:
     head = ("| run | tip error mean abs x/y/z [mm] | RCM residual mean abs [mm] | RCM max [mm] | "
             "torque mean abs [N m] | torque peak [N m] | torque rate mean [N m/s] | step median [µs] |")
     lines = [head, "|" + "---|" * 8]
+    columns = (("tip_error_mean_abs_m", 1e3), ("rcm_residual_mean_abs_m", 1e3), ("rcm_residual_max_abs_m", 1e3),
+               ("torque_mean_abs_nm", 1.0), ("torque_peak_nm", 1.0), ("torque_rate_mean_abs_nm_s", 1.0))
     for name, m in rows.items():
-        tip = "/".join(f"{v * 1e3:.3g}" for v in m["tip_error_mean_abs_m"])
-        rcm = "/".join(f"{v * 1e3:.3g}" for v in m["rcm_residual_mean_abs_m"])
-        lines.append(
-            f"| {name} | {tip} | {rcm} | {m['rcm_residual_max_abs_m'] * 1e3:.3g} | {m['torque_mean_abs_nm']:.3g} | "
-            f"{m['torque_peak_nm']:.3g} | {m['torque_rate_mean_abs_nm_s']:.3g} | {m['control_step_median_us']:.0f} |"
-        )
+        cells = [_cell(m[key], scale) for key, scale in columns] + [_cell(m["control_step_median_us"], 1.0, ".0f")]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _cell(value, scale: float, spec: str = ".3g") -> str:
+    """A number or list of numbers (joined by /) times ``scale``; — for none (a run stopped before its first step)."""
+    if value is None:
+        return "—"
+    return "/".join(format(v * scale, spec) for v in (value if isinstance(value, list) else [value]))
 
 
 def run_and_write(
@@ -89,6 +94,7 @@ def run_and_write(
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))
     title = f"{name} α={scenario.alpha} ({metrics['controller']})"
-    plot_run(arrays, out, title=title)
-    record(scenario, arrays, watch, title, progress)
+    if metrics["steps"]:  # nothing to draw of a run stopped before its first step
+        plot_run(arrays, out, title=title)
+        record(scenario, arrays, watch, title, progress)
     return metrics

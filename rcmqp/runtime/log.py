@@ -233,8 +233,10 @@ class RunLog:
     def arrays(self) -> dict[str, np.ndarray]:
         """The recorded steps by name (``error:<task>``, ``bound:<name>``, ``t``, ``q``, …), with the
         RCM/tip views, frame positions and trocar when the log knows its controller."""
-        if self._controller is None:
-            return {"t": np.zeros(0)}
+        if self._controller is None:  # no step recorded: the stop (if any) alone
+            stop = {} if self.stop_reason is None else {"stop_reason": np.array(self.stop_reason),
+                                                       "stop_step": np.array(self.stop_step)}
+            return {"t": np.zeros(0), **stop}
         if self._file is not None:
             raise InvalidInputError(f"RunLog: the log is still being written to {self.path}; close() it first")
         if self.path is not None:

@@ -73,14 +73,22 @@ class _AbsStats:
         self.peak = p if self.peak is None else np.maximum(self.peak, p)
         self.count += len(a)
 
-    def mean(self) -> np.ndarray:
-        return self.sum / self.count
+    def mean(self) -> list[float] | None:
+        """Per column (None without rows)."""
+        return _list(self.sum / self.count) if self.count else None
+
+    def mean_all(self) -> float | None:
+        return float(self.sum.sum() / (self.count * len(self.sum))) if self.count else None
+
+    def max(self) -> float | None:
+        return float(self.peak.max()) if self.count else None
 
 
 def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, limits=None) -> dict:
     """Metrics of a log (a dict of arrays, or blocks of one in time order as from
     :func:`~rcmqp.runtime.logfile.iter_blocks`): commands without gravity, the lateral RCM residual;
-    with ``limits`` (a JointLimits) also the limit figures."""
+    with ``limits`` (a JointLimits) also the limit figures. A log stopped before its first step has 0 steps,
+    its stop and None for every mean and peak."""
     blocks = [log] if isinstance(log, dict) else log
     tau, rate, tip, rcm = _AbsStats(), _AbsStats(), _AbsStats(), _AbsStats()
     compute, statuses = TimingStats(), Counter()
@@ -90,6 +98,10 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
                "max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
     last, stop = None, (None, None)
     for block in blocks:
+        if "stop_reason" in block:
+            stop = (str(block["stop_reason"]), int(block["stop_step"]))
+        if "tau" not in block:  # no step logged
+            continue
         t = block["tau"]
         with_last = t if last is None else np.vstack([last, t])
         rates = np.diff(with_last, axis=0) / dt
@@ -112,8 +124,6 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
             _limit_figures(figures, block, rates, limits)
         if len(t):
             last = t[-1:]
-        if "stop_reason" in block:
-            stop = (str(block["stop_reason"]), int(block["stop_step"]))
     step = compute.stats_us()
     out = {
         "controller": controller,
@@ -123,17 +133,17 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         "control_step_median_us": step["median_us"],
         "control_step_p99_us": step["p99_us"],
         "control_step_max_us": step["max_us"],
-        "tip_error_mean_abs_m": _list(tip.mean()) if tip.count else None,
-        "tip_error_max_abs_m": float(tip.peak.max()) if tip.count else None,
-        "rcm_residual_mean_abs_m": _list(rcm.mean()) if rcm.count else None,
-        "rcm_residual_max_abs_m": float(rcm.peak.max()) if rcm.count else None,
-        "torque_mean_abs_nm": float(tau.sum.sum() / (tau.count * len(tau.sum))),
-        "torque_mean_abs_per_joint_nm": _list(tau.mean()),
-        "torque_peak_nm": float(tau.peak.max()),
-        "torque_peak_per_joint_nm": _list(tau.peak),
-        "torque_sum_abs_nm": float(tau.sum.sum()),
-        "torque_rate_mean_abs_nm_s": float(rate.sum.sum() / (rate.count * len(rate.sum))) if rate.count else 0.0,
-        "torque_rate_max_abs_nm_s": float(rate.peak.max()) if rate.count and tau.count > 1 else 0.0,
+        "tip_error_mean_abs_m": tip.mean(),
+        "tip_error_max_abs_m": tip.max(),
+        "rcm_residual_mean_abs_m": rcm.mean(),
+        "rcm_residual_max_abs_m": rcm.max(),
+        "torque_mean_abs_nm": tau.mean_all(),
+        "torque_mean_abs_per_joint_nm": tau.mean(),
+        "torque_peak_nm": tau.max(),
+        "torque_peak_per_joint_nm": _list(tau.peak) if tau.count else None,
+        "torque_sum_abs_nm": float(tau.sum.sum()) if tau.count else 0.0,
+        "torque_rate_mean_abs_nm_s": rate.mean_all(),
+        "torque_rate_max_abs_nm_s": rate.max(),
         "torque_high_frequency_energy": float(high / total) if total > 0 else 0.0,
         "status_counts": {str(s): int(c) for s, c in sorted(statuses.items())},
         "constraint_acc_error_max": acc["constraint_acc_error"],

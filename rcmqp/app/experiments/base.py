@@ -8,63 +8,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pinocchio as pin
 
-from rcmqp.app.experiments.common import CaseResult, Realism, mm_list
+from rcmqp.app.backend_choice import BackendChoice
+from rcmqp.app.backend_choice import check_holds_gravity as check_holds_gravity  # the experiments' import
+from rcmqp.app.experiments.common import CaseResult, Realism
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.model.robot import RobotModel
-from rcmqp.solvers.base import Backend
 from rcmqp.solvers.observer import DEFAULT_GAIN
-from rcmqp.solvers.qp.budget import Budget
-from rcmqp.solvers.registry import entry, make_backend
-
-
-def check_holds_gravity(robot: RobotModel, tau_max: np.ndarray, q0: np.ndarray, what: str = "torque limits") -> None:
-    """Raise unless ±``tau_max`` [N m] holds the arm against gravity at ``q0`` [rad], naming the short joints."""
-    g = pin.computeGeneralizedGravity(robot.model, robot.model.createData(), robot.check_configuration(q0, "q0"))
-    short = np.flatnonzero(np.abs(g) > tau_max)
-    if short.size:
-        joints = "; ".join(f"joint {i + 1} needs {abs(g[i]):.2f} N m, limit {tau_max[i]:.2f} N m" for i in short)
-        raise InvalidInputError(f"{what} cannot hold the arm against gravity at q0: {joints}")
-
 
 BACKEND_OPTIONS = ("controller", "backend", "solver", "torque_limit_scale")
 """The options of the backend choice, refused by an experiment that runs the closed form."""
-
-
-@dataclass(frozen=True)
-class BackendChoice:
-    """A backend by table spelling (:func:`~rcmqp.solvers.registry.backend_name`) and the torque
-    limit scale, applied here once: the backend, the metrics and the gravity check share its limits."""
-
-    name: str = "closed-form"
-    solver: str | None = None
-    torque_limit_scale: float | None = None
-    budget: Budget | None = None
-    """How a QP's stages are bounded (None: the work cap)."""
-
-    @property
-    def residual(self) -> str:
-        """The RCM residual ("2d" or "3d") the backend's law needs."""
-        return entry(self.name, self.solver).residual
-
-    @property
-    def qp(self) -> bool:
-        return entry(self.name, self.solver).qp
-
-    def limits(self, robot: RobotModel) -> JointLimits | None:
-        """``robot``'s limits with the scaled torque box (None without a scale)."""
-        return None if self.torque_limit_scale is None else robot.limits.scaled_torque(self.torque_limit_scale)
-
-    def build(self, robot: RobotModel, **qp_options) -> Backend:
-        """The backend for ``robot`` (QP options are ignored by a closed form)."""
-        if self.qp and self.budget is not None:
-            qp_options.setdefault("budget", self.budget)
-        return make_backend(self.name, self.solver, robot=robot, limits=self.limits(robot),
-                            **(qp_options if self.qp else {}))
 
 
 @dataclass(frozen=True)
@@ -123,11 +77,22 @@ class Experiment:
         return self.run(setup)
 
 
+CASE_FIGURES = ("tip_error_mean_abs", "rcm_residual_mean_abs", "rcm_residual_max_abs")
+"""The figures [m] of a case's metrics that its report gives in mm."""
+
+
+def _mm(value: float | list[float] | None) -> float | list[float] | None:
+    """[m] to [mm], to 4 decimals (None, of a run stopped before its first step, stays None)."""
+    return None if value is None else np.round(np.multiply(value, 1e3), 4).tolist()
+
+
 def case_report(results: dict[str, CaseResult], out: Path) -> Outcome:
-    """The Outcome of a several-case experiment: per run the tip and RCM errors [mm] and what was written."""
-    summary = {k: {"tip_error_mean_abs_mm": mm_list(r.metrics["tip_error_mean_abs_m"]),
-                   "rcm_residual_mean_abs_mm": mm_list(r.metrics["rcm_residual_mean_abs_m"]),
-                   "rcm_residual_max_abs_mm": round(r.metrics["rcm_residual_max_abs_m"] * 1e3, 4)}
-               for k, r in results.items()}
+    """The Outcome of a several-case experiment: per run the tip and RCM errors [mm] (None for a run stopped before
+    its first step), its stop, and what was written."""
+    summary = {}
+    for k, m in ((k, r.metrics) for k, r in results.items()):
+        summary[k] = {f"{key}_mm": _mm(m[f"{key}_m"]) for key in CASE_FIGURES}
+        if m.get("stop_reason"):
+            summary[k]["stopped"] = f"at step {m['stop_step']}: {m['stop_reason']}"
     return Outcome({k: r.metrics for k, r in results.items()}, json.dumps(summary, indent=1)
                    + f"\nwrote {out}/summary.md, summary.json, comparison.png and one directory per run")

@@ -189,7 +189,7 @@ def simulate_case(
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
         reference_demand=demand,
     )
-    q = arrays["q"]
+    q = arrays.get("q", ())  # none in a run stopped before its first step
     metrics["joint_excursion_max_rad"] = np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None
     observer = backend.arrays() if isinstance(backend, ObservedBackend) else None
     return CaseResult(name, scenario, arrays, metrics, observer, list(disturbances))
@@ -211,6 +211,8 @@ def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, 
         RunLog.save_arrays(result.observer, out / "observer.npz")
     write_json(out / "metrics.json", result.metrics)
     (out / "table.md").write_text(metrics_table({result.name: result.metrics}))
+    if not result.metrics["steps"]:  # stopped before its first step: nothing to draw
+        return out
     title = f"{result.name} α={result.scenario.alpha}"
     plot_run(result.arrays, out, title=title)
     plot_rcm_3d(result.arrays, result.scenario.robot().tool.length, out / "rcm_3d.png", title)
@@ -329,7 +331,8 @@ def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: 
     (out / "summary.md").write_text(comparison_md(results, title, failures) + (extra if results else ""))
     write_json(out / "summary.json", {k: r.metrics for k, r in results.items()}
                | ({"failed_cases": dict(failures)} if failures else {}))
-    if results:
-        plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
+    drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}
+    if drawn:
+        plot_comparison(drawn, out / "comparison.png", title)
     if failures:
         failures.raise_any(out)
