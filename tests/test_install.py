@@ -128,7 +128,8 @@ def test_each_command_names_the_extra_it_needs_on_the_core(tmp_path):
     sim = "needs the 'sim' extra: pip install 'rcmqp[sim]'"
     expected = {
         ("run", "spiral", "--out", out): f"rcmqp run {sim}",
-        ("robot", "--dry-run", "--duration", "1"): f"rcmqp robot {sim}",
+        ("robot", "--dry-run", "--duration", "1"): f"rcmqp robot --dry-run {sim}",
+        ("robot", "--duration", "1"): f"rcmqp robot without --ip (a dry run) {sim}",
         ("robustness", "--out", out): f"rcmqp robustness {sim}",
         ("--config", str(config), "table", "--out", out): f"rcmqp table {sim}",
         ("tune", "spiral", "--out", out): "rcmqp tune needs the 'sim' and 'tune' extras: pip install 'rcmqp[sim,tune]'",
@@ -140,6 +141,55 @@ def test_each_command_names_the_extra_it_needs_on_the_core(tmp_path):
     for (code, _, err), message in zip(results[1:], expected.values(), strict=True):
         assert (code, err) == (2, f"rcmqp: error: {message}\n")
     assert not Path(out).exists()
+
+
+ROBOT = '''
+import numpy as np
+import pinocchio as pin
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.runtime import franka
+from tests.test_franka import LIBRARY, FakeFrankaRobot
+
+class AbaTwin:
+    """The fake FR3's physics without MuJoCo: pin.aba of the command plus the gravity the robot adds."""
+
+    def __init__(self, robot, q0, dt=1e-3):
+        self.model, self.data, self.dt = robot.model, robot.model.createData(), dt
+        self.q, self.dq, self.t = np.array(q0, dtype=float), np.zeros(robot.n), 0.0
+
+    def state(self):
+        return self.q.copy(), self.dq.copy(), self.t
+
+    def step(self, tau):
+        g = pin.computeGeneralizedGravity(self.model, self.data, self.q)
+        self.dq = self.dq + self.dt * pin.aba(self.model, self.data, self.q, self.dq, tau + g)
+        self.q, self.t = pin.integrate(self.model, self.q, self.dt * self.dq), self.t + self.dt
+
+scenario = SpiralScenario()
+fake = FakeFrankaRobot(AbaTwin(scenario.robot(), scenario.q0), scenario.robot())
+real = franka.FrankaRobot
+franka.FrankaRobot = lambda ip, realtime=True, dt=1e-3: real(robot=fake, library=LIBRARY, dt=dt)
+'''
+"""The fake FR3 of tests/test_franka.py as pylibfranka's Robot, its physics pin.aba instead of MuJoCo."""
+
+
+def test_the_robot_command_drives_the_fr3_on_the_core_alone(tmp_path):
+    """``rcmqp robot --ip`` with every optional package unimportable but pytest (the fake lives in a test module):
+    the parser builds, 0.5 s of a slow spiral runs after a 0.1 s ramp-in with the RCM held to 0.1 mm, and the
+    reference's demand is in the metrics; the dry run names the sim extra."""
+    out = tmp_path / "fr3"
+    argv = ["robot", "--ip", "172.16.0.2", "--yes", "--duration", "0.5", "--turns", "0.05", "--ramp-time", "0.1",
+            "--out", str(out), "--no-progress", "--tissue-stiffness", "0", "--tissue-damping", "0"]
+    code = ROBOT + COMMANDS.format(argvs=[["robot", "--help"], argv, ["robot", "--dry-run", "--duration", "1"]])
+    done = _run(tuple(m for m in OPTIONAL if m != "pytest"), code)
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    (help_code, usage, _), (code, stdout, stderr), dry = json.loads(done.stdout.splitlines()[-1])
+    assert help_code == 0 and "--ip IP" in usage
+    assert code == 0 and "FR3 at 172.16.0.2" in stdout, stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["steps"] == 600 and metrics["safety"]["stop_reason"] is None
+    assert metrics["rcm_residual_max_abs_m"] < 1e-4 and metrics["reference_demand"]["warning"] is None
+    assert dry[::2] == [2, "rcmqp: error: rcmqp robot --dry-run needs the 'sim' extra: pip install 'rcmqp[sim]'\n"]
 
 
 def test_an_option_names_its_extra_when_the_command_has_its_own(tmp_path):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -16,13 +16,14 @@ from rcmqp.model.catalog import ARMS, default_tool, load_arm, ready_q
 from rcmqp.model.robot import RobotFile, RobotModel
 from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.controller import Controller
-from rcmqp.sim.scene import JointRealism
-from rcmqp.sim.simulation import Simulation
-from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.tank import EnergyTank, TankSettings
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
+
+if TYPE_CHECKING:  # the simulation (the sim extra) is imported where a scenario builds one
+    from rcmqp.sim.scene import JointRealism
+    from rcmqp.sim.simulation import Simulation
 
 
 @runtime_checkable
@@ -170,19 +171,27 @@ class SpiralScenario:
             posture(robot, self.q0, g.kp_null, self.dt, g.zeta_null),
         ])
 
-    def build(
-        self, backend: Backend | None = None, controller_robot: RobotModel | None = None
-    ) -> tuple[Controller, Simulation]:
-        """Controller (on ``controller_robot``, default the true model) and its simulation; with a
-        gain schedule, ``backend`` is wrapped in :class:`~rcmqp.app.gains.DepthScheduledGains`."""
-        robot = self.robot()
-        model = controller_robot or robot
+    def controller(self, backend: Backend | None = None, robot: RobotModel | None = None) -> Controller:
+        """The controller on ``robot`` (default the true model), reset at q0; with a gain schedule, ``backend`` is
+        wrapped in :class:`~rcmqp.app.gains.DepthScheduledGains` (no simulation: what the robot runs)."""
+        model = robot or self.robot()
         if self.tank is not None:
             backend = EnergyTank(backend or ClosedForm(), self.tank)
         if self.gain_schedule is not None:
             backend = DepthScheduledGains(backend or ClosedForm(), self.gain_schedule)
         controller = Controller(model, self.stack(model), backend)
         controller.reset(self.q0)  # refuses a trocar off the shaft at q0
+        return controller
+
+    def build(
+        self, backend: Backend | None = None, controller_robot: RobotModel | None = None
+    ) -> tuple[Controller, Simulation]:
+        """:meth:`controller` (on ``controller_robot``, default the true model) and its simulation."""
+        from rcmqp.sim.simulation import Simulation
+        from rcmqp.sim.tissue import Tissue
+
+        robot = self.robot()
+        controller = self.controller(backend, controller_robot or robot)
         tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
         simulation = Simulation(robot, self.trocar(robot), tissue, self.dt, self.realism,
                                 reference_path=self.reference_points(robot))

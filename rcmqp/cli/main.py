@@ -134,7 +134,7 @@ COMMANDS = {
     "run": (add_run_command, ("sim",)),
     "table": (add_table_command, ("sim",)),
     "compare": (add_compare_command, ("sim",)),
-    "robot": (_from("rcmqp.cli.robot"), ("sim",)),
+    "robot": (_from("rcmqp.cli.robot"), ()),  # its dry run names the sim extra itself
     "report": (_from("rcmqp.cli.report"), ("sim",)),
     "bench": (add_bench_command, ("sim",)),
     "qp-export": (add_qp_export_command, ("sim",)),

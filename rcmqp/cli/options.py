@@ -5,23 +5,24 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rcmqp.app.experiments import BackendChoice
+from rcmqp.app.backend_choice import BackendChoice
 from rcmqp.app.gains import load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.watch import Watch
 from rcmqp.cli.types import MAX_DURATION, existing_file, new_file, number, numbers, text
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.extras import require
 from rcmqp.model.catalog import ARMS
 from rcmqp.model.robot import RobotFile
-from rcmqp.sim.render import VideoSettings
-from rcmqp.sim.scene import CAMERAS
 from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 from rcmqp.solvers.registry import CONTROLLERS, entry
 from rcmqp.solvers.tank import TankSettings
+
+if TYPE_CHECKING:
+    from rcmqp.app.watch import Watch
 
 MAX_SESSION = 1e6
 """Longest robot session [s] (about 11 days): its log streams to disk, its memory does not grow."""
@@ -215,6 +216,8 @@ def backend_choice(args: argparse.Namespace, robot: bool = False) -> BackendChoi
 
 def add_watch_options(p: argparse.ArgumentParser) -> None:
     """Live viewer and video of the run."""
+    from rcmqp.sim.scene import CAMERAS
+
     g = p.add_argument_group("watching the run")
     g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
     g.add_argument("--video", type=new_file(".mp4"), metavar="FILE.mp4", default=None,
@@ -228,5 +231,8 @@ def watch_from(args: argparse.Namespace) -> Watch | None:
         return None
     if args.video is not None:
         require("--video", "video")
+    from rcmqp.app.watch import Watch
+    from rcmqp.sim.render import VideoSettings
+
     video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
     return Watch(viewer=args.viewer, video=video)

@@ -9,12 +9,14 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from rcmqp.app.experiments import check_holds_gravity
+from rcmqp.app.backend_choice import check_holds_gravity
+from rcmqp.app.demand import spiral_demand
 from rcmqp.cli.options import add_controller_options, add_scenario_options, backend_choice, scenario_from
 from rcmqp.cli.status import SAFETY_STOP_EXIT
 from rcmqp.cli.types import host, number, session_dir
 from rcmqp.exceptions import RcmqpError
-from rcmqp.io import prepare_out
+from rcmqp.extras import require
+from rcmqp.io import prepare_out, read_json, write_json
 
 OPEN_ENDED_TRAJECTORY = 20.0
 """Trajectory length [s] of a session run until stopped (``--duration 0``)."""
@@ -47,11 +49,13 @@ def add_robot_command(sub) -> None:
         from rcmqp.runtime.loop import Interrupted, PacedRobot, SimulatedRobot, run_session
         from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
+        dry = args.dry_run or args.ip is None
+        if dry:  # the simulated twin; the FR3 itself needs the core and the franka extra only
+            require(f"rcmqp robot {'--dry-run' if args.dry_run else 'without --ip (a dry run)'}", "sim")
         until_stopped = args.duration == 0  # the trajectory then lasts the default; trocar and tip held after it
         if until_stopped:
             args = argparse.Namespace(**{**vars(args), "duration": OPEN_ENDED_TRAJECTORY})
         scenario = scenario_from(args)
-        dry = args.dry_run or args.ip is None
         if not dry and scenario.robot_name != "panda":
             raise RcmqpError(f"the robot adapter drives a Franka FR3 (--robot panda), not {scenario.robot_name!r}; "
                              "use --dry-run for other arms")
@@ -87,8 +91,9 @@ def add_robot_command(sub) -> None:
             if box is not None:
                 check_holds_gravity(robot, box, q0, f"--torque-limit-scale {scale}")
             scenario = replace(scenario, q0=q0)  # trocar and references from where the arm is
-            controller, _ = scenario.build(backend)
+            controller = scenario.controller(backend)
             what = f"FR3 at {args.ip}"
+        demand = spiral_demand(scenario, backend.capabilities.limits, choice.limits(robot))  # warns on stderr
         if not dry:
             length = "until stopped" if until_stopped else f"for {scenario.duration} s"
             if not args.yes and input(f"torque control of the {what} {length}; "
@@ -116,6 +121,10 @@ def add_robot_command(sub) -> None:
             print(f"rcmqp: robot {'stopped' if reflex else 'error'}: {type(err).__name__}: {err}; "
                   f"{safety.report()['steps']} steps" + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
             return SAFETY_STOP_EXIT if reflex else 4
+        finally:  # the demand check joins the metrics the session wrote, however it ended
+            if args.out is not None and (Path(args.out) / "metrics.json").is_file():
+                path = Path(args.out) / "metrics.json"
+                write_json(path, {**read_json(path, "metrics"), "reference_demand": demand})
         report = metrics["safety"]
         keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s")
         print(json.dumps({k: metrics[k] for k in keys}, indent=1))
