@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 
+from rcmqp.app.experiments.common import CASE_ALPHA, case_dir
 from rcmqp.cli.main import main
 
 METRIC_KEYS = (
@@ -62,3 +63,55 @@ def test_run_platform_writes_per_arm_results(tmp_path):
         assert (tmp_path / "without_clearance" / f"{arm}.png").is_file()
         assert metrics[f"{arm}/sim_trocar_to_shaft_max_m"] < 1e-5
     assert "| left |" in (tmp_path / "summary.md").read_text()
+
+
+STIFF_TISSUE = 1e14
+"""Trocar tissue [N/m] far stiffer than the command line allows: 4 mm off the shaft at the start, its 4e11 N make
+MuJoCo's first step unstable, a stop before any step is logged."""
+STOP_AT_ZERO = ["--duration", "0.3", "--trocar-offset", "0.004", "--no-progress"]
+
+
+def _stiff_tissue(monkeypatch) -> None:
+    from dataclasses import replace
+
+    from rcmqp.cli import experiments, options
+
+    real = options.scenario_from
+    for module in (options, experiments):
+        monkeypatch.setattr(module, "scenario_from", lambda args: replace(real(args), tissue_stiffness=STIFF_TISSUE))
+
+
+def test_a_run_stopped_before_its_first_step_keeps_its_stop(tmp_path, monkeypatch, capsys):
+    _stiff_tissue(monkeypatch)
+    out = tmp_path / "spiral"
+    assert main(["run", "spiral", *STOP_AT_ZERO, "--out", str(out)]) == 3
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["steps"], metrics["stop_step"], metrics["tip_error_mean_abs_m"]) == (0, 0, None)
+    assert metrics["stop_reason"].startswith("simulation unstable at step 0") and "run" in metrics
+    log = np.load(out / "log.npz")
+    assert len(log["t"]) == 0 and str(log["stop_reason"]) == metrics["stop_reason"]
+    assert "| spiral | — | — |" in (out / "table.md").read_text()
+    assert "safety stop in spiral at step 0: simulation unstable" in capsys.readouterr().err
+
+
+def test_compare_notes_the_demand_warnings_and_the_stops(tmp_path, monkeypatch):
+    """A 0.3 s spiral is warned of (its demand exceeds the limits) and stops at step 0: both in comparison.md."""
+    _stiff_tissue(monkeypatch)
+    assert main(["compare", "spiral", "--controllers", "P,Z", *STOP_AT_ZERO, "--out", str(tmp_path)]) == 3
+    notes = (tmp_path / "comparison.md").read_text().partition("**Notes**")[2]
+    for name in ("P", "Z"):
+        assert f"- {name}: warning: at the start pose the reference demands" in notes
+        assert f"- {name}: safety stop at step 0: simulation unstable" in notes
+    assert json.loads((tmp_path / "comparison.json").read_text())["Z"]["steps"] == 0
+
+
+def test_an_experiment_s_cases_stopped_at_step_zero_are_stopped_not_failed(tmp_path, monkeypatch):
+    _stiff_tissue(monkeypatch)
+    assert main(["run", "insertion", *STOP_AT_ZERO, "--out", str(tmp_path)]) == 3
+    summary = (tmp_path / "summary.md").read_text()
+    assert "a — safety stop at step 0" in summary  # Table I's row
+    for case in "abc":
+        assert f"- {case}: failed" not in summary
+        assert f"- {case}: safety stop at step 0: simulation unstable" in summary
+        assert json.loads((tmp_path / case_dir(case, CASE_ALPHA[case]) / "metrics.json").read_text())["steps"] == 0
+    assert "failed_cases" not in json.loads((tmp_path / "summary.json").read_text())

@@ -194,3 +194,11 @@ def test_log_npz_names_its_joints_and_the_unit_of_every_array(tmp_path):
     assert set(units) == arrays
     assert units["q"] == "rad" and units["tau"] == "N m" and units["t"] == "s" and units["tip_error"] == "m"
     assert all(units[key] for key in arrays), [key for key in arrays if not units[key]]
+
+
+def test_a_log_stopped_before_its_first_step_keeps_the_stop(tmp_path):
+    log = RunLog()
+    log.note_stop("non-finite robot state", 0)
+    log.close()
+    saved = np.load(log.save(tmp_path / "log.npz"))
+    assert len(saved["t"]) == 0 and str(saved["stop_reason"]) == "non-finite robot state" and saved["stop_step"] == 0

@@ -113,3 +113,17 @@ def test_metrics_count_the_steps_the_safety_layer_changed():
     _, metrics = simulate(scenario, make_backend("qp-daqp", robot=scenario.robot()), progress=False)
     assert metrics["steps"] == scenario.steps and metrics["stop_reason"] is None
     assert metrics["safety_rate_limited_steps"] == 0 and metrics["safety_clipped_steps"] == 0
+
+
+def test_metrics_of_a_log_stopped_before_its_first_step():
+    from rcmqp.limits.joint_limits import FR3_LIMITS
+    from rcmqp.runtime.log import RunLog
+
+    log = RunLog()
+    log.note_stop("simulation unstable at step 0", 0)
+    log.close()
+    m = summarize(log.arrays(), DT, 0.0, "x", 0.5, FR3_LIMITS)
+    assert (m["steps"], m["stop_reason"], m["stop_step"]) == (0, "simulation unstable at step 0", 0)
+    none = ("tip_error_mean_abs_m", "rcm_residual_max_abs_m", "torque_mean_abs_nm", "torque_peak_per_joint_nm",
+            "torque_rate_max_abs_nm_s", "control_step_median_us")
+    assert [m[k] for k in none] == [None] * len(none) and m["status_counts"] == {}

@@ -62,3 +62,20 @@ def test_scaled_masses_scale_links_and_tool(robot):
     assert scaled.tool.mass == pytest.approx(0.9 * tool)
     identity = robot.with_scaled_masses(1.0, 1.0)
     np.testing.assert_allclose(pin.crba(identity.model, identity.model.createData(), q), M, atol=1e-12)
+
+
+def test_the_robot_checks_the_reference_s_demand_before_the_session(tmp_path, capsys):
+    """A 0.3 s spiral of 0.3 turns demands about 12× the torque-rate limit: ``rcmqp robot`` warns (stderr) and keeps
+    the check in metrics.json; at 0.01 turns nothing binds and nothing is warned of."""
+    import json
+
+    from rcmqp.cli.main import main
+
+    for turns, warned in (("0.3", True), ("0.01", False)):
+        out = tmp_path / turns
+        assert main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--turns", turns, "--ramp-time", "0",
+                     "--out", str(out), "--no-progress"]) == 0
+        demand = json.loads((out / "metrics.json").read_text())["reference_demand"]
+        err = capsys.readouterr().err
+        assert demand["steps"] == 300 and (demand["rate_to_limit_max"] > 10) == warned
+        assert (demand["warning"] is not None) == warned == (f"rcmqp: warning: {demand['warning']}" in err)

@@ -240,8 +240,9 @@ def case_dir(case: str, alpha: float, suffix: str = "") -> str:
     return f"{case}_alpha{alpha:.2f}{suffix}"
 
 
-def mm_list(values: Sequence[float]) -> list[float]:
-    return [round(float(v) * 1e3, 4) for v in values]
+def mm_list(values: Sequence[float] | None) -> list[float] | None:
+    """[m] to [mm], 4 decimals; None (a run stopped before its first step) stays None."""
+    return None if values is None else [round(float(v) * 1e3, 4) for v in values]
 
 
 def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
@@ -263,14 +264,16 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
         if paper is not None:
             entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
             stopped = bool(m.get("stop_reason"))  # a stopped run's means are not comparable
-            entry["rcm_at_or_below_paper"] = [bool(s <= p and not stopped) for s, p in zip(rcm, paper[3:], strict=True)]
+            entry["rcm_at_or_below_paper"] = ([False, False] if stopped else
+                                              [bool(s <= p) for s, p in zip(rcm, paper[3:], strict=True)])
             below = "no (stopped)" if stopped else "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
         data["cases"][key] = entry
         label = key if paper is not None else f"{key} (extra)"
         if m.get("stop_reason"):
             label += f" — safety stop at step {m['stop_step']}"
         lines.append(f"| {label} | {result.scenario.alpha:.2f} | simulation | "
-                     + " | ".join(f"{v:.4f}" for v in tip + rcm) + f" | {below} |")
+                     + " | ".join("—" if v is None else f"{v:.4f}" for v in (tip or [None] * 3) + (rcm or [None] * 2))
+                     + f" | {below} |")
         if paper is not None:
             lines.append(f"| {key} | {result.scenario.alpha:.2f} | paper (FR3) | "
                          + " | ".join(f"{v:.4f}" for v in paper) + " | |")

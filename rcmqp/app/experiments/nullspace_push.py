@@ -25,7 +25,8 @@ def run(setup: Setup) -> Outcome:
     pushes = {"no_push": [], "push_pull": [link2_push_pull(force, scenario.duration)]}
     results, failures = run_cases(setup, [(k, k, scenario, {"disturbances": p}) for k, p in pushes.items()])
     extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
-        f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'])} |\n" for k, r in results.items()
+        f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'] or ())} |\n"
+        for k, r in results.items()
     )
     T = scenario.duration
     write_summary(setup.out, results, f"null-space push–pull on link 2 ({force} N, {0.15 * T:g}–{0.85 * T:g} s), "
