@@ -77,7 +77,7 @@ def test_compare_writes_one_block_per_controller(tmp_path):
     results = json.loads((out / "comparison.json").read_text())
     assert set(results) == {"P", "Z"}
     assert results["P"]["steps"] == 500 and "torque_high_frequency_energy" in results["Z"]
-    assert (out / "comparison.md").read_text().count("\n") == 4
+    assert (out / "comparison.md").read_text().partition("\n**Notes**")[0].count("\n") == 4  # the table; then notes
     assert (out / "comparison.png").stat().st_size > 0
 
 
