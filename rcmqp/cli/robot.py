@@ -49,9 +49,9 @@ def add_robot_command(sub) -> None:
         from rcmqp.runtime.loop import Interrupted, PacedRobot, SimulatedRobot, run_session
         from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
-        dry = args.dry_run or args.ip is None
-        if dry:  # the simulated twin; the FR3 itself needs the core and the franka extra only
-            require(f"rcmqp robot {'--dry-run' if args.dry_run else 'without --ip (a dry run)'}", "sim")
+        dry = args.dry_run or args.ip is None  # the simulated twin; the FR3 needs the core and the franka extra only
+        require(f"rcmqp robot {'--dry-run' if args.dry_run else 'without --ip (a dry run)' if dry else '--ip'}",
+                "sim" if dry else "franka")
         until_stopped = args.duration == 0  # the trajectory then lasts the default; trocar and tip held after it
         if until_stopped:
             args = argparse.Namespace(**{**vars(args), "duration": OPEN_ENDED_TRAJECTORY})
