@@ -66,9 +66,11 @@ def test_scaled_masses_scale_links_and_tool(robot):
 
 def test_the_robot_checks_the_reference_s_demand_before_the_session(tmp_path, capsys):
     """A 0.3 s spiral of 0.3 turns demands about 12× the torque-rate limit: ``rcmqp robot`` warns (stderr) and keeps
-    the check in metrics.json; at 0.01 turns nothing binds and nothing is warned of."""
+    the check in metrics.json; at 0.01 turns, or the default 20 s spiral, nothing binds and nothing is warned of."""
     import json
 
+    from rcmqp.app.demand import spiral_demand
+    from rcmqp.app.scenarios import SpiralScenario
     from rcmqp.cli.main import main
 
     for turns, warned in (("0.3", True), ("0.01", False)):
@@ -79,3 +81,6 @@ def test_the_robot_checks_the_reference_s_demand_before_the_session(tmp_path, ca
         err = capsys.readouterr().err
         assert demand["steps"] == 300 and (demand["rate_to_limit_max"] > 10) == warned
         assert (demand["warning"] is not None) == warned == (f"rcmqp: warning: {demand['warning']}" in err)
+        if warned:  # the figures docs/robot.md quotes
+            assert (round(demand["rate_to_limit_max"]), demand["rate_limited_steps"]) == (12, 22)
+    assert spiral_demand(SpiralScenario(), False)["rate_to_limit_max"] < 0.02  # the default 20 s spiral
