@@ -175,9 +175,9 @@ franka.FrankaRobot = lambda ip, realtime=True, dt=1e-3: real(robot=fake, library
 
 def test_the_robot_command_drives_the_fr3_on_the_core_and_the_franka_extra(tmp_path):
     """``rcmqp robot --ip`` with every optional package unimportable but pylibfranka and pytest (the fake lives in
-    a test module): the parser builds, 0.5 s of a slow spiral runs after a 0.1 s ramp-in with the RCM held to
-    0.1 mm, and the reference's demand is in the metrics; the dry run names the sim extra, and the FR3 without
-    pylibfranka the franka extra."""
+    a test module): the parser builds, 0.5 s of a slow spiral runs after a 0.1 s ramp-in with the RCM held within
+    1 µm (a perfect model), the reference's demand is in the metrics; the dry run names the sim extra, and the FR3
+    without pylibfranka the franka extra."""
     out = tmp_path / "fr3"
     argv = ["robot", "--ip", "172.16.0.2", "--yes", "--duration", "0.5", "--turns", "0.05", "--ramp-time", "0.1",
             "--out", str(out), "--no-progress", "--tissue-stiffness", "0", "--tissue-damping", "0"]
@@ -189,7 +189,7 @@ def test_the_robot_command_drives_the_fr3_on_the_core_and_the_franka_extra(tmp_p
     assert code == 0 and "FR3 at 172.16.0.2" in stdout, stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["steps"] == 600 and metrics["safety"]["stop_reason"] is None
-    assert metrics["rcm_residual_max_abs_m"] < 1e-4 and metrics["reference_demand"]["warning"] is None
+    assert metrics["rcm_residual_max_abs_m"] < 1e-6 and metrics["reference_demand"]["warning"] is None  # 1.5e-8
     assert dry[::2] == [2, "rcmqp: error: rcmqp robot --dry-run needs the 'sim' extra: pip install 'rcmqp[sim]'\n"]
     (code, _, err), = _commands(tuple(m for m in OPTIONAL if m != "pytest"), argv)
     assert (code, err) == (2, "rcmqp: error: rcmqp robot --ip needs the 'franka' extra: pip install 'rcmqp[franka]'\n")
