@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
+from rcmqp.app.experiments import EXPERIMENTS
 from rcmqp.app.experiments.common import CASE_ALPHA, case_dir
 from rcmqp.cli.main import main
 
@@ -115,3 +117,12 @@ def test_an_experiment_s_cases_stopped_at_step_zero_are_stopped_not_failed(tmp_p
         assert f"- {case}: safety stop at step 0: simulation unstable" in summary
         assert json.loads((tmp_path / case_dir(case, CASE_ALPHA[case]) / "metrics.json").read_text())["steps"] == 0
     assert "failed_cases" not in json.loads((tmp_path / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_every_experiment_stopped_at_its_first_steps_exits_3_with_its_outputs(tmp_path, monkeypatch, name):
+    _stiff_tissue(monkeypatch)
+    assert main([*(["table"] if name == "table" else ["run", name]), *STOP_AT_ZERO, "--out", str(tmp_path)]) == 3
+    stops = [json.loads(p.read_text())["stop_step"] for p in tmp_path.rglob("metrics.json")]
+    assert stops and None not in stops
+    assert not [p for p in tmp_path.rglob("summary.md") if ": failed," in p.read_text()]

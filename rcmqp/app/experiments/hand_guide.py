@@ -120,7 +120,8 @@ def guide_case(name: str, scenario: GuideScenario, realism: Realism, source: str
     backend, guide = guided(inner or ClosedForm(), source, force if source == "sensor" else None, observer_gain,
                             realism.sensing.delay_steps)
     result = simulate_case(name, scenario, realism, None, [TipPush(TOOL_LINK, force)], backend, progress, watch)
-    result.metrics.update(observer_gain=observer_gain, guide_source=source, guide=guide_metrics(result, guide, force))
+    result.metrics.update(observer_gain=observer_gain, guide_source=source,  # none of a run stopped at step 0
+                          guide=guide_metrics(result, guide, force) if result.metrics["steps"] else None)
     return result
 
 
@@ -138,10 +139,13 @@ def run(setup: Setup) -> Outcome:
             watch = setup.watch.for_case(key) if setup.watch else None
             result = guide_case(key, scenario, setup.realism, source, force, setup.observer_gain,
                                 setup.backend.build(scenario.robot()), setup.progress, watch)
-            series = result.metrics["guide"].pop("series")
+            guide = result.metrics["guide"]
+            series = guide and guide.pop("series")
             write_case(result, setup.out / key, watch, setup.progress)
-            plot_guide(series, setup.out / key / "admittance.png", f"{key}: tip and admittance, forces")
-            results[key], table[key] = result, result.metrics["guide"]
+            results[key] = result
+            if guide:
+                plot_guide(series, setup.out / key / "admittance.png", f"{key}: tip and admittance, forces")
+                table[key] = guide
     columns = ("tip_vs_admittance_max_mm", "tip_vs_admittance_rms_mm", "admittance_peak_mm", "force_error_rms_n",
                "rcm_residual_max_mm", "off_shaft_line_max_mm", "off_sphere_max_mm")
     extra = ("\n| run | " + " | ".join(columns) + " |\n|" + "---|" * (len(columns) + 1) + "\n"
