@@ -7,11 +7,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from rcmqp.app.backend_choice import BackendChoice
 from rcmqp.app.backend_choice import check_holds_gravity as check_holds_gravity  # the experiments' import
-from rcmqp.app.experiments.common import CaseResult, Realism
+from rcmqp.app.experiments.common import CaseResult, Realism, mm_list
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
 from rcmqp.exceptions import InvalidInputError
@@ -77,21 +75,15 @@ class Experiment:
         return self.run(setup)
 
 
-CASE_FIGURES = ("tip_error_mean_abs", "rcm_residual_mean_abs", "rcm_residual_max_abs")
-"""The figures [m] of a case's metrics that its report gives in mm."""
-
-
-def _mm(value: float | list[float] | None) -> float | list[float] | None:
-    """[m] to [mm], to 4 decimals (None, of a run stopped before its first step, stays None)."""
-    return None if value is None else np.round(np.multiply(value, 1e3), 4).tolist()
-
-
 def case_report(results: dict[str, CaseResult], out: Path) -> Outcome:
     """The Outcome of a several-case experiment: per run the tip and RCM errors [mm] (None for a run stopped before
     its first step), its stop, and what was written."""
     summary = {}
     for k, m in ((k, r.metrics) for k, r in results.items()):
-        summary[k] = {f"{key}_mm": _mm(m[f"{key}_m"]) for key in CASE_FIGURES}
+        peak = m["rcm_residual_max_abs_m"]
+        summary[k] = {"tip_error_mean_abs_mm": mm_list(m["tip_error_mean_abs_m"]),
+                      "rcm_residual_mean_abs_mm": mm_list(m["rcm_residual_mean_abs_m"]),
+                      "rcm_residual_max_abs_mm": None if peak is None else round(peak * 1e3, 4)}
         if m.get("stop_reason"):
             summary[k]["stopped"] = f"at step {m['stop_step']}: {m['stop_reason']}"
     return Outcome({k: r.metrics for k, r in results.items()}, json.dumps(summary, indent=1)
