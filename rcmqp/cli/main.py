@@ -27,7 +27,7 @@ COMMANDS = {
     "run": (_from("rcmqp.cli.experiments", "run"), ("sim",)),
     "table": (_from("rcmqp.cli.experiments", "table"), ("sim",)),
     "compare": (_from("rcmqp.cli.experiments", "compare"), ("sim",)),
-    "robot": (_from("rcmqp.cli.robot"), ("sim",)),
+    "robot": (_from("rcmqp.cli.robot"), ()),  # its dry run names the sim extra itself
     "report": (_from("rcmqp.cli.report"), ("sim",)),
     "bench": (_from("rcmqp.cli.bench"), ("sim",)),
     "qp-export": (_from("rcmqp.cli.bench", "qp_export"), ("sim",)),

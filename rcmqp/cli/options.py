@@ -7,7 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from rcmqp.app.experiments import BackendChoice
+from rcmqp.app.backend_choice import BackendChoice
 from rcmqp.app.gains import GainSchedule, GainSet, load_gains, load_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.cli.types import MAX_DURATION, existing_file, number, numbers, text

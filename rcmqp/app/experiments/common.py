@@ -175,7 +175,7 @@ def simulate_case(
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
     arrays, metrics = run_simulation(controller, io, simulation, scenario, progress, watch)
-    observed, q = isinstance(backend, ObservedBackend), arrays["q"]
+    observed, q = isinstance(backend, ObservedBackend), arrays.get("q", ())  # none if stopped at step 0
     metrics.update(
         case=name, realism=realism.describe(), observer_gain=observer_gain,
         state_estimate_gain=backend.state_gain if observed and backend.estimate_state else None,
@@ -194,6 +194,8 @@ def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, 
     write_run(out, result.name, result.scenario, result.arrays, result.metrics, title, watch, progress)
     if result.observer is not None:
         RunLog.save_arrays(result.observer, out / "observer.npz")
+    if not result.metrics["steps"]:  # stopped before its first step: nothing to draw
+        return out
     plot_rcm_3d(result.arrays, result.scenario.robot().tool.length, out / "rcm_3d.png", title)
     forces = [d.force for d in result.disturbances if isinstance(d, BodyPush)]
     if forces or result.observer is not None:
@@ -224,8 +226,9 @@ def case_dir(case: str, alpha: float, suffix: str = "") -> str:
     return f"{case}_alpha{alpha:.2f}{suffix}"
 
 
-def mm_list(values: Sequence[float]) -> list[float]:
-    return [round(float(v) * 1e3, 4) for v in values]
+def mm_list(values: Sequence[float] | None) -> list[float] | None:
+    """[m] to [mm], 4 decimals; None (a run stopped before its first step) stays None."""
+    return None if values is None else [round(float(v) * 1e3, 4) for v in values]
 
 
 def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
@@ -249,9 +252,11 @@ def table_one(results: dict[str, CaseResult]) -> tuple[str, dict]:
         below = ""
         if paper is not None:
             entry["paper_fr3"] = {"tip_error_mean_abs": list(paper[:3]), "rcm_residual_mean_abs": list(paper[3:])}
-            entry["rcm_at_or_below_paper"] = [bool(s <= p and not stopped) for s, p in zip(rcm, paper[3:], strict=True)]
+            entry["rcm_at_or_below_paper"] = ([False, False] if stopped else
+                                              [bool(s <= p) for s, p in zip(rcm, paper[3:], strict=True)])
             below = "no (stopped)" if stopped else "yes" if all(entry["rcm_at_or_below_paper"]) else "no"
-        lines.append(f"| {label} | {alpha:.2f} | simulation | " + " | ".join(f"{v:.4f}" for v in tip + rcm)
+        lines.append(f"| {label} | {alpha:.2f} | simulation | "
+                     + " | ".join("—" if v is None else f"{v:.4f}" for v in (tip or [None] * 3) + (rcm or [None] * 2))
                      + f" | {below} |")
         if paper is not None:
             lines.append(f"| {key} | {alpha:.2f} | paper (FR3) | " + " | ".join(f"{v:.4f}" for v in paper) + " | |")
@@ -312,7 +317,8 @@ def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: 
     (out / "summary.md").write_text(comparison_md(results, title, failures) + (extra if results else ""))
     write_json(out / "summary.json", {k: r.metrics for k, r in results.items()}
                | ({"failed_cases": dict(failures)} if failures else {}))
-    if results:
-        plot_comparison({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
+    drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}
+    if drawn:
+        plot_comparison(drawn, out / "comparison.png", title)
     if failures:
         failures.raise_any(out)
