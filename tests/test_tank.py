@@ -11,6 +11,7 @@ from functools import cache
 import numpy as np
 import pytest
 
+from rcmqp.app.experiments.energy_release import release_scenario
 from rcmqp.app.plots import plot_energy
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import simulate
@@ -42,9 +43,13 @@ the mean of the velocities at the period's ends): tank and audit then agree to r
 2e-15 J numpy, 3e-14 J compiled); the audit itself closes with MuJoCo's energy to 0.15 % (tests/test_energy.py)."""
 
 
+RELEASE = release_scenario(SpiralScenario(duration=5.0))
+"""The trocar sweeps to 4 mm from the tip: the tip level turns ill-conditioned and damped near 3 s."""
+
+
 @cache
-def _run(backend: str, tank: TankSettings | None) -> tuple[dict, dict]:
-    scenario = replace(CASE_D, tank=tank)
+def _run(backend: str, tank: TankSettings | None, case: str = "d") -> tuple[dict, dict]:
+    scenario = replace(CASE_D if case == "d" else RELEASE, tank=tank)
     return simulate(scenario, BACKENDS[backend](scenario.robot()), progress=False)
 
 
@@ -83,6 +88,31 @@ def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
     plain = _mean_errors(_run("closed-form", None)[0])
     np.testing.assert_allclose(_mean_errors(arrays), plain, rtol=0.15)
     assert set(arrays["status"]) <= {"ok", "solved"}
+
+
+def test_a_damped_level_lets_the_plain_compliance_give_the_arm_energy_it_never_held():
+    """Over some window the compliance's work on the arm exceeds its spring's energy at the window's start: the
+    tip level loads the spring through no work of the compliance's own, then, damped, lets it go (measured 0.20 J;
+    0.30 J of work over the worst window)."""
+    arrays, metrics = _run("closed-form", None, "release")
+    null = metrics["energy_j"]["nullspace"]
+    assert null["beyond_storage_worst_window"] > 0.1, null
+    assert np.abs(arrays["acc_error:tip"]).max() > 0.05  # the tip level was damped (measured 0.15 m/s²)
+
+
+@pytest.mark.parametrize("backend", list(BACKENDS))
+def test_with_the_tank_a_damped_level_releases_nothing_the_tank_did_not_hold(backend):
+    """With the tight tank the compliance delivers over no window more than its storage s V + (T − T_min) held
+    at the window's start, its work plus the storage's change is ≤ 0, and the tank stays in its bounds."""
+    arrays, metrics = _run(backend, TIGHT, "release")
+    tank, null = metrics["energy_j"]["tank"], metrics["energy_j"]["nullspace"]
+    assert null["beyond_storage_worst_window"] <= ROUND_OFF, null  # measured −0.049 J
+    assert tank["storage_rise_worst_window"] <= ROUND_OFF, tank
+    assert arrays["tank_level"].min() >= TIGHT.minimum and arrays["tank_level"].max() <= TIGHT.maximum
+    if backend != "qp-daqp":  # the closed forms damp the level as the shares do: the tank's books are exact
+        assert np.abs(arrays["work:other"]).max() < 3e-3
+    # the QP solves the level without damping (tip error 0.3 mm against 2.9 mm): its command is not the closed
+    # form's, the shares leave 2.8 J in ``other`` and the tank's books are approximate there (docs/energy.md)
 
 
 def test_a_tank_that_never_runs_low_changes_nothing():

@@ -128,7 +128,7 @@ def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> li
     return written
 
 
-NOT_SHARES = ("work:potential", "work:injected", "work:nullspace_damping")
+NOT_SHARES = ("work:potential", "work:injected", "work:nullspace_damping", "work:storage")
 """Energy series that are not shares of the command (they do not add up to it)."""
 
 

@@ -7,6 +7,7 @@ import mujoco
 import numpy as np
 
 from rcmqp.solvers.shares import command_shares, projected_torque
+from rcmqp.solvers.tank import tank_of
 
 FLOWS = ("command", "gravity_compensation", "damping", "constraint", "external")
 """The works recorded: the controller's command (the motors), the arm's own gravity compensation,
@@ -103,11 +104,17 @@ def worst_window(x: np.ndarray) -> float:
     return float(np.max(x - np.minimum.accumulate(x))) if len(x) else 0.0
 
 
+def worst_excess(work: np.ndarray, storage: np.ndarray) -> float:
+    """The largest work[j] − work[i] − storage[i] over i ≤ j [J]: what a window delivered beyond the storage
+    at its start (≤ 0 for a passive element with that storage ≥ 0)."""
+    return float(np.max(work - np.minimum.accumulate(work + storage))) if len(work) else 0.0
+
+
 def energy_series(controller, audit: EnergyAudit | None, arrays: dict[str, np.ndarray], dt: float
                   ) -> dict[str, np.ndarray]:
     """Per logged step [J]: ``work:<share>`` of :func:`power_split`, ``work:potential`` (the compliance's s V),
-    ``work:injected`` (its work plus the change of s V) and the audit's ``audit:<flow>``, ``audit:energy``,
-    ``audit:residual`` (:meth:`EnergyAudit.series`)."""
+    ``work:injected`` (its work plus the change of s V), ``work:storage`` (s V, plus the tank's level above its
+    minimum) and the audit's ``audit:<flow>``, ``audit:energy``, ``audit:residual`` (:meth:`EnergyAudit.series`)."""
     if len(arrays.get("t", ())) < 2:
         return {}
     backend = controller.backend
@@ -120,6 +127,8 @@ def energy_series(controller, audit: EnergyAudit | None, arrays: dict[str, np.nd
         return {}
     potential = works.setdefault("potential", np.zeros(steps))
     works["injected"] = works["nullspace"] + potential - potential[0]
+    tank = tank_of(controller.backend)
+    works["storage"] = potential + (arrays["tank_level"][:steps] - tank.settings.minimum if tank else 0.0)
     out = {f"work:{name}": w for name, w in works.items()}
     if audit is not None:
         out.update({f"audit:{name}": w[:steps] for name, w in audit.series().items()})
@@ -138,11 +147,12 @@ def energy_summary(series: dict[str, np.ndarray], arrays: dict[str, np.ndarray])
         audit["relative_residual"] = abs(audit["residual"]) / largest if largest > 0 else 0.0
     out = {"audit": audit,
            "command_split": {k[5:]: v for k, v in last.items() if k.startswith("work:")
-                             and k[5:] not in ("potential", "injected", "nullspace_damping")}}
+                             and k[5:] not in ("potential", "injected", "nullspace_damping", "storage")}}
     injected, potential = series["work:injected"], series["work:potential"]
     out["nullspace"] = {"work": last["work:nullspace"], "damping_work": last.get("work:nullspace_damping", 0.0),
                         "potential_change": float(potential[-1] - potential[0]), "injected": last["work:injected"],
-                        "injected_worst_window": worst_window(injected)}
+                        "injected_worst_window": worst_window(injected),
+                        "beyond_storage_worst_window": worst_excess(series["work:nullspace"], series["work:storage"])}
     scale = arrays.get("tank_scale")
     if scale is not None:
         steps = len(injected)

@@ -1,6 +1,7 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
 from rcmqp.app.experiments import (
+    energy_release,
     energy_tank,
     flange_push,
     hand_guide,
@@ -35,6 +36,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     platform.EXPERIMENT,
     table.EXPERIMENT,
     energy_tank.EXPERIMENT,
+    energy_release.EXPERIMENT,
 )}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
