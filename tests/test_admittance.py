@@ -169,6 +169,17 @@ def test_each_mode_moves_the_tip_in_its_subspace(mode, key):
     assert g["rcm_residual_max_mm"] < 0.1
 
 
+def test_with_a_sensor_the_push_is_cancelled_at_once():
+    """The measured force's torque is compensated in the period it acts and kept out of the observer's estimate: no
+    lag budget is left, only the tip level's tracking of the moving reference (about the ideal spiral's tracking
+    error, 0.03–0.05 mm); measured 0.036 mm (0.89 mm when the observer still carried the push) on 55 mm."""
+    _, sensed = guided_run("3d", source="sensor")
+    _, estimated = guided_run("3d")
+    assert sensed["admittance_peak_mm"] > 30.0
+    assert sensed["tip_vs_admittance_max_mm"] < 0.1 < 0.5 * estimated["tip_vs_admittance_max_mm"]
+    assert sensed["rcm_residual_max_mm"] < 0.01  # measured 0.0002 mm (0.046 mm before)
+
+
 def test_without_a_force_the_arm_stays():
     _, g = guided_run("3d", peak=(0.0, 0.0, 0.0))
     assert g["tip_excursion_max_mm"] < 1e-3

@@ -31,9 +31,9 @@ TAU_EXT = np.array([1.0, -2.0, 0.5, 1.0, 0.2, -0.1, 0.1])
 GAIN = 50.0  # K_O [1/s]: time constant 20 ms
 
 
-def _run(weight: float, duration: float = 1.5):
+def _run(weight: float, duration: float = 1.5, known=None):
     sc = SpiralScenario(alpha=0.5, duration=duration, turns=1.0)  # exact model, no tissue, no friction
-    backend = ObservedBackend(ClosedForm(), GAIN, free_weight=weight, constrained_weight=weight)
+    backend = ObservedBackend(ClosedForm(), GAIN, free_weight=weight, constrained_weight=weight, known=known)
     controller, sim = sc.build(backend)
     sim.external.append(lambda model, data, t: data.qfrc_applied.__iadd__(TAU_EXT))
     log = RunLog()
@@ -66,6 +66,25 @@ def test_compensation_rejects_the_disturbance_and_splits_with_the_projector():
     Jc = problem.levels[0].jacobian
     # the free part N_cᵀ τ̂ does not accelerate the RCM residual: J_c M⁻¹ N_cᵀ τ̂ = 0
     np.testing.assert_allclose(Jc @ problem.Minv @ h["free"][-1], 0.0, atol=1e-9)
+
+
+def test_a_measured_torque_is_not_estimated_and_is_compensated_at_once():
+    """Given τ_ext as measured, the compensation −(r + τ_m) cancels the push in the period it acts: the run is the
+    undisturbed one, r reads only its Euler error, and the lagging observer's run is not."""
+    backend, log_known, _ = _run(weight=1.0, duration=0.5, known=lambda q, t: TAU_EXT)
+    h = backend.arrays()
+    np.testing.assert_allclose(h["free"] + h["constrained"], -(h["r"] + TAU_EXT), atol=1e-12)
+    sc = SpiralScenario(alpha=0.5, duration=0.5, turns=1.0)
+    undisturbed = ObservedBackend(ClosedForm(), GAIN)
+    controller, sim = sc.build(undisturbed)
+    log = RunLog()
+    run_loop(controller, SimulatedRobot(sim), sc.steps, log, progress=False)
+    # the torque-rate limit (1 N m per period) holds back the first two periods' 2 N m step of the compensation:
+    # measured 2e-5 N m in r (the lagging observer's r carries the 2 N m) and 5e-5 m of tip error (of 1.7 mm)
+    assert np.abs(h["r"] - undisturbed.arrays()["r"]).max() < 1e-3
+    _, log_lagging, _ = _run(weight=1.0, duration=0.5)
+    error = [np.abs(run.tip_error).max() for run in (log_known, log_lagging, log)]
+    assert abs(error[0] - error[2]) < 0.1 * error[2] and error[1] > 2 * error[2], error
 
 
 def test_observer_reads_zero_without_disturbance():

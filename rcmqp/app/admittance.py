@@ -134,12 +134,21 @@ class TipForce:
         self._damping = float(damping) ** 2 * np.eye(5)
         self.trocar_reaction = np.zeros(2)
 
-    def __call__(self, q: np.ndarray, tau_ext: np.ndarray, trocar: np.ndarray) -> np.ndarray:
-        """F [N] at q [rad] with the trocar at ``trocar`` [m]; f_c is kept in :attr:`trocar_reaction`."""
+    def _tip_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """J_tip (3, n) [m] at q [rad], the frames placed for q."""
         model, data = self.model, self.data
         pin.computeJointJacobians(model, data, q)
         pin.updateFramePlacements(model, data)
-        j_tip = pin.getFrameJacobian(model, data, self.tip, pin.LOCAL_WORLD_ALIGNED)[:3]
+        return pin.getFrameJacobian(model, data, self.tip, pin.LOCAL_WORLD_ALIGNED)[:3]
+
+    def torque(self, q: np.ndarray, force: np.ndarray) -> np.ndarray:
+        """J_tipᵀ F [N m]: the joint torque of ``force`` [N] at the tip, at q [rad]."""
+        return self._tip_jacobian(q).T @ force
+
+    def __call__(self, q: np.ndarray, tau_ext: np.ndarray, trocar: np.ndarray) -> np.ndarray:
+        """F [N] at q [rad] with the trocar at ``trocar`` [m]; f_c is kept in :attr:`trocar_reaction`."""
+        model, data = self.model, self.data
+        j_tip = self._tip_jacobian(q)
         j_ref = pin.getFrameJacobian(model, data, self.ref, pin.LOCAL_WORLD_ALIGNED)
         placement = data.oMf[self.ref]
         dx, dy, dz = (placement.translation - trocar).tolist()
@@ -211,7 +220,8 @@ class HandGuide(BackendWrapper):
 def guided(inner: Backend, source: str = "observer", sensor: Callable[[float], np.ndarray] | None = None,
            observer_gain: float = DEFAULT_GAIN, delay_steps: int = 0) -> tuple[ObservedBackend, HandGuide]:
     """``inner`` hand-guided and compensated by the momentum observer of gain K_O [1/s]; the force from the
-    observer ("observer"), ``sensor`` ("sensor") or none ("off"); (the backend to run, its guide)."""
+    observer ("observer"), ``sensor`` ("sensor": its torque is compensated at once and kept out of the observer's
+    estimate) or none ("off"); (the backend to run, its guide)."""
     if source not in ("observer", "sensor", "off"):
         raise InvalidInputError(f"hand guide: source must be observer, sensor or off, got {source!r}")
     if (source == "sensor") != (sensor is not None):
@@ -220,6 +230,8 @@ def guided(inner: Backend, source: str = "observer", sensor: Callable[[float], n
     backend = ObservedBackend(guide, observer_gain, delay_steps=delay_steps)
     if source == "observer":
         guide.torques = lambda: backend.observer.r
+    if source == "sensor":
+        backend.known = lambda q, t: guide.estimate.torque(q, guide.force(q, t + guide.lead))
     return backend, guide
 
 

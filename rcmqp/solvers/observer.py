@@ -4,6 +4,7 @@ delay, and the observer's compensation as a backend wrapper (equations: docs/obs
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import pinocchio as pin
@@ -48,7 +49,7 @@ class MomentumObserver:
     """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm.
 
     gain K_O [1/s]: scalar or per joint, positive. Call :meth:`update` once per control step with
-    the state and the command [N m, without gravity] that acted over the period since the last call.
+    the state, the command [N m, without gravity] that acted since the last call and any measured external torque.
     """
 
     def __init__(self, robot: RobotModel, gain: float | np.ndarray = DEFAULT_GAIN) -> None:
@@ -70,11 +71,15 @@ class MomentumObserver:
         self._integral = np.zeros(n)
         self._beta = np.zeros(n)  # Cᵀ q̇ − g at the previous update
         self._g = np.zeros(n)  # g at the previous update
+        self.measured = np.zeros(n)
+        """The measured external torque [N m] of the last update (acting over the coming period)."""
         self._t = 0.0
 
-    def update(self, q: np.ndarray, dq: np.ndarray, t: float, applied: np.ndarray) -> np.ndarray:
-        """Advance to state (q [rad], q̇ [rad/s]) at time t [s], the arm having applied ``applied``
-        [N m, without gravity; the arm adds its own] since the last update; return r [N m]."""
+    def update(self, q: np.ndarray, dq: np.ndarray, t: float, applied: np.ndarray,
+               known: np.ndarray | None = None) -> np.ndarray:
+        """Advance to state (q [rad], q̇ [rad/s]) at time t [s], the arm having applied ``applied`` [N m, without
+        gravity] since the last update; ``known``: the external torque measured now [N m], taken as acting over
+        the coming period and not estimated; return r [N m], the rest of τ_ext."""
         model, data = self.robot.model, self._data
         M = pin.crba(model, data, q)  # upper triangle only
         M[self._lower] = M.T[self._lower]
@@ -87,10 +92,11 @@ class MomentumObserver:
             dt = t - self._t
             if not dt > 0:
                 raise InvalidInputError(f"observer: time must increase, got {t} after {self._t}")
-            self._integral += dt * (applied + self._g + self._beta + self.r)
+            self._integral += dt * (applied + self.measured + self._g + self._beta + self.r)
         self.r = self.gain * (p - self._integral - self._p0)
         self._beta = C.T @ dq - g
         self._g = g.copy()
+        self.measured[...] = 0.0 if known is None else known
         self._t = t
         return self.r.copy()
 
@@ -163,14 +169,15 @@ class StateEstimator:
 
 
 class ObservedBackend(BackendWrapper):
-    """A backend plus the observer's compensation τ_inner + w_f N_cᵀ(−r) + w_c (I − N_cᵀ)(−r), the inner
-    backend run on a state estimate predicted ``delay_steps`` periods ahead (``estimate_state``); the
-    observer integrates the command the loop reports through :meth:`command_sent`."""
+    """A backend plus the compensation of τ̂ = r + τ_m, τ_inner + w_f N_cᵀ(−τ̂) + w_c (I − N_cᵀ)(−τ̂), with
+    τ_m = ``known(q, t)`` a measured external torque [N m] (e.g. a force sensor's; else 0), the inner backend run on
+    a state estimate predicted ``delay_steps`` periods ahead (``estimate_state``); the observer integrates the
+    command the loop reports through :meth:`command_sent`."""
 
     def __init__(
         self, inner: Backend, gain: float | np.ndarray = DEFAULT_GAIN, free_weight: float = 1.0,
         constrained_weight: float = 1.0, delay_steps: int = 0, estimate_state: bool = True,
-        state_gain: float = CONTROL_STATE_GAIN,
+        state_gain: float = CONTROL_STATE_GAIN, known: Callable[[np.ndarray, float], np.ndarray] | None = None,
     ) -> None:
         for name, w in (("free_weight", free_weight), ("constrained_weight", constrained_weight)):
             if not 0.0 <= w <= 1.0:
@@ -184,6 +191,7 @@ class ObservedBackend(BackendWrapper):
         self.delay_steps = int(delay_steps)
         self.estimate_state = bool(estimate_state)
         self.state_gain = state_gain
+        self.known = known
         self.observer: MomentumObserver | None = None
         self.estimator: StateEstimator | None = None  # the observer's
         self.control_estimator: StateEstimator | None = None  # the one the inner backend runs on
@@ -246,18 +254,20 @@ class ObservedBackend(BackendWrapper):
         if self.observer is None:
             raise InvalidInputError("ObservedBackend: bind() was not called")
         applied = self._advance(len(q))
+        known = None if self.known is None else np.asarray(self.known(q, t), dtype=float)
         if self.estimator is None or self.control_estimator is None:
             self._measured = None
-            r = self.observer.update(q, dq, t, applied)
-            return self._compensate(self.inner.step(terms, stack, q, dq, t), self.inner.problem, r, t)
-        r_last = self.observer.r
-        r = self.observer.update(*self.estimator.update(q, dq, t, applied, r_last), t, applied)
-        q_est, dq_est = self.control_estimator.update(q, dq, t, applied, r_last)
-        q_next, dq_next = self.control_estimator.predict(q_est, dq_est, self._in_flight(len(q)), r, terms.dt)
+            r = self.observer.update(q, dq, t, applied, known)
+            return self._compensate(self.inner.step(terms, stack, q, dq, t), self.inner.problem, r, t, known)
+        last = self.observer.r + self.observer.measured  # the external torque over the period that ended
+        r = self.observer.update(*self.estimator.update(q, dq, t, applied, last), t, applied, known)
+        q_est, dq_est = self.control_estimator.update(q, dq, t, applied, last)
+        external = r if known is None else r + known
+        q_next, dq_next = self.control_estimator.predict(q_est, dq_est, self._in_flight(len(q)), external, terms.dt)
         predicted_terms = self._predicted_terms if self._predicted_terms is not None else terms
         tau = self.inner.step(predicted_terms, stack, q_next, dq_next, t + self.delay_steps * terms.dt)
         predicted = self.inner.problem
-        tau = self._compensate(tau, predicted, r, t)
+        tau = self._compensate(tau, predicted, r, t, known)
         terms.update(q, dq, t)  # the log and the loop's gravity read the measured state
         self._measured = stack.evaluate(terms)
         return tau - predicted.g + terms.g
@@ -266,15 +276,17 @@ class ObservedBackend(BackendWrapper):
         if self.observer is None:
             raise InvalidInputError("ObservedBackend: bind() was not called")
         self._measured = None
-        r = self.observer.update(problem.q, problem.dq, problem.t, self._advance(len(problem.q)))
-        return self._compensate(self.inner.solve(problem), problem, r, problem.t)
+        known = None if self.known is None else np.asarray(self.known(problem.q, problem.t), dtype=float)
+        r = self.observer.update(problem.q, problem.dq, problem.t, self._advance(len(problem.q)), known)
+        return self._compensate(self.inner.solve(problem), problem, r, problem.t, known)
 
-    def _compensate(self, tau: np.ndarray, problem: Problem, r: np.ndarray, t: float) -> np.ndarray:
-        """``tau`` plus the weighted compensation of r, split with ``problem``'s projector; the
-        history records it at the measurement time t [s]."""
+    def _compensate(self, tau: np.ndarray, problem: Problem, r: np.ndarray, t: float,
+                    known: np.ndarray | None = None) -> np.ndarray:
+        """``tau`` plus the weighted compensation of r and the ``known`` torque, split with ``problem``'s
+        projector; the history records it at the measurement time t [s]."""
         constraint = problem.levels[0]
         Jc = constraint.jacobian
-        estimate = -r
+        estimate = -r if known is None else -(r + known)
         constrained = Jc.T @ (constraint.inertia @ (Jc @ (problem.Minv @ estimate)))  # (I − N_cᵀ) τ̂
         free = estimate - constrained  # N_cᵀ τ̂
         tau = tau + self.free_weight * free + self.constrained_weight * constrained
