@@ -11,8 +11,9 @@ from scipy.integrate import solve_ivp
 
 from rcmqp.app.admittance import Admittance, GuideScenario, TipForce
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Pulses, Realism, Setup, base_scenario
-from rcmqp.app.experiments.hand_guide import CASES, guide_case, hand_push
+from rcmqp.app.experiments.hand_guide import CASES, GUIDE_OBSERVER_GAIN, guide_case, hand_push
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 REST, TROCAR = np.array([0.3, 0.0, 0.0]), np.array([0.3, 0.0, 0.3])
 
@@ -205,6 +206,17 @@ def test_with_model_error_friction_noise_and_delay():
     assert g["force_error_max_n"] < 2.0
     assert g["tip_vs_admittance_max_mm"] < 0.15 * g["admittance_peak_mm"]
     assert g["rcm_residual_max_mm"] < 0.15
+
+
+@pytest.mark.parametrize("gain", [GUIDE_OBSERVER_GAIN, DEFAULT_GAIN])
+def test_the_experiments_first_push_holds_the_trocar_at_its_observer_gain(gain):
+    """The experiment's first push (5 N along x, 2–6 s of 20 s; its steepest rise at 3 s), default realism: the part
+    of the push the compensation lags behind moves the shaft at the trocar, 0.15 mm at K_O = 200 1/s, 0.06 mm at
+    the experiment's 500 1/s."""
+    scenario = GuideScenario(duration=5.0, tissue_stiffness=300.0, tissue_damping=5.0)
+    result = guide_case("3d", scenario, Realism(), "observer", hand_push(5.0, 20.0), gain)
+    rcm = result.metrics["guide"]["rcm_residual_max_mm"]
+    assert (rcm < 0.1) == (gain == GUIDE_OBSERVER_GAIN), rcm
 
 
 @pytest.mark.parametrize(("name", "solver"), [("closed-form-compiled", None), ("qp", "proxsuite")])

@@ -28,9 +28,14 @@ from rcmqp.app.watch import Watch
 from rcmqp.model.description import TOOL_LINK, TOOL_TIP_FRAME
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 DEFAULT_FORCE = 5.0
 """Peak push [N]."""
+
+GUIDE_OBSERVER_GAIN = 500.0
+"""K_O [1/s] of the runs unless ``--observer-gain`` gives another than the CLI's default: at 200 1/s the push the
+compensation lags behind moves the shaft 0.15 mm off the trocar (docs/energy.md, "The hand-guide scenario")."""
 
 
 def hand_push(force: float = DEFAULT_FORCE, duration: float = 20.0) -> Pulses:
@@ -131,12 +136,13 @@ CASES = {**{mode: (mode, "observer") for mode in MODES}, "3d_sensor": ("3d", "se
 def run(setup: Setup) -> Outcome:
     force = hand_push(DEFAULT_FORCE if setup.push_force is None else setup.push_force, setup.base.duration)
     base = GuideScenario(**{f.name: getattr(setup.base, f.name) for f in fields(setup.base)})
+    gain = GUIDE_OBSERVER_GAIN if setup.observer_gain == DEFAULT_GAIN else setup.observer_gain
     results, table, failures = {}, {}, Failures()
     for key, (mode, source) in CASES.items():
         with failures.case(key):
             scenario = replace(base, mode=mode, trocar_amplitude=0.0)
             watch = setup.watch.for_case(key) if setup.watch else None
-            result = guide_case(key, scenario, setup.realism, source, force, setup.observer_gain,
+            result = guide_case(key, scenario, setup.realism, source, force, gain,
                                 setup.backend.build(scenario.robot()), setup.progress, watch)
             series = result.metrics["guide"].pop("series")
             write_case(result, setup.out / key, watch, setup.progress)
@@ -147,7 +153,7 @@ def run(setup: Setup) -> Outcome:
     extra = ("\n| run | " + " | ".join(columns) + " |\n|" + "---|" * (len(columns) + 1) + "\n"
              + "".join(f"| {k} | " + " | ".join(f"{m[c]:.4g}" for c in columns) + " |\n" for k, m in table.items()))
     write_summary(setup.out, results, f"hand guide ({force.pulses[0][2][0]:g} N pushes at the tip), "
-                  f"M={base.mass} kg D={base.damping} N s/m K={base.stiffness} N/m", extra, failures)
+                  f"M={base.mass} kg D={base.damping} N s/m K={base.stiffness} N/m, K_O={gain:g} 1/s", extra, failures)
     report = {k: {c: round(m[c], 4) for c in columns} for k, m in table.items()}
     return Outcome({k: r.metrics for k, r in results.items()},
                    json.dumps(report, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
