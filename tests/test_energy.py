@@ -17,7 +17,7 @@ from rcmqp.sim.scene import JointRealism
 from rcmqp.sim.simulation import Simulation
 from rcmqp.sim.tissue import Tissue
 from rcmqp.solvers import ClosedForm
-from rcmqp.solvers.shares import command_shares
+from rcmqp.solvers.shares import command_shares, level_damping
 
 VISCOUS = 0.4  # [N m s/rad]
 
@@ -86,7 +86,8 @@ def test_the_command_split_sums_to_the_commands_work(case):
     audit, _, _, controller, arrays = _audited_run(case, 1e-3)
     works = power_split(controller, arrays, 1e-3)
     potential, damping = works.pop("potential"), works.pop("nullspace_damping")
-    assert {"nullspace", "dynamics", "rcm:feedback", "rcm:feedforward", "tip:feedback", "tip:feedforward"} < set(works)
+    assert {"nullspace", "dynamics", "rcm:stiffness", "rcm:damping", "rcm:feedforward", "tip:stiffness", "tip:damping",
+            "tip:feedforward"} < set(works)
     scale = max(np.abs(w).max() for w in works.values())
     total = sum(works.values())
     np.testing.assert_allclose(total, audit["command"], rtol=0, atol=1e-9 * scale)
@@ -115,6 +116,18 @@ def test_each_share_acts_where_its_level_says(robot):
             shares = command_shares(problem, compensate)
             size = 1.0 + np.abs(command).max()
             np.testing.assert_allclose(sum(shares.values()), command, rtol=0, atol=1e-10 * size)
+            # each level's feedback splits into its stiffness and its damping, which gives that level the
+            # acceleration Λ_i⁻¹(−K_D ė_i) of its rows (the tasks' own gains) and the other level none
+            split = command_shares(problem, compensate, level_damping(controller.stack))
+            for i, level in enumerate(("rcm", "tip")):
+                np.testing.assert_allclose(split[f"{level}:stiffness"] + split[f"{level}:damping"],
+                                           shares[f"{level}:feedback"], atol=1e-10 * size)
+                lv = problem.levels[i]
+                wanted = lv.inertia_inv @ (-controller.stack.task(level).kd * lv.rows.error_rate)
+                for j, other in enumerate(problem.levels[:2]):
+                    acceleration = other.jacobian @ problem.Minv @ split[f"{level}:damping"]
+                    np.testing.assert_allclose(acceleration, wanted if i == j else 0.0, atol=1e-8 * size)
+                assert np.abs(split[f"{level}:damping"]).max() > 0.1  # [N m] the random velocities make it act
             rcm, tip = (lv.rows.jacobian for lv in problem.levels[:2])
             for name in ("tip:feedback", "tip:feedforward", "nullspace"):
                 np.testing.assert_allclose(rcm @ problem.Minv @ shares[name], 0.0, atol=1e-9 * size)

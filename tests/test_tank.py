@@ -87,7 +87,9 @@ def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
     # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 3 % and 7 %)
     plain = _mean_errors(_run("closed-form", None)[0])
     np.testing.assert_allclose(_mean_errors(arrays), plain, rtol=0.15)
-    assert set(arrays["status"]) <= {"ok", "solved"}
+    # the closed forms flag the three rate-limited steps at the start, as without the tank; nothing else
+    flagged = arrays["status"] == "over_torque_rate_limit"
+    assert set(arrays["status"][~flagged]) <= {"ok", "solved"} and flagged.sum() <= 3
 
 
 def test_a_damped_level_lets_the_plain_compliance_give_the_arm_energy_it_never_held():

@@ -6,7 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from rcmqp.solvers.shares import command_shares, projected_torque
+from rcmqp.solvers.shares import command_shares, level_damping, projected_torque
 from rcmqp.solvers.tank import tank_of
 
 FLOWS = ("command", "gravity_compensation", "damping", "constraint", "external")
@@ -77,10 +77,11 @@ def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.
     terms, stack, posture = controller.terms, controller.stack, controller.stack.posture
     scale = np.ones(steps) if scale is None else scale[:steps]
     torques = None  # (steps, n, shares): each step's share torques
+    damping = level_damping(stack)
     for k in range(steps):
         terms.update(q[k], dq[k], float(t[k]))
         problem = stack.evaluate(terms)
-        shares = command_shares(problem, compensate)
+        shares = command_shares(problem, compensate, damping)
         shares["nullspace"] = shares["nullspace"] * scale[k]
         shares["other"] = command[k] - sum(shares.values())
         if posture is not None:

@@ -25,25 +25,48 @@ def projected_torque(problem: Problem, torque: np.ndarray) -> np.ndarray:
     return problem.M @ prioritized_acceleration(NUMPY, free, problem.Minv @ torque)
 
 
-def command_shares(problem: Problem, compensate: bool = True) -> dict[str, np.ndarray]:
+def level_damping(stack) -> list[np.ndarray | None]:
+    """Per level of ``stack``, its rows' damping gains K_D / weight [N s/m or N m s/rad], or None where a task keeps
+    no gain per row (its feedback is then not split)."""
+    out = []
+    for level in stack.levels:
+        tasks = [t for t in level if t.size]
+        gains = [np.asarray(getattr(t, "kd", np.zeros(0)), dtype=float) / t.weight for t in tasks]
+        out.append(np.concatenate(gains) if all(g.shape == (t.size,) for g, t in zip(gains, tasks, strict=True))
+                   and tasks else None)
+    return out
+
+
+def command_shares(problem: Problem, compensate: bool = True, damping: list | None = None) -> dict[str, np.ndarray]:
     """Torques [N m] summing to the closed form's τ − g (``compensate``: its null-space compensation): per level
-    ``<level>:feedback`` (target Λ⁻¹ pd_force) and ``<level>:feedforward`` (acc_ff − bias: the references', the
-    trocar's and the velocity terms), each carried through the levels below; ``nullspace`` the projected τ_0;
+    ``<level>:feedback`` (target Λ⁻¹ pd_force; with the level's ``damping`` gains split into ``<level>:damping``,
+    Λ⁻¹(−K_D ė), and ``<level>:stiffness``, the rest) and ``<level>:feedforward`` (acc_ff − bias: the references',
+    the trocar's and the velocity terms), each carried through the levels below; ``nullspace`` the projected τ_0;
     ``dynamics`` h − g and, without compensation, the projected −h."""
-    levels = [lv for lv in problem.levels if lv.size]
-    names = ["nullspace", "dynamics"] + [f"{lv.name}:{part}" for lv in levels for part in ("feedback", "feedforward")]
+    gains = damping or [None] * len(problem.levels)
+    levels = [(lv, kd) for lv, kd in zip(problem.levels, gains, strict=True) if lv.size]
+    names = ["nullspace", "dynamics"]
+    columns = []  # per level: (its targets' columns, their values)
+    for lv, kd in levels:
+        feedback = lv.acc_des - lv.rows.acc_ff
+        parts = {"feedforward": lv.rows.acc_ff - lv.rows.bias}
+        if kd is None:
+            parts["feedback"] = feedback
+        else:
+            parts["damping"] = lv.inertia_inv @ (-kd * lv.rows.error_rate)
+            parts["stiffness"] = feedback - parts["damping"]
+        columns.append([(len(names) + k, value) for k, value in enumerate(parts.values())])
+        names += [f"{lv.name}:{part}" for part in parts]
     start = np.zeros((problem.n, len(names)))
     start[:, 0] = problem.Minv @ problem.tau0
     if not compensate:
         start[:, 1] = -(problem.Minv @ problem.h)
-    targets = []
-    for i, lv in enumerate(levels):
+    sources = []
+    for (lv, _), level_columns in zip(levels, columns, strict=True):
         r = np.zeros((lv.size, len(names)))
-        r[:, 2 + 2 * i] = lv.acc_des - lv.rows.acc_ff
-        r[:, 3 + 2 * i] = lv.rows.acc_ff - lv.rows.bias
-        targets.append(r)
-    sources = [(_Targets(lv.projected, lv.inertia, r), lv.rows.jacobian, 0.0) for lv, r in zip(levels, targets,
-                                                                                                strict=True)]
+        for column, value in level_columns:
+            r[:, column] = value
+        sources.append((_Targets(lv.projected, lv.inertia, r), lv.rows.jacobian, 0.0))
     torques = problem.M @ prioritized_acceleration(NUMPY, sources, start)
     torques[:, 1] += problem.h - problem.g
     return dict(zip(names, torques.T, strict=True))
