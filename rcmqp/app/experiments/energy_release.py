@@ -7,7 +7,7 @@ import json
 from dataclasses import replace
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
-from rcmqp.app.experiments.common import run_cases, table_one, write_summary
+from rcmqp.app.experiments.common import Realism, run_cases, table_one, write_summary
 from rcmqp.app.experiments.energy_tank import DEFAULT_TANK
 from rcmqp.app.scenarios import SpiralScenario
 
@@ -20,8 +20,10 @@ def release_scenario(base: SpiralScenario) -> SpiralScenario:
 
 
 def run(setup: Setup) -> Outcome:
+    """Both runs on the ideal arm: with the one-period delay the 44 mm insertion loses the RCM within 0.3 s, and
+    joint friction keeps the levels from loading the spring (docs/energy.md)."""
     tank = setup.base.tank or DEFAULT_TANK
-    results, failures = run_cases(setup, [
+    results, failures = run_cases(replace(setup, realism=Realism.ideal()), [
         (key, key, replace(release_scenario(setup.base), tank=settings), {"observer_gain": setup.compensation})
         for key, settings in (("plain", None), ("tank", tank))])
     write_summary(setup.out, results, "a damped tip level: the null-space compliance plain and with an energy tank",
