@@ -45,8 +45,7 @@ nav:
   - Rehearse on a simulated FR3: rehearse.md
   - The math: math.md
   - Observer and state estimate: observer.md
-  - Admittance, guiding by hand: admittance.md
-  - Energy and the energy tank: energy.md
+  - Energy, tanks and admittance: energy.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Tasks and stack: reference/tasks.md

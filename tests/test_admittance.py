@@ -1,4 +1,4 @@
-"""The admittance reference, the tip force estimate and the hand-guide scenario (docs/admittance.md)."""
+"""The admittance reference, the tip force estimate and the hand-guide scenario (docs/energy.md)."""
 
 from __future__ import annotations
 
@@ -185,7 +185,7 @@ def test_without_a_force_the_arm_stays():
     _, g = guided_run("3d", peak=(0.0, 0.0, 0.0))
     assert g["tip_excursion_max_mm"] < 1e-3
     # with friction, model error, noise and delay and the estimate off, too (the estimate's noise alone, about
-    # 0.7 N RMS at K_O = 500 1/s, lets the tip wander 0.5 mm: docs/admittance.md)
+    # 0.7 N RMS at K_O = 500 1/s, lets the tip wander 0.5 mm: docs/energy.md)
     _, g = guided_run("3d", source="off", peak=(0.0, 0.0, 0.0), ideal=False)
     assert g["tip_excursion_max_mm"] < 0.01
 
@@ -200,7 +200,7 @@ def test_with_the_estimate_off_the_push_does_not_move_the_tip_reference():
 
 def test_with_model_error_friction_noise_and_delay():
     # +10 % masses, joint friction, encoder noise, one period of delay, K_O = 500 1/s: the estimate is off by
-    # the friction and inertia the model does not explain (≈ 1.5 N here; docs/admittance.md), so looser bounds
+    # the friction and inertia the model does not explain (≈ 1.5 N here; docs/energy.md), so looser bounds
     result, g = guided_run("3d", ideal=False)
     assert result.metrics.get("stop_reason") is None
     assert g["force_error_max_n"] < 2.0

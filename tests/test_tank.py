@@ -11,6 +11,7 @@ from functools import cache
 import numpy as np
 import pytest
 
+from rcmqp.app.experiments import EXPERIMENTS, Realism, Setup, base_scenario
 from rcmqp.app.experiments.energy_release import release_scenario
 from rcmqp.app.plots import plot_energy
 from rcmqp.app.scenarios import SpiralScenario
@@ -115,6 +116,14 @@ def test_with_the_tank_a_damped_level_releases_nothing_the_tank_did_not_hold(bac
         assert np.abs(arrays["work:other"]).max() < 3e-3
     # the QP solves the level without damping (tip error 0.3 mm against 2.9 mm): its command is not the closed
     # form's, the shares leave 2.8 J in ``other`` and the tank's books are approximate there (docs/energy.md)
+
+
+def test_the_release_experiment_runs_plain_and_with_the_tank(tmp_path):
+    setup = Setup(base=base_scenario(duration=0.2), out=tmp_path, realism=Realism(), progress=False)
+    outcome = EXPERIMENTS["energy-release"](setup)
+    assert set(outcome.runs) == {"plain", "tank"} and "tank" in outcome.runs["tank"]["energy_j"]
+    assert outcome.runs["plain"]["realism"] == Realism.ideal().describe()  # run on the ideal arm
+    assert "beyond_storage_worst_window" in outcome.report and (tmp_path / "tank" / "energy.png").is_file()
 
 
 def test_a_tank_that_never_runs_low_changes_nothing():

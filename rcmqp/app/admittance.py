@@ -1,5 +1,5 @@
 """Admittance for the surgeon's hand: a mass–damper–spring tip reference driven by the force at the tip,
-measured or estimated from the observer's external torques (equations and figures: docs/admittance.md)."""
+measured or estimated from the observer's external torques (equations and figures: docs/energy.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``rcmqp run hand-guide``: a hand pushes the tool tip and the tip follows an admittance (docs/admittance.md),
+"""``rcmqp run hand-guide``: a hand pushes the tool tip and the tip follows an admittance (docs/energy.md),
 in each mode on the observer's estimate, and in 3D on a force sensor and with the estimate off."""
 
 from __future__ import annotations
