@@ -7,24 +7,30 @@ from dataclasses import replace
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import case_scenario, run_cases, table_one, write_summary
+from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.solvers.tank import TankSettings
 
 DEFAULT_TANK = TankSettings(minimum=0.05, initial=0.1, maximum=1.0)
 """The tank of the "tank" run unless ``--tank`` gives one: 0.05 J to spend, less than the plain compliance injects."""
 
 
-def run(setup: Setup) -> Outcome:
+def plain_and_tank(setup: Setup, scenario: SpiralScenario, title: str) -> Outcome:
+    """``scenario`` run with the plain compliance ("plain") and with the setup's tank or :data:`DEFAULT_TANK`."""
     tank = setup.base.tank or DEFAULT_TANK
-    given = {k: v for k, v in setup.given.items() if k in ("trocar_amplitude", "trocar_frequency")}
     results, failures = run_cases(setup, [
-        (key, key, replace(case_scenario("d", setup.base), tank=settings, **given),
-         {"observer_gain": setup.compensation}) for key, settings in (("plain", None), ("tank", tank))])
-    write_summary(setup.out, results, "case d: the null-space compliance plain and with an energy tank",
-                  "\n" + table_one(results)[0], failures)
+        (key, key, replace(scenario, tank=settings), {"observer_gain": setup.compensation})
+        for key, settings in (("plain", None), ("tank", tank))])
+    write_summary(setup.out, results, title, "\n" + table_one(results)[0], failures)
     summary = {key: {k: v for k, v in r.metrics["energy_j"].items() if k in ("nullspace", "tank")}
                for key, r in results.items()}
     return Outcome({k: r.metrics for k, r in results.items()},
                    json.dumps(summary, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
+
+
+def run(setup: Setup) -> Outcome:
+    given = {k: v for k, v in setup.given.items() if k in ("trocar_amplitude", "trocar_frequency")}
+    return plain_and_tank(setup, replace(case_scenario("d", setup.base), **given),
+                          "case d: the null-space compliance plain and with an energy tank")
 
 
 EXPERIMENT = Experiment("energy-tank", "case d, plain compliance vs energy tank", run, refuses=("alpha",))
