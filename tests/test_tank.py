@@ -93,11 +93,12 @@ def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
     assert set(arrays["status"][~flagged]) <= {"ok", "solved"} and flagged.sum() <= 3
 
 
-def test_a_damped_level_lets_the_plain_compliance_give_the_arm_energy_it_never_held():
+@pytest.mark.parametrize("backend", ["closed-form", "closed-form-compiled"])
+def test_a_damped_level_lets_the_plain_compliance_give_the_arm_energy_it_never_held(backend):
     """Over some window the compliance's work on the arm exceeds its spring's energy at the window's start: the
     tip level loads the spring through no work of the compliance's own, then, damped, lets it go (measured 0.20 J;
-    0.30 J of work over the worst window)."""
-    arrays, metrics = _run("closed-form", None, "release")
+    0.30 J of work over the worst window). A QP solves the level undamped and does not release it."""
+    arrays, metrics = _run(backend, None, "release")
     null = metrics["energy_j"]["nullspace"]
     assert null["beyond_storage_worst_window"] > 0.1, null
     assert np.abs(arrays["acc_error:tip"]).max() > 0.05  # the tip level was damped (measured 0.15 m/s²)
