@@ -1,4 +1,4 @@
-"""The admittance reference, the tip force estimate and the hand-guide scenario (docs/admittance.md)."""
+"""The admittance reference, the tip force estimate and the hand-guide scenario (docs/energy.md)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ from scipy.integrate import solve_ivp
 
 from rcmqp.app.admittance import Admittance, GuideScenario, TipForce
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Pulses, Realism, Setup, base_scenario
-from rcmqp.app.experiments.hand_guide import CASES, guide_case, hand_push
+from rcmqp.app.experiments.hand_guide import CASES, GUIDE_OBSERVER_GAIN, guide_case, hand_push
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.solvers.observer import DEFAULT_GAIN
 
 REST, TROCAR = np.array([0.3, 0.0, 0.0]), np.array([0.3, 0.0, 0.3])
 
@@ -169,11 +170,22 @@ def test_each_mode_moves_the_tip_in_its_subspace(mode, key):
     assert g["rcm_residual_max_mm"] < 0.1
 
 
+def test_with_a_sensor_the_push_is_cancelled_at_once():
+    """The measured force's torque is compensated in the period it acts and kept out of the observer's estimate: no
+    lag budget is left, only the tip level's tracking of the moving reference (about the ideal spiral's tracking
+    error, 0.03–0.05 mm); measured 0.036 mm (0.89 mm when the observer still carried the push) on 55 mm."""
+    _, sensed = guided_run("3d", source="sensor")
+    _, estimated = guided_run("3d")
+    assert sensed["admittance_peak_mm"] > 30.0
+    assert sensed["tip_vs_admittance_max_mm"] < 0.1 < 0.5 * estimated["tip_vs_admittance_max_mm"]
+    assert sensed["rcm_residual_max_mm"] < 0.01  # measured 0.0002 mm (0.046 mm before)
+
+
 def test_without_a_force_the_arm_stays():
     _, g = guided_run("3d", peak=(0.0, 0.0, 0.0))
     assert g["tip_excursion_max_mm"] < 1e-3
     # with friction, model error, noise and delay and the estimate off, too (the estimate's noise alone, about
-    # 0.7 N RMS at K_O = 500 1/s, lets the tip wander 0.5 mm: docs/admittance.md)
+    # 0.7 N RMS at K_O = 500 1/s, lets the tip wander 0.5 mm: docs/energy.md)
     _, g = guided_run("3d", source="off", peak=(0.0, 0.0, 0.0), ideal=False)
     assert g["tip_excursion_max_mm"] < 0.01
 
@@ -188,12 +200,23 @@ def test_with_the_estimate_off_the_push_does_not_move_the_tip_reference():
 
 def test_with_model_error_friction_noise_and_delay():
     # +10 % masses, joint friction, encoder noise, one period of delay, K_O = 500 1/s: the estimate is off by
-    # the friction and inertia the model does not explain (≈ 1.5 N here; docs/admittance.md), so looser bounds
+    # the friction and inertia the model does not explain (≈ 1.5 N here; docs/energy.md), so looser bounds
     result, g = guided_run("3d", ideal=False)
     assert result.metrics.get("stop_reason") is None
     assert g["force_error_max_n"] < 2.0
     assert g["tip_vs_admittance_max_mm"] < 0.15 * g["admittance_peak_mm"]
     assert g["rcm_residual_max_mm"] < 0.15
+
+
+@pytest.mark.parametrize("gain", [GUIDE_OBSERVER_GAIN, DEFAULT_GAIN])
+def test_the_experiments_first_push_holds_the_trocar_at_its_observer_gain(gain):
+    """The experiment's first push (5 N along x, 2–6 s of 20 s; its steepest rise at 3 s), default realism: the part
+    of the push the compensation lags behind moves the shaft at the trocar, 0.15 mm at K_O = 200 1/s, 0.06 mm at
+    the experiment's 500 1/s."""
+    scenario = GuideScenario(duration=5.0, tissue_stiffness=300.0, tissue_damping=5.0)
+    result = guide_case("3d", scenario, Realism(), "observer", hand_push(5.0, 20.0), gain)
+    rcm = result.metrics["guide"]["rcm_residual_max_mm"]
+    assert (rcm < 0.1) == (gain == GUIDE_OBSERVER_GAIN), rcm
 
 
 @pytest.mark.parametrize(("name", "solver"), [("closed-form-compiled", None), ("qp", "proxsuite")])

@@ -1,6 +1,7 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
 from rcmqp.app.experiments import (
+    energy_release,
     energy_tank,
     flange_push,
     hand_guide,
@@ -27,8 +28,17 @@ from rcmqp.app.experiments.common import (
 )
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    spiral.EXPERIMENT, insertion.EXPERIMENT, moving_trocar.EXPERIMENT, flange_push.EXPERIMENT,
-    nullspace_push.EXPERIMENT, hand_guide.EXPERIMENT, platform.EXPERIMENT, table.EXPERIMENT, energy_tank.EXPERIMENT)}
+    spiral.EXPERIMENT,
+    insertion.EXPERIMENT,
+    moving_trocar.EXPERIMENT,
+    flange_push.EXPERIMENT,
+    nullspace_push.EXPERIMENT,
+    hand_guide.EXPERIMENT,
+    platform.EXPERIMENT,
+    table.EXPERIMENT,
+    energy_tank.EXPERIMENT,
+    energy_release.EXPERIMENT,
+)}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
 __all__ = [
