@@ -126,3 +126,19 @@ def test_every_experiment_stopped_at_its_first_steps_exits_3_with_its_outputs(tm
     stops = [json.loads(p.read_text())["stop_step"] for p in tmp_path.rglob("metrics.json")]
     assert stops and None not in stops
     assert not [p for p in tmp_path.rglob("summary.md") if ": failed," in p.read_text()]
+
+
+def test_a_robot_session_stopped_before_its_first_step_keeps_its_stop(tmp_path, monkeypatch):
+    """The dry run's twin unstable at its first step: exit 3, metrics.json with the stop at step 0."""
+    from dataclasses import replace
+
+    from rcmqp.cli import robot
+
+    real = robot.scenario_from
+    monkeypatch.setattr(robot, "scenario_from", lambda args: replace(real(args), tissue_stiffness=STIFF_TISSUE))
+    out = tmp_path / "session"
+    args = ["robot", "--dry-run", "--no-pace", "--ramp-time", "0", *STOP_AT_ZERO, "--out", str(out)]
+    assert main(args) == 3
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (metrics["steps"], metrics["stop_step"]) == (0, 0)
+    assert metrics["stop_reason"].startswith("simulation unstable at step 0")

@@ -294,12 +294,8 @@ def run_session(
     npz = out / "log.npz" if out is not None and short else None
 
     def metrics() -> dict:
-        if not log.count:
-            result = {"steps": 0}
-        else:
-            source = iter_blocks(log.path) if log.path is not None else log.arrays()
-            result = run_metrics(source, io.dt, safety.wall, controller.backend.name, alpha,
-                                 controller.robot.limits)
+        source = iter_blocks(log.path) if log.path is not None and log.count else log.arrays()
+        result = run_metrics(source, io.dt, safety.wall, controller.backend.name, alpha, controller.robot.limits)
         result["safety"] = safety.report()
         if log.writer_peak_rss_mb is not None:
             result["log_writer_peak_rss_mb"] = log.writer_peak_rss_mb
