@@ -4,18 +4,23 @@
 (``TaskStack([...], limits=[...])``) or to a QP backend (``limits=``).
 """
 
-from rcmqp.limits.base import ActuatorLimit, JointMotionLimit, Limit, LimitState
+from rcmqp.limits.base import (
+    ActuatorLimit,
+    JointMotionLimit,
+    JointPositionLimit,
+    JointVelocityLimit,
+    Limit,
+    LimitState,
+    TorqueLimit,
+    TorqueRateLimit,
+)
 from rcmqp.limits.joint_limits import FR3_LIMITS, JointLimits
-from rcmqp.limits.joint_position import JointPositionLimit
-from rcmqp.limits.joint_velocity import JointVelocityLimit
-from rcmqp.limits.torque import TorqueLimit
-from rcmqp.limits.torque_rate import TorqueRateLimit
 
 
 def default_limits(limits: JointLimits) -> list[Limit]:
     """Position, velocity, torque and torque-rate limit objects of a :class:`JointLimits`."""
-    return [JointPositionLimit.from_limits(limits), JointVelocityLimit.from_limits(limits),
-            TorqueLimit.from_limits(limits), TorqueRateLimit.from_limits(limits)]
+    return [JointPositionLimit(limits.q_min, limits.q_max), JointVelocityLimit(limits.dq_max),
+            TorqueLimit(limits.tau_max), TorqueRateLimit(limits.tau_rate_max)]
 
 
 __all__ = ["FR3_LIMITS", "ActuatorLimit", "JointLimits", "JointMotionLimit", "JointPositionLimit",

@@ -12,10 +12,8 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
 from rcmqp.limits import default_limits
-from rcmqp.limits.base import JointMotionLimit, Limit, LimitState
+from rcmqp.limits.base import NO_BOUND, JointMotionLimit, Limit, LimitState, TorqueLimit, TorqueRateLimit
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.limits.torque import TorqueLimit
-from rcmqp.limits.torque_rate import NO_BOUND, TorqueRateLimit
 from rcmqp.limits.viability import acceleration_bounds
 
 BIG = NO_BOUND

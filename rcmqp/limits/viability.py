@@ -5,17 +5,10 @@ from __future__ import annotations
 
 from typing import Any
 
-BIG_SPEED = 1e6
-"""Stands for "no speed cap" [unit/s]."""
-
 
 def braking_speed(ops, distance: Any, a_brake: Any, dt: float, jerk: Any = None) -> Any:
-    """The largest speed [unit/s] from which braking stops within ``distance`` [unit] (≥ 0).
-
-    Braking at a_b in steps of dt from speed v covers up to v² / (2 a_b) + v dt. With a jerk j the
-    deceleration first ramps up from zero in a_b / j, which costs about v a_b / (2 j) more. The
-    speed solves v² / (2 a_b) + c v / a_b = d: v = sqrt(c² + 2 a_b d) − c, c = a_b dt (+ a_b² / (2 j)).
-    """
+    """The largest speed [unit/s] from which braking at a_brake (and jerk) in steps of dt stops within
+    ``distance`` [unit]: v = sqrt(c² + 2 a_b d) − c, c = a_b dt (+ a_b² / (2 j)) (docs/math.md)."""
     c = _lag(a_brake, dt, jerk)
     return ops.sqrt(c * c + 2.0 * a_brake * distance) - c
 
@@ -28,14 +21,9 @@ def _lag(a_brake: Any, dt: float, jerk: Any) -> Any:
 
 def position_speed_bounds(ops, x: Any, dx: Any, x_min: Any, x_max: Any, a_brake: Any, dt: float,
                           jerk: Any = None) -> tuple[Any, Any, Any, Any]:
-    """Viable next-step velocities [v_lo, v_hi] for x_min ≤ x ≤ x_max and how fast they change.
-
-    v_hi = min(braking speed, d_hi / dt) with d_hi = max(x_max − x, 0), v_lo likewise (so
-    v_lo ≤ 0 ≤ v_hi, also outside the bounds: a coordinate past a bound is asked to stop, not to
-    jump back). Returns (v_lo, v_hi, rate_lo, rate_hi): rate_hi = d v_hi / dt ≤ 0 [unit/s²] while
-    the coordinate approaches x_max on the braking curve (the curve's slope times its speed:
-    following the curve needs that acceleration), 0 when moving away; rate_lo ≥ 0 likewise.
-    """
+    """(v_lo, v_hi, rate_lo, rate_hi): the viable next-step velocities for x_min ≤ x ≤ x_max, v_hi = min(braking
+    speed, max(x_max − x, 0) / dt), v_lo likewise (v_lo ≤ 0 ≤ v_hi, also past a bound), and their rates of
+    change along the braking curve [unit/s²] (docs/math.md)."""
     d_hi = ops.maximum(x_max - x, 0.0)
     d_lo = ops.maximum(x - x_min, 0.0)
     b_hi = braking_speed(ops, d_hi, a_brake, dt, jerk)
@@ -47,10 +35,8 @@ def position_speed_bounds(ops, x: Any, dx: Any, x_min: Any, x_max: Any, a_brake:
 
 
 def speed_cap_bounds(ops, dx: Any, v_min: Any, v_max: Any, a_brake: Any, dt: float) -> tuple[Any, Any]:
-    """Viable next-step velocities for v_min ≤ ẋ ≤ v_max (v_min < 0 < v_max). A coordinate already
-    faster (model mismatch) gets its own speed reduced by a_b dt as the cap, so the over-speed is
-    removed at the deceleration a_b rather than in one step (which would ask for thousands of
-    unit/s² and make the QP infeasible)."""
+    """Viable next-step velocities for v_min ≤ ẋ ≤ v_max (v_min < 0 < v_max); a coordinate already faster is
+    capped at its speed less a_b dt (slowed at a_b, not in one step, which would make the QP infeasible)."""
     recover = a_brake * dt
     return ops.minimum(v_min, dx + recover), ops.maximum(v_max, dx - recover)
 
