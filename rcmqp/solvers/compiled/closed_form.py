@@ -32,7 +32,7 @@ class CompiledClosedForm(CompiledBackend):
     def _build(self, data) -> CompiledStep:
         return CompiledStep(self._trace, data, self.jit, "closed_form_step")
 
-    def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> CompiledStep:
+    def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         compiled = self._prepare(terms)
         self.problem = compiled.run(q, dq, t)
         damped, over, rate = compiled.flags
@@ -40,19 +40,12 @@ class CompiledClosedForm(CompiledBackend):
             closed_form_status(self.problem, over > 0.0, rate > 0.0)
         compiled.previous[:-1] = compiled.command
         compiled.previous[-1] = 1.0
-        return compiled
+        return compiled.tau, compiled.command
 
     def reset(self) -> None:
         """Forget the previous command (the first step after a reset has no rate flag)."""
         if self._compiled is not None:
             self._compiled.previous[-1] = 0.0
-
-    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        return self._run(terms, q, dq, t).tau.copy()
-
-    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """τ − g [N m] as the Function computed it."""
-        return self._run(terms, q, dq, t).command.copy()
 
     def solve(self, problem: Problem) -> np.ndarray:
         """The closed form of a given problem (numpy; its status without the rate part)."""

@@ -105,16 +105,7 @@ class CompiledQP(CompiledBackend):
         if command is not None:
             qp.previous[:-1] = command
 
-    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        return self._step(terms, q, dq, t).copy()
-
-    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """τ − g [N m] of :meth:`step` (the previous command of the next step's rate bound)."""
-        self._step(terms, q, dq, t)
-        return self._qp.command.copy()
-
-    def _step(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """The step's torque [N m] (one of this backend's arrays: copy it to keep it)."""
+    def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         compiled = self._prepare(terms)
         self.problem = problem = compiled.run(q, dq, t)
         qp = self._qp
@@ -136,7 +127,7 @@ class CompiledQP(CompiledBackend):
             self.status = "fallback:solver"
         np.subtract(tau, problem.g, out=qp.command)
         qp.previous[-1] = 1.0
-        return tau
+        return tau, qp.command
 
     @staticmethod
     def _solved(qp: _CompiledConic) -> bool:

@@ -174,13 +174,6 @@ class BoundFunction:
             self.buffer.set_res(i, memoryview(arr))
 
 
-def check_views(views: list[np.ndarray], owner: str) -> None:
-    """Raise if pinocchio handed out a copy instead of a view of its Data (it would be read once)."""
-    for arr in views:
-        if arr.flags.owndata:
-            raise RuntimeError(f"{owner}: pinocchio returned a copy, not a view of Data")
-
-
 def _level_arrays(level: Level) -> list:
     """A level's arrays in a fixed order: rows, Λ⁻¹, Λ, X, a, ill-conditioned, then its bounds."""
     return [*level.rows, level.inertia_inv, level.inertia, level.projected, level.acc_des,
@@ -239,7 +232,8 @@ class CompiledStep:
         self.signals = np.zeros(trace.signals.numel())
         self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(4, len(outputs))]
         views = trace.data_views(data)
-        check_views(views, name)
+        if any(arr.flags.owndata for arr in views):  # a copy would be read once
+            raise RuntimeError(f"{name}: pinocchio returned a copy, not a view of Data")
         # a task's parameter vector is read in place where parameters() always returns it, else copied
         params, self.copied = [], []
         for task in trace.stack.tasks:
@@ -278,8 +272,6 @@ class CompiledStep:
         return problem
 
 
-
-
 class CompiledBackend(Backend):
     """A backend whose step is a traced Function (:meth:`_build`), built on the Data of the terms it is
     attached to (or first stepped with); ``jit``: compiled to machine code where a C compiler exists."""
@@ -303,3 +295,14 @@ class CompiledBackend(Backend):
 
     def _build(self, data: pin.Data) -> CompiledStep:
         raise NotImplementedError
+
+    def _run(self, terms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The step's torque and τ − g [N m] (this backend's arrays: copy them to keep them)."""
+        raise NotImplementedError
+
+    def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        return self._run(terms, q, dq, t)[0].copy()
+
+    def command(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """τ − g [N m] as the step computed it (the previous command of the next step's rate bound)."""
+        return self._run(terms, q, dq, t)[1].copy()
