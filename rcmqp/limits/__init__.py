@@ -1,8 +1,5 @@
-"""Limits of the arm: joint position, joint velocity, torque and torque rate, one object each.
-
-``default_limits(robot.limits)`` gives all four; pass a list of them to a stack
-(``TaskStack([...], limits=[...])``) or to a QP backend (``limits=``).
-"""
+"""Limits of the arm: joint position, joint velocity, torque and torque rate, one object each; pass a list of
+them (``default_limits(robot.limits)``: all four) to a stack (``limits=``) or a QP backend (``limits=``)."""
 
 from rcmqp.limits.base import (
     ActuatorLimit,

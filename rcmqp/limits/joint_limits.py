@@ -11,10 +11,8 @@ from rcmqp.exceptions import InvalidInputError
 
 @dataclass(frozen=True)
 class JointLimits:
-    """Per-joint limits of an arm.
-
-    q_min, q_max [rad]; dq_max [rad/s]; tau_max [N m] (symmetric); tau_rate_max [N m/s].
-    """
+    """Per-joint limits of an arm: q_min, q_max [rad]; dq_max [rad/s]; tau_max [N m] (symmetric); tau_rate_max
+    [N m/s]."""
 
     q_min: np.ndarray
     q_max: np.ndarray

@@ -27,12 +27,8 @@ def truncated_pinv(A: np.ndarray, rtol: float = 1e-9) -> np.ndarray:
 
 
 class UdwadiaKalaba(Backend):
-    """U–K controller τ = τ^# + Q_ic + Q_nic (paper's constraint-consistent reformulation).
-
-    original: False (default) projects τ_nic (Q_nic); True adds τ_nic as is (Minelli & Secchi).
-    rtol: relative cut-off of the truncated SVDs. The constraint level must be the RCM with
-    residual="3d"; at most one task level (the tip), whose PD+ ignores the constraint.
-    """
+    """τ = τ^# + Q_ic + Q_nic with τ_nic projected (``original=True``: added as is), rtol the truncated SVDs'
+    cut-off; the constraint level is the RCM with residual="3d", at most one task level (docs/math.md)."""
 
     name = "udwadia-kalaba"
     capabilities = Capabilities(levels=2)

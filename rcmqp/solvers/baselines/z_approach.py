@@ -41,13 +41,9 @@ def z_sharp(Z: np.ndarray, M: np.ndarray) -> np.ndarray:
 
 
 class ZApproach(Backend):
-    """Projection-Jacobian controller τ = J_Eᵀ([f_c; Zᵀ(Jᵀ f_f + N̄ τ_0)] + H_E), J_E = [J_c; Z^#].
-
-    basis: "reference" | "continuation" | "svd" (docs/math.md); derivative: "central" | "backward";
-    eps [s]: step of the central difference. Needs a full-row-rank constraint (residual="2d"),
-    one RCM task as the constraint level and at most one task level.
-    Keeps state between calls: the reference basis and the previous Z^# and time.
-    """
+    """τ = J_Eᵀ([f_c; Zᵀ(Jᵀ f_f + N̄ τ_0)] + H_E), J_E = [J_c; Z^#]: basis "reference", "continuation" or "svd",
+    derivative "central" or "backward" of Z^# (eps [s]: the central step); one RCM task (residual="2d") as the
+    constraint level, at most one task level; keeps the reference basis and the previous Z^# (docs/math.md)."""
 
     name = "z-approach"
     capabilities = Capabilities(levels=2)

@@ -301,11 +301,9 @@ class _CompiledConic:
 
 
 def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
-    """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` (H diagonal) in
-    x = [p; m; y] from x and the multipliers (A given as Aᵀ if ``transposed``), with τ = L y [N m] and the
-    torque box the first rows: the raw τ, τ clipped into the box, 1 if every scaled KKT measure is at most
-    ``tol`` (0 also for a non-finite x or λ) and 1 if the clip moved τ by more than :data:`CLIP_TOLERANCE`,
-    and per task group of :func:`~rcmqp.formulation.qp.task_groups` 1 if a row's violation exceeds ``tol``."""
+    """The KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` (H diagonal, x = [p; m; y], τ = L y,
+    the torque box first in A): the raw and the clipped τ [N m], [scaled KKT ≤ tol and finite, clip moved τ],
+    and per task group whether a row is violated beyond tol (inputs, outputs; docs/backends.md)."""
     sym = ca.SX.sym
     x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx), sym("g", nx)
     a_in = sym("A", *((nx, nc) if transposed else (nc, nx)))

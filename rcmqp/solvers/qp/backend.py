@@ -26,12 +26,9 @@ CLIP_TOLERANCE = 1e-9
 
 
 class QPBackend(Backend):
-    """A backend solving the step QP of :mod:`rcmqp.solvers.qp.formulation` with one solver adapter.
-
-    limits: limit objects or a :class:`JointLimits` (default: the stack's, else the robot's, at
-    :meth:`bind`); settings or keyword overrides of :class:`QPSettings`; feas_tol: the scaled
-    tolerance within which an answer must keep its stage's constraints to be accepted.
-    """
+    """The step QP (:mod:`rcmqp.solvers.qp.formulation`) on one solver adapter: limits (default the stack's, else
+    the robot's), :class:`QPSettings` or keyword overrides of them, feas_tol (the scaled tolerance within which
+    an answer must keep its stage's constraints)."""
 
     name = "qp"
     capabilities = Capabilities(levels=None, inequality_rows=True, limits=True)

@@ -21,11 +21,9 @@ _REASONS = {"CallbackTerminated": "time", "MaxIterations": "iterations", "Primal
 
 
 class _Layout:
-    """One row layout of the stacked constraints for clarabel (Ax + s = b, s in the cones):
-    the equality rows and the variables fixed by lb == ub in a zero cone, then the finite sides of
-    the task and joint rows and of the variable bounds as ``≤`` rows; the CSC patterns of P (the
-    upper triangle of H) and of that matrix, where their entries are in the formulation's dense
-    arrays, and the stage's solver (built on first use)."""
+    """One row layout for clarabel (Ax + s = b): the equalities and the variables fixed by lb == ub in a zero cone,
+    then the finite sides of the rows and bounds as ``≤`` rows; the CSC patterns of P (upper H) and A with
+    their entries' places in the dense arrays, and the stage's solver (built on first use)."""
 
     def __init__(self, form: QPFormulation, fixed: np.ndarray, hi: np.ndarray, lo: np.ndarray,
                  ub_rows: np.ndarray, lb_rows: np.ndarray) -> None:

@@ -80,13 +80,9 @@ Attempt = Callable[[Stage, dict, bool], tuple["np.ndarray | None", str]]
 
 def walk(stages: Sequence[Stage], attempt: Attempt, violation: Callable[[np.ndarray, int], np.ndarray],
          nearly_met: Callable[[np.ndarray, int], bool], sticky: StickyChoice) -> Outcome:
-    """Run ``stages`` in order until one gives the answer.
-
-    attempt(stage, held, last) -> (x or None, reason), held: level -> violation (None: exact);
-    violation(x, level) and nearly_met(x, levels) read an answer. A cascade level's answer holds its
-    level for the next stages. A stage that failed or was skipped on this step and that a later
-    answer nearly meets is feasible again (see :func:`_recheck`).
-    """
+    """Run ``stages`` in order until one gives the answer: attempt(stage, held, last) -> (x or None, reason), held
+    maps a level to the violation it is held at (None: exact); a cascade level's answer holds its level for the
+    next stages; a stage failed or skipped on this step that a later answer nearly meets is feasible again."""
     out, held, levels = Outcome(), {}, sum(s.level is not None and s.assume is None for s in stages)
     provisional: tuple[np.ndarray, Stage] | None = None
     levels_done, skipped, failed = False, [], []
@@ -129,10 +125,9 @@ def walk(stages: Sequence[Stage], attempt: Attempt, violation: Callable[[np.ndar
 
 def _recheck(out: Outcome, stage: Stage, x: np.ndarray, skipped: list[Stage], failed: list[Stage],
              attempt: Attempt, nearly_met: Callable[[np.ndarray, int], bool], sticky: StickyChoice) -> bool:
-    """After ``stage`` answered x: the stages skipped or failed on this step that x nearly meets are
-    feasible again. After a stage holding level 1 exact they are only cleared (x is their answer, by
-    the exact penalty); after a cascade level they are run at once (its quadratic costs never give
-    zero violation), after the relaxed stage the skipped ones are. True if one ran and succeeded."""
+    """The stages skipped or failed on this step that x (``stage``'s answer) nearly meets are feasible again:
+    cleared after a stage holding level 1 exact, run at once after a cascade level (and the skipped ones after
+    the relaxed stage); True if one ran and succeeded (docs/backends.md)."""
     now = stage.exact == 0
     candidates = skipped if now and stage.level is None else skipped + failed
     for other in sorted(candidates, key=lambda s: -s.exact):
