@@ -5,20 +5,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import cache
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from scipy.linalg import lapack
 
-_IDENTITY: dict[int, np.ndarray] = {}
-
-
-def _identity(n: int) -> np.ndarray:
-    eye = _IDENTITY.get(n)
-    if eye is None:
-        eye = _IDENTITY[n] = np.eye(n)
-    return eye
+_identity = cache(np.eye)
 
 
 class NumpyOps:
@@ -277,4 +271,3 @@ class FloatOps:
 NUMPY = NumpyOps()
 FLOATS = FloatOps()
 CASADI = CasadiOps()
-Ops = NumpyOps | CasadiOps

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -40,7 +41,8 @@ class QPBackend(Backend):
         feas_tol: float = 1e-6, **options,
     ) -> None:
         self.settings = QPSettings.resolve(settings, options, self.name)
-        self.budget: Budget = self.settings.budget.with_default(self.default_iterations)
+        budget = self.settings.budget  # the adapter's default cap where it gives none
+        self.budget: Budget = replace(budget, iterations=budget.iterations or self.default_iterations)
         self.limits = limits
         self.feas_tol = feas_tol
         self.form: QPFormulation | None = None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import cached_property
 
 from rcmqp.exceptions import InvalidInputError
@@ -40,10 +40,6 @@ class Budget:
     def deadline(self) -> bool:
         """True if the wall clock bounds a step (results then depend on the machine's speed and load)."""
         return self.seconds is not None
-
-    def with_default(self, iterations: int | None) -> Budget:
-        """This budget with ``iterations`` where it gives none (an adapter's default cap)."""
-        return self if self.iterations is not None else replace(self, iterations=iterations)
 
     def describe(self) -> str:
         """One line for a run's outputs, e.g. "work cap: 200 iterations per stage"."""

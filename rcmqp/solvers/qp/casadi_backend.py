@@ -83,22 +83,16 @@ class CasadiBackend(QPBackend):
 
     def _setup(self, form: QPFormulation) -> None:
         nx, nc = form.nx, form.m_eq + form.C.shape[0]
-        self._H = np.zeros((nx, nx))
-        self._g = np.zeros(nx)
-        self._At = np.zeros((nx, nc))  # row-major transpose = column-major A
-        self._lba = np.zeros(nc)
-        self._uba = np.zeros(nc)
-        self._lbx = np.zeros(nx)
-        self._ubx = np.zeros(nx)
-        self._x0 = np.zeros(nx)
-        self._x = np.zeros(nx)
-        self._cost = np.zeros(1)
+        # the conic's inputs (Aᵀ row-major: A column-major, as casadi reads it) and outputs
+        inputs = [np.zeros(shape) for shape in ((nx, nx), nx, (nx, nc), nc, nc, nx, nx, nx)]
+        self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0 = inputs
+        self._x, self._cost = np.zeros(nx), np.zeros(1)
         structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
         opts = {"error_on_fail": False, **_default_options(self.plugin, self.budget.iterations), **self.plugin_options}
         with quiet_stdout():
             fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
             buf, call = fn.buffer()
-        for i, arr in enumerate((self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0)):
+        for i, arr in enumerate(inputs):
             buf.set_arg(i, memoryview(arr))
         buf.set_res(0, memoryview(self._x))
         buf.set_res(1, memoryview(self._cost))
