@@ -13,12 +13,6 @@ from rcmqp.formulation.problem import Problem
 from rcmqp.model.terms import ModelTerms
 
 
-def torque_without_gravity(tau, g):
-    """τ − g [N m]: the torque a Franka arm takes (it compensates gravity itself); numpy arrays or
-    casadi expressions (a compiled backend computes it in its Function)."""
-    return tau - g
-
-
 @dataclass(frozen=True)
 class Capabilities:
     """What a backend can solve: levels (the most row levels, None = any), inequality_rows (tasks'
@@ -69,8 +63,7 @@ class Backend(ABC):
 
     def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """τ − g [N m] of :meth:`step`: what a Franka arm takes (it compensates gravity itself)."""
-        tau = self.step(terms, stack, q, dq, t)
-        return torque_without_gravity(tau, self.problem.g)
+        return self.step(terms, stack, q, dq, t) - self.problem.g
 
     def command_sent(self, command: np.ndarray) -> None:  # noqa: B027 - optional hook
         """Told, after each solve, the command [N m, without gravity] the loop actually sent

@@ -28,16 +28,12 @@ def check_full_rank_constraint(stack) -> None:
         raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
 
 
-OVER_TORQUE, OVER_RATE = "over_torque_limit", "over_torque_rate_limit"
-"""Status parts of a closed-form step whose command exceeds the robot's torque limit, or changes from the
-previous step's command by more than its torque-rate limit × dt (the closed form keeps no limits)."""
-
-
 def closed_form_status(problem: Problem, over_torque: bool = False, over_rate: bool = False) -> str:
     """"ok", or "damped:<levels>" where a level's Λ⁻¹ was ill-conditioned, "over_torque_limit" and
-    "over_torque_rate_limit", joined by "+"."""
+    "over_torque_rate_limit" (τ − g beyond the robot's torque, or rate × dt, limit), joined by "+"."""
     damped = problem.ill_conditioned
-    flags = ((damped, "damped:" + ",".join(damped)), (over_torque, OVER_TORQUE), (over_rate, OVER_RATE))
+    flags = ((damped, "damped:" + ",".join(damped)), (over_torque, "over_torque_limit"),
+             (over_rate, "over_torque_rate_limit"))
     parts = [part for on, part in flags if on]
     return "+".join(parts) if parts else "ok"
 
@@ -53,7 +49,7 @@ class ClosedForm(Backend):
     the paper. Equality rows only: a stack with inequality rows is refused."""
 
     name = "closed-form"
-    capabilities = Capabilities(levels=None, inequality_rows=False, limits=False, compiled=False)
+    capabilities = Capabilities()
 
     def __init__(self, null_space_compensation: bool = True) -> None:
         self.null_space_compensation = null_space_compensation

@@ -176,6 +176,8 @@ class RowTask(Task):
     """Weight of the task's rows within its level (matters only where the level cannot be met exactly)."""
     kp: np.ndarray
     kd: np.ndarray
+    point_signal: PointSignal | None = None
+    """The point trajectory a task follows, as its signal (p, ṗ, p̈), or None."""
 
     def bind(self, terms: ModelTerms) -> None:
         self.frame_ids = tuple(terms.require(f) for f in self.frames)
@@ -187,12 +189,12 @@ class RowTask(Task):
 
     def signal(self, t: float) -> np.ndarray:
         """The task's time-dependent inputs at t [s] (``signal_size`` values)."""
-        return np.zeros(0)
+        return np.zeros(0) if self.point_signal is None else self.point_signal(t)
 
     def signal_expression(self, ops, t: Any) -> Any:
-        """:meth:`signal` as a formula of the time ``t`` in ``ops``, or None (the default: the
-        compiled step then takes the signal from :meth:`signal` each step)."""
-        return None
+        """:meth:`signal` as a formula of the time ``t`` in ``ops``, or None (the compiled step then takes
+        the signal from :meth:`signal` each step)."""
+        return None if self.point_signal is None else self.point_signal.expression(ops, t)
 
     def parameters(self) -> np.ndarray:
         """The task's parameters (gains first) as one vector, read by every backend at every step:

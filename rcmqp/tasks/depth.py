@@ -51,15 +51,9 @@ class InsertionDepth(RowTask):
         self.name = name
         self.frame = frame
         self.frames = (frame,)
-        self._signal = PointSignal(name, "trocar", trocar)
+        self.point_signal = PointSignal(name, "trocar", trocar)
         self.params = np.array([length, d_min, d_max, speed_max, brake], dtype=float)
         """length, d_min, d_max [m], speed_max [m/s], brake [m/s²]."""
-
-    def signal(self, t: float) -> np.ndarray:
-        return self._signal(t)
-
-    def signal_expression(self, ops, t: Any) -> Any:
-        return self._signal.expression(ops, t)
 
     def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
                dt: float) -> BoundRows:

@@ -53,7 +53,7 @@ class RCM(RowTask):
             raise InvalidInputError(f"{name}: residual must be '2d' or '3d', got {residual!r}")
         self.name = name
         self.trocar = trocar
-        self._signal = PointSignal(name, "trocar", trocar)
+        self.point_signal = PointSignal(name, "trocar", trocar)
         self.residual = residual
         self.size = 2 if residual == "2d" else 3
         kp, kd = gains(name, kp, kd, self.size)
@@ -61,14 +61,14 @@ class RCM(RowTask):
         self.frame = frame
         self.frames = (frame,)
         self.feed_forward = feed_forward
-        self._signal_time: float | None = None
+        self.point_signal_time: float | None = None
         """t [s] of the last :meth:`signal` evaluation (its p_c is logged without re-evaluating)."""
 
     def trocar_position(self, t: float) -> np.ndarray:
         """p_c(t) [m]: the one of the last :meth:`signal` evaluation if it was at t, else the
         trajectory's (read only: it may be the signal's buffer or the trajectory's own array)."""
-        if self._signal_time == t:
-            return self._signal.out[:3]
+        if self.point_signal_time == t:
+            return self.point_signal.out[:3]
         return self.trocar(t)[0]
 
     def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -77,14 +77,14 @@ class RCM(RowTask):
         return s[:3].copy(), s[3:6].copy(), s[6:].copy()
 
     def signal(self, t: float) -> np.ndarray:
-        s = self._signal(t)
+        s = self.point_signal(t)
         if not self.feed_forward:
             s[3:] = 0.0
-        self._signal_time = t
+        self.point_signal_time = t
         return s
 
     def signal_expression(self, ops, t: Any) -> Any:
-        s = self._signal.expression(ops, t)
+        s = self.point_signal.expression(ops, t)
         if s is None or self.feed_forward:
             return s
         return ops.concat([s[:3], ops.zeros(6)])

@@ -37,7 +37,7 @@ class FramePosition(RowTask):
             raise InvalidInputError(f"{name}: axes must be distinct letters of 'xyz', got {axes!r}")
         self.name = name
         self.reference = reference
-        self._signal = PointSignal(name, "reference", reference)
+        self.point_signal = PointSignal(name, "reference", reference)
         self.frame = frame
         self.frames = (frame,)
         self.axes = [AXES[a] for a in axes]
@@ -46,12 +46,6 @@ class FramePosition(RowTask):
         self._signal_index = tuple(_index([3 * k + i for i in self.axes]) for k in range(3))
         kp, kd = gains(name, kp, kd, self.size)
         pack_parameters(self, kp=kp, kd=kd)
-
-    def signal(self, t: float) -> np.ndarray:
-        return self._signal(t)
-
-    def signal_expression(self, ops, t: Any) -> Any:
-        return self._signal.expression(ops, t)
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
         f, m, axes = frames[0], self.size, self._index

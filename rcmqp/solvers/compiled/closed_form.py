@@ -17,7 +17,7 @@ class CompiledClosedForm(CompiledBackend):
     to machine code where a C compiler exists); the same torque to round-off."""
 
     name = "closed-form-compiled"
-    capabilities = Capabilities(levels=None, inequality_rows=False, limits=False, compiled=True)
+    capabilities = Capabilities(compiled=True)
 
     def __init__(self, null_space_compensation: bool = True, jit: bool = True) -> None:
         self.null_space_compensation = null_space_compensation

@@ -34,7 +34,7 @@ class CompiledQP(CompiledBackend):
     else the robot's), QPSettings (mode "weighted"; its budget's iterations replace max_iter), feas_tol (KKT
     certificate), closed_form_first (the closed form unsolved where it is the minimizer); docs/backends.md."""
 
-    capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
+    capabilities = Capabilities(inequality_rows=True, limits=True, compiled=True)
 
     def __init__(self, plugin: str = "daqp", limits=None, settings: QPSettings | None = None, max_iter: int = 200,
                  feas_tol: float = 1e-6, jit: bool = True, closed_form_first: bool = True, **options) -> None:

@@ -14,7 +14,7 @@ from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.problem import Level, Problem
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.terms import FrameState
-from rcmqp.solvers.base import Backend, torque_without_gravity
+from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import closed_form_torque, excess
 from rcmqp.tasks.base import BoundRows, TaskRows
 
@@ -106,7 +106,7 @@ class StepTrace:
         inputs = StepInputs(q, dq, time, self.mass, minv, self.h, self.g, frames, signals, self.params, stack.dt)
         self.problem = evaluate(CASADI, stack, inputs)
         self.tau = closed_form_torque(CASADI, self.problem, null_space_compensation)
-        self.command = torque_without_gravity(self.tau, self.g)
+        self.command = self.tau - self.g  # what a Franka arm takes (it adds g itself)
         flags = [lv.ill_conditioned for lv in self.problem.levels if lv.size]
         self.damped = sum(flags, ca.SX(0))
         """> 0 where some level's Λ⁻¹ was damped."""

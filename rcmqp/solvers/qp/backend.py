@@ -32,7 +32,7 @@ class QPBackend(Backend):
     an answer must keep its stage's constraints)."""
 
     name = "qp"
-    capabilities = Capabilities(levels=None, inequality_rows=True, limits=True)
+    capabilities = Capabilities(inequality_rows=True, limits=True)
     default_iterations: int | None = 200
     """The adapter's work cap per stage where the budget gives none (None: the solver's own)."""
 
