@@ -360,15 +360,15 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
     q, dq, trocar, target = random_state(robot, terms, 21)
     far = controller(robot, q, trocar, target + np.array([100.0, 0.0, 0.0]), be)
     far.step(q, dq, 0.0)
-    weighted = be._qps["weighted"]
+    weighted = be.solvers["weighted"]
     for _ in range(3):
         be.command_prev = None
         be.solve(far.problem)
         assert be.stage_log == [("hard", False), ("weighted", True)]
-        assert be._qps["weighted"] is weighted
+        assert be.solvers["weighted"] is weighted
         assert be.iterations <= 5  # warm start from the identical previous step
-    assert be._qps["hard"].settings.max_iter == 30
-    assert be._qps["weighted"].settings.max_iter == be.max_iter
+    assert be.solvers["hard"].settings.max_iter == 30
+    assert be.solvers["weighted"].settings.max_iter == be.max_iter
 
 
 @pytest.mark.parametrize("plugin", ["qpoases", "daqp"])
@@ -481,7 +481,7 @@ def test_clarabel_updated_in_place_equals_a_fresh_solver(robot, terms):
         tau_fresh = reference.step(q, dq, k * 1e-3)
         assert not kept.status.startswith("fallback") and kept.status == fresh.status, (kept.status, fresh.status)
         assert np.linalg.norm(tau - tau_fresh) <= 1e-6 * np.linalg.norm(tau_fresh)
-        built.append(len(kept._layouts))
+        built.append(len(kept.solvers))
     assert built[-1] == built[0]  # the same solver objects, updated: none built after the first step
 
 

@@ -57,6 +57,8 @@ class QPBackend(Backend):
         self._x_prev: np.ndarray | None = None
         self._clock: StepClock | None = None
         self._setup_ok = True
+        self.solvers: dict = {}
+        """The adapter's persistent solver objects (per stage, or per stage and layout), dropped by :meth:`reset`."""
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
 
@@ -79,10 +81,11 @@ class QPBackend(Backend):
 
     def reset(self) -> None:
         """Forget the previous command (the next rate bound starts from zero, or is off with
-        ``rate_from_zero=False``), the warm start, the sticky choice and the counters."""
+        ``rate_from_zero=False``), the warm start, the solver objects, the sticky choice and the counters."""
         n = getattr(self, "_n", None)
         self.command_prev = np.zeros(n) if self.settings.rate_from_zero and n else None
         self._x_prev = None
+        self.solvers = {}
         self.status = "none"
         self.sticky.reset()
         self.clipped_steps = 0
@@ -104,7 +107,7 @@ class QPBackend(Backend):
         nx_before = form.nx
         form.build(problem, self.command_prev)
         if form.nx != nx_before:
-            self._x_prev = None
+            self._x_prev, self.solvers = None, {}
             try:  # a solver that cannot even be built fails every stage (the fallback), never the step
                 self._setup(form)
                 self._setup_ok = True

@@ -68,16 +68,7 @@ class ClarabelBackend(QPBackend):
                 raise InvalidInputError(f"{self.name}: unknown clarabel setting {key!r} in solver_options")
             setattr(self._settings, key, value)
         self._settings.presolve_enable = False
-        self._layouts: dict[tuple, _Layout] = {}
         self._allowance = Allowance(None)
-
-    def _setup(self, form: QPFormulation) -> None:
-        self._layouts = {}
-
-    def reset(self) -> None:
-        """Also drop the solver objects."""
-        super().reset()
-        self._layouts = {}
 
     def _out_of_time(self, info) -> bool:
         return self._allowance.expired()
@@ -86,9 +77,9 @@ class ClarabelBackend(QPBackend):
         fixed = form.lb == form.ub
         masks = (fixed, form.u < BIG, form.l > -BIG, ~fixed & (form.ub < BIG), ~fixed & (form.lb > -BIG))
         key = (form.stage, *(m.tobytes() for m in masks))
-        layout = self._layouts.get(key)
+        layout = self.solvers.get(key)  # a layout with its solver
         if layout is None:
-            layout = self._layouts[key] = _Layout(form, *(np.flatnonzero(m) for m in masks))
+            layout = self.solvers[key] = _Layout(form, *(np.flatnonzero(m) for m in masks))
         return layout
 
     def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:

@@ -59,22 +59,15 @@ class OsqpBackend(QPBackend):
             options.setdefault("hard_first", True)
         super().__init__(limits, settings, feas_tol, **options)
         self.solver_options = {**SETTINGS, "max_iter": self.budget.iterations, **(solver_options or {})}
-        self._solvers: dict[str, osqp.OSQP] = {}
         self._pattern: _Pattern | None = None
 
     def _setup(self, form: QPFormulation) -> None:
-        self._solvers = {}
         self._pattern = _Pattern(form)
         m = form.m_eq + form.C.shape[0]
         self._l = np.zeros(m + form.nx)
         self._u = np.zeros(m + form.nx)
         self._a_values = np.ones(self._pattern.A.nnz)
         self._zeros_x, self._zeros_y = np.zeros(form.nx), np.zeros(m + form.nx)
-
-    def reset(self) -> None:
-        """Also drop the solver objects (and with them osqp's warm starts)."""
-        super().reset()
-        self._solvers = {}
 
     def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         pattern = self._pattern
@@ -88,9 +81,9 @@ class OsqpBackend(QPBackend):
         a_values = self._a_values
         a_values[pattern.a_slots] = form.A.reshape(-1)[pattern.a_index]
         a_values[pattern.c_slots] = form.C.reshape(-1)[pattern.c_index]
-        solver = self._solvers.get(form.stage)
+        solver = self.solvers.get(form.stage)
         if solver is None:
-            solver = self._solvers[form.stage] = osqp.OSQP()
+            solver = self.solvers[form.stage] = osqp.OSQP()
             options = {**self.solver_options, **(RELAXED_SETTINGS if form.stage == "relaxed" else {})}
             solver.setup(P=self._with(pattern.P, p_values), q=form.g, A=self._with(pattern.A, a_values), l=l, u=u,
                          **options)

@@ -38,7 +38,6 @@ class ProxsuiteBackend(QPBackend):
         self.max_iter_in = max(1, total // self.max_iter - 1)
         self.iterations = 0
         self.last_status = None
-        self._qps: dict[str, object] = {}
         self._initialized: set[str] = set()
 
     def _new_qp(self, form: QPFormulation, stage: str):
@@ -56,23 +55,13 @@ class ProxsuiteBackend(QPBackend):
             st.eps_primal_inf = RELAXED_PRIMAL_INF
         st.initial_guess = _PROXQP.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS  # first solve
         st.verbose = False
-        self._qps[stage] = qp
+        self.solvers[stage] = qp
         self._initialized.discard(stage)
         return qp
 
-    def _setup(self, form: QPFormulation) -> None:
-        self._qps = {}
-        self._initialized = set()
-
-    def reset(self) -> None:
-        """Also forget proxsuite's own warm starts: the next solves use fresh objects."""
-        super().reset()
-        if self.form is not None and self._qps:
-            self._setup(self.form)
-
     def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         stage = form.stage
-        qp = self._qps.get(stage) or self._new_qp(form, stage)
+        qp = self.solvers.get(stage) or self._new_qp(form, stage)  # a new one after a reset
         if stage not in self._initialized:
             qp.init(form.H, form.g, form.A, form.b, form.C, form.l, form.u, form.lb, form.ub, mu_eq=self.mu_eq)
             self._initialized.add(stage)
