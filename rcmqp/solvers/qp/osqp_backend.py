@@ -27,24 +27,6 @@ _REASONS = {int(_STATUS.OSQP_TIME_LIMIT_REACHED): "time", int(_STATUS.OSQP_MAX_I
             int(_STATUS.OSQP_PRIMAL_INFEASIBLE): "infeasible"}
 
 
-class _Pattern:
-    """The CSC patterns of P (the upper triangle of H) and of the stacked constraints [A; C; I],
-    and where their changing entries are in the formulation's dense arrays."""
-
-    def __init__(self, form: QPFormulation) -> None:
-        n, nx, m_eq = form.n, form.nx, form.m_eq
-        rows = np.vstack([form.A, form.C]) != 0.0  # the constant slack entries of the task rows
-        rows[:, :n] = True  # J M⁻¹ and M⁻¹ change every step
-        m = rows.shape[0]
-        self.P, self.p_index = csc_structure(hessian_structure(form))  # p_index: into H's flat memory
-        self.A, flat = csc_structure(np.vstack([rows, np.eye(nx, dtype=bool)]))
-        r = flat // nx  # each stored entry's row in [A; C; I]
-        in_a, in_c = r < m_eq, (r >= m_eq) & (r < m)
-        self.a_slots, self.a_index = np.flatnonzero(in_a), flat[in_a]  # entries from A
-        self.c_slots, self.c_index = np.flatnonzero(in_c), flat[in_c] - m_eq * nx  # from C
-        # the identity rows' entries stay 1
-
-
 class OsqpBackend(QPBackend):
     """One ``osqp.OSQP`` object per stage, set up on its first solve, then updated in place and warm
     started; the work cap is its ``max_iter``, a deadline its ``time_limit``. ``hard_first`` by
@@ -59,34 +41,31 @@ class OsqpBackend(QPBackend):
             options.setdefault("hard_first", True)
         super().__init__(limits, settings, feas_tol, **options)
         self.solver_options = {**SETTINGS, "max_iter": self.budget.iterations, **(solver_options or {})}
-        self._pattern: _Pattern | None = None
 
     def _setup(self, form: QPFormulation) -> None:
-        self._pattern = _Pattern(form)
-        m = form.m_eq + form.C.shape[0]
-        self._l = np.zeros(m + form.nx)
-        self._u = np.zeros(m + form.nx)
-        self._a_values = np.ones(self._pattern.A.nnz)
-        self._zeros_x, self._zeros_y = np.zeros(form.nx), np.zeros(m + form.nx)
+        n, m, nx = form.n, form.m_eq + form.C.shape[0], form.nx
+        self._eye = np.eye(nx)
+        rows = np.vstack([form.A, form.C, self._eye]) != 0.0  # [A; C; I]: the constant slack and identity entries
+        rows[:m, :n] = True  # J M⁻¹ and M⁻¹ change every step
+        self._P, self._p_index = csc_structure(hessian_structure(form))  # indices into H's flat memory
+        self._A, self._a_index = csc_structure(rows)
+        self._l, self._u = np.zeros(m + nx), np.zeros(m + nx)
+        self._zeros_x, self._zeros_y = np.zeros(nx), np.zeros(m + nx)
 
     def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
-        pattern = self._pattern
-        m_eq, m = form.m_eq, form.m_eq + form.C.shape[0]
         l, u = self._l, self._u
-        l[:m_eq], u[:m_eq] = form.b, form.b
-        l[m_eq:m], u[m_eq:m] = form.l, form.u
-        l[m:], u[m:] = form.lb, form.ub
+        np.concatenate([form.b, form.l, form.lb], out=l)
+        np.concatenate([form.b, form.u, form.ub], out=u)
         l[l <= -BIG], u[u >= BIG] = -np.inf, np.inf
-        p_values = form.H.reshape(-1)[pattern.p_index]
-        a_values = self._a_values
-        a_values[pattern.a_slots] = form.A.reshape(-1)[pattern.a_index]
-        a_values[pattern.c_slots] = form.C.reshape(-1)[pattern.c_index]
+        p_values = form.H.reshape(-1)[self._p_index]
+        a_values = np.vstack([form.A, form.C, self._eye]).reshape(-1)[self._a_index]
         solver = self.solvers.get(form.stage)
         if solver is None:
             solver = self.solvers[form.stage] = osqp.OSQP()
             options = {**self.solver_options, **(RELAXED_SETTINGS if form.stage == "relaxed" else {})}
-            solver.setup(P=self._with(pattern.P, p_values), q=form.g, A=self._with(pattern.A, a_values), l=l, u=u,
-                         **options)
+            P = sp.csc_matrix((p_values, self._P.indices, self._P.indptr), shape=self._P.shape)
+            A = sp.csc_matrix((a_values, self._A.indices, self._A.indptr), shape=self._A.shape)
+            solver.setup(P=P, q=form.g, A=A, l=l, u=u, **options)
         else:
             solver.update(q=form.g, l=l, u=u, Px=p_values, Ax=a_values)
         if np.isfinite(allowance.seconds):
@@ -98,9 +77,3 @@ class OsqpBackend(QPBackend):
             solver.warm_start(x=self._zeros_x, y=self._zeros_y)  # a failed iterate is no start for the next step
             return None, _REASONS.get(status, "failed")
         return np.array(result.x), "solved"
-
-    @staticmethod
-    def _with(pattern: sp.csc_matrix, values: np.ndarray) -> sp.csc_matrix:
-        out = pattern.copy()
-        out.data = values.copy()
-        return out
