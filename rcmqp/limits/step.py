@@ -56,17 +56,9 @@ def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
     """Per joint j, the largest |q̈_j| [rad/s²] (or its rate) one joint alone can be given, the other
     joints' accelerations held, without any joint's torque changing by more than ``margin``:
     a_j = min_k margin_k / |M_kj| (the column of M is the torque that takes)."""
-    n = M.shape[0]
-    ratio = margin[:, None] / ops.maximum(ops.abs(M), 1e-12) if not ops.is_symbolic else None
-    if ratio is not None:
-        return ratio.min(axis=0)
-    out = []
-    for j in range(n):
-        a = margin[0:1] / ops.maximum(ops.abs(M[0, j : j + 1]), 1e-12)
-        for k in range(1, n):
-            a = ops.minimum(a, margin[k : k + 1] / ops.maximum(ops.abs(M[k, j : j + 1]), 1e-12))
-        out.append(a)
-    return ops.concat(out)
+    if not ops.is_symbolic:
+        return (margin[:, None] / ops.maximum(ops.abs(M), 1e-12)).min(axis=0)
+    return ops.concat([ca.mmin(margin / ops.maximum(ops.abs(M[:, j]), 1e-12)) for j in range(M.shape[0])])
 
 
 def braking(ops, sorted_limits: SortedLimits, state: LimitState, fraction: float, brake_acc: Any,
@@ -199,12 +191,7 @@ def _room_along(ops, value: Any, change: Any, lo: Any, hi: Any) -> Any:
 
 def _smallest(ops, v: Any) -> Any:
     """The smallest element of a vector."""
-    if not ops.is_symbolic:
-        return v.min()
-    out = v[0]
-    for i in range(1, v.shape[0]):
-        out = ops.minimum(out, v[i])
-    return out
+    return ca.mmin(v) if ops.is_symbolic else v.min()
 
 
 class CompiledStepLimits:
