@@ -29,6 +29,7 @@ PLUGINS = ("daqp", "qpoases")
 CLOSED_FORM_ROWS = 1e-9
 """Scaled residual of a level's rows [1] under which the closed form counts as meeting them."""
 
+
 class CompiledQP(CompiledBackend):
     """The weighted limited QP of any stack, compiled: plugin "daqp" or "qpoases", limits (default the stack's,
     else the robot's), QPSettings (mode "weighted"; its budget's iterations replace max_iter), feas_tol (KKT
@@ -196,7 +197,7 @@ class _CompiledConic:
         self.command = previous[:n]  # τ − g of the last step [N m]
         self.tau_lo, self.tau_hi = lower[slack:slack + n], upper[slack:slack + n]  # the torque box [N m]
         self.x, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(nc), np.zeros(nx)
-        self.n, self.stage, self.models = n, "weighted", {}
+        self.models = {}
         self.daqp = backend.plugin == "daqp"
         # the stages' constant parts: H', and the bounds and weights of the slacks (in x' order)
         pattern = level_pattern(problem)
@@ -206,9 +207,8 @@ class _CompiledConic:
         for stage in ("weighted", "relaxed"):
             lb_s, ub_s, g_s, h_s = stage_slack(pattern, backend.settings, stage)
             self._stages[stage] = (np.diag(np.concatenate([h_s, np.ones(n)])), lb_s, ub_s, g_s)
-        self.hess[...] = self._stages["weighted"][0]
-        self.hess_diagonal[:] = self.hess.diagonal()
-        self.lbx[:slack], self.ubx[:slack] = self._stages["weighted"][1:3]
+        self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
+        self._configure("weighted")
         if self.daqp:
             self.data = (grad, rows.reshape(nc, nx), upper, lower)
             self.sense = np.zeros(slack + nc, dtype=np.intc)
@@ -220,10 +220,10 @@ class _CompiledConic:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
             self.x0, cost = np.zeros(nx), np.zeros(1)
             with quiet_stdout():
-                self.conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
-                                                                      "a": ca.Sparsity.dense(nc, nx)}, opts)
-                self.solver = BoundFunction(self.conic, [self.hess, grad, rows, lower[slack:], upper[slack:], self.lbx,
-                                                         self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
+                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
+                                                                 "a": ca.Sparsity.dense(nc, nx)}, opts)
+                self.solver = BoundFunction(conic, [self.hess, grad, rows, lower[slack:], upper[slack:], self.lbx,
+                                                    self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
         groups = task_groups(problem.levels)
         check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
                                     compiled.jit_active)
@@ -232,7 +232,6 @@ class _CompiledConic:
                                              lower[slack:], upper[slack:], self.lbx, self.ubx, scale, chol],
                                      [self.raw, self.tau, self.verdict, self.violated])
         self.groups, self._statuses = groups, {}
-        self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
 
     def solve(self) -> bool:
         """Solve the weighted QP in the buffers, then, if it has no certified answer, the relaxed
