@@ -30,11 +30,6 @@ class QP(NamedTuple):
     scale: Any
 
 
-def task_rows(ops, jacobian: Any, target: Any, minv: Any, minv_h: Any) -> tuple[Any, Any]:
-    """(A, b_A) of equality rows J q̈ = r in τ: A = J M⁻¹, b_A = r + J M⁻¹ h."""
-    return jacobian @ minv, target + jacobian @ minv_h
-
-
 def bound_rows(ops, jacobian: Any, bias: Any, lower: Any, upper: Any, minv: Any, minv_h: Any) -> tuple[Any, Any, Any]:
     """(A, l, u) of inequality rows lower ≤ J q̈ + b ≤ upper in τ (infinite bounds become ±BIG)."""
     shift = jacobian @ minv_h - bias
@@ -76,11 +71,7 @@ def task_groups(levels: list) -> list[tuple[str, np.ndarray]]:
 
 def relaxed_names(groups: list[tuple[str, np.ndarray]], violated) -> list[str]:
     """The names of the groups flagged in ``violated`` (one flag per group), each once, by priority."""
-    names: list[str] = []
-    for (name, _), flag in zip(groups, violated, strict=True):
-        if flag and name not in names:
-            names.append(name)
-    return names
+    return list(dict.fromkeys(name for (name, _), flag in zip(groups, violated, strict=True) if flag))
 
 
 def stage_slack(pattern: tuple[tuple[int, int], ...], settings, stage: str, fixed: dict[int, np.ndarray] | None = None
@@ -147,7 +138,7 @@ def qp_data(ops, problem: Problem, limits: StepLimits, settings) -> QP:
     joint rows M⁻¹ τ within the bounds of ``limits`` shifted by M⁻¹ h, the torque box, and the slacks."""
     n, minv = problem.q.shape[0], problem.Minv
     minv_h = minv @ problem.h
-    eq = [task_rows(ops, lv.jacobian, lv.target, minv, minv_h) for lv in problem.levels if lv.size]
+    eq = [(lv.jacobian @ minv, lv.target + lv.jacobian @ minv_h) for lv in problem.levels if lv.size]  # J q̈ = r in τ
     ineq = [bound_rows(ops, bd.jacobian, bd.bias, bd.lower, bd.upper, minv, minv_h)
             for bd in (lv.bounds for lv in problem.levels) if bd is not None]
     pattern = level_pattern(problem)

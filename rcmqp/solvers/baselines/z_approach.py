@@ -65,15 +65,14 @@ class ZApproach(Backend):
         self.reset_basis()
 
     def reset_basis(self, reference: np.ndarray | None = None) -> None:
-        """Forget the state; the next solve takes ``reference`` (or the SVD null basis there) as Z_ref."""
+        """Forget the state; the next solve takes ``reference`` (or the SVD null basis there) as Z_ref
+        (also the backend's reset before a new run)."""
         self._ref = None if reference is None else np.array(reference, dtype=float)
         self._prev: tuple[float, np.ndarray] | None = None
         self.Z: np.ndarray | None = None
         self.Zsharp: np.ndarray | None = None
 
-    def reset(self) -> None:
-        """Backend hook (a new run): forget the basis and the previous step (:meth:`reset_basis`)."""
-        self.reset_basis()
+    reset = reset_basis
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
