@@ -70,9 +70,6 @@ class ClarabelBackend(QPBackend):
         self._settings.presolve_enable = False
         self._allowance = Allowance(None)
 
-    def _out_of_time(self, info) -> bool:
-        return self._allowance.expired()
-
     def _layout(self, form: QPFormulation) -> _Layout:
         fixed = form.lb == form.ub
         masks = (fixed, form.u < BIG, form.l > -BIG, ~fixed & (form.ub < BIG), ~fixed & (form.lb > -BIG))
@@ -93,7 +90,7 @@ class ClarabelBackend(QPBackend):
             P.data, A.data = p_values, a_values
             layout.solver = clarabel.DefaultSolver(P, form.g.copy(), A, b, layout.cones, self._settings)
             if self.budget.deadline:
-                layout.solver.set_termination_callback(self._out_of_time)
+                layout.solver.set_termination_callback(lambda info: self._allowance.expired())
         else:
             layout.solver.update(P=p_values, q=form.g.copy(), A=a_values, b=b)
         solution = layout.solver.solve()

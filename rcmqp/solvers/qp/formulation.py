@@ -106,7 +106,6 @@ class QPFormulation:
         self.pattern: tuple = ()
         self.stage = ""
         self.joint_rows_widened = False
-        self.levels: list = []
         self.state: LimitState | None = None
         self.step_limits: StepLimits | None = None
 
@@ -135,7 +134,6 @@ class QPFormulation:
         for name, value in zip(QP._fields, qp, strict=True):
             getattr(self, name)[...] = value
         self._grad_tau[...] = qp.g[:n]
-        self.levels = problem.levels
         self.joint_rows_widened = bool(lim.widened[0] > 0)
         self.acc_lo, self.acc_hi = lim.acc_lo, lim.acc_hi
         self.stage = ""
