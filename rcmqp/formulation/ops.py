@@ -21,7 +21,7 @@ class NumpyOps:
     is_symbolic = False
 
     matmul = staticmethod(np.ndarray.dot)
-    """Matrix product a @ b of 2-D arrays (or matrix-vector); ``ndarray.dot``, ~0.3 µs on 7×7."""
+    """Matrix product a @ b of 2-D arrays (or matrix-vector), as ``ndarray.dot`` (the fastest on small arrays)."""
 
     @staticmethod
     def concat(parts: list) -> np.ndarray:

@@ -20,8 +20,7 @@ PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 
 
 ITERATIONS = {"qpoases": 100}
-"""Default work cap per plugin (else 200): on fuzzed states (benchmarks/qp_worst_case.py) qpoases
-needed at most 50 working-set recalculations in a stage, daqp at most 40 iterations."""
+"""Default work cap per plugin (else 200; the iterations measured: docs/backends.md)."""
 
 
 def installed_plugins() -> list[str]:
@@ -40,7 +39,6 @@ def quiet_stdout() -> Iterator[None]:
 def _default_options(plugin: str, max_iter: int) -> dict:
     if plugin == "qpoases":
         # equality rows kept active from the start: the homotopy then adds only the inequalities
-        # (on fuzzed states median 11 working-set changes instead of 27, at most 48 instead of 73)
         return {"printLevel": "none", "nWSR": max_iter, "sparse": False, "enableEqualities": True}
     if plugin == "daqp":
         # daqp treats values below zero_tol as 0; its default (1e-11) left answers 2e-7 off the

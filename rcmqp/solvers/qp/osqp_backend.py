@@ -17,9 +17,7 @@ SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "verbose": Fals
 to 0.07 N m with a bound active); ``max_iter`` comes from the budget."""
 
 RELAXED_SETTINGS = {"eps_abs": 1e-8, "eps_rel": 1e-8}
-"""The relaxed stage's tolerances: on fuzzed states osqp reached 1e-9 within 20,000 iterations on
-half of the relaxed stages, 1e-8 on 4 of 5 (where the answer is then accepted, it is checked
-like every other solver's)."""
+"""The relaxed stage's tolerances (1e-9 is often out of reach there; docs/backends.md)."""
 
 _STATUS = osqp.SolverStatus
 _SOLVED = int(_STATUS.OSQP_SOLVED)

@@ -12,8 +12,7 @@ from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
 _PROXQP = proxsuite.proxqp
 
 RELAXED_EPS = 1e-7
-"""Absolute tolerance [1] of the relaxed stage (relative 1e-9): at 1e-9 proxsuite stalls on many
-relaxed stages it solves at 1e-7, within 1e-5 N m of an exact solver's torques."""
+"""Absolute tolerance [1] of the relaxed stage (relative 1e-9), where 1e-9 stalls (docs/backends.md)."""
 
 RELAXED_PRIMAL_INF = 1e-9
 """Primal infeasibility tolerance of the relaxed stage (feasible by construction; the default 1e-4
