@@ -31,25 +31,19 @@ class SortedLimits(NamedTuple):
 def sort_limits(limits: Sequence[Limit] | JointLimits, n: int) -> SortedLimits:
     """Check every limit (or all four of a :class:`JointLimits`) against ``n`` joints and sort them by role
     (one torque and one rate limit at most)."""
-    if isinstance(limits, JointLimits):
-        limits = default_limits(limits)
-    motion, torque, rate = [], [], []
+    limits = default_limits(limits) if isinstance(limits, JointLimits) else list(limits)
     for lim in limits:
         if not isinstance(lim, Limit):
             raise InvalidInputError(f"not a limit object (rcmqp.limits): {lim!r}")
         lim.check(n)
-        if isinstance(lim, JointMotionLimit):
-            motion.append(lim)
-        elif isinstance(lim, TorqueLimit):
-            torque.append(lim)
-        elif isinstance(lim, TorqueRateLimit):
-            rate.append(lim)
-        else:
+        if not isinstance(lim, (JointMotionLimit, TorqueLimit, TorqueRateLimit)):
             raise InvalidInputError(f"{lim.name}: unknown kind of limit {type(lim).__name__}")
+    torque, rate = ([lim for lim in limits if isinstance(lim, kind)] for kind in (TorqueLimit, TorqueRateLimit))
     for found, what in ((torque, "TorqueLimit"), (rate, "TorqueRateLimit")):
         if len(found) > 1:
             raise InvalidInputError(f"give at most one {what}, got {len(found)}")
-    return SortedLimits(tuple(motion), torque[0] if torque else None, rate[0] if rate else None)
+    motion = tuple(lim for lim in limits if isinstance(lim, JointMotionLimit))
+    return SortedLimits(motion, torque[0] if torque else None, rate[0] if rate else None)
 
 
 def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
@@ -83,13 +77,9 @@ def joint_acceleration_bounds(ops, sorted_limits: SortedLimits, state: LimitStat
     (never empty). ±BIG without motion limits."""
     if not sorted_limits.motion:
         return -BIG + 0.0 * state.dq, BIG + 0.0 * state.dq
-    v_lo = v_hi = r_lo = r_hi = None
-    for lim in sorted_limits.motion:
-        lo, hi, rate_lo, rate_hi = lim.speed_bounds(ops, state, brake_acc, brake_jerk)
-        if v_lo is None:
-            v_lo, v_hi, r_lo, r_hi = lo, hi, rate_lo, rate_hi
-            continue
-        # the tighter bound and its rate
+    (v_lo, v_hi, r_lo, r_hi), *others = [lim.speed_bounds(ops, state, brake_acc, brake_jerk)
+                                         for lim in sorted_limits.motion]
+    for lo, hi, rate_lo, rate_hi in others:  # the tighter bound and its rate
         r_lo, r_hi = ops.if_else(lo > v_lo, rate_lo, r_lo), ops.if_else(hi < v_hi, rate_hi, r_hi)
         v_lo, v_hi = ops.maximum(v_lo, lo), ops.minimum(v_hi, hi)
     return acceleration_bounds(ops, state.dq, v_lo, v_hi, state.dt, brake_jerk, r_lo, r_hi)
@@ -219,14 +209,9 @@ class CompiledStepLimits:
 
     def evaluate(self, state: LimitState, fraction: float, brake_acc: float, brake_acc_min: float) -> StepLimits:
         """The step's :class:`StepLimits` (views, overwritten by the next call) from a numpy state."""
-        q, dq, mass, minv, h, g, previous, params = self._inputs
-        q[:] = state.q
-        dq[:] = state.dq
-        mass[:] = state.M.T  # casadi reads column-major memory
-        minv[:] = state.Minv.T
-        h[:] = state.h
-        g[:] = state.g
-        previous[:] = state.command_prev
-        params[:] = (state.rate_on, state.dt, fraction, brake_acc, brake_acc_min)
+        values = (state.q, state.dq, state.M.T, state.Minv.T, state.h, state.g, state.command_prev,  # M, M⁻¹: casadi
+                  (state.rate_on, state.dt, fraction, brake_acc, brake_acc_min))  # reads column-major memory
+        for arr, value in zip(self._inputs, values, strict=True):
+            arr[...] = value
         self._call()
         return self.limits
