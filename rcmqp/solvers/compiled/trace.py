@@ -107,17 +107,13 @@ class StepTrace:
         self.problem = evaluate(CASADI, stack, inputs)
         self.tau = closed_form_torque(CASADI, self.problem, null_space_compensation)
         self.command = self.tau - self.g  # what a Franka arm takes (it adds g itself)
-        flags = [lv.ill_conditioned for lv in self.problem.levels if lv.size]
-        self.damped = sum(flags, ca.SX(0))
-        """> 0 where some level's Λ⁻¹ was damped."""
-        self.previous = sym("previous", n + 1)
-        """The previous command τ − g [N m], then 1 if there is one (0: none, e.g. after a reset)."""
+        self.damped = sum((lv.ill_conditioned for lv in self.problem.levels if lv.size), ca.SX(0))  # > 0: damped
+        self.previous = sym("previous", n + 1)  # the previous command τ − g [N m], then 1 if there is one
+        # > 0 where the command exceeds the robot's torque limit, or its change the torque rate × dt
         lim = robot.limits
         self.over_torque = excess(CASADI, self.command, lim.tau_max)
-        """> 0 where the command exceeds the robot's torque limit [N m] (which a closed form does not keep)."""
         self.over_rate = ca.if_else(self.previous[n] > 0, excess(CASADI, self.command - self.previous[:n],
                                                                  lim.tau_rate_max * stack.dt), -1.0)
-        """> 0 where the command's change since the previous one exceeds the robot's torque rate × dt."""
 
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
