@@ -102,10 +102,8 @@ class CasadiBackend(QPBackend):
         self._g[:] = form.g
         self._At[:, :m] = form.A.T
         self._At[:, m:] = form.C.T
-        self._lba[:m] = form.b
-        self._uba[:m] = form.b
-        self._lba[m:] = form.l
-        self._uba[m:] = form.u
+        np.concatenate([form.b, form.l], out=self._lba)
+        np.concatenate([form.b, form.u], out=self._uba)
         self._lbx[:] = form.lb
         self._ubx[:] = form.ub
         warm = self.warm_start
