@@ -72,11 +72,11 @@ class QPBackend(Backend):
             self.form = QPFormulation(limits, self.settings)
         self.form.bind(robot.n)
         self._n = robot.n
-        try:
+        try:  # the fallback's torque, where the closed form can solve the stack
             self._closed_form.bind(robot, stack)
+            self._closed_form_ok = not stack.has_bounds
         except InvalidInputError:
             self._closed_form_ok = False
-        self._closed_form_ok = self._closed_form_ok and not stack.has_bounds
         self.reset()
 
     def reset(self) -> None:
