@@ -10,7 +10,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.step import BIG
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure, inequality_form
 
 SETTINGS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "verbose": False}
 """Default clarabel settings (tight tolerances; ``max_iter`` comes from the budget). Presolve is
@@ -21,34 +21,19 @@ _REASONS = {"CallbackTerminated": "time", "MaxIterations": "iterations", "Primal
 
 
 class _Layout:
-    """One row layout for clarabel (Ax + s = b): the equalities and the variables fixed by lb == ub in a zero cone,
-    then the finite sides of the rows and bounds as ``≤`` rows; the CSC patterns of P (upper H) and A with
-    their entries' places in the dense arrays, and the stage's solver (built on first use)."""
+    """One row layout for clarabel (Ax + s = b) of :func:`inequality_form`'s rows: the equalities in a zero cone,
+    the ``≤`` rows in a nonnegative one; the CSC patterns of P (upper H) and A with their entries' places in
+    the dense arrays, and the stage's solver (built on first use)."""
 
-    def __init__(self, form: QPFormulation, fixed: np.ndarray, hi: np.ndarray, lo: np.ndarray,
-                 ub_rows: np.ndarray, lb_rows: np.ndarray) -> None:
-        n, nx = form.n, form.nx
-        self.fixed, self.hi, self.lo, self.ub_rows, self.lb_rows = fixed, hi, lo, ub_rows, lb_rows
-        eye = np.eye(nx)
-        self.eye_fixed, self.eye_ub, self.eye_lb = eye[fixed], eye[ub_rows], -eye[lb_rows]
-        self.cones = [clarabel.ZeroConeT(form.m_eq + fixed.size),
-                      clarabel.NonnegativeConeT(hi.size + lo.size + ub_rows.size + lb_rows.size)]
+    def __init__(self, form: QPFormulation, stacked: np.ndarray, n_eq: int, task_rows: int) -> None:
+        n = form.n
+        self.cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(stacked.shape[0] - n_eq)]
         self.P, self.p_index = csc_structure(hessian_structure(form))
-        rows = self.stacked(form) != 0.0  # the constant slack and bound entries
+        rows = stacked != 0.0  # the constant slack and bound entries
         rows[: form.m_eq, :n] = True  # J M⁻¹ and M⁻¹ change every step
-        task = form.m_eq + fixed.size
-        rows[task : task + hi.size + lo.size, :n] = True
+        rows[n_eq : n_eq + task_rows, :n] = True
         self.A, self.a_index = csc_structure(rows)
         self.solver: clarabel.DefaultSolver | None = None
-
-    def stacked(self, form: QPFormulation) -> np.ndarray:
-        """The constraint matrix of this layout, dense (rows as in the class docstring)."""
-        return np.vstack([form.A, self.eye_fixed, form.C[self.hi], -form.C[self.lo], self.eye_ub, self.eye_lb])
-
-    def right_side(self, form: QPFormulation) -> np.ndarray:
-        """b of this layout."""
-        return np.concatenate([form.b, form.lb[self.fixed], form.u[self.hi], -form.l[self.lo], form.ub[self.ub_rows],
-                               -form.lb[self.lb_rows]])
 
 
 class ClarabelBackend(QPBackend):
@@ -70,21 +55,17 @@ class ClarabelBackend(QPBackend):
         self._settings.presolve_enable = False
         self._allowance = Allowance(None)
 
-    def _layout(self, form: QPFormulation) -> _Layout:
-        fixed = form.lb == form.ub
-        masks = (fixed, form.u < BIG, form.l > -BIG, ~fixed & (form.ub < BIG), ~fixed & (form.lb > -BIG))
-        key = (form.stage, *(m.tobytes() for m in masks))
-        layout = self.solvers.get(key)  # a layout with its solver
-        if layout is None:
-            layout = self.solvers[key] = _Layout(form, *(np.flatnonzero(m) for m in masks))
-        return layout
-
     def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         self._allowance = allowance  # building the data counts
-        layout = self._layout(form)
+        A_eq, b_eq, G, h, lb, ub = inequality_form(form, box_rows=True)
+        stacked, b = np.vstack([A_eq, G]), np.concatenate([b_eq, h])
+        hi, lo = form.u < BIG, form.l > -BIG
+        key = (form.stage, *(m.tobytes() for m in (form.lb == form.ub, hi, lo, np.isfinite(ub), np.isfinite(lb))))
+        layout = self.solvers.get(key)  # a layout with its solver
+        if layout is None:
+            layout = self.solvers[key] = _Layout(form, stacked, A_eq.shape[0], int(hi.sum() + lo.sum()))
         p_values = form.H.reshape(-1)[layout.p_index]
-        a_values = layout.stacked(form).reshape(-1)[layout.a_index]
-        b = layout.right_side(form)
+        a_values = stacked.reshape(-1)[layout.a_index]
         if layout.solver is None:
             P, A = layout.P.copy(), layout.A.copy()
             P.data, A.data = p_values, a_values

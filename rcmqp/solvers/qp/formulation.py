@@ -16,7 +16,7 @@ from rcmqp.formulation.qp import QP, level_pattern, level_slack, qp_data, relaxe
 from rcmqp.limits import default_limits
 from rcmqp.limits.base import Limit, LimitState
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.limits.step import CompiledStepLimits, SortedLimits, StepLimits, sort_limits
+from rcmqp.limits.step import BIG, CompiledStepLimits, SortedLimits, StepLimits, sort_limits
 from rcmqp.solvers.qp.budget import Budget
 
 MODES = ("weighted", "cascade")
@@ -92,6 +92,22 @@ def csc_structure(mask: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
     and per stored entry its index in the flat row-major memory of a dense array of that shape."""
     cols, rows = np.nonzero(mask.T)  # column-major order: CSC's
     return sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape), rows * mask.shape[1] + cols
+
+
+def inequality_form(form: QPFormulation, box_rows: bool) -> tuple[np.ndarray, ...]:
+    """(A, b, G, h, lb, ub) of the configured QP for solvers of A x = b, G x ≤ h, lb ≤ x ≤ ub: the variables fixed by
+    lb == ub as equalities, the finite sides of the rows (and, ``box_rows``, of the other bounds) as G's rows, the
+    bounds at ±inf where unbounded (solvers reject ±BIG pairs such as x ≤ 0, −x ≤ 0 as inconsistent)."""
+    fixed, eye = form.lb == form.ub, np.eye(form.nx)
+    lb = np.where(fixed | (form.lb <= -BIG), -np.inf, form.lb)
+    ub = np.where(fixed | (form.ub >= BIG), np.inf, form.ub)
+    hi, lo = form.u < BIG, form.l > -BIG
+    G, h = [form.C[hi], -form.C[lo]], [form.u[hi], -form.l[lo]]
+    if box_rows:
+        up, down = np.isfinite(ub), np.isfinite(lb)
+        G, h = [*G, eye[up], -eye[down]], [*h, ub[up], -lb[down]]
+    return (np.vstack([form.A, eye[fixed]]), np.concatenate([form.b, form.lb[fixed]]), np.vstack(G), np.concatenate(h),
+            lb, ub)
 
 
 class QPFormulation:

@@ -7,10 +7,9 @@ import qpsolvers
 import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits.step import BIG
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, inequality_form
 
 TIGHT_SETTINGS: dict[str, dict] = {
     "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "check_duality_gap": True},
@@ -80,19 +79,10 @@ class QpsolversBackend(QPBackend):
                                for stage, override in STAGE_SETTINGS.get(solver, {}).items()}
 
     def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
-        # Fixed variables (lb == ub: hard task rows) become equalities and "unbounded" (±BIG)
-        # bounds are left out: quadprog reports degenerate pairs x ≤ 0, −x ≤ 0 as inconsistent.
-        fixed = form.lb == form.ub
-        lb = np.where(fixed | (form.lb <= -BIG), -np.inf, form.lb)
-        ub = np.where(fixed | (form.ub >= BIG), np.inf, form.ub)
-        eye = np.eye(form.nx)
-        A, b = np.vstack([form.A, eye[fixed]]), np.concatenate([form.b, form.lb[fixed]])
-        hi, lo = form.u < BIG, form.l > -BIG
-        G, h = [form.C[hi], -form.C[lo]], [form.u[hi], -form.l[lo]]
-        if self.solver in BOX_AS_ROWS:
-            up, down = np.isfinite(ub), np.isfinite(lb)
-            G, h, lb, ub = [*G, eye[up], -eye[down]], [*h, ub[up], -lb[down]], None, None
-        G, h = (np.vstack(G), np.concatenate(h)) if sum(x.size for x in h) else (None, None)
+        box_rows = self.solver in BOX_AS_ROWS
+        A, b, G, h, lb, ub = inequality_form(form, box_rows)
+        lb, ub = (None, None) if box_rows else (lb, ub)
+        G, h = (G, h) if h.size else (None, None)
         H = form.H
         if self.solver in SPARSE_SOLVERS:
             H, A, G = sp.csc_matrix(H), sp.csc_matrix(A), None if G is None else sp.csc_matrix(G)
