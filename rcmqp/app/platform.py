@@ -12,12 +12,11 @@ from scipy.optimize import least_squares
 
 from rcmqp.app.demand import reference_demand
 from rcmqp.app.scenarios import posture
-from rcmqp.app.trajectory import FixedPoint, SinusoidalPoint
+from rcmqp.app.trajectory import FixedPoint, PointFormula, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.formulation.ops import FLOATS
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.catalog import default_tool
-from rcmqp.model.platform import ArmSpec, Platform, PlatformArm
+from rcmqp.model.platform import ArmSpec, Platform
 from rcmqp.model.robot import RobotModel
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
@@ -42,7 +41,7 @@ MEETING_POINT = (0.06, 0.0, -0.08)
 
 
 @dataclass(frozen=True)
-class Approach:
+class Approach(PointFormula):
     """From ``start`` to ``target`` and back, ``cycles`` times in ``duration`` [s]:
     p = start + (target − start)·sin²(π cycles t / duration), at rest at both ends."""
 
@@ -51,19 +50,14 @@ class Approach:
     duration: float
     cycles: float = 2.0
 
-    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        out = np.array(self.expression(FLOATS, t))
-        return out[:3], out[3:6], out[6:]
-
     def expression(self, ops, t) -> tuple:
         """The 9 scalars p, ṗ, p̈ at t, in ``ops``' scalar functions (held at the end from ``duration`` on)."""
-        w = math.pi * self.cycles / self.duration
+        w, d = math.pi * self.cycles / self.duration, (self.target - self.start).tolist()
 
         def at(x) -> tuple:
             s, ds, dds = ops.sin(x) ** 2, w * ops.sin(2 * x), 2 * w * w * ops.cos(2 * x)
-            return (*(p + s * d for p, d in zip(self.start.tolist(), (self.target - self.start).tolist(), strict=True)),
-                    *(ds * d for d in (self.target - self.start).tolist()),
-                    *(dds * d for d in (self.target - self.start).tolist()))
+            return (*(p + s * e for p, e in zip(self.start.tolist(), d, strict=True)), *(ds * e for e in d),
+                    *(dds * e for e in d))
 
         return ops.piecewise(((t >= self.duration, at(w * self.duration)),), at(w * t))
 
@@ -132,8 +126,7 @@ class PlatformScenario:
         """The three arms, based and posed as docs/experiments.md says."""
         arms = []
         for name, robot_name in zip(self.names, self.robots, strict=True):
-            spec = ArmSpec(name, robot_name, tool=default_tool(robot_name, self.tool_mass))
-            robot, guess = spec.build()
+            robot, guess = ArmSpec(name, robot_name, tool=default_tool(robot_name, self.tool_mass)).build()
             trocar, tip = np.array(TROCARS[name]), np.array(TIPS[name])
             axis = (tip - trocar) / np.linalg.norm(tip - trocar)
             flange = tip - robot.tool.length * axis
@@ -144,45 +137,36 @@ class PlatformScenario:
             arms.append((name, robot, base, tool_pose(robot, base, tip, axis, guess, name)))
         return Platform.join(arms)
 
-    def start_points(self, platform: Platform) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Per arm, (trocar, tip) [m] at the start pose: the tip where the pose puts it, the trocar
-        the point of that shaft nearest to its nominal place (so each RCM starts exactly held)."""
+    def trajectories(self, platform: Platform) -> dict[str, tuple[FixedPoint, PointFormula | FixedPoint]]:
+        """Per arm, (trocar, tip reference) from the start pose: the trocar the point of the shaft nearest to its
+        nominal place (each RCM starts exactly held), the reference starting where the pose puts the tip."""
         data = platform.model.createData()
         pin.framesForwardKinematics(platform.model, data, platform.q0)
         out = {}
         for arm in platform.arms:
             tip = data.oMf[platform.frame_id(arm.tip_frame)].translation.copy()
             axis = data.oMf[platform.frame_id(arm.ref_frame)].rotation[:, 2]
-            out[arm.name] = (tip + axis * float(axis @ (np.array(TROCARS[arm.name]) - tip)), tip)
+            if arm.name != ENDOSCOPE:
+                reference = Approach(tip, np.array(MEETING_POINT), self.duration)
+            else:
+                reference = SinusoidalPoint(tip, self.pan, 0.05, (1.0, 0.0, 0.0)) if self.pan > 0 else FixedPoint(tip)
+            out[arm.name] = (FixedPoint(tip + axis * float(axis @ (np.array(TROCARS[arm.name]) - tip))), reference)
         return out
 
     def demand(self, platform: Platform, keeps_limits: bool) -> dict:
         """The torque and torque rate the tip references demand at the start pose (:mod:`rcmqp.app.demand`)."""
-        points = self.start_points(platform)
-        arms = [(a.ref_frame, a.tip_frame, self.trocar(points, a.name), self.reference(points, a.name))
-                for a in platform.arms]
+        paths = self.trajectories(platform)
+        arms = [(a.ref_frame, a.tip_frame, *paths[a.name]) for a in platform.arms]
         return reference_demand(platform, platform.q0, arms, self.duration, self.dt, keeps_limits)
-
-    def trocar(self, points: dict, name: str) -> FixedPoint:
-        return FixedPoint(points[name][0])
-
-    def reference(self, points: dict, name: str):
-        start = points[name][1]
-        if name == ENDOSCOPE:
-            return SinusoidalPoint(start, self.pan, 0.05, (1.0, 0.0, 0.0)) if self.pan > 0 else FixedPoint(start)
-        return Approach(start, np.array(MEETING_POINT), self.duration)
 
     def stack(self, platform: Platform) -> TaskStack:
         """Level 1: one RCM per tool (and the clearance); level 2: the tips; then the posture."""
-        points = self.start_points(platform)
-        return platform_stack(platform, {a.name: self.trocar(points, a.name) for a in platform.arms},
-                              {a.name: self.reference(points, a.name) for a in platform.arms}, self.kp_rcm, self.kp_tip,
-                              posture(platform, platform.q0, self.kp_null, self.dt),
-                              [self.clearance_task()] if self.clearance else [])
-
-    def clearance_task(self) -> InstrumentClearance:
+        paths = self.trajectories(platform)
         shaft = {n: (f"{n}/tool_ref", f"{n}/tool_tip") for n in (LEFT, RIGHT)}
-        return InstrumentClearance(shaft[LEFT], shaft[RIGHT], self.d_min, name="clearance")
+        clearance = [InstrumentClearance(shaft[LEFT], shaft[RIGHT], self.d_min, name="clearance")]
+        return platform_stack(platform, {n: p[0] for n, p in paths.items()}, {n: p[1] for n, p in paths.items()},
+                              self.kp_rcm, self.kp_tip, posture(platform, platform.q0, self.kp_null, self.dt),
+                              clearance if self.clearance else [])
 
     def build(self, backend: Backend | None = None) -> tuple[Controller, Simulation]:
         """Controller and simulation of the platform (the same model on both sides)."""
@@ -190,33 +174,28 @@ class PlatformScenario:
         model = platform if self.mass_scale == 1.0 else platform.with_scaled_masses(self.mass_scale, self.mass_scale)
         controller = Controller(model, self.stack(model), backend, self.dt)
         controller.reset(platform.q0)
-        tissue = Tissue(self.tissue_stiffness, self.tissue_damping)
-        points = self.start_points(platform)
-        paths = [np.array([self.reference(points, a.name)(t)[0] for t in np.linspace(0, self.duration, 120)])
-                 for a in platform.arms]
-        simulation = Simulation(platform, [self.trocar(points, a.name) for a in platform.arms], tissue, self.dt,
-                                reference_path=paths, abdomen=ABDOMEN)
+        paths = self.trajectories(platform)
+        drawn = [np.array([paths[a.name][1](t)[0] for t in np.linspace(0, self.duration, 120)]) for a in platform.arms]
+        simulation = Simulation(platform, [paths[a.name][0] for a in platform.arms],
+                                Tissue(self.tissue_stiffness, self.tissue_damping), self.dt, reference_path=drawn,
+                                abdomen=ABDOMEN)
         simulation.reset(platform.q0)
         return controller, simulation
 
 
 def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: float = 1500.0,
                    kp_tip: float = 1000.0, posture_task=None, constraints: list | None = None) -> TaskStack:
-    """One RCM per tool (``trocars``: arm name → trajectory) plus ``constraints`` (e.g. a clearance
-    bound) in level 1, one tip task per arm (``references``: arm name → trajectory) in level 2,
-    then the posture. Task names are ``rcm_<arm>`` and ``tip_<arm>``."""
-    arms: list[PlatformArm] = list(platform.arms)
-    rcms = [RCM(trocars[a.name], kp=kp_rcm, frame=a.ref_frame, name=f"rcm_{a.name}") for a in arms]
-    tips = [TipTracking(references[a.name], kp=kp_tip, frame=a.tip_frame, name=f"tip_{a.name}") for a in arms]
-    entries: list = [rcms + list(constraints or []), tips]
-    return TaskStack(entries + ([posture_task] if posture_task is not None else []))
+    """Level 1: ``rcm_<arm>`` per arm (``trocars``: arm name → trajectory) and ``constraints``; level 2: ``tip_<arm>``
+    (``references``: arm name → trajectory); then the posture."""
+    rcms = [RCM(trocars[a.name], kp=kp_rcm, frame=a.ref_frame, name=f"rcm_{a.name}") for a in platform.arms]
+    tips = [TipTracking(references[a.name], kp=kp_tip, frame=a.tip_frame, name=f"tip_{a.name}") for a in platform.arms]
+    return TaskStack([rcms + list(constraints or []), tips] + ([posture_task] if posture_task is not None else []))
 
 
 def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
                       steps: int | None = None) -> tuple[dict, dict, Simulation]:
-    """Run the scenario's first ``steps`` (default all); (log arrays, metrics, simulation), up to a safety stop if
-    one comes (named in the metrics). The log adds MuJoCo's trocar-to-shaft distance per arm (``sim_lateral:<arm>``
-    [m]) and shaft-to-shaft distance (``sim_distance``)."""
+    """(log arrays, metrics, simulation) of the scenario's first ``steps`` (default all) or up to a safety stop; the log
+    adds MuJoCo's trocar-to-shaft (``sim_lateral:<arm>``) and shaft-to-shaft (``sim_distance``) distances [m]."""
     controller, simulation = scenario.build(backend)
     platform: Platform = controller.robot
     steps = scenario.steps if steps is None else min(steps, scenario.steps)
@@ -259,9 +238,8 @@ class ShaftWitness:
         self.k += 1
 
     def arrays(self, count: int) -> dict:
-        out = {f"sim_lateral:{name}": self.lateral[:count, i] for i, name in enumerate(self.names)}
-        out["sim_distance"] = self.distance[:count]
-        return out
+        lateral = {f"sim_lateral:{name}": self.lateral[:count, i] for i, name in enumerate(self.names)}
+        return lateral | {"sim_distance": self.distance[:count]}
 
 
 def _segment_distance_sampled(a0: np.ndarray, a1: np.ndarray, b0: np.ndarray, b1: np.ndarray,
@@ -294,9 +272,8 @@ def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platfor
             f"{n}/torque_peak_nm": float(np.abs(tau).max()),
             f"{n}/torque_mean_abs_nm": float(np.abs(tau).mean()),
         }
-    metrics["clearance_task"] = scenario.clearance
-    metrics["d_min_m"] = scenario.d_min
-    metrics["shaft_distance_min_m"] = float(arrays["sim_distance"].min())
+    metrics |= {"clearance_task": scenario.clearance, "d_min_m": scenario.d_min,
+                "shaft_distance_min_m": float(arrays["sim_distance"].min())}
     if "bound:clearance" in arrays:
         metrics["clearance_row_distance_min_m"] = float(np.nanmin(arrays["bound:clearance"]))
     return metrics

@@ -20,9 +20,8 @@ from rcmqp.solvers.base import Backend
 
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None) -> tuple[dict, dict]:
-    """The loop → log → metrics path of every simulated run: ``controller`` against ``io`` for the scenario's steps;
-    (log arrays, metrics against ``limits``, default the robot's). Metrics count the steps on which the safety layer
-    changed the command (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
+    """The loop → log → metrics path of every simulated run: (log arrays, metrics against ``limits``, default the
+    robot's), with the steps the safety layer changed (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
     log = RunLog()
     if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
         simulation.energy = EnergyAudit(simulation.model, simulation.data)
@@ -65,14 +64,19 @@ def metrics_table(rows: dict[str, dict]) -> str:
     head = ("| run | tip error mean abs x/y/z [mm] | RCM residual mean abs [mm] | RCM max [mm] | "
             "torque mean abs [N m] | torque peak [N m] | torque rate mean [N m/s] | step median [µs] |")
     lines = [head, "|" + "---|" * 8]
+    columns = (("tip_error_mean_abs_m", 1e3), ("rcm_residual_mean_abs_m", 1e3), ("rcm_residual_max_abs_m", 1e3),
+               ("torque_mean_abs_nm", 1.0), ("torque_peak_nm", 1.0), ("torque_rate_mean_abs_nm_s", 1.0))
     for name, m in rows.items():
-        tip = "/".join(f"{v * 1e3:.3g}" for v in m["tip_error_mean_abs_m"])
-        rcm = "/".join(f"{v * 1e3:.3g}" for v in m["rcm_residual_mean_abs_m"])
-        lines.append(
-            f"| {name} | {tip} | {rcm} | {m['rcm_residual_max_abs_m'] * 1e3:.3g} | {m['torque_mean_abs_nm']:.3g} | "
-            f"{m['torque_peak_nm']:.3g} | {m['torque_rate_mean_abs_nm_s']:.3g} | {m['control_step_median_us']:.0f} |"
-        )
+        cells = [_cell(m[key], scale) for key, scale in columns] + [_cell(m["control_step_median_us"], 1.0, ".0f")]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _cell(value, scale: float, spec: str = ".3g") -> str:
+    """A number or list of numbers (joined by /) times ``scale``; — for none (a run stopped before its first step)."""
+    if value is None:
+        return "—"
+    return "/".join(format(v * scale, spec) for v in (value if isinstance(value, list) else [value]))
 
 
 def run_and_write(
@@ -85,10 +89,17 @@ def run_and_write(
     demand = spiral_demand(scenario, backend is not None and backend.capabilities.limits, limits, name)
     arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
     metrics["reference_demand"] = demand
+    write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
+              progress)
+    return metrics
+
+
+def write_run(out: Path, name: str, scenario: SpiralScenario, arrays: dict, metrics: dict, title: str,
+              watch: Watch | None = None, progress: bool = True) -> None:
+    """Write log.npz, metrics.json, table.md, the plots of run ``name`` and the video ``watch`` asks for in ``out``."""
     RunLog.save_arrays(arrays, out / "log.npz", scenario.robot().joint_names)
     write_json(out / "metrics.json", metrics)
     (out / "table.md").write_text(metrics_table({name: metrics}))
-    title = f"{name} α={scenario.alpha} ({metrics['controller']})"
-    plot_run(arrays, out, title=title)
-    record(scenario, arrays, watch, title, progress)
-    return metrics
+    if metrics["steps"]:  # nothing to draw of a run stopped before its first step
+        plot_run(arrays, out, title=title)
+        record(scenario, arrays, watch, title, progress)

@@ -26,11 +26,14 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 from tqdm import tqdm
 
-from rcmqp.app.experiments import EXPERIMENTS, Realism, base_scenario, case_scenario, simulate_case
+from rcmqp.app.experiments import EXPERIMENTS, Realism, base_scenario, case_scenario, paper_speed_turns, simulate_case
 from rcmqp.app.gains import GainSchedule, GainSet, save_gains, save_schedule
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.exceptions import InvalidInputError, RcmqpError
 from rcmqp.solvers.observer import DEFAULT_GAIN
+
+warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)  # heartbeat, retry, metric
+# names and the multivariate sampler are marked experimental; we use them
 
 SCENARIOS = tuple(name for name, e in EXPERIMENTS.items() if e.tune_case is not None)
 """The tunable experiments: each runs its Table I case's spiral at its default α (several: one study each)."""
@@ -51,11 +54,6 @@ OBJECTIVES = ("tip_error_mm", "rcm_residual_mm", "torque_rate_nm_s")
 
 DIVERGENCE = {"tip_error_max_abs_m": 0.05, "rcm_residual_max_abs_m": 0.01}
 """A trial whose largest tip error or RCM residual [m] exceeds these has diverged."""
-
-SPEED_DURATION = 30.0
-"""The spiral of a trial of ``duration`` T has 4·T/30 turns: the tip moves as fast as in the 30 s
-Table I run, only for a shorter time."""
-
 
 class UnstableTrial(RcmqpError):
     """The gains of a trial made the run stop, blow up or diverge; the message says how."""
@@ -101,7 +99,7 @@ class TuneSettings:
 
 def scenario_for(settings: TuneSettings, gains: GainSet) -> SpiralScenario:
     """The trial's scenario with ``gains``: the experiments' spiral (tissue on), static or moving trocar."""
-    base = base_scenario(settings.duration, turns=4.0 * settings.duration / SPEED_DURATION, **settings.arm,
+    base = base_scenario(settings.duration, turns=paper_speed_turns(settings.duration), **settings.arm,
                          **gains.scenario_fields())
     return replace(case_scenario(EXPERIMENTS[settings.scenario].tune_case, base), alpha=settings.alpha)
 
@@ -137,32 +135,7 @@ def gains_of(trial: FrozenTrial) -> GainSet:
     return GainSet(**trial.params)
 
 
-def _objective(settings: TuneSettings):
-    def objective(trial: optuna.Trial) -> tuple[float, ...]:
-        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
-        gains = sample(trial, settings.observer)
-        try:
-            values, m = evaluate(settings, gains)
-        except UnstableTrial as err:
-            trial.set_user_attr("failure", str(err))
-            raise
-        trial.set_user_attr("tip_error_mean_abs_mm", [1e3 * v for v in m["tip_error_mean_abs_m"]])
-        trial.set_user_attr("rcm_residual_mean_abs_mm", [1e3 * v for v in m["rcm_residual_mean_abs_m"]])
-        trial.set_user_attr("torque_peak_nm", m["torque_peak_nm"])
-        return values
-
-    return objective
-
-
 # --- storage, study, workers ---------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def _experimental():
-    """Optuna marks heartbeat, retry, metric names and the multivariate sampler experimental; we use them."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        yield
 
 
 def storage_url(url: str) -> str:
@@ -177,16 +150,11 @@ def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
     create the tables of an empty database (integrity error, or "table ... already exists") is repeated."""
     url = storage_url(settings.storage)
     kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
-
-    def connect() -> RDBStorage:
-        with _experimental():
+    for attempt in itertools.count(1):
+        try:
             return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
                               grace_period=settings.grace_period,
                               heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
-
-    for attempt in itertools.count(1):
-        try:
-            return connect()
         except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as err:
             lost_race = isinstance(err, sqlalchemy.exc.IntegrityError) or "already exists" in str(err)
             if not lost_race or attempt == attempts:
@@ -229,8 +197,7 @@ def recover(settings: TuneSettings, study: optuna.Study) -> list[int]:
         for trial in dead:
             with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
                 if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
-                    with _experimental():
-                        retry(study, study._storage.get_trial(trial._trial_id))
+                    retry(study, study._storage.get_trial(trial._trial_id))
     return [t.number for t in dead]
 
 
@@ -250,21 +217,16 @@ def _advance(bar: tqdm, study: optuna.Study, count: int, target: int) -> None:
     bar.update(min(count, target) - bar.n)
 
 
-def _sampler(seed: int) -> optuna.samplers.BaseSampler:
-    with _experimental():
-        return optuna.samplers.TPESampler(seed=seed, n_startup_trials=10, multivariate=True)
-
-
 def open_study(settings: TuneSettings, seed: int | None = None) -> optuna.Study:
     """Create the study, or load it and check it was made with the same settings."""
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # failures go to trials.csv
     study = optuna.create_study(storage=storage_for(settings), study_name=settings.study, load_if_exists=True,
                                 directions=["minimize"] * len(OBJECTIVES),
-                                sampler=_sampler(settings.seed if seed is None else seed))
+                                sampler=optuna.samplers.TPESampler(seed=settings.seed if seed is None else seed,
+                                                                   n_startup_trials=10, multivariate=True))
     stored = study.user_attrs.get("settings")
     if stored is None:
-        with _experimental():
-            study.set_metric_names(list(OBJECTIVES))
+        study.set_metric_names(list(OBJECTIVES))
         study.set_user_attr("settings", settings.identity())
     elif stored != settings.identity():
         raise InvalidInputError(f"study {settings.study!r} in {settings.storage} was made with {stored}, not "
@@ -286,6 +248,18 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
     """Run trials until the study has ``settings.trials`` finished ones (sampler seed + ``index``)."""
     study = open_study(settings, settings.seed + index)
 
+    def objective(trial: optuna.Trial) -> tuple[float, ...]:
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        try:
+            values, m = evaluate(settings, sample(trial, settings.observer))
+        except UnstableTrial as err:
+            trial.set_user_attr("failure", str(err))
+            raise
+        trial.set_user_attr("tip_error_mean_abs_mm", [1e3 * v for v in m["tip_error_mean_abs_m"]])
+        trial.set_user_attr("rcm_residual_mean_abs_mm", [1e3 * v for v in m["rcm_residual_mean_abs_m"]])
+        trial.set_user_attr("torque_peak_nm", m["torque_peak_nm"])
+        return values
+
     def stop_when_done(study: optuna.Study, trial: FrozenTrial) -> None:
         count = finished(study)
         if bar is not None:
@@ -295,14 +269,13 @@ def run_worker(settings: TuneSettings, index: int = 0, bar: tqdm | None = None) 
 
     with _lease(settings):
         if finished(study) < settings.trials or _waiting(study):
-            study.optimize(_objective(settings), callbacks=[stop_when_done], catch=(UnstableTrial,),
+            study.optimize(objective, callbacks=[stop_when_done], catch=(UnstableTrial,),
                            gc_after_trial=False)
 
 
 def optimize(settings: TuneSettings, progress: bool = True) -> optuna.Study:
-    """Run (or resume) the study: this process is worker 0 (alone: reproducible with the seed), ``jobs − 1``
-    spawned ones share the storage; a resumed study first :func:`recover` s the trials of killed workers (queued
-    again, they run first, also when the target is met); raises if the target was not reached."""
+    """Run (or resume, first queuing again the trials of killed workers: :func:`recover`) the study; this process is
+    worker 0 (alone: reproducible with the seed), ``jobs − 1`` spawned ones share the storage; raises if unfinished."""
     study = open_study(settings)
     reference(settings, study)
     recover(settings, study)
@@ -356,8 +329,7 @@ def write_trials(study: optuna.Study, path: Path) -> Path:
         for t in study.get_trials(deepcopy=False):
             duration = t.duration.total_seconds() if t.duration is not None else ""
             values = t.values if t.values is not None else [""] * len(OBJECTIVES)
-            with _experimental():
-                retry = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
+            retry = RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
             w.writerow([t.number, t.state.name, t.user_attrs.get("worker", ""), duration, *values,
                         *(t.params.get(n, "") for n in names), t.user_attrs.get("failure", ""),
                         "" if retry is None else retry])
@@ -367,10 +339,9 @@ def write_trials(study: optuna.Study, path: Path) -> Path:
 def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
     """pareto.png: tip error vs RCM residual and vs torque rate of every complete trial, the
     Pareto front, the reference (default gains) and the chosen trial."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from rcmqp.app.plots import save
 
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     front = {t.number for t in study.best_trials}
@@ -384,17 +355,11 @@ def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
         ax.scatter([ref[0]], [ref[j]], c="k", marker="x", s=60, label="default gains, no observer")
         ax.scatter([chosen.values[0]], [chosen.values[j]], c="tab:red", marker="*", s=160,
                    label="chosen trial (best_gains.json)")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("tip error mean abs [mm]")
-        ax.set_ylabel(label)
+        ax.set(xscale="log", yscale="log", xlabel="tip error mean abs [mm]", ylabel=label)
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{study.study_name}: {len(complete)} complete trials, {len(front)} on the Pareto front")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def write_outputs(study: optuna.Study, settings: TuneSettings, out: Path) -> tuple[GainSet, dict]:

@@ -1,18 +1,25 @@
-"""``rcmqp run NAME`` (every experiment of the registry) and ``rcmqp table``: options, setup, report."""
+"""``rcmqp run NAME`` (every experiment of the registry), ``rcmqp table`` and ``rcmqp compare``: options, setup,
+report."""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Realism, Setup
-from rcmqp.cli.options import GIVEN_ONLY, backend_choice, scenario_from, tuned_observer_gain, watch_from
+from rcmqp.app.watch import Watch
+from rcmqp.cli import options
 from rcmqp.cli.status import stop_exit_code
-from rcmqp.cli.types import number, output_dir
+from rcmqp.cli.types import names, new_file, number, output_dir
+from rcmqp.extras import require
 from rcmqp.io import prepare_out
+from rcmqp.model.catalog import ARMS
+from rcmqp.sim.render import VideoSettings
+from rcmqp.sim.scene import CAMERAS
 from rcmqp.sim.sensing import Sensing
 from rcmqp.solvers.observer import DEFAULT_GAIN
+from rcmqp.solvers.registry import CONTROLLERS
 
 
 def add_experiment_options(p: argparse.ArgumentParser) -> None:
@@ -31,6 +38,42 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
                    help="also compensate with the observer in insertion / moving-trocar / table")
     g.add_argument("--push-force", type=number(0, 200, low_open=True), default=None,
                    help="peak push [N], in (0, 200] (flange-push default 8, nullspace-push default 6)")
+
+
+def add_platform_options(p: argparse.ArgumentParser) -> None:
+    """Options of ``rcmqp run platform`` (ignored by the other scenarios)."""
+    g = p.add_argument_group("platform (three arms: endoscope, left and right instrument)")
+    g.add_argument("--d-min", type=number(0, 0.1, low_open=True), default=0.015,
+                   help="instrument shaft clearance [m] (default 0.015)")
+    g.add_argument("--no-clearance", action="store_true", help="run without the clearance bound only")
+    g.add_argument("--no-compare", action="store_true", help="do not also run without the clearance bound")
+    g.add_argument("--pan", type=number(0, 0.1), default=0.0,
+                   help="endoscope pan amplitude along x [m] (default 0: hold)")
+    g.add_argument("--realism", action="store_true",
+                   help="controller model masses +10 %%, encoder noise, filtered velocity, one period of delay, "
+                        "rate limit (rcmqp.sim.sensing.FR3_SENSING)")
+    g.add_argument("--robots", type=names(list(ARMS), 3), default=["panda"] * 3, metavar="E,L,R",
+                   help="catalog arms of endoscope, left, right (default panda,panda,panda; from "
+                        + ", ".join(ARMS) + ")")
+
+
+def add_watch_options(p: argparse.ArgumentParser) -> None:
+    """Live viewer and video of the run."""
+    g = p.add_argument_group("watching the run")
+    g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
+    g.add_argument("--video", type=new_file(".mp4"), metavar="FILE.mp4", default=None,
+                   help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
+                        "experiments write FILE_<case>.mp4 per case")
+    g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
+
+
+def watch_from(args: argparse.Namespace) -> Watch | None:
+    if not args.viewer and args.video is None:
+        return None
+    if args.video is not None:
+        require("--video", "video")
+    video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
+    return Watch(viewer=args.viewer, video=video)
 
 
 def realism_from(args: argparse.Namespace) -> Realism:
@@ -54,7 +97,7 @@ def realism_from(args: argparse.Namespace) -> Realism:
 
 def _observer_gain(args: argparse.Namespace) -> float | None:
     """A gain file's observer gain, else --observer-gain with --with-observer, else None."""
-    tuned = tuned_observer_gain(args)
+    tuned = getattr(options.gain_file(args), "observer_gain", None)
     if tuned is not None:
         return tuned
     return args.observer_gain if args.with_observer else None
@@ -62,20 +105,19 @@ def _observer_gain(args: argparse.Namespace) -> float | None:
 
 def setup_from(args: argparse.Namespace, name: str) -> Setup:
     """The :class:`Setup` of experiment ``name`` from the command line, its output folder checked first."""
-    from rcmqp.cli.platform import platform_options
-
-    given = {n: getattr(args, n) for n in GIVEN_ONLY if getattr(args, n) is not None}
+    given = {n: getattr(args, n) for n in options.GIVEN_ONLY if getattr(args, n) is not None}
     if "controller" in args:
         defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
         given |= {n: getattr(args, n) for n, default in defaults.items() if getattr(args, n) != default}
     EXPERIMENTS[name].check_given(given)
-    base = scenario_from(args)
-    backend = backend_choice(args) if "controller" in args else BackendChoice()
-    options = platform_options(args) if name == "platform" else {}
+    base = options.scenario_from(args)
+    backend = options.backend_choice(args) if "controller" in args else BackendChoice()
+    platform = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
+                "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
     return Setup(
         base=base, out=prepare_out(args.out), realism=realism_from(args), backend=backend,
         compensation=_observer_gain(args), observer_gain=args.observer_gain, push_force=args.push_force, given=given,
-        options=options, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
+        options=platform, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
     )
 
 
@@ -87,11 +129,41 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return stop_exit_code(outcome.runs)
 
 
-def add_table_command(sub, add_scenario_options: Callable[[argparse.ArgumentParser], None]) -> None:
-    """Register ``rcmqp table`` on the CLI's subparsers."""
+def add_run_command(sub) -> None:
+    run = sub.add_parser("run", help="run a scenario in MuJoCo and write metrics, log and plots")
+    run.add_argument("scenario", choices=[n for n in EXPERIMENTS if n != "table"], help="experiment name")
+    run.add_argument("--out", type=output_dir, required=True, help="output directory")
+    options.add_scenario_options(run)
+    options.add_controller_options(run)
+    add_experiment_options(run)
+    add_platform_options(run)
+    add_watch_options(run)
+    run.set_defaults(func=cmd_experiment)
+
+
+def add_table_command(sub) -> None:
     table = sub.add_parser("table", help="run cases a–d with realism and write the paper's Table I")
     table.add_argument("--out", type=output_dir, required=True, help="output directory")
-    add_scenario_options(table)
+    options.add_scenario_options(table)
     add_experiment_options(table)
     table.set_defaults(func=cmd_experiment)
 
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from rcmqp.app.compare import compare
+
+    scenario = options.scenario_from(args)
+    prepare_out(args.out)
+    results = compare(scenario, args.controllers, args.out, not args.no_progress)
+    print((Path(args.out) / "comparison.md").read_text())
+    return stop_exit_code(results) if results else 1
+
+
+def add_compare_command(sub) -> None:
+    cmp = sub.add_parser("compare", help="run several controllers on one scenario and compare them")
+    cmp.add_argument("scenario", choices=["spiral"], help="scenario name")
+    cmp.add_argument("--controllers", type=names(CONTROLLERS), default=["P", "Z", "UK"],
+                     help="comma-separated, from " + ", ".join(CONTROLLERS))
+    cmp.add_argument("--out", type=output_dir, required=True, help="output directory")
+    options.add_scenario_options(cmp)
+    cmp.set_defaults(func=cmd_compare)

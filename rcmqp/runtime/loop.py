@@ -115,6 +115,7 @@ class PacedRobot:
         self.dt = io.dt
         self.spin = spin
         self.simulation = getattr(io, "simulation", None)
+        self.write = io.write  # unpaced
         self.missed = 0
         self._deadline: float | None = None
 
@@ -134,9 +135,6 @@ class PacedRobot:
                 pass
         return self.io.read()
 
-    def write(self, command: np.ndarray) -> None:
-        self.io.write(command)
-
     def finish(self) -> None:
         """Nothing to end in a simulation; present so the dry run rehearses the robot's end."""
         finish = getattr(self.io, "finish", None)
@@ -147,22 +145,21 @@ class PacedRobot:
 def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) -> str | None:
     """Ramp the command to zero (a read before each write but the first if ``state_pending``), then
     ``finish`` the io; returns a note if that failed."""
-    note = None
+    notes = []
     try:
         for i, command in enumerate(safety.stop_sequence(io.dt)):
             if i > 0 or not state_pending:
                 io.read()
             io.write(command)
     except BaseException as err:  # a second Ctrl-C or a dead connection: nothing more we can send
-        note = f"ramp-down to zero failed ({type(err).__name__}: {err})"
+        notes.append(f"ramp-down to zero failed ({type(err).__name__}: {err})")
     finish = getattr(io, "finish", None)
     if finish is not None:
         try:
             finish()
         except Exception as err:
-            note = f"{note}; " if note else ""
-            note += f"finish failed ({type(err).__name__}: {err})"
-    return note
+            notes.append(f"finish failed ({type(err).__name__}: {err})")
+    return "; ".join(notes) or None
 
 
 def simulation_safety(controller: Controller) -> SafetyLayer:
@@ -235,29 +232,25 @@ def run_loop(
         if robot_end:
             note = _stop_safely(io, safety)
             if note is not None:
-                safety.note_stop(f"end of run; {note}", k)
-    except (SafetyStop, SimulationUnstableError) as stop:  # both name their reason
-        note = _stop_safely(io, safety, pending)
-        reason = stop.reason + safety.changes(controller.backend.capabilities.limits) + (f"; {note}" if note else "")
-        safety.note_stop(reason, k)
-        log.note_stop(reason, k)
-        log.close()
-        path = log.save(log_path) if log_path is not None else log.path
-        raise SafetyStop(reason, k, path) from None
+                safety.stop_reason, safety.stop_step = f"end of run; {note}", k
     except BaseException as err:
         note = _stop_safely(io, safety, pending)
-        what = interruption(err) if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
-        safety.note_stop(what if note is None else f"{what}; {note}", k)
-        log.note_stop(safety.stop_reason, k)
-        log.close()
-        if log_path is not None:
-            log.save(log_path)
+        stopped = isinstance(err, (SafetyStop, SimulationUnstableError))  # both name their reason
+        if stopped:
+            reason = err.reason + safety.changes(controller.backend.capabilities.limits)
+        else:
+            reason = interruption(err) if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
+        reason += f"; {note}" if note else ""
+        safety.stop_reason, safety.stop_step = reason, k
+        log.note_stop(reason, k)
+        if stopped:  # the log is closed and saved (finally) before the caller sees the stop
+            raise SafetyStop(reason, k, Path(log_path) if log_path is not None else log.path) from None
         raise
     finally:
         bar.close()
-    log.close()
-    if log_path is not None:
-        log.save(log_path)
+        log.close()
+        if log_path is not None:
+            log.save(log_path)
     return log
 
 
@@ -305,7 +298,7 @@ def run_session(
             result = {"steps": 0}
         else:
             source = iter_blocks(log.path) if log.path is not None else log.arrays()
-            result = run_metrics(source, io.dt, safety.timing.wall, controller.backend.name, alpha,
+            result = run_metrics(source, io.dt, safety.wall, controller.backend.name, alpha,
                                  controller.robot.limits)
         result["safety"] = safety.report()
         if log.writer_peak_rss_mb is not None:

@@ -1,9 +1,5 @@
-"""MuJoCo scene generated from the robot's edited URDF: arm + tool, torque motors, trocar body, and
-what a person looks at — link meshes, tool shaft, trocar, tissue, tip reference path, cameras.
-
-Everything drawn is visual only (contype = conaffinity = 0, and body inertias come from the URDF,
-never from geometry), so the dynamics are the same with or without it.
-"""
+"""MuJoCo scene from the robot's URDF: arm + tool, torque motors, trocar body, and what is drawn (meshes, shaft,
+tissue, reference path, cameras); drawn geometry is visual only, so the dynamics are the same without it."""
 
 from __future__ import annotations
 
@@ -43,60 +39,47 @@ PATH_RGBA = (0.1, 0.75, 0.2, 1.0)
 
 @dataclass(frozen=True)
 class JointRealism:
-    """Joint effects the simulated robot has and the controller model does not.
-
-    viscous [N m s/rad], coulomb [N m] (MuJoCo frictionloss), armature [kg m^2] (rotor inertia);
-    scalars or per-joint arrays. All zero: the simulated arm equals the controller's model.
-    """
+    """Joint effects the controller's model lacks: viscous [N m s/rad], coulomb [N m] (frictionloss), armature
+    [kg m^2] (rotor inertia); scalars or per-joint arrays, all zero by default."""
 
     viscous: float | np.ndarray = 0.0
     coulomb: float | np.ndarray = 0.0
     armature: float | np.ndarray = 0.0
 
+    def per_joint(self, n: int) -> list[np.ndarray]:
+        """viscous, coulomb and armature as arrays of shape (n,)."""
+        arrays = []
+        for name in ("viscous", "coulomb", "armature"):
+            value = getattr(self, name)
+            arr = np.full(n, float(value)) if np.ndim(value) == 0 else np.asarray(value, dtype=float)
+            if arr.shape != (n,) or np.any(arr < 0) or not np.all(np.isfinite(arr)):
+                raise InvalidInputError(f"JointRealism.{name} must be non-negative, scalar or shape ({n},)")
+            arrays.append(arr)
+        return arrays
 
-def _per_joint(value: float | np.ndarray, n: int, name: str) -> np.ndarray:
-    arr = np.full(n, float(value)) if np.ndim(value) == 0 else np.asarray(value, dtype=float)
-    if arr.shape != (n,) or np.any(arr < 0) or not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"JointRealism.{name} must be non-negative, scalar or shape ({n},)")
-    return arr
 
-
-def _visual(geom: mujoco.MjsGeom, rgba: Sequence[float]) -> None:
-    geom.contype = 0
-    geom.conaffinity = 0
-    geom.mass = 0.0
-    geom.density = 0.0
-    geom.group = VISUAL_GROUP
-    geom.rgba = list(rgba)
+def _add_drawn(parent: mujoco.MjsBody, rgba: Sequence[float], **geom) -> None:
+    """A visual-only geom (no contact, no mass) on ``parent``."""
+    parent.add_geom(contype=0, conaffinity=0, mass=0.0, density=0.0, group=VISUAL_GROUP, rgba=list(rgba), **geom)
 
 
 def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bool = True) -> mujoco.MjSpec:
-    """One arm as its own MuJoCo spec: links, joints (with ``realism``), torque motors named like
-    the joints (gear 1, no clipping: the controller enforces its limits), gravity compensation by
-    the arm itself (as the FR3 does: commands exclude gravity), sites ``tool_ref``/``tool_tip``.
-
-    With ``visuals`` the link meshes, tool shaft and tip marker are added. Used as the root of a
-    one-arm scene, or attached several times with a name prefix (``MjSpec.attach``) for several arms.
-    """
-    realism = realism or JointRealism()
+    """One arm's MuJoCo spec: joints with ``realism``, unclipped torque motors named like the joints, the arm's own
+    gravity compensation (commands exclude gravity, as on the FR3), sites ``tool_ref``/``tool_tip``; with
+    ``visuals`` link meshes, shaft and tip marker. Attached with a name prefix for several arms."""
     if robot.mjcf:
         spec = mujoco.MjSpec.from_string(robot.mjcf)
     else:
         start = robot.urdf.index(">", robot.urdf.index("<robot")) + 1
         spec = mujoco.MjSpec.from_string(robot.urdf[:start] + MUJOCO_COMPILER + robot.urdf[start:])
-    n = robot.n
-    viscous = _per_joint(realism.viscous, n, "viscous")
-    coulomb = _per_joint(realism.coulomb, n, "coulomb")
-    armature = _per_joint(realism.armature, n, "armature")
+    viscous, coulomb, armature = (realism or JointRealism()).per_joint(robot.n)
     for i, name in enumerate(robot.joint_names):
         joint = spec.joint(name)
         joint.damping = [viscous[i], 0.0, 0.0]
         joint.frictionloss = float(coulomb[i])
         joint.armature = float(armature[i])
-        actuator = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        actuator.set_to_motor()
-        actuator.ctrllimited = False
-        actuator.forcelimited = False
+        spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT, ctrllimited=False,
+                          forcelimited=False).set_to_motor()
     for body in spec.bodies:
         if body.name != "world":
             body.gravcomp = 1.0
@@ -106,9 +89,8 @@ def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bo
     tool.add_site(name=TOOL_TIP_FRAME, pos=[0, 0, length], size=[0.003, 0, 0], rgba=list(TIP_RGBA),
                   group=VISUAL_GROUP)
     if visuals:
-        shaft = tool.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, length],
-                              size=[robot.tool.radius, 0, 0])
-        _visual(shaft, SHAFT_RGBA)
+        _add_drawn(tool, SHAFT_RGBA, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, length],
+                   size=[robot.tool.radius, 0, 0])
         _add_link_meshes(spec, robot)
     return spec
 
@@ -121,9 +103,8 @@ def _add_link_meshes(spec: mujoco.MjSpec, robot: RobotModel) -> None:
         for j, part in enumerate(mesh_parts(visual.mesh)):
             mesh = spec.add_mesh(name=f"visual{k}_{j}", file=str(part.path), scale=list(visual.scale))
             mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-            geom = body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh.name, pos=list(visual.xyz),
-                                 quat=[quat.w, quat.x, quat.y, quat.z])
-            _visual(geom, visual.rgba or part.rgba or (0.85, 0.85, 0.85, 1.0))
+            _add_drawn(body, visual.rgba or part.rgba or (0.85, 0.85, 0.85, 1.0), type=mujoco.mjtGeom.mjGEOM_MESH,
+                       meshname=mesh.name, pos=list(visual.xyz), quat=[quat.w, quat.x, quat.y, quat.z])
 
 
 def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = ((0.0, 0.0),)) -> None:
@@ -142,13 +123,11 @@ def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = 
                      width=512, height=512)
     spec.add_material(name="floor", textures=["", "floor_checker"], texrepeat=[8, 8], reflectance=0.05)
     world = spec.worldbody
-    floor = world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05],
-                           pos=[0, 0, FLOOR_HEIGHT], material="floor")
-    _visual(floor, (1, 1, 1, 1))
+    _add_drawn(world, (1, 1, 1, 1), name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.05],
+               pos=[0, 0, FLOOR_HEIGHT], material="floor")
     for i, (x, y) in enumerate(pedestals):
-        pedestal = world.add_geom(name=f"pedestal{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                                  size=[0.12, 0.12, -FLOOR_HEIGHT / 2], pos=[x - 0.03, y, FLOOR_HEIGHT / 2])
-        _visual(pedestal, (0.3, 0.32, 0.35, 1))
+        _add_drawn(world, (0.3, 0.32, 0.35, 1), name=f"pedestal{i}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                   size=[0.12, 0.12, -FLOOR_HEIGHT / 2], pos=[x - 0.03, y, FLOOR_HEIGHT / 2])
     world.add_light(name="key", pos=[0.8, -0.8, 2.0], dir=[-0.3, 0.3, -1.0], diffuse=[0.6, 0.6, 0.6],
                     castshadow=True)
     for name, (eye, target) in CAMERAS.items():
@@ -170,10 +149,8 @@ def add_trocar(spec: mujoco.MjSpec, name: str = TROCAR_BODY, visuals: bool = Tru
     cannula along world z and a patch of tissue (abdominal wall) around it, both moving with it."""
     trocar = spec.worldbody.add_body(name=name, mocap=True)
     if visuals:
-        cannula = trocar.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.008, 0.025, 0])
-        _visual(cannula, TROCAR_RGBA)
-        tissue = trocar.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.09, 0.09, 0.006])
-        _visual(tissue, TISSUE_RGBA)
+        _add_drawn(trocar, TROCAR_RGBA, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.008, 0.025, 0])  # cannula
+        _add_drawn(trocar, TISSUE_RGBA, type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.09, 0.09, 0.006])
     return trocar
 
 
@@ -185,9 +162,8 @@ def add_reference_path(spec: mujoco.MjSpec, points: np.ndarray, name: str = REFE
     for k, (a, b) in enumerate(itertools.pairwise(points)):
         if np.linalg.norm(b - a) < 1e-9:
             continue
-        segment = spec.worldbody.add_geom(name=f"{name}{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
-                                          fromto=[*a, *b], size=[0.0008, 0, 0])
-        _visual(segment, PATH_RGBA)
+        _add_drawn(spec.worldbody, PATH_RGBA, name=f"{name}{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                   fromto=[*a, *b], size=[0.0008, 0, 0])
 
 
 def set_options(spec: mujoco.MjSpec, dt: float) -> None:
@@ -200,9 +176,8 @@ def set_options(spec: mujoco.MjSpec, dt: float) -> None:
 
 
 def world_spec(dt: float = 1e-3) -> mujoco.MjSpec:
-    """An empty scene with the compiler settings and options of :func:`build_scene`, to which
-    several arms are attached: ``spec.attach(arm_spec(robot), prefix="arm0_", frame=...)`` (all
-    names of that arm get the prefix), then :func:`add_trocar` per arm and :func:`add_environment`."""
+    """An empty scene with :func:`build_scene`'s compiler settings and options, to attach arms to
+    (``spec.attach(arm_spec(robot), prefix="arm0_", frame=...)``)."""
     spec = mujoco.MjSpec()
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
     set_options(spec, dt)
@@ -231,20 +206,6 @@ def scene_arms(robot: RobotModel) -> list[tuple[str, RobotModel, pin.SE3]]:
     return [("", robot, pin.SE3.Identity())]
 
 
-def _arm_realism(realism: JointRealism | None, joints: slice, n: int) -> JointRealism | None:
-    if realism is None:
-        return None
-    return JointRealism(*(_per_joint(getattr(realism, f), n, f)[joints]
-                          for f in ("viscous", "coulomb", "armature")))
-
-
-def add_abdomen(spec: mujoco.MjSpec, abdomen: Abdomen) -> None:
-    """The :class:`Abdomen` ellipsoid (visual only)."""
-    geom = spec.worldbody.add_geom(name="abdomen", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(abdomen.radii),
-                                   pos=list(abdomen.center))
-    _visual(geom, ABDOMEN_RGBA)
-
-
 def build_scene(
     robot: RobotModel, dt: float = 1e-3, realism: JointRealism | None = None, *, visuals: bool = True,
     reference: np.ndarray | Sequence[np.ndarray] | None = None, abdomen: Abdomen | None = None,
@@ -257,9 +218,10 @@ def build_scene(
     else:
         spec = world_spec(dt)
         spec.compiler.fusestatic = False
-        start = 0
+        start, per_joint = 0, None if realism is None else realism.per_joint(robot.n)
         for prefix, arm, base in arms:
-            child = arm_spec(arm, _arm_realism(realism, slice(start, start + arm.n), robot.n), visuals)
+            part = None if per_joint is None else JointRealism(*(v[start:start + arm.n] for v in per_joint))
+            child = arm_spec(arm, part, visuals)
             start += arm.n
             quat = pin.Quaternion(base.rotation)
             frame = spec.worldbody.add_frame(pos=base.translation.tolist(), quat=[quat.w, quat.x, quat.y, quat.z])
@@ -271,7 +233,8 @@ def build_scene(
         for i, points in enumerate(paths):
             add_reference_path(spec, points, REFERENCE_PATH if i == 0 else f"{REFERENCE_PATH}{i}_")
         if abdomen is not None:
-            add_abdomen(spec, abdomen)
+            _add_drawn(spec.worldbody, ABDOMEN_RGBA, name="abdomen", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+                       size=list(abdomen.radii), pos=list(abdomen.center))
     for prefix, _, _ in arms:
         add_trocar(spec, prefix + TROCAR_BODY, visuals)
     return spec.compile()

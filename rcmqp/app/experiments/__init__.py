@@ -22,20 +22,13 @@ from rcmqp.app.experiments.common import (
     Realism,
     base_scenario,
     case_scenario,
+    paper_speed_turns,
     simulate_case,
 )
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    spiral.EXPERIMENT,
-    insertion.EXPERIMENT,
-    moving_trocar.EXPERIMENT,
-    flange_push.EXPERIMENT,
-    nullspace_push.EXPERIMENT,
-    hand_guide.EXPERIMENT,
-    platform.EXPERIMENT,
-    table.EXPERIMENT,
-    energy_tank.EXPERIMENT,
-)}
+    spiral.EXPERIMENT, insertion.EXPERIMENT, moving_trocar.EXPERIMENT, flange_push.EXPERIMENT,
+    nullspace_push.EXPERIMENT, hand_guide.EXPERIMENT, platform.EXPERIMENT, table.EXPERIMENT, energy_tank.EXPERIMENT)}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
 __all__ = [
@@ -54,5 +47,6 @@ __all__ = [
     "base_scenario",
     "case_scenario",
     "check_holds_gravity",
+    "paper_speed_turns",
     "simulate_case",
 ]
