@@ -46,19 +46,13 @@ class QPBackend(Backend):
         self.limits = limits
         self.feas_tol = feas_tol
         self.form: QPFormulation | None = None
-        self.command_prev: np.ndarray | None = None
-        self.raw_torque: np.ndarray | None = None
-        self.clipped_steps = 0
-        self.status = "none"
         self.outcome = Outcome()
         self.sticky = StickyChoice(self.settings.sticky)
         self._closed_form = ClosedForm()
         self._closed_form_ok = True
-        self._x_prev: np.ndarray | None = None
         self._clock: StepClock | None = None
         self._setup_ok = True
-        self.solvers: dict = {}
-        """The adapter's persistent solver objects (per stage, or per stage and layout), dropped by :meth:`reset`."""
+        self.reset()  # no previous command, warm start, solver objects (self.solvers), counters
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
 
@@ -83,13 +77,13 @@ class QPBackend(Backend):
         """Forget the previous command (the next rate bound starts from zero, or is off with
         ``rate_from_zero=False``), the warm start, the solver objects, the sticky choice and the counters."""
         n = getattr(self, "_n", None)
-        self.command_prev = np.zeros(n) if self.settings.rate_from_zero and n else None
-        self._x_prev = None
-        self.solvers = {}
+        self.command_prev: np.ndarray | None = np.zeros(n) if self.settings.rate_from_zero and n else None
+        self.raw_torque: np.ndarray | None = None
+        self._x_prev: np.ndarray | None = None
+        self.solvers: dict = {}  # the adapter's persistent solver objects (per stage, or stage and layout)
         self.status = "none"
         self.sticky.reset()
         self.clipped_steps = 0
-        self.raw_torque = None
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """As :meth:`Backend.step`; a deadline counts from here (the model and stack evaluation included)."""
