@@ -57,10 +57,8 @@ class CompiledQP(CompiledBackend):
         """Its solve is bounded by iterations only (casadi's conics take no time limit), also under a deadline."""
         self.feas_tol = feas_tol
         self.closed_form_first = closed_form_first
-        self.status = "none"
-        self.raw_torque: np.ndarray | None = None
-        self.clipped_steps = 0
         self._qp: _CompiledConic | None = None
+        self.reset()
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
@@ -89,7 +87,7 @@ class CompiledQP(CompiledBackend):
             self._qp.models.clear()
         self.status = "none"
         self.clipped_steps = 0
-        self.raw_torque = None
+        self.raw_torque: np.ndarray | None = None
 
     @property
     def command_prev(self) -> np.ndarray | None:
