@@ -12,10 +12,8 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
 from rcmqp.limits import default_limits
-from rcmqp.limits.base import JointMotionLimit, Limit, LimitState
+from rcmqp.limits.base import NO_BOUND, JointMotionLimit, Limit, LimitState, TorqueLimit, TorqueRateLimit
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.limits.torque import TorqueLimit
-from rcmqp.limits.torque_rate import NO_BOUND, TorqueRateLimit
 from rcmqp.limits.viability import acceleration_bounds
 
 BIG = NO_BOUND
@@ -33,42 +31,28 @@ class SortedLimits(NamedTuple):
 def sort_limits(limits: Sequence[Limit] | JointLimits, n: int) -> SortedLimits:
     """Check every limit (or all four of a :class:`JointLimits`) against ``n`` joints and sort them by role
     (one torque and one rate limit at most)."""
-    if isinstance(limits, JointLimits):
-        limits = default_limits(limits)
-    motion, torque, rate = [], [], []
+    limits = default_limits(limits) if isinstance(limits, JointLimits) else list(limits)
     for lim in limits:
         if not isinstance(lim, Limit):
             raise InvalidInputError(f"not a limit object (rcmqp.limits): {lim!r}")
         lim.check(n)
-        if isinstance(lim, JointMotionLimit):
-            motion.append(lim)
-        elif isinstance(lim, TorqueLimit):
-            torque.append(lim)
-        elif isinstance(lim, TorqueRateLimit):
-            rate.append(lim)
-        else:
+        if not isinstance(lim, (JointMotionLimit, TorqueLimit, TorqueRateLimit)):
             raise InvalidInputError(f"{lim.name}: unknown kind of limit {type(lim).__name__}")
+    torque, rate = ([lim for lim in limits if isinstance(lim, kind)] for kind in (TorqueLimit, TorqueRateLimit))
     for found, what in ((torque, "TorqueLimit"), (rate, "TorqueRateLimit")):
         if len(found) > 1:
             raise InvalidInputError(f"give at most one {what}, got {len(found)}")
-    return SortedLimits(tuple(motion), torque[0] if torque else None, rate[0] if rate else None)
+    motion = tuple(lim for lim in limits if isinstance(lim, JointMotionLimit))
+    return SortedLimits(motion, torque[0] if torque else None, rate[0] if rate else None)
 
 
 def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
     """Per joint j, the largest |q̈_j| [rad/s²] (or its rate) one joint alone can be given, the other
     joints' accelerations held, without any joint's torque changing by more than ``margin``:
     a_j = min_k margin_k / |M_kj| (the column of M is the torque that takes)."""
-    n = M.shape[0]
-    ratio = margin[:, None] / ops.maximum(ops.abs(M), 1e-12) if not ops.is_symbolic else None
-    if ratio is not None:
-        return ratio.min(axis=0)
-    out = []
-    for j in range(n):
-        a = margin[0:1] / ops.maximum(ops.abs(M[0, j : j + 1]), 1e-12)
-        for k in range(1, n):
-            a = ops.minimum(a, margin[k : k + 1] / ops.maximum(ops.abs(M[k, j : j + 1]), 1e-12))
-        out.append(a)
-    return ops.concat(out)
+    if not ops.is_symbolic:
+        return (margin[:, None] / ops.maximum(ops.abs(M), 1e-12)).min(axis=0)
+    return ops.concat([ca.mmin(margin / ops.maximum(ops.abs(M[:, j]), 1e-12)) for j in range(M.shape[0])])
 
 
 def braking(ops, sorted_limits: SortedLimits, state: LimitState, fraction: float, brake_acc: Any,
@@ -93,13 +77,9 @@ def joint_acceleration_bounds(ops, sorted_limits: SortedLimits, state: LimitStat
     (never empty). ±BIG without motion limits."""
     if not sorted_limits.motion:
         return -BIG + 0.0 * state.dq, BIG + 0.0 * state.dq
-    v_lo = v_hi = r_lo = r_hi = None
-    for lim in sorted_limits.motion:
-        lo, hi, rate_lo, rate_hi = lim.speed_bounds(ops, state, brake_acc, brake_jerk)
-        if v_lo is None:
-            v_lo, v_hi, r_lo, r_hi = lo, hi, rate_lo, rate_hi
-            continue
-        # the tighter bound and its rate
+    (v_lo, v_hi, r_lo, r_hi), *others = [lim.speed_bounds(ops, state, brake_acc, brake_jerk)
+                                         for lim in sorted_limits.motion]
+    for lo, hi, rate_lo, rate_hi in others:  # the tighter bound and its rate
         r_lo, r_hi = ops.if_else(lo > v_lo, rate_lo, r_lo), ops.if_else(hi < v_hi, rate_hi, r_hi)
         v_lo, v_hi = ops.maximum(v_lo, lo), ops.minimum(v_hi, hi)
     return acceleration_bounds(ops, state.dq, v_lo, v_hi, state.dt, brake_jerk, r_lo, r_hi)
@@ -201,12 +181,7 @@ def _room_along(ops, value: Any, change: Any, lo: Any, hi: Any) -> Any:
 
 def _smallest(ops, v: Any) -> Any:
     """The smallest element of a vector."""
-    if not ops.is_symbolic:
-        return v.min()
-    out = v[0]
-    for i in range(1, v.shape[0]):
-        out = ops.minimum(out, v[i])
-    return out
+    return ca.mmin(v) if ops.is_symbolic else v.min()
 
 
 class CompiledStepLimits:
@@ -234,14 +209,9 @@ class CompiledStepLimits:
 
     def evaluate(self, state: LimitState, fraction: float, brake_acc: float, brake_acc_min: float) -> StepLimits:
         """The step's :class:`StepLimits` (views, overwritten by the next call) from a numpy state."""
-        q, dq, mass, minv, h, g, previous, params = self._inputs
-        q[:] = state.q
-        dq[:] = state.dq
-        mass[:] = state.M.T  # casadi reads column-major memory
-        minv[:] = state.Minv.T
-        h[:] = state.h
-        g[:] = state.g
-        previous[:] = state.command_prev
-        params[:] = (state.rate_on, state.dt, fraction, brake_acc, brake_acc_min)
+        values = (state.q, state.dq, state.M.T, state.Minv.T, state.h, state.g, state.command_prev,  # M, M⁻¹: casadi
+                  (state.rate_on, state.dt, fraction, brake_acc, brake_acc_min))  # reads column-major memory
+        for arr, value in zip(self._inputs, values, strict=True):
+            arr[...] = value
         self._call()
         return self.limits

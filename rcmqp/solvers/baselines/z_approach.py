@@ -41,13 +41,9 @@ def z_sharp(Z: np.ndarray, M: np.ndarray) -> np.ndarray:
 
 
 class ZApproach(Backend):
-    """Projection-Jacobian controller τ = J_Eᵀ([f_c; Zᵀ(Jᵀ f_f + N̄ τ_0)] + H_E), J_E = [J_c; Z^#].
-
-    basis: "reference" | "continuation" | "svd" (docs/math.md); derivative: "central" | "backward";
-    eps [s]: step of the central difference. Needs a full-row-rank constraint (residual="2d"),
-    one RCM task as the constraint level and at most one task level.
-    Keeps state between calls: the reference basis and the previous Z^# and time.
-    """
+    """τ = J_Eᵀ([f_c; Zᵀ(Jᵀ f_f + N̄ τ_0)] + H_E), J_E = [J_c; Z^#]: basis "reference", "continuation" or "svd",
+    derivative "central" or "backward" of Z^# (eps [s]: the central step); one RCM task (residual="2d") as the
+    constraint level, at most one task level; keeps the reference basis and the previous Z^# (docs/math.md)."""
 
     name = "z-approach"
     capabilities = Capabilities(levels=2)
@@ -69,15 +65,14 @@ class ZApproach(Backend):
         self.reset_basis()
 
     def reset_basis(self, reference: np.ndarray | None = None) -> None:
-        """Forget the state; the next solve takes ``reference`` (or the SVD null basis there) as Z_ref."""
+        """Forget the state; the next solve takes ``reference`` (or the SVD null basis there) as Z_ref
+        (also the backend's reset before a new run)."""
         self._ref = None if reference is None else np.array(reference, dtype=float)
         self._prev: tuple[float, np.ndarray] | None = None
         self.Z: np.ndarray | None = None
         self.Zsharp: np.ndarray | None = None
 
-    def reset(self) -> None:
-        """Backend hook (a new run): forget the basis and the previous step (:meth:`reset_basis`)."""
-        self.reset_basis()
+    reset = reset_basis
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)

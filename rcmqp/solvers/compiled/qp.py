@@ -29,12 +29,13 @@ PLUGINS = ("daqp", "qpoases")
 CLOSED_FORM_ROWS = 1e-9
 """Scaled residual of a level's rows [1] under which the closed form counts as meeting them."""
 
+
 class CompiledQP(CompiledBackend):
     """The weighted limited QP of any stack, compiled: plugin "daqp" or "qpoases", limits (default the stack's,
     else the robot's), QPSettings (mode "weighted"; its budget's iterations replace max_iter), feas_tol (KKT
     certificate), closed_form_first (the closed form unsolved where it is the minimizer); docs/backends.md."""
 
-    capabilities = Capabilities(levels=None, inequality_rows=True, limits=True, compiled=True)
+    capabilities = Capabilities(inequality_rows=True, limits=True, compiled=True)
 
     def __init__(self, plugin: str = "daqp", limits=None, settings: QPSettings | None = None, max_iter: int = 200,
                  feas_tol: float = 1e-6, jit: bool = True, closed_form_first: bool = True, **options) -> None:
@@ -56,10 +57,8 @@ class CompiledQP(CompiledBackend):
         """Its solve is bounded by iterations only (casadi's conics take no time limit), also under a deadline."""
         self.feas_tol = feas_tol
         self.closed_form_first = closed_form_first
-        self.status = "none"
-        self.raw_torque: np.ndarray | None = None
-        self.clipped_steps = 0
         self._qp: _CompiledConic | None = None
+        self.reset()
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
@@ -88,7 +87,7 @@ class CompiledQP(CompiledBackend):
             self._qp.models.clear()
         self.status = "none"
         self.clipped_steps = 0
-        self.raw_torque = None
+        self.raw_torque: np.ndarray | None = None
 
     @property
     def command_prev(self) -> np.ndarray | None:
@@ -105,16 +104,7 @@ class CompiledQP(CompiledBackend):
         if command is not None:
             qp.previous[:-1] = command
 
-    def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        return self._step(terms, q, dq, t).copy()
-
-    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """τ − g [N m] of :meth:`step` (the previous command of the next step's rate bound)."""
-        self._step(terms, q, dq, t)
-        return self._qp.command.copy()
-
-    def _step(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """The step's torque [N m] (one of this backend's arrays: copy it to keep it)."""
+    def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         compiled = self._prepare(terms)
         self.problem = problem = compiled.run(q, dq, t)
         qp = self._qp
@@ -136,7 +126,7 @@ class CompiledQP(CompiledBackend):
             self.status = "fallback:solver"
         np.subtract(tau, problem.g, out=qp.command)
         qp.previous[-1] = 1.0
-        return tau
+        return tau, qp.command
 
     @staticmethod
     def _solved(qp: _CompiledConic) -> bool:
@@ -205,7 +195,7 @@ class _CompiledConic:
         self.command = previous[:n]  # τ − g of the last step [N m]
         self.tau_lo, self.tau_hi = lower[slack:slack + n], upper[slack:slack + n]  # the torque box [N m]
         self.x, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(nc), np.zeros(nx)
-        self.n, self.stage, self.models = n, "weighted", {}
+        self.models = {}
         self.daqp = backend.plugin == "daqp"
         # the stages' constant parts: H', and the bounds and weights of the slacks (in x' order)
         pattern = level_pattern(problem)
@@ -215,9 +205,8 @@ class _CompiledConic:
         for stage in ("weighted", "relaxed"):
             lb_s, ub_s, g_s, h_s = stage_slack(pattern, backend.settings, stage)
             self._stages[stage] = (np.diag(np.concatenate([h_s, np.ones(n)])), lb_s, ub_s, g_s)
-        self.hess[...] = self._stages["weighted"][0]
-        self.hess_diagonal[:] = self.hess.diagonal()
-        self.lbx[:slack], self.ubx[:slack] = self._stages["weighted"][1:3]
+        self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
+        self._configure("weighted")
         if self.daqp:
             self.data = (grad, rows.reshape(nc, nx), upper, lower)
             self.sense = np.zeros(slack + nc, dtype=np.intc)
@@ -229,10 +218,10 @@ class _CompiledConic:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
             self.x0, cost = np.zeros(nx), np.zeros(1)
             with quiet_stdout():
-                self.conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
-                                                                      "a": ca.Sparsity.dense(nc, nx)}, opts)
-                self.solver = BoundFunction(self.conic, [self.hess, grad, rows, lower[slack:], upper[slack:], self.lbx,
-                                                         self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
+                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
+                                                                 "a": ca.Sparsity.dense(nc, nx)}, opts)
+                self.solver = BoundFunction(conic, [self.hess, grad, rows, lower[slack:], upper[slack:], self.lbx,
+                                                    self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
         groups = task_groups(problem.levels)
         check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
                                     compiled.jit_active)
@@ -241,7 +230,6 @@ class _CompiledConic:
                                              lower[slack:], upper[slack:], self.lbx, self.ubx, scale, chol],
                                      [self.raw, self.tau, self.verdict, self.violated])
         self.groups, self._statuses = groups, {}
-        self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
 
     def solve(self) -> bool:
         """Solve the weighted QP in the buffers, then, if it has no certified answer, the relaxed
@@ -310,11 +298,9 @@ class _CompiledConic:
 
 
 def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
-    """Inputs and outputs of the KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` (H diagonal) in
-    x = [p; m; y] from x and the multipliers (A given as Aᵀ if ``transposed``), with τ = L y [N m] and the
-    torque box the first rows: the raw τ, τ clipped into the box, 1 if every scaled KKT measure is at most
-    ``tol`` (0 also for a non-finite x or λ) and 1 if the clip moved τ by more than :data:`CLIP_TOLERANCE`,
-    and per task group of :func:`~rcmqp.formulation.qp.task_groups` 1 if a row's violation exceeds ``tol``."""
+    """The KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` (H diagonal, x = [p; m; y], τ = L y,
+    the torque box first in A): the raw and the clipped τ [N m], [scaled KKT ≤ tol and finite, clip moved τ],
+    and per task group whether a row is violated beyond tol (inputs, outputs; docs/backends.md)."""
     sym = ca.SX.sym
     x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx), sym("g", nx)
     a_in = sym("A", *((nx, nc) if transposed else (nc, nx)))

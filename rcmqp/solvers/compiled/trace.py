@@ -14,7 +14,7 @@ from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.problem import Level, Problem
 from rcmqp.formulation.stack import TaskStack
 from rcmqp.model.terms import FrameState
-from rcmqp.solvers.base import Backend, torque_without_gravity
+from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import closed_form_torque, excess
 from rcmqp.tasks.base import BoundRows, TaskRows
 
@@ -106,18 +106,14 @@ class StepTrace:
         inputs = StepInputs(q, dq, time, self.mass, minv, self.h, self.g, frames, signals, self.params, stack.dt)
         self.problem = evaluate(CASADI, stack, inputs)
         self.tau = closed_form_torque(CASADI, self.problem, null_space_compensation)
-        self.command = torque_without_gravity(self.tau, self.g)
-        flags = [lv.ill_conditioned for lv in self.problem.levels if lv.size]
-        self.damped = sum(flags, ca.SX(0))
-        """> 0 where some level's Λ⁻¹ was damped."""
-        self.previous = sym("previous", n + 1)
-        """The previous command τ − g [N m], then 1 if there is one (0: none, e.g. after a reset)."""
+        self.command = self.tau - self.g  # what a Franka arm takes (it adds g itself)
+        self.damped = sum((lv.ill_conditioned for lv in self.problem.levels if lv.size), ca.SX(0))  # > 0: damped
+        self.previous = sym("previous", n + 1)  # the previous command τ − g [N m], then 1 if there is one
+        # > 0 where the command exceeds the robot's torque limit, or its change the torque rate × dt
         lim = robot.limits
         self.over_torque = excess(CASADI, self.command, lim.tau_max)
-        """> 0 where the command exceeds the robot's torque limit [N m] (which a closed form does not keep)."""
         self.over_rate = ca.if_else(self.previous[n] > 0, excess(CASADI, self.command - self.previous[:n],
                                                                  lim.tau_rate_max * stack.dt), -1.0)
-        """> 0 where the command's change since the previous one exceeds the robot's torque rate × dt."""
 
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
@@ -172,13 +168,6 @@ class BoundFunction:
             self.buffer.set_arg(i, memoryview(raw))
         for i, arr in enumerate(outputs):
             self.buffer.set_res(i, memoryview(arr))
-
-
-def check_views(views: list[np.ndarray], owner: str) -> None:
-    """Raise if pinocchio handed out a copy instead of a view of its Data (it would be read once)."""
-    for arr in views:
-        if arr.flags.owndata:
-            raise RuntimeError(f"{owner}: pinocchio returned a copy, not a view of Data")
 
 
 def _level_arrays(level: Level) -> list:
@@ -239,7 +228,8 @@ class CompiledStep:
         self.signals = np.zeros(trace.signals.numel())
         self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(4, len(outputs))]
         views = trace.data_views(data)
-        check_views(views, name)
+        if any(arr.flags.owndata for arr in views):  # a copy would be read once
+            raise RuntimeError(f"{name}: pinocchio returned a copy, not a view of Data")
         # a task's parameter vector is read in place where parameters() always returns it, else copied
         params, self.copied = [], []
         for task in trace.stack.tasks:
@@ -278,8 +268,6 @@ class CompiledStep:
         return problem
 
 
-
-
 class CompiledBackend(Backend):
     """A backend whose step is a traced Function (:meth:`_build`), built on the Data of the terms it is
     attached to (or first stepped with); ``jit``: compiled to machine code where a C compiler exists."""
@@ -303,3 +291,14 @@ class CompiledBackend(Backend):
 
     def _build(self, data: pin.Data) -> CompiledStep:
         raise NotImplementedError
+
+    def _run(self, terms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The step's torque and τ − g [N m] (this backend's arrays: copy them to keep them)."""
+        raise NotImplementedError
+
+    def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        return self._run(terms, q, dq, t)[0].copy()
+
+    def command(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+        """τ − g [N m] as the step computed it (the previous command of the next step's rate bound)."""
+        return self._run(terms, q, dq, t)[1].copy()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -26,15 +27,12 @@ CLIP_TOLERANCE = 1e-9
 
 
 class QPBackend(Backend):
-    """A backend solving the step QP of :mod:`rcmqp.solvers.qp.formulation` with one solver adapter.
-
-    limits: limit objects or a :class:`JointLimits` (default: the stack's, else the robot's, at
-    :meth:`bind`); settings or keyword overrides of :class:`QPSettings`; feas_tol: the scaled
-    tolerance within which an answer must keep its stage's constraints to be accepted.
-    """
+    """The step QP (:mod:`rcmqp.solvers.qp.formulation`) on one solver adapter: limits (default the stack's, else
+    the robot's), :class:`QPSettings` or keyword overrides of them, feas_tol (the scaled tolerance within which
+    an answer must keep its stage's constraints)."""
 
     name = "qp"
-    capabilities = Capabilities(levels=None, inequality_rows=True, limits=True)
+    capabilities = Capabilities(inequality_rows=True, limits=True)
     default_iterations: int | None = 200
     """The adapter's work cap per stage where the budget gives none (None: the solver's own)."""
 
@@ -43,21 +41,18 @@ class QPBackend(Backend):
         feas_tol: float = 1e-6, **options,
     ) -> None:
         self.settings = QPSettings.resolve(settings, options, self.name)
-        self.budget: Budget = self.settings.budget.with_default(self.default_iterations)
+        budget = self.settings.budget  # the adapter's default cap where it gives none
+        self.budget: Budget = replace(budget, iterations=budget.iterations or self.default_iterations)
         self.limits = limits
         self.feas_tol = feas_tol
         self.form: QPFormulation | None = None
-        self.command_prev: np.ndarray | None = None
-        self.raw_torque: np.ndarray | None = None
-        self.clipped_steps = 0
-        self.status = "none"
         self.outcome = Outcome()
         self.sticky = StickyChoice(self.settings.sticky)
         self._closed_form = ClosedForm()
         self._closed_form_ok = True
-        self._x_prev: np.ndarray | None = None
         self._clock: StepClock | None = None
         self._setup_ok = True
+        self.reset()  # no previous command, warm start, solver objects (self.solvers), counters
         if limits is not None:
             self.form = QPFormulation(limits, self.settings)
 
@@ -71,23 +66,24 @@ class QPBackend(Backend):
             self.form = QPFormulation(limits, self.settings)
         self.form.bind(robot.n)
         self._n = robot.n
-        try:
+        try:  # the fallback's torque, where the closed form can solve the stack
             self._closed_form.bind(robot, stack)
+            self._closed_form_ok = not stack.has_bounds
         except InvalidInputError:
             self._closed_form_ok = False
-        self._closed_form_ok = self._closed_form_ok and not stack.has_bounds
         self.reset()
 
     def reset(self) -> None:
         """Forget the previous command (the next rate bound starts from zero, or is off with
-        ``rate_from_zero=False``), the warm start, the sticky choice and the counters."""
+        ``rate_from_zero=False``), the warm start, the solver objects, the sticky choice and the counters."""
         n = getattr(self, "_n", None)
-        self.command_prev = np.zeros(n) if self.settings.rate_from_zero and n else None
-        self._x_prev = None
+        self.command_prev: np.ndarray | None = np.zeros(n) if self.settings.rate_from_zero and n else None
+        self.raw_torque: np.ndarray | None = None
+        self._x_prev: np.ndarray | None = None
+        self.solvers: dict = {}  # the adapter's persistent solver objects (per stage, or stage and layout)
         self.status = "none"
         self.sticky.reset()
         self.clipped_steps = 0
-        self.raw_torque = None
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """As :meth:`Backend.step`; a deadline counts from here (the model and stack evaluation included)."""
@@ -105,7 +101,7 @@ class QPBackend(Backend):
         nx_before = form.nx
         form.build(problem, self.command_prev)
         if form.nx != nx_before:
-            self._x_prev = None
+            self._x_prev, self.solvers = None, {}
             try:  # a solver that cannot even be built fails every stage (the fallback), never the step
                 self._setup(form)
                 self._setup_ok = True

@@ -20,8 +20,7 @@ PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 
 
 ITERATIONS = {"qpoases": 100}
-"""Default work cap per plugin (else 200): on fuzzed states (benchmarks/qp_worst_case.py) qpoases
-needed at most 50 working-set recalculations in a stage, daqp at most 40 iterations."""
+"""Default work cap per plugin (else 200; the iterations measured: docs/backends.md)."""
 
 
 def installed_plugins() -> list[str]:
@@ -40,7 +39,6 @@ def quiet_stdout() -> Iterator[None]:
 def _default_options(plugin: str, max_iter: int) -> dict:
     if plugin == "qpoases":
         # equality rows kept active from the start: the homotopy then adds only the inequalities
-        # (on fuzzed states median 11 working-set changes instead of 27, at most 48 instead of 73)
         return {"printLevel": "none", "nWSR": max_iter, "sparse": False, "enableEqualities": True}
     if plugin == "daqp":
         # daqp treats values below zero_tol as 0; its default (1e-11) left answers 2e-7 off the
@@ -83,22 +81,16 @@ class CasadiBackend(QPBackend):
 
     def _setup(self, form: QPFormulation) -> None:
         nx, nc = form.nx, form.m_eq + form.C.shape[0]
-        self._H = np.zeros((nx, nx))
-        self._g = np.zeros(nx)
-        self._At = np.zeros((nx, nc))  # row-major transpose = column-major A
-        self._lba = np.zeros(nc)
-        self._uba = np.zeros(nc)
-        self._lbx = np.zeros(nx)
-        self._ubx = np.zeros(nx)
-        self._x0 = np.zeros(nx)
-        self._x = np.zeros(nx)
-        self._cost = np.zeros(1)
+        # the conic's inputs (Aᵀ row-major: A column-major, as casadi reads it) and outputs
+        inputs = [np.zeros(shape) for shape in ((nx, nx), nx, (nx, nc), nc, nc, nx, nx, nx)]
+        self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0 = inputs
+        self._x, self._cost = np.zeros(nx), np.zeros(1)
         structure = {"h": ca.Sparsity.dense(nx, nx), "a": ca.Sparsity.dense(nc, nx)}
         opts = {"error_on_fail": False, **_default_options(self.plugin, self.budget.iterations), **self.plugin_options}
         with quiet_stdout():
             fn = ca.conic("rcmqp_step", self.plugin, structure, opts)  # keep referenced: the buffer uses it
             buf, call = fn.buffer()
-        for i, arr in enumerate((self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0)):
+        for i, arr in enumerate(inputs):
             buf.set_arg(i, memoryview(arr))
         buf.set_res(0, memoryview(self._x))
         buf.set_res(1, memoryview(self._cost))
@@ -110,10 +102,8 @@ class CasadiBackend(QPBackend):
         self._g[:] = form.g
         self._At[:, :m] = form.A.T
         self._At[:, m:] = form.C.T
-        self._lba[:m] = form.b
-        self._uba[:m] = form.b
-        self._lba[m:] = form.l
-        self._uba[m:] = form.u
+        np.concatenate([form.b, form.l], out=self._lba)
+        np.concatenate([form.b, form.u], out=self._uba)
         self._lbx[:] = form.lb
         self._ubx[:] = form.ub
         warm = self.warm_start
