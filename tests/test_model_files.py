@@ -3,6 +3,8 @@ each read with its own limits (a missing one is a named error) and run on the sp
 
 from __future__ import annotations
 
+import hashlib
+
 import mujoco
 import numpy as np
 import pinocchio as pin
@@ -144,6 +146,8 @@ def test_run_spiral_on_an_mjcf_arm_from_the_command_line(tmp_path):
     assert main([*base, "--start-q", q0, "--velocity-limit", velocity, "--out", str(tmp_path / "ok")]) == 0
     metrics = json.loads((tmp_path / "ok" / "metrics.json").read_text())
     assert max(metrics["rcm_residual_mean_abs_m"]) < 1e-5 and max(metrics["tip_error_mean_abs_m"]) < 1e-3
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    assert metrics["arm"]["robot"]["file"] == f"{path.resolve()} (sha256 {digest})"
 
 
 def _file_options(path) -> list[str]:

@@ -33,6 +33,7 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     arrays = log.arrays()
     metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
                           limits or controller.robot.limits)
+    metrics["arm"] = scenario.arm()  # the catalog name, or the model file with its SHA-256
     metrics["safety_rate_limited_steps"] = safety.rate_limited_steps
     metrics["safety_clipped_steps"] = safety.clipped_steps
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)

@@ -124,7 +124,7 @@ def add_robot_command(sub) -> None:
         finally:  # the demand check joins the metrics the session wrote, however it ended
             if args.out is not None and (Path(args.out) / "metrics.json").is_file():
                 path = Path(args.out) / "metrics.json"
-                write_json(path, {**read_json(path, "metrics"), "reference_demand": demand})
+                write_json(path, {**read_json(path, "metrics"), "reference_demand": demand, "arm": scenario.arm()})
         report = metrics["safety"]
         keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s")
         print(json.dumps({k: metrics[k] for k in keys}, indent=1))
