@@ -69,8 +69,8 @@ class EnergyAudit:
 def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.ndarray | None = None,
                 compensate: bool = True) -> dict[str, np.ndarray]:
     """Works [J] up to each logged step of every :func:`~rcmqp.solvers.shares.command_shares` share (``controller``'s
-    stack at the logged states, the null-space one times the tank's ``scale``), ``other`` (what they miss), and,
-    not part of the sum, ``nullspace_damping`` and ``potential`` (the compliance's s V) [J]; docs/energy.md."""
+    stack at the logged states, the null-space one's spring part times the tank's ``scale``), ``other`` (what they
+    miss), and, not part of the sum, ``nullspace_damping`` and ``potential`` (the compliance's s V) [J]."""
     q, dq, t, command = arrays["q"], arrays["dq"], arrays["t"], arrays["tau"]
     finite = np.isfinite(q).all(axis=1) & np.isfinite(dq).all(axis=1) & np.isfinite(command).all(axis=1)
     steps = int(np.argmin(finite)) if not finite.all() else len(t)  # up to the first non-finite row
@@ -82,10 +82,12 @@ def power_split(controller, arrays: dict[str, np.ndarray], dt: float, scale: np.
         terms.update(q[k], dq[k], float(t[k]))
         problem = stack.evaluate(terms)
         shares = command_shares(problem, compensate, damping)
-        shares["nullspace"] = shares["nullspace"] * scale[k]
+        if posture is not None:  # the tank scales the spring only: N_kᵀ(−s K_P (q − q_ref)) + N_kᵀ(−K_D q̇)
+            damper = projected_torque(problem, -posture.kd * dq[k])
+            shares["nullspace"] = scale[k] * (shares["nullspace"] - damper) + damper
         shares["other"] = command[k] - sum(shares.values())
         if posture is not None:
-            shares["nullspace_damping"] = projected_torque(problem, -scale[k] * posture.kd * dq[k])
+            shares["nullspace_damping"] = damper
         if torques is None:
             names, torques = list(shares), np.zeros((steps, len(q[k]), len(shares)))
         torques[k] = np.column_stack(list(shares.values()))

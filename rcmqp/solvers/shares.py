@@ -20,9 +20,12 @@ class _Targets(NamedTuple):
 
 
 def projected_torque(problem: Problem, torque: np.ndarray) -> np.ndarray:
-    """``torque`` [N m] as the stack lets it act: carried through every level with a zero target (τ_0 → N_kᵀ τ_0)."""
-    free = [(lv, lv.rows.jacobian, lv.acc_des) for lv in problem.levels if lv.size]  # b = acc_des: r = 0
-    return problem.M @ prioritized_acceleration(NUMPY, free, problem.Minv @ torque)
+    """``torque`` [N m] (n,) or one per column (n, k) as the stack lets it act: τ_0 → N_kᵀ τ_0, through every level."""
+    qdd = problem.Minv @ torque
+    for lv in problem.levels:
+        if lv.size:
+            qdd = qdd - lv.projected @ (lv.inertia @ (lv.rows.jacobian @ qdd))
+    return problem.M @ qdd
 
 
 def level_damping(stack) -> list[np.ndarray | None]:

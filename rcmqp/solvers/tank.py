@@ -1,4 +1,4 @@
-"""An energy tank that keeps the null-space compliance passive by scaling its gains (docs/energy.md)."""
+"""An energy tank that keeps the null-space compliance passive by scaling its stiffness (docs/energy.md)."""
 
 from __future__ import annotations
 
@@ -10,16 +10,15 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.solvers.base import Backend, BackendWrapper
 from rcmqp.solvers.shares import projected_torque
-from rcmqp.tasks.nullspace import posture_torque
 
 RISE_TIME = 0.1
-"""Shortest time [s] over which the gains' scale s may rise from 0 to 1 (it falls at once)."""
+"""Shortest time [s] over which the stiffness' scale s may rise from 0 to 1 (it falls at once)."""
 
 
 @dataclass(frozen=True)
 class TankSettings:
     """Tank levels [J]: ``minimum`` ≤ ``initial`` ≤ ``maximum``; ``fill`` the share [1] of the compliance's
-    dissipated energy it stores; ``band`` [J] above the minimum over which the gains fade out."""
+    dissipated energy it stores; ``band`` [J] above the minimum over which the stiffness fades out."""
 
     minimum: float = 0.05
     initial: float = 1.0
@@ -37,9 +36,9 @@ class TankSettings:
 
 
 class EnergyTank(BackendWrapper):
-    """Runs ``inner`` with the posture task's kp and kd scaled by s ∈ [0, 1] each step, s chosen so that the tank,
-    which pays what the compliance injects beyond its own potential s·V and stores (a share of) what it
-    dissipates, stays in [minimum, maximum]; ``state`` = [level [J], s] of the last step."""
+    """Runs ``inner`` with the posture task's stiffness kp scaled by s ∈ [0, 1] each step (its damping kd kept), s
+    chosen so that the tank, which pays what the compliance injects beyond its own potential s·V and stores (a share
+    of) what it dissipates, stays in [minimum, maximum]; ``state`` = [level [J], s] of the last step."""
 
     def __init__(self, inner: Backend, settings: TankSettings | None = None) -> None:
         super().__init__(inner, "tank")
@@ -52,7 +51,7 @@ class EnergyTank(BackendWrapper):
         if stack.posture is None:
             raise InvalidInputError("energy tank: the stack has no null-space compliance (NullSpaceImpedance)")
         self._posture = stack.posture
-        self._nominal = stack.posture.params.copy()  # the gains as given, restored after each step
+        self._nominal = stack.posture.kp.copy()  # the stiffness as given, restored after each step
 
     def reset(self) -> None:
         super().reset()
@@ -61,7 +60,7 @@ class EnergyTank(BackendWrapper):
     def reset_tank(self) -> None:
         """Fill the tank to its initial level, s = 1, no history."""
         self.state[:] = self.settings.initial, 1.0
-        self._last: tuple | None = None  # q̇, t, V_1 and the unscaled compliance torque of the last step
+        self._last: tuple | None = None  # q̇, t, V_1 and the projected spring (at s = 1) and damping of the last step
 
     def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         posture = self._posture
@@ -70,15 +69,14 @@ class EnergyTank(BackendWrapper):
         potential = 0.5 * float((q - q_ref).dot(gradient))
         scale = self._scale(dq, t, potential, gradient)
         nominal = self._nominal
-        nominal[...] = posture.params
+        nominal[...] = kp
         kp *= scale
-        kd *= scale
         try:
             tau = self.inner.step(terms, stack, q, dq, t)
         finally:
-            posture.params[...] = nominal
-        torque = projected_torque(self.inner.problem, posture_torque(q, dq, kp, kd, q_ref))
-        self._last = (dq, t, potential, torque)
+            kp[...] = nominal
+        spring, damper = projected_torque(self.inner.problem, np.column_stack([-gradient, -kd * dq])).T
+        self._last = (dq, t, potential, spring, damper)
         return tau
 
     def _scale(self, dq: np.ndarray, t: float, potential: float, gradient: np.ndarray) -> float:
@@ -88,15 +86,16 @@ class EnergyTank(BackendWrapper):
         if self._last is None:
             self.state[:] = level, 1.0
             return 1.0
-        dq0, t0, potential0, torque = self._last
+        dq0, t0, potential0, spring, damper = self._last
         dt = t - t0
         mean = 0.5 * (dq0 + dq)
-        level = self._book(level, scale * (dt * float(mean.dot(torque)) + potential - potential0))
-        rate = float(dq.dot(torque + gradient))  # the injection rate [W] at s = 1 now, with the last projector
+        level = self._book(level, scale * (dt * float(mean.dot(spring)) + potential - potential0)
+                           + dt * float(mean.dot(damper)))
+        rate = float(dq.dot(spring + gradient))  # the spring's injection rate [W] at s = 1 now, with the last projector
         margin = level - s.minimum
-        target = min(1.0, margin / s.band)  # the gains fade out over the band above the minimum
-        if rate > 0.0 and dt > 0:  # and the coming period spends at most half the margin
-            target = min(target, margin / (2.0 * rate * dt))
+        target = min(1.0, margin / s.band)  # the stiffness fades out over the band above the minimum
+        if rate > 0.0 and dt > 0:  # and the coming period spends at most half the margin, plus what the damper takes
+            target = min(target, (0.5 * margin / dt - float(dq.dot(damper))) / rate)
         if target > scale:  # s rises at most at 1/RISE_TIME; a stiffer spring holds more energy: the tank pays it
             target = min(target, scale + dt / RISE_TIME, scale + 0.5 * margin / potential if potential > 0 else 1.0)
         target = max(0.0, target)
