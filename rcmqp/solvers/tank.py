@@ -92,12 +92,12 @@ class EnergyTank(BackendWrapper):
         level = self._book(level, scale * (dt * float(mean.dot(spring)) + potential - potential0)
                            + dt * float(mean.dot(damper)))
         rate = float(dq.dot(spring + gradient))  # the spring's injection rate [W] at s = 1 now, with the last projector
-        margin = level - s.minimum
-        target = min(1.0, margin / s.band)  # the stiffness fades out over the band above the minimum
-        if rate > 0.0 and dt > 0:  # and the coming period spends at most half the margin, plus what the damper takes
-            target = min(target, (0.5 * margin / dt - float(dq.dot(damper))) / rate)
-        if target > scale:  # s rises at most at 1/RISE_TIME; a stiffer spring holds more energy: the tank pays it
-            target = min(target, scale + dt / RISE_TIME, scale + 0.5 * margin / potential if potential > 0 else 1.0)
+        storage = level - s.minimum + scale * potential  # [J] above the minimum, in the tank and the spring
+        target = min(1.0, storage / (s.band + potential))  # the margin left after storing s V is s · band
+        if target > scale:  # s rises at most at 1/RISE_TIME
+            target = min(target, scale + dt / RISE_TIME)
+        if rate > 0.0 and dt > 0:  # the coming period spends at most half that margin, plus what the damper takes
+            target = min(target, (0.5 * (storage - target * potential) / dt - float(dq.dot(damper))) / rate)
         target = max(0.0, target)
         level = self._book(level, (target - scale) * potential)
         self.state[:] = level, target
