@@ -169,3 +169,13 @@ def test_the_tank_is_logged_with_units_and_plotted(tmp_path):
     assert units["tank_level"] == "J" and units["tank_scale"] == "1" and units["work:nullspace"] == "J"
     np.testing.assert_array_equal(saved["tank_level"], arrays["tank_level"])
     assert plot_energy(arrays, tmp_path / "energy.png").stat().st_size > 10_000
+
+
+def test_with_the_tank_a_damped_level_keeps_the_compliances_damping_and_the_tip_near_its_reference():
+    """The tank scales the spring only: the compliance's damper, dissipative, keeps its full strength and holds the
+    directions the damped level lets go; the tip leaves its reference by little more than without the tank
+    (measured 4.5 against 2.9 mm; 11.7 mm with the damper faded too)."""
+    plain, tank = _run("closed-form", None, "release")[0], _run("closed-form", TIGHT, "release")[0]
+    assert np.abs(tank["tip_error"]).max() < 2.0 * np.abs(plain["tip_error"]).max()
+    damper = np.diff(tank["work:nullspace_damping"])  # the damper's work per period [J]
+    assert damper.sum() < -0.1 and damper[damper > 0].sum() < 1e-2 * -damper.sum()  # measured −0.18 J; 0.43 mJ
