@@ -172,9 +172,9 @@ def test_the_tank_is_logged_with_units_and_plotted(tmp_path):
 
 
 def test_with_the_tank_a_damped_level_keeps_the_compliances_damping_and_the_tip_near_its_reference():
-    """The tank scales the spring only: the compliance's damper, dissipative, keeps its full strength and holds the
-    directions the damped level lets go; the tip leaves its reference by little more than without the tank
-    (measured 4.5 against 2.9 mm; 11.7 mm with the damper faded too)."""
+    """The tank scales the spring only: the compliance's damper keeps its full strength and dissipates (its work
+    explains the command: ``work:other`` above), and the tip leaves its reference by less than twice the plain
+    drift (measured 4.5 against 2.9 mm; 11.7 mm with both gains scaled and s = (T − T_min)/band)."""
     plain, tank = _run("closed-form", None, "release")[0], _run("closed-form", TIGHT, "release")[0]
     assert np.abs(tank["tip_error"]).max() < 2.0 * np.abs(plain["tip_error"]).max()
     damper = np.diff(tank["work:nullspace_damping"])  # the damper's work per period [J]
