@@ -41,7 +41,7 @@ BACKENDS = {
 ROUND_OFF = 1e-9
 """[J] The tank books each period's injection with the audit's quadrature (the zero-order-held torque times
 the mean of the velocities at the period's ends): tank and audit then agree to round-off over the run (measured
-2e-15 J numpy, 3e-14 J compiled); the audit itself closes with MuJoCo's energy to 0.15 % (tests/test_energy.py)."""
+5e-15 J numpy, 8e-14 J compiled); the audit itself closes with MuJoCo's energy to 0.15 % (tests/test_energy.py)."""
 
 
 RELEASE = release_scenario(SpiralScenario(duration=5.0))
@@ -80,12 +80,12 @@ def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
     level = arrays["tank_level"]
     assert level.min() >= TIGHT.minimum and level.max() <= TIGHT.maximum
     assert arrays["work:injected"].max() <= TIGHT.initial - TIGHT.minimum + ROUND_OFF  # from the start
-    assert null["injected_worst_window"] <= level.max() - TIGHT.minimum + ROUND_OFF, null  # measured 0.048 J
-    assert arrays["tank_scale"].min() < 0.2  # the tank acted (measured 0.04)
+    assert null["injected_worst_window"] <= level.max() - TIGHT.minimum + ROUND_OFF, null  # measured 0.047 J
+    assert arrays["tank_scale"].min() < 0.2  # the tank acted (measured 0.054)
     # the logged scale is the one the backend applied: the shares explain the command but for the safety layer's
-    # three rate-limited steps (measured 1.2e-3 J, as without the tank; 2e-2 J if the gains were left unscaled)
+    # three rate-limited steps (measured 1.2e-3 J, as without the tank)
     assert np.abs(arrays["work:other"]).max() < 3e-3
-    # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 3 % and 7 %)
+    # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 1.1 % and 0.6 %)
     plain = _mean_errors(_run("closed-form", None)[0])
     np.testing.assert_allclose(_mean_errors(arrays), plain, rtol=0.15)
     # the closed forms flag the three rate-limited steps at the start, as without the tank; nothing else
