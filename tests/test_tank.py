@@ -174,8 +174,12 @@ def test_the_tank_is_logged_with_units_and_plotted(tmp_path):
 def test_with_the_tank_a_damped_level_keeps_the_compliances_damping_and_the_tip_near_its_reference():
     """The tank scales the spring only: the compliance's damper keeps its full strength and dissipates (its work
     explains the command: ``work:other`` above), and the tip leaves its reference by less than twice the plain
-    drift (measured 4.5 against 2.9 mm; 11.7 mm with both gains scaled and s = (T − T_min)/band)."""
+    drift (measured 4.5 against 2.9 mm; 11.7 mm with both gains scaled and s = (T − T_min)/band). s moves smoothly:
+    the command changes less per step than without the tank (measured 0.28 against 0.53 N m/s; 3.9 with that rule,
+    which cycles where raising s costs the stretched spring's energy: s falls by up to 0.11 in one step)."""
     plain, tank = _run("closed-form", None, "release")[0], _run("closed-form", TIGHT, "release")[0]
     assert np.abs(tank["tip_error"]).max() < 2.0 * np.abs(plain["tip_error"]).max()
+    torque_rate = [np.abs(np.diff(run["tau"], axis=0)).mean() for run in (plain, tank)]
+    assert torque_rate[1] < torque_rate[0] and -np.diff(tank["tank_scale"]).min() < 0.01  # measured 7e-4
     damper = np.diff(tank["work:nullspace_damping"])  # the damper's work per period [J]
     assert damper.sum() < -0.1 and damper[damper > 0].sum() < 1e-2 * -damper.sum()  # measured −0.18 J; 0.43 mJ
