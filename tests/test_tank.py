@@ -41,7 +41,7 @@ BACKENDS = {
 ROUND_OFF = 1e-9
 """[J] The tank books each period's injection with the audit's quadrature (the zero-order-held torque times
 the mean of the velocities at the period's ends): tank and audit then agree to round-off over the run (measured
-2e-15 J numpy, 3e-14 J compiled); the audit itself closes with MuJoCo's energy to 0.15 % (tests/test_energy.py)."""
+5e-15 J numpy, 8e-14 J compiled); the audit itself closes with MuJoCo's energy to 0.15 % (tests/test_energy.py)."""
 
 
 RELEASE = release_scenario(SpiralScenario(duration=5.0))
@@ -80,12 +80,12 @@ def test_with_the_tank_the_compliance_is_passive_and_the_tank_bounded(backend):
     level = arrays["tank_level"]
     assert level.min() >= TIGHT.minimum and level.max() <= TIGHT.maximum
     assert arrays["work:injected"].max() <= TIGHT.initial - TIGHT.minimum + ROUND_OFF  # from the start
-    assert null["injected_worst_window"] <= level.max() - TIGHT.minimum + ROUND_OFF, null  # measured 0.048 J
-    assert arrays["tank_scale"].min() < 0.2  # the tank acted (measured 0.04)
+    assert null["injected_worst_window"] <= level.max() - TIGHT.minimum + ROUND_OFF, null  # measured 0.047 J
+    assert arrays["tank_scale"].min() < 0.2  # the tank acted (measured 0.054)
     # the logged scale is the one the backend applied: the shares explain the command but for the safety layer's
-    # three rate-limited steps (measured 1.2e-3 J, as without the tank; 2e-2 J if the gains were left unscaled)
+    # three rate-limited steps (measured 1.2e-3 J, as without the tank)
     assert np.abs(arrays["work:other"]).max() < 3e-3
-    # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 3 % and 7 %)
+    # tracking: the faded compliance leaves the tip and RCM errors within 15 % (measured 1.1 % and 0.6 %)
     plain = _mean_errors(_run("closed-form", None)[0])
     np.testing.assert_allclose(_mean_errors(arrays), plain, rtol=0.15)
     # the closed forms flag the three rate-limited steps at the start, as without the tank; nothing else
@@ -169,3 +169,17 @@ def test_the_tank_is_logged_with_units_and_plotted(tmp_path):
     assert units["tank_level"] == "J" and units["tank_scale"] == "1" and units["work:nullspace"] == "J"
     np.testing.assert_array_equal(saved["tank_level"], arrays["tank_level"])
     assert plot_energy(arrays, tmp_path / "energy.png").stat().st_size > 10_000
+
+
+def test_with_the_tank_a_damped_level_keeps_the_compliances_damping_and_the_tip_near_its_reference():
+    """The tank scales the spring only: the compliance's damper keeps its full strength and dissipates (its work
+    explains the command: ``work:other`` above), and the tip leaves its reference by less than twice the plain
+    drift (measured 4.5 against 2.9 mm; 11.7 mm with both gains scaled and s = (T − T_min)/band). s moves smoothly:
+    the command changes less per step than without the tank (measured 0.28 against 0.53 N m/s; 3.9 with that rule,
+    which cycles where raising s costs the stretched spring's energy: s falls by up to 0.11 in one step)."""
+    plain, tank = _run("closed-form", None, "release")[0], _run("closed-form", TIGHT, "release")[0]
+    assert np.abs(tank["tip_error"]).max() < 2.0 * np.abs(plain["tip_error"]).max()
+    torque_rate = [np.abs(np.diff(run["tau"], axis=0)).mean() for run in (plain, tank)]
+    assert torque_rate[1] < torque_rate[0] and -np.diff(tank["tank_scale"]).min() < 0.01  # measured 7e-4
+    damper = np.diff(tank["work:nullspace_damping"])  # the damper's work per period [J]
+    assert damper.sum() < -0.1 and damper[damper > 0].sum() < 1e-2 * -damper.sum()  # measured −0.18 J; 0.43 mJ
