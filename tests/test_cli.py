@@ -76,11 +76,10 @@ STOP_AT_ZERO = ["--duration", "0.3", "--trocar-offset", "0.004", "--no-progress"
 def _stiff_tissue(monkeypatch) -> None:
     from dataclasses import replace
 
-    from rcmqp.cli import experiments, options
+    from rcmqp.cli import options
 
     real = options.scenario_from
-    for module in (options, experiments):
-        monkeypatch.setattr(module, "scenario_from", lambda args: replace(real(args), tissue_stiffness=STIFF_TISSUE))
+    monkeypatch.setattr(options, "scenario_from", lambda args: replace(real(args), tissue_stiffness=STIFF_TISSUE))
 
 
 def test_a_run_stopped_before_its_first_step_keeps_its_stop(tmp_path, monkeypatch, capsys):
