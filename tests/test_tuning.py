@@ -174,6 +174,14 @@ def test_recover_fails_and_requeues_the_trials_of_dead_workers_of_this_host(tmp_
     assert [RetryHeartbeatStaleTrialCallback.retried_trial_number(t) for t in queued] == [0, 1]
     assert queued[0].params == study.trials[0].params and "kp_tip" in queued[0].params
     assert recover(settings, study) == []  # each dead trial once
+    # a worker that failed its stale trial and died before queueing it again: queued on resume, once
+    orphan = study.ask()
+    orphan.set_user_attr("worker", f"{socket.gethostname()}:999998")
+    study._storage.set_trial_state_values(orphan._trial_id, state=TrialState.FAIL)
+    assert recover(settings, study) == [orphan.number]
+    queued = study.get_trials(states=(TrialState.WAITING,))[-1]
+    assert orphan.number in RetryHeartbeatStaleTrialCallback.retry_history(queued)
+    assert recover(settings, study) == []
 
 
 def _postgres_binaries() -> tuple[str, str] | None:

@@ -185,20 +185,29 @@ def _lease(settings: TuneSettings, exclusive: bool = False) -> Iterator[bool]:
 
 def recover(settings: TuneSettings, study: optuna.Study) -> list[int]:
     """Fail and queue again (as the heartbeat does, without waiting for it) the running trials of this host's dead
-    workers, when no worker of this host runs; with SQLite also those no worker had claimed yet. Their numbers."""
+    workers, when no worker of this host runs; with SQLite also those no worker had claimed yet; and queue again the
+    ones a worker failed as stale but died before queueing. Their numbers."""
     host, local = socket.gethostname(), storage_url(settings.storage).startswith("sqlite")
+
+    def mine(t) -> bool:
+        return t.user_attrs.get("worker", "").rpartition(":")[0] == host or ("worker" not in t.user_attrs and local)
+
     with _lease(settings, exclusive=True) as alone:
         if not alone:
             return []
-        dead = [t for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
-                if t.user_attrs.get("worker", "").rpartition(":")[0] == host
-                or ("worker" not in t.user_attrs and local)]
+        trials = study.get_trials(deepcopy=False)
+        retried = {n for t in trials for n in RetryHeartbeatStaleTrialCallback.retry_history(t)}
+        dead = [t for t in trials if t.state == TrialState.RUNNING and mine(t)]
+        orphans = [t for t in trials if t.state == TrialState.FAIL and "failure" not in t.user_attrs
+                   and t.number not in retried and mine(t)]
         retry = RetryHeartbeatStaleTrialCallback(max_retry=3)
         for trial in dead:
             with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
                 if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
                     retry(study, study._storage.get_trial(trial._trial_id))
-    return [t.number for t in dead]
+        for trial in orphans:
+            retry(study, trial)
+    return sorted(t.number for t in dead + orphans)
 
 
 def _waiting(study: optuna.Study) -> bool:
