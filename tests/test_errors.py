@@ -8,7 +8,7 @@ import pytest
 from rcmqp import Controller, RobotModel, TaskStack
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.trajectory import FixedPoint, Spiral
-from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
+from rcmqp.exceptions import FrameNotFoundError, InvalidInputError, TrocarNotOnShaftError
 from rcmqp.model.description import panda_urdf_path
 from rcmqp.tasks import RCM, NullSpaceImpedance, TipTracking
 from tests.conftest import tool_points
@@ -76,7 +76,7 @@ def test_trocar_not_near_shaft_is_rejected():
     robot = scenario.robot()
     far = scenario.trocar_center(robot) + np.array([0.05, 0.0, 0.0])
     scenario.trocar = lambda _robot: FixedPoint(far)
-    with pytest.raises(InvalidInputError, match=r"rcm: trocar .* mm off the shaft"):
+    with pytest.raises(TrocarNotOnShaftError, match=r"rcm: trocar .* mm off the shaft"):
         scenario.build()
 
 

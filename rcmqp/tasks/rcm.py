@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from rcmqp.exceptions import InvalidInputError
+from rcmqp.exceptions import InvalidInputError, TrocarNotOnShaftError
 from rcmqp.model.terms import FrameState, ModelTerms
 from rcmqp.tasks.base import Parameter, PointSignal, RowTask, TaskRows, gains, pack_parameters, pd_force
 
@@ -107,7 +107,7 @@ class RCM(RowTask):
         along = float(f.rotation[:, 2] @ d)
         lateral = float(np.linalg.norm(f.rotation[:, :2].T @ d))
         if lateral > tolerance or not -tolerance <= along <= length + tolerance:
-            raise InvalidInputError(
+            raise TrocarNotOnShaftError(
                 f"{self.name}: trocar at {np.round(p_c, 4).tolist()} is {lateral * 1e3:.1f} mm off the shaft "
                 f"(at {along:.3f} m along a {length:.3f} m tool) at t={terms.t}; start with it on the shaft"
             )
