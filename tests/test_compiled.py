@@ -58,6 +58,20 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1.0))
 
 
+def _round_off_spread(controller, q: np.ndarray, dq: np.ndarray, t: float, tau: np.ndarray, draws: int = 8) -> float:
+    """How far the numpy path's own torque moves when q and q̇ move by one unit of round-off (relative eps, random
+    signs): the stack's sensitivity to round-off, measured. The cond(M)·∏cond(Λ⁻¹) estimate misses some of it: a
+    shared weighted level (tip + elbow) measured 2.9e-10 against an estimate of 1.7e-10."""
+    rng, spread = np.random.default_rng(0), 0.0
+    for _ in range(draws):
+        controller.reset(q, check_trocar=False)
+        eps = np.finfo(float).eps
+        moved = controller.step(q * (1 + eps * rng.standard_normal(q.size)),
+                                dq * (1 + eps * rng.standard_normal(q.size)), t)
+        spread = max(spread, _rel(moved, tau))
+    return spread
+
+
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), feed_forward=st.booleans(), posture=st.booleans(),
        compensate=st.booleans())
@@ -82,12 +96,12 @@ def test_compiled_torque_and_log_quantities_equal_the_closed_form(robot, seed, f
             np.testing.assert_allclose(frames[fid].rotation, ref_frames[fid].rotation, atol=1e-15)
 
 
-def _assert_same_problem(problem, expected, t):
+def _assert_same_problem(problem, expected, t, round_off: float | None = None):
     """Every level's rows, projection and targets equal the numpy problem's (to round-off, which the
-    projections amplify by up to cond(M))."""
+    projections amplify by up to cond(M); ``round_off``: a relative bound measured for the stack instead)."""
     assert problem.t == t and len(problem.levels) == len(expected.levels)
-    conds = [np.linalg.cond(lv.inertia_inv) for lv in expected.levels]
-    round_off = ROUND_OFF * np.linalg.cond(expected.M) * np.prod(conds)
+    if round_off is None:
+        round_off = _tolerance(expected)
     for level, ref in zip(problem.levels, expected.levels, strict=True):
         assert level.task_names == ref.task_names and level.slices == ref.slices
         assert bool(level.ill_conditioned) == bool(ref.ill_conditioned)
@@ -169,8 +183,11 @@ def test_any_stack_compiles_to_the_closed_form(robot, seed, compensate):
             # two paths compute by different factorizations (LAPACK Cholesky, unrolled LDLᵀ)
             assert _rel(tau, tau_ref) < 1e-6
             continue
-        assert _rel(tau, tau_ref) < _tolerance(reference.problem)
-        _assert_same_problem(compiled.problem, reference.problem, 2.0)
+        # round-off: the conditioning estimate, or a few times the stack's own measured sensitivity to it
+        twin = Controller(robot, stack, ClosedForm(null_space_compensation=compensate))
+        bound = max(_tolerance(reference.problem), 4 * _round_off_spread(twin, q, dq, 2.0, tau_ref))
+        assert _rel(tau, tau_ref) < bound
+        _assert_same_problem(compiled.problem, reference.problem, 2.0, bound)
 
 
 def test_changed_gains_are_used_at_the_next_step(robot):
