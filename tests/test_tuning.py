@@ -80,8 +80,8 @@ def _running_trial_of_a_frozen_worker(storage: str):
             try:
                 if study._storage.get_trial(trial._trial_id).state == TrialState.RUNNING:
                     return trial, pid
-            except sqlalchemy.exc.OperationalError:  # frozen while writing: it holds SQLite's lock
-                pass
+            except (sqlalchemy.exc.OperationalError, optuna.exceptions.StorageInternalError):
+                pass  # frozen while writing: it holds SQLite's lock (optuna re-raises it as its own error)
             os.kill(pid, signal.SIGCONT)
     return None
 
