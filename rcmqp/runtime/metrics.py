@@ -85,10 +85,8 @@ class _AbsStats:
 
 
 def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, limits=None) -> dict:
-    """Metrics of a log (a dict of arrays, or blocks of one in time order as from
-    :func:`~rcmqp.runtime.logfile.iter_blocks`): commands without gravity, the lateral RCM residual;
-    with ``limits`` (a JointLimits) also the limit figures. A log stopped before its first step has 0 steps,
-    its stop and None for every mean and peak."""
+    """Metrics of a log (arrays, or blocks in time order as from :func:`~rcmqp.runtime.logfile.iter_blocks`), with
+    ``limits`` also the limit figures; a log stopped before its first step: 0 steps, its stop, None for the rest."""
     blocks = [log] if isinstance(log, dict) else log
     tau, rate, tip, rcm = _AbsStats(), _AbsStats(), _AbsStats(), _AbsStats()
     compute, statuses = TimingStats(), Counter()

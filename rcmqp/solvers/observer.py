@@ -46,11 +46,9 @@ def state_gain_for_noise(noise_std: float, dt: float,
 
 
 class MomentumObserver:
-    """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm.
-
-    gain K_O [1/s]: scalar or per joint, positive. Call :meth:`update` once per control step with
-    the state, the command [N m, without gravity] that acted since the last call and any measured external torque.
-    """
+    """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm; gain K_O [1/s], scalar or per joint.
+    :meth:`update` once per step with the state, the command [N m, without gravity] since the last call and any
+    measured external torque."""
 
     def __init__(self, robot: RobotModel, gain: float | np.ndarray = DEFAULT_GAIN) -> None:
         n = robot.n
@@ -169,10 +167,8 @@ class StateEstimator:
 
 
 class ObservedBackend(BackendWrapper):
-    """A backend plus the compensation of τ̂ = r + τ_m, τ_inner + w_f N_cᵀ(−τ̂) + w_c (I − N_cᵀ)(−τ̂), with
-    τ_m = ``known(q, t)`` a measured external torque [N m] (e.g. a force sensor's; else 0), the inner backend run on
-    a state estimate predicted ``delay_steps`` periods ahead (``estimate_state``); the observer integrates the
-    command the loop reports through :meth:`command_sent`."""
+    """A backend plus the compensation τ_inner + w_f N_cᵀ(−τ̂) + w_c (I − N_cᵀ)(−τ̂), τ̂ = r + ``known(q, t)`` (a measured
+    external torque [N m], else 0); optionally on a state estimate ``delay_steps`` ahead (docs/observer.md)."""
 
     def __init__(
         self, inner: Backend, gain: float | np.ndarray = DEFAULT_GAIN, free_weight: float = 1.0,

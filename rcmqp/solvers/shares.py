@@ -41,11 +41,9 @@ def level_damping(stack) -> list[np.ndarray | None]:
 
 
 def command_shares(problem: Problem, compensate: bool = True, damping: list | None = None) -> dict[str, np.ndarray]:
-    """Torques [N m] summing to the closed form's τ − g (``compensate``: its null-space compensation): per level
-    ``<level>:feedback`` (target Λ⁻¹ pd_force; with the level's ``damping`` gains split into ``<level>:damping``,
-    Λ⁻¹(−K_D ė), and ``<level>:stiffness``, the rest) and ``<level>:feedforward`` (acc_ff − bias: the references',
-    the trocar's and the velocity terms), each carried through the levels below; ``nullspace`` the projected τ_0;
-    ``dynamics`` h − g and, without compensation, the projected −h."""
+    """Torques [N m] summing to the closed form's τ − g: per level its feedback (or, given its ``damping`` gains,
+    ``:damping`` and ``:stiffness``) and ``:feedforward``, carried through the levels below; ``nullspace`` the
+    projected τ_0; ``dynamics`` h − g (docs/energy.md)."""
     gains = damping or [None] * len(problem.levels)
     levels = [(lv, kd) for lv, kd in zip(problem.levels, gains, strict=True) if lv.size]
     names = ["nullspace", "dynamics"]
