@@ -19,9 +19,10 @@ from rcmqp.solvers.base import Backend
 
 
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
-                   watch: Watch | None = None, limits: JointLimits | None = None) -> tuple[dict, dict]:
-    """The loop → log → metrics path of every simulated run: (log arrays, metrics against ``limits``, default the
-    robot's), with the steps the safety layer changed (``safety_rate_limited_steps``, ``safety_clipped_steps``)."""
+                   watch: Watch | None = None, limits: JointLimits | None = None, name: str = "") -> tuple[dict, dict]:
+    """The demand check → loop → log → metrics path of every simulated run ``name``: (log arrays, metrics against
+    ``limits``, default the robot's, with the reference's demand and the steps the safety layer changed)."""
+    demand = spiral_demand(scenario, controller.backend.capabilities.limits, limits, name)
     log = RunLog()
     if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
         simulation.energy = EnergyAudit(simulation.model, simulation.data)
@@ -34,6 +35,7 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
                           limits or controller.robot.limits)
     metrics["arm"] = scenario.arm()  # the catalog name, or the model file with its SHA-256
+    metrics["reference_demand"] = demand
     metrics["safety_rate_limited_steps"] = safety.rate_limited_steps
     metrics["safety_clipped_steps"] = safety.clipped_steps
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
@@ -49,12 +51,13 @@ def simulate(
     controller_robot=None,
     limits: JointLimits | None = None,
     watch: Watch | None = None,
+    name: str = "",
 ) -> tuple[dict, dict]:
     """Run the scenario; (log arrays, metrics against ``limits``, default the robot's). A run the safety layer stops
     returns what was logged up to the stop, with ``metrics["stop_reason"]`` and ``metrics["stop_step"]``."""
     controller, simulation = scenario.build(backend, controller_robot)
     arrays, metrics = run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch,
-                                     limits)
+                                     limits, name)
     if controller.backend.name not in ("closed-form",) and "status" in arrays:
         metrics["qp_status_counts"] = metrics["status_counts"]
     return arrays, metrics
@@ -85,11 +88,9 @@ def run_and_write(
     name: str = "spiral", controller_robot=None, limits: JointLimits | None = None, watch: Watch | None = None,
 ) -> dict:
     """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
-    ``watch`` asks for); first the reference's demand is checked against the limits (:mod:`rcmqp.app.demand`)."""
+    ``watch`` asks for)."""
     out = Path(out)
-    demand = spiral_demand(scenario, backend is not None and backend.capabilities.limits, limits, name)
-    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch)
-    metrics["reference_demand"] = demand
+    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch, name)
     write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
               progress)
     return metrics

@@ -10,7 +10,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from rcmqp.app.demand import spiral_demand
 from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, run_simulation, write_run
@@ -166,7 +165,6 @@ def simulate_case(
     elif state_estimate:
         gain = state_gain_for_noise(realism.sensing.noise_std, scenario.dt)
         backend = ObservedBackend(backend, DEFAULT_GAIN, 0.0, 0.0, delay_steps=delay, state_gain=gain)
-    demand = spiral_demand(scenario, backend.capabilities.limits, name=name)
     controller, simulation = scenario.build(backend, model)
     simulation.external.extend(disturbances)
     io = SimulatedRobot(simulation)
@@ -174,7 +172,7 @@ def simulate_case(
         io = SensedRobot(io, realism.sensing)
     if progress:
         print(f"[{name}] α={scenario.alpha} T={scenario.duration} s", flush=True)
-    arrays, metrics = run_simulation(controller, io, simulation, scenario, progress, watch)
+    arrays, metrics = run_simulation(controller, io, simulation, scenario, progress, watch, name=name)
     observed, q = isinstance(backend, ObservedBackend), arrays.get("q", ())  # none if stopped at step 0
     metrics.update(
         case=name, realism=realism.describe(), observer_gain=observer_gain,
@@ -182,7 +180,7 @@ def simulate_case(
         trocar_amplitude_m=scenario.trocar_amplitude, trocar_frequency_hz=scenario.trocar_frequency,
         trocar_feed_forward=scenario.trocar_feed_forward,
         tissue={"stiffness_n_m": scenario.tissue_stiffness, "damping_n_s_m": scenario.tissue_damping},
-        reference_demand=demand, joint_excursion_max_rad=np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None,
+        joint_excursion_max_rad=np.abs(q - q[0]).max(axis=0).tolist() if len(q) else None,
     )
     return CaseResult(name, scenario, arrays, metrics, backend.arrays() if observed else None, list(disturbances))
 
