@@ -6,6 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from rcmqp.solvers.base import find_backend
 from rcmqp.solvers.shares import command_shares, level_damping, projected_torque
 from rcmqp.solvers.tank import tank_of
 
@@ -120,11 +121,8 @@ def energy_series(controller, audit: EnergyAudit | None, arrays: dict[str, np.nd
     minimum) and the audit's ``audit:<flow>``, ``audit:energy``, ``audit:residual`` (:meth:`EnergyAudit.series`)."""
     if len(arrays.get("t", ())) < 2:
         return {}
-    backend = controller.backend
-    while not hasattr(backend, "null_space_compensation") and hasattr(backend, "inner"):
-        backend = backend.inner
-    works = power_split(controller, arrays, dt, arrays.get("tank_scale"),
-                        getattr(backend, "null_space_compensation", True))
+    law = find_backend(controller.backend, lambda b: hasattr(b, "null_space_compensation"))
+    works = power_split(controller, arrays, dt, arrays.get("tank_scale"), getattr(law, "null_space_compensation", True))
     steps = len(works["nullspace"])
     if steps < 2:
         return {}

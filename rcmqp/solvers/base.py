@@ -4,6 +4,7 @@ all of it to its inner backend (docs/concepts.md, "One step, written once")."""
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,13 @@ class Backend(ABC):
     @abstractmethod
     def solve(self, problem: Problem) -> np.ndarray:
         """Joint torque for ``problem``."""
+
+
+def find_backend(backend: Backend | None, wanted: Callable[[Backend], bool]) -> Backend | None:
+    """The first of ``backend`` and the backends it wraps (outside in) that is ``wanted``, or None."""
+    while backend is not None and not wanted(backend):
+        backend = getattr(backend, "inner", None)
+    return backend
 
 
 class BackendWrapper(Backend):

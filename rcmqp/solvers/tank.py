@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.solvers.base import Backend, BackendWrapper
+from rcmqp.solvers.base import Backend, BackendWrapper, find_backend
 from rcmqp.solvers.shares import projected_torque
 
 RISE_TIME = 0.1
@@ -111,8 +111,4 @@ class EnergyTank(BackendWrapper):
 
 def tank_of(backend: Backend) -> EnergyTank | None:
     """The energy tank among ``backend`` and the backends it wraps, or None."""
-    while backend is not None:
-        if isinstance(backend, EnergyTank):
-            return backend
-        backend = getattr(backend, "inner", None)
-    return None
+    return find_backend(backend, lambda b: isinstance(b, EnergyTank))
