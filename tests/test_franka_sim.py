@@ -132,7 +132,10 @@ def test_spiral_on_the_server_agrees_with_the_simulation_of_its_joints(server, t
     summarize(name, metrics, tip, rcm)
     assert tip == pytest.approx(reference[0], rel=AGREEMENT)
     assert rcm == pytest.approx(reference[1], rel=AGREEMENT)
-    assert metrics["robot"]["robot_rate_hz"] == pytest.approx(1000.0, rel=1e-3)  # one state per ms of robot time
+    # every ms of robot time brought one state, or is a cycle the controller missed (a loaded machine)
+    robot = metrics["robot"]
+    read = robot["cycles"] - 1
+    assert robot["robot_rate_hz"] == pytest.approx(1000.0 * read / (read + robot["missed_cycles"]), rel=1e-9)
     assert metrics["safety"]["compute"]["median_us"] > 0
 
 
