@@ -84,7 +84,7 @@ def test_compiled_qp_equals_the_numpy_qp(robot, kind, plugin, seed, scale):
         raw = compiled.backend.raw_torque
         if raw is not None:  # the solver's answer itself, before the clip into the box
             form = numpy.backend.form
-            assert np.all(raw >= form.torque_lower - 1e-7) and np.all(raw <= form.torque_upper + 1e-7)
+            assert np.all(raw >= form.step_limits.tau_lo - 1e-7) and np.all(raw <= form.step_limits.tau_hi + 1e-7)
         dq = dq + 1e-3 * np.linalg.solve(numpy.problem.M, tau_n - numpy.problem.h)
         q = q + 1e-3 * dq
 
@@ -140,8 +140,8 @@ def test_infeasible_hard_rows_relax_and_keep_the_joint_rows(robot):
     numpy.step(q, dq, 0.0)
     assert ctrl.backend.status.startswith("relaxed:") and ctrl.backend.status == numpy.backend.status
     form = numpy.backend.form
-    assert np.all(ctrl.backend.raw_torque >= form.torque_lower - 1e-7)
-    assert np.all(ctrl.backend.raw_torque <= form.torque_upper + 1e-7)
+    assert np.all(ctrl.backend.raw_torque >= form.step_limits.tau_lo - 1e-7)
+    assert np.all(ctrl.backend.raw_torque <= form.step_limits.tau_hi + 1e-7)
     qdd = np.linalg.solve(numpy.problem.M, tau - numpy.problem.h)
     assert form.acc_lo[0] - 1e-6 <= qdd[0] <= form.acc_hi[0] + 1e-6
 

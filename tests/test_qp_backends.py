@@ -186,7 +186,7 @@ def test_infeasible_step_is_finite_and_bounded(robot, terms, name, solver, rtol,
 class Broken(QPBackend):
     """A QP backend whose solver always raises: every step ends in the fallback."""
 
-    def _solve_qp(self, form, allowance):
+    def _solve_qp(self, qp, allowance):
         raise RuntimeError("solver crashed")
 
 
@@ -194,7 +194,7 @@ def test_a_solver_that_cannot_be_built_falls_back(robot, terms):
     """A solver whose setup raises: every step is the fallback with status "fallback:solver"."""
 
     class Unbuildable(Broken):
-        def _setup(self, form):
+        def _setup(self, qp):
             raise RuntimeError("no such plugin")
 
     q, dq, trocar, target = random_state(robot, terms, 5)
@@ -238,7 +238,7 @@ def test_fallback_keeps_the_joint_rows(robot, terms, scale):
         tau = ctrl.step(q, dq, 0.0)
         assert be.status == "fallback:solver"
         form, problem = be.form, ctrl.problem
-        assert np.all(tau >= form.torque_lower) and np.all(tau <= form.torque_upper)
+        assert np.all(tau >= form.step_limits.tau_lo) and np.all(tau <= form.step_limits.tau_hi)
         qdd = problem.Minv @ (tau - problem.h)
         room = 1e-9 * (1 + np.abs(qdd))
         assert np.all(qdd >= form.acc_lo - room) and np.all(qdd <= form.acc_hi + room)
@@ -385,7 +385,7 @@ def test_a_solver_cut_by_its_iteration_cap_ends_in_the_fallback(robot, terms, pl
     assert be.status == "fallback:solver" and be.raw_torque is None
     form = be.form
     assert np.all(np.isfinite(tau))
-    assert np.all(tau >= form.torque_lower) and np.all(tau <= form.torque_upper)
+    assert np.all(tau >= form.step_limits.tau_lo) and np.all(tau <= form.step_limits.tau_hi)
 
 
 def test_qpoases_refuses_a_cpu_time_limit_it_would_ignore(robot):
@@ -499,7 +499,8 @@ def test_a_spent_deadline_ends_in_the_fallback_inside_the_box(robot, terms, name
     ctrl = controller(robot, q, trocar, target, be)
     tau = ctrl.step(q, dq, 0.0)
     assert be.status == "fallback:time" and be.outcome.out_of_time
-    assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
+    box = be.form.step_limits
+    assert np.all(np.isfinite(tau)) and np.all(tau >= box.tau_lo) and np.all(tau <= box.tau_hi)
 
 
 def test_clarabel_stops_at_the_stage_deadline(robot, terms):
@@ -514,5 +515,5 @@ def test_clarabel_stops_at_the_stage_deadline(robot, terms):
     ctrl = controller(robot, q, trocar, target + np.array([0.3, 0.0, 0.0]), be)
     ctrl.step(q, dq, 0.0)  # solvers built, the QP of this state in be.form
     assert be.last_status == "Solved"
-    x, reason = be._solve_qp(be.form, Allowance(None, 1e-6, time.perf_counter() + 1e-6))
+    x, reason = be._solve_qp(be.form.stage(be.stage_log[-1][0]), Allowance(None, 1e-6, time.perf_counter() + 1e-6))
     assert x is None and reason == "time" and be.last_status == "CallbackTerminated"

@@ -203,4 +203,5 @@ def test_a_work_cap_of_one_iteration_ends_in_the_fallback(robot, solver):
     assert be.budget.describe() == "work cap: 1 iterations per stage"
     tau = _far_tip(robot, be).step(PANDA_READY_Q, np.zeros(robot.n), 0.0)
     assert be.status == "fallback:solver" and not be.outcome.out_of_time
-    assert np.all(np.isfinite(tau)) and np.all(tau >= be.form.torque_lower) and np.all(tau <= be.form.torque_upper)
+    box = be.form.step_limits
+    assert np.all(np.isfinite(tau)) and np.all(tau >= box.tau_lo) and np.all(tau <= box.tau_hi)

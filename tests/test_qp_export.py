@@ -41,8 +41,7 @@ def test_the_exported_qp_is_the_one_the_backend_solved():
         controller.command(q, 0.2 * rng.standard_normal(robot.n), 0.5 + 1e-3 * k)
         backend = controller.backend
         stage = [s for s, ok in backend.stage_log if ok][-1]
-        backend.form.configure(stage)
-        solution = qpsolvers.solve_problem(qp_problem(backend.form), solver="daqp")
+        solution = qpsolvers.solve_problem(qp_problem(backend.form.stage(stage)), solver="daqp")
         assert solution.found
         tau = backend.raw_torque
         np.testing.assert_allclose(solution.x[:robot.n], tau, atol=1e-9 * (1 + np.abs(tau).max()))

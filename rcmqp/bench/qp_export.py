@@ -17,6 +17,7 @@ from rcmqp.app.session import simulate
 from rcmqp.bench import QP_FAMILIES
 from rcmqp.bench.suite import TIGHT_SCALE, four_level_stack
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.qp import QP
 from rcmqp.limits.step import BIG
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
@@ -54,15 +55,15 @@ if __name__ == "__main__":
 '''
 
 
-def qp_problem(form) -> qpsolvers.Problem:
-    """The configured stage of a :class:`~rcmqp.solvers.qp.formulation.QPFormulation` as a qpsolvers
-    problem: two-sided rows split into G x ≤ h (unbounded sides dropped), ±BIG bounds as ±inf."""
-    upper, lower = form.u < BIG, form.l > -BIG
-    G = np.vstack([form.C[upper], -form.C[lower]])
-    h = np.concatenate([form.u[upper], -form.l[lower]])
-    lb = np.where(form.lb <= -BIG, -np.inf, form.lb)
-    ub = np.where(form.ub >= BIG, np.inf, form.ub)
-    return qpsolvers.Problem(0.5 * (form.H + form.H.T), form.g.copy(), G, h, form.A.copy(), form.b.copy(), lb, ub)
+def qp_problem(qp: QP) -> qpsolvers.Problem:
+    """A stage's :class:`~rcmqp.formulation.qp.QP` as a qpsolvers problem: two-sided rows split into G x ≤ h
+    (unbounded sides dropped), ±BIG bounds as ±inf."""
+    upper, lower = qp.u < BIG, qp.l > -BIG
+    G = np.vstack([qp.C[upper], -qp.C[lower]])
+    h = np.concatenate([qp.u[upper], -qp.l[lower]])
+    lb = np.where(qp.lb <= -BIG, -np.inf, qp.lb)
+    ub = np.where(qp.ub >= BIG, np.inf, qp.ub)
+    return qpsolvers.Problem(0.5 * (qp.H + qp.H.T), qp.g.copy(), G, h, qp.A.copy(), qp.b.copy(), lb, ub)
 
 
 def known_solution(problem: qpsolvers.Problem, controller: Controller) -> np.ndarray | None:
@@ -88,9 +89,7 @@ def _capture(controller: Controller, states: Iterator[tuple], picks: set[int], n
         accepted = [stage for stage, ok in controller.backend.stage_log if ok]
         if k not in picks or not accepted:
             continue
-        form = controller.backend.form
-        form.configure(accepted[-1])
-        problem = qp_problem(form)
+        problem = qp_problem(controller.backend.form.stage(accepted[-1]))
         known = known_solution(problem, controller)
         extra = {} if known is None else {"x_known": known}
         np.savez(out / f"{name}_{k:05d}_{accepted[-1]}.npz", P=problem.P, q=problem.q, G=problem.G, h=problem.h,

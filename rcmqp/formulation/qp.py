@@ -16,7 +16,8 @@ from rcmqp.limits.step import BIG, StepLimits
 class QP(NamedTuple):
     """min ½ xᵀHx + gᵀx s.t. A x = b, l ≤ C x ≤ u, lb ≤ x ≤ ub; x = [τ (n); p (r); m (r)] with s = p − m the
     task rows' violations (equality rows, then inequality rows); C's first n rows are the joint rows.
-    scale: per task row 1 + |its target| (equalities) or 1 + |its nearer bound| (inequalities)."""
+    scale: per task row 1 + |its target| (equalities) or 1 + |its nearer bound| (inequalities); stage: whose slack
+    bounds and weights it has (:func:`stage_slack`)."""
 
     H: Any
     g: Any
@@ -28,6 +29,12 @@ class QP(NamedTuple):
     lb: Any
     ub: Any
     scale: Any
+    stage: str = "weighted"
+
+    @property
+    def n(self) -> int:
+        """The number of torques (x's first entries)."""
+        return self.H.shape[0] - 2 * self.scale.shape[0]
 
 
 def bound_rows(ops, jacobian: Any, bias: Any, lower: Any, upper: Any, minv: Any, minv_h: Any) -> tuple[Any, Any, Any]:
@@ -161,6 +168,19 @@ def qp_data(ops, problem: Problem, limits: StepLimits, settings) -> QP:
     scale = ops.concat([1.0 + ops.abs(b), 1.0 + ops.minimum(ops.abs(in_lo), ops.abs(in_hi))])
     return QP(H, g, A, b, C, ops.concat([row_lo, in_lo]), ops.concat([row_hi, in_hi]),
               ops.concat([limits.tau_lo, lo_s]), ops.concat([limits.tau_hi, hi_s]), scale)
+
+
+def stage_qp(qp: QP, pattern: tuple[tuple[int, int], ...], settings, stage: str,
+             fixed: dict[int, np.ndarray] | None = None) -> QP:
+    """The numpy ``qp`` of :func:`qp_data` in ``stage`` (:func:`stage_slack`): its slack bounds and weights, and
+    the torque cost times ``settings.cascade_reg`` in a cascade level's stage."""
+    lo, hi, w1, w2 = stage_slack(pattern, settings, stage, fixed)
+    n, cost = qp.n, settings.cascade_reg if stage.startswith("level:") else 1.0
+    H, slack = qp.H.copy(), np.arange(n, qp.H.shape[0])
+    H[:n, :n] *= cost
+    H[slack, slack] = w2
+    return qp._replace(H=H, g=np.concatenate([qp.g[:n] * cost, w1]), lb=np.concatenate([qp.lb[:n], lo]),
+                       ub=np.concatenate([qp.ub[:n], hi]), stage=stage)
 
 
 @cache

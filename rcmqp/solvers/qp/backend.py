@@ -12,6 +12,7 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
+from rcmqp.formulation.qp import QP
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.limits.step import fallback_torque
@@ -19,7 +20,7 @@ from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.qp.budget import Allowance, Budget, StepClock
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, violation
 from rcmqp.solvers.qp.stages import Outcome, Stage, StickyChoice, plan, walk
 
 CLIP_TOLERANCE = 1e-9
@@ -98,18 +99,18 @@ class QPBackend(Backend):
             raise InvalidInputError(f"{self.name}: no limits; pass limits= or use it in a Controller")
         form = self.form
         clock = self._clock or self.budget.start()
-        nx_before = form.nx
-        form.build(problem, self.command_prev)
-        if form.nx != nx_before:
+        pattern = form.pattern
+        qp = form.build(problem, self.command_prev)
+        if form.pattern != pattern:
             self._x_prev, self.solvers = None, {}
             try:  # a solver that cannot even be built fails every stage (the fallback), never the step
-                self._setup(form)
+                self._setup(qp)
                 self._setup_ok = True
             except Exception:
                 self._setup_ok = False
         levels = len(form.pattern)
         stages = plan(self.settings.mode, levels, self.settings.hard_first)
-        self.outcome = outcome = walk(stages, lambda stage, held, last: self._attempt(form, clock, stage, held, last),
+        self.outcome = outcome = walk(stages, lambda stage, held, last: self._attempt(clock, stage, held, last),
                                       form.level_violation, self._nearly_met, self.sticky)
         if outcome.x is None:
             tau = self._fallback(problem)
@@ -118,7 +119,7 @@ class QPBackend(Backend):
         else:
             x = outcome.x
             self._x_prev = x
-            self.raw_torque = x[form.tau].copy()
+            self.raw_torque = x[:form.n].copy()
             tau = form.clip_torque(self.raw_torque)
             if np.max(np.abs(tau - self.raw_torque)) > CLIP_TOLERANCE:
                 self.clipped_steps += 1
@@ -136,28 +137,28 @@ class QPBackend(Backend):
         return [(name, reason == "solved") for name, reason in self.outcome.log if reason != "skipped"]
 
     # ---- stages -----------------------------------------------------------------------------
-    def _attempt(self, form: QPFormulation, clock: StepClock, stage: Stage, held: dict, last: bool
-                 ) -> tuple[np.ndarray | None, str]:
+    def _attempt(self, clock: StepClock, stage: Stage, held: dict, last: bool) -> tuple[np.ndarray | None, str]:
         """One stage: (x, "solved") if the adapter's answer keeps the stage's constraints, else (None, reason)."""
         if not self._setup_ok:
             return None, "error"
         allowance = clock.allowance(last)
         if allowance is None:
             return None, "time"
-        form.configure(stage.name, {i: np.zeros(form.level_slack[i].size) if v is None else v
-                                    for i, v in held.items()})
+        form = self.form
+        qp = form.stage(stage.name, {i: np.zeros(form.level_rows[i].size) if v is None else v for i, v in held.items()})
         try:  # any solver failure is a failed stage, never a crash
-            x, reason = self._solve_qp(form, allowance)
+            x, reason = self._solve_qp(qp, allowance)
         except Exception:
             return None, "error"
         if x is None:
             return None, reason
-        return (x, "solved") if form.accept(x, self.feas_tol) else (None, "inaccurate")
+        finite = x.shape == qp.g.shape and bool(np.all(np.isfinite(x)))
+        return (x, "solved") if finite and violation(qp, x) <= self.feas_tol else (None, "inaccurate")
 
     def _nearly_met(self, x: np.ndarray, levels: int) -> bool:
         """Whether the first ``levels`` levels' row violations in x are all within √feas_tol (scaled)."""
         form, tol = self.form, np.sqrt(self.feas_tol)
-        return all(bool(np.all(np.abs(form.level_violation(x, i)) <= tol * form.scale[form.level_slack[i]]))
+        return all(bool(np.all(np.abs(form.level_violation(x, i)) <= tol * form.qp.scale[form.level_rows[i]]))
                    for i in range(levels))
 
     def _fallback(self, problem: Problem) -> np.ndarray:
@@ -183,10 +184,10 @@ class QPBackend(Backend):
         return self._x_prev
 
     # ---- adapter hooks ----------------------------------------------------------------------
-    def _setup(self, form: QPFormulation) -> None:
-        """Called when the QP dimensions are first known (or change); build persistent objects."""
+    def _setup(self, qp: QP) -> None:
+        """Called when the QP's row pattern is first known (or changes); build persistent objects."""
 
     @abstractmethod
-    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
-        """Solve the configured standard-form QP in ``form`` within ``allowance``: (x, "solved") or
-        (None, a reason: "infeasible", "iterations", "time", "failed")."""
+    def _solve_qp(self, qp: QP, allowance: Allowance) -> tuple[np.ndarray | None, str]:
+        """Solve ``qp`` (its stage: ``qp.stage``) within ``allowance``: (x, "solved") or (None, a reason:
+        "infeasible", "iterations", "time", "failed")."""

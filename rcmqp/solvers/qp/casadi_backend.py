@@ -11,9 +11,10 @@ import casadi as ca
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.qp import QP
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+from rcmqp.solvers.qp.formulation import QPSettings
 
 PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 """conic plugins this backend knows options for (others get only ``error_on_fail``)."""
@@ -79,8 +80,8 @@ class CasadiBackend(QPBackend):
         self.plugin_options = plugin_options or {}
         self._conic: tuple | None = None
 
-    def _setup(self, form: QPFormulation) -> None:
-        nx, nc = form.nx, form.m_eq + form.C.shape[0]
+    def _setup(self, qp: QP) -> None:
+        nx, nc = qp.H.shape[0], qp.A.shape[0] + qp.C.shape[0]
         # the conic's inputs (Aᵀ row-major: A column-major, as casadi reads it) and outputs
         inputs = [np.zeros(shape) for shape in ((nx, nx), nx, (nx, nc), nc, nc, nx, nx, nx)]
         self._H, self._g, self._At, self._lba, self._uba, self._lbx, self._ubx, self._x0 = inputs
@@ -96,16 +97,16 @@ class CasadiBackend(QPBackend):
         buf.set_res(1, memoryview(self._cost))
         self._conic = (fn, buf, call)
 
-    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
-        m = form.m_eq
-        self._H[:] = form.H
-        self._g[:] = form.g
-        self._At[:, :m] = form.A.T
-        self._At[:, m:] = form.C.T
-        np.concatenate([form.b, form.l], out=self._lba)
-        np.concatenate([form.b, form.u], out=self._uba)
-        self._lbx[:] = form.lb
-        self._ubx[:] = form.ub
+    def _solve_qp(self, qp: QP, allowance: Allowance) -> tuple[np.ndarray | None, str]:
+        m = qp.A.shape[0]
+        self._H[:] = qp.H
+        self._g[:] = qp.g
+        self._At[:, :m] = qp.A.T
+        self._At[:, m:] = qp.C.T
+        np.concatenate([qp.b, qp.l], out=self._lba)
+        np.concatenate([qp.b, qp.u], out=self._uba)
+        self._lbx[:] = qp.lb
+        self._ubx[:] = qp.ub
         warm = self.warm_start
         if warm is not None:
             self._x0[:] = warm

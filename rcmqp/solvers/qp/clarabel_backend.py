@@ -7,10 +7,11 @@ import clarabel
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.qp import QP
 from rcmqp.limits.step import BIG
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure, inequality_form
+from rcmqp.solvers.qp.formulation import QPSettings, csc_structure, hessian_structure, inequality_form
 
 SETTINGS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "verbose": False}
 """Default clarabel settings (tight tolerances; ``max_iter`` comes from the budget). Presolve is
@@ -25,12 +26,12 @@ class _Layout:
     the ``≤`` rows in a nonnegative one; the CSC patterns of P (upper H) and A with their entries' places in
     the dense arrays, and the stage's solver (built on first use)."""
 
-    def __init__(self, form: QPFormulation, stacked: np.ndarray, n_eq: int, task_rows: int) -> None:
-        n = form.n
+    def __init__(self, qp: QP, stacked: np.ndarray, n_eq: int, task_rows: int) -> None:
+        n = qp.n
         self.cones = [clarabel.ZeroConeT(n_eq), clarabel.NonnegativeConeT(stacked.shape[0] - n_eq)]
-        self.P, self.p_index = csc_structure(hessian_structure(form))
+        self.P, self.p_index = csc_structure(hessian_structure(qp))
         rows = stacked != 0.0  # the constant slack and bound entries
-        rows[: form.m_eq, :n] = True  # J M⁻¹ and M⁻¹ change every step
+        rows[: qp.A.shape[0], :n] = True  # J M⁻¹ and M⁻¹ change every step
         rows[n_eq : n_eq + task_rows, :n] = True
         self.A, self.a_index = csc_structure(rows)
         self.solver: clarabel.DefaultSolver | None = None
@@ -55,25 +56,25 @@ class ClarabelBackend(QPBackend):
         self._settings.presolve_enable = False
         self._allowance = Allowance(None)
 
-    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
+    def _solve_qp(self, qp: QP, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         self._allowance = allowance  # building the data counts
-        A_eq, b_eq, G, h, lb, ub = inequality_form(form, box_rows=True)
+        A_eq, b_eq, G, h, lb, ub = inequality_form(qp, box_rows=True)
         stacked, b = np.vstack([A_eq, G]), np.concatenate([b_eq, h])
-        hi, lo = form.u < BIG, form.l > -BIG
-        key = (form.stage, *(m.tobytes() for m in (form.lb == form.ub, hi, lo, np.isfinite(ub), np.isfinite(lb))))
+        hi, lo = qp.u < BIG, qp.l > -BIG
+        key = (qp.stage, *(m.tobytes() for m in (qp.lb == qp.ub, hi, lo, np.isfinite(ub), np.isfinite(lb))))
         layout = self.solvers.get(key)  # a layout with its solver
         if layout is None:
-            layout = self.solvers[key] = _Layout(form, stacked, A_eq.shape[0], int(hi.sum() + lo.sum()))
-        p_values = form.H.reshape(-1)[layout.p_index]
+            layout = self.solvers[key] = _Layout(qp, stacked, A_eq.shape[0], int(hi.sum() + lo.sum()))
+        p_values = qp.H.reshape(-1)[layout.p_index]
         a_values = stacked.reshape(-1)[layout.a_index]
         if layout.solver is None:
             P, A = layout.P.copy(), layout.A.copy()
             P.data, A.data = p_values, a_values
-            layout.solver = clarabel.DefaultSolver(P, form.g.copy(), A, b, layout.cones, self._settings)
+            layout.solver = clarabel.DefaultSolver(P, qp.g.copy(), A, b, layout.cones, self._settings)
             if self.budget.deadline:
                 layout.solver.set_termination_callback(lambda info: self._allowance.expired())
         else:
-            layout.solver.update(P=p_values, q=form.g.copy(), A=a_values, b=b)
+            layout.solver.update(P=p_values, q=qp.g.copy(), A=a_values, b=b)
         solution = layout.solver.solve()
         status = str(solution.status)
         self.last_status = status

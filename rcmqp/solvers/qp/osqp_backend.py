@@ -7,10 +7,11 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from rcmqp.formulation.qp import QP
 from rcmqp.limits.step import BIG
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, csc_structure, hessian_structure
+from rcmqp.solvers.qp.formulation import QPSettings, csc_structure, hessian_structure
 
 SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "verbose": False}
 """Default osqp settings: tight tolerances with polishing (at its default 1e-3 osqp was off by up
@@ -40,32 +41,32 @@ class OsqpBackend(QPBackend):
         super().__init__(limits, settings, feas_tol, **options)
         self.solver_options = {**SETTINGS, "max_iter": self.budget.iterations, **(solver_options or {})}
 
-    def _setup(self, form: QPFormulation) -> None:
-        n, m, nx = form.n, form.m_eq + form.C.shape[0], form.nx
+    def _setup(self, qp: QP) -> None:
+        n, m, nx = qp.n, qp.A.shape[0] + qp.C.shape[0], qp.H.shape[0]
         self._eye = np.eye(nx)
-        rows = np.vstack([form.A, form.C, self._eye]) != 0.0  # [A; C; I]: the constant slack and identity entries
+        rows = np.vstack([qp.A, qp.C, self._eye]) != 0.0  # [A; C; I]: the constant slack and identity entries
         rows[:m, :n] = True  # J M⁻¹ and M⁻¹ change every step
-        self._P, self._p_index = csc_structure(hessian_structure(form))  # indices into H's flat memory
+        self._P, self._p_index = csc_structure(hessian_structure(qp))  # indices into H's flat memory
         self._A, self._a_index = csc_structure(rows)
         self._l, self._u = np.zeros(m + nx), np.zeros(m + nx)
         self._zeros_x, self._zeros_y = np.zeros(nx), np.zeros(m + nx)
 
-    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
+    def _solve_qp(self, qp: QP, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         l, u = self._l, self._u
-        np.concatenate([form.b, form.l, form.lb], out=l)
-        np.concatenate([form.b, form.u, form.ub], out=u)
+        np.concatenate([qp.b, qp.l, qp.lb], out=l)
+        np.concatenate([qp.b, qp.u, qp.ub], out=u)
         l[l <= -BIG], u[u >= BIG] = -np.inf, np.inf
-        p_values = form.H.reshape(-1)[self._p_index]
-        a_values = np.vstack([form.A, form.C, self._eye]).reshape(-1)[self._a_index]
-        solver = self.solvers.get(form.stage)
+        p_values = qp.H.reshape(-1)[self._p_index]
+        a_values = np.vstack([qp.A, qp.C, self._eye]).reshape(-1)[self._a_index]
+        solver = self.solvers.get(qp.stage)
         if solver is None:
-            solver = self.solvers[form.stage] = osqp.OSQP()
-            options = {**self.solver_options, **(RELAXED_SETTINGS if form.stage == "relaxed" else {})}
+            solver = self.solvers[qp.stage] = osqp.OSQP()
+            options = {**self.solver_options, **(RELAXED_SETTINGS if qp.stage == "relaxed" else {})}
             P = sp.csc_matrix((p_values, self._P.indices, self._P.indptr), shape=self._P.shape)
             A = sp.csc_matrix((a_values, self._A.indices, self._A.indptr), shape=self._A.shape)
-            solver.setup(P=P, q=form.g, A=A, l=l, u=u, **options)
+            solver.setup(P=P, q=qp.g, A=A, l=l, u=u, **options)
         else:
-            solver.update(q=form.g, l=l, u=u, Px=p_values, Ax=a_values)
+            solver.update(q=qp.g, l=l, u=u, Px=p_values, Ax=a_values)
         if np.isfinite(allowance.seconds):
             solver.update_settings(time_limit=max(allowance.seconds, 1e-6))  # osqp rejects 0
         result = solver.solve(raise_error=False)

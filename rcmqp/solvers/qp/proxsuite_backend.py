@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import proxsuite
 
+from rcmqp.formulation.qp import QP
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings
+from rcmqp.solvers.qp.formulation import QPSettings
 
 _PROXQP = proxsuite.proxqp
 
@@ -39,11 +40,11 @@ class ProxsuiteBackend(QPBackend):
         self.last_status = None
         self._initialized: set[str] = set()
 
-    def _new_qp(self, form: QPFormulation, stage: str):
-        """A fresh proxsuite object for ``stage`` with this backend's settings."""
-        qp = _PROXQP.dense.QP(form.nx, form.m_eq, form.C.shape[0], True)
-        st = qp.settings
-        relaxed = stage == "relaxed"
+    def _new_qp(self, qp: QP):
+        """A fresh proxsuite object for ``qp``'s stage with this backend's settings."""
+        solver = _PROXQP.dense.QP(qp.H.shape[0], qp.A.shape[0], qp.C.shape[0], True)
+        st = solver.settings
+        relaxed = qp.stage == "relaxed"
         st.eps_abs = max(self.eps_abs, RELAXED_EPS) if relaxed else self.eps_abs
         st.eps_rel = max(self.eps_rel, 1e-9) if relaxed else self.eps_rel
         st.max_iter, st.max_iter_in = self.max_iter, self.max_iter_in
@@ -54,26 +55,25 @@ class ProxsuiteBackend(QPBackend):
             st.eps_primal_inf = RELAXED_PRIMAL_INF
         st.initial_guess = _PROXQP.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS  # first solve
         st.verbose = False
-        self.solvers[stage] = qp
-        self._initialized.discard(stage)
-        return qp
+        self.solvers[qp.stage] = solver
+        self._initialized.discard(qp.stage)
+        return solver
 
-    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
-        stage = form.stage
-        qp = self.solvers.get(stage) or self._new_qp(form, stage)  # a new one after a reset
+    def _solve_qp(self, qp: QP, allowance: Allowance) -> tuple[np.ndarray | None, str]:
+        stage = qp.stage
+        solver = self.solvers.get(stage) or self._new_qp(qp)  # a new one after a reset
         if stage not in self._initialized:
-            qp.init(form.H, form.g, form.A, form.b, form.C, form.l, form.u, form.lb, form.ub, mu_eq=self.mu_eq)
+            solver.init(qp.H, qp.g, qp.A, qp.b, qp.C, qp.l, qp.u, qp.lb, qp.ub, mu_eq=self.mu_eq)
             self._initialized.add(stage)
         else:
-            qp.update(H=form.H, g=form.g, A=form.A, b=form.b, C=form.C, l=form.l, u=form.u, l_box=form.lb,
-                      u_box=form.ub)
-        qp.solve()
-        info = qp.results.info
+            solver.update(H=qp.H, g=qp.g, A=qp.A, b=qp.b, C=qp.C, l=qp.l, u=qp.u, l_box=qp.lb, u_box=qp.ub)
+        solver.solve()
+        info = solver.results.info
         self.iterations, self.last_status = int(info.iter), info.status
         if info.status != _PROXQP.QPSolverOutput.PROXQP_SOLVED:
-            self._new_qp(form, stage)  # poisoned state: rebuild this stage's object, keep the others
+            self._new_qp(qp)  # poisoned state: rebuild this stage's object, keep the others
             reached = info.status == _PROXQP.QPSolverOutput.PROXQP_MAX_ITER_REACHED
             return None, "iterations" if reached else "infeasible"
         if self.warm:
-            qp.settings.initial_guess = _PROXQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-        return np.array(qp.results.x), "solved"
+            solver.settings.initial_guess = _PROXQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        return np.array(solver.results.x), "solved"

@@ -7,9 +7,10 @@ import qpsolvers
 import scipy.sparse as sp
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.qp import QP
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, inequality_form
+from rcmqp.solvers.qp.formulation import QPSettings, inequality_form
 
 TIGHT_SETTINGS: dict[str, dict] = {
     "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "check_duality_gap": True},
@@ -78,16 +79,16 @@ class QpsolversBackend(QPBackend):
         self._stage_options = {stage: {**self.solver_options, **override, **(solver_options or {})}
                                for stage, override in STAGE_SETTINGS.get(solver, {}).items()}
 
-    def _solve_qp(self, form: QPFormulation, allowance: Allowance) -> tuple[np.ndarray | None, str]:
+    def _solve_qp(self, qp: QP, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         box_rows = self.solver in BOX_AS_ROWS
-        A, b, G, h, lb, ub = inequality_form(form, box_rows)
+        A, b, G, h, lb, ub = inequality_form(qp, box_rows)
         lb, ub = (None, None) if box_rows else (lb, ub)
         G, h = (G, h) if h.size else (None, None)
-        H = form.H
+        H = qp.H
         if self.solver in SPARSE_SOLVERS:
             H, A, G = sp.csc_matrix(H), sp.csc_matrix(A), None if G is None else sp.csc_matrix(G)
-        problem = qpsolvers.Problem(H, form.g, G, h, A, b, lb, ub)
-        options = self._stage_options.get(form.stage, self.solver_options)
+        problem = qpsolvers.Problem(H, qp.g, G, h, A, b, lb, ub)
+        options = self._stage_options.get(qp.stage, self.solver_options)
         if self.solver in TIME_LIMIT and np.isfinite(allowance.seconds):
             options = {**options, "time_limit": max(allowance.seconds, 1e-6)}
         solution = qpsolvers.solve_problem(problem, solver=self.solver, **options)

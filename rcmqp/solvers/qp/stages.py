@@ -14,7 +14,7 @@ STICKY_RETRY = 20
 
 @dataclass(frozen=True)
 class Stage:
-    """name: the :meth:`~rcmqp.solvers.qp.formulation.QPFormulation.configure` stage; exact: how many
+    """name: the :meth:`~rcmqp.solvers.qp.formulation.QPFormulation.stage` stage; exact: how many
     leading levels it holds exact (sticky if > 0); level: the cascade level it minimises; assume: a
     level above it held exact without being solved first (solved only if this stage fails)."""
 
