@@ -14,10 +14,9 @@ from rcmqp.limits.step import BIG, StepLimits
 
 
 class QP(NamedTuple):
-    """min ½ xᵀHx + gᵀx s.t. A x = b, l ≤ C x ≤ u, lb ≤ x ≤ ub; x = [τ (n); p (r); m (r)] with s = p − m the
-    task rows' violations (equality rows, then inequality rows); C's first n rows are the joint rows.
-    scale: per task row 1 + |its target| (equalities) or 1 + |its nearer bound| (inequalities); stage: whose slack
-    bounds and weights it has (:func:`stage_slack`)."""
+    """min ½ xᵀHx + gᵀx s.t. A x = b, l ≤ C x ≤ u, lb ≤ x ≤ ub in ``stage``; x = [τ (n); p (r); m (r)], s = p − m
+    the task rows' violations (equality rows, then inequality rows); C's first n rows are the joint rows; scale:
+    per task row 1 + |its target| (equalities) or 1 + |its nearer bound| (inequalities)."""
 
     H: Any
     g: Any
