@@ -14,7 +14,6 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.qp import QP
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPSettings
 
 PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 """conic plugins this backend knows options for (others get only ``error_on_fail``)."""
@@ -59,22 +58,14 @@ class CasadiBackend(QPBackend):
     to its buffer; the work cap is the plugin's iteration limit (:data:`ITERATIONS`, else 200), a deadline is
     kept between stages only; ``plugin_options`` are merged into the conic's (docs/backends.md, "Adapters")."""
 
-    def __init__(
-        self,
-        plugin: str = "qpoases",
-        limits=None,
-        settings: QPSettings | None = None,
-        plugin_options: dict | None = None,
-        feas_tol: float = 1e-6,
-        **options,
-    ) -> None:
+    def __init__(self, plugin: str = "qpoases", plugin_options: dict | None = None, **options) -> None:
         if not ca.has_conic(plugin):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available; available: {installed_plugins()}")
         if plugin == "qpoases" and "CPUtime" in (plugin_options or {}):
             raise InvalidInputError("casadi:qpoases: plugin option 'CPUtime' has no effect (casadi's qpOASES has no "
                                     "clock); bound a solve with budget=Budget(iterations=...) (nWSR)")
         self.default_iterations = ITERATIONS.get(plugin, 200)
-        super().__init__(limits, settings, feas_tol, **options)
+        super().__init__(**options)
         self.plugin = plugin
         self.name = f"qp-casadi-{plugin}"
         self.plugin_options = plugin_options or {}

@@ -11,7 +11,7 @@ from rcmqp.formulation.qp import QP
 from rcmqp.limits.step import BIG
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPSettings, csc_structure, hessian_structure, inequality_form
+from rcmqp.solvers.qp.formulation import csc_structure, hessian_structure, inequality_form
 
 SETTINGS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10, "verbose": False}
 """Default clarabel settings (tight tolerances; ``max_iter`` comes from the budget). Presolve is
@@ -44,9 +44,8 @@ class ClarabelBackend(QPBackend):
 
     name = "qp-clarabel"
 
-    def __init__(self, limits=None, settings: QPSettings | None = None, solver_options: dict | None = None,
-                 feas_tol: float = 1e-6, **options) -> None:
-        super().__init__(limits, settings, feas_tol, **options)
+    def __init__(self, solver_options: dict | None = None, **options) -> None:
+        super().__init__(**options)
         self.solver_options = {**SETTINGS, "max_iter": self.budget.iterations, **(solver_options or {})}
         self._settings = clarabel.DefaultSettings()
         for key, value in self.solver_options.items():

@@ -11,7 +11,7 @@ from rcmqp.formulation.qp import QP
 from rcmqp.limits.step import BIG
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPSettings, csc_structure, hessian_structure
+from rcmqp.solvers.qp.formulation import csc_structure, hessian_structure
 
 SETTINGS = {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "verbose": False}
 """Default osqp settings: tight tolerances with polishing (at its default 1e-3 osqp was off by up
@@ -34,11 +34,10 @@ class OsqpBackend(QPBackend):
     name = "qp-osqp"
     default_iterations = 20000
 
-    def __init__(self, limits=None, settings: QPSettings | None = None, solver_options: dict | None = None,
-                 feas_tol: float = 1e-6, **options) -> None:
-        if settings is None:
+    def __init__(self, solver_options: dict | None = None, **options) -> None:
+        if options.get("settings") is None:
             options.setdefault("hard_first", True)
-        super().__init__(limits, settings, feas_tol, **options)
+        super().__init__(**options)
         self.solver_options = {**SETTINGS, "max_iter": self.budget.iterations, **(solver_options or {})}
 
     def _setup(self, qp: QP) -> None:

@@ -8,7 +8,6 @@ import proxsuite
 from rcmqp.formulation.qp import QP
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPSettings
 
 _PROXQP = proxsuite.proxqp
 
@@ -28,10 +27,9 @@ class ProxsuiteBackend(QPBackend):
     name = "qp-proxsuite"
     default_iterations = 630
 
-    def __init__(self, limits=None, settings: QPSettings | None = None, eps_abs: float = 1e-9,
-                 eps_rel: float = 1e-12, max_iter: int = 30, mu_eq: float = 1e-7, feas_tol: float | None = None,
-                 warm: bool = True, **options) -> None:
-        super().__init__(limits, settings, feas_tol if feas_tol is not None else max(1e-6, 100 * eps_abs), **options)
+    def __init__(self, eps_abs: float = 1e-9, eps_rel: float = 1e-12, max_iter: int = 30, mu_eq: float = 1e-7,
+                 feas_tol: float | None = None, warm: bool = True, **options) -> None:
+        super().__init__(feas_tol=feas_tol if feas_tol is not None else max(1e-6, 100 * eps_abs), **options)
         self.eps_abs, self.eps_rel, self.mu_eq, self.warm = eps_abs, eps_rel, mu_eq, warm
         total = self.budget.iterations
         self.max_iter = max(1, min(max_iter, total // 2))

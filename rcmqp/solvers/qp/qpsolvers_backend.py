@@ -10,7 +10,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.qp import QP
 from rcmqp.solvers.qp.backend import QPBackend
 from rcmqp.solvers.qp.budget import Allowance
-from rcmqp.solvers.qp.formulation import QPSettings, inequality_form
+from rcmqp.solvers.qp.formulation import inequality_form
 
 TIGHT_SETTINGS: dict[str, dict] = {
     "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "check_duality_gap": True},
@@ -55,23 +55,15 @@ class QpsolversBackend(QPBackend):
     solver problem per call (a reference, not the 1 kHz path); rows and bounds at ±BIG are left out
     (docs/backends.md, "Adapters")."""
 
-    def __init__(
-        self,
-        solver: str = "daqp",
-        limits=None,
-        settings: QPSettings | None = None,
-        solver_options: dict | None = None,
-        feas_tol: float = 1e-6,
-        **options,
-    ) -> None:
+    def __init__(self, solver: str = "daqp", solver_options: dict | None = None, **options) -> None:
         if solver not in qpsolvers.available_solvers:
             raise InvalidInputError(
                 f"qpsolvers solver {solver!r} is not installed; available: {', '.join(installed_solvers())}"
             )
-        if solver in HARD_FIRST and settings is None:
+        if solver in HARD_FIRST and options.get("settings") is None:
             options.setdefault("hard_first", True)
         cap, self.default_iterations = ITERATION_OPTION.get(solver, (None, None))
-        super().__init__(limits, settings, feas_tol, **options)
+        super().__init__(**options)
         self.solver = solver
         self.name = f"qp-{solver}"
         budget_options = {cap: self.budget.iterations} if cap else {}
