@@ -19,7 +19,7 @@ from rcmqp.limits.step import fallback_torque
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
 from rcmqp.solvers.closed_form import ClosedForm
-from rcmqp.solvers.qp.budget import Allowance, Budget, StepClock
+from rcmqp.solvers.qp.budget import Allowance, Budget
 from rcmqp.solvers.qp.formulation import QPFormulation, QPSettings, violation
 from rcmqp.solvers.qp.stages import Outcome, Stage, StickyChoice, plan, walk
 
@@ -51,7 +51,7 @@ class QPBackend(Backend):
         self.sticky = StickyChoice(self.settings.sticky)
         self._closed_form = ClosedForm()
         self._closed_form_ok = True
-        self._clock: StepClock | None = None
+        self._step_ends: float | None = None
         self._setup_ok = True
         self.reset()  # no previous command, warm start, solver objects (self.solvers), counters
         if limits is not None:
@@ -88,17 +88,17 @@ class QPBackend(Backend):
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """As :meth:`Backend.step`; a deadline counts from here (the model and stack evaluation included)."""
-        self._clock = self.budget.start()
+        self._step_ends = self.budget.start()
         try:
             return super().step(terms, stack, q, dq, t)
         finally:
-            self._clock = None
+            self._step_ends = None
 
     def solve(self, problem: Problem) -> np.ndarray:
         if self.form is None:
             raise InvalidInputError(f"{self.name}: no limits; pass limits= or use it in a Controller")
         form = self.form
-        clock = self._clock or self.budget.start()
+        step_ends = self.budget.start() if self._step_ends is None else self._step_ends
         pattern = form.pattern
         qp = form.build(problem, self.command_prev)
         if form.pattern != pattern:
@@ -110,7 +110,7 @@ class QPBackend(Backend):
                 self._setup_ok = False
         levels = len(form.pattern)
         stages = plan(self.settings.mode, levels, self.settings.hard_first)
-        self.outcome = outcome = walk(stages, lambda stage, held, last: self._attempt(clock, stage, held, last),
+        self.outcome = outcome = walk(stages, lambda stage, held, last: self._attempt(step_ends, stage, held, last),
                                       form.level_violation, self._nearly_met, self.sticky)
         if outcome.x is None:
             tau = self._fallback(problem)
@@ -137,11 +137,11 @@ class QPBackend(Backend):
         return [(name, reason == "solved") for name, reason in self.outcome.log if reason != "skipped"]
 
     # ---- stages -----------------------------------------------------------------------------
-    def _attempt(self, clock: StepClock, stage: Stage, held: dict, last: bool) -> tuple[np.ndarray | None, str]:
+    def _attempt(self, step_ends: float, stage: Stage, held: dict, last: bool) -> tuple[np.ndarray | None, str]:
         """One stage: (x, "solved") if the adapter's answer keeps the stage's constraints, else (None, reason)."""
         if not self._setup_ok:
             return None, "error"
-        allowance = clock.allowance(last)
+        allowance = self.budget.allowance(step_ends, last)
         if allowance is None:
             return None, "time"
         form = self.form

@@ -48,13 +48,25 @@ class Budget:
             return f"wall clock: {self.seconds * 1e6:.0f} µs per step (and at most {cap} iterations per stage)"
         return f"work cap: {cap} iterations per stage"
 
-    def start(self) -> StepClock:
-        """The clock of one step, from now (without a deadline one shared clock that never reads the time)."""
-        return StepClock(self) if self.deadline else self._untimed
+    def start(self) -> float:
+        """When a step starting now must end [s, ``time.perf_counter``]; inf without a deadline (no clock read)."""
+        return time.perf_counter() + self.seconds if self.deadline else math.inf
+
+    def allowance(self, step_ends: float, last: bool) -> Allowance | None:
+        """The next stage's allowance in the step ending at ``step_ends``: with a deadline a stage before the last
+        may use half of the time left, the last all of it; None once the step's time is spent."""
+        if not self.deadline:
+            return self._untimed
+        now = time.perf_counter()
+        left = step_ends - now
+        if left <= 0.0:
+            return None
+        seconds = left if last else 0.5 * left
+        return Allowance(self.iterations, seconds, now + seconds)
 
     @cached_property
-    def _untimed(self) -> StepClock:
-        return StepClock(self)
+    def _untimed(self) -> Allowance:
+        return Allowance(self.iterations)
 
 
 @dataclass(frozen=True)
@@ -69,24 +81,3 @@ class Allowance:
     def expired(self) -> bool:
         """True once the stage's time is up (never without a deadline)."""
         return self.ends_at < math.inf and time.perf_counter() > self.ends_at
-
-
-class StepClock:
-    """Hands each stage of one step its :class:`Allowance`: with a deadline, a stage before the last
-    may use half of the time left, the last all of it; no clock is read without one."""
-
-    def __init__(self, budget: Budget) -> None:
-        self.budget = budget
-        self.step_ends = time.perf_counter() + budget.seconds if budget.deadline else math.inf
-        self._untimed = Allowance(budget.iterations)
-
-    def allowance(self, last: bool) -> Allowance | None:
-        """The next stage's allowance, or None if the step's time is spent."""
-        if not self.budget.deadline:
-            return self._untimed
-        now = time.perf_counter()
-        left = self.step_ends - now
-        if left <= 0.0:
-            return None
-        seconds = left if last else 0.5 * left
-        return Allowance(self.budget.iterations, seconds, now + seconds)
