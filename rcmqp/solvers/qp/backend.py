@@ -80,7 +80,8 @@ class QPBackend(Backend):
         n = getattr(self, "_n", None)
         self.command_prev: np.ndarray | None = np.zeros(n) if self.settings.rate_from_zero and n else None
         self.raw_torque: np.ndarray | None = None
-        self._x_prev: np.ndarray | None = None
+        self.warm_start: np.ndarray | None = None
+        """The last accepted solution x (for adapters that warm start), or None."""
         self.solvers: dict = {}  # the adapter's persistent solver objects (per stage, or stage and layout)
         self.status = "none"
         self.sticky.reset()
@@ -102,7 +103,7 @@ class QPBackend(Backend):
         pattern = form.pattern
         qp = form.build(problem, self.command_prev)
         if form.pattern != pattern:
-            self._x_prev, self.solvers = None, {}
+            self.warm_start, self.solvers = None, {}
             try:  # a solver that cannot even be built fails every stage (the fallback), never the step
                 self._setup(qp)
                 self._setup_ok = True
@@ -118,7 +119,7 @@ class QPBackend(Backend):
             status = "fallback:time" if outcome.out_of_time else "fallback:solver"
         else:
             x = outcome.x
-            self._x_prev = x
+            self.warm_start = x
             self.raw_torque = x[:form.n].copy()
             tau = form.clip_torque(self.raw_torque)
             if np.max(np.abs(tau - self.raw_torque)) > CLIP_TOLERANCE:
@@ -177,11 +178,6 @@ class QPBackend(Backend):
                 tau = np.zeros(form.n)
         kept = fallback_torque(NUMPY, form.state, tau, form.step_limits)
         return form.clip_torque(kept if np.all(np.isfinite(kept)) else tau)
-
-    @property
-    def warm_start(self) -> np.ndarray | None:
-        """The last accepted solution x (for adapters that warm start), or None."""
-        return self._x_prev
 
     # ---- adapter hooks ----------------------------------------------------------------------
     def _setup(self, qp: QP) -> None:
