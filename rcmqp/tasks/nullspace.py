@@ -11,11 +11,6 @@ from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks.base import Parameter, Task, gains, pack_parameters
 
 
-def posture_torque(q: Any, dq: Any, kp: Any, kd: Any, q_ref: Any) -> Any:
-    """τ_0 = −K_n,D q̇ − K_n,P (q − q_ref) [N m]."""
-    return kp * (q_ref - q) - kd * dq
-
-
 class NullSpaceImpedance(Task):
     """τ_0 = −K_n,D q̇ − K_n,P (q − q_ref), acting in what the higher levels leave free: kp [N m/rad],
     kd [N m s/rad] (default 2·sqrt(kp)), q_ref [rad] (default: the configuration given to :meth:`reset`)."""
@@ -64,4 +59,5 @@ class NullSpaceImpedance(Task):
         n = q.shape[0]
         if params.shape[0] != 3 * n:
             raise InvalidInputError(f"{self.name}: not bound to this robot")
-        return posture_torque(q, dq, params[:n], params[n:2 * n], params[2 * n:])
+        kp, kd, q_ref = params[:n], params[n:2 * n], params[2 * n:]
+        return kp * (q_ref - q) - kd * dq
