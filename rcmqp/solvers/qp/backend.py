@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from collections.abc import Sequence
+from contextlib import suppress
 from dataclasses import replace
 
 import numpy as np
@@ -60,11 +61,8 @@ class QPBackend(Backend):
     # ---- Backend API ------------------------------------------------------------------------
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
-        if self.form is None:
-            limits = self.limits
-            if limits is None:
-                limits = stack.limits if getattr(stack, "limits", None) else robot.limits
-            self.form = QPFormulation(limits, self.settings)
+        if self.form is None:  # no limits given: the stack's, else the robot's
+            self.form = QPFormulation(stack.limits if getattr(stack, "limits", None) else robot.limits, self.settings)
         self.form.bind(robot.n)
         self._n = robot.n
         try:  # the fallback's torque, where the closed form can solve the stack
@@ -168,10 +166,8 @@ class QPBackend(Backend):
         form = self.form
         tau = None
         if self._closed_form_ok:
-            try:
+            with suppress(Exception):
                 tau = self._closed_form.solve(problem)
-            except Exception:
-                tau = None
         if tau is None or not np.all(np.isfinite(tau)):
             tau = np.array(problem.g if self.command_prev is None else self.command_prev + problem.g, dtype=float)
             if not np.all(np.isfinite(tau)):
