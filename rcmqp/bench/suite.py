@@ -145,10 +145,10 @@ def summary(replays: list[Replay], reference: Replay | None = None) -> dict:
 
 def timed(robot, stack: TaskStack, name: str, scale: float | None, states: States, q0: np.ndarray, passes: int,
           reference: Replay | None = None) -> tuple[dict, Replay | None]:
-    """:func:`summary` of ``passes`` replays of the controller of ``stack`` and :func:`backend` ``name``, reset to
-    ``q0`` before each, and the first replay; a backend that fails is recorded as ``{"error": ...}``."""
+    """:func:`summary` of ``passes`` replays of the controller of ``stack`` and backend ``name`` (robot's limits, torque
+    times ``scale``), reset to ``q0`` before each, and the first replay; a failing backend gives ``{"error": ...}``."""
     try:
-        controller = Controller(robot, stack, backend(name, robot, scale))
+        controller = Controller(robot, stack, make_backend(name, robot=robot, torque_limit_scale=scale))
         replays = []
         for _ in range(passes):
             controller.reset(q0)
@@ -156,11 +156,6 @@ def timed(robot, stack: TaskStack, name: str, scale: float | None, states: State
     except Exception as err:  # a failing backend is recorded, not fatal
         return {"error": f"{type(err).__name__}: {err}"}, None
     return summary(replays, reference), replays[0]
-
-
-def backend(name: str, robot, scale: float | None = None):
-    """The backend ``name``: a QP with ``robot``'s limits (torque box times ``scale``), a closed form unclipped."""
-    return make_backend(name, robot=robot, limits=None if scale is None else robot.limits.scaled_torque(scale))
 
 
 def four_level_stack(robot, scenario: SpiralScenario, third: str = "elbow") -> TaskStack:
@@ -212,7 +207,7 @@ def bench_stack(platform: Platform, scenario: SpiralScenario) -> TaskStack:
 
 def closed_loop(scenario: SpiralScenario, name: str, robot, scale: float | None = None) -> tuple[dict, dict]:
     """The simulated run of ``scenario`` with backend ``name``: its log arrays and wall time, real-time factor."""
-    arrays, metrics = simulate(scenario, backend(name, robot, scale), progress=False)
+    arrays, metrics = simulate(scenario, make_backend(name, robot=robot, torque_limit_scale=scale), progress=False)
     steps = len(arrays["t"])
     return arrays, {"backend": name, "steps": steps, "wall_time_s": metrics["wall_time_s"],
                     "realtime_factor": steps * scenario.dt / metrics["wall_time_s"],
