@@ -71,11 +71,6 @@ class RCM(RowTask):
             return self.point_signal.out[:3]
         return self.trocar(t)[0]
 
-    def trocar_state(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """p_c, ṗ_c, p̈_c as the task uses them (zero rates without feed-forward)."""
-        s = self.signal(t)
-        return s[:3].copy(), s[3:6].copy(), s[6:].copy()
-
     def signal(self, t: float) -> np.ndarray:
         s = self.point_signal(t)
         if not self.feed_forward:
@@ -102,7 +97,7 @@ class RCM(RowTask):
         """Raise if, at the current state, the trocar is farther than ``tolerance`` [m] from the shaft
         segment of ``length`` [m]."""
         f = terms.frame(self.frame_ids[0])
-        p_c = self.trocar_state(terms.t)[0]
+        p_c = self.signal(terms.t)[:3].copy()
         d = p_c - f.position
         along = float(f.rotation[:, 2] @ d)
         lateral = float(np.linalg.norm(f.rotation[:, :2].T @ d))
