@@ -89,10 +89,8 @@ class QPSettings:
 def hessian_structure(qp: QP) -> np.ndarray:
     """Where H can be non-zero, upper triangle (bool, (nx, nx)): the torque block (M⁻¹ times the
     stage's cost factor) and the diagonal (the slack weights)."""
-    n, nx = qp.n, qp.H.shape[0]
-    mask = np.zeros((nx, nx), dtype=bool)
-    mask[:n, :n] = True
-    mask[np.arange(nx), np.arange(nx)] = True
+    mask = np.eye(qp.H.shape[0], dtype=bool)
+    mask[:qp.n, :qp.n] = True
     return np.triu(mask)
 
 
