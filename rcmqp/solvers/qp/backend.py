@@ -64,7 +64,6 @@ class QPBackend(Backend):
         if self.form is None:  # no limits given: the stack's, else the robot's
             self.form = QPFormulation(stack.limits if getattr(stack, "limits", None) else robot.limits, self.settings)
         self.form.bind(robot.n)
-        self._n = robot.n
         try:  # the fallback's torque, where the closed form can solve the stack
             self._closed_form.bind(robot, stack)
             self._closed_form_ok = not stack.has_bounds
@@ -75,7 +74,7 @@ class QPBackend(Backend):
     def reset(self) -> None:
         """Forget the previous command (the next rate bound starts from zero, or is off with
         ``rate_from_zero=False``), the warm start, the solver objects, the sticky choice and the counters."""
-        n = getattr(self, "_n", None)
+        n = 0 if self.form is None else self.form.n
         self.command_prev: np.ndarray | None = np.zeros(n) if self.settings.rate_from_zero and n else None
         self.raw_torque: np.ndarray | None = None
         self.warm_start: np.ndarray | None = None
