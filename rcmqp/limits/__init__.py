@@ -2,7 +2,6 @@
 them (``default_limits(robot.limits)``: all four) to a stack (``limits=``) or a QP backend (``limits=``)."""
 
 from rcmqp.limits.base import (
-    ActuatorLimit,
     JointMotionLimit,
     JointPositionLimit,
     JointVelocityLimit,
@@ -20,5 +19,5 @@ def default_limits(limits: JointLimits) -> list[Limit]:
             TorqueLimit(limits.tau_max), TorqueRateLimit(limits.tau_rate_max)]
 
 
-__all__ = ["FR3_LIMITS", "ActuatorLimit", "JointLimits", "JointMotionLimit", "JointPositionLimit",
+__all__ = ["FR3_LIMITS", "JointLimits", "JointMotionLimit", "JointPositionLimit",
            "JointVelocityLimit", "Limit", "LimitState", "TorqueLimit", "TorqueRateLimit", "default_limits"]

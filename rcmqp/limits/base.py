@@ -1,5 +1,5 @@
-"""The limit objects: joint motion limits (joint position, velocity: viable next-step velocities) and actuator
-limits (torque, torque rate: torque bounds), written in ``ops``."""
+"""The limit objects: joint motion limits (joint position, velocity: viable next-step velocities) and the torque and
+torque-rate limits (torque bounds), written in ``ops``."""
 
 from __future__ import annotations
 
@@ -68,14 +68,6 @@ class JointMotionLimit(Limit):
         per joint the actuators can be relied on for (None: unlimited)."""
 
 
-class ActuatorLimit(Limit):
-    """A limit on the joint torque, kept by a box on τ [N m]."""
-
-    @abstractmethod
-    def torque_bounds(self, ops, state: LimitState) -> tuple[Any, Any]:
-        """(lower, upper) on the full joint torque τ [N m]."""
-
-
 class JointPositionLimit(JointMotionLimit):
     """q_min + margin ≤ q ≤ q_max − margin [rad]: each joint stays where it can still stop in time, braking
     at the deceleration and jerk the torque and torque-rate limits leave (:func:`rcmqp.limits.step.braking`)."""
@@ -111,7 +103,7 @@ class JointVelocityLimit(JointMotionLimit):
         return lo, hi, 0.0 * lo, 0.0 * hi
 
 
-class TorqueLimit(ActuatorLimit):
+class TorqueLimit(Limit):
     """|τ_j| ≤ tau_max_j [N m] on the full joint torque, gravity included (what the joint's drive delivers)."""
 
     name = "torque"
@@ -121,10 +113,11 @@ class TorqueLimit(ActuatorLimit):
         self.size = len(self.tau_max)
 
     def torque_bounds(self, ops, state: LimitState) -> tuple[Any, Any]:
+        """(lower, upper) on the full joint torque τ [N m]."""
         return -self.tau_max, self.tau_max + 0.0 * state.h
 
 
-class TorqueRateLimit(ActuatorLimit):
+class TorqueRateLimit(Limit):
     """|c_k − c_{k−1}| ≤ tau_rate_max · dt [N m] on the command c = τ − g (what a Franka arm rate-limits,
     as :class:`~rcmqp.runtime.safety.SafetyLayer` does); tau_rate_max [N m/s] per joint."""
 
@@ -135,6 +128,7 @@ class TorqueRateLimit(ActuatorLimit):
         self.size = len(self.tau_rate_max)
 
     def torque_bounds(self, ops, state: LimitState) -> tuple[Any, Any]:
+        """(lower, upper) on the full joint torque τ [N m]: the rate box around the previous command plus g."""
         step = ops.if_else(state.rate_on > 0, self.tau_rate_max * (state.dt * (1.0 - ROUNDING_MARGIN)),
                            NO_BOUND + 0.0 * self.tau_rate_max)
         centre = state.g + state.command_prev
