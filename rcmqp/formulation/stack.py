@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from itertools import accumulate
 from typing import NamedTuple
 
 import numpy as np
@@ -18,11 +19,7 @@ from rcmqp.tasks.nullspace import NullSpaceImpedance
 
 
 def _slices(sizes: list[int]) -> tuple[slice, ...]:
-    out, start = [], 0
-    for s in sizes:
-        out.append(slice(start, start + s))
-        start += s
-    return tuple(out)
+    return tuple(slice(end - size, end) for size, end in zip(sizes, accumulate(sizes), strict=True))
 
 
 def _pinv(matrix: np.ndarray) -> np.ndarray:
