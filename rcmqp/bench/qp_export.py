@@ -18,9 +18,9 @@ from rcmqp.bench import QP_FAMILIES
 from rcmqp.bench.suite import TIGHT_SCALE, four_level_stack
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.qp import QP
-from rcmqp.limits.step import BIG
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.closed_form import ClosedForm
+from rcmqp.solvers.qp.formulation import inequality_form
 from rcmqp.solvers.registry import make_backend
 
 MODULE = "rcmqp_qps"
@@ -57,13 +57,9 @@ if __name__ == "__main__":
 
 def qp_problem(qp: QP) -> qpsolvers.Problem:
     """A stage's :class:`~rcmqp.formulation.qp.QP` as a qpsolvers problem: two-sided rows split into G x ≤ h
-    (unbounded sides dropped), ±BIG bounds as ±inf."""
-    upper, lower = qp.u < BIG, qp.l > -BIG
-    G = np.vstack([qp.C[upper], -qp.C[lower]])
-    h = np.concatenate([qp.u[upper], -qp.l[lower]])
-    lb = np.where(qp.lb <= -BIG, -np.inf, qp.lb)
-    ub = np.where(qp.ub >= BIG, np.inf, qp.ub)
-    return qpsolvers.Problem(0.5 * (qp.H + qp.H.T), qp.g.copy(), G, h, qp.A.copy(), qp.b.copy(), lb, ub)
+    (unbounded sides dropped), ±BIG bounds as ±inf (:func:`~rcmqp.solvers.qp.formulation.inequality_form`)."""
+    A, b, G, h, lb, ub = inequality_form(qp, box_rows=False, fix=False)
+    return qpsolvers.Problem(0.5 * (qp.H + qp.H.T), qp.g.copy(), G, h, A, b, lb, ub)
 
 
 def known_solution(problem: qpsolvers.Problem, controller: Controller) -> np.ndarray | None:

@@ -101,11 +101,11 @@ def csc_structure(mask: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
     return sp.csc_matrix((np.ones(rows.size), (rows, cols)), shape=mask.shape), rows * mask.shape[1] + cols
 
 
-def inequality_form(qp: QP, box_rows: bool) -> tuple[np.ndarray, ...]:
-    """(A, b, G, h, lb, ub) of ``qp`` for solvers of A x = b, G x ≤ h, lb ≤ x ≤ ub: the variables fixed by lb == ub
-    as equalities, the finite sides of the rows (and, ``box_rows``, of the other bounds) as G's rows, the bounds
-    at ±inf where unbounded (solvers reject ±BIG pairs such as x ≤ 0, −x ≤ 0 as inconsistent)."""
-    fixed, eye = qp.lb == qp.ub, np.eye(qp.H.shape[0])
+def inequality_form(qp: QP, box_rows: bool, fix: bool = True) -> tuple[np.ndarray, ...]:
+    """(A, b, G, h, lb, ub) of ``qp`` for solvers of A x = b, G x ≤ h, lb ≤ x ≤ ub: with ``fix`` the variables fixed
+    by lb == ub as equalities, the finite sides of the rows (and, ``box_rows``, of the other bounds) as G's rows, the
+    bounds at ±inf where unbounded (solvers reject ±BIG pairs such as x ≤ 0, −x ≤ 0 as inconsistent)."""
+    fixed, eye = (qp.lb == qp.ub) & fix, np.eye(qp.H.shape[0])
     lb = np.where(fixed | (qp.lb <= -BIG), -np.inf, qp.lb)
     ub = np.where(fixed | (qp.ub >= BIG), np.inf, qp.ub)
     hi, lo = qp.u < BIG, qp.l > -BIG
