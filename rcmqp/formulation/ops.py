@@ -147,19 +147,14 @@ class CasadiOps:
 
     @staticmethod
     def concat(parts: list) -> ca.SX:
+        """Vectors one after another, scalars as a vector, or matrices stacked vertically: one ``vertcat``."""
         return ca.vertcat(*parts)
 
-    @staticmethod
-    def vector(scalars: list) -> ca.SX:
-        return ca.vertcat(*scalars)
+    vector = vstack = concat
 
     @staticmethod
     def row(v: Any) -> ca.SX:
         return ca.reshape(v, 1, v.numel())
-
-    @staticmethod
-    def vstack(parts: list) -> ca.SX:
-        return ca.vertcat(*parts)
 
     @staticmethod
     def hstack(parts: list) -> ca.SX:
