@@ -76,6 +76,7 @@ class NumpyOps:
     sqrt = staticmethod(np.sqrt)
     abs = staticmethod(np.abs)
     max_entry = staticmethod(np.max)
+    min_entry = staticmethod(np.min)
 
     @staticmethod
     def dot(a: Any, b: Any) -> Any:
@@ -181,6 +182,7 @@ class CasadiOps:
     sqrt = staticmethod(ca.sqrt)
     abs = staticmethod(ca.fabs)
     max_entry = staticmethod(ca.mmax)
+    min_entry = staticmethod(ca.mmin)
 
     @staticmethod
     def dot(a: Any, b: Any) -> ca.SX:

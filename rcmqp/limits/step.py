@@ -165,9 +165,9 @@ def fallback_torque(ops, state: LimitState, tau: Any, limits: StepLimits) -> Any
     """τ_b + α (τ − τ_b) [N m] with the largest α ∈ [0, 1] keeping the joint rows and the box: the torque
     of a step without a QP answer, as far towards ``tau`` (e.g. the closed form's) as the limits allow."""
     change = tau - limits.tau_brake
-    alpha = ops.minimum(_smallest(ops, _room_along(ops, limits.tau_brake, change, limits.tau_lo, limits.tau_hi)),
-                        _smallest(ops, _room_along(ops, state.Minv @ (limits.tau_brake - state.h), state.Minv @ change,
-                                                   limits.acc_lo, limits.acc_hi)))
+    alpha = ops.minimum(ops.min_entry(_room_along(ops, limits.tau_brake, change, limits.tau_lo, limits.tau_hi)),
+                        ops.min_entry(_room_along(ops, state.Minv @ (limits.tau_brake - state.h), state.Minv @ change,
+                                                  limits.acc_lo, limits.acc_hi)))
     return limits.tau_brake + ops.maximum(ops.minimum(alpha, 1.0), 0.0) * change
 
 
@@ -177,11 +177,6 @@ def _room_along(ops, value: Any, change: Any, lo: Any, hi: Any) -> Any:
     safe = ops.if_else(ops.abs(change) > tiny, change, 1.0 + 0.0 * change)
     return ops.if_else(change > tiny, (hi - value) / safe, ops.if_else(change < -tiny, (lo - value) / safe,
                                                                      1.0 + 0.0 * change))
-
-
-def _smallest(ops, v: Any) -> Any:
-    """The smallest element of a vector."""
-    return ca.mmin(v) if ops.is_symbolic else v.min()
 
 
 class CompiledStepLimits:
