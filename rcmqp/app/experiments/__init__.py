@@ -1,5 +1,6 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
+from rcmqp.app.backend_choice import check_holds_gravity
 from rcmqp.app.experiments import (
     energy_release,
     energy_tank,
@@ -12,7 +13,7 @@ from rcmqp.app.experiments import (
     spiral,
     table,
 )
-from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup, check_holds_gravity
+from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import (
     CASE_ALPHA,
     FR3_JOINTS,

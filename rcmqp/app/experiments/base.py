@@ -1,4 +1,5 @@
-"""What an experiment is: a name, what it is given (:class:`Setup`) and what it returns (:class:`Outcome`)."""
+"""What an experiment is: a name, what it is given (:class:`Setup`) and what it returns (:class:`Outcome`, written by
+:func:`write_summary`)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rcmqp.app.backend_choice import BackendChoice
-from rcmqp.app.backend_choice import check_holds_gravity as check_holds_gravity  # the experiments' import
-from rcmqp.app.experiments.common import CaseResult, Realism, mm_list
+from rcmqp.app.experiments.common import CaseResult, Failures, Realism, comparison_md, mm_list
+from rcmqp.app.plots3d import plot_comparison
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import write_json
 from rcmqp.solvers.observer import DEFAULT_GAIN
 
 BACKEND_OPTIONS = ("controller", "backend", "solver", "torque_limit_scale")
@@ -39,6 +41,11 @@ class Setup:
     """Settings only one experiment reads (e.g. the platform's clearance), by name."""
     progress: bool = True
     watch: Watch | None = None
+
+    @property
+    def trocar_motion(self) -> dict[str, float]:
+        """The trocar amplitude [m] and frequency [Hz] the user set, as scenario fields."""
+        return {k: v for k, v in self.given.items() if k.startswith("trocar_")}
 
 
 @dataclass
@@ -75,16 +82,26 @@ class Experiment:
         return self.run(setup)
 
 
-def case_report(results: dict[str, CaseResult], out: Path) -> Outcome:
-    """The Outcome of a several-case experiment: per run the tip and RCM errors [mm] (None for a run stopped before
-    its first step), its stop, and what was written."""
+def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "",
+                  failures: Failures | None = None) -> Outcome:
+    """summary.md (then the markdown ``extra``), summary.json and comparison.png of the cases run; raise if any case
+    failed, else the Outcome: per run the tip and RCM errors [mm] (None: stopped before its first step), its stop."""
+    runs = {k: r.metrics for k, r in results.items()}
+    extra = "\n" + extra if extra and results else ""
+    (out / "summary.md").write_text(comparison_md(results, title, failures) + extra)
+    write_json(out / "summary.json", runs | ({"failed_cases": dict(failures)} if failures else {}))
+    drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}
+    if drawn:
+        plot_comparison(drawn, out / "comparison.png", title)
+    if failures:
+        failures.raise_any(out)
     summary = {}
-    for k, m in ((k, r.metrics) for k, r in results.items()):
+    for k, m in runs.items():
         peak = m["rcm_residual_max_abs_m"]
         summary[k] = {"tip_error_mean_abs_mm": mm_list(m["tip_error_mean_abs_m"]),
                       "rcm_residual_mean_abs_mm": mm_list(m["rcm_residual_mean_abs_m"]),
                       "rcm_residual_max_abs_mm": None if peak is None else round(peak * 1e3, 4)}
         if m.get("stop_reason"):
             summary[k]["stopped"] = f"at step {m['stop_step']}: {m['stop_reason']}"
-    return Outcome({k: r.metrics for k, r in results.items()}, json.dumps(summary, indent=1)
+    return Outcome(runs, json.dumps(summary, indent=1)
                    + f"\nwrote {out}/summary.md, summary.json, comparison.png and one directory per run")

@@ -10,12 +10,11 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from rcmqp.app.plots3d import plot_comparison, plot_interaction, plot_rcm_3d
+from rcmqp.app.plots3d import plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, run_simulation, write_run
 from rcmqp.app.watch import Watch
 from rcmqp.exceptions import RcmqpError
-from rcmqp.io import write_json
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot
 from rcmqp.sim.scene import JointRealism
@@ -114,22 +113,24 @@ class PushPull:
 
 @dataclass
 class BodyPush:
-    """An :data:`~rcmqp.sim.simulation.ExternalForce`: force(t) [N] on ``body`` applied at the
-    origin of ``at_body`` (default ``body`` itself), world axes."""
+    """An :data:`~rcmqp.sim.simulation.ExternalForce`: force(t) [N] on ``body`` applied at the origin of
+    ``at_body`` (default ``body`` itself) or at the site ``at_site``, world axes."""
 
     body: str
     force: Callable[[float], np.ndarray]
     at_body: str | None = None
+    at_site: str | None = None
     _ids: tuple[int, int] | None = None
 
     def __call__(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> None:
         if self._ids is None:
-            self._ids = (model.body(self.body).id, model.body(self.at_body or self.body).id)
+            at = model.site(self.at_site).id if self.at_site else model.body(self.at_body or self.body).id
+            self._ids = (model.body(self.body).id, at)
         body, at = self._ids
         f = np.asarray(self.force(t), dtype=float)
-        if not np.any(f):
-            return
-        mujoco.mj_applyFT(model, data, f, np.zeros(3), data.xpos[at].copy(), body, data.qfrc_applied)
+        if np.any(f):
+            point = (data.site_xpos if self.at_site else data.xpos)[at].copy()
+            mujoco.mj_applyFT(model, data, f, np.zeros(3), point, body, data.qfrc_applied)
 
 
 # --- running -------------------------------------------------------------------------------------
@@ -137,7 +138,8 @@ class BodyPush:
 
 @dataclass
 class CaseResult:
-    """One simulated run: its log arrays, metrics and (if used) the observer's history."""
+    """One simulated run: its log arrays, metrics, (if used) the observer's history, and the figures it adds,
+    each drawn into its folder by :func:`write_case`."""
 
     name: str
     scenario: SpiralScenario
@@ -145,6 +147,7 @@ class CaseResult:
     metrics: dict
     observer: dict[str, np.ndarray] | None = None
     disturbances: list[ExternalForce] = field(default_factory=list)
+    figures: list[Callable[[Path], Path]] = field(default_factory=list)
 
 
 def simulate_case(
@@ -199,6 +202,8 @@ def write_case(result: CaseResult, out: str | Path, watch: Watch | None = None, 
     if forces or result.observer is not None:
         force = (lambda t: sum((f(t) for f in forces), np.zeros(3))) if forces else None
         plot_interaction(result.arrays, out / "interaction.png", force, result.observer, title)
+    for draw in result.figures:
+        draw(out)
     return out
 
 
@@ -213,11 +218,11 @@ def paper_speed_turns(duration: float) -> float:
     return SpiralScenario.turns * duration / SpiralScenario.duration
 
 
-def case_scenario(case: str, base: SpiralScenario, feed_forward: bool = True) -> SpiralScenario:
-    """Scenario of Table I case a–d derived from ``base`` (α and trocar motion set by the case)."""
-    amplitude = TROCAR_AMPLITUDE if case == "d" else 0.0
-    return replace(base, alpha=CASE_ALPHA[case], trocar_amplitude=amplitude, trocar_frequency=TROCAR_FREQUENCY,
-                   trocar_feed_forward=feed_forward)
+def case_scenario(case: str, base: SpiralScenario, feed_forward: bool = True, **trocar) -> SpiralScenario:
+    """Scenario of Table I case a–d derived from ``base`` (α and trocar motion set by the case; ``trocar``: a given
+    trocar_amplitude [m] or trocar_frequency [Hz] instead)."""
+    motion = {"trocar_amplitude": TROCAR_AMPLITUDE if case == "d" else 0.0, "trocar_frequency": TROCAR_FREQUENCY}
+    return replace(base, alpha=CASE_ALPHA[case], trocar_feed_forward=feed_forward, **(motion | trocar))
 
 
 def case_dir(case: str, alpha: float, suffix: str = "") -> str:
@@ -291,14 +296,16 @@ def notes_md(runs: dict[str, dict], failures: dict[str, str] | None = None) -> s
     return "\n**Notes**\n\n" + "\n".join(lines) + "\n" if lines else ""
 
 
-def run_cases(setup, cases) -> tuple[dict[str, CaseResult], Failures]:
-    """Each of ``cases``, (name, folder, scenario, :func:`simulate_case` keywords), simulated with the setup's
-    realism and written to its folder under ``setup.out``; a case that raises is noted and the next one runs."""
+def run_cases(setup, cases, simulate: Callable[..., CaseResult] | None = None) -> tuple[dict[str, CaseResult],
+                                                                                 Failures]:
+    """Each of ``cases``, (name, folder, scenario, keywords of ``simulate``, default :func:`simulate_case`), run on the
+    setup's realism and backend and written to its folder under ``setup.out``; a case that raises is noted."""
     results, failures = {}, Failures()
     for name, folder, scenario, options in cases:
         with failures.case(name):
             watch = setup.watch.for_case(name) if setup.watch else None
-            result = simulate_case(name, scenario, setup.realism, progress=setup.progress, watch=watch, **options)
+            result = (simulate or simulate_case)(name, scenario, setup.realism, backend=setup.backend.build(
+                scenario.robot()), progress=setup.progress, watch=watch, **options)
             write_case(result, setup.out / folder, watch, setup.progress)
             results[name] = result
     return results, failures
@@ -307,16 +314,3 @@ def run_cases(setup, cases) -> tuple[dict[str, CaseResult], Failures]:
 def comparison_md(results: dict[str, CaseResult], title: str, failures: dict[str, str] | None = None) -> str:
     runs = {k: r.metrics for k, r in results.items()}
     return f"## {title}\n\n" + (metrics_table(runs) if runs else "") + notes_md(runs, failures)
-
-
-def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "",
-                  failures: Failures | None = None) -> None:
-    """summary.md, summary.json and comparison.png of the cases run; then raise if any case failed."""
-    (out / "summary.md").write_text(comparison_md(results, title, failures) + (extra if results else ""))
-    write_json(out / "summary.json", {k: r.metrics for k, r in results.items()}
-               | ({"failed_cases": dict(failures)} if failures else {}))
-    drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}
-    if drawn:
-        plot_comparison(drawn, out / "comparison.png", title)
-    if failures:
-        failures.raise_any(out)

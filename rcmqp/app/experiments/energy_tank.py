@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup
-from rcmqp.app.experiments.common import case_scenario, run_cases, table_one, write_summary
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.common import case_scenario, run_cases, table_one
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.solvers.tank import TankSettings
 
@@ -20,16 +20,13 @@ def plain_and_tank(setup: Setup, scenario: SpiralScenario, title: str) -> Outcom
     results, failures = run_cases(setup, [
         (key, key, replace(scenario, tank=settings), {"observer_gain": setup.compensation})
         for key, settings in (("plain", None), ("tank", tank))])
-    write_summary(setup.out, results, title, "\n" + table_one(results)[0], failures)
-    summary = {key: {k: v for k, v in r.metrics["energy_j"].items() if k in ("nullspace", "tank")}
-               for key, r in results.items()}
-    return Outcome({k: r.metrics for k, r in results.items()},
-                   json.dumps(summary, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
+    runs = write_summary(setup.out, results, title, table_one(results)[0], failures).runs
+    summary = {key: {k: v for k, v in m["energy_j"].items() if k in ("nullspace", "tank")} for key, m in runs.items()}
+    return Outcome(runs, json.dumps(summary, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
 
 
 def run(setup: Setup) -> Outcome:
-    given = {k: v for k, v in setup.given.items() if k in ("trocar_amplitude", "trocar_frequency")}
-    return plain_and_tank(setup, replace(case_scenario("d", setup.base), **given),
+    return plain_and_tank(setup, case_scenario("d", setup.base, **setup.trocar_motion),
                           "case d: the null-space compliance plain and with an energy tank")
 
 

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
-from rcmqp.app.experiments.common import BodyPush, Pulses, run_cases, write_summary
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.common import BodyPush, Pulses, run_cases
 
 DEFAULT_FORCE = 8.0
 """Peak push [N]."""
@@ -23,10 +23,9 @@ def run(setup: Setup) -> Outcome:
     results, failures = run_cases(setup, [
         (key, key, setup.base, {"observer_gain": gain, "disturbances": [flange_push(force, T)]})
         for key, gain in (("without_observer", None), ("with_observer", setup.observer_gain))])
-    write_summary(setup.out, results,
-                  f"flange push ({force} N peak at {0.25 * T:g}–{0.4 * T:g} s and {0.55 * T:g}–{0.7 * T:g} s), "
-                  f"without / with observer K_O={setup.observer_gain} 1/s", failures=failures)
-    return case_report(results, setup.out)
+    return write_summary(setup.out, results,
+                         f"flange push ({force} N peak at {0.25 * T:g}–{0.4 * T:g} s and {0.55 * T:g}–{0.7 * T:g} s), "
+                         f"without / with observer K_O={setup.observer_gain} 1/s", failures=failures)
 
 
 EXPERIMENT = Experiment("flange-push", "the spiral with a push at the flange", run)

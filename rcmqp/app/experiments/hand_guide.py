@@ -9,21 +9,12 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 import matplotlib.pyplot as plt
-import mujoco
 import numpy as np
 
 from rcmqp.app.admittance import MODES, GuideScenario, HandGuide, admittance_response, guided
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup
-from rcmqp.app.experiments.common import (
-    BodyPush,
-    CaseResult,
-    Failures,
-    Pulses,
-    Realism,
-    simulate_case,
-    write_case,
-    write_summary,
-)
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.common import BodyPush, CaseResult, Pulses, Realism, run_cases, simulate_case
+from rcmqp.app.plots import save
 from rcmqp.app.watch import Watch
 from rcmqp.model.description import TOOL_LINK, TOOL_TIP_FRAME
 from rcmqp.solvers.base import Backend
@@ -44,18 +35,6 @@ def hand_push(force: float = DEFAULT_FORCE, duration: float = 20.0) -> Pulses:
     s = duration / 20.0
     return Pulses(((2.0 * s, 4.0 * s, (force, 0.0, 0.0)), (8.0 * s, 4.0 * s, (0.0, -force, 0.0)),
                    (14.0 * s, 4.0 * s, (0.0, 0.0, -force))))
-
-
-class TipPush(BodyPush):
-    """force(t) [N] on ``body`` (the tool), applied at the tool tip (world axes)."""
-
-    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData, t: float) -> None:
-        if self._ids is None:
-            self._ids = (model.body(self.body).id, model.site(TOOL_TIP_FRAME).id)
-        body, tip = self._ids
-        f = np.asarray(self.force(t), dtype=float)
-        if np.any(f):
-            mujoco.mj_applyFT(model, data, f, np.zeros(3), data.site_xpos[tip].copy(), body, data.qfrc_applied)
 
 
 def guide_metrics(result: CaseResult, guide: HandGuide, force: Callable[[float], np.ndarray]) -> dict:
@@ -109,58 +88,50 @@ def plot_guide(series: dict, path: str | Path, title: str = "") -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=3, loc="upper right")
     axs[0].set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save(fig, path)
 
 
 def guide_case(name: str, scenario: GuideScenario, realism: Realism, source: str, force: Callable[[float], np.ndarray],
-               observer_gain: float, inner: Backend | None = None, progress: bool = False,
+               observer_gain: float, backend: Backend | None = None, progress: bool = False,
                watch: Watch | None = None) -> CaseResult:
     """One guided run: the hand ``force(t)`` [N] at the tip, the admittance driven by ``source`` (observer, sensor
     or off, see :func:`~rcmqp.app.admittance.guided`); ``result.metrics["guide"]`` holds :func:`guide_metrics`."""
-    backend, guide = guided(inner or ClosedForm(), source, force if source == "sensor" else None, observer_gain,
+    backend, guide = guided(backend or ClosedForm(), source, force if source == "sensor" else None, observer_gain,
                             realism.sensing.delay_steps)
-    result = simulate_case(name, scenario, realism, None, [TipPush(TOOL_LINK, force)], backend, progress, watch)
-    result.metrics.update(observer_gain=observer_gain, guide_source=source,  # none of a run stopped at step 0
-                          guide=guide_metrics(result, guide, force) if result.metrics["steps"] else None)
+    push = BodyPush(TOOL_LINK, force, at_site=TOOL_TIP_FRAME)
+    result = simulate_case(name, scenario, realism, None, [push], backend, progress, watch)
+    metrics = guide_metrics(result, guide, force) if result.metrics["steps"] else None  # none if stopped at step 0
+    result.metrics.update(observer_gain=observer_gain, guide_source=source, guide=metrics)
+    if metrics:
+        series = metrics.pop("series")
+        title = f"{name}: tip and admittance, forces"
+        result.figures.append(lambda out: plot_guide(series, out / "admittance.png", title))
     return result
 
 
 CASES = {**{mode: (mode, "observer") for mode in MODES}, "3d_sensor": ("3d", "sensor"), "3d_off": ("3d", "off")}
 """Run name → (mode, force source)."""
+COLUMNS = ("tip_vs_admittance_max_mm", "tip_vs_admittance_rms_mm", "admittance_peak_mm", "force_error_rms_n",
+           "rcm_residual_max_mm", "off_shaft_line_max_mm", "off_sphere_max_mm")
+"""The guide metrics of the summary table and the report."""
 
 
 def run(setup: Setup) -> Outcome:
     force = hand_push(DEFAULT_FORCE if setup.push_force is None else setup.push_force, setup.base.duration)
     base = GuideScenario(**{f.name: getattr(setup.base, f.name) for f in fields(setup.base)})
     gain = GUIDE_OBSERVER_GAIN if setup.observer_gain == DEFAULT_GAIN else setup.observer_gain
-    results, table, failures = {}, {}, Failures()
-    for key, (mode, source) in CASES.items():
-        with failures.case(key):
-            scenario = replace(base, mode=mode, trocar_amplitude=0.0)
-            watch = setup.watch.for_case(key) if setup.watch else None
-            result = guide_case(key, scenario, setup.realism, source, force, gain,
-                                setup.backend.build(scenario.robot()), setup.progress, watch)
-            guide = result.metrics["guide"]
-            series = guide and guide.pop("series")
-            write_case(result, setup.out / key, watch, setup.progress)
-            results[key] = result
-            if guide:
-                plot_guide(series, setup.out / key / "admittance.png", f"{key}: tip and admittance, forces")
-                table[key] = guide
-    columns = ("tip_vs_admittance_max_mm", "tip_vs_admittance_rms_mm", "admittance_peak_mm", "force_error_rms_n",
-               "rcm_residual_max_mm", "off_shaft_line_max_mm", "off_sphere_max_mm")
-    extra = ("\n| run | " + " | ".join(columns) + " |\n|" + "---|" * (len(columns) + 1) + "\n"
-             + "".join(f"| {k} | " + " | ".join(f"{m[c]:.4g}" for c in columns) + " |\n" for k, m in table.items()))
-    write_summary(setup.out, results, f"hand guide ({force.pulses[0][2][0]:g} N pushes at the tip), "
-                  f"M={base.mass} kg D={base.damping} N s/m K={base.stiffness} N/m, K_O={gain:g} 1/s", extra, failures)
-    report = {k: {c: round(m[c], 4) for c in columns} for k, m in table.items()}
-    return Outcome({k: r.metrics for k, r in results.items()},
-                   json.dumps(report, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
+    results, failures = run_cases(setup, [
+        (key, key, replace(base, mode=mode, trocar_amplitude=0.0), {"source": source, "force": force,
+                                                                     "observer_gain": gain})
+        for key, (mode, source) in CASES.items()], guide_case)
+    table = {k: {c: r.metrics["guide"][c] for c in COLUMNS} for k, r in results.items() if r.metrics["guide"]}
+    extra = ("| run | " + " | ".join(COLUMNS) + " |\n|" + "---|" * (len(COLUMNS) + 1) + "\n"
+             + "".join(f"| {k} | " + " | ".join(f"{v:.4g}" for v in m.values()) + " |\n" for k, m in table.items()))
+    title = (f"hand guide ({force.pulses[0][2][0]:g} N pushes at the tip), M={base.mass} kg D={base.damping} N s/m "
+             f"K={base.stiffness} N/m, K_O={gain:g} 1/s")
+    runs = write_summary(setup.out, results, title, extra, failures).runs
+    report = {k: {c: round(v, 4) for c, v in m.items()} for k, m in table.items()}
+    return Outcome(runs, json.dumps(report, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
 
 
 EXPERIMENT = Experiment("hand-guide", "a hand pushes the tool tip, the tip follows an admittance", run,

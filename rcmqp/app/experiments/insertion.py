@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
-from rcmqp.app.experiments.common import CASE_ALPHA, case_dir, run_cases, table_one, write_summary
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.common import CASE_ALPHA, case_dir, run_cases, table_one
 
 
 def run(setup: Setup) -> Outcome:
@@ -16,8 +16,7 @@ def run(setup: Setup) -> Outcome:
     results, failures = run_cases(setup, [
         (case, case_dir(case, a), replace(setup.base, alpha=a, trocar_amplitude=0.0),
          {"observer_gain": setup.compensation}) for case, a in cases.items()])
-    write_summary(setup.out, results, "insertion depth (cases a–c)", "\n" + table_one(results)[0], failures)
-    return case_report(results, setup.out)
+    return write_summary(setup.out, results, "insertion depth (cases a–c)", table_one(results)[0], failures)
 
 
 EXPERIMENT = Experiment("insertion", "static trocar, cases a–c", run, refuses=("trocar_amplitude", "trocar_frequency"),

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, case_report
-from rcmqp.app.experiments.common import BodyPush, PushPull, run_cases, write_summary
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.common import BodyPush, PushPull, run_cases
 
 DEFAULT_FORCE = 6.0
 """Peak push [N]."""
@@ -24,14 +24,13 @@ def run(setup: Setup) -> Outcome:
     scenario = replace(setup.base, kp_null=5.0)
     pushes = {"no_push": [], "push_pull": [link2_push_pull(force, scenario.duration)]}
     results, failures = run_cases(setup, [(k, k, scenario, {"disturbances": p}) for k, p in pushes.items()])
-    extra = "\n| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
+    extra = "| run | max joint excursion abs(q − q0) per joint [rad] |\n|---|---|\n" + "".join(
         f"| {k} | {' '.join(f'{v:.3f}' for v in r.metrics['joint_excursion_max_rad'] or ())} |\n"
         for k, r in results.items()
     )
     T = scenario.duration
-    write_summary(setup.out, results, f"null-space push–pull on link 2 ({force} N, {0.15 * T:g}–{0.85 * T:g} s), "
-                  "K_n,P = 5 N m/rad", extra, failures)
-    return case_report(results, setup.out)
+    title = f"null-space push–pull on link 2 ({force} N, {0.15 * T:g}–{0.85 * T:g} s), K_n,P = 5 N m/rad"
+    return write_summary(setup.out, results, title, extra, failures)
 
 
 EXPERIMENT = Experiment("nullspace-push", "the spiral with a push–pull on link 2", run)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, check_holds_gravity
+from rcmqp.app.backend_choice import check_holds_gravity
+from rcmqp.app.experiments.base import Experiment, Outcome, Setup
 from rcmqp.app.session import run_and_write
 
 HEADLINE = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "control_step_median_us",
