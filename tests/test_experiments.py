@@ -19,7 +19,7 @@ from rcmqp.app.experiments import (
     case_scenario,
     simulate_case,
 )
-from rcmqp.app.plots3d import reconstruct_rcm
+from rcmqp.app.plots import reconstruct_rcm
 from rcmqp.cli.experiments import realism_from
 from rcmqp.cli.main import build_parser, main
 from rcmqp.solvers.observer import DEFAULT_GAIN

@@ -5,14 +5,10 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from rcmqp.app.experiments.common import notes_md
-from rcmqp.app.plots import norms, overlay, times
+from rcmqp.app.plots import plot_overlay
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, run_and_write
 from rcmqp.io import write_json
@@ -33,27 +29,5 @@ def compare(scenario: SpiralScenario, controllers: list[str], out: str | Path, p
     write_json(out / "comparison.json", results)
     (out / "comparison.md").write_text(metrics_table(results) + notes_md(results))
     if logs:
-        plot_overlay(logs, out / "comparison.png", title=f"spiral α={scenario.alpha}")
+        plot_overlay(logs, out / "comparison.png", f"spiral α={scenario.alpha}", torques=True)
     return results
-
-
-def plot_overlay(logs: dict[str, dict], path: Path, title: str = "") -> Path:
-    """Tip error norm, lateral RCM residual norm, torque norm and torque-rate norm of each run,
-    overlaid on log axes (coinciding runs are named in the legend)."""
-    fig, axs = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
-    rates = {}
-    for name, log in logs.items():
-        t = log["t"]
-        rates[name] = np.linalg.norm(
-            np.vstack([np.zeros((1, log["tau"].shape[1])), np.diff(log["tau"], axis=0) / np.diff(t).mean()]), axis=1)
-    panels = [norms(logs, "tip_error", 1e3), norms(logs, "rcm_residual", 1e3), norms(logs, "tau"), rates]
-    labels = ["|tip error| [mm]", "|RCM residual| [mm]", "|τ| w/o gravity [N m]", "|τ̇| [N m/s]"]
-    for ax, series, label in zip(axs, panels, labels, strict=True):
-        overlay(ax, times(logs), series, log_scale=True)
-        ax.set_ylabel(label)
-    axs[0].set_title(title)
-    axs[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

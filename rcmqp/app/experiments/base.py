@@ -10,7 +10,7 @@ from pathlib import Path
 
 from rcmqp.app.backend_choice import BackendChoice
 from rcmqp.app.experiments.common import CaseResult, Failures, Realism, comparison_md, mm_list
-from rcmqp.app.plots3d import plot_comparison
+from rcmqp.app.plots import plot_overlay
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.watch import Watch
 from rcmqp.exceptions import InvalidInputError
@@ -92,7 +92,7 @@ def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: 
     write_json(out / "summary.json", runs | ({"failed_cases": dict(failures)} if failures else {}))
     drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}
     if drawn:
-        plot_comparison(drawn, out / "comparison.png", title)
+        plot_overlay(drawn, out / "comparison.png", title)
     if failures:
         failures.raise_any(out)
     summary = {}

@@ -10,7 +10,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from rcmqp.app.plots3d import plot_interaction, plot_rcm_3d
+from rcmqp.app.plots import plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import metrics_table, run_simulation, write_run
 from rcmqp.app.watch import Watch

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import CASE_ALPHA, case_dir, case_scenario, comparison_md, run_cases, table_one
-from rcmqp.app.plots3d import plot_comparison
+from rcmqp.app.plots import plot_overlay
 from rcmqp.io import write_json
 
 
@@ -24,7 +24,7 @@ def run(setup: Setup) -> Outcome:
     write_json(out / "table.json", data)
     drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}  # a run stopped at step 0 has none
     if drawn:
-        plot_comparison(drawn, out / "comparison.png", "Table I cases")
+        plot_overlay(drawn, out / "comparison.png", "Table I cases")
     failures.raise_any(out)
     return Outcome({k: r.metrics for k, r in results.items()}, f"{table}\nwrote {out / 'table.md'} and table.json")
 
