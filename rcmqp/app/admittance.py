@@ -3,6 +3,7 @@ measured or estimated from the observer's external torques (equations and figure
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -11,6 +12,7 @@ import pinocchio as pin
 from scipy.linalg import expm
 
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.trajectory import vector3
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend, BackendWrapper
@@ -22,13 +24,6 @@ MODES = ("3d", "insertion", "attack-angle")
 
 ESTIMATE_DAMPING = 1e-3
 """Damping λ [m] of the least-squares force estimate (well below the Jacobians' singular values, ~0.1 m)."""
-
-
-def _vector(value, name: str) -> np.ndarray:
-    value = np.array(value, dtype=float)
-    if value.shape != (3,) or not np.all(np.isfinite(value)):
-        raise InvalidInputError(f"admittance: {name} must be a finite 3-vector [m], got {value!r}")
-    return value
 
 
 class Admittance:
@@ -43,7 +38,7 @@ class Admittance:
                 and np.isfinite(stiffness) and stiffness >= 0):
             raise InvalidInputError(f"admittance: mass [kg] must be positive, damping [N s/m] and stiffness [N/m] "
                                     f"non-negative, got {mass}, {damping}, {stiffness}")
-        self.rest, self.trocar = _vector(rest, "rest"), _vector(trocar, "trocar")
+        self.rest, self.trocar = vector3(rest, "admittance: rest [m]"), vector3(trocar, "admittance: trocar [m]")
         self.radius = float(np.linalg.norm(self.rest - self.trocar))
         if self.radius < 1e-6:
             raise InvalidInputError("admittance: the rest point must not be the trocar point")
@@ -113,8 +108,8 @@ class Admittance:
 def admittance_response(admittance: Admittance, times: np.ndarray, force: Callable[[float], np.ndarray]) -> np.ndarray:
     """Positions [m] (k, 3) of a fresh copy of ``admittance`` at ``times`` [s], driven by ``force(t)`` [N]
     held over each period from its start (what a force applied in the simulation does)."""
-    model = Admittance(admittance.rest, admittance.trocar, admittance.mass, admittance.damping,
-                       admittance.stiffness, admittance.mode)
+    model = copy.copy(admittance)
+    model.reset()
     out = np.empty((len(times), 3))
     previous = None
     for k, t in enumerate(times):
@@ -195,7 +190,7 @@ class HandGuide(BackendWrapper):
     def force(self, q: np.ndarray, t: float) -> np.ndarray:
         """The hand's force at the tip [N] at q [rad], t [s]."""
         if self.sensor is not None:
-            return _vector(self.sensor(t - self.lead), "sensor force")
+            return vector3(self.sensor(t - self.lead), "hand guide: sensor force [N]")
         if self.torques is not None:
             return self.estimate(q, self.torques(), self.rcm.trocar_position(t))
         return np.zeros(3)
@@ -246,5 +241,5 @@ class GuideScenario(SpiralScenario):
     stiffness: float = 100.0
 
     def reference(self, robot: RobotModel) -> Admittance:  # type: ignore[override]
-        _, p_t = self.initial_points(robot)
+        _, p_t, _ = self.initial_points(robot)
         return Admittance(p_t, self.trocar_center(robot), self.mass, self.damping, self.stiffness, self.mode)

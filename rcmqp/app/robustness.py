@@ -32,14 +32,12 @@ MASS_ERRORS = (-0.2, 0.0, 0.2)
 """Controller model mass error (links and tool) relative to the simulated arm."""
 CASES = ("a", "d")
 """Table I cases: a (α = 0.75, static trocar) and d (α = 0.25, moving trocar)."""
-OBSERVER_GAIN = DEFAULT_GAIN
-"""K_O [1/s] of the observer cells (the observer's default)."""
 
 CRITERION = (f"stable = the run reached its end without a safety stop: states and commands finite and the RCM "
              f"residual within the monitor threshold ({DEFAULT_RCM_THRESHOLD * 1e3:.0f} mm) at every step")
 
 OBSERVER_DOC = {
-    "on": f"momentum-observer compensation, K_O = {OBSERVER_GAIN:g} 1/s, P-law on the observer's state estimate",
+    "on": f"momentum-observer compensation, K_O = {DEFAULT_GAIN:g} 1/s, P-law on the observer's state estimate",
     "off": "no compensation; P-law on the model-based state estimate predicted over the delay, "
            "correction gain from the encoder noise",
     "raw": "no compensation; P-law on the sensing's position and low-passed finite-difference velocity",
@@ -87,7 +85,7 @@ def run_cell(cell: Cell, duration: float, arm: dict | None = None) -> dict:
     scenario = case_scenario(cell.case, base_scenario(duration, turns=paper_speed_turns(duration),
                                                       **(arm or {})))
     start = time.perf_counter()
-    result = simulate_case(cell.name, scenario, realism, OBSERVER_GAIN if cell.observer == "on" else None,
+    result = simulate_case(cell.name, scenario, realism, DEFAULT_GAIN if cell.observer == "on" else None,
                            progress=False, state_estimate=cell.observer == "off")
     m = result.metrics
     tau = result.arrays["tau"]
@@ -109,8 +107,6 @@ def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int 
              progress: bool = True, arm: dict | None = None) -> dict:
     """Run ``cells`` in ``jobs`` processes (default: all cores) on ``arm`` (see :func:`run_cell`); write
     robustness.json and robustness.png into ``out``; return the JSON-ready summary."""
-    if not (np.isfinite(duration) and duration > 0):
-        raise InvalidInputError(f"robustness --duration must be positive and finite [s], got {duration}")
     jobs = jobs or os.cpu_count() or 1
     if jobs < 1:
         raise InvalidInputError(f"robustness --jobs must be at least 1, got {jobs}")
@@ -122,7 +118,7 @@ def run_grid(cells: Sequence[Cell], duration: float, out: str | Path, jobs: int 
             future.result()  # a failed cell raises as soon as it ends
     results = [future.result() for future in futures]  # in the cells' order
     summary = {
-        "criterion": CRITERION, "duration_s": duration, "arm": arm_record, "observer_gain": OBSERVER_GAIN,
+        "criterion": CRITERION, "duration_s": duration, "arm": arm_record, "observer_gain": DEFAULT_GAIN,
         "observer_modes": OBSERVER_DOC,
         "realism": Realism().describe(), "stable_cells": sum(r["stable"] for r in results),
         "unstable_cells": [r["name"] for r in results if not r["stable"]], "cells": results,

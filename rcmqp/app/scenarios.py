@@ -124,12 +124,8 @@ class SpiralScenario:
         robot = self.robot_file.describe() if self.robot_file is not None else self.robot_name
         return {"robot": robot, "start_q": [float(v) for v in self.q0], "tool_mass_kg": self.tool_mass}
 
-    def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-        """Tool reference and tip positions [m] at q0."""
-        p_r, p_t, _ = self._initial_frames(robot)
-        return p_r, p_t
-
-    def _initial_frames(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tool reference and tip positions [m] and the tool reference frame's rotation at q0."""
         terms = ModelTerms(robot)
         ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
         terms.update(self.q0, np.zeros(robot.n), 0.0)
@@ -137,7 +133,7 @@ class SpiralScenario:
         return terms.frame(ref).position.copy(), terms.frame(tip).position.copy(), terms.frame(ref).rotation.copy()
 
     def trocar_center(self, robot: RobotModel) -> np.ndarray:
-        p_r, p_t, rotation = self._initial_frames(robot)
+        p_r, p_t, rotation = self.initial_points(robot)
         return p_t + self.alpha * (p_r - p_t) + self.trocar_offset * rotation[:, 0]
 
     def trocar(self, robot: RobotModel):
@@ -147,7 +143,7 @@ class SpiralScenario:
         return SinusoidalPoint(center, self.trocar_amplitude, self.trocar_frequency)
 
     def reference(self, robot: RobotModel) -> Spiral:
-        _, p_t = self.initial_points(robot)
+        _, p_t, _ = self.initial_points(robot)
         return Spiral(p_t, self.radius, self.pitch, self.turns, profile=PROFILES[self.timing](self.duration))
 
     def reference_points(self, robot: RobotModel, samples: int = REFERENCE_SAMPLES) -> np.ndarray:

@@ -56,11 +56,7 @@ def simulate(
     """Run the scenario; (log arrays, metrics against ``limits``, default the robot's). A run the safety layer stops
     returns what was logged up to the stop, with ``metrics["stop_reason"]`` and ``metrics["stop_step"]``."""
     controller, simulation = scenario.build(backend, controller_robot)
-    arrays, metrics = run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch,
-                                     limits, name)
-    if controller.backend.name not in ("closed-form",) and "status" in arrays:
-        metrics["qp_status_counts"] = metrics["status_counts"]
-    return arrays, metrics
+    return run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch, limits, name)
 
 
 def metrics_table(rows: dict[str, dict]) -> str:

@@ -12,7 +12,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import FLOATS
 
 
-def _vector3(value: np.ndarray, name: str) -> np.ndarray:
+def vector3(value: np.ndarray, name: str) -> np.ndarray:
     """An own copy of a finite 3-vector (a caller's array may change after the trajectory is built)."""
     value = np.array(value, dtype=float)
     if value.shape != (3,) or not np.all(np.isfinite(value)):
@@ -98,7 +98,7 @@ class Spiral(PointFormula):
     profile: TrapezoidalProfile = TrapezoidalProfile(20.0)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "start", _vector3(self.start, "Spiral.start"))
+        object.__setattr__(self, "start", vector3(self.start, "Spiral.start"))
         object.__setattr__(self, "_start", tuple(self.start.tolist()))
         if not self.radius > 0 or not self.turns > 0:
             raise InvalidInputError("Spiral radius and turns must be positive")
@@ -131,7 +131,7 @@ class FixedPoint:
     """It never moves: the simulation places it once, a task reads its signal once."""
 
     def __post_init__(self) -> None:
-        position = _vector3(self.position, "FixedPoint.position")
+        position = vector3(self.position, "FixedPoint.position")
         position.flags.writeable = False  # an in-place edit would be ignored: it raises instead
         object.__setattr__(self, "position", position)
 
@@ -158,8 +158,8 @@ class SinusoidalPoint(PointFormula):
     axis: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 1.0)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _vector3(self.center, "SinusoidalPoint.center"))
-        axis = _vector3(self.axis, "SinusoidalPoint.axis")
+        object.__setattr__(self, "center", vector3(self.center, "SinusoidalPoint.center"))
+        axis = vector3(self.axis, "SinusoidalPoint.axis")
         if np.linalg.norm(axis) == 0:
             raise InvalidInputError("SinusoidalPoint.axis must be non-zero")
         object.__setattr__(self, "axis", axis / np.linalg.norm(axis))

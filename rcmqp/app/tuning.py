@@ -81,10 +81,7 @@ class TuneSettings:
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
             raise InvalidInputError(f"tune: unknown scenario {self.scenario!r}; available: {', '.join(SCENARIOS)}")
-        if not 0.0 < self.alpha < 1.0:
-            raise InvalidInputError(f"tune: alpha must be in (0, 1), got {self.alpha}")
-        if not self.duration > 0:
-            raise InvalidInputError(f"tune: duration must be positive [s], got {self.duration}")
+        scenario_for(self, GainSet())  # refuses an alpha, duration or arm the spiral cannot take
         if self.trials < 1 or self.jobs < 1:
             raise InvalidInputError(f"tune: trials and jobs must be >= 1, got {self.trials} and {self.jobs}")
         if not 0 < self.heartbeat_interval < self.grace_period:
