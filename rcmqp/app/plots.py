@@ -93,31 +93,31 @@ def _panel(ax, t: np.ndarray, y: np.ndarray, labels: list[str], ylabel: str, sca
     ax.legend(loc="upper right", fontsize=7, ncol=min(len(labels), 7))
 
 
+def _figure(t: np.ndarray, panels: list[tuple], path: Path, title: str = "", size: tuple | None = None) -> Path:
+    """``panels``, (y (k, m), labels, ylabel, scale) each, stacked over the times t [s] in one figure at ``path``."""
+    fig, axs = plt.subplots(len(panels), 1, figsize=size or (9, 2.5 * len(panels)), sharex=True)
+    axs = np.atleast_1d(axs)
+    for ax, panel in zip(axs, panels, strict=True):
+        _panel(ax, t, *panel)
+    axs[-1].set_xlabel("time [s]")
+    axs[0].set_title(title)
+    return save(fig, path)
+
+
 def plot_run(log: dict[str, np.ndarray], out: str | Path, title: str = "") -> list[Path]:
     """Write tip_error.png, rcm_residual.png (for a log with those tasks), torques.png and overview.png."""
     out = Path(out)
     t = log["t"]
-    axes_xyz = ["x", "y", "z"]
     tip = role(log, "tip")
-    panels = [] if tip is None else [("tip_error", tip, axes_xyz[:tip.shape[1]], "tip error [mm]", 1e3)]
+    panels = [] if tip is None else [("tip_error", tip, list("xyz")[:tip.shape[1]], "tip error [mm]", 1e3)]
     if role(log, "rcm") is not None:
         panels.append(("rcm_residual", lateral_rcm(log), ["$x_{c,x}$", "$x_{c,y}$"], "RCM residual (lateral) [mm]",
                        1e3))
     panels.append(("torques", log["tau"], [f"τ{i + 1}" for i in range(log["tau"].shape[1])],
                    "torque w/o gravity [N m]", 1.0))
-    written = []
-    for name, y, labels, ylabel, scale in panels:
-        fig, ax = plt.subplots(figsize=(8, 2.8))
-        _panel(ax, t, y, labels, ylabel, scale)
-        ax.set(xlabel="time [s]", title=f"{title} {name.replace('_', ' ')}".strip())
-        written.append(save(fig, out / f"{name}.png"))
-    fig, axs = plt.subplots(len(panels), 1, figsize=(9, 2.5 * len(panels)), sharex=True)
-    axs = np.atleast_1d(axs)
-    for ax, (_, y, labels, ylabel, scale) in zip(axs, panels, strict=True):
-        _panel(ax, t, y, labels, ylabel, scale)
-    axs[-1].set_xlabel("time [s]")
-    axs[0].set_title(title)
-    written.append(save(fig, out / "overview.png"))
+    written = [_figure(t, [panel], out / f"{name}.png", f"{title} {name.replace('_', ' ')}".strip(), (8, 2.8))
+               for name, *panel in panels]
+    written.append(_figure(t, [panel for _, *panel in panels], out / "overview.png", title))
     if "work:nullspace" in log:
         written.append(plot_energy(log, out / "energy.png", title))
     return written
@@ -165,15 +165,11 @@ def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, s
     logged, ``shaft_distance.png`` (``sim_distance`` against ``d_min`` [m])."""
     out, t, written = Path(out), log["t"], []
     for arm, joints in arms.items():
-        rcm, tip = log[f"error:rcm_{arm}"], log[f"error:tip_{arm}"]
-        fig, axs = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
-        _panel(axs[0], t, rcm, ["x", "y", "z"][: rcm.shape[1]], "RCM residual [mm]", 1e3)
-        _panel(axs[1], t, tip, ["x", "y", "z"][: tip.shape[1]], "tip error [mm]", 1e3)
-        tau = log["tau"][:, joints]
-        _panel(axs[2], t, tau, [f"τ{i + 1}" for i in range(tau.shape[1])], "torque w/o gravity [N m]", 1.0)
-        axs[-1].set_xlabel("time [s]")
-        axs[0].set_title(f"{title} {arm}".strip())
-        written.append(save(fig, out / f"{arm}.png"))
+        rcm, tip, tau = log[f"error:rcm_{arm}"], log[f"error:tip_{arm}"], log["tau"][:, joints]
+        written.append(_figure(t, [(rcm, list("xyz")[:rcm.shape[1]], "RCM residual [mm]", 1e3),
+                                   (tip, list("xyz")[:tip.shape[1]], "tip error [mm]", 1e3),
+                                   (tau, [f"τ{i + 1}" for i in range(tau.shape[1])], "torque w/o gravity [N m]", 1.0)],
+                               out / f"{arm}.png", f"{title} {arm}".strip()))
     if "sim_distance" in log:
         fig, ax = plt.subplots(figsize=(8, 2.8))
         ax.plot(t, log["sim_distance"] * 1e3, lw=0.9, label="shaft distance (MuJoCo)")
