@@ -146,9 +146,7 @@ class TipForce:
         j_tip = self._tip_jacobian(q)
         j_ref = pin.getFrameJacobian(model, data, self.ref, pin.LOCAL_WORLD_ALIGNED)
         placement = data.oMf[self.ref]
-        dx, dy, dz = (placement.translation - trocar).tolist()
-        skew = np.array([[0.0, -dz, dy], [dz, 0.0, -dx], [-dy, dx, 0.0]])  # [p_r − p_c]×
-        j_point = j_ref[:3] + skew @ j_ref[3:]  # the shaft point at the trocar
+        j_point = j_ref[:3] + pin.skew(placement.translation - trocar) @ j_ref[3:]  # the shaft point at the trocar
         A = np.vstack((j_tip, placement.rotation[:, :2].T @ j_point)).T  # (n, 5)
         x = np.linalg.solve(A.T @ A + self._damping, A.T @ tau_ext)
         self.trocar_reaction = x[3:]

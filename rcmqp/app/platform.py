@@ -162,8 +162,8 @@ class PlatformScenario:
     def stack(self, platform: Platform) -> TaskStack:
         """Level 1: one RCM per tool (and the clearance); level 2: the tips; then the posture."""
         paths = self.trajectories(platform)
-        shaft = {n: (f"{n}/tool_ref", f"{n}/tool_tip") for n in (LEFT, RIGHT)}
-        clearance = [InstrumentClearance(shaft[LEFT], shaft[RIGHT], self.d_min, name="clearance")]
+        shafts = ((f"{n}/tool_ref", f"{n}/tool_tip") for n in (LEFT, RIGHT))
+        clearance = [InstrumentClearance(*shafts, self.d_min, name="clearance")]
         return platform_stack(platform, {n: p[0] for n, p in paths.items()}, {n: p[1] for n, p in paths.items()},
                               self.kp_rcm, self.kp_tip, posture(platform, platform.q0, self.kp_null, self.dt),
                               clearance if self.clearance else [])
@@ -232,9 +232,8 @@ class ShaftWitness:
             d = sim.trocars[i].position - p_r
             self.lateral[self.k, i] = np.linalg.norm(d - (axis @ d) * axis)
             shafts.append((p_r.copy(), p_t.copy()))
-        if LEFT in self.names and RIGHT in self.names:
-            (a0, a1), (b0, b1) = shafts[self.names.index(LEFT)], shafts[self.names.index(RIGHT)]
-            self.distance[self.k] = _segment_distance_sampled(a0, a1, b0, b1)
+        (a0, a1), (b0, b1) = shafts[self.names.index(LEFT)], shafts[self.names.index(RIGHT)]
+        self.distance[self.k] = _segment_distance_sampled(a0, a1, b0, b1)
         self.k += 1
 
     def arrays(self, count: int) -> dict:

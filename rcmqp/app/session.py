@@ -44,18 +44,11 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     return arrays, metrics
 
 
-def simulate(
-    scenario: SpiralScenario,
-    backend: Backend | None = None,
-    progress: bool = True,
-    controller_robot=None,
-    limits: JointLimits | None = None,
-    watch: Watch | None = None,
-    name: str = "",
-) -> tuple[dict, dict]:
+def simulate(scenario: SpiralScenario, backend: Backend | None = None, progress: bool = True,
+             limits: JointLimits | None = None, watch: Watch | None = None, name: str = "") -> tuple[dict, dict]:
     """Run the scenario; (log arrays, metrics against ``limits``, default the robot's). A run the safety layer stops
     returns what was logged up to the stop, with ``metrics["stop_reason"]`` and ``metrics["stop_step"]``."""
-    controller, simulation = scenario.build(backend, controller_robot)
+    controller, simulation = scenario.build(backend)
     return run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch, limits, name)
 
 
@@ -81,12 +74,12 @@ def _cell(value, scale: float, spec: str = ".3g") -> str:
 
 def run_and_write(
     scenario: SpiralScenario, out: str | Path, backend: Backend | None = None, progress: bool = True,
-    name: str = "spiral", controller_robot=None, limits: JointLimits | None = None, watch: Watch | None = None,
+    name: str = "spiral", limits: JointLimits | None = None, watch: Watch | None = None,
 ) -> dict:
     """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
     ``watch`` asks for)."""
     out = Path(out)
-    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch, name)
+    arrays, metrics = simulate(scenario, backend, progress, limits, watch, name)
     write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
               progress)
     return metrics

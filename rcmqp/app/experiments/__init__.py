@@ -28,18 +28,9 @@ from rcmqp.app.experiments.common import (
     simulate_case,
 )
 
-EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    spiral.EXPERIMENT,
-    insertion.EXPERIMENT,
-    moving_trocar.EXPERIMENT,
-    flange_push.EXPERIMENT,
-    nullspace_push.EXPERIMENT,
-    hand_guide.EXPERIMENT,
-    platform.EXPERIMENT,
-    table.EXPERIMENT,
-    energy_tank.EXPERIMENT,
-    energy_release.EXPERIMENT,
-)}
+EXPERIMENTS: dict[str, Experiment] = {m.EXPERIMENT.name: m.EXPERIMENT for m in (
+    spiral, insertion, moving_trocar, flange_push, nullspace_push, hand_guide, platform, table, energy_tank,
+    energy_release)}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
 __all__ = [

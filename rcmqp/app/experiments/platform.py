@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import fields, replace
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import Failures, notes_md
@@ -31,13 +31,11 @@ def run(setup: Setup) -> Outcome:
     """``setup.options``: robots (3 catalog names), clearance, d_min [m], pan [m], compare, realism (bools). Per run
     (with the clearance, and with ``compare`` once more without it) a folder with log.npz, metrics.json and one plot
     per arm, also after a safety stop; summary.md / summary.json name the runs that stopped or failed."""
-    o, b, out = setup.options, setup.base, setup.out
-    scenario = PlatformScenario(
-        robots=o["robots"], duration=b.duration, clearance=o["clearance"], d_min=o["d_min"], pan=o["pan"],
-        kp_rcm=b.kp_rcm, kp_tip=b.kp_tip, kp_null=b.kp_null, tissue_stiffness=b.tissue_stiffness,
-        tissue_damping=b.tissue_damping, tool_mass=b.tool_mass,
-        mass_scale=1.1 if o["realism"] else 1.0, sensing=FR3_SENSING if o["realism"] else None,
-    )
+    o, out = setup.options, setup.out
+    spiral = {f.name: getattr(setup.base, f.name) for f in fields(PlatformScenario) if hasattr(setup.base, f.name)}
+    scenario = PlatformScenario(robots=o["robots"], clearance=o["clearance"], d_min=o["d_min"], pan=o["pan"],
+                                mass_scale=1.1 if o["realism"] else 1.0, sensing=FR3_SENSING if o["realism"] else None,
+                                **spiral)  # duration, gains, tissue, tool mass, dt
     platform = scenario.platform()
     chosen = setup.backend.build(platform)  # no wall-time budget: its fallback drops the clearance on a slow machine
     if scenario.clearance and not chosen.capabilities.inequality_rows:
