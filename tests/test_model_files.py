@@ -195,7 +195,8 @@ def test_tune_runs_trials_on_an_arm_from_a_file_and_its_spawned_workers_rebuild_
     import os
     from dataclasses import replace
 
-    from rcmqp.app.tuning import TuneSettings, evaluate, gains_of, open_study, reference, run_worker
+    from rcmqp.app.gains import GainSet
+    from rcmqp.app.tuning import TuneSettings, evaluate, open_study, reference, run_worker
     from rcmqp.cli.main import main
 
     path = _write_mjcf(tmp_path)
@@ -219,7 +220,7 @@ def test_tune_runs_trials_on_an_arm_from_a_file_and_its_spawned_workers_rebuild_
     assert worker.exitcode == 0
     (trial,) = open_study(settings).trials
     assert not trial.user_attrs["worker"].endswith(f":{os.getpid()}")
-    _, here = evaluate(settings, gains_of(trial))
-    _, catalog = evaluate(replace(settings, arm={}), gains_of(trial))
+    _, here = evaluate(settings, GainSet(**trial.params))
+    _, catalog = evaluate(replace(settings, arm={}), GainSet(**trial.params))
     assert trial.user_attrs["torque_peak_nm"] == here["torque_peak_nm"]
     assert abs(catalog["torque_peak_nm"] - here["torque_peak_nm"]) > 0.1 * here["torque_peak_nm"]

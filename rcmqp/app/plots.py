@@ -85,20 +85,16 @@ def norms(logs: dict[str, dict], key: str, scale: float = 1.0) -> dict[str, np.n
     return {name: scale * np.linalg.norm(pick(log), axis=1) for name, log in logs.items()}
 
 
-def _panel(ax, t: np.ndarray, y: np.ndarray, labels: list[str], ylabel: str, scale: float = 1.0) -> None:
-    for i in range(y.shape[1]):
-        ax.plot(t, y[:, i] * scale, lw=0.9, label=labels[i])
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="upper right", fontsize=7, ncol=min(len(labels), 7))
-
-
 def _figure(t: np.ndarray, panels: list[tuple], path: Path, title: str = "", size: tuple | None = None) -> Path:
     """``panels``, (y (k, m), labels, ylabel, scale) each, stacked over the times t [s] in one figure at ``path``."""
     fig, axs = plt.subplots(len(panels), 1, figsize=size or (9, 2.5 * len(panels)), sharex=True)
     axs = np.atleast_1d(axs)
-    for ax, panel in zip(axs, panels, strict=True):
-        _panel(ax, t, *panel)
+    for ax, (y, labels, ylabel, scale) in zip(axs, panels, strict=True):
+        for i in range(y.shape[1]):
+            ax.plot(t, y[:, i] * scale, lw=0.9, label=labels[i])
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=min(len(labels), 7))
     axs[-1].set_xlabel("time [s]")
     axs[0].set_title(title)
     return save(fig, path)

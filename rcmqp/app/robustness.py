@@ -92,12 +92,10 @@ def run_cell(cell: Cell, duration: float, arm: dict | None = None) -> dict:
     rate = np.abs(np.diff(tau, axis=0)).max(axis=1) if len(tau) > 1 else np.zeros(0)
     limit = realism.sensing.torque_rate_limit * scenario.dt
     return {
-        **asdict(cell), "name": cell.name, "stable": m["stop_reason"] is None,
-        "stop_reason": m["stop_reason"],
+        **asdict(cell), "name": cell.name, "stable": m["stop_reason"] is None, "stop_reason": m["stop_reason"],
         "stop_time_s": None if m["stop_step"] is None else m["stop_step"] * scenario.dt,
-        "tip_error_mean_abs_m": m["tip_error_mean_abs_m"], "tip_error_max_abs_m": m["tip_error_max_abs_m"],
-        "rcm_residual_mean_abs_m": m["rcm_residual_mean_abs_m"], "rcm_residual_max_abs_m": m["rcm_residual_max_abs_m"],
-        "torque_peak_nm": m["torque_peak_nm"], "state_estimate_gain": m["state_estimate_gain"],
+        **{k: m[k] for k in ("tip_error_mean_abs_m", "tip_error_max_abs_m", "rcm_residual_mean_abs_m",
+                             "rcm_residual_max_abs_m", "torque_peak_nm", "state_estimate_gain")},
         "rate_limited_share": float(np.mean(rate >= limit * (1 - 1e-9))) if len(rate) else 0.0,
         "steps": m["steps"], "wall_time_s": time.perf_counter() - start,
     }

@@ -128,10 +128,6 @@ def sample(trial: optuna.Trial, observer: bool) -> GainSet:
     return GainSet(**values)
 
 
-def gains_of(trial: FrozenTrial) -> GainSet:
-    return GainSet(**trial.params)
-
-
 # --- storage, study, workers ---------------------------------------------------------------------
 
 
@@ -372,7 +368,7 @@ def write_outputs(study: optuna.Study, settings: TuneSettings, out: Path) -> tup
     """trials.csv, pareto.png and best_gains.json in ``out``; returns the chosen gains and summary."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = select(study)
-    gains = gains_of(chosen)
+    gains = GainSet(**chosen.params)
     ref = study.user_attrs["reference"]
     summary = {"study": study.study_name, "storage": settings.storage, **settings.identity(),
                "objectives": list(OBJECTIVES), "reference_default_gains": ref, "trial": chosen.number,
