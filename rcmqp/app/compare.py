@@ -20,14 +20,11 @@ def compare(scenario: SpiralScenario, controllers: list[str], out: str | Path, p
     (with notes on warnings and stops) and ``comparison.png`` into ``out`` (plus each run's own folder)."""
     out = Path(out)
     results: dict[str, dict] = {}
-    logs: dict[str, dict] = {}
     for name in controllers:
         run = replace(scenario, residual=entry(name).residual)
         results[name] = run_and_write(run, out / name, make_backend(name), progress, name=name)
-        if results[name]["steps"]:  # a run stopped before its first step has nothing to draw
-            logs[name] = dict(np.load(out / name / "log.npz"))
     write_json(out / "comparison.json", results)
     (out / "comparison.md").write_text(metrics_table(results) + notes_md(results))
-    if logs:
-        plot_overlay(logs, out / "comparison.png", f"spiral α={scenario.alpha}", torques=True)
+    logs = {name: dict(np.load(out / name / "log.npz")) for name in results}
+    plot_overlay(logs, out / "comparison.png", f"spiral α={scenario.alpha}", torques=True)
     return results

@@ -178,9 +178,12 @@ def plot_platform(log: dict[str, np.ndarray], out: str | Path, arms: dict[str, s
     return written
 
 
-def plot_overlay(logs: dict[str, dict], path: str | Path, title: str = "", torques: bool = False) -> Path:
-    """Tip error and lateral RCM residual norms [mm] of several runs over time, overlaid (coinciding runs are named
-    in the legend); ``torques``: also the torque and torque-rate norms [N m, N m/s], all on log axes."""
+def plot_overlay(logs: dict[str, dict], path: str | Path, title: str = "", torques: bool = False) -> Path | None:
+    """Tip error and lateral RCM residual norms [mm] of the runs that have steps, overlaid (coinciding runs are named
+    in the legend; None: no run to draw); ``torques``: also the torque and torque-rate norms, all on log axes."""
+    logs = {name: log for name, log in logs.items() if len(log["t"])}
+    if not logs:
+        return None
     panels = [("|tip error| [mm]", norms(logs, "tip_error", 1e3)),
               ("|RCM residual| [mm]", norms(logs, "rcm_residual", 1e3))]
     if torques:

@@ -90,9 +90,7 @@ def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: 
     extra = "\n" + extra if extra and results else ""
     (out / "summary.md").write_text(comparison_md(results, title, failures) + extra)
     write_json(out / "summary.json", runs | ({"failed_cases": dict(failures)} if failures else {}))
-    drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}
-    if drawn:
-        plot_overlay(drawn, out / "comparison.png", title)
+    plot_overlay({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
     if failures:
         failures.raise_any(out)
     summary = {}

@@ -22,9 +22,7 @@ def run(setup: Setup) -> Outcome:
               f"T = {base.duration} s) vs the paper's FR3 hardware\n\nUnits 1e-3 m, mean absolute value.\n\n")
     (out / "table.md").write_text(header + table + "\n" + comparison_md(results, "all metrics", failures))
     write_json(out / "table.json", data)
-    drawn = {k: r.arrays for k, r in results.items() if r.metrics["steps"]}  # a run stopped at step 0 has none
-    if drawn:
-        plot_overlay(drawn, out / "comparison.png", "Table I cases")
+    plot_overlay({k: r.arrays for k, r in results.items()}, out / "comparison.png", "Table I cases")
     failures.raise_any(out)
     return Outcome({k: r.metrics for k, r in results.items()}, f"{table}\nwrote {out / 'table.md'} and table.json")
 
