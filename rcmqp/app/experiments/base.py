@@ -83,9 +83,9 @@ class Experiment:
 
 
 def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: str = "",
-                  failures: Failures | None = None) -> Outcome:
+                  failures: Failures | None = None, report: dict | None = None) -> Outcome:
     """summary.md (then the markdown ``extra``), summary.json and comparison.png of the cases run; raise if any case
-    failed, else the Outcome: per run the tip and RCM errors [mm] (None: stopped before its first step), its stop."""
+    failed, else the Outcome reporting ``report`` (default per run the tip and RCM errors [mm] and its stop)."""
     runs = {k: r.metrics for k, r in results.items()}
     extra = "\n" + extra if extra and results else ""
     (out / "summary.md").write_text(comparison_md(results, title, failures) + extra)
@@ -93,13 +93,14 @@ def write_summary(out: Path, results: dict[str, CaseResult], title: str, extra: 
     plot_overlay({k: r.arrays for k, r in results.items()}, out / "comparison.png", title)
     if failures:
         failures.raise_any(out)
-    summary = {}
-    for k, m in runs.items():
-        peak = m["rcm_residual_max_abs_m"]
-        summary[k] = {"tip_error_mean_abs_mm": mm_list(m["tip_error_mean_abs_m"]),
-                      "rcm_residual_mean_abs_mm": mm_list(m["rcm_residual_mean_abs_m"]),
-                      "rcm_residual_max_abs_mm": None if peak is None else round(peak * 1e3, 4)}
-        if m.get("stop_reason"):
-            summary[k]["stopped"] = f"at step {m['stop_step']}: {m['stop_reason']}"
-    return Outcome(runs, json.dumps(summary, indent=1)
+    if report is None:
+        report = {}
+        for k, m in runs.items():
+            peak = m["rcm_residual_max_abs_m"]
+            report[k] = {"tip_error_mean_abs_mm": mm_list(m["tip_error_mean_abs_m"]),
+                         "rcm_residual_mean_abs_mm": mm_list(m["rcm_residual_mean_abs_m"]),
+                         "rcm_residual_max_abs_mm": None if peak is None else round(peak * 1e3, 4)}
+            if m.get("stop_reason"):
+                report[k]["stopped"] = f"at step {m['stop_step']}: {m['stop_reason']}"
+    return Outcome(runs, json.dumps(report, indent=1)
                    + f"\nwrote {out}/summary.md, summary.json, comparison.png and one directory per run")

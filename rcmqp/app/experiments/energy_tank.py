@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
@@ -20,9 +19,9 @@ def plain_and_tank(setup: Setup, scenario: SpiralScenario, title: str) -> Outcom
     results, failures = run_cases(setup, [
         (key, key, replace(scenario, tank=settings), {"observer_gain": setup.compensation})
         for key, settings in (("plain", None), ("tank", tank))])
-    runs = write_summary(setup.out, results, title, table_one(results)[0], failures).runs
-    summary = {key: {k: v for k, v in m["energy_j"].items() if k in ("nullspace", "tank")} for key, m in runs.items()}
-    return Outcome(runs, json.dumps(summary, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
+    energy = {key: {k: v for k, v in r.metrics["energy_j"].items() if k in ("nullspace", "tank")}
+              for key, r in results.items()}
+    return write_summary(setup.out, results, title, table_one(results)[0], failures, energy)
 
 
 def run(setup: Setup) -> Outcome:

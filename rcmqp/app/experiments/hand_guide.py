@@ -3,7 +3,6 @@ in each mode on the observer's estimate, and in 3D on a force sensor and with th
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import fields, replace
 from pathlib import Path
@@ -129,9 +128,8 @@ def run(setup: Setup) -> Outcome:
              + "".join(f"| {k} | " + " | ".join(f"{v:.4g}" for v in m.values()) + " |\n" for k, m in table.items()))
     title = (f"hand guide ({force.pulses[0][2][0]:g} N pushes at the tip), M={base.mass} kg D={base.damping} N s/m "
              f"K={base.stiffness} N/m, K_O={gain:g} 1/s")
-    runs = write_summary(setup.out, results, title, extra, failures).runs
     report = {k: {c: round(v, 4) for c, v in m.items()} for k, m in table.items()}
-    return Outcome(runs, json.dumps(report, indent=1) + f"\nwrote {setup.out}/summary.md and one directory per run")
+    return write_summary(setup.out, results, title, extra, failures, report)
 
 
 EXPERIMENT = Experiment("hand-guide", "a hand pushes the tool tip, the tip follows an admittance", run,
