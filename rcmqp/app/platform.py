@@ -11,7 +11,7 @@ import pinocchio as pin
 from scipy.optimize import least_squares
 
 from rcmqp.app.demand import reference_demand
-from rcmqp.app.scenarios import posture
+from rcmqp.app.scenarios import Scenario, posture
 from rcmqp.app.trajectory import FixedPoint, PointFormula, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
@@ -88,7 +88,7 @@ def tool_pose(robot: RobotModel, base: pin.SE3, tip: np.ndarray, axis: np.ndarra
 
 
 @dataclass
-class PlatformScenario:
+class PlatformScenario(Scenario):
     """Settings of the three-arm run (SI units; placements, references and fields in docs/experiments.md):
     the arms, duration, clearance bound d_min, endoscope pan, gains, tissue, base placement, mass scale, sensing."""
 
@@ -117,10 +117,6 @@ class PlatformScenario:
             raise InvalidInputError(f"d_min must be positive [m], got {self.d_min}")
         if len(self.robots) != 3:
             raise InvalidInputError(f"robots: one arm each for {self.names}, got {self.robots}")
-
-    @property
-    def steps(self) -> int:
-        return round(self.duration / self.dt)
 
     def platform(self) -> Platform:
         """The three arms, based and posed as docs/experiments.md says."""

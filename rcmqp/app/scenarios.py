@@ -28,13 +28,15 @@ if TYPE_CHECKING:  # the simulation (the sim extra) is imported where a scenario
 
 @runtime_checkable
 class Scenario(Protocol):
-    """A simulated setting: control period dt [s], duration [s], steps, and the controller and simulation it builds."""
+    """A simulated setting: control period dt [s], duration [s], its steps, and the controller and simulation it builds
+    (a subclass inherits ``steps``)."""
 
     dt: float
     duration: float
 
     @property
-    def steps(self) -> int: ...
+    def steps(self) -> int:
+        return round(self.duration / self.dt)
 
     def build(self, backend: Backend | None = None) -> tuple[Controller, Simulation]: ...
 
@@ -56,7 +58,7 @@ def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float, zeta: float
 
 
 @dataclass
-class SpiralScenario:
+class SpiralScenario(Scenario):
     """Settings of a spiral run (SI units; each field is explained in docs/experiments.md): the trocar α·L from the
     tip, the helix, gains kp_* with kd = 2ζ·sqrt(kp) (or a gain schedule), tissue, trocar motion, the arm."""
 
@@ -108,10 +110,6 @@ class SpiralScenario:
             raise InvalidInputError(f"duration must be positive and finite [s], got {self.duration}")
         if round(self.duration / self.dt) < 1:
             raise InvalidInputError(f"duration {self.duration} s is shorter than one control period dt = {self.dt} s")
-
-    @property
-    def steps(self) -> int:
-        return round(self.duration / self.dt)
 
     def robot(self) -> RobotModel:
         if self.robot_file is not None:
