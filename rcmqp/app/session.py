@@ -34,10 +34,8 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     arrays = log.arrays()
     metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
                           limits or controller.robot.limits)
-    metrics["arm"] = scenario.arm()  # the catalog name, or the model file with its SHA-256
-    metrics["reference_demand"] = demand
-    metrics["safety_rate_limited_steps"] = safety.rate_limited_steps
-    metrics["safety_clipped_steps"] = safety.clipped_steps
+    metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
+                   safety_clipped_steps=safety.clipped_steps)  # arm: the catalog name, or the model file and its hash
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
     arrays.update(energy)
     metrics["energy_j"] = energy_summary(energy, arrays)
