@@ -86,12 +86,13 @@ def norms(logs: dict[str, dict], key: str, scale: float = 1.0) -> dict[str, np.n
 
 
 def _figure(t: np.ndarray, panels: list[tuple], path: Path, title: str = "", size: tuple | None = None) -> Path:
-    """``panels``, (y (k, m), labels, ylabel, scale) each, stacked over the times t [s] in one figure at ``path``."""
+    """``panels``, (y (k, m), labels, ylabel, scale[, its own times]) each, stacked over the times t [s] in one figure
+    at ``path``."""
     fig, axs = plt.subplots(len(panels), 1, figsize=size or (9, 2.5 * len(panels)), sharex=True)
     axs = np.atleast_1d(axs)
-    for ax, (y, labels, ylabel, scale) in zip(axs, panels, strict=True):
+    for ax, (y, labels, ylabel, scale, *own) in zip(axs, panels, strict=True):
         for i in range(y.shape[1]):
-            ax.plot(t, y[:, i] * scale, lw=0.9, label=labels[i])
+            ax.plot(own[0] if own else t, y[:, i] * scale, lw=0.9, label=labels[i])
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7, ncol=min(len(labels), 7))
@@ -238,20 +239,12 @@ def plot_interaction(log: dict[str, np.ndarray], path: str | Path, force: Callab
     """Paper Fig. 6 layout: applied force [N], joint motion q − q(0) [rad], commanded torques
     [N m], observed external torque (if given) [N m], tip error and RCM residual [mm]."""
     t = log["t"]
-    rows = [("q − q(0) [rad]", log["q"] - log["q"][0], "q"), ("torque w/o gravity [N m]", log["tau"], "τ")]
+    rows = [(log["q"] - log["q"][0], "q", "q − q(0) [rad]"), (log["tau"], "τ", "torque w/o gravity [N m]")]
     if observer is not None and len(observer.get("r", [])):
-        rows.append(("observed τ_ext [N m]", observer["r"], "r"))
-    rows += [("tip error [mm]", log["tip_error"] * 1e3, "e"), ("RCM residual [mm]", lateral_rcm(log) * 1e3, "x_c")]
+        rows.append((observer["r"], "r", "observed τ_ext [N m]", observer["t"]))
+    rows += [(log["tip_error"] * 1e3, "e", "tip error [mm]"), (lateral_rcm(log) * 1e3, "x_c", "RCM residual [mm]")]
     if force is not None:
-        rows.insert(0, ("push [N]", np.array([force(ti) for ti in t]), "F"))
-    fig, axs = plt.subplots(len(rows), 1, figsize=(9, 1.9 * len(rows)), sharex=True)
-    for ax, (ylabel, y, sym) in zip(np.atleast_1d(axs), rows, strict=True):
-        t_y = observer["t"] if sym == "r" else t
-        for i in range(y.shape[1]):
-            ax.plot(t_y, y[:, i], lw=0.8, label=f"{sym}{i + 1}" if y.shape[1] > 3 else f"{sym} {'xyz'[i]}")
-        ax.set_ylabel(ylabel, fontsize=8)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6, loc="upper right", ncol=7)
-    axs[-1].set_xlabel("time [s]")
-    axs[0].set_title(title)
-    return save(fig, path)
+        rows.insert(0, (np.array([force(ti) for ti in t]), "F", "push [N]"))
+    panels = [(y, [f"{sym}{i + 1}" if y.shape[1] > 3 else f"{sym} {'xyz'[i]}" for i in range(y.shape[1])], ylabel, 1.0,
+               *own) for y, sym, ylabel, *own in rows]
+    return _figure(t, panels, path, title, (9, 1.9 * len(rows)))
