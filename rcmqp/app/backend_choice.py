@@ -49,9 +49,7 @@ class BackendChoice:
         """``robot``'s limits with the scaled torque box (None without a scale)."""
         return None if self.torque_limit_scale is None else robot.limits.scaled_torque(self.torque_limit_scale)
 
-    def build(self, robot: RobotModel, **qp_options) -> Backend:
-        """The backend for ``robot`` (QP options are ignored by a closed form)."""
-        if self.qp and self.budget is not None:
-            qp_options.setdefault("budget", self.budget)
-        return make_backend(self.name, self.solver, robot=robot, limits=self.limits(robot),
-                            **(qp_options if self.qp else {}))
+    def build(self, robot: RobotModel) -> Backend:
+        """The backend for ``robot``, a QP's stages bounded by ``budget`` where one is set."""
+        options = {"budget": self.budget} if self.qp and self.budget is not None else {}
+        return make_backend(self.name, self.solver, robot=robot, limits=self.limits(robot), **options)
