@@ -296,8 +296,8 @@ def notes_md(runs: dict[str, dict], failures: dict[str, str] | None = None) -> s
     return "\n**Notes**\n\n" + "\n".join(lines) + "\n" if lines else ""
 
 
-def run_cases(setup, cases, simulate: Callable[..., CaseResult] | None = None) -> tuple[dict[str, CaseResult],
-                                                                                 Failures]:
+def run_cases(setup, cases: list[tuple],
+              simulate: Callable[..., CaseResult] | None = None) -> tuple[dict[str, CaseResult], Failures]:
     """Each of ``cases``, (name, folder, scenario, keywords of ``simulate``, default :func:`simulate_case`), run on the
     setup's realism and backend and written to its folder under ``setup.out``; a case that raises is noted."""
     results, failures = {}, Failures()
