@@ -28,13 +28,15 @@ if TYPE_CHECKING:  # the simulation (the sim extra) is imported where a scenario
 
 @runtime_checkable
 class Scenario(Protocol):
-    """A simulated setting: control period dt [s], duration [s], steps, and the controller and simulation it builds."""
+    """A simulated setting: control period dt [s], duration [s], its steps, and the controller and simulation it builds
+    (a subclass inherits ``steps``)."""
 
     dt: float
     duration: float
 
     @property
-    def steps(self) -> int: ...
+    def steps(self) -> int:
+        return round(self.duration / self.dt)
 
     def build(self, backend: Backend | None = None) -> tuple[Controller, Simulation]: ...
 
@@ -56,7 +58,7 @@ def posture(robot: RobotModel, q0: np.ndarray, kp: float, dt: float, zeta: float
 
 
 @dataclass
-class SpiralScenario:
+class SpiralScenario(Scenario):
     """Settings of a spiral run (SI units; each field is explained in docs/experiments.md): the trocar α·L from the
     tip, the helix, gains kp_* with kd = 2ζ·sqrt(kp) (or a gain schedule), tissue, trocar motion, the arm."""
 
@@ -109,10 +111,6 @@ class SpiralScenario:
         if round(self.duration / self.dt) < 1:
             raise InvalidInputError(f"duration {self.duration} s is shorter than one control period dt = {self.dt} s")
 
-    @property
-    def steps(self) -> int:
-        return round(self.duration / self.dt)
-
     def robot(self) -> RobotModel:
         if self.robot_file is not None:
             return self.robot_file.load(self.tool_mass)
@@ -124,12 +122,8 @@ class SpiralScenario:
         robot = self.robot_file.describe() if self.robot_file is not None else self.robot_name
         return {"robot": robot, "start_q": [float(v) for v in self.q0], "tool_mass_kg": self.tool_mass}
 
-    def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-        """Tool reference and tip positions [m] at q0."""
-        p_r, p_t, _ = self._initial_frames(robot)
-        return p_r, p_t
-
-    def _initial_frames(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tool reference and tip positions [m] and the tool reference frame's rotation at q0."""
         terms = ModelTerms(robot)
         ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
         terms.update(self.q0, np.zeros(robot.n), 0.0)
@@ -137,7 +131,7 @@ class SpiralScenario:
         return terms.frame(ref).position.copy(), terms.frame(tip).position.copy(), terms.frame(ref).rotation.copy()
 
     def trocar_center(self, robot: RobotModel) -> np.ndarray:
-        p_r, p_t, rotation = self._initial_frames(robot)
+        p_r, p_t, rotation = self.initial_points(robot)
         return p_t + self.alpha * (p_r - p_t) + self.trocar_offset * rotation[:, 0]
 
     def trocar(self, robot: RobotModel):
@@ -147,7 +141,7 @@ class SpiralScenario:
         return SinusoidalPoint(center, self.trocar_amplitude, self.trocar_frequency)
 
     def reference(self, robot: RobotModel) -> Spiral:
-        _, p_t = self.initial_points(robot)
+        _, p_t, _ = self.initial_points(robot)
         return Spiral(p_t, self.radius, self.pitch, self.turns, profile=PROFILES[self.timing](self.duration))
 
     def reference_points(self, robot: RobotModel, samples: int = REFERENCE_SAMPLES) -> np.ndarray:

@@ -34,33 +34,20 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     arrays = log.arrays()
     metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
                           limits or controller.robot.limits)
-    metrics["arm"] = scenario.arm()  # the catalog name, or the model file with its SHA-256
-    metrics["reference_demand"] = demand
-    metrics["safety_rate_limited_steps"] = safety.rate_limited_steps
-    metrics["safety_clipped_steps"] = safety.clipped_steps
+    metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
+                   safety_clipped_steps=safety.clipped_steps)  # arm: the catalog name, or the model file and its hash
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
     arrays.update(energy)
     metrics["energy_j"] = energy_summary(energy, arrays)
     return arrays, metrics
 
 
-def simulate(
-    scenario: SpiralScenario,
-    backend: Backend | None = None,
-    progress: bool = True,
-    controller_robot=None,
-    limits: JointLimits | None = None,
-    watch: Watch | None = None,
-    name: str = "",
-) -> tuple[dict, dict]:
+def simulate(scenario: SpiralScenario, backend: Backend | None = None, progress: bool = True,
+             limits: JointLimits | None = None, watch: Watch | None = None, name: str = "") -> tuple[dict, dict]:
     """Run the scenario; (log arrays, metrics against ``limits``, default the robot's). A run the safety layer stops
     returns what was logged up to the stop, with ``metrics["stop_reason"]`` and ``metrics["stop_step"]``."""
-    controller, simulation = scenario.build(backend, controller_robot)
-    arrays, metrics = run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch,
-                                     limits, name)
-    if controller.backend.name not in ("closed-form",) and "status" in arrays:
-        metrics["qp_status_counts"] = metrics["status_counts"]
-    return arrays, metrics
+    controller, simulation = scenario.build(backend)
+    return run_simulation(controller, SimulatedRobot(simulation), simulation, scenario, progress, watch, limits, name)
 
 
 def metrics_table(rows: dict[str, dict]) -> str:
@@ -85,12 +72,12 @@ def _cell(value, scale: float, spec: str = ".3g") -> str:
 
 def run_and_write(
     scenario: SpiralScenario, out: str | Path, backend: Backend | None = None, progress: bool = True,
-    name: str = "spiral", controller_robot=None, limits: JointLimits | None = None, watch: Watch | None = None,
+    name: str = "spiral", limits: JointLimits | None = None, watch: Watch | None = None,
 ) -> dict:
     """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
     ``watch`` asks for)."""
     out = Path(out)
-    arrays, metrics = simulate(scenario, backend, progress, controller_robot, limits, watch, name)
+    arrays, metrics = simulate(scenario, backend, progress, limits, watch, name)
     write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
               progress)
     return metrics

@@ -81,10 +81,7 @@ class TuneSettings:
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
             raise InvalidInputError(f"tune: unknown scenario {self.scenario!r}; available: {', '.join(SCENARIOS)}")
-        if not 0.0 < self.alpha < 1.0:
-            raise InvalidInputError(f"tune: alpha must be in (0, 1), got {self.alpha}")
-        if not self.duration > 0:
-            raise InvalidInputError(f"tune: duration must be positive [s], got {self.duration}")
+        scenario_for(self, GainSet())  # refuses an alpha, duration or arm the spiral cannot take
         if self.trials < 1 or self.jobs < 1:
             raise InvalidInputError(f"tune: trials and jobs must be >= 1, got {self.trials} and {self.jobs}")
         if not 0 < self.heartbeat_interval < self.grace_period:
@@ -129,10 +126,6 @@ def sample(trial: optuna.Trial, observer: bool) -> GainSet:
     values = {name: trial.suggest_float(name, low, high, log=log)
               for name, (low, high, log) in SEARCH_SPACE.items() if observer or name != "observer_gain"}
     return GainSet(**values)
-
-
-def gains_of(trial: FrozenTrial) -> GainSet:
-    return GainSet(**trial.params)
 
 
 # --- storage, study, workers ---------------------------------------------------------------------
@@ -375,7 +368,7 @@ def write_outputs(study: optuna.Study, settings: TuneSettings, out: Path) -> tup
     """trials.csv, pareto.png and best_gains.json in ``out``; returns the chosen gains and summary."""
     out.mkdir(parents=True, exist_ok=True)
     chosen = select(study)
-    gains = gains_of(chosen)
+    gains = GainSet(**chosen.params)
     ref = study.user_attrs["reference"]
     summary = {"study": study.study_name, "storage": settings.storage, **settings.identity(),
                "objectives": list(OBJECTIVES), "reference_default_gains": ref, "trial": chosen.number,

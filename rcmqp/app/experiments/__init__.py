@@ -1,5 +1,6 @@
 """The experiments by name: each is one file defining ``EXPERIMENT``, registered in :data:`EXPERIMENTS` below."""
 
+from rcmqp.app.backend_choice import check_holds_gravity
 from rcmqp.app.experiments import (
     energy_release,
     energy_tank,
@@ -12,7 +13,7 @@ from rcmqp.app.experiments import (
     spiral,
     table,
 )
-from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup, check_holds_gravity
+from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import (
     CASE_ALPHA,
     FR3_JOINTS,
@@ -27,18 +28,9 @@ from rcmqp.app.experiments.common import (
     simulate_case,
 )
 
-EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    spiral.EXPERIMENT,
-    insertion.EXPERIMENT,
-    moving_trocar.EXPERIMENT,
-    flange_push.EXPERIMENT,
-    nullspace_push.EXPERIMENT,
-    hand_guide.EXPERIMENT,
-    platform.EXPERIMENT,
-    table.EXPERIMENT,
-    energy_tank.EXPERIMENT,
-    energy_release.EXPERIMENT,
-)}
+EXPERIMENTS: dict[str, Experiment] = {m.EXPERIMENT.name: m.EXPERIMENT for m in (
+    spiral, insertion, moving_trocar, flange_push, nullspace_push, hand_guide, platform, table, energy_tank,
+    energy_release)}
 """Every experiment by name (``rcmqp run NAME``; ``rcmqp table`` runs "table")."""
 
 __all__ = [
