@@ -50,12 +50,12 @@ class PartTimer:
 
 
 def replay(scenario, robot, q, dq, t, backend) -> dict:
-    """Each state's step time over T0 (median, p99), the solver's share, the statuses and torques."""
+    """Each state's step time over T0 (median, p99), the share of the solves and checks, the statuses and torques."""
     ctrl = Controller(robot, scenario.stack(robot), backend)
     ctrl.reset(scenario.q0)
     ctrl.command(q[0], dq[0], float(t[0]))  # warm up
     conic = getattr(backend, "_qp", None)
-    solver = PartTimer(conic.solver, "call") if conic is not None else None
+    solver = PartTimer(conic, "_solve") if conic is not None else None  # the stages' solves and checks
     data = robot.model.createData()
     step, t0, solve, statuses, torques = [], [], [], [], []
     gc.collect()
@@ -101,7 +101,7 @@ def main() -> None:
     for name, st, make in cases:
         r = results[name] = replay(*st, make())
         print(f"{name}: median {r['median']:.2f}·T0, p99 {r['p99']:.2f}·T0 (T0 {r['T0_us']:.2f} µs); "
-              f"solver median {r['solver_median']:.2f}·T0; status {r['status']}")
+              f"solve+check median {r['solver_median']:.2f}·T0; status {r['status']}")
     for scale in (0.28, 0.18):
         c, n = (results[f"tightened states, box x{scale}, QP {kind}"] for kind in ("compiled", "numpy"))
         same = np.mean([a == b for a, b in zip(c["statuses"], n["statuses"], strict=True)])

@@ -162,10 +162,11 @@ def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause)
         ctrl.step(q, dq, 0.0)  # builds the conic
         assert backend.status.startswith(("solved", "relaxed"))
 
-        def crash():
+        def crash(*_):
             raise RuntimeError("Ill-posed problem detected")
 
-        monkeypatch.setattr(backend._qp.solver, "call", crash)
+        qp = backend._qp  # daqp's C solver, or the conic where it is not verified
+        monkeypatch.setattr(*((qp.solvers["weighted"], "solve") if qp.solvers else (qp.conic, "call")), crash)
     tau = ctrl.step(q, dq, 1e-3)
     assert backend.status == "fallback:solver" and backend.raw_torque is None
     assert np.all(np.isfinite(tau))

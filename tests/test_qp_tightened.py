@@ -27,6 +27,9 @@ from rcmqp.model.robot import PANDA_READY_Q
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
+from rcmqp.solvers.compiled import qp as compiled_qp
+from rcmqp.solvers.compiled.daqp_c import VERIFIED, headers_digest
+from rcmqp.solvers.qp.casadi_backend import CasadiBackend
 from rcmqp.solvers.registry import make_backend
 from tests.test_qp_backends import Broken
 
@@ -54,7 +57,7 @@ def spiral() -> dict:
             continue
         controller, simulation = sc.build(be)
         arrays, safety = _closed_loop(controller, simulation, sc.steps)
-        out[name] = {"arrays": arrays, "safety": safety, "backend": be, "robot": robot}
+        out[name] = {"arrays": arrays, "safety": safety, "backend": be, "robot": robot, "scenario": sc}
     return out
 
 
@@ -93,6 +96,33 @@ def test_safety_layer_never_changes_the_qp_command(spiral):
     assert rate.max() <= run["robot"].limits.tau_rate_max.max() * (1 + 1e-9)
     full = command + run["arrays"]["gravity"]
     assert np.all(np.abs(full) <= SCALE * run["robot"].limits.tau_max + 1e-9)
+
+
+@pytest.mark.parametrize(("scale", "path", "steps"), [(SCALE, "C", 2000), (0.18, "C", 2000), (0.18, "conic", 400)])
+def test_compiled_qp_equals_the_numpy_qp_where_limits_bind(spiral, monkeypatch, scale, path, steps):
+    """The closed loop's states replayed with the box at x0.28 (some steps bind) and x0.18 (every step binds): the
+    compiled QP (daqp's C solver warm-started, or casadi's conic where that is not verified) gives the numpy weighted
+    QP's status on every step and its torque to 1e-8 (relative, as tests/test_compiled_qp.py; measured ≤ 3e-9)."""
+    if path == "conic":
+        monkeypatch.setattr(compiled_qp, "library", lambda: None)
+    elif headers_digest() != VERIFIED:
+        pytest.skip("casadi's daqp headers are not the verified ones")
+    run = spiral["qp"]
+    robot, sc, arrays = run["robot"], run["scenario"], run["arrays"]
+    limits = robot.limits.scaled_torque(scale)
+    compiled = Controller(robot, sc.stack(robot), compiled_qp.CompiledQP("daqp", limits=limits, jit=False))
+    numpy = Controller(robot, sc.stack(robot), CasadiBackend("daqp", limits=limits, sticky=False))
+    for ctrl in (compiled, numpy):
+        ctrl.reset(sc.q0)
+    statuses = []
+    for q, dq, t in zip(arrays["q"][:steps], arrays["dq"][:steps], arrays["t"][:steps], strict=True):
+        tau_c, tau_n = compiled.command(q, dq, t), numpy.command(q, dq, t)
+        assert compiled.backend.status == numpy.backend.status
+        assert np.abs(tau_c - tau_n).max() <= 1e-8 * max(1.0, np.abs(tau_n).max())
+        statuses.append(numpy.backend.status)
+    assert bool(compiled.backend._qp.solvers) == (path == "C")
+    binding = sum(s != "solved" for s in statuses)
+    assert binding == len(statuses) if scale < SCALE else 50 < binding < len(statuses)
 
 
 def _pushed_joint(backend, monitor: bool = True) -> tuple[dict, SafetyLayer, object]:

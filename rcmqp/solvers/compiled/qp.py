@@ -3,10 +3,7 @@ set kept between steps) or a casadi conic, certified by its KKT conditions (docs
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import casadi as ca
-import daqp
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
@@ -17,6 +14,7 @@ from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.limits.step import BIG, SortedLimits, fallback_torque, sort_limits, step_limits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities
+from rcmqp.solvers.compiled.daqp_c import DaqpSolver, library
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledBackend, CompiledStep, StepTrace, compile_function
 from rcmqp.solvers.qp.backend import CLIP_TOLERANCE
 from rcmqp.solvers.qp.budget import Budget
@@ -72,10 +70,11 @@ class CompiledQP(CompiledBackend):
         self._compiled = self._qp = None
 
     def _build(self, data) -> CompiledStep:
-        outputs = _qp_outputs(self._trace, self.settings, self._sorted, self.plugin == "daqp")
+        lib = library() if self.plugin == "daqp" else None  # None: daqp through casadi's conic
+        outputs = _qp_outputs(self._trace, self.settings, self._sorted, lib is not None)
         compiled = CompiledStep(self._trace, data, self.jit, "qp_step", outputs)
         compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-        self._qp = _CompiledConic(self, compiled, compiled.previous)
+        self._qp = _CompiledConic(self, compiled, compiled.previous, lib)
         return compiled
 
     def reset(self) -> None:
@@ -84,7 +83,7 @@ class CompiledQP(CompiledBackend):
         if self._qp is not None:
             self._qp.previous[:-1] = 0.0
             self._qp.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-            self._qp.models.clear()
+            self._qp.restart()
         self.status = "none"
         self.clipped_steps = 0
         self.raw_torque: np.ndarray | None = None
@@ -135,7 +134,7 @@ class CompiledQP(CompiledBackend):
         try:
             return qp.solve()
         except Exception:
-            qp.models.clear()
+            qp.restart()
             return False
 
     def solve(self, problem):
@@ -143,9 +142,9 @@ class CompiledQP(CompiledBackend):
 
 
 def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
-    """The QP outputs of the traced step (its rate bound on the trace's previous command): H, g, the rows
-    [A; C] (``row_major``: their transpose, daqp's memory order), [lb; b; l], [ub; b; u], the fallback
-    torque, the row scales, widened, and whether the closed form is the minimizer."""
+    """The traced step's QP in x' = [p; m; y] (its rate bound on the trace's previous command): g', the rows
+    (``row_major``: transposed, daqp's order), the bounds of [x'; rows], L, the fallback torque, the row scales,
+    widened, and whether the closed form is the minimizer."""
     problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
@@ -159,14 +158,15 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
                    scaled_violation(CASADI, tau, qp.lb[:n], qp.ub[:n])) <= 0.0
     certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
     # solved in x' = [p; m; y] with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant, the torque box
-    # becomes rows L y, the slack bounds stay simple bounds (daqp's go first)
+    # becomes rows L y, y is free (±BIG)
     chol = _cholesky(problem.M)
     slack = qp.g.numel() - n
     rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, slack), chol), ca.horzcat(qp.A[:, n:], qp.A[:, :n] @ chol),
                       ca.horzcat(qp.C[:, n:], qp.C[:, :n] @ chol))
     grad = ca.vertcat(qp.g[n:], chol.T @ qp.g[:n])
-    lower = ca.vertcat(qp.lb[n:], qp.lb[:n], qp.b, qp.l)
-    upper = ca.vertcat(qp.ub[n:], qp.ub[:n], qp.b, qp.u)
+    free = ca.DM.ones(n) * BIG
+    lower = ca.vertcat(qp.lb[n:], -free, qp.lb[:n], qp.b, qp.l)
+    upper = ca.vertcat(qp.ub[n:], free, qp.ub[:n], qp.b, qp.u)
     return [grad, rows.T if row_major else rows, lower, upper, chol, fallback_torque(CASADI, state, tau, limits),
             qp.scale, ca.SX(limits.widened) > 0, certified]
 
@@ -183,66 +183,66 @@ def _cholesky(m: ca.SX) -> ca.SX:
 
 
 class _CompiledConic:
-    """The solver and the KKT check of a :class:`CompiledQP`, bound to its compiled step's arrays: daqp called
-    directly on them (its working set kept from step to step: the warm start), or a casadi conic (qpoases)."""
+    """The solver and the KKT check of a :class:`CompiledQP`, bound to its compiled step's arrays: daqp's C solver
+    (one workspace per stage, its working set kept from step to step: the warm start) or a casadi conic."""
 
-    def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray) -> None:
+    def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray, lib) -> None:
         n, problem = compiled.n, compiled.problem
         grad, rows, lower, upper, chol, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
-        nx = grad.size
-        nc, slack = lower.size - (nx - n), nx - n
+        nx, m = grad.size, lower.size
+        slack = nx - n
         self.previous = previous  # bound to the data Function: previous command, rate flag
         self.command = previous[:n]  # τ − g of the last step [N m]
-        self.tau_lo, self.tau_hi = lower[slack:slack + n], upper[slack:slack + n]  # the torque box [N m]
-        self.x, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(nc), np.zeros(nx)
-        self.models = {}
-        self.daqp = backend.plugin == "daqp"
-        # the stages' constant parts: H', and the bounds and weights of the slacks (in x' order)
+        self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]  # the torque box [N m]
+        self.x, self.lam = np.zeros(nx), np.zeros(m)  # the multipliers of x' and of the rows
+        self.lam_x, self.lam_a = self.lam[:nx], self.lam[nx:]
+        self.hess_diagonal = np.zeros(nx)
         pattern = level_pattern(problem)
-        self.hess, self.hess_diagonal = np.zeros((nx, nx)), np.zeros(nx)
-        self.lbx, self.ubx = np.full(nx, -BIG), np.full(nx, BIG)
-        self._stages = {}
+        self._stages = {}  # per stage: H' diagonal, slack bounds and weights
         for stage in ("weighted", "relaxed"):
             lb_s, ub_s, g_s, h_s = stage_slack(pattern, backend.settings, stage)
-            self._stages[stage] = (np.diag(np.concatenate([h_s, np.ones(n)])), lb_s, ub_s, g_s)
+            self._stages[stage] = (np.concatenate([h_s, np.ones(n)]), lb_s, ub_s, g_s)
         self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
         self._configure("weighted")
-        if self.daqp:
-            self.data = (grad, rows.reshape(nc, nx), upper, lower)
-            self.sense = np.zeros(slack + nc, dtype=np.intc)
-            eq = slack + n + sum(lv.size for lv in problem.levels)
-            self.sense[slack + n:eq] = 5  # the task equality rows
-            self.settings = {"iter_limit": backend.max_iter, "zero_tol": 1e-13, "primal_tol": 1e-9}
-            self.solver = SimpleNamespace(call=self._daqp)  # under the name of a bound Function's call
+        self.solvers, self.cold = {}, {}
+        if lib is not None:
+            sense = np.zeros(m, dtype=np.intc)
+            sense[nx + n:nx + n + sum(lv.size for lv in problem.levels)] = 5  # the task equality rows
+            a = rows.reshape(m - nx, nx)
+            for stage in self._stages:
+                self._configure(stage)
+                self.solvers[stage] = DaqpSolver(lib, np.diag(self.hess_diagonal), grad, a, upper, lower, sense,
+                                                 self.x, self.lam, backend.max_iter, 1e-13, 1e-9)
+                self.cold[stage] = True
+            self._configure("weighted")
         else:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
+            if backend.plugin == "daqp":
+                opts["daqp"]["primal_tol"] = 1e-9
             self.x0, cost = np.zeros(nx), np.zeros(1)
             with quiet_stdout():
-                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
-                                                                 "a": ca.Sparsity.dense(nc, nx)}, opts)
-                self.solver = BoundFunction(conic, [self.hess, grad, rows, lower[slack:], upper[slack:], self.lbx,
-                                                    self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
+                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.diag(nx),
+                                                                 "a": ca.Sparsity.dense(m - nx, nx)}, opts)
+                self.conic = BoundFunction(conic, [self.hess_diagonal, grad, rows, lower[nx:], upper[nx:],
+                                                   lower[:nx], upper[:nx], self.x0],
+                                           [self.x, cost, self.lam_a, self.lam_x])
         groups = task_groups(problem.levels)
-        check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
-                                    compiled.jit_active)
+        check = _kkt_check(n, nx, m, backend.feas_tol, groups, lib is not None)
+        check, _ = compile_function("compiled_qp_check", *check, compiled.jit_active)
         self.raw, self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(n), np.zeros(2), np.zeros(len(groups))
-        self.checker = BoundFunction(check, [self.x, self.lam_a, self.lam_x, self.hess_diagonal, grad, rows,
-                                             lower[slack:], upper[slack:], self.lbx, self.ubx, scale, chol],
-                                     [self.raw, self.tau, self.verdict, self.violated])
+        self.checker = BoundFunction(check, [self.x, self.lam, self.hess_diagonal, grad, rows, lower, upper, scale,
+                                             chol], [self.raw, self.tau, self.verdict, self.violated])
         self.groups, self._statuses = groups, {}
 
     def solve(self) -> bool:
         """Solve the weighted QP in the buffers, then, if it has no certified answer, the relaxed
         one (every task row soft, the joint rows kept); True if one was accepted."""
         self.stage = "weighted"
-        if self._solve():
+        if self._solve("weighted"):
             return True
         self._configure("relaxed")
         try:
-            if self._solve():
-                return True
-            self.models.clear()  # daqp: set up afresh after a step without an answer
-            return False
+            return self._solve("relaxed")
         finally:
             self._configure("weighted")  # the buffers as the next step's weighted stage expects them
             self.stage = "relaxed"
@@ -251,41 +251,33 @@ class _CompiledConic:
         """The stage's H' and slack bounds and weights (the next data Function call rewrites the latter)."""
         hess, lb_s, ub_s, g_s = self._stages[stage]
         k = self._slack
-        self.hess[...] = hess
-        self.hess_diagonal[:] = hess.diagonal()
-        self.lbx[:k], self.ubx[:k] = lb_s, ub_s
+        self.hess_diagonal[:] = hess
         self._lower[:k], self._upper[:k], self._grad[:k] = lb_s, ub_s, g_s
         self.stage = stage
 
-    def _solve(self) -> bool:
-        ok = self.solver.call() is not False  # daqp's call says whether it found an answer
-        if ok:
-            self.checker.call()
-            ok = bool(self.verdict[0] > 0.5)
-        if ok and not self.daqp:
-            self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
+    def _solve(self, stage: str) -> bool:
+        """One stage: daqp from its last working set, again from the equality rows if the check refuses that
+        answer (at most two solves), or the conic; the answer counts only if the KKT check certifies it."""
+        solver = self.solvers.get(stage)
+        if solver is None:
+            ok = self.conic.call() is not False and self._certified()
+            if ok:
+                self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
+            return ok
+        cold = self.cold[stage]
+        ok = solver.solve(cold) and self._certified()
+        if not ok and not cold:
+            ok = solver.solve(True) and self._certified()
+        self.cold[stage] = not ok
         return ok
 
-    def _daqp(self) -> bool:
-        """daqp on the buffers, one model per stage (each keeps pointers to them and its own constant H'): set
-        up on first use (or after a step without an answer), else refreshed, so each solve starts from the
-        working set of that stage's previous solve."""
-        model = self.models.get(self.stage)
-        grad, rows, upper, lower = self.data
-        if model is None:
-            model = self.models[self.stage] = daqp.Model()
-            model.setup(self._stages[self.stage][0], grad, rows, upper, lower, self.sense)
-            model.settings = self.settings
-        else:  # naming the arrays refreshes daqp's data from them (blower with bupper)
-            model.update(f=grad, A=rows, bupper=upper)
-        x, _, flag, info = model.solve()
-        if flag != 1:
-            return False
-        self.x[:] = x
-        lam, k = info["lam"], self._slack
-        self.lam_x[:k] = lam[:k]
-        self.lam_a[:] = lam[k:]
-        return True
+    def restart(self) -> None:
+        """The next solve of every stage starts from the equality rows only."""
+        self.cold = dict.fromkeys(self.cold, True)
+
+    def _certified(self) -> bool:
+        self.checker.call()
+        return bool(self.verdict[0] > 0.5)
 
     def relaxed_status(self) -> str:
         """"solved", or "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance."""
@@ -297,37 +289,32 @@ class _CompiledConic:
         return status
 
 
-def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
-    """The KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` (H diagonal, x = [p; m; y], τ = L y,
-    the torque box first in A): the raw and the clipped τ [N m], [scaled KKT ≤ tol and finite, clip moved τ],
-    and per task group whether a row is violated beyond tol (inputs, outputs; docs/backends.md)."""
+def _kkt_check(n: int, nx: int, m: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
+    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H diagonal, x = [p; m; y], τ = L y, the torque box
+    first in A; multipliers lam of [x; A x]): the raw and the clipped τ [N m], [scaled KKT ≤ tol and finite, clip
+    moved τ], and per task group whether a row is violated beyond tol (inputs, outputs; docs/backends.md)."""
     sym = ca.SX.sym
-    x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx), sym("g", nx)
-    a_in = sym("A", *((nx, nc) if transposed else (nc, nx)))
+    x, lam, hess, grad = sym("x", nx), sym("lam", m), sym("H", nx), sym("g", nx)
+    a_in = sym("A", *((nx, m - nx) if transposed else (m - nx, nx)))
     a = a_in.T if transposed else a_in
-    l_a, u_a, l_x, u_x = sym("lba", nc), sym("uba", nc), sym("lbx", nx), sym("ubx", nx)
+    lo, hi = sym("lo", m), sym("hi", m)
     r = (nx - n) // 2
     scale, chol = sym("scale", r), sym("L", n, n)
-    ax = a @ x
-    scale_a = 1.0 + ca.fmin(ca.fabs(l_a), ca.fabs(u_a))
-    scale_x = 1.0 + ca.fmin(ca.fabs(l_x), ca.fabs(u_x))
-    primal = ca.fmax(ca.mmax(ca.fmax(l_a - ax, ax - u_a) / scale_a), ca.mmax(ca.fmax(l_x - x, x - u_x) / scale_x))
-    hx, at_lam = hess * x, a.T @ lam_a
+    z = ca.vertcat(x, a @ x)
+    scale_z = 1.0 + ca.fmin(ca.fabs(lo), ca.fabs(hi))
+    primal = ca.mmax(ca.fmax(lo - z, z - hi) / scale_z)
+    hx, at_lam, lam_x = hess * x, a.T @ lam[nx:], lam[:nx]
     stationarity = ca.mmax(ca.fabs(hx + grad + at_lam + lam_x)
                            / (1.0 + ca.fabs(hx) + ca.fabs(grad) + ca.fabs(at_lam) + ca.fabs(lam_x)))
-
-    def gap(lam, value, lo, hi, scale):
-        # a multiplier may be nonzero only at its own bound
-        product = ca.fmax(lam, 0.0) * ca.fmax(hi - value, 0.0) + ca.fmax(-lam, 0.0) * ca.fmax(value - lo, 0.0)
-        return ca.mmax(product / ((1.0 + ca.fabs(lam)) * scale))
-
-    complementarity = ca.fmax(gap(lam_a, ax, l_a, u_a, scale_a), gap(lam_x, x, l_x, u_x, scale_x))
+    # a multiplier may be nonzero only at its own bound
+    gap = ca.fmax(lam, 0.0) * ca.fmax(hi - z, 0.0) + ca.fmax(-lam, 0.0) * ca.fmax(z - lo, 0.0)
+    complementarity = ca.mmax(gap / ((1.0 + ca.fabs(lam)) * scale_z))
     # fmax drops NaN and SX simplifies 0·x to 0: a sum of magnitudes is what a NaN or inf reaches
-    finite = ca.sum1(ca.fabs(x)) + ca.sum1(ca.fabs(lam_a)) + ca.sum1(ca.fabs(lam_x)) < ca.inf
+    finite = ca.sum1(ca.fabs(x)) + ca.sum1(ca.fabs(lam)) < ca.inf
     worst = ca.mmax(ca.vertcat(primal, stationarity, complementarity))
     raw = chol @ x[2 * r:]
-    tau = ca.fmin(ca.fmax(raw, l_a[:n]), u_a[:n])
+    tau = ca.fmin(ca.fmax(raw, lo[nx:nx + n]), hi[nx:nx + n])
     bad = ca.fabs(x[:r] - x[r:2 * r]) > tol * scale
     violated = ca.vertcat(*[ca.mmax(bad[rows.tolist()]) for _, rows in groups]) if groups else ca.SX(0, 1)
     verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE)
-    return [x, lam_a, lam_x, hess, grad, a_in, l_a, u_a, l_x, u_x, scale, chol], [raw, tau, verdict, violated]
+    return [x, lam, hess, grad, a_in, lo, hi, scale, chol], [raw, tau, verdict, violated]
