@@ -165,8 +165,8 @@ def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause)
         def crash(*_):
             raise RuntimeError("Ill-posed problem detected")
 
-        qp = backend._qp  # daqp's C solver, or the conic where it is not verified
-        monkeypatch.setattr(*((qp.solvers["weighted"], "solve") if qp.solvers else (qp.conic, "call")), crash)
+        weighted = backend._qp.stages["weighted"]  # daqp's C solver, or the conic where it is not verified
+        monkeypatch.setattr(*((weighted.daqp, "solve") if weighted.daqp else (weighted.conic, "call")), crash)
     tau = ctrl.step(q, dq, 1e-3)
     assert backend.status == "fallback:solver" and backend.raw_torque is None
     assert np.all(np.isfinite(tau))
@@ -219,11 +219,13 @@ def test_the_kkt_check_refuses_a_non_finite_answer(robot):
     ctrl.step(q, dq, 0.0)
     qp = backend._qp
     assert qp.stage == "weighted" and qp.verdict[0] == 1.0
-    for array, bad in ((qp.x, np.nan), (qp.lam_a, np.nan), (qp.x, np.inf)):
+    stage = qp.stages["weighted"]
+    lam_a = stage.lam[stage.x.size:]  # the rows' multipliers
+    for array, bad in ((stage.x, np.nan), (lam_a, np.nan), (stage.x, np.inf)):
         kept = array[3]
         array[3] = bad
-        qp.checker.call()
+        stage.checker.call()
         assert qp.verdict[0] == 0.0
         array[3] = kept
-        qp.checker.call()
+        stage.checker.call()
         assert qp.verdict[0] == 1.0

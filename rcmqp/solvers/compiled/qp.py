@@ -141,10 +141,14 @@ class CompiledQP(CompiledBackend):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")
 
 
+STAGES = ("weighted", "relaxed")
+
+
 def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
-    """The traced step's QP in x' = [p; m; y] (its rate bound on the trace's previous command): g', the rows
-    (``row_major``: transposed, daqp's order), the bounds of [x'; rows], L, the fallback torque, the row scales,
-    widened, and whether the closed form is the minimizer."""
+    """The traced step's QP (its rate bound on the trace's previous command) per stage (weighted, relaxed) in
+    x' = [p; m; y] without the slacks the stage fixes at 0: g', the rows (``row_major``: transposed, daqp's order),
+    the bounds of [x'; rows]; then L, the fallback torque, the row scales, widened, and whether the closed form is
+    the minimizer."""
     problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
@@ -157,18 +161,29 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
     free = ca.fmax(scaled_violation(CASADI, qp.C[:, :n] @ tau, qp.l, qp.u),
                    scaled_violation(CASADI, tau, qp.lb[:n], qp.ub[:n])) <= 0.0
     certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
-    # solved in x' = [p; m; y] with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant, the torque box
-    # becomes rows L y, y is free (±BIG)
-    chol = _cholesky(problem.M)
-    slack = qp.g.numel() - n
-    rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, slack), chol), ca.horzcat(qp.A[:, n:], qp.A[:, :n] @ chol),
-                      ca.horzcat(qp.C[:, n:], qp.C[:, :n] @ chol))
-    grad = ca.vertcat(qp.g[n:], chol.T @ qp.g[:n])
-    free = ca.DM.ones(n) * BIG
-    lower = ca.vertcat(qp.lb[n:], -free, qp.lb[:n], qp.b, qp.l)
-    upper = ca.vertcat(qp.ub[n:], free, qp.ub[:n], qp.b, qp.u)
-    return [grad, rows.T if row_major else rows, lower, upper, chol, fallback_torque(CASADI, state, tau, limits),
-            qp.scale, ca.SX(limits.widened) > 0, certified]
+    # solved with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant per stage, the torque box becomes the
+    # rows L y, y is free (±BIG)
+    chol, unbounded, out = _cholesky(problem.M), ca.DM.ones(n) * BIG, []
+    for stage in STAGES:
+        _, _, cols, lb_s, ub_s, g_s = _stage_columns(level_pattern(problem), s, stage, n)
+        slack = (n + cols).tolist()
+        rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, cols.size), chol), ca.horzcat(qp.A[:, slack], qp.A[:, :n] @ chol),
+                          ca.horzcat(qp.C[:, slack], qp.C[:, :n] @ chol))
+        out += [ca.vertcat(g_s, chol.T @ qp.g[:n]), rows.T if row_major else rows,
+                ca.vertcat(lb_s, -unbounded, qp.lb[:n], qp.b, qp.l), ca.vertcat(ub_s, unbounded, qp.ub[:n], qp.b, qp.u)]
+    return [*out, chol, fallback_torque(CASADI, state, tau, limits), qp.scale, ca.SX(limits.widened) > 0, certified]
+
+
+def _stage_columns(pattern: tuple, settings: QPSettings, stage: str, n: int) -> tuple[np.ndarray, ...]:
+    """The slack rows ``stage`` leaves free, H' = diag(their weights, 1 for y), their columns in [p; m] and their
+    lower and upper bounds and linear weights (the rows it fixes at 0 have no slack)."""
+    lb, ub, g, h = stage_slack(pattern, settings, stage)
+    r = lb.size // 2
+    kept = np.flatnonzero((lb[:r] != ub[:r]) | (lb[r:] != ub[r:]))
+    cols = np.concatenate([kept, r + kept])
+    if np.any(np.delete(np.concatenate([lb, ub]), np.concatenate([cols, 2 * r + cols]))):
+        raise InvalidInputError(f"compiled QP: stage {stage!r} fixes a slack at a nonzero value")
+    return kept, np.concatenate([h[cols], np.ones(n)]), cols, lb[cols], ub[cols], g[cols]
 
 
 def _cholesky(m: ca.SX) -> ca.SX:
@@ -183,101 +198,39 @@ def _cholesky(m: ca.SX) -> ca.SX:
 
 
 class _CompiledConic:
-    """The solver and the KKT check of a :class:`CompiledQP`, bound to its compiled step's arrays: daqp's C solver
-    (one workspace per stage, its working set kept from step to step: the warm start) or a casadi conic."""
+    """The stages of a :class:`CompiledQP` (weighted, then relaxed where it has no certified answer), bound to its
+    compiled step's arrays, and their shared answer: the raw and the clipped τ [N m], the verdict, the violations."""
 
     def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray, lib) -> None:
         n, problem = compiled.n, compiled.problem
-        grad, rows, lower, upper, chol, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
-        nx, m = grad.size, lower.size
-        slack = nx - n
+        *arrays, chol, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
         self.previous = previous  # bound to the data Function: previous command, rate flag
         self.command = previous[:n]  # τ − g of the last step [N m]
-        self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]  # the torque box [N m]
-        self.x, self.lam = np.zeros(nx), np.zeros(m)  # the multipliers of x' and of the rows
-        self.lam_x, self.lam_a = self.lam[:nx], self.lam[nx:]
-        self.hess_diagonal = np.zeros(nx)
-        pattern = level_pattern(problem)
-        self._stages = {}  # per stage: H' diagonal, slack bounds and weights
-        for stage in ("weighted", "relaxed"):
-            lb_s, ub_s, g_s, h_s = stage_slack(pattern, backend.settings, stage)
-            self._stages[stage] = (np.concatenate([h_s, np.ones(n)]), lb_s, ub_s, g_s)
-        self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
-        self._configure("weighted")
-        self.solvers, self.cold = {}, {}
-        if lib is not None:
-            sense = np.zeros(m, dtype=np.intc)
-            sense[nx + n:nx + n + sum(lv.size for lv in problem.levels)] = 5  # the task equality rows
-            a = rows.reshape(m - nx, nx)
-            for stage in self._stages:
-                self._configure(stage)
-                self.solvers[stage] = DaqpSolver(lib, np.diag(self.hess_diagonal), grad, a, upper, lower, sense,
-                                                 self.x, self.lam, backend.max_iter, 1e-13, 1e-9)
-                self.cold[stage] = True
-            self._configure("weighted")
-        else:
-            opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
-            if backend.plugin == "daqp":
-                opts["daqp"]["primal_tol"] = 1e-9
-            self.x0, cost = np.zeros(nx), np.zeros(1)
-            with quiet_stdout():
-                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.diag(nx),
-                                                                 "a": ca.Sparsity.dense(m - nx, nx)}, opts)
-                self.conic = BoundFunction(conic, [self.hess_diagonal, grad, rows, lower[nx:], upper[nx:],
-                                                   lower[:nx], upper[:nx], self.x0],
-                                           [self.x, cost, self.lam_a, self.lam_x])
-        groups = task_groups(problem.levels)
-        check = _kkt_check(n, nx, m, backend.feas_tol, groups, lib is not None)
-        check, _ = compile_function("compiled_qp_check", *check, compiled.jit_active)
-        self.raw, self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(n), np.zeros(2), np.zeros(len(groups))
-        self.checker = BoundFunction(check, [self.x, self.lam, self.hess_diagonal, grad, rows, lower, upper, scale,
-                                             chol], [self.raw, self.tau, self.verdict, self.violated])
-        self.groups, self._statuses = groups, {}
+        self.groups, self._statuses = task_groups(problem.levels), {}
+        self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(2)
+        self.violated = np.zeros(len(self.groups))
+        shared = (scale, chol, [self.raw, self.tau, self.verdict, self.violated], compiled.jit_active)
+        equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
+        self.stages = {stage: _Stage(backend, lib, n, arrays[4 * i:4 * i + 4], equalities, self.groups,
+                                     *_stage_columns(pattern, backend.settings, stage, n)[:2], *shared)
+                       for i, stage in enumerate(STAGES)}
+        weighted = self.stages["weighted"]
+        self.tau_lo, self.tau_hi = weighted.tau_lo, weighted.tau_hi  # the torque box [N m]
+        self.stage = "weighted"
 
     def solve(self) -> bool:
-        """Solve the weighted QP in the buffers, then, if it has no certified answer, the relaxed
-        one (every task row soft, the joint rows kept); True if one was accepted."""
+        """Solve the weighted QP, then, if it has no certified answer, the relaxed one (every task row soft, the
+        joint rows kept); True if one was accepted."""
         self.stage = "weighted"
-        if self._solve("weighted"):
+        if self.stages["weighted"].solve():
             return True
-        self._configure("relaxed")
-        try:
-            return self._solve("relaxed")
-        finally:
-            self._configure("weighted")  # the buffers as the next step's weighted stage expects them
-            self.stage = "relaxed"
-
-    def _configure(self, stage: str) -> None:
-        """The stage's H' and slack bounds and weights (the next data Function call rewrites the latter)."""
-        hess, lb_s, ub_s, g_s = self._stages[stage]
-        k = self._slack
-        self.hess_diagonal[:] = hess
-        self._lower[:k], self._upper[:k], self._grad[:k] = lb_s, ub_s, g_s
-        self.stage = stage
-
-    def _solve(self, stage: str) -> bool:
-        """One stage: daqp from its last working set, again from the equality rows if the check refuses that
-        answer (at most two solves), or the conic; the answer counts only if the KKT check certifies it."""
-        solver = self.solvers.get(stage)
-        if solver is None:
-            ok = self.conic.call() is not False and self._certified()
-            if ok:
-                self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
-            return ok
-        cold = self.cold[stage]
-        ok = solver.solve(cold) and self._certified()
-        if not ok and not cold:
-            ok = solver.solve(True) and self._certified()
-        self.cold[stage] = not ok
-        return ok
+        self.stage = "relaxed"
+        return self.stages["relaxed"].solve()
 
     def restart(self) -> None:
         """The next solve of every stage starts from the equality rows only."""
-        self.cold = dict.fromkeys(self.cold, True)
-
-    def _certified(self) -> bool:
-        self.checker.call()
-        return bool(self.verdict[0] > 0.5)
+        for stage in self.stages.values():
+            stage.cold = True
 
     def relaxed_status(self) -> str:
         """"solved", or "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance."""
@@ -289,21 +242,75 @@ class _CompiledConic:
         return status
 
 
-def _kkt_check(n: int, nx: int, m: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
-    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H diagonal, x = [p; m; y], τ = L y, the torque box
-    first in A; multipliers lam of [x; A x]): the raw and the clipped τ [N m], [scaled KKT ≤ tol and finite, clip
-    moved τ], and per task group whether a row is violated beyond tol (inputs, outputs; docs/backends.md)."""
-    sym = ca.SX.sym
-    x, lam, hess, grad = sym("x", nx), sym("lam", m), sym("H", nx), sym("g", nx)
+class _Stage:
+    """One stage's solver on its arrays of the compiled step (g', rows, the bounds of [x'; rows]) and its KKT check:
+    daqp's C solver (its working set kept from step to step: the warm start) or a casadi conic."""
+
+    def __init__(self, backend: CompiledQP, lib, n: int, arrays: list, equalities: int, groups: list,
+                 kept: np.ndarray, hess: np.ndarray, scale: np.ndarray, chol: np.ndarray, outputs: list, jit: bool
+                 ) -> None:
+        grad, rows, lower, upper = arrays
+        nx, m = grad.size, lower.size
+        self.x, self.lam = np.zeros(nx), np.zeros(m)  # x' and the multipliers of [x'; rows]
+        self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]
+        self.cold, self.daqp = True, None
+        if lib is not None:
+            sense = np.zeros(m, dtype=np.intc)
+            sense[nx + n:nx + n + equalities] = 5  # the task equality rows
+            self.daqp = DaqpSolver(lib, np.diag(hess), grad, rows.reshape(m - nx, nx), upper, lower, sense, self.x,
+                                   self.lam, backend.max_iter, 1e-13, 1e-9)
+        else:
+            opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
+            if backend.plugin == "daqp":
+                opts["daqp"]["primal_tol"] = 1e-9
+            self.x0 = np.zeros(nx)
+            with quiet_stdout():
+                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.diag(nx),
+                                                                 "a": ca.Sparsity.dense(m - nx, nx)}, opts)
+                self.conic = BoundFunction(conic, [hess, grad, rows, lower[nx:], upper[nx:], lower[:nx], upper[:nx],
+                                                   self.x0], [self.x, np.zeros(1), self.lam[nx:], self.lam[:nx]])
+        check = _kkt_check(n, m, kept, scale.size, hess, backend.feas_tol, groups, lib is not None)
+        check, _ = compile_function("compiled_qp_check", *check, jit)
+        self.checker = BoundFunction(check, [self.x, self.lam, grad, rows, lower, upper, scale, chol], outputs)
+        self.verdict = outputs[2]
+
+    def solve(self) -> bool:
+        """daqp from its last working set, again from the equality rows if the check refuses that answer (at most
+        two solves), or the conic; True if the KKT check certifies the answer."""
+        if self.daqp is None:
+            ok = self.conic.call() is not False and self._certified()
+            if ok:
+                self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
+            return ok
+        cold = self.cold
+        ok = self.daqp.solve(cold) and self._certified()
+        if not ok and not cold:
+            ok = self.daqp.solve(True) and self._certified()
+        self.cold = not ok
+        return ok
+
+    def _certified(self) -> bool:
+        self.checker.call()
+        return bool(self.verdict[0] > 0.5)
+
+
+def _kkt_check(n: int, m: int, kept: np.ndarray, r: int, hess: np.ndarray, tol: float, groups: list,
+               transposed: bool) -> tuple[list, list]:
+    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``), x = [p; m; y] over the slack
+    rows ``kept`` of r, τ = L y, the torque box first in A; multipliers lam of [x; A x]): the raw and the clipped τ
+    [N m], [scaled KKT ≤ tol and finite, clip moved τ], and per task group whether a row is violated beyond tol
+    (inputs, outputs; docs/backends.md)."""
+    sym, k = ca.SX.sym, kept.size
+    nx = 2 * k + n
+    x, lam, grad = sym("x", nx), sym("lam", m), sym("g", nx)
     a_in = sym("A", *((nx, m - nx) if transposed else (m - nx, nx)))
     a = a_in.T if transposed else a_in
     lo, hi = sym("lo", m), sym("hi", m)
-    r = (nx - n) // 2
     scale, chol = sym("scale", r), sym("L", n, n)
     z = ca.vertcat(x, a @ x)
     scale_z = 1.0 + ca.fmin(ca.fabs(lo), ca.fabs(hi))
     primal = ca.mmax(ca.fmax(lo - z, z - hi) / scale_z)
-    hx, at_lam, lam_x = hess * x, a.T @ lam[nx:], lam[:nx]
+    hx, at_lam, lam_x = ca.DM(hess) * x, a.T @ lam[nx:], lam[:nx]
     stationarity = ca.mmax(ca.fabs(hx + grad + at_lam + lam_x)
                            / (1.0 + ca.fabs(hx) + ca.fabs(grad) + ca.fabs(at_lam) + ca.fabs(lam_x)))
     # a multiplier may be nonzero only at its own bound
@@ -312,9 +319,10 @@ def _kkt_check(n: int, nx: int, m: int, tol: float, groups: list, transposed: bo
     # fmax drops NaN and SX simplifies 0·x to 0: a sum of magnitudes is what a NaN or inf reaches
     finite = ca.sum1(ca.fabs(x)) + ca.sum1(ca.fabs(lam)) < ca.inf
     worst = ca.mmax(ca.vertcat(primal, stationarity, complementarity))
-    raw = chol @ x[2 * r:]
+    raw = chol @ x[2 * k:]
     tau = ca.fmin(ca.fmax(raw, lo[nx:nx + n]), hi[nx:nx + n])
-    bad = ca.fabs(x[:r] - x[r:2 * r]) > tol * scale
-    violated = ca.vertcat(*[ca.mmax(bad[rows.tolist()]) for _, rows in groups]) if groups else ca.SX(0, 1)
+    bad = ca.fabs(x[:k] - x[k:2 * k]) > tol * scale[kept.tolist()]  # the rows a stage fixes are met
+    where = {int(row): i for i, row in enumerate(kept)}
+    violated = [ca.mmax(ca.vertcat(ca.SX(0), *(bad[where[j]] for j in rows if j in where))) for _, rows in groups]
     verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE)
-    return [x, lam, hess, grad, a_in, lo, hi, scale, chol], [raw, tau, verdict, violated]
+    return [x, lam, grad, a_in, lo, hi, scale, chol], [raw, tau, verdict, ca.vertcat(*violated, ca.SX(0, 1))]
