@@ -164,12 +164,13 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
     # solved with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant per stage, the torque box becomes the
     # rows L y, y is free (±BIG)
     chol, unbounded, out = _cholesky(problem.M), ca.DM.ones(n) * BIG, []
+    a_y, c_y, g_y = qp.A[:, :n] @ chol, qp.C[:, :n] @ chol, chol.T @ qp.g[:n]  # once: SX shares no subexpressions
     for stage in STAGES:
         _, _, cols, lb_s, ub_s, g_s = _stage_columns(level_pattern(problem), s, stage, n)
         slack = (n + cols).tolist()
-        rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, cols.size), chol), ca.horzcat(qp.A[:, slack], qp.A[:, :n] @ chol),
-                          ca.horzcat(qp.C[:, slack], qp.C[:, :n] @ chol))
-        out += [ca.vertcat(g_s, chol.T @ qp.g[:n]), rows.T if row_major else rows,
+        rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, cols.size), chol), ca.horzcat(qp.A[:, slack], a_y),
+                          ca.horzcat(qp.C[:, slack], c_y))
+        out += [ca.vertcat(g_s, g_y), rows.T if row_major else rows,
                 ca.vertcat(lb_s, -unbounded, qp.lb[:n], qp.b, qp.l), ca.vertcat(ub_s, unbounded, qp.ub[:n], qp.b, qp.u)]
     return [*out, chol, fallback_torque(CASADI, state, tau, limits), qp.scale, ca.SX(limits.widened) > 0, certified]
 
