@@ -93,7 +93,7 @@ def test_other_headers_leave_the_qp_to_casadis_conic(robot, monkeypatch):
     finally:
         monkeypatch.undo()
         daqp_c.library.cache_clear()
-    assert conic.backend._qp.stages["weighted"].daqp is None
-    assert (direct.backend._qp.stages["weighted"].daqp is not None) == VERIFIED
+    assert conic.backend._qp.stages["weighted"].lib is None
+    assert (direct.backend._qp.stages["weighted"].daqp is not None) == VERIFIED  # set up by the first solve
     assert conic.backend.status == direct.backend.status and conic.backend.status.startswith(("solved", "relaxed"))
     assert np.abs(tau_conic - tau).max() <= 1e-8 * max(1.0, np.abs(tau).max())

@@ -166,7 +166,7 @@ def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause)
             raise RuntimeError("Ill-posed problem detected")
 
         weighted = backend._qp.stages["weighted"]  # daqp's C solver, or the conic where it is not verified
-        monkeypatch.setattr(*((weighted.daqp, "solve") if weighted.daqp else (weighted.conic, "call")), crash)
+        monkeypatch.setattr(*((weighted.daqp, "solve") if weighted.lib else (weighted.conic, "call")), crash)
     tau = ctrl.step(q, dq, 1e-3)
     assert backend.status == "fallback:solver" and backend.raw_torque is None
     assert np.all(np.isfinite(tau))

@@ -120,7 +120,7 @@ def test_compiled_qp_equals_the_numpy_qp_where_limits_bind(spiral, monkeypatch, 
         assert compiled.backend.status == numpy.backend.status
         assert np.abs(tau_c - tau_n).max() <= 1e-8 * max(1.0, np.abs(tau_n).max())
         statuses.append(numpy.backend.status)
-    assert bool(compiled.backend._qp.stages["weighted"].daqp) == (path == "C")
+    assert (compiled.backend._qp.stages["weighted"].daqp is not None) == (path == "C")
     binding = sum(s != "solved" for s in statuses)
     assert binding == len(statuses) if scale < SCALE else 50 < binding < len(statuses)
 

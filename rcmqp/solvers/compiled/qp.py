@@ -254,12 +254,12 @@ class _Stage:
         nx, m = grad.size, lower.size
         self.x, self.lam = np.zeros(nx), np.zeros(m)  # x' and the multipliers of [x'; rows]
         self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]
-        self.cold, self.daqp = True, None
-        if lib is not None:
+        self.cold, self.lib, self.daqp = True, lib, None
+        if lib is not None:  # daqp is set up at the first solve, on the first step's data
             sense = np.zeros(m, dtype=np.intc)
             sense[nx + n:nx + n + equalities] = 5  # the task equality rows
-            self.daqp = DaqpSolver(lib, np.diag(hess), grad, rows.reshape(m - nx, nx), upper, lower, sense, self.x,
-                                   self.lam, backend.max_iter, 1e-13, 1e-9)
+            self._problem = (lib, np.diag(hess), grad, rows.reshape(m - nx, nx), upper, lower, sense, self.x, self.lam,
+                             backend.max_iter, 1e-13, 1e-9)
         else:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
             if backend.plugin == "daqp":
@@ -278,11 +278,13 @@ class _Stage:
     def solve(self) -> bool:
         """daqp from its last working set, again from the equality rows if the check refuses that answer (at most
         two solves), or the conic; True if the KKT check certifies the answer."""
-        if self.daqp is None:
+        if self.lib is None:
             ok = self.conic.call() is not False and self._certified()
             if ok:
                 self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
             return ok
+        if self.daqp is None:
+            self.daqp = DaqpSolver(*self._problem)
         cold = self.cold
         ok = self.daqp.solve(cold) and self._certified()
         if not ok and not cold:
