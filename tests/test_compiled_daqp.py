@@ -70,7 +70,7 @@ def test_the_iteration_cap_is_kept():
     sense = np.zeros(upper.size, dtype=np.intc)
     x, lam = np.zeros(f.size), np.zeros(upper.size)
     capped = daqp_c.DaqpSolver(LIB, hess, f * 100.0, a, upper, lower, sense, x, lam, 2, 1e-13, 1e-9)
-    assert not capped.solve(cold=True) and capped._result.exitflag == daqp_c.ITERATION_LIMIT
+    assert not capped.solve(cold=True) and capped.result.exitflag == daqp_c.ITERATION_LIMIT
     assert daqp_c.DaqpSolver(LIB, hess, f * 100.0, a, upper, lower, sense, x, lam, 200, 1e-13, 1e-9).solve(cold=True)
 
 

@@ -46,6 +46,11 @@ class _Workspace(C.Structure):
                 ("bnb", C.c_void_p)]
 
 
+def _zeroed(struct: type) -> C.Structure:
+    """A zeroed ``struct`` in memory four times its size (room for a layout daqp would read wider)."""
+    return struct.from_buffer(bytearray(4 * C.sizeof(struct)))
+
+
 def _pointer(array: np.ndarray, kind=_PD):
     if not (array.flags.c_contiguous and array.dtype == (np.intc if kind is _PI else np.float64)):
         raise ValueError("daqp: arrays must be C-contiguous float64 (int32 for sense)")
@@ -63,17 +68,16 @@ class DaqpSolver:
             raise ValueError("daqp: inconsistent problem sizes")
         self._lib, self._arrays = lib, (hess, f, a, upper, lower, sense, x, lam)  # kept alive: daqp holds pointers
         self._problem = _Problem(n, m, n, *(_pointer(v) for v in (hess, f, a, upper, lower)), _pointer(sense, _PI))
-        self._settings = _Settings()
+        self._settings, self.work, self.result = _zeroed(_Settings), _zeroed(_Workspace), _zeroed(_Result)
         lib.daqp_default_settings(C.byref(self._settings))
         self._settings.iter_limit, self._settings.zero_tol, self._settings.primal_tol = iter_limit, zero_tol, primal_tol
-        self._work = _Workspace()
-        self._work.settings = C.pointer(self._settings)
-        if lib.setup_daqp(C.byref(self._problem), C.byref(self._work), None) < 0:
-            self._work.settings = None
+        self.work.settings = C.pointer(self._settings)
+        if lib.setup_daqp(C.byref(self._problem), C.byref(self.work), None) < 0:
+            self.work.settings = None
             raise ValueError("daqp: setup failed (Hessian not positive definite?)")
-        self._result = _Result(_pointer(x), _pointer(lam))
-        self._calls = (lib.update_ldp, lib.activate_constraints, lib.daqp_solve, C.byref(self._work),
-                       C.byref(self._result))
+        self.result.x, self.result.lam = _pointer(x), _pointer(lam)
+        self._calls = (lib.update_ldp, lib.activate_constraints, lib.daqp_solve, C.byref(self.work),
+                       C.byref(self.result))
 
     def solve(self, cold: bool) -> bool:
         """One solve on the arrays' current values from the last working set (``cold``: from the equality rows
@@ -82,14 +86,10 @@ class DaqpSolver:
         if update(COLD if cold else WARM, work) < 0 or activate(work) < 0:
             return False
         solve(result, work)
-        return self._result.exitflag == OPTIMAL
-
-    @property
-    def work(self) -> _Workspace:
-        return self._work
+        return self.result.exitflag == OPTIMAL
 
     def __del__(self) -> None:
-        work = getattr(self, "_work", None)
+        work = getattr(self, "work", None)
         if work is not None and work.lam:
             work.settings = None  # ours: daqp would free it
             self._lib.free_daqp_workspace(C.byref(work))
@@ -135,7 +135,7 @@ def self_test(lib: C.CDLL) -> bool:
         if solver.work.n != 3 or solver.work.m != 4 or solver.work.ms != 3:
             return False
         solver.solve(cold=True)
-        if solver._result.exitflag != expected:
+        if solver.result.exitflag != expected:
             return False
     solver = DaqpSolver(lib, hess, f, a, upper, lower, sense, x, lam, 100, 1e-13, 1e-9)
     ok = solver.solve(cold=True) and solver.solve(cold=False)
