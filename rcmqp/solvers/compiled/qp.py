@@ -1,5 +1,5 @@
-"""The weighted limited QP of any stack with its data traced into the compiled step, solved by daqp (working
-set kept between steps) or a casadi conic, certified by its KKT conditions (docs/backends.md)."""
+"""The weighted limited QP of any stack with its data traced into the compiled step, solved by daqp's C solver
+(working set kept between steps) or a casadi conic, certified by its KKT conditions (docs/backends.md)."""
 
 from __future__ import annotations
 
