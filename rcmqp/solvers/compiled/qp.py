@@ -1,12 +1,9 @@
-"""The weighted limited QP of any stack with its data traced into the compiled step, solved by daqp (working
-set kept between steps) or a casadi conic, certified by its KKT conditions (docs/backends.md)."""
+"""The weighted limited QP of any stack with its data traced into the compiled step, solved by daqp's C solver
+(working set kept between steps) or a casadi conic, certified by its KKT conditions (docs/backends.md)."""
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import casadi as ca
-import daqp
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
@@ -17,6 +14,7 @@ from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.limits.step import BIG, SortedLimits, fallback_torque, sort_limits, step_limits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities
+from rcmqp.solvers.compiled.daqp_c import DaqpSolver, library
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledBackend, CompiledStep, StepTrace, compile_function
 from rcmqp.solvers.qp.backend import CLIP_TOLERANCE
 from rcmqp.solvers.qp.budget import Budget
@@ -72,10 +70,11 @@ class CompiledQP(CompiledBackend):
         self._compiled = self._qp = None
 
     def _build(self, data) -> CompiledStep:
-        outputs = _qp_outputs(self._trace, self.settings, self._sorted, self.plugin == "daqp")
+        lib = library() if self.plugin == "daqp" else None  # None: daqp through casadi's conic
+        outputs = _qp_outputs(self._trace, self.settings, self._sorted, lib is not None)
         compiled = CompiledStep(self._trace, data, self.jit, "qp_step", outputs)
         compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-        self._qp = _CompiledConic(self, compiled, compiled.previous)
+        self._qp = _CompiledConic(self, compiled, compiled.previous, lib)
         return compiled
 
     def reset(self) -> None:
@@ -84,7 +83,7 @@ class CompiledQP(CompiledBackend):
         if self._qp is not None:
             self._qp.previous[:-1] = 0.0
             self._qp.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-            self._qp.models.clear()
+            self._qp.restart()
         self.status = "none"
         self.clipped_steps = 0
         self.raw_torque: np.ndarray | None = None
@@ -135,17 +134,21 @@ class CompiledQP(CompiledBackend):
         try:
             return qp.solve()
         except Exception:
-            qp.models.clear()
+            qp.restart()
             return False
 
     def solve(self, problem):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")
 
 
+STAGES = ("weighted", "relaxed")
+
+
 def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
-    """The QP outputs of the traced step (its rate bound on the trace's previous command): H, g, the rows
-    [A; C] (``row_major``: their transpose, daqp's memory order), [lb; b; l], [ub; b; u], the fallback
-    torque, the row scales, widened, and whether the closed form is the minimizer."""
+    """The traced step's QP (its rate bound on the trace's previous command) per stage (weighted, relaxed) in
+    x' = [p; m; y] without the slacks the stage fixes at 0: g', the rows (``row_major``: transposed, daqp's order),
+    the bounds of [x'; rows]; then L, the fallback torque, the row scales, widened, and whether the closed form is
+    the minimizer."""
     problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
@@ -158,17 +161,30 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
     free = ca.fmax(scaled_violation(CASADI, qp.C[:, :n] @ tau, qp.l, qp.u),
                    scaled_violation(CASADI, tau, qp.lb[:n], qp.ub[:n])) <= 0.0
     certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
-    # solved in x' = [p; m; y] with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant, the torque box
-    # becomes rows L y, the slack bounds stay simple bounds (daqp's go first)
-    chol = _cholesky(problem.M)
-    slack = qp.g.numel() - n
-    rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, slack), chol), ca.horzcat(qp.A[:, n:], qp.A[:, :n] @ chol),
-                      ca.horzcat(qp.C[:, n:], qp.C[:, :n] @ chol))
-    grad = ca.vertcat(qp.g[n:], chol.T @ qp.g[:n])
-    lower = ca.vertcat(qp.lb[n:], qp.lb[:n], qp.b, qp.l)
-    upper = ca.vertcat(qp.ub[n:], qp.ub[:n], qp.b, qp.u)
-    return [grad, rows.T if row_major else rows, lower, upper, chol, fallback_torque(CASADI, state, tau, limits),
-            qp.scale, ca.SX(limits.widened) > 0, certified]
+    # solved with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant per stage, the torque box becomes the
+    # rows L y, y is free (±BIG)
+    chol, unbounded, out = _cholesky(problem.M), ca.DM.ones(n) * BIG, []
+    a_y, c_y, g_y = qp.A[:, :n] @ chol, qp.C[:, :n] @ chol, chol.T @ qp.g[:n]  # once: SX shares no subexpressions
+    for stage in STAGES:
+        _, _, cols, lb_s, ub_s, g_s = _stage_columns(level_pattern(problem), s, stage, n)
+        slack = (n + cols).tolist()
+        rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, cols.size), chol), ca.horzcat(qp.A[:, slack], a_y),
+                          ca.horzcat(qp.C[:, slack], c_y))
+        out += [ca.vertcat(g_s, g_y), rows.T if row_major else rows,
+                ca.vertcat(lb_s, -unbounded, qp.lb[:n], qp.b, qp.l), ca.vertcat(ub_s, unbounded, qp.ub[:n], qp.b, qp.u)]
+    return [*out, chol, fallback_torque(CASADI, state, tau, limits), qp.scale, ca.SX(limits.widened) > 0, certified]
+
+
+def _stage_columns(pattern: tuple, settings: QPSettings, stage: str, n: int) -> tuple[np.ndarray, ...]:
+    """The slack rows ``stage`` leaves free, H' = diag(their weights, 1 for y), their columns in [p; m] and their
+    lower and upper bounds and linear weights (the rows it fixes at 0 have no slack)."""
+    lb, ub, g, h = stage_slack(pattern, settings, stage)
+    r = lb.size // 2
+    kept = np.flatnonzero((lb[:r] != ub[:r]) | (lb[r:] != ub[r:]))
+    cols = np.concatenate([kept, r + kept])
+    if np.any(np.delete(np.concatenate([lb, ub]), np.concatenate([cols, 2 * r + cols]))):
+        raise InvalidInputError(f"compiled QP: stage {stage!r} fixes a slack at a nonzero value")
+    return kept, np.concatenate([h[cols], np.ones(n)]), cols, lb[cols], ub[cols], g[cols]
 
 
 def _cholesky(m: ca.SX) -> ca.SX:
@@ -183,109 +199,39 @@ def _cholesky(m: ca.SX) -> ca.SX:
 
 
 class _CompiledConic:
-    """The solver and the KKT check of a :class:`CompiledQP`, bound to its compiled step's arrays: daqp called
-    directly on them (its working set kept from step to step: the warm start), or a casadi conic (qpoases)."""
+    """The stages of a :class:`CompiledQP` (weighted, then relaxed where it has no certified answer), bound to its
+    compiled step's arrays, and their shared answer: the raw and the clipped τ [N m], the verdict, the violations."""
 
-    def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray) -> None:
+    def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray, lib) -> None:
         n, problem = compiled.n, compiled.problem
-        grad, rows, lower, upper, chol, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
-        nx = grad.size
-        nc, slack = lower.size - (nx - n), nx - n
+        *arrays, chol, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
         self.previous = previous  # bound to the data Function: previous command, rate flag
         self.command = previous[:n]  # τ − g of the last step [N m]
-        self.tau_lo, self.tau_hi = lower[slack:slack + n], upper[slack:slack + n]  # the torque box [N m]
-        self.x, self.lam_a, self.lam_x = np.zeros(nx), np.zeros(nc), np.zeros(nx)
-        self.models = {}
-        self.daqp = backend.plugin == "daqp"
-        # the stages' constant parts: H', and the bounds and weights of the slacks (in x' order)
-        pattern = level_pattern(problem)
-        self.hess, self.hess_diagonal = np.zeros((nx, nx)), np.zeros(nx)
-        self.lbx, self.ubx = np.full(nx, -BIG), np.full(nx, BIG)
-        self._stages = {}
-        for stage in ("weighted", "relaxed"):
-            lb_s, ub_s, g_s, h_s = stage_slack(pattern, backend.settings, stage)
-            self._stages[stage] = (np.diag(np.concatenate([h_s, np.ones(n)])), lb_s, ub_s, g_s)
-        self._grad, self._lower, self._upper, self._slack = grad, lower, upper, slack
-        self._configure("weighted")
-        if self.daqp:
-            self.data = (grad, rows.reshape(nc, nx), upper, lower)
-            self.sense = np.zeros(slack + nc, dtype=np.intc)
-            eq = slack + n + sum(lv.size for lv in problem.levels)
-            self.sense[slack + n:eq] = 5  # the task equality rows
-            self.settings = {"iter_limit": backend.max_iter, "zero_tol": 1e-13, "primal_tol": 1e-9}
-            self.solver = SimpleNamespace(call=self._daqp)  # under the name of a bound Function's call
-        else:
-            opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
-            self.x0, cost = np.zeros(nx), np.zeros(1)
-            with quiet_stdout():
-                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.dense(nx, nx),
-                                                                 "a": ca.Sparsity.dense(nc, nx)}, opts)
-                self.solver = BoundFunction(conic, [self.hess, grad, rows, lower[slack:], upper[slack:], self.lbx,
-                                                    self.ubx, self.x0], [self.x, cost, self.lam_a, self.lam_x])
-        groups = task_groups(problem.levels)
-        check, _ = compile_function("compiled_qp_check", *_kkt_check(n, nx, nc, backend.feas_tol, groups, self.daqp),
-                                    compiled.jit_active)
-        self.raw, self.tau, self.verdict, self.violated = np.zeros(n), np.zeros(n), np.zeros(2), np.zeros(len(groups))
-        self.checker = BoundFunction(check, [self.x, self.lam_a, self.lam_x, self.hess_diagonal, grad, rows,
-                                             lower[slack:], upper[slack:], self.lbx, self.ubx, scale, chol],
-                                     [self.raw, self.tau, self.verdict, self.violated])
-        self.groups, self._statuses = groups, {}
+        self.groups, self._statuses = task_groups(problem.levels), {}
+        self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(2)
+        self.violated = np.zeros(len(self.groups))
+        shared = (scale, chol, [self.raw, self.tau, self.verdict, self.violated], compiled.jit_active)
+        equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
+        self.stages = {stage: _Stage(backend, lib, n, arrays[4 * i:4 * i + 4], equalities, self.groups,
+                                     *_stage_columns(pattern, backend.settings, stage, n)[:2], *shared)
+                       for i, stage in enumerate(STAGES)}
+        weighted = self.stages["weighted"]
+        self.tau_lo, self.tau_hi = weighted.tau_lo, weighted.tau_hi  # the torque box [N m]
+        self.stage = "weighted"
 
     def solve(self) -> bool:
-        """Solve the weighted QP in the buffers, then, if it has no certified answer, the relaxed
-        one (every task row soft, the joint rows kept); True if one was accepted."""
+        """Solve the weighted QP, then, if it has no certified answer, the relaxed one (every task row soft, the
+        joint rows kept); True if one was accepted."""
         self.stage = "weighted"
-        if self._solve():
+        if self.stages["weighted"].solve():
             return True
-        self._configure("relaxed")
-        try:
-            if self._solve():
-                return True
-            self.models.clear()  # daqp: set up afresh after a step without an answer
-            return False
-        finally:
-            self._configure("weighted")  # the buffers as the next step's weighted stage expects them
-            self.stage = "relaxed"
+        self.stage = "relaxed"
+        return self.stages["relaxed"].solve()
 
-    def _configure(self, stage: str) -> None:
-        """The stage's H' and slack bounds and weights (the next data Function call rewrites the latter)."""
-        hess, lb_s, ub_s, g_s = self._stages[stage]
-        k = self._slack
-        self.hess[...] = hess
-        self.hess_diagonal[:] = hess.diagonal()
-        self.lbx[:k], self.ubx[:k] = lb_s, ub_s
-        self._lower[:k], self._upper[:k], self._grad[:k] = lb_s, ub_s, g_s
-        self.stage = stage
-
-    def _solve(self) -> bool:
-        ok = self.solver.call() is not False  # daqp's call says whether it found an answer
-        if ok:
-            self.checker.call()
-            ok = bool(self.verdict[0] > 0.5)
-        if ok and not self.daqp:
-            self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
-        return ok
-
-    def _daqp(self) -> bool:
-        """daqp on the buffers, one model per stage (each keeps pointers to them and its own constant H'): set
-        up on first use (or after a step without an answer), else refreshed, so each solve starts from the
-        working set of that stage's previous solve."""
-        model = self.models.get(self.stage)
-        grad, rows, upper, lower = self.data
-        if model is None:
-            model = self.models[self.stage] = daqp.Model()
-            model.setup(self._stages[self.stage][0], grad, rows, upper, lower, self.sense)
-            model.settings = self.settings
-        else:  # naming the arrays refreshes daqp's data from them (blower with bupper)
-            model.update(f=grad, A=rows, bupper=upper)
-        x, _, flag, info = model.solve()
-        if flag != 1:
-            return False
-        self.x[:] = x
-        lam, k = info["lam"], self._slack
-        self.lam_x[:k] = lam[:k]
-        self.lam_a[:] = lam[k:]
-        return True
+    def restart(self) -> None:
+        """The next solve of every stage starts from the equality rows only."""
+        for stage in self.stages.values():
+            stage.cold = True
 
     def relaxed_status(self) -> str:
         """"solved", or "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance."""
@@ -297,37 +243,89 @@ class _CompiledConic:
         return status
 
 
-def _kkt_check(n: int, nx: int, nc: int, tol: float, groups: list, transposed: bool) -> tuple[list, list]:
-    """The KKT check of ``min ½ xᵀHx + gᵀx, lba ≤ A x ≤ uba, lbx ≤ x ≤ ubx`` (H diagonal, x = [p; m; y], τ = L y,
-    the torque box first in A): the raw and the clipped τ [N m], [scaled KKT ≤ tol and finite, clip moved τ],
-    and per task group whether a row is violated beyond tol (inputs, outputs; docs/backends.md)."""
-    sym = ca.SX.sym
-    x, lam_a, lam_x, hess, grad = sym("x", nx), sym("lam_a", nc), sym("lam_x", nx), sym("H", nx), sym("g", nx)
-    a_in = sym("A", *((nx, nc) if transposed else (nc, nx)))
+class _Stage:
+    """One stage's solver on its arrays of the compiled step (g', rows, the bounds of [x'; rows]) and its KKT check:
+    daqp's C solver (its working set kept from step to step: the warm start) or a casadi conic."""
+
+    def __init__(self, backend: CompiledQP, lib, n: int, arrays: list, equalities: int, groups: list,
+                 kept: np.ndarray, hess: np.ndarray, scale: np.ndarray, chol: np.ndarray, outputs: list, jit: bool
+                 ) -> None:
+        grad, rows, lower, upper = arrays
+        nx, m = grad.size, lower.size
+        self.x, self.lam = np.zeros(nx), np.zeros(m)  # x' and the multipliers of [x'; rows]
+        self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]
+        self.cold, self.lib, self.daqp = True, lib, None
+        if lib is not None:  # daqp is set up at the first solve, on the first step's data
+            sense = np.zeros(m, dtype=np.intc)
+            sense[nx + n:nx + n + equalities] = 5  # the task equality rows
+            self._problem = (lib, np.diag(hess), grad, rows.reshape(m - nx, nx), upper, lower, sense, self.x, self.lam,
+                             backend.max_iter, 1e-13, 1e-9)
+        else:
+            opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
+            if backend.plugin == "daqp":
+                opts["daqp"]["primal_tol"] = 1e-9
+            self.x0 = np.zeros(nx)
+            with quiet_stdout():
+                conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.diag(nx),
+                                                                 "a": ca.Sparsity.dense(m - nx, nx)}, opts)
+                self.conic = BoundFunction(conic, [hess, grad, rows, lower[nx:], upper[nx:], lower[:nx], upper[:nx],
+                                                   self.x0], [self.x, np.zeros(1), self.lam[nx:], self.lam[:nx]])
+        check = _kkt_check(n, m, kept, scale.size, hess, backend.feas_tol, groups, lib is not None)
+        check, _ = compile_function("compiled_qp_check", *check, jit)
+        self.checker = BoundFunction(check, [self.x, self.lam, grad, rows, lower, upper, scale, chol], outputs)
+        self.verdict = outputs[2]
+
+    def solve(self) -> bool:
+        """daqp from its last working set, again from the equality rows if the check refuses that answer (at most
+        two solves), or the conic; True if the KKT check certifies the answer."""
+        if self.lib is None:
+            ok = self.conic.call() is not False and self._certified()
+            if ok:
+                self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
+            return ok
+        if self.daqp is None:
+            self.daqp = DaqpSolver(*self._problem)
+        cold = self.cold
+        ok = self.daqp.solve(cold) and self._certified()
+        if not ok and not cold:
+            ok = self.daqp.solve(True) and self._certified()
+        self.cold = not ok
+        return ok
+
+    def _certified(self) -> bool:
+        self.checker.call()
+        return bool(self.verdict[0] > 0.5)
+
+
+def _kkt_check(n: int, m: int, kept: np.ndarray, r: int, hess: np.ndarray, tol: float, groups: list,
+               transposed: bool) -> tuple[list, list]:
+    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``), x = [p; m; y] over the slack
+    rows ``kept`` of r, τ = L y, the torque box first in A; multipliers lam of [x; A x]): the raw and the clipped τ
+    [N m], [scaled KKT ≤ tol and finite, clip moved τ], and per task group whether a row is violated beyond tol
+    (inputs, outputs; docs/backends.md)."""
+    sym, k = ca.SX.sym, kept.size
+    nx = 2 * k + n
+    x, lam, grad = sym("x", nx), sym("lam", m), sym("g", nx)
+    a_in = sym("A", *((nx, m - nx) if transposed else (m - nx, nx)))
     a = a_in.T if transposed else a_in
-    l_a, u_a, l_x, u_x = sym("lba", nc), sym("uba", nc), sym("lbx", nx), sym("ubx", nx)
-    r = (nx - n) // 2
+    lo, hi = sym("lo", m), sym("hi", m)
     scale, chol = sym("scale", r), sym("L", n, n)
-    ax = a @ x
-    scale_a = 1.0 + ca.fmin(ca.fabs(l_a), ca.fabs(u_a))
-    scale_x = 1.0 + ca.fmin(ca.fabs(l_x), ca.fabs(u_x))
-    primal = ca.fmax(ca.mmax(ca.fmax(l_a - ax, ax - u_a) / scale_a), ca.mmax(ca.fmax(l_x - x, x - u_x) / scale_x))
-    hx, at_lam = hess * x, a.T @ lam_a
+    z = ca.vertcat(x, a @ x)
+    scale_z = 1.0 + ca.fmin(ca.fabs(lo), ca.fabs(hi))
+    primal = ca.mmax(ca.fmax(lo - z, z - hi) / scale_z)
+    hx, at_lam, lam_x = ca.DM(hess) * x, a.T @ lam[nx:], lam[:nx]
     stationarity = ca.mmax(ca.fabs(hx + grad + at_lam + lam_x)
                            / (1.0 + ca.fabs(hx) + ca.fabs(grad) + ca.fabs(at_lam) + ca.fabs(lam_x)))
-
-    def gap(lam, value, lo, hi, scale):
-        # a multiplier may be nonzero only at its own bound
-        product = ca.fmax(lam, 0.0) * ca.fmax(hi - value, 0.0) + ca.fmax(-lam, 0.0) * ca.fmax(value - lo, 0.0)
-        return ca.mmax(product / ((1.0 + ca.fabs(lam)) * scale))
-
-    complementarity = ca.fmax(gap(lam_a, ax, l_a, u_a, scale_a), gap(lam_x, x, l_x, u_x, scale_x))
+    # a multiplier may be nonzero only at its own bound
+    gap = ca.fmax(lam, 0.0) * ca.fmax(hi - z, 0.0) + ca.fmax(-lam, 0.0) * ca.fmax(z - lo, 0.0)
+    complementarity = ca.mmax(gap / ((1.0 + ca.fabs(lam)) * scale_z))
     # fmax drops NaN and SX simplifies 0·x to 0: a sum of magnitudes is what a NaN or inf reaches
-    finite = ca.sum1(ca.fabs(x)) + ca.sum1(ca.fabs(lam_a)) + ca.sum1(ca.fabs(lam_x)) < ca.inf
+    finite = ca.sum1(ca.fabs(x)) + ca.sum1(ca.fabs(lam)) < ca.inf
     worst = ca.mmax(ca.vertcat(primal, stationarity, complementarity))
-    raw = chol @ x[2 * r:]
-    tau = ca.fmin(ca.fmax(raw, l_a[:n]), u_a[:n])
-    bad = ca.fabs(x[:r] - x[r:2 * r]) > tol * scale
-    violated = ca.vertcat(*[ca.mmax(bad[rows.tolist()]) for _, rows in groups]) if groups else ca.SX(0, 1)
+    raw = chol @ x[2 * k:]
+    tau = ca.fmin(ca.fmax(raw, lo[nx:nx + n]), hi[nx:nx + n])
+    bad = ca.fabs(x[:k] - x[k:2 * k]) > tol * scale[kept.tolist()]  # the rows a stage fixes are met
+    where = {int(row): i for i, row in enumerate(kept)}
+    violated = [ca.mmax(ca.vertcat(ca.SX(0), *(bad[where[j]] for j in rows if j in where))) for _, rows in groups]
     verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE)
-    return [x, lam_a, lam_x, hess, grad, a_in, l_a, u_a, l_x, u_x, scale, chol], [raw, tau, verdict, violated]
+    return [x, lam, grad, a_in, lo, hi, scale, chol], [raw, tau, verdict, ca.vertcat(*violated, ca.SX(0, 1))]
