@@ -115,6 +115,12 @@ def test_inactive_limits_give_the_closed_form_torque(robot, scaled_form, plugin,
     qdd = problem.Minv @ (tau_cf - problem.h)
     assume(reference.backend.status == "ok" and np.all(np.abs(tau_cf) < 0.99 * 10.0 * robot.limits.tau_max))
     assume(np.all(qdd > 0.99 * form.acc_lo) and np.all(qdd < 0.99 * form.acc_hi) and not form.joint_rows_widened)
+    # the weighted QP's L1 penalties are exact only where they exceed the rows' multipliers: where a level's rows
+    # cost more torque than its weight, the numpy QP (same data, another path) relaxes them too, not a claim here
+    numpy = Controller(robot, stack, CasadiBackend(plugin, limits=limits, rate_from_zero=False))
+    numpy.reset(q)
+    numpy.step(q, dq, 0.0)
+    assume(numpy.backend.status == "solved")
     compiled = Controller(robot, stack, CompiledQP(plugin, limits=limits, rate_from_zero=False, jit=False,
                                                    closed_form_first=closed_form_first))
     compiled.reset(q)
