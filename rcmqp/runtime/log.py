@@ -14,7 +14,7 @@ import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.io import atomic_path
-from rcmqp.runtime.logfile import CHUNK, LogFile, arrays_of, read_log
+from rcmqp.runtime.logfile import CHUNK, LogFile, arrays_of, column_slices, read_log
 from rcmqp.solvers.tank import tank_of
 from rcmqp.tasks.rcm import RCM
 from rcmqp.tasks.tip import TipTracking
@@ -30,22 +30,6 @@ def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
         if residual.dot(residual) > worst.dot(worst):
             worst = residual
     return worst
-
-
-def _layout(problem, n: int, simulated: bool, tank: bool = False) -> list[tuple[str, tuple[int, ...]]]:
-    """(column name, shape) of one step's row, in the order of :meth:`RunLog._sources`."""
-    levels = problem.levels
-    columns = [(f"level_error:{i}", (lv.size,)) for i, lv in enumerate(levels)]
-    columns += [(f"level_error_rate:{i}", (lv.size,)) for i, lv in enumerate(levels)]
-    columns += [(f"level_bound:{i}", (len(lv.bounds.value),)) for i, lv in enumerate(levels) if lv.bounds is not None]
-    columns += [("q", (n,)), ("dq", (n,)), ("gravity", (n,)), ("tau", (n,))]
-    if simulated:
-        columns.append(("qacc", (n,)))
-        for i, lv in enumerate(levels):
-            columns += [(f"jacobian_t:{i}", (n, lv.size)), (f"bias:{i}", (lv.size,)), (f"acc_des:{i}", (lv.size,))]
-    if tank:
-        columns += [("tank_level", ()), ("tank_scale", ())]
-    return [*columns, ("t", ()), ("compute_time", ()), ("status", ())]
 
 
 class RunLog:
@@ -67,7 +51,6 @@ class RunLog:
         self._chunks: list[np.ndarray] = []  # full chunks kept in memory (without a path)
         self._file = None if path is None else LogFile(self.path)
         self._controller = None
-        self._robot = None
         self._problem = None
         self._rows: np.ndarray | None = None
         self._start = 0  # step of the current chunk's first row
@@ -76,75 +59,60 @@ class RunLog:
         """The row layout of this controller's problem; the task names of each level's columns."""
         simulation = getattr(io, "simulation", None)
         self._qacc = None if simulation is None else simulation.data.qacc
-        n = len(problem.q)
         tank = tank_of(controller.backend)
         self._tank = None if tank is None else tank.state  # [level, scale], updated in place each step
-        self.layout = _layout(problem, n, self._qacc is not None, tank is not None)
+        self._scalars = np.zeros(3)  # t, compute time, status code of the step
+        self.layout = [(name, x.shape) for name, x in self._sources(problem)]
         self.width = sum(int(np.prod(shape)) for _, shape in self.layout)
-        self.levels = [{"tasks": list(lv.task_names), "slices": [[s.start, s.stop] for s in lv.slices],
-                        "bounds": list(lv.bound_names), "bound_slices": [[s.start, s.stop] for s in lv.bound_slices]}
-                       for lv in problem.levels]
+        self._columns = column_slices(self.layout)
+        self._command_at = list(self._columns).index("tau")
         stack, robot = controller.stack, controller.robot
         for role, kind in (("rcm", RCM), ("tip", TipTracking)):
             if self.roles[role] is None:
                 self.roles[role] = next((t.name for t in stack.row_tasks if isinstance(t, kind)), None)
-        self._rcm_columns = [self._error_columns(t.name) for t in stack.row_tasks if isinstance(t, RCM)]
-        self._scalars = np.zeros(3)  # t, compute time, status code of the step
-        self._robot = robot
+        rcm = {t.name for t in stack.row_tasks if isinstance(t, RCM)}
+        self._rcm_columns = [slice(self._columns[f"level_error:{i}"].start + s.start,
+                                   self._columns[f"level_error:{i}"].start + s.stop)
+                             for i, lv in enumerate(problem.levels)
+                             for task, s in zip(lv.task_names, lv.slices, strict=True) if task in rcm]
         self._controller = controller
         model = robot.model
         self._tip_kinematics = (model, model.createData(), model.getFrameId(robot.tip_frame))
-        self._q_columns = self.column("q")
-        meta = {"levels": self.levels, "roles": self.roles, "dt": getattr(io, "dt", None), "n": n,
+        levels = [{"tasks": list(lv.task_names), "slices": [[s.start, s.stop] for s in lv.slices],
+                   "bounds": list(lv.bound_names), "bound_slices": [[s.start, s.stop] for s in lv.bound_slices]}
+                  for lv in problem.levels]
+        meta = {"levels": levels, "roles": self.roles, "dt": getattr(io, "dt", None), "n": len(problem.q),
                 "limits": {k: getattr(robot.limits, k).tolist() for k in ("tau_max", "tau_rate_max", "q_min",
                                                                           "q_max", "dq_max")},
                 "backend": controller.backend.name, **self.attrs}
         if self._file is not None:
             self._file.start(self.layout, meta)
         self.meta = meta
-        self._new_chunk()
-
-    def _sources(self, problem) -> list[np.ndarray]:
-        """The arrays copied into a step's row, in the layout's order (the command last but the scalars)."""
-        levels = problem.levels
-        out = [lv.rows.error for lv in levels] + [lv.rows.error_rate for lv in levels]
-        out += [lv.bounds.value for lv in levels if lv.bounds is not None]
-        out += [problem.q, problem.dq, problem.g]
-        self._command_at = len(out)
-        out.append(problem.g)  # the command's place, set each step
-        if self._qacc is not None:
-            out.append(self._qacc)
-            for lv in levels:
-                out += [lv.rows.jacobian.T, lv.rows.bias, lv.acc_des]  # Jᵀ: a compiled J is column-major
-        if self._tank is not None:
-            out += [self._tank[:1], self._tank[1:]]
-        # 1-D views where they exist (a C-contiguous matrix's reshape is one), else axis=None flattens each step
-        flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for x in out]
-        self._axis = 0 if all(x.ndim == 1 for x in flat) else None
-        return [*flat, self._scalars]
-
-    def _new_chunk(self) -> None:
         self._rows = np.full((CHUNK, self.width), np.nan)
-        self._rcm_views = [self._rows[:, columns] for columns in self._rcm_columns]
 
-    def _error_columns(self, task: str) -> slice:
-        """The columns of ``task``'s error in a row."""
-        for i, level in enumerate(self.levels):
-            if task in level["tasks"]:
-                a, b = level["slices"][level["tasks"].index(task)]
-                start = self.column(f"level_error:{i}").start
-                return slice(start + a, start + b)
-        raise KeyError(task)
+    def _sources(self, problem) -> list[tuple[str, np.ndarray]]:
+        """(column name, array) of each part of a step's row, in order (the command's place holds g until set)."""
+        levels, g = problem.levels, problem.g
+        out = [(f"level_error:{i}", lv.rows.error) for i, lv in enumerate(levels)]
+        out += [(f"level_error_rate:{i}", lv.rows.error_rate) for i, lv in enumerate(levels)]
+        out += [(f"level_bound:{i}", lv.bounds.value) for i, lv in enumerate(levels) if lv.bounds is not None]
+        out += [("q", problem.q), ("dq", problem.dq), ("gravity", g), ("tau", g)]
+        if self._qacc is not None:
+            out.append(("qacc", self._qacc))
+            for i, lv in enumerate(levels):  # Jᵀ: a compiled J is column-major
+                rows = lv.rows
+                out += [(f"jacobian_t:{i}", rows.jacobian.T), (f"bias:{i}", rows.bias), (f"acc_des:{i}", lv.acc_des)]
+        if self._tank is not None:  # 0-d views: [i, ...] indexes without copying
+            out += [("tank_level", self._tank[0, ...]), ("tank_scale", self._tank[1, ...])]
+        scalars = self._scalars
+        return [*out, ("t", scalars[0, ...]), ("compute_time", scalars[1, ...]), ("status", scalars[2, ...])]
 
-    def column(self, name: str) -> slice:
-        """The columns of ``name`` in a row."""
-        start = 0
-        for key, shape in self.layout:
-            size = int(np.prod(shape))
-            if key == name:
-                return slice(start, start + size)
-            start += size
-        raise KeyError(name)
+    def _flat_sources(self, problem) -> list[np.ndarray]:
+        """The arrays copied into a step's row: 1-D views where they exist (a C-contiguous array's reshape is
+        one), else ``_axis`` None flattens each step."""
+        flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for _, x in self._sources(problem)]
+        self._axis = 0 if all(x.ndim == 1 for x in flat) else None
+        return flat
 
     def record(self, k: int, controller, command: np.ndarray, compute_time: float, io) -> None:
         """Store step ``k``: the controller's last problem and backend status, the sent ``command``
@@ -159,7 +127,7 @@ class RunLog:
             i = k - self._start
         problem = controller.problem
         if problem is not self._problem:  # a new problem object (the numpy backends'): its arrays
-            self._problem, self._source_list = problem, self._sources(problem)
+            self._problem, self._source_list = problem, self._flat_sources(problem)
         sources = self._source_list
         sources[self._command_at] = command
         status = controller.backend.status
@@ -176,13 +144,12 @@ class RunLog:
     def monitored(self, tip: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
         """At the last recorded step: the RCM residual of largest norm over the stack's RCM tasks [m]
         (None without one) and, if ``tip``, the tip position from q by forward kinematics [m]."""
-        i = self._last
-        views = self._rcm_views
-        residual = None if not views else views[0][i] if len(views) == 1 else worst_residual([v[i] for v in views])
+        row = self._rows[self._last]
+        residual = worst_residual([row[c] for c in self._rcm_columns]) if self._rcm_columns else None
         if not tip:
             return residual, None
         model, data, frame = self._tip_kinematics
-        pin.forwardKinematics(model, data, self._rows[i, self._q_columns])
+        pin.forwardKinematics(model, data, row[self._columns["q"]])
         return residual, pin.updateFramePlacement(model, data, frame).translation.copy()
 
     def _flush_chunk(self) -> None:
@@ -206,7 +173,7 @@ class RunLog:
             self._rows.fill(np.nan)
         else:
             self._chunks.append(rows)
-            self._new_chunk()
+            self._rows = np.full((CHUNK, self.width), np.nan)
 
     def note_stop(self, reason: str, step: int) -> None:
         """Record why and at which (0-based) step the run stopped early."""
@@ -223,13 +190,6 @@ class RunLog:
             self._file = None
             self._rows = None
 
-    def _kept_rows(self) -> np.ndarray:
-        """All recorded rows of a log kept in memory."""
-        parts = [*self._chunks]
-        if self._rows is not None:
-            parts.append(self._rows[:max(0, self.count - self._start)])
-        return np.concatenate(parts) if parts else np.zeros((0, getattr(self, "width", 0)))
-
     def arrays(self) -> dict[str, np.ndarray]:
         """The recorded steps by name (``error:<task>``, ``bound:<name>``, ``t``, ``q``, …), with the
         RCM/tip views, frame positions and trocar when the log knows its controller."""
@@ -241,10 +201,11 @@ class RunLog:
             raise InvalidInputError(f"RunLog: the log is still being written to {self.path}; close() it first")
         if self.path is not None:
             out = read_log(self.path)
-        else:
-            out = arrays_of(self._kept_rows(), self.layout, {**self.meta, "status_names": self.status_names},
+        else:  # kept in memory
+            rows = np.concatenate([*self._chunks, self._rows[:max(0, self.count - self._start)]])
+            out = arrays_of(rows, self.layout, {**self.meta, "status_names": self.status_names},
                             self.stop_reason, self.stop_step)
-        add_positions(out, self._robot, self._controller.stack)
+        add_positions(out, self._controller.robot, self._controller.stack)
         return out
 
     def __getattr__(self, name: str) -> np.ndarray:
@@ -265,7 +226,8 @@ class RunLog:
 
     def save(self, path: str | Path) -> Path:
         """Write the recorded part as .npz atomically (temporary file, then rename)."""
-        return self.save_arrays(self.arrays(), path, None if self._robot is None else self._robot.joint_names)
+        robot = None if self._controller is None else self._controller.robot
+        return self.save_arrays(self.arrays(), path, None if robot is None else robot.joint_names)
 
     @staticmethod
     def save_arrays(arrays: dict[str, np.ndarray], path: str | Path, joint_names: Sequence[str] | None = None) -> Path:

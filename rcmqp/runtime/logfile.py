@@ -209,16 +209,22 @@ def log_meta(path: str | Path) -> dict:
         return _info(file)[1]
 
 
+def column_slices(layout: list[tuple[str, tuple[int, ...]]]) -> dict[str, slice]:
+    """The columns of each named part of a row laid out as ``layout`` ((name, shape) in order)."""
+    out, start = {}, 0
+    for name, shape in layout:
+        out[name] = slice(start, start + int(np.prod(shape)))
+        start = out[name].stop
+    return out
+
+
 def arrays_of(rows: np.ndarray, layout: list[tuple[str, tuple[int, ...]]], meta: dict,
               stop_reason: str | None, stop_step: int | None) -> dict[str, np.ndarray]:
     """Named arrays of ``rows``: ``error:<task>``, ``error_rate:<task>``, ``bound:<name>``,
     ``acc_error:<task>`` (J q̈ + bias − acc_des, with a simulation), t, q, dq, tau, gravity,
     compute_time, status; the roles' views ``rcm_residual``/``tip_error`` (and their acc errors)."""
-    steps, columns, start = len(rows), {}, 0
-    for name, shape in layout:
-        size = int(np.prod(shape))
-        columns[name] = rows[:, start:start + size].reshape(steps, *shape)
-        start += size
+    steps, slices = len(rows), column_slices(layout)
+    columns = {name: rows[:, slices[name]].reshape(steps, *shape) for name, shape in layout}
     codes = np.nan_to_num(columns.pop("status"), nan=0.0).astype(int)
     out = {"t": columns.pop("t"), "compute_time": columns.pop("compute_time"),
            "status": np.array(meta["status_names"])[codes] if steps else np.zeros(0, dtype=str)}
