@@ -91,7 +91,7 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
     tau, rate, tip, rcm = _AbsStats(), _AbsStats(), _AbsStats(), _AbsStats()
     compute, statuses = TimingStats(), Counter()
     high = total = 0.0
-    acc = {"constraint_acc_error": None, "task_acc_error": None}
+    acc = {"constraint_acc_error": np.nan, "task_acc_error": np.nan}  # max |x| (fmax skips NaN)
     figures = {"max_torque_limit_violation_nm": 0.0, "max_torque_rate_violation_nm_s": 0.0,
                "max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
     last, stop = None, (None, None)
@@ -117,9 +117,11 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         high, total = high + h, total + e
         for key in acc:
             if key in block:
-                acc[key] = _max_none(acc[key], _nanmax(block[key]))
+                acc[key] = np.fmax.reduce(np.abs(block[key]).ravel(), initial=acc[key])
         if limits is not None and len(t):
-            _limit_figures(figures, block, rates, limits)
+            for key, value in {**limit_violations(block, 1.0, limits.tau_max, limits.tau_rate_max, rates),
+                               **joint_limit_figures(block, limits.q_min, limits.q_max, limits.dq_max)}.items():
+                figures[key] = max(figures[key], value)
         if len(t):
             last = t[-1:]
     step = compute.stats_us()
@@ -144,8 +146,7 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         "torque_rate_max_abs_nm_s": rate.max(),
         "torque_high_frequency_energy": float(high / total) if total > 0 else 0.0,
         "status_counts": {str(s): int(c) for s, c in sorted(statuses.items())},
-        "constraint_acc_error_max": acc["constraint_acc_error"],
-        "task_acc_error_max": acc["task_acc_error"],
+        **{f"{key}_max": None if np.isnan(value) else float(value) for key, value in acc.items()},
         "stop_reason": stop[0],
         "stop_step": stop[1],
     }
@@ -160,23 +161,6 @@ def _band_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> tuple[f
         return 0.0, 0.0
     spectrum = np.abs(np.fft.rfft(tau - tau.mean(axis=0), axis=0)) ** 2
     return float(spectrum[np.fft.rfftfreq(len(tau), dt) > cutoff_hz].sum()), float(spectrum.sum())
-
-
-def _limit_figures(figures: dict, block: dict, rates: np.ndarray, limits) -> None:
-    """Raise ``figures`` to this block's limit excesses (see :func:`limit_violations`, :func:`joint_limit_figures`)."""
-    for key, value in {**limit_violations(block, 1.0, limits.tau_max, limits.tau_rate_max, rates),
-                       **joint_limit_figures(block, limits.q_min, limits.q_max, limits.dq_max)}.items():
-        figures[key] = max(figures[key], value)
-
-
-def _max_none(a: float | None, b: float | None) -> float | None:
-    return b if a is None else a if b is None else max(a, b)
-
-
-def _nanmax(x: np.ndarray) -> float | None:
-    if x.size == 0 or np.all(np.isnan(x)):
-        return None
-    return float(np.nanmax(np.abs(x)))
 
 
 def run_metrics(log, dt: float, wall_time: float, controller: str, alpha: float, limits) -> dict:
