@@ -16,7 +16,7 @@ from rcmqp.cli.status import SAFETY_STOP_EXIT
 from rcmqp.cli.types import host, number, session_dir
 from rcmqp.exceptions import RcmqpError
 from rcmqp.extras import require
-from rcmqp.io import prepare_out, read_json, write_json
+from rcmqp.io import prepare_out
 
 OPEN_ENDED_TRAJECTORY = 20.0
 """Trajectory length [s] of a session run until stopped (``--duration 0``)."""
@@ -69,10 +69,9 @@ def add_robot_command(sub) -> None:
             if args.ramp_time != 0:  # the ramp-in holds the controller's clock, the estimate needs it to run
                 raise RcmqpError("--observer-gain needs --ramp-time 0 (its state estimate needs the clock to advance)")
             backend = ObservedBackend(backend, args.observer_gain)
-        scale = args.torque_limit_scale
-        box = None if scale is None else robot.limits.scaled_torque(scale).tau_max
-        if box is not None:  # at the nominal start before any work; on the FR3 again where the arm is
-            check_holds_gravity(robot, box, scenario.q0, f"--torque-limit-scale {scale}")
+        limits, what_limits = choice.limits(robot), f"--torque-limit-scale {args.torque_limit_scale}"
+        if limits is not None:  # at the nominal start before any work; on the FR3 again where the arm is
+            check_holds_gravity(robot, limits.tau_max, scenario.q0, what_limits)
         if args.out is not None:
             prepare_out(args.out)
         safety = SafetyLayer.from_limits(robot.limits,
@@ -88,12 +87,12 @@ def add_robot_command(sub) -> None:
             io = FrankaRobot(args.ip, realtime=not args.realtime_ignore, dt=scenario.dt)
             q0, dq0 = io.initial_state()
             check_start(q0, dq0, scenario.q0)
-            if box is not None:
-                check_holds_gravity(robot, box, q0, f"--torque-limit-scale {scale}")
+            if limits is not None:
+                check_holds_gravity(robot, limits.tau_max, q0, what_limits)
             scenario = replace(scenario, q0=q0)  # trocar and references from where the arm is
             controller = scenario.controller(backend)
             what = f"FR3 at {args.ip}"
-        demand = spiral_demand(scenario, backend.capabilities.limits, choice.limits(robot))  # warns on stderr
+        demand = spiral_demand(scenario, backend.capabilities.limits, limits)  # warns on stderr
         if not dry:
             length = "until stopped" if until_stopped else f"for {scenario.duration} s"
             if not args.yes and input(f"torque control of the {what} {length}; "
@@ -104,8 +103,8 @@ def add_robot_command(sub) -> None:
         print(f"rcmqp robot: {what}, {'until stopped' if until_stopped else f'{steps} steps'}, ramp-in "
               f"{safety.ramp_time} s, budget {args.budget_us:.0f} µs")
         try:
-            _, metrics = run_session(controller, io, steps, safety, args.out, not args.no_progress,
-                                     args.scenario, scenario.alpha)
+            _, metrics = run_session(controller, io, steps, safety, args.out, not args.no_progress, args.scenario,
+                                     scenario.alpha, {"reference_demand": demand, "arm": scenario.arm()})
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
             print(f"interrupted ({signal.Signals(signum).name}); command ramped to zero. {safety.report()['steps']} "
@@ -121,10 +120,6 @@ def add_robot_command(sub) -> None:
             print(f"rcmqp: robot {'stopped' if reflex else 'error'}: {type(err).__name__}: {err}; "
                   f"{safety.report()['steps']} steps" + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
             return SAFETY_STOP_EXIT if reflex else 4
-        finally:  # the demand check joins the metrics the session wrote, however it ended
-            if args.out is not None and (Path(args.out) / "metrics.json").is_file():
-                path = Path(args.out) / "metrics.json"
-                write_json(path, {**read_json(path, "metrics"), "reference_demand": demand, "arm": scenario.arm()})
         report = metrics["safety"]
         keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s")
         print(json.dumps({k: metrics[k] for k in keys}, indent=1))

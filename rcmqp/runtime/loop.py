@@ -277,9 +277,10 @@ def run_session(
     progress: bool = True,
     name: str = "robot",
     alpha: float = float("nan"),
+    extra: dict | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """A robot or dry run of ``steps`` (None: until stopped) after the ramp-in, the log streamed to
-    ``out``/log.h5, metrics.json written also after a stop; (log arrays — empty beyond
+    ``out``/log.h5, metrics.json (with ``extra``) written also after a stop; (log arrays — empty beyond
     :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
     from rcmqp.runtime.logfile import iter_blocks
     from rcmqp.runtime.metrics import run_metrics
@@ -304,6 +305,7 @@ def run_session(
             result["missed_cycles"] = int(missed)
         if hasattr(io, "report"):  # the robot's own account of the link (rate, missed cycles)
             result["robot"] = io.report()
+        result.update(extra or {})
         if out is not None:
             write_json(out / "metrics.json", result)
         return result
