@@ -54,31 +54,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _command_of(argv: list[str]) -> str | None:
-    """The command named in ``argv`` (the first word that is not an option or the value of --config)."""
-    words = iter(argv)
-    for word in words:
-        if word == "--config":
-            next(words, None)
-        elif not word.startswith("-"):
-            return word
-    return None
+def _split_config(argv: list[str]) -> tuple[str | None, list[str]]:
+    """The FILE of ``--config FILE`` in ``argv`` (None: not given) and the other words."""
+    for i, token in enumerate(argv):
+        if token == "--config" or token.startswith("--config="):
+            path = token.partition("=")[2] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
+            return path, argv[:i] + argv[i + (1 if "=" in token else 2):]
+    return None, argv
 
 
 def _commands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
     return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
-
-
-def _with_config(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
-    """``argv`` with the settings of its ``--config FILE`` put before its own options."""
-    for i, token in enumerate(argv):
-        if token == "--config" or token.startswith("--config="):
-            path = token.partition("=")[2] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
-            rest = argv[:i] + argv[i + (1 if "=" in token else 2):]
-            if not path or not rest or rest[0] not in _commands(parser):
-                return argv  # argparse names the error
-            return [rest[0], *config_arguments(path, _commands(parser)[rest[0]], rest[1:]), *rest[1:]]
-    return argv
 
 
 def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
@@ -92,11 +78,14 @@ def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 def main(argv: list[str] | None = None) -> int:
     given, args, started = list(sys.argv[1:] if argv is None else argv), None, time.time()
     try:
-        command = _command_of(given)
+        config, rest = _split_config(given)
+        command = next((word for word in rest if not word.startswith("-")), None)
         if command in COMMANDS:
             require(f"rcmqp {command}", *COMMANDS[command][1])
-        parser = build_parser()
-        args = parser.parse_args(_with_config(parser, given))
+        parser, argv = build_parser(), given
+        if config and rest and rest[0] in _commands(parser):  # else argparse names the error
+            argv = [rest[0], *config_arguments(config, _commands(parser)[rest[0]], rest[1:]), *rest[1:]]
+        args = parser.parse_args(argv)
         _write_settings(parser, args)
         return args.func(args)
     except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
