@@ -77,7 +77,10 @@ def test_the_robot_checks_the_reference_s_demand_before_the_session(tmp_path, ca
         out = tmp_path / turns
         assert main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--turns", turns, "--ramp-time", "0",
                      "--out", str(out), "--no-progress"]) == 0
-        demand = json.loads((out / "metrics.json").read_text())["reference_demand"]
+        metrics = json.loads((out / "metrics.json").read_text())
+        demand = metrics["reference_demand"]
+        assert metrics["arm"]["robot"] == "panda"
+        assert not (out / "config.toml").exists()  # a replayed file must not carry --ip and --yes to the robot
         err = capsys.readouterr().err
         assert demand["steps"] == 300 and (demand["rate_to_limit_max"] > 10) == warned
         assert (demand["warning"] is not None) == warned == (f"rcmqp: warning: {demand['warning']}" in err)

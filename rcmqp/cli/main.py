@@ -68,10 +68,11 @@ def _commands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentPar
 
 
 def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """``config.toml`` in the command's output folder, if it writes one."""
+    """``config.toml`` in the command's output folder, if it writes one (a robot session does not: a replayed file
+    must not carry ``--ip`` and ``--yes`` to the robot)."""
     command = _commands(parser)[args.command]
     out = next((a for a in command._actions if a.dest == "out"), None)
-    if out is not None and out.type is output_dir and args.out is not None:
+    if out is not None and out.type is output_dir and args.out is not None and args.command != "robot":
         write_config(prepare_out(args.out) / "config.toml", command, args)
 
 

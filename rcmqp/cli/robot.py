@@ -13,7 +13,7 @@ from rcmqp.app.backend_choice import check_holds_gravity
 from rcmqp.app.demand import spiral_demand
 from rcmqp.cli.options import add_controller_options, add_scenario_options, backend_choice, scenario_from
 from rcmqp.cli.status import SAFETY_STOP_EXIT
-from rcmqp.cli.types import host, number, session_dir
+from rcmqp.cli.types import host, number, output_dir
 from rcmqp.exceptions import RcmqpError
 from rcmqp.extras import require
 from rcmqp.io import prepare_out
@@ -29,7 +29,7 @@ def add_robot_command(sub) -> None:
                        description="--duration 0 runs until stopped (Ctrl-C, SIGTERM or SIGHUP).")
     p.add_argument("--ip", type=host, default=None, help="robot (FCI) address; without it the run is a dry run")
     p.add_argument("--scenario", choices=["spiral"], default="spiral", help="scenario name (default spiral)")
-    p.add_argument("--out", type=session_dir, default=None,
+    p.add_argument("--out", type=output_dir, default=None,
                    help="output directory for log.h5 (streamed), metrics.json and, up to 2 min, log.npz")
     p.add_argument("--dry-run", action="store_true", help="run against the simulation at wall-clock 1 kHz")
     p.add_argument("--ramp-time", type=number(0, 10), default=None,

@@ -110,12 +110,6 @@ def output_dir(value: str) -> str:
     return value
 
 
-def session_dir(value: str) -> str:
-    """A robot session's output folder, checked as :func:`output_dir`; no config.toml is written into it (a replayed
-    file must not carry ``--ip`` and ``--yes`` to the robot)."""
-    return output_dir(value)
-
-
 def new_file(suffix: str) -> Callable[[str], str]:
     """A file to write, ending in ``suffix``, in an existing folder."""
 
