@@ -16,25 +16,19 @@ from rcmqp.extras import missing, require
 from rcmqp.io import prepare_out, write_json
 from rcmqp.provenance import run_info, version
 
-
-def _from(module: str, command: str | None = None):
-    """The ``add_<command>_command`` of ``module`` (default: the module's own name), imported when called."""
-    name = command or module.rpartition(".")[2]
-    return lambda sub: getattr(importlib.import_module(module), f"add_{name}_command")(sub)
-
-
 COMMANDS = {
-    "run": (_from("rcmqp.cli.experiments", "run"), ("sim",)),
-    "table": (_from("rcmqp.cli.experiments", "table"), ("sim",)),
-    "compare": (_from("rcmqp.cli.experiments", "compare"), ("sim",)),
-    "robot": (_from("rcmqp.cli.robot"), ()),  # its dry run names the sim extra itself
-    "report": (_from("rcmqp.cli.report"), ("sim",)),
-    "bench": (_from("rcmqp.cli.bench"), ("sim",)),
-    "qp-export": (_from("rcmqp.cli.bench", "qp_export"), ("sim",)),
-    "tune": (_from("rcmqp.cli.tune"), ("sim", "tune")),
-    "robustness": (_from("rcmqp.cli.robustness"), ("sim",)),
+    "run": ("rcmqp.cli.experiments", ("sim",)),
+    "table": ("rcmqp.cli.experiments", ("sim",)),
+    "compare": ("rcmqp.cli.experiments", ("sim",)),
+    "robot": ("rcmqp.cli.robot", ()),  # its dry run names the sim extra itself
+    "report": ("rcmqp.cli.report", ("sim",)),
+    "bench": ("rcmqp.cli.bench", ("sim",)),
+    "qp-export": ("rcmqp.cli.bench", ("sim",)),
+    "tune": ("rcmqp.cli.tune", ("sim", "tune")),
+    "robustness": ("rcmqp.cli.robustness", ("sim",)),
 }
-"""Command -> its registration (which imports its modules) and the extras it needs (docs/index.md)."""
+"""Command -> the module of its ``add_<command>_command`` (imported only to register it) and the extras it needs
+(docs/index.md)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,9 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
                     epilog=f"needing an extra not installed: {unavailable}" if unavailable else None)
     parser.add_argument("--version", action="version", version=f"rcmqp {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, (register, _) in COMMANDS.items():
+    for name, (module, _) in COMMANDS.items():
         if not absent[name]:
-            register(sub)
+            getattr(importlib.import_module(module), f"add_{name.replace('-', '_')}_command")(sub)
     for command in sub.choices.values():
         command.add_argument("--config", type=text, metavar="FILE.toml", default=None,
                              help="read the settings from a config.toml (as each run writes); options given here win")
