@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError, RcmqpError
+from rcmqp.limits.base import per_joint
 from rcmqp.limits.joint_limits import FR3_LIMITS
 
 _FLOAT = np.dtype(float)
@@ -159,14 +160,9 @@ class SafetyLayer:
         step_budget: float = DEFAULT_STEP_BUDGET,
         monitor: TaskSpaceMonitor | None = TaskSpaceMonitor(),  # frozen: one default instance is safe to share
     ) -> None:
-        self.tau_max = np.asarray(FR3_LIMITS.tau_max if tau_max is None else tau_max, dtype=float)
-        self.tau_rate_max = np.asarray(FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, dtype=float)
-        if self.tau_max.shape != self.tau_rate_max.shape or self.tau_max.ndim != 1:
-            raise InvalidInputError(
-                f"SafetyLayer: tau_max and tau_rate_max must be 1-D of equal size, got {self.tau_max.shape} "
-                f"and {self.tau_rate_max.shape}")
-        if not (np.all(self.tau_max > 0) and np.all(self.tau_rate_max > 0)):
-            raise InvalidInputError("SafetyLayer: tau_max and tau_rate_max must be positive on every joint")
+        self.tau_max = per_joint("SafetyLayer", "tau_max", FR3_LIMITS.tau_max if tau_max is None else tau_max)
+        self.tau_rate_max = per_joint("SafetyLayer", "tau_rate_max",
+                                      FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, self.n)
         if not ramp_time >= 0:
             raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
         if not step_budget > 0:
