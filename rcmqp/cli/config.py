@@ -21,18 +21,15 @@ def settings(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
     return {a.dest: a for a in parser._actions if a.dest not in NOT_SETTINGS and a.dest != argparse.SUPPRESS}
 
 
-def _toml_value(value) -> str:
-    """``value`` in TOML: a JSON boolean, number, string or array is one (other objects: their string)."""
-    return json.dumps(value if isinstance(value, bool | int | float | str | list | tuple) else str(value))
-
-
 def write_config(path: str | Path, parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """``args``' settings as TOML (options left at None are left out)."""
+    """``args``' settings as TOML (options left at None are left out): a JSON boolean, number, string or array is
+    one (other objects: their string)."""
     lines = [f"# rcmqp {args.command}: rerun with `rcmqp {args.command} --config {Path(path).name} --out DIR`"]
     for key in settings(parser):
         value = getattr(args, key, None)
         if value is not None:
-            lines.append(f"{key} = {_toml_value(value)}")
+            plain = isinstance(value, bool | int | float | str | list | tuple)
+            lines.append(f"{key} = {json.dumps(value if plain else str(value))}")
     write_text(path, "\n".join(lines) + "\n")
 
 

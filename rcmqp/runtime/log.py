@@ -107,13 +107,6 @@ class RunLog:
         scalars = self._scalars
         return [*out, ("t", scalars[0, ...]), ("compute_time", scalars[1, ...]), ("status", scalars[2, ...])]
 
-    def _flat_sources(self, problem) -> list[np.ndarray]:
-        """The arrays copied into a step's row: 1-D views where they exist (a C-contiguous array's reshape is
-        one), else ``_axis`` None flattens each step."""
-        flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for _, x in self._sources(problem)]
-        self._axis = 0 if all(x.ndim == 1 for x in flat) else None
-        return flat
-
     def record(self, k: int, controller, command: np.ndarray, compute_time: float, io) -> None:
         """Store step ``k``: the controller's last problem and backend status, the sent ``command``
         [N m] and ``compute_time`` [s]; ``io.simulation`` (if any) gives the realised acceleration."""
@@ -126,8 +119,11 @@ class RunLog:
             self._flush_chunk()
             i = k - self._start
         problem = controller.problem
-        if problem is not self._problem:  # a new problem object (the numpy backends'): its arrays
-            self._problem, self._source_list = problem, self._flat_sources(problem)
+        if problem is not self._problem:  # a new problem object (the numpy backends'): its arrays, as 1-D views
+            # where they exist (a C-contiguous array's reshape is one), else axis=None flattens each step
+            flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for _, x in self._sources(problem)]
+            self._problem, self._source_list = problem, flat
+            self._axis = 0 if all(x.ndim == 1 for x in flat) else None
         sources = self._source_list
         sources[self._command_at] = command
         status = controller.backend.status

@@ -70,16 +70,11 @@ def frame_steps(t: np.ndarray, fps: float) -> np.ndarray:
     return np.where(np.abs(t[before] - frames) <= np.abs(t[after] - frames), before, after)
 
 
-def length_text(meters: float) -> str:
-    """A length in mm (the unit of the run's tables), 3 significant digits without an exponent."""
-    return f"{np.format_float_positional(meters * 1e3, precision=3, fractional=False, trim='-')} mm"
-
-
 def overlay_lines(arrays: dict[str, np.ndarray], k: int) -> list[str]:
-    """The overlay text at sample k: time, tip error and RCM residual (Euclidean norms)."""
-    tip = float(np.linalg.norm(arrays["tip_error"][k]))
-    rcm = float(np.linalg.norm(arrays["rcm_residual"][k]))
-    return [f"t = {arrays['t'][k]:6.2f} s", f"tip error    {length_text(tip)}", f"RCM residual {length_text(rcm)}"]
+    """The overlay text at sample k: time, tip error and RCM residual (Euclidean norms in mm, 3 digits)."""
+    tip, rcm = (np.format_float_positional(np.linalg.norm(arrays[key][k]) * 1e3, precision=3, fractional=False,
+                                           trim="-") for key in ("tip_error", "rcm_residual"))
+    return [f"t = {arrays['t'][k]:6.2f} s", f"tip error    {tip} mm", f"RCM residual {rcm} mm"]
 
 
 class FrameRenderer:

@@ -19,15 +19,6 @@ VIEWER_FPS = 60
 """Viewer refreshes per second of simulated time."""
 
 
-def check_display() -> None:
-    """Raise :class:`DisplayError` where no window can be opened (no X11 or Wayland display on Linux)."""
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise DisplayError(
-            "--viewer needs a display (DISPLAY and WAYLAND_DISPLAY are unset); run it in a desktop session, "
-            "or record the run headless with --video FILE.mp4"
-        )
-
-
 class DrawnMirror:
     """The drawn scene of ``simulation`` (``model``, ``data``), showing its state as of the last
     :meth:`update`."""
@@ -72,7 +63,9 @@ class ViewedRobot:
         return getattr(self.io, name)
 
     def __enter__(self) -> ViewedRobot:
-        check_display()
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise DisplayError("--viewer needs a display (DISPLAY and WAYLAND_DISPLAY are unset); run it in a desktop "
+                               "session, or record the run headless with --video FILE.mp4")
         import mujoco.viewer
 
         mirror = self._mirror = DrawnMirror(self.simulation)
