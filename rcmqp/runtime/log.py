@@ -25,11 +25,7 @@ SPILL_CHUNKS = 60
 
 def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
     """The residual of largest norm among ``residuals`` (the first on a tie)."""
-    worst = residuals[0]
-    for residual in residuals[1:]:
-        if residual.dot(residual) > worst.dot(worst):
-            worst = residual
-    return worst
+    return max(residuals, key=lambda residual: residual.dot(residual))
 
 
 class RunLog:

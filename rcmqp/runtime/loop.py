@@ -8,7 +8,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -255,13 +255,10 @@ def run_loop(
 
 
 def run_loop_until_stopped(controller: Controller, io: RobotIO, steps: int, log: RunLog, progress: bool = True,
-                           safety: SafetyLayer | None = None) -> SafetyStop | None:
-    """:func:`run_loop` that returns its :class:`SafetyStop` instead of raising it (None: completed)."""
-    try:
+                           safety: SafetyLayer | None = None) -> None:
+    """:func:`run_loop` that ends at a :class:`SafetyStop` (its reason in the log) instead of raising it."""
+    with suppress(SafetyStop):
         run_loop(controller, io, steps, log, progress, safety)
-    except SafetyStop as stop:
-        return stop
-    return None
 
 
 NPZ_EXPORT_STEPS = 120_000
