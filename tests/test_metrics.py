@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rcmqp.formulation.problem import Problem
-from rcmqp.runtime.metrics import high_frequency_energy, joint_limit_figures, limit_violations, summarize
+from rcmqp.runtime.metrics import joint_limit_figures, limit_violations, summarize
 from rcmqp.solvers.base import Backend
 
 DT = 1e-3
@@ -31,9 +31,11 @@ def test_high_frequency_energy_separates_slow_and_fast_signals():
     t = np.arange(4000) * DT
     slow = np.sin(2 * np.pi * 1.0 * t)[:, None]
     fast = np.sin(2 * np.pi * 100.0 * t)[:, None]
-    assert high_frequency_energy(slow, DT) < 1e-3
-    assert high_frequency_energy(fast, DT) > 0.999
-    assert high_frequency_energy(slow + fast, DT) == pytest.approx(0.5, abs=1e-3)
+    share = {name: summarize({**_log(4000, 1), "tau": tau}, DT, 0.0, "x", 0.5)["torque_high_frequency_energy"]
+             for name, tau in (("slow", slow), ("fast", fast), ("both", slow + fast))}
+    assert share["slow"] < 1e-3
+    assert share["fast"] > 0.999
+    assert share["both"] == pytest.approx(0.5, abs=1e-3)
 
 
 def test_summary_of_known_signals():

@@ -18,12 +18,6 @@ def lateral_rcm(log: dict[str, np.ndarray]) -> np.ndarray:
     return role(log, "rcm")[:, :2]
 
 
-def high_frequency_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> float:
-    """Share of the torque signal's energy above ``cutoff_hz`` (mean removed), in [0, 1]."""
-    high, total = _band_energy(tau, dt, cutoff_hz)
-    return high / total if total > 0 else 0.0
-
-
 def limit_violations(log: dict[str, np.ndarray], dt: float, tau_max: np.ndarray, rate_max: np.ndarray,
                      rate: np.ndarray | None = None) -> dict:
     """Largest excess of the full torque (command + model gravity) over ±tau_max [N m] and of the
