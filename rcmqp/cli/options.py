@@ -49,10 +49,11 @@ def add_scenario_options(p: argparse.ArgumentParser, session: bool = False) -> N
     p.add_argument("--robot", choices=list(ARMS), default="panda", metavar="NAME",
                    help="arm of example-robot-data (>= 6 joints) with its tool mount, limits and start pose: "
                         + ", ".join(ARMS) + " (default panda)")
-    p.add_argument("--gains", type=existing_file, default=None, metavar="FILE",
-                   help="gain file (best_gains.json of rcmqp tune): replaces --kp-* and sets the observer gain")
-    p.add_argument("--gain-schedule", type=existing_file, default=None, metavar="FILE",
-                   help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
+    gains = p.add_mutually_exclusive_group()
+    gains.add_argument("--gains", type=existing_file, default=None, metavar="FILE",
+                       help="gain file (best_gains.json of rcmqp tune): replaces --kp-* and sets the observer gain")
+    gains.add_argument("--gain-schedule", type=existing_file, default=None, metavar="FILE",
+                       help="gain schedule (gain_schedule.json of rcmqp tune --alphas): gains from the measured depth")
     p.add_argument("--timing", choices=["trapezoid", "smooth"], default="trapezoid",
                    help="the spiral's timing: the paper's trapezoid (default) or its jerk-bounded variant")
     p.add_argument("--tank", type=_tank_levels, nargs="?", const=[], default=None, metavar="MIN,INITIAL,MAX",
@@ -143,8 +144,6 @@ def tank_from(levels: list[float]) -> TankSettings:
 
 def gain_file(args: argparse.Namespace) -> GainSet | GainSchedule | None:
     """The gains of ``--gains`` or the schedule of ``--gain-schedule`` (None: neither given)."""
-    if args.gains is not None and args.gain_schedule is not None:
-        raise InvalidInputError("give either --gains or --gain-schedule, not both")
     option, load, path = (("--gains", load_gains, args.gains) if args.gains is not None
                           else ("--gain-schedule", load_schedule, args.gain_schedule))
     try:

@@ -15,8 +15,6 @@ from rcmqp.io import prepare_out
 
 def cmd_tune(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    if args.alphas is not None and args.alpha is not None:
-        raise InvalidInputError("give either --alpha or --alphas, not both")
     alphas = args.alphas or ([args.alpha] if args.alpha is not None else default_alphas(args.scenario))
     if len(set(alphas)) != len(alphas):
         raise InvalidInputError(f"--alphas must list distinct insertion factors, got {alphas}")
@@ -54,9 +52,11 @@ def add_tune_command(sub) -> None:
                    help="Optuna RDB URL, e.g. postgresql://user:pw@host/db (default sqlite in --out)")
     p.add_argument("--study", type=text, default=None,
                    help="study name (default rcmqp-SCENARIO; -alpha<α> added per depth)")
-    p.add_argument("--alpha", type=number(0, 1, True, True), default=None, help="insertion factor of a single study")
-    p.add_argument("--alphas", type=numbers(0, 1, True, True), default=None,
-                   help="comma-separated insertion factors in (0, 1): one study each and a schedule")
+    alpha = p.add_mutually_exclusive_group()
+    alpha.add_argument("--alpha", type=number(0, 1, True, True), default=None,
+                       help="insertion factor of a single study")
+    alpha.add_argument("--alphas", type=numbers(0, 1, True, True), default=None,
+                       help="comma-separated insertion factors in (0, 1): one study each and a schedule")
     p.add_argument("--duration", type=number(0, MAX_DURATION, low_open=True), default=2.0,
                    help="trial duration [s] (default 2)")
     p.add_argument("--seed", type=number(0, 2**32 - 1, integer=True), default=0,
