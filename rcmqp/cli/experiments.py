@@ -68,12 +68,10 @@ def add_watch_options(p: argparse.ArgumentParser) -> None:
 
 
 def watch_from(args: argparse.Namespace) -> Watch | None:
-    if not args.viewer and args.video is None:
-        return None
     if args.video is not None:
         require("--video", "video")
     video = VideoSettings(Path(args.video), camera=args.camera) if args.video else None
-    return Watch(viewer=args.viewer, video=video)
+    return Watch(viewer=args.viewer, video=video) if args.viewer or video else None
 
 
 def realism_from(args: argparse.Namespace) -> Realism:

@@ -183,8 +183,8 @@ class RunLog:
             self._rows = None
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """The recorded steps by name (``error:<task>``, ``bound:<name>``, ``t``, ``q``, …), with the
-        RCM/tip views, frame positions and trocar when the log knows its controller."""
+        """The recorded steps by name (``error:<task>``, ``bound:<name>``, ``t``, ``q``, …), with the RCM/tip views,
+        ``p_ref``/``p_tip`` (tool reference and tip from q [m]) and ``trocar`` (the RCM task's p_c(t) [m])."""
         if self._controller is None:  # no step recorded: the stop (if any) alone
             stop = {} if self.stop_reason is None else {"stop_reason": np.array(self.stop_reason),
                                                        "stop_step": np.array(self.stop_step)}
@@ -197,7 +197,13 @@ class RunLog:
             rows = np.concatenate([*self._chunks, self._rows[:max(0, self.count - self._start)]])
             out = arrays_of(rows, self.layout, {**self.meta, "status_names": self.status_names},
                             self.stop_reason, self.stop_step)
-        add_positions(out, self._controller.robot, self._controller.stack)
+        robot, q = self._controller.robot, out["q"]
+        finite = np.isfinite(q).all(axis=1)
+        p_ref, p_tip = out["p_ref"], out["p_tip"] = np.full((len(q), 3), np.nan), np.full((len(q), 3), np.nan)
+        p_ref[finite], p_tip[finite] = frame_positions(robot, q[finite], [robot.ref_frame, robot.tip_frame])
+        if "rcm_task" in out:
+            task = self._controller.stack.task(str(out["rcm_task"]))
+            out["trocar"] = np.array([task.trocar_position(t) for t in out["t"]]).reshape(-1, 3)
         return out
 
     def __getattr__(self, name: str) -> np.ndarray:
@@ -264,18 +270,3 @@ def frame_positions(robot, q: np.ndarray, frames: list[str]) -> list[np.ndarray]
         for frame, dest in zip(ids, out, strict=True):
             dest[k] = pin.updateFramePlacement(model, data, frame).translation
     return out
-
-
-def add_positions(arrays: dict[str, np.ndarray], robot, stack) -> None:
-    """Add ``p_ref``/``p_tip`` (tool reference and tip [m], from q) and ``trocar`` (the RCM task's p_c(t) [m])."""
-    q = arrays["q"]
-    finite = np.isfinite(q).all(axis=1)
-    p_ref, p_tip = np.full((len(q), 3), np.nan), np.full((len(q), 3), np.nan)
-    p_ref[finite], p_tip[finite] = frame_positions(robot, q[finite], [robot.ref_frame, robot.tip_frame])
-    arrays["p_ref"], arrays["p_tip"] = p_ref, p_tip
-    rcm = str(arrays["rcm_task"]) if "rcm_task" in arrays else None
-    if rcm:
-        task = stack.task(rcm)
-        arrays["trocar"] = np.array([task.trocar_position(t) for t in arrays["t"]]).reshape(-1, 3)
-
-

@@ -48,9 +48,8 @@ class EnergyAudit:
         v = np.add(self._v_before, data.qvel, out=self._v_mid)
         actuator, gravcomp, constraint, applied = self._forces
         work, half = self._work, 0.5 * dt
-        grav = half * float(v.dot(gravcomp))
         work[0] += half * float(v.dot(actuator))
-        work[1] += grav
+        work[1] += half * float(v.dot(gravcomp))
         work[2] -= half * float(v.dot(self._damping * data.qvel))
         work[3] += half * float(v.dot(constraint))
         work[4] += half * float(v.dot(applied))
