@@ -40,33 +40,6 @@ def add_experiment_options(p: argparse.ArgumentParser) -> None:
                    help="peak push [N], in (0, 200] (flange-push default 8, nullspace-push default 6)")
 
 
-def add_platform_options(p: argparse.ArgumentParser) -> None:
-    """Options of ``rcmqp run platform`` (ignored by the other scenarios)."""
-    g = p.add_argument_group("platform (three arms: endoscope, left and right instrument)")
-    g.add_argument("--d-min", type=number(0, 0.1, low_open=True), default=0.015,
-                   help="instrument shaft clearance [m] (default 0.015)")
-    g.add_argument("--no-clearance", action="store_true", help="run without the clearance bound only")
-    g.add_argument("--no-compare", action="store_true", help="do not also run without the clearance bound")
-    g.add_argument("--pan", type=number(0, 0.1), default=0.0,
-                   help="endoscope pan amplitude along x [m] (default 0: hold)")
-    g.add_argument("--realism", action="store_true",
-                   help="controller model masses +10 %%, encoder noise, filtered velocity, one period of delay, "
-                        "rate limit (rcmqp.sim.sensing.FR3_SENSING)")
-    g.add_argument("--robots", type=names(list(ARMS), 3), default=["panda"] * 3, metavar="E,L,R",
-                   help="catalog arms of endoscope, left, right (default panda,panda,panda; from "
-                        + ", ".join(ARMS) + ")")
-
-
-def add_watch_options(p: argparse.ArgumentParser) -> None:
-    """Live viewer and video of the run."""
-    g = p.add_argument_group("watching the run")
-    g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
-    g.add_argument("--video", type=new_file(".mp4"), metavar="FILE.mp4", default=None,
-                   help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
-                        "experiments write FILE_<case>.mp4 per case")
-    g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
-
-
 def watch_from(args: argparse.Namespace) -> Watch | None:
     if args.video is not None:
         require("--video", "video")
@@ -134,8 +107,25 @@ def add_run_command(sub) -> None:
     options.add_scenario_options(run)
     options.add_controller_options(run)
     add_experiment_options(run)
-    add_platform_options(run)
-    add_watch_options(run)
+    g = run.add_argument_group("platform (three arms: endoscope, left and right instrument)")
+    g.add_argument("--d-min", type=number(0, 0.1, low_open=True), default=0.015,
+                   help="instrument shaft clearance [m] (default 0.015)")
+    g.add_argument("--no-clearance", action="store_true", help="run without the clearance bound only")
+    g.add_argument("--no-compare", action="store_true", help="do not also run without the clearance bound")
+    g.add_argument("--pan", type=number(0, 0.1), default=0.0,
+                   help="endoscope pan amplitude along x [m] (default 0: hold)")
+    g.add_argument("--realism", action="store_true",
+                   help="controller model masses +10 %%, encoder noise, filtered velocity, one period of delay, "
+                        "rate limit (rcmqp.sim.sensing.FR3_SENSING)")
+    g.add_argument("--robots", type=names(list(ARMS), 3), default=["panda"] * 3, metavar="E,L,R",
+                   help="catalog arms of endoscope, left, right (default panda,panda,panda; from "
+                        + ", ".join(ARMS) + ")")
+    g = run.add_argument_group("watching the run")
+    g.add_argument("--viewer", action="store_true", help="show the run live in MuJoCo's viewer (needs a display)")
+    g.add_argument("--video", type=new_file(".mp4"), metavar="FILE.mp4", default=None,
+                   help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
+                        "experiments write FILE_<case>.mp4 per case")
+    g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
     run.set_defaults(func=cmd_experiment)
 
 
