@@ -102,13 +102,14 @@ def add_robot_command(sub) -> None:
         steps = None if until_stopped else scenario.steps
         print(f"rcmqp robot: {what}, {'until stopped' if until_stopped else f'{steps} steps'}, ramp-in "
               f"{safety.ramp_time} s, budget {args.budget_us:.0f} µs")
+        logged = f" logged in {args.out}" if args.out else ""
         try:
             _, metrics = run_session(controller, io, steps, safety, args.out, not args.no_progress, args.scenario,
                                      scenario.alpha, {"reference_demand": demand, "arm": scenario.arm()})
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
-            print(f"interrupted ({signal.Signals(signum).name}); command ramped to zero. {safety.report()['steps']} "
-                  "steps" + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
+            print(f"interrupted ({signal.Signals(signum).name}); command ramped to zero. {safety.steps} steps{logged}",
+                  file=sys.stderr)
             return 128 + signum
         except SafetyStop as stop:
             print(f"rcmqp: safety stop: {stop.reason} at step {stop.step}", file=sys.stderr)
@@ -117,8 +118,8 @@ def add_robot_command(sub) -> None:
             if dry:
                 raise
             reflex = type(err).__name__ == "ControlException"  # the robot's own safety stop (a reflex)
-            print(f"rcmqp: robot {'stopped' if reflex else 'error'}: {type(err).__name__}: {err}; "
-                  f"{safety.report()['steps']} steps" + (f" logged in {args.out}" if args.out else ""), file=sys.stderr)
+            print(f"rcmqp: robot {'stopped' if reflex else 'error'}: {type(err).__name__}: {err}; {safety.steps} steps"
+                  f"{logged}", file=sys.stderr)
             return SAFETY_STOP_EXIT if reflex else 4
         report = metrics["safety"]
         keys = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s")

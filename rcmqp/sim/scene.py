@@ -144,14 +144,13 @@ def _look_at(eye: np.ndarray, target: np.ndarray) -> list[float]:
     return [q.w, q.x, q.y, q.z]
 
 
-def add_trocar(spec: mujoco.MjSpec, name: str = TROCAR_BODY, visuals: bool = True) -> mujoco.MjsBody:
+def add_trocar(spec: mujoco.MjSpec, name: str = TROCAR_BODY, visuals: bool = True) -> None:
     """A mocap body ``name`` the simulation moves along the trocar trajectory; with ``visuals`` a
     cannula along world z and a patch of tissue (abdominal wall) around it, both moving with it."""
     trocar = spec.worldbody.add_body(name=name, mocap=True)
     if visuals:
         _add_drawn(trocar, TROCAR_RGBA, type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.008, 0.025, 0])  # cannula
         _add_drawn(trocar, TISSUE_RGBA, type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.09, 0.09, 0.006])
-    return trocar
 
 
 def add_reference_path(spec: mujoco.MjSpec, points: np.ndarray, name: str = REFERENCE_PATH) -> None:

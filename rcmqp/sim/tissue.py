@@ -36,7 +36,6 @@ class TissueForce:
         self.data = data
         self.tissue = tissue
         self.body = tool_body
-        self.ref_site = ref_site
         self.length = length
         self.force = np.zeros(3)
         # views of data (the shaft axis z is the site's third column) and scratch arrays, made once
