@@ -99,9 +99,7 @@ def _percentile(counts: np.ndarray, values: np.ndarray, q: float) -> float:
 
 
 def _all_finite(x: np.ndarray) -> bool:
-    """Whether every element of x is finite (sum test first, element-wise when the sum is not finite)."""
-    if type(x) is np.ndarray and x.ndim == 1 and math.isfinite(sum(x.tolist())):
-        return True
+    """Whether every element of x is finite (the slow paths' test, after a sum test failed)."""
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
@@ -233,12 +231,10 @@ class SafetyLayer:
         shape = self._shape
         if command.shape != shape:
             raise SafetyStop(f"command has shape {command.shape}, expected {shape}", k)
-        if gravity is None:
-            g = self._zeros
-        else:
-            g = gravity if type(gravity) is np.ndarray and gravity.dtype is _FLOAT else np.asarray(gravity, dtype=float)
+        g = (self._zeros if gravity is None else gravity if type(gravity) is np.ndarray and gravity.dtype is _FLOAT
+             else np.asarray(gravity, dtype=float))
         values, g_values = command.tolist(), g.tolist()
-        # one finite test for both in the usual case (as _all_finite), the separate ones to say which
+        # one finite test for both in the usual case (NaN and ±inf propagate into a sum), the separate ones say which
         if g.shape != shape or not math.isfinite(sum(values) + sum(g_values)):
             if not _all_finite(command):
                 raise SafetyStop(f"non-finite command from the controller: {command!r}", k)

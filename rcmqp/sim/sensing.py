@@ -90,13 +90,9 @@ class SensedRobot:
         """Queue ``command`` [N m]; apply the (delayed, rate-limited) one for one period."""
         s = self.sensing
         self._queue.append(np.array(command, dtype=float))
-        if len(self._queue) > s.delay_steps:
-            arriving = self._queue.popleft()
-        else:
-            arriving = np.zeros_like(command, dtype=float)
+        arriving = self._queue.popleft() if len(self._queue) > s.delay_steps else np.zeros_like(command, dtype=float)
         if s.torque_rate_limit is not None:
-            previous = np.zeros_like(arriving) if self.applied is None else self.applied
-            step = self._rate_step
+            previous, step = np.zeros_like(arriving) if self.applied is None else self.applied, self._rate_step
             # np.minimum(np.maximum(x, lo), hi) is np.clip for finite x, without clip's wrapper cost
             arriving = previous + np.minimum(np.maximum(arriving - previous, -step), step)
         self.applied = arriving
