@@ -61,6 +61,14 @@ def _commands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentPar
     return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
 
 
+def _with_config(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``argv`` with the settings of its ``--config FILE`` put before its own options."""
+    config, rest = _split_config(argv)
+    if not config or not rest or rest[0] not in _commands(parser):
+        return argv  # argparse names the error
+    return [rest[0], *config_arguments(config, _commands(parser)[rest[0]], rest[1:]), *rest[1:]]
+
+
 def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """``config.toml`` in the command's output folder, if it writes one (a robot session does not: a replayed file
     must not carry ``--ip`` and ``--yes`` to the robot)."""
@@ -73,14 +81,11 @@ def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 def main(argv: list[str] | None = None) -> int:
     given, args, started = list(sys.argv[1:] if argv is None else argv), None, time.time()
     try:
-        config, rest = _split_config(given)
-        command = next((word for word in rest if not word.startswith("-")), None)
+        command = next((word for word in _split_config(given)[1] if not word.startswith("-")), None)
         if command in COMMANDS:
             require(f"rcmqp {command}", *COMMANDS[command][1])
-        parser, argv = build_parser(), given
-        if config and rest and rest[0] in _commands(parser):  # else argparse names the error
-            argv = [rest[0], *config_arguments(config, _commands(parser)[rest[0]], rest[1:]), *rest[1:]]
-        args = parser.parse_args(argv)
+        parser = build_parser()
+        args = parser.parse_args(_with_config(parser, given))
         _write_settings(parser, args)
         return args.func(args)
     except SystemExit as stop:  # argparse printed the usage error (exit 2) or the help (exit 0)
