@@ -29,10 +29,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(json.dumps({a: {k: r[k] for k in ("trial", "values", "ratio_to_reference", "reference_default_gains")}
                       for a, r in results.items()}, indent=1))
     written = "best_gains.json, trials.csv, pareto.png"
-    if len(alphas) > 1:
-        print(f"wrote {out}/gain_schedule.json and, per α, {out}/alpha<α>/{written}")
-    else:
-        print(f"wrote {out}/{written}")
+    print(f"wrote {out}/gain_schedule.json and, per α, {out}/alpha<α>/{written}" if len(alphas) > 1
+          else f"wrote {out}/{written}")
     print(f"study {settings.study!r} in {storage} (optuna-dashboard {storage})")
     return 0
 

@@ -192,8 +192,8 @@ def read_log(path: str | Path, every: int = 1) -> dict[str, np.ndarray]:
 
 
 def iter_blocks(path: str | Path, size: int = READ_BLOCK) -> Iterator[dict[str, np.ndarray]]:
-    """The log at ``path`` as named arrays of at most ``size`` steps each (bounded memory); the
-    first block carries ``meta`` (a dict in a 0-d object array) too."""
+    """The log at ``path`` as named arrays of at most ``size`` steps each (bounded memory), each with the log's
+    ``meta`` (its settings, a dict) too."""
     with open_log(path) as file:
         layout, meta, reason, step = _info(file)
         rows = file["rows"]

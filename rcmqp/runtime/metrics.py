@@ -95,8 +95,7 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         if "tau" not in block:  # no step logged
             continue
         t = block["tau"]
-        with_last = t if last is None else np.vstack([last, t])
-        rates = np.diff(with_last, axis=0) / dt
+        rates = np.diff(t if last is None else np.vstack([last, t]), axis=0) / dt
         tau.add(t)
         rate.add(rates)
         if last is None and len(t) == 1:
