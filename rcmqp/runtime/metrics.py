@@ -58,10 +58,10 @@ class _AbsStats:
     def __init__(self) -> None:
         self.sum, self.count, self.peak = None, 0, None
 
-    def add(self, x: np.ndarray) -> None:
-        a = np.abs(x)
-        if not len(a):
+    def add(self, x: np.ndarray | None) -> None:
+        if x is None or not len(x):  # no such task, or no rows
             return
+        a = np.abs(x)
         s, p = a.sum(axis=0), a.max(axis=0)
         self.sum = s if self.sum is None else self.sum + s
         self.peak = p if self.peak is None else np.maximum(self.peak, p)
@@ -100,10 +100,8 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         rate.add(rates)
         if last is None and len(t) == 1:
             rate.add(np.zeros_like(t))
-        if role(block, "tip") is not None:
-            tip.add(role(block, "tip"))
-        if role(block, "rcm") is not None:
-            rcm.add(lateral_rcm(block))
+        tip.add(role(block, "tip"))
+        rcm.add(None if role(block, "rcm") is None else lateral_rcm(block))
         compute.add_all(block["compute_time"])
         statuses.update(block["status"].tolist())
         h, e = _band_energy(t, dt)
