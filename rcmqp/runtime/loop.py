@@ -137,9 +137,7 @@ class PacedRobot:
 
     def finish(self) -> None:
         """Nothing to end in a simulation; present so the dry run rehearses the robot's end."""
-        finish = getattr(self.io, "finish", None)
-        if finish is not None:
-            finish()
+        getattr(self.io, "finish", lambda: None)()
 
 
 def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) -> str | None:
@@ -153,12 +151,10 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
             io.write(command)
     except BaseException as err:  # a second Ctrl-C or a dead connection: nothing more we can send
         notes.append(f"ramp-down to zero failed ({type(err).__name__}: {err})")
-    finish = getattr(io, "finish", None)
-    if finish is not None:
-        try:
-            finish()
-        except Exception as err:
-            notes.append(f"finish failed ({type(err).__name__}: {err})")
+    try:
+        getattr(io, "finish", lambda: None)()
+    except Exception as err:
+        notes.append(f"finish failed ({type(err).__name__}: {err})")
     return "; ".join(notes) or None
 
 
