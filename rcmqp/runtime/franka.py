@@ -99,17 +99,13 @@ class FrankaRobot:
     def _ended(self) -> RcmqpError:
         return RcmqpError("no torque control running" + (": libfranka ended the motion" if self.error else ""))
 
-    def _failed(self, err: Exception) -> None:
-        """libfranka raised in the motion: it is over (a further ``readOnce`` would wait for ever)."""
-        self.error, self.control = err, None
-
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         """Wait for the next robot state (``readOnce`` blocks until it arrives, every 1 ms)."""
         self.start()
         try:
             state, period = self.control.readOnce()
         except Exception as err:  # a reflex (ControlException) or a lost connection (NetworkException)
-            self._failed(err)
+            self.error, self.control = err, None  # the motion is over: a further readOnce would wait for ever
             raise
         self._last_read = time.perf_counter()
         if self._first_read is None:
@@ -145,7 +141,7 @@ class FrankaRobot:
         try:
             self.control.writeOnce(self.library.Torques([float(v) for v in command]))
         except Exception as err:
-            self._failed(err)
+            self.error, self.control = err, None
             raise
 
     def finish(self) -> None:
