@@ -16,25 +16,19 @@ from rcmqp.extras import missing, require
 from rcmqp.io import prepare_out, write_json
 from rcmqp.provenance import run_info, version
 
-
-def _from(module: str, command: str | None = None):
-    """The ``add_<command>_command`` of ``module`` (default: the module's own name), imported when called."""
-    name = command or module.rpartition(".")[2]
-    return lambda sub: getattr(importlib.import_module(module), f"add_{name}_command")(sub)
-
-
 COMMANDS = {
-    "run": (_from("rcmqp.cli.experiments", "run"), ("sim",)),
-    "table": (_from("rcmqp.cli.experiments", "table"), ("sim",)),
-    "compare": (_from("rcmqp.cli.experiments", "compare"), ("sim",)),
-    "robot": (_from("rcmqp.cli.robot"), ()),  # its dry run names the sim extra itself
-    "report": (_from("rcmqp.cli.report"), ("sim",)),
-    "bench": (_from("rcmqp.cli.bench"), ("sim",)),
-    "qp-export": (_from("rcmqp.cli.bench", "qp_export"), ("sim",)),
-    "tune": (_from("rcmqp.cli.tune"), ("sim", "tune")),
-    "robustness": (_from("rcmqp.cli.robustness"), ("sim",)),
+    "run": ("rcmqp.cli.experiments", ("sim",)),
+    "table": ("rcmqp.cli.experiments", ("sim",)),
+    "compare": ("rcmqp.cli.experiments", ("sim",)),
+    "robot": ("rcmqp.cli.robot", ()),  # its dry run names the sim extra itself
+    "report": ("rcmqp.cli.report", ("sim",)),
+    "bench": ("rcmqp.cli.bench", ("sim",)),
+    "qp-export": ("rcmqp.cli.bench", ("sim",)),
+    "tune": ("rcmqp.cli.tune", ("sim", "tune")),
+    "robustness": ("rcmqp.cli.robustness", ("sim",)),
 }
-"""Command -> its registration (which imports its modules) and the extras it needs (docs/index.md)."""
+"""Command -> the module of its ``add_<command>_command`` (imported only to register it) and the extras it needs
+(docs/index.md)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,24 +39,22 @@ def build_parser() -> argparse.ArgumentParser:
                     epilog=f"needing an extra not installed: {unavailable}" if unavailable else None)
     parser.add_argument("--version", action="version", version=f"rcmqp {version()}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, (register, _) in COMMANDS.items():
+    for name, (module, _) in COMMANDS.items():
         if not absent[name]:
-            register(sub)
+            getattr(importlib.import_module(module), f"add_{name.replace('-', '_')}_command")(sub)
     for command in sub.choices.values():
         command.add_argument("--config", type=text, metavar="FILE.toml", default=None,
                              help="read the settings from a config.toml (as each run writes); options given here win")
     return parser
 
 
-def _command_of(argv: list[str]) -> str | None:
-    """The command named in ``argv`` (the first word that is not an option or the value of --config)."""
-    words = iter(argv)
-    for word in words:
-        if word == "--config":
-            next(words, None)
-        elif not word.startswith("-"):
-            return word
-    return None
+def _split_config(argv: list[str]) -> tuple[str | None, list[str]]:
+    """The FILE of ``--config FILE`` in ``argv`` (None: not given) and the other words."""
+    for i, token in enumerate(argv):
+        if token == "--config" or token.startswith("--config="):
+            path = token.partition("=")[2] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
+            return path, argv[:i] + argv[i + (1 if "=" in token else 2):]
+    return None, argv
 
 
 def _commands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -71,28 +63,25 @@ def _commands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentPar
 
 def _with_config(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
     """``argv`` with the settings of its ``--config FILE`` put before its own options."""
-    for i, token in enumerate(argv):
-        if token == "--config" or token.startswith("--config="):
-            path = token.partition("=")[2] if "=" in token else (argv[i + 1] if i + 1 < len(argv) else "")
-            rest = argv[:i] + argv[i + (1 if "=" in token else 2):]
-            if not path or not rest or rest[0] not in _commands(parser):
-                return argv  # argparse names the error
-            return [rest[0], *config_arguments(path, _commands(parser)[rest[0]], rest[1:]), *rest[1:]]
-    return argv
+    config, rest = _split_config(argv)
+    if not config or not rest or rest[0] not in _commands(parser):
+        return argv  # argparse names the error
+    return [rest[0], *config_arguments(config, _commands(parser)[rest[0]], rest[1:]), *rest[1:]]
 
 
 def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """``config.toml`` in the command's output folder, if it writes one."""
+    """``config.toml`` in the command's output folder, if it writes one (a robot session does not: a replayed file
+    must not carry ``--ip`` and ``--yes`` to the robot)."""
     command = _commands(parser)[args.command]
     out = next((a for a in command._actions if a.dest == "out"), None)
-    if out is not None and out.type is output_dir and args.out is not None:
+    if out is not None and out.type is output_dir and args.out is not None and args.command != "robot":
         write_config(prepare_out(args.out) / "config.toml", command, args)
 
 
 def main(argv: list[str] | None = None) -> int:
     given, args, started = list(sys.argv[1:] if argv is None else argv), None, time.time()
     try:
-        command = _command_of(given)
+        command = next((word for word in _split_config(given)[1] if not word.startswith("-")), None)
         if command in COMMANDS:
             require(f"rcmqp {command}", *COMMANDS[command][1])
         parser = build_parser()

@@ -8,7 +8,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -137,9 +137,7 @@ class PacedRobot:
 
     def finish(self) -> None:
         """Nothing to end in a simulation; present so the dry run rehearses the robot's end."""
-        finish = getattr(self.io, "finish", None)
-        if finish is not None:
-            finish()
+        getattr(self.io, "finish", lambda: None)()
 
 
 def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) -> str | None:
@@ -153,12 +151,10 @@ def _stop_safely(io: RobotIO, safety: SafetyLayer, state_pending: bool = False) 
             io.write(command)
     except BaseException as err:  # a second Ctrl-C or a dead connection: nothing more we can send
         notes.append(f"ramp-down to zero failed ({type(err).__name__}: {err})")
-    finish = getattr(io, "finish", None)
-    if finish is not None:
-        try:
-            finish()
-        except Exception as err:
-            notes.append(f"finish failed ({type(err).__name__}: {err})")
+    try:
+        getattr(io, "finish", lambda: None)()
+    except Exception as err:
+        notes.append(f"finish failed ({type(err).__name__}: {err})")
     return "; ".join(notes) or None
 
 
@@ -255,13 +251,10 @@ def run_loop(
 
 
 def run_loop_until_stopped(controller: Controller, io: RobotIO, steps: int, log: RunLog, progress: bool = True,
-                           safety: SafetyLayer | None = None) -> SafetyStop | None:
-    """:func:`run_loop` that returns its :class:`SafetyStop` instead of raising it (None: completed)."""
-    try:
+                           safety: SafetyLayer | None = None) -> None:
+    """:func:`run_loop` that ends at a :class:`SafetyStop` (its reason in the log) instead of raising it."""
+    with suppress(SafetyStop):
         run_loop(controller, io, steps, log, progress, safety)
-    except SafetyStop as stop:
-        return stop
-    return None
 
 
 NPZ_EXPORT_STEPS = 120_000
@@ -277,9 +270,10 @@ def run_session(
     progress: bool = True,
     name: str = "robot",
     alpha: float = float("nan"),
+    extra: dict | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """A robot or dry run of ``steps`` (None: until stopped) after the ramp-in, the log streamed to
-    ``out``/log.h5, metrics.json written also after a stop; (log arrays — empty beyond
+    ``out``/log.h5, metrics.json (with ``extra``) written also after a stop; (log arrays — empty beyond
     :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
     from rcmqp.runtime.logfile import iter_blocks
     from rcmqp.runtime.metrics import run_metrics
@@ -304,6 +298,7 @@ def run_session(
             result["missed_cycles"] = int(missed)
         if hasattr(io, "report"):  # the robot's own account of the link (rate, missed cycles)
             result["robot"] = io.report()
+        result.update(extra or {})
         if out is not None:
             write_json(out / "metrics.json", result)
         return result

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError, RcmqpError
+from rcmqp.limits.base import per_joint
 from rcmqp.limits.joint_limits import FR3_LIMITS
 
 _FLOAT = np.dtype(float)
@@ -98,9 +99,7 @@ def _percentile(counts: np.ndarray, values: np.ndarray, q: float) -> float:
 
 
 def _all_finite(x: np.ndarray) -> bool:
-    """Whether every element of x is finite (sum test first, element-wise when the sum is not finite)."""
-    if type(x) is np.ndarray and x.ndim == 1 and math.isfinite(sum(x.tolist())):
-        return True
+    """Whether every element of x is finite (the slow paths' test, after a sum test failed)."""
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
@@ -159,14 +158,9 @@ class SafetyLayer:
         step_budget: float = DEFAULT_STEP_BUDGET,
         monitor: TaskSpaceMonitor | None = TaskSpaceMonitor(),  # frozen: one default instance is safe to share
     ) -> None:
-        self.tau_max = np.asarray(FR3_LIMITS.tau_max if tau_max is None else tau_max, dtype=float)
-        self.tau_rate_max = np.asarray(FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, dtype=float)
-        if self.tau_max.shape != self.tau_rate_max.shape or self.tau_max.ndim != 1:
-            raise InvalidInputError(
-                f"SafetyLayer: tau_max and tau_rate_max must be 1-D of equal size, got {self.tau_max.shape} "
-                f"and {self.tau_rate_max.shape}")
-        if not (np.all(self.tau_max > 0) and np.all(self.tau_rate_max > 0)):
-            raise InvalidInputError("SafetyLayer: tau_max and tau_rate_max must be positive on every joint")
+        self.tau_max = per_joint("SafetyLayer", "tau_max", FR3_LIMITS.tau_max if tau_max is None else tau_max)
+        self.tau_rate_max = per_joint("SafetyLayer", "tau_rate_max",
+                                      FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, self.n)
         if not ramp_time >= 0:
             raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
         if not step_budget > 0:
@@ -237,12 +231,10 @@ class SafetyLayer:
         shape = self._shape
         if command.shape != shape:
             raise SafetyStop(f"command has shape {command.shape}, expected {shape}", k)
-        if gravity is None:
-            g = self._zeros
-        else:
-            g = gravity if type(gravity) is np.ndarray and gravity.dtype is _FLOAT else np.asarray(gravity, dtype=float)
+        g = (self._zeros if gravity is None else gravity if type(gravity) is np.ndarray and gravity.dtype is _FLOAT
+             else np.asarray(gravity, dtype=float))
         values, g_values = command.tolist(), g.tolist()
-        # one finite test for both in the usual case (as _all_finite), the separate ones to say which
+        # one finite test for both in the usual case (NaN and ±inf propagate into a sum), the separate ones say which
         if g.shape != shape or not math.isfinite(sum(values) + sum(g_values)):
             if not _all_finite(command):
                 raise SafetyStop(f"non-finite command from the controller: {command!r}", k)
