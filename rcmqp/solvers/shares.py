@@ -2,21 +2,13 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from dataclasses import replace
 
 import numpy as np
 
 from rcmqp.formulation.levels import prioritized_acceleration
 from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
-
-
-class _Targets(NamedTuple):
-    """A level's projection (X_i, Λ_i) with a matrix of targets r_i, one column per source."""
-
-    projected: np.ndarray
-    inertia: np.ndarray
-    acc_des: np.ndarray
 
 
 def projected_torque(problem: Problem, torque: np.ndarray) -> np.ndarray:
@@ -67,7 +59,7 @@ def command_shares(problem: Problem, compensate: bool = True, damping: list | No
         r = np.zeros((lv.size, len(names)))
         for column, value in level_columns:
             r[:, column] = value
-        sources.append((_Targets(lv.projected, lv.inertia, r), lv.rows.jacobian, 0.0))
+        sources.append((replace(lv, acc_des=r), lv.rows.jacobian, 0.0))  # one column of targets per source
     torques = problem.M @ prioritized_acceleration(NUMPY, sources, start)
     torques[:, 1] += problem.h - problem.g
     return dict(zip(names, torques.T, strict=True))
