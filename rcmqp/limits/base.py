@@ -35,12 +35,12 @@ class LimitState(NamedTuple):
 
 
 def per_joint(owner: str, which: str, value, n: int | None = None, positive: bool = True) -> np.ndarray:
-    """A validated per-joint float array (a scalar is broadcast when ``n`` is given)."""
+    """A validated per-joint (or per-row) float array (a scalar is broadcast when ``n`` is given)."""
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 0 and n is not None:
         arr = np.full(n, float(arr))
     if arr.ndim != 1 or (n is not None and arr.shape != (n,)):
-        raise InvalidInputError(f"{owner}: {which} must be a per-joint vector of shape ({n},), got {arr.shape}")
+        raise InvalidInputError(f"{owner}: {which} must have shape ({n},), got {arr.shape}")
     if not np.all(np.isfinite(arr)) or (positive and np.any(arr <= 0)):
         raise InvalidInputError(f"{owner}: {which} must be {'positive and ' if positive else ''}finite, got {value}")
     return arr

@@ -10,6 +10,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.limits.base import per_joint
 from rcmqp.model.terms import FrameState, ModelTerms
 
 
@@ -37,19 +38,10 @@ class BoundRows(NamedTuple):
     rate: Any
 
 
-def _gain(task: str, which: str, value: float | np.ndarray, size: int) -> np.ndarray:
-    arr = np.full(size, float(value)) if np.ndim(value) == 0 else np.asarray(value, dtype=float)
-    if arr.shape != (size,):
-        raise InvalidInputError(f"{task}: {which} must be a scalar or shape ({size},), got shape {np.shape(value)}")
-    if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-        raise InvalidInputError(f"{task}: {which} must be positive and finite, got {value}")
-    return arr
-
-
 def gains(task: str, kp: float | np.ndarray, kd: float | np.ndarray | None, size: int) -> tuple[np.ndarray, np.ndarray]:
     """Validated diagonal gains; kd defaults to 2·sqrt(kp) element-wise."""
-    kp_arr = _gain(task, "kp", kp, size)
-    kd_arr = 2.0 * np.sqrt(kp_arr) if kd is None else _gain(task, "kd", kd, size)
+    kp_arr = per_joint(task, "kp", kp, size)
+    kd_arr = 2.0 * np.sqrt(kp_arr) if kd is None else per_joint(task, "kd", kd, size)
     return kp_arr, kd_arr
 
 
