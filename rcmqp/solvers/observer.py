@@ -11,6 +11,7 @@ import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
+from rcmqp.limits.base import per_joint
 from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend, BackendWrapper
 
@@ -51,14 +52,10 @@ class MomentumObserver:
     measured external torque."""
 
     def __init__(self, robot: RobotModel, gain: float | np.ndarray = DEFAULT_GAIN) -> None:
-        n = robot.n
-        k = np.full(n, float(gain)) if np.ndim(gain) == 0 else np.asarray(gain, dtype=float)
-        if k.shape != (n,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
-            raise InvalidInputError(f"observer gain K_O must be positive, scalar or shape ({n},), got {gain}")
         self.robot = robot
-        self.gain = k
+        self.gain = per_joint("observer", "gain K_O", gain, robot.n)
         self._data = robot.model.createData()
-        self._lower = np.tril_indices(n, -1)
+        self._lower = np.tril_indices(robot.n, -1)
         self.reset()
 
     def reset(self) -> None:
@@ -105,10 +102,9 @@ class StateEstimator:
     in (0, 1), scalar or per joint (β = α²/(2 − α))."""
 
     def __init__(self, robot: RobotModel, gain: float | np.ndarray) -> None:
-        n = robot.n
-        alpha = np.full(n, float(gain)) if np.ndim(gain) == 0 else np.asarray(gain, dtype=float)
-        if alpha.shape != (n,) or not np.all((alpha > 0) & (alpha < 1)):
-            raise InvalidInputError(f"state estimate gain α must be in (0, 1), scalar or shape ({n},), got {gain}")
+        alpha = per_joint("state estimate", "gain α", gain, robot.n)
+        if np.any(alpha >= 1):
+            raise InvalidInputError(f"state estimate gain α must be in (0, 1), got {gain}")
         self.robot = robot
         self.alpha = alpha
         self.beta = alpha**2 / (2.0 - alpha)
@@ -119,10 +115,9 @@ class StateEstimator:
     def for_observer(cls, robot: RobotModel, observer_gain: float | np.ndarray, dt: float) -> StateEstimator:
         """The estimate the momentum observer of gain K_O [1/s] runs on at period dt [s]:
         α = max(0.3, 2 K_O dt / (1 + 2 K_O dt)) per joint."""
-        k = np.asarray(observer_gain, dtype=float)
-        if not (np.all(np.isfinite(k)) and np.all(k > 0) and np.isfinite(dt) and dt > 0):
-            raise InvalidInputError(f"state estimate: observer gain K_O [1/s] and dt [s] must be positive, "
-                                    f"got {observer_gain} and {dt}")
+        k = per_joint("state estimate", "observer gain K_O [1/s]", observer_gain, robot.n)
+        if not (np.isfinite(dt) and dt > 0):
+            raise InvalidInputError(f"state estimate: dt [s] must be positive, got {dt}")
         return cls(robot, np.maximum(OBSERVER_STATE_GAIN, 2.0 * k * dt / (1.0 + 2.0 * k * dt)))
 
     def reset(self) -> None:
@@ -260,8 +255,7 @@ class ObservedBackend(BackendWrapper):
         q_est, dq_est = self.control_estimator.update(q, dq, t, applied, last)
         external = r if known is None else r + known
         q_next, dq_next = self.control_estimator.predict(q_est, dq_est, self._in_flight(len(q)), external, terms.dt)
-        predicted_terms = self._predicted_terms if self._predicted_terms is not None else terms
-        tau = self.inner.step(predicted_terms, stack, q_next, dq_next, t + self.delay_steps * terms.dt)
+        tau = self.inner.step(self._predicted_terms, stack, q_next, dq_next, t + self.delay_steps * terms.dt)
         predicted = self.inner.problem
         tau = self._compensate(tau, predicted, r, t, known)
         terms.update(q, dq, t)  # the log and the loop's gravity read the measured state
