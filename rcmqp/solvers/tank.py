@@ -44,7 +44,7 @@ class EnergyTank(BackendWrapper):
         super().__init__(inner, "tank")
         self.settings = settings or TankSettings()
         self.state = np.zeros(2)
-        self.reset_tank()
+        self.reset()
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
@@ -54,11 +54,8 @@ class EnergyTank(BackendWrapper):
         self._nominal = stack.posture.kp.copy()  # the stiffness as given, restored after each step
 
     def reset(self) -> None:
+        """Reset ``inner`` and fill the tank to its initial level, s = 1, no history."""
         super().reset()
-        self.reset_tank()
-
-    def reset_tank(self) -> None:
-        """Fill the tank to its initial level, s = 1, no history."""
         self.state[:] = self.settings.initial, 1.0
         self._last: tuple | None = None  # q̇, t, V_1 and the projected spring (at s = 1) and damping of the last step
 
