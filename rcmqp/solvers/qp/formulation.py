@@ -56,19 +56,15 @@ class QPSettings:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise InvalidInputError(f"QP mode must be one of {MODES}, got {self.mode!r}")
-        if not self.dt > 0:
-            raise InvalidInputError(f"dt must be positive [s], got {self.dt}")
         if not isinstance(self.budget, Budget):
             raise InvalidInputError(f"budget must be a rcmqp.solvers.qp.budget.Budget, got {self.budget!r}")
-        for name in ("level_l1", "relaxed_l1"):
-            if not getattr(self, name) >= 0:
-                raise InvalidInputError(f"{name} must be non-negative, got {getattr(self, name)}")
-        for name in ("level_l2", "relaxed_l2", "cascade_reg", "brake_acc", "brake_acc_min"):
-            if not getattr(self, name) > 0:
-                raise InvalidInputError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("level_ratio", "brake_fraction"):
-            if not 0 < getattr(self, name) <= 1:
-                raise InvalidInputError(f"{name} must be in (0, 1], got {getattr(self, name)}")
+        for names, holds, what in ((("level_l1", "relaxed_l1"), lambda v: v >= 0, "non-negative"),
+                                   (("dt", "level_l2", "relaxed_l2", "cascade_reg", "brake_acc", "brake_acc_min"),
+                                    lambda v: v > 0, "positive"),
+                                   (("level_ratio", "brake_fraction"), lambda v: 0 < v <= 1, "in (0, 1]")):
+            for name in names:
+                if not holds(getattr(self, name)):
+                    raise InvalidInputError(f"{name} must be {what}, got {getattr(self, name)}")
 
     @classmethod
     def resolve(cls, settings: QPSettings | None, options: dict, owner: str) -> QPSettings:
