@@ -93,7 +93,8 @@ def test_same_data_from_numpy_and_casadi():
         acc, jerk = limits_step.braking(ops, sorted_limits, state, 0.5, 5.0, 0.5)
         lo, hi = limits_step.joint_acceleration_bounds(ops, sorted_limits, state, acc, jerk)
         t_lo, t_hi = limits_step.torque_box(ops, sorted_limits, state)
-        w_lo, w_hi = limits_step.compatible_acceleration_bounds(ops, state, lo, hi, t_lo, t_hi)
+        qdd_b = limits_step.braking_torque(ops, state, lo, hi, t_lo, t_hi)[1]
+        w_lo, w_hi = limits_step.compatible_acceleration_bounds(ops, lo, hi, qdd_b)
         step = limits_step.step_limits(ops, sorted_limits, state, 0.5, 5.0, 0.5)
         return [lo, hi, t_lo, t_hi, w_lo, w_hi, *step, limits_step.fallback_torque(ops, state, 20.0 * h, step)]
 
@@ -142,8 +143,8 @@ def test_compatible_joint_rows_meet_the_torque_box(scale):
                                                 *limits_step.braking(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5))
         t_lo, t_hi = limits_step.torque_box(NUMPY, sorted_limits, state)
         assert np.all(t_lo <= t_hi) and np.all(np.abs(t_lo) <= FR3_LIMITS.tau_max * scale + 1e-12)
-        w_lo, w_hi = limits_step.compatible_acceleration_bounds(NUMPY, state, lo, hi, t_lo, t_hi)
         tau_b, qdd_b = limits_step.braking_torque(NUMPY, state, lo, hi, t_lo, t_hi)
+        w_lo, w_hi = limits_step.compatible_acceleration_bounds(NUMPY, lo, hi, qdd_b)
         assert np.all(tau_b >= t_lo) and np.all(tau_b <= t_hi)
         assert np.all(w_lo <= qdd_b) and np.all(qdd_b <= w_hi)
         assert np.all(w_lo <= lo) and np.all(w_hi >= hi)

@@ -113,24 +113,11 @@ ROUNDING = 1e-9
 that τ_b satisfies the joint rows also after rounding (e.g. when the box fixes τ: zero width)."""
 
 
-def compatible_acceleration_bounds(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any,
-                                   tau_hi: Any) -> tuple[Any, Any]:
+def compatible_acceleration_bounds(ops, acc_lo: Any, acc_hi: Any, qdd_b: Any) -> tuple[Any, Any]:
     """The joint acceleration bounds [rad/s²] widened, only where needed, to contain q̈_b of
     :func:`braking_torque` (with :data:`ROUNDING` of room): the rows and the torque box are never infeasible."""
-    _, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
-    return _widen(ops, acc_lo, acc_hi, qdd_b)
-
-
-def _widen(ops, acc_lo: Any, acc_hi: Any, qdd_b: Any) -> tuple[Any, Any]:
     room = ROUNDING * (1.0 + ops.abs(qdd_b))
     return ops.minimum(acc_lo, qdd_b - room), ops.maximum(acc_hi, qdd_b + room)
-
-
-def widened(ops, acc_lo: Any, acc_hi: Any, wide_lo: Any, wide_hi: Any) -> Any:
-    """Largest amount [rad/s²] by which :func:`compatible_acceleration_bounds` opened the joint rows,
-    less a round-off allowance (M⁻¹ M = I to ~cond(M) ε): > 0 where the rows were widened."""
-    tol = 1e-6 * (1.0 + ops.abs(acc_lo) + ops.abs(acc_hi))
-    return ops.maximum(acc_lo - wide_lo - tol, wide_hi - acc_hi - tol)
 
 
 class StepLimits(NamedTuple):
@@ -156,8 +143,9 @@ def step_limits(ops, sorted_limits: SortedLimits, state: LimitState, fraction: A
     tau_b, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
     if not sorted_limits.motion:
         return StepLimits(acc_lo, acc_hi, tau_lo, tau_hi, tau_b, 0.0 * ops.dot(qdd_b, qdd_b))
-    wide_lo, wide_hi = _widen(ops, acc_lo, acc_hi, qdd_b)
-    amount = ops.maximum(widened(ops, acc_lo, acc_hi, wide_lo, wide_hi), 0.0)
+    wide_lo, wide_hi = compatible_acceleration_bounds(ops, acc_lo, acc_hi, qdd_b)
+    tol = 1e-6 * (1.0 + ops.abs(acc_lo) + ops.abs(acc_hi))  # round-off allowance: M⁻¹ M = I to ~cond(M) ε
+    amount = ops.maximum(ops.maximum(acc_lo - wide_lo - tol, wide_hi - acc_hi - tol), 0.0)
     return StepLimits(wide_lo, wide_hi, tau_lo, tau_hi, tau_b, ops.dot(amount, 1.0 + 0.0 * amount))
 
 
