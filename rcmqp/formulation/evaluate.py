@@ -60,8 +60,6 @@ def task_rows(ops, task: RowTask, inputs: StepInputs) -> tuple[TaskRows | None, 
 
 def _level_rows(ops, tasks: list[RowTask], inputs: StepInputs) -> tuple[TaskRows | None, BoundRows | None]:
     """A level's tasks' rows and bounds, each stacked in task order (None where no task has any)."""
-    if len(tasks) == 1:
-        return task_rows(ops, tasks[0], inputs)
     each = [task_rows(ops, t, inputs) for t in tasks]
     rows = [r for r, _ in each if r is not None]
     bounds = [b for _, b in each if b is not None]

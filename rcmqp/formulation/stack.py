@@ -74,8 +74,7 @@ class TaskStack:
 
     @property
     def tasks(self) -> list:
-        tasks: list = [t for level in self.levels for t in level]
-        return tasks + ([self.posture] if self.posture else [])
+        return self.row_tasks + ([self.posture] if self.posture else [])
 
     @property
     def row_tasks(self) -> list[RowTask]:

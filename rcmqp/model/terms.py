@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,11 +67,6 @@ class ModelTerms:
 
     def frame(self, fid: int) -> FrameState:
         return self.frame_states[fid]
-
-    def frames(self, fids: Sequence[int]) -> list[FrameState]:
-        """The frames of ids ``fids``, in order."""
-        frames = self.frame_states
-        return [frames[i] for i in fids]
 
     def update(self, q: np.ndarray, dq: np.ndarray, t: float) -> None:
         """Evaluate everything at q [rad], q̇ [rad/s], t [s]: one computeAllTerms pass (M, h = C q̇ + g, g),

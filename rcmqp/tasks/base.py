@@ -212,5 +212,5 @@ class RowTask(Task):
 
     def evaluate(self, terms: ModelTerms, ops) -> tuple[TaskRows | None, BoundRows | None]:
         """Rows and bounds at ``terms``' state (numpy), unweighted."""
-        return self.rows_and_bounds(ops, terms.frames(self.frame_ids), terms.q, terms.dq, self.signal(terms.t),
-                                    self.parameters(), terms.dt)
+        frames = [terms.frame(i) for i in self.frame_ids]
+        return self.rows_and_bounds(ops, frames, terms.q, terms.dq, self.signal(terms.t), self.parameters(), terms.dt)
