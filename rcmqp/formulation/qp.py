@@ -65,14 +65,10 @@ def level_slack(pattern: tuple[tuple[int, int], ...]) -> list[np.ndarray]:
 
 def task_groups(levels: list) -> list[tuple[str, np.ndarray]]:
     """(task name, its rows' indices in s) in priority order: each level's equality tasks, then its bounds."""
-    groups, e0, i0 = [], 0, sum(lv.size for lv in levels)
-    for lv in levels:
-        groups += [(name, np.arange(e0 + sl.start, e0 + sl.stop)) for name, sl in zip(lv.task_names, lv.slices,
-                                                                                      strict=True)]
-        groups += [(name, np.arange(i0 + sl.start, i0 + sl.stop)) for name, sl in zip(lv.bound_names,
-                                                                                      lv.bound_slices, strict=True)]
-        e0, i0 = e0 + lv.size, i0 + sum(sl.stop - sl.start for sl in lv.bound_slices)
-    return groups
+    slack = level_slack(tuple((lv.size, sum(sl.stop - sl.start for sl in lv.bound_slices)) for lv in levels))
+    return [(name, rows[start + sl.start:start + sl.stop]) for lv, rows in zip(levels, slack, strict=True)
+            for names, slices, start in ((lv.task_names, lv.slices, 0), (lv.bound_names, lv.bound_slices, lv.size))
+            for name, sl in zip(names, slices, strict=True)]
 
 
 def relaxed_names(groups: list[tuple[str, np.ndarray]], violated) -> list[str]:
