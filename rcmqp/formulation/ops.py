@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from functools import cache
+from functools import cache, partial
 from typing import Any
 
 import casadi as ca
@@ -23,10 +23,12 @@ class NumpyOps:
     matmul = staticmethod(np.ndarray.dot)
     """Matrix product a @ b of 2-D arrays (or matrix-vector), as ``ndarray.dot`` (the fastest on small arrays)."""
 
-    @staticmethod
-    def concat(parts: list) -> np.ndarray:
-        """Vectors one after another."""
-        return np.concatenate(parts)
+    concat = staticmethod(np.concatenate)
+    """Vectors one after another: ``concat([a, b])``."""
+    vstack = staticmethod(np.vstack)
+    """Matrices (or row blocks) stacked vertically."""
+    hstack = staticmethod(partial(np.concatenate, axis=1))
+    """Matrices side by side."""
 
     @staticmethod
     def vector(scalars: list) -> np.ndarray:
@@ -37,16 +39,6 @@ class NumpyOps:
     def row(v: Any) -> np.ndarray:
         """A vector as a one-row matrix (e.g. vᵀ J of a 1-D v)."""
         return np.reshape(v, (1, -1))
-
-    @staticmethod
-    def vstack(parts: list) -> np.ndarray:
-        """Matrices (or row blocks) stacked vertically."""
-        return np.vstack(parts)
-
-    @staticmethod
-    def hstack(parts: list) -> np.ndarray:
-        """Matrices side by side."""
-        return np.concatenate(parts, axis=1)
 
     @staticmethod
     def zeros(rows: int, cols: int | None = None) -> np.ndarray:
