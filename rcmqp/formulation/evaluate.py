@@ -43,8 +43,7 @@ def evaluate(ops, stack, inputs: StepInputs) -> Problem:
         exact = None if ops.is_symbolic else stack.exact_inverses[i]
         p, free = project_level(ops, minv, free, rows.jacobian, rows.acc_ff, rows.pd_force, stack.ill_conditioned,
                                 exact, last=i == stack.last_projected)
-        levels.append(Level(rows, layout.names, layout.slices, p.inertia_inv, p.inertia, p.projected, p.acc_des,
-                            p.ill_conditioned, bounds, layout.bound_names, layout.bound_slices))
+        levels.append(Level(rows, layout.names, layout.slices, *p, bounds, layout.bound_names, layout.bound_slices))
     posture = stack.posture
     tau0 = posture.torque(inputs.q, inputs.dq, inputs.params[posture.name]) if posture else ops.zeros(n)
     return Problem(inputs.q, inputs.dq, inputs.t, inputs.M, minv, inputs.h, inputs.g, levels, tau0, inputs.frames)

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 ILL_CONDITIONED = 1e-4
@@ -16,24 +15,12 @@ MAX_DAMPING = 1e-2
 pivot is zero."""
 
 
-@dataclass(slots=True)
-class ProjectedLevel:
-    """One level after projection: Λ⁻¹, Λ (possibly damped), X = P_{i−1} Aᵀ, its desired acceleration
-    and whether its Λ⁻¹ was ill-conditioned."""
-
-    inertia_inv: Any
-    inertia: Any
-    projected: Any
-    acc_des: Any
-    ill_conditioned: Any
-
-
 def project_level(ops, minv: Any, free_minv: Any, jacobian: Any, acc_ff: Any, pd_force: Any,
                   threshold: float = ILL_CONDITIONED, exact_inverse=None, last: bool = False
-                  ) -> tuple[ProjectedLevel, Any]:
-    """The level projected into what the levels above leave free (``free_minv`` = P_{i−1}), and P_i
-    (None with ``last``); ``exact_inverse`` (numpy only) replaces the damped inverse, e.g. a
-    pseudo-inverse for a structurally rank-deficient level."""
+                  ) -> tuple[tuple, Any]:
+    """The level projected into what the levels above leave free (``free_minv`` = P_{i−1}): (Λ⁻¹, Λ (possibly
+    damped), X = P_{i−1} Aᵀ, its desired acceleration, whether Λ⁻¹ was ill-conditioned), and P_i (None with
+    ``last``); ``exact_inverse`` (numpy only) replaces the damped inverse (e.g. a pseudo-inverse)."""
     x = ops.matmul(free_minv, jacobian.T)
     inertia_inv = ops.matmul(jacobian, x)
     if exact_inverse is not None:
@@ -44,11 +31,12 @@ def project_level(ops, minv: Any, free_minv: Any, jacobian: Any, acc_ff: Any, pd
         inertia, ill = ops.spd_inverse(inertia_inv, scale, threshold, MAX_DAMPING)
     acc_des = acc_ff + ops.matmul(inertia_inv, pd_force)
     next_free = None if last else free_minv - ops.matmul(x, ops.matmul(inertia, x.T))
-    return ProjectedLevel(inertia_inv, inertia, x, acc_des, ill), next_free
+    return (inertia_inv, inertia, x, acc_des, ill), next_free
 
 
-def prioritized_acceleration(ops, levels: list[tuple[ProjectedLevel, Any, Any]], qdd: Any) -> Any:
-    """q̈ after every level, from q̈_0: ``levels`` holds (projected level, A_i, b_i) in priority order."""
+def prioritized_acceleration(ops, levels: list[tuple[Any, Any, Any]], qdd: Any) -> Any:
+    """q̈ after every level, from q̈_0: ``levels`` holds (a :class:`~rcmqp.formulation.problem.Level`, A_i, b_i)
+    in priority order."""
     matmul = ops.matmul
     for level, jacobian, bias in levels:
         qdd = qdd + matmul(level.projected, matmul(level.inertia, level.acc_des - bias - matmul(jacobian, qdd)))
