@@ -89,11 +89,8 @@ class NumpyOps:
         """The largest diagonal entry of a square matrix."""
         return max(matrix.diagonal().tolist())
 
-    @staticmethod
-    def if_else(condition: Any, then: Any, otherwise: Any) -> Any:
-        """Element-wise choice (both branches are evaluated)."""
-        return np.where(condition, then, otherwise)
-
+    if_else = staticmethod(np.where)
+    """Element-wise choice ``if_else(condition, then, otherwise)`` (both branches are evaluated)."""
     sin = staticmethod(np.sin)
     cos = staticmethod(np.cos)
 
@@ -165,10 +162,7 @@ class CasadiOps:
     def shift(d: Any) -> ca.SX:
         return ca.horzcat(ca.SX.eye(3), CasadiOps.skew(d))
 
-    @staticmethod
-    def cross(a: Any, b: Any) -> ca.SX:
-        return ca.cross(a, b)
-
+    cross = staticmethod(ca.cross)
     minimum = staticmethod(ca.fmin)
     maximum = staticmethod(ca.fmax)
     sqrt = staticmethod(ca.sqrt)
@@ -176,13 +170,8 @@ class CasadiOps:
     max_entry = staticmethod(ca.mmax)
     min_entry = staticmethod(ca.mmin)
 
-    @staticmethod
-    def dot(a: Any, b: Any) -> ca.SX:
-        return ca.dot(a, b)
-
-    @staticmethod
-    def norm(v: Any) -> ca.SX:
-        return ca.norm_2(v)
+    dot = staticmethod(ca.dot)
+    norm = staticmethod(ca.norm_2)
 
     @staticmethod
     def max_quadratic_form(rows: Any, matrix: Any) -> ca.SX:
@@ -192,10 +181,7 @@ class CasadiOps:
     def max_diagonal(matrix: Any) -> ca.SX:
         return ca.mmax(ca.diag(matrix))
 
-    @staticmethod
-    def if_else(condition: Any, then: Any, otherwise: Any) -> ca.SX:
-        return ca.if_else(condition, then, otherwise)
-
+    if_else = staticmethod(ca.if_else)
     sin = staticmethod(ca.sin)
     cos = staticmethod(ca.cos)
 
