@@ -78,12 +78,6 @@ class Problem:
         """Names of the levels whose Λ⁻¹ was damped at this state."""
         return tuple(lv.name for lv in self.levels if lv.ill_conditioned)
 
-    def free_reference(self, compensate: bool = True) -> np.ndarray:
-        """The torque the free (null-space) motion is steered by [N m]: τ_0 + h with dynamics
-        compensation (null-space motion then follows M q̈ = τ_0 alone), or τ_0 as in the paper
-        (gravity and Coriolis then act on the null-space motion, held only by the posture spring)."""
-        return self.tau0 + self.h if compensate else self.tau0
-
     def stacked(self) -> tuple[np.ndarray, np.ndarray]:
         """A = [J_1; J_2; …] and r = [r_1; r_2; …] of all levels' equality rows."""
         return (

@@ -157,7 +157,8 @@ def qp_data(ops, problem: Problem, limits: StepLimits, settings) -> QP:
     A = ops.hstack([a_eq, s_eq])
     C = ops.vstack([joint, ops.hstack([a_in, s_in])])
     H = ops.vstack([joint, w_rows])
-    g = ops.concat([-(minv @ problem.free_reference(settings.null_space_compensation)), w1])
+    free = problem.tau0 + problem.h if settings.null_space_compensation else problem.tau0  # as the closed form's q̈_0
+    g = ops.concat([-(minv @ free), w1])
     row_lo = ops.minimum(ops.maximum(limits.acc_lo + minv_h, -BIG), BIG)
     row_hi = ops.minimum(ops.maximum(limits.acc_hi + minv_h, -BIG), BIG)
     scale = ops.concat([1.0 + ops.abs(b), 1.0 + ops.minimum(ops.abs(in_lo), ops.abs(in_hi))])
