@@ -24,7 +24,7 @@ def closed_form_torque(ops, problem: Problem, null_space_compensation: bool) -> 
 
 def check_full_rank_constraint(stack) -> None:
     """Raise unless the constraint level has full row rank (no 3-D RCM residual): the closed forms need it."""
-    if any(getattr(t, "residual", "2d") == "3d" for t in stack.levels[0]):
+    if stack.exact_inverses[0] is not None:  # set where the level holds a 3-D residual
         raise InvalidInputError("closed form: the constraint must have full row rank; use residual='2d'")
 
 
