@@ -52,7 +52,6 @@ class RCM(RowTask):
         if residual not in ("2d", "3d"):
             raise InvalidInputError(f"{name}: residual must be '2d' or '3d', got {residual!r}")
         self.name = name
-        self.trocar = trocar
         self.point_signal = PointSignal(name, "trocar", trocar)
         self.residual = residual
         self.size = 2 if residual == "2d" else 3
@@ -69,7 +68,7 @@ class RCM(RowTask):
         trajectory's (read only: it may be the signal's buffer or the trajectory's own array)."""
         if self.point_signal_time == t:
             return self.point_signal.out[:3]
-        return self.trocar(t)[0]
+        return self.point_signal.trajectory(t)[0]
 
     def signal(self, t: float) -> np.ndarray:
         s = self.point_signal(t)
