@@ -9,8 +9,9 @@ from typing import Any
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.formulation.ops import NUMPY
 from rcmqp.limits.viability import viable_acceleration_bounds
-from rcmqp.model.terms import FrameState
+from rcmqp.model.terms import FrameState, ModelTerms
 from rcmqp.tasks.base import BoundRows, RowTask
 
 PARALLEL = 1e-10
@@ -102,3 +103,8 @@ class InstrumentClearance(RowTask):
         lower, upper = viable_acceleration_bounds(ops, dist, rate, params[0], FAR, params[1], params[2], dt)
         v = ops.vector
         return BoundRows(ops.row(jac), v([bias]), v([lower]), v([upper]), v([dist]), v([rate]))
+
+    def distance(self, terms: ModelTerms) -> float:
+        """The shaft-to-shaft distance [m] at ``terms``' state."""
+        frames = [terms.frame(i) for i in self.frame_ids]
+        return float(segment_distance_rows(NUMPY, *frames, terms.dq)[0])
