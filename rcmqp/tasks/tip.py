@@ -36,6 +36,7 @@ class FramePosition(RowTask):
         if not axes or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
             raise InvalidInputError(f"{name}: axes must be distinct letters of 'xyz', got {axes!r}")
         self.name = name
+        self.reference = reference
         self.point_signal = PointSignal(name, "reference", reference)
         self.frame = frame
         self.frames = (frame,)
