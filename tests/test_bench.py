@@ -2,9 +2,11 @@
 replays removes noise that hits one replay only, and the targets are judged as stated."""
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.bench import suite
 from rcmqp.bench.suite import CASES, Replay, States, four_level_stack, judged, markdown, summary, time_steps, timed
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.controller import Controller
@@ -50,8 +52,8 @@ def test_replay_times_every_step_and_keeps_the_commands(spiral_states):
 def test_a_failing_backend_is_recorded_not_raised(spiral_states):
     scenario, states = spiral_states
     robot = scenario.robot()
-    entry, replay = timed(robot, scenario.stack(robot), "qp-no-such-solver", None, states, scenario.q0, 1)
-    assert replay is None and entry["error"].startswith("InvalidInputError: unknown backend 'qp-no-such-solver'")
+    entry = timed(robot, scenario.stack(robot), "qp-no-such-solver", None, states, scenario.q0, 1)
+    assert entry["error"].startswith("InvalidInputError: unknown backend 'qp-no-such-solver'")
 
 
 def _replay(step: np.ndarray, t0: np.ndarray, tau: np.ndarray) -> Replay:
@@ -65,14 +67,37 @@ def test_the_best_of_replays_drops_noise_of_one_replay_but_keeps_slow_states():
     first, second = base.copy(), base.copy()
     first[:30] = 100.0          # machine noise: slow in one replay only
     second[30:60] = 100.0
-    clean = summary([_replay(first, t0, tau), _replay(second, t0, tau)])
+    clean = summary([_replay(first, t0, tau), _replay(second, t0, tau)], 4.0)
     assert clean["median_over_T0"] == pytest.approx(2.5) and clean["p99_over_T0"] == pytest.approx(25.0)
     assert clean["best_p99_over_T0"] == pytest.approx(2.5)
     assert clean["torque_spread_nm"] == 0.0 and clean["max_torque_diff_nm"] is None
     first[500:520] = second[500:520] = 50.0  # 2 % of the states slow in every replay: their own cost
-    slow = summary([_replay(first, t0, tau), _replay(second, t0, tau + 1e-3)], _replay(base, t0, tau - 2e-3))
+    slow = summary([_replay(first, t0, tau), _replay(second, t0, tau + 1e-3)], 4.0, _replay(base, t0, tau - 2e-3))
     assert slow["best_p99_over_T0"] == pytest.approx(12.5)
     assert slow["torque_spread_nm"] == pytest.approx(1e-3) and slow["max_torque_diff_nm"] == pytest.approx(2e-3)
+
+
+def test_the_ratios_are_to_the_t0_timed_alone_and_the_one_next_to_the_step_is_a_second_column():
+    n = 200
+    step, next_to = np.full(n, 12.0), np.full(n, 6.0)  # a heavy step inflates the T0 timed beside it
+    entry = summary([_replay(step, next_to, np.zeros((n, 7)))], 3.0)
+    assert entry["T0_us"] == 3.0 and entry["median_over_T0"] == 4.0 and entry["p99_over_T0"] == 4.0
+    assert entry["best_p99_over_T0"] == 4.0
+    assert entry["T0_next_us"] == 6.0 and entry["median_over_T0_next"] == 2.0
+
+
+def test_t0_alone_times_computeAllTerms_on_each_state_and_brackets_the_replays(spiral_states, monkeypatch):
+    scenario, states = spiral_states
+    model, seen = scenario.robot().model, []
+    monkeypatch.setattr(pin, "computeAllTerms", lambda m, d, q, dq: seen.append((q, dq)))
+    times = suite.alone_t0(model, states, passes=2)
+    assert times.shape == (2 * len(states),) and np.all(times >= 0)
+    np.testing.assert_array_equal(np.array(seen), np.stack([np.tile(states.q, (2, 1)), np.tile(states.dq, (2, 1))], 1))
+    seen.clear()
+    order = []
+    runs, t0 = suite.bracketed(model, [states, states], lambda: order.append(len(seen)) or "runs")
+    assert runs == "runs" and order == [2 * 3 * len(states)] and len(seen) == 4 * 3 * len(states)
+    assert t0["us"] >= 0 and set(t0) == {"us", "before_us", "after_us"}
 
 
 def test_targets_are_judged_each_on_its_side():
@@ -96,7 +121,7 @@ def test_the_bench_times_the_three_state_sets_with_the_stated_targets():
 
 
 def test_the_report_points_to_the_solver_comparison():
-    entry = summary([_replay(np.full(200, 10.0), np.full(200, 4.0), np.zeros((200, 7)))])
+    entry = summary([_replay(np.full(200, 10.0), np.full(200, 4.0), np.zeros((200, 7)))], 4.0)
     result = {"machine": {"cpu": "c", "cores": 2, "platform": "p", "python": "3", "packages": {},
                           "load_average_at_start": [0.1, 0.2, 0.3]}, "wall_time_s": 1.0,
               "states": {name: {"count": 200, "t_from_s": 2.0} for name in ("spiral", "tightened", "all bind")},

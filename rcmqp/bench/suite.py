@@ -105,7 +105,7 @@ class Replay:
 
 def time_steps(controller: Controller, states: States) -> Replay:
     """Replay ``states`` through ``controller.command`` (the loop's call), timing one ``pin.computeAllTerms`` on its
-    own Data right before each step: T0 then sees the machine as the step does."""
+    own Data right before each step (T0 next to the step: the machine's noise as the step sees it)."""
     model, count = controller.robot.model, len(states)
     data, clock, command, backend = model.createData(), time.perf_counter, controller.command, controller.backend
     times, tau, status = np.zeros((count, 2)), np.zeros((count, controller.robot.n)), []
@@ -125,18 +125,37 @@ def time_steps(controller: Controller, states: States) -> Replay:
     return Replay(times[:, 0] * 1e6, times[:, 1] * 1e6, tau, status)
 
 
-def summary(replays: list[Replay], reference: Replay | None = None) -> dict:
-    """Median and p99 of the first replay as ratios to its T0 median; the p99 of the per-state best over the
-    replays (noise hits one replay at a state, a step's own work all); the largest |Δτ| to ``reference`` [N m]."""
+def alone_t0(model: pin.Model, states: States, passes: int = 3) -> np.ndarray:
+    """``pin.computeAllTerms`` on each of ``states``, ``passes`` times in a tight loop on its own Data [µs]: the T0
+    no step runs next to (a heavy step's cache misses and clock changes inflate the one timed beside it)."""
+    data, clock, times = model.createData(), time.perf_counter, np.zeros((passes, len(states)))
+    gc.collect()
+    gc.disable()
+    try:
+        for i in range(passes):
+            for k in range(len(states)):
+                a = clock()
+                pin.computeAllTerms(model, data, states.q[k], states.dq[k])
+                times[i, k] = clock() - a
+    finally:
+        gc.enable()
+    return times.ravel() * 1e6
+
+
+def summary(replays: list[Replay], t0: float, reference: Replay | None = None) -> dict:
+    """Median and p99 of the first replay as ratios to ``t0`` [µs] (T0 alone); the p99 of the per-state best over the
+    replays (noise hits one replay at a state, a step's own work all); the median over T0 next to the step (the
+    second column); the largest |Δτ| to ``reference`` [N m]."""
     first = replays[0]
-    t0 = float(np.median(first.t0))
-    best_step, best_t0 = np.min([r.step for r in replays], axis=0), np.min([r.t0 for r in replays], axis=0)
+    t0_next = float(np.median(first.t0))
+    best_step = np.min([r.step for r in replays], axis=0)
     return {
-        "steps": len(first.step), "passes": len(replays), "T0_us": t0,
+        "steps": len(first.step), "passes": len(replays), "T0_us": t0, "T0_next_us": t0_next,
         "median_us": float(np.median(first.step)), "p99_us": float(np.percentile(first.step, 99)),
         "median_over_T0": float(np.median(first.step)) / t0, "p99_over_T0": float(np.percentile(first.step, 99)) / t0,
-        "best_p99_over_T0": float(np.percentile(best_step, 99) / np.median(best_t0)),
-        "T0_p99_over_median": float(np.percentile(first.t0, 99)) / t0,  # the machine's own noise
+        "best_p99_over_T0": float(np.percentile(best_step, 99)) / t0,
+        "median_over_T0_next": float(np.median(first.step)) / t0_next,
+        "T0_p99_over_median": float(np.percentile(first.t0, 99)) / t0_next,  # the machine's own noise
         "torque_spread_nm": max(float(np.abs(r.tau - first.tau).max()) for r in replays),
         "max_torque_diff_nm": None if reference is None else float(np.abs(first.tau - reference.tau).max()),
         "status_counts": dict(Counter(first.status)),
@@ -144,9 +163,9 @@ def summary(replays: list[Replay], reference: Replay | None = None) -> dict:
 
 
 def timed(robot, stack: TaskStack, name: str, scale: float | None, states: States, q0: np.ndarray, passes: int,
-          reference: Replay | None = None) -> tuple[dict, Replay | None]:
-    """:func:`summary` of ``passes`` replays of the controller of ``stack`` and backend ``name`` (robot's limits, torque
-    times ``scale``), reset to ``q0`` before each, and the first replay; a failing backend gives ``{"error": ...}``."""
+          ) -> list[Replay] | dict:
+    """``passes`` replays of the controller of ``stack`` and backend ``name`` (robot's limits, torque times ``scale``),
+    reset to ``q0`` before each; a failing backend gives ``{"error": ...}``."""
     try:
         controller = Controller(robot, stack, make_backend(name, robot=robot, torque_limit_scale=scale))
         replays = []
@@ -154,8 +173,25 @@ def timed(robot, stack: TaskStack, name: str, scale: float | None, states: State
             controller.reset(q0)
             replays.append(time_steps(controller, states))
     except Exception as err:  # a failing backend is recorded, not fatal
-        return {"error": f"{type(err).__name__}: {err}"}, None
-    return summary(replays, reference), replays[0]
+        return {"error": f"{type(err).__name__}: {err}"}
+    return replays
+
+
+def summaries(runs: list, t0: float) -> list[dict]:
+    """:func:`summary` of each run (replays, or an error entry kept as it is) against ``t0`` [µs]; the first run's
+    first replay is the others' reference."""
+    reference = runs[0][0] if isinstance(runs[0], list) else None
+    return [summary(r, t0, reference if r is not runs[0] else None) if isinstance(r, list) else r for r in runs]
+
+
+def bracketed(model: pin.Model, sets: list[States], timed_runs) -> tuple[list, dict]:
+    """``timed_runs()`` between two :func:`alone_t0` loops on ``sets``: its result and T0 [µs], before, after and the
+    median of both (the ratios' reference: none of the timed steps can bias it)."""
+    before = np.concatenate([alone_t0(model, s) for s in sets])
+    runs = timed_runs()
+    after = np.concatenate([alone_t0(model, s) for s in sets])
+    return runs, {"before_us": float(np.median(before)), "after_us": float(np.median(after)),
+                  "us": float(np.median(np.concatenate([before, after])))}
 
 
 def four_level_stack(robot, scenario: SpiralScenario, third: str = "elbow") -> TaskStack:
@@ -238,16 +274,21 @@ def run_benchmarks(settings: BenchSettings) -> dict:
     result["states"] = {name: {"count": len(s), "t_from_s": float(s.t[0]), "t_to_s": float(s.t[-1]),
                                "torque_limit_scale": scale, "spiral_duration_s": sc.duration}
                         for name, (sc, s, scale) in sets.items()}
-    rows, references = [], {}
-    for states_name, stack, name, targets in CASES:
-        bar.set_postfix_str(f"{states_name}: {name}")
-        scenario, states, scale = sets[states_name]
-        entry, replay = timed(robot, STACKS[stack](robot, scenario), name, scale, states, scenario.q0,
-                              settings.passes, references.get((states_name, stack)))
-        references.setdefault((states_name, stack), replay)
-        rows.append({"states": states_name, "stack": stack, "backend": name} | entry | {"targets": targets})
-        bar.update()
-    result["replays"] = rows
+
+    def cases() -> dict:
+        runs: dict = {}
+        for states_name, stack, name, _ in CASES:
+            bar.set_postfix_str(f"{states_name}: {name}")
+            scenario, states, scale = sets[states_name]
+            runs.setdefault((states_name, stack), []).append(
+                timed(robot, STACKS[stack](robot, scenario), name, scale, states, scenario.q0, settings.passes))
+            bar.update()
+        return runs
+
+    runs, result["T0"] = bracketed(robot.model, [sets["spiral"][1], tight_states], cases)
+    entries = {key: iter(summaries(group, result["T0"]["us"])) for key, group in runs.items()}
+    result["replays"] = [{"states": s, "stack": k, "backend": b} | next(entries[s, k]) | {"targets": targets}
+                         for s, k, b, targets in CASES]
     loops = {LOOP_TARGET[0]: spiral_loop, "compiled QP, tightened spiral 2 s (torque x0.28)": tight_loop}
     for label, name in (("closed form, spiral 20 s", "closed-form"), ("compiled QP, spiral 20 s", "qp-compiled-daqp")):
         loops[label] = closed_loop(paper, name, robot)[1]
@@ -263,15 +304,15 @@ def run_benchmarks(settings: BenchSettings) -> dict:
 
 def scaling(settings: BenchSettings, scenario: SpiralScenario, base: States, bar) -> list[dict]:
     """The closed forms and the compiled QP (FR3 limits) on platforms of 1..arms Pandas; ratios to each platform's
-    own T0; torques compared with the numpy closed form's."""
+    own T0 (alone, before and after its replays); torques compared with the numpy closed form's."""
     rows = []
     for arms in range(1, settings.arms + 1):
         robot, states = bench_platform(arms, scenario.tool_mass), base.tiled(arms)
-        row, reference = {"arms": arms, "joints": robot.n}, None
-        for name in SCALING_BACKENDS:
-            row[name], replay = timed(robot, bench_stack(robot, scenario), name, None, states, robot.q0, 1, reference)
-            reference = reference or replay
-        rows.append(row)
+        stack = bench_stack(robot, scenario)
+        runs, t0 = bracketed(robot.model, [states], lambda r=robot, k=stack, s=states: [
+            timed(r, k, name, None, s, r.q0, 1) for name in SCALING_BACKENDS])
+        rows.append({"arms": arms, "joints": robot.n, "T0_us": t0["us"]}
+                    | dict(zip(SCALING_BACKENDS, summaries(runs, t0["us"]), strict=True)))
         bar.update()
     return rows
 
@@ -300,6 +341,12 @@ def _f(x, digits: int = 2) -> str:
     return f"{x:.1e}" if isinstance(x, float) and 0 < abs(x) < 1e-2 else f"{x:.{digits}f}"
 
 
+def _t0(result: dict) -> str:
+    t0 = result.get("T0")
+    return "–" if t0 is None else (f"{t0['us']:.2f} µs (the median of a tight loop on the replayed states before "
+                                   f"the replays, {t0['before_us']:.2f}, and after, {t0['after_us']:.2f})")
+
+
 def markdown(result: dict) -> str:
     """bench.md: the machine, the replays and their targets, the closed loops, scaling; where solvers are compared."""
     m, s = result["machine"], result["states"]
@@ -308,30 +355,33 @@ def markdown(result: dict) -> str:
              f"{', '.join(f'{x:.1f}' for x in m['load_average_at_start'])}; {result['wall_time_s']:.0f} s.", "",
              f"States: *spiral* {s['spiral']['count']} of the paper's 20 s spiral from t = {START_TIME} s (limits "
              f"free); *tightened* {s['tightened']['count']} of the 2 s spiral with the torque box at {TIGHT_SCALE} of "
-             f"the FR3's; *all bind* the same, box at {BIND_SCALE}. The columns: docs/benchmarks.md.", "",
+             f"the FR3's; *all bind* the same, box at {BIND_SCALE}. T0: `computeAllTerms` alone, {_t0(result)}; "
+             "×T0 next: over the T0 timed right before each step. The columns: docs/benchmarks.md.", "",
              "| states | stack | backend | T0 [µs] | median [µs] | median ×T0 | p99 ×T0 | best p99 ×T0 | T0 p99/median "
-             "| max \\|Δτ\\| | statuses |", "|" + "---|" * 11]
+             "| max \\|Δτ\\| | statuses | T0 next [µs] | median ×T0 next |", "|" + "---|" * 13]
     for r in result["replays"]:
         head = f"| {r['states']} | {r['stack']} | {r['backend']} |"
         if "error" in r:
-            lines.append(f"{head} error: {r['error'][:100]} |" + " |" * 7)
+            lines.append(f"{head} error: {r['error'][:100]} |" + " |" * 9)
             continue
         statuses = ", ".join(f"{k} {n}" for k, n in r["status_counts"].items())
         lines.append(f"{head} {_f(r['T0_us'])} | {_f(r['median_us'], 1)} | {_f(r['median_over_T0'])} | "
                      f"{_f(r['p99_over_T0'])} | {_f(r['best_p99_over_T0'])} | {_f(r['T0_p99_over_median'])} | "
-                     f"{_f(r['max_torque_diff_nm'])} | {statuses} |")
+                     f"{_f(r['max_torque_diff_nm'])} | {statuses} | {_f(r['T0_next_us'])} | "
+                     f"{_f(r['median_over_T0_next'])} |")
     lines += ["", "Closed loop (controller, safety layer, log, MuJoCo; no tissue):", "",
               "| run | steps | wall [s] | real-time factor | stop |", "|---|---|---|---|---|"]
     for label, e in result["closed_loop"].items():
         lines.append(f"| {label} | {e['steps']} | {_f(e['wall_time_s'])} | {_f(e['realtime_factor'], 1)} | "
                      f"{e['stop_reason'] or '–'} |")
-    lines += ["", "Scaling (Pandas in one platform model, RCM and tip each; ×T0 to that model's T0, p99 in brackets):",
-              "", "| arms | joints | " + " | ".join(f"{b} ×T0" for b in SCALING_BACKENDS) + " |",
-              "|" + "---|" * (2 + len(SCALING_BACKENDS))]
+    lines += ["", "Scaling (Pandas in one platform model, RCM and tip each; ×T0 to that model's T0 alone, p99 in "
+              "brackets):", "",
+              "| arms | joints | T0 [µs] | " + " | ".join(f"{b} ×T0" for b in SCALING_BACKENDS) + " |",
+              "|" + "---|" * (3 + len(SCALING_BACKENDS))]
     for row in result["scaling"]:
         cells = ["error" if "error" in row[b] else f"{_f(row[b]['median_over_T0'])} ({_f(row[b]['p99_over_T0'])})"
                  for b in SCALING_BACKENDS]
-        lines.append(f"| {row['arms']} | {row['joints']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row['arms']} | {row['joints']} | {_f(row['T0_us'])} | " + " | ".join(cells) + " |")
     lines += ["", "Targets:", "", "| target | measured | limit | met |", "|---|---|---|---|"]
     for t in result["targets"]:
         best = f" (best {_f(t['best'])}: {'yes' if t['best_met'] else 'no'})" if "best" in t else ""
