@@ -163,7 +163,7 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
     certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
     # solved with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant per stage, the torque box becomes the
     # rows L y, y is free (±BIG)
-    chol, unbounded, out = _cholesky(problem.M), ca.DM.ones(n) * BIG, []
+    chol, unbounded, out = trace.chol, ca.DM.ones(n) * BIG, []
     a_y, c_y, g_y = qp.A[:, :n] @ chol, qp.C[:, :n] @ chol, chol.T @ qp.g[:n]  # once: SX shares no subexpressions
     for stage in STAGES:
         _, _, cols, lb_s, ub_s, g_s = _stage_columns(level_pattern(problem), s, stage, n)
@@ -185,17 +185,6 @@ def _stage_columns(pattern: tuple, settings: QPSettings, stage: str, n: int) -> 
     if np.any(np.delete(np.concatenate([lb, ub]), np.concatenate([cols, 2 * r + cols]))):
         raise InvalidInputError(f"compiled QP: stage {stage!r} fixes a slack at a nonzero value")
     return kept, np.concatenate([h[cols], np.ones(n)]), cols, lb[cols], ub[cols], g[cols]
-
-
-def _cholesky(m: ca.SX) -> ca.SX:
-    """The lower triangular L with m = L Lᵀ of a symmetric positive definite m, unrolled."""
-    n = m.shape[0]
-    low = [[ca.SX(0)] * n for _ in range(n)]
-    for j in range(n):
-        low[j][j] = ca.sqrt(m[j, j] - sum((low[j][k] ** 2 for k in range(j)), ca.SX(0)))
-        for i in range(j + 1, n):
-            low[i][j] = (m[i, j] - sum((low[i][k] * low[j][k] for k in range(j)), ca.SX(0))) / low[j][j]
-    return ca.vertcat(*[ca.horzcat(*row) for row in low])
 
 
 class _CompiledConic:

@@ -75,7 +75,7 @@ class StepTrace:
         n = model.nv
         self.robot, self.stack, self.n = robot, stack, n
         sym = ca.SX.sym
-        self.minv_t, self.mass, self.h, self.g = sym("MinvT", n, n), sym("M", n, n), sym("h", n), sym("g", n)
+        self.mass, self.h, self.g = sym("M", n, n), sym("h", n), sym("g", n)
         self.jac_world = sym("J", 6, n)
         self.state = sym("state", 2 * n + 1)  # q, q̇, t
         q, dq, time = self.state[:n], self.state[n:2 * n], self.state[2 * n]
@@ -102,7 +102,8 @@ class StepTrace:
         for name, sl in self.signal_slices.items():
             signals[name] = self.signals[sl]
         self.params = {t.name: sym(f"params_{t.name}", len(t.parameters())) for t in stack.tasks}
-        minv = self.minv_t.T  # pinocchio's row-major M⁻¹ read as column-major is its transpose
+        self.chol = cholesky(self.mass)  # M = L Lᵀ (pinocchio's M is symmetric: row- or column-major alike)
+        self.minv = minv = inverse_from_cholesky(self.chol)  # written into pinocchio's Data.Minv
         inputs = StepInputs(q, dq, time, self.mass, minv, self.h, self.g, frames, signals, self.params, stack.dt)
         self.problem = evaluate(CASADI, stack, inputs)
         self.tau = closed_form_torque(CASADI, self.problem, null_space_compensation)
@@ -118,15 +119,41 @@ class StepTrace:
     def inputs(self) -> list:
         joint_inputs = [x for j in self.joints for x in self.joint_inputs[j]]
         params = [self.params[t.name] for t in self.stack.tasks]
-        return [self.minv_t, self.mass, self.h, self.g, self.jac_world, *joint_inputs, self.state, self.previous,
+        return [self.mass, self.h, self.g, self.jac_world, *joint_inputs, self.state, self.previous,
                 self.signals, *params]
 
     def data_views(self, data: pin.Data) -> list[np.ndarray]:
         """The arrays of ``data`` in the order of :meth:`inputs` (before the own arrays)."""
-        views = [data.Minv, data.M, data.nle, data.g, data.J]
+        views = [data.M, data.nle, data.g, data.J]
         for j in self.joints:
             views += [data.oMi[j].rotation, data.oMi[j].translation, data.v[j].vector, data.a[j].vector]
         return views
+
+
+def cholesky(m: ca.SX) -> ca.SX:
+    """The lower triangular L with m = L Lᵀ of a symmetric positive definite m, unrolled."""
+    n = m.shape[0]
+    low = [[ca.SX(0)] * n for _ in range(n)]
+    for j in range(n):
+        low[j][j] = ca.sqrt(m[j, j] - sum((low[j][k] ** 2 for k in range(j)), ca.SX(0)))
+        for i in range(j + 1, n):
+            low[i][j] = (m[i, j] - sum((low[i][k] * low[j][k] for k in range(j)), ca.SX(0))) / low[j][j]
+    return ca.vertcat(*[ca.horzcat(*row) for row in low])
+
+
+def inverse_from_cholesky(low: ca.SX) -> ca.SX:
+    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ of a lower triangular L, unrolled, exactly symmetric."""
+    n = low.shape[0]
+    inv = [[ca.SX(0)] * n for _ in range(n)]  # L⁻¹, lower triangular
+    for j in range(n):
+        inv[j][j] = 1.0 / low[j, j]
+        for i in range(j + 1, n):
+            inv[i][j] = -sum((low[i, k] * inv[k][j] for k in range(j, i)), ca.SX(0)) / low[i, i]
+    out = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            out[i][j] = out[j][i] = sum((inv[k][i] * inv[k][j] for k in range(i, n)), ca.SX(0))
+    return ca.vertcat(*[ca.horzcat(*row) for row in out])
 
 
 def _support(model: pin.Model, fid: int, n: int) -> np.ndarray:
@@ -219,14 +246,14 @@ class CompiledStep:
         n = trace.n
         self.output = ProblemOutput(trace.problem)
         outputs = [trace.tau, trace.command, ca.vertcat(trace.damped, trace.over_torque, trace.over_rate),
-                   self.output.expression(), *extra_outputs]
+                   trace.minv, self.output.expression(), *extra_outputs]
         function, self.jit_active = compile_function(name, trace.inputs(), outputs, jit)
         self.tau, self.command, self.flags = np.zeros(n), np.zeros(n), np.zeros(3)  # damped, torque and rate excess
         buffer = np.zeros(self.output.layout.size)
         self.state = np.zeros(2 * n + 1)  # q, q̇, t
         self.previous = np.zeros(n + 1)
         self.signals = np.zeros(trace.signals.numel())
-        self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(4, len(outputs))]
+        self.extra = [np.zeros(function.size1_out(i) * function.size2_out(i)) for i in range(5, len(outputs))]
         views = trace.data_views(data)
         if any(arr.flags.owndata for arr in views):  # a copy would be read once
             raise RuntimeError(f"{name}: pinocchio returned a copy, not a view of Data")
@@ -239,10 +266,10 @@ class CompiledStep:
                 self.copied.append((task, vector))
             params.append(vector)
         self.bound = BoundFunction(function, [*views, self.state, self.previous, self.signals, *params],
-                                   [self.tau, self.command, self.flags, buffer, *self.extra])
+                                   [self.tau, self.command, self.flags, data.Minv, buffer, *self.extra])
         self.problem = self.output.views(buffer, self.state, data)
         self.data, self.model, self.n = data, trace.robot.model, n
-        self._terms = (pin.computeAllTerms, pin.cholesky.decompose, pin.cholesky.computeMinv)
+        self._terms = pin.computeAllTerms
         self.call = self.bound.call
         self.signal_tasks = [(t, sl) for t in trace.stack.row_tasks if (sl := trace.signal_slices.get(t.name))]
         self._q, self._dq, self._t = self.state[:n], self.state[n:2 * n], 2 * n
@@ -250,10 +277,7 @@ class CompiledStep:
     def run(self, q: np.ndarray, dq: np.ndarray, t: float) -> Problem:
         """Model terms, signals, parameters and one Function call at q [rad], q̇ [rad/s], t [s]."""
         model, data = self.model, self.data
-        all_terms, decompose, compute_minv = self._terms
-        all_terms(model, data, q, dq)
-        decompose(model, data)
-        compute_minv(model, data)  # into data.Minv, which the Function reads
+        self._terms(model, data, q, dq)  # M, h, g, J, the joints' kinematics; the Function writes M⁻¹ into data.Minv
         self._q[...] = q  # (an Ellipsis index is the cheapest whole-array assignment)
         self._dq[...] = dq
         self.state[self._t] = t
