@@ -35,7 +35,7 @@ class CompiledClosedForm(CompiledBackend):
     def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         compiled = self._prepare(terms)
         self.problem = compiled.run(q, dq, t)
-        damped, over, rate = compiled.flags
+        damped, over, rate = compiled.flags.tolist()
         self.status = "ok" if damped == 0.0 and over <= 0.0 and rate <= 0.0 else \
             closed_form_status(self.problem, over > 0.0, rate > 0.0)
         compiled.previous[:-1] = compiled.command

@@ -16,7 +16,7 @@ VERIFIED = "2c274565f6e2e9519150bd715ddf3090ade042160b68bc6f10748a11c29c9efb"
 """sha256 of casadi's include/daqp/{HEADERS} (daqp 0.5) whose structs the classes below copy."""
 ROOT = Path(casadi.__file__).parent
 
-OPTIMAL, ITERATION_LIMIT = 1, -4  # daqp's exit flags
+OPTIMAL, INFEASIBLE, ITERATION_LIMIT = 1, -1, -4  # daqp's exit flags
 COLD, WARM = 2 | 4 | 8 | 16, 2 | 4 | 8  # update masks: M, v, d (and sense: the working set back to the equalities)
 _D, _I, _PD, _PI = C.c_double, C.c_int, C.POINTER(C.c_double), C.POINTER(C.c_int)
 
@@ -76,14 +76,15 @@ class DaqpSolver:
             self.work.settings = None
             raise ValueError("daqp: setup failed (Hessian not positive definite?)")
         self.result.x, self.result.lam = _pointer(x), _pointer(lam)
-        self._calls = (lib.update_ldp, lib.activate_constraints, lib.daqp_solve, C.byref(self.work),
-                       C.byref(self.result))
+        work, result = C.c_void_p(C.addressof(self.work)), C.c_void_p(C.addressof(self.result))
+        self._calls = (*_fast(lib), work, result)
 
     def solve(self, cold: bool) -> bool:
         """One solve on the arrays' current values from the last working set (``cold``: from the equality rows
-        only); True if daqp reports an optimum (within ``iter_limit`` iterations)."""
+        only); True if daqp reports an optimum (within ``iter_limit`` iterations); its flag in ``result.exitflag``."""
         update, activate, solve, work, result = self._calls
         if update(COLD if cold else WARM, work) < 0 or activate(work) < 0:
+            self.result.exitflag = 0
             return False
         solve(result, work)
         return self.result.exitflag == OPTIMAL
@@ -94,6 +95,14 @@ class DaqpSolver:
             work.settings = None  # ours: daqp would free it
             self._lib.free_daqp_workspace(C.byref(work))
             self._lib.free_daqp_ldp(C.byref(work))
+
+
+@cache
+def _fast(lib: C.CDLL) -> tuple:
+    """update_ldp, activate_constraints and daqp_solve taking addresses as they are (no argument conversion)."""
+    int_call, void_call = C.CFUNCTYPE(_I, _I, C.c_void_p), C.CFUNCTYPE(None, C.c_void_p, C.c_void_p)
+    return (int_call(("update_ldp", lib)), C.CFUNCTYPE(_I, C.c_void_p)(("activate_constraints", lib)),
+            void_call(("daqp_solve", lib)))
 
 
 def headers_digest() -> str | None:

@@ -8,13 +8,13 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
-from rcmqp.formulation.qp import level_pattern, qp_data, relaxed_names, scaled_violation, stage_slack, task_groups
+from rcmqp.formulation.qp import level_pattern, qp_data, scaled_violation, stage_slack, task_groups
 from rcmqp.limits.base import LimitState
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.limits.step import BIG, SortedLimits, fallback_torque, sort_limits, step_limits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities
-from rcmqp.solvers.compiled.daqp_c import DaqpSolver, library
+from rcmqp.solvers.compiled.daqp_c import INFEASIBLE, DaqpSolver, library
 from rcmqp.solvers.compiled.trace import BoundFunction, CompiledBackend, CompiledStep, StepTrace, compile_function
 from rcmqp.solvers.qp.backend import CLIP_TOLERANCE
 from rcmqp.solvers.qp.budget import Budget
@@ -86,7 +86,7 @@ class CompiledQP(CompiledBackend):
             self._qp.restart()
         self.status = "none"
         self.clipped_steps = 0
-        self.raw_torque: np.ndarray | None = None
+        self._raw: np.ndarray | None = None
 
     @property
     def command_prev(self) -> np.ndarray | None:
@@ -103,27 +103,28 @@ class CompiledQP(CompiledBackend):
         if command is not None:
             qp.previous[:-1] = command
 
+    @property
+    def raw_torque(self) -> np.ndarray | None:
+        """The last step's torque before the clip into the box [N m] (None: it ended in the fallback)."""
+        return None if self._raw is None else self._raw.copy()
+
     def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         compiled = self._prepare(terms)
-        self.problem = problem = compiled.run(q, dq, t)
+        self.problem = compiled.run(q, dq, t)
         qp = self._qp
-        braking = "+joint_braking" if qp.widened[0] > 0.5 else ""
-        if self.closed_form_first and qp.closed_form_ok[0] > 0.5:
-            tau = compiled.tau  # the certified minimizer (see _qp_outputs)
-            self.raw_torque = tau.copy()
-            self.status = "solved" + braking
-            qp.stage = "closed-form"
-        elif self._solved(qp):
-            self.raw_torque = qp.raw.copy()
-            tau = qp.tau
-            if qp.verdict[1] > 0.5:
-                self.clipped_steps += 1
-            self.status = qp.relaxed_status() + braking
+        widened, certified = qp.flags.tolist()
+        if certified and self.closed_form_first:
+            tau = self._raw = compiled.tau  # the certified minimizer (see _qp_outputs)
+            qp.command[:] = compiled.command
+            qp.stage, key = "closed-form", (0.0, widened)
+        elif self._solved(qp):  # the check wrote τ − g into qp.command
+            _, clipped, violated = qp.verdict.tolist()
+            tau, self._raw, key = qp.tau, qp.raw, (violated, widened)
+            self.clipped_steps += clipped > 0.5
         else:
-            self.raw_torque = None
-            tau = qp.fallback
-            self.status = "fallback:solver"
-        np.subtract(tau, problem.g, out=qp.command)
+            tau, self._raw, key = qp.fallback, None, None
+            np.subtract(tau, self.problem.g, out=qp.command)
+        self.status = qp.status(key)
         qp.previous[-1] = 1.0
         return tau, qp.command
 
@@ -147,8 +148,8 @@ STAGES = ("weighted", "relaxed")
 def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
     """The traced step's QP (its rate bound on the trace's previous command) per stage (weighted, relaxed) in
     x' = [p; m; y] without the slacks the stage fixes at 0: g', the rows (``row_major``: transposed, daqp's order),
-    the bounds of [x'; rows]; then L, the fallback torque, the row scales, widened, and whether the closed form is
-    the minimizer."""
+    the bounds of [x'; rows]; then L, the fallback torque, the row scales, [widened, the closed form is the
+    minimizer]."""
     problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
@@ -172,7 +173,8 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
                           ca.horzcat(qp.C[:, slack], c_y))
         out += [ca.vertcat(g_s, g_y), rows.T if row_major else rows,
                 ca.vertcat(lb_s, -unbounded, qp.lb[:n], qp.b, qp.l), ca.vertcat(ub_s, unbounded, qp.ub[:n], qp.b, qp.u)]
-    return [*out, chol, fallback_torque(CASADI, state, tau, limits), qp.scale, ca.SX(limits.widened) > 0, certified]
+    return [*out, chol, fallback_torque(CASADI, state, tau, limits), qp.scale,
+            ca.vertcat(ca.SX(limits.widened) > 0, certified)]
 
 
 def _stage_columns(pattern: tuple, settings: QPSettings, stage: str, n: int) -> tuple[np.ndarray, ...]:
@@ -189,46 +191,47 @@ def _stage_columns(pattern: tuple, settings: QPSettings, stage: str, n: int) -> 
 
 class _CompiledConic:
     """The stages of a :class:`CompiledQP` (weighted, then relaxed where it has no certified answer), bound to its
-    compiled step's arrays, and their shared answer: the raw and the clipped τ [N m], the verdict, the violations."""
+    compiled step's arrays, and their shared answer: the raw and the clipped τ, τ − g [N m] and the verdict."""
 
     def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray, lib) -> None:
         n, problem = compiled.n, compiled.problem
-        *arrays, chol, self.fallback, scale, self.widened, self.closed_form_ok = compiled.extra
+        *arrays, chol, self.fallback, scale, self.flags = compiled.extra
         self.previous = previous  # bound to the data Function: previous command, rate flag
-        self.command = previous[:n]  # τ − g of the last step [N m]
-        self.groups, self._statuses = task_groups(problem.levels), {}
-        self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(2)
-        self.violated = np.zeros(len(self.groups))
-        shared = (scale, chol, [self.raw, self.tau, self.verdict, self.violated], compiled.jit_active)
+        self.command = previous[:n]  # τ − g of the last step [N m], written by the check
+        self.groups, self._statuses = task_groups(problem.levels), {None: "fallback:solver"}
+        self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(3)
+        shared = (scale, chol, problem.g, [self.raw, self.tau, self.command, self.verdict], compiled.jit_active)
         equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
         self.stages = {stage: _Stage(backend, lib, n, arrays[4 * i:4 * i + 4], equalities, self.groups,
                                      *_stage_columns(pattern, backend.settings, stage, n)[:2], *shared)
                        for i, stage in enumerate(STAGES)}
-        weighted = self.stages["weighted"]
-        self.tau_lo, self.tau_hi = weighted.tau_lo, weighted.tau_hi  # the torque box [N m]
+        self._weighted, self._relaxed = self.stages.values()
+        self.tau_lo, self.tau_hi = self._weighted.tau_lo, self._weighted.tau_hi  # the torque box [N m]
         self.stage = "weighted"
 
     def solve(self) -> bool:
         """Solve the weighted QP, then, if it has no certified answer, the relaxed one (every task row soft, the
         joint rows kept); True if one was accepted."""
         self.stage = "weighted"
-        if self.stages["weighted"].solve():
+        if self._weighted.solve():
             return True
         self.stage = "relaxed"
-        return self.stages["relaxed"].solve()
+        return self._relaxed.solve()
 
     def restart(self) -> None:
         """The next solve of every stage starts from the equality rows only."""
         for stage in self.stages.values():
             stage.cold = True
 
-    def relaxed_status(self) -> str:
-        """"solved", or "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance."""
-        key = self.violated.tobytes()
+    def status(self, key: tuple | None) -> str:
+        """The status of (the check's violation code, widened), or of None (the fallback): "solved" or
+        "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance, "+joint_braking" if widened."""
         status = self._statuses.get(key)
         if status is None:
-            names = relaxed_names(self.groups, self.violated > 0.5)
-            status = self._statuses[key] = "relaxed:" + "+".join(names) if names else "solved"
+            code, widened = key
+            names = [name for i, name in enumerate(dict.fromkeys(n for n, _ in self.groups)) if int(code) >> i & 1]
+            status = self._statuses[key] = ("relaxed:" + "+".join(names) if names else "solved") + \
+                ("+joint_braking" if widened else "")
         return status
 
 
@@ -237,8 +240,8 @@ class _Stage:
     daqp's C solver (its working set kept from step to step: the warm start) or a casadi conic."""
 
     def __init__(self, backend: CompiledQP, lib, n: int, arrays: list, equalities: int, groups: list,
-                 kept: np.ndarray, hess: np.ndarray, scale: np.ndarray, chol: np.ndarray, outputs: list, jit: bool
-                 ) -> None:
+                 kept: np.ndarray, hess: np.ndarray, scale: np.ndarray, chol: np.ndarray, g: np.ndarray,
+                 outputs: list, jit: bool) -> None:
         grad, rows, lower, upper = arrays
         nx, m = grad.size, lower.size
         self.x, self.lam = np.zeros(nx), np.zeros(m)  # x' and the multipliers of [x'; rows]
@@ -261,44 +264,45 @@ class _Stage:
                                                    self.x0], [self.x, np.zeros(1), self.lam[nx:], self.lam[:nx]])
         check = _kkt_check(n, m, kept, scale.size, hess, backend.feas_tol, groups, lib is not None)
         check, _ = compile_function("compiled_qp_check", *check, jit)
-        self.checker = BoundFunction(check, [self.x, self.lam, grad, rows, lower, upper, scale, chol], outputs)
-        self.verdict = outputs[2]
+        self.checker = BoundFunction(check, [self.x, self.lam, grad, rows, lower, upper, scale, chol, g], outputs)
+        self.verdict = outputs[3]
 
     def solve(self) -> bool:
-        """daqp from its last working set, again from the equality rows if the check refuses that answer (at most
-        two solves), or the conic; True if the KKT check certifies the answer."""
+        """daqp from its last working set, again from the equality rows if that gives no certified answer and is no
+        proof of infeasibility (at most two solves), or the conic; True if the KKT check certifies the answer."""
         if self.lib is None:
             ok = self.conic.call() is not False and self._certified()
             if ok:
                 self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
             return ok
-        if self.daqp is None:
-            self.daqp = DaqpSolver(*self._problem)
+        daqp = self.daqp
+        if daqp is None:
+            daqp = self.daqp = DaqpSolver(*self._problem)
         cold = self.cold
-        ok = self.daqp.solve(cold) and self._certified()
-        if not ok and not cold:
-            ok = self.daqp.solve(True) and self._certified()
+        ok = daqp.solve(cold) and self._certified()
+        if not (ok or cold or daqp.result.exitflag == INFEASIBLE):
+            ok = daqp.solve(True) and self._certified()
         self.cold = not ok
         return ok
 
     def _certified(self) -> bool:
         self.checker.call()
-        return bool(self.verdict[0] > 0.5)
+        return self.verdict[0] > 0.5
 
 
 def _kkt_check(n: int, m: int, kept: np.ndarray, r: int, hess: np.ndarray, tol: float, groups: list,
                transposed: bool) -> tuple[list, list]:
     """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``), x = [p; m; y] over the slack
-    rows ``kept`` of r, τ = L y, the torque box first in A; multipliers lam of [x; A x]): the raw and the clipped τ
-    [N m], [scaled KKT ≤ tol and finite, clip moved τ], and per task group whether a row is violated beyond tol
-    (inputs, outputs; docs/backends.md)."""
+    rows ``kept`` of r, τ = L y, the torque box first in A; multipliers lam of [x; A x]; gravity g): the raw and the
+    clipped τ and τ − g [N m], [scaled KKT ≤ tol and finite, clip moved τ, Σ 2^i over the tasks i (in the order
+    of ``groups``) with a row violated beyond tol] (inputs, outputs; docs/backends.md)."""
     sym, k = ca.SX.sym, kept.size
     nx = 2 * k + n
     x, lam, grad = sym("x", nx), sym("lam", m), sym("g", nx)
     a_in = sym("A", *((nx, m - nx) if transposed else (m - nx, nx)))
     a = a_in.T if transposed else a_in
     lo, hi = sym("lo", m), sym("hi", m)
-    scale, chol = sym("scale", r), sym("L", n, n)
+    scale, chol, gravity = sym("scale", r), sym("L", n, n), sym("g", n)
     z = ca.vertcat(x, a @ x)
     scale_z = 1.0 + ca.fmin(ca.fabs(lo), ca.fabs(hi))
     primal = ca.mmax(ca.fmax(lo - z, z - hi) / scale_z)
@@ -315,6 +319,9 @@ def _kkt_check(n: int, m: int, kept: np.ndarray, r: int, hess: np.ndarray, tol: 
     tau = ca.fmin(ca.fmax(raw, lo[nx:nx + n]), hi[nx:nx + n])
     bad = ca.fabs(x[:k] - x[k:2 * k]) > tol * scale[kept.tolist()]  # the rows a stage fixes are met
     where = {int(row): i for i, row in enumerate(kept)}
-    violated = [ca.mmax(ca.vertcat(ca.SX(0), *(bad[where[j]] for j in rows if j in where))) for _, rows in groups]
-    verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE)
-    return [x, lam, grad, a_in, lo, hi, scale, chol], [raw, tau, verdict, ca.vertcat(*violated, ca.SX(0, 1))]
+    names = list(dict.fromkeys(name for name, _ in groups))
+    violated = [ca.mmax(ca.vertcat(ca.SX(0), *(bad[where[j]] for name, rows in groups if name == task
+                                                for j in rows if j in where))) for task in names]
+    code = sum((2.0 ** i * v for i, v in enumerate(violated)), ca.SX(0))
+    verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE, code)
+    return [x, lam, grad, a_in, lo, hi, scale, chol, gravity], [raw, tau, tau - gravity, verdict]
