@@ -295,3 +295,27 @@ def test_command_and_step_check_the_state_and_leave_their_problem(robot, make):
     for entry in (controller.command, controller.step):
         with pytest.raises(InvalidInputError, match="NaN"):
             entry(bad, dq, 1.0)
+
+
+@pytest.mark.parametrize("make", [
+    lambda robot: CompiledClosedForm(jit=False),
+    lambda robot: make_backend("qp-compiled-daqp", robot=robot, torque_limit_scale=0.05),
+], ids=["compiled", "compiled-qp"])
+def test_the_step_writes_the_inverse_mass_matrix_it_used_into_the_data(robot, make):
+    """The Function inverts M from its own Cholesky factor (pinocchio's is not called) and leaves M⁻¹ in Data.Minv,
+    where the problem views it: pinocchio's inverse at each state, to round-off (cond(M) ≈ 1e3: 1e-12 of ‖M⁻¹‖)."""
+    import pinocchio as pin
+
+    rng = np.random.default_rng(12)
+    q0, _ = random_state(robot, rng)
+    controller = Controller(robot, _stack(robot, rng, q0, True, True), make(robot))
+    controller.reset(q0, check_trocar=False)
+    for k in range(3):
+        q, dq = random_state(robot, rng)
+        controller.command(q, dq, 0.1 * k)
+        expected = pin.computeMinverse(robot.model, robot.model.createData(), q)
+        expected = np.triu(expected) + np.triu(expected, 1).T  # pinocchio fills the upper triangle
+        minv = controller.problem.Minv
+        assert minv is controller.terms.data.Minv or np.shares_memory(minv, controller.terms.data.Minv)
+        np.testing.assert_allclose(minv, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+        np.testing.assert_array_equal(minv, minv.T)

@@ -27,6 +27,7 @@ from rcmqp.model.robot import PANDA_READY_Q
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.safety import SafetyLayer
+from rcmqp.solvers.compiled import daqp_c
 from rcmqp.solvers.compiled import qp as compiled_qp
 from rcmqp.solvers.compiled.daqp_c import VERIFIED, headers_digest
 from rcmqp.solvers.qp.casadi_backend import CasadiBackend
@@ -123,6 +124,40 @@ def test_compiled_qp_equals_the_numpy_qp_where_limits_bind(spiral, monkeypatch, 
     assert (compiled.backend._qp.stages["weighted"].daqp is not None) == (path == "C")
     binding = sum(s != "solved" for s in statuses)
     assert binding == len(statuses) if scale < SCALE else 50 < binding < len(statuses)
+
+
+def test_a_stage_daqp_proves_infeasible_is_not_solved_again(spiral, monkeypatch):
+    """Where every step binds (x0.18), the weighted stage is solved once per step from the last working set: again
+    from the equality rows only where daqp's answer is not certified and is no proof of infeasibility; where daqp
+    proves it infeasible the relaxed stage follows at once (the statuses are the numpy QP's: the test above)."""
+    if headers_digest() != VERIFIED:
+        pytest.skip("casadi's daqp headers are not the verified ones")
+    run = spiral["qp"]
+    robot, sc, arrays = run["robot"], run["scenario"], run["arrays"]
+    backend = compiled_qp.CompiledQP("daqp", limits=robot.limits.scaled_torque(0.18), jit=False)
+    controller = Controller(robot, sc.stack(robot), backend)
+    controller.reset(sc.q0)
+    controller.command(arrays["q"][0], arrays["dq"][0], arrays["t"][0])
+    solves = []
+    for name, stage in backend._qp.stages.items():
+        if stage.daqp is None:
+            stage.daqp = compiled_qp.DaqpSolver(*stage._problem)
+
+        def logged(cold, solve=stage.daqp.solve, name=name, stage=stage):
+            ok = solve(cold)
+            solves.append((name, cold, stage.daqp.result.exitflag))
+            return ok
+        monkeypatch.setattr(stage.daqp, "solve", logged)
+    infeasible = 0
+    for q, dq, t in zip(arrays["q"][1:], arrays["dq"][1:], arrays["t"][1:], strict=True):
+        solves.clear()
+        controller.command(q, dq, t)
+        weighted = [(cold, flag) for name, cold, flag in solves if name == "weighted"]
+        assert len(weighted) == 1 or (len(weighted) == 2 and weighted[0][1] != daqp_c.INFEASIBLE and weighted[1][0])
+        if weighted[-1][1] == daqp_c.INFEASIBLE:
+            infeasible += 1
+            assert solves[-1][0] == "relaxed" and "rcm" in backend.status
+    assert infeasible >= 5  # measured: 10 of the 2000 steps
 
 
 def _pushed_joint(backend, monitor: bool = True) -> tuple[dict, SafetyLayer, object]:
