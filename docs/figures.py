@@ -4,7 +4,7 @@
 ``docs/generated/<name>.md``. The guide's pages include those files (``--8<-- "docs/generated/…"``);
 README.md carries the same text between ``<!-- generated: <name> -->`` and ``<!-- end generated -->``,
 which this script rewrites too. Fast figures take seconds and tests/test_docs.py checks them against
-a fresh run; slow ones (Table I, tuning, the robustness grid) are regenerated only here: all of them
+a fresh run; slow ones (Table I, tuning, the robustness grid, the bench) are regenerated only here: all of them
 took 17 min on a loaded 2-core machine, ``--fast`` 20 s. ``--list`` names them all; ``--work DIR``
 keeps the runs and reuses them on the next call (to change a figure's text without rerunning).
 """
@@ -370,6 +370,12 @@ def tuning_brief(run: Runner) -> str:
             + "\n".join(rows) + "\n")
 
 
+def bench(run: Runner) -> str:
+    folder = run("bench")
+    text = (folder / "bench.md").read_text().strip()
+    return f"{command_line('bench')} ({run.wall[('bench',)]:.0f} s wall), its `bench.md`:\n\n{text}\n"
+
+
 def _machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} when it ended"
 
@@ -390,6 +396,7 @@ FIGURES = {f.name: f for f in (
     Figure("table-one-ideal", False, table_ideal),
     Figure("tuning", False, tuning),
     Figure("tuning-brief", False, tuning_brief),
+    Figure("bench", False, bench),
 )}
 
 
