@@ -122,11 +122,9 @@ def library() -> C.CDLL | None:
         lib = C.CDLL(str(ROOT / "libdaqp.so"))
     except OSError:
         return None
-    work, result, problem, settings = (C.POINTER(t) for t in (_Workspace, _Result, _Problem, _Settings))
-    for name, args, res in (("setup_daqp", [problem, work, _PD], _I), ("update_ldp", [_I, work], _I),
-                            ("activate_constraints", [work], _I), ("daqp_solve", [result, work], None),
-                            ("daqp_default_settings", [settings], None), ("free_daqp_workspace", [work], None),
-                            ("free_daqp_ldp", [work], None)):
+    work, problem, settings = (C.POINTER(t) for t in (_Workspace, _Problem, _Settings))
+    for name, args, res in (("setup_daqp", [problem, work, _PD], _I), ("daqp_default_settings", [settings], None),
+                            ("free_daqp_workspace", [work], None), ("free_daqp_ldp", [work], None)):
         function = getattr(lib, name)
         function.argtypes, function.restype = args, res
     return lib if self_test(lib) else None

@@ -142,18 +142,9 @@ def cholesky(m: ca.SX) -> ca.SX:
 
 
 def inverse_from_cholesky(low: ca.SX) -> ca.SX:
-    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ of a lower triangular L, unrolled, exactly symmetric."""
-    n = low.shape[0]
-    inv = [[ca.SX(0)] * n for _ in range(n)]  # L⁻¹, lower triangular
-    for j in range(n):
-        inv[j][j] = 1.0 / low[j, j]
-        for i in range(j + 1, n):
-            inv[i][j] = -sum((low[i, k] * inv[k][j] for k in range(j, i)), ca.SX(0)) / low[i, i]
-    out = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            out[i][j] = out[j][i] = sum((inv[k][i] * inv[k][j] for k in range(i, n)), ca.SX(0))
-    return ca.vertcat(*[ca.horzcat(*row) for row in out])
+    """(L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹ of a lower triangular L (forward substitution on its triangle), exactly symmetric."""
+    inv = ca.solve(ca.tril(low), ca.SX.eye(low.shape[0]))
+    return inv.T @ inv
 
 
 def _support(model: pin.Model, fid: int, n: int) -> np.ndarray:
