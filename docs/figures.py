@@ -376,6 +376,14 @@ def bench(run: Runner) -> str:
     return f"{command_line('bench')} ({run.wall[('bench',)]:.0f} s wall), its `bench.md`:\n\n{text}\n"
 
 
+def bench_brief(run: Runner) -> str:
+    text = (run("bench") / "bench.md").read_text()
+    targets = text[text.index("| target |"):].split("\n\n")[0]
+    return (f"{command_line('bench')}: one control step as a ratio to T0 = one pinocchio `computeAllTerms` timed "
+            "alone in the same run (medians and p99 over thousands of replayed states; the full tables in "
+            "docs/benchmarks.md):\n\n" + targets + "\n")
+
+
 def _machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} when it ended"
 
@@ -397,6 +405,7 @@ FIGURES = {f.name: f for f in (
     Figure("tuning", False, tuning),
     Figure("tuning-brief", False, tuning_brief),
     Figure("bench", False, bench),
+    Figure("bench-brief", False, bench_brief),
 )}
 
 
