@@ -63,7 +63,7 @@ def _no_long_work(monkeypatch):
         raise Started
 
     monkeypatch.setattr(Experiment, "__call__", start)
-    monkeypatch.setattr("rcmqp.app.compare.compare", start)
+    monkeypatch.setattr("rcmqp.cli.experiments.compare", start)
     monkeypatch.setattr(robustness, "run_grid", start)
     monkeypatch.setattr("rcmqp.cli.tune.tune", start)
     monkeypatch.setattr("rcmqp.bench.suite.run_benchmarks", start)

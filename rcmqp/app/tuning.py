@@ -393,11 +393,6 @@ def schedule_from(alphas: list[float], gain_sets: list[GainSet]) -> GainSchedule
                         tuple(replace(gain_sets[i], observer_gain=None) for i in order), "alpha", k_o)
 
 
-def default_alphas(scenario: str) -> list[float]:
-    """Insertion factors tuned when none are given."""
-    return list(EXPERIMENTS[scenario].tune_alphas)
-
-
 def tune(settings: TuneSettings, alphas: list[float], out: Path, progress: bool = True) -> dict:
     """Tune at each α (one study each, named ``<study>-alpha<α>`` when there are several); write the
     per-study outputs (in ``out/alpha<α>/`` when several) and, with several α, gain_schedule.json."""

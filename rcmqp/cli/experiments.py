@@ -7,19 +7,24 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Realism, Setup
-from rcmqp.app.watch import Watch
+from rcmqp.app.experiments.common import notes_md
+from rcmqp.app.plots import plot_overlay
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import Watch, metrics_table, run_and_write
 from rcmqp.cli import options
 from rcmqp.cli.status import stop_exit_code
 from rcmqp.cli.types import names, new_file, number, output_dir
 from rcmqp.extras import require
-from rcmqp.io import prepare_out
+from rcmqp.io import prepare_out, write_json
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
 from rcmqp.sim.sensing import Sensing
 from rcmqp.solvers.observer import DEFAULT_GAIN
-from rcmqp.solvers.registry import CONTROLLERS
+from rcmqp.solvers.registry import CONTROLLERS, entry, make_backend
 
 
 def add_experiment_options(p: argparse.ArgumentParser) -> None:
@@ -80,7 +85,6 @@ def setup_from(args: argparse.Namespace, name: str) -> Setup:
     if "controller" in args:
         defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
         given |= {n: getattr(args, n) for n, default in defaults.items() if getattr(args, n) != default}
-    EXPERIMENTS[name].check_given(given)
     base = options.scenario_from(args)
     backend = options.backend_choice(args) if "controller" in args else BackendChoice()
     platform = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
@@ -137,13 +141,24 @@ def add_table_command(sub) -> None:
     table.set_defaults(func=cmd_experiment)
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
-    from rcmqp.app.compare import compare
+def compare(scenario: SpiralScenario, controllers: list[str], out: Path, progress: bool = True) -> dict:
+    """Run each controller on ``scenario`` (same gains for all) and write ``comparison.json``, ``comparison.md``
+    (with notes on warnings and stops) and ``comparison.png`` into ``out`` (plus each run's own folder)."""
+    results: dict[str, dict] = {}
+    for name in controllers:
+        run = replace(scenario, residual=entry(name).residual)
+        results[name] = run_and_write(run, out / name, make_backend(name), progress, name=name)
+    write_json(out / "comparison.json", results)
+    (out / "comparison.md").write_text(metrics_table(results) + notes_md(results))
+    logs = {name: dict(np.load(out / name / "log.npz")) for name in results}
+    plot_overlay(logs, out / "comparison.png", f"spiral α={scenario.alpha}", torques=True)
+    return results
 
-    scenario = options.scenario_from(args)
-    prepare_out(args.out)
-    results = compare(scenario, args.controllers, args.out, not args.no_progress)
-    print((Path(args.out) / "comparison.md").read_text())
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    out = prepare_out(args.out)
+    results = compare(options.scenario_from(args), args.controllers, out, not args.no_progress)
+    print((out / "comparison.md").read_text())
     return stop_exit_code(results) if results else 1
 
 

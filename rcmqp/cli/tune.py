@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from rcmqp.app.tuning import SCENARIOS, TuneSettings, default_alphas, tune
+from rcmqp.app.experiments import EXPERIMENTS
+from rcmqp.app.tuning import SCENARIOS, TuneSettings, tune
 from rcmqp.cli.options import add_robot_file_options, arm_from
 from rcmqp.cli.types import MAX_DURATION, number, numbers, output_dir, text
 from rcmqp.exceptions import InvalidInputError
@@ -15,7 +16,7 @@ from rcmqp.io import prepare_out
 
 def cmd_tune(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    alphas = args.alphas or ([args.alpha] if args.alpha is not None else default_alphas(args.scenario))
+    alphas = args.alphas or ([args.alpha] if args.alpha is not None else list(EXPERIMENTS[args.scenario].tune_alphas))
     if len(set(alphas)) != len(alphas):
         raise InvalidInputError(f"--alphas must list distinct insertion factors, got {alphas}")
     storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"

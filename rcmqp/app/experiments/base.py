@@ -12,7 +12,7 @@ from rcmqp.app.backend_choice import BackendChoice
 from rcmqp.app.experiments.common import CaseResult, Failures, Realism, comparison_md, mm_list
 from rcmqp.app.plots import plot_overlay
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.watch import Watch
+from rcmqp.app.session import Watch
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.io import write_json
 from rcmqp.solvers.observer import DEFAULT_GAIN
@@ -70,15 +70,12 @@ class Experiment:
     tune_case: str | None = None
     tune_alphas: tuple[float, ...] = ()
 
-    def check_given(self, given: dict) -> None:
-        """Refuse the options (by name) this experiment cannot use."""
+    def __call__(self, setup: Setup) -> Outcome:
+        """Run on ``setup``, first refusing the options (by name) this experiment cannot use."""
         backend = () if self.uses_backend else BACKEND_OPTIONS
-        refused = [f"--{n.replace('_', '-')}" for n in (*self.refuses, *backend) if n in given]
+        refused = [f"--{n.replace('_', '-')}" for n in (*self.refuses, *backend) if n in setup.given]
         if refused:
             raise InvalidInputError(f"{self.name} ({self.help}) does not take {', '.join(refused)}")
-
-    def __call__(self, setup: Setup) -> Outcome:
-        self.check_given(setup.given)
         return self.run(setup)
 
 

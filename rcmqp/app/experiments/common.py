@@ -12,8 +12,7 @@ import numpy as np
 
 from rcmqp.app.plots import plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import metrics_table, run_simulation, write_run
-from rcmqp.app.watch import Watch
+from rcmqp.app.session import Watch, metrics_table, run_simulation, write_run
 from rcmqp.exceptions import RcmqpError
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot

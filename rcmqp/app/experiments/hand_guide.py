@@ -14,7 +14,7 @@ from rcmqp.app.admittance import MODES, GuideScenario, HandGuide, admittance_res
 from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
 from rcmqp.app.experiments.common import BodyPush, CaseResult, Pulses, Realism, run_cases, simulate_case
 from rcmqp.app.plots import save
-from rcmqp.app.watch import Watch
+from rcmqp.app.session import Watch
 from rcmqp.model.description import TOOL_LINK, TOOL_TIP_FRAME
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.closed_form import ClosedForm
