@@ -16,7 +16,7 @@ from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog, worst_residual
 from rcmqp.runtime.logfile import CHUNK, iter_blocks, read_log
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
-from rcmqp.runtime.metrics import run_metrics
+from rcmqp.runtime.metrics import summarize
 from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
@@ -119,8 +119,8 @@ def test_blocks_of_a_file_are_the_whole_log(tmp_path):
     blocks = list(iter_blocks(tmp_path / "log.h5", size=CHUNK // 3))
     assert len(blocks) == -(-(2 * CHUNK + 10) // (CHUNK // 3))
     np.testing.assert_array_equal(np.vstack([b["tau"] for b in blocks]), whole["tau"])
-    one = run_metrics(whole, SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
-    many = run_metrics(iter(blocks), SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
+    one = summarize(whole, SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
+    many = summarize(iter(blocks), SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
     for key in ("tip_error_max_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s", "max_joint_velocity_ratio",
                 "steps", "status_counts", "control_step_median_us"):
         assert many[key] == one[key], key
@@ -142,7 +142,7 @@ def test_a_stack_without_an_rcm_task_runs_through_loop_log_and_metrics(tmp_path)
     run_loop(controller, SimulatedRobot(simulation), 500, log, progress=False)
     arrays = log.arrays()
     assert "rcm_residual" not in arrays and "trocar" not in arrays and str(arrays["tip_task"]) == "tip"
-    metrics = run_metrics(arrays, scenario.dt, 1.0, "closed-form", 0.5, robot.limits)
+    metrics = summarize(arrays, scenario.dt, 1.0, "closed-form", 0.5, robot.limits)
     assert metrics["rcm_residual_max_abs_m"] is None and metrics["steps"] == 500
     assert 0 < metrics["tip_error_max_abs_m"] < 1e-3
     names = {p.name for p in plot_run(arrays, tmp_path)}

@@ -21,7 +21,7 @@ from rcmqp.model.robot import RobotModel
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped
-from rcmqp.runtime.metrics import run_metrics
+from rcmqp.runtime.metrics import summarize
 from rcmqp.sim.scene import Abdomen
 from rcmqp.sim.sensing import SensedRobot, Sensing
 from rcmqp.sim.simulation import Simulation
@@ -252,7 +252,7 @@ def platform_metrics(arrays: dict, scenario: PlatformScenario, platform: Platfor
                      wall: float) -> dict:
     """Whole-run metrics plus, per arm (keys prefixed ``<arm>/``), its RCM residual and tip error
     [m], the simulated trocar-to-shaft distance [m] and its torques [N m]; and the clearance."""
-    metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, float("nan"), platform.limits)
+    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, float("nan"), platform.limits)
     for arm in platform.arms:
         n = arm.name
         rcm, tip = arrays[f"error:rcm_{n}"], arrays[f"error:tip_{n}"]

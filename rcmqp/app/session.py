@@ -18,7 +18,7 @@ from rcmqp.io import write_json
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
-from rcmqp.runtime.metrics import run_metrics
+from rcmqp.runtime.metrics import summarize
 from rcmqp.sim.energy import EnergyAudit, energy_series, energy_summary
 from rcmqp.sim.render import VideoSettings, render_video
 from rcmqp.sim.scene import build_scene
@@ -74,7 +74,7 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
         run_loop_until_stopped(controller, watched_io, scenario.steps, log, progress, safety)
     wall = time.perf_counter() - start
     arrays = log.arrays()
-    metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
+    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
                           limits or controller.robot.limits)
     metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
                    safety_clipped_steps=safety.clipped_steps)  # arm: the catalog name, or the model file and its hash

@@ -23,7 +23,7 @@ def add_report_command(sub) -> None:
         from rcmqp.app.plots import plot_run
         from rcmqp.io import write_json
         from rcmqp.runtime.logfile import CHUNK, iter_blocks, log_meta, open_log, read_log
-        from rcmqp.runtime.metrics import run_metrics
+        from rcmqp.runtime.metrics import summarize
 
         path = Path(args.dir) / "log.h5"
         if not path.is_file():
@@ -37,7 +37,7 @@ def add_report_command(sub) -> None:
         if not steps:
             raise InvalidInputError(f"{path} holds no steps yet (the first chunk is written after {CHUNK} steps)")
         limits = SimpleNamespace(**{k: np.asarray(v) for k, v in meta["limits"].items()})
-        metrics = run_metrics(iter_blocks(path), meta["dt"], float("nan"), meta["backend"], meta.get("alpha", np.nan),
+        metrics = summarize(iter_blocks(path), meta["dt"], float("nan"), meta["backend"], meta.get("alpha", np.nan),
                               limits)
         every = max(1, -(-steps // PLOT_POINTS))
         arrays = read_log(path, every)

@@ -276,7 +276,7 @@ def run_session(
     ``out``/log.h5, metrics.json (with ``extra``) written also after a stop; (log arrays — empty beyond
     :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
     from rcmqp.runtime.logfile import iter_blocks
-    from rcmqp.runtime.metrics import run_metrics
+    from rcmqp.runtime.metrics import summarize
 
     if steps is not None:
         steps += round(safety.ramp_time / io.dt)
@@ -289,7 +289,7 @@ def run_session(
 
     def metrics() -> dict:
         source = iter_blocks(log.path) if log.path is not None and log.count else log.arrays()
-        result = run_metrics(source, io.dt, safety.wall, controller.backend.name, alpha, controller.robot.limits)
+        result = summarize(source, io.dt, safety.wall, controller.backend.name, alpha, controller.robot.limits)
         result["safety"] = safety.report()
         if log.writer_peak_rss_mb is not None:
             result["log_writer_peak_rss_mb"] = log.writer_peak_rss_mb

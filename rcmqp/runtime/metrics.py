@@ -152,8 +152,3 @@ def _band_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> tuple[f
         return 0.0, 0.0
     spectrum = np.abs(np.fft.rfft(tau - tau.mean(axis=0), axis=0)) ** 2
     return float(spectrum[np.fft.rfftfreq(len(tau), dt) > cutoff_hz].sum()), float(spectrum.sum())
-
-
-def run_metrics(log, dt: float, wall_time: float, controller: str, alpha: float, limits) -> dict:
-    """:func:`summarize` with the limit figures against ``limits``: every run's metrics.json."""
-    return summarize(log, dt, wall_time, controller, alpha, limits)
