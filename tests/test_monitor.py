@@ -10,7 +10,7 @@ import pytest
 
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import run_and_write
-from rcmqp.cli.status import SAFETY_STOP_EXIT, stop_exit_code
+from rcmqp.cli.main import SAFETY_STOP_EXIT, stop_exit_code
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop

@@ -15,7 +15,7 @@ from rcmqp.app.plots import plot_overlay
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import Watch, metrics_table, run_and_write
 from rcmqp.cli import options
-from rcmqp.cli.status import stop_exit_code
+from rcmqp.cli.main import stop_exit_code
 from rcmqp.cli.types import names, new_file, number, output_dir
 from rcmqp.extras import require
 from rcmqp.io import prepare_out, write_json

@@ -30,6 +30,17 @@ COMMANDS = {
 """Command -> the module of its ``add_<command>_command`` (imported only to register it) and the extras it needs
 (docs/index.md)."""
 
+SAFETY_STOP_EXIT = 3
+"""Exit code of a command whose run (or one of whose runs) the safety layer stopped."""
+
+
+def stop_exit_code(runs: dict[str, dict]) -> int:
+    """0, or :data:`SAFETY_STOP_EXIT` after printing each stopped run's reason (metrics per run name)."""
+    stopped = {name: m for name, m in runs.items() if m.get("stop_reason")}
+    for name, m in stopped.items():
+        print(f"rcmqp: safety stop in {name} at step {m['stop_step']}: {m['stop_reason']}", file=sys.stderr)
+    return SAFETY_STOP_EXIT if stopped else 0
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The commands whose extras are installed; the others are listed with the extras they need."""

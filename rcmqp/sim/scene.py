@@ -91,20 +91,16 @@ def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bo
     if visuals:
         _add_drawn(tool, SHAFT_RGBA, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, length],
                    size=[robot.tool.radius, 0, 0])
-        _add_link_meshes(spec, robot)
+        for k, visual in enumerate(robot.visuals):  # the link meshes (converted to OBJ/STL where needed)
+            body = spec.body(visual.link)
+            quat = pin.Quaternion(pin.rpy.rpyToMatrix(np.array(visual.rpy)))
+            for j, part in enumerate(mesh_parts(visual.mesh)):
+                mesh = spec.add_mesh(name=f"visual{k}_{j}", file=str(part.path), scale=list(visual.scale))
+                mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
+                _add_drawn(body, visual.rgba or part.rgba or (0.85, 0.85, 0.85, 1.0),
+                           type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh.name, pos=list(visual.xyz),
+                           quat=[quat.w, quat.x, quat.y, quat.z])
     return spec
-
-
-def _add_link_meshes(spec: mujoco.MjSpec, robot: RobotModel) -> None:
-    """The robot's visual meshes on their links (converted to OBJ/STL where needed)."""
-    for k, visual in enumerate(robot.visuals):
-        body = spec.body(visual.link)
-        quat = pin.Quaternion(pin.rpy.rpyToMatrix(np.array(visual.rpy)))
-        for j, part in enumerate(mesh_parts(visual.mesh)):
-            mesh = spec.add_mesh(name=f"visual{k}_{j}", file=str(part.path), scale=list(visual.scale))
-            mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-            _add_drawn(body, visual.rgba or part.rgba or (0.85, 0.85, 0.85, 1.0), type=mujoco.mjtGeom.mjGEOM_MESH,
-                       meshname=mesh.name, pos=list(visual.xyz), quat=[quat.w, quat.x, quat.y, quat.z])
 
 
 def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = ((0.0, 0.0),)) -> None:
@@ -130,18 +126,12 @@ def add_environment(spec: mujoco.MjSpec, pedestals: Sequence[Sequence[float]] = 
                    size=[0.12, 0.12, -FLOOR_HEIGHT / 2], pos=[x - 0.03, y, FLOOR_HEIGHT / 2])
     world.add_light(name="key", pos=[0.8, -0.8, 2.0], dir=[-0.3, 0.3, -1.0], diffuse=[0.6, 0.6, 0.6],
                     castshadow=True)
-    for name, (eye, target) in CAMERAS.items():
-        world.add_camera(name=name, pos=list(eye), quat=_look_at(np.array(eye), np.array(target)), fovy=45)
-
-
-def _look_at(eye: np.ndarray, target: np.ndarray) -> list[float]:
-    """Quaternion (w, x, y, z) of a MuJoCo camera at ``eye`` looking at ``target``, world z up."""
-    back = (eye - target) / np.linalg.norm(eye - target)  # a camera looks along its -z axis
-    right = np.cross([0.0, 0.0, 1.0], back)
-    right /= np.linalg.norm(right)
-    up = np.cross(back, right)
-    q = pin.Quaternion(np.column_stack([right, up, back]))
-    return [q.w, q.x, q.y, q.z]
+    for name, (eye, target) in CAMERAS.items():  # looking at the target, world z up
+        back = (np.array(eye) - target) / np.linalg.norm(np.array(eye) - target)  # a camera looks along its -z axis
+        right = np.cross([0.0, 0.0, 1.0], back)
+        right /= np.linalg.norm(right)
+        q = pin.Quaternion(np.column_stack([right, np.cross(back, right), back]))
+        world.add_camera(name=name, pos=list(eye), quat=[q.w, q.x, q.y, q.z], fovy=45)
 
 
 def add_trocar(spec: mujoco.MjSpec, name: str = TROCAR_BODY, visuals: bool = True) -> None:
