@@ -11,8 +11,8 @@ from pathlib import Path
 
 from rcmqp.app.backend_choice import check_holds_gravity
 from rcmqp.app.demand import spiral_demand
-from rcmqp.cli.options import add_controller_options, add_scenario_options, backend_choice, scenario_from
 from rcmqp.cli.main import SAFETY_STOP_EXIT
+from rcmqp.cli.options import add_controller_options, add_scenario_options, backend_choice, scenario_from
 from rcmqp.cli.types import host, number, output_dir
 from rcmqp.exceptions import RcmqpError
 from rcmqp.extras import require
