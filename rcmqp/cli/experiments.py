@@ -71,20 +71,24 @@ def realism_from(args: argparse.Namespace) -> Realism:
     )
 
 
+def _observer_gain(args: argparse.Namespace) -> float | None:
+    """A gain file's observer gain, else --observer-gain with --with-observer, else None."""
+    tuned = getattr(options.gain_file(args), "observer_gain", None)
+    return tuned if tuned is not None else args.observer_gain if args.with_observer else None
+
+
 def setup_from(args: argparse.Namespace, name: str) -> Setup:
     """The :class:`Setup` of experiment ``name`` from the command line, its output folder checked first."""
     given = {n: getattr(args, n) for n in options.GIVEN_ONLY if getattr(args, n) is not None}
     if "controller" in args:
         defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
         given |= {n: getattr(args, n) for n, default in defaults.items() if getattr(args, n) != default}
-    tuned = getattr(options.gain_file(args), "observer_gain", None)  # a gain file's, else with --with-observer
-    compensation = tuned if tuned is not None else args.observer_gain if args.with_observer else None
     platform = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
                 "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
     return Setup(
         base=options.scenario_from(args), out=prepare_out(args.out), realism=realism_from(args),
-        backend=options.backend_choice(args) if "controller" in args else BackendChoice(), compensation=compensation,
-        observer_gain=args.observer_gain, push_force=args.push_force, given=given,
+        backend=options.backend_choice(args) if "controller" in args else BackendChoice(),
+        compensation=_observer_gain(args), observer_gain=args.observer_gain, push_force=args.push_force, given=given,
         options=platform, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
     )
 
