@@ -37,8 +37,6 @@ def joint_limit_figures(log: dict[str, np.ndarray], q_min: np.ndarray, q_max: np
     """From the logged state: the largest |q̇_i| / q̇_max,i (≤ 1 when held) and the largest excursion
     of q beyond q_min..q_max [rad] (0 when held)."""
     q, dq = log["q"], log["dq"]
-    if len(q) == 0:
-        return {"max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
     beyond = np.maximum(q - q_max, q_min - q)
     return {
         "max_joint_velocity_ratio": float((np.abs(dq) / dq_max).max()),

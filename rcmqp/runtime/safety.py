@@ -119,12 +119,10 @@ class TaskSpaceMonitor:
             raise InvalidInputError("TaskSpaceMonitor: give both tip_lower and tip_upper, or neither")
         if self.tip_lower is not None:
             lower, upper = np.asarray(self.tip_lower, dtype=float), np.asarray(self.tip_upper, dtype=float)
-            if lower.shape != (3,) or upper.shape != (3,) or not np.all(np.isfinite(lower) & np.isfinite(upper)):
-                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower / tip_upper must be finite (3,) [m], got "
-                                        f"{self.tip_lower} and {self.tip_upper}")
-            if np.any(lower >= upper):
-                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower {self.tip_lower} must be below tip_upper "
-                                        f"{self.tip_upper} on every axis")
+            if (lower.shape != (3,) or upper.shape != (3,) or not np.all(np.isfinite(lower) & np.isfinite(upper))
+                    or np.any(lower >= upper)):
+                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower / tip_upper must be finite (3,) [m], tip_lower "
+                                        f"below tip_upper on every axis, got {self.tip_lower} and {self.tip_upper}")
 
     def check(self, rcm_residual: np.ndarray | None, tip: np.ndarray | None) -> str | None:
         """Reason to stop for this RCM residual [m] and tip position [m] (None: not known), else None."""
