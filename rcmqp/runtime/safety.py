@@ -302,18 +302,12 @@ class SafetyLayer:
     def report(self) -> dict:
         """Summary of the run so far (JSON-ready): counters, stop reason, timing stats [µs]."""
         return {
-            "steps": self.steps,
-            "stop_reason": self.stop_reason,
-            "stop_step": self.stop_step,
+            **{key: getattr(self, key) for key in ("steps", "stop_reason", "stop_step")},
             "ramp_time_s": self.ramp_time,
             "monitor": None if self.monitor is None else self.monitor.describe(),
-            "rate_limited_steps": self.rate_limited_steps,
-            "clipped_steps": self.clipped_steps,
-            "changed_steps": self.changed_steps,
+            **{key: getattr(self, key) for key in ("rate_limited_steps", "clipped_steps", "changed_steps")},
             "step_budget_us": self.step_budget * 1e6,
             "watchdog_overruns": self.overruns,
-            "compute": self.compute.stats_us(),
-            "busy": self.busy.stats_us(),
-            "period": self.period.stats_us(),
+            **{key: getattr(self, key).stats_us() for key in ("compute", "busy", "period")},
             "period_jitter": self.period.stats_us(of_distance_to_median=True),
         }
