@@ -41,15 +41,11 @@ class BackendChoice:
         """The RCM residual ("2d" or "3d") the backend's law needs."""
         return entry(self.name, self.solver).residual
 
-    @property
-    def qp(self) -> bool:
-        return entry(self.name, self.solver).qp
-
     def limits(self, robot: RobotModel) -> JointLimits | None:
         """``robot``'s limits with the scaled torque box (None without a scale)."""
         return None if self.torque_limit_scale is None else robot.limits.scaled_torque(self.torque_limit_scale)
 
     def build(self, robot: RobotModel) -> Backend:
         """The backend for ``robot``, a QP's stages bounded by ``budget`` where one is set."""
-        options = {"budget": self.budget} if self.qp and self.budget is not None else {}
+        options = {"budget": self.budget} if self.budget is not None and entry(self.name, self.solver).qp else {}
         return make_backend(self.name, self.solver, robot=robot, limits=self.limits(robot), **options)
