@@ -4,12 +4,9 @@ series, plots and table."""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 from pathlib import Path
-
-import numpy as np
 
 from rcmqp.app.demand import spiral_demand
 from rcmqp.app.plots import plot_run
@@ -22,7 +19,6 @@ from rcmqp.runtime.metrics import summarize
 from rcmqp.sim.energy import EnergyAudit, energy_series, energy_summary
 from rcmqp.sim.render import VideoSettings, render_video
 from rcmqp.sim.scene import build_scene
-from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.base import Backend
 
 
@@ -38,28 +34,6 @@ class Watch:
         return replace(self, video=self.video.with_suffix(name) if self.video else None)
 
 
-@contextmanager
-def watched(io, simulation: Simulation, scenario: SpiralScenario, watch: Watch | None) -> Iterator:
-    """``io`` itself, or wrapped in the live viewer (window open for the ``with`` block)."""
-    if watch is None or not watch.viewer:
-        yield io
-        return
-    from rcmqp.sim.viewer import ViewedRobot
-
-    with ViewedRobot(io, simulation, scenario.reference(simulation.robot)) as viewed:
-        yield viewed
-
-
-def record(scenario: SpiralScenario, arrays: dict[str, np.ndarray], watch: Watch | None, title: str = "",
-           progress: bool = True) -> Path | None:
-    """Write the video of a finished run (if ``watch`` asks for one); returns its path."""
-    if watch is None or watch.video is None:
-        return None
-    robot = scenario.robot()
-    model = build_scene(robot, scenario.dt, reference=scenario.reference_points(robot))
-    return render_video(model, arrays, watch.video, scenario.reference(robot), title, progress)
-
-
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None, name: str = "") -> tuple[dict, dict]:
     """The demand check → loop → log → metrics path of every simulated run ``name``: (log arrays, metrics against
@@ -70,12 +44,17 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
         simulation.energy = EnergyAudit(simulation.model, simulation.data)
     safety = simulation_safety(controller)
     start = time.perf_counter()
-    with watched(io, simulation, scenario, watch) as watched_io:
-        run_loop_until_stopped(controller, watched_io, scenario.steps, log, progress, safety)
+    viewed = watch is not None and watch.viewer
+    if viewed:  # in the live viewer, its window open for the loop
+        from rcmqp.sim.viewer import ViewedRobot
+
+        io = ViewedRobot(io, simulation, scenario.reference(simulation.robot))
+    with io if viewed else nullcontext():
+        run_loop_until_stopped(controller, io, scenario.steps, log, progress, safety)
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
-                          limits or controller.robot.limits)
+                        limits or controller.robot.limits)
     metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
                    safety_clipped_steps=safety.clipped_steps)  # arm: the catalog name, or the model file and its hash
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
@@ -133,4 +112,7 @@ def write_run(out: Path, name: str, scenario: SpiralScenario, arrays: dict, metr
     (out / "table.md").write_text(metrics_table({name: metrics}))
     if metrics["steps"]:  # nothing to draw of a run stopped before its first step
         plot_run(arrays, out, title=title)
-        record(scenario, arrays, watch, title, progress)
+        if watch is not None and watch.video is not None:
+            robot = scenario.robot()
+            model = build_scene(robot, scenario.dt, reference=scenario.reference_points(robot))
+            render_video(model, arrays, watch.video, scenario.reference(robot), title, progress)

@@ -38,7 +38,7 @@ def add_report_command(sub) -> None:
             raise InvalidInputError(f"{path} holds no steps yet (the first chunk is written after {CHUNK} steps)")
         limits = SimpleNamespace(**{k: np.asarray(v) for k, v in meta["limits"].items()})
         metrics = summarize(iter_blocks(path), meta["dt"], float("nan"), meta["backend"], meta.get("alpha", np.nan),
-                              limits)
+                             limits)
         every = max(1, -(-steps // PLOT_POINTS))
         arrays = read_log(path, every)
         out = Path(args.out) if args.out is not None else Path(args.dir) / "report"
