@@ -109,21 +109,16 @@ def main(argv: list[str] | None = None) -> int:
             _stamp_metrics(args, started, ["rcmqp", *given])
 
 
-def _time_bound(args: argparse.Namespace) -> str:
-    """How the command's QP stages were bounded."""
-    if getattr(args, "backend", None) != "qp":
-        return "closed form: no iterative solver"
-    from rcmqp.cli.options import budget_from
-
-    return budget_from(args, robot=args.command == "robot").describe()
-
-
 def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -> None:
     """Add the ``run`` section to every metrics.json the command wrote under its output folder."""
     out = getattr(args, "out", None)
     if out is None or not Path(out).is_dir():
         return
-    info = run_info(command, getattr(args, "solver", None), _time_bound(args))
+    from rcmqp.cli.options import budget_from
+
+    bound = ("closed form: no iterative solver" if getattr(args, "backend", None) != "qp"
+             else budget_from(args, robot=args.command == "robot").describe())  # how the QP stages were bounded
+    info = run_info(command, getattr(args, "solver", None), bound)
     for path in Path(out).rglob("metrics.json"):
         if path.stat().st_mtime >= since - 1.0:
             metrics = json.loads(path.read_text())

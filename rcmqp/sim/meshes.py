@@ -26,21 +26,14 @@ class MeshPart:
     rgba: tuple[float, float, float, float] | None
 
 
-def cache_dir() -> Path:
-    """Where converted meshes are kept: ``$RCMQP_CACHE_DIR``, else ``$XDG_CACHE_HOME/rcmqp``, else
-    ``~/.cache/rcmqp``."""
-    if os.environ.get("RCMQP_CACHE_DIR"):
-        return Path(os.environ["RCMQP_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "rcmqp"
-
-
 def mesh_parts(path: Path) -> list[MeshPart]:
-    """The parts MuJoCo draws for the mesh file ``path`` (converted and cached if needed)."""
+    """The parts MuJoCo draws for the mesh file ``path`` (converted if needed, cached in ``$RCMQP_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/rcmqp``, else ``~/.cache/rcmqp``)."""
     if path.suffix.lower() in READABLE_BY_MUJOCO:
         return [MeshPart(path, None)]
     digest = hashlib.sha256(path.read_bytes() + CONVERTER_VERSION.encode()).hexdigest()[:16]
-    folder = cache_dir() / "meshes" / f"{path.stem}-{digest}"
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    folder = Path(os.environ.get("RCMQP_CACHE_DIR") or Path(base) / "rcmqp") / "meshes" / f"{path.stem}-{digest}"
     manifest = folder / "parts.json"
     if not manifest.is_file():
         _convert(path, folder)
