@@ -8,7 +8,7 @@ from pathlib import Path
 
 from rcmqp.bench import QP_FAMILIES
 from rcmqp.cli.types import names, number, output_dir
-from rcmqp.io import prepare_out, write_json, write_text
+from rcmqp.io import write_json, write_text
 
 BENCH_MAX_STEPS = 18000
 """Most replayed states per set of ``rcmqp bench``: the 20 s spiral from t = 2 s."""
@@ -20,7 +20,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     settings = BenchSettings.quick() if args.quick else BenchSettings()
     given = {k: getattr(args, k) for k in ("steps", "passes", "arms") if getattr(args, k) is not None}
     result = run_benchmarks(replace(settings, **given, progress=not args.no_progress))
-    out, text = prepare_out(args.out), markdown(result)
+    out, text = Path(args.out), markdown(result)
     write_json(out / "bench.json", result)
     write_text(out / "bench.md", text)
     print(text)

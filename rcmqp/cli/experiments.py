@@ -18,7 +18,7 @@ from rcmqp.cli import options
 from rcmqp.cli.main import stop_exit_code
 from rcmqp.cli.types import names, new_file, number, output_dir
 from rcmqp.extras import require
-from rcmqp.io import prepare_out, write_json
+from rcmqp.io import write_json
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
@@ -78,7 +78,7 @@ def _observer_gain(args: argparse.Namespace) -> float | None:
 
 
 def setup_from(args: argparse.Namespace, name: str) -> Setup:
-    """The :class:`Setup` of experiment ``name`` from the command line, its output folder checked first."""
+    """The :class:`Setup` of experiment ``name`` from the command line."""
     given = {n: getattr(args, n) for n in options.GIVEN_ONLY if getattr(args, n) is not None}
     if "controller" in args:
         defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
@@ -86,7 +86,7 @@ def setup_from(args: argparse.Namespace, name: str) -> Setup:
     platform = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
                 "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
     return Setup(
-        base=options.scenario_from(args), out=prepare_out(args.out), realism=realism_from(args),
+        base=options.scenario_from(args), out=Path(args.out), realism=realism_from(args),
         backend=options.backend_choice(args) if "controller" in args else BackendChoice(),
         compensation=_observer_gain(args), observer_gain=args.observer_gain, push_force=args.push_force, given=given,
         options=platform, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
@@ -153,7 +153,7 @@ def compare(scenario: SpiralScenario, controllers: list[str], out: Path, progres
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    out = prepare_out(args.out)
+    out = Path(args.out)
     results = compare(options.scenario_from(args), args.controllers, out, not args.no_progress)
     print((out / "comparison.md").read_text())
     return stop_exit_code(results) if results else 1

@@ -9,7 +9,6 @@ from rcmqp.app import robustness
 from rcmqp.app.experiments import CASE_ALPHA
 from rcmqp.cli.options import add_robot_file_options, arm_from
 from rcmqp.cli.types import MAX_DURATION, names, number, numbers, output_dir
-from rcmqp.io import prepare_out
 
 
 def add_robustness_command(sub) -> None:
@@ -39,13 +38,11 @@ def add_robustness_command(sub) -> None:
 def cmd_robustness(args: argparse.Namespace) -> int:
     cells = robustness.grid(cases=args.cases, delays=args.delays, observers=args.observer, noises=args.noises,
                             mass_errors=args.mass_errors)
-    arm = arm_from(args)
-    out = prepare_out(args.out)
-    summary = robustness.run_grid(cells, args.duration, out, args.jobs, not args.no_progress, arm)
+    summary = robustness.run_grid(cells, args.duration, args.out, args.jobs, not args.no_progress, arm_from(args))
     unstable = summary["unstable_cells"]
     print(f"{summary['stable_cells']} of {len(cells)} cells stable ({robustness.CRITERION})")
     for name in unstable:
         cell = next(r for r in summary["cells"] if r["name"] == name)
         print(f"  unstable: {name}: {cell['stop_reason']} at {cell['stop_time_s']:.3f} s")
-    print(f"wrote {Path(out) / 'robustness.json'} and robustness.png")
+    print(f"wrote {Path(args.out) / 'robustness.json'} and robustness.png")
     return 0

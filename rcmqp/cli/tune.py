@@ -11,7 +11,6 @@ from rcmqp.app.tuning import SCENARIOS, TuneSettings, tune
 from rcmqp.cli.options import add_robot_file_options, arm_from
 from rcmqp.cli.types import MAX_DURATION, number, numbers, output_dir, text
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.io import prepare_out
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -25,7 +24,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
         duration=args.duration, observer=not args.no_observer, seed=args.seed, trials=args.trials, jobs=args.jobs,
         heartbeat_interval=args.heartbeat_interval, grace_period=args.grace_period, arm=arm_from(args),
     )
-    prepare_out(out)
     results = tune(settings, alphas, out, not args.no_progress)
     print(json.dumps({a: {k: r[k] for k in ("trial", "values", "ratio_to_reference", "reference_default_gains")}
                       for a, r in results.items()}, indent=1))
