@@ -85,8 +85,10 @@ def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     (a robot session does not: a replayed file must not carry ``--ip`` and ``--yes`` to the robot)."""
     command = _commands(parser)[args.command]
     out = next((a for a in command._actions if a.dest == "out"), None)
-    if out is not None and out.type is output_dir and args.out is not None and args.command != "robot":
-        write_config(prepare_out(args.out) / "config.toml", command, args)
+    if out is not None and out.type is output_dir and args.out is not None:
+        folder = prepare_out(args.out)
+        if args.command != "robot":
+            write_config(folder / "config.toml", command, args)
 
 
 def main(argv: list[str] | None = None) -> int:

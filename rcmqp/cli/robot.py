@@ -16,7 +16,6 @@ from rcmqp.cli.options import add_controller_options, add_scenario_options, back
 from rcmqp.cli.types import host, number, output_dir
 from rcmqp.exceptions import RcmqpError
 from rcmqp.extras import require
-from rcmqp.io import prepare_out
 
 OPEN_ENDED_TRAJECTORY = 20.0
 """Trajectory length [s] of a session run until stopped (``--duration 0``)."""
@@ -72,8 +71,6 @@ def add_robot_command(sub) -> None:
         limits, what_limits = choice.limits(robot), f"--torque-limit-scale {args.torque_limit_scale}"
         if limits is not None:  # at the nominal start before any work; on the FR3 again where the arm is
             check_holds_gravity(robot, limits.tau_max, scenario.q0, what_limits)
-        if args.out is not None:
-            prepare_out(args.out)
         safety = SafetyLayer.from_limits(robot.limits,
                                          ramp_time=DEFAULT_RAMP_TIME if args.ramp_time is None else args.ramp_time,
                                          step_budget=args.budget_us * 1e-6)
