@@ -13,7 +13,7 @@ from rcmqp.app.experiments import (
     spiral,
     table,
 )
-from rcmqp.app.experiments.base import BackendChoice, Experiment, Outcome, Setup
+from rcmqp.app.experiments.base import BackendChoice, Experiment, Setup
 from rcmqp.app.experiments.common import (
     CASE_ALPHA,
     FR3_JOINTS,
@@ -41,7 +41,6 @@ __all__ = [
     "BackendChoice",
     "BodyPush",
     "Experiment",
-    "Outcome",
     "Pulses",
     "PushPull",
     "Realism",
