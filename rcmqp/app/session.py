@@ -1,21 +1,37 @@
-"""Run a scenario in simulation and write its metrics, time series, plots and table."""
+"""Run a scenario in simulation, followed live in MuJoCo's viewer and/or on video, and write its metrics, time
+series, plots and table."""
 
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from rcmqp.app.demand import spiral_demand
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.watch import Watch, record, watched
 from rcmqp.io import write_json
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop_until_stopped, simulation_safety
-from rcmqp.runtime.metrics import run_metrics
+from rcmqp.runtime.metrics import summarize
 from rcmqp.sim.energy import EnergyAudit, energy_series, energy_summary
+from rcmqp.sim.render import VideoSettings, render_video
+from rcmqp.sim.scene import build_scene
 from rcmqp.solvers.base import Backend
+
+
+@dataclass(frozen=True)
+class Watch:
+    """``viewer``: show the run live (needs a display); ``video``: record it afterwards."""
+
+    viewer: bool = False
+    video: VideoSettings | None = None
+
+    def for_case(self, name: str) -> Watch:
+        """The settings for one of several runs: its own video file ``<stem>_<name>.mp4``."""
+        return replace(self, video=self.video.with_suffix(name) if self.video else None)
 
 
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
@@ -28,12 +44,17 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
         simulation.energy = EnergyAudit(simulation.model, simulation.data)
     safety = simulation_safety(controller)
     start = time.perf_counter()
-    with watched(io, simulation, scenario, watch) as watched_io:
-        run_loop_until_stopped(controller, watched_io, scenario.steps, log, progress, safety)
+    viewed = watch is not None and watch.viewer
+    if viewed:  # in the live viewer, its window open for the loop
+        from rcmqp.sim.viewer import ViewedRobot
+
+        io = ViewedRobot(io, simulation, scenario.reference(simulation.robot))
+    with io if viewed else nullcontext():
+        run_loop_until_stopped(controller, io, scenario.steps, log, progress, safety)
     wall = time.perf_counter() - start
     arrays = log.arrays()
-    metrics = run_metrics(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
-                          limits or controller.robot.limits)
+    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
+                        limits or controller.robot.limits)
     metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
                    safety_clipped_steps=safety.clipped_steps)  # arm: the catalog name, or the model file and its hash
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
@@ -91,4 +112,7 @@ def write_run(out: Path, name: str, scenario: SpiralScenario, arrays: dict, metr
     (out / "table.md").write_text(metrics_table({name: metrics}))
     if metrics["steps"]:  # nothing to draw of a run stopped before its first step
         plot_run(arrays, out, title=title)
-        record(scenario, arrays, watch, title, progress)
+        if watch is not None and watch.video is not None:
+            robot = scenario.robot()
+            model = build_scene(robot, scenario.dt, reference=scenario.reference_points(robot))
+            render_video(model, arrays, watch.video, scenario.reference(robot), title, progress)

@@ -7,19 +7,24 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from rcmqp.app.experiments import EXPERIMENTS, BackendChoice, Realism, Setup
-from rcmqp.app.watch import Watch
+from rcmqp.app.experiments.common import notes_md
+from rcmqp.app.plots import plot_overlay
+from rcmqp.app.scenarios import SpiralScenario
+from rcmqp.app.session import Watch, metrics_table, run_and_write
 from rcmqp.cli import options
-from rcmqp.cli.status import stop_exit_code
+from rcmqp.cli.main import stop_exit_code
 from rcmqp.cli.types import names, new_file, number, output_dir
 from rcmqp.extras import require
-from rcmqp.io import prepare_out
+from rcmqp.io import write_json
 from rcmqp.model.catalog import ARMS
 from rcmqp.sim.render import VideoSettings
 from rcmqp.sim.scene import CAMERAS
 from rcmqp.sim.sensing import Sensing
 from rcmqp.solvers.observer import DEFAULT_GAIN
-from rcmqp.solvers.registry import CONTROLLERS
+from rcmqp.solvers.registry import CONTROLLERS, entry, make_backend
 
 
 def add_experiment_options(p: argparse.ArgumentParser) -> None:
@@ -69,24 +74,20 @@ def realism_from(args: argparse.Namespace) -> Realism:
 def _observer_gain(args: argparse.Namespace) -> float | None:
     """A gain file's observer gain, else --observer-gain with --with-observer, else None."""
     tuned = getattr(options.gain_file(args), "observer_gain", None)
-    if tuned is not None:
-        return tuned
-    return args.observer_gain if args.with_observer else None
+    return tuned if tuned is not None else args.observer_gain if args.with_observer else None
 
 
 def setup_from(args: argparse.Namespace, name: str) -> Setup:
-    """The :class:`Setup` of experiment ``name`` from the command line, its output folder checked first."""
+    """The :class:`Setup` of experiment ``name`` from the command line."""
     given = {n: getattr(args, n) for n in options.GIVEN_ONLY if getattr(args, n) is not None}
     if "controller" in args:
         defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
         given |= {n: getattr(args, n) for n, default in defaults.items() if getattr(args, n) != default}
-    EXPERIMENTS[name].check_given(given)
-    base = options.scenario_from(args)
-    backend = options.backend_choice(args) if "controller" in args else BackendChoice()
     platform = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
                 "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
     return Setup(
-        base=base, out=prepare_out(args.out), realism=realism_from(args), backend=backend,
+        base=options.scenario_from(args), out=Path(args.out), realism=realism_from(args),
+        backend=options.backend_choice(args) if "controller" in args else BackendChoice(),
         compensation=_observer_gain(args), observer_gain=args.observer_gain, push_force=args.push_force, given=given,
         options=platform, progress=not args.no_progress, watch=watch_from(args) if "viewer" in args else None,
     )
@@ -137,13 +138,24 @@ def add_table_command(sub) -> None:
     table.set_defaults(func=cmd_experiment)
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
-    from rcmqp.app.compare import compare
+def compare(scenario: SpiralScenario, controllers: list[str], out: Path, progress: bool = True) -> dict:
+    """Run each controller on ``scenario`` (same gains for all) and write ``comparison.json``, ``comparison.md``
+    (with notes on warnings and stops) and ``comparison.png`` into ``out`` (plus each run's own folder)."""
+    results: dict[str, dict] = {}
+    for name in controllers:
+        run = replace(scenario, residual=entry(name).residual)
+        results[name] = run_and_write(run, out / name, make_backend(name), progress, name=name)
+    write_json(out / "comparison.json", results)
+    (out / "comparison.md").write_text(metrics_table(results) + notes_md(results))
+    logs = {name: dict(np.load(out / name / "log.npz")) for name in results}
+    plot_overlay(logs, out / "comparison.png", f"spiral α={scenario.alpha}", torques=True)
+    return results
 
-    scenario = options.scenario_from(args)
-    prepare_out(args.out)
-    results = compare(scenario, args.controllers, args.out, not args.no_progress)
-    print((Path(args.out) / "comparison.md").read_text())
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    results = compare(options.scenario_from(args), args.controllers, out, not args.no_progress)
+    print((out / "comparison.md").read_text())
     return stop_exit_code(results) if results else 1
 
 

@@ -30,6 +30,17 @@ COMMANDS = {
 """Command -> the module of its ``add_<command>_command`` (imported only to register it) and the extras it needs
 (docs/index.md)."""
 
+SAFETY_STOP_EXIT = 3
+"""Exit code of a command whose run (or one of whose runs) the safety layer stopped."""
+
+
+def stop_exit_code(runs: dict[str, dict]) -> int:
+    """0, or :data:`SAFETY_STOP_EXIT` after printing each stopped run's reason (metrics per run name)."""
+    stopped = {name: m for name, m in runs.items() if m.get("stop_reason")}
+    for name, m in stopped.items():
+        print(f"rcmqp: safety stop in {name} at step {m['stop_step']}: {m['stop_reason']}", file=sys.stderr)
+    return SAFETY_STOP_EXIT if stopped else 0
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The commands whose extras are installed; the others are listed with the extras they need."""
@@ -70,12 +81,14 @@ def _with_config(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
 
 
 def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """``config.toml`` in the command's output folder, if it writes one (a robot session does not: a replayed file
-    must not carry ``--ip`` and ``--yes`` to the robot)."""
+    """The command's output folder made (checked writable before any work) with ``config.toml`` in it, if it writes one
+    (a robot session does not: a replayed file must not carry ``--ip`` and ``--yes`` to the robot)."""
     command = _commands(parser)[args.command]
     out = next((a for a in command._actions if a.dest == "out"), None)
-    if out is not None and out.type is output_dir and args.out is not None and args.command != "robot":
-        write_config(prepare_out(args.out) / "config.toml", command, args)
+    if out is not None and out.type is output_dir and args.out is not None:
+        folder = prepare_out(args.out)
+        if args.command != "robot":
+            write_config(folder / "config.toml", command, args)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,21 +111,16 @@ def main(argv: list[str] | None = None) -> int:
             _stamp_metrics(args, started, ["rcmqp", *given])
 
 
-def _time_bound(args: argparse.Namespace) -> str:
-    """How the command's QP stages were bounded."""
-    if getattr(args, "backend", None) != "qp":
-        return "closed form: no iterative solver"
-    from rcmqp.cli.options import budget_from
-
-    return budget_from(args, robot=args.command == "robot").describe()
-
-
 def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -> None:
     """Add the ``run`` section to every metrics.json the command wrote under its output folder."""
     out = getattr(args, "out", None)
     if out is None or not Path(out).is_dir():
         return
-    info = run_info(command, getattr(args, "solver", None), _time_bound(args))
+    from rcmqp.cli.options import budget_from
+
+    bound = ("closed form: no iterative solver" if getattr(args, "backend", None) != "qp"
+             else budget_from(args, robot=args.command == "robot").describe())  # how the QP stages were bounded
+    info = run_info(command, getattr(args, "solver", None), bound)
     for path in Path(out).rglob("metrics.json"):
         if path.stat().st_mtime >= since - 1.0:
             metrics = json.loads(path.read_text())

@@ -37,8 +37,6 @@ def joint_limit_figures(log: dict[str, np.ndarray], q_min: np.ndarray, q_max: np
     """From the logged state: the largest |q̇_i| / q̇_max,i (≤ 1 when held) and the largest excursion
     of q beyond q_min..q_max [rad] (0 when held)."""
     q, dq = log["q"], log["dq"]
-    if len(q) == 0:
-        return {"max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
     beyond = np.maximum(q - q_max, q_min - q)
     return {
         "max_joint_velocity_ratio": float((np.abs(dq) / dq_max).max()),
@@ -152,8 +150,3 @@ def _band_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> tuple[f
         return 0.0, 0.0
     spectrum = np.abs(np.fft.rfft(tau - tau.mean(axis=0), axis=0)) ** 2
     return float(spectrum[np.fft.rfftfreq(len(tau), dt) > cutoff_hz].sum()), float(spectrum.sum())
-
-
-def run_metrics(log, dt: float, wall_time: float, controller: str, alpha: float, limits) -> dict:
-    """:func:`summarize` with the limit figures against ``limits``: every run's metrics.json."""
-    return summarize(log, dt, wall_time, controller, alpha, limits)

@@ -119,12 +119,10 @@ class TaskSpaceMonitor:
             raise InvalidInputError("TaskSpaceMonitor: give both tip_lower and tip_upper, or neither")
         if self.tip_lower is not None:
             lower, upper = np.asarray(self.tip_lower, dtype=float), np.asarray(self.tip_upper, dtype=float)
-            if lower.shape != (3,) or upper.shape != (3,) or not np.all(np.isfinite(lower) & np.isfinite(upper)):
-                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower / tip_upper must be finite (3,) [m], got "
-                                        f"{self.tip_lower} and {self.tip_upper}")
-            if np.any(lower >= upper):
-                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower {self.tip_lower} must be below tip_upper "
-                                        f"{self.tip_upper} on every axis")
+            if (lower.shape != (3,) or upper.shape != (3,) or not np.all(np.isfinite(lower) & np.isfinite(upper))
+                    or np.any(lower >= upper)):
+                raise InvalidInputError(f"TaskSpaceMonitor: tip_lower / tip_upper must be finite (3,) [m], tip_lower "
+                                        f"below tip_upper on every axis, got {self.tip_lower} and {self.tip_upper}")
 
     def check(self, rcm_residual: np.ndarray | None, tip: np.ndarray | None) -> str | None:
         """Reason to stop for this RCM residual [m] and tip position [m] (None: not known), else None."""
@@ -304,18 +302,12 @@ class SafetyLayer:
     def report(self) -> dict:
         """Summary of the run so far (JSON-ready): counters, stop reason, timing stats [µs]."""
         return {
-            "steps": self.steps,
-            "stop_reason": self.stop_reason,
-            "stop_step": self.stop_step,
+            **{key: getattr(self, key) for key in ("steps", "stop_reason", "stop_step")},
             "ramp_time_s": self.ramp_time,
             "monitor": None if self.monitor is None else self.monitor.describe(),
-            "rate_limited_steps": self.rate_limited_steps,
-            "clipped_steps": self.clipped_steps,
-            "changed_steps": self.changed_steps,
+            **{key: getattr(self, key) for key in ("rate_limited_steps", "clipped_steps", "changed_steps")},
             "step_budget_us": self.step_budget * 1e6,
             "watchdog_overruns": self.overruns,
-            "compute": self.compute.stats_us(),
-            "busy": self.busy.stats_us(),
-            "period": self.period.stats_us(),
+            **{key: getattr(self, key).stats_us() for key in ("compute", "busy", "period")},
             "period_jitter": self.period.stats_us(of_distance_to_median=True),
         }
