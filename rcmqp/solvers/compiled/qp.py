@@ -146,10 +146,9 @@ STAGES = ("weighted", "relaxed")
 
 
 def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
-    """The traced step's QP (its rate bound on the trace's previous command) per stage (weighted, relaxed) in
-    x' = [p; m; y] without the slacks the stage fixes at 0: g', the rows (``row_major``: transposed, daqp's order),
-    the bounds of [x'; rows]; then L, the fallback torque, the row scales, [widened, the closed form is the
-    minimizer]."""
+    """Per stage (weighted, relaxed) the traced QP in x' = [p; m; y] without the slacks it fixes at 0: g', the rows
+    (``row_major``: daqp's order), the bounds of [x'; rows]; then L, the fallback torque, the row scales and
+    [widened, the closed form is the minimizer] (the layout: docs/backends.md)."""
     problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
@@ -292,10 +291,9 @@ class _Stage:
 
 def _kkt_check(n: int, m: int, kept: np.ndarray, r: int, hess: np.ndarray, tol: float, groups: list,
                transposed: bool) -> tuple[list, list]:
-    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``), x = [p; m; y] over the slack
-    rows ``kept`` of r, τ = L y, the torque box first in A; multipliers lam of [x; A x]; gravity g): the raw and the
-    clipped τ and τ − g [N m], [scaled KKT ≤ tol and finite, clip moved τ, Σ 2^i over the tasks i (in the order
-    of ``groups``) with a row violated beyond tol] (inputs, outputs; docs/backends.md)."""
+    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``), x = [p; m; y], τ = L y) as
+    (inputs, outputs): the raw and clipped τ and τ − g [N m], [KKT ≤ tol and finite, clip moved τ, Σ 2^i over the
+    tasks i of ``groups`` with a row violated beyond tol] (the check: docs/backends.md)."""
     sym, k = ca.SX.sym, kept.size
     nx = 2 * k + n
     x, lam, grad = sym("x", nx), sym("lam", m), sym("g", nx)
