@@ -31,9 +31,10 @@ TAU_EXT = np.array([1.0, -2.0, 0.5, 1.0, 0.2, -0.1, 0.1])
 GAIN = 50.0  # K_O [1/s]: time constant 20 ms
 
 
-def _run(weight: float, duration: float = 1.5, known=None):
+def _run(weight: float, duration: float = 1.5, known=None, history: bool = True):
     sc = SpiralScenario(alpha=0.5, duration=duration, turns=1.0)  # exact model, no tissue, no friction
-    backend = ObservedBackend(ClosedForm(), GAIN, free_weight=weight, constrained_weight=weight, known=known)
+    backend = ObservedBackend(ClosedForm(), GAIN, free_weight=weight, constrained_weight=weight, known=known,
+                              history=history)
     controller, sim = sc.build(backend)
     sim.external.append(lambda model, data, t: data.qfrc_applied.__iadd__(TAU_EXT))
     log = RunLog()
@@ -52,6 +53,14 @@ def test_observer_converges_to_an_applied_constant_torque():
     # and the first-order lag: after one time constant about 1 − 1/e of the step
     k = int(np.argmin(np.abs(h["t"] - 1.0 / GAIN)))
     np.testing.assert_allclose(h["r"][k], (1 - np.exp(-1)) * TAU_EXT, atol=0.1 * np.abs(TAU_EXT).max())
+
+
+def test_without_history_the_loop_is_the_same_and_keeps_nothing_per_step():
+    """``history=False`` (robot sessions, open-ended): the same commands bit for bit, no per-step record kept."""
+    kept, log_kept, _ = _run(weight=1.0, duration=0.3)
+    bare, log_bare, _ = _run(weight=1.0, duration=0.3, history=False)
+    assert len(kept.history["t"]) == 300 and all(len(v) == 0 for v in bare.history.values())
+    np.testing.assert_array_equal(log_bare.arrays()["tau"], log_kept.arrays()["tau"])
 
 
 def test_compensation_rejects_the_disturbance_and_splits_with_the_projector():

@@ -87,3 +87,15 @@ def test_the_robot_checks_the_reference_s_demand_before_the_session(tmp_path, ca
         if warned:  # the figures docs/robot.md quotes
             assert (round(demand["rate_to_limit_max"]), demand["rate_limited_steps"]) == (12, 22)
     assert spiral_demand(SpiralScenario(), False)["rate_to_limit_max"] < 0.02  # the default 20 s spiral
+
+
+def test_a_robot_session_keeps_no_per_step_observer_history(tmp_path, monkeypatch):
+    """``rcmqp robot --observer-gain``: the observer keeps no record per step (memory bounded however long)."""
+    from rcmqp.cli.main import main
+    from rcmqp.solvers.observer import ObservedBackend
+
+    made, init = [], ObservedBackend.__init__
+    monkeypatch.setattr(ObservedBackend, "__init__", lambda self, *a, **k: (init(self, *a, **k), made.append(self))[0])
+    assert main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--turns", "0.01", "--ramp-time", "0",
+                 "--observer-gain", "200", "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    assert len(made) == 1 and made[0].observer is not None and made[0].history["t"] == []

@@ -67,7 +67,7 @@ def add_robot_command(sub) -> None:
 
             if args.ramp_time != 0:  # the ramp-in holds the controller's clock, the estimate needs it to run
                 raise RcmqpError("--observer-gain needs --ramp-time 0 (its state estimate needs the clock to advance)")
-            backend = ObservedBackend(backend, args.observer_gain)
+            backend = ObservedBackend(backend, args.observer_gain, history=False)  # memory bounded however long
         limits, what_limits = choice.limits(robot), f"--torque-limit-scale {args.torque_limit_scale}"
         if limits is not None:  # at the nominal start before any work; on the FR3 again where the arm is
             check_holds_gravity(robot, limits.tau_max, scenario.q0, what_limits)

@@ -163,12 +163,14 @@ class StateEstimator:
 
 class ObservedBackend(BackendWrapper):
     """A backend plus the compensation τ_inner + w_f N_cᵀ(−τ̂) + w_c (I − N_cᵀ)(−τ̂), τ̂ = r + ``known(q, t)`` (a measured
-    external torque [N m], else 0); optionally on a state estimate ``delay_steps`` ahead (docs/observer.md)."""
+    external torque [N m], else 0); optionally on a state estimate ``delay_steps`` ahead; ``history``: keep each
+    step's estimate for :meth:`arrays` (off in robot sessions, whose length is open; docs/observer.md)."""
 
     def __init__(
         self, inner: Backend, gain: float | np.ndarray = DEFAULT_GAIN, free_weight: float = 1.0,
         constrained_weight: float = 1.0, delay_steps: int = 0, estimate_state: bool = True,
         state_gain: float = CONTROL_STATE_GAIN, known: Callable[[np.ndarray, float], np.ndarray] | None = None,
+        history: bool = True,
     ) -> None:
         for name, w in (("free_weight", free_weight), ("constrained_weight", constrained_weight)):
             if not 0.0 <= w <= 1.0:
@@ -182,6 +184,7 @@ class ObservedBackend(BackendWrapper):
         self.delay_steps = int(delay_steps)
         self.estimate_state = bool(estimate_state)
         self.state_gain = state_gain
+        self.keep_history = bool(history)
         self.known = known
         self.observer: MomentumObserver | None = None
         self.estimator: StateEstimator | None = None  # the observer's
@@ -281,11 +284,12 @@ class ObservedBackend(BackendWrapper):
         free = estimate - constrained  # N_cᵀ τ̂
         tau = tau + self.free_weight * free + self.constrained_weight * constrained
         self._unreported = tau - problem.g
-        h = self.history
-        h["t"].append(t)
-        h["r"].append(r)
-        h["free"].append(free)
-        h["constrained"].append(constrained)
+        if self.keep_history:
+            h = self.history
+            h["t"].append(t)
+            h["r"].append(r)
+            h["free"].append(free)
+            h["constrained"].append(constrained)
         return tau
 
     def arrays(self) -> dict[str, np.ndarray]:
