@@ -57,15 +57,13 @@ class RunLog:
         self._qacc = None if simulation is None else simulation.data.qacc
         tank = tank_of(controller.backend)
         self._tank = None if tank is None else tank.state  # [level, scale], updated in place each step
-        self._scalars = np.zeros(3)  # t, compute time, status code of the step; 0-d views index without copying
-        self._scalar_views = [self._scalars[0, ...], self._scalars[1, ...], self._scalars[2, ...]]
-        levels = range(len(problem.levels))
-        names = [f"{kind}:{i}" for kind in ("level_error", "level_error_rate") for i in levels]
-        names += [f"level_bound:{i}" for i in levels if problem.levels[i].bounds is not None]
-        names += ["q", "dq", "gravity", "tau"] + ([] if self._qacc is None else ["qacc"] + [
-            f"{kind}:{i}" for i in levels for kind in ("jacobian_t", "bias", "acc_des")])
-        names += ([] if self._tank is None else ["tank_level", "tank_scale"]) + ["t", "compute_time", "status"]
-        self.layout = [(name, x.shape) for name, x in zip(names, self._sources(problem), strict=True)]
+        self._scalars = np.zeros(3)  # t, compute time, status code of the step
+        views = [("t", None, self._scalars[0, ...]), ("compute_time", None, self._scalars[1, ...]),
+                 ("status", None, self._scalars[2, ...])]
+        if self._tank is not None:  # 0-d views: [i, ...] indexes without copying
+            views[:0] = [("tank_level", None, self._tank[0, ...]), ("tank_scale", None, self._tank[1, ...])]
+        self._fixed_tail = views
+        self.layout = [(kind if i is None else f"{kind}:{i}", x.shape) for kind, i, x in self._sources(problem)]
         self.width = sum(int(np.prod(shape)) for _, shape in self.layout)
         self._columns = column_slices(self.layout)
         self._command_at = list(self._columns).index("tau")
@@ -93,16 +91,18 @@ class RunLog:
         self.meta = meta
         self._rows = np.full((CHUNK, self.width), np.nan)
 
-    def _sources(self, problem) -> list[np.ndarray]:
-        """The arrays of a step's row in :attr:`layout` order (the command's place holds g until set)."""
-        levels, g = problem.levels, problem.g
-        out = [lv.rows.error for lv in levels] + [lv.rows.error_rate for lv in levels]
-        out += [lv.bounds.value for lv in levels if lv.bounds is not None] + [problem.q, problem.dq, g, g]
+    def _sources(self, problem) -> list[tuple[str, int | None, np.ndarray]]:
+        """(kind, level or None, array) of each part of a step's row, in order: column "kind:level" or "kind" (the
+        command's place holds g until set); names are formatted once, at :meth:`_bind`."""
+        levels, g = list(enumerate(problem.levels)), problem.g
+        out = [("level_error", i, lv.rows.error) for i, lv in levels]
+        out += [("level_error_rate", i, lv.rows.error_rate) for i, lv in levels]
+        out += [("level_bound", i, lv.bounds.value) for i, lv in levels if lv.bounds is not None]
+        out += [("q", None, problem.q), ("dq", None, problem.dq), ("gravity", None, g), ("tau", None, g)]
         if self._qacc is not None:  # Jᵀ: a compiled J is column-major
-            out += [self._qacc, *(x for lv in levels for x in (lv.rows.jacobian.T, lv.rows.bias, lv.acc_des))]
-        if self._tank is not None:  # 0-d views: [i, ...] indexes without copying
-            out += [self._tank[0, ...], self._tank[1, ...]]
-        return out + self._scalar_views
+            out += [("qacc", None, self._qacc), *((kind, i, x) for i, lv in levels for kind, x in (
+                ("jacobian_t", lv.rows.jacobian.T), ("bias", lv.rows.bias), ("acc_des", lv.acc_des)))]
+        return out + self._fixed_tail
 
     def record(self, k: int, controller, command: np.ndarray, compute_time: float, io) -> None:
         """Store step ``k``: the controller's last problem and backend status, the sent ``command``
@@ -118,7 +118,7 @@ class RunLog:
         problem = controller.problem
         if problem is not self._problem:  # a new problem object (the numpy backends'): its arrays, as 1-D views
             # where they exist (a C-contiguous array's reshape is one), else axis=None flattens each step
-            flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for x in self._sources(problem)]
+            flat = [x.reshape(-1) if x.ndim != 1 and x.flags.c_contiguous else x for *_, x in self._sources(problem)]
             self._problem, self._source_list = problem, flat
             self._axis = 0 if all(x.ndim == 1 for x in flat) else None
         sources = self._source_list
