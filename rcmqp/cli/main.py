@@ -81,13 +81,13 @@ def _with_config(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
 
 
 def _write_settings(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """The command's output folder made (checked writable before any work) with ``config.toml`` in it, if it writes one
-    (a robot session does not: a replayed file must not carry ``--ip`` and ``--yes`` to the robot)."""
+    """The command's output folder made (checked writable before any work) with ``config.toml`` in it, unless the
+    command sets ``replayable=False``."""
     command = _commands(parser)[args.command]
     out = next((a for a in command._actions if a.dest == "out"), None)
     if out is not None and out.type is output_dir and args.out is not None:
         folder = prepare_out(args.out)
-        if args.command != "robot":
+        if getattr(args, "replayable", True):
             write_config(folder / "config.toml", command, args)
 
 

@@ -134,5 +134,5 @@ def add_robot_command(sub) -> None:
             print(f"wrote {Path(args.out) / 'metrics.json'} and the log")
         return 0
 
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, replayable=False)  # no config.toml: a replayed file must not carry --ip and --yes
 
