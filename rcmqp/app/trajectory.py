@@ -59,7 +59,7 @@ class TrapezoidalProfile:
         phases = (  # (inside the phase, (s, ṡ, s̈)): rest, accelerate, cruise, decelerate (the ramp mirrored)
             (t <= 0.0, (0.0, 0.0, 0.0)),
             (t < ta, up),
-            (t <= T - ta, (self.ramp(FLOATS, ta, ta, v)[0] + v * (t - ta), v, 0.0)),
+            (t <= T - ta, (0.5 * v * ta + v * (t - ta), v, 0.0)),  # s(t_a) = v t_a / 2 for either ramp
             (t < T, (1.0 - down[0], down[1], -down[2])),
         )
         return ops.piecewise(phases, (1.0, 0.0, 0.0))  # the first phase that holds; at rest from T on
