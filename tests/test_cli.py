@@ -118,6 +118,16 @@ def test_an_experiment_s_cases_stopped_at_step_zero_are_stopped_not_failed(tmp_p
     assert "failed_cases" not in json.loads((tmp_path / "summary.json").read_text())
 
 
+def test_an_experiment_s_printed_report_names_each_stop(tmp_path, monkeypatch, capsys):
+    """A run stopped before its first step: its stop in the report, its errors None (not 0)."""
+    _stiff_tissue(monkeypatch)
+    assert main(["run", "flange-push", *STOP_AT_ZERO, "--out", str(tmp_path)]) == 3
+    report = json.loads(capsys.readouterr().out.rpartition("\nwrote ")[0])
+    for run in ("without_observer", "with_observer"):
+        assert report[run]["stopped"].startswith("at step 0: simulation unstable at step 0")
+        assert (report[run]["tip_error_mean_abs_mm"], report[run]["rcm_residual_max_abs_mm"]) == (None, None)
+
+
 @pytest.mark.parametrize("name", list(EXPERIMENTS))
 def test_every_experiment_stopped_at_its_first_steps_exits_3_with_its_outputs(tmp_path, monkeypatch, name):
     _stiff_tissue(monkeypatch)
