@@ -249,3 +249,12 @@ def test_schedule_on_the_compiled_backend_matches_the_closed_form():
     unscheduled, _ = simulate(replace(scenario, gain_schedule=None), None, False)
     steps = len(unscheduled["tau"])  # the unscheduled gains let the fast spiral trip the RCM monitor
     assert np.abs(unscheduled["tau"] - closed["tau"][:steps]).max() > 1.0
+
+
+def test_cli_refuses_a_gain_file_and_a_gain_schedule_together(tmp_path, capsys):
+    save_gains(tmp_path / "g.json", GainSet())
+    save_schedule(tmp_path / "s.json", GainSchedule((0.25, 0.75), (LOW, HIGH)))
+    assert main(["run", "spiral", "--gains", str(tmp_path / "g.json"), "--gain-schedule", str(tmp_path / "s.json"),
+                 "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert "not allowed with argument --gains" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before any work
