@@ -167,16 +167,21 @@ def qp_data(ops, problem: Problem, limits: StepLimits, settings) -> QP:
 
 
 def stage_qp(qp: QP, pattern: tuple[tuple[int, int], ...], settings, stage: str,
-             fixed: dict[int, np.ndarray] | None = None) -> QP:
+             fixed: dict[int, np.ndarray] | None = None, out: QP | None = None) -> QP:
     """The numpy ``qp`` of :func:`qp_data` in ``stage`` (:func:`stage_slack`): its slack bounds and weights, and
-    the torque cost times ``settings.cascade_reg`` in a cascade level's stage."""
+    the torque cost times ``settings.cascade_reg`` in a cascade level's stage; written into the H, g, lb, ub of
+    ``out`` (an earlier answer of the same shapes), else into new arrays; ``qp`` itself if already in ``stage``."""
+    if stage == qp.stage and not fixed:
+        return qp
     lo, hi, w1, w2 = stage_slack(pattern, settings, stage, fixed)
     n, cost = qp.n, settings.cascade_reg if stage.startswith("level:") else 1.0
-    H, slack = qp.H.copy(), np.arange(n, qp.H.shape[0])
-    H[:n, :n] *= cost
-    H[slack, slack] = w2
-    return qp._replace(H=H, g=np.concatenate([qp.g[:n] * cost, w1]), lb=np.concatenate([qp.lb[:n], lo]),
-                       ub=np.concatenate([qp.ub[:n], hi]), stage=stage)
+    if out is None or out.H.shape != qp.H.shape:
+        out = qp._replace(H=qp.H.copy(), g=np.empty_like(qp.g), lb=np.empty_like(qp.lb), ub=np.empty_like(qp.ub))
+    np.multiply(qp.H[:n, :n], cost, out=out.H[:n, :n])  # the rest of H: zeros and the slack diagonal
+    np.fill_diagonal(out.H[n:, n:], w2)
+    np.multiply(qp.g[:n], cost, out=out.g[:n])
+    out.g[n:], out.lb[:n], out.lb[n:], out.ub[:n], out.ub[n:] = w1, qp.lb[:n], lo, qp.ub[:n], hi
+    return qp._replace(H=out.H, g=out.g, lb=out.lb, ub=out.ub, stage=stage)
 
 
 @cache

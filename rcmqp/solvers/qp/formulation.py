@@ -127,6 +127,7 @@ class QPFormulation:
         self.settings = settings or QPSettings()
         self.n = 0
         self.pattern: tuple = ()
+        self.stages: dict[str, QP] = {}  # per stage name its last QP, whose arrays the next one reuses
 
     def bind(self, n: int) -> None:
         """Check the limits against a robot with ``n`` joints."""
@@ -147,13 +148,15 @@ class QPFormulation:
         pattern = level_pattern(problem)
         if pattern != self.pattern:
             self.pattern, self.level_rows, self.groups = pattern, level_slack(pattern), task_groups(problem.levels)
+            self.stages = {}
         self.acc_lo, self.acc_hi, self.joint_rows_widened = lim.acc_lo, lim.acc_hi, bool(lim.widened[0] > 0)
         return self.qp
 
     def stage(self, name: str, fixed: dict[int, np.ndarray] | None = None) -> QP:
         """The step's QP in stage ``name``; ``fixed`` maps a level index to the violation its rows are held at
-        (stages "level:i" and "fixed")."""
-        return stage_qp(self.qp, self.pattern, self.settings, name, fixed)
+        (stages "level:i" and "fixed"); its arrays are those of the stage's previous QP, overwritten."""
+        self.stages[name] = qp = stage_qp(self.qp, self.pattern, self.settings, name, fixed, self.stages.get(name))
+        return qp
 
     def level_violation(self, x: np.ndarray, i: int) -> np.ndarray:
         """The violations s = p − m [m/s² or rad/s²] of level i's rows (0-based) in solution ``x``."""
