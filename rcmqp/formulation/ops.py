@@ -67,8 +67,8 @@ class NumpyOps:
     maximum = staticmethod(np.maximum)
     sqrt = staticmethod(np.sqrt)
     abs = staticmethod(np.abs)
-    max_entry = staticmethod(np.max)
-    min_entry = staticmethod(np.min)
+    max_entry = staticmethod(np.maximum.reduce)  # np.max without its Python-level wrapper
+    min_entry = staticmethod(np.minimum.reduce)
 
     @staticmethod
     def dot(a: Any, b: Any) -> Any:
