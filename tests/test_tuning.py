@@ -325,3 +325,30 @@ def test_the_pareto_plot_names_each_marker(tmp_path, monkeypatch):
     plot_pareto(study, study.trials[0], tmp_path / "pareto.png")
     assert legends == [["complete trials, dominated", "Pareto front", "default gains, no observer",
                         "chosen trial (best_gains.json)"]]
+
+
+@pytest.mark.parametrize("error", [sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError,
+                                   sqlalchemy.exc.ProgrammingError])
+def test_a_worker_that_loses_the_race_to_create_the_tables_opens_the_storage(monkeypatch, tmp_path, error):
+    """Two workers started at once on an empty database: the one whose CREATE TABLE fails because the other's
+    made it (SQLite: an OperationalError, PostgreSQL: DuplicateTable, a ProgrammingError) opens it again;
+    another database error is a named one."""
+    from rcmqp.app import tuning
+
+    calls = []
+
+    def storage(*args, message="relation \"studies\" already exists", **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise error("CREATE TABLE studies", {}, Exception(message))
+        return "opened"
+
+    monkeypatch.setattr(tuning, "RDBStorage", storage)
+    monkeypatch.setattr(tuning.time, "sleep", lambda s: None)
+    settings = TuneSettings("spiral", 0.5, STUDY, f"sqlite:///{tmp_path / 'study.db'}")
+    assert tuning.storage_for(settings) == "opened" and len(calls) == 2
+    if error is not sqlalchemy.exc.IntegrityError:  # any integrity error is the race; these only by their message
+        calls.clear()
+        monkeypatch.setattr(tuning, "RDBStorage", lambda *a, **k: storage(message="permission denied"))
+        with pytest.raises(InvalidInputError, match="cannot open the database"):
+            tuning.storage_for(settings)

@@ -148,7 +148,8 @@ def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
             return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
                               grace_period=settings.grace_period,
                               heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=3))
-        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError) as err:
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.OperationalError, sqlalchemy.exc.ProgrammingError) as err:
+            # PostgreSQL reports the lost race as DuplicateTable (a ProgrammingError), SQLite as OperationalError
             lost_race = isinstance(err, sqlalchemy.exc.IntegrityError) or "already exists" in str(err)
             if not lost_race or attempt == attempts:
                 raise InvalidInputError(f"--storage {settings.storage!r}: cannot open the database "
