@@ -74,7 +74,7 @@ class CompiledQP(CompiledBackend):
         outputs = _qp_outputs(self._trace, self.settings, self._sorted, lib is not None)
         compiled = CompiledStep(self._trace, data, self.jit, "qp_step", outputs)
         compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-        self._qp = _CompiledConic(self, compiled, compiled.previous, lib)
+        self._qp = _CompiledConic(self, compiled, outputs, lib)
         return compiled
 
     def reset(self) -> None:
@@ -192,16 +192,17 @@ class _CompiledConic:
     """The stages of a :class:`CompiledQP` (weighted, then relaxed where it has no certified answer), bound to its
     compiled step's arrays, and their shared answer: the raw and the clipped τ, τ − g [N m] and the verdict."""
 
-    def __init__(self, backend: CompiledQP, compiled: CompiledStep, previous: np.ndarray, lib) -> None:
+    def __init__(self, backend: CompiledQP, compiled: CompiledStep, traced: list, lib) -> None:
         n, problem = compiled.n, compiled.problem
-        *arrays, chol, self.fallback, scale, self.flags = compiled.extra
-        self.previous = previous  # bound to the data Function: previous command, rate flag
-        self.command = previous[:n]  # τ − g of the last step [N m], written by the check
+        pairs = list(zip(compiled.extra, traced, strict=True))  # (array, its traced expression)
+        *_, self.fallback, scale, self.flags = compiled.extra
+        self.previous = compiled.previous  # bound to the data Function: previous command, rate flag
+        self.command = self.previous[:n]  # τ − g of the last step [N m], written by the check
         self.groups, self._statuses = task_groups(problem.levels), {None: "fallback:solver"}
         self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(3)
-        shared = (scale, chol, problem.g, [self.raw, self.tau, self.command, self.verdict], compiled.jit_active)
+        shared = (scale, pairs[-4], problem.g, [self.raw, self.tau, self.command, self.verdict], compiled.jit_active)
         equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
-        self.stages = {stage: _Stage(backend, lib, n, arrays[4 * i:4 * i + 4], equalities, self.groups,
+        self.stages = {stage: _Stage(backend, lib, n, pairs[4 * i:4 * i + 4], equalities, self.groups,
                                      *_stage_columns(pattern, backend.settings, stage, n)[:2], *shared)
                        for i, stage in enumerate(STAGES)}
         self._weighted, self._relaxed = self.stages.values()
@@ -239,9 +240,9 @@ class _Stage:
     daqp's C solver (its working set kept from step to step: the warm start) or a casadi conic."""
 
     def __init__(self, backend: CompiledQP, lib, n: int, arrays: list, equalities: int, groups: list,
-                 kept: np.ndarray, hess: np.ndarray, scale: np.ndarray, chol: np.ndarray, g: np.ndarray,
+                 kept: np.ndarray, hess: np.ndarray, scale: np.ndarray, chol: tuple, g: np.ndarray,
                  outputs: list, jit: bool) -> None:
-        grad, rows, lower, upper = arrays
+        (grad, _), (rows, _), (lower, _), (upper, _) = arrays
         nx, m = grad.size, lower.size
         self.x, self.lam = np.zeros(nx), np.zeros(m)  # x' and the multipliers of [x'; rows]
         self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]
@@ -261,9 +262,10 @@ class _Stage:
                                                                  "a": ca.Sparsity.dense(m - nx, nx)}, opts)
                 self.conic = BoundFunction(conic, [hess, grad, rows, lower[nx:], upper[nx:], lower[:nx], upper[:nx],
                                                    self.x0], [self.x, np.zeros(1), self.lam[nx:], self.lam[:nx]])
-        check = _kkt_check(n, m, kept, scale.size, hess, backend.feas_tol, groups, lib is not None)
+        inputs = [(self.x, None), (self.lam, None), *arrays, (scale, None), chol, (g, None)]
+        check = _kkt_check(inputs, kept, hess, backend.feas_tol, groups, lib is not None)
         check, _ = compile_function("compiled_qp_check", *check, jit)
-        self.checker = BoundFunction(check, [self.x, self.lam, grad, rows, lower, upper, scale, chol, g], outputs)
+        self.checker = BoundFunction(check, [array for array, _ in inputs], outputs)
         self.verdict = outputs[3]
 
     def solve(self) -> bool:
@@ -289,18 +291,18 @@ class _Stage:
         return self.verdict[0] > 0.5
 
 
-def _kkt_check(n: int, m: int, kept: np.ndarray, r: int, hess: np.ndarray, tol: float, groups: list,
-               transposed: bool) -> tuple[list, list]:
+def _kkt_check(inputs: list, kept: np.ndarray, hess: np.ndarray, tol: float, groups: list, transposed: bool
+               ) -> tuple[list, list]:
     """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``), x = [p; m; y], τ = L y) as
-    (inputs, outputs): the raw and clipped τ and τ − g [N m], [KKT ≤ tol and finite, clip moved τ, Σ 2^i over the
+    (inputs, outputs); ``inputs``: (array, its traced expression or None) of x, λ, g, A, lo, hi, the scales, L and
+    gravity. Outputs: the raw and clipped τ and τ − g [N m], [KKT ≤ tol and finite, clip moved τ, Σ 2^i over the
     tasks i of ``groups`` with a row violated beyond tol] (the check: docs/backends.md)."""
-    sym, k = ca.SX.sym, kept.size
-    nx = 2 * k + n
-    x, lam, grad = sym("x", nx), sym("lam", m), sym("g", nx)
-    a_in = sym("A", *((nx, m - nx) if transposed else (m - nx, nx)))
+    symbols = [ca.SX.sym(f"in{i}", *(array.size, 1) if traced is None else traced.shape)
+               for i, (array, traced) in enumerate(inputs)]
+    x, lam, grad, a_in, lo, hi, scale, chol, gravity = (_constants_of(sym, traced) for sym, (_, traced)
+                                                        in zip(symbols, inputs, strict=True))
+    k, nx, n = kept.size, x.numel(), chol.shape[0]
     a = a_in.T if transposed else a_in
-    lo, hi = sym("lo", m), sym("hi", m)
-    scale, chol, gravity = sym("scale", r), sym("L", n, n), sym("g", n)
     z = ca.vertcat(x, a @ x)
     scale_z = 1.0 + ca.fmin(ca.fabs(lo), ca.fabs(hi))
     primal = ca.mmax(ca.fmax(lo - z, z - hi) / scale_z)
@@ -322,4 +324,16 @@ def _kkt_check(n: int, m: int, kept: np.ndarray, r: int, hess: np.ndarray, tol: 
                                                 for j in rows if j in where))) for task in names]
     code = sum((2.0 ** i * v for i, v in enumerate(violated)), ca.SX(0))
     verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE, code)
-    return [x, lam, grad, a_in, lo, hi, scale, chol, gravity], [raw, tau, tau - gravity, verdict]
+    return symbols, [raw, tau, tau - gravity, verdict]
+
+
+def _constants_of(symbol: ca.SX, traced: ca.SX | None) -> ca.SX:
+    """``symbol`` with each entry that its ``traced`` expression has constant (the layout's zeros and ±1, the slacks'
+    bounds) replaced by that constant: the check skips their products, on the same values the solver reads."""
+    if traced is None:
+        return symbol
+    traced, out = ca.densify(traced), ca.SX(symbol)
+    for i, j in np.ndindex(*symbol.shape):
+        if traced[i, j].is_constant():
+            out[i, j] = traced[i, j]
+    return out
