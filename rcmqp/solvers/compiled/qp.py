@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from functools import cache
+
 import casadi as ca
 import numpy as np
 
@@ -117,8 +119,8 @@ class CompiledQP(CompiledBackend):
             tau = self._raw = compiled.tau  # the certified minimizer (see _qp_outputs)
             qp.command[:] = compiled.command
             qp.stage, key = "closed-form", (0.0, widened)
-        elif self._solved(qp):  # the check wrote τ − g into qp.command
-            _, clipped, violated = qp.verdict.tolist()
+        elif verdict := qp.solve():  # the check wrote τ − g into qp.command
+            _, clipped, violated = verdict
             tau, self._raw, key = qp.tau, qp.raw, (violated, widened)
             self.clipped_steps += clipped > 0.5
         else:
@@ -127,16 +129,6 @@ class CompiledQP(CompiledBackend):
         self.status = qp.status(key)
         qp.previous[-1] = 1.0
         return tau, qp.command
-
-    @staticmethod
-    def _solved(qp: _CompiledConic) -> bool:
-        """Whether the solver gave a certified answer; a solver error (casadi refuses ill-posed data
-        with an exception) is a failed solve, so the step ends in the fallback, never in a crash."""
-        try:
-            return qp.solve()
-        except Exception:
-            qp.restart()
-            return False
 
     def solve(self, problem):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")
@@ -198,7 +190,7 @@ class _CompiledConic:
         *_, self.fallback, scale, self.flags = compiled.extra
         self.previous = compiled.previous  # bound to the data Function: previous command, rate flag
         self.command = self.previous[:n]  # τ − g of the last step [N m], written by the check
-        self.groups, self._statuses = task_groups(problem.levels), {None: "fallback:solver"}
+        self.groups, self.status = task_groups(problem.levels), cache(self._status)
         self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(3)
         shared = (scale, pairs[-4], problem.g, [self.raw, self.tau, self.command, self.verdict], compiled.jit_active)
         equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
@@ -209,30 +201,34 @@ class _CompiledConic:
         self.tau_lo, self.tau_hi = self._weighted.tau_lo, self._weighted.tau_hi  # the torque box [N m]
         self.stage = "weighted"
 
-    def solve(self) -> bool:
+    def solve(self) -> list | None:
         """Solve the weighted QP, then, if it has no certified answer, the relaxed one (every task row soft, the
-        joint rows kept); True if one was accepted."""
-        self.stage = "weighted"
-        if self._weighted.solve():
-            return True
-        self.stage = "relaxed"
-        return self._relaxed.solve()
+        joint rows kept): the accepted stage's verdict, or None; a solver error (casadi refuses ill-posed data with an
+        exception) is a failed solve, so the step ends in the fallback, never in a crash."""
+        try:
+            self.stage = "weighted"
+            verdict = self._weighted.solve()
+            if verdict is None:
+                self.stage = "relaxed"
+                verdict = self._relaxed.solve()
+            return verdict
+        except Exception:
+            self.restart()
+            return None
 
     def restart(self) -> None:
         """The next solve of every stage starts from the equality rows only."""
         for stage in self.stages.values():
             stage.cold = True
 
-    def status(self, key: tuple | None) -> str:
+    def _status(self, key: tuple | None) -> str:
         """The status of (the check's violation code, widened), or of None (the fallback): "solved" or
         "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance, "+joint_braking" if widened."""
-        status = self._statuses.get(key)
-        if status is None:
-            code, widened = key
-            names = [name for i, name in enumerate(dict.fromkeys(n for n, _ in self.groups)) if int(code) >> i & 1]
-            status = self._statuses[key] = ("relaxed:" + "+".join(names) if names else "solved") + \
-                ("+joint_braking" if widened else "")
-        return status
+        if key is None:
+            return "fallback:solver"
+        code, widened = key
+        names = [name for i, name in enumerate(dict.fromkeys(n for n, _ in self.groups)) if int(code) >> i & 1]
+        return ("relaxed:" + "+".join(names) if names else "solved") + ("+joint_braking" if widened else "")
 
 
 class _Stage:
@@ -268,27 +264,30 @@ class _Stage:
         self.checker = BoundFunction(check, [array for array, _ in inputs], outputs)
         self.verdict = outputs[3]
 
-    def solve(self) -> bool:
+    def solve(self) -> list | None:
         """daqp from its last working set, again from the equality rows if that gives no certified answer and is no
-        proof of infeasibility (at most two solves), or the conic; True if the KKT check certifies the answer."""
+        proof of infeasibility (at most two solves), or the conic: the verdict if the KKT check certifies the answer,
+        else None."""
         if self.lib is None:
-            ok = self.conic.call() is not False and self._certified()
-            if ok:
+            verdict = self._certified() if self.conic.call() is not False else None
+            if verdict:
                 self.x0[:] = self.x  # qpoases takes the last answer as its initial guess
-            return ok
+            return verdict
         daqp = self.daqp
         if daqp is None:
             daqp = self.daqp = DaqpSolver(*self._problem)
         cold = self.cold
-        ok = daqp.solve(cold) and self._certified()
-        if not (ok or cold or daqp.result.exitflag == INFEASIBLE):
-            ok = daqp.solve(True) and self._certified()
-        self.cold = not ok
-        return ok
+        verdict = self._certified() if daqp.solve(cold) else None
+        if not (verdict or cold or daqp.result.exitflag == INFEASIBLE):
+            verdict = self._certified() if daqp.solve(True) else None
+        self.cold = verdict is None
+        return verdict
 
-    def _certified(self) -> bool:
+    def _certified(self) -> list | None:
+        """The check's verdict on the solver's answer if it certifies it, else None."""
         self.checker.call()
-        return self.verdict[0] > 0.5
+        verdict = self.verdict.tolist()
+        return verdict if verdict[0] > 0.5 else None
 
 
 def _kkt_check(inputs: list, kept: np.ndarray, hess: np.ndarray, tol: float, groups: list, transposed: bool

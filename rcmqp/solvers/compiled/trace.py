@@ -158,8 +158,8 @@ def _support(model: pin.Model, fid: int, n: int) -> np.ndarray:
 
 def compile_function(name: str, inputs: list, outputs: list, jit: bool) -> tuple[ca.Function, bool]:
     """``ca.Function`` of the graph, JIT-compiled when asked and a C compiler allows (then True),
-    else interpreted in casadi's SX virtual machine."""
-    outputs = [ca.densify(o) for o in outputs]
+    else interpreted in casadi's SX virtual machine; a subexpression traced twice is computed once."""
+    outputs = ca.cse([ca.densify(o) for o in outputs])
     if jit:
         try:
             options = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"]}}
