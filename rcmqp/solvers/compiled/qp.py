@@ -73,10 +73,10 @@ class CompiledQP(CompiledBackend):
 
     def _build(self, data) -> CompiledStep:
         lib = library() if self.plugin == "daqp" else None  # None: daqp through casadi's conic
-        outputs = _qp_outputs(self._trace, self.settings, self._sorted, lib is not None)
+        outputs, relaxed = _qp_outputs(self._trace, self.settings, self._sorted, lib is not None)
         compiled = CompiledStep(self._trace, data, self.jit, "qp_step", outputs)
         compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
-        self._qp = _CompiledConic(self, compiled, outputs, lib)
+        self._qp = _CompiledConic(self, compiled, outputs, relaxed, lib)
         return compiled
 
     def reset(self) -> None:
@@ -137,10 +137,11 @@ class CompiledQP(CompiledBackend):
 STAGES = ("weighted", "relaxed")
 
 
-def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
-    """Per stage (weighted, relaxed) the traced QP in x' = [p; m; y] without the slacks it fixes at 0: g', the rows
-    (``row_major``: daqp's order), the bounds of [x'; rows]; then L, the fallback torque, the row scales and
-    [widened, the closed form is the minimizer] (the layout: docs/backends.md)."""
+def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> tuple[list, list]:
+    """The data Function's outputs: the weighted stage's traced QP in x' = [p; m; y] without the slacks it fixes at 0
+    (g', the rows (``row_major``: daqp's order), the bounds of [x'; rows]), L, the fallback torque, the row scales and
+    [widened, the closed form is the minimizer]; and the relaxed stage's four arrays, traced (the layout:
+    docs/backends.md)."""
     problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
@@ -155,17 +156,17 @@ def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: 
     certified = ca.logic_and(ca.logic_and(trace.damped == 0, rows_met), free)
     # solved with τ = L y, M = L Lᵀ: H' = diag(slack weights, I) is constant per stage, the torque box becomes the
     # rows L y, y is free (±BIG)
-    chol, unbounded, out = trace.chol, ca.DM.ones(n) * BIG, []
+    chol, unbounded, out = trace.chol, ca.DM.ones(n) * BIG, {}
     a_y, c_y, g_y = qp.A[:, :n] @ chol, qp.C[:, :n] @ chol, chol.T @ qp.g[:n]  # once: SX shares no subexpressions
     for stage in STAGES:
         _, _, cols, lb_s, ub_s, g_s = _stage_columns(level_pattern(problem), s, stage, n)
         slack = (n + cols).tolist()
         rows = ca.vertcat(ca.horzcat(ca.DM.zeros(n, cols.size), chol), ca.horzcat(qp.A[:, slack], a_y),
                           ca.horzcat(qp.C[:, slack], c_y))
-        out += [ca.vertcat(g_s, g_y), rows.T if row_major else rows,
-                ca.vertcat(lb_s, -unbounded, qp.lb[:n], qp.b, qp.l), ca.vertcat(ub_s, unbounded, qp.ub[:n], qp.b, qp.u)]
-    return [*out, chol, fallback_torque(CASADI, state, tau, limits), qp.scale,
-            ca.vertcat(ca.SX(limits.widened) > 0, certified)]
+        out[stage] = [ca.vertcat(g_s, g_y), rows.T if row_major else rows, ca.vertcat(lb_s, -unbounded, qp.lb[:n],
+                      qp.b, qp.l), ca.vertcat(ub_s, unbounded, qp.ub[:n], qp.b, qp.u)]
+    return [*out["weighted"], chol, fallback_torque(CASADI, state, tau, limits), qp.scale,
+            ca.vertcat(ca.SX(limits.widened) > 0, certified)], out["relaxed"]
 
 
 def _stage_columns(pattern: tuple, settings: QPSettings, stage: str, n: int) -> tuple[np.ndarray, ...]:
@@ -181,12 +182,14 @@ def _stage_columns(pattern: tuple, settings: QPSettings, stage: str, n: int) -> 
 
 
 class _CompiledConic:
-    """The stages of a :class:`CompiledQP` (weighted, then relaxed where it has no certified answer), bound to its
-    compiled step's arrays, and their shared answer: the raw and the clipped τ, τ − g [N m] and the verdict."""
+    """The stages of a :class:`CompiledQP` (weighted, then relaxed where it has no certified answer): the weighted on
+    its compiled step's arrays, the relaxed on own arrays taking the weighted's y part and row bounds where it is
+    solved; and their shared answer: the raw and the clipped τ, τ − g [N m] and the verdict."""
 
-    def __init__(self, backend: CompiledQP, compiled: CompiledStep, traced: list, lib) -> None:
+    def __init__(self, backend: CompiledQP, compiled: CompiledStep, traced: list, relaxed: list, lib) -> None:
         n, problem = compiled.n, compiled.problem
         pairs = list(zip(compiled.extra, traced, strict=True))  # (array, its traced expression)
+        arrays = {"weighted": pairs[:4], "relaxed": [(_constant_values(expr), expr) for expr in relaxed]}
         *_, self.fallback, scale, self.flags = compiled.extra
         self.previous = compiled.previous  # bound to the data Function: previous command, rate flag
         self.command = self.previous[:n]  # τ − g of the last step [N m], written by the check
@@ -194,10 +197,11 @@ class _CompiledConic:
         self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(3)
         shared = (scale, pairs[-4], problem.g, [self.raw, self.tau, self.command, self.verdict], compiled.jit_active)
         equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
-        self.stages = {stage: _Stage(backend, lib, n, pairs[4 * i:4 * i + 4], equalities, self.groups,
+        self.stages = {stage: _Stage(backend, lib, n, arrays[stage], equalities, self.groups,
                                      *_stage_columns(pattern, backend.settings, stage, n)[:2], *shared)
-                       for i, stage in enumerate(STAGES)}
+                       for stage in STAGES}
         self._weighted, self._relaxed = self.stages.values()
+        self._copies = list(zip(self._relaxed.shared, self._weighted.shared, strict=True))
         self.tau_lo, self.tau_hi = self._weighted.tau_lo, self._weighted.tau_hi  # the torque box [N m]
         self.stage = "weighted"
 
@@ -210,6 +214,8 @@ class _CompiledConic:
             verdict = self._weighted.solve()
             if verdict is None:
                 self.stage = "relaxed"
+                for relaxed, weighted in self._copies:
+                    relaxed[...] = weighted
                 verdict = self._relaxed.solve()
             return verdict
         except Exception:
@@ -242,11 +248,13 @@ class _Stage:
         nx, m = grad.size, lower.size
         self.x, self.lam = np.zeros(nx), np.zeros(m)  # x' and the multipliers of [x'; rows]
         self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]
+        a = rows.reshape(m - nx, nx) if lib is not None else rows.reshape(nx, m - nx).T  # the rows' matrix
+        self.shared = (grad[nx - n:], a[:, nx - n:], lower[nx:], upper[nx:])  # what does not depend on the stage
         self.cold, self.lib, self.daqp = True, lib, None
         if lib is not None:  # daqp is set up at the first solve, on the first step's data
             sense = np.zeros(m, dtype=np.intc)
             sense[nx + n:nx + n + equalities] = 5  # the task equality rows
-            self._problem = (lib, np.diag(hess), grad, rows.reshape(m - nx, nx), upper, lower, sense, self.x, self.lam,
+            self._problem = (lib, np.diag(hess), grad, a, upper, lower, sense, self.x, self.lam,
                              backend.max_iter, 1e-13, 1e-9)
         else:
             opts = {"error_on_fail": False, **_default_options(backend.plugin, backend.max_iter)}
@@ -324,6 +332,13 @@ def _kkt_check(inputs: list, kept: np.ndarray, hess: np.ndarray, tol: float, gro
     code = sum((2.0 ** i * v for i, v in enumerate(violated)), ca.SX(0))
     verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE, code)
     return symbols, [raw, tau, tau - gravity, verdict]
+
+
+def _constant_values(traced: ca.SX) -> np.ndarray:
+    """The entries ``traced`` has constant, column-major (zeros where it has none)."""
+    traced = ca.densify(traced)
+    return np.array([float(traced[i, j]) if traced[i, j].is_constant() else 0.0
+                     for j in range(traced.shape[1]) for i in range(traced.shape[0])])
 
 
 def _constants_of(symbol: ca.SX, traced: ca.SX | None) -> ca.SX:
