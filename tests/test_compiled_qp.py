@@ -235,3 +235,27 @@ def test_the_kkt_check_refuses_a_non_finite_answer(robot):
         array[3] = kept
         stage.checker.call()
         assert qp.verdict[0] == 1.0
+
+
+@pytest.mark.parametrize("scale", [0.3, 10.0])
+def test_the_kkt_check_refuses_a_perturbed_answer(robot, scale):
+    """Where the entries the trace makes constant enter the check as constants, it still reads every entry of the
+    answer: moving any one of x or the multipliers by 1e-3 (1 + |entry|) breaks a KKT condition beyond its 1e-6."""
+    q, dq, trocar, target, elbow = _state(robot, 7)
+    backend = CompiledQP("daqp", limits=robot.limits.scaled_torque(scale), closed_form_first=False, jit=False,
+                         rate_from_zero=False)
+    ctrl = Controller(robot, _stack("paper", trocar, target, elbow), backend)
+    ctrl.reset(q)
+    ctrl.step(q, dq, 0.0)
+    qp = backend._qp
+    stage = qp.stages[qp.stage]
+    assert qp.verdict[0] == 1.0
+    for array in (stage.x, stage.lam):
+        for i in range(array.size):
+            kept = array[i]
+            array[i] += 1e-3 * (1.0 + abs(kept))
+            stage.checker.call()
+            assert qp.verdict[0] == 0.0, (array is stage.x, i)
+            array[i] = kept
+    stage.checker.call()
+    assert qp.verdict[0] == 1.0
