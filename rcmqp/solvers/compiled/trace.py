@@ -267,20 +267,17 @@ class CompiledStep:
 
     def run(self, q: np.ndarray, dq: np.ndarray, t: float) -> Problem:
         """Model terms, signals, parameters and one Function call at q [rad], q̇ [rad/s], t [s]."""
-        model, data = self.model, self.data
-        self._terms(model, data, q, dq)  # M, h, g, J, the joints' kinematics; the Function writes M⁻¹ into data.Minv
+        self._terms(self.model, self.data, q, dq)  # M, h, g, J, the joints' kinematics; M⁻¹ comes from the Function
         self._q[...] = q  # (an Ellipsis index is the cheapest whole-array assignment)
         self._dq[...] = dq
         self.state[self._t] = t
-        signals = self.signals
         for task, sl in self.signal_tasks:
-            signals[sl] = task.signal(t)
+            self.signals[sl] = task.signal(t)
         for task, vector in self.copied:
             vector[...] = task.parameters()
         self.call()
-        problem = self.problem
-        problem.t = t
-        return problem
+        self.problem.t = t
+        return self.problem
 
 
 class CompiledBackend(Backend):
