@@ -189,7 +189,8 @@ class _CompiledConic:
     def __init__(self, backend: CompiledQP, compiled: CompiledStep, traced: list, relaxed: list, lib) -> None:
         n, problem = compiled.n, compiled.problem
         pairs = list(zip(compiled.extra, traced, strict=True))  # (array, its traced expression)
-        arrays = {"weighted": pairs[:4], "relaxed": [(_constant_values(expr), expr) for expr in relaxed]}
+        constants = [ca.evalf(_constants_of(ca.SX(*expr.shape), expr)).full().ravel(order="F") for expr in relaxed]
+        arrays = {"weighted": pairs[:4], "relaxed": list(zip(constants, relaxed, strict=True))}
         *_, self.fallback, scale, self.flags = compiled.extra
         self.previous = compiled.previous  # bound to the data Function: previous command, rate flag
         self.command = self.previous[:n]  # τ − g of the last step [N m], written by the check
@@ -332,13 +333,6 @@ def _kkt_check(inputs: list, kept: np.ndarray, hess: np.ndarray, tol: float, gro
     code = sum((2.0 ** i * v for i, v in enumerate(violated)), ca.SX(0))
     verdict = ca.vertcat(ca.logic_and(worst <= tol, finite), ca.mmax(ca.fabs(tau - raw)) > CLIP_TOLERANCE, code)
     return symbols, [raw, tau, tau - gravity, verdict]
-
-
-def _constant_values(traced: ca.SX) -> np.ndarray:
-    """The entries ``traced`` has constant, column-major (zeros where it has none)."""
-    traced = ca.densify(traced)
-    return np.array([float(traced[i, j]) if traced[i, j].is_constant() else 0.0
-                     for j in range(traced.shape[1]) for i in range(traced.shape[0])])
 
 
 def _constants_of(symbol: ca.SX, traced: ca.SX | None) -> ca.SX:
