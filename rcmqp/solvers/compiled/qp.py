@@ -138,10 +138,9 @@ STAGES = ("weighted", "relaxed")
 
 
 def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> tuple[list, list]:
-    """The data Function's outputs: the weighted stage's traced QP in x' = [p; m; y] without the slacks it fixes at 0
-    (g', the rows (``row_major``: daqp's order), the bounds of [x'; rows]), L, the fallback torque, the row scales and
-    [widened, the closed form is the minimizer]; and the relaxed stage's four arrays, traced (the layout:
-    docs/backends.md)."""
+    """The data Function's outputs (the weighted stage's g', rows (``row_major``: daqp's order), bounds of [x'; rows],
+    L, the fallback torque, the row scales, [widened, the closed form is the minimizer]) and the relaxed stage's
+    four arrays, traced (the layout: docs/backends.md)."""
     problem, n, previous = trace.problem, trace.n, trace.previous
     state = LimitState(problem.q, problem.dq, problem.M, problem.Minv, problem.h, problem.g, previous[:n],
                        previous[n], s.dt)
@@ -301,10 +300,9 @@ class _Stage:
 
 def _kkt_check(inputs: list, kept: np.ndarray, hess: np.ndarray, tol: float, groups: list, transposed: bool
                ) -> tuple[list, list]:
-    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``), x = [p; m; y], τ = L y) as
-    (inputs, outputs); ``inputs``: (array, its traced expression or None) of x, λ, g, A, lo, hi, the scales, L and
-    gravity. Outputs: the raw and clipped τ and τ − g [N m], [KKT ≤ tol and finite, clip moved τ, Σ 2^i over the
-    tasks i of ``groups`` with a row violated beyond tol] (the check: docs/backends.md)."""
+    """The KKT check of ``min ½ xᵀHx + gᵀx, lo ≤ [x; A x] ≤ hi`` (H = diag(``hess``)) on ``inputs`` (array, traced
+    expression or None) of x, λ, g, A, lo, hi, the scales, L, gravity: (inputs, outputs: raw and clipped τ, τ − g [N m],
+    [KKT ≤ tol and finite, clip moved τ, Σ 2^i over the tasks i with a row violated]); docs/backends.md."""
     symbols = [ca.SX.sym(f"in{i}", *(array.size, 1) if traced is None else traced.shape)
                for i, (array, traced) in enumerate(inputs)]
     x, lam, grad, a_in, lo, hi, scale, chol, gravity = (_constants_of(sym, traced) for sym, (_, traced)
