@@ -3,7 +3,7 @@ used, written as qpsolvers problems with the test-set module qpbenchmark loads."
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
@@ -76,11 +76,12 @@ def known_solution(problem: qpsolvers.Problem, controller: Controller) -> np.nda
     return x
 
 
-def _capture(controller: Controller, states: Iterator[tuple], picks: set[int], name: str, out: Path) -> int:
-    """Step the controller through ``states`` (q, dq, t), writing at the picked steps the QP of the stage whose
-    answer the backend used (none where it fell back)."""
-    written = 0
-    for k, (q, dq, t) in enumerate(states):
+def _capture(controller: Controller, arrays: dict, count: int, name: str, out: Path) -> int:
+    """Step the controller through the logged states of ``arrays`` (q, dq, t), writing at ``count`` steps spread
+    over the last 90 % the QP of the stage whose answer the backend used (none where it fell back)."""
+    steps, written = len(arrays["t"]), 0
+    picks = set(np.linspace(steps // 10, steps - 1, min(count, steps)).astype(int).tolist())
+    for k, (q, dq, t) in enumerate(zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)):
         controller.command(q, dq, t)
         accepted = [stage for stage, ok in controller.backend.stage_log if ok]
         if k not in picks or not accepted:
@@ -94,10 +95,6 @@ def _capture(controller: Controller, states: Iterator[tuple], picks: set[int], n
     return written
 
 
-def _picks(total: int, count: int) -> set[int]:
-    return set(np.linspace(total // 10, total - 1, min(count, total)).astype(int).tolist())
-
-
 def _spiral(out: Path, name: str, count: int, seed: int, scale: float | None = None, third: str | None = None) -> int:
     """QPs along the 4 s spiral (torque box times ``scale``; ``third``: the four-level stack's third level)."""
     scenario = SpiralScenario(duration=4.0)
@@ -107,8 +104,7 @@ def _spiral(out: Path, name: str, count: int, seed: int, scale: float | None = N
     stack = scenario.stack(robot) if third is None else four_level_stack(robot, scenario, third)
     controller = Controller(robot, stack, make_backend("qp", "daqp", robot=robot, limits=limits))
     controller.reset(scenario.q0)
-    states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
-    return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
+    return _capture(controller, arrays, count, name, out)
 
 
 def _random(out: Path, name: str, count: int, seed: int) -> int:
@@ -123,7 +119,7 @@ def _random(out: Path, name: str, count: int, seed: int) -> int:
         controller = Controller(robot, replace(scenario, q0=q0).stack(robot),
                                 make_backend("qp", "daqp", robot=robot, rate_from_zero=False))
         controller.reset(q0)
-        written += _capture(controller, iter([(q0, dq, 0.5)]), {0}, f"{name}{i:03d}", out)
+        written += _capture(controller, {"q": [q0], "dq": [dq], "t": [0.5]}, 1, f"{name}{i:03d}", out)
     return written
 
 
@@ -132,8 +128,7 @@ def _platform(out: Path, name: str, count: int, seed: int) -> int:
     scenario = PlatformScenario(clearance=True, duration=2.0)
     arrays, _, _ = simulate_platform(scenario, make_backend("qp", "daqp", robot=scenario.platform()), progress=False)
     controller, _ = scenario.build(make_backend("qp", "daqp", robot=scenario.platform()))
-    states = zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)
-    return _capture(controller, states, _picks(len(arrays["t"]), count), name, out)
+    return _capture(controller, arrays, count, name, out)
 
 
 FAMILIES: dict[str, Callable[[Path, str, int, int], int]] = dict(zip(QP_FAMILIES, (

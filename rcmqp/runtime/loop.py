@@ -42,11 +42,6 @@ class Interrupted(KeyboardInterrupt):
         super().__init__("Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name)
 
 
-def interruption(err: KeyboardInterrupt) -> str:
-    """How a stop by ``err`` is named in the stop reason."""
-    return f"interrupted ({err.args[0]})" if isinstance(err, Interrupted) else "interrupted (Ctrl-C)"
-
-
 @contextmanager
 def stop_signals() -> Iterator[None]:
     """Within: a stop signal is noted and :func:`run_loop` raises :class:`Interrupted` at the start of
@@ -234,8 +229,10 @@ def run_loop(
         stopped = isinstance(err, (SafetyStop, SimulationUnstableError))  # both name their reason
         if stopped:
             reason = err.reason + safety.changes(controller.backend.capabilities.limits)
+        elif isinstance(err, KeyboardInterrupt):  # a stop signal, or a Ctrl-C outside stop_signals
+            reason = f"interrupted ({err.args[0] if isinstance(err, Interrupted) else 'Ctrl-C'})"
         else:
-            reason = interruption(err) if isinstance(err, KeyboardInterrupt) else f"{type(err).__name__}: {err}"
+            reason = f"{type(err).__name__}: {err}"
         reason += f"; {note}" if note else ""
         safety.stop_reason, safety.stop_step = reason, k
         log.note_stop(reason, k)
