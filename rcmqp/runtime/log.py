@@ -147,9 +147,7 @@ class RunLog:
 
     def _flush_chunk(self) -> None:
         """Hand the current chunk to the file (or keep it) and start the next one."""
-        if self._rows is None:
-            return
-        rows = self._rows[:max(0, min(CHUNK, self.count - self._start))]
+        rows = self._rows[:max(0, self.count - self._start)]
         if self._file is None and len(self._chunks) >= SPILL_CHUNKS:  # a long run: stream it from now on
             fd, name = tempfile.mkstemp(suffix=".h5", prefix="rcmqp-log-")
             os.close(fd)
