@@ -24,6 +24,7 @@ from rcmqp.model.platform import ArmSpec, Platform, placement
 from rcmqp.model.terms import ModelTerms
 from rcmqp.provenance import run_info
 from rcmqp.runtime.controller import Controller
+from rcmqp.runtime.log import frame_positions
 from rcmqp.solvers import make_backend
 from rcmqp.tasks import AxisAlignment, FramePosition, NullSpaceImpedance
 
@@ -228,12 +229,9 @@ def bench_platform(arms: int, tool_mass: float = 0.2) -> Platform:
 
 def bench_stack(platform: Platform, scenario: SpiralScenario) -> TaskStack:
     """Each arm's RCM (trocar at the scenario's α) and its own tip spiral, in :func:`platform_stack`."""
-    terms = ModelTerms(platform)
-    frames = {a.name: [terms.require(f) for f in (a.ref_frame, a.tip_frame)] for a in platform.arms}
-    terms.update(platform.q0, np.zeros(platform.n), 0.0)
     trocars, references = {}, {}
     for a in platform.arms:
-        ref, tip = (terms.frame(i).position.copy() for i in frames[a.name])
+        ref, tip = (p[0] for p in frame_positions(platform, platform.q0[None], [a.ref_frame, a.tip_frame]))
         trocars[a.name] = FixedPoint(tip + scenario.alpha * (ref - tip))
         references[a.name] = Spiral(tip, scenario.radius, scenario.pitch, scenario.turns,
                                     profile=TrapezoidalProfile(scenario.duration))
