@@ -113,15 +113,12 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
                 figures[key] = max(figures[key], value)
         if len(t):
             last = t[-1:]
-    step = compute.stats_us()
     out = {
         "controller": controller,
         "alpha": alpha,
         "steps": tau.count,
         "wall_time_s": float(wall_time),
-        "control_step_median_us": step["median_us"],
-        "control_step_p99_us": step["p99_us"],
-        "control_step_max_us": step["max_us"],
+        **{f"control_step_{key}": value for key, value in compute.stats_us().items()},  # median, p99, max [µs]
         "tip_error_mean_abs_m": tip.mean(),
         "tip_error_max_abs_m": tip.max(),
         "rcm_residual_mean_abs_m": rcm.mean(),
