@@ -22,16 +22,15 @@ def add_report_command(sub) -> None:
     def run(args: argparse.Namespace) -> int:
         from rcmqp.app.plots import plot_run
         from rcmqp.io import write_json
-        from rcmqp.runtime.logfile import CHUNK, iter_blocks, log_meta, open_log, read_log
+        from rcmqp.runtime.logfile import CHUNK, iter_blocks, log_info, open_log, read_log
         from rcmqp.runtime.metrics import summarize
 
         path = Path(args.dir) / "log.h5"
         if not path.is_file():
             raise InvalidInputError(f"{args.dir}: no log.h5 there")
         try:
-            meta = log_meta(path)
             with open_log(path) as file:
-                steps = len(file["rows"])
+                meta, steps = log_info(file)[1], len(file["rows"])
         except OSError as err:  # e.g. cut off while it was being created
             raise InvalidInputError(f"{path} cannot be read as a log: {err}") from None
         if not steps:

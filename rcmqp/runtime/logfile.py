@@ -175,7 +175,9 @@ def open_log(path: str | Path) -> h5py.File:
     return h5py.File(path, "r", libver="latest", swmr=True)
 
 
-def _info(file: h5py.File) -> tuple[list, dict, str | None, int | None]:
+def log_info(file: h5py.File) -> tuple[list, dict, str | None, int | None]:
+    """An open log's row layout, settings (levels, roles, dt, n, limits, backend, status names and the caller's
+    attributes), stop reason and stop step (None: not stopped)."""
     layout = [(name, tuple(shape)) for name, shape in json.loads(file.attrs["layout"])]
     meta = json.loads(file.attrs["meta"])
     meta["status_names"] = [n.decode() for n in file["status_names"][:]]
@@ -187,7 +189,7 @@ def _info(file: h5py.File) -> tuple[list, dict, str | None, int | None]:
 def read_log(path: str | Path, every: int = 1) -> dict[str, np.ndarray]:
     """The log at ``path`` (every ``every``-th step) as named arrays (see :func:`arrays_of`)."""
     with open_log(path) as file:
-        layout, meta, reason, step = _info(file)
+        layout, meta, reason, step = log_info(file)
         return arrays_of(file["rows"][::every], layout, meta, reason, step)
 
 
@@ -195,18 +197,12 @@ def iter_blocks(path: str | Path, size: int = READ_BLOCK) -> Iterator[dict[str, 
     """The log at ``path`` as named arrays of at most ``size`` steps each (bounded memory), each with the log's
     ``meta`` (its settings, a dict) too."""
     with open_log(path) as file:
-        layout, meta, reason, step = _info(file)
+        layout, meta, reason, step = log_info(file)
         rows = file["rows"]
         for start in range(0, max(len(rows), 1), size):
             block = arrays_of(rows[start:start + size], layout, meta, reason, step)
             block["meta"] = meta
             yield block
-
-
-def log_meta(path: str | Path) -> dict:
-    """The log's settings: levels, roles, dt, n, limits, backend and the caller's attributes."""
-    with open_log(path) as file:
-        return _info(file)[1]
 
 
 def column_slices(layout: list[tuple[str, tuple[int, ...]]]) -> dict[str, slice]:
