@@ -36,20 +36,22 @@ def test_invalid_limits(change, match):
         JointLimits(**kwargs)
 
 
-def test_limit_objects_validate_and_sort():
-    from rcmqp.limits import JointPositionLimit, TorqueLimit, default_limits
-    from rcmqp.limits.step import sort_limits
+def test_optional_entries_validate():
+    from rcmqp.limits.joint_limits import checked
 
     with pytest.raises(InvalidInputError, match="tau_max"):
-        TorqueLimit([1.0, -1.0])
+        JointLimits(tau_max=[1.0, -1.0])
     with pytest.raises(InvalidInputError, match="margin"):
-        JointPositionLimit([-1.0, -1.0], [1.0, 1.0], margin=1.0)
-    with pytest.raises(InvalidInputError, match="at most one TorqueLimit"):
-        sort_limits([TorqueLimit(np.ones(7)), TorqueLimit(np.ones(7))], 7)
-    with pytest.raises(InvalidInputError, match="torque: limit for 2 joints, the robot has 7"):
-        sort_limits([TorqueLimit(np.ones(2))], 7)
-    sorted_limits = sort_limits(default_limits(FR3_LIMITS), 7)
-    assert len(sorted_limits.motion) == 2 and sorted_limits.torque is not None and sorted_limits.rate is not None
+        JointLimits([-1.0, -1.0], [1.0, 1.0], margin=1.0)
+    with pytest.raises(InvalidInputError, match="q_min and q_max together"):
+        JointLimits(q_min=-np.ones(7))
+    with pytest.raises(InvalidInputError, match="limits for 2 joints, the robot has 7"):
+        checked(JointLimits(tau_max=np.ones(2)), 7)
+    with pytest.raises(InvalidInputError, match="must be a rcmqp"):
+        checked([FR3_LIMITS], 7)
+    only_torque = JointLimits(tau_max=np.ones(7))
+    assert only_torque.n == 7 and not only_torque.has_motion_limits and only_torque.tau_rate_max is None
+    assert checked(JointLimits(), 7).n == 0 and FR3_LIMITS.has_motion_limits
 
 
 def test_backend_takes_the_stack_limits():
@@ -57,15 +59,15 @@ def test_backend_takes_the_stack_limits():
     four of the robot's."""
     from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
     from rcmqp.app.trajectory import FixedPoint
-    from rcmqp.limits import TorqueLimit
+    from rcmqp.limits.joint_limits import ENTRIES
     from rcmqp.solvers.registry import make_backend
 
     robot = RobotModel.panda()
     stack = TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), TipTracking(FixedPoint([0.5, 0.0, 0.2])),
-                       NullSpaceImpedance()], limits=[TorqueLimit(np.full(7, 5.0))])
+                       NullSpaceImpedance()], limits=JointLimits(tau_max=np.full(7, 5.0)))
     be = make_backend("qp", solver="daqp")
     Controller(robot, stack, be)
-    assert [type(lim).__name__ for lim in be.form.limits] == ["TorqueLimit"]
+    assert [name for name in ENTRIES if getattr(be.form.limits, name) is not None] == ["tau_max"]
     be2 = make_backend("qp", solver="daqp")
     Controller(robot, TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), NullSpaceImpedance()]), be2)
-    assert len(be2.form.limits) == 4
+    assert all(getattr(be2.form.limits, name) is not None for name in ENTRIES)

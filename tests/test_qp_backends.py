@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
 from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits import TorqueLimit, TorqueRateLimit
+from rcmqp.limits import JointLimits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers import ClosedForm
 from rcmqp.solvers.qp.backend import QPBackend
@@ -278,7 +278,7 @@ def test_tip_is_relaxed_before_the_rcm(robot, terms):
     (both modes; on steps where even the RCM alone is infeasible the status names it too)."""
     lim = robot.limits
     for mode in MODES:
-        limits = [TorqueLimit(lim.tau_max), TorqueRateLimit(lim.tau_rate_max)]
+        limits = JointLimits(tau_max=lim.tau_max, tau_rate_max=lim.tau_rate_max)
         be = backend("qp", "daqp", robot, mode=mode, limits=limits, rate_from_zero=False)
         statuses = []
         for seed in range(6):

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from rcmqp.formulation.ops import CASADI, NUMPY
-from rcmqp.limits import FR3_LIMITS, LimitState, default_limits
+from rcmqp.limits import FR3_LIMITS, LimitState
 from rcmqp.limits import step as limits_step
 from rcmqp.limits.viability import viable_acceleration_bounds
 from rcmqp.model.robot import RobotModel
@@ -83,24 +83,24 @@ def test_same_data_from_numpy_and_casadi():
 
     rng = np.random.default_rng(0)
     robot = RobotModel.panda()
-    sorted_limits = limits_step.sort_limits(default_limits(FR3_LIMITS.scaled_torque(0.3)), 7)
+    limits = FR3_LIMITS.scaled_torque(0.3)
     syms = [ca.SX.sym(k, 7) for k in ("q", "dq", "h", "g", "c")]
     m_sym = ca.SX.sym("M", 7, 7)
     minv_sym = ca.SX.sym("Minv", 7, 7)
 
     def evaluate(ops, q, dq, M, Minv, h, g, c):
         state = LimitState(q, dq, M, Minv, h, g, c, 1.0, DT)
-        acc, jerk = limits_step.braking(ops, sorted_limits, state, 0.5, 5.0, 0.5)
-        lo, hi = limits_step.joint_acceleration_bounds(ops, sorted_limits, state, acc, jerk)
-        t_lo, t_hi = limits_step.torque_box(ops, sorted_limits, state)
+        acc, jerk = limits_step.braking(ops, limits, state, 0.5, 5.0, 0.5)
+        lo, hi = limits_step.joint_acceleration_bounds(ops, limits, state, acc, jerk)
+        t_lo, t_hi = limits_step.torque_box(ops, limits, state)
         qdd_b = limits_step.braking_torque(ops, state, lo, hi, t_lo, t_hi)[1]
         w_lo, w_hi = limits_step.compatible_acceleration_bounds(ops, lo, hi, qdd_b)
-        step = limits_step.step_limits(ops, sorted_limits, state, 0.5, 5.0, 0.5)
+        step = limits_step.step_limits(ops, limits, state, 0.5, 5.0, 0.5)
         return [lo, hi, t_lo, t_hi, w_lo, w_hi, *step, limits_step.fallback_torque(ops, state, 20.0 * h, step)]
 
     fn = ca.Function("limits", [syms[0], syms[1], m_sym, minv_sym, *syms[2:]],
                      evaluate(CASADI, syms[0], syms[1], m_sym, minv_sym, *syms[2:]))
-    step_fn = limits_step.CompiledStepLimits(sorted_limits, 7)
+    step_fn = limits_step.CompiledStepLimits(limits, 7)
     for _ in range(20):
         q = rng.uniform(FR3_LIMITS.q_min, FR3_LIMITS.q_max)
         dq = rng.normal(0, 2.0, 7)
@@ -130,7 +130,7 @@ def test_compatible_joint_rows_meet_the_torque_box(scale):
     any torque, and is the torque itself where that keeps them (the midpoint of τ_b and a kept torque)."""
     rng = np.random.default_rng(1)
     robot = RobotModel.panda()
-    sorted_limits = limits_step.sort_limits(default_limits(FR3_LIMITS.scaled_torque(scale)), 7)
+    limits = FR3_LIMITS.scaled_torque(scale)
     widened = 0
     for _ in range(200):
         q = rng.uniform(FR3_LIMITS.q_min, FR3_LIMITS.q_max)
@@ -139,9 +139,9 @@ def test_compatible_joint_rows_meet_the_torque_box(scale):
         Minv = np.linalg.inv(M)
         h = rng.normal(0, 5, 7)
         state = LimitState(q, dq, M, Minv, h, h, rng.normal(0, 3, 7), 1.0, DT)
-        lo, hi = limits_step.joint_acceleration_bounds(NUMPY, sorted_limits, state,
-                                                *limits_step.braking(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5))
-        t_lo, t_hi = limits_step.torque_box(NUMPY, sorted_limits, state)
+        lo, hi = limits_step.joint_acceleration_bounds(NUMPY, limits, state,
+                                                *limits_step.braking(NUMPY, limits, state, 0.5, 5.0, 0.5))
+        t_lo, t_hi = limits_step.torque_box(NUMPY, limits, state)
         assert np.all(t_lo <= t_hi) and np.all(np.abs(t_lo) <= FR3_LIMITS.tau_max * scale + 1e-12)
         tau_b, qdd_b = limits_step.braking_torque(NUMPY, state, lo, hi, t_lo, t_hi)
         w_lo, w_hi = limits_step.compatible_acceleration_bounds(NUMPY, lo, hi, qdd_b)
@@ -149,7 +149,7 @@ def test_compatible_joint_rows_meet_the_torque_box(scale):
         assert np.all(w_lo <= qdd_b) and np.all(qdd_b <= w_hi)
         assert np.all(w_lo <= lo) and np.all(w_hi >= hi)
         # the fallback keeps the rows and the box for any torque, and leaves a torque that keeps them as it is
-        step = limits_step.step_limits(NUMPY, sorted_limits, state, 0.5, 5.0, 0.5)
+        step = limits_step.step_limits(NUMPY, limits, state, 0.5, 5.0, 0.5)
         far = limits_step.fallback_torque(NUMPY, state, h + M @ rng.normal(0, 200, 7), step)
         for tau in (h + M @ rng.normal(0, 200, 7), 0.5 * (far + step.tau_brake)):  # the 2nd keeps them (convex)
             kept = limits_step.fallback_torque(NUMPY, state, tau, step)

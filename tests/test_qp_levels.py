@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from rcmqp import RCM, Controller, NullSpaceImpedance, TaskStack, TipTracking
 from rcmqp.app.trajectory import FixedPoint
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits import TorqueLimit
+from rcmqp.limits import JointLimits
 from rcmqp.limits.viability import viable_acceleration_bounds
 from rcmqp.model.terms import FrameState, ModelTerms
 from rcmqp.solvers import ClosedForm
@@ -112,7 +112,7 @@ def test_cascade_is_lexicographic(robot, terms):
         q, dq, trocar, near = random_state(robot, terms, 50 + seed)
         out = {}
         for k in (2, 3):
-            be = qp(robot, mode="cascade", limits=[TorqueLimit(lim.tau_max)])
+            be = qp(robot, mode="cascade", limits=JointLimits(tau_max=lim.tau_max))
             ctrl = Controller(robot, stack(k, trocar, near, np.array([1.0, 0.0, 0.0])), be)
             ctrl.reset(q)
             ctrl.step(q, dq, 0.0)

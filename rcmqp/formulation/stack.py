@@ -13,6 +13,7 @@ from rcmqp.formulation.evaluate import StepInputs, evaluate
 from rcmqp.formulation.levels import ILL_CONDITIONED
 from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
+from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.tasks.base import RowTask
 from rcmqp.tasks.nullspace import NullSpaceImpedance
@@ -34,7 +35,7 @@ class TaskStack:
     def __init__(
         self,
         tasks: Sequence[RowTask | Sequence[RowTask] | NullSpaceImpedance],
-        limits: Sequence = (),
+        limits: JointLimits | None = None,
         ill_conditioned: float = ILL_CONDITIONED,
     ) -> None:
         self.levels: list[list[RowTask]] = []
@@ -61,7 +62,7 @@ class TaskStack:
         for t in self.row_tasks:
             if not (np.isfinite(t.weight) and t.weight > 0):
                 raise InvalidInputError(f"{t.name}: weight must be positive and finite, got {t.weight}")
-        self.limits = list(limits)
+        self.limits = limits
         self.dt = 1e-3
         """Control period [s], taken from the model terms at :meth:`bind`."""
         self.ill_conditioned = ill_conditioned

@@ -1,47 +1,88 @@
-"""Joint, velocity, torque and torque-rate limits, with the FR3 preset."""
+"""The limits of an arm in one object (joint position, velocity, torque, torque rate), with the FR3 preset."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 
+ENTRIES = ("q_min", "q_max", "dq_max", "tau_max", "tau_rate_max")
+"""The per-joint entries of :class:`JointLimits`, in order."""
+
+
+def per_joint(owner: str, which: str, value, n: int | None = None, positive: bool = True) -> np.ndarray:
+    """A validated per-joint (or per-row) float array (a scalar is broadcast when ``n`` is given)."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0 and n is not None:
+        arr = np.full(n, float(arr))
+    if arr.ndim != 1 or (n is not None and arr.shape != (n,)):
+        raise InvalidInputError(f"{owner}: {which} must have shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)) or (positive and np.any(arr <= 0)):
+        raise InvalidInputError(f"{owner}: {which} must be {'positive and ' if positive else ''}finite, got {value}")
+    return arr
+
 
 @dataclass(frozen=True)
 class JointLimits:
-    """Per-joint limits of an arm: q_min, q_max [rad]; dq_max [rad/s]; tau_max [N m] (symmetric); tau_rate_max
-    [N m/s]."""
+    """Per-joint limits, each None where not limited: q_min, q_max [rad] (a QP keeps ``margin`` [rad] inside them),
+    dq_max [rad/s], tau_max [N m] on τ (symmetric), tau_rate_max [N m/s] on the command τ − g."""
 
-    q_min: np.ndarray
-    q_max: np.ndarray
-    dq_max: np.ndarray
-    tau_max: np.ndarray
-    tau_rate_max: np.ndarray
+    q_min: np.ndarray | None = None
+    q_max: np.ndarray | None = None
+    dq_max: np.ndarray | None = None
+    tau_max: np.ndarray | None = None
+    tau_rate_max: np.ndarray | None = None
+    margin: float = 0.0
 
     def __post_init__(self) -> None:
-        n = len(self.q_min)
-        for name in ("q_min", "q_max", "dq_max", "tau_max", "tau_rate_max"):
+        if (self.q_min is None) != (self.q_max is None):
+            raise InvalidInputError("JointLimits: give q_min and q_max together (or neither)")
+        given = [name for name in ENTRIES if getattr(self, name) is not None]
+        n = np.size(getattr(self, given[0])) if given else 0
+        for name in given:
             value = np.asarray(getattr(self, name), dtype=float)
             if value.shape != (n,):
                 raise InvalidInputError(f"JointLimits.{name} must have shape ({n},), got {value.shape}")
+            if not np.all(np.isfinite(value)):
+                raise InvalidInputError(f"JointLimits.{name} must be finite on every joint, got {value}")
+            if name not in ("q_min", "q_max") and np.any(value <= 0):
+                raise InvalidInputError(f"JointLimits.{name} must be positive on every joint, got {value}")
             object.__setattr__(self, name, value)
-        if np.any(self.q_min >= self.q_max):
+        if self.q_min is not None and np.any(self.q_min >= self.q_max):
             raise InvalidInputError("JointLimits: q_min must be below q_max on every joint")
-        for name in ("dq_max", "tau_max", "tau_rate_max"):
-            if np.any(getattr(self, name) <= 0):
-                raise InvalidInputError(f"JointLimits.{name} must be positive on every joint")
+        if not self.margin >= 0 or (self.q_min is not None and np.any(self.q_min + 2 * self.margin >= self.q_max)):
+            raise InvalidInputError(f"JointLimits: margin must be ≥ 0 and keep q_min + 2·margin < q_max on every "
+                                    f"joint, got {self.margin} rad")
+        object.__setattr__(self, "margin", float(self.margin))
 
     @property
     def n(self) -> int:
-        return len(self.q_min)
+        """The number of joints (0 if nothing is limited)."""
+        return next((len(getattr(self, name)) for name in ENTRIES if getattr(self, name) is not None), 0)
+
+    @property
+    def has_motion_limits(self) -> bool:
+        """Whether the joint position or velocity is limited."""
+        return self.q_min is not None or self.dq_max is not None
 
     def scaled_torque(self, factor: float) -> JointLimits:
         """The same limits with tau_max multiplied by ``factor`` (> 0)."""
         if not factor > 0:
             raise InvalidInputError(f"torque limit scale must be positive, got {factor}")
-        return JointLimits(self.q_min, self.q_max, self.dq_max, self.tau_max * factor, self.tau_rate_max)
+        if self.tau_max is None:
+            raise InvalidInputError("torque limit scale: these limits have no tau_max")
+        return replace(self, tau_max=self.tau_max * factor)
+
+
+def checked(limits, n: int) -> JointLimits:
+    """``limits``, checked to be a :class:`JointLimits` for a robot with ``n`` joints (no limit at all fits any)."""
+    if not isinstance(limits, JointLimits):
+        raise InvalidInputError(f"limits must be a rcmqp.limits.JointLimits, got {limits!r}")
+    if limits.n not in (0, n):
+        raise InvalidInputError(f"JointLimits: limits for {limits.n} joints, the robot has {n}")
+    return limits
 
 
 FR3_LIMITS = JointLimits(

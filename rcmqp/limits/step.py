@@ -1,49 +1,40 @@
-"""One step's limit data written once in ``ops`` (numpy, or casadi SX when traced): braking, the joint
-rows' acceleration bounds, the torque ∩ rate box and the fallback torque (docs/backends.md)."""
+"""One step's limit data of a :class:`~rcmqp.limits.joint_limits.JointLimits` written once in ``ops`` (numpy, or
+casadi SX when traced): braking, the joint rows' acceleration bounds, the torque ∩ rate box and the fallback torque
+(docs/backends.md)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
 
-from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
-from rcmqp.limits import default_limits
-from rcmqp.limits.base import NO_BOUND, JointMotionLimit, Limit, LimitState, TorqueLimit, TorqueRateLimit
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.limits.viability import acceleration_bounds
+from rcmqp.limits.viability import acceleration_bounds, position_speed_bounds, speed_cap_bounds
 
-BIG = NO_BOUND
-"""Stands for "unbounded" in bounds handed to solvers (finite: some solvers reject inf)."""
+BIG = 1e9
+"""Stands for "unbounded" in bounds handed to solvers (finite: some solvers reject inf), e.g. the half-width [N m] of
+the rate box on a step without a previous command."""
 
-
-class SortedLimits(NamedTuple):
-    """A stack's limit objects by role: joint motion limits, at most one torque and one rate limit."""
-
-    motion: tuple[JointMotionLimit, ...]
-    torque: TorqueLimit | None
-    rate: TorqueRateLimit | None
+ROUNDING_MARGIN = 1e-9
+"""Relative shrink of the rate box, so that the rounding of τ − g never puts a command a few ulp
+outside the robot's own rate box (the safety layer would then change it)."""
 
 
-def sort_limits(limits: Sequence[Limit] | JointLimits, n: int) -> SortedLimits:
-    """Check every limit (or all four of a :class:`JointLimits`) against ``n`` joints and sort them by role
-    (one torque and one rate limit at most)."""
-    limits = default_limits(limits) if isinstance(limits, JointLimits) else list(limits)
-    for lim in limits:
-        if not isinstance(lim, Limit):
-            raise InvalidInputError(f"not a limit object (rcmqp.limits): {lim!r}")
-        lim.check(n)
-        if not isinstance(lim, (JointMotionLimit, TorqueLimit, TorqueRateLimit)):
-            raise InvalidInputError(f"{lim.name}: unknown kind of limit {type(lim).__name__}")
-    torque, rate = ([lim for lim in limits if isinstance(lim, kind)] for kind in (TorqueLimit, TorqueRateLimit))
-    for found, what in ((torque, "TorqueLimit"), (rate, "TorqueRateLimit")):
-        if len(found) > 1:
-            raise InvalidInputError(f"give at most one {what}, got {len(found)}")
-    motion = tuple(lim for lim in limits if isinstance(lim, JointMotionLimit))
-    return SortedLimits(motion, torque[0] if torque else None, rate[0] if rate else None)
+class LimitState(NamedTuple):
+    """What the limits read at one step (numpy or SX): q [rad], dq [rad/s], M, Minv, h = C q̇ + g, g [N m], the
+    previous command τ − g [N m] (zero after a reset), rate_on (1 if the rate bound applies), dt [s]."""
+
+    q: Any
+    dq: Any
+    M: Any
+    Minv: Any
+    h: Any
+    g: Any
+    command_prev: Any
+    rate_on: Any
+    dt: float
 
 
 def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
@@ -55,46 +46,54 @@ def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
     return ops.concat([ca.mmin(margin / ops.maximum(ops.abs(M[:, j]), 1e-12)) for j in range(M.shape[0])])
 
 
-def braking(ops, sorted_limits: SortedLimits, state: LimitState, fraction: float, brake_acc: Any,
+def braking(ops, limits: JointLimits, state: LimitState, fraction: float, brake_acc: Any,
             brake_acc_min: float) -> tuple[Any, Any]:
     """Deceleration [rad/s²] and jerk [rad/s³] per joint the braking curves may count on: ``fraction`` of the
     :func:`single_joint_capacity` of the torque margin τ_max − |h| (at least ``brake_acc_min``; ``brake_acc``
     without a torque limit) and of the torque rate (None without a rate limit); docs/backends.md."""
-    torque, rate = sorted_limits.torque, sorted_limits.rate
-    if torque is None:
+    if limits.tau_max is None:
         acc = brake_acc + 0.0 * state.dq
     else:
-        margin = ops.maximum(torque.tau_max - ops.abs(state.h), 0.0)
+        margin = ops.maximum(limits.tau_max - ops.abs(state.h), 0.0)
         acc = ops.maximum(fraction * single_joint_capacity(ops, state.M, margin), brake_acc_min)
-    jerk = None if rate is None else fraction * single_joint_capacity(ops, state.M, rate.tau_rate_max + 0.0 * state.dq)
-    return acc, jerk
+    rate = limits.tau_rate_max
+    return acc, None if rate is None else fraction * single_joint_capacity(ops, state.M, rate + 0.0 * state.dq)
 
 
-def joint_acceleration_bounds(ops, sorted_limits: SortedLimits, state: LimitState, brake_acc: Any,
+def joint_acceleration_bounds(ops, limits: JointLimits, state: LimitState, brake_acc: Any,
                               brake_jerk: Any) -> tuple[Any, Any]:
-    """Bounds on q̈ [rad/s²] from every joint motion limit: the intersection of their viable
-    next-step velocities (which contains 0), then :func:`~rcmqp.limits.viability.acceleration_bounds`
-    (never empty). ±BIG without motion limits."""
-    if not sorted_limits.motion:
+    """Bounds on q̈ [rad/s²] from the joint position and velocity limits: the intersection of their viable
+    next-step velocities (which contains 0) and how fast those move, then
+    :func:`~rcmqp.limits.viability.acceleration_bounds` (never empty). ±BIG without either limit."""
+    if not limits.has_motion_limits:
         return -BIG + 0.0 * state.dq, BIG + 0.0 * state.dq
-    (v_lo, v_hi, r_lo, r_hi), *others = [lim.speed_bounds(ops, state, brake_acc, brake_jerk)
-                                         for lim in sorted_limits.motion]
+    speeds = []
+    if limits.q_min is not None:
+        speeds.append(position_speed_bounds(ops, state.q, state.dq, limits.q_min + limits.margin,
+                                            limits.q_max - limits.margin, brake_acc, state.dt, brake_jerk))
+    if limits.dq_max is not None:  # a joint already faster (model mismatch) is slowed at brake_acc, not in one step
+        lo, hi = speed_cap_bounds(ops, state.dq, -limits.dq_max, limits.dq_max, brake_acc, state.dt)
+        speeds.append((lo, hi, 0.0 * lo, 0.0 * hi))
+    (v_lo, v_hi, r_lo, r_hi), *others = speeds
     for lo, hi, rate_lo, rate_hi in others:  # the tighter bound and its rate
         r_lo, r_hi = ops.if_else(lo > v_lo, rate_lo, r_lo), ops.if_else(hi < v_hi, rate_hi, r_hi)
         v_lo, v_hi = ops.maximum(v_lo, lo), ops.minimum(v_hi, hi)
     return acceleration_bounds(ops, state.dq, v_lo, v_hi, state.dt, brake_jerk, r_lo, r_hi)
 
 
-def torque_box(ops, sorted_limits: SortedLimits, state: LimitState) -> tuple[Any, Any]:
-    """(τ_lo, τ_hi) [N m]: the torque limit ∩ the rate box, the rate box clipped into the torque
-    limit where they do not meet (so the box is never empty and never leaves the torque limit)."""
+def torque_box(ops, limits: JointLimits, state: LimitState) -> tuple[Any, Any]:
+    """(τ_lo, τ_hi) [N m]: |τ| ≤ tau_max ∩ the rate box |τ − g − c_prev| ≤ tau_rate_max dt, the rate box clipped
+    into the torque limit where they do not meet (so the box is never empty and never leaves the torque limit)."""
     zero = 0.0 * state.h
-    if sorted_limits.torque is not None:
-        lo, hi = sorted_limits.torque.torque_bounds(ops, state)
+    if limits.tau_max is not None:
+        lo, hi = -limits.tau_max, limits.tau_max + zero
     else:
         lo, hi = zero - BIG, zero + BIG
-    if sorted_limits.rate is not None:
-        r_lo, r_hi = sorted_limits.rate.torque_bounds(ops, state)
+    if limits.tau_rate_max is not None:
+        step = ops.if_else(state.rate_on > 0, limits.tau_rate_max * (state.dt * (1.0 - ROUNDING_MARGIN)),
+                           BIG + 0.0 * limits.tau_rate_max)
+        centre = state.g + state.command_prev
+        r_lo, r_hi = centre - step, centre + step
         lo, hi = ops.minimum(ops.maximum(r_lo, lo), hi), ops.maximum(ops.minimum(r_hi, hi), lo)
     return lo, hi
 
@@ -132,16 +131,16 @@ class StepLimits(NamedTuple):
     widened: Any
 
 
-def step_limits(ops, sorted_limits: SortedLimits, state: LimitState, fraction: Any, brake_acc: Any,
+def step_limits(ops, limits: JointLimits, state: LimitState, fraction: Any, brake_acc: Any,
                 brake_acc_min: Any) -> StepLimits:
     """Every limit's data of one step: :func:`braking`, :func:`joint_acceleration_bounds`,
     :func:`torque_box` and the rows made compatible with the box (without motion limits the rows
     stay at ±BIG)."""
     acc_lo, acc_hi = joint_acceleration_bounds(
-        ops, sorted_limits, state, *braking(ops, sorted_limits, state, fraction, brake_acc, brake_acc_min))
-    tau_lo, tau_hi = torque_box(ops, sorted_limits, state)
+        ops, limits, state, *braking(ops, limits, state, fraction, brake_acc, brake_acc_min))
+    tau_lo, tau_hi = torque_box(ops, limits, state)
     tau_b, qdd_b = braking_torque(ops, state, acc_lo, acc_hi, tau_lo, tau_hi)
-    if not sorted_limits.motion:
+    if not limits.has_motion_limits:
         return StepLimits(acc_lo, acc_hi, tau_lo, tau_hi, tau_b, 0.0 * ops.dot(qdd_b, qdd_b))
     wide_lo, wide_hi = compatible_acceleration_bounds(ops, acc_lo, acc_hi, qdd_b)
     tol = 1e-6 * (1.0 + ops.abs(acc_lo) + ops.abs(acc_hi))  # round-off allowance: M⁻¹ M = I to ~cond(M) ε
@@ -171,13 +170,13 @@ class CompiledStepLimits:
     """:func:`step_limits` of one set of limits traced into a casadi Function (the numpy QP's evaluator:
     the same formulas in numpy are many small array operations); ``limits`` views its outputs."""
 
-    def __init__(self, sorted_limits: SortedLimits, n: int) -> None:
+    def __init__(self, limits: JointLimits, n: int) -> None:
         sym = ca.SX.sym
         q, dq, h, g, previous = (sym(name, n) for name in ("q", "dq", "h", "g", "previous"))
         mass, minv = sym("M", n, n), sym("Minv", n, n)
         params = sym("params", 5)  # rate_on, dt, brake fraction, brake acc, least brake acc
         state = LimitState(q, dq, mass, minv, h, g, previous, params[0], params[1])
-        out = step_limits(CASADI, sorted_limits, state, params[2], params[3], params[4])
+        out = step_limits(CASADI, limits, state, params[2], params[3], params[4])
         self._fn = ca.Function("rcmqp_step_limits", [q, dq, mass, minv, h, g, previous, params],
                                [ca.vertcat(*out)])
         self._inputs = [np.zeros(n), np.zeros(n), np.zeros((n, n)), np.zeros((n, n)), np.zeros(n), np.zeros(n),

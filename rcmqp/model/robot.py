@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
-from rcmqp.limits.joint_limits import FR3_LIMITS, JointLimits
+from rcmqp.limits.joint_limits import ENTRIES, FR3_LIMITS, JointLimits
 from rcmqp.model.description import (
     PANDA_FLANGE,
     TOOL_LINK,
@@ -163,6 +163,9 @@ class RobotFile:
 
 def _preset(limits: JointLimits | str) -> JointLimits:
     if isinstance(limits, JointLimits):
+        missing = [name for name in ENTRIES if getattr(limits, name) is None]
+        if missing:
+            raise InvalidInputError(f"a robot's JointLimits need every entry; missing {', '.join(missing)}")
         return limits
     if limits not in PRESETS:
         raise InvalidInputError(f"unknown limits preset {limits!r}; available: {', '.join(PRESETS)}")

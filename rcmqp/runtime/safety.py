@@ -9,8 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError, RcmqpError
-from rcmqp.limits.base import per_joint
-from rcmqp.limits.joint_limits import FR3_LIMITS
+from rcmqp.limits.joint_limits import FR3_LIMITS, per_joint
 
 _FLOAT = np.dtype(float)
 

@@ -11,7 +11,7 @@ import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
-from rcmqp.limits.base import per_joint
+from rcmqp.limits.joint_limits import per_joint
 from rcmqp.model.robot import RobotModel
 from rcmqp.solvers.base import Backend, BackendWrapper
 

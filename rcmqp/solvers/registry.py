@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import importlib
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.extras import EXTRAS, installed, require
-from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.solvers.base import Backend
 from rcmqp.solvers.wrappers import Clipped
@@ -62,11 +60,11 @@ class Entry:
     residual: str = "2d"
     qp: bool = False
 
-    def build(self, limits: JointLimits | Sequence[Limit] | None = None, **options) -> Backend:
+    def build(self, limits: JointLimits | None = None, **options) -> Backend:
         backend = backend_class(self.cls)(*self.args, **self.kwargs, **({"limits": limits} if self.qp else {}),
                                           **options)
         if limits is not None and not self.qp:
-            if not isinstance(limits, JointLimits):
+            if not isinstance(limits, JointLimits) or limits.tau_max is None:
                 raise InvalidInputError(f"backend {backend.name!r} clips to a JointLimits' tau_max, got {limits!r}")
             backend = Clipped(backend, limits.tau_max)
         return backend
@@ -144,7 +142,7 @@ def make_backend(
     name: str = "qp",
     solver: str | None = None,
     robot=None,
-    limits: JointLimits | Sequence[Limit] | None = None,
+    limits: JointLimits | None = None,
     torque_limit_scale: float | None = None,
     **options,
 ) -> Backend:

@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits.base import per_joint
+from rcmqp.limits.joint_limits import per_joint
 from rcmqp.model.terms import FrameState, ModelTerms
 
 

@@ -9,9 +9,8 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.qp import level_pattern, qp_data, scaled_violation, stage_slack, task_groups
-from rcmqp.limits.base import LimitState
-from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.limits.step import BIG, SortedLimits, fallback_torque, sort_limits, step_limits
+from rcmqp.limits.joint_limits import JointLimits, checked
+from rcmqp.limits.step import BIG, LimitState, fallback_torque, step_limits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities
 from rcmqp.solvers.compiled.daqp_c import INFEASIBLE, DaqpSolver, library
@@ -35,8 +34,9 @@ class CompiledQP(CompiledBackend):
 
     capabilities = Capabilities(inequality_rows=True, limits=True, compiled=True)
 
-    def __init__(self, plugin: str = "daqp", limits=None, settings: QPSettings | None = None, max_iter: int = 200,
-                 feas_tol: float = 1e-6, jit: bool = True, closed_form_first: bool = True, **options) -> None:
+    def __init__(self, plugin: str = "daqp", limits: JointLimits | None = None, settings: QPSettings | None = None,
+                 max_iter: int = 200, feas_tol: float = 1e-6, jit: bool = True, closed_form_first: bool = True,
+                 **options) -> None:
         if plugin not in PLUGINS:
             raise InvalidInputError(f"compiled QP: plugin must be one of {PLUGINS}, got {plugin!r}")
         if not ca.has_conic(plugin):
@@ -60,18 +60,13 @@ class CompiledQP(CompiledBackend):
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
-        limits = self.limits
-        if limits is None:
-            limits = stack.limits if stack.limits else robot.limits
-        if isinstance(limits, JointLimits) and limits.n != robot.n:
-            raise InvalidInputError(f"compiled QP: the limits have {limits.n} joints, the robot {robot.n}")
-        self._sorted = sort_limits(limits, robot.n)
+        self._limits = checked(self.limits or stack.limits or robot.limits, robot.n)
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = self._qp = None
 
     def _build(self, data) -> CompiledStep:
         lib = library() if self.plugin == "daqp" else None  # None: daqp through casadi's conic
-        outputs = _qp_outputs(self._trace, self.settings, self._sorted, lib is not None)
+        outputs = _qp_outputs(self._trace, self.settings, self._limits, lib is not None)
         compiled = CompiledStep(self._trace, data, self.jit, "qp_step", outputs)
         compiled.previous[-1] = 1.0 if self.settings.rate_from_zero else 0.0
         self._qp = _CompiledConic(self, compiled, compiled.previous, lib)
@@ -145,7 +140,7 @@ class CompiledQP(CompiledBackend):
 STAGES = ("weighted", "relaxed")
 
 
-def _qp_outputs(trace: StepTrace, s: QPSettings, lims: SortedLimits, row_major: bool) -> list:
+def _qp_outputs(trace: StepTrace, s: QPSettings, lims: JointLimits, row_major: bool) -> list:
     """Per stage (weighted, relaxed) the traced QP in x' = [p; m; y] without the slacks it fixes at 0: g', the rows
     (``row_major``: daqp's order), the bounds of [x'; rows]; then L, the fallback torque, the row scales and
     [widened, the closed form is the minimizer] (the layout: docs/backends.md)."""

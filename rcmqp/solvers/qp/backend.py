@@ -4,7 +4,6 @@ solver adapter, bounded by a :class:`~rcmqp.solvers.qp.budget.Budget`; the fallb
 from __future__ import annotations
 
 from abc import abstractmethod
-from collections.abc import Sequence
 from contextlib import suppress
 from dataclasses import replace
 
@@ -14,7 +13,6 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.formulation.qp import QP
-from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
 from rcmqp.limits.step import fallback_torque
 from rcmqp.model.terms import ModelTerms
@@ -39,7 +37,7 @@ class QPBackend(Backend):
     """The adapter's work cap per stage where the budget gives none (None: the solver's own)."""
 
     def __init__(
-        self, limits: Sequence[Limit] | JointLimits | None = None, settings: QPSettings | None = None,
+        self, limits: JointLimits | None = None, settings: QPSettings | None = None,
         feas_tol: float = 1e-6, **options,
     ) -> None:
         self.settings = QPSettings.resolve(settings, options, self.name)
@@ -62,7 +60,7 @@ class QPBackend(Backend):
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
         if self.form is None:  # no limits given: the stack's, else the robot's
-            self.form = QPFormulation(stack.limits if getattr(stack, "limits", None) else robot.limits, self.settings)
+            self.form = QPFormulation(getattr(stack, "limits", None) or robot.limits, self.settings)
         self.form.bind(robot.n)
         try:  # the fallback's torque, where the closed form can solve the stack
             self._closed_form.bind(robot, stack)

@@ -3,7 +3,6 @@ forms solvers take (the form and the stages: docs/backends.md)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,10 +21,8 @@ from rcmqp.formulation.qp import (
     stage_qp,
     task_groups,
 )
-from rcmqp.limits import default_limits
-from rcmqp.limits.base import Limit, LimitState
-from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.limits.step import BIG, CompiledStepLimits, sort_limits
+from rcmqp.limits.joint_limits import JointLimits, checked
+from rcmqp.limits.step import BIG, CompiledStepLimits, LimitState
 from rcmqp.solvers.qp.budget import Budget
 
 MODES = ("weighted", "cascade")
@@ -122,8 +119,8 @@ class QPFormulation:
     """The step QP of a :class:`~rcmqp.formulation.problem.Problem` under ``limits`` in its weighted stage
     (:meth:`build`, :func:`~rcmqp.formulation.qp.qp_data`) and its other stages (:meth:`stage`)."""
 
-    def __init__(self, limits: Sequence[Limit] | JointLimits, settings: QPSettings | None = None) -> None:
-        self.limits = default_limits(limits) if isinstance(limits, JointLimits) else list(limits)
+    def __init__(self, limits: JointLimits, settings: QPSettings | None = None) -> None:
+        self.limits = limits
         self.settings = settings or QPSettings()
         self.n = 0
         self.pattern: tuple = ()
@@ -131,7 +128,7 @@ class QPFormulation:
 
     def bind(self, n: int) -> None:
         """Check the limits against a robot with ``n`` joints."""
-        self._limits_fn = CompiledStepLimits(sort_limits(self.limits, n), n)
+        self._limits_fn = CompiledStepLimits(checked(self.limits, n), n)
         self.n, self.pattern = n, ()
 
     def build(self, problem: Problem, command_prev: np.ndarray | None) -> QP:
