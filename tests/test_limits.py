@@ -71,3 +71,42 @@ def test_backend_takes_the_stack_limits():
     be2 = make_backend("qp", solver="daqp")
     Controller(robot, TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), NullSpaceImpedance()]), be2)
     assert all(getattr(be2.form.limits, name) is not None for name in ENTRIES)
+
+
+def test_each_entry_bounds_only_its_part():
+    """A None entry leaves its part unbounded (±BIG) and the others as with all four: the torque box is
+    ±tau_max from tau_max alone and the rate box from tau_rate_max alone; the joint rows come from the position
+    and velocity entries only; a margin moves the position limits inwards."""
+    import pinocchio as pin
+
+    from rcmqp.formulation.ops import NUMPY
+    from rcmqp.limits import LimitState
+    from rcmqp.limits.step import BIG, ROUNDING_MARGIN, step_limits
+    from rcmqp.model.robot import RobotModel
+
+    robot, lim = RobotModel.panda(), FR3_LIMITS
+    q = (lim.q_min + lim.q_max) / 2 + 0.4 * (lim.q_max - lim.q_min) * np.sign(np.arange(7) - 3)
+    M = pin.crba(robot.model, robot.model.createData(), q)
+    M = np.triu(M) + np.triu(M, 1).T
+    h, g, previous = np.linspace(-3, 3, 7), np.linspace(2, -2, 7), np.linspace(-1, 1, 7)
+    state = LimitState(q, np.full(7, 1.5), M, np.linalg.inv(M), h, g, previous, 1.0, 1e-3)
+
+    def step(**entries):
+        return step_limits(NUMPY, JointLimits(**entries), state, 0.25, 5.0, 0.5)
+
+    rate_step = lim.tau_rate_max * 1e-3 * (1 - ROUNDING_MARGIN)
+    free = step()
+    assert np.all(free.acc_lo == -BIG) and np.all(free.tau_hi == BIG) and free.widened == 0
+    torque = step(tau_max=lim.tau_max)
+    np.testing.assert_array_equal(torque.tau_hi, lim.tau_max)
+    assert np.all(torque.acc_hi == BIG)
+    rate = step(tau_rate_max=lim.tau_rate_max)
+    np.testing.assert_allclose(rate.tau_hi, g + previous + rate_step, rtol=0, atol=1e-12)
+    motion = step(q_min=lim.q_min, q_max=lim.q_max, dq_max=lim.dq_max)
+    assert np.all(motion.tau_hi == BIG) and np.all(np.abs(motion.acc_hi) < BIG)
+    assert np.any(motion.acc_hi != step(dq_max=lim.dq_max).acc_hi)  # the position limit binds somewhere
+    inside = step(q_min=lim.q_min, q_max=lim.q_max, margin=0.05)
+    moved = step(q_min=lim.q_min + 0.05, q_max=lim.q_max - 0.05)
+    for a, b in zip(inside, moved, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.any(inside.acc_hi != step(q_min=lim.q_min, q_max=lim.q_max).acc_hi)
