@@ -110,3 +110,10 @@ def test_each_entry_bounds_only_its_part():
     for a, b in zip(inside, moved, strict=True):
         np.testing.assert_array_equal(a, b)
     assert np.any(inside.acc_hi != step(q_min=lim.q_min, q_max=lim.q_max).acc_hi)
+
+
+def test_a_robot_needs_every_entry():
+    from rcmqp.model.robot import PANDA_FLANGE, RobotModel, panda_urdf_path
+
+    with pytest.raises(InvalidInputError, match="missing q_min, q_max, dq_max, tau_rate_max"):
+        RobotModel.from_urdf(panda_urdf_path(), PANDA_FLANGE, None, JointLimits(tau_max=FR3_LIMITS.tau_max))
