@@ -36,20 +36,22 @@ def test_invalid_limits(change, match):
         JointLimits(**kwargs)
 
 
-def test_limit_objects_validate_and_sort():
-    from rcmqp.limits import JointPositionLimit, TorqueLimit, default_limits
-    from rcmqp.limits.step import sort_limits
+def test_optional_entries_validate():
+    from rcmqp.limits.joint_limits import checked
 
     with pytest.raises(InvalidInputError, match="tau_max"):
-        TorqueLimit([1.0, -1.0])
+        JointLimits(tau_max=[1.0, -1.0])
     with pytest.raises(InvalidInputError, match="margin"):
-        JointPositionLimit([-1.0, -1.0], [1.0, 1.0], margin=1.0)
-    with pytest.raises(InvalidInputError, match="at most one TorqueLimit"):
-        sort_limits([TorqueLimit(np.ones(7)), TorqueLimit(np.ones(7))], 7)
-    with pytest.raises(InvalidInputError, match="torque: limit for 2 joints, the robot has 7"):
-        sort_limits([TorqueLimit(np.ones(2))], 7)
-    sorted_limits = sort_limits(default_limits(FR3_LIMITS), 7)
-    assert len(sorted_limits.motion) == 2 and sorted_limits.torque is not None and sorted_limits.rate is not None
+        JointLimits([-1.0, -1.0], [1.0, 1.0], margin=1.0)
+    with pytest.raises(InvalidInputError, match="q_min and q_max together"):
+        JointLimits(q_min=-np.ones(7))
+    with pytest.raises(InvalidInputError, match="limits for 2 joints, the robot has 7"):
+        checked(JointLimits(tau_max=np.ones(2)), 7)
+    with pytest.raises(InvalidInputError, match="must be a rcmqp"):
+        checked([FR3_LIMITS], 7)
+    only_torque = JointLimits(tau_max=np.ones(7))
+    assert only_torque.n == 7 and not only_torque.has_motion_limits and only_torque.tau_rate_max is None
+    assert checked(JointLimits(), 7).n == 0 and FR3_LIMITS.has_motion_limits
 
 
 def test_backend_takes_the_stack_limits():
@@ -57,15 +59,61 @@ def test_backend_takes_the_stack_limits():
     four of the robot's."""
     from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
     from rcmqp.app.trajectory import FixedPoint
-    from rcmqp.limits import TorqueLimit
+    from rcmqp.limits.joint_limits import ENTRIES
     from rcmqp.solvers.registry import make_backend
 
     robot = RobotModel.panda()
     stack = TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), TipTracking(FixedPoint([0.5, 0.0, 0.2])),
-                       NullSpaceImpedance()], limits=[TorqueLimit(np.full(7, 5.0))])
+                       NullSpaceImpedance()], limits=JointLimits(tau_max=np.full(7, 5.0)))
     be = make_backend("qp", solver="daqp")
     Controller(robot, stack, be)
-    assert [type(lim).__name__ for lim in be.form.limits] == ["TorqueLimit"]
+    assert [name for name in ENTRIES if getattr(be.form.limits, name) is not None] == ["tau_max"]
     be2 = make_backend("qp", solver="daqp")
     Controller(robot, TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), NullSpaceImpedance()]), be2)
-    assert len(be2.form.limits) == 4
+    assert all(getattr(be2.form.limits, name) is not None for name in ENTRIES)
+
+
+def test_each_entry_bounds_only_its_part():
+    """A None entry leaves its part unbounded (±BIG) and the others as with all four: the torque box is
+    ±tau_max from tau_max alone and the rate box from tau_rate_max alone; the joint rows come from the position
+    and velocity entries only; a margin moves the position limits inwards."""
+    import pinocchio as pin
+
+    from rcmqp.formulation.ops import NUMPY
+    from rcmqp.limits import LimitState
+    from rcmqp.limits.step import BIG, ROUNDING_MARGIN, step_limits
+    from rcmqp.model.robot import RobotModel
+
+    robot, lim = RobotModel.panda(), FR3_LIMITS
+    q = (lim.q_min + lim.q_max) / 2 + 0.4 * (lim.q_max - lim.q_min) * np.sign(np.arange(7) - 3)
+    M = pin.crba(robot.model, robot.model.createData(), q)
+    M = np.triu(M) + np.triu(M, 1).T
+    h, g, previous = np.linspace(-3, 3, 7), np.linspace(2, -2, 7), np.linspace(-1, 1, 7)
+    state = LimitState(q, np.full(7, 1.5), M, np.linalg.inv(M), h, g, previous, 1.0, 1e-3)
+
+    def step(**entries):
+        return step_limits(NUMPY, JointLimits(**entries), state, 0.25, 5.0, 0.5)
+
+    rate_step = lim.tau_rate_max * 1e-3 * (1 - ROUNDING_MARGIN)
+    free = step()
+    assert np.all(free.acc_lo == -BIG) and np.all(free.tau_hi == BIG) and free.widened == 0
+    torque = step(tau_max=lim.tau_max)
+    np.testing.assert_array_equal(torque.tau_hi, lim.tau_max)
+    assert np.all(torque.acc_hi == BIG)
+    rate = step(tau_rate_max=lim.tau_rate_max)
+    np.testing.assert_allclose(rate.tau_hi, g + previous + rate_step, rtol=0, atol=1e-12)
+    motion = step(q_min=lim.q_min, q_max=lim.q_max, dq_max=lim.dq_max)
+    assert np.all(motion.tau_hi == BIG) and np.all(np.abs(motion.acc_hi) < BIG)
+    assert np.any(motion.acc_hi != step(dq_max=lim.dq_max).acc_hi)  # the position limit binds somewhere
+    inside = step(q_min=lim.q_min, q_max=lim.q_max, margin=0.05)
+    moved = step(q_min=lim.q_min + 0.05, q_max=lim.q_max - 0.05)
+    for a, b in zip(inside, moved, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert np.any(inside.acc_hi != step(q_min=lim.q_min, q_max=lim.q_max).acc_hi)
+
+
+def test_a_robot_needs_every_entry():
+    from rcmqp.model.robot import PANDA_FLANGE, RobotModel, panda_urdf_path
+
+    with pytest.raises(InvalidInputError, match="missing q_min, q_max, dq_max, tau_rate_max"):
+        RobotModel.from_urdf(panda_urdf_path(), PANDA_FLANGE, None, JointLimits(tau_max=FR3_LIMITS.tau_max))
