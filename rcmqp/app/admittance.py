@@ -196,10 +196,8 @@ class HandGuide(BackendWrapper):
     def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         force = self.force(q, t)
         self.reference.advance(force, t)
-        h = self.history
-        h["t"].append(t)
-        h["force"].append(force)
-        h["reference"].append(self.reference.p)
+        for record, value in zip(self.history.values(), (t, force, self.reference.p), strict=True):
+            record.append(value)
         return self.inner.step(terms, stack, q, dq, t)
 
     def solve(self, problem):

@@ -208,14 +208,6 @@ class DepthScheduledGains(BackendWrapper):
         self.alpha = float("nan")
         self.applied = self._given = None
 
-    def insertion_factor(self, q: np.ndarray, t: float) -> float:
-        """Measured α at (q [rad], t [s])."""
-        pin.forwardKinematics(self._model, self._data, q)
-        placement = pin.updateFramePlacement(self._model, self._data, self._frame)
-        p_c = self._rcm.trocar_position(t)
-        along = float(placement.rotation[:, 2].dot(p_c - placement.translation))
-        return (self._length - along) / self._length
-
     def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         tau = self.inner.step(terms, stack, q, dq, t)
         self._schedule(q, t)
@@ -227,8 +219,12 @@ class DepthScheduledGains(BackendWrapper):
         return tau
 
     def _schedule(self, q: np.ndarray, t: float) -> None:
-        """Measure α at (q, t) and set the filtered scheduled gains on the tasks."""
-        self.alpha = self.insertion_factor(q, t)
+        """Measure α = (L − trocar's distance along the shaft) / L at (q [rad], t [s]) and set the filtered scheduled
+        gains on the tasks."""
+        pin.forwardKinematics(self._model, self._data, q)
+        placement = pin.updateFramePlacement(self._model, self._data, self._frame)
+        along = float(placement.rotation[:, 2].dot(self._rcm.trocar_position(t) - placement.translation))
+        self.alpha = (self._length - along) / self._length
         target = self.schedule.vector(self.alpha)
         if self.applied is None or self.smoothing == 0:
             self.applied = target

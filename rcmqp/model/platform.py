@@ -95,11 +95,6 @@ def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
     return out
 
 
-def _stack_limits(limits: list[JointLimits]) -> JointLimits:
-    return JointLimits(*(np.concatenate([getattr(lim, f) for lim in limits])
-                         for f in ("q_min", "q_max", "dq_max", "tau_max", "tau_rate_max")))
-
-
 @dataclass(frozen=True)
 class Platform(RobotModel):
     """N arms in one model (see the module docstring); ``arms`` in joint order."""
@@ -131,8 +126,10 @@ class Platform(RobotModel):
             start += robot.n
         model.gravity = pin.Motion(gravity, np.zeros(3))
         first = placed[0]
+        limits = JointLimits(*(np.concatenate([getattr(a.robot.limits, f) for a in placed])
+                               for f in ("q_min", "q_max", "dq_max", "tau_max", "tau_rate_max")))
         return cls(
-            model=model, urdf="", tool=first.robot.tool, limits=_stack_limits([a.robot.limits for a in placed]),
+            model=model, urdf="", tool=first.robot.tool, limits=limits,
             joint_names=tuple(model.names[1:]), ref_frame=first.ref_frame, tip_frame=first.tip_frame,
             arms=tuple(placed),
         )

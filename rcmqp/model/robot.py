@@ -124,17 +124,17 @@ class RobotModel:
         mismatched model of the simulated robot)."""
         if link_scale <= 0 or tool_scale <= 0:
             raise InvalidInputError("mass scales must be positive")
-        scaled = replace(self.tool, mass=self.tool.mass * tool_scale)
-        model = self.model.copy()
-        tool_inertia = _tool_inertia_in_joint(self)
-        last = model.frames[model.getFrameId(TOOL_LINK)].parentJoint
+        tool, model = self.tool, self.model.copy()
+        body = model.frames[model.getFrameId(TOOL_LINK)]
+        tool_inertia = body.placement.act(pin.Inertia(max(tool.mass, 1e-9), np.array([0.0, 0.0, tool.length / 2]),
+                                                      tool.inertia_about_com()))
         for j in range(1, model.njoints):
-            if j == last:
+            if j == body.parentJoint:
                 arm = _scaled_inertia(model.inertias[j] - tool_inertia, link_scale)
                 model.inertias[j] = arm + _scaled_inertia(tool_inertia, tool_scale)
             else:
                 model.inertias[j] = _scaled_inertia(model.inertias[j], link_scale)
-        return replace(self, model=model, tool=scaled)
+        return replace(self, model=model, tool=replace(tool, mass=tool.mass * tool_scale))
 
 
 @dataclass(frozen=True)
@@ -219,10 +219,3 @@ def file_limits(source: str, joints: tuple[str, ...], q_min, q_max, dq_max, tau_
 
 def _scaled_inertia(inertia: pin.Inertia, scale: float) -> pin.Inertia:
     return pin.Inertia(inertia.mass * scale, inertia.lever, inertia.inertia * scale)
-
-
-def _tool_inertia_in_joint(robot: RobotModel) -> pin.Inertia:
-    tool = robot.tool
-    body = robot.model.frames[robot.model.getFrameId(TOOL_LINK)]
-    local = pin.Inertia(max(tool.mass, 1e-9), np.array([0.0, 0.0, tool.length / 2]), tool.inertia_about_com())
-    return body.placement.act(local)

@@ -31,17 +31,15 @@ MAX_SENSING_STATE_GAIN = 0.5
 """Largest α of :func:`state_gain_for_noise` (noise-free encoders)."""
 
 
-def state_gain_for_noise(noise_std: float, dt: float,
-                         acceleration_noise: float = SENSING_ACCELERATION_NOISE) -> float:
+def state_gain_for_noise(noise_std: float, dt: float) -> float:
     """Position-correction gain α of a :class:`StateEstimator` for encoder noise σ_n [rad] at period
     dt [s]: the steady-state Kalman gain of a position–velocity filter, at most 0.5."""
-    if not (np.isfinite(noise_std) and noise_std >= 0 and np.isfinite(dt) and dt > 0
-            and np.isfinite(acceleration_noise) and acceleration_noise > 0):
-        raise InvalidInputError(f"state_gain_for_noise: noise std [rad] must be non-negative, dt [s] and "
-                                f"acceleration noise [rad/s²] positive, got {noise_std}, {dt}, {acceleration_noise}")
+    if not (np.isfinite(noise_std) and noise_std >= 0 and np.isfinite(dt) and dt > 0):
+        raise InvalidInputError(f"state_gain_for_noise: noise std [rad] must be non-negative and dt [s] positive, "
+                                f"got {noise_std}, {dt}")
     if noise_std == 0:
         return MAX_SENSING_STATE_GAIN
-    index = acceleration_noise * dt**2 / noise_std
+    index = SENSING_ACCELERATION_NOISE * dt**2 / noise_std
     r = (4.0 + index - np.sqrt(8.0 * index + index**2)) / 4.0
     return float(min(1.0 - r**2, MAX_SENSING_STATE_GAIN))
 
@@ -285,11 +283,8 @@ class ObservedBackend(BackendWrapper):
         tau = tau + self.free_weight * free + self.constrained_weight * constrained
         self._unreported = tau - problem.g
         if self.keep_history:
-            h = self.history
-            h["t"].append(t)
-            h["r"].append(r)
-            h["free"].append(free)
-            h["constrained"].append(constrained)
+            for record, value in zip(self.history.values(), (t, r, free, constrained), strict=True):
+                record.append(value)
         return tau
 
     def arrays(self) -> dict[str, np.ndarray]:
