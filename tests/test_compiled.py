@@ -15,10 +15,10 @@ from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
+from rcmqp.solvers.base import Clipped
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
 from rcmqp.solvers.registry import make_backend
-from rcmqp.solvers.wrappers import Clipped
 from rcmqp.tasks import RCM, AxisAlignment, NullSpaceImpedance, TipTracking
 from rcmqp.tasks.tip import FramePosition
 from tests.conftest import random_state, tool_points

@@ -13,9 +13,8 @@ from rcmqp.cli.options import backend_choice
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.problem import Problem
 from rcmqp.limits.joint_limits import FR3_LIMITS
-from rcmqp.solvers.base import Backend
+from rcmqp.solvers.base import Backend, Clipped
 from rcmqp.solvers.registry import CLASSES, backend_name, backends, make_backend
-from rcmqp.solvers.wrappers import Clipped
 
 
 class _Constant(Backend):

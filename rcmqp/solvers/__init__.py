@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-from rcmqp.solvers.base import Backend, BackendWrapper, Capabilities
+from rcmqp.solvers.base import Backend, BackendWrapper, Capabilities, Clipped
 from rcmqp.solvers.registry import (
     ALIASES,
     CLASSES,
@@ -22,13 +22,12 @@ _LAZY = {
     "QPSettings": "rcmqp.solvers.qp.formulation",
     "Budget": "rcmqp.solvers.qp.budget",
     "ObservedBackend": "rcmqp.solvers.observer",
-    "Clipped": "rcmqp.solvers.wrappers",
 }
 """Exported names imported on first use (a solver package is loaded only when its backend is)."""
 
 __all__ = [  # the _LAZY names resolve through __getattr__
-    "ALIASES", "CONTROLLERS", "Backend", "BackendWrapper", "Capabilities", "available_solvers", "backend_name",
-    "backends", "entry", "make_backend", *_LAZY,
+    "ALIASES", "CONTROLLERS", "Backend", "BackendWrapper", "Capabilities", "Clipped", "available_solvers",
+    "backend_name", "backends", "entry", "make_backend", *_LAZY,
 ]
 
 

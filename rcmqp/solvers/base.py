@@ -1,5 +1,5 @@
-"""The backend protocol (bind, attach, step, command, solve) and the base of every wrapper, which forwards
-all of it to its inner backend (docs/concepts.md, "One step, written once")."""
+"""The backend protocol (bind, attach, step, command, solve), the base of every wrapper, which forwards all of it
+to its inner backend (docs/concepts.md, "One step, written once"), and the wrapper that clips the torque."""
 
 from __future__ import annotations
 
@@ -124,3 +124,17 @@ class BackendWrapper(Backend):
     def adjust(self, tau: np.ndarray, terms: ModelTerms | None) -> np.ndarray:
         """The wrapper's change of the inner torque [N m]; sets ``_status`` (None: the inner's)."""
         return tau
+
+
+class Clipped(BackendWrapper):
+    """Runs ``inner`` and clips each joint torque (gravity included) to ±tau_max [N m], as a closed form
+    on a torque-limited robot does (the naive way to limit); status "clipped" on the steps it changed."""
+
+    def __init__(self, inner: Backend, tau_max: np.ndarray) -> None:
+        super().__init__(inner, "clip")
+        self.tau_max = np.asarray(tau_max, dtype=float)
+
+    def adjust(self, tau: np.ndarray, terms: ModelTerms | None) -> np.ndarray:
+        clipped = np.clip(tau, -self.tau_max, self.tau_max)
+        self._status = "clipped" if np.any(clipped != tau) else None
+        return clipped

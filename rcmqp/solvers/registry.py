@@ -10,8 +10,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.extras import EXTRAS, installed, require
 from rcmqp.limits.base import Limit
 from rcmqp.limits.joint_limits import JointLimits
-from rcmqp.solvers.base import Backend
-from rcmqp.solvers.wrappers import Clipped
+from rcmqp.solvers.base import Backend, Clipped
 
 QP_ADAPTERS: dict[str, str] = {
     "proxsuite": "rcmqp.solvers.qp.proxsuite_backend.ProxsuiteBackend",
