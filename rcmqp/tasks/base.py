@@ -102,12 +102,8 @@ class PointSignal:
         if self._write is not None:
             self._write(t, self.out)
             return self.out
-        p, v, a = self.trajectory(t)
-        out = self.out
-        out[0:3] = p
-        out[3:6] = v
-        out[6:9] = a
-        return out
+        self.out[:3], self.out[3:6], self.out[6:] = self.trajectory(t)
+        return self.out
 
     def expression(self, ops, t) -> Any:
         """The signal as a formula of the time ``t`` in ``ops`` (a (9,) vector), if the trajectory
