@@ -7,7 +7,6 @@ import csv
 import fcntl
 import hashlib
 import importlib.util
-import itertools
 import math
 import multiprocessing
 import os
@@ -143,7 +142,7 @@ def storage_for(settings: TuneSettings, attempts: int = 5) -> RDBStorage:
     create the tables of an empty database (integrity error, or "table ... already exists") is repeated."""
     url = storage_url(settings.storage)
     kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
-    for attempt in itertools.count(1):
+    for attempt in range(1, attempts + 1):  # the last one returns or raises
         try:
             return RDBStorage(url, engine_kwargs=kwargs, heartbeat_interval=settings.heartbeat_interval,
                               grace_period=settings.grace_period,
