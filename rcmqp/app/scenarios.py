@@ -12,7 +12,7 @@ from rcmqp.app.gains import DepthScheduledGains, GainSchedule, GainSet
 from rcmqp.app.trajectory import PROFILES, FixedPoint, SinusoidalPoint, Spiral
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.stack import TaskStack
-from rcmqp.model.catalog import ARMS, default_tool, load_arm, ready_q
+from rcmqp.model.catalog import arm_type, default_tool, load_arm, ready_q
 from rcmqp.model.robot import RobotFile, RobotModel
 from rcmqp.model.terms import ModelTerms
 from rcmqp.runtime.controller import Controller
@@ -94,8 +94,7 @@ class SpiralScenario(Scenario):
     """An energy tank for the null-space compliance (None: the plain compliance; docs/energy.md)."""
 
     def __post_init__(self) -> None:
-        if self.robot_name not in ARMS:
-            raise InvalidInputError(f"unknown robot {self.robot_name!r}; available: {', '.join(ARMS)}")
+        arm_type(self.robot_name)  # an unknown robot raises, naming the arms
         if self.timing not in PROFILES:
             raise InvalidInputError(f"unknown timing {self.timing!r}; available: {', '.join(PROFILES)}")
         if self.q0 is None and self.robot_file is not None:
