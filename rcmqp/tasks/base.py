@@ -167,6 +167,12 @@ class RowTask(Task):
     point_signal: PointSignal | None = None
     """The point trajectory a task follows, as its signal (p, ṗ, p̈), or None."""
 
+    def _on_frame(self, name: str, frame: str, what: str | None = None, trajectory=None) -> None:
+        """Name the task and the one frame it reads; with ``what``, it follows ``trajectory`` as its point signal."""
+        self.name, self.frame, self.frames = name, frame, (frame,)
+        if what is not None:
+            self.point_signal = PointSignal(name, what, trajectory)
+
     def bind(self, terms: ModelTerms) -> None:
         self.frame_ids = tuple(terms.require(f) for f in self.frames)
 

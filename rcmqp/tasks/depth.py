@@ -10,7 +10,7 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.limits.viability import viable_acceleration_bounds
 from rcmqp.model.terms import FrameState
-from rcmqp.tasks.base import BoundRows, PointSignal, RowTask
+from rcmqp.tasks.base import BoundRows, RowTask
 from rcmqp.tasks.rcm import PointTrajectory
 
 
@@ -48,10 +48,7 @@ class InsertionDepth(RowTask):
                 raise InvalidInputError(f"{name}: {what} must be positive and finite, got {value}")
         if not (np.isfinite(d_min) and np.isfinite(d_max) and 0 <= d_min < d_max <= length):
             raise InvalidInputError(f"{name}: need 0 <= d_min < d_max <= length ({length} m), got [{d_min}, {d_max}]")
-        self.name = name
-        self.frame = frame
-        self.frames = (frame,)
-        self.point_signal = PointSignal(name, "trocar", trocar)
+        self._on_frame(name, frame, "trocar", trocar)
         self.params = np.array([length, d_min, d_max, speed_max, brake], dtype=float)
         """length, d_min, d_max [m], speed_max [m/s], brake [m/s²]."""
 

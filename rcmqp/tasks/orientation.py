@@ -45,9 +45,7 @@ class AxisAlignment(RowTask):
             raise InvalidInputError(f"{name}: axis must be 'x', 'y' or 'z', got {axis!r}")
         if not -1.0 < target < 1.0:
             raise InvalidInputError(f"{name}: target must be in (-1, 1) (a cosine away from ±1), got {target}")
-        self.name = name
-        self.frame = frame
-        self.frames = (frame,)
+        self._on_frame(name, frame)
         self.axis = AXES[axis]
         kp, kd = gains(name, kp, kd, 1)
         pack_parameters(self, kp=kp, kd=kd, direction=r / norm, target=float(target))

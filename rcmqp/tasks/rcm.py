@@ -9,7 +9,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError, TrocarNotOnShaftError
 from rcmqp.model.terms import FrameState, ModelTerms
-from rcmqp.tasks.base import Parameter, PointSignal, RowTask, TaskRows, gains, pack_parameters, pd_force
+from rcmqp.tasks.base import Parameter, RowTask, TaskRows, gains, pack_parameters, pd_force
 
 PointTrajectory = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -51,14 +51,11 @@ class RCM(RowTask):
     ) -> None:
         if residual not in ("2d", "3d"):
             raise InvalidInputError(f"{name}: residual must be '2d' or '3d', got {residual!r}")
-        self.name = name
-        self.point_signal = PointSignal(name, "trocar", trocar)
+        self._on_frame(name, frame, "trocar", trocar)
         self.residual = residual
         self.size = 2 if residual == "2d" else 3
         kp, kd = gains(name, kp, kd, self.size)
         pack_parameters(self, kp=kp, kd=kd)
-        self.frame = frame
-        self.frames = (frame,)
         self.feed_forward = feed_forward
         self.point_signal_time: float | None = None
         """t [s] of the last :meth:`signal` evaluation (its p_c is logged without re-evaluating)."""

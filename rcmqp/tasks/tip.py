@@ -9,7 +9,7 @@ import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.terms import FrameState
-from rcmqp.tasks.base import Parameter, PointSignal, RowTask, TaskRows, gains, pack_parameters, pd_force
+from rcmqp.tasks.base import Parameter, RowTask, TaskRows, gains, pack_parameters, pd_force
 from rcmqp.tasks.rcm import PointTrajectory
 
 AXES = {"x": 0, "y": 1, "z": 2}
@@ -35,11 +35,8 @@ class FramePosition(RowTask):
         name = name or f"{frame}_position"
         if not axes or any(a not in AXES for a in axes) or len(set(axes)) != len(axes):
             raise InvalidInputError(f"{name}: axes must be distinct letters of 'xyz', got {axes!r}")
-        self.name = name
+        self._on_frame(name, frame, "reference", reference)
         self.reference = reference
-        self.point_signal = PointSignal(name, "reference", reference)
-        self.frame = frame
-        self.frames = (frame,)
         self.axes = [AXES[a] for a in axes]
         self.size = len(axes)
         self._index = _index(self.axes)

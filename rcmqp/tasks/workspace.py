@@ -29,9 +29,7 @@ class WorkspaceBox(RowTask):
         for what, value in (("speed_max", speed_max), ("brake", brake)):
             if not (np.isfinite(value) and value > 0):
                 raise InvalidInputError(f"{name}: {what} must be positive and finite, got {value}")
-        self.name = name
-        self.frame = frame
-        self.frames = (frame,)
+        self._on_frame(name, frame)
         self.params = np.concatenate([lo, hi, [speed_max, brake]])
         """lower (3), upper (3) [m], speed_max [m/s], brake [m/s²]."""
 
