@@ -231,22 +231,23 @@ class ObservedBackend(BackendWrapper):
         self._sent.append(np.array(command, dtype=float))
         self._unreported = None
 
-    def _advance(self, n: int) -> np.ndarray:
-        """The command that acted over the period that just ended (zero before the first arrived)."""
+    def _inputs(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """The command that acted over the period that just ended (zero before the first arrived) and the
+        measured external torque [N m] at (q, t) (None without ``known``)."""
+        if self.observer is None:
+            raise InvalidInputError("ObservedBackend: bind() was not called")
         if self._unreported is not None:
             self._sent.append(self._unreported)
             self._unreported = None
-        return self._sent.popleft() if len(self._sent) > self.delay_steps else np.zeros(n)
+        applied = self._sent.popleft() if len(self._sent) > self.delay_steps else np.zeros(len(q))
+        return applied, None if self.known is None else np.asarray(self.known(q, t), dtype=float)
 
     def _in_flight(self, n: int) -> list[np.ndarray]:
         """The commands that will act over the next ``delay_steps`` periods, oldest first."""
         return [np.zeros(n)] * (self.delay_steps - len(self._sent)) + list(self._sent)
 
     def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        if self.observer is None:
-            raise InvalidInputError("ObservedBackend: bind() was not called")
-        applied = self._advance(len(q))
-        known = None if self.known is None else np.asarray(self.known(q, t), dtype=float)
+        applied, known = self._inputs(q, t)
         if self.estimator is None or self.control_estimator is None:
             self._measured = None
             r = self.observer.update(q, dq, t, applied, known)
@@ -264,11 +265,9 @@ class ObservedBackend(BackendWrapper):
         return tau - predicted.g + terms.g
 
     def solve(self, problem: Problem) -> np.ndarray:
-        if self.observer is None:
-            raise InvalidInputError("ObservedBackend: bind() was not called")
         self._measured = None
-        known = None if self.known is None else np.asarray(self.known(problem.q, problem.t), dtype=float)
-        r = self.observer.update(problem.q, problem.dq, problem.t, self._advance(len(problem.q)), known)
+        applied, known = self._inputs(problem.q, problem.t)
+        r = self.observer.update(problem.q, problem.dq, problem.t, applied, known)
         return self._compensate(self.inner.solve(problem), problem, r, problem.t, known)
 
     def _compensate(self, tau: np.ndarray, problem: Problem, r: np.ndarray, t: float,
