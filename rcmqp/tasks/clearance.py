@@ -93,7 +93,6 @@ class InstrumentClearance(RowTask):
             raise InvalidInputError(f"{name}: each shaft is a (reference frame, tip frame) pair")
         self.name = name
         self.frames = (*shaft_a, *shaft_b)
-        self.d_min = float(d_min)
         self.params = np.array([d_min, v_max, brake_acc], dtype=float)
         """d_min [m], v_max [m/s], brake_acc [m/s²]."""
 
