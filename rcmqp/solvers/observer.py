@@ -31,17 +31,15 @@ MAX_SENSING_STATE_GAIN = 0.5
 """Largest α of :func:`state_gain_for_noise` (noise-free encoders)."""
 
 
-def state_gain_for_noise(noise_std: float, dt: float,
-                         acceleration_noise: float = SENSING_ACCELERATION_NOISE) -> float:
+def state_gain_for_noise(noise_std: float, dt: float) -> float:
     """Position-correction gain α of a :class:`StateEstimator` for encoder noise σ_n [rad] at period
     dt [s]: the steady-state Kalman gain of a position–velocity filter, at most 0.5."""
-    if not (np.isfinite(noise_std) and noise_std >= 0 and np.isfinite(dt) and dt > 0
-            and np.isfinite(acceleration_noise) and acceleration_noise > 0):
-        raise InvalidInputError(f"state_gain_for_noise: noise std [rad] must be non-negative, dt [s] and "
-                                f"acceleration noise [rad/s²] positive, got {noise_std}, {dt}, {acceleration_noise}")
+    if not (np.isfinite(noise_std) and noise_std >= 0 and np.isfinite(dt) and dt > 0):
+        raise InvalidInputError(f"state_gain_for_noise: noise std [rad] must be non-negative and dt [s] positive, "
+                                f"got {noise_std}, {dt}")
     if noise_std == 0:
         return MAX_SENSING_STATE_GAIN
-    index = acceleration_noise * dt**2 / noise_std
+    index = SENSING_ACCELERATION_NOISE * dt**2 / noise_std
     r = (4.0 + index - np.sqrt(8.0 * index + index**2)) / 4.0
     return float(min(1.0 - r**2, MAX_SENSING_STATE_GAIN))
 
@@ -233,22 +231,23 @@ class ObservedBackend(BackendWrapper):
         self._sent.append(np.array(command, dtype=float))
         self._unreported = None
 
-    def _advance(self, n: int) -> np.ndarray:
-        """The command that acted over the period that just ended (zero before the first arrived)."""
+    def _inputs(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """The command that acted over the period that just ended (zero before the first arrived) and the
+        measured external torque [N m] at (q, t) (None without ``known``)."""
+        if self.observer is None:
+            raise InvalidInputError("ObservedBackend: bind() was not called")
         if self._unreported is not None:
             self._sent.append(self._unreported)
             self._unreported = None
-        return self._sent.popleft() if len(self._sent) > self.delay_steps else np.zeros(n)
+        applied = self._sent.popleft() if len(self._sent) > self.delay_steps else np.zeros(len(q))
+        return applied, None if self.known is None else np.asarray(self.known(q, t), dtype=float)
 
     def _in_flight(self, n: int) -> list[np.ndarray]:
         """The commands that will act over the next ``delay_steps`` periods, oldest first."""
         return [np.zeros(n)] * (self.delay_steps - len(self._sent)) + list(self._sent)
 
     def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        if self.observer is None:
-            raise InvalidInputError("ObservedBackend: bind() was not called")
-        applied = self._advance(len(q))
-        known = None if self.known is None else np.asarray(self.known(q, t), dtype=float)
+        applied, known = self._inputs(q, t)
         if self.estimator is None or self.control_estimator is None:
             self._measured = None
             r = self.observer.update(q, dq, t, applied, known)
@@ -266,11 +265,9 @@ class ObservedBackend(BackendWrapper):
         return tau - predicted.g + terms.g
 
     def solve(self, problem: Problem) -> np.ndarray:
-        if self.observer is None:
-            raise InvalidInputError("ObservedBackend: bind() was not called")
         self._measured = None
-        known = None if self.known is None else np.asarray(self.known(problem.q, problem.t), dtype=float)
-        r = self.observer.update(problem.q, problem.dq, problem.t, self._advance(len(problem.q)), known)
+        applied, known = self._inputs(problem.q, problem.t)
+        r = self.observer.update(problem.q, problem.dq, problem.t, applied, known)
         return self._compensate(self.inner.solve(problem), problem, r, problem.t, known)
 
     def _compensate(self, tau: np.ndarray, problem: Problem, r: np.ndarray, t: float,
@@ -285,11 +282,8 @@ class ObservedBackend(BackendWrapper):
         tau = tau + self.free_weight * free + self.constrained_weight * constrained
         self._unreported = tau - problem.g
         if self.keep_history:
-            h = self.history
-            h["t"].append(t)
-            h["r"].append(r)
-            h["free"].append(free)
-            h["constrained"].append(constrained)
+            for record, value in zip(self.history.values(), (t, r, free, constrained), strict=True):
+                record.append(value)
         return tau
 
     def arrays(self) -> dict[str, np.ndarray]:

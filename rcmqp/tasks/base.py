@@ -102,12 +102,8 @@ class PointSignal:
         if self._write is not None:
             self._write(t, self.out)
             return self.out
-        p, v, a = self.trajectory(t)
-        out = self.out
-        out[0:3] = p
-        out[3:6] = v
-        out[6:9] = a
-        return out
+        self.out[:3], self.out[3:6], self.out[6:] = self.trajectory(t)
+        return self.out
 
     def expression(self, ops, t) -> Any:
         """The signal as a formula of the time ``t`` in ``ops`` (a (9,) vector), if the trajectory
@@ -170,6 +166,12 @@ class RowTask(Task):
     kd: np.ndarray
     point_signal: PointSignal | None = None
     """The point trajectory a task follows, as its signal (p, ṗ, p̈), or None."""
+
+    def _on_frame(self, name: str, frame: str, what: str | None = None, trajectory=None) -> None:
+        """Name the task and the one frame it reads; with ``what``, it follows ``trajectory`` as its point signal."""
+        self.name, self.frame, self.frames = name, frame, (frame,)
+        if what is not None:
+            self.point_signal = PointSignal(name, what, trajectory)
 
     def bind(self, terms: ModelTerms) -> None:
         self.frame_ids = tuple(terms.require(f) for f in self.frames)
