@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
-from rcmqp.limits.joint_limits import FR3_LIMITS, JointLimits
+from rcmqp.limits.joint_limits import ENTRIES, FR3_LIMITS, JointLimits
 from rcmqp.model.description import (
     PANDA_FLANGE,
     TOOL_LINK,
@@ -124,17 +124,17 @@ class RobotModel:
         mismatched model of the simulated robot)."""
         if link_scale <= 0 or tool_scale <= 0:
             raise InvalidInputError("mass scales must be positive")
-        scaled = replace(self.tool, mass=self.tool.mass * tool_scale)
-        model = self.model.copy()
-        tool_inertia = _tool_inertia_in_joint(self)
-        last = model.frames[model.getFrameId(TOOL_LINK)].parentJoint
+        tool, model = self.tool, self.model.copy()
+        body = model.frames[model.getFrameId(TOOL_LINK)]
+        tool_inertia = body.placement.act(pin.Inertia(max(tool.mass, 1e-9), np.array([0.0, 0.0, tool.length / 2]),
+                                                      tool.inertia_about_com()))
         for j in range(1, model.njoints):
-            if j == last:
+            if j == body.parentJoint:
                 arm = _scaled_inertia(model.inertias[j] - tool_inertia, link_scale)
                 model.inertias[j] = arm + _scaled_inertia(tool_inertia, tool_scale)
             else:
                 model.inertias[j] = _scaled_inertia(model.inertias[j], link_scale)
-        return replace(self, model=model, tool=scaled)
+        return replace(self, model=model, tool=replace(tool, mass=tool.mass * tool_scale))
 
 
 @dataclass(frozen=True)
@@ -163,6 +163,9 @@ class RobotFile:
 
 def _preset(limits: JointLimits | str) -> JointLimits:
     if isinstance(limits, JointLimits):
+        missing = [name for name in ENTRIES if getattr(limits, name) is None]
+        if missing:
+            raise InvalidInputError(f"a robot's JointLimits need every entry; missing {', '.join(missing)}")
         return limits
     if limits not in PRESETS:
         raise InvalidInputError(f"unknown limits preset {limits!r}; available: {', '.join(PRESETS)}")
@@ -219,10 +222,3 @@ def file_limits(source: str, joints: tuple[str, ...], q_min, q_max, dq_max, tau_
 
 def _scaled_inertia(inertia: pin.Inertia, scale: float) -> pin.Inertia:
     return pin.Inertia(inertia.mass * scale, inertia.lever, inertia.inertia * scale)
-
-
-def _tool_inertia_in_joint(robot: RobotModel) -> pin.Inertia:
-    tool = robot.tool
-    body = robot.model.frames[robot.model.getFrameId(TOOL_LINK)]
-    local = pin.Inertia(max(tool.mass, 1e-9), np.array([0.0, 0.0, tool.length / 2]), tool.inertia_about_com())
-    return body.placement.act(local)
