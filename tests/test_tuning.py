@@ -45,17 +45,33 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 
 
-def _load(storage: str, name: str = STUDY) -> optuna.Study | None:
-    """The study, or None while it does not exist yet (an SQLite file not yet made by the run)."""
-    if storage.startswith("sqlite:///"):
-        if not Path(storage.removeprefix("sqlite:///")).exists():
-            return None
+def _load(storage: str, name: str = STUDY, lock_timeout: float = 60) -> optuna.Study | None:
+    """The study, or None while it is not there yet (the run is still making the SQLite file, its tables or the
+    study) or SQLite stays locked for ``lock_timeout`` [s]; the test never creates the tables itself."""
     try:
         if storage.startswith("sqlite:///"):
-            storage = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": 60}})
+            if not Path(storage.removeprefix("sqlite:///")).exists():
+                return None
+            storage = optuna.storages.RDBStorage(storage, engine_kwargs={"connect_args": {"timeout": lock_timeout}},
+                                                 skip_table_creation=True, skip_compatibility_check=True)
         return optuna.load_study(study_name=name, storage=storage)
-    except (KeyError, sqlalchemy.exc.IntegrityError):  # not there yet, or the run is creating its tables
-        return None
+    except (KeyError, sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError):
+        return None  # no study yet, tables half made, or locked (optuna re-raises SQLAlchemy's errors as its own)
+
+
+def _complete(storage: str) -> int:
+    study = _load(storage, lock_timeout=5)
+    return 0 if study is None else len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+
+
+def _frozen_while(run: subprocess.Popen, condition):
+    """condition() checked with the whole run frozen (SIGSTOP to its process group): left frozen when it holds,
+    else let go on (a trial takes ~0.3 s: the run must not finish while the test is still looking)."""
+    os.killpg(run.pid, signal.SIGSTOP)
+    if value := condition():
+        return value
+    os.killpg(run.pid, signal.SIGCONT)
+    return None
 
 
 def _wait(condition, timeout: float, what: str):
@@ -70,7 +86,7 @@ def _wait(condition, timeout: float, what: str):
 
 def _running_trial_of_a_frozen_worker(storage: str):
     """Freeze (SIGSTOP) the worker of a running trial, so that trial stays mid-run; None if it just finished."""
-    study = _load(storage)
+    study = _load(storage, lock_timeout=5)  # a worker frozen mid-commit holds the lock: give up, unfreeze, retry
     if study is None or not study.get_trials(states=(TrialState.COMPLETE,)):
         return None
     for trial in study.get_trials(states=(TrialState.RUNNING,)):
@@ -116,9 +132,9 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
     run = subprocess.Popen(_tune_command(out, trials), env=_env(), start_new_session=True,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        victim, pid = _wait(lambda: _running_trial_of_a_frozen_worker(storage), 60, "a trial in progress")
+        victim, pid = _wait(lambda: _running_trial_of_a_frozen_worker(storage), 300, "a trial in progress")
         os.kill(pid, signal.SIGKILL)  # one worker dies mid-trial; the other goes on
-        _wait(lambda: len(_load(storage).get_trials(states=(TrialState.COMPLETE,))) >= 2, 60, "2 complete trials")
+        _wait(lambda: _frozen_while(run, lambda: _complete(storage) >= 2), 300, "2 complete trials")
     finally:
         os.killpg(run.pid, signal.SIGKILL)  # then the whole run crashes: main process and the other worker
         run.wait()
@@ -129,7 +145,7 @@ def test_killed_worker_and_crashed_run_lose_no_trial_and_rerun_resumes(tmp_path)
     assert study.trials[victim.number].state in (TrialState.RUNNING, TrialState.FAIL)  # stale, or failed by the other
 
     # the rerun comes at once, within the grace period: it fails the dead workers' trials itself
-    rerun = subprocess.run(_tune_command(out, trials), env=_env(), capture_output=True, text=True, timeout=120)
+    rerun = subprocess.run(_tune_command(out, trials), env=_env(), capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
     study = _load(storage)
     assert {n: study.trials[n].values for n in kept} == kept  # every completed trial kept as it was
@@ -218,7 +234,7 @@ def postgres_url():
     data = base / "data"
     subprocess.run([*as_user, initdb, "-D", str(data), "-U", "postgres", "--auth=trust", "-E", "UTF8"],
                    check=True, capture_output=True)
-    subprocess.run([*as_user, pg_ctl, "-D", str(data), "-l", str(base / "server.log"), "-w", "-t", "30", "-o",
+    subprocess.run([*as_user, pg_ctl, "-D", str(data), "-l", str(base / "server.log"), "-w", "-t", "120", "-o",
                     f"-p {port} -k {base} -c listen_addresses=127.0.0.1", "start"], check=True, capture_output=True)
     try:
         yield f"postgresql+psycopg2://postgres@127.0.0.1:{port}/postgres"
@@ -227,14 +243,45 @@ def postgres_url():
         shutil.rmtree(base, ignore_errors=True)
 
 
+def _start_together(url: str, runs: list[subprocess.Popen]) -> None:
+    """Hold optuna's trials table (a SHARE lock: reads go on, no trial is made or finished) from when the runs have
+    made the schema until every run waits on it: a run that starts late still shares the study (8 trials of ~0.3 s
+    each would otherwise be done by the first one alone)."""
+    engine = sqlalchemy.create_engine(url)
+    try:
+        with engine.connect() as db:
+            def schema_made() -> bool:
+                made = db.execute(sqlalchemy.text("SELECT to_regclass('alembic_version')")).scalar() is not None
+                made = made and db.execute(sqlalchemy.text("SELECT count(*) FROM alembic_version")).scalar() > 0
+                db.rollback()
+                return made
+
+            def waiting() -> int:  # sessions waiting for a lock (pg_locks is live, unlike pg_stat_activity)
+                query = "SELECT count(DISTINCT pid) FROM pg_locks WHERE NOT granted"
+                return db.execute(sqlalchemy.text(query)).scalar()
+
+            _wait(schema_made, 300, "the runs to make optuna's tables")
+            db.execute(sqlalchemy.text("LOCK TABLE trials IN SHARE MODE"))
+            _wait(lambda: waiting() >= len(runs) or any(r.poll() is not None for r in runs), 300,
+                  "every run to wait for its trial")
+            db.commit()
+    finally:
+        engine.dispose()
+
+
 def test_two_machines_share_a_study_on_postgresql(tmp_path, postgres_url):
     """The cluster use: the same command started twice (as on two machines) against one server."""
     command = [sys.executable, "-m", "rcmqp", "tune", "spiral", "--trials", "8", "--storage", postgres_url,
                "--study", "cluster", *FAST]
-    runs = [subprocess.Popen([*command, "--out", str(tmp_path / name)], env=_env(), stdout=subprocess.DEVNULL,
-                             stderr=subprocess.PIPE, text=True) for name in ("one", "two")]
-    for run in runs:
-        assert run.wait(timeout=120) == 0, run.stderr.read()[-2000:]
+    logs = [tmp_path / f"{name}.stderr" for name in ("one", "two")]  # a file: a full pipe would stall a run
+    runs = []
+    for log in logs:
+        with log.open("w") as stderr:
+            runs.append(subprocess.Popen([*command, "--out", str(tmp_path / log.stem)], env=_env(),
+                                         stdout=subprocess.DEVNULL, stderr=stderr))
+    _start_together(postgres_url, runs)
+    for run, log in zip(runs, logs, strict=True):
+        assert run.wait(timeout=300) == 0, log.read_text()[-2000:]
     study = _load(postgres_url, "cluster")
     assert 8 <= finished(study) <= 9
     assert len(_workers(study)) == 2
