@@ -3,6 +3,8 @@ perfect-model closed loop integrated with pinocchio's ABA (semi-implicit Euler).
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import pinocchio as pin
 
@@ -10,6 +12,7 @@ from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, Ti
 from rcmqp.app.trajectory import FixedPoint, Spiral, TrapezoidalProfile
 from rcmqp.model.robot import PANDA_READY_Q
 from rcmqp.model.terms import ModelTerms
+from rcmqp.solvers.closed_form import ClosedForm
 
 ROBOT = RobotModel.panda()
 N = ROBOT.n
@@ -43,6 +46,14 @@ def closed_loop(backend, residual: str, duration: float, dt: float = 1e-3) -> tu
         dq = dq + dt * pin.aba(ROBOT.model, data, q, dq, tau)
         q = pin.integrate(ROBOT.model, q, dt * dq)
         assert np.all(np.isfinite(q)), f"state diverged at t={k * dt}"
+    return rcm, tip
+
+
+@cache
+def closed_form_loop(residual: str, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`closed_loop` of the P-law, run once per session: the baselines' tests compare with it (read-only)."""
+    rcm, tip = closed_loop(ClosedForm(), residual, duration)
+    rcm.flags.writeable = tip.flags.writeable = False
     return rcm, tip
 
 

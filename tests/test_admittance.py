@@ -132,7 +132,8 @@ def guided_run(mode: str, source: str = "observer", peak: tuple = (4.0, -3.0, -3
     return result, result.metrics["guide"]
 
 
-def lag_bounds(peak, gain: float) -> tuple[float, float]:
+@cache
+def lag_bounds(peak: tuple, gain: float) -> tuple[float, float]:
     """(force error [N], tip error [m]) expected from the observer's lag 1/K_O plus two periods (the estimate
     is read one step late, the push acts one step before it is seen), with the arm's compliance to a tip force
     under the P-law, λ_max(Λ_f J M⁻¹ Jᵀ)/K_P (Λ_f the RCM-projected tip inertia; ≈ 0.15 m/N here)."""

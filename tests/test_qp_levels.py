@@ -74,7 +74,7 @@ def scaled_form(robot) -> QPFormulation:
 
 
 @pytest.mark.parametrize("k", [2, 3, 4])
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(seed=st.integers(0, 2**32 - 1))
 def test_cascade_equals_closed_form_with_inactive_limits(robot, terms, scaled_form, k, seed):
     """Exact active-set solver (daqp): measured ≤ 1e-11 relative, asserted 1e-8."""

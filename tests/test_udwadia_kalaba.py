@@ -12,7 +12,6 @@ import pytest
 from rcmqp import Controller, InvalidInputError
 from rcmqp.model.robot import PANDA_READY_Q
 from rcmqp.solvers.baselines.udwadia_kalaba import UdwadiaKalaba, spd_sqrt, truncated_pinv
-from rcmqp.solvers.closed_form import ClosedForm
 from tests import aba_loop
 
 ROBOT, N = aba_loop.ROBOT, aba_loop.N
@@ -100,7 +99,7 @@ def test_wrong_residual_raises() -> None:
 def test_closed_loop_spiral_bounded_with_aba() -> None:
     # 4 s spiral (4 turns, 5x faster than the paper's 20 s), perfect model: measured for both variants
     # max |RCM| 1.9e-3 mm and max |tip| 18.0 mm (mean 9.0 mm); the P-law gets 1.7e-3 mm and 0.083 mm.
-    _, tip_p = closed_loop(ClosedForm(), "2d", 4.0)
+    _, tip_p = aba_loop.closed_form_loop("2d", 4.0)
     for original in (False, True):
         rcm, tip = closed_loop(UdwadiaKalaba(original=original), "3d", 4.0)
         assert rcm.max() < 1e-5, rcm.max()

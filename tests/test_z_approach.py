@@ -123,6 +123,6 @@ def test_closed_loop_spiral_bounded_with_aba() -> None:
         rcm, tip = closed_loop(backend, "2d", 4.0)
         assert rcm.max() < 1e-5, rcm.max()
         assert tip.max() < 3e-4, tip.max()
-    rcm_p, tip_p = closed_loop(ClosedForm(), "2d", 4.0)
+    rcm_p, tip_p = aba_loop.closed_form_loop("2d", 4.0)
     assert rcm.mean() < 2.0 * rcm_p.mean() + 1e-7
     assert tip.mean() < 2.0 * tip_p.mean() + 1e-6
