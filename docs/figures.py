@@ -120,7 +120,8 @@ def ideal_spiral(run: Runner) -> str:
 
 def smooth_timing(run: Runner) -> str:
     base = ("run", "spiral", "--tissue-stiffness", "0", "--tissue-damping", "0")
-    peaks = {t: metrics(run(*base, "--timing", t))["torque_rate_max_abs_nm_s"] for t in ("trapezoid", "smooth")}
+    runs = {"trapezoid": run(*base), "smooth": run(*base, "--timing", "smooth")}  # the default: ideal_spiral's run
+    peaks = {t: metrics(out)["torque_rate_max_abs_nm_s"] for t, out in runs.items()}
     return (f"On the 20 s spiral without tissue its torque-rate peak is {g3(peaks['smooth'])} N m/s against "
             f"the trapezoid's {g3(peaks['trapezoid'])} N m/s, on the same path "
             f"({command_line(*base, '--timing', 'smooth')}, `metrics.json`'s `torque_rate_max_abs_nm_s`).\n")
