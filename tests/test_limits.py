@@ -117,3 +117,20 @@ def test_a_robot_needs_every_entry():
 
     with pytest.raises(InvalidInputError, match="missing q_min, q_max, dq_max, tau_rate_max"):
         RobotModel.from_urdf(panda_urdf_path(), PANDA_FLANGE, None, JointLimits(tau_max=FR3_LIMITS.tau_max))
+
+
+def test_a_robot_and_the_safety_layer_reject_missing_entries():
+    """A robot built any way (here replace) needs every entry (the controller's q check reads q_min), and the
+    safety layer both torque entries (it used to put the FR3's rate limit in place of a missing one)."""
+    from dataclasses import replace
+
+    from rcmqp.model.robot import RobotModel
+    from rcmqp.runtime.safety import SafetyLayer
+
+    only_torque = JointLimits(tau_max=FR3_LIMITS.tau_max)
+    with pytest.raises(InvalidInputError, match="a robot needs these JointLimits entries; missing q_min"):
+        replace(RobotModel.panda(), limits=only_torque)
+    with pytest.raises(InvalidInputError, match="SafetyLayer needs these JointLimits entries; missing tau_rate_max"):
+        SafetyLayer.from_limits(only_torque)
+    layer = SafetyLayer.from_limits(replace(only_torque, tau_rate_max=np.full(7, 50.0)))
+    assert np.all(layer.tau_rate_max == 50.0)

@@ -67,6 +67,13 @@ class JointLimits:
         """Whether the joint position or velocity is limited."""
         return self.q_min is not None or self.dq_max is not None
 
+    def complete(self, owner: str, entries: tuple[str, ...] = ENTRIES) -> JointLimits:
+        """These limits, checked to give each of ``entries`` (``owner``, who needs them, names the error)."""
+        missing = [name for name in entries if getattr(self, name) is None]
+        if missing:
+            raise InvalidInputError(f"{owner} needs these JointLimits entries; missing {', '.join(missing)}")
+        return self
+
     def scaled_torque(self, factor: float) -> JointLimits:
         """The same limits with tau_max multiplied by ``factor`` (> 0)."""
         if not factor > 0:

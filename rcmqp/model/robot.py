@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from rcmqp.exceptions import FrameNotFoundError, InvalidInputError
-from rcmqp.limits.joint_limits import ENTRIES, FR3_LIMITS, JointLimits
+from rcmqp.limits.joint_limits import FR3_LIMITS, JointLimits
 from rcmqp.model.description import (
     PANDA_FLANGE,
     TOOL_LINK,
@@ -48,6 +48,9 @@ class RobotModel:
     """The edited MJCF text both pinocchio and MuJoCo read, for an arm from an MJCF file (else empty)."""
     source: str | None = None
     """The model file the arm came from and its SHA-256, ``"path (sha256 …)"`` (None: built in)."""
+
+    def __post_init__(self) -> None:
+        self.limits.complete("a robot")  # the controller's checks, the log and the metrics read every entry
 
     @property
     def n(self) -> int:
@@ -163,10 +166,7 @@ class RobotFile:
 
 def _preset(limits: JointLimits | str) -> JointLimits:
     if isinstance(limits, JointLimits):
-        missing = [name for name in ENTRIES if getattr(limits, name) is None]
-        if missing:
-            raise InvalidInputError(f"a robot's JointLimits need every entry; missing {', '.join(missing)}")
-        return limits
+        return limits.complete("a robot")
     if limits not in PRESETS:
         raise InvalidInputError(f"unknown limits preset {limits!r}; available: {', '.join(PRESETS)}")
     return PRESETS[limits]

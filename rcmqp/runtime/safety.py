@@ -174,6 +174,7 @@ class SafetyLayer:
     @classmethod
     def from_limits(cls, limits=FR3_LIMITS, **kwargs) -> SafetyLayer:
         """A layer with the torque and torque-rate limits of a :class:`~rcmqp.limits.joint_limits.JointLimits`."""
+        limits.complete("SafetyLayer", ("tau_max", "tau_rate_max"))  # a missing one is not the FR3's
         return cls(limits.tau_max, limits.tau_rate_max, **kwargs)
 
     @property
