@@ -60,6 +60,17 @@ def test_platform_model_frames_and_limits(mixed):
         ArmSpec("x", "no_such_robot").build()
 
 
+def test_platform_keeps_its_arms_joint_limit_margin():
+    """The stacked limits keep the largest of the arms' margins (a QP keeps every arm that far inside q_min/q_max)."""
+    from dataclasses import replace
+
+    robot = load_arm("panda")
+    kept = replace(robot, limits=replace(robot.limits, margin=0.05))
+    platform = Platform.join([("a", robot, pin.SE3.Identity(), ready_q("panda")),
+                              ("b", kept, placement((0.6, 0.0, 0.0), (0.0, 0.0, 0.0)), ready_q("panda"))])
+    assert platform.limits.margin == 0.05
+
+
 def test_platform_scene_matches_model(mixed):
     model = build_scene(mixed, visuals=False)
     data = mujoco.MjData(model)

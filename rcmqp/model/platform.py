@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from rcmqp.exceptions import InvalidInputError
-from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.limits.joint_limits import ENTRIES, JointLimits
 from rcmqp.model.catalog import ARMS, default_tool, load_arm, ready_q
 from rcmqp.model.description import TOOL_REF_FRAME, TOOL_TIP_FRAME, ToolMount, ToolSpec
 from rcmqp.model.robot import RobotModel
@@ -126,8 +126,8 @@ class Platform(RobotModel):
             start += robot.n
         model.gravity = pin.Motion(gravity, np.zeros(3))
         first = placed[0]
-        limits = JointLimits(*(np.concatenate([getattr(a.robot.limits, f) for a in placed])
-                               for f in ("q_min", "q_max", "dq_max", "tau_max", "tau_rate_max")))
+        limits = JointLimits(*(np.concatenate([getattr(a.robot.limits, f) for a in placed]) for f in ENTRIES),
+                             margin=max(a.robot.limits.margin for a in placed))  # at least each arm's
         return cls(
             model=model, urdf="", tool=first.robot.tool, limits=limits,
             joint_names=tuple(model.names[1:]), ref_frame=first.ref_frame, tip_frame=first.tip_frame,
