@@ -134,3 +134,17 @@ def test_a_robot_and_the_safety_layer_reject_missing_entries():
         SafetyLayer.from_limits(only_torque)
     layer = SafetyLayer.from_limits(replace(only_torque, tau_rate_max=np.full(7, 50.0)))
     assert np.all(layer.tau_rate_max == 50.0)
+
+
+def test_an_empty_list_of_limits_is_an_error_not_the_robots():
+    """``[]`` (the removed list form's "no limits") raises, naming the parameter, in a stack and in the compiled QP
+    (whose ``or`` took it for "not given" and used all of the robot's limits); JointLimits() is "no limits"."""
+    from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+    from rcmqp.app.trajectory import FixedPoint
+    from rcmqp.solvers.registry import make_backend
+
+    tasks = [RCM(FixedPoint([0.5, 0.0, 0.3])), TipTracking(FixedPoint([0.5, 0.0, 0.2])), NullSpaceImpedance()]
+    with pytest.raises(InvalidInputError, match=r"TaskStack: limits must be a rcmqp\.limits\.JointLimits or None"):
+        TaskStack(tasks, limits=[])
+    with pytest.raises(InvalidInputError, match=r"limits must be a rcmqp\.limits\.JointLimits, got \[\]"):
+        Controller(RobotModel.panda(), TaskStack(tasks), make_backend("qp", "compiled:daqp", limits=[]))

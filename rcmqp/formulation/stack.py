@@ -62,6 +62,8 @@ class TaskStack:
         for t in self.row_tasks:
             if not (np.isfinite(t.weight) and t.weight > 0):
                 raise InvalidInputError(f"{t.name}: weight must be positive and finite, got {t.weight}")
+        if limits is not None and not isinstance(limits, JointLimits):  # e.g. [] no longer means "none"
+            raise InvalidInputError(f"TaskStack: limits must be a rcmqp.limits.JointLimits or None, got {limits!r}")
         self.limits = limits
         self.dt = 1e-3
         """Control period [s], taken from the model terms at :meth:`bind`."""

@@ -60,7 +60,8 @@ class CompiledQP(CompiledBackend):
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
-        self._limits = checked(self.limits or stack.limits or robot.limits, robot.n)
+        given = self.limits if self.limits is not None else stack.limits
+        self._limits = checked(given if given is not None else robot.limits, robot.n)
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = self._qp = None
 
