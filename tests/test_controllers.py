@@ -36,6 +36,19 @@ def test_clipped_holds_bounds_and_reports_it():
     assert inside.status == "ok"
 
 
+def test_clipped_needs_a_tau_max_per_joint():
+    """A closed form clipped to one value (or any other count than the robot's joints) is refused at bind."""
+    from rcmqp import RobotModel
+    from rcmqp.app.scenarios import SpiralScenario
+    from rcmqp.limits import JointLimits
+    from rcmqp.runtime.controller import Controller
+
+    robot = RobotModel.panda()
+    backend = make_backend("closed-form", limits=JointLimits(tau_max=np.ones(1)))
+    with pytest.raises(InvalidInputError, match=r"tau_max has shape \(1,\), the robot 7 joints"):
+        Controller(robot, SpiralScenario().stack(robot), backend)
+
+
 def test_clipped_passes_reset_on():
     calls = []
 

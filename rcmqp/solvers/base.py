@@ -17,7 +17,7 @@ from rcmqp.model.terms import ModelTerms
 @dataclass(frozen=True)
 class Capabilities:
     """What a backend can solve: levels (the most row levels, None = any), inequality_rows (tasks'
-    bounds), limits (joint / torque limit objects), compiled (the step runs as one compiled Function)."""
+    bounds), limits (keeps a JointLimits), compiled (the step runs as one compiled Function)."""
 
     levels: int | None = None
     inequality_rows: bool = False
@@ -133,6 +133,11 @@ class Clipped(BackendWrapper):
     def __init__(self, inner: Backend, tau_max: np.ndarray) -> None:
         super().__init__(inner, "clip")
         self.tau_max = np.asarray(tau_max, dtype=float)
+
+    def bind(self, robot, stack) -> None:
+        if self.tau_max.shape != (robot.n,):  # np.clip would broadcast e.g. one value to every joint
+            raise InvalidInputError(f"{self.name}: tau_max has shape {self.tau_max.shape}, the robot {robot.n} joints")
+        super().bind(robot, stack)
 
     def adjust(self, tau: np.ndarray, terms: ModelTerms | None) -> np.ndarray:
         clipped = np.clip(tau, -self.tau_max, self.tau_max)
