@@ -148,3 +148,15 @@ def test_an_empty_list_of_limits_is_an_error_not_the_robots():
         TaskStack(tasks, limits=[])
     with pytest.raises(InvalidInputError, match=r"limits must be a rcmqp\.limits\.JointLimits, got \[\]"):
         Controller(RobotModel.panda(), TaskStack(tasks), make_backend("qp", "compiled:daqp", limits=[]))
+
+
+def test_limits_keep_their_validated_values():
+    """The entries are read-only copies: changing the array given, or writing into an entry (the shared FR3
+    preset), cannot make validated limits invalid."""
+    given = np.ones(3)
+    limits = JointLimits(tau_max=given)
+    given[0] = -5.0
+    assert limits.tau_max.tolist() == [1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="read-only"):
+        FR3_LIMITS.tau_max[0] = 0.0
+    assert FR3_LIMITS.scaled_torque(0.5).tau_max[0] == 43.5

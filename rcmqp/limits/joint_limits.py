@@ -42,7 +42,8 @@ class JointLimits:
         given = [name for name in ENTRIES if getattr(self, name) is not None]
         n = np.size(getattr(self, given[0])) if given else 0
         for name in given:
-            value = np.asarray(getattr(self, name), dtype=float)
+            value = np.array(getattr(self, name), dtype=float)  # its own read-only copy: it stays as validated
+            value.flags.writeable = False
             if value.shape != (n,):
                 raise InvalidInputError(f"JointLimits.{name} must have shape ({n},), got {value.shape}")
             if not np.all(np.isfinite(value)):
