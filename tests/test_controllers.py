@@ -49,6 +49,16 @@ def test_clipped_needs_a_tau_max_per_joint():
         Controller(robot, SpiralScenario().stack(robot), backend)
 
 
+def test_clipping_needs_a_torque_limit():
+    """A closed form given limits without tau_max (or scaled limits without one) is refused, naming tau_max."""
+    from rcmqp.limits import JointLimits
+
+    with pytest.raises(InvalidInputError, match="clips to a JointLimits' tau_max"):
+        make_backend("closed-form", limits=JointLimits(dq_max=FR3_LIMITS.dq_max))
+    with pytest.raises(InvalidInputError, match="these limits have no tau_max"):
+        make_backend("closed-form", limits=JointLimits(dq_max=FR3_LIMITS.dq_max), torque_limit_scale=0.5)
+
+
 def test_clipped_passes_reset_on():
     calls = []
 
