@@ -43,6 +43,8 @@ def test_optional_entries_validate():
         JointLimits(tau_max=[1.0, -1.0])
     with pytest.raises(InvalidInputError, match="margin"):
         JointLimits([-1.0, -1.0], [1.0, 1.0], margin=1.0)
+    with pytest.raises(InvalidInputError, match=r"a margin \(0.1 rad\) needs q_min and q_max"):
+        JointLimits(tau_max=np.ones(7), margin=0.1)
     with pytest.raises(InvalidInputError, match="q_min and q_max together"):
         JointLimits(q_min=-np.ones(7))
     with pytest.raises(InvalidInputError, match="limits for 2 joints, the robot has 7"):

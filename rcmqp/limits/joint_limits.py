@@ -53,6 +53,8 @@ class JointLimits:
             object.__setattr__(self, name, value)
         if self.q_min is not None and np.any(self.q_min >= self.q_max):
             raise InvalidInputError("JointLimits: q_min must be below q_max on every joint")
+        if self.margin != 0 and self.q_min is None:  # it would be ignored
+            raise InvalidInputError(f"JointLimits: a margin ({self.margin} rad) needs q_min and q_max")
         if not self.margin >= 0 or (self.q_min is not None and np.any(self.q_min + 2 * self.margin >= self.q_max)):
             raise InvalidInputError(f"JointLimits: margin must be ≥ 0 and keep q_min + 2·margin < q_max on every "
                                     f"joint, got {self.margin} rad")
