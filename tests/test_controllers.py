@@ -36,6 +36,29 @@ def test_clipped_holds_bounds_and_reports_it():
     assert inside.status == "ok"
 
 
+def test_clipped_needs_a_tau_max_per_joint():
+    """A closed form clipped to one value (or any other count than the robot's joints) is refused at bind."""
+    from rcmqp import RobotModel
+    from rcmqp.app.scenarios import SpiralScenario
+    from rcmqp.limits import JointLimits
+    from rcmqp.runtime.controller import Controller
+
+    robot = RobotModel.panda()
+    backend = make_backend("closed-form", limits=JointLimits(tau_max=np.ones(1)))
+    with pytest.raises(InvalidInputError, match=r"tau_max has shape \(1,\), the robot 7 joints"):
+        Controller(robot, SpiralScenario().stack(robot), backend)
+
+
+def test_clipping_needs_a_torque_limit():
+    """A closed form given limits without tau_max (or scaled limits without one) is refused, naming tau_max."""
+    from rcmqp.limits import JointLimits
+
+    with pytest.raises(InvalidInputError, match="clips to a JointLimits' tau_max"):
+        make_backend("closed-form", limits=JointLimits(dq_max=FR3_LIMITS.dq_max))
+    with pytest.raises(InvalidInputError, match="these limits have no tau_max"):
+        make_backend("closed-form", limits=JointLimits(dq_max=FR3_LIMITS.dq_max), torque_limit_scale=0.5)
+
+
 def test_clipped_passes_reset_on():
     calls = []
 

@@ -43,6 +43,8 @@ def test_optional_entries_validate():
         JointLimits(tau_max=[1.0, -1.0])
     with pytest.raises(InvalidInputError, match="margin"):
         JointLimits([-1.0, -1.0], [1.0, 1.0], margin=1.0)
+    with pytest.raises(InvalidInputError, match=r"a margin \(0.1 rad\) needs q_min and q_max"):
+        JointLimits(tau_max=np.ones(7), margin=0.1)
     with pytest.raises(InvalidInputError, match="q_min and q_max together"):
         JointLimits(q_min=-np.ones(7))
     with pytest.raises(InvalidInputError, match="limits for 2 joints, the robot has 7"):
@@ -117,3 +119,46 @@ def test_a_robot_needs_every_entry():
 
     with pytest.raises(InvalidInputError, match="missing q_min, q_max, dq_max, tau_rate_max"):
         RobotModel.from_urdf(panda_urdf_path(), PANDA_FLANGE, None, JointLimits(tau_max=FR3_LIMITS.tau_max))
+
+
+def test_a_robot_and_the_safety_layer_reject_missing_entries():
+    """A robot built any way (here replace) needs every entry (the controller's q check reads q_min), and the
+    safety layer both torque entries (it used to put the FR3's rate limit in place of a missing one)."""
+    from dataclasses import replace
+
+    from rcmqp.model.robot import RobotModel
+    from rcmqp.runtime.safety import SafetyLayer
+
+    only_torque = JointLimits(tau_max=FR3_LIMITS.tau_max)
+    with pytest.raises(InvalidInputError, match="a robot needs these JointLimits entries; missing q_min"):
+        replace(RobotModel.panda(), limits=only_torque)
+    with pytest.raises(InvalidInputError, match="SafetyLayer needs these JointLimits entries; missing tau_rate_max"):
+        SafetyLayer.from_limits(only_torque)
+    layer = SafetyLayer.from_limits(replace(only_torque, tau_rate_max=np.full(7, 50.0)))
+    assert np.all(layer.tau_rate_max == 50.0)
+
+
+def test_an_empty_list_of_limits_is_an_error_not_the_robots():
+    """``[]`` (the removed list form's "no limits") raises, naming the parameter, in a stack and in the compiled QP
+    (whose ``or`` took it for "not given" and used all of the robot's limits); JointLimits() is "no limits"."""
+    from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+    from rcmqp.app.trajectory import FixedPoint
+    from rcmqp.solvers.registry import make_backend
+
+    tasks = [RCM(FixedPoint([0.5, 0.0, 0.3])), TipTracking(FixedPoint([0.5, 0.0, 0.2])), NullSpaceImpedance()]
+    with pytest.raises(InvalidInputError, match=r"TaskStack: limits must be a rcmqp\.limits\.JointLimits or None"):
+        TaskStack(tasks, limits=[])
+    with pytest.raises(InvalidInputError, match=r"limits must be a rcmqp\.limits\.JointLimits, got \[\]"):
+        Controller(RobotModel.panda(), TaskStack(tasks), make_backend("qp", "compiled:daqp", limits=[]))
+
+
+def test_limits_keep_their_validated_values():
+    """The entries are read-only copies: changing the array given, or writing into an entry (the shared FR3
+    preset), cannot make validated limits invalid."""
+    given = np.ones(3)
+    limits = JointLimits(tau_max=given)
+    given[0] = -5.0
+    assert limits.tau_max.tolist() == [1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="read-only"):
+        FR3_LIMITS.tau_max[0] = 0.0
+    assert FR3_LIMITS.scaled_torque(0.5).tau_max[0] == 43.5
