@@ -42,7 +42,8 @@ class JointLimits:
         given = [name for name in ENTRIES if getattr(self, name) is not None]
         n = np.size(getattr(self, given[0])) if given else 0
         for name in given:
-            value = np.asarray(getattr(self, name), dtype=float)
+            value = np.array(getattr(self, name), dtype=float)  # its own read-only copy: it stays as validated
+            value.flags.writeable = False
             if value.shape != (n,):
                 raise InvalidInputError(f"JointLimits.{name} must have shape ({n},), got {value.shape}")
             if not np.all(np.isfinite(value)):
@@ -52,6 +53,8 @@ class JointLimits:
             object.__setattr__(self, name, value)
         if self.q_min is not None and np.any(self.q_min >= self.q_max):
             raise InvalidInputError("JointLimits: q_min must be below q_max on every joint")
+        if self.margin != 0 and self.q_min is None:  # it would be ignored
+            raise InvalidInputError(f"JointLimits: a margin ({self.margin} rad) needs q_min and q_max")
         if not self.margin >= 0 or (self.q_min is not None and np.any(self.q_min + 2 * self.margin >= self.q_max)):
             raise InvalidInputError(f"JointLimits: margin must be ≥ 0 and keep q_min + 2·margin < q_max on every "
                                     f"joint, got {self.margin} rad")
@@ -66,6 +69,13 @@ class JointLimits:
     def has_motion_limits(self) -> bool:
         """Whether the joint position or velocity is limited."""
         return self.q_min is not None or self.dq_max is not None
+
+    def complete(self, owner: str, entries: tuple[str, ...] = ENTRIES) -> JointLimits:
+        """These limits, checked to give each of ``entries`` (``owner``, who needs them, names the error)."""
+        missing = [name for name in entries if getattr(self, name) is None]
+        if missing:
+            raise InvalidInputError(f"{owner} needs these JointLimits entries; missing {', '.join(missing)}")
+        return self
 
     def scaled_torque(self, factor: float) -> JointLimits:
         """The same limits with tau_max multiplied by ``factor`` (> 0)."""
