@@ -162,3 +162,21 @@ def test_limits_keep_their_validated_values():
     with pytest.raises(ValueError, match="read-only"):
         FR3_LIMITS.tau_max[0] = 0.0
     assert FR3_LIMITS.scaled_torque(0.5).tau_max[0] == 43.5
+
+
+def test_limits_compare_by_value():
+    """Equal entries and margin are equal limits (and hash alike); one entry changed or missing is not."""
+    copy = JointLimits(*(np.array(getattr(FR3_LIMITS, name)) for name in
+                         ("q_min", "q_max", "dq_max", "tau_max", "tau_rate_max")))
+    assert copy == FR3_LIMITS and hash(copy) == hash(FR3_LIMITS) and len({copy, FR3_LIMITS}) == 1
+    assert FR3_LIMITS.scaled_torque(0.5) != FR3_LIMITS
+    assert JointLimits(tau_max=FR3_LIMITS.tau_max) != JointLimits(tau_max=FR3_LIMITS.tau_max,
+                                                                  tau_rate_max=FR3_LIMITS.tau_rate_max)
+    assert JointLimits(FR3_LIMITS.q_min, FR3_LIMITS.q_max, margin=0.1) != JointLimits(FR3_LIMITS.q_min,
+                                                                                     FR3_LIMITS.q_max)
+    assert FR3_LIMITS != "FR3"
+
+
+def test_a_scalar_entry_is_named():
+    with pytest.raises(InvalidInputError, match=r"JointLimits\.tau_max must be a 1-D array, one value per joint"):
+        JointLimits(tau_max=87.0)

@@ -44,6 +44,9 @@ class JointLimits:
         for name in given:
             value = np.array(getattr(self, name), dtype=float)  # its own read-only copy: it stays as validated
             value.flags.writeable = False
+            if value.ndim != 1:
+                raise InvalidInputError(f"JointLimits.{name} must be a 1-D array, one value per joint, got shape "
+                                        f"{value.shape}")
             if value.shape != (n,):
                 raise InvalidInputError(f"JointLimits.{name} must have shape ({n},), got {value.shape}")
             if not np.all(np.isfinite(value)):
@@ -59,6 +62,17 @@ class JointLimits:
             raise InvalidInputError(f"JointLimits: margin must be ≥ 0 and keep q_min + 2·margin < q_max on every "
                                     f"joint, got {self.margin} rad")
         object.__setattr__(self, "margin", float(self.margin))
+
+    def __eq__(self, other: object) -> bool:
+        """Equal entries (None where either is None) and margin."""
+        if not isinstance(other, JointLimits):
+            return NotImplemented
+        return self.margin == other.margin and all(
+            (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+            for a, b in ((getattr(self, name), getattr(other, name)) for name in ENTRIES))
+
+    def __hash__(self) -> int:
+        return hash((self.margin, self.n, tuple(getattr(self, name) is None for name in ENTRIES)))
 
     @property
     def n(self) -> int:
