@@ -4,6 +4,9 @@ before any clipping, the relaxed stage and the fallback."""
 
 from __future__ import annotations
 
+import gc
+import weakref
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -259,3 +262,21 @@ def test_the_kkt_check_refuses_a_perturbed_answer(robot, scale):
             array[i] = kept
     stage.checker.call()
     assert qp.verdict[0] == 1.0
+
+
+def test_a_discarded_compiled_qp_frees_its_solvers_at_once(robot):
+    """No reference cycle keeps a dropped controller's stages (daqp's C workspaces, the check, the arrays) alive
+    until the cyclic garbage collector runs: they go with the last reference, as the numpy QP's do."""
+    q, dq, trocar, target, elbow = _state(robot, 7)
+    backend = CompiledQP("daqp", limits=robot.limits.scaled_torque(0.3), closed_form_first=False, jit=False)
+    ctrl = Controller(robot, _stack("paper", trocar, target, elbow), backend)
+    ctrl.reset(q)
+    ctrl.step(q, dq, 0.0)
+    assert backend.status.startswith(("solved", "relaxed"))
+    stages = weakref.ref(backend._qp)
+    gc.disable()
+    try:
+        del ctrl, backend
+        assert stages() is None
+    finally:
+        gc.enable()

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from functools import cache
+from functools import cache, partial
 
 import casadi as ca
 import numpy as np
@@ -189,7 +189,8 @@ class _CompiledConic:
         *_, self.fallback, scale, self.flags = compiled.extra
         self.previous = compiled.previous  # bound to the data Function: previous command, rate flag
         self.command = self.previous[:n]  # τ − g of the last step [N m], written by the check
-        self.groups, self.status = task_groups(problem.levels), cache(self._status)
+        self.groups = task_groups(problem.levels)
+        self.status = cache(partial(_status, tuple(dict.fromkeys(name for name, _ in self.groups))))  # no cycle
         self.raw, self.tau, self.verdict = np.zeros(n), np.zeros(n), np.zeros(3)
         shared = (scale, pairs[-4], problem.g, [self.raw, self.tau, self.command, self.verdict], compiled.jit_active)
         equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
@@ -223,14 +224,15 @@ class _CompiledConic:
         for stage in self.stages.values():
             stage.cold = True
 
-    def _status(self, key: tuple | None) -> str:
-        """The status of (the check's violation code, widened), or of None (the fallback): "solved" or
-        "relaxed:<tasks>" naming the tasks with a row violated beyond the tolerance, "+joint_braking" if widened."""
-        if key is None:
-            return "fallback:solver"
-        code, widened = key
-        names = [name for i, name in enumerate(dict.fromkeys(n for n, _ in self.groups)) if int(code) >> i & 1]
-        return ("relaxed:" + "+".join(names) if names else "solved") + ("+joint_braking" if widened else "")
+
+def _status(tasks: tuple, key: tuple | None) -> str:
+    """The status of (the check's violation code, widened), or of None (the fallback): "solved" or
+    "relaxed:<tasks>" naming the ``tasks`` with a row violated beyond the tolerance, "+joint_braking" if widened."""
+    if key is None:
+        return "fallback:solver"
+    code, widened = key
+    names = [name for i, name in enumerate(tasks) if int(code) >> i & 1]
+    return ("relaxed:" + "+".join(names) if names else "solved") + ("+joint_braking" if widened else "")
 
 
 class _Stage:
