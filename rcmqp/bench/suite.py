@@ -105,8 +105,7 @@ class Replay:
 
 
 def time_steps(controller: Controller, states: States) -> Replay:
-    """Replay ``states`` through ``controller.command`` (the loop's call), timing one ``pin.computeAllTerms`` on its
-    own Data right before each step (T0 next to the step: the machine's noise as the step sees it)."""
+    """Replay ``states`` through ``controller.command``, each step after one timed ``pin.computeAllTerms`` (T0 next)."""
     model, count = controller.robot.model, len(states)
     data, clock, command, backend = model.createData(), time.perf_counter, controller.command, controller.backend
     times, tau, status = np.zeros((count, 2)), np.zeros((count, controller.robot.n)), []
@@ -127,8 +126,7 @@ def time_steps(controller: Controller, states: States) -> Replay:
 
 
 def alone_t0(model: pin.Model, states: States, passes: int = 3) -> np.ndarray:
-    """``pin.computeAllTerms`` on each of ``states``, ``passes`` times in a tight loop on its own Data [µs]: the T0
-    no step runs next to (a heavy step's cache misses and clock changes inflate the one timed beside it)."""
+    """T0 alone [µs]: ``pin.computeAllTerms`` on each of ``states``, ``passes`` times in a tight loop, own Data."""
     data, clock, times = model.createData(), time.perf_counter, np.zeros((passes, len(states)))
     gc.collect()
     gc.disable()
@@ -145,8 +143,7 @@ def alone_t0(model: pin.Model, states: States, passes: int = 3) -> np.ndarray:
 
 def summary(replays: list[Replay], t0: float, reference: Replay | None = None) -> dict:
     """Median and p99 of the first replay as ratios to ``t0`` [µs] (T0 alone); the p99 of the per-state best over the
-    replays (noise hits one replay at a state, a step's own work all); the median over T0 next to the step (the
-    second column); the largest |Δτ| to ``reference`` [N m]."""
+    replays; the median over T0 next to the step; the largest |Δτ| to ``reference`` [N m] (docs/benchmarks.md)."""
     first = replays[0]
     t0_next = float(np.median(first.t0))
     best_step = np.min([r.step for r in replays], axis=0)
@@ -186,8 +183,7 @@ def summaries(runs: list, t0: float) -> list[dict]:
 
 
 def bracketed(model: pin.Model, sets: list[States], timed_runs) -> tuple[list, dict]:
-    """``timed_runs()`` between two :func:`alone_t0` loops on ``sets``: its result and T0 [µs], before, after and the
-    median of both (the ratios' reference: none of the timed steps can bias it)."""
+    """``timed_runs()`` between two :func:`alone_t0` loops on ``sets``: its result, T0 [µs] before, after, overall."""
     before = np.concatenate([alone_t0(model, s) for s in sets])
     runs = timed_runs()
     after = np.concatenate([alone_t0(model, s) for s in sets])
@@ -196,8 +192,7 @@ def bracketed(model: pin.Model, sets: list[States], timed_runs) -> tuple[list, d
 
 
 def four_level_stack(robot, scenario: SpiralScenario, third: str = "elbow") -> TaskStack:
-    """RCM; tip; a third level; posture. ``third``: "elbow" (panda_link4's height held where it starts: damped on
-    some spiral states) or "roll" (the tool's roll about its shaft held where it starts: always free)."""
+    """RCM; tip; ``third`` held where it starts: "elbow" (panda_link4's height) or "roll" (the shaft roll); posture."""
     if third not in ("elbow", "roll"):
         raise InvalidInputError(f"four-level stack: third must be 'elbow' or 'roll', got {third!r}")
     paper = scenario.stack(robot)
@@ -301,8 +296,8 @@ def run_benchmarks(settings: BenchSettings) -> dict:
 
 
 def scaling(settings: BenchSettings, scenario: SpiralScenario, base: States, bar) -> list[dict]:
-    """The closed forms and the compiled QP (FR3 limits) on platforms of 1..arms Pandas; ratios to each platform's
-    own T0 (alone, before and after its replays); torques compared with the numpy closed form's."""
+    """The closed forms and the compiled QP (FR3 limits) on platforms of 1..arms Pandas, as ratios to each platform's
+    own T0 alone; torques compared with the numpy closed form's."""
     rows = []
     for arms in range(1, settings.arms + 1):
         robot, states = bench_platform(arms, scenario.tool_mass), base.tiled(arms)

@@ -1,6 +1,5 @@
 """One step's limit data of a :class:`~rcmqp.limits.joint_limits.JointLimits` written once in ``ops`` (numpy, or
-casadi SX when traced): braking, the joint rows' acceleration bounds, the torque ∩ rate box and the fallback torque
-(docs/backends.md)."""
+casadi SX when traced); docs/backends.md, "The limit data in detail"."""
 
 from __future__ import annotations
 
@@ -18,8 +17,7 @@ BIG = 1e9
 the rate box on a step without a previous command."""
 
 ROUNDING_MARGIN = 1e-9
-"""Relative shrink of the rate box, so that the rounding of τ − g never puts a command a few ulp
-outside the robot's own rate box (the safety layer would then change it)."""
+"""Relative shrink of the rate box, so that rounding never puts τ − g a few ulp outside the robot's own."""
 
 
 class LimitState(NamedTuple):
@@ -38,9 +36,8 @@ class LimitState(NamedTuple):
 
 
 def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
-    """Per joint j, the largest |q̈_j| [rad/s²] (or its rate) one joint alone can be given, the other
-    joints' accelerations held, without any joint's torque changing by more than ``margin``:
-    a_j = min_k margin_k / |M_kj| (the column of M is the torque that takes)."""
+    """Per joint j, the largest |q̈_j| [rad/s²] (or its rate) one joint alone can be given, the others held,
+    without any joint's torque changing by more than ``margin``: a_j = min_k margin_k / |M_kj|."""
     if not ops.is_symbolic:
         return (margin[:, None] / ops.maximum(ops.abs(M), 1e-12)).min(axis=0)
     return ops.concat([ca.mmin(margin / ops.maximum(ops.abs(M[:, j]), 1e-12)) for j in range(M.shape[0])])
@@ -48,9 +45,8 @@ def single_joint_capacity(ops, M: Any, margin: Any) -> Any:
 
 def braking(ops, limits: JointLimits, state: LimitState, fraction: float, brake_acc: Any,
             brake_acc_min: float) -> tuple[Any, Any]:
-    """Deceleration [rad/s²] and jerk [rad/s³] per joint the braking curves may count on: ``fraction`` of the
-    :func:`single_joint_capacity` of the torque margin τ_max − |h| (at least ``brake_acc_min``; ``brake_acc``
-    without a torque limit) and of the torque rate (None without a rate limit); docs/backends.md."""
+    """Deceleration [rad/s²] and jerk [rad/s³] (None without a rate limit) per joint the braking curves may count
+    on: ``fraction`` of the :func:`single_joint_capacity` of the torque margin and rate; docs/backends.md."""
     if limits.tau_max is None:
         acc = brake_acc + 0.0 * state.dq
     else:
@@ -62,9 +58,8 @@ def braking(ops, limits: JointLimits, state: LimitState, fraction: float, brake_
 
 def joint_acceleration_bounds(ops, limits: JointLimits, state: LimitState, brake_acc: Any,
                               brake_jerk: Any) -> tuple[Any, Any]:
-    """Bounds on q̈ [rad/s²] from the joint position and velocity limits: the intersection of their viable
-    next-step velocities (which contains 0) and how fast those move, then
-    :func:`~rcmqp.limits.viability.acceleration_bounds` (never empty). ±BIG without either limit."""
+    """Bounds on q̈ [rad/s²] from the joint position and velocity limits, their viable next-step velocities
+    intersected (never empty: :func:`~rcmqp.limits.viability.acceleration_bounds`); ±BIG without either limit."""
     if not limits.has_motion_limits:
         return -BIG + 0.0 * state.dq, BIG + 0.0 * state.dq
     speeds = []
@@ -108,8 +103,7 @@ def braking_torque(ops, state: LimitState, acc_lo: Any, acc_hi: Any, tau_lo: Any
 
 
 ROUNDING = 1e-9
-"""Relative room [1] left around the braking acceleration in :func:`compatible_acceleration_bounds`, so
-that τ_b satisfies the joint rows also after rounding (e.g. when the box fixes τ: zero width)."""
+"""Relative room [1] around q̈_b in :func:`compatible_acceleration_bounds`, so τ_b keeps the rows despite rounding."""
 
 
 def compatible_acceleration_bounds(ops, acc_lo: Any, acc_hi: Any, qdd_b: Any) -> tuple[Any, Any]:
@@ -133,9 +127,8 @@ class StepLimits(NamedTuple):
 
 def step_limits(ops, limits: JointLimits, state: LimitState, fraction: Any, brake_acc: Any,
                 brake_acc_min: Any) -> StepLimits:
-    """Every limit's data of one step: :func:`braking`, :func:`joint_acceleration_bounds`,
-    :func:`torque_box` and the rows made compatible with the box (without motion limits the rows
-    stay at ±BIG)."""
+    """Every limit's data of one step: :func:`braking`, :func:`joint_acceleration_bounds`, :func:`torque_box`
+    and the rows made compatible with the box (±BIG without motion limits)."""
     acc_lo, acc_hi = joint_acceleration_bounds(
         ops, limits, state, *braking(ops, limits, state, fraction, brake_acc, brake_acc_min))
     tau_lo, tau_hi = torque_box(ops, limits, state)
@@ -167,8 +160,7 @@ def _room_along(ops, value: Any, change: Any, lo: Any, hi: Any) -> Any:
 
 
 class CompiledStepLimits:
-    """:func:`step_limits` of one set of limits traced into a casadi Function (the numpy QP's evaluator:
-    the same formulas in numpy are many small array operations); ``limits`` views its outputs."""
+    """:func:`step_limits` of one set of limits traced into a casadi Function (the numpy QP's evaluator)."""
 
     def __init__(self, limits: JointLimits, n: int) -> None:
         sym = ca.SX.sym

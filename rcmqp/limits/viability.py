@@ -7,8 +7,7 @@ from typing import Any
 
 
 def braking_speed(ops, distance: Any, a_brake: Any, dt: float, jerk: Any = None) -> Any:
-    """The largest speed [unit/s] from which braking at a_brake (and jerk) in steps of dt stops within
-    ``distance`` [unit]: v = sqrt(c² + 2 a_b d) − c, c = a_b dt (+ a_b² / (2 j)) (docs/math.md)."""
+    """The largest speed [unit/s] from which braking at a_brake (and jerk) in steps of dt stops within ``distance``."""
     c = _lag(a_brake, dt, jerk)
     return ops.sqrt(c * c + 2.0 * a_brake * distance) - c
 
@@ -21,9 +20,8 @@ def _lag(a_brake: Any, dt: float, jerk: Any) -> Any:
 
 def position_speed_bounds(ops, x: Any, dx: Any, x_min: Any, x_max: Any, a_brake: Any, dt: float,
                           jerk: Any = None) -> tuple[Any, Any, Any, Any]:
-    """(v_lo, v_hi, rate_lo, rate_hi): the viable next-step velocities for x_min ≤ x ≤ x_max, v_hi = min(braking
-    speed, max(x_max − x, 0) / dt), v_lo likewise (v_lo ≤ 0 ≤ v_hi, also past a bound), and their rates of
-    change along the braking curve [unit/s²] (docs/math.md)."""
+    """(v_lo, v_hi, rate_lo, rate_hi): the viable next-step velocities for x_min ≤ x ≤ x_max (v_lo ≤ 0 ≤ v_hi, also
+    past a bound) and their rates of change along the braking curve [unit/s²] (docs/math.md)."""
     d_hi = ops.maximum(x_max - x, 0.0)
     d_lo = ops.maximum(x - x_min, 0.0)
     b_hi = braking_speed(ops, d_hi, a_brake, dt, jerk)
@@ -43,9 +41,8 @@ def speed_cap_bounds(ops, dx: Any, v_min: Any, v_max: Any, a_brake: Any, dt: flo
 
 def acceleration_bounds(ops, dx: Any, v_lo: Any, v_hi: Any, dt: float, jerk: Any = None, rate_lo: Any = 0.0,
                         rate_hi: Any = 0.0) -> tuple[Any, Any]:
-    """Bounds on ẍ [unit/s²] that bring ẋ⁺ = ẋ + ẍ dt into [v_lo, v_hi] (see the module doc);
-    rate_lo / rate_hi [unit/s²]: how fast v_lo / v_hi change (a bound that moves towards ẋ must be
-    followed, so the jerk term is taken relative to it)."""
+    """Bounds on ẍ [unit/s²] that bring ẋ⁺ = ẋ + ẍ dt into [v_lo, v_hi]; rate_lo / rate_hi [unit/s²]: how fast
+    v_lo / v_hi change (docs/math.md)."""
     lo = (v_lo - dx) / dt
     hi = (v_hi - dx) / dt
     if jerk is None:
@@ -60,9 +57,8 @@ def acceleration_bounds(ops, dx: Any, v_lo: Any, v_hi: Any, dt: float, jerk: Any
 
 def viable_acceleration_bounds(ops, x: Any, dx: Any, x_min: Any, x_max: Any, v_max: Any, a_brake: Any,
                                dt: float, jerk: Any = None) -> tuple[Any, Any]:
-    """Bounds on ẍ [unit/s²] that keep x in [x_min, x_max] with |ẋ| ≤ v_max, braking at a_brake
-    [unit/s²] (and jerk [unit/s³], optional): :func:`position_speed_bounds` ∩ :func:`speed_cap_bounds`,
-    then :func:`acceleration_bounds`. Never empty; contains −ẋ/dt without a jerk."""
+    """Bounds on ẍ [unit/s²] that keep x in [x_min, x_max] with |ẋ| ≤ v_max, braking at a_brake [unit/s²] (and
+    jerk [unit/s³], optional); never empty, and containing −ẋ/dt without a jerk."""
     p_lo, p_hi, r_lo, r_hi = position_speed_bounds(ops, x, dx, x_min, x_max, a_brake, dt, jerk)
     c_lo, c_hi = speed_cap_bounds(ops, dx, -v_max, v_max, a_brake, dt)
     return acceleration_bounds(ops, dx, ops.maximum(p_lo, c_lo), ops.minimum(p_hi, c_hi), dt, jerk,

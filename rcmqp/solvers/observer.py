@@ -45,9 +45,8 @@ def state_gain_for_noise(noise_std: float, dt: float) -> float:
 
 
 class MomentumObserver:
-    """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm; gain K_O [1/s], scalar or per joint.
-    :meth:`update` once per step with the state, the command [N m, without gravity] since the last call and any
-    measured external torque."""
+    """Estimates τ_ext [N m] from (q, q̇, t) and the torque that reached the arm [N m, without gravity], updated once
+    per step; gain K_O [1/s], scalar or per joint."""
 
     def __init__(self, robot: RobotModel, gain: float | np.ndarray = DEFAULT_GAIN) -> None:
         self.robot = robot
@@ -70,9 +69,8 @@ class MomentumObserver:
 
     def update(self, q: np.ndarray, dq: np.ndarray, t: float, applied: np.ndarray,
                known: np.ndarray | None = None) -> np.ndarray:
-        """Advance to state (q [rad], q̇ [rad/s]) at time t [s], the arm having applied ``applied`` [N m, without
-        gravity] since the last update; ``known``: the external torque measured now [N m], taken as acting over
-        the coming period and not estimated; return r [N m], the rest of τ_ext."""
+        """Advance to (q [rad], q̇ [rad/s]) at t [s] after ``applied`` [N m, without gravity] since the last update;
+        ``known``: the measured external torque [N m], not estimated; return r [N m], the rest of τ_ext."""
         model, data = self.robot.model, self._data
         M = pin.crba(model, data, q)  # upper triangle only
         M[self._lower] = M.T[self._lower]
@@ -95,9 +93,8 @@ class MomentumObserver:
 
 
 class StateEstimator:
-    """Joint state (q̂ [rad], q̇̂ [rad/s]) from measured positions, the torque that acted and an external
-    torque estimate, advanced with the model (ABA) and corrected by the position innovation with gain α
-    in (0, 1), scalar or per joint (β = α²/(2 − α))."""
+    """Joint state (q̂ [rad], q̇̂ [rad/s]) from measured positions, the torque that acted and an external torque
+    estimate, predicted by the model and corrected with gain α in (0, 1), scalar or per joint (docs/observer.md)."""
 
     def __init__(self, robot: RobotModel, gain: float | np.ndarray) -> None:
         alpha = per_joint("state estimate", "gain α", gain, robot.n)
@@ -111,8 +108,7 @@ class StateEstimator:
 
     @classmethod
     def for_observer(cls, robot: RobotModel, observer_gain: float | np.ndarray, dt: float) -> StateEstimator:
-        """The estimate the momentum observer of gain K_O [1/s] runs on at period dt [s]:
-        α = max(0.3, 2 K_O dt / (1 + 2 K_O dt)) per joint."""
+        """The estimate the momentum observer of gain K_O [1/s] runs on at period dt [s] (α: docs/observer.md)."""
         k = per_joint("state estimate", "observer gain K_O [1/s]", observer_gain, robot.n)
         if not (np.isfinite(dt) and dt > 0):
             raise InvalidInputError(f"state estimate: dt [s] must be positive, got {dt}")
@@ -160,9 +156,8 @@ class StateEstimator:
 
 
 class ObservedBackend(BackendWrapper):
-    """A backend plus the compensation τ_inner + w_f N_cᵀ(−τ̂) + w_c (I − N_cᵀ)(−τ̂), τ̂ = r + ``known(q, t)`` (a measured
-    external torque [N m], else 0); optionally on a state estimate ``delay_steps`` ahead; ``history``: keep each
-    step's estimate for :meth:`arrays` (off in robot sessions, whose length is open; docs/observer.md)."""
+    """A backend plus the observer's compensation of τ̂ = r + ``known(q, t)`` (measured external torque [N m], else 0),
+    optionally on a state estimate ``delay_steps`` ahead; ``history``: keep each step's estimate (docs/observer.md)."""
 
     def __init__(
         self, inner: Backend, gain: float | np.ndarray = DEFAULT_GAIN, free_weight: float = 1.0,
@@ -232,8 +227,7 @@ class ObservedBackend(BackendWrapper):
         self._unreported = None
 
     def _inputs(self, q: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray | None]:
-        """The command that acted over the period that just ended (zero before the first arrived) and the
-        measured external torque [N m] at (q, t) (None without ``known``)."""
+        """The command that acted over the last period (zero before the first) and ``known`` [N m] (or None)."""
         if self.observer is None:
             raise InvalidInputError("ObservedBackend: bind() was not called")
         if self._unreported is not None:
@@ -272,8 +266,7 @@ class ObservedBackend(BackendWrapper):
 
     def _compensate(self, tau: np.ndarray, problem: Problem, r: np.ndarray, t: float,
                     known: np.ndarray | None = None) -> np.ndarray:
-        """``tau`` plus the weighted compensation of r and the ``known`` torque, split with ``problem``'s
-        projector; the history records it at the measurement time t [s]."""
+        """``tau`` plus the weighted compensation of r and ``known``; the history records it at time t [s]."""
         constraint = problem.levels[0]
         Jc = constraint.jacobian
         estimate = -r if known is None else -(r + known)

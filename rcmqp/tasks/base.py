@@ -51,8 +51,7 @@ def pd_force(kp: Any, kd: Any, error: Any, error_rate: Any) -> Any:
 
 
 class Parameter:
-    """A task attribute kept in the task's parameter vector ``params``: reading it gives its part
-    (a view, or a float for a scalar), assigning it writes into the vector in place."""
+    """A task attribute stored in its part of the task's vector ``params`` (read: a view or a float; set: in place)."""
 
     def __set_name__(self, owner: type, name: str) -> None:
         self.name = name
@@ -106,9 +105,7 @@ class PointSignal:
         return self.out
 
     def expression(self, ops, t) -> Any:
-        """The signal as a formula of the time ``t`` in ``ops`` (a (9,) vector), if the trajectory
-        writes its formula as ``expression(ops, t)`` (as rcmqp's trajectories do), else None (the
-        signal is then evaluated in Python each step)."""
+        """The (9,) signal as a formula of ``t`` in ``ops`` from the trajectory's ``expression(ops, t)``, else None."""
         formula = getattr(self.trajectory, "expression", None)
         if formula is None:
             return None
@@ -177,8 +174,7 @@ class RowTask(Task):
         self.frame_ids = tuple(terms.require(f) for f in self.frames)
 
     def set_gains(self, kp: float | np.ndarray, kd: float | np.ndarray | None = None) -> None:
-        """Replace the stiffness kp and damping kd (default 2·sqrt(kp)); every backend uses them
-        from the next control step on (units as the task's constructor)."""
+        """Replace kp and kd (default 2·sqrt(kp); units as the constructor's), used from the next control step on."""
         self.kp, self.kd = gains(self.name, kp, kd, self.size)
 
     def signal(self, t: float) -> np.ndarray:
@@ -186,13 +182,11 @@ class RowTask(Task):
         return np.zeros(0) if self.point_signal is None else self.point_signal(t)
 
     def signal_expression(self, ops, t: Any) -> Any:
-        """:meth:`signal` as a formula of the time ``t`` in ``ops``, or None (the compiled step then takes
-        the signal from :meth:`signal` each step)."""
+        """:meth:`signal` as a formula of the time ``t`` in ``ops``, or None (docs/custom-task.md)."""
         return None if self.point_signal is None else self.point_signal.expression(ops, t)
 
     def parameters(self) -> np.ndarray:
-        """The task's parameters (gains first) as one vector, read by every backend at every step:
-        ``params`` where the task keeps one (read in place), else kp and kd."""
+        """The task's parameters (gains first), read by every backend each step: ``params``, else kp and kd."""
         return self.params if self.params is not None else np.concatenate((self.kp, self.kd))
 
     def rows(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any) -> TaskRows:
@@ -201,8 +195,7 @@ class RowTask(Task):
 
     def bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
                dt: float) -> BoundRows:
-        """The inequality rows (see :class:`BoundRows`), written in ``ops``; ``dt`` [s] is the
-        control period the position-to-acceleration (viability) rule looks ahead by."""
+        """The inequality rows (see :class:`BoundRows`), written in ``ops``; ``dt`` [s]: the viability look-ahead."""
         raise NotImplementedError(f"{self.name}: {type(self).__name__} has no inequality rows")
 
     def rows_and_bounds(self, ops, frames: Sequence[FrameState], q: Any, dq: Any, signal: Any, params: Any,
