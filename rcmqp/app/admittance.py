@@ -69,8 +69,7 @@ class Admittance:
         return self._step[1]
 
     def advance(self, force: np.ndarray, t: float) -> None:
-        """Integrate from the last time to t [s] with ``force`` [N] held; on the sphere the state is put
-        back on it (radius, tangential velocity) after each step."""
+        """Integrate from the last time to t [s] with ``force`` [N] held (on the sphere: projected back each step)."""
         if self.t is not None and t > self.t:
             self._integrate(np.asarray(force, dtype=float), t - self.t)
         self.t = t if self.t is None else max(self.t, t)
@@ -154,9 +153,8 @@ class TipForce:
 
 
 class HandGuide(BackendWrapper):
-    """``inner`` with the tip task's :class:`Admittance` reference advanced each step by the hand's force:
-    ``sensor(t)`` [N] where a sensor measures it, else the estimate from ``torques()`` (τ_ext [N m]), else none;
-    ``delay_steps``: periods the state it is given runs ahead of the measurement (the sensor is read at that)."""
+    """``inner`` with the tip task's :class:`Admittance` reference advanced each step by the hand's force: ``sensor(t)``
+    [N], else estimated from ``torques()`` (τ_ext [N m]), else none; ``delay_steps``: the state's lead [periods]."""
 
     def __init__(self, inner: Backend, sensor: Callable[[float], np.ndarray] | None = None,
                  torques: Callable[[], np.ndarray] | None = None, tip: str = "tip", delay_steps: int = 0) -> None:
@@ -210,9 +208,8 @@ class HandGuide(BackendWrapper):
 
 def guided(inner: Backend, source: str = "observer", sensor: Callable[[float], np.ndarray] | None = None,
            observer_gain: float = DEFAULT_GAIN, delay_steps: int = 0) -> tuple[ObservedBackend, HandGuide]:
-    """``inner`` hand-guided and compensated by the momentum observer of gain K_O [1/s]; the force from the
-    observer ("observer"), ``sensor`` ("sensor": its torque is compensated at once and kept out of the observer's
-    estimate) or none ("off"); (the backend to run, its guide)."""
+    """(backend, guide): ``inner`` hand-guided and compensated by the momentum observer of gain K_O [1/s], the force
+    from the observer ("observer"), ``sensor`` ("sensor") or none ("off"); docs/energy.md."""
     if source not in ("observer", "sensor", "off"):
         raise InvalidInputError(f"hand guide: source must be observer, sensor or off, got {source!r}")
     if (source == "sensor") != (sensor is not None):

@@ -24,8 +24,7 @@ LOG_DECADES = 6
 
 
 def run_style(i: int, samples: int) -> dict:
-    """Line style of the i-th run of an overlay: colour, dash pattern and (from the fifth run on)
-    sparse markers, so curves lying on top of each other stay visible."""
+    """Line style of the i-th run of an overlay: colour, dash pattern and (from the fifth run on) sparse markers."""
     marker = MARKERS[(i // len(LINE_STYLES)) % len(MARKERS)]
     style = {"color": f"C{i % 10}", "linestyle": LINE_STYLES[i % len(LINE_STYLES)], "lw": 1.1 if i == 0 else 0.9}
     if marker:
@@ -50,9 +49,8 @@ def coincidence_labels(series: dict[str, np.ndarray], rtol: float = COINCIDE_RTO
 
 
 def overlay(ax, t: dict[str, np.ndarray], series: dict[str, np.ndarray], log_scale: bool = False) -> None:
-    """Plot one panel of several runs: distinct styles, coinciding curves named in the legend; on a
-    log axis the first sample (t = 0, where errors and torques start at zero) and non-positive
-    values are left out, and the axis spans at most :data:`LOG_DECADES` decades below the peak."""
+    """Plot one panel of several runs: distinct styles, coinciding curves named in the legend; a log axis leaves
+    out t = 0 and non-positive values and spans at most :data:`LOG_DECADES` decades below the peak."""
     start = 1 if log_scale else 0
     shown = {name: np.asarray(y[start:], dtype=float) for name, y in series.items()}
     if log_scale:

@@ -60,9 +60,8 @@ class UnstableTrial(RcmqpError):
 
 @dataclass(frozen=True)
 class TuneSettings:
-    """One study: scenario (:data:`SCENARIOS`) at ``alpha``, trial ``duration`` [s], observer searched or not, sampler
-    ``seed``, ``trials`` to finish with ``jobs`` workers, Optuna ``storage`` and ``study``, heartbeat / grace period
-    [s] (a silent worker's trial is retried), the ``arm``'s SpiralScenario fields (tool_mass, robot_file, q0)."""
+    """One study: scenario (:data:`SCENARIOS`) at ``alpha``, trial ``duration`` [s], observer searched or not, ``seed``,
+    ``trials`` for ``jobs`` workers, ``storage``/``study``, heartbeat/grace [s], ``arm``: SpiralScenario fields."""
 
     scenario: str
     alpha: float
@@ -177,9 +176,8 @@ def _lease(settings: TuneSettings, exclusive: bool = False) -> Iterator[bool]:
 
 
 def recover(settings: TuneSettings, study: optuna.Study) -> list[int]:
-    """Fail and queue again (as the heartbeat does, without waiting for it) the running trials of this host's dead
-    workers, when no worker of this host runs; with SQLite also those no worker had claimed yet; and queue again the
-    ones a worker failed as stale but died before queueing. Their numbers."""
+    """The numbers of the trials queued again: those running on this host's dead workers when none of its workers runs
+    (with SQLite also the unclaimed ones), and those failed as stale but never queued again."""
     host, local = socket.gethostname(), storage_url(settings.storage).startswith("sqlite")
 
     def mine(t) -> bool:
@@ -339,8 +337,7 @@ def write_trials(study: optuna.Study, path: Path) -> Path:
 
 
 def plot_pareto(study: optuna.Study, chosen: FrozenTrial, path: Path) -> Path:
-    """pareto.png: tip error vs RCM residual and vs torque rate of every complete trial, the
-    Pareto front, the reference (default gains) and the chosen trial."""
+    """pareto.png: tip error vs RCM residual and vs torque rate of the complete trials, front, reference and choice."""
     import matplotlib.pyplot as plt
 
     from rcmqp.app.plots import save

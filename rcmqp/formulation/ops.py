@@ -195,8 +195,7 @@ class CasadiOps:
 
     @staticmethod
     def spd_inverse(matrix: ca.SX, scale: Any, threshold: float, max_damping: float) -> tuple[ca.SX, ca.SX]:
-        """As :meth:`NumpyOps.spd_inverse`, traced: the pivots of an unrolled LDLᵀ give the damping
-        (0 where well-conditioned), then one symbolic solve."""
+        """As :meth:`NumpyOps.spd_inverse`, traced: an unrolled LDLᵀ's pivots give the damping, then one solve."""
         n = matrix.shape[0]
         pivot = ca.fmax(ca.mmin(ca.vertcat(*_ldl_factor(matrix)[1])), 0.0)
         limit = threshold * scale
@@ -206,8 +205,7 @@ class CasadiOps:
 
 
 def _ldl_factor(matrix: ca.SX) -> tuple[dict, list]:
-    """A = L D Lᵀ unrolled symbolically: the strictly lower entries of the unit lower L, keyed
-    (i, j), and the pivots d_j."""
+    """A = L D Lᵀ unrolled symbolically: the strictly lower entries of the unit L, keyed (i, j), and the pivots d_j."""
     n = matrix.shape[0]
     low: dict[tuple[int, int], Any] = {}
     pivots: list = []
@@ -220,8 +218,7 @@ def _ldl_factor(matrix: ca.SX) -> tuple[dict, list]:
 
 
 class FloatOps:
-    """Python floats: the scalar formulas of time (trajectories), a few times faster than numpy's
-    scalar functions."""
+    """Python floats: the scalar formulas of time (trajectories)."""
 
     is_symbolic = False
     sin = staticmethod(math.sin)
@@ -235,8 +232,7 @@ class FloatOps:
     @staticmethod
     def piecewise(cases: Sequence[tuple[bool, tuple]], otherwise: tuple) -> tuple:
         """The values of the first case whose condition holds, else ``otherwise``: ``cases`` holds
-        (condition, values) pairs, values a tuple of scalars (all evaluated by the caller). One
-        choice for all values, about half the cost of an ``if_else`` per value and case."""
+        (condition, values) pairs, values a tuple of scalars (all evaluated by the caller)."""
         for condition, values in cases:
             if condition:
                 return values

@@ -167,9 +167,8 @@ def run_loop(
     safety: SafetyLayer | None = None,
     log_path: str | Path | None = None,
 ) -> RunLog:
-    """Run ``steps`` periods (None: until stopped) through ``safety`` (default :func:`simulation_safety`)
-    into ``log`` (closed however it ends; also saved to ``log_path`` as .npz); a stop ramps the command
-    to zero, then :class:`SafetyStop` or the exception (Ctrl-C, …) is raised (docs/robot.md)."""
+    """Run ``steps`` periods (None: until stopped) through ``safety`` (default :func:`simulation_safety`) into ``log``
+    (also to ``log_path`` as .npz); a stop ramps to zero, then raises :class:`SafetyStop` or the exception."""
     if safety is None:
         safety = simulation_safety(controller)
     safety.reset()
@@ -269,9 +268,8 @@ def run_session(
     alpha: float = float("nan"),
     extra: dict | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """A robot or dry run of ``steps`` (None: until stopped) after the ramp-in, the log streamed to
-    ``out``/log.h5, metrics.json (with ``extra``) written also after a stop; (log arrays — empty beyond
-    :data:`NPZ_EXPORT_STEPS` —, metrics with ``"safety"``)."""
+    """A robot or dry run of ``steps`` (None: until stopped) after the ramp-in, logged to ``out``/log.h5, metrics.json
+    (with ``extra``) also after a stop; (log arrays, empty beyond :data:`NPZ_EXPORT_STEPS`; metrics)."""
     from rcmqp.runtime.logfile import iter_blocks
     from rcmqp.runtime.metrics import summarize
 

@@ -94,8 +94,7 @@ class Pulses:
 
 @dataclass(frozen=True)
 class PushPull:
-    """Force profile [N]: amplitude (3,) [N] · sin(2π f (t − start)) between start and stop [s],
-    faded in and out over ``ramp`` [s] (a human pushing and pulling)."""
+    """Force [N]: amplitude (3,) · sin(2π f (t − start)) between start and stop [s], faded over ``ramp`` [s]."""
 
     amplitude: tuple[float, float, float]
     frequency: float
@@ -137,8 +136,7 @@ class BodyPush:
 
 @dataclass
 class CaseResult:
-    """One simulated run: its log arrays, metrics, (if used) the observer's history, and the figures it adds,
-    each drawn into its folder by :func:`write_case`."""
+    """One simulated run: its log arrays, metrics, the observer's history (if used) and the figures it adds."""
 
     name: str
     scenario: SpiralScenario
@@ -155,8 +153,7 @@ def simulate_case(
     watch: Watch | None = None, state_estimate: bool = False,
 ) -> CaseResult:
     """One case: ``scenario`` with ``realism``, an observer of gain K_O [1/s] compensating (None: none), extra
-    disturbances; ``state_estimate``: the backend runs on the observer's state estimate without compensation
-    (the robustness grid's "off" mode, docs/experiments.md). A safety stop keeps what was logged up to it."""
+    disturbances; ``state_estimate``: on its state estimate, uncompensated. A safety stop keeps the log so far."""
     scenario = replace(scenario, realism=realism.joints)
     scales = (realism.link_mass_scale, realism.tool_mass_scale)
     model = scenario.robot().with_scaled_masses(*scales) if scales != (1.0, 1.0) else None
