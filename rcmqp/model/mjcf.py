@@ -62,9 +62,8 @@ def _effort_limits(compiled: mujoco.MjModel, joints: list[str]) -> np.ndarray:
 
 
 def _strip(spec: mujoco.MjSpec) -> None:
-    """Everything but bodies, joints and inertias goes: geoms, sites, cameras, lights, actuators,
-    sensors, tendons, equalities, contact pairs, keyframes and assets; joint springs, damping,
-    friction and armature are zeroed (the controller's model has none; realism adds them)."""
+    """Everything but bodies, joints and inertias goes (geoms, sites, actuators, sensors, assets, ...); joint springs,
+    damping, friction and armature are zeroed (the controller's model has none; realism adds them)."""
     for group in (spec.actuators, spec.sensors, spec.tendons, spec.equalities, spec.pairs, spec.excludes, spec.keys,
                   spec.geoms, spec.sites, spec.cameras, spec.lights, spec.meshes, spec.materials, spec.textures,
                   spec.hfields, spec.skins, spec.flexes):

@@ -24,9 +24,8 @@ a wrong state or unit)."""
 
 
 def valid_state(n: int, q, dq, t) -> bool:
-    """True for the usual valid state (float64 arrays of shape (n,), a float t, all finite: NaN and ±inf
-    propagate into their sum), in one expression; False also for some valid states, which
-    :func:`check_state` decides."""
+    """True for the usual valid state (float64 arrays of shape (n,), a float t, all finite), in one expression;
+    False also for some valid states, which :func:`check_state` decides."""
     return (type(q) is np.ndarray and type(dq) is np.ndarray and q.dtype is _FLOAT and dq.dtype is _FLOAT
             and q.shape == dq.shape == (n,) and type(t) is float
             and math.isfinite(sum(q.tolist()) + sum(dq.tolist()) + t))
@@ -49,9 +48,8 @@ def check_state(n: int, q, dq, t) -> None:
 
 
 class Controller:
-    """Binds a stack and a backend to a robot: :meth:`command` gives τ − g [N m] (the loop's call),
-    :meth:`step` the full torque τ; after each, :attr:`problem` is that step's problem.
-    dt [s]: the control period (look-ahead of position bounds)."""
+    """Binds a stack and a backend to a robot: :meth:`command` gives τ − g [N m] (the loop's call), :meth:`step`
+    the full torque τ, each leaving that step's :attr:`problem`; dt [s]: the control period."""
 
     def __init__(self, robot: RobotModel, stack: TaskStack, backend: Backend | None = None,
                  dt: float = 1e-3) -> None:

@@ -29,9 +29,8 @@ _REASON = "S4096"
 
 
 class LogFile:
-    """Appends row chunks to an HDF5 file from a writer process (this file run alone: h5py and numpy
-    only; the loop's process never calls HDF5): each chunk is copied into one of :data:`SLOTS` shared-memory
-    buffers, written, then flushed (SWMR: a reader, or a crash, sees the file as of the last flush)."""
+    """Appends row chunks to an HDF5 file from a writer process (docs/robot.md): each chunk is copied into one of
+    :data:`SLOTS` shared-memory buffers, written, then flushed (a reader, or a crash, sees the last flush)."""
 
     def __init__(self, path: Path) -> None:
         """Start the writer (before the loop: its start-up takes a few hundred ms)."""

@@ -39,9 +39,8 @@ class EnergyAudit:
         self._v_before[...] = self.data.qvel
 
     def after_step(self, dt: float) -> None:
-        """Called after each ``mj_step``: the energy at the step's start and the works done over it,
-        each force as the step applied it (damping at the step's end velocity, the rest at its start)
-        times the mean of the velocities before and after."""
+        """Called after each ``mj_step``: the energy at the step's start and the works done over it, each force
+        as the step applied it times the mean of the velocities before and after (docs/energy.md)."""
         data = self.data
         self._energies.append(float(data.energy[0] + data.energy[1]))
         self._works.append(tuple(self._work))  # the works up to this step's start

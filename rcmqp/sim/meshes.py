@@ -1,6 +1,5 @@
-"""Visual meshes in a form MuJoCo reads: STL and OBJ as they are, other formats (the Panda's
-COLLADA .dae files) converted once with trimesh into one binary STL per colour (MuJoCo loads
-those several times faster than OBJ text), kept in a cache folder."""
+"""Visual meshes in a form MuJoCo reads: STL and OBJ as they are, other formats (the Panda's COLLADA .dae files)
+converted once with trimesh into one binary STL per colour, kept in a cache folder (docs/simulation.md)."""
 
 from __future__ import annotations
 

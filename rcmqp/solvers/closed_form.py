@@ -44,9 +44,8 @@ def excess(ops, value: Any, bound: Any) -> Any:
 
 
 class ClosedForm(Backend):
-    """τ = M q̈ + h with each level exact in what the levels above leave free, dynamically consistent
-    (:func:`closed_form_torque`). ``null_space_compensation=False``: q̈_0 = M⁻¹ (τ_0 − h), as printed in
-    the paper. Equality rows only: a stack with inequality rows is refused."""
+    """τ = M q̈ + h with each level exact in what the levels above leave free (:func:`closed_form_torque`); with
+    ``null_space_compensation=False`` the printed law (docs/math.md). A stack with inequality rows is refused."""
 
     name = "closed-form"
     capabilities = Capabilities()

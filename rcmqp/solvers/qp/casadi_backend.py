@@ -54,9 +54,8 @@ def _default_options(plugin: str, max_iter: int) -> dict:
 
 
 class CasadiBackend(QPBackend):
-    """``casadi.conic(plugin)`` on dense patterns, created once per QP size, called through numpy arrays bound
-    to its buffer; the work cap is the plugin's iteration limit (:data:`ITERATIONS`, else 200), a deadline is
-    kept between stages only; ``plugin_options`` are merged into the conic's (docs/backends.md, "Adapters")."""
+    """``casadi.conic(plugin)`` on dense patterns, once per QP size; the work cap is the plugin's iteration limit
+    (:data:`ITERATIONS`, else 200), a deadline kept between stages; ``plugin_options`` merged in (docs/backends.md)."""
 
     def __init__(self, plugin: str = "qpoases", plugin_options: dict | None = None, **options) -> None:
         if not ca.has_conic(plugin):

@@ -38,9 +38,8 @@ class _Layout:
 
 
 class ClarabelBackend(QPBackend):
-    """One ``clarabel.DefaultSolver`` per stage and row layout (which bounds are finite, which
-    variables fixed), built on first use, then updated in place. The work cap is its ``max_iter``; a
-    deadline ends a solve through a termination callback. ``solver_options`` override :data:`SETTINGS`."""
+    """One ``clarabel.DefaultSolver`` per stage and row layout, built on first use, then updated in place; the work cap
+    is its ``max_iter``, a deadline a termination callback. ``solver_options`` override :data:`SETTINGS`."""
 
     name = "qp-clarabel"
 

@@ -27,9 +27,8 @@ _REASONS = {int(_STATUS.OSQP_TIME_LIMIT_REACHED): "time", int(_STATUS.OSQP_MAX_I
 
 
 class OsqpBackend(QPBackend):
-    """One ``osqp.OSQP`` object per stage, set up on its first solve, then updated in place and warm
-    started; the work cap is its ``max_iter``, a deadline its ``time_limit``. ``hard_first`` by
-    default (ADMM converges badly with the large L1 weights). ``solver_options`` override :data:`SETTINGS`."""
+    """One ``osqp.OSQP`` object per stage, built on first use, updated in place and warm started; the work cap is its
+    ``max_iter``, a deadline its ``time_limit``, ``hard_first`` on; ``solver_options`` override :data:`SETTINGS`."""
 
     name = "qp-osqp"
     default_iterations = 20000

@@ -21,8 +21,7 @@ declared it infeasible after warm starts)."""
 
 class ProxsuiteBackend(QPBackend):
     """One ``proxsuite.proxqp.dense.QP`` per stage, kept for the run (rebuilt after a failure): eps_abs, eps_rel
-    tolerances; max_iter outer iterations, the inner ones keeping the total within the work cap; mu_eq to
-    ``init``; the duality-gap check on; ``warm=False``: no warm start (docs/backends.md, "Adapters")."""
+    tolerances, max_iter outer iterations, mu_eq; ``warm=False``: no warm start (docs/backends.md, "Adapters")."""
 
     name = "qp-proxsuite"
     default_iterations = 630

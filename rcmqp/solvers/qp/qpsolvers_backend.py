@@ -52,8 +52,7 @@ def installed_solvers() -> list[str]:
 
 class QpsolversBackend(QPBackend):
     """``qpsolvers.solve_problem`` with ``solver`` (daqp, quadprog, osqp, piqp, clarabel, proxqp, ...): a new
-    solver problem per call (a reference, not the 1 kHz path); rows and bounds at ±BIG are left out
-    (docs/backends.md, "Adapters")."""
+    solver problem per call, rows and bounds at ±BIG left out (docs/backends.md, "Adapters")."""
 
     def __init__(self, solver: str = "daqp", solver_options: dict | None = None, **options) -> None:
         if solver not in qpsolvers.available_solvers:
