@@ -219,8 +219,7 @@ class DepthScheduledGains(BackendWrapper):
         return tau
 
     def _schedule(self, q: np.ndarray, t: float) -> None:
-        """Measure α = (L − trocar's distance along the shaft) / L at (q [rad], t [s]) and set the filtered scheduled
-        gains on the tasks."""
+        """Measure α = (L − trocar's distance along the shaft) / L at (q [rad], t [s]); set the filtered gains."""
         pin.forwardKinematics(self._model, self._data, q)
         placement = pin.updateFramePlacement(self._model, self._data, self._frame)
         along = float(placement.rotation[:, 2].dot(self._rcm.trocar_position(t) - placement.translation))

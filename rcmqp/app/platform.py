@@ -206,8 +206,7 @@ def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None
 
 
 class ShaftWitness:
-    """A RobotIO ``io`` that records, from MuJoCo's state after each write, each shaft's lateral distance from its
-    trocar and the left–right shaft distance: an independent check of the controller's rows."""
+    """A RobotIO ``io`` recording from MuJoCo after each write each shaft's distance from its trocar and the shafts'."""
 
     def __init__(self, io, platform: Platform, steps: int) -> None:
         self.io, self.dt, self.simulation, self.read = io, io.dt, io.simulation, io.read

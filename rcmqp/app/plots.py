@@ -84,8 +84,7 @@ def norms(logs: dict[str, dict], key: str, scale: float = 1.0) -> dict[str, np.n
 
 
 def _figure(t: np.ndarray, panels: list[tuple], path: Path, title: str = "", size: tuple | None = None) -> Path:
-    """``panels``, (y (k, m), labels, ylabel, scale[, its own times]) each, stacked over the times t [s] in one figure
-    at ``path``."""
+    """``panels`` (y (k, m), labels, ylabel, scale[, own times]) stacked over times t [s] in one figure at ``path``."""
     fig, axs = plt.subplots(len(panels), 1, figsize=size or (9, 2.5 * len(panels)), sharex=True)
     axs = np.atleast_1d(axs)
     for ax, (y, labels, ylabel, scale, *own) in zip(axs, panels, strict=True):

@@ -116,8 +116,7 @@ class SpiralScenario(Scenario):
         return load_arm(self.robot_name, default_tool(self.robot_name, self.tool_mass))
 
     def arm(self) -> dict:
-        """JSON-ready: the catalog arm's name or the model file (:meth:`RobotFile.describe`), start pose [rad]
-        and tool mass [kg]."""
+        """JSON-ready: the catalog arm's name or the model file, start pose [rad] and tool mass [kg]."""
         robot = self.robot_file.describe() if self.robot_file is not None else self.robot_name
         return {"robot": robot, "start_q": [float(v) for v in self.q0], "tool_mass_kg": self.tool_mass}
 

@@ -123,8 +123,7 @@ class RobotModel:
         return q
 
     def with_scaled_masses(self, link_scale: float = 1.0, tool_scale: float = 1.0) -> RobotModel:
-        """A copy whose link inertias are scaled by ``link_scale`` and the tool's by ``tool_scale`` (a controller's
-        mismatched model of the simulated robot)."""
+        """A copy with link inertias scaled by ``link_scale`` and the tool's by ``tool_scale`` (a mismatched model)."""
         if link_scale <= 0 or tool_scale <= 0:
             raise InvalidInputError("mass scales must be positive")
         tool, model = self.tool, self.model.copy()

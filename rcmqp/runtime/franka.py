@@ -38,9 +38,8 @@ def check_start(q: np.ndarray, dq: np.ndarray, q_start: np.ndarray) -> None:
 
 
 class FrankaRobot:
-    """The FR3 in pylibfranka's active torque control as a :class:`~rcmqp.runtime.loop.RobotIO`: ip, realtime
-    (``kEnforce`` or ``kIgnore``), dt [s], model_values (the robot's gravity and Coriolis [N m] each read);
-    robot / library inject a connected robot and the module providing ``Torques`` (docs/robot.md)."""
+    """The FR3 in pylibfranka's active torque control: ip, realtime (``kEnforce``/``kIgnore``), dt [s], model_values
+    (gravity and Coriolis [N m] each read); robot / library: injected robot and ``Torques`` module (docs/robot.md)."""
 
     def __init__(
         self,

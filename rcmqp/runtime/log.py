@@ -29,9 +29,8 @@ def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
 
 
 class RunLog:
-    """Each step's level errors, error rates and bounds by task name, t, q, dq, command, gravity, compute
-    time and status, in 1000-step chunks: kept in memory, or streamed to ``path`` (HDF5; docs/robot.md),
-    laid out from the first step's problem; ``rcm``/``tip`` name the roles' tasks."""
+    """Each step's level errors, error rates and bounds by task name, t, q, dq, command, gravity, compute time and
+    status, in 1000-step chunks, in memory or streamed to ``path`` (HDF5; docs/robot.md); ``rcm``/``tip``: roles."""
 
     def __init__(self, *, path: str | Path | None = None, rcm: str | None = None, tip: str | None = None,
                  attrs: dict | None = None) -> None:
@@ -228,8 +227,7 @@ class RunLog:
 
     @staticmethod
     def save_arrays(arrays: dict[str, np.ndarray], path: str | Path, joint_names: Sequence[str] | None = None) -> Path:
-        """Write ``arrays`` to ``path`` as .npz atomically, with ``joint_names`` (if given) and ``units``, a
-        JSON table of every array's unit."""
+        """Write ``arrays`` to ``path`` as .npz atomically, with ``joint_names`` (if given), ``units`` (JSON)."""
         path = Path(path)
         extra = {"units": np.array(json.dumps({key: unit_of(key) for key in arrays}))}
         if joint_names is not None:

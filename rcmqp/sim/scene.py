@@ -1,5 +1,4 @@
-"""MuJoCo scene from the robot's URDF: arm + tool, torque motors, trocar body, and what is drawn (meshes, shaft,
-tissue, reference path, cameras); drawn geometry is visual only, so the dynamics are the same without it."""
+"""MuJoCo scene from the robot's URDF: arm + tool, torque motors, trocar body, and visual-only drawn geometry."""
 
 from __future__ import annotations
 
@@ -64,9 +63,8 @@ def _add_drawn(parent: mujoco.MjsBody, rgba: Sequence[float], **geom) -> None:
 
 
 def arm_spec(robot: RobotModel, realism: JointRealism | None = None, visuals: bool = True) -> mujoco.MjSpec:
-    """One arm's MuJoCo spec: joints with ``realism``, unclipped torque motors named like the joints, the arm's own
-    gravity compensation (commands exclude gravity, as on the FR3), sites ``tool_ref``/``tool_tip``; with
-    ``visuals`` link meshes, shaft and tip marker. Attached with a name prefix for several arms."""
+    """One arm's MuJoCo spec: joints with ``realism``, unclipped torque motors named like the joints, its own gravity
+    compensation (commands exclude gravity), sites ``tool_ref``/``tool_tip``; ``visuals``: meshes, shaft, tip marker."""
     if robot.mjcf:
         spec = mujoco.MjSpec.from_string(robot.mjcf)
     else:
@@ -156,8 +154,7 @@ def add_reference_path(spec: mujoco.MjSpec, points: np.ndarray, name: str = REFE
 
 
 def set_options(spec: mujoco.MjSpec, dt: float) -> None:
-    """Timestep ``dt`` [s], and contacts off: nothing in the scene collides (every geom is visual
-    only), and skipping the collision pass keeps drawn geometry from costing step time."""
+    """Timestep ``dt`` [s], and contacts off (every geom is visual only: no collision pass costs step time)."""
     if not dt > 0:
         raise InvalidInputError(f"simulation timestep must be positive [s], got {dt}")
     spec.option.timestep = dt
@@ -165,8 +162,7 @@ def set_options(spec: mujoco.MjSpec, dt: float) -> None:
 
 
 def world_spec(dt: float = 1e-3) -> mujoco.MjSpec:
-    """An empty scene with :func:`build_scene`'s compiler settings and options, to attach arms to
-    (``spec.attach(arm_spec(robot), prefix="arm0_", frame=...)``)."""
+    """An empty scene with :func:`build_scene`'s compiler settings and options, to attach arms to."""
     spec = mujoco.MjSpec()
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
     set_options(spec, dt)
@@ -178,8 +174,7 @@ ABDOMEN_RGBA = (0.95, 0.75, 0.65, 0.25)
 
 @dataclass(frozen=True)
 class Abdomen:
-    """A shared abdomen drawn under the trocars: an ellipsoid with ``center`` [m] and semi-axes
-    ``radii`` [m] (visual only)."""
+    """An abdomen drawn under the trocars: an ellipsoid with ``center`` [m] and semi-axes ``radii`` [m]."""
 
     center: tuple[float, float, float]
     radii: tuple[float, float, float]

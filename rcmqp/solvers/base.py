@@ -48,16 +48,13 @@ class Backend(ABC):
                                         "(use a QP backend)")
 
     def attach(self, terms: ModelTerms) -> None:  # noqa: B027 - optional hook
-        """Called after :meth:`bind` with the model terms the steps will use (a compiled backend
-        builds its Function on their Data here, not in the first control step)."""
+        """Called after :meth:`bind` with the model terms the steps use (a compiled backend builds its Function)."""
 
     def reset(self) -> None:  # noqa: B027 - optional hook
-        """Forget any state carried between steps (warm starts, previous torque, bases); called by
-        :meth:`rcmqp.runtime.controller.Controller.reset` before a new run."""
+        """Forget any state carried between steps (warm starts, previous torque, bases), before a new run."""
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        """Joint torque [N m] at q [rad], q̇ [rad/s], t [s]: evaluates ``terms`` and the stack's
-        problem (kept in :attr:`problem`), then :meth:`solve`."""
+        """Joint torque [N m] at q [rad], q̇ [rad/s], t [s]: ``terms``, the stack's :attr:`problem`, :meth:`solve`."""
         terms.update(q, dq, t)
         self.problem = stack.evaluate(terms)
         return self.solve(self.problem)
@@ -67,8 +64,7 @@ class Backend(ABC):
         return self.step(terms, stack, q, dq, t) - self.problem.g
 
     def command_sent(self, command: np.ndarray) -> None:  # noqa: B027 - optional hook
-        """Told, after each solve, the command [N m, without gravity] the loop actually sent
-        (after the safety layer); backends that estimate from the applied torque use it."""
+        """Told after each solve the command [N m, without gravity] the loop sent (after the safety layer)."""
 
     @abstractmethod
     def solve(self, problem: Problem) -> np.ndarray:

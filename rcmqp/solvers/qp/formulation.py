@@ -96,8 +96,7 @@ def csc_structure(mask: np.ndarray) -> tuple[sp.csc_matrix, np.ndarray]:
 
 def inequality_form(qp: QP, box_rows: bool, fix: bool = True) -> tuple[np.ndarray, ...]:
     """(A, b, G, h, lb, ub) of ``qp`` for solvers of A x = b, G x ≤ h, lb ≤ x ≤ ub: with ``fix`` the variables fixed
-    by lb == ub as equalities, the finite sides of the rows (and, ``box_rows``, of the other bounds) as G's rows, the
-    bounds at ±inf where unbounded (solvers reject ±BIG pairs such as x ≤ 0, −x ≤ 0 as inconsistent)."""
+    by lb == ub as equalities, the rows' finite sides (``box_rows``: also the bounds') as G's rows, ±inf unbounded."""
     fixed, eye = (qp.lb == qp.ub) & fix, np.eye(qp.H.shape[0])
     lb = np.where(fixed | (qp.lb <= -BIG), -np.inf, qp.lb)
     ub = np.where(fixed | (qp.ub >= BIG), np.inf, qp.ub)
@@ -132,8 +131,7 @@ class QPFormulation:
         self.n, self.pattern = n, ()
 
     def build(self, problem: Problem, command_prev: np.ndarray | None) -> QP:
-        """The step's QP of ``problem``; ``command_prev`` [N m] is the previous command τ − g for the rate bound
-        (None: no rate bound this step)."""
+        """The step's QP of ``problem``; ``command_prev`` [N m]: the previous τ − g for the rate bound (None: none)."""
         if problem.n != self.n:
             self.bind(problem.n)
         s, n = self.settings, self.n
