@@ -37,8 +37,7 @@ def _sample(trajectory, t: np.ndarray) -> np.ndarray:
 
 def feed_forward(robot: RobotModel, q0: np.ndarray, arms) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
     """(τ − g [N m] at an array of times [s], g at ``q0``) that ``arms``, (ref frame, tip frame, trocar, tip reference)
-    each, demand: ``q̈ = J#(ẍ − J̇q̇)``, ``q̇ = J#ẋ`` with J# the dynamically consistent inverse of the lateral RCM and
-    tip rows at ``q0``, τ by RNEA (docs/experiments.md)."""
+    each, demand (the lateral RCM and tip rows' dynamically consistent inverse at ``q0``, RNEA; docs/experiments.md)."""
     model, data = robot.model, robot.model.createData()
     q0 = np.asarray(q0, dtype=float)
     pin.computeJointJacobians(model, data, q0)

@@ -87,8 +87,8 @@ def add_robot_file_options(p: argparse.ArgumentParser) -> None:
 
 
 def arm_from(args: argparse.Namespace) -> dict:
-    """The :class:`SpiralScenario` fields of the arm: the tool mass and, with --urdf/--mjcf, the file and the start
-    pose (the file is read here: a bad file, flange, limit or joint count is named before any long work)."""
+    """The :class:`SpiralScenario` fields of the arm: the tool mass and, with --urdf/--mjcf, the file (read and
+    checked here, before any long work) and the start pose."""
     path = getattr(args, "urdf", None) or getattr(args, "mjcf", None)
     if path is None:
         given = [o for o, v in (("--flange", args.flange), ("--start-q", args.start_q)) if v is not None]

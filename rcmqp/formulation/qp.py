@@ -168,9 +168,8 @@ def qp_data(ops, problem: Problem, limits: StepLimits, settings) -> QP:
 
 def stage_qp(qp: QP, pattern: tuple[tuple[int, int], ...], settings, stage: str,
              fixed: dict[int, np.ndarray] | None = None, out: QP | None = None) -> QP:
-    """The numpy ``qp`` of :func:`qp_data` in ``stage`` (:func:`stage_slack`): its slack bounds and weights, and
-    the torque cost times ``settings.cascade_reg`` in a cascade level's stage; written into the H, g, lb, ub of
-    ``out`` (an earlier answer of the same shapes), else into new arrays; ``qp`` itself if already in ``stage``."""
+    """The numpy ``qp`` of :func:`qp_data` in ``stage`` (:func:`stage_slack`; a cascade level's torque cost times
+    ``settings.cascade_reg``), in ``out``'s arrays if given, else new ones; ``qp`` itself if already in ``stage``."""
     if stage == qp.stage and not fixed:
         return qp
     lo, hi, w1, w2 = stage_slack(pattern, settings, stage, fixed)

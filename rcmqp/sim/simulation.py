@@ -97,8 +97,7 @@ class Simulation:
         return float(self.data.time)
 
     def drawn_model(self) -> mujoco.MjModel:
-        """The drawn scene of this simulation (arms with meshes, environment, reference paths,
-        abdomen): the same joints, mocap bodies and dynamics as ``model``, for the viewer."""
+        """The drawn scene for the viewer: the same joints, mocap bodies and dynamics as ``model``."""
         model = build_scene(self.robot, self.dt, self.realism, reference=self.reference_path, abdomen=self.abdomen)
         if (model.nq, model.nv, model.nmocap) != (self.model.nq, self.model.nv, self.model.nmocap):
             raise RuntimeError("the drawn scene does not match the simulated model")  # a bug in build_scene
@@ -159,8 +158,7 @@ class Simulation:
         self._steps += 1
 
     def _step_with_forces(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        """One step with the tissue and disturbances, which read the current kinematics: mj_step1
-        computes them, mj_step2 the forces and the Euler step (together exactly mj_step)."""
+        """One step with the tissue and disturbances at the current kinematics (mj_step1, forces, mj_step2)."""
         self._qfrc.fill(0.0)
         self._forces_added = True
         mujoco.mj_step1(model, data)

@@ -33,9 +33,8 @@ def depth_rows(ops, frame: FrameState, dq: Any, length: Any, p_c: Any, v_c: Any,
 
 
 class InsertionDepth(RowTask):
-    """Keeps the insertion depth δ in d_min ≤ δ ≤ d_max [m] (one bound row): trocar as the RCM task's,
-    length L [m] from the r-frame to the tip, speed_max [m/s] caps |δ̇|, brake [m/s²] the planned
-    deceleration (:mod:`rcmqp.limits.viability`)."""
+    """Keeps the insertion depth δ in d_min ≤ δ ≤ d_max [m] (one bound row): trocar as the RCM task's, length L [m]
+    from the r-frame to the tip, speed_max [m/s] caps |δ̇|, brake [m/s²] the planned deceleration."""
 
     bound_size = 1
     signal_size = 9

@@ -25,9 +25,8 @@ def alignment_rows(ops, frame: FrameState, axis: int, direction: Any) -> tuple[A
 
 
 class AxisAlignment(RowTask):
-    """Holds rᵀ a = target (one row, target in (−1, 1)): a the frame's ``axis`` ("x", "y", "z"), r a fixed
-    world direction; e.g. the tool's roll about its shaft (docs/concepts.md); kp [1/s²·(task
-    inertia)], kd (default 2·sqrt(kp))."""
+    """Holds rᵀ a = target (one row, target in (−1, 1)): a the frame's ``axis`` ("x", "y", "z"), r a fixed world
+    direction (docs/concepts.md); kp [1/s²·(task inertia)], kd (default 2·sqrt(kp))."""
 
     size = 1
     kp = Parameter()

@@ -24,13 +24,11 @@ DEFAULT_FORCE = 5.0
 """Peak push [N]."""
 
 GUIDE_OBSERVER_GAIN = 500.0
-"""K_O [1/s] of the runs unless ``--observer-gain`` gives another than the CLI's default: at 200 1/s the push the
-compensation lags behind moves the shaft 0.15 mm off the trocar (docs/energy.md, "The hand-guide scenario")."""
+"""K_O [1/s] of the runs unless ``--observer-gain`` gives another than the CLI's default (docs/energy.md)."""
 
 
 def hand_push(force: float = DEFAULT_FORCE, duration: float = 20.0) -> Pulses:
-    """sin² bumps of ``force`` [N] along +x over 10–30 % of a ``duration`` [s] run, −y over 40–60 % and
-    −z (deeper) over 70–90 % (2–6, 8–12 and 14–18 s of 20 s)."""
+    """sin² bumps of ``force`` [N] along +x over 10–30 % of a ``duration`` [s] run, −y over 40–60 %, −z over 70–90 %."""
     s = duration / 20.0
     return Pulses(((2.0 * s, 4.0 * s, (force, 0.0, 0.0)), (8.0 * s, 4.0 * s, (0.0, -force, 0.0)),
                    (14.0 * s, 4.0 * s, (0.0, 0.0, -force))))
