@@ -45,8 +45,7 @@ _PER_BIN = 1.0 / TIMING_BIN
 
 
 class TimingStats:
-    """Median, p99 and maximum of timing samples [s] in fixed memory (a histogram of :data:`TIMING_BIN`),
-    updated per sample in constant time (no periodic flush that would stall the loop)."""
+    """Median, p99 and maximum of timing samples [s] in a fixed histogram of :data:`TIMING_BIN`, O(1) per sample."""
 
     def __init__(self) -> None:
         self.counts = [0] * TIMING_BINS

@@ -123,8 +123,7 @@ class BackendWrapper(Backend):
 
 
 class Clipped(BackendWrapper):
-    """Runs ``inner`` and clips each joint torque (gravity included) to ±tau_max [N m], as a closed form
-    on a torque-limited robot does (the naive way to limit); status "clipped" on the steps it changed."""
+    """Runs ``inner`` and clips each joint torque (gravity included) to ±tau_max [N m]; status "clipped" if changed."""
 
     def __init__(self, inner: Backend, tau_max: np.ndarray) -> None:
         super().__init__(inner, "clip")
