@@ -206,7 +206,7 @@ def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None
 
 
 class ShaftWitness:
-    """A RobotIO ``io`` recording from MuJoCo after each write each shaft's distance from its trocar and the shafts'."""
+    """A RobotIO ``io`` recording from MuJoCo after each write each shaft's trocar distance and the shafts' distance."""
 
     def __init__(self, io, platform: Platform, steps: int) -> None:
         self.io, self.dt, self.simulation, self.read = io, io.dt, io.simulation, io.read

@@ -48,7 +48,7 @@ CASES = (
     ("all bind", "paper", "qp-daqp", {}),
     ("all bind", "paper", "qp-compiled-daqp", {"median": 5.0, "p99": 8.0}),
 )
-"""The replays: state set, stack, backend and its targets as ratios to T0 (the first per pair: the reference)."""
+"""The replays: state set, stack, backend and its targets as ratios to T0; the first per (states, stack): reference."""
 
 LOOP_TARGET = ("compiled closed form, spiral 20 s", 40.0)
 """The closed loop (controller, safety layer, log, MuJoCo) that must run at least this many times real time."""

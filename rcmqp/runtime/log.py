@@ -30,7 +30,7 @@ def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
 
 class RunLog:
     """Each step's level errors, error rates and bounds by task name, t, q, dq, command, gravity, compute time and
-    status, in 1000-step chunks, in memory or streamed to ``path`` (HDF5; docs/robot.md); ``rcm``/``tip``: roles."""
+    status, in 1000-step chunks, in memory or streamed to ``path`` (HDF5); ``rcm``/``tip`` name the roles' tasks."""
 
     def __init__(self, *, path: str | Path | None = None, rcm: str | None = None, tip: str | None = None,
                  attrs: dict | None = None) -> None:

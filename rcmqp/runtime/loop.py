@@ -168,7 +168,7 @@ def run_loop(
     log_path: str | Path | None = None,
 ) -> RunLog:
     """Run ``steps`` periods (None: until stopped) through ``safety`` (default :func:`simulation_safety`) into ``log``
-    (also to ``log_path`` as .npz); a stop ramps to zero, then raises :class:`SafetyStop` or the exception."""
+    (closed however it ends; .npz at ``log_path``); a stop ramps to zero and raises :class:`SafetyStop` or the error."""
     if safety is None:
         safety = simulation_safety(controller)
     safety.reset()

@@ -51,7 +51,7 @@ class Backend(ABC):
         """Called after :meth:`bind` with the model terms the steps use (a compiled backend builds its Function)."""
 
     def reset(self) -> None:  # noqa: B027 - optional hook
-        """Forget any state carried between steps (warm starts, previous torque, bases), before a new run."""
+        """Forget any state carried between steps (warm starts, previous torque, bases); see ``Controller.reset``."""
 
     def step(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """Joint torque [N m] at q [rad], q̇ [rad/s], t [s]: ``terms``, the stack's :attr:`problem`, :meth:`solve`."""
