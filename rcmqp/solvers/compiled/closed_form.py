@@ -32,7 +32,7 @@ class CompiledClosedForm(CompiledBackend):
     def _build(self, data) -> CompiledStep:
         return CompiledStep(self._trace, data, self.jit, "closed_form_step")
 
-    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+    def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         compiled = self._prepare(terms)
         self.problem = compiled.run(q, dq, t)
         damped, over, rate = compiled.flags.tolist()
@@ -40,8 +40,7 @@ class CompiledClosedForm(CompiledBackend):
             closed_form_status(self.problem, over > 0.0, rate > 0.0)
         compiled.previous[:-1] = compiled.command
         compiled.previous[-1] = 1.0
-        self._tau = compiled.tau
-        return compiled.command.copy()
+        return compiled.tau, compiled.command
 
     def reset(self) -> None:
         """Forget the previous command (the first step after a reset has no rate flag)."""

@@ -106,7 +106,7 @@ class CompiledQP(CompiledBackend):
         """The last step's torque before the clip into the box [N m] (None: it ended in the fallback)."""
         return None if self._raw is None else self._raw.copy()
 
-    def command(self, terms: ModelTerms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
+    def _run(self, terms: ModelTerms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         compiled = self._prepare(terms)
         self.problem = compiled.run(q, dq, t)
         qp = self._qp
@@ -122,9 +122,9 @@ class CompiledQP(CompiledBackend):
         else:
             tau, self._raw, key = qp.fallback, None, None
             np.subtract(tau, self.problem.g, out=qp.command)
-        self.status, self._tau = qp.status(key), tau
+        self.status = qp.status(key)
         qp.previous[-1] = 1.0
-        return qp.command.copy()
+        return tau, qp.command
 
     def solve(self, problem):
         raise InvalidInputError(f"{self.name}: evaluates whole steps (Controller); use QPBackend for a given problem")

@@ -304,13 +304,13 @@ class CompiledBackend(Backend):
     def _build(self, data: pin.Data) -> CompiledStep:
         raise NotImplementedError
 
-    _tau: np.ndarray
-    """The last step's torque [N m] (the backend's array), set by :meth:`command`."""
+    def _run(self, terms, q: np.ndarray, dq: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The step's torque and τ − g [N m] (this backend's arrays: copy them to keep them)."""
+        raise NotImplementedError
 
     def step(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
-        self.command(terms, stack, q, dq, t)
-        return self._tau.copy()
+        return self._run(terms, q, dq, t)[0].copy()
 
     def command(self, terms, stack, q: np.ndarray, dq: np.ndarray, t: float) -> np.ndarray:
         """τ − g [N m] as the step computed it (the previous command of the next step's rate bound)."""
-        raise NotImplementedError
+        return self._run(terms, q, dq, t)[1].copy()
