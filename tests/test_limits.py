@@ -180,3 +180,19 @@ def test_limits_compare_by_value():
 def test_a_scalar_entry_is_named():
     with pytest.raises(InvalidInputError, match=r"JointLimits\.tau_max must be a 1-D array, one value per joint"):
         JointLimits(tau_max=87.0)
+
+
+def test_a_qp_bound_again_takes_the_new_stack_limits():
+    """Both QPs resolve their limits at each bind: bound to a second stack, they keep that stack's limits, not
+    the first's."""
+    from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack
+    from rcmqp.app.trajectory import FixedPoint
+    from rcmqp.solvers.registry import make_backend
+
+    robot = RobotModel.panda()
+    first, second = JointLimits(tau_max=np.full(7, 5.0)), JointLimits(tau_max=np.full(7, 7.0))
+    for solver in ("daqp", "compiled:daqp"):
+        be = make_backend("qp", solver=solver)
+        for limits in (first, second):
+            Controller(robot, TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), NullSpaceImpedance()], limits=limits), be)
+            assert (be.form.limits if solver == "daqp" else be._limits) is limits

@@ -109,6 +109,12 @@ def checked(limits, n: int) -> JointLimits:
     return limits
 
 
+def chosen(own: JointLimits | None, stack, robot) -> JointLimits:
+    """A backend's limits: its ``own``, else the ``stack``'s, else the ``robot``'s, checked against its joints."""
+    stack_limits = getattr(stack, "limits", None)
+    return checked(own if own is not None else stack_limits if stack_limits is not None else robot.limits, robot.n)
+
+
 FR3_LIMITS = JointLimits(
     q_min=np.array([-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159]),
     q_max=np.array([2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159]),

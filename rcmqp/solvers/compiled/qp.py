@@ -11,7 +11,7 @@ import numpy as np
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import CASADI
 from rcmqp.formulation.qp import level_pattern, qp_data, scaled_violation, stage_slack, task_groups
-from rcmqp.limits.joint_limits import JointLimits, checked
+from rcmqp.limits.joint_limits import JointLimits, chosen
 from rcmqp.limits.step import BIG, LimitState, fallback_torque, step_limits
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Capabilities
@@ -62,8 +62,7 @@ class CompiledQP(CompiledBackend):
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
-        given = self.limits if self.limits is not None else stack.limits
-        self._limits = checked(given if given is not None else robot.limits, robot.n)
+        self._limits = chosen(self.limits, stack, robot)
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = self._qp = None
 

@@ -13,7 +13,7 @@ from rcmqp.exceptions import InvalidInputError
 from rcmqp.formulation.ops import NUMPY
 from rcmqp.formulation.problem import Problem
 from rcmqp.formulation.qp import QP
-from rcmqp.limits.joint_limits import JointLimits
+from rcmqp.limits.joint_limits import JointLimits, chosen
 from rcmqp.limits.step import fallback_torque
 from rcmqp.model.terms import ModelTerms
 from rcmqp.solvers.base import Backend, Capabilities
@@ -59,8 +59,9 @@ class QPBackend(Backend):
     # ---- Backend API ------------------------------------------------------------------------
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
-        if self.form is None:  # no limits given: the stack's, else the robot's
-            self.form = QPFormulation(getattr(stack, "limits", None) or robot.limits, self.settings)
+        limits = chosen(self.limits, stack, robot)
+        if self.form is None or self.form.limits is not limits:  # not the limits of an earlier bind
+            self.form = QPFormulation(limits, self.settings)
         self.form.bind(robot.n)
         try:  # the fallback's torque, where the closed form can solve the stack
             self._closed_form.bind(robot, stack)
