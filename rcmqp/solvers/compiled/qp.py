@@ -261,6 +261,8 @@ class _Stage:
             with quiet_stdout():
                 conic = ca.conic("compiled_qp", backend.plugin, {"h": ca.Sparsity.diag(nx),
                                                                  "a": ca.Sparsity.dense(m - nx, nx)}, opts)
+                if backend.plugin == "qpoases":
+                    conic = _rows_equilibrated(conic)
                 self.conic = BoundFunction(conic, [hess, grad, rows, lower[nx:], upper[nx:], lower[:nx], upper[:nx],
                                                    self.x0], [self.x, np.zeros(1), self.lam[nx:], self.lam[:nx]])
         inputs = [(self.x, None), (self.lam, None), *arrays, (scale, None), chol, (g, None)]
@@ -293,6 +295,21 @@ class _Stage:
         self.checker.call()
         verdict = self.verdict.tolist()
         return verdict if verdict[0] > 0.5 else None
+
+
+def _rows_equilibrated(conic: ca.Function) -> ca.Function:
+    """``conic`` solving its QP with each row of A and the row's bounds divided by the row's 2-norm (a zero row as it
+    is), the rows' multipliers mapped back: qpOASES refuses some relaxed stages on the raw rows (docs/backends.md)."""
+    conic.release(conic.checkout())  # its memory made now (under quiet_stdout: qpOASES prints its banner)
+    names = conic.name_in()
+    sym = {name: ca.MX.sym(name, conic.sparsity_in(name)) for name in names}
+    norm = ca.sqrt(ca.sum2(sym["a"] ** 2))
+    d = 1.0 / (norm + (norm == 0))
+    out = conic.call({**sym, "a": ca.diag(d) @ sym["a"], "lba": d * sym["lba"], "uba": d * sym["uba"],
+                      "lam_a0": sym["lam_a0"] / d})
+    out["lam_a"] = d * out["lam_a"]
+    return ca.Function(conic.name(), [sym[name] for name in names], [out[name] for name in conic.name_out()],
+                       names, conic.name_out())
 
 
 def _kkt_check(inputs: list, kept: np.ndarray, hess: np.ndarray, tol: float, groups: list, transposed: bool
