@@ -155,6 +155,27 @@ def test_infeasible_hard_rows_relax_and_keep_the_joint_rows(robot):
     assert form.acc_lo[0] - 1e-6 <= qdd[0] <= form.acc_hi[0] + 1e-6
 
 
+@pytest.mark.parametrize("seed", [1, 140])
+def test_qpoases_relaxes_as_the_numpy_qp_where_the_weighted_stage_is_infeasible(robot, seed):
+    """Box x1, joint seed mod 7 1 mm from its lower limit moving towards it at 2.5 rad/s (the two such states of 250
+    where the compiled QP on qpoases ended in the fallback and the numpy qpoases QP relaxed): over two steps, the
+    same status, the relaxed stage's, and the same torque (to REL; measured 5e-16)."""
+    q, dq, trocar, target, elbow = _state(robot, seed)
+    q[seed % 7], dq[seed % 7] = robot.limits.q_min[seed % 7] + 1e-3, -2.5
+    stack = _stack("paper", trocar, target, elbow)
+    compiled = Controller(robot, stack, CompiledQP("qpoases", jit=False))
+    numpy = Controller(robot, stack, CasadiBackend("qpoases", sticky=False))
+    for ctrl in (compiled, numpy):
+        ctrl.reset(q, check_trocar=False)  # q moved after placing the trocar
+    for t in (0.0, 1e-3):
+        tau_c, tau_n = compiled.step(q, dq, t), numpy.step(q, dq, t)
+        assert compiled.backend.status == numpy.backend.status == "relaxed:rcm+tip+joint_braking"
+        assert compiled.backend._qp.stage == "relaxed"
+        assert np.linalg.norm(tau_c - tau_n) <= REL * np.linalg.norm(tau_n)
+        dq = dq + 1e-3 * np.linalg.solve(numpy.problem.M, tau_n - numpy.problem.h)
+        q = q + 1e-3 * dq
+
+
 @pytest.mark.parametrize("cause", ["iteration cap", "solver error"])
 def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause):
     """The conic cut by its iteration cap (daqp allowed one iteration) or raising (as casadi does on
