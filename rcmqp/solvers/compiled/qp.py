@@ -305,8 +305,8 @@ def _rows_equilibrated(conic: ca.Function) -> ca.Function:
     sym = {name: ca.MX.sym(name, conic.sparsity_in(name)) for name in names}
     norm = ca.sqrt(ca.sum2(sym["a"] ** 2))
     d = 1.0 / (norm + (norm == 0))
-    out = conic.call({**sym, "a": ca.diag(d) @ sym["a"], "lba": d * sym["lba"], "uba": d * sym["uba"],
-                      "lam_a0": sym["lam_a0"] / d})
+    out = conic.call({**sym, "a": sym["a"] * ca.repmat(d, 1, sym["a"].shape[1]), "lba": d * sym["lba"],
+                      "uba": d * sym["uba"], "lam_a0": sym["lam_a0"] / d})
     out["lam_a"] = d * out["lam_a"]
     return ca.Function(conic.name(), [sym[name] for name in names], [out[name] for name in conic.name_out()],
                        names, conic.name_out())
