@@ -196,3 +196,34 @@ def test_a_qp_bound_again_takes_the_new_stack_limits():
         for limits in (first, second):
             Controller(robot, TaskStack([RCM(FixedPoint([0.5, 0.0, 0.3])), NullSpaceImpedance()], limits=limits), be)
             assert (be.form.limits if solver == "daqp" else be._limits) is limits
+
+
+def test_a_qp_at_another_control_period_is_refused_unless_its_dt_is_that_period():
+    """The QP's rate box is tau_rate_max · dt of its settings: at a 0.5 ms controller the default 1 ms let the
+    command change twice as fast as the robot allows; a mismatch raises, the matching dt keeps the rate."""
+    from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+    from rcmqp.app.trajectory import FixedPoint
+    from rcmqp.model.terms import ModelTerms
+    from rcmqp.solvers.registry import make_backend
+
+    robot, dt = RobotModel.panda(), 5e-4
+    q = np.array([0.1, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8])
+    terms = ModelTerms(robot)
+    ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
+    terms.update(q, np.zeros(7), 0.0)
+    p_ref, p_tip = terms.frame(ref).position, terms.frame(tip).position
+
+    def stack():  # a tip target 5 cm off: the rate box binds on the first steps
+        return TaskStack([RCM(FixedPoint(0.5 * (p_ref + p_tip))), TipTracking(FixedPoint(p_tip + 0.05), kp=5000.0),
+                          NullSpaceImpedance()])
+
+    with pytest.raises(InvalidInputError, match=r"qp-daqp: QP setting dt = 0.001 s is not the control period 0.0005"):
+        Controller(robot, stack(), make_backend("qp", solver="daqp", robot=robot), dt=dt)
+    controller = Controller(robot, stack(), make_backend("qp", solver="daqp", robot=robot, dt=dt), dt=dt)
+    controller.reset(q)
+    previous, steps = np.zeros(7), []
+    for k in range(5):
+        command = controller.command(q, np.zeros(7), k * dt)
+        steps.append(np.max(np.abs(command - previous) / (robot.limits.tau_rate_max * dt)))
+        previous = command
+    assert 0.99 < max(steps) <= 1.0  # the rate box binds and holds at this period

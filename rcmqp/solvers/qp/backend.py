@@ -59,6 +59,7 @@ class QPBackend(Backend):
     # ---- Backend API ------------------------------------------------------------------------
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
+        self.settings.check_period(stack.dt, self.name)
         limits = chosen(self.limits, stack, robot)
         if self.form is None or self.form.limits is not limits:  # not the limits of an earlier bind
             self.form = QPFormulation(limits, self.settings)

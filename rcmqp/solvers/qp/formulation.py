@@ -73,6 +73,12 @@ class QPSettings:
         except TypeError as err:
             raise InvalidInputError(f"{owner}: unknown QP option ({err}); see QPSettings") from None
 
+    def check_period(self, dt: float, owner: str) -> None:
+        """Raise unless ``dt`` is the stack's control period [s]: the rate box and the braking look-ahead use it."""
+        if self.dt != dt:
+            raise InvalidInputError(f"{owner}: QP setting dt = {self.dt} s is not the control period {dt} s (the "
+                                    "torque-rate box and the joint braking use it); pass dt= the controller's period")
+
     def level_weights(self, i: int) -> tuple[float, float]:
         """(w1, w2) of level i ≥ 1 (0-based) in the weighted stage."""
         f = self.level_ratio ** (i - 1)
