@@ -227,3 +227,33 @@ def test_a_qp_at_another_control_period_is_refused_unless_its_dt_is_that_period(
         steps.append(np.max(np.abs(command - previous) / (robot.limits.tau_rate_max * dt)))
         previous = command
     assert 0.99 < max(steps) <= 1.0  # the rate box binds and holds at this period
+
+
+def test_the_fallback_of_a_step_with_a_non_finite_task_signal_holds_the_previous_command():
+    """A tip target that turns NaN after the first (checked) call: both QPs end in the fallback with the previous
+    command kept, finite (the compiled QP's fallback was NaN on every step from then on)."""
+    from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
+    from rcmqp.app.trajectory import FixedPoint
+    from rcmqp.model.terms import ModelTerms
+    from rcmqp.solvers.registry import make_backend
+
+    robot = RobotModel.panda()
+    q = np.array([0.1, -0.4, 0.0, -2.2, 0.0, 1.9, 0.8])
+    terms = ModelTerms(robot)
+    ref, tip = terms.require(robot.ref_frame), terms.require(robot.tip_frame)
+    terms.update(q, np.zeros(7), 0.0)
+    p_ref, p_tip = terms.frame(ref).position, terms.frame(tip).position
+
+    def target(t):
+        return p_tip + (5e-3 if t < 1.5e-3 else np.nan), np.zeros(3), np.zeros(3)
+
+    commands = {}
+    for solver in ("daqp", "compiled:daqp"):
+        stack = TaskStack([RCM(FixedPoint(0.5 * (p_ref + p_tip))), TipTracking(target), NullSpaceImpedance()])
+        controller = Controller(robot, stack, make_backend("qp", solver=solver, robot=robot))
+        controller.reset(q)
+        commands[solver] = [controller.command(q, np.zeros(7), k * 1e-3) for k in range(4)]
+        assert controller.backend.status == "fallback:solver"
+        for before, after in zip(commands[solver][1:], commands[solver][2:], strict=False):
+            assert np.all(np.isfinite(after)) and np.array_equal(after, before)
+    np.testing.assert_allclose(commands["compiled:daqp"], commands["daqp"], rtol=0, atol=1e-9)

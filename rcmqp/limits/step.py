@@ -3,6 +3,7 @@ casadi SX when traced); docs/backends.md, "The limit data in detail"."""
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import casadi as ca
@@ -143,8 +144,10 @@ def step_limits(ops, limits: JointLimits, state: LimitState, fraction: Any, brak
 
 def fallback_torque(ops, state: LimitState, tau: Any, limits: StepLimits) -> Any:
     """τ_b + α (τ − τ_b) [N m] with the largest α ∈ [0, 1] keeping the joint rows and the box: the torque
-    of a step without a QP answer, as far towards ``tau`` (e.g. the closed form's) as the limits allow."""
-    change = tau - limits.tau_brake
+    of a step without a QP answer, as far towards ``tau`` (e.g. the closed form's; if not finite, the previous
+    command's g + c_prev) as the limits allow."""
+    finite = ops.dot(ops.abs(tau), 1.0 + 0.0 * tau) < math.inf  # NaN and ±inf reach a sum of magnitudes
+    change = ops.if_else(finite, tau, state.g + state.command_prev) - limits.tau_brake
     alpha = ops.minimum(ops.min_entry(_room_along(ops, limits.tau_brake, change, limits.tau_lo, limits.tau_hi)),
                         ops.min_entry(_room_along(ops, state.Minv @ (limits.tau_brake - state.h), state.Minv @ change,
                                                   limits.acc_lo, limits.acc_hi)))
