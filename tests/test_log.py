@@ -17,6 +17,7 @@ from rcmqp.runtime.log import RunLog, worst_residual
 from rcmqp.runtime.logfile import CHUNK, iter_blocks, read_log
 from rcmqp.runtime.loop import SimulatedRobot, run_loop
 from rcmqp.runtime.metrics import summarize
+from rcmqp.runtime.safety import TaskSpaceMonitor
 from rcmqp.sim.simulation import Simulation
 from rcmqp.solvers.closed_form import ClosedForm
 from rcmqp.solvers.compiled.closed_form import CompiledClosedForm
@@ -153,6 +154,9 @@ def test_worst_residual_is_the_largest_norm():
     residuals = [np.array([1e-4, 0.0]), np.array([0.0, 8e-3]), np.array([-5e-3, 5e-3])]
     np.testing.assert_array_equal(worst_residual(residuals), [0.0, 8e-3])
     np.testing.assert_array_equal(worst_residual(residuals[:1]), residuals[0])
+    # a NaN residual (a second RCM task whose trocar signal turned NaN) is the worst, so the monitor stops on it
+    np.testing.assert_array_equal(worst_residual([residuals[0], np.array([np.nan, 0.0])]), [np.nan, 0.0])
+    assert TaskSpaceMonitor().check(worst_residual([residuals[0], np.array([np.nan, 0.0])]), None) is not None
 
 
 def test_a_long_log_without_a_path_streams_to_a_temporary_file(monkeypatch):

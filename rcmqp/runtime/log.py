@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import weakref
@@ -24,8 +25,14 @@ SPILL_CHUNKS = 60
 
 
 def worst_residual(residuals: list[np.ndarray]) -> np.ndarray:
-    """The residual of largest norm among ``residuals`` (the first on a tie)."""
-    return max(residuals, key=lambda residual: residual.dot(residual))
+    """The residual of largest norm among ``residuals`` (the first on a tie; a non-finite one above any other)."""
+    return max(residuals, key=_squared_norm)
+
+
+def _squared_norm(residual: np.ndarray) -> float:
+    """|residual|², inf where it is NaN (max would keep a finite one met before a NaN)."""
+    norm = residual.dot(residual)
+    return norm if norm == norm else math.inf
 
 
 class RunLog:
