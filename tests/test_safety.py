@@ -160,6 +160,20 @@ def test_invalid_settings_are_rejected(kwargs):
         SafetyLayer(**kwargs)
 
 
+def test_the_limits_are_the_layer_s_own_and_fixed():
+    """The filter keeps the limits as floats: a caller's array changed in place, or limits assigned and reset,
+    left its lower torque bound at the old value (−50 N m passed a 5 N m limit)."""
+    given = np.full(7, 87.0)
+    layer = SafetyLayer(tau_max=given, ramp_time=0.0)
+    given[:] = 5.0
+    np.testing.assert_array_equal(layer.tau_max, np.full(7, 87.0))
+    with pytest.raises(AttributeError):
+        layer.tau_max = np.full(7, 5.0)
+    with pytest.raises(ValueError, match="read-only"):
+        layer.tau_rate_max[0] = 1e6
+    np.testing.assert_array_equal(layer.filter(np.full(7, -200.0), 0, 1.0), np.full(7, -87.0))
+
+
 def test_an_assigned_previous_command_is_the_rate_limit_s_start():
     layer = SafetyLayer(ramp_time=0.0)
     layer.previous = np.full(7, 10.0)

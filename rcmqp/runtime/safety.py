@@ -101,6 +101,13 @@ def _all_finite(x: np.ndarray) -> bool:
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
+def _frozen(x: np.ndarray) -> np.ndarray:
+    """An own read-only copy of ``x`` (limits the filter keeps as floats, so they may not change)."""
+    x = np.array(x)
+    x.flags.writeable = False
+    return x
+
+
 @dataclass(frozen=True)
 class TaskSpaceMonitor:
     """Stop when the RCM residual norm exceeds ``rcm_threshold`` [m] or the tool tip [m] leaves the
@@ -154,9 +161,9 @@ class SafetyLayer:
         step_budget: float = DEFAULT_STEP_BUDGET,
         monitor: TaskSpaceMonitor | None = TaskSpaceMonitor(),  # frozen: one default instance is safe to share
     ) -> None:
-        self.tau_max = per_joint("SafetyLayer", "tau_max", FR3_LIMITS.tau_max if tau_max is None else tau_max)
-        self.tau_rate_max = per_joint("SafetyLayer", "tau_rate_max",
-                                      FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, self.n)
+        self._tau_max = _frozen(per_joint("SafetyLayer", "tau_max", FR3_LIMITS.tau_max if tau_max is None else tau_max))
+        self._tau_rate_max = _frozen(per_joint("SafetyLayer", "tau_rate_max", FR3_LIMITS.tau_rate_max
+                                               if tau_rate_max is None else tau_rate_max, self.n))
         if not ramp_time >= 0:
             raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
         if not step_budget > 0:
@@ -175,6 +182,16 @@ class SafetyLayer:
         """A layer with the torque and torque-rate limits of a :class:`~rcmqp.limits.joint_limits.JointLimits`."""
         limits.complete("SafetyLayer", ("tau_max", "tau_rate_max"))  # a missing one is not the FR3's
         return cls(limits.tau_max, limits.tau_rate_max, **kwargs)
+
+    @property
+    def tau_max(self) -> np.ndarray:
+        """Per-joint torque bound [N m] on τ = command + gravity (read-only: the fast path keeps it as floats)."""
+        return self._tau_max
+
+    @property
+    def tau_rate_max(self) -> np.ndarray:
+        """Per-joint bound [N m/s] on the command's rate (read-only)."""
+        return self._tau_rate_max
 
     @property
     def n(self) -> int:
