@@ -19,7 +19,7 @@ PLUGINS = ("qpoases", "daqp", "osqp", "proxqp", "highs", "qrqp")
 """conic plugins this backend knows options for (others get only ``error_on_fail``)."""
 
 
-ITERATIONS = {"qpoases": 100}
+ITERATIONS = {"qpoases": 100, "osqp": 20000}
 """Default work cap per plugin (else 200; the iterations measured: docs/backends.md)."""
 
 
@@ -45,7 +45,7 @@ def _default_options(plugin: str, max_iter: int) -> dict:
         # closed form on some states of this problem's scale (penalty weights up to 1e5)
         return {"daqp": {"iter_limit": max_iter, "zero_tol": 1e-13}}
     if plugin == "osqp":
-        return {"osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": 20000, "verbose": False, "polishing": True}}
+        return {"osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": max_iter, "verbose": False, "polishing": True}}
     if plugin == "proxqp":
         return {"proxqp": {"eps_abs": 1e-10, "max_iter": max_iter}}
     if plugin == "qrqp":
