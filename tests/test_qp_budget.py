@@ -193,7 +193,7 @@ def test_a_work_cap_bounds_proxsuites_total_iterations(robot, cap):
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= robot.limits.tau_max + 1e-12)
 
 
-@pytest.mark.parametrize("solver", ["daqp", "casadi:daqp", "casadi:osqp", "clarabel", "osqp"])
+@pytest.mark.parametrize("solver", ["daqp", "casadi:daqp", "casadi:osqp", "casadi:highs", "clarabel", "osqp"])
 def test_a_work_cap_of_one_iteration_ends_in_the_fallback(robot, solver):
     """One iteration per stage cannot solve the far-tip step: every stage fails (not for time) and the
     step is "fallback:solver", finite and inside the torque box."""

@@ -48,6 +48,8 @@ def _default_options(plugin: str, max_iter: int) -> dict:
         return {"osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iter": max_iter, "verbose": False, "polishing": True}}
     if plugin == "proxqp":
         return {"proxqp": {"eps_abs": 1e-10, "max_iter": max_iter}}
+    if plugin == "highs":
+        return {"highs": {"qp_iteration_limit": max_iter, "output_flag": False}}
     if plugin == "qrqp":
         return {"print_iter": False, "print_header": False, "max_iter": max_iter}
     return {}
