@@ -38,7 +38,10 @@ def _controller(robot, offset=(0.0, 0.0, 0.0)) -> Controller:
      (np.full(7, np.nan), np.zeros(7), 0.0, "q contains NaN or inf"),
      (PANDA_READY_Q, np.array([0, 0, np.inf, 0, 0, 0, 0.0]), 0.0, "dq contains NaN or inf"),
      (PANDA_READY_Q, np.zeros(7), float("nan"), "t must be a finite time"),
-     (PANDA_READY_Q, np.zeros(7), None, "t must be a finite time")],
+     (PANDA_READY_Q, np.zeros(7), None, "t must be a finite time"),
+     (PANDA_READY_Q.astype(complex), np.zeros(7), 0.0, "q must be a numpy array of real numbers, got dtype complex"),
+     (PANDA_READY_Q, np.zeros(7).astype(str), 0.0, "dq must be a numpy array of real numbers, got dtype <U"),
+     (PANDA_READY_Q, np.zeros(7), True, "t must be a finite time")],
 )
 def test_controller_state_is_checked(robot, q, dq, t, match):
     ctrl = _controller(robot)

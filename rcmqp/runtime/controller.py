@@ -32,18 +32,20 @@ def valid_state(n: int, q, dq, t) -> bool:
 
 
 def check_state(n: int, q, dq, t) -> None:
-    """Raise :class:`InvalidInputError` unless q and dq are finite numpy arrays of shape (n,) and t
+    """Raise :class:`InvalidInputError` unless q and dq are finite real numpy arrays of shape (n,) and t
     is a finite number."""
     if valid_state(n, q, dq, t):
         return
     for name, x in (("q", q), ("dq", dq)):
         if not isinstance(x, np.ndarray):
             raise InvalidInputError(f"controller: {name} must be a numpy array of shape ({n},), got {type(x).__name__}")
+        if x.dtype.kind not in "fiu":  # pinocchio and numpy would fail on them with their own errors
+            raise InvalidInputError(f"controller: {name} must be a numpy array of real numbers, got dtype {x.dtype}")
         if x.shape != (n,):
             raise InvalidInputError(f"controller: q and dq must have shape ({n},), got {q.shape} and {dq.shape}")
         if not np.all(np.isfinite(x)):
             raise InvalidInputError(f"controller: {name} contains NaN or inf: {x!r}")
-    if not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
+    if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
         raise InvalidInputError(f"controller: t must be a finite time [s], got {t!r}")
 
 
