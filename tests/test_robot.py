@@ -7,6 +7,7 @@ import pinocchio as pin
 import pytest
 
 from rcmqp import FR3_LIMITS, RobotModel, ToolSpec
+from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.description import PANDA_FLANGE, panda_urdf_path
 from rcmqp.model.robot import PANDA_READY_Q
 from tests.conftest import tool_points
@@ -37,6 +38,14 @@ def test_tool_mass_is_carried_by_last_joint():
     g_light = pin.computeGeneralizedGravity(light.model, light.model.createData(), q)
     g_heavy = pin.computeGeneralizedGravity(heavy.model, heavy.model.createData(), q)
     assert abs(g_heavy[1]) > abs(g_light[1])
+
+
+@pytest.mark.parametrize("spec", [{"length": float("inf")}, {"mass": float("inf")}, {"radius": float("nan")},
+                                  {"length": 0.0}])
+def test_a_tool_needs_finite_positive_dimensions(spec):
+    """An infinite tool length or mass made the tool's inertia NaN (the model then gave NaN torques)."""
+    with pytest.raises(InvalidInputError, match=f"ToolSpec.{next(iter(spec))} must be"):
+        ToolSpec(**spec)
 
 
 def test_user_urdf_with_own_limits(tmp_path):

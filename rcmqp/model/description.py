@@ -4,6 +4,7 @@ MuJoCo; docs/concepts.md), and the visual meshes of its links for drawing."""
 from __future__ import annotations
 
 import importlib.metadata
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,12 +45,12 @@ class ToolSpec:
     radius: float = 0.004
 
     def __post_init__(self) -> None:
-        if not self.length > 0:
-            raise InvalidInputError(f"ToolSpec.length must be positive [m], got {self.length}")
-        if not self.mass >= 0:
-            raise InvalidInputError(f"ToolSpec.mass must be non-negative [kg], got {self.mass}")
-        if not self.radius > 0:
-            raise InvalidInputError(f"ToolSpec.radius must be positive [m], got {self.radius}")
+        if not 0 < self.length < math.inf:
+            raise InvalidInputError(f"ToolSpec.length must be positive and finite [m], got {self.length}")
+        if not 0 <= self.mass < math.inf:
+            raise InvalidInputError(f"ToolSpec.mass must be non-negative and finite [kg], got {self.mass}")
+        if not 0 < self.radius < math.inf:
+            raise InvalidInputError(f"ToolSpec.radius must be positive and finite [m], got {self.radius}")
 
     def inertia_about_com(self) -> np.ndarray:
         """Rotational inertia [kg m^2] of a solid cylinder about its centre, shaft along z."""
