@@ -48,6 +48,12 @@ def test_a_tool_needs_finite_positive_dimensions(spec):
         ToolSpec(**spec)
 
 
+@pytest.mark.parametrize("scales", [(float("nan"), 1.0), (1.0, float("inf")), (0.0, 1.0)])
+def test_mass_scales_must_be_positive_and_finite(robot, scales):
+    with pytest.raises(InvalidInputError, match="mass scales must be positive and finite"):
+        robot.with_scaled_masses(*scales)
+
+
 def test_user_urdf_with_own_limits(tmp_path):
     path = tmp_path / "arm.urdf"
     path.write_text(panda_urdf_path().read_text())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -124,8 +125,9 @@ class RobotModel:
 
     def with_scaled_masses(self, link_scale: float = 1.0, tool_scale: float = 1.0) -> RobotModel:
         """A copy with link inertias scaled by ``link_scale`` and the tool's by ``tool_scale`` (a mismatched model)."""
-        if link_scale <= 0 or tool_scale <= 0:
-            raise InvalidInputError("mass scales must be positive")
+        if not (0 < link_scale < math.inf and 0 < tool_scale < math.inf):  # NaN or inf made the model NaN
+            raise InvalidInputError(f"mass scales must be positive and finite, got link_scale={link_scale}, "
+                                    f"tool_scale={tool_scale}")
         tool, model = self.tool, self.model.copy()
         body = model.frames[model.getFrameId(TOOL_LINK)]
         tool_inertia = body.placement.act(pin.Inertia(max(tool.mass, 1e-9), np.array([0.0, 0.0, tool.length / 2]),
