@@ -145,6 +145,13 @@ def test_budget_values_and_description():
         make_backend("qp", solver="daqp", robot=RobotModel.panda(), time_budget=1e-3)
 
 
+@pytest.mark.parametrize("name", ["level_l1", "level_l2", "relaxed_l2", "cascade_reg", "brake_acc", "dt"])
+def test_an_infinite_qp_setting_is_refused(name):
+    """An infinite weight passed (level_l2 = inf ended every step in the fallback, silently)."""
+    with pytest.raises(InvalidInputError, match=f"{name} must be .*finite, got inf"):
+        QPSettings(**{name: float("inf")})
+
+
 @pytest.fixture(scope="module")
 def robot() -> RobotModel:
     return RobotModel.panda()

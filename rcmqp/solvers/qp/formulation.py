@@ -3,6 +3,7 @@ forms solvers take (the form and the stages: docs/backends.md)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,9 +56,9 @@ class QPSettings:
             raise InvalidInputError(f"QP mode must be one of {MODES}, got {self.mode!r}")
         if not isinstance(self.budget, Budget):
             raise InvalidInputError(f"budget must be a rcmqp.solvers.qp.budget.Budget, got {self.budget!r}")
-        for names, holds, what in ((("level_l1", "relaxed_l1"), lambda v: v >= 0, "non-negative"),
+        for names, holds, what in ((("level_l1", "relaxed_l1"), lambda v: 0 <= v < math.inf, "non-negative and finite"),
                                    (("dt", "level_l2", "relaxed_l2", "cascade_reg", "brake_acc", "brake_acc_min"),
-                                    lambda v: v > 0, "positive"),
+                                    lambda v: 0 < v < math.inf, "positive and finite"),
                                    (("level_ratio", "brake_fraction"), lambda v: 0 < v <= 1, "in (0, 1]")):
             for name in names:
                 if not holds(getattr(self, name)):
