@@ -148,3 +148,21 @@ def test_a_subclass_s_command_is_the_command():
     controller.__class__ = Offset
     offset = run_loop(controller, SimulatedRobot(simulation), steps, _log(controller, steps), False).arrays()["tau"]
     np.testing.assert_allclose(offset[0], plain[0] + 1e-3, rtol=0, atol=1e-12)
+
+
+def test_a_safety_layer_for_another_number_of_joints_is_refused_before_any_command():
+    """Limits for 6 joints on the 7-joint arm: refused naming both counts, nothing sent (the first filter used
+    to stop the run and send the layer's six zeros to the arm)."""
+    from rcmqp.exceptions import InvalidInputError
+
+    controller, simulation = SpiralScenario(duration=0.1).build()
+    sent = []
+
+    class Recording(SimulatedRobot):
+        def write(self, command):
+            sent.append(command)
+            super().write(command)
+
+    with pytest.raises(InvalidInputError, match="safety layer: limits for 6 joints, the robot has 7"):
+        run_loop(controller, Recording(simulation), 10, RunLog(), False, SafetyLayer(np.full(6, 10.0), np.full(6, 1e3)))
+    assert sent == []

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from tqdm import tqdm
 
-from rcmqp.exceptions import SimulationUnstableError
+from rcmqp.exceptions import InvalidInputError, SimulationUnstableError
 from rcmqp.io import write_json
 from rcmqp.runtime.controller import Controller, check_state, valid_state
 from rcmqp.runtime.log import RunLog
@@ -171,6 +171,9 @@ def run_loop(
     (closed however it ends; .npz at ``log_path``); a stop ramps to zero and raises :class:`SafetyStop` or the error."""
     if safety is None:
         safety = simulation_safety(controller)
+    if safety.n != controller.robot.n:  # before any command is sent (a stop would send the layer's zeros)
+        log.close()
+        raise InvalidInputError(f"safety layer: limits for {safety.n} joints, the robot has {controller.robot.n}")
     safety.reset()
     dt = io.dt
     hold = safety.ramp_time
