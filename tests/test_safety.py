@@ -199,3 +199,12 @@ def test_timing_report_matches_numpy_percentiles_to_the_bin_width():
             assert abs(report[key][name] - 1e6 * np.percentile(x, q)) <= 0.3 + 1e6 * (x[rank + 2] - x[rank - 1])
     assert report["period"]["max_us"] == pytest.approx(1e6 * period.max(), rel=1e-12)
     assert report["period_jitter"]["max_us"] == pytest.approx(1e6 * jitter.max(), rel=1e-9, abs=0.2)
+
+
+@pytest.mark.parametrize("dt", [-1e-3, 0.0, float("nan"), float("inf")])
+def test_a_period_that_is_not_positive_and_finite_is_refused(dt):
+    """With dt < 0 the rate clip moved a zero command by tau_rate_max·|dt| each step (−5 N m after 5 steps); with NaN
+    the layer returned NaN."""
+    layer = SafetyLayer(ramp_time=0.0)
+    with pytest.raises(InvalidInputError, match="SafetyLayer: dt must be a positive, finite period"):
+        layer.filter(np.zeros(7), 0, dt)

@@ -257,6 +257,8 @@ class SafetyLayer:
         scale = 1.0 if self.ramp_time == 0 else self.ramp(k, dt)
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
         if dt != self._step_dt:
+            if not 0 < dt < math.inf:  # a negative step drove the command away, a NaN one made it NaN
+                raise InvalidInputError(f"SafetyLayer: dt must be a positive, finite period [s], got {dt!r}")
             self._step, self._step_dt = self.tau_rate_max * dt, dt
             per_joint = zip(self._neg_tau_max.tolist(), self.tau_max.tolist(), self._step.tolist(), strict=True)
             self._limits = list(per_joint)
