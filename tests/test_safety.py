@@ -182,6 +182,9 @@ def test_an_assigned_previous_command_is_the_rate_limit_s_start():
     previous = layer.previous
     previous[:] = 0.0  # a copy: the layer keeps its own
     np.testing.assert_array_equal(layer.previous, np.full(7, 10.5 - STEP))
+    for bad in (np.full(7, np.nan), np.zeros(6)):  # a NaN start made the filter's output NaN
+        with pytest.raises(InvalidInputError, match=r"SafetyLayer\.previous must be a finite command of shape"):
+            layer.previous = bad
 
 
 def test_timing_report_matches_numpy_percentiles_to_the_bin_width():

@@ -222,7 +222,11 @@ class SafetyLayer:
 
     @previous.setter
     def previous(self, command: np.ndarray) -> None:
-        self._previous = np.asarray(command, dtype=float).tolist()
+        command = np.asarray(command, dtype=float)
+        if command.shape != self._shape or not np.all(np.isfinite(command)):  # the filter would return NaN
+            raise InvalidInputError(f"SafetyLayer.previous must be a finite command of shape {self._shape}, "
+                                    f"got {command!r}")
+        self._previous = command.tolist()
 
     def ramp(self, k: int, dt: float) -> float:
         """Ramp-in scale in [0, 1] of step ``k`` (time k·dt [s] since the start)."""
