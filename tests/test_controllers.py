@@ -47,6 +47,9 @@ def test_clipped_needs_a_tau_max_per_joint():
     backend = make_backend("closed-form", limits=JointLimits(tau_max=np.ones(1)))
     with pytest.raises(InvalidInputError, match=r"tau_max has shape \(1,\), the robot 7 joints"):
         Controller(robot, SpiralScenario().stack(robot), backend)
+    for bad in (-1.0, 0.0, np.nan, np.inf):  # clipped to NaN, or to −tau_max whatever the torque
+        with pytest.raises(InvalidInputError, match="tau_max must be positive and finite"):
+            Controller(robot, SpiralScenario().stack(robot), Clipped(make_backend("closed-form"), np.full(7, bad)))
 
 
 def test_clipping_needs_a_torque_limit():

@@ -132,6 +132,8 @@ class Clipped(BackendWrapper):
     def bind(self, robot, stack) -> None:
         if self.tau_max.shape != (robot.n,):  # np.clip would broadcast e.g. one value to every joint
             raise InvalidInputError(f"{self.name}: tau_max has shape {self.tau_max.shape}, the robot {robot.n} joints")
+        if not np.all((self.tau_max > 0) & (self.tau_max < np.inf)):  # np.clip gave NaN, or −tau_max for negatives
+            raise InvalidInputError(f"{self.name}: tau_max must be positive and finite [N m], got {self.tau_max}")
         super().bind(robot, stack)
 
     def adjust(self, tau: np.ndarray, terms: ModelTerms | None) -> np.ndarray:
