@@ -152,6 +152,13 @@ def test_an_infinite_qp_setting_is_refused(name):
         QPSettings(**{name: float("inf")})
 
 
+@pytest.mark.parametrize("feas_tol", [-1e-6, 0.0, float("nan")])
+def test_a_feasibility_tolerance_that_accepts_nothing_is_refused(feas_tol):
+    """feas_tol ≤ 0 or NaN accepted no answer: every step ended in the fallback, silently."""
+    with pytest.raises(InvalidInputError, match="QP backend: feas_tol must be positive and finite"):
+        make_backend("qp", solver="daqp", feas_tol=feas_tol)
+
+
 @pytest.fixture(scope="module")
 def robot() -> RobotModel:
     return RobotModel.panda()
