@@ -145,6 +145,20 @@ def test_budget_values_and_description():
         make_backend("qp", solver="daqp", robot=RobotModel.panda(), time_budget=1e-3)
 
 
+@pytest.mark.parametrize("name", ["level_l1", "level_l2", "relaxed_l2", "cascade_reg", "brake_acc", "dt"])
+def test_an_infinite_qp_setting_is_refused(name):
+    """An infinite weight passed (level_l2 = inf ended every step in the fallback, silently)."""
+    with pytest.raises(InvalidInputError, match=f"{name} must be .*finite, got inf"):
+        QPSettings(**{name: float("inf")})
+
+
+@pytest.mark.parametrize("feas_tol", [-1e-6, 0.0, float("nan")])
+def test_a_feasibility_tolerance_that_accepts_nothing_is_refused(feas_tol):
+    """feas_tol ≤ 0 or NaN accepted no answer: every step ended in the fallback, silently."""
+    with pytest.raises(InvalidInputError, match="QP backend: feas_tol must be positive and finite"):
+        make_backend("qp", solver="daqp", feas_tol=feas_tol)
+
+
 @pytest.fixture(scope="module")
 def robot() -> RobotModel:
     return RobotModel.panda()
@@ -193,7 +207,7 @@ def test_a_work_cap_bounds_proxsuites_total_iterations(robot, cap):
     assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= robot.limits.tau_max + 1e-12)
 
 
-@pytest.mark.parametrize("solver", ["daqp", "casadi:daqp", "clarabel", "osqp"])
+@pytest.mark.parametrize("solver", ["daqp", "casadi:daqp", "casadi:osqp", "casadi:highs", "clarabel", "osqp"])
 def test_a_work_cap_of_one_iteration_ends_in_the_fallback(robot, solver):
     """One iteration per stage cannot solve the far-tip step: every stage fails (not for time) and the
     step is "fallback:solver", finite and inside the torque box."""

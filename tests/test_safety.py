@@ -160,6 +160,20 @@ def test_invalid_settings_are_rejected(kwargs):
         SafetyLayer(**kwargs)
 
 
+def test_the_limits_are_the_layer_s_own_and_fixed():
+    """The filter keeps the limits as floats: a caller's array changed in place, or limits assigned and reset,
+    left its lower torque bound at the old value (−50 N m passed a 5 N m limit)."""
+    given = np.full(7, 87.0)
+    layer = SafetyLayer(tau_max=given, ramp_time=0.0)
+    given[:] = 5.0
+    np.testing.assert_array_equal(layer.tau_max, np.full(7, 87.0))
+    with pytest.raises(AttributeError):
+        layer.tau_max = np.full(7, 5.0)
+    with pytest.raises(ValueError, match="read-only"):
+        layer.tau_rate_max[0] = 1e6
+    np.testing.assert_array_equal(layer.filter(np.full(7, -200.0), 0, 1.0), np.full(7, -87.0))
+
+
 def test_an_assigned_previous_command_is_the_rate_limit_s_start():
     layer = SafetyLayer(ramp_time=0.0)
     layer.previous = np.full(7, 10.0)
@@ -168,6 +182,9 @@ def test_an_assigned_previous_command_is_the_rate_limit_s_start():
     previous = layer.previous
     previous[:] = 0.0  # a copy: the layer keeps its own
     np.testing.assert_array_equal(layer.previous, np.full(7, 10.5 - STEP))
+    for bad in (np.full(7, np.nan), np.zeros(6)):  # a NaN start made the filter's output NaN
+        with pytest.raises(InvalidInputError, match=r"SafetyLayer\.previous must be a finite command of shape"):
+            layer.previous = bad
 
 
 def test_timing_report_matches_numpy_percentiles_to_the_bin_width():
@@ -185,3 +202,12 @@ def test_timing_report_matches_numpy_percentiles_to_the_bin_width():
             assert abs(report[key][name] - 1e6 * np.percentile(x, q)) <= 0.3 + 1e6 * (x[rank + 2] - x[rank - 1])
     assert report["period"]["max_us"] == pytest.approx(1e6 * period.max(), rel=1e-12)
     assert report["period_jitter"]["max_us"] == pytest.approx(1e6 * jitter.max(), rel=1e-9, abs=0.2)
+
+
+@pytest.mark.parametrize("dt", [-1e-3, 0.0, float("nan"), float("inf")])
+def test_a_period_that_is_not_positive_and_finite_is_refused(dt):
+    """With dt < 0 the rate clip moved a zero command by tau_rate_max·|dt| each step (−5 N m after 5 steps); with NaN
+    the layer returned NaN."""
+    layer = SafetyLayer(ramp_time=0.0)
+    with pytest.raises(InvalidInputError, match="SafetyLayer: dt must be a positive, finite period"):
+        layer.filter(np.zeros(7), 0, dt)

@@ -101,6 +101,13 @@ def _all_finite(x: np.ndarray) -> bool:
     return bool(np.isfinite(np.asarray(x, dtype=float)).all())
 
 
+def _frozen(x: np.ndarray) -> np.ndarray:
+    """An own read-only copy of ``x`` (limits the filter keeps as floats, so they may not change)."""
+    x = np.array(x)
+    x.flags.writeable = False
+    return x
+
+
 @dataclass(frozen=True)
 class TaskSpaceMonitor:
     """Stop when the RCM residual norm exceeds ``rcm_threshold`` [m] or the tool tip [m] leaves the
@@ -154,9 +161,9 @@ class SafetyLayer:
         step_budget: float = DEFAULT_STEP_BUDGET,
         monitor: TaskSpaceMonitor | None = TaskSpaceMonitor(),  # frozen: one default instance is safe to share
     ) -> None:
-        self.tau_max = per_joint("SafetyLayer", "tau_max", FR3_LIMITS.tau_max if tau_max is None else tau_max)
-        self.tau_rate_max = per_joint("SafetyLayer", "tau_rate_max",
-                                      FR3_LIMITS.tau_rate_max if tau_rate_max is None else tau_rate_max, self.n)
+        self._tau_max = _frozen(per_joint("SafetyLayer", "tau_max", FR3_LIMITS.tau_max if tau_max is None else tau_max))
+        self._tau_rate_max = _frozen(per_joint("SafetyLayer", "tau_rate_max", FR3_LIMITS.tau_rate_max
+                                               if tau_rate_max is None else tau_rate_max, self.n))
         if not ramp_time >= 0:
             raise InvalidInputError(f"SafetyLayer: ramp_time must be >= 0 [s], got {ramp_time}")
         if not step_budget > 0:
@@ -175,6 +182,16 @@ class SafetyLayer:
         """A layer with the torque and torque-rate limits of a :class:`~rcmqp.limits.joint_limits.JointLimits`."""
         limits.complete("SafetyLayer", ("tau_max", "tau_rate_max"))  # a missing one is not the FR3's
         return cls(limits.tau_max, limits.tau_rate_max, **kwargs)
+
+    @property
+    def tau_max(self) -> np.ndarray:
+        """Per-joint torque bound [N m] on τ = command + gravity (read-only: the fast path keeps it as floats)."""
+        return self._tau_max
+
+    @property
+    def tau_rate_max(self) -> np.ndarray:
+        """Per-joint bound [N m/s] on the command's rate (read-only)."""
+        return self._tau_rate_max
 
     @property
     def n(self) -> int:
@@ -205,7 +222,11 @@ class SafetyLayer:
 
     @previous.setter
     def previous(self, command: np.ndarray) -> None:
-        self._previous = np.asarray(command, dtype=float).tolist()
+        command = np.asarray(command, dtype=float)
+        if command.shape != self._shape or not np.all(np.isfinite(command)):  # the filter would return NaN
+            raise InvalidInputError(f"SafetyLayer.previous must be a finite command of shape {self._shape}, "
+                                    f"got {command!r}")
+        self._previous = command.tolist()
 
     def ramp(self, k: int, dt: float) -> float:
         """Ramp-in scale in [0, 1] of step ``k`` (time k·dt [s] since the start)."""
@@ -240,6 +261,8 @@ class SafetyLayer:
         scale = 1.0 if self.ramp_time == 0 else self.ramp(k, dt)
         scaled = command if scale == 1.0 else scale * command  # 1.0 * x is x, bit for bit
         if dt != self._step_dt:
+            if not 0 < dt < math.inf:  # a negative step drove the command away, a NaN one made it NaN
+                raise InvalidInputError(f"SafetyLayer: dt must be a positive, finite period [s], got {dt!r}")
             self._step, self._step_dt = self.tau_rate_max * dt, dt
             per_joint = zip(self._neg_tau_max.tolist(), self.tau_max.tolist(), self._step.tolist(), strict=True)
             self._limits = list(per_joint)
