@@ -48,6 +48,8 @@ NUMERIC = {
 PREFIX = {"run": ["run", "spiral"], "table": ["table"], "compare": ["compare", "spiral"],
           "robustness": ["robustness"], "tune": ["tune", "spiral", "--grace-period", "86400"], "bench": ["bench"],
           "robot": ["robot", "--dry-run", "--no-pace", "--ramp-time", "0"]}
+NEEDS = {"--time-budget-us": ["--backend", "qp"]}
+"""Options that only the backend these options choose takes."""
 
 
 RUN = Experiment.__call__
@@ -106,7 +108,8 @@ def _cases():
 @pytest.mark.usefixtures("_no_robot_session")
 @pytest.mark.parametrize(("command", "option", "value", "spec"), list(_cases()))
 def test_numeric_options_are_checked_before_any_work(tmp_path, capsys, command, option, value, spec):
-    outcome, err = _run([*PREFIX[command], option, value, "--out", str(tmp_path / "out"), "--no-progress"], capsys)
+    outcome, err = _run([*PREFIX[command], *NEEDS.get(option, []), option, value, "--out", str(tmp_path / "out"),
+                         "--no-progress"], capsys)
     if _accepted(value, *spec):
         assert outcome == "started", err
     else:
@@ -198,6 +201,20 @@ def test_combinations_are_refused_before_any_work(tmp_path, capsys, monkeypatch,
     monkeypatch.setattr(Experiment, "__call__", RUN)  # the experiment's own checks run, its simulation does not
     monkeypatch.setattr(spiral, "run_and_write", lambda *a, **k: pytest.fail("the simulation started"))
     assert _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)[0] == "exit 2"
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "spiral", "--time-budget-us", "100"],
+    ["run", "spiral", "--backend", "compiled", "--time-budget-us", "100"],
+    ["robot", "--dry-run", "--time-budget-us", "100"],
+    ["run", "spiral", "--solver", "daqp", "--time-budget-us", "100"],
+])
+@pytest.mark.usefixtures("_no_robot_session")
+def test_a_qp_option_without_the_qp_is_refused_by_name(tmp_path, capsys, argv):
+    """--solver and --time-budget-us bound nothing but a QP: without --backend qp they are refused, not ignored."""
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    named = [o for o in ("--solver", "--time-budget-us") if o in argv]
+    assert outcome == "exit 2" and all(o in err for o in named) and "--backend qp only" in err, err
 
 
 @pytest.mark.parametrize(("storage", "says"), [

@@ -177,12 +177,14 @@ def backend_choice(args: argparse.Namespace, robot: bool = False) -> BackendChoi
     """The backend of --controller, --backend and --solver (checked against the registry), --torque-limit-scale
     and the QP budget (``robot``: a wall-clock deadline by default)."""
     controller, backend, solver = args.controller, args.backend, args.solver
+    qp_only = [o for o, v in (("--solver", solver), ("--time-budget-us", args.time_budget_us)) if v is not None]
     if backend == "qp":
         if controller != "P":
             raise InvalidInputError(f"controller {controller} has no QP form; use --backend closed-form")
         name, solver = "qp", solver or "proxsuite"
-    elif solver is not None:
-        raise InvalidInputError("--solver applies to --backend qp only")
+    elif qp_only:
+        raise InvalidInputError(f"{' and '.join(qp_only)} {'apply' if len(qp_only) > 1 else 'applies'} to --backend "
+                                "qp only")
     elif backend == "compiled" and controller != "P":
         raise InvalidInputError(f"controller {controller} has no compiled form; use --backend closed-form")
     else:
