@@ -10,6 +10,7 @@ from rcmqp.app import robustness
 from rcmqp.app.experiments import Experiment, spiral
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.cli.main import main
+from rcmqp.model.catalog import arm_type, ready_q, robots_dir
 
 BAD = ("nan", "inf", "0", "-1", "1e12", "", "abc")
 
@@ -48,8 +49,10 @@ NUMERIC = {
 PREFIX = {"run": ["run", "spiral"], "table": ["table"], "compare": ["compare", "spiral"],
           "robustness": ["robustness"], "tune": ["tune", "spiral", "--grace-period", "86400"], "bench": ["bench"],
           "robot": ["robot", "--dry-run", "--no-pace", "--ramp-time", "0"]}
-NEEDS = {"--time-budget-us": ["--backend", "qp"]}
-"""Options that only the backend these options choose takes."""
+PANDA_FILE = ["--urdf", str(robots_dir() / arm_type("panda").urdf), "--flange", arm_type("panda").flange,
+              "--start-q", ",".join(map(str, ready_q("panda")))]
+NEEDS = {"--time-budget-us": ["--backend", "qp"], "--tool-length": PANDA_FILE}
+"""Options that only the backend or the arm file these options choose takes."""
 
 
 RUN = Experiment.__call__
@@ -215,6 +218,23 @@ def test_a_qp_option_without_the_qp_is_refused_by_name(tmp_path, capsys, argv):
     outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
     named = [o for o in ("--solver", "--time-budget-us") if o in argv]
     assert outcome == "exit 2" and all(o in err for o in named) and "--backend qp only" in err, err
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "spiral", "--tool-length", "0.4"],  # a catalog arm has its own tool
+    ["run", "spiral", "--robot", "ur5", "--tool-length", "0.59"],
+    ["run", "insertion", "--velocity-limit", "1"],
+    ["compare", "spiral", "--effort-limit", "10,20"],
+    ["robot", "--dry-run", "--torque-rate-limit", "500"],
+    ["tune", "spiral", "--tool-length", "0.3"],
+    ["robustness", "--velocity-limit", "2"],
+])
+@pytest.mark.usefixtures("_no_robot_session")
+def test_an_arm_file_option_without_an_arm_file_is_refused_by_name(tmp_path, capsys, argv):
+    """--tool-length and the limit overrides set an arm read from --urdf / --mjcf: on a catalog arm they are refused,
+    not ignored."""
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    assert outcome == "exit 2" and argv[-2] in err and "--urdf or --mjcf only" in err, err
 
 
 @pytest.mark.parametrize(("storage", "says"), [

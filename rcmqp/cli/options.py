@@ -13,6 +13,7 @@ from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.cli.types import MAX_DURATION, existing_file, number, numbers, text
 from rcmqp.exceptions import InvalidInputError
 from rcmqp.model.catalog import ARMS
+from rcmqp.model.description import ToolSpec
 from rcmqp.model.robot import RobotFile
 from rcmqp.solvers.qp.budget import ROBOT_DEADLINE, Budget
 from rcmqp.solvers.registry import CONTROLLERS, entry
@@ -77,8 +78,9 @@ def add_robot_file_options(p: argparse.ArgumentParser) -> None:
     file.add_argument("--mjcf", type=existing_file, default=None, metavar="PATH",
                       help="the arm's MJCF file (MuJoCo simulates it, pinocchio reads the same)")
     p.add_argument("--flange", type=text, default=None, help="with --urdf/--mjcf: the link or body the tool goes on")
-    p.add_argument("--tool-length", type=number(0, 2, low_open=True), default=0.59,
-                   help="tool length [m], in (0, 2] (default 0.59)")
+    p.add_argument("--tool-length", type=number(0, 2, low_open=True), default=None,
+                   help=f"with --urdf/--mjcf: the tool length [m], in (0, 2] (default {ToolSpec.length:g}; a catalog "
+                        "arm has its own)")
     p.add_argument("--start-q", type=numbers(-100, 100), default=None, metavar="Q1,Q2,...",
                    help="with --urdf/--mjcf: the start pose [rad], one value per joint")
     for option, what in LIMIT_OPTIONS.values():
@@ -90,16 +92,18 @@ def arm_from(args: argparse.Namespace) -> dict:
     """The :class:`SpiralScenario` fields of the arm: the tool mass and, with --urdf/--mjcf, the file (read and
     checked here, before any long work) and the start pose."""
     path = getattr(args, "urdf", None) or getattr(args, "mjcf", None)
+    given = {key: getattr(args, option[2:].replace("-", "_")) for key, (option, _) in LIMIT_OPTIONS.items()}
     if path is None:
-        given = [o for o, v in (("--flange", args.flange), ("--start-q", args.start_q)) if v is not None]
-        if given:
-            raise InvalidInputError(f"{', '.join(given)} applies to an arm from --urdf or --mjcf only")
+        file_only = {"--flange": args.flange, "--start-q": args.start_q, "--tool-length": args.tool_length,
+                     **{LIMIT_OPTIONS[key][0]: values for key, values in given.items()}}
+        named = [option for option, value in file_only.items() if value is not None]
+        if named:
+            raise InvalidInputError(f"{', '.join(named)} applies to an arm from --urdf or --mjcf only")
         return {"tool_mass": args.tool_mass}
     if args.flange is None or args.start_q is None:
         raise InvalidInputError("an arm from --urdf or --mjcf needs --flange and --start-q")
-    given = {key: getattr(args, option[2:].replace("-", "_")) for key, (option, _) in LIMIT_OPTIONS.items()}
     limits = tuple((key, tuple(values)) for key, values in given.items() if values is not None)
-    robot_file = RobotFile(str(path), args.flange, args.tool_length, limits)
+    robot_file = RobotFile(str(path), args.flange, args.tool_length or ToolSpec.length, limits)
     robot = robot_file.load(args.tool_mass)
     if robot.n != len(args.start_q):
         raise InvalidInputError(f"--start-q: {path} has {robot.n} joints, got {len(args.start_q)}")
