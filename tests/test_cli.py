@@ -131,7 +131,8 @@ def test_an_experiment_s_printed_report_names_each_stop(tmp_path, monkeypatch, c
 @pytest.mark.parametrize("name", list(EXPERIMENTS))
 def test_every_experiment_stopped_at_its_first_steps_exits_3_with_its_outputs(tmp_path, monkeypatch, name):
     _stiff_tissue(monkeypatch)
-    assert main([*(["table"] if name == "table" else ["run", name]), *STOP_AT_ZERO, "--out", str(tmp_path)]) == 3
+    stop = STOP_AT_ZERO if name != "platform" else ["--duration", "0.3", "--no-progress"]  # it has no --trocar-offset
+    assert main([*(["table"] if name == "table" else ["run", name]), *stop, "--out", str(tmp_path)]) == 3
     stops = [json.loads(p.read_text())["stop_step"] for p in tmp_path.rglob("metrics.json")]
     assert stops and None not in stops
     assert not [p for p in tmp_path.rglob("summary.md") if ": failed," in p.read_text()]

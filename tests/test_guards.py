@@ -150,3 +150,61 @@ def test_insertion_runs_only_the_given_alpha(tmp_path, capsys):
 def test_options_an_experiment_cannot_use_are_refused(tmp_path, capsys, argv, match):
     assert main([*argv, "--out", str(tmp_path), *FAST]) == 2
     assert match in capsys.readouterr().err
+
+
+def _stub_experiments(monkeypatch) -> list[str]:
+    """Every experiment's run replaced by one that notes its name: the command's checks run, no simulation."""
+    from dataclasses import replace
+
+    from rcmqp.app.experiments import EXPERIMENTS
+    from rcmqp.app.experiments.base import Outcome
+
+    started = []
+    for name, experiment in EXPERIMENTS.items():
+        monkeypatch.setitem(EXPERIMENTS, name, replace(
+            experiment, run=lambda setup, name=name: started.append(name) or Outcome({}, "")))
+    return started
+
+
+@pytest.mark.parametrize(("argv", "option"), [
+    (["run", "spiral", "--with-observer"], "--with-observer"),  # the spiral runs without the observer
+    (["run", "spiral", "--no-noise"], "--no-noise"),  # ... and without realism
+    (["run", "spiral", "--seed", "3"], "--seed"),
+    (["run", "spiral", "--push-force", "3"], "--push-force"),
+    (["run", "spiral", "--d-min", "0.02"], "--d-min"),  # a platform option
+    (["run", "insertion", "--robots", "panda,ur5,panda"], "--robots"),
+    (["run", "insertion", "--observer-gain", "50"], "--observer-gain without --with-observer"),
+    (["run", "insertion", "--push-force", "3"], "--push-force"),
+    (["table", "--push-force", "3"], "--push-force"),
+    (["run", "flange-push", "--with-observer"], "--with-observer"),  # it runs without and with the observer
+    (["run", "nullspace-push", "--observer-gain", "50"], "--observer-gain"),
+    (["run", "hand-guide", "--with-observer"], "--with-observer"),
+    (["run", "platform", "--no-friction"], "--no-friction"),  # its realism is --realism
+    (["run", "platform", "--camera", "closeup"], "--camera"),
+    (["run", "platform", "--turns", "2"], "--turns"),
+    (["run", "platform", "--tank"], "--tank"),
+    (["run", "energy-release", "--no-delay"], "--no-delay"),  # it runs the ideal arm
+    (["run", "energy-release", "--turns", "2"], "--turns"),
+])
+def test_options_an_experiment_ignores_are_refused(tmp_path, capsys, monkeypatch, argv, option):
+    started = _stub_experiments(monkeypatch)
+    assert main([*argv, "--out", str(tmp_path), "--no-progress"]) == 2
+    assert f"does not take {option}" in capsys.readouterr().err and not started
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "insertion", "--with-observer", "--observer-gain", "50", "--no-noise", "--seed", "3"],
+    ["run", "moving-trocar", "--with-observer", "--ideal"],
+    ["table", "--with-observer", "--observer-gain", "50", "--no-delay"],
+    ["run", "flange-push", "--observer-gain", "50", "--push-force", "3", "--no-friction"],
+    ["run", "nullspace-push", "--push-force", "3", "--no-mismatch"],
+    ["run", "hand-guide", "--observer-gain", "300", "--push-force", "3", "--no-rate-limit"],
+    ["run", "platform", "--realism", "--d-min", "0.02", "--pan", "0.01", "--robots", "panda,panda,panda"],
+    ["run", "energy-tank", "--with-observer", "--tank", "0.1,0.2,1"],
+    ["run", "energy-release", "--with-observer"],
+    ["run", "spiral", "--camera", "closeup", "--tank"],
+])
+def test_options_an_experiment_reads_are_taken(tmp_path, capsys, monkeypatch, argv):
+    started = _stub_experiments(monkeypatch)
+    assert main([*argv, "--out", str(tmp_path), "--no-progress"]) == 0, capsys.readouterr().err
+    assert started == [argv[1] if argv[0] == "run" else "table"]

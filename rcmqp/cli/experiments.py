@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -77,12 +78,10 @@ def _observer_gain(args: argparse.Namespace) -> float | None:
     return tuned if tuned is not None else args.observer_gain if args.with_observer else None
 
 
-def setup_from(args: argparse.Namespace, name: str) -> Setup:
-    """The :class:`Setup` of experiment ``name`` from the command line."""
-    given = {n: getattr(args, n) for n in options.GIVEN_ONLY if getattr(args, n) is not None}
-    if "controller" in args:
-        defaults = {"controller": "P", "backend": "closed-form", "solver": None, "torque_limit_scale": None}
-        given |= {n: getattr(args, n) for n, default in defaults.items() if getattr(args, n) != default}
+def setup_from(args: argparse.Namespace, name: str, parser: argparse.ArgumentParser) -> Setup:
+    """The :class:`Setup` of experiment ``name`` from the command line of ``parser``."""
+    given = {a.dest: getattr(args, a.dest) for a in parser._actions
+             if a.option_strings and a.dest in args and getattr(args, a.dest) != a.default}
     platform = {"robots": tuple(args.robots), "clearance": not args.no_clearance, "d_min": args.d_min,
                 "pan": args.pan, "compare": not args.no_compare, "realism": args.realism} if name == "platform" else {}
     return Setup(
@@ -93,10 +92,11 @@ def setup_from(args: argparse.Namespace, name: str) -> Setup:
     )
 
 
-def cmd_experiment(args: argparse.Namespace) -> int:
-    """Run the experiment the command names, print its report; exit 3 if the safety layer stopped a run."""
+def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    """Run the experiment the command (of ``parser``) names, print its report; exit 3 if the safety layer stopped a
+    run."""
     name = getattr(args, "scenario", "table")
-    outcome = EXPERIMENTS[name](setup_from(args, name))
+    outcome = EXPERIMENTS[name](setup_from(args, name, parser))
     print(outcome.report)
     return stop_exit_code(outcome.runs)
 
@@ -127,7 +127,7 @@ def add_run_command(sub) -> None:
                    help="record the run to a 30 fps video (headless: OSMesa or EGL, see MUJOCO_GL); "
                         "experiments write FILE_<case>.mp4 per case")
     g.add_argument("--camera", choices=list(CAMERAS), default="overview", help="video camera (default overview)")
-    run.set_defaults(func=cmd_experiment)
+    run.set_defaults(func=partial(cmd_experiment, parser=run))
 
 
 def add_table_command(sub) -> None:
@@ -135,7 +135,7 @@ def add_table_command(sub) -> None:
     table.add_argument("--out", type=output_dir, required=True, help="output directory")
     options.add_scenario_options(table)
     add_experiment_options(table)
-    table.set_defaults(func=cmd_experiment)
+    table.set_defaults(func=partial(cmd_experiment, parser=table))
 
 
 def compare(scenario: SpiralScenario, controllers: list[str], out: Path, progress: bool = True) -> dict:

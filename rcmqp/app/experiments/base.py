@@ -19,6 +19,10 @@ from rcmqp.solvers.observer import DEFAULT_GAIN
 
 BACKEND_OPTIONS = ("controller", "backend", "solver", "torque_limit_scale")
 """The options of the backend choice, refused by an experiment that runs the closed form."""
+REALISM_OPTIONS = ("ideal", "no_friction", "no_mismatch", "no_noise", "no_delay", "no_rate_limit", "seed")
+"""The switches of the simulated robot's realism (:attr:`Setup.realism`)."""
+PLATFORM_OPTIONS = ("d_min", "no_clearance", "no_compare", "pan", "realism", "robots")
+"""The three-arm platform's own options (:attr:`Setup.options`), refused by default."""
 
 
 @dataclass(frozen=True)
@@ -35,8 +39,8 @@ class Setup:
     """K_O [1/s] of an experiment's "with observer" case."""
     push_force: float | None = None
     """Peak push [N] (None: the experiment's default)."""
-    given: dict[str, float] = field(default_factory=dict)
-    """Scenario options the user set (alpha, trocar_amplitude, trocar_frequency)."""
+    given: dict[str, object] = field(default_factory=dict)
+    """The options the user set off their defaults, by destination (e.g. alpha, push_force)."""
     options: dict = field(default_factory=dict)
     """Settings only one experiment reads (e.g. the platform's clearance), by name."""
     progress: bool = True
@@ -45,7 +49,7 @@ class Setup:
     @property
     def trocar_motion(self) -> dict[str, float]:
         """The trocar amplitude [m] and frequency [Hz] the user set, as scenario fields."""
-        return {k: v for k, v in self.given.items() if k.startswith("trocar_")}
+        return {k: v for k, v in self.given.items() if k in ("trocar_amplitude", "trocar_frequency")}
 
 
 @dataclass
@@ -58,14 +62,14 @@ class Outcome:
 
 @dataclass(frozen=True)
 class Experiment:
-    """A named experiment: ``run(setup) -> Outcome``; ``refuses`` names the scenario options it cannot use,
-    ``uses_backend`` whether it runs the chosen backend (else the closed form); ``tune_case``: the Table I case
-    whose spiral ``rcmqp tune`` runs for it (None: not tunable), at ``tune_alphas``."""
+    """A named experiment: ``run(setup) -> Outcome``; ``refuses`` names the options it cannot use (default the
+    platform's), ``uses_backend`` whether it runs the chosen backend (else the closed form); ``tune_case``: the
+    Table I case whose spiral ``rcmqp tune`` runs for it (None: not tunable), at ``tune_alphas``."""
 
     name: str
     help: str
     run: Callable[[Setup], Outcome]
-    refuses: tuple[str, ...] = ()
+    refuses: tuple[str, ...] = PLATFORM_OPTIONS
     uses_backend: bool = False
     tune_case: str | None = None
     tune_alphas: tuple[float, ...] = ()
@@ -74,6 +78,8 @@ class Experiment:
         """Run on ``setup``, first refusing the options (by name) this experiment cannot use."""
         backend = () if self.uses_backend else BACKEND_OPTIONS
         refused = [f"--{n.replace('_', '-')}" for n in (*self.refuses, *backend) if n in setup.given]
+        if "observer_gain" in setup.given and "with_observer" not in (*self.refuses, *setup.given):
+            refused.append("--observer-gain without --with-observer")  # its only use here is the compensation
         if refused:
             raise InvalidInputError(f"{self.name} ({self.help}) does not take {', '.join(refused)}")
         return self.run(setup)

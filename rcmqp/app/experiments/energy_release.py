@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, REALISM_OPTIONS, Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import Realism
 from rcmqp.app.experiments.energy_tank import plain_and_tank
 from rcmqp.app.scenarios import SpiralScenario
@@ -26,4 +26,5 @@ def run(setup: Setup) -> Outcome:
 
 
 EXPERIMENT = Experiment("energy-release", "damped tip level, plain compliance vs energy tank", run,
-                        refuses=("alpha", "trocar_amplitude", "trocar_frequency"))
+                        refuses=(*PLATFORM_OPTIONS, "alpha", "trocar_amplitude", "trocar_frequency", "turns",
+                                 *REALISM_OPTIONS, "push_force"))  # the ideal arm, its own spiral

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, Experiment, Outcome, Setup, write_summary
 from rcmqp.app.experiments.common import case_scenario, run_cases, table_one
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.solvers.tank import TankSettings
@@ -29,4 +29,5 @@ def run(setup: Setup) -> Outcome:
                           "case d: the null-space compliance plain and with an energy tank")
 
 
-EXPERIMENT = Experiment("energy-tank", "case d, plain compliance vs energy tank", run, refuses=("alpha",))
+EXPERIMENT = Experiment("energy-tank", "case d, plain compliance vs energy tank", run,
+                        refuses=(*PLATFORM_OPTIONS, "alpha", "push_force"))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, Experiment, Outcome, Setup, write_summary
 from rcmqp.app.experiments.common import BodyPush, Pulses, run_cases
 
 DEFAULT_FORCE = 8.0
@@ -28,4 +28,5 @@ def run(setup: Setup) -> Outcome:
                          f"without / with observer K_O={setup.observer_gain} 1/s", failures=failures)
 
 
-EXPERIMENT = Experiment("flange-push", "the spiral with a push at the flange", run)
+EXPERIMENT = Experiment("flange-push", "the spiral with a push at the flange", run,
+                        refuses=(*PLATFORM_OPTIONS, "with_observer"))  # it runs without and with the observer

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from rcmqp.app.admittance import MODES, GuideScenario, HandGuide, admittance_response, guided
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, Experiment, Outcome, Setup, write_summary
 from rcmqp.app.experiments.common import BodyPush, CaseResult, Pulses, Realism, run_cases, simulate_case
 from rcmqp.app.plots import save
 from rcmqp.app.session import Watch
@@ -131,4 +131,5 @@ def run(setup: Setup) -> Outcome:
 
 
 EXPERIMENT = Experiment("hand-guide", "a hand pushes the tool tip, the tip follows an admittance", run,
-                        refuses=("trocar_amplitude", "trocar_frequency"), uses_backend=True)
+                        refuses=(*PLATFORM_OPTIONS, "trocar_amplitude", "trocar_frequency", "with_observer"),
+                        uses_backend=True)

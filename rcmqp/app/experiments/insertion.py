@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, Experiment, Outcome, Setup, write_summary
 from rcmqp.app.experiments.common import CASE_ALPHA, case_dir, run_cases, table_one
 
 
@@ -19,5 +19,6 @@ def run(setup: Setup) -> Outcome:
     return write_summary(setup.out, results, "insertion depth (cases a–c)", table_one(results)[0], failures)
 
 
-EXPERIMENT = Experiment("insertion", "static trocar, cases a–c", run, refuses=("trocar_amplitude", "trocar_frequency"),
+EXPERIMENT = Experiment("insertion", "static trocar, cases a–c", run,
+                        refuses=(*PLATFORM_OPTIONS, "trocar_amplitude", "trocar_frequency", "push_force"),
                         tune_case="b", tune_alphas=(0.25, 0.5, 0.75))

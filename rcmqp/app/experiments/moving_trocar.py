@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, Experiment, Outcome, Setup, write_summary
 from rcmqp.app.experiments.common import case_dir, case_scenario, run_cases, table_one
 
 
@@ -18,5 +18,5 @@ def run(setup: Setup) -> Outcome:
                          table_one(results)[0], failures)
 
 
-EXPERIMENT = Experiment("moving-trocar", "case d, α = 0.25", run, refuses=("alpha",), tune_case="d",
-                        tune_alphas=(0.25,))
+EXPERIMENT = Experiment("moving-trocar", "case d, α = 0.25", run, refuses=(*PLATFORM_OPTIONS, "alpha", "push_force"),
+                        tune_case="d", tune_alphas=(0.25,))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup, write_summary
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, Experiment, Outcome, Setup, write_summary
 from rcmqp.app.experiments.common import BodyPush, PushPull, run_cases
 
 DEFAULT_FORCE = 6.0
@@ -33,4 +33,5 @@ def run(setup: Setup) -> Outcome:
     return write_summary(setup.out, results, title, extra, failures)
 
 
-EXPERIMENT = Experiment("nullspace-push", "the spiral with a push–pull on link 2", run)
+EXPERIMENT = Experiment("nullspace-push", "the spiral with a push–pull on link 2", run,
+                        refuses=(*PLATFORM_OPTIONS, "with_observer", "observer_gain"))

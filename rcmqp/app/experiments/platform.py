@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import fields, replace
 
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup
+from rcmqp.app.experiments.base import REALISM_OPTIONS, Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import Failures, notes_md
 from rcmqp.app.platform import PlatformScenario, simulate_platform
 from rcmqp.app.plots import plot_platform
@@ -65,4 +65,7 @@ def run(setup: Setup) -> Outcome:
 
 
 EXPERIMENT = Experiment("platform", "three arms: endoscope, left and right instrument", run,
-                        refuses=("alpha", "trocar_amplitude", "trocar_frequency"), uses_backend=True)
+                        refuses=("alpha", "trocar_amplitude", "trocar_frequency", "turns", "trocar_offset", "robot",
+                                 "timing", "tank", "gains", "gain_schedule", "urdf", "mjcf", *REALISM_OPTIONS,
+                                 "with_observer", "observer_gain", "push_force", "viewer", "video", "camera"),
+                        uses_backend=True)

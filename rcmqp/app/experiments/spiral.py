@@ -6,7 +6,7 @@ import json
 from dataclasses import replace
 
 from rcmqp.app.backend_choice import check_holds_gravity
-from rcmqp.app.experiments.base import Experiment, Outcome, Setup
+from rcmqp.app.experiments.base import PLATFORM_OPTIONS, REALISM_OPTIONS, Experiment, Outcome, Setup
 from rcmqp.app.session import run_and_write
 
 HEADLINE = ("tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_peak_nm", "control_step_median_us",
@@ -29,5 +29,6 @@ def run(setup: Setup) -> Outcome:
     return Outcome({"spiral": metrics}, report)
 
 
-EXPERIMENT = Experiment("spiral", "the paper's spiral, one run", run, uses_backend=True, tune_case="b",
-                        tune_alphas=(0.5,))
+EXPERIMENT = Experiment("spiral", "the paper's spiral, one run", run,
+                        refuses=(*PLATFORM_OPTIONS, *REALISM_OPTIONS, "with_observer", "observer_gain", "push_force"),
+                        uses_backend=True, tune_case="b", tune_alphas=(0.5,))

@@ -27,4 +27,4 @@ def run(setup: Setup) -> Outcome:
     return Outcome({k: r.metrics for k, r in results.items()}, f"{table}\nwrote {out / 'table.md'} and table.json")
 
 EXPERIMENT = Experiment("table", "the paper's cases a–d", run,
-                        refuses=("alpha", "trocar_amplitude", "trocar_frequency"))
+                        refuses=("alpha", "trocar_amplitude", "trocar_frequency", "push_force"))
