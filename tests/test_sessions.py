@@ -176,3 +176,19 @@ def test_report_names_what_is_missing(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "no log.h5 there" in err and "cannot be read as a log" in err
+
+
+def test_report_names_an_unwritable_out_and_claims_no_solver(tmp_path, capsys):
+    """A report into a file is a one-line error naming --out; the run section of a report of a QP session does not say
+    "closed form" (the report ran no controller; its metrics name the one that did)."""
+    session = tmp_path / "session"
+    assert main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--turns", "0.05", "--ramp-time", "0",
+                 "--backend", "qp", "--solver", "daqp", "--out", str(session), "--no-progress"]) in (0, 3)
+    (tmp_path / "a_file").write_text("x")
+    capsys.readouterr()
+    assert main(["report", str(session), "--out", str(tmp_path / "a_file")]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "not a writable directory" in err and "Traceback" not in err
+    assert main(["report", str(session), "--out", str(tmp_path / "report")]) == 0
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["controller"] == "qp-daqp" and metrics["run"]["time_bound"] is None

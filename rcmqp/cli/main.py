@@ -120,6 +120,8 @@ def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -
 
     bound = ("closed form: no iterative solver" if getattr(args, "backend", None) != "qp"
              else budget_from(args, robot=args.command == "robot").describe())  # how the QP stages were bounded
+    if args.command == "report":  # it runs no controller: the log's metrics name the one that ran
+        bound = None
     info = run_info(command, getattr(args, "solver", None), bound)
     for path in Path(out).rglob("metrics.json"):
         if path.stat().st_mtime >= since - 1.0:

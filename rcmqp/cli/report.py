@@ -21,7 +21,7 @@ def add_report_command(sub) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from rcmqp.app.plots import plot_run
-        from rcmqp.io import write_json
+        from rcmqp.io import prepare_out, write_json
         from rcmqp.runtime.logfile import CHUNK, iter_blocks, log_info, open_log, read_log
         from rcmqp.runtime.metrics import summarize
 
@@ -35,12 +35,12 @@ def add_report_command(sub) -> None:
             raise InvalidInputError(f"{path} cannot be read as a log: {err}") from None
         if not steps:
             raise InvalidInputError(f"{path} holds no steps yet (the first chunk is written after {CHUNK} steps)")
+        out = prepare_out(Path(args.out) if args.out is not None else Path(args.dir) / "report")
         limits = SimpleNamespace(**{k: np.asarray(v) for k, v in meta["limits"].items()})
         metrics = summarize(iter_blocks(path), meta["dt"], float("nan"), meta["backend"], meta.get("alpha", np.nan),
                              limits)
         every = max(1, -(-steps // PLOT_POINTS))
         arrays = read_log(path, every)
-        out = Path(args.out) if args.out is not None else Path(args.dir) / "report"
         write_json(out / "metrics.json", metrics)
         title = f"{meta.get('name', '')} ({meta['backend']})" + (f", every {every}th step" if every > 1 else "")
         plot_run(arrays, out, title=title.strip())
