@@ -4,7 +4,7 @@ damping ratios of the scenario."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -258,3 +258,19 @@ def test_cli_refuses_a_gain_file_and_a_gain_schedule_together(tmp_path, capsys):
                  "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     assert "not allowed with argument --gains" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_metrics_record_the_gains_a_gain_file_gave(tmp_path):
+    """metrics.json says which gains ran (a gain file may change after the run; config.toml holds only its path)."""
+    tuned, schedule = GainSet(2000.0, 0.9, 800.0, 1.1, 3.0, 0.8), GainSchedule((0.25, 0.75), (LOW, HIGH))
+    save_gains(tmp_path / "g.json", tuned)
+    save_schedule(tmp_path / "s.json", schedule)
+    args = ["run", "spiral", "--duration", "0.1", "--turns", "0.05", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "file"), "--gains", str(tmp_path / "g.json")]) == 0
+    assert main([*args, "--out", str(tmp_path / "schedule"), "--gain-schedule", str(tmp_path / "s.json")]) == 0
+    assert main([*args, "--out", str(tmp_path / "default")]) == 0
+    file, scheduled, default = (json.loads((tmp_path / d / "metrics.json").read_text())["gains"]
+                                for d in ("file", "schedule", "default"))
+    assert file == tuned.scenario_fields() and default == GainSet().scenario_fields()
+    assert scheduled.pop("schedule") == json.loads(json.dumps(asdict(schedule)))
+    assert scheduled == schedule.at(0.5).scenario_fields()

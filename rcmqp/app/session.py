@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from rcmqp.app.demand import spiral_demand
@@ -37,7 +37,8 @@ class Watch:
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None, name: str = "") -> tuple[dict, dict]:
     """The demand check → loop → log → metrics path of every simulated run ``name``: (log arrays, metrics against
-    ``limits``, default the robot's, with the reference's demand and the steps the safety layer changed)."""
+    ``limits``, default the robot's, with the reference's demand, the gains at the start and the steps the safety
+    layer changed)."""
     demand = spiral_demand(scenario, controller.backend.capabilities.limits, limits, name)
     log = RunLog()
     if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
@@ -55,8 +56,10 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
                         limits or controller.robot.limits)
+    schedule = scenario.gain_schedule
     metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
-                   safety_clipped_steps=safety.clipped_steps)  # arm: the catalog name, or the model file and its hash
+                   safety_clipped_steps=safety.clipped_steps,  # arm: the catalog name, or the model file and its hash
+                   gains=scenario.gains().scenario_fields() | ({"schedule": asdict(schedule)} if schedule else {}))
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
     arrays.update(energy)
     metrics["energy_j"] = energy_summary(energy, arrays)
