@@ -206,6 +206,21 @@ def test_combinations_are_refused_before_any_work(tmp_path, capsys, monkeypatch,
     assert _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)[0] == "exit 2"
 
 
+@pytest.mark.parametrize(("argv", "option"), [
+    (["compare", "spiral", "--controllers", "P,Z,P"], "--controllers"),
+    (["robustness", "--delays", "0,1,1"], "--delays"),
+    (["robustness", "--observer", "on,on"], "--observer"),
+    (["robustness", "--noises", "0,1e-5,0.00001"], "--noises"),
+    (["robustness", "--mass-errors", "-0.2,-0.20"], "--mass-errors"),
+    (["robustness", "--cases", "a,d,a"], "--cases"),
+    (["qp-export", "--families", "random,random"], "--families"),
+])
+def test_a_list_naming_a_value_twice_is_refused(tmp_path, capsys, argv, option):
+    """A run or a grid cell named twice would be run twice into the same folder or name, counted twice."""
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    assert outcome == "exit 2" and option in err and "distinct" in err, err
+
+
 @pytest.mark.parametrize("argv", [
     ["run", "spiral", "--time-budget-us", "100"],
     ["run", "spiral", "--backend", "compiled", "--time-budget-us", "100"],

@@ -19,14 +19,15 @@ def add_robustness_command(sub) -> None:
                    help="spiral duration T per cell [s] (default 20; 5 runs the full grid in a few minutes on 2 cores)")
     p.add_argument("--jobs", type=number(1, 256, integer=True), default=None,
                    help="parallel processes (default: all cores)")
-    p.add_argument("--delays", type=numbers(0, 100, integer=True), default=list(robustness.DELAYS),
+    p.add_argument("--delays", type=numbers(0, 100, integer=True, distinct=True), default=list(robustness.DELAYS),
                    help="command delays [periods] (default 0,1,2)")
     p.add_argument("--observer", type=names(robustness.OBSERVER_MODES), default=list(robustness.OBSERVERS),
                    help="observer modes: on = compensation; off = none, P-law on the delay-predicted state estimate; "
                         "raw = none, P-law on the sensing's filtered velocity (default off,on)")
-    p.add_argument("--noises", type=numbers(0, 0.01), default=list(robustness.NOISES),
+    p.add_argument("--noises", type=numbers(0, 0.01, distinct=True), default=list(robustness.NOISES),
                    help="encoder noise std [rad] (default 0,5e-07,1e-05)")
-    p.add_argument("--mass-errors", type=numbers(-1, 1, low_open=True), default=list(robustness.MASS_ERRORS),
+    p.add_argument("--mass-errors", type=numbers(-1, 1, low_open=True, distinct=True),
+                   default=list(robustness.MASS_ERRORS),
                    help="controller mass error, relative, in (-1, 1] (default -0.2,0,0.2)")
     p.add_argument("--cases", type=names(list(CASE_ALPHA)), default=list(robustness.CASES),
                    help="Table I cases: a = α 0.75 static trocar, d = α 0.25 moving trocar (default a,d)")

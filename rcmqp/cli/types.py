@@ -45,17 +45,21 @@ def number(low: float, high: float, low_open: bool = False, high_open: bool = Fa
 
 
 def numbers(low: float, high: float, low_open: bool = False, high_open: bool = False,
-            integer: bool = False) -> Callable[[str], list]:
-    """A non-empty comma-separated list of :func:`number` values."""
+            integer: bool = False, distinct: bool = False) -> Callable[[str], list]:
+    """A non-empty comma-separated list of :func:`number` values (``distinct``: each once)."""
     one = number(low, high, low_open, high_open, integer)
-    expected = f"comma-separated {'integers' if integer else 'numbers'} in {_interval(low, high, low_open, high_open)}"
+    expected = (f"comma-separated {'distinct ' if distinct else ''}{'integers' if integer else 'numbers'} in "
+                f"{_interval(low, high, low_open, high_open)}")
 
     def parse(text: str) -> list:
         items = [v.strip() for v in text.split(",")]
         try:
             if not text.strip() or not all(items):
                 raise argparse.ArgumentTypeError
-            return [one(v) for v in items]
+            values = [one(v) for v in items]
+            if distinct and len(set(values)) != len(values):
+                raise argparse.ArgumentTypeError
+            return values
         except argparse.ArgumentTypeError:
             raise argparse.ArgumentTypeError(f"must be {expected}, got {text!r}") from None
 
@@ -63,13 +67,14 @@ def numbers(low: float, high: float, low_open: bool = False, high_open: bool = F
 
 
 def names(choices: Sequence[str], count: int | None = None) -> Callable[[str], list[str]]:
-    """A comma-separated list of ``choices`` (exactly ``count`` of them if given, else at least one)."""
-    how = f"{count} comma-separated" if count else "comma-separated"
+    """A comma-separated list of ``choices``: exactly ``count`` of them if given, else at least one, each once."""
+    how = f"{count} comma-separated" if count else "comma-separated distinct"
     expected = f"{how} names of {', '.join(choices)}"
 
     def parse(text: str) -> list[str]:
         items = [v.strip() for v in text.split(",")]
-        if not text.strip() or any(v not in choices for v in items) or (count and len(items) != count):
+        if (not text.strip() or any(v not in choices for v in items) or (count and len(items) != count)
+                or (not count and len(set(items)) != len(items))):
             raise argparse.ArgumentTypeError(f"must be {expected}, got {text!r}")
         return items
 
