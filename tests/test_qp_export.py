@@ -91,3 +91,10 @@ def test_building_the_parser_imports_no_benchmark():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
     assert run.returncode == 0, run.stderr
+
+
+def test_an_export_into_an_earlier_one_replaces_its_families_qps(tmp_path):
+    """The set holds what the last export wrote: no QP left over from an earlier, larger one of the same family."""
+    assert export(tmp_path, count=3, only=("random",)) == {"random": 3}
+    assert export(tmp_path, count=2, only=("random",)) == {"random": 2}
+    assert len(list((tmp_path / "data").glob("*.npz"))) == 2

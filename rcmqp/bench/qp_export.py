@@ -137,7 +137,8 @@ FAMILIES: dict[str, Callable[[Path, str, int, int], int]] = dict(zip(QP_FAMILIES
 
 
 def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...] = ()) -> dict[str, int]:
-    """Write the test set into ``out`` (``rcmqp_qps.py`` and ``data/*.npz``); the number of QPs per family."""
+    """Write the test set into ``out`` (``rcmqp_qps.py`` and ``data/*.npz``, replacing a family's earlier QPs); the
+    number of QPs per family."""
     unknown = set(only) - set(FAMILIES)
     if unknown:
         raise InvalidInputError(f"qp-export: unknown famil(ies) {sorted(unknown)}; known: {', '.join(FAMILIES)}")
@@ -146,4 +147,10 @@ def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...
     data.mkdir(parents=True, exist_ok=True)
     (out / "results").mkdir(exist_ok=True)
     (out / f"{MODULE}.py").write_text(TEST_SET)
-    return {name: run(data, name, count, seed) for name, run in FAMILIES.items() if not only or name in only}
+    written = {}
+    for name, run in FAMILIES.items():
+        if not only or name in only:
+            for old in data.glob(f"{name}*.npz"):  # an earlier export's: the set holds this one's only
+                old.unlink()
+            written[name] = run(data, name, count, seed)
+    return written
