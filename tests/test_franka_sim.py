@@ -282,3 +282,15 @@ def test_export_command_writes_the_rehearsal_files(tmp_path, capsys):
     assert {p.name for p in (tmp_path / "sim").iterdir()} == {"arm.xml", "arm.urdf", "q0.txt"}
     np.testing.assert_array_equal(np.array((tmp_path / "sim" / "q0.txt").read_text().split(), dtype=float), SCENARIO.q0)
     assert "arm.urdf" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("argv", "says"), [(["--tool-mass", "-1"], "--tool-mass"),
+                                            (["--tool-mass", "nan"], "--tool-mass"), ([], "not a writable directory")])
+def test_export_command_names_bad_input(tmp_path, capsys, argv, says):
+    from rcmqp.sim.export import main
+
+    (tmp_path / "a_file").write_text("x")
+    out = str(tmp_path / ("a_file" if not argv else "sim"))
+    with pytest.raises(SystemExit) as stop:
+        main([out, *argv])
+    assert stop.value.code == 2 and says in capsys.readouterr().err

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from rcmqp.exceptions import InvalidInputError
+from rcmqp.io import prepare_out
 from rcmqp.model.catalog import default_tool, load_arm, ready_q
 from rcmqp.model.description import TOOL_LINK
 from rcmqp.model.robot import RobotModel
@@ -67,9 +68,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("out", help="folder to write into")
     parser.add_argument("--tool-mass", type=float, default=0.2, help="tool mass [kg] (default 0.2)")
     args = parser.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    robot = load_arm("panda", default_tool("panda", args.tool_mass))
+    try:  # bad input is a usage error naming it, not a traceback
+        tool = default_tool("panda", args.tool_mass)
+    except InvalidInputError as err:
+        parser.error(f"argument --tool-mass: {err}")
+    try:
+        out = prepare_out(args.out, "out")
+    except InvalidInputError as err:
+        parser.error(str(err))
+    robot = load_arm("panda", tool)
     write_mjcf(robot, out / "arm.xml")
     write_urdf(robot, out / "arm.urdf")
     (out / "q0.txt").write_text(" ".join(f"{v:.17g}" for v in np.asarray(ready_q("panda"))) + "\n")
