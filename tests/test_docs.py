@@ -173,3 +173,31 @@ def test_every_figure_is_generated_and_shown_and_the_readme_carries_it_unchanged
     assert included == names, f"included {sorted(included)} vs figures {sorted(names)}"
     changed = [name for name, text in blocks.items() if text != (ROOT / "docs/generated" / f"{name}.md").read_text()]
     assert not changed, f"README blocks edited by hand (run `python docs/figures.py {' '.join(changed)}`): {changed}"
+
+
+def test_the_watching_pages_commands_parse_in_a_fresh_folder(tmp_path, monkeypatch):
+    """Each ```bash block of docs/watching.md, its folders made by its own ``mkdir -p``: every ``rcmqp`` line parses
+    (its --video folder exists, its options are the command's)."""
+    import shlex
+
+    import pytest
+
+    from rcmqp.cli.main import build_parser
+
+    monkeypatch.chdir(tmp_path)
+    parser = build_parser()
+    text = (EXAMPLES.parent / "watching.md").read_text()
+    commands = 0
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        for line in block.splitlines():
+            words = shlex.split(line.partition("#")[0])
+            if words[:2] == ["mkdir", "-p"]:
+                for folder in words[2:]:
+                    (tmp_path / folder).mkdir(parents=True, exist_ok=True)
+            elif "rcmqp" in words:
+                try:
+                    parser.parse_args(words[words.index("rcmqp") + 1:])
+                except SystemExit:
+                    pytest.fail(f"docs/watching.md: {line!r} does not parse in a fresh folder")
+                commands += 1
+    assert commands >= 5
