@@ -152,3 +152,47 @@ def test_a_robot_session_stopped_before_its_first_step_keeps_its_stop(tmp_path, 
     metrics = json.loads((out / "metrics.json").read_text())
     assert (metrics["steps"], metrics["stop_step"]) == (0, 0)
     assert metrics["stop_reason"].startswith("simulation unstable at step 0")
+
+
+def _ctrl_c_at_step(monkeypatch, step: int) -> None:
+    """Ctrl-C arrives during the simulation's ``step``-th step (counted over the whole command)."""
+    from rcmqp.sim.simulation import Simulation
+
+    real, calls = Simulation.step, [0]
+
+    def step_or_interrupt(self, command):
+        calls[0] += 1
+        if calls[0] == step:
+            raise KeyboardInterrupt
+        return real(self, command)
+
+    monkeypatch.setattr(Simulation, "step", step_or_interrupt)
+
+
+def _interrupted(argv: list[str]) -> int:
+    """The exit code of ``rcmqp ARGV`` when Ctrl-C arrives during it (a Ctrl-C out of the command fails the test)."""
+    try:
+        return main(argv)
+    except KeyboardInterrupt:
+        pytest.fail("Ctrl-C came out of the command as a KeyboardInterrupt")
+
+
+def test_ctrl_c_keeps_what_ran_and_exits_130(tmp_path, monkeypatch, capsys):
+    """Ctrl-C during a run writes its log and metrics up to the interruption, then the command ends with one line."""
+    _ctrl_c_at_step(monkeypatch, 300)
+    out = tmp_path / "spiral"
+    assert _interrupted(["run", "spiral", "--duration", "1", "--out", str(out), "--no-progress"]) == 130
+    assert capsys.readouterr().err.splitlines()[-1] == "rcmqp: interrupted"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["steps"] == 299 and metrics["stop_reason"] == "interrupted (Ctrl-C)" and "run" in metrics
+    assert len(np.load(out / "log.npz")["t"]) == 299 and (out / "tip_error.png").is_file()
+
+
+def test_ctrl_c_in_an_experiment_keeps_the_cases_run_and_the_one_it_stopped(tmp_path, monkeypatch):
+    _ctrl_c_at_step(monkeypatch, 200 + 300)  # case a ran its 300 steps, b is interrupted at its 200th, c never runs
+    argv = ["run", "insertion", "--duration", "0.3", "--turns", "0.05", "--out", str(tmp_path), "--no-progress"]
+    assert _interrupted(argv) == 130
+    a, b = (json.loads((tmp_path / case_dir(c, CASE_ALPHA[c]) / "metrics.json").read_text()) for c in "ab")
+    assert (a["steps"], a["stop_reason"]) == (300, None)
+    assert (b["steps"], b["stop_reason"]) == (199, "interrupted (Ctrl-C)")
+    assert not (tmp_path / case_dir("c", CASE_ALPHA["c"])).exists()

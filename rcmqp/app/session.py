@@ -34,11 +34,22 @@ class Watch:
         return replace(self, video=self.video.with_suffix(name) if self.video else None)
 
 
+class InterruptedRun(KeyboardInterrupt):
+    """Ctrl-C during a simulated run: the log ``arrays`` and ``metrics`` of the steps before it (its stop)."""
+
+    def __init__(self, arrays: dict, metrics: dict) -> None:
+        super().__init__(metrics["stop_reason"])
+        self.arrays, self.metrics = arrays, metrics
+
+    def __reduce__(self):  # out of a worker process (the robustness grid) in one piece
+        return InterruptedRun, (self.arrays, self.metrics)
+
+
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None, name: str = "") -> tuple[dict, dict]:
     """The demand check → loop → log → metrics path of every simulated run ``name``: (log arrays, metrics against
     ``limits``, default the robot's, with the reference's demand, the gains at the start and the steps the safety
-    layer changed)."""
+    layer changed); after Ctrl-C they are raised in an :class:`InterruptedRun`."""
     demand = spiral_demand(scenario, controller.backend.capabilities.limits, limits, name)
     log = RunLog()
     if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
@@ -50,8 +61,12 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
         from rcmqp.sim.viewer import ViewedRobot
 
         io = ViewedRobot(io, simulation, scenario.reference(simulation.robot))
+    interrupted = False
     with io if viewed else nullcontext():
-        run_loop_until_stopped(controller, io, scenario.steps, log, progress, safety)
+        try:
+            run_loop_until_stopped(controller, io, scenario.steps, log, progress, safety)
+        except KeyboardInterrupt:  # the log holds the steps before it and its stop: they go with the InterruptedRun
+            interrupted = True
     wall = time.perf_counter() - start
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
@@ -63,6 +78,8 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
     arrays.update(energy)
     metrics["energy_j"] = energy_summary(energy, arrays)
+    if interrupted:
+        raise InterruptedRun(arrays, metrics)
     return arrays, metrics
 
 
@@ -101,7 +118,11 @@ def run_and_write(
     """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
     ``watch`` asks for)."""
     out = Path(out)
-    arrays, metrics = simulate(scenario, backend, progress, limits, watch, name)
+    try:
+        arrays, metrics = simulate(scenario, backend, progress, limits, watch, name)
+    except InterruptedRun as stop:  # what ran is written (no video), then the interruption goes on
+        write_run(out, name, scenario, stop.arrays, stop.metrics, f"{name} α={scenario.alpha} (interrupted)")
+        raise
     write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
               progress)
     return metrics

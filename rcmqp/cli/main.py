@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -106,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # what ran is written (the interrupted run as far as it went)
+        print("rcmqp: interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
     finally:
         if args is not None:
             _stamp_metrics(args, started, ["rcmqp", *given])
