@@ -166,3 +166,28 @@ def test_viewer_runs_live_on_a_virtual_display(tmp_path):
         server.wait(timeout=30)
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "metrics.json").is_file()
+
+
+def test_an_interrupted_video_leaves_no_file(gl_backend, robot: RobotModel, tmp_path, monkeypatch):
+    """Ctrl-C while the frames render (minutes in software): no truncated, unplayable .mp4 is left at the path."""
+    from rcmqp.model.robot import PANDA_READY_Q
+    from rcmqp.sim.render import render_video
+
+    n = 100
+    arrays = {"t": np.arange(n) * 1e-2, "q": np.tile(PANDA_READY_Q, (n, 1)), "trocar": np.zeros((n, 3)),
+              "tip_error": np.zeros((n, 3)), "rcm_residual": np.zeros((n, 2))}
+    real, frames = FrameRenderer.frame, []
+
+    def frame_or_interrupt(self, *args, **kwargs):
+        frames.append(None)
+        if len(frames) == 20:
+            raise KeyboardInterrupt
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(FrameRenderer, "frame", frame_or_interrupt)
+    settings = VideoSettings(tmp_path / "v.mp4", width=320, height=240)
+    with pytest.raises(KeyboardInterrupt):
+        render_video(build_scene(robot), arrays, settings, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    assert render_video(build_scene(robot), arrays, settings, progress=False).is_file()  # whole, it is written
+    assert [p.name for p in tmp_path.iterdir()] == ["v.mp4"] and len(frames) > 20

@@ -14,6 +14,7 @@ from PIL import Image, ImageDraw, ImageFont
 from tqdm import tqdm
 
 from rcmqp.exceptions import DisplayError, InvalidInputError
+from rcmqp.io import atomic_path
 from rcmqp.sim.gl import NO_GL_HINT
 from rcmqp.sim.scene import TROCAR_BODY
 from rcmqp.tasks.rcm import PointTrajectory
@@ -145,11 +146,12 @@ def render_video(model: mujoco.MjModel, arrays: dict[str, np.ndarray], settings:
     if len(arrays["t"]) == 0:
         raise InvalidInputError("the run has no recorded steps to render")
     path = Path(settings.path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     steps = frame_steps(arrays["t"], settings.fps)
-    with FrameRenderer(model, settings.width, settings.height, settings.camera, settings.shadows) as renderer:
-        writer = imageio_ffmpeg.write_frames(str(path), (settings.width, settings.height), fps=settings.fps,
-                                             codec="libx264", pix_fmt_out="yuv420p", quality=7, macro_block_size=2)
+    with (FrameRenderer(model, settings.width, settings.height, settings.camera, settings.shadows) as renderer,
+          atomic_path(path) as partial):  # an interrupted render leaves no unplayable file at ``path``
+        writer = imageio_ffmpeg.write_frames(str(partial), (settings.width, settings.height), fps=settings.fps,
+                                             codec="libx264", pix_fmt_out="yuv420p", quality=7, macro_block_size=2,
+                                             output_params=["-f", "mp4"])
         writer.send(None)
         try:
             for k in tqdm(steps, disable=not progress, unit="frame", desc=f"video {path.name}"):
