@@ -214,6 +214,7 @@ def test_combinations_are_refused_before_any_work(tmp_path, capsys, monkeypatch,
     (["robustness", "--mass-errors", "-0.2,-0.20"], "--mass-errors"),
     (["robustness", "--cases", "a,d,a"], "--cases"),
     (["qp-export", "--families", "random,random"], "--families"),
+    (["tune", "spiral", "--alphas", "0.251,0.252"], "--alphas"),  # one study and folder alpha0.25 for both
 ])
 def test_a_list_naming_a_value_twice_is_refused(tmp_path, capsys, argv, option):
     """A run or a grid cell named twice would be run twice into the same folder or name, counted twice."""

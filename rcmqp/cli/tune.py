@@ -16,8 +16,8 @@ from rcmqp.exceptions import InvalidInputError
 def cmd_tune(args: argparse.Namespace) -> int:
     out = Path(args.out)
     alphas = args.alphas or ([args.alpha] if args.alpha is not None else list(EXPERIMENTS[args.scenario].tune_alphas))
-    if len(set(alphas)) != len(alphas):
-        raise InvalidInputError(f"--alphas must list distinct insertion factors, got {alphas}")
+    if len({f"{a:.2f}" for a in alphas}) != len(alphas):  # each names its study and folder alpha<α> by 2 decimals
+        raise InvalidInputError(f"--alphas must list insertion factors distinct to two decimals, got {alphas}")
     storage = args.storage or f"sqlite:///{(out / 'study.db').resolve()}"
     settings = TuneSettings(
         scenario=args.scenario, alpha=alphas[0], study=args.study or f"rcmqp-{args.scenario}", storage=storage,
