@@ -274,3 +274,7 @@ def test_metrics_record_the_gains_a_gain_file_gave(tmp_path):
     assert file == tuned.scenario_fields() and default == GainSet().scenario_fields()
     assert scheduled.pop("schedule") == json.loads(json.dumps(asdict(schedule)))
     assert scheduled == schedule.at(0.5).scenario_fields()
+    session = tmp_path / "session"  # a robot session too (it writes no config.toml)
+    assert main(["robot", "--dry-run", "--no-pace", "--ramp-time", "0", *args[2:], "--gains", str(tmp_path / "g.json"),
+                 "--out", str(session)]) in (0, 3)
+    assert json.loads((session / "metrics.json").read_text())["gains"] == tuned.scenario_fields()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
@@ -119,6 +119,11 @@ class SpiralScenario(Scenario):
         """JSON-ready: the catalog arm's name or the model file, start pose [rad] and tool mass [kg]."""
         robot = self.robot_file.describe() if self.robot_file is not None else self.robot_name
         return {"robot": robot, "start_q": [float(v) for v in self.q0], "tool_mass_kg": self.tool_mass}
+
+    def gain_record(self) -> dict:
+        """JSON-ready: the gains at the start (:meth:`gains`) and a gain schedule's knots under ``schedule``."""
+        schedule = {"schedule": asdict(self.gain_schedule)} if self.gain_schedule is not None else {}
+        return self.gains().scenario_fields() | schedule
 
     def initial_points(self, robot: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Tool reference and tip positions [m] and the tool reference frame's rotation at q0."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 from contextlib import nullcontext
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from rcmqp.app.demand import spiral_demand
@@ -71,10 +71,9 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
     arrays = log.arrays()
     metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
                         limits or controller.robot.limits)
-    schedule = scenario.gain_schedule
     metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
                    safety_clipped_steps=safety.clipped_steps,  # arm: the catalog name, or the model file and its hash
-                   gains=scenario.gains().scenario_fields() | ({"schedule": asdict(schedule)} if schedule else {}))
+                   gains=scenario.gain_record())
     energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
     arrays.update(energy)
     metrics["energy_j"] = energy_summary(energy, arrays)

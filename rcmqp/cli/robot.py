@@ -102,7 +102,8 @@ def add_robot_command(sub) -> None:
         logged = f" logged in {args.out}" if args.out else ""
         try:
             _, metrics = run_session(controller, io, steps, safety, args.out, not args.no_progress, args.scenario,
-                                     scenario.alpha, {"reference_demand": demand, "arm": scenario.arm()})
+                                     scenario.alpha, {"reference_demand": demand, "arm": scenario.arm(),
+                                      "gains": scenario.gain_record()})
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
             print(f"interrupted ({signal.Signals(signum).name}); command ramped to zero. {safety.steps} steps{logged}",
