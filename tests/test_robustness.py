@@ -61,3 +61,12 @@ def test_observer_off_runs_the_p_law_on_the_delay_predicted_estimate():
 def test_bad_grid(kwargs, match):
     with pytest.raises(InvalidInputError, match=match):
         grid(**kwargs)
+
+
+def test_robustness_json_says_how_it_was_made(tmp_path):
+    """Its cells write no metrics.json: robustness.json itself carries the run section (version, command)."""
+    argv = ["robustness", "--out", str(tmp_path), "--duration", "0.1", "--jobs", "1", "--delays", "0", "--observer",
+            "off", "--noises", "0", "--mass-errors", "0", "--cases", "a", "--no-progress"]
+    assert main(argv) == 0
+    run = json.loads((tmp_path / "robustness.json").read_text())["run"]
+    assert run["command"] == ["rcmqp", *argv] and run["rcmqp_version"] and run["packages"]["mujoco"]

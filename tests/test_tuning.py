@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import glob
+import json
 import os
 import pwd
 import shutil
@@ -24,7 +25,7 @@ import sqlalchemy
 from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
-from rcmqp.app.gains import load_gains, load_schedule
+from rcmqp.app.gains import GainSet, load_gains, load_schedule
 from rcmqp.app.tuning import OBJECTIVES, TuneSettings, finished, open_study, optimize, select
 from rcmqp.cli.main import main
 from rcmqp.exceptions import InvalidInputError
@@ -399,3 +400,12 @@ def test_a_worker_that_loses_the_race_to_create_the_tables_opens_the_storage(mon
         monkeypatch.setattr(tuning, "RDBStorage", lambda *a, **k: storage(message="permission denied"))
         with pytest.raises(InvalidInputError, match="cannot open the database"):
             tuning.storage_for(settings)
+
+
+def test_the_gain_files_say_how_they_were_made(tmp_path):
+    """best_gains.json (and a schedule) carry the run section: the version and command that tuned them."""
+    argv = ["tune", "spiral", "--trials", "1", "--out", str(tmp_path), *FAST]
+    assert main(argv) == 0
+    data = json.loads((tmp_path / "best_gains.json").read_text())
+    assert data["run"]["command"] == ["rcmqp", *argv] and data["run"]["rcmqp_version"]
+    assert load_gains(tmp_path / "best_gains.json") == GainSet(**data["gains"])  # still a gain file

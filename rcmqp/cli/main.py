@@ -115,8 +115,12 @@ def main(argv: list[str] | None = None) -> int:
             _stamp_metrics(args, started, ["rcmqp", *given])
 
 
+STAMPED = ("metrics.json", "robustness.json", "best_gains.json", "gain_schedule.json")
+"""The results that get the ``run`` section (a summary of several runs has it in each run's metrics.json)."""
+
+
 def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -> None:
-    """Add the ``run`` section to every metrics.json the command wrote under its output folder."""
+    """Add the ``run`` section to every :data:`STAMPED` file the command wrote under its output folder."""
     out = getattr(args, "out", None)
     if out is None or not Path(out).is_dir():
         return
@@ -127,7 +131,7 @@ def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -
     if args.command == "report":  # it runs no controller: the log's metrics name the one that ran
         bound = None
     info = run_info(command, getattr(args, "solver", None), bound)
-    for path in Path(out).rglob("metrics.json"):
+    for path in (path for name in STAMPED for path in Path(out).rglob(name)):
         if path.stat().st_mtime >= since - 1.0:
             metrics = json.loads(path.read_text())
             if isinstance(metrics, dict):
