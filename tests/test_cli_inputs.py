@@ -253,6 +253,16 @@ def test_an_arm_file_option_without_an_arm_file_is_refused_by_name(tmp_path, cap
     assert outcome == "exit 2" and argv[-2] in err and "--urdf or --mjcf only" in err, err
 
 
+@pytest.mark.parametrize(("argv", "option"), [
+    (["robot", "--ip", "192.0.2.1", "--no-pace", "--yes"], "--no-pace"),  # the robot paces itself
+    (["robot", "--dry-run", "--realtime-ignore"], "--realtime-ignore"),  # the simulation has no kernel to ignore
+])
+@pytest.mark.usefixtures("_no_robot_session")
+def test_a_robot_option_of_the_other_kind_of_run_is_refused(tmp_path, capsys, argv, option):
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    assert outcome == "exit 2" and f"{option} applies to" in err, err
+
+
 @pytest.mark.parametrize(("storage", "says"), [
     ("garbage", "not a database URL"),
     ("sqlite:////no/such/dir/x.db", "cannot open the database"),

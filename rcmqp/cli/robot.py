@@ -49,6 +49,10 @@ def add_robot_command(sub) -> None:
         from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
         dry = args.dry_run or args.ip is None  # the simulated twin; the FR3 needs the core and the franka extra only
+        misplaced = [o for o, given in (("--no-pace", args.no_pace and not dry),
+                                        ("--realtime-ignore", args.realtime_ignore and dry)) if given]
+        if misplaced:  # each acts on one kind of run only
+            raise RcmqpError(f"{misplaced[0]} applies to {'a dry run' if not dry else 'the robot (--ip)'} only")
         require(f"rcmqp robot {'--dry-run' if args.dry_run else 'without --ip (a dry run)' if dry else '--ip'}",
                 "sim" if dry else "franka")
         until_stopped = args.duration == 0  # the trajectory then lasts the default; trocar and tip held after it
