@@ -10,6 +10,7 @@ from rcmqp.app import robustness
 from rcmqp.app.experiments import Experiment, spiral
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.cli.main import main
+from rcmqp.model.catalog import arm_type, ready_q, robots_dir
 
 BAD = ("nan", "inf", "0", "-1", "1e12", "", "abc")
 
@@ -48,6 +49,10 @@ NUMERIC = {
 PREFIX = {"run": ["run", "spiral"], "table": ["table"], "compare": ["compare", "spiral"],
           "robustness": ["robustness"], "tune": ["tune", "spiral", "--grace-period", "86400"], "bench": ["bench"],
           "robot": ["robot", "--dry-run", "--no-pace", "--ramp-time", "0"]}
+PANDA_FILE = ["--urdf", str(robots_dir() / arm_type("panda").urdf), "--flange", arm_type("panda").flange,
+              "--start-q", ",".join(map(str, ready_q("panda")))]
+NEEDS = {"--time-budget-us": ["--backend", "qp"], "--tool-length": PANDA_FILE}
+"""Options that only the backend or the arm file these options choose takes."""
 
 
 RUN = Experiment.__call__
@@ -106,7 +111,8 @@ def _cases():
 @pytest.mark.usefixtures("_no_robot_session")
 @pytest.mark.parametrize(("command", "option", "value", "spec"), list(_cases()))
 def test_numeric_options_are_checked_before_any_work(tmp_path, capsys, command, option, value, spec):
-    outcome, err = _run([*PREFIX[command], option, value, "--out", str(tmp_path / "out"), "--no-progress"], capsys)
+    outcome, err = _run([*PREFIX[command], *NEEDS.get(option, []), option, value, "--out", str(tmp_path / "out"),
+                         "--no-progress"], capsys)
     if _accepted(value, *spec):
         assert outcome == "started", err
     else:
@@ -198,6 +204,63 @@ def test_combinations_are_refused_before_any_work(tmp_path, capsys, monkeypatch,
     monkeypatch.setattr(Experiment, "__call__", RUN)  # the experiment's own checks run, its simulation does not
     monkeypatch.setattr(spiral, "run_and_write", lambda *a, **k: pytest.fail("the simulation started"))
     assert _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)[0] == "exit 2"
+
+
+@pytest.mark.parametrize(("argv", "option"), [
+    (["compare", "spiral", "--controllers", "P,Z,P"], "--controllers"),
+    (["robustness", "--delays", "0,1,1"], "--delays"),
+    (["robustness", "--observer", "on,on"], "--observer"),
+    (["robustness", "--noises", "0,1e-5,0.00001"], "--noises"),
+    (["robustness", "--mass-errors", "-0.2,-0.20"], "--mass-errors"),
+    (["robustness", "--cases", "a,d,a"], "--cases"),
+    (["qp-export", "--families", "random,random"], "--families"),
+    (["tune", "spiral", "--alphas", "0.251,0.252"], "--alphas"),  # one study and folder alpha0.25 for both
+])
+def test_a_list_naming_a_value_twice_is_refused(tmp_path, capsys, argv, option):
+    """A run or a grid cell named twice would be run twice into the same folder or name, counted twice."""
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    assert outcome == "exit 2" and option in err and "distinct" in err, err
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "spiral", "--time-budget-us", "100"],
+    ["run", "spiral", "--backend", "compiled", "--time-budget-us", "100"],
+    ["robot", "--dry-run", "--time-budget-us", "100"],
+    ["run", "spiral", "--solver", "daqp", "--time-budget-us", "100"],
+])
+@pytest.mark.usefixtures("_no_robot_session")
+def test_a_qp_option_without_the_qp_is_refused_by_name(tmp_path, capsys, argv):
+    """--solver and --time-budget-us bound nothing but a QP: without --backend qp they are refused, not ignored."""
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    named = [o for o in ("--solver", "--time-budget-us") if o in argv]
+    assert outcome == "exit 2" and all(o in err for o in named) and "--backend qp only" in err, err
+
+
+@pytest.mark.parametrize("argv", [
+    ["run", "spiral", "--tool-length", "0.4"],  # a catalog arm has its own tool
+    ["run", "spiral", "--robot", "ur5", "--tool-length", "0.59"],
+    ["run", "insertion", "--velocity-limit", "1"],
+    ["compare", "spiral", "--effort-limit", "10,20"],
+    ["robot", "--dry-run", "--torque-rate-limit", "500"],
+    ["tune", "spiral", "--tool-length", "0.3"],
+    ["robustness", "--velocity-limit", "2"],
+])
+@pytest.mark.usefixtures("_no_robot_session")
+def test_an_arm_file_option_without_an_arm_file_is_refused_by_name(tmp_path, capsys, argv):
+    """--tool-length and the limit overrides set an arm read from --urdf / --mjcf: on a catalog arm they are refused,
+    not ignored."""
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    assert outcome == "exit 2" and argv[-2] in err and "--urdf or --mjcf only" in err, err
+
+
+@pytest.mark.parametrize(("argv", "option"), [
+    (["robot", "--ip", "192.0.2.1", "--no-pace", "--yes"], "--no-pace"),  # the robot paces itself
+    (["robot", "--dry-run", "--realtime-ignore"], "--realtime-ignore"),  # the simulation has no kernel to ignore
+])
+@pytest.mark.usefixtures("_no_robot_session")
+def test_a_robot_option_of_the_other_kind_of_run_is_refused(tmp_path, capsys, argv, option):
+    outcome, err = _run([*argv, "--out", str(tmp_path), "--no-progress"], capsys)
+    assert outcome == "exit 2" and f"{option} applies to" in err, err
 
 
 @pytest.mark.parametrize(("storage", "says"), [

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -106,13 +107,20 @@ def main(argv: list[str] | None = None) -> int:
     except RcmqpError as err:
         print(f"rcmqp: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # what ran is written (the interrupted run as far as it went)
+        print("rcmqp: interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
     finally:
         if args is not None:
             _stamp_metrics(args, started, ["rcmqp", *given])
 
 
+STAMPED = ("metrics.json", "robustness.json", "best_gains.json", "gain_schedule.json")
+"""The results that get the ``run`` section (a summary of several runs has it in each run's metrics.json)."""
+
+
 def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -> None:
-    """Add the ``run`` section to every metrics.json the command wrote under its output folder."""
+    """Add the ``run`` section to every :data:`STAMPED` file the command wrote under its output folder."""
     out = getattr(args, "out", None)
     if out is None or not Path(out).is_dir():
         return
@@ -120,8 +128,10 @@ def _stamp_metrics(args: argparse.Namespace, since: float, command: list[str]) -
 
     bound = ("closed form: no iterative solver" if getattr(args, "backend", None) != "qp"
              else budget_from(args, robot=args.command == "robot").describe())  # how the QP stages were bounded
+    if args.command == "report":  # it runs no controller: the log's metrics name the one that ran
+        bound = None
     info = run_info(command, getattr(args, "solver", None), bound)
-    for path in Path(out).rglob("metrics.json"):
+    for path in (path for name in STAMPED for path in Path(out).rglob(name)):
         if path.stat().st_mtime >= since - 1.0:
             metrics = json.loads(path.read_text())
             if isinstance(metrics, dict):

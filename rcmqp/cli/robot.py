@@ -49,6 +49,10 @@ def add_robot_command(sub) -> None:
         from rcmqp.runtime.safety import DEFAULT_RAMP_TIME, SafetyLayer, SafetyStop
 
         dry = args.dry_run or args.ip is None  # the simulated twin; the FR3 needs the core and the franka extra only
+        misplaced = [o for o, given in (("--no-pace", args.no_pace and not dry),
+                                        ("--realtime-ignore", args.realtime_ignore and dry)) if given]
+        if misplaced:  # each acts on one kind of run only
+            raise RcmqpError(f"{misplaced[0]} applies to {'a dry run' if not dry else 'the robot (--ip)'} only")
         require(f"rcmqp robot {'--dry-run' if args.dry_run else 'without --ip (a dry run)' if dry else '--ip'}",
                 "sim" if dry else "franka")
         until_stopped = args.duration == 0  # the trajectory then lasts the default; trocar and tip held after it
@@ -102,7 +106,8 @@ def add_robot_command(sub) -> None:
         logged = f" logged in {args.out}" if args.out else ""
         try:
             _, metrics = run_session(controller, io, steps, safety, args.out, not args.no_progress, args.scenario,
-                                     scenario.alpha, {"reference_demand": demand, "arm": scenario.arm()})
+                                     scenario.alpha, {"reference_demand": demand, "arm": scenario.arm(),
+                                      "gains": scenario.gain_record()})
         except KeyboardInterrupt as err:
             signum = err.signum if isinstance(err, Interrupted) else signal.SIGINT
             print(f"interrupted ({signal.Signals(signum).name}); command ramped to zero. {safety.steps} steps{logged}",
