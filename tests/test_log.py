@@ -12,6 +12,7 @@ import pytest
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario, posture
 from rcmqp.formulation.stack import TaskStack
+from rcmqp.runtime import metrics
 from rcmqp.runtime.controller import Controller
 from rcmqp.runtime.log import RunLog, worst_residual
 from rcmqp.runtime.logfile import CHUNK, iter_blocks, read_log
@@ -112,7 +113,11 @@ def test_log_holds_each_step_s_problem(name, factory, tmp_path):
     assert np.all(np.isfinite(memory["constraint_acc_error"])) and np.all(np.isfinite(memory["p_tip"]))
 
 
-def test_blocks_of_a_file_are_the_whole_log(tmp_path):
+@pytest.mark.parametrize("segment", [None, 700])  # the spectrum's: one over the whole log, or two (700, 1310 steps)
+def test_blocks_of_a_file_are_the_whole_log(segment, tmp_path, monkeypatch):
+    """Every metric over blocks of the file is the whole log's: exact, or to the round-off of sums in another order."""
+    if segment is not None:
+        monkeypatch.setattr(metrics, "SPECTRUM_SEGMENT", segment)
     controller, simulation = SCENARIO.build(CompiledClosedForm(jit=False))
     log = RunLog(path=tmp_path / "log.h5")
     run_loop(controller, SimulatedRobot(simulation), 2 * CHUNK + 10, log, progress=False)
@@ -122,11 +127,14 @@ def test_blocks_of_a_file_are_the_whole_log(tmp_path):
     np.testing.assert_array_equal(np.vstack([b["tau"] for b in blocks]), whole["tau"])
     one = summarize(whole, SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
     many = summarize(iter(blocks), SCENARIO.dt, 1.0, "x", 0.5, controller.robot.limits)
-    for key in ("tip_error_max_abs_m", "torque_peak_nm", "torque_rate_max_abs_nm_s", "max_joint_velocity_ratio",
-                "steps", "status_counts", "control_step_median_us"):
+    assert many.keys() == one.keys()
+    sums = {"tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_mean_abs_nm", "torque_mean_abs_per_joint_nm",
+            "torque_sum_abs_nm", "torque_rate_mean_abs_nm_s", "control_step_median_us", "control_step_p99_us"}
+    for key in one.keys() - sums:  # maxima, counts, the stop, the spectrum's share (the same segments)
         assert many[key] == one[key], key
-    for key in ("tip_error_mean_abs_m", "torque_mean_abs_nm", "torque_rate_mean_abs_nm_s"):
-        np.testing.assert_allclose(many[key], one[key], rtol=1e-12, err_msg=key)
+    for key in sums:  # summed per block, then the blocks' sums: a relative error of a few 1e-16 per block
+        np.testing.assert_allclose(many[key], one[key], rtol=1e-13, err_msg=key)
+    assert 0 < one["torque_high_frequency_energy"] < 1
 
 
 def test_a_stack_without_an_rcm_task_runs_through_loop_log_and_metrics(tmp_path):

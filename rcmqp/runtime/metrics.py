@@ -8,6 +8,9 @@ import numpy as np
 
 from rcmqp.runtime.safety import TimingStats
 
+SPECTRUM_SEGMENT = 32768
+"""Steps per segment of the torque's spectrum (32.8 s at 1 kHz; docs/robot.md)."""
+
 
 def _list(x: np.ndarray) -> list[float]:
     return [float(v) for v in np.atleast_1d(x)]
@@ -81,8 +84,7 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
     ``limits`` also the limit figures; a log stopped before its first step: 0 steps, its stop, None for the rest."""
     blocks = [log] if isinstance(log, dict) else log
     tau, rate, tip, rcm = _AbsStats(), _AbsStats(), _AbsStats(), _AbsStats()
-    compute, statuses = TimingStats(), Counter()
-    high = total = 0.0
+    compute, statuses, band = TimingStats(), Counter(), _BandEnergy(dt)
     acc = {"constraint_acc_error": np.nan, "task_acc_error": np.nan}  # max |x| (fmax skips NaN)
     figures = {"max_torque_limit_violation_nm": 0.0, "max_torque_rate_violation_nm_s": 0.0,
                "max_joint_velocity_ratio": 0.0, "max_joint_position_violation_rad": 0.0}
@@ -102,8 +104,7 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         rcm.add(None if role(block, "rcm") is None else lateral_rcm(block))
         compute.add_all(block["compute_time"])
         statuses.update(block["status"].tolist())
-        h, e = _band_energy(t, dt)
-        high, total = high + h, total + e
+        band.add(t)
         for key in acc:
             if key in block:
                 acc[key] = np.fmax.reduce(np.abs(block[key]).ravel(), initial=acc[key])
@@ -130,7 +131,7 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
         "torque_sum_abs_nm": float(tau.sum.sum()) if tau.count else 0.0,
         "torque_rate_mean_abs_nm_s": rate.mean_all(),
         "torque_rate_max_abs_nm_s": rate.max(),
-        "torque_high_frequency_energy": float(high / total) if total > 0 else 0.0,
+        "torque_high_frequency_energy": band.share(),
         "status_counts": {str(s): int(c) for s, c in sorted(statuses.items())},
         **{f"{key}_max": None if np.isnan(value) else float(value) for key, value in acc.items()},
         "stop_reason": stop[0],
@@ -141,9 +142,30 @@ def summarize(log, dt: float, wall_time: float, controller: str, alpha: float, l
     return out
 
 
-def _band_energy(tau: np.ndarray, dt: float, cutoff_hz: float = 10.0) -> tuple[float, float]:
-    """Spectral energy of ``tau`` (mean removed) above ``cutoff_hz`` and in all (0, 0 below 4 samples)."""
-    if len(tau) < 4:
-        return 0.0, 0.0
-    spectrum = np.abs(np.fft.rfft(tau - tau.mean(axis=0), axis=0)) ** 2
-    return float(spectrum[np.fft.rfftfreq(len(tau), dt) > cutoff_hz].sum()), float(spectrum.sum())
+class _BandEnergy:
+    """The torque's energy above ``cutoff_hz`` over its energy, summed over segments of :data:`SPECTRUM_SEGMENT` steps
+    from the first (the last one takes the rest), each segment's mean removed: the same however the log is split."""
+
+    def __init__(self, dt: float, cutoff_hz: float = 10.0) -> None:
+        self.dt, self.cutoff_hz, self.rest, self.high, self.total = dt, cutoff_hz, None, 0.0, 0.0
+
+    def add(self, tau: np.ndarray) -> None:
+        """The next rows of ``tau``; keeps less than two segments."""
+        self.rest = tau if self.rest is None else np.vstack([self.rest, tau])
+        while len(self.rest) >= 2 * SPECTRUM_SEGMENT:
+            self._segment(self.rest[:SPECTRUM_SEGMENT])
+            self.rest = self.rest[SPECTRUM_SEGMENT:]
+
+    def share(self) -> float:
+        """The share over all rows added (0 without energy; a segment below 4 steps has none)."""
+        if self.rest is not None:
+            self._segment(self.rest)
+            self.rest = None
+        return float(self.high / self.total) if self.total > 0 else 0.0
+
+    def _segment(self, tau: np.ndarray) -> None:
+        if len(tau) < 4:
+            return
+        spectrum = np.abs(np.fft.rfft(tau - tau.mean(axis=0), axis=0)) ** 2
+        self.high += float(spectrum[np.fft.rfftfreq(len(tau), self.dt) > self.cutoff_hz].sum())
+        self.total += float(spectrum.sum())
