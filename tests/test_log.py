@@ -214,3 +214,24 @@ def test_a_log_stopped_before_its_first_step_keeps_the_stop(tmp_path):
     log.close()
     saved = np.load(log.save(tmp_path / "log.npz"))
     assert len(saved["t"]) == 0 and str(saved["stop_reason"]) == "non-finite robot state" and saved["stop_step"] == 0
+
+
+def test_a_long_stop_reason_is_cut_on_a_character_and_reads_back(tmp_path):
+    """A reason (and a status name) of 3-byte characters beyond the file's 4096 (256) bytes: cut between characters,
+    marked, readable."""
+    from rcmqp.runtime.logfile import LogFile, log_info, open_log
+
+    layout = [(n, ()) for n in ("t", "compute_time", "status")] + [(n, (1,)) for n in ("q", "dq", "tau", "gravity")]
+    file = LogFile(tmp_path / "log.h5")
+    file.start(layout, {"levels": [], "roles": {}})
+    file.append(np.zeros((2, 7)), ["€" * 100])
+    reason = "€" * 2000  # 6000 bytes: a cut at 4096 (or 4096 − the marker) bytes splits a character
+    file.close(reason, 1)
+    log = read_log(tmp_path / "log.h5")
+    with open_log(tmp_path / "log.h5") as opened:
+        stored = log_info(opened)[2]
+    assert str(log["stop_reason"]) == stored and int(log["stop_step"]) == 1
+    assert stored.endswith(" [truncated]") and len(stored.encode()) <= 4096
+    kept = stored.removesuffix(" [truncated]")
+    assert reason.startswith(kept) and len(kept.encode()) > 4096 - len(" [truncated]") - 3  # one character lost at most
+    assert str(log["status"][0]) == "€" * 81 + " [truncated]"  # 243 + 12 bytes of 256

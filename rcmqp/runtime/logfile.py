@@ -26,6 +26,15 @@ READ_BLOCK = 32768
 
 _NAME = "S256"
 _REASON = "S4096"
+_CUT = " [truncated]"
+
+
+def _fit(text: str, size: int) -> bytes:
+    """``text`` in UTF-8 within ``size`` bytes: if longer, cut on a character boundary and marked truncated."""
+    data = text.encode()
+    if len(data) <= size:
+        return data
+    return data[:size - len(_CUT)].decode(errors="ignore").encode() + _CUT.encode()
 
 
 class LogFile:
@@ -140,7 +149,7 @@ def _write() -> None:
             if isinstance(message, dict):  # the close
                 if message["stop_reason"] is not None:
                     file["stop_reason"].resize(1, axis=0)
-                    file["stop_reason"][0] = message["stop_reason"].encode()[:4096]
+                    file["stop_reason"][0] = _fit(message["stop_reason"], 4096)
                     file["stop_step"].resize(1, axis=0)
                     file["stop_step"][0] = message["stop_step"]
                 break
@@ -150,7 +159,7 @@ def _write() -> None:
             rows[start:] = slots[slot, :count]
             if new_names:
                 names.resize(len(names) + len(new_names), axis=0)
-                names[-len(new_names):] = [n.encode()[:256] for n in new_names]
+                names[-len(new_names):] = [_fit(n, 256) for n in new_names]
             file.flush()
             answer.write(f"{slot}\n".encode())
             answer.flush()
