@@ -371,6 +371,39 @@ def test_proxsuite_stage_objects_are_independent(robot, terms):
     assert be.solvers["weighted"].settings.max_iter == be.max_iter
 
 
+def test_proxsuite_retries_a_warm_infeasible_stage_cold(robot):
+    """A stress loop (tip target 10 cm off, kp 20 000, torque box x0.15) driven by daqp, proxsuite on the same
+    states and previous commands: warm started, proxsuite called the weighted stage infeasible on 5 of these
+    124 steps where daqp solved it (1 to 1.5 N m apart); with a cold retry it solves each, torques within
+    1e-8 N m of daqp's (measured 4e-10)."""
+    from rcmqp.app.scenarios import SpiralScenario, posture
+    from rcmqp.sim.simulation import Simulation
+
+    scenario = SpiralScenario()
+    _, p_t, _ = scenario.initial_points(robot)
+
+    def qp_controller(solver):
+        stack = TaskStack([RCM(FixedPoint(scenario.trocar_center(robot)), kp=1500.0, kd=2 * np.sqrt(1500.0)),
+                           TipTracking(FixedPoint(p_t + [0.0, 0.1, 0.0]), kp=2e4, kd=2 * np.sqrt(2e4)),
+                           posture(robot, scenario.q0, 5.0, scenario.dt)])
+        ctrl = Controller(robot, stack, backend("qp", solver, robot, torque_limit_scale=0.15))
+        ctrl.reset(scenario.q0)
+        return ctrl
+
+    daqp, prox = qp_controller("daqp"), qp_controller("proxsuite")
+    simulation = Simulation(robot, scenario.trocar(robot), dt=scenario.dt)
+    simulation.reset(scenario.q0)
+    for k in range(124):
+        q, dq, t = simulation.state()
+        prox.backend.command_prev = daqp.backend.command_prev.copy()
+        command = daqp.command(q, dq, t)
+        other = prox.command(q, dq, t)
+        assert daqp.backend.stage_log[0] == ("weighted", True), k  # the stress state keeps it feasible
+        assert prox.backend.stage_log[0] == ("weighted", True), (k, prox.backend.outcome.log)
+        np.testing.assert_allclose(other, command, rtol=0, atol=1e-8, err_msg=str(k))
+        simulation.step(command)
+
+
 @pytest.mark.parametrize("plugin", ["qpoases", "daqp"])
 def test_a_solver_cut_by_its_iteration_cap_ends_in_the_fallback(robot, terms, plugin):
     """A casadi plugin allowed one iteration (nWSR / iter_limit) on a step whose QP needs more

@@ -56,17 +56,29 @@ class ProxsuiteBackend(QPBackend):
         self._initialized.discard(qp.stage)
         return solver
 
+    def _init(self, solver, qp: QP) -> None:
+        solver.init(qp.H, qp.g, qp.A, qp.b, qp.C, qp.l, qp.u, qp.lb, qp.ub, mu_eq=self.mu_eq)
+        self._initialized.add(qp.stage)
+
     def _solve_qp(self, qp: QP, allowance: Allowance) -> tuple[np.ndarray | None, str]:
         stage = qp.stage
         solver = self.solvers.get(stage) or self._new_qp(qp)  # a new one after a reset
         if stage not in self._initialized:
-            solver.init(qp.H, qp.g, qp.A, qp.b, qp.C, qp.l, qp.u, qp.lb, qp.ub, mu_eq=self.mu_eq)
-            self._initialized.add(stage)
+            self._init(solver, qp)
         else:
             solver.update(H=qp.H, g=qp.g, A=qp.A, b=qp.b, C=qp.C, l=qp.l, u=qp.u, l_box=qp.lb, u_box=qp.ub)
         solver.solve()
-        info = solver.results.info
-        self.iterations, self.last_status = int(info.iter), info.status
+        info, spent = solver.results.info, 0
+        warm = solver.settings.initial_guess == _PROXQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        if warm and info.status == _PROXQP.QPSolverOutput.PROXQP_PRIMAL_INFEASIBLE and info.iter_ext < self.max_iter:
+            spent, outer = int(info.iter), int(info.iter_ext)  # a warm "infeasible" is not proven: one cold retry
+            solver = self._new_qp(qp)
+            solver.settings.max_iter = self.max_iter - outer  # in the outer iterations left
+            self._init(solver, qp)
+            solver.solve()
+            solver.settings.max_iter = self.max_iter
+            info = solver.results.info
+        self.iterations, self.last_status = spent + int(info.iter), info.status
         if info.status != _PROXQP.QPSolverOutput.PROXQP_SOLVED:
             self._new_qp(qp)  # poisoned state: rebuild this stage's object, keep the others
             reached = info.status == _PROXQP.QPSolverOutput.PROXQP_MAX_ITER_REACHED
