@@ -132,8 +132,8 @@ def test_blocks_of_a_file_are_the_whole_log(segment, tmp_path, monkeypatch):
             "torque_sum_abs_nm", "torque_rate_mean_abs_nm_s", "control_step_median_us", "control_step_p99_us"}
     for key in one.keys() - sums:  # maxima, counts, the stop, the spectrum's share (the same segments)
         assert many[key] == one[key], key
-    for key in sums:  # summed per block, then the blocks' sums: a relative error of a few 1e-16 per block
-        np.testing.assert_allclose(many[key], one[key], rtol=1e-13, err_msg=key)
+    for key in sums:  # rows added one by one, the blocks' sums in another order: relative round-off < steps x eps
+        np.testing.assert_allclose(many[key], one[key], rtol=(2 * CHUNK + 10) * np.finfo(float).eps, err_msg=key)
     assert 0 < one["torque_high_frequency_energy"] < 1
 
 

@@ -38,6 +38,31 @@ def test_high_frequency_energy_separates_slow_and_fast_signals():
     assert share["both"] == pytest.approx(0.5, abs=1e-3)
 
 
+def test_metrics_of_blocks_of_the_default_size_are_the_whole_log_s():
+    """A 100 000-step log (three segments of the spectrum) in the blocks a file is read in: every metric the
+    whole log's, exact but for sums (numpy adds the rows one by one, the blocks' sums in another order: relative
+    round-off below steps x eps)."""
+    from rcmqp.runtime.logfile import READ_BLOCK
+
+    steps = 100_000
+    rng = np.random.default_rng(0)
+    log = _log(steps, 2)
+    t = log["t"]
+    log["tau"] = np.c_[np.sin(2 * np.pi * 0.2 * t), np.cos(2 * np.pi * 30 * t)] + 0.01 * rng.standard_normal((steps, 2))
+    log["compute_time"] = rng.uniform(20e-6, 80e-6, steps)
+    log["error:tip"] = rng.normal(0.0, 1e-3, (steps, 3))
+    blocks = [{k: v[i:i + READ_BLOCK] if v.ndim else v for k, v in log.items()} for i in range(0, steps, READ_BLOCK)]
+    one, many = summarize(log, DT, 0.0, "x", 0.5), summarize(iter(blocks), DT, 0.0, "x", 0.5)
+    assert len(blocks) == 4 and many.keys() == one.keys()
+    sums = {"tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "torque_mean_abs_nm", "torque_mean_abs_per_joint_nm",
+            "torque_sum_abs_nm", "torque_rate_mean_abs_nm_s", "control_step_median_us", "control_step_p99_us"}
+    for key in one.keys() - sums:
+        assert many[key] == one[key], key
+    for key in sums:
+        np.testing.assert_allclose(many[key], one[key], rtol=steps * np.finfo(float).eps, err_msg=key)
+    assert 0.3 < one["torque_high_frequency_energy"] < 0.7
+
+
 def test_summary_of_known_signals():
     log = _log()
     log["tau"][:, 0] = np.linspace(0.0, 1.0, 1000)  # a ramp of 1 N m over 0.999 s
