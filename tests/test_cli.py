@@ -10,6 +10,7 @@ import pytest
 from rcmqp.app.experiments import EXPERIMENTS
 from rcmqp.app.experiments.common import CASE_ALPHA, case_dir
 from rcmqp.cli.main import main
+from rcmqp.exceptions import InvalidInputError
 
 METRIC_KEYS = (
     "tip_error_mean_abs_m", "rcm_residual_mean_abs_m", "rcm_residual_max_abs_m", "torque_mean_abs_nm",
@@ -154,8 +155,8 @@ def test_a_robot_session_stopped_before_its_first_step_keeps_its_stop(tmp_path, 
     assert metrics["stop_reason"].startswith("simulation unstable at step 0")
 
 
-def _ctrl_c_at_step(monkeypatch, step: int) -> None:
-    """Ctrl-C arrives during the simulation's ``step``-th step (counted over the whole command)."""
+def _ctrl_c_at_step(monkeypatch, step: int, error: BaseException | None = None) -> None:
+    """Ctrl-C (or ``error``) arrives during the simulation's ``step``-th step (counted over the whole command)."""
     from rcmqp.sim.simulation import Simulation
 
     real, calls = Simulation.step, [0]
@@ -163,7 +164,7 @@ def _ctrl_c_at_step(monkeypatch, step: int) -> None:
     def step_or_interrupt(self, command):
         calls[0] += 1
         if calls[0] == step:
-            raise KeyboardInterrupt
+            raise error or KeyboardInterrupt()
         return real(self, command)
 
     monkeypatch.setattr(Simulation, "step", step_or_interrupt)
@@ -196,3 +197,25 @@ def test_ctrl_c_in_an_experiment_keeps_the_cases_run_and_the_one_it_stopped(tmp_
     assert (a["steps"], a["stop_reason"]) == (300, None)
     assert (b["steps"], b["stop_reason"]) == (199, "interrupted (Ctrl-C)")
     assert not (tmp_path / case_dir("c", CASE_ALPHA["c"])).exists()
+
+
+@pytest.mark.parametrize("error", [InvalidInputError("the arm broke"), ZeroDivisionError("the arm broke")])
+def test_an_error_in_a_run_keeps_what_ran(tmp_path, monkeypatch, capsys, error):
+    """An error in the middle of a run writes its log and metrics up to it (the stop names the error); then an rcmqp
+    error ends the command with one line, a bug is raised; in an experiment, the cases after it still run."""
+    _ctrl_c_at_step(monkeypatch, 300, error)
+    argv = ["run", "spiral", "--duration", "1", "--out", str(tmp_path / "spiral"), "--no-progress"]
+    if isinstance(error, ZeroDivisionError):
+        with pytest.raises(ZeroDivisionError):
+            main(argv)
+    else:
+        assert main(argv) == 2 and capsys.readouterr().err.splitlines()[-1] == "rcmqp: error: the arm broke"
+    metrics = json.loads((tmp_path / "spiral" / "metrics.json").read_text())
+    assert (metrics["steps"], metrics["stop_reason"]) == (299, f"{type(error).__name__}: the arm broke")
+    assert "run" in metrics and len(np.load(tmp_path / "spiral" / "log.npz")["t"]) == 299
+    monkeypatch.undo()
+    _ctrl_c_at_step(monkeypatch, 200 + 300, error)  # case a runs its 300 steps, b fails at its 200th, c runs
+    argv = ["run", "insertion", "--duration", "0.3", "--turns", "0.05", "--out", str(tmp_path), "--no-progress"]
+    assert main(argv) == 2
+    a, b, c = (json.loads((tmp_path / case_dir(k, CASE_ALPHA[k]) / "metrics.json").read_text()) for k in "abc")
+    assert [m["steps"] for m in (a, b, c)] == [300, 199, 300] and b["stop_reason"] == metrics["stop_reason"]

@@ -34,22 +34,11 @@ class Watch:
         return replace(self, video=self.video.with_suffix(name) if self.video else None)
 
 
-class InterruptedRun(KeyboardInterrupt):
-    """Ctrl-C during a simulated run: the log ``arrays`` and ``metrics`` of the steps before it (its stop)."""
-
-    def __init__(self, arrays: dict, metrics: dict) -> None:
-        super().__init__(metrics["stop_reason"])
-        self.arrays, self.metrics = arrays, metrics
-
-    def __reduce__(self):  # out of a worker process (the robustness grid) in one piece
-        return InterruptedRun, (self.arrays, self.metrics)
-
-
 def run_simulation(controller, io, simulation, scenario: SpiralScenario, progress: bool = True,
                    watch: Watch | None = None, limits: JointLimits | None = None, name: str = "") -> tuple[dict, dict]:
     """The demand check → loop → log → metrics path of every simulated run ``name``: (log arrays, metrics against
     ``limits``, default the robot's, with the reference's demand, the gains at the start and the steps the safety
-    layer changed); after Ctrl-C they are raised in an :class:`InterruptedRun`."""
+    layer changed); a Ctrl-C or error in the loop goes on with them as its ``ran`` for the writers to keep."""
     demand = spiral_demand(scenario, controller.backend.capabilities.limits, limits, name)
     log = RunLog()
     if simulation.energy is None:  # every simulated run is audited (docs/energy.md)
@@ -61,25 +50,27 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
         from rcmqp.sim.viewer import ViewedRobot
 
         io = ViewedRobot(io, simulation, scenario.reference(simulation.robot))
-    interrupted = False
-    with io if viewed else nullcontext():
-        try:
+
+    def results() -> tuple[dict, dict]:  # of the steps logged and the stop (its reason in the log)
+        wall = time.perf_counter() - start
+        arrays = log.arrays()
+        metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
+                            limits or controller.robot.limits)
+        metrics.update(arm=scenario.arm(), reference_demand=demand,  # arm: the catalog name, or the file and its hash
+                       safety_rate_limited_steps=safety.rate_limited_steps, safety_clipped_steps=safety.clipped_steps,
+                       gains=scenario.gain_record())
+        energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
+        arrays.update(energy)
+        metrics["energy_j"] = energy_summary(energy, arrays)
+        return arrays, metrics
+
+    try:
+        with io if viewed else nullcontext():
             run_loop_until_stopped(controller, io, scenario.steps, log, progress, safety)
-        except KeyboardInterrupt:  # the log holds the steps before it and its stop: they go with the InterruptedRun
-            interrupted = True
-    wall = time.perf_counter() - start
-    arrays = log.arrays()
-    metrics = summarize(arrays, scenario.dt, wall, controller.backend.name, scenario.alpha,
-                        limits or controller.robot.limits)
-    metrics.update(arm=scenario.arm(), reference_demand=demand, safety_rate_limited_steps=safety.rate_limited_steps,
-                   safety_clipped_steps=safety.clipped_steps,  # arm: the catalog name, or the model file and its hash
-                   gains=scenario.gain_record())
-    energy = energy_series(controller, simulation.energy, arrays, scenario.dt)
-    arrays.update(energy)
-    metrics["energy_j"] = energy_summary(energy, arrays)
-    if interrupted:
-        raise InterruptedRun(arrays, metrics)
-    return arrays, metrics
+    except BaseException as err:  # Ctrl-C or an error: what ran goes on with it (the writers keep it)
+        err.ran = results()
+        raise
+    return results()
 
 
 def simulate(scenario: SpiralScenario, backend: Backend | None = None, progress: bool = True,
@@ -119,8 +110,9 @@ def run_and_write(
     out = Path(out)
     try:
         arrays, metrics = simulate(scenario, backend, progress, limits, watch, name)
-    except InterruptedRun as stop:  # what ran is written (no video), then the interruption goes on
-        write_run(out, name, scenario, stop.arrays, stop.metrics, f"{name} α={scenario.alpha} (interrupted)")
+    except BaseException as err:  # Ctrl-C or an error in the loop: what ran is written (no video), then it goes on
+        if hasattr(err, "ran"):
+            write_run(out, name, scenario, *err.ran, f"{name} α={scenario.alpha} (stopped)")
         raise
     write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
               progress)

@@ -12,7 +12,7 @@ import numpy as np
 
 from rcmqp.app.plots import plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
-from rcmqp.app.session import InterruptedRun, Watch, metrics_table, run_simulation, write_run
+from rcmqp.app.session import Watch, metrics_table, run_simulation, write_run
 from rcmqp.exceptions import RcmqpError
 from rcmqp.runtime.log import RunLog
 from rcmqp.runtime.loop import SimulatedRobot
@@ -295,8 +295,8 @@ def notes_md(runs: dict[str, dict], failures: dict[str, str] | None = None) -> s
 def run_cases(setup, cases: list[tuple],
               simulate: Callable[..., CaseResult] | None = None) -> tuple[dict[str, CaseResult], Failures]:
     """Each of ``cases``, (name, folder, scenario, keywords of ``simulate``, default :func:`simulate_case`), run on the
-    setup's realism and backend and written to its folder under ``setup.out``; a case that raises is noted, one
-    interrupted (Ctrl-C) written as far as it ran before the interruption goes on."""
+    setup's realism and backend and written to its folder under ``setup.out``; a case that raises is noted (written as
+    far as it ran), a Ctrl-C stops them after writing the case it interrupted."""
     results, failures = {}, Failures()
     for name, folder, scenario, options in cases:
         with failures.case(name):
@@ -304,8 +304,9 @@ def run_cases(setup, cases: list[tuple],
             try:
                 result = (simulate or simulate_case)(name, scenario, setup.realism, backend=setup.backend.build(
                     scenario.robot()), progress=setup.progress, watch=watch, **options)
-            except InterruptedRun as stop:
-                write_case(CaseResult(name, scenario, stop.arrays, stop.metrics), setup.out / folder)
+            except BaseException as err:  # Ctrl-C or an error in the loop: what ran is written, then it goes on
+                if hasattr(err, "ran"):
+                    write_case(CaseResult(name, scenario, *err.ran), setup.out / folder)
                 raise
             write_case(result, setup.out / folder, watch, setup.progress)
             results[name] = result
