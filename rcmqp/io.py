@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
@@ -38,8 +39,17 @@ def write_text(path: str | Path, text: str) -> None:
 
 
 def write_json(path: str | Path, data: dict) -> None:
-    """Write JSON atomically (:func:`atomic_path`)."""
-    write_text(path, json.dumps(data, indent=2))
+    """Write strict JSON atomically (:func:`atomic_path`): NaN and ±inf, which JSON has not, as null."""
+    write_text(path, json.dumps(_finite(data), indent=2, allow_nan=False))
+
+
+def _finite(value: object) -> object:
+    """``value`` with each non-finite float in it (in dicts, lists, tuples) replaced by None."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    return [_finite(v) for v in value] if isinstance(value, (list, tuple)) else value
 
 
 def read_json(path: str | Path, what: str) -> object:

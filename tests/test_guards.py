@@ -118,6 +118,15 @@ def test_failed_json_write_leaves_no_temporary_file(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_json_is_strict_with_non_finite_numbers_as_null(tmp_path):
+    """Strict readers (jq, JavaScript) refuse NaN and Infinity: a metric without a value (NaN, inf) is written null."""
+    write_json(tmp_path / "metrics.json", {"alpha": float("nan"), "a": [np.inf, 1.5, (np.float64(-np.inf), 2)],
+                                           "b": {"c": -0.0, "d": 7}})
+    text = (tmp_path / "metrics.json").read_text()
+    assert json.loads(text, parse_constant=pytest.fail) == {"alpha": None, "a": [None, 1.5, [None, 2]],
+                                                            "b": {"c": -0.0, "d": 7}}
+
+
 def test_torque_limits_below_gravity_are_refused(robot, tmp_path, capsys):
     with pytest.raises(InvalidInputError, match=r"joint 4 needs 19\.50 N m, limit 15\.66 N m"):
         check_holds_gravity(robot, 0.18 * robot.limits.tau_max, PANDA_READY_Q)

@@ -221,7 +221,8 @@ def test_a_platform_run_that_stops_exits_3_and_keeps_what_it_logged(tmp_path, ca
     assert main(["run", "platform", "--duration", "1", "--no-compare", "--out", str(out), "--no-progress"]) == 3
     err = capsys.readouterr().err
     assert "rcmqp: warning: at the start pose" in err and "safety stop in without_clearance at step" in err
-    metrics = json.loads((out / "without_clearance" / "metrics.json").read_text())
+    metrics = json.loads((out / "without_clearance" / "metrics.json").read_text(), parse_constant=pytest.fail)
+    assert metrics["alpha"] is None  # strict JSON: the platform's arms have no one α
     assert metrics["stop_reason"].startswith("RCM residual") and metrics["stop_step"] > 0
     assert metrics["reference_demand"]["rate_limited_steps"] > 0
     log = np.load(out / "without_clearance" / "log.npz")

@@ -190,5 +190,6 @@ def test_report_names_an_unwritable_out_and_claims_no_solver(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--out" in err and "not a writable directory" in err and "Traceback" not in err
     assert main(["report", str(session), "--out", str(tmp_path / "report")]) == 0
-    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text(), parse_constant=pytest.fail)  # strict
     assert metrics["controller"] == "qp-daqp" and metrics["run"]["time_bound"] is None
+    assert metrics["wall_time_s"] is None  # no loop ran
