@@ -84,6 +84,12 @@ def test_the_command_names_a_bad_family(tmp_path, capsys):
     assert "--families" in capsys.readouterr().err
 
 
+def test_the_command_shows_its_progress_unless_told_not_to(tmp_path, capsys):
+    argv = ["qp-export", "--out", str(tmp_path), "--families", "random", "--count", "2"]
+    assert main(argv) == 0 and "random QPs: 100%" in capsys.readouterr().err
+    assert main([*argv, "--no-progress"]) == 0 and "QPs:" not in capsys.readouterr().err
+
+
 def test_building_the_parser_imports_no_benchmark():
     code = ("import sys; from rcmqp.cli.main import build_parser; build_parser(); "
             "loaded = sorted(m for m in sys.modules if m.startswith('rcmqp.bench.') or m == 'qpsolvers'); "

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import qpsolvers
+from tqdm import tqdm
 
 from rcmqp.app.platform import PlatformScenario, simulate_platform
 from rcmqp.app.scenarios import SpiralScenario
@@ -76,12 +77,14 @@ def known_solution(problem: qpsolvers.Problem, controller: Controller) -> np.nda
     return x
 
 
-def _capture(controller: Controller, arrays: dict, count: int, name: str, out: Path) -> int:
+def _capture(controller: Controller, arrays: dict, count: int, name: str, out: Path, progress: bool = False) -> int:
     """Step the controller through the logged states of ``arrays`` (q, dq, t), writing at ``count`` steps spread
     over the last 90 % the QP of the stage whose answer the backend used (none where it fell back)."""
     steps, written = len(arrays["t"]), 0
     picks = set(np.linspace(steps // 10, steps - 1, min(count, steps)).astype(int).tolist())
-    for k, (q, dq, t) in enumerate(zip(arrays["q"], arrays["dq"], arrays["t"], strict=True)):
+    states = tqdm(zip(arrays["q"], arrays["dq"], arrays["t"], strict=True), desc=f"{name} QPs", total=steps,
+                  disable=not progress, unit="step", mininterval=0.5)
+    for k, (q, dq, t) in enumerate(states):
         controller.command(q, dq, t)
         accepted = [stage for stage, ok in controller.backend.stage_log if ok]
         if k not in picks or not accepted:
@@ -95,25 +98,26 @@ def _capture(controller: Controller, arrays: dict, count: int, name: str, out: P
     return written
 
 
-def _spiral(out: Path, name: str, count: int, seed: int, scale: float | None = None, third: str | None = None) -> int:
+def _spiral(out: Path, name: str, count: int, seed: int, progress: bool, scale: float | None = None,
+            third: str | None = None) -> int:
     """QPs along the 4 s spiral (torque box times ``scale``; ``third``: the four-level stack's third level)."""
     scenario = SpiralScenario(duration=4.0)
     robot = scenario.robot()
     limits = None if scale is None else robot.limits.scaled_torque(scale)
-    arrays, _ = simulate(scenario, make_backend("qp", "daqp", robot=robot, limits=limits), progress=False)
+    arrays, _ = simulate(scenario, make_backend("qp", "daqp", robot=robot, limits=limits), progress=progress)
     stack = scenario.stack(robot) if third is None else four_level_stack(robot, scenario, third)
     controller = Controller(robot, stack, make_backend("qp", "daqp", robot=robot, limits=limits))
     controller.reset(scenario.q0)
-    return _capture(controller, arrays, count, name, out)
+    return _capture(controller, arrays, count, name, out, progress)
 
 
-def _random(out: Path, name: str, count: int, seed: int) -> int:
+def _random(out: Path, name: str, count: int, seed: int, progress: bool) -> int:
     """One QP at each of ``count`` random states within the joint ranges."""
     scenario = SpiralScenario(duration=4.0)
     robot = scenario.robot()
     rng = np.random.default_rng(seed)
     lim, written = robot.limits, 0
-    for i in range(count):
+    for i in tqdm(range(count), desc=f"{name} QPs", disable=not progress, unit="QP"):
         q0 = lim.q_min + (lim.q_max - lim.q_min) * rng.uniform(0.1, 0.9, robot.n)
         dq = 0.3 * lim.dq_max * rng.uniform(-1.0, 1.0, robot.n)
         controller = Controller(robot, replace(scenario, q0=q0).stack(robot),
@@ -123,22 +127,23 @@ def _random(out: Path, name: str, count: int, seed: int) -> int:
     return written
 
 
-def _platform(out: Path, name: str, count: int, seed: int) -> int:
+def _platform(out: Path, name: str, count: int, seed: int, progress: bool) -> int:
     """QPs along the three-arm platform's run with the clearance bound."""
     scenario = PlatformScenario(clearance=True, duration=2.0)
-    arrays, _, _ = simulate_platform(scenario, make_backend("qp", "daqp", robot=scenario.platform()), progress=False)
+    arrays, _, _ = simulate_platform(scenario, make_backend("qp", "daqp", robot=scenario.platform()), progress)
     controller, _ = scenario.build(make_backend("qp", "daqp", robot=scenario.platform()))
-    return _capture(controller, arrays, count, name, out)
+    return _capture(controller, arrays, count, name, out, progress)
 
 
-FAMILIES: dict[str, Callable[[Path, str, int, int], int]] = dict(zip(QP_FAMILIES, (
+FAMILIES: dict[str, Callable[[Path, str, int, int, bool], int]] = dict(zip(QP_FAMILIES, (
     partial(_spiral, scale=TIGHT_SCALE), _random, partial(_spiral, third="elbow"), _platform), strict=True))
-"""Each family's writer: (folder, file prefix, QPs, seed) -> QPs written."""
+"""Each family's writer: (folder, file prefix, QPs, seed, progress bars) -> QPs written."""
 
 
-def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...] = ()) -> dict[str, int]:
-    """Write the test set into ``out`` (``rcmqp_qps.py`` and ``data/*.npz``, replacing a family's earlier QPs); the
-    number of QPs per family."""
+def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...] = (),
+           progress: bool = True) -> dict[str, int]:
+    """Write the test set into ``out`` (``rcmqp_qps.py`` and ``data/*.npz``, replacing a family's earlier QPs), with
+    ``progress`` bars; the number of QPs per family."""
     unknown = set(only) - set(FAMILIES)
     if unknown:
         raise InvalidInputError(f"qp-export: unknown famil(ies) {sorted(unknown)}; known: {', '.join(FAMILIES)}")
@@ -152,5 +157,5 @@ def export(out: str | Path, count: int = 25, seed: int = 0, only: tuple[str, ...
         if not only or name in only:
             for old in data.glob(f"{name}*.npz"):  # an earlier export's: the set holds this one's only
                 old.unlink()
-            written[name] = run(data, name, count, seed)
+            written[name] = run(data, name, count, seed, progress)
     return written

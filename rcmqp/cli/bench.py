@@ -47,7 +47,7 @@ def add_bench_command(sub) -> None:
 def cmd_qp_export(args: argparse.Namespace) -> int:
     from rcmqp.bench.qp_export import MODULE, export
 
-    for name, count in export(args.out, args.count, args.seed, tuple(args.families)).items():
+    for name, count in export(args.out, args.count, args.seed, tuple(args.families), not args.no_progress).items():
         print(f"{name}: {count} QPs")
     print(f"test set in {args.out}; run it with: python {Path(args.out) / (MODULE + '.py')} run")
     return 0
@@ -60,4 +60,5 @@ def add_qp_export_command(sub) -> None:
     p.add_argument("--families", type=names(QP_FAMILIES), default=(),
                    help=f"comma-separated subset of {', '.join(QP_FAMILIES)} (default all)")
     p.add_argument("--seed", type=number(0, 2**31, integer=True), default=0, help="seed of the random states")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.set_defaults(func=cmd_qp_export)
