@@ -178,6 +178,28 @@ def test_report_names_what_is_missing(tmp_path, capsys):
     assert "no log.h5 there" in err and "cannot be read as a log" in err
 
 
+def test_report_shows_its_progress_unless_told_not_to_and_plots_every_kth_step(tmp_path, capsys, monkeypatch):
+    """Bars over the log's blocks for the metrics and the plots' rows (every k-th step of a long log, read a block
+    at a time: the rows ``read_log(path, k)`` gives)."""
+    from rcmqp.cli import report
+
+    assert main(["robot", "--dry-run", "--no-pace", "--duration", "0.3", "--turns", "0.05", "--ramp-time", "0",
+                 "--out", str(tmp_path), "--no-progress"]) == 0
+    monkeypatch.setattr(report, "PLOT_POINTS", 80)  # every 4th of the 300 steps, in blocks of 32 x 4 rows
+    monkeypatch.setattr("rcmqp.runtime.logfile.READ_BLOCK", 32)
+    drawn = []
+    monkeypatch.setattr("rcmqp.app.plots.plot_run", lambda arrays, *a, **k: drawn.append(arrays))
+    capsys.readouterr()
+    assert main(["report", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "report metrics: 100%" in err and "report plots: 100%|██████████| 3/3" in err
+    expected = read_log(tmp_path / "log.h5", 4)
+    assert len(expected["t"]) == 75 and drawn[0].keys() == expected.keys()
+    for key, value in expected.items():
+        np.testing.assert_array_equal(drawn[0][key], value)
+    assert main(["report", str(tmp_path), "--no-progress"]) == 0 and "report" not in capsys.readouterr().err
+
+
 def test_report_names_an_unwritable_out_and_claims_no_solver(tmp_path, capsys):
     """A report into a file is a one-line error naming --out; the run section of a report of a QP session does not say
     "closed form" (the report ran no controller; its metrics name the one that did)."""
