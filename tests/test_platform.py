@@ -233,3 +233,24 @@ def test_a_platform_run_that_stops_exits_3_and_keeps_what_it_logged(tmp_path, ca
     assert "- without_clearance: warning: at the start pose" in summary
     assert f"without_clearance: safety stop at step {metrics['stop_step']}: RCM residual" in summary
     assert json.loads((out / "summary.json").read_text())["without_clearance"]["stop_step"] == metrics["stop_step"]
+
+
+@pytest.mark.parametrize("error", [None, InvalidInputError("the arm broke")])
+def test_a_platform_run_that_ctrl_c_or_an_error_ends_keeps_what_ran(tmp_path, monkeypatch, capsys, error):
+    """As in the other experiments: Ctrl-C (exit 130) or an error (noted, exit 2) in the middle of the run writes its
+    log and metrics up to it, the stop naming it."""
+    import json
+
+    from rcmqp.cli.main import main
+    from tests.test_cli import _ctrl_c_at_step
+
+    _ctrl_c_at_step(monkeypatch, 200, error)
+    argv = ["run", "platform", "--no-compare", "--out", str(tmp_path), "--no-progress"]  # 20 s: no stop by step 200
+    assert main(argv) == (130 if error is None else 2)
+    metrics = json.loads((tmp_path / "without_clearance" / "metrics.json").read_text())
+    reason = "interrupted (Ctrl-C)" if error is None else "InvalidInputError: the arm broke"
+    assert (metrics["steps"], metrics["stop_reason"]) == (199, reason) and "run" in metrics
+    log = np.load(tmp_path / "without_clearance" / "log.npz")
+    assert len(log["t"]) == len(log["sim_lateral:left"]) == 199
+    assert (tmp_path / "without_clearance" / "left.png").is_file()
+    assert (tmp_path / "summary.md").is_file() == (error is not None)

@@ -191,7 +191,8 @@ def platform_stack(platform: Platform, trocars: dict, references: dict, kp_rcm: 
 def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None, progress: bool = True,
                       steps: int | None = None) -> tuple[dict, dict, Simulation]:
     """(log arrays, metrics, simulation) of the scenario's first ``steps`` (default all) or up to a safety stop; the log
-    adds MuJoCo's trocar-to-shaft (``sim_lateral:<arm>``) and shaft-to-shaft (``sim_distance``) distances [m]."""
+    adds MuJoCo's trocar-to-shaft (``sim_lateral:<arm>``) and shaft-to-shaft (``sim_distance``) distances [m]; a
+    Ctrl-C or error after the first step goes on with them as its ``ran`` (as in ``session.run_simulation``)."""
     controller, simulation = scenario.build(backend)
     platform: Platform = controller.robot
     steps = scenario.steps if steps is None else min(steps, scenario.steps)
@@ -199,10 +200,19 @@ def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None
     io = SimulatedRobot(simulation)
     witness = ShaftWitness(io if scenario.sensing is None else SensedRobot(io, scenario.sensing), platform, steps)
     start = time.perf_counter()
-    run_loop_until_stopped(controller, witness, steps, log, progress)
-    wall = time.perf_counter() - start
-    arrays = log.arrays() | witness.arrays(log.count)
-    return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
+
+    def results() -> tuple[dict, dict, Simulation]:
+        wall = time.perf_counter() - start
+        arrays = log.arrays() | witness.arrays(log.count)
+        return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
+
+    try:
+        run_loop_until_stopped(controller, witness, steps, log, progress)
+    except BaseException as err:
+        if log.count:  # the per-arm metrics need a step
+            err.ran = results()
+        raise
+    return results()
 
 
 class ShaftWitness:

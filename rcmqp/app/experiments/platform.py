@@ -47,14 +47,23 @@ def run(setup: Setup) -> Outcome:
     demand = scenario.demand(platform, chosen.capabilities.limits)
     results: dict[str, dict] = {}
     failures = Failures()
+
+    def write(case: str, arrays: dict, metrics: dict, sim) -> None:
+        metrics["reference_demand"] = demand
+        RunLog.save_arrays(arrays, out / case / "log.npz", sim.robot.joint_names)
+        write_json(out / case / "metrics.json", metrics)
+        plot_platform(arrays, out / case, {a.name: a.joints for a in sim.robot.arms}, cases[case].d_min,
+                      title=f"{case} ({metrics['controller']})")
+
     for case, sc in cases.items():
         with failures.case(case):
-            arrays, metrics, sim = simulate_platform(sc, setup.backend.build(platform), setup.progress)
-            metrics["reference_demand"] = demand
-            RunLog.save_arrays(arrays, out / case / "log.npz", sim.robot.joint_names)
-            write_json(out / case / "metrics.json", metrics)
-            plot_platform(arrays, out / case, {a.name: a.joints for a in sim.robot.arms}, sc.d_min,
-                          title=f"{case} ({metrics['controller']})")
+            try:
+                arrays, metrics, sim = simulate_platform(sc, setup.backend.build(platform), setup.progress)
+            except BaseException as err:  # Ctrl-C or an error in the loop: what ran is written, then it goes on
+                if hasattr(err, "ran"):
+                    write(case, *err.ran)
+                raise
+            write(case, arrays, metrics, sim)
             results[case] = metrics
     (out / "summary.md").write_text(summary_table(results, scenario.names) + notes_md(results, failures))
     write_json(out / "summary.json", results | ({"failed_cases": dict(failures)} if failures else {}))
