@@ -168,26 +168,36 @@ def test_viewer_runs_live_on_a_virtual_display(tmp_path):
     assert (tmp_path / "metrics.json").is_file()
 
 
-def test_an_interrupted_video_leaves_no_file(gl_backend, robot: RobotModel, tmp_path, monkeypatch):
-    """Ctrl-C while the frames render (minutes in software): no truncated, unplayable .mp4 is left at the path."""
+def test_an_interrupted_video_leaves_no_file(robot: RobotModel, tmp_path, monkeypatch):
+    """Ctrl-C while the frames render (minutes in software): no truncated, unplayable .mp4 is left at the path
+    (the frames are stand-ins: what is tested is the file, not the rendering, so no OpenGL is needed)."""
     from rcmqp.model.robot import PANDA_READY_Q
-    from rcmqp.sim.render import render_video
+    from rcmqp.sim import render
 
-    n = 100
+    n, frames = 100, []
+
+    class Frames:  # FrameRenderer's interface, grey frames, Ctrl-C at the 20th of the first video
+        def __init__(self, model, width, height, *args) -> None:
+            self.image = np.full((height, width, 3), 128, dtype=np.uint8)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc) -> None:
+            pass
+
+        def frame(self, *args) -> np.ndarray:
+            frames.append(None)
+            if len(frames) == 20:
+                raise KeyboardInterrupt
+            return self.image
+
+    monkeypatch.setattr(render, "FrameRenderer", Frames)
     arrays = {"t": np.arange(n) * 1e-2, "q": np.tile(PANDA_READY_Q, (n, 1)), "trocar": np.zeros((n, 3)),
               "tip_error": np.zeros((n, 3)), "rcm_residual": np.zeros((n, 2))}
-    real, frames = FrameRenderer.frame, []
-
-    def frame_or_interrupt(self, *args, **kwargs):
-        frames.append(None)
-        if len(frames) == 20:
-            raise KeyboardInterrupt
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(FrameRenderer, "frame", frame_or_interrupt)
     settings = VideoSettings(tmp_path / "v.mp4", width=320, height=240)
     with pytest.raises(KeyboardInterrupt):
-        render_video(build_scene(robot), arrays, settings, progress=False)
+        render.render_video(build_scene(robot), arrays, settings, progress=False)
     assert list(tmp_path.iterdir()) == []
-    assert render_video(build_scene(robot), arrays, settings, progress=False).is_file()  # whole, it is written
+    assert render.render_video(build_scene(robot), arrays, settings, progress=False).is_file()  # whole, it is written
     assert [p.name for p in tmp_path.iterdir()] == ["v.mp4"] and len(frames) > 20
