@@ -1,6 +1,7 @@
 """daqp's C solver called through ctypes (rcmqp.solvers.compiled.daqp_c): its layout check, its answers against the
 daqp Python package (a separate build) on random QPs solved in sequence from the last working set, its iteration cap,
-and the casadi conic taking over where the installed headers are not the verified ones."""
+a relaxed stage it calls infeasible from its working set solved again, and the casadi conic taking over where the
+installed headers are not the verified ones."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ import pytest
 from rcmqp.runtime.controller import Controller
 from rcmqp.solvers.compiled import daqp_c
 from rcmqp.solvers.compiled.qp import CompiledQP
-from tests.test_compiled_qp import _stack, _state
+from rcmqp.solvers.qp.casadi_backend import CasadiBackend
+from tests.test_compiled_qp import REL, _stack, _state
 
 VERIFIED = daqp_c.headers_digest() == daqp_c.VERIFIED
 LIB = daqp_c.library()
@@ -72,6 +74,36 @@ def test_the_iteration_cap_is_kept():
     capped = daqp_c.DaqpSolver(LIB, hess, f * 100.0, a, upper, lower, sense, x, lam, 2, 1e-13, 1e-9)
     assert not capped.solve(cold=True) and capped.result.exitflag == daqp_c.ITERATION_LIMIT
     assert daqp_c.DaqpSolver(LIB, hess, f * 100.0, a, upper, lower, sense, x, lam, 200, 1e-13, 1e-9).solve(cold=True)
+
+
+@needs_lib
+@pytest.mark.parametrize(("seed", "scale"), [(34, 0.28), (30, 0.18)])
+def test_a_relaxed_stage_called_infeasible_from_the_working_set_is_solved_again(robot, seed, scale):
+    """Box x scale, joint seed mod 7 1 mm from its lower limit moving towards it at 2.5 rad/s: at the second step daqp
+    calls the relaxed stage (feasible by construction) infeasible from the first step's working set; solved again from
+    the equality rows, the step relaxes as the numpy daqp QP does: same status, same torque (to REL; measured 3e-12)."""
+    q, dq, trocar, target, elbow = _state(robot, seed)
+    q[seed % 7], dq[seed % 7] = robot.limits.q_min[seed % 7] + 1e-3, -2.5
+    limits, stack = robot.limits.scaled_torque(scale), _stack("paper", trocar, target, elbow)
+    compiled = Controller(robot, stack, CompiledQP("daqp", limits=limits, jit=False))
+    numpy = Controller(robot, stack, CasadiBackend("daqp", limits=limits, sticky=False))
+    for ctrl in (compiled, numpy):
+        ctrl.reset(q, check_trocar=False)  # q moved after placing the trocar
+    for t in (0.0, 1e-3):
+        if t > 0.0:  # the relaxed stage's solves logged: (from the equality rows only, daqp's flag)
+            solver, flags = compiled.backend._qp.stages["relaxed"].daqp, []
+
+            def logged(cold: bool, solver=solver, solve=solver.solve, flags=flags) -> bool:
+                ok = solve(cold)
+                flags.append((cold, solver.result.exitflag))
+                return ok
+            solver.solve = logged
+        tau_c, tau_n = compiled.step(q, dq, t), numpy.step(q, dq, t)
+        assert compiled.backend.status == numpy.backend.status == "relaxed:rcm+tip+joint_braking"
+        assert np.linalg.norm(tau_c - tau_n) <= REL * np.linalg.norm(tau_n)
+        dq = dq + 1e-3 * np.linalg.solve(numpy.problem.M, tau_n - numpy.problem.h)
+        q = q + 1e-3 * dq
+    assert flags == [(False, daqp_c.INFEASIBLE), (True, daqp_c.OPTIMAL)]
 
 
 def test_other_headers_leave_the_qp_to_casadis_conic(robot, monkeypatch):

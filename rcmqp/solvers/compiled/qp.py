@@ -194,8 +194,8 @@ class _CompiledConic:
         shared = (scale, pairs[-4], problem.g, [self.raw, self.tau, self.command, self.verdict], compiled.jit_active)
         equalities, pattern = sum(lv.size for lv in problem.levels), level_pattern(problem)
         self.stages = {stage: _Stage(backend, lib, n, arrays[stage], equalities, self.groups,
-                                     *_stage_columns(pattern, backend.settings, stage, n)[:2], *shared)
-                       for stage in STAGES}
+                                     *_stage_columns(pattern, backend.settings, stage, n)[:2], *shared,
+                                     feasible=stage == "relaxed") for stage in STAGES}
         self._weighted, self._relaxed = self.stages.values()
         self._copies = list(zip(self._relaxed.shared, self._weighted.shared, strict=True))
         self.tau_lo, self.tau_hi = self._weighted.tau_lo, self._weighted.tau_hi  # the torque box [N m]
@@ -236,18 +236,19 @@ def _status(tasks: tuple, key: tuple | None) -> str:
 
 class _Stage:
     """One stage's solver on its arrays of the compiled step (g', rows, the bounds of [x'; rows]) and its KKT check:
-    daqp's C solver (its working set kept from step to step: the warm start) or a casadi conic."""
+    daqp's C solver (its working set kept from step to step: the warm start) or a casadi conic; ``feasible``: the stage
+    is feasible by construction (the relaxed), so daqp's INFEASIBLE there proves nothing."""
 
     def __init__(self, backend: CompiledQP, lib, n: int, arrays: list, equalities: int, groups: list,
                  kept: np.ndarray, hess: np.ndarray, scale: np.ndarray, chol: tuple, g: np.ndarray,
-                 outputs: list, jit: bool) -> None:
+                 outputs: list, jit: bool, feasible: bool) -> None:
         (grad, _), (rows, _), (lower, _), (upper, _) = arrays
         nx, m = grad.size, lower.size
         self.x, self.lam = np.zeros(nx), np.zeros(m)  # x' and the multipliers of [x'; rows]
         self.tau_lo, self.tau_hi = lower[nx:nx + n], upper[nx:nx + n]
         a = rows.reshape(m - nx, nx) if lib is not None else rows.reshape(nx, m - nx).T  # the rows' matrix
         self.shared = (grad[nx - n:], a[:, nx - n:], lower[nx:], upper[nx:])  # what does not depend on the stage
-        self.cold, self.lib, self.daqp = True, lib, None
+        self.cold, self.lib, self.daqp, self.feasible = True, lib, None, feasible
         if lib is not None:  # daqp is set up at the first solve, on the first step's data
             sense = np.zeros(m, dtype=np.intc)
             sense[nx + n:nx + n + equalities] = 5  # the task equality rows
@@ -272,9 +273,9 @@ class _Stage:
         self.verdict = outputs[3]
 
     def solve(self) -> list | None:
-        """daqp from its last working set, again from the equality rows if that gives no certified answer and is no
-        proof of infeasibility (at most two solves), or the conic: the verdict if the KKT check certifies the answer,
-        else None."""
+        """daqp from its last working set, again from the equality rows if that gives no certified answer and is not
+        daqp's INFEASIBLE on a stage that can be infeasible (at most two solves), or the conic: the verdict if the KKT
+        check certifies the answer, else None."""
         if self.lib is None:
             verdict = self._certified() if self.conic.call() is not False else None
             if verdict:
@@ -285,7 +286,7 @@ class _Stage:
             daqp = self.daqp = DaqpSolver(*self._problem)
         cold = self.cold
         verdict = self._certified() if daqp.solve(cold) else None
-        if not (verdict or cold or daqp.result.exitflag == INFEASIBLE):
+        if not (verdict or cold or (daqp.result.exitflag == INFEASIBLE and not self.feasible)):
             verdict = self._certified() if daqp.solve(True) else None
         self.cold = verdict is None
         return verdict
