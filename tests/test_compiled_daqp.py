@@ -81,7 +81,7 @@ def test_the_iteration_cap_is_kept():
 def test_a_relaxed_stage_called_infeasible_from_the_working_set_is_solved_again(robot, seed, scale):
     """Box x scale, joint seed mod 7 1 mm from its lower limit moving towards it at 2.5 rad/s: at the second step daqp
     calls the relaxed stage (feasible by construction) infeasible from the first step's working set; solved again from
-    the equality rows, the step relaxes as the numpy daqp QP does: same status, same torque (to REL; measured 3e-12)."""
+    the equality rows, the step relaxes as the numpy daqp QP does: same status, same torque (to REL; measured 4e-12)."""
     q, dq, trocar, target, elbow = _state(robot, seed)
     q[seed % 7], dq[seed % 7] = robot.limits.q_min[seed % 7] + 1e-3, -2.5
     limits, stack = robot.limits.scaled_torque(scale), _stack("paper", trocar, target, elbow)
