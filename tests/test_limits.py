@@ -198,7 +198,8 @@ def test_a_qp_bound_again_takes_the_new_stack_limits():
             assert (be.form.limits if solver == "daqp" else be._limits) is limits
 
 
-def test_a_qp_at_another_control_period_is_refused_unless_its_dt_is_that_period():
+@pytest.mark.parametrize("solver", ["daqp", "compiled:daqp"])
+def test_a_qp_at_another_control_period_is_refused_unless_its_dt_is_that_period(solver):
     """The QP's rate box is tau_rate_max · dt of its settings: at a 0.5 ms controller the default 1 ms let the
     command change twice as fast as the robot allows; a mismatch raises, the matching dt keeps the rate."""
     from rcmqp import RCM, Controller, NullSpaceImpedance, RobotModel, TaskStack, TipTracking
@@ -217,9 +218,10 @@ def test_a_qp_at_another_control_period_is_refused_unless_its_dt_is_that_period(
         return TaskStack([RCM(FixedPoint(0.5 * (p_ref + p_tip))), TipTracking(FixedPoint(p_tip + 0.05), kp=5000.0),
                           NullSpaceImpedance()])
 
-    with pytest.raises(InvalidInputError, match=r"qp-daqp: QP setting dt = 0.001 s is not the control period 0.0005"):
-        Controller(robot, stack(), make_backend("qp", solver="daqp", robot=robot), dt=dt)
-    controller = Controller(robot, stack(), make_backend("qp", solver="daqp", robot=robot, dt=dt), dt=dt)
+    with pytest.raises(InvalidInputError, match=r"qp-(compiled-)?daqp: QP setting dt = 0.001 s is not the control "
+                                                r"period 0.0005"):
+        Controller(robot, stack(), make_backend("qp", solver=solver, robot=robot), dt=dt)
+    controller = Controller(robot, stack(), make_backend("qp", solver=solver, robot=robot, dt=dt), dt=dt)
     controller.reset(q)
     previous, steps = np.zeros(7), []
     for k in range(5):

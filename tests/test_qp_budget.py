@@ -152,11 +152,12 @@ def test_an_infinite_qp_setting_is_refused(name):
         QPSettings(**{name: float("inf")})
 
 
-@pytest.mark.parametrize("feas_tol", [-1e-6, 0.0, float("nan")])
-def test_a_feasibility_tolerance_that_accepts_nothing_is_refused(feas_tol):
+@pytest.mark.parametrize("solver", ["daqp", "compiled:daqp"])
+@pytest.mark.parametrize("feas_tol", [-1e-6, 0.0, float("nan"), float("inf")])
+def test_a_feasibility_tolerance_that_accepts_nothing_is_refused(feas_tol, solver):
     """feas_tol ≤ 0 or NaN accepted no answer: every step ended in the fallback, silently."""
     with pytest.raises(InvalidInputError, match="QP backend: feas_tol must be positive and finite"):
-        make_backend("qp", solver="daqp", feas_tol=feas_tol)
+        make_backend("qp", solver=solver, feas_tol=feas_tol)
 
 
 @pytest.fixture(scope="module")

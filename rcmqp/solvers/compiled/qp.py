@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from functools import cache, partial
 
 import casadi as ca
@@ -43,6 +44,8 @@ class CompiledQP(CompiledBackend):
             raise InvalidInputError(f"compiled QP: plugin must be one of {PLUGINS}, got {plugin!r}")
         if not ca.has_conic(plugin):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available on this machine")
+        if not 0 < feas_tol < math.inf:  # else no answer is ever accepted: every step ends in the fallback
+            raise InvalidInputError(f"compiled QP backend: feas_tol must be positive and finite, got {feas_tol}")
         settings = QPSettings.resolve(settings, options, "compiled QP")
         if settings.mode != "weighted":
             raise InvalidInputError(f"compiled QP supports mode 'weighted' only, got {settings.mode!r}")
@@ -62,6 +65,7 @@ class CompiledQP(CompiledBackend):
 
     def bind(self, robot, stack) -> None:
         super().bind(robot, stack)
+        self.settings.check_period(stack.dt, self.name)
         self._limits = chosen(self.limits, stack, robot)
         self._trace = StepTrace(robot, stack, self.null_space_compensation)
         self._compiled = self._qp = None
