@@ -176,6 +176,28 @@ def test_qpoases_relaxes_as_the_numpy_qp_where_the_weighted_stage_is_infeasible(
         q = q + 1e-3 * dq
 
 
+@pytest.mark.parametrize(("seed", "scale"), [(1, 0.18), (120, 1.0)])
+def test_the_numpy_qpoases_qp_relaxes_as_daqp_where_the_weighted_stage_is_infeasible(robot, seed, scale):
+    """Joint seed mod 7 1 mm from a limit moving towards it at 2.5 rad/s, torque box x``scale`` (states where the
+    numpy qpoases QP ended in the fallback on the raw rows and daqp relaxed): over two steps, the same status as the
+    numpy daqp QP and the same torque (to REL; measured up to 9e-10 over 500 such steps)."""
+    q, dq, trocar, target, elbow = _state(robot, seed)
+    j, upper = seed % 7, (seed // 7) % 2
+    q[j] = robot.limits.q_max[j] - 1e-3 if upper else robot.limits.q_min[j] + 1e-3
+    dq[j] = 2.5 if upper else -2.5
+    limits, stack = robot.limits.scaled_torque(scale), _stack("paper", trocar, target, elbow)
+    qpoases = Controller(robot, stack, CasadiBackend("qpoases", limits=limits, sticky=False))
+    daqp = Controller(robot, stack, make_backend("qp", solver="daqp", limits=limits, sticky=False))
+    for ctrl in (qpoases, daqp):
+        ctrl.reset(q, check_trocar=False)  # q moved after placing the trocar
+    for t in (0.0, 1e-3):
+        tau_q, tau_d = qpoases.step(q, dq, t), daqp.step(q, dq, t)
+        assert qpoases.backend.status == daqp.backend.status == "relaxed:rcm+tip+joint_braking"
+        assert np.linalg.norm(tau_q - tau_d) <= REL * np.linalg.norm(tau_d)
+        dq = dq + 1e-3 * np.linalg.solve(daqp.problem.M, tau_d - daqp.problem.h)
+        q = q + 1e-3 * dq
+
+
 @pytest.mark.parametrize("cause", ["iteration cap", "solver error"])
 def test_a_cut_or_failing_solver_ends_in_the_fallback(robot, monkeypatch, cause):
     """The conic cut by its iteration cap (daqp allowed one iteration) or raising (as casadi does on

@@ -99,6 +99,12 @@ class CasadiBackend(QPBackend):
         np.concatenate([qp.b, qp.u], out=self._uba)
         self._lbx[:] = qp.lb
         self._ubx[:] = qp.ub
+        if self.plugin == "qpoases":  # rows equilibrated: qpOASES refuses some relaxed stages on the raw rows
+            norm = np.sqrt(np.einsum("ij,ij->j", self._At, self._At))
+            scale = 1.0 / np.where(norm > 0.0, norm, 1.0)
+            self._At *= scale
+            self._lba *= scale
+            self._uba *= scale
         warm = self.warm_start
         if warm is not None:
             self._x0[:] = warm
