@@ -11,6 +11,7 @@ import pinocchio as pin
 from scipy.optimize import least_squares
 
 from rcmqp.app.demand import reference_demand
+from rcmqp.app.kept import results_on_stop
 from rcmqp.app.scenarios import Scenario, posture
 from rcmqp.app.trajectory import FixedPoint, PointFormula, SinusoidalPoint
 from rcmqp.exceptions import InvalidInputError
@@ -206,12 +207,8 @@ def simulate_platform(scenario: PlatformScenario, backend: Backend | None = None
         arrays = log.arrays() | witness.arrays(log.count)
         return arrays, platform_metrics(arrays, scenario, platform, controller, wall), simulation
 
-    try:
+    with results_on_stop(lambda: results() if log.count else None):  # the per-arm metrics need a step
         run_loop_until_stopped(controller, witness, steps, log, progress)
-    except BaseException as err:
-        if log.count:  # the per-arm metrics need a step
-            err.ran = results()
-        raise
     return results()
 
 

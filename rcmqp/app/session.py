@@ -9,6 +9,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from rcmqp.app.demand import spiral_demand
+from rcmqp.app.kept import results_on_stop, written_on_stop
 from rcmqp.app.plots import plot_run
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.io import write_json
@@ -64,12 +65,8 @@ def run_simulation(controller, io, simulation, scenario: SpiralScenario, progres
         metrics["energy_j"] = energy_summary(energy, arrays)
         return arrays, metrics
 
-    try:
-        with io if viewed else nullcontext():
-            run_loop_until_stopped(controller, io, scenario.steps, log, progress, safety)
-    except BaseException as err:  # Ctrl-C or an error: what ran goes on with it (the writers keep it)
-        err.ran = results()
-        raise
+    with results_on_stop(results), io if viewed else nullcontext():
+        run_loop_until_stopped(controller, io, scenario.steps, log, progress, safety)
     return results()
 
 
@@ -108,12 +105,9 @@ def run_and_write(
     """Simulate and write metrics.json, log.npz, table.md and PNG plots into ``out`` (and the video
     ``watch`` asks for)."""
     out = Path(out)
-    try:
+    with written_on_stop(lambda arrays, metrics: write_run(out, name, scenario, arrays, metrics,
+                                                          f"{name} α={scenario.alpha} (stopped)")):  # no video
         arrays, metrics = simulate(scenario, backend, progress, limits, watch, name)
-    except BaseException as err:  # Ctrl-C or an error in the loop: what ran is written (no video), then it goes on
-        if hasattr(err, "ran"):
-            write_run(out, name, scenario, *err.ran, f"{name} α={scenario.alpha} (stopped)")
-        raise
     write_run(out, name, scenario, arrays, metrics, f"{name} α={scenario.alpha} ({metrics['controller']})", watch,
               progress)
     return metrics

@@ -5,11 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from rcmqp.app.kept import written_on_stop
 from rcmqp.app.plots import plot_interaction, plot_rcm_3d
 from rcmqp.app.scenarios import SpiralScenario
 from rcmqp.app.session import Watch, metrics_table, run_simulation, write_run
@@ -292,6 +294,11 @@ def notes_md(runs: dict[str, dict], failures: dict[str, str] | None = None) -> s
     return "\n**Notes**\n\n" + "\n".join(lines) + "\n" if lines else ""
 
 
+def _write_stopped(name: str, scenario: SpiralScenario, folder: Path, *ran) -> None:
+    """Write what a stopped case ran (its log arrays and metrics) into ``folder``."""
+    write_case(CaseResult(name, scenario, *ran), folder)
+
+
 def run_cases(setup, cases: list[tuple],
               simulate: Callable[..., CaseResult] | None = None) -> tuple[dict[str, CaseResult], Failures]:
     """Each of ``cases``, (name, folder, scenario, keywords of ``simulate``, default :func:`simulate_case`), run on the
@@ -301,13 +308,9 @@ def run_cases(setup, cases: list[tuple],
     for name, folder, scenario, options in cases:
         with failures.case(name):
             watch = setup.watch.for_case(name) if setup.watch else None
-            try:
+            with written_on_stop(partial(_write_stopped, name, scenario, setup.out / folder)):
                 result = (simulate or simulate_case)(name, scenario, setup.realism, backend=setup.backend.build(
                     scenario.robot()), progress=setup.progress, watch=watch, **options)
-            except BaseException as err:  # Ctrl-C or an error in the loop: what ran is written, then it goes on
-                if hasattr(err, "ran"):
-                    write_case(CaseResult(name, scenario, *err.ran), setup.out / folder)
-                raise
             write_case(result, setup.out / folder, watch, setup.progress)
             results[name] = result
     return results, failures

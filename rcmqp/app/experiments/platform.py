@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from dataclasses import fields, replace
+from functools import partial
 
 from rcmqp.app.experiments.base import REALISM_OPTIONS, Experiment, Outcome, Setup
 from rcmqp.app.experiments.common import Failures, notes_md
+from rcmqp.app.kept import written_on_stop
 from rcmqp.app.platform import PlatformScenario, simulate_platform
 from rcmqp.app.plots import plot_platform
 from rcmqp.io import write_json
@@ -57,12 +59,8 @@ def run(setup: Setup) -> Outcome:
 
     for case, sc in cases.items():
         with failures.case(case):
-            try:
+            with written_on_stop(partial(write, case)):  # Ctrl-C or an error in the loop: what ran is written
                 arrays, metrics, sim = simulate_platform(sc, setup.backend.build(platform), setup.progress)
-            except BaseException as err:  # Ctrl-C or an error in the loop: what ran is written, then it goes on
-                if hasattr(err, "ran"):
-                    write(case, *err.ran)
-                raise
             write(case, arrays, metrics, sim)
             results[case] = metrics
     (out / "summary.md").write_text(summary_table(results, scenario.names) + notes_md(results, failures))
