@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import math
 from functools import cache, partial
 
 import casadi as ca
@@ -44,8 +43,7 @@ class CompiledQP(CompiledBackend):
             raise InvalidInputError(f"compiled QP: plugin must be one of {PLUGINS}, got {plugin!r}")
         if not ca.has_conic(plugin):
             raise InvalidInputError(f"casadi conic plugin {plugin!r} not available on this machine")
-        if not 0 < feas_tol < math.inf:  # else no answer is ever accepted: every step ends in the fallback
-            raise InvalidInputError(f"compiled QP backend: feas_tol must be positive and finite, got {feas_tol}")
+        QPSettings.check_tolerance(feas_tol, "compiled QP backend")
         settings = QPSettings.resolve(settings, options, "compiled QP")
         if settings.mode != "weighted":
             raise InvalidInputError(f"compiled QP supports mode 'weighted' only, got {settings.mode!r}")

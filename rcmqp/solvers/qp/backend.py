@@ -3,7 +3,6 @@ solver adapter, bounded by a :class:`~rcmqp.solvers.qp.budget.Budget`; the fallb
 
 from __future__ import annotations
 
-import math
 from abc import abstractmethod
 from contextlib import suppress
 from dataclasses import replace
@@ -41,8 +40,7 @@ class QPBackend(Backend):
         self, limits: JointLimits | None = None, settings: QPSettings | None = None,
         feas_tol: float = 1e-6, **options,
     ) -> None:
-        if not 0 < feas_tol < math.inf:  # else no answer is ever accepted: every step ends in the fallback
-            raise InvalidInputError(f"QP backend: feas_tol must be positive and finite, got {feas_tol}")
+        QPSettings.check_tolerance(feas_tol, "QP backend")
         self.settings = QPSettings.resolve(settings, options, self.name)
         budget = self.settings.budget  # the adapter's default cap where it gives none
         self.budget: Budget = replace(budget, iterations=budget.iterations or self.default_iterations)

@@ -74,6 +74,12 @@ class QPSettings:
         except TypeError as err:
             raise InvalidInputError(f"{owner}: unknown QP option ({err}); see QPSettings") from None
 
+    @staticmethod
+    def check_tolerance(feas_tol: float, owner: str) -> None:
+        """Raise unless the scaled feasibility tolerance is positive and finite (else every step is a fallback)."""
+        if not 0 < feas_tol < math.inf:
+            raise InvalidInputError(f"{owner}: feas_tol must be positive and finite, got {feas_tol}")
+
     def check_period(self, dt: float, owner: str) -> None:
         """Raise unless ``dt`` is the stack's control period [s]: the rate box and the braking look-ahead use it."""
         if self.dt != dt:
