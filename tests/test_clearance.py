@@ -47,10 +47,15 @@ def test_distance_rate_jacobian_and_bias_match_finite_differences(seed):
     fd_rate = (rows_at(q + h * dq, dq)[0] - rows_at(q - h * dq, dq)[0]) / (2 * h)
     assert abs(jac @ dq - rate) < 1e-12
     assert abs(fd_rate - rate) < 1e-7 * (1 + abs(rate))
-    h = 1e-5
-    ahead = rows_at(q + h * dq + 0.5 * h * h * qdd, dq + h * qdd)[1]
-    behind = rows_at(q - h * dq + 0.5 * h * h * qdd, dq - h * qdd)[1]
-    fd_acc = (ahead - behind) / (2 * h)
+
+    def central(h):
+        ahead = rows_at(q + h * dq + 0.5 * h * h * qdd, dq + h * qdd)[1]
+        behind = rows_at(q - h * dq + 0.5 * h * h * qdd, dq - h * qdd)[1]
+        return (ahead - behind) / (2 * h)
+
+    # Richardson: the central difference's h² error cancelled; with the shafts millimetres apart at ~1 m/s it alone
+    # was 1.4e-3 off at h = 1e-5 (converging as h²: 1.4e-1 at 1e-4, 1.4e-5 at 1e-6; seed 1084)
+    fd_acc = (4 * central(0.5e-5) - central(1e-5)) / 3
     assert abs(fd_acc - (jac @ qdd + bias)) < 1e-5 * (1 + abs(fd_acc))
 
 
